@@ -1,0 +1,117 @@
+"""Run parameters: frozen dataclasses whose defaults are the paper's values, loaded from one TOML file.
+
+A TOML file holds one table per section (``[map]``, ``[geometry]``, ``[tiles]``); keys it leaves out keep
+their defaults. CLI flags are applied on top with :func:`with_overrides`. Every run stores
+:func:`to_dict` of the parameters it used.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .errors import InputError
+
+__all__ = ["MapParams", "GeometryParams", "TileParams", "Params", "load_params", "to_dict", "to_toml", "with_overrides"]
+
+
+@dataclass(frozen=True)
+class MapParams:
+    """How a map file becomes a metric floor plan."""
+
+    profile: str = "auto"  # auto | osm | icpark | lanelet2
+    level: str | None = None  # None: the lowest level of a multi-level map
+    units: str = "auto"  # auto (the profile's) | geodetic | map
+    slot_width_m: float = 2.5  # median short side of the parking spaces, scales map units
+    metres_per_unit: float | None = None  # explicit scale for map units; overrides slot_width_m
+    wall_thickness_m: float = 0.20  # line walls are buffered to this thickness
+    outer_wall_thickness_m: float = 0.30  # solid band outside the floor boundary
+
+
+@dataclass(frozen=True)
+class GeometryParams:
+    """M_geo: the map's TSDF and its zero-level mesh (paper: voxel 0.10 m, H 3.0 m, tau 0.40 m)."""
+
+    voxel_m: float = 0.10
+    storey_height_m: float = 3.0
+    tau_m: float = 0.40
+    slab_m: float = 0.20  # floor slab under the mesh, so that the assembled floor is a closed solid
+    simplify_m: float = 0.05  # Douglas-Peucker tolerance on the zero-level contours (half a voxel)
+    floor_texel_m: float = 0.02  # surface-sample spacing on the floor: resolves 12-15 cm parking lines
+    wall_texel_m: float = 0.02  # surface-sample spacing on walls and columns
+
+
+@dataclass(frozen=True)
+class TileParams:
+    """The OSM-aligned square tile grid: tile (i, j) covers [i S, (i+1) S) x [j S, (j+1) S)."""
+
+    size_m: float = 16.0
+
+
+@dataclass(frozen=True)
+class Params:
+    map: MapParams = field(default_factory=MapParams)
+    geometry: GeometryParams = field(default_factory=GeometryParams)
+    tiles: TileParams = field(default_factory=TileParams)
+
+
+def to_dict(params: Any) -> dict[str, Any]:
+    """Parameters as plain nested dicts (JSON- and zarr-attribute-safe)."""
+    return dataclasses.asdict(params)
+
+
+def _from_dict(cls: type, data: dict[str, Any], where: str) -> Any:
+    known = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for key, value in data.items():
+        if key not in known:
+            raise InputError(where, f"unknown parameter {key!r}", f"known: {', '.join(sorted(known))}")
+        sub = known[key].default_factory if known[key].default_factory is not dataclasses.MISSING else None
+        if sub is not None and dataclasses.is_dataclass(sub):
+            if not isinstance(value, dict):
+                raise InputError(where, f"[{key}] must be a table")
+            value = _from_dict(sub, value, f"{where} [{key}]")
+        kwargs[key] = value
+    return cls(**kwargs)
+
+
+def load_params(path: str | Path | None = None) -> Params:
+    """Defaults, overridden by the TOML file at ``path`` when given."""
+    if path is None:
+        return Params()
+    try:
+        data = tomllib.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise InputError(path, "parameter file not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(path, f"not valid TOML: {exc}") from None
+    return _from_dict(Params, data, str(path))
+
+
+def with_overrides(params: Params, section: str, **values: Any) -> Params:
+    """A copy with the non-None ``values`` set in ``section`` (how CLI flags land on top of the file)."""
+    values = {k: v for k, v in values.items() if v is not None}
+    if not values:
+        return params
+    return dataclasses.replace(params, **{section: dataclasses.replace(getattr(params, section), **values)})
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return f'"{value}"'
+    return repr(value)
+
+
+def to_toml(params: Params) -> str:
+    """The parameters as a TOML document (``None`` values are left out: TOML has no null)."""
+    lines = []
+    for section, values in to_dict(params).items():
+        lines.append(f"[{section}]")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in values.items() if v is not None]
+        lines.append("")
+    return "\n".join(lines)
