@@ -16,6 +16,8 @@ import triangle
 from shapely.geometry import MultiPolygon, Polygon, box
 from shapely.geometry.base import BaseGeometry
 
+from ..shapes import polygon_parts
+
 __all__ = ["Surface", "TileMesh", "triangulate", "triangulate_pslg", "boundary_segments", "border_nodes", "tile_mesh",
            "merge_meshes"]
 
@@ -62,12 +64,6 @@ class TileMesh:
     @staticmethod
     def empty() -> "TileMesh":
         return TileMesh(np.zeros((0, 3)), np.zeros((0, 3), np.int32), np.zeros(0, np.uint8), np.zeros((0, 2, 2)))
-
-
-def _polygons(geom: BaseGeometry) -> list[Polygon]:
-    if isinstance(geom, Polygon):
-        return [] if geom.is_empty else [geom]
-    return [g for g in getattr(geom, "geoms", []) for g in _polygons(g)]
 
 
 def triangulate_pslg(vertices: np.ndarray, segments: np.ndarray, seeds: np.ndarray | None = None,
@@ -127,7 +123,7 @@ def triangulate(geom: BaseGeometry, z: float, up: bool = True) -> tuple[np.ndarr
 def boundary_segments(geom: BaseGeometry) -> np.ndarray:
     """(N, 2, 2) segments of all rings, oriented so that the polygon's inside is on their left."""
     out = []
-    for p in _polygons(geom):
+    for p in polygon_parts(geom):
         p = shapely.geometry.polygon.orient(p, 1.0)
         for ring in [p.exterior, *p.interiors]:
             c = np.asarray(ring.coords)[:, :2]
@@ -260,10 +256,10 @@ def tile_mesh(free: BaseGeometry, site: BaseGeometry, bounds: tuple[float, float
     """
     tile = box(*bounds)
     # clipping can leave lines and points beside the polygons: keep the polygons only
-    site_t = MultiPolygon(_polygons(_snap(site.intersection(tile), bounds)))
+    site_t = MultiPolygon(polygon_parts(_snap(site.intersection(tile), bounds)))
     if site_t.is_empty or site_t.area <= 0:
         return TileMesh.empty()
-    free_t = MultiPolygon(_polygons(_snap(free.intersection(tile), bounds)))
+    free_t = MultiPolygon(polygon_parts(_snap(free.intersection(tile), bounds)))
     lines = shapely.get_parts(shapely.unary_union([site_t.boundary, free_t.boundary]))
     pts = [shapely.get_coordinates(l) for l in lines]
     segs_xy = np.concatenate([np.stack([p[:-1], p[1:]], 1) for p in pts if len(p) >= 2])

@@ -15,6 +15,8 @@ from shapely.geometry import MultiPolygon, Polygon
 from shapely.geometry.base import BaseGeometry
 from skimage import measure
 
+from ..shapes import polygon_parts
+
 __all__ = ["Raster", "raster_for", "rasterize", "signed_distance_2d", "truncate", "tsdf_3d", "zero_level_polygons"]
 
 _SHIFT = 8  # fixed-point bits for cv2.fillPoly: 1/256 pixel
@@ -48,10 +50,10 @@ def raster_for(bounds: tuple[float, float, float, float], voxel: float, pad: flo
 
 
 def _rings(geom: BaseGeometry, raster: Raster) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    polys = [geom] if isinstance(geom, Polygon) else list(getattr(geom, "geoms", []))
+    polys = polygon_parts(geom)
     to_px = lambda ring: np.round(raster.to_pixel(np.asarray(ring.coords)[:, :2]) * (1 << _SHIFT)).astype(np.int32)
-    ext = [to_px(p.exterior) for p in polys if not p.is_empty]
-    holes = [to_px(r) for p in polys if not p.is_empty for r in p.interiors]
+    ext = [to_px(p.exterior) for p in polys]
+    holes = [to_px(r) for p in polys for r in p.interiors]
     return ext, holes
 
 
@@ -69,8 +71,12 @@ def rasterize(geom: BaseGeometry, raster: Raster) -> np.ndarray:
     cv2.fillPoly(mask, ext + holes, 1, lineType=cv2.LINE_8, shift=_SHIFT)
     edge = np.zeros_like(mask)
     cv2.polylines(edge, ext + holes, True, 1, thickness=1, lineType=cv2.LINE_8, shift=_SHIFT)
-    rows, cols = np.nonzero(cv2.dilate(edge, np.ones((3, 3), np.uint8)))
-    centres = raster.to_world(np.stack([cols, rows], 1).astype(np.float64))
+    cr = cv2.findNonZero(cv2.dilate(edge, np.ones((3, 3), np.uint8)))  # col, row; far faster than np.nonzero
+    if cr is None:
+        return mask.astype(bool)
+    cr = cr.reshape(-1, 2)
+    cols, rows = cr[:, 0], cr[:, 1]
+    centres = raster.to_world(cr.astype(np.float64))
     shapely.prepare(geom)
     mask[rows, cols] = shapely.contains_xy(geom, centres[:, 0], centres[:, 1])
     return mask.astype(bool)
@@ -129,5 +135,4 @@ def zero_level_polygons(phi: np.ndarray, raster: Raster, simplify: float) -> Mul
     cr = np.clip(cr, 0, (raster.nx - 1, raster.ny - 1))
     free = [f for f, keep in zip(faces, phi[cr[:, 1], cr[:, 0]] > 0) if keep]
     merged = shapely.unary_union(free).simplify(simplify, preserve_topology=True)
-    polys = [merged] if isinstance(merged, Polygon) else [g for g in getattr(merged, "geoms", []) if isinstance(g, Polygon)]
-    return MultiPolygon([shapely.orient_polygons(p) if hasattr(shapely, "orient_polygons") else shapely.geometry.polygon.orient(p) for p in polys if p.area > 0])
+    return MultiPolygon([shapely.geometry.polygon.orient(p) for p in polygon_parts(merged) if p.area > 0])

@@ -14,6 +14,7 @@ from shapely.geometry.base import BaseGeometry
 
 from ..errors import MapError
 from ..params import MapParams
+from ..shapes import as_multipolygon
 from .align import dominant_angle, edge_segments, rotation_2d
 from .profiles import TagProfile, detect_profile, get_profile
 from .units import geodetic_to_enu, median_short_side
@@ -70,7 +71,7 @@ class FloorPlan:
     @cached_property
     def free(self) -> MultiPolygon:
         """The floor no structure stands on."""
-        return _as_multipolygon(self.floor.difference(self.solid))
+        return as_multipolygon(self.floor.difference(self.solid))
 
     @cached_property
     def site(self) -> Polygon | MultiPolygon:
@@ -111,16 +112,6 @@ class FloorPlan:
         }
 
 
-def _as_multipolygon(geom: BaseGeometry) -> MultiPolygon:
-    if geom.is_empty:
-        return MultiPolygon()
-    if isinstance(geom, Polygon):
-        return MultiPolygon([geom])
-    if isinstance(geom, MultiPolygon):
-        return geom
-    return MultiPolygon([g for g in getattr(geom, "geoms", []) if isinstance(g, Polygon) and not g.is_empty])
-
-
 def _levels(value: str | None) -> list[str]:
     if not value:
         return []
@@ -158,25 +149,23 @@ class _Builder:
 
     def __init__(self, raw: RawMap, xy: np.ndarray) -> None:
         self.raw, self.xy = raw, xy
-        self.invalid: list[str] = []
+        self.invalid: dict[str, list[str]] = {}  # role -> ids of repaired self-intersecting polygons
 
-    def way(self, way, force_closed: bool = False) -> BaseGeometry:
+    def way(self, way, role: str) -> BaseGeometry:
         c = self.xy[way.nodes]
         closed = len(c) >= 4 and np.linalg.norm(c[0] - c[-1]) <= _CLOSE_TOL
-        if force_closed and not closed and len(c) >= 3:
+        if role in ("boundary", "floor") and not closed and len(c) >= 3:
             gap = float(np.linalg.norm(c[0] - c[-1]))
             warnings.warn(f"{self.raw.source}: way {way.id} should be closed but is open (gap {gap:.2f} m); closed it",
                           stacklevel=3)
             c, closed = np.vstack([c, c[:1]]), True
         if not closed:
             return LineString(c)
-        return self.polygon(Polygon(c), way.id)
-
-    def polygon(self, poly: Polygon, ident: str) -> BaseGeometry:
+        poly = Polygon(c)
         if poly.is_valid:
             return poly
-        self.invalid.append(ident)
-        return _as_multipolygon(shapely.make_valid(poly))
+        self.invalid.setdefault(role, []).append(way.id)
+        return as_multipolygon(shapely.make_valid(poly))
 
     def multipolygon(self, rel, ways: dict) -> BaseGeometry:
         lines = {"outer": [], "inner": []}
@@ -185,7 +174,7 @@ class _Builder:
                 lines["inner" if role == "inner" else "outer"].append(LineString(self.xy[ways[ref].nodes]))
         outer = shapely.unary_union(list(shapely.polygonize(lines["outer"]).geoms)) if lines["outer"] else Polygon()
         inner = shapely.unary_union(list(shapely.polygonize(lines["inner"]).geoms)) if lines["inner"] else Polygon()
-        return _as_multipolygon(outer.difference(inner))
+        return as_multipolygon(outer.difference(inner))
 
     def lanelet(self, rel, ways: dict) -> LineString | None:
         sides = {role: ways[ref] for kind, ref, role in rel.members if kind == "way" and ref in ways}
@@ -253,7 +242,7 @@ def build_floorplan(raw: RawMap, params: MapParams = MapParams()) -> FloorPlan:
         if kind == "way":
             if role == "lane" and e.id in member_ways:
                 continue
-            geom = b.way(e, force_closed=role in ("boundary", "floor"))
+            geom = b.way(e, role)
         elif e.tags.get("type") == "multipolygon":
             geom = b.multipolygon(e, ways)
             # a Lanelet2 parking relation repeats its outer way, which is itself tagged
@@ -267,8 +256,9 @@ def build_floorplan(raw: RawMap, params: MapParams = MapParams()) -> FloorPlan:
         if geom is not None and not geom.is_empty:
             by_role[role].append((e, geom))
     if b.invalid:
-        warnings.warn(f"{src}: {len(b.invalid)} self-intersecting polygons repaired (ways {', '.join(b.invalid[:5])}"
-                      f"{', ...' if len(b.invalid) > 5 else ''})", stacklevel=2)
+        counts = ", ".join(f"{len(v)} {role}" for role, v in sorted(b.invalid.items()))
+        first = [i for v in b.invalid.values() for i in v][:5]
+        warnings.warn(f"{src}: self-intersecting polygons repaired ({counts}; ways {', '.join(first)}, ...)", stacklevel=2)
 
     space_polys = [(e, g) for e, g in by_role["parking_space"] if g.geom_type.endswith("Polygon")]
     if units == "map":
@@ -315,7 +305,7 @@ def build_floorplan(raw: RawMap, params: MapParams = MapParams()) -> FloorPlan:
     site0 = floor.buffer(params.outer_wall_thickness_m, join_style="mitre", mitre_limit=3.0)
     t = -np.array(site0.bounds[:2])
     floor, solid = shapely.affinity.translate(floor, *t), shapely.affinity.translate(solid, *t)
-    solid = _as_multipolygon(solid.intersection(floor))
+    solid = as_multipolygon(solid.intersection(floor))
     W = np.eye(4)
     W[:2, :2], W[:2, 3] = R, t
     if units == "map":
@@ -330,4 +320,4 @@ def build_floorplan(raw: RawMap, params: MapParams = MapParams()) -> FloorPlan:
     markings = [Marking(e.tags.get("sType", ""), tf(g, t), name(e.tags)) for e, g in by_role["marking"] + [
         (e, g) for e, g in by_role["lane"] if g.geom_type != "LineString"]]
     return FloorPlan(src, profile.name, level, tuple(levels), units, mpu, origin_lonlat, theta, W,
-                     _as_multipolygon(floor), solid, spaces, lanes, markings, params.outer_wall_thickness_m, notes)
+                     as_multipolygon(floor), solid, spaces, lanes, markings, params.outer_wall_thickness_m, notes)

@@ -1,0 +1,184 @@
+"""The ``parkingtwin`` command. Bad input prints one line naming the input and the fault, and exits with code 2.
+
+The CLI is the application's edge: it is the one core module that reaches into ``parkingtwin.tiles`` (lazily).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import warnings
+from pathlib import Path
+
+from .errors import InputError
+from .params import Params, load_params, to_toml, with_overrides
+
+__all__ = ["main", "build_parser"]
+
+DEFAULT_MAP = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "ICPARK.osm"
+
+
+def _warn(message, category, filename, lineno, file=None, line=None) -> None:  # noqa: ARG001
+    print(f"warning: {message}", file=sys.stderr)
+
+
+def _params(args: argparse.Namespace) -> Params:
+    p = load_params(getattr(args, "params", None))
+    p = with_overrides(p, "map", profile=getattr(args, "profile", None), level=getattr(args, "level", None),
+                       units=getattr(args, "units", None), metres_per_unit=getattr(args, "metres_per_unit", None),
+                       slot_width_m=getattr(args, "slot_width", None))
+    p = with_overrides(p, "geometry", voxel_m=getattr(args, "voxel", None),
+                       floor_texel_m=getattr(args, "floor_texel", None))
+    return with_overrides(p, "tiles", size_m=getattr(args, "tile_size", None))
+
+
+def _emit(args: argparse.Namespace, result: dict, lines: list[str]) -> None:
+    if getattr(args, "json", False):
+        print(json.dumps(result))
+    else:
+        print("\n".join(lines))
+
+
+def cmd_geometry(args: argparse.Namespace) -> int:
+    from .osm.geojson import plan_geojson
+    from .tiles.build import build_geometry, draw_preview
+
+    params = _params(args)
+    store, summary, plan = build_geometry(args.map, args.out, params, progress=not args.json)
+    preview = draw_preview(store, Path(args.out) / "preview.png")
+    summary["preview"] = str(preview)
+    if args.geojson:
+        Path(args.geojson).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.geojson).write_text(json.dumps(plan_geojson(plan)))
+        summary["geojson"] = args.geojson
+    _emit(args, summary, [
+        f"{summary['profile']} map, level {summary['level']}: {summary['parking_spaces']} parking spaces, "
+        f"floor {summary['floor_area_m2']:.0f} m2, extent {summary['extent_m'][0]:.1f} x {summary['extent_m'][1]:.1f} m, "
+        f"slot width {summary['slot_width_median_m']} m",
+        f"{summary['tiles']} tiles, {summary['vertices']} vertices, {summary['faces']} faces, "
+        f"{summary['floor_samples'] / 1e6:.1f} M floor + {summary['wall_samples'] / 1e6:.1f} M wall samples "
+        f"in {summary['seconds']:.2f} s",
+        f"store: {args.out}   preview: {preview}",
+        f"next: parkingtwin export {args.out} --out twin.glb"])
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from .tiles.build import export_store, export_tileset
+    from .tiles.store import TileStore
+
+    if not args.out and not args.tileset:
+        raise InputError("export", "nothing to write", "pass --out FILE.glb|FILE.ply and/or --tileset DIR")
+    if args.out and Path(args.out).suffix.lower() not in (".glb", ".ply"):
+        raise InputError(args.out, "unknown export format", "use a .glb or .ply file name")
+    store = TileStore.open(args.store)
+    t0 = time.perf_counter()
+    result, lines = {}, []
+    if args.out:
+        result["mesh"] = export_store(store, args.out, progress=not args.json)
+        lines.append(f"wrote {args.out} ({result['mesh']['bytes'] / 1e6:.1f} MB)")
+    if args.tileset:
+        result["tileset"] = export_tileset(store, args.tileset, progress=not args.json)
+        lines.append(f"wrote {result['tileset']['path']} and {result['tileset']['tiles']} tile GLBs")
+    result["seconds"] = round(time.perf_counter() - t0, 3)
+    _emit(args, result, lines)
+    return 0
+
+
+def cmd_store_info(args: argparse.Namespace) -> int:
+    from .tiles.store import TileStore
+
+    info = TileStore.open(args.store).info()
+    _emit(args, info, [f"{k}: {v}" for k, v in info.items()])
+    return 0
+
+
+def cmd_params(args: argparse.Namespace) -> int:
+    print(to_toml(load_params(args.params)), end="")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """The embedded default: the static twin of the ICPARK map, exported for engines."""
+    out = Path(args.out)
+    map_path = Path(args.osm) if args.osm else DEFAULT_MAP
+    if not map_path.exists():
+        raise InputError(map_path, "the demo map is not there", "pass --osm MAP")
+    rc = cmd_geometry(argparse.Namespace(map=str(map_path), out=str(out / "twin.zarr"), params=args.params,
+                                         json=args.json, geojson=str(out / "plan.geojson")))
+    rc |= cmd_export(argparse.Namespace(store=str(out / "twin.zarr"), out=str(out / "twin.glb"),
+                                        tileset=str(out / "tileset"), json=args.json))
+    if not args.json:
+        print(f"look at: {out / 'twin.zarr' / 'preview.png'} (top view), {out / 'twin.glb'} (Unity/Unreal/Blender), "
+              f"{out / 'tileset' / 'tileset.json'} (3D Tiles)")
+    return rc
+
+
+def _map_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--profile", help="tag profile: auto (default), osm, icpark, lanelet2")
+    p.add_argument("--level", help="level of a multi-level map (default: the lowest)")
+    p.add_argument("--units", choices=["auto", "geodetic", "map"], help="coordinate units (default: the profile's)")
+    p.add_argument("--metres-per-unit", type=float, help="scale of a map in map units")
+    p.add_argument("--slot-width", type=float, help="median parking-space short side used to scale map units (2.5 m)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="parkingtwin", description=__doc__.splitlines()[0])
+    ap.add_argument("--version", action="version", version=f"parkingtwin {__import__('parkingtwin').__version__}")
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("geometry", help="build the static twin of a map into a tile store")
+    p.add_argument("map", help="OSM XML map")
+    p.add_argument("--out", required=True, help="tile store (directory or fsspec URL)")
+    _map_flags(p)
+    p.add_argument("--tile-size", type=float, help="tile edge in metres (16)")
+    p.add_argument("--voxel", type=float, help="TSDF voxel in metres (0.10)")
+    p.add_argument("--floor-texel", type=float, help="floor sample spacing in metres (0.02)")
+    p.add_argument("--geojson", help="also write the parking spaces and structure as GeoJSON")
+    p.add_argument("--params", help="TOML parameter file")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.set_defaults(func=cmd_geometry)
+
+    p = sub.add_parser("export", help="export a store as GLB / PLY and as a 3D Tiles tileset")
+    p.add_argument("store")
+    p.add_argument("--out", help="FILE.glb (y-up) or FILE.ply (z-up)")
+    p.add_argument("--tileset", help="directory for tileset.json and the tile GLBs")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("store", help="inspect a tile store")
+    ssub = p.add_subparsers(dest="store_command", required=True)
+    q = ssub.add_parser("info", help="tiles, versions, bytes on disk")
+    q.add_argument("store")
+    q.add_argument("--json", action="store_true")
+    q.set_defaults(func=cmd_store_info)
+
+    p = sub.add_parser("params", help="print the parameters (defaults, or a TOML file's) as TOML")
+    p.add_argument("--params", help="TOML parameter file")
+    p.set_defaults(func=cmd_params)
+
+    p = sub.add_parser("demo", help="the embedded default: the ICPARK twin, exported")
+    p.add_argument("--out", default="out/demo", help="output directory (out/demo)")
+    p.add_argument("--osm", help=f"map (default {DEFAULT_MAP})")
+    p.add_argument("--params", help="TOML parameter file")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_demo)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    warnings.showwarning = _warn
+    try:
+        return args.func(args)
+    except InputError as exc:
+        print(f"parkingtwin: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

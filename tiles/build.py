@@ -1,0 +1,145 @@
+"""Jobs on the store: build the static twin of a map into a store, export a store for engines, draw a preview."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import shapely
+import trimesh
+from tqdm import tqdm
+
+from ..geometry import Surface, TileMesh, build_static_twin, merge_meshes
+from ..geometry.paint import plan_texture
+from ..osm import FloorPlan, read_floorplan
+from ..osm.align import dominant_angle, edge_segments
+from ..params import Params
+from .export import tile_scene, write_glb, write_ply, write_tileset
+from .grid import TileGrid, tile_key
+from .store import TileStore
+
+__all__ = ["build_geometry", "assemble", "export_store", "export_tileset", "draw_preview", "mesh_quality"]
+
+
+def build_geometry(map_path: str | Path, out: str | Path, params: Params, progress: bool = False) -> tuple[TileStore, dict, FloorPlan]:
+    """Read a map, build its static twin over the tile grid, write the store. Returns the store, a summary, the plan."""
+    t0 = time.perf_counter()
+    plan = read_floorplan(map_path, params.map)
+    grid = TileGrid.covering(plan.site.bounds, params.tiles.size_m)
+    twin = build_static_twin(plan, params.geometry, grid.all(), grid.size_m, progress=progress)
+    store = TileStore.create(out, twin, params, grid)
+    seconds = time.perf_counter() - t0
+    mesh = twin.mesh()
+    aligned = [g for g in plan.solid.geoms] + [s.polygon for s in plan.spaces]
+    residual = dominant_angle(edge_segments(aligned)) if aligned else 0.0
+    residual = min(residual, 90.0 - residual)
+    b = plan.site.bounds
+    s = plan.summary()
+    summary = {
+        **{k: s[k] for k in ("parking_spaces", "floor_area_m2", "slot_width_median_m", "profile", "level")},
+        "tiles": len(twin.meshes), "vertices": int(len(mesh.vertices)), "faces": int(len(mesh.faces)),
+        "seconds": round(seconds, 3),
+        "levels": s["levels"], "units": s["units"], "metres_per_unit": s["metres_per_unit"],
+        "extent_m": s["extent_m"], "bbox_area_m2": round((b[2] - b[0]) * (b[3] - b[1]), 1),
+        "free_area_m2": round(twin.free.area, 1), "theta_deg": s["theta_deg"],
+        "dominant_angle_residual_deg": round(residual, 4),
+        "vertices_per_m2": round(len(mesh.vertices) / max(plan.floor.area, 1e-9), 4),
+        "floor_samples": int(sum(x.n_floor for x in twin.samples.values())),
+        "wall_samples": int(sum(x.n_wall for x in twin.samples.values())),
+        "store": str(out),
+    }
+    return store, summary, plan
+
+
+def assemble(store: TileStore) -> TileMesh:
+    """All tiles of the store in one mesh, vertices welded across tile edges."""
+    m = merge_meshes([store.mesh(t) for t in store.tiles])
+    key = np.round(m.vertices, 6)
+    # weld only within a surface, so each surface keeps its own flat normals
+    key = np.column_stack([key, np.zeros(len(key))])
+    for k in range(3):
+        key[m.faces[:, k], 3] = m.surface
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    return TileMesh(m.vertices[first], inverse.reshape(-1)[m.faces].astype(np.int32), m.surface, m.walls)
+
+
+def mesh_quality(mesh: TileMesh) -> dict:
+    """Degenerate and duplicate faces, open and non-manifold edges of a mesh, its vertices welded by position."""
+    _, inverse = np.unique(np.round(mesh.vertices, 6), axis=0, return_inverse=True)
+    f = inverse.reshape(-1)[mesh.faces]
+    v = mesh.vertices
+    area = np.linalg.norm(np.cross(v[mesh.faces[:, 1]] - v[mesh.faces[:, 0]], v[mesh.faces[:, 2]] - v[mesh.faces[:, 0]]), axis=1) / 2
+    degenerate = int(((f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2]) | (area < 1e-10)).sum())
+    duplicate = len(f) - len(np.unique(np.sort(f, 1), axis=0))
+    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), 1)
+    _, count = np.unique(edges, axis=0, return_counts=True)
+    tm = trimesh.Trimesh(v, mesh.faces, process=False)
+    tm.merge_vertices(digits_vertex=6)
+    return {"faces": int(len(f)), "degenerate_faces": degenerate, "duplicate_faces": int(duplicate),
+            "open_edges": int((count == 1).sum()), "non_manifold_edges": int((count > 2).sum()),
+            "watertight": bool(tm.is_watertight), "winding_consistent": bool(tm.is_winding_consistent),
+            "volume_m3": round(float(tm.volume), 3)}
+
+
+def _texture(store: TileStore, tile, spaces, marks, texel_m: float) -> np.ndarray:
+    return plan_texture(spaces, marks, store.grid.bounds(tile), texel_m)
+
+
+def export_store(store: TileStore, out: str | Path, texel_m: float | None = None, progress: bool = False) -> dict:
+    """The whole floor as one GLB (y-up, floor textured with the map's drawing) or PLY (z-up, vertex colours)."""
+    out = Path(out)
+    if out.suffix.lower() == ".ply":
+        m = assemble(store)
+        return {"path": str(out), "bytes": write_ply(m, out), "vertices": len(m.vertices), "faces": len(m.faces)}
+    texel = texel_m or 2 * store.attrs["params"]["geometry"]["floor_texel_m"]
+    spaces, marks = store.plan_geometry()
+    parts = []
+    for t in tqdm(store.tiles, desc="export", unit="tile", disable=not progress, leave=False):
+        parts += tile_scene(store.mesh(t), store.grid.bounds(t), _texture(store, t, spaces, marks, texel), name=tile_key(t))
+    size = write_glb(parts, out, extras={"parkingtwin": {"schema": store.attrs["schema"], "map": store.attrs["map"]["source"]}})
+    return {"path": str(out), "bytes": size, "tiles": len(store.tiles)}
+
+
+def export_tileset(store: TileStore, out_dir: str | Path, texel_m: float | None = None, progress: bool = False) -> dict:
+    """``tileset.json`` and one GLB per tile under ``out_dir/tiles``."""
+    out_dir = Path(out_dir)
+    texel = texel_m or 2 * store.attrs["params"]["geometry"]["floor_texel_m"]
+    spaces, marks = store.plan_geometry()
+    size = 0
+    for t in tqdm(store.tiles, desc="tileset", unit="tile", disable=not progress, leave=False):
+        size += write_glb(tile_scene(store.mesh(t), store.grid.bounds(t), _texture(store, t, spaces, marks, texel),
+                                     name=tile_key(t)), out_dir / "tiles" / f"{tile_key(t)}.glb")
+    g = store.attrs["params"]["geometry"]
+    write_tileset(out_dir / "tileset.json", {tile_key(t): store.grid.bounds(t) for t in store.tiles},
+                  -g["slab_m"], g["storey_height_m"])
+    return {"path": str(out_dir / "tileset.json"), "tiles": len(store.tiles), "bytes": size}
+
+
+def draw_preview(store: TileStore, path: str | Path, px_m: float = 0.1) -> Path:
+    """A top-down PNG of the static twin: free floor, structure, parking spaces, tile grid and keys."""
+    g = store.grid
+    w, h = int(np.ceil(g.ni * g.size_m / px_m)), int(np.ceil(g.nj * g.size_m / px_m))
+    img = np.full((h, w, 3), 255, np.uint8)
+
+    def px(c: np.ndarray) -> np.ndarray:
+        return np.round(np.column_stack([c[:, 0] / px_m, h - 1 - c[:, 1] / px_m]) * 16).astype(np.int32)
+
+    for t in store.tiles:
+        m = store.mesh(t)
+        for surface, colour in ((Surface.FLOOR, (205, 205, 200)), (Surface.TOP, (70, 70, 80))):
+            tri = m.vertices[m.faces[m.surface == surface]][:, :, :2]
+            if len(tri):
+                cv2.fillPoly(img, [px(x) for x in tri], colour, cv2.LINE_8, 4)
+    spaces, marks = store.plan_geometry()
+    cv2.polylines(img, [px(shapely.get_coordinates(s.exterior)) for s in spaces], True, (40, 140, 40), 1, cv2.LINE_AA, 4)
+    for t in store.tiles:
+        x0, y0, x1, y1 = g.bounds(t)
+        p0, p1 = px(np.array([[x0, y0], [x1, y1]])) // 16
+        cv2.rectangle(img, (int(p0[0]), int(p1[1])), (int(p1[0]), int(p0[1])), (200, 120, 60), 1)
+        cv2.putText(img, tile_key(t), (int(p0[0]) + 4, int(p1[1]) + 16), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (200, 120, 60), 1, cv2.LINE_AA)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), img[:, :, ::-1])
+    return path

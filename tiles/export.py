@@ -1,0 +1,112 @@
+"""Exports for engines and viewers: per-tile and whole-floor GLB (glTF is y-up), PLY, and a 3D Tiles 1.1 tileset.
+
+World is z-up (DESIGN.md); glTF is y-up. The one conversion, ``(x, y, z) -> (x, z, -y)``, happens here.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from PIL import Image
+
+from ..geometry import Surface, TileMesh
+
+__all__ = ["Y_UP", "SURFACE_RGB", "tile_scene", "write_glb", "write_ply", "write_tileset"]
+
+Y_UP = np.array([[1, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 0], [0, 0, 0, 1]], float)
+SURFACE_RGB = np.array([(132, 132, 128), (206, 204, 196), (96, 96, 96), (170, 170, 166), (80, 80, 80)], np.uint8)
+
+
+def _part(mesh: TileMesh, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    faces = mesh.faces[keep]
+    used, inverse = np.unique(faces, return_inverse=True)
+    return mesh.vertices[used], inverse.reshape(-1, 3)
+
+
+def tile_scene(mesh: TileMesh, bounds: tuple[float, float, float, float] | None = None,
+               floor_texture: np.ndarray | None = None, vertex_rgb: np.ndarray | None = None,
+               name: str = "tile") -> list[trimesh.Trimesh]:
+    """One tile as trimesh meshes, still z-up: the floor (textured when ``floor_texture`` is given) and the structure.
+
+    Args:
+        floor_texture: (N, N, 3) uint8 sRGB, row 0 at the tile's max y. vertex_rgb: (V, 3) uint8 per-vertex colours
+            (default: a colour per surface).
+    """
+    out = []
+    is_floor = mesh.surface == Surface.FLOOR
+    if vertex_rgb is None:
+        vertex_rgb = np.zeros((len(mesh.vertices), 3), np.uint8)
+        for k in range(3):
+            vertex_rgb[mesh.faces[:, k]] = SURFACE_RGB[mesh.surface]
+    if floor_texture is not None and bounds is not None and is_floor.any():
+        v, f = _part(mesh, is_floor)
+        uv = (v[:, :2] - bounds[:2]) / (bounds[2] - bounds[0])
+        material = trimesh.visual.material.PBRMaterial(baseColorTexture=Image.fromarray(floor_texture),
+                                                       metallicFactor=0.0, roughnessFactor=0.9)
+        out.append(trimesh.Trimesh(v, f, visual=trimesh.visual.TextureVisuals(uv=uv, material=material),
+                                   process=False, metadata={"name": f"{name}_floor"}))
+        rest = ~is_floor
+    else:
+        rest = np.ones(len(mesh.faces), bool)
+    if rest.any():
+        faces = mesh.faces[rest]
+        used, inverse = np.unique(faces, return_inverse=True)
+        out.append(trimesh.Trimesh(mesh.vertices[used], inverse.reshape(-1, 3), vertex_colors=vertex_rgb[used],
+                                   process=False, metadata={"name": f"{name}_structure"}))
+    return out
+
+
+def write_glb(parts: list[trimesh.Trimesh], path: str | Path, extras: dict | None = None) -> int:
+    """Write z-up meshes as one y-up GLB; returns its size in bytes."""
+    scene = trimesh.Scene()
+    for k, m in enumerate(parts):
+        scene.add_geometry(m.copy().apply_transform(Y_UP), geom_name=m.metadata.get("name", f"mesh{k}"))
+    if extras:
+        scene.metadata.update(extras)
+    data = scene.export(file_type="glb")
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_bytes(data)
+    return len(data)
+
+
+def write_ply(mesh: TileMesh, path: str | Path, vertex_rgb: np.ndarray | None = None) -> int:
+    """Write a mesh as binary PLY in world coordinates (z-up, metres), vertices welded; returns bytes written."""
+    rgb = vertex_rgb
+    if rgb is None:
+        rgb = np.zeros((len(mesh.vertices), 3), np.uint8)
+        for k in range(3):
+            rgb[mesh.faces[:, k]] = SURFACE_RGB[mesh.surface]
+    m = trimesh.Trimesh(mesh.vertices, mesh.faces, vertex_colors=rgb, process=False)
+    data = m.export(file_type="ply")
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_bytes(data)
+    return len(data)
+
+
+def _box(bounds: tuple[float, float, float, float], z0: float, z1: float) -> list[float]:
+    cx, cy, cz = (bounds[0] + bounds[2]) / 2, (bounds[1] + bounds[3]) / 2, (z0 + z1) / 2
+    hx, hy, hz = (bounds[2] - bounds[0]) / 2, (bounds[3] - bounds[1]) / 2, (z1 - z0) / 2
+    return [cx, cy, cz, hx, 0, 0, 0, hy, 0, 0, 0, hz]
+
+
+def write_tileset(path: str | Path, tiles: dict[str, tuple[float, float, float, float]], z0: float, z1: float,
+                  content_dir: str = "tiles", extras: dict | None = None) -> dict:
+    """A 3D Tiles 1.1 ``tileset.json``: one root (refine ADD) and a leaf per tile pointing at ``<content_dir>/<key>.glb``.
+
+    Bounding volumes are boxes in the tileset's z-up frame (the world frame); 3D Tiles turns glTF's y-up into z-up.
+    """
+    lo = np.min([b[:2] for b in tiles.values()], axis=0)
+    hi = np.max([b[2:] for b in tiles.values()], axis=0)
+    size = float(max(hi - lo))
+    children = [{"boundingVolume": {"box": _box(b, z0, z1)}, "geometricError": 0.0,
+                 "content": {"uri": f"{content_dir}/{key}.glb"}} for key, b in sorted(tiles.items())]
+    tileset = {"asset": {"version": "1.1", "generator": "parkingtwin", **({"extras": extras} if extras else {})},
+               "geometricError": size,
+               "root": {"boundingVolume": {"box": _box((*lo, *hi), z0, z1)}, "geometricError": size / 4, "refine": "ADD",
+                        "children": children}}
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(tileset, indent=1))
+    return tileset

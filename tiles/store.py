@@ -1,0 +1,191 @@
+"""The tile store on zarr v3: the static twin (geometry) of one floor, and, per tile, the state later issues add.
+
+Layout (``STORE`` is a directory, or any fsspec URL zarr accepts)::
+
+    zarr.json                attrs: schema, map (source, sha256, profile, level, summary), world_from_map,
+                             params, grid (size_m, ni, nj), tiles (keys), created
+    geometry/tsdf            (nj*T, ni*T) float32 metres, T = S / voxel; chunk = one tile (extruded along z)
+    geometry/floor_mask      (nj*N, ni*N) bool, N = S / floor_texel; chunk = one tile; row along +y
+    geometry/vertices        (V, 3) float64 world metres  } all tiles concatenated; rows [v0, v1), [f0, f1), [w0, w1)
+    geometry/faces           (F, 3) int32, tile-local     } of tile k are given by geometry/tile_index[k] =
+    geometry/surface         (F,) uint8 Surface labels    }   (i, j, v0, v1, f0, f1, w0, w1)
+    geometry/walls           (W, 4) float64 x0 y0 x1 y1, free space on the left
+    geometry/tile_index      (K, 8) int64
+    plan (group)             attrs: parking spaces (stable ids, names, polygons in world metres), lanes
+
+The static geometry is written once; zarr writes no chunk that holds only the fill value, so empty tiles cost nothing.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import shapely
+import shapely.geometry
+import zarr
+
+from ..errors import InputError
+from ..geometry import StaticTwin, TileMesh, TileSamples
+from ..params import to_dict
+from .grid import TileGrid, TileId, parse_tile_key, tile_key
+
+__all__ = ["SCHEMA", "TileStore"]
+
+SCHEMA = "parkingtwin.store/1"
+_ROWS = 1 << 16  # chunk length of the concatenated mesh arrays
+
+
+def _sha256(path: str) -> str | None:
+    try:
+        return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    except OSError:
+        return None
+
+
+class TileStore:
+    """A twin's store. Open with :meth:`open`, create with :meth:`create`."""
+
+    def __init__(self, root: zarr.Group, path: str) -> None:
+        self.root, self.path = root, path
+        attrs = root.attrs.asdict()
+        if attrs.get("schema") != SCHEMA:
+            raise InputError(path, f"not a ParkingTwin store (schema {attrs.get('schema')!r}, expected {SCHEMA!r})",
+                             "build one with: parkingtwin geometry MAP --out STORE")
+        self.attrs: dict[str, Any] = attrs
+        g = attrs["grid"]
+        self.grid = TileGrid(g["size_m"], g["ni"], g["nj"])
+        self._index = {(int(r[0]), int(r[1])): r for r in np.asarray(root["geometry/tile_index"][:])}
+
+    # -- creation ---------------------------------------------------------------------------------------------
+    @classmethod
+    def create(cls, path: str | Path, twin: StaticTwin, params: Any, grid: TileGrid, overwrite: bool = True,
+               extra: dict | None = None) -> "TileStore":
+        """Write ``twin`` to a new store at ``path`` (a directory or an fsspec URL)."""
+        path = str(path)
+        root = zarr.open_group(path, mode="w" if overwrite else "w-")
+        geo = root.create_group("geometry")
+        p = twin.params
+        T = int(round(grid.size_m / p.voxel_m))
+        N = int(round(grid.size_m / p.floor_texel_m))
+        tiles = sorted(twin.meshes)
+
+        tsdf = geo.create_array("tsdf", shape=(grid.nj * T, grid.ni * T), chunks=(T, T), dtype="float32",
+                                fill_value=float(p.tau_m))
+        # the raster's corner is a voxel multiple at or below the origin: its pixel (r, c) is world voxel (r - r0, c - c0)
+        r0, c0 = int(round(-twin.raster.y0 / p.voxel_m)), int(round(-twin.raster.x0 / p.voxel_m))
+        mask = geo.create_array("floor_mask", shape=(grid.nj * N, grid.ni * N), chunks=(N, N), dtype="bool",
+                                fill_value=False)
+        for i, j in tiles:
+            block = twin.tsdf[r0 + j * T: r0 + (j + 1) * T, c0 + i * T: c0 + (i + 1) * T]
+            full = np.full((T, T), p.tau_m, np.float32)
+            full[: block.shape[0], : block.shape[1]] = block
+            tsdf[j * T:(j + 1) * T, i * T:(i + 1) * T] = full
+            mask[j * N:(j + 1) * N, i * N:(i + 1) * N] = twin.samples[(i, j)].floor_mask
+
+        meshes = [twin.meshes[t] for t in tiles]
+        nv = np.cumsum([0] + [len(m.vertices) for m in meshes])
+        nf = np.cumsum([0] + [len(m.faces) for m in meshes])
+        nw = np.cumsum([0] + [len(m.walls) for m in meshes])
+        index = np.array([[t[0], t[1], nv[k], nv[k + 1], nf[k], nf[k + 1], nw[k], nw[k + 1]] for k, t in enumerate(tiles)],
+                         np.int64).reshape(-1, 8)
+
+        def put(name: str, data: np.ndarray) -> None:
+            geo.create_array(name, data=data, chunks=(_ROWS,) + data.shape[1:] if data.ndim else None)
+
+        put("vertices", np.concatenate([m.vertices for m in meshes]).astype(np.float64))
+        put("faces", np.concatenate([m.faces for m in meshes]).astype(np.int32))
+        put("surface", np.concatenate([m.surface for m in meshes]).astype(np.uint8))
+        put("walls", np.concatenate([m.walls.reshape(-1, 4) for m in meshes]).astype(np.float64))
+        put("tile_index", index)
+
+        plan = twin.plan
+        root.create_group("plan").attrs.update({
+            "spaces": [{"id": s.id, "name": s.name, "polygon": np.round(np.asarray(s.polygon.exterior.coords), 4).tolist(),
+                        "tags": s.tags} for s in plan.spaces],
+            "lanes": [np.round(np.asarray(l.coords), 4).tolist() for l in plan.lanes],
+            "markings": [{"kind": m.kind, "name": m.name, "geometry": shapely.geometry.mapping(shapely.set_precision(m.geometry, 1e-3))}
+                         for m in plan.markings],
+        })
+        root.attrs.update({
+            "schema": SCHEMA,
+            "map": {**plan.summary(), "sha256": _sha256(plan.source), "origin_lonlat": plan.origin_lonlat},
+            "world_from_map": plan.world_from_map.tolist(),
+            "params": to_dict(params),
+            "grid": {"size_m": grid.size_m, "ni": grid.ni, "nj": grid.nj},
+            "tiles": [tile_key(t) for t in tiles],
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            **(extra or {}),
+        })
+        return cls(root, path)
+
+    @classmethod
+    def open(cls, path: str | Path, mode: str = "r") -> "TileStore":
+        path = str(path)
+        try:
+            root = zarr.open_group(path, mode=mode)
+        except (FileNotFoundError, zarr.errors.GroupNotFoundError, ValueError) as exc:
+            raise InputError(path, f"cannot open the tile store ({exc.__class__.__name__})",
+                             "build one with: parkingtwin geometry MAP --out STORE") from None
+        return cls(root, path)
+
+    # -- reading ----------------------------------------------------------------------------------------------
+    @property
+    def tiles(self) -> list[TileId]:
+        return sorted(self._index)
+
+    def _check(self, tile: TileId) -> np.ndarray:
+        if tile not in self._index:
+            raise InputError(tile_key(tile), "no such tile in the store", f"{len(self._index)} tiles exist")
+        return self._index[tile]
+
+    def mesh(self, tile: TileId | str) -> TileMesh:
+        tile = parse_tile_key(tile) if isinstance(tile, str) else tile
+        _, _, v0, v1, f0, f1, w0, w1 = self._check(tile)
+        g = self.root["geometry"]
+        return TileMesh(g["vertices"][v0:v1], g["faces"][f0:f1], g["surface"][f0:f1], g["walls"][w0:w1].reshape(-1, 2, 2))
+
+    def samples(self, tile: TileId | str) -> TileSamples:
+        tile = parse_tile_key(tile) if isinstance(tile, str) else tile
+        _, _, _, _, _, _, w0, w1 = self._check(tile)
+        p = self.attrs["params"]["geometry"]
+        S = self.grid.size_m
+        N = int(round(S / p["floor_texel_m"]))
+        i, j = tile
+        mask = self.root["geometry/floor_mask"][j * N:(j + 1) * N, i * N:(i + 1) * N]
+        walls = self.root["geometry/walls"][w0:w1].reshape(-1, 2, 2)
+        length = np.linalg.norm(walls[:, 1] - walls[:, 0], axis=1)
+        cols = np.maximum(1, np.ceil(length / p["wall_texel_m"] - 1e-9)).astype(np.int64)
+        H = p["storey_height_m"]
+        return TileSamples((i * S, j * S), p["floor_texel_m"], mask, walls, cols, int(np.ceil(H / p["wall_texel_m"] - 1e-9)), H)
+
+    def tsdf(self, tile: TileId) -> np.ndarray:
+        """(T, T) float32 metres, row along +y."""
+        self._check(tile)
+        T = int(round(self.grid.size_m / self.attrs["params"]["geometry"]["voxel_m"]))
+        i, j = tile
+        return self.root["geometry/tsdf"][j * T:(j + 1) * T, i * T:(i + 1) * T]
+
+    def spaces(self) -> list[dict]:
+        return self.root["plan"].attrs["spaces"]
+
+    def plan_geometry(self) -> tuple[list, list]:
+        """(space polygons, lane lines and markings) as shapely geometry in world metres."""
+        a = self.root["plan"].attrs
+        spaces = [shapely.Polygon(s["polygon"]) for s in a["spaces"]]
+        marks = [shapely.LineString(l) for l in a["lanes"] if len(l) >= 2]
+        marks += [shapely.geometry.shape(m["geometry"]) for m in a.get("markings", [])]
+        return spaces, marks
+
+    def bytes_on_disk(self) -> int | None:
+        p = Path(self.path)
+        return sum(f.stat().st_size for f in p.rglob("*") if f.is_file()) if p.is_dir() else None
+
+    def info(self) -> dict:
+        g = self.root["geometry"]
+        return {"store": self.path, "schema": SCHEMA, "map": self.attrs["map"], "grid": self.attrs["grid"],
+                "tiles": len(self._index), "vertices": int(g["vertices"].shape[0]), "faces": int(g["faces"].shape[0]),
+                "bytes_on_disk": self.bytes_on_disk(), "created": self.attrs.get("created")}
