@@ -261,6 +261,9 @@ def build_floorplan(raw: RawMap, params: MapParams = MapParams()) -> FloorPlan:
         warnings.warn(f"{src}: self-intersecting polygons repaired ({counts}; ways {', '.join(first)}, ...)", stacklevel=2)
 
     space_polys = [(e, g) for e, g in by_role["parking_space"] if g.geom_type.endswith("Polygon")]
+    structural = [g for r in ("boundary", "wall", "column", "parking_space") for _, g in by_role[r]]
+    if not structural:
+        raise MapError(src, f"profile {profile.name!r} finds no walls, boundary or parking spaces on this level")
     if units == "map":
         if params.metres_per_unit:
             scale = float(params.metres_per_unit)
@@ -271,9 +274,6 @@ def build_floorplan(raw: RawMap, params: MapParams = MapParams()) -> FloorPlan:
                            "pass --metres-per-unit")
         mpu = scale
 
-    structural = [g for r in ("boundary", "wall", "column", "parking_space") for _, g in by_role[r]]
-    if not structural:
-        raise MapError(src, f"profile {profile.name!r} finds no walls, boundary or parking spaces on this level")
     theta = dominant_angle(edge_segments(structural)) if structural else 0.0
     R = rotation_2d(-theta) * scale
 

@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# Installs everything ParkingTwin needs into .venv/ at the project root, system packages included.
+# Safe to run again: what is already there is kept.
+set -euo pipefail
+cd "$(dirname "$0")"
+
+# Debian packages: Open3D needs libusb and libGL; OpenMP for torch and Open3D.
+SYSTEM_PACKAGES=(libusb-1.0-0 libgl1 libgomp1)
+if command -v dpkg >/dev/null 2>&1; then
+  missing=()
+  for p in "${SYSTEM_PACKAGES[@]}"; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done
+  if [ ${#missing[@]} -gt 0 ]; then
+    sudo=""; [ "$(id -u)" -ne 0 ] && sudo="sudo"
+    echo "install.sh: installing system packages: ${missing[*]}"
+    $sudo apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq "${missing[@]}" >/dev/null
+  fi
+else
+  echo "install.sh: not a Debian system; make sure ${SYSTEM_PACKAGES[*]} (or their equivalents) are installed" >&2
+fi
+
+PY="${PYTHON:-python3}"
+"$PY" -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else 1)' || {
+  echo "install.sh: Python 3.11 or newer is needed ($PY is $("$PY" --version 2>&1)); set PYTHON=..." >&2; exit 1; }
+[ -x .venv/bin/python ] || "$PY" -m venv .venv
+
+# torch first, pinned: a plain "torch" requirement would let pip pull a multi-GB CUDA build.
+.venv/bin/python -c 'import torch' 2>/dev/null || .venv/bin/pip install --quiet "torch==2.13.0"
+.venv/bin/pip install --quiet -e ".[test]"
+echo "install.sh: ready. Run: .venv/bin/parkingtwin demo    Tests: .venv/bin/python -m pytest"

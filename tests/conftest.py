@@ -1,0 +1,50 @@
+"""Shared fixtures: the real maps in ../shared/data and the ICPARK static twin, built once per session."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT.parent / "shared" / "data"
+ICPARK = DATA / "ICPARK.osm"
+LONDON = DATA / "london_multistorey_carpark.osm"
+KINECT = DATA / "kinect_room_5frames"
+
+
+@pytest.fixture(scope="session")
+def icpark_plan():
+    from parkingtwin.osm import read_floorplan
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return read_floorplan(ICPARK)
+
+
+@pytest.fixture(scope="session")
+def icpark_store(tmp_path_factory):
+    """(store, summary, plan) of the whole ICPARK floor with default parameters."""
+    from parkingtwin.params import Params
+    from parkingtwin.tiles.build import build_geometry
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return build_geometry(ICPARK, tmp_path_factory.mktemp("icpark") / "twin.zarr", Params())
+
+
+def write_osm(path: Path, nodes: dict[int, tuple[float, float]], ways: list[tuple[int, list[int], dict]],
+              node_tags: dict | None = None) -> Path:
+    """A small OSM XML file: nodes {id: (lon, lat)}, ways [(id, [node ids], tags)]."""
+    lines = ["<?xml version='1.0' encoding='UTF-8'?>", "<osm version='0.6' generator='test'>"]
+    for nid, (lon, lat) in nodes.items():
+        lines.append(f"  <node id='{nid}' lat='{lat!r}' lon='{lon!r}' />")
+    for wid, refs, tags in ways:
+        lines.append(f"  <way id='{wid}'>")
+        lines += [f"    <nd ref='{r}' />" for r in refs]
+        lines += [f"    <tag k='{k}' v='{v}' />" for k, v in tags.items()]
+        lines.append("  </way>")
+    lines.append("</osm>")
+    path.write_text("\n".join(lines))
+    return path
