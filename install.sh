@@ -25,6 +25,6 @@ PY="${PYTHON:-python3}"
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 
 # torch first, pinned: a plain "torch" requirement would let pip pull a multi-GB CUDA build.
-.venv/bin/python -c 'import torch' 2>/dev/null || .venv/bin/pip install --quiet "torch==2.13.0"
-.venv/bin/pip install --quiet -e ".[test]"
+.venv/bin/python -c "import torch" 2>/dev/null || .venv/bin/pip install --quiet "torch==2.13.0" 2> >(grep -v "is ignored: it is neither" >&2)
+.venv/bin/pip install --quiet -e ".[test]" 2> >(grep -v "is ignored: it is neither" >&2)
 echo "install.sh: ready. Run: .venv/bin/parkingtwin demo    Tests: .venv/bin/python -m pytest"

@@ -26,35 +26,44 @@ def _part(mesh: TileMesh, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return mesh.vertices[used], inverse.reshape(-1, 3)
 
 
+def _textured(v: np.ndarray, f: np.ndarray, uv: np.ndarray, image: np.ndarray, name: str) -> trimesh.Trimesh:
+    material = trimesh.visual.material.PBRMaterial(baseColorTexture=Image.fromarray(image), metallicFactor=0.0,
+                                                   roughnessFactor=0.9)
+    return trimesh.Trimesh(v, f, visual=trimesh.visual.TextureVisuals(uv=uv, material=material), process=False,
+                           metadata={"name": name})
+
+
 def tile_scene(mesh: TileMesh, bounds: tuple[float, float, float, float] | None = None,
-               floor_texture: np.ndarray | None = None, vertex_rgb: np.ndarray | None = None,
-               name: str = "tile") -> list[trimesh.Trimesh]:
-    """One tile as trimesh meshes, still z-up: the floor (textured when ``floor_texture`` is given) and the structure.
+               floor_texture: np.ndarray | None = None, name: str = "tile", wall_atlas: np.ndarray | None = None,
+               wall_uv: np.ndarray | None = None) -> list[trimesh.Trimesh]:
+    """One tile as trimesh meshes, still z-up: the floor, the walls and the rest of the structure.
 
     Args:
-        floor_texture: (N, N, 3) uint8 sRGB, row 0 at the tile's max y. vertex_rgb: (V, 3) uint8 per-vertex colours
-            (default: a colour per surface).
+        floor_texture: (N, N, 3) uint8 sRGB, row 0 at the tile's max y (else a colour per surface).
+        wall_atlas: (Ha, Wa, 3) uint8 and wall_uv: (4 W, 2), the texture coordinates of the wall vertices in the
+            mesh's order (four per wall segment, as :func:`parkingtwin.geometry.mesh.tile_mesh` builds them).
     """
     out = []
-    is_floor = mesh.surface == Surface.FLOOR
-    if vertex_rgb is None:
-        vertex_rgb = np.zeros((len(mesh.vertices), 3), np.uint8)
-        for k in range(3):
-            vertex_rgb[mesh.faces[:, k]] = SURFACE_RGB[mesh.surface]
-    if floor_texture is not None and bounds is not None and is_floor.any():
-        v, f = _part(mesh, is_floor)
-        uv = (v[:, :2] - bounds[:2]) / (bounds[2] - bounds[0])
-        material = trimesh.visual.material.PBRMaterial(baseColorTexture=Image.fromarray(floor_texture),
-                                                       metallicFactor=0.0, roughnessFactor=0.9)
-        out.append(trimesh.Trimesh(v, f, visual=trimesh.visual.TextureVisuals(uv=uv, material=material),
-                                   process=False, metadata={"name": f"{name}_floor"}))
-        rest = ~is_floor
-    else:
-        rest = np.ones(len(mesh.faces), bool)
+    rest = np.ones(len(mesh.faces), bool)
+    if floor_texture is not None and bounds is not None and (mesh.surface == Surface.FLOOR).any():
+        keep = mesh.surface == Surface.FLOOR
+        v, f = _part(mesh, keep)
+        out.append(_textured(v, f, (v[:, :2] - bounds[:2]) / (bounds[2] - bounds[0]), floor_texture, f"{name}_floor"))
+        rest &= ~keep
+    if wall_atlas is not None and wall_uv is not None and len(wall_uv):
+        keep = mesh.surface == Surface.WALL
+        v, f = _part(mesh, keep)
+        if len(v) != len(wall_uv):
+            raise ValueError(f"tile {name}: {len(v)} wall vertices but {len(wall_uv)} wall texture coordinates")
+        out.append(_textured(v, f, wall_uv, wall_atlas, f"{name}_walls"))
+        rest &= ~keep
     if rest.any():
         faces = mesh.faces[rest]
         used, inverse = np.unique(faces, return_inverse=True)
-        out.append(trimesh.Trimesh(mesh.vertices[used], inverse.reshape(-1, 3), vertex_colors=vertex_rgb[used],
+        rgb = np.zeros((len(mesh.vertices), 3), np.uint8)
+        for k in range(3):
+            rgb[mesh.faces[:, k]] = SURFACE_RGB[mesh.surface]
+        out.append(trimesh.Trimesh(mesh.vertices[used], inverse.reshape(-1, 3), vertex_colors=rgb[used],
                                    process=False, metadata={"name": f"{name}_structure"}))
     return out
 

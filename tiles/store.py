@@ -12,31 +12,45 @@ Layout (``STORE`` is a directory, or any fsspec URL zarr accepts)::
     geometry/walls           (W, 4) float64 x0 y0 x1 y1, free space on the left
     geometry/tile_index      (K, 8) int64
     plan (group)             attrs: parking spaces (stable ids, names, polygons in world metres), lanes
+    state/<key>              attrs: version (the committed one), frames, committed  <- the commit point
+    state/<key>/v<version>/  floor (C, N, N) float32, wall (C, M) float32, log (K, 3) int64 (robot, start, stop)
+                             ranges of fused seq, attrs robots; C = len(fusion.CHANNELS)
+
+A checkpoint writes a tile's new version beside the old one, then replaces the tile's ``state/<key>/zarr.json``
+(zarr's LocalStore writes a temporary file and renames it: atomic), then drops the version before the old one. A
+reader reads the version first and then that version's arrays: it sees the old or the new state, never a mix. A
+writer holds an exclusive lock per tile (``flock`` on ``.locks/<key>.lock``, released by the kernel if the writer dies).
 
 The static geometry is written once; zarr writes no chunk that holds only the fill value, so empty tiles cost nothing.
 """
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
+import os
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import shapely
+import torch
 import shapely.geometry
 import zarr
 
 from ..errors import InputError
+from ..fusion import C
 from ..geometry import StaticTwin, TileMesh, TileSamples
 from ..params import to_dict
 from .grid import TileGrid, TileId, parse_tile_key, tile_key
+from .state import FrameLog, TileState
 
-__all__ = ["SCHEMA", "TileStore"]
+__all__ = ["SCHEMA", "TileStore", "TileLock", "TileLocked"]
 
 SCHEMA = "parkingtwin.store/1"
-_ROWS = 1 << 16  # chunk length of the concatenated mesh arrays
+_ROWS = 1 << 16  # chunk length of the concatenated mesh arrays and of wall accumulators
+_STATE_CHUNK = 200  # floor accumulator chunks: 200 x 200 texels (4 m at 2 cm); unobserved chunks are not written
 
 
 def _sha256(path: str) -> str | None:
@@ -132,6 +146,67 @@ class TileStore:
                              "build one with: parkingtwin geometry MAP --out STORE") from None
         return cls(root, path)
 
+    # -- fusion state -----------------------------------------------------------------------------------------
+    @property
+    def floor_n(self) -> int:
+        return int(round(self.grid.size_m / self.attrs["params"]["geometry"]["floor_texel_m"]))
+
+    def wall_count(self, tile: TileId) -> int:
+        """Number of wall samples of a tile."""
+        s = self.samples(tile)
+        return s.n_wall
+
+    def state_info(self, tile: TileId) -> dict:
+        """The committed version, frames fused and commit time of a tile ({} when never fused)."""
+        try:
+            return self.root[f"state/{tile_key(tile)}"].attrs.asdict()
+        except KeyError:
+            return {}
+
+    def load_state(self, tile: TileId, device: torch.device | str = "cpu", retries: int = 3) -> TileState:
+        """The tile's committed fusion state (zeros at version 0 when it was never fused)."""
+        self._check(tile)
+        key = tile_key(tile)
+        for attempt in range(retries):
+            version = int(self.state_info(tile).get("version", 0))
+            if version == 0:
+                return TileState.empty(tile, self.floor_n ** 2, self.wall_count(tile), device)
+            try:
+                g = self.root[f"state/{key}/v{version}"]
+                floor = torch.from_numpy(g["floor"][:].reshape(C, -1)).to(device)
+                wall = torch.from_numpy(g["wall"][:]).to(device)
+                log = FrameLog.from_arrays(list(g.attrs["robots"]), g["log"][:])
+                return TileState(tile, floor, wall, version, log)
+            except (KeyError, FileNotFoundError):
+                if attempt == retries - 1:
+                    raise
+                time.sleep(0.01)  # a writer committed twice since we read the version: read again
+        raise AssertionError("unreachable")
+
+    def commit_state(self, state: TileState) -> int:
+        """Write ``state`` as the tile's next version and make it the committed one (atomic). Returns the version."""
+        key = tile_key(state.tile)
+        v = state.version + 1
+        g = self.root.require_group(f"state/{key}")
+        vg = g.create_group(f"v{v}", overwrite=True)  # leftovers of a writer that died before committing go here
+        n = self.floor_n
+        floor = vg.create_array("floor", shape=(C, n, n), chunks=(C, _STATE_CHUNK, _STATE_CHUNK), dtype="float32",
+                                fill_value=0.0)
+        floor[:] = state.floor.reshape(C, n, n).cpu().numpy()
+        vg.create_array("wall", data=state.wall.cpu().numpy(), chunks=(C, _ROWS))
+        robots, rows = state.log.to_arrays()
+        vg.create_array("log", data=rows, chunks=(max(len(rows), 1), 3))
+        vg.attrs["robots"] = robots
+        g.attrs.update({"version": v, "frames": len(state.log), "committed": time.time()})  # the commit point
+        if f"v{v - 2}" in g:
+            del g[f"v{v - 2}"]
+        state.version, state.dirty = v, False
+        return v
+
+    def lock(self, tile: TileId) -> "TileLock":
+        """Take the tile's writer lock (non-blocking); raises :class:`TileLocked` if another writer holds it."""
+        return TileLock(Path(self.path) / ".locks" / f"{tile_key(tile)}.lock", tile)
+
     # -- reading ----------------------------------------------------------------------------------------------
     @property
     def tiles(self) -> list[TileId]:
@@ -186,6 +261,42 @@ class TileStore:
 
     def info(self) -> dict:
         g = self.root["geometry"]
+        states = {tile_key(t): self.state_info(t) for t in self.tiles}
+        fused = {k: v for k, v in states.items() if v}
         return {"store": self.path, "schema": SCHEMA, "map": self.attrs["map"], "grid": self.attrs["grid"],
-                "tiles": len(self._index), "vertices": int(g["vertices"].shape[0]), "faces": int(g["faces"].shape[0]),
+                "tiles": len(self._index), "tiles_fused": len(fused),
+                "frames_fused": sum(v.get("frames", 0) for v in fused.values()),
+                "versions": {k: v["version"] for k, v in fused.items()},
+                "vertices": int(g["vertices"].shape[0]), "faces": int(g["faces"].shape[0]),
                 "bytes_on_disk": self.bytes_on_disk(), "created": self.attrs.get("created")}
+
+
+class TileLocked(InputError):
+    """Another writer holds this tile."""
+
+
+class TileLock:
+    """An exclusive, non-blocking writer lock on one tile; the kernel drops it when the holder dies."""
+
+    def __init__(self, path: Path, tile: TileId) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(self.fd)
+            raise TileLocked(tile_key(tile), "another writer holds this tile", "one writer per tile: stop the other worker") from None
+        os.ftruncate(self.fd, 0)
+        os.write(self.fd, f"{os.getpid()}\n".encode())
+
+    def release(self) -> None:
+        if self.fd >= 0:
+            fcntl.flock(self.fd, fcntl.LOCK_UN)
+            os.close(self.fd)
+            self.fd = -1
+
+    def __enter__(self) -> "TileLock":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()

@@ -1,0 +1,77 @@
+"""M_tex accumulators: every sample's fusion state is a vector of sums, so frames commute and stores merge by adding.
+
+Channels (``CHANNELS``), per surface sample, for weights ``w`` of one observation:
+
+- ``w``, ``w_L``, ``w_a``, ``w_b``: LAB with plain weights (the paper's Cfg B)
+- ``wg``, ``wg_L``: luminance with power-flattened weights ``w**gamma`` (gamma 0.5; the full system, Cfg C)
+- ``w_R``, ``w_G``, ``w_B``: the sRGB baseline (Cfg A)
+- ``n``: observation count
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .color import lab_to_srgb, srgb_to_lab
+
+__all__ = ["CHANNELS", "C", "FusionParams", "observation_sums", "accumulate", "resolve"]
+
+CHANNELS = ("w", "w_L", "w_a", "w_b", "wg", "wg_L", "w_R", "w_G", "w_B", "n")
+C = len(CHANNELS)
+_I = {name: k for k, name in enumerate(CHANNELS)}
+
+
+@dataclass(frozen=True)
+class FusionParams:
+    """Fusion parameters (the paper's values)."""
+
+    gamma_L: float = 0.5  # luminance weights are w ** gamma_L
+
+
+def observation_sums(rgb: torch.Tensor, weight: torch.Tensor, params: FusionParams = FusionParams()) -> torch.Tensor:
+    """Per-observation contributions to the accumulators.
+
+    Args:
+        rgb: (M, 3) sRGB in [0, 1]. weight: (M,) non-negative fusion weights.
+
+    Returns:
+        (M, C) float32 rows to add into the accumulators.
+    """
+    lab = srgb_to_lab(rgb.float())
+    w = weight.float()
+    wg = w.pow(params.gamma_L)
+    return torch.stack([w, w * lab[:, 0], w * lab[:, 1], w * lab[:, 2], wg, wg * lab[:, 0],
+                        w * rgb[:, 0], w * rgb[:, 1], w * rgb[:, 2], (w > 0).float()], 1)
+
+
+def accumulate(acc: torch.Tensor, index: torch.Tensor, sums: torch.Tensor) -> None:
+    """Add observation ``sums`` (M, C) into ``acc`` (C, K) at flat sample ``index`` (M,), in place; repeats add up."""
+    acc.index_add_(1, index, sums.T.to(acc.dtype))
+
+
+def resolve(acc: torch.Tensor, mode: str = "C") -> tuple[torch.Tensor, torch.Tensor]:
+    """Colours from accumulators.
+
+    Args:
+        acc: (C, K). mode: ``A`` (sRGB average), ``B`` (LAB average), ``C`` (LAB, power-flattened luminance).
+
+    Returns:
+        rgb: (K, 3) sRGB in [0, 1] (0 where unobserved) and observed: (K,) bool.
+    """
+    w = acc[_I["w"]]
+    observed = w > 0
+    safe = w.clamp_min(1e-12)
+    if mode == "A":
+        rgb = torch.stack([acc[_I[c]] / safe for c in ("w_R", "w_G", "w_B")], 1).clamp(0, 1)
+    elif mode in ("B", "C"):
+        if mode == "B":
+            L = acc[_I["w_L"]] / safe
+        else:
+            L = acc[_I["wg_L"]] / acc[_I["wg"]].clamp_min(1e-12)
+        lab = torch.stack([L, acc[_I["w_a"]] / safe, acc[_I["w_b"]] / safe], 1)
+        rgb = lab_to_srgb(lab)
+    else:
+        raise ValueError(f"unknown fusion mode {mode!r} (A, B or C)")
+    return torch.where(observed[:, None], rgb, torch.zeros_like(rgb)), observed

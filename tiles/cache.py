@@ -1,0 +1,101 @@
+"""A bounded LRU of tile states on the compute device. Eviction checkpoints dirty tiles; memory stays bounded by the
+budget whatever the size of the lot."""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import torch
+
+from .grid import TileId
+from .state import TileState
+from .store import TileLock, TileStore
+
+__all__ = ["CacheStats", "TileCache"]
+
+
+@dataclass
+class CacheStats:
+    hits: int = 0
+    misses: int = 0
+    evictions: int = 0
+    flushes: int = 0
+    bytes_flushed: int = 0
+
+
+class TileCache:
+    """Tile states of one store on one device, at most ``budget_mb`` of accumulators (at least one tile is kept).
+
+    The cache is the tiles' writer: it takes each tile's lock when it first loads the tile and keeps it until
+    :meth:`close`, so no other process writes the same tile meanwhile.
+    """
+
+    def __init__(self, store: TileStore, budget_mb: float = 512.0, device: torch.device | str = "cpu") -> None:
+        self.store, self.device = store, torch.device(device)
+        self.budget = int(budget_mb * 2**20)
+        self.tiles: OrderedDict[TileId, TileState] = OrderedDict()
+        self.locks: dict[TileId, TileLock] = {}
+        self.stats = CacheStats()
+        self.dirty: set[TileId] = set()  # fused since their last bake (the bake job clears it)
+
+    @property
+    def nbytes(self) -> int:
+        return sum(s.nbytes for s in self.tiles.values())
+
+    def get(self, tile: TileId) -> TileState:
+        """The tile's state, loaded from the store on a miss (least recently used tiles are evicted first)."""
+        state = self.tiles.get(tile)
+        if state is not None:
+            self.tiles.move_to_end(tile)
+            self.stats.hits += 1
+            return state
+        self.stats.misses += 1
+        if tile not in self.locks:
+            self.locks[tile] = self.store.lock(tile)
+        state = self.store.load_state(tile, self.device)
+        self.tiles[tile] = state
+        self._evict(keep=tile)
+        return state
+
+    def mark_dirty(self, tile: TileId) -> None:
+        self.dirty.add(tile)
+
+    def _commit(self, state: TileState) -> None:
+        self.store.commit_state(state)
+        self.stats.flushes += 1
+        self.stats.bytes_flushed += state.nbytes
+
+    def _evict(self, keep: TileId) -> None:
+        while self.nbytes > self.budget and len(self.tiles) > 1:
+            tile, state = next(iter(self.tiles.items()))
+            if tile == keep:
+                self.tiles.move_to_end(tile)
+                continue
+            if state.dirty:
+                self._commit(state)
+            del self.tiles[tile]
+            self.stats.evictions += 1
+
+    def flush(self) -> int:
+        """Checkpoint every dirty tile in the cache. Returns how many were written."""
+        n = 0
+        for state in self.tiles.values():
+            if state.dirty:
+                self._commit(state)
+                n += 1
+        return n
+
+    def close(self) -> None:
+        """Flush and release every tile lock."""
+        self.flush()
+        for lock in self.locks.values():
+            lock.release()
+        self.locks.clear()
+        self.tiles.clear()
+
+    def __enter__(self) -> "TileCache":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
