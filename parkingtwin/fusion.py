@@ -60,18 +60,16 @@ def resolve(acc: torch.Tensor, mode: str = "C") -> tuple[torch.Tensor, torch.Ten
     Returns:
         rgb: (K, 3) sRGB in [0, 1] (0 where unobserved) and observed: (K,) bool.
     """
-    w = acc[_I["w"]]
-    observed = w > 0
-    safe = w.clamp_min(1e-12)
-    if mode == "A":
-        rgb = torch.stack([acc[_I[c]] / safe for c in ("w_R", "w_G", "w_B")], 1).clamp(0, 1)
-    elif mode in ("B", "C"):
-        if mode == "B":
-            L = acc[_I["w_L"]] / safe
-        else:
-            L = acc[_I["wg_L"]] / acc[_I["wg"]].clamp_min(1e-12)
-        lab = torch.stack([L, acc[_I["w_a"]] / safe, acc[_I["w_b"]] / safe], 1)
-        rgb = lab_to_srgb(lab)
-    else:
+    if mode not in ("A", "B", "C"):
         raise ValueError(f"unknown fusion mode {mode!r} (A, B or C)")
-    return torch.where(observed[:, None], rgb, torch.zeros_like(rgb)), observed
+    observed = acc[_I["w"]] > 0
+    a = acc[:, observed]  # only observed samples are converted
+    w = a[_I["w"]]
+    if mode == "A":
+        rgb = (a[[_I["w_R"], _I["w_G"], _I["w_B"]]] / w).T.clamp(0, 1)
+    else:
+        L = a[_I["w_L"]] / w if mode == "B" else a[_I["wg_L"]] / a[_I["wg"]]
+        rgb = lab_to_srgb(torch.stack([L, a[_I["w_a"]] / w, a[_I["w_b"]] / w], 1))
+    out = torch.zeros((acc.shape[1], 3), dtype=rgb.dtype, device=acc.device)
+    out[observed] = rgb
+    return out, observed

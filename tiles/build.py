@@ -20,7 +20,7 @@ from .export import tile_scene, write_glb, write_ply, write_tileset
 from .grid import TileGrid, tile_key
 from .store import TileStore
 
-__all__ = ["build_geometry", "assemble", "export_store", "export_tileset", "draw_preview", "mesh_quality"]
+__all__ = ["build_geometry", "assemble", "export_store", "export_tileset", "bake_store", "draw_preview", "mesh_quality"]
 
 
 def build_geometry(map_path: str | Path, out: str | Path, params: Params, progress: bool = False) -> tuple[TileStore, dict, FloorPlan]:
@@ -83,38 +83,66 @@ def mesh_quality(mesh: TileMesh) -> dict:
             "volume_m3": round(float(tm.volume), 3)}
 
 
-def _texture(store: TileStore, tile, spaces, marks, texel_m: float) -> np.ndarray:
-    return plan_texture(spaces, marks, store.grid.bounds(tile), texel_m)
+def _tile_parts(store: TileStore, tile, texel_m: float | None, mode: str) -> list:
+    """A tile's parts for export: coloured from its committed fusion state when it has one, else the map's drawing."""
+    from .bake import bake_tile, baked_scene
+
+    if store.state_info(tile):
+        return baked_scene(store, bake_tile(store, tile, store.load_state(tile), mode=mode))
+    spaces, marks = store.plan_geometry()
+    texel = texel_m or store.attrs["params"]["geometry"]["floor_texel_m"]
+    return tile_scene(store.mesh(tile), store.grid.bounds(tile), plan_texture(spaces, marks, store.grid.bounds(tile), texel),
+                      name=tile_key(tile))
 
 
-def export_store(store: TileStore, out: str | Path, texel_m: float | None = None, progress: bool = False) -> dict:
-    """The whole floor as one GLB (y-up, floor textured with the map's drawing) or PLY (z-up, vertex colours)."""
+def export_store(store: TileStore, out: str | Path, texel_m: float | None = None, mode: str = "C",
+                 progress: bool = False) -> dict:
+    """The whole floor as one GLB (y-up, textured: fused colours where observed, the map's drawing elsewhere) or
+    PLY (z-up, a colour per surface)."""
     out = Path(out)
     if out.suffix.lower() == ".ply":
         m = assemble(store)
         return {"path": str(out), "bytes": write_ply(m, out), "vertices": len(m.vertices), "faces": len(m.faces)}
-    texel = texel_m or 2 * store.attrs["params"]["geometry"]["floor_texel_m"]
-    spaces, marks = store.plan_geometry()
     parts = []
     for t in tqdm(store.tiles, desc="export", unit="tile", disable=not progress, leave=False):
-        parts += tile_scene(store.mesh(t), store.grid.bounds(t), _texture(store, t, spaces, marks, texel), name=tile_key(t))
+        parts += _tile_parts(store, t, texel_m, mode)
     size = write_glb(parts, out, extras={"parkingtwin": {"schema": store.attrs["schema"], "map": store.attrs["map"]["source"]}})
     return {"path": str(out), "bytes": size, "tiles": len(store.tiles)}
 
 
-def export_tileset(store: TileStore, out_dir: str | Path, texel_m: float | None = None, progress: bool = False) -> dict:
-    """``tileset.json`` and one GLB per tile under ``out_dir/tiles``."""
+def export_tileset(store: TileStore, out_dir: str | Path, texel_m: float | None = None, mode: str = "C",
+                   progress: bool = False) -> dict:
+    """``tileset.json`` and one GLB per tile under ``out_dir/tiles`` (a tile's stored bake when it is current)."""
     out_dir = Path(out_dir)
-    texel = texel_m or 2 * store.attrs["params"]["geometry"]["floor_texel_m"]
-    spaces, marks = store.plan_geometry()
     size = 0
     for t in tqdm(store.tiles, desc="tileset", unit="tile", disable=not progress, leave=False):
-        size += write_glb(tile_scene(store.mesh(t), store.grid.bounds(t), _texture(store, t, spaces, marks, texel),
-                                     name=tile_key(t)), out_dir / "tiles" / f"{tile_key(t)}.glb")
+        path = out_dir / "tiles" / f"{tile_key(t)}.glb"
+        baked = store.read_baked(t)
+        if baked and baked[0] == int(store.state_info(t).get("version", 0)):
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_bytes(baked[1])
+            size += len(baked[1])
+        else:
+            size += write_glb(_tile_parts(store, t, texel_m, mode), path)
     g = store.attrs["params"]["geometry"]
     write_tileset(out_dir / "tileset.json", {tile_key(t): store.grid.bounds(t) for t in store.tiles},
                   -g["slab_m"], g["storey_height_m"])
     return {"path": str(out_dir / "tileset.json"), "tiles": len(store.tiles), "bytes": size}
+
+
+def bake_store(store: TileStore, tiles: list | None = None, mode: str = "C", progress: bool = False) -> list:
+    """Bake the dirty tiles (or ``tiles``) from their committed states into the store's GLBs. Returns the tiles."""
+    from .bake import bake_tile, baked_scene
+    from .export import scene_glb
+
+    todo = store.dirty_tiles() if tiles is None else tiles
+    for t in tqdm(todo, desc="bake", unit="tile", disable=not progress, leave=False):
+        state = store.load_state(t)
+        baked = bake_tile(store, t, state, mode=mode)
+        store.write_baked(t, state.version, scene_glb(baked_scene(store, baked),
+                                                      {"parkingtwin": {"tile": tile_key(t), "version": state.version,
+                                                                       "frames": state.frames}}))
+    return todo
 
 
 def draw_preview(store: TileStore, path: str | Path, px_m: float = 0.1) -> Path:

@@ -58,8 +58,13 @@ class TileCache:
         self._evict(keep=tile)
         return state
 
-    def mark_dirty(self, tile: TileId) -> None:
-        self.dirty.add(tile)
+    def fuse(self, tile: TileId, robot: str, seq: int, floor_index=None, floor_sums=None, wall_index=None,
+             wall_sums=None) -> bool:
+        """Fuse one frame's observations of ``tile`` (see :meth:`TileState.fuse`); False for a replayed frame."""
+        fused = self.get(tile).fuse(robot, seq, floor_index, floor_sums, wall_index, wall_sums)
+        if fused:
+            self.dirty.add(tile)
+        return fused
 
     def _commit(self, state: TileState) -> None:
         self.store.commit_state(state)

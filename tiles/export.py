@@ -14,7 +14,7 @@ from PIL import Image
 
 from ..geometry import Surface, TileMesh
 
-__all__ = ["Y_UP", "SURFACE_RGB", "tile_scene", "write_glb", "write_ply", "write_tileset"]
+__all__ = ["Y_UP", "SURFACE_RGB", "tile_scene", "scene_glb", "write_glb", "write_ply", "write_tileset"]
 
 Y_UP = np.array([[1, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 0], [0, 0, 0, 1]], float)
 SURFACE_RGB = np.array([(132, 132, 128), (206, 204, 196), (96, 96, 96), (170, 170, 166), (80, 80, 80)], np.uint8)
@@ -68,14 +68,19 @@ def tile_scene(mesh: TileMesh, bounds: tuple[float, float, float, float] | None 
     return out
 
 
-def write_glb(parts: list[trimesh.Trimesh], path: str | Path, extras: dict | None = None) -> int:
-    """Write z-up meshes as one y-up GLB; returns its size in bytes."""
+def scene_glb(parts: list[trimesh.Trimesh], extras: dict | None = None) -> bytes:
+    """z-up meshes as the bytes of one y-up GLB; ``extras`` land in the glTF scene's extras (e.g. a tile's version)."""
     scene = trimesh.Scene()
     for k, m in enumerate(parts):
         scene.add_geometry(m.copy().apply_transform(Y_UP), geom_name=m.metadata.get("name", f"mesh{k}"))
     if extras:
         scene.metadata.update(extras)
-    data = scene.export(file_type="glb")
+    return scene.export(file_type="glb")
+
+
+def write_glb(parts: list[trimesh.Trimesh], path: str | Path, extras: dict | None = None) -> int:
+    """Write z-up meshes as one y-up GLB; returns its size in bytes."""
+    data = scene_glb(parts, extras)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     Path(path).write_bytes(data)
     return len(data)

@@ -27,6 +27,7 @@ The static geometry is written once; zarr writes no chunk that holds only the fi
 from __future__ import annotations
 
 import fcntl
+import functools
 import hashlib
 import os
 import time
@@ -151,10 +152,17 @@ class TileStore:
     def floor_n(self) -> int:
         return int(round(self.grid.size_m / self.attrs["params"]["geometry"]["floor_texel_m"]))
 
+    @functools.cached_property
+    def _wall_counts(self) -> dict[TileId, int]:
+        p = self.attrs["params"]["geometry"]
+        walls = self.root["geometry/walls"][:].reshape(-1, 2, 2)
+        cols = np.maximum(1, np.ceil(np.linalg.norm(walls[:, 1] - walls[:, 0], axis=1) / p["wall_texel_m"] - 1e-9))
+        rows = int(np.ceil(p["storey_height_m"] / p["wall_texel_m"] - 1e-9))
+        return {t: int(cols[r[6]:r[7]].sum()) * rows for t, r in self._index.items()}
+
     def wall_count(self, tile: TileId) -> int:
-        """Number of wall samples of a tile."""
-        s = self.samples(tile)
-        return s.n_wall
+        """Number of wall samples of a tile (the length of its wall accumulators)."""
+        return self._wall_counts[tile]
 
     def state_info(self, tile: TileId) -> dict:
         """The committed version, frames fused and commit time of a tile ({} when never fused)."""
@@ -247,13 +255,45 @@ class TileStore:
     def spaces(self) -> list[dict]:
         return self.root["plan"].attrs["spaces"]
 
-    def plan_geometry(self) -> tuple[list, list]:
-        """(space polygons, lane lines and markings) as shapely geometry in world metres."""
+    @functools.cached_property
+    def _plan_geometry(self) -> tuple[list, list]:
         a = self.root["plan"].attrs
         spaces = [shapely.Polygon(s["polygon"]) for s in a["spaces"]]
         marks = [shapely.LineString(l) for l in a["lanes"] if len(l) >= 2]
         marks += [shapely.geometry.shape(m["geometry"]) for m in a.get("markings", [])]
         return spaces, marks
+
+    def plan_geometry(self) -> tuple[list, list]:
+        """(space polygons, lane lines and markings) as shapely geometry in world metres."""
+        return self._plan_geometry
+
+    # -- baked tiles ------------------------------------------------------------------------------------------
+    def baked_version(self, tile: TileId) -> int:
+        try:
+            return int(self.root[f"baked/{tile_key(tile)}"].attrs.get("version", 0))
+        except KeyError:
+            return 0
+
+    def write_baked(self, tile: TileId, version: int, glb: bytes) -> None:
+        """Store a tile's GLB for ``version``, then point the tile at it (the same commit as the state)."""
+        g = self.root.require_group(f"baked/{tile_key(tile)}")
+        old = int(g.attrs.get("version", 0))
+        data = np.frombuffer(glb, np.uint8)
+        g.create_array(f"v{version}", data=data, chunks=(max(len(data), 1),), overwrite=True)
+        g.attrs.update({"version": version, "bytes": len(data)})
+        if old and old != version and f"v{old}" in g:
+            del g[f"v{old}"]
+
+    def read_baked(self, tile: TileId) -> tuple[int, bytes] | None:
+        """(version, GLB bytes) of the tile's newest bake, or None."""
+        version = self.baked_version(tile)
+        if not version:
+            return None
+        return version, self.root[f"baked/{tile_key(tile)}/v{version}"][:].tobytes()
+
+    def dirty_tiles(self) -> list[TileId]:
+        """Tiles whose committed state is newer than their bake."""
+        return [t for t in self.tiles if int(self.state_info(t).get("version", 0)) > self.baked_version(t)]
 
     def bytes_on_disk(self) -> int | None:
         p = Path(self.path)
