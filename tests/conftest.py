@@ -48,3 +48,32 @@ def write_osm(path: Path, nodes: dict[int, tuple[float, float]], ways: list[tupl
     lines.append("</osm>")
     path.write_text("\n".join(lines))
     return path
+
+
+@pytest.fixture(scope="session")
+def _london_template(tmp_path_factory):
+    """A London level-1 store (34 spaces, a few tiles) built once; tests copy it."""
+    import dataclasses
+
+    from parkingtwin.params import MapParams, Params
+    from parkingtwin.tiles.build import build_geometry
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        params = dataclasses.replace(Params(), map=MapParams(level="1"))
+        store, _, _ = build_geometry(LONDON, tmp_path_factory.mktemp("template") / "twin.zarr", params)
+    return Path(store.path)
+
+
+@pytest.fixture
+def fresh_store(_london_template, tmp_path):
+    """A new writable copy of the London level-1 store for each call: ``fresh_store("name")``."""
+    import shutil
+
+    from parkingtwin.tiles.store import TileStore
+
+    def make(name: str = "store"):
+        shutil.copytree(_london_template, tmp_path / f"{name}.zarr")
+        return TileStore.open(tmp_path / f"{name}.zarr", "r+")
+
+    return make
