@@ -91,7 +91,36 @@ def cmd_store_info(args: argparse.Namespace) -> int:
     from .tiles.store import TileStore
 
     info = TileStore.open(args.store).info()
-    _emit(args, info, [f"{k}: {v}" for k, v in info.items()])
+    m = info["map"]
+    versions = info["versions"]
+    lines = [f"store {info['store']} ({info['schema']}, created {info['created']})",
+             f"map {m['source']} ({m['profile']}, level {m['level']}), {m['parking_spaces']} parking spaces, "
+             f"extent {m['extent_m'][0]} x {m['extent_m'][1]} m",
+             f"{info['tiles']} tiles of {info['grid']['size_m']} m, {info['vertices']} vertices, {info['faces']} faces",
+             f"{info['tiles_fused']} tiles fused, {info['frames_fused']} tile-frames, "
+             f"versions {min(versions.values(), default=0)}..{max(versions.values(), default=0)}",
+             f"{(info['bytes_on_disk'] or 0) / 1e6:.1f} MB on disk"]
+    _emit(args, info, lines)
+    return 0
+
+
+def cmd_store_merge(args: argparse.Namespace) -> int:
+    from .tiles.merge import merge_into
+    from .tiles.store import TileStore
+
+    n = merge_into(TileStore.open(args.target, "r+"), TileStore.open(args.other))
+    _emit(args, {"tiles_merged": n}, [f"added {n} tiles of {args.other} into {args.target}"])
+    return 0
+
+
+def cmd_bake(args: argparse.Namespace) -> int:
+    from .tiles.build import bake_store
+    from .tiles.store import TileStore
+
+    t0 = time.perf_counter()
+    done = bake_store(TileStore.open(args.store, "r+"), mode=args.mode, progress=not args.json)
+    _emit(args, {"tiles_baked": len(done), "seconds": round(time.perf_counter() - t0, 3)},
+          [f"baked {len(done)} dirty tiles"])
     return 0
 
 
@@ -150,10 +179,22 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("store", help="inspect a tile store")
     ssub = p.add_subparsers(dest="store_command", required=True)
-    q = ssub.add_parser("info", help="tiles, versions, bytes on disk")
+    q = ssub.add_parser("info", help="tiles, versions, frames fused, bytes on disk")
     q.add_argument("store")
     q.add_argument("--json", action="store_true")
     q.set_defaults(func=cmd_store_info)
+
+    q = ssub.add_parser("merge", help="add another store's fusion state into this one (same lot, disjoint frames)")
+    q.add_argument("target")
+    q.add_argument("other")
+    q.add_argument("--json", action="store_true")
+    q.set_defaults(func=cmd_store_merge)
+
+    p = sub.add_parser("bake", help="bake the dirty tiles of a store into their GLBs (colours, seams smoothed)")
+    p.add_argument("store")
+    p.add_argument("--mode", choices=["A", "B", "C"], default="C", help="A: sRGB average, B: LAB, C: full (default)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_bake)
 
     p = sub.add_parser("params", help="print the parameters (defaults, or a TOML file's) as TOML")
     p.add_argument("--params", help="TOML parameter file")

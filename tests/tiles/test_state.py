@@ -185,3 +185,29 @@ def test_seam_smoothing_keeps_material_edges():
     assert out[noisy].std() < 0.85 * rgb[noisy].std()
     assert torch.allclose(out[22, 5:25], rgb[22, 5:25], atol=2 / 255)  # the line stays white
     assert torch.allclose(out[10, :28], rgb[10, :28])  # flat regions are untouched
+
+
+def test_cli_info_merge_bake(fresh_store, capsys):
+    import json
+
+    from parkingtwin.cli import main
+
+    a, b = fresh_store("a"), fresh_store("b")
+    frames = _frames(a, 6)
+    with TileCache(a) as cache:
+        _fuse(cache, frames[:3])
+    with TileCache(b) as cache:
+        _fuse(cache, frames[3:])
+    assert main(["store", "merge", a.path, b.path, "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["tiles_merged"] > 0
+    assert main(["store", "info", a.path, "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["frames_fused"] == sum(len(u) for _, _, u in frames)
+    assert main(["bake", a.path, "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["tiles_baked"] == info["tiles_fused"]
+    assert main(["store", "info", a.path]) == 0
+    assert "tiles fused" in capsys.readouterr().out
+    other = fresh_store("c")
+    other.root.attrs["map"] = {**other.attrs["map"], "sha256": "0" * 64}
+    assert main(["store", "merge", a.path, other.path]) == 2
+    assert "not a store of the same lot" in capsys.readouterr().err
