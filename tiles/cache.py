@@ -3,6 +3,8 @@ budget whatever the size of the lot."""
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 from collections import OrderedDict
 from dataclasses import dataclass
 
@@ -13,6 +15,24 @@ from .state import TileState
 from .store import TileLock, TileStore
 
 __all__ = ["CacheStats", "TileCache"]
+
+
+def _fixed_mmap_threshold(nbytes: int = 1 << 20) -> None:
+    """Make glibc serve every allocation above ``nbytes`` by mmap, and give it back on free.
+
+    Tile states are tens of MB each; with glibc's default sliding threshold, freed states are recycled from the heap
+    and the process grew by 51 % between 1,000 and 10,000 streamed frames (benchmarks/bench_store.py) under a fixed
+    cache budget. With a fixed threshold the growth over the same run stays within a few per cent.
+    """
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name)
+        libc.mallopt(-3, nbytes)  # M_MMAP_THRESHOLD
+    except (OSError, AttributeError, TypeError):
+        pass  # not glibc: nothing to tune
+
+
+_fixed_mmap_threshold()
 
 
 @dataclass

@@ -274,7 +274,8 @@ def build_floorplan(raw: RawMap, params: MapParams = MapParams()) -> FloorPlan:
                            "pass --metres-per-unit")
         mpu = scale
 
-    theta = dominant_angle(edge_segments(structural)) if structural else 0.0
+    # the smallest rotation that aligns the structure: theta in [-45, 45)
+    theta = (dominant_angle(edge_segments(structural)) + 45.0) % 90.0 - 45.0
     R = rotation_2d(-theta) * scale
 
     def tf(geom: BaseGeometry, t: np.ndarray = np.zeros(2)) -> BaseGeometry:

@@ -1,0 +1,81 @@
+"""Cameras: pinhole intrinsics, poses, rays and projection in the one convention of DESIGN.md.
+
+Camera frame: OpenCV (x right, y down, z forward). Poses: ``T_wc`` (4, 4) camera-to-world. Pixel centres at integer
+coordinates. Depth: z-depth in metres.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["Intrinsics", "look_at", "yaw_pose", "pixel_rays", "project"]
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
+
+    @staticmethod
+    def zed(width: int = 1280, height: int = 720) -> "Intrinsics":
+        """ZED-like rectified intrinsics (about 90 deg horizontal field of view at 1280 x 720), scaled to the size."""
+        f = 700.0 * width / 1280.0  # square pixels
+        return Intrinsics(f, f, (width - 1) / 2, (height - 1) / 2, width, height)
+
+    def scaled(self, width: int, height: int) -> "Intrinsics":
+        sx, sy = width / self.width, height / self.height
+        return Intrinsics(self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5, width, height)
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
+    """(4, 4) ``T_wc`` of an OpenCV camera at ``eye`` looking at ``target`` with world ``up`` up."""
+    z = np.asarray(target, float) - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, :3] = np.column_stack([x, y, z])
+    T[:3, 3] = eye
+    return T
+
+
+def yaw_pose(xy: np.ndarray, yaw: float, height: float, pitch: float = 0.0) -> np.ndarray:
+    """(4, 4) ``T_wc`` of a forward-looking camera at ``xy``, ``height`` m up, heading ``yaw`` rad (0 = +x), pitched
+    ``pitch`` rad down."""
+    forward = np.array([np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), -np.sin(pitch)])
+    eye = np.array([xy[0], xy[1], height])
+    return look_at(eye, eye + forward)
+
+
+def pixel_rays(K: Intrinsics, T_wc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rays through every pixel centre.
+
+    Returns:
+        origins (H*W, 3) and directions (H*W, 3) float32 in world, scaled so that ``t`` along them is z-depth.
+    """
+    u, v = np.meshgrid(np.arange(K.width, dtype=np.float32), np.arange(K.height, dtype=np.float32))
+    d_c = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u)], -1).reshape(-1, 3)
+    d_w = d_c @ T_wc[:3, :3].T.astype(np.float32)
+    o = np.broadcast_to(T_wc[:3, 3].astype(np.float32), d_w.shape)
+    return np.ascontiguousarray(o), np.ascontiguousarray(d_w)
+
+
+def project(K: Intrinsics, T_wc: np.ndarray, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World points (N, 3) -> pixel coordinates (N, 2) and z-depth (N,)."""
+    T_cw = np.linalg.inv(T_wc)
+    p = xyz @ T_cw[:3, :3].T + T_cw[:3, 3]
+    z = p[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = np.stack([K.fx * p[:, 0] / z + K.cx, K.fy * p[:, 1] / z + K.cy], 1)
+    return uv, z

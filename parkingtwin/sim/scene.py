@@ -1,0 +1,254 @@
+"""The simulated garage: the structure the map describes (with optional map error, curbs and pipes it does not),
+a ceiling with a lamp grid, and vehicles that park, leave, arrive and drive."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import shapely
+
+from ..geometry.mesh import boundary_segments, triangulate
+from ..osm.floorplan import FloorPlan
+from ..shapes import as_multipolygon
+
+__all__ = ["Kind", "StaticScene", "Vehicle", "Lamp", "build_static_scene", "vehicle_mesh", "place_vehicles", "lamp_grid"]
+
+
+class Kind:
+    """Face kinds of the static scene."""
+
+    FLOOR, WALL, COLUMN, CEILING, CURB, PIPE = 0, 1, 2, 3, 4, 5
+
+
+@dataclass
+class StaticScene:
+    """Triangles of the static scene with per-face kind and wall segment (-1 where none).
+
+    segments: (S, 2, 2) wall segments, free space on the left; s_offset: (S,) running length along walls (for texture).
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    kind: np.ndarray
+    segment: np.ndarray
+    segments: np.ndarray
+    height: float
+    free: shapely.MultiPolygon
+
+
+def _box(c: np.ndarray, half: np.ndarray, yaw: float, z0: float, z1: float, top_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """A box (optionally with its top face shrunk along x, a windscreen slope) as 8 vertices and 12 outward faces."""
+    hx, hy = half
+    bottom = np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]])
+    top = bottom * [top_scale, 0.92 if top_scale < 1 else 1.0]
+    R = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+    v = np.vstack([np.column_stack([bottom @ R.T + c, np.full(4, z0)]), np.column_stack([top @ R.T + c, np.full(4, z1)])])
+    f = np.array([[0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4], [1, 2, 6], [1, 6, 5],
+                  [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]])
+    return v, f
+
+
+def build_static_scene(plan: FloorPlan, height: float, rng: np.random.Generator, map_error_m: float = 0.0,
+                       curbs: bool = False) -> StaticScene:
+    """The structure as the sim renders it: the plan's, each structure shifted by up to ``map_error_m``."""
+    solids = list(plan.solid.geoms)
+    if map_error_m > 0:
+        solids = [shapely.affinity.translate(p, *rng.uniform(-map_error_m, map_error_m, 2)) for p in solids]
+    free = as_multipolygon(plan.floor.difference(shapely.union_all(solids))) if solids else plan.floor
+    verts, faces, kind, seg = [], [], [], []
+
+    def add(v, f, k, s=-1):
+        faces.append(f + sum(len(x) for x in verts))
+        verts.append(v)
+        kind.append(np.full(len(f), k, np.int8))
+        seg.append(np.full(len(f), s, np.int64) if np.isscalar(s) else s)
+
+    v, f = triangulate(free, 0.0, True)
+    add(v, f, Kind.FLOOR)
+    segs = boundary_segments(free)
+    segs = segs[np.linalg.norm(segs[:, 1] - segs[:, 0], axis=1) > 1e-6]
+    # a wall segment belongs to a column when the structure behind it is small
+    behind = segs.mean(1) + 0.02 * np.column_stack([segs[:, 1, 1] - segs[:, 0, 1], segs[:, 0, 0] - segs[:, 1, 0]]) / \
+        np.linalg.norm(segs[:, 1] - segs[:, 0], axis=1, keepdims=True)
+    tree = shapely.STRtree(solids) if solids else None
+    small = np.zeros(len(segs), bool)
+    if tree is not None:
+        hit = tree.query(shapely.points(behind), predicate="within")
+        areas = np.array([solids[k].area for k in hit[1]])
+        small[hit[0]] = areas < 4.0
+    n = len(segs)
+    a, b = segs[:, 0], segs[:, 1]
+    wv = np.stack([np.column_stack([a, np.zeros(n)]), np.column_stack([b, np.zeros(n)]),
+                   np.column_stack([b, np.full(n, height)]), np.column_stack([a, np.full(n, height)])], 1).reshape(-1, 3)
+    base = (np.arange(n) * 4)[:, None]
+    wf = np.concatenate([base + [0, 3, 2], base + [0, 2, 1]])
+    add(wv, wf, Kind.WALL, np.concatenate([np.arange(n), np.arange(n)]))
+    kind[-1][np.concatenate([small, small])] = Kind.COLUMN
+    cv, cf = triangulate(plan.floor.buffer(plan.outer_wall_m), height, False)
+    add(cv, cf, Kind.CEILING)
+    if curbs:
+        long_walls = np.flatnonzero(~small & (np.linalg.norm(b - a, axis=1) > 6.0))
+        for k in rng.choice(long_walls, size=min(len(long_walls), max(1, len(long_walls) // 4)), replace=False) if len(long_walls) else []:
+            d = (b[k] - a[k]) / np.linalg.norm(b[k] - a[k])
+            normal = np.array([-d[1], d[0]])
+            c = (a[k] + b[k]) / 2 + normal * 0.12
+            L = np.linalg.norm(b[k] - a[k]) / 2 - 0.3
+            yaw = float(np.arctan2(d[1], d[0]))
+            if rng.random() < 0.6:  # a curb
+                v, f = _box(c, np.array([L, 0.1]), yaw, 0.0, 0.15)
+                add(v, f, Kind.CURB)
+            else:  # a pipe along the wall, below 0.5 m
+                v, f = _box(c + normal * 0.0, np.array([L, 0.07]), yaw, 0.28, 0.42)
+                add(v, f, Kind.PIPE)
+    return StaticScene(np.concatenate(verts), np.concatenate(faces).astype(np.int32), np.concatenate(kind),
+                       np.concatenate(seg), segs, height, free)
+
+
+@dataclass
+class Vehicle:
+    """A car-like vehicle. ``track``: (F, 3) x, y, yaw per frame; NaN rows: not in the scene at that frame."""
+
+    id: int
+    kind: str  # parked | leaving | arriving | driving
+    length: float
+    width: float
+    height: float
+    colour: tuple[float, float, float]  # linear albedo
+    track: np.ndarray
+    space: str | None = None
+    events: list = field(default_factory=list)  # (frame, "left" | "arrived" | ...)
+
+    def to_json(self) -> dict:
+        present = ~np.isnan(self.track[:, 0])
+        return {"id": self.id, "kind": self.kind, "space": self.space, "length": round(self.length, 3),
+                "width": round(self.width, 3), "height": round(self.height, 3),
+                "colour": [round(c, 4) for c in self.colour], "present_frames": int(present.sum()),
+                "first_frame": int(np.argmax(present)) if present.any() else None, "events": self.events,
+                "start": None if not present.any() else np.round(self.track[np.argmax(present)], 3).tolist()}
+
+
+PART_BODY, PART_CABIN, PART_WHEEL = 0, 1, 2
+
+
+def vehicle_mesh(v: Vehicle, frame: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """World triangles of a vehicle at a frame: vertices, faces, and (F,) part ids; None when absent."""
+    x, y, yaw = v.track[frame]
+    if np.isnan(x):
+        return None
+    c = np.array([x, y])
+    L, W, H = v.length, v.width, v.height
+    body_top = 0.3 + 0.5 * (H - 0.3)
+    parts = [(_box(c, np.array([L / 2, W / 2]), yaw, 0.3, body_top), PART_BODY)]
+    fwd = np.array([np.cos(yaw), np.sin(yaw)])
+    parts.append((_box(c - fwd * 0.08 * L, np.array([0.3 * L, 0.45 * W]), yaw, body_top, H, top_scale=0.72), PART_CABIN))
+    side = np.array([-fwd[1], fwd[0]])
+    for sx in (-0.32, 0.32):
+        for sy in (-1, 1):
+            wc = c + fwd * sx * L + side * sy * (W / 2 - 0.14)
+            parts.append((_box(wc, np.array([0.33, 0.12]), yaw, 0.0, 0.62), PART_WHEEL))
+    verts, faces, part = [], [], []
+    for (pv, pf), p in parts:
+        faces.append(pf + 8 * len(verts))
+        verts.append(pv)
+        part.append(np.full(len(pf), p, np.int8))
+    return np.concatenate(verts), np.concatenate(faces).astype(np.int32), np.concatenate(part)
+
+
+_COLOURS = [(0.80, 0.80, 0.78), (0.62, 0.63, 0.64), (0.45, 0.46, 0.47), (0.05, 0.05, 0.06), (0.55, 0.06, 0.05),
+            (0.06, 0.16, 0.45), (0.72, 0.72, 0.70), (0.30, 0.31, 0.33), (0.62, 0.60, 0.52)]  # white and greys first
+
+
+def _car(rng: np.random.Generator, vid: int, kind: str, frames: int) -> Vehicle:
+    size = rng.random()  # compact .. SUV
+    return Vehicle(vid, kind, 4.0 + 0.9 * size, 1.68 + 0.3 * size, 1.4 + 0.6 * size * rng.uniform(0.6, 1.0),
+                   _COLOURS[int(rng.integers(len(_COLOURS)))] if rng.random() < 0.85 else tuple(rng.uniform(0.05, 0.7, 3)),
+                   np.full((frames, 3), np.nan))
+
+
+def place_vehicles(plan: FloorPlan, path: np.ndarray, yaw: np.ndarray, frames: int, occupancy: float, rng: np.random.Generator,
+                   moving_share: float = 0.15, lead_car: bool = True, near_m: float = 30.0) -> list[Vehicle]:
+    """Parked cars in ``occupancy`` of the spaces near the path, some leaving or arriving, and a lead car that drives
+    ahead of the camera in stop-and-go (so some frames are mostly vehicle).
+
+    Args:
+        path: (F, 2) camera positions; yaw: (F,) headings.
+    """
+    out: list[Vehicle] = []
+    route = shapely.LineString(path) if len(path) > 1 else shapely.Point(path[0])
+    for s in plan.spaces:
+        if s.polygon.distance(route) > near_m or rng.random() > occupancy:
+            continue
+        rect = shapely.minimum_rotated_rectangle(s.polygon)
+        c = np.asarray(rect.exterior.coords)[:4]
+        e1, e2 = c[1] - c[0], c[2] - c[1]
+        long_axis = e1 if np.linalg.norm(e1) > np.linalg.norm(e2) else e2
+        if np.linalg.norm(long_axis) < 4.2:
+            continue
+        yaw_s = float(np.arctan2(long_axis[1], long_axis[0])) + (np.pi if rng.random() < 0.5 else 0.0)
+        centre = np.asarray(rect.centroid.coords[0])
+        u = rng.random()
+        kind = "parked" if u > moving_share else ("leaving" if u < moving_share / 2 else "arriving")
+        v = _car(rng, len(out), kind, frames)
+        v.length = min(v.length, float(np.linalg.norm(long_axis)) - 0.3)
+        v.space = s.id
+        fwd = np.array([np.cos(yaw_s), np.sin(yaw_s)])
+        # the space's opening is the short side nearest the route
+        out_dir = fwd if route.distance(shapely.Point(centre + fwd * 3)) < route.distance(shapely.Point(centre - fwd * 3)) else -fwd
+        nearest = int(np.argmin(np.linalg.norm(path - centre, axis=1)))
+        v.track[:] = (*centre, yaw_s)
+        if kind != "parked":
+            # moves while the camera approaches: starts 20-60 frames before the camera passes, pauses halfway
+            t0 = int(np.clip(nearest - rng.integers(40, 120), 0, frames - 1))
+            steps = 90
+            s_prog = np.concatenate([np.linspace(0, 3, steps // 3), np.full(steps // 3, 3.0), np.linspace(3, 8, steps - 2 * (steps // 3))])
+            if kind == "arriving":
+                s_prog = s_prog[::-1]
+            for k, sp in enumerate(s_prog):
+                f = t0 + k
+                if f < frames:
+                    v.track[f, :2] = centre + out_dir * sp
+            if kind == "leaving":
+                v.track[t0 + steps:] = np.nan
+                v.events.append((int(min(t0 + steps, frames - 1)), "left"))
+            else:
+                v.track[:t0] = np.nan
+                v.events.append((int(min(t0 + steps, frames - 1)), "arrived"))
+        out.append(v)
+    if lead_car and frames > 60:
+        v = _car(rng, len(out), "driving", frames)
+        v.height, v.width, v.length = 1.95, 1.95, 4.8  # an SUV
+        seg = np.arange(frames // 4, min(frames, frames // 4 + 180))
+        arc = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+        gap = 1.6 + 3.5 * (1 + np.cos(np.linspace(0, 3 * np.pi, len(seg))))  # stop-and-go: 1.6 m .. 8.6 m
+        for f, g in zip(seg, gap):
+            s_target = arc[f] + g + v.length / 2
+            k = int(np.clip(np.searchsorted(arc, s_target), 0, len(path) - 1))
+            v.track[f] = (*path[k], yaw[k])
+        out.append(v)
+    return out
+
+
+@dataclass(frozen=True)
+class Lamp:
+    x: float
+    y: float
+    on: bool
+
+
+def lamp_grid(plan: FloorPlan, rng: np.random.Generator, spacing: tuple[float, float] = (8.0, 6.0),
+              off_share: float = 0.15) -> list[Lamp]:
+    """A ceiling lamp grid over the free floor; blocks of lamps are off."""
+    x0, y0, x1, y1 = plan.floor.bounds
+    xs = np.arange(x0 + spacing[0] / 2, x1, spacing[0])
+    ys = np.arange(y0 + spacing[1] / 2, y1, spacing[1])
+    X, Y = np.meshgrid(xs, ys)
+    X, Y = X.ravel(), Y.ravel()
+    inside = shapely.contains_xy(plan.free, X, Y)
+    X, Y = X[inside], Y[inside]
+    # lamps off in a few rectangular zones
+    off = np.zeros(len(X), bool)
+    for _ in range(max(1, int(off_share * len(X) / 6))):
+        cx, cy = rng.uniform(x0, x1), rng.uniform(y0, y1)
+        off |= (np.abs(X - cx) < spacing[0] * 1.2) & (np.abs(Y - cy) < spacing[1] * 1.2)
+    return [Lamp(float(x), float(y), not o) for x, y, o in zip(X, Y, off)]
