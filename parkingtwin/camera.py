@@ -6,6 +6,7 @@ coordinates. Depth: z-depth in metres.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -58,15 +59,19 @@ def yaw_pose(xy: np.ndarray, yaw: float, height: float, pitch: float = 0.0) -> n
     return look_at(eye, eye + forward)
 
 
+@functools.lru_cache(maxsize=8)
+def _camera_rays(K: Intrinsics) -> np.ndarray:
+    u, v = np.meshgrid(np.arange(K.width, dtype=np.float32), np.arange(K.height, dtype=np.float32))
+    return np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u)], -1).reshape(-1, 3)
+
+
 def pixel_rays(K: Intrinsics, T_wc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rays through every pixel centre.
 
     Returns:
         origins (H*W, 3) and directions (H*W, 3) float32 in world, scaled so that ``t`` along them is z-depth.
     """
-    u, v = np.meshgrid(np.arange(K.width, dtype=np.float32), np.arange(K.height, dtype=np.float32))
-    d_c = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u)], -1).reshape(-1, 3)
-    d_w = d_c @ T_wc[:3, :3].T.astype(np.float32)
+    d_w = _camera_rays(K) @ T_wc[:3, :3].T.astype(np.float32)
     o = np.broadcast_to(T_wc[:3, 3].astype(np.float32), d_w.shape)
     return np.ascontiguousarray(o), np.ascontiguousarray(d_w)
 

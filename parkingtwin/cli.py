@@ -124,6 +124,25 @@ def cmd_bake(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sim(args: argparse.Namespace) -> int:
+    from .sim import PRESETS, generate
+
+    if args.preset not in PRESETS:
+        raise InputError("--preset", f"unknown preset {args.preset!r}", f"use one of {', '.join(PRESETS)}")
+    if args.osm and not Path(args.osm).exists():
+        raise InputError(args.osm, "file not found")
+    params = _params(args)
+    summary = generate(args.preset, args.out, seed=args.seed, osm=args.osm, map_params=params.map, width=args.width,
+                       height=args.height, frames=args.frames, progress=not args.json)
+    _emit(args, summary, [
+        f"{summary['frames']} frames {summary['width']}x{summary['height']} in {summary['seconds']:.1f} s "
+        f"({summary['frames_per_s']:.2f} frames/s), {summary['vehicles']} vehicles, {summary['eval_views']} held-out views",
+        f"vehicle share mean {summary['vehicle_share_mean']:.1%}, max {summary['vehicle_share_max']:.1%}; exposure span "
+        f"{summary['exposure_span_ev']:.1f} EV; depth sigma at 10 m {summary['depth_sigma_10m'] * 100:.1f} cm",
+        f"dataset: {args.out}   look at: {summary['contact_sheet']}"])
+    return 0
+
+
 def cmd_params(args: argparse.Namespace) -> int:
     print(to_toml(load_params(args.params)), end="")
     return 0
@@ -195,6 +214,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=["A", "B", "C"], default="C", help="A: sRGB average, B: LAB, C: full (default)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bake)
+
+    p = sub.add_parser("sim", help="render a synthetic RGB-D sequence with ground truth (ICPARK dataset layout)")
+    p.add_argument("--preset", default="demo", help="tiny | demo | region | full")
+    p.add_argument("--osm", help="floor plan to use (default: a generated lot; ICPARK for region and full)")
+    _map_flags(p)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True)
+    p.add_argument("--width", type=int, help="image width (1280)")
+    p.add_argument("--height", type=int, help="image height (720)")
+    p.add_argument("--frames", type=int, help="frames (default: the preset's)")
+    p.add_argument("--params", help="TOML parameter file")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.set_defaults(func=cmd_sim)
 
     p = sub.add_parser("params", help="print the parameters (defaults, or a TOML file's) as TOML")
     p.add_argument("--params", help="TOML parameter file")

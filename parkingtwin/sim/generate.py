@@ -130,6 +130,7 @@ def generate(preset: str | SimPreset, out: str | Path, seed: int = 0, osm: str |
         "pose_noise": p.pose_noise,
     })
     # the summary is written without timings so that a dataset is the same byte for byte for the same seed
-    (out / "summary.json").write_text(json.dumps({k: v for k, v in summary.items() if k not in ("seconds", "frames_per_s")},
-                                                 indent=1, sort_keys=True))
+    stored = {k: v for k, v in summary.items() if k not in ("seconds", "frames_per_s")}
+    stored["contact_sheet"] = sheet.name
+    (out / "summary.json").write_text(json.dumps(stored, indent=1, sort_keys=True))
     return summary

@@ -46,11 +46,18 @@ class SensorParams:
     blur_px: int = 11
 
 
-def srgb_encode(linear: np.ndarray) -> np.ndarray:
-    """Linear [0, 1] -> 8-bit sRGB."""
-    x = np.clip(linear, 0, 1)
+def _srgb_lut(n: int = 1 << 14) -> np.ndarray:
+    x = (np.arange(n) + 0.5) / n
     s = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
     return (s * 255 + 0.5).astype(np.uint8)
+
+
+_LUT = _srgb_lut()
+
+
+def srgb_encode(linear: np.ndarray) -> np.ndarray:
+    """Linear [0, 1] -> 8-bit sRGB (a 16k-entry table: within one code value of the exact curve)."""
+    return _LUT[np.clip((linear * len(_LUT)).astype(np.int32), 0, len(_LUT) - 1)]
 
 
 class Renderer:
@@ -142,23 +149,48 @@ class Renderer:
         near = self.lamps_on[np.linalg.norm(self.lamps_on - eye[:2], axis=1) < L.lamp_reach_m] if len(self.lamps_on) else self.lamps_on
         idx = np.flatnonzero(valid)
         if len(near) and len(idx):
-            p = torch.from_numpy(xyz[idx].astype(np.float32))
-            nn = torch.from_numpy(normal[idx].astype(np.float32))
-            lp = torch.from_numpy(np.column_stack([near, np.full(len(near), self.scene.height - 0.05)]).astype(np.float32))
-            for chunk in torch.split(torch.arange(len(p)), 1 << 17):
-                w = lp[None] - p[chunk, None]  # (n, L, 3)
-                d2 = (w * w).sum(-1).clamp_min(0.25)
-                w = w * d2.rsqrt()[..., None]
-                cos_l = w[..., 2].clamp_min(0)  # the lamp shines downwards
-                E[idx[chunk]] += (L.lamp_power * (nn[chunk, None] * w).sum(-1).clamp_min(0) * cos_l / d2).sum(1).numpy()
+            px, py, pz = (torch.from_numpy(np.ascontiguousarray(xyz[idx, k], np.float32)) for k in range(3))
+            nx, ny, nz = (torch.from_numpy(np.ascontiguousarray(normal[idx, k], np.float32)) for k in range(3))
+            vx, vy, vz = (float(eye[k]) - c for k, c in enumerate((px, py, pz)))
+            vn = torch.sqrt(vx * vx + vy * vy + vz * vz).clamp_min(1e-6)
+            vx, vy, vz = vx / vn, vy / vn, vz / vn
+            e = torch.zeros_like(px)
+            sp = torch.zeros_like(px)
+            lz = self.scene.height - 0.05
+            for lx, ly in near:  # a handful of lamps, each a few vector ops over all pixels
+                wx, wy, wz = float(lx) - px, float(ly) - py, lz - pz
+                d2 = (wx * wx + wy * wy + wz * wz).clamp_min(0.25)
+                inv = d2.rsqrt()
+                wx, wy, wz = wx * inv, wy * inv, wz * inv
+                cos_l = wz.clamp_min(0)  # the lamp shines downwards
+                k = L.lamp_power * cos_l / d2
+                e += k * (nx * wx + ny * wy + nz * wz).clamp_min(0)
                 if L.highlights:
-                    view = torch.from_numpy(eye.astype(np.float32))[None] - p[chunk]
-                    h = w + (view / view.norm(dim=1, keepdim=True).clamp_min(1e-6))[:, None]
-                    h = h / h.norm(dim=-1, keepdim=True).clamp_min(1e-6)
-                    lobe = (nn[chunk, None] * h).sum(-1).clamp(0, 1) ** 80
-                    spec[idx[chunk]] += (0.25 * L.lamp_power * lobe * cos_l / d2).sum(1).numpy()
+                    hx, hy, hz = wx + vx, wy + vy, wz + vz
+                    hn = torch.sqrt(hx * hx + hy * hy + hz * hz).clamp_min(1e-6)
+                    sp += 0.25 * k * (((nx * hx + ny * hy + nz * hz) / hn).clamp(0, 1) ** 80)
+            E[idx] += e.numpy()
+            spec[idx] = sp.numpy()
         dist = np.linalg.norm(xyz[:, :2] - self.entrance[None], axis=1)
         E += (2.0 ** L.entrance_ev - 1.0) * 0.09 * np.exp(-dist / L.entrance_radius_m)
+        return E, spec
+
+    def _lighting(self, xyz: np.ndarray, normal: np.ndarray, eye: np.ndarray, valid: np.ndarray, H: int, W: int):
+        """:meth:`_irradiance` on every other pixel, upsampled, and exact where normals or depth change (edges)."""
+        grid = lambda a: a.reshape(H, W, *a.shape[1:])
+        sub = lambda a: np.ascontiguousarray(grid(a)[::2, ::2]).reshape(-1, *a.shape[1:])
+        h2, w2 = (H + 1) // 2, (W + 1) // 2
+        e2, s2 = self._irradiance(sub(xyz), sub(normal), eye, sub(valid))
+        E = cv2.resize(e2.reshape(h2, w2), (W, H), interpolation=cv2.INTER_LINEAR).reshape(-1)
+        spec = cv2.resize(s2.reshape(h2, w2), (W, H), interpolation=cv2.INTER_LINEAR).reshape(-1)
+        n = grid(normal)
+        z = grid(np.linalg.norm(xyz - eye, axis=1).astype(np.float32))
+        edge = np.zeros((H, W), np.uint8)
+        edge[:, 1:] |= (np.abs(n[:, 1:] - n[:, :-1]).sum(-1) > 0.05) | (np.abs(z[:, 1:] - z[:, :-1]) > 0.05 * z[:, 1:])
+        edge[1:, :] |= (np.abs(n[1:] - n[:-1]).sum(-1) > 0.05) | (np.abs(z[1:] - z[:-1]) > 0.05 * z[1:])
+        idx = np.flatnonzero(cv2.dilate(edge, np.ones((5, 5), np.uint8)).reshape(-1) & valid)
+        if len(idx):
+            E[idx], spec[idx] = self._irradiance(xyz[idx], normal[idx], eye, np.ones(len(idx), bool))
         return E, spec
 
     # -- a frame ----------------------------------------------------------------------------------------------
@@ -175,7 +207,7 @@ class Renderer:
         valid = np.isfinite(t)
         xyz = o + d * np.where(valid, t, 0)[:, None]
         albedo, emission = self._albedo(xyz, prim, vid, part, vehicles, valid)
-        E, spec = self._irradiance(xyz, normal, T_wc[:3, 3], valid)
+        E, spec = self._lighting(xyz, normal, T_wc[:3, 3], valid, H, W)
         radiance = albedo * E[:, None] + (emission + spec)[:, None]
         radiance[~valid] = 0.0
         # auto-exposure on the mean of the frame, partial, with occasional jumps
@@ -192,13 +224,19 @@ class Renderer:
         blurred = bool(rng.random() < S.blur_share)
         if blurred:
             rgb = cv2.blur(rgb, (S.blur_px, 1))
-        # reference view: the static scene, uniform light, no camera effects (what the twin should show)
-        ts, ps, ns, _, _ = self._cast(o, d, vehicles, frame, False)
-        vs = np.isfinite(ts)
-        xs = o + d * np.where(vs, ts, 0)[:, None]
-        a_s, _ = self._albedo(xs, ps, np.full(len(ts), -1), np.zeros(len(ts), np.int8), vehicles, vs)
-        static_rgb = srgb_encode(np.where(vs[:, None], a_s, 0)).reshape(H, W, 3)
+        # reference view: the static scene, uniform light, no camera effects (what the twin should show); only the
+        # rays that met a vehicle are cast again, through the static scene alone
         mask = (vid >= 0).reshape(H, W)
+        a_s = albedo.copy()
+        sel = np.flatnonzero(vid >= 0)
+        if len(sel):
+            ts, ps, _, _, _ = self._cast(o[sel], d[sel], vehicles, frame, False)
+            vs = np.isfinite(ts)
+            xs = o[sel] + d[sel] * np.where(vs, ts, 0)[:, None]
+            a_s[sel] = np.where(vs[:, None], self._albedo(xs, ps, np.full(len(sel), -1), np.zeros(len(sel), np.int8),
+                                                         vehicles, vs)[0], 0)
+        a_s[~valid] = 0
+        static_rgb = srgb_encode(a_s).reshape(H, W, 3)
         z = np.where(valid, t, 0).reshape(H, W).astype(np.float32)
         depth = self._depth_sensor(z, lin.reshape(H, W, 3), albedo.reshape(H, W, 3), rng)
         return {"rgb": rgb, "depth_mm": depth, "mask": mask, "static_rgb": static_rgb, "depth_true": z,

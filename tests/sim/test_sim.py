@@ -1,0 +1,94 @@
+"""The synthetic benchmark: the layout the paper's code reads, byte-for-byte determinism, and real difficulty."""
+
+import hashlib
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from parkingtwin.cli import main
+from parkingtwin.sim import generate
+from tests.conftest import ICPARK, LONDON
+
+
+def _digest(root: Path) -> dict[str, str]:
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tiny") / "ds"
+    return out, generate("tiny", out, seed=3)
+
+
+def test_tiny_layout(tiny):
+    out, s = tiny
+    n = s["frames"]
+    assert n == 40 and s["width"] == 320 and s["height"] == 180
+    for sub in ("pose", "color", "depth", "gt/mask", "gt/static"):
+        assert len(list((out / sub).iterdir())) == n, sub
+    K = np.load(out / "K_rectified.npz")
+    assert int(K["W"]) == 320 and int(K["H"]) == 180 and K["K"].shape == (3, 3)
+    first = np.loadtxt(out / "first_pose_osm.txt")
+    pose0 = np.loadtxt(out / "pose" / "0000.txt")
+    assert np.allclose(pose0, np.eye(4), atol=1e-6)
+    # the world pose of frame i is first_pose_osm @ pose_i: the camera is 1.5 m up and looks level-ish forward
+    T = first @ np.loadtxt(out / "pose" / f"{n - 1:04d}.txt")
+    assert T[2, 3] == pytest.approx(1.5, abs=1e-6) and abs(T[2, 2]) < 0.2
+    d = cv2.imread(str(out / "depth" / "0000.png"), cv2.IMREAD_UNCHANGED)
+    assert d.dtype == np.uint16 and d.shape == (180, 320) and (d == 0).any() and d.max() <= 20_000
+    m = cv2.imread(str(out / "gt" / "mask" / "0000.png"), cv2.IMREAD_UNCHANGED)
+    assert set(np.unique(m)) <= {0, 255} and (m == 255).any()
+    scene = json.loads((out / "gt" / "scene.json").read_text())
+    assert scene["seed"] == 3 and scene["vehicles"] and scene["lamps"]
+    assert len(list((out / "eval" / "pose").iterdir())) == s["eval_views"] > 0
+    assert (out / "map.osm").exists() and (out / "contact_sheet.png").exists()
+
+
+def test_gt_masks_agree_with_depth(tiny):
+    out, _ = tiny
+    # where the mask says vehicle, the static GT view differs from the frame (the vehicle is not in it)
+    c = cv2.imread(str(out / "color" / "0000.png")).astype(float)
+    st = cv2.imread(str(out / "gt" / "static" / "0000.png")).astype(float)
+    m = cv2.imread(str(out / "gt" / "mask" / "0000.png"), cv2.IMREAD_UNCHANGED) > 0
+    diff = np.abs(c - st).mean(2)
+    assert diff[m].mean() > diff[~m].mean()
+
+
+def test_same_seed_same_bytes(tiny, tmp_path):
+    out, _ = tiny
+    again = tmp_path / "again"
+    generate("tiny", again, seed=3)
+    assert _digest(out) == _digest(again)
+    other = tmp_path / "other"
+    generate("tiny", other, seed=4, frames=5)
+    assert _digest(other)["color/0000.png"] != _digest(out)["color/0000.png"]
+
+
+@pytest.mark.slow
+def test_demo_difficulty_is_real(tmp_path):
+    # the demo preset at a quarter of its resolution: the statistics do not depend on the pixel count
+    s = generate("demo", tmp_path / "demo", seed=0, width=320, height=180)
+    assert s["frames"] == 600
+    assert s["vehicle_share_mean"] >= 0.15
+    assert s["vehicle_share_max"] >= 0.40
+    assert s["exposure_span_ev"] >= 3.0
+    assert s["depth_sigma_10m"] >= 0.05
+
+
+@pytest.mark.parametrize("osm, extra", [(LONDON, ["--level", "1"]), (ICPARK, [])])
+def test_real_maps(osm, extra, tmp_path, capsys):
+    out = tmp_path / "ds"
+    assert main(["sim", "--preset", "tiny", "--osm", str(osm), *extra, "--frames", "4", "--out", str(out), "--json"]) == 0
+    s = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for key in ("frames", "width", "height", "vehicle_share_mean", "vehicle_share_max", "exposure_span_ev", "depth_sigma_10m", "seconds"):
+        assert key in s
+    assert s["frames"] == 4
+    assert (out / "color" / "0003.png").exists()
+
+
+def test_sim_bad_flags(tmp_path, capsys):
+    assert main(["sim", "--preset", "huge", "--out", str(tmp_path / "x")]) == 2
+    assert "unknown preset 'huge'" in capsys.readouterr().err
