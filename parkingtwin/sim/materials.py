@@ -173,7 +173,8 @@ def wall_albedo(xy: np.ndarray, z: np.ndarray, seg: np.ndarray, segments: np.nda
     long_wall = (~is_column) & (length > 5.0)
     sign_mask = long_wall & (np.abs(s - length / 2) < 0.4) & (z > 1.6) & (z < 2.4)
     if sign_mask.any():
-        u = np.clip(((s[sign_mask] - length[sign_mask] / 2 + 0.4) / 0.8 * 63).astype(int), 0, 63)
+        # seen from the free side, a -> b runs from right to left: the sign's columns run from b to a
+        u = np.clip(((length[sign_mask] / 2 + 0.4 - s[sign_mask]) / 0.8 * 63).astype(int), 0, 63)
         v = np.clip(((2.4 - z[sign_mask]) / 0.8 * 63).astype(int), 0, 63)
         icon = np.where((seg[sign_mask] % 3 == 0)[:, None], _SIGN_LIFT[v, u], _SIGN_B1[v, u])
         out[sign_mask] = icon

@@ -220,7 +220,7 @@ def place_vehicles(plan: FloorPlan, path: np.ndarray, yaw: np.ndarray, frames: i
         v.height, v.width, v.length = 1.95, 1.95, 4.8  # an SUV
         seg = np.arange(frames // 4, min(frames, frames // 4 + 180))
         arc = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
-        gap = 1.6 + 3.5 * (1 + np.cos(np.linspace(0, 3 * np.pi, len(seg))))  # stop-and-go: 1.6 m .. 8.6 m
+        gap = 2.2 + 3.0 * (1 + np.cos(np.linspace(0, 3 * np.pi, len(seg))))  # stop-and-go: 2.2 m .. 8.2 m to its tail
         for f, g in zip(seg, gap):
             s_target = arc[f] + g + v.length / 2
             k = int(np.clip(np.searchsorted(arc, s_target), 0, len(path) - 1))
