@@ -62,7 +62,7 @@ def yaw_pose(xy: np.ndarray, yaw: float, height: float, pitch: float = 0.0) -> n
 @functools.lru_cache(maxsize=8)
 def _camera_rays(K: Intrinsics) -> np.ndarray:
     u, v = np.meshgrid(np.arange(K.width, dtype=np.float32), np.arange(K.height, dtype=np.float32))
-    return np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u)], -1).reshape(-1, 3)
+    return np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u)], -1).reshape(-1, 3).astype(np.float32)
 
 
 def pixel_rays(K: Intrinsics, T_wc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

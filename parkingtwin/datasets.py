@@ -1,0 +1,85 @@
+"""Frame sequences on disk: the ICPARK layout (what the paper's code reads, and what the sim writes).
+
+ICPARK layout: ``pose/NNNN.txt`` (4x4, relative to the first frame), ``first_pose_osm.txt`` (4x4, the first frame
+in the aligned map world; the world pose of frame i is ``first_pose_osm @ pose_i``, as the authors compose them),
+``color/NNNN.png``, ``depth/NNNN.png`` (uint16 mm, 0 invalid), ``K_rectified.npz`` (K, W, H).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .camera import Intrinsics
+from .errors import InputError
+
+__all__ = ["Frame", "IcparkDataset", "check_pose"]
+
+
+@dataclass
+class Frame:
+    index: int
+    rgb: np.ndarray  # (H, W, 3) uint8 sRGB
+    depth: np.ndarray  # (H, W) float32 metres, 0 invalid
+    T_wc: np.ndarray  # (4, 4)
+
+
+def check_pose(T: np.ndarray, source: str) -> np.ndarray:
+    """A 4x4 rigid transform, or InputError naming ``source``."""
+    T = np.asarray(T, float)
+    if T.shape != (4, 4):
+        raise InputError(source, f"a pose must be 4x4, got shape {T.shape}")
+    if not np.isfinite(T).all():
+        raise InputError(source, "the pose has NaN or infinite values")
+    R = T[:3, :3]
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0.999 or not np.allclose(T[3], [0, 0, 0, 1]):
+        raise InputError(source, "the pose's rotation is not a proper rotation (or its last row is not 0 0 0 1)")
+    return T
+
+
+class IcparkDataset:
+    """A sequence in the ICPARK layout."""
+
+    def __init__(self, root: str | Path, depth_scale: float = 1000.0) -> None:
+        self.root = Path(root)
+        if not (self.root / "pose").is_dir():
+            raise InputError(self.root, "not an ICPARK-layout dataset (no pose/ folder)")
+        self.names = sorted((p.stem for p in (self.root / "pose").glob("*.txt")), key=lambda s: int(s) if s.isdigit() else s)
+        if not self.names:
+            raise InputError(self.root / "pose", "no poses")
+        try:
+            k = np.load(self.root / "K_rectified.npz")
+            K = np.asarray(k["K"], float)
+            self.K = Intrinsics(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), int(k["W"]), int(k["H"]))
+        except (OSError, KeyError, ValueError) as exc:
+            raise InputError(self.root / "K_rectified.npz", f"cannot read the intrinsics ({exc})") from None
+        first = self.root / "first_pose_osm.txt"
+        self.first = check_pose(np.loadtxt(first), str(first)) if first.exists() else np.eye(4)
+        self.depth_scale = depth_scale
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def pose(self, i: int) -> np.ndarray:
+        path = self.root / "pose" / f"{self.names[i]}.txt"
+        try:
+            rel = np.loadtxt(path)
+        except ValueError as exc:
+            raise InputError(path, f"not a 4x4 matrix of numbers ({exc})") from None
+        return self.first @ check_pose(rel, str(path))
+
+    def frame(self, i: int) -> Frame:
+        name = self.names[i]
+        cpath, dpath = self.root / "color" / f"{name}.png", self.root / "depth" / f"{name}.png"
+        bgr = cv2.imread(str(cpath), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise InputError(cpath, "missing or not a readable image")
+        d = cv2.imread(str(dpath), cv2.IMREAD_UNCHANGED)
+        if d is None or d.dtype != np.uint16 or d.ndim != 2:
+            raise InputError(dpath, "missing, or not a 16-bit single-channel depth PNG")
+        if d.shape != bgr.shape[:2] or d.shape != (self.K.height, self.K.width):
+            raise InputError(dpath, f"size {d.shape[::-1]} differs from the colour image or the intrinsics")
+        return Frame(i, bgr[:, :, ::-1].copy(), d.astype(np.float32) / self.depth_scale, self.pose(i))

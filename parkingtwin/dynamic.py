@@ -1,0 +1,117 @@
+"""M_dyn: training-free vehicle masks from four geometric constraint fields and a fusion rule.
+
+The fields (the paper's thresholds): *normal* (the observed surface faces up: n . e_z > cos 20 deg), *height* (the
+back-projected point is 0.5-2.5 m above the floor), *edge* (|grad D| > 1.0 m per pixel, Sobel), *inconsistency*
+(the observation is in front of the static model: D_M - D > 0.3 m). Rules, selectable:
+
+- ``paper``: the AND of all four, as written (it keeps only boundary pixels)
+- ``paper_dilate``: that AND dilated by 5 px (the authors' code)
+- ``edge_seeded``: components of (inconsistent and above 0.1 m) that an AND seed touches
+- ``core`` (default): a depth-and-height core (inconsistent and in the height band), grown over the inconsistent
+  pixels above 0.1 m it touches, small blobs dropped, holes closed, dilated 5 px; normals and edges clean nothing
+  here and are kept for the paper's rules. ``benchmarks/bench_dynamic.py`` measures every rule on the sim's GT masks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .camera import Intrinsics
+
+__all__ = ["DynamicParams", "RULES", "constraint_fields", "vehicle_mask"]
+
+RULES = ("paper", "paper_dilate", "edge_seeded", "core")
+
+
+@dataclass(frozen=True)
+class DynamicParams:
+    normal_deg: float = 20.0
+    height_m: tuple[float, float] = (0.5, 2.5)
+    edge_m_per_px: float = 1.0
+    inconsistency_m: float = 0.3
+    dilate_px: int = 5
+    rule: str = "core"
+    min_blob_px: int = 160  # at 1280 x 720; scaled with the image area
+    grow_floor_m: float = 0.1  # growth reaches down to this height (wheels, bumpers)
+
+
+def _backproject(depth: np.ndarray, K: Intrinsics, T_wc: np.ndarray) -> np.ndarray:
+    """(H, W) z-depth -> (H, W, 3) world points."""
+    H, W = depth.shape
+    u, v = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
+    pc = np.stack([(u - K.cx) / K.fx * depth, (v - K.cy) / K.fy * depth, depth], -1)
+    return pc @ T_wc[:3, :3].T.astype(np.float32) + T_wc[:3, 3].astype(np.float32)
+
+
+def constraint_fields(depth: np.ndarray, static_depth: np.ndarray, K: Intrinsics, T_wc: np.ndarray,
+                      params: DynamicParams = DynamicParams()) -> dict[str, np.ndarray]:
+    """The four constraint fields as (H, W) bool, plus ``valid`` (depth observed) and ``z`` (height, metres).
+
+    Args:
+        depth: (H, W) float32 observed z-depth, metres, 0 invalid. static_depth: (H, W) D_M, 0 where no surface.
+    """
+    valid = depth > 0
+    P = _backproject(depth, K, T_wc)
+    z = P[..., 2]
+    # normals of the observed surface from neighbouring points (central differences)
+    dx = np.zeros_like(P)
+    dy = np.zeros_like(P)
+    dx[:, 1:-1] = P[:, 2:] - P[:, :-2]
+    dy[1:-1] = P[2:] - P[:-2]
+    n = np.cross(dx, dy)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True) + 1e-9
+    normal = np.abs(n[..., 2]) > np.cos(np.radians(params.normal_deg))
+    gx = cv2.Sobel(depth, cv2.CV_32F, 1, 0, ksize=3) / 8.0
+    gy = cv2.Sobel(depth, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+    edge = np.hypot(gx, gy) > params.edge_m_per_px
+    dm = np.where(static_depth > 0, static_depth, np.inf)
+    inconsistent = valid & (dm - depth > params.inconsistency_m)
+    lo, hi = params.height_m
+    height = valid & (z >= lo) & (z <= hi)
+    return {"normal": normal & valid, "height": height, "edge": edge & valid, "inconsistent": inconsistent,
+            "valid": valid, "z": z}
+
+
+def _grow(seed: np.ndarray, region: np.ndarray) -> np.ndarray:
+    """Connected components (8-neighbour) of ``region | seed`` that contain a seed pixel."""
+    n, labels = cv2.connectedComponents((region | seed).astype(np.uint8), connectivity=8)
+    keep = np.zeros(n, bool)
+    keep[np.unique(labels[seed])] = True
+    keep[0] = False
+    return keep[labels]
+
+
+def vehicle_mask(f: dict[str, np.ndarray], params: DynamicParams = DynamicParams(), rule: str | None = None) -> np.ndarray:
+    """(H, W) bool vehicle pixels by ``rule`` (default ``params.rule``)."""
+    rule = rule or params.rule
+    H, W = f["valid"].shape
+    scale = W / 1280.0  # the paper's 5 px are at 1280 x 720
+    r = max(1, int(round(params.dilate_px * scale)))
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)
+    AND = f["normal"] & f["height"] & f["edge"] & f["inconsistent"]
+    if rule == "paper":
+        return AND
+    if rule == "paper_dilate":
+        return cv2.dilate(AND.astype(np.uint8), kernel).astype(bool)
+    low = f["inconsistent"] & (f["z"] >= params.grow_floor_m) & (f["z"] <= params.height_m[1])
+    if rule == "edge_seeded":
+        return _grow(AND, low)
+    if rule != "core":
+        raise ValueError(f"unknown vehicle-mask rule {rule!r} ({', '.join(RULES)})")
+    core = f["inconsistent"] & f["height"]
+    min_px = max(4, int(params.min_blob_px * scale * scale))
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(core.astype(np.uint8), connectivity=8)
+    big = np.zeros(n, bool)
+    big[1:] = stats[1:, cv2.CC_STAT_AREA] >= min_px
+    core = big[labels]
+    m = _grow(core, low)
+    # depth holes (dark or textureless car bodies) next to the mask belong to it, within a bounded reach
+    reach = max(3, int(round(61 * scale)) | 1)
+    near = cv2.dilate(m.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (reach, reach))).astype(bool)
+    m = _grow(m, ~f["valid"] & near)
+    c = max(3, int(round(31 * scale)) | 1)
+    m = cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (c, c)))
+    return cv2.dilate(m, kernel).astype(bool)

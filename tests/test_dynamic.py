@@ -1,0 +1,80 @@
+"""Vehicle masks on the sim's tiny sequence: the default rule finds the GT vehicles; the paper's literal AND keeps
+only their boundaries."""
+
+import warnings
+
+import cv2
+import numpy as np
+import pytest
+
+from parkingtwin.datasets import IcparkDataset, check_pose
+from parkingtwin.dynamic import RULES, DynamicParams, constraint_fields, vehicle_mask
+from parkingtwin.errors import InputError
+from parkingtwin.geometry import build_static_twin
+from parkingtwin.geometry.raycast import StaticRaycaster
+from parkingtwin.osm import read_floorplan
+from parkingtwin.params import Params
+from parkingtwin.sim import generate
+from parkingtwin.tiles import TileGrid
+
+
+@pytest.fixture(scope="module")
+def seq(tmp_path_factory):
+    out = tmp_path_factory.mktemp("dyn") / "ds"
+    generate("tiny", out, seed=1, width=320, height=180, frames=12)
+    ds = IcparkDataset(out)
+    p = Params()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        plan = read_floorplan(out / "map.osm")
+    grid = TileGrid.covering(plan.site.bounds, p.tiles.size_m)
+    return ds, StaticRaycaster(build_static_twin(plan, p.geometry, grid.all(), grid.size_m).meshes)
+
+
+def test_static_depth_matches_the_sensor_off_vehicles(seq):
+    ds, rc = seq
+    f = ds.frame(0)
+    dm = rc.render(ds.K, f.T_wc)["depth"]
+    gt = cv2.imread(str(ds.root / "gt" / "mask" / "0000.png"), cv2.IMREAD_UNCHANGED) > 0
+    ok = (f.depth > 0) & (dm > 0) & ~gt & (f.depth < 8)
+    assert ok.mean() > 0.2
+    # the sim's structure is 2 cm off the map and its depth noisy, but the floor and walls agree
+    assert np.median(np.abs(f.depth[ok] - dm[ok])) < 0.05
+
+
+def test_default_rule_finds_the_vehicles(seq):
+    ds, rc = seq
+    tp = fp = fn = 0
+    paper = 0
+    for i in range(0, len(ds), 3):
+        f = ds.frame(i)
+        gt = cv2.imread(str(ds.root / "gt" / "mask" / f"{ds.names[i]}.png"), cv2.IMREAD_UNCHANGED) > 0
+        fields = constraint_fields(f.depth, rc.render(ds.K, f.T_wc)["depth"], ds.K, f.T_wc)
+        m = vehicle_mask(fields)
+        tp, fp, fn = tp + (m & gt).sum(), fp + (m & ~gt).sum(), fn + (~m & gt).sum()
+        paper += vehicle_mask(fields, rule="paper").sum()
+    assert tp / (tp + fp + fn) > 0.6
+    assert paper < 0.2 * (tp + fn)  # the literal AND keeps a thin boundary only
+    with pytest.raises(ValueError, match="unknown vehicle-mask rule"):
+        vehicle_mask(fields, rule="magic")
+    assert set(RULES) == {"paper", "paper_dilate", "edge_seeded", "core"}
+
+
+def test_bad_poses_and_images(tmp_path, seq):
+    ds, _ = seq
+    with pytest.raises(InputError, match="NaN"):
+        check_pose(np.full((4, 4), np.nan), "p.txt")
+    bad = np.eye(4)
+    bad[:3, :3] *= 2
+    with pytest.raises(InputError, match="not a proper rotation"):
+        check_pose(bad, "p.txt")
+    import shutil
+
+    copy = tmp_path / "ds"
+    shutil.copytree(ds.root, copy)
+    (copy / "color" / "0001.png").write_bytes(b"not a png")
+    with pytest.raises(InputError, match="0001.png: missing or not a readable image"):
+        IcparkDataset(copy).frame(1)
+    (copy / "pose" / "0002.txt").write_text("1 2 3\n")
+    with pytest.raises(InputError, match="0002.txt"):
+        IcparkDataset(copy).pose(2)
