@@ -143,6 +143,50 @@ def cmd_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_reconstruct(args: argparse.Namespace) -> int:
+    from .tiles.build import bake_store, build_geometry, export_store
+    from .tiles.reconstruct import reconstruct
+    from .tiles.store import TileStore
+
+    dataset = Path(args.dataset)
+    device = _device(args.device)
+    if not (Path(args.store) / "zarr.json").exists():
+        map_path = next((p for p in (dataset / "map.osm", dataset / "map.xml") if p.exists()), None)
+        if map_path is None:
+            raise InputError(dataset, "no store yet and no map.osm in the dataset", "build one: parkingtwin geometry MAP --out STORE")
+        build_geometry(map_path, args.store, _params(args))
+    store = TileStore.open(args.store, "r+")
+    result = reconstruct(dataset, store, config=args.config, blind=args.blind, device=device,
+                         progress=not args.json)
+    bake_store(store, mode=args.config, progress=not args.json)
+    out = args.out or str(Path(args.store).with_suffix(".glb"))
+    result["glb"] = export_store(store, out, mode=args.config)["path"]
+    _emit(args, result, [f"fused {result['frames']} frames at {result['fuse_fps']:.1f} frames/s (decoding apart: "
+                         f"{result['decode_ms']:.1f} ms/frame); vehicle mask IoU {result['mask_iou']}",
+                         f"store: {args.store}   whole floor: {out}"])
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from .tiles.evaluate import evaluate
+    from .tiles.store import TileStore
+
+    result = evaluate(args.dataset, TileStore.open(args.store), out_dir=args.views)
+    _emit(args, result, [f"PSNR {result['psnr']:.2f} dB  SSIM {result['ssim']:.3f}  completeness {result['completeness']:.1%}"
+                         f"  mask IoU {result['mask_iou']}  ({result['views']} held-out views, config {result['mode']})"])
+    return 0
+
+
+def _device(name: str) -> str:
+    import torch
+
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and not torch.cuda.is_available():
+        raise InputError("--device", "CUDA is not available on this machine", "use --device cpu or auto")
+    return name
+
+
 def cmd_params(args: argparse.Namespace) -> int:
     print(to_toml(load_params(args.params)), end="")
     return 0
@@ -227,6 +271,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--params", help="TOML parameter file")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.set_defaults(func=cmd_sim)
+
+    p = sub.add_parser("reconstruct", help="fuse an ICPARK-layout dataset into a tile store, bake, write the floor GLB")
+    p.add_argument("dataset")
+    p.add_argument("--store", required=True, help="tile store (built from the dataset's map.osm when missing)")
+    p.add_argument("--config", choices=["A", "B", "C"], default="C", help="A: sRGB, B: LAB, C: LAB + flattened L + seams")
+    p.add_argument("--blind", action="store_true", help="no vehicle filter (the blind baseline)")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
+    p.add_argument("--out", help="whole-floor GLB (default STORE.glb)")
+    p.add_argument("--params", help="TOML parameter file")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_reconstruct)
+
+    p = sub.add_parser("eval", help="the twin at the dataset's held-out views against its GT: PSNR, SSIM, completeness")
+    p.add_argument("dataset")
+    p.add_argument("--store", required=True)
+    p.add_argument("--views", help="also write side-by-side pictures of the first views here")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("params", help="print the parameters (defaults, or a TOML file's) as TOML")
     p.add_argument("--params", help="TOML parameter file")

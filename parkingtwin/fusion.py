@@ -16,7 +16,8 @@ import torch
 
 from .color import lab_to_srgb, srgb_to_lab
 
-__all__ = ["CHANNELS", "C", "FusionParams", "observation_sums", "accumulate", "resolve"]
+__all__ = ["CHANNELS", "C", "FusionParams", "WeightParams", "observation_sums", "accumulate", "resolve", "fusion_weights",
+           "image_quality"]
 
 CHANNELS = ("w", "w_L", "w_a", "w_b", "wg", "wg_L", "w_R", "w_G", "w_B", "n")
 C = len(CHANNELS)
@@ -73,3 +74,48 @@ def resolve(acc: torch.Tensor, mode: str = "C") -> tuple[torch.Tensor, torch.Ten
     out = torch.zeros((acc.shape[1], 3), dtype=rgb.dtype, device=acc.device)
     out[observed] = rgb
     return out, observed
+
+
+@dataclass(frozen=True)
+class WeightParams:
+    """The paper's four weights."""
+
+    angle_full_deg: float = 30.0  # Hann window on the incidence angle: 1 below,
+    angle_zero_deg: float = 75.0  # 0 above
+    distance_m: float = 5.0  # Lorentzian distance decay 1 / (1 + (d / 5 m)^2)
+    quality_power: float = 1.5  # image quality q ** 1.5
+    gradient_m_per_px: float = 0.5  # depth-gradient weight 1 below, exp(-2 (g - 0.5)^2) above
+    sharp_scale: float = 0.005  # Laplacian variance at which sharpness is 1 - 1/e (measured: sharp 0.012-0.02, blurred 0.002)
+
+
+def fusion_weights(cos_incidence: torch.Tensor, distance: torch.Tensor, gradient: torch.Tensor, quality: float,
+                   params: WeightParams = WeightParams()) -> torch.Tensor:
+    """w = w_theta * w_d * w_q * w_g for (M,) observations.
+
+    Args:
+        cos_incidence: cosine between the surface normal and the direction to the camera. distance: metres.
+        gradient: depth gradient at the pixel, metres per pixel. quality: the frame's q in [0, 1].
+    """
+    theta = torch.rad2deg(torch.arccos(cos_incidence.clamp(-1, 1)))
+    a0, a1 = params.angle_full_deg, params.angle_zero_deg
+    w_theta = torch.where(theta <= a0, torch.ones_like(theta),
+                          torch.where(theta >= a1, torch.zeros_like(theta), 0.5 * (1 + torch.cos(torch.pi * (theta - a0) / (a1 - a0)))))
+    w_d = 1.0 / (1.0 + (distance / params.distance_m) ** 2)
+    g = gradient - params.gradient_m_per_px
+    w_g = torch.where(g <= 0, torch.ones_like(g), torch.exp(-2.0 * g * g))
+    return w_theta * w_d * w_g * float(quality) ** params.quality_power
+
+
+def image_quality(gray: torch.Tensor, params: WeightParams = WeightParams()) -> float:
+    """q in [0, 1] of one frame from its own pixels only (streaming: no whole-sequence normalisation).
+
+    Sharpness ``1 - exp(-var(Laplacian) / sharp_scale)`` times exposure ``1 - 2 (share under 10 + share over 245)``.
+
+    Args:
+        gray: (H, W) float luminance in [0, 1].
+    """
+    k = torch.tensor([[0.0, 1.0, 0.0], [1.0, -4.0, 1.0], [0.0, 1.0, 0.0]], device=gray.device)[None, None]
+    lap = torch.nn.functional.conv2d(gray[None, None].float(), k)
+    sharp = 1.0 - float(torch.exp(-lap.var() / params.sharp_scale))
+    bad = float(((gray < 10 / 255) | (gray > 245 / 255)).float().mean())
+    return max(0.0, min(1.0, sharp * (1.0 - 2.0 * bad)))

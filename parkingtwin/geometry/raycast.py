@@ -11,17 +11,36 @@ from .mesh import Surface, TileMesh
 __all__ = ["StaticRaycaster"]
 
 
+def _wall_segments(m: TileMesh) -> np.ndarray:
+    """(F,) the wall segment of each face of a tile mesh (-1 for other surfaces).
+
+    ``tile_mesh`` builds a quad per wall segment, in segment order: the tile's wall faces are first the (a0, aH, bH)
+    triangle of every segment, then the (a0, bH, b0) triangle of every segment.
+    """
+    out = np.full(len(m.faces), -1, np.int64)
+    wall = np.flatnonzero(m.surface == Surface.WALL)
+    W = len(m.walls)
+    if W == 0 or len(wall) != 2 * W:
+        return out
+    seg = np.arange(len(wall)) % W
+    a0 = m.vertices[m.faces[wall, 0], :2]
+    if not np.allclose(a0, m.walls[seg, 0], atol=1e-6):
+        raise ValueError("the tile mesh's wall faces are not in wall-segment order")
+    out[wall] = seg
+    return out
+
+
 class StaticRaycaster:
     """Casts camera rays against the static mesh.
 
-    Face ids index the concatenation of the meshes given; ``face_tile`` and ``face_surface`` say which tile and
-    surface a face belongs to.
+    Face ids index the concatenation of the meshes given; ``face_tile``, ``face_surface`` and ``face_segment`` say
+    which tile (index into ``keys``), surface and wall segment of its tile a face belongs to.
     """
 
     def __init__(self, meshes: dict[tuple[int, int], TileMesh]) -> None:
         keys = sorted(meshes)
         self.keys = keys
-        verts, faces, tile, surface = [], [], [], []
+        verts, faces, tile, surface, segment = [], [], [], [], []
         base = 0
         for k, key in enumerate(keys):
             m = meshes[key]
@@ -29,11 +48,13 @@ class StaticRaycaster:
             faces.append(m.faces + base)
             tile.append(np.full(len(m.faces), k, np.int32))
             surface.append(m.surface)
+            segment.append(_wall_segments(m))
             base += len(m.vertices)
         self.vertices = np.concatenate(verts)
         self.faces = np.concatenate(faces).astype(np.uint32)
         self.face_tile = np.concatenate(tile)
         self.face_surface = np.concatenate(surface)
+        self.face_segment = np.concatenate(segment)
         self.scene = o3d.t.geometry.RaycastingScene()
         self.scene.add_triangles(o3d.core.Tensor(self.vertices), o3d.core.Tensor(self.faces))
 

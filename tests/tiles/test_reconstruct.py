@@ -1,0 +1,60 @@
+"""Offline reconstruction on the sim's tiny sequence: fused, baked, evaluated; frame order does not matter."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from parkingtwin.cli import main
+from parkingtwin.fusion import resolve
+from parkingtwin.sim import generate
+from parkingtwin.tiles.store import TileStore
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    out = tmp_path_factory.mktemp("rec") / "ds"
+    generate("tiny", out, seed=2, frames=16)
+    return out
+
+
+def test_reconstruct_eval_cli(tiny, tmp_path, capsys):
+    store = tmp_path / "s.zarr"
+    assert main(["reconstruct", str(tiny), "--store", str(store), "--device", "cpu", "--json"]) == 0
+    r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert r["frames"] == 16 and r["mask_iou"] > 0.5 and (tmp_path / "s.glb").exists()
+    assert main(["eval", str(tiny), "--store", str(store), "--json"]) == 0
+    e = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for key in ("psnr", "ssim", "completeness", "mask_iou", "vehicle_residue", "vertices", "faces", "seconds", "peak_rss_mb"):
+        assert key in e
+    assert e["completeness"] > 0.1 and e["psnr"] > 12
+    assert TileStore.open(store).dirty_tiles() == []
+
+
+def test_frame_order_does_not_change_the_twin(tiny, tmp_path):
+    from parkingtwin.tiles.build import build_geometry
+    from parkingtwin.params import Params
+    from parkingtwin.tiles.reconstruct import reconstruct
+    import warnings
+
+    stores = []
+    for name, order in (("fwd", range(16)), ("rev", range(15, -1, -1))):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            s, _, _ = build_geometry(tiny / "map.osm", tmp_path / f"{name}.zarr", Params())
+        reconstruct(tiny, TileStore.open(s.path, "r+"), frames=order)
+        stores.append(TileStore.open(s.path))
+    a, b = stores
+    assert a.info()["versions"].keys() == b.info()["versions"].keys()
+    for t in a.tiles:
+        if a.state_info(t):
+            ca, cb = resolve(a.load_state(t).floor)[0], resolve(b.load_state(t).floor)[0]
+            assert torch.allclose(ca, cb, atol=1e-5)
+
+
+def test_cuda_refused_without_a_gpu(tiny, tmp_path, capsys):
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    assert main(["reconstruct", str(tiny), "--store", str(tmp_path / "s.zarr"), "--device", "cuda"]) == 2
+    assert "CUDA is not available" in capsys.readouterr().err

@@ -1,0 +1,135 @@
+"""Evaluation: the twin rendered at the held-out poses against the sim's GT static views.
+
+Protocol (the same for every configuration and baseline): a pixel counts where the GT view has a surface within the
+sensor's 20 m and the twin shows an observed sample there; the twin's image is brought to the GT's reference
+exposure by one least-squares gain per colour channel over those pixels (the twin keeps the lighting it was seen
+under; the GT is albedo under uniform light); PSNR over those pixels (0..255), SSIM (Gaussian window 11, sigma 1.5,
+Wang et al. 2004) averaged over them; completeness is their share of the GT pixels.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import OrderedDict
+from pathlib import Path
+
+import cv2
+import numpy as np
+import psutil
+import torch
+from kornia.metrics import ssim as kornia_ssim
+
+from ..camera import Intrinsics, pixel_rays
+from ..datasets import IcparkDataset, check_pose
+from ..fusion import resolve
+from ..geometry import Surface
+from ..geometry.raycast import StaticRaycaster
+from ..seams import SeamParams
+from .bake import bake_tile
+from .store import TileStore
+
+__all__ = ["TwinRenderer", "evaluate", "psnr", "ssim"]
+
+
+def psnr(a: np.ndarray, b: np.ndarray) -> float:
+    """PSNR in dB of two (N, 3) arrays in 0..255."""
+    mse = float(np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2))
+    return float(10 * np.log10(255.0 ** 2 / max(mse, 1e-12)))
+
+
+def ssim(a: np.ndarray, b: np.ndarray, where: np.ndarray) -> float:
+    """Mean SSIM over ``where`` of two (H, W, 3) uint8 images."""
+    ta = torch.from_numpy(a).permute(2, 0, 1)[None].float() / 255
+    tb = torch.from_numpy(b).permute(2, 0, 1)[None].float() / 255
+    m = kornia_ssim(ta, tb, 11)[0].mean(0).numpy()
+    return float(m[where].mean()) if where.any() else 0.0
+
+
+class TwinRenderer:
+    """Renders the twin's colours (baked from the committed states; walls without seam smoothing) at any pose."""
+
+    def __init__(self, store: TileStore, mode: str = "C", seams: bool = True, cache_tiles: int = 32) -> None:
+        from .reconstruct import SampleIndex
+
+        self.store, self.mode, self.seams, self.cache_tiles = store, mode, seams, cache_tiles
+        self.index = SampleIndex(store)
+        self.rc = self.index.rc
+        self.colours: OrderedDict = OrderedDict()
+
+    def _tile(self, k: int):
+        c = self.colours.get(k)
+        if c is None:
+            key = self.rc.keys[k]
+            state = self.store.load_state(key)
+            baked = bake_tile(self.store, key, state, mode=self.mode, seams=SeamParams() if self.seams else None)
+            floor = np.ascontiguousarray(baked.floor[::-1]).reshape(-1, 3)  # rows back to +y
+            _, fobs = resolve(state.floor, self.mode)
+            wrgb, wobs = resolve(state.wall, self.mode)
+            c = (floor, fobs.numpy(), (wrgb.clamp(0, 1) * 255 + 0.5).to(torch.uint8).numpy(), wobs.numpy())
+            self.colours[k] = c
+            while len(self.colours) > self.cache_tiles:
+                self.colours.popitem(last=False)
+        return c
+
+    def render(self, K: Intrinsics, T_wc: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(H, W, 3) uint8 image, (H, W) covered (an observed sample), (H, W) z-depth of the model."""
+        r = self.rc.render(K, T_wc)
+        face = r["face"].reshape(-1)
+        img = np.zeros((len(face), 3), np.uint8)
+        covered = np.zeros(len(face), bool)
+        surf = np.where(face >= 0, self.rc.face_surface[np.maximum(face, 0)], 255)
+        ok = np.flatnonzero((surf == Surface.FLOOR) | (surf == Surface.WALL))
+        o, d = pixel_rays(K, T_wc)
+        P = o[ok] + d[ok] * r["depth"].reshape(-1)[ok, None]
+        tile, flat, is_floor = self.index(P, face[ok])
+        for t in np.unique(tile):
+            floor, fobs, wall, wobs = self._tile(int(t))
+            fsel, wsel = (tile == t) & is_floor, (tile == t) & ~is_floor
+            img[ok[fsel]], covered[ok[fsel]] = floor[flat[fsel]], fobs[flat[fsel]]
+            img[ok[wsel]], covered[ok[wsel]] = wall[flat[wsel]], wobs[flat[wsel]]
+        return img.reshape(K.height, K.width, 3), covered.reshape(K.height, K.width), r["depth"]
+
+
+def evaluate(dataset: str | Path, store: TileStore, mode: str | None = None, seams: bool | None = None,
+             out_dir: str | Path | None = None) -> dict:
+    """Figures of the twin in ``store`` against the dataset's held-out views (see the module's protocol)."""
+    t0 = time.perf_counter()
+    ds = IcparkDataset(dataset)
+    cfg = store.attrs.get("reconstruct", {}).get("config", "C")
+    mode = mode or cfg
+    seams = (mode == "C") if seams is None else seams
+    poses = sorted((Path(dataset) / "eval" / "pose").glob("*.txt"))
+    if not poses:
+        raise FileNotFoundError(f"{dataset}: no eval/pose views (make the dataset with parkingtwin sim)")
+    renderer = TwinRenderer(store, mode, seams)
+    a_all, b_all, ssims, covered_n, valid_n = [], [], [], 0, 0
+    for k, p in enumerate(poses):
+        T = ds.first @ check_pose(np.loadtxt(p), str(p))
+        gt = np.ascontiguousarray(cv2.imread(str(Path(dataset) / "eval" / "static" / f"{p.stem}.png"))[:, :, ::-1])
+        gd = cv2.imread(str(Path(dataset) / "eval" / "depth" / f"{p.stem}.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000
+        img, cov, _ = renderer.render(ds.K, T)
+        valid = (gd > 0) & (gd < 20.0)
+        use = valid & cov
+        valid_n += int(valid.sum())
+        covered_n += int(use.sum())
+        if not use.any():
+            continue
+        a, b = img[use].astype(np.float64), gt[use].astype(np.float64)
+        gain = (a * b).sum(0) / np.maximum((a * a).sum(0), 1e-9)
+        aligned = np.clip(img.astype(np.float64) * gain, 0, 255).astype(np.uint8)
+        aligned[~use] = gt[~use]
+        a_all.append(aligned[use])
+        b_all.append(gt[use])
+        ssims.append(ssim(aligned, gt, use))
+        if out_dir is not None and k < 8:
+            Path(out_dir).mkdir(parents=True, exist_ok=True)
+            view = np.concatenate([gt, np.where(use[..., None], aligned, 0)], 1)
+            cv2.imwrite(str(Path(out_dir) / f"eval_{p.stem}.png"), view[:, :, ::-1])
+    A, B = (np.concatenate(a_all), np.concatenate(b_all)) if a_all else (np.zeros((1, 3)), np.full((1, 3), 255))
+    g = store.root["geometry"]
+    rec = store.attrs.get("reconstruct", {})
+    return {"psnr": round(psnr(A, B), 3), "ssim": round(float(np.mean(ssims)) if ssims else 0.0, 4),
+            "completeness": round(covered_n / max(valid_n, 1), 4), "mask_iou": rec.get("mask_iou"),
+            "vehicle_residue": None, "vertices": int(g["vertices"].shape[0]), "faces": int(g["faces"].shape[0]),
+            "views": len(poses), "mode": mode, "seams": seams, "seconds": round(time.perf_counter() - t0, 2),
+            "peak_rss_mb": round(psutil.Process().memory_info().rss / 2**20, 1)}

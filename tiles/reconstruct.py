@@ -1,0 +1,182 @@
+"""Fusing frames into the tile store (M_dyn + M_tex), offline over a dataset or one frame at a time for the service.
+
+Fusion is pixel-driven: each pixel's ray meets the static model (D_M) at one surface sample, so a frame's cost is
+bounded by its pixels, not by the lot. Pixels on vehicles (the mask), off the model, or whose observed depth disagrees
+with the model (something the mask missed) give no colour.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import psutil
+import torch
+from tqdm import tqdm
+
+from ..camera import Intrinsics, pixel_rays
+from ..datasets import IcparkDataset
+from ..dynamic import DynamicParams, constraint_fields, vehicle_mask
+from ..fusion import WeightParams, fusion_weights, image_quality, observation_sums
+from ..geometry import Surface
+from ..geometry.raycast import StaticRaycaster
+from .cache import TileCache
+from .grid import TileId
+from .store import TileStore
+
+__all__ = ["SampleIndex", "FrameFuser", "MaskStats", "reconstruct"]
+
+
+class SampleIndex:
+    """Which surface sample a point on the static model is: the texel addressing shared by fusion and rendering."""
+
+    def __init__(self, store: TileStore, rc: StaticRaycaster | None = None) -> None:
+        self.store = store
+        self.rc = rc or StaticRaycaster({t: store.mesh(t) for t in store.tiles})
+        S = store.grid.size_m
+        g = store.attrs["params"]["geometry"]
+        self.n, self.texel, self.H = store.floor_n, g["floor_texel_m"], g["storey_height_m"]
+        self.origin = np.array([[k[0] * S, k[1] * S] for k in self.rc.keys], np.float64)
+        self.walls, self.cols, self.start, self.rows = [], [], [], 1
+        for k in self.rc.keys:
+            s = store.samples(k)
+            self.walls.append(s.walls)
+            self.cols.append(s.wall_columns)
+            self.start.append(np.cumsum(s.wall_columns) - s.wall_columns)
+            self.rows = s.wall_rows
+
+    def __call__(self, P: np.ndarray, face: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Points (M, 3) on faces (M,) -> tile index into ``rc.keys`` (M,), flat sample index (M,), is_floor (M,).
+
+        Faces that carry no samples (tops, outer faces) get index 0 and is_floor False with ``surface`` not WALL;
+        callers keep floor and wall faces only.
+        """
+        tile = self.rc.face_tile[face]
+        surf = self.rc.face_surface[face]
+        is_floor = surf == Surface.FLOOR
+        flat = np.zeros(len(P), np.int64)
+        fl = np.flatnonzero(is_floor)
+        uv = np.clip(((P[fl, :2] - self.origin[tile[fl]]) / self.texel).astype(np.int64), 0, self.n - 1)
+        flat[fl] = uv[:, 1] * self.n + uv[:, 0]
+        wall = np.flatnonzero(surf == Surface.WALL)
+        for t in np.unique(tile[wall]):
+            sel = wall[tile[wall] == t]
+            seg = self.rc.face_segment[face[sel]]
+            a, b = self.walls[t][seg, 0], self.walls[t][seg, 1]
+            L = np.maximum(np.linalg.norm(b - a, axis=1), 1e-9)
+            s = ((P[sel, :2] - a) * (b - a)).sum(1) / L
+            col = np.clip((s / L * self.cols[t][seg]).astype(np.int64), 0, self.cols[t][seg] - 1)
+            row = np.clip((P[sel, 2] / self.H * self.rows).astype(np.int64), 0, self.rows - 1)
+            flat[sel] = (self.start[t][seg] + col) * self.rows + row
+        return tile, flat, is_floor
+
+
+@dataclass
+class MaskStats:
+    tp: int = 0
+    fp: int = 0
+    fn: int = 0
+
+    def add(self, mask: np.ndarray, gt: np.ndarray) -> None:
+        self.tp += int((mask & gt).sum())
+        self.fp += int((mask & ~gt).sum())
+        self.fn += int((~mask & gt).sum())
+
+    @property
+    def iou(self) -> float:
+        return self.tp / max(self.tp + self.fp + self.fn, 1)
+
+
+@dataclass
+class FrameFuser:
+    """Turns one RGB-D frame into per-tile observations and fuses them through a :class:`TileCache`."""
+
+    store: TileStore
+    cache: TileCache
+    dynamic: DynamicParams = field(default_factory=DynamicParams)
+    weights: WeightParams = field(default_factory=WeightParams)
+    blind: bool = False  # no vehicle filter (the blind baseline)
+    agree_m: float = 0.3
+
+    def __post_init__(self) -> None:
+        self.index = SampleIndex(self.store)
+        self.rc = self.index.rc
+
+    def fuse(self, robot: str, seq: int, rgb: np.ndarray, depth: np.ndarray, K: Intrinsics, T_wc: np.ndarray) -> dict:
+        """Fuse one frame. rgb: (H, W, 3) uint8; depth: (H, W) float32 metres (0 invalid). Returns the mask and stats."""
+        r = self.rc.render(K, T_wc)
+        dm, face = r["depth"], r["face"]
+        if self.blind:
+            mask = np.zeros(depth.shape, bool)
+        else:
+            mask = vehicle_mask(constraint_fields(depth, dm, K, T_wc, self.dynamic), self.dynamic)
+        surf = np.where(face >= 0, self.rc.face_surface[np.maximum(face, 0)], 255)
+        use = ((surf == Surface.FLOOR) | (surf == Surface.WALL)) & ~mask
+        use &= (depth == 0) | (np.abs(depth - dm) < self.agree_m) if not self.blind else (dm > 0)
+        idx = np.flatnonzero(use.reshape(-1))
+        o, d = pixel_rays(K, T_wc)
+        P = o[idx] + d[idx] * dm.reshape(-1)[idx, None]
+        f = face.reshape(-1)[idx]
+        normal = r["normal"].reshape(-1, 3)[idx]
+        view = T_wc[:3, 3] - P
+        dist = np.linalg.norm(view, axis=1)
+        cos_inc = np.abs((normal * view).sum(1)) / np.maximum(dist, 1e-9)
+        dd = np.where(depth > 0, depth, dm)
+        grad = np.hypot(cv2.Sobel(dd, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(dd, cv2.CV_32F, 0, 1, ksize=3)).reshape(-1)[idx] / 8.0
+        gray = torch.from_numpy(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)).float() / 255.0
+        q = image_quality(gray, self.weights)
+        w = fusion_weights(torch.from_numpy(cos_inc).float(), torch.from_numpy(dist).float(), torch.from_numpy(grad).float(), q,
+                           self.weights)
+        colour = torch.from_numpy(rgb.reshape(-1, 3)[idx]).float() / 255.0
+        keep = (w > 0).numpy()
+        sums = observation_sums(colour[keep], w[keep])
+        P, f = P[keep], f[keep]
+        tile, flat, is_floor = self.index(P, f)
+        touched = 0
+        for t in np.unique(tile):
+            sel = tile == t
+            sel_f, sel_w = torch.from_numpy(np.flatnonzero(sel & is_floor)), torch.from_numpy(np.flatnonzero(sel & ~is_floor))
+            self.cache.fuse(self.rc.keys[int(t)], robot, seq, torch.from_numpy(flat)[sel_f], sums[sel_f],
+                            torch.from_numpy(flat)[sel_w], sums[sel_w])
+            touched += 1
+        return {"mask": mask, "pixels": int(len(P)), "tiles": touched, "quality": q}
+
+
+def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind: bool = False, cache_mb: float = 512,
+                device: str = "cpu", progress: bool = False, robot: str = "dataset", frames: range | None = None) -> dict:
+    """Fuse every frame of an ICPARK-layout dataset into ``store``; returns figures (mask IoU when GT exists)."""
+    ds = IcparkDataset(dataset)
+    stats = MaskStats()
+    gt_dir = Path(dataset) / "gt" / "mask"
+    t0 = time.perf_counter()
+    fuse_s, decode_s, pixels = 0.0, 0.0, 0
+    peak = 0.0
+    with TileCache(store, cache_mb, device) as cache:
+        fuser = FrameFuser(store, cache, blind=blind)
+        bar = tqdm(frames or range(len(ds)), desc="fuse", unit="frame", disable=not progress)
+        for i in bar:
+            t = time.perf_counter()
+            fr = ds.frame(i)
+            decode_s += time.perf_counter() - t
+            t = time.perf_counter()
+            out = fuser.fuse(robot, i, fr.rgb, fr.depth, ds.K, fr.T_wc)
+            fuse_s += time.perf_counter() - t
+            pixels += out["pixels"]
+            gt = gt_dir / f"{ds.names[i]}.png"
+            if gt.exists():
+                stats.add(out["mask"], cv2.imread(str(gt), cv2.IMREAD_UNCHANGED) > 0)
+            if progress:
+                bar.set_postfix(fps=f"{(bar.n + 1) / max(fuse_s, 1e-9):.1f}", tiles=out["tiles"], refresh=False)
+            peak = max(peak, psutil.Process().memory_info().rss / 2**20)
+    n = len(frames or range(len(ds)))
+    result = {"frames": n, "config": config, "blind": blind, "mask_iou": round(stats.iou, 4) if stats.tp + stats.fn else None,
+              "mask_precision": round(stats.tp / max(stats.tp + stats.fp, 1), 4),
+              "mask_recall": round(stats.tp / max(stats.tp + stats.fn, 1), 4),
+              "fuse_fps": round(n / max(fuse_s, 1e-9), 2), "decode_ms": round(1000 * decode_s / max(n, 1), 2),
+              "pixels_per_frame": int(pixels / max(n, 1)), "seconds": round(time.perf_counter() - t0, 2),
+              "peak_rss_mb": round(peak, 1)}
+    store.root.attrs["reconstruct"] = result
+    return result
