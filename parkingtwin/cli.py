@@ -133,7 +133,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         raise InputError(args.osm, "file not found")
     params = _params(args)
     summary = generate(args.preset, args.out, seed=args.seed, osm=args.osm, map_params=params.map, width=args.width,
-                       height=args.height, frames=args.frames, progress=not args.json)
+                       height=args.height, frames=args.frames, pose_noise=args.pose_noise, progress=not args.json)
     _emit(args, summary, [
         f"{summary['frames']} frames {summary['width']}x{summary['height']} in {summary['seconds']:.1f} s "
         f"({summary['frames_per_s']:.2f} frames/s), {summary['vehicles']} vehicles, {summary['eval_views']} held-out views",
@@ -268,6 +268,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--width", type=int, help="image width (1280)")
     p.add_argument("--height", type=int, help="image height (720)")
     p.add_argument("--frames", type=int, help="frames (default: the preset's)")
+    p.add_argument("--pose-noise", action="store_true", help="write drifting odometry poses (the true ones go to gt/pose)")
     p.add_argument("--params", help="TOML parameter file")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.set_defaults(func=cmd_sim)

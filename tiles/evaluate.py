@@ -2,13 +2,16 @@
 
 Protocol (the same for every configuration and baseline): a pixel counts where the GT view has a surface within the
 sensor's 20 m and the twin shows an observed sample there; the twin's image is brought to the GT's reference
-exposure by one least-squares gain per colour channel over those pixels (the twin keeps the lighting it was seen
-under; the GT is albedo under uniform light); PSNR over those pixels (0..255), SSIM (Gaussian window 11, sigma 1.5,
-Wang et al. 2004) averaged over them; completeness is their share of the GT pixels.
+exposure by one least-squares gain per colour channel over those pixels (the GT is the static scene under the lot's
+own lighting at a fixed reference exposure; the twin's exposure is whatever its frames averaged to); PSNR over those pixels (0..255), SSIM (Gaussian window 11, sigma 1.5,
+Wang et al. 2004) averaged over them; completeness is their share of the GT pixels. Vehicle residue: of those pixels
+on the floor inside the footprint of a car that stood there (``gt/scene.json``), the share whose colour differs from
+the GT by more than 30 (0..255). LPIPS is not computed (its weights would need a download).
 """
 
 from __future__ import annotations
 
+import json
 import time
 from collections import OrderedDict
 from pathlib import Path
@@ -16,11 +19,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 import psutil
+import shapely
 import torch
-from kornia.metrics import ssim as kornia_ssim
 
 from ..camera import Intrinsics, pixel_rays
 from ..datasets import IcparkDataset, check_pose
+from ..eval.metrics import psnr, ssim_map, vehicle_residue
 from ..fusion import resolve
 from ..geometry import Surface
 from ..geometry.raycast import StaticRaycaster
@@ -28,21 +32,24 @@ from ..seams import SeamParams
 from .bake import bake_tile
 from .store import TileStore
 
-__all__ = ["TwinRenderer", "evaluate", "psnr", "ssim"]
+__all__ = ["TwinRenderer", "evaluate"]
 
 
-def psnr(a: np.ndarray, b: np.ndarray) -> float:
-    """PSNR in dB of two (N, 3) arrays in 0..255."""
-    mse = float(np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2))
-    return float(10 * np.log10(255.0 ** 2 / max(mse, 1e-12)))
-
-
-def ssim(a: np.ndarray, b: np.ndarray, where: np.ndarray) -> float:
-    """Mean SSIM over ``where`` of two (H, W, 3) uint8 images."""
-    ta = torch.from_numpy(a).permute(2, 0, 1)[None].float() / 255
-    tb = torch.from_numpy(b).permute(2, 0, 1)[None].float() / 255
-    m = kornia_ssim(ta, tb, 11)[0].mean(0).numpy()
-    return float(m[where].mean()) if where.any() else 0.0
+def _footprints(dataset: Path) -> shapely.MultiPolygon | None:
+    """Where vehicles stood in the sim (parked and those that left or arrived): the floor the twin must show under them."""
+    scene = dataset / "gt" / "scene.json"
+    if not scene.exists():
+        return None
+    polys = []
+    for v in json.loads(scene.read_text())["vehicles"]:
+        if v["kind"] == "driving" or v["start"] is None:
+            continue
+        x, y, yaw = v["start"]
+        c, s = np.cos(yaw), np.sin(yaw)
+        hl, hw = v["length"] / 2 - 0.2, v["width"] / 2 - 0.2  # inside the body, away from its outline
+        corners = [(x + c * a - s * b, y + s * a + c * b) for a, b in ((-hl, -hw), (hl, -hw), (hl, hw), (-hl, hw))]
+        polys.append(shapely.Polygon(corners))
+    return shapely.MultiPolygon(polys) if polys else None
 
 
 class TwinRenderer:
@@ -103,11 +110,13 @@ def evaluate(dataset: str | Path, store: TileStore, mode: str | None = None, sea
         raise FileNotFoundError(f"{dataset}: no eval/pose views (make the dataset with parkingtwin sim)")
     renderer = TwinRenderer(store, mode, seams)
     a_all, b_all, ssims, covered_n, valid_n = [], [], [], 0, 0
+    feet = _footprints(Path(dataset))
+    residue, occluded = 0, 0
     for k, p in enumerate(poses):
         T = ds.first @ check_pose(np.loadtxt(p), str(p))
         gt = np.ascontiguousarray(cv2.imread(str(Path(dataset) / "eval" / "static" / f"{p.stem}.png"))[:, :, ::-1])
         gd = cv2.imread(str(Path(dataset) / "eval" / "depth" / f"{p.stem}.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000
-        img, cov, _ = renderer.render(ds.K, T)
+        img, cov, model_depth = renderer.render(ds.K, T)
         valid = (gd > 0) & (gd < 20.0)
         use = valid & cov
         valid_n += int(valid.sum())
@@ -120,7 +129,13 @@ def evaluate(dataset: str | Path, store: TileStore, mode: str | None = None, sea
         aligned[~use] = gt[~use]
         a_all.append(aligned[use])
         b_all.append(gt[use])
-        ssims.append(ssim(aligned, gt, use))
+        ssims.append(float(ssim_map(aligned, gt)[use].mean()))
+        if feet is not None:
+            o, d = pixel_rays(ds.K, T)
+            P = o + d * model_depth.reshape(-1, 1)
+            under = (shapely.contains_xy(feet, P[:, 0], P[:, 1]) & (np.abs(P[:, 2]) < 0.01)).reshape(use.shape) & use
+            r, n = vehicle_residue(aligned, gt, under)
+            residue, occluded = residue + r, occluded + n
         if out_dir is not None and k < 8:
             Path(out_dir).mkdir(parents=True, exist_ok=True)
             view = np.concatenate([gt, np.where(use[..., None], aligned, 0)], 1)
@@ -130,6 +145,7 @@ def evaluate(dataset: str | Path, store: TileStore, mode: str | None = None, sea
     rec = store.attrs.get("reconstruct", {})
     return {"psnr": round(psnr(A, B), 3), "ssim": round(float(np.mean(ssims)) if ssims else 0.0, 4),
             "completeness": round(covered_n / max(valid_n, 1), 4), "mask_iou": rec.get("mask_iou"),
-            "vehicle_residue": None, "vertices": int(g["vertices"].shape[0]), "faces": int(g["faces"].shape[0]),
+            "vehicle_residue": round(residue / occluded, 4) if occluded else None, "occluded_floor_px": occluded,
+            "lpips": None, "vertices": int(g["vertices"].shape[0]), "faces": int(g["faces"].shape[0]),
             "views": len(poses), "mode": mode, "seams": seams, "seconds": round(time.perf_counter() - t0, 2),
             "peak_rss_mb": round(psutil.Process().memory_info().rss / 2**20, 1)}

@@ -46,11 +46,12 @@ def _pose_noise(poses: list[np.ndarray], rng: np.random.Generator) -> list[np.nd
 
 def generate(preset: str | SimPreset, out: str | Path, seed: int = 0, osm: str | Path | None = None,
              map_params: MapParams = MapParams(), width: int | None = None, height: int | None = None,
-             frames: int | None = None, progress: bool = False) -> dict:
+             frames: int | None = None, pose_noise: bool | None = None, progress: bool = False) -> dict:
     """Render a sequence and its ground truth into ``out``; returns the summary (also in ``out/summary.json``)."""
     t0 = time.perf_counter()
     p = PRESETS[preset] if isinstance(preset, str) else preset
-    p = dataclasses.replace(p, width=width or p.width, height=height or p.height, frames=frames or p.frames)
+    p = dataclasses.replace(p, width=width or p.width, height=height or p.height, frames=frames or p.frames,
+                            pose_noise=p.pose_noise if pose_noise is None else pose_noise)
     out = Path(out)
     if out.exists():
         shutil.rmtree(out)

@@ -31,6 +31,7 @@ class LightParams:
     ae_jump_share: float = 0.08
     vignette: float = 0.35  # relative fall-off at the image corners
     highlights: bool = True
+    reference_ev: float = 1.0  # the exposure of the GT views (the frames' auto-exposure moves around it)
 
 
 @dataclass(frozen=True)
@@ -198,7 +199,8 @@ class Renderer:
                prev_ev: float | None = None) -> dict:
         """Colour, sensor depth, vehicle mask and the reference views of one frame.
 
-        Returns: rgb (H, W, 3) uint8, depth_mm (H, W) uint16, mask (H, W) bool, static_rgb (H, W, 3) uint8,
+        Returns: rgb (H, W, 3) uint8, depth_mm (H, W) uint16, mask (H, W) bool, static_rgb (H, W, 3) uint8 (the static
+            scene under the lot's lighting at the reference exposure),
             depth_true (H, W) float32 metres (vehicles included), ev (the exposure in EV), blurred (bool).
         """
         H, W = K.height, K.width
@@ -224,18 +226,21 @@ class Renderer:
         blurred = bool(rng.random() < S.blur_share)
         if blurred:
             rgb = cv2.blur(rgb, (S.blur_px, 1))
-        # reference view: the static scene, uniform light, no camera effects (what the twin should show); only the
-        # rays that met a vehicle are cast again, through the static scene alone
+        # reference view (what the twin should show): the static scene under the lot's own lamps and daylight, at the
+        # fixed reference exposure, without vehicles, view-dependent highlights, vignetting or noise; only the rays
+        # that met a vehicle are cast again, through the static scene alone
         mask = (vid >= 0).reshape(H, W)
-        a_s = albedo.copy()
+        a_s, e_s, em_s = albedo.copy(), E.copy(), emission.copy()
         sel = np.flatnonzero(vid >= 0)
         if len(sel):
-            ts, ps, _, _, _ = self._cast(o[sel], d[sel], vehicles, frame, False)
+            ts, ps, ns, _, _ = self._cast(o[sel], d[sel], vehicles, frame, False)
             vs = np.isfinite(ts)
             xs = o[sel] + d[sel] * np.where(vs, ts, 0)[:, None]
-            a_s[sel] = np.where(vs[:, None], self._albedo(xs, ps, np.full(len(sel), -1), np.zeros(len(sel), np.int8),
-                                                         vehicles, vs)[0], 0)
-        a_s[~valid] = 0
+            a_sel, em_sel = self._albedo(xs, ps, np.full(len(sel), -1), np.zeros(len(sel), np.int8), vehicles, vs)
+            a_s[sel] = np.where(vs[:, None], a_sel, 0)
+            em_s[sel] = em_sel
+            e_s[sel] = self._irradiance(xs, ns, T_wc[:3, 3], vs)[0]
+        a_s = (a_s * e_s[:, None] + em_s[:, None]) * (2.0 ** self.light.reference_ev)
         static_rgb = srgb_encode(a_s).reshape(H, W, 3)
         z = np.where(valid, t, 0).reshape(H, W).astype(np.float32)
         depth = self._depth_sensor(z, lin.reshape(H, W, 3), albedo.reshape(H, W, 3), rng)
