@@ -32,7 +32,7 @@ class SimPreset:
 PRESETS = {
     "tiny": SimPreset("tiny", LotSpec(aisles=1, spaces_per_row=6), frames=40, width=320, height=180, occupancy=0.5,
                       eval_every=10),
-    "demo": SimPreset("demo", LotSpec(aisles=2, spaces_per_row=12), frames=600, occupancy=0.6),
+    "demo": SimPreset("demo", LotSpec(aisles=2, spaces_per_row=12), frames=600, occupancy=0.7),
     "region": SimPreset("region", LotSpec(aisles=6, spaces_per_row=30), use_icpark=True, frames=4300, occupancy=0.5),
     "full": SimPreset("full", LotSpec(aisles=16, spaces_per_row=44), use_icpark=True, frames=None, occupancy=0.45),
 }

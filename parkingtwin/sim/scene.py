@@ -198,10 +198,12 @@ def place_vehicles(plan: FloorPlan, path: np.ndarray, yaw: np.ndarray, frames: i
         nearest = int(np.argmin(np.linalg.norm(path - centre, axis=1)))
         v.track[:] = (*centre, yaw_s)
         if kind != "parked":
-            # moves while the camera approaches: starts 20-60 frames before the camera passes, pauses halfway
-            t0 = int(np.clip(nearest - rng.integers(40, 120), 0, frames - 1))
+            # pulls out (or in) 5-8 s before the camera passes, with a stop halfway, so the camera meets the space
+            # emptied (or newly taken) and never drives through the car
+            t0 = int(np.clip(nearest - rng.integers(150, 250), 0, frames - 1))
             steps = 90
-            s_prog = np.concatenate([np.linspace(0, 3, steps // 3), np.full(steps // 3, 3.0), np.linspace(3, 8, steps - 2 * (steps // 3))])
+            s_prog = np.concatenate([np.linspace(0, 1.5, steps // 3), np.full(steps // 3, 1.5),
+                                     np.linspace(1.5, 3.0, steps - 2 * (steps // 3))])
             if kind == "arriving":
                 s_prog = s_prog[::-1]
             for k, sp in enumerate(s_prog):
@@ -220,11 +222,11 @@ def place_vehicles(plan: FloorPlan, path: np.ndarray, yaw: np.ndarray, frames: i
         v.height, v.width, v.length = 1.95, 1.95, 4.8  # an SUV
         seg = np.arange(frames // 4, min(frames, frames // 4 + 180))
         arc = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
-        gap = 2.2 + 3.0 * (1 + np.cos(np.linspace(0, 3 * np.pi, len(seg))))  # stop-and-go: 2.2 m .. 8.2 m to its tail
+        gap = 1.5 + 3.25 * (1 + np.cos(np.linspace(0, 3 * np.pi, len(seg))))  # stop-and-go: 1.5 m .. 8 m to its tail
         for f, g in zip(seg, gap):
-            s_target = arc[f] + g + v.length / 2
-            k = int(np.clip(np.searchsorted(arc, s_target), 0, len(path) - 1))
-            v.track[f] = (*path[k], yaw[k])
+            k = int(np.searchsorted(arc, arc[f] + g + v.length / 2))
+            if k < len(path):  # past the end of the route the car has driven on, out of sight
+                v.track[f] = (*path[k], yaw[k])
         out.append(v)
     return out
 
