@@ -34,20 +34,11 @@ def icpark_store(tmp_path_factory):
         return build_geometry(ICPARK, tmp_path_factory.mktemp("icpark") / "twin.zarr", Params())
 
 
-def write_osm(path: Path, nodes: dict[int, tuple[float, float]], ways: list[tuple[int, list[int], dict]],
-              node_tags: dict | None = None) -> Path:
+def write_osm(path: Path, nodes: dict[int, tuple[float, float]], ways: list[tuple[int, list[int], dict]]) -> Path:
     """A small OSM XML file: nodes {id: (lon, lat)}, ways [(id, [node ids], tags)]."""
-    lines = ["<?xml version='1.0' encoding='UTF-8'?>", "<osm version='0.6' generator='test'>"]
-    for nid, (lon, lat) in nodes.items():
-        lines.append(f"  <node id='{nid}' lat='{lat!r}' lon='{lon!r}' />")
-    for wid, refs, tags in ways:
-        lines.append(f"  <way id='{wid}'>")
-        lines += [f"    <nd ref='{r}' />" for r in refs]
-        lines += [f"    <tag k='{k}' v='{v}' />" for k, v in tags.items()]
-        lines.append("  </way>")
-    lines.append("</osm>")
-    path.write_text("\n".join(lines))
-    return path
+    from parkingtwin.osm.write import write_osm_xml
+
+    return write_osm_xml(path, nodes, ways, "test")
 
 
 @pytest.fixture(scope="session")

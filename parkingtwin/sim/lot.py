@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from ..osm.units import enu_to_geodetic
+from ..osm.write import write_osm_xml
 
 __all__ = ["LotSpec", "write_lot_osm"]
 
@@ -82,15 +83,4 @@ def write_lot_osm(spec: LotSpec, path: str | Path) -> Path:
         way(poly, {"amenity": "parking_space", "ref": ref, "level": "-1"})
     for line in lanes:
         way(line, {"highway": "service", "service": "parking_aisle", "oneway": "yes", "level": "-1"}, closed=False)
-    lines = ["<?xml version='1.0' encoding='UTF-8'?>", "<osm version='0.6' generator='parkingtwin sim'>"]
-    lines += [f"  <node id='{i}' lat='{lat:.10f}' lon='{lon:.10f}' />" for i, lon, lat in nodes]
-    for wid, refs, tags in ways:
-        lines.append(f"  <way id='{wid}'>")
-        lines += [f"    <nd ref='{r}' />" for r in refs]
-        lines += [f"    <tag k='{k}' v='{v}' />" for k, v in tags.items()]
-        lines.append("  </way>")
-    lines.append("</osm>")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join(lines) + "\n")
-    return path
+    return write_osm_xml(path, {i: (float(lon), float(lat)) for i, lon, lat in nodes}, ways, "parkingtwin sim")

@@ -78,7 +78,7 @@ def test_demo_difficulty_is_real(tmp_path):
     assert s["depth_sigma_10m"] >= 0.05
 
 
-@pytest.mark.parametrize("osm, extra", [(LONDON, ["--level", "1"]), (ICPARK, [])])
+@pytest.mark.parametrize("osm, extra", [(LONDON, ["--level", "0"]), (LONDON, ["--level", "1"]), (ICPARK, [])])
 def test_real_maps(osm, extra, tmp_path, capsys):
     out = tmp_path / "ds"
     assert main(["sim", "--preset", "tiny", "--osm", str(osm), *extra, "--frames", "4", "--out", str(out), "--json"]) == 0
