@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -22,6 +21,7 @@ import psutil
 
 from parkingtwin.datasets import IcparkDataset
 from parkingtwin.dynamic import RULES, DynamicParams, constraint_fields, vehicle_mask
+from parkingtwin.eval import mask_scores
 from parkingtwin.geometry import build_static_twin
 from parkingtwin.geometry.raycast import StaticRaycaster
 from parkingtwin.osm import read_floorplan
@@ -63,8 +63,7 @@ def main() -> None:
         n += 1
     rows = {}
     for r, (tp, fp, fn) in counts.items():
-        rows[r] = {"iou": round(tp / max(tp + fp + fn, 1), 4), "precision": round(tp / max(tp + fp, 1), 4),
-                   "recall": round(tp / max(tp + fn, 1), 4), "ms_per_frame": round(1000 * t_rule[r] / n, 2)}
+        rows[r] = {k: round(v, 4) for k, v in mask_scores(tp, fp, fn).items()} | {"ms_per_frame": round(1000 * t_rule[r] / n, 2)}
         print(f"{r:>13}: IoU {rows[r]['iou']:.3f}  precision {rows[r]['precision']:.3f}  recall {rows[r]['recall']:.3f}  "
               f"{rows[r]['ms_per_frame']:.1f} ms")
     print(json.dumps({"benchmark": "dynamic", "dataset": args.dataset, "frames": n, "width": ds.K.width,

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Intrinsics", "look_at", "yaw_pose", "pixel_rays", "project"]
+__all__ = ["Intrinsics", "look_at", "yaw_pose", "pixel_rays"]
 
 
 @dataclass(frozen=True)
@@ -74,13 +74,3 @@ def pixel_rays(K: Intrinsics, T_wc: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     d_w = _camera_rays(K) @ T_wc[:3, :3].T.astype(np.float32)
     o = np.broadcast_to(T_wc[:3, 3].astype(np.float32), d_w.shape)
     return np.ascontiguousarray(o), np.ascontiguousarray(d_w)
-
-
-def project(K: Intrinsics, T_wc: np.ndarray, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """World points (N, 3) -> pixel coordinates (N, 2) and z-depth (N,)."""
-    T_cw = np.linalg.inv(T_wc)
-    p = xyz @ T_cw[:3, :3].T + T_cw[:3, 3]
-    z = p[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = np.stack([K.fx * p[:, 0] / z + K.cx, K.fy * p[:, 1] / z + K.cy], 1)
-    return uv, z

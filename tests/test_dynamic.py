@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from parkingtwin.datasets import IcparkDataset, check_pose
-from parkingtwin.dynamic import RULES, DynamicParams, constraint_fields, vehicle_mask
+from parkingtwin.dynamic import RULES, constraint_fields, vehicle_mask
 from parkingtwin.errors import InputError
 from parkingtwin.geometry import build_static_twin
 from parkingtwin.geometry.raycast import StaticRaycaster

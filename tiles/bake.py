@@ -17,7 +17,7 @@ from ..fusion import resolve
 from ..geometry import Surface, TileMesh, TileSamples
 from ..geometry.paint import plan_texture
 from ..seams import SeamParams, seam_mask, seam_smooth
-from .export import SURFACE_RGB, tile_scene, write_glb
+from .export import SURFACE_RGB, tile_scene
 from .grid import TileId, tile_key
 from .state import TileState
 from .store import TileStore

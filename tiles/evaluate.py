@@ -27,7 +27,6 @@ from ..datasets import IcparkDataset, check_pose
 from ..eval.metrics import psnr, ssim_map, vehicle_residue
 from ..fusion import resolve
 from ..geometry import Surface
-from ..geometry.raycast import StaticRaycaster
 from ..seams import SeamParams
 from .bake import bake_tile
 from .store import TileStore
@@ -86,7 +85,7 @@ class TwinRenderer:
         covered = np.zeros(len(face), bool)
         surf = np.where(face >= 0, self.rc.face_surface[np.maximum(face, 0)], 255)
         ok = np.flatnonzero((surf == Surface.FLOOR) | (surf == Surface.WALL))
-        o, d = pixel_rays(K, T_wc)
+        o, d = r["origins"], r["directions"]
         P = o[ok] + d[ok] * r["depth"].reshape(-1)[ok, None]
         tile, flat, is_floor = self.index(P, face[ok])
         for t in np.unique(tile):

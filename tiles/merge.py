@@ -2,13 +2,10 @@
 
 from __future__ import annotations
 
-import shutil
-from pathlib import Path
-
 from ..errors import InputError
 from .store import TileStore
 
-__all__ = ["merge_into", "copy_store"]
+__all__ = ["merge_into"]
 
 
 def merge_into(target: TileStore, other: TileStore) -> int:
@@ -29,9 +26,3 @@ def merge_into(target: TileStore, other: TileStore) -> int:
             target.commit_state(state)
         changed += 1
     return changed
-
-
-def copy_store(src: str | Path, dst: str | Path) -> TileStore:
-    """A copy of a local store directory (the start of a merge into a new store)."""
-    shutil.copytree(src, dst, ignore=shutil.ignore_patterns(".locks"))
-    return TileStore.open(dst, "r+")

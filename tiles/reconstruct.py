@@ -17,14 +17,14 @@ import psutil
 import torch
 from tqdm import tqdm
 
-from ..camera import Intrinsics, pixel_rays
+from ..camera import Intrinsics
 from ..datasets import IcparkDataset
 from ..dynamic import DynamicParams, constraint_fields, vehicle_mask
+from ..eval.metrics import mask_scores
 from ..fusion import WeightParams, fusion_weights, image_quality, observation_sums
 from ..geometry import Surface
 from ..geometry.raycast import StaticRaycaster
 from .cache import TileCache
-from .grid import TileId
 from .store import TileStore
 
 __all__ = ["SampleIndex", "FrameFuser", "MaskStats", "reconstruct"]
@@ -85,9 +85,8 @@ class MaskStats:
         self.fp += int((mask & ~gt).sum())
         self.fn += int((~mask & gt).sum())
 
-    @property
-    def iou(self) -> float:
-        return self.tp / max(self.tp + self.fp + self.fn, 1)
+    def scores(self) -> dict[str, float]:
+        return mask_scores(self.tp, self.fp, self.fn)
 
 
 @dataclass
@@ -117,7 +116,7 @@ class FrameFuser:
         use = ((surf == Surface.FLOOR) | (surf == Surface.WALL)) & ~mask
         use &= (depth == 0) | (np.abs(depth - dm) < self.agree_m) if not self.blind else (dm > 0)
         idx = np.flatnonzero(use.reshape(-1))
-        o, d = pixel_rays(K, T_wc)
+        o, d = r["origins"], r["directions"]
         P = o[idx] + d[idx] * dm.reshape(-1)[idx, None]
         f = face.reshape(-1)[idx]
         normal = r["normal"].reshape(-1, 3)[idx]
@@ -172,9 +171,9 @@ def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind:
                 bar.set_postfix(fps=f"{(bar.n + 1) / max(fuse_s, 1e-9):.1f}", tiles=out["tiles"], refresh=False)
             peak = max(peak, psutil.Process().memory_info().rss / 2**20)
     n = len(frames or range(len(ds)))
-    result = {"frames": n, "config": config, "blind": blind, "mask_iou": round(stats.iou, 4) if stats.tp + stats.fn else None,
-              "mask_precision": round(stats.tp / max(stats.tp + stats.fp, 1), 4),
-              "mask_recall": round(stats.tp / max(stats.tp + stats.fn, 1), 4),
+    m = stats.scores()
+    result = {"frames": n, "config": config, "blind": blind, "mask_iou": round(m["iou"], 4) if stats.tp + stats.fn else None,
+              "mask_precision": round(m["precision"], 4), "mask_recall": round(m["recall"], 4),
               "fuse_fps": round(n / max(fuse_s, 1e-9), 2), "decode_ms": round(1000 * decode_s / max(n, 1), 2),
               "pixels_per_frame": int(pixels / max(n, 1)), "seconds": round(time.perf_counter() - t0, 2),
               "peak_rss_mb": round(peak, 1)}

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import shapely
 import triangle
-from shapely.geometry import MultiPolygon, Polygon, box
+from shapely.geometry import MultiPolygon, box
 from shapely.geometry.base import BaseGeometry
 
 from ..shapes import polygon_parts

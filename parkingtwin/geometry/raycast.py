@@ -59,7 +59,8 @@ class StaticRaycaster:
         self.scene.add_triangles(o3d.core.Tensor(self.vertices), o3d.core.Tensor(self.faces))
 
     def render(self, K: Intrinsics, T_wc: np.ndarray) -> dict[str, np.ndarray]:
-        """z-depth (H, W) float32 metres (0 where no surface), world normals (H, W, 3), face ids (H, W) int64 (-1)."""
+        """z-depth (H, W) float32 metres (0 where no surface), world normals (H, W, 3), face ids (H, W) int64 (-1), and
+        the rays cast: origins and directions (H*W, 3), directions scaled so that t is z-depth."""
         o, d = pixel_rays(K, T_wc)
         hit = self.scene.cast_rays(o3d.core.Tensor(np.concatenate([o, d], 1)))
         t = hit["t_hit"].numpy()
@@ -67,7 +68,4 @@ class StaticRaycaster:
         face = np.where(ok, hit["primitive_ids"].numpy().astype(np.int64), -1)
         return {"depth": np.where(ok, t, 0).reshape(K.height, K.width).astype(np.float32),
                 "normal": hit["primitive_normals"].numpy().reshape(K.height, K.width, 3),
-                "face": face.reshape(K.height, K.width)}
-
-    def is_floor(self, face: np.ndarray) -> np.ndarray:
-        return (face >= 0) & (self.face_surface[np.maximum(face, 0)] == Surface.FLOOR)
+                "face": face.reshape(K.height, K.width), "origins": o, "directions": d}

@@ -20,9 +20,9 @@ def test_signed_distance_sign_and_values():
     free = ~rasterize(shapely.box(4.0, 4.0, 6.0, 6.0), r)  # a 2 m column in a 10 m room (room edge solid by padding)
     free[0, :] = free[-1, :] = free[:, 0] = free[:, -1] = False
     phi = signed_distance_2d(free, 0.1)
-    col, row = np.array([45, 70]), np.array([50, 50])  # inside the column 0.45 m from its edge; free 1.05 m from it
-    assert phi[50, 45] == pytest.approx(-(0.45 + 0.05) + 0.0, abs=0.051)
-    assert phi[50, 70] == pytest.approx(1.05, abs=0.01)
+    # pixel centres at x = 4.55 (in the column, 0.55 m from its edge x = 4) and x = 7.05 (free, 1.05 m from x = 6)
+    assert phi[50, 45] == pytest.approx(-0.55, abs=1e-5)
+    assert phi[50, 70] == pytest.approx(1.05, abs=1e-5)
     assert phi[50, 59] == pytest.approx(-0.05, abs=1e-6) and phi[50, 60] == pytest.approx(0.05, abs=1e-6)
     t = truncate(phi, 0.4)
     assert t.max() == pytest.approx(0.4) and t.min() == pytest.approx(-0.4)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from parkingtwin.fusion import observation_sums, resolve
+from parkingtwin.fusion import resolve
 from parkingtwin.seams import SeamParams, seam_mask, seam_smooth
 from parkingtwin.tiles.bake import bake_tile
 from parkingtwin.tiles.build import bake_store, export_store
@@ -151,7 +151,6 @@ def test_bake_colours_versions_and_dirty_tracking(fresh_store, tmp_path):
     state = store.load_state(t)
     baked = bake_tile(store, t, state, seams=None)
     rgb, obs = resolve(state.floor)
-    n = store.floor_n
     img = baked.floor[::-1].reshape(-1, 3)  # back to row v along +y
     expect = (rgb.clamp(0, 1) * 255 + 0.5).to(torch.uint8).numpy()
     assert np.array_equal(img[obs.numpy()], expect[obs.numpy()])

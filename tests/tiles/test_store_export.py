@@ -6,7 +6,7 @@ import pytest
 import trimesh
 
 from parkingtwin.cli import main
-from parkingtwin.params import Params, load_params, to_toml
+from parkingtwin.params import Params, load_params
 from parkingtwin.tiles import TileGrid, parse_tile_key, tile_key
 from parkingtwin.tiles.build import assemble, draw_preview, export_store, export_tileset
 from parkingtwin.tiles.store import TileStore
