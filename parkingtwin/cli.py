@@ -177,6 +177,15 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_paper_tables(args: argparse.Namespace) -> int:
+    from .tiles.paper import paper_tables
+
+    r = paper_tables(args.dataset, args.out, _params(args), progress=not args.json)
+    _emit(args, {k: {m: v.get(m) for m in ("psnr", "ssim", "completeness", "vertices")} for k, v in r.items()},
+          [f"wrote {args.out}/table1.md, table2.md, table3.md and results.json"])
+    return 0
+
+
 def _device(name: str) -> str:
     import torch
 
@@ -290,6 +299,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--views", help="also write side-by-side pictures of the first views here")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("paper-tables", help="the paper's three tables measured on a sim dataset, paper figures beside")
+    p.add_argument("dataset")
+    p.add_argument("--out", required=True)
+    p.add_argument("--params", help="TOML parameter file")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_paper_tables)
 
     p = sub.add_parser("params", help="print the parameters (defaults, or a TOML file's) as TOML")
     p.add_argument("--params", help="TOML parameter file")

@@ -31,7 +31,7 @@ from ..seams import SeamParams
 from .bake import bake_tile
 from .store import TileStore
 
-__all__ = ["TwinRenderer", "evaluate"]
+__all__ = ["TwinRenderer", "MeshRenderer", "evaluate"]
 
 
 def _footprints(dataset: Path) -> shapely.MultiPolygon | None:
@@ -96,18 +96,48 @@ class TwinRenderer:
         return img.reshape(K.height, K.width, 3), covered.reshape(K.height, K.width), r["depth"]
 
 
-def evaluate(dataset: str | Path, store: TileStore, mode: str | None = None, seams: bool | None = None,
-             out_dir: str | Path | None = None) -> dict:
-    """Figures of the twin in ``store`` against the dataset's held-out views (see the module's protocol)."""
+class MeshRenderer:
+    """Renders a vertex-coloured mesh (the depth-fusion baseline) by ray casting, colours interpolated barycentrically."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, colours: np.ndarray) -> None:
+        import open3d as o3d
+
+        self.o3d = o3d
+        self.faces, self.colours = faces, colours.astype(np.float32)
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
+
+    def render(self, K: Intrinsics, T_wc: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        o, d = pixel_rays(K, T_wc)
+        hit = self.scene.cast_rays(self.o3d.core.Tensor(np.concatenate([o, d], 1)))
+        t = hit["t_hit"].numpy()
+        ok = np.isfinite(t)
+        prim = hit["primitive_ids"].numpy().astype(np.int64)[ok]
+        uv = hit["primitive_uvs"].numpy()[ok]
+        f = self.faces[prim]
+        c = (1 - uv.sum(1, keepdims=True)) * self.colours[f[:, 0]] + uv[:, :1] * self.colours[f[:, 1]] + uv[:, 1:] * self.colours[f[:, 2]]
+        img = np.zeros((len(t), 3), np.uint8)
+        img[ok] = np.clip(c + 0.5, 0, 255).astype(np.uint8)
+        depth = np.where(ok, t, 0).reshape(K.height, K.width).astype(np.float32)
+        return img.reshape(K.height, K.width, 3), ok.reshape(K.height, K.width), depth
+
+
+def evaluate(dataset: str | Path, store: TileStore | None = None, mode: str | None = None, seams: bool | None = None,
+             out_dir: str | Path | None = None, renderer=None, vertices: int | None = None, faces: int | None = None) -> dict:
+    """Figures of the twin in ``store`` (or of any ``renderer``, e.g. a :class:`MeshRenderer`) against the dataset's
+    held-out views (see the module's protocol)."""
     t0 = time.perf_counter()
     ds = IcparkDataset(dataset)
-    cfg = store.attrs.get("reconstruct", {}).get("config", "C")
-    mode = mode or cfg
-    seams = (mode == "C") if seams is None else seams
     poses = sorted((Path(dataset) / "eval" / "pose").glob("*.txt"))
     if not poses:
         raise FileNotFoundError(f"{dataset}: no eval/pose views (make the dataset with parkingtwin sim)")
-    renderer = TwinRenderer(store, mode, seams)
+    rec = store.attrs.get("reconstruct", {}) if store is not None else {}
+    if renderer is None:
+        mode = mode or rec.get("config", "C")
+        seams = (mode == "C") if seams is None else seams
+        renderer = TwinRenderer(store, mode, seams)
+        g = store.root["geometry"]
+        vertices, faces = int(g["vertices"].shape[0]), int(g["faces"].shape[0])
     a_all, b_all, ssims, covered_n, valid_n = [], [], [], 0, 0
     feet = _footprints(Path(dataset))
     residue, occluded = 0, 0
@@ -140,11 +170,9 @@ def evaluate(dataset: str | Path, store: TileStore, mode: str | None = None, sea
             view = np.concatenate([gt, np.where(use[..., None], aligned, 0)], 1)
             cv2.imwrite(str(Path(out_dir) / f"eval_{p.stem}.png"), view[:, :, ::-1])
     A, B = (np.concatenate(a_all), np.concatenate(b_all)) if a_all else (np.zeros((1, 3)), np.full((1, 3), 255))
-    g = store.root["geometry"]
-    rec = store.attrs.get("reconstruct", {})
     return {"psnr": round(psnr(A, B), 3), "ssim": round(float(np.mean(ssims)) if ssims else 0.0, 4),
             "completeness": round(covered_n / max(valid_n, 1), 4), "mask_iou": rec.get("mask_iou"),
             "vehicle_residue": round(residue / occluded, 4) if occluded else None, "occluded_floor_px": occluded,
-            "lpips": None, "vertices": int(g["vertices"].shape[0]), "faces": int(g["faces"].shape[0]),
+            "lpips": None, "vertices": vertices, "faces": faces,
             "views": len(poses), "mode": mode, "seams": seams, "seconds": round(time.perf_counter() - t0, 2),
             "peak_rss_mb": round(psutil.Process().memory_info().rss / 2**20, 1)}

@@ -57,3 +57,15 @@ def test_cuda_refused_without_a_gpu(tiny, tmp_path, capsys):
         pytest.skip("this machine has CUDA")
     assert main(["reconstruct", str(tiny), "--store", str(tmp_path / "s.zarr"), "--device", "cuda"]) == 2
     assert "CUDA is not available" in capsys.readouterr().err
+
+
+def test_paper_tables(tiny, tmp_path, capsys):
+    out = tmp_path / "tables"
+    assert main(["paper-tables", str(tiny), "--out", str(out), "--json"]) == 0
+    r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert set(r) == {"A", "B", "C", "blind", "fusion"}
+    # the depth-fusion baseline is far heavier than the map's prior
+    assert r["fusion"]["vertices"] > 100 * r["C"]["vertices"]
+    for name in ("table1.md", "table2.md", "table3.md", "results.json"):
+        assert (out / name).exists()
+    assert "30.1" in (out / "table1.md").read_text() and "3,290,000" in (out / "table2.md").read_text()

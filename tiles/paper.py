@@ -1,0 +1,87 @@
+"""``parkingtwin paper-tables``: the paper's three tables, measured on a dataset, with the paper's figures beside ours.
+
+Table 1: ours (Cfg C) against a blind baseline (the same fusion without the vehicle filter). Table 2: depth fusion
+(Open3D VoxelBlockGrid, 5 cm, colour, the same frames) against the OSM prior. Table 3: Cfg A (sRGB average), B (LAB
+average), C (LAB with power-flattened L* and seams). The paper's figures we have are those of ../shared/DESIGN.md;
+where it gives none, the cell says so.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+import warnings
+from pathlib import Path
+
+from tqdm import tqdm
+
+from ..datasets import IcparkDataset
+from ..depth_fusion import DepthFusion
+from ..params import Params
+from .build import build_geometry
+from .evaluate import MeshRenderer, evaluate
+from .reconstruct import reconstruct
+from .store import TileStore
+
+__all__ = ["paper_tables"]
+
+PAPER = {"psnr": 30.1, "ssim": 0.87, "lpips": 0.13, "completeness_prior": 1.00, "completeness_fusion": 0.72,
+         "vertices_prior": 220_000, "vertices_fusion": 3_290_000, "seconds_prior": 8.0, "seconds_fusion": 333.0}
+
+
+def _f(x, digits: int = 3) -> str:
+    return "n/a" if x is None else (f"{x:.{digits}f}" if isinstance(x, float) else f"{x:,}" if isinstance(x, int) else str(x))
+
+
+def paper_tables(dataset: str | Path, out: str | Path, params: Params = Params(), progress: bool = False) -> dict:
+    """Run the three comparisons on ``dataset`` and write table1.md, table2.md, table3.md and results.json to ``out``."""
+    dataset, out = Path(dataset), Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    work = out / "stores"
+    shutil.rmtree(work, ignore_errors=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        t = time.perf_counter()
+        build_geometry(dataset / "map.osm", work / "ours.zarr", params)
+        prior_s = time.perf_counter() - t
+        build_geometry(dataset / "map.osm", work / "blind.zarr", params)
+    ours, blind = TileStore.open(work / "ours.zarr", "r+"), TileStore.open(work / "blind.zarr", "r+")
+    rec = reconstruct(dataset, ours, progress=progress)
+    reconstruct(dataset, blind, blind=True, progress=progress)
+    r = {m: evaluate(dataset, ours, mode=m) for m in "ABC"}
+    r["blind"] = evaluate(dataset, blind, mode="C")
+    ds = IcparkDataset(dataset)
+    t = time.perf_counter()
+    fusion = DepthFusion()
+    for i in tqdm(range(len(ds)), desc="depth fusion", unit="frame", disable=not progress):
+        f = ds.frame(i)
+        fusion.integrate(f.rgb, f.depth, ds.K, f.T_wc)
+    v, fcs, c = fusion.mesh()
+    fusion_s = time.perf_counter() - t
+    r["fusion"] = evaluate(dataset, renderer=MeshRenderer(v, fcs, c), vertices=int(len(v)), faces=int(len(fcs)))
+    r["fusion"]["seconds_build"] = round(fusion_s, 2)
+    r["C"]["seconds_build"] = round(prior_s + rec["seconds"], 2)
+    r["C"]["prior_seconds"] = round(prior_s, 2)
+    C, B, A, bl, fu = r["C"], r["B"], r["A"], r["blind"], r["fusion"]
+    head = f"Dataset: `{dataset}` ({len(ds)} frames, {ds.K.width} x {ds.K.height}); protocol: `tiles/evaluate.py`.\n\n"
+    t1 = head + "| | PSNR dB | SSIM | LPIPS | mask IoU | vehicle residue |\n|---|---|---|---|---|---|\n"
+    t1 += f"| blind baseline (ours) | {_f(bl['psnr'])} | {_f(bl['ssim'])} | n/a | n/a | {_f(bl['vehicle_residue'])} |\n"
+    t1 += f"| ParkingTwin (ours) | {_f(C['psnr'])} | {_f(C['ssim'])} | n/a | {_f(C['mask_iou'])} | {_f(C['vehicle_residue'])} |\n"
+    t1 += f"| ParkingTwin (paper) | {PAPER['psnr']} | {PAPER['ssim']} | {PAPER['lpips']} | n/a | n/a |\n"
+    t1 += "\nLPIPS is not computed here (its weights would need a download). The paper's blind-baseline figures are not in our copy.\n"
+    t2 = head + "| | completeness | vertices | faces | seconds | PSNR dB | SSIM |\n|---|---|---|---|---|---|---|\n"
+    t2 += f"| depth fusion (ours: Open3D VoxelBlockGrid, 5 cm) | {_f(fu['completeness'])} | {_f(fu['vertices'])} | {_f(fu['faces'])} | {_f(fu['seconds_build'], 1)} | {_f(fu['psnr'])} | {_f(fu['ssim'])} |\n"
+    t2 += f"| OSM prior (ours; seconds: geometry + fusion) | {_f(C['completeness'])} | {_f(C['vertices'])} | {_f(C['faces'])} | {_f(C['seconds_build'], 1)} | {_f(C['psnr'])} | {_f(C['ssim'])} |\n"
+    t2 += f"| depth fusion (paper) | {PAPER['completeness_fusion']} | {PAPER['vertices_fusion']:,} | n/a | {PAPER['seconds_fusion']} | n/a | n/a |\n"
+    t2 += f"| OSM prior (paper) | {PAPER['completeness_prior']} | {PAPER['vertices_prior']:,} | n/a | {PAPER['seconds_prior']} | n/a | n/a |\n"
+    t2 += f"\nThe OSM prior's geometry alone took {_f(C['prior_seconds'], 2)} s. Completeness is against the GT views' surfaces within 20 m (the ceiling included).\n"
+    t3 = head + "| configuration | PSNR dB | SSIM |\n|---|---|---|\n"
+    for name, x in (("A: sRGB average", A), ("B: LAB average", B), ("C: LAB, flattened L*, seams", C)):
+        t3 += f"| {name} | {_f(x['psnr'])} | {_f(x['ssim'])} |\n"
+    t3 += "\nThe paper's Table 3 figures are not in our copy.\n"
+    for name, text in (("table1.md", "# Table 1: ours vs a blind baseline\n\n" + t1), ("table2.md", "# Table 2: depth fusion vs the OSM prior\n\n" + t2),
+                       ("table3.md", "# Table 3: configurations\n\n" + t3)):
+        (out / name).write_text(text)
+    (out / "results.json").write_text(json.dumps(r, indent=1))
+    return r
