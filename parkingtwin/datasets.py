@@ -16,7 +16,7 @@ import numpy as np
 from .camera import Intrinsics
 from .errors import InputError
 
-__all__ = ["Frame", "IcparkDataset", "check_pose"]
+__all__ = ["Frame", "IcparkDataset", "TumDataset", "check_pose"]
 
 
 @dataclass
@@ -83,3 +83,43 @@ class IcparkDataset:
         if d.shape != bgr.shape[:2] or d.shape != (self.K.height, self.K.width):
             raise InputError(dpath, f"size {d.shape[::-1]} differs from the colour image or the intrinsics")
         return Frame(i, bgr[:, :, ::-1].copy(), d.astype(np.float32) / self.depth_scale, self.pose(i))
+
+
+class TumDataset:
+    """Frames with a TUM-style pose list: ``pose.txt`` lines ``tx ty tz qx qy qz qw`` (camera-to-world), one per frame,
+    matching ``color/<n>.png`` and ``depth/<n>.png`` (uint16 mm) numbered from 1. Intrinsics are given."""
+
+    def __init__(self, root: str | Path, K: Intrinsics, depth_scale: float = 1000.0, poses: str = "pose.txt") -> None:
+        self.root, self.K, self.depth_scale = Path(root), K, depth_scale
+        path = self.root / poses
+        try:
+            rows = np.loadtxt(path, ndmin=2)
+        except (OSError, ValueError) as exc:
+            raise InputError(path, f"cannot read the pose list ({exc})") from None
+        if rows.shape[1] != 7:
+            raise InputError(path, f"each line needs 7 numbers (tx ty tz qx qy qz qw), found {rows.shape[1]}")
+        self.T = []
+        for k, (tx, ty, tz, qx, qy, qz, qw) in enumerate(rows):
+            q = np.array([qx, qy, qz, qw])
+            if not np.isfinite(q).all() or abs(np.linalg.norm(q) - 1) > 1e-3:
+                raise InputError(f"{path}:{k + 1}", "the quaternion is not a finite unit quaternion")
+            x, y, z, w = q
+            R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                          [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                          [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = R, (tx, ty, tz)
+            self.T.append(check_pose(T, f"{path}:{k + 1}"))
+
+    def __len__(self) -> int:
+        return len(self.T)
+
+    def frame(self, i: int) -> Frame:
+        cpath, dpath = self.root / "color" / f"{i + 1}.png", self.root / "depth" / f"{i + 1}.png"
+        bgr = cv2.imread(str(cpath), cv2.IMREAD_COLOR)
+        d = cv2.imread(str(dpath), cv2.IMREAD_UNCHANGED)
+        if bgr is None:
+            raise InputError(cpath, "missing or not a readable image")
+        if d is None or d.dtype != np.uint16 or d.shape != bgr.shape[:2]:
+            raise InputError(dpath, "missing, not 16-bit, or not the colour image's size")
+        return Frame(i, bgr[:, :, ::-1].copy(), d.astype(np.float32) / self.depth_scale, self.T[i])
