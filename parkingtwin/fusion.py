@@ -12,12 +12,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
+import numpy as np
 import torch
 
 from .color import lab_to_srgb, srgb_to_lab
 
 __all__ = ["CHANNELS", "C", "FusionParams", "WeightParams", "observation_sums", "accumulate", "resolve", "fusion_weights",
-           "image_quality"]
+           "image_quality", "frame_weights"]
 
 CHANNELS = ("w", "w_L", "w_a", "w_b", "wg", "wg_L", "w_R", "w_G", "w_B", "n")
 C = len(CHANNELS)
@@ -119,3 +121,25 @@ def image_quality(gray: torch.Tensor, params: WeightParams = WeightParams()) -> 
     sharp = 1.0 - float(torch.exp(-lap.var() / params.sharp_scale))
     bad = float(((gray < 10 / 255) | (gray > 245 / 255)).float().mean())
     return max(0.0, min(1.0, sharp * (1.0 - 2.0 * bad)))
+
+
+def frame_weights(rgb: np.ndarray, depth: np.ndarray, static_depth: np.ndarray, points: np.ndarray, normals: np.ndarray,
+                  eye: np.ndarray, rows: np.ndarray, cols: np.ndarray, params: WeightParams = WeightParams()) -> torch.Tensor:
+    """The fusion weights of a frame's observations of surface points.
+
+    Args:
+        rgb: (H, W, 3) uint8 frame. depth: (H, W) observed metres (0 invalid). static_depth: (H, W) D_M.
+        points, normals: (M, 3) the observed surface points and their unit normals (world). eye: (3,) camera centre.
+        rows, cols: (M,) the pixel of each observation.
+
+    Returns:
+        (M,) float32 weights (the frame's quality q, computed from its own pixels, included).
+    """
+    view = eye - points
+    dist = np.linalg.norm(view, axis=1)
+    cos_inc = np.abs((normals * view).sum(1)) / np.maximum(dist, 1e-9)
+    d = np.where(depth > 0, depth, static_depth).astype(np.float32)
+    grad = np.hypot(cv2.Sobel(d, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(d, cv2.CV_32F, 0, 1, ksize=3))[rows, cols] / 8.0
+    q = image_quality(torch.from_numpy(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)).float() / 255.0, params)
+    return fusion_weights(torch.from_numpy(cos_inc).float(), torch.from_numpy(dist).float(), torch.from_numpy(grad).float(),
+                          q, params)

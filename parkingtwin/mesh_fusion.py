@@ -7,14 +7,13 @@ inside the image in front of the model's own depth there.
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 import open3d as o3d
 import torch
 
 from .camera import Intrinsics, pixel_rays
 from .dynamic import DynamicParams, constraint_fields, vehicle_mask
-from .fusion import C, WeightParams, accumulate, fusion_weights, image_quality, observation_sums, resolve
+from .fusion import C, WeightParams, accumulate, frame_weights, observation_sums, resolve
 
 __all__ = ["MeshFusion"]
 
@@ -58,14 +57,7 @@ class MeshFusion:
         idx, ui, vi = idx[seen], ui[seen], vi[seen]
         if not len(idx):
             return 0
-        view = T_wc[:3, 3] - self.v[idx]
-        dist = np.linalg.norm(view, axis=1)
-        cos_inc = np.abs((self.normals[idx] * view).sum(1)) / np.maximum(dist, 1e-9)
-        dd = np.where(depth > 0, depth, dm)
-        grad = np.hypot(cv2.Sobel(dd, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(dd, cv2.CV_32F, 0, 1, ksize=3))[vi, ui] / 8.0
-        q = image_quality(torch.from_numpy(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)).float() / 255.0, self.weights)
-        w = fusion_weights(torch.from_numpy(cos_inc).float(), torch.from_numpy(dist).float(), torch.from_numpy(grad).float(),
-                           q, self.weights)
+        w = frame_weights(rgb, depth, dm, self.v[idx], self.normals[idx], T_wc[:3, 3], vi, ui, self.weights)
         colour = torch.from_numpy(rgb[vi, ui]).float() / 255.0
         accumulate(self.acc, torch.from_numpy(idx), observation_sums(colour, w))
         return int((w > 0).sum())

@@ -21,7 +21,7 @@ from ..camera import Intrinsics
 from ..datasets import IcparkDataset
 from ..dynamic import DynamicParams, constraint_fields, vehicle_mask
 from ..eval.metrics import mask_scores
-from ..fusion import WeightParams, fusion_weights, image_quality, observation_sums
+from ..fusion import WeightParams, frame_weights, observation_sums
 from ..geometry import Surface
 from ..geometry.raycast import StaticRaycaster
 from .cache import TileCache
@@ -119,16 +119,8 @@ class FrameFuser:
         o, d = r["origins"], r["directions"]
         P = o[idx] + d[idx] * dm.reshape(-1)[idx, None]
         f = face.reshape(-1)[idx]
-        normal = r["normal"].reshape(-1, 3)[idx]
-        view = T_wc[:3, 3] - P
-        dist = np.linalg.norm(view, axis=1)
-        cos_inc = np.abs((normal * view).sum(1)) / np.maximum(dist, 1e-9)
-        dd = np.where(depth > 0, depth, dm)
-        grad = np.hypot(cv2.Sobel(dd, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(dd, cv2.CV_32F, 0, 1, ksize=3)).reshape(-1)[idx] / 8.0
-        gray = torch.from_numpy(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)).float() / 255.0
-        q = image_quality(gray, self.weights)
-        w = fusion_weights(torch.from_numpy(cos_inc).float(), torch.from_numpy(dist).float(), torch.from_numpy(grad).float(), q,
-                           self.weights)
+        w = frame_weights(rgb, depth, dm, P, r["normal"].reshape(-1, 3)[idx], T_wc[:3, 3], idx // K.width, idx % K.width,
+                          self.weights)
         colour = torch.from_numpy(rgb.reshape(-1, 3)[idx]).float() / 255.0
         keep = (w > 0).numpy()
         sums = observation_sums(colour[keep], w[keep])
@@ -141,7 +133,7 @@ class FrameFuser:
             self.cache.fuse(self.rc.keys[int(t)], robot, seq, torch.from_numpy(flat)[sel_f], sums[sel_f],
                             torch.from_numpy(flat)[sel_w], sums[sel_w])
             touched += 1
-        return {"mask": mask, "pixels": int(len(P)), "tiles": touched, "quality": q}
+        return {"mask": mask, "pixels": int(len(P)), "tiles": touched}
 
 
 def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind: bool = False, cache_mb: float = 512,
