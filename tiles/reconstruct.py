@@ -170,4 +170,5 @@ def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind:
               "pixels_per_frame": int(pixels / max(n, 1)), "seconds": round(time.perf_counter() - t0, 2),
               "peak_rss_mb": round(peak, 1)}
     store.root.attrs["reconstruct"] = result
+    store.attrs["reconstruct"] = result  # the open store's view of its attributes, for an evaluation that follows
     return result
