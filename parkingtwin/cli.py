@@ -60,8 +60,8 @@ def cmd_geometry(args: argparse.Namespace) -> int:
         f"{summary['tiles']} tiles, {summary['vertices']} vertices, {summary['faces']} faces, "
         f"{summary['floor_samples'] / 1e6:.1f} M floor + {summary['wall_samples'] / 1e6:.1f} M wall samples "
         f"in {summary['seconds']:.2f} s",
-        f"store: {args.out}   preview: {preview}",
-        f"next: parkingtwin export {args.out} --out twin.glb"])
+        f"store: {args.out}   preview: {preview}"]
+        + ([f"next: parkingtwin export {args.out} --out twin.glb"] if getattr(args, "hint", True) else []))
     return 0
 
 
@@ -208,7 +208,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if not map_path.exists():
         raise InputError(map_path, "the demo map is not there", "pass --osm MAP")
     rc = cmd_geometry(argparse.Namespace(map=str(map_path), out=str(out / "twin.zarr"), params=args.params,
-                                         json=args.json, geojson=str(out / "plan.geojson")))
+                                         json=args.json, geojson=str(out / "plan.geojson"), hint=False))
     rc |= cmd_export(argparse.Namespace(store=str(out / "twin.zarr"), out=str(out / "twin.glb"),
                                         tileset=str(out / "tileset"), json=args.json))
     if not args.json:
