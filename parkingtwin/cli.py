@@ -157,7 +157,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
         build_geometry(map_path, args.store, _params(args))
     store = TileStore.open(args.store, "r+")
     result = reconstruct(dataset, store, config=args.config, blind=args.blind, device=device,
-                         progress=not args.json)
+                         progress=not args.json, params=_params(args))
     bake_store(store, mode=args.config, progress=not args.json)
     out = args.out or str(Path(args.store).with_suffix(".glb"))
     result["glb"] = export_store(store, out, mode=args.config)["path"]

@@ -14,28 +14,15 @@ back-projected point is 0.5-2.5 m above the floor), *edge* (|grad D| > 1.0 m per
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import cv2
 import numpy as np
 
 from .camera import Intrinsics
+from .params import DynamicParams  # with the other parameters, for one TOML file
 
 __all__ = ["DynamicParams", "RULES", "constraint_fields", "vehicle_mask"]
 
 RULES = ("paper", "paper_dilate", "edge_seeded", "core")
-
-
-@dataclass(frozen=True)
-class DynamicParams:
-    normal_deg: float = 20.0
-    height_m: tuple[float, float] = (0.5, 2.5)
-    edge_m_per_px: float = 1.0
-    inconsistency_m: float = 0.3
-    dilate_px: int = 5
-    rule: str = "core"
-    min_blob_px: int = 160  # at 1280 x 720; scaled with the image area
-    grow_floor_m: float = 0.1  # growth reaches down to this height (wheels, bumpers)
 
 
 def _backproject(depth: np.ndarray, K: Intrinsics, T_wc: np.ndarray) -> np.ndarray:

@@ -10,13 +10,12 @@ Channels (``CHANNELS``), per surface sample, for weights ``w`` of one observatio
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import cv2
 import numpy as np
 import torch
 
 from .color import lab_to_srgb, srgb_to_lab
+from .params import FusionParams, WeightParams  # with the other parameters, for one TOML file
 
 __all__ = ["CHANNELS", "C", "FusionParams", "WeightParams", "observation_sums", "accumulate", "resolve", "fusion_weights",
            "image_quality", "frame_weights"]
@@ -24,13 +23,6 @@ __all__ = ["CHANNELS", "C", "FusionParams", "WeightParams", "observation_sums", 
 CHANNELS = ("w", "w_L", "w_a", "w_b", "wg", "wg_L", "w_R", "w_G", "w_B", "n")
 C = len(CHANNELS)
 _I = {name: k for k, name in enumerate(CHANNELS)}
-
-
-@dataclass(frozen=True)
-class FusionParams:
-    """Fusion parameters (the paper's values)."""
-
-    gamma_L: float = 0.5  # luminance weights are w ** gamma_L
 
 
 def observation_sums(rgb: torch.Tensor, weight: torch.Tensor, params: FusionParams = FusionParams()) -> torch.Tensor:
@@ -76,18 +68,6 @@ def resolve(acc: torch.Tensor, mode: str = "C") -> tuple[torch.Tensor, torch.Ten
     out = torch.zeros((acc.shape[1], 3), dtype=rgb.dtype, device=acc.device)
     out[observed] = rgb
     return out, observed
-
-
-@dataclass(frozen=True)
-class WeightParams:
-    """The paper's four weights."""
-
-    angle_full_deg: float = 30.0  # Hann window on the incidence angle: 1 below,
-    angle_zero_deg: float = 75.0  # 0 above
-    distance_m: float = 5.0  # Lorentzian distance decay 1 / (1 + (d / 5 m)^2)
-    quality_power: float = 1.5  # image quality q ** 1.5
-    gradient_m_per_px: float = 0.5  # depth-gradient weight 1 below, exp(-2 (g - 0.5)^2) above
-    sharp_scale: float = 0.005  # Laplacian variance at which sharpness is 1 - 1/e (measured: sharp 0.012-0.02, blurred 0.002)
 
 
 def fusion_weights(cos_incidence: torch.Tensor, distance: torch.Tensor, gradient: torch.Tensor, quality: float,

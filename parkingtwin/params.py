@@ -15,7 +15,8 @@ from typing import Any
 
 from .errors import InputError
 
-__all__ = ["MapParams", "GeometryParams", "TileParams", "Params", "load_params", "to_dict", "to_toml", "with_overrides"]
+__all__ = ["MapParams", "GeometryParams", "TileParams", "DynamicParams", "FusionParams", "WeightParams", "SeamParams",
+           "Params", "load_params", "to_dict", "to_toml", "with_overrides"]
 
 
 @dataclass(frozen=True)
@@ -52,10 +53,56 @@ class TileParams:
 
 
 @dataclass(frozen=True)
+class DynamicParams:
+    """M_dyn: the four constraint fields (the paper's thresholds) and the fusion rule (see parkingtwin/dynamic.py)."""
+
+    normal_deg: float = 20.0
+    height_m: tuple[float, float] = (0.5, 2.5)
+    edge_m_per_px: float = 1.0
+    inconsistency_m: float = 0.3
+    dilate_px: int = 5
+    rule: str = "core"
+    min_blob_px: int = 160  # at 1280 x 720; scaled with the image area
+    grow_floor_m: float = 0.1  # growth reaches down to this height (wheels, bumpers)
+
+
+@dataclass(frozen=True)
+class FusionParams:
+    """Fusion parameters (the paper's values)."""
+
+    gamma_L: float = 0.5  # luminance weights are w ** gamma_L
+
+
+@dataclass(frozen=True)
+class WeightParams:
+    """The paper's four weights."""
+
+    angle_full_deg: float = 30.0  # Hann window on the incidence angle: 1 below,
+    angle_zero_deg: float = 75.0  # 0 above
+    distance_m: float = 5.0  # Lorentzian distance decay 1 / (1 + (d / 5 m)^2)
+    quality_power: float = 1.5  # image quality q ** 1.5
+    gradient_m_per_px: float = 0.5  # depth-gradient weight 1 below, exp(-2 (g - 0.5)^2) above
+    sharp_scale: float = 0.005  # Laplacian variance at which sharpness is 1 - 1/e (measured: sharp 0.012-0.02, blurred 0.002)
+
+
+@dataclass(frozen=True)
+class SeamParams:
+    variance_threshold: float = 100.0  # RGB 0..255 units squared
+    sigma_s_m: float = 0.10
+    sigma_c: float = 15.0  # RGB 0..255 units
+    radius_sigmas: float = 2.0  # the filter window reaches this many sigma_s
+    chunk: int = 8192  # seam samples filtered at once (bounds memory)
+
+
+@dataclass(frozen=True)
 class Params:
     map: MapParams = field(default_factory=MapParams)
     geometry: GeometryParams = field(default_factory=GeometryParams)
     tiles: TileParams = field(default_factory=TileParams)
+    dynamic: DynamicParams = field(default_factory=DynamicParams)
+    fusion: FusionParams = field(default_factory=FusionParams)
+    weights: WeightParams = field(default_factory=WeightParams)
+    seams: SeamParams = field(default_factory=SeamParams)
 
 
 def to_dict(params: Any) -> dict[str, Any]:
@@ -74,6 +121,8 @@ def _from_dict(cls: type, data: dict[str, Any], where: str) -> Any:
             if not isinstance(value, dict):
                 raise InputError(where, f"[{key}] must be a table")
             value = _from_dict(sub, value, f"{where} [{key}]")
+        elif isinstance(known[key].default, tuple) and isinstance(value, list):
+            value = tuple(value)
         kwargs[key] = value
     return cls(**kwargs)
 
@@ -104,6 +153,8 @@ def _toml_value(value: Any) -> str:
         return "true" if value else "false"
     if isinstance(value, str):
         return f'"{value}"'
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
     return repr(value)
 
 

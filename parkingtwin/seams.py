@@ -8,21 +8,12 @@ neighbourhood is the 3 x 3 texels around a sample.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-
 import torch
 import torch.nn.functional as F
 
+from .params import SeamParams  # with the other parameters, for one TOML file
+
 __all__ = ["SeamParams", "seam_mask", "seam_smooth"]
-
-
-@dataclass(frozen=True)
-class SeamParams:
-    variance_threshold: float = 100.0  # RGB 0..255 units squared
-    sigma_s_m: float = 0.10
-    sigma_c: float = 15.0  # RGB 0..255 units
-    radius_sigmas: float = 2.0  # the filter window reaches this many sigma_s
-    chunk: int = 8192  # seam samples filtered at once (bounds memory)
 
 
 def _box_mean(x: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -24,6 +24,7 @@ from ..eval.metrics import mask_scores
 from ..fusion import WeightParams, frame_weights, observation_sums
 from ..geometry import Surface
 from ..geometry.raycast import StaticRaycaster
+from ..params import Params, to_dict
 from .cache import TileCache
 from .store import TileStore
 
@@ -137,7 +138,8 @@ class FrameFuser:
 
 
 def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind: bool = False, cache_mb: float = 512,
-                device: str = "cpu", progress: bool = False, robot: str = "dataset", frames: range | None = None) -> dict:
+                device: str = "cpu", progress: bool = False, robot: str = "dataset", frames: range | None = None,
+                params: Params = Params()) -> dict:
     """Fuse every frame of an ICPARK-layout dataset into ``store``; returns figures (mask IoU when GT exists)."""
     ds = IcparkDataset(dataset)
     stats = MaskStats()
@@ -146,7 +148,7 @@ def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind:
     fuse_s, decode_s, pixels = 0.0, 0.0, 0
     peak = 0.0
     with TileCache(store, cache_mb, device) as cache:
-        fuser = FrameFuser(store, cache, blind=blind)
+        fuser = FrameFuser(store, cache, params.dynamic, params.weights, blind=blind)
         bar = tqdm(frames or range(len(ds)), desc="fuse", unit="frame", disable=not progress)
         for i in bar:
             t = time.perf_counter()
@@ -168,7 +170,7 @@ def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind:
               "mask_precision": round(m["precision"], 4), "mask_recall": round(m["recall"], 4),
               "fuse_fps": round(n / max(fuse_s, 1e-9), 2), "decode_ms": round(1000 * decode_s / max(n, 1), 2),
               "pixels_per_frame": int(pixels / max(n, 1)), "seconds": round(time.perf_counter() - t0, 2),
-              "peak_rss_mb": round(peak, 1)}
+              "peak_rss_mb": round(peak, 1), "params": {k: to_dict(params)[k] for k in ("dynamic", "weights", "fusion")}}
     store.root.attrs["reconstruct"] = result
     store.attrs["reconstruct"] = result  # the open store's view of its attributes, for an evaluation that follows
     return result

@@ -142,3 +142,11 @@ def test_cli_geometry_json(tmp_path, capsys):
     spaces = [f for f in gj["features"] if f["properties"]["kind"] == "parking_space"]
     assert len(spaces) == 12 and spaces[0]["properties"]["tags"]["subtype"] == "parking"
     assert any(f["properties"]["kind"] == "structure" for f in gj["features"])
+
+
+def test_shipped_parameter_file_is_the_defaults():
+    from pathlib import Path
+
+    shipped = load_params(Path(__file__).resolve().parents[2] / "parkingtwin.toml")
+    assert shipped == Params()
+    assert shipped.dynamic.height_m == (0.5, 2.5) and shipped.weights.distance_m == 5.0
