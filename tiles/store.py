@@ -212,7 +212,13 @@ class TileStore:
         return v
 
     def lock(self, tile: TileId) -> "TileLock":
-        """Take the tile's writer lock (non-blocking); raises :class:`TileLocked` if another writer holds it."""
+        """Take the tile's writer lock (non-blocking); raises :class:`TileLocked` if another writer holds it.
+
+        Locks are ``flock`` files beside a local store. A store at a URL (``memory://``, ``s3://``...) gets no lock:
+        there, one writer per tile is the deployment's job (each worker owns a set of tiles, DESIGN.md).
+        """
+        if "://" in self.path and not self.path.startswith("file://"):
+            return TileLock(None, tile)
         return TileLock(Path(self.path) / ".locks" / f"{tile_key(tile)}.lock", tile)
 
     # -- reading ----------------------------------------------------------------------------------------------
@@ -318,7 +324,10 @@ class TileLocked(InputError):
 class TileLock:
     """An exclusive, non-blocking writer lock on one tile; the kernel drops it when the holder dies."""
 
-    def __init__(self, path: Path, tile: TileId) -> None:
+    def __init__(self, path: Path | None, tile: TileId) -> None:
+        self.fd = -1
+        if path is None:  # a remote store: nothing to lock here
+            return
         path.parent.mkdir(parents=True, exist_ok=True)
         self.fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
         try:

@@ -210,3 +210,22 @@ def test_cli_info_merge_bake(fresh_store, capsys):
     other.root.attrs["map"] = {**other.attrs["map"], "sha256": "0" * 64}
     assert main(["store", "merge", a.path, other.path]) == 2
     assert "not a store of the same lot" in capsys.readouterr().err
+
+
+def test_store_at_an_fsspec_url():
+    import dataclasses
+    import warnings
+
+    from parkingtwin.params import MapParams, Params
+    from parkingtwin.tiles.build import build_geometry
+    from tests.conftest import LONDON
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        build_geometry(LONDON, "memory://twin.zarr", dataclasses.replace(Params(), map=MapParams(level="1")))
+    store = TileStore.open("memory://twin.zarr", "r+")
+    frames = _frames(store, 3)
+    with TileCache(store) as cache:
+        _fuse(cache, frames)
+    again = TileStore.open("memory://twin.zarr")
+    assert set(again.info()["versions"].values()) == {1} and again.info()["bytes_on_disk"] is None
