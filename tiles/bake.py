@@ -59,13 +59,15 @@ def _halo_floor(store: TileStore, tile: TileId, state: TileState, get: StateGett
             nb = (tile[0] + di, tile[1] + dj)
             if nb != tile and nb not in existing:
                 continue
-            c, o = floor_colours(state if nb == tile else get(nb), n, mode)
-            # rows run along +y (j), columns along +x (i); the neighbour's band nearest this tile
+            # rows run along +y (j), columns along +x (i); of a neighbour only the band nearest this tile is resolved
             ys = slice(0, n) if dj == 0 else (slice(n - r, n) if dj < 0 else slice(0, r))
             xs = slice(0, n) if di == 0 else (slice(n - r, n) if di < 0 else slice(0, r))
             ty = slice(r, r + n) if dj == 0 else (slice(0, r) if dj < 0 else slice(r + n, 2 * r + n))
             tx = slice(r, r + n) if di == 0 else (slice(0, r) if di < 0 else slice(r + n, 2 * r + n))
-            rgb[ty, tx], obs[ty, tx] = c[ys, xs].to(rgb.device), o[ys, xs].to(obs.device)
+            acc = (state if nb == tile else get(nb)).floor.reshape(-1, n, n)[:, ys, xs]
+            c, o = resolve(acc.reshape(acc.shape[0], -1).to(rgb.device), mode)
+            h, w = acc.shape[1], acc.shape[2]
+            rgb[ty, tx], obs[ty, tx] = c.reshape(h, w, 3), o.reshape(h, w)
     return rgb, obs
 
 
