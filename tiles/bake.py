@@ -40,6 +40,9 @@ class BakedTile:
     wall_uv: np.ndarray
     observed_floor: int
     observed_wall: int
+    floor_observed: np.ndarray  # (N, N) bool, row v along +y
+    wall_rgb: np.ndarray  # (M, 3) uint8 resolved wall colours
+    wall_observed: np.ndarray  # (M,) bool
 
 
 def floor_colours(state: TileState, n: int, mode: str = "C") -> tuple[torch.Tensor, torch.Tensor]:
@@ -133,8 +136,10 @@ def bake_tile(store: TileStore, tile: TileId, state: TileState, get: StateGetter
     observed = obs.cpu().numpy()[::-1]
     image[observed] = fused[observed]
     wrgb, wobs = resolve(state.wall, mode)
-    atlas, uv = wall_atlas(samples, (wrgb.clamp(0, 1) * 255 + 0.5).to(torch.uint8).cpu().numpy(), wobs.cpu().numpy())
-    return BakedTile(tile, state.version, state.frames, image, atlas, uv, int(observed.sum()), int(wobs.sum()))
+    wall_rgb, wall_obs = (wrgb.clamp(0, 1) * 255 + 0.5).to(torch.uint8).cpu().numpy(), wobs.cpu().numpy()
+    atlas, uv = wall_atlas(samples, wall_rgb, wall_obs)
+    return BakedTile(tile, state.version, state.frames, image, atlas, uv, int(observed.sum()), int(wall_obs.sum()),
+                     obs.cpu().numpy(), wall_rgb, wall_obs)
 
 
 def baked_scene(store: TileStore, baked: BakedTile) -> list:

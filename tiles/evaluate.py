@@ -20,12 +20,10 @@ import cv2
 import numpy as np
 import psutil
 import shapely
-import torch
 
 from ..camera import Intrinsics, pixel_rays
 from ..datasets import IcparkDataset, check_pose
 from ..eval.metrics import psnr, ssim_map, vehicle_residue
-from ..fusion import resolve
 from ..geometry import Surface
 from ..seams import SeamParams
 from .bake import bake_tile
@@ -69,9 +67,7 @@ class TwinRenderer:
             state = self.store.load_state(key)
             baked = bake_tile(self.store, key, state, mode=self.mode, seams=SeamParams() if self.seams else None)
             floor = np.ascontiguousarray(baked.floor[::-1]).reshape(-1, 3)  # rows back to +y
-            _, fobs = resolve(state.floor, self.mode)
-            wrgb, wobs = resolve(state.wall, self.mode)
-            c = (floor, fobs.numpy(), (wrgb.clamp(0, 1) * 255 + 0.5).to(torch.uint8).numpy(), wobs.numpy())
+            c = (floor, baked.floor_observed.reshape(-1), baked.wall_rgb, baked.wall_observed)
             self.colours[k] = c
             while len(self.colours) > self.cache_tiles:
                 self.colours.popitem(last=False)

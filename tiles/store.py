@@ -43,6 +43,7 @@ import zarr
 from ..errors import InputError
 from ..fusion import C
 from ..geometry import StaticTwin, TileMesh, TileSamples
+from ..geometry.samples import wall_layout
 from ..params import to_dict
 from .grid import TileGrid, TileId, parse_tile_key, tile_key
 from .state import FrameLog, TileState
@@ -155,9 +156,7 @@ class TileStore:
     @functools.cached_property
     def _wall_counts(self) -> dict[TileId, int]:
         p = self.attrs["params"]["geometry"]
-        walls = self.root["geometry/walls"][:].reshape(-1, 2, 2)
-        cols = np.maximum(1, np.ceil(np.linalg.norm(walls[:, 1] - walls[:, 0], axis=1) / p["wall_texel_m"] - 1e-9))
-        rows = int(np.ceil(p["storey_height_m"] / p["wall_texel_m"] - 1e-9))
+        cols, rows = wall_layout(self.root["geometry/walls"][:].reshape(-1, 2, 2), p["wall_texel_m"], p["storey_height_m"])
         return {t: int(cols[r[6]:r[7]].sum()) * rows for t, r in self._index.items()}
 
     def wall_count(self, tile: TileId) -> int:
@@ -246,10 +245,9 @@ class TileStore:
         i, j = tile
         mask = self.root["geometry/floor_mask"][j * N:(j + 1) * N, i * N:(i + 1) * N]
         walls = self.root["geometry/walls"][w0:w1].reshape(-1, 2, 2)
-        length = np.linalg.norm(walls[:, 1] - walls[:, 0], axis=1)
-        cols = np.maximum(1, np.ceil(length / p["wall_texel_m"] - 1e-9)).astype(np.int64)
         H = p["storey_height_m"]
-        return TileSamples((i * S, j * S), p["floor_texel_m"], mask, walls, cols, int(np.ceil(H / p["wall_texel_m"] - 1e-9)), H)
+        cols, rows = wall_layout(walls, p["wall_texel_m"], H)
+        return TileSamples((i * S, j * S), p["floor_texel_m"], mask, walls, cols, rows, H)
 
     def tsdf(self, tile: TileId) -> np.ndarray:
         """(T, T) float32 metres, row along +y."""

@@ -16,7 +16,7 @@ from shapely.geometry.base import BaseGeometry
 
 from .sdf import Raster, rasterize
 
-__all__ = ["TileSamples", "floor_mask", "tile_samples", "floor_positions", "wall_positions"]
+__all__ = ["TileSamples", "floor_mask", "wall_layout", "tile_samples", "floor_positions", "wall_positions"]
 
 
 @dataclass
@@ -50,12 +50,17 @@ def floor_mask(free_t: BaseGeometry, origin: tuple[float, float], size_m: float,
     return rasterize(free_t, Raster(origin[0], origin[1], texel_m, n, n))
 
 
+def wall_layout(walls: np.ndarray, texel_m: float, height_m: float) -> tuple[np.ndarray, int]:
+    """Texel columns of each wall segment (W,) int64 and the rows of every wall: the one rule for both."""
+    length = np.linalg.norm(walls[:, 1] - walls[:, 0], axis=1) if len(walls) else np.zeros(0)
+    return np.maximum(1, np.ceil(length / texel_m - 1e-9)).astype(np.int64), int(np.ceil(height_m / texel_m - 1e-9))
+
+
 def tile_samples(free_t: BaseGeometry, walls: np.ndarray, origin: tuple[float, float], size_m: float,
                  floor_texel_m: float, wall_texel_m: float, height_m: float) -> TileSamples:
-    length = np.linalg.norm(walls[:, 1] - walls[:, 0], axis=1) if len(walls) else np.zeros(0)
-    return TileSamples(origin, floor_texel_m, floor_mask(free_t, origin, size_m, floor_texel_m), walls,
-                       np.maximum(1, np.ceil(length / wall_texel_m - 1e-9)).astype(np.int64),
-                       int(np.ceil(height_m / wall_texel_m - 1e-9)), height_m)
+    cols, rows = wall_layout(walls, wall_texel_m, height_m)
+    return TileSamples(origin, floor_texel_m, floor_mask(free_t, origin, size_m, floor_texel_m), walls, cols, rows,
+                       height_m)
 
 
 def floor_positions(samples: TileSamples, device: torch.device | str = "cpu") -> tuple[torch.Tensor, torch.Tensor]:
