@@ -311,6 +311,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--params", help="TOML parameter file")
     p.set_defaults(func=cmd_params)
 
+    from .service.commands import add_commands
+
+    add_commands(sub)
+
     p = sub.add_parser("demo", help="the embedded default: the ICPARK twin, exported")
     p.add_argument("--out", default="out/demo", help="output directory (out/demo)")
     p.add_argument("--osm", help=f"map (default {DEFAULT_MAP})")

@@ -16,7 +16,7 @@ from typing import Any
 from .errors import InputError
 
 __all__ = ["MapParams", "GeometryParams", "TileParams", "DynamicParams", "FusionParams", "WeightParams", "SeamParams",
-           "Params", "load_params", "to_dict", "to_toml", "with_overrides"]
+           "ServiceParams", "OccupancyParams", "Params", "load_params", "to_dict", "to_toml", "with_overrides"]
 
 
 @dataclass(frozen=True)
@@ -95,6 +95,29 @@ class SeamParams:
 
 
 @dataclass(frozen=True)
+class ServiceParams:
+    """The live worker: its queue, its cadence, and what a frame message may be (parkingtwin.service)."""
+
+    queue: int = 64  # frames waiting to be fused; a frame that finds it full is dropped and counted
+    bake_every_s: float = 3.0  # checkpoint the dirty tiles, bake them and publish their updates this often
+    status_every_s: float = 1.0
+    cache_mb: float = 512.0  # tile states kept on the device
+    max_pixels: int = 1920 * 1200  # larger frames are rejected (oversize)
+    max_message_bytes: int = 16 * 2**20
+    map_margin_m: float = 5.0  # a camera this far outside the floor's tiles is rejected (pose outside the map)
+
+
+@dataclass(frozen=True)
+class OccupancyParams:
+    """Parking-space occupancy from the vehicle masks (parkingtwin/occupancy.py)."""
+
+    min_view_share: float = 0.5  # a space counts as observed when this share of its area is in view
+    occupied_share: float = 0.25  # ... and as taken when this share of its viewed area is vehicle
+    max_range_m: float = 15.0  # farther views are not trusted to judge a space
+    confirm_frames: int = 3  # a change of state needs this many agreeing observations in a row
+
+
+@dataclass(frozen=True)
 class Params:
     map: MapParams = field(default_factory=MapParams)
     geometry: GeometryParams = field(default_factory=GeometryParams)
@@ -103,6 +126,8 @@ class Params:
     fusion: FusionParams = field(default_factory=FusionParams)
     weights: WeightParams = field(default_factory=WeightParams)
     seams: SeamParams = field(default_factory=SeamParams)
+    service: ServiceParams = field(default_factory=ServiceParams)
+    occupancy: OccupancyParams = field(default_factory=OccupancyParams)
 
 
 def to_dict(params: Any) -> dict[str, Any]:

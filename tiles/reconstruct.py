@@ -106,7 +106,11 @@ class FrameFuser:
         self.rc = self.index.rc
 
     def fuse(self, robot: str, seq: int, rgb: np.ndarray, depth: np.ndarray, K: Intrinsics, T_wc: np.ndarray) -> dict:
-        """Fuse one frame. rgb: (H, W, 3) uint8; depth: (H, W) float32 metres (0 invalid). Returns the mask and stats."""
+        """Fuse one frame. rgb: (H, W, 3) uint8; depth: (H, W) float32 metres (0 invalid).
+
+        Returns the vehicle mask (H, W) bool, the model depth D_M (H, W) float32 metres, the pixels fused, and the
+        tiles the frame fused into (``fused``) or had fused already (``replayed``: a frame sent again).
+        """
         r = self.rc.render(K, T_wc)
         dm, face = r["depth"], r["face"]
         if self.blind:
@@ -127,14 +131,16 @@ class FrameFuser:
         sums = observation_sums(colour[keep], w[keep])
         P, f = P[keep], f[keep]
         tile, flat, is_floor = self.index(P, f)
-        touched = 0
+        fused, replayed = [], []
         for t in np.unique(tile):
             sel = tile == t
             sel_f, sel_w = torch.from_numpy(np.flatnonzero(sel & is_floor)), torch.from_numpy(np.flatnonzero(sel & ~is_floor))
-            self.cache.fuse(self.rc.keys[int(t)], robot, seq, torch.from_numpy(flat)[sel_f], sums[sel_f],
-                            torch.from_numpy(flat)[sel_w], sums[sel_w])
-            touched += 1
-        return {"mask": mask, "pixels": int(len(P)), "tiles": touched}
+            key = self.rc.keys[int(t)]
+            new = self.cache.fuse(key, robot, seq, torch.from_numpy(flat)[sel_f], sums[sel_f],
+                                  torch.from_numpy(flat)[sel_w], sums[sel_w])
+            (fused if new else replayed).append(key)
+        return {"mask": mask, "model_depth": dm, "pixels": int(len(P)), "tiles": len(fused) + len(replayed),
+                "fused": fused, "replayed": replayed}
 
 
 def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind: bool = False, cache_mb: float = 512,

@@ -1,0 +1,182 @@
+"""The service's commands: ``worker``, ``robot``, ``watch``, ``assemble`` (added to the ``parkingtwin`` CLI).
+
+Each has the zenoh examples' shape: flags parsed outside, ``with zenoh.open(conf) as session:`` inside.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import threading
+import time
+from pathlib import Path
+
+from ..errors import InputError
+from .session import add_zenoh_args
+
+__all__ = ["add_commands"]
+
+
+def _stop_on_signals() -> threading.Event:
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    return stop
+
+
+def _print(args: argparse.Namespace, obj: dict, line: str) -> None:
+    print(json.dumps(obj) if getattr(args, "json", False) else line, flush=True)
+
+
+def cmd_worker(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from ..cli import _device, _params
+    from ..tiles.store import TileStore
+    from .session import config_from_args
+    from .worker import Worker
+
+    store = TileStore.open(args.store, "r+")
+    params = _params(args)
+    conf = config_from_args(args)
+    robots = set(args.robots.split(",")) if args.robots else None
+    stop = _stop_on_signals()
+    with zenoh.open(conf) as session:
+        worker = Worker(session, store, args.site, args.floor, args.name, _device(args.device), params, args.mode_colour,
+                        robots, occupancy=_occupancy(session, store, args, params))
+        with worker:
+            resumed = sum(1 for e in worker.manifest.values() if e["version"])
+            _print(args, {"event": "ready", "worker": args.name, "key": worker.keys.base, "tiles": len(worker.manifest),
+                          "tiles_resumed": resumed},
+                   f"worker {args.name} serving {worker.keys.base}: {len(worker.manifest)} tiles, {resumed} resumed "
+                   f"from the store; frames on {worker.keys.frames()}")
+            worker.run(stop, args.idle_exit)
+        _print(args, {"event": "closed", **worker.status_message()},
+               f"worker {args.name} closed: {worker.stats.fused} frames fused, drops {dict(worker.stats.drops)}, "
+               f"rejects {dict(worker.stats.rejects)}")
+    return 0
+
+
+def _occupancy(session, store, args, params):
+    try:
+        from .occupancy import OccupancyPublisher
+    except ImportError:
+        return None
+    return OccupancyPublisher(session, store, args.site, args.floor, params.occupancy)
+
+
+def cmd_robot(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from .keys import Keys
+    from .robot import replay
+    from .session import config_from_args
+
+    rate = None if args.rate == "max" else float(args.rate)
+    frames = None
+    if args.frames:
+        try:
+            a, b = (int(x) for x in args.frames.split(":"))
+        except ValueError:
+            raise InputError("--frames", f"{args.frames!r} is not START:STOP", "e.g. --frames 0:300") from None
+        frames = range(a, b)
+    with zenoh.open(config_from_args(args)) as session:
+        result = replay(session, args.dataset, Keys(args.site, args.floor), args.robot, rate, frames, args.colour,
+                        args.wait, progress=not args.json)
+    _print(args, result, f"robot {args.robot}: sent {result['frames_sent']} frames in {result['seconds']:.1f} s "
+                         f"({result['fps']:.1f} frames/s, {result['kb_per_frame']:.0f} KB/frame)")
+    return 0
+
+
+def cmd_watch(args: argparse.Namespace) -> int:
+    import zenoh
+    from tqdm import tqdm
+
+    from .keys import Keys
+    from .session import config_from_args
+    from .watch import Watcher
+
+    stop = _stop_on_signals()
+    end = time.monotonic() + args.seconds if args.seconds else None
+    with zenoh.open(config_from_args(args)) as session:
+        w = Watcher(session, Keys(args.site, args.floor), args.out).start()
+        with tqdm(desc="tiles", unit="update", disable=args.json) as bar:
+            while not stop.is_set() and (end is None or time.monotonic() < end):
+                done = w.poll(0.5)
+                bar.update(len(done))
+                if done:
+                    bar.set_postfix_str(" ".join(f"{t}@v{v}" for t, v in done[-4:]))
+        w.close()
+    _print(args, {"tiles": len(w.tiles), "updates": w.updates, "rejects": w.rejects, "out": str(args.out)},
+           f"{len(w.tiles)} tiles in {args.out} ({w.updates} updates)")
+    return 0
+
+
+def cmd_assemble(args: argparse.Namespace) -> int:
+    from ..tiles.build import export_store
+    from ..tiles.store import TileStore
+
+    stop = _stop_on_signals()
+    while True:
+        t0 = time.perf_counter()
+        store = TileStore.open(args.store)  # reopened each round: the live worker commits new versions meanwhile
+        r = export_store(store, args.out, mode=args.mode_colour, progress=not args.json)
+        r["seconds"] = round(time.perf_counter() - t0, 2)
+        _print(args, r, f"wrote {args.out} ({r['bytes'] / 1e6:.1f} MB) in {r['seconds']:.1f} s")
+        if not args.every or stop.wait(args.every * 60):
+            return 0
+
+
+def _floor_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--site", default="demo", help="site name in the key space (demo)")
+    p.add_argument("--floor", default="B1", help="floor name in the key space (B1)")
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("worker", help="fuse the frames robots publish into the tile store; publish tile updates")
+    p.add_argument("--store", required=True)
+    _floor_flags(p)
+    p.add_argument("--name", default="worker", help="worker name (status key and liveliness token)")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
+    p.add_argument("--colour-mode", dest="mode_colour", choices=["A", "B", "C"], default="C",
+                   help="colour resolution of the bakes (C: the full method)")
+    p.add_argument("--robots", help="comma-separated robot ids to accept (default: any)")
+    p.add_argument("--idle-exit", type=float, help="exit after this many seconds without a frame")
+    p.add_argument("--params", help="TOML parameter file ([service] section: queue, bake_every_s, limits)")
+    p.add_argument("--user", help="zenoh user name (access control)")
+    p.add_argument("--password", help="zenoh password")
+    p.add_argument("--json", action="store_true", help="one JSON line per event")
+    add_zenoh_args(p)
+    p.set_defaults(func=cmd_worker)
+
+    p = sub.add_parser("robot", help="replay a dataset as a robot publishing frames")
+    p.add_argument("dataset")
+    p.add_argument("--robot", required=True, help="robot id ([A-Za-z0-9._-])")
+    _floor_flags(p)
+    p.add_argument("--rate", default="30", help="frames per second, or max (30)")
+    p.add_argument("--frames", help="START:STOP frame range (default: all)")
+    p.add_argument("--colour", choices=["jpeg", "png"], default="jpeg", help="colour codec (jpeg)")
+    p.add_argument("--wait", type=float, default=30.0, help="seconds to wait for a worker (30)")
+    p.add_argument("--user", help="zenoh user name (access control)")
+    p.add_argument("--password", help="zenoh password")
+    p.add_argument("--json", action="store_true")
+    add_zenoh_args(p)
+    p.set_defaults(func=cmd_robot)
+
+    p = sub.add_parser("watch", help="keep the newest GLB of every tile in a folder as updates arrive")
+    p.add_argument("--out", default="tiles", help="folder (tiles)")
+    _floor_flags(p)
+    p.add_argument("--seconds", type=float, help="stop after this long (default: until Ctrl-C)")
+    p.add_argument("--json", action="store_true")
+    add_zenoh_args(p)
+    p.set_defaults(func=cmd_watch)
+
+    p = sub.add_parser("assemble", help="the whole-floor GLB from the live store, once or every N minutes")
+    p.add_argument("store")
+    p.add_argument("--out", required=True, help="FILE.glb or FILE.ply")
+    p.add_argument("--every", type=float, help="repeat every this many minutes")
+    p.add_argument("--colour-mode", dest="mode_colour", choices=["A", "B", "C"], default="C")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_assemble)
+

@@ -1,0 +1,37 @@
+"""The zenoh key space of one site and floor (DESIGN.md, "Zenoh key space")."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+__all__ = ["Keys"]
+
+
+@dataclass(frozen=True)
+class Keys:
+    site: str
+    floor: str
+
+    @property
+    def base(self) -> str:
+        return f"parkingtwin/{self.site}/{self.floor}"
+
+    def frames(self, robot: str = "*") -> str:
+        """Robot -> worker frames; also the robots' liveliness tokens."""
+        return f"{self.base}/frames/{robot}"
+
+    def tile(self, key: str = "*") -> str:
+        """Tile updates (worker -> all), and the queryable for each tile's newest state."""
+        return f"{self.base}/tiles/{key}"
+
+    @property
+    def manifest(self) -> str:
+        return f"{self.base}/manifest"
+
+    def status(self, worker: str = "*") -> str:
+        """Worker status (published and queryable); also the workers' liveliness tokens."""
+        return f"{self.base}/status/{worker}"
+
+    @property
+    def occupancy(self) -> str:
+        return f"{self.base}/occupancy"

@@ -1,0 +1,217 @@
+"""The wire format: msgpack maps with a versioned ``schema`` field (documented in the README, "Messages").
+
+A frame carries its pose, intrinsics, colour (JPEG or PNG, told apart by their magic bytes) and depth (uint16 in
+``1 / depth_scale`` metres, losslessly compressed: Blosc-LZ4 with byte shuffle by default, PNG accepted). Decoding
+checks everything a hostile or broken peer could get wrong before any pixel is decoded: types, sizes against the
+limits, finite pose with a proper rotation, image headers against the declared size; a bad message raises
+:class:`Rejected` with a short reason code the worker counts.
+
+Codec choice (benchmarks/RESULTS.md, "Frame codecs"): at 1280 x 720 on this machine a uint16 PNG decodes in 12.3 ms
+and Blosc-LZ4 in 0.63 ms (456 KB vs 309 KB); colour JPEG q90 decodes in about 7-13 ms and PNG in 65 ms.
+"""
+
+from __future__ import annotations
+
+import io
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import msgpack
+import numpy as np
+from numcodecs import Blosc
+from PIL import Image
+
+from ..camera import Intrinsics
+from ..datasets import check_pose
+from ..errors import InputError
+
+__all__ = ["FRAME_SCHEMA", "TILE_SCHEMA", "STATUS_SCHEMA", "MANIFEST_SCHEMA", "OCCUPANCY_SCHEMA", "Rejected",
+           "FrameLimits", "FrameMessage", "encode_frame", "decode_frame", "encode_tile", "decode_tile", "pack",
+           "unpack"]
+
+FRAME_SCHEMA = "parkingtwin.frame/1"
+TILE_SCHEMA = "parkingtwin.tile/1"
+STATUS_SCHEMA = "parkingtwin.status/1"
+MANIFEST_SCHEMA = "parkingtwin.manifest/1"
+OCCUPANCY_SCHEMA = "parkingtwin.occupancy/1"
+
+_BLOSC = Blosc("lz4", 5, Blosc.SHUFFLE)
+_NAME_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789-_.")
+
+
+class Rejected(InputError):
+    """A message the service will not take. ``reason`` is a short code (counted per reason in the status)."""
+
+    def __init__(self, reason: str, source: str, fault: str) -> None:
+        self.reason = reason
+        super().__init__(source, fault)
+
+
+@dataclass(frozen=True)
+class FrameLimits:
+    max_pixels: int = 1920 * 1200
+    max_bytes: int = 16 * 2**20
+
+
+@dataclass
+class FrameMessage:
+    """A decoded frame. rgb: (H, W, 3) uint8 sRGB; depth: (H, W) float32 metres (0 invalid); T_wc: (4, 4) float64."""
+
+    site: str
+    floor: str
+    robot: str
+    seq: int
+    stamp_ns: int
+    T_wc: np.ndarray
+    K: Intrinsics
+    rgb: np.ndarray
+    depth: np.ndarray
+
+
+def pack(obj: dict[str, Any]) -> bytes:
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+def unpack(data: bytes, source: str, max_bytes: int = 64 * 2**20) -> dict[str, Any]:
+    """A msgpack map, or :class:`Rejected` (not_msgpack, oversize, not_a_map)."""
+    if len(data) > max_bytes:
+        raise Rejected("oversize", source, f"message of {len(data)} bytes exceeds the limit of {max_bytes}")
+    try:
+        obj = msgpack.unpackb(data, raw=False, strict_map_key=True, max_str_len=4096, max_array_len=1024,
+                              max_map_len=256, max_ext_len=0, max_bin_len=max_bytes)
+    except Exception as exc:  # msgpack raises a family of types for truncated or garbage input
+        raise Rejected("not_msgpack", source, f"not a msgpack message ({exc.__class__.__name__})") from None
+    if not isinstance(obj, dict):
+        raise Rejected("not_a_map", source, f"expected a msgpack map, got {type(obj).__name__}")
+    return obj
+
+
+def _field(obj: dict, name: str, types: type | tuple, source: str) -> Any:
+    if name not in obj:
+        raise Rejected("missing_field", source, f"field {name!r} is missing")
+    value = obj[name]
+    types = types if isinstance(types, tuple) else (types,)
+    if not isinstance(value, types) or (isinstance(value, bool) and bool not in types):
+        raise Rejected("bad_type", source, f"field {name!r} has type {type(value).__name__}")
+    return value
+
+
+def _name(obj: dict, name: str, source: str) -> str:
+    value = _field(obj, name, str, source)
+    if not value or len(value) > 64 or not set(value) <= _NAME_CHARS:
+        raise Rejected("bad_type", source, f"field {name!r} must be 1-64 characters of [A-Za-z0-9._-]")
+    return value
+
+
+def encode_frame(site: str, floor: str, robot: str, seq: int, T_wc: np.ndarray, K: Intrinsics, rgb: np.ndarray,
+                 depth_units: np.ndarray, depth_scale: float = 1000.0, stamp_ns: int | None = None,
+                 colour_codec: str = "jpeg", jpeg_quality: int = 90) -> bytes:
+    """One frame message. rgb: (H, W, 3) uint8 sRGB; depth_units: (H, W) uint16, metres = value / depth_scale."""
+    if colour_codec == "jpeg":
+        ok, col = cv2.imencode(".jpg", rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+    elif colour_codec == "png":
+        ok, col = cv2.imencode(".png", rgb[:, :, ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    else:
+        raise ValueError(f"unknown colour codec {colour_codec!r} (jpeg or png)")
+    d = np.ascontiguousarray(depth_units, dtype=np.uint16)
+    return pack({
+        "schema": FRAME_SCHEMA, "site": site, "floor": floor, "robot": robot, "seq": int(seq),
+        "stamp_ns": int(time.time_ns() if stamp_ns is None else stamp_ns),
+        "T_wc": [float(x) for x in np.asarray(T_wc, np.float64).reshape(16)],
+        "K": [float(K.fx), float(K.fy), float(K.cx), float(K.cy)], "width": int(K.width), "height": int(K.height),
+        "colour": col.tobytes(), "depth": _BLOSC.encode(d), "depth_codec": "blosc", "depth_scale": float(depth_scale)})
+
+
+def _image_size(data: bytes, source: str, what: str) -> tuple[int, int, str]:
+    """(width, height, format) from the image header, without decoding pixels."""
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            return im.size[0], im.size[1], im.format
+    except Exception:  # PIL raises many types on garbage
+        raise Rejected(f"bad_{what}", source, f"{what} is not a readable PNG or JPEG") from None
+
+
+def decode_frame(data: bytes, limits: FrameLimits = FrameLimits(), source: str = "frame") -> FrameMessage:
+    """Validate and decode one frame message; :class:`Rejected` names the fault."""
+    obj = unpack(data, source, limits.max_bytes)
+    schema = _field(obj, "schema", str, source)
+    if schema != FRAME_SCHEMA:
+        raise Rejected("schema", source, f"unknown schema {schema[:40]!r}; this worker reads {FRAME_SCHEMA!r}")
+    site, floor, robot = (_name(obj, k, source) for k in ("site", "floor", "robot"))
+    seq = _field(obj, "seq", int, source)
+    stamp = _field(obj, "stamp_ns", int, source)
+    if not 0 <= seq < 2**62 or not 0 <= stamp < 2**63:
+        raise Rejected("bad_type", source, "seq and stamp_ns must be non-negative 64-bit integers")
+    source = f"{source} {robot}#{seq}"
+    T = _field(obj, "T_wc", list, source)
+    Kl = _field(obj, "K", list, source)
+    if len(T) != 16 or len(Kl) != 4 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in T + Kl):
+        raise Rejected("bad_type", source, "T_wc must be 16 numbers and K 4 numbers (fx, fy, cx, cy)")
+    try:
+        T_wc = check_pose(np.asarray(T, np.float64).reshape(4, 4), f"{source} T_wc")
+    except InputError as exc:
+        raise Rejected("bad_pose", exc.source, exc.fault) from None
+    W, H = _field(obj, "width", int, source), _field(obj, "height", int, source)
+    if not (0 < W and 0 < H) or W * H > limits.max_pixels:
+        raise Rejected("oversize", source, f"{W} x {H} pixels is outside 1..{limits.max_pixels}")
+    fx, fy, cx, cy = (float(x) for x in Kl)
+    if not (np.isfinite([fx, fy, cx, cy]).all() and fx > 0 and fy > 0 and -1 <= cx <= W and -1 <= cy <= H):
+        raise Rejected("bad_intrinsics", source, f"K = {Kl} is not a pinhole camera for {W} x {H}")
+    scale = _field(obj, "depth_scale", (int, float), source)
+    if not (np.isfinite(scale) and scale > 0):
+        raise Rejected("bad_depth", source, f"depth_scale {scale} must be a positive number")
+    colour, depth = _field(obj, "colour", bytes, source), _field(obj, "depth", bytes, source)
+    cw, ch, _ = _image_size(colour, source, "colour")
+    if (cw, ch) != (W, H):
+        raise Rejected("size_mismatch", source, f"colour image is {cw} x {ch}, the message says {W} x {H}")
+    bgr = cv2.imdecode(np.frombuffer(colour, np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None or bgr.shape[:2] != (H, W):
+        raise Rejected("bad_colour", source, "colour image does not decode")
+    codec = _field(obj, "depth_codec", str, source)
+    if codec == "blosc":
+        if len(depth) < 16:
+            raise Rejected("bad_depth", source, "depth is not a Blosc buffer (shorter than its header)")
+        # the Blosc header: version, lz version, flags, typesize, then nbytes, blocksize, cbytes (uint32 LE)
+        nbytes, _, cbytes = np.frombuffer(depth[4:16], "<u4")
+        if cbytes != len(depth):
+            raise Rejected("bad_depth", source, f"depth buffer is {len(depth)} bytes, its Blosc header says {cbytes}")
+        if nbytes != W * H * 2:
+            raise Rejected("size_mismatch", source, f"depth holds {nbytes} bytes, {W} x {H} uint16 needs {W * H * 2}")
+        try:
+            d = np.frombuffer(_BLOSC.decode(depth), np.uint16).reshape(H, W)
+        except Exception:
+            raise Rejected("bad_depth", source, "depth does not decompress") from None
+    elif codec == "png":
+        dw, dh, fmt = _image_size(depth, source, "depth")
+        if (dw, dh) != (W, H) or fmt != "PNG":
+            raise Rejected("size_mismatch", source, f"depth PNG is {dw} x {dh} ({fmt}), the message says {W} x {H}")
+        d = cv2.imdecode(np.frombuffer(depth, np.uint8), cv2.IMREAD_UNCHANGED)
+        if d is None or d.dtype != np.uint16 or d.shape != (H, W):
+            raise Rejected("bad_depth", source, "depth PNG is not 16-bit single-channel")
+    else:
+        raise Rejected("bad_depth", source, f"unknown depth codec {codec[:20]!r} (blosc or png)")
+    return FrameMessage(site, floor, robot, seq, stamp, T_wc, Intrinsics(fx, fy, cx, cy, W, H),
+                        np.ascontiguousarray(bgr[:, :, ::-1]), d.astype(np.float32) / np.float32(scale))
+
+
+def encode_tile(site: str, floor: str, tile: str, version: int, frames: int, bounds: tuple[float, float, float, float],
+                glb: bytes | None, stamp_ns: int | None = None) -> bytes:
+    """A tile update; ``glb=None`` is the tile's tombstone (it was removed: drop it)."""
+    return pack({"schema": TILE_SCHEMA, "site": site, "floor": floor, "tile": tile, "version": int(version),
+                 "frames": int(frames), "bounds": [float(b) for b in bounds], "removed": glb is None,
+                 "glb": glb, "stamp_ns": int(time.time_ns() if stamp_ns is None else stamp_ns)})
+
+
+def decode_tile(data: bytes, source: str = "tile update") -> dict[str, Any]:
+    obj = unpack(data, source)
+    if obj.get("schema") != TILE_SCHEMA:
+        raise Rejected("schema", source, f"unknown schema {str(obj.get('schema'))[:40]!r}; expected {TILE_SCHEMA!r}")
+    _field(obj, "tile", str, source)
+    _field(obj, "version", int, source)
+    if not _field(obj, "removed", bool, source):
+        glb = _field(obj, "glb", bytes, source)
+        if glb[:4] != b"glTF":
+            raise Rejected("bad_type", source, "glb is not a binary glTF")
+    return obj

@@ -1,0 +1,73 @@
+"""A robot: replays a dataset's frames onto its frame key, with congestion control BLOCK (nothing dropped in transit)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import zenoh
+from tqdm import tqdm
+
+from ..datasets import IcparkDataset
+from ..errors import InputError
+from .keys import Keys
+from .messages import encode_frame
+
+__all__ = ["replay", "wait_for_worker"]
+
+
+def wait_for_worker(publisher: zenoh.Publisher, timeout_s: float) -> bool:
+    """True once a subscriber matches the publisher (zenoh does not keep frames put before anyone listens)."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if publisher.matching_status.matching:
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def replay(session: zenoh.Session, dataset: str | Path, keys: Keys, robot: str, rate: float | None = 30.0,
+           frames: range | None = None, colour_codec: str = "jpeg", wait_s: float = 30.0,
+           progress: bool = False) -> dict:
+    """Publish ``frames`` (default: all) of an ICPARK-layout dataset as robot ``robot``; seq = the frame index.
+
+    ``rate`` frames per second (None: as fast as the link takes them). Returns what was sent.
+    """
+    ds = IcparkDataset(dataset)
+    todo = frames if frames is not None else range(len(ds))
+    pub = session.declare_publisher(keys.frames(robot), congestion_control=zenoh.CongestionControl.BLOCK,
+                                    priority=zenoh.Priority.DATA)
+    token = session.liveliness().declare_token(keys.frames(robot))
+    try:
+        if not wait_for_worker(pub, wait_s):
+            raise InputError(keys.frames(robot), f"no worker subscribed within {wait_s:.0f} s",
+                             "start `parkingtwin worker` and give the robot its --connect endpoint")
+        t0 = time.perf_counter()
+        encode_s, sent, nbytes = 0.0, 0, 0
+        for n, i in enumerate(tqdm(todo, desc=f"robot {robot}", unit="frame", disable=not progress)):
+            if rate:
+                delay = t0 + n / rate - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
+            t = time.perf_counter()
+            name = ds.names[i]
+            bgr = cv2.imread(str(ds.root / "color" / f"{name}.png"), cv2.IMREAD_COLOR)
+            d = cv2.imread(str(ds.root / "depth" / f"{name}.png"), cv2.IMREAD_UNCHANGED)
+            if bgr is None or d is None:
+                raise InputError(ds.root / "color" / f"{name}.png", "frame image missing or unreadable")
+            msg = encode_frame(keys.site, keys.floor, robot, i, ds.pose(i), ds.K, np.ascontiguousarray(bgr[:, :, ::-1]),
+                               d, ds.depth_scale, colour_codec=colour_codec)
+            encode_s += time.perf_counter() - t
+            pub.put(msg)
+            sent += 1
+            nbytes += len(msg)
+        seconds = time.perf_counter() - t0
+    finally:
+        token.undeclare()
+        pub.undeclare()
+    return {"robot": robot, "frames_sent": sent, "first": todo[0] if len(todo) else None,
+            "last": todo[-1] if len(todo) else None, "seconds": round(seconds, 3),
+            "fps": round(sent / max(seconds, 1e-9), 2), "encode_ms": round(1000 * encode_s / max(sent, 1), 2),
+            "kb_per_frame": round(nbytes / 1024 / max(sent, 1), 1)}

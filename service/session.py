@@ -1,0 +1,50 @@
+"""Zenoh configuration from the usual flags (``--mode --connect --listen --config``), as in the zenoh examples."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import zenoh
+
+from ..errors import InputError
+
+__all__ = ["add_zenoh_args", "zenoh_config", "config_from_args"]
+
+
+def add_zenoh_args(p: argparse.ArgumentParser, mode: str = "peer") -> None:
+    p.add_argument("--mode", "-m", choices=["peer", "client", "router"], default=None,
+                   help=f"zenoh session mode (default {mode}, or the config file's)")
+    p.add_argument("--connect", "-e", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    p.add_argument("--listen", "-l", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
+    p.add_argument("--config", "-c", metavar="FILE", help="zenoh configuration file (JSON5)")
+    p.set_defaults(zenoh_default_mode=mode)
+
+
+def zenoh_config(mode: str | None = None, connect: list[str] = (), listen: list[str] = (), config: str | None = None,
+                 default_mode: str = "peer", user: str | None = None, password: str | None = None) -> zenoh.Config:
+    """A zenoh Config: the file's (if any), then the flags on top. Explicit endpoints turn multicast scouting off, so
+    that sessions meet where they are told to and nowhere else (loopback tests, fixed deployments)."""
+    try:
+        conf = zenoh.Config.from_file(config) if config else zenoh.Config()
+    except Exception as exc:  # zenoh raises ZError for missing or malformed files
+        raise InputError(config, f"not a usable zenoh configuration ({exc})") from None
+    if mode or not config:
+        conf.insert_json5("mode", json.dumps(mode or default_mode))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if connect or listen:
+        conf.insert_json5("scouting/multicast/enabled", "false")
+    if user:
+        conf.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
+        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(password or ""))
+    return conf
+
+
+def config_from_args(args: argparse.Namespace) -> zenoh.Config:
+    return zenoh_config(args.mode, args.connect, args.listen, args.config, getattr(args, "zenoh_default_mode", "peer"),
+                        getattr(args, "user", None), getattr(args, "password", None))

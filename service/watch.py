@@ -1,0 +1,86 @@
+"""A watcher: keeps the newest GLB of every tile on disk, from a query at start (late joiners miss nothing) and the
+live tile updates after it."""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+from pathlib import Path
+
+import zenoh
+
+from .keys import Keys
+from .messages import Rejected, decode_tile
+
+__all__ = ["Watcher"]
+
+
+class Watcher:
+    """Tile updates of one floor into ``out`` as ``<tile>.glb`` plus ``tiles.json`` (version, frames, bounds).
+
+    The zenoh callback only keeps the newest payload per tile (a bounded, lossless-for-the-newest hand-off);
+    :meth:`poll` decodes and writes.
+    """
+
+    def __init__(self, session: zenoh.Session, keys: Keys, out: str | Path) -> None:
+        self.session, self.keys, self.out = session, keys, Path(out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.newest: dict[str, bytes] = {}
+        self.cv = threading.Condition()
+        self.tiles: dict[str, dict] = {}
+        self.rejects = 0
+        self.updates = 0
+        self.sub = None
+
+    def _offer(self, key: str, payload: bytes) -> None:
+        with self.cv:
+            self.newest[key] = payload
+            self.cv.notify_all()
+
+    def start(self, timeout_s: float = 10.0) -> "Watcher":
+        self.sub = self.session.declare_subscriber(self.keys.tile("*"), lambda s: self._offer(str(s.key_expr),
+                                                                                            s.payload.to_bytes()))
+        for reply in self.session.get(self.keys.tile("*"), timeout=timeout_s):
+            if reply.ok is not None:
+                self._offer(str(reply.ok.key_expr), reply.ok.payload.to_bytes())
+        return self
+
+    def poll(self, timeout_s: float = 0.5) -> list[tuple[str, int]]:
+        """Write what arrived; returns the (tile, version) pairs written (version 0: a tombstone removed the tile)."""
+        with self.cv:
+            if not self.newest:
+                self.cv.wait(timeout_s)
+            batch, self.newest = self.newest, {}
+        done = []
+        for key, payload in batch.items():
+            try:
+                u = decode_tile(payload, key)
+            except Rejected:
+                self.rejects += 1
+                continue
+            tile, version = u["tile"], u["version"]
+            if tile != key.rsplit("/", 1)[-1] or not all(c.isdigit() or c in "_-" for c in tile):
+                self.rejects += 1
+                continue
+            if u["removed"]:
+                self.tiles.pop(tile, None)
+                (self.out / f"{tile}.glb").unlink(missing_ok=True)
+                done.append((tile, 0))
+            elif version > self.tiles.get(tile, {}).get("version", 0):
+                tmp = self.out / f".{tile}.glb.tmp"
+                tmp.write_bytes(u["glb"])
+                os.replace(tmp, self.out / f"{tile}.glb")
+                self.tiles[tile] = {"version": version, "frames": u.get("frames", 0), "bounds": u.get("bounds")}
+                done.append((tile, version))
+            self.updates += 1
+        if done:
+            tmp = self.out / ".tiles.json.tmp"
+            tmp.write_text(json.dumps(self.tiles, indent=1, sort_keys=True))
+            os.replace(tmp, self.out / "tiles.json")
+        return done
+
+    def close(self) -> None:
+        if self.sub is not None:
+            self.sub.undeclare()
+            self.sub = None

@@ -1,0 +1,307 @@
+"""The worker: frames in over zenoh, fused into the tile store, tile updates out.
+
+The zenoh callback only copies the payload into a bounded queue (a full queue drops the frame and counts it); one
+thread decodes, validates and fuses; every ``bake_every_s`` the dirty tiles are checkpointed, baked and published.
+Rejected messages are counted per reason and the worker keeps serving. The store is the worker's memory: on restart
+it resumes from the last checkpoint, and each tile's frame log keeps a frame sent again from being fused twice.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from collections import Counter, deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import psutil
+import zenoh
+
+from ..params import Params, to_dict
+from ..tiles.build import bake_store
+from ..tiles.cache import TileCache
+from ..tiles.grid import TileId, parse_tile_key, tile_key
+from ..tiles.reconstruct import FrameFuser
+from ..tiles.state import FrameLog
+from ..tiles.store import TileStore
+from .keys import Keys
+from .messages import (MANIFEST_SCHEMA, STATUS_SCHEMA, FrameLimits, FrameMessage, Rejected, decode_frame, encode_tile,
+                       pack)
+
+__all__ = ["Worker", "WorkerStats"]
+
+
+@dataclass
+class WorkerStats:
+    received: int = 0
+    fused: int = 0
+    drops: Counter = field(default_factory=Counter)
+    rejects: Counter = field(default_factory=Counter)
+    last_reject: str = ""
+    tiles_published: int = 0
+    bakes: int = 0
+    bake_s: float = 0.0
+    fuse_s: float = 0.0
+    decode_s: float = 0.0
+
+
+def _percentile(values: list[float], q: float) -> float | None:
+    return round(float(np.percentile(values, q)) * 1000, 1) if values else None
+
+
+class Worker:
+    """One floor's worker on an open zenoh ``session`` and a writable ``store``. Use :meth:`start`, :meth:`run`,
+    :meth:`close` (or the context manager)."""
+
+    def __init__(self, session: zenoh.Session, store: TileStore, site: str, floor: str, name: str = "worker",
+                 device: str = "cpu", params: Params = Params(), mode: str = "C", robots: set[str] | None = None,
+                 occupancy: Any = None) -> None:
+        self.session, self.store, self.name, self.params, self.mode = session, store, name, params, mode
+        self.keys = Keys(site, floor)
+        sp = params.service
+        self.limits = FrameLimits(sp.max_pixels, sp.max_message_bytes)
+        self.queue: queue.Queue = queue.Queue(maxsize=sp.queue)
+        self.cache = TileCache(store, sp.cache_mb, device)
+        self.fuser = FrameFuser(store, self.cache, params.dynamic, params.weights)
+        self.allowed = robots
+        self.occupancy = occupancy
+        self.stats = WorkerStats()
+        self.lock = threading.Lock()
+        self.session_log = FrameLog()  # frames fused (or found fused) in this run: a repeat is a duplicate
+        self.pending: dict[TileId, list[float]] = {}  # receive times of frames fused into a tile, not yet published
+        self.latency: deque[float] = deque(maxlen=4096)  # seconds from a frame's arrival to its tiles' update
+        self.robots: dict[str, dict] = {}
+        self.started = time.time()
+        self.rate: deque[tuple[float, int]] = deque(maxlen=32)
+        g = store.grid
+        H = store.attrs["params"]["geometry"]["storey_height_m"]
+        m = sp.map_margin_m
+        self.extent = np.array([[-m, -m, -m], [g.ni * g.size_m + m, g.nj * g.size_m + m, H + m]])
+        self.manifest = {tile_key(t): self._tile_entry(t) for t in store.tiles}
+        self._entities: list = []
+
+    # -- zenoh side ---------------------------------------------------------------------------------------------
+    def start(self) -> "Worker":
+        s = self.session
+        self.status_pub = s.declare_publisher(self.keys.status(self.name))
+        self._entities += [
+            s.declare_subscriber(self.keys.frames("*"), self._on_frame),
+            s.declare_queryable(self.keys.tile("*"), self._on_tile_query),
+            s.declare_queryable(self.keys.manifest, self._on_manifest_query),
+            s.declare_queryable(self.keys.status(self.name), self._on_status_query),
+            s.liveliness().declare_token(self.keys.status(self.name)),
+        ]
+        return self
+
+    def _on_frame(self, sample: zenoh.Sample) -> None:
+        """Runs on a zenoh thread: copy and enqueue, never block."""
+        item = (time.time(), str(sample.key_expr), sample.payload.to_bytes())
+        with self.lock:
+            self.stats.received += 1
+        try:
+            self.queue.put_nowait(item)
+        except queue.Full:
+            with self.lock:
+                self.stats.drops["queue_full"] += 1
+
+    def _on_tile_query(self, query: zenoh.Query) -> None:
+        asked = zenoh.KeyExpr(str(query.key_expr))
+        with self.lock:
+            baked = [k for k, e in self.manifest.items() if e["baked"]]
+        hits = [k for k in baked if asked.intersects(zenoh.KeyExpr(self.keys.tile(k)))]
+        if not hits and "*" not in str(asked):
+            query.reply_err(pack({"error": "not_found", "tile": str(asked).rsplit("/", 1)[-1],
+                                  "detail": "no such tile, or not baked yet"}))
+            return
+        for k in hits:
+            got = self._read_baked(parse_tile_key(k))
+            if got is not None:
+                version, glb = got
+                with self.lock:
+                    e = self.manifest[k]
+                query.reply(self.keys.tile(k), encode_tile(self.keys.site, self.keys.floor, k, version, e["frames"],
+                                                            e["bounds"], glb))
+
+    def _read_baked(self, tile: TileId, retries: int = 3) -> tuple[int, bytes] | None:
+        for _ in range(retries):  # the fuse thread may replace the bake between reading its version and its bytes
+            try:
+                return self.store.read_baked(tile)
+            except (KeyError, FileNotFoundError):
+                time.sleep(0.01)
+        return None
+
+    def _on_manifest_query(self, query: zenoh.Query) -> None:
+        query.reply(self.keys.manifest, pack(self.manifest_message()))
+
+    def _on_status_query(self, query: zenoh.Query) -> None:
+        query.reply(self.keys.status(self.name), pack(self.status_message()))
+
+    # -- messages -------------------------------------------------------------------------------------------------
+    def _tile_entry(self, tile: TileId) -> dict:
+        info = self.store.state_info(tile)
+        return {"version": int(info.get("version", 0)), "frames": int(info.get("frames", 0)),
+                "baked": self.store.baked_version(tile), "bounds": list(self.store.grid.bounds(tile))}
+
+    def manifest_message(self) -> dict:
+        g = self.store.grid
+        with self.lock:
+            tiles = {k: dict(e) for k, e in self.manifest.items()}
+        return {"schema": MANIFEST_SCHEMA, "site": self.keys.site, "floor": self.keys.floor, "worker": self.name,
+                "grid": {"size_m": g.size_m, "ni": g.ni, "nj": g.nj},
+                "world_from_map": self.store.attrs.get("world_from_map"), "tiles": tiles, "stamp_ns": time.time_ns()}
+
+    def status_message(self) -> dict:
+        with self.lock:
+            st = self.stats
+            lat = list(self.latency)
+            now = time.time()
+            window = [(t, n) for t, n in self.rate if now - t < 10]
+            fps = (window[-1][1] - window[0][1]) / max(window[-1][0] - window[0][0], 1e-9) if len(window) > 1 else 0.0
+            return {"schema": STATUS_SCHEMA, "site": self.keys.site, "floor": self.keys.floor, "worker": self.name,
+                    "uptime_s": round(now - self.started, 1), "frames_received": st.received, "frames_fused": st.fused,
+                    "fps": round(fps, 2), "queue": self.queue.qsize(), "queue_max": self.queue.maxsize,
+                    "drops": dict(st.drops), "rejects": dict(st.rejects), "last_reject": st.last_reject,
+                    "tiles_dirty": len(self.cache.dirty), "tiles_published": st.tiles_published, "bakes": st.bakes,
+                    "bake_s": round(st.bake_s, 2), "fuse_ms": round(1000 * st.fuse_s / max(st.fused, 1), 1),
+                    "decode_ms": round(1000 * st.decode_s / max(st.received, 1), 1),
+                    "latency_ms": {"p50": _percentile(lat, 50), "p95": _percentile(lat, 95), "n": len(lat)},
+                    "robots": dict(self.robots), "rss_mb": round(psutil.Process().memory_info().rss / 2**20, 1),
+                    "stamp_ns": time.time_ns()}
+
+    # -- the fuse thread ------------------------------------------------------------------------------------------
+    def _reject(self, reason: str, text: str) -> None:
+        with self.lock:
+            self.stats.rejects[reason] += 1
+            self.stats.last_reject = text[:300]
+
+    def _validate(self, key: str, msg: FrameMessage) -> None:
+        if (msg.site, msg.floor) != (self.keys.site, self.keys.floor):
+            raise Rejected("wrong_floor", key, f"frame is for {msg.site}/{msg.floor}, this worker serves {self.keys.base}")
+        if key.rsplit("/", 1)[-1] != msg.robot:
+            raise Rejected("robot_mismatch", key, f"frame of robot {msg.robot!r} published on another robot's key")
+        if self.allowed is not None and msg.robot not in self.allowed:
+            raise Rejected("unknown_robot", key, f"robot {msg.robot!r} is not in this worker's --robots")
+        c = msg.T_wc[:3, 3]
+        if (c < self.extent[0]).any() or (c > self.extent[1]).any():
+            raise Rejected("pose_outside_map", key, f"camera at {np.round(c, 2).tolist()} m is outside the floor's tiles")
+        if (msg.robot, msg.seq) in self.session_log:
+            raise Rejected("duplicate", key, f"frame {msg.robot}#{msg.seq} was fused already")
+
+    def handle(self, received: float, key: str, data: bytes) -> bool:
+        """Decode, validate and fuse one message. Returns True when it was fused."""
+        t0 = time.perf_counter()
+        try:
+            msg = decode_frame(data, self.limits, key)
+            self._validate(key, msg)
+        except Rejected as exc:
+            self._reject(exc.reason, str(exc))
+            return False
+        t1 = time.perf_counter()
+        out = self.fuser.fuse(msg.robot, msg.seq, msg.rgb, msg.depth, msg.K, msg.T_wc)
+        if self.occupancy is not None:
+            self.occupancy.observe(msg, out)
+        t2 = time.perf_counter()
+        self.session_log.add(msg.robot, msg.seq)
+        if out["replayed"] and not out["fused"]:
+            self._reject("duplicate", f"{key}: frame {msg.robot}#{msg.seq} is in the store already")
+            return False
+        yaw = float(np.degrees(np.arctan2(msg.T_wc[1, 2], msg.T_wc[0, 2])))  # the optical axis on the floor
+        with self.lock:
+            st = self.stats
+            st.fused += 1
+            st.decode_s += t1 - t0
+            st.fuse_s += t2 - t1
+            self.rate.append((time.time(), st.fused))
+            r = self.robots.setdefault(msg.robot, {"frames": 0})
+            r.update(frames=r["frames"] + 1, seq=msg.seq, x=round(float(msg.T_wc[0, 3]), 3),
+                     y=round(float(msg.T_wc[1, 3]), 3), yaw_deg=round(yaw, 1), stamp_ns=msg.stamp_ns)
+            for t in out["fused"]:
+                self.pending.setdefault(t, []).append(received)
+        return True
+
+    def _handle_safe(self, item: tuple[float, str, bytes]) -> None:
+        try:
+            self.handle(*item)
+        except Exception as exc:  # a bug must not stop the service: count it, say what it was
+            self._reject("internal_error", f"{item[1]}: {exc.__class__.__name__}: {exc}")
+
+    def bake(self) -> list[TileId]:
+        """Checkpoint the dirty tiles, bake them, publish their updates. Returns the tiles published."""
+        if not self.cache.dirty:
+            return []
+        t0 = time.perf_counter()
+        self.cache.flush()  # evictions commit too; the bake reads committed states
+        tiles = sorted(self.cache.dirty)
+        self.cache.dirty.clear()
+        bake_store(self.store, tiles, mode=self.mode)
+        for t in tiles:
+            got = self.store.read_baked(t)
+            if got is None:
+                continue
+            entry = self._tile_entry(t)
+            k = tile_key(t)
+            self.session.put(self.keys.tile(k), encode_tile(self.keys.site, self.keys.floor, k, got[0], entry["frames"],
+                                                            entry["bounds"], got[1]),
+                             congestion_control=zenoh.CongestionControl.BLOCK)
+            now = time.time()
+            with self.lock:
+                self.manifest[k] = entry
+                self.latency.extend(now - r for r in self.pending.pop(t, []))
+                self.stats.tiles_published += 1
+        if self.occupancy is not None:
+            self.occupancy.publish()
+        with self.lock:
+            self.stats.bakes += 1
+            self.stats.bake_s += time.perf_counter() - t0
+        return tiles
+
+    def publish_status(self) -> None:
+        self.status_pub.put(pack(self.status_message()))
+
+    def run(self, stop: threading.Event, idle_exit_s: float | None = None) -> None:
+        """Serve until ``stop`` is set (or, with ``idle_exit_s``, until no frame came for that long)."""
+        sp = self.params.service
+        last_bake = last_status = last_frame = time.monotonic()
+        while not stop.is_set():
+            try:
+                item = self.queue.get(timeout=0.05)
+            except queue.Empty:
+                item = None
+            now = time.monotonic()
+            if item is not None:
+                self._handle_safe(item)
+                last_frame = now
+            if now - last_bake >= sp.bake_every_s:
+                self.bake()
+                last_bake = time.monotonic()
+            if now - last_status >= sp.status_every_s:
+                self.publish_status()
+                last_status = now
+            if idle_exit_s is not None and now - last_frame > idle_exit_s and self.queue.empty():
+                break
+
+    def close(self) -> None:
+        """Stop taking frames, fuse those already queued, checkpoint, bake and publish, release the tiles."""
+        for e in self._entities:
+            try:
+                e.undeclare()
+            except Exception:  # the session may be closing already
+                pass
+        self._entities.clear()
+        while True:
+            try:
+                self._handle_safe(self.queue.get_nowait())
+            except queue.Empty:
+                break
+        self.bake()
+        self.publish_status()
+        self.cache.close()
+        self.store.root.attrs["worker"] = {"name": self.name, "closed": time.time(), "params": to_dict(self.params)}
+
+    def __enter__(self) -> "Worker":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,109 @@
+"""The frame codec: lossless round trip, and every malformed message rejected with a reason, never a crash."""
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
+
+from parkingtwin.camera import Intrinsics
+from parkingtwin.service.messages import (FrameLimits, Rejected, decode_frame, decode_tile, encode_frame, encode_tile,
+                                          pack)
+
+K = Intrinsics.zed(64, 36)
+RNG = np.random.default_rng(0)
+RGB = RNG.integers(0, 255, (36, 64, 3), dtype=np.uint8)
+DEPTH = RNG.integers(0, 20000, (36, 64), dtype=np.uint16)
+T = np.eye(4)
+T[:3, 3] = (3.0, 4.0, 1.5)
+
+
+def frame(**kw) -> bytes:
+    return encode_frame("site", "B1", "r1", 7, T, K, RGB, DEPTH, colour_codec="png", **kw)
+
+
+def test_round_trip_is_lossless_with_png():
+    m = decode_frame(frame())
+    assert (m.site, m.floor, m.robot, m.seq) == ("site", "B1", "r1", 7)
+    assert np.array_equal(m.rgb, RGB) and np.allclose(m.T_wc, T) and m.K == K
+    assert np.array_equal(m.depth, DEPTH.astype(np.float32) / 1000)
+
+
+def test_jpeg_is_close():
+    m = decode_frame(encode_frame("s", "f", "r", 0, T, K, RGB, DEPTH, jpeg_quality=95))
+    assert m.rgb.shape == RGB.shape and np.array_equal(m.depth, DEPTH.astype(np.float32) / 1000)
+
+
+def mutate(**fields) -> bytes:
+    obj = msgpack.unpackb(frame(), raw=False)
+    for k, v in fields.items():
+        if v is KeyError:
+            del obj[k]
+        else:
+            obj[k] = v
+    return pack(obj)
+
+
+BAD = [
+    (b"", "not_msgpack"), (b"\xc1\xc1", "not_msgpack"), (frame()[:-10], "not_msgpack"), (pack([1, 2]), "not_a_map"),
+    (mutate(schema="parkingtwin.frame/9"), "schema"), (mutate(seq=KeyError), "missing_field"),
+    (mutate(seq="7"), "bad_type"), (mutate(seq=-1), "bad_type"), (mutate(robot="../etc"), "bad_type"),
+    (mutate(T_wc=[float("nan")] * 16), "bad_pose"), (mutate(T_wc=[1.0] * 16), "bad_pose"),
+    (mutate(T_wc=[float("inf")] + [0.0] * 15), "bad_pose"), (mutate(T_wc=[0.0] * 15), "bad_type"),
+    (mutate(K=[0.0, 1.0, 2.0, 3.0]), "bad_intrinsics"), (mutate(width=100000, height=100000), "oversize"),
+    (mutate(width=32), "size_mismatch"), (mutate(colour=b"\x89PNG garbage"), "bad_colour"),
+    (mutate(depth=b"\x00" * 8), "bad_depth"), (mutate(depth_codec="lzma"), "bad_depth"),
+    (mutate(depth_scale=float("nan")), "bad_depth"), (mutate(width=True), "bad_type"),
+]
+
+
+@pytest.mark.parametrize("data,reason", BAD, ids=[r for _, r in BAD])
+def test_bad_messages_have_reasons(data, reason):
+    with pytest.raises(Rejected) as e:
+        decode_frame(data)
+    assert e.value.reason == reason
+
+
+def test_size_limits():
+    with pytest.raises(Rejected) as e:
+        decode_frame(frame(), FrameLimits(max_pixels=100))
+    assert e.value.reason == "oversize"
+    with pytest.raises(Rejected) as e:
+        decode_frame(frame(), FrameLimits(max_bytes=1000))
+    assert e.value.reason == "oversize"
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.binary(max_size=2000))
+def test_random_bytes_never_crash(data):
+    with pytest.raises(Rejected):
+        decode_frame(data)
+
+
+FIELDS = ["schema", "site", "floor", "robot", "seq", "stamp_ns", "T_wc", "K", "width", "height", "colour", "depth",
+          "depth_codec", "depth_scale"]
+VALUES = st.one_of(st.none(), st.booleans(), st.integers(-2**63, 2**64 - 1), st.floats(allow_nan=True),
+                   st.text(max_size=20), st.binary(max_size=64), st.lists(st.floats(), max_size=20),
+                   st.dictionaries(st.text(max_size=5), st.integers(-2**63, 2**63 - 1), max_size=3))
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.dictionaries(st.sampled_from(FIELDS), VALUES, max_size=6), st.integers(0, 3000))
+def test_wrong_fields_and_truncation_are_rejected(fields, cut):
+    obj = msgpack.unpackb(frame(), raw=False)
+    obj.update(fields)
+    data = pack(obj)
+    data = data[:cut] if cut < len(data) else data
+    try:
+        m = decode_frame(data)
+    except Rejected as exc:
+        assert exc.reason
+        return
+    assert m.rgb.shape == (m.K.height, m.K.width, 3) and np.isfinite(m.T_wc).all()
+
+
+def test_tile_update_and_tombstone():
+    u = decode_tile(encode_tile("s", "f", "1_2", 3, 10, (16, 32, 32, 48), b"glTF" + b"\0" * 8))
+    assert (u["tile"], u["version"], u["removed"]) == ("1_2", 3, False)
+    assert decode_tile(encode_tile("s", "f", "1_2", 4, 10, (16, 32, 32, 48), None))["removed"]
+    with pytest.raises(Rejected):
+        decode_tile(encode_tile("s", "f", "1_2", 3, 10, (0, 0, 1, 1), b"not a glb"))

@@ -1,0 +1,227 @@
+"""The live service on loopback with real zenoh sessions: robots in their own processes, the worker in its own
+(or in this process for the hostile-input tests), the twin compared with offline ``reconstruct``."""
+
+from __future__ import annotations
+
+import json
+import signal
+import threading
+import time
+import warnings
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+from hypothesis import HealthCheck, given, settings, strategies as st
+
+from parkingtwin.datasets import IcparkDataset
+from parkingtwin.params import Params, ServiceParams
+from parkingtwin.service.keys import Keys
+from parkingtwin.service.messages import decode_tile, encode_frame, pack
+from parkingtwin.service.session import zenoh_config
+from parkingtwin.service.watch import Watcher
+from parkingtwin.service.worker import Worker
+from parkingtwin.tiles.reconstruct import reconstruct
+from parkingtwin.tiles.store import TileStore
+
+from svc_helpers import assert_same_twin, finish, free_port, start, wait_ready
+
+KEYS = Keys("demo", "B1")
+
+
+def offline(tiny_ds, store_path) -> TileStore:
+    store = TileStore.open(store_path, "r+")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        reconstruct(tiny_ds, store)
+    return TileStore.open(store_path)
+
+
+def test_three_robots_give_the_offline_twin(tiny_ds, tiny_store, tmp_path):
+    live, ref = tiny_store("live"), tiny_store("ref")
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    worker = start("worker", "--store", str(live), "--listen", ep, "--idle-exit", "4", "--json")
+    wait_ready(worker)
+    with zenoh.open(zenoh_config("peer", [ep])) as session:
+        watcher = Watcher(session, KEYS, tmp_path / "watch").start()
+        robots = [start("robot", str(tiny_ds), "--robot", f"r{k}", "--frames", f"{10 * k}:{10 * k + 10}", "--rate", "8",
+                        "--colour", "png", "--connect", ep, "--json") for k in range(3)]
+        sent = sum(finish(r)[-1]["frames_sent"] for r in robots)
+        status = finish(worker)[-1]
+        for _ in range(20):
+            watcher.poll(0.2)
+        watcher.close()
+    assert sent == 30
+    assert status["frames_received"] == 30 and status["frames_fused"] == 30, status
+    assert status["drops"] == {} and status["rejects"] == {}, status
+    assert status["tiles_published"] >= 1 and status["latency_ms"]["p50"] is not None
+    assert set(status["robots"]) == {"r0", "r1", "r2"}
+    a = TileStore.open(live)
+    assert_same_twin(a, offline(tiny_ds, ref))
+    # the watcher holds the newest bake of every fused tile
+    baked = {f"{t[0]}_{t[1]}": a.baked_version(t) for t in a.tiles if a.baked_version(t)}
+    assert {k: v["version"] for k, v in watcher.tiles.items()} == baked
+    for k in baked:
+        assert (tmp_path / "watch" / f"{k}.glb").read_bytes()[:4] == b"glTF"
+
+
+def test_overload_drops_are_counted(tiny_ds, tiny_store, tmp_path):
+    (tmp_path / "p.toml").write_text("[service]\nqueue = 2\nbake_every_s = 60.0\n")
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    worker = start("worker", "--store", str(tiny_store()), "--listen", ep, "--idle-exit", "3", "--params",
+                   str(tmp_path / "p.toml"), "--json")
+    wait_ready(worker)
+    robot = start("robot", str(tiny_ds), "--robot", "fast", "--rate", "max", "--connect", ep, "--json")
+    assert finish(robot)[-1]["frames_sent"] == 30
+    s = finish(worker)[-1]
+    assert s["frames_received"] == 30, s  # BLOCK: nothing lost in transit
+    assert s["drops"].get("queue_full", 0) > 0, s
+    assert s["frames_fused"] + sum(s["drops"].values()) + sum(s["rejects"].values()) == 30, s
+
+
+def test_sigkill_then_resume_fuses_each_frame_once(tiny_ds, tiny_store):
+    live, ref = tiny_store("live"), tiny_store("ref")
+    (live.parent / "p.toml").write_text("[service]\nbake_every_s = 0.5\n")
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    args = ["worker", "--store", str(live), "--listen", ep, "--params", str(live.parent / "p.toml"), "--json"]
+    worker = start(*args)
+    wait_ready(worker)
+    robot = start("robot", str(tiny_ds), "--robot", "r1", "--rate", "6", "--colour", "png", "--connect", ep, "--json")
+    with zenoh.open(zenoh_config("peer", [ep])) as session:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:  # kill once something is checkpointed and frames are still coming
+            replies = [r.ok for r in session.get(KEYS.status("worker"), timeout=2) if r.ok]
+            s = msgpack.unpackb(replies[0].payload.to_bytes()) if replies else {}
+            if s.get("tiles_published", 0) > 0 and 8 <= s.get("frames_fused", 0) < 25:
+                break
+            time.sleep(0.2)
+        else:
+            pytest.fail(f"worker never reached a checkpoint mid-stream: {s}")
+    worker.send_signal(signal.SIGKILL)
+    worker.wait(10)
+    robot.kill()
+    robot.wait(10)
+    fused_before = sum(TileStore.open(live).state_info(t).get("frames", 0) for t in TileStore.open(live).tiles)
+    assert fused_before > 0
+    worker = start(*args[:-1], "--idle-exit", "3", "--json")
+    assert wait_ready(worker)["tiles_resumed"] > 0
+    robot = start("robot", str(tiny_ds), "--robot", "r1", "--rate", "max", "--colour", "png", "--connect", ep, "--json")
+    assert finish(robot)[-1]["frames_sent"] == 30
+    s = finish(worker)[-1]
+    assert s["rejects"].get("duplicate", 0) > 0, s  # the frames checkpointed before the kill were not fused again
+    reopened = TileStore.open(live)
+    assert reopened.dirty_tiles() == []
+    assert_same_twin(reopened, offline(tiny_ds, ref))
+
+
+# -- the worker in this process, fed hostile input through a real zenoh session -------------------------------------
+@pytest.fixture(scope="module")
+def live(_tiny_store, tiny_ds, tmp_path_factory):
+    import shutil
+
+    path = tmp_path_factory.mktemp("live") / "twin.zarr"
+    shutil.copytree(_tiny_store, path)
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    params = Params(service=ServiceParams(bake_every_s=0.3, status_every_s=0.2))
+    stop = threading.Event()
+    with zenoh.open(zenoh_config("peer", listen=[ep])) as ws, zenoh.open(zenoh_config("peer", [ep])) as cs:
+        worker = Worker(ws, TileStore.open(path, "r+"), "demo", "B1", params=params).start()
+        thread = threading.Thread(target=worker.run, args=(stop,), daemon=True)
+        thread.start()
+        time.sleep(0.5)
+        yield worker, cs, tiny_ds, path
+        stop.set()
+        thread.join(30)
+        worker.close()
+
+
+def settle(worker: Worker, received: int, timeout_s: float = 30) -> None:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if worker.stats.received >= received and worker.queue.empty():
+            time.sleep(0.2)  # the frame taken off the queue is being handled
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"worker received {worker.stats.received} of {received}")
+
+
+def good(ds: IcparkDataset, i: int, robot: str = "r1", **kw) -> bytes:
+    f = ds.frame(i)
+    return encode_frame(kw.pop("site", "demo"), kw.pop("floor", "B1"), robot, kw.pop("seq", i), kw.pop("T", f.T_wc), ds.K,
+                        f.rgb, (f.depth * 1000).astype(np.uint16), colour_codec="png")
+
+
+def test_hostile_messages_are_counted_and_the_worker_keeps_serving(live):
+    worker, cs, tiny_ds, path = live
+    ds = IcparkDataset(tiny_ds)
+    far = ds.pose(0).copy()
+    far[:3, 3] = (5000.0, 0.0, 1.5)
+    nan = pack({**msgpack.unpackb(good(ds, 1)), "T_wc": [float("nan")] * 16})
+    cases = [
+        ("frames/r1", b"\x00garbage", "not_msgpack"), ("frames/r1", good(ds, 1)[:500], "not_msgpack"),
+        ("frames/r1", nan, "bad_pose"), ("frames/r1", good(ds, 2, T=far), "pose_outside_map"),
+        ("frames/r1", good(ds, 3, floor="B2"), "wrong_floor"), ("frames/r2", good(ds, 4), "robot_mismatch"),
+        ("frames/r1", pack({**msgpack.unpackb(good(ds, 5)), "schema": "parkingtwin.frame/2"}), "schema"),
+        ("frames/r1", pack({**msgpack.unpackb(good(ds, 6)), "width": 4000, "height": 4000}), "oversize"),
+    ]
+    before = dict(worker.stats.rejects)
+    r0 = worker.stats.received
+    for key, data, _ in cases:
+        cs.put(f"{KEYS.base}/{key}", data, congestion_control=zenoh.CongestionControl.BLOCK)
+    cs.put(KEYS.frames("r1"), good(ds, 10), congestion_control=zenoh.CongestionControl.BLOCK)
+    cs.put(KEYS.frames("r1"), good(ds, 10), congestion_control=zenoh.CongestionControl.BLOCK)  # duplicate seq
+    settle(worker, r0 + len(cases) + 2)
+    got = {k: v - before.get(k, 0) for k, v in worker.stats.rejects.items()}
+    for _, _, reason in cases:
+        assert got.get(reason, 0) >= 1, (reason, got, worker.stats.last_reject)
+    assert got.get("duplicate") == 1 and "internal_error" not in got
+    assert (("r1", 10) in worker.session_log)
+    # the good frame was fused; the store opens and every committed state loads
+    time.sleep(0.8)
+    store = TileStore.open(path)
+    assert sum(store.state_info(t).get("frames", 0) for t in store.tiles) >= 1
+    for t in store.tiles:
+        store.load_state(t)
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=list(HealthCheck))
+@given(st.one_of(st.binary(max_size=3000),
+                 st.dictionaries(st.sampled_from(["schema", "site", "floor", "robot", "seq", "T_wc", "K", "width",
+                                                  "colour", "depth"]),
+                                 st.one_of(st.integers(-10, 10), st.floats(), st.text(max_size=8), st.binary(max_size=40),
+                                           st.lists(st.floats(), max_size=17)), max_size=10).map(pack)))
+def test_fuzzed_payloads_over_zenoh_are_rejected(live, payload):
+    worker, cs, _, _ = live
+    r0, rej0, fused0 = worker.stats.received, sum(worker.stats.rejects.values()), worker.stats.fused
+    cs.put(KEYS.frames("fuzz"), payload, congestion_control=zenoh.CongestionControl.BLOCK)
+    settle(worker, r0 + 1)
+    assert sum(worker.stats.rejects.values()) == rej0 + 1 and worker.stats.fused == fused0
+    assert "internal_error" not in worker.stats.rejects, worker.stats.last_reject
+
+
+def test_late_joiner_queries_tiles_and_manifest(live):
+    worker, cs, tiny_ds, _ = live
+    ds = IcparkDataset(tiny_ds)
+    r0 = worker.stats.received
+    for i in range(20, 24):
+        cs.put(KEYS.frames("late"), good(ds, i, robot="late"), congestion_control=zenoh.CongestionControl.BLOCK)
+    settle(worker, r0 + 4)
+    end = time.monotonic() + 30
+    while (worker.pending or worker.cache.dirty) and time.monotonic() < end:  # until the bake has published them
+        time.sleep(0.1)
+    replies = [r.ok for r in cs.get(KEYS.tile("*"), timeout=10) if r.ok is not None]
+    tiles = {decode_tile(r.payload.to_bytes())["tile"]: decode_tile(r.payload.to_bytes()) for r in replies}
+    manifest = msgpack.unpackb([r.ok for r in cs.get(KEYS.manifest, timeout=5) if r.ok][0].payload.to_bytes())
+    baked = {k for k, e in manifest["tiles"].items() if e["baked"]}
+    assert baked and set(tiles) == baked
+    for k, u in tiles.items():
+        assert u["version"] == manifest["tiles"][k]["baked"] and u["glb"][:4] == b"glTF"
+    missing = list(cs.get(KEYS.tile("99_99"), timeout=5))
+    assert missing and missing[0].err is not None
+    assert msgpack.unpackb(missing[0].err.payload.to_bytes())["error"] == "not_found"
+    status = json.loads(json.dumps(msgpack.unpackb([r.ok for r in cs.get(KEYS.status("worker"), timeout=5)
+                                                    if r.ok][0].payload.to_bytes())))
+    assert status["frames_fused"] >= 4 and "late" in status["robots"]
