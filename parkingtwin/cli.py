@@ -17,7 +17,6 @@ from .params import Params, load_params, to_toml, with_overrides
 
 __all__ = ["main", "build_parser"]
 
-DEFAULT_MAP = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "ICPARK.osm"
 
 
 def _warn(message, category, filename, lineno, file=None, line=None) -> None:  # noqa: ARG001
@@ -202,19 +201,21 @@ def cmd_params(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    """The embedded default: the static twin of the ICPARK map, exported for engines."""
-    out = Path(args.out)
-    map_path = Path(args.osm) if args.osm else DEFAULT_MAP
-    if not map_path.exists():
-        raise InputError(map_path, "the demo map is not there", "pass --osm MAP")
-    rc = cmd_geometry(argparse.Namespace(map=str(map_path), out=str(out / "twin.zarr"), params=args.params,
-                                         json=args.json, geojson=str(out / "plan.geojson"), hint=False))
-    rc |= cmd_export(argparse.Namespace(store=str(out / "twin.zarr"), out=str(out / "twin.glb"),
-                                        tileset=str(out / "tileset"), json=args.json))
-    if not args.json:
-        print(f"look at: {out / 'twin.zarr' / 'preview.png'} (top view), {out / 'twin.glb'} (Unity/Unreal/Blender), "
-              f"{out / 'tileset' / 'tileset.json'} (3D Tiles)")
-    return rc
+    """The embedded default: the live service on loopback (sim dataset, two robots, worker, watcher), then the
+    whole-floor GLB and its figures."""
+    from .service.demo import run_demo
+
+    r = run_demo(args.out, args.preset, args.width, args.height, args.frames, args.robots, args.rate, _params(args),
+                 quiet=args.json)
+    _emit(args, r, [
+        f"{r['frames_sent']} frames sent by {args.robots} robots, {r['frames_fused']} fused, {r['drops']} dropped, "
+        f"{r['rejects']} rejected; {r['tiles_published']} tile updates published, fusion {r['fuse_ms']:.0f} ms/frame, "
+        f"frame-to-tile-update latency p50 {r['latency_ms']['p50']} ms, p95 {r['latency_ms']['p95']} ms",
+        f"twin at the held-out views: PSNR {r['psnr']:.2f} dB, SSIM {r['ssim']:.3f}, completeness {r['completeness']:.1%}"
+        f" ({r['seconds']:.0f} s in all)",
+        f"look at: {r['glb']} (whole floor: Blender, Unity, Unreal), {r['tiles_dir']}/ (one GLB per tile), "
+        f"{r['dataset']}/contact_sheet.png (the frames)"])
+    return 0
 
 
 def _map_flags(p: argparse.ArgumentParser) -> None:
@@ -315,9 +316,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_commands(sub)
 
-    p = sub.add_parser("demo", help="the embedded default: the ICPARK twin, exported")
+    p = sub.add_parser("demo", help="the embedded default: the live service on loopback, two robots, one worker")
     p.add_argument("--out", default="out/demo", help="output directory (out/demo)")
-    p.add_argument("--osm", help=f"map (default {DEFAULT_MAP})")
+    p.add_argument("--preset", default="demo", help="sim preset (demo; tiny for a quick look)")
+    p.add_argument("--width", type=int, default=320, help="frame width (320)")
+    p.add_argument("--height", type=int, default=180, help="frame height (180)")
+    p.add_argument("--frames", type=int, help="frames (default: the preset's)")
+    p.add_argument("--robots", type=int, default=2, help="robots replaying parts of the route at once (2)")
+    p.add_argument("--rate", type=float, default=8.0, help="frames per second per robot (8)")
     p.add_argument("--params", help="TOML parameter file")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_demo)

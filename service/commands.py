@@ -83,7 +83,7 @@ def cmd_robot(args: argparse.Namespace) -> int:
         frames = range(a, b)
     with zenoh.open(config_from_args(args)) as session:
         result = replay(session, args.dataset, Keys(args.site, args.floor), args.robot, rate, frames, args.colour,
-                        args.wait, progress=not args.json)
+                        args.wait, progress=not args.json, loops=args.loops)
     _print(args, result, f"robot {args.robot}: sent {result['frames_sent']} frames in {result['seconds']:.1f} s "
                          f"({result['fps']:.1f} frames/s, {result['kb_per_frame']:.0f} KB/frame)")
     return 0
@@ -128,6 +128,24 @@ def cmd_assemble(args: argparse.Namespace) -> int:
             return 0
 
 
+def cmd_router(args: argparse.Namespace) -> int:
+    """A zenoh router in a Python session (where zenohd is not installed): the deploy config, flags on top."""
+    import json as _json
+
+    import zenoh
+
+    from .session import config_from_args
+
+    conf = config_from_args(args)
+    if args.users:
+        conf.insert_json5("transport/auth/usrpwd/dictionary_file", _json.dumps(str(Path(args.users).resolve())))
+    stop = _stop_on_signals()
+    with zenoh.open(conf) as session:
+        _print(args, {"event": "ready", "zid": str(session.zid())}, f"zenoh router {session.zid()} running")
+        stop.wait()
+    return 0
+
+
 def _floor_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--site", default="demo", help="site name in the key space (demo)")
     p.add_argument("--floor", default="B1", help="floor name in the key space (B1)")
@@ -157,6 +175,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rate", default="30", help="frames per second, or max (30)")
     p.add_argument("--frames", help="START:STOP frame range (default: all)")
     p.add_argument("--colour", choices=["jpeg", "png"], default="jpeg", help="colour codec (jpeg)")
+    p.add_argument("--loops", type=int, default=1, help="replay the frames this many times (soak tests)")
     p.add_argument("--wait", type=float, default=30.0, help="seconds to wait for a worker (30)")
     p.add_argument("--user", help="zenoh user name (access control)")
     p.add_argument("--password", help="zenoh password")
@@ -171,6 +190,12 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true")
     add_zenoh_args(p)
     p.set_defaults(func=cmd_watch)
+
+    p = sub.add_parser("router", help="a zenoh router (Python session) for hosts without zenohd")
+    p.add_argument("--users", help="user:password dictionary file (overrides the config's)")
+    p.add_argument("--json", action="store_true")
+    add_zenoh_args(p, mode="router")
+    p.set_defaults(func=cmd_router)
 
     p = sub.add_parser("assemble", help="the whole-floor GLB from the live store, once or every N minutes")
     p.add_argument("store")

@@ -32,6 +32,10 @@ class Keys:
         """Worker status (published and queryable); also the workers' liveliness tokens."""
         return f"{self.base}/status/{worker}"
 
+    def reset(self, key: str = "*") -> str:
+        """Queryable (operators, under the service's access rule): forget a tile's fused colours."""
+        return f"{self.base}/admin/reset/{key}"
+
     @property
     def occupancy(self) -> str:
         return f"{self.base}/occupancy"

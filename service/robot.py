@@ -30,13 +30,15 @@ def wait_for_worker(publisher: zenoh.Publisher, timeout_s: float) -> bool:
 
 def replay(session: zenoh.Session, dataset: str | Path, keys: Keys, robot: str, rate: float | None = 30.0,
            frames: range | None = None, colour_codec: str = "jpeg", wait_s: float = 30.0,
-           progress: bool = False) -> dict:
-    """Publish ``frames`` (default: all) of an ICPARK-layout dataset as robot ``robot``; seq = the frame index.
+           progress: bool = False, loops: int = 1) -> dict:
+    """Publish ``frames`` (default: all) of an ICPARK-layout dataset as robot ``robot``; seq = the frame index
+    (plus ``loop * len(dataset)`` when the frames are replayed ``loops`` times, for soak tests).
 
     ``rate`` frames per second (None: as fast as the link takes them). Returns what was sent.
     """
     ds = IcparkDataset(dataset)
-    todo = frames if frames is not None else range(len(ds))
+    one = frames if frames is not None else range(len(ds))
+    todo = [(loop * len(ds) + i, i) for loop in range(loops) for i in one]
     pub = session.declare_publisher(keys.frames(robot), congestion_control=zenoh.CongestionControl.BLOCK,
                                     priority=zenoh.Priority.DATA)
     token = session.liveliness().declare_token(keys.frames(robot))
@@ -46,7 +48,7 @@ def replay(session: zenoh.Session, dataset: str | Path, keys: Keys, robot: str, 
                              "start `parkingtwin worker` and give the robot its --connect endpoint")
         t0 = time.perf_counter()
         encode_s, sent, nbytes = 0.0, 0, 0
-        for n, i in enumerate(tqdm(todo, desc=f"robot {robot}", unit="frame", disable=not progress)):
+        for n, (seq, i) in enumerate(tqdm(todo, desc=f"robot {robot}", unit="frame", disable=not progress)):
             if rate:
                 delay = t0 + n / rate - time.perf_counter()
                 if delay > 0:
@@ -57,7 +59,7 @@ def replay(session: zenoh.Session, dataset: str | Path, keys: Keys, robot: str, 
             d = cv2.imread(str(ds.root / "depth" / f"{name}.png"), cv2.IMREAD_UNCHANGED)
             if bgr is None or d is None:
                 raise InputError(ds.root / "color" / f"{name}.png", "frame image missing or unreadable")
-            msg = encode_frame(keys.site, keys.floor, robot, i, ds.pose(i), ds.K, np.ascontiguousarray(bgr[:, :, ::-1]),
+            msg = encode_frame(keys.site, keys.floor, robot, seq, ds.pose(i), ds.K, np.ascontiguousarray(bgr[:, :, ::-1]),
                                d, ds.depth_scale, colour_codec=colour_codec)
             encode_s += time.perf_counter() - t
             pub.put(msg)
@@ -67,7 +69,7 @@ def replay(session: zenoh.Session, dataset: str | Path, keys: Keys, robot: str, 
     finally:
         token.undeclare()
         pub.undeclare()
-    return {"robot": robot, "frames_sent": sent, "first": todo[0] if len(todo) else None,
-            "last": todo[-1] if len(todo) else None, "seconds": round(seconds, 3),
+    return {"robot": robot, "frames_sent": sent, "first": todo[0][0] if todo else None,
+            "last": todo[-1][0] if todo else None, "seconds": round(seconds, 3),
             "fps": round(sent / max(seconds, 1e-9), 2), "encode_ms": round(1000 * encode_s / max(sent, 1), 2),
             "kb_per_frame": round(nbytes / 1024 / max(sent, 1), 1)}

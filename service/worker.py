@@ -43,8 +43,11 @@ class WorkerStats:
     tiles_published: int = 0
     bakes: int = 0
     bake_s: float = 0.0
+    checkpoint_s: float = 0.0
     fuse_s: float = 0.0
     decode_s: float = 0.0
+    first_received: float | None = None  # epoch seconds
+    last_fused: float | None = None
 
 
 def _percentile(values: list[float], q: float) -> float | None:
@@ -63,6 +66,7 @@ class Worker:
         sp = params.service
         self.limits = FrameLimits(sp.max_pixels, sp.max_message_bytes)
         self.queue: queue.Queue = queue.Queue(maxsize=sp.queue)
+        self.admin: queue.Queue = queue.Queue(maxsize=1024)
         self.cache = TileCache(store, sp.cache_mb, device)
         self.fuser = FrameFuser(store, self.cache, params.dynamic, params.weights)
         self.allowed = robots
@@ -70,7 +74,13 @@ class Worker:
         self.stats = WorkerStats()
         self.lock = threading.Lock()
         self.session_log = FrameLog()  # frames fused (or found fused) in this run: a repeat is a duplicate
-        self.pending: dict[TileId, list[float]] = {}  # receive times of frames fused into a tile, not yet published
+        self.pending: dict[TileId, list[float]] = {}  # receive times of frames fused into a tile since its checkpoint
+        self.committed: dict[TileId, list[tuple[int, list[float]]]] = {}  # ... by committed version, until baked
+        self.to_bake: set[TileId] = set()
+        self.bake_cv = threading.Condition(self.lock)
+        self.bake_busy = False
+        self.baking_done = False
+        self.bake_thread = threading.Thread(target=self._bake_loop, name="bake", daemon=True)
         self.latency: deque[float] = deque(maxlen=4096)  # seconds from a frame's arrival to its tiles' update
         self.robots: dict[str, dict] = {}
         self.started = time.time()
@@ -91,8 +101,10 @@ class Worker:
             s.declare_queryable(self.keys.tile("*"), self._on_tile_query),
             s.declare_queryable(self.keys.manifest, self._on_manifest_query),
             s.declare_queryable(self.keys.status(self.name), self._on_status_query),
+            s.declare_queryable(self.keys.reset("*"), self._on_reset_query),
             s.liveliness().declare_token(self.keys.status(self.name)),
         ]
+        self.bake_thread.start()
         return self
 
     def _on_frame(self, sample: zenoh.Sample) -> None:
@@ -100,6 +112,8 @@ class Worker:
         item = (time.time(), str(sample.key_expr), sample.payload.to_bytes())
         with self.lock:
             self.stats.received += 1
+            if self.stats.first_received is None:
+                self.stats.first_received = item[0]
         try:
             self.queue.put_nowait(item)
         except queue.Full:
@@ -135,6 +149,18 @@ class Worker:
     def _on_manifest_query(self, query: zenoh.Query) -> None:
         query.reply(self.keys.manifest, pack(self.manifest_message()))
 
+    def _on_reset_query(self, query: zenoh.Query) -> None:
+        key = str(query.key_expr).rsplit("/", 1)[-1]
+        try:
+            tile = parse_tile_key(key)
+        except Exception:
+            tile = None
+        if tile is None or key not in self.manifest:
+            query.reply_err(pack({"error": "not_found", "tile": key[:40]}))
+            return
+        self.admin.put(tile)  # done by the fuse thread, which owns the tile states
+        query.reply(str(query.key_expr), pack({"queued": key}))
+
     def _on_status_query(self, query: zenoh.Query) -> None:
         query.reply(self.keys.status(self.name), pack(self.status_message()))
 
@@ -161,10 +187,10 @@ class Worker:
             fps = (window[-1][1] - window[0][1]) / max(window[-1][0] - window[0][0], 1e-9) if len(window) > 1 else 0.0
             return {"schema": STATUS_SCHEMA, "site": self.keys.site, "floor": self.keys.floor, "worker": self.name,
                     "uptime_s": round(now - self.started, 1), "frames_received": st.received, "frames_fused": st.fused,
-                    "fps": round(fps, 2), "queue": self.queue.qsize(), "queue_max": self.queue.maxsize,
+                    "fps": round(fps, 2), "first_received": st.first_received, "last_fused": st.last_fused, "queue": self.queue.qsize(), "queue_max": self.queue.maxsize,
                     "drops": dict(st.drops), "rejects": dict(st.rejects), "last_reject": st.last_reject,
-                    "tiles_dirty": len(self.cache.dirty), "tiles_published": st.tiles_published, "bakes": st.bakes,
-                    "bake_s": round(st.bake_s, 2), "fuse_ms": round(1000 * st.fuse_s / max(st.fused, 1), 1),
+                    "tiles_dirty": len(self.cache.dirty), "tiles_to_bake": len(self.to_bake), "tiles_published": st.tiles_published, "bakes": st.bakes,
+                    "bake_s": round(st.bake_s, 2), "checkpoint_s": round(st.checkpoint_s, 2), "fuse_ms": round(1000 * st.fuse_s / max(st.fused, 1), 1),
                     "decode_ms": round(1000 * st.decode_s / max(st.received, 1), 1),
                     "latency_ms": {"p50": _percentile(lat, 50), "p95": _percentile(lat, 95), "n": len(lat)},
                     "robots": dict(self.robots), "rss_mb": round(psutil.Process().memory_info().rss / 2**20, 1),
@@ -213,7 +239,8 @@ class Worker:
             st.fused += 1
             st.decode_s += t1 - t0
             st.fuse_s += t2 - t1
-            self.rate.append((time.time(), st.fused))
+            st.last_fused = time.time()
+            self.rate.append((st.last_fused, st.fused))
             r = self.robots.setdefault(msg.robot, {"frames": 0})
             r.update(frames=r["frames"] + 1, seq=msg.seq, x=round(float(msg.T_wc[0, 3]), 3),
                      y=round(float(msg.T_wc[1, 3]), 3), yaw_deg=round(yaw, 1), stamp_ns=msg.stamp_ns)
@@ -227,14 +254,26 @@ class Worker:
         except Exception as exc:  # a bug must not stop the service: count it, say what it was
             self._reject("internal_error", f"{item[1]}: {exc.__class__.__name__}: {exc}")
 
-    def bake(self) -> list[TileId]:
-        """Checkpoint the dirty tiles, bake them, publish their updates. Returns the tiles published."""
+    def checkpoint(self) -> list[TileId]:
+        """Commit the dirty tiles (fuse thread) and hand them to the bake thread. Returns the tiles committed."""
         if not self.cache.dirty:
             return []
         t0 = time.perf_counter()
-        self.cache.flush()  # evictions commit too; the bake reads committed states
+        self.cache.flush()  # evictions commit too; the bake thread reads committed states only
         tiles = sorted(self.cache.dirty)
         self.cache.dirty.clear()
+        with self.bake_cv:
+            for t in tiles:
+                v = self.cache.tiles[t].version if t in self.cache.tiles else self.store.state_info(t).get("version", 0)
+                self.committed.setdefault(t, []).append((v, self.pending.pop(t, [])))
+                self.to_bake.add(t)
+            self.stats.checkpoint_s += time.perf_counter() - t0
+            self.bake_cv.notify_all()
+        return tiles
+
+    def bake(self, tiles: list[TileId]) -> None:
+        """Bake committed states and publish their updates (bake thread; the only writer of ``baked/``)."""
+        t0 = time.perf_counter()
         bake_store(self.store, tiles, mode=self.mode)
         for t in tiles:
             got = self.store.read_baked(t)
@@ -246,16 +285,68 @@ class Worker:
                                                             entry["bounds"], got[1]),
                              congestion_control=zenoh.CongestionControl.BLOCK)
             now = time.time()
-            with self.lock:
+            with self.bake_cv:
                 self.manifest[k] = entry
-                self.latency.extend(now - r for r in self.pending.pop(t, []))
+                done = [times for v, times in self.committed.get(t, []) if v <= got[0]]
+                self.committed[t] = [(v, times) for v, times in self.committed.get(t, []) if v > got[0]]
+                self.latency.extend(now - r for times in done for r in times)
                 self.stats.tiles_published += 1
         if self.occupancy is not None:
             self.occupancy.publish()
         with self.lock:
             self.stats.bakes += 1
             self.stats.bake_s += time.perf_counter() - t0
-        return tiles
+
+    def _bake_loop(self) -> None:
+        while True:
+            with self.bake_cv:
+                while not self.to_bake and not self.baking_done:
+                    self.bake_cv.wait(0.5)
+                if not self.to_bake and self.baking_done:
+                    return
+                tiles, self.to_bake = sorted(self.to_bake), set()
+                self.bake_busy = True
+            try:
+                self.bake(tiles)
+            except Exception as exc:  # count it and keep serving; the tiles stay dirty in the store for a later bake
+                self._reject("internal_error", f"bake {tiles}: {exc.__class__.__name__}: {exc}")
+            finally:
+                with self.bake_cv:
+                    self.bake_busy = False
+                    self.bake_cv.notify_all()
+
+    def wait_baked(self, timeout_s: float = 60.0) -> bool:
+        """Block until everything checkpointed has been baked and published."""
+        end = time.monotonic() + timeout_s
+        with self.bake_cv:
+            while (self.to_bake or self.bake_busy) and time.monotonic() < end:
+                self.bake_cv.wait(0.1)
+            return not (self.to_bake or self.bake_busy)
+
+    def remove(self, tile: TileId) -> None:
+        """Forget a tile's fused colours (e.g. after the floor was repainted): an empty state is committed, its bakes
+        are deleted and a tombstone is published; the tile comes back with the next frame that sees it. Its frame
+        log is cleared too, so frames sent again are fused again."""
+        self.wait_baked()  # no bake of this tile in flight (only this thread queues bakes)
+        with self.bake_cv:
+            self.committed.pop(tile, None)
+        state = self.cache.get(tile)
+        state.floor.zero_()
+        state.wall.zero_()
+        state.log = FrameLog()
+        state.dirty = True
+        self.cache.flush()
+        self.cache.dirty.discard(tile)
+        self.store.delete_baked(tile)
+        self.session_log = FrameLog()  # frames may be sent again for this tile; the other tiles' logs still hold
+        k = tile_key(tile)
+        entry = self._tile_entry(tile)
+        self.session.put(self.keys.tile(k), encode_tile(self.keys.site, self.keys.floor, k, entry["version"], 0,
+                                                        entry["bounds"], None),
+                         congestion_control=zenoh.CongestionControl.BLOCK)
+        with self.lock:
+            self.manifest[k] = entry
+            self.pending.pop(tile, None)
 
     def publish_status(self) -> None:
         self.status_pub.put(pack(self.status_message()))
@@ -269,12 +360,14 @@ class Worker:
                 item = self.queue.get(timeout=0.05)
             except queue.Empty:
                 item = None
+            while not self.admin.empty():
+                self.remove(self.admin.get_nowait())
             now = time.monotonic()
             if item is not None:
                 self._handle_safe(item)
                 last_frame = now
             if now - last_bake >= sp.bake_every_s:
-                self.bake()
+                self.checkpoint()
                 last_bake = time.monotonic()
             if now - last_status >= sp.status_every_s:
                 self.publish_status()
@@ -295,7 +388,12 @@ class Worker:
                 self._handle_safe(self.queue.get_nowait())
             except queue.Empty:
                 break
-        self.bake()
+        self.checkpoint()
+        with self.bake_cv:
+            self.baking_done = True
+            self.bake_cv.notify_all()
+        if self.bake_thread.is_alive():
+            self.bake_thread.join()
         self.publish_status()
         self.cache.close()
         self.store.root.attrs["worker"] = {"name": self.name, "closed": time.time(), "params": to_dict(self.params)}

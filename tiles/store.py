@@ -288,6 +288,13 @@ class TileStore:
         if old and old != version and f"v{old}" in g:
             del g[f"v{old}"]
 
+    def delete_baked(self, tile: TileId) -> None:
+        """Forget a tile's bakes (its version pointer first, so a reader never finds a pointer without bytes)."""
+        key = f"baked/{tile_key(tile)}"
+        if key in self.root:
+            self.root[key].attrs.update({"version": 0, "bytes": 0})
+            del self.root[key]
+
     def read_baked(self, tile: TileId) -> tuple[int, bytes] | None:
         """(version, GLB bytes) of the tile's newest bake, or None."""
         version = self.baked_version(tile)

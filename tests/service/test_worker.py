@@ -210,8 +210,9 @@ def test_late_joiner_queries_tiles_and_manifest(live):
         cs.put(KEYS.frames("late"), good(ds, i, robot="late"), congestion_control=zenoh.CongestionControl.BLOCK)
     settle(worker, r0 + 4)
     end = time.monotonic() + 30
-    while (worker.pending or worker.cache.dirty) and time.monotonic() < end:  # until the bake has published them
+    while (worker.pending or worker.cache.dirty) and time.monotonic() < end:  # until checkpointed ...
         time.sleep(0.1)
+    assert worker.wait_baked(30)  # ... and baked and published
     replies = [r.ok for r in cs.get(KEYS.tile("*"), timeout=10) if r.ok is not None]
     tiles = {decode_tile(r.payload.to_bytes())["tile"]: decode_tile(r.payload.to_bytes()) for r in replies}
     manifest = msgpack.unpackb([r.ok for r in cs.get(KEYS.manifest, timeout=5) if r.ok][0].payload.to_bytes())
@@ -225,3 +226,22 @@ def test_late_joiner_queries_tiles_and_manifest(live):
     status = json.loads(json.dumps(msgpack.unpackb([r.ok for r in cs.get(KEYS.status("worker"), timeout=5)
                                                     if r.ok][0].payload.to_bytes())))
     assert status["frames_fused"] >= 4 and "late" in status["robots"]
+
+
+def test_reset_publishes_a_tombstone_and_the_watcher_drops_the_tile(live, tmp_path):
+    worker, cs, tiny_ds, path = live
+    watcher = Watcher(cs, KEYS, tmp_path / "w").start()
+    watcher.poll(1.0)
+    assert watcher.tiles, "nothing baked yet"
+    key = sorted(watcher.tiles)[0]
+    replies = list(cs.get(KEYS.reset(key), timeout=5))
+    assert replies[0].ok is not None
+    end = time.monotonic() + 20
+    while key in watcher.tiles and time.monotonic() < end:
+        watcher.poll(0.2)
+    watcher.close()
+    assert key not in watcher.tiles and not (tmp_path / "w" / f"{key}.glb").exists()
+    store = TileStore.open(path)
+    assert store.read_baked(tuple(int(x) for x in key.split("_"))) is None
+    assert store.state_info(tuple(int(x) for x in key.split("_")))["frames"] == 0
+    assert list(cs.get(KEYS.reset("77_77"), timeout=5))[0].err is not None

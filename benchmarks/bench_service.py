@@ -1,0 +1,131 @@
+"""The live service end to end on loopback: frames/s with 1, 2 and 4 robots, frame-to-tile-update latency at a
+sustainable rate, and the worker's RSS over a long soak.
+
+    .venv/bin/python benchmarks/bench_service.py DATASET [--robots 1 2 4] [--soak 10000]
+
+Each run: a fresh copy of the dataset's static store, a worker subprocess listening on 127.0.0.1, robot subprocesses
+replaying disjoint parts of the dataset (as fast as they can for throughput; at a set rate for latency). The queue
+is made large for the throughput runs so that nothing is dropped and frames/s is what the worker sustains.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import warnings
+from pathlib import Path
+
+import psutil
+
+PY = [sys.executable, "-m", "parkingtwin.cli"]
+ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
+
+
+def port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def run(dataset: Path, template: Path, work: Path, robots: int, rate: str, queue: int, frames: int,
+        loops: int = 1) -> dict:
+    store = work / f"run{robots}_{rate}.zarr"
+    shutil.rmtree(store, ignore_errors=True)
+    shutil.copytree(template, store)
+    toml = work / "p.toml"
+    toml.write_text(f"[service]\nqueue = {queue}\n")
+    ep = f"tcp/127.0.0.1:{port()}"
+    w = subprocess.Popen([*PY, "worker", "--store", str(store), "--listen", ep, "--idle-exit", "4", "--params", str(toml),
+                          "--device", "cpu", "--json"], stdout=subprocess.PIPE, text=True, env=ENV)
+    assert json.loads(w.stdout.readline())["event"] == "ready"
+    peak, samples = [0.0], []
+
+    def watch_rss() -> None:
+        p = psutil.Process(w.pid)
+        while w.poll() is None:
+            try:
+                rss = p.memory_info().rss / 2**20
+            except psutil.NoSuchProcess:
+                return
+            peak[0] = max(peak[0], rss)
+            samples.append((time.perf_counter(), rss))
+            time.sleep(0.5)
+
+    threading.Thread(target=watch_rss, daemon=True).start()
+    t0 = time.perf_counter()
+    bounds = [round(k * frames / robots) for k in range(robots + 1)]
+    procs = [subprocess.Popen([*PY, "robot", str(dataset), "--robot", f"r{k}", "--frames", f"{bounds[k]}:{bounds[k + 1]}",
+                               "--rate", rate, "--loops", str(loops), "--connect", ep, "--json"],
+                              stdout=subprocess.PIPE, text=True, env=ENV) for k in range(robots)]
+    sent = sum(json.loads(p.communicate()[0].strip().splitlines()[-1])["frames_sent"] for p in procs)
+    out = w.communicate()[0]
+    status = [json.loads(l) for l in out.splitlines() if l.startswith("{")][-1]
+    busy = (status["last_fused"] or 0) - (status["first_received"] or 0)
+    return {"robots": robots, "rate": rate, "sent": sent, "fused": status["frames_fused"],
+            "drops": status["drops"], "rejects": status["rejects"],
+            "fps": round(status["frames_fused"] / busy, 2) if busy > 0 else None,
+            "fuse_ms": status["fuse_ms"], "decode_ms": status["decode_ms"], "bakes": status["bakes"],
+            "bake_s": status["bake_s"], "latency_ms": status["latency_ms"], "tiles_published": status["tiles_published"],
+            "wall_s": round(time.perf_counter() - t0, 1), "peak_rss_mb": round(peak[0], 1), "rss": samples}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("dataset")
+    ap.add_argument("--robots", type=int, nargs="+", default=[1, 2, 4])
+    ap.add_argument("--frames", type=int, default=240, help="frames per throughput run (split over the robots)")
+    ap.add_argument("--latency-rate", type=float, default=None, help="frames/s per robot for the latency run "
+                                                                      "(default: 60 %% of the 1-robot throughput)")
+    ap.add_argument("--soak", type=int, default=0, help="frames for the RSS soak (0: skip)")
+    ap.add_argument("--json", help="write the figures here")
+    args = ap.parse_args()
+    from parkingtwin.params import Params
+    from parkingtwin.tiles.build import build_geometry
+
+    ds = Path(args.dataset)
+    work = Path(tempfile.mkdtemp(prefix="bench_service_"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        template = Path(build_geometry(ds / "map.osm", work / "template.zarr", Params())[0].path)
+    res = {"dataset": str(ds), "throughput": [], "latency": None, "soak": None}
+    for n in args.robots:
+        r = run(ds, template, work, n, "max", 100000, args.frames)
+        r.pop("rss")
+        res["throughput"].append(r)
+        print(f"{n} robot(s) at max rate: {r['fused']}/{r['sent']} fused, {r['fps']} frames/s end to end, "
+              f"fuse {r['fuse_ms']} ms + decode {r['decode_ms']} ms per frame, {r['bakes']} bakes {r['bake_s']} s, "
+              f"peak RSS {r['peak_rss_mb']} MB", flush=True)
+    one = res["throughput"][0]
+    rate = args.latency_rate or round(0.6 * 1000 / (one["fuse_ms"] + one["decode_ms"]), 1)
+    r = run(ds, template, work, 1, str(rate), 64, args.frames)
+    r.pop("rss")
+    res["latency"] = r
+    print(f"latency at {rate} frames/s (1 robot, default queue): p50 {r['latency_ms']['p50']} ms, "
+          f"p95 {r['latency_ms']['p95']} ms over {r['latency_ms']['n']} frame-tile pairs; drops {r['drops']}", flush=True)
+    if args.soak:
+        n = len(list((ds / "pose").glob("*.txt")))
+        loops = -(-args.soak // n)
+        r = run(ds, template, work, 1, "max", 100000, n, loops=loops)
+        rss = r.pop("rss")
+        t_end = rss[-1][0]
+        quarter = [x for t, x in rss if t > rss[0][0] + 0.1 * (t_end - rss[0][0])]
+        r["rss_after_10pct_mb"] = round(quarter[0], 1) if quarter else None
+        r["rss_last_mb"] = round(rss[-1][1], 1)
+        res["soak"] = r
+        print(f"soak: {r['fused']} frames fused ({loops} loops of {n}), RSS at 10 % of the run {r['rss_after_10pct_mb']} MB, "
+              f"peak {r['peak_rss_mb']} MB, at the end {r['rss_last_mb']} MB, {r['fps']} frames/s", flush=True)
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=1))
+    shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,125 @@
+"""The embedded default (``parkingtwin demo``): the whole service on loopback in one process tree.
+
+A sim dataset; its static twin; zenoh in peer mode on 127.0.0.1; the worker and a watcher in this process; robots as
+subprocesses replaying different parts of the route at the same time; then the whole-floor GLB and the figures.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+import warnings
+from pathlib import Path
+
+import zenoh
+
+from ..params import Params
+from .keys import Keys
+from .session import zenoh_config
+from .watch import Watcher
+from .worker import Worker
+
+__all__ = ["run_demo"]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _dataset(out: Path, preset: str, width: int, height: int, frames: int | None, log) -> Path:
+    from ..sim import generate
+
+    ds = out / "dataset"
+    want = {"preset": preset, "width": width, "height": height}
+    try:
+        have = json.loads((ds / "summary.json").read_text())
+        if all(have.get(k) == v for k, v in want.items()) and (frames is None or have.get("frames") == frames):
+            log(f"dataset: {ds} (kept from an earlier run)")
+            return ds
+    except (OSError, ValueError):
+        pass
+    log(f"rendering the {preset} sim at {width} x {height} into {ds} ...")
+    generate(preset, ds, width=width, height=height, frames=frames, progress=True)
+    return ds
+
+
+def run_demo(out: str | Path, preset: str = "demo", width: int = 320, height: int = 180, frames: int | None = None,
+             robots: int = 2, rate: float = 8.0, params: Params = Params(), quiet: bool = False,
+             on_ready=None) -> dict:
+    """Run the demo; returns its figures. ``on_ready(session, endpoint)`` runs once the worker serves (the dashboard
+    hooks in there)."""
+    from ..tiles.build import build_geometry, export_store
+    from ..tiles.evaluate import evaluate
+    from ..tiles.store import TileStore
+
+    log = (lambda *_: None) if quiet else (lambda s: print(s, file=sys.stderr, flush=True))
+    t0 = time.perf_counter()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    ds = _dataset(out, preset, width, height, frames, log)
+    n = len(list((ds / "pose").glob("*.txt")))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        store, _, _ = build_geometry(ds / "map.osm", out / "twin.zarr", params)
+    store = TileStore.open(out / "twin.zarr", "r+")
+    keys = Keys("demo", "B1")
+    ep = f"tcp/127.0.0.1:{_free_port()}"
+    stop = threading.Event()
+    with zenoh.open(zenoh_config("peer", listen=[ep])) as session:
+        worker = Worker(session, store, keys.site, keys.floor, params=params).start()
+        thread = threading.Thread(target=worker.run, args=(stop,), name="worker", daemon=True)
+        thread.start()
+        watcher = Watcher(session, keys, out / "tiles").start()
+        watching = threading.Event()
+
+        def watch() -> None:
+            while not watching.is_set():
+                watcher.poll(0.5)
+
+        wthread = threading.Thread(target=watch, name="watcher", daemon=True)
+        wthread.start()
+        if on_ready is not None:
+            on_ready(session, ep)
+        log(f"worker serving {keys.base} on {ep}; {robots} robots replaying {n} frames at {rate:g} frames/s each")
+        bounds = [round(k * n / robots) for k in range(robots + 1)]
+        procs = [subprocess.Popen([sys.executable, "-m", "parkingtwin.cli", "robot", str(ds), "--robot", f"robot-{k + 1}",
+                                   "--frames", f"{bounds[k]}:{bounds[k + 1]}", "--rate", f"{rate:g}", "--connect", ep,
+                                   "--json"], stdout=subprocess.PIPE, stderr=None if not quiet else subprocess.DEVNULL,
+                                  text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                 for k in range(robots)]
+        sent = []
+        for p in procs:
+            stdout, _ = p.communicate()
+            if p.returncode != 0:
+                raise RuntimeError(f"robot exited with {p.returncode}")
+            sent.append(json.loads(stdout.strip().splitlines()[-1]))
+        while not worker.queue.empty():  # the frames already received are fused before the worker stops
+            time.sleep(0.1)
+        stop.set()
+        thread.join()
+        worker.close()
+        time.sleep(0.5)
+        watching.set()
+        wthread.join()
+        watcher.poll(0.1)
+        watcher.close()
+        status = worker.status_message()
+    log("assembling the whole floor and evaluating at the held-out views ...")
+    store = TileStore.open(out / "twin.zarr")
+    glb = export_store(store, out / "twin.glb")
+    ev = evaluate(ds, store)
+    result = {"frames_sent": sum(s["frames_sent"] for s in sent), "frames_fused": status["frames_fused"],
+              "drops": sum(status["drops"].values()), "rejects": sum(status["rejects"].values()),
+              "tiles_published": status["tiles_published"], "tiles_on_disk": len(watcher.tiles),
+              "psnr": ev["psnr"], "ssim": ev["ssim"], "completeness": ev["completeness"],
+              "fuse_ms": status["fuse_ms"], "latency_ms": status["latency_ms"], "glb": glb["path"],
+              "tiles_dir": str(out / "tiles"), "dataset": str(ds), "store": str(out / "twin.zarr"),
+              "seconds": round(time.perf_counter() - t0, 1)}
+    return result

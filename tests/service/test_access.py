@@ -1,0 +1,52 @@
+"""Access control under deploy/router.json5: a router (Python session) with user/password authentication; robots may
+only put frames, dashboards may only subscribe to and query tiles, manifest and status."""
+
+import json
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from parkingtwin.service.session import zenoh_config
+from svc_helpers import free_port, start, wait_ready
+
+DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
+USERS = dict(line.split(":", 1) for line in (DEPLOY / "zenoh-users.example.txt").read_text().split())
+
+
+@pytest.fixture(scope="module")
+def router():
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    proc = start("router", "--config", str(DEPLOY / "router.json5"), "--listen", ep, "--users",
+                 str(DEPLOY / "zenoh-users.example.txt"), "--json")
+    wait_ready(proc)
+    yield ep
+    proc.terminate()
+    proc.wait(10)
+
+
+def client(ep: str, user: str | None):
+    return zenoh.open(zenoh_config("client", [ep], user=user, password=USERS.get(user)))
+
+
+def test_only_robots_put_frames_and_only_the_worker_puts_tiles(router):
+    frames, tiles = [], []
+    with client(router, "worker") as w, client(router, "dashboard") as d, client(router, "robot-1") as r:
+        w.declare_subscriber("parkingtwin/demo/B1/frames/*", lambda s: frames.append(s.payload.to_bytes()))
+        d.declare_subscriber("parkingtwin/demo/B1/tiles/*", lambda s: tiles.append(s.payload.to_bytes()))
+        time.sleep(0.5)
+        r.put("parkingtwin/demo/B1/frames/robot-1", b"robot")
+        d.put("parkingtwin/demo/B1/frames/robot-1", b"dashboard")
+        r.put("parkingtwin/demo/B1/tiles/0_0", b"robot")
+        w.put("parkingtwin/demo/B1/tiles/0_0", b"worker")
+        time.sleep(1.0)
+    assert frames == [b"robot"]
+    assert tiles == [b"worker"]
+
+
+def test_sessions_without_credentials_are_refused(router):
+    with pytest.raises(zenoh.ZError):
+        client(router, None)
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(zenoh_config("client", [router], user="robot-1", password="wrong"))
