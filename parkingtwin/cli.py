@@ -185,6 +185,21 @@ def cmd_paper_tables(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_occupancy(args: argparse.Namespace) -> int:
+    from .tiles.occupancy import occupancy_geojson
+    from .tiles.store import TileStore
+
+    g = occupancy_geojson(TileStore.open(args.store))
+    if args.geojson:
+        Path(args.geojson).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.geojson).write_text(json.dumps(g))
+    c = g["counts"]
+    _emit(args, {"counts": c, "changes": g["changes"], "geojson": args.geojson},
+          [f"{len(g['features'])} spaces: {c['occupied']} occupied, {c['free']} free, {c['unknown']} unknown "
+           f"({g['changes']} changes recorded)" + (f"; wrote {args.geojson}" if args.geojson else "")])
+    return 0
+
+
 def _device(name: str) -> str:
     import torch
 
@@ -300,6 +315,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--views", help="also write side-by-side pictures of the first views here")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("occupancy", help="parking-space occupancy of a store (from reconstruct or the live worker)")
+    p.add_argument("store")
+    p.add_argument("--geojson", help="write the spaces with their state as GeoJSON (map coordinates)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_occupancy)
 
     p = sub.add_parser("paper-tables", help="the paper's three tables measured on a sim dataset, paper figures beside")
     p.add_argument("dataset")

@@ -111,8 +111,8 @@ class ServiceParams:
 class OccupancyParams:
     """Parking-space occupancy from the vehicle masks (parkingtwin/occupancy.py)."""
 
-    min_view_share: float = 0.5  # a space counts as observed when this share of its area is in view
-    occupied_share: float = 0.25  # ... and as taken when this share of its viewed area is vehicle
+    min_view_share: float = 0.25  # a space counts as observed when this share of its probes is seen
+    occupied_share: float = 0.5  # ... and as taken when this share of the seen probes is taken
     max_range_m: float = 15.0  # farther views are not trusted to judge a space
     confirm_frames: int = 3  # a change of state needs this many agreeing observations in a row
 

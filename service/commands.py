@@ -44,7 +44,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
     stop = _stop_on_signals()
     with zenoh.open(conf) as session:
         worker = Worker(session, store, args.site, args.floor, args.name, _device(args.device), params, args.mode_colour,
-                        robots, occupancy=_occupancy(session, store, args, params))
+                        robots)
         with worker:
             resumed = sum(1 for e in worker.manifest.values() if e["version"])
             _print(args, {"event": "ready", "worker": args.name, "key": worker.keys.base, "tiles": len(worker.manifest),
@@ -56,14 +56,6 @@ def cmd_worker(args: argparse.Namespace) -> int:
                f"worker {args.name} closed: {worker.stats.fused} frames fused, drops {dict(worker.stats.drops)}, "
                f"rejects {dict(worker.stats.rejects)}")
     return 0
-
-
-def _occupancy(session, store, args, params):
-    try:
-        from .occupancy import OccupancyPublisher
-    except ImportError:
-        return None
-    return OccupancyPublisher(session, store, args.site, args.floor, params.occupancy)
 
 
 def cmd_robot(args: argparse.Namespace) -> int:

@@ -13,7 +13,6 @@ import threading
 import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 import psutil
@@ -29,6 +28,7 @@ from ..tiles.store import TileStore
 from .keys import Keys
 from .messages import (MANIFEST_SCHEMA, STATUS_SCHEMA, FrameLimits, FrameMessage, Rejected, decode_frame, encode_tile,
                        pack)
+from .occupancy import OccupancyPublisher
 
 __all__ = ["Worker", "WorkerStats"]
 
@@ -60,7 +60,7 @@ class Worker:
 
     def __init__(self, session: zenoh.Session, store: TileStore, site: str, floor: str, name: str = "worker",
                  device: str = "cpu", params: Params = Params(), mode: str = "C", robots: set[str] | None = None,
-                 occupancy: Any = None) -> None:
+                 occupancy: bool = True) -> None:
         self.session, self.store, self.name, self.params, self.mode = session, store, name, params, mode
         self.keys = Keys(site, floor)
         sp = params.service
@@ -70,7 +70,7 @@ class Worker:
         self.cache = TileCache(store, sp.cache_mb, device)
         self.fuser = FrameFuser(store, self.cache, params.dynamic, params.weights)
         self.allowed = robots
-        self.occupancy = occupancy
+        self.occupancy = OccupancyPublisher(session, store, site, floor, params.occupancy) if occupancy else None
         self.stats = WorkerStats()
         self.lock = threading.Lock()
         self.session_log = FrameLog()  # frames fused (or found fused) in this run: a repeat is a duplicate
@@ -226,13 +226,13 @@ class Worker:
             return False
         t1 = time.perf_counter()
         out = self.fuser.fuse(msg.robot, msg.seq, msg.rgb, msg.depth, msg.K, msg.T_wc)
-        if self.occupancy is not None:
-            self.occupancy.observe(msg, out)
-        t2 = time.perf_counter()
         self.session_log.add(msg.robot, msg.seq)
         if out["replayed"] and not out["fused"]:
             self._reject("duplicate", f"{key}: frame {msg.robot}#{msg.seq} is in the store already")
             return False
+        if self.occupancy is not None:
+            self.occupancy.observe(msg, out)
+        t2 = time.perf_counter()
         yaw = float(np.degrees(np.arctan2(msg.T_wc[1, 2], msg.T_wc[0, 2])))  # the optical axis on the floor
         with self.lock:
             st = self.stats
@@ -256,6 +256,8 @@ class Worker:
 
     def checkpoint(self) -> list[TileId]:
         """Commit the dirty tiles (fuse thread) and hand them to the bake thread. Returns the tiles committed."""
+        if self.occupancy is not None:
+            self.occupancy.checkpoint()
         if not self.cache.dirty:
             return []
         t0 = time.perf_counter()
@@ -291,8 +293,6 @@ class Worker:
                 self.committed[t] = [(v, times) for v, times in self.committed.get(t, []) if v > got[0]]
                 self.latency.extend(now - r for times in done for r in times)
                 self.stats.tiles_published += 1
-        if self.occupancy is not None:
-            self.occupancy.publish()
         with self.lock:
             self.stats.bakes += 1
             self.stats.bake_s += time.perf_counter() - t0
@@ -394,6 +394,8 @@ class Worker:
             self.bake_cv.notify_all()
         if self.bake_thread.is_alive():
             self.bake_thread.join()
+        if self.occupancy is not None:
+            self.occupancy.close()
         self.publish_status()
         self.cache.close()
         self.store.root.attrs["worker"] = {"name": self.name, "closed": time.time(), "params": to_dict(self.params)}

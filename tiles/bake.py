@@ -24,7 +24,7 @@ from .store import TileStore
 
 __all__ = ["BakedTile", "floor_colours", "bake_tile", "wall_atlas", "baked_scene"]
 
-StateGetter = Callable[[TileId], TileState]
+BandGetter = Callable[[TileId, slice, slice], torch.Tensor]  # (tile, rows, columns) -> (C, h, w) floor sums
 
 
 @dataclass
@@ -51,7 +51,7 @@ def floor_colours(state: TileState, n: int, mode: str = "C") -> tuple[torch.Tens
     return rgb.reshape(n, n, 3), observed.reshape(n, n)
 
 
-def _halo_floor(store: TileStore, tile: TileId, state: TileState, get: StateGetter, mode: str, r: int):
+def _halo_floor(store: TileStore, tile: TileId, state: TileState, band: BandGetter, mode: str, r: int):
     """The tile's floor colours padded by ``r`` texels taken from its neighbours' committed or cached states."""
     n = store.floor_n
     rgb = torch.zeros((n + 2 * r, n + 2 * r, 3), device=state.floor.device)
@@ -67,7 +67,7 @@ def _halo_floor(store: TileStore, tile: TileId, state: TileState, get: StateGett
             xs = slice(0, n) if di == 0 else (slice(n - r, n) if di < 0 else slice(0, r))
             ty = slice(r, r + n) if dj == 0 else (slice(0, r) if dj < 0 else slice(r + n, 2 * r + n))
             tx = slice(r, r + n) if di == 0 else (slice(0, r) if di < 0 else slice(r + n, 2 * r + n))
-            acc = (state if nb == tile else get(nb)).floor.reshape(-1, n, n)[:, ys, xs]
+            acc = state.floor.reshape(-1, n, n)[:, ys, xs] if nb == tile else band(nb, ys, xs)
             c, o = resolve(acc.reshape(acc.shape[0], -1).to(rgb.device), mode)
             h, w = acc.shape[1], acc.shape[2]
             rgb[ty, tx], obs[ty, tx] = c.reshape(h, w, 3), o.reshape(h, w)
@@ -112,10 +112,11 @@ def wall_atlas(samples: TileSamples, rgb: np.ndarray, observed: np.ndarray, pad:
     return atlas, uv
 
 
-def bake_tile(store: TileStore, tile: TileId, state: TileState, get: StateGetter | None = None, mode: str = "C",
+def bake_tile(store: TileStore, tile: TileId, state: TileState, band: BandGetter | None = None, mode: str = "C",
               seams: SeamParams | None = SeamParams()) -> BakedTile:
-    """Colours of one tile; ``get`` returns neighbour states for the seam halo (default: their committed states)."""
-    get = get or (lambda t: store.load_state(t, state.floor.device))
+    """Colours of one tile; ``band`` reads the neighbours' floor sums for the seam halo (default: the bands of
+    their committed states, read from the store)."""
+    get = band or (lambda t, ys, xs: store.load_floor_band(t, ys, xs, state.floor.device))
     n = store.floor_n
     samples = store.samples(tile)
     texel = samples.floor_texel_m

@@ -24,6 +24,7 @@ import shapely
 from ..camera import Intrinsics, pixel_rays
 from ..datasets import IcparkDataset, check_pose
 from ..eval.metrics import psnr, ssim_map, vehicle_residue
+from ..eval.occupancy import occupancy_scores
 from ..geometry import Surface
 from ..seams import SeamParams
 from .bake import bake_tile
@@ -166,7 +167,14 @@ def evaluate(dataset: str | Path, store: TileStore | None = None, mode: str | No
             view = np.concatenate([gt, np.where(use[..., None], aligned, 0)], 1)
             cv2.imwrite(str(Path(out_dir) / f"eval_{p.stem}.png"), view[:, :, ::-1])
     A, B = (np.concatenate(a_all), np.concatenate(b_all)) if a_all else (np.zeros((1, 3)), np.full((1, 3), 255))
-    return {"psnr": round(psnr(A, B), 3), "ssim": round(float(np.mean(ssims)) if ssims else 0.0, 4),
+    occ = {}
+    scene = Path(dataset) / "gt" / "scene.json"
+    if store is not None and scene.exists():
+        spaces, changes = store.read_occupancy()
+        if spaces:
+            history = store.root["occupancy"].attrs.get("history") if "occupancy" in store.root else None
+            occ = occupancy_scores(json.loads(scene.read_text()), spaces, changes, history)
+    return {**occ, "psnr": round(psnr(A, B), 3), "ssim": round(float(np.mean(ssims)) if ssims else 0.0, 4),
             "completeness": round(covered_n / max(valid_n, 1), 4), "mask_iou": rec.get("mask_iou"),
             "vehicle_residue": round(residue / occluded, 4) if occluded else None, "occluded_floor_px": occluded,
             "lpips": None, "vertices": vertices, "faces": faces,

@@ -24,11 +24,14 @@ from ..eval.metrics import mask_scores
 from ..fusion import WeightParams, frame_weights, observation_sums
 from ..geometry import Surface
 from ..geometry.raycast import StaticRaycaster
+from ..occupancy import OccupancyTracker
 from ..params import Params, to_dict
 from .cache import TileCache
 from .store import TileStore
 
-__all__ = ["SampleIndex", "FrameFuser", "MaskStats", "reconstruct"]
+__all__ = ["SampleIndex", "FrameFuser", "MaskStats", "reconstruct", "FRAME_NS"]
+
+FRAME_NS = 33_333_333  # a dataset without time stamps is taken as 30 frames/s
 
 
 class SampleIndex:
@@ -152,7 +155,9 @@ def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind:
     gt_dir = Path(dataset) / "gt" / "mask"
     t0 = time.perf_counter()
     fuse_s, decode_s, pixels = 0.0, 0.0, 0
-    peak = 0.0
+    peak, occ_s = 0.0, 0.0
+    occupancy = OccupancyTracker(store.spaces(), params.occupancy, history=True)
+    occupancy.load(*store.read_occupancy())
     with TileCache(store, cache_mb, device) as cache:
         fuser = FrameFuser(store, cache, params.dynamic, params.weights, blind=blind)
         bar = tqdm(frames or range(len(ds)), desc="fuse", unit="frame", disable=not progress)
@@ -163,6 +168,9 @@ def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind:
             t = time.perf_counter()
             out = fuser.fuse(robot, i, fr.rgb, fr.depth, ds.K, fr.T_wc)
             fuse_s += time.perf_counter() - t
+            t = time.perf_counter()
+            occupancy.observe(ds.K, fr.T_wc, fr.depth, out["model_depth"], out["mask"], i * FRAME_NS, f"{robot}#{i}")
+            occ_s += time.perf_counter() - t
             pixels += out["pixels"]
             gt = gt_dir / f"{ds.names[i]}.png"
             if gt.exists():
@@ -170,13 +178,16 @@ def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind:
             if progress:
                 bar.set_postfix(fps=f"{(bar.n + 1) / max(fuse_s, 1e-9):.1f}", tiles=out["tiles"], refresh=False)
             peak = max(peak, psutil.Process().memory_info().rss / 2**20)
+    store.write_occupancy(occupancy.snapshot(), occupancy.changes)
+    store.root["occupancy"].attrs["history"] = occupancy.history
     n = len(frames or range(len(ds)))
     m = stats.scores()
     result = {"frames": n, "config": config, "blind": blind, "mask_iou": round(m["iou"], 4) if stats.tp + stats.fn else None,
               "mask_precision": round(m["precision"], 4), "mask_recall": round(m["recall"], 4),
               "fuse_fps": round(n / max(fuse_s, 1e-9), 2), "decode_ms": round(1000 * decode_s / max(n, 1), 2),
+              "occupancy_ms": round(1000 * occ_s / max(n, 1), 2), "occupancy": occupancy.counts_by_state(),
               "pixels_per_frame": int(pixels / max(n, 1)), "seconds": round(time.perf_counter() - t0, 2),
-              "peak_rss_mb": round(peak, 1), "params": {k: to_dict(params)[k] for k in ("dynamic", "weights", "fusion")}}
+              "peak_rss_mb": round(peak, 1), "params": {k: to_dict(params)[k] for k in ("dynamic", "weights", "fusion", "occupancy")}}
     store.root.attrs["reconstruct"] = result
     store.attrs["reconstruct"] = result  # the open store's view of its attributes, for an evaluation that follows
     return result

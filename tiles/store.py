@@ -190,6 +190,24 @@ class TileStore:
                 time.sleep(0.01)  # a writer committed twice since we read the version: read again
         raise AssertionError("unreachable")
 
+    def load_floor_band(self, tile: TileId, ys: slice, xs: slice, device: torch.device | str = "cpu",
+                        retries: int = 3) -> torch.Tensor:
+        """(C, h, w) float32 of the committed floor accumulators in rows ``ys`` and columns ``xs`` (zeros when never
+        fused); only the chunks under the band are read (the bake's seam halo)."""
+        n = self.floor_n
+        h, w = len(range(n)[ys]), len(range(n)[xs])
+        for attempt in range(retries):
+            version = int(self.state_info(tile).get("version", 0))
+            if version == 0:
+                return torch.zeros((C, h, w), device=device)
+            try:
+                return torch.from_numpy(self.root[f"state/{tile_key(tile)}/v{version}/floor"][:, ys, xs]).to(device)
+            except (KeyError, FileNotFoundError):
+                if attempt == retries - 1:
+                    raise
+                time.sleep(0.01)
+        raise AssertionError("unreachable")
+
     def commit_state(self, state: TileState) -> int:
         """Write ``state`` as the tile's next version and make it the committed one (atomic). Returns the version."""
         key = tile_key(state.tile)
@@ -270,6 +288,19 @@ class TileStore:
     def plan_geometry(self) -> tuple[list, list]:
         """(space polygons, lane lines and markings) as shapely geometry in world metres."""
         return self._plan_geometry
+
+    # -- occupancy ------------------------------------------------------------------------------------------------
+    def write_occupancy(self, snapshot: dict, changes: list[dict], keep: int = 10000) -> None:
+        """The spaces' occupancy (``parkingtwin.occupancy``) and the newest ``keep`` changes: one atomic write."""
+        self.root.require_group("occupancy").attrs.update({"spaces": snapshot, "changes": changes[-keep:],
+                                                           "written": time.time()})
+
+    def read_occupancy(self) -> tuple[dict, list[dict]]:
+        try:
+            a = self.root["occupancy"].attrs.asdict()
+        except KeyError:
+            return {}, []
+        return a.get("spaces", {}), a.get("changes", [])
 
     # -- baked tiles ------------------------------------------------------------------------------------------
     def baked_version(self, tile: TileId) -> int:

@@ -210,6 +210,7 @@ def place_vehicles(plan: FloorPlan, path: np.ndarray, yaw: np.ndarray, frames: i
                 f = t0 + k
                 if f < frames:
                     v.track[f, :2] = centre + out_dir * sp
+            v.events.append((t0, kind))  # the manoeuvre starts: the space is neither free nor taken until it ends
             if kind == "leaving":
                 v.track[t0 + steps:] = np.nan
                 v.events.append((int(min(t0 + steps, frames - 1)), "left"))

@@ -226,6 +226,9 @@ def test_late_joiner_queries_tiles_and_manifest(live):
     status = json.loads(json.dumps(msgpack.unpackb([r.ok for r in cs.get(KEYS.status("worker"), timeout=5)
                                                     if r.ok][0].payload.to_bytes())))
     assert status["frames_fused"] >= 4 and "late" in status["robots"]
+    occ = msgpack.unpackb([r.ok for r in cs.get(KEYS.occupancy, timeout=5) if r.ok][0].payload.to_bytes())
+    assert occ["kind"] == "snapshot" and set(occ["spaces"]) == {s["id"] for s in worker.store.spaces()}
+    assert sum(occ["counts"].values()) == len(occ["spaces"])
 
 
 def test_reset_publishes_a_tombstone_and_the_watcher_drops_the_tile(live, tmp_path):

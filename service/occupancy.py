@@ -1,0 +1,58 @@
+"""Occupancy in the live service: the worker's tracker, published on change and queryable as a snapshot
+(``parkingtwin/<site>/<floor>/occupancy``), kept in the store at every checkpoint so a restart resumes it."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import zenoh
+
+from ..occupancy import OccupancyTracker
+from ..params import OccupancyParams
+from ..tiles.store import TileStore
+from .keys import Keys
+from .messages import OCCUPANCY_SCHEMA, FrameMessage, pack
+
+__all__ = ["OccupancyPublisher"]
+
+
+class OccupancyPublisher:
+    def __init__(self, session: zenoh.Session, store: TileStore, site: str, floor: str,
+                 params: OccupancyParams = OccupancyParams()) -> None:
+        self.session, self.store, self.keys = session, store, Keys(site, floor)
+        self.tracker = OccupancyTracker(store.spaces(), params)
+        self.tracker.load(*store.read_occupancy())
+        self.lock = threading.Lock()
+        self.queryable = session.declare_queryable(self.keys.occupancy, self._on_query)
+
+    def message(self, kind: str, changes: list[dict] | None = None) -> dict:
+        with self.lock:
+            msg = {"schema": OCCUPANCY_SCHEMA, "site": self.keys.site, "floor": self.keys.floor, "kind": kind,
+                   "counts": self.tracker.counts_by_state(), "stamp_ns": time.time_ns()}
+            if kind == "snapshot":
+                msg["spaces"] = self.tracker.snapshot()
+            else:
+                msg["changes"] = changes or []
+            return msg
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        query.reply(self.keys.occupancy, pack(self.message("snapshot")))
+
+    def observe(self, msg: FrameMessage, fused: dict) -> list[dict]:
+        """Called by the fuse thread with the frame and what :meth:`FrameFuser.fuse` returned."""
+        with self.lock:
+            changes = self.tracker.observe(msg.K, msg.T_wc, msg.depth, fused["model_depth"], fused["mask"],
+                                           msg.stamp_ns, f"{msg.robot}#{msg.seq}")
+        if changes:
+            self.session.put(self.keys.occupancy, pack(self.message("changes", changes)))
+        return changes
+
+    def checkpoint(self) -> None:
+        with self.lock:
+            snapshot, changes = self.tracker.snapshot(), list(self.tracker.changes)
+        self.store.write_occupancy(snapshot, changes)
+
+    def close(self) -> None:
+        self.checkpoint()
+        self.queryable.undeclare()
