@@ -4,8 +4,8 @@
 set -euo pipefail
 cd "$(dirname "$0")"
 
-# Debian packages: Open3D needs libusb and libGL; OpenMP for torch and Open3D.
-SYSTEM_PACKAGES=(libusb-1.0-0 libgl1 libgomp1)
+# Debian packages: Open3D needs libusb and libGL; OpenMP for torch and Open3D; chromium for the dashboard tests.
+SYSTEM_PACKAGES=(libusb-1.0-0 libgl1 libgomp1 chromium)
 if command -v dpkg >/dev/null 2>&1; then
   missing=()
   for p in "${SYSTEM_PACKAGES[@]}"; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done

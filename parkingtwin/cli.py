@@ -216,20 +216,37 @@ def cmd_params(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    """The embedded default: the live service on loopback (sim dataset, two robots, worker, watcher), then the
-    whole-floor GLB and its figures."""
-    from .service.demo import run_demo
+    """The embedded default: the live service on loopback (sim dataset, two robots, worker, watcher, dashboard), then
+    the whole-floor GLB and its figures."""
+    import threading
+
+    from .service.demo import open_dashboard, run_demo
+
+    dash: dict = {}
+
+    def on_ready(session, endpoint: str) -> None:
+        dash.update(open_dashboard(endpoint, args.port))
+        print(f"dashboard: {dash['url']} (open it in a browser to watch the twin grow)", file=sys.stderr, flush=True)
 
     r = run_demo(args.out, args.preset, args.width, args.height, args.frames, args.robots, args.rate, _params(args),
-                 quiet=args.json)
+                 quiet=args.json, on_ready=on_ready)
+    r["dashboard"] = dash.get("url")
     _emit(args, r, [
         f"{r['frames_sent']} frames sent by {args.robots} robots, {r['frames_fused']} fused, {r['drops']} dropped, "
         f"{r['rejects']} rejected; {r['tiles_published']} tile updates published, fusion {r['fuse_ms']:.0f} ms/frame, "
         f"frame-to-tile-update latency p50 {r['latency_ms']['p50']} ms, p95 {r['latency_ms']['p95']} ms",
         f"twin at the held-out views: PSNR {r['psnr']:.2f} dB, SSIM {r['ssim']:.3f}, completeness {r['completeness']:.1%}"
-        f" ({r['seconds']:.0f} s in all)",
+        f"; occupancy {r['occupancy']} ({r['seconds']:.0f} s in all)",
         f"look at: {r['glb']} (whole floor: Blender, Unity, Unreal), {r['tiles_dir']}/ (one GLB per tile), "
         f"{r['dataset']}/contact_sheet.png (the frames)"])
+    if args.stay and dash:
+        print(f"the dashboard keeps serving the final twin at {dash['url']}; Ctrl-C to stop", file=sys.stderr, flush=True)
+        try:
+            threading.Event().wait()
+        except KeyboardInterrupt:
+            pass
+    if dash:
+        dash["close"]()
     return 0
 
 
@@ -345,6 +362,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, help="frames (default: the preset's)")
     p.add_argument("--robots", type=int, default=2, help="robots replaying parts of the route at once (2)")
     p.add_argument("--rate", type=float, default=8.0, help="frames per second per robot (8)")
+    p.add_argument("--port", type=int, default=8080, help="dashboard HTTP port (8080; another free one if taken)")
+    p.add_argument("--stay", action="store_true", help="keep the dashboard serving after the run, until Ctrl-C")
     p.add_argument("--params", help="TOML parameter file")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_demo)

@@ -120,6 +120,29 @@ def cmd_assemble(args: argparse.Namespace) -> int:
             return 0
 
 
+def cmd_dashboard(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from .dashboard import Gateway, serve
+    from .keys import Keys
+    from .session import config_from_args
+
+    stop = _stop_on_signals()
+    with zenoh.open(config_from_args(args)) as session:
+        gw = Gateway(session, Keys(args.site, args.floor)).start()
+        try:
+            httpd = serve(gw, args.host, args.port)
+        except OSError as exc:
+            raise InputError(f"--port {args.port}", f"cannot listen ({exc.strerror})", "pick another --port") from None
+        url = f"http://{args.host}:{httpd.server_address[1]}/"
+        _print(args, {"event": "ready", "url": url, "tiles": len(gw.tiles)},
+               f"dashboard for {gw.keys.base}: {url} ({len(gw.tiles)} tiles so far)")
+        stop.wait()
+        httpd.shutdown()
+        gw.close()
+    return 0
+
+
 def cmd_router(args: argparse.Namespace) -> int:
     """A zenoh router in a Python session (where zenohd is not installed): the deploy config, flags on top."""
     import json as _json
@@ -182,6 +205,16 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true")
     add_zenoh_args(p)
     p.set_defaults(func=cmd_watch)
+
+    p = sub.add_parser("dashboard", help="the fleet dashboard: an HTTP gateway to the live service")
+    p.add_argument("--port", type=int, default=8080, help="HTTP port (8080; 0: any free port)")
+    p.add_argument("--host", default="127.0.0.1", help="HTTP address (127.0.0.1; 0.0.0.0 to share on the network)")
+    _floor_flags(p)
+    p.add_argument("--user", help="zenoh user name (access control)")
+    p.add_argument("--password", help="zenoh password")
+    p.add_argument("--json", action="store_true")
+    add_zenoh_args(p)
+    p.set_defaults(func=cmd_dashboard)
 
     p = sub.add_parser("router", help="a zenoh router (Python session) for hosts without zenohd")
     p.add_argument("--users", help="user:password dictionary file (overrides the config's)")

@@ -24,13 +24,33 @@ from .session import zenoh_config
 from .watch import Watcher
 from .worker import Worker
 
-__all__ = ["run_demo"]
+__all__ = ["run_demo", "open_dashboard"]
 
 
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def open_dashboard(endpoint: str, port: int = 8080, site: str = "demo", floor: str = "B1") -> dict:
+    """A dashboard gateway in its own zenoh session (a client of the service like any other); returns its url and a
+    ``close`` function. Falls back to a free port when ``port`` is taken."""
+    from .dashboard import Gateway, serve
+
+    session = zenoh.open(zenoh_config("peer", [endpoint]))
+    gw = Gateway(session, Keys(site, floor)).start(timeout_s=2.0)
+    try:
+        httpd = serve(gw, "127.0.0.1", port)
+    except OSError:
+        httpd = serve(gw, "127.0.0.1", 0)
+
+    def close() -> None:
+        httpd.shutdown()
+        gw.close()
+        session.close()
+
+    return {"url": f"http://127.0.0.1:{httpd.server_address[1]}/", "close": close, "gateway": gw}
 
 
 def _dataset(out: Path, preset: str, width: int, height: int, frames: int | None, log) -> Path:
@@ -119,6 +139,7 @@ def run_demo(out: str | Path, preset: str = "demo", width: int = 320, height: in
               "drops": sum(status["drops"].values()), "rejects": sum(status["rejects"].values()),
               "tiles_published": status["tiles_published"], "tiles_on_disk": len(watcher.tiles),
               "psnr": ev["psnr"], "ssim": ev["ssim"], "completeness": ev["completeness"],
+              "occupancy": {k: ev.get(k) for k in ("occupancy_accuracy", "occupancy_observed", "occupancy_spaces")},
               "fuse_ms": status["fuse_ms"], "latency_ms": status["latency_ms"], "glb": glb["path"],
               "tiles_dir": str(out / "tiles"), "dataset": str(ds), "store": str(out / "twin.zarr"),
               "seconds": round(time.perf_counter() - t0, 1)}

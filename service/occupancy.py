@@ -23,6 +23,7 @@ class OccupancyPublisher:
         self.session, self.store, self.keys = session, store, Keys(site, floor)
         self.tracker = OccupancyTracker(store.spaces(), params)
         self.tracker.load(*store.read_occupancy())
+        self.polygons = {sp["id"]: [[round(x, 3), round(y, 3)] for x, y in sp["polygon"]] for sp in store.spaces()}
         self.lock = threading.Lock()
         self.queryable = session.declare_queryable(self.keys.occupancy, self._on_query)
 
@@ -32,6 +33,7 @@ class OccupancyPublisher:
                    "counts": self.tracker.counts_by_state(), "stamp_ns": time.time_ns()}
             if kind == "snapshot":
                 msg["spaces"] = self.tracker.snapshot()
+                msg["polygons"] = self.polygons  # world metres, for overlays
             else:
                 msg["changes"] = changes or []
             return msg

@@ -1,0 +1,311 @@
+"""The dashboard gateway: an HTTP server that is a zenoh client of the service.
+
+It keeps the newest update of every tile (from a query at start, then the live updates), the workers' status and the
+occupancy, and serves them to browsers: the page (``service/static``, no CDN: it works offline), ``/api/manifest``,
+``/api/tiles/<i>_<j>.glb`` and ``.png`` (a top-down image), ``/api/occupancy``, ``/api/floor.glb`` (the whole floor
+assembled from the tile GLBs), and ``/api/events``, a server-sent-event stream of tile updates, status (with the
+robots' poses) and occupancy changes. A tile asked for before it exists is a 404 with a JSON reason.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import queue
+import re
+import threading
+from http import HTTPStatus
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+
+import cv2
+import msgpack
+import numpy as np
+import trimesh
+import zenoh
+
+from .keys import Keys
+from .messages import Rejected, decode_tile
+
+__all__ = ["Gateway", "serve", "glb_topdown"]
+
+STATIC = Path(__file__).resolve().parent / "static"
+_TILE = re.compile(r"^/api/tiles/(-?\d{1,6}_-?\d{1,6})\.(glb|png)$")
+_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8", ".css": "text/css"}
+
+
+def glb_topdown(glb: bytes, bounds: list[float], size: int = 256) -> bytes:
+    """A tile seen from above as PNG: its floor texture where there is floor, structure dark, outside black."""
+    scene = trimesh.load(io.BytesIO(glb), file_type="glb")
+    x0, y0, x1, y1 = bounds
+    img = np.zeros((size, size, 3), np.uint8)
+
+    def px(v: np.ndarray) -> np.ndarray:  # glTF y-up (x, z, -y) -> image pixels, row 0 at max y
+        return np.column_stack([(v[:, 0] - x0) / (x1 - x0) * size, (y1 - (-v[:, 2])) / (y1 - y0) * size]) * 16
+
+    for name, g in scene.geometry.items():
+        tris = [t.round().astype(np.int32) for t in px(g.vertices)[g.faces]]
+        if name.endswith("_floor"):
+            tex = np.asarray(g.visual.material.baseColorTexture.convert("RGB").resize((size, size)))
+            mask = np.zeros((size, size), np.uint8)
+            cv2.fillPoly(mask, tris, 255, cv2.LINE_8, 4)
+            img[mask > 0] = tex[mask > 0]
+        elif name.endswith("_structure"):  # the tops of walls and columns; not the slab under the floor
+            top = g.vertices[g.faces][:, :, 1].min(1) > 0.5
+            cv2.fillPoly(img, [t for t, k in zip(tris, top) if k], (70, 70, 80), cv2.LINE_8, 4)
+    ok, png = cv2.imencode(".png", img[:, :, ::-1])
+    return png.tobytes()
+
+
+class Gateway:
+    """The zenoh side: the newest tile updates, status, occupancy; fans events out to SSE clients."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, max_clients: int = 64) -> None:
+        self.session, self.keys = session, keys
+        self.lock = threading.Lock()
+        self.tiles: dict[str, dict] = {}
+        self.pngs: dict[str, tuple[int, bytes]] = {}
+        self.status: dict[str, dict] = {}
+        self.manifest: dict = {}
+        self.occupancy: dict = {}
+        self.clients: list[queue.Queue] = []
+        self.max_clients = max_clients
+        self.rejects = 0
+        self._subs: list = []
+
+    def start(self, timeout_s: float = 5.0) -> "Gateway":
+        s, k = self.session, self.keys
+        self._subs = [s.declare_subscriber(k.tile("*"), self._on_tile),
+                      s.declare_subscriber(k.status("*"), self._on_status),
+                      s.declare_subscriber(k.occupancy, self._on_occupancy)]
+        for r in s.get(k.tile("*"), timeout=timeout_s):
+            if r.ok is not None:
+                self._on_tile(r.ok)
+        self.refresh(timeout_s)
+        return self
+
+    def refresh(self, timeout_s: float = 5.0) -> None:
+        """Ask the workers for the manifest, the occupancy snapshot and their status (late joiner)."""
+        for key, handle in ((self.keys.manifest, self._set_manifest), (self.keys.occupancy, self._set_occupancy),
+                            (self.keys.status("*"), self._on_status)):
+            for r in self.session.get(key, timeout=timeout_s):
+                if r.ok is not None:
+                    handle(r.ok)
+
+    def _unpack(self, sample: zenoh.Sample) -> dict | None:
+        try:
+            obj = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
+            return obj if isinstance(obj, dict) else None
+        except Exception:  # a peer's garbage must not reach the browsers
+            self.rejects += 1
+            return None
+
+    def _set_manifest(self, sample: zenoh.Sample) -> None:
+        m = self._unpack(sample)
+        if m and isinstance(m.get("tiles"), dict):
+            with self.lock:
+                self.manifest = m
+
+    def _set_occupancy(self, sample: zenoh.Sample) -> None:
+        m = self._unpack(sample)
+        if m and m.get("kind") == "snapshot":
+            with self.lock:
+                self.occupancy = m
+
+    def _on_tile(self, sample: zenoh.Sample) -> None:
+        try:
+            u = decode_tile(sample.payload.to_bytes(), str(sample.key_expr))
+        except Rejected:
+            self.rejects += 1
+            return
+        key = u["tile"]
+        if not re.fullmatch(r"-?\d{1,6}_-?\d{1,6}", key):
+            self.rejects += 1
+            return
+        with self.lock:
+            if u["removed"]:
+                self.tiles.pop(key, None)
+            elif u["version"] >= self.tiles.get(key, {}).get("version", 0):
+                self.tiles[key] = u
+            else:
+                return
+        self.broadcast("tile", {"tile": key, "version": u["version"], "frames": u.get("frames", 0),
+                                "bounds": u.get("bounds"), "removed": u["removed"]})
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        m = self._unpack(sample)
+        if m and isinstance(m.get("worker"), str):
+            with self.lock:
+                self.status[m["worker"]] = m
+            self.broadcast("status", m)
+
+    def _on_occupancy(self, sample: zenoh.Sample) -> None:
+        m = self._unpack(sample)
+        if not m or m.get("kind") != "changes":
+            return
+        with self.lock:
+            spaces = self.occupancy.get("spaces")
+            for c in m.get("changes", []):
+                if spaces is not None and c.get("space") in spaces:
+                    spaces[c["space"]].update(state=c.get("to"), last_change_ns=c.get("stamp_ns"))
+            if self.occupancy:
+                self.occupancy["counts"] = m.get("counts", self.occupancy.get("counts"))
+        self.broadcast("occupancy", {"changes": m.get("changes", []), "counts": m.get("counts")})
+
+    # -- browsers ------------------------------------------------------------------------------------------------
+    def broadcast(self, event: str, data: dict) -> None:
+        text = f"event: {event}\ndata: {json.dumps(data, default=str)}\n\n".encode()
+        with self.lock:
+            clients = list(self.clients)
+        for q in clients:
+            try:
+                q.put_nowait(text)
+            except queue.Full:  # a client that does not read is cut off, not waited for
+                self.drop_client(q)
+
+    def add_client(self) -> queue.Queue | None:
+        with self.lock:
+            if len(self.clients) >= self.max_clients:
+                return None
+            q: queue.Queue = queue.Queue(maxsize=256)
+            self.clients.append(q)
+            return q
+
+    def drop_client(self, q: queue.Queue) -> None:
+        with self.lock:
+            if q in self.clients:
+                self.clients.remove(q)
+
+    def manifest_json(self) -> dict:
+        with self.lock:
+            m = dict(self.manifest)
+            tiles = {k: dict(v) for k, v in m.get("tiles", {}).items()}
+            for k, u in self.tiles.items():
+                tiles.setdefault(k, {"bounds": u.get("bounds")}).update(baked=u["version"], frames=u.get("frames", 0))
+            workers = {w: {x: s.get(x) for x in ("fps", "frames_fused", "queue", "drops", "rejects")}
+                       for w, s in self.status.items()}
+        return {"site": self.keys.site, "floor": self.keys.floor, "grid": m.get("grid"), "tiles": tiles,
+                "live": sorted(self.tiles), "workers": workers}
+
+    def tile_glb(self, key: str) -> bytes | None:
+        with self.lock:
+            u = self.tiles.get(key)
+        return u["glb"] if u else None
+
+    def tile_png(self, key: str) -> bytes | None:
+        with self.lock:
+            u = self.tiles.get(key)
+            cached = self.pngs.get(key)
+        if u is None:
+            return None
+        if cached and cached[0] == u["version"]:
+            return cached[1]
+        png = glb_topdown(u["glb"], u["bounds"])
+        with self.lock:
+            self.pngs[key] = (u["version"], png)
+        return png
+
+    def floor_glb(self) -> bytes | None:
+        """All live tiles in one GLB (each tile's nodes as they are; tiles share world coordinates)."""
+        with self.lock:
+            glbs = [u["glb"] for _, u in sorted(self.tiles.items())]
+        if not glbs:
+            return None
+        scene = trimesh.Scene()
+        for b in glbs:
+            scene.add_geometry(trimesh.load(io.BytesIO(b), file_type="glb"))
+        return scene.export(file_type="glb")
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        self._subs = []
+
+
+def _handler(gw: Gateway):
+    class Handler(BaseHTTPRequestHandler):
+        server_version = "parkingtwin-dashboard"
+
+        def log_message(self, *args) -> None:  # quiet: the terminal shows the demo's progress
+            pass
+
+        def _send(self, code: int, body: bytes, ctype: str, cache: bool = False) -> None:
+            self.send_response(code)
+            self.send_header("Content-Type", ctype)
+            self.send_header("Content-Length", str(len(body)))
+            self.send_header("Cache-Control", "max-age=3600" if cache else "no-store")
+            self.end_headers()
+            self.wfile.write(body)
+
+        def _json(self, obj: dict, code: int = 200) -> None:
+            self._send(code, json.dumps(obj).encode(), "application/json")
+
+        def do_GET(self) -> None:  # noqa: N802 (http.server's name)
+            path = self.path.split("?", 1)[0]
+            try:
+                if path in ("/", "/index.html", "/app.js", "/style.css"):
+                    f = STATIC / ("index.html" if path == "/" else path.lstrip("/"))
+                    return self._send(200, f.read_bytes(), _TYPES[f.suffix])
+                if path == "/api/manifest":
+                    return self._json(gw.manifest_json())
+                if path == "/api/occupancy":
+                    with gw.lock:
+                        occ = gw.occupancy
+                    if not occ:  # not an error: no worker has published occupancy yet
+                        return self._send(204, b"", "application/json")
+                    return self._json(occ)
+                if path == "/api/floor.glb":
+                    body = gw.floor_glb()
+                    if body is None:
+                        return self._json({"error": "no tile has been published yet"}, 404)
+                    self.send_response(200)
+                    self.send_header("Content-Disposition", f'attachment; filename="{gw.keys.site}-{gw.keys.floor}.glb"')
+                    self.send_header("Content-Type", "model/gltf-binary")
+                    self.send_header("Content-Length", str(len(body)))
+                    self.end_headers()
+                    self.wfile.write(body)
+                    return None
+                if path == "/api/events":
+                    return self._events()
+                m = _TILE.match(path)
+                if m:
+                    key, kind = m.groups()
+                    body = gw.tile_glb(key) if kind == "glb" else gw.tile_png(key)
+                    if body is None:
+                        return self._json({"error": "no such tile, or not baked yet", "tile": key}, 404)
+                    return self._send(200, body, "model/gltf-binary" if kind == "glb" else "image/png")
+                return self._json({"error": "not found", "path": path[:200]}, 404)
+            except (BrokenPipeError, ConnectionResetError):
+                return None
+
+        def _events(self) -> None:
+            q = gw.add_client()
+            if q is None:
+                return self._json({"error": "too many event streams"}, HTTPStatus.SERVICE_UNAVAILABLE)
+            try:
+                self.send_response(200)
+                self.send_header("Content-Type", "text/event-stream")
+                self.send_header("Cache-Control", "no-store")
+                self.end_headers()
+                self.wfile.write(b"retry: 1000\n\n")
+                self.wfile.flush()
+                while True:
+                    try:
+                        self.wfile.write(q.get(timeout=10))
+                    except queue.Empty:
+                        self.wfile.write(b": keep-alive\n\n")  # also finds clients that went away
+                    self.wfile.flush()
+            except (BrokenPipeError, ConnectionResetError, OSError):
+                pass
+            finally:
+                gw.drop_client(q)
+
+    return Handler
+
+
+def serve(gw: Gateway, host: str = "127.0.0.1", port: int = 8080) -> ThreadingHTTPServer:
+    """Start the HTTP server in a daemon thread; returns it (``shutdown()`` to stop)."""
+    httpd = ThreadingHTTPServer((host, port), _handler(gw))
+    httpd.daemon_threads = True
+    threading.Thread(target=httpd.serve_forever, name="dashboard", daemon=True).start()
+    return httpd

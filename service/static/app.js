@@ -1,0 +1,161 @@
+// ParkingTwin dashboard: a top-down view of the floor built from the tiles' images, redrawn as tile updates arrive;
+// robots and their trails, worker status, parking-space occupancy. Everything comes from this page's own server.
+"use strict";
+const state = { grid: null, tiles: {}, images: {}, fresh: {}, robots: {}, occupancy: null, redraws: {}, updates: 0 };
+window.dashboard = state;  // for tests and for the curious
+const canvas = document.getElementById("map");
+const ctx = canvas.getContext("2d");
+
+function extent() {
+  const g = state.grid;
+  if (g) return [0, 0, g.ni * g.size_m, g.nj * g.size_m];
+  const b = Object.values(state.tiles).map(t => t.bounds).filter(Boolean);
+  if (!b.length) return [0, 0, 16, 16];
+  return [Math.min(...b.map(x => x[0])), Math.min(...b.map(x => x[1])), Math.max(...b.map(x => x[2])), Math.max(...b.map(x => x[3]))];
+}
+
+function view() {  // world metres -> canvas pixels, y up
+  const [x0, y0, x1, y1] = extent();
+  const pad = 20, s = Math.min((canvas.width - 2 * pad) / (x1 - x0), (canvas.height - 2 * pad) / (y1 - y0));
+  return { s, px: x => pad + (x - x0) * s, py: y => canvas.height - pad - (y - y0) * s };
+}
+
+function draw() {
+  const v = view(), now = performance.now();
+  ctx.fillStyle = "#0d0e11";
+  ctx.fillRect(0, 0, canvas.width, canvas.height);
+  for (const [key, t] of Object.entries(state.tiles)) {
+    if (!t.bounds) continue;
+    const [x0, y0, x1, y1] = t.bounds, w = (x1 - x0) * v.s, h = (y1 - y0) * v.s;
+    const img = state.images[key];
+    if (img && img.complete && img.naturalWidth) ctx.drawImage(img, v.px(x0), v.py(y1), w, h);
+    else { ctx.fillStyle = "#1d2026"; ctx.fillRect(v.px(x0), v.py(y1), w, h); }
+    const fresh = now - (state.fresh[key] || -1e9) < 2500;
+    ctx.strokeStyle = fresh ? "#4aa3ff" : "rgba(255,255,255,.15)";
+    ctx.lineWidth = fresh ? 3 : 1;
+    ctx.strokeRect(v.px(x0) + 0.5, v.py(y1) + 0.5, w - 1, h - 1);
+    if (t.version) {
+      ctx.fillStyle = "rgba(0,0,0,.55)";
+      ctx.fillRect(v.px(x0) + 2, v.py(y1) + 2, 64, 16);
+      ctx.fillStyle = fresh ? "#8cc8ff" : "#ddd";
+      ctx.font = "11px system-ui";
+      ctx.fillText(`${key} v${t.version}`, v.px(x0) + 5, v.py(y1) + 14);
+    }
+  }
+  const occ = state.occupancy;
+  if (occ && occ.polygons) {
+    for (const [id, ring] of Object.entries(occ.polygons)) {
+      const st = (occ.spaces[id] || {}).state || "unknown";
+      ctx.fillStyle = st === "occupied" ? "rgba(230,70,60,.45)" : st === "free" ? "rgba(60,200,90,.35)" : "rgba(150,150,150,.18)";
+      ctx.beginPath();
+      ring.forEach(([x, y], i) => (i ? ctx.lineTo(v.px(x), v.py(y)) : ctx.moveTo(v.px(x), v.py(y))));
+      ctx.closePath();
+      ctx.fill();
+    }
+  }
+  for (const [id, r] of Object.entries(state.robots)) {
+    ctx.strokeStyle = "rgba(255,210,63,.7)";
+    ctx.lineWidth = 2;
+    ctx.beginPath();
+    r.trail.forEach(([x, y], i) => (i ? ctx.lineTo(v.px(x), v.py(y)) : ctx.moveTo(v.px(x), v.py(y))));
+    ctx.stroke();
+    const x = v.px(r.x), y = v.py(r.y), a = (r.yaw_deg || 0) * Math.PI / 180;
+    ctx.fillStyle = "#ffd23f";
+    ctx.beginPath(); ctx.arc(x, y, 6, 0, 2 * Math.PI); ctx.fill();
+    ctx.beginPath(); ctx.moveTo(x, y); ctx.lineTo(x + 16 * Math.cos(a), y - 16 * Math.sin(a)); ctx.stroke();
+    ctx.fillStyle = "#fff"; ctx.font = "12px system-ui"; ctx.fillText(id, x + 8, y - 8);
+  }
+}
+
+function loadImage(key, version) {
+  const img = new Image();
+  img.onload = () => { state.redraws[key] = (state.redraws[key] || 0) + 1; draw(); };
+  img.src = `/api/tiles/${key}.png?v=${version}`;
+  state.images[key] = img;
+}
+
+function renderTable() {
+  const keys = Object.keys(state.tiles).filter(k => state.tiles[k].version).sort();
+  document.getElementById("tiles-count").textContent = `${keys.length} tiles`;
+  const now = performance.now();
+  document.getElementById("tile-list").innerHTML = keys.map(k => {
+    const t = state.tiles[k], fresh = now - (state.fresh[k] || -1e9) < 2500 ? "fresh" : "";
+    return `<tr class="${fresh}" data-tile="${k}"><td>${k}</td><td>${t.version}</td><td>${t.frames || 0}</td></tr>`;
+  }).join("");
+}
+
+function renderStatus(s) {
+  const drops = Object.values(s.drops || {}).reduce((a, b) => a + b, 0);
+  const rejects = Object.values(s.rejects || {}).reduce((a, b) => a + b, 0);
+  const lat = s.latency_ms && s.latency_ms.p50 != null ? `${(s.latency_ms.p50 / 1000).toFixed(1)} s` : "–";
+  document.getElementById("status").innerHTML = [
+    `<span class="chip">${s.worker}: ${s.fps.toFixed(1)} frames/s</span>`,
+    `<span class="chip">${s.frames_fused} fused</span>`,
+    `<span class="chip">queue ${s.queue}/${s.queue_max}</span>`,
+    `<span class="chip ${drops ? "bad" : ""}">drops ${drops}</span>`,
+    `<span class="chip ${rejects ? "bad" : ""}" title="${(s.last_reject || "").replace(/"/g, "'")}">rejects ${rejects}</span>`,
+    `<span class="chip">update latency p50 ${lat}</span>`,
+  ].join("");
+  for (const [id, r] of Object.entries(s.robots || {})) {
+    const rob = state.robots[id] || (state.robots[id] = { trail: [] });
+    Object.assign(rob, r);
+    const last = rob.trail[rob.trail.length - 1];
+    if (!last || Math.hypot(last[0] - r.x, last[1] - r.y) > 0.2) rob.trail.push([r.x, r.y]);
+    if (rob.trail.length > 2000) rob.trail.shift();
+  }
+}
+
+function renderOccupancy() {
+  const c = state.occupancy && state.occupancy.counts;
+  if (c) document.getElementById("occupancy-counts").textContent =
+    `occupancy: ${c.occupied} occupied, ${c.free} free, ${c.unknown} unknown`;
+}
+
+function note(text) {
+  const li = document.createElement("li");
+  li.textContent = `${new Date().toLocaleTimeString()} ${text}`;
+  const ol = document.getElementById("updates");
+  ol.prepend(li);
+  while (ol.children.length > 30) ol.lastChild.remove();
+}
+
+async function start() {
+  const m = await (await fetch("/api/manifest")).json();
+  document.getElementById("where").textContent = `${m.site} / ${m.floor}`;
+  state.grid = m.grid;
+  for (const [k, t] of Object.entries(m.tiles)) {
+    state.tiles[k] = { bounds: t.bounds, version: t.baked || 0, frames: t.frames || 0 };
+    if (t.baked) loadImage(k, t.baked);
+  }
+  const occ = await fetch("/api/occupancy");
+  if (occ.status === 200) { state.occupancy = await occ.json(); renderOccupancy(); }
+  renderTable();
+  draw();
+  const es = new EventSource("/api/events");
+  es.addEventListener("tile", e => {
+    const u = JSON.parse(e.data);
+    state.updates += 1;
+    if (u.removed) { delete state.images[u.tile]; state.tiles[u.tile] = { bounds: u.bounds, version: 0 }; note(`${u.tile} removed`); }
+    else {
+      state.tiles[u.tile] = { bounds: u.bounds, version: u.version, frames: u.frames };
+      state.fresh[u.tile] = performance.now();
+      loadImage(u.tile, u.version);
+      note(`${u.tile} v${u.version} (${u.frames} frames)`);
+    }
+    renderTable();
+  });
+  es.addEventListener("status", e => { renderStatus(JSON.parse(e.data)); draw(); });
+  es.addEventListener("occupancy", e => {
+    const m = JSON.parse(e.data);
+    if (state.occupancy) for (const c of m.changes) {
+      if (state.occupancy.spaces[c.space]) state.occupancy.spaces[c.space].state = c.to;
+      note(`space ${c.space}: ${c.to}`);
+    }
+    if (state.occupancy && m.counts) state.occupancy.counts = m.counts;
+    renderOccupancy();
+    draw();
+  });
+  setInterval(() => { renderTable(); draw(); }, 1000);  // fade the "just updated" marks
+}
+
+start().catch(err => { document.getElementById("status").textContent = `cannot reach the gateway: ${err}`; });

@@ -1,0 +1,155 @@
+"""The dashboard: the gateway (a `parkingtwin dashboard` process, a zenoh client of an in-process worker) over HTTP,
+and the page in a real headless Chromium (Debian's, driven by Playwright)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import socket
+import threading
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from parkingtwin.datasets import IcparkDataset
+from parkingtwin.params import Params, ServiceParams
+from parkingtwin.service.keys import Keys
+from parkingtwin.service.messages import encode_frame
+from parkingtwin.service.session import zenoh_config
+from parkingtwin.service.worker import Worker
+from parkingtwin.tiles.store import TileStore
+from svc_helpers import free_port, start, wait_ready
+
+KEYS = Keys("demo", "B1")
+ARTEFACTS = Path(__file__).resolve().parents[2] / "out" / "test-artifacts"
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+class Feed:
+    """Frames of the tiny dataset put on the worker's frame key, as a robot would."""
+
+    def __init__(self, session: zenoh.Session, worker: Worker, ds_path: Path) -> None:
+        self.session, self.worker, self.ds = session, worker, IcparkDataset(ds_path)
+
+    def send(self, frames: range, robot: str = "r1") -> None:
+        r0 = self.worker.stats.received
+        for i in frames:
+            f = self.ds.frame(i)
+            self.session.put(KEYS.frames(robot), encode_frame("demo", "B1", robot, i, f.T_wc, self.ds.K, f.rgb,
+                                                              (f.depth * 1000).astype(np.uint16)),
+                             congestion_control=zenoh.CongestionControl.BLOCK)
+        end = time.monotonic() + 60
+        while time.monotonic() < end and (self.worker.stats.received < r0 + len(frames) or not self.worker.queue.empty()
+                                          or self.worker.cache.dirty or self.worker.pending):
+            time.sleep(0.1)
+        assert self.worker.wait_baked(60)
+
+
+@pytest.fixture(scope="module")
+def service(_tiny_store, tiny_ds, tmp_path_factory):
+    path = tmp_path_factory.mktemp("dash") / "twin.zarr"
+    shutil.copytree(_tiny_store, path)
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    params = Params(service=ServiceParams(bake_every_s=0.3, status_every_s=0.3))
+    stop = threading.Event()
+    with zenoh.open(zenoh_config("peer", listen=[ep])) as ws, zenoh.open(zenoh_config("peer", [ep])) as cs:
+        worker = Worker(ws, TileStore.open(path, "r+"), "demo", "B1", params=params).start()
+        thread = threading.Thread(target=worker.run, args=(stop,), daemon=True)
+        thread.start()
+        feed = Feed(cs, worker, tiny_ds)
+        feed.send(range(0, 12))
+        gateway = start("dashboard", "--port", "0", "--connect", ep, "--json")
+        url = wait_ready(gateway)["url"]
+        yield url, worker, feed
+        gateway.terminate()
+        gateway.wait(10)
+        stop.set()
+        thread.join(30)
+        worker.close()
+
+
+def get(url: str) -> tuple[int, bytes, str]:
+    try:
+        with urllib.request.urlopen(url, timeout=20) as r:
+            return r.status, r.read(), r.headers.get("Content-Type", "")
+    except urllib.error.HTTPError as e:
+        return e.code, e.read(), e.headers.get("Content-Type", "")
+
+
+def baked(worker: Worker) -> dict[str, int]:
+    return {k: e["baked"] for k, e in worker.manifest.items() if e["baked"]}
+
+
+def test_gateway_serves_tiles_and_clear_404s(service):
+    url, worker, _ = service
+    code, body, _ = get(url + "api/manifest")
+    m = json.loads(body)
+    assert code == 200 and set(m["live"]) == set(baked(worker)) and m["grid"]["size_m"] == 16.0
+    key = sorted(baked(worker))[0]
+    code, body, ctype = get(url + f"api/tiles/{key}.glb")
+    assert code == 200 and body[:4] == b"glTF" and ctype == "model/gltf-binary"
+    code, body, ctype = get(url + f"api/tiles/{key}.png")
+    assert code == 200 and body[:8] == b"\x89PNG\r\n\x1a\n"
+    for missing in ("api/tiles/40_40.glb", "api/tiles/40_40.png", "api/tiles/../../etc.glb", "api/nothing"):
+        code, body, ctype = get(url + missing)
+        assert code == 404 and ctype == "application/json" and "error" in json.loads(body), missing
+    code, body, _ = get(url + "api/floor.glb")
+    assert code == 200 and body[:4] == b"glTF"
+    code, body, _ = get(url + "api/occupancy")
+    assert code == 200 and json.loads(body)["kind"] == "snapshot"
+
+
+def test_gateway_survives_clients_that_leave_mid_stream(service):
+    url, _, feed = service
+    host, port = url.split("//")[1].rstrip("/").split(":")
+    for _ in range(5):  # event streams dropped after a few bytes, while updates are being pushed
+        s = socket.create_connection((host, int(port)), timeout=10)
+        s.sendall(b"GET /api/events HTTP/1.1\r\nHost: x\r\n\r\n")
+        assert b"text/event-stream" in s.recv(4096)
+        s.close()
+    feed.send(range(12, 15))
+    code, body, _ = get(url + "api/manifest")
+    assert code == 200 and json.loads(body)["live"]
+
+
+def test_page_in_chromium_shows_tiles_and_redraws_an_update(service):
+    from playwright.sync_api import sync_playwright
+
+    assert CHROMIUM, "Debian's chromium is needed (./install.sh installs it)"
+    url, worker, feed = service
+    errors = []
+    ARTEFACTS.mkdir(parents=True, exist_ok=True)
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox", "--disable-gpu"])
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(url)
+        n = len(baked(worker))
+        page.wait_for_function(f"document.getElementById('tiles-count').textContent === '{n} tiles'", timeout=20000)
+        page.wait_for_function("Object.keys(window.dashboard.redraws).length > 0", timeout=20000)
+        assert page.locator("#tile-list tr").count() == n
+        # push a tile update while the page is open: more frames, a new version of the tiles they see
+        before = baked(worker)
+        redraws = page.evaluate("({...window.dashboard.redraws})")
+        feed.send(range(15, 22), robot="r2")
+        changed = {k: v for k, v in baked(worker).items() if v > before.get(k, 0)}
+        assert changed
+        key, version = sorted(changed.items())[0]
+        page.wait_for_function(f"(window.dashboard.tiles['{key}'] || {{}}).version === {version}", timeout=20000)
+        page.wait_for_function(f"(window.dashboard.redraws['{key}'] || 0) > {redraws.get(key, 0)}", timeout=20000)
+        assert page.locator(f"#tile-list tr[data-tile='{key}'] td").nth(1).inner_text() == str(version)
+        page.wait_for_function("Object.keys(window.dashboard.robots).length > 0", timeout=20000)
+        shot = ARTEFACTS / "dashboard.png"
+        page.screenshot(path=str(shot))
+        browser.close()
+    assert errors == []
+    import cv2
+
+    img = cv2.imread(str(shot))
+    assert img is not None and img.std() > 20 and len(np.unique(img.reshape(-1, 3), axis=0)) > 200
