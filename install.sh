@@ -9,6 +9,7 @@ SYSTEM_PACKAGES=(libusb-1.0-0 libgl1 libgomp1 chromium)
 if command -v dpkg >/dev/null 2>&1; then
   missing=()
   for p in "${SYSTEM_PACKAGES[@]}"; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done
+  command -v npm >/dev/null 2>&1 || missing+=(npm)  # three.js for the dashboard's 3D view (any npm will do)
   if [ ${#missing[@]} -gt 0 ]; then
     sudo=""; [ "$(id -u)" -ne 0 ] && sudo="sudo"
     echo "install.sh: installing system packages: ${missing[*]}"
@@ -27,4 +28,11 @@ PY="${PYTHON:-python3}"
 # torch first, pinned: a plain "torch" requirement would let pip pull a multi-GB CUDA build.
 .venv/bin/python -c "import torch" 2>/dev/null || .venv/bin/pip install --quiet "torch==2.13.0" 2> >(grep -v "is ignored: it is neither" >&2)
 .venv/bin/pip install --quiet -e ".[test]" 2> >(grep -v "is ignored: it is neither" >&2)
+# three.js for the dashboard's 3D view, from the npm registry into the venv (the page loads nothing from a CDN)
+if command -v npm >/dev/null 2>&1; then
+  [ -f .venv/share/parkingtwin-web/node_modules/three/build/three.module.js ] || \
+    npm install --silent --no-audit --no-fund --prefix .venv/share/parkingtwin-web three@0.187.0 >/dev/null
+else
+  echo "install.sh: npm not found: the dashboard will have no 3D view (apt-get install npm, then run this again)" >&2
+fi
 echo "install.sh: ready. Run: .venv/bin/parkingtwin demo    Tests: .venv/bin/python -m pytest"

@@ -11,8 +11,10 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import queue
 import re
+import sys
 import threading
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -30,6 +32,24 @@ from .messages import Rejected, decode_tile
 __all__ = ["Gateway", "serve", "glb_topdown"]
 
 STATIC = Path(__file__).resolve().parent / "static"
+_IMPORTS = ('<script type="importmap">{"imports": {"three": "/vendor/three/build/three.module.js", '
+            '"three/addons/": "/vendor/three/examples/jsm/"}}</script>\n<script type="module" src="/view3d.js"></script>')
+
+
+def three_dir() -> Path | None:
+    """three.js as install.sh puts it (npm, into .venv/share/parkingtwin-web), or under $PARKINGTWIN_WEB."""
+    for base in (os.environ.get("PARKINGTWIN_WEB"), str(Path(sys.prefix) / "share" / "parkingtwin-web")):
+        if base and (Path(base) / "node_modules" / "three" / "build" / "three.module.js").exists():
+            return (Path(base) / "node_modules" / "three").resolve()
+    return None
+
+
+def index_html() -> bytes:
+    """The page, with the 3D view when three.js is installed (else a note saying how to get it)."""
+    html = (STATIC / "index.html").read_text()
+    if three_dir() is not None:
+        return html.replace("<!-- VIEW3D -->", _IMPORTS).encode()
+    return html.replace("<!-- 3D -->", "3D view: install three.js with ./install.sh (needs npm)").encode()
 _TILE = re.compile(r"^/api/tiles/(-?\d{1,6}_-?\d{1,6})\.(glb|png)$")
 _TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8", ".css": "text/css"}
 
@@ -243,9 +263,13 @@ def _handler(gw: Gateway):
         def do_GET(self) -> None:  # noqa: N802 (http.server's name)
             path = self.path.split("?", 1)[0]
             try:
-                if path in ("/", "/index.html", "/app.js", "/style.css"):
-                    f = STATIC / ("index.html" if path == "/" else path.lstrip("/"))
+                if path in ("/", "/index.html"):
+                    return self._send(200, index_html(), _TYPES[".html"])
+                if path in ("/app.js", "/style.css", "/view3d.js"):
+                    f = STATIC / path.lstrip("/")
                     return self._send(200, f.read_bytes(), _TYPES[f.suffix])
+                if path.startswith("/vendor/three/"):
+                    return self._vendor(path[len("/vendor/three/"):])
                 if path == "/api/manifest":
                     return self._json(gw.manifest_json())
                 if path == "/api/occupancy":
@@ -277,6 +301,13 @@ def _handler(gw: Gateway):
                 return self._json({"error": "not found", "path": path[:200]}, 404)
             except (BrokenPipeError, ConnectionResetError):
                 return None
+
+        def _vendor(self, rel: str) -> None:
+            root = three_dir()
+            f = (root / rel).resolve() if root else None
+            if f is None or not f.is_file() or f.suffix != ".js" or root not in f.parents:
+                return self._json({"error": "not found", "path": rel[:200]}, 404)
+            return self._send(200, f.read_bytes(), _TYPES[".js"], cache=True)
 
         def _events(self) -> None:
             q = gw.add_client()

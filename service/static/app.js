@@ -131,10 +131,13 @@ async function start() {
   if (occ.status === 200) { state.occupancy = await occ.json(); renderOccupancy(); }
   renderTable();
   draw();
+  state.ready = true;
+  window.dispatchEvent(new Event("dashboard-ready"));
   const es = new EventSource("/api/events");
   es.addEventListener("tile", e => {
     const u = JSON.parse(e.data);
     state.updates += 1;
+    if (window.dashboard.on3d) window.dashboard.on3d(u.tile, u.version, u.removed);
     if (u.removed) { delete state.images[u.tile]; state.tiles[u.tile] = { bounds: u.bounds, version: 0 }; note(`${u.tile} removed`); }
     else {
       state.tiles[u.tile] = { bounds: u.bounds, version: u.version, frames: u.frames };

@@ -125,7 +125,7 @@ def test_page_in_chromium_shows_tiles_and_redraws_an_update(service):
     errors = []
     ARTEFACTS.mkdir(parents=True, exist_ok=True)
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox", "--disable-gpu"])
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
         page = browser.new_page(viewport={"width": 1280, "height": 800})
         page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
         page.on("pageerror", lambda e: errors.append(str(e)))
@@ -145,8 +145,10 @@ def test_page_in_chromium_shows_tiles_and_redraws_an_update(service):
         page.wait_for_function(f"(window.dashboard.redraws['{key}'] || 0) > {redraws.get(key, 0)}", timeout=20000)
         assert page.locator(f"#tile-list tr[data-tile='{key}'] td").nth(1).inner_text() == str(version)
         page.wait_for_function("Object.keys(window.dashboard.robots).length > 0", timeout=20000)
+        # the 3D view (three.js from npm, served by the gateway) has the updated tile too
+        page.wait_for_function(f"(window.dashboard.loaded3d || {{}})['{key}'] === {version}", timeout=30000)
         shot = ARTEFACTS / "dashboard.png"
-        page.screenshot(path=str(shot))
+        page.screenshot(path=str(shot), full_page=True)
         browser.close()
     assert errors == []
     import cv2
