@@ -85,6 +85,8 @@ def main() -> None:
     ap.add_argument("--latency-rate", type=float, default=None, help="frames/s per robot for the latency run "
                                                                       "(default: 60 %% of the 1-robot throughput)")
     ap.add_argument("--soak", type=int, default=0, help="frames for the RSS soak (0: skip)")
+    ap.add_argument("--soak-rate", type=float, default=12.0, help="frames/s of the soak's robot (below the worker's "
+                                                                   "throughput, so the queue stays short)")
     ap.add_argument("--json", help="write the figures here")
     args = ap.parse_args()
     from parkingtwin.params import Params
@@ -113,14 +115,14 @@ def main() -> None:
     if args.soak:
         n = len(list((ds / "pose").glob("*.txt")))
         loops = -(-args.soak // n)
-        r = run(ds, template, work, 1, "max", 100000, n, loops=loops)
+        r = run(ds, template, work, 1, str(args.soak_rate), 64, n, loops=loops)
         rss = r.pop("rss")
         t_end = rss[-1][0]
         quarter = [x for t, x in rss if t > rss[0][0] + 0.1 * (t_end - rss[0][0])]
         r["rss_after_10pct_mb"] = round(quarter[0], 1) if quarter else None
         r["rss_last_mb"] = round(rss[-1][1], 1)
         res["soak"] = r
-        print(f"soak: {r['fused']} frames fused ({loops} loops of {n}), RSS at 10 % of the run {r['rss_after_10pct_mb']} MB, "
+        print(f"soak at {args.soak_rate} frames/s: {r['fused']}/{r['sent']} frames fused ({loops} loops of {n}), drops {r['drops']}, RSS at 10 % of the run {r['rss_after_10pct_mb']} MB, "
               f"peak {r['peak_rss_mb']} MB, at the end {r['rss_last_mb']} MB, {r['fps']} frames/s", flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1))

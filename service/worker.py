@@ -21,10 +21,11 @@ import zenoh
 from ..params import Params, to_dict
 from ..tiles.build import bake_store
 from ..tiles.cache import TileCache
+from ..tiles.committer import Committer
 from ..tiles.grid import TileId, parse_tile_key, tile_key
 from ..tiles.reconstruct import FrameFuser
 from ..tiles.state import FrameLog
-from ..tiles.store import TileStore
+from ..tiles.store import TileLocked, TileStore
 from .keys import Keys
 from .messages import (MANIFEST_SCHEMA, STATUS_SCHEMA, FrameLimits, FrameMessage, Rejected, decode_frame, encode_tile,
                        pack)
@@ -67,7 +68,8 @@ class Worker:
         self.limits = FrameLimits(sp.max_pixels, sp.max_message_bytes)
         self.queue: queue.Queue = queue.Queue(maxsize=sp.queue)
         self.admin: queue.Queue = queue.Queue(maxsize=1024)
-        self.cache = TileCache(store, sp.cache_mb, device)
+        self.committer = Committer(store, on_commit=self._on_commit)
+        self.cache = TileCache(store, sp.cache_mb, device, committer=self.committer)
         self.fuser = FrameFuser(store, self.cache, params.dynamic, params.weights)
         self.allowed = robots
         self.occupancy = OccupancyPublisher(session, store, site, floor, params.occupancy) if occupancy else None
@@ -225,7 +227,11 @@ class Worker:
             self._reject(exc.reason, str(exc))
             return False
         t1 = time.perf_counter()
-        out = self.fuser.fuse(msg.robot, msg.seq, msg.rgb, msg.depth, msg.K, msg.T_wc)
+        try:
+            out = self.fuser.fuse(msg.robot, msg.seq, msg.rgb, msg.depth, msg.K, msg.T_wc)
+        except TileLocked as exc:  # another worker owns a tile this frame sees (one writer per tile)
+            self._reject("tile_locked", f"{key}: {exc}")
+            return False
         self.session_log.add(msg.robot, msg.seq)
         if out["replayed"] and not out["fused"]:
             self._reject("duplicate", f"{key}: frame {msg.robot}#{msg.seq} is in the store already")
@@ -255,27 +261,36 @@ class Worker:
             self._reject("internal_error", f"{item[1]}: {exc.__class__.__name__}: {exc}")
 
     def checkpoint(self) -> list[TileId]:
-        """Commit the dirty tiles (fuse thread) and hand them to the bake thread. Returns the tiles committed."""
+        """Hand the dirty tiles to the committer (fuse thread; the writes happen in the committer's thread, which
+        passes each committed tile on to the bake thread). Returns the tiles checkpointed."""
         if self.occupancy is not None:
             self.occupancy.checkpoint()
         if not self.cache.dirty:
             return []
         t0 = time.perf_counter()
-        self.cache.flush()  # evictions commit too; the bake thread reads committed states only
+        self.cache.flush()  # reserves each dirty tile's next version; evictions went to the committer already
         tiles = sorted(self.cache.dirty)
         self.cache.dirty.clear()
         with self.bake_cv:
             for t in tiles:
-                v = self.cache.tiles[t].version if t in self.cache.tiles else self.store.state_info(t).get("version", 0)
+                v = self.cache.tiles[t].version if t in self.cache.tiles else self._reserved(t)
                 self.committed.setdefault(t, []).append((v, self.pending.pop(t, [])))
-                self.to_bake.add(t)
             self.stats.checkpoint_s += time.perf_counter() - t0
-            self.bake_cv.notify_all()
         return tiles
+
+    def _reserved(self, tile: TileId) -> int:
+        got = self.committer.pending(tile)
+        return got.version if got is not None else int(self.store.state_info(tile).get("version", 0))
+
+    def _on_commit(self, tile: TileId, version: int) -> None:
+        with self.bake_cv:
+            self.to_bake.add(tile)
+            self.bake_cv.notify_all()
 
     def bake(self, tiles: list[TileId]) -> None:
         """Bake committed states and publish their updates (bake thread; the only writer of ``baked/``)."""
         t0 = time.perf_counter()
+        tiles = [t for t in tiles if self.store.state_info(t).get("frames", 0)]  # a reset tile stays a tombstone
         bake_store(self.store, tiles, mode=self.mode)
         for t in tiles:
             got = self.store.read_baked(t)
@@ -316,8 +331,9 @@ class Worker:
                     self.bake_cv.notify_all()
 
     def wait_baked(self, timeout_s: float = 60.0) -> bool:
-        """Block until everything checkpointed has been baked and published."""
+        """Block until everything checkpointed has been committed, baked and published."""
         end = time.monotonic() + timeout_s
+        self.committer.drain(timeout_s)
         with self.bake_cv:
             while (self.to_bake or self.bake_busy) and time.monotonic() < end:
                 self.bake_cv.wait(0.1)
@@ -336,6 +352,9 @@ class Worker:
         state.log = FrameLog()
         state.dirty = True
         self.cache.flush()
+        self.committer.drain()
+        with self.bake_cv:
+            self.to_bake.discard(tile)  # the empty state is not baked: the tombstone says what there is
         self.cache.dirty.discard(tile)
         self.store.delete_baked(tile)
         self.session_log = FrameLog()  # frames may be sent again for this tile; the other tiles' logs still hold
@@ -389,6 +408,7 @@ class Worker:
             except queue.Empty:
                 break
         self.checkpoint()
+        self.committer.drain()
         with self.bake_cv:
             self.baking_done = True
             self.bake_cv.notify_all()
@@ -398,6 +418,7 @@ class Worker:
             self.occupancy.close()
         self.publish_status()
         self.cache.close()
+        self.committer.close()
         self.store.root.attrs["worker"] = {"name": self.name, "closed": time.time(), "params": to_dict(self.params)}
 
     def __enter__(self) -> "Worker":

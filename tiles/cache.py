@@ -12,6 +12,7 @@ import torch
 
 from .grid import TileId
 from .state import TileState
+from .committer import Committer
 from .store import TileLock, TileStore
 
 __all__ = ["CacheStats", "TileCache"]
@@ -51,8 +52,10 @@ class TileCache:
     :meth:`close`, so no other process writes the same tile meanwhile.
     """
 
-    def __init__(self, store: TileStore, budget_mb: float = 512.0, device: torch.device | str = "cpu") -> None:
+    def __init__(self, store: TileStore, budget_mb: float = 512.0, device: torch.device | str = "cpu",
+                 committer: Committer | None = None) -> None:
         self.store, self.device = store, torch.device(device)
+        self.committer = committer  # checkpoints in another thread (tiles/committer.py); None: written here
         self.budget = int(budget_mb * 2**20)
         self.tiles: OrderedDict[TileId, TileState] = OrderedDict()
         self.locks: dict[TileId, TileLock] = {}
@@ -73,7 +76,9 @@ class TileCache:
         self.stats.misses += 1
         if tile not in self.locks:
             self.locks[tile] = self.store.lock(tile)
-        state = self.store.load_state(tile, self.device)
+        state = self.committer.pending(tile) if self.committer is not None else None
+        if state is None:
+            state = self.store.load_state(tile, self.device)
         self.tiles[tile] = state
         self._evict(keep=tile)
         return state
@@ -86,8 +91,14 @@ class TileCache:
             self.dirty.add(tile)
         return fused
 
-    def _commit(self, state: TileState) -> None:
-        self.store.commit_state(state)
+    def _commit(self, state: TileState, leaving: bool = False) -> None:
+        if self.committer is None:
+            self.store.commit_state(state)
+        elif leaving:  # no copy needed: nothing fuses into it any more, and the committer owns it now
+            self.committer.submit(state)
+        else:
+            self.committer.submit(state.snapshot())
+            state.version, state.dirty = state.version + 1, False  # the version the committer will write
         self.stats.flushes += 1
         self.stats.bytes_flushed += state.nbytes
 
@@ -98,7 +109,7 @@ class TileCache:
                 self.tiles.move_to_end(tile)
                 continue
             if state.dirty:
-                self._commit(state)
+                self._commit(state, leaving=True)
             del self.tiles[tile]
             self.stats.evictions += 1
 
@@ -112,8 +123,10 @@ class TileCache:
         return n
 
     def close(self) -> None:
-        """Flush and release every tile lock."""
+        """Flush (and wait for the committer to write it all), then release every tile lock."""
         self.flush()
+        if self.committer is not None:
+            self.committer.drain()
         for lock in self.locks.values():
             lock.release()
         self.locks.clear()

@@ -84,6 +84,11 @@ class TileState:
     def frames(self) -> int:
         return len(self.log)
 
+    def snapshot(self) -> "TileState":
+        """An independent copy (tensors cloned), for a writer in another thread while this state keeps fusing."""
+        log = FrameLog({r: set(s) for r, s in self.log.frames.items()})
+        return TileState(self.tile, self.floor.clone(), self.wall.clone(), self.version, log, self.dirty)
+
     def fuse(self, robot: str, seq: int, floor_index: torch.Tensor | None = None, floor_sums: torch.Tensor | None = None,
              wall_index: torch.Tensor | None = None, wall_sums: torch.Tensor | None = None) -> bool:
         """Add one frame's observations; a frame this tile has fused already changes nothing (returns False).

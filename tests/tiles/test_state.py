@@ -127,6 +127,34 @@ def test_cache_stays_within_budget_and_flushes_on_eviction(fresh_store):
     _assert_same(_colours(ref), _colours(store))
 
 
+def test_checkpoints_in_a_committer_thread_match_inline_ones(fresh_store):
+    """Evictions and flushes handed to a Committer: same colours, versions in order, every frame once."""
+    from parkingtwin.tiles.committer import Committer
+
+    store = fresh_store()
+    one_tile = store.load_state(store.tiles[0]).nbytes
+    frames = _frames(store, 10)
+    committed = []
+    committer = Committer(store, on_commit=lambda t, v: committed.append((t, v)), max_pending=2)
+    cache = TileCache(store, budget_mb=1.5 * one_tile / 2**20, committer=committer)
+    for k, (robot, seq, update) in enumerate(frames):
+        for tile, obs in update.items():
+            cache.fuse(tile, robot, seq, *obs)
+        if k % 3 == 2:
+            cache.flush()
+    cache.close()
+    committer.close()
+    assert cache.stats.evictions > 0
+    for t in {t for t, _ in committed}:  # each tile's versions were written 1, 2, 3, ... in order
+        assert [v for u, v in committed if u == t] == list(range(1, store.state_info(t)["version"] + 1))
+    ref = fresh_store("ref")
+    with TileCache(ref) as big:
+        _fuse(big, frames)
+    _assert_same(_colours(ref), _colours(store))
+    for t in store.tiles:
+        assert store.state_info(t).get("frames", 0) == ref.state_info(t).get("frames", 0)
+
+
 def test_frame_log_ranges():
     log = FrameLog()
     for s in [1, 2, 3, 7, 9, 10]:
