@@ -8,6 +8,7 @@ it resumes from the last checkpoint, and each tile's frame log keeps a frame sen
 
 from __future__ import annotations
 
+import os
 import queue
 import threading
 import time
@@ -16,6 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import psutil
+import torch
 import zenoh
 
 from ..params import Params, to_dict
@@ -68,6 +70,10 @@ class Worker:
         self.limits = FrameLimits(sp.max_pixels, sp.max_message_bytes)
         self.queue: queue.Queue = queue.Queue(maxsize=sp.queue)
         self.admin: queue.Queue = queue.Queue(maxsize=1024)
+        if torch.device(device).type == "cpu":
+            # half the cores for fusing; the committer and bake threads compress and bake on the rest. With all
+            # cores to torch, fusing took 77-100 ms per frame instead of 50 on the 2-core CI machine (demo, 320 x 180)
+            torch.set_num_threads(max(1, (os.cpu_count() or 2) // 2))
         self.committer = Committer(store, on_commit=self._on_commit)
         self.cache = TileCache(store, sp.cache_mb, device, committer=self.committer)
         self.fuser = FrameFuser(store, self.cache, params.dynamic, params.weights)
