@@ -80,12 +80,12 @@ def run(dataset: Path, template: Path, work: Path, robots: int, rate: str, queue
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("dataset")
-    ap.add_argument("--robots", type=int, nargs="+", default=[1, 2, 4])
+    ap.add_argument("--robots", type=int, nargs="*", default=[1, 2, 4])
     ap.add_argument("--frames", type=int, default=240, help="frames per throughput run (split over the robots)")
     ap.add_argument("--latency-rate", type=float, default=None, help="frames/s per robot for the latency run "
                                                                       "(default: 60 %% of the 1-robot throughput)")
     ap.add_argument("--soak", type=int, default=0, help="frames for the RSS soak (0: skip)")
-    ap.add_argument("--soak-rate", type=float, default=12.0, help="frames/s of the soak's robot (below the worker's "
+    ap.add_argument("--soak-rate", type=float, default=10.0, help="frames/s of the soak's robot (below the worker's "
                                                                    "throughput, so the queue stays short)")
     ap.add_argument("--json", help="write the figures here")
     args = ap.parse_args()
@@ -105,25 +105,28 @@ def main() -> None:
         print(f"{n} robot(s) at max rate: {r['fused']}/{r['sent']} fused, {r['fps']} frames/s end to end, "
               f"fuse {r['fuse_ms']} ms + decode {r['decode_ms']} ms per frame, {r['bakes']} bakes {r['bake_s']} s, "
               f"peak RSS {r['peak_rss_mb']} MB", flush=True)
-    one = res["throughput"][0]
-    rate = args.latency_rate or round(0.6 * 1000 / (one["fuse_ms"] + one["decode_ms"]), 1)
-    r = run(ds, template, work, 1, str(rate), 64, args.frames)
-    r.pop("rss")
-    res["latency"] = r
-    print(f"latency at {rate} frames/s (1 robot, default queue): p50 {r['latency_ms']['p50']} ms, "
-          f"p95 {r['latency_ms']['p95']} ms over {r['latency_ms']['n']} frame-tile pairs; drops {r['drops']}", flush=True)
+    if res["throughput"] or args.latency_rate:
+        one = res["throughput"][0] if res["throughput"] else None
+        rate = args.latency_rate or round(0.6 * 1000 / (one["fuse_ms"] + one["decode_ms"]), 1)
+        r = run(ds, template, work, 1, str(rate), 64, args.frames)
+        r.pop("rss")
+        res["latency"] = r
+        print(f"latency at {rate} frames/s (1 robot, default queue): p50 {r['latency_ms']['p50']} ms, "
+              f"p95 {r['latency_ms']['p95']} ms over {r['latency_ms']['n']} frame-tile pairs; drops {r['drops']}",
+              flush=True)
     if args.soak:
         n = len(list((ds / "pose").glob("*.txt")))
         loops = -(-args.soak // n)
         r = run(ds, template, work, 1, str(args.soak_rate), 64, n, loops=loops)
         rss = r.pop("rss")
-        t_end = rss[-1][0]
-        quarter = [x for t, x in rss if t > rss[0][0] + 0.1 * (t_end - rss[0][0])]
-        r["rss_after_10pct_mb"] = round(quarter[0], 1) if quarter else None
-        r["rss_last_mb"] = round(rss[-1][1], 1)
+        t0, t1 = rss[0][0], rss[-1][0]
+        # the robot sends at a constant rate: tenths of the run are tenths of the frames
+        r["rss_peak_by_tenth_mb"] = [round(max([x for t, x in rss if t0 + k / 10 * (t1 - t0) <= t <= t0 + (k + 1) / 10 * (t1 - t0)]
+                                               or [0.0]), 1) for k in range(10)]
         res["soak"] = r
-        print(f"soak at {args.soak_rate} frames/s: {r['fused']}/{r['sent']} frames fused ({loops} loops of {n}), drops {r['drops']}, RSS at 10 % of the run {r['rss_after_10pct_mb']} MB, "
-              f"peak {r['peak_rss_mb']} MB, at the end {r['rss_last_mb']} MB, {r['fps']} frames/s", flush=True)
+        print(f"soak at {args.soak_rate} frames/s: {r['fused']}/{r['sent']} frames fused ({loops} loops of {n}), "
+              f"drops {r['drops']}, {r['fps']} frames/s; peak RSS per tenth of the run (MB): "
+              f"{r['rss_peak_by_tenth_mb']}", flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1))
     shutil.rmtree(work, ignore_errors=True)

@@ -35,9 +35,10 @@ def cmd_worker(args: argparse.Namespace) -> int:
     from ..cli import _device, _params
     from ..tiles.store import TileStore
     from .session import config_from_args
-    from .worker import Worker
+    from .worker import Worker, share_cores
 
     store = TileStore.open(args.store, "r+")
+    share_cores(_device(args.device))
     params = _params(args)
     conf = config_from_args(args)
     robots = set(args.robots.split(",")) if args.robots else None

@@ -16,13 +16,14 @@ import time
 import warnings
 from pathlib import Path
 
+import torch
 import zenoh
 
 from ..params import Params
 from .keys import Keys
 from .session import zenoh_config
 from .watch import Watcher
-from .worker import Worker
+from .worker import Worker, share_cores
 
 __all__ = ["run_demo", "open_dashboard"]
 
@@ -90,6 +91,7 @@ def run_demo(out: str | Path, preset: str = "demo", width: int = 320, height: in
         store, _, _ = build_geometry(ds / "map.osm", out / "twin.zarr", params)
     store = TileStore.open(out / "twin.zarr", "r+")
     keys = Keys("demo", "B1")
+    threads = share_cores("cpu")
     ep = f"tcp/127.0.0.1:{_free_port()}"
     stop = threading.Event()
     with zenoh.open(zenoh_config("peer", listen=[ep])) as session:
@@ -131,6 +133,7 @@ def run_demo(out: str | Path, preset: str = "demo", width: int = 320, height: in
         watcher.poll(0.1)
         watcher.close()
         status = worker.status_message()
+    torch.set_num_threads(threads)  # the worker is done: all cores to the evaluation
     log("assembling the whole floor and evaluating at the held-out views ...")
     store = TileStore.open(out / "twin.zarr")
     glb = export_store(store, out / "twin.glb")

@@ -33,7 +33,7 @@ from .messages import (MANIFEST_SCHEMA, STATUS_SCHEMA, FrameLimits, FrameMessage
                        pack)
 from .occupancy import OccupancyPublisher
 
-__all__ = ["Worker", "WorkerStats"]
+__all__ = ["Worker", "WorkerStats", "share_cores"]
 
 
 @dataclass
@@ -53,6 +53,18 @@ class WorkerStats:
     last_fused: float | None = None
 
 
+def share_cores(device: str) -> int:
+    """For a worker process on a CPU: half the cores to torch (fusing), the rest to the committer and bake threads.
+
+    With all cores to torch, fusing took 77-100 ms per frame instead of 50 on the 2-core CI machine (demo, 320 x 180).
+    Process-wide, so the commands call it, not the class. Returns the thread count before, to restore.
+    """
+    before = torch.get_num_threads()
+    if torch.device(device).type == "cpu":
+        torch.set_num_threads(max(1, (os.cpu_count() or 2) // 2))
+    return before
+
+
 def _percentile(values: list[float], q: float) -> float | None:
     return round(float(np.percentile(values, q)) * 1000, 1) if values else None
 
@@ -70,11 +82,7 @@ class Worker:
         self.limits = FrameLimits(sp.max_pixels, sp.max_message_bytes)
         self.queue: queue.Queue = queue.Queue(maxsize=sp.queue)
         self.admin: queue.Queue = queue.Queue(maxsize=1024)
-        if torch.device(device).type == "cpu":
-            # half the cores for fusing; the committer and bake threads compress and bake on the rest. With all
-            # cores to torch, fusing took 77-100 ms per frame instead of 50 on the 2-core CI machine (demo, 320 x 180)
-            torch.set_num_threads(max(1, (os.cpu_count() or 2) // 2))
-        self.committer = Committer(store, on_commit=self._on_commit)
+        self.committer = Committer(store, on_commit=self._on_commit, max_pending=4)  # 4 snapshots: ~100 MB at most
         self.cache = TileCache(store, sp.cache_mb, device, committer=self.committer)
         self.fuser = FrameFuser(store, self.cache, params.dynamic, params.weights)
         self.allowed = robots

@@ -89,13 +89,15 @@ def test_sigkill_then_resume_fuses_each_frame_once(tiny_ds, tiny_store):
     args = ["worker", "--store", str(live), "--listen", ep, "--params", str(live.parent / "p.toml"), "--json"]
     worker = start(*args)
     wait_ready(worker)
-    robot = start("robot", str(tiny_ds), "--robot", "r1", "--rate", "6", "--colour", "png", "--connect", ep, "--json")
+    robot = start("robot", str(tiny_ds), "--robot", "r1", "--rate", "5", "--colour", "png", "--connect", ep, "--json")
     with zenoh.open(zenoh_config("peer", [ep])) as session:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:  # kill once something is checkpointed and frames are still coming
             replies = [r.ok for r in session.get(KEYS.status("worker"), timeout=2) if r.ok]
             s = msgpack.unpackb(replies[0].payload.to_bytes()) if replies else {}
-            if s.get("tiles_published", 0) > 0 and 8 <= s.get("frames_fused", 0) < 25:
+            on_disk = TileStore.open(live)
+            committed = sum(on_disk.state_info(t).get("frames", 0) for t in on_disk.tiles)
+            if committed > 0 and 5 <= s.get("frames_fused", 0) < 27:
                 break
             time.sleep(0.2)
         else:
