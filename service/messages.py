@@ -6,8 +6,8 @@ checks everything a hostile or broken peer could get wrong before any pixel is d
 limits, finite pose with a proper rotation, image headers against the declared size; a bad message raises
 :class:`Rejected` with a short reason code the worker counts.
 
-Codec choice (benchmarks/RESULTS.md, "Frame codecs"): at 1280 x 720 on this machine a uint16 PNG decodes in 12.3 ms
-and Blosc-LZ4 in 0.63 ms (456 KB vs 309 KB); colour JPEG q90 decodes in about 7-13 ms and PNG in 65 ms.
+Codec choice (benchmarks/RESULTS.md, "Frame codecs"): at 1280 x 720 on the 2-core CI machine a uint16 PNG decodes
+in 8.0 ms and Blosc-LZ4 in 0.82 ms; colour JPEG q90 in 8.6 ms and PNG in 39 ms.
 """
 
 from __future__ import annotations

@@ -44,6 +44,7 @@ class WorkerStats:
     rejects: Counter = field(default_factory=Counter)
     last_reject: str = ""
     tiles_published: int = 0
+    tile_frames_replayed: int = 0  # (frame, tile) pairs skipped because the tile holds the frame already
     bakes: int = 0
     bake_s: float = 0.0
     checkpoint_s: float = 0.0
@@ -203,10 +204,13 @@ class Worker:
             fps = (window[-1][1] - window[0][1]) / max(window[-1][0] - window[0][0], 1e-9) if len(window) > 1 else 0.0
             return {"schema": STATUS_SCHEMA, "site": self.keys.site, "floor": self.keys.floor, "worker": self.name,
                     "uptime_s": round(now - self.started, 1), "frames_received": st.received, "frames_fused": st.fused,
-                    "fps": round(fps, 2), "first_received": st.first_received, "last_fused": st.last_fused, "queue": self.queue.qsize(), "queue_max": self.queue.maxsize,
+                    "fps": round(fps, 2), "first_received": st.first_received, "last_fused": st.last_fused,
+                    "queue": self.queue.qsize(), "queue_max": self.queue.maxsize,
                     "drops": dict(st.drops), "rejects": dict(st.rejects), "last_reject": st.last_reject,
-                    "tiles_dirty": len(self.cache.dirty), "tiles_to_bake": len(self.to_bake), "tiles_published": st.tiles_published, "bakes": st.bakes,
-                    "bake_s": round(st.bake_s, 2), "checkpoint_s": round(st.checkpoint_s, 2), "fuse_ms": round(1000 * st.fuse_s / max(st.fused, 1), 1),
+                    "tiles_dirty": len(self.cache.dirty), "tiles_to_bake": len(self.to_bake),
+                    "tiles_published": st.tiles_published, "tile_frames_replayed": st.tile_frames_replayed,
+                    "bakes": st.bakes, "bake_s": round(st.bake_s, 2), "checkpoint_s": round(st.checkpoint_s, 2),
+                    "fuse_ms": round(1000 * st.fuse_s / max(st.fused, 1), 1),
                     "decode_ms": round(1000 * st.decode_s / max(st.received, 1), 1),
                     "latency_ms": {"p50": _percentile(lat, 50), "p95": _percentile(lat, 95), "n": len(lat)},
                     "robots": dict(self.robots), "rss_mb": round(psutil.Process().memory_info().rss / 2**20, 1),
@@ -247,6 +251,9 @@ class Worker:
             self._reject("tile_locked", f"{key}: {exc}")
             return False
         self.session_log.add(msg.robot, msg.seq)
+        if out["replayed"]:
+            with self.lock:
+                self.stats.tile_frames_replayed += len(out["replayed"])
         if out["replayed"] and not out["fused"]:
             self._reject("duplicate", f"{key}: frame {msg.robot}#{msg.seq} is in the store already")
             return False

@@ -113,7 +113,9 @@ def test_sigkill_then_resume_fuses_each_frame_once(tiny_ds, tiny_store):
     robot = start("robot", str(tiny_ds), "--robot", "r1", "--rate", "max", "--colour", "png", "--connect", ep, "--json")
     assert finish(robot)[-1]["frames_sent"] == 30
     s = finish(worker)[-1]
-    assert s["rejects"].get("duplicate", 0) > 0, s  # the frames checkpointed before the kill were not fused again
+    # the tiles that had checkpointed a frame before the kill skipped it (a frame whose every tile had it is a
+    # duplicate reject; checkpoints commit tile by tile, so a frame may be in some of its tiles only)
+    assert s["tile_frames_replayed"] > 0, s
     reopened = TileStore.open(live)
     assert reopened.dirty_tiles() == []
     assert_same_twin(reopened, offline(tiny_ds, ref))
