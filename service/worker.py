@@ -21,13 +21,13 @@ import torch
 import zenoh
 
 from ..params import Params, to_dict
-from ..tiles.build import bake_store
 from ..tiles.cache import TileCache
 from ..tiles.committer import Committer
 from ..tiles.grid import TileId, parse_tile_key, tile_key
 from ..tiles.reconstruct import FrameFuser
 from ..tiles.state import FrameLog
 from ..tiles.store import TileLocked, TileStore
+from .baker import Baker
 from .keys import Keys
 from .messages import (MANIFEST_SCHEMA, STATUS_SCHEMA, FrameLimits, FrameMessage, Rejected, decode_frame, encode_tile,
                        pack)
@@ -43,10 +43,7 @@ class WorkerStats:
     drops: Counter = field(default_factory=Counter)
     rejects: Counter = field(default_factory=Counter)
     last_reject: str = ""
-    tiles_published: int = 0
     tile_frames_replayed: int = 0  # (frame, tile) pairs skipped because the tile holds the frame already
-    bakes: int = 0
-    bake_s: float = 0.0
     checkpoint_s: float = 0.0
     fuse_s: float = 0.0
     decode_s: float = 0.0
@@ -83,7 +80,8 @@ class Worker:
         self.limits = FrameLimits(sp.max_pixels, sp.max_message_bytes)
         self.queue: queue.Queue = queue.Queue(maxsize=sp.queue)
         self.admin: queue.Queue = queue.Queue(maxsize=1024)
-        self.committer = Committer(store, on_commit=self._on_commit, max_pending=4)  # 4 snapshots: ~100 MB at most
+        self.baker = Baker(store, self._publish_tile, mode, on_error=lambda text: self._reject("internal_error", text))
+        self.committer = Committer(store, on_commit=self.baker.committed, max_pending=4)  # 4 snapshots: ~100 MB
         self.cache = TileCache(store, sp.cache_mb, device, committer=self.committer)
         self.fuser = FrameFuser(store, self.cache, params.dynamic, params.weights)
         self.allowed = robots
@@ -92,13 +90,6 @@ class Worker:
         self.lock = threading.Lock()
         self.session_log = FrameLog()  # frames fused (or found fused) in this run: a repeat is a duplicate
         self.pending: dict[TileId, list[float]] = {}  # receive times of frames fused into a tile since its checkpoint
-        self.committed: dict[TileId, list[tuple[int, list[float]]]] = {}  # ... by committed version, until baked
-        self.to_bake: set[TileId] = set()
-        self.bake_cv = threading.Condition(self.lock)
-        self.bake_busy = False
-        self.baking_done = False
-        self.bake_thread = threading.Thread(target=self._bake_loop, name="bake", daemon=True)
-        self.latency: deque[float] = deque(maxlen=4096)  # seconds from a frame's arrival to its tiles' update
         self.robots: dict[str, dict] = {}
         self.started = time.time()
         self.rate: deque[tuple[float, int]] = deque(maxlen=32)
@@ -121,7 +112,7 @@ class Worker:
             s.declare_queryable(self.keys.reset("*"), self._on_reset_query),
             s.liveliness().declare_token(self.keys.status(self.name)),
         ]
-        self.bake_thread.start()
+        self.baker.start()
         return self
 
     def _on_frame(self, sample: zenoh.Sample) -> None:
@@ -196,9 +187,11 @@ class Worker:
                 "world_from_map": self.store.attrs.get("world_from_map"), "tiles": tiles, "stamp_ns": time.time_ns()}
 
     def status_message(self) -> dict:
+        b = self.baker
+        with b.cv:
+            lat, to_bake, bakes, bake_s, published = list(b.latency), len(b.to_bake), b.bakes, b.bake_s, b.published
         with self.lock:
             st = self.stats
-            lat = list(self.latency)
             now = time.time()
             window = [(t, n) for t, n in self.rate if now - t < 10]
             fps = (window[-1][1] - window[0][1]) / max(window[-1][0] - window[0][0], 1e-9) if len(window) > 1 else 0.0
@@ -207,9 +200,9 @@ class Worker:
                     "fps": round(fps, 2), "first_received": st.first_received, "last_fused": st.last_fused,
                     "queue": self.queue.qsize(), "queue_max": self.queue.maxsize,
                     "drops": dict(st.drops), "rejects": dict(st.rejects), "last_reject": st.last_reject,
-                    "tiles_dirty": len(self.cache.dirty), "tiles_to_bake": len(self.to_bake),
-                    "tiles_published": st.tiles_published, "tile_frames_replayed": st.tile_frames_replayed,
-                    "bakes": st.bakes, "bake_s": round(st.bake_s, 2), "checkpoint_s": round(st.checkpoint_s, 2),
+                    "tiles_dirty": len(self.cache.dirty), "tiles_to_bake": to_bake,
+                    "tiles_published": published, "tile_frames_replayed": st.tile_frames_replayed,
+                    "bakes": bakes, "bake_s": round(bake_s, 2), "checkpoint_s": round(st.checkpoint_s, 2),
                     "fuse_ms": round(1000 * st.fuse_s / max(st.fused, 1), 1),
                     "decode_ms": round(1000 * st.decode_s / max(st.received, 1), 1),
                     "latency_ms": {"p50": _percentile(lat, 50), "p95": _percentile(lat, 95), "n": len(lat)},
@@ -292,10 +285,12 @@ class Worker:
         self.cache.flush()  # reserves each dirty tile's next version; evictions went to the committer already
         tiles = sorted(self.cache.dirty)
         self.cache.dirty.clear()
-        with self.bake_cv:
-            for t in tiles:
-                v = self.cache.tiles[t].version if t in self.cache.tiles else self._reserved(t)
-                self.committed.setdefault(t, []).append((v, self.pending.pop(t, [])))
+        for t in tiles:
+            v = self.cache.tiles[t].version if t in self.cache.tiles else self._reserved(t)
+            with self.lock:
+                arrivals = self.pending.pop(t, [])
+            self.baker.expect(t, v, arrivals)
+        with self.lock:
             self.stats.checkpoint_s += time.perf_counter() - t0
         return tiles
 
@@ -303,70 +298,27 @@ class Worker:
         got = self.committer.pending(tile)
         return got.version if got is not None else int(self.store.state_info(tile).get("version", 0))
 
-    def _on_commit(self, tile: TileId, version: int) -> None:
-        with self.bake_cv:
-            self.to_bake.add(tile)
-            self.bake_cv.notify_all()
-
-    def bake(self, tiles: list[TileId]) -> None:
-        """Bake committed states and publish their updates (bake thread; the only writer of ``baked/``)."""
-        t0 = time.perf_counter()
-        tiles = [t for t in tiles if self.store.state_info(t).get("frames", 0)]  # a reset tile stays a tombstone
-        bake_store(self.store, tiles, mode=self.mode)
-        for t in tiles:
-            got = self.store.read_baked(t)
-            if got is None:
-                continue
-            entry = self._tile_entry(t)
-            k = tile_key(t)
-            self.session.put(self.keys.tile(k), encode_tile(self.keys.site, self.keys.floor, k, got[0], entry["frames"],
-                                                            entry["bounds"], got[1]),
-                             congestion_control=zenoh.CongestionControl.BLOCK)
-            now = time.time()
-            with self.bake_cv:
-                self.manifest[k] = entry
-                done = [times for v, times in self.committed.get(t, []) if v <= got[0]]
-                self.committed[t] = [(v, times) for v, times in self.committed.get(t, []) if v > got[0]]
-                self.latency.extend(now - r for times in done for r in times)
-                self.stats.tiles_published += 1
+    def _publish_tile(self, tile: TileId, version: int, glb: bytes) -> None:
+        """The bake thread's output: a tile update on the tile's key, and the manifest entry."""
+        entry = self._tile_entry(tile)
+        k = tile_key(tile)
+        self.session.put(self.keys.tile(k), encode_tile(self.keys.site, self.keys.floor, k, version, entry["frames"],
+                                                        entry["bounds"], glb),
+                         congestion_control=zenoh.CongestionControl.BLOCK)
         with self.lock:
-            self.stats.bakes += 1
-            self.stats.bake_s += time.perf_counter() - t0
-
-    def _bake_loop(self) -> None:
-        while True:
-            with self.bake_cv:
-                while not self.to_bake and not self.baking_done:
-                    self.bake_cv.wait(0.5)
-                if not self.to_bake and self.baking_done:
-                    return
-                tiles, self.to_bake = sorted(self.to_bake), set()
-                self.bake_busy = True
-            try:
-                self.bake(tiles)
-            except Exception as exc:  # count it and keep serving; the tiles stay dirty in the store for a later bake
-                self._reject("internal_error", f"bake {tiles}: {exc.__class__.__name__}: {exc}")
-            finally:
-                with self.bake_cv:
-                    self.bake_busy = False
-                    self.bake_cv.notify_all()
+            self.manifest[k] = entry
 
     def wait_baked(self, timeout_s: float = 60.0) -> bool:
         """Block until everything checkpointed has been committed, baked and published."""
-        end = time.monotonic() + timeout_s
         self.committer.drain(timeout_s)
-        with self.bake_cv:
-            while (self.to_bake or self.bake_busy) and time.monotonic() < end:
-                self.bake_cv.wait(0.1)
-            return not (self.to_bake or self.bake_busy)
+        return self.baker.wait(timeout_s)
 
     def remove(self, tile: TileId) -> None:
         """Forget a tile's fused colours (e.g. after the floor was repainted): an empty state is committed, its bakes
         are deleted and a tombstone is published; the tile comes back with the next frame that sees it. Its frame
         log is cleared too, so frames sent again are fused again."""
-        self.wait_baked()  # no bake of this tile in flight (only this thread queues bakes)
-        with self.bake_cv:
-            self.committed.pop(tile, None)
+        self.wait_baked()  # no bake of this tile in flight (only this thread checkpoints)
+        self.baker.forget(tile)
         state = self.cache.get(tile)
         state.floor.zero_()
         state.wall.zero_()
@@ -374,8 +326,7 @@ class Worker:
         state.dirty = True
         self.cache.flush()
         self.committer.drain()
-        with self.bake_cv:
-            self.to_bake.discard(tile)  # the empty state is not baked: the tombstone says what there is
+        self.baker.forget(tile)  # the empty state is not baked: the tombstone says what there is
         self.cache.dirty.discard(tile)
         self.store.delete_baked(tile)
         self.session_log = FrameLog()  # frames may be sent again for this tile; the other tiles' logs still hold
@@ -430,11 +381,7 @@ class Worker:
                 break
         self.checkpoint()
         self.committer.drain()
-        with self.bake_cv:
-            self.baking_done = True
-            self.bake_cv.notify_all()
-        if self.bake_thread.is_alive():
-            self.bake_thread.join()
+        self.baker.close()
         if self.occupancy is not None:
             self.occupancy.close()
         self.publish_status()

@@ -1,0 +1,104 @@
+"""The worker's bake thread: committed tiles in, tile GLBs out, and how long each frame took to show.
+
+The committer tells it which tiles it has written (:meth:`Baker.committed`); it bakes them from their committed
+states (it is the only writer of the store's ``baked/``), in rounds that take every tile committed meanwhile, and
+hands each GLB to ``publish``. The fuse thread says which frames each checkpointed version holds
+(:meth:`Baker.expect`), so the latency from a frame's arrival to the publication of a tile holding it is measured.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from typing import Callable
+
+from ..tiles.build import bake_store
+from ..tiles.grid import TileId
+from ..tiles.store import TileStore
+
+__all__ = ["Baker"]
+
+
+class Baker:
+    def __init__(self, store: TileStore, publish: Callable[[TileId, int, bytes], None], mode: str = "C",
+                 on_error: Callable[[str], None] | None = None) -> None:
+        self.store, self.publish, self.mode, self.on_error = store, publish, mode, on_error
+        self.cv = threading.Condition()
+        self.to_bake: set[TileId] = set()
+        self.expected: dict[TileId, list[tuple[int, list[float]]]] = {}  # (version, arrival times) not yet shown
+        self.latency: deque[float] = deque(maxlen=4096)  # seconds from a frame's arrival to its tile's update
+        self.busy = self.done = False
+        self.bakes, self.bake_s, self.published = 0, 0.0, 0
+        self.thread = threading.Thread(target=self._run, name="bake", daemon=True)
+
+    def start(self) -> "Baker":
+        self.thread.start()
+        return self
+
+    def expect(self, tile: TileId, version: int, arrivals: list[float]) -> None:
+        """Frames that arrived at ``arrivals`` (epoch seconds) are in the tile's ``version`` (fuse thread)."""
+        with self.cv:
+            self.expected.setdefault(tile, []).append((version, arrivals))
+
+    def committed(self, tile: TileId, version: int) -> None:  # noqa: ARG002 (the committer's callback)
+        with self.cv:
+            self.to_bake.add(tile)
+            self.cv.notify_all()
+
+    def forget(self, tile: TileId) -> None:
+        """Drop a tile from the queue and its expected frames (a reset tile stays a tombstone)."""
+        with self.cv:
+            self.to_bake.discard(tile)
+            self.expected.pop(tile, None)
+
+    def _bake(self, tiles: list[TileId]) -> None:
+        t0 = time.perf_counter()
+        tiles = [t for t in tiles if self.store.state_info(t).get("frames", 0)]  # an emptied tile is not baked
+        bake_store(self.store, tiles, mode=self.mode)
+        for t in tiles:
+            got = self.store.read_baked(t)
+            if got is None:
+                continue
+            self.publish(t, got[0], got[1])
+            now = time.time()
+            with self.cv:
+                shown = [times for v, times in self.expected.get(t, []) if v <= got[0]]
+                self.expected[t] = [(v, times) for v, times in self.expected.get(t, []) if v > got[0]]
+                self.latency.extend(now - r for times in shown for r in times)
+                self.published += 1
+        with self.cv:
+            self.bakes += 1
+            self.bake_s += time.perf_counter() - t0
+
+    def _run(self) -> None:
+        while True:
+            with self.cv:
+                while not self.to_bake and not self.done:
+                    self.cv.wait(0.5)
+                if not self.to_bake and self.done:
+                    return
+                tiles, self.to_bake = sorted(self.to_bake), set()
+                self.busy = True
+            try:
+                self._bake(tiles)
+            except Exception as exc:  # count it and keep serving; the tiles stay dirty in the store for a later bake
+                if self.on_error is not None:
+                    self.on_error(f"bake {tiles}: {exc.__class__.__name__}: {exc}")
+            finally:
+                with self.cv:
+                    self.busy = False
+                    self.cv.notify_all()
+
+    def wait(self, timeout_s: float = 60.0) -> bool:
+        """Block until every tile handed over has been baked and published."""
+        with self.cv:
+            return self.cv.wait_for(lambda: not self.to_bake and not self.busy, timeout_s)
+
+    def close(self) -> None:
+        """Bake what is queued, then stop the thread."""
+        with self.cv:
+            self.done = True
+            self.cv.notify_all()
+        if self.thread.is_alive():
+            self.thread.join()
