@@ -30,6 +30,8 @@ def _params(args: argparse.Namespace) -> Params:
                        slot_width_m=getattr(args, "slot_width", None))
     p = with_overrides(p, "geometry", voxel_m=getattr(args, "voxel", None),
                        floor_texel_m=getattr(args, "floor_texel", None))
+    p = with_overrides(p, "dataset", camera_height_m=getattr(args, "camera_height", None),
+                       level_camera=True if getattr(args, "level_camera", False) else None)
     return with_overrides(p, "tiles", size_m=getattr(args, "tile_size", None))
 
 
@@ -320,6 +322,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--store", required=True, help="tile store (built from the dataset's map.osm when missing)")
     p.add_argument("--config", choices=["A", "B", "C"], default="C", help="A: sRGB, B: LAB, C: LAB + flattened L + seams")
     p.add_argument("--blind", action="store_true", help="no vehicle filter (the blind baseline)")
+    p.add_argument("--camera-height", type=float, help="put every camera this many metres above the floor (odometry)")
+    p.add_argument("--level-camera", action="store_true", help="remove the poses' roll and pitch (a wheeled robot)")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
     p.add_argument("--out", help="whole-floor GLB (default STORE.glb)")
     p.add_argument("--params", help="TOML parameter file")

@@ -16,7 +16,7 @@ import numpy as np
 from .camera import Intrinsics
 from .errors import InputError
 
-__all__ = ["Frame", "IcparkDataset", "TumDataset", "check_pose"]
+__all__ = ["Frame", "IcparkDataset", "TumDataset", "check_pose", "wheeled_pose"]
 
 
 @dataclass
@@ -40,10 +40,36 @@ def check_pose(T: np.ndarray, source: str) -> np.ndarray:
     return T
 
 
-class IcparkDataset:
-    """A sequence in the ICPARK layout."""
+def wheeled_pose(T_wc: np.ndarray, camera_height_m: float | None = None, level: bool = False) -> np.ndarray:
+    """What a wheeled robot's odometry can be trusted with: the camera at a fixed height above the floor, and/or
+    level (roll and pitch removed: the optical axis horizontal, image y pointing down, the heading kept).
 
-    def __init__(self, root: str | Path, depth_scale: float = 1000.0) -> None:
+    T_wc: (4, 4) camera-to-world, OpenCV camera; world z up.
+    """
+    T = np.array(T_wc, float)
+    if level:
+        fwd = T[:3, 2].copy()
+        fwd[2] = 0.0
+        n = np.linalg.norm(fwd)
+        if n < 1e-9:  # looking straight up or down: the heading is the image's up direction
+            fwd = -T[:3, 1].copy()
+            fwd[2] = 0.0
+            n = np.linalg.norm(fwd)
+        z = fwd / n
+        y = np.array([0.0, 0.0, -1.0])
+        T[:3, :3] = np.column_stack([np.cross(y, z), y, z])
+    if camera_height_m is not None:
+        T[2, 3] = camera_height_m
+    return T
+
+
+class IcparkDataset:
+    """A sequence in the ICPARK layout. ``camera_height_m`` and ``level`` apply :func:`wheeled_pose` to every pose
+    (both off by default)."""
+
+    def __init__(self, root: str | Path, depth_scale: float = 1000.0, camera_height_m: float | None = None,
+                 level: bool = False) -> None:
+        self.camera_height_m, self.level = camera_height_m, level
         self.root = Path(root)
         if not (self.root / "pose").is_dir():
             raise InputError(self.root, "not an ICPARK-layout dataset (no pose/ folder)")
@@ -69,7 +95,8 @@ class IcparkDataset:
             rel = np.loadtxt(path)
         except ValueError as exc:
             raise InputError(path, f"not a 4x4 matrix of numbers ({exc})") from None
-        return self.first @ check_pose(rel, str(path))
+        T = self.first @ check_pose(rel, str(path))
+        return wheeled_pose(T, self.camera_height_m, self.level) if self.level or self.camera_height_m is not None else T
 
     def frame(self, i: int) -> Frame:
         name = self.names[i]

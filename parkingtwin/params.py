@@ -16,7 +16,7 @@ from typing import Any
 from .errors import InputError
 
 __all__ = ["MapParams", "GeometryParams", "TileParams", "DynamicParams", "FusionParams", "WeightParams", "SeamParams",
-           "ServiceParams", "OccupancyParams", "Params", "load_params", "to_dict", "to_toml", "with_overrides"]
+           "DatasetParams", "ServiceParams", "OccupancyParams", "Params", "load_params", "to_dict", "to_toml", "with_overrides"]
 
 
 @dataclass(frozen=True)
@@ -95,6 +95,14 @@ class SeamParams:
 
 
 @dataclass(frozen=True)
+class DatasetParams:
+    """How a dataset's poses are read: options for a wheeled robot's odometry, off by default."""
+
+    camera_height_m: float | None = None  # put every camera at this height above the floor
+    level_camera: bool = False  # remove roll and pitch (keep the heading)
+
+
+@dataclass(frozen=True)
 class ServiceParams:
     """The live worker: its queue, its cadence, and what a frame message may be (parkingtwin.service)."""
 
@@ -126,6 +134,7 @@ class Params:
     fusion: FusionParams = field(default_factory=FusionParams)
     weights: WeightParams = field(default_factory=WeightParams)
     seams: SeamParams = field(default_factory=SeamParams)
+    dataset: DatasetParams = field(default_factory=DatasetParams)
     service: ServiceParams = field(default_factory=ServiceParams)
     occupancy: OccupancyParams = field(default_factory=OccupancyParams)
 

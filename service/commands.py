@@ -76,7 +76,8 @@ def cmd_robot(args: argparse.Namespace) -> int:
         frames = range(a, b)
     with zenoh.open(config_from_args(args)) as session:
         result = replay(session, args.dataset, Keys(args.site, args.floor), args.robot, rate, frames, args.colour,
-                        args.wait, progress=not args.json, loops=args.loops)
+                        args.wait, progress=not args.json, loops=args.loops, camera_height_m=args.camera_height,
+                        level=args.level_camera)
     _print(args, result, f"robot {args.robot}: sent {result['frames_sent']} frames in {result['seconds']:.1f} s "
                          f"({result['fps']:.1f} frames/s, {result['kb_per_frame']:.0f} KB/frame)")
     return 0
@@ -192,6 +193,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--frames", help="START:STOP frame range (default: all)")
     p.add_argument("--colour", choices=["jpeg", "png"], default="jpeg", help="colour codec (jpeg)")
     p.add_argument("--loops", type=int, default=1, help="replay the frames this many times (soak tests)")
+    p.add_argument("--camera-height", type=float, help="put every camera this many metres above the floor (odometry)")
+    p.add_argument("--level-camera", action="store_true", help="remove the poses' roll and pitch (a wheeled robot)")
     p.add_argument("--wait", type=float, default=30.0, help="seconds to wait for a worker (30)")
     p.add_argument("--user", help="zenoh user name (access control)")
     p.add_argument("--password", help="zenoh password")

@@ -30,13 +30,14 @@ def wait_for_worker(publisher: zenoh.Publisher, timeout_s: float) -> bool:
 
 def replay(session: zenoh.Session, dataset: str | Path, keys: Keys, robot: str, rate: float | None = 30.0,
            frames: range | None = None, colour_codec: str = "jpeg", wait_s: float = 30.0,
-           progress: bool = False, loops: int = 1) -> dict:
+           progress: bool = False, loops: int = 1, camera_height_m: float | None = None, level: bool = False) -> dict:
     """Publish ``frames`` (default: all) of an ICPARK-layout dataset as robot ``robot``; seq = the frame index
     (plus ``loop * len(dataset)`` when the frames are replayed ``loops`` times, for soak tests).
 
-    ``rate`` frames per second (None: as fast as the link takes them). Returns what was sent.
+    ``rate`` frames per second (None: as fast as the link takes them); ``camera_height_m`` and ``level`` as in
+    :func:`parkingtwin.datasets.wheeled_pose`. Returns what was sent.
     """
-    ds = IcparkDataset(dataset)
+    ds = IcparkDataset(dataset, camera_height_m=camera_height_m, level=level)
     one = frames if frames is not None else range(len(ds))
     todo = [(loop * len(ds) + i, i) for loop in range(loops) for i in one]
     pub = session.declare_publisher(keys.frames(robot), congestion_control=zenoh.CongestionControl.BLOCK,

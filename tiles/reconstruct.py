@@ -150,7 +150,7 @@ def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind:
                 device: str = "cpu", progress: bool = False, robot: str = "dataset", frames: range | None = None,
                 params: Params = Params()) -> dict:
     """Fuse every frame of an ICPARK-layout dataset into ``store``; returns figures (mask IoU when GT exists)."""
-    ds = IcparkDataset(dataset)
+    ds = IcparkDataset(dataset, camera_height_m=params.dataset.camera_height_m, level=params.dataset.level_camera)
     stats = MaskStats()
     gt_dir = Path(dataset) / "gt" / "mask"
     t0 = time.perf_counter()
@@ -187,7 +187,7 @@ def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind:
               "fuse_fps": round(n / max(fuse_s, 1e-9), 2), "decode_ms": round(1000 * decode_s / max(n, 1), 2),
               "occupancy_ms": round(1000 * occ_s / max(n, 1), 2), "occupancy": occupancy.counts_by_state(),
               "pixels_per_frame": int(pixels / max(n, 1)), "seconds": round(time.perf_counter() - t0, 2),
-              "peak_rss_mb": round(peak, 1), "params": {k: to_dict(params)[k] for k in ("dynamic", "weights", "fusion", "occupancy")}}
+              "peak_rss_mb": round(peak, 1), "params": {k: to_dict(params)[k] for k in ("dataset", "dynamic", "weights", "fusion", "occupancy")}}
     store.root.attrs["reconstruct"] = result
     store.attrs["reconstruct"] = result  # the open store's view of its attributes, for an evaluation that follows
     return result

@@ -1,0 +1,43 @@
+"""Dataset poses: the ICPARK composition, and the wheeled-robot options (fixed camera height, level camera)."""
+
+import numpy as np
+
+from parkingtwin.datasets import IcparkDataset, wheeled_pose
+
+
+def _rot(axis: str, deg: float) -> np.ndarray:
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    R = {"x": [[1, 0, 0], [0, c, -s], [0, s, c]], "y": [[c, 0, s], [0, 1, 0], [-s, 0, c]],
+         "z": [[c, -s, 0], [s, c, 0], [0, 0, 1]]}[axis]
+    T = np.eye(4)
+    T[:3, :3] = R
+    return T
+
+
+LEVEL_NORTH = np.eye(4)  # an OpenCV camera looking along world +y, image y down, 1.5 m up
+LEVEL_NORTH[:3, :3] = np.column_stack([[1, 0, 0], [0, 0, -1], [0, 1, 0]])
+LEVEL_NORTH[:3, 3] = (4.0, 5.0, 1.5)
+
+
+def test_level_removes_roll_and_pitch_and_keeps_heading():
+    tilted = LEVEL_NORTH @ _rot("x", 7.0) @ _rot("z", 4.0)  # pitch and roll in the camera frame
+    tilted[2, 3] = 1.62  # and a bounce
+    T = wheeled_pose(tilted, camera_height_m=1.5, level=True)
+    assert np.allclose(T, LEVEL_NORTH, atol=1e-9)
+    turned = _rot("z", 30.0) @ LEVEL_NORTH  # a level camera turned 30 deg left stays as it is
+    assert np.allclose(wheeled_pose(turned, level=True), turned, atol=1e-9)
+    assert np.allclose(wheeled_pose(tilted), tilted)  # both options off: untouched
+
+
+def test_icpark_dataset_applies_the_options(tmp_path):
+    (tmp_path / "pose").mkdir()
+    np.savez(tmp_path / "K_rectified.npz", K=np.array([[100.0, 0, 31.5], [0, 100.0, 17.5], [0, 0, 1]]), W=64, H=36)
+    np.savetxt(tmp_path / "first_pose_osm.txt", LEVEL_NORTH)
+    np.savetxt(tmp_path / "pose" / "0000.txt", np.eye(4))
+    np.savetxt(tmp_path / "pose" / "0001.txt", _rot("x", 5.0))  # the camera pitched by 5 deg
+    raw = IcparkDataset(tmp_path)
+    assert np.allclose(raw.pose(1), LEVEL_NORTH @ _rot("x", 5.0))  # first_pose_osm @ pose_i
+    fixed = IcparkDataset(tmp_path, camera_height_m=1.4, level=True)
+    expect = LEVEL_NORTH.copy()
+    expect[2, 3] = 1.4
+    assert np.allclose(fixed.pose(1), expect, atol=1e-9)
