@@ -14,7 +14,6 @@ import argparse
 import json
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import tempfile
@@ -25,14 +24,10 @@ from pathlib import Path
 
 import psutil
 
+from parkingtwin.service.session import free_port
+
 PY = [sys.executable, "-m", "parkingtwin.cli"]
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
-
-
-def port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def run(dataset: Path, template: Path, work: Path, robots: int, rate: str, queue: int, frames: int,
@@ -42,7 +37,7 @@ def run(dataset: Path, template: Path, work: Path, robots: int, rate: str, queue
     shutil.copytree(template, store)
     toml = work / "p.toml"
     toml.write_text(f"[service]\nqueue = {queue}\n")
-    ep = f"tcp/127.0.0.1:{port()}"
+    ep = f"tcp/127.0.0.1:{free_port()}"
     w = subprocess.Popen([*PY, "worker", "--store", str(store), "--listen", ep, "--idle-exit", "4", "--params", str(toml),
                           "--device", "cpu", "--json"], stdout=subprocess.PIPE, text=True, env=ENV)
     assert json.loads(w.stdout.readline())["event"] == "ready"

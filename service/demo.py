@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -21,17 +20,11 @@ import zenoh
 
 from ..params import Params
 from .keys import Keys
-from .session import zenoh_config
+from .session import free_port, zenoh_config
 from .watch import Watcher
 from .worker import Worker, share_cores
 
 __all__ = ["run_demo", "open_dashboard"]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def open_dashboard(endpoint: str, port: int = 8080, site: str = "demo", floor: str = "B1") -> dict:
@@ -92,7 +85,7 @@ def run_demo(out: str | Path, preset: str = "demo", width: int = 320, height: in
     store = TileStore.open(out / "twin.zarr", "r+")
     keys = Keys("demo", "B1")
     threads = share_cores("cpu")
-    ep = f"tcp/127.0.0.1:{_free_port()}"
+    ep = f"tcp/127.0.0.1:{free_port()}"
     stop = threading.Event()
     with zenoh.open(zenoh_config("peer", listen=[ep])) as session:
         worker = Worker(session, store, keys.site, keys.floor, params=params).start()

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import socket
 
 import zenoh
 
 from ..errors import InputError
 
-__all__ = ["add_zenoh_args", "zenoh_config", "config_from_args"]
+__all__ = ["add_zenoh_args", "zenoh_config", "config_from_args", "free_port"]
 
 
 def add_zenoh_args(p: argparse.ArgumentParser, mode: str = "peer") -> None:
@@ -20,6 +21,8 @@ def add_zenoh_args(p: argparse.ArgumentParser, mode: str = "peer") -> None:
     p.add_argument("--listen", "-l", action="append", default=[], metavar="ENDPOINT",
                    help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
     p.add_argument("--config", "-c", metavar="FILE", help="zenoh configuration file (JSON5)")
+    p.add_argument("--user", help="zenoh user name (where the routers authenticate)")
+    p.add_argument("--password", help="zenoh password")
     p.set_defaults(zenoh_default_mode=mode)
 
 
@@ -48,3 +51,10 @@ def zenoh_config(mode: str | None = None, connect: list[str] = (), listen: list[
 def config_from_args(args: argparse.Namespace) -> zenoh.Config:
     return zenoh_config(args.mode, args.connect, args.listen, args.config, getattr(args, "zenoh_default_mode", "peer"),
                         getattr(args, "user", None), getattr(args, "password", None))
+
+
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 now (for loopback endpoints)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]

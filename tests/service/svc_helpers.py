@@ -1,23 +1,19 @@
-"""Helpers of the service tests: free loopback ports, `parkingtwin` subprocesses, store comparison."""
+"""Helpers of the service tests: `parkingtwin` subprocesses, a worker in this process, store comparison."""
 
 from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import time
 
+import contextlib
+import threading
+
 import numpy as np
 
 PY = [sys.executable, "-m", "parkingtwin.cli"]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def start(*args: str, env: dict | None = None) -> subprocess.Popen:
@@ -56,3 +52,29 @@ def assert_same_twin(a, b, rtol: float = 1e-4) -> None:
             assert np.abs(x - y).max() <= rtol * scale, (t, float(np.abs(x - y).max()), scale)
         fused += sa.frames > 0
     assert fused > 0
+
+
+@contextlib.contextmanager
+def worker_in_process(store_path, status_every_s: float):
+    """(worker, client session): a Worker on a copy of a store, serving on a loopback peer session in a thread of
+    this process, and a second session connected to it (as a robot or a dashboard would be)."""
+    import zenoh
+
+    from parkingtwin.params import Params, ServiceParams
+    from parkingtwin.service.session import free_port, zenoh_config
+    from parkingtwin.service.worker import Worker
+    from parkingtwin.tiles.store import TileStore
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    params = Params(service=ServiceParams(bake_every_s=0.3, status_every_s=status_every_s))
+    stop = threading.Event()
+    with zenoh.open(zenoh_config("peer", listen=[ep])) as ws, zenoh.open(zenoh_config("peer", [ep])) as cs:
+        worker = Worker(ws, TileStore.open(store_path, "r+"), "demo", "B1", params=params).start()
+        thread = threading.Thread(target=worker.run, args=(stop,), daemon=True)
+        thread.start()
+        try:
+            yield worker, cs, ep
+        finally:
+            stop.set()
+            thread.join(30)
+            worker.close()

@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import shutil
 import socket
-import threading
 import time
 import urllib.error
 import urllib.request
@@ -17,13 +16,11 @@ import pytest
 import zenoh
 
 from parkingtwin.datasets import IcparkDataset
-from parkingtwin.params import Params, ServiceParams
 from parkingtwin.service.keys import Keys
 from parkingtwin.service.messages import encode_frame
-from parkingtwin.service.session import zenoh_config
 from parkingtwin.service.worker import Worker
-from parkingtwin.tiles.store import TileStore
-from svc_helpers import free_port, start, wait_ready
+
+from svc_helpers import start, wait_ready, worker_in_process
 
 KEYS = Keys("demo", "B1")
 ARTEFACTS = Path(__file__).resolve().parents[2] / "out" / "test-artifacts"
@@ -54,13 +51,7 @@ class Feed:
 def service(_tiny_store, tiny_ds, tmp_path_factory):
     path = tmp_path_factory.mktemp("dash") / "twin.zarr"
     shutil.copytree(_tiny_store, path)
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    params = Params(service=ServiceParams(bake_every_s=0.3, status_every_s=0.3))
-    stop = threading.Event()
-    with zenoh.open(zenoh_config("peer", listen=[ep])) as ws, zenoh.open(zenoh_config("peer", [ep])) as cs:
-        worker = Worker(ws, TileStore.open(path, "r+"), "demo", "B1", params=params).start()
-        thread = threading.Thread(target=worker.run, args=(stop,), daemon=True)
-        thread.start()
+    with worker_in_process(path, status_every_s=0.3) as (worker, cs, ep):
         feed = Feed(cs, worker, tiny_ds)
         feed.send(range(0, 12))
         gateway = start("dashboard", "--port", "0", "--connect", ep, "--json")
@@ -68,9 +59,6 @@ def service(_tiny_store, tiny_ds, tmp_path_factory):
         yield url, worker, feed
         gateway.terminate()
         gateway.wait(10)
-        stop.set()
-        thread.join(30)
-        worker.close()
 
 
 def get(url: str) -> tuple[int, bytes, str]:

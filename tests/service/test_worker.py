@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import signal
-import threading
 import time
 import warnings
 
@@ -16,16 +15,15 @@ import zenoh
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 from parkingtwin.datasets import IcparkDataset
-from parkingtwin.params import Params, ServiceParams
 from parkingtwin.service.keys import Keys
 from parkingtwin.service.messages import decode_tile, encode_frame, pack
-from parkingtwin.service.session import zenoh_config
+from parkingtwin.service.session import free_port, zenoh_config
 from parkingtwin.service.watch import Watcher
 from parkingtwin.service.worker import Worker
 from parkingtwin.tiles.reconstruct import reconstruct
 from parkingtwin.tiles.store import TileStore
 
-from svc_helpers import assert_same_twin, finish, free_port, start, wait_ready
+from svc_helpers import assert_same_twin, finish, start, wait_ready, worker_in_process
 
 KEYS = Keys("demo", "B1")
 
@@ -128,18 +126,9 @@ def live(_tiny_store, tiny_ds, tmp_path_factory):
 
     path = tmp_path_factory.mktemp("live") / "twin.zarr"
     shutil.copytree(_tiny_store, path)
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    params = Params(service=ServiceParams(bake_every_s=0.3, status_every_s=0.2))
-    stop = threading.Event()
-    with zenoh.open(zenoh_config("peer", listen=[ep])) as ws, zenoh.open(zenoh_config("peer", [ep])) as cs:
-        worker = Worker(ws, TileStore.open(path, "r+"), "demo", "B1", params=params).start()
-        thread = threading.Thread(target=worker.run, args=(stop,), daemon=True)
-        thread.start()
+    with worker_in_process(path, status_every_s=0.2) as (worker, cs, _):
         time.sleep(0.5)
         yield worker, cs, tiny_ds, path
-        stop.set()
-        thread.join(30)
-        worker.close()
 
 
 def settle(worker: Worker, received: int, timeout_s: float = 30) -> None:
