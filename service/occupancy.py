@@ -25,6 +25,7 @@ class OccupancyPublisher:
         self.tracker.load(*store.read_occupancy())
         self.polygons = {sp["id"]: [[round(x, 3), round(y, 3)] for x, y in sp["polygon"]] for sp in store.spaces()}
         self.lock = threading.Lock()
+        self.dirty = False  # observed since the last checkpoint
         self.queryable = session.declare_queryable(self.keys.occupancy, self._on_query)
 
     def message(self, kind: str, changes: list[dict] | None = None) -> dict:
@@ -46,13 +47,17 @@ class OccupancyPublisher:
         with self.lock:
             changes = self.tracker.observe(msg.K, msg.T_wc, msg.depth, fused["model_depth"], fused["mask"],
                                            msg.stamp_ns, f"{msg.robot}#{msg.seq}")
+            self.dirty = True
         if changes:
             self.session.put(self.keys.occupancy, pack(self.message("changes", changes)))
         return changes
 
     def checkpoint(self) -> None:
+        """Keep the occupancy in the store (only when frames were observed since the last time)."""
         with self.lock:
-            snapshot, changes = self.tracker.snapshot(), list(self.tracker.changes)
+            if not self.dirty:
+                return
+            snapshot, changes, self.dirty = self.tracker.snapshot(), list(self.tracker.changes), False
         self.store.write_occupancy(snapshot, changes)
 
     def close(self) -> None:

@@ -178,8 +178,7 @@ def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind:
             if progress:
                 bar.set_postfix(fps=f"{(bar.n + 1) / max(fuse_s, 1e-9):.1f}", tiles=out["tiles"], refresh=False)
             peak = max(peak, psutil.Process().memory_info().rss / 2**20)
-    store.write_occupancy(occupancy.snapshot(), occupancy.changes)
-    store.root["occupancy"].attrs["history"] = occupancy.history
+    store.write_occupancy(occupancy.snapshot(), occupancy.changes, occupancy.history)
     n = len(frames or range(len(ds)))
     m = stats.scores()
     result = {"frames": n, "config": config, "blind": blind, "mask_iou": round(m["iou"], 4) if stats.tp + stats.fn else None,

@@ -290,10 +290,13 @@ class TileStore:
         return self._plan_geometry
 
     # -- occupancy ------------------------------------------------------------------------------------------------
-    def write_occupancy(self, snapshot: dict, changes: list[dict], keep: int = 10000) -> None:
-        """The spaces' occupancy (``parkingtwin.occupancy``) and the newest ``keep`` changes: one atomic write."""
+    def write_occupancy(self, snapshot: dict, changes: list[dict], history: list | None = None,
+                        keep: int = 10000) -> None:
+        """The spaces' occupancy (``parkingtwin.occupancy``), the newest ``keep`` changes and, from offline runs, the
+        spaces each frame observed (for scoring): one atomic write."""
+        extra = {} if history is None else {"history": history}
         self.root.require_group("occupancy").attrs.update({"spaces": snapshot, "changes": changes[-keep:],
-                                                           "written": time.time()})
+                                                           "written": time.time(), **extra})
 
     def read_occupancy(self) -> tuple[dict, list[dict]]:
         try:
