@@ -8,8 +8,10 @@ back-projected point is 0.5-2.5 m above the floor), *edge* (|grad D| > 1.0 m per
 - ``paper_dilate``: that AND dilated by 5 px (the authors' code)
 - ``edge_seeded``: components of (inconsistent and above 0.1 m) that an AND seed touches
 - ``core`` (default): a depth-and-height core (inconsistent and in the height band), grown over the inconsistent
-  pixels above 0.1 m it touches, small blobs dropped, holes closed, dilated 5 px; normals and edges clean nothing
-  here and are kept for the paper's rules. ``benchmarks/bench_dynamic.py`` measures every rule on the sim's GT masks.
+  pixels above 0.1 m it touches, small blobs dropped, depth holes next to it joined, holes closed; not dilated (the
+  mask is the best estimate of the vehicle's pixels: dilating it by the authors' 5 px cost 0.02 IoU on the benchmark);
+  fusion keeps its own guard band round the mask (:func:`parkingtwin.fusion.colour_pixels`). Normals and edges clean
+  nothing here and are kept for the paper's rules. ``benchmarks/bench_dynamic.py`` measures every rule on the sim's GT masks.
 """
 
 from __future__ import annotations
@@ -101,4 +103,4 @@ def vehicle_mask(f: dict[str, np.ndarray], params: DynamicParams = DynamicParams
     m = _grow(m, ~f["valid"] & near)
     c = max(3, int(round(31 * scale)) | 1)
     m = cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (c, c)))
-    return cv2.dilate(m, kernel).astype(bool)
+    return m.astype(bool)

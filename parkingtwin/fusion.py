@@ -18,7 +18,7 @@ from .color import lab_to_srgb, srgb_to_lab
 from .params import FusionParams, WeightParams  # with the other parameters, for one TOML file
 
 __all__ = ["CHANNELS", "C", "FusionParams", "WeightParams", "observation_sums", "accumulate", "resolve", "fusion_weights",
-           "image_quality", "frame_weights"]
+           "image_quality", "frame_weights", "colour_pixels"]
 
 CHANNELS = ("w", "w_L", "w_a", "w_b", "wg", "wg_L", "w_R", "w_G", "w_B", "n")
 C = len(CHANNELS)
@@ -123,3 +123,28 @@ def frame_weights(rgb: np.ndarray, depth: np.ndarray, static_depth: np.ndarray, 
     q = image_quality(torch.from_numpy(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)).float() / 255.0, params)
     return fusion_weights(torch.from_numpy(cos_inc).float(), torch.from_numpy(dist).float(), torch.from_numpy(grad).float(),
                           q, params)
+
+
+def colour_pixels(depth: np.ndarray, static_depth: np.ndarray, mask: np.ndarray, params: FusionParams = FusionParams(),
+                  guard_px: int = 5) -> np.ndarray:
+    """(H, W) bool: the pixels whose colour may be fused.
+
+    A pixel gives colour when it is off the vehicle mask and its guard band (``guard_px`` at 1280 wide, scaled), on the
+    model, and its depth agrees with the model's. A depth hole (0) gives colour only where the mean depth of its
+    observed neighbours agrees: dark car bodies are mostly holes, and their colour must not reach the wall behind them;
+    a hole with no observed neighbour gives none.
+
+    Args:
+        depth: (H, W) float32 observed metres, 0 invalid. static_depth: (H, W) D_M, 0 off the model.
+        mask: (H, W) bool vehicle pixels.
+    """
+    H, W = depth.shape
+    scale = W / 1280.0
+    r = max(1, int(round(guard_px * scale)))
+    guard = cv2.dilate(mask.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)).astype(bool)
+    valid = depth > 0
+    win = (max(3, int(round(params.hole_window_px * scale))) | 1,) * 2
+    num = cv2.boxFilter(depth, -1, win, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    den = cv2.boxFilter(valid.astype(np.float32), -1, win, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    d = np.where(valid, depth, num / np.maximum(den, 1.0))
+    return (static_depth > 0) & ~guard & (valid | (den > 0.5)) & (np.abs(d - static_depth) < params.agree_m)

@@ -60,7 +60,7 @@ class DynamicParams:
     height_m: tuple[float, float] = (0.5, 2.5)
     edge_m_per_px: float = 1.0
     inconsistency_m: float = 0.3
-    dilate_px: int = 5
+    dilate_px: int = 5  # the authors' dilation at 1280 x 720 (rule paper_dilate); fusion keeps this guard round any mask
     rule: str = "core"
     min_blob_px: int = 160  # at 1280 x 720; scaled with the image area
     grow_floor_m: float = 0.1  # growth reaches down to this height (wheels, bumpers)
@@ -68,9 +68,11 @@ class DynamicParams:
 
 @dataclass(frozen=True)
 class FusionParams:
-    """Fusion parameters (the paper's values)."""
+    """Fusion parameters (the paper's values) and which pixels may give colour."""
 
     gamma_L: float = 0.5  # luminance weights are w ** gamma_L
+    agree_m: float = 0.3  # a pixel gives colour only where its depth is this close to the model's
+    hole_window_px: int = 21  # at 1280 x 720: a depth hole gives colour where its neighbours' mean depth agrees
 
 
 @dataclass(frozen=True)

@@ -83,7 +83,7 @@ class Worker:
         self.baker = Baker(store, self._publish_tile, mode, on_error=lambda text: self._reject("internal_error", text))
         self.committer = Committer(store, on_commit=self.baker.committed, max_pending=4)  # 4 snapshots: ~100 MB
         self.cache = TileCache(store, sp.cache_mb, device, committer=self.committer)
-        self.fuser = FrameFuser(store, self.cache, params.dynamic, params.weights)
+        self.fuser = FrameFuser(store, self.cache, params.dynamic, params.weights, fusion=params.fusion)
         self.allowed = robots
         self.occupancy = OccupancyPublisher(session, store, site, floor, params.occupancy) if occupancy else None
         self.stats = WorkerStats()

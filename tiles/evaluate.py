@@ -3,8 +3,11 @@
 Protocol (the same for every configuration and baseline): a pixel counts where the GT view has a surface within the
 sensor's 20 m and the twin shows an observed sample there; the twin's image is brought to the GT's reference
 exposure by one least-squares gain per colour channel over those pixels (the GT is the static scene under the lot's
-own lighting at a fixed reference exposure; the twin's exposure is whatever its frames averaged to); PSNR over those pixels (0..255), SSIM (Gaussian window 11, sigma 1.5,
-Wang et al. 2004) averaged over them; completeness is their share of the GT pixels. Vehicle residue: of those pixels
+own lighting at a fixed reference exposure; the twin's exposure is whatever its frames averaged to); PSNR over those
+pixels (0..255), SSIM (Gaussian window 11, sigma 1.5, Wang et al. 2004) averaged over them. Completeness is the share
+of the GT pixels where the twin shows an observed colour on the right surface: its depth within 0.15 m + 3 % of the
+GT's (a depth-fusion mesh that kept a parked car shows the car, not the floor the GT has there);
+``completeness_below_ceiling`` leaves out the GT's ceiling pixels (the map's model has no ceiling). Vehicle residue: of those pixels
 on the floor inside the footprint of a car that stood there (``gt/scene.json``), the share whose colour differs from
 the GT by more than 30 (0..255). LPIPS is not computed (its weights would need a download).
 """
@@ -26,6 +29,7 @@ from ..datasets import IcparkDataset, check_pose
 from ..eval.metrics import psnr, ssim_map, vehicle_residue
 from ..eval.occupancy import occupancy_scores
 from ..geometry import Surface
+from ..params import GeometryParams
 from ..seams import SeamParams
 from .bake import bake_tile
 from .store import TileStore
@@ -135,7 +139,8 @@ def evaluate(dataset: str | Path, store: TileStore | None = None, mode: str | No
         renderer = TwinRenderer(store, mode, seams)
         g = store.root["geometry"]
         vertices, faces = int(g["vertices"].shape[0]), int(g["faces"].shape[0])
-    a_all, b_all, ssims, covered_n, valid_n = [], [], [], 0, 0
+    storey = store.attrs["params"]["geometry"]["storey_height_m"] if store is not None else GeometryParams().storey_height_m
+    a_all, b_all, ssims, covered_n, valid_n, right_n, below_n, right_below_n = [], [], [], 0, 0, 0, 0, 0
     feet = _footprints(Path(dataset))
     residue, occluded = 0, 0
     for k, p in enumerate(poses):
@@ -145,8 +150,11 @@ def evaluate(dataset: str | Path, store: TileStore | None = None, mode: str | No
         img, cov, model_depth = renderer.render(ds.K, T)
         valid = (gd > 0) & (gd < 20.0)
         use = valid & cov
-        valid_n += int(valid.sum())
-        covered_n += int(use.sum())
+        o, d = pixel_rays(ds.K, T)
+        below = valid & ((o[:, 2] + d[:, 2] * gd.reshape(-1)).reshape(gd.shape) < storey - 0.05)
+        right = use & (np.abs(model_depth - gd) < 0.15 + 0.03 * gd)
+        valid_n, below_n = valid_n + int(valid.sum()), below_n + int(below.sum())
+        covered_n, right_n, right_below_n = covered_n + int(use.sum()), right_n + int(right.sum()), right_below_n + int((right & below).sum())
         if not use.any():
             continue
         a, b = img[use].astype(np.float64), gt[use].astype(np.float64)
@@ -157,7 +165,6 @@ def evaluate(dataset: str | Path, store: TileStore | None = None, mode: str | No
         b_all.append(gt[use])
         ssims.append(float(ssim_map(aligned, gt)[use].mean()))
         if feet is not None:
-            o, d = pixel_rays(ds.K, T)
             P = o + d * model_depth.reshape(-1, 1)
             under = (shapely.contains_xy(feet, P[:, 0], P[:, 1]) & (np.abs(P[:, 2]) < 0.01)).reshape(use.shape) & use
             r, n = vehicle_residue(aligned, gt, under)
@@ -175,7 +182,9 @@ def evaluate(dataset: str | Path, store: TileStore | None = None, mode: str | No
             history = store.root["occupancy"].attrs.get("history") if "occupancy" in store.root else None
             occ = occupancy_scores(json.loads(scene.read_text()), spaces, changes, history)
     return {**occ, "psnr": round(psnr(A, B), 3), "ssim": round(float(np.mean(ssims)) if ssims else 0.0, 4),
-            "completeness": round(covered_n / max(valid_n, 1), 4), "mask_iou": rec.get("mask_iou"),
+            "completeness": round(right_n / max(valid_n, 1), 4),
+            "completeness_below_ceiling": round(right_below_n / max(below_n, 1), 4),
+            "shown": round(covered_n / max(valid_n, 1), 4), "mask_iou": rec.get("mask_iou"),
             "vehicle_residue": round(residue / occluded, 4) if occluded else None, "occluded_floor_px": occluded,
             "lpips": None, "vertices": vertices, "faces": faces,
             "views": len(poses), "mode": mode, "seams": seams, "seconds": round(time.perf_counter() - t0, 2),

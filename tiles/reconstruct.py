@@ -1,8 +1,8 @@
 """Fusing frames into the tile store (M_dyn + M_tex), offline over a dataset or one frame at a time for the service.
 
 Fusion is pixel-driven: each pixel's ray meets the static model (D_M) at one surface sample, so a frame's cost is
-bounded by its pixels, not by the lot. Pixels on vehicles (the mask), off the model, or whose observed depth disagrees
-with the model (something the mask missed) give no colour.
+bounded by its pixels, not by the lot. Pixels on vehicles (the mask and a guard band round it), off the model, or whose
+depth disagrees with the model (something the mask missed; for a depth hole, its neighbours' mean depth) give no colour.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from ..camera import Intrinsics
 from ..datasets import IcparkDataset
 from ..dynamic import DynamicParams, constraint_fields, vehicle_mask
 from ..eval.metrics import mask_scores
-from ..fusion import WeightParams, frame_weights, observation_sums
+from ..fusion import FusionParams, WeightParams, colour_pixels, frame_weights, observation_sums
 from ..geometry import Surface
 from ..geometry.raycast import StaticRaycaster
 from ..occupancy import OccupancyTracker
@@ -102,7 +102,7 @@ class FrameFuser:
     dynamic: DynamicParams = field(default_factory=DynamicParams)
     weights: WeightParams = field(default_factory=WeightParams)
     blind: bool = False  # no vehicle filter (the blind baseline)
-    agree_m: float = 0.3
+    fusion: FusionParams = field(default_factory=FusionParams)
 
     def __post_init__(self) -> None:
         self.index = SampleIndex(self.store)
@@ -121,8 +121,8 @@ class FrameFuser:
         else:
             mask = vehicle_mask(constraint_fields(depth, dm, K, T_wc, self.dynamic), self.dynamic)
         surf = np.where(face >= 0, self.rc.face_surface[np.maximum(face, 0)], 255)
-        use = ((surf == Surface.FLOOR) | (surf == Surface.WALL)) & ~mask
-        use &= (depth == 0) | (np.abs(depth - dm) < self.agree_m) if not self.blind else (dm > 0)
+        use = (surf == Surface.FLOOR) | (surf == Surface.WALL)
+        use &= (dm > 0) if self.blind else colour_pixels(depth, dm, mask, self.fusion, self.dynamic.dilate_px)
         idx = np.flatnonzero(use.reshape(-1))
         o, d = r["origins"], r["directions"]
         P = o[idx] + d[idx] * dm.reshape(-1)[idx, None]
@@ -131,7 +131,7 @@ class FrameFuser:
                           self.weights)
         colour = torch.from_numpy(rgb.reshape(-1, 3)[idx]).float() / 255.0
         keep = (w > 0).numpy()
-        sums = observation_sums(colour[keep], w[keep])
+        sums = observation_sums(colour[keep], w[keep], self.fusion)
         P, f = P[keep], f[keep]
         tile, flat, is_floor = self.index(P, f)
         fused, replayed = [], []
@@ -159,7 +159,7 @@ def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind:
     occupancy = OccupancyTracker(store.spaces(), params.occupancy, history=True)
     occupancy.load(*store.read_occupancy())
     with TileCache(store, cache_mb, device) as cache:
-        fuser = FrameFuser(store, cache, params.dynamic, params.weights, blind=blind)
+        fuser = FrameFuser(store, cache, params.dynamic, params.weights, blind=blind, fusion=params.fusion)
         bar = tqdm(frames or range(len(ds)), desc="fuse", unit="frame", disable=not progress)
         for i in bar:
             t = time.perf_counter()

@@ -31,8 +31,14 @@ def mask_scores(tp: int, fp: int, fn: int) -> dict[str, float]:
 def vehicle_residue(twin: np.ndarray, gt: np.ndarray, occluded: np.ndarray, threshold: float = 30.0) -> tuple[int, int]:
     """Occluded-floor pixels where the twin still shows a vehicle: (residue pixels, occluded pixels compared).
 
-    A pixel counts as residue when its mean absolute colour difference to the GT (after exposure alignment) exceeds
-    ``threshold`` (0..255): the floor under a parked car should show the floor, not the car.
+    A pixel counts as residue when its mean absolute colour difference to every GT pixel of its 3 x 3 neighbourhood
+    (after exposure alignment) exceeds ``threshold`` (0..255): the floor under a parked car should show the floor,
+    not the car. The neighbourhood keeps a thin parking line half a pixel off, which is resampling, not residue.
+
+    Args:
+        twin, gt: (H, W, 3) uint8 images. occluded: (H, W) bool, the pixels on the floor under where cars stood.
     """
-    diff = np.abs(twin.astype(np.float32) - gt.astype(np.float32)).mean(-1)
+    t, g = twin.astype(np.float32), np.pad(gt.astype(np.float32), ((1, 1), (1, 1), (0, 0)), mode="edge")
+    H, W = occluded.shape
+    diff = np.min([np.abs(t - g[dy:dy + H, dx:dx + W]).mean(-1) for dy in range(3) for dx in range(3)], axis=0)
     return int((diff[occluded] > threshold).sum()), int(occluded.sum())

@@ -69,3 +69,18 @@ def test_paper_tables(tiny, tmp_path, capsys):
     for name in ("table1.md", "table2.md", "table3.md", "results.json"):
         assert (out / name).exists()
     assert "30.1" in (out / "table1.md").read_text() and "3,290,000" in (out / "table2.md").read_text()
+
+
+def test_completeness_counts_the_right_surface_only(tiny):
+    import numpy as np
+
+    from parkingtwin.tiles.evaluate import MeshRenderer, evaluate
+
+    def quad(z):
+        v = np.array([[-200, -200, z], [300, -200, z], [300, 300, z], [-200, 300, z]], np.float32)
+        return MeshRenderer(v, np.array([[0, 1, 2], [0, 2, 3]]), np.full((4, 3), 128.0))
+
+    floor = evaluate(tiny, renderer=quad(0.0))
+    raised = evaluate(tiny, renderer=quad(0.6))  # what a mesh that kept a car's bonnet would show
+    assert floor["completeness"] > 0.2 and floor["completeness_below_ceiling"] > floor["completeness"]
+    assert raised["shown"] > 0.2 and raised["completeness"] < 0.3 * floor["completeness"]

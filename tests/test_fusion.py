@@ -1,0 +1,46 @@
+"""Which pixels may give colour: depth agreement, depth holes judged by their neighbours, the guard band."""
+
+import numpy as np
+
+from parkingtwin.fusion import FusionParams, colour_pixels
+
+
+def _scene():
+    """A wall at 10 m; a dark car at 6 m in front of it whose body is a depth hole with 20 % observed pixels (the
+    sim's dark bodies), and the mask a little inside the car's outline."""
+    rng = np.random.default_rng(0)
+    dm = np.full((360, 1280), 10.0, np.float32)
+    depth = dm.copy()
+    car = (slice(150, 270), slice(400, 700))
+    depth[car] = np.where(rng.random((120, 300)) < 0.2, 6.0, 0.0)
+    depth[40:44, 1000:1004] = 0.0  # a small hole in the wall (a textureless patch)
+    mask = np.zeros(dm.shape, bool)
+    mask[160:260, 410:690] = True
+    return depth, dm, mask, car
+
+
+def test_holes_take_their_neighbours_depth():
+    depth, dm, mask, car = _scene()
+    use = colour_pixels(depth, dm, mask)
+    assert use[40:44, 1000:1004].all()  # holes whose neighbours see the wall give colour
+    # the car's holes (neighbours at 6 m) give none, but for a few corner pixels whose window is mostly wall
+    assert use[car].sum() <= 10
+    assert not use[155:265, 405:695].any()
+    assert use[300:, :].all() and use[:, 800:].all()  # the wall away from both
+
+
+def test_hole_without_observed_neighbours_gives_nothing():
+    dm = np.full((60, 60), 8.0, np.float32)
+    depth = np.zeros_like(dm)
+    assert not colour_pixels(depth, dm, np.zeros(dm.shape, bool)).any()
+
+
+def test_guard_band_and_model():
+    dm = np.full((100, 1280), 10.0, np.float32)
+    dm[:, :10] = 0  # off the model
+    mask = np.zeros(dm.shape, bool)
+    mask[50, 600] = True
+    use = colour_pixels(dm.copy(), dm, mask, FusionParams(), guard_px=5)
+    assert not use[:, :10].any()
+    assert not use[50, 595:606].any() and use[50, 607] and use[50, 593]
+    assert not colour_pixels(dm + 0.5, dm, mask).any()  # 0.5 m off the model: something the mask missed
