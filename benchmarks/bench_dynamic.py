@@ -53,7 +53,7 @@ def main() -> None:
         dm = rc.render(ds.K, f.T_wc)["depth"]
         t_render += time.perf_counter() - t
         t = time.perf_counter()
-        fields = constraint_fields(f.depth, dm, ds.K, f.T_wc)
+        fields = constraint_fields(f.depth, dm, ds.K, f.T_wc, full=True)
         t_fields += time.perf_counter() - t
         for r in RULES:
             t = time.perf_counter()

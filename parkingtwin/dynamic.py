@@ -35,14 +35,33 @@ def _backproject(depth: np.ndarray, K: Intrinsics, T_wc: np.ndarray) -> np.ndarr
     return pc @ T_wc[:3, :3].T.astype(np.float32) + T_wc[:3, 3].astype(np.float32)
 
 
+def _height(depth: np.ndarray, K: Intrinsics, T_wc: np.ndarray) -> np.ndarray:
+    """(H, W) z-depth -> (H, W) world height of the back-projected points (the z row of :func:`_backproject` only)."""
+    H, W = depth.shape
+    r = T_wc[2, :3].astype(np.float32)
+    u = (np.arange(W, dtype=np.float32) - K.cx) / K.fx * r[0]
+    v = (np.arange(H, dtype=np.float32) - K.cy) / K.fy * r[1]
+    return (v[:, None] + u[None, :] + r[2]) * depth + np.float32(T_wc[2, 3])
+
+
 def constraint_fields(depth: np.ndarray, static_depth: np.ndarray, K: Intrinsics, T_wc: np.ndarray,
-                      params: DynamicParams = DynamicParams()) -> dict[str, np.ndarray]:
-    """The four constraint fields as (H, W) bool, plus ``valid`` (depth observed) and ``z`` (height, metres).
+                      params: DynamicParams = DynamicParams(), full: bool | None = None) -> dict[str, np.ndarray]:
+    """The constraint fields as (H, W) bool, plus ``valid`` (depth observed) and ``z`` (height, metres).
+
+    ``full`` (default: unless the rule is ``core``) adds ``normal`` and ``edge``; the core rule needs only the
+    height and inconsistency fields, and the normals cost a third of the fields' time.
 
     Args:
         depth: (H, W) float32 observed z-depth, metres, 0 invalid. static_depth: (H, W) D_M, 0 where no surface.
     """
     valid = depth > 0
+    dm = np.where(static_depth > 0, static_depth, np.inf)
+    inconsistent = valid & (dm - depth > params.inconsistency_m)
+    lo, hi = params.height_m
+    out = {"inconsistent": inconsistent, "valid": valid}
+    if not (params.rule != "core" if full is None else full):
+        z = _height(depth, K, T_wc)
+        return out | {"height": valid & (z >= lo) & (z <= hi), "z": z}
     P = _backproject(depth, K, T_wc)
     z = P[..., 2]
     # normals of the observed surface from neighbouring points (central differences)
@@ -56,12 +75,7 @@ def constraint_fields(depth: np.ndarray, static_depth: np.ndarray, K: Intrinsics
     gx = cv2.Sobel(depth, cv2.CV_32F, 1, 0, ksize=3) / 8.0
     gy = cv2.Sobel(depth, cv2.CV_32F, 0, 1, ksize=3) / 8.0
     edge = np.hypot(gx, gy) > params.edge_m_per_px
-    dm = np.where(static_depth > 0, static_depth, np.inf)
-    inconsistent = valid & (dm - depth > params.inconsistency_m)
-    lo, hi = params.height_m
-    height = valid & (z >= lo) & (z <= hi)
-    return {"normal": normal & valid, "height": height, "edge": edge & valid, "inconsistent": inconsistent,
-            "valid": valid, "z": z}
+    return out | {"normal": normal & valid, "height": valid & (z >= lo) & (z <= hi), "edge": edge & valid, "z": z}
 
 
 def _grow(seed: np.ndarray, region: np.ndarray) -> np.ndarray:
@@ -74,22 +88,21 @@ def _grow(seed: np.ndarray, region: np.ndarray) -> np.ndarray:
 
 
 def vehicle_mask(f: dict[str, np.ndarray], params: DynamicParams = DynamicParams(), rule: str | None = None) -> np.ndarray:
-    """(H, W) bool vehicle pixels by ``rule`` (default ``params.rule``)."""
+    """(H, W) bool vehicle pixels by ``rule`` (default ``params.rule``); the paper's rules need ``full`` fields."""
     rule = rule or params.rule
+    if rule not in RULES:
+        raise ValueError(f"unknown vehicle-mask rule {rule!r} ({', '.join(RULES)})")
     H, W = f["valid"].shape
     scale = W / 1280.0  # the paper's 5 px are at 1280 x 720
-    r = max(1, int(round(params.dilate_px * scale)))
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)
-    AND = f["normal"] & f["height"] & f["edge"] & f["inconsistent"]
-    if rule == "paper":
-        return AND
-    if rule == "paper_dilate":
-        return cv2.dilate(AND.astype(np.uint8), kernel).astype(bool)
     low = f["inconsistent"] & (f["z"] >= params.grow_floor_m) & (f["z"] <= params.height_m[1])
-    if rule == "edge_seeded":
-        return _grow(AND, low)
     if rule != "core":
-        raise ValueError(f"unknown vehicle-mask rule {rule!r} ({', '.join(RULES)})")
+        AND = f["normal"] & f["height"] & f["edge"] & f["inconsistent"]
+        if rule == "paper":
+            return AND
+        if rule == "edge_seeded":
+            return _grow(AND, low)
+        r = max(1, int(round(params.dilate_px * scale)))
+        return cv2.dilate(AND.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)).astype(bool)
     core = f["inconsistent"] & f["height"]
     min_px = max(4, int(params.min_blob_px * scale * scale))
     n, labels, stats, _ = cv2.connectedComponentsWithStats(core.astype(np.uint8), connectivity=8)
@@ -99,7 +112,8 @@ def vehicle_mask(f: dict[str, np.ndarray], params: DynamicParams = DynamicParams
     m = _grow(core, low)
     # depth holes (dark or textureless car bodies) next to the mask belong to it, within a bounded reach
     reach = max(3, int(round(61 * scale)) | 1)
-    near = cv2.dilate(m.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (reach, reach))).astype(bool)
+    # a distance transform is the ellipse dilation by reach (up to rounding on its rim) at 2.5x less cost
+    near = cv2.distanceTransform((~m).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE) <= reach // 2
     m = _grow(m, ~f["valid"] & near)
     c = max(3, int(round(31 * scale)) | 1)
     m = cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (c, c)))

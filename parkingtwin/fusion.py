@@ -96,8 +96,9 @@ def image_quality(gray: torch.Tensor, params: WeightParams = WeightParams()) -> 
     Args:
         gray: (H, W) float luminance in [0, 1].
     """
-    k = torch.tensor([[0.0, 1.0, 0.0], [1.0, -4.0, 1.0], [0.0, 1.0, 0.0]], device=gray.device)[None, None]
-    lap = torch.nn.functional.conv2d(gray[None, None].float(), k)
+    g = gray.float()
+    # the 4-neighbour Laplacian on the interior, by slicing (a 3 x 3 conv2d took 7 ms at 640 x 360 on 2 cores)
+    lap = g[1:-1, :-2] + g[1:-1, 2:] + g[:-2, 1:-1] + g[2:, 1:-1] - 4.0 * g[1:-1, 1:-1]
     sharp = 1.0 - float(torch.exp(-lap.var() / params.sharp_scale))
     bad = float(((gray < 10 / 255) | (gray > 245 / 255)).float().mean())
     return max(0.0, min(1.0, sharp * (1.0 - 2.0 * bad)))
@@ -115,11 +116,13 @@ def frame_weights(rgb: np.ndarray, depth: np.ndarray, static_depth: np.ndarray, 
     Returns:
         (M,) float32 weights (the frame's quality q, computed from its own pixels, included).
     """
-    view = eye - points
-    dist = np.linalg.norm(view, axis=1)
-    cos_inc = np.abs((normals * view).sum(1)) / np.maximum(dist, 1e-9)
+    view = (eye - points).astype(np.float32)
+    dist = np.sqrt(np.einsum("ij,ij->i", view, view))
+    cos_inc = np.abs(np.einsum("ij,ij->i", normals, view)) / np.maximum(dist, 1e-9)
     d = np.where(depth > 0, depth, static_depth).astype(np.float32)
-    grad = np.hypot(cv2.Sobel(d, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(d, cv2.CV_32F, 0, 1, ksize=3))[rows, cols] / 8.0
+    px = rows * d.shape[1] + cols
+    gx, gy = (cv2.Sobel(d, cv2.CV_32F, 1, 0, ksize=3).reshape(-1)[px], cv2.Sobel(d, cv2.CV_32F, 0, 1, ksize=3).reshape(-1)[px])
+    grad = np.hypot(gx, gy) / 8.0
     q = image_quality(torch.from_numpy(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)).float() / 255.0, params)
     return fusion_weights(torch.from_numpy(cos_inc).float(), torch.from_numpy(dist).float(), torch.from_numpy(grad).float(),
                           q, params)

@@ -64,6 +64,7 @@ class DynamicParams:
     rule: str = "core"
     min_blob_px: int = 160  # at 1280 x 720; scaled with the image area
     grow_floor_m: float = 0.1  # growth reaches down to this height (wheels, bumpers)
+    static_depth_stride: int = 3  # D_M casts one ray in 3 x 3 pixels and the face changes (geometry/raycast.py)
 
 
 @dataclass(frozen=True)

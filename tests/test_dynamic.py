@@ -49,8 +49,12 @@ def test_default_rule_finds_the_vehicles(seq):
     for i in range(0, len(ds), 3):
         f = ds.frame(i)
         gt = cv2.imread(str(ds.root / "gt" / "mask" / f"{ds.names[i]}.png"), cv2.IMREAD_UNCHANGED) > 0
-        fields = constraint_fields(f.depth, rc.render(ds.K, f.T_wc)["depth"], ds.K, f.T_wc)
+        dm = rc.render(ds.K, f.T_wc)["depth"]
+        fields = constraint_fields(f.depth, dm, ds.K, f.T_wc, full=True)
         m = vehicle_mask(fields)
+        lean = constraint_fields(f.depth, dm, ds.K, f.T_wc)  # what the core rule needs only
+        assert "normal" not in lean and np.array_equal(vehicle_mask(lean), m)
+        assert np.allclose(lean["z"], fields["z"], atol=1e-4)
         tp, fp, fn = tp + (m & gt).sum(), fp + (m & ~gt).sum(), fn + (~m & gt).sum()
         paper += vehicle_mask(fields, rule="paper").sum()
     assert tp / (tp + fp + fn) > 0.6

@@ -114,7 +114,7 @@ class FrameFuser:
         Returns the vehicle mask (H, W) bool, the model depth D_M (H, W) float32 metres, the pixels fused, and the
         tiles the frame fused into (``fused``) or had fused already (``replayed``: a frame sent again).
         """
-        r = self.rc.render(K, T_wc)
+        r = self.rc.render(K, T_wc, self.dynamic.static_depth_stride)
         dm, face = r["depth"], r["face"]
         if self.blind:
             mask = np.zeros(depth.shape, bool)
@@ -127,7 +127,7 @@ class FrameFuser:
         o, d = r["origins"], r["directions"]
         P = o[idx] + d[idx] * dm.reshape(-1)[idx, None]
         f = face.reshape(-1)[idx]
-        w = frame_weights(rgb, depth, dm, P, r["normal"].reshape(-1, 3)[idx], T_wc[:3, 3], idx // K.width, idx % K.width,
+        w = frame_weights(rgb, depth, dm, P, self.rc.face_normal[f], T_wc[:3, 3], idx // K.width, idx % K.width,
                           self.weights)
         colour = torch.from_numpy(rgb.reshape(-1, 3)[idx]).float() / 255.0
         keep = (w > 0).numpy()

@@ -1,6 +1,15 @@
-"""Depth of the static model D_M at any pose: Open3D ray casting of the tile meshes (BVH, C++, all cores)."""
+"""Depth of the static model D_M at any pose: Open3D ray casting of the tile meshes (BVH, C++, all cores).
+
+The model is a few large planar faces, so ``render`` casts one ray in ``stride`` x ``stride`` pixels and gives every
+pixel whose four surrounding cast rays hit one face the exact depth of that face's plane (a ray between four rays
+that meet one convex face meets it too); only the pixels where the face changes are cast. Against casting every ray
+the face differs only where something thinner than ``stride`` pixels falls between cast rays
+(``benchmarks/bench_geometry.py`` measures it).
+"""
 
 from __future__ import annotations
+
+import functools
 
 import numpy as np
 import open3d as o3d
@@ -9,6 +18,13 @@ from ..camera import Intrinsics, pixel_rays
 from .mesh import Surface, TileMesh
 
 __all__ = ["StaticRaycaster"]
+
+
+@functools.lru_cache(maxsize=8)
+def _pixel_grid(W: int, H: int) -> tuple[np.ndarray, np.ndarray]:
+    """(H*W,) float32 pixel columns and rows."""
+    u, v = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
+    return u.reshape(-1), v.reshape(-1)
 
 
 def _wall_segments(m: TileMesh) -> np.ndarray:
@@ -55,17 +71,58 @@ class StaticRaycaster:
         self.face_tile = np.concatenate(tile)
         self.face_surface = np.concatenate(surface)
         self.face_segment = np.concatenate(segment)
+        tri = self.vertices[self.faces.astype(np.int64)].astype(np.float64)
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        self.face_normal = n.astype(np.float32)  # unit, (F, 3)
+        self.face_plane = np.concatenate([n, np.einsum("ij,ij->i", n, tri[:, 0])[:, None]], 1).astype(np.float32)
         self.scene = o3d.t.geometry.RaycastingScene()
         self.scene.add_triangles(o3d.core.Tensor(self.vertices), o3d.core.Tensor(self.faces))
 
-    def render(self, K: Intrinsics, T_wc: np.ndarray) -> dict[str, np.ndarray]:
-        """z-depth (H, W) float32 metres (0 where no surface), world normals (H, W, 3), face ids (H, W) int64 (-1), and
-        the rays cast: origins and directions (H*W, 3), directions scaled so that t is z-depth."""
-        o, d = pixel_rays(K, T_wc)
-        hit = self.scene.cast_rays(o3d.core.Tensor(np.concatenate([o, d], 1)))
+    def _cast(self, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N,) t along the rays from ``o`` (3,) along ``d`` (N, 3) (inf where none) and face ids (-1)."""
+        rays = np.empty((len(d), 6), np.float32)
+        rays[:, :3], rays[:, 3:] = o, d
+        hit = self.scene.cast_rays(o3d.core.Tensor.from_numpy(rays))
         t = hit["t_hit"].numpy()
-        ok = np.isfinite(t)
-        face = np.where(ok, hit["primitive_ids"].numpy().astype(np.int64), -1)
-        return {"depth": np.where(ok, t, 0).reshape(K.height, K.width).astype(np.float32),
-                "normal": hit["primitive_normals"].numpy().reshape(K.height, K.width, 3),
-                "face": face.reshape(K.height, K.width), "origins": o, "directions": d}
+        face = hit["primitive_ids"].numpy().astype(np.int32)
+        face[~np.isfinite(t)] = -1
+        return t, face
+
+    def render(self, K: Intrinsics, T_wc: np.ndarray, stride: int = 1) -> dict[str, np.ndarray]:
+        """z-depth (H, W) float32 metres (0 where no surface), face ids (H, W) int32 (-1; ``face_normal`` has their
+        normals), and the rays: origins and directions (H*W, 3), directions scaled so that t is z-depth.
+
+        ``stride`` 1 casts every pixel's ray; larger strides cast the face changes only (see the module).
+        """
+        o, d = pixel_rays(K, T_wc)
+        H, W = K.height, K.width
+        if stride <= 1:
+            t, face = self._cast(o[0], d)
+        else:
+            # cast rays at pixel rows/columns 0, s, 2s, ... and the last one; cell (j, i) spans the pixels between
+            us = np.unique(np.minimum(np.arange(0, W + stride - 1, stride), W - 1))
+            vs = np.unique(np.minimum(np.arange(0, H + stride - 1, stride), H - 1))
+            fc = self._cast(o[0], d[(vs[:, None] * W + us[None, :]).reshape(-1)])[1].reshape(len(vs), len(us))
+            same = np.zeros(fc.shape, bool)
+            same[:-1, :-1] = (fc[:-1, :-1] == fc[:-1, 1:]) & (fc[:-1, :-1] == fc[1:, :-1]) & (fc[:-1, :-1] == fc[1:, 1:])
+            up = lambda a: np.repeat(np.repeat(a, stride, 0), stride, 1)[:H, :W].reshape(-1)  # noqa: E731
+            face, same = up(fc), up(same)
+            # on a plane n . x = c, 1 / z is affine in the pixel: A u + B v + C, per face
+            R, eye = T_wc[:3, :3], T_wc[:3, 3]
+            m = self.face_plane[:, :3].astype(np.float64) @ R
+            k = self.face_plane[:, 3] - self.face_plane[:, :3].astype(np.float64) @ eye
+            k = np.where(np.abs(k) < 1e-9, np.inf, k)  # the camera on the plane: no depth from it
+            abc = np.stack([m[:, 0] / K.fx, m[:, 1] / K.fy, m[:, 2] - m[:, 0] * K.cx / K.fx - m[:, 1] * K.cy / K.fy], 1)
+            abc = (abc / k[:, None]).astype(np.float32)
+            c = np.take(abc, np.maximum(face, 0), axis=0)
+            u, v = _pixel_grid(W, H)
+            with np.errstate(divide="ignore"):
+                t = 1.0 / (c[:, 0] * u + c[:, 1] * v + c[:, 2])
+            cast = np.flatnonzero(~same)
+            t[cast], face[cast] = self._cast(o[0], d[cast])
+        ok = face >= 0
+        return {"depth": np.where(ok, t, 0).reshape(H, W).astype(np.float32), "face": face.reshape(H, W),
+                "origins": o, "directions": d}
+        return {"depth": np.where(ok, t, 0).reshape(H, W).astype(np.float32), "normal": normal.reshape(H, W, 3),
+                "face": face.reshape(H, W), "origins": o, "directions": d}

@@ -1,0 +1,89 @@
+"""Benchmark: mask + fusion per frame (M_dyn + M_tex into the tile store), against Open3D's TSDF integration.
+
+    .venv/bin/python benchmarks/bench_fusion.py DATASET [--frames 200] [--device auto|cpu|cuda] [--no-tsdf]
+
+DATASET is an ICPARK-layout sequence with its map (a `parkingtwin sim` output). The frames are decoded first
+(decoding is timed apart), then fused one by one through `FrameFuser` as `parkingtwin reconstruct` and the worker do:
+static depth D_M, the constraint fields, the vehicle mask, the weights, the LAB sums and the tile accumulators. The
+same frames are then integrated by Open3D's VoxelBlockGrid (5 cm voxels, colour) in the same run. Memory is the
+process's RSS at each quarter of the frames, after the decoded frames were loaded. Prints one JSON line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import parkingtwin  # noqa: F401  (first: it sets the OpenMP wait policy before torch and Open3D load)
+import psutil
+import torch
+
+from parkingtwin.datasets import IcparkDataset
+from parkingtwin.depth_fusion import DepthFusion
+from parkingtwin.params import Params
+from parkingtwin.tiles.build import build_geometry
+from parkingtwin.tiles.cache import TileCache
+from parkingtwin.tiles.reconstruct import FrameFuser
+
+
+def _rss_mb() -> float:
+    return psutil.Process().memory_info().rss / 2**20
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("dataset")
+    ap.add_argument("--frames", type=int, default=200)
+    ap.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+    ap.add_argument("--no-tsdf", action="store_true", help="skip the Open3D TSDF comparison")
+    args = ap.parse_args()
+    device = ("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device
+    ds = IcparkDataset(args.dataset)
+    n = min(args.frames, len(ds))
+    t = time.perf_counter()
+    frames = [ds.frame(i) for i in range(n)]
+    decode_ms = 1000 * (time.perf_counter() - t) / n
+    params = Params()
+    out: dict = {"benchmark": "fusion", "dataset": args.dataset, "frames": n, "width": ds.K.width, "height": ds.K.height,
+                 "device": device, "decode_ms": round(decode_ms, 2), "torch_threads": torch.get_num_threads(),
+                 "machine": f"{platform.machine()} {psutil.cpu_count()} cores, {psutil.virtual_memory().total / 2**30:.0f} GiB"}
+    with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        store = build_geometry(Path(args.dataset) / "map.osm", Path(tmp) / "s.zarr", params)[0]
+        with TileCache(store, 512, device) as cache:
+            fuser = FrameFuser(store, cache, params.dynamic, params.weights, fusion=params.fusion)
+            for i in range(min(5, n)):  # warm-up: the tiles come into the cache
+                fuser.fuse("warm", i, frames[i].rgb, frames[i].depth, ds.K, frames[i].T_wc)
+            base, rss, pixels = _rss_mb(), [], 0
+            t = time.perf_counter()
+            for i, f in enumerate(frames):
+                pixels += fuser.fuse("bench", i, f.rgb, f.depth, ds.K, f.T_wc)["pixels"]
+                if (i + 1) % max(1, n // 4) == 0:
+                    rss.append(round(_rss_mb() - base, 1))
+            if device == "cuda":
+                torch.cuda.synchronize()
+            dt = time.perf_counter() - t
+        out |= {"fusion_fps": round(n / dt, 2), "fusion_ms": round(1000 * dt / n, 2), "pixels_per_frame": pixels // n,
+                "rss_growth_mb_per_quarter": rss}
+    print(f"mask + fusion: {out['fusion_fps']:.2f} frames/s ({out['fusion_ms']:.1f} ms/frame) at {ds.K.width} x "
+          f"{ds.K.height} on {device}; decoding apart {decode_ms:.1f} ms/frame; RSS growth per quarter {rss} MB")
+    if not args.no_tsdf:
+        fusion = DepthFusion(device="CUDA:0" if device == "cuda" else "CPU:0")
+        fusion.integrate(frames[0].rgb, frames[0].depth, ds.K, frames[0].T_wc)
+        t = time.perf_counter()
+        for f in frames[1:]:
+            fusion.integrate(f.rgb, f.depth, ds.K, f.T_wc)
+        tsdf_fps = (n - 1) / (time.perf_counter() - t)
+        out |= {"tsdf_fps": round(tsdf_fps, 2), "ratio_to_tsdf": round(out["fusion_fps"] / tsdf_fps, 2)}
+        print(f"Open3D TSDF integrate (VoxelBlockGrid, 5 cm, colour): {tsdf_fps:.2f} frames/s; ours / TSDF "
+              f"{out['ratio_to_tsdf']:.2f}")
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
