@@ -5,7 +5,8 @@
 DATASET is an ICPARK-layout sequence with its map (a `parkingtwin sim` output). The frames are decoded first
 (decoding is timed apart), then fused one by one through `FrameFuser` as `parkingtwin reconstruct` and the worker do:
 static depth D_M, the constraint fields, the vehicle mask, the weights, the LAB sums and the tile accumulators. The
-same frames are then integrated by Open3D's VoxelBlockGrid (5 cm voxels, colour) in the same run. Memory is the
+same frames are then integrated by Open3D's VoxelBlockGrid (5 cm voxels, colour) in the same run. D_M's strided cast
+is compared with casting every pixel on every 10th frame (faces that differ, depth error). Memory is the
 process's RSS at each quarter of the frames, after the decoded frames were loaded. Prints one JSON line.
 """
 
@@ -70,6 +71,24 @@ def main() -> None:
             dt = time.perf_counter() - t
         out |= {"fusion_fps": round(n / dt, 2), "fusion_ms": round(1000 * dt / n, 2), "pixels_per_frame": pixels // n,
                 "rss_growth_mb_per_quarter": rss}
+        # D_M: the strided cast against casting every pixel, on every 10th frame
+        stride, differ, worst, t_full, t_stride = params.dynamic.static_depth_stride, 0, 0.0, 0.0, 0.0
+        for f in frames[::10]:
+            t = time.perf_counter()
+            full = fuser.rc.render(ds.K, f.T_wc, 1)
+            t_full += time.perf_counter() - t
+            t = time.perf_counter()
+            r = fuser.rc.render(ds.K, f.T_wc, stride)
+            t_stride += time.perf_counter() - t
+            same = r["face"] == full["face"]
+            differ += int((~same).sum())
+            worst = max(worst, float(abs(r["depth"] - full["depth"])[same].max()))
+        m = len(frames[::10])
+        out |= {"static_depth_ms": round(1000 * t_stride / m, 2), "static_depth_every_pixel_ms": round(1000 * t_full / m, 2),
+                "static_depth_stride": stride, "static_depth_faces_differing": differ / (m * ds.K.width * ds.K.height),
+                "static_depth_max_error_m": worst}
+    print(f"D_M: {out['static_depth_ms']:.1f} ms (stride {stride}) vs {out['static_depth_every_pixel_ms']:.1f} ms casting "
+          f"every pixel; faces differing {out['static_depth_faces_differing']:.2e}, depth within {worst * 1000:.3f} mm")
     print(f"mask + fusion: {out['fusion_fps']:.2f} frames/s ({out['fusion_ms']:.1f} ms/frame) at {ds.K.width} x "
           f"{ds.K.height} on {device}; decoding apart {decode_ms:.1f} ms/frame; RSS growth per quarter {rss} MB")
     if not args.no_tsdf:

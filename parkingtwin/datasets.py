@@ -15,6 +15,7 @@ import numpy as np
 
 from .camera import Intrinsics
 from .errors import InputError
+from .photometric import read_photometric
 
 __all__ = ["Frame", "IcparkDataset", "TumDataset", "check_pose", "wheeled_pose"]
 
@@ -65,10 +66,11 @@ def wheeled_pose(T_wc: np.ndarray, camera_height_m: float | None = None, level: 
 
 class IcparkDataset:
     """A sequence in the ICPARK layout. ``camera_height_m`` and ``level`` apply :func:`wheeled_pose` to every pose
-    (both off by default)."""
+    (both off by default); with ``photometric``, frames come at the reference exposure without vignetting where the
+    sequence has the camera's calibration (``parkingtwin.photometric``)."""
 
     def __init__(self, root: str | Path, depth_scale: float = 1000.0, camera_height_m: float | None = None,
-                 level: bool = False) -> None:
+                 level: bool = False, photometric: bool = True) -> None:
         self.camera_height_m, self.level = camera_height_m, level
         self.root = Path(root)
         if not (self.root / "pose").is_dir():
@@ -85,6 +87,7 @@ class IcparkDataset:
         first = self.root / "first_pose_osm.txt"
         self.first = check_pose(np.loadtxt(first), str(first)) if first.exists() else np.eye(4)
         self.depth_scale = depth_scale
+        self.photometric = read_photometric(self.root, self.names, (self.K.height, self.K.width)) if photometric else None
 
     def __len__(self) -> int:
         return len(self.names)
@@ -98,18 +101,31 @@ class IcparkDataset:
         T = self.first @ check_pose(rel, str(path))
         return wheeled_pose(T, self.camera_height_m, self.level) if self.level or self.camera_height_m is not None else T
 
-    def frame(self, i: int) -> Frame:
+    def colour(self, i: int) -> np.ndarray:
+        """(H, W, 3) uint8 sRGB of frame ``i``, photometrically corrected where the sequence has a calibration."""
         name = self.names[i]
-        cpath, dpath = self.root / "color" / f"{name}.png", self.root / "depth" / f"{name}.png"
+        cpath = self.root / "color" / f"{name}.png"
         bgr = cv2.imread(str(cpath), cv2.IMREAD_COLOR)
         if bgr is None:
             raise InputError(cpath, "missing or not a readable image")
+        if bgr.shape[:2] != (self.K.height, self.K.width):
+            raise InputError(cpath, f"size {bgr.shape[1::-1]} differs from the intrinsics'")
+        rgb = bgr[:, :, ::-1] if self.photometric is None else self.photometric.correct(bgr[:, :, ::-1], name)
+        return np.ascontiguousarray(rgb)
+
+    def raw_depth(self, i: int) -> np.ndarray:
+        """(H, W) uint16 depth of frame ``i`` as stored (``depth_scale`` units per metre, 0 invalid)."""
+        dpath = self.root / "depth" / f"{self.names[i]}.png"
         d = cv2.imread(str(dpath), cv2.IMREAD_UNCHANGED)
         if d is None or d.dtype != np.uint16 or d.ndim != 2:
             raise InputError(dpath, "missing, or not a 16-bit single-channel depth PNG")
-        if d.shape != bgr.shape[:2] or d.shape != (self.K.height, self.K.width):
+        if d.shape != (self.K.height, self.K.width):
             raise InputError(dpath, f"size {d.shape[::-1]} differs from the colour image or the intrinsics")
-        return Frame(i, bgr[:, :, ::-1].copy(), d.astype(np.float32) / self.depth_scale, self.pose(i))
+        return d
+
+    def frame(self, i: int) -> Frame:
+        rgb = self.colour(i)
+        return Frame(i, rgb, self.raw_depth(i).astype(np.float32) / self.depth_scale, self.pose(i))
 
 
 class TumDataset:

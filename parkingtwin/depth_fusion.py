@@ -1,7 +1,12 @@
 """The depth-fusion baseline (the paper's Table 2): Open3D's TSDF integration with colour on the same frames.
 
-It uses ``open3d.t.geometry.VoxelBlockGrid`` (5 cm voxels by default); the legacy ``ScalableTSDFVolume`` returned
-empty meshes on this machine (not investigated further here).
+It uses ``open3d.t.geometry.VoxelBlockGrid`` (5 cm voxels by default). The legacy ``ScalableTSDFVolume`` returns
+empty meshes with Open3D 0.20, whatever the input (a flat wall 2 m in front of the camera gives no voxel): its
+``Integrate`` finds the volume units to allocate with ``PointCloud::CreateFromDepthImage(depth, ..., 1000.0, ...)``
+on the RGBD image's depth, which is already float metres, and 0.20 divides float depth by that scale too (the
+wall's points come out at 2 mm); only the units round the camera centre are allocated, and the surface falls in
+none of them. ``tests/test_kinect.py`` keeps that finding checked. ``UniformTSDFVolume`` and ``VoxelBlockGrid`` are
+not affected.
 """
 
 from __future__ import annotations

@@ -103,6 +103,7 @@ class DatasetParams:
 
     camera_height_m: float | None = None  # put every camera at this height above the floor
     level_camera: bool = False  # remove roll and pitch (keep the heading)
+    photometric: bool = True  # undo the camera's exposure and vignetting where the sequence has them (photometric.py)
 
 
 @dataclass(frozen=True)

@@ -5,8 +5,6 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-import cv2
-import numpy as np
 import zenoh
 from tqdm import tqdm
 
@@ -55,13 +53,9 @@ def replay(session: zenoh.Session, dataset: str | Path, keys: Keys, robot: str, 
                 if delay > 0:
                     time.sleep(delay)
             t = time.perf_counter()
-            name = ds.names[i]
-            bgr = cv2.imread(str(ds.root / "color" / f"{name}.png"), cv2.IMREAD_COLOR)
-            d = cv2.imread(str(ds.root / "depth" / f"{name}.png"), cv2.IMREAD_UNCHANGED)
-            if bgr is None or d is None:
-                raise InputError(ds.root / "color" / f"{name}.png", "frame image missing or unreadable")
-            msg = encode_frame(keys.site, keys.floor, robot, seq, ds.pose(i), ds.K, np.ascontiguousarray(bgr[:, :, ::-1]),
-                               d, ds.depth_scale, colour_codec=colour_codec)
+            # the colour as the camera's driver would send it: at the reference exposure where the dataset says how
+            msg = encode_frame(keys.site, keys.floor, robot, seq, ds.pose(i), ds.K, ds.colour(i), ds.raw_depth(i),
+                               ds.depth_scale, colour_codec=colour_codec)
             encode_s += time.perf_counter() - t
             pub.put(msg)
             sent += 1

@@ -42,6 +42,18 @@ def test_static_depth_matches_the_sensor_off_vehicles(seq):
     assert np.median(np.abs(f.depth[ok] - dm[ok])) < 0.05
 
 
+def test_strided_static_depth_equals_casting_every_pixel(seq):
+    ds, rc = seq
+    for i in range(0, len(ds), 7):
+        T = ds.pose(i)
+        full = rc.render(ds.K, T, stride=1)
+        for stride in (2, 3, 5):
+            r = rc.render(ds.K, T, stride=stride)
+            same = r["face"] == full["face"]
+            assert same.mean() > 0.999
+            assert np.abs(r["depth"] - full["depth"])[same].max() < 1e-3
+
+
 def test_default_rule_finds_the_vehicles(seq):
     ds, rc = seq
     tp = fp = fn = 0

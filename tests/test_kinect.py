@@ -40,3 +40,25 @@ def test_bad_tum_pose_list(tmp_path):
     (tmp_path / "pose.txt").write_text("0 0 0 0 0 1\n")
     with pytest.raises(InputError, match="7 numbers"):
         TumDataset(tmp_path, K)
+
+
+def test_why_the_legacy_scalable_tsdf_is_empty():
+    """The finding in parkingtwin/depth_fusion.py: with Open3D 0.20 a float depth image is divided by depth_scale
+    again, which is what ScalableTSDFVolume does to find its volume units; a flat wall 2 m away gives no voxel."""
+    import open3d as o3d
+
+    W, H = 64, 48
+    intr = o3d.camera.PinholeCameraIntrinsic(W, H, 50, 50, 31.5, 23.5)
+    rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
+        o3d.geometry.Image(np.full((H, W, 3), 128, np.uint8)), o3d.geometry.Image(np.full((H, W), 2000, np.uint16)),
+        depth_scale=1000.0, depth_trunc=5.0, convert_rgb_to_intensity=False)
+    pts = np.asarray(o3d.geometry.PointCloud.create_from_depth_image(rgbd.depth, intr, np.eye(4), 1000.0, 1000.0, 4).points)
+    assert np.allclose(pts[:, 2], 0.002)  # the 2 m wall at 2 mm
+    colour = o3d.pipelines.integration.TSDFVolumeColorType.RGB8
+    scalable = o3d.pipelines.integration.ScalableTSDFVolume(voxel_length=0.02, sdf_trunc=0.08, color_type=colour)
+    uniform = o3d.pipelines.integration.UniformTSDFVolume(length=4.0, resolution=128, sdf_trunc=0.08, color_type=colour,
+                                                          origin=np.array([-2.0, -2.0, 0.0]))
+    for vol in (scalable, uniform):
+        vol.integrate(rgbd, intr, np.eye(4))
+    assert len(scalable.extract_voxel_point_cloud().points) == 0
+    assert len(uniform.extract_triangle_mesh().vertices) > 1000

@@ -9,7 +9,9 @@ of the GT pixels where the twin shows an observed colour on the right surface: i
 GT's (a depth-fusion mesh that kept a parked car shows the car, not the floor the GT has there);
 ``completeness_below_ceiling`` leaves out the GT's ceiling pixels (the map's model has no ceiling). Vehicle residue: of those pixels
 on the floor inside the footprint of a car that stood there (``gt/scene.json``), the share whose colour differs from
-the GT by more than 30 (0..255). LPIPS is not computed (its weights would need a download).
+every GT pixel of its 3 x 3 neighbourhood by more than 30 (0..255); many of the sim's cars are as grey as the floor,
+which this cannot see, so ``vehicle_weight_share`` (from ``reconstruct``) adds the share of all fused colour weight
+that came from GT vehicle pixels. LPIPS is not computed (its weights would need a download).
 """
 
 from __future__ import annotations
@@ -185,6 +187,7 @@ def evaluate(dataset: str | Path, store: TileStore | None = None, mode: str | No
             "completeness": round(right_n / max(valid_n, 1), 4),
             "completeness_below_ceiling": round(right_below_n / max(below_n, 1), 4),
             "shown": round(covered_n / max(valid_n, 1), 4), "mask_iou": rec.get("mask_iou"),
+            "vehicle_weight_share": rec.get("vehicle_weight_share"),
             "vehicle_residue": round(residue / occluded, 4) if occluded else None, "occluded_floor_px": occluded,
             "lpips": None, "vertices": vertices, "faces": faces,
             "views": len(poses), "mode": mode, "seams": seams, "seconds": round(time.perf_counter() - t0, 2),

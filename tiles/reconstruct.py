@@ -108,11 +108,14 @@ class FrameFuser:
         self.index = SampleIndex(self.store)
         self.rc = self.index.rc
 
-    def fuse(self, robot: str, seq: int, rgb: np.ndarray, depth: np.ndarray, K: Intrinsics, T_wc: np.ndarray) -> dict:
+    def fuse(self, robot: str, seq: int, rgb: np.ndarray, depth: np.ndarray, K: Intrinsics, T_wc: np.ndarray,
+             gt_mask: np.ndarray | None = None) -> dict:
         """Fuse one frame. rgb: (H, W, 3) uint8; depth: (H, W) float32 metres (0 invalid).
 
-        Returns the vehicle mask (H, W) bool, the model depth D_M (H, W) float32 metres, the pixels fused, and the
-        tiles the frame fused into (``fused``) or had fused already (``replayed``: a frame sent again).
+        Returns the vehicle mask (H, W) bool, the model depth D_M (H, W) float32 metres, the pixels fused, the
+        tiles the frame fused into (``fused``) or had fused already (``replayed``: a frame sent again), and the
+        fusion weight given (``weight``) and, with a GT vehicle mask (H, W) bool, how much of it came from vehicle
+        pixels (``vehicle_weight``).
         """
         r = self.rc.render(K, T_wc, self.dynamic.static_depth_stride)
         dm, face = r["depth"], r["face"]
@@ -131,6 +134,8 @@ class FrameFuser:
                           self.weights)
         colour = torch.from_numpy(rgb.reshape(-1, 3)[idx]).float() / 255.0
         keep = (w > 0).numpy()
+        weight = float(w.sum())
+        vehicle_weight = float(w[torch.from_numpy(gt_mask.reshape(-1)[idx])].sum()) if gt_mask is not None else None
         sums = observation_sums(colour[keep], w[keep], self.fusion)
         P, f = P[keep], f[keep]
         tile, flat, is_floor = self.index(P, f)
@@ -143,18 +148,19 @@ class FrameFuser:
                                   torch.from_numpy(flat)[sel_w], sums[sel_w])
             (fused if new else replayed).append(key)
         return {"mask": mask, "model_depth": dm, "pixels": int(len(P)), "tiles": len(fused) + len(replayed),
-                "fused": fused, "replayed": replayed}
+                "fused": fused, "replayed": replayed, "weight": weight, "vehicle_weight": vehicle_weight}
 
 
 def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind: bool = False, cache_mb: float = 512,
                 device: str = "cpu", progress: bool = False, robot: str = "dataset", frames: range | None = None,
                 params: Params = Params()) -> dict:
     """Fuse every frame of an ICPARK-layout dataset into ``store``; returns figures (mask IoU when GT exists)."""
-    ds = IcparkDataset(dataset, camera_height_m=params.dataset.camera_height_m, level=params.dataset.level_camera)
+    ds = IcparkDataset(dataset, camera_height_m=params.dataset.camera_height_m, level=params.dataset.level_camera,
+                       photometric=params.dataset.photometric)
     stats = MaskStats()
     gt_dir = Path(dataset) / "gt" / "mask"
     t0 = time.perf_counter()
-    fuse_s, decode_s, pixels = 0.0, 0.0, 0
+    fuse_s, decode_s, pixels, weight, vehicle_weight = 0.0, 0.0, 0, 0.0, 0.0
     peak, occ_s = 0.0, 0.0
     occupancy = OccupancyTracker(store.spaces(), params.occupancy, history=True)
     occupancy.load(*store.read_occupancy())
@@ -165,16 +171,19 @@ def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind:
             t = time.perf_counter()
             fr = ds.frame(i)
             decode_s += time.perf_counter() - t
+            gt_path = gt_dir / f"{ds.names[i]}.png"
+            gt = cv2.imread(str(gt_path), cv2.IMREAD_UNCHANGED) > 0 if gt_path.exists() else None  # scoring only
             t = time.perf_counter()
-            out = fuser.fuse(robot, i, fr.rgb, fr.depth, ds.K, fr.T_wc)
+            out = fuser.fuse(robot, i, fr.rgb, fr.depth, ds.K, fr.T_wc, gt_mask=gt)
             fuse_s += time.perf_counter() - t
             t = time.perf_counter()
             occupancy.observe(ds.K, fr.T_wc, fr.depth, out["model_depth"], out["mask"], i * FRAME_NS, f"{robot}#{i}")
             occ_s += time.perf_counter() - t
             pixels += out["pixels"]
-            gt = gt_dir / f"{ds.names[i]}.png"
-            if gt.exists():
-                stats.add(out["mask"], cv2.imread(str(gt), cv2.IMREAD_UNCHANGED) > 0)
+            weight += out["weight"]
+            if gt is not None:
+                stats.add(out["mask"], gt)
+                vehicle_weight += out["vehicle_weight"]
             if progress:
                 bar.set_postfix(fps=f"{(bar.n + 1) / max(fuse_s, 1e-9):.1f}", tiles=out["tiles"], refresh=False)
             peak = max(peak, psutil.Process().memory_info().rss / 2**20)
@@ -183,6 +192,8 @@ def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind:
     m = stats.scores()
     result = {"frames": n, "config": config, "blind": blind, "mask_iou": round(m["iou"], 4) if stats.tp + stats.fn else None,
               "mask_precision": round(m["precision"], 4), "mask_recall": round(m["recall"], 4),
+              # the share of the fused colour weight that came from vehicle pixels (by the GT masks)
+              "vehicle_weight_share": round(vehicle_weight / max(weight, 1e-12), 5) if stats.tp + stats.fn else None,
               "fuse_fps": round(n / max(fuse_s, 1e-9), 2), "decode_ms": round(1000 * decode_s / max(n, 1), 2),
               "occupancy_ms": round(1000 * occ_s / max(n, 1), 2), "occupancy": occupancy.counts_by_state(),
               "pixels_per_frame": int(pixels / max(n, 1)), "seconds": round(time.perf_counter() - t0, 2),

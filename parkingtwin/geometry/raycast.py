@@ -4,7 +4,7 @@ The model is a few large planar faces, so ``render`` casts one ray in ``stride``
 pixel whose four surrounding cast rays hit one face the exact depth of that face's plane (a ray between four rays
 that meet one convex face meets it too); only the pixels where the face changes are cast. Against casting every ray
 the face differs only where something thinner than ``stride`` pixels falls between cast rays
-(``benchmarks/bench_geometry.py`` measures it).
+(``benchmarks/bench_fusion.py`` measures it).
 """
 
 from __future__ import annotations
@@ -124,5 +124,3 @@ class StaticRaycaster:
         ok = face >= 0
         return {"depth": np.where(ok, t, 0).reshape(H, W).astype(np.float32), "face": face.reshape(H, W),
                 "origins": o, "directions": d}
-        return {"depth": np.where(ok, t, 0).reshape(H, W).astype(np.float32), "normal": normal.reshape(H, W, 3),
-                "face": face.reshape(H, W), "origins": o, "directions": d}

@@ -27,7 +27,8 @@ def _pose_text(T: np.ndarray) -> str:
 
 class DatasetWriter:
     """Writes ``pose/NNNN.txt`` (T_first_from_current), ``first_pose_osm.txt`` (T_world_from_first), ``color/``,
-    ``depth/`` (uint16 mm, 0 invalid), ``K_rectified.npz`` (K, W, H) and ``gt/`` (mask, static, scene.json)."""
+    ``depth/`` (uint16 mm, 0 invalid), ``K_rectified.npz`` (K, W, H) and ``gt/`` (mask, static, scene.json); the
+    camera's ``exposure.txt`` and ``vignette.png`` are written by ``parkingtwin.photometric``."""
 
     def __init__(self, out: str | Path, K: Intrinsics, T_w_first: np.ndarray) -> None:
         self.out = Path(out)

@@ -15,6 +15,7 @@ from tqdm import tqdm
 from ..camera import Intrinsics, yaw_pose
 from ..osm import read_floorplan
 from ..params import MapParams
+from ..photometric import write_photometric
 from .dataset import DatasetWriter, contact_sheet
 from .lot import write_lot_osm
 from .materials import FloorAlbedo
@@ -122,6 +123,8 @@ def generate(preset: str | SimPreset, out: str | Path, seed: int = 0, osm: str |
         "route_m": round(float(step * (n - 1)), 2), "seconds": round(seconds, 2),
         "frames_per_s": round(n / seconds, 3), "contact_sheet": str(sheet),
     }
+    # the camera's photometric calibration, as a driver reports exposure and a calibration gives the vignette
+    write_photometric(out, {f"{k:04d}": ev - light.reference_ev for k, ev in enumerate(evs)}, renderer.vignette(K.height, K.width))
     writer.scene_json({
         "seed": seed, "preset": dataclasses.asdict(p), "map": map_path.name, "profile": plan.profile, "level": plan.level,
         "intrinsics": dataclasses.asdict(K), "vehicles": [v.to_json() for v in vehicles],

@@ -217,9 +217,7 @@ class Renderer:
         ev = self.light.ae_adapt * np.log2(self.light.ae_target / mean)
         if rng.random() < self.light.ae_jump_share:
             ev += rng.uniform(-self.light.ae_jump_ev, self.light.ae_jump_ev)
-        yy, xx = np.meshgrid(np.linspace(-1, 1, H), np.linspace(-1, 1, W), indexing="ij")
-        vig = (1.0 - self.light.vignette * (xx ** 2 + yy ** 2) / 2).reshape(-1, 1)
-        lin = radiance * (2.0 ** ev) * vig
+        lin = radiance * (2.0 ** ev) * self.vignette(H, W).reshape(-1, 1)
         S = self.sensor
         lin = lin + rng.normal(0, 1, lin.shape).astype(np.float32) * (S.colour_sigma + S.shot * np.sqrt(np.clip(lin, 0, None)))
         rgb = srgb_encode(lin).reshape(H, W, 3)
@@ -246,6 +244,11 @@ class Renderer:
         depth = self._depth_sensor(z, lin.reshape(H, W, 3), albedo.reshape(H, W, 3), rng)
         return {"rgb": rgb, "depth_mm": depth, "mask": mask, "static_rgb": static_rgb, "depth_true": z,
                 "ev": float(ev), "blurred": blurred, "vehicle_ids": np.unique(vid[vid >= 0]).tolist()}
+
+    def vignette(self, H: int, W: int) -> np.ndarray:
+        """(H, W) float32 relative attenuation of the lens (1 at the centre)."""
+        yy, xx = np.meshgrid(np.linspace(-1, 1, H), np.linspace(-1, 1, W), indexing="ij")
+        return (1.0 - self.light.vignette * (xx ** 2 + yy ** 2) / 2).astype(np.float32)
 
     def _depth_sensor(self, z: np.ndarray, lin: np.ndarray, albedo: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         S = self.sensor

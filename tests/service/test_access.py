@@ -1,7 +1,6 @@
 """Access control under deploy/router.json5: a router (Python session) with user/password authentication; robots may
 only put frames, dashboards may only subscribe to and query tiles, manifest and status."""
 
-import json
 import time
 from pathlib import Path
 
