@@ -127,8 +127,7 @@ class FrameFuser:
         use = (surf == Surface.FLOOR) | (surf == Surface.WALL)
         use &= (dm > 0) if self.blind else colour_pixels(depth, dm, mask, self.fusion, self.dynamic.dilate_px)
         idx = np.flatnonzero(use.reshape(-1))
-        o, d = r["origins"], r["directions"]
-        P = o[idx] + d[idx] * dm.reshape(-1)[idx, None]
+        P = T_wc[:3, 3].astype(np.float32) + r["directions"][idx] * dm.reshape(-1)[idx, None]
         f = face.reshape(-1)[idx]
         w = frame_weights(rgb, depth, dm, P, self.rc.face_normal[f], T_wc[:3, 3], idx // K.width, idx % K.width,
                           self.weights)
@@ -139,13 +138,16 @@ class FrameFuser:
         sums = observation_sums(colour[keep], w[keep], self.fusion)
         P, f = P[keep], f[keep]
         tile, flat, is_floor = self.index(P, f)
-        fused, replayed = [], []
-        for t in np.unique(tile):
-            sel = tile == t
-            sel_f, sel_w = torch.from_numpy(np.flatnonzero(sel & is_floor)), torch.from_numpy(np.flatnonzero(sel & ~is_floor))
-            key = self.rc.keys[int(t)]
-            new = self.cache.fuse(key, robot, seq, torch.from_numpy(flat)[sel_f], sums[sel_f],
-                                  torch.from_numpy(flat)[sel_w], sums[sel_w])
+        # one stable sort by (tile, wall/floor) makes each tile's floor and wall observations contiguous runs
+        order = np.argsort(tile.astype(np.int32) * 2 + ~is_floor, kind="stable")
+        key2 = (tile.astype(np.int32) * 2 + ~is_floor)[order]
+        cuts = np.flatnonzero(np.diff(key2)) + 1
+        runs = dict(zip(key2[np.r_[0, cuts]].tolist(), np.split(order, cuts))) if len(order) else {}
+        flat_t, fused, replayed = torch.from_numpy(flat), [], []
+        for t in sorted({k // 2 for k in runs}):
+            fl, wl = (torch.from_numpy(runs.get(2 * t + j, np.zeros(0, np.int64))) for j in (0, 1))
+            key = self.rc.keys[t]
+            new = self.cache.fuse(key, robot, seq, flat_t[fl], sums[fl], flat_t[wl], sums[wl])
             (fused if new else replayed).append(key)
         return {"mask": mask, "model_depth": dm, "pixels": int(len(P)), "tiles": len(fused) + len(replayed),
                 "fused": fused, "replayed": replayed, "weight": weight, "vehicle_weight": vehicle_weight}
