@@ -139,10 +139,11 @@ class FrameFuser:
         P, f = P[keep], f[keep]
         tile, flat, is_floor = self.index(P, f)
         # one stable sort by (tile, wall/floor) makes each tile's floor and wall observations contiguous runs
-        order = np.argsort(tile.astype(np.int32) * 2 + ~is_floor, kind="stable")
-        key2 = (tile.astype(np.int32) * 2 + ~is_floor)[order]
-        cuts = np.flatnonzero(np.diff(key2)) + 1
-        runs = dict(zip(key2[np.r_[0, cuts]].tolist(), np.split(order, cuts))) if len(order) else {}
+        run = tile.astype(np.int32) * 2 + ~is_floor
+        order = np.argsort(run, kind="stable")
+        run = run[order]
+        cuts = np.flatnonzero(np.diff(run)) + 1
+        runs = dict(zip(run[np.r_[0, cuts]].tolist(), np.split(order, cuts))) if len(order) else {}
         flat_t, fused, replayed = torch.from_numpy(flat), [], []
         for t in sorted({k // 2 for k in runs}):
             fl, wl = (torch.from_numpy(runs.get(2 * t + j, np.zeros(0, np.int64))) for j in (0, 1))
