@@ -7,11 +7,13 @@ own lighting at a fixed reference exposure; the twin's exposure is whatever its 
 pixels (0..255), SSIM (Gaussian window 11, sigma 1.5, Wang et al. 2004) averaged over them. Completeness is the share
 of the GT pixels where the twin shows an observed colour on the right surface: its depth within 0.15 m + 3 % of the
 GT's (a depth-fusion mesh that kept a parked car shows the car, not the floor the GT has there);
-``completeness_below_ceiling`` leaves out the GT's ceiling pixels (the map's model has no ceiling). Vehicle residue: of those pixels
-on the floor inside the footprint of a car that stood there (``gt/scene.json``), the share whose colour differs from
-every GT pixel of its 3 x 3 neighbourhood by more than 30 (0..255); many of the sim's cars are as grey as the floor,
-which this cannot see, so ``vehicle_weight_share`` (from ``reconstruct``) adds the share of all fused colour weight
-that came from GT vehicle pixels. LPIPS is not computed (its weights would need a download).
+``completeness_below_ceiling`` leaves out the GT's ceiling pixels (the map's model has no ceiling). Vehicle residue
+(``vehicle_residue``, from ``reconstruct``): of the observed floor texels inside the footprints of cars that stood
+there (``gt/scene.json``), the share that took most of their fused weight from GT vehicle pixels
+(``parkingtwin/eval/residue.py``). ``vehicle_residue_colour``: of the rendered floor pixels in those
+footprints, the share whose colour differs from every GT pixel of its 3 x 3 neighbourhood by more than 30 (0..255);
+many of the sim's cars are as grey as the floor, which it cannot see. ``vehicle_weight_share``: the share of all
+fused colour weight that came from GT vehicle pixels. LPIPS is not computed (its weights would need a download).
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from ..camera import Intrinsics, pixel_rays
 from ..datasets import IcparkDataset, check_pose
 from ..eval.metrics import psnr, ssim_map, vehicle_residue
 from ..eval.occupancy import occupancy_scores
+from ..eval.residue import vehicle_footprints
 from ..geometry import Surface
 from ..params import GeometryParams
 from ..seams import SeamParams
@@ -37,23 +40,6 @@ from .bake import bake_tile
 from .store import TileStore
 
 __all__ = ["TwinRenderer", "MeshRenderer", "evaluate"]
-
-
-def _footprints(dataset: Path) -> shapely.MultiPolygon | None:
-    """Where vehicles stood in the sim (parked and those that left or arrived): the floor the twin must show under them."""
-    scene = dataset / "gt" / "scene.json"
-    if not scene.exists():
-        return None
-    polys = []
-    for v in json.loads(scene.read_text())["vehicles"]:
-        if v["kind"] == "driving" or v["start"] is None:
-            continue
-        x, y, yaw = v["start"]
-        c, s = np.cos(yaw), np.sin(yaw)
-        hl, hw = v["length"] / 2 - 0.2, v["width"] / 2 - 0.2  # inside the body, away from its outline
-        corners = [(x + c * a - s * b, y + s * a + c * b) for a, b in ((-hl, -hw), (hl, -hw), (hl, hw), (-hl, hw))]
-        polys.append(shapely.Polygon(corners))
-    return shapely.MultiPolygon(polys) if polys else None
 
 
 class TwinRenderer:
@@ -143,7 +129,8 @@ def evaluate(dataset: str | Path, store: TileStore | None = None, mode: str | No
         vertices, faces = int(g["vertices"].shape[0]), int(g["faces"].shape[0])
     storey = store.attrs["params"]["geometry"]["storey_height_m"] if store is not None else GeometryParams().storey_height_m
     a_all, b_all, ssims, covered_n, valid_n, right_n, below_n, right_below_n = [], [], [], 0, 0, 0, 0, 0
-    feet = _footprints(Path(dataset))
+    scene_path = Path(dataset) / "gt" / "scene.json"
+    feet = vehicle_footprints(json.loads(scene_path.read_text())) if scene_path.exists() else None
     residue, occluded = 0, 0
     for k, p in enumerate(poses):
         T = ds.first @ check_pose(np.loadtxt(p), str(p))
@@ -177,18 +164,18 @@ def evaluate(dataset: str | Path, store: TileStore | None = None, mode: str | No
             cv2.imwrite(str(Path(out_dir) / f"eval_{p.stem}.png"), view[:, :, ::-1])
     A, B = (np.concatenate(a_all), np.concatenate(b_all)) if a_all else (np.zeros((1, 3)), np.full((1, 3), 255))
     occ = {}
-    scene = Path(dataset) / "gt" / "scene.json"
-    if store is not None and scene.exists():
+    if store is not None and scene_path.exists():
         spaces, changes = store.read_occupancy()
         if spaces:
             history = store.root["occupancy"].attrs.get("history") if "occupancy" in store.root else None
-            occ = occupancy_scores(json.loads(scene.read_text()), spaces, changes, history)
+            occ = occupancy_scores(json.loads(scene_path.read_text()), spaces, changes, history)
     return {**occ, "psnr": round(psnr(A, B), 3), "ssim": round(float(np.mean(ssims)) if ssims else 0.0, 4),
             "completeness": round(right_n / max(valid_n, 1), 4),
             "completeness_below_ceiling": round(right_below_n / max(below_n, 1), 4),
             "shown": round(covered_n / max(valid_n, 1), 4), "mask_iou": rec.get("mask_iou"),
             "vehicle_weight_share": rec.get("vehicle_weight_share"),
-            "vehicle_residue": round(residue / occluded, 4) if occluded else None, "occluded_floor_px": occluded,
+            "vehicle_residue": rec.get("vehicle_residue"),
+            "vehicle_residue_colour": round(residue / occluded, 4) if occluded else None, "occluded_floor_px": occluded,
             "lpips": None, "vertices": vertices, "faces": faces,
             "views": len(poses), "mode": mode, "seams": seams, "seconds": round(time.perf_counter() - t0, 2),
             "peak_rss_mb": round(psutil.Process().memory_info().rss / 2**20, 1)}

@@ -7,6 +7,7 @@ depth disagrees with the model (something the mask missed; for a depth hole, its
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -14,6 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import psutil
+import shapely
 import torch
 from tqdm import tqdm
 
@@ -21,6 +23,7 @@ from ..camera import Intrinsics
 from ..datasets import IcparkDataset
 from ..dynamic import DynamicParams, constraint_fields, vehicle_mask
 from ..eval.metrics import mask_scores
+from ..eval.residue import texel_residue, vehicle_footprints
 from ..fusion import FusionParams, WeightParams, colour_pixels, frame_weights, observation_sums
 from ..geometry import Surface
 from ..geometry.raycast import StaticRaycaster
@@ -114,8 +117,8 @@ class FrameFuser:
 
         Returns the vehicle mask (H, W) bool, the model depth D_M (H, W) float32 metres, the pixels fused, the
         tiles the frame fused into (``fused``) or had fused already (``replayed``: a frame sent again), and the
-        fusion weight given (``weight``) and, with a GT vehicle mask (H, W) bool, how much of it came from vehicle
-        pixels (``vehicle_weight``).
+        fusion weight given (``weight``); with a GT vehicle mask (H, W) bool, how much of it came from vehicle pixels
+        (``vehicle_weight``) and where on the floor that went (``vehicle_floor``: tile -> (flat texels, weights)).
         """
         r = self.rc.render(K, T_wc, self.dynamic.static_depth_stride)
         dm, face = r["depth"], r["face"]
@@ -134,10 +137,18 @@ class FrameFuser:
         colour = torch.from_numpy(rgb.reshape(-1, 3)[idx]).float() / 255.0
         keep = (w > 0).numpy()
         weight = float(w.sum())
-        vehicle_weight = float(w[torch.from_numpy(gt_mask.reshape(-1)[idx])].sum()) if gt_mask is not None else None
+        on_vehicle = gt_mask.reshape(-1)[idx] if gt_mask is not None else None
+        vehicle_weight = float(w[torch.from_numpy(on_vehicle)].sum()) if gt_mask is not None else None
         sums = observation_sums(colour[keep], w[keep], self.fusion)
         P, f = P[keep], f[keep]
         tile, flat, is_floor = self.index(P, f)
+        vehicle_floor = {}
+        if gt_mask is not None:  # scoring only: which floor texels took vehicle colour, and how much
+            sel = on_vehicle[keep] & is_floor
+            wv = w[keep].numpy()
+            for t in np.unique(tile[sel]):
+                at = sel & (tile == t)
+                vehicle_floor[self.rc.keys[int(t)]] = (flat[at], wv[at])
         # one stable sort by (tile, wall/floor) makes each tile's floor and wall observations contiguous runs
         run = tile.astype(np.int32) * 2 + ~is_floor
         order = np.argsort(run, kind="stable")
@@ -151,7 +162,29 @@ class FrameFuser:
             new = self.cache.fuse(key, robot, seq, flat_t[fl], sums[fl], flat_t[wl], sums[wl])
             (fused if new else replayed).append(key)
         return {"mask": mask, "model_depth": dm, "pixels": int(len(P)), "tiles": len(fused) + len(replayed),
-                "fused": fused, "replayed": replayed, "weight": weight, "vehicle_weight": vehicle_weight}
+                "fused": fused, "replayed": replayed, "weight": weight, "vehicle_weight": vehicle_weight,
+                "vehicle_floor": vehicle_floor}
+
+
+def _texel_residue(store: TileStore, vehicle_floor: dict, scene: dict) -> float | None:
+    """The share of the observed floor texels inside the cars' footprints that took most of their weight from
+    vehicle pixels (:func:`parkingtwin.eval.residue.texel_residue`); None without footprints or observed texels."""
+    feet = vehicle_footprints(scene)
+    if feet is None:
+        return None
+    n, texel, S = store.floor_n, store.attrs["params"]["geometry"]["floor_texel_m"], store.grid.size_m
+    centres = (np.arange(n) + 0.5) * texel
+    residue = seen = 0
+    for key in store.tiles:
+        x0, y0 = key[0] * S, key[1] * S
+        if not feet.intersects(shapely.box(x0, y0, x0 + S, y0 + S)):
+            continue
+        X, Y = np.meshgrid(x0 + centres, y0 + centres)  # flat index v * n + u, as in SampleIndex
+        inside = shapely.contains_xy(feet, X.reshape(-1), Y.reshape(-1))
+        w = store.load_state(key).floor[0].numpy()  # channel ``w``
+        r, s = texel_residue(w, vehicle_floor.get(key, np.zeros(n * n)), inside)
+        residue, seen = residue + r, seen + s
+    return round(residue / seen, 5) if seen else None
 
 
 def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind: bool = False, cache_mb: float = 512,
@@ -163,7 +196,7 @@ def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind:
     stats = MaskStats()
     gt_dir = Path(dataset) / "gt" / "mask"
     t0 = time.perf_counter()
-    fuse_s, decode_s, pixels, weight, vehicle_weight = 0.0, 0.0, 0, 0.0, 0.0
+    fuse_s, decode_s, pixels, weight, vehicle_weight, vehicle_floor = 0.0, 0.0, 0, 0.0, 0.0, {}
     peak, occ_s = 0.0, 0.0
     occupancy = OccupancyTracker(store.spaces(), params.occupancy, history=True)
     occupancy.load(*store.read_occupancy())
@@ -187,16 +220,21 @@ def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind:
             if gt is not None:
                 stats.add(out["mask"], gt)
                 vehicle_weight += out["vehicle_weight"]
+                for key, (flat, w) in out["vehicle_floor"].items():
+                    vehicle_floor[key] = vehicle_floor.get(key, 0) + np.bincount(flat, w, minlength=store.floor_n ** 2)
             if progress:
                 bar.set_postfix(fps=f"{(bar.n + 1) / max(fuse_s, 1e-9):.1f}", tiles=out["tiles"], refresh=False)
             peak = max(peak, psutil.Process().memory_info().rss / 2**20)
     store.write_occupancy(occupancy.snapshot(), occupancy.changes, occupancy.history)
+    scene = Path(dataset) / "gt" / "scene.json"
+    residue = _texel_residue(store, vehicle_floor, json.loads(scene.read_text())) if scene.exists() else None
     n = len(frames or range(len(ds)))
     m = stats.scores()
     result = {"frames": n, "config": config, "blind": blind, "mask_iou": round(m["iou"], 4) if stats.tp + stats.fn else None,
               "mask_precision": round(m["precision"], 4), "mask_recall": round(m["recall"], 4),
               # the share of the fused colour weight that came from vehicle pixels (by the GT masks)
               "vehicle_weight_share": round(vehicle_weight / max(weight, 1e-12), 5) if stats.tp + stats.fn else None,
+              "vehicle_residue": residue,
               "fuse_fps": round(n / max(fuse_s, 1e-9), 2), "decode_ms": round(1000 * decode_s / max(n, 1), 2),
               "occupancy_ms": round(1000 * occ_s / max(n, 1), 2), "occupancy": occupancy.counts_by_state(),
               "pixels_per_frame": int(pixels / max(n, 1)), "seconds": round(time.perf_counter() - t0, 2),
