@@ -10,8 +10,11 @@ back-projected point is 0.5-2.5 m above the floor), *edge* (|grad D| > 1.0 m per
 - ``core`` (default): a depth-and-height core (inconsistent and in the height band), grown over the inconsistent
   pixels above 0.1 m it touches, small blobs dropped, depth holes next to it joined, holes closed; not dilated (the
   mask is the best estimate of the vehicle's pixels: dilating it by the authors' 5 px cost 0.02 IoU on the benchmark);
-  fusion keeps its own guard band round the mask (:func:`parkingtwin.fusion.colour_pixels`). Normals and edges clean
-  nothing here and are kept for the paper's rules. ``benchmarks/bench_dynamic.py`` measures every rule on the sim's GT masks.
+  fusion keeps its own guard band round the mask (:func:`parkingtwin.fusion.colour_pixels`). It runs on the fields
+  decimated to about ``mask_width_px`` (320) wide and is brought back to full size: on the sim's GT masks that scored
+  higher than full resolution at 640 x 360 (IoU 0.848 against 0.836) and at 1280 x 720 (0.845 against 0.844), and
+  3.6x and 20x faster. Normals and edges clean nothing here and are kept for the paper's rules.
+  ``benchmarks/bench_dynamic.py`` measures every rule on the sim's GT masks.
 """
 
 from __future__ import annotations
@@ -94,15 +97,24 @@ def vehicle_mask(f: dict[str, np.ndarray], params: DynamicParams = DynamicParams
         raise ValueError(f"unknown vehicle-mask rule {rule!r} ({', '.join(RULES)})")
     H, W = f["valid"].shape
     scale = W / 1280.0  # the paper's 5 px are at 1280 x 720
-    low = f["inconsistent"] & (f["z"] >= params.grow_floor_m) & (f["z"] <= params.height_m[1])
     if rule != "core":
         AND = f["normal"] & f["height"] & f["edge"] & f["inconsistent"]
         if rule == "paper":
             return AND
         if rule == "edge_seeded":
-            return _grow(AND, low)
+            return _grow(AND, f["inconsistent"] & (f["z"] >= params.grow_floor_m) & (f["z"] <= params.height_m[1]))
         r = max(1, int(round(params.dilate_px * scale)))
         return cv2.dilate(AND.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)).astype(bool)
+    k = max(1, round(W / params.mask_width_px))
+    if k > 1:
+        m = _core({name: a[::k, ::k] for name, a in f.items()}, params, scale / k)
+        return np.repeat(np.repeat(m, k, 0), k, 1)[:H, :W]
+    return _core(f, params, scale)
+
+
+def _core(f: dict[str, np.ndarray], params: DynamicParams, scale: float) -> np.ndarray:
+    """The core rule on fields whose pixels are ``1 / scale`` of the paper's 1280-wide ones."""
+    low = f["inconsistent"] & (f["z"] >= params.grow_floor_m) & (f["z"] <= params.height_m[1])
     core = f["inconsistent"] & f["height"]
     min_px = max(4, int(params.min_blob_px * scale * scale))
     n, labels, stats, _ = cv2.connectedComponentsWithStats(core.astype(np.uint8), connectivity=8)
