@@ -130,7 +130,8 @@ def evaluate(dataset: str | Path, store: TileStore | None = None, mode: str | No
     storey = store.attrs["params"]["geometry"]["storey_height_m"] if store is not None else GeometryParams().storey_height_m
     a_all, b_all, ssims, covered_n, valid_n, right_n, below_n, right_below_n = [], [], [], 0, 0, 0, 0, 0
     scene_path = Path(dataset) / "gt" / "scene.json"
-    feet = vehicle_footprints(json.loads(scene_path.read_text())) if scene_path.exists() else None
+    scene = json.loads(scene_path.read_text()) if scene_path.exists() else None
+    feet = vehicle_footprints(scene) if scene is not None else None
     residue, occluded = 0, 0
     for k, p in enumerate(poses):
         T = ds.first @ check_pose(np.loadtxt(p), str(p))
@@ -164,11 +165,11 @@ def evaluate(dataset: str | Path, store: TileStore | None = None, mode: str | No
             cv2.imwrite(str(Path(out_dir) / f"eval_{p.stem}.png"), view[:, :, ::-1])
     A, B = (np.concatenate(a_all), np.concatenate(b_all)) if a_all else (np.zeros((1, 3)), np.full((1, 3), 255))
     occ = {}
-    if store is not None and scene_path.exists():
+    if store is not None and scene is not None:
         spaces, changes = store.read_occupancy()
         if spaces:
             history = store.root["occupancy"].attrs.get("history") if "occupancy" in store.root else None
-            occ = occupancy_scores(json.loads(scene_path.read_text()), spaces, changes, history)
+            occ = occupancy_scores(scene, spaces, changes, history)
     return {**occ, "psnr": round(psnr(A, B), 3), "ssim": round(float(np.mean(ssims)) if ssims else 0.0, 4),
             "completeness": round(right_n / max(valid_n, 1), 4),
             "completeness_below_ceiling": round(right_below_n / max(below_n, 1), 4),

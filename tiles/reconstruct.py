@@ -142,25 +142,24 @@ class FrameFuser:
         sums = observation_sums(colour[keep], w[keep], self.fusion)
         P, f = P[keep], f[keep]
         tile, flat, is_floor = self.index(P, f)
-        vehicle_floor = {}
-        if gt_mask is not None:  # scoring only: which floor texels took vehicle colour, and how much
-            sel = on_vehicle[keep] & is_floor
-            wv = w[keep].numpy()
-            for t in np.unique(tile[sel]):
-                at = sel & (tile == t)
-                vehicle_floor[self.rc.keys[int(t)]] = (flat[at], wv[at])
         # one stable sort by (tile, wall/floor) makes each tile's floor and wall observations contiguous runs
         run = tile.astype(np.int32) * 2 + ~is_floor
         order = np.argsort(run, kind="stable")
         run = run[order]
         cuts = np.flatnonzero(np.diff(run)) + 1
         runs = dict(zip(run[np.r_[0, cuts]].tolist(), np.split(order, cuts))) if len(order) else {}
-        flat_t, fused, replayed = torch.from_numpy(flat), [], []
+        flat_t, fused, replayed, vehicle_floor = torch.from_numpy(flat), [], [], {}
+        if gt_mask is not None:  # scoring only: which floor texels took vehicle colour, and how much
+            on_vehicle, wv = on_vehicle[keep], w[keep].numpy()
         for t in sorted({k // 2 for k in runs}):
-            fl, wl = (torch.from_numpy(runs.get(2 * t + j, np.zeros(0, np.int64))) for j in (0, 1))
+            fl, wl = (runs.get(2 * t + j, np.zeros(0, np.int64)) for j in (0, 1))
             key = self.rc.keys[t]
-            new = self.cache.fuse(key, robot, seq, flat_t[fl], sums[fl], flat_t[wl], sums[wl])
+            ft, wt = torch.from_numpy(fl), torch.from_numpy(wl)
+            new = self.cache.fuse(key, robot, seq, flat_t[ft], sums[ft], flat_t[wt], sums[wt])
             (fused if new else replayed).append(key)
+            if gt_mask is not None and on_vehicle[fl].any():
+                v = fl[on_vehicle[fl]]
+                vehicle_floor[key] = (flat[v], wv[v])
         return {"mask": mask, "model_depth": dm, "pixels": int(len(P)), "tiles": len(fused) + len(replayed),
                 "fused": fused, "replayed": replayed, "weight": weight, "vehicle_weight": vehicle_weight,
                 "vehicle_floor": vehicle_floor}
