@@ -6,7 +6,7 @@ DATASET is an ICPARK-layout sequence with its map (a `parkingtwin sim` output). 
 (decoding is timed apart), then fused one by one through `FrameFuser` as `parkingtwin reconstruct` and the worker do:
 static depth D_M, the constraint fields, the vehicle mask, the weights, the LAB sums and the tile accumulators. The
 same frames are then integrated by Open3D's VoxelBlockGrid (5 cm voxels, colour) in the same run. D_M's strided cast
-is compared with casting every pixel on every 10th frame (faces that differ, depth error). Memory is the
+is compared with casting every pixel on every 10th frame (pixels on another patch, depth error). Memory is the
 process's RSS at each quarter of the frames, after the decoded frames were loaded. Prints one JSON line.
 """
 
@@ -21,6 +21,7 @@ import warnings
 from pathlib import Path
 
 import parkingtwin  # noqa: F401  (first: it sets the OpenMP wait policy before torch and Open3D load)
+import numpy as np
 import psutil
 import torch
 
@@ -29,7 +30,7 @@ from parkingtwin.depth_fusion import DepthFusion
 from parkingtwin.params import Params
 from parkingtwin.tiles.build import build_geometry
 from parkingtwin.tiles.cache import TileCache
-from parkingtwin.tiles.reconstruct import FrameFuser
+from parkingtwin.tiles.fuser import FrameFuser
 
 
 def _rss_mb() -> float:
@@ -73,6 +74,7 @@ def main() -> None:
                 "rss_growth_mb_per_quarter": rss}
         # D_M: the strided cast against casting every pixel, on every 10th frame
         stride, differ, worst, t_full, t_stride = params.dynamic.static_depth_stride, 0, 0.0, 0.0, 0.0
+        patch = np.r_[-1, fuser.rc.face_patch]  # by face + 1
         for f in frames[::10]:
             t = time.perf_counter()
             full = fuser.rc.render(ds.K, f.T_wc, 1)
@@ -80,15 +82,15 @@ def main() -> None:
             t = time.perf_counter()
             r = fuser.rc.render(ds.K, f.T_wc, stride)
             t_stride += time.perf_counter() - t
-            same = r["face"] == full["face"]
+            same = patch[r["face"] + 1] == patch[full["face"] + 1]
             differ += int((~same).sum())
             worst = max(worst, float(abs(r["depth"] - full["depth"])[same].max()))
         m = len(frames[::10])
         out |= {"static_depth_ms": round(1000 * t_stride / m, 2), "static_depth_every_pixel_ms": round(1000 * t_full / m, 2),
-                "static_depth_stride": stride, "static_depth_faces_differing": differ / (m * ds.K.width * ds.K.height),
+                "static_depth_stride": stride, "static_depth_patches_differing": differ / (m * ds.K.width * ds.K.height),
                 "static_depth_max_error_m": worst}
     print(f"D_M: {out['static_depth_ms']:.1f} ms (stride {stride}) vs {out['static_depth_every_pixel_ms']:.1f} ms casting "
-          f"every pixel; faces differing {out['static_depth_faces_differing']:.2e}, depth within {worst * 1000:.3f} mm")
+          f"every pixel; patches differing {out['static_depth_patches_differing']:.2e}, depth within {worst * 1000:.3f} mm")
     print(f"mask + fusion: {out['fusion_fps']:.2f} frames/s ({out['fusion_ms']:.1f} ms/frame) at {ds.K.width} x "
           f"{ds.K.height} on {device}; decoding apart {decode_ms:.1f} ms/frame; RSS growth per quarter {rss} MB")
     if not args.no_tsdf:

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Intrinsics", "look_at", "yaw_pose", "pixel_rays"]
+__all__ = ["Intrinsics", "look_at", "yaw_pose", "pixel_rays", "ray_directions", "camera_rays"]
 
 
 @dataclass(frozen=True)
@@ -60,9 +60,17 @@ def yaw_pose(xy: np.ndarray, yaw: float, height: float, pitch: float = 0.0) -> n
 
 
 @functools.lru_cache(maxsize=8)
-def _camera_rays(K: Intrinsics) -> np.ndarray:
+def camera_rays(K: Intrinsics) -> np.ndarray:
+    """(H*W, 3) float32 rays through the pixel centres in the camera frame, z = 1 (read-only, cached per camera)."""
     u, v = np.meshgrid(np.arange(K.width, dtype=np.float32), np.arange(K.height, dtype=np.float32))
-    return np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u)], -1).reshape(-1, 3).astype(np.float32)
+    rays = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u)], -1).reshape(-1, 3).astype(np.float32)
+    rays.flags.writeable = False
+    return rays
+
+
+def ray_directions(K: Intrinsics, T_wc: np.ndarray) -> np.ndarray:
+    """(H*W, 3) float32 world directions through every pixel centre, scaled so that ``t`` along them is z-depth."""
+    return camera_rays(K) @ T_wc[:3, :3].T.astype(np.float32)
 
 
 def pixel_rays(K: Intrinsics, T_wc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -71,6 +79,6 @@ def pixel_rays(K: Intrinsics, T_wc: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     Returns:
         origins (H*W, 3) and directions (H*W, 3) float32 in world, scaled so that ``t`` along them is z-depth.
     """
-    d_w = _camera_rays(K) @ T_wc[:3, :3].T.astype(np.float32)
+    d_w = ray_directions(K, T_wc)
     o = np.broadcast_to(T_wc[:3, 3].astype(np.float32), d_w.shape)
-    return np.ascontiguousarray(o), np.ascontiguousarray(d_w)
+    return np.ascontiguousarray(o), d_w

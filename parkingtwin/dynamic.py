@@ -25,7 +25,7 @@ import numpy as np
 from .camera import Intrinsics
 from .params import DynamicParams  # with the other parameters, for one TOML file
 
-__all__ = ["DynamicParams", "RULES", "constraint_fields", "vehicle_mask"]
+__all__ = ["DynamicParams", "RULES", "constraint_fields", "vehicle_mask", "frame_mask"]
 
 RULES = ("paper", "paper_dilate", "edge_seeded", "core")
 
@@ -110,6 +110,24 @@ def vehicle_mask(f: dict[str, np.ndarray], params: DynamicParams = DynamicParams
         m = _core({name: a[::k, ::k] for name, a in f.items()}, params, scale / k)
         return np.repeat(np.repeat(m, k, 0), k, 1)[:H, :W]
     return _core(f, params, scale)
+
+
+def frame_mask(depth: np.ndarray, static_depth: np.ndarray, K: Intrinsics, T_wc: np.ndarray,
+               params: DynamicParams = DynamicParams()) -> np.ndarray:
+    """(H, W) bool vehicle pixels of one frame by ``params.rule``: ``vehicle_mask(constraint_fields(...))``, with the
+    core rule's fields computed on the decimated pixels only (a quarter of the fields' cost at 640 x 360).
+
+    Args:
+        depth: (H, W) float32 observed z-depth, metres, 0 invalid. static_depth: (H, W) D_M, 0 where no surface.
+    """
+    H, W = depth.shape
+    k = max(1, round(W / params.mask_width_px)) if params.rule == "core" else 1
+    if k == 1:
+        return vehicle_mask(constraint_fields(depth, static_depth, K, T_wc, params), params)
+    # every k-th pixel of the frame is a pixel of a camera with focal lengths and principal point divided by k
+    Kk = Intrinsics(K.fx / k, K.fy / k, K.cx / k, K.cy / k, -(-W // k), -(-H // k))
+    m = _core(constraint_fields(depth[::k, ::k], static_depth[::k, ::k], Kk, T_wc, params), params, W / 1280.0 / k)
+    return np.repeat(np.repeat(m, k, 0), k, 1)[:H, :W]
 
 
 def _core(f: dict[str, np.ndarray], params: DynamicParams, scale: float) -> np.ndarray:

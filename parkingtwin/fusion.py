@@ -17,12 +17,35 @@ import torch
 from .color import lab_to_srgb, srgb_to_lab
 from .params import FusionParams, WeightParams  # with the other parameters, for one TOML file
 
-__all__ = ["CHANNELS", "C", "FusionParams", "WeightParams", "observation_sums", "accumulate", "resolve", "fusion_weights",
-           "image_quality", "frame_weights", "colour_pixels"]
+__all__ = ["CHANNELS", "C", "FusionParams", "WeightParams", "channel_sums", "observation_sums", "accumulate", "resolve",
+           "fusion_weights", "image_quality", "depth_gradient", "lab_from_srgb", "frame_weights", "colour_pixels"]
 
 CHANNELS = ("w", "w_L", "w_a", "w_b", "wg", "wg_L", "w_R", "w_G", "w_B", "n")
 C = len(CHANNELS)
 _I = {name: k for k, name in enumerate(CHANNELS)}
+
+
+def channel_sums(lab: torch.Tensor, rgb: torch.Tensor, weight: torch.Tensor,
+                 params: FusionParams = FusionParams()) -> torch.Tensor:
+    """Per-observation contributions to the accumulators, channel-first as the accumulators are.
+
+    Args:
+        lab: (M, 3) CIELAB of the observations. rgb: (M, 3) their sRGB in [0, 1]. weight: (M,) non-negative weights;
+            an observation of weight 0 adds nothing, its count included.
+
+    Returns:
+        (C, M) float32, contiguous.
+    """
+    w = weight.float()
+    wg = w.sqrt() if params.gamma_L == 0.5 else w.pow(params.gamma_L)
+    out = torch.empty((C, len(w)), dtype=torch.float32, device=w.device)
+    out[_I["w"]] = w
+    torch.mul(lab.T, w, out=out[_I["w_L"]:_I["w_b"] + 1])
+    out[_I["wg"]] = wg
+    torch.mul(lab[:, 0], wg, out=out[_I["wg_L"]])
+    torch.mul(rgb.T, w, out=out[_I["w_R"]:_I["w_B"] + 1])
+    out[_I["n"]] = w > 0
+    return out
 
 
 def observation_sums(rgb: torch.Tensor, weight: torch.Tensor, params: FusionParams = FusionParams()) -> torch.Tensor:
@@ -32,18 +55,18 @@ def observation_sums(rgb: torch.Tensor, weight: torch.Tensor, params: FusionPara
         rgb: (M, 3) sRGB in [0, 1]. weight: (M,) non-negative fusion weights.
 
     Returns:
-        (M, C) float32 rows to add into the accumulators.
+        (M, C) float32 rows to add into the accumulators (the transpose of :func:`channel_sums`).
     """
-    lab = srgb_to_lab(rgb.float())
-    w = weight.float()
-    wg = w.pow(params.gamma_L)
-    return torch.stack([w, w * lab[:, 0], w * lab[:, 1], w * lab[:, 2], wg, wg * lab[:, 0],
-                        w * rgb[:, 0], w * rgb[:, 1], w * rgb[:, 2], (w > 0).float()], 1)
+    return channel_sums(srgb_to_lab(rgb.float()), rgb.float(), weight, params).T
 
 
 def accumulate(acc: torch.Tensor, index: torch.Tensor, sums: torch.Tensor) -> None:
-    """Add observation ``sums`` (M, C) into ``acc`` (C, K) at flat sample ``index`` (M,), in place; repeats add up."""
-    acc.index_add_(1, index, sums.T.to(acc.dtype).contiguous())  # a contiguous source adds twice as fast
+    """Add observation ``sums`` (M, C) into ``acc`` (C, K) at flat sample ``index`` (M,), in place; repeats add up.
+
+    Index and sums move to the accumulators' device.
+    """
+    src = sums.T.to(acc.device, acc.dtype).contiguous()  # a contiguous source adds twice as fast
+    acc.index_add_(1, index.to(acc.device), src)
 
 
 def resolve(acc: torch.Tensor, mode: str = "C") -> tuple[torch.Tensor, torch.Tensor]:
@@ -78,30 +101,56 @@ def fusion_weights(cos_incidence: torch.Tensor, distance: torch.Tensor, gradient
         cos_incidence: cosine between the surface normal and the direction to the camera. distance: metres.
         gradient: depth gradient at the pixel, metres per pixel. quality: the frame's q in [0, 1].
     """
-    theta = torch.rad2deg(torch.arccos(cos_incidence.clamp(-1, 1)))
-    a0, a1 = params.angle_full_deg, params.angle_zero_deg
-    w_theta = torch.where(theta <= a0, torch.ones_like(theta),
-                          torch.where(theta >= a1, torch.zeros_like(theta), 0.5 * (1 + torch.cos(torch.pi * (theta - a0) / (a1 - a0)))))
-    w_d = 1.0 / (1.0 + (distance / params.distance_m) ** 2)
-    g = gradient - params.gradient_m_per_px
-    w_g = torch.where(g <= 0, torch.ones_like(g), torch.exp(-2.0 * g * g))
-    return w_theta * w_d * w_g * float(quality) ** params.quality_power
+    a0, a1 = np.radians(params.angle_full_deg), np.radians(params.angle_zero_deg)
+    c0, c1 = float(np.cos(a0)), float(np.cos(a1))
+    # w_theta: 1 up to a0, a raised cosine to 0 at a1; clamping the cosine to [cos a1, cos a0] covers both ends
+    # (in place: a third of the time of the plain expression)
+    w = torch.arccos(cos_incidence.clamp(c1, c0)).sub_(a0).mul_(np.pi / (a1 - a0)).cos_().add_(1).mul_(0.5)
+    w.masked_fill_(cos_incidence <= c1, 0.0)  # exactly 0, not cos(pi) rounding
+    w.div_(distance.div(params.distance_m).square_().add_(1))  # w_d = 1 / (1 + (d / d0)^2)
+    w.mul_((gradient - params.gradient_m_per_px).clamp_(min=0).square_().mul_(-2).exp_())  # w_g
+    return w.mul_(float(quality) ** params.quality_power)
 
 
-def image_quality(gray: torch.Tensor, params: WeightParams = WeightParams()) -> float:
+def image_quality(gray: np.ndarray, params: WeightParams = WeightParams()) -> float:
     """q in [0, 1] of one frame from its own pixels only (streaming: no whole-sequence normalisation).
 
-    Sharpness ``1 - exp(-var(Laplacian) / sharp_scale)`` times exposure ``1 - 2 (share under 10 + share over 245)``.
+    Sharpness ``1 - exp(-var(Laplacian) / sharp_scale)`` (luminance in [0, 1]) times exposure
+    ``1 - 2 (share under 10 + share over 245)``.
 
     Args:
-        gray: (H, W) float luminance in [0, 1].
+        gray: (H, W) uint8 luminance.
     """
-    g = gray.float()
-    # the 4-neighbour Laplacian on the interior, by slicing (a 3 x 3 conv2d took 7 ms at 640 x 360 on 2 cores)
-    lap = g[1:-1, :-2] + g[1:-1, 2:] + g[:-2, 1:-1] + g[2:, 1:-1] - 4.0 * g[1:-1, 1:-1]
-    sharp = 1.0 - float(torch.exp(-lap.var() / params.sharp_scale))
-    bad = float(((gray < 10 / 255) | (gray > 245 / 255)).float().mean())
+    lap = cv2.Laplacian(gray, cv2.CV_32F, ksize=1)[1:-1, 1:-1]  # the 4-neighbour Laplacian, on the interior
+    var = float(cv2.meanStdDev(lap)[1][0, 0]) ** 2 / 255.0**2
+    sharp = 1.0 - float(np.exp(-var / params.sharp_scale))
+    hist = cv2.calcHist([gray], [0], None, [256], [0, 256]).reshape(-1)
+    bad = float(hist[:10].sum() + hist[246:].sum()) / gray.size
     return max(0.0, min(1.0, sharp * (1.0 - 2.0 * bad)))
+
+
+def depth_gradient(depth: np.ndarray, static_depth: np.ndarray) -> np.ndarray:
+    """(H, W) float32 |grad D| in metres per pixel (Sobel / 8) of the observed depth, D_M filling its holes.
+
+    Args:
+        depth: (H, W) float32 observed metres, 0 invalid. static_depth: (H, W) float32 D_M.
+    """
+    d = np.where(depth > 0, depth, static_depth).astype(np.float32)
+    gx, gy = cv2.Sobel(d, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(d, cv2.CV_32F, 0, 1, ksize=3)
+    return cv2.magnitude(gx, gy) * np.float32(1 / 8)
+
+
+def lab_from_srgb(srgb: np.ndarray) -> np.ndarray:
+    """(M, 3) float32 sRGB in [0, 1] -> (M, 3) float32 CIELAB (D65), by OpenCV.
+
+    0.6 ms for 118,000 observations at 640 x 360 on 2 cores, where kornia took 7.5 ms. OpenCV tabulates the cube root:
+    against kornia's conversion (which :func:`resolve` inverts) it differs by 0.09 L*, 0.06 a*, 0.05 b* on average
+    and at most 0.5, well under a just-noticeable difference (about 1).
+    """
+    rows = 16  # OpenCV converts rows in parallel: one long row would take one core
+    pad = -len(srgb) % rows
+    a = np.concatenate([srgb, np.zeros((pad, 3), np.float32)]) if pad else srgb
+    return cv2.cvtColor(np.ascontiguousarray(a, np.float32).reshape(rows, -1, 3), cv2.COLOR_RGB2Lab).reshape(-1, 3)[:len(srgb)]
 
 
 def frame_weights(rgb: np.ndarray, depth: np.ndarray, static_depth: np.ndarray, points: np.ndarray, normals: np.ndarray,
@@ -119,11 +168,8 @@ def frame_weights(rgb: np.ndarray, depth: np.ndarray, static_depth: np.ndarray, 
     view = (eye - points).astype(np.float32)
     dist = np.sqrt(np.einsum("ij,ij->i", view, view))
     cos_inc = np.abs(np.einsum("ij,ij->i", normals, view)) / np.maximum(dist, 1e-9)
-    d = np.where(depth > 0, depth, static_depth).astype(np.float32)
-    px = rows * d.shape[1] + cols
-    gx, gy = (cv2.Sobel(d, cv2.CV_32F, 1, 0, ksize=3).reshape(-1)[px], cv2.Sobel(d, cv2.CV_32F, 0, 1, ksize=3).reshape(-1)[px])
-    grad = np.hypot(gx, gy) / 8.0
-    q = image_quality(torch.from_numpy(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)).float() / 255.0, params)
+    grad = depth_gradient(depth, static_depth).reshape(-1)[rows * depth.shape[1] + cols]
+    q = image_quality(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), params)
     return fusion_weights(torch.from_numpy(cos_inc).float(), torch.from_numpy(dist).float(), torch.from_numpy(grad).float(),
                           q, params)
 

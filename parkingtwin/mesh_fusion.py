@@ -12,7 +12,7 @@ import open3d as o3d
 import torch
 
 from .camera import Intrinsics, pixel_rays
-from .dynamic import DynamicParams, constraint_fields, vehicle_mask
+from .dynamic import DynamicParams, frame_mask
 from .fusion import C, WeightParams, accumulate, frame_weights, observation_sums, resolve
 
 __all__ = ["MeshFusion"]
@@ -43,7 +43,7 @@ class MeshFusion:
         o, d = pixel_rays(K, T_wc)
         t = self.scene.cast_rays(o3d.core.Tensor(np.concatenate([o, d], 1)))["t_hit"].numpy()
         dm = np.where(np.isfinite(t), t, 0).reshape(K.height, K.width).astype(np.float32)
-        mask = vehicle_mask(constraint_fields(depth, dm, K, T_wc, self.dynamic), self.dynamic)
+        mask = frame_mask(depth, dm, K, T_wc, self.dynamic)
         T_cw = np.linalg.inv(T_wc)
         p = self.v @ T_cw[:3, :3].T + T_cw[:3, 3]
         z = p[:, 2]

@@ -65,7 +65,7 @@ class DynamicParams:
     min_blob_px: int = 160  # at 1280 x 720; scaled with the image area
     grow_floor_m: float = 0.1  # growth reaches down to this height (wheels, bumpers)
     mask_width_px: int = 320  # the core rule runs on the fields decimated to about this width (parkingtwin/dynamic.py)
-    static_depth_stride: int = 3  # D_M casts one ray in 3 x 3 pixels and the face changes (geometry/raycast.py)
+    static_depth_stride: int = 4  # D_M casts one ray in 4 x 4 pixels and the patch changes (geometry/raycast.py)
 
 
 @dataclass(frozen=True)

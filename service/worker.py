@@ -24,7 +24,7 @@ from ..params import Params, to_dict
 from ..tiles.cache import TileCache
 from ..tiles.committer import Committer
 from ..tiles.grid import TileId, parse_tile_key, tile_key
-from ..tiles.reconstruct import FrameFuser
+from ..tiles.fuser import FrameFuser
 from ..tiles.state import FrameLog
 from ..tiles.store import TileLocked, TileStore
 from .baker import Baker

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from parkingtwin.datasets import IcparkDataset, check_pose
-from parkingtwin.dynamic import RULES, constraint_fields, vehicle_mask
+from parkingtwin.dynamic import RULES, DynamicParams, constraint_fields, frame_mask, vehicle_mask
 from parkingtwin.errors import InputError
 from parkingtwin.geometry import build_static_twin
 from parkingtwin.geometry.raycast import StaticRaycaster
@@ -49,7 +49,8 @@ def test_strided_static_depth_equals_casting_every_pixel(seq):
         full = rc.render(ds.K, T, stride=1)
         for stride in (2, 3, 5):
             r = rc.render(ds.K, T, stride=stride)
-            same = r["face"] == full["face"]
+            patch = lambda face: np.where(face >= 0, rc.face_patch[np.maximum(face, 0)], -1)  # noqa: E731
+            same = patch(r["face"]) == patch(full["face"])  # a pixel may get another face of the same patch
             assert same.mean() > 0.999
             assert np.abs(r["depth"] - full["depth"])[same].max() < 1e-3
 
@@ -73,6 +74,23 @@ def test_default_rule_finds_the_vehicles(seq):
     assert paper < 0.2 * (tp + fn)  # the literal AND keeps a thin boundary only
     with pytest.raises(ValueError, match="unknown vehicle-mask rule"):
         vehicle_mask(fields, rule="magic")
+
+
+@pytest.mark.parametrize("width", [160, 100])
+def test_frame_mask_decimates_before_the_fields(seq, width):
+    """The core rule's fields computed on every k-th pixel give the mask of the fields decimated afterwards."""
+    ds, rc = seq
+    params = DynamicParams(mask_width_px=width)  # k = 2 and 3 on the 320-wide sequence
+    differ = pixels = vehicle = 0
+    for i in range(0, len(ds), 4):
+        f = ds.frame(i)
+        dm = rc.render(ds.K, f.T_wc)["depth"]
+        m = frame_mask(f.depth, dm, ds.K, f.T_wc, params)
+        ref = vehicle_mask(constraint_fields(f.depth, dm, ds.K, f.T_wc, params), params)
+        assert m.shape == ref.shape == f.depth.shape
+        differ, pixels, vehicle = differ + (m != ref).sum(), pixels + m.size, vehicle + ref.sum()
+    assert vehicle > 0.01 * pixels  # there are vehicles to find
+    assert differ <= 1e-4 * pixels  # the same mask, up to rounding of the heights at the band's limits
     assert set(RULES) == {"paper", "paper_dilate", "edge_seeded", "core"}
 
 

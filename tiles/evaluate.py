@@ -28,7 +28,7 @@ import numpy as np
 import psutil
 import shapely
 
-from ..camera import Intrinsics, pixel_rays
+from ..camera import Intrinsics, pixel_rays, ray_directions
 from ..datasets import IcparkDataset, check_pose
 from ..eval.metrics import psnr, ssim_map, vehicle_residue
 from ..eval.occupancy import occupancy_scores
@@ -46,7 +46,7 @@ class TwinRenderer:
     """Renders the twin's colours (baked from the committed states; walls without seam smoothing) at any pose."""
 
     def __init__(self, store: TileStore, mode: str = "C", seams: bool = True, cache_tiles: int = 32) -> None:
-        from .reconstruct import SampleIndex
+        from .fuser import SampleIndex
 
         self.store, self.mode, self.seams, self.cache_tiles = store, mode, seams, cache_tiles
         self.index = SampleIndex(store)
@@ -74,8 +74,7 @@ class TwinRenderer:
         covered = np.zeros(len(face), bool)
         surf = np.where(face >= 0, self.rc.face_surface[np.maximum(face, 0)], 255)
         ok = np.flatnonzero((surf == Surface.FLOOR) | (surf == Surface.WALL))
-        o, d = r["origins"], r["directions"]
-        P = o[ok] + d[ok] * r["depth"].reshape(-1)[ok, None]
+        P = r["eye"] + ray_directions(K, T_wc)[ok] * r["depth"].reshape(-1)[ok, None]
         tile, flat, is_floor = self.index(P, face[ok])
         for t in np.unique(tile):
             floor, fobs, wall, wobs = self._tile(int(t))

@@ -1,10 +1,11 @@
 """Depth of the static model D_M at any pose: Open3D ray casting of the tile meshes (BVH, C++, all cores).
 
 The model is a few large planar faces, so ``render`` casts one ray in ``stride`` x ``stride`` pixels and gives every
-pixel whose four surrounding cast rays hit one face the exact depth of that face's plane (a ray between four rays
-that meet one convex face meets it too); only the pixels where the face changes are cast. Against casting every ray
-the face differs only where something thinner than ``stride`` pixels falls between cast rays
-(``benchmarks/bench_fusion.py`` measures it).
+pixel whose four surrounding cast rays hit one *patch* the exact depth of its plane; only the pixels where the patch
+changes are cast. A patch is the faces of one tile that share a plane and a texel addressing: one wall segment's quad
+(convex: a ray between four rays that meet it meets it too), or a tile's floor, whose triangulation's inner edges then
+cost no casts (half the casts at 640 x 360). Against casting every ray the face's patch differs only where something
+thinner than ``stride`` pixels falls between cast rays (``benchmarks/bench_fusion.py`` measures it).
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import functools
 import numpy as np
 import open3d as o3d
 
-from ..camera import Intrinsics, pixel_rays
+from ..camera import Intrinsics, camera_rays, ray_directions
 from .mesh import Surface, TileMesh
 
 __all__ = ["StaticRaycaster"]
@@ -50,7 +51,8 @@ class StaticRaycaster:
     """Casts camera rays against the static mesh.
 
     Face ids index the concatenation of the meshes given; ``face_tile``, ``face_surface`` and ``face_segment`` say
-    which tile (index into ``keys``), surface and wall segment of its tile a face belongs to.
+    which tile (index into ``keys``), surface and wall segment of its tile a face belongs to; ``face_patch`` groups
+    the faces of one tile, surface, segment and plane.
     """
 
     def __init__(self, meshes: dict[tuple[int, int], TileMesh]) -> None:
@@ -76,6 +78,10 @@ class StaticRaycaster:
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
         self.face_normal = n.astype(np.float32)  # unit, (F, 3)
         self.face_plane = np.concatenate([n, np.einsum("ij,ij->i", n, tri[:, 0])[:, None]], 1).astype(np.float32)
+        key = np.concatenate([np.stack([self.face_tile, self.face_surface, self.face_segment], 1).astype(np.int64),
+                              np.round(self.face_plane.astype(np.float64) * 1e4).astype(np.int64)], 1)
+        self.face_patch = np.unique(key, axis=0, return_inverse=True)[1].reshape(-1).astype(np.int32)
+        self._patch1 = np.r_[-1, self.face_patch].astype(np.int32)  # by face + 1: face -1 (no hit) is patch -1
         self.scene = o3d.t.geometry.RaycastingScene()
         self.scene.add_triangles(o3d.core.Tensor(self.vertices), o3d.core.Tensor(self.faces))
 
@@ -90,37 +96,37 @@ class StaticRaycaster:
         return t, face
 
     def render(self, K: Intrinsics, T_wc: np.ndarray, stride: int = 1) -> dict[str, np.ndarray]:
-        """z-depth (H, W) float32 metres (0 where no surface), face ids (H, W) int32 (-1; ``face_normal`` has their
-        normals), and the rays: origins and directions (H*W, 3), directions scaled so that t is z-depth.
+        """z-depth (H, W) float32 metres (0 where no surface) and face ids (H, W) int32 (-1; ``face_normal`` has
+        their normals).
 
-        ``stride`` 1 casts every pixel's ray; larger strides cast the face changes only (see the module).
+        ``stride`` 1 casts every pixel's ray; larger strides cast the patch changes only (see the module); a pixel
+        of a cell gets the face its top-left cast ray hit, which is on the same patch.
         """
-        o, d = pixel_rays(K, T_wc)
-        H, W = K.height, K.width
+        o, H, W = T_wc[:3, 3].astype(np.float32), K.height, K.width
         if stride <= 1:
-            t, face = self._cast(o[0], d)
+            t, face = self._cast(o, ray_directions(K, T_wc))
         else:
+            rays, R = camera_rays(K), T_wc[:3, :3].T.astype(np.float32)
+            dirs = lambda px: np.take(rays, px, axis=0) @ R  # noqa: E731  (only the rays cast)
             # cast rays at pixel rows/columns 0, s, 2s, ... and the last one; cell (j, i) spans the pixels between
             us = np.unique(np.minimum(np.arange(0, W + stride - 1, stride), W - 1))
             vs = np.unique(np.minimum(np.arange(0, H + stride - 1, stride), H - 1))
-            fc = self._cast(o[0], d[(vs[:, None] * W + us[None, :]).reshape(-1)])[1].reshape(len(vs), len(us))
+            fc = self._cast(o, dirs((vs[:, None] * W + us[None, :]).reshape(-1)))[1].reshape(len(vs), len(us))
+            pc = np.take(self._patch1, fc + 1)
             same = np.zeros(fc.shape, bool)
-            same[:-1, :-1] = (fc[:-1, :-1] == fc[:-1, 1:]) & (fc[:-1, :-1] == fc[1:, :-1]) & (fc[:-1, :-1] == fc[1:, 1:])
+            same[:-1, :-1] = (pc[:-1, :-1] == pc[:-1, 1:]) & (pc[:-1, :-1] == pc[1:, :-1]) & (pc[:-1, :-1] == pc[1:, 1:])
             up = lambda a: np.repeat(np.repeat(a, stride, 0), stride, 1)[:H, :W].reshape(-1)  # noqa: E731
             face, same = up(fc), up(same)
-            # on a plane n . x = c, 1 / z is affine in the pixel: A u + B v + C, per face
-            R, eye = T_wc[:3, :3], T_wc[:3, 3]
-            m = self.face_plane[:, :3].astype(np.float64) @ R
-            k = self.face_plane[:, 3] - self.face_plane[:, :3].astype(np.float64) @ eye
+            # on a plane n . x = c, 1 / z is affine in the pixel: A u + B v + C, per face (row 0: no face, 1 / z = 0)
+            m = self.face_plane[:, :3].astype(np.float64) @ T_wc[:3, :3]
+            k = self.face_plane[:, 3] - self.face_plane[:, :3].astype(np.float64) @ T_wc[:3, 3]
             k = np.where(np.abs(k) < 1e-9, np.inf, k)  # the camera on the plane: no depth from it
-            abc = np.stack([m[:, 0] / K.fx, m[:, 1] / K.fy, m[:, 2] - m[:, 0] * K.cx / K.fx - m[:, 1] * K.cy / K.fy], 1)
-            abc = (abc / k[:, None]).astype(np.float32)
-            c = np.take(abc, np.maximum(face, 0), axis=0)
+            abc = np.zeros((3, len(k) + 1), np.float32)
+            abc[:, 1:] = np.stack([m[:, 0] / K.fx, m[:, 1] / K.fy, m[:, 2] - m[:, 0] * K.cx / K.fx - m[:, 1] * K.cy / K.fy]) / k
             u, v = _pixel_grid(W, H)
+            f1 = face + 1
             with np.errstate(divide="ignore"):
-                t = 1.0 / (c[:, 0] * u + c[:, 1] * v + c[:, 2])
+                t = 1.0 / (np.take(abc[0], f1) * u + np.take(abc[1], f1) * v + np.take(abc[2], f1))
             cast = np.flatnonzero(~same)
-            t[cast], face[cast] = self._cast(o[0], d[cast])
-        ok = face >= 0
-        return {"depth": np.where(ok, t, 0).reshape(H, W).astype(np.float32), "face": face.reshape(H, W),
-                "origins": o, "directions": d}
+            t[cast], face[cast] = self._cast(o, dirs(cast))
+        return {"depth": np.where(face >= 0, t, np.float32(0)).reshape(H, W), "face": face.reshape(H, W), "eye": o}
