@@ -1,10 +1,12 @@
 """Benchmark: mask + fusion per frame (M_dyn + M_tex into the tile store), against Open3D's TSDF integration.
 
     .venv/bin/python benchmarks/bench_fusion.py DATASET [--frames 200] [--device auto|cpu|cuda] [--no-tsdf]
+        [--max-width PX]
 
 DATASET is an ICPARK-layout sequence with its map (a `parkingtwin sim` output). The frames are decoded first
 (decoding is timed apart), then fused one by one through `FrameFuser` as `parkingtwin reconstruct` and the worker do:
-static depth D_M, the constraint fields, the vehicle mask, the weights, the LAB sums and the tile accumulators. The
+static depth D_M, the constraint fields, the vehicle mask, the weights, the LAB sums and the tile accumulators; frames
+wider than ``[fusion] max_width_px`` (``--max-width``; 0: never) are subsampled to it first, inside the timing. The
 same frames are then integrated by Open3D's VoxelBlockGrid (5 cm voxels, colour) in the same run. D_M's strided cast
 is compared with casting every pixel on every 10th frame (pixels on another patch, depth error). Memory is the
 process's RSS at each quarter of the frames, after the decoded frames were loaded. Prints one JSON line.
@@ -13,6 +15,7 @@ process's RSS at each quarter of the frames, after the decoded frames were loade
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import platform
 import tempfile
@@ -25,6 +28,7 @@ import numpy as np
 import psutil
 import torch
 
+from parkingtwin.binning import bin_factor, bin_frame
 from parkingtwin.datasets import IcparkDataset
 from parkingtwin.depth_fusion import DepthFusion
 from parkingtwin.params import Params
@@ -43,6 +47,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
     ap.add_argument("--no-tsdf", action="store_true", help="skip the Open3D TSDF comparison")
+    ap.add_argument("--max-width", type=int, default=None, help="[fusion] max_width_px (default: the parameters')")
     args = ap.parse_args()
     device = ("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device
     ds = IcparkDataset(args.dataset)
@@ -51,8 +56,13 @@ def main() -> None:
     frames = [ds.frame(i) for i in range(n)]
     decode_ms = 1000 * (time.perf_counter() - t) / n
     params = Params()
+    if args.max_width is not None:
+        params = dataclasses.replace(params, fusion=dataclasses.replace(params.fusion, max_width_px=args.max_width))
+    b = bin_factor(ds.K.width, params.fusion.max_width_px)
+    Kw = bin_frame(frames[0].rgb, frames[0].depth, ds.K, b)[2]  # the camera mask and fusion work with
     out: dict = {"benchmark": "fusion", "dataset": args.dataset, "frames": n, "width": ds.K.width, "height": ds.K.height,
-                 "device": device, "decode_ms": round(decode_ms, 2), "torch_threads": torch.get_num_threads(),
+                 "device": device, "max_width_px": params.fusion.max_width_px, "work_width": Kw.width, "work_height": Kw.height,
+                 "decode_ms": round(decode_ms, 2), "torch_threads": torch.get_num_threads(),
                  "machine": f"{platform.machine()} {psutil.cpu_count()} cores, {psutil.virtual_memory().total / 2**30:.0f} GiB"}
     with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -77,22 +87,22 @@ def main() -> None:
         patch = np.r_[-1, fuser.rc.face_patch]  # by face + 1
         for f in frames[::10]:
             t = time.perf_counter()
-            full = fuser.rc.render(ds.K, f.T_wc, 1)
+            full = fuser.rc.render(Kw, f.T_wc, 1)
             t_full += time.perf_counter() - t
             t = time.perf_counter()
-            r = fuser.rc.render(ds.K, f.T_wc, stride)
+            r = fuser.rc.render(Kw, f.T_wc, stride)
             t_stride += time.perf_counter() - t
             same = patch[r["face"] + 1] == patch[full["face"] + 1]
             differ += int((~same).sum())
             worst = max(worst, float(abs(r["depth"] - full["depth"])[same].max()))
         m = len(frames[::10])
         out |= {"static_depth_ms": round(1000 * t_stride / m, 2), "static_depth_every_pixel_ms": round(1000 * t_full / m, 2),
-                "static_depth_stride": stride, "static_depth_patches_differing": differ / (m * ds.K.width * ds.K.height),
+                "static_depth_stride": stride, "static_depth_patches_differing": differ / (m * Kw.width * Kw.height),
                 "static_depth_max_error_m": worst}
     print(f"D_M: {out['static_depth_ms']:.1f} ms (stride {stride}) vs {out['static_depth_every_pixel_ms']:.1f} ms casting "
           f"every pixel; patches differing {out['static_depth_patches_differing']:.2e}, depth within {worst * 1000:.3f} mm")
     print(f"mask + fusion: {out['fusion_fps']:.2f} frames/s ({out['fusion_ms']:.1f} ms/frame) at {ds.K.width} x "
-          f"{ds.K.height} on {device}; decoding apart {decode_ms:.1f} ms/frame; RSS growth per quarter {rss} MB")
+          f"{ds.K.height} (worked at {Kw.width} x {Kw.height}) on {device}; decoding apart {decode_ms:.1f} ms/frame; RSS growth per quarter {rss} MB")
     if not args.no_tsdf:
         fusion = DepthFusion(device="CUDA:0" if device == "cuda" else "CPU:0")
         fusion.integrate(frames[0].rgb, frames[0].depth, ds.K, frames[0].T_wc)

@@ -1,8 +1,10 @@
-"""Pixel binning: a wide RGB-D frame brought to the fusion's working width by an integer factor.
+"""Pixel binning: a wide RGB-D frame brought to the fusion's working width (``[fusion] max_width_px``) by an integer
+factor, so that a 1280 x 720 stream costs what a 640 x 360 one does.
 
-The twin's texels are 2 cm; at 640 px across a 90 degree view a pixel spans 2 cm at 9 m, so a 1280-wide frame resolves
-little the texels can hold, at four times the cost per frame. Binning b x b averages the colour (a box filter, no
-aliasing) and the observed depths of each block (holes left out), with the camera of the block centres.
+Binning b x b averages the colour of each block (a box filter: no aliasing) and its observed depths (holes left out),
+seen by the camera of the block centres. Against fusing every pixel it trades texture detail for speed: on the demo
+at 1280 x 720, SSIM drops by 0.04 while PSNR stays, and the vehicle residue falls (``benchmarks/RESULTS.md``).
+Taking every b-th pixel instead scored lower on all three.
 """
 
 from __future__ import annotations

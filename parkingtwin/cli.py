@@ -23,6 +23,13 @@ def _warn(message, category, filename, lineno, file=None, line=None) -> None:  #
     print(f"warning: {message}", file=sys.stderr)
 
 
+def _pixels(text: str) -> int:
+    """A non-negative pixel count, for argparse (which exits 2 on a bad value)."""
+    if not text.isdigit():
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number of pixels (0 or more)")
+    return int(text)
+
+
 def _params(args: argparse.Namespace) -> Params:
     p = load_params(getattr(args, "params", None))
     p = with_overrides(p, "map", profile=getattr(args, "profile", None), level=getattr(args, "level", None),
@@ -32,6 +39,7 @@ def _params(args: argparse.Namespace) -> Params:
                        floor_texel_m=getattr(args, "floor_texel", None))
     p = with_overrides(p, "dataset", camera_height_m=getattr(args, "camera_height", None),
                        level_camera=True if getattr(args, "level_camera", False) else None)
+    p = with_overrides(p, "fusion", max_width_px=getattr(args, "max_width", None))
     return with_overrides(p, "tiles", size_m=getattr(args, "tile_size", None))
 
 
@@ -325,6 +333,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera-height", type=float, help="put every camera this many metres above the floor (odometry)")
     p.add_argument("--level-camera", action="store_true", help="remove the poses' roll and pitch (a wheeled robot)")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
+    p.add_argument("--max-width", type=_pixels, metavar="PX",
+                   help="bin wider frames to at most this width before mask and fusion (default 640; 0: never)")
     p.add_argument("--out", help="whole-floor GLB (default STORE.glb)")
     p.add_argument("--params", help="TOML parameter file")
     p.add_argument("--json", action="store_true")

@@ -75,6 +75,7 @@ class FusionParams:
     gamma_L: float = 0.5  # luminance weights are w ** gamma_L
     agree_m: float = 0.3  # a pixel gives colour only where its depth is this close to the model's
     hole_window_px: int = 21  # at 1280 x 720: a depth hole gives colour where its neighbours' mean depth agrees
+    max_width_px: int = 640  # wider frames are binned by an integer factor to at most this width (0: never)
 
 
 @dataclass(frozen=True)

@@ -45,7 +45,7 @@ class OccupancyPublisher:
     def observe(self, msg: FrameMessage, fused: dict) -> list[dict]:
         """Called by the fuse thread with the frame and what :meth:`FrameFuser.fuse` returned."""
         with self.lock:
-            changes = self.tracker.observe(msg.K, msg.T_wc, msg.depth, fused["model_depth"], fused["mask"],
+            changes = self.tracker.observe(fused["K"], msg.T_wc, fused["depth"], fused["model_depth"], fused["mask"],
                                            msg.stamp_ns, f"{msg.robot}#{msg.seq}")
             self.dirty = True
         if changes:

@@ -4,9 +4,11 @@ Fusion is pixel-driven: each pixel's ray meets the static model (D_M) at one sur
 bounded by its pixels, not by the lot. Pixels on vehicles (the mask and a guard band round it), off the model, or whose
 depth disagrees with the model (something the mask missed; for a depth hole, its neighbours' mean depth) give no colour.
 
-The chain is whole-array work on the frame's pixels: the pixels that give colour are ordered once by (tile, surface),
-so every tile's floor and wall observations are contiguous runs of the same arrays; weights, colours and texel
-indices are computed on those arrays with per-face lookup tables (no loop over tiles or pixels).
+The chain is whole-array work on the frame's pixels: the pixels that give colour are ordered once, every tile's floor
+observations and then every tile's wall observations, so each is one contiguous run of the same arrays; points,
+weights, colours and texel indices are computed on those arrays with per-face lookup tables (no loop over pixels; one
+over the few tiles a frame sees, for their accumulators). Frames wider than ``[fusion] max_width_px`` are binned first
+(:mod:`parkingtwin.binning`).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import cv2
 import numpy as np
 import torch
 
+from ..binning import bin_factor, bin_frame, bin_mask
 from ..camera import Intrinsics, camera_rays
 from ..dynamic import DynamicParams, frame_mask
 from ..fusion import (FusionParams, WeightParams, channel_sums, colour_pixels, depth_gradient, lab_from_srgb,
@@ -120,11 +123,18 @@ class FrameFuser:
              gt_mask: np.ndarray | None = None) -> dict:
         """Fuse one frame. rgb: (H, W, 3) uint8; depth: (H, W) float32 metres (0 invalid).
 
-        Returns the vehicle mask (H, W) bool, the model depth D_M (H, W) float32 metres, the pixels fused, the
+        A frame wider than ``fusion.max_width_px`` is binned first (:mod:`parkingtwin.binning`); the images returned
+        are at the binned size, with its camera ``K``, its ``depth`` and the factor ``bin``.
+
+        Returns the vehicle mask (h, w) bool, the model depth D_M (h, w) float32 metres, the pixels fused, the
         tiles the frame fused into (``fused``) or had fused already (``replayed``: a frame sent again), and the
         fusion weight given (``weight``); with a GT vehicle mask (H, W) bool, how much of it came from vehicle pixels
         (``vehicle_weight``) and where on the floor that went (``vehicle_floor``: tile -> (flat texels, weights)).
         """
+        b = bin_factor(depth.shape[1], self.fusion.max_width_px)
+        if b > 1:
+            rgb, depth, K = bin_frame(rgb, depth, K, b)
+            gt_mask = bin_mask(gt_mask, b) if gt_mask is not None else None
         r = self.rc.render(K, T_wc, self.dynamic.static_depth_stride)
         dm, face = r["depth"], r["face"]
         if self.blind:
@@ -177,6 +187,6 @@ class FrameFuser:
             if gt_mask is not None and on_vehicle[fa:fb].any():  # scoring only: floor texels that took vehicle colour
                 v = fa + np.flatnonzero(on_vehicle[fa:fb])
                 vehicle_floor[key] = (flat[v], wn[v])
-        return {"mask": mask, "model_depth": dm, "pixels": int(seen.sum()), "tiles": len(fused) + len(replayed),
-                "fused": fused, "replayed": replayed, "weight": weight, "vehicle_weight": vehicle_weight,
-                "vehicle_floor": vehicle_floor}
+        return {"mask": mask, "model_depth": dm, "K": K, "depth": depth, "bin": b, "pixels": int(seen.sum()),
+                "tiles": len(fused) + len(replayed), "fused": fused, "replayed": replayed, "weight": weight,
+                "vehicle_weight": vehicle_weight, "vehicle_floor": vehicle_floor}

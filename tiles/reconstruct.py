@@ -15,6 +15,7 @@ import psutil
 import shapely
 from tqdm import tqdm
 
+from ..binning import unbin_mask
 from ..datasets import IcparkDataset
 from ..eval.metrics import mask_scores
 from ..eval.residue import texel_residue, vehicle_footprints
@@ -91,12 +92,12 @@ def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind:
             out = fuser.fuse(robot, i, fr.rgb, fr.depth, ds.K, fr.T_wc, gt_mask=gt)
             fuse_s += time.perf_counter() - t
             t = time.perf_counter()
-            occupancy.observe(ds.K, fr.T_wc, fr.depth, out["model_depth"], out["mask"], i * FRAME_NS, f"{robot}#{i}")
+            occupancy.observe(out["K"], fr.T_wc, out["depth"], out["model_depth"], out["mask"], i * FRAME_NS, f"{robot}#{i}")
             occ_s += time.perf_counter() - t
             pixels += out["pixels"]
             weight += out["weight"]
             if gt is not None:
-                stats.add(out["mask"], gt)
+                stats.add(unbin_mask(out["mask"], out["bin"], gt.shape), gt)
                 vehicle_weight += out["vehicle_weight"]
                 for key, (flat, w) in out["vehicle_floor"].items():
                     vehicle_floor[key] = vehicle_floor.get(key, 0) + np.bincount(flat, w, minlength=store.floor_n ** 2)

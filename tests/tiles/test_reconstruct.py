@@ -52,6 +52,12 @@ def test_frame_order_does_not_change_the_twin(tiny, tmp_path):
             assert torch.allclose(ca, cb, atol=1e-5)
 
 
+def test_bad_max_width_exits_2(tiny, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["reconstruct", str(tiny), "--store", str(tmp_path / "s.zarr"), "--max-width", "-3"])
+    assert exc.value.code == 2 and "--max-width" in capsys.readouterr().err
+
+
 def test_cuda_refused_without_a_gpu(tiny, tmp_path, capsys):
     if torch.cuda.is_available():
         pytest.skip("this machine has CUDA")
@@ -84,3 +90,35 @@ def test_completeness_counts_the_right_surface_only(tiny):
     raised = evaluate(tiny, renderer=quad(0.6))  # what a mesh that kept a car's bonnet would show
     assert floor["completeness"] > 0.2 and floor["completeness_below_ceiling"] > floor["completeness"]
     assert raised["shown"] > 0.2 and raised["completeness"] < 0.3 * floor["completeness"]
+
+
+def test_binned_frames_give_the_same_twin(tiny, tmp_path):
+    """Frames binned 2 x 2 before fusion (``[fusion] max_width_px``) paint the floor as the full frames do."""
+    import dataclasses
+    import warnings
+
+    from parkingtwin.params import FusionParams, Params
+    from parkingtwin.tiles.build import build_geometry
+    from parkingtwin.tiles.reconstruct import reconstruct
+
+    colours, results = [], []
+    for name, width in (("full", 0), ("binned", 160)):  # the tiny sequence is 320 wide
+        params = dataclasses.replace(Params(), fusion=FusionParams(max_width_px=width))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            s, _, _ = build_geometry(tiny / "map.osm", tmp_path / f"{name}.zarr", params)
+        results.append(reconstruct(tiny, TileStore.open(s.path, "r+"), params=params))
+        store = TileStore.open(s.path)
+        colours.append({t: resolve(store.load_state(t).floor) for t in store.tiles if store.state_info(t)})
+    full, binned = colours
+    assert full.keys() == binned.keys()
+    both = diff = 0
+    for t in full:
+        (a, seen_a), (b, seen_b) = full[t], binned[t]
+        common = seen_a & seen_b
+        assert common.sum() >= 0.5 * seen_a.sum()  # the same floor, less densely sampled (4x fewer pixels)
+        both += int(common.sum())
+        diff += float((a[common] - b[common]).abs().sum())
+    # mean colour difference on the floor seen by both, sRGB in [0, 1]: 0.019; a camera half a binned pixel off: 0.023
+    assert diff / (3 * both) < 0.021
+    assert results[1]["mask_iou"] > 0.5 and results[1]["pixels_per_frame"] < 0.3 * results[0]["pixels_per_frame"]
