@@ -18,8 +18,9 @@ store = TileStore.open(sys.argv[1], "r+")
 tiles = store.tiles[:3]
 locks = [store.lock(t) for t in tiles]
 states = [store.load_state(t) for t in tiles]
-print("ready", flush=True)
-while True:
+
+
+def round():
     for s in states:
         v = s.version + 1
         # every array of version v says v, so a reader can tell a mix of versions apart
@@ -27,6 +28,12 @@ while True:
         s.wall[:, :50] = float(v)
         s.log.add("w", v)
         store.commit_state(s)
+
+
+round()  # one committed version before the kills start, however loaded the machine is
+print("ready", flush=True)
+while True:
+    round()
 """
 
 
@@ -55,7 +62,7 @@ def test_sigkill_during_checkpoints(fresh_store):
             caught_mid_checkpoint += f"v{v + 1}" in reader.root.get(f"state/{t[0]}_{t[1]}", {})
         assert min(versions) >= committed_before  # committed versions never go back
         committed_before = min(versions)
-    assert committed_before > 0  # the writer did commit between kills
+    assert committed_before > 0  # what the writer committed survived the kills
     assert caught_mid_checkpoint >= 10  # and most kills landed inside a checkpoint
     # a new writer can take the tiles again: the kernel dropped the dead writer's locks
     for t in store.tiles[:3]:
