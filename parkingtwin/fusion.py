@@ -143,14 +143,15 @@ def depth_gradient(depth: np.ndarray, static_depth: np.ndarray) -> np.ndarray:
 def lab_from_srgb(srgb: np.ndarray) -> np.ndarray:
     """(M, 3) float32 sRGB in [0, 1] -> (M, 3) float32 CIELAB (D65), by OpenCV.
 
-    0.6 ms for 118,000 observations at 640 x 360 on 2 cores, where kornia took 7.5 ms. OpenCV tabulates the cube root:
-    against kornia's conversion (which :func:`resolve` inverts) it differs by 0.09 L*, 0.06 a*, 0.05 b* on average
-    and at most 0.5, well under a just-noticeable difference (about 1).
+    0.6 ms for 118,000 observations on 2 cores, where kornia took 7.5 ms (each timed alone). OpenCV tabulates the
+    cube root: against kornia's conversion (which :func:`resolve` inverts) it differs by 0.09 L*, 0.06 a*, 0.05 b*
+    on average and at most 0.5, well under a just-noticeable difference (about 1).
     """
     rows = 16  # OpenCV converts rows in parallel: one long row would take one core
     pad = -len(srgb) % rows
     a = np.concatenate([srgb, np.zeros((pad, 3), np.float32)]) if pad else srgb
-    return cv2.cvtColor(np.ascontiguousarray(a, np.float32).reshape(rows, -1, 3), cv2.COLOR_RGB2Lab).reshape(-1, 3)[:len(srgb)]
+    lab = cv2.cvtColor(np.ascontiguousarray(a, np.float32).reshape(rows, -1, 3), cv2.COLOR_RGB2Lab)
+    return lab.reshape(-1, 3)[:len(srgb)]
 
 
 def frame_weights(rgb: np.ndarray, depth: np.ndarray, static_depth: np.ndarray, points: np.ndarray, normals: np.ndarray,

@@ -148,7 +148,33 @@ class FrameFuser:
         run = np.take(self._run, np.take(face1, px))
         order = np.argsort(run, kind="stable")  # each tile's floor, then each tile's wall observations: runs
         px, run = px[order], run[order]
-        nf = int(np.searchsorted(run, self._tiles))  # the floor observations, then the wall ones
+        flat, w, lab, srgb = self._observe(rgb, depth, dm, face, K, T_wc, px, int(np.searchsorted(run, self._tiles)))
+        wn = w.numpy()
+        seen = wn > 0
+        weight = float(wn.sum())
+        on_vehicle = np.take(gt_mask, px) & seen if gt_mask is not None else None
+        vehicle_weight = float(wn[on_vehicle].sum()) if gt_mask is not None else None
+        cuts = np.r_[0, np.flatnonzero(np.diff(run)) + 1, len(run)]
+        # runs that give no weight touch nothing (a tile seen only at grazing angles is not fused)
+        runs = {int(run[a]): (a, b) for a, b in zip(cuts[:-1], cuts[1:]) if b > a and seen[a:b].any()}
+        fused, replayed, vehicle_floor = [], [], {}
+        sums = lambda a, b: channel_sums(lab[a:b], srgb[a:b], w[a:b], self.fusion).T  # noqa: E731  (contiguous per run)
+        for tile in sorted({k % self._tiles for k in runs}):
+            (fa, fb), (wa, wb) = runs.get(tile, (0, 0)), runs.get(self._tiles + tile, (0, 0))
+            key = self.rc.keys[tile]
+            new = self.cache.fuse(key, robot, seq, flat[fa:fb], sums(fa, fb), flat[wa:wb], sums(wa, wb))
+            (fused if new else replayed).append(key)
+            if gt_mask is not None and on_vehicle[fa:fb].any():  # scoring only: floor texels that took vehicle colour
+                v = fa + np.flatnonzero(on_vehicle[fa:fb])
+                vehicle_floor[key] = (flat[v].numpy(), wn[v])
+        return {"mask": mask, "model_depth": dm, "K": K, "depth": depth, "bin": b, "pixels": int(seen.sum()),
+                "tiles": len(fused) + len(replayed), "fused": fused, "replayed": replayed, "weight": weight,
+                "vehicle_weight": vehicle_weight, "vehicle_floor": vehicle_floor}
+
+    def _observe(self, rgb: np.ndarray, depth: np.ndarray, dm: np.ndarray, face: np.ndarray, K: Intrinsics,
+                 T_wc: np.ndarray, px: np.ndarray, nf: int) -> tuple[torch.Tensor, ...]:
+        """The observations of pixels ``px`` (M,), floor pixels first (``nf`` of them): flat texel index (M,) int64,
+        weight (M,), CIELAB (M, 3) and sRGB (M, 3) in [0, 1], all torch on the CPU."""
         f = np.take(face, px).astype(np.intp)
         t = np.take(dm, px)
         # the points, by columns: direction R (rx, ry, 1) from the camera's rays, times the z-depth t
@@ -164,29 +190,6 @@ class FrameFuser:
         q = image_quality(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), self.weights)
         w = fusion_weights(torch.from_numpy(cos_inc), torch.from_numpy(dist), torch.from_numpy(grad), q, self.weights)
         srgb = np.multiply(np.take(rgb.reshape(-1, 3), px, axis=0), np.float32(1 / 255), dtype=np.float32)
-        lab = lab_from_srgb(srgb)
-        lab, srgb = torch.from_numpy(lab), torch.from_numpy(srgb)
         flat = np.concatenate([self.index.floor_flat(x[:nf], y[:nf], f[:nf]),
                                self.index.wall_flat(x[nf:], y[nf:], z[nf:], f[nf:])])
-        flat_t = torch.from_numpy(flat)
-        wn = w.numpy()
-        seen = wn > 0
-        weight = float(wn.sum())
-        on_vehicle = np.take(gt_mask, px) & seen if gt_mask is not None else None
-        vehicle_weight = float(wn[on_vehicle].sum()) if gt_mask is not None else None
-        cuts = np.r_[0, np.flatnonzero(np.diff(run)) + 1, len(run)]
-        # runs that give no weight touch nothing (a tile seen only at grazing angles is not fused)
-        runs = {int(run[a]): (a, b) for a, b in zip(cuts[:-1], cuts[1:]) if b > a and seen[a:b].any()}
-        fused, replayed, vehicle_floor = [], [], {}
-        sums = lambda a, b: channel_sums(lab[a:b], srgb[a:b], w[a:b], self.fusion).T  # noqa: E731  (contiguous per run)
-        for tile in sorted({k % self._tiles for k in runs}):
-            (fa, fb), (wa, wb) = runs.get(tile, (0, 0)), runs.get(self._tiles + tile, (0, 0))
-            key = self.rc.keys[tile]
-            new = self.cache.fuse(key, robot, seq, flat_t[fa:fb], sums(fa, fb), flat_t[wa:wb], sums(wa, wb))
-            (fused if new else replayed).append(key)
-            if gt_mask is not None and on_vehicle[fa:fb].any():  # scoring only: floor texels that took vehicle colour
-                v = fa + np.flatnonzero(on_vehicle[fa:fb])
-                vehicle_floor[key] = (flat[v], wn[v])
-        return {"mask": mask, "model_depth": dm, "K": K, "depth": depth, "bin": b, "pixels": int(seen.sum()),
-                "tiles": len(fused) + len(replayed), "fused": fused, "replayed": replayed, "weight": weight,
-                "vehicle_weight": vehicle_weight, "vehicle_floor": vehicle_floor}
+        return torch.from_numpy(flat), w, torch.from_numpy(lab_from_srgb(srgb)), torch.from_numpy(srgb)
