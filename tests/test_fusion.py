@@ -44,3 +44,45 @@ def test_guard_band_and_model():
     assert not use[:, :10].any()
     assert not use[50, 595:606].any() and use[50, 607] and use[50, 593]
     assert not colour_pixels(dm + 0.5, dm, mask).any()  # 0.5 m off the model: something the mask missed
+
+
+def test_weights_at_the_angle_limits():
+    import torch
+
+    from parkingtwin.fusion import WeightParams, fusion_weights
+
+    p = WeightParams()
+    theta = torch.tensor([0.0, p.angle_full_deg, (p.angle_full_deg + p.angle_zero_deg) / 2, p.angle_zero_deg, 89.0])
+    w = fusion_weights(torch.cos(torch.deg2rad(theta)), torch.zeros(5), torch.zeros(5), 1.0, p)
+    assert torch.allclose(w[:2], torch.ones(2)) and abs(float(w[2]) - 0.5) < 1e-4
+    assert (w[3:] == 0).all()  # exactly 0 from the limit on: such observations are not counted
+    d = fusion_weights(torch.ones(2), torch.tensor([0.0, p.distance_m]), torch.zeros(2), 1.0, p)
+    assert torch.allclose(d, torch.tensor([1.0, 0.5]))
+    g = fusion_weights(torch.ones(2), torch.zeros(2), torch.tensor([p.gradient_m_per_px, p.gradient_m_per_px + 1]), 0.5, p)
+    assert torch.allclose(g, torch.tensor([1.0, float(np.exp(-2.0))]) * 0.5**p.quality_power)
+
+
+def test_image_quality_sharp_blurred_saturated():
+    import cv2
+
+    from parkingtwin.fusion import image_quality
+
+    rng = np.random.default_rng(0)
+    sharp = rng.integers(40, 215, (180, 320), dtype=np.uint8)
+    blurred = cv2.GaussianBlur(sharp, (0, 0), 3)
+    assert image_quality(sharp) > 0.9 > 0.2 > image_quality(blurred)
+    saturated = sharp.copy()
+    saturated[:, :160] = 255  # half the frame blown out
+    assert image_quality(saturated) == 0.0
+
+
+def test_lab_by_opencv_matches_kornia():
+    import torch
+
+    from parkingtwin.color import srgb_to_lab
+    from parkingtwin.fusion import lab_from_srgb
+
+    rgb = np.random.default_rng(1).random((1001, 3)).astype(np.float32)  # not a multiple of the 16 rows
+    ours = lab_from_srgb(rgb)
+    ref = srgb_to_lab(torch.from_numpy(rgb)).numpy()
+    assert ours.shape == (1001, 3) and np.abs(ours - ref).max() < 0.6 and np.abs(ours - ref).mean() < 0.15
