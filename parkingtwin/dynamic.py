@@ -115,7 +115,7 @@ def vehicle_mask(f: dict[str, np.ndarray], params: DynamicParams = DynamicParams
 def frame_mask(depth: np.ndarray, static_depth: np.ndarray, K: Intrinsics, T_wc: np.ndarray,
                params: DynamicParams = DynamicParams()) -> np.ndarray:
     """(H, W) bool vehicle pixels of one frame by ``params.rule``: ``vehicle_mask(constraint_fields(...))``, with the
-    core rule's fields computed on the decimated pixels only (a quarter of the fields' cost at 640 x 360).
+    core rule's fields computed on the decimated pixels only, the only ones the rule reads.
 
     Args:
         depth: (H, W) float32 observed z-depth, metres, 0 invalid. static_depth: (H, W) D_M, 0 where no surface.
