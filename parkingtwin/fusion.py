@@ -135,7 +135,7 @@ def depth_gradient(depth: np.ndarray, static_depth: np.ndarray) -> np.ndarray:
     Args:
         depth: (H, W) float32 observed metres, 0 invalid. static_depth: (H, W) float32 D_M.
     """
-    d = np.where(depth > 0, depth, static_depth).astype(np.float32)
+    d = np.where(depth > 0, depth, static_depth).astype(np.float32, copy=False)
     gx, gy = cv2.Sobel(d, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(d, cv2.CV_32F, 0, 1, ksize=3)
     return cv2.magnitude(gx, gy) * np.float32(1 / 8)
 

@@ -33,7 +33,6 @@ from ..datasets import IcparkDataset, check_pose
 from ..eval.metrics import psnr, ssim_map, vehicle_residue
 from ..eval.occupancy import occupancy_scores
 from ..eval.residue import vehicle_footprints
-from ..geometry import Surface
 from ..params import GeometryParams
 from ..seams import SeamParams
 from .bake import bake_tile
@@ -72,8 +71,8 @@ class TwinRenderer:
         face = r["face"].reshape(-1)
         img = np.zeros((len(face), 3), np.uint8)
         covered = np.zeros(len(face), bool)
-        surf = np.where(face >= 0, self.rc.face_surface[np.maximum(face, 0)], 255)
-        ok = np.flatnonzero((surf == Surface.FLOOR) | (surf == Surface.WALL))
+        # the faces that carry samples, by the same tables fusion uses (face -1: no hit)
+        ok = np.flatnonzero((face >= 0) & (self.index.is_floor | self.index.is_wall)[np.maximum(face, 0)])
         P = r["eye"] + ray_directions(K, T_wc)[ok] * r["depth"].reshape(-1)[ok, None]
         tile, flat, is_floor = self.index(P, face[ok])
         for t in np.unique(tile):

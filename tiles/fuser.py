@@ -46,10 +46,10 @@ class SampleIndex:
         g = store.attrs["params"]["geometry"]
         self.n, self.texel, self.H = store.floor_n, g["floor_texel_m"], g["storey_height_m"]
         rc, F = self.rc, len(self.rc.face_tile)
-        self.origin = np.array([[k[0] * S, k[1] * S] for k in rc.keys], np.float64).reshape(-1, 2)
+        origin = np.array([[k[0] * S, k[1] * S] for k in rc.keys], np.float64).reshape(-1, 2)
         self.is_floor = rc.face_surface == Surface.FLOOR
         self.is_wall = (rc.face_surface == Surface.WALL) & (rc.face_segment >= 0)
-        self.face_origin = self.origin[rc.face_tile].astype(np.float32)  # (F, 2); float32 as the points are
+        self.face_origin = origin[rc.face_tile].astype(np.float32)  # (F, 2); float32 as the points are
         # wall faces: segment start a (F, 2), unit direction e (F, 2), columns per metre, columns, first flat column
         self.wall_a, self.wall_e = np.zeros((F, 2)), np.zeros((F, 2))
         self.wall_cpm, self.wall_cols, self.wall_start = np.zeros(F), np.ones(F, np.int64), np.zeros(F, np.int64)

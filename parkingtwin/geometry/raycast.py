@@ -76,7 +76,6 @@ class StaticRaycaster:
         tri = self.vertices[self.faces.astype(np.int64)].astype(np.float64)
         n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-        self.face_normal = n.astype(np.float32)  # unit, (F, 3)
         self.face_plane = np.concatenate([n, np.einsum("ij,ij->i", n, tri[:, 0])[:, None]], 1).astype(np.float32)
         key = np.concatenate([np.stack([self.face_tile, self.face_surface, self.face_segment], 1).astype(np.int64),
                               np.round(self.face_plane.astype(np.float64) * 1e4).astype(np.int64)], 1)
@@ -96,8 +95,8 @@ class StaticRaycaster:
         return t, face
 
     def render(self, K: Intrinsics, T_wc: np.ndarray, stride: int = 1) -> dict[str, np.ndarray]:
-        """z-depth (H, W) float32 metres (0 where no surface) and face ids (H, W) int32 (-1; ``face_normal`` has
-        their normals).
+        """z-depth (H, W) float32 metres (0 where no surface) and face ids (H, W) int32 (-1; ``face_plane`` has
+        their planes).
 
         ``stride`` 1 casts every pixel's ray; larger strides cast the patch changes only (see the module); a pixel
         of a cell gets the face its top-left cast ray hit, which is on the same patch.
