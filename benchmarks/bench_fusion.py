@@ -1,7 +1,7 @@
 """Benchmark: mask + fusion per frame (M_dyn + M_tex into the tile store), against Open3D's TSDF integration.
 
     .venv/bin/python benchmarks/bench_fusion.py DATASET [--frames 200] [--device auto|cpu|cuda] [--no-tsdf]
-        [--max-width PX]
+        [--max-width PX] [--params FILE]
 
 DATASET is an ICPARK-layout sequence with its map (a `parkingtwin sim` output). The frames are decoded first
 (decoding is timed apart), then fused one by one through `FrameFuser` as `parkingtwin reconstruct` and the worker do:
@@ -31,7 +31,7 @@ import torch
 from parkingtwin.binning import bin_factor, bin_frame
 from parkingtwin.datasets import IcparkDataset
 from parkingtwin.depth_fusion import DepthFusion
-from parkingtwin.params import Params
+from parkingtwin.params import Params, load_params
 from parkingtwin.tiles.build import build_geometry
 from parkingtwin.tiles.cache import TileCache
 from parkingtwin.tiles.fuser import FrameFuser
@@ -48,6 +48,7 @@ def main() -> None:
     ap.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
     ap.add_argument("--no-tsdf", action="store_true", help="skip the Open3D TSDF comparison")
     ap.add_argument("--max-width", type=int, default=None, help="[fusion] max_width_px (default: the parameters')")
+    ap.add_argument("--params", default=None, help="a parameter TOML file (default: the paper's values)")
     args = ap.parse_args()
     device = ("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device
     ds = IcparkDataset(args.dataset)
@@ -55,7 +56,7 @@ def main() -> None:
     t = time.perf_counter()
     frames = [ds.frame(i) for i in range(n)]
     decode_ms = 1000 * (time.perf_counter() - t) / n
-    params = Params()
+    params = load_params(args.params) if args.params else Params()
     if args.max_width is not None:
         params = dataclasses.replace(params, fusion=dataclasses.replace(params.fusion, max_width_px=args.max_width))
     b = bin_factor(ds.K.width, params.fusion.max_width_px)

@@ -43,6 +43,8 @@ class GeometryParams:
     simplify_m: float = 0.05  # Douglas-Peucker tolerance on the zero-level contours (half a voxel)
     floor_texel_m: float = 0.02  # surface-sample spacing on the floor: resolves 12-15 cm parking lines
     wall_texel_m: float = 0.02  # surface-sample spacing on walls and columns
+    ceiling: bool = True  # the level set's top over free space (an indoor deck); false for an open-air roof deck
+    ceiling_texel_m: float = 0.04  # seen from further than the floor and with no markings to resolve
 
 
 @dataclass(frozen=True)
@@ -76,6 +78,7 @@ class FusionParams:
     agree_m: float = 0.3  # a pixel gives colour only where its depth is this close to the model's
     hole_window_px: int = 21  # at 1280 x 720: a depth hole gives colour where its neighbours' mean depth agrees
     max_width_px: int = 640  # wider frames are binned by an integer factor to at most this width (0: never)
+    ceiling_stride: int = 2  # ceiling pixels fused: one in 2 x 2 (the ceiling's texels are twice the floor's)
 
 
 @dataclass(frozen=True)
@@ -84,6 +87,7 @@ class WeightParams:
 
     angle_full_deg: float = 30.0  # Hann window on the incidence angle: 1 below,
     angle_zero_deg: float = 75.0  # 0 above
+    ceiling_angle_zero_deg: float = 85.0  # the ceiling's window (ours; see tiles/fuser.py)
     distance_m: float = 5.0  # Lorentzian distance decay 1 / (1 + (d / 5 m)^2)
     quality_power: float = 1.5  # image quality q ** 1.5
     gradient_m_per_px: float = 0.5  # depth-gradient weight 1 below, exp(-2 (g - 0.5)^2) above

@@ -320,8 +320,8 @@ class Worker:
         self.wait_baked()  # no bake of this tile in flight (only this thread checkpoints)
         self.baker.forget(tile)
         state = self.cache.get(tile)
-        state.floor.zero_()
-        state.wall.zero_()
+        for acc in (state.floor, state.wall, state.ceiling):
+            acc.zero_()
         state.log = FrameLog()
         state.dirty = True
         self.cache.flush()

@@ -1,7 +1,9 @@
 """Bake: accumulators to colours, seams smoothed with a one-tile halo, and a tile GLB stamped with its version.
 
 The floor becomes a texture at the sample resolution (one texel per floor sample), the walls a texture atlas with one
-strip per wall segment; samples never observed show the map's drawing (floor) or a neutral colour (walls).
+strip per wall segment, the ceiling a texture as the floor's; samples never observed show the map's drawing (floor) or
+a neutral colour (walls, ceiling). Seams are smoothed on the floor only: the ceiling carries no painted lines whose
+lighting seams a viewer follows, and its colours are resolved as fused.
 """
 
 from __future__ import annotations
@@ -43,6 +45,8 @@ class BakedTile:
     floor_observed: np.ndarray  # (N, N) bool, row v along +y
     wall_rgb: np.ndarray  # (M, 3) uint8 resolved wall colours
     wall_observed: np.ndarray  # (M,) bool
+    ceiling: np.ndarray | None = None  # (Nc, Nc, 3) uint8, row 0 at the tile's max y (None: no ceiling)
+    ceiling_observed: np.ndarray | None = None  # (Nc, Nc) bool, row v along +y
 
 
 def floor_colours(state: TileState, n: int, mode: str = "C") -> tuple[torch.Tensor, torch.Tensor]:
@@ -139,12 +143,19 @@ def bake_tile(store: TileStore, tile: TileId, state: TileState, band: BandGetter
     wrgb, wobs = resolve(state.wall, mode)
     wall_rgb, wall_obs = (wrgb.clamp(0, 1) * 255 + 0.5).to(torch.uint8).cpu().numpy(), wobs.cpu().numpy()
     atlas, uv = wall_atlas(samples, wall_rgb, wall_obs)
+    ceiling, ceiling_obs = None, None
+    nc = samples.ceiling_mask.shape[0]
+    if nc:
+        crgb, cobs = resolve(state.ceiling, mode)
+        ceiling_obs = cobs.reshape(nc, nc).cpu().numpy()
+        c = (crgb.clamp(0, 1) * 255 + 0.5).to(torch.uint8).cpu().numpy().reshape(nc, nc, 3)
+        ceiling = np.where(ceiling_obs[..., None], c, SURFACE_RGB[Surface.CEILING])[::-1].copy()
     return BakedTile(tile, state.version, state.frames, image, atlas, uv, int(observed.sum()), int(wall_obs.sum()),
-                     obs.cpu().numpy(), wall_rgb, wall_obs)
+                     obs.cpu().numpy(), wall_rgb, wall_obs, ceiling, ceiling_obs)
 
 
 def baked_scene(store: TileStore, baked: BakedTile) -> list:
-    """The tile as trimesh parts (z-up) with its floor texture and wall atlas."""
+    """The tile as trimesh parts (z-up) with its floor texture, wall atlas and ceiling texture."""
     mesh: TileMesh = store.mesh(baked.tile)
     return tile_scene(mesh, store.grid.bounds(baked.tile), baked.floor, name=tile_key(baked.tile),
-                      wall_atlas=baked.atlas, wall_uv=baked.wall_uv)
+                      wall_atlas=baked.atlas, wall_uv=baked.wall_uv, ceiling_texture=baked.ceiling)

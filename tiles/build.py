@@ -66,7 +66,14 @@ def assemble(store: TileStore) -> TileMesh:
 
 
 def mesh_quality(mesh: TileMesh) -> dict:
-    """Degenerate and duplicate faces, open and non-manifold edges of a mesh, its vertices welded by position."""
+    """Degenerate and duplicate faces, open and non-manifold edges of a mesh, its vertices welded by position.
+
+    The ceiling, a sheet on the closed structure (``parkingtwin.geometry.mesh``), is counted apart
+    (``ceiling_faces``) and left out of the rest.
+    """
+    ceiling = mesh.surface == Surface.CEILING
+    n_ceiling = int(ceiling.sum())
+    mesh = TileMesh(mesh.vertices, mesh.faces[~ceiling], mesh.surface[~ceiling], mesh.walls)
     _, inverse = np.unique(np.round(mesh.vertices, 6), axis=0, return_inverse=True)
     f = inverse.reshape(-1)[mesh.faces]
     v = mesh.vertices
@@ -80,7 +87,7 @@ def mesh_quality(mesh: TileMesh) -> dict:
     return {"faces": int(len(f)), "degenerate_faces": degenerate, "duplicate_faces": int(duplicate),
             "open_edges": int((count == 1).sum()), "non_manifold_edges": int((count > 2).sum()),
             "watertight": bool(tm.is_watertight), "winding_consistent": bool(tm.is_winding_consistent),
-            "volume_m3": round(float(tm.volume), 3)}
+            "volume_m3": round(float(tm.volume), 3), "ceiling_faces": n_ceiling}
 
 
 def _tile_parts(store: TileStore, tile, texel_m: float | None, mode: str) -> list:

@@ -18,12 +18,14 @@ from .store import TileLock, TileStore
 __all__ = ["CacheStats", "TileCache"]
 
 
-def _fixed_mmap_threshold(nbytes: int = 1 << 20) -> None:
+def _fixed_mmap_threshold(nbytes: int = 4 << 20) -> None:
     """Make glibc serve every allocation above ``nbytes`` by mmap, and give it back on free.
 
     Tile states are tens of MB each; with glibc's default sliding threshold, freed states are recycled from the heap
     and the process grew by 51 % between 1,000 and 10,000 streamed frames (benchmarks/bench_store.py) under a fixed
-    cache budget. With a fixed threshold the growth over the same run stays within a few per cent.
+    cache budget. With a fixed threshold the growth over the same run stays within a few per cent. Not lower than 4 MB:
+    a frame's arrays of one value per observation (130,000 int64 at 640 x 360: 1 MB) must come from the heap, or
+    each is faulted in afresh every frame (1 MB cost 5 to 10 ms a frame at 640 x 360).
     """
     name = ctypes.util.find_library("c")
     try:
@@ -84,9 +86,10 @@ class TileCache:
         return state
 
     def fuse(self, tile: TileId, robot: str, seq: int, floor_index=None, floor_sums=None, wall_index=None,
-             wall_sums=None) -> bool:
+             wall_sums=None, ceiling_index=None, ceiling_sums=None) -> bool:
         """Fuse one frame's observations of ``tile`` (see :meth:`TileState.fuse`); False for a replayed frame."""
-        fused = self.get(tile).fuse(robot, seq, floor_index, floor_sums, wall_index, wall_sums)
+        fused = self.get(tile).fuse(robot, seq, floor_index, floor_sums, wall_index, wall_sums, ceiling_index,
+                                    ceiling_sums)
         if fused:
             self.dirty.add(tile)
         return fused

@@ -52,14 +52,17 @@ class TwinRenderer:
         self.rc = self.index.rc
         self.colours: OrderedDict = OrderedDict()
 
-    def _tile(self, k: int):
+    def _tile(self, k: int) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
+        """Tile ``k``'s (colours (M, 3) uint8, observed (M,)) per kind of :class:`SampleIndex`, by flat index."""
         c = self.colours.get(k)
         if c is None:
             key = self.rc.keys[k]
             state = self.store.load_state(key)
             baked = bake_tile(self.store, key, state, mode=self.mode, seams=SeamParams() if self.seams else None)
-            floor = np.ascontiguousarray(baked.floor[::-1]).reshape(-1, 3)  # rows back to +y
-            c = (floor, baked.floor_observed.reshape(-1), baked.wall_rgb, baked.wall_observed)
+            flat = lambda a: np.ascontiguousarray(a[::-1]).reshape(-1, *a.shape[2:])  # noqa: E731  (rows back to +y)
+            ceiling = ((flat(baked.ceiling), baked.ceiling_observed.reshape(-1)) if baked.ceiling is not None
+                       else (np.zeros((1, 3), np.uint8), np.zeros(1, bool)))
+            c = ((flat(baked.floor), baked.floor_observed.reshape(-1)), (baked.wall_rgb, baked.wall_observed), ceiling)
             self.colours[k] = c
             while len(self.colours) > self.cache_tiles:
                 self.colours.popitem(last=False)
@@ -72,14 +75,14 @@ class TwinRenderer:
         img = np.zeros((len(face), 3), np.uint8)
         covered = np.zeros(len(face), bool)
         # the faces that carry samples, by the same tables fusion uses (face -1: no hit)
-        ok = np.flatnonzero((face >= 0) & (self.index.is_floor | self.index.is_wall)[np.maximum(face, 0)])
+        ok = np.flatnonzero((face >= 0) & (self.index.kind >= 0)[np.maximum(face, 0)])
         P = r["eye"] + ray_directions(K, T_wc)[ok] * r["depth"].reshape(-1)[ok, None]
-        tile, flat, is_floor = self.index(P, face[ok])
+        tile, flat, kind = self.index(P, face[ok])
         for t in np.unique(tile):
-            floor, fobs, wall, wobs = self._tile(int(t))
-            fsel, wsel = (tile == t) & is_floor, (tile == t) & ~is_floor
-            img[ok[fsel]], covered[ok[fsel]] = floor[flat[fsel]], fobs[flat[fsel]]
-            img[ok[wsel]], covered[ok[wsel]] = wall[flat[wsel]], wobs[flat[wsel]]
+            parts = self._tile(int(t))
+            for k, (colour, observed) in zip(self.index.KINDS, parts):
+                sel = (tile == t) & (kind == k)
+                img[ok[sel]], covered[ok[sel]] = colour[flat[sel]], observed[flat[sel]]
         return img.reshape(K.height, K.width, 3), covered.reshape(K.height, K.width), r["depth"]
 
 

@@ -17,7 +17,8 @@ from ..geometry import Surface, TileMesh
 __all__ = ["Y_UP", "SURFACE_RGB", "tile_scene", "scene_glb", "write_glb", "write_ply", "write_tileset"]
 
 Y_UP = np.array([[1, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 0], [0, 0, 0, 1]], float)
-SURFACE_RGB = np.array([(132, 132, 128), (206, 204, 196), (96, 96, 96), (170, 170, 166), (80, 80, 80)], np.uint8)
+SURFACE_RGB = np.array([(132, 132, 128), (206, 204, 196), (96, 96, 96), (170, 170, 166), (80, 80, 80), (190, 190, 186)],
+                       np.uint8)
 
 
 def _part(mesh: TileMesh, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -27,28 +28,36 @@ def _part(mesh: TileMesh, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _textured(v: np.ndarray, f: np.ndarray, uv: np.ndarray, image: np.ndarray, name: str) -> trimesh.Trimesh:
+    # single-sided (glTF's default): the ceiling, facing down, is not drawn in a view from above
     material = trimesh.visual.material.PBRMaterial(baseColorTexture=Image.fromarray(image), metallicFactor=0.0,
-                                                   roughnessFactor=0.9)
+                                                   roughnessFactor=0.9, doubleSided=False)
     return trimesh.Trimesh(v, f, visual=trimesh.visual.TextureVisuals(uv=uv, material=material), process=False,
                            metadata={"name": name})
 
 
 def tile_scene(mesh: TileMesh, bounds: tuple[float, float, float, float] | None = None,
                floor_texture: np.ndarray | None = None, name: str = "tile", wall_atlas: np.ndarray | None = None,
-               wall_uv: np.ndarray | None = None) -> list[trimesh.Trimesh]:
-    """One tile as trimesh meshes, still z-up: the floor, the walls and the rest of the structure.
+               wall_uv: np.ndarray | None = None, ceiling_texture: np.ndarray | None = None) -> list[trimesh.Trimesh]:
+    """One tile as trimesh meshes, still z-up: the floor, the walls, the ceiling and the rest of the structure.
 
     Args:
-        floor_texture: (N, N, 3) uint8 sRGB, row 0 at the tile's max y (else a colour per surface).
+        floor_texture: (N, N, 3) uint8 sRGB, row 0 at the tile's max y (else a colour per surface); ceiling_texture:
+            (Nc, Nc, 3) the same for the ceiling.
         wall_atlas: (Ha, Wa, 3) uint8 and wall_uv: (4 W, 2), the texture coordinates of the wall vertices in the
             mesh's order (four per wall segment, as :func:`parkingtwin.geometry.mesh.tile_mesh` builds them).
     """
     out = []
     rest = np.ones(len(mesh.faces), bool)
-    if floor_texture is not None and bounds is not None and (mesh.surface == Surface.FLOOR).any():
-        keep = mesh.surface == Surface.FLOOR
+    # the ceiling is always a part of its own, so that viewers can tell it (and hide it) by name
+    plain = np.broadcast_to(SURFACE_RGB[Surface.CEILING], (1, 1, 3)).copy()
+    ceiling = ceiling_texture if ceiling_texture is not None else plain
+    for surface, texture in ((Surface.FLOOR, floor_texture), (Surface.CEILING, ceiling)):
+        keep = mesh.surface == surface
+        if texture is None or bounds is None or not keep.any():
+            continue
         v, f = _part(mesh, keep)
-        out.append(_textured(v, f, (v[:, :2] - bounds[:2]) / (bounds[2] - bounds[0]), floor_texture, f"{name}_floor"))
+        out.append(_textured(v, f, (v[:, :2] - bounds[:2]) / (bounds[2] - bounds[0]), texture,
+                             f"{name}_{Surface.NAMES[surface]}"))
         rest &= ~keep
     if wall_atlas is not None and wall_uv is not None and len(wall_uv):
         keep = mesh.surface == Surface.WALL

@@ -5,14 +5,16 @@ bounded by its pixels, not by the lot. Pixels on vehicles (the mask and a guard 
 depth disagrees with the model (something the mask missed; for a depth hole, its neighbours' mean depth) give no colour.
 
 The chain is whole-array work on the frame's pixels: the pixels that give colour are ordered once, every tile's floor
-observations and then every tile's wall observations, so each is one contiguous run of the same arrays; points,
-weights, colours and texel indices are computed on those arrays with per-face lookup tables (no loop over pixels; one
-over the few tiles a frame sees, for their accumulators). Frames wider than ``[fusion] max_width_px`` are binned first
+observations, then every tile's wall and every tile's ceiling observations, so each is one contiguous run of the same
+arrays; points, weights, colours and texel indices are computed on those arrays with per-face lookup tables (no loop
+over pixels; one over the few tiles a frame sees, for their accumulators). Frames wider than ``[fusion] max_width_px`` are binned first
 (:mod:`parkingtwin.binning`).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 from dataclasses import dataclass, field
 
 import cv2
@@ -35,9 +37,11 @@ __all__ = ["SampleIndex", "FrameFuser"]
 class SampleIndex:
     """Which surface sample a point on the static model is: the texel addressing shared by fusion and rendering.
 
-    Every face carries what its texel index needs (its tile's origin for floor faces; its wall segment's start,
-    direction, length and first column for wall faces), so a whole frame is addressed in one pass.
+    Every face carries what its texel index needs (its tile's origin for floor and ceiling faces; its wall segment's
+    start, direction, length and first column for wall faces), so a whole frame is addressed in one pass.
     """
+
+    KINDS = (0, 1, 2)  # the accumulators: floor, wall, ceiling
 
     def __init__(self, store: TileStore, rc: StaticRaycaster | None = None) -> None:
         self.store = store
@@ -45,10 +49,14 @@ class SampleIndex:
         S = store.grid.size_m
         g = store.attrs["params"]["geometry"]
         self.n, self.texel, self.H = store.floor_n, g["floor_texel_m"], g["storey_height_m"]
+        self.nc, self.ceiling_texel = store.ceiling_n, g.get("ceiling_texel_m", 1.0)
         rc, F = self.rc, len(self.rc.face_tile)
         origin = np.array([[k[0] * S, k[1] * S] for k in rc.keys], np.float64).reshape(-1, 2)
         self.is_floor = rc.face_surface == Surface.FLOOR
         self.is_wall = (rc.face_surface == Surface.WALL) & (rc.face_segment >= 0)
+        self.is_ceiling = (rc.face_surface == Surface.CEILING) & (self.nc > 0)
+        # (F,) which accumulator a face's samples are in: FLOOR, WALL, CEILING (the kinds' order), -1 none
+        self.kind = np.select([self.is_floor, self.is_wall, self.is_ceiling], list(self.KINDS), -1).astype(np.int8)
         self.face_origin = origin[rc.face_tile].astype(np.float32)  # (F, 2); float32 as the points are
         # wall faces: segment start a (F, 2), unit direction e (F, 2), columns per metre, columns, first flat column
         self.wall_a, self.wall_e = np.zeros((F, 2)), np.zeros((F, 2))
@@ -69,26 +77,31 @@ class SampleIndex:
             self.wall_start[sel] = (np.cumsum(s.wall_columns) - s.wall_columns)[seg]
 
     def __call__(self, P: np.ndarray, face: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Points (M, 3) on faces (M,) -> tile index into ``rc.keys`` (M,), flat sample index (M,), is_floor (M,).
-
-        Faces that carry no samples (tops, outer faces) get index 0 and is_floor False; callers keep floor and wall
-        faces only.
-        """
+        """Points (M, 3) on faces (M,) -> tile index into ``rc.keys`` (M,), flat sample index (M,), kind (M,) int8
+        (0 floor, 1 wall, 2 ceiling, -1 a face with no samples: tops, outer faces, with index 0)."""
         face = np.asarray(face, np.intp)
-        is_floor, is_wall = self.is_floor[face], self.is_wall[face]
+        kind = self.kind[face]
         flat = np.zeros(len(face), np.int64)
-        fl, wl = np.flatnonzero(is_floor), np.flatnonzero(is_wall)
+        fl, wl, cl = (np.flatnonzero(kind == k) for k in self.KINDS)
         flat[fl] = self.floor_flat(P[fl, 0], P[fl, 1], face[fl])
         flat[wl] = self.wall_flat(P[wl, 0], P[wl, 1], P[wl, 2], face[wl])
-        return self.rc.face_tile[face], flat, is_floor
+        flat[cl] = self.ceiling_flat(P[cl, 0], P[cl, 1], face[cl])
+        return self.rc.face_tile[face], flat, kind
+
+    def _grid_flat(self, x: np.ndarray, y: np.ndarray, face: np.ndarray, n: int, texel: float) -> np.ndarray:
+        # take is 4x faster than fancy indexing here; clipped as floats, the casts need no clip of their own
+        top = np.float32(n - 0.5)
+        u = np.clip((x - np.take(self.face_origin[:, 0], face)) * np.float32(1 / texel), 0, top).astype(np.int64)
+        v = np.clip((y - np.take(self.face_origin[:, 1], face)) * np.float32(1 / texel), 0, top).astype(np.int64)
+        return v * n + u
 
     def floor_flat(self, x: np.ndarray, y: np.ndarray, face: np.ndarray) -> np.ndarray:
         """(M,) flat floor texel ``v * N + u`` of the points (x, y) (M,) each, metres, on floor faces (M,) intp."""
-        # take is 4x faster than fancy indexing here; clipped as floats, the casts need no clip of their own
-        top = np.float32(self.n - 0.5)
-        u = np.clip((x - np.take(self.face_origin[:, 0], face)) * np.float32(1 / self.texel), 0, top).astype(np.int64)
-        v = np.clip((y - np.take(self.face_origin[:, 1], face)) * np.float32(1 / self.texel), 0, top).astype(np.int64)
-        return v * self.n + u
+        return self._grid_flat(x, y, face, self.n, self.texel)
+
+    def ceiling_flat(self, x: np.ndarray, y: np.ndarray, face: np.ndarray) -> np.ndarray:
+        """(M,) flat ceiling texel ``v * Nc + u`` of the points (x, y) (M,) each, metres, on ceiling faces (M,)."""
+        return self._grid_flat(x, y, face, self.nc, self.ceiling_texel)
 
     def wall_flat(self, x: np.ndarray, y: np.ndarray, z: np.ndarray, face: np.ndarray) -> np.ndarray:
         """(M,) flat wall texel ``column * rows + row`` of the points (x, y, z) (M,) each, metres, on wall faces."""
@@ -97,6 +110,23 @@ class SampleIndex:
         col = np.minimum(np.maximum((s * tk(self.wall_cpm)).astype(np.int64), 0), tk(self.wall_cols) - 1)
         row = np.clip((z / self.H * self.rows).astype(np.int64), 0, self.rows - 1)
         return (tk(self.wall_start) + col) * self.rows + row
+
+
+@functools.lru_cache(maxsize=4)
+def _off_grid(h: int, w: int, s: int, offset: int) -> np.ndarray:
+    """(h * w,) int32: ``offset`` at the pixels off the grid of every ``s``-th row and column, 0 on it."""
+    off = np.full((h, w), offset, np.int32)
+    off[::s, ::s] = 0
+    off.flags.writeable = False
+    return off.reshape(-1)
+
+
+@functools.lru_cache(maxsize=4)
+def _ray_norm(K: Intrinsics) -> np.ndarray:
+    """(H * W,) float32: distance per metre of z-depth along each pixel's ray."""
+    norm = np.linalg.norm(camera_rays(K), axis=1).astype(np.float32)
+    norm.flags.writeable = False
+    return norm
 
 
 @dataclass
@@ -114,10 +144,19 @@ class FrameFuser:
         self.index = SampleIndex(self.store)
         self.rc = self.index.rc
         # (F + 1,) per face, shifted by one so that face -1 (no hit) reads entry 0: fused at all, and its run key
-        # (the tile for floor faces, then the number of tiles plus the tile for wall faces: floors first)
-        self._fused = np.r_[False, self.index.is_floor | self.index.is_wall]
+        # (kind * tiles + tile: every tile's floor, then every tile's wall, then every tile's ceiling)
+        kind = self.index.kind
         self._tiles = len(self.rc.keys)
-        self._run = np.r_[-1, self.rc.face_tile + self._tiles * ~self.index.is_floor].astype(np.int32)
+        # int16 when it fits: numpy's stable sort is a radix sort for 16-bit keys (3x faster here)
+        dtype = np.int16 if 3 * self._tiles < 2**15 else np.int32
+        self._run = np.r_[-1, self.rc.face_tile + self._tiles * np.maximum(kind, 0)].astype(dtype)
+        self._ceiling_weights = dataclasses.replace(self.weights, angle_zero_deg=self.weights.ceiling_angle_zero_deg)
+        # (2 (F + 1),) the cosine of the incidence a pixel on the face must exceed (w_theta is 0 at or below it), for
+        # pixels on the ceiling's pixel grid and then off it; inf: no colour (no samples, face -1, the ceiling off it)
+        c_floor, c_ceiling = (np.float32(np.cos(np.radians(p.angle_zero_deg))) for p in (self.weights, self._ceiling_weights))
+        on = np.r_[np.inf, np.select([kind == 0, kind == 1, kind == 2], [c_floor, c_floor, c_ceiling], np.inf)]
+        off = np.where(np.r_[False, kind == 2], np.inf, on)
+        self._cos_min = np.r_[on, off].astype(np.float32)
 
     def fuse(self, robot: str, seq: int, rgb: np.ndarray, depth: np.ndarray, K: Intrinsics, T_wc: np.ndarray,
              gt_mask: np.ndarray | None = None) -> dict:
@@ -143,12 +182,23 @@ class FrameFuser:
         else:
             mask = frame_mask(depth, dm, K, T_wc, self.dynamic)
             use = colour_pixels(depth, dm, mask, self.fusion, self.dynamic.dilate_px)
+        # the pixels that give colour: usable, on a face with samples, and within its incidence window (w_theta is 0
+        # beyond it: cos = |c - n . eye| / distance on the face's plane n . x = c), the ceiling on its pixel grid
         face1 = face.reshape(-1) + 1
-        px = np.flatnonzero(use.reshape(-1) & np.take(self._fused, face1))
+        eye = T_wc[:3, 3].astype(np.float32)
+        offset1 = np.r_[np.float32(0), np.abs(self.rc.face_plane[:, 3] - self.rc.face_plane[:, :3] @ eye)]
+        dist = dm.reshape(-1) * _ray_norm(K)
+        s = self.fusion.ceiling_stride
+        grid = face1 if s <= 1 else face1 + _off_grid(K.height, K.width, s, len(self._run))
+        ok = use.reshape(-1) & (np.take(offset1, face1) > np.take(self._cos_min, grid) * dist)
+        px = np.flatnonzero(ok)
         run = np.take(self._run, np.take(face1, px))
-        order = np.argsort(run, kind="stable")  # each tile's floor, then each tile's wall observations: runs
+        order = np.argsort(run, kind="stable")  # each tile's floor, wall, then ceiling observations: runs
         px, run = px[order], run[order]
-        flat, w, lab, srgb = self._observe(rgb, depth, dm, face, K, T_wc, px, int(np.searchsorted(run, self._tiles)))
+        nf, nw = (int(e) for e in np.searchsorted(run, [self._tiles, 2 * self._tiles]))
+        f = np.take(face, px).astype(np.intp)
+        d = np.take(dist, px)
+        flat, w, lab, srgb = self._observe(rgb, depth, dm, K, T_wc, px, nf, nw, f, d, np.take(offset1, f + 1) / d)
         wn = w.numpy()
         seen = wn > 0
         weight = float(wn.sum())
@@ -158,11 +208,14 @@ class FrameFuser:
         # runs that give no weight touch nothing (a tile seen only at grazing angles is not fused)
         runs = {int(run[a]): (a, b) for a, b in zip(cuts[:-1], cuts[1:]) if b > a and seen[a:b].any()}
         fused, replayed, vehicle_floor = [], [], {}
-        sums = lambda a, b: channel_sums(lab[a:b], srgb[a:b], w[a:b], self.fusion).T  # noqa: E731  (contiguous per run)
-        for tile in sorted({k % self._tiles for k in runs}):
-            (fa, fb), (wa, wb) = runs.get(tile, (0, 0)), runs.get(self._tiles + tile, (0, 0))
+        def obs(a: int, b: int) -> tuple:  # a run's texels and sums (contiguous per run); none for an empty run
+            return (flat[a:b], channel_sums(lab[a:b], srgb[a:b], w[a:b], self.fusion).T) if b > a else (None, None)
+
+        T = self._tiles
+        for tile in sorted({k % T for k in runs}):
+            (fa, fb), (wa, wb), (ca, cb) = (runs.get(k * T + tile, (0, 0)) for k in self.index.KINDS)
             key = self.rc.keys[tile]
-            new = self.cache.fuse(key, robot, seq, flat[fa:fb], sums(fa, fb), flat[wa:wb], sums(wa, wb))
+            new = self.cache.fuse(key, robot, seq, *obs(fa, fb), *obs(wa, wb), *obs(ca, cb))
             (fused if new else replayed).append(key)
             if gt_mask is not None and on_vehicle[fa:fb].any():  # scoring only: floor texels that took vehicle colour
                 v = fa + np.flatnonzero(on_vehicle[fa:fb])
@@ -171,25 +224,25 @@ class FrameFuser:
                 "tiles": len(fused) + len(replayed), "fused": fused, "replayed": replayed, "weight": weight,
                 "vehicle_weight": vehicle_weight, "vehicle_floor": vehicle_floor}
 
-    def _observe(self, rgb: np.ndarray, depth: np.ndarray, dm: np.ndarray, face: np.ndarray, K: Intrinsics,
-                 T_wc: np.ndarray, px: np.ndarray, nf: int) -> tuple[torch.Tensor, ...]:
-        """The observations of pixels ``px`` (M,), floor pixels first (``nf`` of them): flat texel index (M,) int64,
-        weight (M,), CIELAB (M, 3) and sRGB (M, 3) in [0, 1], all torch on the CPU."""
-        f = np.take(face, px).astype(np.intp)
-        t = np.take(dm, px)
+    def _observe(self, rgb: np.ndarray, depth: np.ndarray, dm: np.ndarray, K: Intrinsics, T_wc: np.ndarray,
+                 px: np.ndarray, nf: int, nw: int, f: np.ndarray, dist: np.ndarray,
+                 cos_inc: np.ndarray) -> tuple[torch.Tensor, ...]:
+        """The observations of pixels ``px`` (M,): floor pixels ``[0, nf)``, wall pixels ``[nf, nw)``, then ceiling
+        pixels, on faces ``f`` (M,) at ``dist`` (M,) metres with the cosine of their incidence ``cos_inc`` (M,).
+        Returns flat texel index (M,) int64, weight (M,), CIELAB (M, 3) and sRGB (M, 3) in [0, 1], all torch on the
+        CPU."""
         # the points, by columns: direction R (rx, ry, 1) from the camera's rays, times the z-depth t
         rays = camera_rays(K)
-        rx, ry = np.take(rays[:, 0], px), np.take(rays[:, 1], px)
+        rx, ry, t = np.take(rays[:, 0], px), np.take(rays[:, 1], px), np.take(dm, px)
         R, eye = T_wc[:3, :3].astype(np.float32), T_wc[:3, 3].astype(np.float32)
-        x, y, z = ((R[j, 0] * rx + R[j, 1] * ry + R[j, 2]) * t + eye[j] for j in range(3))
-        # incidence from the face's plane n . x = c: n . d = (c - n . eye) / t, so cos = |c - n . eye| / distance
-        dist = t * np.sqrt(rx * rx + ry * ry + 1)
-        offset = np.abs(self.rc.face_plane[:, 3] - self.rc.face_plane[:, :3] @ eye)
-        cos_inc = np.take(offset, f) / np.maximum(dist, 1e-9)
+        x, y = ((R[j, 0] * rx + R[j, 1] * ry + R[j, 2]) * t + eye[j] for j in range(2))
+        z = (R[2, 0] * rx[nf:nw] + R[2, 1] * ry[nf:nw] + R[2, 2]) * t[nf:nw] + eye[2]  # walls only
         grad = np.take(depth_gradient(depth, dm), px)
         q = image_quality(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), self.weights)
-        w = fusion_weights(torch.from_numpy(cos_inc), torch.from_numpy(dist), torch.from_numpy(grad), q, self.weights)
+        w = torch.cat([fusion_weights(torch.from_numpy(cos_inc[s]), torch.from_numpy(dist[s]), torch.from_numpy(grad[s]),
+                                      q, p) for s, p in ((slice(0, nw), self.weights), (slice(nw, None), self._ceiling_weights))])
         srgb = np.multiply(np.take(rgb.reshape(-1, 3), px, axis=0), np.float32(1 / 255), dtype=np.float32)
-        flat = np.concatenate([self.index.floor_flat(x[:nf], y[:nf], f[:nf]),
-                               self.index.wall_flat(x[nf:], y[nf:], z[nf:], f[nf:])])
+        ix = self.index
+        flat = np.concatenate([ix.floor_flat(x[:nf], y[:nf], f[:nf]), ix.wall_flat(x[nf:nw], y[nf:nw], z, f[nf:nw]),
+                               ix.ceiling_flat(x[nw:], y[nw:], f[nw:])])
         return torch.from_numpy(flat), w, torch.from_numpy(lab_from_srgb(srgb)), torch.from_numpy(srgb)

@@ -1,4 +1,4 @@
-"""A tile's fusion state: accumulators for its floor and wall samples, its version, and the log of fused frames."""
+"""A tile's fusion state: accumulators for its floor, wall and ceiling samples, its version, and the log of fused frames."""
 
 from __future__ import annotations
 
@@ -62,7 +62,8 @@ class TileState:
     """Accumulators of one tile on the compute device.
 
     floor: (C, N * N) float32, texel ``[v, u]`` at column ``v * N + u``. wall: (C, M) float32 in the order of
-    :func:`parkingtwin.geometry.samples.wall_positions`. version: the last committed version (0: none).
+    :func:`parkingtwin.geometry.samples.wall_positions`. ceiling: (C, Nc * Nc) float32 as ``floor`` (Nc = 0: no
+    ceiling). version: the last committed version (0: none).
     """
 
     tile: TileId
@@ -71,14 +72,17 @@ class TileState:
     version: int = 0
     log: FrameLog = field(default_factory=FrameLog)
     dirty: bool = False
+    ceiling: torch.Tensor = field(default_factory=lambda: torch.zeros((C, 0)))
 
     @staticmethod
-    def empty(tile: TileId, n_floor: int, n_wall: int, device: torch.device | str = "cpu") -> "TileState":
-        return TileState(tile, torch.zeros((C, n_floor), device=device), torch.zeros((C, n_wall), device=device))
+    def empty(tile: TileId, n_floor: int, n_wall: int, device: torch.device | str = "cpu",
+              n_ceiling: int = 0) -> "TileState":
+        return TileState(tile, torch.zeros((C, n_floor), device=device), torch.zeros((C, n_wall), device=device),
+                         ceiling=torch.zeros((C, n_ceiling), device=device))
 
     @property
     def nbytes(self) -> int:
-        return self.floor.numel() * self.floor.element_size() + self.wall.numel() * self.wall.element_size()
+        return sum(a.numel() * a.element_size() for a in (self.floor, self.wall, self.ceiling))
 
     @property
     def frames(self) -> int:
@@ -87,22 +91,24 @@ class TileState:
     def snapshot(self) -> "TileState":
         """An independent copy (tensors cloned), for a writer in another thread while this state keeps fusing."""
         log = FrameLog({r: set(s) for r, s in self.log.frames.items()})
-        return TileState(self.tile, self.floor.clone(), self.wall.clone(), self.version, log, self.dirty)
+        return TileState(self.tile, self.floor.clone(), self.wall.clone(), self.version, log, self.dirty,
+                         self.ceiling.clone())
 
     def fuse(self, robot: str, seq: int, floor_index: torch.Tensor | None = None, floor_sums: torch.Tensor | None = None,
-             wall_index: torch.Tensor | None = None, wall_sums: torch.Tensor | None = None) -> bool:
+             wall_index: torch.Tensor | None = None, wall_sums: torch.Tensor | None = None,
+             ceiling_index: torch.Tensor | None = None, ceiling_sums: torch.Tensor | None = None) -> bool:
         """Add one frame's observations; a frame this tile has fused already changes nothing (returns False).
 
         Args:
             floor_index: (M,) int64 flat floor texel indices; floor_sums: (M, C) from ``fusion.observation_sums``.
-            wall_index, wall_sums: the same for wall texels.
+            wall_index, wall_sums; ceiling_index, ceiling_sums: the same for wall and ceiling texels.
         """
         if (robot, seq) in self.log:
             return False
-        if floor_index is not None and len(floor_index):
-            accumulate(self.floor, floor_index, floor_sums)
-        if wall_index is not None and len(wall_index):
-            accumulate(self.wall, wall_index, wall_sums)
+        for acc, index, sums in ((self.floor, floor_index, floor_sums), (self.wall, wall_index, wall_sums),
+                                 (self.ceiling, ceiling_index, ceiling_sums)):
+            if index is not None and len(index):
+                accumulate(acc, index, sums)
         self.log.add(robot, seq)
         self.dirty = True
         return True
@@ -114,5 +120,6 @@ class TileState:
             raise ValueError(f"tile {self.tile}: {shared} frames are in both states; adding would count them twice")
         self.floor += other.floor.to(self.floor.device)
         self.wall += other.wall.to(self.wall.device)
+        self.ceiling += other.ceiling.to(self.ceiling.device)
         self.log = self.log.union(other.log)
         self.dirty = True

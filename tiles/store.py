@@ -6,6 +6,7 @@ Layout (``STORE`` is a directory, or any fsspec URL zarr accepts)::
                              params, grid (size_m, ni, nj), tiles (keys), created
     geometry/tsdf            (nj*T, ni*T) float32 metres, T = S / voxel; chunk = one tile (extruded along z)
     geometry/floor_mask      (nj*N, ni*N) bool, N = S / floor_texel; chunk = one tile; row along +y
+    geometry/ceiling_mask    (nj*Nc, ni*Nc) bool, Nc = S / ceiling_texel, as floor_mask (absent: no ceiling)
     geometry/vertices        (V, 3) float64 world metres  } all tiles concatenated; rows [v0, v1), [f0, f1), [w0, w1)
     geometry/faces           (F, 3) int32, tile-local     } of tile k are given by geometry/tile_index[k] =
     geometry/surface         (F,) uint8 Surface labels    }   (i, j, v0, v1, f0, f1, w0, w1)
@@ -13,7 +14,8 @@ Layout (``STORE`` is a directory, or any fsspec URL zarr accepts)::
     geometry/tile_index      (K, 8) int64
     plan (group)             attrs: parking spaces (stable ids, names, polygons in world metres), lanes
     state/<key>              attrs: version (the committed one), frames, committed  <- the commit point
-    state/<key>/v<version>/  floor (C, N, N) float32, wall (C, M) float32, log (K, 3) int64 (robot, start, stop)
+    state/<key>/v<version>/  floor (C, N, N) float32, wall (C, M) float32, ceiling (C, Nc, Nc) float32 (with a
+                             ceiling), log (K, 3) int64 (robot, start, stop)
                              ranges of fused seq, attrs robots; C = len(fusion.CHANNELS)
 
 A checkpoint writes a tile's new version beside the old one, then replaces the tile's ``state/<key>/zarr.json``
@@ -95,12 +97,17 @@ class TileStore:
         r0, c0 = int(round(-twin.raster.y0 / p.voxel_m)), int(round(-twin.raster.x0 / p.voxel_m))
         mask = geo.create_array("floor_mask", shape=(grid.nj * N, grid.ni * N), chunks=(N, N), dtype="bool",
                                 fill_value=False)
+        Nc = int(round(grid.size_m / p.ceiling_texel_m)) if p.ceiling else 0
+        ceiling = (geo.create_array("ceiling_mask", shape=(grid.nj * Nc, grid.ni * Nc), chunks=(Nc, Nc), dtype="bool",
+                                    fill_value=False) if Nc else None)
         for i, j in tiles:
             block = twin.tsdf[r0 + j * T: r0 + (j + 1) * T, c0 + i * T: c0 + (i + 1) * T]
             full = np.full((T, T), p.tau_m, np.float32)
             full[: block.shape[0], : block.shape[1]] = block
             tsdf[j * T:(j + 1) * T, i * T:(i + 1) * T] = full
             mask[j * N:(j + 1) * N, i * N:(i + 1) * N] = twin.samples[(i, j)].floor_mask
+            if ceiling is not None:
+                ceiling[j * Nc:(j + 1) * Nc, i * Nc:(i + 1) * Nc] = twin.samples[(i, j)].ceiling_mask
 
         meshes = [twin.meshes[t] for t in tiles]
         nv = np.cumsum([0] + [len(m.vertices) for m in meshes])
@@ -154,6 +161,13 @@ class TileStore:
         return int(round(self.grid.size_m / self.attrs["params"]["geometry"]["floor_texel_m"]))
 
     @functools.cached_property
+    def ceiling_n(self) -> int:
+        """Ceiling texels per tile side (0: the twin has no ceiling, as stores built before it)."""
+        if "ceiling_mask" not in self.root["geometry"]:
+            return 0
+        return int(round(self.grid.size_m / self.attrs["params"]["geometry"]["ceiling_texel_m"]))
+
+    @functools.cached_property
     def _wall_counts(self) -> dict[TileId, int]:
         p = self.attrs["params"]["geometry"]
         cols, rows = wall_layout(self.root["geometry/walls"][:].reshape(-1, 2, 2), p["wall_texel_m"], p["storey_height_m"])
@@ -177,13 +191,15 @@ class TileStore:
         for attempt in range(retries):
             version = int(self.state_info(tile).get("version", 0))
             if version == 0:
-                return TileState.empty(tile, self.floor_n ** 2, self.wall_count(tile), device)
+                return TileState.empty(tile, self.floor_n ** 2, self.wall_count(tile), device, self.ceiling_n ** 2)
             try:
                 g = self.root[f"state/{key}/v{version}"]
                 floor = torch.from_numpy(g["floor"][:].reshape(C, -1)).to(device)
                 wall = torch.from_numpy(g["wall"][:]).to(device)
+                ceiling = (torch.from_numpy(g["ceiling"][:].reshape(C, -1)).to(device) if "ceiling" in g
+                           else torch.zeros((C, self.ceiling_n ** 2), device=device))
                 log = FrameLog.from_arrays(list(g.attrs["robots"]), g["log"][:])
-                return TileState(tile, floor, wall, version, log)
+                return TileState(tile, floor, wall, version, log, ceiling=ceiling)
             except (KeyError, FileNotFoundError):
                 if attempt == retries - 1:
                     raise
@@ -218,6 +234,11 @@ class TileStore:
         floor = vg.create_array("floor", shape=(C, n, n), chunks=(C, _STATE_CHUNK, _STATE_CHUNK), dtype="float32",
                                 fill_value=0.0)
         floor[:] = state.floor.reshape(C, n, n).cpu().numpy()
+        nc = self.ceiling_n
+        if nc:
+            ceiling = vg.create_array("ceiling", shape=(C, nc, nc), chunks=(C, _STATE_CHUNK, _STATE_CHUNK),
+                                      dtype="float32", fill_value=0.0)
+            ceiling[:] = state.ceiling.reshape(C, nc, nc).cpu().numpy()
         vg.create_array("wall", data=state.wall.cpu().numpy(), chunks=(C, _ROWS))
         robots, rows = state.log.to_arrays()
         vg.create_array("log", data=rows, chunks=(max(len(rows), 1), 3))
@@ -265,7 +286,11 @@ class TileStore:
         walls = self.root["geometry/walls"][w0:w1].reshape(-1, 2, 2)
         H = p["storey_height_m"]
         cols, rows = wall_layout(walls, p["wall_texel_m"], H)
-        return TileSamples((i * S, j * S), p["floor_texel_m"], mask, walls, cols, rows, H)
+        nc = self.ceiling_n
+        ceiling = (self.root["geometry/ceiling_mask"][j * nc:(j + 1) * nc, i * nc:(i + 1) * nc] if nc
+                   else np.zeros((0, 0), bool))
+        return TileSamples((i * S, j * S), p["floor_texel_m"], mask, walls, cols, rows, H,
+                           p.get("ceiling_texel_m", 0.0) if nc else 0.0, ceiling)
 
     def tsdf(self, tile: TileId) -> np.ndarray:
         """(T, T) float32 metres, row along +y."""

@@ -1,6 +1,6 @@
 """Synthetic frame updates for tests and benchmarks of the store: what a frame would add, without a camera model.
 
-An update is, for each tile a camera at ``xy`` would see, a patch of floor texels and wall samples around it with
+An update is, for each tile a camera at ``xy`` would see, a patch of floor texels, wall and ceiling samples around it with
 colours from a fixed procedural pattern (so that the twin converges) under a per-frame exposure gain.
 """
 
@@ -21,7 +21,8 @@ def synthetic_update(store: TileStore, xy: np.ndarray, rng: np.random.Generator,
     """Observations of the tiles within ``radius_m`` of ``xy`` (world metres).
 
     Returns:
-        tile -> (floor_index (M,), floor_sums (M, C), wall_index (K,), wall_sums (K, C)).
+        tile -> (floor_index (M,), floor_sums (M, C), wall_index (K,), wall_sums (K, C), ceiling_index (L,),
+        ceiling_sums (L, C)); the ceiling's are empty when the store has no ceiling.
     """
     n = store.floor_n
     texel = store.attrs["params"]["geometry"]["floor_texel_m"]
@@ -46,5 +47,10 @@ def synthetic_update(store: TileStore, xy: np.ndarray, rng: np.random.Generator,
         k = min(per_tile // 10, n_wall)
         wall_index = torch.as_tensor(rng.integers(0, max(n_wall, 1), k), dtype=torch.int64, device=device)
         wall_rgb = torch.full((k, 3), 0.7 * min(gain, 1.4), device=device)
-        out[tile] = (floor_index, observation_sums(rgb, w), wall_index, observation_sums(wall_rgb, torch.ones(k, device=device)))
+        nc = store.ceiling_n
+        m = per_tile // 4 if nc else 0  # the ceiling's texels are coarser: fewer observations
+        ceiling_index = torch.as_tensor((v[:m] * nc // n) * nc + u[:m] * nc // n, dtype=torch.int64, device=device)
+        ceiling_rgb = torch.full((len(ceiling_index), 3), 0.8 * min(gain, 1.2), device=device)
+        out[tile] = (floor_index, observation_sums(rgb, w), wall_index, observation_sums(wall_rgb, torch.ones(k, device=device)),
+                     ceiling_index, observation_sums(ceiling_rgb, w[:m]))
     return out

@@ -64,11 +64,12 @@ def build_static_twin(plan: FloorPlan, params: GeometryParams, tiles: Iterable[t
     S = tile_size_m
     for i, j in tqdm(list(tiles), desc="tiles", unit="tile", disable=not progress, leave=False):
         bounds = (i * S, j * S, (i + 1) * S, (j + 1) * S)
-        m = tile_mesh(free, site, bounds, params.storey_height_m, params.slab_m, border_nodes(vertices, bounds))
+        m = tile_mesh(free, site, bounds, params.storey_height_m, params.slab_m, border_nodes(vertices, bounds),
+                      params.ceiling)
         if not len(m.faces):
             continue
         meshes[(i, j)] = m
         free_t = as_multipolygon(free.intersection(shapely.box(*bounds)))
         samples[(i, j)] = tile_samples(free_t, m.walls, bounds[:2], S, params.floor_texel_m, params.wall_texel_m,
-                                       params.storey_height_m)
+                                       params.storey_height_m, params.ceiling_texel_m if params.ceiling else None)
     return StaticTwin(plan, params, S, raster, tsdf, free, meshes, samples)

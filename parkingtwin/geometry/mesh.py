@@ -1,8 +1,10 @@
 """The static mesh: the zero level set of the extruded TSDF, cut into tiles that meet without cracks.
 
 For a field extruded along z the level set is the floor (z = 0 over free space), vertical walls along the 2D
-contour, and the tops of the structure at the storey height; a floor slab (outer faces and bottom) closes it, so the
-assembled floor is one watertight solid. Each tile gets the part inside its box: the contour is split where it
+contour and the ceiling (z = H over free space, facing down); the tops of the structure at the storey height and a
+floor slab (outer faces and bottom) close the structure, so the assembled floor without its ceiling is one watertight
+solid. The ceiling is a sheet on top of it, seen from below only (single-sided in the exports, so a view from above
+looks through it). Each tile gets the part inside its box: the contour is split where it
 crosses a tile edge, and both tiles keep the same split points, so neighbours share their cut edges exactly.
 """
 
@@ -27,8 +29,8 @@ _SNAP = 1e-9  # metres: clipped coordinates this close to a tile edge are put on
 class Surface:
     """Face labels: which part of the structure a triangle belongs to."""
 
-    FLOOR, WALL, TOP, OUTER, BOTTOM = 0, 1, 2, 3, 4
-    NAMES = ("floor", "wall", "top", "outer", "bottom")
+    FLOOR, WALL, TOP, OUTER, BOTTOM, CEILING = 0, 1, 2, 3, 4, 5
+    NAMES = ("floor", "wall", "top", "outer", "bottom", "ceiling")
 
 
 @dataclass
@@ -240,7 +242,7 @@ def _split_segments(verts: np.ndarray, segs: np.ndarray, nodes: np.ndarray) -> t
 
 
 def tile_mesh(free: BaseGeometry, site: BaseGeometry, bounds: tuple[float, float, float, float],
-              height: float, slab: float, nodes: np.ndarray | None = None) -> TileMesh:
+              height: float, slab: float, nodes: np.ndarray | None = None, ceiling: bool = True) -> TileMesh:
     """The static mesh inside one tile box.
 
     The boundaries of the free floor and of the site, clipped to the box, are noded into one planar graph and
@@ -253,6 +255,7 @@ def tile_mesh(free: BaseGeometry, site: BaseGeometry, bounds: tuple[float, float
         bounds: (x0, y0, x1, y1) of the tile. height: storey height H. slab: slab thickness under z = 0.
         nodes: :func:`border_nodes` of ``free`` and ``site`` for this box. Inputs should be snapped to a fixed
             precision grid (``shapely.set_precision``) so that neighbouring tiles compute the same cut points.
+        ceiling: add the ceiling over the free floor (the floor's triangles at ``height``, facing down).
     """
     tile = box(*bounds)
     # clipping can leave lines and points beside the polygons: keep the polygons only
@@ -289,6 +292,8 @@ def tile_mesh(free: BaseGeometry, site: BaseGeometry, bounds: tuple[float, float
              (v3(height), faces[label == _SOLID], Surface.TOP),
              (*_quads(outer[:, ::-1], -slab, height), Surface.OUTER),
              (v3(-slab), faces[label != _OUT][:, ::-1], Surface.BOTTOM)]
+    if ceiling:
+        parts.append((v3(height), faces[label == _FREE][:, ::-1], Surface.CEILING))
     m = merge_meshes([_compact(TileMesh(v, f, np.full(len(f), s, np.uint8), np.zeros((0, 2, 2)))) for v, f, s in parts])
     m.walls = walls
     return m

@@ -2,13 +2,14 @@
 
 Floor texels of tile (i, j) form an N x N grid (N = S / floor_texel): texel ``[v, u]`` sits at
 ``(x0 + (u + 0.5) s, y0 + (v + 0.5) s, 0)``; ``floor_mask[v, u]`` says whether it lies on free floor.
+Ceiling texels form the same kind of grid at ``ceiling_texel_m`` (z = H; none when the twin has no ceiling).
 Wall texels run along each wall segment ``a -> b`` (free space on its left): ``n_u = ceil(|b - a| / s)`` columns
 and ``n_v = ceil(H / s)`` rows, texel ``(k, u, v)`` at ``a + (u + 0.5) / n_u (b - a)``, height ``(v + 0.5) H / n_v``.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -25,6 +26,7 @@ class TileSamples:
 
     floor_mask: (N, N) bool, row v along +y, column u along +x. walls: (W, 2, 2) float64 wall segments.
     wall_columns: (W,) int64 texel columns per segment. floor_texel_m, wall_texel_m: spacings; wall_rows: rows per wall.
+    ceiling_mask: (Nc, Nc) bool as ``floor_mask`` at ``ceiling_texel_m`` ((0, 0): no ceiling).
     """
 
     origin: tuple[float, float]
@@ -34,10 +36,16 @@ class TileSamples:
     wall_columns: np.ndarray
     wall_rows: int
     height_m: float
+    ceiling_texel_m: float = 0.0
+    ceiling_mask: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), bool))
 
     @property
     def n_floor(self) -> int:
         return int(self.floor_mask.sum())
+
+    @property
+    def n_ceiling(self) -> int:
+        return int(self.ceiling_mask.sum())
 
     @property
     def n_wall(self) -> int:
@@ -57,10 +65,14 @@ def wall_layout(walls: np.ndarray, texel_m: float, height_m: float) -> tuple[np.
 
 
 def tile_samples(free_t: BaseGeometry, walls: np.ndarray, origin: tuple[float, float], size_m: float,
-                 floor_texel_m: float, wall_texel_m: float, height_m: float) -> TileSamples:
+                 floor_texel_m: float, wall_texel_m: float, height_m: float,
+                 ceiling_texel_m: float | None = None) -> TileSamples:
+    """The tile's layout; ``ceiling_texel_m`` None: no ceiling samples."""
     cols, rows = wall_layout(walls, wall_texel_m, height_m)
+    ceiling = (floor_mask(free_t, origin, size_m, ceiling_texel_m) if ceiling_texel_m
+               else np.zeros((0, 0), bool))
     return TileSamples(origin, floor_texel_m, floor_mask(free_t, origin, size_m, floor_texel_m), walls, cols, rows,
-                       height_m)
+                       height_m, ceiling_texel_m or 0.0, ceiling)
 
 
 def floor_positions(samples: TileSamples, device: torch.device | str = "cpu") -> tuple[torch.Tensor, torch.Tensor]:

@@ -43,6 +43,33 @@ def test_tiles_meet_without_cracks_and_close_the_solid(small_twin):
     assert q["volume_m3"] == pytest.approx(solid_area * p.storey_height_m + plan.site.area * p.slab_m, rel=1e-5)
 
 
+def test_floor_walls_and_ceiling_enclose_the_free_volume(small_twin):
+    """The level set proper: floor, walls and ceiling close the storey's air without a crack, facing into it."""
+    from parkingtwin.geometry import TileMesh, merge_meshes
+
+    twin, _ = small_twin
+    m = merge_meshes(list(twin.meshes.values()))
+    keep = np.isin(m.surface, [Surface.FLOOR, Surface.WALL, Surface.CEILING])
+    ceiling = m.surface == Surface.CEILING
+    assert ceiling.any() and np.allclose(m.face_normals[ceiling], [0, 0, -1])
+    assert np.allclose(m.vertices[m.faces[ceiling]][..., 2], twin.params.storey_height_m)
+    air = TileMesh(m.vertices, m.faces[keep], np.zeros(int(keep.sum()), np.uint8), m.walls)  # ceiling counted too
+    q = mesh_quality(air)
+    assert q["open_edges"] == 0 and q["non_manifold_edges"] == 0 and q["winding_consistent"]
+    # normals face into the air: the enclosed volume comes out negative
+    assert q["volume_m3"] == pytest.approx(-twin.free.area * twin.params.storey_height_m, rel=1e-5)
+    assert mesh_quality(m)["ceiling_faces"] == int(ceiling.sum())
+
+
+def test_no_ceiling_for_an_open_deck(small_twin):
+    twin, plan = small_twin
+    grid = TileGrid.covering(plan.site.bounds, 16.0)
+    open_deck = build_static_twin(plan, GeometryParams(ceiling=False), [(1, 0)], 16.0)
+    m = open_deck.meshes[(1, 0)]
+    assert not (m.surface == Surface.CEILING).any() and open_deck.samples[(1, 0)].n_ceiling == 0
+    assert len(m.faces) < len(twin.meshes[(1, 0)].faces) and grid.ni > 1
+
+
 def test_normals_face_free_space(small_twin):
     twin, _ = small_twin
     for m in twin.meshes.values():
@@ -72,6 +99,7 @@ def test_samples_cover_the_free_floor(small_twin):
     xyz, idx = floor_positions(s)
     assert len(xyz) == s.n_floor and (xyz[:, 2] == 0).all()
     assert shapely.contains_xy(twin.free, xyz[:, 0].numpy(), xyz[:, 1].numpy()).mean() > 0.999
+    assert s.n_ceiling * p.ceiling_texel_m ** 2 == pytest.approx(s.n_floor * p.floor_texel_m ** 2, rel=0.01)
     wxyz, wn = wall_positions(s)
     assert len(wxyz) == s.n_wall and ((wxyz[:, 2] > 0) & (wxyz[:, 2] < p.storey_height_m)).all()
     probe = (wxyz[:, :2] + 0.02 * wn[:, :2]).numpy()

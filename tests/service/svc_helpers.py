@@ -46,7 +46,7 @@ def assert_same_twin(a, b, rtol: float = 1e-4) -> None:
     for t in a.tiles:
         sa, sb = a.load_state(t), b.load_state(t)
         assert sa.frames == sb.frames, (t, sa.frames, sb.frames)
-        for x, y in ((sa.floor, sb.floor), (sa.wall, sb.wall)):
+        for x, y in ((sa.floor, sb.floor), (sa.wall, sb.wall), (sa.ceiling, sb.ceiling)):
             x, y = x.numpy(), y.numpy()
             scale = max(float(np.abs(y).max()), 1e-6)
             assert np.abs(x - y).max() <= rtol * scale, (t, float(np.abs(x - y).max()), scale)
