@@ -7,7 +7,7 @@ own lighting at a fixed reference exposure; the twin's exposure is whatever its 
 pixels (0..255), SSIM (Gaussian window 11, sigma 1.5, Wang et al. 2004) averaged over them. Completeness is the share
 of the GT pixels where the twin shows an observed colour on the right surface: its depth within 0.15 m + 3 % of the
 GT's (a depth-fusion mesh that kept a parked car shows the car, not the floor the GT has there);
-``completeness_below_ceiling`` leaves out the GT's ceiling pixels (the map's model has no ceiling). Vehicle residue
+``completeness_below_ceiling`` leaves out the GT's ceiling pixels. Vehicle residue
 (``vehicle_residue``, from ``reconstruct``): of the observed floor texels inside the footprints of cars that stood
 there (``gt/scene.json``), the share that took most of their fused weight from GT vehicle pixels
 (``parkingtwin/eval/residue.py``). ``vehicle_residue_colour``: of the rendered floor pixels in those

@@ -77,7 +77,7 @@ def paper_tables(dataset: str | Path, out: str | Path, params: Params = Params()
     t2 += f"| OSM prior (paper) | {PAPER['completeness_prior']} | n/a | {PAPER['vertices_prior']:,} | n/a | {PAPER['seconds_prior']} | n/a | n/a |\n"
     t2 += (f"\nThe OSM prior's geometry alone took {_f(C['prior_seconds'], 2)} s. Completeness: the share of the GT views' "
            "pixels within 20 m where the twin shows an observed colour at the GT's depth (a kept car does not count); "
-           "the map's model has no ceiling, hence the column without the GT's ceiling pixels.\n")
+           "the column beside it leaves out the GT's ceiling pixels.\n")
     t3 = head + "| configuration | PSNR dB | SSIM |\n|---|---|---|\n"
     for name, x in (("A: sRGB average", A), ("B: LAB average", B), ("C: LAB, flattened L*, seams", C)):
         t3 += f"| {name} | {_f(x['psnr'])} | {_f(x['ssim'])} |\n"

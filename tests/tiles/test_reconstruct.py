@@ -46,10 +46,14 @@ def test_frame_order_does_not_change_the_twin(tiny, tmp_path):
         stores.append(TileStore.open(s.path))
     a, b = stores
     assert a.info()["versions"].keys() == b.info()["versions"].keys()
+    ceiling = 0
     for t in a.tiles:
         if a.state_info(t):
-            ca, cb = resolve(a.load_state(t).floor)[0], resolve(b.load_state(t).floor)[0]
-            assert torch.allclose(ca, cb, atol=1e-5)
+            sa, sb = a.load_state(t), b.load_state(t)
+            for x, y in ((sa.floor, sb.floor), (sa.wall, sb.wall), (sa.ceiling, sb.ceiling)):
+                assert torch.allclose(resolve(x)[0], resolve(y)[0], atol=1e-5)
+            ceiling += int(resolve(sa.ceiling)[1].sum())
+    assert ceiling > 0  # the frames saw the ceiling
 
 
 def test_bad_max_width_exits_2(tiny, tmp_path, capsys):

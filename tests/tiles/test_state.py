@@ -38,7 +38,7 @@ def _colours(store):
     out = {}
     for t in store.tiles:
         s = store.load_state(t)
-        out[t] = (resolve(s.floor)[0], resolve(s.wall)[0], resolve(s.floor, "A")[0])
+        out[t] = (resolve(s.floor)[0], resolve(s.wall)[0], resolve(s.floor, "A")[0], resolve(s.ceiling)[0])
     return out
 
 
@@ -62,7 +62,37 @@ def test_round_trip_versions_and_info(fresh_store):
     t = next(iter(touched))
     s = again.load_state(t)
     assert s.version == 1 and s.frames == sum(t in u for _, _, u in frames)
-    assert s.floor[0].sum() > 0
+    assert s.floor[0].sum() > 0 and s.ceiling[0].sum() > 0
+    assert s.ceiling.shape == (s.floor.shape[0], again.ceiling_n ** 2) and again.ceiling_n > 0
+
+
+def test_a_store_without_a_ceiling(tmp_path):
+    """An open deck ([geometry] ceiling = false), as stores built before the ceiling read: no ceiling anywhere."""
+    import dataclasses
+    import warnings
+
+    from parkingtwin.geometry import Surface
+    from parkingtwin.params import MapParams, Params
+    from parkingtwin.tiles.build import build_geometry
+    from tests.conftest import LONDON
+
+    params = dataclasses.replace(Params(), map=MapParams(level="1"))
+    params = dataclasses.replace(params, geometry=dataclasses.replace(params.geometry, ceiling=False))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        store, _, _ = build_geometry(LONDON, tmp_path / "open.zarr", params)
+    store = TileStore.open(store.path, "r+")
+    assert store.ceiling_n == 0 and "ceiling_mask" not in store.root["geometry"]
+    t = store.tiles[0]
+    assert not (store.mesh(t).surface == Surface.CEILING).any() and store.samples(t).n_ceiling == 0
+    frames = _frames(store, 3)
+    assert all(len(obs[4]) == 0 for _, _, u in frames for obs in u.values())
+    with TileCache(store) as cache:
+        _fuse(cache, frames)
+    fused = next(t for t in store.tiles if store.state_info(t))
+    s = store.load_state(fused)
+    assert s.ceiling.shape[1] == 0 and "ceiling" not in store.root[f"state/{tile_key(fused)}/v1"]
+    assert bake_tile(store, fused, s).ceiling is None
 
 
 def test_frame_order_and_split_merge_give_the_same_colours(fresh_store):

@@ -52,6 +52,23 @@ def test_glb_is_y_up_and_loads_back(london_store, tmp_path):
     assert lo[0] == pytest.approx(x0, abs=1e-3) and hi[0] == pytest.approx(x1, abs=1e-3)
     assert lo[2] == pytest.approx(-y1, abs=1e-3) and hi[2] == pytest.approx(-y0, abs=1e-3)
     assert any(isinstance(gm.visual, trimesh.visual.TextureVisuals) for gm in scene.geometry.values())
+    # the ceiling is a part of its own, at the storey height, facing down and single-sided (a view from above sees
+    # through it)
+    ceilings = [gm for name, gm in scene.geometry.items() if name.endswith("_ceiling")]
+    assert len(ceilings) == len(store.tiles)
+    for gm in ceilings:
+        assert np.allclose(gm.vertices[:, 1], g["storey_height_m"]) and (gm.face_normals[:, 1] < -0.999).all()
+        assert not gm.visual.material.doubleSided
+    gltf = json.loads(_glb_json(out.read_bytes()))
+    assert all(not m.get("doubleSided", False) for m in gltf["materials"])
+
+
+def _glb_json(glb: bytes) -> str:
+    """The JSON chunk of a GLB."""
+    import struct
+
+    length = struct.unpack_from("<I", glb, 12)[0]
+    return glb[20:20 + length].decode()
 
 
 def test_ply_holds_the_welded_floor(london_store, tmp_path):
