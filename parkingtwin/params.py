@@ -44,7 +44,7 @@ class GeometryParams:
     floor_texel_m: float = 0.02  # surface-sample spacing on the floor: resolves 12-15 cm parking lines
     wall_texel_m: float = 0.02  # surface-sample spacing on walls and columns
     ceiling: bool = True  # the level set's top over free space (an indoor deck); false for an open-air roof deck
-    ceiling_texel_m: float = 0.04  # seen from further than the floor and with no markings to resolve
+    ceiling_texel_m: float = 0.08  # seen from further than the floor, no markings (benchmarks/RESULTS.md)
 
 
 @dataclass(frozen=True)
@@ -78,7 +78,7 @@ class FusionParams:
     agree_m: float = 0.3  # a pixel gives colour only where its depth is this close to the model's
     hole_window_px: int = 21  # at 1280 x 720: a depth hole gives colour where its neighbours' mean depth agrees
     max_width_px: int = 640  # wider frames are binned by an integer factor to at most this width (0: never)
-    ceiling_stride: int = 2  # ceiling pixels fused: one in 2 x 2 (the ceiling's texels are twice the floor's)
+    ceiling_stride: int = 2  # ceiling pixels fused: one in 2 x 2 (its texels are 4x the floor's; benchmarks/RESULTS.md)
 
 
 @dataclass(frozen=True)
