@@ -23,7 +23,8 @@ def _fixed_mmap_threshold(nbytes: int = 4 << 20) -> None:
 
     Tile states are tens of MB each; with glibc's default sliding threshold, freed states are recycled from the heap
     and the process grew by 51 % between 1,000 and 10,000 streamed frames (benchmarks/bench_store.py) under a fixed
-    cache budget. With a fixed threshold the growth over the same run stays within a few per cent. Not lower than 4 MB:
+    cache budget. With a fixed threshold (1 MB when measured) the growth over the same run stayed within a few per
+    cent; the run has not been repeated at 4 MB. Not lower than 4 MB:
     a frame's arrays of one value per observation (130,000 int64 at 640 x 360: 1 MB) must come from the heap, or
     each is faulted in afresh every frame (1 MB cost 5 to 10 ms a frame at 640 x 360).
     """

@@ -7,8 +7,8 @@ depth disagrees with the model (something the mask missed; for a depth hole, its
 The chain is whole-array work on the frame's pixels: the pixels that give colour are ordered once, every tile's floor
 observations, then every tile's wall and every tile's ceiling observations, so each is one contiguous run of the same
 arrays; points, weights, colours and texel indices are computed on those arrays with per-face lookup tables (no loop
-over pixels; one over the few tiles a frame sees, for their accumulators). Frames wider than ``[fusion] max_width_px`` are binned first
-(:mod:`parkingtwin.binning`).
+over pixels; one over the few tiles a frame sees, for their accumulators). Frames wider than ``[fusion] max_width_px``
+are binned first (:mod:`parkingtwin.binning`).
 """
 
 from __future__ import annotations
@@ -143,8 +143,8 @@ class FrameFuser:
     def __post_init__(self) -> None:
         self.index = SampleIndex(self.store)
         self.rc = self.index.rc
-        # (F + 1,) per face, shifted by one so that face -1 (no hit) reads entry 0: fused at all, and its run key
-        # (kind * tiles + tile: every tile's floor, then every tile's wall, then every tile's ceiling)
+        # tables per face shifted by one, so that face -1 (no hit) reads entry 0. The run key: kind * tiles + tile
+        # (every tile's floor, then every tile's wall, then every tile's ceiling)
         kind = self.index.kind
         self._tiles = len(self.rc.keys)
         # int16 when it fits: numpy's stable sort is a radix sort for 16-bit keys (3x faster here)
@@ -152,10 +152,11 @@ class FrameFuser:
         self._run = np.r_[-1, self.rc.face_tile + self._tiles * np.maximum(kind, 0)].astype(dtype)
         self._ceiling_weights = dataclasses.replace(self.weights, angle_zero_deg=self.weights.ceiling_angle_zero_deg)
         # (2 (F + 1),) the cosine of the incidence a pixel on the face must exceed (w_theta is 0 at or below it), for
-        # pixels on the ceiling's pixel grid and then off it; inf: no colour (no samples, face -1, the ceiling off it)
+        # pixels on the ceiling's pixel grid and then off it; 2 (above any cosine): no colour (no samples, face -1,
+        # the ceiling off its grid). Finite, so that a pixel with no depth (0) compares without a NaN.
         c_floor, c_ceiling = (np.float32(np.cos(np.radians(p.angle_zero_deg))) for p in (self.weights, self._ceiling_weights))
-        on = np.r_[np.inf, np.select([kind == 0, kind == 1, kind == 2], [c_floor, c_floor, c_ceiling], np.inf)]
-        off = np.where(np.r_[False, kind == 2], np.inf, on)
+        on = np.r_[2.0, np.select([kind == 0, kind == 1, kind == 2], [c_floor, c_floor, c_ceiling], 2.0)]
+        off = np.where(np.r_[False, kind == 2], 2.0, on)
         self._cos_min = np.r_[on, off].astype(np.float32)
 
     def fuse(self, robot: str, seq: int, rgb: np.ndarray, depth: np.ndarray, K: Intrinsics, T_wc: np.ndarray,
