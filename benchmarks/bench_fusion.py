@@ -7,7 +7,9 @@ DATASET is an ICPARK-layout sequence with its map (a `parkingtwin sim` output). 
 (decoding is timed apart), then fused one by one through `FrameFuser` as `parkingtwin reconstruct` and the worker do:
 static depth D_M, the constraint fields, the vehicle mask, the weights, the LAB sums and the tile accumulators; frames
 wider than ``[fusion] max_width_px`` (``--max-width``; 0: never) are subsampled to it first, inside the timing. The
-same frames are then integrated by Open3D's VoxelBlockGrid (5 cm voxels, colour) in the same run. D_M's strided cast
+anchor, Open3D's VoxelBlockGrid (colour) on the same frames at full size, runs in a clean process of its own
+(``benchmarks/anchor_vbg.py``, at 5 cm and 10 cm): inside this one, after ``import parkingtwin``, it ran at half its
+speed (60 against 113 ms a frame, demo 640 x 360), which flattered the ratio. D_M's strided cast
 is compared with casting every pixel on every 10th frame (pixels on another patch, depth error). Memory is the
 process's RSS at each quarter of the frames, after the decoded frames were loaded. Prints one JSON line.
 """
@@ -18,6 +20,8 @@ import argparse
 import dataclasses
 import json
 import platform
+import subprocess
+import sys
 import tempfile
 import time
 import warnings
@@ -30,7 +34,6 @@ import torch
 
 from parkingtwin.binning import bin_factor, bin_frame
 from parkingtwin.datasets import IcparkDataset
-from parkingtwin.depth_fusion import DepthFusion
 from parkingtwin.params import Params, load_params
 from parkingtwin.tiles.build import build_geometry
 from parkingtwin.tiles.cache import TileCache
@@ -46,7 +49,7 @@ def main() -> None:
     ap.add_argument("dataset")
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
-    ap.add_argument("--no-tsdf", action="store_true", help="skip the Open3D TSDF comparison")
+    ap.add_argument("--no-tsdf", action="store_true", help="skip the Open3D TSDF anchor")
     ap.add_argument("--max-width", type=int, default=None, help="[fusion] max_width_px (default: the parameters')")
     ap.add_argument("--params", default=None, help="a parameter TOML file (default: the paper's values)")
     args = ap.parse_args()
@@ -105,15 +108,14 @@ def main() -> None:
     print(f"mask + fusion: {out['fusion_fps']:.2f} frames/s ({out['fusion_ms']:.1f} ms/frame) at {ds.K.width} x "
           f"{ds.K.height} (worked at {Kw.width} x {Kw.height}) on {device}; decoding apart {decode_ms:.1f} ms/frame; RSS growth per quarter {rss} MB")
     if not args.no_tsdf:
-        fusion = DepthFusion(device="CUDA:0" if device == "cuda" else "CPU:0")
-        fusion.integrate(frames[0].rgb, frames[0].depth, ds.K, frames[0].T_wc)
-        t = time.perf_counter()
-        for f in frames[1:]:
-            fusion.integrate(f.rgb, f.depth, ds.K, f.T_wc)
-        tsdf_fps = (n - 1) / (time.perf_counter() - t)
-        out |= {"tsdf_fps": round(tsdf_fps, 2), "ratio_to_tsdf": round(out["fusion_fps"] / tsdf_fps, 2)}
-        print(f"Open3D TSDF integrate (VoxelBlockGrid, 5 cm, colour): {tsdf_fps:.2f} frames/s; ours / TSDF "
-              f"{out['ratio_to_tsdf']:.2f}")
+        for voxel in (0.05, 0.10):  # the anchor in a clean process, as its users run it
+            cmd = [sys.executable, str(Path(__file__).with_name("anchor_vbg.py")), args.dataset, "--frames", str(n),
+                   "--voxel", str(voxel)]
+            a = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.splitlines()[-1])
+            cm = int(round(voxel * 100))
+            out |= {f"tsdf_{cm}cm_fps": a["fps"], f"ratio_to_tsdf_{cm}cm": round(out["fusion_fps"] / a["fps"], 2)}
+            print(f"Open3D VoxelBlockGrid ({cm} cm, colour, {a['width']} x {a['height']}, clean process): "
+                  f"{a['fps']:.2f} frames/s; ours / it {out[f'ratio_to_tsdf_{cm}cm']:.2f}")
     print(json.dumps(out))
 
 

@@ -157,6 +157,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     from .tiles.reconstruct import reconstruct
     from .tiles.store import TileStore
 
+    t0 = time.perf_counter()
     dataset = Path(args.dataset)
     device = _device(args.device)
     if not (Path(args.store) / "zarr.json").exists():
@@ -167,9 +168,15 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     store = TileStore.open(args.store, "r+")
     result = reconstruct(dataset, store, config=args.config, blind=args.blind, device=device,
                          progress=not args.json, params=_params(args))
-    bake_store(store, mode=args.config, progress=not args.json)
+    t = time.perf_counter()
+    parts: dict = {}
+    result["tiles_baked"] = len(bake_store(store, mode=args.config, progress=not args.json, parts=parts))
+    result["bake_s"] = round(time.perf_counter() - t, 2)
     out = args.out or str(Path(args.store).with_suffix(".glb"))
-    result["glb"] = export_store(store, out, mode=args.config)["path"]
+    t = time.perf_counter()
+    glb = export_store(store, out, mode=args.config, progress=not args.json, parts=parts)
+    result |= {"glb": glb["path"], "glb_bytes": glb["bytes"], "export_s": round(time.perf_counter() - t, 2)}
+    result["total_s"] = round(time.perf_counter() - t0, 2)
     _emit(args, result, [f"fused {result['frames']} frames at {result['fuse_fps']:.1f} frames/s (decoding apart: "
                          f"{result['decode_ms']:.1f} ms/frame); vehicle mask IoU {result['mask_iou']}",
                          f"store: {args.store}   whole floor: {out}"])

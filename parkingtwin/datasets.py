@@ -13,6 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .binning import bin_frame
 from .camera import Intrinsics
 from .errors import InputError
 from .photometric import read_photometric
@@ -26,6 +27,7 @@ class Frame:
     rgb: np.ndarray  # (H, W, 3) uint8 sRGB
     depth: np.ndarray  # (H, W) float32 metres, 0 invalid
     T_wc: np.ndarray  # (4, 4)
+    K: Intrinsics | None = None  # the frame's camera where it differs from the dataset's (a binned frame)
 
 
 def check_pose(T: np.ndarray, source: str) -> np.ndarray:
@@ -88,6 +90,7 @@ class IcparkDataset:
         self.first = check_pose(np.loadtxt(first), str(first)) if first.exists() else np.eye(4)
         self.depth_scale = depth_scale
         self.photometric = read_photometric(self.root, self.names, (self.K.height, self.K.width)) if photometric else None
+        self._binned: dict = {}  # the calibration per binning factor
 
     def __len__(self) -> int:
         return len(self.names)
@@ -101,8 +104,9 @@ class IcparkDataset:
         T = self.first @ check_pose(rel, str(path))
         return wheeled_pose(T, self.camera_height_m, self.level) if self.level or self.camera_height_m is not None else T
 
-    def colour(self, i: int) -> np.ndarray:
-        """(H, W, 3) uint8 sRGB of frame ``i``, photometrically corrected where the sequence has a calibration."""
+    def colour(self, i: int, corrected: bool = True) -> np.ndarray:
+        """(H, W, 3) uint8 sRGB of frame ``i``, photometrically corrected where the sequence has a calibration (and
+        ``corrected``)."""
         name = self.names[i]
         cpath = self.root / "color" / f"{name}.png"
         bgr = cv2.imread(str(cpath), cv2.IMREAD_COLOR)
@@ -110,8 +114,10 @@ class IcparkDataset:
             raise InputError(cpath, "missing or not a readable image")
         if bgr.shape[:2] != (self.K.height, self.K.width):
             raise InputError(cpath, f"size {bgr.shape[1::-1]} differs from the intrinsics'")
-        rgb = bgr[:, :, ::-1] if self.photometric is None else self.photometric.correct(bgr[:, :, ::-1], name)
-        return np.ascontiguousarray(rgb)
+        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)  # 1 ms where a reversed-axis copy takes 5
+        if self.photometric is None or not corrected:
+            return rgb
+        return np.ascontiguousarray(self.photometric.correct(rgb, name))
 
     def raw_depth(self, i: int) -> np.ndarray:
         """(H, W) uint16 depth of frame ``i`` as stored (``depth_scale`` units per metre, 0 invalid)."""
@@ -123,9 +129,18 @@ class IcparkDataset:
             raise InputError(dpath, f"size {d.shape[::-1]} differs from the colour image or the intrinsics")
         return d
 
-    def frame(self, i: int) -> Frame:
-        rgb = self.colour(i)
-        return Frame(i, rgb, self.raw_depth(i).astype(np.float32) / self.depth_scale, self.pose(i))
+    def frame(self, i: int, bin: int = 1) -> Frame:
+        """Frame ``i``; with ``bin`` b > 1 binned b x b (:func:`parkingtwin.binning.bin_frame`) before the
+        photometric correction, with its camera in ``Frame.K``."""
+        depth = np.multiply(self.raw_depth(i), np.float32(1 / self.depth_scale), dtype=np.float32)
+        if bin <= 1:
+            return Frame(i, self.colour(i), depth, self.pose(i))
+        rgb, depth, K = bin_frame(self.colour(i, corrected=False), depth, self.K, bin)
+        if self.photometric is not None:
+            if bin not in self._binned:
+                self._binned[bin] = self.photometric.binned(bin)
+            rgb = np.ascontiguousarray(self._binned[bin].correct(rgb, self.names[i]))
+        return Frame(i, rgb, depth, self.pose(i), K)
 
 
 class TumDataset:

@@ -24,11 +24,18 @@ from .errors import InputError
 
 __all__ = ["Photometric", "read_photometric", "write_photometric"]
 
+_LEVELS = 256  # steps of the vignette's gain per frame table
 _X = np.arange(256) / 255.0
 _DECODE = np.where(_X <= 0.04045, _X / 12.92, ((_X + 0.055) / 1.055) ** 2.4).astype(np.float32)  # sRGB -> linear
 _N = 4096
 _Y = (np.arange(_N) + 0.5) / _N
 _ENCODE = np.clip(np.round(255 * np.where(_Y <= 0.0031308, 12.92 * _Y, 1.055 * _Y ** (1 / 2.4) - 0.055)), 0, 255).astype(np.uint8)
+
+
+def _table(ev: np.ndarray) -> np.ndarray:
+    """(len(ev), 256) uint8: each byte of sRGB brought to linear, scaled by 2^ev, and back."""
+    lin = _DECODE[None, :].astype(np.float64) * np.exp2(ev)[:, None]
+    return _ENCODE[np.minimum(lin * _N, _N - 1).astype(np.int64)]
 
 
 @dataclass(frozen=True)
@@ -38,22 +45,39 @@ class Photometric:
 
     exposure: dict[str, float]
     vignette: np.ndarray | None = None
-    _inverse: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
+    _level: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
+    _gains: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if self.vignette is not None:
-            object.__setattr__(self, "_inverse", (1.0 / self.vignette).astype(np.float32)[..., None])
+            # the inverse vignette in _LEVELS steps of log gain (0.25 % apart over the lens' range: well under half a
+            # code value), so that a frame is corrected by one table per frame: (level, byte) -> byte
+            inv = np.log2(1.0 / self.vignette.astype(np.float64))
+            lo, hi = float(inv.min()), float(inv.max())
+            step = max((hi - lo) / (_LEVELS - 1), 1e-9)
+            level = np.rint((inv - lo) / step).astype(np.int32)
+            object.__setattr__(self, "_level", np.repeat(level[..., None] * 256, 3, axis=2))
+            object.__setattr__(self, "_gains", lo + step * np.arange(_LEVELS))
+
+    def binned(self, b: int) -> "Photometric":
+        """The calibration of the frames binned b x b (:func:`parkingtwin.binning.bin_frame`): the vignette's block
+        means. Correcting a binned frame costs a quarter at b = 2, and differs from binning a corrected one only where
+        a block holds an edge (the vignette is flat within a block)."""
+        if b <= 1 or self.vignette is None:
+            return self
+        H, W = self.vignette.shape
+        v = cv2.resize(self.vignette[: H // b * b, : W // b * b], (W // b, H // b), interpolation=cv2.INTER_AREA)
+        return Photometric(self.exposure, v)
 
     def correct(self, rgb: np.ndarray, name: str) -> np.ndarray:
         """(H, W, 3) uint8 sRGB of frame ``name`` -> the same at the reference exposure, without vignetting."""
-        gain = np.float32(2.0 ** -self.exposure.get(name, 0.0))
-        if self._inverse is None and gain == 1:
-            return rgb
-        lin = cv2.LUT(np.ascontiguousarray(rgb), _DECODE)  # float32 linear
-        lin *= gain if self._inverse is None else self._inverse * gain
-        np.multiply(lin, _N, out=lin)
-        np.minimum(lin, _N - 1, out=lin)
-        return np.take(_ENCODE, lin.astype(np.uint16))
+        ev = -self.exposure.get(name, 0.0)
+        if self._level is None:
+            if ev == 0:
+                return rgb
+            return cv2.LUT(np.ascontiguousarray(rgb), _table(np.array([ev]))[0])
+        table = _table(self._gains + ev).reshape(-1)  # (levels * 256,) bytes
+        return np.take(table, self._level + rgb)
 
 
 def read_photometric(root: str | Path, names: list[str], shape: tuple[int, int]) -> Photometric | None:

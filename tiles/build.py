@@ -103,17 +103,17 @@ def _tile_parts(store: TileStore, tile, texel_m: float | None, mode: str) -> lis
 
 
 def export_store(store: TileStore, out: str | Path, texel_m: float | None = None, mode: str = "C",
-                 progress: bool = False) -> dict:
+                 progress: bool = False, parts: dict | None = None) -> dict:
     """The whole floor as one GLB (y-up, textured: fused colours where observed, the map's drawing elsewhere) or
-    PLY (z-up, a colour per surface)."""
+    PLY (z-up, a colour per surface). ``parts``: tiles already baked (:func:`bake_store`'s), not baked again."""
     out = Path(out)
     if out.suffix.lower() == ".ply":
         m = assemble(store)
         return {"path": str(out), "bytes": write_ply(m, out), "vertices": len(m.vertices), "faces": len(m.faces)}
-    parts = []
+    meshes = []
     for t in tqdm(store.tiles, desc="export", unit="tile", disable=not progress, leave=False):
-        parts += _tile_parts(store, t, texel_m, mode)
-    size = write_glb(parts, out, extras={"parkingtwin": {"schema": store.attrs["schema"], "map": store.attrs["map"]["source"]}})
+        meshes += (parts or {}).get(t) or _tile_parts(store, t, texel_m, mode)
+    size = write_glb(meshes, out, extras={"parkingtwin": {"schema": store.attrs["schema"], "map": store.attrs["map"]["source"]}})
     return {"path": str(out), "bytes": size, "tiles": len(store.tiles)}
 
 
@@ -137,16 +137,20 @@ def export_tileset(store: TileStore, out_dir: str | Path, texel_m: float | None 
     return {"path": str(out_dir / "tileset.json"), "tiles": len(store.tiles), "bytes": size}
 
 
-def bake_store(store: TileStore, tiles: list | None = None, mode: str = "C", progress: bool = False) -> list:
-    """Bake the dirty tiles (or ``tiles``) from their committed states into the store's GLBs. Returns the tiles."""
+def bake_store(store: TileStore, tiles: list | None = None, mode: str = "C", progress: bool = False,
+               parts: dict | None = None) -> list:
+    """Bake the dirty tiles (or ``tiles``) from their committed states into the store's GLBs. Returns the tiles;
+    ``parts`` (a dict) receives each tile's meshes, for an export that follows."""
     from .bake import bake_tile, baked_scene
     from .export import scene_glb
 
     todo = store.dirty_tiles() if tiles is None else tiles
     for t in tqdm(todo, desc="bake", unit="tile", disable=not progress, leave=False):
         state = store.load_state(t)
-        baked = bake_tile(store, t, state, mode=mode)
-        store.write_baked(t, state.version, scene_glb(baked_scene(store, baked),
+        baked = baked_scene(store, bake_tile(store, t, state, mode=mode))
+        if parts is not None:
+            parts[t] = baked
+        store.write_baked(t, state.version, scene_glb(baked,
                                                       {"parkingtwin": {"tile": tile_key(t), "version": state.version,
                                                                        "frames": state.frames}}))
     return todo

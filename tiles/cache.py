@@ -3,12 +3,12 @@ budget whatever the size of the lot."""
 
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
 from collections import OrderedDict
 from dataclasses import dataclass
 
 import torch
+
+from parkingtwin.memory import set_mmap_threshold
 
 from .grid import TileId
 from .state import TileState
@@ -18,25 +18,12 @@ from .store import TileLock, TileStore
 __all__ = ["CacheStats", "TileCache"]
 
 
-def _fixed_mmap_threshold(nbytes: int = 4 << 20) -> None:
-    """Make glibc serve every allocation above ``nbytes`` by mmap, and give it back on free.
-
-    Tile states are tens of MB each; with glibc's default sliding threshold, freed states are recycled from the heap
-    and the process grew by 51 % between 1,000 and 10,000 streamed frames (benchmarks/bench_store.py) under a fixed
-    cache budget. With a fixed threshold (1 MB when measured) the growth over the same run stayed within a few per
-    cent; the run has not been repeated at 4 MB. Not lower than 4 MB:
-    a frame's arrays of one value per observation (130,000 int64 at 640 x 360: 1 MB) must come from the heap, or
-    each is faulted in afresh every frame (1 MB cost 5 to 10 ms a frame at 640 x 360).
-    """
-    name = ctypes.util.find_library("c")
-    try:
-        libc = ctypes.CDLL(name)
-        libc.mallopt(-3, nbytes)  # M_MMAP_THRESHOLD
-    except (OSError, AttributeError, TypeError):
-        pass  # not glibc: nothing to tune
-
-
-_fixed_mmap_threshold()
+# Tile states are tens of MB each; with glibc's default sliding threshold, freed states are recycled from the heap and
+# the process grew by 51 % between 1,000 and 10,000 streamed frames (benchmarks/bench_store.py) under a fixed cache
+# budget; with a fixed threshold (1 MB when measured) the growth stayed within a few per cent (not repeated at 4 MB).
+# Not lower than 4 MB (16 MB: a 1280 x 720 frame's float arrays too stay on the heap): a frame's arrays of one value per observation (130,000 int64 at 640 x 360: 1 MB) must come from
+# the heap, or each is faulted in afresh every frame (1 MB cost 5 to 10 ms a frame at 640 x 360).
+set_mmap_threshold(16 << 20)
 
 
 @dataclass

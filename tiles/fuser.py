@@ -62,19 +62,19 @@ class SampleIndex:
         self.wall_a, self.wall_e = np.zeros((F, 2)), np.zeros((F, 2))
         self.wall_cpm, self.wall_cols, self.wall_start = np.zeros(F), np.ones(F, np.int64), np.zeros(F, np.int64)
         self.rows = 1
+        bounds = np.searchsorted(rc.face_tile, np.arange(len(rc.keys) + 1))  # faces are in tile order
         for k, key in enumerate(rc.keys):
-            s = store.samples(key)
-            self.rows = s.wall_rows
-            sel = np.flatnonzero(self.is_wall & (rc.face_tile == k))
+            walls, columns, self.rows = store.wall_layout(key)
+            sel = bounds[k] + np.flatnonzero(self.is_wall[bounds[k]:bounds[k + 1]])
             if not len(sel):
                 continue
             seg = rc.face_segment[sel]
-            a, b = s.walls[seg, 0], s.walls[seg, 1]
+            a, b = walls[seg, 0], walls[seg, 1]
             L = np.maximum(np.linalg.norm(b - a, axis=1), 1e-9)
-            cols = s.wall_columns[seg]
+            cols = columns[seg]
             self.wall_a[sel], self.wall_e[sel] = a, (b - a) / L[:, None]
             self.wall_cpm[sel], self.wall_cols[sel] = cols / L, cols
-            self.wall_start[sel] = (np.cumsum(s.wall_columns) - s.wall_columns)[seg]
+            self.wall_start[sel] = (np.cumsum(columns) - columns)[seg]
 
     def __call__(self, P: np.ndarray, face: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Points (M, 3) on faces (M,) -> tile index into ``rc.keys`` (M,), flat sample index (M,), kind (M,) int8
@@ -149,7 +149,8 @@ class FrameFuser:
         self._tiles = len(self.rc.keys)
         # int16 when it fits: numpy's stable sort is a radix sort for 16-bit keys (3x faster here)
         dtype = np.int16 if 3 * self._tiles < 2**15 else np.int32
-        self._run = np.r_[-1, self.rc.face_tile + self._tiles * np.maximum(kind, 0)].astype(dtype)
+        run = self.rc.face_tile.astype(np.int64) + self._tiles * np.maximum(kind, 0).astype(np.int64)  # no overflow
+        self._run = np.r_[-1, run].astype(dtype)
         self._ceiling_weights = dataclasses.replace(self.weights, angle_zero_deg=self.weights.ceiling_angle_zero_deg)
         # (2 (F + 1),) the cosine of the incidence a pixel on the face must exceed (w_theta is 0 at or below it), for
         # pixels on the ceiling's pixel grid and then off it; 2 (above any cosine): no colour (no samples, face -1,

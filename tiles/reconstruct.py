@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import json
 import time
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -15,19 +17,21 @@ import psutil
 import shapely
 from tqdm import tqdm
 
-from ..binning import unbin_mask
+from ..binning import bin_factor, bin_mask
 from ..datasets import IcparkDataset
 from ..eval.metrics import mask_scores
 from ..eval.residue import texel_residue, vehicle_footprints
 from ..occupancy import OccupancyTracker
 from ..params import Params, to_dict
 from .cache import TileCache
+from .committer import Committer
 from .fuser import FrameFuser
 from .store import TileStore
 
 __all__ = ["MaskStats", "reconstruct", "FRAME_NS"]
 
 FRAME_NS = 33_333_333  # a dataset without time stamps is taken as 30 frames/s
+_AHEAD = 4  # frames decoded ahead of fusion by the decoding thread
 
 
 @dataclass
@@ -36,10 +40,16 @@ class MaskStats:
     fp: int = 0
     fn: int = 0
 
-    def add(self, mask: np.ndarray, gt: np.ndarray) -> None:
-        self.tp += int((mask & gt).sum())
-        self.fp += int((mask & ~gt).sum())
-        self.fn += int((~mask & gt).sum())
+    def add(self, mask: np.ndarray, gt: np.ndarray, b: int = 1) -> None:
+        """Count a frame's mask (h, w) bool, binned b x b, against its GT (H, W) bool at full size: each block's
+        value is its pixels' (exactly :func:`parkingtwin.binning.unbin_mask`, without making the full mask)."""
+        h, w = mask.shape
+        inner = gt[:h * b, :w * b]
+        hits = inner.reshape(h, b, w, b).sum((1, 3), dtype=np.int64) if b > 1 else inner.astype(np.int64)
+        total = int(np.count_nonzero(gt))
+        self.tp += int(hits[mask].sum())
+        self.fp += int(np.count_nonzero(mask)) * b * b - int(hits[mask].sum())
+        self.fn += total - int(hits[mask].sum())
 
     def scores(self) -> dict[str, float]:
         return mask_scores(self.tp, self.fp, self.fn)
@@ -47,7 +57,8 @@ class MaskStats:
 
 def _texel_residue(store: TileStore, vehicle_floor: dict, scene: dict) -> float | None:
     """The share of the observed floor texels inside the cars' footprints that took most of their weight from
-    vehicle pixels (:func:`parkingtwin.eval.residue.texel_residue`); None without footprints or observed texels."""
+    vehicle pixels (:func:`parkingtwin.eval.residue.texel_residue`); None without footprints or observed texels.
+    ``vehicle_floor``: tile -> [(flat floor texels, weights from vehicle pixels), ...]."""
     feet = vehicle_footprints(scene)
     if feet is None:
         return None
@@ -61,35 +72,71 @@ def _texel_residue(store: TileStore, vehicle_floor: dict, scene: dict) -> float 
         X, Y = np.meshgrid(x0 + centres, y0 + centres)  # flat index v * n + u, as in SampleIndex
         inside = shapely.contains_xy(feet, X.reshape(-1), Y.reshape(-1))
         w = store.load_state(key).floor[0].numpy()  # channel ``w``
-        r, s = texel_residue(w, vehicle_floor.get(key, np.zeros(n * n)), inside)
+        got = vehicle_floor.get(key, [])
+        from_vehicles = (np.bincount(np.concatenate([f for f, _ in got]), np.concatenate([v for _, v in got]),
+                                     minlength=n * n) if got else np.zeros(n * n))
+        r, s = texel_residue(w, from_vehicles, inside)
         residue, seen = residue + r, seen + s
     return round(residue / seen, 5) if seen else None
+
+
+def _decoded(ds: IcparkDataset, gt_dir: Path, frames: range, b: int = 1):
+    """(index, Frame, GT mask or None, decode seconds) of every frame (binned b x b), decoded by a thread ``_AHEAD``
+    frames ahead of the caller (image decoding and the photometric correction release the GIL)."""
+
+    def load(i: int):
+        t = time.perf_counter()
+        fr = ds.frame(i, bin=b)
+        gt_path = gt_dir / f"{ds.names[i]}.png"
+        gt = cv2.imread(str(gt_path), cv2.IMREAD_UNCHANGED) > 0 if gt_path.exists() else None  # scoring only
+        return i, fr, gt, time.perf_counter() - t
+
+    with ThreadPoolExecutor(1, thread_name_prefix="decode") as pool:
+        pending: deque = deque()
+        it = iter(frames)
+        for i in it:
+            pending.append(pool.submit(load, i))
+            if len(pending) >= _AHEAD:
+                break
+        while pending:
+            done = pending.popleft()
+            nxt = next(it, None)
+            if nxt is not None:
+                pending.append(pool.submit(load, nxt))
+            yield done.result()
 
 
 def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind: bool = False, cache_mb: float = 512,
                 device: str = "cpu", progress: bool = False, robot: str = "dataset", frames: range | None = None,
                 params: Params = Params()) -> dict:
-    """Fuse every frame of an ICPARK-layout dataset into ``store``; returns figures (mask IoU when GT exists)."""
+    """Fuse every frame of an ICPARK-layout dataset into ``store``; returns figures (mask IoU when GT exists), the
+    peak RSS in each quarter of the run and the store's bytes on disk."""
     ds = IcparkDataset(dataset, camera_height_m=params.dataset.camera_height_m, level=params.dataset.level_camera,
                        photometric=params.dataset.photometric)
     stats = MaskStats()
     gt_dir = Path(dataset) / "gt" / "mask"
     t0 = time.perf_counter()
-    fuse_s, decode_s, pixels, weight, vehicle_weight, vehicle_floor = 0.0, 0.0, 0, 0.0, 0.0, {}
-    peak, occ_s = 0.0, 0.0
+    fuse_s, decode_s, wait_s, pixels, weight, vehicle_weight, vehicle_floor = 0.0, 0.0, 0.0, 0, 0.0, 0.0, {}
+    occ_s = 0.0
+    frames = frames or range(len(ds))
+    n = len(frames)
+    quarters = [0.0] * 4
     occupancy = OccupancyTracker(store.spaces(), params.occupancy, history=True)
     occupancy.load(*store.read_occupancy())
-    with TileCache(store, cache_mb, device) as cache:
+    committer = Committer(store, max_pending=4)  # evicted tiles are written beside fusion, not in its way
+    with TileCache(store, cache_mb, device, committer=committer) as cache:
         fuser = FrameFuser(store, cache, params.dynamic, params.weights, blind=blind, fusion=params.fusion)
-        bar = tqdm(frames or range(len(ds)), desc="fuse", unit="frame", disable=not progress)
-        for i in bar:
+        bar = tqdm(total=n, desc="fuse", unit="frame", disable=not progress)
+        t_wait = time.perf_counter()
+        # frames are binned to the fusion's width by the reader, before its photometric correction (a quarter of the
+        # work at 1280 x 720)
+        b = bin_factor(ds.K.width, params.fusion.max_width_px)
+        for k, (i, fr, gt, dec) in enumerate(_decoded(ds, gt_dir, frames, b)):
+            wait_s += time.perf_counter() - t_wait
+            decode_s += dec
             t = time.perf_counter()
-            fr = ds.frame(i)
-            decode_s += time.perf_counter() - t
-            gt_path = gt_dir / f"{ds.names[i]}.png"
-            gt = cv2.imread(str(gt_path), cv2.IMREAD_UNCHANGED) > 0 if gt_path.exists() else None  # scoring only
-            t = time.perf_counter()
-            out = fuser.fuse(robot, i, fr.rgb, fr.depth, ds.K, fr.T_wc, gt_mask=gt)
+            out = fuser.fuse(robot, i, fr.rgb, fr.depth, fr.K or ds.K, fr.T_wc,
+                             gt_mask=bin_mask(gt, b) if gt is not None and b > 1 else gt)
             fuse_s += time.perf_counter() - t
             t = time.perf_counter()
             occupancy.observe(out["K"], fr.T_wc, out["depth"], out["model_depth"], out["mask"], i * FRAME_NS, f"{robot}#{i}")
@@ -97,17 +144,21 @@ def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind:
             pixels += out["pixels"]
             weight += out["weight"]
             if gt is not None:
-                stats.add(unbin_mask(out["mask"], out["bin"], gt.shape), gt)
+                stats.add(out["mask"], gt, out["bin"] * b)
                 vehicle_weight += out["vehicle_weight"]
-                for key, (flat, w) in out["vehicle_floor"].items():
-                    vehicle_floor[key] = vehicle_floor.get(key, 0) + np.bincount(flat, w, minlength=store.floor_n ** 2)
+                for key, got in out["vehicle_floor"].items():  # summed per texel at the end
+                    vehicle_floor.setdefault(key, []).append(got)
+            bar.update()
             if progress:
-                bar.set_postfix(fps=f"{(bar.n + 1) / max(fuse_s, 1e-9):.1f}", tiles=out["tiles"], refresh=False)
-            peak = max(peak, psutil.Process().memory_info().rss / 2**20)
+                bar.set_postfix(fps=f"{(k + 1) / max(fuse_s, 1e-9):.1f}", tiles=out["tiles"], refresh=False)
+            q = min(3, 4 * k // max(n, 1))
+            quarters[q] = max(quarters[q], psutil.Process().memory_info().rss / 2**20)
+            t_wait = time.perf_counter()
+        bar.close()
+    committer.close()
     store.write_occupancy(occupancy.snapshot(), occupancy.changes, occupancy.history)
     scene = Path(dataset) / "gt" / "scene.json"
     residue = _texel_residue(store, vehicle_floor, json.loads(scene.read_text())) if scene.exists() else None
-    n = len(frames or range(len(ds)))
     m = stats.scores()
     result = {"frames": n, "config": config, "blind": blind, "mask_iou": round(m["iou"], 4) if stats.tp + stats.fn else None,
               "mask_precision": round(m["precision"], 4), "mask_recall": round(m["recall"], 4),
@@ -115,9 +166,13 @@ def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind:
               "vehicle_weight_share": round(vehicle_weight / max(weight, 1e-12), 5) if stats.tp + stats.fn else None,
               "vehicle_residue": residue,
               "fuse_fps": round(n / max(fuse_s, 1e-9), 2), "decode_ms": round(1000 * decode_s / max(n, 1), 2),
+              # time the fusion waited for the decoding thread (decoding runs beside fusion)
+              "decode_wait_ms": round(1000 * wait_s / max(n, 1), 2),
               "occupancy_ms": round(1000 * occ_s / max(n, 1), 2), "occupancy": occupancy.counts_by_state(),
               "pixels_per_frame": int(pixels / max(n, 1)), "seconds": round(time.perf_counter() - t0, 2),
-              "peak_rss_mb": round(peak, 1), "params": {k: to_dict(params)[k] for k in ("dataset", "dynamic", "weights", "fusion", "occupancy")}}
+              "peak_rss_mb": round(max(quarters), 1), "peak_rss_mb_by_quarter": [round(q, 1) for q in quarters],
+              "store_bytes": store.bytes_on_disk(),
+              "params": {k: to_dict(params)[k] for k in ("dataset", "dynamic", "weights", "fusion", "occupancy")}}
     store.root.attrs["reconstruct"] = result
     store.attrs["reconstruct"] = result  # the open store's view of its attributes, for an evaluation that follows
     return result

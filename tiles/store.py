@@ -269,11 +269,27 @@ class TileStore:
             raise InputError(tile_key(tile), "no such tile in the store", f"{len(self._index)} tiles exist")
         return self._index[tile]
 
+    @functools.cached_property
+    def _mesh_arrays(self) -> tuple[np.ndarray, ...]:
+        """All tiles' vertices, faces, surfaces and walls, read once (kilobytes per tile; reading them tile by tile
+        cost 4 s on ICPARK's 237)."""
+        g = self.root["geometry"]
+        return tuple(np.asarray(g[name][:]) for name in ("vertices", "faces", "surface", "walls"))
+
     def mesh(self, tile: TileId | str) -> TileMesh:
         tile = parse_tile_key(tile) if isinstance(tile, str) else tile
         _, _, v0, v1, f0, f1, w0, w1 = self._check(tile)
-        g = self.root["geometry"]
-        return TileMesh(g["vertices"][v0:v1], g["faces"][f0:f1], g["surface"][f0:f1], g["walls"][w0:w1].reshape(-1, 2, 2))
+        v, f, surface, walls = self._mesh_arrays
+        return TileMesh(v[v0:v1], f[f0:f1], surface[f0:f1], walls[w0:w1].reshape(-1, 2, 2))
+
+    def wall_layout(self, tile: TileId) -> tuple[np.ndarray, np.ndarray, int]:
+        """A tile's wall segments (W, 2, 2), texel columns per segment (W,) and texel rows (the walls' part of
+        :meth:`samples`, without reading the floor and ceiling masks)."""
+        w0, w1 = self._check(tile)[6:8]
+        walls = self._mesh_arrays[3][w0:w1].reshape(-1, 2, 2)
+        p = self.attrs["params"]["geometry"]
+        cols, rows = wall_layout(walls, p["wall_texel_m"], p["storey_height_m"])
+        return walls, cols, rows
 
     def samples(self, tile: TileId | str) -> TileSamples:
         tile = parse_tile_key(tile) if isinstance(tile, str) else tile
@@ -283,7 +299,7 @@ class TileStore:
         N = int(round(S / p["floor_texel_m"]))
         i, j = tile
         mask = self.root["geometry/floor_mask"][j * N:(j + 1) * N, i * N:(i + 1) * N]
-        walls = self.root["geometry/walls"][w0:w1].reshape(-1, 2, 2)
+        walls = self._mesh_arrays[3][w0:w1].reshape(-1, 2, 2)
         H = p["storey_height_m"]
         cols, rows = wall_layout(walls, p["wall_texel_m"], H)
         nc = self.ceiling_n

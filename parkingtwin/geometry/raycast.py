@@ -6,11 +6,14 @@ changes are cast. A patch is the faces of one tile that share a plane and a texe
 (convex: a ray between four rays that meet it meets it too), or a tile's floor, whose triangulation's inner edges then
 cost no casts (half the casts at 640 x 360). Against casting every ray the face's patch differs only where something
 thinner than ``stride`` pixels falls between cast rays (``benchmarks/bench_fusion.py`` measures it).
+:func:`strided_cast` is that scheme for any scene of planar patches (the sim renders its garage with it too).
 """
 
 from __future__ import annotations
 
 import functools
+from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 import open3d as o3d
@@ -18,7 +21,13 @@ import open3d as o3d
 from ..camera import Intrinsics, camera_rays, ray_directions
 from .mesh import Surface, TileMesh
 
-__all__ = ["StaticRaycaster"]
+__all__ = ["StaticRaycaster", "StridedHits", "strided_cast", "uniform_pixels", "face_planes", "grid_weights", "grid_coordinates",
+           "open3d_caster", "Caster"]
+
+_STRIP_PX = 40_000  # pixels evaluated at a time: their temporaries stay in the core's cache
+
+# cast(origin (3,), directions (M, 3)) -> t (M,) float32 (inf where none), face (M,) int32 (-1 where none)
+Caster = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 
 @functools.lru_cache(maxsize=8)
@@ -26,6 +35,151 @@ def _pixel_grid(W: int, H: int) -> tuple[np.ndarray, np.ndarray]:
     """(H*W,) float32 pixel columns and rows."""
     u, v = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
     return u.reshape(-1), v.reshape(-1)
+
+
+def _grid_lines(n: int, stride: int) -> np.ndarray:
+    """Cast rows (or columns) 0, s, 2s, ... and the last one."""
+    return np.unique(np.minimum(np.arange(0, n + stride - 1, stride), n - 1))
+
+
+@functools.lru_cache(maxsize=8)
+def grid_coordinates(W: int, H: int, stride: int) -> tuple[np.ndarray, np.ndarray]:
+    """Where every pixel lies on the cast grid: (H, W) float32 grid column and row (cell index plus fraction)."""
+
+    def axis(n: int) -> np.ndarray:
+        lines = _grid_lines(n, stride)
+        x = np.arange(n)
+        c = np.minimum(x // stride, max(len(lines) - 2, 0))
+        span = np.maximum(lines[np.minimum(c + 1, len(lines) - 1)] - lines[c], 1)
+        return (c + np.clip((x - lines[c]) / span, 0, 1)).astype(np.float32)
+
+    gu, gv = np.broadcast_to(axis(W)[None, :], (H, W)), np.broadcast_to(axis(H)[:, None], (H, W))
+    return np.ascontiguousarray(gu), np.ascontiguousarray(gv)
+
+
+@functools.lru_cache(maxsize=8)
+def grid_weights(W: int, H: int, stride: int) -> tuple[np.ndarray, np.ndarray]:
+    """Bilinear interpolation from the cast grid to every pixel: corner grid indices (4, H*W) intp and weights
+    (4, H*W) float32 (top-left, top-right, bottom-left, bottom-right of the pixel's cell)."""
+    gw, gh = len(_grid_lines(W, stride)), len(_grid_lines(H, stride))
+    gu, gv = (g.reshape(-1) for g in grid_coordinates(W, H, stride))
+    cu, cv = np.floor(gu).astype(np.intp), np.floor(gv).astype(np.intp)
+    cu, cv = np.minimum(cu, max(gw - 2, 0)), np.minimum(cv, max(gh - 2, 0))
+    a, b = gu - cu, gv - cv
+    c1, r1 = np.minimum(cu + 1, gw - 1), np.minimum(cv + 1, gh - 1)
+    idx = np.stack([cv * gw + cu, cv * gw + c1, r1 * gw + cu, r1 * gw + c1])
+    w = np.stack([(1 - a) * (1 - b), a * (1 - b), (1 - a) * b, a * b]).astype(np.float32)
+    idx.flags.writeable = w.flags.writeable = False
+    return idx, w
+
+
+def face_planes(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(F, 4) float32 unit normal n and offset c of each face's plane n . x = c (counter-clockwise faces)."""
+    tri = vertices[faces.astype(np.int64)].astype(np.float64)
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    return np.concatenate([n, np.einsum("ij,ij->i", n, tri[:, 0])[:, None]], 1).astype(np.float32)
+
+
+def open3d_caster(scene: o3d.t.geometry.RaycastingScene, threads: int = 0) -> Caster:
+    """A :data:`Caster` over an Open3D scene (``threads`` 0: all cores)."""
+
+    def cast(o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        rays = np.empty((len(d), 6), np.float32)
+        rays[:, :3], rays[:, 3:] = o, d
+        hit = scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=threads)
+        t = hit["t_hit"].numpy()
+        face = hit["primitive_ids"].numpy().astype(np.int32)
+        face[~np.isfinite(t)] = -1
+        return t, face
+
+    return cast
+
+
+@dataclass(frozen=True)
+class StridedHits:
+    """What every pixel's ray meets: ``t`` (H*W,) float32 z-depth (inf: nothing), ``face`` (H*W,) int32 (-1);
+    ``uniform`` (H*W,) bool: the pixel lies in a cell whose four cast rays met one patch (its values may be
+    interpolated from the cell's corners, :func:`grid_weights`); ``grid`` (gh*gw,) the pixels of the cast grid,
+    ``grid_shape`` (gh, gw); ``shape`` (H, W)."""
+
+    t: np.ndarray
+    face: np.ndarray
+    uniform: np.ndarray
+    grid: np.ndarray
+    grid_shape: tuple[int, int]
+    shape: tuple[int, int]
+
+
+def uniform_pixels(patch: np.ndarray, stride: int, H: int, W: int) -> np.ndarray:
+    """(H*W,) bool: the pixels whose cell's four corners on the cast grid have one patch (``patch`` (gh, gw))."""
+    same = np.zeros(patch.shape, bool)
+    same[:-1, :-1] = ((patch[:-1, :-1] == patch[:-1, 1:]) & (patch[:-1, :-1] == patch[1:, :-1])
+                      & (patch[:-1, :-1] == patch[1:, 1:]))
+    return np.repeat(np.repeat(same, stride, 0), stride, 1)[:H, :W].reshape(-1)
+
+
+def strided_cast(cast: Caster, plane: np.ndarray, patch1: np.ndarray, K: Intrinsics, T_wc: np.ndarray,
+                 stride: int, roi: np.ndarray | None = None) -> StridedHits:
+    """Cast every pixel of camera ``K`` at ``T_wc`` through ``cast`` by the patch scheme of the module.
+
+    Args:
+        plane: (F, 4) float32 face planes (:func:`face_planes`); patch1: (F + 1,) int32 patch of face - 1 (entry 0:
+            no hit, -1). ``stride`` 1 casts every ray. roi: (H*W,) bool, the pixels whose rays can meet anything
+            (None: all); the others miss without being cast.
+    """
+    o, H, W = T_wc[:3, 3].astype(np.float32), K.height, K.width
+    if stride <= 1:
+        t, face = cast(o, ray_directions(K, T_wc))
+        return StridedHits(t, face, np.zeros(H * W, bool), np.arange(H * W), (H, W), (H, W))
+    rays, R = camera_rays(K), T_wc[:3, :3].T.astype(np.float32)
+
+    def cast_px(px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # only the rays cast, only within the roi
+        if roi is None:
+            return cast(o, np.take(rays, px, axis=0) @ R)
+        t, face = np.full(len(px), np.inf, np.float32), np.full(len(px), -1, np.int32)
+        sel = np.flatnonzero(np.take(roi, px))
+        if len(sel):
+            t[sel], face[sel] = cast(o, np.take(rays, np.take(px, sel), axis=0) @ R)
+        return t, face
+
+    us, vs = _grid_lines(W, stride), _grid_lines(H, stride)
+    grid = (vs[:, None] * W + us[None, :]).reshape(-1)
+    fc = cast_px(grid)[1].reshape(len(vs), len(us))
+    same = uniform_pixels(np.take(patch1, fc + 1), stride, H, W)
+    face = np.repeat(np.repeat(fc, stride, 0), stride, 1)[:H, :W].reshape(-1)
+    # on a plane n . x = c, 1 / z is affine in the pixel: A u + B v + C, per face met on the grid (a uniform cell's
+    # pixels take its top-left corner's face), not per face of the lot: table row 0 is no face, 1 / z = 0
+    met, idx = np.unique(fc, return_inverse=True)
+    pl = plane[met[met >= 0]].astype(np.float64)
+    m = pl[:, :3] @ T_wc[:3, :3]
+    k = pl[:, 3] - pl[:, :3] @ T_wc[:3, 3]
+    k = np.where(np.abs(k) < 1e-9, np.inf, k)  # the camera on the plane: no depth from it
+    abc = np.zeros((3, len(k) + 1), np.float32)
+    abc[:, 1:] = np.stack([m[:, 0] / K.fx, m[:, 1] / K.fy, m[:, 2] - m[:, 0] * K.cx / K.fx - m[:, 1] * K.cy / K.fy]) / k
+    row = (idx.reshape(fc.shape) + (0 if met[0] < 0 else 1)).astype(np.int32)  # fc -> table row
+    row_px = np.repeat(np.repeat(row, stride, 0), stride, 1)[:H, :W].reshape(-1)
+    # by strips of rows (their temporaries stay in cache), and only where a plane is met: a scene of a few objects
+    # (the sim's vehicles) misses most pixels
+    u, v = _pixel_grid(W, H)
+    t = np.full(H * W, np.inf, np.float32)
+    step = max(1, _STRIP_PX // W) * W
+    for a in range(0, H * W, step):
+        sl = slice(a, min(a + step, H * W))
+        on = np.flatnonzero(same[sl] & (face[sl] >= 0))
+        if 2 * len(on) > sl.stop - sl.start:  # most pixels: whole rows are cheaper than gathering them
+            f1 = row_px[sl]
+            with np.errstate(divide="ignore"):
+                ts = 1.0 / (np.take(abc[0], f1) * u[sl] + np.take(abc[1], f1) * v[sl] + np.take(abc[2], f1))
+            t[sl] = np.where(same[sl] & (f1 > 0), ts, np.float32(np.inf))
+        elif len(on):
+            f1 = np.take(row_px[sl], on)
+            with np.errstate(divide="ignore"):
+                t[a + on] = 1.0 / (np.take(abc[0], f1) * np.take(u[sl], on) + np.take(abc[1], f1) * np.take(v[sl], on)
+                                   + np.take(abc[2], f1))
+    changed = np.flatnonzero(~same)
+    t[changed], face[changed] = cast_px(changed)
+    return StridedHits(t, face, same, grid, fc.shape, (H, W))
 
 
 def _wall_segments(m: TileMesh) -> np.ndarray:
@@ -73,26 +227,14 @@ class StaticRaycaster:
         self.face_tile = np.concatenate(tile)
         self.face_surface = np.concatenate(surface)
         self.face_segment = np.concatenate(segment)
-        tri = self.vertices[self.faces.astype(np.int64)].astype(np.float64)
-        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-        self.face_plane = np.concatenate([n, np.einsum("ij,ij->i", n, tri[:, 0])[:, None]], 1).astype(np.float32)
+        self.face_plane = face_planes(self.vertices, self.faces)
         key = np.concatenate([np.stack([self.face_tile, self.face_surface, self.face_segment], 1).astype(np.int64),
                               np.round(self.face_plane.astype(np.float64) * 1e4).astype(np.int64)], 1)
         self.face_patch = np.unique(key, axis=0, return_inverse=True)[1].reshape(-1).astype(np.int32)
         self._patch1 = np.r_[-1, self.face_patch].astype(np.int32)  # by face + 1: face -1 (no hit) is patch -1
         self.scene = o3d.t.geometry.RaycastingScene()
         self.scene.add_triangles(o3d.core.Tensor(self.vertices), o3d.core.Tensor(self.faces))
-
-    def _cast(self, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(N,) t along the rays from ``o`` (3,) along ``d`` (N, 3) (inf where none) and face ids (-1)."""
-        rays = np.empty((len(d), 6), np.float32)
-        rays[:, :3], rays[:, 3:] = o, d
-        hit = self.scene.cast_rays(o3d.core.Tensor.from_numpy(rays))
-        t = hit["t_hit"].numpy()
-        face = hit["primitive_ids"].numpy().astype(np.int32)
-        face[~np.isfinite(t)] = -1
-        return t, face
+        self._cast = open3d_caster(self.scene)
 
     def render(self, K: Intrinsics, T_wc: np.ndarray, stride: int = 1) -> dict[str, np.ndarray]:
         """z-depth (H, W) float32 metres (0 where no surface) and face ids (H, W) int32 (-1; ``face_plane`` has
@@ -101,31 +243,7 @@ class StaticRaycaster:
         ``stride`` 1 casts every pixel's ray; larger strides cast the patch changes only (see the module); a pixel
         of a cell gets the face its top-left cast ray hit, which is on the same patch.
         """
-        o, H, W = T_wc[:3, 3].astype(np.float32), K.height, K.width
-        if stride <= 1:
-            t, face = self._cast(o, ray_directions(K, T_wc))
-        else:
-            rays, R = camera_rays(K), T_wc[:3, :3].T.astype(np.float32)
-            dirs = lambda px: np.take(rays, px, axis=0) @ R  # noqa: E731  (only the rays cast)
-            # cast rays at pixel rows/columns 0, s, 2s, ... and the last one; cell (j, i) spans the pixels between
-            us = np.unique(np.minimum(np.arange(0, W + stride - 1, stride), W - 1))
-            vs = np.unique(np.minimum(np.arange(0, H + stride - 1, stride), H - 1))
-            fc = self._cast(o, dirs((vs[:, None] * W + us[None, :]).reshape(-1)))[1].reshape(len(vs), len(us))
-            pc = np.take(self._patch1, fc + 1)
-            same = np.zeros(fc.shape, bool)
-            same[:-1, :-1] = (pc[:-1, :-1] == pc[:-1, 1:]) & (pc[:-1, :-1] == pc[1:, :-1]) & (pc[:-1, :-1] == pc[1:, 1:])
-            up = lambda a: np.repeat(np.repeat(a, stride, 0), stride, 1)[:H, :W].reshape(-1)  # noqa: E731
-            face, same = up(fc), up(same)
-            # on a plane n . x = c, 1 / z is affine in the pixel: A u + B v + C, per face (row 0: no face, 1 / z = 0)
-            m = self.face_plane[:, :3].astype(np.float64) @ T_wc[:3, :3]
-            k = self.face_plane[:, 3] - self.face_plane[:, :3].astype(np.float64) @ T_wc[:3, 3]
-            k = np.where(np.abs(k) < 1e-9, np.inf, k)  # the camera on the plane: no depth from it
-            abc = np.zeros((3, len(k) + 1), np.float32)
-            abc[:, 1:] = np.stack([m[:, 0] / K.fx, m[:, 1] / K.fy, m[:, 2] - m[:, 0] * K.cx / K.fx - m[:, 1] * K.cy / K.fy]) / k
-            u, v = _pixel_grid(W, H)
-            f1 = face + 1
-            with np.errstate(divide="ignore"):
-                t = 1.0 / (np.take(abc[0], f1) * u + np.take(abc[1], f1) * v + np.take(abc[2], f1))
-            cast = np.flatnonzero(~same)
-            t[cast], face[cast] = self._cast(o, dirs(cast))
-        return {"depth": np.where(face >= 0, t, np.float32(0)).reshape(H, W), "face": face.reshape(H, W), "eye": o}
+        h = strided_cast(self._cast, self.face_plane, self._patch1, K, T_wc, stride)
+        H, W = h.shape
+        return {"depth": np.where(h.face >= 0, h.t, np.float32(0)).reshape(H, W), "face": h.face.reshape(H, W),
+                "eye": T_wc[:3, 3].astype(np.float32)}

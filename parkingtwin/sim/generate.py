@@ -1,18 +1,29 @@
-"""``parkingtwin sim``: a synthetic RGB-D sequence with ground truth from any floor plan."""
+"""``parkingtwin sim``: a synthetic RGB-D sequence with ground truth from any floor plan.
+
+Frames are independent given the seed (each has its own random stream), so they are rendered by a pool of processes,
+each of which builds the same world from the seed and writes the frames it renders; the bytes do not depend on how
+many processes made them.
+"""
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import shutil
 import time
 import warnings
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from multiprocessing import get_context
 from pathlib import Path
 
+import cv2
 import numpy as np
 from tqdm import tqdm
 
 from ..camera import Intrinsics, yaw_pose
+from ..memory import set_mmap_threshold
 from ..osm import read_floorplan
 from ..params import MapParams
 from ..photometric import write_photometric
@@ -21,12 +32,14 @@ from .lot import write_lot_osm
 from .materials import FloorAlbedo
 from .presets import PRESETS, SimPreset
 from .render import LightParams, Renderer, SensorParams
-from .scene import build_static_scene, lamp_grid, place_vehicles
+from .scene import Vehicle, build_static_scene, lamp_grid, place_vehicles
 from .trajectory import lane_route, resample
 
 __all__ = ["generate", "ICPARK_MAP"]
 
 ICPARK_MAP = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "ICPARK.osm"
+_TASKS_PER_WORKER = 4  # contiguous runs of frames per process: neighbouring frames share floor tiles and lightmaps
+_POOL_MIN_PIXELS = 30_000_000  # below this many pixels in all, one process (a pool costs a few seconds to start)
 
 
 def _pose_noise(poses: list[np.ndarray], rng: np.random.Generator) -> list[np.ndarray]:
@@ -45,10 +58,115 @@ def _pose_noise(poses: list[np.ndarray], rng: np.random.Generator) -> list[np.nd
     return out
 
 
+@dataclass
+class _World:
+    """Everything a sequence is made of, the same for the same seed in every process."""
+
+    preset: SimPreset
+    plan: object
+    K: Intrinsics
+    poses: list[np.ndarray]  # true T_wc per frame
+    written: list[np.ndarray]  # what the pose files say (drifting odometry with pose noise)
+    eval_poses: list[tuple[int, np.ndarray]]  # (near frame, T_wc) of the held-out views
+    vehicles: list[Vehicle]
+    lamps: list
+    light: LightParams
+    renderer: Renderer
+    step_m: float
+
+
+def _world(p: SimPreset, map_path: Path, seed: int, map_params: MapParams, threads: int) -> _World:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        plan = read_floorplan(map_path, map_params)
+    rng = np.random.default_rng([seed, 1])
+    step = p.speed_kmh / 3.6 / p.fps
+    xy, yaw = resample(lane_route(plan), step, p.frames)
+    n = len(xy)
+    K = Intrinsics.zed(p.width, p.height)
+    pitch = np.radians(4.0)
+    poses = [yaw_pose(xy[k], yaw[k], p.camera_height_m, pitch) for k in range(n)]
+    written = _pose_noise(poses, np.random.default_rng([seed, 2])) if p.pose_noise else poses
+    scene = build_static_scene(plan, 3.0, rng, p.map_error_m, p.curbs)
+    vehicles = place_vehicles(plan, xy, yaw, n, p.occupancy, rng, p.moving_share)
+    lamps = lamp_grid(plan, rng)
+    floor = FloorAlbedo(plan, seed, yellow_lines=bool(rng.random() < 0.3))
+    light = LightParams(highlights=p.highlights)
+    renderer = Renderer(scene, lamps, floor, seed, xy[0], light, SensorParams(), vehicles, threads=threads)
+    # held-out views: 0.5 m to the left of the route and turned 10 deg, the static scene under reference light
+    evals = []
+    for k in range(p.eval_every // 2, n, p.eval_every):
+        left = np.array([-np.sin(yaw[k]), np.cos(yaw[k])])
+        evals.append((k, yaw_pose(xy[k] + 0.5 * left, yaw[k] + np.radians(10.0), p.camera_height_m, pitch)))
+    return _World(p, plan, K, poses, written, evals, vehicles, lamps, light, renderer, step)
+
+
+_W: _World | None = None  # the world of a pool process
+_OUT: Path | None = None
+
+
+def _init(p: SimPreset, map_path: Path, seed: int, map_params: MapParams, out: Path, threads: int) -> None:
+    global _W, _OUT
+    cv2.setNumThreads(1)
+    set_mmap_threshold(256 << 20, 512 << 20)  # a frame's temporaries from the heap, not faulted in afresh
+    _W, _OUT = _world(p, map_path, seed, map_params, threads), out
+
+
+def _frames(frames: list[int], seed: int, keep: tuple[int, ...] = ()) -> list[dict]:
+    """Render and write ``frames``; per frame its figures, and the images of the frames in ``keep``."""
+    w = _W
+    writer = DatasetWriter(_OUT, w.written[0])
+    out = []
+    for k in frames:
+        r = w.renderer.render(w.K, w.poses[k], k, np.random.default_rng([seed, 100 + k]))
+        writer.frame(k, w.written[k], w.poses[k], r)
+        d, z = r["depth_mm"].astype(np.float32) / 1000.0, r["depth_true"]
+        band = (z > 9.5) & (z < 10.5) & (d > 0)
+        out.append({"frame": k, "share": float(r["mask"].mean()), "ev": r["ev"], "err": (d - z)[band][::4],
+                    "images": r if k in keep else None})
+    return out
+
+
+def _evals(views: list[int], seed: int) -> int:
+    w = _W
+    writer = DatasetWriter(_OUT, w.written[0])
+    for j in views:
+        k, T = w.eval_poses[j]
+        r = w.renderer.render(w.K, T, k, np.random.default_rng([seed, 10_000 + j]), with_vehicles=False)
+        writer.eval_view(j, T, r["static_rgb"], r["depth_true"])
+    return len(views)
+
+
+class _Local:
+    """The pool's interface, in this process (its world is the caller's)."""
+
+    def __init__(self, world: _World, out: Path) -> None:
+        global _W, _OUT
+        _W, _OUT = world, out
+        set_mmap_threshold(256 << 20, 512 << 20)
+
+    def submit(self, fn, *args):
+        from concurrent.futures import Future
+
+        f: Future = Future()
+        f.set_result(fn(*args))
+        return f
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        pass
+
+
 def generate(preset: str | SimPreset, out: str | Path, seed: int = 0, osm: str | Path | None = None,
              map_params: MapParams = MapParams(), width: int | None = None, height: int | None = None,
-             frames: int | None = None, pose_noise: bool | None = None, progress: bool = False) -> dict:
-    """Render a sequence and its ground truth into ``out``; returns the summary (also in ``out/summary.json``)."""
+             frames: int | None = None, pose_noise: bool | None = None, progress: bool = False,
+             workers: int = 0) -> dict:
+    """Render a sequence and its ground truth into ``out``; returns the summary (also in ``out/summary.json``).
+
+    ``workers``: processes rendering frames (0: one per core for a long sequence, else this process alone).
+    """
     t0 = time.perf_counter()
     p = PRESETS[preset] if isinstance(preset, str) else preset
     p = dataclasses.replace(p, width=width or p.width, height=height or p.height, frames=frames or p.frames,
@@ -64,54 +182,37 @@ def generate(preset: str | SimPreset, out: str | Path, seed: int = 0, osm: str |
     else:
         map_path = out / ("map" + Path(osm).suffix)
         shutil.copyfile(osm, map_path)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        plan = read_floorplan(map_path, map_params)
-
-    rng = np.random.default_rng([seed, 1])
-    step = p.speed_kmh / 3.6 / p.fps
-    xy, yaw = resample(lane_route(plan), step, p.frames)
-    n = len(xy)
-    K = Intrinsics.zed(p.width, p.height)
-    pitch = np.radians(4.0)
-    poses = [yaw_pose(xy[k], yaw[k], p.camera_height_m, pitch) for k in range(n)]
-    written = _pose_noise(poses, np.random.default_rng([seed, 2])) if p.pose_noise else poses
-    scene = build_static_scene(plan, 3.0, rng, p.map_error_m, p.curbs)
-    vehicles = place_vehicles(plan, xy, yaw, n, p.occupancy, rng, p.moving_share)
-    lamps = lamp_grid(plan, rng)
-    floor = FloorAlbedo(plan, seed, yellow_lines=bool(rng.random() < 0.3))
-    light = LightParams(highlights=p.highlights)
-    renderer = Renderer(scene, lamps, floor, seed, xy[0], light, SensorParams())
-    writer = DatasetWriter(out, K, written[0])
-
-    shares, evs, errs, samples = [], [], [], []
-    sample_at = set(np.linspace(0, n - 1, 6).astype(int).tolist())
-    best = (-1.0, None)
-    for k in tqdm(range(n), desc="sim", unit="frame", disable=not progress):
-        r = renderer.render(K, poses[k], k, vehicles, np.random.default_rng([seed, 100 + k]))
-        writer.frame(k, written[k], poses[k], r)
-        shares.append(float(r["mask"].mean()))
-        evs.append(r["ev"])
-        d, z = r["depth_mm"].astype(np.float32) / 1000.0, r["depth_true"]
-        band = (z > 9.5) & (z < 10.5) & (d > 0)
-        if band.any():
-            errs.append((d - z)[band])
-        if k in sample_at:
-            samples.append((k, r))
-        if shares[-1] > best[0]:
-            best = (shares[-1], (k, r))
-    if best[1] is not None and best[1][0] not in sample_at:
-        samples.append(best[1])
-        samples.sort(key=lambda s: s[0])
-    # held-out views: 0.5 m to the left of the route and turned 10 deg, the static scene under reference light
-    evals = []
-    for j, k in enumerate(range(p.eval_every // 2, n, p.eval_every)):
-        left = np.array([-np.sin(yaw[k]), np.cos(yaw[k])])
-        T = yaw_pose(xy[k] + 0.5 * left, yaw[k] + np.radians(10.0), p.camera_height_m, pitch)
-        r = renderer.render(K, T, k, [], np.random.default_rng([seed, 10_000 + j]))
-        writer.eval_view(j, T, r["static_rgb"], r["depth_true"])
-        evals.append({"index": j, "near_frame": k})
+    w = _world(p, map_path, seed, map_params, threads=0)
+    n = len(w.poses)
+    if workers <= 0:
+        workers = (os.cpu_count() or 1) if n * p.width * p.height >= _POOL_MIN_PIXELS else 1
+    DatasetWriter.create(out, w.K, w.written[0])
+    sample_at = tuple(sorted(set(np.linspace(0, n - 1, 6).astype(int).tolist())))
+    init = (p, map_path, seed, map_params, out, 1 if workers > 1 else 0)
+    pool = (ProcessPoolExecutor(workers, get_context("spawn"), initializer=_init, initargs=init) if workers > 1
+            else _Local(w, out))
+    stats: dict[int, dict] = {}
+    with pool:
+        chunk = max(8, -(-n // (workers * _TASKS_PER_WORKER)))
+        jobs = [pool.submit(_frames, list(range(a, min(a + chunk, n))), seed, sample_at) for a in range(0, n, chunk)]
+        views = list(range(len(w.eval_poses)))
+        chunk = max(1, -(-len(views) // workers))
+        jobs += [pool.submit(_evals, views[a: a + chunk], seed) for a in range(0, len(views), chunk)]
+        with tqdm(total=n + len(views), desc="sim", unit="frame", disable=not progress) as bar:
+            for job in as_completed(jobs):
+                r = job.result()
+                for s in r if isinstance(r, list) else ():
+                    stats[s["frame"]] = s
+                bar.update(len(r) if isinstance(r, list) else r)
+        shares = np.array([stats[k]["share"] for k in range(n)])
+        best = int(np.argmax(shares))
+        samples = [(k, stats[k]["images"]) for k in sample_at]
+        if best not in sample_at:  # the frame most covered by vehicles, rendered again for the contact sheet
+            samples.append((best, pool.submit(_frames, [best], seed, (best,)).result()[0]["images"]))
+            samples.sort(key=lambda s: s[0])
+    evs = [stats[k]["ev"] for k in range(n)]
     sheet = contact_sheet(samples, out / "contact_sheet.png")
+    errs = [stats[k]["err"] for k in range(n) if len(stats[k]["err"])]
     e = np.concatenate(errs) if errs else np.zeros(1)
     sigma10 = float(1.4826 * np.median(np.abs(e - np.median(e))))
     seconds = time.perf_counter() - t0
@@ -119,22 +220,26 @@ def generate(preset: str | SimPreset, out: str | Path, seed: int = 0, osm: str |
         "preset": p.name, "seed": seed, "map": str(osm) if osm else "generated", "frames": n, "width": p.width,
         "height": p.height, "fps": p.fps, "vehicle_share_mean": round(float(np.mean(shares)), 4),
         "vehicle_share_max": round(float(np.max(shares)), 4), "exposure_span_ev": round(float(np.ptp(evs)), 3),
-        "depth_sigma_10m": round(sigma10, 4), "vehicles": len(vehicles), "eval_views": len(evals),
-        "route_m": round(float(step * (n - 1)), 2), "seconds": round(seconds, 2),
-        "frames_per_s": round(n / seconds, 3), "contact_sheet": str(sheet),
+        "depth_sigma_10m": round(sigma10, 4), "vehicles": len(w.vehicles), "eval_views": len(w.eval_poses),
+        "route_m": round(float(w.step_m * (n - 1)), 2), "seconds": round(seconds, 2),
+        "frames_per_s": round(n / seconds, 3), "workers": workers, "contact_sheet": str(sheet),
     }
     # the camera's photometric calibration, as a driver reports exposure and a calibration gives the vignette
-    write_photometric(out, {f"{k:04d}": ev - light.reference_ev for k, ev in enumerate(evs)}, renderer.vignette(K.height, K.width))
-    writer.scene_json({
+    write_photometric(out, {f"{k:04d}": ev - w.light.reference_ev for k, ev in enumerate(evs)},
+                      w.renderer.vignette(p.height, p.width))
+    plan = w.plan
+    DatasetWriter(out, w.written[0]).scene_json({
         "seed": seed, "preset": dataclasses.asdict(p), "map": map_path.name, "profile": plan.profile, "level": plan.level,
-        "intrinsics": dataclasses.asdict(K), "vehicles": [v.to_json() for v in vehicles],
-        "lamps": [[round(l.x, 3), round(l.y, 3), l.on] for l in lamps], "entrance_xy": np.round(xy[0], 3).tolist(),
-        "light": dataclasses.asdict(light), "sensor": dataclasses.asdict(renderer.sensor), "eval": evals,
-        "exposure_ev": [round(v, 4) for v in evs], "vehicle_share": [round(v, 4) for v in shares],
+        "intrinsics": dataclasses.asdict(w.K), "vehicles": [v.to_json() for v in w.vehicles],
+        "lamps": [[round(l.x, 3), round(l.y, 3), l.on] for l in w.lamps],
+        "entrance_xy": np.round(w.poses[0][:2, 3], 3).tolist(), "light": dataclasses.asdict(w.light),
+        "sensor": dataclasses.asdict(w.renderer.sensor),
+        "eval": [{"index": j, "near_frame": k} for j, (k, _) in enumerate(w.eval_poses)],
+        "exposure_ev": [round(v, 4) for v in evs], "vehicle_share": [round(v, 4) for v in shares.tolist()],
         "pose_noise": p.pose_noise,
     })
     # the summary is written without timings so that a dataset is the same byte for byte for the same seed
-    stored = {k: v for k, v in summary.items() if k not in ("seconds", "frames_per_s")}
+    stored = {k: v for k, v in summary.items() if k not in ("seconds", "frames_per_s", "workers")}
     stored["contact_sheet"] = sheet.name
     (out / "summary.json").write_text(json.dumps(stored, indent=1, sort_keys=True))
     return summary

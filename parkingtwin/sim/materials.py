@@ -12,18 +12,28 @@ import shapely
 
 from ..osm.floorplan import FloorPlan
 
-__all__ = ["FloorAlbedo", "wall_albedo", "value_noise"]
+__all__ = ["FloorAlbedo", "WallAlbedo", "value_noise", "TILE_M", "TEXEL_M"]
 
-_TILE_M = 8.0
-_TEXEL_M = 0.01
+TILE_M = 8.0  # the floor albedo is made per tile of this size
+TEXEL_M = 0.01
+_TILE_M, _TEXEL_M = TILE_M, TEXEL_M
+_FILL_MAX_M2 = 4.0  # marking polygons up to this area are painted symbols (wheel stops, icons): filled; larger ones
+#                     are areas (ICPARK's space rows, lane areas) whose outline is painted, as the map prior draws them
 
 
 def value_noise(shape: tuple[int, int], cell: float, rng: np.random.Generator) -> np.ndarray:
     """(H, W) smooth noise in [-1, 1] with features of ``cell`` pixels (bicubic upsampling of a random grid)."""
     gh, gw = int(np.ceil(shape[0] / cell)) + 3, int(np.ceil(shape[1] / cell)) + 3
     grid = rng.uniform(-1, 1, (gh, gw)).astype(np.float32)
-    up = cv2.resize(grid, (int(gw * cell), int(gh * cell)), interpolation=cv2.INTER_CUBIC)
-    return np.clip(up[int(cell): int(cell) + shape[0], int(cell): int(cell) + shape[1]], -1, 1)
+    if gh * gw * cell * cell <= 4 * shape[0] * shape[1]:
+        up = cv2.resize(grid, (int(gw * cell), int(gh * cell)), interpolation=cv2.INTER_CUBIC)
+        return np.clip(up[int(cell): int(cell) + shape[0], int(cell): int(cell) + shape[1]], -1, 1)
+    # coarse noise: only the window is interpolated (the same map as resize's, within 1e-6; 2x faster at 300 px)
+    off = (int(cell) + 0.5) / cell - 0.5
+    M = np.array([[1 / cell, 0, off], [0, 1 / cell, off]], np.float64)
+    up = cv2.warpAffine(grid, M, (shape[1], shape[0]), flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP,
+                        borderMode=cv2.BORDER_REPLICATE)
+    return np.clip(up, -1, 1)
 
 
 class FloorAlbedo:
@@ -39,6 +49,7 @@ class FloorAlbedo:
         self.names = [s.name for s in plan.spaces]
         self.tree = shapely.STRtree(self.spaces) if self.spaces else None
         self.marks = [m.geometry for m in plan.markings if m.geometry.geom_type.endswith("Polygon")]
+        self.mark_filled = [g.area <= _FILL_MAX_M2 for g in self.marks]
         self.mark_tree = shapely.STRtree(self.marks) if self.marks else None
         self.arrows = self._lane_arrows()
 
@@ -54,7 +65,8 @@ class FloorAlbedo:
                 out.append(shapely.Polygon([tuple(p + a * d + b * n) for a, b in shape]))
         return out
 
-    def _make(self, key: tuple[int, int]) -> np.ndarray:
+    def make(self, key: tuple[int, int]) -> np.ndarray:
+        """(n, n, 3) float32 linear albedo of the 8 m tile ``key`` at 1 cm; row r runs along +y (y = (r + 0.5) cm)."""
         n = int(_TILE_M / _TEXEL_M)
         rng = np.random.default_rng([self.seed, key[0] + 10_000, key[1] + 10_000])
         fine = value_noise((n, n), 3, rng)
@@ -62,7 +74,7 @@ class FloorAlbedo:
         coarse = value_noise((n, n), 300, rng)
         stains = np.clip(value_noise((n, n), 90, rng) - 0.55, 0, 1) * 1.6
         base = 0.36 + 0.035 * fine + 0.04 * mid + 0.06 * coarse - 0.12 * stains
-        img = np.repeat(base[:, :, None], 3, 2) * np.array([1.0, 0.99, 0.96], np.float32)
+        img = base[:, :, None] * np.array([1.0, 0.99, 0.96], np.float32)
         x0, y0 = key[0] * _TILE_M, key[1] * _TILE_M
         window = shapely.box(x0 - 1, y0 - 1, x0 + _TILE_M + 1, y0 + _TILE_M + 1)
 
@@ -77,14 +89,18 @@ class FloorAlbedo:
         if self.mark_tree is not None:
             for k in self.mark_tree.query(window):
                 for poly in getattr(self.marks[k], "geoms", [self.marks[k]]):
-                    cv2.fillPoly(paint, [px(poly.exterior.coords)], 1, cv2.LINE_AA, 4)
+                    if self.mark_filled[k]:
+                        cv2.fillPoly(paint, [px(poly.exterior.coords)], 1, cv2.LINE_AA, 4)
+                    else:
+                        cv2.polylines(paint, [px(poly.exterior.coords)], True, 1, self.line_px, cv2.LINE_AA, 4)
         for a in self.arrows:
             if a.intersects(window):
                 cv2.fillPoly(paint, [px(a.exterior.coords)], 1, cv2.LINE_AA, 4)
         # worn paint: a little noise on the mask
-        wear = (value_noise((n, n), 6, rng) > -0.75).astype(np.float32)
-        m = paint.astype(np.float32) * wear
-        img = img * (1 - m[:, :, None]) + m[:, :, None] * np.array(self.line_rgb, np.float32) * (0.92 + 0.08 * fine[:, :, None])
+        wear = value_noise((n, n), 6, rng) > -0.75
+        painted = np.flatnonzero(paint.reshape(-1) & wear.reshape(-1))  # the paint mask is 0 or 1: only there
+        flat = img.reshape(-1, 3)
+        flat[painted] = np.array(self.line_rgb, np.float32) * (0.92 + 0.08 * fine.reshape(-1)[painted, None])
         # space numbers at the open end of each space
         if self.tree is not None:
             text = np.zeros((n, n), np.uint8)
@@ -95,14 +111,13 @@ class FloorAlbedo:
                 c = np.asarray(self.spaces[k].centroid.coords[0])
                 p = px(c[None])[0] // 16
                 cv2.putText(text, name[-3:], (int(p[0]) - 40, int(p[1]) + 14), cv2.FONT_HERSHEY_SIMPLEX, 1.2, 1, 6, cv2.LINE_AA)
-            t = text.astype(np.float32)[:, :, None]
-            img = img * (1 - t) + t * np.array(self.line_rgb, np.float32)
-        return np.clip(img, 0, 1).astype(np.float32)
+            flat[np.flatnonzero(text.reshape(-1))] = np.array(self.line_rgb, np.float32)
+        return np.clip(img, 0, 1, out=img)
 
     def tile(self, key: tuple[int, int]) -> np.ndarray:
         t = self.tiles.get(key)
         if t is None:
-            t = self._make(key)
+            t = self.make(key)
             self.tiles[key] = t
             while len(self.tiles) > self.cache_tiles:
                 self.tiles.popitem(last=False)
@@ -145,37 +160,41 @@ _SIGN_B1 = _sign("B1", (0.04, 0.12, 0.42))
 _SIGN_LIFT = _lift_icon()
 
 
-def wall_albedo(xy: np.ndarray, z: np.ndarray, seg: np.ndarray, segments: np.ndarray, is_column: np.ndarray,
-                seed: int, band_rgb: tuple = (0.10, 0.32, 0.18)) -> np.ndarray:
-    """(N, 3) linear albedo of wall and column hits.
+class WallAlbedo:
+    """Linear albedo of wall and column hits: paint bands, a skirting, columns' hazard stripes, "B1" and lift signs;
+    the per-segment constants (direction, length, grain phase) are computed once for the scene's segments."""
 
-    Args:
-        xy: (N, 2), z: (N,) hit points; seg: (N,) wall segment index; segments: (S, 2, 2); is_column: (N,) bool.
-    """
-    a, b = segments[seg, 0], segments[seg, 1]
-    length = np.linalg.norm(b - a, axis=1)
-    s = ((xy - a) * (b - a)).sum(1) / np.maximum(length, 1e-9)
-    rng = np.random.default_rng(seed)
-    phase = rng.uniform(0, 100, len(segments))
-    grain = 0.03 * np.sin(s * 37.0 + z * 23.0 + phase[seg]) * np.sin(s * 11.0 - z * 7.0)
-    out = np.repeat((0.62 + grain)[:, None], 3, 1) * np.array([1.0, 0.99, 0.95])
-    skirt = z < 0.12
-    out[skirt] = (0.22, 0.22, 0.22)
-    band = (~is_column) & (z > 1.0) & (z < 1.25)
-    out[band] = band_rgb
-    # columns: yellow and black hazard stripes up to 1 m, a green band above
-    stripe = (((s + z) / 0.25).astype(np.int64) % 2) == 0
-    hz = is_column & (z < 1.0)
-    out[hz & stripe] = (0.75, 0.6, 0.05)
-    out[hz & ~stripe] = (0.04, 0.04, 0.04)
-    out[is_column & (z >= 1.0) & (z < 1.3)] = band_rgb
-    # signs: "B1" in the middle of long walls, a lift icon on walls of the lift core (short segments near 4 m)
-    long_wall = (~is_column) & (length > 5.0)
-    sign_mask = long_wall & (np.abs(s - length / 2) < 0.4) & (z > 1.6) & (z < 2.4)
-    if sign_mask.any():
-        # seen from the free side, a -> b runs from right to left: the sign's columns run from b to a
-        u = np.clip(((length[sign_mask] / 2 + 0.4 - s[sign_mask]) / 0.8 * 63).astype(int), 0, 63)
-        v = np.clip(((2.4 - z[sign_mask]) / 0.8 * 63).astype(int), 0, 63)
-        icon = np.where((seg[sign_mask] % 3 == 0)[:, None], _SIGN_LIFT[v, u], _SIGN_B1[v, u])
-        out[sign_mask] = icon
-    return out.astype(np.float32)
+    def __init__(self, segments: np.ndarray, seed: int, band_rgb: tuple = (0.10, 0.32, 0.18)) -> None:
+        d = (segments[:, 1] - segments[:, 0]).astype(np.float32)
+        self.length = np.linalg.norm(d, axis=1).astype(np.float32)
+        e = (d / np.maximum(self.length, 1e-9)[:, None]).astype(np.float32)
+        self.ax, self.ay = (np.ascontiguousarray(segments[:, 0, j], np.float32) for j in range(2))
+        self.ex, self.ey = np.ascontiguousarray(e[:, 0]), np.ascontiguousarray(e[:, 1])
+        self.phase = np.random.default_rng(seed).uniform(0, 100, len(segments)).astype(np.float32)
+        self.band_rgb = np.array(band_rgb, np.float32)
+
+    def along(self, x: np.ndarray, y: np.ndarray, seg: np.ndarray) -> np.ndarray:
+        """(N,) metres along the segment ``seg`` (N,) of the points (x, y) (N,) each."""
+        return (x - np.take(self.ax, seg)) * np.take(self.ex, seg) + (y - np.take(self.ay, seg)) * np.take(self.ey, seg)
+
+    def __call__(self, s: np.ndarray, z: np.ndarray, seg: np.ndarray, is_column: np.ndarray) -> np.ndarray:
+        """(N, 3) float32 albedo at ``s`` (N,) metres along segment ``seg`` (N,), height ``z`` (N,); columns (N,) bool."""
+        length = np.take(self.length, seg)
+        grain = 0.03 * np.sin(s * 37.0 + z * 23.0 + np.take(self.phase, seg)) * np.sin(s * 11.0 - z * 7.0)
+        out = (0.62 + grain)[:, None] * np.array([1.0, 0.99, 0.95], np.float32)
+        out[z < 0.12] = (0.22, 0.22, 0.22)  # skirting
+        out[(~is_column) & (z > 1.0) & (z < 1.25)] = self.band_rgb
+        # columns: yellow and black hazard stripes up to 1 m, a green band above
+        stripe = (((s + z) / 0.25).astype(np.int64) % 2) == 0
+        hz = is_column & (z < 1.0)
+        out[hz & stripe] = (0.75, 0.6, 0.05)
+        out[hz & ~stripe] = (0.04, 0.04, 0.04)
+        out[is_column & (z >= 1.0) & (z < 1.3)] = self.band_rgb
+        # signs: "B1" in the middle of long walls, a lift icon on every third (a -> b runs right to left, seen from
+        # the free side, so the sign's columns run from b to a)
+        sign = np.flatnonzero((~is_column) & (length > 5.0) & (np.abs(s - length / 2) < 0.4) & (z > 1.6) & (z < 2.4))
+        if len(sign):
+            u = np.clip(((length[sign] / 2 + 0.4 - s[sign]) / 0.8 * 63).astype(int), 0, 63)
+            v = np.clip(((2.4 - z[sign]) / 0.8 * 63).astype(int), 0, 63)
+            out[sign] = np.where((seg[sign] % 3 == 0)[:, None], _SIGN_LIFT[v, u], _SIGN_B1[v, u])
+        return out

@@ -12,7 +12,7 @@ from ..geometry.mesh import boundary_segments, triangulate
 from ..osm.floorplan import FloorPlan
 from ..shapes import as_multipolygon
 
-__all__ = ["Kind", "StaticScene", "Vehicle", "Lamp", "build_static_scene", "vehicle_mesh", "place_vehicles", "lamp_grid"]
+__all__ = ["Kind", "StaticScene", "Vehicle", "Lamp", "build_static_scene", "vehicle_mesh", "Fleet", "place_vehicles", "lamp_grid"]
 
 
 class Kind:
@@ -23,9 +23,11 @@ class Kind:
 
 @dataclass
 class StaticScene:
-    """Triangles of the static scene with per-face kind and wall segment (-1 where none).
+    """Triangles of the static scene with per-face kind, wall segment (-1 where none) and patch.
 
-    segments: (S, 2, 2) wall segments, free space on the left; s_offset: (S,) running length along walls (for texture).
+    segments: (S, 2, 2) wall segments, free space on the left. patch: (F,) int32, the faces of one planar, convex
+    piece (a wall segment's quad, one face of a curb), or the whole floor or ceiling: what
+    :func:`parkingtwin.geometry.raycast.strided_cast` interpolates across.
     """
 
     vertices: np.ndarray
@@ -35,6 +37,7 @@ class StaticScene:
     segments: np.ndarray
     height: float
     free: shapely.MultiPolygon
+    patch: np.ndarray
 
 
 def _box(c: np.ndarray, half: np.ndarray, yaw: float, z0: float, z1: float, top_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
@@ -49,6 +52,11 @@ def _box(c: np.ndarray, half: np.ndarray, yaw: float, z0: float, z1: float, top_
     return v, f
 
 
+def _long_side(poly: shapely.Polygon) -> float:
+    c = np.asarray(shapely.minimum_rotated_rectangle(poly).exterior.coords)
+    return float(max(np.linalg.norm(c[1] - c[0]), np.linalg.norm(c[2] - c[1]))) if len(c) >= 3 else 0.0
+
+
 def build_static_scene(plan: FloorPlan, height: float, rng: np.random.Generator, map_error_m: float = 0.0,
                        curbs: bool = False) -> StaticScene:
     """The structure as the sim renders it: the plan's, each structure shifted by up to ``map_error_m``."""
@@ -56,34 +64,38 @@ def build_static_scene(plan: FloorPlan, height: float, rng: np.random.Generator,
     if map_error_m > 0:
         solids = [shapely.affinity.translate(p, *rng.uniform(-map_error_m, map_error_m, 2)) for p in solids]
     free = as_multipolygon(plan.floor.difference(shapely.union_all(solids))) if solids else plan.floor
-    verts, faces, kind, seg = [], [], [], []
+    verts, faces, kind, seg, patch = [], [], [], [], []
 
-    def add(v, f, k, s=-1):
+    def add(v, f, k, s=-1, p=None):
+        """p: (F,) patch of each face within this part (None: one patch); made unique across parts."""
         faces.append(f + sum(len(x) for x in verts))
         verts.append(v)
         kind.append(np.full(len(f), k, np.int8))
         seg.append(np.full(len(f), s, np.int64) if np.isscalar(s) else s)
+        base = max((int(q.max()) + 1 for q in patch if len(q)), default=0)
+        patch.append(base + (np.zeros(len(f), np.int64) if p is None else np.asarray(p, np.int64)))
 
     v, f = triangulate(free, 0.0, True)
     add(v, f, Kind.FLOOR)
     segs = boundary_segments(free)
     segs = segs[np.linalg.norm(segs[:, 1] - segs[:, 0], axis=1) > 1e-6]
-    # a wall segment belongs to a column when the structure behind it is small
+    # a wall segment belongs to a column when the structure behind it is small in both directions (a thin inner wall
+    # of ICPARK is small in area, not in length)
     behind = segs.mean(1) + 0.02 * np.column_stack([segs[:, 1, 1] - segs[:, 0, 1], segs[:, 0, 0] - segs[:, 1, 0]]) / \
         np.linalg.norm(segs[:, 1] - segs[:, 0], axis=1, keepdims=True)
     tree = shapely.STRtree(solids) if solids else None
     small = np.zeros(len(segs), bool)
     if tree is not None:
         hit = tree.query(shapely.points(behind), predicate="within")
-        areas = np.array([solids[k].area for k in hit[1]])
-        small[hit[0]] = areas < 4.0
+        compact = np.array([_long_side(solids[k]) < 2.0 and solids[k].area < 4.0 for k in range(len(solids))])
+        small[hit[0]] = compact[hit[1]]
     n = len(segs)
     a, b = segs[:, 0], segs[:, 1]
     wv = np.stack([np.column_stack([a, np.zeros(n)]), np.column_stack([b, np.zeros(n)]),
                    np.column_stack([b, np.full(n, height)]), np.column_stack([a, np.full(n, height)])], 1).reshape(-1, 3)
     base = (np.arange(n) * 4)[:, None]
     wf = np.concatenate([base + [0, 3, 2], base + [0, 2, 1]])
-    add(wv, wf, Kind.WALL, np.concatenate([np.arange(n), np.arange(n)]))
+    add(wv, wf, Kind.WALL, np.concatenate([np.arange(n), np.arange(n)]), np.concatenate([np.arange(n), np.arange(n)]))
     kind[-1][np.concatenate([small, small])] = Kind.COLUMN
     cv, cf = triangulate(plan.floor.buffer(plan.outer_wall_m), height, False)
     add(cv, cf, Kind.CEILING)
@@ -97,12 +109,12 @@ def build_static_scene(plan: FloorPlan, height: float, rng: np.random.Generator,
             yaw = float(np.arctan2(d[1], d[0]))
             if rng.random() < 0.6:  # a curb
                 v, f = _box(c, np.array([L, 0.1]), yaw, 0.0, 0.15)
-                add(v, f, Kind.CURB)
+                add(v, f, Kind.CURB, p=np.arange(len(f)) // 2)
             else:  # a pipe along the wall, below 0.5 m
                 v, f = _box(c + normal * 0.0, np.array([L, 0.07]), yaw, 0.28, 0.42)
-                add(v, f, Kind.PIPE)
+                add(v, f, Kind.PIPE, p=np.arange(len(f)) // 2)
     return StaticScene(np.concatenate(verts), np.concatenate(faces).astype(np.int32), np.concatenate(kind),
-                       np.concatenate(seg), segs, height, free)
+                       np.concatenate(seg), segs, height, free, np.concatenate(patch).astype(np.int32))
 
 
 @dataclass
@@ -136,7 +148,10 @@ def vehicle_mesh(v: Vehicle, frame: int) -> tuple[np.ndarray, np.ndarray, np.nda
     x, y, yaw = v.track[frame]
     if np.isnan(x):
         return None
-    c = np.array([x, y])
+    return _vehicle_mesh_at(v, np.array([x, y]), float(yaw))
+
+
+def _vehicle_mesh_at(v: Vehicle, c: np.ndarray, yaw: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     L, W, H = v.length, v.width, v.height
     body_top = 0.3 + 0.5 * (H - 0.3)
     parts = [(_box(c, np.array([L / 2, W / 2]), yaw, 0.3, body_top), PART_BODY)]
@@ -153,6 +168,37 @@ def vehicle_mesh(v: Vehicle, frame: int) -> tuple[np.ndarray, np.ndarray, np.nda
         verts.append(pv)
         part.append(np.full(len(pf), p, np.int8))
     return np.concatenate(verts), np.concatenate(faces).astype(np.int32), np.concatenate(part)
+
+
+class Fleet:
+    """Every vehicle's mesh at any frame from one array: each vehicle's mesh is built once in its own frame and moved
+    by its track (the same triangles :func:`vehicle_mesh` builds, in one vectorised transform per frame)."""
+
+    def __init__(self, vehicles: list[Vehicle]) -> None:
+        self.vehicles = vehicles
+        local = [_vehicle_mesh_at(v, np.zeros(2), 0.0) for v in vehicles]
+        self.local = np.stack([m[0] for m in local]) if local else np.zeros((0, 48, 3))  # (V, 48, 3)
+        self.faces = local[0][1] if local else np.zeros((0, 3), np.int32)  # (72, 3), the same for every vehicle
+        self.part = local[0][2] if local else np.zeros(0, np.int8)
+        self.track = np.stack([v.track for v in vehicles]) if local else np.zeros((0, 1, 3))  # (V, frames, 3)
+
+    def at(self, frame: int, eye_xy: np.ndarray, reach_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                                      np.ndarray]:
+        """The vehicles present at ``frame`` whose centre is within ``reach_m`` of ``eye_xy``: vertices (V*48, 3)
+        float32, faces (V*72, 3) uint32, owner (V*72,) vehicle id and part (V*72,) int8 of each face."""
+        if not len(self.vehicles):
+            return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint32), np.zeros(0, np.int64), np.zeros(0, np.int8)
+        pos = self.track[:, frame]
+        near = np.flatnonzero(~np.isnan(pos[:, 0]) & (np.linalg.norm(np.nan_to_num(pos[:, :2]) - eye_xy, axis=1) < reach_m))
+        c, s = np.cos(pos[near, 2]), np.sin(pos[near, 2])
+        L = self.local[near]
+        x = c[:, None] * L[..., 0] - s[:, None] * L[..., 1] + pos[near, 0, None]
+        y = s[:, None] * L[..., 0] + c[:, None] * L[..., 1] + pos[near, 1, None]
+        verts = np.stack([x, y, L[..., 2]], -1).reshape(-1, 3).astype(np.float32)
+        nv, nf = self.local.shape[1], len(self.faces)
+        faces = (self.faces[None] + (np.arange(len(near)) * nv)[:, None, None]).reshape(-1, 3).astype(np.uint32)
+        owner = np.repeat(near, nf)
+        return verts, faces, owner, np.tile(self.part, len(near))
 
 
 _COLOURS = [(0.80, 0.80, 0.78), (0.62, 0.63, 0.64), (0.45, 0.46, 0.47), (0.05, 0.05, 0.06), (0.55, 0.06, 0.05),

@@ -1,0 +1,28 @@
+"""glibc's allocator tuned for processes that allocate and free arrays of many megabytes per frame."""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+
+__all__ = ["set_mmap_threshold"]
+
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+
+
+def set_mmap_threshold(nbytes: int, trim_bytes: int | None = None) -> bool:
+    """Serve allocations above ``nbytes`` by mmap (and give them back on free), the rest from the heap; keep up to
+    ``trim_bytes`` of free heap instead of returning it. Returns False where the C library is not glibc.
+
+    Above the threshold every fresh array is faulted in page by page: a frame's temporaries of 10 MB each (1280 x 720
+    x 3 float32) cost the sim 60 ms a frame that way (``benchmarks/bench_sim.py``); tile states of tens of MB, on the
+    other hand, should go back to the system when evicted (``tiles/cache.py``).
+    """
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c"))
+        ok = bool(libc.mallopt(_M_MMAP_THRESHOLD, int(nbytes)))
+        if trim_bytes is not None:
+            ok &= bool(libc.mallopt(_M_TRIM_THRESHOLD, int(trim_bytes)))
+        return ok
+    except (OSError, AttributeError, TypeError):
+        return False  # not glibc: nothing to tune
