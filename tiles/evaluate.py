@@ -68,9 +68,10 @@ class TwinRenderer:
                 self.colours.popitem(last=False)
         return c
 
-    def render(self, K: Intrinsics, T_wc: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(H, W, 3) uint8 image, (H, W) covered (an observed sample), (H, W) z-depth of the model."""
-        r = self.rc.render(K, T_wc)
+    def render(self, K: Intrinsics, T_wc: np.ndarray, stride: int = 4) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(H, W, 3) uint8 image, (H, W) covered (an observed sample), (H, W) z-depth of the model; the model's
+        depth by the strided cast fusion uses (``stride`` 1: every pixel cast)."""
+        r = self.rc.render(K, T_wc, stride)
         face = r["face"].reshape(-1)
         img = np.zeros((len(face), 3), np.uint8)
         covered = np.zeros(len(face), bool)
@@ -78,11 +79,14 @@ class TwinRenderer:
         ok = np.flatnonzero((face >= 0) & (self.index.kind >= 0)[np.maximum(face, 0)])
         P = r["eye"] + ray_directions(K, T_wc)[ok] * r["depth"].reshape(-1)[ok, None]
         tile, flat, kind = self.index(P, face[ok])
-        for t in np.unique(tile):
-            parts = self._tile(int(t))
-            for k, (colour, observed) in zip(self.index.KINDS, parts):
-                sel = (tile == t) & (kind == k)
-                img[ok[sel]], covered[ok[sel]] = colour[flat[sel]], observed[flat[sel]]
+        group = tile.astype(np.int64) * 3 + kind  # each (tile, kind)'s pixels as one run
+        order = np.argsort(group, kind="stable")
+        cuts = np.r_[0, np.flatnonzero(np.diff(group[order])) + 1, len(order)]
+        for a, b in zip(cuts[:-1], cuts[1:]):
+            run = order[a:b]
+            t, k = divmod(int(group[run[0]]), 3)
+            colour, observed = self._tile(t)[k]
+            img[ok[run]], covered[ok[run]] = colour[flat[run]], observed[flat[run]]
         return img.reshape(K.height, K.width, 3), covered.reshape(K.height, K.width), r["depth"]
 
 
@@ -150,14 +154,19 @@ def evaluate(dataset: str | Path, store: TileStore | None = None, mode: str | No
             continue
         a, b = img[use].astype(np.float64), gt[use].astype(np.float64)
         gain = (a * b).sum(0) / np.maximum((a * a).sum(0), 1e-9)
-        aligned = np.clip(img.astype(np.float64) * gain, 0, 255).astype(np.uint8)
-        aligned[~use] = gt[~use]
+        aligned = gt.copy()
+        aligned[use] = np.clip(a * gain, 0, 255).astype(np.uint8)
         a_all.append(aligned[use])
         b_all.append(gt[use])
         ssims.append(float(ssim_map(aligned, gt)[use].mean()))
-        if feet is not None:
-            P = o + d * model_depth.reshape(-1, 1)
-            under = (shapely.contains_xy(feet, P[:, 0], P[:, 1]) & (np.abs(P[:, 2]) < 0.01)).reshape(use.shape) & use
+        if feet is not None:  # the floor pixels shown under where cars stood
+            px = np.flatnonzero(use.reshape(-1))
+            P = o[px] + d[px] * model_depth.reshape(-1)[px, None]
+            px = px[np.abs(P[:, 2]) < 0.01]
+            P = o[px] + d[px] * model_depth.reshape(-1)[px, None]
+            under = np.zeros(use.size, bool)
+            under[px[shapely.contains_xy(feet, P[:, 0], P[:, 1])]] = True
+            under = under.reshape(use.shape)
             r, n = vehicle_residue(aligned, gt, under)
             residue, occluded = residue + r, occluded + n
         if out_dir is not None and k < 8:

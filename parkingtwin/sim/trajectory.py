@@ -65,10 +65,12 @@ def resample(route: np.ndarray, step_m: float, frames: int | None = None, turn_s
     seg = np.linalg.norm(np.diff(route, axis=0), axis=1)
     arc = np.concatenate([[0], np.cumsum(seg)])
     s = np.arange(0, arc[-1], step_m)
-    if frames is not None:
-        s = s[:frames]
-    xy = np.column_stack([np.interp(s, arc, route[:, 0]), np.interp(s, arc, route[:, 1])])
     k = max(3, int(turn_smooth_m / step_m) | 1)
+    if frames is not None:  # the headings want a few points past the cut (one frame has a heading too)
+        s = s[:max(frames, 1) + k]
+    xy = np.column_stack([np.interp(s, arc, route[:, 0]), np.interp(s, arc, route[:, 1])])
     sm = uniform_filter1d(xy, size=k, axis=0, mode="nearest")
-    d = np.gradient(sm, axis=0)
-    return xy, np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+    d = np.gradient(sm, axis=0) if len(sm) > 1 else np.array([[1.0, 0.0]])
+    yaw = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+    n = len(xy) if frames is None else min(frames, len(xy))
+    return xy[:n], yaw[:n]
