@@ -2,10 +2,14 @@
 sustainable rate, and the worker's RSS over a long soak.
 
     .venv/bin/python benchmarks/bench_service.py DATASET [--robots 1 2 4] [--soak 10000]
+    .venv/bin/python benchmarks/bench_service.py REGION --robots 4 --frames 4300 --rate 2.5 --queue 64 \
+        --latency-rate 0 --keep out/region-live      # the region: four robots replay its four quarters at once
 
 Each run: a fresh copy of the dataset's static store, a worker subprocess listening on 127.0.0.1, robot subprocesses
 replaying disjoint parts of the dataset (as fast as they can for throughput; at a set rate for latency). The queue
-is made large for the throughput runs so that nothing is dropped and frames/s is what the worker sustains.
+is made large for the throughput runs so that nothing is dropped and frames/s is what the worker sustains; with
+``--rate`` and ``--queue`` the robots send at a set rate into a bounded queue instead, and what the worker could not
+take is counted as drops (fused + drops + rejects = sent is checked and printed).
 """
 
 from __future__ import annotations
@@ -62,7 +66,7 @@ def run(dataset: Path, template: Path, work: Path, robots: int, rate: str, queue
                               stdout=subprocess.PIPE, text=True, env=ENV) for k in range(robots)]
     sent = sum(json.loads(p.communicate()[0].strip().splitlines()[-1])["frames_sent"] for p in procs)
     out = w.communicate()[0]
-    status = [json.loads(l) for l in out.splitlines() if l.startswith("{")][-1]
+    status = [json.loads(line) for line in out.splitlines() if line.startswith("{")][-1]
     busy = (status["last_fused"] or 0) - (status["first_received"] or 0)
     return {"robots": robots, "rate": rate, "sent": sent, "fused": status["frames_fused"],
             "drops": status["drops"], "rejects": status["rejects"],
@@ -70,6 +74,15 @@ def run(dataset: Path, template: Path, work: Path, robots: int, rate: str, queue
             "fuse_ms": status["fuse_ms"], "decode_ms": status["decode_ms"], "bakes": status["bakes"],
             "bake_s": status["bake_s"], "latency_ms": status["latency_ms"], "tiles_published": status["tiles_published"],
             "wall_s": round(time.perf_counter() - t0, 1), "peak_rss_mb": round(peak[0], 1), "rss": samples}
+
+
+def _by_part(rss: list[tuple[float, float]], parts: int) -> list[float]:
+    """Peak RSS (MB) in each of ``parts`` equal spans of the run's time."""
+    if not rss:
+        return []
+    t0, t1 = rss[0][0], rss[-1][0]
+    return [round(max([x for t, x in rss if t0 + k / parts * (t1 - t0) <= t <= t0 + (k + 1) / parts * (t1 - t0)]
+                      or [0.0]), 1) for k in range(parts)]
 
 
 def main() -> None:
@@ -82,25 +95,36 @@ def main() -> None:
     ap.add_argument("--soak", type=int, default=0, help="frames for the RSS soak (0: skip)")
     ap.add_argument("--soak-rate", type=float, default=10.0, help="frames/s of the soak's robot (below the worker's "
                                                                    "throughput, so the queue stays short)")
+    ap.add_argument("--rate", default="max", help="frames/s per robot in the throughput runs (max)")
+    ap.add_argument("--queue", type=int, default=100000, help="the worker's frame queue in the throughput runs "
+                                                                "(large: nothing drops)")
+    ap.add_argument("--keep", help="keep the runs' stores in this folder (default: a temporary one, removed)")
     ap.add_argument("--json", help="write the figures here")
     args = ap.parse_args()
     from parkingtwin.params import Params
     from parkingtwin.tiles.build import build_geometry
 
     ds = Path(args.dataset)
-    work = Path(tempfile.mkdtemp(prefix="bench_service_"))
+    work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench_service_"))
+    work.mkdir(parents=True, exist_ok=True)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         template = Path(build_geometry(ds / "map.osm", work / "template.zarr", Params())[0].path)
     res = {"dataset": str(ds), "throughput": [], "latency": None, "soak": None}
     for n in args.robots:
-        r = run(ds, template, work, n, "max", 100000, args.frames)
-        r.pop("rss")
+        r = run(ds, template, work, n, args.rate, args.queue, args.frames)
+        rss = r.pop("rss")
+        r["rss_peak_by_quarter_mb"] = _by_part(rss, 4)
         res["throughput"].append(r)
-        print(f"{n} robot(s) at max rate: {r['fused']}/{r['sent']} fused, {r['fps']} frames/s end to end, "
-              f"fuse {r['fuse_ms']} ms + decode {r['decode_ms']} ms per frame, {r['bakes']} bakes {r['bake_s']} s, "
-              f"peak RSS {r['peak_rss_mb']} MB", flush=True)
-    if res["throughput"] or args.latency_rate:
+        drops, rejects = sum(r["drops"].values()), sum(r["rejects"].values())
+        accounted = r["fused"] + drops + rejects
+        print(f"{n} robot(s) at {args.rate} frames/s each, queue {args.queue}: {r['fused']}/{r['sent']} fused, "
+              f"drops {drops} {r['drops']}, rejects {rejects} {r['rejects']} (fused + drops + rejects = {accounted}, "
+              f"sent {r['sent']}), {r['fps']} frames/s end to end, fuse {r['fuse_ms']} ms + decode {r['decode_ms']} ms "
+              f"per frame, {r['bakes']} bakes {r['bake_s']} s, latency p50 {r['latency_ms']['p50']} ms p95 "
+              f"{r['latency_ms']['p95']} ms, peak RSS {r['peak_rss_mb']} MB (by quarter {r['rss_peak_by_quarter_mb']})",
+              flush=True)
+    if (res["throughput"] and args.latency_rate is None) or args.latency_rate:
         one = res["throughput"][0] if res["throughput"] else None
         rate = args.latency_rate or round(0.6 * 1000 / (one["fuse_ms"] + one["decode_ms"]), 1)
         r = run(ds, template, work, 1, str(rate), 64, args.frames)
@@ -114,17 +138,16 @@ def main() -> None:
         loops = -(-args.soak // n)
         r = run(ds, template, work, 1, str(args.soak_rate), 64, n, loops=loops)
         rss = r.pop("rss")
-        t0, t1 = rss[0][0], rss[-1][0]
         # the robot sends at a constant rate: tenths of the run are tenths of the frames
-        r["rss_peak_by_tenth_mb"] = [round(max([x for t, x in rss if t0 + k / 10 * (t1 - t0) <= t <= t0 + (k + 1) / 10 * (t1 - t0)]
-                                               or [0.0]), 1) for k in range(10)]
+        r["rss_peak_by_tenth_mb"] = _by_part(rss, 10)
         res["soak"] = r
         print(f"soak at {args.soak_rate} frames/s: {r['fused']}/{r['sent']} frames fused ({loops} loops of {n}), "
               f"drops {r['drops']}, {r['fps']} frames/s; peak RSS per tenth of the run (MB): "
               f"{r['rss_peak_by_tenth_mb']}", flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1))
-    shutil.rmtree(work, ignore_errors=True)
+    if not args.keep:
+        shutil.rmtree(work, ignore_errors=True)
 
 
 if __name__ == "__main__":

@@ -89,10 +89,10 @@ def contact_sheet(samples: list[tuple[int, dict]], path: str | Path, width: int 
     rows = []
     for i, r in samples:
         h = int(round(r["rgb"].shape[0] * width / r["rgb"].shape[1]))
-        rs = lambda im: cv2.resize(im, (width, h), interpolation=cv2.INTER_AREA)
         overlay = r["rgb"].copy()
         overlay[r["mask"]] = (0.45 * overlay[r["mask"]] + 0.55 * np.array([230, 40, 40])).astype(np.uint8)
-        tiles = [rs(r["rgb"]), rs(depth_colour(r["depth_mm"])), rs(overlay), rs(r["static_rgb"])]
+        tiles = [cv2.resize(im, (width, h), interpolation=cv2.INTER_AREA)
+                 for im in (r["rgb"], depth_colour(r["depth_mm"]), overlay, r["static_rgb"])]
         labels = [f"#{i} EV {r['ev']:+.1f}{' blur' if r['blurred'] else ''}", "depth 0-20 m", f"vehicles {r['mask'].mean():.0%}",
                   "GT static"]
         for t, text in zip(tiles, labels):

@@ -231,7 +231,7 @@ def generate(preset: str | SimPreset, out: str | Path, seed: int = 0, osm: str |
     DatasetWriter(out, w.written[0]).scene_json({
         "seed": seed, "preset": dataclasses.asdict(p), "map": map_path.name, "profile": plan.profile, "level": plan.level,
         "intrinsics": dataclasses.asdict(w.K), "vehicles": [v.to_json() for v in w.vehicles],
-        "lamps": [[round(l.x, 3), round(l.y, 3), l.on] for l in w.lamps],
+        "lamps": [[round(lamp.x, 3), round(lamp.y, 3), lamp.on] for lamp in w.lamps],
         "entrance_xy": np.round(w.poses[0][:2, 3], 3).tolist(), "light": dataclasses.asdict(w.light),
         "sensor": dataclasses.asdict(w.renderer.sensor),
         "eval": [{"index": j, "near_frame": k} for j, (k, _) in enumerate(w.eval_poses)],

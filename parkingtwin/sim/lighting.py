@@ -48,7 +48,7 @@ class Lamps:
     def __init__(self, lamps: list[Lamp], light: LightParams, lz: float, entrance_xy: np.ndarray) -> None:
         self.params, self.lz = light, lz
         self.entrance_xy = np.asarray(entrance_xy, np.float32)
-        self.all = np.array([(l.x, l.y, l.on) for l in lamps], np.float64).reshape(-1, 3)
+        self.all = np.array([(lamp.x, lamp.y, lamp.on) for lamp in lamps], np.float64).reshape(-1, 3)
         self.on = self.all[self.all[:, 2] > 0, :2].astype(np.float32)
         self._cells: dict[tuple[int, int], np.ndarray] = {}
         # the panels on a 1 m raster: a lamp's index in every cell its panel touches (lamps are metres apart)

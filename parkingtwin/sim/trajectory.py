@@ -40,7 +40,9 @@ def lane_route(plan: FloorPlan, clearance_m: float = 1.2, cell_m: float = 0.25) 
         j = np.full(len(rows), -1)
         j[ok] = index[r2[ok], c2[ok]]
         keep = j >= 0
-        src.append(np.arange(len(rows))[keep]); dst.append(j[keep]); w.append(np.full(keep.sum(), np.hypot(dr, dc)))
+        src.append(np.arange(len(rows))[keep])
+        dst.append(j[keep])
+        w.append(np.full(keep.sum(), np.hypot(dr, dc)))
     g = coo_matrix((np.concatenate(w), (np.concatenate(src), np.concatenate(dst))), shape=(len(rows), len(rows))).tocsr()
     # the largest connected piece, then its diameter by two sweeps: the farthest node from any node, then from that
     _, comp = connected_components(g, directed=False)
