@@ -52,7 +52,7 @@ def _emit(args: argparse.Namespace, result: dict, lines: list[str]) -> None:
 
 def cmd_geometry(args: argparse.Namespace) -> int:
     from .osm.geojson import plan_geojson
-    from .tiles.build import build_geometry, draw_preview
+    from parkingtwin.tiles.build import build_geometry, draw_preview
 
     params = _params(args)
     store, summary, plan = build_geometry(args.map, args.out, params, progress=not args.json)
@@ -75,8 +75,8 @@ def cmd_geometry(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from .tiles.build import export_store, export_tileset
-    from .tiles.store import TileStore
+    from parkingtwin.tiles.build import export_store, export_tileset
+    from parkingtwin.tiles.store import TileStore
 
     if not args.out and not args.tileset:
         raise InputError("export", "nothing to write", "pass --out FILE.glb|FILE.ply and/or --tileset DIR")
@@ -97,7 +97,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def cmd_store_info(args: argparse.Namespace) -> int:
-    from .tiles.store import TileStore
+    from parkingtwin.tiles.store import TileStore
 
     info = TileStore.open(args.store).info()
     m = info["map"]
@@ -114,8 +114,8 @@ def cmd_store_info(args: argparse.Namespace) -> int:
 
 
 def cmd_store_merge(args: argparse.Namespace) -> int:
-    from .tiles.merge import merge_into
-    from .tiles.store import TileStore
+    from parkingtwin.tiles.merge import merge_into
+    from parkingtwin.tiles.store import TileStore
 
     n = merge_into(TileStore.open(args.target, "r+"), TileStore.open(args.other))
     _emit(args, {"tiles_merged": n}, [f"added {n} tiles of {args.other} into {args.target}"])
@@ -123,8 +123,8 @@ def cmd_store_merge(args: argparse.Namespace) -> int:
 
 
 def cmd_bake(args: argparse.Namespace) -> int:
-    from .tiles.build import bake_store
-    from .tiles.store import TileStore
+    from parkingtwin.tiles.build import bake_store
+    from parkingtwin.tiles.store import TileStore
 
     t0 = time.perf_counter()
     done = bake_store(TileStore.open(args.store, "r+"), mode=args.mode, progress=not args.json)
@@ -153,9 +153,10 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 
 def cmd_reconstruct(args: argparse.Namespace) -> int:
-    from .tiles.build import bake_store, build_geometry, export_store
-    from .tiles.reconstruct import reconstruct
-    from .tiles.store import TileStore
+    from parkingtwin.tiles.build import bake_store, build_geometry, export_store
+    from parkingtwin.memory import peak_rss_mb
+    from parkingtwin.tiles.reconstruct import reconstruct
+    from parkingtwin.tiles.store import TileStore
 
     t0 = time.perf_counter()
     dataset = Path(args.dataset)
@@ -177,6 +178,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     glb = export_store(store, out, mode=args.config, progress=not args.json, parts=parts)
     result |= {"glb": glb["path"], "glb_bytes": glb["bytes"], "export_s": round(time.perf_counter() - t, 2)}
     result["total_s"] = round(time.perf_counter() - t0, 2)
+    result["peak_rss_mb_with_export"] = round(peak_rss_mb(), 1)
     _emit(args, result, [f"fused {result['frames']} frames at {result['fuse_fps']:.1f} frames/s (decoding apart: "
                          f"{result['decode_ms']:.1f} ms/frame); vehicle mask IoU {result['mask_iou']}",
                          f"store: {args.store}   whole floor: {out}"])
@@ -184,8 +186,8 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from .tiles.evaluate import evaluate
-    from .tiles.store import TileStore
+    from parkingtwin.tiles.evaluate import evaluate
+    from parkingtwin.tiles.store import TileStore
 
     result = evaluate(args.dataset, TileStore.open(args.store), out_dir=args.views)
     _emit(args, result, [f"PSNR {result['psnr']:.2f} dB  SSIM {result['ssim']:.3f}  completeness {result['completeness']:.1%}"
@@ -194,7 +196,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_paper_tables(args: argparse.Namespace) -> int:
-    from .tiles.paper import paper_tables
+    from parkingtwin.tiles.paper import paper_tables
 
     r = paper_tables(args.dataset, args.out, _params(args), progress=not args.json)
     _emit(args, {k: {m: v.get(m) for m in ("psnr", "ssim", "completeness", "vertices")} for k, v in r.items()},
@@ -203,8 +205,8 @@ def cmd_paper_tables(args: argparse.Namespace) -> int:
 
 
 def cmd_occupancy(args: argparse.Namespace) -> int:
-    from .tiles.occupancy import occupancy_geojson
-    from .tiles.store import TileStore
+    from parkingtwin.tiles.occupancy import occupancy_geojson
+    from parkingtwin.tiles.store import TileStore
 
     g = occupancy_geojson(TileStore.open(args.store))
     if args.geojson:
@@ -237,7 +239,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     the whole-floor GLB and its figures."""
     import threading
 
-    from .service.demo import open_dashboard, run_demo
+    from parkingtwin.service.demo import open_dashboard, run_demo
 
     dash: dict = {}
 
@@ -371,7 +373,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--params", help="TOML parameter file")
     p.set_defaults(func=cmd_params)
 
-    from .service.commands import add_commands
+    from parkingtwin.service.commands import add_commands
 
     add_commands(sub)
 

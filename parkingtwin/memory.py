@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import resource
+import sys
 
-__all__ = ["set_mmap_threshold"]
+__all__ = ["peak_rss_mb", "set_mmap_threshold"]
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
 
@@ -26,3 +28,9 @@ def set_mmap_threshold(nbytes: int, trim_bytes: int | None = None) -> bool:
         return ok
     except (OSError, AttributeError, TypeError):
         return False  # not glibc: nothing to tune
+
+
+def peak_rss_mb() -> float:
+    """The process's resident-set high-water mark so far (the kernel's, not a sample), in MiB."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 2**20 if sys.platform == "darwin" else peak / 2**10  # bytes on macOS, KiB on Linux

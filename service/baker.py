@@ -13,9 +13,9 @@ import time
 from collections import deque
 from typing import Callable
 
-from ..tiles.build import bake_store
-from ..tiles.grid import TileId
-from ..tiles.store import TileStore
+from parkingtwin.tiles.build import bake_store
+from parkingtwin.tiles.grid import TileId
+from parkingtwin.tiles.store import TileStore
 
 __all__ = ["Baker"]
 

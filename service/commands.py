@@ -12,7 +12,7 @@ import threading
 import time
 from pathlib import Path
 
-from ..errors import InputError
+from parkingtwin.errors import InputError
 from .session import add_zenoh_args
 
 __all__ = ["add_commands"]
@@ -32,8 +32,8 @@ def _print(args: argparse.Namespace, obj: dict, line: str) -> None:
 def cmd_worker(args: argparse.Namespace) -> int:
     import zenoh
 
-    from ..cli import _device, _params
-    from ..tiles.store import TileStore
+    from parkingtwin.cli import _device, _params
+    from parkingtwin.tiles.store import TileStore
     from .session import config_from_args
     from .worker import Worker, share_cores
 
@@ -108,8 +108,8 @@ def cmd_watch(args: argparse.Namespace) -> int:
 
 
 def cmd_assemble(args: argparse.Namespace) -> int:
-    from ..tiles.build import export_store
-    from ..tiles.store import TileStore
+    from parkingtwin.tiles.build import export_store
+    from parkingtwin.tiles.store import TileStore
 
     stop = _stop_on_signals()
     while True:

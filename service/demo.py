@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 import zenoh
 
-from ..params import Params
+from parkingtwin.params import Params
 from .keys import Keys
 from .session import free_port, zenoh_config
 from .watch import Watcher
@@ -48,7 +48,7 @@ def open_dashboard(endpoint: str, port: int = 8080, site: str = "demo", floor: s
 
 
 def _dataset(out: Path, preset: str, width: int, height: int, frames: int | None, log) -> Path:
-    from ..sim import generate
+    from parkingtwin.sim import generate
 
     ds = out / "dataset"
     want = {"preset": preset, "width": width, "height": height}
@@ -69,9 +69,9 @@ def run_demo(out: str | Path, preset: str = "demo", width: int = 320, height: in
              on_ready=None) -> dict:
     """Run the demo; returns its figures. ``on_ready(session, endpoint)`` runs once the worker serves (the dashboard
     hooks in there)."""
-    from ..tiles.build import build_geometry, export_store
-    from ..tiles.evaluate import evaluate
-    from ..tiles.store import TileStore
+    from parkingtwin.tiles.build import build_geometry, export_store
+    from parkingtwin.tiles.evaluate import evaluate
+    from parkingtwin.tiles.store import TileStore
 
     log = (lambda *_: None) if quiet else (lambda s: print(s, file=sys.stderr, flush=True))
     t0 = time.perf_counter()

@@ -23,9 +23,9 @@ import numpy as np
 from numcodecs import Blosc
 from PIL import Image
 
-from ..camera import Intrinsics
-from ..datasets import check_pose
-from ..errors import InputError
+from parkingtwin.camera import Intrinsics
+from parkingtwin.datasets import check_pose
+from parkingtwin.errors import InputError
 
 __all__ = ["FRAME_SCHEMA", "TILE_SCHEMA", "STATUS_SCHEMA", "MANIFEST_SCHEMA", "OCCUPANCY_SCHEMA", "Rejected",
            "FrameLimits", "FrameMessage", "encode_frame", "decode_frame", "encode_tile", "decode_tile", "pack",

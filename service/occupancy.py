@@ -8,9 +8,9 @@ import time
 
 import zenoh
 
-from ..occupancy import OccupancyTracker
-from ..params import OccupancyParams
-from ..tiles.store import TileStore
+from parkingtwin.occupancy import OccupancyTracker
+from parkingtwin.params import OccupancyParams
+from parkingtwin.tiles.store import TileStore
 from .keys import Keys
 from .messages import OCCUPANCY_SCHEMA, FrameMessage, pack
 

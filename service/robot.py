@@ -8,8 +8,8 @@ from pathlib import Path
 import zenoh
 from tqdm import tqdm
 
-from ..datasets import IcparkDataset
-from ..errors import InputError
+from parkingtwin.datasets import IcparkDataset
+from parkingtwin.errors import InputError
 from .keys import Keys
 from .messages import encode_frame
 

@@ -8,7 +8,7 @@ import socket
 
 import zenoh
 
-from ..errors import InputError
+from parkingtwin.errors import InputError
 
 __all__ = ["add_zenoh_args", "zenoh_config", "config_from_args", "free_port"]
 

@@ -20,13 +20,13 @@ import psutil
 import torch
 import zenoh
 
-from ..params import Params, to_dict
-from ..tiles.cache import TileCache
-from ..tiles.committer import Committer
-from ..tiles.grid import TileId, parse_tile_key, tile_key
-from ..tiles.fuser import FrameFuser
-from ..tiles.state import FrameLog
-from ..tiles.store import TileLocked, TileStore
+from parkingtwin.params import Params, to_dict
+from parkingtwin.tiles.cache import TileCache
+from parkingtwin.tiles.committer import Committer
+from parkingtwin.tiles.grid import TileId, parse_tile_key, tile_key
+from parkingtwin.tiles.fuser import FrameFuser
+from parkingtwin.tiles.state import FrameLog
+from parkingtwin.tiles.store import TileLocked, TileStore
 from .baker import Baker
 from .keys import Keys
 from .messages import (MANIFEST_SCHEMA, STATUS_SCHEMA, FrameLimits, FrameMessage, Rejected, decode_frame, encode_tile,

@@ -15,10 +15,10 @@ from typing import Callable
 import numpy as np
 import torch
 
-from ..fusion import resolve
-from ..geometry import Surface, TileMesh, TileSamples
-from ..geometry.paint import plan_texture
-from ..seams import SeamParams, seam_mask, seam_smooth
+from parkingtwin.fusion import resolve
+from parkingtwin.geometry import Surface, TileMesh, TileSamples
+from parkingtwin.geometry.paint import plan_texture
+from parkingtwin.seams import SeamParams, seam_mask, seam_smooth
 from .export import SURFACE_RGB, tile_scene
 from .grid import TileId, tile_key
 from .state import TileState

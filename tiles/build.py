@@ -11,11 +11,11 @@ import shapely
 import trimesh
 from tqdm import tqdm
 
-from ..geometry import Surface, TileMesh, build_static_twin, merge_meshes
-from ..geometry.paint import plan_texture
-from ..osm import FloorPlan, read_floorplan
-from ..osm.align import dominant_angle, edge_segments
-from ..params import Params
+from parkingtwin.geometry import Surface, TileMesh, build_static_twin, merge_meshes
+from parkingtwin.geometry.paint import plan_texture
+from parkingtwin.osm import FloorPlan, read_floorplan
+from parkingtwin.osm.align import dominant_angle, edge_segments
+from parkingtwin.params import Params
 from .export import tile_scene, write_glb, write_ply, write_tileset
 from .grid import TileGrid, tile_key
 from .store import TileStore

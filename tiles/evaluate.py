@@ -27,14 +27,15 @@ import cv2
 import numpy as np
 import psutil
 import shapely
+from scipy.spatial import cKDTree
 
-from ..camera import Intrinsics, pixel_rays, ray_directions
-from ..datasets import IcparkDataset, check_pose
-from ..eval.metrics import psnr, ssim_map, vehicle_residue
-from ..eval.occupancy import occupancy_scores
-from ..eval.residue import vehicle_footprints
-from ..params import GeometryParams
-from ..seams import SeamParams
+from parkingtwin.camera import Intrinsics, pixel_rays, ray_directions
+from parkingtwin.datasets import IcparkDataset, check_pose
+from parkingtwin.eval.metrics import psnr, ssim_map, vehicle_residue
+from parkingtwin.eval.occupancy import occupancy_scores
+from parkingtwin.eval.residue import vehicle_footprints
+from parkingtwin.params import GeometryParams
+from parkingtwin.seams import SeamParams
 from .bake import bake_tile
 from .store import TileStore
 
@@ -116,6 +117,21 @@ class MeshRenderer:
         return img.reshape(K.height, K.width, 3), ok.reshape(K.height, K.width), depth
 
 
+def _route_coverage(store: TileStore, ds: IcparkDataset, spaces: dict[str, dict], corridor_m: float = 8.0) -> dict:
+    """The spaces along the route (centre within ``corridor_m`` of a camera position: the aisle and a space's
+    length) and the share of them the tracker observed."""
+    cams = np.array([ds.pose(i)[:2, 3] for i in range(len(ds))])
+    ids = [sp["id"] for sp in store.spaces()]
+    centres = np.array([np.asarray(sp["polygon"], float)[:, :2].mean(0) for sp in store.spaces()])
+    if not len(cams) or not len(centres):
+        return {"occupancy_along_route": 0, "occupancy_observed_along_route": None}
+    d = cKDTree(cams).query(centres)[0]
+    along = [i for i, di in zip(ids, d) if di <= corridor_m]
+    seen = sum(spaces.get(i, {}).get("state", "unknown") != "unknown" for i in along)
+    return {"occupancy_along_route": len(along),
+            "occupancy_observed_along_route": round(seen / len(along), 4) if along else None}
+
+
 def evaluate(dataset: str | Path, store: TileStore | None = None, mode: str | None = None, seams: bool | None = None,
              out_dir: str | Path | None = None, renderer=None, vertices: int | None = None, faces: int | None = None) -> dict:
     """Figures of the twin in ``store`` (or of any ``renderer``, e.g. a :class:`MeshRenderer`) against the dataset's
@@ -180,6 +196,7 @@ def evaluate(dataset: str | Path, store: TileStore | None = None, mode: str | No
         if spaces:
             history = store.root["occupancy"].attrs.get("history") if "occupancy" in store.root else None
             occ = occupancy_scores(scene, spaces, changes, history)
+            occ.update(_route_coverage(store, ds, spaces))
     return {**occ, "psnr": round(psnr(A, B), 3), "ssim": round(float(np.mean(ssims)) if ssims else 0.0, 4),
             "completeness": round(right_n / max(valid_n, 1), 4),
             "completeness_below_ceiling": round(right_below_n / max(below_n, 1), 4),

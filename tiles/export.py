@@ -12,7 +12,7 @@ import numpy as np
 import trimesh
 from PIL import Image
 
-from ..geometry import Surface, TileMesh
+from parkingtwin.geometry import Surface, TileMesh
 
 __all__ = ["Y_UP", "SURFACE_RGB", "tile_scene", "scene_glb", "write_glb", "write_ply", "write_tileset"]
 

@@ -21,13 +21,13 @@ import cv2
 import numpy as np
 import torch
 
-from ..binning import bin_factor, bin_frame, bin_mask
-from ..camera import Intrinsics, camera_rays
-from ..dynamic import DynamicParams, frame_mask
-from ..fusion import (FusionParams, WeightParams, channel_sums, colour_pixels, depth_gradient, lab_from_srgb,
+from parkingtwin.binning import bin_factor, bin_frame, bin_mask
+from parkingtwin.camera import Intrinsics, camera_rays
+from parkingtwin.dynamic import DynamicParams, frame_mask
+from parkingtwin.fusion import (FusionParams, WeightParams, channel_sums, colour_pixels, depth_gradient, lab_from_srgb,
                       fusion_weights, image_quality)
-from ..geometry import Surface
-from ..geometry.raycast import StaticRaycaster
+from parkingtwin.geometry import Surface
+from parkingtwin.geometry.raycast import StaticRaycaster
 from .cache import TileCache
 from .store import TileStore
 

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import InputError
+from parkingtwin.errors import InputError
 
 __all__ = ["TileId", "TileGrid", "tile_key", "parse_tile_key"]
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ..errors import InputError
+from parkingtwin.errors import InputError
 from .store import TileStore
 
 __all__ = ["merge_into"]

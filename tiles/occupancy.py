@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..occupancy import UNKNOWN, SpaceState
-from ..osm.units import enu_to_geodetic
+from parkingtwin.occupancy import UNKNOWN, SpaceState
+from parkingtwin.osm.units import enu_to_geodetic
 from .store import TileStore
 
 __all__ = ["occupancy_geojson"]

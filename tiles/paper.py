@@ -16,9 +16,9 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from ..datasets import IcparkDataset
-from ..depth_fusion import DepthFusion
-from ..params import Params
+from parkingtwin.datasets import IcparkDataset
+from parkingtwin.depth_fusion import DepthFusion
+from parkingtwin.params import Params
 from .build import build_geometry
 from .evaluate import MeshRenderer, evaluate
 from .reconstruct import reconstruct

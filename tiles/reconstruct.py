@@ -17,12 +17,13 @@ import psutil
 import shapely
 from tqdm import tqdm
 
-from ..binning import bin_factor, bin_mask
-from ..datasets import IcparkDataset
-from ..eval.metrics import mask_scores
-from ..eval.residue import texel_residue, vehicle_footprints
-from ..occupancy import OccupancyTracker
-from ..params import Params, to_dict
+from parkingtwin.binning import bin_factor, bin_mask
+from parkingtwin.datasets import IcparkDataset
+from parkingtwin.eval.metrics import mask_scores
+from parkingtwin.eval.residue import texel_residue, vehicle_footprints
+from parkingtwin.memory import peak_rss_mb
+from parkingtwin.occupancy import OccupancyTracker
+from parkingtwin.params import Params, to_dict
 from .cache import TileCache
 from .committer import Committer
 from .fuser import FrameFuser
@@ -170,7 +171,8 @@ def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind:
               "decode_wait_ms": round(1000 * wait_s / max(n, 1), 2),
               "occupancy_ms": round(1000 * occ_s / max(n, 1), 2), "occupancy": occupancy.counts_by_state(),
               "pixels_per_frame": int(pixels / max(n, 1)), "seconds": round(time.perf_counter() - t0, 2),
-              "peak_rss_mb": round(max(quarters), 1), "peak_rss_mb_by_quarter": [round(q, 1) for q in quarters],
+              # the kernel's high-water mark; the quarters are sampled after each frame
+              "peak_rss_mb": round(peak_rss_mb(), 1), "peak_rss_mb_by_quarter": [round(q, 1) for q in quarters],
               "store_bytes": store.bytes_on_disk(),
               "params": {k: to_dict(params)[k] for k in ("dataset", "dynamic", "weights", "fusion", "occupancy")}}
     store.root.attrs["reconstruct"] = result

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from ..fusion import C, accumulate
+from parkingtwin.fusion import C, accumulate
 from .grid import TileId
 
 __all__ = ["FrameLog", "TileState"]

@@ -42,11 +42,11 @@ import torch
 import shapely.geometry
 import zarr
 
-from ..errors import InputError
-from ..fusion import C
-from ..geometry import StaticTwin, TileMesh, TileSamples
-from ..geometry.samples import wall_layout
-from ..params import to_dict
+from parkingtwin.errors import InputError
+from parkingtwin.fusion import C
+from parkingtwin.geometry import StaticTwin, TileMesh, TileSamples
+from parkingtwin.geometry.samples import wall_layout
+from parkingtwin.params import to_dict
 from .grid import TileGrid, TileId, parse_tile_key, tile_key
 from .state import FrameLog, TileState
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ..fusion import observation_sums
+from parkingtwin.fusion import observation_sums
 from .grid import TileId
 from .store import TileStore
 
