@@ -1,11 +1,11 @@
 """The whole floor as a user gets it: ``parkingtwin assemble`` of a store (seconds, GLB bytes, tiles), then the same
 store served by a worker and a dashboard gateway and opened in headless Chromium, timed until the 3D view has loaded
-every baked tile.
+every baked tile, and the assembled floor shown in that view in their place.
 
     .venv/bin/python benchmarks/bench_floor_view.py STORE [--out out/floor-view]
 
 STORE is left as it is apart from baking its dirty tiles first (``parkingtwin bake``), as a worker would have. Writes
-``floor.glb`` and ``dashboard.png`` to ``--out``; prints one JSON line.
+``floor.glb``, ``dashboard.png`` and ``dashboard-floor.png`` to ``--out``; prints one JSON line.
 """
 
 from __future__ import annotations
@@ -42,8 +42,9 @@ def _ready(proc: subprocess.Popen, timeout_s: float = 120) -> dict:
     raise SystemExit(f"{proc.args[3]} printed no ready line in {timeout_s:.0f} s")
 
 
-def view(store: Path, shot: Path, timeout_s: float = 300) -> dict:
-    """Worker + gateway + Chromium; seconds until every baked tile is in the 3D view."""
+def view(store: Path, shot: Path, floor: Path, timeout_s: float = 300) -> dict:
+    """Worker + gateway + Chromium; seconds until every baked tile is in the 3D view, then the assembled ``floor``
+    GLB shown in the same view in their place."""
     from playwright.sync_api import sync_playwright
 
     ep = f"tcp/127.0.0.1:{free_port()}"
@@ -71,9 +72,18 @@ def view(store: Path, shot: Path, timeout_s: float = 300) -> dict:
             seconds = time.perf_counter() - t0
             page.wait_for_timeout(1000)  # one more frame drawn after the last tile
             page.screenshot(path=str(shot), full_page=True)
+            body = floor.read_bytes()
+            page.route("**/assembled-floor.glb", lambda route: route.fulfill(body=body, content_type="model/gltf-binary"))
+            t0 = time.perf_counter()
+            triangles = page.evaluate("url => window.dashboard.showFloor(url)", url + "assembled-floor.glb")
+            floor_s = time.perf_counter() - t0
+            page.wait_for_timeout(1000)
+            floor_shot = shot.with_name(shot.stem + "-floor.png")
+            page.screenshot(path=str(floor_shot), full_page=True)
             browser.close()
-        return {"tiles_in_3d_view": n, "seconds_to_load": round(seconds, 2), "page_errors": errors,
-                "screenshot": str(shot)}
+        return {"tiles_in_3d_view": n, "seconds_to_load": round(seconds, 2), "floor_triangles_in_3d_view": triangles,
+                "floor_seconds_to_load": round(floor_s, 2), "page_errors": errors, "screenshot": str(shot),
+                "floor_screenshot": str(floor_shot)}
     finally:
         for proc in (gateway, worker):
             if proc is not None:
@@ -90,7 +100,7 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     res = {"store": args.store, "bake": _json(["bake", args.store])}
     res["assemble"] = _json(["assemble", args.store, "--out", str(out / "floor.glb")])
-    res["view"] = view(Path(args.store), out / "dashboard.png")
+    res["view"] = view(Path(args.store), out / "dashboard.png", out / "floor.glb")
     print(json.dumps(res))
 
 

@@ -116,6 +116,15 @@ def main() -> None:
             out |= {f"tsdf_{cm}cm_fps": a["fps"], f"ratio_to_tsdf_{cm}cm": round(out["fusion_fps"] / a["fps"], 2)}
             print(f"Open3D VoxelBlockGrid ({cm} cm, colour, {a['width']} x {a['height']}, clean process): "
                   f"{a['fps']:.2f} frames/s; ours / it {out[f'ratio_to_tsdf_{cm}cm']:.2f}")
+        # paper-tables' baseline: the same integration in a child that imports parkingtwin (its reader, its
+        # photometric correction) but never runs torch; it should match the clean anchor
+        from parkingtwin.depth_fusion import fuse_in_clean_process  # after our timing: it loads Open3D here
+
+        with tempfile.TemporaryDirectory() as tmp:
+            child = fuse_in_clean_process(args.dataset, Path(tmp) / "fusion.npz", frames=n)
+        out["paper_tables_tsdf_5cm_ms"] = child["integrate_ms_per_frame"]
+        print(f"paper-tables' depth fusion (5 cm, its own process): {child['integrate_ms_per_frame']:.1f} ms/frame "
+              f"integrating, against {1000 / out['tsdf_5cm_fps']:.1f} ms in the clean anchor")
     print(json.dumps(out))
 
 

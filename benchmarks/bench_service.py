@@ -35,12 +35,12 @@ ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
 
 
 def run(dataset: Path, template: Path, work: Path, robots: int, rate: str, queue: int, frames: int,
-        loops: int = 1) -> dict:
+        loops: int = 1, cache_mb: float | None = None) -> dict:
     store = work / f"run{robots}_{rate}.zarr"
     shutil.rmtree(store, ignore_errors=True)
     shutil.copytree(template, store)
     toml = work / "p.toml"
-    toml.write_text(f"[service]\nqueue = {queue}\n")
+    toml.write_text(f"[service]\nqueue = {queue}\n" + (f"cache_mb = {cache_mb}\n" if cache_mb else ""))
     ep = f"tcp/127.0.0.1:{free_port()}"
     w = subprocess.Popen([*PY, "worker", "--store", str(store), "--listen", ep, "--idle-exit", "4", "--params", str(toml),
                           "--device", "cpu", "--json"], stdout=subprocess.PIPE, text=True, env=ENV)
@@ -72,7 +72,8 @@ def run(dataset: Path, template: Path, work: Path, robots: int, rate: str, queue
             "drops": status["drops"], "rejects": status["rejects"],
             "fps": round(status["frames_fused"] / busy, 2) if busy > 0 else None,
             "fuse_ms": status["fuse_ms"], "decode_ms": status["decode_ms"], "bakes": status["bakes"],
-            "bake_s": status["bake_s"], "latency_ms": status["latency_ms"], "tiles_published": status["tiles_published"],
+            "bake_s": status["bake_s"], "bake_held_s": status["bake_held_s"],
+            "checkpoint_deferred_s": status["checkpoint_deferred_s"], "latency_ms": status["latency_ms"], "tiles_published": status["tiles_published"],
             "wall_s": round(time.perf_counter() - t0, 1), "peak_rss_mb": round(peak[0], 1), "rss": samples}
 
 
@@ -98,6 +99,7 @@ def main() -> None:
     ap.add_argument("--rate", default="max", help="frames/s per robot in the throughput runs (max)")
     ap.add_argument("--queue", type=int, default=100000, help="the worker's frame queue in the throughput runs "
                                                                 "(large: nothing drops)")
+    ap.add_argument("--cache-mb", type=float, help="the worker's tile cache in the throughput runs ([service] cache_mb)")
     ap.add_argument("--keep", help="keep the runs' stores in this folder (default: a temporary one, removed)")
     ap.add_argument("--json", help="write the figures here")
     args = ap.parse_args()
@@ -112,7 +114,7 @@ def main() -> None:
         template = Path(build_geometry(ds / "map.osm", work / "template.zarr", Params())[0].path)
     res = {"dataset": str(ds), "throughput": [], "latency": None, "soak": None}
     for n in args.robots:
-        r = run(ds, template, work, n, args.rate, args.queue, args.frames)
+        r = run(ds, template, work, n, args.rate, args.queue, args.frames, cache_mb=args.cache_mb)
         rss = r.pop("rss")
         r["rss_peak_by_quarter_mb"] = _by_part(rss, 4)
         res["throughput"].append(r)
@@ -121,7 +123,7 @@ def main() -> None:
         print(f"{n} robot(s) at {args.rate} frames/s each, queue {args.queue}: {r['fused']}/{r['sent']} fused, "
               f"drops {drops} {r['drops']}, rejects {rejects} {r['rejects']} (fused + drops + rejects = {accounted}, "
               f"sent {r['sent']}), {r['fps']} frames/s end to end, fuse {r['fuse_ms']} ms + decode {r['decode_ms']} ms "
-              f"per frame, {r['bakes']} bakes {r['bake_s']} s, latency p50 {r['latency_ms']['p50']} ms p95 "
+              f"per frame, {r['bakes']} bakes {r['bake_s']} s (held back {r['bake_held_s']} s, checkpoints put off {r['checkpoint_deferred_s']} s), latency p50 {r['latency_ms']['p50']} ms p95 "
               f"{r['latency_ms']['p95']} ms, peak RSS {r['peak_rss_mb']} MB (by quarter {r['rss_peak_by_quarter_mb']})",
               flush=True)
     if (res["throughput"] and args.latency_rate is None) or args.latency_rate:

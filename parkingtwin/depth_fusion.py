@@ -11,13 +11,20 @@ not affected.
 
 from __future__ import annotations
 
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
 import numpy as np
 import open3d as o3d
 import open3d.core as o3c
 
-from .camera import Intrinsics
+from parkingtwin.camera import Intrinsics
 
-__all__ = ["DepthFusion"]
+__all__ = ["DepthFusion", "fuse_dataset", "fuse_in_clean_process"]
 
 
 class DepthFusion:
@@ -46,3 +53,60 @@ class DepthFusion:
         m = self.vbg.extract_triangle_mesh()
         colours = np.clip(m.vertex.colors.cpu().numpy() * 255 + 0.5, 0, 255).astype(np.uint8)
         return m.vertex.positions.cpu().numpy(), m.triangle.indices.cpu().numpy().astype(np.int64), colours
+
+
+def fuse_dataset(root: str | Path, out: str | Path, voxel_m: float = 0.05, frames: int | None = None,
+                 progress: bool = False) -> dict:
+    """Depth fusion of an ICPARK-layout sequence (its corrected frames) into ``out`` (npz: vertices, faces, colours
+    as :meth:`DepthFusion.mesh`); returns the seconds spent decoding, integrating and meshing, and the mesh's size."""
+    from tqdm import tqdm
+
+    from parkingtwin.datasets import IcparkDataset
+
+    ds = IcparkDataset(root)
+    n = len(ds) if frames is None else min(frames, len(ds))
+    fusion = DepthFusion(voxel_m=voxel_m)
+    decode_s = integrate_s = 0.0
+    for i in tqdm(range(n), desc="depth fusion", unit="frame", disable=not progress):
+        t = time.perf_counter()
+        f = ds.frame(i)
+        decode_s += time.perf_counter() - t
+        t = time.perf_counter()
+        fusion.integrate(f.rgb, f.depth, ds.K, f.T_wc)
+        integrate_s += time.perf_counter() - t
+    t = time.perf_counter()
+    v, faces, colours = fusion.mesh()
+    mesh_s = time.perf_counter() - t
+    np.savez(out, vertices=v, faces=faces, colours=colours)
+    return {"frames": n, "voxel_m": voxel_m, "decode_s": round(decode_s, 2), "integrate_s": round(integrate_s, 2),
+            "integrate_ms_per_frame": round(1000 * integrate_s / max(n, 1), 2), "mesh_s": round(mesh_s, 2),
+            "seconds": round(decode_s + integrate_s + mesh_s, 2), "vertices": int(len(v)), "faces": int(len(faces))}
+
+
+def fuse_in_clean_process(root: str | Path, out: str | Path, voxel_m: float = 0.05, frames: int | None = None,
+                          progress: bool = False) -> dict:
+    """:func:`fuse_dataset` in a process of its own, as Open3D's users run it: in a process where torch has fused
+    frames, Open3D's integration ran at about half its speed (two OpenMP pools on two cores)."""
+    cmd = [sys.executable, "-m", "parkingtwin.depth_fusion", str(root), "--out", str(out), "--voxel", str(voxel_m)]
+    cmd += ["--frames", str(frames)] if frames is not None else []
+    cmd += [] if progress else ["--quiet"]
+    done = subprocess.run(cmd, stdout=subprocess.PIPE, text=True)
+    if done.returncode != 0:
+        raise RuntimeError(f"depth fusion of {root} exited with {done.returncode} (its message is above)")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description="Open3D depth fusion (the paper's Table 2 baseline) of an ICPARK-layout "
+                                             "sequence; prints one JSON line")
+    ap.add_argument("dataset")
+    ap.add_argument("--out", required=True, help="mesh (npz: vertices, faces, colours)")
+    ap.add_argument("--voxel", type=float, default=0.05, help="voxel size in metres (0.05)")
+    ap.add_argument("--frames", type=int, help="the first N frames (default: all)")
+    ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = ap.parse_args(argv)
+    print(json.dumps(fuse_dataset(args.dataset, args.out, args.voxel, args.frames, progress=not args.quiet)))
+
+
+if __name__ == "__main__":
+    main()

@@ -118,8 +118,13 @@ class ServiceParams:
 
     queue: int = 64  # frames waiting to be fused; a frame that finds it full is dropped and counted
     bake_every_s: float = 3.0  # checkpoint the dirty tiles, bake them and publish their updates this often
+    # the most of the time the bake thread takes: after a round of d s the next waits d (1 - share) / share, so that
+    # under overload bakes are shed before frames are (ICPARK region, 4 robots at 2.5 frames/s: bakes took 97 %)
+    bake_share: float = 0.3
     status_every_s: float = 1.0
-    cache_mb: float = 512.0  # tile states kept on the device
+    # tile states kept on the device: the fleet's working set, not one camera's (ICPARK region, 4 robots at 2.5
+    # frames/s: 512 MB fused 1,833 of 4,300 frames at 216 ms each, evicting and reloading; 2048 MB all at 43 ms)
+    cache_mb: float = 2048.0
     max_pixels: int = 1920 * 1200  # larger frames are rejected (oversize)
     max_message_bytes: int = 16 * 2**20
     map_margin_m: float = 5.0  # a camera this far outside the floor's tiles is rejected (pose outside the map)

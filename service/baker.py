@@ -2,7 +2,9 @@
 
 The committer tells it which tiles it has written (:meth:`Baker.committed`); it bakes them from their committed
 states (it is the only writer of the store's ``baked/``), in rounds that take every tile committed meanwhile, and
-hands each GLB to ``publish``. The fuse thread says which frames each checkpointed version holds
+hands each GLB to ``publish``. Under overload it sheds bakes before the worker drops frames: after a round of d
+seconds it waits d (1 - share) / share before the next (``[service] bake_share``), so that baking takes at most that
+share of the time and fusion the rest. The fuse thread says which frames each checkpointed version holds
 (:meth:`Baker.expect`), so the latency from a frame's arrival to the publication of a tile holding it is measured.
 """
 
@@ -22,14 +24,18 @@ __all__ = ["Baker"]
 
 class Baker:
     def __init__(self, store: TileStore, publish: Callable[[TileId, int, bytes], None], mode: str = "C",
-                 on_error: Callable[[str], None] | None = None) -> None:
-        self.store, self.publish, self.mode, self.on_error = store, publish, mode, on_error
+                 on_error: Callable[[str], None] | None = None, share: float = 1.0) -> None:
+        if not 0 < share <= 1:
+            raise ValueError(f"bake share {share} is not in (0, 1]")
+        self.store, self.publish, self.mode, self.on_error, self.share = store, publish, mode, on_error, share
         self.cv = threading.Condition()
         self.to_bake: set[TileId] = set()
         self.expected: dict[TileId, list[tuple[int, list[float]]]] = {}  # (version, arrival times) not yet shown
         self.latency: deque[float] = deque(maxlen=4096)  # seconds from a frame's arrival to its tile's update
         self.busy = self.done = False
         self.bakes, self.bake_s, self.published = 0, 0.0, 0
+        self.held_s = 0.0  # time tiles waited for a bake because of the share (the bakes shed)
+        self._next = 0.0  # monotonic time before which no round starts
         self.thread = threading.Thread(target=self._run, name="bake", daemon=True)
 
     def start(self) -> "Baker":
@@ -71,15 +77,32 @@ class Baker:
             self.bakes += 1
             self.bake_s += time.perf_counter() - t0
 
+    def ready(self) -> bool:
+        """Whether a round could start now: nothing queued or baking, and the share allows it."""
+        with self.cv:
+            return not self.busy and not self.to_bake and time.monotonic() >= self._next
+
+    def _take(self) -> list[TileId] | None:
+        """The next round's tiles, once the share allows a round (None: closed and nothing left)."""
+        with self.cv:
+            while not self.to_bake and not self.done:
+                self.cv.wait(0.5)
+            if not self.to_bake and self.done:
+                return None
+            t0 = time.monotonic()
+            while not self.done and time.monotonic() < self._next:
+                self.cv.wait(self._next - time.monotonic())
+            self.held_s += time.monotonic() - t0
+            tiles, self.to_bake = sorted(self.to_bake), set()
+            self.busy = True
+            return tiles
+
     def _run(self) -> None:
         while True:
-            with self.cv:
-                while not self.to_bake and not self.done:
-                    self.cv.wait(0.5)
-                if not self.to_bake and self.done:
-                    return
-                tiles, self.to_bake = sorted(self.to_bake), set()
-                self.busy = True
+            tiles = self._take()
+            if tiles is None:
+                return
+            t0 = time.monotonic()
             try:
                 self._bake(tiles)
             except Exception as exc:  # count it and keep serving; the tiles stay dirty in the store for a later bake
@@ -88,6 +111,8 @@ class Baker:
             finally:
                 with self.cv:
                     self.busy = False
+                    now = time.monotonic()
+                    self._next = now + (now - t0) * (1 - self.share) / self.share
                     self.cv.notify_all()
 
     def wait(self, timeout_s: float = 60.0) -> bool:

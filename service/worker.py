@@ -1,7 +1,8 @@
 """The worker: frames in over zenoh, fused into the tile store, tile updates out.
 
 The zenoh callback only copies the payload into a bounded queue (a full queue drops the frame and counts it); one
-thread decodes, validates and fuses; every ``bake_every_s`` the dirty tiles are checkpointed, baked and published.
+thread decodes, validates and fuses; every ``bake_every_s``, once the bake thread can take them, the dirty tiles are
+checkpointed, baked and published (under overload bakes and their checkpoints are shed, not frames).
 Rejected messages are counted per reason and the worker keeps serving. The store is the worker's memory: on restart
 it resumes from the last checkpoint, and each tile's frame log keeps a frame sent again from being fused twice.
 """
@@ -45,6 +46,7 @@ class WorkerStats:
     last_reject: str = ""
     tile_frames_replayed: int = 0  # (frame, tile) pairs skipped because the tile holds the frame already
     checkpoint_s: float = 0.0
+    checkpoint_deferred_s: float = 0.0  # checkpoints due but put off until the bake thread could take them
     fuse_s: float = 0.0
     decode_s: float = 0.0
     first_received: float | None = None  # epoch seconds
@@ -80,7 +82,8 @@ class Worker:
         self.limits = FrameLimits(sp.max_pixels, sp.max_message_bytes)
         self.queue: queue.Queue = queue.Queue(maxsize=sp.queue)
         self.admin: queue.Queue = queue.Queue(maxsize=1024)
-        self.baker = Baker(store, self._publish_tile, mode, on_error=lambda text: self._reject("internal_error", text))
+        self.baker = Baker(store, self._publish_tile, mode, on_error=lambda text: self._reject("internal_error", text),
+                           share=params.service.bake_share)
         self.committer = Committer(store, on_commit=self.baker.committed, max_pending=4)  # 4 snapshots: ~100 MB
         self.cache = TileCache(store, sp.cache_mb, device, committer=self.committer)
         self.fuser = FrameFuser(store, self.cache, params.dynamic, params.weights, fusion=params.fusion)
@@ -190,6 +193,7 @@ class Worker:
         b = self.baker
         with b.cv:
             lat, to_bake, bakes, bake_s, published = list(b.latency), len(b.to_bake), b.bakes, b.bake_s, b.published
+            held_s = b.held_s
         with self.lock:
             st = self.stats
             now = time.time()
@@ -202,7 +206,9 @@ class Worker:
                     "drops": dict(st.drops), "rejects": dict(st.rejects), "last_reject": st.last_reject,
                     "tiles_dirty": len(self.cache.dirty), "tiles_to_bake": to_bake,
                     "tiles_published": published, "tile_frames_replayed": st.tile_frames_replayed,
-                    "bakes": bakes, "bake_s": round(bake_s, 2), "checkpoint_s": round(st.checkpoint_s, 2),
+                    "bakes": bakes, "bake_s": round(bake_s, 2), "bake_share": b.share, "bake_held_s": round(held_s, 2),
+                    "checkpoint_deferred_s": round(st.checkpoint_deferred_s, 2),
+                    "checkpoint_s": round(st.checkpoint_s, 2),
                     "fuse_ms": round(1000 * st.fuse_s / max(st.fused, 1), 1),
                     "decode_ms": round(1000 * st.decode_s / max(st.received, 1), 1),
                     "latency_ms": {"p50": _percentile(lat, 50), "p95": _percentile(lat, 95), "n": len(lat)},
@@ -357,7 +363,10 @@ class Worker:
             if item is not None:
                 self._handle_safe(item)
                 last_frame = now
-            if now - last_bake >= sp.bake_every_s:
+            # a checkpoint writes every dirty tile: only when the bake thread can take them, or the writes of
+            # tiles nobody bakes yet take the cores from fusion (ICPARK region, 4 robots: zarr 45 % of the samples)
+            if now - last_bake >= sp.bake_every_s and self.baker.ready() and self.committer.idle():
+                self.stats.checkpoint_deferred_s += now - last_bake - sp.bake_every_s
                 self.checkpoint()
                 last_bake = time.monotonic()
             if now - last_status >= sp.status_every_s:

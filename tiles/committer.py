@@ -51,6 +51,11 @@ class Committer:
             self.cv.notify_all()
             return target
 
+    def idle(self) -> bool:
+        """Nothing queued and nothing being written."""
+        with self.cv:
+            return not self.queue and not self.busy
+
     def pending(self, tile: TileId) -> TileState | None:
         """A copy of the tile's newest uncommitted snapshot, at the version it will have, or None."""
         with self.cv:

@@ -14,10 +14,10 @@ import time
 import warnings
 from pathlib import Path
 
-from tqdm import tqdm
+import numpy as np
 
 from parkingtwin.datasets import IcparkDataset
-from parkingtwin.depth_fusion import DepthFusion
+from parkingtwin.depth_fusion import fuse_in_clean_process
 from parkingtwin.params import Params
 from .build import build_geometry
 from .evaluate import MeshRenderer, evaluate
@@ -52,15 +52,13 @@ def paper_tables(dataset: str | Path, out: str | Path, params: Params = Params()
     r = {m: evaluate(dataset, ours, mode=m) for m in "ABC"}
     r["blind"] = evaluate(dataset, blind, mode="C")
     ds = IcparkDataset(dataset)
-    t = time.perf_counter()
-    fusion = DepthFusion()
-    for i in tqdm(range(len(ds)), desc="depth fusion", unit="frame", disable=not progress):
-        f = ds.frame(i)
-        fusion.integrate(f.rgb, f.depth, ds.K, f.T_wc)
-    v, fcs, c = fusion.mesh()
-    fusion_s = time.perf_counter() - t
-    r["fusion"] = evaluate(dataset, renderer=MeshRenderer(v, fcs, c), vertices=int(len(v)), faces=int(len(fcs)))
-    r["fusion"]["seconds_build"] = round(fusion_s, 2)
+    fused = fuse_in_clean_process(dataset, work / "fusion.npz", progress=progress)
+    with np.load(work / "fusion.npz") as m:
+        renderer = MeshRenderer(m["vertices"], m["faces"], m["colours"])
+    r["fusion"] = evaluate(dataset, renderer=renderer, vertices=fused["vertices"], faces=fused["faces"])
+    r["fusion"]["seconds_build"] = fused["seconds"]
+    r["fusion"]["timing"] = fused
+    r["C"]["reconstruct"] = rec
     r["C"]["seconds_build"] = round(prior_s + rec["seconds"], 2)
     r["C"]["prior_seconds"] = round(prior_s, 2)
     C, B, A, bl, fu = r["C"], r["B"], r["A"], r["blind"], r["fusion"]
@@ -71,7 +69,7 @@ def paper_tables(dataset: str | Path, out: str | Path, params: Params = Params()
     t1 += f"| ParkingTwin (paper) | {PAPER['psnr']} | {PAPER['ssim']} | {PAPER['lpips']} | n/a | n/a |\n"
     t1 += "\nLPIPS is not computed here (its weights would need a download). The paper's blind-baseline figures are not in our copy.\n"
     t2 = head + "| | completeness | below the ceiling | vertices | faces | seconds | PSNR dB | SSIM |\n|---|---|---|---|---|---|---|---|\n"
-    t2 += f"| depth fusion (ours: Open3D VoxelBlockGrid, 5 cm) | {_f(fu['completeness'])} | {_f(fu['completeness_below_ceiling'])} | {_f(fu['vertices'])} | {_f(fu['faces'])} | {_f(fu['seconds_build'], 1)} | {_f(fu['psnr'])} | {_f(fu['ssim'])} |\n"
+    t2 += f"| depth fusion (ours: Open3D VoxelBlockGrid, 5 cm, its own process) | {_f(fu['completeness'])} | {_f(fu['completeness_below_ceiling'])} | {_f(fu['vertices'])} | {_f(fu['faces'])} | {_f(fu['seconds_build'], 1)} | {_f(fu['psnr'])} | {_f(fu['ssim'])} |\n"
     t2 += f"| OSM prior (ours; seconds: geometry + fusion) | {_f(C['completeness'])} | {_f(C['completeness_below_ceiling'])} | {_f(C['vertices'])} | {_f(C['faces'])} | {_f(C['seconds_build'], 1)} | {_f(C['psnr'])} | {_f(C['ssim'])} |\n"
     t2 += f"| depth fusion (paper) | {PAPER['completeness_fusion']} | n/a | {PAPER['vertices_fusion']:,} | n/a | {PAPER['seconds_fusion']} | n/a | n/a |\n"
     t2 += f"| OSM prior (paper) | {PAPER['completeness_prior']} | n/a | {PAPER['vertices_prior']:,} | n/a | {PAPER['seconds_prior']} | n/a | n/a |\n"

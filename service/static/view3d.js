@@ -53,6 +53,19 @@ if (renderer) {
     });
   }
 
+  // a whole-floor GLB (the periodic assemble job's) in place of the live tiles; resolves to its triangle count
+  window.dashboard.showFloor = url => new Promise((resolve, reject) => loader.load(url, gltf => {
+    Object.keys(groups).forEach(k => { scene.remove(groups[k]); delete groups[k]; });
+    groups.floor = gltf.scene;
+    scene.add(gltf.scene);
+    frameAll();
+    let triangles = 0;
+    gltf.scene.traverse(o => {
+      if (o.isMesh) triangles += (o.geometry.index ? o.geometry.index.count : o.geometry.attributes.position.count) / 3;
+    });
+    resolve(triangles);
+  }, undefined, reject));
+
   window.dashboard.loaded3d = {};
   window.dashboard.on3d = (key, version, removed) => {
     if (removed) { if (groups[key]) scene.remove(groups[key]); delete groups[key]; }

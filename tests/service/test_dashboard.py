@@ -137,6 +137,18 @@ def test_page_in_chromium_shows_tiles_and_redraws_an_update(service):
         page.wait_for_function(f"(window.dashboard.loaded3d || {{}})['{key}'] === {version}", timeout=30000)
         shot = ARTEFACTS / "dashboard.png"
         page.screenshot(path=str(shot), full_page=True)
+        # the whole floor as the assemble job writes it, shown in the same view in the tiles' place
+        import trimesh
+
+        from parkingtwin.tiles.build import export_store
+
+        floor = ARTEFACTS / "dashboard-floor.glb"
+        export_store(worker.store, floor)
+        expected = sum(len(g.faces) for g in trimesh.load(floor, force="scene").geometry.values())
+        body = floor.read_bytes()
+        page.route("**/assembled.glb", lambda route: route.fulfill(body=body, content_type="model/gltf-binary"))
+        assert page.evaluate("url => window.dashboard.showFloor(url)", url + "assembled.glb") == expected
+        assert page.evaluate("Object.keys(window.dashboard.loaded3d).length") > 0
         browser.close()
     assert errors == []
     import cv2

@@ -76,6 +76,11 @@ def test_paper_tables(tiny, tmp_path, capsys):
     assert set(r) == {"A", "B", "C", "blind", "fusion"}
     # the depth-fusion baseline is far heavier than the map's prior
     assert r["fusion"]["vertices"] > 100 * r["C"]["vertices"]
+    # the baseline ran in its own process (as Open3D's users run it) on every frame, and says where its time went
+    full = json.loads((out / "results.json").read_text())
+    timing = full["fusion"]["timing"]
+    assert timing["frames"] == full["C"]["reconstruct"]["frames"] and timing["integrate_s"] > 0
+    assert full["fusion"]["seconds_build"] >= timing["integrate_s"]
     for name in ("table1.md", "table2.md", "table3.md", "results.json"):
         assert (out / name).exists()
     assert "30.1" in (out / "table1.md").read_text() and "3,290,000" in (out / "table2.md").read_text()

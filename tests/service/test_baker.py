@@ -1,0 +1,71 @@
+"""The bake thread's share of the time: under overload it sheds bake rounds, not frames."""
+
+import time
+
+import pytest
+
+import parkingtwin.service.baker as baker_module
+from parkingtwin.service.baker import Baker
+
+ROUND_S = 0.1
+
+
+class _Store:
+    """What the baker reads of a store: every tile has fused frames and a baked GLB."""
+
+    def state_info(self, tile):
+        return {"frames": 1}
+
+    def read_baked(self, tile):
+        return 1, b"glb"
+
+
+@pytest.fixture
+def rounds(monkeypatch):
+    starts: list[float] = []
+
+    def bake_store(store, tiles, mode="C"):
+        starts.append(time.monotonic())
+        time.sleep(ROUND_S)
+
+    monkeypatch.setattr(baker_module, "bake_store", bake_store)
+    return starts
+
+
+def _keep_busy(b: Baker, seconds: float) -> None:
+    """A tile committed every 10 ms for ``seconds``: always something to bake."""
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        b.committed((0, 0), 1)
+        time.sleep(0.01)
+
+
+@pytest.mark.parametrize("share", [1.0, 0.25])
+def test_rounds_take_at_most_their_share(rounds, share):
+    b = Baker(_Store(), lambda *a: None, share=share).start()
+    _keep_busy(b, 1.6)
+    b.close()
+    gaps = [b - a for a, b in zip(rounds, rounds[1:])]
+    assert len(gaps) >= 2
+    if share == 1.0:  # back to back
+        assert max(gaps) < ROUND_S * 2 and b.held_s < 0.1
+    else:  # each round waits three of its own lengths: bakes take a quarter of the time
+        assert min(gaps) > ROUND_S / share * 0.9 and b.held_s > 0.5
+        assert ROUND_S * len(rounds) / (rounds[-1] + ROUND_S - rounds[0]) < share * 1.3
+
+
+def test_close_does_not_wait_for_the_share(rounds):
+    b = Baker(_Store(), lambda *a: None, share=0.01).start()  # a round then 9.9 s of hold
+    b.committed((0, 0), 1)
+    assert b.wait(5)
+    b.committed((1, 0), 1)  # held back ...
+    time.sleep(0.05)
+    assert len(rounds) == 1
+    t = time.monotonic()
+    b.close()  # ... but baked at once on close
+    assert len(rounds) == 2 and time.monotonic() - t < 1
+
+
+def test_share_is_checked():
+    with pytest.raises(ValueError, match="bake share"):
+        Baker(_Store(), lambda *a: None, share=0)
