@@ -85,8 +85,8 @@ def fuse_dataset(root: str | Path, out: str | Path, voxel_m: float = 0.05, frame
 
 def fuse_in_clean_process(root: str | Path, out: str | Path, voxel_m: float = 0.05, frames: int | None = None,
                           progress: bool = False) -> dict:
-    """:func:`fuse_dataset` in a process of its own, as Open3D's users run it: in a process where torch has fused
-    frames, Open3D's integration ran at about half its speed (two OpenMP pools on two cores)."""
+    """:func:`fuse_dataset` in a process of its own, as Open3D's users run it: inside a benchmark's process, after
+    torch had fused frames there, Open3D's integration took 113 ms a frame against 60 in a clean one (issue 16)."""
     cmd = [sys.executable, "-m", "parkingtwin.depth_fusion", str(root), "--out", str(out), "--voxel", str(voxel_m)]
     cmd += ["--frames", str(frames)] if frames is not None else []
     cmd += [] if progress else ["--quiet"]
