@@ -20,7 +20,7 @@ import time
 import urllib.request
 from pathlib import Path
 
-from parkingtwin.service.session import free_port
+from parkingtwin.service.session import free_port, wait_ready
 
 PY = [sys.executable, "-m", "parkingtwin.cli"]
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
@@ -29,17 +29,6 @@ ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
 def _json(cmd: list[str]) -> dict:
     out = subprocess.run([*PY, *cmd, "--json"], capture_output=True, text=True, env=ENV, check=True).stdout
     return json.loads(out.strip().splitlines()[-1])
-
-
-def _ready(proc: subprocess.Popen, timeout_s: float = 120) -> dict:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        line = proc.stdout.readline()
-        if line.startswith("{"):
-            return json.loads(line)
-        if proc.poll() is not None:
-            raise SystemExit(f"{proc.args[3]} exited with {proc.returncode}")
-    raise SystemExit(f"{proc.args[3]} printed no ready line in {timeout_s:.0f} s")
 
 
 def view(store: Path, shot: Path, floor: Path, timeout_s: float = 300) -> dict:
@@ -52,10 +41,10 @@ def view(store: Path, shot: Path, floor: Path, timeout_s: float = 300) -> dict:
                               stdout=subprocess.PIPE, text=True, env=ENV)
     gateway = None
     try:
-        _ready(worker)
+        wait_ready(worker, 120)
         gateway = subprocess.Popen([*PY, "dashboard", "--port", "0", "--connect", ep, "--json"],
                                    stdout=subprocess.PIPE, text=True, env=ENV)
-        url = _ready(gateway)["url"]
+        url = wait_ready(gateway, 120)["url"]
         with urllib.request.urlopen(url + "api/manifest", timeout=60) as r:
             n = sum(1 for e in json.loads(r.read())["tiles"].values() if e["baked"])
         chromium = shutil.which("chromium") or shutil.which("chromium-browser")

@@ -123,7 +123,8 @@ def main() -> None:
         print(f"{n} robot(s) at {args.rate} frames/s each, queue {args.queue}: {r['fused']}/{r['sent']} fused, "
               f"drops {drops} {r['drops']}, rejects {rejects} {r['rejects']} (fused + drops + rejects = {accounted}, "
               f"sent {r['sent']}), {r['fps']} frames/s end to end, fuse {r['fuse_ms']} ms + decode {r['decode_ms']} ms "
-              f"per frame, {r['bakes']} bakes {r['bake_s']} s (held back {r['bake_held_s']} s, checkpoints put off {r['checkpoint_deferred_s']} s), latency p50 {r['latency_ms']['p50']} ms p95 "
+              f"per frame, {r['bakes']} bakes {r['bake_s']} s (held back {r['bake_held_s']} s, checkpoints put off "
+              f"{r['checkpoint_deferred_s']} s), latency p50 {r['latency_ms']['p50']} ms p95 "
               f"{r['latency_ms']['p95']} ms, peak RSS {r['peak_rss_mb']} MB (by quarter {r['rss_peak_by_quarter_mb']})",
               flush=True)
     if (res["throughput"] and args.latency_rate is None) or args.latency_rate:

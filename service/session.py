@@ -5,12 +5,14 @@ from __future__ import annotations
 import argparse
 import json
 import socket
+import subprocess
+import time
 
 import zenoh
 
 from parkingtwin.errors import InputError
 
-__all__ = ["add_zenoh_args", "zenoh_config", "config_from_args", "free_port"]
+__all__ = ["add_zenoh_args", "zenoh_config", "config_from_args", "free_port", "wait_ready"]
 
 
 def add_zenoh_args(p: argparse.ArgumentParser, mode: str = "peer") -> None:
@@ -58,3 +60,17 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def wait_ready(proc: subprocess.Popen, timeout_s: float = 60) -> dict:
+    """The first JSON line a ``parkingtwin`` service command (``--json``, text stdout) prints: its "ready" line.
+    Raises RuntimeError, with the process's stderr where it is piped, when it exits or stays silent first."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        line = proc.stdout.readline()
+        if line.startswith("{"):
+            return json.loads(line)
+        if proc.poll() is not None:
+            err = proc.stderr.read()[-2000:] if proc.stderr is not None else ""
+            raise RuntimeError(f"{' '.join(map(str, proc.args[:4]))} exited with {proc.returncode}: {err}")
+    raise RuntimeError(f"{' '.join(map(str, proc.args[:4]))} printed no ready line in {timeout_s:.0f} s")

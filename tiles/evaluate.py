@@ -121,8 +121,9 @@ def _route_coverage(store: TileStore, ds: IcparkDataset, spaces: dict[str, dict]
     """The spaces along the route (centre within ``corridor_m`` of a camera position: the aisle and a space's
     length) and the share of them the tracker observed."""
     cams = np.array([ds.pose(i)[:2, 3] for i in range(len(ds))])
-    ids = [sp["id"] for sp in store.spaces()]
-    centres = np.array([np.asarray(sp["polygon"], float)[:, :2].mean(0) for sp in store.spaces()])
+    plan = store.spaces()
+    ids = [sp["id"] for sp in plan]
+    centres = np.array([np.asarray(sp["polygon"], float)[:, :2].mean(0) for sp in plan])
     if not len(cams) or not len(centres):
         return {"occupancy_along_route": 0, "occupancy_observed_along_route": None}
     d = cKDTree(cams).query(centres)[0]

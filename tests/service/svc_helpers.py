@@ -6,12 +6,13 @@ import json
 import os
 import subprocess
 import sys
-import time
 
 import contextlib
 import threading
 
 import numpy as np
+
+from parkingtwin.service.session import wait_ready  # noqa: F401  (the tests' ready line, as the benchmarks wait for it)
 
 PY = [sys.executable, "-m", "parkingtwin.cli"]
 
@@ -20,18 +21,6 @@ def start(*args: str, env: dict | None = None) -> subprocess.Popen:
     """A `parkingtwin` subprocess with JSON lines on stdout."""
     return subprocess.Popen([*PY, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})})
-
-
-def wait_ready(proc: subprocess.Popen, timeout_s: float = 60) -> dict:
-    """The worker's first JSON line ("ready")."""
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        line = proc.stdout.readline()
-        if line.startswith("{"):
-            return json.loads(line)
-        if proc.poll() is not None:
-            raise AssertionError(f"process exited with {proc.returncode}: {proc.stderr.read()[-2000:]}")
-    raise AssertionError("no ready line")
 
 
 def finish(proc: subprocess.Popen, timeout_s: float = 120) -> list[dict]:
