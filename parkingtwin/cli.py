@@ -13,6 +13,7 @@ import time
 import warnings
 from pathlib import Path
 
+from .bags.flags import add_bag_flags
 from .errors import InputError
 from .checks import check_params
 from .params import Params, load_params, to_toml, with_overrides
@@ -184,18 +185,23 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
             raise InputError("--robot", f"{args.robot!r} is not 1-64 characters of [A-Za-z0-9._-]")
     dataset = Path(args.dataset)
     device = _device(args.device)
+    from .bags.flags import bag_options
+    from .bags import is_bag
+
+    bag = bag_options(args) if is_bag(dataset) else None
     if not (Path(args.store) / "zarr.json").exists():
         from .datasets import dataset_map
 
         record = dataset_map(dataset)
         if record is None or not Path(record["path"]).is_file():
-            raise InputError(dataset, "no store yet and no map.osm in the dataset", "build one: parkingtwin geometry MAP --out STORE")
+            raise InputError(args.store, f"no store yet, and {dataset} has no map.osm (or map.json) to build one from",
+                             "build one from the lot's map: parkingtwin geometry MAP --out STORE")
         level = record.get("level")  # the level the sequence was recorded on, not the map's lowest
         build_geometry(record["path"], args.store,
                        with_overrides(params, "map", level=str(level)) if level is not None else params)
     store = TileStore.open(args.store, "r+")
     result = reconstruct(dataset, store, config=args.config, blind=args.blind, device=device,
-                         progress=not args.json, params=params, robot=args.robot)
+                         progress=not args.json, params=params, robot=args.robot, bag=bag)
     t = time.perf_counter()
     parts: dict = {}
     result["tiles_baked"] = len(bake_store(store, mode=args.config, progress=not args.json, parts=parts))
@@ -209,6 +215,38 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     _emit(args, result, [f"fused {result['frames']} frames at {result['fuse_fps']:.1f} frames/s (decoding apart: "
                          f"{result['decode_ms']:.1f} ms/frame); vehicle mask IoU {result['mask_iou']}",
                          f"store: {args.store}   whole floor: {out}"])
+    return 0
+
+
+def cmd_bag_info(args: argparse.Namespace) -> int:
+    from .bags.flags import bag_options
+    from .bags.info import bag_info
+
+    info = bag_info(args.bag, bag_options(args))
+    lines = [f"{info['bag']}: {info['duration_s']:.1f} s, {info['messages']} messages"]
+    lines += [f"  {t['topic']:<56} {t['type']:<34} {t['count']:>7}  {t['rate_hz']:>7.2f} Hz{'  <- ' + t['use'] if t['use'] else ''}"
+              for t in info["topics"]]
+    if info.get("frames") is not None:
+        lines.append(f"frames: {info['frames']} (colour and depth paired, posed from {info['fixed_frame']!r} to "
+                     f"{info['camera_frame']!r}); left out: {info['skipped'] or 'none'}")
+    else:
+        lines.append(f"not usable as it is: {info['problem']}")
+    _emit(args, info, lines)
+    return 0
+
+
+def cmd_to_bag(args: argparse.Namespace) -> int:
+    from .bags.topics import Camera
+    from .bags.write import write_bag
+
+    if args.depth_skew_ms and not (math.isfinite(args.depth_skew_ms) and abs(args.depth_skew_ms) < 1000):
+        raise InputError("--depth-skew-ms", f"{args.depth_skew_ms} is not within 1000 ms")
+    if args.frames is not None and args.frames < 1:
+        raise InputError("--frames", f"{args.frames} is not a positive number of frames")
+    got = write_bag(args.dataset, args.out, camera=Camera(args.camera), storage=args.storage, colour=args.colour,
+                    depth=args.depth, frames=args.frames, depth_skew_ms=args.depth_skew_ms, progress=not args.json)
+    _emit(args, got, [f"wrote {got['frames']} frames as a {got['camera']} robot records them: {got['bag']} "
+                      f"({got['bytes'] / 1e6:.1f} MB); the odom frame in the world: {got['bag']}.world_from_odom.txt"])
     return 0
 
 
@@ -389,7 +427,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="whole-floor GLB (default STORE.glb)")
     p.add_argument("--params", help="TOML parameter file")
     p.add_argument("--json", action="store_true")
+    add_bag_flags(p)
     p.set_defaults(func=cmd_reconstruct)
+
+    p = sub.add_parser("bag-info", help="a ROS recording's topics and rates, and the frames reconstruct would take")
+    p.add_argument("bag", help="rosbag2 folder, .mcap, .db3, or ROS 1 .bag")
+    p.add_argument("--json", action="store_true")
+    add_bag_flags(p)
+    p.set_defaults(func=cmd_bag_info)
+
+    p = sub.add_parser("to-bag", help="write an ICPARK-layout sequence as a ROS recording (as a ZED or RealSense "
+                                      "robot records one)")
+    p.add_argument("dataset")
+    p.add_argument("--out", required=True, help="the recording (a rosbag2 folder; FILE.bag for ROS 1)")
+    p.add_argument("--camera", choices=["zed", "realsense", "generic"], default="zed", help="topic layout (zed)")
+    p.add_argument("--storage", choices=["mcap", "sqlite3", "ros1"], default="mcap", help="mcap (default), sqlite3, ros1")
+    p.add_argument("--colour", choices=["jpeg", "png", "raw"], default="jpeg", help="colour: compressed jpeg (default), "
+                                                                                     "png, or raw")
+    p.add_argument("--depth", choices=["32FC1", "16UC1", "compressedDepth"], default="32FC1", help="depth (32FC1)")
+    p.add_argument("--frames", type=int, help="the first N frames (default: all)")
+    p.add_argument("--depth-skew-ms", type=float, default=0.0, help="depth stamps this late against the colour's")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_to_bag)
 
     p = sub.add_parser("eval", help="the twin at the dataset's held-out views against its GT: PSNR, SSIM, completeness")
     p.add_argument("dataset")

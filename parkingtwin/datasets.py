@@ -23,7 +23,7 @@ from .imageio import image_fault
 from .photometric import read_photometric
 
 __all__ = ["Frame", "IcparkDataset", "dataset_map", "sequence_id", "TumDataset", "check_pose", "mount_rotation",
-           "wheeled_pose"]
+           "wheeled_pose", "open_dataset", "WheeledPoses"]
 
 
 @dataclass
@@ -148,7 +148,29 @@ def _read_intrinsics(path: Path) -> Intrinsics:
     return out
 
 
-class IcparkDataset:
+class WheeledPoses:
+    """``pose(i)``: ``raw_pose(i)`` with the wheeled-robot options ``camera_height_m`` and ``level``
+    (:func:`wheeled_pose`), for a sequence class that sets those two attributes and defines ``raw_pose``."""
+
+    camera_height_m: float | None = None
+    level: bool = False
+    _mount: np.ndarray | None = None  # the camera's fixed tilt, from the first pose (level mode)
+
+    def raw_pose(self, i: int) -> np.ndarray:
+        raise NotImplementedError
+
+    def pose(self, i: int) -> np.ndarray:
+        """(4, 4) frame ``i``'s pose with the wheeled-robot options; levelled poses keep the mount's tilt, taken from
+        the first frame (its roll and pitch are the mount's; what changes after is drift)."""
+        T = self.raw_pose(i)
+        if not (self.level or self.camera_height_m is not None):
+            return T
+        if self.level and self._mount is None:
+            self._mount = mount_rotation(self.raw_pose(0))
+        return wheeled_pose(T, self.camera_height_m, self.level, self._mount if self.level else None)
+
+
+class IcparkDataset(WheeledPoses):
     """A sequence in the ICPARK layout. ``camera_height_m`` and ``level`` apply :func:`wheeled_pose` to every pose
     (both off by default); with ``photometric``, frames come at the reference exposure without vignetting where the
     sequence has the camera's calibration (``parkingtwin.photometric``)."""
@@ -175,7 +197,6 @@ class IcparkDataset:
         self.depth_scale = depth_scale
         self.photometric = read_photometric(self.root, self.names, (self.K.height, self.K.width)) if photometric else None
         self._binned: dict = {}  # the calibration per binning factor
-        self._mount: np.ndarray | None = None  # the camera's fixed tilt, from the first pose (level mode)
 
     def _check_frames(self) -> None:
         """Every colour image has its pose and its depth (a frame is never skipped for a missing file)."""
@@ -191,6 +212,10 @@ class IcparkDataset:
     def __len__(self) -> int:
         return len(self.names)
 
+    @property
+    def sequence_id(self) -> str:
+        return sequence_id(self.root)
+
     def raw_pose(self, i: int) -> np.ndarray:
         """(4, 4) frame ``i``'s pose as recorded: ``first_pose_osm @ pose_i``."""
         path = self.root / "pose" / f"{self.names[i]}.txt"
@@ -200,15 +225,6 @@ class IcparkDataset:
             raise InputError(path, f"not a 4x4 matrix of numbers ({exc})") from None
         return self.first @ check_pose(rel, str(path))
 
-    def pose(self, i: int) -> np.ndarray:
-        """(4, 4) frame ``i``'s pose with the wheeled-robot options; levelled poses keep the mount's tilt, taken from
-        the first frame (its roll and pitch are the mount's; what changes after is drift)."""
-        T = self.raw_pose(i)
-        if not (self.level or self.camera_height_m is not None):
-            return T
-        if self.level and self._mount is None:
-            self._mount = mount_rotation(self.raw_pose(0))
-        return wheeled_pose(T, self.camera_height_m, self.level, self._mount if self.level else None)
 
     def colour(self, i: int, corrected: bool = True) -> np.ndarray:
         """(H, W, 3) uint8 sRGB of frame ``i``, photometrically corrected where the sequence has a calibration (and
@@ -285,3 +301,16 @@ class TumDataset:
         if d is None or d.dtype != np.uint16 or d.shape != bgr.shape[:2]:
             raise InputError(dpath, "missing, not 16-bit, or not the colour image's size")
         return Frame(i, bgr[:, :, ::-1].copy(), d.astype(np.float32) / self.depth_scale, self.T[i])
+
+
+def open_dataset(path: str | Path, camera_height_m: float | None = None, level: bool = False,
+                 photometric: bool = True, bag=None):
+    """The frame sequence at ``path``: a ROS recording (``parkingtwin.bags``, read with ``bag``: a BagOptions, or
+    the defaults) or an ICPARK-layout folder."""
+    from .bags import BagDataset, BagOptions, is_bag  # rosbags is imported only for a recording
+
+    if is_bag(path):
+        return BagDataset(path, bag or BagOptions(), camera_height_m=camera_height_m, level=level)
+    if bag is not None and not Path(path).is_dir():
+        raise InputError(path, "is not a ROS recording (a rosbag2 folder, .mcap, .db3 or .bag file)")
+    return IcparkDataset(path, camera_height_m=camera_height_m, level=level, photometric=photometric)

@@ -13,6 +13,7 @@ import threading
 import time
 from pathlib import Path
 
+from parkingtwin.bags.flags import add_bag_flags
 from parkingtwin.errors import InputError
 from .session import add_zenoh_args
 
@@ -91,10 +92,14 @@ def cmd_robot(args: argparse.Namespace) -> int:
         if not 0 <= a < b:
             raise InputError("--frames", f"{args.frames!r} is empty or negative", "START:STOP with 0 <= START < STOP")
         frames = range(a, b)
+    from parkingtwin.bags import is_bag
+    from parkingtwin.bags.flags import bag_options
+
+    bag = bag_options(args) if is_bag(args.dataset) else None
     with zenoh.open(config_from_args(args)) as session:
         result = replay(session, args.dataset, Keys(args.site, args.floor), args.robot, rate, frames, args.colour,
                         args.wait, progress=not args.json, loops=args.loops, camera_height_m=args.camera_height,
-                        level=args.level_camera)
+                        level=args.level_camera, bag=bag)
     _print(args, result, f"robot {args.robot}: sent {result['frames_sent']} frames in {result['seconds']:.1f} s "
                          f"({result['fps']:.1f} frames/s, {result['kb_per_frame']:.0f} KB/frame)")
     return 0
@@ -213,8 +218,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     add_zenoh_args(p)
     p.set_defaults(func=cmd_worker)
 
-    p = sub.add_parser("robot", help="replay a dataset as a robot publishing frames")
-    p.add_argument("dataset")
+    p = sub.add_parser("robot", help="replay a dataset or a ROS recording as a robot publishing frames")
+    p.add_argument("dataset", help="ICPARK-layout folder, or a ROS recording (rosbag2 folder, .mcap, .db3, .bag)")
     p.add_argument("--robot", required=True, help="robot id ([A-Za-z0-9._-])")
     _floor_flags(p)
     p.add_argument("--rate", default="30", help="frames per second, or max (30)")
@@ -227,6 +232,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--wait", type=float, default=30.0, help="seconds to wait for a worker (30)")
     p.add_argument("--json", action="store_true")
     add_zenoh_args(p)
+    add_bag_flags(p)
     p.set_defaults(func=cmd_robot)
 
     p = sub.add_parser("watch", help="keep the newest GLB of every tile in a folder as updates arrive")

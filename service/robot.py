@@ -8,7 +8,7 @@ from pathlib import Path
 import zenoh
 from tqdm import tqdm
 
-from parkingtwin.datasets import IcparkDataset
+from parkingtwin.datasets import open_dataset
 from parkingtwin.errors import InputError
 from .keys import Keys
 from .messages import encode_frame
@@ -28,14 +28,16 @@ def wait_for_worker(publisher: zenoh.Publisher, timeout_s: float) -> bool:
 
 def replay(session: zenoh.Session, dataset: str | Path, keys: Keys, robot: str, rate: float | None = 30.0,
            frames: range | None = None, colour_codec: str = "jpeg", wait_s: float = 30.0,
-           progress: bool = False, loops: int = 1, camera_height_m: float | None = None, level: bool = False) -> dict:
-    """Publish ``frames`` (default: all) of an ICPARK-layout dataset as robot ``robot``; seq = the frame index
-    (plus ``loop * len(dataset)`` when the frames are replayed ``loops`` times, for soak tests).
+           progress: bool = False, loops: int = 1, camera_height_m: float | None = None, level: bool = False,
+           bag=None) -> dict:
+    """Publish ``frames`` (default: all) of an ICPARK-layout dataset or a ROS recording (read with ``bag``, a
+    :class:`parkingtwin.bags.BagOptions`) as robot ``robot``; seq = the frame index (plus ``loop * len(dataset)``
+    when the frames are replayed ``loops`` times, for soak tests).
 
     ``rate`` frames per second (None: as fast as the link takes them); ``camera_height_m`` and ``level`` as in
     :func:`parkingtwin.datasets.wheeled_pose`. Returns what was sent.
     """
-    ds = IcparkDataset(dataset, camera_height_m=camera_height_m, level=level)
+    ds = open_dataset(dataset, camera_height_m=camera_height_m, level=level, bag=bag)
     one = frames if frames is not None else range(len(ds))
     if one.stop > len(ds):
         raise InputError("--frames", f"{one.start}:{one.stop} reaches past the dataset's {len(ds)} frames",

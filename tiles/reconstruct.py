@@ -19,7 +19,7 @@ import shapely
 from tqdm import tqdm
 
 from parkingtwin.binning import bin_factor, bin_mask
-from parkingtwin.datasets import IcparkDataset, dataset_map, sequence_id
+from parkingtwin.datasets import IcparkDataset, dataset_map, open_dataset
 from parkingtwin.errors import InputError
 from parkingtwin.eval.metrics import mask_scores
 from parkingtwin.eval.residue import texel_residue, vehicle_footprints
@@ -122,22 +122,29 @@ def check_dataset_store(dataset: str | Path, ds: IcparkDataset, store: TileStore
                          f"{record['level']}", hint)
     g, margin = store.grid, 5.0
     probe = sorted({0, len(ds) // 2, len(ds) - 1})
-    xy = np.array([ds.pose(i)[:2, 3] for i in probe])
+    xyz = np.array([ds.pose(i)[:3, 3] for i in probe])
+    xy = xyz[:, :2]
     inside = (xy >= -margin).all(1) & (xy[:, 0] <= g.ni * g.size_m + margin) & (xy[:, 1] <= g.nj * g.size_m + margin)
+    frame_hint = ("give the recording's odom frame in the map with --world-from-odom, or the first frame's pose with "
+                  "--first-pose" if not isinstance(ds, IcparkDataset) else hint)
     if not inside.any():
         raise InputError(dataset, f"its cameras (e.g. at {np.round(xy[0], 1).tolist()} m) are not over this store's "
-                         f"floor ({g.ni * g.size_m:.0f} x {g.nj * g.size_m:.0f} m)", hint)
+                         f"floor ({g.ni * g.size_m:.0f} x {g.nj * g.size_m:.0f} m)", frame_hint)
+    if not -1.0 <= xyz[0, 2] <= 10.0:  # the floor is z = 0: a camera 50 m up is in another frame
+        raise InputError(dataset, f"its first camera is at z = {xyz[0, 2]:.2f} m, not just above the floor (z = 0)",
+                         frame_hint)
 
 
 def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind: bool = False, cache_mb: float = 512,
                 device: str = "cpu", progress: bool = False, robot: str | None = None, frames: range | None = None,
-                params: Params = Params()) -> dict:
-    """Fuse every frame of an ICPARK-layout dataset into ``store``; returns figures (mask IoU when GT exists), the
-    peak RSS in each quarter of the run and the store's bytes on disk."""
-    ds = IcparkDataset(dataset, camera_height_m=params.dataset.camera_height_m, level=params.dataset.level_camera,
-                       photometric=params.dataset.photometric)
+                params: Params = Params(), bag=None) -> dict:
+    """Fuse every frame of an ICPARK-layout dataset or a ROS recording (read with ``bag``, a
+    :class:`parkingtwin.bags.BagOptions`) into ``store``; returns figures (mask IoU when GT exists), the peak RSS
+    in each quarter of the run and the store's bytes on disk."""
+    ds = open_dataset(dataset, camera_height_m=params.dataset.camera_height_m, level=params.dataset.level_camera,
+                      photometric=params.dataset.photometric, bag=bag)
     check_dataset_store(dataset, ds, store)
-    robot = robot or sequence_id(dataset)  # the frames' identity in the store's logs
+    robot = robot or ds.sequence_id  # the frames' identity in the store's logs
     stats = MaskStats()
     gt_dir = Path(dataset) / "gt" / "mask"
     t0 = time.perf_counter()
@@ -209,6 +216,8 @@ def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind:
               "peak_rss_mb": round(peak_rss_mb(), 1), "peak_rss_mb_by_quarter": [round(q, 1) for q in quarters],
               "store_bytes": store.bytes_on_disk(),
               "params": {k: to_dict(params)[k] for k in ("dataset", "dynamic", "weights", "fusion", "occupancy")}}
+    if hasattr(ds, "report"):  # a recording: its topics and the frames it left out, counted by reason
+        result["recording"] = ds.report()
     store.root.attrs["reconstruct"] = result
     store.attrs["reconstruct"] = result  # the open store's view of its attributes, for an evaluation that follows
     return result

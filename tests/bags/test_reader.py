@@ -1,0 +1,176 @@
+"""ROS recordings written with rosbags' writers from a sim sequence, read back as frames and fused."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from parkingtwin.tiles.store import TileStore
+
+from parkingtwin.bags import BagDataset, BagOptions, Camera
+from parkingtwin.bags.write import write_bag
+from parkingtwin.cli import main
+from parkingtwin.datasets import IcparkDataset
+from parkingtwin.errors import InputError
+from tests.bags.recordings import restamp, rewrite, world_tuple
+
+
+def _states(path):
+    store = TileStore.open(path)
+    return {k: store.load_state(k) for k in store.tiles}
+
+
+def _texels_differing(a, b, tol: float = 1e-4) -> tuple[int, int]:
+    """(texels whose accumulators differ by more than ``tol``, texels observed in ``a``)."""
+    bad = seen = 0
+    for k in a:
+        for part in ("floor", "wall", "ceiling"):
+            x, y = getattr(a[k], part), getattr(b[k], part)
+            if x.numel():
+                bad += int(((x - y).abs() > tol).any(0).sum())
+                seen += int((x[0] > 0).sum())
+    return bad, seen
+
+
+@pytest.mark.parametrize("storage,colour,depth,camera", [("mcap", "png", "32FC1", "zed"),
+                                                         ("sqlite3", "raw", "16UC1", "realsense")])
+def test_bag_fuses_as_its_folder(seq, seq_store, tmp_path, storage, colour, depth, camera):
+    """The same frames as a lossless recording and as a folder give the same accumulators (within 1e-4)."""
+    got = write_bag(seq, tmp_path / "rec", camera=camera, storage=storage, colour=colour, depth=depth,
+                    depth_skew_ms=-6.0)
+    folder, bag = seq_store("folder"), seq_store("bag")
+    assert main(["reconstruct", str(seq), "--store", str(folder), "--json", "--out", str(tmp_path / "a.glb")]) == 0
+    assert main(["reconstruct", got["bag"], "--store", str(bag), "--camera", camera, "--json", "--out",
+                 str(tmp_path / "b.glb"), "--world-from-odom", got["bag"] + ".world_from_odom.txt"]) == 0
+    bad, seen = _texels_differing(_states(folder), _states(bag))
+    # a pose through tf's quaternions differs from the folder's by ~1e-15 m; a pixel that falls exactly on a texel
+    # border may then land on the neighbouring texel (2 of ~100,000 texels in the runs seen): nothing more
+    assert seen > 50_000 and bad <= seen * 1e-4
+    rec = TileStore.open(bag).attrs["reconstruct"]["recording"]
+    assert rec["frames"] == 24 and rec["skipped"] == {} and rec["camera"] == camera
+
+
+def test_ros1_bag_compressed_depth(seq, tmp_path):
+    got = write_bag(seq, tmp_path / "rec.bag", camera="generic", storage="ros1", colour="png", depth="compressedDepth")
+    ds = BagDataset(got["bag"], BagOptions(world_from_odom=world_tuple(got["bag"] + ".world_from_odom.txt")))
+    ref = IcparkDataset(seq)
+    assert len(ds) == len(ref)
+    for i in (0, len(ds) - 1):
+        assert np.abs(ds.pose(i) - ref.pose(i)).max() < 1e-6
+        f, g = ds.frame(i), ref.frame(i)
+        assert np.array_equal(f.rgb, g.rgb)
+        both = (g.depth > 0) & (g.depth < 5) & (f.depth > 0)  # compressedDepth keeps 10 m; inverse-depth steps
+        assert both.mean() > 0.3 * (g.depth > 0).mean()
+        step = g.depth[both] ** 2 / 1100.0  # the plugin's inverse-depth step at depth d: d^2 / A
+        assert (np.abs(f.depth[both] - g.depth[both]) <= step / 2 + 1e-3).all()
+
+
+def test_zed_bag_one_command(zed_bag, seq_store, tmp_path, capsys):
+    """A ZED recording (JPEG colour, 32FC1 depth, odometry, skewed depth stamps) fused with one command."""
+    bag, world = zed_bag
+    store = seq_store()
+    assert main(["reconstruct", str(bag), "--store", str(store), "--camera", "zed", "--world-from-odom", str(world),
+                 "--json", "--out", str(tmp_path / "z.glb")]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["frames"] == 24 and out["frames_skipped"] == 0
+    assert out["recording"]["topics"]["odom"] == "/zed/zed_node/odom"
+    assert (tmp_path / "z.glb").stat().st_size > 10_000
+
+
+def test_odom_frame_not_placed_is_refused(zed_bag, seq_store, capsys):
+    """Poses in the robot's odom frame without the map placement do not land on the floor: exit 2 saying which flag."""
+    bag, _ = zed_bag
+    wrong = ",".join(str(v) for v in np.eye(4).reshape(-1) + np.array([0] * 11 + [50.0] + [0] * 4))
+    assert main(["reconstruct", str(bag), "--store", str(seq_store()), "--camera", "zed", "--world-from-odom", wrong]) == 2
+    err = capsys.readouterr().err
+    assert "--world-from-odom" in err and err.count("\n") == 1
+
+
+def test_first_pose_places_the_recording(zed_bag, seq):
+    bag, _ = zed_bag
+    first = tuple(np.loadtxt(seq / "first_pose_osm.txt").reshape(-1))
+    ds = BagDataset(bag, BagOptions(camera=Camera.ZED, first_pose_world=first))
+    ref = IcparkDataset(seq)
+    assert np.abs(ds.pose(5) - ref.pose(5)).max() < 1e-6
+
+
+def test_bag_info(zed_bag, capsys):
+    bag, _ = zed_bag
+    assert main(["bag-info", str(bag), "--camera", "zed", "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    uses = {t["topic"]: t["use"] for t in info["topics"]}
+    assert uses["/zed/zed_node/rgb/image_rect_color/compressed"] == "colour"
+    assert uses["/zed/zed_node/depth/depth_registered"] == "depth"
+    assert info["frames"] == 24 and info["fixed_frame"] == "odom"
+    rate = next(t["rate_hz"] for t in info["topics"] if t["topic"].endswith("camera_info"))
+    assert abs(rate - 30.0) < 0.5
+
+
+def test_pairing_tolerance(zed_bag, capsys):
+    """Depth 4 ms after the colour pairs at 20 ms; at 2 ms nothing pairs: one error, exit 2."""
+    bag, _ = zed_bag
+    assert len(BagDataset(bag, BagOptions(camera=Camera.ZED, tolerance_ms=20))) == 24
+    assert main(["bag-info", str(bag), "--camera", "zed", "--pair-tolerance-ms", "2", "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["frames"] is None and "within 2 ms" in info["problem"] and "4.0 ms apart" in info["problem"]
+
+
+def test_missing_topic_named(zed_bag, seq_store, capsys):
+    bag, _ = zed_bag
+    assert main(["reconstruct", str(bag), "--store", str(seq_store()), "--depth-topic", "/nope"]) == 2
+    err = capsys.readouterr().err
+    assert "/nope" in err and "/zed/zed_node/depth/depth_registered" in err and "bag-info" in err
+
+
+def test_broken_and_out_of_order_messages_are_counted(zed_bag, tmp_path):
+    """A truncated colour message and a colour stamp that goes back are left out and counted; the rest is read."""
+    bag, world = zed_bag
+    seen = {"n": 0}
+
+    def change(topic, t, raw, msgtype):
+        if topic.endswith("image_rect_color/compressed"):
+            seen["n"] += 1
+            if seen["n"] == 5:
+                return [(t, raw[:40])]  # cut mid-message
+            if seen["n"] == 9:
+                return [(t, restamp(raw, msgtype, t - 10**9))]  # a second back in time
+        return [(t, raw)]
+
+    broken = rewrite(bag, tmp_path / "broken", change)
+    ds = BagDataset(broken, BagOptions(camera=Camera.ZED, world_from_odom=world_tuple(world)))
+    assert len(ds) == 22
+    assert ds.skipped == {"broken colour message": 1, "colour stamp not after the previous one": 1}
+    for i in range(len(ds)):  # every frame that is left decodes
+        assert ds.frame(i).rgb.shape == (ds.K.height, ds.K.width, 3)
+
+
+def test_frames_without_tf_are_counted_and_no_tf_at_all_refused(zed_bag, seq_store, tmp_path, capsys):
+    bag, _ = zed_bag
+    stop = {"t": None}
+
+    def half(topic, t, raw, msgtype):
+        if topic in ("/tf", "/zed/zed_node/odom"):
+            stop["t"] = stop["t"] or t + 11 * 33_333_333
+            return [(t, raw)] if t <= stop["t"] else []
+        return [(t, raw)]
+
+    ds = BagDataset(rewrite(bag, tmp_path / "half", half), BagOptions(camera=Camera.ZED))
+    assert len(ds) == 12 and ds.skipped == {"no transform at the image's stamp": 12}
+
+    def no_motion(topic, t, raw, msgtype):
+        return [] if topic in ("/tf", "/zed/zed_node/odom") else [(t, raw)]
+
+    none = rewrite(bag, tmp_path / "none", no_motion)
+    assert main(["reconstruct", str(none), "--store", str(seq_store()), "--camera", "zed"]) == 2
+    err = capsys.readouterr().err
+    assert "zed_left_camera_frame_optical" in err and "base_link" in err and err.count("\n") == 1
+
+
+def test_not_a_bag(tmp_path, capsys):
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"\x89MCAP0\r\n" + bytes(200))
+    assert main(["bag-info", str(junk)]) == 2
+    assert "not a readable ROS bag" in capsys.readouterr().err
+    with pytest.raises(InputError):
+        BagDataset(tmp_path / "absent.mcap")
