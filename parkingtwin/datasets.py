@@ -22,8 +22,18 @@ from .errors import InputError
 from .imageio import image_fault
 from .photometric import read_photometric
 
-__all__ = ["Frame", "IcparkDataset", "dataset_map", "sequence_id", "TumDataset", "check_pose", "mount_rotation",
-           "wheeled_pose", "open_dataset", "WheeledPoses"]
+__all__ = [
+    "Frame",
+    "IcparkDataset",
+    "TumDataset",
+    "WheeledPoses",
+    "check_pose",
+    "dataset_map",
+    "mount_rotation",
+    "open_dataset",
+    "sequence_id",
+    "wheeled_pose",
+]
 
 
 @dataclass
@@ -307,7 +317,11 @@ def open_dataset(path: str | Path, camera_height_m: float | None = None, level: 
                  photometric: bool = True, bag=None):
     """The frame sequence at ``path``: a ROS recording (``parkingtwin.bags``, read with ``bag``: a BagOptions, or
     the defaults) or an ICPARK-layout folder."""
-    from .bags import BagDataset, BagOptions, is_bag  # rosbags is imported only for a recording
+    from .bags import (  # rosbags is imported only for a recording
+        BagDataset,
+        BagOptions,
+        is_bag,
+    )
 
     if is_bag(path):
         return BagDataset(path, bag or BagOptions(), camera_height_m=camera_height_m, level=level)

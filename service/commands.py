@@ -105,6 +105,65 @@ def cmd_robot(args: argparse.Namespace) -> int:
     return 0
 
 
+def _ros_checks(args: argparse.Namespace) -> None:
+    from .messages import valid_name
+
+    for flag, value in (("--robot", getattr(args, "robot", "r")), ("--site", args.site), ("--floor", args.floor)):
+        if not valid_name(value):
+            raise InputError(flag, f"{value!r} is not 1-64 characters of [A-Za-z0-9._-]")
+    if not 0 <= args.domain_id <= 232:  # ROS 2's domain ids
+        raise InputError("--domain-id", f"{args.domain_id} is not a ROS domain id (0..232)")
+
+
+def cmd_ros_robot(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from parkingtwin.bags.flags import bag_options
+    from .keys import Keys
+    from .ros import RosBridge
+    from .session import config_from_args
+
+    _ros_checks(args)
+    options, stop = bag_options(args), _stop_on_signals()
+    with zenoh.open(config_from_args(args)) as session:
+        bridge = RosBridge(session, Keys(args.site, args.floor), args.robot, options, args.keys, args.domain_id,
+                           args.namespace, args.colour)
+        _print(args, {"event": "ready", "robot": args.robot, "topics": bridge.topics},
+               f"ros-robot {args.robot}: {args.keys} topics {bridge.topics} -> {bridge.keys.frames(args.robot)}")
+        t0 = time.monotonic()
+        try:
+            while not stop.is_set():
+                bridge.step()
+                now = time.monotonic()
+                if args.seconds and now - t0 > args.seconds:
+                    break
+                if args.idle_exit and now - bridge.last_colour > args.idle_exit:
+                    break
+            status = bridge.status()
+        finally:
+            bridge.close()
+    _print(args, {"event": "closed", **status},
+           f"ros-robot {args.robot}: sent {status['sent']} frames; received {status['received']}; dropped "
+           f"{status['dropped'] or 'none'}; rejects {status['rejects'] or 'none'}")
+    return 0
+
+
+def cmd_ros_play(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from .ros_play import play
+    from .session import config_from_args
+
+    _ros_checks(args)
+    speed = None if args.speed == "max" else float(args.speed) if args.speed.replace(".", "", 1).isdigit() else -1
+    if speed is not None and not speed > 0:
+        raise InputError("--speed", f"{args.speed!r} is not a positive factor of the recorded pace, or max")
+    with zenoh.open(config_from_args(args)) as session:
+        got = play(session, args.bag, args.keys, args.domain_id, speed, args.wait, progress=not args.json)
+    _print(args, got, f"played {sum(got['sent'].values())} messages of {args.bag} in {got['seconds']:.1f} s")
+    return 0
+
+
 def cmd_watch(args: argparse.Namespace) -> int:
     import zenoh
     from tqdm import tqdm
@@ -203,6 +262,12 @@ def _floor_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--floor", default="B1", help="floor name in the key space (B1)")
 
 
+def _ros_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--keys", choices=["rmw_zenoh", "bridge"], default="rmw_zenoh",
+                   help="ROS 2 key convention: rmw_zenoh (default) or zenoh-bridge-ros2dds (bridge)")
+    p.add_argument("--domain-id", type=int, default=0, help="ROS_DOMAIN_ID, for rmw_zenoh keys (0)")
+
+
 def add_commands(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("worker", help="fuse the frames robots publish into the tile store; publish tile updates")
     p.add_argument("--store", required=True)
@@ -234,6 +299,30 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     add_zenoh_args(p)
     add_bag_flags(p)
     p.set_defaults(func=cmd_robot)
+
+    p = sub.add_parser("ros-robot", help="a robot's ROS 2 camera topics over zenoh (rmw_zenoh or zenoh-bridge-ros2dds) "
+                                         "published as its ParkingTwin frames")
+    p.add_argument("--robot", required=True, help="robot id ([A-Za-z0-9._-])")
+    _floor_flags(p)
+    _ros_flags(p)
+    p.add_argument("--namespace", help="the camera driver's namespace (default: the preset's, e.g. /zed/zed_node)")
+    p.add_argument("--colour", choices=["jpeg", "png"], default="jpeg", help="colour codec of the frames sent (jpeg)")
+    p.add_argument("--seconds", type=float, help="stop after this long (default: until Ctrl-C)")
+    p.add_argument("--idle-exit", type=float, help="exit after this many seconds without a colour image")
+    p.add_argument("--json", action="store_true", help="one JSON line per event")
+    add_zenoh_args(p)
+    add_bag_flags(p)
+    p.set_defaults(func=cmd_ros_robot)
+
+    p = sub.add_parser("ros-play", help="put a recording's topics on zenoh as a ROS 2 robot's (to try ros-robot)")
+    p.add_argument("bag", help="rosbag2 folder, .mcap, .db3, or ROS 1 .bag")
+    _floor_flags(p)
+    _ros_flags(p)
+    p.add_argument("--speed", default="1", help="factor of the recorded pace, or max (1)")
+    p.add_argument("--wait", type=float, default=30.0, help="seconds to wait for a subscriber (30)")
+    p.add_argument("--json", action="store_true")
+    add_zenoh_args(p)
+    p.set_defaults(func=cmd_ros_play)
 
     p = sub.add_parser("watch", help="keep the newest GLB of every tile in a folder as updates arrive")
     p.add_argument("--out", default="tiles", help="folder (tiles)")

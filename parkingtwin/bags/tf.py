@@ -83,6 +83,15 @@ class TransformBuffer:
             edge.t.append(t)
             edge.q.append(q / n)
 
+    def prune(self, before_ns: int) -> None:
+        """Forget the samples of moving edges older than ``before_ns``, keeping each edge's last two (a live buffer
+        stays bounded)."""
+        for e in self.edges.values():
+            if not e.static and len(e.stamps) > 2:
+                keep = max(0, min(len(e.stamps) - 2, sum(1 for t in e.stamps if t < before_ns)))
+                if keep:
+                    del e.stamps[:keep], e.t[:keep], e.q[:keep]
+
     def frames(self) -> list[str]:
         return sorted(set(self.edges) | {e.parent for e in self.edges.values()})
 

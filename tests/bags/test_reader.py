@@ -174,3 +174,22 @@ def test_not_a_bag(tmp_path, capsys):
     assert "not a readable ROS bag" in capsys.readouterr().err
     with pytest.raises(InputError):
         BagDataset(tmp_path / "absent.mcap")
+
+
+def test_depth_in_another_frame_needs_its_camera(zed_bag, tmp_path):
+    """Depth stamped in another optical frame is registered through tf, which needs the depth camera's CameraInfo:
+    without it, one error naming both frames."""
+    from rosbags.typesys import Stores, get_typestore
+
+    bag, _ = zed_bag
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+
+    def other_frame(topic, t, raw, msgtype):
+        if topic.endswith("depth_registered"):
+            msg = ts.deserialize_cdr(raw, msgtype)
+            msg.header.frame_id = "zed_right_camera_frame_optical"
+            return [(t, bytes(ts.serialize_cdr(msg, msgtype)))]
+        return [(t, raw)]
+
+    with pytest.raises(InputError, match="zed_right_camera_frame_optical.*zed_left_camera_frame_optical.*CameraInfo"):
+        BagDataset(rewrite(bag, tmp_path / "right", other_frame), BagOptions(camera=Camera.ZED))

@@ -1,0 +1,103 @@
+"""A robot's ROS 2 topics on zenoh (rmw_zenoh and zenoh-bridge-ros2dds keys, CDR payloads) into the worker."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from parkingtwin.service.keys import Keys
+from parkingtwin.service.ros import KeyStyle, RosBridge, ros_key, type_from_key
+from svc_helpers import finish, start, wait_ready, worker_in_process
+
+from parkingtwin.bags.dataset import BagOptions
+from parkingtwin.bags.topics import Camera
+from parkingtwin.bags.write import write_bag
+
+
+@pytest.fixture(scope="module")
+def zed_bag(tiny_ds, tmp_path_factory):
+    got = write_bag(tiny_ds, tmp_path_factory.mktemp("ros") / "zed", camera="zed", storage="mcap", colour="jpeg",
+                    depth="32FC1", depth_skew_ms=3.0)
+    return got["bag"], got["bag"] + ".world_from_odom.txt"
+
+
+def test_key_conventions():
+    k = ros_key(KeyStyle.RMW_ZENOH, "/zed/zed_node/odom", "nav_msgs/msg/Odometry", 7, "RIHS01_ab")
+    assert k == "7/zed/zed_node/odom/nav_msgs::msg::dds_::Odometry_/RIHS01_ab"
+    assert type_from_key(k) == "nav_msgs/msg/Odometry"
+    assert ros_key(KeyStyle.BRIDGE, "/tf") == "tf" and type_from_key("tf") is None
+
+
+@pytest.mark.parametrize("keys", ["rmw_zenoh", "bridge"])
+def test_live_topics_fuse_every_frame(zed_bag, tiny_store, keys):
+    """ros-play puts the bag's topics on zenoh as the robot's; ros-robot pairs and poses them; the worker fuses all."""
+    bag, world = zed_bag
+    with worker_in_process(tiny_store(), status_every_s=0.2) as (worker, _, ep):
+        robot = start("ros-robot", "--robot", "r1", "--camera", "zed", "--keys", keys, "--world-from-odom", world,
+                      "--idle-exit", "3", "--json", "--connect", ep)
+        try:
+            wait_ready(robot)
+            player = start("ros-play", bag, "--keys", keys, "--speed", "1", "--json", "--connect", ep)
+            played = finish(player)[-1]
+            closed = finish(robot, 60)[-1]
+        finally:
+            robot.kill()
+        assert played["sent"]["/zed/zed_node/rgb/image_rect_color/compressed"] == 30
+        assert closed["sent"] == 30 and closed["rejects"] == {}
+        assert closed["dropped"] == {}, closed["dropped"]  # every depth image was used (30 > the 30 held)
+        end = time.monotonic() + 30
+        while worker.stats.fused < 30 and time.monotonic() < end:
+            time.sleep(0.1)
+        assert worker.stats.fused == 30 and sum(worker.stats.rejects.values()) == 0
+
+
+def test_hostile_and_unposed_messages_are_counted(tiny_store, tmp_path):
+    """Garbage on the colour topic is a counted reject; an image that never gets a transform is a counted drop; the
+    bridge goes on."""
+    import zenoh
+    from parkingtwin.service.session import free_port, zenoh_config
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    with zenoh.open(zenoh_config("peer", listen=[ep])) as a, zenoh.open(zenoh_config("peer", [ep])) as b:
+        bridge = RosBridge(a, Keys("demo", "B1"), "r1", BagOptions(camera=Camera.ZED), KeyStyle.BRIDGE)
+        bridge.pairer.tf_wait_s = 0.2
+        time.sleep(0.5)
+        b.put("zed/zed_node/rgb/image_rect_color/compressed", b"\x00\x01\x00\x00garbage")
+        from parkingtwin.bags.write import RosMessages
+
+        m = RosMessages(ros1=False)
+        img = m.compressed(5 * 10**9, "cam", "jpeg", np.zeros(10, np.uint8).tobytes())
+        b.put("zed/zed_node/rgb/image_rect_color/compressed", m.serialize(img, "sensor_msgs/msg/CompressedImage"))
+        dep = m.image(5 * 10**9, "cam", np.zeros((2, 2), np.float32), "32FC1")
+        b.put("zed/zed_node/depth/depth_registered", m.serialize(dep, "sensor_msgs/msg/Image"))
+        end = time.monotonic() + 5
+        while time.monotonic() < end and not bridge.pairer.dropped:
+            bridge.step(0.1)
+        status = bridge.status()
+        bridge.close()
+        assert sum(status["rejects"].values()) == 1 and status["sent"] == 0
+        assert status["dropped"] == {"no transform at the image's stamp": 1}
+
+
+def test_pairer_releases_in_order_and_keeps_nothing_used():
+    """Colour and depth a few ms apart, tf a frame behind: every pair goes once, in order, and nothing used is
+    counted as dropped however long the stream (more than the 30 images held)."""
+    from parkingtwin.service.ros import LivePairer
+
+    from parkingtwin.bags.dataset import BagOptions
+
+    p = LivePairer(BagOptions(camera=Camera.ZED))
+    p.camera = object()  # only needed to be set; poses come from tf
+    q = np.array([0.0, 0.0, 0.0, 1.0])
+    out = []
+    for k in range(100):
+        t = k * 33_333_333
+        p.add_image("colour", t, "cam", f"c{k}")
+        p.add_image("depth", t + 3_000_000, "cam", f"d{k}")
+        if k:
+            p.tf.add("odom", "cam", t - 33_333_333, (0.1 * k, 0, 1.5), q)
+        out += p.ready()
+    assert [c for _, c, _, _ in out] == [f"c{k}" for k in range(99)]
+    assert [d for _, _, d, _ in out] == [f"d{k}" for k in range(99)]
+    assert p.dropped == {}
