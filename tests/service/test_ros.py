@@ -101,3 +101,16 @@ def test_pairer_releases_in_order_and_keeps_nothing_used():
     assert [c for _, c, _, _ in out] == [f"c{k}" for k in range(99)]
     assert [d for _, _, d, _ in out] == [f"d{k}" for k in range(99)]
     assert p.dropped == {}
+
+
+def test_robot_replays_a_recording(zed_bag, tiny_store):
+    """`parkingtwin robot BAG` publishes a recording's frames as it does a folder's: every one fused."""
+    bag, world = zed_bag
+    with worker_in_process(tiny_store(), status_every_s=0.2) as (worker, _, ep):
+        sent = finish(start("robot", bag, "--robot", "r2", "--camera", "zed", "--world-from-odom", world, "--rate",
+                            "max", "--json", "--connect", ep))[-1]
+        assert sent["frames_sent"] == 30
+        end = time.monotonic() + 30
+        while worker.stats.fused < 30 and time.monotonic() < end:
+            time.sleep(0.1)
+        assert worker.stats.fused == 30
