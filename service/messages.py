@@ -69,6 +69,8 @@ class FrameMessage:
     K: Intrinsics
     rgb: np.ndarray
     depth: np.ndarray
+    map_sha256: str | None = None  # the map the frame was recorded on, where the robot knows it
+    map_level: str | None = None
 
 
 def pack(obj: dict[str, Any]) -> bytes:
@@ -113,8 +115,11 @@ def _name(obj: dict, name: str, source: str) -> str:
 
 def encode_frame(site: str, floor: str, robot: str, seq: int, T_wc: np.ndarray, K: Intrinsics, rgb: np.ndarray,
                  depth_units: np.ndarray, depth_scale: float = 1000.0, stamp_ns: int | None = None,
-                 colour_codec: str = "jpeg", jpeg_quality: int = 90) -> bytes:
-    """One frame message. rgb: (H, W, 3) uint8 sRGB; depth_units: (H, W) uint16, metres = value / depth_scale."""
+                 colour_codec: str = "jpeg", jpeg_quality: int = 90, map_sha256: str | None = None,
+                 map_level: str | None = None) -> bytes:
+    """One frame message. rgb: (H, W, 3) uint8 sRGB; depth_units: (H, W) uint16, metres = value / depth_scale.
+    ``map_sha256`` and ``map_level``: the map and level the frame was recorded on (optional; a worker whose store
+    holds another refuses the frame as ``wrong_map``)."""
     if colour_codec == "jpeg":
         ok, col = cv2.imencode(".jpg", rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
     elif colour_codec == "png":
@@ -127,7 +132,20 @@ def encode_frame(site: str, floor: str, robot: str, seq: int, T_wc: np.ndarray, 
         "stamp_ns": int(time.time_ns() if stamp_ns is None else stamp_ns),
         "T_wc": [float(x) for x in np.asarray(T_wc, np.float64).reshape(16)],
         "K": [float(K.fx), float(K.fy), float(K.cx), float(K.cy)], "width": int(K.width), "height": int(K.height),
-        "colour": col.tobytes(), "depth": _BLOSC.encode(d), "depth_codec": "blosc", "depth_scale": float(depth_scale)})
+        "colour": col.tobytes(), "depth": _BLOSC.encode(d), "depth_codec": "blosc", "depth_scale": float(depth_scale),
+        **({"map_sha256": map_sha256} if map_sha256 else {}),
+        **({"map_level": str(map_level)} if map_level is not None else {})})
+
+
+def _map_identity(obj: dict, source: str) -> tuple[str | None, str | None]:
+    """The optional ``map_sha256`` (64 hex digits) and ``map_level`` (at most 64 characters) of a frame."""
+    sha = _field(obj, "map_sha256", str, source) if "map_sha256" in obj else None
+    level = _field(obj, "map_level", str, source) if "map_level" in obj else None
+    if sha is not None and (len(sha) != 64 or any(ch not in "0123456789abcdef" for ch in sha)):
+        raise Rejected("bad_type", source, "map_sha256 must be 64 lower-case hex digits")
+    if level is not None and not 0 < len(level) <= 64:
+        raise Rejected("bad_type", source, "map_level must be 1-64 characters")
+    return sha, level
 
 
 def _image_size(data: bytes, source: str, what: str) -> tuple[int, int, str]:
@@ -203,7 +221,8 @@ def decode_frame(data: bytes, limits: FrameLimits = FrameLimits(), source: str =
     else:
         raise Rejected("bad_depth", source, f"unknown depth codec {codec[:20]!r} (blosc or png)")
     return FrameMessage(site, floor, robot, seq, stamp, T_wc, Intrinsics(fx, fy, cx, cy, W, H),
-                        np.ascontiguousarray(bgr[:, :, ::-1]), d.astype(np.float32) / np.float32(scale))
+                        np.ascontiguousarray(bgr[:, :, ::-1]), d.astype(np.float32) / np.float32(scale),
+                        *_map_identity(obj, source))
 
 
 def encode_tile(site: str, floor: str, tile: str, version: int, frames: int, bounds: tuple[float, float, float, float],

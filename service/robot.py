@@ -5,15 +5,16 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+import msgpack
 import zenoh
 from tqdm import tqdm
 
-from parkingtwin.datasets import open_dataset
+from parkingtwin.datasets import dataset_map, open_dataset
 from parkingtwin.errors import InputError
 from .keys import Keys
 from .messages import encode_frame
 
-__all__ = ["replay", "wait_for_worker"]
+__all__ = ["replay", "wait_for_worker", "check_worker_map"]
 
 
 def wait_for_worker(publisher: zenoh.Publisher, timeout_s: float) -> bool:
@@ -24,6 +25,29 @@ def wait_for_worker(publisher: zenoh.Publisher, timeout_s: float) -> bool:
             return True
         time.sleep(0.05)
     return False
+
+
+def check_worker_map(session: zenoh.Session, keys: Keys, dataset: str | Path, timeout_s: float = 5.0) -> dict | None:
+    """The dataset's map record (``map.json``), checked against the map every worker of the floor holds (its
+    manifest); InputError on a mismatch, before a frame is sent. None when the dataset has no record."""
+    record = dataset_map(dataset) if Path(dataset).is_dir() else None
+    if record is None:
+        return None
+    for reply in session.get(keys.manifest, timeout=timeout_s):
+        if reply.ok is None:
+            continue
+        try:
+            held = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False).get("map") or {}
+        except (ValueError, AttributeError, msgpack.UnpackException):
+            continue
+        if record.get("sha256") and held.get("sha256") and record["sha256"] != held["sha256"]:
+            raise InputError(dataset, f"was recorded on {record['map']} ({record['sha256'][:12]}); the worker's store "
+                             f"holds another map ({held.get('source')}, {held['sha256'][:12]})",
+                             "send it to a worker of this lot, or build the worker's store from the dataset's map")
+        if record.get("level") is not None and held.get("level") is not None and str(record["level"]) != str(held["level"]):
+            raise InputError(dataset, f"was recorded on level {record['level']}; the worker's store holds level "
+                             f"{held['level']}", "give the worker a store of the dataset's level")
+    return record
 
 
 def replay(session: zenoh.Session, dataset: str | Path, keys: Keys, robot: str, rate: float | None = 30.0,
@@ -50,6 +74,7 @@ def replay(session: zenoh.Session, dataset: str | Path, keys: Keys, robot: str, 
         if not wait_for_worker(pub, wait_s):
             raise InputError(keys.frames(robot), f"no worker subscribed within {wait_s:.0f} s",
                              "start `parkingtwin worker` and give the robot its --connect endpoint")
+        record = check_worker_map(session, keys, dataset) or {}
         t0 = time.perf_counter()
         encode_s, sent, nbytes = 0.0, 0, 0
         for n, (seq, i) in enumerate(tqdm(todo, desc=f"robot {robot}", unit="frame", disable=not progress)):
@@ -60,7 +85,8 @@ def replay(session: zenoh.Session, dataset: str | Path, keys: Keys, robot: str, 
             t = time.perf_counter()
             # the colour as the camera's driver would send it: at the reference exposure where the dataset says how
             msg = encode_frame(keys.site, keys.floor, robot, seq, ds.pose(i), ds.K, ds.colour(i), ds.raw_depth(i),
-                               ds.depth_scale, colour_codec=colour_codec)
+                               ds.depth_scale, colour_codec=colour_codec, map_sha256=record.get("sha256"),
+                               map_level=record.get("level"))
             encode_s += time.perf_counter() - t
             pub.put(msg)
             sent += 1

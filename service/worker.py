@@ -196,7 +196,8 @@ class Worker:
             tiles = {k: dict(e) for k, e in self.manifest.items()}
         return {"schema": MANIFEST_SCHEMA, "site": self.keys.site, "floor": self.keys.floor, "worker": self.name,
                 "grid": {"size_m": g.size_m, "ni": g.ni, "nj": g.nj},
-                "world_from_map": self.store.attrs.get("world_from_map"), "tiles": tiles, "stamp_ns": time.time_ns()}
+                "world_from_map": self.store.attrs.get("world_from_map"), "tiles": tiles, "stamp_ns": time.time_ns(),
+                "map": {k: self.store.attrs.get("map", {}).get(k) for k in ("sha256", "level", "source")}}
 
     def status_message(self) -> dict:
         b = self.baker
@@ -247,6 +248,13 @@ class Worker:
             raise Rejected("robot_mismatch", key, f"frame of robot {msg.robot!r} published on another robot's key")
         if self.allowed is not None and msg.robot not in self.allowed:
             raise Rejected("unknown_robot", key, f"robot {msg.robot!r} is not in this worker's --robots")
+        built = self.store.attrs.get("map", {})
+        if msg.map_sha256 and built.get("sha256") and msg.map_sha256 != built["sha256"]:
+            raise Rejected("wrong_map", key, f"frame was recorded on map {msg.map_sha256[:12]}, this store holds "
+                           f"{built['sha256'][:12]} ({built.get('source')})")
+        if msg.map_level is not None and built.get("level") is not None and msg.map_level != str(built["level"]):
+            raise Rejected("wrong_map", key, f"frame was recorded on level {msg.map_level}, this store holds level "
+                           f"{built['level']}")
         c = msg.T_wc[:3, 3]
         if (c < self.extent[0]).any() or (c > self.extent[1]).any():
             raise Rejected("pose_outside_map", key, f"camera at {np.round(c, 2).tolist()} m is outside the floor's tiles")

@@ -144,7 +144,7 @@ def settle(worker: Worker, received: int, timeout_s: float = 30) -> None:
 def good(ds: IcparkDataset, i: int, robot: str = "r1", **kw) -> bytes:
     f = ds.frame(i)
     return encode_frame(kw.pop("site", "demo"), kw.pop("floor", "B1"), robot, kw.pop("seq", i), kw.pop("T", f.T_wc), ds.K,
-                        f.rgb, (f.depth * 1000).astype(np.uint16), colour_codec="png")
+                        f.rgb, (f.depth * 1000).astype(np.uint16), colour_codec="png", **kw)
 
 
 def test_hostile_messages_are_counted_and_the_worker_keeps_serving(live):
@@ -159,6 +159,9 @@ def test_hostile_messages_are_counted_and_the_worker_keeps_serving(live):
         ("frames/r1", good(ds, 3, floor="B2"), "wrong_floor"), ("frames/r2", good(ds, 4), "robot_mismatch"),
         ("frames/r1", pack({**msgpack.unpackb(good(ds, 5)), "schema": "parkingtwin.frame/2"}), "schema"),
         ("frames/r1", pack({**msgpack.unpackb(good(ds, 6)), "width": 4000, "height": 4000}), "oversize"),
+        ("frames/r1", good(ds, 7, map_sha256="0" * 64), "wrong_map"),  # recorded on another map
+        ("frames/r1", good(ds, 8, map_level="2"), "wrong_map"),  # or on another level of it
+        ("frames/r1", good(ds, 9, map_sha256="not-a-hash"), "bad_type"),
     ]
     before = dict(worker.stats.rejects)
     r0 = worker.stats.received
@@ -281,3 +284,14 @@ def test_forged_tile_updates_are_refused_by_watchers(live, tmp_path):
     assert w.tiles[key]["version"] == real["version"] and (tmp_path / "tiles" / f"{key}.glb").exists()
     assert w.rejects == r0 + 2
     w.close()
+
+
+def test_robot_refuses_a_worker_of_another_map(tiny_ds, fresh_store):
+    """A dataset recorded on one lot is not sent to a worker whose store holds another (its manifest says which)."""
+    store = fresh_store("london")
+    with worker_in_process(store.path, status_every_s=0.2) as (worker, _, ep):
+        proc = start("robot", str(tiny_ds), "--robot", "r1", "--rate", "max", "--connect", ep)
+        _, err = proc.communicate(timeout=90)
+        assert proc.returncode == 2, err[-2000:]
+        assert "another map" in err and err.strip().count("\n") == 0
+        assert worker.stats.received == 0
