@@ -308,8 +308,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     if not 1 <= args.robots <= 64:
         raise InputError("--robots", f"{args.robots} robots: the demo runs 1 to 64")
-    if not (math.isfinite(args.rate) and args.rate > 0):
-        raise InputError("--rate", f"{args.rate!r} is not a positive number of frames per second")
+    if not (math.isfinite(args.rate) and 0.1 <= args.rate <= 1000):
+        raise InputError("--rate", f"{args.rate!r} is not a number of frames per second from 0.1 to 1000")
+    if not 0 <= args.port <= 65535:
+        raise InputError("--port", f"{args.port} is not a TCP port (0 for any free one)")
+    for flag, value in (("--width", args.width), ("--height", args.height)):
+        if not 16 <= value <= 8192:
+            raise InputError(flag, f"{value} pixels is outside 16..8192")
     if args.frames is not None and args.frames < 2 * args.robots:
         raise InputError("--frames", f"{args.frames} frames for {args.robots} robots: at least 2 per robot")
     dash: dict = {}

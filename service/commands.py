@@ -81,8 +81,12 @@ def cmd_robot(args: argparse.Namespace) -> int:
         rate = None if args.rate == "max" else float(args.rate)
     except ValueError:
         rate = -1.0
-    if rate is not None and not (math.isfinite(rate) and rate > 0):
-        raise InputError("--rate", f"{args.rate!r} is not a positive number of frames per second, or max")
+    if rate is not None and not (math.isfinite(rate) and 0.001 <= rate <= 10_000):
+        raise InputError("--rate", f"{args.rate!r} is not a number of frames per second from 0.001 to 10000, or max")
+    if not 1 <= args.loops <= 10**6:
+        raise InputError("--loops", f"{args.loops} is not a number of replays from 1 to 1000000")
+    if not (math.isfinite(args.wait) and 0 < args.wait <= 86_400):
+        raise InputError("--wait", f"{args.wait!r} is not a number of seconds above 0 and at most a day")
     frames = None
     if args.frames:
         try:
@@ -192,8 +196,9 @@ def cmd_assemble(args: argparse.Namespace) -> int:
     from parkingtwin.tiles.build import export_store
     from parkingtwin.tiles.store import TileStore
 
-    if args.every is not None and not (math.isfinite(args.every) and args.every > 0):
-        raise InputError("--every", f"{args.every!r} is not a positive number of minutes", "e.g. --every 10")
+    if args.every is not None and not (math.isfinite(args.every) and 0 < args.every <= 7 * 24 * 60):
+        raise InputError("--every", f"{args.every!r} is not a number of minutes above 0 and at most a week (10080)",
+                         "e.g. --every 10")
     if Path(args.out).suffix.lower() not in (".glb", ".ply"):
         raise InputError(args.out, "unknown export format", "use a .glb or .ply file name")
     stop = _stop_on_signals()

@@ -11,10 +11,11 @@ from tqdm import tqdm
 
 from parkingtwin.datasets import dataset_map, open_dataset
 from parkingtwin.errors import InputError
+
 from .keys import Keys
 from .messages import encode_frame
 
-__all__ = ["replay", "wait_for_worker", "check_worker_map"]
+__all__ = ["check_worker_map", "replay", "wait_for_worker"]
 
 
 def wait_for_worker(publisher: zenoh.Publisher, timeout_s: float) -> bool:

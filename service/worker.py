@@ -22,6 +22,7 @@ import torch
 import zenoh
 
 from parkingtwin.params import Params, to_dict
+from parkingtwin.tiles.build import prior_tile_glb
 from parkingtwin.tiles.cache import TileCache
 from parkingtwin.tiles.committer import Committer, StoreError, error_record
 from parkingtwin.tiles.grid import TileId, parse_tile_key, tile_key
@@ -98,6 +99,8 @@ class Worker:
         self.robots: dict[str, dict] = {}
         self.started = time.time()
         self.rate: deque[tuple[float, int]] = deque(maxlen=32)
+        self._priors: dict[str, bytes] = {}  # tile -> its map prior GLB (static)
+        self._prior_lock = threading.Lock()
         g = store.grid
         H = store.attrs["params"]["geometry"]["storey_height_m"]
         m = sp.map_margin_m
@@ -141,22 +144,31 @@ class Worker:
                     r["dropped"] = r.get("dropped", 0) + 1
 
     def _on_tile_query(self, query: zenoh.Query) -> None:
+        """Each asked tile's newest bake, or its map prior (version 0, no frames) while no frame has reached it, so
+        that a late joiner sees the whole floor; an error reply for a tile that does not exist."""
         asked = zenoh.KeyExpr(str(query.key_expr))
         with self.lock:
-            baked = [k for k, e in self.manifest.items() if e["baked"]]
-        hits = [k for k in baked if asked.intersects(zenoh.KeyExpr(self.keys.tile(k)))]
+            known = {k: e["baked"] for k, e in self.manifest.items()}
+        hits = [k for k in known if asked.intersects(zenoh.KeyExpr(self.keys.tile(k)))]
         if not hits and "*" not in str(asked):
             query.reply_err(pack({"error": "not_found", "tile": str(asked).rsplit("/", 1)[-1],
-                                  "detail": "no such tile, or not baked yet"}))
+                                  "detail": "no such tile on this floor"}))
             return
         for k in hits:
-            got = self._read_baked(parse_tile_key(k))
-            if got is not None:
-                version, glb = got
-                with self.lock:
-                    e = self.manifest[k]
-                query.reply(self.keys.tile(k), encode_tile(self.keys.site, self.keys.floor, k, version, e["frames"],
-                                                            e["bounds"], glb, worker=self.name))
+            got = self._read_baked(parse_tile_key(k)) if known[k] else None
+            version, glb = got if got is not None else (0, self._prior(k))
+            with self.lock:
+                e = self.manifest[k]
+            query.reply(self.keys.tile(k), encode_tile(self.keys.site, self.keys.floor, k, version,
+                                                       e["frames"] if version else 0, e["bounds"], glb,
+                                                       worker=self.name))
+
+    def _prior(self, key: str) -> bytes:
+        """The tile's map prior GLB, made once (about 40 ms and 18 KB a tile on ICPARK)."""
+        with self._prior_lock:
+            if key not in self._priors:
+                self._priors[key] = prior_tile_glb(self.store, parse_tile_key(key))
+            return self._priors[key]
 
     def _read_baked(self, tile: TileId, retries: int = 3) -> tuple[int, bytes] | None:
         for _ in range(retries):  # the fuse thread may replace the bake between reading its version and its bytes

@@ -25,7 +25,7 @@ def test_demo_runs_the_live_service(tmp_path):
 
 @pytest.mark.parametrize("flags, fragment", [
     (["--robots", "0"], "--robots: 0 robots"), (["--robots", "50"], "--robots: 50 robots for the dataset's 40 frames"),
-    (["--rate", "nan"], "--rate: nan is not a positive number"), (["--frames", "1"], "--frames: 1 frames"),
+    (["--rate", "nan"], "--rate: nan is not a number of frames per second from 0.1"), (["--frames", "1"], "--frames: 1 frames"),
 ])
 def test_demo_flags_end_with_one_line(tmp_path, flags, fragment):
     r = subprocess.run([sys.executable, "-m", "parkingtwin.cli", "demo", "--preset", "tiny", "--out", str(tmp_path),

@@ -16,11 +16,12 @@ from parkingtwin.geometry.paint import plan_texture
 from parkingtwin.osm import FloorPlan, read_floorplan
 from parkingtwin.osm.align import dominant_angle, edge_segments
 from parkingtwin.params import Params
-from .export import tile_scene, write_glb, write_ply, write_tileset
+from .export import scene_glb, tile_scene, write_glb, write_ply, write_tileset
 from .grid import TileGrid, tile_key
 from .store import TileStore
 
-__all__ = ["build_geometry", "assemble", "export_store", "export_tileset", "bake_store", "draw_preview", "mesh_quality"]
+__all__ = ["build_geometry", "assemble", "export_store", "export_tileset", "bake_store", "draw_preview", "mesh_quality",
+           "prior_tile_glb"]
 
 
 def build_geometry(map_path: str | Path, out: str | Path, params: Params, progress: bool = False) -> tuple[TileStore, dict, FloorPlan]:
@@ -98,10 +99,18 @@ def _tile_parts(store: TileStore, tile, texel_m: float | None, mode: str) -> lis
 
     if store.state_info(tile):
         return baked_scene(store, bake_tile(store, tile, store.load_state(tile), mode=mode))
-    spaces, marks = store.plan_geometry()
+    spaces, marks = store.plan_geometry()  # the map's drawing (prior_tile_glb's, at the export's texel)
     texel = texel_m or store.attrs["params"]["geometry"]["floor_texel_m"]
     return tile_scene(store.mesh(tile), store.grid.bounds(tile), plan_texture(spaces, marks, store.grid.bounds(tile), texel),
                       name=tile_key(tile))
+
+
+def prior_tile_glb(store: TileStore, tile) -> bytes:
+    """One tile as the map draws it (no fused colour): what a viewer shows for a tile no frame has reached yet."""
+    spaces, marks = store.plan_geometry()
+    texel = store.attrs["params"]["geometry"]["floor_texel_m"]
+    return scene_glb(tile_scene(store.mesh(tile), store.grid.bounds(tile),
+                                plan_texture(spaces, marks, store.grid.bounds(tile), texel), name=tile_key(tile)))
 
 
 def export_store(store: TileStore, out: str | Path, texel_m: float | None = None, mode: str = "C",

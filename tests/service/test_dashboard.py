@@ -3,6 +3,7 @@ and the page in a real headless Chromium (Debian's, driven by Playwright)."""
 
 from __future__ import annotations
 
+import io
 import json
 import shutil
 import socket
@@ -13,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import trimesh
 import zenoh
 
 from parkingtwin.datasets import IcparkDataset
@@ -77,7 +79,9 @@ def test_gateway_serves_tiles_and_clear_404s(service):
     url, worker, _ = service
     code, body, _ = get(url + "api/manifest")
     m = json.loads(body)
-    assert code == 200 and set(m["live"]) == set(baked(worker)) and m["grid"]["size_m"] == 16.0
+    # every tile: the baked ones and the map's prior of those no frame reached (version 0)
+    assert code == 200 and set(m["live"]) == set(worker.manifest) and m["grid"]["size_m"] == 16.0
+    assert {k for k, e in m["tiles"].items() if e.get("baked")} == set(baked(worker))
     key = sorted(baked(worker))[0]
     code, body, ctype = get(url + f"api/tiles/{key}.glb")
     assert code == 200 and body[:4] == b"glTF" and ctype == "model/gltf-binary"
@@ -88,6 +92,8 @@ def test_gateway_serves_tiles_and_clear_404s(service):
         assert code == 404 and ctype == "application/json" and "error" in json.loads(body), missing
     code, body, _ = get(url + "api/floor.glb")
     assert code == 200 and body[:4] == b"glTF"
+    faces = sum(len(g.faces) for g in trimesh.load(io.BytesIO(body), file_type="glb").geometry.values())
+    assert faces == sum(len(worker.store.mesh(t).faces) for t in worker.store.tiles)  # the whole floor
     code, body, _ = get(url + "api/occupancy")
     assert code == 200 and json.loads(body)["kind"] == "snapshot"
 

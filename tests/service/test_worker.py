@@ -60,7 +60,8 @@ def test_three_robots_give_the_offline_twin(tiny_ds, tiny_store, tmp_path):
     assert_same_twin(a, offline(tiny_ds, ref))
     # the watcher holds the newest bake of every fused tile
     baked = {f"{t[0]}_{t[1]}": a.baked_version(t) for t in a.tiles if a.baked_version(t)}
-    assert {k: v["version"] for k, v in watcher.tiles.items()} == baked
+    assert {k: v["version"] for k, v in watcher.tiles.items() if v["version"]} == baked
+    assert len(watcher.tiles) == len(a.tiles)  # and the map's prior of the others (version 0)
     for k in baked:
         assert (tmp_path / "watch" / f"{k}.glb").read_bytes()[:4] == b"glTF"
 
@@ -213,9 +214,10 @@ def test_late_joiner_queries_tiles_and_manifest(live):
     tiles = {decode_tile(r.payload.to_bytes())["tile"]: decode_tile(r.payload.to_bytes()) for r in replies}
     manifest = msgpack.unpackb([r.ok for r in cs.get(KEYS.manifest, timeout=5) if r.ok][0].payload.to_bytes())
     baked = {k for k, e in manifest["tiles"].items() if e["baked"]}
-    assert baked and set(tiles) == baked
+    assert baked and set(tiles) == set(manifest["tiles"])  # every tile: the baked ones and the map's prior of the rest
     for k, u in tiles.items():
-        assert u["version"] == manifest["tiles"][k]["baked"] and u["glb"][:4] == b"glTF"
+        assert u["version"] == (manifest["tiles"][k]["baked"] or 0) and u["glb"][:4] == b"glTF"
+        assert (u["frames"] > 0) == (k in baked)
     missing = list(cs.get(KEYS.tile("99_99"), timeout=5))
     assert missing and missing[0].err is not None
     assert msgpack.unpackb(missing[0].err.payload.to_bytes())["error"] == "not_found"
@@ -251,7 +253,7 @@ def test_reset_publishes_a_tombstone_and_the_watcher_drops_the_tile(live, tmp_pa
     (["--robot", "r1", "--site", "a/b"], "--site: 'a/b' is not"),
     (["--robot", "r1", "--frames", "30:10"], "--frames: '30:10' is empty or negative"),
     (["--robot", "r1", "--frames", "50:60"], "--frames: 50:60 reaches past the dataset's 30 frames"),
-    (["--robot", "r1", "--rate", "-3"], "--rate: '-3' is not a positive number"),
+    (["--robot", "r1", "--rate", "-3"], "--rate: '-3' is not a number of frames per second from 0.001"),
 ])
 def test_robot_flags_are_checked(tiny_ds, capsys, flags, fragment):
     from parkingtwin.cli import main

@@ -176,4 +176,4 @@ def test_assemble_every_must_be_positive(fresh_store, tmp_path, capsys):
     for flag in ("--every=-1", "--every=0", "--every=nan"):
         assert main(["assemble", str(store.path), "--out", str(tmp_path / "f.glb"), flag]) == 2
         err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and "--every" in err[0] and "positive number of minutes" in err[0], err
+        assert len(err) == 1 and "--every" in err[0] and "is not a number of minutes above 0" in err[0], err
