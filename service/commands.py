@@ -9,6 +9,7 @@ import argparse
 import json
 import math
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -57,7 +58,11 @@ def cmd_worker(args: argparse.Namespace) -> int:
                           "tiles_resumed": resumed},
                    f"worker {args.name} serving {worker.keys.base}: {len(worker.manifest)} tiles, {resumed} resumed "
                    f"from the store; frames on {worker.keys.frames()}")
-            worker.run(stop, args.idle_exit)
+            try:
+                worker.run(stop, args.idle_exit)
+            except RuntimeError as exc:  # a part of the worker died: it says which, and exits non-zero
+                print(f"parkingtwin: error: worker {args.name}: {exc}", file=sys.stderr, flush=True)
+                return 1
         _print(args, {"event": "closed", **worker.status_message()},
                f"worker {args.name} closed: {worker.stats.fused} frames fused, drops {dict(worker.stats.drops)}, "
                f"rejects {dict(worker.stats.rejects)}")
@@ -180,13 +185,19 @@ def cmd_watch(args: argparse.Namespace) -> int:
     end = time.monotonic() + args.seconds if args.seconds else None
     with zenoh.open(config_from_args(args)) as session:
         w = Watcher(session, Keys(args.site, args.floor), args.out).start()
-        with tqdm(desc="tiles", unit="update", disable=args.json) as bar:
-            while not stop.is_set() and (end is None or time.monotonic() < end):
-                done = w.poll(0.5)
-                bar.update(len(done))
-                if done:
-                    bar.set_postfix_str(" ".join(f"{t}@v{v}" for t, v in done[-4:]))
-        w.close()
+        try:
+            with tqdm(desc="tiles", unit="update", disable=args.json) as bar:
+                while not stop.is_set() and (end is None or time.monotonic() < end):
+                    done = w.poll(0.5)
+                    bar.update(len(done))
+                    if done:
+                        bar.set_postfix_str(" ".join(f"{t}@v{v}" for t, v in done[-4:]))
+        except OSError as exc:  # the folder went away or filled up: the watcher cannot do its one job
+            print(f"parkingtwin: error: watch: cannot write into {args.out} ({exc.strerror or exc}); "
+                  f"{len(w.tiles)} tiles were written", file=sys.stderr, flush=True)
+            return 1
+        finally:
+            w.close()
     _print(args, {"tiles": len(w.tiles), "updates": w.updates, "rejects": w.rejects, "out": str(args.out)},
            f"{len(w.tiles)} tiles in {args.out} ({w.updates} updates)")
     return 0
@@ -202,10 +213,19 @@ def cmd_assemble(args: argparse.Namespace) -> int:
     if Path(args.out).suffix.lower() not in (".glb", ".ply"):
         raise InputError(args.out, "unknown export format", "use a .glb or .ply file name")
     stop = _stop_on_signals()
+    rounds = 0
     while True:
         t0 = time.perf_counter()
-        store = TileStore.open(args.store)  # reopened each round: the live worker commits new versions meanwhile
-        r = export_store(store, args.out, mode=args.mode_colour, progress=not args.json)
+        try:  # reopened each round: the live worker commits new versions meanwhile
+            store = TileStore.open(args.store)
+            r = export_store(store, args.out, mode=args.mode_colour, progress=not args.json)
+        except (OSError, KeyError, InputError) as exc:
+            if not rounds:
+                raise
+            print(f"parkingtwin: error: assemble: round {rounds + 1} failed: {args.store} or {args.out} is no longer "
+                  f"usable ({exc.__class__.__name__}: {exc})", file=sys.stderr, flush=True)
+            return 1
+        rounds += 1
         r["seconds"] = round(time.perf_counter() - t0, 2)
         _print(args, r, f"wrote {args.out} ({r['bytes'] / 1e6:.1f} MB) in {r['seconds']:.1f} s")
         if not args.every or stop.wait(args.every * 60):

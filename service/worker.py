@@ -420,10 +420,19 @@ class Worker:
                     self.occupancy_error = exc
                 last_bake = time.monotonic()
             if now - last_status >= sp.status_every_s:
+                self._check_parts()
                 self.publish_status()
                 last_status = now
             if idle_exit_s is not None and now - last_frame > idle_exit_s and self.inbox.empty():
                 break
+
+    def _check_parts(self) -> None:
+        """RuntimeError when the bake or the committer thread has died (they catch every error of their own; only
+        something like SystemExit ends them): a worker that no longer bakes or commits must not look alive."""
+        for part, thread in (("bake", self.baker.thread), ("committer", self.committer.thread)):
+            if not thread.is_alive():
+                raise RuntimeError(f"the {part} thread stopped; frames fused since the last checkpoint are in memory "
+                                   "only: restart the worker (it resumes from the store)")
 
     def close(self) -> None:
         """Stop taking frames, fuse those already queued, checkpoint, bake and publish, release the tiles.

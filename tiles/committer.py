@@ -155,7 +155,7 @@ class Committer:
         Raises :class:`StoreError` when writes have failed for longer than ``give_up_s``."""
         end = None if timeout_s is None else time.monotonic() + timeout_s
         with self.cv:
-            while self.queue or self.busy:
+            while (self.queue or self.busy) and self.thread.is_alive():  # a dead thread writes nothing more
                 self._check_give_up()
                 left = None if end is None else end - time.monotonic()
                 if left is not None and left <= 0:

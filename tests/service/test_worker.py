@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import signal
+import threading
 import time
 import warnings
 
@@ -297,3 +298,71 @@ def test_robot_refuses_a_worker_of_another_map(tiny_ds, fresh_store):
         assert proc.returncode == 2, err[-2000:]
         assert "another map" in err and err.strip().count("\n") == 0
         assert worker.stats.received == 0
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
+def test_a_dead_bake_thread_ends_the_worker(tiny_store, tiny_ds):
+    """The bake and committer threads catch their own errors; if one dies anyway, the worker's loop stops with an
+    error naming it within a status period, instead of serving on without baking."""
+    import zenoh
+
+    from parkingtwin.params import Params, ServiceParams
+    from parkingtwin.service.session import zenoh_config
+
+    params = Params(service=ServiceParams(bake_every_s=0.2, status_every_s=0.2))
+    with zenoh.open(zenoh_config("peer")) as s:
+        worker = Worker(s, TileStore.open(tiny_store(), "r+"), "demo", "B1", params=params).start()
+
+        def die(tiles):
+            raise SystemExit("injected")
+
+        worker.baker._bake = die
+        errors = []
+
+        def run():
+            try:
+                worker.run(threading.Event())
+            except RuntimeError as exc:
+                errors.append(str(exc))
+
+        t = threading.Thread(target=run, daemon=True)
+        t.start()
+        ds = IcparkDataset(tiny_ds)
+        worker.inbox.put("r1", 1, lambda: (time.time(), KEYS.frames("r1"), good(ds, 0)))
+        t.join(10)
+        assert not t.is_alive() and errors and "bake thread stopped" in errors[0]
+        worker.close()
+
+
+def test_watch_ends_when_its_folder_goes(tiny_store, tiny_ds, tmp_path):
+    """`watch` whose output folder is removed under it exits 1 with one line within 10 s of the next update."""
+    import shutil
+
+    out = tmp_path / "tiles"
+    with worker_in_process(tiny_store(), status_every_s=0.2) as (worker, cs, ep):
+        proc = start("watch", "--out", str(out), "--connect", ep, "--json")
+        end = time.monotonic() + 30
+        while not list(out.glob("*.glb")) and time.monotonic() < end:  # the priors of every tile, at once
+            time.sleep(0.1)
+        assert list(out.glob("*.glb"))
+        shutil.rmtree(out)
+        ds = IcparkDataset(tiny_ds)
+        for i in range(3):
+            cs.put(KEYS.frames("r1"), good(ds, i), congestion_control=zenoh.CongestionControl.BLOCK)
+        t0 = time.monotonic()
+        _, err = proc.communicate(timeout=40)
+        assert proc.returncode == 1 and f"cannot write into {out}" in err and "Traceback" not in err
+        assert time.monotonic() - t0 < 40
+
+
+def test_assemble_every_ends_when_its_store_goes(tiny_store, tmp_path):
+    import shutil
+
+    store = tiny_store("gone")
+    proc = start("assemble", str(store), "--out", str(tmp_path / "f.glb"), "--every", "0.02", "--json")
+    assert proc.stdout.readline().startswith("{")  # the first round
+    shutil.rmtree(store)
+    t0 = time.monotonic()
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 1 and "round 2 failed" in err and "Traceback" not in err
+    assert time.monotonic() - t0 < 10
