@@ -19,14 +19,17 @@ __all__ = ["Watcher"]
 class Watcher:
     """Tile updates of one floor into ``out`` as ``<tile>.glb`` plus ``tiles.json`` (version, frames, bounds).
 
-    The zenoh callback only keeps the newest payload per tile (a bounded, lossless-for-the-newest hand-off);
-    :meth:`poll` decodes and writes.
+    The zenoh callback only keeps the last few payloads per tile, in arrival order (bounded); :meth:`poll` decodes
+    them in that order and writes the newest it accepts (a late joiner's query may answer with a tile's map prior
+    after a newer live update of it has arrived: the prior is then refused as stale, not written over the update).
     """
+
+    KEEP = 4  # payloads kept per tile between two polls
 
     def __init__(self, session: zenoh.Session, keys: Keys, out: str | Path) -> None:
         self.session, self.keys, self.out = session, keys, Path(out)
         self.out.mkdir(parents=True, exist_ok=True)
-        self.newest: dict[str, bytes] = {}
+        self.newest: dict[str, list[bytes]] = {}
         self.cv = threading.Condition()
         self.tiles: dict[str, dict] = {}
         self.owners: dict[str, dict] = {}  # tiles removed by a tombstone: who removed them, at which version
@@ -36,7 +39,9 @@ class Watcher:
 
     def _offer(self, key: str, payload: bytes) -> None:
         with self.cv:
-            self.newest[key] = payload
+            got = self.newest.setdefault(key, [])
+            got.append(payload)
+            del got[:-self.KEEP]
             self.cv.notify_all()
 
     def start(self, timeout_s: float = 10.0) -> "Watcher":
@@ -54,7 +59,7 @@ class Watcher:
                 self.cv.wait(timeout_s)
             batch, self.newest = self.newest, {}
         done = []
-        for key, payload in batch.items():
+        for key, payload in ((k, p) for k, ps in batch.items() for p in ps):
             try:
                 u = decode_tile(payload, key)
             except Rejected:
