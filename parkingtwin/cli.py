@@ -155,7 +155,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if args.osm and not Path(args.osm).exists():
         raise InputError(args.osm, "file not found")
     for flag, value, low, high in (("--frames", args.frames, 2, 10**6), ("--width", args.width, 16, 8192),
-                                   ("--height", args.height, 16, 8192)):
+                                   ("--height", args.height, 16, 8192), ("--seed", args.seed, 0, 2**32 - 1)):
         if value is not None and not low <= value <= high:  # 0 is not "the preset's": leave the flag out for that
             raise InputError(flag, f"{value} is outside {low}..{high}", "leave the flag out for the preset's value")
     params = _params(args)

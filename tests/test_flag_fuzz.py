@@ -9,7 +9,7 @@ import subprocess
 import sys
 
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
 from parkingtwin.cli import main
@@ -54,6 +54,7 @@ def tiny(tmp_path_factory):
 
 @_SETTINGS
 @given(flag=st.sampled_from(["--frames", "--width", "--height", "--seed"]), value=_NUMBERS)
+@example(flag="--seed", value=-1)  # found by this test: numpy's generator refused it with a traceback
 def test_sim_flags(tmp_path_factory, capsys, flag, value):
     out = tmp_path_factory.mktemp("sim")
     fixed = {"--frames": "4", "--width": "64", "--height": "36"}

@@ -270,9 +270,13 @@ def test_forged_tile_updates_are_refused_by_watchers(live, tmp_path):
 
     worker, cs, tiny_ds, _ = live
     ds = IcparkDataset(tiny_ds)
+    r0 = worker.stats.received
     cs.put(KEYS.frames("forge-test"), good(ds, 20, robot="forge-test"), congestion_control=zenoh.CongestionControl.BLOCK)
-    settle(worker, worker.stats.received)
-    assert worker.wait_baked(60)
+    settle(worker, r0 + 1)
+    end = time.monotonic() + 30
+    while (worker.pending or worker.cache.dirty) and time.monotonic() < end:  # until checkpointed ...
+        time.sleep(0.1)
+    assert worker.wait_baked(60)  # ... and baked and published: no real update of the tile comes after this
     w = Watcher(cs, KEYS, tmp_path / "tiles").start()
     w.poll(1.0)
     key, real = next(iter(sorted(w.tiles.items())))
