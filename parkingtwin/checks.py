@@ -48,6 +48,7 @@ RANGES: dict[str, tuple[float, bool, float]] = {
 CHOICES: dict[str, tuple[str, ...]] = {
     "units": ("auto", "local", "geodetic", "map"),
     "rule": ("paper", "paper_dilate", "edge_seeded", "core"),  # parkingtwin.dynamic.RULES
+    "texture": ("png", "jpeg"),  # the live tiles' texture codec (tiles/export.py)
 }
 
 

@@ -121,10 +121,15 @@ class ServiceParams:
     queue: int = 64  # frames of one robot waiting to be fused; a frame that finds its robot's full is dropped, counted
     queue_mb: float = 512.0  # payloads waiting, all robots; shared fairly (service/inbox.py): at most twice this
     max_robots: int = 64  # robots with frames waiting at once
-    bake_every_s: float = 3.0  # checkpoint the dirty tiles, bake them and publish their updates this often
+    # the coalescing window: dirty tiles are checkpointed, baked and published at most this often (once the bake
+    # can take them); 3 s rounds gave a frame-to-update latency of p50 5.3 s, p95 9.1 s (demo 640 x 360, 10 frames/s)
+    bake_every_s: float = 0.25
     # the most of the time the bake thread takes: after a round of d s the next waits d (1 - share) / share, so that
     # under overload bakes are shed before frames are (ICPARK region, 4 robots at 2.5 frames/s: bakes took 97 %)
     bake_share: float = 0.3
+    # the live tile updates' texture codec: jpeg encodes a 800 x 800 floor texture in 2-3 ms against PNG's 13-28 ms,
+    # at 42-52 dB PSNR to it, 13-34 KB against 4-146 KB (demo 640 x 360; benchmarks/RESULTS.md); png is lossless
+    texture: str = "jpeg"
     status_every_s: float = 1.0
     # tile states kept on the device: the fleet's working set, not one camera's (ICPARK region, 4 robots at 2.5
     # frames/s: 512 MB fused 1,833 of 4,300 frames at 216 ms each, evicting and reloading; 2048 MB all at 43 ms)

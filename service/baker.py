@@ -2,9 +2,11 @@
 
 The committer tells it which tiles it has written (:meth:`Baker.committed`); it bakes them from their committed
 states (it is the only writer of the store's ``baked/``), in rounds that take every tile committed meanwhile, and
-hands each GLB to ``publish``. Under overload it sheds bakes before the worker drops frames: after a round of d
-seconds it waits d (1 - share) / share before the next (``[service] bake_share``), so that baking takes at most that
-share of the time and fusion the rest. The fuse thread says which frames each checkpointed version holds
+hands each GLB to ``publish``; it bakes from the snapshots the committer just wrote (handed over with the commit),
+not from the store. Under overload it sheds bakes before the worker drops frames: while a robot's queue is more than
+``SHED_AT`` full, after a round of d seconds it waits d (1 - share) / share before the next (``[service]
+bake_share``), so that baking takes at most that share of the time and fusion the rest; below it, a round starts as
+soon as tiles are committed (a frame's colours show within a bake of its checkpoint). The fuse thread says which frames each checkpointed version holds
 (:meth:`Baker.expect`), so the latency from a frame's arrival to the publication of a tile holding it is measured.
 """
 
@@ -17,17 +19,26 @@ from typing import Callable
 
 from parkingtwin.tiles.build import bake_store
 from parkingtwin.tiles.grid import TileId
+from parkingtwin.tiles.state import TileState
 from parkingtwin.tiles.store import TileStore
 
 __all__ = ["Baker"]
 
 
+SHED_AT = 0.25  # the fill of a robot's queue above which bakes are shed
+
+
 class Baker:
     def __init__(self, store: TileStore, publish: Callable[[TileId, int, bytes], None], mode: str = "C",
-                 on_error: Callable[[str], None] | None = None, share: float = 1.0) -> None:
+                 on_error: Callable[[str], None] | None = None, share: float = 1.0,
+                 load: Callable[[], float] | None = None, texture: str = "png") -> None:
         if not 0 < share <= 1:
             raise ValueError(f"bake share {share} is not in (0, 1]")
         self.store, self.publish, self.mode, self.on_error, self.share = store, publish, mode, on_error, share
+        self.texture = texture
+        self.load = load or (lambda: 1.0)  # without a measure of load, always shed by the share
+        self.states: dict[TileId, TileState] = {}  # the newest committed snapshot of each tile to bake
+        self.shedding = False  # whether the last round was held back for the share
         self.cv = threading.Condition()
         self.to_bake: set[TileId] = set()
         self.expected: dict[TileId, list[tuple[int, list[float]]]] = {}  # (version, arrival times) not yet shown
@@ -49,9 +60,12 @@ class Baker:
         with self.cv:
             self.expected.setdefault(tile, []).append((version, arrivals))
 
-    def committed(self, tile: TileId, version: int) -> None:  # noqa: ARG002 (the committer's callback)
+    def committed(self, tile: TileId, version: int, state: TileState | None = None) -> None:  # noqa: ARG002
+        """The committer's callback: ``tile`` is written at ``version``; ``state`` is what was written."""
         with self.cv:
             self.to_bake.add(tile)
+            if state is not None:
+                self.states[tile] = state
             self.cv.notify_all()
 
     def forget(self, tile: TileId) -> None:
@@ -59,11 +73,15 @@ class Baker:
         with self.cv:
             self.to_bake.discard(tile)
             self.expected.pop(tile, None)
+            self.states.pop(tile, None)
 
     def _bake(self, tiles: list[TileId]) -> None:
         t0 = time.perf_counter()
-        tiles = [t for t in tiles if self.store.state_info(t).get("frames", 0)]  # an emptied tile is not baked
-        bake_store(self.store, tiles, mode=self.mode)
+        with self.cv:
+            states = {t: self.states.pop(t) for t in tiles if t in self.states}
+        # an emptied tile is not baked
+        tiles = [t for t in tiles if (states[t].frames if t in states else self.store.state_info(t).get("frames", 0))]
+        bake_store(self.store, tiles, mode=self.mode, states=states, texture=self.texture)
         for t in tiles:
             got = self.store.read_baked(t)
             if got is None:
@@ -80,9 +98,13 @@ class Baker:
             self.bake_s += time.perf_counter() - t0
 
     def ready(self) -> bool:
-        """Whether a round could start now: nothing queued or baking, and the share allows it."""
+        """Whether a round could start now: nothing queued or baking, and (under overload) the share allows it.
+        (Handing tiles over while a round bakes was tried: rounds grew, p50 3.8 s against 1.9 s, RSS 1.9 GB.)"""
         with self.cv:
-            return not self.busy and not self.to_bake and time.monotonic() >= self._next
+            return not self.busy and not self.to_bake and (time.monotonic() >= self._next or not self._overloaded())
+
+    def _overloaded(self) -> bool:
+        return self.load() > SHED_AT
 
     def _take(self) -> list[TileId] | None:
         """The next round's tiles, once the share allows a round (None: closed and nothing left)."""
@@ -92,8 +114,10 @@ class Baker:
             if not self.to_bake and self.done:
                 return None
             t0 = time.monotonic()
-            while not self.done and time.monotonic() < self._next:
-                self.cv.wait(self._next - time.monotonic())
+            self.shedding = False
+            while not self.done and time.monotonic() < self._next and self._overloaded():
+                self.shedding = True
+                self.cv.wait(min(0.05, self._next - time.monotonic()))
             self.held_s += time.monotonic() - t0
             tiles, self.to_bake = sorted(self.to_bake), set()
             self.busy = True

@@ -76,6 +76,11 @@ class FairInbox:
         with self.cv:
             return sum(len(q) for q in self.queues.values())
 
+    def fill(self) -> float:
+        """How full the fullest robot's queue is (0..1): the worker's load, for the bake to shed by."""
+        with self.cv:
+            return max((len(q) for q in self.queues.values()), default=0) / max(self.frames_per_robot, 1)
+
     def empty(self) -> bool:
         with self.cv:
             return not self.queues

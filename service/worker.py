@@ -85,7 +85,7 @@ class Worker:
         self.inbox = FairInbox(sp.queue, int(sp.queue_mb * 2**20), sp.max_robots)
         self.admin: queue.Queue = queue.Queue(maxsize=1024)
         self.baker = Baker(store, self._publish_tile, mode, on_error=lambda text: self._reject("internal_error", text),
-                           share=params.service.bake_share)
+                           share=params.service.bake_share, load=self.inbox.fill, texture=params.service.texture)
         self.committer = Committer(store, on_commit=self.baker.committed, max_pending=4)  # 4 snapshots: ~100 MB
         self.cache = TileCache(store, sp.cache_mb, device, committer=self.committer)
         self.fuser = FrameFuser(store, self.cache, params.dynamic, params.weights, fusion=params.fusion)
@@ -230,6 +230,7 @@ class Worker:
                     "tiles_dirty": len(self.cache.dirty), "tiles_to_bake": to_bake,
                     "tiles_published": published, "tile_frames_replayed": st.tile_frames_replayed,
                     "bakes": bakes, "bake_s": round(bake_s, 2), "bake_share": b.share, "bake_held_s": round(held_s, 2),
+                    "bake_shedding": b.shedding,
                     "checkpoint_deferred_s": round(st.checkpoint_deferred_s, 2),
                     "checkpoint_s": round(st.checkpoint_s, 2),
                     "fuse_ms": round(1000 * st.fuse_s / max(st.fused, 1), 1),
@@ -358,7 +359,15 @@ class Worker:
             self.manifest[k] = entry
 
     def wait_baked(self, timeout_s: float = 60.0) -> bool:
-        """Block until everything checkpointed has been committed, baked and published."""
+        """Block until everything fused so far has been checkpointed, committed, baked and published."""
+        end = time.monotonic() + timeout_s
+        while (self.cache.dirty or self.pending) and time.monotonic() < end:  # the next checkpoint takes them
+            time.sleep(0.02)
+        return self._bakes_done(max(end - time.monotonic(), 0.0)) and not self.cache.dirty
+
+    def _bakes_done(self, timeout_s: float = 60.0) -> bool:
+        """Block until everything checkpointed has been committed, baked and published (the fuse thread may call
+        it: it does not wait for a checkpoint)."""
         self.committer.drain(timeout_s)
         return self.baker.wait(timeout_s)
 
@@ -366,7 +375,7 @@ class Worker:
         """Forget a tile's fused colours (e.g. after the floor was repainted): an empty state is committed, its bakes
         are deleted and a tombstone is published; the tile comes back with the next frame that sees it. Its frame
         log is cleared too, so frames sent again are fused again."""
-        self.wait_baked()  # no bake of this tile in flight (only this thread checkpoints)
+        self._bakes_done()  # no bake of this tile in flight (only this thread checkpoints)
         self.baker.forget(tile)
         state = self.cache.get(tile)
         for acc in (state.floor, state.wall, state.ceiling):

@@ -154,8 +154,9 @@ def bake_tile(store: TileStore, tile: TileId, state: TileState, band: BandGetter
                      obs.cpu().numpy(), wall_rgb, wall_obs, ceiling, ceiling_obs)
 
 
-def baked_scene(store: TileStore, baked: BakedTile) -> list:
-    """The tile as trimesh parts (z-up) with its floor texture, wall atlas and ceiling texture."""
+def baked_scene(store: TileStore, baked: BakedTile, texture: str = "png") -> list:
+    """The tile as trimesh parts (z-up) with its floor texture, wall atlas and ceiling texture (written as
+    ``texture``: png or jpeg)."""
     mesh: TileMesh = store.mesh(baked.tile)
     return tile_scene(mesh, store.grid.bounds(baked.tile), baked.floor, name=tile_key(baked.tile),
-                      wall_atlas=baked.atlas, wall_uv=baked.wall_uv, ceiling_texture=baked.ceiling)
+                      wall_atlas=baked.atlas, wall_uv=baked.wall_uv, ceiling_texture=baked.ceiling, texture=texture)

@@ -149,16 +149,18 @@ def export_tileset(store: TileStore, out_dir: str | Path, texel_m: float | None 
 
 
 def bake_store(store: TileStore, tiles: list | None = None, mode: str = "C", progress: bool = False,
-               parts: dict | None = None) -> list:
+               parts: dict | None = None, states: dict | None = None, texture: str = "png") -> list:
     """Bake the dirty tiles (or ``tiles``) from their committed states into the store's GLBs. Returns the tiles;
-    ``parts`` (a dict) receives each tile's meshes, for an export that follows."""
+    ``parts`` (a dict) receives each tile's meshes, for an export that follows; ``states`` (tile -> TileState)
+    are committed states already in memory (the worker's snapshots), used instead of reading them back;
+    ``texture``: the GLBs' texture codec (png, or jpeg for the live updates)."""
     from .bake import bake_tile, baked_scene
     from .export import scene_glb
 
     todo = store.dirty_tiles() if tiles is None else tiles
     for t in tqdm(todo, desc="bake", unit="tile", disable=not progress, leave=False):
-        state = store.load_state(t)
-        baked = baked_scene(store, bake_tile(store, t, state, mode=mode))
+        state = (states or {}).get(t) or store.load_state(t)
+        baked = baked_scene(store, bake_tile(store, t, state, mode=mode), texture)
         if parts is not None:
             parts[t] = baked
         store.write_baked(t, state.version, scene_glb(baked,

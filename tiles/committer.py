@@ -49,14 +49,15 @@ class StoreError(InputError):
 class Committer:
     """Writes submitted tile snapshots with :meth:`TileStore.commit_state`, in order, in a daemon thread.
 
-    ``on_commit(tile, version)`` runs in the committer's thread after each commit. At most ``max_pending`` snapshots
+    ``on_commit(tile, version, state)`` runs in the committer's thread after each commit (``state``: the snapshot
+    just written, so that a bake need not read it back). At most ``max_pending`` snapshots
     wait (a submit beyond that waits: memory stays bounded when the disk is slower than the frames). A write that
     fails (a full or read-only disk) is retried, the same snapshot at the same version, after ``backoff_s[0]``
     seconds, doubling up to ``backoff_s[1]``; until one succeeds, :attr:`error` holds the failure (a commit writes a
     new version and moves the tile's pointer last, so a failed one leaves the committed state as it was).
     """
 
-    def __init__(self, store: TileStore, on_commit: Callable[[TileId, int], None] | None = None,
+    def __init__(self, store: TileStore, on_commit: Callable[[TileId, int, TileState], None] | None = None,
                  max_pending: int = 16, backoff_s: tuple[float, float] = (0.5, 30.0),
                  give_up_s: float | None = None) -> None:
         self.store, self.on_commit, self.max_pending, self.backoff_s = store, on_commit, max_pending, backoff_s
@@ -131,7 +132,7 @@ class Committer:
                 if self.waiting.get(snap.tile, (None,))[0] is snap:
                     del self.waiting[snap.tile]
             if self.on_commit is not None:  # before busy ends: after drain(), every callback has run
-                self.on_commit(snap.tile, version)
+                self.on_commit(snap.tile, version, snap)
             with self.cv:
                 self.busy = False
                 self.commits += 1

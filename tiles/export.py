@@ -27,9 +27,13 @@ def _part(mesh: TileMesh, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return mesh.vertices[used], inverse.reshape(-1, 3)
 
 
-def _textured(v: np.ndarray, f: np.ndarray, uv: np.ndarray, image: np.ndarray, name: str) -> trimesh.Trimesh:
+def _textured(v: np.ndarray, f: np.ndarray, uv: np.ndarray, image: np.ndarray, name: str,
+              texture: str = "png") -> trimesh.Trimesh:
+    img = Image.fromarray(image)
+    if texture == "jpeg":  # trimesh writes a JPEG-tagged image as JPEG (PIL's quality 75), anything else as PNG
+        img.format = "JPEG"
     # single-sided (glTF's default): the ceiling, facing down, is not drawn in a view from above
-    material = trimesh.visual.material.PBRMaterial(baseColorTexture=Image.fromarray(image), metallicFactor=0.0,
+    material = trimesh.visual.material.PBRMaterial(baseColorTexture=img, metallicFactor=0.0,
                                                    roughnessFactor=0.9, doubleSided=False)
     return trimesh.Trimesh(v, f, visual=trimesh.visual.TextureVisuals(uv=uv, material=material), process=False,
                            metadata={"name": name})
@@ -37,8 +41,10 @@ def _textured(v: np.ndarray, f: np.ndarray, uv: np.ndarray, image: np.ndarray, n
 
 def tile_scene(mesh: TileMesh, bounds: tuple[float, float, float, float] | None = None,
                floor_texture: np.ndarray | None = None, name: str = "tile", wall_atlas: np.ndarray | None = None,
-               wall_uv: np.ndarray | None = None, ceiling_texture: np.ndarray | None = None) -> list[trimesh.Trimesh]:
-    """One tile as trimesh meshes, still z-up: the floor, the walls, the ceiling and the rest of the structure.
+               wall_uv: np.ndarray | None = None, ceiling_texture: np.ndarray | None = None,
+               texture: str = "png") -> list[trimesh.Trimesh]:
+    """One tile as trimesh meshes, still z-up: the floor, the walls, the ceiling and the rest of the structure;
+    textures written as ``texture`` (png, or jpeg for the live updates) when the scene is exported.
 
     Args:
         floor_texture: (N, N, 3) uint8 sRGB, row 0 at the tile's max y (else a colour per surface); ceiling_texture:
@@ -51,20 +57,20 @@ def tile_scene(mesh: TileMesh, bounds: tuple[float, float, float, float] | None 
     # the ceiling is always a part of its own, so that viewers can tell it (and hide it) by name
     plain = np.broadcast_to(SURFACE_RGB[Surface.CEILING], (1, 1, 3)).copy()
     ceiling = ceiling_texture if ceiling_texture is not None else plain
-    for surface, texture in ((Surface.FLOOR, floor_texture), (Surface.CEILING, ceiling)):
+    for surface, image_of_surface in ((Surface.FLOOR, floor_texture), (Surface.CEILING, ceiling)):
         keep = mesh.surface == surface
-        if texture is None or bounds is None or not keep.any():
+        if image_of_surface is None or bounds is None or not keep.any():
             continue
         v, f = _part(mesh, keep)
-        out.append(_textured(v, f, (v[:, :2] - bounds[:2]) / (bounds[2] - bounds[0]), texture,
-                             f"{name}_{Surface.NAMES[surface]}"))
+        out.append(_textured(v, f, (v[:, :2] - bounds[:2]) / (bounds[2] - bounds[0]), image_of_surface,
+                             f"{name}_{Surface.NAMES[surface]}", texture))
         rest &= ~keep
     if wall_atlas is not None and wall_uv is not None and len(wall_uv):
         keep = mesh.surface == Surface.WALL
         v, f = _part(mesh, keep)
         if len(v) != len(wall_uv):
             raise ValueError(f"tile {name}: {len(v)} wall vertices but {len(wall_uv)} wall texture coordinates")
-        out.append(_textured(v, f, wall_uv, wall_atlas, f"{name}_walls"))
+        out.append(_textured(v, f, wall_uv, wall_atlas, f"{name}_walls", texture))
         rest &= ~keep
     if rest.any():
         faces = mesh.faces[rest]
@@ -81,7 +87,11 @@ def scene_glb(parts: list[trimesh.Trimesh], extras: dict | None = None) -> bytes
     """z-up meshes as the bytes of one y-up GLB; ``extras`` land in the glTF scene's extras (e.g. a tile's version)."""
     scene = trimesh.Scene()
     for k, m in enumerate(parts):
-        scene.add_geometry(m.copy().apply_transform(Y_UP), geom_name=m.metadata.get("name", f"mesh{k}"))
+        c = m.copy().apply_transform(Y_UP)
+        src, dst = (getattr(getattr(x.visual, "material", None), "baseColorTexture", None) for x in (m, c))
+        if dst is not None and getattr(src, "format", None) == "JPEG":  # the copy's image lost the codec tag
+            dst.format = "JPEG"
+        scene.add_geometry(c, geom_name=m.metadata.get("name", f"mesh{k}"))
     if extras:
         scene.metadata.update(extras)
     return scene.export(file_type="glb")

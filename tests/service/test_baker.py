@@ -24,7 +24,7 @@ class _Store:
 def rounds(monkeypatch):
     starts: list[float] = []
 
-    def bake_store(store, tiles, mode="C"):
+    def bake_store(store, tiles, mode="C", **_):
         starts.append(time.monotonic())
         time.sleep(ROUND_S)
 
@@ -52,6 +52,21 @@ def test_rounds_take_at_most_their_share(rounds, share):
     else:  # each round waits three of its own lengths: bakes take a quarter of the time
         assert min(gaps) > ROUND_S / share * 0.9 and b.held_s > 0.5
         assert ROUND_S * len(rounds) / (rounds[-1] + ROUND_S - rounds[0]) < share * 1.3
+
+
+def test_rounds_are_shed_only_under_load(rounds):
+    """While the robots' queues are short, a round follows the last at once whatever the share; once a queue is
+    more than a quarter full, rounds are held back to the share (and status says it sheds)."""
+    load = {"fill": 0.0}
+    b = Baker(_Store(), lambda *a: None, share=0.25, load=lambda: load["fill"]).start()
+    _keep_busy(b, 0.8)
+    light = len(rounds)
+    assert b.held_s < 0.1 and not b.shedding
+    load["fill"] = 0.5
+    _keep_busy(b, 1.2)
+    heavy = len(rounds) - light
+    b.close()
+    assert light >= 6 and heavy <= 4 and b.held_s > 0.5
 
 
 def test_close_does_not_wait_for_the_share(rounds):

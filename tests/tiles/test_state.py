@@ -166,7 +166,7 @@ def test_checkpoints_in_a_committer_thread_match_inline_ones(fresh_store):
     one_tile = store.load_state(store.tiles[0]).nbytes
     frames = _frames(store, 10)
     committed = []
-    committer = Committer(store, on_commit=lambda t, v: committed.append((t, v)), max_pending=2)
+    committer = Committer(store, on_commit=lambda t, v, _state: committed.append((t, v)), max_pending=2)
     cache = TileCache(store, budget_mb=1.5 * one_tile / 2**20, committer=committer)
     for k, (robot, seq, update) in enumerate(frames):
         for tile, obs in update.items():
