@@ -8,6 +8,7 @@ neighbourhood is the 3 x 3 texels around a sample.
 from __future__ import annotations
 
 import math
+
 import torch
 import torch.nn.functional as F
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
-from typing import Callable
+from collections.abc import Callable
 
 from parkingtwin.tiles.build import bake_store
 from parkingtwin.tiles.grid import TileId
@@ -51,7 +51,7 @@ class Baker:
         self.retry_s = 0.0  # the wait before baking again after such a failure (doubles to 30 s)
         self.thread = threading.Thread(target=self._run, name="bake", daemon=True)
 
-    def start(self) -> "Baker":
+    def start(self) -> Baker:
         self.thread.start()
         return self
 
@@ -60,7 +60,7 @@ class Baker:
         with self.cv:
             self.expected.setdefault(tile, []).append((version, arrivals))
 
-    def committed(self, tile: TileId, version: int, state: TileState | None = None) -> None:  # noqa: ARG002
+    def committed(self, tile: TileId, version: int, state: TileState | None = None) -> None:
         """The committer's callback: ``tile`` is written at ``version``; ``state`` is what was written."""
         with self.cv:
             self.to_bake.add(tile)

@@ -16,6 +16,7 @@ from pathlib import Path
 
 from parkingtwin.bags.flags import add_bag_flags
 from parkingtwin.errors import InputError
+
 from .session import add_zenoh_args
 
 __all__ = ["add_commands"]
@@ -34,9 +35,10 @@ def _print(args: argparse.Namespace, obj: dict, line: str) -> None:
 
 def cmd_worker(args: argparse.Namespace) -> int:
     import zenoh
+    from parkingtwin.tiles.store import TileStore
 
     from parkingtwin.cli import _device, _params
-    from parkingtwin.tiles.store import TileStore
+
     from .session import config_from_args
     from .worker import Worker, share_cores
 
@@ -73,10 +75,9 @@ def cmd_robot(args: argparse.Namespace) -> int:
     import zenoh
 
     from .keys import Keys
+    from .messages import valid_name
     from .robot import replay
     from .session import config_from_args
-
-    from .messages import valid_name
 
     for flag, value in (("--robot", args.robot), ("--site", args.site), ("--floor", args.floor)):
         if not valid_name(value):
@@ -128,6 +129,7 @@ def cmd_ros_robot(args: argparse.Namespace) -> int:
     import zenoh
 
     from parkingtwin.bags.flags import bag_options
+
     from .keys import Keys
     from .ros import RosBridge
     from .session import config_from_args
@@ -261,9 +263,8 @@ def cmd_router(args: argparse.Namespace) -> int:
 
     import zenoh
 
-    from .session import config_from_args
-
     from .acl import per_robot
+    from .session import config_from_args
 
     conf = config_from_args(args)
     if args.users:

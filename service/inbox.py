@@ -9,10 +9,10 @@ from __future__ import annotations
 
 import threading
 from collections import OrderedDict, deque
+from collections.abc import Callable
 from enum import Enum
-from typing import Callable
 
-__all__ = ["Refusal", "FairInbox"]
+__all__ = ["FairInbox", "Refusal"]
 
 
 class Refusal(str, Enum):

@@ -28,9 +28,25 @@ from parkingtwin.datasets import check_pose
 from parkingtwin.errors import InputError
 from parkingtwin.imageio import image_fault
 
-__all__ = ["FRAME_SCHEMA", "TILE_SCHEMA", "STATUS_SCHEMA", "MANIFEST_SCHEMA", "OCCUPANCY_SCHEMA", "Rejected",
-           "FrameLimits", "FrameMessage", "MAX_VERSION_JUMP", "update_refusal", "valid_name", "encode_frame", "decode_frame", "encode_tile", "decode_tile", "pack",
-           "unpack"]
+__all__ = [
+    "FRAME_SCHEMA",
+    "MANIFEST_SCHEMA",
+    "MAX_VERSION_JUMP",
+    "OCCUPANCY_SCHEMA",
+    "STATUS_SCHEMA",
+    "TILE_SCHEMA",
+    "FrameLimits",
+    "FrameMessage",
+    "Rejected",
+    "decode_frame",
+    "decode_tile",
+    "encode_frame",
+    "encode_tile",
+    "pack",
+    "unpack",
+    "update_refusal",
+    "valid_name",
+]
 
 FRAME_SCHEMA = "parkingtwin.frame/1"
 TILE_SCHEMA = "parkingtwin.tile/1"

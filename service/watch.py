@@ -44,7 +44,7 @@ class Watcher:
             del got[:-self.KEEP]
             self.cv.notify_all()
 
-    def start(self, timeout_s: float = 10.0) -> "Watcher":
+    def start(self, timeout_s: float = 10.0) -> Watcher:
         self.sub = self.session.declare_subscriber(self.keys.tile("*"), lambda s: self._offer(str(s.key_expr),
                                                                                             s.payload.to_bytes()))
         for reply in self.session.get(self.keys.tile("*"), timeout=timeout_s):

@@ -20,20 +20,29 @@ import numpy as np
 import psutil
 import torch
 import zenoh
-
-from parkingtwin.params import Params, to_dict
 from parkingtwin.tiles.build import prior_tile_glb
 from parkingtwin.tiles.cache import TileCache
 from parkingtwin.tiles.committer import Committer, StoreError, error_record
-from parkingtwin.tiles.grid import TileId, parse_tile_key, tile_key
 from parkingtwin.tiles.fuser import FrameFuser
+from parkingtwin.tiles.grid import TileId, parse_tile_key, tile_key
 from parkingtwin.tiles.state import FrameLog
 from parkingtwin.tiles.store import TileLocked, TileStore
+
+from parkingtwin.params import Params, to_dict
+
 from .baker import Baker
 from .inbox import FairInbox
 from .keys import Keys
-from .messages import (MANIFEST_SCHEMA, STATUS_SCHEMA, FrameLimits, FrameMessage, Rejected, decode_frame, encode_tile,
-                       pack)
+from .messages import (
+    MANIFEST_SCHEMA,
+    STATUS_SCHEMA,
+    FrameLimits,
+    FrameMessage,
+    Rejected,
+    decode_frame,
+    encode_tile,
+    pack,
+)
 from .occupancy import OccupancyPublisher
 
 __all__ = ["Worker", "WorkerStats", "share_cores"]
@@ -109,7 +118,7 @@ class Worker:
         self._entities: list = []
 
     # -- zenoh side ---------------------------------------------------------------------------------------------
-    def start(self) -> "Worker":
+    def start(self) -> Worker:
         s = self.session
         self.status_pub = s.declare_publisher(self.keys.status(self.name))
         self._entities += [
@@ -481,7 +490,7 @@ class Worker:
             raise StoreError.of(self.store, exc).with_lost(lost, self.inbox.qsize())
         self.store.root.attrs["worker"] = {"name": self.name, "closed": time.time(), "params": to_dict(self.params)}
 
-    def __enter__(self) -> "Worker":
+    def __enter__(self) -> Worker:
         return self.start()
 
     def __exit__(self, *exc) -> None:

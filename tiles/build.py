@@ -16,12 +16,21 @@ from parkingtwin.geometry.paint import plan_texture
 from parkingtwin.osm import FloorPlan, read_floorplan
 from parkingtwin.osm.align import dominant_angle, edge_segments
 from parkingtwin.params import Params
+
 from .export import scene_glb, tile_scene, write_glb, write_ply, write_tileset
 from .grid import TileGrid, tile_key
 from .store import TileStore
 
-__all__ = ["build_geometry", "assemble", "export_store", "export_tileset", "bake_store", "draw_preview", "mesh_quality",
-           "prior_tile_glb"]
+__all__ = [
+    "assemble",
+    "bake_store",
+    "build_geometry",
+    "draw_preview",
+    "export_store",
+    "export_tileset",
+    "mesh_quality",
+    "prior_tile_glb",
+]
 
 
 def build_geometry(map_path: str | Path, out: str | Path, params: Params, progress: bool = False) -> tuple[TileStore, dict, FloorPlan]:
@@ -40,7 +49,7 @@ def build_geometry(map_path: str | Path, out: str | Path, params: Params, progre
     s = plan.summary()
     summary = {
         **{k: s[k] for k in ("parking_spaces", "floor_area_m2", "slot_width_median_m", "profile", "level")},
-        "tiles": len(twin.meshes), "vertices": int(len(mesh.vertices)), "faces": int(len(mesh.faces)),
+        "tiles": len(twin.meshes), "vertices": len(mesh.vertices), "faces": len(mesh.faces),
         "seconds": round(seconds, 3),
         "levels": s["levels"], "units": s["units"], "metres_per_unit": s["metres_per_unit"],
         "extent_m": s["extent_m"], "bbox_area_m2": round((b[2] - b[0]) * (b[3] - b[1]), 1),
@@ -87,7 +96,7 @@ def mesh_quality(mesh: TileMesh) -> dict:
     _, count = np.unique(edges, axis=0, return_counts=True)
     tm = trimesh.Trimesh(v, mesh.faces, process=False)
     tm.merge_vertices(digits_vertex=6)
-    return {"faces": int(len(f)), "degenerate_faces": degenerate, "duplicate_faces": int(duplicate),
+    return {"faces": len(f), "degenerate_faces": degenerate, "duplicate_faces": int(duplicate),
             "open_edges": int((count == 1).sum()), "non_manifold_edges": int((count > 2).sum()),
             "watertight": bool(tm.is_watertight), "winding_consistent": bool(tm.is_winding_consistent),
             "volume_m3": round(float(tm.volume), 3), "ceiling_faces": n_ceiling}

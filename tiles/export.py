@@ -14,7 +14,7 @@ from PIL import Image
 
 from parkingtwin.geometry import Surface, TileMesh
 
-__all__ = ["Y_UP", "SURFACE_RGB", "tile_scene", "scene_glb", "write_glb", "write_ply", "write_tileset"]
+__all__ = ["SURFACE_RGB", "Y_UP", "scene_glb", "tile_scene", "write_glb", "write_ply", "write_tileset"]
 
 Y_UP = np.array([[1, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 0], [0, 0, 0, 1]], float)
 SURFACE_RGB = np.array([(132, 132, 128), (206, 204, 196), (96, 96, 96), (170, 170, 166), (80, 80, 80), (190, 190, 186)],

@@ -26,12 +26,13 @@ from parkingtwin.eval.residue import texel_residue, vehicle_footprints
 from parkingtwin.memory import peak_rss_mb
 from parkingtwin.occupancy import OccupancyTracker
 from parkingtwin.params import Params, to_dict
+
 from .cache import TileCache
 from .committer import Committer
 from .fuser import FrameFuser
 from .store import TileStore
 
-__all__ = ["MaskStats", "reconstruct", "check_dataset_store", "FRAME_NS"]
+__all__ = ["FRAME_NS", "MaskStats", "check_dataset_store", "reconstruct"]
 
 FRAME_NS = 33_333_333  # a dataset without time stamps is taken as 30 frames/s
 _AHEAD = 4  # frames decoded ahead of fusion by the decoding thread

@@ -2,9 +2,8 @@
 
 import time
 
-import pytest
-
 import parkingtwin.service.baker as baker_module
+import pytest
 from parkingtwin.service.baker import Baker
 
 ROUND_S = 0.1
