@@ -110,6 +110,7 @@ class Worker:
         self.rate: deque[tuple[float, int]] = deque(maxlen=32)
         self._priors: dict[str, bytes] = {}  # tile -> its map prior GLB (static)
         self._prior_lock = threading.Lock()
+        self._closing = threading.Event()  # set by close(): background work stops
         g = store.grid
         H = store.attrs["params"]["geometry"]["storey_height_m"]
         m = sp.map_margin_m
@@ -130,6 +131,7 @@ class Worker:
             s.liveliness().declare_token(self.keys.status(self.name)),
         ]
         self.baker.start()
+        threading.Thread(target=self._warm_priors, name="priors", daemon=True).start()
         return self
 
     def _on_frame(self, sample: zenoh.Sample) -> None:
@@ -175,9 +177,22 @@ class Worker:
     def _prior(self, key: str) -> bytes:
         """The tile's map prior GLB, made once (about 40 ms and 18 KB a tile on ICPARK)."""
         with self._prior_lock:
-            if key not in self._priors:
-                self._priors[key] = prior_tile_glb(self.store, parse_tile_key(key))
-            return self._priors[key]
+            got = self._priors.get(key)
+        if got is None:  # made outside the lock: a query never waits for the warm-up's whole floor
+            got = prior_tile_glb(self.store, parse_tile_key(key))
+            with self._prior_lock:
+                self._priors[key] = got
+        return got
+
+    def _warm_priors(self) -> None:
+        """Make the priors of the tiles no frame has reached yet, in the background at start (ICPARK: about 10 s of
+        one core), so that a late joiner's query of the whole floor does not make them in zenoh's thread."""
+        with self.lock:
+            todo = sorted(k for k, e in self.manifest.items() if not e["baked"])
+        for k in todo:
+            if self._closing.is_set():
+                return
+            self._prior(k)
 
     def _read_baked(self, tile: TileId, retries: int = 3) -> tuple[int, bytes] | None:
         for _ in range(retries):  # the fuse thread may replace the bake between reading its version and its bytes
@@ -457,6 +472,7 @@ class Worker:
 
         Raises :class:`StoreError` when the store stayed unwritable for ``[service] store_retry_s``: the tiles
         it names keep their last committed state, the frames fused since are lost (and said so)."""
+        self._closing.set()
         for e in self._entities:
             try:
                 e.undeclare()
