@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
-
-import numpy as np
+from typing import TYPE_CHECKING
 
 from parkingtwin.errors import InputError
 
-from .dataset import BagOptions
 from .topics import Camera
+
+if TYPE_CHECKING:
+    from .dataset import BagOptions
 
 __all__ = ["add_bag_flags", "bag_options", "read_matrix"]
 
@@ -34,6 +36,8 @@ def add_bag_flags(p: argparse.ArgumentParser) -> None:
 
 def read_matrix(text: str, flag: str) -> tuple[float, ...]:
     """16 numbers, row-major, from a file or a comma/space-separated list; InputError naming ``flag`` otherwise."""
+    import numpy as np
+
     path = Path(text)
     try:
         values = np.loadtxt(path).reshape(-1) if path.is_file() else \
@@ -46,8 +50,10 @@ def read_matrix(text: str, flag: str) -> tuple[float, ...]:
 
 
 def bag_options(args: argparse.Namespace) -> BagOptions:
+    from .dataset import BagOptions
+
     tol = args.pair_tolerance_ms
-    if not (np.isfinite(tol) and 0 <= tol <= 1000):
+    if not (math.isfinite(tol) and 0 <= tol <= 1000):
         raise InputError("--pair-tolerance-ms", f"{tol} is not between 0 and 1000 ms")
     if args.world_from_odom and args.first_pose:
         raise InputError("--first-pose", "give --world-from-odom or --first-pose, not both")
