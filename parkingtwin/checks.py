@@ -113,4 +113,8 @@ def check_params(params: Any, source: str = "parameters", flags: dict[tuple[str,
     if not w.angle_full_deg < w.angle_zero_deg:
         raise InputError(flags.get(("weights", "angle_full_deg"), f"{source} [weights] angle_full_deg"),
                          f"must be below angle_zero_deg ({w.angle_zero_deg:g}), not {w.angle_full_deg:g}")
+    mw = params.fusion.max_width_px
+    if 0 < mw < 32:  # a frame binned to a few pixels has nothing left to fuse (1 px: an empty image)
+        raise InputError(flags.get(("fusion", "max_width_px"), f"{source} [fusion] max_width_px"),
+                         f"must be 0 (never bin) or at least 32 pixels, not {mw}")
     return params

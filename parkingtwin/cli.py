@@ -317,18 +317,26 @@ def cmd_demo(args: argparse.Namespace) -> int:
             raise InputError(flag, f"{value} pixels is outside 16..8192")
     if args.frames is not None and args.frames < 2 * args.robots:
         raise InputError("--frames", f"{args.frames} frames for {args.robots} robots: at least 2 per robot")
+    if args.frames is not None and args.frames < 6:  # the sim writes held-out views for more than 5 frames
+        raise InputError("--frames", f"{args.frames} frames: the demo scores the twin at held-out views, which a "
+                         "sequence of at least 6 frames has")
     dash: dict = {}
 
     def on_ready(session, endpoint: str) -> None:
         dash.update(open_dashboard(endpoint, args.port))
         print(f"dashboard: {dash['url']} (open it in a browser to watch the twin grow)", file=sys.stderr, flush=True)
 
+    done = False
     try:
         r = run_demo(args.out, args.preset, args.width, args.height, args.frames, args.robots, args.rate, _params(args),
                      quiet=args.json, on_ready=on_ready)
+        done = True
     except RuntimeError as exc:  # a part of the demo failed: it has stopped every part; say which and why
         print(f"parkingtwin: error: demo: {exc}", file=sys.stderr)
         return 1
+    finally:
+        if "close" in dash and not (done and args.stay):  # the dashboard ends with the demo, or it never exits
+            dash.pop("close")()
     r["dashboard"] = dash.get("url")
     _emit(args, r, [
         f"{r['frames_sent']} frames sent by {args.robots} robots, {r['frames_fused']} fused, {r['drops']} dropped, "
@@ -344,7 +352,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
             threading.Event().wait()
         except KeyboardInterrupt:
             pass
-    if dash:
+    if "close" in dash:
         dash["close"]()
     return 0
 

@@ -237,7 +237,7 @@ def cmd_assemble(args: argparse.Namespace) -> int:
 def cmd_dashboard(args: argparse.Namespace) -> int:
     import zenoh
 
-    from .dashboard import Gateway, serve
+    from .dashboard import Gateway, serve, serve_until
     from .keys import Keys
     from .session import config_from_args
 
@@ -251,7 +251,12 @@ def cmd_dashboard(args: argparse.Namespace) -> int:
         url = f"http://{args.host}:{httpd.server_address[1]}/"
         _print(args, {"event": "ready", "url": url, "tiles": len(gw.tiles)},
                f"dashboard for {gw.keys.base}: {url} ({len(gw.tiles)} tiles so far)")
-        stop.wait()
+        try:
+            serve_until(stop, httpd)
+        except RuntimeError as exc:  # its one part that can die: say so and exit non-zero
+            print(f"parkingtwin: error: dashboard: {exc}", file=sys.stderr, flush=True)
+            gw.close()
+            return 1
         httpd.shutdown()
         gw.close()
     return 0

@@ -29,7 +29,7 @@ import zenoh
 from .keys import Keys
 from .messages import Rejected, decode_tile, update_refusal
 
-__all__ = ["Gateway", "serve", "glb_topdown"]
+__all__ = ["Gateway", "glb_topdown", "serve", "serve_until"]
 
 STATIC = Path(__file__).resolve().parent / "static"
 _IMPORTS = ('<script type="importmap">{"imports": {"three": "/vendor/three/build/three.module.js", '
@@ -381,5 +381,14 @@ def serve(gw: Gateway, host: str = "127.0.0.1", port: int = 8080, idle_timeout_s
     handler = _handler(gw)
     handler.timeout = idle_timeout_s  # StreamRequestHandler applies it to the socket
     httpd = _BoundedServer((host, port), handler, max_connections)
-    threading.Thread(target=httpd.serve_forever, name="dashboard", daemon=True).start()
+    httpd.thread = threading.Thread(target=httpd.serve_forever, name="dashboard", daemon=True)
+    httpd.thread.start()
     return httpd
+
+
+def serve_until(stop: threading.Event, httpd: ThreadingHTTPServer, check_s: float = 0.5) -> None:
+    """Wait for ``stop``; RuntimeError as soon as the HTTP thread has died (the dashboard must not look alive
+    when it no longer serves)."""
+    while not stop.wait(check_s):
+        if not httpd.thread.is_alive():
+            raise RuntimeError(f"the HTTP server on port {httpd.server_address[1]} stopped serving")

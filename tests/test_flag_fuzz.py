@@ -71,6 +71,7 @@ def test_sim_flags(tmp_path_factory, capsys, flag, value):
 
 @_SETTINGS
 @given(flag=st.sampled_from(["--camera-height", "--max-width", "--tile-size", "--voxel"]), value=_NUMBERS)
+@example(flag="--max-width", value=1)  # found by this test: a frame binned to nothing (cv2.error in resize)
 def test_reconstruct_flags(tiny, tmp_path_factory, capsys, flag, value):
     out = tmp_path_factory.mktemp("rec")
     try:
@@ -119,9 +120,10 @@ def test_robot_flags(tiny, capsys, flag, value):
 @pytest.mark.timeout(900)
 @settings(max_examples=4, deadline=None, suppress_health_check=list(HealthCheck))
 @given(flag=st.sampled_from(["--robots", "--rate", "--frames", "--width", "--height", "--port"]), value=_NUMBERS)
+@example(flag="--port", value=0)  # found by this test: 4 frames have no held-out views; the demo then never exited
 def test_demo_flags(tmp_path_factory, flag, value):
     out = tmp_path_factory.mktemp("demo")
-    fixed = {"--robots": "1", "--rate": "50", "--frames": "4", "--width": "64", "--height": "36", "--port": "0"}
+    fixed = {"--robots": "1", "--rate": "50", "--frames": "8", "--width": "64", "--height": "36", "--port": "0"}
     fixed[flag] = _text(value)
     code, err = _run(["demo", "--preset", "tiny", "--out", str(out), "--json"]
                      + [x for kv in fixed.items() for x in kv], 150)

@@ -202,3 +202,21 @@ def test_idle_connections_are_closed_and_bounded():
             s.close()
     finally:
         httpd.shutdown()
+
+
+def test_a_dead_http_thread_ends_the_dashboard():
+    """The dashboard's wait notices its HTTP thread ending (here: its serve loop shut down under it) at once."""
+    import threading
+
+    from parkingtwin.service.dashboard import Gateway, serve, serve_until
+    from parkingtwin.service.session import zenoh_config
+
+    with zenoh.open(zenoh_config("peer")) as s:
+        gw = Gateway(s, Keys("demo", "B1"))
+        httpd = serve(gw, "127.0.0.1", 0)
+        httpd.shutdown()  # the serve loop returns: the thread ends
+        t0 = time.monotonic()
+        with pytest.raises(RuntimeError, match="stopped serving"):
+            serve_until(threading.Event(), httpd, check_s=0.1)
+        assert time.monotonic() - t0 < 10
+        httpd.server_close()
