@@ -22,7 +22,7 @@ from enum import Enum
 import numpy as np
 import zenoh
 
-from parkingtwin.bags.dataset import BagOptions, add_odometry, add_tf, read_errors
+from parkingtwin.bags.dataset import BagOptions, add_transforms, read_errors, stamp_ns
 from parkingtwin.bags.images import (
     CameraModel,
     ImageFault,
@@ -238,16 +238,13 @@ class RosBridge:
                 self.topics[role] = [topic]
             elif chosen[0] != topic:
                 return
-            stamp = int(msg.header.stamp.sec) * 10**9 + int(msg.header.stamp.nanosec)
-            p.add_image(role, stamp, msg.header.frame_id, msg)
+            p.add_image(role, stamp_ns(msg.header), msg.header.frame_id, msg)
             if role == "colour":
                 self.last_colour = time.monotonic()
         elif role == "info" and p.camera is None:
             p.camera = camera_of(msg)
-        elif role in ("tf", "tf_static"):
-            add_tf(p.tf, msg, role == "tf_static")
-        elif role == "odom":
-            add_odometry(p.tf, msg, topic)
+        elif role in ("tf", "tf_static", "odom"):
+            add_transforms(p.tf, role, msg, topic)
 
     def step(self, timeout_s: float = 0.2) -> int:
         """Publish every pair that is ready; returns how many went."""
@@ -263,7 +260,8 @@ class RosBridge:
                 if rgb.shape[:2] != (camera.K.height, camera.K.width) or depth.shape != rgb.shape[:2]:
                     raise ImageFault("image size differs from the CameraInfo's")
             except (ImageFault, ValueError) as exc:
-                self.rejects[f"decode: {exc.__class__.__name__}"] = self.rejects.get(f"decode: {exc.__class__.__name__}", 0) + 1
+                why = f"decode: {exc.__class__.__name__}"
+                self.rejects[why] = self.rejects.get(why, 0) + 1
                 continue
             mm = np.clip(np.rint(depth * 1000.0), 0, 65535).astype(np.uint16)
             self.pub.put(encode_frame(self.keys.site, self.keys.floor, self.robot, self.sent, T, camera.K, rgb, mm,

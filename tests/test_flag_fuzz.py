@@ -31,6 +31,14 @@ def _one_error_line(err: str) -> None:
     assert len(errors) == 1, err[-3000:]
 
 
+def _code(args: list[str]) -> int:
+    """``parkingtwin ARGS`` in this process: its exit code (argparse's 2 for a value of the wrong type included)."""
+    try:
+        return main(args)
+    except SystemExit as exc:
+        return exc.code
+
+
 def _run(args: list[str], timeout_s: float) -> tuple[int | None, str]:
     """(exit code, stderr) of ``parkingtwin ARGS`` in its own process; None when still running at the bound."""
     proc = subprocess.Popen([sys.executable, "-m", "parkingtwin.cli", *args], stdout=subprocess.DEVNULL,
@@ -60,10 +68,7 @@ def test_sim_flags(tmp_path_factory, capsys, flag, value):
     fixed = {"--frames": "4", "--width": "64", "--height": "36"}
     fixed[flag] = _text(value)
     args = ["sim", "--preset", "tiny", "--out", str(out / "ds"), "--json"] + [x for kv in fixed.items() for x in kv]
-    try:
-        code = main(args)
-    except SystemExit as exc:  # argparse: a value of the wrong type
-        code = exc.code
+    code = _code(args)
     assert code in (0, 2)
     if code == 2:
         _one_error_line(capsys.readouterr().err)
@@ -74,10 +79,7 @@ def test_sim_flags(tmp_path_factory, capsys, flag, value):
 @example(flag="--max-width", value=1)  # found by this test: a frame binned to nothing (cv2.error in resize)
 def test_reconstruct_flags(tiny, tmp_path_factory, capsys, flag, value):
     out = tmp_path_factory.mktemp("rec")
-    try:
-        code = main(["reconstruct", str(tiny), "--store", str(out / "s.zarr"), f"{flag}={_text(value)}", "--json"])
-    except SystemExit as exc:
-        code = exc.code
+    code = _code(["reconstruct", str(tiny), "--store", str(out / "s.zarr"), f"{flag}={_text(value)}", "--json"])
     assert code in (0, 2)
     if code == 2:
         _one_error_line(capsys.readouterr().err)
@@ -87,10 +89,7 @@ def test_reconstruct_flags(tiny, tmp_path_factory, capsys, flag, value):
 @given(flag=st.sampled_from(["--frames", "--depth-skew-ms"]), value=_NUMBERS)
 def test_to_bag_flags(tiny, tmp_path_factory, capsys, flag, value):
     out = tmp_path_factory.mktemp("bag")
-    try:
-        code = main(["to-bag", str(tiny), "--out", str(out / "b"), f"{flag}={_text(value)}", "--json"])
-    except SystemExit as exc:
-        code = exc.code
+    code = _code(["to-bag", str(tiny), "--out", str(out / "b"), f"{flag}={_text(value)}", "--json"])
     assert code in (0, 2)
     if code == 2:
         _one_error_line(capsys.readouterr().err)
@@ -108,10 +107,7 @@ def test_robot_flags(tiny, capsys, flag, value):
     args = ["robot", str(tiny), "--robot", "r1", "--connect", f"tcp/127.0.0.1:{free_port()}", f"{flag}={text}"]
     if flag != "--wait":
         args += ["--wait", "0.5"]
-    try:
-        code = main(args)
-    except SystemExit as exc:
-        code = exc.code
+    code = _code(args)
     assert code == 2
     _one_error_line(capsys.readouterr().err)
 

@@ -102,24 +102,26 @@ def mesh_quality(mesh: TileMesh) -> dict:
             "volume_m3": round(float(tm.volume), 3), "ceiling_faces": n_ceiling}
 
 
+def _prior_parts(store: TileStore, tile, texel_m: float | None = None) -> list:
+    """A tile as the map draws it (no fused colour), its floor drawn at ``texel_m`` (default: the store's)."""
+    spaces, marks = store.plan_geometry()
+    texel = texel_m or store.attrs["params"]["geometry"]["floor_texel_m"]
+    bounds = store.grid.bounds(tile)
+    return tile_scene(store.mesh(tile), bounds, plan_texture(spaces, marks, bounds, texel), name=tile_key(tile))
+
+
 def _tile_parts(store: TileStore, tile, texel_m: float | None, mode: str) -> list:
     """A tile's parts for export: coloured from its committed fusion state when it has one, else the map's drawing."""
     from .bake import bake_tile, baked_scene
 
     if store.state_info(tile):
         return baked_scene(store, bake_tile(store, tile, store.load_state(tile), mode=mode))
-    spaces, marks = store.plan_geometry()  # the map's drawing (prior_tile_glb's, at the export's texel)
-    texel = texel_m or store.attrs["params"]["geometry"]["floor_texel_m"]
-    return tile_scene(store.mesh(tile), store.grid.bounds(tile), plan_texture(spaces, marks, store.grid.bounds(tile), texel),
-                      name=tile_key(tile))
+    return _prior_parts(store, tile, texel_m)
 
 
 def prior_tile_glb(store: TileStore, tile) -> bytes:
     """One tile as the map draws it (no fused colour): what a viewer shows for a tile no frame has reached yet."""
-    spaces, marks = store.plan_geometry()
-    texel = store.attrs["params"]["geometry"]["floor_texel_m"]
-    return scene_glb(tile_scene(store.mesh(tile), store.grid.bounds(tile),
-                                plan_texture(spaces, marks, store.grid.bounds(tile), texel), name=tile_key(tile)))
+    return scene_glb(_prior_parts(store, tile))
 
 
 def export_store(store: TileStore, out: str | Path, texel_m: float | None = None, mode: str = "C",

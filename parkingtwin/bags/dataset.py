@@ -92,7 +92,8 @@ def read_errors() -> tuple[type[Exception], ...]:
     return AnyReaderError, Reader1Error, Reader2Error, SerdeError, OSError, EOFError
 
 
-def _stamp(header) -> int:
+def stamp_ns(header) -> int:
+    """A ROS header's stamp in nanoseconds."""
     return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
 
 
@@ -100,13 +101,21 @@ def add_tf(buf: TransformBuffer, msg, static: bool) -> None:
     """A TFMessage's transforms into ``buf`` (ValueError for a NaN one)."""
     for tr in msg.transforms:
         t, r = tr.transform.translation, tr.transform.rotation
-        buf.add(tr.header.frame_id, tr.child_frame_id, _stamp(tr.header), (t.x, t.y, t.z), (r.x, r.y, r.z, r.w),
+        buf.add(tr.header.frame_id, tr.child_frame_id, stamp_ns(tr.header), (t.x, t.y, t.z), (r.x, r.y, r.z, r.w),
                 static=static)
+
+
+def add_transforms(buf: TransformBuffer, role: str, msg, topic: str) -> None:
+    """A ``tf``, ``tf_static`` or ``odom`` message into ``buf`` (ValueError for a NaN transform)."""
+    if role == "odom":
+        add_odometry(buf, msg, topic)
+    else:
+        add_tf(buf, msg, role == "tf_static")
 
 
 def add_odometry(buf: TransformBuffer, msg, topic: str) -> None:
     p, o = msg.pose.pose.position, msg.pose.pose.orientation
-    buf.add(msg.header.frame_id, msg.child_frame_id, _stamp(msg.header), (p.x, p.y, p.z), (o.x, o.y, o.z, o.w),
+    buf.add(msg.header.frame_id, msg.child_frame_id, stamp_ns(msg.header), (p.x, p.y, p.z), (o.x, o.y, o.z, o.w),
             source=topic)
 
 
@@ -214,15 +223,13 @@ class BagDataset(WheeledPoses):
         if role in ("colour", "depth"):
             if not _image_ok(msg):
                 raise ImageFault("truncated")
-            getattr(idx, role).append((_stamp(msg.header), msg.header.frame_id.lstrip("/"), ordinal[role], log_ns))
+            getattr(idx, role).append((stamp_ns(msg.header), msg.header.frame_id.lstrip("/"), ordinal[role], log_ns))
         elif role == "info" and idx.info is None:
             idx.info = camera_of(msg)
         elif role == "depth_info" and idx.depth_info is None:
             idx.depth_info = camera_of(msg)
-        elif role in ("tf", "tf_static"):
-            add_tf(idx.tf, msg, role == "tf_static")
-        elif role == "odom":
-            add_odometry(idx.tf, msg, topic)
+        elif role in ("tf", "tf_static", "odom"):
+            add_transforms(idx.tf, role, msg, topic)
 
     # ---- pairing and poses
     def _pair(self) -> None:
