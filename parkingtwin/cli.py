@@ -89,22 +89,33 @@ def cmd_geometry(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from parkingtwin.tiles.build import export_store, export_tileset
+    from parkingtwin.tiles.build import export_store
     from parkingtwin.tiles.store import TileStore
+    from parkingtwin.tiles.tileset import Meshes, Textures, parse_origin, write_tileset
 
     if not args.out and not args.tileset:
         raise InputError("export", "nothing to write", "pass --out FILE.glb|FILE.ply and/or --tileset DIR")
     if args.out and Path(args.out).suffix.lower() not in (".glb", ".ply"):
         raise InputError(args.out, "unknown export format", "use a .glb or .ply file name")
-    store = TileStore.open(args.store)
+    origin = parse_origin(args.origin) if args.origin else None
+    if args.origin and not args.tileset:
+        raise InputError("--origin", "places a tileset on the Earth, and no --tileset is written", "add --tileset DIR")
+    if not 64 <= args.max_texture <= 16384:
+        raise InputError("--max-texture", f"{args.max_texture} is not between 64 and 16384 pixels", "e.g. 2048")
+    store = TileStore.open(args.store, mode="r+" if args.tileset else "r")
     t0 = time.perf_counter()
     result, lines = {}, []
     if args.out:
         result["mesh"] = export_store(store, args.out, progress=not args.json)
         lines.append(f"wrote {args.out} ({result['mesh']['bytes'] / 1e6:.1f} MB)")
     if args.tileset:
-        result["tileset"] = export_tileset(store, args.tileset, progress=not args.json)
-        lines.append(f"wrote {result['tileset']['path']} and {result['tileset']['tiles']} tile GLBs")
+        ts = result["tileset"] = write_tileset(store, args.tileset, origin, max_px=args.max_texture,
+                                               textures=Textures(args.textures), meshes=Meshes(args.meshes),
+                                               progress=not args.json)
+        lines.append(f"wrote {ts['path']}: {ts['tiles']} tiles in {ts['levels']} levels ({ts['nodes']} nodes, "
+                     f"{ts['files_written']} files written); the whole floor at the root: {ts['root_bytes'] / 1e6:.2f} MB, "
+                     f"at full detail: {ts['leaf_bytes'] / 1e6:.1f} MB"
+                     + ("" if ts["placed"] else "; not placed on the Earth (a map without lat/lon: pass --origin)"))
     result["seconds"] = round(time.perf_counter() - t0, 3)
     _emit(args, result, lines)
     return 0
@@ -387,7 +398,15 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("export", help="export a store as GLB / PLY and as a 3D Tiles tileset")
     p.add_argument("store")
     p.add_argument("--out", help="FILE.glb (y-up) or FILE.ply (z-up)")
-    p.add_argument("--tileset", help="directory for tileset.json and the tile GLBs")
+    p.add_argument("--tileset", help="directory for a 3D Tiles tileset with levels of detail (tileset.json, GLBs); "
+                                     "a second export to it writes only what changed")
+    p.add_argument("--origin", help="LAT,LON,HEIGHT[,HEADING]: put the world origin (the site's lower-left corner) "
+                                    "there, its +y axis HEADING degrees clockwise from north (default: geodetic maps "
+                                    "where their coordinates say, other maps not placed)")
+    p.add_argument("--max-texture", type=int, default=2048, help="largest texture side of a coarser level, px")
+    from parkingtwin.tiles.compress import add_codec_flags
+
+    add_codec_flags(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_export)
 

@@ -1,4 +1,4 @@
-"""The service's commands: ``worker``, ``robot``, ``watch``, ``assemble`` (added to the ``parkingtwin`` CLI).
+"""The service's commands: ``worker``, ``robot``, ``watch``, ``assemble``, ``view-tileset`` (added to the ``parkingtwin`` CLI).
 
 Each has the zenoh examples' shape: flags parsed outside, ``with zenoh.open(conf) as session:`` inside.
 """
@@ -16,6 +16,7 @@ from pathlib import Path
 
 from parkingtwin.bags.flags import add_bag_flags
 from parkingtwin.errors import InputError
+from parkingtwin.tiles.compress import add_codec_flags
 
 from .session import add_zenoh_args
 
@@ -205,33 +206,85 @@ def cmd_watch(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_assemble(args: argparse.Namespace) -> int:
+def _assemble_round(args: argparse.Namespace, origin, last: dict | None) -> tuple[dict, dict]:
+    """One round of ``assemble``: the whole-floor file unless no tile changed since ``last`` (tile -> version), and
+    the tileset's changed nodes. Returns what was done and the versions it saw."""
     from parkingtwin.tiles.build import export_store
     from parkingtwin.tiles.store import TileStore
+    from parkingtwin.tiles.tileset import Meshes, Textures, write_tileset
+
+    t0 = time.perf_counter()
+    store = TileStore.open(args.store, "r+" if args.tileset else "r")  # reopened: the worker commits meanwhile
+    versions = {f"{t[0]}_{t[1]}": int(store.state_info(t).get("version", 0)) for t in store.tiles}
+    r: dict = {}
+    if args.out:
+        unchanged = versions == last and Path(args.out).exists()
+        r["mesh"] = {"path": args.out, "unchanged": True} if unchanged else export_store(
+            store, args.out, mode=args.mode_colour, progress=not args.json)
+    if args.tileset:
+        r["tileset"] = write_tileset(store, args.tileset, origin, args.mode_colour, textures=Textures(args.textures),
+                                     meshes=Meshes(args.meshes), progress=not args.json)
+    r["seconds"] = round(time.perf_counter() - t0, 2)
+    return r, versions
+
+
+def _assemble_line(r: dict) -> str:
+    out = []
+    if "mesh" in r:
+        m = r["mesh"]
+        out.append(f"{m['path']} unchanged" if m.get("unchanged") else f"wrote {m['path']} ({m['bytes'] / 1e6:.1f} MB)")
+    if "tileset" in r:
+        t = r["tileset"]
+        out.append(f"{t['path']}: {t['nodes_built']} of {t['nodes']} nodes rebuilt, {t['files_written']} files written")
+    return "; ".join(out) + f" in {r['seconds']:.1f} s"
+
+
+def cmd_assemble(args: argparse.Namespace) -> int:
+    from parkingtwin.tiles.tileset import parse_origin
 
     if args.every is not None and not (math.isfinite(args.every) and 0 < args.every <= 7 * 24 * 60):
         raise InputError("--every", f"{args.every!r} is not a number of minutes above 0 and at most a week (10080)",
                          "e.g. --every 10")
-    if Path(args.out).suffix.lower() not in (".glb", ".ply"):
+    if not args.out and not args.tileset:
+        raise InputError("assemble", "nothing to write", "pass --out FILE.glb|FILE.ply and/or --tileset DIR")
+    if args.out and Path(args.out).suffix.lower() not in (".glb", ".ply"):
         raise InputError(args.out, "unknown export format", "use a .glb or .ply file name")
+    if args.origin and not args.tileset:
+        raise InputError("--origin", "places a tileset on the Earth, and no --tileset is written", "add --tileset DIR")
+    origin = parse_origin(args.origin) if args.origin else None
     stop = _stop_on_signals()
-    rounds = 0
+    rounds, last = 0, None
     while True:
-        t0 = time.perf_counter()
-        try:  # reopened each round: the live worker commits new versions meanwhile
-            store = TileStore.open(args.store)
-            r = export_store(store, args.out, mode=args.mode_colour, progress=not args.json)
+        try:
+            r, last = _assemble_round(args, origin, last)
         except (OSError, KeyError, InputError) as exc:
             if not rounds:
                 raise
-            print(f"parkingtwin: error: assemble: round {rounds + 1} failed: {args.store} or {args.out} is no longer "
-                  f"usable ({exc.__class__.__name__}: {exc})", file=sys.stderr, flush=True)
+            print(f"parkingtwin: error: assemble: round {rounds + 1} failed: {args.store}, {args.out or args.tileset} "
+                  f"is no longer usable ({exc.__class__.__name__}: {exc})", file=sys.stderr, flush=True)
             return 1
         rounds += 1
-        r["seconds"] = round(time.perf_counter() - t0, 2)
-        _print(args, r, f"wrote {args.out} ({r['bytes'] / 1e6:.1f} MB) in {r['seconds']:.1f} s")
+        _print(args, r, _assemble_line(r))
         if not args.every or stop.wait(args.every * 60):
             return 0
+
+
+def cmd_view_tileset(args: argparse.Namespace) -> int:
+    from .viewer import serve_tileset
+
+    if not (Path(args.dir) / "tileset.json").is_file():
+        raise InputError(args.dir, "holds no tileset.json", "write one with: parkingtwin export STORE --tileset DIR")
+    try:
+        httpd = serve_tileset(args.dir, port=args.port)
+    except FileNotFoundError as exc:
+        raise InputError("CesiumJS", str(exc), "run ./install.sh") from None
+    except OSError as exc:
+        raise InputError(f"--port {args.port}", f"cannot listen ({exc.strerror})", "pick another --port") from None
+    url = f"http://127.0.0.1:{httpd.server_address[1]}/"
+    _print(args, {"event": "ready", "url": url}, f"tileset viewer (CesiumJS) for {args.dir}: {url}")
+    _stop_on_signals().wait()
+    httpd.shutdown()
+    return 0
 
 
 def cmd_dashboard(args: argparse.Namespace) -> int:
@@ -371,6 +424,12 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     add_zenoh_args(p)
     p.set_defaults(func=cmd_dashboard)
 
+    p = sub.add_parser("view-tileset", help="view a tileset directory in CesiumJS (served on 127.0.0.1)")
+    p.add_argument("dir", help="the directory of tileset.json (parkingtwin export/assemble --tileset DIR)")
+    p.add_argument("--port", type=int, default=8090, help="HTTP port on 127.0.0.1 (8090; 0: any free port)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_view_tileset)
+
     p = sub.add_parser("router", help="a zenoh router (Python session) for hosts without zenohd")
     p.add_argument("--users", help="user:password dictionary file (overrides the config's)")
     p.add_argument("--print-acl", action="store_true",
@@ -379,9 +438,13 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     add_zenoh_args(p, mode="router")
     p.set_defaults(func=cmd_router)
 
-    p = sub.add_parser("assemble", help="the whole-floor GLB from the live store, once or every N minutes")
+    p = sub.add_parser("assemble", help="the whole-floor GLB and/or the tileset from the live store, once or every "
+                                        "N minutes (only what changed is rebuilt)")
     p.add_argument("store")
-    p.add_argument("--out", required=True, help="FILE.glb or FILE.ply")
+    p.add_argument("--out", help="FILE.glb or FILE.ply")
+    p.add_argument("--tileset", help="directory for the 3D Tiles tileset (levels of detail)")
+    p.add_argument("--origin", help="LAT,LON,HEIGHT[,HEADING] for the tileset (see: parkingtwin export --help)")
+    add_codec_flags(p)
     p.add_argument("--every", type=float, help="repeat every this many minutes")
     p.add_argument("--colour-mode", dest="mode_colour", choices=["A", "B", "C"], default="C")
     p.add_argument("--json", action="store_true")

@@ -17,7 +17,7 @@ from parkingtwin.osm import FloorPlan, read_floorplan
 from parkingtwin.osm.align import dominant_angle, edge_segments
 from parkingtwin.params import Params
 
-from .export import scene_glb, tile_scene, write_glb, write_ply, write_tileset
+from .export import scene_glb, tile_scene, write_glb, write_ply
 from .grid import TileGrid, tile_key
 from .store import TileStore
 
@@ -27,7 +27,6 @@ __all__ = [
     "build_geometry",
     "draw_preview",
     "export_store",
-    "export_tileset",
     "mesh_quality",
     "prior_tile_glb",
 ]
@@ -137,26 +136,6 @@ def export_store(store: TileStore, out: str | Path, texel_m: float | None = None
         meshes += (parts or {}).get(t) or _tile_parts(store, t, texel_m, mode)
     size = write_glb(meshes, out, extras={"parkingtwin": {"schema": store.attrs["schema"], "map": store.attrs["map"]["source"]}})
     return {"path": str(out), "bytes": size, "tiles": len(store.tiles)}
-
-
-def export_tileset(store: TileStore, out_dir: str | Path, texel_m: float | None = None, mode: str = "C",
-                   progress: bool = False) -> dict:
-    """``tileset.json`` and one GLB per tile under ``out_dir/tiles`` (a tile's stored bake when it is current)."""
-    out_dir = Path(out_dir)
-    size = 0
-    for t in tqdm(store.tiles, desc="tileset", unit="tile", disable=not progress, leave=False):
-        path = out_dir / "tiles" / f"{tile_key(t)}.glb"
-        baked = store.read_baked(t)
-        if baked and baked[0] == int(store.state_info(t).get("version", 0)):
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_bytes(baked[1])
-            size += len(baked[1])
-        else:
-            size += write_glb(_tile_parts(store, t, texel_m, mode), path)
-    g = store.attrs["params"]["geometry"]
-    write_tileset(out_dir / "tileset.json", {tile_key(t): store.grid.bounds(t) for t in store.tiles},
-                  -g["slab_m"], g["storey_height_m"])
-    return {"path": str(out_dir / "tileset.json"), "tiles": len(store.tiles), "bytes": size}
 
 
 def bake_store(store: TileStore, tiles: list | None = None, mode: str = "C", progress: bool = False,

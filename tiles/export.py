@@ -1,11 +1,10 @@
-"""Exports for engines and viewers: per-tile and whole-floor GLB (glTF is y-up), PLY, and a 3D Tiles 1.1 tileset.
+"""Exports for engines and viewers: per-tile and whole-floor GLB (glTF is y-up), PLY, (the 3D Tiles tileset is ``tiles.tileset``).
 
 World is z-up (DESIGN.md); glTF is y-up. The one conversion, ``(x, y, z) -> (x, z, -y)``, happens here.
 """
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +13,7 @@ from PIL import Image
 
 from parkingtwin.geometry import Surface, TileMesh
 
-__all__ = ["SURFACE_RGB", "Y_UP", "scene_glb", "tile_scene", "write_glb", "write_ply", "write_tileset"]
+__all__ = ["SURFACE_RGB", "Y_UP", "scene_glb", "tile_scene", "write_glb", "write_ply"]
 
 Y_UP = np.array([[1, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 0], [0, 0, 0, 1]], float)
 SURFACE_RGB = np.array([(132, 132, 128), (206, 204, 196), (96, 96, 96), (170, 170, 166), (80, 80, 80), (190, 190, 186)],
@@ -117,29 +116,3 @@ def write_ply(mesh: TileMesh, path: str | Path, vertex_rgb: np.ndarray | None = 
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     Path(path).write_bytes(data)
     return len(data)
-
-
-def _box(bounds: tuple[float, float, float, float], z0: float, z1: float) -> list[float]:
-    cx, cy, cz = (bounds[0] + bounds[2]) / 2, (bounds[1] + bounds[3]) / 2, (z0 + z1) / 2
-    hx, hy, hz = (bounds[2] - bounds[0]) / 2, (bounds[3] - bounds[1]) / 2, (z1 - z0) / 2
-    return [cx, cy, cz, hx, 0, 0, 0, hy, 0, 0, 0, hz]
-
-
-def write_tileset(path: str | Path, tiles: dict[str, tuple[float, float, float, float]], z0: float, z1: float,
-                  content_dir: str = "tiles", extras: dict | None = None) -> dict:
-    """A 3D Tiles 1.1 ``tileset.json``: one root (refine ADD) and a leaf per tile pointing at ``<content_dir>/<key>.glb``.
-
-    Bounding volumes are boxes in the tileset's z-up frame (the world frame); 3D Tiles turns glTF's y-up into z-up.
-    """
-    lo = np.min([b[:2] for b in tiles.values()], axis=0)
-    hi = np.max([b[2:] for b in tiles.values()], axis=0)
-    size = float(max(hi - lo))
-    children = [{"boundingVolume": {"box": _box(b, z0, z1)}, "geometricError": 0.0,
-                 "content": {"uri": f"{content_dir}/{key}.glb"}} for key, b in sorted(tiles.items())]
-    tileset = {"asset": {"version": "1.1", "generator": "parkingtwin", **({"extras": extras} if extras else {})},
-               "geometricError": size,
-               "root": {"boundingVolume": {"box": _box((*lo, *hi), z0, z1)}, "geometricError": size / 4, "refine": "ADD",
-                        "children": children}}
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    Path(path).write_text(json.dumps(tileset, indent=1))
-    return tileset

@@ -14,6 +14,9 @@ Layout (``STORE`` is a directory, or any fsspec URL zarr accepts)::
     geometry/tile_index      (K, 8) int64
     plan (group)             attrs: parking spaces (stable ids, names, polygons in world metres), lanes
     state/<key>              attrs: version (the committed one), frames, committed  <- the commit point
+    baked/<key>/v<version>   (B,) uint8, the tile's GLB; attrs version, bytes
+    lod/<level>_<i>_<j>      (B,) uint8, a level-of-detail node's GLB (``tiles.lod``); attrs version, sources (child
+                             key -> version it was built from), texel_m
     state/<key>/v<version>/  floor (C, N, N) float32, wall (C, M) float32, ceiling (C, Nc, Nc) float32 (with a
                              ceiling), log (K, 3) int64 (robot, start, stop)
                              ranges of fused seq, attrs robots; C = len(fusion.CHANNELS)
@@ -376,6 +379,23 @@ class TileStore:
         if not version:
             return None
         return version, self.root[f"baked/{tile_key(tile)}/v{version}"][:].tobytes()
+
+    # -- levels of detail -------------------------------------------------------------------------------------
+    def lod_attrs(self, key: str) -> dict:
+        """A level-of-detail node's attrs (version, sources, texel_m), or {} when it was never built."""
+        try:
+            return self.root[f"lod/{key}"].attrs.asdict()
+        except KeyError:
+            return {}
+
+    def write_lod(self, key: str, glb: bytes, attrs: dict) -> None:
+        """Store a level-of-detail node's GLB; its attrs go last, so a reader that finds them finds the bytes."""
+        data = np.frombuffer(glb, np.uint8)
+        a = self.root.require_group("lod").create_array(key, data=data, chunks=(max(len(data), 1),), overwrite=True)
+        a.attrs.update({**attrs, "bytes": len(data)})
+
+    def read_lod(self, key: str) -> bytes:
+        return self.root[f"lod/{key}"][:].tobytes()
 
     def dirty_tiles(self) -> list[TileId]:
         """Tiles whose committed state is newer than their bake."""

@@ -9,7 +9,7 @@ import shapely
 from ..errors import MapError
 from .xml import RawMap
 
-__all__ = ["WGS84_A", "WGS84_E2", "enu_to_geodetic", "geodetic_to_enu", "median_short_side", "planar_coordinates"]
+__all__ = ["WGS84_A", "WGS84_E2", "ecef_from_enu", "enu_to_geodetic", "geodetic_to_enu", "median_short_side", "planar_coordinates"]
 
 WGS84_A = 6378137.0
 WGS84_E2 = 6.69437999014e-3
@@ -26,6 +26,15 @@ def _enu_rotation(lon0: float, lat0: float) -> np.ndarray:
     return np.array([[-np.sin(lo), np.cos(lo), 0.0],
                      [-np.sin(la) * np.cos(lo), -np.sin(la) * np.sin(lo), np.cos(la)],
                      [np.cos(la) * np.cos(lo), np.cos(la) * np.sin(lo), np.sin(la)]])
+
+
+def ecef_from_enu(lon0: float, lat0: float, height_m: float = 0.0) -> np.ndarray:
+    """(4, 4) from the east/north/up tangent frame at (lon0, lat0, height_m above the WGS84 ellipsoid) to ECEF metres."""
+    r = _enu_rotation(lon0, lat0)  # rows: east, north, up in ECEF
+    T = np.eye(4)
+    T[:3, :3] = r.T
+    T[:3, 3] = _ecef(np.array(lon0), np.array(lat0)) + height_m * r[2]
+    return T
 
 
 def geodetic_to_enu(lonlat: np.ndarray, origin: tuple[float, float]) -> np.ndarray:

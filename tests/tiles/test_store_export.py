@@ -8,7 +8,8 @@ import trimesh
 from parkingtwin.cli import main
 from parkingtwin.params import Params, load_params
 from parkingtwin.tiles import TileGrid, parse_tile_key, tile_key
-from parkingtwin.tiles.build import assemble, draw_preview, export_store, export_tileset
+from parkingtwin.tiles.build import assemble, draw_preview, export_store
+from parkingtwin.tiles.tileset import Meshes, Textures, write_tileset
 from parkingtwin.tiles.store import TileStore
 
 
@@ -81,21 +82,24 @@ def test_ply_holds_the_welded_floor(london_store, tmp_path):
     assert m.bounds[1][2] == pytest.approx(3.0, abs=1e-6)  # z-up
 
 
-def test_tileset_points_at_every_tile(london_store, tmp_path):
+def test_tileset_boxes_hold_their_content(london_store, tmp_path):
     store, _, _ = london_store
-    export_tileset(store, tmp_path / "ts")
+    write_tileset(TileStore.open(store.path, "r+"), tmp_path / "ts", textures=Textures.JPEG, meshes=Meshes.PLAIN)
     ts = json.loads((tmp_path / "ts" / "tileset.json").read_text())
-    assert ts["asset"]["version"] == "1.1" and ts["root"]["refine"] == "ADD"
-    kids = ts["root"]["children"]
-    assert len(kids) == len(store.tiles)
-    for kid in kids:
-        path = tmp_path / "ts" / kid["content"]["uri"]
-        box = np.array(kid["boundingVolume"]["box"])
+    assert ts["asset"]["version"] == "1.1" and ts["root"]["refine"] == "REPLACE"
+    todo, leaves = [ts["root"]], 0
+    while todo:
+        node = todo.pop()
+        todo += node.get("children", [])
+        leaves += not node.get("children")
+        path = tmp_path / "ts" / node["content"]["uri"].split("?")[0]
+        box = np.array(node["boundingVolume"]["box"])
         lo, hi = trimesh.load(path, force="scene").bounds
         # glTF y-up back to the tileset's z-up: (x, y, z) -> (x, -z, y)
         lo_z, hi_z = np.array([lo[0], -hi[2], lo[1]]), np.array([hi[0], -lo[2], hi[1]])
         c, h = box[:3], box[[3, 7, 11]]
         assert (lo_z >= c - h - 1e-3).all() and (hi_z <= c + h + 1e-3).all()
+    assert leaves == len(store.tiles)
 
 
 def test_preview_is_a_picture(london_store, tmp_path):

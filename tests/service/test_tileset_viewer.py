@@ -1,0 +1,134 @@
+"""The tileset in a real client: CesiumJS (npm) in headless Chromium loads more than one level, puts a geodetic map
+where its coordinates say, and draws the floor."""
+
+from __future__ import annotations
+
+import shutil
+import time
+import warnings
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import pytest
+from parkingtwin.service.viewer import cesium_dir, serve_tileset
+from parkingtwin.tiles.build import build_geometry
+from parkingtwin.tiles.store import TileStore
+from parkingtwin.tiles.tileset import write_tileset
+
+from parkingtwin.osm import read_floorplan
+from parkingtwin.osm.units import geodetic_to_enu
+from parkingtwin.params import MapParams, Params
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+def _lonlat(osm: Path, count: int = 40) -> np.ndarray:
+    nodes = [(float(n.get("lon")), float(n.get("lat"))) for n in ET.parse(osm).getroot().iter("node") if n.get("lat")]
+    return np.array(nodes[:: max(1, len(nodes) // count)])
+
+
+def _tileset(osm: Path, out: Path, level: str | None) -> tuple[Path, np.ndarray, np.ndarray, TileStore]:
+    import dataclasses
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        params = dataclasses.replace(Params(), map=MapParams(level=level))
+        store, _, _ = build_geometry(osm, out / "twin.zarr", params)
+        plan = read_floorplan(osm, params.map)
+    assert plan.origin_lonlat is not None
+    write_tileset(TileStore.open(store.path, "r+"), out / "ts")
+    lonlat = _lonlat(osm)
+    return out / "ts", lonlat, plan.to_world(geodetic_to_enu(lonlat, plan.origin_lonlat)), store
+
+
+def _metres(a: dict, lon: float, lat: float) -> float:
+    return float(np.hypot((a["lon"] - lon) * 111_320 * np.cos(np.radians(lat)), (a["lat"] - lat) * 110_574))
+
+
+@pytest.fixture(scope="module")
+def browser():
+    from playwright.sync_api import sync_playwright
+
+    assert CHROMIUM, "Debian's chromium is needed (./install.sh installs it)"
+    assert cesium_dir() is not None, "CesiumJS is needed (./install.sh installs it with npm)"
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM,
+                              args=["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
+        yield b
+        b.close()
+
+
+def _open(browser, directory: Path):
+    httpd = serve_tileset(directory, port=0)
+    page = browser.new_page(viewport={"width": 640, "height": 480})
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(f"http://127.0.0.1:{httpd.server_address[1]}/?poll=0")
+    page.wait_for_function("window.parkingtwin && (window.parkingtwin.ready || window.parkingtwin.error)", timeout=60_000)
+    assert page.evaluate("window.parkingtwin.error") is None and not errors, errors
+    return httpd, page
+
+
+def _settle(page, timeout_s: float = 60.0) -> list[str]:
+    """Wait until Cesium has requested and loaded what the view needs; the content loaded so far."""
+    t0 = time.monotonic()
+    seen = -1
+    while time.monotonic() - t0 < timeout_s:
+        page.wait_for_timeout(500)
+        loaded = page.evaluate("window.parkingtwin.loaded")
+        if loaded and len(loaded) == seen and page.evaluate("window.parkingtwin.tilesLoaded()"):
+            return loaded
+        seen = len(loaded)
+    raise AssertionError(f"CesiumJS did not settle in {timeout_s} s: {page.evaluate('window.parkingtwin.loaded')}")
+
+
+def test_cesium_loads_the_levels_of_a_geodetic_map_on_its_site(browser, tmp_path):
+    from tests.conftest import LONDON
+
+    directory, lonlat, world, store = _tileset(LONDON, tmp_path, "1")
+    httpd, page = _open(browser, directory)
+    try:
+        first = _settle(page)
+        assert first and all(u.startswith("lod/") for u in first), first  # from afar: coarser levels only
+        shot = np.asarray(_png(page.screenshot()))
+        floor = (np.abs(shot[..., :3].astype(int) - [32, 36, 40]).sum(-1) > 40) & (shot[..., :3].max(-1) > 60)
+        assert floor.mean() > 0.05, "the screenshot does not show the floor"
+        sphere = page.evaluate("window.parkingtwin.sphere")
+        centre = lonlat.mean(0)
+        assert _metres(sphere, *centre) < 0.5 * sphere["radius"]
+        for (x, y), (lon, lat) in zip(world, lonlat):  # every sampled map node, as the globe places it
+            at = page.evaluate(f"window.parkingtwin.toGlobe({x}, {y}, 0)")
+            assert _metres(at, lon, lat) < 1.0 and abs(at["height"]) < 1.0
+        x0, y0, x1, y1 = store.grid.bounds(store.tiles[0])
+        page.evaluate(f"window.parkingtwin.lookAt({(x0 + x1) / 2}, {(y0 + y1) / 2}, 6)")
+        close = _settle(page)
+        assert any(u.startswith("tiles/") for u in close), close  # close up: the leaves
+        assert not page.evaluate("window.parkingtwin.failed")
+    finally:
+        page.close()
+        httpd.shutdown()
+
+
+def test_a_rotated_lanelet2_map_lands_within_a_metre(browser, tmp_path):
+    from tests.osm.maps import lanelet2_lot
+
+    path, _ = lanelet2_lot(tmp_path / "lot.osm", theta_deg=23.0, rows=2, per_row=8)
+    directory, lonlat, world, _ = _tileset(path, tmp_path, None)
+    httpd, page = _open(browser, directory)
+    try:
+        _settle(page)
+        for (x, y), (lon, lat) in zip(world, lonlat):
+            at = page.evaluate(f"window.parkingtwin.toGlobe({x}, {y}, 0)")
+            assert _metres(at, lon, lat) < 1.0
+    finally:
+        page.close()
+        httpd.shutdown()
+
+
+def _png(data: bytes):
+    import io
+
+    from PIL import Image
+
+    return Image.open(io.BytesIO(data)).convert("RGB")

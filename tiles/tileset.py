@@ -1,0 +1,264 @@
+"""A store as a 3D Tiles 1.1 tileset with levels of detail, placed on the Earth where the map says where it is.
+
+The tileset is the quadtree of :mod:`parkingtwin.tiles.lod`: leaves are the tiles' GLBs (their current bake, or the
+map's drawing where no frame reached them), parents merge four children at half the texture resolution, refine
+``REPLACE``. Parents (and leaves that have no current bake) are kept in the store under ``lod/``, each with the
+child versions it was built from, so an update rebuilds only the path from a changed tile to the root, and a second
+export writes only the files whose node version changed. Content URIs carry the node's version (``?v=7``), so a
+viewer that reloads ``tileset.json`` fetches exactly the changed nodes.
+
+Bounding volumes are boxes in the world frame (z-up, metres; 3D Tiles turns glTF's y-up into z-up). The root's
+``transform`` takes world to ECEF: for geodetic maps through the map's tangent plane (``world_from_map``), for any map
+through ``--origin LAT,LON,HEIGHT[,HEADING]`` (the world origin, the site's lower-left corner, lands there; HEADING is
+the bearing of the world's +y axis, degrees clockwise from north). Unitless maps without an origin have none.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from parkingtwin.errors import InputError
+from parkingtwin.osm.units import ecef_from_enu
+
+from .build import _tile_parts
+from .compress import (
+    Meshes,
+    Textures,
+    basisu_path,
+    gltfpack_path,
+    ktx2_textures,
+    meshopt_files,
+)
+from .export import scene_glb
+from .grid import TileId, tile_key
+from .lod import LodNode, merge_glbs, quadtree, tree_depth
+from .store import TileStore
+
+__all__ = ["GE_PER_TEXEL", "Meshes", "NodeInfo", "Origin", "Textures", "parse_origin", "root_transform", "update_lod", "write_tileset"]
+
+# A parent's geometricError is this many times its texel size: at a viewer's default maximum screen-space error of
+# 16 px (CesiumJS, Cesium for Unreal/Unity) no texel of a coarser level is drawn larger than 2 px.
+GE_PER_TEXEL = 8.0
+
+
+@dataclass(frozen=True)
+class Origin:
+    """Where the world origin lands: degrees, metres above the WGS84 ellipsoid, the world +y axis's bearing."""
+
+    lat: float
+    lon: float
+    height_m: float = 0.0
+    heading_deg: float = 0.0
+
+
+@dataclass(frozen=True)
+class NodeInfo:
+    """A node of the built tree: its content's version, texel size (metres) and whether this run rebuilt it."""
+
+    version: int
+    texel_m: float
+    built: bool
+
+
+def parse_origin(text: str) -> Origin:
+    """``LAT,LON,HEIGHT[,HEADING]`` -> :class:`Origin`; anything else is an InputError naming ``--origin``."""
+    try:
+        v = [float(x) for x in text.split(",")]
+    except ValueError:
+        v = []
+    if len(v) not in (3, 4) or not all(math.isfinite(x) for x in v) or abs(v[0]) > 90 or abs(v[1]) > 180:
+        raise InputError("--origin", f"{text!r} is not LAT,LON,HEIGHT[,HEADING] (degrees, degrees, metres, degrees)",
+                         "e.g. --origin 31.2304,121.4737,4.5,30")
+    return Origin(*v)
+
+
+def root_transform(store: TileStore, origin: Origin | None = None) -> np.ndarray | None:
+    """(4, 4) world -> ECEF metres, or None for a map that is not on the Earth and no ``origin``."""
+    if origin is not None:
+        h = math.radians(origin.heading_deg)
+        enu_from_world = np.eye(4)
+        enu_from_world[:2, :2] = [[math.cos(h), math.sin(h)], [-math.sin(h), math.cos(h)]]
+        return ecef_from_enu(origin.lon, origin.lat, origin.height_m) @ enu_from_world
+    lonlat = store.attrs["map"].get("origin_lonlat")
+    if lonlat is None:
+        return None
+    return ecef_from_enu(*lonlat) @ np.linalg.inv(np.asarray(store.attrs["world_from_map"], float))
+
+
+def _leaf(store: TileStore, tile: TileId, mode: str) -> tuple[int, bytes, bool]:
+    """A leaf's (version, GLB, built now): its current bake, else its cached or freshly made content."""
+    version = int(store.state_info(tile).get("version", 0))
+    baked = store.read_baked(tile)
+    if baked and baked[0] == version:
+        return version, baked[1], False
+    key, sources = LodNode(0, *tile).key, {tile_key(tile): version}
+    if store.lod_attrs(key).get("sources") == sources:
+        return version, store.read_lod(key), False
+    glb = scene_glb(_tile_parts(store, tile, None, mode), {"parkingtwin": {"tile": tile_key(tile), "version": version}})
+    store.write_lod(key, glb, {"version": version, "sources": sources})
+    return version, glb, True
+
+
+def update_lod(store: TileStore, mode: str = "C", max_px: int = 2048,
+               progress: bool = False) -> tuple[dict[LodNode, list[LodNode]], dict[LodNode, NodeInfo], dict[LodNode, bytes]]:
+    """Bring the store's level-of-detail tree up to date with its tiles; rebuild only nodes whose children changed.
+
+    Returns the tree (node -> children), each node's :class:`NodeInfo`, and the content of the nodes built now
+    (leaves read from their bake are not copied)."""
+    tree = quadtree(store.tiles, tree_depth(store.grid.ni, store.grid.nj))
+    leaf_texel = float(store.attrs["params"]["geometry"]["floor_texel_m"])
+    info: dict[LodNode, NodeInfo] = {}
+    fresh: dict[LodNode, bytes] = {}
+    order = sorted(tree, key=lambda n: (n.level, n.i, n.j))
+    for node in tqdm(order, desc="levels of detail", unit="node", disable=not progress, leave=False):
+        if node.level == 0:
+            version, glb, built = _leaf(store, (node.i, node.j), mode)
+            info[node] = NodeInfo(version, leaf_texel, built)
+            if built:
+                fresh[node] = glb
+            continue
+        kids = sorted(tree[node])
+        sources = {k.key: info[k].version for k in kids}
+        old = store.lod_attrs(node.key)
+        if old.get("sources") == sources:
+            info[node] = NodeInfo(int(old["version"]), float(old["texel_m"]), False)
+            continue
+        glbs = [fresh.get(k) or content(store, k) for k in kids]
+        version = int(old.get("version", 0)) + 1
+        glb, factor = merge_glbs(glbs, max_px, extras={"parkingtwin": {"node": node.key, "version": version}})
+        texel = max(info[k].texel_m for k in kids) * factor
+        store.write_lod(node.key, glb, {"version": version, "sources": sources, "texel_m": texel})
+        info[node] = NodeInfo(version, texel, True)
+        fresh[node] = glb
+    return tree, info, fresh
+
+
+def content(store: TileStore, node: LodNode) -> bytes:
+    """A node's GLB as the store keeps it (a leaf's current bake, else its ``lod/`` entry)."""
+    if node.level == 0:
+        baked = store.read_baked((node.i, node.j))
+        if baked and baked[0] == int(store.state_info((node.i, node.j)).get("version", 0)):
+            return baked[1]
+    return store.read_lod(node.key)
+
+
+def _uri(node: LodNode) -> str:
+    return f"tiles/{node.i}_{node.j}.glb" if node.level == 0 else f"lod/{node.key}.glb"
+
+
+def _box(b: tuple[float, float, float, float], z0: float, z1: float) -> list[float]:
+    c = [(b[0] + b[2]) / 2, (b[1] + b[3]) / 2, (z0 + z1) / 2]
+    return [*c, (b[2] - b[0]) / 2, 0, 0, 0, (b[3] - b[1]) / 2, 0, 0, 0, (z1 - z0) / 2]
+
+
+def _json_tree(node: LodNode, tree: dict, info: dict, leaf_bounds: dict, z: tuple[float, float]) -> tuple[dict, tuple]:
+    """The tileset JSON of ``node`` and below, and the (x0, y0, x1, y1) its tiles cover."""
+    if node.level == 0:
+        b = leaf_bounds[(node.i, node.j)]
+        kids = []
+    else:
+        kids, boxes = zip(*(_json_tree(k, tree, info, leaf_bounds, z) for k in sorted(tree[node])))
+        b = (min(x[0] for x in boxes), min(x[1] for x in boxes), max(x[2] for x in boxes), max(x[3] for x in boxes))
+    n = info[node]
+    out = {"boundingVolume": {"box": _box(b, *z)},
+           "geometricError": 0.0 if node.level == 0 else round(GE_PER_TEXEL * n.texel_m, 4),
+           "content": {"uri": f"{_uri(node)}?v={n.version}"},
+           "extras": {"node": node.key, "level": node.level, "version": n.version}}
+    if kids:
+        out |= {"refine": "REPLACE", "children": list(kids)}
+    return out, b
+
+
+def _previous_versions(path: Path) -> tuple[dict[str, int], dict]:
+    """Node versions and codecs of a tileset already written at ``path`` (none when there is none or it is
+    unreadable)."""
+    try:
+        ts = json.loads(path.read_text())
+        root, extras = ts["root"], ts["asset"].get("extras", {})
+        codecs = {k: extras.get(k) for k in ("textures", "meshes")}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return {}, {}
+    found, todo = {}, [root]
+    while todo:
+        t = todo.pop()
+        if isinstance(t, dict):
+            e = t.get("extras") or {}
+            if isinstance(e, dict) and "node" in e:
+                found[str(e["node"])] = e.get("version")
+            todo += t.get("children") or []
+    return found, codecs
+
+
+def _encoders(textures: Textures, meshes: Meshes) -> tuple[Path | None, Path | None]:
+    """The encoder each codec needs, or an InputError that says how to get it."""
+    basisu = basisu_path() if textures == Textures.KTX2 else None
+    gltfpack = gltfpack_path() if meshes == Meshes.MESHOPT else None
+    if textures == Textures.KTX2 and basisu is None:
+        raise InputError("--textures ktx2", "the basisu encoder is not installed", "run ./install.sh, or pass --textures jpeg")
+    if meshes == Meshes.MESHOPT and gltfpack is None:
+        raise InputError("--meshes meshopt", "gltfpack is not installed", "run ./install.sh, or pass --meshes plain")
+    return basisu, gltfpack
+
+
+def write_tileset(store: TileStore, out_dir: str | Path, origin: Origin | None = None, mode: str = "C",
+                  max_px: int = 2048, textures: Textures = Textures.KTX2, meshes: Meshes = Meshes.MESHOPT,
+                  progress: bool = False) -> dict:
+    """Update the store's levels of detail, then write ``out_dir/tileset.json`` and the node GLBs whose version
+    changed since the tileset last written there (all of them when the codecs changed), encoded as ``textures`` and
+    ``meshes`` say. Returns what was written: files, bytes per level, the bytes a viewer fetches to show the whole
+    floor (the root) and to show it all at full detail (every leaf)."""
+    t0 = time.perf_counter()
+    basisu, gltfpack = _encoders(textures, meshes)
+    out_dir = Path(out_dir)
+    tree, info, fresh = update_lod(store, mode, max_px, progress)
+    codecs = {"textures": textures.value, "meshes": meshes.value}
+    before, old_codecs = _previous_versions(out_dir / "tileset.json")
+    if old_codecs != codecs:
+        before = {}
+    todo = [n for n in tree if before.get(n.key) != info[n].version or not (out_dir / _uri(n)).exists()]
+    for node in tqdm(todo, desc="tileset files", unit="file", disable=not progress, leave=False):
+        data = fresh.get(node) or content(store, node)
+        if basisu is not None:
+            data = ktx2_textures(data, basisu)
+        path = out_dir / _uri(node)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(data)
+    if gltfpack is not None:
+        meshopt_files([out_dir / _uri(n) for n in todo], gltfpack)
+    per_level: dict[int, int] = {}
+    for node in tree:
+        per_level[node.level] = per_level.get(node.level, 0) + (out_dir / _uri(node)).stat().st_size
+    root = max(tree, key=lambda n: n.level)
+    g = store.attrs["params"]["geometry"]
+    body, _ = _json_tree(root, tree, info, {t: store.grid.bounds(t) for t in store.tiles},
+                         (-float(g["slab_m"]), float(g["storey_height_m"])))
+    box = body["boundingVolume"]["box"]
+    T = root_transform(store, origin)
+    if T is not None:
+        body["transform"] = [float(x) for x in T.T.reshape(-1)]  # column-major
+    tileset = {"asset": {"version": "1.1", "generator": "parkingtwin",
+                         "extras": {"schema": store.attrs["schema"], "map": store.attrs["map"]["source"], **codecs}},
+               # the error of drawing nothing: the whole site (a smaller figure would hide it from afar)
+               "geometricError": round(max(2 * body["geometricError"], float(np.hypot(box[3], box[7]) * 2)), 3),
+               "root": body}
+    used = sorted({"KHR_texture_basisu"} if basisu else set()) + (["EXT_meshopt_compression", "KHR_mesh_quantization"]
+                                                                   if gltfpack else [])
+    if used:
+        tileset["extensionsUsed"] = used  # what a client's glTF loader needs, said up front
+    tmp = out_dir / "tileset.json.tmp"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tmp.write_text(json.dumps(tileset, indent=1))
+    os.replace(tmp, out_dir / "tileset.json")  # a viewer reloading it sees the old tree or the new, never half
+    return {"path": str(out_dir / "tileset.json"), "tiles": len(store.tiles), "nodes": len(tree),
+            "levels": root.level + 1, "files_written": len(todo), "nodes_built": sum(i.built for i in info.values()),
+            "bytes_per_level": {str(k): v for k, v in sorted(per_level.items())}, **codecs,
+            "root_bytes": per_level[root.level], "leaf_bytes": per_level[0],
+            "placed": T is not None, "seconds": round(time.perf_counter() - t0, 3)}
