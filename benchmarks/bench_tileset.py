@@ -26,7 +26,7 @@ from parkingtwin.tiles.build import build_geometry
 from parkingtwin.tiles.cache import TileCache
 from parkingtwin.tiles.store import TileStore
 from parkingtwin.tiles.synthetic import synthetic_update
-from parkingtwin.tiles.tileset import parse_origin, write_tileset
+from parkingtwin.tiles.tileset import Meshes, Textures, parse_origin, write_tileset
 
 from parkingtwin.params import Params
 
@@ -70,6 +70,8 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--store", help="a store to copy (default: ICPARK's static twin)")
     ap.add_argument("--map", default=str(MAP))
+    ap.add_argument("--textures", default="ktx2", choices=[t.value for t in Textures])
+    ap.add_argument("--meshes", default="meshopt", choices=[m.value for m in Meshes])
     ap.add_argument("--origin", default="31.2304,121.4737,4.0,30", help="LAT,LON,HEIGHT[,HEADING] for unitless maps")
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp())
@@ -85,8 +87,11 @@ def main() -> None:
         fused = sum(1 for t in store.tiles if store.state_info(t))
         origin = parse_origin(args.origin) if store.attrs["map"].get("origin_lonlat") is None else None
         out = tmp / "ts"
-        first = write_tileset(store, out, origin, progress=True)
-        second = write_tileset(store, out, origin)
+        codecs = {"textures": Textures(args.textures), "meshes": Meshes(args.meshes)}
+        first = write_tileset(store, out, origin, progress=True, **codecs)
+        second = write_tileset(store, out, origin, **codecs)
+        # the same tree written as baked (no KTX2, no meshopt): what the codecs save
+        plain = write_tileset(store, tmp / "plain", origin, textures=Textures.JPEG, meshes=Meshes.PLAIN)
         t = store.tiles[len(store.tiles) // 2]
         x0, y0, x1, y1 = store.grid.bounds(t)
         update = synthetic_update(store, np.array([(x0 + x1) / 2, (y0 + y1) / 2]), np.random.default_rng(0),
@@ -94,8 +99,10 @@ def main() -> None:
         with TileCache(store) as cache:
             for tile, obs in update.items():
                 cache.fuse(tile, "bench", 1, *obs)
-        third = write_tileset(TileStore.open(tmp / "twin.zarr", "r+"), out, origin)
-        rows = levels(out)
+        third = write_tileset(TileStore.open(tmp / "twin.zarr", "r+"), out, origin, **codecs)
+        rows = levels(tmp / "plain")  # texture sizes and image shares, read from the uncompressed files
+        for r in rows:
+            r["bytes_compressed"] = first["bytes_per_level"][str(r["level"])]
         total = sum(r["bytes"] for r in rows)
         report = {
             "machine": f"{platform.machine()}, {platform.processor() or 'cpu'}", "map": store.attrs["map"]["source"],
@@ -103,9 +110,13 @@ def main() -> None:
             "first_build_s": first["seconds"], "nothing_changed_s": second["seconds"],
             "one_tile_changed": {"tiles_touched": len(update), "nodes_built": third["nodes_built"],
                                  "files_written": third["files_written"], "seconds": third["seconds"]},
+            "codecs": {k: v.value for k, v in codecs.items()},
             "root_bytes": first["root_bytes"], "flat_bytes": first["leaf_bytes"],
+            "uncompressed": {"root_bytes": plain["root_bytes"], "flat_bytes": plain["leaf_bytes"],
+                             "all_bytes": sum(plain["bytes_per_level"].values()), "seconds": plain["seconds"]},
+            "all_bytes": sum(first["bytes_per_level"].values()),
             "root_vs_flat": round(first["root_bytes"] / first["leaf_bytes"], 4),
-            "geometry_share": round(1 - sum(r["image_bytes"] for r in rows) / total, 4), "per_level": rows,
+            "geometry_share_uncompressed": round(1 - sum(r["image_bytes"] for r in rows) / total, 4), "per_level": rows,
         }
         print(json.dumps(report, indent=1))
     finally:

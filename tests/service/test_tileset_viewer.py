@@ -14,7 +14,7 @@ import pytest
 from parkingtwin.service.viewer import cesium_dir, serve_tileset
 from parkingtwin.tiles.build import build_geometry
 from parkingtwin.tiles.store import TileStore
-from parkingtwin.tiles.tileset import write_tileset
+from parkingtwin.tiles.tileset import Textures, parse_origin, write_tileset
 
 from parkingtwin.osm import read_floorplan
 from parkingtwin.osm.units import geodetic_to_enu
@@ -121,6 +121,31 @@ def test_a_rotated_lanelet2_map_lands_within_a_metre(browser, tmp_path):
         for (x, y), (lon, lat) in zip(world, lonlat):
             at = page.evaluate(f"window.parkingtwin.toGlobe({x}, {y}, 0)")
             assert _metres(at, lon, lat) < 1.0
+    finally:
+        page.close()
+        httpd.shutdown()
+
+
+def test_the_icpark_floor_streams_by_levels(browser, icpark_store, tmp_path):
+    """All 237 ICPARK tiles, placed by --origin: from afar the root alone (a small share of the flat tileset's
+    bytes); close up, the leaves under the camera and nothing like all of them."""
+    store, _, _ = icpark_store
+    shutil.copytree(store.path, tmp_path / "twin.zarr")
+    out = tmp_path / "ts"
+    r = write_tileset(TileStore.open(tmp_path / "twin.zarr", "r+"), out, parse_origin("31.2304,121.4737,4,30"),
+                      textures=Textures.JPEG)
+    assert r["tiles"] == 237 and r["levels"] == 6 and r["root_bytes"] < 0.25 * r["leaf_bytes"]
+    httpd, page = _open(browser, out)
+    try:
+        first = _settle(page)
+        assert first == ["lod/5_0_0.glb?v=1"], first
+        sphere = page.evaluate("window.parkingtwin.sphere")
+        assert _metres(sphere, 121.4737, 31.2304) < sphere["radius"]
+        page.evaluate("window.parkingtwin.lookAt(120, 130, 8)")
+        close = _settle(page, 120)
+        leaves = [u for u in close if u.startswith("tiles/")]
+        assert leaves and len(leaves) < 40 and len({u.split("/")[1].split("_")[0] for u in close if u.startswith("lod/")}) > 1
+        assert not page.evaluate("window.parkingtwin.failed")
     finally:
         page.close()
         httpd.shutdown()
