@@ -187,7 +187,7 @@ def cmd_watch(args: argparse.Namespace) -> int:
     stop = _stop_on_signals()
     end = time.monotonic() + args.seconds if args.seconds else None
     with zenoh.open(config_from_args(args)) as session:
-        w = Watcher(session, Keys(args.site, args.floor), args.out).start()
+        w = Watcher(session, Keys(args.site, args.floor), args.out, tileset=args.tileset).start()
         try:
             with tqdm(desc="tiles", unit="update", disable=args.json) as bar:
                 while not stop.is_set() and (end is None or time.monotonic() < end):
@@ -195,6 +195,9 @@ def cmd_watch(args: argparse.Namespace) -> int:
                     bar.update(len(done))
                     if done:
                         bar.set_postfix_str(" ".join(f"{t}@v{v}" for t, v in done[-4:]))
+            if args.tileset and w.write_tileset() is None:  # the last updates' tileset, whatever the 2 s schedule
+                print(f"parkingtwin: warning: watch: no worker's manifest answered: no tileset.json in {args.out}",
+                      file=sys.stderr, flush=True)
         except OSError as exc:  # the folder went away or filled up: the watcher cannot do its one job
             print(f"parkingtwin: error: watch: cannot write into {args.out} ({exc.strerror or exc}); "
                   f"{len(w.tiles)} tiles were written", file=sys.stderr, flush=True)
@@ -410,6 +413,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("watch", help="keep the newest GLB of every tile in a folder as updates arrive")
     p.add_argument("--out", default="tiles", help="folder (tiles)")
+    p.add_argument("--tileset", action="store_true",
+                   help="also keep a 3D Tiles tileset.json (levels of detail) over the tiles in the folder, rebuilt "
+                        "every 2 s while tiles change (parkingtwin view-tileset FOLDER shows it)")
     _floor_flags(p)
     p.add_argument("--seconds", type=float, help="stop after this long (default: until Ctrl-C)")
     p.add_argument("--json", action="store_true")

@@ -1,17 +1,24 @@
 """A watcher: keeps the newest GLB of every tile on disk, from a query at start (late joiners miss nothing) and the
-live tile updates after it."""
+live tile updates after it; with ``tileset``, also a 3D Tiles tileset over them (levels of detail rebuilt along the
+changed tiles' paths, placed on the Earth as the worker's manifest says), so any 3D Tiles viewer follows the floor."""
 
 from __future__ import annotations
 
 import json
 import os
 import threading
+import time
 from pathlib import Path
 
+import numpy as np
 import zenoh
 
+from parkingtwin.tiles.grid import parse_tile_key
+from parkingtwin.tiles.lod import DirNodes, LodNode, tree_depth, update_tree
+from parkingtwin.tiles.tileset import write_tree
+
 from .keys import Keys
-from .messages import Rejected, decode_tile, update_refusal
+from .messages import Rejected, decode_tile, unpack, update_refusal
 
 __all__ = ["Watcher"]
 
@@ -25,9 +32,14 @@ class Watcher:
     """
 
     KEEP = 4  # payloads kept per tile between two polls
+    TILESET_EVERY_S = 2.0  # the tileset is rebuilt at most this often (a tile's path to the root: about a second)
 
-    def __init__(self, session: zenoh.Session, keys: Keys, out: str | Path) -> None:
+    def __init__(self, session: zenoh.Session, keys: Keys, out: str | Path, tileset: bool = False) -> None:
         self.session, self.keys, self.out = session, keys, Path(out)
+        self.tileset = tileset
+        self.placement: dict | None = None  # the manifest's grid, z range and world -> ECEF, once one answers
+        self._tileset_due = False
+        self._tileset_at = 0.0
         self.out.mkdir(parents=True, exist_ok=True)
         self.newest: dict[str, list[bytes]] = {}
         self.cv = threading.Condition()
@@ -50,6 +62,8 @@ class Watcher:
         for reply in self.session.get(self.keys.tile("*"), timeout=timeout_s):
             if reply.ok is not None:
                 self._offer(str(reply.ok.key_expr), reply.ok.payload.to_bytes())
+        if self.tileset:
+            self.placement = self._ask_placement(timeout_s)
         return self
 
     def poll(self, timeout_s: float = 0.5) -> list[tuple[str, int]]:
@@ -92,7 +106,49 @@ class Watcher:
             tmp = self.out / ".tiles.json.tmp"
             tmp.write_text(json.dumps(self.tiles, indent=1, sort_keys=True))
             os.replace(tmp, self.out / "tiles.json")
+            self._tileset_due = True
+        if self.tileset and self._tileset_due and time.monotonic() - self._tileset_at >= self.TILESET_EVERY_S:
+            self.write_tileset()
         return done
+
+    def _ask_placement(self, timeout_s: float = 2.0) -> dict | None:
+        for reply in self.session.get(self.keys.manifest, timeout=timeout_s):
+            if reply.ok is None:
+                continue
+            try:
+                m = unpack(reply.ok.payload.to_bytes(), "manifest")
+            except Rejected:
+                continue
+            grid, z, texel = m.get("grid"), m.get("z_m"), m.get("floor_texel_m")
+            if isinstance(grid, dict) and isinstance(z, list) and len(z) == 2 and isinstance(texel, float):
+                T = m.get("ecef_from_world")
+                return {"grid": grid, "z_m": (float(z[0]), float(z[1])), "floor_texel_m": texel,
+                        "ecef_from_world": None if T is None else np.asarray(T, float).reshape(4, 4)}
+        return None
+
+    def write_tileset(self) -> dict | None:
+        """``tileset.json`` over the tiles written so far (leaves: ``<tile>.glb``; parents: ``lod/``); None until a
+        worker's manifest has said how the floor lies."""
+        self.placement = self.placement or self._ask_placement()
+        if self.placement is None or not self.tiles:
+            return None
+        self._tileset_due, self._tileset_at = False, time.monotonic()
+        tiles = {parse_tile_key(k): e for k, e in self.tiles.items() if isinstance(e.get("bounds"), list)}
+        grid = self.placement["grid"]
+        tree, info, fresh = update_tree(
+            sorted(tiles), tree_depth(int(grid["ni"]), int(grid["nj"])),
+            lambda t: (int(tiles[t]["version"]), (self.out / f"{t[0]}_{t[1]}.glb").read_bytes(), False),
+            DirNodes(self.out / ".lod"), self.placement["floor_texel_m"])
+
+        def uri(n: LodNode) -> str:
+            return f"{n.i}_{n.j}.glb" if n.level == 0 else f"lod/{n.key}.glb"
+
+        def content(n: LodNode) -> bytes:
+            return fresh.get(n) or (self.out / uri(n) if n.level == 0 else self.out / ".lod" / f"{n.key}.glb").read_bytes()
+
+        return write_tree(self.out, tree, info, content, {t: tuple(e["bounds"]) for t, e in tiles.items()},
+                          self.placement["z_m"], self.placement["ecef_from_world"], uri=uri,
+                          extras={"site": self.keys.site, "floor": self.keys.floor})
 
     def close(self) -> None:
         if self.sub is not None:

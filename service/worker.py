@@ -27,6 +27,7 @@ from parkingtwin.tiles.fuser import FrameFuser
 from parkingtwin.tiles.grid import TileId, parse_tile_key, tile_key
 from parkingtwin.tiles.state import FrameLog
 from parkingtwin.tiles.store import TileLocked, TileStore
+from parkingtwin.tiles.tileset import root_transform
 
 from parkingtwin.params import Params, to_dict
 
@@ -80,6 +81,15 @@ def _percentile(values: list[float], q: float) -> float | None:
     return round(float(np.percentile(values, q)) * 1000, 1) if values else None
 
 
+def _placement(store: TileStore) -> dict:
+    """What a watcher needs to lay the tiles out as a tileset: the floor's z range, its texel and world -> ECEF (None
+    when the map is not on the Earth)."""
+    g = store.attrs["params"]["geometry"]
+    T = root_transform(store)
+    return {"z_m": [-float(g["slab_m"]), float(g["storey_height_m"])], "floor_texel_m": float(g["floor_texel_m"]),
+            "ecef_from_world": None if T is None else T.tolist()}
+
+
 class Worker:
     """One floor's worker on an open zenoh ``session`` and a writable ``store``. Use :meth:`start`, :meth:`run`,
     :meth:`close` (or the context manager)."""
@@ -116,6 +126,7 @@ class Worker:
         m = sp.map_margin_m
         self.extent = np.array([[-m, -m, -m], [g.ni * g.size_m + m, g.nj * g.size_m + m, H + m]])
         self.manifest = {tile_key(t): self._tile_entry(t) for t in store.tiles}
+        self._placement = _placement(store)
         self._entities: list = []
 
     # -- zenoh side ---------------------------------------------------------------------------------------------
@@ -233,6 +244,7 @@ class Worker:
         return {"schema": MANIFEST_SCHEMA, "site": self.keys.site, "floor": self.keys.floor, "worker": self.name,
                 "grid": {"size_m": g.size_m, "ni": g.ni, "nj": g.nj},
                 "world_from_map": self.store.attrs.get("world_from_map"), "tiles": tiles, "stamp_ns": time.time_ns(),
+                **self._placement,
                 "map": {k: self.store.attrs.get("map", {}).get(k) for k in ("sha256", "level", "source")}}
 
     def status_message(self) -> dict:

@@ -10,14 +10,20 @@ on GLB bytes (y-up, as the tiles are baked), so a parent is rebuilt from its chi
 from __future__ import annotations
 
 import io
+import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 import trimesh
 from PIL import Image
+from tqdm import tqdm
 
-__all__ = ["LodNode", "merge_glbs", "pack_shelves", "quadtree", "tree_depth"]
+__all__ = ["DirNodes", "LodNode", "NodeCache", "NodeInfo", "merge_glbs", "pack_shelves", "quadtree", "tree_depth",
+           "update_tree"]
 
 PAD_PX = 2  # texels of edge repeated around each packed image, so filtering at a sub-image's border stays inside it
 
@@ -153,3 +159,80 @@ def merge_glbs(glbs: list[bytes], max_px: int = 2048, texture: str = "jpeg",
     if extras:
         scene.metadata.update(extras)
     return scene.export(file_type="glb"), factor
+
+
+@dataclass(frozen=True)
+class NodeInfo:
+    """A node of the built tree: its content's version, texel size (metres) and whether this run rebuilt it."""
+
+    version: int
+    texel_m: float
+    built: bool
+
+
+class NodeCache(Protocol):
+    """Where built nodes are kept between runs: attrs (version, sources, texel_m) and GLB bytes by node key."""
+
+    def attrs(self, key: str) -> dict: ...
+
+    def read(self, key: str) -> bytes: ...
+
+    def write(self, key: str, glb: bytes, attrs: dict) -> None: ...
+
+
+class DirNodes:
+    """A :class:`NodeCache` in a directory: ``<key>.glb`` and ``<key>.json`` (the JSON last: it is the commit)."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.path.mkdir(parents=True, exist_ok=True)
+
+    def attrs(self, key: str) -> dict:
+        try:
+            return json.loads((self.path / f"{key}.json").read_text())
+        except (OSError, ValueError):
+            return {}
+
+    def read(self, key: str) -> bytes:
+        return (self.path / f"{key}.glb").read_bytes()
+
+    def write(self, key: str, glb: bytes, attrs: dict) -> None:
+        (self.path / f"{key}.glb").write_bytes(glb)
+        (self.path / f"{key}.json").write_text(json.dumps(attrs))
+
+
+Leaf = Callable[[tuple[int, int]], tuple[int, bytes, bool]]  # tile -> (version, GLB, built by this call)
+
+
+def update_tree(tiles: list[tuple[int, int]], depth: int, leaf: Leaf, cache: NodeCache, leaf_texel_m: float,
+                max_px: int = 2048, progress: bool = False
+                ) -> tuple[dict[LodNode, list[LodNode]], dict[LodNode, NodeInfo], dict[LodNode, bytes]]:
+    """Bring a level-of-detail tree up to date with its leaves; rebuild only parents whose children changed.
+
+    Returns the tree (node -> children), each node's :class:`NodeInfo`, and the content of the nodes built now."""
+    tree = quadtree(tiles, depth)
+    info: dict[LodNode, NodeInfo] = {}
+    fresh: dict[LodNode, bytes] = {}
+    leaves: dict[LodNode, bytes] = {}
+    for node in tqdm(sorted(tree), desc="levels of detail", unit="node", disable=not progress, leave=False):
+        if node.level == 0:
+            version, glb, built = leaf((node.i, node.j))
+            info[node], leaves[node] = NodeInfo(version, leaf_texel_m, built), glb
+            if built:
+                fresh[node] = glb
+            continue
+        kids = sorted(tree[node])
+        sources = {k.key: info[k].version for k in kids}
+        old = cache.attrs(node.key)
+        if old.get("sources") == sources:
+            info[node] = NodeInfo(int(old["version"]), float(old["texel_m"]), False)
+            continue
+        version = int(old.get("version", 0)) + 1
+        glbs = [fresh.get(k) or leaves.get(k) or cache.read(k.key) for k in kids]
+        glb, factor = merge_glbs(glbs, max_px, extras={"parkingtwin": {"node": node.key, "version": version}})
+        texel = max(info[k].texel_m for k in kids) * factor
+        cache.write(node.key, glb, {"version": version, "sources": sources, "texel_m": texel})
+        info[node], fresh[node] = NodeInfo(version, texel, True), glb
+        for k in kids:  # a level is built before the next: children's bytes are needed once
+            leaves.pop(k, None)
+    return tree, info, fresh

@@ -19,6 +19,7 @@ import json
 import math
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -39,10 +40,11 @@ from .compress import (
 )
 from .export import scene_glb
 from .grid import TileId, tile_key
-from .lod import LodNode, merge_glbs, quadtree, tree_depth
+from .lod import LodNode, NodeInfo, tree_depth, update_tree
 from .store import TileStore
 
-__all__ = ["GE_PER_TEXEL", "Meshes", "NodeInfo", "Origin", "Textures", "parse_origin", "root_transform", "update_lod", "write_tileset"]
+__all__ = ["GE_PER_TEXEL", "Meshes", "Origin", "StoreNodes", "Textures", "parse_origin", "root_transform", "tree_uri",
+           "update_lod", "write_tileset", "write_tree"]
 
 # A parent's geometricError is this many times its texel size: at a viewer's default maximum screen-space error of
 # 16 px (CesiumJS, Cesium for Unreal/Unity) no texel of a coarser level is drawn larger than 2 px.
@@ -57,15 +59,6 @@ class Origin:
     lon: float
     height_m: float = 0.0
     heading_deg: float = 0.0
-
-
-@dataclass(frozen=True)
-class NodeInfo:
-    """A node of the built tree: its content's version, texel size (metres) and whether this run rebuilt it."""
-
-    version: int
-    texel_m: float
-    built: bool
 
 
 def parse_origin(text: str) -> Origin:
@@ -107,38 +100,27 @@ def _leaf(store: TileStore, tile: TileId, mode: str) -> tuple[int, bytes, bool]:
     return version, glb, True
 
 
+class StoreNodes:
+    """The store's ``lod/`` group as a :class:`~parkingtwin.tiles.lod.NodeCache`."""
+
+    def __init__(self, store: TileStore) -> None:
+        self.store = store
+
+    def attrs(self, key: str) -> dict:
+        return self.store.lod_attrs(key)
+
+    def read(self, key: str) -> bytes:
+        return self.store.read_lod(key)
+
+    def write(self, key: str, glb: bytes, attrs: dict) -> None:
+        self.store.write_lod(key, glb, attrs)
+
+
 def update_lod(store: TileStore, mode: str = "C", max_px: int = 2048,
                progress: bool = False) -> tuple[dict[LodNode, list[LodNode]], dict[LodNode, NodeInfo], dict[LodNode, bytes]]:
-    """Bring the store's level-of-detail tree up to date with its tiles; rebuild only nodes whose children changed.
-
-    Returns the tree (node -> children), each node's :class:`NodeInfo`, and the content of the nodes built now
-    (leaves read from their bake are not copied)."""
-    tree = quadtree(store.tiles, tree_depth(store.grid.ni, store.grid.nj))
-    leaf_texel = float(store.attrs["params"]["geometry"]["floor_texel_m"])
-    info: dict[LodNode, NodeInfo] = {}
-    fresh: dict[LodNode, bytes] = {}
-    order = sorted(tree, key=lambda n: (n.level, n.i, n.j))
-    for node in tqdm(order, desc="levels of detail", unit="node", disable=not progress, leave=False):
-        if node.level == 0:
-            version, glb, built = _leaf(store, (node.i, node.j), mode)
-            info[node] = NodeInfo(version, leaf_texel, built)
-            if built:
-                fresh[node] = glb
-            continue
-        kids = sorted(tree[node])
-        sources = {k.key: info[k].version for k in kids}
-        old = store.lod_attrs(node.key)
-        if old.get("sources") == sources:
-            info[node] = NodeInfo(int(old["version"]), float(old["texel_m"]), False)
-            continue
-        glbs = [fresh.get(k) or content(store, k) for k in kids]
-        version = int(old.get("version", 0)) + 1
-        glb, factor = merge_glbs(glbs, max_px, extras={"parkingtwin": {"node": node.key, "version": version}})
-        texel = max(info[k].texel_m for k in kids) * factor
-        store.write_lod(node.key, glb, {"version": version, "sources": sources, "texel_m": texel})
-        info[node] = NodeInfo(version, texel, True)
-        fresh[node] = glb
-    return tree, info, fresh
+    """Bring the store's level-of-detail tree up to date with its tiles (:func:`~parkingtwin.tiles.lod.update_tree`)."""
+    return update_tree(store.tiles, tree_depth(store.grid.ni, store.grid.nj), lambda t: _leaf(store, t, mode),
+                       StoreNodes(store), float(store.attrs["params"]["geometry"]["floor_texel_m"]), max_px, progress)
 
 
 def content(store: TileStore, node: LodNode) -> bytes:
@@ -150,7 +132,8 @@ def content(store: TileStore, node: LodNode) -> bytes:
     return store.read_lod(node.key)
 
 
-def _uri(node: LodNode) -> str:
+def tree_uri(node: LodNode) -> str:
+    """Where a node's GLB goes in a tileset directory: leaves under ``tiles/``, parents under ``lod/``."""
     return f"tiles/{node.i}_{node.j}.glb" if node.level == 0 else f"lod/{node.key}.glb"
 
 
@@ -159,18 +142,19 @@ def _box(b: tuple[float, float, float, float], z0: float, z1: float) -> list[flo
     return [*c, (b[2] - b[0]) / 2, 0, 0, 0, (b[3] - b[1]) / 2, 0, 0, 0, (z1 - z0) / 2]
 
 
-def _json_tree(node: LodNode, tree: dict, info: dict, leaf_bounds: dict, z: tuple[float, float]) -> tuple[dict, tuple]:
+def _json_tree(node: LodNode, tree: dict, info: dict, leaf_bounds: dict, z: tuple[float, float],
+               uri: Callable[[LodNode], str]) -> tuple[dict, tuple]:
     """The tileset JSON of ``node`` and below, and the (x0, y0, x1, y1) its tiles cover."""
     if node.level == 0:
         b = leaf_bounds[(node.i, node.j)]
         kids = []
     else:
-        kids, boxes = zip(*(_json_tree(k, tree, info, leaf_bounds, z) for k in sorted(tree[node])))
+        kids, boxes = zip(*(_json_tree(k, tree, info, leaf_bounds, z, uri) for k in sorted(tree[node])))
         b = (min(x[0] for x in boxes), min(x[1] for x in boxes), max(x[2] for x in boxes), max(x[3] for x in boxes))
     n = info[node]
     out = {"boundingVolume": {"box": _box(b, *z)},
            "geometricError": 0.0 if node.level == 0 else round(GE_PER_TEXEL * n.texel_m, 4),
-           "content": {"uri": f"{_uri(node)}?v={n.version}"},
+           "content": {"uri": f"{uri(node)}?v={n.version}"},
            "extras": {"node": node.key, "level": node.level, "version": n.version}}
     if kids:
         out |= {"refine": "REPLACE", "children": list(kids)}
@@ -216,49 +200,63 @@ def write_tileset(store: TileStore, out_dir: str | Path, origin: Origin | None =
     ``meshes`` say. Returns what was written: files, bytes per level, the bytes a viewer fetches to show the whole
     floor (the root) and to show it all at full detail (every leaf)."""
     t0 = time.perf_counter()
-    basisu, gltfpack = _encoders(textures, meshes)
-    out_dir = Path(out_dir)
+    encoders = _encoders(textures, meshes)
     tree, info, fresh = update_lod(store, mode, max_px, progress)
+    g = store.attrs["params"]["geometry"]
+    r = write_tree(Path(out_dir), tree, info, lambda n: fresh.get(n) or content(store, n),
+                   {t: store.grid.bounds(t) for t in store.tiles}, (-float(g["slab_m"]), float(g["storey_height_m"])),
+                   root_transform(store, origin), textures, meshes, encoders, progress=progress,
+                   extras={"schema": store.attrs["schema"], "map": store.attrs["map"]["source"]})
+    return {**r, "tiles": len(store.tiles), "seconds": round(time.perf_counter() - t0, 3)}
+
+
+def write_tree(out_dir: Path, tree: dict[LodNode, list[LodNode]], info: dict[LodNode, NodeInfo],
+               content_of: Callable[[LodNode], bytes], leaf_bounds: dict, z: tuple[float, float],
+               transform: np.ndarray | None, textures: Textures = Textures.JPEG, meshes: Meshes = Meshes.PLAIN,
+               encoders: tuple[Path | None, Path | None] = (None, None), uri: Callable[[LodNode], str] = tree_uri,
+               extras: dict | None = None, progress: bool = False) -> dict:
+    """Write a built tree as ``out_dir/tileset.json`` and the GLBs whose node version changed since the tileset
+    last written there (all of them when the codecs changed). ``content_of(node)``: the node's GLB;
+    ``leaf_bounds``: tile -> (x0, y0, x1, y1) world metres; ``z``: the floor's (bottom, top) metres; ``transform``:
+    (4, 4) world -> ECEF or None; ``uri(node)``: where its file goes."""
+    basisu, gltfpack = encoders
     codecs = {"textures": textures.value, "meshes": meshes.value}
     before, old_codecs = _previous_versions(out_dir / "tileset.json")
     if old_codecs != codecs:
         before = {}
-    todo = [n for n in tree if before.get(n.key) != info[n].version or not (out_dir / _uri(n)).exists()]
+    todo = [n for n in tree if before.get(n.key) != info[n].version or not (out_dir / uri(n)).exists()]
     for node in tqdm(todo, desc="tileset files", unit="file", disable=not progress, leave=False):
-        data = fresh.get(node) or content(store, node)
+        data = content_of(node)
         if basisu is not None:
             data = ktx2_textures(data, basisu)
-        path = out_dir / _uri(node)
+        path = out_dir / uri(node)
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_bytes(data)
+        tmp = path.with_name(f".{path.name}.tmp")
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
     if gltfpack is not None:
-        meshopt_files([out_dir / _uri(n) for n in todo], gltfpack)
+        meshopt_files([out_dir / uri(n) for n in todo], gltfpack)
     per_level: dict[int, int] = {}
     for node in tree:
-        per_level[node.level] = per_level.get(node.level, 0) + (out_dir / _uri(node)).stat().st_size
+        per_level[node.level] = per_level.get(node.level, 0) + (out_dir / uri(node)).stat().st_size
     root = max(tree, key=lambda n: n.level)
-    g = store.attrs["params"]["geometry"]
-    body, _ = _json_tree(root, tree, info, {t: store.grid.bounds(t) for t in store.tiles},
-                         (-float(g["slab_m"]), float(g["storey_height_m"])))
+    body, _ = _json_tree(root, tree, info, leaf_bounds, z, uri)
     box = body["boundingVolume"]["box"]
-    T = root_transform(store, origin)
-    if T is not None:
-        body["transform"] = [float(x) for x in T.T.reshape(-1)]  # column-major
-    tileset = {"asset": {"version": "1.1", "generator": "parkingtwin",
-                         "extras": {"schema": store.attrs["schema"], "map": store.attrs["map"]["source"], **codecs}},
+    if transform is not None:
+        body["transform"] = [float(x) for x in transform.T.reshape(-1)]  # column-major
+    tileset = {"asset": {"version": "1.1", "generator": "parkingtwin", "extras": {**(extras or {}), **codecs}},
                # the error of drawing nothing: the whole site (a smaller figure would hide it from afar)
                "geometricError": round(max(2 * body["geometricError"], float(np.hypot(box[3], box[7]) * 2)), 3),
                "root": body}
-    used = sorted({"KHR_texture_basisu"} if basisu else set()) + (["EXT_meshopt_compression", "KHR_mesh_quantization"]
-                                                                   if gltfpack else [])
+    used = (["KHR_texture_basisu"] if basisu else []) + (["EXT_meshopt_compression", "KHR_mesh_quantization"]
+                                                        if gltfpack else [])
     if used:
         tileset["extensionsUsed"] = used  # what a client's glTF loader needs, said up front
-    tmp = out_dir / "tileset.json.tmp"
     out_dir.mkdir(parents=True, exist_ok=True)
+    tmp = out_dir / "tileset.json.tmp"
     tmp.write_text(json.dumps(tileset, indent=1))
     os.replace(tmp, out_dir / "tileset.json")  # a viewer reloading it sees the old tree or the new, never half
-    return {"path": str(out_dir / "tileset.json"), "tiles": len(store.tiles), "nodes": len(tree),
-            "levels": root.level + 1, "files_written": len(todo), "nodes_built": sum(i.built for i in info.values()),
+    return {"path": str(out_dir / "tileset.json"), "nodes": len(tree), "levels": root.level + 1,
+            "files_written": len(todo), "nodes_built": sum(i.built for i in info.values()),
             "bytes_per_level": {str(k): v for k, v in sorted(per_level.items())}, **codecs,
-            "root_bytes": per_level[root.level], "leaf_bytes": per_level[0],
-            "placed": T is not None, "seconds": round(time.perf_counter() - t0, 3)}
+            "root_bytes": per_level[root.level], "leaf_bytes": per_level[0], "placed": transform is not None}

@@ -23,6 +23,7 @@ from parkingtwin.service.watch import Watcher
 from parkingtwin.service.worker import Worker
 from parkingtwin.tiles.reconstruct import reconstruct
 from parkingtwin.tiles.store import TileStore
+from parkingtwin.tiles.tileset import root_transform
 
 from svc_helpers import assert_same_twin, finish, start, wait_ready, worker_in_process
 
@@ -44,13 +45,14 @@ def test_three_robots_give_the_offline_twin(tiny_ds, tiny_store, tmp_path):
     worker = start("worker", "--store", str(live), "--listen", ep, "--idle-exit", "4", "--json")
     wait_ready(worker)
     with zenoh.open(zenoh_config("peer", [ep])) as session:
-        watcher = Watcher(session, KEYS, tmp_path / "watch").start()
+        watcher = Watcher(session, KEYS, tmp_path / "watch", tileset=True).start()
         robots = [start("robot", str(tiny_ds), "--robot", f"r{k}", "--frames", f"{10 * k}:{10 * k + 10}", "--rate", "8",
                         "--colour", "png", "--connect", ep, "--json") for k in range(3)]
         sent = sum(finish(r)[-1]["frames_sent"] for r in robots)
         status = finish(worker)[-1]
         for _ in range(20):
             watcher.poll(0.2)
+        tileset = watcher.write_tileset()
         watcher.close()
     assert sent == 30
     assert status["frames_received"] == 30 and status["frames_fused"] == 30, status
@@ -65,6 +67,17 @@ def test_three_robots_give_the_offline_twin(tiny_ds, tiny_store, tmp_path):
     assert len(watcher.tiles) == len(a.tiles)  # and the map's prior of the others (version 0)
     for k in baked:
         assert (tmp_path / "watch" / f"{k}.glb").read_bytes()[:4] == b"glTF"
+    # and a tileset over them, placed as the store's map says, leaves at the versions the watcher holds
+    ts = json.loads((tmp_path / "watch" / "tileset.json").read_text())
+    assert tileset["placed"] and ts["root"]["transform"] == [float(x) for x in root_transform(a).T.reshape(-1)]
+    nodes, leaves = [ts["root"]], {}
+    while nodes:
+        n = nodes.pop()
+        nodes += n.get("children", [])
+        assert (tmp_path / "watch" / n["content"]["uri"].split("?")[0]).exists()
+        if not n.get("children"):
+            leaves[n["content"]["uri"].split(".")[0]] = n["extras"]["version"]
+    assert leaves == {k: v["version"] for k, v in watcher.tiles.items()}
 
 
 def test_overload_drops_are_counted(tiny_ds, tiny_store, tmp_path):
