@@ -6,6 +6,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import glob
 import time
 
@@ -36,13 +37,20 @@ def main() -> None:
     rows = [("depth", "PNG (level 1)", png(d), lambda: png(d), lambda b: dec(b, cv2.IMREAD_UNCHANGED))]
     for name, codec in (("Blosc LZ4 + byte shuffle (default)", Blosc("lz4", 5, Blosc.SHUFFLE)),
                         ("Blosc Zstd 1 + bit shuffle", Blosc("zstd", 1, Blosc.BITSHUFFLE)), ("Zstd 1", Zstd(1))):
-        rows.append(("depth", name, codec.encode(d), (lambda c_=codec: c_.encode(d)), (lambda b, c_=codec: c_.decode(b))))
+        rows.append(
+            ("depth", name, codec.encode(d), (lambda c_=codec: c_.encode(d)), (lambda b, c_=codec: c_.decode(b)))
+        )
     for q in (90, 95):
         jpg = lambda q_=q: cv2.imencode(".jpg", c, [cv2.IMWRITE_JPEG_QUALITY, q_])[1].tobytes()  # noqa: E731
-        rows.append(("colour", f"JPEG q{q}" + (" (default)" if q == 90 else ""), jpg(), jpg, lambda b: dec(b, cv2.IMREAD_COLOR)))
+        rows.append(
+            ("colour", f"JPEG q{q}" + (" (default)" if q == 90 else ""), jpg(), jpg, lambda b: dec(b, cv2.IMREAD_COLOR))
+        )
     rows.append(("colour", "PNG (level 1)", png(c), lambda: png(c), lambda b: dec(b, cv2.IMREAD_COLOR)))
     for stream, name, blob, enc, decode in rows:
-        print(f"| {stream} | {name} | {len(blob):,} | {timed(enc, a.repeat):.2f} | {timed(lambda: decode(blob), a.repeat):.2f} |")
+        print(
+            f"| {stream} | {name} | {len(blob):,} | {timed(enc, a.repeat):.2f} "
+            f"| {timed(functools.partial(decode, blob), a.repeat):.2f} |"
+        )
 
 
 if __name__ == "__main__":

@@ -63,9 +63,13 @@ def main() -> None:
         n += 1
     rows = {}
     for r, (tp, fp, fn) in counts.items():
-        rows[r] = {k: round(v, 4) for k, v in mask_scores(tp, fp, fn).items()} | {"ms_per_frame": round(1000 * t_rule[r] / n, 2)}
-        print(f"{r:>13}: IoU {rows[r]['iou']:.3f}  precision {rows[r]['precision']:.3f}  recall {rows[r]['recall']:.3f}  "
-              f"{rows[r]['ms_per_frame']:.1f} ms")
+        rows[r] = {k: round(v, 4) for k, v in mask_scores(tp, fp, fn).items()} | {
+            "ms_per_frame": round(1000 * t_rule[r] / n, 2)
+        }
+        print(
+            f"{r:>13}: IoU {rows[r]['iou']:.3f}  precision {rows[r]['precision']:.3f}  recall {rows[r]['recall']:.3f}  "
+            f"{rows[r]['ms_per_frame']:.1f} ms"
+        )
     print(json.dumps({"benchmark": "dynamic", "dataset": args.dataset, "frames": n, "width": ds.K.width,
                       "height": ds.K.height, "rules": rows, "static_depth_ms": round(1000 * t_render / n, 2),
                       "fields_ms": round(1000 * t_fields / n, 2),

@@ -62,7 +62,9 @@ def view(store: Path, shot: Path, floor: Path, timeout_s: float = 300) -> dict:
             page.wait_for_timeout(1000)  # one more frame drawn after the last tile
             page.screenshot(path=str(shot), full_page=True)
             body = floor.read_bytes()
-            page.route("**/assembled-floor.glb", lambda route: route.fulfill(body=body, content_type="model/gltf-binary"))
+            page.route(
+                "**/assembled-floor.glb", lambda route: route.fulfill(body=body, content_type="model/gltf-binary")
+            )
             t0 = time.perf_counter()
             triangles = page.evaluate("url => window.dashboard.showFloor(url)", url + "assembled-floor.glb")
             floor_s = time.perf_counter() - t0

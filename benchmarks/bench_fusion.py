@@ -27,11 +27,11 @@ import time
 import warnings
 from pathlib import Path
 
-import parkingtwin  # noqa: F401  (first: it sets the OpenMP wait policy before torch and Open3D load)
 import numpy as np
 import psutil
 import torch
 
+import parkingtwin  # noqa: F401  (first: it sets the OpenMP wait policy before torch and Open3D load)
 from parkingtwin.binning import bin_factor, bin_frame
 from parkingtwin.datasets import IcparkDataset
 from parkingtwin.params import Params, load_params
@@ -64,10 +64,20 @@ def main() -> None:
         params = dataclasses.replace(params, fusion=dataclasses.replace(params.fusion, max_width_px=args.max_width))
     b = bin_factor(ds.K.width, params.fusion.max_width_px)
     Kw = bin_frame(frames[0].rgb, frames[0].depth, ds.K, b)[2]  # the camera mask and fusion work with
-    out: dict = {"benchmark": "fusion", "dataset": args.dataset, "frames": n, "width": ds.K.width, "height": ds.K.height,
-                 "device": device, "max_width_px": params.fusion.max_width_px, "work_width": Kw.width, "work_height": Kw.height,
-                 "decode_ms": round(decode_ms, 2), "torch_threads": torch.get_num_threads(),
-                 "machine": f"{platform.machine()} {psutil.cpu_count()} cores, {psutil.virtual_memory().total / 2**30:.0f} GiB"}
+    out: dict = {
+        "benchmark": "fusion",
+        "dataset": args.dataset,
+        "frames": n,
+        "width": ds.K.width,
+        "height": ds.K.height,
+        "device": device,
+        "max_width_px": params.fusion.max_width_px,
+        "work_width": Kw.width,
+        "work_height": Kw.height,
+        "decode_ms": round(decode_ms, 2),
+        "torch_threads": torch.get_num_threads(),
+        "machine": f"{platform.machine()} {psutil.cpu_count()} cores, {psutil.virtual_memory().total / 2**30:.0f} GiB",
+    }
     with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
         warnings.simplefilter("ignore")
         store = build_geometry(Path(args.dataset) / "map.osm", Path(tmp) / "s.zarr", params)[0]
@@ -100,13 +110,23 @@ def main() -> None:
             differ += int((~same).sum())
             worst = max(worst, float(abs(r["depth"] - full["depth"])[same].max()))
         m = len(frames[::10])
-        out |= {"static_depth_ms": round(1000 * t_stride / m, 2), "static_depth_every_pixel_ms": round(1000 * t_full / m, 2),
-                "static_depth_stride": stride, "static_depth_patches_differing": differ / (m * Kw.width * Kw.height),
-                "static_depth_max_error_m": worst}
-    print(f"D_M: {out['static_depth_ms']:.1f} ms (stride {stride}) vs {out['static_depth_every_pixel_ms']:.1f} ms casting "
-          f"every pixel; patches differing {out['static_depth_patches_differing']:.2e}, depth within {worst * 1000:.3f} mm")
-    print(f"mask + fusion: {out['fusion_fps']:.2f} frames/s ({out['fusion_ms']:.1f} ms/frame) at {ds.K.width} x "
-          f"{ds.K.height} (worked at {Kw.width} x {Kw.height}) on {device}; decoding apart {decode_ms:.1f} ms/frame; RSS growth per quarter {rss} MB")
+        out |= {
+            "static_depth_ms": round(1000 * t_stride / m, 2),
+            "static_depth_every_pixel_ms": round(1000 * t_full / m, 2),
+            "static_depth_stride": stride,
+            "static_depth_patches_differing": differ / (m * Kw.width * Kw.height),
+            "static_depth_max_error_m": worst,
+        }
+    print(
+        f"D_M: {out['static_depth_ms']:.1f} ms (stride {stride}) vs {out['static_depth_every_pixel_ms']:.1f} ms "
+        f"casting every pixel; patches differing {out['static_depth_patches_differing']:.2e}, "
+        f"depth within {worst * 1000:.3f} mm"
+    )
+    print(
+        f"mask + fusion: {out['fusion_fps']:.2f} frames/s ({out['fusion_ms']:.1f} ms/frame) at {ds.K.width} x "
+        f"{ds.K.height} (worked at {Kw.width} x {Kw.height}) on {device}; decoding apart {decode_ms:.1f} ms/frame; "
+        f"RSS growth per quarter {rss} MB"
+    )
     if not args.no_tsdf:
         for voxel in (0.05, 0.10):  # the anchor in a clean process, as its users run it
             cmd = [sys.executable, str(Path(__file__).with_name("anchor_vbg.py")), args.dataset, "--frames", str(n),

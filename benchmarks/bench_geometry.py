@@ -59,12 +59,20 @@ def main() -> None:
         info = store.info()
         med = {k: round(statistics.median(r[k] for r in runs), 3) for k in runs[0]}
         result = {
-            "benchmark": "geometry", "map": Path(args.map).name, **med,
-            "tiles": info["tiles"], "vertices": info["vertices"], "faces": info["faces"],
-            "parking_spaces": info["map"]["parking_spaces"], "extent_m": info["map"]["extent_m"],
-            "bytes_on_disk": info["bytes_on_disk"], "open_edges": q["open_edges"], "watertight": q["watertight"],
+            "benchmark": "geometry",
+            "map": Path(args.map).name,
+            **med,
+            "tiles": info["tiles"],
+            "vertices": info["vertices"],
+            "faces": info["faces"],
+            "parking_spaces": info["map"]["parking_spaces"],
+            "extent_m": info["map"]["extent_m"],
+            "bytes_on_disk": info["bytes_on_disk"],
+            "open_edges": q["open_edges"],
+            "watertight": q["watertight"],
             "peak_rss_mb": round(psutil.Process().memory_info().rss / 2**20, 1),
-            "machine": f"{platform.machine()} {psutil.cpu_count()} cores, {round(psutil.virtual_memory().total / 2**30)} GiB",
+            "machine": f"{platform.machine()} {psutil.cpu_count()} cores, "
+            f"{round(psutil.virtual_memory().total / 2**30)} GiB",
             "repeat": args.repeat,
         }
         for k in ("plan_s", "twin_s", "store_s", "total_s"):

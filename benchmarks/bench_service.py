@@ -42,8 +42,26 @@ def run(dataset: Path, template: Path, work: Path, robots: int, rate: str, queue
     toml = work / "p.toml"
     toml.write_text(f"[service]\nqueue = {queue}\n" + (f"cache_mb = {cache_mb}\n" if cache_mb else ""))
     ep = f"tcp/127.0.0.1:{free_port()}"
-    w = subprocess.Popen([*PY, "worker", "--store", str(store), "--listen", ep, "--idle-exit", "4", "--params", str(toml),
-                          "--device", "cpu", "--json"], stdout=subprocess.PIPE, text=True, env=ENV)
+    w = subprocess.Popen(
+        [
+            *PY,
+            "worker",
+            "--store",
+            str(store),
+            "--listen",
+            ep,
+            "--idle-exit",
+            "4",
+            "--params",
+            str(toml),
+            "--device",
+            "cpu",
+            "--json",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+        env=ENV,
+    )
     assert json.loads(w.stdout.readline())["event"] == "ready"
     peak, samples = [0.0], []
 
@@ -61,20 +79,54 @@ def run(dataset: Path, template: Path, work: Path, robots: int, rate: str, queue
     threading.Thread(target=watch_rss, daemon=True).start()
     t0 = time.perf_counter()
     bounds = [round(k * frames / robots) for k in range(robots + 1)]
-    procs = [subprocess.Popen([*PY, "robot", str(dataset), "--robot", f"r{k}", "--frames", f"{bounds[k]}:{bounds[k + 1]}",
-                               "--rate", rate, "--loops", str(loops), "--connect", ep, "--json"],
-                              stdout=subprocess.PIPE, text=True, env=ENV) for k in range(robots)]
+    procs = [
+        subprocess.Popen(
+            [
+                *PY,
+                "robot",
+                str(dataset),
+                "--robot",
+                f"r{k}",
+                "--frames",
+                f"{bounds[k]}:{bounds[k + 1]}",
+                "--rate",
+                rate,
+                "--loops",
+                str(loops),
+                "--connect",
+                ep,
+                "--json",
+            ],
+            stdout=subprocess.PIPE,
+            text=True,
+            env=ENV,
+        )
+        for k in range(robots)
+    ]
     sent = sum(json.loads(p.communicate()[0].strip().splitlines()[-1])["frames_sent"] for p in procs)
     out = w.communicate()[0]
     status = [json.loads(line) for line in out.splitlines() if line.startswith("{")][-1]
     busy = (status["last_fused"] or 0) - (status["first_received"] or 0)
-    return {"robots": robots, "rate": rate, "sent": sent, "fused": status["frames_fused"],
-            "drops": status["drops"], "rejects": status["rejects"],
-            "fps": round(status["frames_fused"] / busy, 2) if busy > 0 else None,
-            "fuse_ms": status["fuse_ms"], "decode_ms": status["decode_ms"], "bakes": status["bakes"],
-            "bake_s": status["bake_s"], "bake_held_s": status["bake_held_s"],
-            "checkpoint_deferred_s": status["checkpoint_deferred_s"], "latency_ms": status["latency_ms"], "tiles_published": status["tiles_published"],
-            "wall_s": round(time.perf_counter() - t0, 1), "peak_rss_mb": round(peak[0], 1), "rss": samples}
+    return {
+        "robots": robots,
+        "rate": rate,
+        "sent": sent,
+        "fused": status["frames_fused"],
+        "drops": status["drops"],
+        "rejects": status["rejects"],
+        "fps": round(status["frames_fused"] / busy, 2) if busy > 0 else None,
+        "fuse_ms": status["fuse_ms"],
+        "decode_ms": status["decode_ms"],
+        "bakes": status["bakes"],
+        "bake_s": status["bake_s"],
+        "bake_held_s": status["bake_held_s"],
+        "checkpoint_deferred_s": status["checkpoint_deferred_s"],
+        "latency_ms": status["latency_ms"],
+        "tiles_published": status["tiles_published"],
+        "wall_s": round(time.perf_counter() - t0, 1),
+        "peak_rss_mb": round(peak[0], 1),
+        "rss": samples,
+    }
 
 
 def _by_part(rss: list[tuple[float, float]], parts: int) -> list[float]:
@@ -99,7 +151,9 @@ def main() -> None:
     ap.add_argument("--rate", default="max", help="frames/s per robot in the throughput runs (max)")
     ap.add_argument("--queue", type=int, default=100000, help="the worker's frame queue in the throughput runs "
                                                                 "(large: nothing drops)")
-    ap.add_argument("--cache-mb", type=float, help="the worker's tile cache in the throughput runs ([service] cache_mb)")
+    ap.add_argument(
+        "--cache-mb", type=float, help="the worker's tile cache in the throughput runs ([service] cache_mb)"
+    )
     ap.add_argument("--keep", help="keep the runs' stores in this folder (default: a temporary one, removed)")
     ap.add_argument("--json", help="write the figures here")
     args = ap.parse_args()

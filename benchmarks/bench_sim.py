@@ -29,7 +29,9 @@ def main() -> None:
         s = generate(args.preset, tmp / "ds", seed=0, width=args.width, height=args.height, frames=args.frames)
         s.pop("contact_sheet")
         s["benchmark"] = "sim"
-        s["machine"] = f"{platform.machine()} {psutil.cpu_count()} cores, {round(psutil.virtual_memory().total / 2**30)} GiB"
+        s["machine"] = (
+            f"{platform.machine()} {psutil.cpu_count()} cores, {round(psutil.virtual_memory().total / 2**30)} GiB"
+        )
         print(json.dumps(s))
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -88,16 +88,25 @@ def main() -> None:
         state_bytes = sum(f.stat().st_size for f in (Path(store.path) / "state").rglob("*") if f.is_file())
         tile_mb = store.load_state(fused[0]).nbytes / 2**20
         result = {
-            "benchmark": "store", "frames": args.frames, "cache_mb": args.cache_mb, "tile_state_mb": round(tile_mb, 1),
-            "tiles_touched_per_frame": round(touched / args.frames, 2), "tiles_fused": len(fused),
-            "peak_rss_mb_at_1000": round(peak_1000, 1), "peak_rss_mb_at_end": round(peak, 1),
+            "benchmark": "store",
+            "frames": args.frames,
+            "cache_mb": args.cache_mb,
+            "tile_state_mb": round(tile_mb, 1),
+            "tiles_touched_per_frame": round(touched / args.frames, 2),
+            "tiles_fused": len(fused),
+            "peak_rss_mb_at_1000": round(peak_1000, 1),
+            "peak_rss_mb_at_end": round(peak, 1),
             "rss_growth_1000_to_end": round(peak / peak_1000 - 1, 4) if peak_1000 else None,
-            "frames_per_s": round(args.frames / total_s, 1), "fuse_ms_per_frame": round(1000 * fuse_s / args.frames, 2),
-            "flushes": stats.flushes + flushed, "evictions": stats.evictions,
+            "frames_per_s": round(args.frames / total_s, 1),
+            "fuse_ms_per_frame": round(1000 * fuse_s / args.frames, 2),
+            "flushes": stats.flushes + flushed,
+            "evictions": stats.evictions,
             "flush_mb_per_s": round(stats.bytes_flushed / 2**20 / max(total_s - fuse_s, 1e-9), 1),
-            "load_tiles_per_s": round(len(fused) / load_s, 1), "load_mb_per_s": round(len(fused) * tile_mb / load_s, 1),
+            "load_tiles_per_s": round(len(fused) / load_s, 1),
+            "load_mb_per_s": round(len(fused) * tile_mb / load_s, 1),
             "state_bytes_per_fused_tile": int(state_bytes / max(len(fused), 1)),
-            "machine": f"{platform.machine()} {psutil.cpu_count()} cores, {round(psutil.virtual_memory().total / 2**30)} GiB",
+            "machine": f"{platform.machine()} {psutil.cpu_count()} cores, "
+            f"{round(psutil.virtual_memory().total / 2**30)} GiB",
         }
         print(json.dumps(result))
     finally:

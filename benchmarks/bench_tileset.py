@@ -22,13 +22,13 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
+
+from parkingtwin.params import Params
 from parkingtwin.tiles.build import build_geometry
 from parkingtwin.tiles.cache import TileCache
 from parkingtwin.tiles.store import TileStore
 from parkingtwin.tiles.synthetic import synthetic_update
 from parkingtwin.tiles.tileset import Meshes, Textures, parse_origin, write_tileset
-
-from parkingtwin.params import Params
 
 MAP = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "ICPARK.osm"
 

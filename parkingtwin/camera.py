@@ -35,7 +35,9 @@ class Intrinsics:
 
     def scaled(self, width: int, height: int) -> "Intrinsics":
         sx, sy = width / self.width, height / self.height
-        return Intrinsics(self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5, width, height)
+        return Intrinsics(
+            self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5, width, height
+        )
 
 
 _FOV_DEG = (1.0, 179.0)  # a camera's field of view is within this, or its focal length is not in pixels
@@ -59,8 +61,8 @@ def intrinsics_fault(fx: float, fy: float, cx: float, cy: float, width: int, hei
     return None
 
 
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
-    """(4, 4) ``T_wc`` of an OpenCV camera at ``eye`` looking at ``target`` with world ``up`` up."""
+def look_at(eye: np.ndarray, target: np.ndarray, up: tuple[float, float, float] = (0.0, 0.0, 1.0)) -> np.ndarray:
+    """(4, 4) ``T_wc`` of an OpenCV camera at ``eye`` looking at ``target`` with world ``up`` (3,) up."""
     z = np.asarray(target, float) - eye
     z /= np.linalg.norm(z)
     x = np.cross(z, up)

@@ -52,6 +52,9 @@ CHOICES: dict[str, tuple[str, ...]] = {
 }
 
 
+_KIND_WORDS = {float: "a number", int: "a whole number", bool: "true or false"}
+
+
 def _kind(annotation: Any) -> tuple[type, bool]:
     """(base type, None allowed) of a field annotation: float, int, bool, str, tuple; ``X | None``."""
     args = typing.get_args(annotation)
@@ -84,8 +87,11 @@ def coerce(cls: type, key: str, value: Any, name: str) -> Any:
             raise InputError(name, f"must be two increasing numbers [low, high], not {value!r}")
         return tuple(float(v) for v in value)
     if not isinstance(value, kind) or (kind in (int, float) and isinstance(value, bool)):
-        raise InputError(name, f"must be {'a number' if kind is float else 'a whole number' if kind is int else 'true or false' if kind is bool else 'a string'}"
-                         f", not {value!r} ({type(value).__name__})")
+        raise InputError(
+            name,
+            f"must be {_KIND_WORDS.get(kind, 'a string')}"
+            f", not {value!r} ({type(value).__name__})",
+        )
     if kind in (int, float):
         if not math.isfinite(value):
             raise InputError(name, f"must be a finite number, not {value!r}")

@@ -15,8 +15,8 @@ from pathlib import Path
 
 from .bags.flags import add_bag_flags
 from .errors import InputError
-from .checks import check_params
-from .params import Params, load_params, to_toml, with_overrides
+from .options import add_json_flag, add_params_flag, emit, params_from_args, pick_device
+from .params import load_params, to_toml, with_overrides
 
 __all__ = ["main", "build_parser"]
 
@@ -33,41 +33,12 @@ def _pixels(text: str) -> int:
     return int(text)
 
 
-# (section, key) <- the flag that sets it (on top of the file's value)
-_FLAGS = {("map", "profile"): "--profile", ("map", "level"): "--level", ("map", "units"): "--units",
-          ("map", "metres_per_unit"): "--metres-per-unit", ("map", "slot_width_m"): "--slot-width",
-          ("geometry", "voxel_m"): "--voxel", ("geometry", "floor_texel_m"): "--floor-texel",
-          ("dataset", "camera_height_m"): "--camera-height", ("dataset", "level_camera"): "--level-camera",
-          ("fusion", "max_width_px"): "--max-width", ("tiles", "size_m"): "--tile-size"}
-
-
-def _params(args: argparse.Namespace) -> Params:
-    """The parameter file's values (or the defaults), the flags on top, every value checked (exit 2 names it)."""
-    source = getattr(args, "params", None)
-    p = load_params(source)
-    given = {}
-    for (section, key), flag in _FLAGS.items():
-        value = getattr(args, flag[2:].replace("-", "_"), None)
-        if flag == "--level-camera":
-            value = True if value else None
-        if value is not None:
-            given[(section, key)] = flag
-            p = with_overrides(p, section, **{key: value})
-    return check_params(p, source or "the defaults", given)
-
-
-def _emit(args: argparse.Namespace, result: dict, lines: list[str]) -> None:
-    if getattr(args, "json", False):
-        print(json.dumps(result))
-    else:
-        print("\n".join(lines))
-
-
 def cmd_geometry(args: argparse.Namespace) -> int:
-    from .osm.geojson import plan_geojson
     from parkingtwin.tiles.build import build_geometry, draw_preview
 
-    params = _params(args)
+    from .osm.geojson import plan_geojson
+
+    params = params_from_args(args)
     store, summary, plan = build_geometry(args.map, args.out, params, progress=not args.json)
     preview = draw_preview(store, Path(args.out) / "preview.png")
     summary["preview"] = str(preview)
@@ -75,16 +46,22 @@ def cmd_geometry(args: argparse.Namespace) -> int:
         Path(args.geojson).parent.mkdir(parents=True, exist_ok=True)
         Path(args.geojson).write_text(json.dumps(plan_geojson(plan)))
         summary["geojson"] = args.geojson
-    _emit(args, summary, [
-        f"profile {summary['profile']}: {summary['profile_reason']}",
-        f"{summary['profile']} map, level {summary['level']}: {summary['parking_spaces']} parking spaces, "
-        f"floor {summary['floor_area_m2']:.0f} m2, extent {summary['extent_m'][0]:.1f} x {summary['extent_m'][1]:.1f} m, "
-        f"slot width {summary['slot_width_median_m']} m",
-        f"{summary['tiles']} tiles, {summary['vertices']} vertices, {summary['faces']} faces, "
-        f"{summary['floor_samples'] / 1e6:.1f} M floor + {summary['wall_samples'] / 1e6:.1f} M wall samples "
-        f"in {summary['seconds']:.2f} s",
-        f"store: {args.out}   preview: {preview}"]
-        + ([f"next: parkingtwin export {args.out} --out twin.glb"] if getattr(args, "hint", True) else []))
+    emit(
+        args,
+        summary,
+        [
+            f"profile {summary['profile']}: {summary['profile_reason']}",
+            f"{summary['profile']} map, level {summary['level']}: {summary['parking_spaces']} parking spaces, "
+            f"floor {summary['floor_area_m2']:.0f} m2, "
+            f"extent {summary['extent_m'][0]:.1f} x {summary['extent_m'][1]:.1f} m, "
+            f"slot width {summary['slot_width_median_m']} m",
+            f"{summary['tiles']} tiles, {summary['vertices']} vertices, {summary['faces']} faces, "
+            f"{summary['floor_samples'] / 1e6:.1f} M floor + {summary['wall_samples'] / 1e6:.1f} M wall samples "
+            f"in {summary['seconds']:.2f} s",
+            f"store: {args.out}   preview: {preview}",
+        ]
+        + ([f"next: parkingtwin export {args.out} --out twin.glb"] if getattr(args, "hint", True) else []),
+    )
     return 0
 
 
@@ -112,12 +89,14 @@ def cmd_export(args: argparse.Namespace) -> int:
         ts = result["tileset"] = write_tileset(store, args.tileset, origin, max_px=args.max_texture,
                                                textures=Textures(args.textures), meshes=Meshes(args.meshes),
                                                progress=not args.json)
-        lines.append(f"wrote {ts['path']}: {ts['tiles']} tiles in {ts['levels']} levels ({ts['nodes']} nodes, "
-                     f"{ts['files_written']} files written); the whole floor at the root: {ts['root_bytes'] / 1e6:.2f} MB, "
-                     f"at full detail: {ts['leaf_bytes'] / 1e6:.1f} MB"
-                     + ("" if ts["placed"] else "; not placed on the Earth (a map without lat/lon: pass --origin)"))
+        lines.append(
+            f"wrote {ts['path']}: {ts['tiles']} tiles in {ts['levels']} levels ({ts['nodes']} nodes, "
+            f"{ts['files_written']} files written); the whole floor at the root: {ts['root_bytes'] / 1e6:.2f} MB, "
+            f"at full detail: {ts['leaf_bytes'] / 1e6:.1f} MB"
+            + ("" if ts["placed"] else "; not placed on the Earth (a map without lat/lon: pass --origin)")
+        )
     result["seconds"] = round(time.perf_counter() - t0, 3)
-    _emit(args, result, lines)
+    emit(args, result, lines)
     return 0
 
 
@@ -134,7 +113,7 @@ def cmd_store_info(args: argparse.Namespace) -> int:
              f"{info['tiles_fused']} tiles fused, {info['frames_fused']} tile-frames, "
              f"versions {min(versions.values(), default=0)}..{max(versions.values(), default=0)}",
              f"{(info['bytes_on_disk'] or 0) / 1e6:.1f} MB on disk"]
-    _emit(args, info, lines)
+    emit(args, info, lines)
     return 0
 
 
@@ -143,7 +122,7 @@ def cmd_store_merge(args: argparse.Namespace) -> int:
     from parkingtwin.tiles.store import TileStore
 
     n = merge_into(TileStore.open(args.target, "r+"), TileStore.open(args.other))
-    _emit(args, {"tiles_merged": n}, [f"added {n} tiles of {args.other} into {args.target}"])
+    emit(args, {"tiles_merged": n}, [f"added {n} tiles of {args.other} into {args.target}"])
     return 0
 
 
@@ -153,7 +132,7 @@ def cmd_bake(args: argparse.Namespace) -> int:
 
     t0 = time.perf_counter()
     done = bake_store(TileStore.open(args.store, "r+"), mode=args.mode, progress=not args.json)
-    _emit(args, {"tiles_baked": len(done), "seconds": round(time.perf_counter() - t0, 3)},
+    emit(args, {"tiles_baked": len(done), "seconds": round(time.perf_counter() - t0, 3)},
           [f"baked {len(done)} dirty tiles"])
     return 0
 
@@ -169,35 +148,42 @@ def cmd_sim(args: argparse.Namespace) -> int:
                                    ("--height", args.height, 16, 8192), ("--seed", args.seed, 0, 2**32 - 1)):
         if value is not None and not low <= value <= high:  # 0 is not "the preset's": leave the flag out for that
             raise InputError(flag, f"{value} is outside {low}..{high}", "leave the flag out for the preset's value")
-    params = _params(args)
+    params = params_from_args(args)
     summary = generate(args.preset, args.out, seed=args.seed, osm=args.osm, map_params=params.map, width=args.width,
                        height=args.height, frames=args.frames, pose_noise=args.pose_noise, progress=not args.json)
-    _emit(args, summary, [
-        f"{summary['frames']} frames {summary['width']}x{summary['height']} in {summary['seconds']:.1f} s "
-        f"({summary['frames_per_s']:.2f} frames/s), {summary['vehicles']} vehicles, {summary['eval_views']} held-out views",
-        f"vehicle share mean {summary['vehicle_share_mean']:.1%}, max {summary['vehicle_share_max']:.1%}; exposure span "
-        f"{summary['exposure_span_ev']:.1f} EV; depth sigma at 10 m {summary['depth_sigma_10m'] * 100:.1f} cm",
-        f"dataset: {args.out}   look at: {summary['contact_sheet']}"])
+    emit(
+        args,
+        summary,
+        [
+            f"{summary['frames']} frames {summary['width']}x{summary['height']} in {summary['seconds']:.1f} s "
+            f"({summary['frames_per_s']:.2f} frames/s), {summary['vehicles']} vehicles, "
+            f"{summary['eval_views']} held-out views",
+            f"vehicle share mean {summary['vehicle_share_mean']:.1%}, max {summary['vehicle_share_max']:.1%}; "
+            "exposure span "
+            f"{summary['exposure_span_ev']:.1f} EV; depth sigma at 10 m {summary['depth_sigma_10m'] * 100:.1f} cm",
+            f"dataset: {args.out}   look at: {summary['contact_sheet']}",
+        ],
+    )
     return 0
 
 
 def cmd_reconstruct(args: argparse.Namespace) -> int:
-    from parkingtwin.tiles.build import bake_store, build_geometry, export_store
     from parkingtwin.memory import peak_rss_mb
+    from parkingtwin.tiles.build import bake_store, build_geometry, export_store
     from parkingtwin.tiles.reconstruct import reconstruct
     from parkingtwin.tiles.store import TileStore
 
     t0 = time.perf_counter()
-    params = _params(args)  # every flag checked before any work
+    params = params_from_args(args)  # every flag checked before any work
     if args.robot is not None:
         from parkingtwin.service.messages import valid_name
 
         if not valid_name(args.robot):
             raise InputError("--robot", f"{args.robot!r} is not 1-64 characters of [A-Za-z0-9._-]")
     dataset = Path(args.dataset)
-    device = _device(args.device)
-    from .bags.flags import bag_options
+    device = pick_device(args.device)
     from .bags import is_bag
+    from .bags.flags import bag_options
 
     bag = bag_options(args) if is_bag(dataset) else None
     if not (Path(args.store) / "zarr.json").exists():
@@ -223,7 +209,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     result |= {"glb": glb["path"], "glb_bytes": glb["bytes"], "export_s": round(time.perf_counter() - t, 2)}
     result["total_s"] = round(time.perf_counter() - t0, 2)
     result["peak_rss_mb_with_export"] = round(peak_rss_mb(), 1)
-    _emit(args, result, [f"fused {result['frames']} frames at {result['fuse_fps']:.1f} frames/s (decoding apart: "
+    emit(args, result, [f"fused {result['frames']} frames at {result['fuse_fps']:.1f} frames/s (decoding apart: "
                          f"{result['decode_ms']:.1f} ms/frame); vehicle mask IoU {result['mask_iou']}",
                          f"store: {args.store}   whole floor: {out}"])
     return 0
@@ -235,14 +221,17 @@ def cmd_bag_info(args: argparse.Namespace) -> int:
 
     info = bag_info(args.bag, bag_options(args))
     lines = [f"{info['bag']}: {info['duration_s']:.1f} s, {info['messages']} messages"]
-    lines += [f"  {t['topic']:<56} {t['type']:<34} {t['count']:>7}  {t['rate_hz']:>7.2f} Hz{'  <- ' + t['use'] if t['use'] else ''}"
-              for t in info["topics"]]
+    lines += [
+        f"  {t['topic']:<56} {t['type']:<34} {t['count']:>7}  {t['rate_hz']:>7.2f} Hz"
+        + (f"  <- {t['use']}" if t["use"] else "")
+        for t in info["topics"]
+    ]
     if info.get("frames") is not None:
         lines.append(f"frames: {info['frames']} (colour and depth paired, posed from {info['fixed_frame']!r} to "
                      f"{info['camera_frame']!r}); left out: {info['skipped'] or 'none'}")
     else:
         lines.append(f"not usable as it is: {info['problem']}")
-    _emit(args, info, lines)
+    emit(args, info, lines)
     return 0
 
 
@@ -256,7 +245,7 @@ def cmd_to_bag(args: argparse.Namespace) -> int:
         raise InputError("--frames", f"{args.frames} is not a positive number of frames")
     got = write_bag(args.dataset, args.out, camera=Camera(args.camera), storage=args.storage, colour=args.colour,
                     depth=args.depth, frames=args.frames, depth_skew_ms=args.depth_skew_ms, progress=not args.json)
-    _emit(args, got, [f"wrote {got['frames']} frames as a {got['camera']} robot records them: {got['bag']} "
+    emit(args, got, [f"wrote {got['frames']} frames as a {got['camera']} robot records them: {got['bag']} "
                       f"({got['bytes'] / 1e6:.1f} MB); the odom frame in the world: {got['bag']}.world_from_odom.txt"])
     return 0
 
@@ -266,16 +255,22 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from parkingtwin.tiles.store import TileStore
 
     result = evaluate(args.dataset, TileStore.open(args.store), out_dir=args.views)
-    _emit(args, result, [f"PSNR {result['psnr']:.2f} dB  SSIM {result['ssim']:.3f}  completeness {result['completeness']:.1%}"
-                         f"  mask IoU {result['mask_iou']}  ({result['views']} held-out views, config {result['mode']})"])
+    emit(
+        args,
+        result,
+        [
+            f"PSNR {result['psnr']:.2f} dB  SSIM {result['ssim']:.3f}  completeness {result['completeness']:.1%}"
+            f"  mask IoU {result['mask_iou']}  ({result['views']} held-out views, config {result['mode']})"
+        ],
+    )
     return 0
 
 
 def cmd_paper_tables(args: argparse.Namespace) -> int:
     from parkingtwin.tiles.paper import paper_tables
 
-    r = paper_tables(args.dataset, args.out, _params(args), progress=not args.json)
-    _emit(args, {k: {m: v.get(m) for m in ("psnr", "ssim", "completeness", "vertices")} for k, v in r.items()},
+    r = paper_tables(args.dataset, args.out, params_from_args(args), progress=not args.json)
+    emit(args, {k: {m: v.get(m) for m in ("psnr", "ssim", "completeness", "vertices")} for k, v in r.items()},
           [f"wrote {args.out}/table1.md, table2.md, table3.md and results.json"])
     return 0
 
@@ -289,20 +284,10 @@ def cmd_occupancy(args: argparse.Namespace) -> int:
         Path(args.geojson).parent.mkdir(parents=True, exist_ok=True)
         Path(args.geojson).write_text(json.dumps(g))
     c = g["counts"]
-    _emit(args, {"counts": c, "changes": g["changes"], "geojson": args.geojson},
+    emit(args, {"counts": c, "changes": g["changes"], "geojson": args.geojson},
           [f"{len(g['features'])} spaces: {c['occupied']} occupied, {c['free']} free, {c['unknown']} unknown "
            f"({g['changes']} changes recorded)" + (f"; wrote {args.geojson}" if args.geojson else "")])
     return 0
-
-
-def _device(name: str) -> str:
-    import torch
-
-    if name == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if name == "cuda" and not torch.cuda.is_available():
-        raise InputError("--device", "CUDA is not available on this machine", "use --device cpu or auto")
-    return name
 
 
 def cmd_params(args: argparse.Namespace) -> int:
@@ -339,8 +324,18 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     done = False
     try:
-        r = run_demo(args.out, args.preset, args.width, args.height, args.frames, args.robots, args.rate, _params(args),
-                     quiet=args.json, on_ready=on_ready)
+        r = run_demo(
+            args.out,
+            args.preset,
+            args.width,
+            args.height,
+            args.frames,
+            args.robots,
+            args.rate,
+            params_from_args(args),
+            quiet=args.json,
+            on_ready=on_ready,
+        )
         done = True
     except RuntimeError as exc:  # a part of the demo failed: it has stopped every part; say which and why
         print(f"parkingtwin: error: demo: {exc}", file=sys.stderr)
@@ -349,16 +344,25 @@ def cmd_demo(args: argparse.Namespace) -> int:
         if "close" in dash and not (done and args.stay):  # the dashboard ends with the demo, or it never exits
             dash.pop("close")()
     r["dashboard"] = dash.get("url")
-    _emit(args, r, [
-        f"{r['frames_sent']} frames sent by {args.robots} robots, {r['frames_fused']} fused, {r['drops']} dropped, "
-        f"{r['rejects']} rejected; {r['tiles_published']} tile updates published, fusion {r['fuse_ms']:.0f} ms/frame, "
-        f"frame-to-tile-update latency p50 {r['latency_ms']['p50']} ms, p95 {r['latency_ms']['p95']} ms",
-        f"twin at the held-out views: PSNR {r['psnr']:.2f} dB, SSIM {r['ssim']:.3f}, completeness {r['completeness']:.1%}"
-        f"; occupancy {r['occupancy']} ({r['seconds']:.0f} s in all)",
-        f"look at: {r['glb']} (whole floor: Blender, Unity, Unreal), {r['tiles_dir']}/ (one GLB per tile), "
-        f"{r['dataset']}/contact_sheet.png (the frames)"])
+    emit(
+        args,
+        r,
+        [
+            f"{r['frames_sent']} frames sent by {args.robots} robots, {r['frames_fused']} fused, {r['drops']} dropped, "
+            f"{r['rejects']} rejected; {r['tiles_published']} tile updates published, "
+            f"fusion {r['fuse_ms']:.0f} ms/frame, "
+            f"frame-to-tile-update latency p50 {r['latency_ms']['p50']} ms, p95 {r['latency_ms']['p95']} ms",
+            f"twin at the held-out views: PSNR {r['psnr']:.2f} dB, SSIM {r['ssim']:.3f}, "
+            f"completeness {r['completeness']:.1%}"
+            f"; occupancy {r['occupancy']} ({r['seconds']:.0f} s in all)",
+            f"look at: {r['glb']} (whole floor: Blender, Unity, Unreal), {r['tiles_dir']}/ (one GLB per tile), "
+            f"{r['dataset']}/contact_sheet.png (the frames)",
+        ],
+    )
     if args.stay and dash:
-        print(f"the dashboard keeps serving the final twin at {dash['url']}; Ctrl-C to stop", file=sys.stderr, flush=True)
+        print(
+            f"the dashboard keeps serving the final twin at {dash['url']}; Ctrl-C to stop", file=sys.stderr, flush=True
+        )
         try:
             threading.Event().wait()
         except KeyboardInterrupt:
@@ -372,13 +376,17 @@ def _map_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--profile", help="tag profile: auto (default), osm, icpark, lanelet2, autoware, or FILE.toml "
                                      "(the form of parkingtwin/osm/schemes/*.toml)")
     p.add_argument("--level", help="level of a multi-level map (default: the lowest)")
-    p.add_argument("--units", choices=["auto", "local", "geodetic", "map"],
-                   help="coordinate units (default: local_x/local_y metres where every node has them, else the profile's)")
+    p.add_argument(
+        "--units",
+        choices=["auto", "local", "geodetic", "map"],
+        help="coordinate units (default: local_x/local_y metres where every node has them, else the profile's)",
+    )
     p.add_argument("--metres-per-unit", type=float, help="scale of a map in map units")
     p.add_argument("--slot-width", type=float, help="median parking-space short side used to scale map units (2.5 m)")
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """Every ``parkingtwin`` subcommand with its flags (the service's are added by ``service.commands``)."""
     ap = argparse.ArgumentParser(prog="parkingtwin", description=__doc__.splitlines()[0])
     ap.add_argument("--version", action="version", version=f"parkingtwin {__import__('parkingtwin').__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -391,8 +399,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--voxel", type=float, help="TSDF voxel in metres (0.10)")
     p.add_argument("--floor-texel", type=float, help="floor sample spacing in metres (0.02)")
     p.add_argument("--geojson", help="also write the parking spaces and structure as GeoJSON")
-    p.add_argument("--params", help="TOML parameter file")
-    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    add_params_flag(p)
+    add_json_flag(p)
     p.set_defaults(func=cmd_geometry)
 
     p = sub.add_parser("export", help="export a store as GLB / PLY and as a 3D Tiles tileset")
@@ -407,26 +415,26 @@ def build_parser() -> argparse.ArgumentParser:
     from parkingtwin.tiles.compress import add_codec_flags
 
     add_codec_flags(p)
-    p.add_argument("--json", action="store_true")
+    add_json_flag(p)
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("store", help="inspect a tile store")
     ssub = p.add_subparsers(dest="store_command", required=True)
     q = ssub.add_parser("info", help="tiles, versions, frames fused, bytes on disk")
     q.add_argument("store")
-    q.add_argument("--json", action="store_true")
+    add_json_flag(q)
     q.set_defaults(func=cmd_store_info)
 
     q = ssub.add_parser("merge", help="add another store's fusion state into this one (same lot, disjoint frames)")
     q.add_argument("target")
     q.add_argument("other")
-    q.add_argument("--json", action="store_true")
+    add_json_flag(q)
     q.set_defaults(func=cmd_store_merge)
 
     p = sub.add_parser("bake", help="bake the dirty tiles of a store into their GLBs (colours, seams smoothed)")
     p.add_argument("store")
     p.add_argument("--mode", choices=["A", "B", "C"], default="C", help="A: sRGB average, B: LAB, C: full (default)")
-    p.add_argument("--json", action="store_true")
+    add_json_flag(p)
     p.set_defaults(func=cmd_bake)
 
     p = sub.add_parser("sim", help="render a synthetic RGB-D sequence with ground truth (ICPARK dataset layout)")
@@ -438,15 +446,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--width", type=int, help="image width (1280)")
     p.add_argument("--height", type=int, help="image height (720)")
     p.add_argument("--frames", type=int, help="frames (default: the preset's)")
-    p.add_argument("--pose-noise", action="store_true", help="write drifting odometry poses (the true ones go to gt/pose)")
-    p.add_argument("--params", help="TOML parameter file")
-    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.add_argument(
+        "--pose-noise", action="store_true", help="write drifting odometry poses (the true ones go to gt/pose)"
+    )
+    add_params_flag(p)
+    add_json_flag(p)
     p.set_defaults(func=cmd_sim)
 
     p = sub.add_parser("reconstruct", help="fuse an ICPARK-layout dataset into a tile store, bake, write the floor GLB")
     p.add_argument("dataset")
     p.add_argument("--store", required=True, help="tile store (built from the dataset's map.osm when missing)")
-    p.add_argument("--config", choices=["A", "B", "C"], default="C", help="A: sRGB, B: LAB, C: LAB + flattened L + seams")
+    p.add_argument(
+        "--config", choices=["A", "B", "C"], default="C", help="A: sRGB, B: LAB, C: LAB + flattened L + seams"
+    )
     p.add_argument("--blind", action="store_true", help="no vehicle filter (the blind baseline)")
     p.add_argument("--robot", help="the name the frames are logged under (default: seq-<hash of the poses>, one per "
                                    "sequence, so that stores of different sequences merge)")
@@ -457,14 +469,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-width", type=_pixels, metavar="PX",
                    help="bin wider frames to at most this width before mask and fusion (default 640; 0: never)")
     p.add_argument("--out", help="whole-floor GLB (default STORE.glb)")
-    p.add_argument("--params", help="TOML parameter file")
-    p.add_argument("--json", action="store_true")
+    add_params_flag(p)
+    add_json_flag(p)
     add_bag_flags(p)
     p.set_defaults(func=cmd_reconstruct)
 
     p = sub.add_parser("bag-info", help="a ROS recording's topics and rates, and the frames reconstruct would take")
     p.add_argument("bag", help="rosbag2 folder, .mcap, .db3, or ROS 1 .bag")
-    p.add_argument("--json", action="store_true")
+    add_json_flag(p)
     add_bag_flags(p)
     p.set_defaults(func=cmd_bag_info)
 
@@ -473,37 +485,43 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dataset")
     p.add_argument("--out", required=True, help="the recording (a rosbag2 folder; FILE.bag for ROS 1)")
     p.add_argument("--camera", choices=["zed", "realsense", "generic"], default="zed", help="topic layout (zed)")
-    p.add_argument("--storage", choices=["mcap", "sqlite3", "ros1"], default="mcap", help="mcap (default), sqlite3, ros1")
-    p.add_argument("--colour", choices=["jpeg", "png", "raw"], default="jpeg", help="colour: compressed jpeg (default), "
-                                                                                     "png, or raw")
+    p.add_argument(
+        "--storage", choices=["mcap", "sqlite3", "ros1"], default="mcap", help="mcap (default), sqlite3, ros1"
+    )
+    p.add_argument(
+        "--colour",
+        choices=["jpeg", "png", "raw"],
+        default="jpeg",
+        help="colour: compressed jpeg (default), png, or raw",
+    )
     p.add_argument("--depth", choices=["32FC1", "16UC1", "compressedDepth"], default="32FC1", help="depth (32FC1)")
     p.add_argument("--frames", type=int, help="the first N frames (default: all)")
     p.add_argument("--depth-skew-ms", type=float, default=0.0, help="depth stamps this late against the colour's")
-    p.add_argument("--json", action="store_true")
+    add_json_flag(p)
     p.set_defaults(func=cmd_to_bag)
 
     p = sub.add_parser("eval", help="the twin at the dataset's held-out views against its GT: PSNR, SSIM, completeness")
     p.add_argument("dataset")
     p.add_argument("--store", required=True)
     p.add_argument("--views", help="also write side-by-side pictures of the first views here")
-    p.add_argument("--json", action="store_true")
+    add_json_flag(p)
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("occupancy", help="parking-space occupancy of a store (from reconstruct or the live worker)")
     p.add_argument("store")
     p.add_argument("--geojson", help="write the spaces with their state as GeoJSON (map coordinates)")
-    p.add_argument("--json", action="store_true")
+    add_json_flag(p)
     p.set_defaults(func=cmd_occupancy)
 
     p = sub.add_parser("paper-tables", help="the paper's three tables measured on a sim dataset, paper figures beside")
     p.add_argument("dataset")
     p.add_argument("--out", required=True)
-    p.add_argument("--params", help="TOML parameter file")
-    p.add_argument("--json", action="store_true")
+    add_params_flag(p)
+    add_json_flag(p)
     p.set_defaults(func=cmd_paper_tables)
 
     p = sub.add_parser("params", help="print the parameters (defaults, or a TOML file's) as TOML")
-    p.add_argument("--params", help="TOML parameter file")
+    add_params_flag(p)
     p.set_defaults(func=cmd_params)
 
     from parkingtwin.service.commands import add_commands
@@ -520,13 +538,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate", type=float, default=8.0, help="frames per second per robot (8)")
     p.add_argument("--port", type=int, default=8080, help="dashboard HTTP port (8080; another free one if taken)")
     p.add_argument("--stay", action="store_true", help="keep the dashboard serving after the run, until Ctrl-C")
-    p.add_argument("--params", help="TOML parameter file")
-    p.add_argument("--json", action="store_true")
+    add_params_flag(p)
+    add_json_flag(p)
     p.set_defaults(func=cmd_demo)
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one command; bad input is one line on stderr and exit code 2."""
     args = build_parser().parse_args(argv)
     warnings.showwarning = _warn
     try:

@@ -53,7 +53,11 @@ def check_pose(T: np.ndarray, source: str) -> np.ndarray:
     if not np.isfinite(T).all():
         raise InputError(source, "the pose has NaN or infinite values")
     R = T[:3, :3]
-    if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0.999 or not np.allclose(T[3], [0, 0, 0, 1]):
+    if (
+        not np.allclose(R @ R.T, np.eye(3), atol=1e-4)
+        or np.linalg.det(R) < 0.999
+        or not np.allclose(T[3], [0, 0, 0, 1])
+    ):
         raise InputError(source, "the pose's rotation is not a proper rotation (or its last row is not 0 0 0 1)")
     return T
 
@@ -191,7 +195,9 @@ class IcparkDataset(WheeledPoses):
         self.root = Path(root)
         if not (self.root / "pose").is_dir():
             raise InputError(self.root, "not an ICPARK-layout dataset (no pose/ folder)")
-        self.names = sorted((p.stem for p in (self.root / "pose").glob("*.txt")), key=lambda s: int(s) if s.isdigit() else s)
+        self.names = sorted(
+            (p.stem for p in (self.root / "pose").glob("*.txt")), key=lambda s: int(s) if s.isdigit() else s
+        )
         if not self.names:
             raise InputError(self.root / "pose", "no poses")
         self.K = _read_intrinsics(self.root / "K_rectified.npz")
@@ -205,7 +211,9 @@ class IcparkDataset(WheeledPoses):
         except ValueError as exc:
             raise InputError(first, f"not a 4x4 matrix of numbers ({exc})") from None
         self.depth_scale = depth_scale
-        self.photometric = read_photometric(self.root, self.names, (self.K.height, self.K.width)) if photometric else None
+        self.photometric = (
+            read_photometric(self.root, self.names, (self.K.height, self.K.width)) if photometric else None
+        )
         self._binned: dict = {}  # the calibration per binning factor
 
     def _check_frames(self) -> None:

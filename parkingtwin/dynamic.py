@@ -90,7 +90,9 @@ def _grow(seed: np.ndarray, region: np.ndarray) -> np.ndarray:
     return keep[labels]
 
 
-def vehicle_mask(f: dict[str, np.ndarray], params: DynamicParams = DynamicParams(), rule: str | None = None) -> np.ndarray:
+def vehicle_mask(
+    f: dict[str, np.ndarray], params: DynamicParams = DynamicParams(), rule: str | None = None
+) -> np.ndarray:
     """(H, W) bool vehicle pixels by ``rule`` (default ``params.rule``); the paper's rules need ``full`` fields."""
     rule = rule or params.rule
     if rule not in RULES:
@@ -104,7 +106,9 @@ def vehicle_mask(f: dict[str, np.ndarray], params: DynamicParams = DynamicParams
         if rule == "edge_seeded":
             return _grow(AND, f["inconsistent"] & (f["z"] >= params.grow_floor_m) & (f["z"] <= params.height_m[1]))
         r = max(1, int(round(params.dilate_px * scale)))
-        return cv2.dilate(AND.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)).astype(bool)
+        return cv2.dilate(AND.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)).astype(
+            bool
+        )
     k = max(1, round(W / params.mask_width_px))
     if k > 1:
         m = _core({name: a[::k, ::k] for name, a in f.items()}, params, scale / k)

@@ -156,8 +156,17 @@ def lab_from_srgb(srgb: np.ndarray) -> np.ndarray:
     return lab.reshape(-1, 3)[:len(srgb)]
 
 
-def frame_weights(rgb: np.ndarray, depth: np.ndarray, static_depth: np.ndarray, points: np.ndarray, normals: np.ndarray,
-                  eye: np.ndarray, rows: np.ndarray, cols: np.ndarray, params: WeightParams = WeightParams()) -> torch.Tensor:
+def frame_weights(
+    rgb: np.ndarray,
+    depth: np.ndarray,
+    static_depth: np.ndarray,
+    points: np.ndarray,
+    normals: np.ndarray,
+    eye: np.ndarray,
+    rows: np.ndarray,
+    cols: np.ndarray,
+    params: WeightParams = WeightParams(),
+) -> torch.Tensor:
     """The fusion weights of a frame's observations of surface points.
 
     Args:
@@ -173,8 +182,9 @@ def frame_weights(rgb: np.ndarray, depth: np.ndarray, static_depth: np.ndarray, 
     cos_inc = np.abs(np.einsum("ij,ij->i", normals, view)) / np.maximum(dist, 1e-9)
     grad = depth_gradient(depth, static_depth).reshape(-1)[rows * depth.shape[1] + cols]
     q = image_quality(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), params)
-    return fusion_weights(torch.from_numpy(cos_inc).float(), torch.from_numpy(dist).float(), torch.from_numpy(grad).float(),
-                          q, params)
+    return fusion_weights(
+        torch.from_numpy(cos_inc).float(), torch.from_numpy(dist).float(), torch.from_numpy(grad).float(), q, params
+    )
 
 
 def colour_pixels(depth: np.ndarray, static_depth: np.ndarray, mask: np.ndarray, params: FusionParams = FusionParams(),
@@ -193,7 +203,9 @@ def colour_pixels(depth: np.ndarray, static_depth: np.ndarray, mask: np.ndarray,
     H, W = depth.shape
     scale = W / 1280.0
     r = max(1, int(round(guard_px * scale)))
-    guard = cv2.dilate(mask.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)).astype(bool)
+    guard = cv2.dilate(mask.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)).astype(
+        bool
+    )
     valid = depth > 0
     win = (max(3, int(round(params.hole_window_px * scale))) | 1,) * 2
     num = cv2.boxFilter(depth, -1, win, normalize=False, borderType=cv2.BORDER_CONSTANT)

@@ -57,7 +57,9 @@ class OccupancyTracker:
             core = core if core.area > 0 else p.buffer(-0.25 * np.sqrt(p.area))
             core = core if core.area > 0 else p
             x0, y0, x1, y1 = core.bounds
-            gx, gy = np.meshgrid(np.arange(x0 + spacing_m / 2, x1, spacing_m), np.arange(y0 + spacing_m / 2, y1, spacing_m))
+            gx, gy = np.meshgrid(
+                np.arange(x0 + spacing_m / 2, x1, spacing_m), np.arange(y0 + spacing_m / 2, y1, spacing_m)
+            )
             xy = np.column_stack([gx.ravel(), gy.ravel()])
             xy = xy[shapely.contains_xy(core, xy[:, 0], xy[:, 1])] if len(xy) else xy
             if not len(xy):

@@ -16,8 +16,23 @@ from typing import Any
 from .checks import check_params, coerce
 from .errors import InputError
 
-__all__ = ["MapParams", "GeometryParams", "TileParams", "DynamicParams", "FusionParams", "WeightParams", "SeamParams",
-           "DatasetParams", "ServiceParams", "OccupancyParams", "Params", "load_params", "to_dict", "to_toml", "with_overrides"]
+__all__ = [
+    "MapParams",
+    "GeometryParams",
+    "TileParams",
+    "DynamicParams",
+    "FusionParams",
+    "WeightParams",
+    "SeamParams",
+    "DatasetParams",
+    "ServiceParams",
+    "OccupancyParams",
+    "Params",
+    "load_params",
+    "to_dict",
+    "to_toml",
+    "with_overrides",
+]
 
 
 @dataclass(frozen=True)
@@ -64,7 +79,9 @@ class DynamicParams:
     height_m: tuple[float, float] = (0.5, 2.5)
     edge_m_per_px: float = 1.0
     inconsistency_m: float = 0.3
-    dilate_px: int = 5  # the authors' dilation at 1280 x 720 (rule paper_dilate); fusion keeps this guard round any mask
+    dilate_px: int = (
+        5  # the authors' dilation at 1280 x 720 (rule paper_dilate); fusion keeps this guard round any mask
+    )
     rule: str = "core"
     min_blob_px: int = 160  # at 1280 x 720; scaled with the image area
     grow_floor_m: float = 0.1  # growth reaches down to this height (wheels, bumpers)
@@ -93,7 +110,9 @@ class WeightParams:
     distance_m: float = 5.0  # Lorentzian distance decay 1 / (1 + (d / 5 m)^2)
     quality_power: float = 1.5  # image quality q ** 1.5
     gradient_m_per_px: float = 0.5  # depth-gradient weight 1 below, exp(-2 (g - 0.5)^2) above
-    sharp_scale: float = 0.005  # Laplacian variance at which sharpness is 1 - 1/e (measured: sharp 0.012-0.02, blurred 0.002)
+    sharp_scale: float = (
+        0.005  # Laplacian variance at which sharpness is 1 - 1/e (measured: sharp 0.012-0.02, blurred 0.002)
+    )
 
 
 @dataclass(frozen=True)

@@ -29,7 +29,9 @@ _X = np.arange(256) / 255.0
 _DECODE = np.where(_X <= 0.04045, _X / 12.92, ((_X + 0.055) / 1.055) ** 2.4).astype(np.float32)  # sRGB -> linear
 _N = 4096
 _Y = (np.arange(_N) + 0.5) / _N
-_ENCODE = np.clip(np.round(255 * np.where(_Y <= 0.0031308, 12.92 * _Y, 1.055 * _Y ** (1 / 2.4) - 0.055)), 0, 255).astype(np.uint8)
+_ENCODE = np.clip(
+    np.round(255 * np.where(_Y <= 0.0031308, 12.92 * _Y, 1.055 * _Y ** (1 / 2.4) - 0.055)), 0, 255
+).astype(np.uint8)
 
 
 def _table(ev: np.ndarray) -> np.ndarray:

@@ -76,5 +76,7 @@ def seam_smooth(rgb: torch.Tensor, valid: torch.Tensor, texel_m: float, params: 
         nb = rgb[y, x]  # (k, window, 3)
         centre = rgb[rows[s:s + params.chunk], cols[s:s + params.chunk]][:, None]
         w = spatial * torch.exp(-((nb - centre) ** 2).sum(-1) * inv_c) * (inside & valid[y, x])
-        out[rows[s:s + params.chunk], cols[s:s + params.chunk]] = (w[..., None] * nb).sum(1) / w.sum(1, keepdim=True).clamp_min(1e-12)
+        out[rows[s : s + params.chunk], cols[s : s + params.chunk]] = (w[..., None] * nb).sum(1) / w.sum(
+            1, keepdim=True
+        ).clamp_min(1e-12)
     return out

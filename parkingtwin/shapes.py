@@ -18,4 +18,5 @@ def polygon_parts(geom: BaseGeometry | None) -> list[Polygon]:
 
 
 def as_multipolygon(geom: BaseGeometry | None) -> MultiPolygon:
+    """The polygons of any geometry (None: empty) as one MultiPolygon."""
     return MultiPolygon(polygon_parts(geom))

@@ -1,13 +1,13 @@
 """The worker's bake thread: committed tiles in, tile GLBs out, and how long each frame took to show.
 
-The committer tells it which tiles it has written (:meth:`Baker.committed`); it bakes them from their committed
-states (it is the only writer of the store's ``baked/``), in rounds that take every tile committed meanwhile, and
-hands each GLB to ``publish``; it bakes from the snapshots the committer just wrote (handed over with the commit),
-not from the store. Under overload it sheds bakes before the worker drops frames: while a robot's queue is more than
-``SHED_AT`` full, after a round of d seconds it waits d (1 - share) / share before the next (``[service]
-bake_share``), so that baking takes at most that share of the time and fusion the rest; below it, a round starts as
-soon as tiles are committed (a frame's colours show within a bake of its checkpoint). The fuse thread says which frames each checkpointed version holds
-(:meth:`Baker.expect`), so the latency from a frame's arrival to the publication of a tile holding it is measured.
+The committer tells it which tiles it has written (:meth:`Baker.committed`); it bakes them from their committed states
+(it is the only writer of the store's ``baked/``), in rounds that take every tile committed meanwhile, and hands each
+GLB to ``publish``; it bakes from the snapshots the committer just wrote (handed over with the commit), not from the
+store. Under overload it sheds bakes before the worker drops frames: while a robot's queue is more than ``SHED_AT``
+full, after a round of d seconds it waits d (1 - share) / share before the next (``[service] bake_share``), so that
+baking takes at most that share of the time and fusion the rest; below it, a round starts as soon as tiles are committed
+(a frame's colours show within a bake of its checkpoint). The fuse thread says which frames each checkpointed version
+holds (:meth:`Baker.expect`), so the latency from a frame's arrival to the publication of a tile holding it is measured.
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""The service's commands: ``worker``, ``robot``, ``watch``, ``assemble``, ``view-tileset`` (added to the ``parkingtwin`` CLI).
+"""The service's commands: ``worker``, ``robot``, ``watch``, ``assemble``, ``view-tileset`` (added to the
+``parkingtwin`` CLI).
 
 Each has the zenoh examples' shape: flags parsed outside, ``with zenoh.open(conf) as session:`` inside.
 """
@@ -6,7 +7,6 @@ Each has the zenoh examples' shape: flags parsed outside, ``with zenoh.open(conf
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import signal
 import sys
@@ -16,6 +16,7 @@ from pathlib import Path
 
 from parkingtwin.bags.flags import add_bag_flags
 from parkingtwin.errors import InputError
+from parkingtwin.options import add_json_flag, add_params_flag, emit, params_from_args, pick_device
 from parkingtwin.tiles.compress import add_codec_flags
 
 from .session import add_zenoh_args
@@ -30,22 +31,17 @@ def _stop_on_signals() -> threading.Event:
     return stop
 
 
-def _print(args: argparse.Namespace, obj: dict, line: str) -> None:
-    print(json.dumps(obj) if getattr(args, "json", False) else line, flush=True)
-
-
 def cmd_worker(args: argparse.Namespace) -> int:
     import zenoh
-    from parkingtwin.tiles.store import TileStore
 
-    from parkingtwin.cli import _device, _params
+    from parkingtwin.tiles.store import TileStore
 
     from .session import config_from_args
     from .worker import Worker, share_cores
 
     store = TileStore.open(args.store, "r+")
-    share_cores(_device(args.device))
-    params = _params(args)
+    share_cores(pick_device(args.device))
+    params = params_from_args(args)
     conf = config_from_args(args)
     # zenoh itself drops messages over twice the limit before it reassembles them (the link stays up), so memory is
     # bounded by the configuration; the worker counts those between the limit and twice it as oversize rejects
@@ -53,11 +49,12 @@ def cmd_worker(args: argparse.Namespace) -> int:
     robots = set(args.robots.split(",")) if args.robots else None
     stop = _stop_on_signals()
     with zenoh.open(conf) as session:
-        worker = Worker(session, store, args.site, args.floor, args.name, _device(args.device), params, args.mode_colour,
-                        robots)
+        worker = Worker(
+            session, store, args.site, args.floor, args.name, pick_device(args.device), params, args.mode_colour, robots
+        )
         with worker:
             resumed = sum(1 for e in worker.manifest.values() if e["version"])
-            _print(args, {"event": "ready", "worker": args.name, "key": worker.keys.base, "tiles": len(worker.manifest),
+            emit(args, {"event": "ready", "worker": args.name, "key": worker.keys.base, "tiles": len(worker.manifest),
                           "tiles_resumed": resumed},
                    f"worker {args.name} serving {worker.keys.base}: {len(worker.manifest)} tiles, {resumed} resumed "
                    f"from the store; frames on {worker.keys.frames()}")
@@ -66,7 +63,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
             except RuntimeError as exc:  # a part of the worker died: it says which, and exits non-zero
                 print(f"parkingtwin: error: worker {args.name}: {exc}", file=sys.stderr, flush=True)
                 return 1
-        _print(args, {"event": "closed", **worker.status_message()},
+        emit(args, {"event": "closed", **worker.status_message()},
                f"worker {args.name} closed: {worker.stats.fused} frames fused, drops {dict(worker.stats.drops)}, "
                f"rejects {dict(worker.stats.rejects)}")
     return 0
@@ -111,7 +108,7 @@ def cmd_robot(args: argparse.Namespace) -> int:
         result = replay(session, args.dataset, Keys(args.site, args.floor), args.robot, rate, frames, args.colour,
                         args.wait, progress=not args.json, loops=args.loops, camera_height_m=args.camera_height,
                         level=args.level_camera, bag=bag)
-    _print(args, result, f"robot {args.robot}: sent {result['frames_sent']} frames in {result['seconds']:.1f} s "
+    emit(args, result, f"robot {args.robot}: sent {result['frames_sent']} frames in {result['seconds']:.1f} s "
                          f"({result['fps']:.1f} frames/s, {result['kb_per_frame']:.0f} KB/frame)")
     return 0
 
@@ -140,7 +137,7 @@ def cmd_ros_robot(args: argparse.Namespace) -> int:
     with zenoh.open(config_from_args(args)) as session:
         bridge = RosBridge(session, Keys(args.site, args.floor), args.robot, options, args.keys, args.domain_id,
                            args.namespace, args.colour)
-        _print(args, {"event": "ready", "robot": args.robot, "topics": bridge.topics},
+        emit(args, {"event": "ready", "robot": args.robot, "topics": bridge.topics},
                f"ros-robot {args.robot}: {args.keys} topics {bridge.topics} -> {bridge.keys.frames(args.robot)}")
         t0 = time.monotonic()
         try:
@@ -154,7 +151,7 @@ def cmd_ros_robot(args: argparse.Namespace) -> int:
             status = bridge.status()
         finally:
             bridge.close()
-    _print(args, {"event": "closed", **status},
+    emit(args, {"event": "closed", **status},
            f"ros-robot {args.robot}: sent {status['sent']} frames; received {status['received']}; dropped "
            f"{status['dropped'] or 'none'}; rejects {status['rejects'] or 'none'}")
     return 0
@@ -172,7 +169,7 @@ def cmd_ros_play(args: argparse.Namespace) -> int:
         raise InputError("--speed", f"{args.speed!r} is not a positive factor of the recorded pace, or max")
     with zenoh.open(config_from_args(args)) as session:
         got = play(session, args.bag, args.keys, args.domain_id, speed, args.wait, progress=not args.json)
-    _print(args, got, f"played {sum(got['sent'].values())} messages of {args.bag} in {got['seconds']:.1f} s")
+    emit(args, got, f"played {sum(got['sent'].values())} messages of {args.bag} in {got['seconds']:.1f} s")
     return 0
 
 
@@ -204,7 +201,7 @@ def cmd_watch(args: argparse.Namespace) -> int:
             return 1
         finally:
             w.close()
-    _print(args, {"tiles": len(w.tiles), "updates": w.updates, "rejects": w.rejects, "out": str(args.out)},
+    emit(args, {"tiles": len(w.tiles), "updates": w.updates, "rejects": w.rejects, "out": str(args.out)},
            f"{len(w.tiles)} tiles in {args.out} ({w.updates} updates)")
     return 0
 
@@ -267,7 +264,7 @@ def cmd_assemble(args: argparse.Namespace) -> int:
                   f"is no longer usable ({exc.__class__.__name__}: {exc})", file=sys.stderr, flush=True)
             return 1
         rounds += 1
-        _print(args, r, _assemble_line(r))
+        emit(args, r, _assemble_line(r))
         if not args.every or stop.wait(args.every * 60):
             return 0
 
@@ -284,7 +281,7 @@ def cmd_view_tileset(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise InputError(f"--port {args.port}", f"cannot listen ({exc.strerror})", "pick another --port") from None
     url = f"http://127.0.0.1:{httpd.server_address[1]}/"
-    _print(args, {"event": "ready", "url": url}, f"tileset viewer (CesiumJS) for {args.dir}: {url}")
+    emit(args, {"event": "ready", "url": url}, f"tileset viewer (CesiumJS) for {args.dir}: {url}")
     _stop_on_signals().wait()
     httpd.shutdown()
     return 0
@@ -305,7 +302,7 @@ def cmd_dashboard(args: argparse.Namespace) -> int:
         except OSError as exc:
             raise InputError(f"--port {args.port}", f"cannot listen ({exc.strerror})", "pick another --port") from None
         url = f"http://{args.host}:{httpd.server_address[1]}/"
-        _print(args, {"event": "ready", "url": url, "tiles": len(gw.tiles)},
+        emit(args, {"event": "ready", "url": url, "tiles": len(gw.tiles)},
                f"dashboard for {gw.keys.base}: {url} ({len(gw.tiles)} tiles so far)")
         try:
             serve_until(stop, httpd)
@@ -339,7 +336,7 @@ def cmd_router(args: argparse.Namespace) -> int:
         return 0
     stop = _stop_on_signals()
     with zenoh.open(conf) as session:
-        _print(args, {"event": "ready", "zid": str(session.zid())}, f"zenoh router {session.zid()} running")
+        emit(args, {"event": "ready", "zid": str(session.zid())}, f"zenoh router {session.zid()} running")
         stop.wait()
     return 0
 
@@ -356,6 +353,7 @@ def _ros_flags(p: argparse.ArgumentParser) -> None:
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
+    """The service's subcommands on the ``parkingtwin`` parser."""
     p = sub.add_parser("worker", help="fuse the frames robots publish into the tile store; publish tile updates")
     p.add_argument("--store", required=True)
     _floor_flags(p)
@@ -365,8 +363,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
                    help="colour resolution of the bakes (C: the full method)")
     p.add_argument("--robots", help="comma-separated robot ids to accept (default: any)")
     p.add_argument("--idle-exit", type=float, help="exit after this many seconds without a frame")
-    p.add_argument("--params", help="TOML parameter file ([service] section: queue, bake_every_s, limits)")
-    p.add_argument("--json", action="store_true", help="one JSON line per event")
+    add_params_flag(p, "TOML parameter file ([service] section: queue, bake_every_s, limits)")
+    add_json_flag(p)
     add_zenoh_args(p)
     p.set_defaults(func=cmd_worker)
 
@@ -382,7 +380,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--level-camera", action="store_true",
                    help="remove the drift of the poses' roll and pitch, keep the mount's tilt (the first pose's)")
     p.add_argument("--wait", type=float, default=30.0, help="seconds to wait for a worker (30)")
-    p.add_argument("--json", action="store_true")
+    add_json_flag(p)
     add_zenoh_args(p)
     add_bag_flags(p)
     p.set_defaults(func=cmd_robot)
@@ -396,7 +394,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--colour", choices=["jpeg", "png"], default="jpeg", help="colour codec of the frames sent (jpeg)")
     p.add_argument("--seconds", type=float, help="stop after this long (default: until Ctrl-C)")
     p.add_argument("--idle-exit", type=float, help="exit after this many seconds without a colour image")
-    p.add_argument("--json", action="store_true", help="one JSON line per event")
+    add_json_flag(p)
     add_zenoh_args(p)
     add_bag_flags(p)
     p.set_defaults(func=cmd_ros_robot)
@@ -407,7 +405,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     _ros_flags(p)
     p.add_argument("--speed", default="1", help="factor of the recorded pace, or max (1)")
     p.add_argument("--wait", type=float, default=30.0, help="seconds to wait for a subscriber (30)")
-    p.add_argument("--json", action="store_true")
+    add_json_flag(p)
     add_zenoh_args(p)
     p.set_defaults(func=cmd_ros_play)
 
@@ -418,7 +416,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
                         "every 2 s while tiles change (parkingtwin view-tileset FOLDER shows it)")
     _floor_flags(p)
     p.add_argument("--seconds", type=float, help="stop after this long (default: until Ctrl-C)")
-    p.add_argument("--json", action="store_true")
+    add_json_flag(p)
     add_zenoh_args(p)
     p.set_defaults(func=cmd_watch)
 
@@ -426,21 +424,21 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--port", type=int, default=8080, help="HTTP port (8080; 0: any free port)")
     p.add_argument("--host", default="127.0.0.1", help="HTTP address (127.0.0.1; 0.0.0.0 to share on the network)")
     _floor_flags(p)
-    p.add_argument("--json", action="store_true")
+    add_json_flag(p)
     add_zenoh_args(p)
     p.set_defaults(func=cmd_dashboard)
 
     p = sub.add_parser("view-tileset", help="view a tileset directory in CesiumJS (served on 127.0.0.1)")
     p.add_argument("dir", help="the directory of tileset.json (parkingtwin export/assemble --tileset DIR)")
     p.add_argument("--port", type=int, default=8090, help="HTTP port on 127.0.0.1 (8090; 0: any free port)")
-    p.add_argument("--json", action="store_true")
+    add_json_flag(p)
     p.set_defaults(func=cmd_view_tileset)
 
     p = sub.add_parser("router", help="a zenoh router (Python session) for hosts without zenohd")
     p.add_argument("--users", help="user:password dictionary file (overrides the config's)")
     p.add_argument("--print-acl", action="store_true",
                    help="print the access_control block with one rule per robot (for zenohd's config) and exit")
-    p.add_argument("--json", action="store_true")
+    add_json_flag(p)
     add_zenoh_args(p, mode="router")
     p.set_defaults(func=cmd_router)
 
@@ -453,6 +451,6 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     add_codec_flags(p)
     p.add_argument("--every", type=float, help="repeat every this many minutes")
     p.add_argument("--colour-mode", dest="mode_colour", choices=["A", "B", "C"], default="C")
-    p.add_argument("--json", action="store_true")
+    add_json_flag(p)
     p.set_defaults(func=cmd_assemble)
 

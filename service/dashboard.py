@@ -32,8 +32,10 @@ from .messages import Rejected, decode_tile, update_refusal
 __all__ = ["Gateway", "glb_topdown", "serve", "serve_until"]
 
 STATIC = Path(__file__).resolve().parent / "static"
-_IMPORTS = ('<script type="importmap">{"imports": {"three": "/vendor/three/build/three.module.js", '
-            '"three/addons/": "/vendor/three/examples/jsm/"}}</script>\n<script type="module" src="/view3d.js"></script>')
+_IMPORTS = (
+    '<script type="importmap">{"imports": {"three": "/vendor/three/build/three.module.js", '
+    '"three/addons/": "/vendor/three/examples/jsm/"}}</script>\n<script type="module" src="/view3d.js"></script>'
+)
 
 
 def three_dir() -> Path | None:
@@ -72,7 +74,7 @@ def glb_topdown(glb: bytes, bounds: list[float], size: int = 256) -> bytes:
             img[mask > 0] = tex[mask > 0]
         elif name.endswith("_structure"):  # the tops of walls and columns; not the slab under the floor
             top = g.vertices[g.faces][:, :, 1].min(1) > 0.5
-            cv2.fillPoly(img, [t for t, k in zip(tris, top) if k], (70, 70, 80), cv2.LINE_8, 4)
+            cv2.fillPoly(img, [t for t, k in zip(tris, top, strict=False) if k], (70, 70, 80), cv2.LINE_8, 4)
     ok, png = cv2.imencode(".png", img[:, :, ::-1])
     return png.tobytes()
 
@@ -290,7 +292,9 @@ def _handler(gw: Gateway):
                     if body is None:
                         return self._json({"error": "no tile has been published yet"}, 404)
                     self.send_response(200)
-                    self.send_header("Content-Disposition", f'attachment; filename="{gw.keys.site}-{gw.keys.floor}.glb"')
+                    self.send_header(
+                        "Content-Disposition", f'attachment; filename="{gw.keys.site}-{gw.keys.floor}.glb"'
+                    )
                     self.send_header("Content-Type", "model/gltf-binary")
                     self.send_header("Content-Length", str(len(body)))
                     self.end_headers()

@@ -20,6 +20,7 @@ import zenoh
 
 from parkingtwin.errors import InputError
 from parkingtwin.params import Params
+
 from .keys import Keys
 from .session import free_port, zenoh_config
 from .watch import Watcher

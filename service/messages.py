@@ -90,6 +90,7 @@ class FrameMessage:
 
 
 def pack(obj: dict[str, Any]) -> bytes:
+    """A message as msgpack bytes (bytes stay binary)."""
     return msgpack.packb(obj, use_bin_type=True)
 
 
@@ -270,6 +271,7 @@ def update_refusal(known: dict | None, update: dict) -> str | None:
 
 
 def decode_tile(data: bytes, source: str = "tile update") -> dict[str, Any]:
+    """A ``parkingtwin.tile/1`` message, checked (:class:`Rejected` names the fault)."""
     obj = unpack(data, source)
     if obj.get("schema") != TILE_SCHEMA:
         raise Rejected("schema", source, f"unknown schema {str(obj.get('schema'))[:40]!r}; expected {TILE_SCHEMA!r}")

@@ -11,6 +11,7 @@ import zenoh
 from parkingtwin.occupancy import OccupancyTracker
 from parkingtwin.params import OccupancyParams
 from parkingtwin.tiles.store import TileStore
+
 from .keys import Keys
 from .messages import OCCUPANCY_SCHEMA, FrameMessage, pack
 

@@ -1,4 +1,5 @@
-"""A robot: replays a dataset's frames onto its frame key, with congestion control BLOCK (nothing dropped in transit)."""
+"""A robot: replays a dataset's frames onto its frame key, with congestion control BLOCK (nothing dropped in
+transit)."""
 
 from __future__ import annotations
 
@@ -45,7 +46,11 @@ def check_worker_map(session: zenoh.Session, keys: Keys, dataset: str | Path, ti
             raise InputError(dataset, f"was recorded on {record['map']} ({record['sha256'][:12]}); the worker's store "
                              f"holds another map ({held.get('source')}, {held['sha256'][:12]})",
                              "send it to a worker of this lot, or build the worker's store from the dataset's map")
-        if record.get("level") is not None and held.get("level") is not None and str(record["level"]) != str(held["level"]):
+        if (
+            record.get("level") is not None
+            and held.get("level") is not None
+            and str(record["level"]) != str(held["level"])
+        ):
             raise InputError(dataset, f"was recorded on level {record['level']}; the worker's store holds level "
                              f"{held['level']}", "give the worker a store of the dataset's level")
     return record

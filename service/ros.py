@@ -78,7 +78,9 @@ def live_topics(options: BagOptions, namespace: str | None = None) -> dict[str, 
     to deliver is used."""
     cam = Camera(options.camera)
     p, ns = PRESETS[cam], (namespace if namespace is not None else _NAMESPACE[cam]).rstrip("/")
-    under = lambda names: [f"{ns}/{n}" for n in names]
+    def under(names: list[str]) -> list[str]:
+        return [f"{ns}/{n}" for n in names]
+
     odom = [options.odom_topic] if options.odom_topic else (under(p.odom) if cam is Camera.ZED else
                                                             ["/odom"] if p.odom else [])
     return {"colour": [options.colour_topic] if options.colour_topic else under(p.colour),

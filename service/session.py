@@ -16,6 +16,7 @@ __all__ = ["add_zenoh_args", "zenoh_config", "config_from_args", "free_port", "w
 
 
 def add_zenoh_args(p: argparse.ArgumentParser, mode: str = "peer") -> None:
+    """The zenoh flags of the examples: ``--mode --connect --listen --config`` (and ``--user --password``)."""
     p.add_argument("--mode", "-m", choices=["peer", "client", "router"], default=None,
                    help=f"zenoh session mode (default {mode}, or the config file's)")
     p.add_argument("--connect", "-e", action="append", default=[], metavar="ENDPOINT",
@@ -57,6 +58,7 @@ def zenoh_config(mode: str | None = None, connect: list[str] = (), listen: list[
 
 
 def config_from_args(args: argparse.Namespace) -> zenoh.Config:
+    """The zenoh configuration the flags describe."""
     return zenoh_config(args.mode, args.connect, args.listen, args.config, getattr(args, "zenoh_default_mode", "peer"),
                         getattr(args, "user", None), getattr(args, "password", None))
 

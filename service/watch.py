@@ -144,7 +144,9 @@ class Watcher:
             return f"{n.i}_{n.j}.glb" if n.level == 0 else f"lod/{n.key}.glb"
 
         def content(n: LodNode) -> bytes:
-            return fresh.get(n) or (self.out / uri(n) if n.level == 0 else self.out / ".lod" / f"{n.key}.glb").read_bytes()
+            return (
+                fresh.get(n) or (self.out / uri(n) if n.level == 0 else self.out / ".lod" / f"{n.key}.glb").read_bytes()
+            )
 
         return write_tree(self.out, tree, info, content, {t: tuple(e["bounds"]) for t, e in tiles.items()},
                           self.placement["z_m"], self.placement["ecef_from_world"], uri=uri,

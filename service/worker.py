@@ -1,10 +1,11 @@
 """The worker: frames in over zenoh, fused into the tile store, tile updates out.
 
 The zenoh callback checks a payload's size before it copies it into the inbox, one bounded queue per robot served in
-turn (service/inbox.py: a frame that finds its robot's queue full is dropped and counted); one thread decodes, validates and fuses; every ``bake_every_s``, once the bake thread can take them, the dirty tiles are
-checkpointed, baked and published (under overload bakes and their checkpoints are shed, not frames).
-Rejected messages are counted per reason and the worker keeps serving. The store is the worker's memory: on restart
-it resumes from the last checkpoint, and each tile's frame log keeps a frame sent again from being fused twice.
+turn (service/inbox.py: a frame that finds its robot's queue full is dropped and counted); one thread decodes, validates
+and fuses; every ``bake_every_s``, once the bake thread can take them, the dirty tiles are checkpointed, baked and
+published (under overload bakes and their checkpoints are shed, not frames). Rejected messages are counted per reason
+and the worker keeps serving. The store is the worker's memory: on restart it resumes from the last checkpoint, and each
+tile's frame log keeps a frame sent again from being fused twice.
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ import numpy as np
 import psutil
 import torch
 import zenoh
+
+from parkingtwin.params import Params, to_dict
 from parkingtwin.tiles.build import prior_tile_glb
 from parkingtwin.tiles.cache import TileCache
 from parkingtwin.tiles.committer import Committer, StoreError, error_record
@@ -28,8 +31,6 @@ from parkingtwin.tiles.grid import TileId, parse_tile_key, tile_key
 from parkingtwin.tiles.state import FrameLog
 from parkingtwin.tiles.store import TileLocked, TileStore
 from parkingtwin.tiles.tileset import root_transform
-
-from parkingtwin.params import Params, to_dict
 
 from .baker import Baker
 from .inbox import FairInbox
@@ -292,7 +293,9 @@ class Worker:
 
     def _validate(self, key: str, msg: FrameMessage) -> None:
         if (msg.site, msg.floor) != (self.keys.site, self.keys.floor):
-            raise Rejected("wrong_floor", key, f"frame is for {msg.site}/{msg.floor}, this worker serves {self.keys.base}")
+            raise Rejected(
+                "wrong_floor", key, f"frame is for {msg.site}/{msg.floor}, this worker serves {self.keys.base}"
+            )
         if key.rsplit("/", 1)[-1] != msg.robot:
             raise Rejected("robot_mismatch", key, f"frame of robot {msg.robot!r} published on another robot's key")
         if self.allowed is not None and msg.robot not in self.allowed:
@@ -306,7 +309,9 @@ class Worker:
                            f"{built['level']}")
         c = msg.T_wc[:3, 3]
         if (c < self.extent[0]).any() or (c > self.extent[1]).any():
-            raise Rejected("pose_outside_map", key, f"camera at {np.round(c, 2).tolist()} m is outside the floor's tiles")
+            raise Rejected(
+                "pose_outside_map", key, f"camera at {np.round(c, 2).tolist()} m is outside the floor's tiles"
+            )
         if (msg.robot, msg.seq) in self.session_log:
             raise Rejected("duplicate", key, f"frame {msg.robot}#{msg.seq} was fused already")
 

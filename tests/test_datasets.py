@@ -55,7 +55,7 @@ def test_level_keeps_the_mounts_pitch_and_removes_only_the_drift(tmp_path):
     (tmp_path / "pose").mkdir()
     np.savez(tmp_path / "K_rectified.npz", K=np.array([[100.0, 0, 31.5], [0, 100.0, 17.5], [0, 0, 1]]), W=64, H=36)
     np.savetxt(tmp_path / "first_pose_osm.txt", LEVEL_NORTH @ mount)
-    for folder, img in (("color", np.zeros((36, 64, 3), np.uint8)), ("depth", np.zeros((36, 64), np.uint16))):
+    for folder in ("color", "depth"):
         (tmp_path / folder).mkdir()
     for k, d in enumerate(drift):
         turn = mount.T @ _rot("y", 10.0 * k) @ mount  # the robot turns about the world vertical

@@ -23,10 +23,15 @@ def test_demo_runs_the_live_service(tmp_path):
     assert len(list((tmp_path / "tiles").glob("*.glb"))) == out["tiles_on_disk"] >= 1
 
 
-@pytest.mark.parametrize("flags, fragment", [
-    (["--robots", "0"], "--robots: 0 robots"), (["--robots", "50"], "--robots: 50 robots for the dataset's 40 frames"),
-    (["--rate", "nan"], "--rate: nan is not a number of frames per second from 0.1"), (["--frames", "1"], "--frames: 1 frames"),
-])
+@pytest.mark.parametrize(
+    "flags, fragment",
+    [
+        (["--robots", "0"], "--robots: 0 robots"),
+        (["--robots", "50"], "--robots: 50 robots for the dataset's 40 frames"),
+        (["--rate", "nan"], "--rate: nan is not a number of frames per second from 0.1"),
+        (["--frames", "1"], "--frames: 1 frames"),
+    ],
+)
 def test_demo_flags_end_with_one_line(tmp_path, flags, fragment):
     r = subprocess.run([sys.executable, "-m", "parkingtwin.cli", "demo", "--preset", "tiny", "--out", str(tmp_path),
                         "--port", "0", "--json", *flags], capture_output=True, text=True, timeout=120)

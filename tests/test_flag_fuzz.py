@@ -103,7 +103,11 @@ def test_robot_flags(tiny, capsys, flag, value):
     from parkingtwin.service.session import free_port
 
     assume(not (flag == "--wait" and 2 < value <= 86_400))  # a valid long wait waits as long as it was told to
-    text = _text(value) if flag != "--frames" else f"{_text(value)}:{_text(value + 3 if isinstance(value, int) else value)}"
+    text = (
+        _text(value)
+        if flag != "--frames"
+        else f"{_text(value)}:{_text(value + 3 if isinstance(value, int) else value)}"
+    )
     args = ["robot", str(tiny), "--robot", "r1", "--connect", f"tcp/127.0.0.1:{free_port()}", f"{flag}={text}"]
     if flag != "--wait":
         args += ["--wait", "0.5"]

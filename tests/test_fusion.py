@@ -58,7 +58,9 @@ def test_weights_at_the_angle_limits():
     assert (w[3:] == 0).all()  # exactly 0 from the limit on: such observations are not counted
     d = fusion_weights(torch.ones(2), torch.tensor([0.0, p.distance_m]), torch.zeros(2), 1.0, p)
     assert torch.allclose(d, torch.tensor([1.0, 0.5]))
-    g = fusion_weights(torch.ones(2), torch.zeros(2), torch.tensor([p.gradient_m_per_px, p.gradient_m_per_px + 1]), 0.5, p)
+    g = fusion_weights(
+        torch.ones(2), torch.zeros(2), torch.tensor([p.gradient_m_per_px, p.gradient_m_per_px + 1]), 0.5, p
+    )
     assert torch.allclose(g, torch.tensor([1.0, float(np.exp(-2.0))]) * 0.5**p.quality_power)
 
 

@@ -52,7 +52,9 @@ def test_why_the_legacy_scalable_tsdf_is_empty():
     rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
         o3d.geometry.Image(np.full((H, W, 3), 128, np.uint8)), o3d.geometry.Image(np.full((H, W), 2000, np.uint16)),
         depth_scale=1000.0, depth_trunc=5.0, convert_rgb_to_intensity=False)
-    pts = np.asarray(o3d.geometry.PointCloud.create_from_depth_image(rgbd.depth, intr, np.eye(4), 1000.0, 1000.0, 4).points)
+    pts = np.asarray(
+        o3d.geometry.PointCloud.create_from_depth_image(rgbd.depth, intr, np.eye(4), 1000.0, 1000.0, 4).points
+    )
     assert np.allclose(pts[:, 2], 0.002)  # the 2 m wall at 2 mm
     colour = o3d.pipelines.integration.TSDFVolumeColorType.RGB8
     scalable = o3d.pipelines.integration.ScalableTSDFVolume(voxel_length=0.02, sdf_trunc=0.08, color_type=colour)

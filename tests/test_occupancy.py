@@ -73,10 +73,10 @@ def test_a_space_hidden_behind_something_else_stays_unseen():
 def tiny(tmp_path_factory):
     import warnings
 
-    from parkingtwin.sim import generate
-    from parkingtwin.tiles.reconstruct import reconstruct
-    from parkingtwin.tiles.build import build_geometry
     from parkingtwin.params import Params
+    from parkingtwin.sim import generate
+    from parkingtwin.tiles.build import build_geometry
+    from parkingtwin.tiles.reconstruct import reconstruct
     from parkingtwin.tiles.store import TileStore
 
     ds = tmp_path_factory.mktemp("occ") / "ds"

@@ -19,6 +19,7 @@ from parkingtwin.fusion import resolve
 from parkingtwin.geometry import Surface, TileMesh, TileSamples
 from parkingtwin.geometry.paint import plan_texture
 from parkingtwin.seams import SeamParams, seam_mask, seam_smooth
+
 from .export import SURFACE_RGB, tile_scene
 from .grid import TileId, tile_key
 from .state import TileState
@@ -78,7 +79,9 @@ def _halo_floor(store: TileStore, tile: TileId, state: TileState, band: BandGett
     return rgb, obs
 
 
-def wall_atlas(samples: TileSamples, rgb: np.ndarray, observed: np.ndarray, pad: int = 1) -> tuple[np.ndarray, np.ndarray]:
+def wall_atlas(
+    samples: TileSamples, rgb: np.ndarray, observed: np.ndarray, pad: int = 1
+) -> tuple[np.ndarray, np.ndarray]:
     """Shelf-pack the wall strips into one texture.
 
     Args:

@@ -32,7 +32,9 @@ __all__ = [
 ]
 
 
-def build_geometry(map_path: str | Path, out: str | Path, params: Params, progress: bool = False) -> tuple[TileStore, dict, FloorPlan]:
+def build_geometry(
+    map_path: str | Path, out: str | Path, params: Params, progress: bool = False
+) -> tuple[TileStore, dict, FloorPlan]:
     """Read a map, build its static twin over the tile grid, write the store. Returns the store, a summary, the plan."""
     t0 = time.perf_counter()
     plan = read_floorplan(map_path, params.map)
@@ -88,7 +90,12 @@ def mesh_quality(mesh: TileMesh) -> dict:
     _, inverse = np.unique(np.round(mesh.vertices, 6), axis=0, return_inverse=True)
     f = inverse.reshape(-1)[mesh.faces]
     v = mesh.vertices
-    area = np.linalg.norm(np.cross(v[mesh.faces[:, 1]] - v[mesh.faces[:, 0]], v[mesh.faces[:, 2]] - v[mesh.faces[:, 0]]), axis=1) / 2
+    area = (
+        np.linalg.norm(
+            np.cross(v[mesh.faces[:, 1]] - v[mesh.faces[:, 0]], v[mesh.faces[:, 2]] - v[mesh.faces[:, 0]]), axis=1
+        )
+        / 2
+    )
     degenerate = int(((f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2]) | (area < 1e-10)).sum())
     duplicate = len(f) - len(np.unique(np.sort(f, 1), axis=0))
     edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), 1)
@@ -134,7 +141,9 @@ def export_store(store: TileStore, out: str | Path, texel_m: float | None = None
     meshes = []
     for t in tqdm(store.tiles, desc="export", unit="tile", disable=not progress, leave=False):
         meshes += (parts or {}).get(t) or _tile_parts(store, t, texel_m, mode)
-    size = write_glb(meshes, out, extras={"parkingtwin": {"schema": store.attrs["schema"], "map": store.attrs["map"]["source"]}})
+    size = write_glb(
+        meshes, out, extras={"parkingtwin": {"schema": store.attrs["schema"], "map": store.attrs["map"]["source"]}}
+    )
     return {"path": str(out), "bytes": size, "tiles": len(store.tiles)}
 
 
@@ -175,12 +184,23 @@ def draw_preview(store: TileStore, path: str | Path, px_m: float = 0.1) -> Path:
             if len(tri):
                 cv2.fillPoly(img, [px(x) for x in tri], colour, cv2.LINE_8, 4)
     spaces, marks = store.plan_geometry()
-    cv2.polylines(img, [px(shapely.get_coordinates(s.exterior)) for s in spaces], True, (40, 140, 40), 1, cv2.LINE_AA, 4)
+    cv2.polylines(
+        img, [px(shapely.get_coordinates(s.exterior)) for s in spaces], True, (40, 140, 40), 1, cv2.LINE_AA, 4
+    )
     for t in store.tiles:
         x0, y0, x1, y1 = g.bounds(t)
         p0, p1 = px(np.array([[x0, y0], [x1, y1]])) // 16
         cv2.rectangle(img, (int(p0[0]), int(p1[1])), (int(p1[0]), int(p0[1])), (200, 120, 60), 1)
-        cv2.putText(img, tile_key(t), (int(p0[0]) + 4, int(p1[1]) + 16), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (200, 120, 60), 1, cv2.LINE_AA)
+        cv2.putText(
+            img,
+            tile_key(t),
+            (int(p0[0]) + 4, int(p1[1]) + 16),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.4,
+            (200, 120, 60),
+            1,
+            cv2.LINE_AA,
+        )
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(path), img[:, :, ::-1])

@@ -10,9 +10,9 @@ import torch
 
 from parkingtwin.memory import set_mmap_threshold
 
+from .committer import Committer
 from .grid import TileId
 from .state import TileState
-from .committer import Committer
 from .store import TileLock, TileStore
 
 __all__ = ["CacheStats", "TileCache"]
@@ -21,7 +21,8 @@ __all__ = ["CacheStats", "TileCache"]
 # Tile states are tens of MB each; with glibc's default sliding threshold, freed states are recycled from the heap and
 # the process grew by 51 % between 1,000 and 10,000 streamed frames (benchmarks/bench_store.py) under a fixed cache
 # budget; with a fixed threshold (1 MB when measured) the growth stayed within a few per cent (not repeated at 4 MB).
-# Not lower than 4 MB (16 MB: a 1280 x 720 frame's float arrays too stay on the heap): a frame's arrays of one value per observation (130,000 int64 at 640 x 360: 1 MB) must come from
+# Not lower than 4 MB (16 MB: a 1280 x 720 frame's float arrays too stay on the heap): a frame's arrays of one value per
+# observation (130,000 int64 at 640 x 360: 1 MB) must come from
 # the heap, or each is faulted in afresh every frame (1 MB cost 5 to 10 ms a frame at 640 x 360).
 set_mmap_threshold(16 << 20)
 

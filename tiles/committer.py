@@ -139,7 +139,11 @@ class Committer:
                 self.cv.notify_all()
 
     def _check_give_up(self) -> None:
-        if self.give_up_s is not None and self.error_since is not None and time.time() - self.error_since > self.give_up_s:
+        if (
+            self.give_up_s is not None
+            and self.error_since is not None
+            and time.time() - self.error_since > self.give_up_s
+        ):
             raise StoreError.of(self.store, self.error)
 
     def store_error(self) -> dict | None:

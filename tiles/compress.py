@@ -116,7 +116,7 @@ def ktx2_textures(glb: bytes, basisu: Path) -> bytes:
     todo = {im["bufferView"]: im.get("mimeType", "image/png") for im in images if "bufferView" in im}
     encoded = _encode([(binary[views[v].get("byteOffset", 0):][:views[v]["byteLength"]], mime)
                        for v, mime in todo.items()], basisu)
-    replace = dict(zip(todo, encoded))
+    replace = dict(zip(todo, encoded, strict=False))
     out = bytearray()
     for k, view in enumerate(views):  # the buffer again, image views replaced, each view 4-byte aligned
         data = replace.get(k, binary[view.get("byteOffset", 0):][:view["byteLength"]])
@@ -152,7 +152,13 @@ def meshopt_files(paths: list[Path], gltfpack: Path) -> None:
     if not paths:
         return
     library = gltfpack.with_name("library.js")
-    run = subprocess.run(["node", "--input-type=module", "-e", _PACK, str(library)], input=json.dumps([str(p) for p in paths]),
-                         capture_output=True, text=True, timeout=1800, check=False)
+    run = subprocess.run(
+        ["node", "--input-type=module", "-e", _PACK, str(library)],
+        input=json.dumps([str(p) for p in paths]),
+        capture_output=True,
+        text=True,
+        timeout=1800,
+        check=False,
+    )
     if run.returncode:
         raise RuntimeError(f"gltfpack failed: {run.stderr[-400:]}")

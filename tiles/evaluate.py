@@ -37,6 +37,7 @@ from parkingtwin.eval.occupancy import occupancy_scores
 from parkingtwin.eval.residue import vehicle_footprints
 from parkingtwin.params import GeometryParams
 from parkingtwin.seams import SeamParams
+
 from .bake import bake_tile
 from .reconstruct import check_dataset_store
 from .store import TileStore
@@ -85,7 +86,7 @@ class TwinRenderer:
         group = tile.astype(np.int64) * 3 + kind  # each (tile, kind)'s pixels as one run
         order = np.argsort(group, kind="stable")
         cuts = np.r_[0, np.flatnonzero(np.diff(group[order])) + 1, len(order)]
-        for a, b in zip(cuts[:-1], cuts[1:]):
+        for a, b in zip(cuts[:-1], cuts[1:], strict=False):
             run = order[a:b]
             t, k = divmod(int(group[run[0]]), 3)
             colour, observed = self._tile(t)[k]
@@ -94,7 +95,8 @@ class TwinRenderer:
 
 
 class MeshRenderer:
-    """Renders a vertex-coloured mesh (the depth-fusion baseline) by ray casting, colours interpolated barycentrically."""
+    """Renders a vertex-coloured mesh (the depth-fusion baseline) by ray casting, colours interpolated
+    barycentrically."""
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, colours: np.ndarray) -> None:
         import open3d as o3d
@@ -112,7 +114,11 @@ class MeshRenderer:
         prim = hit["primitive_ids"].numpy().astype(np.int64)[ok]
         uv = hit["primitive_uvs"].numpy()[ok]
         f = self.faces[prim]
-        c = (1 - uv.sum(1, keepdims=True)) * self.colours[f[:, 0]] + uv[:, :1] * self.colours[f[:, 1]] + uv[:, 1:] * self.colours[f[:, 2]]
+        c = (
+            (1 - uv.sum(1, keepdims=True)) * self.colours[f[:, 0]]
+            + uv[:, :1] * self.colours[f[:, 1]]
+            + uv[:, 1:] * self.colours[f[:, 2]]
+        )
         img = np.zeros((len(t), 3), np.uint8)
         img[ok] = np.clip(c + 0.5, 0, 255).astype(np.uint8)
         depth = np.where(ok, t, 0).reshape(K.height, K.width).astype(np.float32)
@@ -129,14 +135,22 @@ def _route_coverage(store: TileStore, ds: IcparkDataset, spaces: dict[str, dict]
     if not len(cams) or not len(centres):
         return {"occupancy_along_route": 0, "occupancy_observed_along_route": None}
     d = cKDTree(cams).query(centres)[0]
-    along = [i for i, di in zip(ids, d) if di <= corridor_m]
+    along = [i for i, di in zip(ids, d, strict=False) if di <= corridor_m]
     seen = sum(spaces.get(i, {}).get("state", "unknown") != "unknown" for i in along)
     return {"occupancy_along_route": len(along),
             "occupancy_observed_along_route": round(seen / len(along), 4) if along else None}
 
 
-def evaluate(dataset: str | Path, store: TileStore | None = None, mode: str | None = None, seams: bool | None = None,
-             out_dir: str | Path | None = None, renderer=None, vertices: int | None = None, faces: int | None = None) -> dict:
+def evaluate(
+    dataset: str | Path,
+    store: TileStore | None = None,
+    mode: str | None = None,
+    seams: bool | None = None,
+    out_dir: str | Path | None = None,
+    renderer=None,
+    vertices: int | None = None,
+    faces: int | None = None,
+) -> dict:
     """Figures of the twin in ``store`` (or of any ``renderer``, e.g. a :class:`MeshRenderer`) against the dataset's
     held-out views (see the module's protocol)."""
     t0 = time.perf_counter()
@@ -154,7 +168,9 @@ def evaluate(dataset: str | Path, store: TileStore | None = None, mode: str | No
         renderer = TwinRenderer(store, mode, seams)
         g = store.root["geometry"]
         vertices, faces = int(g["vertices"].shape[0]), int(g["faces"].shape[0])
-    storey = store.attrs["params"]["geometry"]["storey_height_m"] if store is not None else GeometryParams().storey_height_m
+    storey = (
+        store.attrs["params"]["geometry"]["storey_height_m"] if store is not None else GeometryParams().storey_height_m
+    )
     a_all, b_all, ssims, covered_n, valid_n, right_n, below_n, right_below_n = [], [], [], 0, 0, 0, 0, 0
     scene_path = Path(dataset) / "gt" / "scene.json"
     scene = json.loads(scene_path.read_text()) if scene_path.exists() else None
@@ -163,7 +179,10 @@ def evaluate(dataset: str | Path, store: TileStore | None = None, mode: str | No
     for k, p in enumerate(poses):
         T = ds.first @ check_pose(np.loadtxt(p), str(p))
         gt = np.ascontiguousarray(cv2.imread(str(Path(dataset) / "eval" / "static" / f"{p.stem}.png"))[:, :, ::-1])
-        gd = cv2.imread(str(Path(dataset) / "eval" / "depth" / f"{p.stem}.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000
+        gd = (
+            cv2.imread(str(Path(dataset) / "eval" / "depth" / f"{p.stem}.png"), cv2.IMREAD_UNCHANGED).astype(np.float32)
+            / 1000
+        )
         img, cov, model_depth = renderer.render(ds.K, T)
         valid = (gd > 0) & (gd < 20.0)
         use = valid & cov
@@ -171,7 +190,11 @@ def evaluate(dataset: str | Path, store: TileStore | None = None, mode: str | No
         below = valid & ((o[:, 2] + d[:, 2] * gd.reshape(-1)).reshape(gd.shape) < storey - 0.05)
         right = use & (np.abs(model_depth - gd) < 0.15 + 0.03 * gd)
         valid_n, below_n = valid_n + int(valid.sum()), below_n + int(below.sum())
-        covered_n, right_n, right_below_n = covered_n + int(use.sum()), right_n + int(right.sum()), right_below_n + int((right & below).sum())
+        covered_n, right_n, right_below_n = (
+            covered_n + int(use.sum()),
+            right_n + int(right.sum()),
+            right_below_n + int((right & below).sum()),
+        )
         if not use.any():
             continue
         a, b = img[use].astype(np.float64), gt[use].astype(np.float64)

@@ -1,4 +1,5 @@
-"""Exports for engines and viewers: per-tile and whole-floor GLB (glTF is y-up), PLY, (the 3D Tiles tileset is ``tiles.tileset``).
+"""Exports for engines and viewers: per-tile and whole-floor GLB (glTF is y-up), PLY, (the 3D Tiles tileset is
+``tiles.tileset``).
 
 World is z-up (DESIGN.md); glTF is y-up. The one conversion, ``(x, y, z) -> (x, z, -y)``, happens here.
 """

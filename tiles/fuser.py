@@ -24,10 +24,19 @@ import torch
 from parkingtwin.binning import bin_factor, bin_frame, bin_mask
 from parkingtwin.camera import Intrinsics, camera_rays
 from parkingtwin.dynamic import DynamicParams, frame_mask
-from parkingtwin.fusion import (FusionParams, WeightParams, channel_sums, colour_pixels, depth_gradient, lab_from_srgb,
-                      fusion_weights, image_quality)
+from parkingtwin.fusion import (
+    FusionParams,
+    WeightParams,
+    channel_sums,
+    colour_pixels,
+    depth_gradient,
+    fusion_weights,
+    image_quality,
+    lab_from_srgb,
+)
 from parkingtwin.geometry import Surface
 from parkingtwin.geometry.raycast import StaticRaycaster
+
 from .cache import TileCache
 from .store import TileStore
 
@@ -155,7 +164,9 @@ class FrameFuser:
         # (2 (F + 1),) the cosine of the incidence a pixel on the face must exceed (w_theta is 0 at or below it), for
         # pixels on the ceiling's pixel grid and then off it; 2 (above any cosine): no colour (no samples, face -1,
         # the ceiling off its grid). Finite, so that a pixel with no depth (0) compares without a NaN.
-        c_floor, c_ceiling = (np.float32(np.cos(np.radians(p.angle_zero_deg))) for p in (self.weights, self._ceiling_weights))
+        c_floor, c_ceiling = (
+            np.float32(np.cos(np.radians(p.angle_zero_deg))) for p in (self.weights, self._ceiling_weights)
+        )
         on = np.r_[2.0, np.select([kind == 0, kind == 1, kind == 2], [c_floor, c_floor, c_ceiling], 2.0)]
         off = np.where(np.r_[False, kind == 2], 2.0, on)
         self._cos_min = np.r_[on, off].astype(np.float32)
@@ -208,7 +219,7 @@ class FrameFuser:
         vehicle_weight = float(wn[on_vehicle].sum()) if gt_mask is not None else None
         cuts = np.r_[0, np.flatnonzero(np.diff(run)) + 1, len(run)]
         # runs that give no weight touch nothing (a tile seen only at grazing angles is not fused)
-        runs = {int(run[a]): (a, b) for a, b in zip(cuts[:-1], cuts[1:]) if b > a and seen[a:b].any()}
+        runs = {int(run[a]): (a, b) for a, b in zip(cuts[:-1], cuts[1:], strict=False) if b > a and seen[a:b].any()}
         fused, replayed, vehicle_floor = [], [], {}
         def obs(a: int, b: int) -> tuple:  # a run's texels and sums (contiguous per run); none for an empty run
             return (flat[a:b], channel_sums(lab[a:b], srgb[a:b], w[a:b], self.fusion).T) if b > a else (None, None)
@@ -241,8 +252,12 @@ class FrameFuser:
         z = (R[2, 0] * rx[nf:nw] + R[2, 1] * ry[nf:nw] + R[2, 2]) * t[nf:nw] + eye[2]  # walls only
         grad = np.take(depth_gradient(depth, dm), px)
         q = image_quality(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), self.weights)
-        w = torch.cat([fusion_weights(torch.from_numpy(cos_inc[s]), torch.from_numpy(dist[s]), torch.from_numpy(grad[s]),
-                                      q, p) for s, p in ((slice(0, nw), self.weights), (slice(nw, None), self._ceiling_weights))])
+        w = torch.cat(
+            [
+                fusion_weights(torch.from_numpy(cos_inc[s]), torch.from_numpy(dist[s]), torch.from_numpy(grad[s]), q, p)
+                for s, p in ((slice(0, nw), self.weights), (slice(nw, None), self._ceiling_weights))
+            ]
+        )
         srgb = np.multiply(np.take(rgb.reshape(-1, 3), px, axis=0), np.float32(1 / 255), dtype=np.float32)
         ix = self.index
         flat = np.concatenate([ix.floor_flat(x[:nf], y[:nf], f[:nf]), ix.wall_flat(x[nf:nw], y[nf:nw], z, f[nf:nw]),

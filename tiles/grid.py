@@ -16,10 +16,12 @@ _KEY = re.compile(r"^(-?\d+)_(-?\d+)$")
 
 
 def tile_key(tile: TileId) -> str:
+    """``(i, j)`` -> ``"i_j"``."""
     return f"{tile[0]}_{tile[1]}"
 
 
 def parse_tile_key(key: str) -> TileId:
+    """``"i_j"`` -> ``(i, j)``; anything else is an InputError."""
     m = _KEY.match(key)
     if not m:
         raise InputError(key, "not a tile key", "tile keys look like 3_12")

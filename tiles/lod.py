@@ -133,11 +133,13 @@ def merge_glbs(glbs: list[bytes], max_px: int = 2048, texture: str = "jpeg",
     if textured:
         atlas = np.zeros((h, w, 3), np.uint8)
         vs, fs, uvs, n = [], [], [], 0
-        for (m, _), a, (r, c) in zip(textured, images, at):
+        for (m, _), a, (r, c) in zip(textured, images, at, strict=False):
             atlas[r - PAD_PX: r + a.shape[0] + PAD_PX, c - PAD_PX: c + a.shape[1] + PAD_PX] = np.pad(
                 a, ((PAD_PX, PAD_PX), (PAD_PX, PAD_PX), (0, 0)), mode="edge")
             uv = np.clip(np.asarray(m.visual.uv, float), 0.0, 1.0)  # trimesh's uv: v up from the image's bottom
-            uvs.append(np.column_stack([(c + uv[:, 0] * a.shape[1]) / w, 1.0 - (r + (1.0 - uv[:, 1]) * a.shape[0]) / h]))
+            uvs.append(
+                np.column_stack([(c + uv[:, 0] * a.shape[1]) / w, 1.0 - (r + (1.0 - uv[:, 1]) * a.shape[0]) / h])
+            )
             vs.append(np.asarray(m.vertices))
             fs.append(np.asarray(m.faces) + n)
             n += len(m.vertices)
@@ -151,7 +153,7 @@ def merge_glbs(glbs: list[bytes], max_px: int = 2048, texture: str = "jpeg",
     if plain:
         offsets = np.cumsum([0] + [len(m.vertices) for m in plain])
         parts.append(trimesh.Trimesh(np.concatenate([m.vertices for m in plain]),
-                                     np.concatenate([m.faces + o for m, o in zip(plain, offsets)]),
+                                     np.concatenate([m.faces + o for m, o in zip(plain, offsets, strict=False)]),
                                      vertex_colors=np.concatenate([_vertex_rgba(m) for m in plain]), process=False))
     scene = trimesh.Scene()
     for k, m in enumerate(parts):

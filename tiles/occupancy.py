@@ -8,6 +8,7 @@ import numpy as np
 
 from parkingtwin.occupancy import UNKNOWN, SpaceState
 from parkingtwin.osm.units import enu_to_geodetic
+
 from .store import TileStore
 
 __all__ = ["occupancy_geojson"]

@@ -19,6 +19,7 @@ import numpy as np
 from parkingtwin.datasets import IcparkDataset
 from parkingtwin.depth_fusion import fuse_in_clean_process
 from parkingtwin.params import Params
+
 from .build import build_geometry
 from .evaluate import MeshRenderer, evaluate
 from .reconstruct import reconstruct
@@ -31,15 +32,56 @@ PAPER = {"psnr": 30.1, "ssim": 0.87, "lpips": 0.13, "completeness_prior": 1.00, 
 
 
 def _f(x, digits: int = 3) -> str:
-    return "n/a" if x is None else (f"{x:.{digits}f}" if isinstance(x, float) else f"{x:,}" if isinstance(x, int) else str(x))
+    if x is None:
+        return "n/a"
+    return f"{x:.{digits}f}" if isinstance(x, float) else f"{x:,}" if isinstance(x, int) else str(x)
 
 
-def paper_tables(dataset: str | Path, out: str | Path, params: Params = Params(), progress: bool = False) -> dict:
-    """Run the three comparisons on ``dataset`` and write table1.md, table2.md, table3.md and results.json to ``out``."""
-    dataset, out = Path(dataset), Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    work = out / "stores"
-    shutil.rmtree(work, ignore_errors=True)
+def _row(*cells) -> str:
+    """One markdown table row."""
+    return "| " + " | ".join(str(c) for c in cells) + " |\n"
+
+
+def _table1(r: dict) -> str:
+    C, bl = r["C"], r["blind"]
+    return ("| | PSNR dB | SSIM | LPIPS | mask IoU | vehicle residue (floor texels) |\n|---|---|---|---|---|---|\n"
+            + _row("blind baseline (ours)", _f(bl["psnr"]), _f(bl["ssim"]), "n/a", "n/a", _f(bl["vehicle_residue"], 5))
+            + _row("ParkingTwin (ours)", _f(C["psnr"]), _f(C["ssim"]), "n/a", _f(C["mask_iou"]),
+                   _f(C["vehicle_residue"], 5))
+            + _row("ParkingTwin (paper)", PAPER["psnr"], PAPER["ssim"], PAPER["lpips"], "n/a", "n/a")
+            + "\nLPIPS is not computed here (its weights would need a download). The paper's blind-baseline figures "
+              "are not in our copy.\n")
+
+
+def _table2(r: dict) -> str:
+    C, fu = r["C"], r["fusion"]
+
+    def ours(name: str, x: dict) -> str:
+        return _row(name, _f(x["completeness"]), _f(x["completeness_below_ceiling"]), _f(x["vertices"]),
+                    _f(x["faces"]), _f(x["seconds_build"], 1), _f(x["psnr"]), _f(x["ssim"]))
+
+    return ("| | completeness | below the ceiling | vertices | faces | seconds | PSNR dB | SSIM |\n"
+            "|---|---|---|---|---|---|---|---|\n"
+            + ours("depth fusion (ours: Open3D VoxelBlockGrid, 5 cm, its own process)", fu)
+            + ours("OSM prior (ours; seconds: geometry + fusion)", C)
+            + _row("depth fusion (paper)", PAPER["completeness_fusion"], "n/a", f"{PAPER['vertices_fusion']:,}", "n/a",
+                   PAPER["seconds_fusion"], "n/a", "n/a")
+            + _row("OSM prior (paper)", PAPER["completeness_prior"], "n/a", f"{PAPER['vertices_prior']:,}", "n/a",
+                   PAPER["seconds_prior"], "n/a", "n/a")
+            + f"\nThe OSM prior's geometry alone took {_f(C['prior_seconds'], 2)} s. Completeness: the share of the GT "
+              "views' pixels within 20 m where the twin shows an observed colour at the GT's depth (a kept car does "
+              "not count); the column beside it leaves out the GT's ceiling pixels.\n")
+
+
+def _table3(r: dict) -> str:
+    rows = "".join(_row(name, _f(r[m]["psnr"]), _f(r[m]["ssim"])) for name, m in (
+        ("A: sRGB average", "A"), ("B: LAB average", "B"), ("C: LAB, flattened L*, seams", "C")))
+    return ("| configuration | PSNR dB | SSIM |\n|---|---|---|\n" + rows
+            + "\nThe paper's Table 3 figures are not in our copy.\n")
+
+
+def _results(dataset: Path, work: Path, params: Params, progress: bool) -> dict:
+    """Our twin (A, B, C), the blind baseline and Open3D's depth fusion, each scored by ``evaluate``."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         t = time.perf_counter()
@@ -51,7 +93,6 @@ def paper_tables(dataset: str | Path, out: str | Path, params: Params = Params()
     reconstruct(dataset, blind, blind=True, progress=progress)
     r = {m: evaluate(dataset, ours, mode=m) for m in "ABC"}
     r["blind"] = evaluate(dataset, blind, mode="C")
-    ds = IcparkDataset(dataset)
     fused = fuse_in_clean_process(dataset, work / "fusion.npz", progress=progress)
     with np.load(work / "fusion.npz") as m:
         renderer = MeshRenderer(m["vertices"], m["faces"], m["colours"])
@@ -61,27 +102,23 @@ def paper_tables(dataset: str | Path, out: str | Path, params: Params = Params()
     r["C"]["reconstruct"] = rec
     r["C"]["seconds_build"] = round(prior_s + rec["seconds"], 2)
     r["C"]["prior_seconds"] = round(prior_s, 2)
-    C, B, A, bl, fu = r["C"], r["B"], r["A"], r["blind"], r["fusion"]
-    head = f"Dataset: `{dataset}` ({len(ds)} frames, {ds.K.width} x {ds.K.height}); protocol: `tiles/evaluate.py`.\n\n"
-    t1 = head + "| | PSNR dB | SSIM | LPIPS | mask IoU | vehicle residue (floor texels) |\n|---|---|---|---|---|---|\n"
-    t1 += f"| blind baseline (ours) | {_f(bl['psnr'])} | {_f(bl['ssim'])} | n/a | n/a | {_f(bl['vehicle_residue'], 5)} |\n"
-    t1 += f"| ParkingTwin (ours) | {_f(C['psnr'])} | {_f(C['ssim'])} | n/a | {_f(C['mask_iou'])} | {_f(C['vehicle_residue'], 5)} |\n"
-    t1 += f"| ParkingTwin (paper) | {PAPER['psnr']} | {PAPER['ssim']} | {PAPER['lpips']} | n/a | n/a |\n"
-    t1 += "\nLPIPS is not computed here (its weights would need a download). The paper's blind-baseline figures are not in our copy.\n"
-    t2 = head + "| | completeness | below the ceiling | vertices | faces | seconds | PSNR dB | SSIM |\n|---|---|---|---|---|---|---|---|\n"
-    t2 += f"| depth fusion (ours: Open3D VoxelBlockGrid, 5 cm, its own process) | {_f(fu['completeness'])} | {_f(fu['completeness_below_ceiling'])} | {_f(fu['vertices'])} | {_f(fu['faces'])} | {_f(fu['seconds_build'], 1)} | {_f(fu['psnr'])} | {_f(fu['ssim'])} |\n"
-    t2 += f"| OSM prior (ours; seconds: geometry + fusion) | {_f(C['completeness'])} | {_f(C['completeness_below_ceiling'])} | {_f(C['vertices'])} | {_f(C['faces'])} | {_f(C['seconds_build'], 1)} | {_f(C['psnr'])} | {_f(C['ssim'])} |\n"
-    t2 += f"| depth fusion (paper) | {PAPER['completeness_fusion']} | n/a | {PAPER['vertices_fusion']:,} | n/a | {PAPER['seconds_fusion']} | n/a | n/a |\n"
-    t2 += f"| OSM prior (paper) | {PAPER['completeness_prior']} | n/a | {PAPER['vertices_prior']:,} | n/a | {PAPER['seconds_prior']} | n/a | n/a |\n"
-    t2 += (f"\nThe OSM prior's geometry alone took {_f(C['prior_seconds'], 2)} s. Completeness: the share of the GT views' "
-           "pixels within 20 m where the twin shows an observed colour at the GT's depth (a kept car does not count); "
-           "the column beside it leaves out the GT's ceiling pixels.\n")
-    t3 = head + "| configuration | PSNR dB | SSIM |\n|---|---|---|\n"
-    for name, x in (("A: sRGB average", A), ("B: LAB average", B), ("C: LAB, flattened L*, seams", C)):
-        t3 += f"| {name} | {_f(x['psnr'])} | {_f(x['ssim'])} |\n"
-    t3 += "\nThe paper's Table 3 figures are not in our copy.\n"
-    for name, text in (("table1.md", "# Table 1: ours vs a blind baseline\n\n" + t1), ("table2.md", "# Table 2: depth fusion vs the OSM prior\n\n" + t2),
-                       ("table3.md", "# Table 3: configurations\n\n" + t3)):
-        (out / name).write_text(text)
+    return r
+
+
+def paper_tables(dataset: str | Path, out: str | Path, params: Params = Params(), progress: bool = False) -> dict:
+    """Run the three comparisons on ``dataset`` and write table1.md, table2.md, table3.md and results.json to
+    ``out``."""
+    dataset, out = Path(dataset), Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    work = out / "stores"
+    shutil.rmtree(work, ignore_errors=True)
+    r = _results(dataset, work, params, progress)
+    ds = IcparkDataset(dataset)
+    head = (f"Dataset: `{dataset}` ({len(ds)} frames, {ds.K.width} x {ds.K.height}); "
+            "protocol: `tiles/evaluate.py`.\n\n")
+    for name, title, table in (("table1.md", "Table 1: ours vs a blind baseline", _table1),
+                               ("table2.md", "Table 2: depth fusion vs the OSM prior", _table2),
+                               ("table3.md", "Table 3: configurations", _table3)):
+        (out / name).write_text(f"# {title}\n\n" + head + table(r))
     (out / "results.json").write_text(json.dumps(r, indent=1))
     return r

@@ -174,7 +174,9 @@ def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind:
                              gt_mask=bin_mask(gt, b) if gt is not None and b > 1 else gt)
             fuse_s += time.perf_counter() - t
             t = time.perf_counter()
-            occupancy.observe(out["K"], fr.T_wc, out["depth"], out["model_depth"], out["mask"], i * FRAME_NS, f"{robot}#{i}")
+            occupancy.observe(
+                out["K"], fr.T_wc, out["depth"], out["model_depth"], out["mask"], i * FRAME_NS, f"{robot}#{i}"
+            )
             occ_s += time.perf_counter() - t
             pixels += out["pixels"]
             weight += out["weight"]
@@ -203,20 +205,32 @@ def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind:
     scene = Path(dataset) / "gt" / "scene.json"
     residue = _texel_residue(store, vehicle_floor, json.loads(scene.read_text())) if scene.exists() else None
     m = stats.scores()
-    result = {"frames": n, "robot": robot, "frames_skipped": len(skipped), "config": config, "blind": blind, "mask_iou": round(m["iou"], 4) if stats.tp + stats.fn else None,
-              "mask_precision": round(m["precision"], 4), "mask_recall": round(m["recall"], 4),
-              # the share of the fused colour weight that came from vehicle pixels (by the GT masks)
-              "vehicle_weight_share": round(vehicle_weight / max(weight, 1e-12), 5) if stats.tp + stats.fn else None,
-              "vehicle_residue": residue,
-              "fuse_fps": round(n / max(fuse_s, 1e-9), 2), "decode_ms": round(1000 * decode_s / max(n, 1), 2),
-              # time the fusion waited for the decoding thread (decoding runs beside fusion)
-              "decode_wait_ms": round(1000 * wait_s / max(n, 1), 2),
-              "occupancy_ms": round(1000 * occ_s / max(n, 1), 2), "occupancy": occupancy.counts_by_state(),
-              "pixels_per_frame": int(pixels / max(n, 1)), "seconds": round(time.perf_counter() - t0, 2),
-              # the kernel's high-water mark; the quarters are sampled after each frame
-              "peak_rss_mb": round(peak_rss_mb(), 1), "peak_rss_mb_by_quarter": [round(q, 1) for q in quarters],
-              "store_bytes": store.bytes_on_disk(),
-              "params": {k: to_dict(params)[k] for k in ("dataset", "dynamic", "weights", "fusion", "occupancy")}}
+    result = {
+        "frames": n,
+        "robot": robot,
+        "frames_skipped": len(skipped),
+        "config": config,
+        "blind": blind,
+        "mask_iou": round(m["iou"], 4) if stats.tp + stats.fn else None,
+        "mask_precision": round(m["precision"], 4),
+        "mask_recall": round(m["recall"], 4),
+        # the share of the fused colour weight that came from vehicle pixels (by the GT masks)
+        "vehicle_weight_share": round(vehicle_weight / max(weight, 1e-12), 5) if stats.tp + stats.fn else None,
+        "vehicle_residue": residue,
+        "fuse_fps": round(n / max(fuse_s, 1e-9), 2),
+        "decode_ms": round(1000 * decode_s / max(n, 1), 2),
+        # time the fusion waited for the decoding thread (decoding runs beside fusion)
+        "decode_wait_ms": round(1000 * wait_s / max(n, 1), 2),
+        "occupancy_ms": round(1000 * occ_s / max(n, 1), 2),
+        "occupancy": occupancy.counts_by_state(),
+        "pixels_per_frame": int(pixels / max(n, 1)),
+        "seconds": round(time.perf_counter() - t0, 2),
+        # the kernel's high-water mark; the quarters are sampled after each frame
+        "peak_rss_mb": round(peak_rss_mb(), 1),
+        "peak_rss_mb_by_quarter": [round(q, 1) for q in quarters],
+        "store_bytes": store.bytes_on_disk(),
+        "params": {k: to_dict(params)[k] for k in ("dataset", "dynamic", "weights", "fusion", "occupancy")},
+    }
     if hasattr(ds, "report"):  # a recording: its topics and the frames it left out, counted by reason
         result["recording"] = ds.report()
     store.root.attrs["reconstruct"] = result

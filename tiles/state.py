@@ -1,4 +1,5 @@
-"""A tile's fusion state: accumulators for its floor, wall and ceiling samples, its version, and the log of fused frames."""
+"""A tile's fusion state: accumulators for its floor, wall and ceiling samples, its version, and the log of fused
+frames."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import numpy as np
 import torch
 
 from parkingtwin.fusion import C, accumulate
+
 from .grid import TileId
 
 __all__ = ["FrameLog", "TileState"]
@@ -46,7 +48,7 @@ class FrameLog:
             breaks = np.flatnonzero(np.diff(seqs) != 1) + 1
             starts = seqs[np.r_[0, breaks]]
             stops = seqs[np.r_[breaks - 1, len(seqs) - 1]] + 1
-            rows += [(k, a, b) for a, b in zip(starts, stops)]
+            rows += [(k, a, b) for a, b in zip(starts, stops, strict=False)]
         return robots, np.array(rows, np.int64).reshape(-1, 3)
 
     @staticmethod
@@ -94,9 +96,17 @@ class TileState:
         return TileState(self.tile, self.floor.clone(), self.wall.clone(), self.version, log, self.dirty,
                          self.ceiling.clone())
 
-    def fuse(self, robot: str, seq: int, floor_index: torch.Tensor | None = None, floor_sums: torch.Tensor | None = None,
-             wall_index: torch.Tensor | None = None, wall_sums: torch.Tensor | None = None,
-             ceiling_index: torch.Tensor | None = None, ceiling_sums: torch.Tensor | None = None) -> bool:
+    def fuse(
+        self,
+        robot: str,
+        seq: int,
+        floor_index: torch.Tensor | None = None,
+        floor_sums: torch.Tensor | None = None,
+        wall_index: torch.Tensor | None = None,
+        wall_sums: torch.Tensor | None = None,
+        ceiling_index: torch.Tensor | None = None,
+        ceiling_sums: torch.Tensor | None = None,
+    ) -> bool:
         """Add one frame's observations; a frame this tile has fused already changes nothing (returns False).
 
         Args:

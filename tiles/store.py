@@ -41,8 +41,8 @@ from typing import Any
 
 import numpy as np
 import shapely
-import torch
 import shapely.geometry
+import torch
 import zarr
 
 from parkingtwin.errors import InputError
@@ -50,6 +50,7 @@ from parkingtwin.fusion import C
 from parkingtwin.geometry import StaticTwin, TileMesh, TileSamples
 from parkingtwin.geometry.samples import wall_layout
 from parkingtwin.params import to_dict
+
 from .grid import TileGrid, TileId, parse_tile_key, tile_key
 from .state import FrameLog, TileState
 
@@ -96,7 +97,8 @@ class TileStore:
 
         tsdf = geo.create_array("tsdf", shape=(grid.nj * T, grid.ni * T), chunks=(T, T), dtype="float32",
                                 fill_value=float(p.tau_m))
-        # the raster's corner is a voxel multiple at or below the origin: its pixel (r, c) is world voxel (r - r0, c - c0)
+        # the raster's corner is a voxel multiple at or below the origin: its pixel (r, c) is world voxel (r - r0, c -
+        # c0)
         r0, c0 = int(round(-twin.raster.y0 / p.voxel_m)), int(round(-twin.raster.x0 / p.voxel_m))
         mask = geo.create_array("floor_mask", shape=(grid.nj * N, grid.ni * N), chunks=(N, N), dtype="bool",
                                 fill_value=False)
@@ -116,8 +118,9 @@ class TileStore:
         nv = np.cumsum([0] + [len(m.vertices) for m in meshes])
         nf = np.cumsum([0] + [len(m.faces) for m in meshes])
         nw = np.cumsum([0] + [len(m.walls) for m in meshes])
-        index = np.array([[t[0], t[1], nv[k], nv[k + 1], nf[k], nf[k + 1], nw[k], nw[k + 1]] for k, t in enumerate(tiles)],
-                         np.int64).reshape(-1, 8)
+        index = np.array(
+            [[t[0], t[1], nv[k], nv[k + 1], nf[k], nf[k + 1], nw[k], nw[k + 1]] for k, t in enumerate(tiles)], np.int64
+        ).reshape(-1, 8)
 
         def put(name: str, data: np.ndarray) -> None:
             geo.create_array(name, data=data, chunks=(_ROWS,) + data.shape[1:] if data.ndim else None)
@@ -129,13 +132,28 @@ class TileStore:
         put("tile_index", index)
 
         plan = twin.plan
-        root.create_group("plan").attrs.update({
-            "spaces": [{"id": s.id, "name": s.name, "polygon": np.round(np.asarray(s.polygon.exterior.coords), 4).tolist(),
-                        "tags": s.tags} for s in plan.spaces],
-            "lanes": [np.round(np.asarray(l.coords), 4).tolist() for l in plan.lanes],
-            "markings": [{"kind": m.kind, "name": m.name, "geometry": shapely.geometry.mapping(shapely.set_precision(m.geometry, 1e-3))}
-                         for m in plan.markings],
-        })
+        root.create_group("plan").attrs.update(
+            {
+                "spaces": [
+                    {
+                        "id": s.id,
+                        "name": s.name,
+                        "polygon": np.round(np.asarray(s.polygon.exterior.coords), 4).tolist(),
+                        "tags": s.tags,
+                    }
+                    for s in plan.spaces
+                ],
+                "lanes": [np.round(np.asarray(lane.coords), 4).tolist() for lane in plan.lanes],
+                "markings": [
+                    {
+                        "kind": m.kind,
+                        "name": m.name,
+                        "geometry": shapely.geometry.mapping(shapely.set_precision(m.geometry, 1e-3)),
+                    }
+                    for m in plan.markings
+                ],
+            }
+        )
         root.attrs.update({
             "schema": SCHEMA,
             "map": {**plan.summary(), "sha256": _sha256(plan.source), "origin_lonlat": plan.origin_lonlat},
@@ -173,7 +191,9 @@ class TileStore:
     @functools.cached_property
     def _wall_counts(self) -> dict[TileId, int]:
         p = self.attrs["params"]["geometry"]
-        cols, rows = wall_layout(self.root["geometry/walls"][:].reshape(-1, 2, 2), p["wall_texel_m"], p["storey_height_m"])
+        cols, rows = wall_layout(
+            self.root["geometry/walls"][:].reshape(-1, 2, 2), p["wall_texel_m"], p["storey_height_m"]
+        )
         return {t: int(cols[r[6]:r[7]].sum()) * rows for t, r in self._index.items()}
 
     def wall_count(self, tile: TileId) -> int:
@@ -325,7 +345,7 @@ class TileStore:
     def _plan_geometry(self) -> tuple[list, list]:
         a = self.root["plan"].attrs
         spaces = [shapely.Polygon(s["polygon"]) for s in a["spaces"]]
-        marks = [shapely.LineString(l) for l in a["lanes"] if len(l) >= 2]
+        marks = [shapely.LineString(lane) for lane in a["lanes"] if len(lane) >= 2]
         marks += [shapely.geometry.shape(m["geometry"]) for m in a.get("markings", [])]
         return spaces, marks
 
@@ -434,7 +454,9 @@ class TileLock:
             fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             os.close(self.fd)
-            raise TileLocked(tile_key(tile), "another writer holds this tile", "one writer per tile: stop the other worker") from None
+            raise TileLocked(
+                tile_key(tile), "another writer holds this tile", "one writer per tile: stop the other worker"
+            ) from None
         os.ftruncate(self.fd, 0)
         os.write(self.fd, f"{os.getpid()}\n".encode())
 

@@ -116,8 +116,9 @@ class StoreNodes:
         self.store.write_lod(key, glb, attrs)
 
 
-def update_lod(store: TileStore, mode: str = "C", max_px: int = 2048,
-               progress: bool = False) -> tuple[dict[LodNode, list[LodNode]], dict[LodNode, NodeInfo], dict[LodNode, bytes]]:
+def update_lod(
+    store: TileStore, mode: str = "C", max_px: int = 2048, progress: bool = False
+) -> tuple[dict[LodNode, list[LodNode]], dict[LodNode, NodeInfo], dict[LodNode, bytes]]:
     """Bring the store's level-of-detail tree up to date with its tiles (:func:`~parkingtwin.tiles.lod.update_tree`)."""
     return update_tree(store.tiles, tree_depth(store.grid.ni, store.grid.nj), lambda t: _leaf(store, t, mode),
                        StoreNodes(store), float(store.attrs["params"]["geometry"]["floor_texel_m"]), max_px, progress)
@@ -149,7 +150,7 @@ def _json_tree(node: LodNode, tree: dict, info: dict, leaf_bounds: dict, z: tupl
         b = leaf_bounds[(node.i, node.j)]
         kids = []
     else:
-        kids, boxes = zip(*(_json_tree(k, tree, info, leaf_bounds, z, uri) for k in sorted(tree[node])))
+        kids, boxes = zip(*(_json_tree(k, tree, info, leaf_bounds, z, uri) for k in sorted(tree[node])), strict=False)
         b = (min(x[0] for x in boxes), min(x[1] for x in boxes), max(x[2] for x in boxes), max(x[3] for x in boxes))
     n = info[node]
     out = {"boundingVolume": {"box": _box(b, *z)},
@@ -186,7 +187,9 @@ def _encoders(textures: Textures, meshes: Meshes) -> tuple[Path | None, Path | N
     basisu = basisu_path() if textures == Textures.KTX2 else None
     gltfpack = gltfpack_path() if meshes == Meshes.MESHOPT else None
     if textures == Textures.KTX2 and basisu is None:
-        raise InputError("--textures ktx2", "the basisu encoder is not installed", "run ./install.sh, or pass --textures jpeg")
+        raise InputError(
+            "--textures ktx2", "the basisu encoder is not installed", "run ./install.sh, or pass --textures jpeg"
+        )
     if meshes == Meshes.MESHOPT and gltfpack is None:
         raise InputError("--meshes meshopt", "gltfpack is not installed", "run ./install.sh, or pass --meshes plain")
     return basisu, gltfpack

@@ -162,8 +162,11 @@ class BagDataset(WheeledPoses):
             self._reader = open_reader(self.root)
             self._reader.open()
         except read_errors() as exc:
-            raise InputError(self.root, f"not a readable ROS bag ({exc.__class__.__name__}: {exc})",
-                             "give a rosbag2 folder (metadata.yaml), an .mcap or .db3 file, or ROS 1 .bag files") from None
+            raise InputError(
+                self.root,
+                f"not a readable ROS bag ({exc.__class__.__name__}: {exc})",
+                "give a rosbag2 folder (metadata.yaml), an .mcap or .db3 file, or ROS 1 .bag files",
+            ) from None
         self.topics = self._select()
         types = {c.topic: c.msgtype for c in self._reader.connections}
         self._types = {"colour": types[self.topics["colour"]], "depth": types[self.topics["depth"]]}
@@ -179,12 +182,19 @@ class BagDataset(WheeledPoses):
         types = {c.topic: c.msgtype for c in self._reader.connections}
         got = select_topics(types, o.camera, o.colour_topic, o.depth_topic, o.info_topic, o.odom_topic)
         listing = ", ".join(f"{t} ({ty.split('/')[-1]})" for t, ty in sorted(types.items())) or "none"
-        for role, flag, given in (("colour", "--colour-topic", o.colour_topic), ("depth", "--depth-topic", o.depth_topic),
-                                  ("info", "--info-topic", o.info_topic), ("odom", "--odom-topic", o.odom_topic)):
+        for role, flag, given in (
+            ("colour", "--colour-topic", o.colour_topic),
+            ("depth", "--depth-topic", o.depth_topic),
+            ("info", "--info-topic", o.info_topic),
+            ("odom", "--odom-topic", o.odom_topic),
+        ):
             if got[role] is None and (given or role != "odom"):
                 what = f"the topic {given!r}" if given else f"a {role} topic for the {Camera(o.camera).value} preset"
-                raise InputError(self.root, f"has no {what} (topics: {listing})",
-                                 f"name it with {flag}, or list what the recording holds: parkingtwin bag-info {self.root}")
+                raise InputError(
+                    self.root,
+                    f"has no {what} (topics: {listing})",
+                    f"name it with {flag}, or list what the recording holds: parkingtwin bag-info {self.root}",
+                )
         return got
 
     def _scan(self) -> _Index:
@@ -286,9 +296,12 @@ class BagDataset(WheeledPoses):
                              "--odom-topic), or say which frame poses are in with --fixed-frame") from None
         if not idx.tf.moves(fixed, cam):
             chain = " -> ".join(reversed(idx.tf.chain(cam)))
-            raise InputError(self.root, f"the camera never moves in {fixed!r}: the tf tree holds only static transforms "
-                             f"({chain}), no robot motion", "record /tf with the robot's odom -> base_link, or name "
-                             "its nav_msgs/Odometry topic with --odom-topic")
+            raise InputError(
+                self.root,
+                f"the camera never moves in {fixed!r}: the tf tree holds only static transforms "
+                f"({chain}), no robot motion",
+                "record /tf with the robot's odom -> base_link, or name its nav_msgs/Odometry topic with --odom-topic",
+            )
         if T_cd is not None:
             ok &= T_cd[1]
         idx.skipped["no transform at the image's stamp"] = int((~ok).sum())
@@ -306,7 +319,9 @@ class BagDataset(WheeledPoses):
     def _lookup(self, fixed: str, cam: str, stamps: np.ndarray):
         frames = {c[1] for c in self._colour}
         if len(frames) > 1:
-            raise InputError(f"{self.root}:{self.topics['colour']}", f"colour images in several frames ({sorted(frames)})")
+            raise InputError(
+                f"{self.root}:{self.topics['colour']}", f"colour images in several frames ({sorted(frames)})"
+            )
         return self._index.tf.lookup(fixed, cam, stamps)
 
     def _depth_transforms(self, stamps: np.ndarray):
@@ -315,9 +330,12 @@ class BagDataset(WheeledPoses):
         if not dep or dep == cam:
             return None
         if self._index.depth_info is None:
-            raise InputError(f"{self.root}:{self.topics['depth']}", f"depth is in frame {dep!r}, colour in {cam!r}, and "
-                             "the recording has no depth CameraInfo to register it with",
-                             "record the depth camera's camera_info, or the depth registered to the colour camera")
+            raise InputError(
+                f"{self.root}:{self.topics['depth']}",
+                f"depth is in frame {dep!r}, colour in {cam!r}, and "
+                "the recording has no depth CameraInfo to register it with",
+                "record the depth camera's camera_info, or the depth registered to the colour camera",
+            )
         return self._index.tf.lookup(cam, dep, stamps)
 
     def _world(self, T_fc: np.ndarray) -> np.ndarray:

@@ -18,13 +18,16 @@ __all__ = ["add_bag_flags", "bag_options", "read_matrix"]
 
 
 def add_bag_flags(p: argparse.ArgumentParser) -> None:
+    """The flags that pick and pose a ROS recording's topics (reconstruct, robot, bag-info)."""
     g = p.add_argument_group("ROS recordings (rosbag2 MCAP/sqlite3, ROS 1 .bag)")
     g.add_argument("--camera", choices=[c.value for c in Camera], default=Camera.GENERIC.value,
                    help="topic preset: zed (zed_wrapper), realsense (realsense2_camera), generic (default)")
     g.add_argument("--colour-topic", help="colour image topic (Image or CompressedImage)")
     g.add_argument("--depth-topic", help="depth image topic (16UC1 mm, 32FC1 m, or compressedDepth)")
     g.add_argument("--info-topic", help="the colour camera's CameraInfo topic")
-    g.add_argument("--odom-topic", help="nav_msgs/Odometry topic for the robot's pose (default: the preset's, else /tf)")
+    g.add_argument(
+        "--odom-topic", help="nav_msgs/Odometry topic for the robot's pose (default: the preset's, else /tf)"
+    )
     g.add_argument("--fixed-frame", help="tf frame the poses are in (default: map, else odom, else the tree's root)")
     g.add_argument("--world-from-odom", metavar="FILE|16 NUMBERS",
                    help="4 x 4 pose of the fixed frame in the map's world (a text file, or 16 comma-separated numbers)")
@@ -50,6 +53,7 @@ def read_matrix(text: str, flag: str) -> tuple[float, ...]:
 
 
 def bag_options(args: argparse.Namespace) -> BagOptions:
+    """The recording flags as :class:`BagOptions`, each value checked (exit 2 names the flag)."""
     from .dataset import BagOptions
 
     tol = args.pair_tolerance_ms
@@ -57,8 +61,14 @@ def bag_options(args: argparse.Namespace) -> BagOptions:
         raise InputError("--pair-tolerance-ms", f"{tol} is not between 0 and 1000 ms")
     if args.world_from_odom and args.first_pose:
         raise InputError("--first-pose", "give --world-from-odom or --first-pose, not both")
-    return BagOptions(camera=Camera(args.camera), colour_topic=args.colour_topic, depth_topic=args.depth_topic,
-                      info_topic=args.info_topic, odom_topic=args.odom_topic, tolerance_ms=tol,
-                      fixed_frame=args.fixed_frame,
-                      world_from_odom=read_matrix(args.world_from_odom, "--world-from-odom") if args.world_from_odom else None,
-                      first_pose_world=read_matrix(args.first_pose, "--first-pose") if args.first_pose else None)
+    return BagOptions(
+        camera=Camera(args.camera),
+        colour_topic=args.colour_topic,
+        depth_topic=args.depth_topic,
+        info_topic=args.info_topic,
+        odom_topic=args.odom_topic,
+        tolerance_ms=tol,
+        fixed_frame=args.fixed_frame,
+        world_from_odom=read_matrix(args.world_from_odom, "--world-from-odom") if args.world_from_odom else None,
+        first_pose_world=read_matrix(args.first_pose, "--first-pose") if args.first_pose else None,
+    )

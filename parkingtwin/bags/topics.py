@@ -34,22 +34,47 @@ class CameraTopics:
 
 PRESETS = {
     # zed_wrapper (ROS 2): rectified colour (raw bgra8 or compressed), depth registered to the left camera (32FC1)
-    Camera.ZED: CameraTopics(colour=("rgb/image_rect_color/compressed", "rgb/image_rect_color",
-                                     "left/image_rect_color/compressed", "left/image_rect_color"),
-                             depth=("depth/depth_registered", "depth/depth_registered/compressedDepth"),
-                             info=("rgb/camera_info", "left/camera_info"), odom=("odom",),
-                             depth_info=("depth/camera_info",)),
+    Camera.ZED: CameraTopics(
+        colour=(
+            "rgb/image_rect_color/compressed",
+            "rgb/image_rect_color",
+            "left/image_rect_color/compressed",
+            "left/image_rect_color",
+        ),
+        depth=("depth/depth_registered", "depth/depth_registered/compressedDepth"),
+        info=("rgb/camera_info", "left/camera_info"),
+        odom=("odom",),
+        depth_info=("depth/camera_info",),
+    ),
     # realsense2_camera: colour and the depth aligned to it (16UC1 mm); poses from /tf
-    Camera.REALSENSE: CameraTopics(colour=("color/image_raw/compressed", "color/image_raw"),
-                                   depth=("aligned_depth_to_color/image_raw",
-                                          "aligned_depth_to_color/image_raw/compressedDepth"),
-                                   info=("color/camera_info",), depth_info=("aligned_depth_to_color/camera_info",)),
+    Camera.REALSENSE: CameraTopics(
+        colour=("color/image_raw/compressed", "color/image_raw"),
+        depth=("aligned_depth_to_color/image_raw", "aligned_depth_to_color/image_raw/compressedDepth"),
+        info=("color/camera_info",),
+        depth_info=("aligned_depth_to_color/camera_info",),
+    ),
     # anything else: the image topics by their names
-    Camera.GENERIC: CameraTopics(colour=("image_rect_color/compressed", "image_rect_color", "image_raw/compressed",
-                                         "image_raw", "image/compressed", "image"),
-                                 depth=("depth_registered", "depth/image_rect_raw", "depth/image_raw", "depth/image", "depth",
-                                        "depth_registered/compressedDepth", "depth/image_raw/compressedDepth"),
-                                 info=("camera_info",), odom=("odom",)),
+    Camera.GENERIC: CameraTopics(
+        colour=(
+            "image_rect_color/compressed",
+            "image_rect_color",
+            "image_raw/compressed",
+            "image_raw",
+            "image/compressed",
+            "image",
+        ),
+        depth=(
+            "depth_registered",
+            "depth/image_rect_raw",
+            "depth/image_raw",
+            "depth/image",
+            "depth",
+            "depth_registered/compressedDepth",
+            "depth/image_raw/compressedDepth",
+        ),
+        info=("camera_info",),
+        odom=("odom",),
+    ),
 }
 
 

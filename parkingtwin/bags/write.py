@@ -58,7 +58,9 @@ class RosMessages:
         self.ros1 = ros1
         self.ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
         if ros1:  # Noetic's store lacks tf2_msgs; its definition is one line
-            self.ts.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage"))
+            self.ts.register(
+                get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage")
+            )
         self.T = self.ts.types
 
     def serialize(self, msg, msgtype: str) -> bytes:
@@ -93,8 +95,10 @@ class RosMessages:
     def transform(self, ns: int, parent: str, child: str, T: np.ndarray):
         q = Rotation.from_matrix(T[:3, :3]).as_quat()
         g = self.T
-        tr = g["geometry_msgs/msg/Transform"](translation=g["geometry_msgs/msg/Vector3"](x=T[0, 3], y=T[1, 3], z=T[2, 3]),
-                                              rotation=g["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]))
+        tr = g["geometry_msgs/msg/Transform"](
+            translation=g["geometry_msgs/msg/Vector3"](x=T[0, 3], y=T[1, 3], z=T[2, 3]),
+            rotation=g["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]),
+        )
         stamped = g["geometry_msgs/msg/TransformStamped"](header=self.header(ns, parent), child_frame_id=child,
                                                           transform=tr)
         return g["tf2_msgs/msg/TFMessage"](transforms=[stamped])
@@ -102,8 +106,10 @@ class RosMessages:
     def odometry(self, ns: int, parent: str, child: str, T: np.ndarray):
         g = self.T
         q = Rotation.from_matrix(T[:3, :3]).as_quat()
-        pose = g["geometry_msgs/msg/Pose"](position=g["geometry_msgs/msg/Point"](x=T[0, 3], y=T[1, 3], z=T[2, 3]),
-                                           orientation=g["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]))
+        pose = g["geometry_msgs/msg/Pose"](
+            position=g["geometry_msgs/msg/Point"](x=T[0, 3], y=T[1, 3], z=T[2, 3]),
+            orientation=g["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]),
+        )
         cov = np.zeros(36)
         zero = g["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)
         twist = g["geometry_msgs/msg/Twist"](linear=zero, angular=zero)
@@ -142,7 +148,9 @@ def _colour_message(m: RosMessages, ns: int, frame: str, rgb: np.ndarray, codec:
     if codec in ("jpeg", "png"):
         params = [cv2.IMWRITE_JPEG_QUALITY, 95] if codec == "jpeg" else []
         _, buf = cv2.imencode("." + ("jpg" if codec == "jpeg" else "png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), params)
-        return "sensor_msgs/msg/CompressedImage", m.compressed(ns, frame, f"rgb8; {codec} compressed bgr8", buf.tobytes())
+        return "sensor_msgs/msg/CompressedImage", m.compressed(
+            ns, frame, f"rgb8; {codec} compressed bgr8", buf.tobytes()
+        )
     enc = {Camera.ZED: "bgra8", Camera.REALSENSE: "rgb8"}.get(camera, "bgr8")
     conv = {"bgra8": cv2.COLOR_RGB2BGRA, "bgr8": cv2.COLOR_RGB2BGR}.get(enc)
     return "sensor_msgs/msg/Image", m.image(ns, frame, cv2.cvtColor(rgb, conv) if conv is not None else rgb, enc)

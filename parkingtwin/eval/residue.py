@@ -28,7 +28,9 @@ def vehicle_footprints(scene: dict, inset_m: float = 0.2) -> shapely.MultiPolygo
     return shapely.MultiPolygon(polys) if polys else None
 
 
-def texel_residue(weight: np.ndarray, vehicle_weight: np.ndarray, inside: np.ndarray, share: float = 0.5) -> tuple[int, int]:
+def texel_residue(
+    weight: np.ndarray, vehicle_weight: np.ndarray, inside: np.ndarray, share: float = 0.5
+) -> tuple[int, int]:
     """(residue texels, observed texels) among the texels ``inside`` the footprints.
 
     Args:

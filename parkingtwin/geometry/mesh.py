@@ -95,9 +95,13 @@ def triangulate_pslg(vertices: np.ndarray, segments: np.ndarray, seeds: np.ndarr
     if len(out["vertices"]) != len(vertices):
         raise ValueError("the tile's linework crosses itself: Triangle had to add vertices")
     f = out["triangles"]
-    label = out["triangle_attributes"][:, 0].astype(np.int8) if "triangle_attributes" in out else np.zeros(len(f), np.int8)
+    label = (
+        out["triangle_attributes"][:, 0].astype(np.int8) if "triangle_attributes" in out else np.zeros(len(f), np.int8)
+    )
     t = vertices[f]
-    cross = (t[:, 1, 0] - t[:, 0, 0]) * (t[:, 2, 1] - t[:, 0, 1]) - (t[:, 1, 1] - t[:, 0, 1]) * (t[:, 2, 0] - t[:, 0, 0])
+    cross = (t[:, 1, 0] - t[:, 0, 0]) * (t[:, 2, 1] - t[:, 0, 1]) - (t[:, 1, 1] - t[:, 0, 1]) * (
+        t[:, 2, 0] - t[:, 0, 0]
+    )
     keep = cross != 0
     f, label, cw = f[keep].copy(), label[keep], cross[keep] < 0
     f[cw] = f[cw][:, ::-1]
@@ -202,7 +206,8 @@ def _side_labels(verts: np.ndarray, faces: np.ndarray, label: np.ndarray, segs: 
 
 
 def border_nodes(vertices: np.ndarray, bounds: tuple[float, float, float, float]) -> np.ndarray:
-    """(K, 2) of ``vertices`` (all vertices of the free floor and the site) on the edges of a tile box, put exactly on them.
+    """(K, 2) of ``vertices`` (all vertices of the free floor and the site) on the edges of a tile box, put exactly on
+    them.
 
     Where a wall runs along a tile edge, one tile sees the end of its free floor there while its neighbour sees
     uniform structure; both must split the shared edge at that point, or the slab and tops would meet in a T.
@@ -237,7 +242,7 @@ def _split_segments(verts: np.ndarray, segs: np.ndarray, nodes: np.ndarray) -> t
         q = verts[nodes_idx]
         inside = nodes_idx[(q[:, axis] == pa[axis]) & (q[:, along] > lo) & (q[:, along] < hi)]
         chain = [a, *sorted(set(inside.tolist()), key=lambda k: abs(verts[k, along] - pa[along])), b]
-        out += list(zip(chain[:-1], chain[1:]))
+        out += list(zip(chain[:-1], chain[1:], strict=False))
     return verts, np.asarray(out, dtype=np.int64)
 
 
@@ -264,7 +269,7 @@ def tile_mesh(free: BaseGeometry, site: BaseGeometry, bounds: tuple[float, float
         return TileMesh.empty()
     free_t = MultiPolygon(polygon_parts(_snap(free.intersection(tile), bounds)))
     lines = shapely.get_parts(shapely.unary_union([site_t.boundary, free_t.boundary]))
-    pts = [shapely.get_coordinates(l) for l in lines]
+    pts = [shapely.get_coordinates(line) for line in lines]
     segs_xy = np.concatenate([np.stack([p[:-1], p[1:]], 1) for p in pts if len(p) >= 2])
     verts, idx = np.unique(segs_xy.reshape(-1, 2), axis=0, return_inverse=True)
     segs = idx.reshape(-1, 2)
@@ -282,11 +287,19 @@ def tile_mesh(free: BaseGeometry, site: BaseGeometry, bounds: tuple[float, float
         return verts[s]
 
     # a wall or outer face is built by the tile that holds its front side (free floor; the site)
-    solid = lambda x: (x == _SOLID) | (x == _SOLID + _BEYOND)
-    out = lambda x: (x == _OUT) | (x == _OUT + _BEYOND)
+    def solid(x: np.ndarray) -> np.ndarray:
+        return (x == _SOLID) | (x == _SOLID + _BEYOND)
+
+    def out(x: np.ndarray) -> np.ndarray:
+        return (x == _OUT) | (x == _OUT + _BEYOND)
+
     walls = oriented((left == _FREE) & solid(right), (right == _FREE) & solid(left))
-    outer = oriented(((left == _FREE) | (left == _SOLID)) & out(right), ((right == _FREE) | (right == _SOLID)) & out(left))
-    v3 = lambda z: np.column_stack([verts, np.full(len(verts), z)])
+    outer = oriented(
+        ((left == _FREE) | (left == _SOLID)) & out(right), ((right == _FREE) | (right == _SOLID)) & out(left)
+    )
+    def v3(z: float) -> np.ndarray:
+        return np.column_stack([verts, np.full(len(verts), z)])
+
     parts = [(v3(0.0), faces[label == _FREE], Surface.FLOOR),
              (*_quads(walls, 0.0, height), Surface.WALL),
              (v3(height), faces[label == _SOLID], Surface.TOP),
@@ -312,6 +325,6 @@ def merge_meshes(meshes: list[TileMesh]) -> TileMesh:
         return TileMesh.empty()
     offsets = np.cumsum([0] + [len(m.vertices) for m in meshes[:-1]])
     return TileMesh(np.concatenate([m.vertices for m in meshes]),
-                    np.concatenate([m.faces + o for m, o in zip(meshes, offsets)]).astype(np.int32),
+                    np.concatenate([m.faces + o for m, o in zip(meshes, offsets, strict=False)]).astype(np.int32),
                     np.concatenate([m.surface for m in meshes]),
                     np.concatenate([m.walls for m in meshes]))

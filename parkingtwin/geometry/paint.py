@@ -1,4 +1,5 @@
-"""The map drawn onto the floor: a texture of what the map knows (space outlines, markings) before any frame is fused."""
+"""The map drawn onto the floor: a texture of what the map knows (space outlines, markings) before any frame is
+fused."""
 
 from __future__ import annotations
 

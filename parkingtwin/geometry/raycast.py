@@ -21,8 +21,17 @@ import open3d as o3d
 from ..camera import Intrinsics, camera_rays, ray_directions
 from .mesh import Surface, TileMesh
 
-__all__ = ["StaticRaycaster", "StridedHits", "strided_cast", "uniform_pixels", "face_planes", "grid_weights", "grid_coordinates",
-           "open3d_caster", "Caster"]
+__all__ = [
+    "StaticRaycaster",
+    "StridedHits",
+    "strided_cast",
+    "uniform_pixels",
+    "face_planes",
+    "grid_weights",
+    "grid_coordinates",
+    "open3d_caster",
+    "Caster",
+]
 
 _STRIP_PX = 40_000  # pixels evaluated at a time: their temporaries stay in the core's cache
 

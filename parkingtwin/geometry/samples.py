@@ -86,7 +86,14 @@ def floor_positions(samples: TileSamples, device: torch.device | str = "cpu") ->
     index = torch.nonzero(mask.reshape(-1)).squeeze(1)
     v, u = index // n, index % n
     s = samples.floor_texel_m
-    xyz = torch.stack([samples.origin[0] + (u + 0.5) * s, samples.origin[1] + (v + 0.5) * s, torch.zeros_like(u, dtype=torch.float64)], 1)
+    xyz = torch.stack(
+        [
+            samples.origin[0] + (u + 0.5) * s,
+            samples.origin[1] + (v + 0.5) * s,
+            torch.zeros_like(u, dtype=torch.float64),
+        ],
+        1,
+    )
     return xyz.float(), index
 
 

@@ -41,7 +41,8 @@ class Raster:
 
 
 def raster_for(bounds: tuple[float, float, float, float], voxel: float, pad: float) -> Raster:
-    """A raster covering ``bounds`` plus ``pad``, with its corner on a multiple of ``voxel`` (tile edges fall on pixel edges)."""
+    """A raster covering ``bounds`` plus ``pad``, with its corner on a multiple of ``voxel`` (tile edges fall on pixel
+    edges)."""
     x0 = np.floor((bounds[0] - pad) / voxel) * voxel
     y0 = np.floor((bounds[1] - pad) / voxel) * voxel
     nx = int(np.ceil((bounds[2] + pad - x0) / voxel))
@@ -51,7 +52,9 @@ def raster_for(bounds: tuple[float, float, float, float], voxel: float, pad: flo
 
 def _rings(geom: BaseGeometry, raster: Raster) -> tuple[list[np.ndarray], list[np.ndarray]]:
     polys = polygon_parts(geom)
-    to_px = lambda ring: np.round(raster.to_pixel(np.asarray(ring.coords)[:, :2]) * (1 << _SHIFT)).astype(np.int32)
+    def to_px(ring) -> np.ndarray:
+        return np.round(raster.to_pixel(np.asarray(ring.coords)[:, :2]) * (1 << _SHIFT)).astype(np.int32)
+
     ext = [to_px(p.exterior) for p in polys]
     holes = [to_px(r) for p in polys for r in p.interiors]
     return ext, holes
@@ -133,6 +136,6 @@ def zero_level_polygons(phi: np.ndarray, raster: Raster, simplify: float) -> Mul
     probe = shapely.get_coordinates(shapely.point_on_surface(np.asarray(faces, dtype=object)))
     cr = np.round(raster.to_pixel(probe)).astype(int)
     cr = np.clip(cr, 0, (raster.nx - 1, raster.ny - 1))
-    free = [f for f, keep in zip(faces, phi[cr[:, 1], cr[:, 0]] > 0) if keep]
+    free = [f for f, keep in zip(faces, phi[cr[:, 1], cr[:, 0]] > 0, strict=False) if keep]
     merged = shapely.unary_union(free).simplify(simplify, preserve_topology=True)
     return MultiPolygon([shapely.geometry.polygon.orient(p) for p in polygon_parts(merged) if p.area > 0])

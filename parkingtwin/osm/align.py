@@ -10,7 +10,9 @@ __all__ = ["dominant_angle", "edge_segments", "rotation_2d"]
 
 def edge_segments(geoms: list) -> np.ndarray:
     """All boundary segments of polygons / lines in ``geoms`` as (N, 2, 2) float64."""
-    rings = shapely.get_rings(np.asarray([g for g in geoms if g.geom_type.endswith("Polygon")] or [shapely.Point()], dtype=object))
+    rings = shapely.get_rings(
+        np.asarray([g for g in geoms if g.geom_type.endswith("Polygon")] or [shapely.Point()], dtype=object)
+    )
     lines = [g for g in geoms if g.geom_type.endswith("LineString")]
     parts = [r for r in list(rings) + lines if not r.is_empty]
     segs = []

@@ -52,6 +52,7 @@ def parse_levels(value: str | None) -> list[str]:
 
 
 def norm_level(x: str) -> str:
+    """A level tag in one spelling: ``"1.0"`` and ``"1"`` are ``"1"``; a name stays as it is."""
     try:
         f = float(x)
         return str(int(f)) if f.is_integer() else str(f)
@@ -83,8 +84,10 @@ def select_level(src: str, elements: list[Element], profile: TagProfile,
     if level is None and levels:
         level = levels[0]
         if len(levels) > 1:
-            warnings.warn(f"{src}: the map has levels {', '.join(levels)}; using level {level} (pass --level to choose)",
-                          stacklevel=3)
+            warnings.warn(
+                f"{src}: the map has levels {', '.join(levels)}; using level {level} (pass --level to choose)",
+                stacklevel=3,
+            )
     return [e for e in elements if _on_level(e.obj.tags, key, level)], tuple(levels), level
 
 

@@ -109,6 +109,7 @@ def way_geometry(way: Way, role: str, xy: np.ndarray, tol: tuple[float, str], im
 
 
 def is_area_relation(rel: Relation) -> bool:
+    """Whether a relation's members outline an area (multipolygon, area, boundary)."""
     return rel.tags.get("type") in ("multipolygon", "area", "boundary")
 
 
@@ -142,7 +143,9 @@ def area_geometry(rel: Relation, ways: dict[str, Way], role: str, xy: np.ndarray
         if len(c) >= 2:
             lines["inner" if member_role == "inner" else "outer"].append(LineString(c))
     if not lines["outer"]:
-        report.drop(role, eid, "has no member ways" if not missing else f"its {missing} member ways are not in the file")
+        report.drop(
+            role, eid, "has no member ways" if not missing else f"its {missing} member ways are not in the file"
+        )
         return None
     if missing:
         report.repair(role, eid, f"{missing} member ways are not in the file")

@@ -138,7 +138,8 @@ def _farthest(by_role: dict, scale: float) -> str:
     mid = np.median(c, axis=0)
     reach = [float(shapely.hausdorff_distance(g, shapely.Point(mid))) for _, g in items]
     k = int(np.argmax(reach))
-    return f": {items[k][0].eid} ({items[k][0].role.replace('_', ' ')}) reaches {reach[k] * scale / 1e3:.3g} km from the rest"
+    item = items[k][0]
+    return f": {item.eid} ({item.role.replace('_', ' ')}) reaches {reach[k] * scale / 1e3:.3g} km from the rest"
 
 
 def _ring_closed(way, xy: np.ndarray, tol: float) -> bool:

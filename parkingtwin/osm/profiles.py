@@ -86,7 +86,11 @@ def _rules(doc: dict, src: str) -> tuple[Rule, ...]:
     for k, r in enumerate(rules):
         where = f"rule {k + 1}"
         if not isinstance(r, dict) or r.get("role") not in ROLES:
-            raise MapError(src, f"{where}: 'role' must be one of {', '.join(ROLES)}, not {r.get('role') if isinstance(r, dict) else r!r}")
+            raise MapError(
+                src,
+                f"{where}: 'role' must be one of {', '.join(ROLES)}, "
+                f"not {r.get('role') if isinstance(r, dict) else r!r}",
+            )
         tags = r.get("tags")
         if not isinstance(tags, dict) or not tags or not all(isinstance(v, str) for v in tags.values()):
             raise MapError(src, f"{where}: 'tags' must be a non-empty table of key = \"value\" strings")

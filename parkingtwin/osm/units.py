@@ -9,7 +9,15 @@ import shapely
 from ..errors import MapError
 from .xml import RawMap
 
-__all__ = ["WGS84_A", "WGS84_E2", "ecef_from_enu", "enu_to_geodetic", "geodetic_to_enu", "median_short_side", "planar_coordinates"]
+__all__ = [
+    "WGS84_A",
+    "WGS84_E2",
+    "ecef_from_enu",
+    "enu_to_geodetic",
+    "geodetic_to_enu",
+    "median_short_side",
+    "planar_coordinates",
+]
 
 WGS84_A = 6378137.0
 WGS84_E2 = 6.69437999014e-3
@@ -18,7 +26,9 @@ WGS84_E2 = 6.69437999014e-3
 def _ecef(lon: np.ndarray, lat: np.ndarray) -> np.ndarray:
     lon, lat = np.radians(lon), np.radians(lat)
     n = WGS84_A / np.sqrt(1.0 - WGS84_E2 * np.sin(lat) ** 2)
-    return np.stack([n * np.cos(lat) * np.cos(lon), n * np.cos(lat) * np.sin(lon), n * (1 - WGS84_E2) * np.sin(lat)], -1)
+    return np.stack(
+        [n * np.cos(lat) * np.cos(lon), n * np.cos(lat) * np.sin(lon), n * (1 - WGS84_E2) * np.sin(lat)], -1
+    )
 
 
 def _enu_rotation(lon0: float, lat0: float) -> np.ndarray:
@@ -29,7 +39,8 @@ def _enu_rotation(lon0: float, lat0: float) -> np.ndarray:
 
 
 def ecef_from_enu(lon0: float, lat0: float, height_m: float = 0.0) -> np.ndarray:
-    """(4, 4) from the east/north/up tangent frame at (lon0, lat0, height_m above the WGS84 ellipsoid) to ECEF metres."""
+    """(4, 4) from the east/north/up tangent frame at (lon0, lat0, height_m above the WGS84 ellipsoid) to ECEF
+    metres."""
     r = _enu_rotation(lon0, lat0)  # rows: east, north, up in ECEF
     T = np.eye(4)
     T[:3, :3] = r.T

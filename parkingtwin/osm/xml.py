@@ -143,8 +143,10 @@ def _ways(root: ET.Element, index: dict[str, int], usable: np.ndarray, broken: l
 
 
 def _relations(root: ET.Element, broken: list[Broken]) -> list[Relation]:
-    return [Relation(rid, tuple((m.get("type", ""), m.get("ref", ""), m.get("role", "")) for m in r.iter("member")), tags)
-            for rid, tags, r in _first_of_each(root, "relation", broken)]
+    return [
+        Relation(rid, tuple((m.get("type", ""), m.get("ref", ""), m.get("role", "")) for m in r.iter("member")), tags)
+        for rid, tags, r in _first_of_each(root, "relation", broken)
+    ]
 
 
 def read_osm_xml(path: str | Path) -> RawMap:
@@ -166,7 +168,9 @@ def read_osm_xml(path: str | Path) -> RawMap:
     ways = _ways(root, index, usable, broken)
     relations = _relations(root, broken)
     if not ways:
-        raise MapError(src, "the map has no ways", "a floor plan needs walls, a boundary or parking spaces drawn as ways")
+        raise MapError(
+            src, "the map has no ways", "a floor plan needs walls, a boundary or parking spaces drawn as ways"
+        )
     used = np.unique(np.concatenate([w.nodes for w in ways]))
     xy = np.where(has_local[used, None], local_xy[used], lonlat[used]) if has_local[used].all() else lonlat[used]
     xy = xy[np.isfinite(xy).all(1)]

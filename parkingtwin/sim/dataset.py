@@ -58,7 +58,17 @@ class DatasetWriter:
     @classmethod
     def create(cls, out: str | Path, K: Intrinsics, T_w_first: np.ndarray) -> "DatasetWriter":
         out = Path(out)
-        for sub in ("pose", "color", "depth", "gt/mask", "gt/static", "gt/pose", "eval/pose", "eval/static", "eval/depth"):
+        for sub in (
+            "pose",
+            "color",
+            "depth",
+            "gt/mask",
+            "gt/static",
+            "gt/pose",
+            "eval/pose",
+            "eval/static",
+            "eval/depth",
+        ):
             (out / sub).mkdir(parents=True, exist_ok=True)
         (out / "first_pose_osm.txt").write_text(_pose_text(T_w_first))
         with open(out / "K_rectified.npz", "wb") as f:
@@ -93,9 +103,13 @@ def contact_sheet(samples: list[tuple[int, dict]], path: str | Path, width: int 
         overlay[r["mask"]] = (0.45 * overlay[r["mask"]] + 0.55 * np.array([230, 40, 40])).astype(np.uint8)
         tiles = [cv2.resize(im, (width, h), interpolation=cv2.INTER_AREA)
                  for im in (r["rgb"], depth_colour(r["depth_mm"]), overlay, r["static_rgb"])]
-        labels = [f"#{i} EV {r['ev']:+.1f}{' blur' if r['blurred'] else ''}", "depth 0-20 m", f"vehicles {r['mask'].mean():.0%}",
-                  "GT static"]
-        for t, text in zip(tiles, labels):
+        labels = [
+            f"#{i} EV {r['ev']:+.1f}{' blur' if r['blurred'] else ''}",
+            "depth 0-20 m",
+            f"vehicles {r['mask'].mean():.0%}",
+            "GT static",
+        ]
+        for t, text in zip(tiles, labels, strict=False):
             cv2.rectangle(t, (0, 0), (width, 18), (0, 0, 0), -1)
             cv2.putText(t, text, (4, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (255, 255, 255), 1, cv2.LINE_AA)
         rows.append(np.concatenate([np.pad(t, ((2, 2), (2, 2), (0, 0)), constant_values=255) for t in tiles], 1))

@@ -232,16 +232,25 @@ def generate(preset: str | SimPreset, out: str | Path, seed: int = 0, osm: str |
     # which map and level the sequence was recorded on: reconstruct builds the store from it and refuses another
     (out / "map.json").write_text(json.dumps({"map": map_path.name, "level": plan.level, "profile": plan.profile,
                                               "sha256": hashlib.sha256(map_path.read_bytes()).hexdigest()}, indent=1))
-    DatasetWriter(out, w.written[0]).scene_json({
-        "seed": seed, "preset": dataclasses.asdict(p), "map": map_path.name, "profile": plan.profile, "level": plan.level,
-        "intrinsics": dataclasses.asdict(w.K), "vehicles": [v.to_json() for v in w.vehicles],
-        "lamps": [[round(lamp.x, 3), round(lamp.y, 3), lamp.on] for lamp in w.lamps],
-        "entrance_xy": np.round(w.poses[0][:2, 3], 3).tolist(), "light": dataclasses.asdict(w.light),
-        "sensor": dataclasses.asdict(w.renderer.sensor),
-        "eval": [{"index": j, "near_frame": k} for j, (k, _) in enumerate(w.eval_poses)],
-        "exposure_ev": [round(v, 4) for v in evs], "vehicle_share": [round(v, 4) for v in shares.tolist()],
-        "pose_noise": p.pose_noise,
-    })
+    DatasetWriter(out, w.written[0]).scene_json(
+        {
+            "seed": seed,
+            "preset": dataclasses.asdict(p),
+            "map": map_path.name,
+            "profile": plan.profile,
+            "level": plan.level,
+            "intrinsics": dataclasses.asdict(w.K),
+            "vehicles": [v.to_json() for v in w.vehicles],
+            "lamps": [[round(lamp.x, 3), round(lamp.y, 3), lamp.on] for lamp in w.lamps],
+            "entrance_xy": np.round(w.poses[0][:2, 3], 3).tolist(),
+            "light": dataclasses.asdict(w.light),
+            "sensor": dataclasses.asdict(w.renderer.sensor),
+            "eval": [{"index": j, "near_frame": k} for j, (k, _) in enumerate(w.eval_poses)],
+            "exposure_ev": [round(v, 4) for v in evs],
+            "vehicle_share": [round(v, 4) for v in shares.tolist()],
+            "pose_noise": p.pose_noise,
+        }
+    )
     # the summary is written without timings so that a dataset is the same byte for byte for the same seed
     stored = {k: v for k, v in summary.items() if k not in ("seconds", "frames_per_s", "workers")}
     stored["contact_sheet"] = sheet.name

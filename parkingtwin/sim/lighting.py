@@ -91,7 +91,8 @@ class Lamps:
     def light(self, P: np.ndarray, N: np.ndarray, eye: np.ndarray | None = None,
               diffuse: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """Irradiance from the lamps at points ``P`` (M, 3) float32 with normals ``N`` (M, 3) (``diffuse``), and, seen
-        from ``eye`` (3,), their Blinn-Phong highlights. Returns E (M,) and spec (M,) float32 (zeros where not asked)."""
+        from ``eye`` (3,), their Blinn-Phong highlights. Returns E (M,) and spec (M,) float32 (zeros where not
+        asked)."""
         E, spec = np.zeros(len(P), np.float32), np.zeros(len(P), np.float32)
         if not len(P) or not len(self.on):
             return E, spec
@@ -99,7 +100,7 @@ class Lamps:
         key = (cell[:, 0] + (1 << 20)) * (1 << 21) + cell[:, 1] + (1 << 20)
         order = np.argsort(key, kind="stable")
         cuts = np.r_[0, np.flatnonzero(np.diff(key[order])) + 1, len(order)]
-        for a, b in zip(cuts[:-1], cuts[1:]):
+        for a, b in zip(cuts[:-1], cuts[1:], strict=False):
             idx = order[a:b]
             lamps = self.candidates((int(cell[idx[0], 0]), int(cell[idx[0], 1])))
             if len(lamps):
@@ -274,7 +275,9 @@ class WallLightmap:
         z = (local % self.rows).astype(np.float32) * self.texel
         xy = self.a[seg] + self.e[seg] * s[:, None]
         P = np.column_stack([xy, z]).astype(np.float32)
-        self.E[self.start[seg] + local] = self.lamps.light(P, self.normal[seg])[0] + self.lamps.daylight(xy[:, 0], xy[:, 1])
+        self.E[self.start[seg] + local] = self.lamps.light(P, self.normal[seg])[0] + self.lamps.daylight(
+            xy[:, 0], xy[:, 1]
+        )
         self.ready[segs] = True
 
     def lookup(self, seg: np.ndarray, s: np.ndarray, z: np.ndarray) -> np.ndarray:

@@ -46,7 +46,17 @@ def _layout(spec: LotSpec) -> tuple[list, list, list, list, list, tuple[float, f
         for ry, _ in rows:
             for k in range(spec.spaces_per_row):
                 x = spec.end_aisle_w + k * spec.space_w
-                spaces.append(([(x, ry), (x + spec.space_w, ry), (x + spec.space_w, ry + spec.space_d), (x, ry + spec.space_d)], f"{n:03d}"))
+                spaces.append(
+                    (
+                        [
+                            (x, ry),
+                            (x + spec.space_w, ry),
+                            (x + spec.space_w, ry + spec.space_d),
+                            (x, ry + spec.space_d),
+                        ],
+                        f"{n:03d}",
+                    )
+                )
                 n += 1
         # columns on the back line between this aisle's upper row and the next aisle's lower row
         if a < spec.aisles - 1:

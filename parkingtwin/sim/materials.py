@@ -109,7 +109,9 @@ class FloorAlbedo:
                     continue
                 c = np.asarray(self.spaces[k].centroid.coords[0])
                 p = px(c[None])[0] // 16
-                cv2.putText(text, name[-3:], (int(p[0]) - 40, int(p[1]) + 14), cv2.FONT_HERSHEY_SIMPLEX, 1.2, 1, 6, cv2.LINE_AA)
+                cv2.putText(
+                    text, name[-3:], (int(p[0]) - 40, int(p[1]) + 14), cv2.FONT_HERSHEY_SIMPLEX, 1.2, 1, 6, cv2.LINE_AA
+                )
             flat[np.flatnonzero(text.reshape(-1))] = np.array(self.line_rgb, np.float32)
         return np.clip(img, 0, 1, out=img)
 
@@ -177,7 +179,8 @@ class WallAlbedo:
         return (x - np.take(self.ax, seg)) * np.take(self.ex, seg) + (y - np.take(self.ay, seg)) * np.take(self.ey, seg)
 
     def __call__(self, s: np.ndarray, z: np.ndarray, seg: np.ndarray, is_column: np.ndarray) -> np.ndarray:
-        """(N, 3) float32 albedo at ``s`` (N,) metres along segment ``seg`` (N,), height ``z`` (N,); columns (N,) bool."""
+        """(N, 3) float32 albedo at ``s`` (N,) metres along segment ``seg`` (N,), height ``z`` (N,); columns (N,)
+        bool."""
         length = np.take(self.length, seg)
         grain = 0.03 * np.sin(s * 37.0 + z * 23.0 + np.take(self.phase, seg)) * np.sin(s * 11.0 - z * 7.0)
         out = (0.62 + grain)[:, None] * np.array([1.0, 0.99, 0.95], np.float32)

@@ -12,7 +12,9 @@ __all__ = ["SimPreset", "PRESETS"]
 @dataclass(frozen=True)
 class SimPreset:
     name: str
-    lot: LotSpec = field(default_factory=LotSpec)  # used when no map is given (and, for region/full, when ICPARK is absent)
+    lot: LotSpec = field(
+        default_factory=LotSpec
+    )  # used when no map is given (and, for region/full, when ICPARK is absent)
     use_icpark: bool = False  # region and full default to the paper's own ICPARK map
     frames: int | None = None  # None: the whole route
     width: int = 1280

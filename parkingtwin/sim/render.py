@@ -112,7 +112,9 @@ class Renderer:
         self.fleet = Fleet(list(vehicles))
         self.colours = np.array([v.colour for v in vehicles], np.float32).reshape(-1, 3)
         rc = o3d.t.geometry.RaycastingScene()
-        rc.add_triangles(o3d.core.Tensor(scene.vertices.astype(np.float32)), o3d.core.Tensor(scene.faces.astype(np.uint32)))
+        rc.add_triangles(
+            o3d.core.Tensor(scene.vertices.astype(np.float32)), o3d.core.Tensor(scene.faces.astype(np.uint32))
+        )
         self._rc, self._cast = rc, open3d_caster(rc, threads)
         self.plane = face_planes(scene.vertices, scene.faces)
         self.normals = np.ascontiguousarray(self.plane[:, :3])
@@ -246,7 +248,9 @@ class Renderer:
         ex = np.flatnonzero(veh & ~h.uniform[sl])
         if len(ex):
             zx = np.take(z, ex)
-            P = np.stack([eye[0] + np.take(dx, ex) * zx, eye[1] + np.take(dy, ex) * zx, eye[2] + np.take(dz, ex) * zx], 1)
+            P = np.stack(
+                [eye[0] + np.take(dx, ex) * zx, eye[1] + np.take(dy, ex) * zx, eye[2] + np.take(dz, ex) * zx], 1
+            )
             E[ex], S[ex] = self._lit(P, np.take(face, ex), np.ones(len(ex), bool), h.normal, eye)
         rad = rs.copy()
         v = np.flatnonzero(veh)
@@ -387,9 +391,15 @@ def _projected_boxes(V: np.ndarray, K: Intrinsics, T_wc: np.ndarray) -> np.ndarr
     roi = np.zeros((K.height, K.width), bool)
     seen = ok.any(1)
     with np.errstate(invalid="ignore"):
-        box = [np.nanmin(u[seen], 1) - 1, np.nanmax(u[seen], 1) + 2, np.nanmin(v[seen], 1) - 1, np.nanmax(v[seen], 1) + 2]
+        box = [
+            np.nanmin(u[seen], 1) - 1,
+            np.nanmax(u[seen], 1) + 2,
+            np.nanmin(v[seen], 1) - 1,
+            np.nanmax(v[seen], 1) + 2,
+        ]
     lim = (K.width, K.width, K.height, K.height)
-    for u0, u1, v0, v1 in zip(*(np.clip(np.floor(x), 0, n).astype(int) for x, n in zip(box, lim))):
+    edges = [np.clip(np.floor(x), 0, n).astype(int) for x, n in zip(box, lim, strict=True)]
+    for u0, u1, v0, v1 in zip(*edges, strict=True):
         roi[v0:v1, u0:u1] = True
     return roi.reshape(-1)
 

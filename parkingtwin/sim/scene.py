@@ -12,7 +12,17 @@ from ..geometry.mesh import boundary_segments, triangulate
 from ..osm.floorplan import FloorPlan
 from ..shapes import as_multipolygon
 
-__all__ = ["Kind", "StaticScene", "Vehicle", "Lamp", "build_static_scene", "vehicle_mesh", "Fleet", "place_vehicles", "lamp_grid"]
+__all__ = [
+    "Kind",
+    "StaticScene",
+    "Vehicle",
+    "Lamp",
+    "build_static_scene",
+    "vehicle_mesh",
+    "Fleet",
+    "place_vehicles",
+    "lamp_grid",
+]
 
 
 class Kind:
@@ -40,13 +50,17 @@ class StaticScene:
     patch: np.ndarray
 
 
-def _box(c: np.ndarray, half: np.ndarray, yaw: float, z0: float, z1: float, top_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+def _box(
+    c: np.ndarray, half: np.ndarray, yaw: float, z0: float, z1: float, top_scale: float = 1.0
+) -> tuple[np.ndarray, np.ndarray]:
     """A box (optionally with its top face shrunk along x, a windscreen slope) as 8 vertices and 12 outward faces."""
     hx, hy = half
     bottom = np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]])
     top = bottom * [top_scale, 0.92 if top_scale < 1 else 1.0]
     R = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
-    v = np.vstack([np.column_stack([bottom @ R.T + c, np.full(4, z0)]), np.column_stack([top @ R.T + c, np.full(4, z1)])])
+    v = np.vstack(
+        [np.column_stack([bottom @ R.T + c, np.full(4, z0)]), np.column_stack([top @ R.T + c, np.full(4, z1)])]
+    )
     f = np.array([[0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4], [1, 2, 6], [1, 6, 5],
                   [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]])
     return v, f
@@ -91,8 +105,15 @@ def build_static_scene(plan: FloorPlan, height: float, rng: np.random.Generator,
         small[hit[0]] = compact[hit[1]]
     n = len(segs)
     a, b = segs[:, 0], segs[:, 1]
-    wv = np.stack([np.column_stack([a, np.zeros(n)]), np.column_stack([b, np.zeros(n)]),
-                   np.column_stack([b, np.full(n, height)]), np.column_stack([a, np.full(n, height)])], 1).reshape(-1, 3)
+    wv = np.stack(
+        [
+            np.column_stack([a, np.zeros(n)]),
+            np.column_stack([b, np.zeros(n)]),
+            np.column_stack([b, np.full(n, height)]),
+            np.column_stack([a, np.full(n, height)]),
+        ],
+        1,
+    ).reshape(-1, 3)
     base = (np.arange(n) * 4)[:, None]
     wf = np.concatenate([base + [0, 3, 2], base + [0, 2, 1]])
     add(wv, wf, Kind.WALL, np.concatenate([np.arange(n), np.arange(n)]), np.concatenate([np.arange(n), np.arange(n)]))
@@ -101,7 +122,11 @@ def build_static_scene(plan: FloorPlan, height: float, rng: np.random.Generator,
     add(cv, cf, Kind.CEILING)
     if curbs:
         long_walls = np.flatnonzero(~small & (np.linalg.norm(b - a, axis=1) > 6.0))
-        for k in rng.choice(long_walls, size=min(len(long_walls), max(1, len(long_walls) // 4)), replace=False) if len(long_walls) else []:
+        for k in (
+            rng.choice(long_walls, size=min(len(long_walls), max(1, len(long_walls) // 4)), replace=False)
+            if len(long_walls)
+            else []
+        ):
             d = (b[k] - a[k]) / np.linalg.norm(b[k] - a[k])
             normal = np.array([-d[1], d[0]])
             c = (a[k] + b[k]) / 2 + normal * 0.12
@@ -156,7 +181,9 @@ def _vehicle_mesh_at(v: Vehicle, c: np.ndarray, yaw: float) -> tuple[np.ndarray,
     body_top = 0.3 + 0.5 * (H - 0.3)
     parts = [(_box(c, np.array([L / 2, W / 2]), yaw, 0.3, body_top), PART_BODY)]
     fwd = np.array([np.cos(yaw), np.sin(yaw)])
-    parts.append((_box(c - fwd * 0.08 * L, np.array([0.3 * L, 0.45 * W]), yaw, body_top, H, top_scale=0.72), PART_CABIN))
+    parts.append(
+        (_box(c - fwd * 0.08 * L, np.array([0.3 * L, 0.45 * W]), yaw, body_top, H, top_scale=0.72), PART_CABIN)
+    )
     side = np.array([-fwd[1], fwd[0]])
     for sx in (-0.32, 0.32):
         for sy in (-1, 1):
@@ -187,9 +214,16 @@ class Fleet:
         """The vehicles present at ``frame`` whose centre is within ``reach_m`` of ``eye_xy``: vertices (V*48, 3)
         float32, faces (V*72, 3) uint32, owner (V*72,) vehicle id and part (V*72,) int8 of each face."""
         if not len(self.vehicles):
-            return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint32), np.zeros(0, np.int64), np.zeros(0, np.int8)
+            return (
+                np.zeros((0, 3), np.float32),
+                np.zeros((0, 3), np.uint32),
+                np.zeros(0, np.int64),
+                np.zeros(0, np.int8),
+            )
         pos = self.track[:, frame]
-        near = np.flatnonzero(~np.isnan(pos[:, 0]) & (np.linalg.norm(np.nan_to_num(pos[:, :2]) - eye_xy, axis=1) < reach_m))
+        near = np.flatnonzero(
+            ~np.isnan(pos[:, 0]) & (np.linalg.norm(np.nan_to_num(pos[:, :2]) - eye_xy, axis=1) < reach_m)
+        )
         c, s = np.cos(pos[near, 2]), np.sin(pos[near, 2])
         L = self.local[near]
         x = c[:, None] * L[..., 0] - s[:, None] * L[..., 1] + pos[near, 0, None]
@@ -207,13 +241,28 @@ _COLOURS = [(0.80, 0.80, 0.78), (0.62, 0.63, 0.64), (0.45, 0.46, 0.47), (0.05, 0
 
 def _car(rng: np.random.Generator, vid: int, kind: str, frames: int) -> Vehicle:
     size = rng.random()  # compact .. SUV
-    return Vehicle(vid, kind, 4.0 + 0.9 * size, 1.68 + 0.3 * size, 1.4 + 0.6 * size * rng.uniform(0.6, 1.0),
-                   _COLOURS[int(rng.integers(len(_COLOURS)))] if rng.random() < 0.85 else tuple(rng.uniform(0.05, 0.7, 3)),
-                   np.full((frames, 3), np.nan))
+    return Vehicle(
+        vid,
+        kind,
+        4.0 + 0.9 * size,
+        1.68 + 0.3 * size,
+        1.4 + 0.6 * size * rng.uniform(0.6, 1.0),
+        _COLOURS[int(rng.integers(len(_COLOURS)))] if rng.random() < 0.85 else tuple(rng.uniform(0.05, 0.7, 3)),
+        np.full((frames, 3), np.nan),
+    )
 
 
-def place_vehicles(plan: FloorPlan, path: np.ndarray, yaw: np.ndarray, frames: int, occupancy: float, rng: np.random.Generator,
-                   moving_share: float = 0.15, lead_car: bool = True, near_m: float = 30.0) -> list[Vehicle]:
+def place_vehicles(
+    plan: FloorPlan,
+    path: np.ndarray,
+    yaw: np.ndarray,
+    frames: int,
+    occupancy: float,
+    rng: np.random.Generator,
+    moving_share: float = 0.15,
+    lead_car: bool = True,
+    near_m: float = 30.0,
+) -> list[Vehicle]:
     """Parked cars in ``occupancy`` of the spaces near the path, some leaving or arriving, and a lead car that drives
     ahead of the camera in stop-and-go (so some frames are mostly vehicle).
 
@@ -240,7 +289,11 @@ def place_vehicles(plan: FloorPlan, path: np.ndarray, yaw: np.ndarray, frames: i
         v.space = s.id
         fwd = np.array([np.cos(yaw_s), np.sin(yaw_s)])
         # the space's opening is the short side nearest the route
-        out_dir = fwd if route.distance(shapely.Point(centre + fwd * 3)) < route.distance(shapely.Point(centre - fwd * 3)) else -fwd
+        out_dir = (
+            fwd
+            if route.distance(shapely.Point(centre + fwd * 3)) < route.distance(shapely.Point(centre - fwd * 3))
+            else -fwd
+        )
         nearest = int(np.argmin(np.linalg.norm(path - centre, axis=1)))
         v.track[:] = (*centre, yaw_s)
         if kind != "parked":
@@ -270,7 +323,7 @@ def place_vehicles(plan: FloorPlan, path: np.ndarray, yaw: np.ndarray, frames: i
         seg = np.arange(frames // 4, min(frames, frames // 4 + 180))
         arc = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
         gap = 1.5 + 3.25 * (1 + np.cos(np.linspace(0, 3 * np.pi, len(seg))))  # stop-and-go: 1.5 m .. 8 m to its tail
-        for f, g in zip(seg, gap):
+        for f, g in zip(seg, gap, strict=False):
             k = int(np.searchsorted(arc, arc[f] + g + v.length / 2))
             if k < len(path):  # past the end of the route the car has driven on, out of sight
                 v.track[f] = (*path[k], yaw[k])
@@ -300,4 +353,4 @@ def lamp_grid(plan: FloorPlan, rng: np.random.Generator, spacing: tuple[float, f
     for _ in range(max(1, int(off_share * len(X) / 6))):
         cx, cy = rng.uniform(x0, x1), rng.uniform(y0, y1)
         off |= (np.abs(X - cx) < spacing[0] * 1.2) & (np.abs(Y - cy) < spacing[1] * 1.2)
-    return [Lamp(float(x), float(y), not o) for x, y, o in zip(X, Y, off)]
+    return [Lamp(float(x), float(y), not o) for x, y, o in zip(X, Y, off, strict=False)]

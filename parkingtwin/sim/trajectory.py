@@ -43,7 +43,9 @@ def lane_route(plan: FloorPlan, clearance_m: float = 1.2, cell_m: float = 0.25) 
         src.append(np.arange(len(rows))[keep])
         dst.append(j[keep])
         w.append(np.full(keep.sum(), np.hypot(dr, dc)))
-    g = coo_matrix((np.concatenate(w), (np.concatenate(src), np.concatenate(dst))), shape=(len(rows), len(rows))).tocsr()
+    g = coo_matrix(
+        (np.concatenate(w), (np.concatenate(src), np.concatenate(dst))), shape=(len(rows), len(rows))
+    ).tocsr()
     # the largest connected piece, then its diameter by two sweeps: the farthest node from any node, then from that
     _, comp = connected_components(g, directed=False)
     start = int(np.flatnonzero(comp == np.bincount(comp).argmax())[0])
@@ -58,7 +60,9 @@ def lane_route(plan: FloorPlan, clearance_m: float = 1.2, cell_m: float = 0.25) 
     return uniform_filter1d(xy, size=9, axis=0, mode="nearest")
 
 
-def resample(route: np.ndarray, step_m: float, frames: int | None = None, turn_smooth_m: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
+def resample(
+    route: np.ndarray, step_m: float, frames: int | None = None, turn_smooth_m: float = 2.0
+) -> tuple[np.ndarray, np.ndarray]:
     """Points every ``step_m`` along a route and their headings (rad), smoothed over ``turn_smooth_m``.
 
     Returns:

@@ -23,9 +23,8 @@ def _seq_store(seq, tmp_path_factory) -> Path:
     import dataclasses
     import json
 
-    from parkingtwin.tiles.build import build_geometry
-
     from parkingtwin.params import MapParams, Params
+    from parkingtwin.tiles.build import build_geometry
 
     level = json.loads((seq / "map.json").read_text())["level"]
     with warnings.catch_warnings():

@@ -6,13 +6,13 @@ import json
 
 import numpy as np
 import pytest
-from parkingtwin.tiles.store import TileStore
 
 from parkingtwin.bags import BagDataset, BagOptions, Camera
 from parkingtwin.bags.write import write_bag
 from parkingtwin.cli import main
 from parkingtwin.datasets import IcparkDataset
 from parkingtwin.errors import InputError
+from parkingtwin.tiles.store import TileStore
 from tests.bags.recordings import restamp, rewrite, world_tuple
 
 
@@ -82,7 +82,9 @@ def test_odom_frame_not_placed_is_refused(zed_bag, seq_store, capsys):
     """Poses in the robot's odom frame without the map placement do not land on the floor: exit 2 saying which flag."""
     bag, _ = zed_bag
     wrong = ",".join(str(v) for v in np.eye(4).reshape(-1) + np.array([0] * 11 + [50.0] + [0] * 4))
-    assert main(["reconstruct", str(bag), "--store", str(seq_store()), "--camera", "zed", "--world-from-odom", wrong]) == 2
+    assert (
+        main(["reconstruct", str(bag), "--store", str(seq_store()), "--camera", "zed", "--world-from-odom", wrong]) == 2
+    )
     err = capsys.readouterr().err
     assert "--world-from-odom" in err and err.count("\n") == 1
 

@@ -75,7 +75,9 @@ def test_mono_and_depth_encodings():
     with pytest.raises(ImageFault, match="'yuv422'"):
         colour_of(_image(g, "yuv422"))
     with pytest.raises(ImageFault, match="holds"):
-        colour_of(SimpleNamespace(height=10, width=10, encoding="rgb8", is_bigendian=0, step=30, data=np.zeros(29, np.uint8)))
+        colour_of(
+            SimpleNamespace(height=10, width=10, encoding="rgb8", is_bigendian=0, step=30, data=np.zeros(29, np.uint8))
+        )
 
 
 def test_compressed_depth_as_image_transport_writes_it():
@@ -83,7 +85,9 @@ def test_compressed_depth_as_image_transport_writes_it():
     qa, qb = 1100.0, -99.0
     inv = np.where(d > 0, qa / np.maximum(d, 1e-6) + qb, 0).round().astype(np.uint16)
     png = cv2.imencode(".png", inv)[1].tobytes()
-    msg = SimpleNamespace(format="32FC1; compressedDepth png", data=np.frombuffer(struct.pack("<iff", 0, qa, qb) + png, np.uint8))
+    msg = SimpleNamespace(
+        format="32FC1; compressedDepth png", data=np.frombuffer(struct.pack("<iff", 0, qa, qb) + png, np.uint8)
+    )
     assert np.allclose(depth_of(msg), d, atol=9.5 ** 2 / qa)
     raw = cv2.imencode(".png", np.array([[0, 2500]], np.uint16))[1].tobytes()
     msg16 = SimpleNamespace(format="16UC1; compressedDepth", data=np.frombuffer(bytes(12) + raw, np.uint8))

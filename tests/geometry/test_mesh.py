@@ -86,7 +86,11 @@ def test_normals_face_free_space(small_twin):
 def test_wall_on_a_tile_edge_is_built_once(small_twin):
     twin, _ = small_twin
     walls = np.concatenate([m.walls for m in twin.meshes.values()])
-    on_edge = (np.abs(walls[:, :, 0] - 16.0) < 1e-9).all(1) & (walls[:, :, 1] >= 5 - 1e-9).all(1) & (walls[:, :, 1] <= 6 + 1e-9).all(1)
+    on_edge = (
+        (np.abs(walls[:, :, 0] - 16.0) < 1e-9).all(1)
+        & (walls[:, :, 1] >= 5 - 1e-9).all(1)
+        & (walls[:, :, 1] <= 6 + 1e-9).all(1)
+    )
     assert on_edge.sum() == 1
 
 

@@ -2,7 +2,15 @@ import numpy as np
 import pytest
 import shapely
 
-from parkingtwin.geometry.sdf import Raster, raster_for, rasterize, signed_distance_2d, truncate, tsdf_3d, zero_level_polygons
+from parkingtwin.geometry.sdf import (
+    Raster,
+    raster_for,
+    rasterize,
+    signed_distance_2d,
+    truncate,
+    tsdf_3d,
+    zero_level_polygons,
+)
 
 
 def test_rasterize_uses_pixel_centres_and_holes():
@@ -34,7 +42,9 @@ def test_signed_distance_sign_and_values():
 
 
 def test_zero_level_set_recovers_the_plan():
-    room = shapely.box(0, 0, 20, 12).difference(shapely.box(5, 5, 5.6, 5.6)).difference(shapely.Point(14, 6).buffer(0.4))
+    room = (
+        shapely.box(0, 0, 20, 12).difference(shapely.box(5, 5, 5.6, 5.6)).difference(shapely.Point(14, 6).buffer(0.4))
+    )
     r = raster_for(room.bounds, 0.1, 1.0)
     phi = signed_distance_2d(rasterize(room, r), 0.1)
     free = zero_level_polygons(phi, r, 0.05)

@@ -22,8 +22,13 @@ def _lot(tmp_path, ways_extra=(), nodes_extra=None, boundary=(1, 2, 3, 4, 1)):
 
 
 def _cli(path, tmp_path, *extra):
-    return subprocess.run([sys.executable, "-m", "parkingtwin.cli", "geometry", str(path), "--out", str(tmp_path / "s.zarr"), *extra],
-                          capture_output=True, text=True, timeout=120, check=False)
+    return subprocess.run(
+        [sys.executable, "-m", "parkingtwin.cli", "geometry", str(path), "--out", str(tmp_path / "s.zarr"), *extra],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
 
 
 def test_not_xml(tmp_path):
@@ -64,7 +69,11 @@ def test_all_nodes_at_one_point(tmp_path):
 
 def test_unknown_profile(tmp_path):
     r = _cli(_lot(tmp_path), tmp_path, "--profile", "citygml")
-    assert r.returncode == 2 and "unknown tag profile 'citygml'" in r.stderr and "known: auto, autoware, icpark, lanelet2, osm" in r.stderr
+    assert (
+        r.returncode == 2
+        and "unknown tag profile 'citygml'" in r.stderr
+        and "known: auto, autoware, icpark, lanelet2, osm" in r.stderr
+    )
 
 
 def test_unrecognised_tags(tmp_path):
@@ -75,7 +84,9 @@ def test_unrecognised_tags(tmp_path):
 
 def test_dangling_refs_are_dropped_with_a_warning(tmp_path):
     path = _lot(tmp_path, ways_extra=[(3, [1, 999, 3], {"indoor": "wall"}), (4, [998, 997], {"indoor": "wall"})])
-    with pytest.warns(UserWarning, match=r"not used: 1 wall \(w4 2 of its 2 nodes are missing.*repaired: 1 wall \(w3 1 of its 3"):
+    with pytest.warns(
+        UserWarning, match=r"not used: 1 wall \(w4 2 of its 2 nodes are missing.*repaired: 1 wall \(w3 1 of its 3"
+    ):
         plan = read_floorplan(path)
     assert len(plan.spaces) == 1 and plan.solid.area > 0
     assert plan.report["dropped"] == {"wall": ["w4"]} and plan.report["repaired"] == {"wall": ["w3"]}

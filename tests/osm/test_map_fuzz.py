@@ -11,9 +11,9 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from parkingtwin.tiles.store import TileStore
 
 from parkingtwin.cli import main
+from parkingtwin.tiles.store import TileStore
 from tests.osm.maps import lanelet2_lot, osm_lot_without_floor, vmb_lot
 
 _BASES = {}

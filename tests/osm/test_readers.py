@@ -96,7 +96,10 @@ def _standard_osm(tmp_path, lat0=48.1, lon0=11.5):
     # a 30 m x 20 m lot with one wall and three 2.5 m x 5 m spaces, in real degrees
     m_lat = 1 / 111_132.0
     m_lon = 1 / (111_320.0 * math.cos(math.radians(lat0)))
-    pt = lambda x, y: (lon0 + x * m_lon, lat0 + y * m_lat)
+
+    def pt(x: float, y: float) -> tuple[float, float]:
+        return lon0 + x * m_lon, lat0 + y * m_lat
+
     nodes = {1: pt(0, 0), 2: pt(30, 0), 3: pt(30, 20), 4: pt(0, 20), 5: pt(10, 10), 6: pt(20, 10)}
     ways = [(100, [1, 2, 3, 4, 1], {"amenity": "parking", "parking": "underground"}),
             (101, [5, 6], {"indoor": "wall"})]
@@ -106,7 +109,9 @@ def _standard_osm(tmp_path, lat0=48.1, lon0=11.5):
         for dx, dy in ((0, 1), (2.5, 1), (2.5, 6), (0, 6)):
             nodes[nid] = pt(x + dx, dy)
             nid += 1
-        ways.append((200 + k, [nid - 4, nid - 3, nid - 2, nid - 1, nid - 4], {"amenity": "parking_space", "ref": f"A{k}"}))
+        ways.append(
+            (200 + k, [nid - 4, nid - 3, nid - 2, nid - 1, nid - 4], {"amenity": "parking_space", "ref": f"A{k}"})
+        )
     return write_osm(tmp_path / "lot.osm", nodes, ways)
 
 

@@ -9,7 +9,6 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 import shapely
-from parkingtwin.tiles.store import TileStore
 
 from parkingtwin.cli import main
 from parkingtwin.errors import MapError
@@ -17,6 +16,7 @@ from parkingtwin.osm import read_floorplan
 from parkingtwin.osm.align import dominant_angle, edge_segments
 from parkingtwin.osm.units import median_short_side
 from parkingtwin.params import MapParams
+from parkingtwin.tiles.store import TileStore
 from tests.osm.maps import OsmDoc, lanelet2_lot, osm_lot_without_floor, vmb_lot
 
 
@@ -104,8 +104,12 @@ def test_world_from_map_takes_local_coordinates(tmp_path):
     root = ET.parse(path).getroot()
     node = {n.get("id"): n for n in root.iter("node")}
     way = next(w for w in root.iter("way") if any(t.get("v") == "parking_lot" for t in w.iter("tag")))
-    local = np.array([[float(t.get("v")) for t in node[nd.get("ref")].iter("tag") if t.get("k") in ("local_x", "local_y")]
-                      for nd in way.iter("nd")])
+    local = np.array(
+        [
+            [float(t.get("v")) for t in node[nd.get("ref")].iter("tag") if t.get("k") in ("local_x", "local_y")]
+            for nd in way.iter("nd")
+        ]
+    )
     world = plan.to_world(local)
     assert shapely.Polygon(world).area == pytest.approx(plan.floor.area, rel=1e-6)
     assert np.allclose(plan.to_map(world), local, atol=1e-6)
@@ -186,8 +190,10 @@ def test_a_users_own_profile_file(tmp_path, capsys):
     doc.way(c + c[:1], feature="deck")
     path = doc.write(tmp_path / "map.osm")
     profile = tmp_path / "inhouse.toml"
-    profile.write_text('name = "inhouse"\nunits = "geodetic"\n[[rules]]\nrole = "parking_space"\ntags = { feature = "stall" }\n'
-                       '[[rules]]\nrole = "boundary"\ntags = { feature = "deck" }\n')
+    profile.write_text(
+        'name = "inhouse"\nunits = "geodetic"\n[[rules]]\nrole = "parking_space"\ntags = { feature = "stall" }\n'
+        '[[rules]]\nrole = "boundary"\ntags = { feature = "deck" }\n'
+    )
     plan = _quiet(path, MapParams(profile=str(profile)))
     assert plan.profile == "inhouse" and [s.name for s in plan.spaces] == [f"S{k}" for k in range(6)]
     assert plan.floor.area == pytest.approx(17 * 8, rel=0.01)

@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import subprocess
 import sys
-
-import contextlib
 import threading
 
 import numpy as np
@@ -26,7 +25,7 @@ def start(*args: str, env: dict | None = None) -> subprocess.Popen:
 def finish(proc: subprocess.Popen, timeout_s: float = 120) -> list[dict]:
     out, err = proc.communicate(timeout=timeout_s)
     assert proc.returncode == 0, err[-3000:]
-    return [json.loads(l) for l in out.splitlines() if l.startswith("{")]
+    return [json.loads(line) for line in out.splitlines() if line.startswith("{")]
 
 
 def assert_same_twin(a, b, rtol: float = 1e-4) -> None:

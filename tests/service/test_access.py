@@ -9,9 +9,9 @@ from pathlib import Path
 import psutil
 import pytest
 import zenoh
+from svc_helpers import start, wait_ready
 
 from parkingtwin.service.session import free_port, zenoh_config
-from svc_helpers import start, wait_ready
 
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
 USERS = dict(line.split(":", 1) for line in (DEPLOY / "zenoh-users.example.txt").read_text().split())

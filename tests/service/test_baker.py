@@ -2,8 +2,9 @@
 
 import time
 
-import parkingtwin.service.baker as baker_module
 import pytest
+
+import parkingtwin.service.baker as baker_module
 from parkingtwin.service.baker import Baker
 
 ROUND_S = 0.1
@@ -44,7 +45,7 @@ def test_rounds_take_at_most_their_share(rounds, share):
     b = Baker(_Store(), lambda *a: None, share=share).start()
     _keep_busy(b, 1.6)
     b.close()
-    gaps = [b - a for a, b in zip(rounds, rounds[1:])]
+    gaps = [b - a for a, b in zip(rounds, rounds[1:], strict=False)]
     assert len(gaps) >= 2
     if share == 1.0:  # back to back
         assert max(gaps) < ROUND_S * 2 and b.held_s < 0.1

@@ -16,13 +16,12 @@ import numpy as np
 import pytest
 import trimesh
 import zenoh
+from svc_helpers import start, wait_ready, worker_in_process
 
 from parkingtwin.datasets import IcparkDataset
 from parkingtwin.service.keys import Keys
 from parkingtwin.service.messages import encode_frame
 from parkingtwin.service.worker import Worker
-
-from svc_helpers import start, wait_ready, worker_in_process
 
 KEYS = Keys("demo", "B1")
 ARTEFACTS = Path(__file__).resolve().parents[2] / "out" / "test-artifacts"
@@ -128,7 +127,9 @@ def test_page_in_chromium_shows_tiles_and_redraws_an_update(service):
     errors = []
     ARTEFACTS.mkdir(parents=True, exist_ok=True)
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
+        browser = p.chromium.launch(
+            executable_path=CHROMIUM, args=["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
+        )
         page = browser.new_page(viewport={"width": 1280, "height": 800})
         page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
         page.on("pageerror", lambda e: errors.append(str(e)))

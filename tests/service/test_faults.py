@@ -13,12 +13,12 @@ import numpy as np
 import psutil
 import pytest
 import zenoh
+from svc_helpers import finish, start, wait_ready, worker_in_process
 
 from parkingtwin.datasets import IcparkDataset
 from parkingtwin.service.keys import Keys
 from parkingtwin.service.messages import encode_frame
 from parkingtwin.service.session import free_port, zenoh_config
-from svc_helpers import finish, start, wait_ready, worker_in_process
 
 KEYS = Keys("demo", "B1")
 

@@ -3,11 +3,19 @@
 import msgpack
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from parkingtwin.camera import Intrinsics
-from parkingtwin.service.messages import (FrameLimits, Rejected, decode_frame, decode_tile, encode_frame, encode_tile,
-                                          pack)
+from parkingtwin.service.messages import (
+    FrameLimits,
+    Rejected,
+    decode_frame,
+    decode_tile,
+    encode_frame,
+    encode_tile,
+    pack,
+)
 
 K = Intrinsics.zed(64, 36)
 RNG = np.random.default_rng(0)

@@ -6,13 +6,13 @@ import time
 
 import numpy as np
 import pytest
-from parkingtwin.service.keys import Keys
-from parkingtwin.service.ros import KeyStyle, RosBridge, ros_key, type_from_key
 from svc_helpers import finish, start, wait_ready, worker_in_process
 
 from parkingtwin.bags.dataset import BagOptions
 from parkingtwin.bags.topics import Camera
 from parkingtwin.bags.write import write_bag
+from parkingtwin.service.keys import Keys
+from parkingtwin.service.ros import KeyStyle, RosBridge, ros_key, type_from_key
 
 
 @pytest.fixture(scope="module")
@@ -56,6 +56,7 @@ def test_hostile_and_unposed_messages_are_counted(tiny_store, tmp_path):
     """Garbage on the colour topic is a counted reject; an image that never gets a transform is a counted drop; the
     bridge goes on."""
     import zenoh
+
     from parkingtwin.service.session import free_port, zenoh_config
 
     ep = f"tcp/127.0.0.1:{free_port()}"
@@ -83,9 +84,8 @@ def test_hostile_and_unposed_messages_are_counted(tiny_store, tmp_path):
 def test_pairer_releases_in_order_and_keeps_nothing_used():
     """Colour and depth a few ms apart, tf a frame behind: every pair goes once, in order, and nothing used is
     counted as dropped however long the stream (more than the 30 images held)."""
-    from parkingtwin.service.ros import LivePairer
-
     from parkingtwin.bags.dataset import BagOptions
+    from parkingtwin.service.ros import LivePairer
 
     p = LivePairer(BagOptions(camera=Camera.ZED))
     p.camera = object()  # only needed to be set; poses come from tf

@@ -11,14 +11,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from parkingtwin.service.viewer import cesium_dir, serve_tileset
-from parkingtwin.tiles.build import build_geometry
-from parkingtwin.tiles.store import TileStore
-from parkingtwin.tiles.tileset import Textures, parse_origin, write_tileset
 
 from parkingtwin.osm import read_floorplan
 from parkingtwin.osm.units import geodetic_to_enu
 from parkingtwin.params import MapParams, Params
+from parkingtwin.service.viewer import cesium_dir, serve_tileset
+from parkingtwin.tiles.build import build_geometry
+from parkingtwin.tiles.store import TileStore
+from parkingtwin.tiles.tileset import Textures, parse_origin, write_tileset
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
@@ -65,7 +65,9 @@ def _open(browser, directory: Path):
     errors: list[str] = []
     page.on("pageerror", lambda e: errors.append(str(e)))
     page.goto(f"http://127.0.0.1:{httpd.server_address[1]}/?poll=0")
-    page.wait_for_function("window.parkingtwin && (window.parkingtwin.ready || window.parkingtwin.error)", timeout=60_000)
+    page.wait_for_function(
+        "window.parkingtwin && (window.parkingtwin.ready || window.parkingtwin.error)", timeout=60_000
+    )
     assert page.evaluate("window.parkingtwin.error") is None and not errors, errors
     return httpd, page
 
@@ -97,7 +99,7 @@ def test_cesium_loads_the_levels_of_a_geodetic_map_on_its_site(browser, tmp_path
         sphere = page.evaluate("window.parkingtwin.sphere")
         centre = lonlat.mean(0)
         assert _metres(sphere, *centre) < 0.5 * sphere["radius"]
-        for (x, y), (lon, lat) in zip(world, lonlat):  # every sampled map node, as the globe places it
+        for (x, y), (lon, lat) in zip(world, lonlat, strict=False):  # every sampled map node, as the globe places it
             at = page.evaluate(f"window.parkingtwin.toGlobe({x}, {y}, 0)")
             assert _metres(at, lon, lat) < 1.0 and abs(at["height"]) < 1.0
         x0, y0, x1, y1 = store.grid.bounds(store.tiles[0])
@@ -118,7 +120,7 @@ def test_a_rotated_lanelet2_map_lands_within_a_metre(browser, tmp_path):
     httpd, page = _open(browser, directory)
     try:
         _settle(page)
-        for (x, y), (lon, lat) in zip(world, lonlat):
+        for (x, y), (lon, lat) in zip(world, lonlat, strict=False):
             at = page.evaluate(f"window.parkingtwin.toGlobe({x}, {y}, 0)")
             assert _metres(at, lon, lat) < 1.0
     finally:
@@ -144,7 +146,11 @@ def test_the_icpark_floor_streams_by_levels(browser, icpark_store, tmp_path):
         page.evaluate("window.parkingtwin.lookAt(120, 130, 8)")
         close = _settle(page, 120)
         leaves = [u for u in close if u.startswith("tiles/")]
-        assert leaves and len(leaves) < 40 and len({u.split("/")[1].split("_")[0] for u in close if u.startswith("lod/")}) > 1
+        assert (
+            leaves
+            and len(leaves) < 40
+            and len({u.split("/")[1].split("_")[0] for u in close if u.startswith("lod/")}) > 1
+        )
         assert not page.evaluate("window.parkingtwin.failed")
     finally:
         page.close()

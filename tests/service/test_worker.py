@@ -13,7 +13,9 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from svc_helpers import assert_same_twin, finish, start, wait_ready, worker_in_process
 
 from parkingtwin.datasets import IcparkDataset
 from parkingtwin.service.keys import Keys
@@ -24,8 +26,6 @@ from parkingtwin.service.worker import Worker
 from parkingtwin.tiles.reconstruct import reconstruct
 from parkingtwin.tiles.store import TileStore
 from parkingtwin.tiles.tileset import root_transform
-
-from svc_helpers import assert_same_twin, finish, start, wait_ready, worker_in_process
 
 KEYS = Keys("demo", "B1")
 
@@ -158,8 +158,18 @@ def settle(worker: Worker, received: int, timeout_s: float = 30) -> None:
 
 def good(ds: IcparkDataset, i: int, robot: str = "r1", **kw) -> bytes:
     f = ds.frame(i)
-    return encode_frame(kw.pop("site", "demo"), kw.pop("floor", "B1"), robot, kw.pop("seq", i), kw.pop("T", f.T_wc), ds.K,
-                        f.rgb, (f.depth * 1000).astype(np.uint16), colour_codec="png", **kw)
+    return encode_frame(
+        kw.pop("site", "demo"),
+        kw.pop("floor", "B1"),
+        robot,
+        kw.pop("seq", i),
+        kw.pop("T", f.T_wc),
+        ds.K,
+        f.rgb,
+        (f.depth * 1000).astype(np.uint16),
+        colour_codec="png",
+        **kw,
+    )
 
 
 def test_hostile_messages_are_counted_and_the_worker_keeps_serving(live):
@@ -199,11 +209,22 @@ def test_hostile_messages_are_counted_and_the_worker_keeps_serving(live):
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=list(HealthCheck))
-@given(st.one_of(st.binary(max_size=3000),
-                 st.dictionaries(st.sampled_from(["schema", "site", "floor", "robot", "seq", "T_wc", "K", "width",
-                                                  "colour", "depth"]),
-                                 st.one_of(st.integers(-10, 10), st.floats(), st.text(max_size=8), st.binary(max_size=40),
-                                           st.lists(st.floats(), max_size=17)), max_size=10).map(pack)))
+@given(
+    st.one_of(
+        st.binary(max_size=3000),
+        st.dictionaries(
+            st.sampled_from(["schema", "site", "floor", "robot", "seq", "T_wc", "K", "width", "colour", "depth"]),
+            st.one_of(
+                st.integers(-10, 10),
+                st.floats(),
+                st.text(max_size=8),
+                st.binary(max_size=40),
+                st.lists(st.floats(), max_size=17),
+            ),
+            max_size=10,
+        ).map(pack),
+    )
+)
 def test_fuzzed_payloads_over_zenoh_are_rejected(live, payload):
     worker, cs, _, _ = live
     r0, rej0, fused0 = worker.stats.received, sum(worker.stats.rejects.values()), worker.stats.fused
@@ -284,7 +305,9 @@ def test_forged_tile_updates_are_refused_by_watchers(live, tmp_path):
     worker, cs, tiny_ds, _ = live
     ds = IcparkDataset(tiny_ds)
     r0 = worker.stats.received
-    cs.put(KEYS.frames("forge-test"), good(ds, 20, robot="forge-test"), congestion_control=zenoh.CongestionControl.BLOCK)
+    cs.put(
+        KEYS.frames("forge-test"), good(ds, 20, robot="forge-test"), congestion_control=zenoh.CongestionControl.BLOCK
+    )
     settle(worker, r0 + 1)
     end = time.monotonic() + 30
     while (worker.pending or worker.cache.dirty) and time.monotonic() < end:  # until checkpointed ...

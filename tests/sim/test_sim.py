@@ -14,7 +14,11 @@ from tests.conftest import ICPARK, LONDON
 
 
 def _digest(root: Path) -> dict[str, str]:
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
 
 
 @pytest.fixture(scope="module")
@@ -81,9 +85,20 @@ def test_demo_difficulty_is_real(tmp_path):
 @pytest.mark.parametrize("osm, extra", [(LONDON, ["--level", "0"]), (LONDON, ["--level", "1"]), (ICPARK, [])])
 def test_real_maps(osm, extra, tmp_path, capsys):
     out = tmp_path / "ds"
-    assert main(["sim", "--preset", "tiny", "--osm", str(osm), *extra, "--frames", "4", "--out", str(out), "--json"]) == 0
+    assert (
+        main(["sim", "--preset", "tiny", "--osm", str(osm), *extra, "--frames", "4", "--out", str(out), "--json"]) == 0
+    )
     s = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    for key in ("frames", "width", "height", "vehicle_share_mean", "vehicle_share_max", "exposure_span_ev", "depth_sigma_10m", "seconds"):
+    for key in (
+        "frames",
+        "width",
+        "height",
+        "vehicle_share_mean",
+        "vehicle_share_max",
+        "exposure_span_ev",
+        "depth_sigma_10m",
+        "seconds",
+    ):
         assert key in s
     assert s["frames"] == 4
     assert (out / "color" / "0003.png").exists()

@@ -42,7 +42,7 @@ def test_sigkill_during_checkpoints(fresh_store):
     store = fresh_store()
     rng = random.Random(7)
     committed_before, caught_mid_checkpoint = 0, 0
-    for trial in range(20):
+    for _ in range(20):
         p = subprocess.Popen([sys.executable, "-c", WRITER, store.path], stdout=subprocess.PIPE, text=True)
         assert p.stdout.readline().strip() == "ready"
         time.sleep(rng.uniform(0.05, 0.6))

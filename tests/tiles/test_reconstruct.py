@@ -25,17 +25,28 @@ def test_reconstruct_eval_cli(tiny, tmp_path, capsys):
     assert r["frames"] == 16 and r["mask_iou"] > 0.5 and (tmp_path / "s.glb").exists()
     assert main(["eval", str(tiny), "--store", str(store), "--json"]) == 0
     e = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    for key in ("psnr", "ssim", "completeness", "mask_iou", "vehicle_residue", "vertices", "faces", "seconds", "peak_rss_mb"):
+    for key in (
+        "psnr",
+        "ssim",
+        "completeness",
+        "mask_iou",
+        "vehicle_residue",
+        "vertices",
+        "faces",
+        "seconds",
+        "peak_rss_mb",
+    ):
         assert key in e
     assert e["completeness"] > 0.1 and e["psnr"] > 12
     assert TileStore.open(store).dirty_tiles() == []
 
 
 def test_frame_order_does_not_change_the_twin(tiny, tmp_path):
-    from parkingtwin.tiles.build import build_geometry
-    from parkingtwin.params import Params
-    from parkingtwin.tiles.reconstruct import reconstruct
     import warnings
+
+    from parkingtwin.params import Params
+    from parkingtwin.tiles.build import build_geometry
+    from parkingtwin.tiles.reconstruct import reconstruct
 
     stores = []
     for name, order in (("fwd", range(16)), ("rev", range(15, -1, -1))):

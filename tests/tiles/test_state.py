@@ -46,7 +46,7 @@ def _colours(store):
 def _assert_same(a, b, tol=1e-5):
     assert a.keys() == b.keys()
     for t in a:
-        for x, y in zip(a[t], b[t]):
+        for x, y in zip(a[t], b[t], strict=False):
             assert torch.allclose(x, y, atol=tol), t
 
 

@@ -9,16 +9,18 @@ from parkingtwin.cli import main
 from parkingtwin.params import Params, load_params
 from parkingtwin.tiles import TileGrid, parse_tile_key, tile_key
 from parkingtwin.tiles.build import assemble, draw_preview, export_store
-from parkingtwin.tiles.tileset import Meshes, Textures, write_tileset
 from parkingtwin.tiles.store import TileStore
+from parkingtwin.tiles.tileset import Meshes, Textures, write_tileset
 
 
 @pytest.fixture(scope="module")
 def london_store(tmp_path_factory):
-    from tests.conftest import LONDON
+    import dataclasses
+    import warnings
+
     from parkingtwin.params import MapParams
     from parkingtwin.tiles.build import build_geometry
-    import dataclasses, warnings
+    from tests.conftest import LONDON
 
     params = dataclasses.replace(Params(), map=MapParams(level="1"))
     with warnings.catch_warnings():
@@ -155,7 +157,17 @@ def test_cli_geometry_json(tmp_path, capsys):
     assert main(["geometry", str(LONDON), "--out", str(out), "--level", "0", "--tile-size", "32", "--json",
                  "--geojson", str(tmp_path / "p.geojson")]) == 0
     res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    for key in ("parking_spaces", "floor_area_m2", "slot_width_median_m", "tiles", "vertices", "faces", "seconds", "profile", "level"):
+    for key in (
+        "parking_spaces",
+        "floor_area_m2",
+        "slot_width_median_m",
+        "tiles",
+        "vertices",
+        "faces",
+        "seconds",
+        "profile",
+        "level",
+    ):
         assert key in res
     assert res["profile"] == "lanelet2" and res["level"] == "0" and res["parking_spaces"] == 12
     assert TileStore.open(out).grid.size_m == 32.0

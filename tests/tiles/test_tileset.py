@@ -13,6 +13,11 @@ import pytest
 import trimesh
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
+from parkingtwin.cli import main
+from parkingtwin.osm import read_floorplan
+from parkingtwin.osm.units import enu_to_geodetic, geodetic_to_enu
+from parkingtwin.tiles.build import export_store
 from parkingtwin.tiles.cache import TileCache
 from parkingtwin.tiles.lod import (
     LodNode,
@@ -29,10 +34,6 @@ from parkingtwin.tiles.tileset import (
     root_transform,
     write_tileset,
 )
-
-from parkingtwin.cli import main
-from parkingtwin.osm import read_floorplan
-from parkingtwin.osm.units import enu_to_geodetic, geodetic_to_enu
 
 WEB = Path(sys.prefix) / "share" / "parkingtwin-web" / "node_modules"
 VALIDATOR = Path(__file__).with_name("validate_gltf.cjs")
@@ -77,7 +78,7 @@ def _under(leaf: LodNode, node: LodNode) -> bool:
 @given(st.lists(st.tuples(st.integers(1, 300), st.integers(1, 300)), min_size=1, max_size=14))
 def test_shelf_packing_never_overlaps(sizes):
     at, h, w = pack_shelves(sizes, pad=2)
-    boxes = [(r - 2, c - 2, r + s[0] + 2, c + s[1] + 2) for (r, c), s in zip(at, sizes)]
+    boxes = [(r - 2, c - 2, r + s[0] + 2, c + s[1] + 2) for (r, c), s in zip(at, sizes, strict=False)]
     for a in range(len(boxes)):
         assert boxes[a][0] >= 0 and boxes[a][1] >= 0 and boxes[a][2] <= h and boxes[a][3] <= w
         for b in range(a):
@@ -112,7 +113,9 @@ def test_merged_content_keeps_geometry_and_each_texel_where_it_was(tmp_path):
         lo, hi = uv[k], uv[k + 2]  # the quad's uv (0, 0) and (1, 1), remapped into the atlas
         for (u, v), want in (((0.5, 0.75), colour), ((0.5, 0.25), (0, 0, 0))):
             p = lo + (hi - lo) * (u, v)
-            assert tuple(int(x) for x in tex[int((1 - p[1]) * tex.shape[0]), int(p[0] * tex.shape[1])]) == pytest.approx(want, abs=12)
+            assert tuple(
+                int(x) for x in tex[int((1 - p[1]) * tex.shape[0]), int(p[0] * tex.shape[1])]
+            ) == pytest.approx(want, abs=12)
     small, factor = merge_glbs(glbs, max_px=64)
     img = trimesh.load(io.BytesIO(small), file_type="glb", force="scene").dump()[0].visual.material.baseColorTexture
     assert max(img.size) <= 64 and factor > 2.0
@@ -145,8 +148,11 @@ def test_tileset_levels_rebuild_only_what_changed_and_every_glb_validates(fresh_
         assert path.exists() and n["content"]["uri"].endswith(f"?v={n['extras']['version']}")
     assert ts["root"]["geometricError"] == pytest.approx(GE_PER_TEXEL * 0.02 * 2 ** (r["levels"] - 1), rel=0.3)
     assert ts["geometricError"] > ts["root"]["geometricError"]
-    reports = validate(sorted((tmp_path / "ts").rglob("*.glb")))
-    assert len(reports) == len(nodes) and all(x["errors"] == 0 for x in reports), [x for x in reports if x["errors"]]
+    export_store(store, tmp_path / "floor.glb")  # and the whole-floor GLB beside them
+    reports = validate(sorted((tmp_path / "ts").rglob("*.glb")) + [tmp_path / "floor.glb"])
+    assert len(reports) == len(nodes) + 1 and all(x["errors"] == 0 for x in reports), [
+        x for x in reports if x["errors"]
+    ]
 
     again = write_tileset(store, tmp_path / "ts")
     assert again["files_written"] == 0 and again["nodes_built"] == 0
@@ -155,7 +161,10 @@ def test_tileset_levels_rebuild_only_what_changed_and_every_glb_validates(fresh_
     third = write_tileset(TileStore.open(store.path, mode="r+"), tmp_path / "ts")
     # the tile's new bake is not in the store: its leaf is made once, then its ancestors, nothing else
     assert third["nodes_built"] == third["files_written"] == r["levels"]
-    new = {n["extras"]["node"]: n["extras"]["version"] for n in _nodes(json.loads((tmp_path / "ts" / "tileset.json").read_text())["root"])}
+    new = {
+        n["extras"]["node"]: n["extras"]["version"]
+        for n in _nodes(json.loads((tmp_path / "ts" / "tileset.json").read_text())["root"])
+    }
     old = {n["extras"]["node"]: n["extras"]["version"] for n in nodes}
     changed = {k for k in new if new[k] != old[k]}
     leaf = LodNode(0, *next(iter(touched)))
