@@ -13,6 +13,8 @@ import time
 import warnings
 from pathlib import Path
 
+from parkingtwin.tiles.compress import add_codec_flags
+
 from .bags.flags import add_bag_flags
 from .errors import InputError
 from .options import add_json_flag, add_params_flag, emit, params_from_args, pick_device
@@ -65,6 +67,20 @@ def cmd_geometry(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_geometry(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("geometry", help="build the static twin of a map into a tile store")
+    p.add_argument("map", help="OSM XML map")
+    p.add_argument("--out", required=True, help="tile store (directory or fsspec URL)")
+    _map_flags(p)
+    p.add_argument("--tile-size", type=float, help="tile edge in metres (16)")
+    p.add_argument("--voxel", type=float, help="TSDF voxel in metres (0.10)")
+    p.add_argument("--floor-texel", type=float, help="floor sample spacing in metres (0.02)")
+    p.add_argument("--geojson", help="also write the parking spaces and structure as GeoJSON")
+    add_params_flag(p)
+    add_json_flag(p)
+    p.set_defaults(func=cmd_geometry)
+
+
 def cmd_export(args: argparse.Namespace) -> int:
     from parkingtwin.tiles.build import export_store
     from parkingtwin.tiles.store import TileStore
@@ -100,6 +116,21 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_export(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("export", help="export a store as GLB / PLY and as a 3D Tiles tileset")
+    p.add_argument("store")
+    p.add_argument("--out", help="FILE.glb (y-up) or FILE.ply (z-up)")
+    p.add_argument("--tileset", help="directory for a 3D Tiles tileset with levels of detail (tileset.json, GLBs); "
+                                     "a second export to it writes only what changed")
+    p.add_argument("--origin", help="LAT,LON,HEIGHT[,HEADING]: put the world origin (the site's lower-left corner) "
+                                    "there, its +y axis HEADING degrees clockwise from north (default: geodetic maps "
+                                    "where their coordinates say, other maps not placed)")
+    p.add_argument("--max-texture", type=int, default=2048, help="largest texture side of a coarser level, px")
+    add_codec_flags(p)
+    add_json_flag(p)
+    p.set_defaults(func=cmd_export)
+
+
 def cmd_store_info(args: argparse.Namespace) -> int:
     from parkingtwin.tiles.store import TileStore
 
@@ -115,6 +146,21 @@ def cmd_store_info(args: argparse.Namespace) -> int:
              f"{(info['bytes_on_disk'] or 0) / 1e6:.1f} MB on disk"]
     emit(args, info, lines)
     return 0
+
+
+def _add_store(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("store", help="inspect a tile store")
+    ssub = p.add_subparsers(dest="store_command", required=True)
+    q = ssub.add_parser("info", help="tiles, versions, frames fused, bytes on disk")
+    q.add_argument("store")
+    add_json_flag(q)
+    q.set_defaults(func=cmd_store_info)
+
+    q = ssub.add_parser("merge", help="add another store's fusion state into this one (same lot, disjoint frames)")
+    q.add_argument("target")
+    q.add_argument("other")
+    add_json_flag(q)
+    q.set_defaults(func=cmd_store_merge)
 
 
 def cmd_store_merge(args: argparse.Namespace) -> int:
@@ -135,6 +181,14 @@ def cmd_bake(args: argparse.Namespace) -> int:
     emit(args, {"tiles_baked": len(done), "seconds": round(time.perf_counter() - t0, 3)},
           [f"baked {len(done)} dirty tiles"])
     return 0
+
+
+def _add_bake(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bake", help="bake the dirty tiles of a store into their GLBs (colours, seams smoothed)")
+    p.add_argument("store")
+    p.add_argument("--mode", choices=["A", "B", "C"], default="C", help="A: sRGB average, B: LAB, C: full (default)")
+    add_json_flag(p)
+    p.set_defaults(func=cmd_bake)
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -165,6 +219,24 @@ def cmd_sim(args: argparse.Namespace) -> int:
         ],
     )
     return 0
+
+
+def _add_sim(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("sim", help="render a synthetic RGB-D sequence with ground truth (ICPARK dataset layout)")
+    p.add_argument("--preset", default="demo", help="tiny | demo | region | full")
+    p.add_argument("--osm", help="floor plan to use (default: a generated lot; ICPARK for region and full)")
+    _map_flags(p)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True)
+    p.add_argument("--width", type=int, help="image width (1280)")
+    p.add_argument("--height", type=int, help="image height (720)")
+    p.add_argument("--frames", type=int, help="frames (default: the preset's)")
+    p.add_argument(
+        "--pose-noise", action="store_true", help="write drifting odometry poses (the true ones go to gt/pose)"
+    )
+    add_params_flag(p)
+    add_json_flag(p)
+    p.set_defaults(func=cmd_sim)
 
 
 def cmd_reconstruct(args: argparse.Namespace) -> int:
@@ -215,6 +287,29 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_reconstruct(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("reconstruct", help="fuse an ICPARK-layout dataset into a tile store, bake, write the floor GLB")
+    p.add_argument("dataset")
+    p.add_argument("--store", required=True, help="tile store (built from the dataset's map.osm when missing)")
+    p.add_argument(
+        "--config", choices=["A", "B", "C"], default="C", help="A: sRGB, B: LAB, C: LAB + flattened L + seams"
+    )
+    p.add_argument("--blind", action="store_true", help="no vehicle filter (the blind baseline)")
+    p.add_argument("--robot", help="the name the frames are logged under (default: seq-<hash of the poses>, one per "
+                                   "sequence, so that stores of different sequences merge)")
+    p.add_argument("--camera-height", type=float, help="put every camera this many metres above the floor (odometry)")
+    p.add_argument("--level-camera", action="store_true",
+                   help="remove the drift of the poses' roll and pitch, keep the mount's tilt (the first pose's)")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
+    p.add_argument("--max-width", type=_pixels, metavar="PX",
+                   help="bin wider frames to at most this width before mask and fusion (default 640; 0: never)")
+    p.add_argument("--out", help="whole-floor GLB (default STORE.glb)")
+    add_params_flag(p)
+    add_json_flag(p)
+    add_bag_flags(p)
+    p.set_defaults(func=cmd_reconstruct)
+
+
 def cmd_bag_info(args: argparse.Namespace) -> int:
     from .bags.flags import bag_options
     from .bags.info import bag_info
@@ -235,6 +330,14 @@ def cmd_bag_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_bag_info(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bag-info", help="a ROS recording's topics and rates, and the frames reconstruct would take")
+    p.add_argument("bag", help="rosbag2 folder, .mcap, .db3, or ROS 1 .bag")
+    add_json_flag(p)
+    add_bag_flags(p)
+    p.set_defaults(func=cmd_bag_info)
+
+
 def cmd_to_bag(args: argparse.Namespace) -> int:
     from .bags.topics import Camera
     from .bags.write import write_bag
@@ -248,6 +351,28 @@ def cmd_to_bag(args: argparse.Namespace) -> int:
     emit(args, got, [f"wrote {got['frames']} frames as a {got['camera']} robot records them: {got['bag']} "
                       f"({got['bytes'] / 1e6:.1f} MB); the odom frame in the world: {got['bag']}.world_from_odom.txt"])
     return 0
+
+
+def _add_to_bag(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("to-bag", help="write an ICPARK-layout sequence as a ROS recording (as a ZED or RealSense "
+                                      "robot records one)")
+    p.add_argument("dataset")
+    p.add_argument("--out", required=True, help="the recording (a rosbag2 folder; FILE.bag for ROS 1)")
+    p.add_argument("--camera", choices=["zed", "realsense", "generic"], default="zed", help="topic layout (zed)")
+    p.add_argument(
+        "--storage", choices=["mcap", "sqlite3", "ros1"], default="mcap", help="mcap (default), sqlite3, ros1"
+    )
+    p.add_argument(
+        "--colour",
+        choices=["jpeg", "png", "raw"],
+        default="jpeg",
+        help="colour: compressed jpeg (default), png, or raw",
+    )
+    p.add_argument("--depth", choices=["32FC1", "16UC1", "compressedDepth"], default="32FC1", help="depth (32FC1)")
+    p.add_argument("--frames", type=int, help="the first N frames (default: all)")
+    p.add_argument("--depth-skew-ms", type=float, default=0.0, help="depth stamps this late against the colour's")
+    add_json_flag(p)
+    p.set_defaults(func=cmd_to_bag)
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
@@ -266,6 +391,15 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_eval(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("eval", help="the twin at the dataset's held-out views against its GT: PSNR, SSIM, completeness")
+    p.add_argument("dataset")
+    p.add_argument("--store", required=True)
+    p.add_argument("--views", help="also write side-by-side pictures of the first views here")
+    add_json_flag(p)
+    p.set_defaults(func=cmd_eval)
+
+
 def cmd_paper_tables(args: argparse.Namespace) -> int:
     from parkingtwin.tiles.paper import paper_tables
 
@@ -273,6 +407,15 @@ def cmd_paper_tables(args: argparse.Namespace) -> int:
     emit(args, {k: {m: v.get(m) for m in ("psnr", "ssim", "completeness", "vertices")} for k, v in r.items()},
           [f"wrote {args.out}/table1.md, table2.md, table3.md and results.json"])
     return 0
+
+
+def _add_paper_tables(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("paper-tables", help="the paper's three tables measured on a sim dataset, paper figures beside")
+    p.add_argument("dataset")
+    p.add_argument("--out", required=True)
+    add_params_flag(p)
+    add_json_flag(p)
+    p.set_defaults(func=cmd_paper_tables)
 
 
 def cmd_occupancy(args: argparse.Namespace) -> int:
@@ -290,9 +433,23 @@ def cmd_occupancy(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_occupancy(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("occupancy", help="parking-space occupancy of a store (from reconstruct or the live worker)")
+    p.add_argument("store")
+    p.add_argument("--geojson", help="write the spaces with their state as GeoJSON (map coordinates)")
+    add_json_flag(p)
+    p.set_defaults(func=cmd_occupancy)
+
+
 def cmd_params(args: argparse.Namespace) -> int:
     print(to_toml(load_params(args.params)), end="")
     return 0
+
+
+def _add_params(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("params", help="print the parameters (defaults, or a TOML file's) as TOML")
+    add_params_flag(p)
+    p.set_defaults(func=cmd_params)
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -372,6 +529,22 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_demo(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("demo", help="the embedded default: the live service on loopback, two robots, one worker")
+    p.add_argument("--out", default="out/demo", help="output directory (out/demo)")
+    p.add_argument("--preset", default="demo", help="sim preset (demo; tiny for a quick look)")
+    p.add_argument("--width", type=int, default=320, help="frame width (320)")
+    p.add_argument("--height", type=int, default=180, help="frame height (180)")
+    p.add_argument("--frames", type=int, help="frames (default: the preset's)")
+    p.add_argument("--robots", type=int, default=2, help="robots replaying parts of the route at once (2)")
+    p.add_argument("--rate", type=float, default=8.0, help="frames per second per robot (8)")
+    p.add_argument("--port", type=int, default=8080, help="dashboard HTTP port (8080; another free one if taken)")
+    p.add_argument("--stay", action="store_true", help="keep the dashboard serving after the run, until Ctrl-C")
+    add_params_flag(p)
+    add_json_flag(p)
+    p.set_defaults(func=cmd_demo)
+
+
 def _map_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--profile", help="tag profile: auto (default), osm, icpark, lanelet2, autoware, or FILE.toml "
                                      "(the form of parkingtwin/osm/schemes/*.toml)")
@@ -387,160 +560,14 @@ def _map_flags(p: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     """Every ``parkingtwin`` subcommand with its flags (the service's are added by ``service.commands``)."""
+    from parkingtwin.service.commands import add_commands
+
     ap = argparse.ArgumentParser(prog="parkingtwin", description=__doc__.splitlines()[0])
     ap.add_argument("--version", action="version", version=f"parkingtwin {__import__('parkingtwin').__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
-
-    p = sub.add_parser("geometry", help="build the static twin of a map into a tile store")
-    p.add_argument("map", help="OSM XML map")
-    p.add_argument("--out", required=True, help="tile store (directory or fsspec URL)")
-    _map_flags(p)
-    p.add_argument("--tile-size", type=float, help="tile edge in metres (16)")
-    p.add_argument("--voxel", type=float, help="TSDF voxel in metres (0.10)")
-    p.add_argument("--floor-texel", type=float, help="floor sample spacing in metres (0.02)")
-    p.add_argument("--geojson", help="also write the parking spaces and structure as GeoJSON")
-    add_params_flag(p)
-    add_json_flag(p)
-    p.set_defaults(func=cmd_geometry)
-
-    p = sub.add_parser("export", help="export a store as GLB / PLY and as a 3D Tiles tileset")
-    p.add_argument("store")
-    p.add_argument("--out", help="FILE.glb (y-up) or FILE.ply (z-up)")
-    p.add_argument("--tileset", help="directory for a 3D Tiles tileset with levels of detail (tileset.json, GLBs); "
-                                     "a second export to it writes only what changed")
-    p.add_argument("--origin", help="LAT,LON,HEIGHT[,HEADING]: put the world origin (the site's lower-left corner) "
-                                    "there, its +y axis HEADING degrees clockwise from north (default: geodetic maps "
-                                    "where their coordinates say, other maps not placed)")
-    p.add_argument("--max-texture", type=int, default=2048, help="largest texture side of a coarser level, px")
-    from parkingtwin.tiles.compress import add_codec_flags
-
-    add_codec_flags(p)
-    add_json_flag(p)
-    p.set_defaults(func=cmd_export)
-
-    p = sub.add_parser("store", help="inspect a tile store")
-    ssub = p.add_subparsers(dest="store_command", required=True)
-    q = ssub.add_parser("info", help="tiles, versions, frames fused, bytes on disk")
-    q.add_argument("store")
-    add_json_flag(q)
-    q.set_defaults(func=cmd_store_info)
-
-    q = ssub.add_parser("merge", help="add another store's fusion state into this one (same lot, disjoint frames)")
-    q.add_argument("target")
-    q.add_argument("other")
-    add_json_flag(q)
-    q.set_defaults(func=cmd_store_merge)
-
-    p = sub.add_parser("bake", help="bake the dirty tiles of a store into their GLBs (colours, seams smoothed)")
-    p.add_argument("store")
-    p.add_argument("--mode", choices=["A", "B", "C"], default="C", help="A: sRGB average, B: LAB, C: full (default)")
-    add_json_flag(p)
-    p.set_defaults(func=cmd_bake)
-
-    p = sub.add_parser("sim", help="render a synthetic RGB-D sequence with ground truth (ICPARK dataset layout)")
-    p.add_argument("--preset", default="demo", help="tiny | demo | region | full")
-    p.add_argument("--osm", help="floor plan to use (default: a generated lot; ICPARK for region and full)")
-    _map_flags(p)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", required=True)
-    p.add_argument("--width", type=int, help="image width (1280)")
-    p.add_argument("--height", type=int, help="image height (720)")
-    p.add_argument("--frames", type=int, help="frames (default: the preset's)")
-    p.add_argument(
-        "--pose-noise", action="store_true", help="write drifting odometry poses (the true ones go to gt/pose)"
-    )
-    add_params_flag(p)
-    add_json_flag(p)
-    p.set_defaults(func=cmd_sim)
-
-    p = sub.add_parser("reconstruct", help="fuse an ICPARK-layout dataset into a tile store, bake, write the floor GLB")
-    p.add_argument("dataset")
-    p.add_argument("--store", required=True, help="tile store (built from the dataset's map.osm when missing)")
-    p.add_argument(
-        "--config", choices=["A", "B", "C"], default="C", help="A: sRGB, B: LAB, C: LAB + flattened L + seams"
-    )
-    p.add_argument("--blind", action="store_true", help="no vehicle filter (the blind baseline)")
-    p.add_argument("--robot", help="the name the frames are logged under (default: seq-<hash of the poses>, one per "
-                                   "sequence, so that stores of different sequences merge)")
-    p.add_argument("--camera-height", type=float, help="put every camera this many metres above the floor (odometry)")
-    p.add_argument("--level-camera", action="store_true",
-                   help="remove the drift of the poses' roll and pitch, keep the mount's tilt (the first pose's)")
-    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
-    p.add_argument("--max-width", type=_pixels, metavar="PX",
-                   help="bin wider frames to at most this width before mask and fusion (default 640; 0: never)")
-    p.add_argument("--out", help="whole-floor GLB (default STORE.glb)")
-    add_params_flag(p)
-    add_json_flag(p)
-    add_bag_flags(p)
-    p.set_defaults(func=cmd_reconstruct)
-
-    p = sub.add_parser("bag-info", help="a ROS recording's topics and rates, and the frames reconstruct would take")
-    p.add_argument("bag", help="rosbag2 folder, .mcap, .db3, or ROS 1 .bag")
-    add_json_flag(p)
-    add_bag_flags(p)
-    p.set_defaults(func=cmd_bag_info)
-
-    p = sub.add_parser("to-bag", help="write an ICPARK-layout sequence as a ROS recording (as a ZED or RealSense "
-                                      "robot records one)")
-    p.add_argument("dataset")
-    p.add_argument("--out", required=True, help="the recording (a rosbag2 folder; FILE.bag for ROS 1)")
-    p.add_argument("--camera", choices=["zed", "realsense", "generic"], default="zed", help="topic layout (zed)")
-    p.add_argument(
-        "--storage", choices=["mcap", "sqlite3", "ros1"], default="mcap", help="mcap (default), sqlite3, ros1"
-    )
-    p.add_argument(
-        "--colour",
-        choices=["jpeg", "png", "raw"],
-        default="jpeg",
-        help="colour: compressed jpeg (default), png, or raw",
-    )
-    p.add_argument("--depth", choices=["32FC1", "16UC1", "compressedDepth"], default="32FC1", help="depth (32FC1)")
-    p.add_argument("--frames", type=int, help="the first N frames (default: all)")
-    p.add_argument("--depth-skew-ms", type=float, default=0.0, help="depth stamps this late against the colour's")
-    add_json_flag(p)
-    p.set_defaults(func=cmd_to_bag)
-
-    p = sub.add_parser("eval", help="the twin at the dataset's held-out views against its GT: PSNR, SSIM, completeness")
-    p.add_argument("dataset")
-    p.add_argument("--store", required=True)
-    p.add_argument("--views", help="also write side-by-side pictures of the first views here")
-    add_json_flag(p)
-    p.set_defaults(func=cmd_eval)
-
-    p = sub.add_parser("occupancy", help="parking-space occupancy of a store (from reconstruct or the live worker)")
-    p.add_argument("store")
-    p.add_argument("--geojson", help="write the spaces with their state as GeoJSON (map coordinates)")
-    add_json_flag(p)
-    p.set_defaults(func=cmd_occupancy)
-
-    p = sub.add_parser("paper-tables", help="the paper's three tables measured on a sim dataset, paper figures beside")
-    p.add_argument("dataset")
-    p.add_argument("--out", required=True)
-    add_params_flag(p)
-    add_json_flag(p)
-    p.set_defaults(func=cmd_paper_tables)
-
-    p = sub.add_parser("params", help="print the parameters (defaults, or a TOML file's) as TOML")
-    add_params_flag(p)
-    p.set_defaults(func=cmd_params)
-
-    from parkingtwin.service.commands import add_commands
-
-    add_commands(sub)
-
-    p = sub.add_parser("demo", help="the embedded default: the live service on loopback, two robots, one worker")
-    p.add_argument("--out", default="out/demo", help="output directory (out/demo)")
-    p.add_argument("--preset", default="demo", help="sim preset (demo; tiny for a quick look)")
-    p.add_argument("--width", type=int, default=320, help="frame width (320)")
-    p.add_argument("--height", type=int, default=180, help="frame height (180)")
-    p.add_argument("--frames", type=int, help="frames (default: the preset's)")
-    p.add_argument("--robots", type=int, default=2, help="robots replaying parts of the route at once (2)")
-    p.add_argument("--rate", type=float, default=8.0, help="frames per second per robot (8)")
-    p.add_argument("--port", type=int, default=8080, help="dashboard HTTP port (8080; another free one if taken)")
-    p.add_argument("--stay", action="store_true", help="keep the dashboard serving after the run, until Ctrl-C")
-    add_params_flag(p)
-    add_json_flag(p)
-    p.set_defaults(func=cmd_demo)
+    for add in (_add_geometry, _add_export, _add_store, _add_bake, _add_sim, _add_reconstruct, _add_bag_info,
+                _add_to_bag, _add_eval, _add_occupancy, _add_paper_tables, _add_params, add_commands, _add_demo):
+        add(sub)
     return ap
 
 

@@ -69,6 +69,22 @@ def cmd_worker(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_worker(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("worker", help="fuse the frames robots publish into the tile store; publish tile updates")
+    p.add_argument("--store", required=True)
+    _floor_flags(p)
+    p.add_argument("--name", default="worker", help="worker name (status key and liveliness token)")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
+    p.add_argument("--colour-mode", dest="mode_colour", choices=["A", "B", "C"], default="C",
+                   help="colour resolution of the bakes (C: the full method)")
+    p.add_argument("--robots", help="comma-separated robot ids to accept (default: any)")
+    p.add_argument("--idle-exit", type=float, help="exit after this many seconds without a frame")
+    add_params_flag(p, "TOML parameter file ([service] section: queue, bake_every_s, limits)")
+    add_json_flag(p)
+    add_zenoh_args(p)
+    p.set_defaults(func=cmd_worker)
+
+
 def cmd_robot(args: argparse.Namespace) -> int:
     import zenoh
 
@@ -111,6 +127,25 @@ def cmd_robot(args: argparse.Namespace) -> int:
     emit(args, result, f"robot {args.robot}: sent {result['frames_sent']} frames in {result['seconds']:.1f} s "
                          f"({result['fps']:.1f} frames/s, {result['kb_per_frame']:.0f} KB/frame)")
     return 0
+
+
+def _add_robot(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("robot", help="replay a dataset or a ROS recording as a robot publishing frames")
+    p.add_argument("dataset", help="ICPARK-layout folder, or a ROS recording (rosbag2 folder, .mcap, .db3, .bag)")
+    p.add_argument("--robot", required=True, help="robot id ([A-Za-z0-9._-])")
+    _floor_flags(p)
+    p.add_argument("--rate", default="30", help="frames per second, or max (30)")
+    p.add_argument("--frames", help="START:STOP frame range (default: all)")
+    p.add_argument("--colour", choices=["jpeg", "png"], default="jpeg", help="colour codec (jpeg)")
+    p.add_argument("--loops", type=int, default=1, help="replay the frames this many times (soak tests)")
+    p.add_argument("--camera-height", type=float, help="put every camera this many metres above the floor (odometry)")
+    p.add_argument("--level-camera", action="store_true",
+                   help="remove the drift of the poses' roll and pitch, keep the mount's tilt (the first pose's)")
+    p.add_argument("--wait", type=float, default=30.0, help="seconds to wait for a worker (30)")
+    add_json_flag(p)
+    add_zenoh_args(p)
+    add_bag_flags(p)
+    p.set_defaults(func=cmd_robot)
 
 
 def _ros_checks(args: argparse.Namespace) -> None:
@@ -157,6 +192,22 @@ def cmd_ros_robot(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_ros_robot(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("ros-robot", help="a robot's ROS 2 camera topics over zenoh (rmw_zenoh or zenoh-bridge-ros2dds) "
+                                         "published as its ParkingTwin frames")
+    p.add_argument("--robot", required=True, help="robot id ([A-Za-z0-9._-])")
+    _floor_flags(p)
+    _ros_flags(p)
+    p.add_argument("--namespace", help="the camera driver's namespace (default: the preset's, e.g. /zed/zed_node)")
+    p.add_argument("--colour", choices=["jpeg", "png"], default="jpeg", help="colour codec of the frames sent (jpeg)")
+    p.add_argument("--seconds", type=float, help="stop after this long (default: until Ctrl-C)")
+    p.add_argument("--idle-exit", type=float, help="exit after this many seconds without a colour image")
+    add_json_flag(p)
+    add_zenoh_args(p)
+    add_bag_flags(p)
+    p.set_defaults(func=cmd_ros_robot)
+
+
 def cmd_ros_play(args: argparse.Namespace) -> int:
     import zenoh
 
@@ -171,6 +222,18 @@ def cmd_ros_play(args: argparse.Namespace) -> int:
         got = play(session, args.bag, args.keys, args.domain_id, speed, args.wait, progress=not args.json)
     emit(args, got, f"played {sum(got['sent'].values())} messages of {args.bag} in {got['seconds']:.1f} s")
     return 0
+
+
+def _add_ros_play(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("ros-play", help="put a recording's topics on zenoh as a ROS 2 robot's (to try ros-robot)")
+    p.add_argument("bag", help="rosbag2 folder, .mcap, .db3, or ROS 1 .bag")
+    _floor_flags(p)
+    _ros_flags(p)
+    p.add_argument("--speed", default="1", help="factor of the recorded pace, or max (1)")
+    p.add_argument("--wait", type=float, default=30.0, help="seconds to wait for a subscriber (30)")
+    add_json_flag(p)
+    add_zenoh_args(p)
+    p.set_defaults(func=cmd_ros_play)
 
 
 def cmd_watch(args: argparse.Namespace) -> int:
@@ -204,6 +267,19 @@ def cmd_watch(args: argparse.Namespace) -> int:
     emit(args, {"tiles": len(w.tiles), "updates": w.updates, "rejects": w.rejects, "out": str(args.out)},
            f"{len(w.tiles)} tiles in {args.out} ({w.updates} updates)")
     return 0
+
+
+def _add_watch(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("watch", help="keep the newest GLB of every tile in a folder as updates arrive")
+    p.add_argument("--out", default="tiles", help="folder (tiles)")
+    p.add_argument("--tileset", action="store_true",
+                   help="also keep a 3D Tiles tileset.json (levels of detail) over the tiles in the folder, rebuilt "
+                        "every 2 s while tiles change (parkingtwin view-tileset FOLDER shows it)")
+    _floor_flags(p)
+    p.add_argument("--seconds", type=float, help="stop after this long (default: until Ctrl-C)")
+    add_json_flag(p)
+    add_zenoh_args(p)
+    p.set_defaults(func=cmd_watch)
 
 
 def _assemble_round(args: argparse.Namespace, origin, last: dict | None) -> tuple[dict, dict]:
@@ -269,6 +345,20 @@ def cmd_assemble(args: argparse.Namespace) -> int:
             return 0
 
 
+def _add_assemble(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("assemble", help="the whole-floor GLB and/or the tileset from the live store, once or every "
+                                        "N minutes (only what changed is rebuilt)")
+    p.add_argument("store")
+    p.add_argument("--out", help="FILE.glb or FILE.ply")
+    p.add_argument("--tileset", help="directory for the 3D Tiles tileset (levels of detail)")
+    p.add_argument("--origin", help="LAT,LON,HEIGHT[,HEADING] for the tileset (see: parkingtwin export --help)")
+    add_codec_flags(p)
+    p.add_argument("--every", type=float, help="repeat every this many minutes")
+    p.add_argument("--colour-mode", dest="mode_colour", choices=["A", "B", "C"], default="C")
+    add_json_flag(p)
+    p.set_defaults(func=cmd_assemble)
+
+
 def cmd_view_tileset(args: argparse.Namespace) -> int:
     from .viewer import serve_tileset
 
@@ -285,6 +375,14 @@ def cmd_view_tileset(args: argparse.Namespace) -> int:
     _stop_on_signals().wait()
     httpd.shutdown()
     return 0
+
+
+def _add_view_tileset(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("view-tileset", help="view a tileset directory in CesiumJS (served on 127.0.0.1)")
+    p.add_argument("dir", help="the directory of tileset.json (parkingtwin export/assemble --tileset DIR)")
+    p.add_argument("--port", type=int, default=8090, help="HTTP port on 127.0.0.1 (8090; 0: any free port)")
+    add_json_flag(p)
+    p.set_defaults(func=cmd_view_tileset)
 
 
 def cmd_dashboard(args: argparse.Namespace) -> int:
@@ -315,6 +413,16 @@ def cmd_dashboard(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_dashboard(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("dashboard", help="the fleet dashboard: an HTTP gateway to the live service")
+    p.add_argument("--port", type=int, default=8080, help="HTTP port (8080; 0: any free port)")
+    p.add_argument("--host", default="127.0.0.1", help="HTTP address (127.0.0.1; 0.0.0.0 to share on the network)")
+    _floor_flags(p)
+    add_json_flag(p)
+    add_zenoh_args(p)
+    p.set_defaults(func=cmd_dashboard)
+
+
 def cmd_router(args: argparse.Namespace) -> int:
     """A zenoh router in a Python session (where zenohd is not installed): the deploy config, flags on top."""
     import json as _json
@@ -341,6 +449,16 @@ def cmd_router(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_router(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("router", help="a zenoh router (Python session) for hosts without zenohd")
+    p.add_argument("--users", help="user:password dictionary file (overrides the config's)")
+    p.add_argument("--print-acl", action="store_true",
+                   help="print the access_control block with one rule per robot (for zenohd's config) and exit")
+    add_json_flag(p)
+    add_zenoh_args(p, mode="router")
+    p.set_defaults(func=cmd_router)
+
+
 def _floor_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--site", default="demo", help="site name in the key space (demo)")
     p.add_argument("--floor", default="B1", help="floor name in the key space (B1)")
@@ -354,103 +472,7 @@ def _ros_flags(p: argparse.ArgumentParser) -> None:
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
     """The service's subcommands on the ``parkingtwin`` parser."""
-    p = sub.add_parser("worker", help="fuse the frames robots publish into the tile store; publish tile updates")
-    p.add_argument("--store", required=True)
-    _floor_flags(p)
-    p.add_argument("--name", default="worker", help="worker name (status key and liveliness token)")
-    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
-    p.add_argument("--colour-mode", dest="mode_colour", choices=["A", "B", "C"], default="C",
-                   help="colour resolution of the bakes (C: the full method)")
-    p.add_argument("--robots", help="comma-separated robot ids to accept (default: any)")
-    p.add_argument("--idle-exit", type=float, help="exit after this many seconds without a frame")
-    add_params_flag(p, "TOML parameter file ([service] section: queue, bake_every_s, limits)")
-    add_json_flag(p)
-    add_zenoh_args(p)
-    p.set_defaults(func=cmd_worker)
-
-    p = sub.add_parser("robot", help="replay a dataset or a ROS recording as a robot publishing frames")
-    p.add_argument("dataset", help="ICPARK-layout folder, or a ROS recording (rosbag2 folder, .mcap, .db3, .bag)")
-    p.add_argument("--robot", required=True, help="robot id ([A-Za-z0-9._-])")
-    _floor_flags(p)
-    p.add_argument("--rate", default="30", help="frames per second, or max (30)")
-    p.add_argument("--frames", help="START:STOP frame range (default: all)")
-    p.add_argument("--colour", choices=["jpeg", "png"], default="jpeg", help="colour codec (jpeg)")
-    p.add_argument("--loops", type=int, default=1, help="replay the frames this many times (soak tests)")
-    p.add_argument("--camera-height", type=float, help="put every camera this many metres above the floor (odometry)")
-    p.add_argument("--level-camera", action="store_true",
-                   help="remove the drift of the poses' roll and pitch, keep the mount's tilt (the first pose's)")
-    p.add_argument("--wait", type=float, default=30.0, help="seconds to wait for a worker (30)")
-    add_json_flag(p)
-    add_zenoh_args(p)
-    add_bag_flags(p)
-    p.set_defaults(func=cmd_robot)
-
-    p = sub.add_parser("ros-robot", help="a robot's ROS 2 camera topics over zenoh (rmw_zenoh or zenoh-bridge-ros2dds) "
-                                         "published as its ParkingTwin frames")
-    p.add_argument("--robot", required=True, help="robot id ([A-Za-z0-9._-])")
-    _floor_flags(p)
-    _ros_flags(p)
-    p.add_argument("--namespace", help="the camera driver's namespace (default: the preset's, e.g. /zed/zed_node)")
-    p.add_argument("--colour", choices=["jpeg", "png"], default="jpeg", help="colour codec of the frames sent (jpeg)")
-    p.add_argument("--seconds", type=float, help="stop after this long (default: until Ctrl-C)")
-    p.add_argument("--idle-exit", type=float, help="exit after this many seconds without a colour image")
-    add_json_flag(p)
-    add_zenoh_args(p)
-    add_bag_flags(p)
-    p.set_defaults(func=cmd_ros_robot)
-
-    p = sub.add_parser("ros-play", help="put a recording's topics on zenoh as a ROS 2 robot's (to try ros-robot)")
-    p.add_argument("bag", help="rosbag2 folder, .mcap, .db3, or ROS 1 .bag")
-    _floor_flags(p)
-    _ros_flags(p)
-    p.add_argument("--speed", default="1", help="factor of the recorded pace, or max (1)")
-    p.add_argument("--wait", type=float, default=30.0, help="seconds to wait for a subscriber (30)")
-    add_json_flag(p)
-    add_zenoh_args(p)
-    p.set_defaults(func=cmd_ros_play)
-
-    p = sub.add_parser("watch", help="keep the newest GLB of every tile in a folder as updates arrive")
-    p.add_argument("--out", default="tiles", help="folder (tiles)")
-    p.add_argument("--tileset", action="store_true",
-                   help="also keep a 3D Tiles tileset.json (levels of detail) over the tiles in the folder, rebuilt "
-                        "every 2 s while tiles change (parkingtwin view-tileset FOLDER shows it)")
-    _floor_flags(p)
-    p.add_argument("--seconds", type=float, help="stop after this long (default: until Ctrl-C)")
-    add_json_flag(p)
-    add_zenoh_args(p)
-    p.set_defaults(func=cmd_watch)
-
-    p = sub.add_parser("dashboard", help="the fleet dashboard: an HTTP gateway to the live service")
-    p.add_argument("--port", type=int, default=8080, help="HTTP port (8080; 0: any free port)")
-    p.add_argument("--host", default="127.0.0.1", help="HTTP address (127.0.0.1; 0.0.0.0 to share on the network)")
-    _floor_flags(p)
-    add_json_flag(p)
-    add_zenoh_args(p)
-    p.set_defaults(func=cmd_dashboard)
-
-    p = sub.add_parser("view-tileset", help="view a tileset directory in CesiumJS (served on 127.0.0.1)")
-    p.add_argument("dir", help="the directory of tileset.json (parkingtwin export/assemble --tileset DIR)")
-    p.add_argument("--port", type=int, default=8090, help="HTTP port on 127.0.0.1 (8090; 0: any free port)")
-    add_json_flag(p)
-    p.set_defaults(func=cmd_view_tileset)
-
-    p = sub.add_parser("router", help="a zenoh router (Python session) for hosts without zenohd")
-    p.add_argument("--users", help="user:password dictionary file (overrides the config's)")
-    p.add_argument("--print-acl", action="store_true",
-                   help="print the access_control block with one rule per robot (for zenohd's config) and exit")
-    add_json_flag(p)
-    add_zenoh_args(p, mode="router")
-    p.set_defaults(func=cmd_router)
-
-    p = sub.add_parser("assemble", help="the whole-floor GLB and/or the tileset from the live store, once or every "
-                                        "N minutes (only what changed is rebuilt)")
-    p.add_argument("store")
-    p.add_argument("--out", help="FILE.glb or FILE.ply")
-    p.add_argument("--tileset", help="directory for the 3D Tiles tileset (levels of detail)")
-    p.add_argument("--origin", help="LAT,LON,HEIGHT[,HEADING] for the tileset (see: parkingtwin export --help)")
-    add_codec_flags(p)
-    p.add_argument("--every", type=float, help="repeat every this many minutes")
-    p.add_argument("--colour-mode", dest="mode_colour", choices=["A", "B", "C"], default="C")
-    add_json_flag(p)
-    p.set_defaults(func=cmd_assemble)
+    for add in (_add_worker, _add_robot, _add_ros_robot, _add_ros_play, _add_watch, _add_dashboard, _add_view_tileset,
+                _add_router, _add_assemble):
+        add(sub)
 

@@ -251,98 +251,107 @@ class Gateway:
         self._subs = []
 
 
-def _handler(gw: Gateway):
-    class Handler(BaseHTTPRequestHandler):
-        server_version = "parkingtwin-dashboard"
+class _Handler(BaseHTTPRequestHandler):
+    """The dashboard's HTTP routes (``ROUTES``: exact paths; tiles and three.js by prefix) over the gateway ``gw``."""
 
-        def log_message(self, *args) -> None:  # quiet: the terminal shows the demo's progress
-            pass
+    server_version = "parkingtwin-dashboard"
+    gw: Gateway
+    ROUTES = {"/": "_page", "/index.html": "_page", "/app.js": "_static", "/style.css": "_static",
+              "/view3d.js": "_static", "/api/manifest": "_manifest", "/api/occupancy": "_occupancy",
+              "/api/floor.glb": "_floor", "/api/events": "_events"}
 
-        def _send(self, code: int, body: bytes, ctype: str, cache: bool = False) -> None:
-            self.send_response(code)
-            self.send_header("Content-Type", ctype)
-            self.send_header("Content-Length", str(len(body)))
-            self.send_header("Cache-Control", "max-age=3600" if cache else "no-store")
+    def log_message(self, *args) -> None:  # quiet: the terminal shows the demo's progress
+        pass
+
+    def _send(self, code: int, body: bytes, ctype: str, cache: bool = False, name: str | None = None) -> None:
+        self.send_response(code)
+        self.send_header("Content-Type", ctype)
+        self.send_header("Content-Length", str(len(body)))
+        self.send_header("Cache-Control", "max-age=3600" if cache else "no-store")
+        if name:
+            self.send_header("Content-Disposition", f'attachment; filename="{name}"')
+        self.end_headers()
+        self.wfile.write(body)
+
+    def _json(self, obj: dict, code: int = 200) -> None:
+        self._send(code, json.dumps(obj).encode(), "application/json")
+
+    def do_GET(self) -> None:  # noqa: N802 (http.server's name)
+        path = self.path.split("?", 1)[0]
+        try:
+            if path in self.ROUTES:
+                return getattr(self, self.ROUTES[path])(path)
+            if path.startswith("/vendor/three/"):
+                return self._vendor(path[len("/vendor/three/"):])
+            m = _TILE.match(path)
+            if m:
+                return self._tile(*m.groups())
+            return self._json({"error": "not found", "path": path[:200]}, 404)
+        except (BrokenPipeError, ConnectionResetError):
+            return None
+
+    def _page(self, path: str) -> None:
+        self._send(200, index_html(), _TYPES[".html"])
+
+    def _static(self, path: str) -> None:
+        f = STATIC / path.lstrip("/")
+        self._send(200, f.read_bytes(), _TYPES[f.suffix])
+
+    def _manifest(self, path: str) -> None:
+        self._json(self.gw.manifest_json())
+
+    def _occupancy(self, path: str) -> None:
+        with self.gw.lock:
+            occ = self.gw.occupancy
+        if not occ:  # not an error: no worker has published occupancy yet
+            return self._send(204, b"", "application/json")
+        return self._json(occ)
+
+    def _floor(self, path: str) -> None:
+        body = self.gw.floor_glb()
+        if body is None:
+            return self._json({"error": "no tile has been published yet"}, 404)
+        return self._send(200, body, "model/gltf-binary", name=f"{self.gw.keys.site}-{self.gw.keys.floor}.glb")
+
+    def _tile(self, key: str, kind: str) -> None:
+        body = self.gw.tile_glb(key) if kind == "glb" else self.gw.tile_png(key)
+        if body is None:
+            return self._json({"error": "no such tile, or not baked yet", "tile": key}, 404)
+        return self._send(200, body, "model/gltf-binary" if kind == "glb" else "image/png")
+
+    def _vendor(self, rel: str) -> None:
+        root = three_dir()
+        f = (root / rel).resolve() if root else None
+        if f is None or not f.is_file() or f.suffix != ".js" or root not in f.parents:
+            return self._json({"error": "not found", "path": rel[:200]}, 404)
+        return self._send(200, f.read_bytes(), _TYPES[".js"], cache=True)
+
+    def _events(self, path: str) -> None:
+        q = self.gw.add_client()
+        if q is None:
+            return self._json({"error": "too many event streams"}, HTTPStatus.SERVICE_UNAVAILABLE)
+        try:
+            self.send_response(200)
+            self.send_header("Content-Type", "text/event-stream")
+            self.send_header("Cache-Control", "no-store")
             self.end_headers()
-            self.wfile.write(body)
-
-        def _json(self, obj: dict, code: int = 200) -> None:
-            self._send(code, json.dumps(obj).encode(), "application/json")
-
-        def do_GET(self) -> None:  # noqa: N802 (http.server's name)
-            path = self.path.split("?", 1)[0]
-            try:
-                if path in ("/", "/index.html"):
-                    return self._send(200, index_html(), _TYPES[".html"])
-                if path in ("/app.js", "/style.css", "/view3d.js"):
-                    f = STATIC / path.lstrip("/")
-                    return self._send(200, f.read_bytes(), _TYPES[f.suffix])
-                if path.startswith("/vendor/three/"):
-                    return self._vendor(path[len("/vendor/three/"):])
-                if path == "/api/manifest":
-                    return self._json(gw.manifest_json())
-                if path == "/api/occupancy":
-                    with gw.lock:
-                        occ = gw.occupancy
-                    if not occ:  # not an error: no worker has published occupancy yet
-                        return self._send(204, b"", "application/json")
-                    return self._json(occ)
-                if path == "/api/floor.glb":
-                    body = gw.floor_glb()
-                    if body is None:
-                        return self._json({"error": "no tile has been published yet"}, 404)
-                    self.send_response(200)
-                    self.send_header(
-                        "Content-Disposition", f'attachment; filename="{gw.keys.site}-{gw.keys.floor}.glb"'
-                    )
-                    self.send_header("Content-Type", "model/gltf-binary")
-                    self.send_header("Content-Length", str(len(body)))
-                    self.end_headers()
-                    self.wfile.write(body)
-                    return None
-                if path == "/api/events":
-                    return self._events()
-                m = _TILE.match(path)
-                if m:
-                    key, kind = m.groups()
-                    body = gw.tile_glb(key) if kind == "glb" else gw.tile_png(key)
-                    if body is None:
-                        return self._json({"error": "no such tile, or not baked yet", "tile": key}, 404)
-                    return self._send(200, body, "model/gltf-binary" if kind == "glb" else "image/png")
-                return self._json({"error": "not found", "path": path[:200]}, 404)
-            except (BrokenPipeError, ConnectionResetError):
-                return None
-
-        def _vendor(self, rel: str) -> None:
-            root = three_dir()
-            f = (root / rel).resolve() if root else None
-            if f is None or not f.is_file() or f.suffix != ".js" or root not in f.parents:
-                return self._json({"error": "not found", "path": rel[:200]}, 404)
-            return self._send(200, f.read_bytes(), _TYPES[".js"], cache=True)
-
-        def _events(self) -> None:
-            q = gw.add_client()
-            if q is None:
-                return self._json({"error": "too many event streams"}, HTTPStatus.SERVICE_UNAVAILABLE)
-            try:
-                self.send_response(200)
-                self.send_header("Content-Type", "text/event-stream")
-                self.send_header("Cache-Control", "no-store")
-                self.end_headers()
-                self.wfile.write(b"retry: 1000\n\n")
+            self.wfile.write(b"retry: 1000\n\n")
+            self.wfile.flush()
+            while True:
+                try:
+                    self.wfile.write(q.get(timeout=10))
+                except queue.Empty:
+                    self.wfile.write(b": keep-alive\n\n")  # also finds clients that went away
                 self.wfile.flush()
-                while True:
-                    try:
-                        self.wfile.write(q.get(timeout=10))
-                    except queue.Empty:
-                        self.wfile.write(b": keep-alive\n\n")  # also finds clients that went away
-                    self.wfile.flush()
-            except (BrokenPipeError, ConnectionResetError, OSError):
-                pass
-            finally:
-                gw.drop_client(q)
+        except (BrokenPipeError, ConnectionResetError, OSError):
+            pass
+        finally:
+            self.gw.drop_client(q)
+        return None
 
-    return Handler
+
+def _handler(gw: Gateway) -> type[_Handler]:
+    return type("Handler", (_Handler,), {"gw": gw})
 
 
 class _BoundedServer(ThreadingHTTPServer):

@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import time
 from collections import OrderedDict
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -141,16 +142,93 @@ def _route_coverage(store: TileStore, ds: IcparkDataset, spaces: dict[str, dict]
             "occupancy_observed_along_route": round(seen / len(along), 4) if along else None}
 
 
-def evaluate(
-    dataset: str | Path,
-    store: TileStore | None = None,
-    mode: str | None = None,
-    seams: bool | None = None,
-    out_dir: str | Path | None = None,
-    renderer=None,
-    vertices: int | None = None,
-    faces: int | None = None,
-) -> dict:
+@dataclass
+class _Scores:
+    """Sums over the held-out views: pixels valid (GT depth within 20 m), shown, right (at the GT's depth), below the
+    ceiling; the gain-aligned colours for PSNR, SSIM per view, colour residue under cars."""
+
+    valid: int = 0
+    shown: int = 0
+    right: int = 0
+    below: int = 0
+    right_below: int = 0
+    residue: float = 0.0
+    occluded: int = 0
+
+    def __post_init__(self) -> None:
+        self.a: list[np.ndarray] = []
+        self.b: list[np.ndarray] = []
+        self.ssims: list[float] = []
+
+    def figures(self) -> dict:
+        A, B = (np.concatenate(self.a), np.concatenate(self.b)) if self.a else (np.zeros((1, 3)), np.full((1, 3), 255))
+        return {"psnr": round(psnr(A, B), 3), "ssim": round(float(np.mean(self.ssims)) if self.ssims else 0.0, 4),
+                "completeness": round(self.right / max(self.valid, 1), 4),
+                "completeness_below_ceiling": round(self.right_below / max(self.below, 1), 4),
+                "shown": round(self.shown / max(self.valid, 1), 4),
+                "vehicle_residue_colour": round(self.residue / self.occluded, 4) if self.occluded else None,
+                "occluded_floor_px": self.occluded}
+
+
+def _under_cars(feet, use: np.ndarray, o: np.ndarray, d: np.ndarray, model_depth: np.ndarray) -> np.ndarray:
+    """(H, W) bool: the floor pixels shown where a car stood (``feet``: the cars' footprints)."""
+    px = np.flatnonzero(use.reshape(-1))
+    P = o[px] + d[px] * model_depth.reshape(-1)[px, None]
+    px = px[np.abs(P[:, 2]) < 0.01]
+    P = o[px] + d[px] * model_depth.reshape(-1)[px, None]
+    under = np.zeros(use.size, bool)
+    under[px[shapely.contains_xy(feet, P[:, 0], P[:, 1])]] = True
+    return under.reshape(use.shape)
+
+
+def _score_view(sc: _Scores, ds: IcparkDataset, T: np.ndarray, gt: np.ndarray, gd: np.ndarray, renderer,
+                storey: float, feet) -> tuple[np.ndarray, np.ndarray] | None:
+    """Add one held-out view (gt: (H, W, 3) uint8, gd: (H, W) float32 metres) to ``sc``; returns the twin's aligned
+    image and the pixels it shows, or None where it shows none."""
+    img, cov, model_depth = renderer.render(ds.K, T)
+    valid = (gd > 0) & (gd < 20.0)
+    use = valid & cov
+    o, d = pixel_rays(ds.K, T)
+    below = valid & ((o[:, 2] + d[:, 2] * gd.reshape(-1)).reshape(gd.shape) < storey - 0.05)
+    right = use & (np.abs(model_depth - gd) < 0.15 + 0.03 * gd)
+    sc.valid, sc.below, sc.shown = sc.valid + int(valid.sum()), sc.below + int(below.sum()), sc.shown + int(use.sum())
+    sc.right, sc.right_below = sc.right + int(right.sum()), sc.right_below + int((right & below).sum())
+    if not use.any():
+        return None
+    a, b = img[use].astype(np.float64), gt[use].astype(np.float64)
+    gain = (a * b).sum(0) / np.maximum((a * a).sum(0), 1e-9)
+    aligned = gt.copy()
+    aligned[use] = np.clip(a * gain, 0, 255).astype(np.uint8)
+    sc.a.append(aligned[use])
+    sc.b.append(gt[use])
+    sc.ssims.append(float(ssim_map(aligned, gt)[use].mean()))
+    if feet is not None:
+        r, n = vehicle_residue(aligned, gt, _under_cars(feet, use, o, d, model_depth))
+        sc.residue, sc.occluded = sc.residue + r, sc.occluded + n
+    return aligned, use
+
+
+def _held_out(dataset: str | Path, ds: IcparkDataset, pose: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A held-out view's ``T_wc`` (4, 4), GT image (H, W, 3) uint8 and GT depth (H, W) float32 metres."""
+    T = ds.first @ check_pose(np.loadtxt(pose), str(pose))
+    gt = np.ascontiguousarray(cv2.imread(str(Path(dataset) / "eval" / "static" / f"{pose.stem}.png"))[:, :, ::-1])
+    raw = cv2.imread(str(Path(dataset) / "eval" / "depth" / f"{pose.stem}.png"), cv2.IMREAD_UNCHANGED)
+    return T, gt, raw.astype(np.float32) / 1000
+
+
+def _occupancy_figures(store: TileStore | None, ds: IcparkDataset, scene: dict | None) -> dict:
+    if store is None or scene is None:
+        return {}
+    spaces, changes = store.read_occupancy()
+    if not spaces:
+        return {}
+    history = store.root["occupancy"].attrs.get("history") if "occupancy" in store.root else None
+    return {**occupancy_scores(scene, spaces, changes, history), **_route_coverage(store, ds, spaces)}
+
+
+def evaluate(dataset: str | Path, store: TileStore | None = None, mode: str | None = None, seams: bool | None = None,
+             out_dir: str | Path | None = None, renderer=None, vertices: int | None = None,
+             faces: int | None = None) -> dict:
     """Figures of the twin in ``store`` (or of any ``renderer``, e.g. a :class:`MeshRenderer`) against the dataset's
     held-out views (see the module's protocol)."""
     t0 = time.perf_counter()
@@ -168,71 +246,21 @@ def evaluate(
         renderer = TwinRenderer(store, mode, seams)
         g = store.root["geometry"]
         vertices, faces = int(g["vertices"].shape[0]), int(g["faces"].shape[0])
-    storey = (
-        store.attrs["params"]["geometry"]["storey_height_m"] if store is not None else GeometryParams().storey_height_m
-    )
-    a_all, b_all, ssims, covered_n, valid_n, right_n, below_n, right_below_n = [], [], [], 0, 0, 0, 0, 0
+    storey = (store.attrs["params"]["geometry"]["storey_height_m"] if store is not None
+              else GeometryParams().storey_height_m)
     scene_path = Path(dataset) / "gt" / "scene.json"
     scene = json.loads(scene_path.read_text()) if scene_path.exists() else None
     feet = vehicle_footprints(scene) if scene is not None else None
-    residue, occluded = 0, 0
+    sc = _Scores()
     for k, p in enumerate(poses):
-        T = ds.first @ check_pose(np.loadtxt(p), str(p))
-        gt = np.ascontiguousarray(cv2.imread(str(Path(dataset) / "eval" / "static" / f"{p.stem}.png"))[:, :, ::-1])
-        gd = (
-            cv2.imread(str(Path(dataset) / "eval" / "depth" / f"{p.stem}.png"), cv2.IMREAD_UNCHANGED).astype(np.float32)
-            / 1000
-        )
-        img, cov, model_depth = renderer.render(ds.K, T)
-        valid = (gd > 0) & (gd < 20.0)
-        use = valid & cov
-        o, d = pixel_rays(ds.K, T)
-        below = valid & ((o[:, 2] + d[:, 2] * gd.reshape(-1)).reshape(gd.shape) < storey - 0.05)
-        right = use & (np.abs(model_depth - gd) < 0.15 + 0.03 * gd)
-        valid_n, below_n = valid_n + int(valid.sum()), below_n + int(below.sum())
-        covered_n, right_n, right_below_n = (
-            covered_n + int(use.sum()),
-            right_n + int(right.sum()),
-            right_below_n + int((right & below).sum()),
-        )
-        if not use.any():
-            continue
-        a, b = img[use].astype(np.float64), gt[use].astype(np.float64)
-        gain = (a * b).sum(0) / np.maximum((a * a).sum(0), 1e-9)
-        aligned = gt.copy()
-        aligned[use] = np.clip(a * gain, 0, 255).astype(np.uint8)
-        a_all.append(aligned[use])
-        b_all.append(gt[use])
-        ssims.append(float(ssim_map(aligned, gt)[use].mean()))
-        if feet is not None:  # the floor pixels shown under where cars stood
-            px = np.flatnonzero(use.reshape(-1))
-            P = o[px] + d[px] * model_depth.reshape(-1)[px, None]
-            px = px[np.abs(P[:, 2]) < 0.01]
-            P = o[px] + d[px] * model_depth.reshape(-1)[px, None]
-            under = np.zeros(use.size, bool)
-            under[px[shapely.contains_xy(feet, P[:, 0], P[:, 1])]] = True
-            under = under.reshape(use.shape)
-            r, n = vehicle_residue(aligned, gt, under)
-            residue, occluded = residue + r, occluded + n
-        if out_dir is not None and k < 8:
+        T, gt, gd = _held_out(dataset, ds, p)
+        shown = _score_view(sc, ds, T, gt, gd, renderer, storey, feet)
+        if shown is not None and out_dir is not None and k < 8:
             Path(out_dir).mkdir(parents=True, exist_ok=True)
-            view = np.concatenate([gt, np.where(use[..., None], aligned, 0)], 1)
+            view = np.concatenate([gt, np.where(shown[1][..., None], shown[0], 0)], 1)
             cv2.imwrite(str(Path(out_dir) / f"eval_{p.stem}.png"), view[:, :, ::-1])
-    A, B = (np.concatenate(a_all), np.concatenate(b_all)) if a_all else (np.zeros((1, 3)), np.full((1, 3), 255))
-    occ = {}
-    if store is not None and scene is not None:
-        spaces, changes = store.read_occupancy()
-        if spaces:
-            history = store.root["occupancy"].attrs.get("history") if "occupancy" in store.root else None
-            occ = occupancy_scores(scene, spaces, changes, history)
-            occ.update(_route_coverage(store, ds, spaces))
-    return {**occ, "psnr": round(psnr(A, B), 3), "ssim": round(float(np.mean(ssims)) if ssims else 0.0, 4),
-            "completeness": round(right_n / max(valid_n, 1), 4),
-            "completeness_below_ceiling": round(right_below_n / max(below_n, 1), 4),
-            "shown": round(covered_n / max(valid_n, 1), 4), "mask_iou": rec.get("mask_iou"),
-            "vehicle_weight_share": rec.get("vehicle_weight_share"),
-            "vehicle_residue": rec.get("vehicle_residue"),
-            "vehicle_residue_colour": round(residue / occluded, 4) if occluded else None, "occluded_floor_px": occluded,
-            "lpips": None, "vertices": vertices, "faces": faces,
-            "views": len(poses), "mode": mode, "seams": seams, "seconds": round(time.perf_counter() - t0, 2),
+    return {**_occupancy_figures(store, ds, scene), **sc.figures(), "mask_iou": rec.get("mask_iou"),
+            "vehicle_weight_share": rec.get("vehicle_weight_share"), "vehicle_residue": rec.get("vehicle_residue"),
+            "lpips": None, "vertices": vertices, "faces": faces, "views": len(poses), "mode": mode, "seams": seams,
+            "seconds": round(time.perf_counter() - t0, 2),
             "peak_rss_mb": round(psutil.Process().memory_info().rss / 2**20, 1)}

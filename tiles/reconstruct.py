@@ -136,6 +136,104 @@ def check_dataset_store(dataset: str | Path, ds: IcparkDataset, store: TileStore
                          frame_hint)
 
 
+@dataclass
+class _Tally:
+    """What a run adds up frame by frame (seconds, pixels, weights, GT mask scores, peak RSS by quarter)."""
+
+    n: int
+    fuse_s: float = 0.0
+    decode_s: float = 0.0
+    wait_s: float = 0.0
+    occ_s: float = 0.0
+    pixels: int = 0
+    weight: float = 0.0
+    vehicle_weight: float = 0.0
+
+    def __post_init__(self) -> None:
+        self.stats = MaskStats()
+        self.vehicle_floor: dict = {}
+        self.skipped: list[str] = []
+        self.quarters = [0.0] * 4
+
+    def add(self, k: int, name: str, out: dict, gt: np.ndarray | None, b: int) -> None:
+        self.pixels += out["pixels"]
+        self.weight += out["weight"]
+        if out["weight"] <= 0:  # no usable pixel (no depth, a camera looking past the floor): skipped, counted
+            self.skipped.append(name)
+        if gt is not None:
+            self.stats.add(out["mask"], gt, out["bin"] * b)
+            self.vehicle_weight += out["vehicle_weight"]
+            for key, got in out["vehicle_floor"].items():  # summed per texel at the end
+                self.vehicle_floor.setdefault(key, []).append(got)
+        q = min(3, 4 * k // max(self.n, 1))
+        self.quarters[q] = max(self.quarters[q], psutil.Process().memory_info().rss / 2**20)
+
+    def check_skipped(self, dataset: str | Path) -> None:
+        """Every frame skipped is an error; some skipped, a warning naming the first."""
+        n, skipped = self.n, self.skipped
+        if skipped and len(skipped) == n:
+            raise InputError(dataset, f"none of its {n} frames has a usable pixel (valid depth on the map's surfaces)",
+                             "check the depth images and depth scale, the intrinsics and the poses against the map")
+        if skipped:
+            warnings.warn(f"{dataset}: {len(skipped)} of {n} frames gave no usable pixel and were skipped "
+                          f"({', '.join(skipped[:5])}{', ...' if len(skipped) > 5 else ''})", stacklevel=3)
+
+    def figures(self) -> dict:
+        n, m, has_gt = self.n, self.stats.scores(), self.stats.tp + self.stats.fn
+        return {
+            "frames_skipped": len(self.skipped),
+            "mask_iou": round(m["iou"], 4) if has_gt else None,
+            "mask_precision": round(m["precision"], 4),
+            "mask_recall": round(m["recall"], 4),
+            # the share of the fused colour weight that came from vehicle pixels (by the GT masks)
+            "vehicle_weight_share": round(self.vehicle_weight / max(self.weight, 1e-12), 5) if has_gt else None,
+            "fuse_fps": round(n / max(self.fuse_s, 1e-9), 2),
+            "decode_ms": round(1000 * self.decode_s / max(n, 1), 2),
+            # time the fusion waited for the decoding thread (decoding runs beside fusion)
+            "decode_wait_ms": round(1000 * self.wait_s / max(n, 1), 2),
+            "occupancy_ms": round(1000 * self.occ_s / max(n, 1), 2),
+            "pixels_per_frame": int(self.pixels / max(n, 1)),
+            # the kernel's high-water mark; the quarters are sampled after each frame
+            "peak_rss_mb": round(peak_rss_mb(), 1),
+            "peak_rss_mb_by_quarter": [round(q, 1) for q in self.quarters],
+        }
+
+
+def _fuse_all(ds, dataset: str | Path, store: TileStore, robot: str, frames: range, blind: bool, cache_mb: float,
+              device: str, params: Params, occupancy: OccupancyTracker, progress: bool) -> _Tally:
+    """Every frame decoded (beside fusion), masked, fused and seen by occupancy; the tallies of the run."""
+    tally = _Tally(len(frames))
+    gt_dir = Path(dataset) / "gt" / "mask"
+    # evicted tiles are written beside fusion, not in its way; a store that stays unwritable 10 s ends the run
+    committer = Committer(store, max_pending=4, give_up_s=10.0)
+    with TileCache(store, cache_mb, device, committer=committer) as cache:
+        fuser = FrameFuser(store, cache, params.dynamic, params.weights, blind=blind, fusion=params.fusion)
+        bar = tqdm(total=len(frames), desc="fuse", unit="frame", disable=not progress)
+        t_wait = time.perf_counter()
+        # frames are binned to the fusion's width by the reader, before its photometric correction (a quarter of the
+        # work at 1280 x 720)
+        b = bin_factor(ds.K.width, params.fusion.max_width_px)
+        for k, (i, fr, gt, dec) in enumerate(_decoded(ds, gt_dir, frames, b)):
+            tally.wait_s += time.perf_counter() - t_wait
+            tally.decode_s += dec
+            t = time.perf_counter()
+            out = fuser.fuse(robot, i, fr.rgb, fr.depth, fr.K or ds.K, fr.T_wc,
+                             gt_mask=bin_mask(gt, b) if gt is not None and b > 1 else gt)
+            tally.fuse_s += time.perf_counter() - t
+            t = time.perf_counter()
+            occupancy.observe(out["K"], fr.T_wc, out["depth"], out["model_depth"], out["mask"], i * FRAME_NS,
+                              f"{robot}#{i}")
+            tally.occ_s += time.perf_counter() - t
+            tally.add(k, ds.names[i], out, gt, b)
+            bar.update()
+            if progress:
+                bar.set_postfix(fps=f"{(k + 1) / max(tally.fuse_s, 1e-9):.1f}", tiles=out["tiles"], refresh=False)
+            t_wait = time.perf_counter()
+        bar.close()
+    committer.close()
+    return tally
+
+
 def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind: bool = False, cache_mb: float = 512,
                 device: str = "cpu", progress: bool = False, robot: str | None = None, frames: range | None = None,
                 params: Params = Params(), bag=None) -> dict:
@@ -146,91 +244,19 @@ def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind:
                       photometric=params.dataset.photometric, bag=bag)
     check_dataset_store(dataset, ds, store)
     robot = robot or ds.sequence_id  # the frames' identity in the store's logs
-    stats = MaskStats()
-    gt_dir = Path(dataset) / "gt" / "mask"
     t0 = time.perf_counter()
-    fuse_s, decode_s, wait_s, pixels, weight, vehicle_weight, vehicle_floor = 0.0, 0.0, 0.0, 0, 0.0, 0.0, {}
-    skipped: list[str] = []
-    occ_s = 0.0
     frames = frames or range(len(ds))
-    n = len(frames)
-    quarters = [0.0] * 4
     occupancy = OccupancyTracker(store.spaces(), params.occupancy, history=True)
     occupancy.load(*store.read_occupancy())
-    # evicted tiles are written beside fusion, not in its way; a store that stays unwritable 10 s ends the run
-    committer = Committer(store, max_pending=4, give_up_s=10.0)
-    with TileCache(store, cache_mb, device, committer=committer) as cache:
-        fuser = FrameFuser(store, cache, params.dynamic, params.weights, blind=blind, fusion=params.fusion)
-        bar = tqdm(total=n, desc="fuse", unit="frame", disable=not progress)
-        t_wait = time.perf_counter()
-        # frames are binned to the fusion's width by the reader, before its photometric correction (a quarter of the
-        # work at 1280 x 720)
-        b = bin_factor(ds.K.width, params.fusion.max_width_px)
-        for k, (i, fr, gt, dec) in enumerate(_decoded(ds, gt_dir, frames, b)):
-            wait_s += time.perf_counter() - t_wait
-            decode_s += dec
-            t = time.perf_counter()
-            out = fuser.fuse(robot, i, fr.rgb, fr.depth, fr.K or ds.K, fr.T_wc,
-                             gt_mask=bin_mask(gt, b) if gt is not None and b > 1 else gt)
-            fuse_s += time.perf_counter() - t
-            t = time.perf_counter()
-            occupancy.observe(
-                out["K"], fr.T_wc, out["depth"], out["model_depth"], out["mask"], i * FRAME_NS, f"{robot}#{i}"
-            )
-            occ_s += time.perf_counter() - t
-            pixels += out["pixels"]
-            weight += out["weight"]
-            if out["weight"] <= 0:  # no usable pixel (no depth, a camera looking past the floor): skipped, counted
-                skipped.append(ds.names[i])
-            if gt is not None:
-                stats.add(out["mask"], gt, out["bin"] * b)
-                vehicle_weight += out["vehicle_weight"]
-                for key, got in out["vehicle_floor"].items():  # summed per texel at the end
-                    vehicle_floor.setdefault(key, []).append(got)
-            bar.update()
-            if progress:
-                bar.set_postfix(fps=f"{(k + 1) / max(fuse_s, 1e-9):.1f}", tiles=out["tiles"], refresh=False)
-            q = min(3, 4 * k // max(n, 1))
-            quarters[q] = max(quarters[q], psutil.Process().memory_info().rss / 2**20)
-            t_wait = time.perf_counter()
-        bar.close()
-    committer.close()
-    if skipped and len(skipped) == n:
-        raise InputError(dataset, f"none of its {n} frames has a usable pixel (valid depth on the map's surfaces)",
-                         "check the depth images and depth scale, the intrinsics and the poses against the map")
-    if skipped:
-        warnings.warn(f"{dataset}: {len(skipped)} of {n} frames gave no usable pixel and were skipped "
-                      f"({', '.join(skipped[:5])}{', ...' if len(skipped) > 5 else ''})", stacklevel=2)
+    tally = _fuse_all(ds, dataset, store, robot, frames, blind, cache_mb, device, params, occupancy, progress)
+    tally.check_skipped(dataset)
     store.write_occupancy(occupancy.snapshot(), occupancy.changes, occupancy.history)
     scene = Path(dataset) / "gt" / "scene.json"
-    residue = _texel_residue(store, vehicle_floor, json.loads(scene.read_text())) if scene.exists() else None
-    m = stats.scores()
-    result = {
-        "frames": n,
-        "robot": robot,
-        "frames_skipped": len(skipped),
-        "config": config,
-        "blind": blind,
-        "mask_iou": round(m["iou"], 4) if stats.tp + stats.fn else None,
-        "mask_precision": round(m["precision"], 4),
-        "mask_recall": round(m["recall"], 4),
-        # the share of the fused colour weight that came from vehicle pixels (by the GT masks)
-        "vehicle_weight_share": round(vehicle_weight / max(weight, 1e-12), 5) if stats.tp + stats.fn else None,
-        "vehicle_residue": residue,
-        "fuse_fps": round(n / max(fuse_s, 1e-9), 2),
-        "decode_ms": round(1000 * decode_s / max(n, 1), 2),
-        # time the fusion waited for the decoding thread (decoding runs beside fusion)
-        "decode_wait_ms": round(1000 * wait_s / max(n, 1), 2),
-        "occupancy_ms": round(1000 * occ_s / max(n, 1), 2),
-        "occupancy": occupancy.counts_by_state(),
-        "pixels_per_frame": int(pixels / max(n, 1)),
-        "seconds": round(time.perf_counter() - t0, 2),
-        # the kernel's high-water mark; the quarters are sampled after each frame
-        "peak_rss_mb": round(peak_rss_mb(), 1),
-        "peak_rss_mb_by_quarter": [round(q, 1) for q in quarters],
-        "store_bytes": store.bytes_on_disk(),
-        "params": {k: to_dict(params)[k] for k in ("dataset", "dynamic", "weights", "fusion", "occupancy")},
-    }
+    residue = _texel_residue(store, tally.vehicle_floor, json.loads(scene.read_text())) if scene.exists() else None
+    result = {"frames": len(frames), "robot": robot, "config": config, "blind": blind, "vehicle_residue": residue,
+              "occupancy": occupancy.counts_by_state(), **tally.figures(),
+              "seconds": round(time.perf_counter() - t0, 2), "store_bytes": store.bytes_on_disk(),
+              "params": {k: to_dict(params)[k] for k in ("dataset", "dynamic", "weights", "fusion", "occupancy")}}
     if hasattr(ds, "report"):  # a recording: its topics and the frames it left out, counted by reason
         result["recording"] = ds.report()
     store.root.attrs["reconstruct"] = result

@@ -68,6 +68,60 @@ def _sha256(path: str) -> str | None:
         return None
 
 
+def _write_rasters(geo: zarr.Group, twin: StaticTwin, grid: TileGrid, tiles: list[TileId]) -> None:
+    """The TSDF and the floor (and ceiling) sample masks, one chunk per tile; tiles not in ``tiles`` write nothing."""
+    p = twin.params
+    T = int(round(grid.size_m / p.voxel_m))
+    N = int(round(grid.size_m / p.floor_texel_m))
+    tsdf = geo.create_array("tsdf", shape=(grid.nj * T, grid.ni * T), chunks=(T, T), dtype="float32",
+                            fill_value=float(p.tau_m))
+    # the raster's corner is a voxel multiple at or below the origin: its pixel (r, c) is world voxel (r - r0, c - c0)
+    r0, c0 = int(round(-twin.raster.y0 / p.voxel_m)), int(round(-twin.raster.x0 / p.voxel_m))
+    mask = geo.create_array("floor_mask", shape=(grid.nj * N, grid.ni * N), chunks=(N, N), dtype="bool",
+                            fill_value=False)
+    Nc = int(round(grid.size_m / p.ceiling_texel_m)) if p.ceiling else 0
+    ceiling = (geo.create_array("ceiling_mask", shape=(grid.nj * Nc, grid.ni * Nc), chunks=(Nc, Nc), dtype="bool",
+                                fill_value=False) if Nc else None)
+    for i, j in tiles:
+        block = twin.tsdf[r0 + j * T: r0 + (j + 1) * T, c0 + i * T: c0 + (i + 1) * T]
+        full = np.full((T, T), p.tau_m, np.float32)
+        full[: block.shape[0], : block.shape[1]] = block
+        tsdf[j * T:(j + 1) * T, i * T:(i + 1) * T] = full
+        mask[j * N:(j + 1) * N, i * N:(i + 1) * N] = twin.samples[(i, j)].floor_mask
+        if ceiling is not None:
+            ceiling[j * Nc:(j + 1) * Nc, i * Nc:(i + 1) * Nc] = twin.samples[(i, j)].ceiling_mask
+
+
+def _write_meshes(geo: zarr.Group, meshes: list[TileMesh], tiles: list[TileId]) -> None:
+    """The tile meshes concatenated, with ``tile_index`` (K, 8): i, j and each tile's vertex, face and wall rows."""
+    nv = np.cumsum([0] + [len(m.vertices) for m in meshes])
+    nf = np.cumsum([0] + [len(m.faces) for m in meshes])
+    nw = np.cumsum([0] + [len(m.walls) for m in meshes])
+    index = np.array([[t[0], t[1], nv[k], nv[k + 1], nf[k], nf[k + 1], nw[k], nw[k + 1]]
+                      for k, t in enumerate(tiles)], np.int64).reshape(-1, 8)
+
+    def put(name: str, data: np.ndarray) -> None:
+        geo.create_array(name, data=data, chunks=(_ROWS,) + data.shape[1:] if data.ndim else None)
+
+    put("vertices", np.concatenate([m.vertices for m in meshes]).astype(np.float64))
+    put("faces", np.concatenate([m.faces for m in meshes]).astype(np.int32))
+    put("surface", np.concatenate([m.surface for m in meshes]).astype(np.uint8))
+    put("walls", np.concatenate([m.walls.reshape(-1, 4) for m in meshes]).astype(np.float64))
+    put("tile_index", index)
+
+
+def _plan_attrs(plan) -> dict:
+    """The plan's parking spaces (stable ids, names, polygons in world metres), lanes and markings, as attrs."""
+    return {
+        "spaces": [{"id": s.id, "name": s.name, "polygon": np.round(np.asarray(s.polygon.exterior.coords), 4).tolist(),
+                    "tags": s.tags} for s in plan.spaces],
+        "lanes": [np.round(np.asarray(lane.coords), 4).tolist() for lane in plan.lanes],
+        "markings": [{"kind": m.kind, "name": m.name,
+                      "geometry": shapely.geometry.mapping(shapely.set_precision(m.geometry, 1e-3))}
+                     for m in plan.markings],
+    }
+
+
 class TileStore:
     """A twin's store. Open with :meth:`open`, create with :meth:`create`."""
 
@@ -90,70 +144,11 @@ class TileStore:
         path = str(path)
         root = zarr.open_group(path, mode="w" if overwrite else "w-")
         geo = root.create_group("geometry")
-        p = twin.params
-        T = int(round(grid.size_m / p.voxel_m))
-        N = int(round(grid.size_m / p.floor_texel_m))
         tiles = sorted(twin.meshes)
-
-        tsdf = geo.create_array("tsdf", shape=(grid.nj * T, grid.ni * T), chunks=(T, T), dtype="float32",
-                                fill_value=float(p.tau_m))
-        # the raster's corner is a voxel multiple at or below the origin: its pixel (r, c) is world voxel (r - r0, c -
-        # c0)
-        r0, c0 = int(round(-twin.raster.y0 / p.voxel_m)), int(round(-twin.raster.x0 / p.voxel_m))
-        mask = geo.create_array("floor_mask", shape=(grid.nj * N, grid.ni * N), chunks=(N, N), dtype="bool",
-                                fill_value=False)
-        Nc = int(round(grid.size_m / p.ceiling_texel_m)) if p.ceiling else 0
-        ceiling = (geo.create_array("ceiling_mask", shape=(grid.nj * Nc, grid.ni * Nc), chunks=(Nc, Nc), dtype="bool",
-                                    fill_value=False) if Nc else None)
-        for i, j in tiles:
-            block = twin.tsdf[r0 + j * T: r0 + (j + 1) * T, c0 + i * T: c0 + (i + 1) * T]
-            full = np.full((T, T), p.tau_m, np.float32)
-            full[: block.shape[0], : block.shape[1]] = block
-            tsdf[j * T:(j + 1) * T, i * T:(i + 1) * T] = full
-            mask[j * N:(j + 1) * N, i * N:(i + 1) * N] = twin.samples[(i, j)].floor_mask
-            if ceiling is not None:
-                ceiling[j * Nc:(j + 1) * Nc, i * Nc:(i + 1) * Nc] = twin.samples[(i, j)].ceiling_mask
-
-        meshes = [twin.meshes[t] for t in tiles]
-        nv = np.cumsum([0] + [len(m.vertices) for m in meshes])
-        nf = np.cumsum([0] + [len(m.faces) for m in meshes])
-        nw = np.cumsum([0] + [len(m.walls) for m in meshes])
-        index = np.array(
-            [[t[0], t[1], nv[k], nv[k + 1], nf[k], nf[k + 1], nw[k], nw[k + 1]] for k, t in enumerate(tiles)], np.int64
-        ).reshape(-1, 8)
-
-        def put(name: str, data: np.ndarray) -> None:
-            geo.create_array(name, data=data, chunks=(_ROWS,) + data.shape[1:] if data.ndim else None)
-
-        put("vertices", np.concatenate([m.vertices for m in meshes]).astype(np.float64))
-        put("faces", np.concatenate([m.faces for m in meshes]).astype(np.int32))
-        put("surface", np.concatenate([m.surface for m in meshes]).astype(np.uint8))
-        put("walls", np.concatenate([m.walls.reshape(-1, 4) for m in meshes]).astype(np.float64))
-        put("tile_index", index)
-
+        _write_rasters(geo, twin, grid, tiles)
+        _write_meshes(geo, [twin.meshes[t] for t in tiles], tiles)
         plan = twin.plan
-        root.create_group("plan").attrs.update(
-            {
-                "spaces": [
-                    {
-                        "id": s.id,
-                        "name": s.name,
-                        "polygon": np.round(np.asarray(s.polygon.exterior.coords), 4).tolist(),
-                        "tags": s.tags,
-                    }
-                    for s in plan.spaces
-                ],
-                "lanes": [np.round(np.asarray(lane.coords), 4).tolist() for lane in plan.lanes],
-                "markings": [
-                    {
-                        "kind": m.kind,
-                        "name": m.name,
-                        "geometry": shapely.geometry.mapping(shapely.set_precision(m.geometry, 1e-3)),
-                    }
-                    for m in plan.markings
-                ],
-            }
-        )
+        root.create_group("plan").attrs.update(_plan_attrs(plan))
         root.attrs.update({
             "schema": SCHEMA,
             "map": {**plan.summary(), "sha256": _sha256(plan.source), "origin_lonlat": plan.origin_lonlat},

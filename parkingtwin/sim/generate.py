@@ -160,34 +160,24 @@ class _Local:
         pass
 
 
-def generate(preset: str | SimPreset, out: str | Path, seed: int = 0, osm: str | Path | None = None,
-             map_params: MapParams = MapParams(), width: int | None = None, height: int | None = None,
-             frames: int | None = None, pose_noise: bool | None = None, progress: bool = False,
-             workers: int = 0) -> dict:
-    """Render a sequence and its ground truth into ``out``; returns the summary (also in ``out/summary.json``).
-
-    ``workers``: processes rendering frames (0: one per core for a long sequence, else this process alone).
-    """
-    t0 = time.perf_counter()
-    p = PRESETS[preset] if isinstance(preset, str) else preset
-    p = dataclasses.replace(p, width=width or p.width, height=height or p.height, frames=frames or p.frames,
-                            pose_noise=p.pose_noise if pose_noise is None else pose_noise)
-    out = Path(out)
+def _prepare(p: SimPreset, out: Path, osm: str | Path | None) -> tuple[Path, str | Path | None]:
+    """A clean ``out`` with the sequence's map in it (the ICPARK map, a copy of ``osm``, or a generated lot)."""
     if out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True)
     if osm is None and p.use_icpark and ICPARK_MAP.exists():
         osm = ICPARK_MAP
     if osm is None:
-        map_path = write_lot_osm(p.lot, out / "map.osm")
-    else:
-        map_path = out / ("map" + Path(osm).suffix)
-        shutil.copyfile(osm, map_path)
-    w = _world(p, map_path, seed, map_params, threads=0)
+        return write_lot_osm(p.lot, out / "map.osm"), None
+    map_path = out / ("map" + Path(osm).suffix)
+    shutil.copyfile(osm, map_path)
+    return map_path, osm
+
+
+def _render_all(w, p: SimPreset, map_path: Path, seed: int, map_params: MapParams, out: Path, workers: int,
+                progress: bool) -> tuple[dict[int, dict], list]:
+    """Every frame and held-out view rendered (in ``workers`` processes); per-frame stats and contact-sheet samples."""
     n = len(w.poses)
-    if workers <= 0:
-        workers = (os.cpu_count() or 1) if n * p.width * p.height >= _POOL_MIN_PIXELS else 1
-    DatasetWriter.create(out, w.K, w.written[0])
     sample_at = tuple(sorted(set(np.linspace(0, n - 1, 6).astype(int).tolist())))
     init = (p, map_path, seed, map_params, out, 1 if workers > 1 else 0)
     pool = (ProcessPoolExecutor(workers, get_context("spawn"), initializer=_init, initargs=init) if workers > 1
@@ -205,12 +195,48 @@ def generate(preset: str | SimPreset, out: str | Path, seed: int = 0, osm: str |
                 for s in r if isinstance(r, list) else ():
                     stats[s["frame"]] = s
                 bar.update(len(r) if isinstance(r, list) else r)
-        shares = np.array([stats[k]["share"] for k in range(n)])
-        best = int(np.argmax(shares))
+        best = int(np.argmax([stats[k]["share"] for k in range(n)]))
         samples = [(k, stats[k]["images"]) for k in sample_at]
         if best not in sample_at:  # the frame most covered by vehicles, rendered again for the contact sheet
             samples.append((best, pool.submit(_frames, [best], seed, (best,)).result()[0]["images"]))
             samples.sort(key=lambda s: s[0])
+    return stats, samples
+
+
+def _scene_json(w, p: SimPreset, seed: int, map_path: Path, evs: list[float], shares: np.ndarray) -> dict:
+    """The ground truth of the scene (``gt/scene.json``)."""
+    plan = w.plan
+    return {"seed": seed, "preset": dataclasses.asdict(p), "map": map_path.name, "profile": plan.profile,
+            "level": plan.level, "intrinsics": dataclasses.asdict(w.K), "vehicles": [v.to_json() for v in w.vehicles],
+            "lamps": [[round(lamp.x, 3), round(lamp.y, 3), lamp.on] for lamp in w.lamps],
+            "entrance_xy": np.round(w.poses[0][:2, 3], 3).tolist(), "light": dataclasses.asdict(w.light),
+            "sensor": dataclasses.asdict(w.renderer.sensor),
+            "eval": [{"index": j, "near_frame": k} for j, (k, _) in enumerate(w.eval_poses)],
+            "exposure_ev": [round(v, 4) for v in evs], "vehicle_share": [round(v, 4) for v in shares.tolist()],
+            "pose_noise": p.pose_noise}
+
+
+def generate(preset: str | SimPreset, out: str | Path, seed: int = 0, osm: str | Path | None = None,
+             map_params: MapParams = MapParams(), width: int | None = None, height: int | None = None,
+             frames: int | None = None, pose_noise: bool | None = None, progress: bool = False,
+             workers: int = 0) -> dict:
+    """Render a sequence and its ground truth into ``out``; returns the summary (also in ``out/summary.json``).
+
+    ``workers``: processes rendering frames (0: one per core for a long sequence, else this process alone).
+    """
+    t0 = time.perf_counter()
+    p = PRESETS[preset] if isinstance(preset, str) else preset
+    p = dataclasses.replace(p, width=width or p.width, height=height or p.height, frames=frames or p.frames,
+                            pose_noise=p.pose_noise if pose_noise is None else pose_noise)
+    out = Path(out)
+    map_path, osm = _prepare(p, out, osm)
+    w = _world(p, map_path, seed, map_params, threads=0)
+    n = len(w.poses)
+    if workers <= 0:
+        workers = (os.cpu_count() or 1) if n * p.width * p.height >= _POOL_MIN_PIXELS else 1
+    DatasetWriter.create(out, w.K, w.written[0])
+    stats, samples = _render_all(w, p, map_path, seed, map_params, out, workers, progress)
+    shares = np.array([stats[k]["share"] for k in range(n)])
     evs = [stats[k]["ev"] for k in range(n)]
     sheet = contact_sheet(samples, out / "contact_sheet.png")
     errs = [stats[k]["err"] for k in range(n) if len(stats[k]["err"])]
@@ -228,29 +254,10 @@ def generate(preset: str | SimPreset, out: str | Path, seed: int = 0, osm: str |
     # the camera's photometric calibration, as a driver reports exposure and a calibration gives the vignette
     write_photometric(out, {f"{k:04d}": ev - w.light.reference_ev for k, ev in enumerate(evs)},
                       w.renderer.vignette(p.height, p.width))
-    plan = w.plan
     # which map and level the sequence was recorded on: reconstruct builds the store from it and refuses another
-    (out / "map.json").write_text(json.dumps({"map": map_path.name, "level": plan.level, "profile": plan.profile,
+    (out / "map.json").write_text(json.dumps({"map": map_path.name, "level": w.plan.level, "profile": w.plan.profile,
                                               "sha256": hashlib.sha256(map_path.read_bytes()).hexdigest()}, indent=1))
-    DatasetWriter(out, w.written[0]).scene_json(
-        {
-            "seed": seed,
-            "preset": dataclasses.asdict(p),
-            "map": map_path.name,
-            "profile": plan.profile,
-            "level": plan.level,
-            "intrinsics": dataclasses.asdict(w.K),
-            "vehicles": [v.to_json() for v in w.vehicles],
-            "lamps": [[round(lamp.x, 3), round(lamp.y, 3), lamp.on] for lamp in w.lamps],
-            "entrance_xy": np.round(w.poses[0][:2, 3], 3).tolist(),
-            "light": dataclasses.asdict(w.light),
-            "sensor": dataclasses.asdict(w.renderer.sensor),
-            "eval": [{"index": j, "near_frame": k} for j, (k, _) in enumerate(w.eval_poses)],
-            "exposure_ev": [round(v, 4) for v in evs],
-            "vehicle_share": [round(v, 4) for v in shares.tolist()],
-            "pose_noise": p.pose_noise,
-        }
-    )
+    DatasetWriter(out, w.written[0]).scene_json(_scene_json(w, p, seed, map_path, evs, shares))
     # the summary is written without timings so that a dataset is the same byte for byte for the same seed
     stored = {k: v for k, v in summary.items() if k not in ("seconds", "frames_per_s", "workers")}
     stored["contact_sheet"] = sheet.name

@@ -71,6 +71,39 @@ def _long_side(poly: shapely.Polygon) -> float:
     return float(max(np.linalg.norm(c[1] - c[0]), np.linalg.norm(c[2] - c[1]))) if len(c) >= 3 else 0.0
 
 
+def _column_segments(segs: np.ndarray, solids: list) -> np.ndarray:
+    """(S,) bool: the wall segments (S, 2, 2) that belong to a column: the structure behind them is small in both
+    directions (a thin inner wall of ICPARK is small in area, not in length)."""
+    small = np.zeros(len(segs), bool)
+    if not solids:
+        return small
+    behind = segs.mean(1) + 0.02 * np.column_stack([segs[:, 1, 1] - segs[:, 0, 1], segs[:, 0, 0] - segs[:, 1, 0]]) / \
+        np.linalg.norm(segs[:, 1] - segs[:, 0], axis=1, keepdims=True)
+    hit = shapely.STRtree(solids).query(shapely.points(behind), predicate="within")
+    compact = np.array([_long_side(solids[k]) < 2.0 and solids[k].area < 4.0 for k in range(len(solids))])
+    small[hit[0]] = compact[hit[1]]
+    return small
+
+
+def _curbs(a: np.ndarray, b: np.ndarray, small: np.ndarray, rng: np.random.Generator) -> list[tuple]:
+    """Curbs and low pipes along a quarter of the long walls (segments a -> b, (S, 2)): (vertices, faces, kind)."""
+    long_walls = np.flatnonzero(~small & (np.linalg.norm(b - a, axis=1) > 6.0))
+    picked = (rng.choice(long_walls, size=min(len(long_walls), max(1, len(long_walls) // 4)), replace=False)
+              if len(long_walls) else [])
+    out = []
+    for k in picked:
+        d = (b[k] - a[k]) / np.linalg.norm(b[k] - a[k])
+        normal = np.array([-d[1], d[0]])
+        c = (a[k] + b[k]) / 2 + normal * 0.12
+        L = np.linalg.norm(b[k] - a[k]) / 2 - 0.3
+        yaw = float(np.arctan2(d[1], d[0]))
+        if rng.random() < 0.6:  # a curb
+            out.append((*_box(c, np.array([L, 0.1]), yaw, 0.0, 0.15), Kind.CURB))
+        else:  # a pipe along the wall, below 0.5 m
+            out.append((*_box(c, np.array([L, 0.07]), yaw, 0.28, 0.42), Kind.PIPE))
+    return out
+
+
 def build_static_scene(plan: FloorPlan, height: float, rng: np.random.Generator, map_error_m: float = 0.0,
                        curbs: bool = False) -> StaticScene:
     """The structure as the sim renders it: the plan's, each structure shifted by up to ``map_error_m``."""
@@ -93,27 +126,12 @@ def build_static_scene(plan: FloorPlan, height: float, rng: np.random.Generator,
     add(v, f, Kind.FLOOR)
     segs = boundary_segments(free)
     segs = segs[np.linalg.norm(segs[:, 1] - segs[:, 0], axis=1) > 1e-6]
-    # a wall segment belongs to a column when the structure behind it is small in both directions (a thin inner wall
-    # of ICPARK is small in area, not in length)
-    behind = segs.mean(1) + 0.02 * np.column_stack([segs[:, 1, 1] - segs[:, 0, 1], segs[:, 0, 0] - segs[:, 1, 0]]) / \
-        np.linalg.norm(segs[:, 1] - segs[:, 0], axis=1, keepdims=True)
-    tree = shapely.STRtree(solids) if solids else None
-    small = np.zeros(len(segs), bool)
-    if tree is not None:
-        hit = tree.query(shapely.points(behind), predicate="within")
-        compact = np.array([_long_side(solids[k]) < 2.0 and solids[k].area < 4.0 for k in range(len(solids))])
-        small[hit[0]] = compact[hit[1]]
+    small = _column_segments(segs, solids)
     n = len(segs)
     a, b = segs[:, 0], segs[:, 1]
-    wv = np.stack(
-        [
-            np.column_stack([a, np.zeros(n)]),
-            np.column_stack([b, np.zeros(n)]),
-            np.column_stack([b, np.full(n, height)]),
-            np.column_stack([a, np.full(n, height)]),
-        ],
-        1,
-    ).reshape(-1, 3)
+    lo, hi = np.zeros(n), np.full(n, height)
+    wv = np.stack([np.column_stack([a, lo]), np.column_stack([b, lo]), np.column_stack([b, hi]),
+                   np.column_stack([a, hi])], 1).reshape(-1, 3)
     base = (np.arange(n) * 4)[:, None]
     wf = np.concatenate([base + [0, 3, 2], base + [0, 2, 1]])
     add(wv, wf, Kind.WALL, np.concatenate([np.arange(n), np.arange(n)]), np.concatenate([np.arange(n), np.arange(n)]))
@@ -121,23 +139,8 @@ def build_static_scene(plan: FloorPlan, height: float, rng: np.random.Generator,
     cv, cf = triangulate(plan.floor.buffer(plan.outer_wall_m), height, False)
     add(cv, cf, Kind.CEILING)
     if curbs:
-        long_walls = np.flatnonzero(~small & (np.linalg.norm(b - a, axis=1) > 6.0))
-        for k in (
-            rng.choice(long_walls, size=min(len(long_walls), max(1, len(long_walls) // 4)), replace=False)
-            if len(long_walls)
-            else []
-        ):
-            d = (b[k] - a[k]) / np.linalg.norm(b[k] - a[k])
-            normal = np.array([-d[1], d[0]])
-            c = (a[k] + b[k]) / 2 + normal * 0.12
-            L = np.linalg.norm(b[k] - a[k]) / 2 - 0.3
-            yaw = float(np.arctan2(d[1], d[0]))
-            if rng.random() < 0.6:  # a curb
-                v, f = _box(c, np.array([L, 0.1]), yaw, 0.0, 0.15)
-                add(v, f, Kind.CURB, p=np.arange(len(f)) // 2)
-            else:  # a pipe along the wall, below 0.5 m
-                v, f = _box(c + normal * 0.0, np.array([L, 0.07]), yaw, 0.28, 0.42)
-                add(v, f, Kind.PIPE, p=np.arange(len(f)) // 2)
+        for v, f, k in _curbs(a, b, small, rng):
+            add(v, f, k, p=np.arange(len(f)) // 2)
     return StaticScene(np.concatenate(verts), np.concatenate(faces).astype(np.int32), np.concatenate(kind),
                        np.concatenate(seg), segs, height, free, np.concatenate(patch).astype(np.int32))
 
@@ -252,17 +255,72 @@ def _car(rng: np.random.Generator, vid: int, kind: str, frames: int) -> Vehicle:
     )
 
 
-def place_vehicles(
-    plan: FloorPlan,
-    path: np.ndarray,
-    yaw: np.ndarray,
-    frames: int,
-    occupancy: float,
-    rng: np.random.Generator,
-    moving_share: float = 0.15,
-    lead_car: bool = True,
-    near_m: float = 30.0,
-) -> list[Vehicle]:
+def _manoeuvre(v: Vehicle, kind: str, centre: np.ndarray, out_dir: np.ndarray, nearest: int, frames: int,
+               rng: np.random.Generator) -> None:
+    """A car leaving or arriving: it pulls out (or in) 5-8 s before the camera passes, with a stop halfway, so the
+    camera meets the space emptied (or newly taken) and never drives through the car."""
+    t0 = int(np.clip(nearest - rng.integers(150, 250), 0, frames - 1))
+    steps = 90
+    s_prog = np.concatenate([np.linspace(0, 1.5, steps // 3), np.full(steps // 3, 1.5),
+                             np.linspace(1.5, 3.0, steps - 2 * (steps // 3))])
+    if kind == "arriving":
+        s_prog = s_prog[::-1]
+    for k, sp in enumerate(s_prog):
+        f = t0 + k
+        if f < frames:
+            v.track[f, :2] = centre + out_dir * sp
+    v.events.append((t0, kind))  # the manoeuvre starts: the space is neither free nor taken until it ends
+    if kind == "leaving":
+        v.track[t0 + steps:] = np.nan
+        v.events.append((int(min(t0 + steps, frames - 1)), "left"))
+    else:
+        v.track[:t0] = np.nan
+        v.events.append((int(min(t0 + steps, frames - 1)), "arrived"))
+
+
+def _space_car(space, route, path: np.ndarray, frames: int, rng: np.random.Generator, moving_share: float,
+               vid: int) -> Vehicle | None:
+    """A car in ``space`` (parked, leaving or arriving), or None where the space is too short for one."""
+    rect = shapely.minimum_rotated_rectangle(space.polygon)
+    c = np.asarray(rect.exterior.coords)[:4]
+    e1, e2 = c[1] - c[0], c[2] - c[1]
+    long_axis = e1 if np.linalg.norm(e1) > np.linalg.norm(e2) else e2
+    if np.linalg.norm(long_axis) < 4.2:
+        return None
+    yaw_s = float(np.arctan2(long_axis[1], long_axis[0])) + (np.pi if rng.random() < 0.5 else 0.0)
+    centre = np.asarray(rect.centroid.coords[0])
+    u = rng.random()
+    kind = "parked" if u > moving_share else ("leaving" if u < moving_share / 2 else "arriving")
+    v = _car(rng, vid, kind, frames)
+    v.length = min(v.length, float(np.linalg.norm(long_axis)) - 0.3)
+    v.space = space.id
+    fwd = np.array([np.cos(yaw_s), np.sin(yaw_s)])
+    # the space's opening is the short side nearest the route
+    nearer = route.distance(shapely.Point(centre + fwd * 3)) < route.distance(shapely.Point(centre - fwd * 3))
+    v.track[:] = (*centre, yaw_s)
+    if kind != "parked":
+        nearest = int(np.argmin(np.linalg.norm(path - centre, axis=1)))
+        _manoeuvre(v, kind, centre, fwd if nearer else -fwd, nearest, frames, rng)
+    return v
+
+
+def _lead_car(path: np.ndarray, yaw: np.ndarray, frames: int, rng: np.random.Generator, vid: int) -> Vehicle:
+    """An SUV driving ahead of the camera in stop-and-go for 6 s, a quarter into the route."""
+    v = _car(rng, vid, "driving", frames)
+    v.height, v.width, v.length = 1.95, 1.95, 4.8
+    seg = np.arange(frames // 4, min(frames, frames // 4 + 180))
+    arc = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+    gap = 1.5 + 3.25 * (1 + np.cos(np.linspace(0, 3 * np.pi, len(seg))))  # stop-and-go: 1.5 m .. 8 m to its tail
+    for f, g in zip(seg, gap, strict=True):
+        k = int(np.searchsorted(arc, arc[f] + g + v.length / 2))
+        if k < len(path):  # past the end of the route the car has driven on, out of sight
+            v.track[f] = (*path[k], yaw[k])
+    return v
+
+
+def place_vehicles(plan: FloorPlan, path: np.ndarray, yaw: np.ndarray, frames: int, occupancy: float,
+                   rng: np.random.Generator, moving_share: float = 0.15, lead_car: bool = True,
+                   near_m: float = 30.0) -> list[Vehicle]:
     """Parked cars in ``occupancy`` of the spaces near the path, some leaving or arriving, and a lead car that drives
     ahead of the camera in stop-and-go (so some frames are mostly vehicle).
 
@@ -274,60 +332,11 @@ def place_vehicles(
     for s in plan.spaces:
         if s.polygon.distance(route) > near_m or rng.random() > occupancy:
             continue
-        rect = shapely.minimum_rotated_rectangle(s.polygon)
-        c = np.asarray(rect.exterior.coords)[:4]
-        e1, e2 = c[1] - c[0], c[2] - c[1]
-        long_axis = e1 if np.linalg.norm(e1) > np.linalg.norm(e2) else e2
-        if np.linalg.norm(long_axis) < 4.2:
-            continue
-        yaw_s = float(np.arctan2(long_axis[1], long_axis[0])) + (np.pi if rng.random() < 0.5 else 0.0)
-        centre = np.asarray(rect.centroid.coords[0])
-        u = rng.random()
-        kind = "parked" if u > moving_share else ("leaving" if u < moving_share / 2 else "arriving")
-        v = _car(rng, len(out), kind, frames)
-        v.length = min(v.length, float(np.linalg.norm(long_axis)) - 0.3)
-        v.space = s.id
-        fwd = np.array([np.cos(yaw_s), np.sin(yaw_s)])
-        # the space's opening is the short side nearest the route
-        out_dir = (
-            fwd
-            if route.distance(shapely.Point(centre + fwd * 3)) < route.distance(shapely.Point(centre - fwd * 3))
-            else -fwd
-        )
-        nearest = int(np.argmin(np.linalg.norm(path - centre, axis=1)))
-        v.track[:] = (*centre, yaw_s)
-        if kind != "parked":
-            # pulls out (or in) 5-8 s before the camera passes, with a stop halfway, so the camera meets the space
-            # emptied (or newly taken) and never drives through the car
-            t0 = int(np.clip(nearest - rng.integers(150, 250), 0, frames - 1))
-            steps = 90
-            s_prog = np.concatenate([np.linspace(0, 1.5, steps // 3), np.full(steps // 3, 1.5),
-                                     np.linspace(1.5, 3.0, steps - 2 * (steps // 3))])
-            if kind == "arriving":
-                s_prog = s_prog[::-1]
-            for k, sp in enumerate(s_prog):
-                f = t0 + k
-                if f < frames:
-                    v.track[f, :2] = centre + out_dir * sp
-            v.events.append((t0, kind))  # the manoeuvre starts: the space is neither free nor taken until it ends
-            if kind == "leaving":
-                v.track[t0 + steps:] = np.nan
-                v.events.append((int(min(t0 + steps, frames - 1)), "left"))
-            else:
-                v.track[:t0] = np.nan
-                v.events.append((int(min(t0 + steps, frames - 1)), "arrived"))
-        out.append(v)
+        v = _space_car(s, route, path, frames, rng, moving_share, len(out))
+        if v is not None:
+            out.append(v)
     if lead_car and frames > 60:
-        v = _car(rng, len(out), "driving", frames)
-        v.height, v.width, v.length = 1.95, 1.95, 4.8  # an SUV
-        seg = np.arange(frames // 4, min(frames, frames // 4 + 180))
-        arc = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
-        gap = 1.5 + 3.25 * (1 + np.cos(np.linspace(0, 3 * np.pi, len(seg))))  # stop-and-go: 1.5 m .. 8 m to its tail
-        for f, g in zip(seg, gap, strict=False):
-            k = int(np.searchsorted(arc, arc[f] + g + v.length / 2))
-            if k < len(path):  # past the end of the route the car has driven on, out of sight
-                v.track[f] = (*path[k], yaw[k])
-        out.append(v)
+        out.append(_lead_car(path, yaw, frames, rng, len(out)))
     return out
 
 
