@@ -452,13 +452,7 @@ def _add_params(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_params)
 
 
-def cmd_demo(args: argparse.Namespace) -> int:
-    """The embedded default: the live service on loopback (sim dataset, two robots, worker, watcher, dashboard), then
-    the whole-floor GLB and its figures."""
-    import threading
-
-    from parkingtwin.service.demo import open_dashboard, run_demo
-
+def _check_demo_flags(args: argparse.Namespace) -> None:
     if not 1 <= args.robots <= 64:
         raise InputError("--robots", f"{args.robots} robots: the demo runs 1 to 64")
     if not (math.isfinite(args.rate) and 0.1 <= args.rate <= 1000):
@@ -473,6 +467,27 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if args.frames is not None and args.frames < 6:  # the sim writes held-out views for more than 5 frames
         raise InputError("--frames", f"{args.frames} frames: the demo scores the twin at held-out views, which a "
                          "sequence of at least 6 frames has")
+
+
+def _demo_lines(args: argparse.Namespace, r: dict) -> list[str]:
+    return [f"{r['frames_sent']} frames sent by {args.robots} robots, {r['frames_fused']} fused, {r['drops']} dropped, "
+            f"{r['rejects']} rejected; {r['tiles_published']} tile updates published, "
+            f"fusion {r['fuse_ms']:.0f} ms/frame, "
+            f"frame-to-tile-update latency p50 {r['latency_ms']['p50']} ms, p95 {r['latency_ms']['p95']} ms",
+            f"twin at the held-out views: PSNR {r['psnr']:.2f} dB, SSIM {r['ssim']:.3f}, "
+            f"completeness {r['completeness']:.1%}; occupancy {r['occupancy']} ({r['seconds']:.0f} s in all)",
+            f"look at: {r['glb']} (whole floor: Blender, Unity, Unreal), {r['tiles_dir']}/ (one GLB per tile), "
+            f"{r['dataset']}/contact_sheet.png (the frames)"]
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """The embedded default: the live service on loopback (sim dataset, two robots, worker, watcher, dashboard), then
+    the whole-floor GLB and its figures."""
+    import threading
+
+    from parkingtwin.service.demo import open_dashboard, run_demo
+
+    _check_demo_flags(args)
     dash: dict = {}
 
     def on_ready(session, endpoint: str) -> None:
@@ -481,18 +496,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     done = False
     try:
-        r = run_demo(
-            args.out,
-            args.preset,
-            args.width,
-            args.height,
-            args.frames,
-            args.robots,
-            args.rate,
-            params_from_args(args),
-            quiet=args.json,
-            on_ready=on_ready,
-        )
+        r = run_demo(args.out, args.preset, args.width, args.height, args.frames, args.robots, args.rate,
+                     params_from_args(args), quiet=args.json, on_ready=on_ready)
         done = True
     except RuntimeError as exc:  # a part of the demo failed: it has stopped every part; say which and why
         print(f"parkingtwin: error: demo: {exc}", file=sys.stderr)
@@ -501,25 +506,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
         if "close" in dash and not (done and args.stay):  # the dashboard ends with the demo, or it never exits
             dash.pop("close")()
     r["dashboard"] = dash.get("url")
-    emit(
-        args,
-        r,
-        [
-            f"{r['frames_sent']} frames sent by {args.robots} robots, {r['frames_fused']} fused, {r['drops']} dropped, "
-            f"{r['rejects']} rejected; {r['tiles_published']} tile updates published, "
-            f"fusion {r['fuse_ms']:.0f} ms/frame, "
-            f"frame-to-tile-update latency p50 {r['latency_ms']['p50']} ms, p95 {r['latency_ms']['p95']} ms",
-            f"twin at the held-out views: PSNR {r['psnr']:.2f} dB, SSIM {r['ssim']:.3f}, "
-            f"completeness {r['completeness']:.1%}"
-            f"; occupancy {r['occupancy']} ({r['seconds']:.0f} s in all)",
-            f"look at: {r['glb']} (whole floor: Blender, Unity, Unreal), {r['tiles_dir']}/ (one GLB per tile), "
-            f"{r['dataset']}/contact_sheet.png (the frames)",
-        ],
-    )
+    emit(args, r, _demo_lines(args, r))
     if args.stay and dash:
-        print(
-            f"the dashboard keeps serving the final twin at {dash['url']}; Ctrl-C to stop", file=sys.stderr, flush=True
-        )
+        print(f"the dashboard keeps serving the final twin at {dash['url']}; Ctrl-C to stop", file=sys.stderr,
+              flush=True)
         try:
             threading.Event().wait()
         except KeyboardInterrupt:

@@ -88,29 +88,10 @@ def _run_robots(ds: Path, n: int, robots: int, rate: float, ep: str, quiet: bool
     return sent
 
 
-def run_demo(out: str | Path, preset: str = "demo", width: int = 320, height: int = 180, frames: int | None = None,
-             robots: int = 2, rate: float = 8.0, params: Params = Params(), quiet: bool = False,
-             on_ready=None) -> dict:
-    """Run the demo; returns its figures. ``on_ready(session, endpoint)`` runs once the worker serves (the dashboard
-    hooks in there)."""
-    from parkingtwin.tiles.build import build_geometry, export_store
-    from parkingtwin.tiles.evaluate import evaluate
-    from parkingtwin.tiles.store import TileStore
-
-    log = (lambda *_: None) if quiet else (lambda s: print(s, file=sys.stderr, flush=True))
-    t0 = time.perf_counter()
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    ds = _dataset(out, preset, width, height, frames, log)
-    n = len(list((ds / "pose").glob("*.txt")))
-    if robots > n // 2:
-        raise InputError("--robots", f"{robots} robots for the dataset's {n} frames: at most {n // 2} (2 frames each)")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        store, _, _ = build_geometry(ds / "map.osm", out / "twin.zarr", params)
-    store = TileStore.open(out / "twin.zarr", "r+")
-    keys = Keys("demo", "B1")
-    threads = share_cores("cpu")
+def _serve(store, keys: Keys, params: Params, out: Path, ds: Path, n: int, robots: int, rate: float, quiet: bool,
+           log, on_ready) -> tuple[list[dict], dict, int]:
+    """The worker and the watcher on loopback while the robots replay; the robots' reports, the worker's last
+    status and the tiles the watcher wrote."""
     ep = f"tcp/127.0.0.1:{free_port()}"
     stop = threading.Event()
     with zenoh.open(zenoh_config("peer", listen=[ep])) as session:
@@ -146,18 +127,42 @@ def run_demo(out: str | Path, preset: str = "demo", width: int = 320, height: in
             wthread.join(10)
             watcher.poll(0.1)
             watcher.close()
-        status = worker.status_message()
+        return sent, worker.status_message(), len(watcher.tiles)
+
+
+def run_demo(out: str | Path, preset: str = "demo", width: int = 320, height: int = 180, frames: int | None = None,
+             robots: int = 2, rate: float = 8.0, params: Params = Params(), quiet: bool = False,
+             on_ready=None) -> dict:
+    """Run the demo; returns its figures. ``on_ready(session, endpoint)`` runs once the worker serves (the dashboard
+    hooks in there)."""
+    from parkingtwin.tiles.build import build_geometry, export_store
+    from parkingtwin.tiles.evaluate import evaluate
+    from parkingtwin.tiles.store import TileStore
+
+    log = (lambda *_: None) if quiet else (lambda s: print(s, file=sys.stderr, flush=True))
+    t0 = time.perf_counter()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    ds = _dataset(out, preset, width, height, frames, log)
+    n = len(list((ds / "pose").glob("*.txt")))
+    if robots > n // 2:
+        raise InputError("--robots", f"{robots} robots for the dataset's {n} frames: at most {n // 2} (2 frames each)")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        build_geometry(ds / "map.osm", out / "twin.zarr", params)
+    threads = share_cores("cpu")
+    sent, status, tiles_on_disk = _serve(TileStore.open(out / "twin.zarr", "r+"), Keys("demo", "B1"), params, out,
+                                         ds, n, robots, rate, quiet, log, on_ready)
     torch.set_num_threads(threads)  # the worker is done: all cores to the evaluation
     log("assembling the whole floor and evaluating at the held-out views ...")
     store = TileStore.open(out / "twin.zarr")
     glb = export_store(store, out / "twin.glb")
     ev = evaluate(ds, store)
-    result = {"frames_sent": sum(s["frames_sent"] for s in sent), "frames_fused": status["frames_fused"],
-              "drops": sum(status["drops"].values()), "rejects": sum(status["rejects"].values()),
-              "tiles_published": status["tiles_published"], "tiles_on_disk": len(watcher.tiles),
-              "psnr": ev["psnr"], "ssim": ev["ssim"], "completeness": ev["completeness"],
-              "occupancy": {k: ev.get(k) for k in ("occupancy_accuracy", "occupancy_observed", "occupancy_spaces")},
-              "fuse_ms": status["fuse_ms"], "latency_ms": status["latency_ms"], "glb": glb["path"],
-              "tiles_dir": str(out / "tiles"), "dataset": str(ds), "store": str(out / "twin.zarr"),
-              "seconds": round(time.perf_counter() - t0, 1)}
-    return result
+    return {"frames_sent": sum(s["frames_sent"] for s in sent), "frames_fused": status["frames_fused"],
+            "drops": sum(status["drops"].values()), "rejects": sum(status["rejects"].values()),
+            "tiles_published": status["tiles_published"], "tiles_on_disk": tiles_on_disk,
+            "psnr": ev["psnr"], "ssim": ev["ssim"], "completeness": ev["completeness"],
+            "occupancy": {k: ev.get(k) for k in ("occupancy_accuracy", "occupancy_observed", "occupancy_spaces")},
+            "fuse_ms": status["fuse_ms"], "latency_ms": status["latency_ms"], "glb": glb["path"],
+            "tiles_dir": str(out / "tiles"), "dataset": str(ds), "store": str(out / "twin.zarr"),
+            "seconds": round(time.perf_counter() - t0, 1)}

@@ -174,18 +174,8 @@ def _image_size(data: bytes, source: str, what: str) -> tuple[int, int, str]:
         raise Rejected(f"bad_{what}", source, f"{what} is not a readable PNG or JPEG") from None
 
 
-def decode_frame(data: bytes, limits: FrameLimits = FrameLimits(), source: str = "frame") -> FrameMessage:
-    """Validate and decode one frame message; :class:`Rejected` names the fault."""
-    obj = unpack(data, source, limits.max_bytes)
-    schema = _field(obj, "schema", str, source)
-    if schema != FRAME_SCHEMA:
-        raise Rejected("schema", source, f"unknown schema {schema[:40]!r}; this worker reads {FRAME_SCHEMA!r}")
-    site, floor, robot = (_name(obj, k, source) for k in ("site", "floor", "robot"))
-    seq = _field(obj, "seq", int, source)
-    stamp = _field(obj, "stamp_ns", int, source)
-    if not 0 <= seq < 2**62 or not 0 <= stamp < 2**63:
-        raise Rejected("bad_type", source, "seq and stamp_ns must be non-negative 64-bit integers")
-    source = f"{source} {robot}#{seq}"
+def _pose_and_camera(obj: dict, source: str, limits: FrameLimits) -> tuple[np.ndarray, Intrinsics]:
+    """``T_wc`` (4, 4) and the intrinsics of a frame message, checked."""
     T = _field(obj, "T_wc", list, source)
     Kl = _field(obj, "K", list, source)
     if len(T) != 16 or len(Kl) != 4 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in T + Kl):
@@ -201,10 +191,11 @@ def decode_frame(data: bytes, limits: FrameLimits = FrameLimits(), source: str =
     fault = intrinsics_fault(fx, fy, cx, cy, W, H)
     if fault is not None:
         raise Rejected("bad_intrinsics", source, f"K = {Kl} is not a pinhole camera: {fault}")
-    scale = _field(obj, "depth_scale", (int, float), source)
-    if not (np.isfinite(scale) and scale > 0):
-        raise Rejected("bad_depth", source, f"depth_scale {scale} must be a positive number")
-    colour, depth = _field(obj, "colour", bytes, source), _field(obj, "depth", bytes, source)
+    return T_wc, Intrinsics(fx, fy, cx, cy, W, H)
+
+
+def _colour(colour: bytes, W: int, H: int, source: str) -> np.ndarray:
+    """(H, W, 3) uint8 RGB from the message's JPEG or PNG bytes, checked against the message's size."""
     cw, ch, _ = _image_size(colour, source, "colour")
     if (cw, ch) != (W, H):
         raise Rejected("size_mismatch", source, f"colour image is {cw} x {ch}, the message says {W} x {H}")
@@ -214,7 +205,11 @@ def decode_frame(data: bytes, limits: FrameLimits = FrameLimits(), source: str =
     bgr = cv2.imdecode(np.frombuffer(colour, np.uint8), cv2.IMREAD_COLOR)
     if bgr is None or bgr.shape[:2] != (H, W):
         raise Rejected("bad_colour", source, "colour image does not decode")
-    codec = _field(obj, "depth_codec", str, source)
+    return np.ascontiguousarray(bgr[:, :, ::-1])
+
+
+def _depth(depth: bytes, codec: str, W: int, H: int, source: str) -> np.ndarray:
+    """(H, W) uint16 depth units from the message's Blosc or 16-bit PNG bytes, checked."""
     if codec == "blosc":
         if len(depth) < 16:
             raise Rejected("bad_depth", source, "depth is not a Blosc buffer (shorter than its header)")
@@ -225,20 +220,40 @@ def decode_frame(data: bytes, limits: FrameLimits = FrameLimits(), source: str =
         if nbytes != W * H * 2:
             raise Rejected("size_mismatch", source, f"depth holds {nbytes} bytes, {W} x {H} uint16 needs {W * H * 2}")
         try:
-            d = np.frombuffer(_BLOSC.decode(depth), np.uint16).reshape(H, W)
+            return np.frombuffer(_BLOSC.decode(depth), np.uint16).reshape(H, W)
         except Exception:
             raise Rejected("bad_depth", source, "depth does not decompress") from None
-    elif codec == "png":
+    if codec == "png":
         dw, dh, fmt = _image_size(depth, source, "depth")
         if (dw, dh) != (W, H) or fmt != "PNG":
             raise Rejected("size_mismatch", source, f"depth PNG is {dw} x {dh} ({fmt}), the message says {W} x {H}")
         d = cv2.imdecode(np.frombuffer(depth, np.uint8), cv2.IMREAD_UNCHANGED)
         if d is None or d.dtype != np.uint16 or d.shape != (H, W):
             raise Rejected("bad_depth", source, "depth PNG is not 16-bit single-channel")
-    else:
-        raise Rejected("bad_depth", source, f"unknown depth codec {codec[:20]!r} (blosc or png)")
-    return FrameMessage(site, floor, robot, seq, stamp, T_wc, Intrinsics(fx, fy, cx, cy, W, H),
-                        np.ascontiguousarray(bgr[:, :, ::-1]), d.astype(np.float32) / np.float32(scale),
+        return d
+    raise Rejected("bad_depth", source, f"unknown depth codec {codec[:20]!r} (blosc or png)")
+
+
+def decode_frame(data: bytes, limits: FrameLimits = FrameLimits(), source: str = "frame") -> FrameMessage:
+    """Validate and decode one frame message; :class:`Rejected` names the fault."""
+    obj = unpack(data, source, limits.max_bytes)
+    schema = _field(obj, "schema", str, source)
+    if schema != FRAME_SCHEMA:
+        raise Rejected("schema", source, f"unknown schema {schema[:40]!r}; this worker reads {FRAME_SCHEMA!r}")
+    site, floor, robot = (_name(obj, k, source) for k in ("site", "floor", "robot"))
+    seq = _field(obj, "seq", int, source)
+    stamp = _field(obj, "stamp_ns", int, source)
+    if not 0 <= seq < 2**62 or not 0 <= stamp < 2**63:
+        raise Rejected("bad_type", source, "seq and stamp_ns must be non-negative 64-bit integers")
+    source = f"{source} {robot}#{seq}"
+    T_wc, K = _pose_and_camera(obj, source, limits)
+    scale = _field(obj, "depth_scale", (int, float), source)
+    if not (np.isfinite(scale) and scale > 0):
+        raise Rejected("bad_depth", source, f"depth_scale {scale} must be a positive number")
+    colour, depth = _field(obj, "colour", bytes, source), _field(obj, "depth", bytes, source)
+    rgb = _colour(colour, K.width, K.height, source)
+    d = _depth(depth, _field(obj, "depth_codec", str, source), K.width, K.height, source)
+    return FrameMessage(site, floor, robot, seq, stamp, T_wc, K, rgb, d.astype(np.float32) / np.float32(scale),
                         *_map_identity(obj, source))
 
 

@@ -195,19 +195,7 @@ class FrameFuser:
         else:
             mask = frame_mask(depth, dm, K, T_wc, self.dynamic)
             use = colour_pixels(depth, dm, mask, self.fusion, self.dynamic.dilate_px)
-        # the pixels that give colour: usable, on a face with samples, and within its incidence window (w_theta is 0
-        # beyond it: cos = |c - n . eye| / distance on the face's plane n . x = c), the ceiling on its pixel grid
-        face1 = face.reshape(-1) + 1
-        eye = T_wc[:3, 3].astype(np.float32)
-        offset1 = np.r_[np.float32(0), np.abs(self.rc.face_plane[:, 3] - self.rc.face_plane[:, :3] @ eye)]
-        dist = dm.reshape(-1) * _ray_norm(K)
-        s = self.fusion.ceiling_stride
-        grid = face1 if s <= 1 else face1 + _off_grid(K.height, K.width, s, len(self._run))
-        ok = use.reshape(-1) & (np.take(offset1, face1) > np.take(self._cos_min, grid) * dist)
-        px = np.flatnonzero(ok)
-        run = np.take(self._run, np.take(face1, px))
-        order = np.argsort(run, kind="stable")  # each tile's floor, wall, then ceiling observations: runs
-        px, run = px[order], run[order]
+        px, run, offset1, dist = self._colour_pixels(use, face, dm, K, T_wc)
         nf, nw = (int(e) for e in np.searchsorted(run, [self._tiles, 2 * self._tiles]))
         f = np.take(face, px).astype(np.intp)
         d = np.take(dist, px)
@@ -220,7 +208,36 @@ class FrameFuser:
         cuts = np.r_[0, np.flatnonzero(np.diff(run)) + 1, len(run)]
         # runs that give no weight touch nothing (a tile seen only at grazing angles is not fused)
         runs = {int(run[a]): (a, b) for a, b in zip(cuts[:-1], cuts[1:], strict=False) if b > a and seen[a:b].any()}
+        fused, replayed, vehicle_floor = self._into_tiles(robot, seq, runs, flat, w, lab, srgb, on_vehicle)
+        return {"mask": mask, "model_depth": dm, "K": K, "depth": depth, "bin": b, "pixels": int(seen.sum()),
+                "tiles": len(fused) + len(replayed), "fused": fused, "replayed": replayed, "weight": weight,
+                "vehicle_weight": vehicle_weight, "vehicle_floor": vehicle_floor}
+
+    def _colour_pixels(self, use: np.ndarray, face: np.ndarray, dm: np.ndarray, K: Intrinsics,
+                       T_wc: np.ndarray) -> tuple[np.ndarray, ...]:
+        """The pixels that give colour: usable, on a face with samples, and within its incidence window (w_theta is 0
+        beyond it: cos = |c - n . eye| / distance on the face's plane n . x = c), the ceiling on its pixel grid.
+        Returns the flat pixel indices (M,) sorted by run (each tile's floor, wall, then ceiling observations), their
+        runs (M,), |c - n . eye| per face + 1 (F + 1,) and the distance of every pixel (H W,) metres."""
+        face1 = face.reshape(-1) + 1
+        eye = T_wc[:3, 3].astype(np.float32)
+        offset1 = np.r_[np.float32(0), np.abs(self.rc.face_plane[:, 3] - self.rc.face_plane[:, :3] @ eye)]
+        dist = dm.reshape(-1) * _ray_norm(K)
+        s = self.fusion.ceiling_stride
+        grid = face1 if s <= 1 else face1 + _off_grid(K.height, K.width, s, len(self._run))
+        ok = use.reshape(-1) & (np.take(offset1, face1) > np.take(self._cos_min, grid) * dist)
+        px = np.flatnonzero(ok)
+        run = np.take(self._run, np.take(face1, px))
+        order = np.argsort(run, kind="stable")
+        return px[order], run[order], offset1, dist
+
+    def _into_tiles(self, robot: str, seq: int, runs: dict, flat: torch.Tensor, w: torch.Tensor, lab: torch.Tensor,
+                    srgb: torch.Tensor, on_vehicle: np.ndarray | None) -> tuple[list, list, dict]:
+        """Each touched tile's floor, wall and ceiling runs into the cache; the tiles fused, those replayed, and
+        (scoring only) the floor texels that took vehicle colour."""
         fused, replayed, vehicle_floor = [], [], {}
+        wn = w.numpy()
+
         def obs(a: int, b: int) -> tuple:  # a run's texels and sums (contiguous per run); none for an empty run
             return (flat[a:b], channel_sums(lab[a:b], srgb[a:b], w[a:b], self.fusion).T) if b > a else (None, None)
 
@@ -230,12 +247,10 @@ class FrameFuser:
             key = self.rc.keys[tile]
             new = self.cache.fuse(key, robot, seq, *obs(fa, fb), *obs(wa, wb), *obs(ca, cb))
             (fused if new else replayed).append(key)
-            if gt_mask is not None and on_vehicle[fa:fb].any():  # scoring only: floor texels that took vehicle colour
+            if on_vehicle is not None and on_vehicle[fa:fb].any():
                 v = fa + np.flatnonzero(on_vehicle[fa:fb])
                 vehicle_floor[key] = (flat[v].numpy(), wn[v])
-        return {"mask": mask, "model_depth": dm, "K": K, "depth": depth, "bin": b, "pixels": int(seen.sum()),
-                "tiles": len(fused) + len(replayed), "fused": fused, "replayed": replayed, "weight": weight,
-                "vehicle_weight": vehicle_weight, "vehicle_floor": vehicle_floor}
+        return fused, replayed, vehicle_floor
 
     def _observe(self, rgb: np.ndarray, depth: np.ndarray, dm: np.ndarray, K: Intrinsics, T_wc: np.ndarray,
                  px: np.ndarray, nf: int, nw: int, f: np.ndarray, dist: np.ndarray,

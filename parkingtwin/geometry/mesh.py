@@ -246,6 +246,33 @@ def _split_segments(verts: np.ndarray, segs: np.ndarray, nodes: np.ndarray) -> t
     return verts, np.asarray(out, dtype=np.int64)
 
 
+def _planar_graph(lines, nodes: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """The lines' vertices (V, 2) and unique segments (S, 2) of one planar graph, split at ``nodes`` (the tile
+    border's cut points) where given."""
+    pts = [shapely.get_coordinates(line) for line in lines]
+    segs_xy = np.concatenate([np.stack([p[:-1], p[1:]], 1) for p in pts if len(p) >= 2])
+    verts, idx = np.unique(segs_xy.reshape(-1, 2), axis=0, return_inverse=True)
+    segs = idx.reshape(-1, 2)
+    segs = np.unique(np.sort(segs[segs[:, 0] != segs[:, 1]], 1), axis=0)
+    if nodes is not None:
+        verts, segs = _split_segments(verts, segs, nodes)
+    return verts, segs
+
+
+def _rising(verts: np.ndarray, segs: np.ndarray, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The segments (N, 2, 2) walls and outer faces rise on, oriented with their front side (the free floor; the
+    site) on the left: a wall or outer face is built by the tile that holds its front side."""
+    def oriented(mask_lr: np.ndarray, mask_rl: np.ndarray) -> np.ndarray:
+        s = np.concatenate([segs[mask_lr], segs[mask_rl][:, ::-1]])
+        return verts[s]
+
+    solid_l, solid_r = np.isin(left, (_SOLID, _SOLID + _BEYOND)), np.isin(right, (_SOLID, _SOLID + _BEYOND))
+    out_l, out_r = np.isin(left, (_OUT, _OUT + _BEYOND)), np.isin(right, (_OUT, _OUT + _BEYOND))
+    walls = oriented((left == _FREE) & solid_r, (right == _FREE) & solid_l)
+    outer = oriented(((left == _FREE) | (left == _SOLID)) & out_r, ((right == _FREE) | (right == _SOLID)) & out_l)
+    return walls, outer
+
+
 def tile_mesh(free: BaseGeometry, site: BaseGeometry, bounds: tuple[float, float, float, float],
               height: float, slab: float, nodes: np.ndarray | None = None, ceiling: bool = True) -> TileMesh:
     """The static mesh inside one tile box.
@@ -269,34 +296,15 @@ def tile_mesh(free: BaseGeometry, site: BaseGeometry, bounds: tuple[float, float
         return TileMesh.empty()
     free_t = MultiPolygon(polygon_parts(_snap(free.intersection(tile), bounds)))
     lines = shapely.get_parts(shapely.unary_union([site_t.boundary, free_t.boundary]))
-    pts = [shapely.get_coordinates(line) for line in lines]
-    segs_xy = np.concatenate([np.stack([p[:-1], p[1:]], 1) for p in pts if len(p) >= 2])
-    verts, idx = np.unique(segs_xy.reshape(-1, 2), axis=0, return_inverse=True)
-    segs = idx.reshape(-1, 2)
-    segs = np.unique(np.sort(segs[segs[:, 0] != segs[:, 1]], 1), axis=0)
-    if nodes is not None:
-        verts, segs = _split_segments(verts, segs, nodes)
+    verts, segs = _planar_graph(lines, nodes)
     # one seed point per face of the graph carries its region into the triangles (no test on thin slivers)
     regions = shapely.get_parts(shapely.polygonize(lines))
     seeds = shapely.get_coordinates(shapely.point_on_surface(regions))
     faces, label = triangulate_pslg(verts, segs, seeds, _region(free, site, seeds))
     left, right = _side_labels(verts, faces, label, segs, bounds, free, site)
 
-    def oriented(mask_lr: np.ndarray, mask_rl: np.ndarray) -> np.ndarray:
-        s = np.concatenate([segs[mask_lr], segs[mask_rl][:, ::-1]])
-        return verts[s]
+    walls, outer = _rising(verts, segs, left, right)
 
-    # a wall or outer face is built by the tile that holds its front side (free floor; the site)
-    def solid(x: np.ndarray) -> np.ndarray:
-        return (x == _SOLID) | (x == _SOLID + _BEYOND)
-
-    def out(x: np.ndarray) -> np.ndarray:
-        return (x == _OUT) | (x == _OUT + _BEYOND)
-
-    walls = oriented((left == _FREE) & solid(right), (right == _FREE) & solid(left))
-    outer = oriented(
-        ((left == _FREE) | (left == _SOLID)) & out(right), ((right == _FREE) | (right == _SOLID)) & out(left)
-    )
     def v3(z: float) -> np.ndarray:
         return np.column_stack([verts, np.full(len(verts), z)])
 

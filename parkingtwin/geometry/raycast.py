@@ -128,6 +128,45 @@ def uniform_pixels(patch: np.ndarray, stride: int, H: int, W: int) -> np.ndarray
     return np.repeat(np.repeat(same, stride, 0), stride, 1)[:H, :W].reshape(-1)
 
 
+def _inverse_depth_planes(plane: np.ndarray, fc: np.ndarray, K: Intrinsics,
+                          T_wc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """On a plane n . x = c, 1 / z is affine in the pixel: A u + B v + C, per face met on the grid ``fc`` (a uniform
+    cell's pixels take its top-left corner's face), not per face of the lot. Returns (3, M + 1) float32 (A, B, C;
+    row 0 is no face, 1 / z = 0) and the table row of each grid cell (fc's shape) int32."""
+    met, idx = np.unique(fc, return_inverse=True)
+    pl = plane[met[met >= 0]].astype(np.float64)
+    m = pl[:, :3] @ T_wc[:3, :3]
+    k = pl[:, 3] - pl[:, :3] @ T_wc[:3, 3]
+    k = np.where(np.abs(k) < 1e-9, np.inf, k)  # the camera on the plane: no depth from it
+    abc = np.zeros((3, len(k) + 1), np.float32)
+    abc[:, 1:] = np.stack([m[:, 0] / K.fx, m[:, 1] / K.fy, m[:, 2] - m[:, 0] * K.cx / K.fx - m[:, 1] * K.cy / K.fy]) / k
+    return abc, (idx.reshape(fc.shape) + (0 if met[0] < 0 else 1)).astype(np.int32)
+
+
+def _plane_depths(abc: np.ndarray, row_px: np.ndarray, same: np.ndarray, face: np.ndarray, H: int,
+                  W: int) -> np.ndarray:
+    """(H W,) float32 z-depth of the uniform pixels from their planes (inf elsewhere), by strips of rows (their
+    temporaries stay in cache), and only where a plane is met: a scene of a few objects (the sim's vehicles)
+    misses most pixels."""
+    u, v = _pixel_grid(W, H)
+    t = np.full(H * W, np.inf, np.float32)
+    step = max(1, _STRIP_PX // W) * W
+    for a in range(0, H * W, step):
+        sl = slice(a, min(a + step, H * W))
+        on = np.flatnonzero(same[sl] & (face[sl] >= 0))
+        if 2 * len(on) > sl.stop - sl.start:  # most pixels: whole rows are cheaper than gathering them
+            f1 = row_px[sl]
+            with np.errstate(divide="ignore"):
+                ts = 1.0 / (np.take(abc[0], f1) * u[sl] + np.take(abc[1], f1) * v[sl] + np.take(abc[2], f1))
+            t[sl] = np.where(same[sl] & (f1 > 0), ts, np.float32(np.inf))
+        elif len(on):
+            f1 = np.take(row_px[sl], on)
+            with np.errstate(divide="ignore"):
+                t[a + on] = 1.0 / (np.take(abc[0], f1) * np.take(u[sl], on) + np.take(abc[1], f1) * np.take(v[sl], on)
+                                   + np.take(abc[2], f1))
+    return t
+
+
 def strided_cast(cast: Caster, plane: np.ndarray, patch1: np.ndarray, K: Intrinsics, T_wc: np.ndarray,
                  stride: int, roi: np.ndarray | None = None) -> StridedHits:
     """Cast every pixel of camera ``K`` at ``T_wc`` through ``cast`` by the patch scheme of the module.
@@ -157,35 +196,9 @@ def strided_cast(cast: Caster, plane: np.ndarray, patch1: np.ndarray, K: Intrins
     fc = cast_px(grid)[1].reshape(len(vs), len(us))
     same = uniform_pixels(np.take(patch1, fc + 1), stride, H, W)
     face = np.repeat(np.repeat(fc, stride, 0), stride, 1)[:H, :W].reshape(-1)
-    # on a plane n . x = c, 1 / z is affine in the pixel: A u + B v + C, per face met on the grid (a uniform cell's
-    # pixels take its top-left corner's face), not per face of the lot: table row 0 is no face, 1 / z = 0
-    met, idx = np.unique(fc, return_inverse=True)
-    pl = plane[met[met >= 0]].astype(np.float64)
-    m = pl[:, :3] @ T_wc[:3, :3]
-    k = pl[:, 3] - pl[:, :3] @ T_wc[:3, 3]
-    k = np.where(np.abs(k) < 1e-9, np.inf, k)  # the camera on the plane: no depth from it
-    abc = np.zeros((3, len(k) + 1), np.float32)
-    abc[:, 1:] = np.stack([m[:, 0] / K.fx, m[:, 1] / K.fy, m[:, 2] - m[:, 0] * K.cx / K.fx - m[:, 1] * K.cy / K.fy]) / k
-    row = (idx.reshape(fc.shape) + (0 if met[0] < 0 else 1)).astype(np.int32)  # fc -> table row
+    abc, row = _inverse_depth_planes(plane, fc, K, T_wc)
     row_px = np.repeat(np.repeat(row, stride, 0), stride, 1)[:H, :W].reshape(-1)
-    # by strips of rows (their temporaries stay in cache), and only where a plane is met: a scene of a few objects
-    # (the sim's vehicles) misses most pixels
-    u, v = _pixel_grid(W, H)
-    t = np.full(H * W, np.inf, np.float32)
-    step = max(1, _STRIP_PX // W) * W
-    for a in range(0, H * W, step):
-        sl = slice(a, min(a + step, H * W))
-        on = np.flatnonzero(same[sl] & (face[sl] >= 0))
-        if 2 * len(on) > sl.stop - sl.start:  # most pixels: whole rows are cheaper than gathering them
-            f1 = row_px[sl]
-            with np.errstate(divide="ignore"):
-                ts = 1.0 / (np.take(abc[0], f1) * u[sl] + np.take(abc[1], f1) * v[sl] + np.take(abc[2], f1))
-            t[sl] = np.where(same[sl] & (f1 > 0), ts, np.float32(np.inf))
-        elif len(on):
-            f1 = np.take(row_px[sl], on)
-            with np.errstate(divide="ignore"):
-                t[a + on] = 1.0 / (np.take(abc[0], f1) * np.take(u[sl], on) + np.take(abc[1], f1) * np.take(v[sl], on)
-                                   + np.take(abc[2], f1))
+    t = _plane_depths(abc, row_px, same, face, H, W)
     changed = np.flatnonzero(~same)
     t[changed], face[changed] = cast_px(changed)
     return StridedHits(t, face, same, grid, fc.shape, (H, W))

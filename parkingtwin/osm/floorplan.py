@@ -279,6 +279,18 @@ def _placed(floor: BaseGeometry, structure: list[BaseGeometry],
     return floor, as_multipolygon(solid.intersection(floor)), t
 
 
+def _placed_features(by_role: dict, space_polys: list, tf, t: np.ndarray) -> tuple[list, list, list]:
+    """Parking spaces, lanes and markings in world metres (``tf`` with the placement shift ``t``)."""
+    def name(tags: dict) -> str:
+        return tags.get("name") or tags.get("ref") or ""
+
+    spaces = [ParkingSpace(e.eid, name(e.obj.tags), tf(g, t), dict(e.obj.tags)) for e, g in space_polys]
+    lanes = [tf(g, t) for _, g in by_role["lane"] if g.geom_type == "LineString"]
+    drawn = by_role["marking"] + [(e, g) for e, g in by_role["lane"] if g.geom_type != "LineString"]
+    markings = [Marking(e.obj.tags.get("sType", ""), tf(g, t), name(e.obj.tags)) for e, g in drawn]
+    return spaces, lanes, markings
+
+
 def build_floorplan(raw: RawMap, params: MapParams | None = None) -> FloorPlan:
     """Classify a raw map through its tag profile, bring it to metres, pick a level and align it.
 
@@ -329,14 +341,7 @@ def build_floorplan(raw: RawMap, params: MapParams | None = None) -> FloorPlan:
     floor, solid, t = _placed(floor, [tf(g) for role in ("wall", "column") for _, g in by_role[role]], params)
     W = np.eye(4)
     W[:2, :2], W[:2, 3] = R, t
-
-    def name(tags: dict) -> str:
-        return tags.get("name") or tags.get("ref") or ""
-
-    spaces = [ParkingSpace(e.eid, name(e.obj.tags), tf(g, t), dict(e.obj.tags)) for e, g in space_polys]
-    lanes = [tf(g, t) for _, g in by_role["lane"] if g.geom_type == "LineString"]
-    markings = [Marking(e.obj.tags.get("sType", ""), tf(g, t), name(e.obj.tags)) for e, g in by_role["marking"] + [
-        (e, g) for e, g in by_role["lane"] if g.geom_type != "LineString"]]
+    spaces, lanes, markings = _placed_features(by_role, space_polys, tf, t)
     report.warn(src)
     return FloorPlan(src, profile.name, level, levels, units, mpu, origin_lonlat, theta, W, as_multipolygon(floor),
                      solid, spaces, lanes, markings, params.outer_wall_thickness_m, list(report.notes), why,
