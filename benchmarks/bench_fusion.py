@@ -44,6 +44,66 @@ def _rss_mb() -> float:
     return psutil.Process().memory_info().rss / 2**20
 
 
+def _time_fusion(fuser: FrameFuser, frames: list, K, device: str) -> dict:
+    """Mask + fusion of every frame after a warm-up of 5 (the tiles come into the cache); RSS growth by quarter."""
+    n = len(frames)
+    for i in range(min(5, n)):
+        fuser.fuse("warm", i, frames[i].rgb, frames[i].depth, K, frames[i].T_wc)
+    base, rss, pixels = _rss_mb(), [], 0
+    t = time.perf_counter()
+    for i, f in enumerate(frames):
+        pixels += fuser.fuse("bench", i, f.rgb, f.depth, K, f.T_wc)["pixels"]
+        if (i + 1) % max(1, n // 4) == 0:
+            rss.append(round(_rss_mb() - base, 1))
+    if device == "cuda":
+        torch.cuda.synchronize()
+    dt = time.perf_counter() - t
+    return {"fusion_fps": round(n / dt, 2), "fusion_ms": round(1000 * dt / n, 2), "pixels_per_frame": pixels // n,
+            "rss_growth_mb_per_quarter": rss}
+
+
+def _time_static_depth(fuser: FrameFuser, frames: list, Kw, stride: int) -> dict:
+    """D_M: the strided cast against casting every pixel, on every 10th frame."""
+    differ, worst, t_full, t_stride = 0, 0.0, 0.0, 0.0
+    patch = np.r_[-1, fuser.rc.face_patch]  # by face + 1
+    for f in frames[::10]:
+        t = time.perf_counter()
+        full = fuser.rc.render(Kw, f.T_wc, 1)
+        t_full += time.perf_counter() - t
+        t = time.perf_counter()
+        r = fuser.rc.render(Kw, f.T_wc, stride)
+        t_stride += time.perf_counter() - t
+        same = patch[r["face"] + 1] == patch[full["face"] + 1]
+        differ += int((~same).sum())
+        worst = max(worst, float(abs(r["depth"] - full["depth"])[same].max()))
+    m = len(frames[::10])
+    return {"static_depth_ms": round(1000 * t_stride / m, 2),
+            "static_depth_every_pixel_ms": round(1000 * t_full / m, 2),
+            "static_depth_stride": stride, "static_depth_patches_differing": differ / (m * Kw.width * Kw.height),
+            "static_depth_max_error_m": worst}
+
+
+def _anchors(dataset: str, n: int, out: dict) -> None:
+    """Open3D's VoxelBlockGrid at 5 and 10 cm in a clean process, as its users run it, and paper-tables' baseline."""
+    for voxel in (0.05, 0.10):
+        cmd = [sys.executable, str(Path(__file__).with_name("anchor_vbg.py")), dataset, "--frames", str(n),
+               "--voxel", str(voxel)]
+        a = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.splitlines()[-1])
+        cm = int(round(voxel * 100))
+        out |= {f"tsdf_{cm}cm_fps": a["fps"], f"ratio_to_tsdf_{cm}cm": round(out["fusion_fps"] / a["fps"], 2)}
+        print(f"Open3D VoxelBlockGrid ({cm} cm, colour, {a['width']} x {a['height']}, clean process): "
+              f"{a['fps']:.2f} frames/s; ours / it {out[f'ratio_to_tsdf_{cm}cm']:.2f}")
+    # paper-tables' baseline: the same integration in a child that imports parkingtwin (its reader, its
+    # photometric correction) but never runs torch; it should match the clean anchor
+    from parkingtwin.depth_fusion import fuse_in_clean_process  # after our timing: it loads Open3D here
+
+    with tempfile.TemporaryDirectory() as tmp:
+        child = fuse_in_clean_process(dataset, Path(tmp) / "fusion.npz", frames=n)
+    out["paper_tables_tsdf_5cm_ms"] = child["integrate_ms_per_frame"]
+    print(f"paper-tables' depth fusion (5 cm, its own process): {child['integrate_ms_per_frame']:.1f} ms/frame "
+          f"integrating, against {1000 / out['tsdf_5cm_fps']:.1f} ms in the clean anchor")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("dataset")
@@ -64,87 +124,27 @@ def main() -> None:
         params = dataclasses.replace(params, fusion=dataclasses.replace(params.fusion, max_width_px=args.max_width))
     b = bin_factor(ds.K.width, params.fusion.max_width_px)
     Kw = bin_frame(frames[0].rgb, frames[0].depth, ds.K, b)[2]  # the camera mask and fusion work with
-    out: dict = {
-        "benchmark": "fusion",
-        "dataset": args.dataset,
-        "frames": n,
-        "width": ds.K.width,
-        "height": ds.K.height,
-        "device": device,
-        "max_width_px": params.fusion.max_width_px,
-        "work_width": Kw.width,
-        "work_height": Kw.height,
-        "decode_ms": round(decode_ms, 2),
-        "torch_threads": torch.get_num_threads(),
-        "machine": f"{platform.machine()} {psutil.cpu_count()} cores, {psutil.virtual_memory().total / 2**30:.0f} GiB",
-    }
+    out: dict = {"benchmark": "fusion", "dataset": args.dataset, "frames": n, "width": ds.K.width,
+                 "height": ds.K.height, "device": device, "max_width_px": params.fusion.max_width_px,
+                 "work_width": Kw.width, "work_height": Kw.height, "decode_ms": round(decode_ms, 2),
+                 "torch_threads": torch.get_num_threads(),
+                 "machine": f"{platform.machine()} {psutil.cpu_count()} cores, "
+                            f"{psutil.virtual_memory().total / 2**30:.0f} GiB"}
     with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
         warnings.simplefilter("ignore")
         store = build_geometry(Path(args.dataset) / "map.osm", Path(tmp) / "s.zarr", params)[0]
         with TileCache(store, 512, device) as cache:
             fuser = FrameFuser(store, cache, params.dynamic, params.weights, fusion=params.fusion)
-            for i in range(min(5, n)):  # warm-up: the tiles come into the cache
-                fuser.fuse("warm", i, frames[i].rgb, frames[i].depth, ds.K, frames[i].T_wc)
-            base, rss, pixels = _rss_mb(), [], 0
-            t = time.perf_counter()
-            for i, f in enumerate(frames):
-                pixels += fuser.fuse("bench", i, f.rgb, f.depth, ds.K, f.T_wc)["pixels"]
-                if (i + 1) % max(1, n // 4) == 0:
-                    rss.append(round(_rss_mb() - base, 1))
-            if device == "cuda":
-                torch.cuda.synchronize()
-            dt = time.perf_counter() - t
-        out |= {"fusion_fps": round(n / dt, 2), "fusion_ms": round(1000 * dt / n, 2), "pixels_per_frame": pixels // n,
-                "rss_growth_mb_per_quarter": rss}
-        # D_M: the strided cast against casting every pixel, on every 10th frame
-        stride, differ, worst, t_full, t_stride = params.dynamic.static_depth_stride, 0, 0.0, 0.0, 0.0
-        patch = np.r_[-1, fuser.rc.face_patch]  # by face + 1
-        for f in frames[::10]:
-            t = time.perf_counter()
-            full = fuser.rc.render(Kw, f.T_wc, 1)
-            t_full += time.perf_counter() - t
-            t = time.perf_counter()
-            r = fuser.rc.render(Kw, f.T_wc, stride)
-            t_stride += time.perf_counter() - t
-            same = patch[r["face"] + 1] == patch[full["face"] + 1]
-            differ += int((~same).sum())
-            worst = max(worst, float(abs(r["depth"] - full["depth"])[same].max()))
-        m = len(frames[::10])
-        out |= {
-            "static_depth_ms": round(1000 * t_stride / m, 2),
-            "static_depth_every_pixel_ms": round(1000 * t_full / m, 2),
-            "static_depth_stride": stride,
-            "static_depth_patches_differing": differ / (m * Kw.width * Kw.height),
-            "static_depth_max_error_m": worst,
-        }
-    print(
-        f"D_M: {out['static_depth_ms']:.1f} ms (stride {stride}) vs {out['static_depth_every_pixel_ms']:.1f} ms "
-        f"casting every pixel; patches differing {out['static_depth_patches_differing']:.2e}, "
-        f"depth within {worst * 1000:.3f} mm"
-    )
-    print(
-        f"mask + fusion: {out['fusion_fps']:.2f} frames/s ({out['fusion_ms']:.1f} ms/frame) at {ds.K.width} x "
-        f"{ds.K.height} (worked at {Kw.width} x {Kw.height}) on {device}; decoding apart {decode_ms:.1f} ms/frame; "
-        f"RSS growth per quarter {rss} MB"
-    )
+            out |= _time_fusion(fuser, frames, ds.K, device)
+        out |= _time_static_depth(fuser, frames, Kw, params.dynamic.static_depth_stride)
+    print(f"D_M: {out['static_depth_ms']:.1f} ms (stride {out['static_depth_stride']}) vs "
+          f"{out['static_depth_every_pixel_ms']:.1f} ms casting every pixel; patches differing "
+          f"{out['static_depth_patches_differing']:.2e}, depth within {out['static_depth_max_error_m'] * 1000:.3f} mm")
+    print(f"mask + fusion: {out['fusion_fps']:.2f} frames/s ({out['fusion_ms']:.1f} ms/frame) at {ds.K.width} x "
+          f"{ds.K.height} (worked at {Kw.width} x {Kw.height}) on {device}; decoding apart {decode_ms:.1f} ms/frame; "
+          f"RSS growth per quarter {out['rss_growth_mb_per_quarter']} MB")
     if not args.no_tsdf:
-        for voxel in (0.05, 0.10):  # the anchor in a clean process, as its users run it
-            cmd = [sys.executable, str(Path(__file__).with_name("anchor_vbg.py")), args.dataset, "--frames", str(n),
-                   "--voxel", str(voxel)]
-            a = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.splitlines()[-1])
-            cm = int(round(voxel * 100))
-            out |= {f"tsdf_{cm}cm_fps": a["fps"], f"ratio_to_tsdf_{cm}cm": round(out["fusion_fps"] / a["fps"], 2)}
-            print(f"Open3D VoxelBlockGrid ({cm} cm, colour, {a['width']} x {a['height']}, clean process): "
-                  f"{a['fps']:.2f} frames/s; ours / it {out[f'ratio_to_tsdf_{cm}cm']:.2f}")
-        # paper-tables' baseline: the same integration in a child that imports parkingtwin (its reader, its
-        # photometric correction) but never runs torch; it should match the clean anchor
-        from parkingtwin.depth_fusion import fuse_in_clean_process  # after our timing: it loads Open3D here
-
-        with tempfile.TemporaryDirectory() as tmp:
-            child = fuse_in_clean_process(args.dataset, Path(tmp) / "fusion.npz", frames=n)
-        out["paper_tables_tsdf_5cm_ms"] = child["integrate_ms_per_frame"]
-        print(f"paper-tables' depth fusion (5 cm, its own process): {child['integrate_ms_per_frame']:.1f} ms/frame "
-              f"integrating, against {1000 / out['tsdf_5cm_fps']:.1f} ms in the clean anchor")
+        _anchors(args.dataset, n, out)
     print(json.dumps(out))
 
 

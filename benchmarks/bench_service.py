@@ -34,99 +34,54 @@ PY = [sys.executable, "-m", "parkingtwin.cli"]
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
 
 
+def _worker(store: Path, toml: Path, ep: str) -> subprocess.Popen:
+    w = subprocess.Popen([*PY, "worker", "--store", str(store), "--listen", ep, "--idle-exit", "4", "--params",
+                          str(toml), "--device", "cpu", "--json"], stdout=subprocess.PIPE, text=True, env=ENV)
+    assert json.loads(w.stdout.readline())["event"] == "ready"
+    return w
+
+
+def _watch_rss(w: subprocess.Popen, peak: list[float], samples: list) -> None:
+    """Sample the worker's RSS every 0.5 s until it exits (in a thread)."""
+    p = psutil.Process(w.pid)
+    while w.poll() is None:
+        try:
+            rss = p.memory_info().rss / 2**20
+        except psutil.NoSuchProcess:
+            return
+        peak[0] = max(peak[0], rss)
+        samples.append((time.perf_counter(), rss))
+        time.sleep(0.5)
+
+
 def run(dataset: Path, template: Path, work: Path, robots: int, rate: str, queue: int, frames: int,
         loops: int = 1, cache_mb: float | None = None) -> dict:
+    """One worker on loopback and ``robots`` robots sending ``frames`` between them at ``rate``; the worker's
+    figures (its last status), peak RSS and RSS samples."""
     store = work / f"run{robots}_{rate}.zarr"
     shutil.rmtree(store, ignore_errors=True)
     shutil.copytree(template, store)
     toml = work / "p.toml"
     toml.write_text(f"[service]\nqueue = {queue}\n" + (f"cache_mb = {cache_mb}\n" if cache_mb else ""))
     ep = f"tcp/127.0.0.1:{free_port()}"
-    w = subprocess.Popen(
-        [
-            *PY,
-            "worker",
-            "--store",
-            str(store),
-            "--listen",
-            ep,
-            "--idle-exit",
-            "4",
-            "--params",
-            str(toml),
-            "--device",
-            "cpu",
-            "--json",
-        ],
-        stdout=subprocess.PIPE,
-        text=True,
-        env=ENV,
-    )
-    assert json.loads(w.stdout.readline())["event"] == "ready"
+    w = _worker(store, toml, ep)
     peak, samples = [0.0], []
-
-    def watch_rss() -> None:
-        p = psutil.Process(w.pid)
-        while w.poll() is None:
-            try:
-                rss = p.memory_info().rss / 2**20
-            except psutil.NoSuchProcess:
-                return
-            peak[0] = max(peak[0], rss)
-            samples.append((time.perf_counter(), rss))
-            time.sleep(0.5)
-
-    threading.Thread(target=watch_rss, daemon=True).start()
+    threading.Thread(target=_watch_rss, args=(w, peak, samples), daemon=True).start()
     t0 = time.perf_counter()
     bounds = [round(k * frames / robots) for k in range(robots + 1)]
-    procs = [
-        subprocess.Popen(
-            [
-                *PY,
-                "robot",
-                str(dataset),
-                "--robot",
-                f"r{k}",
-                "--frames",
-                f"{bounds[k]}:{bounds[k + 1]}",
-                "--rate",
-                rate,
-                "--loops",
-                str(loops),
-                "--connect",
-                ep,
-                "--json",
-            ],
-            stdout=subprocess.PIPE,
-            text=True,
-            env=ENV,
-        )
-        for k in range(robots)
-    ]
+    procs = [subprocess.Popen([*PY, "robot", str(dataset), "--robot", f"r{k}", "--frames",
+                               f"{bounds[k]}:{bounds[k + 1]}", "--rate", rate, "--loops", str(loops), "--connect", ep,
+                               "--json"],
+                              stdout=subprocess.PIPE, text=True, env=ENV) for k in range(robots)]
     sent = sum(json.loads(p.communicate()[0].strip().splitlines()[-1])["frames_sent"] for p in procs)
     out = w.communicate()[0]
     status = [json.loads(line) for line in out.splitlines() if line.startswith("{")][-1]
     busy = (status["last_fused"] or 0) - (status["first_received"] or 0)
-    return {
-        "robots": robots,
-        "rate": rate,
-        "sent": sent,
-        "fused": status["frames_fused"],
-        "drops": status["drops"],
-        "rejects": status["rejects"],
-        "fps": round(status["frames_fused"] / busy, 2) if busy > 0 else None,
-        "fuse_ms": status["fuse_ms"],
-        "decode_ms": status["decode_ms"],
-        "bakes": status["bakes"],
-        "bake_s": status["bake_s"],
-        "bake_held_s": status["bake_held_s"],
-        "checkpoint_deferred_s": status["checkpoint_deferred_s"],
-        "latency_ms": status["latency_ms"],
-        "tiles_published": status["tiles_published"],
-        "wall_s": round(time.perf_counter() - t0, 1),
-        "peak_rss_mb": round(peak[0], 1),
-        "rss": samples,
-    }
+    keys = ("drops", "rejects", "fuse_ms", "decode_ms", "bakes", "bake_s", "bake_held_s", "checkpoint_deferred_s",
+            "latency_ms", "tiles_published")
+    return {"robots": robots, "rate": rate, "sent": sent, "fused": status["frames_fused"],
+            "fps": round(status["frames_fused"] / busy, 2) if busy > 0 else None, **{k: status[k] for k in keys},
+            "wall_s": round(time.perf_counter() - t0, 1), "peak_rss_mb": round(peak[0], 1), "rss": samples}
 
 
 def _by_part(rss: list[tuple[float, float]], parts: int) -> list[float]:
@@ -136,6 +91,43 @@ def _by_part(rss: list[tuple[float, float]], parts: int) -> list[float]:
     t0, t1 = rss[0][0], rss[-1][0]
     return [round(max([x for t, x in rss if t0 + k / parts * (t1 - t0) <= t <= t0 + (k + 1) / parts * (t1 - t0)]
                       or [0.0]), 1) for k in range(parts)]
+
+
+def _throughput(ds: Path, template: Path, work: Path, n: int, args: argparse.Namespace) -> dict:
+    r = run(ds, template, work, n, args.rate, args.queue, args.frames, cache_mb=args.cache_mb)
+    r["rss_peak_by_quarter_mb"] = _by_part(r.pop("rss"), 4)
+    drops, rejects = sum(r["drops"].values()), sum(r["rejects"].values())
+    accounted = r["fused"] + drops + rejects
+    print(f"{n} robot(s) at {args.rate} frames/s each, queue {args.queue}: {r['fused']}/{r['sent']} fused, "
+          f"drops {drops} {r['drops']}, rejects {rejects} {r['rejects']} (fused + drops + rejects = {accounted}, "
+          f"sent {r['sent']}), {r['fps']} frames/s end to end, fuse {r['fuse_ms']} ms + decode {r['decode_ms']} ms "
+          f"per frame, {r['bakes']} bakes {r['bake_s']} s (held back {r['bake_held_s']} s, checkpoints put off "
+          f"{r['checkpoint_deferred_s']} s), latency p50 {r['latency_ms']['p50']} ms p95 "
+          f"{r['latency_ms']['p95']} ms, peak RSS {r['peak_rss_mb']} MB (by quarter {r['rss_peak_by_quarter_mb']})",
+          flush=True)
+    return r
+
+
+def _latency(ds: Path, template: Path, work: Path, args: argparse.Namespace, one: dict | None) -> dict:
+    rate = args.latency_rate or round(0.6 * 1000 / (one["fuse_ms"] + one["decode_ms"]), 1)
+    r = run(ds, template, work, 1, str(rate), 64, args.frames)
+    r.pop("rss")
+    print(f"latency at {rate} frames/s (1 robot, default queue): p50 {r['latency_ms']['p50']} ms, "
+          f"p95 {r['latency_ms']['p95']} ms over {r['latency_ms']['n']} frame-tile pairs; drops {r['drops']}",
+          flush=True)
+    return r
+
+
+def _soak(ds: Path, template: Path, work: Path, args: argparse.Namespace) -> dict:
+    n = len(list((ds / "pose").glob("*.txt")))
+    loops = -(-args.soak // n)
+    r = run(ds, template, work, 1, str(args.soak_rate), 64, n, loops=loops)
+    # the robot sends at a constant rate: tenths of the run are tenths of the frames
+    r["rss_peak_by_tenth_mb"] = _by_part(r.pop("rss"), 10)
+    print(f"soak at {args.soak_rate} frames/s: {r['fused']}/{r['sent']} frames fused ({loops} loops of {n}), "
+          f"drops {r['drops']}, {r['fps']} frames/s; peak RSS per tenth of the run (MB): "
+          f"{r['rss_peak_by_tenth_mb']}", flush=True)
+    return r
 
 
 def main() -> None:
@@ -151,9 +143,8 @@ def main() -> None:
     ap.add_argument("--rate", default="max", help="frames/s per robot in the throughput runs (max)")
     ap.add_argument("--queue", type=int, default=100000, help="the worker's frame queue in the throughput runs "
                                                                 "(large: nothing drops)")
-    ap.add_argument(
-        "--cache-mb", type=float, help="the worker's tile cache in the throughput runs ([service] cache_mb)"
-    )
+    ap.add_argument("--cache-mb", type=float,
+                    help="the worker's tile cache in the throughput runs ([service] cache_mb)")
     ap.add_argument("--keep", help="keep the runs' stores in this folder (default: a temporary one, removed)")
     ap.add_argument("--json", help="write the figures here")
     args = ap.parse_args()
@@ -166,41 +157,12 @@ def main() -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         template = Path(build_geometry(ds / "map.osm", work / "template.zarr", Params())[0].path)
-    res = {"dataset": str(ds), "throughput": [], "latency": None, "soak": None}
-    for n in args.robots:
-        r = run(ds, template, work, n, args.rate, args.queue, args.frames, cache_mb=args.cache_mb)
-        rss = r.pop("rss")
-        r["rss_peak_by_quarter_mb"] = _by_part(rss, 4)
-        res["throughput"].append(r)
-        drops, rejects = sum(r["drops"].values()), sum(r["rejects"].values())
-        accounted = r["fused"] + drops + rejects
-        print(f"{n} robot(s) at {args.rate} frames/s each, queue {args.queue}: {r['fused']}/{r['sent']} fused, "
-              f"drops {drops} {r['drops']}, rejects {rejects} {r['rejects']} (fused + drops + rejects = {accounted}, "
-              f"sent {r['sent']}), {r['fps']} frames/s end to end, fuse {r['fuse_ms']} ms + decode {r['decode_ms']} ms "
-              f"per frame, {r['bakes']} bakes {r['bake_s']} s (held back {r['bake_held_s']} s, checkpoints put off "
-              f"{r['checkpoint_deferred_s']} s), latency p50 {r['latency_ms']['p50']} ms p95 "
-              f"{r['latency_ms']['p95']} ms, peak RSS {r['peak_rss_mb']} MB (by quarter {r['rss_peak_by_quarter_mb']})",
-              flush=True)
+    res = {"dataset": str(ds), "throughput": [_throughput(ds, template, work, n, args) for n in args.robots],
+           "latency": None, "soak": None}
     if (res["throughput"] and args.latency_rate is None) or args.latency_rate:
-        one = res["throughput"][0] if res["throughput"] else None
-        rate = args.latency_rate or round(0.6 * 1000 / (one["fuse_ms"] + one["decode_ms"]), 1)
-        r = run(ds, template, work, 1, str(rate), 64, args.frames)
-        r.pop("rss")
-        res["latency"] = r
-        print(f"latency at {rate} frames/s (1 robot, default queue): p50 {r['latency_ms']['p50']} ms, "
-              f"p95 {r['latency_ms']['p95']} ms over {r['latency_ms']['n']} frame-tile pairs; drops {r['drops']}",
-              flush=True)
+        res["latency"] = _latency(ds, template, work, args, res["throughput"][0] if res["throughput"] else None)
     if args.soak:
-        n = len(list((ds / "pose").glob("*.txt")))
-        loops = -(-args.soak // n)
-        r = run(ds, template, work, 1, str(args.soak_rate), 64, n, loops=loops)
-        rss = r.pop("rss")
-        # the robot sends at a constant rate: tenths of the run are tenths of the frames
-        r["rss_peak_by_tenth_mb"] = _by_part(rss, 10)
-        res["soak"] = r
-        print(f"soak at {args.soak_rate} frames/s: {r['fused']}/{r['sent']} frames fused ({loops} loops of {n}), "
-              f"drops {r['drops']}, {r['fps']} frames/s; peak RSS per tenth of the run (MB): "
-              f"{r['rss_peak_by_tenth_mb']}", flush=True)
+        res["soak"] = _soak(ds, template, work, args)
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1))
     if not args.keep:

@@ -34,62 +34,81 @@ def _pick(root: ET.Element, tag: str, rng: random.Random) -> ET.Element | None:
     return rng.choice(items) if items else None
 
 
+def _reverse(way: ET.Element) -> None:
+    nds = list(way.iter("nd"))
+    for nd in nds:
+        way.remove(nd)
+    for k, nd in enumerate(reversed(nds)):
+        way.insert(k, nd)
+
+
+def _open_ring(way: ET.Element) -> None:
+    nds = list(way.iter("nd"))
+    if nds:
+        way.remove(nds[-1])
+
+
+def _collapse(way: ET.Element) -> None:
+    nds = list(way.iter("nd"))
+    for nd in nds:
+        nd.set("ref", nds[0].get("ref"))
+
+
+def _duplicate(root: ET.Element, way: ET.Element, rng: random.Random) -> None:
+    twin = copy.deepcopy(way)
+    for nd in twin.iter("nd"):
+        nd.set("ref", rng.choice(list(root.iter("node"))).get("id"))
+    root.append(twin)
+
+
+def _bad_coordinate(node: ET.Element, rng: random.Random) -> None:
+    key = rng.choice(["lat", "lon"])
+    value = rng.choice(["nan", "inf", "", "north", "1e400", "-91"])
+    node.set(key, value)
+    for t in node.iter("tag"):
+        if t.get("k") in ("local_x", "local_y"):
+            t.set("v", value)
+
+
+def _tag(way: ET.Element, k: str, choices: list[str], rng: random.Random) -> None:
+    ET.SubElement(way, "tag", {"k": k, "v": rng.choice(choices)})
+
+
+def _mixed_tags(way: ET.Element, rng: random.Random) -> None:
+    k, v = rng.choice([("amenity", "parking_space"), ("sType", "1002"), ("indoor", "wall"), ("subtype", "Floors"),
+                       ("type", "parking_lot"), ("amenity", "parking"), ("type", "parking_space")])
+    ET.SubElement(way, "tag", {"k": k, "v": v})
+
+
+# op -> (the element it needs: node, way or relation; what it does to it)
+_OPS = {
+    "drop_node": ("node", lambda root, e, rng: root.remove(e)),
+    "drop_way": ("way", lambda root, e, rng: root.remove(e)),
+    "reverse_way": ("way", lambda root, e, rng: _reverse(e)),
+    "open_ring": ("way", lambda root, e, rng: _open_ring(e)),
+    "collapse_way": ("way", lambda root, e, rng: _collapse(e)),
+    "duplicate_id": ("way", _duplicate),
+    "empty_relation": ("relation", lambda root, e, rng: [e.remove(m) for m in list(e.iter("member"))]),
+    "dangling_member": ("relation", lambda root, e, rng: [m.set("ref", "987654321") for m in e.iter("member")]),
+    "bad_coordinate": ("node", lambda root, e, rng: _bad_coordinate(e, rng)),
+    "drop_local": ("node", lambda root, e, rng: [e.remove(t) for t in list(e.iter("tag")) if t.get("k") == "local_x"]),
+    "mixed_tags": ("way", lambda root, e, rng: _mixed_tags(e, rng)),
+    "bad_width": ("way", lambda root, e, rng: _tag(e, "width", ["abc", "-2", "nan", "0", "1e400", "2,5"], rng)),
+    "bad_level": ("way", lambda root, e, rng: _tag(e, "level", ["0-99999999999", "a;b", "-", ";;", "1e309", "0--3"],
+                                                    rng)),
+    "far_node": ("node", lambda root, e, rng: e.get("lat") and e.set("lat", str(float(e.get("lat") or 0)
+                                                                             + rng.choice([0.5, -0.5])))),
+}
+
+
 def _mutate(root: ET.Element, op: str, rng: random.Random) -> None:
-    node, way, rel = _pick(root, "node", rng), _pick(root, "way", rng), _pick(root, "relation", rng)
-    if op == "drop_node" and node is not None:
-        root.remove(node)
-    elif op == "drop_way" and way is not None:
-        root.remove(way)
-    elif op == "reverse_way" and way is not None:
-        nds = list(way.iter("nd"))
-        for nd in nds:
-            way.remove(nd)
-        for k, nd in enumerate(reversed(nds)):
-            way.insert(k, nd)
-    elif op == "open_ring" and way is not None:
-        nds = list(way.iter("nd"))
-        if nds:
-            way.remove(nds[-1])
-    elif op == "collapse_way" and way is not None:
-        nds = list(way.iter("nd"))
-        for nd in nds:
-            nd.set("ref", nds[0].get("ref"))
-    elif op == "duplicate_id" and way is not None:
-        twin = copy.deepcopy(way)
-        for nd in twin.iter("nd"):
-            nd.set("ref", rng.choice(list(root.iter("node"))).get("id"))
-        root.append(twin)
-    elif op == "empty_relation" and rel is not None:
-        for m in list(rel.iter("member")):
-            rel.remove(m)
-    elif op == "dangling_member" and rel is not None:
-        for m in rel.iter("member"):
-            m.set("ref", "987654321")
-    elif op == "bad_coordinate" and node is not None:
-        key = rng.choice(["lat", "lon"])
-        value = rng.choice(["nan", "inf", "", "north", "1e400", "-91"])
-        node.set(key, value)
-        for t in node.iter("tag"):
-            if t.get("k") in ("local_x", "local_y"):
-                t.set("v", value)
-    elif op == "drop_local" and node is not None:
-        for t in list(node.iter("tag")):
-            if t.get("k") == "local_x":
-                node.remove(t)
-    elif op == "mixed_tags" and way is not None:
-        k, v = rng.choice([("amenity", "parking_space"), ("sType", "1002"), ("indoor", "wall"), ("subtype", "Floors"),
-                           ("type", "parking_lot"), ("amenity", "parking"), ("type", "parking_space")])
-        ET.SubElement(way, "tag", {"k": k, "v": v})
-    elif op == "bad_width" and way is not None:
-        ET.SubElement(way, "tag", {"k": "width", "v": rng.choice(["abc", "-2", "nan", "0", "1e400", "2,5"])})
-    elif op == "bad_level" and way is not None:
-        ET.SubElement(way, "tag", {"k": "level", "v": rng.choice(["0-99999999999", "a;b", "-", ";;", "1e309", "0--3"])})
-    elif op == "far_node" and node is not None and node.get("lat"):
-        node.set("lat", str(float(node.get("lat") or 0) + rng.choice([0.5, -0.5])))
+    picked = {tag: _pick(root, tag, rng) for tag in ("node", "way", "relation")}
+    tag, do = _OPS[op]
+    if picked[tag] is not None:
+        do(root, picked[tag], rng)
 
 
-OPS = ["drop_node", "drop_way", "reverse_way", "open_ring", "collapse_way", "duplicate_id", "empty_relation",
-       "dangling_member", "bad_coordinate", "drop_local", "mixed_tags", "bad_width", "bad_level", "far_node"]
+OPS = list(_OPS)
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
