@@ -17,7 +17,7 @@ from parkingtwin.tiles.compress import add_codec_flags
 
 from .bags.flags import add_bag_flags
 from .errors import InputError
-from .options import add_json_flag, add_params_flag, emit, params_from_args, pick_device
+from .options import add_colour_mode_flag, add_json_flag, add_params_flag, emit, params_from_args, pick_device
 from .params import load_params, to_toml, with_overrides
 
 __all__ = ["main", "build_parser"]
@@ -177,7 +177,7 @@ def cmd_bake(args: argparse.Namespace) -> int:
     from parkingtwin.tiles.store import TileStore
 
     t0 = time.perf_counter()
-    done = bake_store(TileStore.open(args.store, "r+"), mode=args.mode, progress=not args.json)
+    done = bake_store(TileStore.open(args.store, "r+"), mode=args.colour_mode, progress=not args.json)
     emit(args, {"tiles_baked": len(done), "seconds": round(time.perf_counter() - t0, 3)},
           [f"baked {len(done)} dirty tiles"])
     return 0
@@ -186,7 +186,7 @@ def cmd_bake(args: argparse.Namespace) -> int:
 def _add_bake(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bake", help="bake the dirty tiles of a store into their GLBs (colours, seams smoothed)")
     p.add_argument("store")
-    p.add_argument("--mode", choices=["A", "B", "C"], default="C", help="A: sRGB average, B: LAB, C: full (default)")
+    add_colour_mode_flag(p, "--mode")
     add_json_flag(p)
     p.set_defaults(func=cmd_bake)
 
@@ -269,15 +269,15 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
         build_geometry(record["path"], args.store,
                        with_overrides(params, "map", level=str(level)) if level is not None else params)
     store = TileStore.open(args.store, "r+")
-    result = reconstruct(dataset, store, config=args.config, blind=args.blind, device=device,
+    result = reconstruct(dataset, store, config=args.colour_mode, blind=args.blind, device=device,
                          progress=not args.json, params=params, robot=args.robot, bag=bag)
     t = time.perf_counter()
     parts: dict = {}
-    result["tiles_baked"] = len(bake_store(store, mode=args.config, progress=not args.json, parts=parts))
+    result["tiles_baked"] = len(bake_store(store, mode=args.colour_mode, progress=not args.json, parts=parts))
     result["bake_s"] = round(time.perf_counter() - t, 2)
     out = args.out or str(Path(args.store).with_suffix(".glb"))
     t = time.perf_counter()
-    glb = export_store(store, out, mode=args.config, progress=not args.json, parts=parts)
+    glb = export_store(store, out, mode=args.colour_mode, progress=not args.json, parts=parts)
     result |= {"glb": glb["path"], "glb_bytes": glb["bytes"], "export_s": round(time.perf_counter() - t, 2)}
     result["total_s"] = round(time.perf_counter() - t0, 2)
     result["peak_rss_mb_with_export"] = round(peak_rss_mb(), 1)
@@ -291,9 +291,7 @@ def _add_reconstruct(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("reconstruct", help="fuse an ICPARK-layout dataset into a tile store, bake, write the floor GLB")
     p.add_argument("dataset")
     p.add_argument("--store", required=True, help="tile store (built from the dataset's map.osm when missing)")
-    p.add_argument(
-        "--config", choices=["A", "B", "C"], default="C", help="A: sRGB, B: LAB, C: LAB + flattened L + seams"
-    )
+    add_colour_mode_flag(p, "--config")
     p.add_argument("--blind", action="store_true", help="no vehicle filter (the blind baseline)")
     p.add_argument("--robot", help="the name the frames are logged under (default: seq-<hash of the poses>, one per "
                                    "sequence, so that stores of different sequences merge)")

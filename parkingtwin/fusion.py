@@ -18,7 +18,7 @@ from .color import lab_to_srgb, srgb_to_lab
 from .params import FusionParams, WeightParams  # with the other parameters, for one TOML file
 
 __all__ = ["CHANNELS", "C", "FusionParams", "WeightParams", "channel_sums", "observation_sums", "accumulate", "resolve",
-           "fusion_weights", "image_quality", "depth_gradient", "lab_from_srgb", "frame_weights", "colour_pixels"]
+           "fusion_weights", "image_quality", "depth_gradient", "frame_weights", "colour_pixels"]
 
 CHANNELS = ("w", "w_L", "w_a", "w_b", "wg", "wg_L", "w_R", "w_G", "w_B", "n")
 C = len(CHANNELS)
@@ -138,22 +138,6 @@ def depth_gradient(depth: np.ndarray, static_depth: np.ndarray) -> np.ndarray:
     d = np.where(depth > 0, depth, static_depth).astype(np.float32, copy=False)
     gx, gy = cv2.Sobel(d, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(d, cv2.CV_32F, 0, 1, ksize=3)
     return cv2.magnitude(gx, gy) * np.float32(1 / 8)
-
-
-def lab_from_srgb(srgb: np.ndarray) -> np.ndarray:
-    """(M, 3) float32 sRGB in [0, 1] -> (M, 3) float32 CIELAB (D65), by OpenCV.
-
-    0.6 ms for 118,000 observations on 2 cores, where kornia took 7.5 ms (each timed alone). OpenCV tabulates the
-    cube root: against kornia's conversion (which :func:`resolve` inverts) it differs by 0.09 L*, 0.06 a*, 0.05 b*
-    on average and at most 0.5, well under a just-noticeable difference (about 1).
-    """
-    if len(srgb) == 0:  # a frame with no usable pixel (cv2 refuses an empty image)
-        return np.zeros((0, 3), np.float32)
-    rows = 16  # OpenCV converts rows in parallel: one long row would take one core
-    pad = -len(srgb) % rows
-    a = np.concatenate([srgb, np.zeros((pad, 3), np.float32)]) if pad else srgb
-    lab = cv2.cvtColor(np.ascontiguousarray(a, np.float32).reshape(rows, -1, 3), cv2.COLOR_RGB2Lab)
-    return lab.reshape(-1, 3)[:len(srgb)]
 
 
 def frame_weights(

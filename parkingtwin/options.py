@@ -13,7 +13,8 @@ from .checks import check_params
 from .errors import InputError
 from .params import Params, load_params, with_overrides
 
-__all__ = ["FLAG_PARAMS", "add_json_flag", "add_params_flag", "emit", "params_from_args", "pick_device"]
+__all__ = ["FLAG_PARAMS", "COLOUR_MODES", "add_colour_mode_flag", "add_json_flag", "add_params_flag", "emit",
+           "params_from_args", "pick_device"]
 
 # (section, key) <- the flag that sets it (on top of the file's value)
 FLAG_PARAMS = {("map", "profile"): "--profile", ("map", "level"): "--level", ("map", "units"): "--units",
@@ -55,6 +56,17 @@ def emit(args: argparse.Namespace, result: dict, lines: list[str] | str) -> None
         print(json.dumps(result), flush=True)
     else:
         print(lines if isinstance(lines, str) else "\n".join(lines), flush=True)
+
+
+COLOUR_MODES = {"A": "sRGB average", "B": "LAB average", "C": "LAB, flattened L*, seams smoothed (the paper's)"}
+
+
+def add_colour_mode_flag(p: argparse.ArgumentParser, *aliases: str) -> None:
+    """``--colour-mode A|B|C``, the paper's three colour configurations (``aliases``: the older spellings a command
+    still takes, e.g. ``--config``)."""
+    p.add_argument("--colour-mode", *aliases, dest="colour_mode", choices=list(COLOUR_MODES), default="C",
+                   help="colour configuration: " + "; ".join(f"{k}: {v}" for k, v in COLOUR_MODES.items())
+                        + " (default C)")
 
 
 def add_json_flag(p: argparse.ArgumentParser) -> None:

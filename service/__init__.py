@@ -1,6 +1,5 @@
-"""The zenoh service: message codec, worker, robot publisher, tile server and watchers (parkingtwin.service).
-
-Nothing is served yet: the live service is its own issue. Imports run one way: service -> tiles -> core.
+"""The zenoh service: message codec, worker, robot publishers (datasets, ROS 2), watcher, dashboard gateway,
+tileset viewer, router and the demo (``parkingtwin.service``). Imports run one way: service -> tiles -> core.
 """
 
 __all__: list[str] = []

@@ -16,7 +16,14 @@ from pathlib import Path
 
 from parkingtwin.bags.flags import add_bag_flags
 from parkingtwin.errors import InputError
-from parkingtwin.options import add_json_flag, add_params_flag, emit, params_from_args, pick_device
+from parkingtwin.options import (
+    add_colour_mode_flag,
+    add_json_flag,
+    add_params_flag,
+    emit,
+    params_from_args,
+    pick_device,
+)
 from parkingtwin.tiles.compress import add_codec_flags
 
 from .session import add_zenoh_args
@@ -50,7 +57,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
     stop = _stop_on_signals()
     with zenoh.open(conf) as session:
         worker = Worker(
-            session, store, args.site, args.floor, args.name, pick_device(args.device), params, args.mode_colour, robots
+            session, store, args.site, args.floor, args.name, pick_device(args.device), params, args.colour_mode, robots
         )
         with worker:
             resumed = sum(1 for e in worker.manifest.values() if e["version"])
@@ -75,8 +82,7 @@ def _add_worker(sub: argparse._SubParsersAction) -> None:
     _floor_flags(p)
     p.add_argument("--name", default="worker", help="worker name (status key and liveliness token)")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
-    p.add_argument("--colour-mode", dest="mode_colour", choices=["A", "B", "C"], default="C",
-                   help="colour resolution of the bakes (C: the full method)")
+    add_colour_mode_flag(p)
     p.add_argument("--robots", help="comma-separated robot ids to accept (default: any)")
     p.add_argument("--idle-exit", type=float, help="exit after this many seconds without a frame")
     add_params_flag(p, "TOML parameter file ([service] section: queue, bake_every_s, limits)")
@@ -296,9 +302,9 @@ def _assemble_round(args: argparse.Namespace, origin, last: dict | None) -> tupl
     if args.out:
         unchanged = versions == last and Path(args.out).exists()
         r["mesh"] = {"path": args.out, "unchanged": True} if unchanged else export_store(
-            store, args.out, mode=args.mode_colour, progress=not args.json)
+            store, args.out, mode=args.colour_mode, progress=not args.json)
     if args.tileset:
-        r["tileset"] = write_tileset(store, args.tileset, origin, args.mode_colour, textures=Textures(args.textures),
+        r["tileset"] = write_tileset(store, args.tileset, origin, args.colour_mode, textures=Textures(args.textures),
                                      meshes=Meshes(args.meshes), progress=not args.json)
     r["seconds"] = round(time.perf_counter() - t0, 2)
     return r, versions
@@ -354,7 +360,7 @@ def _add_assemble(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--origin", help="LAT,LON,HEIGHT[,HEADING] for the tileset (see: parkingtwin export --help)")
     add_codec_flags(p)
     p.add_argument("--every", type=float, help="repeat every this many minutes")
-    p.add_argument("--colour-mode", dest="mode_colour", choices=["A", "B", "C"], default="C")
+    add_colour_mode_flag(p)
     add_json_flag(p)
     p.set_defaults(func=cmd_assemble)
 

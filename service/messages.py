@@ -15,6 +15,7 @@ from __future__ import annotations
 import io
 import time
 from dataclasses import dataclass
+from enum import StrEnum
 from typing import Any
 
 import cv2
@@ -35,6 +36,7 @@ __all__ = [
     "OCCUPANCY_SCHEMA",
     "STATUS_SCHEMA",
     "TILE_SCHEMA",
+    "Reason",
     "FrameLimits",
     "FrameMessage",
     "Rejected",
@@ -58,11 +60,36 @@ _BLOSC = Blosc("lz4", 5, Blosc.SHUFFLE)
 _NAME_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789-_.")
 
 
+class Reason(StrEnum):
+    """Why the service refused a message: the code it is counted under in the worker's status (``rejects``)."""
+
+    NOT_MSGPACK = "not_msgpack"
+    NOT_A_MAP = "not_a_map"
+    SCHEMA = "schema"
+    BAD_TYPE = "bad_type"
+    MISSING_FIELD = "missing_field"
+    BAD_POSE = "bad_pose"
+    BAD_INTRINSICS = "bad_intrinsics"
+    OVERSIZE = "oversize"
+    BAD_COLOUR = "bad_colour"
+    BAD_DEPTH = "bad_depth"
+    SIZE_MISMATCH = "size_mismatch"
+    WRONG_FLOOR = "wrong_floor"
+    WRONG_MAP = "wrong_map"
+    ROBOT_MISMATCH = "robot_mismatch"
+    UNKNOWN_ROBOT = "unknown_robot"
+    POSE_OUTSIDE_MAP = "pose_outside_map"
+    DUPLICATE = "duplicate"
+    NO_USABLE_PIXELS = "no_usable_pixels"
+    TILE_LOCKED = "tile_locked"
+    INTERNAL_ERROR = "internal_error"
+
+
 class Rejected(InputError):
     """A message the service will not take. ``reason`` is a short code (counted per reason in the status)."""
 
-    def __init__(self, reason: str, source: str, fault: str) -> None:
-        self.reason = reason
+    def __init__(self, reason: Reason | str, source: str, fault: str) -> None:
+        self.reason = Reason(reason)  # an unknown code is a bug here, not a new counter
         super().__init__(source, fault)
 
 
@@ -97,24 +124,24 @@ def pack(obj: dict[str, Any]) -> bytes:
 def unpack(data: bytes, source: str, max_bytes: int = 64 * 2**20) -> dict[str, Any]:
     """A msgpack map, or :class:`Rejected` (not_msgpack, oversize, not_a_map)."""
     if len(data) > max_bytes:
-        raise Rejected("oversize", source, f"message of {len(data)} bytes exceeds the limit of {max_bytes}")
+        raise Rejected(Reason.OVERSIZE, source, f"message of {len(data)} bytes exceeds the limit of {max_bytes}")
     try:
         obj = msgpack.unpackb(data, raw=False, strict_map_key=True, max_str_len=4096, max_array_len=1024,
                               max_map_len=256, max_ext_len=0, max_bin_len=max_bytes)
     except Exception as exc:  # msgpack raises a family of types for truncated or garbage input
-        raise Rejected("not_msgpack", source, f"not a msgpack message ({exc.__class__.__name__})") from None
+        raise Rejected(Reason.NOT_MSGPACK, source, f"not a msgpack message ({exc.__class__.__name__})") from None
     if not isinstance(obj, dict):
-        raise Rejected("not_a_map", source, f"expected a msgpack map, got {type(obj).__name__}")
+        raise Rejected(Reason.NOT_A_MAP, source, f"expected a msgpack map, got {type(obj).__name__}")
     return obj
 
 
 def _field(obj: dict, name: str, types: type | tuple, source: str) -> Any:
     if name not in obj:
-        raise Rejected("missing_field", source, f"field {name!r} is missing")
+        raise Rejected(Reason.MISSING_FIELD, source, f"field {name!r} is missing")
     value = obj[name]
     types = types if isinstance(types, tuple) else (types,)
     if not isinstance(value, types) or (isinstance(value, bool) and bool not in types):
-        raise Rejected("bad_type", source, f"field {name!r} has type {type(value).__name__}")
+        raise Rejected(Reason.BAD_TYPE, source, f"field {name!r} has type {type(value).__name__}")
     return value
 
 
@@ -126,7 +153,7 @@ def valid_name(value: str) -> bool:
 def _name(obj: dict, name: str, source: str) -> str:
     value = _field(obj, name, str, source)
     if not valid_name(value):
-        raise Rejected("bad_type", source, f"field {name!r} must be 1-64 characters of [A-Za-z0-9._-]")
+        raise Rejected(Reason.BAD_TYPE, source, f"field {name!r} must be 1-64 characters of [A-Za-z0-9._-]")
     return value
 
 
@@ -159,9 +186,9 @@ def _map_identity(obj: dict, source: str) -> tuple[str | None, str | None]:
     sha = _field(obj, "map_sha256", str, source) if "map_sha256" in obj else None
     level = _field(obj, "map_level", str, source) if "map_level" in obj else None
     if sha is not None and (len(sha) != 64 or any(ch not in "0123456789abcdef" for ch in sha)):
-        raise Rejected("bad_type", source, "map_sha256 must be 64 lower-case hex digits")
+        raise Rejected(Reason.BAD_TYPE, source, "map_sha256 must be 64 lower-case hex digits")
     if level is not None and not 0 < len(level) <= 64:
-        raise Rejected("bad_type", source, "map_level must be 1-64 characters")
+        raise Rejected(Reason.BAD_TYPE, source, "map_level must be 1-64 characters")
     return sha, level
 
 
@@ -171,7 +198,8 @@ def _image_size(data: bytes, source: str, what: str) -> tuple[int, int, str]:
         with Image.open(io.BytesIO(data)) as im:
             return im.size[0], im.size[1], im.format
     except Exception:  # PIL raises many types on garbage
-        raise Rejected(f"bad_{what}", source, f"{what} is not a readable PNG or JPEG") from None
+        raise Rejected(Reason.BAD_COLOUR if what == "colour" else Reason.BAD_DEPTH, source,
+                       f"{what} is not a readable PNG or JPEG") from None
 
 
 def _pose_and_camera(obj: dict, source: str, limits: FrameLimits) -> tuple[np.ndarray, Intrinsics]:
@@ -179,18 +207,18 @@ def _pose_and_camera(obj: dict, source: str, limits: FrameLimits) -> tuple[np.nd
     T = _field(obj, "T_wc", list, source)
     Kl = _field(obj, "K", list, source)
     if len(T) != 16 or len(Kl) != 4 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in T + Kl):
-        raise Rejected("bad_type", source, "T_wc must be 16 numbers and K 4 numbers (fx, fy, cx, cy)")
+        raise Rejected(Reason.BAD_TYPE, source, "T_wc must be 16 numbers and K 4 numbers (fx, fy, cx, cy)")
     try:
         T_wc = check_pose(np.asarray(T, np.float64).reshape(4, 4), f"{source} T_wc")
     except InputError as exc:
-        raise Rejected("bad_pose", exc.source, exc.fault) from None
+        raise Rejected(Reason.BAD_POSE, exc.source, exc.fault) from None
     W, H = _field(obj, "width", int, source), _field(obj, "height", int, source)
     if not (0 < W and 0 < H) or W * H > limits.max_pixels:
-        raise Rejected("oversize", source, f"{W} x {H} pixels is outside 1..{limits.max_pixels}")
+        raise Rejected(Reason.OVERSIZE, source, f"{W} x {H} pixels is outside 1..{limits.max_pixels}")
     fx, fy, cx, cy = (float(x) for x in Kl)
     fault = intrinsics_fault(fx, fy, cx, cy, W, H)
     if fault is not None:
-        raise Rejected("bad_intrinsics", source, f"K = {Kl} is not a pinhole camera: {fault}")
+        raise Rejected(Reason.BAD_INTRINSICS, source, f"K = {Kl} is not a pinhole camera: {fault}")
     return T_wc, Intrinsics(fx, fy, cx, cy, W, H)
 
 
@@ -198,13 +226,13 @@ def _colour(colour: bytes, W: int, H: int, source: str) -> np.ndarray:
     """(H, W, 3) uint8 RGB from the message's JPEG or PNG bytes, checked against the message's size."""
     cw, ch, _ = _image_size(colour, source, "colour")
     if (cw, ch) != (W, H):
-        raise Rejected("size_mismatch", source, f"colour image is {cw} x {ch}, the message says {W} x {H}")
+        raise Rejected(Reason.SIZE_MISMATCH, source, f"colour image is {cw} x {ch}, the message says {W} x {H}")
     truncated = image_fault(colour)
     if truncated is not None:
-        raise Rejected("bad_colour", source, f"colour image is {truncated}")
+        raise Rejected(Reason.BAD_COLOUR, source, f"colour image is {truncated}")
     bgr = cv2.imdecode(np.frombuffer(colour, np.uint8), cv2.IMREAD_COLOR)
     if bgr is None or bgr.shape[:2] != (H, W):
-        raise Rejected("bad_colour", source, "colour image does not decode")
+        raise Rejected(Reason.BAD_COLOUR, source, "colour image does not decode")
     return np.ascontiguousarray(bgr[:, :, ::-1])
 
 
@@ -212,26 +240,32 @@ def _depth(depth: bytes, codec: str, W: int, H: int, source: str) -> np.ndarray:
     """(H, W) uint16 depth units from the message's Blosc or 16-bit PNG bytes, checked."""
     if codec == "blosc":
         if len(depth) < 16:
-            raise Rejected("bad_depth", source, "depth is not a Blosc buffer (shorter than its header)")
+            raise Rejected(Reason.BAD_DEPTH, source, "depth is not a Blosc buffer (shorter than its header)")
         # the Blosc header: version, lz version, flags, typesize, then nbytes, blocksize, cbytes (uint32 LE)
         nbytes, _, cbytes = np.frombuffer(depth[4:16], "<u4")
         if cbytes != len(depth):
-            raise Rejected("bad_depth", source, f"depth buffer is {len(depth)} bytes, its Blosc header says {cbytes}")
+            raise Rejected(
+                Reason.BAD_DEPTH, source, f"depth buffer is {len(depth)} bytes, its Blosc header says {cbytes}"
+            )
         if nbytes != W * H * 2:
-            raise Rejected("size_mismatch", source, f"depth holds {nbytes} bytes, {W} x {H} uint16 needs {W * H * 2}")
+            raise Rejected(
+                Reason.SIZE_MISMATCH, source, f"depth holds {nbytes} bytes, {W} x {H} uint16 needs {W * H * 2}"
+            )
         try:
             return np.frombuffer(_BLOSC.decode(depth), np.uint16).reshape(H, W)
         except Exception:
-            raise Rejected("bad_depth", source, "depth does not decompress") from None
+            raise Rejected(Reason.BAD_DEPTH, source, "depth does not decompress") from None
     if codec == "png":
         dw, dh, fmt = _image_size(depth, source, "depth")
         if (dw, dh) != (W, H) or fmt != "PNG":
-            raise Rejected("size_mismatch", source, f"depth PNG is {dw} x {dh} ({fmt}), the message says {W} x {H}")
+            raise Rejected(
+                Reason.SIZE_MISMATCH, source, f"depth PNG is {dw} x {dh} ({fmt}), the message says {W} x {H}"
+            )
         d = cv2.imdecode(np.frombuffer(depth, np.uint8), cv2.IMREAD_UNCHANGED)
         if d is None or d.dtype != np.uint16 or d.shape != (H, W):
-            raise Rejected("bad_depth", source, "depth PNG is not 16-bit single-channel")
+            raise Rejected(Reason.BAD_DEPTH, source, "depth PNG is not 16-bit single-channel")
         return d
-    raise Rejected("bad_depth", source, f"unknown depth codec {codec[:20]!r} (blosc or png)")
+    raise Rejected(Reason.BAD_DEPTH, source, f"unknown depth codec {codec[:20]!r} (blosc or png)")
 
 
 def decode_frame(data: bytes, limits: FrameLimits = FrameLimits(), source: str = "frame") -> FrameMessage:
@@ -239,17 +273,17 @@ def decode_frame(data: bytes, limits: FrameLimits = FrameLimits(), source: str =
     obj = unpack(data, source, limits.max_bytes)
     schema = _field(obj, "schema", str, source)
     if schema != FRAME_SCHEMA:
-        raise Rejected("schema", source, f"unknown schema {schema[:40]!r}; this worker reads {FRAME_SCHEMA!r}")
+        raise Rejected(Reason.SCHEMA, source, f"unknown schema {schema[:40]!r}; this worker reads {FRAME_SCHEMA!r}")
     site, floor, robot = (_name(obj, k, source) for k in ("site", "floor", "robot"))
     seq = _field(obj, "seq", int, source)
     stamp = _field(obj, "stamp_ns", int, source)
     if not 0 <= seq < 2**62 or not 0 <= stamp < 2**63:
-        raise Rejected("bad_type", source, "seq and stamp_ns must be non-negative 64-bit integers")
+        raise Rejected(Reason.BAD_TYPE, source, "seq and stamp_ns must be non-negative 64-bit integers")
     source = f"{source} {robot}#{seq}"
     T_wc, K = _pose_and_camera(obj, source, limits)
     scale = _field(obj, "depth_scale", (int, float), source)
     if not (np.isfinite(scale) and scale > 0):
-        raise Rejected("bad_depth", source, f"depth_scale {scale} must be a positive number")
+        raise Rejected(Reason.BAD_DEPTH, source, f"depth_scale {scale} must be a positive number")
     colour, depth = _field(obj, "colour", bytes, source), _field(obj, "depth", bytes, source)
     rgb = _colour(colour, K.width, K.height, source)
     d = _depth(depth, _field(obj, "depth_codec", str, source), K.width, K.height, source)
@@ -289,11 +323,13 @@ def decode_tile(data: bytes, source: str = "tile update") -> dict[str, Any]:
     """A ``parkingtwin.tile/1`` message, checked (:class:`Rejected` names the fault)."""
     obj = unpack(data, source)
     if obj.get("schema") != TILE_SCHEMA:
-        raise Rejected("schema", source, f"unknown schema {str(obj.get('schema'))[:40]!r}; expected {TILE_SCHEMA!r}")
+        raise Rejected(
+            Reason.SCHEMA, source, f"unknown schema {str(obj.get('schema'))[:40]!r}; expected {TILE_SCHEMA!r}"
+        )
     _field(obj, "tile", str, source)
     _field(obj, "version", int, source)
     if not _field(obj, "removed", bool, source):
         glb = _field(obj, "glb", bytes, source)
         if glb[:4] != b"glTF":
-            raise Rejected("bad_type", source, "glb is not a binary glTF")
+            raise Rejected(Reason.BAD_TYPE, source, "glb is not a binary glTF")
     return obj

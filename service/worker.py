@@ -40,6 +40,7 @@ from .messages import (
     STATUS_SCHEMA,
     FrameLimits,
     FrameMessage,
+    Reason,
     Rejected,
     decode_frame,
     encode_tile,
@@ -85,9 +86,9 @@ def _percentile(values: list[float], q: float) -> float | None:
 def _placement(store: TileStore) -> dict:
     """What a watcher needs to lay the tiles out as a tileset: the floor's z range, its texel and world -> ECEF (None
     when the map is not on the Earth)."""
-    g = store.attrs["params"]["geometry"]
+    g = store.geometry
     T = root_transform(store)
-    return {"z_m": [-float(g["slab_m"]), float(g["storey_height_m"])], "floor_texel_m": float(g["floor_texel_m"]),
+    return {"z_m": [-float(g.slab_m), float(g.storey_height_m)], "floor_texel_m": float(g.floor_texel_m),
             "ecef_from_world": None if T is None else T.tolist()}
 
 
@@ -104,8 +105,15 @@ class Worker:
         self.limits = FrameLimits(sp.max_pixels, sp.max_message_bytes)
         self.inbox = FairInbox(sp.queue, int(sp.queue_mb * 2**20), sp.max_robots)
         self.admin: queue.Queue = queue.Queue(maxsize=1024)
-        self.baker = Baker(store, self._publish_tile, mode, on_error=lambda text: self._reject("internal_error", text),
-                           share=params.service.bake_share, load=self.inbox.fill, texture=params.service.texture)
+        self.baker = Baker(
+            store,
+            self._publish_tile,
+            mode,
+            on_error=lambda text: self._reject(Reason.INTERNAL_ERROR, text),
+            share=params.service.bake_share,
+            load=self.inbox.fill,
+            texture=params.service.texture,
+        )
         self.committer = Committer(store, on_commit=self.baker.committed, max_pending=4)  # 4 snapshots: ~100 MB
         self.cache = TileCache(store, sp.cache_mb, device, committer=self.committer)
         self.fuser = FrameFuser(store, self.cache, params.dynamic, params.weights, fusion=params.fusion)
@@ -123,7 +131,7 @@ class Worker:
         self._prior_lock = threading.Lock()
         self._closing = threading.Event()  # set by close(): background work stops
         g = store.grid
-        H = store.attrs["params"]["geometry"]["storey_height_m"]
+        H = store.geometry.storey_height_m
         m = sp.map_margin_m
         self.extent = np.array([[-m, -m, -m], [g.ni * g.size_m + m, g.nj * g.size_m + m, H + m]])
         self.manifest = {tile_key(t): self._tile_entry(t) for t in store.tiles}
@@ -154,7 +162,9 @@ class Worker:
             if self.stats.first_received is None:
                 self.stats.first_received = now
         if size > self.limits.max_bytes:  # refused before it is copied: memory is bounded by the limit, not the sender
-            self._reject("oversize", f"{key}: message of {size} bytes exceeds the limit of {self.limits.max_bytes}")
+            self._reject(
+                Reason.OVERSIZE, f"{key}: message of {size} bytes exceeds the limit of {self.limits.max_bytes}"
+            )
             return
         robot = key.rsplit("/", 1)[-1]
         refused = self.inbox.put(robot, size, lambda: (now, key, sample.payload.to_bytes()))
@@ -294,26 +304,29 @@ class Worker:
     def _validate(self, key: str, msg: FrameMessage) -> None:
         if (msg.site, msg.floor) != (self.keys.site, self.keys.floor):
             raise Rejected(
-                "wrong_floor", key, f"frame is for {msg.site}/{msg.floor}, this worker serves {self.keys.base}"
+                Reason.WRONG_FLOOR, key, f"frame is for {msg.site}/{msg.floor}, this worker serves {self.keys.base}"
             )
         if key.rsplit("/", 1)[-1] != msg.robot:
-            raise Rejected("robot_mismatch", key, f"frame of robot {msg.robot!r} published on another robot's key")
+            raise Rejected(Reason.ROBOT_MISMATCH, key, f"frame of robot {msg.robot!r} published on another robot's key")
         if self.allowed is not None and msg.robot not in self.allowed:
-            raise Rejected("unknown_robot", key, f"robot {msg.robot!r} is not in this worker's --robots")
+            raise Rejected(Reason.UNKNOWN_ROBOT, key, f"robot {msg.robot!r} is not in this worker's --robots")
         built = self.store.attrs.get("map", {})
         if msg.map_sha256 and built.get("sha256") and msg.map_sha256 != built["sha256"]:
-            raise Rejected("wrong_map", key, f"frame was recorded on map {msg.map_sha256[:12]}, this store holds "
+            raise Rejected(Reason.WRONG_MAP, key, f"frame was recorded on map {msg.map_sha256[:12]}, this store holds "
                            f"{built['sha256'][:12]} ({built.get('source')})")
         if msg.map_level is not None and built.get("level") is not None and msg.map_level != str(built["level"]):
-            raise Rejected("wrong_map", key, f"frame was recorded on level {msg.map_level}, this store holds level "
-                           f"{built['level']}")
+            raise Rejected(
+                Reason.WRONG_MAP,
+                key,
+                f"frame was recorded on level {msg.map_level}, this store holds level {built['level']}",
+            )
         c = msg.T_wc[:3, 3]
         if (c < self.extent[0]).any() or (c > self.extent[1]).any():
             raise Rejected(
-                "pose_outside_map", key, f"camera at {np.round(c, 2).tolist()} m is outside the floor's tiles"
+                Reason.POSE_OUTSIDE_MAP, key, f"camera at {np.round(c, 2).tolist()} m is outside the floor's tiles"
             )
         if (msg.robot, msg.seq) in self.session_log:
-            raise Rejected("duplicate", key, f"frame {msg.robot}#{msg.seq} was fused already")
+            raise Rejected(Reason.DUPLICATE, key, f"frame {msg.robot}#{msg.seq} was fused already")
 
     def handle(self, received: float, key: str, data: bytes) -> bool:
         """Decode, validate and fuse one message. Returns True when it was fused."""
@@ -328,17 +341,17 @@ class Worker:
         try:
             out = self.fuser.fuse(msg.robot, msg.seq, msg.rgb, msg.depth, msg.K, msg.T_wc)
         except TileLocked as exc:  # another worker owns a tile this frame sees (one writer per tile)
-            self._reject("tile_locked", f"{key}: {exc}")
+            self._reject(Reason.TILE_LOCKED, f"{key}: {exc}")
             return False
         self.session_log.add(msg.robot, msg.seq)
         if out["replayed"]:
             with self.lock:
                 self.stats.tile_frames_replayed += len(out["replayed"])
         if out["replayed"] and not out["fused"]:
-            self._reject("duplicate", f"{key}: frame {msg.robot}#{msg.seq} is in the store already")
+            self._reject(Reason.DUPLICATE, f"{key}: frame {msg.robot}#{msg.seq} is in the store already")
             return False
         if not out["fused"] and out["weight"] <= 0:
-            self._reject("no_usable_pixels", f"{key}: frame {msg.robot}#{msg.seq} has no valid depth on the map's "
+            self._reject(Reason.NO_USABLE_PIXELS, f"{key}: frame {msg.robot}#{msg.seq} has no valid depth on the map's "
                                               "surfaces (depth, depth_scale, K or the pose)")
             return False
         if self.occupancy is not None:
@@ -363,7 +376,7 @@ class Worker:
         try:
             self.handle(*item)
         except Exception as exc:  # a bug must not stop the service: count it, say what it was
-            self._reject("internal_error", f"{item[1]}: {exc.__class__.__name__}: {exc}")
+            self._reject(Reason.INTERNAL_ERROR, f"{item[1]}: {exc.__class__.__name__}: {exc}")
 
     def checkpoint(self) -> list[TileId]:
         """Hand the dirty tiles to the committer (fuse thread; the writes happen in the committer's thread, which
@@ -391,11 +404,16 @@ class Worker:
 
     def _publish_tile(self, tile: TileId, version: int, glb: bytes) -> None:
         """The bake thread's output: a tile update on the tile's key, and the manifest entry."""
+        self._put_update(tile, version, glb)
+
+    def _put_update(self, tile: TileId, version: int | None, glb: bytes | None) -> None:
+        """A tile update on the tile's key (a tombstone when ``glb`` is None: the tile's committed version, no
+        frames), then the tile's manifest entry."""
         entry = self._tile_entry(tile)
         k = tile_key(tile)
-        self.session.put(self.keys.tile(k), encode_tile(self.keys.site, self.keys.floor, k, version, entry["frames"],
-                                                        entry["bounds"], glb, worker=self.name),
-                         congestion_control=zenoh.CongestionControl.BLOCK)
+        update = encode_tile(self.keys.site, self.keys.floor, k, entry["version"] if glb is None else version,
+                             0 if glb is None else entry["frames"], entry["bounds"], glb, worker=self.name)
+        self.session.put(self.keys.tile(k), update, congestion_control=zenoh.CongestionControl.BLOCK)
         with self.lock:
             self.manifest[k] = entry
 
@@ -429,13 +447,8 @@ class Worker:
         self.cache.dirty.discard(tile)
         self.store.delete_baked(tile)
         self.session_log = FrameLog()  # frames may be sent again for this tile; the other tiles' logs still hold
-        k = tile_key(tile)
-        entry = self._tile_entry(tile)
-        self.session.put(self.keys.tile(k), encode_tile(self.keys.site, self.keys.floor, k, entry["version"], 0,
-                                                        entry["bounds"], None, worker=self.name),
-                         congestion_control=zenoh.CongestionControl.BLOCK)
+        self._put_update(tile, None, None)
         with self.lock:
-            self.manifest[k] = entry
             self.pending.pop(tile, None)
 
     def publish_status(self) -> None:

@@ -81,10 +81,9 @@ def test_image_quality_sharp_blurred_saturated():
 def test_lab_by_opencv_matches_kornia():
     import torch
 
-    from parkingtwin.color import srgb_to_lab
-    from parkingtwin.fusion import lab_from_srgb
+    from parkingtwin.color import srgb_to_lab, srgb_to_lab_opencv
 
     rgb = np.random.default_rng(1).random((1001, 3)).astype(np.float32)  # not a multiple of the 16 rows
-    ours = lab_from_srgb(rgb)
+    ours = srgb_to_lab_opencv(rgb)
     ref = srgb_to_lab(torch.from_numpy(rgb)).numpy()
     assert ours.shape == (1001, 3) and np.abs(ours - ref).max() < 0.6 and np.abs(ours - ref).mean() < 0.15

@@ -111,7 +111,7 @@ def mesh_quality(mesh: TileMesh) -> dict:
 def _prior_parts(store: TileStore, tile, texel_m: float | None = None) -> list:
     """A tile as the map draws it (no fused colour), its floor drawn at ``texel_m`` (default: the store's)."""
     spaces, marks = store.plan_geometry()
-    texel = texel_m or store.attrs["params"]["geometry"]["floor_texel_m"]
+    texel = texel_m or store.geometry.floor_texel_m
     bounds = store.grid.bounds(tile)
     return tile_scene(store.mesh(tile), bounds, plan_texture(spaces, marks, bounds, texel), name=tile_key(tile))
 

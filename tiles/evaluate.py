@@ -246,7 +246,7 @@ def evaluate(dataset: str | Path, store: TileStore | None = None, mode: str | No
         renderer = TwinRenderer(store, mode, seams)
         g = store.root["geometry"]
         vertices, faces = int(g["vertices"].shape[0]), int(g["faces"].shape[0])
-    storey = (store.attrs["params"]["geometry"]["storey_height_m"] if store is not None
+    storey = (store.geometry.storey_height_m if store is not None
               else GeometryParams().storey_height_m)
     scene_path = Path(dataset) / "gt" / "scene.json"
     scene = json.loads(scene_path.read_text()) if scene_path.exists() else None

@@ -63,7 +63,7 @@ def tile_scene(mesh: TileMesh, bounds: tuple[float, float, float, float] | None 
             continue
         v, f = _part(mesh, keep)
         out.append(_textured(v, f, (v[:, :2] - bounds[:2]) / (bounds[2] - bounds[0]), image_of_surface,
-                             f"{name}_{Surface.NAMES[surface]}", texture))
+                             f"{name}_{surface.name.lower()}", texture))
         rest &= ~keep
     if wall_atlas is not None and wall_uv is not None and len(wall_uv):
         keep = mesh.surface == Surface.WALL

@@ -23,6 +23,7 @@ import torch
 
 from parkingtwin.binning import bin_factor, bin_frame, bin_mask
 from parkingtwin.camera import Intrinsics, camera_rays
+from parkingtwin.color import srgb_to_lab_opencv
 from parkingtwin.dynamic import DynamicParams, frame_mask
 from parkingtwin.fusion import (
     FusionParams,
@@ -32,9 +33,8 @@ from parkingtwin.fusion import (
     depth_gradient,
     fusion_weights,
     image_quality,
-    lab_from_srgb,
 )
-from parkingtwin.geometry import Surface
+from parkingtwin.geometry import SampleKind, Surface
 from parkingtwin.geometry.raycast import StaticRaycaster
 
 from .cache import TileCache
@@ -50,15 +50,15 @@ class SampleIndex:
     start, direction, length and first column for wall faces), so a whole frame is addressed in one pass.
     """
 
-    KINDS = (0, 1, 2)  # the accumulators: floor, wall, ceiling
+    KINDS = tuple(SampleKind)  # the accumulators: floor, wall, ceiling
 
     def __init__(self, store: TileStore, rc: StaticRaycaster | None = None) -> None:
         self.store = store
         self.rc = rc or StaticRaycaster({t: store.mesh(t) for t in store.tiles})
         S = store.grid.size_m
-        g = store.attrs["params"]["geometry"]
-        self.n, self.texel, self.H = store.floor_n, g["floor_texel_m"], g["storey_height_m"]
-        self.nc, self.ceiling_texel = store.ceiling_n, g.get("ceiling_texel_m", 1.0)
+        g = store.geometry
+        self.n, self.texel, self.H = store.floor_n, g.floor_texel_m, g.storey_height_m
+        self.nc, self.ceiling_texel = store.ceiling_n, g.ceiling_texel_m
         rc, F = self.rc, len(self.rc.face_tile)
         origin = np.array([[k[0] * S, k[1] * S] for k in rc.keys], np.float64).reshape(-1, 2)
         self.is_floor = rc.face_surface == Surface.FLOOR
@@ -167,8 +167,10 @@ class FrameFuser:
         c_floor, c_ceiling = (
             np.float32(np.cos(np.radians(p.angle_zero_deg))) for p in (self.weights, self._ceiling_weights)
         )
-        on = np.r_[2.0, np.select([kind == 0, kind == 1, kind == 2], [c_floor, c_floor, c_ceiling], 2.0)]
-        off = np.where(np.r_[False, kind == 2], 2.0, on)
+        is_ceiling = kind == SampleKind.CEILING
+        on = np.r_[2.0, np.select([kind == SampleKind.FLOOR, kind == SampleKind.WALL, is_ceiling],
+                                  [c_floor, c_floor, c_ceiling], 2.0)]
+        off = np.where(np.r_[False, is_ceiling], 2.0, on)
         self._cos_min = np.r_[on, off].astype(np.float32)
 
     def fuse(self, robot: str, seq: int, rgb: np.ndarray, depth: np.ndarray, K: Intrinsics, T_wc: np.ndarray,
@@ -277,4 +279,4 @@ class FrameFuser:
         ix = self.index
         flat = np.concatenate([ix.floor_flat(x[:nf], y[:nf], f[:nf]), ix.wall_flat(x[nf:nw], y[nf:nw], z, f[nf:nw]),
                                ix.ceiling_flat(x[nw:], y[nw:], f[nw:])])
-        return torch.from_numpy(flat), w, torch.from_numpy(lab_from_srgb(srgb)), torch.from_numpy(srgb)
+        return torch.from_numpy(flat), w, torch.from_numpy(srgb_to_lab_opencv(srgb)), torch.from_numpy(srgb)

@@ -66,7 +66,7 @@ def _texel_residue(store: TileStore, vehicle_floor: dict, scene: dict) -> float 
     feet = vehicle_footprints(scene)
     if feet is None:
         return None
-    n, texel, S = store.floor_n, store.attrs["params"]["geometry"]["floor_texel_m"], store.grid.size_m
+    n, texel, S = store.floor_n, store.geometry.floor_texel_m, store.grid.size_m
     centres = (np.arange(n) + 0.5) * texel
     residue = seen = 0
     for key in store.tiles:

@@ -31,11 +31,13 @@ The static geometry is written once; zarr writes no chunk that holds only the fi
 
 from __future__ import annotations
 
+import dataclasses
 import fcntl
 import functools
 import hashlib
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -49,7 +51,7 @@ from parkingtwin.errors import InputError
 from parkingtwin.fusion import C
 from parkingtwin.geometry import StaticTwin, TileMesh, TileSamples
 from parkingtwin.geometry.samples import wall_layout
-from parkingtwin.params import to_dict
+from parkingtwin.params import GeometryParams, to_dict
 
 from .grid import TileGrid, TileId, parse_tile_key, tile_key
 from .state import FrameLog, TileState
@@ -171,24 +173,32 @@ class TileStore:
                              "build one with: parkingtwin geometry MAP --out STORE") from None
         return cls(root, path)
 
-    # -- fusion state -----------------------------------------------------------------------------------------
+    # -- the static twin's layout -----------------------------------------------------------------------------
+    @functools.cached_property
+    def geometry(self) -> GeometryParams:
+        """The geometry parameters the store was built with (typed; a key a store predates takes its default)."""
+        given = self.attrs["params"]["geometry"]
+        return GeometryParams(**{f.name: given[f.name] for f in dataclasses.fields(GeometryParams) if f.name in given})
+
+    def texels(self, spacing_m: float) -> int:
+        """Texels per tile side at ``spacing_m`` (the one place the store's per-tile raster sizes come from)."""
+        return int(round(self.grid.size_m / spacing_m))
+
     @property
     def floor_n(self) -> int:
-        return int(round(self.grid.size_m / self.attrs["params"]["geometry"]["floor_texel_m"]))
+        return self.texels(self.geometry.floor_texel_m)
 
     @functools.cached_property
     def ceiling_n(self) -> int:
         """Ceiling texels per tile side (0: the twin has no ceiling, as stores built before it)."""
         if "ceiling_mask" not in self.root["geometry"]:
             return 0
-        return int(round(self.grid.size_m / self.attrs["params"]["geometry"]["ceiling_texel_m"]))
+        return self.texels(self.geometry.ceiling_texel_m)
 
     @functools.cached_property
     def _wall_counts(self) -> dict[TileId, int]:
-        p = self.attrs["params"]["geometry"]
-        cols, rows = wall_layout(
-            self.root["geometry/walls"][:].reshape(-1, 2, 2), p["wall_texel_m"], p["storey_height_m"]
-        )
+        g = self.geometry
+        cols, rows = wall_layout(self.root["geometry/walls"][:].reshape(-1, 2, 2), g.wall_texel_m, g.storey_height_m)
         return {t: int(cols[r[6]:r[7]].sum()) * rows for t, r in self._index.items()}
 
     def wall_count(self, tile: TileId) -> int:
@@ -202,27 +212,38 @@ class TileStore:
         except KeyError:
             return {}
 
+    def _read_committed(self, tile: TileId, read: Callable[[int], Any], empty: Callable[[], Any],
+                        retries: int = 3) -> Any:
+        """``read(version)`` of the tile's committed version (``empty()`` at version 0), read again when a writer
+        committed twice between reading the version and its arrays (the version before last is dropped)."""
+        for attempt in range(retries):
+            version = int(self.state_info(tile).get("version", 0))
+            if version == 0:
+                return empty()
+            try:
+                return read(version)
+            except (KeyError, FileNotFoundError):
+                if attempt == retries - 1:
+                    raise
+                time.sleep(0.01)
+        return empty()  # retries < 1: nothing read
+
     def load_state(self, tile: TileId, device: torch.device | str = "cpu", retries: int = 3) -> TileState:
         """The tile's committed fusion state (zeros at version 0 when it was never fused)."""
         self._check(tile)
         key = tile_key(tile)
-        for attempt in range(retries):
-            version = int(self.state_info(tile).get("version", 0))
-            if version == 0:
-                return TileState.empty(tile, self.floor_n ** 2, self.wall_count(tile), device, self.ceiling_n ** 2)
-            try:
-                g = self.root[f"state/{key}/v{version}"]
-                floor = torch.from_numpy(g["floor"][:].reshape(C, -1)).to(device)
-                wall = torch.from_numpy(g["wall"][:]).to(device)
-                ceiling = (torch.from_numpy(g["ceiling"][:].reshape(C, -1)).to(device) if "ceiling" in g
-                           else torch.zeros((C, self.ceiling_n ** 2), device=device))
-                log = FrameLog.from_arrays(list(g.attrs["robots"]), g["log"][:])
-                return TileState(tile, floor, wall, version, log, ceiling=ceiling)
-            except (KeyError, FileNotFoundError):
-                if attempt == retries - 1:
-                    raise
-                time.sleep(0.01)  # a writer committed twice since we read the version: read again
-        raise AssertionError("unreachable")
+
+        def read(version: int) -> TileState:
+            g = self.root[f"state/{key}/v{version}"]
+            floor = torch.from_numpy(g["floor"][:].reshape(C, -1)).to(device)
+            wall = torch.from_numpy(g["wall"][:]).to(device)
+            ceiling = (torch.from_numpy(g["ceiling"][:].reshape(C, -1)).to(device) if "ceiling" in g
+                       else torch.zeros((C, self.ceiling_n ** 2), device=device))
+            log = FrameLog.from_arrays(list(g.attrs["robots"]), g["log"][:])
+            return TileState(tile, floor, wall, version, log, ceiling=ceiling)
+
+        return self._read_committed(tile, read, lambda: TileState.empty(
+            tile, self.floor_n ** 2, self.wall_count(tile), device, self.ceiling_n ** 2), retries)
 
     def load_floor_band(self, tile: TileId, ys: slice, xs: slice, device: torch.device | str = "cpu",
                         retries: int = 3) -> torch.Tensor:
@@ -230,17 +251,9 @@ class TileStore:
         fused); only the chunks under the band are read (the bake's seam halo)."""
         n = self.floor_n
         h, w = len(range(n)[ys]), len(range(n)[xs])
-        for attempt in range(retries):
-            version = int(self.state_info(tile).get("version", 0))
-            if version == 0:
-                return torch.zeros((C, h, w), device=device)
-            try:
-                return torch.from_numpy(self.root[f"state/{tile_key(tile)}/v{version}/floor"][:, ys, xs]).to(device)
-            except (KeyError, FileNotFoundError):
-                if attempt == retries - 1:
-                    raise
-                time.sleep(0.01)
-        raise AssertionError("unreachable")
+        return self._read_committed(
+            tile, lambda v: torch.from_numpy(self.root[f"state/{tile_key(tile)}/v{v}/floor"][:, ys, xs]).to(device),
+            lambda: torch.zeros((C, h, w), device=device), retries)
 
     def commit_state(self, state: TileState) -> int:
         """Write ``state`` as the tile's next version and make it the committed one (atomic). Returns the version."""
@@ -305,31 +318,27 @@ class TileStore:
         :meth:`samples`, without reading the floor and ceiling masks)."""
         w0, w1 = self._check(tile)[6:8]
         walls = self._mesh_arrays[3][w0:w1].reshape(-1, 2, 2)
-        p = self.attrs["params"]["geometry"]
-        cols, rows = wall_layout(walls, p["wall_texel_m"], p["storey_height_m"])
+        cols, rows = wall_layout(walls, self.geometry.wall_texel_m, self.geometry.storey_height_m)
         return walls, cols, rows
 
     def samples(self, tile: TileId | str) -> TileSamples:
         tile = parse_tile_key(tile) if isinstance(tile, str) else tile
         _, _, _, _, _, _, w0, w1 = self._check(tile)
-        p = self.attrs["params"]["geometry"]
-        S = self.grid.size_m
-        N = int(round(S / p["floor_texel_m"]))
+        g, S, N = self.geometry, self.grid.size_m, self.floor_n
         i, j = tile
         mask = self.root["geometry/floor_mask"][j * N:(j + 1) * N, i * N:(i + 1) * N]
         walls = self._mesh_arrays[3][w0:w1].reshape(-1, 2, 2)
-        H = p["storey_height_m"]
-        cols, rows = wall_layout(walls, p["wall_texel_m"], H)
+        cols, rows = wall_layout(walls, g.wall_texel_m, g.storey_height_m)
         nc = self.ceiling_n
         ceiling = (self.root["geometry/ceiling_mask"][j * nc:(j + 1) * nc, i * nc:(i + 1) * nc] if nc
                    else np.zeros((0, 0), bool))
-        return TileSamples((i * S, j * S), p["floor_texel_m"], mask, walls, cols, rows, H,
-                           p.get("ceiling_texel_m", 0.0) if nc else 0.0, ceiling)
+        return TileSamples((i * S, j * S), g.floor_texel_m, mask, walls, cols, rows, g.storey_height_m,
+                           g.ceiling_texel_m if nc else 0.0, ceiling)
 
     def tsdf(self, tile: TileId) -> np.ndarray:
         """(T, T) float32 metres, row along +y."""
         self._check(tile)
-        T = int(round(self.grid.size_m / self.attrs["params"]["geometry"]["voxel_m"]))
+        T = self.texels(self.geometry.voxel_m)
         i, j = tile
         return self.root["geometry/tsdf"][j * T:(j + 1) * T, i * T:(i + 1) * T]
 

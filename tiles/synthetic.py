@@ -27,7 +27,7 @@ def synthetic_update(store: TileStore, xy: np.ndarray, rng: np.random.Generator,
         ceiling_sums (L, C)); the ceiling's are empty when the store has no ceiling.
     """
     n = store.floor_n
-    texel = store.attrs["params"]["geometry"]["floor_texel_m"]
+    texel = store.geometry.floor_texel_m
     S = store.grid.size_m
     gain = float(np.exp(rng.normal(0.0, 0.3)))
     out = {}

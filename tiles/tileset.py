@@ -121,7 +121,7 @@ def update_lod(
 ) -> tuple[dict[LodNode, list[LodNode]], dict[LodNode, NodeInfo], dict[LodNode, bytes]]:
     """Bring the store's level-of-detail tree up to date with its tiles (:func:`~parkingtwin.tiles.lod.update_tree`)."""
     return update_tree(store.tiles, tree_depth(store.grid.ni, store.grid.nj), lambda t: _leaf(store, t, mode),
-                       StoreNodes(store), float(store.attrs["params"]["geometry"]["floor_texel_m"]), max_px, progress)
+                       StoreNodes(store), store.geometry.floor_texel_m, max_px, progress)
 
 
 def content(store: TileStore, node: LodNode) -> bytes:
@@ -205,9 +205,9 @@ def write_tileset(store: TileStore, out_dir: str | Path, origin: Origin | None =
     t0 = time.perf_counter()
     encoders = _encoders(textures, meshes)
     tree, info, fresh = update_lod(store, mode, max_px, progress)
-    g = store.attrs["params"]["geometry"]
+    g = store.geometry
     r = write_tree(Path(out_dir), tree, info, lambda n: fresh.get(n) or content(store, n),
-                   {t: store.grid.bounds(t) for t in store.tiles}, (-float(g["slab_m"]), float(g["storey_height_m"])),
+                   {t: store.grid.bounds(t) for t in store.tiles}, (-g.slab_m, g.storey_height_m),
                    root_transform(store, origin), textures, meshes, encoders, progress=progress,
                    extras={"schema": store.attrs["schema"], "map": store.attrs["map"]["source"]})
     return {**r, "tiles": len(store.tiles), "seconds": round(time.perf_counter() - t0, 3)}

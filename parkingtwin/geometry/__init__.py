@@ -14,10 +14,10 @@ from ..osm.floorplan import FloorPlan
 from ..params import GeometryParams
 from ..shapes import as_multipolygon
 from .mesh import Surface, TileMesh, border_nodes, merge_meshes, tile_mesh
-from .samples import TileSamples, tile_samples
+from .samples import SampleKind, TileSamples, tile_samples
 from .sdf import Raster, raster_for, rasterize, signed_distance_2d, truncate, zero_level_polygons
 
-__all__ = ["StaticTwin", "build_static_twin", "Surface", "TileMesh", "TileSamples", "merge_meshes"]
+__all__ = ["SampleKind", "StaticTwin", "Surface", "TileMesh", "TileSamples", "build_static_twin", "merge_meshes"]
 
 _PRECISION = 1e-4  # metres: the grid all mesh vertices are snapped to, so tiles compute identical cut points
 

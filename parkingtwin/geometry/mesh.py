@@ -11,6 +11,7 @@ crosses a tile edge, and both tiles keep the same split points, so neighbours sh
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import IntEnum
 
 import numpy as np
 import shapely
@@ -26,11 +27,15 @@ __all__ = ["Surface", "TileMesh", "triangulate", "triangulate_pslg", "boundary_s
 _SNAP = 1e-9  # metres: clipped coordinates this close to a tile edge are put on it
 
 
-class Surface:
-    """Face labels: which part of the structure a triangle belongs to."""
+class Surface(IntEnum):
+    """Face labels: which part of the structure a triangle belongs to (stored as uint8)."""
 
-    FLOOR, WALL, TOP, OUTER, BOTTOM, CEILING = 0, 1, 2, 3, 4, 5
-    NAMES = ("floor", "wall", "top", "outer", "bottom", "ceiling")
+    FLOOR = 0
+    WALL = 1
+    TOP = 2
+    OUTER = 3
+    BOTTOM = 4
+    CEILING = 5
 
 
 @dataclass

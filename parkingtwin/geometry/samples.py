@@ -10,6 +10,7 @@ and ``n_v = ceil(H / s)`` rows, texel ``(k, u, v)`` at ``a + (u + 0.5) / n_u (b 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from enum import IntEnum
 
 import numpy as np
 import torch
@@ -17,7 +18,16 @@ from shapely.geometry.base import BaseGeometry
 
 from .sdf import Raster, rasterize
 
-__all__ = ["TileSamples", "floor_mask", "wall_layout", "tile_samples", "floor_positions", "wall_positions"]
+__all__ = ["SampleKind", "TileSamples", "floor_mask", "floor_positions", "tile_samples", "wall_layout",
+           "wall_positions"]
+
+
+class SampleKind(IntEnum):
+    """The surface samples' accumulators, in their order: a tile's floor, wall and ceiling texels."""
+
+    FLOOR = 0
+    WALL = 1
+    CEILING = 2
 
 
 @dataclass

@@ -4,6 +4,7 @@ a ceiling with a lamp grid, and vehicles that park, leave, arrive and drive."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from enum import IntEnum
 
 import numpy as np
 import shapely
@@ -25,10 +26,15 @@ __all__ = [
 ]
 
 
-class Kind:
-    """Face kinds of the static scene."""
+class Kind(IntEnum):
+    """Face kinds of the static scene (stored as int8)."""
 
-    FLOOR, WALL, COLUMN, CEILING, CURB, PIPE = 0, 1, 2, 3, 4, 5
+    FLOOR = 0
+    WALL = 1
+    COLUMN = 2
+    CEILING = 3
+    CURB = 4
+    PIPE = 5
 
 
 @dataclass

@@ -1,0 +1,58 @@
+"""The README's reference tables against the code they describe: reject and drop reasons, the zenoh key space, the
+message schemas and the frame message's fields. A code added or renamed without the README fails here."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import msgpack
+import numpy as np
+
+from parkingtwin.camera import Intrinsics
+from parkingtwin.service import messages
+from parkingtwin.service.inbox import Refusal
+from parkingtwin.service.keys import Keys
+from parkingtwin.service.messages import Reason, encode_frame
+
+README = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+
+
+def _between(start: str, end: str) -> str:
+    a = README.index(start)
+    return README[a: README.index(end, a)]
+
+
+def test_every_reject_reason_is_listed_and_nothing_else():
+    listed = set(re.findall(r"`([a-z_]+)`", _between("A bad message is counted under its reason",
+                                                     "the last reject's message")))
+    assert listed == {r.value for r in Reason}
+
+
+def test_every_drop_reason_is_named():
+    for r in Refusal:
+        assert f"`{r.value}`" in README, r
+
+
+def test_the_key_table_is_the_key_space():
+    table = _between("| key | who | what |", "\n\n")
+    rows = set(re.findall(r"^\| `(parkingtwin/[^`]+)`", table, re.M))
+    k = Keys("<site>", "<floor>")
+    code = {k.frames("<robot>"), k.tile("<i>_<j>"), k.manifest, k.occupancy, k.reset("<i>_<j>"),
+            k.status("<worker>")}
+    assert rows == code
+
+
+def test_every_schema_is_named():
+    for name in ("FRAME_SCHEMA", "TILE_SCHEMA", "MANIFEST_SCHEMA", "STATUS_SCHEMA", "OCCUPANCY_SCHEMA"):
+        assert f"`{getattr(messages, name)}`" in README, name
+
+
+def test_the_frame_table_has_every_field_the_robot_sends():
+    table = _between("`parkingtwin.frame/1` (robot -> worker):", "Codecs by measured decode cost")
+    listed = {f for row in re.findall(r"^\| (`[^|]+`) \|", table, re.M) for f in re.findall(r"`([a-z_A-Z]+)`", row)}
+    K = Intrinsics(50.0, 50.0, 15.5, 11.5, 32, 24)
+    msg = msgpack.unpackb(encode_frame("s", "f", "r", 0, np.eye(4), K, np.zeros((24, 32, 3), np.uint8),
+                                       np.zeros((24, 32), np.uint16)))
+    optional = {"map_sha256", "map_level"}  # sent only where the robot knows its map
+    assert listed == set(msg) - optional
