@@ -56,3 +56,12 @@ def test_the_frame_table_has_every_field_the_robot_sends():
                                        np.zeros((24, 32), np.uint16)))
     optional = {"map_sha256", "map_level"}  # sent only where the robot knows its map
     assert listed == set(msg) - optional
+
+
+def test_the_readme_figures_are_measured_in_results():
+    """Every distinctive figure the README quotes (a decimal, or three digits and more, with a unit) is one
+    benchmarks/RESULTS.md records, where its command and machine are."""
+    results = (Path(__file__).resolve().parents[1] / "benchmarks" / "RESULTS.md").read_text()
+    figures = set(re.findall(r"\b(\d+\.\d+|\d{3,}|\d{1,3}(?:,\d{3})+)(?= ?(?:s|ms|dB|MB|GB|kB|frames/s|%|x|min)\b)",
+                             README))
+    assert figures and not {f for f in figures if f not in results}
