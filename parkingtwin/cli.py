@@ -374,18 +374,23 @@ def _add_to_bag(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
+    import tempfile
+
+    from parkingtwin.tiles.build import export_store
     from parkingtwin.tiles.evaluate import evaluate
+    from parkingtwin.tiles.glb_view import GlbRenderer, score_as_seen
     from parkingtwin.tiles.store import TileStore
 
-    result = evaluate(args.dataset, TileStore.open(args.store), out_dir=args.views)
-    emit(
-        args,
-        result,
-        [
-            f"PSNR {result['psnr']:.2f} dB  SSIM {result['ssim']:.3f}  completeness {result['completeness']:.1%}"
-            f"  mask IoU {result['mask_iou']}  ({result['views']} held-out views, config {result['mode']})"
-        ],
-    )
+    store = TileStore.open(args.store)
+    result = evaluate(args.dataset, store, out_dir=args.views)
+    with tempfile.TemporaryDirectory() as tmp:  # the twin as a user gets it: its exported GLB, the whole frame
+        glb = Path(export_store(store, Path(tmp) / "twin.glb", mode=result["mode"] or "C")["path"]).read_bytes()
+    result |= score_as_seen(args.dataset, GlbRenderer(glb), out_dir=args.views)
+    emit(args, result, [
+        f"PSNR {result['psnr']:.2f} dB  SSIM {result['ssim']:.3f}  completeness {result['completeness']:.1%}"
+        f"  mask IoU {result['mask_iou']}  ({result['views']} held-out views, config {result['mode']})",
+        f"as seen (the exported GLB, whole frame, no gain): PSNR {result['psnr_glb']:.2f} dB, "
+        f"{result['psnr_glb_in_range']:.2f} dB within 20 m, SSIM {result['ssim_glb']:.3f}"])
     return 0
 
 

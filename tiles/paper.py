@@ -20,8 +20,9 @@ from parkingtwin.datasets import IcparkDataset
 from parkingtwin.depth_fusion import fuse_in_clean_process
 from parkingtwin.params import Params
 
-from .build import build_geometry
+from .build import build_geometry, export_store
 from .evaluate import MeshRenderer, evaluate
+from .glb_view import GlbRenderer, score_as_seen
 from .reconstruct import reconstruct
 from .store import TileStore
 
@@ -58,19 +59,21 @@ def _table2(r: dict) -> str:
 
     def ours(name: str, x: dict) -> str:
         return _row(name, _f(x["completeness"]), _f(x["completeness_below_ceiling"]), _f(x["vertices"]),
-                    _f(x["faces"]), _f(x["seconds_build"], 1), _f(x["psnr"]), _f(x["ssim"]))
+                    _f(x["faces"]), _f(x["seconds_build"], 1), _f(x["psnr"]), _f(x["ssim"]), _f(x.get("psnr_glb")),
+                    _f(x.get("psnr_glb_in_range")), _f(x.get("ssim_glb")))
 
-    return ("| | completeness | below the ceiling | vertices | faces | seconds | PSNR dB | SSIM |\n"
-            "|---|---|---|---|---|---|---|---|\n"
+    return ("| | completeness | below the ceiling | vertices | faces | seconds | PSNR dB | SSIM | as seen: PSNR "
+            "whole frame | within 20 m | SSIM |\n|---|---|---|---|---|---|---|---|---|---|---|\n"
             + ours("depth fusion (ours: Open3D VoxelBlockGrid, 5 cm, its own process)", fu)
             + ours("OSM prior (ours; seconds: geometry + fusion)", C)
             + _row("depth fusion (paper)", PAPER["completeness_fusion"], "n/a", f"{PAPER['vertices_fusion']:,}", "n/a",
-                   PAPER["seconds_fusion"], "n/a", "n/a")
+                   PAPER["seconds_fusion"], "n/a", "n/a", "n/a", "n/a", "n/a")
             + _row("OSM prior (paper)", PAPER["completeness_prior"], "n/a", f"{PAPER['vertices_prior']:,}", "n/a",
-                   PAPER["seconds_prior"], "n/a", "n/a")
+                   PAPER["seconds_prior"], "n/a", "n/a", "n/a", "n/a", "n/a")
             + f"\nThe OSM prior's geometry alone took {_f(C['prior_seconds'], 2)} s. Completeness: the share of the GT "
               "views' pixels within 20 m where the twin shows an observed colour at the GT's depth (a kept car does "
-              "not count); the column beside it leaves out the GT's ceiling pixels.\n")
+              "not count); the column beside it leaves out the GT's ceiling pixels. As seen: the exported GLB (ours) "
+              "and the fusion mesh rendered at the held-out views, every pixel, no gain (tiles/glb_view.py).\n")
 
 
 def _table3(r: dict) -> str:
@@ -97,6 +100,10 @@ def _results(dataset: Path, work: Path, params: Params, progress: bool) -> dict:
     with np.load(work / "fusion.npz") as m:
         renderer = MeshRenderer(m["vertices"], m["faces"], m["colours"])
     r["fusion"] = evaluate(dataset, renderer=renderer, vertices=fused["vertices"], faces=fused["faces"])
+    # the twin and the baseline as a user sees them: the whole frame, no gain (tiles/glb_view.py)
+    glb = Path(export_store(ours, work / "ours.glb", mode="C")["path"]).read_bytes()
+    r["C"] |= score_as_seen(dataset, GlbRenderer(glb))
+    r["fusion"] |= score_as_seen(dataset, renderer)
     r["fusion"]["seconds_build"] = fused["seconds"]
     r["fusion"]["timing"] = fused
     r["C"]["reconstruct"] = rec

@@ -35,9 +35,13 @@ def test_reconstruct_eval_cli(tiny, tmp_path, capsys):
         "faces",
         "seconds",
         "peak_rss_mb",
+        "psnr_glb",
+        "psnr_glb_in_range",
+        "ssim_glb",
     ):
         assert key in e
     assert e["completeness"] > 0.1 and e["psnr"] > 12
+    assert 8 < e["psnr_glb"] < e["psnr"] and 0 < e["ssim_glb"] < 1  # the whole frame, no gain: lower
     assert TileStore.open(store).dirty_tiles() == []
 
 
