@@ -11,10 +11,8 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import queue
 import re
-import sys
 import threading
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -25,6 +23,8 @@ import msgpack
 import numpy as np
 import trimesh
 import zenoh
+
+from parkingtwin.web import web_module
 
 from .keys import Keys
 from .messages import Rejected, decode_tile, update_refusal
@@ -40,10 +40,7 @@ _IMPORTS = (
 
 def three_dir() -> Path | None:
     """three.js as install.sh puts it (npm, into .venv/share/parkingtwin-web), or under $PARKINGTWIN_WEB."""
-    for base in (os.environ.get("PARKINGTWIN_WEB"), str(Path(sys.prefix) / "share" / "parkingtwin-web")):
-        if base and (Path(base) / "node_modules" / "three" / "build" / "three.module.js").exists():
-            return (Path(base) / "node_modules" / "three").resolve()
-    return None
+    return web_module("three", "build/three.module.js")
 
 
 def index_html() -> bytes:

@@ -8,12 +8,12 @@ polls ``tileset.json``, so a directory that ``assemble --every --tileset DIR`` k
 from __future__ import annotations
 
 import functools
-import os
-import sys
 import threading
 from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from urllib.parse import urlsplit
+
+from parkingtwin.web import web_module
 
 __all__ = ["cesium_dir", "serve_tileset"]
 
@@ -22,11 +22,8 @@ PAGE = Path(__file__).resolve().parent / "static" / "tileset.html"
 
 def cesium_dir() -> Path | None:
     """CesiumJS's ``Build/Cesium`` under $PARKINGTWIN_WEB or the venv's ``share/parkingtwin-web``, or None."""
-    for base in (os.environ.get("PARKINGTWIN_WEB"), str(Path(sys.prefix) / "share" / "parkingtwin-web")):
-        d = Path(base or "") / "node_modules" / "cesium" / "Build" / "Cesium"
-        if base and (d / "Cesium.js").exists():
-            return d.resolve()
-    return None
+    root = web_module("cesium", "Build/Cesium/Cesium.js")
+    return root / "Build" / "Cesium" if root else None
 
 
 class _Handler(SimpleHTTPRequestHandler):

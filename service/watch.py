@@ -135,18 +135,17 @@ class Watcher:
         self._tileset_due, self._tileset_at = False, time.monotonic()
         tiles = {parse_tile_key(k): e for k, e in self.tiles.items() if isinstance(e.get("bounds"), list)}
         grid = self.placement["grid"]
+        cache = DirNodes(self.out / ".lod")
         tree, info, fresh = update_tree(
             sorted(tiles), tree_depth(int(grid["ni"]), int(grid["nj"])),
             lambda t: (int(tiles[t]["version"]), (self.out / f"{t[0]}_{t[1]}.glb").read_bytes(), False),
-            DirNodes(self.out / ".lod"), self.placement["floor_texel_m"])
+            cache, self.placement["floor_texel_m"])
 
         def uri(n: LodNode) -> str:
             return f"{n.i}_{n.j}.glb" if n.level == 0 else f"lod/{n.key}.glb"
 
         def content(n: LodNode) -> bytes:
-            return (
-                fresh.get(n) or (self.out / uri(n) if n.level == 0 else self.out / ".lod" / f"{n.key}.glb").read_bytes()
-            )
+            return fresh.get(n) or ((self.out / uri(n)).read_bytes() if n.level == 0 else cache.read(n.key))
 
         return write_tree(self.out, tree, info, content, {t: tuple(e["bounds"]) for t, e in tiles.items()},
                           self.placement["z_m"], self.placement["ecef_from_world"], uri=uri,

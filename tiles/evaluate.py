@@ -43,7 +43,7 @@ from .bake import bake_tile
 from .reconstruct import check_dataset_store
 from .store import TileStore
 
-__all__ = ["TwinRenderer", "MeshRenderer", "evaluate"]
+__all__ = ["MeshRenderer", "TwinRenderer", "evaluate", "held_out_view"]
 
 
 class TwinRenderer:
@@ -208,7 +208,7 @@ def _score_view(sc: _Scores, ds: IcparkDataset, T: np.ndarray, gt: np.ndarray, g
     return aligned, use
 
 
-def _held_out(dataset: str | Path, ds: IcparkDataset, pose: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def held_out_view(dataset: str | Path, ds: IcparkDataset, pose: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A held-out view's ``T_wc`` (4, 4), GT image (H, W, 3) uint8 and GT depth (H, W) float32 metres."""
     T = ds.first @ check_pose(np.loadtxt(pose), str(pose))
     gt = np.ascontiguousarray(cv2.imread(str(Path(dataset) / "eval" / "static" / f"{pose.stem}.png"))[:, :, ::-1])
@@ -253,7 +253,7 @@ def evaluate(dataset: str | Path, store: TileStore | None = None, mode: str | No
     feet = vehicle_footprints(scene) if scene is not None else None
     sc = _Scores()
     for k, p in enumerate(poses):
-        T, gt, gd = _held_out(dataset, ds, p)
+        T, gt, gd = held_out_view(dataset, ds, p)
         shown = _score_view(sc, ds, T, gt, gd, renderer, storey, feet)
         if shown is not None and out_dir is not None and k < 8:
             Path(out_dir).mkdir(parents=True, exist_ok=True)

@@ -19,6 +19,8 @@ from parkingtwin.camera import Intrinsics, pixel_rays
 from parkingtwin.datasets import IcparkDataset
 from parkingtwin.eval.metrics import psnr, ssim_map
 
+from .evaluate import held_out_view
+
 __all__ = ["GlbRenderer", "score_as_seen"]
 
 IN_RANGE_M = 20.0
@@ -85,15 +87,6 @@ class GlbRenderer:
         return img.reshape(K.height, K.width, 3), ok.reshape(K.height, K.width), depth.reshape(K.height, K.width)
 
 
-def _view(dataset: Path, ds: IcparkDataset, pose: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    from parkingtwin.datasets import check_pose
-
-    T = ds.first @ check_pose(np.loadtxt(pose), str(pose))
-    gt = np.ascontiguousarray(cv2.imread(str(dataset / "eval" / "static" / f"{pose.stem}.png"))[:, :, ::-1])
-    raw = cv2.imread(str(dataset / "eval" / "depth" / f"{pose.stem}.png"), cv2.IMREAD_UNCHANGED)
-    return T, gt, raw.astype(np.float32) / 1000
-
-
 def score_as_seen(dataset: str | Path, renderer, out_dir: str | Path | None = None, name: str = "glb") -> dict:
     """Whole-frame figures of ``renderer`` at the dataset's held-out views (module docstring); with ``out_dir``,
     the first 8 views as pictures (GT | render | 4 x |difference|) ``<name>_<view>.png``."""
@@ -102,7 +95,7 @@ def score_as_seen(dataset: str | Path, renderer, out_dir: str | Path | None = No
     a_all, b_all, a_in, b_in, ssims, covered = [], [], [], [], [], 0
     poses = sorted((dataset / "eval" / "pose").glob("*.txt"))
     for k, p in enumerate(poses):
-        T, gt, gd = _view(dataset, ds, p)
+        T, gt, gd = held_out_view(dataset, ds, p)
         img, hit, _ = renderer.render(ds.K, T)
         near = (gd > 0) & (gd < IN_RANGE_M)
         a_all.append(img.reshape(-1, 3))

@@ -86,12 +86,18 @@ def root_transform(store: TileStore, origin: Origin | None = None) -> np.ndarray
     return ecef_from_enu(*lonlat) @ np.linalg.inv(np.asarray(store.attrs["world_from_map"], float))
 
 
+def _current_bake(store: TileStore, tile: TileId, version: int) -> bytes | None:
+    """The tile's baked GLB when it is of the committed ``version``, else None."""
+    baked = store.read_baked(tile)
+    return baked[1] if baked and baked[0] == version else None
+
+
 def _leaf(store: TileStore, tile: TileId, mode: str) -> tuple[int, bytes, bool]:
     """A leaf's (version, GLB, built now): its current bake, else its cached or freshly made content."""
     version = int(store.state_info(tile).get("version", 0))
-    baked = store.read_baked(tile)
-    if baked and baked[0] == version:
-        return version, baked[1], False
+    baked = _current_bake(store, tile, version)
+    if baked is not None:
+        return version, baked, False
     key, sources = LodNode(0, *tile).key, {tile_key(tile): version}
     if store.lod_attrs(key).get("sources") == sources:
         return version, store.read_lod(key), False
@@ -127,9 +133,10 @@ def update_lod(
 def content(store: TileStore, node: LodNode) -> bytes:
     """A node's GLB as the store keeps it (a leaf's current bake, else its ``lod/`` entry)."""
     if node.level == 0:
-        baked = store.read_baked((node.i, node.j))
-        if baked and baked[0] == int(store.state_info((node.i, node.j)).get("version", 0)):
-            return baked[1]
+        tile = (node.i, node.j)
+        baked = _current_bake(store, tile, int(store.state_info(tile).get("version", 0)))
+        if baked is not None:
+            return baked
     return store.read_lod(node.key)
 
 

@@ -8,8 +8,9 @@ from PIL import Image
 
 from parkingtwin.camera import Intrinsics, look_at
 from parkingtwin.sim import generate
+from parkingtwin.tiles.evaluate import held_out_view
 from parkingtwin.tiles.export import scene_glb
-from parkingtwin.tiles.glb_view import GlbRenderer, _view, score_as_seen
+from parkingtwin.tiles.glb_view import GlbRenderer, score_as_seen
 
 
 def _floor_and_wall() -> bytes:
@@ -53,7 +54,7 @@ class _Replay:
         ds = IcparkDataset(dataset)
         self.by_pose = {}
         for p in sorted((dataset / "eval" / "pose").glob("*.txt")):
-            T, gt, _ = _view(dataset, ds, p)
+            T, gt, _ = held_out_view(dataset, ds, p)
             self.by_pose[T.round(6).tobytes()] = np.zeros_like(gt) if black else gt
 
     def render(self, K, T):

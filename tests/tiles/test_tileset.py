@@ -5,7 +5,6 @@ import io
 import json
 import os
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -34,16 +33,17 @@ from parkingtwin.tiles.tileset import (
     root_transform,
     write_tileset,
 )
+from parkingtwin.web import web_module
 
-WEB = Path(sys.prefix) / "share" / "parkingtwin-web" / "node_modules"
+VALIDATOR_JS = web_module("gltf-validator", "package.json")
 VALIDATOR = Path(__file__).with_name("validate_gltf.cjs")
 
 
 def validate(paths: list[Path]) -> list[dict]:
     """The Khronos glTF-Validator's verdict on each GLB (npm gltf-validator, as install.sh installs it)."""
-    assert (WEB / "gltf-validator").is_dir(), "npm's gltf-validator is needed (./install.sh installs it)"
+    assert VALIDATOR_JS, "npm's gltf-validator is needed (./install.sh installs it)"
     out = subprocess.run(["node", str(VALIDATOR), *map(str, paths)], capture_output=True, text=True, timeout=300,
-                         env={**os.environ, "NODE_PATH": str(WEB)}, check=True).stdout
+                         env={**os.environ, "NODE_PATH": str(VALIDATOR_JS.parent)}, check=True).stdout
     return [json.loads(line) for line in out.splitlines()]
 
 
