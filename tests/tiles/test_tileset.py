@@ -238,3 +238,19 @@ def london_plan_store(fresh_store):
     assert plan.origin_lonlat is not None and np.allclose(enu_to_geodetic(geodetic_to_enu(lonlat, plan.origin_lonlat),
                                                                           plan.origin_lonlat), lonlat, atol=1e-9)
     return plan, store, lonlat
+
+
+@pytest.mark.parametrize("argv, flag", [
+    (["export", "{store}", "--tileset", "{ts}", "--max-texture", "10"], "--max-texture"),
+    (["export", "{store}", "--out", "{ts}/f.glb", "--origin", "1,2,3"], "--origin"),
+    (["assemble", "{store}", "--origin", "1,2,3", "--out", "{ts}/f.glb"], "--origin"),
+    (["assemble", "{store}"], "nothing to write"),
+    (["view-tileset", "{ts}"], "holds no tileset.json"),
+])
+def test_tileset_commands_refuse_bad_flags_with_one_line(fresh_store, tmp_path, capsys, argv, flag):
+    store = fresh_store().path
+    (tmp_path / "ts").mkdir()
+    code = main([a.format(store=store, ts=tmp_path / "ts") for a in argv])
+    err = capsys.readouterr().err
+    assert code == 2 and flag in err and len(err.strip().splitlines()) == 1
+    assert not list((tmp_path / "ts").iterdir())  # nothing written
