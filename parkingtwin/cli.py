@@ -41,8 +41,12 @@ def cmd_geometry(args: argparse.Namespace) -> int:
     from .osm.geojson import plan_geojson
 
     params = params_from_args(args)
+    from parkingtwin.tiles.location import is_url, local_name
+
     store, summary, plan = build_geometry(args.map, args.out, params, progress=not args.json)
-    preview = draw_preview(store, Path(args.out) / "preview.png")
+    # inside a local store; beside the command for one on object storage (a picture is for a person to open)
+    preview = draw_preview(store, local_name(args.out, ".preview.png") if is_url(args.out)
+                           else Path(args.out) / "preview.png")
     summary["preview"] = str(preview)
     if args.geojson:
         Path(args.geojson).parent.mkdir(parents=True, exist_ok=True)
@@ -239,26 +243,13 @@ def _add_sim(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_sim)
 
 
-def cmd_reconstruct(args: argparse.Namespace) -> int:
-    from parkingtwin.memory import peak_rss_mb
-    from parkingtwin.tiles.build import bake_store, build_geometry, export_store
-    from parkingtwin.tiles.reconstruct import reconstruct
+def _reconstruct_store(args: argparse.Namespace, params, dataset: Path):
+    """The store ``reconstruct`` fuses into, built from the dataset's map when it is not there yet."""
+    from parkingtwin.tiles.build import build_geometry
+    from parkingtwin.tiles.location import store_exists
     from parkingtwin.tiles.store import TileStore
 
-    t0 = time.perf_counter()
-    params = params_from_args(args)  # every flag checked before any work
-    if args.robot is not None:
-        from parkingtwin.service.messages import valid_name
-
-        if not valid_name(args.robot):
-            raise InputError("--robot", f"{args.robot!r} is not 1-64 characters of [A-Za-z0-9._-]")
-    dataset = Path(args.dataset)
-    device = pick_device(args.device)
-    from .bags import is_bag
-    from .bags.flags import bag_options
-
-    bag = bag_options(args) if is_bag(dataset) else None
-    if not (Path(args.store) / "zarr.json").exists():
+    if not store_exists(args.store):
         from .datasets import dataset_map
 
         record = dataset_map(dataset)
@@ -268,14 +259,69 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
         level = record.get("level")  # the level the sequence was recorded on, not the map's lowest
         build_geometry(record["path"], args.store,
                        with_overrides(params, "map", level=str(level)) if level is not None else params)
-    store = TileStore.open(args.store, "r+")
-    result = reconstruct(dataset, store, config=args.colour_mode, blind=args.blind, device=device,
-                         progress=not args.json, params=params, robot=args.robot, bag=bag)
+    return TileStore.open(args.store, "r+")
+
+
+def _reconstruct_flags(args: argparse.Namespace) -> None:
+    """Refuse a bad --robot, --workers or --scheduler before any work."""
+    if args.robot is not None:
+        from parkingtwin.service.messages import valid_name
+
+        if not valid_name(args.robot):
+            raise InputError("--robot", f"{args.robot!r} is not 1-64 characters of [A-Za-z0-9._-]")
+        if len(args.dataset) > 1:
+            raise InputError("--robot", "names the frames of one sequence, and several are given",
+                             "leave it out: each sequence is logged under its own identity")
+    if args.workers is not None and not 1 <= args.workers <= 256:
+        raise InputError("--workers", f"{args.workers} is not a worker count from 1 to 256", "e.g. --workers 2")
+    if args.workers is not None and args.scheduler:
+        raise InputError("--workers", "starts a local cluster, and --scheduler names another", "pass one of them")
+    if args.scheduler and not args.scheduler.startswith(("tcp://", "tls://")):
+        raise InputError("--scheduler", f"{args.scheduler!r} is not a Dask scheduler address",
+                         "e.g. --scheduler tcp://10.0.0.5:8786")
+    if args.partitions is not None and not 1 <= args.partitions <= 100_000:
+        raise InputError("--partitions", f"{args.partitions} is not a count from 1 to 100000", "e.g. --partitions 8")
+
+
+def _fuse_datasets(args: argparse.Namespace, store, params, device: str, bag) -> dict:
+    """Every dataset fused into ``store``: in this process, or over Dask with --workers / --scheduler."""
+    from parkingtwin.tiles.reconstruct import reconstruct
+
+    datasets = [Path(d) for d in args.dataset]
+    if args.workers is not None or args.scheduler:
+        from parkingtwin.tiles.batch import dask_client, reconstruct_dask
+
+        with dask_client(args.workers, args.scheduler) as (client, threads):
+            n = args.partitions or 2 * len(client.scheduler_info()["workers"])
+            return reconstruct_dask(datasets, store, client, n, blind=args.blind, device=device, params=params,
+                                    bag=bag, threads=threads, progress=not args.json)
+    runs = [reconstruct(d, store, config=args.colour_mode, blind=args.blind, device=device, progress=not args.json,
+                        params=params, robot=args.robot, bag=bag) for d in datasets]
+    if len(runs) == 1:
+        return runs[0]
+    return {**runs[-1], "frames": sum(r["frames"] for r in runs), "datasets": runs}
+
+
+def cmd_reconstruct(args: argparse.Namespace) -> int:
+    from parkingtwin.memory import peak_rss_mb
+    from parkingtwin.tiles.build import bake_store, export_store
+    from parkingtwin.tiles.location import local_name
+
+    t0 = time.perf_counter()
+    params = params_from_args(args)  # every flag checked before any work
+    _reconstruct_flags(args)
+    device = pick_device(args.device)
+    from .bags import is_bag
+    from .bags.flags import bag_options
+
+    bag = bag_options(args) if any(is_bag(Path(d)) for d in args.dataset) else None
+    store = _reconstruct_store(args, params, Path(args.dataset[0]))
+    result = _fuse_datasets(args, store, params, device, bag)
     t = time.perf_counter()
     parts: dict = {}
     result["tiles_baked"] = len(bake_store(store, mode=args.colour_mode, progress=not args.json, parts=parts))
     result["bake_s"] = round(time.perf_counter() - t, 2)
-    out = args.out or str(Path(args.store).with_suffix(".glb"))
+    out = args.out or local_name(args.store, ".glb")
     t = time.perf_counter()
     glb = export_store(store, out, mode=args.colour_mode, progress=not args.json, parts=parts)
     result |= {"glb": glb["path"], "glb_bytes": glb["bytes"], "export_s": round(time.perf_counter() - t, 2)}
@@ -288,8 +334,9 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
 
 
 def _add_reconstruct(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("reconstruct", help="fuse an ICPARK-layout dataset into a tile store, bake, write the floor GLB")
-    p.add_argument("dataset")
+    p = sub.add_parser("reconstruct", help="fuse ICPARK-layout datasets or ROS recordings into a tile store, bake, "
+                                           "write the floor GLB")
+    p.add_argument("dataset", nargs="+", help="one or more sequences (directories) or bags of the same floor")
     p.add_argument("--store", required=True, help="tile store (built from the dataset's map.osm when missing)")
     add_colour_mode_flag(p, "--config")
     p.add_argument("--blind", action="store_true", help="no vehicle filter (the blind baseline)")
@@ -302,6 +349,10 @@ def _add_reconstruct(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-width", type=_pixels, metavar="PX",
                    help="bin wider frames to at most this width before mask and fusion (default 640; 0: never)")
     p.add_argument("--out", help="whole-floor GLB (default STORE.glb)")
+    p.add_argument("--workers", type=int, help="fuse on a local Dask cluster of this many worker processes")
+    p.add_argument("--scheduler", help="fuse on the Dask cluster of this scheduler (tcp://HOST:8786); its workers "
+                                       "must reach the datasets and the store (an s3:// store for other hosts)")
+    p.add_argument("--partitions", type=int, help="frame partitions for Dask (default: twice the workers)")
     add_params_flag(p)
     add_json_flag(p)
     add_bag_flags(p)

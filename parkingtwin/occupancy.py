@@ -137,9 +137,13 @@ class OccupancyTracker:
     def observe(self, K: Intrinsics, T_wc: np.ndarray, depth: np.ndarray, model_depth: np.ndarray, mask: np.ndarray,
                 stamp_ns: int, ref: str = "") -> list[dict]:
         """Update the spaces this frame observes; returns the changes of state it caused."""
+        return self.apply(self.judge(K, T_wc, depth, model_depth, mask), stamp_ns, ref)
+
+    def apply(self, judged: dict[int, tuple[float, float]], stamp_ns: int, ref: str = "") -> list[dict]:
+        """Update the spaces by one frame's :meth:`judge` (frames in time order: the state machine does not commute,
+        so a partitioned run judges in parallel and applies here in order); returns the changes of state."""
         p = self.params
         changes = []
-        judged = self.judge(K, T_wc, depth, model_depth, mask)
         if self.history is not None:
             self.history.append((ref, [self.ids[k] for k in judged]))
         for k, (view, share) in judged.items():

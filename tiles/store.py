@@ -21,10 +21,17 @@ Layout (``STORE`` is a directory, or any fsspec URL zarr accepts)::
                              ceiling), log (K, 3) int64 (robot, start, stop)
                              ranges of fused seq, attrs robots; C = len(fusion.CHANNELS)
 
-A checkpoint writes a tile's new version beside the old one, then replaces the tile's ``state/<key>/zarr.json``
-(zarr's LocalStore writes a temporary file and renames it: atomic), then drops the version before the old one. A
-reader reads the version first and then that version's arrays: it sees the old or the new state, never a mix. A
-writer holds an exclusive lock per tile (``flock`` on ``.locks/<key>.lock``, released by the kernel if the writer dies).
+    .commits/<key>/v<version>  object storage only: who claimed the tile's version (JSON; not zarr)
+
+A checkpoint writes the new version beside the old one, then replaces the tile's ``state/<key>/zarr.json`` (a rename
+on a local disk, a single ``PUT`` on object storage: atomic either way), then drops the version before the old one. A
+reader reads the version first and then that version's arrays: it sees the old or the new state, never a mix. On a
+local disk a writer holds an exclusive lock per tile (``flock`` on ``.locks/<key>.lock``, released by the kernel if
+the writer dies). Object storage has no lock: there a checkpoint first claims the version with an exclusive create of
+``.commits/<key>/v<version>`` (S3 ``PUT`` with ``If-None-Match: *``) and checks that the committed version is still
+the one before; of two writers of one tile exactly one gets the version, the other raises :class:`CommitLost` and
+writes nothing. A claim whose writer died mid-commit is dropped by the tile's next owner (:meth:`release_claims`) or,
+failing that, after ``CLAIM_TTL_S``.
 
 The static geometry is written once; zarr writes no chunk that holds only the fill value, so empty tiles cost nothing.
 """
@@ -35,8 +42,11 @@ import dataclasses
 import fcntl
 import functools
 import hashlib
+import json
 import os
+import socket
 import time
+import uuid
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -54,12 +64,15 @@ from parkingtwin.geometry.samples import wall_layout
 from parkingtwin.params import GeometryParams, to_dict
 
 from .grid import TileGrid, TileId, parse_tile_key, tile_key
+from .location import bytes_used, create_once, is_url, read_bytes, remove
 from .state import FrameLog, TileState
 
-__all__ = ["SCHEMA", "TileStore", "TileLock", "TileLocked"]
+__all__ = ["SCHEMA", "TileStore", "TileLock", "TileLocked", "CommitLost"]
 
 SCHEMA = "parkingtwin.store/1"
 _ROWS = 1 << 16  # chunk length of the concatenated mesh arrays and of wall accumulators
+CLAIM_TTL_S = 600.0  # a commit claim older than this, its version never committed, is a dead writer's
+_STALE_HINT = "one writer per tile: this writer's copy is stale; restart it (it resumes from the store)"
 _STATE_CHUNK = 200  # floor accumulator chunks: 200 x 200 texels (4 m at 2 cm); unobserved chunks are not written
 
 
@@ -137,6 +150,7 @@ class TileStore:
         g = attrs["grid"]
         self.grid = TileGrid(g["size_m"], g["ni"], g["nj"])
         self._index = {(int(r[0]), int(r[1])): r for r in np.asarray(root["geometry/tile_index"][:])}
+        self.writer = uuid.uuid4().hex  # names this handle's commit claims
 
     # -- creation ---------------------------------------------------------------------------------------------
     @classmethod
@@ -255,10 +269,55 @@ class TileStore:
             tile, lambda v: torch.from_numpy(self.root[f"state/{tile_key(tile)}/v{v}/floor"][:, ys, xs]).to(device),
             lambda: torch.zeros((C, h, w), device=device), retries)
 
+    def _claim(self, key: str, v: int) -> None:
+        """On object storage, take version ``v`` of tile ``key`` for this writer, or raise :class:`CommitLost`
+        (another writer has it, or the tile moved past ``v - 1`` since this writer read it). A local store's
+        writers are kept apart by their ``flock`` (:meth:`lock`) instead."""
+        if not is_url(self.path):
+            return
+        claim = f".commits/{key}/v{v}"
+        who = json.dumps({"writer": self.writer, "host": socket.gethostname(), "pid": os.getpid(),
+                          "at": time.time()}).encode()
+        if not create_once(self.path, claim, who):
+            held = self._claim_record(claim)
+            if held.get("writer") != self.writer:  # mine: a retried write
+                if time.time() - float(held.get("at", 0)) < CLAIM_TTL_S:
+                    raise CommitLost(key, f"another writer ({held.get('host')}, pid {held.get('pid')}) claimed "
+                                     f"version {v} of this tile first", _STALE_HINT)
+                remove(self.path, claim)  # its writer died mid-commit long ago (a commit takes seconds)
+                if not create_once(self.path, claim, who):
+                    raise CommitLost(key, f"another writer claimed version {v} of this tile first", _STALE_HINT)
+        now = int(self.state_info(parse_tile_key(key)).get("version", 0))
+        if now != v - 1:
+            raise CommitLost(key, f"the tile is at version {now}, this writer's copy at {v - 1}", _STALE_HINT)
+
+    def _claim_record(self, claim: str) -> dict:
+        try:
+            return json.loads(read_bytes(self.path, claim))
+        except (FileNotFoundError, ValueError):
+            return {}
+
+    def release_claims(self, tile: TileId) -> int:
+        """Drop the claims above the tile's committed version (a writer that died mid-commit left them): for the
+        tile's new owner, once the old one is known gone (its liveliness token vanished). Returns how many."""
+        if not is_url(self.path):
+            return 0
+        key = tile_key(tile)
+        v = int(self.state_info(tile).get("version", 0))
+        n = 0
+        for extra in (1, 2):
+            if self._claim_record(f".commits/{key}/v{v + extra}"):
+                remove(self.path, f".commits/{key}/v{v + extra}")
+                n += 1
+        return n
+
     def commit_state(self, state: TileState) -> int:
-        """Write ``state`` as the tile's next version and make it the committed one (atomic). Returns the version."""
+        """Write ``state`` as the tile's next version and make it the committed one (atomic). Returns the version.
+
+        Raises :class:`CommitLost` when another writer committed this tile since ``state`` was read."""
         key = tile_key(state.tile)
         v = state.version + 1
+        self._claim(key, v)
         g = self.root.require_group(f"state/{key}")
         vg = g.create_group(f"v{v}", overwrite=True)  # leftovers of a writer that died before committing go here
         n = self.floor_n
@@ -277,6 +336,7 @@ class TileStore:
         g.attrs.update({"version": v, "frames": len(state.log), "committed": time.time()})  # the commit point
         if f"v{v - 2}" in g:
             del g[f"v{v - 2}"]
+        remove(self.path, f".commits/{key}/v{v - 2}")  # never a claim above the committed version: that is the fence
         state.version, state.dirty = v, False
         return v
 
@@ -284,11 +344,11 @@ class TileStore:
         """Take the tile's writer lock (non-blocking); raises :class:`TileLocked` if another writer holds it.
 
         Locks are ``flock`` files beside a local store. A store at a URL (``memory://``, ``s3://``...) gets no lock:
-        there, one writer per tile is the deployment's job (each worker owns a set of tiles, DESIGN.md).
+        there, each commit's claim (:meth:`commit_state`) is what keeps two writers of a tile apart.
         """
-        if "://" in self.path and not self.path.startswith("file://"):
+        if is_url(self.path):
             return TileLock(None, tile)
-        return TileLock(Path(self.path) / ".locks" / f"{tile_key(tile)}.lock", tile)
+        return TileLock(Path(self.path.removeprefix("file://")) / ".locks" / f"{tile_key(tile)}.lock", tile)
 
     # -- reading ----------------------------------------------------------------------------------------------
     @property
@@ -426,8 +486,8 @@ class TileStore:
         return [t for t in self.tiles if int(self.state_info(t).get("version", 0)) > self.baked_version(t)]
 
     def bytes_on_disk(self) -> int | None:
-        p = Path(self.path)
-        return sum(f.stat().st_size for f in p.rglob("*") if f.is_file()) if p.is_dir() else None
+        """Bytes the store takes on its disk or object storage."""
+        return bytes_used(self.path)
 
     def info(self) -> dict:
         g = self.root["geometry"]
@@ -443,6 +503,10 @@ class TileStore:
 
 class TileLocked(InputError):
     """Another writer holds this tile."""
+
+
+class CommitLost(TileLocked):
+    """Another writer committed this tile first: this writer's state is stale and was not written."""
 
 
 class TileLock:

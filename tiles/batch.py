@@ -1,0 +1,224 @@
+"""Batch reconstruction on a Dask cluster: the frames of one or many sequences cut into partitions, each partition
+fused on a Dask worker into tile sums of its own (starting from zero), the sums reduced by addition into the store.
+
+Accumulators are sums, so the store equals the single-process run up to the float32 rounding of the order of
+addition. Occupancy is a state machine over time and does not commute: the workers judge each frame (the costly part,
+:meth:`OccupancyTracker.judge`) and the reduction applies the judgements in frame order. The workers read the static
+twin from the store itself, so the store must be where they can reach it (a local path for a local cluster, an
+``s3://`` URL for one across machines).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from parkingtwin.datasets import open_dataset
+from parkingtwin.errors import InputError
+from parkingtwin.occupancy import OccupancyTracker
+from parkingtwin.params import Params, to_dict
+
+from .grid import TileId
+from .reconstruct import _fuse_all, _Tally, _texel_residue, check_dataset_store
+from .state import FrameLog, TileState
+from .store import TileLock, TileStore
+
+__all__ = ["PartitionSums", "Partition", "partitions", "dask_client", "reconstruct_dask"]
+
+
+class PartitionSums:
+    """A store as one partition sees it: the static twin read from ``store``, tile states in memory from zero
+    (a commit keeps a copy here, never writes the store)."""
+
+    def __init__(self, store: TileStore) -> None:
+        self.base = store
+        self.states: dict[TileId, TileState] = {}
+
+    def __getattr__(self, name: str):
+        return getattr(self.base, name)  # geometry, samples, meshes, grid: the real store's
+
+    def load_state(self, tile: TileId, device: torch.device | str = "cpu", retries: int = 3) -> TileState:
+        got = self.states.get(tile)
+        if got is not None:
+            state = got.snapshot()
+            return TileState(tile, state.floor.to(device), state.wall.to(device), state.version, state.log,
+                             ceiling=state.ceiling.to(device))
+        b = self.base
+        return TileState.empty(tile, b.floor_n ** 2, b.wall_count(tile), device, b.ceiling_n ** 2)
+
+    def commit_state(self, state: TileState) -> int:
+        keep = state.snapshot()
+        keep.floor, keep.wall, keep.ceiling = keep.floor.cpu(), keep.wall.cpu(), keep.ceiling.cpu()
+        self.states[state.tile] = keep
+        state.version, state.dirty = state.version + 1, False
+        return state.version
+
+    def lock(self, tile: TileId) -> TileLock:
+        return TileLock(None, tile)  # nothing is written to the store
+
+
+@dataclass(frozen=True)
+class Partition:
+    """Frames ``start:stop`` of one sequence, logged under ``robot``."""
+
+    dataset: str
+    robot: str
+    start: int
+    stop: int
+
+
+class _Judge:
+    """Stands in for the run's occupancy tracker on a worker: keeps each frame's judgement for the reduction."""
+
+    def __init__(self, tracker: OccupancyTracker) -> None:
+        self.tracker, self.judged = tracker, []
+
+    def observe(self, K, T_wc, depth, model_depth, mask, stamp_ns: int, ref: str = "") -> list:
+        self.judged.append((stamp_ns, ref, self.tracker.judge(K, T_wc, depth, model_depth, mask)))
+        return []
+
+
+@dataclass
+class PartitionResult:
+    part: Partition
+    states: dict = field(default_factory=dict)  # tile -> (floor, wall, ceiling numpy, log robots, log rows)
+    judged: list = field(default_factory=list)  # (stamp_ns, ref, {space index: (view, taken)}) per frame
+    tally: _Tally | None = None
+
+
+def fuse_partition(part: Partition, store_path: str, params: Params, blind: bool, device: str, bag,
+                   threads: int) -> PartitionResult:
+    """A Dask task: the partition's frames fused from zero sums; returns the sums of the tiles they touched."""
+    torch.set_num_threads(threads)
+    store = TileStore.open(store_path)
+    ds = open_dataset(part.dataset, camera_height_m=params.dataset.camera_height_m,
+                      level=params.dataset.level_camera, photometric=params.dataset.photometric, bag=bag)
+    sums = PartitionSums(store)
+    judge = _Judge(OccupancyTracker(store.spaces(), params.occupancy))
+    tally = _fuse_all(ds, part.dataset, sums, part.robot, range(part.start, part.stop), blind, 1e9, device, params,
+                      judge, progress=False)
+    out = PartitionResult(part, judged=judge.judged, tally=tally)
+    for tile, s in sums.states.items():
+        out.states[tile] = (s.floor.numpy(), s.wall.numpy(), s.ceiling.numpy(), *s.log.to_arrays())
+    return out
+
+
+def partitions(datasets: list[tuple[str, str, int]], n: int) -> list[Partition]:
+    """``n`` partitions of about equal frame counts over ``datasets`` [(path, robot, frames)], in frame order."""
+    total = sum(f for _, _, f in datasets)
+    size = max(1, -(-total // max(n, 1)))
+    return [Partition(path, robot, a, min(a + size, frames)) for path, robot, frames in datasets
+            for a in range(0, frames, size)]
+
+
+def _reduce(store: TileStore, result: PartitionResult) -> None:
+    """Add one partition's sums into the store, tile by tile (a frame already there is refused, not added twice)."""
+    for tile, (floor, wall, ceiling, robots, rows) in result.states.items():
+        with store.lock(tile):
+            state = store.load_state(tile)
+            other = TileState(tile, torch.from_numpy(floor), torch.from_numpy(wall), 0,
+                              FrameLog.from_arrays(robots, rows), ceiling=torch.from_numpy(ceiling))
+            try:
+                state.add(other)
+            except ValueError as exc:
+                raise InputError(store.path, str(exc), "reconstruct each sequence with its own --robot name") from None
+            store.commit_state(state)
+
+
+def _merged(tallies: list[_Tally]) -> _Tally:
+    out = _Tally(sum(t.n for t in tallies))
+    for t in tallies:
+        for name in ("fuse_s", "decode_s", "wait_s", "occ_s", "pixels", "weight", "vehicle_weight"):
+            setattr(out, name, getattr(out, name) + getattr(t, name))
+        for name in ("tp", "fp", "fn"):
+            setattr(out.stats, name, getattr(out.stats, name) + getattr(t.stats, name))
+        out.skipped += t.skipped
+        for key, got in t.vehicle_floor.items():
+            out.vehicle_floor.setdefault(key, []).extend(got)
+    return out
+
+
+def _occupancy(store: TileStore, params: Params, results: list[PartitionResult]) -> OccupancyTracker:
+    tracker = OccupancyTracker(store.spaces(), params.occupancy, history=True)
+    tracker.load(*store.read_occupancy())
+    for r in sorted(results, key=lambda r: (r.part.dataset, r.part.start)):
+        for stamp, ref, judged in r.judged:
+            tracker.apply(judged, stamp, ref)
+    store.write_occupancy(tracker.snapshot(), tracker.changes, tracker.history)
+    return tracker
+
+
+@contextmanager
+def dask_client(workers: int | None, scheduler: str | None) -> Iterator[tuple]:
+    """(client, torch threads per task): a local cluster of ``workers`` processes on 127.0.0.1 (no dashboard: nothing
+    listens beyond loopback), or the cluster at ``scheduler``."""
+    from dask.distributed import Client, LocalCluster
+
+    if scheduler:
+        try:
+            client = Client(scheduler, timeout="10s")
+        except OSError as exc:
+            raise InputError(scheduler, f"no Dask scheduler answers ({exc})",
+                             "start one (dask scheduler) and its workers, or use --workers N") from None
+        with client:
+            yield client, 1
+        return
+    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None) as cluster, Client(cluster) as client:
+        yield client, max(1, (os.cpu_count() or 1) // max(workers or 1, 1))
+
+
+def reconstruct_dask(datasets: list[str | Path], store: TileStore, client, n_partitions: int, blind: bool = False,
+                     device: str = "cpu", params: Params = Params(), bag=None, threads: int = 1,
+                     progress: bool = False) -> dict:
+    """Fuse every frame of ``datasets`` into ``store`` on the Dask ``client``'s workers (``n_partitions`` tasks);
+    returns the figures of :func:`tiles.reconstruct.reconstruct` and the partitions' count and seconds."""
+    from dask.distributed import as_completed
+    from tqdm import tqdm
+
+    t0 = time.perf_counter()
+    seqs = []
+    for d in datasets:
+        ds = open_dataset(d, camera_height_m=params.dataset.camera_height_m, level=params.dataset.level_camera,
+                          photometric=params.dataset.photometric, bag=bag)
+        check_dataset_store(d, ds, store)
+        seqs.append((str(d), ds.sequence_id, len(ds)))
+    if len({r for _, r, _ in seqs}) < len(seqs):
+        raise InputError(", ".join(str(d) for d in datasets), "two sequences have the same identity (the same poses)",
+                         "give each sequence once")
+    parts = partitions(seqs, n_partitions)
+    futures = [client.submit(fuse_partition, p, store.path, params, blind, device, bag, threads, pure=False)
+               for p in parts]
+    results, bar = [], tqdm(total=len(parts), desc="partitions", unit="part", disable=not progress)
+    for fut in as_completed(futures):
+        r = fut.result()
+        _reduce(store, r)
+        r.states = {}  # the sums are in the store now; the judgements wait for the ordered pass
+        results.append(r)
+        bar.update()
+    bar.close()
+    tally = _merged([r.tally for r in results])
+    tally.check_skipped(", ".join(str(d) for d in datasets))
+    occupancy = _occupancy(store, params, results)
+    scene = Path(datasets[0]) / "gt" / "scene.json"
+    residue = (_texel_residue(store, tally.vehicle_floor, json.loads(scene.read_text()))
+               if len(datasets) == 1 and scene.exists() else None)
+    seconds = time.perf_counter() - t0
+    result = {"frames": tally.n, "robots": [r for _, r, _ in seqs], "blind": blind, "vehicle_residue": residue,
+              "occupancy": occupancy.counts_by_state(), **tally.figures(), "partitions": len(parts),
+              "dask_workers": len(client.scheduler_info()["workers"]), "seconds": round(seconds, 2),
+              "frames_per_s": round(tally.n / max(seconds, 1e-9), 2), "store_bytes": store.bytes_on_disk(),
+              "params": {k: to_dict(params)[k] for k in ("dataset", "dynamic", "weights", "fusion", "occupancy")}}
+    result["fuse_fps"] = result["frames_per_s"]  # the whole cluster's rate, not one worker's
+    del result["peak_rss_mb_by_quarter"]  # the driver's, not the workers'
+    store.root.attrs["reconstruct"] = result
+    store.attrs["reconstruct"] = result
+    return result
+
