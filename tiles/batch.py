@@ -25,7 +25,7 @@ from parkingtwin.errors import InputError
 from parkingtwin.occupancy import OccupancyTracker
 from parkingtwin.params import Params, to_dict
 
-from .grid import TileId
+from .grid import TileId, tile_key
 from .reconstruct import _fuse_all, _Tally, _texel_residue, check_dataset_store
 from .state import FrameLog, TileState
 from .store import TileLock, TileStore
@@ -132,6 +132,23 @@ def _reduce(store: TileStore, result: PartitionResult) -> None:
             store.commit_state(state)
 
 
+def _check_not_fused(store: TileStore, parts: list[Partition]) -> None:
+    """Refuse, before any partition is added, frames some tile of the store holds already (only the frame logs are
+    read): a refused run leaves the store as it was."""
+    for tile in store.tiles:
+        v = int(store.state_info(tile).get("version", 0))
+        if not v:
+            continue
+        g = store.root[f"state/{tile_key(tile)}/v{v}"]
+        log = FrameLog.from_arrays(list(g.attrs["robots"]), g["log"][:])
+        for p in parts:
+            got = log.frames.get(p.robot, set())
+            if any(p.start <= seq < p.stop for seq in got):
+                raise InputError(p.dataset, f"frames of it (robot {p.robot}) are in tile {tile_key(tile)} of "
+                                 f"{store.path} already: adding them would count them twice",
+                                 "reconstruct into a new store, or each sequence once")
+
+
 def _merged(tallies: list[_Tally]) -> _Tally:
     out = _Tally(sum(t.n for t in tallies))
     for t in tallies:
@@ -194,6 +211,7 @@ def reconstruct_dask(datasets: list[str | Path], store: TileStore, client, n_par
         raise InputError(", ".join(str(d) for d in datasets), "two sequences have the same identity (the same poses)",
                          "give each sequence once")
     parts = partitions(seqs, n_partitions)
+    _check_not_fused(store, parts)
     futures = [client.submit(fuse_partition, p, store.path, params, blind, device, bag, threads, pure=False)
                for p in parts]
     results, bar = [], tqdm(total=len(parts), desc="partitions", unit="part", disable=not progress)

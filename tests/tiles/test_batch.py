@@ -1,0 +1,51 @@
+"""Batch reconstruction on a local Dask cluster (real worker processes): the store equals the single-process run."""
+
+import json
+
+import pytest
+import torch
+
+from parkingtwin.cli import main
+from parkingtwin.sim import generate
+from parkingtwin.tiles.batch import partitions
+from parkingtwin.tiles.store import TileStore
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    out = tmp_path_factory.mktemp("batch") / "ds"
+    generate("tiny", out, seed=3, frames=16)
+    return out
+
+
+def test_partitions_cover_every_frame_once():
+    parts = partitions([("a", "ra", 10), ("b", "rb", 7)], 4)
+    frames = [(p.dataset, i) for p in parts for i in range(p.start, p.stop)]
+    assert sorted(frames) == sorted([("a", i) for i in range(10)] + [("b", i) for i in range(7)])
+    assert len(frames) == len(set(frames)) and max(p.stop - p.start for p in parts) == 5
+
+
+def test_dask_run_equals_the_single_process_run(tiny, tmp_path, capsys):
+    one, many = tmp_path / "one.zarr", tmp_path / "dask.zarr"
+    assert main(["reconstruct", str(tiny), "--store", str(one), "--json"]) == 0
+    capsys.readouterr()
+    assert main(["reconstruct", str(tiny), "--store", str(many), "--workers", "2", "--partitions", "3",
+                 "--json"]) == 0
+    r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert r["frames"] == 16 and r["partitions"] == 3 and r["dask_workers"] == 2
+    a, b = TileStore.open(one), TileStore.open(many)
+    fused = [t for t in a.tiles if a.state_info(t)]
+    assert fused and fused == [t for t in b.tiles if b.state_info(t)]
+    for t in fused:
+        sa, sb = a.load_state(t), b.load_state(t)
+        assert sa.log == sb.log
+        for x, y in ((sa.floor, sb.floor), (sa.wall, sb.wall), (sa.ceiling, sb.ceiling)):
+            scale = float(x.abs().max()) or 1.0
+            assert float((x - y).abs().max()) <= 1e-5 * scale
+    occ_a, occ_b = a.read_occupancy()[0], b.read_occupancy()[0]
+    assert {k: v["state"] for k, v in occ_a.items()} == {k: v["state"] for k, v in occ_b.items()}
+    assert a.root.attrs["reconstruct"]["mask_iou"] == r["mask_iou"]
+    # the same frames again are refused, not added twice
+    assert main(["reconstruct", str(tiny), "--store", str(many), "--workers", "1", "--json"]) == 2
+    assert "adding them would count them twice" in capsys.readouterr().err
+    assert torch.equal(TileStore.open(many).load_state(fused[0]).floor, b.load_state(fused[0]).floor)
