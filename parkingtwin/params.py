@@ -157,6 +157,11 @@ class ServiceParams:
     max_message_bytes: int = 16 * 2**20
     map_margin_m: float = 5.0  # a camera this far outside the floor's tiles is rejected (pose outside the map)
     store_retry_s: float = 60.0  # at close, how long writes to an unwritable store are retried before giving up
+    # a sharded worker keeps the frames its peers have not committed yet (their status says how far they have), to
+    # fuse them again into a dead peer's tiles; past this much the oldest go, counted (replay_overflow)
+    replay_mb: float = 512.0
+    # a range of tiles without a live owner this long is taken by the live worker with the smallest name
+    takeover_after_s: float = 0.5
 
 
 @dataclass(frozen=True)

@@ -44,8 +44,10 @@ def cmd_worker(args: argparse.Namespace) -> int:
     from parkingtwin.tiles.store import TileStore
 
     from .session import config_from_args
+    from .shards import parse_shard
     from .worker import Worker, share_cores
 
+    shard = parse_shard(args.shard) if args.shard else None
     store = TileStore.open(args.store, "r+")
     share_cores(pick_device(args.device))
     params = params_from_args(args)
@@ -56,13 +58,12 @@ def cmd_worker(args: argparse.Namespace) -> int:
     robots = set(args.robots.split(",")) if args.robots else None
     stop = _stop_on_signals()
     with zenoh.open(conf) as session:
-        worker = Worker(
-            session, store, args.site, args.floor, args.name, pick_device(args.device), params, args.colour_mode, robots
-        )
+        worker = Worker(session, store, args.site, args.floor, args.name, pick_device(args.device), params,
+                        args.colour_mode, robots, shard=shard)
         with worker:
             resumed = sum(1 for e in worker.manifest.values() if e["version"])
             emit(args, {"event": "ready", "worker": args.name, "key": worker.keys.base, "tiles": len(worker.manifest),
-                          "tiles_resumed": resumed},
+                          "tiles_resumed": resumed, **worker._shard_status()},
                    f"worker {args.name} serving {worker.keys.base}: {len(worker.manifest)} tiles, {resumed} resumed "
                    f"from the store; frames on {worker.keys.frames()}")
             try:
@@ -84,6 +85,8 @@ def _add_worker(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
     add_colour_mode_flag(p)
     p.add_argument("--robots", help="comma-separated robot ids to accept (default: any)")
+    p.add_argument("--shard", help="share the floor with other workers: i/n owns the i-th of n tile ranges, auto takes "
+                                   "the ranges nobody holds (or stands by); either takes a dead worker's ranges")
     p.add_argument("--idle-exit", type=float, help="exit after this many seconds without a frame")
     add_params_flag(p, "TOML parameter file ([service] section: queue, bake_every_s, limits)")
     add_json_flag(p)

@@ -47,6 +47,7 @@ from .messages import (
     pack,
 )
 from .occupancy import OccupancyPublisher
+from .shards import ReplayBuffer, Shards
 
 __all__ = ["Worker", "WorkerStats", "share_cores"]
 
@@ -98,7 +99,7 @@ class Worker:
 
     def __init__(self, session: zenoh.Session, store: TileStore, site: str, floor: str, name: str = "worker",
                  device: str = "cpu", params: Params = Params(), mode: str = "C", robots: set[str] | None = None,
-                 occupancy: bool = True) -> None:
+                 occupancy: bool = True, shard: tuple[int, int] | str | None = None) -> None:
         self.session, self.store, self.name, self.params, self.mode = session, store, name, params, mode
         self.keys = Keys(site, floor)
         sp = params.service
@@ -119,6 +120,13 @@ class Worker:
         self.fuser = FrameFuser(store, self.cache, params.dynamic, params.weights, fusion=params.fusion)
         self.allowed = robots
         self.occupancy = OccupancyPublisher(session, store, site, floor, params.occupancy) if occupancy else None
+        self.shard_spec = shard  # None: this worker owns every tile (service/shards.py)
+        self.shards: Shards | None = None
+        self.replay = ReplayBuffer(int(sp.replay_mb * 2**20))
+        self.handled_seq: dict[str, int] = {}  # robot -> the newest seq this worker has handled
+        self._mark: dict[str, int] = {}  # handled_seq at the last checkpoint
+        self.committed_through: dict[str, int] = {}  # ... once that checkpoint was written
+        self.frames_elsewhere = 0  # frames that saw only other workers' tiles
         self.stats = WorkerStats()
         self.occupancy_error: OSError | None = None
         self.lock = threading.Lock()
@@ -150,6 +158,13 @@ class Worker:
             s.declare_queryable(self.keys.reset("*"), self._on_reset_query),
             s.liveliness().declare_token(self.keys.status(self.name)),
         ]
+        if self.shard_spec is not None:
+            sp = self.params.service
+            self.shards = Shards(s, self.keys, self.name, self.store.tiles, self.shard_spec, sp.takeover_after_s)
+            self.shards.start()
+            if 0 not in self.shards.owned and self.occupancy is not None:  # the owner of range 0 judges the spaces
+                self.occupancy = None
+                self._occupancy_later = True
         self.baker.start()
         threading.Thread(target=self._warm_priors, name="priors", daemon=True).start()
         return self
@@ -182,8 +197,8 @@ class Worker:
         asked = zenoh.KeyExpr(str(query.key_expr))
         with self.lock:
             known = {k: e["baked"] for k, e in self.manifest.items()}
-        hits = [k for k in known if asked.intersects(zenoh.KeyExpr(self.keys.tile(k)))]
-        if not hits and "*" not in str(asked):
+        hits = [k for k in known if asked.intersects(zenoh.KeyExpr(self.keys.tile(k))) and self._owns(k)]
+        if not hits and "*" not in str(asked) and (self.shards is None or str(asked).rsplit("/", 1)[-1] not in known):
             query.reply_err(pack({"error": "not_found", "tile": str(asked).rsplit("/", 1)[-1],
                                   "detail": "no such tile on this floor"}))
             return
@@ -195,6 +210,9 @@ class Worker:
             query.reply(self.keys.tile(k), encode_tile(self.keys.site, self.keys.floor, k, version,
                                                        e["frames"] if version else 0, e["bounds"], glb,
                                                        worker=self.name))
+
+    def _owns(self, key: str) -> bool:
+        return self.shards is None or parse_tile_key(key) in self.shards.tiles
 
     def _prior(self, key: str) -> bytes:
         """The tile's map prior GLB, made once (about 40 ms and 18 KB a tile on ICPARK)."""
@@ -251,7 +269,7 @@ class Worker:
     def manifest_message(self) -> dict:
         g = self.store.grid
         with self.lock:
-            tiles = {k: dict(e) for k, e in self.manifest.items()}
+            tiles = {k: dict(e) for k, e in self.manifest.items() if self._owns(k)}
         return {"schema": MANIFEST_SCHEMA, "site": self.keys.site, "floor": self.keys.floor, "worker": self.name,
                 "grid": {"size_m": g.size_m, "ni": g.ni, "nj": g.nj},
                 "world_from_map": self.store.attrs.get("world_from_map"), "tiles": tiles, "stamp_ns": time.time_ns(),
@@ -284,7 +302,17 @@ class Worker:
                     "decode_ms": round(1000 * st.decode_s / max(st.received, 1), 1),
                     "latency_ms": {"p50": _percentile(lat, 50), "p95": _percentile(lat, 95), "n": len(lat)},
                     "robots": dict(self.robots), "rss_mb": round(psutil.Process().memory_info().rss / 2**20, 1),
-                    "store_error": self.store_error(), "stamp_ns": time.time_ns()}
+                    "store_error": self.store_error(), "stamp_ns": time.time_ns(), **self._shard_status()}
+
+    def _shard_status(self) -> dict:
+        """The status's ``shard`` part: the ranges held, the owners, the takeovers, how far this worker's
+        checkpoints are written (``committed_through``, robot -> seq) and the frames it keeps for a takeover."""
+        if self.shards is None:
+            return {}
+        r = self.replay
+        return {"shard": {**self.shards.status(), "committed_through": dict(self.committed_through),
+                          "frames_elsewhere": self.frames_elsewhere, "replay_frames": len(r.items),
+                          "replay_mb": round(r.bytes / 2**20, 1), "replay_overflow": r.overflow}}
 
     def store_error(self) -> dict | None:
         """Why the store cannot be written now (path, errno, text, since, failures), from the committer, the bake
@@ -338,39 +366,55 @@ class Worker:
             self._reject(exc.reason, str(exc))
             return False
         t1 = time.perf_counter()
+        if self.shards is not None:  # kept until every other owner has committed it (a takeover fuses it again)
+            self.replay.add(received, key, msg.robot, msg.seq, data)
         try:
-            out = self.fuser.fuse(msg.robot, msg.seq, msg.rgb, msg.depth, msg.K, msg.T_wc)
+            out = self.fuser.fuse(msg.robot, msg.seq, msg.rgb, msg.depth, msg.K, msg.T_wc,
+                                  tiles=None if self.shards is None else self.shards.tiles)
         except TileLocked as exc:  # another worker owns a tile this frame sees (one writer per tile)
             self._reject(Reason.TILE_LOCKED, f"{key}: {exc}")
             return False
         self.session_log.add(msg.robot, msg.seq)
+        self.handled_seq[msg.robot] = max(msg.seq, self.handled_seq.get(msg.robot, -1))
+        if not self._usable(key, msg, out):
+            return False
+        if self.occupancy is not None:
+            self.occupancy.observe(msg, out)
+        self._count(msg, out, received, t1 - t0, time.perf_counter() - t1)
+        return bool(out["fused"]) or not out["elsewhere"]
+
+    def _usable(self, key: str, msg: FrameMessage, out: dict) -> bool:
+        """False (and a counted reject) for a frame every tile holds already or one without a usable pixel."""
         if out["replayed"]:
             with self.lock:
                 self.stats.tile_frames_replayed += len(out["replayed"])
         if out["replayed"] and not out["fused"]:
             self._reject(Reason.DUPLICATE, f"{key}: frame {msg.robot}#{msg.seq} is in the store already")
             return False
-        if not out["fused"] and out["weight"] <= 0:
+        if not out["fused"] and not out["elsewhere"] and out["weight"] <= 0:
             self._reject(Reason.NO_USABLE_PIXELS, f"{key}: frame {msg.robot}#{msg.seq} has no valid depth on the map's "
                                               "surfaces (depth, depth_scale, K or the pose)")
             return False
-        if self.occupancy is not None:
-            self.occupancy.observe(msg, out)
-        t2 = time.perf_counter()
+        return True
+
+    def _count(self, msg: FrameMessage, out: dict, received: float, decode_s: float, fuse_s: float) -> None:
+        """A handled frame in the stats (fused here, or seen only on other workers' tiles) and its robot's pose."""
         yaw = float(np.degrees(np.arctan2(msg.T_wc[1, 2], msg.T_wc[0, 2])))  # the optical axis on the floor
         with self.lock:
             st = self.stats
-            st.fused += 1
-            st.decode_s += t1 - t0
-            st.fuse_s += t2 - t1
-            st.last_fused = time.time()
-            self.rate.append((st.last_fused, st.fused))
+            if out["fused"] or not out["elsewhere"]:
+                st.fused += 1
+                st.last_fused = time.time()
+                self.rate.append((st.last_fused, st.fused))
+            else:
+                self.frames_elsewhere += 1  # another worker's tiles only: theirs to count
+            st.decode_s += decode_s
+            st.fuse_s += fuse_s
             r = self.robots.setdefault(msg.robot, {"frames": 0})
             r.update(frames=r["frames"] + 1, seq=msg.seq, x=round(float(msg.T_wc[0, 3]), 3),
                      y=round(float(msg.T_wc[1, 3]), 3), yaw_deg=round(yaw, 1), stamp_ns=msg.stamp_ns)
             for t in out["fused"]:
                 self.pending.setdefault(t, []).append(received)
-        return True
 
     def _handle_safe(self, item: tuple[float, str, bytes]) -> None:
         try:
@@ -383,6 +427,7 @@ class Worker:
         passes each committed tile on to the bake thread). Returns the tiles checkpointed."""
         if self.occupancy is not None:
             self.occupancy.checkpoint()
+        self._mark = dict(self.handled_seq)  # written once the committer is idle (after this flush)
         if not self.cache.dirty:
             return []
         t0 = time.perf_counter()
@@ -451,6 +496,45 @@ class Worker:
         with self.lock:
             self.pending.pop(tile, None)
 
+    def _shard_round(self) -> None:
+        """Sharded: say how far this worker's checkpoints are written, forget the frames every other owner has
+        committed, and take the ranges whose owner is gone (fuse thread)."""
+        if self.committer.idle():
+            self.committed_through = self._mark
+        self.shards.prune(self.replay)
+        for r, last, waited in self.shards.poll():
+            self._take_over(r, last, waited)
+
+    def _take_over(self, r: int, last: str, waited_s: float) -> None:
+        """Own range ``r``: its tiles resume from their last checkpoint (a dead writer's commit claims dropped), and
+        every kept frame is fused again into them; each tile's frame log skips the frames it holds already."""
+        t0 = time.monotonic()
+        tiles = self.shards.take(r)
+        for t in tiles:
+            self.store.release_claims(t)
+        only, again = frozenset(tiles), 0
+        for received, key, _, _, data in list(self.replay.items):
+            try:
+                msg = decode_frame(data, self.limits, key)
+                out = self.fuser.fuse(msg.robot, msg.seq, msg.rgb, msg.depth, msg.K, msg.T_wc, tiles=only)
+            except Exception as exc:  # a frame that failed here failed before: counted once, there
+                self._reject(Reason.INTERNAL_ERROR, f"{key}: takeover of range {r}: {exc.__class__.__name__}: {exc}")
+                continue
+            again += bool(out["fused"])
+            with self.lock:
+                for t in out["fused"]:
+                    self.pending.setdefault(t, []).append(received)
+        if r == 0 and getattr(self, "_occupancy_later", False):
+            sp = self.params.occupancy
+            self.occupancy = OccupancyPublisher(self.session, self.store, self.keys.site, self.keys.floor, sp)
+            self._occupancy_later = False
+        with self.lock:
+            for t in tiles:
+                self.manifest[tile_key(t)] = self._tile_entry(t)
+        self.shards.takeovers.append({"range": r, "from": last, "tiles": len(tiles), "frames_fused_again": again,
+                                      "orphaned_s": round(waited_s, 2), "took_s": round(time.monotonic() - t0, 2),
+                                      "at": time.time()})
+
     def publish_status(self) -> None:
         self.status_pub.put(pack(self.status_message()))
 
@@ -482,6 +566,8 @@ class Worker:
                 except OSError as exc:  # the occupancy's write: kept for the next checkpoint
                     self.occupancy_error = exc
                 last_bake = time.monotonic()
+            if self.shards is not None:
+                self._shard_round()
             if now - last_status >= sp.status_every_s:
                 self._check_parts()
                 self.publish_status()
@@ -527,7 +613,11 @@ class Worker:
                 self.occupancy.close()
             except OSError as exc:
                 self.occupancy_error = exc
+        if saved and self.committer.drain(self.params.service.store_retry_s):
+            self.committed_through = dict(self.handled_seq)  # the peers may forget what this worker fused
         self.publish_status()
+        if self.shards is not None:  # the tiles are written: a peer may take them now
+            self.shards.close()
         if saved:
             self.cache.close()
         lost = self.committer.close(timeout_s=0.0 if not saved else None)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from collections.abc import Container
 from dataclasses import dataclass, field
 
 import cv2
@@ -38,6 +39,7 @@ from parkingtwin.geometry import SampleKind, Surface
 from parkingtwin.geometry.raycast import StaticRaycaster
 
 from .cache import TileCache
+from .grid import TileId
 from .store import TileStore
 
 __all__ = ["SampleIndex", "FrameFuser"]
@@ -174,8 +176,9 @@ class FrameFuser:
         self._cos_min = np.r_[on, off].astype(np.float32)
 
     def fuse(self, robot: str, seq: int, rgb: np.ndarray, depth: np.ndarray, K: Intrinsics, T_wc: np.ndarray,
-             gt_mask: np.ndarray | None = None) -> dict:
-        """Fuse one frame. rgb: (H, W, 3) uint8; depth: (H, W) float32 metres (0 invalid).
+             gt_mask: np.ndarray | None = None, tiles: Container[TileId] | None = None) -> dict:
+        """Fuse one frame. rgb: (H, W, 3) uint8; depth: (H, W) float32 metres (0 invalid); ``tiles``: fuse into these
+        only (a worker's share of the floor; None: every tile), the others it sees are listed as ``elsewhere``.
 
         A frame wider than ``fusion.max_width_px`` is binned first (:mod:`parkingtwin.binning`); the images returned
         are at the binned size, with its camera ``K``, its ``depth`` and the factor ``bin``.
@@ -210,9 +213,11 @@ class FrameFuser:
         cuts = np.r_[0, np.flatnonzero(np.diff(run)) + 1, len(run)]
         # runs that give no weight touch nothing (a tile seen only at grazing angles is not fused)
         runs = {int(run[a]): (a, b) for a, b in zip(cuts[:-1], cuts[1:], strict=False) if b > a and seen[a:b].any()}
-        fused, replayed, vehicle_floor = self._into_tiles(robot, seq, runs, flat, w, lab, srgb, on_vehicle)
+        fused, replayed, elsewhere, vehicle_floor = self._into_tiles(robot, seq, runs, flat, w, lab, srgb, on_vehicle,
+                                                                     tiles)
         return {"mask": mask, "model_depth": dm, "K": K, "depth": depth, "bin": b, "pixels": int(seen.sum()),
-                "tiles": len(fused) + len(replayed), "fused": fused, "replayed": replayed, "weight": weight,
+                "tiles": len(fused) + len(replayed), "fused": fused, "replayed": replayed, "elsewhere": elsewhere,
+                "weight": weight,
                 "vehicle_weight": vehicle_weight, "vehicle_floor": vehicle_floor}
 
     def _colour_pixels(self, use: np.ndarray, face: np.ndarray, dm: np.ndarray, K: Intrinsics,
@@ -234,10 +239,11 @@ class FrameFuser:
         return px[order], run[order], offset1, dist
 
     def _into_tiles(self, robot: str, seq: int, runs: dict, flat: torch.Tensor, w: torch.Tensor, lab: torch.Tensor,
-                    srgb: torch.Tensor, on_vehicle: np.ndarray | None) -> tuple[list, list, dict]:
-        """Each touched tile's floor, wall and ceiling runs into the cache; the tiles fused, those replayed, and
-        (scoring only) the floor texels that took vehicle colour."""
-        fused, replayed, vehicle_floor = [], [], {}
+                    srgb: torch.Tensor, on_vehicle: np.ndarray | None,
+                    only: Container[TileId] | None = None) -> tuple[list, list, list, dict]:
+        """Each touched tile's floor, wall and ceiling runs into the cache (of the tiles in ``only``); the tiles fused,
+        those replayed, those left to other workers and (scoring only) the floor texels that took vehicle colour."""
+        fused, replayed, elsewhere, vehicle_floor = [], [], [], {}
         wn = w.numpy()
 
         def obs(a: int, b: int) -> tuple:  # a run's texels and sums (contiguous per run); none for an empty run
@@ -247,12 +253,15 @@ class FrameFuser:
         for tile in sorted({k % T for k in runs}):
             (fa, fb), (wa, wb), (ca, cb) = (runs.get(k * T + tile, (0, 0)) for k in self.index.KINDS)
             key = self.rc.keys[tile]
+            if only is not None and key not in only:
+                elsewhere.append(key)
+                continue
             new = self.cache.fuse(key, robot, seq, *obs(fa, fb), *obs(wa, wb), *obs(ca, cb))
             (fused if new else replayed).append(key)
             if on_vehicle is not None and on_vehicle[fa:fb].any():
                 v = fa + np.flatnonzero(on_vehicle[fa:fb])
                 vehicle_floor[key] = (flat[v].numpy(), wn[v])
-        return fused, replayed, vehicle_floor
+        return fused, replayed, elsewhere, vehicle_floor
 
     def _observe(self, rgb: np.ndarray, depth: np.ndarray, dm: np.ndarray, K: Intrinsics, T_wc: np.ndarray,
                  px: np.ndarray, nf: int, nw: int, f: np.ndarray, dist: np.ndarray,

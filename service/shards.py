@@ -1,0 +1,203 @@
+"""Tile ownership across the workers of one floor (DESIGN.md, "Scaling out").
+
+The floor's tiles are cut into ``n`` ranges, contiguous in the store's tile order (column stripes of the floor). A
+worker owns a range while it holds the zenoh liveliness token ``<floor>/owners/<range>/<worker>``; every worker
+receives every frame and fuses only the tiles of its ranges. A range whose last token vanished (its owner closed,
+crashed or lost its link) for ``takeover_after_s`` is taken by the live worker with the smallest name: it declares the
+token, drops the dead writer's commit claims, and fuses again, from the tiles' last checkpoint, the frames it kept
+that those tiles do not hold (each tile's frame log says which). Peers keep a frame until every other owner's status
+says it is committed (``committed_through``), so the frames a dead worker had queued but not committed are kept.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+
+import msgpack
+import zenoh
+
+from parkingtwin.errors import InputError
+from parkingtwin.tiles.grid import TileId
+
+from .keys import Keys
+
+__all__ = ["parse_shard", "shard_ranges", "Shards", "ReplayBuffer"]
+
+
+def parse_shard(text: str) -> tuple[int, int] | str:
+    """``auto``, or ``i/n`` (0 <= i < n <= 1024) -> (i, n); anything else is an InputError naming ``--shard``."""
+    if text == "auto":
+        return "auto"
+    try:
+        i, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        i, n = -1, 0
+    if not 0 <= i < n <= 1024:
+        raise InputError("--shard", f"{text!r} is not auto or i/n with 0 <= i < n <= 1024", "e.g. --shard 0/2")
+    return i, n
+
+
+def shard_ranges(tiles: list[TileId], n: int) -> list[list[TileId]]:
+    """The sorted ``tiles`` cut into ``n`` contiguous ranges of near-equal size."""
+    tiles = sorted(tiles)
+    return [tiles[len(tiles) * k // n: len(tiles) * (k + 1) // n] for k in range(n)]
+
+
+class ReplayBuffer:
+    """Frame messages (received, key, robot, seq, bytes) kept for a takeover, at most ``max_bytes`` (oldest go)."""
+
+    def __init__(self, max_bytes: int) -> None:
+        self.max_bytes, self.bytes, self.overflow = max_bytes, 0, 0
+        self.items: deque[tuple[float, str, str, int, bytes]] = deque()
+
+    def add(self, received: float, key: str, robot: str, seq: int, data: bytes) -> None:
+        self.items.append((received, key, robot, seq, data))
+        self.bytes += len(data)
+        while self.bytes > self.max_bytes and self.items:
+            self.bytes -= len(self.items.popleft()[4])
+            self.overflow += 1
+
+    def prune(self, committed: dict[str, int] | None) -> None:
+        """Drop the frames at or below ``committed`` (robot -> seq) of every other owner (None: keep everything)."""
+        if committed is None:
+            return
+        keep = deque(it for it in self.items if it[3] > committed.get(it[2], -1))
+        self.bytes = sum(len(it[4]) for it in keep)
+        self.items = keep
+
+
+class Shards:
+    """This worker's share of a floor and what it knows of the other owners. Thread-safe; :meth:`poll` (the fuse
+    thread) returns the ranges this worker should take over now."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, name: str, tiles: list[TileId], spec: tuple[int, int] | str,
+                 takeover_after_s: float = 0.5, n_auto: int = 4) -> None:
+        self.session, self.keys, self.name, self.after_s = session, keys, name, takeover_after_s
+        self.auto = spec == "auto"
+        self.n = n_auto if self.auto else spec[1]
+        self.ranges = shard_ranges(tiles, self.n)
+        self.want = set() if self.auto else {spec[0]}
+        self.lock = threading.Lock()
+        self.owned: set[int] = set()
+        self.tiles: frozenset[TileId] = frozenset()
+        self.owners: dict[int, set[str]] = {k: set() for k in range(self.n)}
+        self.orphaned: dict[int, tuple[float, str]] = {}  # range -> (since, last owner)
+        self.workers: set[str] = set()
+        self.committed: dict[str, dict[str, int]] = {}  # worker -> its committed_through
+        self.takeovers: list[dict] = []
+        self._tokens: dict[int, object] = {}
+        self._entities: list = []
+
+    def _owner_key(self, r: int, worker: str = "*") -> str:
+        return f"{self.keys.base}/owners/{r}of{self.n}/{worker}"
+
+    def start(self, wait_s: float = 1.0) -> Shards:
+        """Learn the current owners (liveliness history), then take this worker's range (``i/n``) or every range
+        nobody holds (``auto``). Raises InputError when ``i/n`` is held by a live worker."""
+        lv = self.session.liveliness()
+        self._entities += [lv.declare_subscriber(f"{self.keys.base}/owners/*/*", self._on_owner, history=True),
+                           lv.declare_subscriber(self.keys.status("*"), self._on_worker, history=True),
+                           self.session.declare_subscriber(self.keys.status("*"), self._on_status)]
+        end = time.monotonic() + wait_s
+        for r in lv.get(f"{self.keys.base}/owners/*/*", timeout=wait_s):
+            if r.ok is not None:
+                self._on_owner(r.ok)
+        time.sleep(max(0.0, end - time.monotonic()))
+        with self.lock:
+            held = {r for r, names in self.owners.items() if names - {self.name}}
+        clash = self.want & held
+        if clash:
+            r = min(clash)
+            raise InputError("--shard", f"range {r}/{self.n} is held by worker {sorted(self.owners[r])[0]!r}",
+                             "give another range, or --shard auto to stand by and take ranges whose owner goes")
+        for r in sorted(self.want or set(range(self.n)) - held):
+            self.take(r)
+        return self
+
+    def take(self, r: int) -> list[TileId]:
+        """Declare this worker the owner of range ``r``; returns its tiles."""
+        token = self.session.liveliness().declare_token(self._owner_key(r, self.name))
+        with self.lock:
+            self._tokens[r] = token
+            self.owned.add(r)
+            self.owners[r].add(self.name)
+            self.orphaned.pop(r, None)
+            self.tiles = frozenset(t for k in self.owned for t in self.ranges[k])
+        return list(self.ranges[r])
+
+    def _on_owner(self, sample: zenoh.Sample) -> None:
+        parts = str(sample.key_expr).rsplit("/", 2)
+        try:
+            r, n = (int(x) for x in parts[-2].split("of"))
+        except ValueError:
+            return
+        if n != self.n or not 0 <= r < n:
+            return
+        worker = parts[-1]
+        with self.lock:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                self.owners[r].discard(worker)
+                if not self.owners[r]:
+                    self.orphaned[r] = (time.monotonic(), worker)
+                self.committed.pop(worker, None)
+            else:
+                self.owners[r].add(worker)
+                self.orphaned.pop(r, None)
+
+    def _on_worker(self, sample: zenoh.Sample) -> None:
+        worker = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self.lock:
+            (self.workers.discard if sample.kind == zenoh.SampleKind.DELETE else self.workers.add)(worker)
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        try:
+            s = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
+            worker, marks = s["worker"], s["shard"]["committed_through"]
+            marks = {str(k): int(v) for k, v in marks.items()}
+        except Exception:  # another worker's garbage, or one without shards: nothing to learn
+            return
+        if worker != self.name:
+            with self.lock:
+                self.committed[worker] = marks
+
+    def poll(self) -> list[tuple[int, str, float]]:
+        """Ranges to take now: (range, its last owner, seconds since it had none). This worker takes an orphan when
+        it has the smallest name among the live workers (the last owner excluded)."""
+        now = time.monotonic()
+        with self.lock:
+            live = (self.workers | {self.name}) - {w for _, w in self.orphaned.values()}
+            if min(live) != self.name:
+                return []
+            return [(r, w, now - t) for r, (t, w) in sorted(self.orphaned.items()) if now - t >= self.after_s]
+
+    def prune(self, buffer: ReplayBuffer) -> None:
+        """Forget the kept frames every other owner has committed (all of them when there is no other owner and no
+        range waits for one; none while some other owner has not said how far it is)."""
+        with self.lock:
+            others = {w for names in self.owners.values() for w in names if w != self.name}
+            if not others and not self.orphaned:
+                buffer.items.clear()
+                buffer.bytes = 0
+                return
+            if not others or others - set(self.committed):
+                return
+            marks = [self.committed[w] for w in others]
+        robots = set.intersection(*(set(m) for m in marks))
+        buffer.prune({rb: min(m[rb] for m in marks) for rb in robots})
+
+    def status(self) -> dict:
+        with self.lock:
+            return {"of": self.n, "ranges": sorted(self.owned), "tiles": len(self.tiles), "auto": self.auto,
+                    "owners": {str(r): sorted(v) for r, v in self.owners.items()},
+                    "takeovers": list(self.takeovers)}
+
+    def close(self) -> None:
+        for e in [*self._entities, *self._tokens.values()]:
+            try:
+                e.undeclare()
+            except Exception:  # the session may be closing already
+                pass
+        self._entities.clear()
+        self._tokens.clear()

@@ -1,0 +1,94 @@
+"""Two workers share one floor (tile ranges, zenoh liveliness leases); one is SIGKILLed mid-run and the other takes
+its tiles from their last checkpoint: every frame sent is fused exactly once into every tile it touches (the store
+equals the offline run), on a local store and on a local S3 server."""
+
+from __future__ import annotations
+
+import signal
+import time
+
+import msgpack
+import pytest
+import s3fs
+import zenoh
+from svc_helpers import assert_same_twin, finish, start, wait_ready
+from test_worker import KEYS, offline
+
+from parkingtwin.errors import InputError
+from parkingtwin.service.session import free_port, zenoh_config
+from parkingtwin.service.shards import ReplayBuffer, parse_shard, shard_ranges
+from parkingtwin.tiles.store import TileStore
+
+
+def test_shard_flags_and_ranges():
+    assert parse_shard("1/3") == (1, 3) and parse_shard("auto") == "auto"
+    for bad in ("3/3", "-1/2", "a/b", "1", "0/0", "1/2/3"):
+        with pytest.raises(InputError, match="--shard"):
+            parse_shard(bad)
+    tiles = [(i, j) for i in range(3) for j in range(3)]
+    ranges = shard_ranges(tiles, 4)
+    assert sorted(t for r in ranges for t in r) == sorted(tiles) and [len(r) for r in ranges] == [2, 2, 2, 3]
+    buf = ReplayBuffer(max_bytes=25)
+    for seq in range(4):
+        buf.add(0.0, "k", "r", seq, b"0123456789")
+    assert [it[3] for it in buf.items] == [2, 3] and buf.overflow == 2  # the oldest go past the bound
+    buf.prune({"r": 2})
+    assert [it[3] for it in buf.items] == [3] and buf.bytes == 10
+
+
+def _status(session, name: str) -> dict:
+    replies = [r.ok for r in session.get(KEYS.status(name), timeout=2) if r.ok]
+    return msgpack.unpackb(replies[0].payload.to_bytes()) if replies else {}
+
+
+@pytest.mark.parametrize("where", ["local", "s3"])
+def test_a_killed_workers_tiles_are_taken_over_and_every_frame_fused_once(where, tiny_ds, tiny_store, tmp_path,
+                                                                         request):
+    local, ref = tiny_store("live"), tiny_store("ref")
+    if where == "s3":
+        bucket = request.getfixturevalue("s3_bucket")
+        s3fs.S3FileSystem(skip_instance_cache=True).put(str(local), f"{bucket[5:]}/twin.zarr", recursive=True)
+        live = f"{bucket}/twin.zarr"
+    else:
+        live = str(local)
+    (tmp_path / "p.toml").write_text("[service]\nbake_every_s = 0.3\nstatus_every_s = 0.3\ntakeover_after_s = 0.3\n")
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    router = start("router", "--listen", ep, "--json")
+    wait_ready(router)
+    common = ["--store", live, "--connect", ep, "--mode", "peer", "--params", str(tmp_path / "p.toml"), "--json"]
+    wa = start("worker", *common, "--name", "wa", "--shard", "0/2")
+    assert wait_ready(wa)["shard"]["ranges"] == [0]
+    wb = start("worker", *common, "--name", "wb", "--shard", "1/2", "--idle-exit", "4")
+    assert wait_ready(wb)["shard"]["ranges"] == [1]
+    robots = [start("robot", str(tiny_ds), "--robot", f"r{k}", "--frames", f"{a}:{b}", "--rate", "3", "--colour",
+                    "png", "--connect", ep, "--json")
+              for k, (a, b) in enumerate([(0, 8), (8, 15), (15, 23), (23, 30)])]
+    with zenoh.open(zenoh_config("client", [ep])) as session:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:  # kill wa once it has checkpointed and frames are still coming
+            s = _status(session, "wa")
+            if s.get("shard", {}).get("committed_through") and s.get("frames_fused", 0) >= 3:
+                break
+            time.sleep(0.1)
+        else:
+            pytest.fail(f"wa never checkpointed mid-stream: {s}")
+        wa.send_signal(signal.SIGKILL)
+        wa.wait(10)
+        killed_at = time.monotonic()
+        while time.monotonic() - killed_at < 20 and 0 not in _status(session, "wb").get("shard", {}).get("ranges", []):
+            time.sleep(0.1)
+        takeover_s = time.monotonic() - killed_at
+    sent = sum(finish(r)[-1]["frames_sent"] for r in robots)
+    status = finish(wb)[-1]
+    router.terminate()
+    router.wait(10)
+    assert sent == 30
+    sh = status["shard"]
+    assert sh["ranges"] == [0, 1] and [t["range"] for t in sh["takeovers"]] == [0], sh
+    assert sh["takeovers"][0]["from"] == "wa" and sh["takeovers"][0]["frames_fused_again"] >= 1, sh
+    assert takeover_s < 10, takeover_s
+    print(f"takeover seen {takeover_s:.2f} s after the SIGKILL; {sh['takeovers'][0]}")
+    assert status["drops"] == {} and status["rejects"] == {}, status
+    reopened = TileStore.open(live)
+    assert reopened.dirty_tiles() == []
+    assert_same_twin(reopened, offline(tiny_ds, ref))
