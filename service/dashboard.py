@@ -121,10 +121,12 @@ class Gateway:
             return None
 
     def _set_manifest(self, sample: zenoh.Sample) -> None:
+        """A worker's manifest; the workers sharing a floor (``--shard``) each list their own tiles: merged."""
         m = self._unpack(sample)
         if m and isinstance(m.get("tiles"), dict):
             with self.lock:
-                self.manifest = m
+                tiles = self.manifest.get("tiles", {}) if self.manifest.get("floor") == m.get("floor") else {}
+                self.manifest = {**m, "tiles": {**tiles, **m["tiles"]}}
 
     def _set_occupancy(self, sample: zenoh.Sample) -> None:
         m = self._unpack(sample)

@@ -76,7 +76,8 @@ class Shards:
                  takeover_after_s: float = 0.5, n_auto: int = 4) -> None:
         self.session, self.keys, self.name, self.after_s = session, keys, name, takeover_after_s
         self.auto = spec == "auto"
-        self.n = n_auto if self.auto else spec[1]
+        self.n = n_auto if self.auto else spec[1]  # an auto worker takes the floor's n from its workers' tokens
+        self.all_tiles = tiles
         self.ranges = shard_ranges(tiles, self.n)
         self.want = set() if self.auto else {spec[0]}
         self.lock = threading.Lock()
@@ -95,8 +96,18 @@ class Shards:
 
     def start(self, wait_s: float = 1.0) -> Shards:
         """Learn the current owners (liveliness history), then take this worker's range (``i/n``) or every range
-        nobody holds (``auto``). Raises InputError when ``i/n`` is held by a live worker."""
+        nobody holds (``auto``); a range another live worker holds is left to it."""
         lv = self.session.liveliness()
+        held = [str(r.ok.key_expr).rsplit("/", 2)[-2] for r in lv.get(f"{self.keys.base}/owners/*/*", timeout=wait_s)
+                if r.ok is not None]
+        ns = {part.split("of")[-1] for part in held}
+        if self.auto and len(ns) == 1 and next(iter(ns)).isdigit():
+            self.n = int(next(iter(ns)))
+            self.ranges = shard_ranges(self.all_tiles, self.n)
+            self.owners = {k: set() for k in range(self.n)}
+        elif ns and ns != {str(self.n)}:
+            raise InputError("--shard", f"this floor's workers cut it into {', '.join(sorted(ns))} ranges, not "
+                             f"{self.n}", f"give i/{min(ns)} or auto")
         self._entities += [lv.declare_subscriber(f"{self.keys.base}/owners/*/*", self._on_owner, history=True),
                            lv.declare_subscriber(self.keys.status("*"), self._on_worker, history=True),
                            self.session.declare_subscriber(self.keys.status("*"), self._on_status)]
@@ -107,12 +118,9 @@ class Shards:
         time.sleep(max(0.0, end - time.monotonic()))
         with self.lock:
             held = {r for r, names in self.owners.items() if names - {self.name}}
-        clash = self.want & held
-        if clash:
-            r = min(clash)
-            raise InputError("--shard", f"range {r}/{self.n} is held by worker {sorted(self.owners[r])[0]!r}",
-                             "give another range, or --shard auto to stand by and take ranges whose owner goes")
-        for r in sorted(self.want or set(range(self.n)) - held):
+        # a range held already (its worker took it over while this one was down, or two were given the same i/n):
+        # this worker stands by and takes ranges whose holder goes; never two writers of a tile
+        for r in sorted((self.want or set(range(self.n))) - held):
             self.take(r)
         return self
 

@@ -92,3 +92,28 @@ def test_a_killed_workers_tiles_are_taken_over_and_every_frame_fused_once(where,
     reopened = TileStore.open(live)
     assert reopened.dirty_tiles() == []
     assert_same_twin(reopened, offline(tiny_ds, ref))
+
+
+def test_auto_learns_the_ranges_stands_by_and_takes_an_orphan():
+    from parkingtwin.service.shards import Shards
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    tiles = [(i, 0) for i in range(6)]
+    with zenoh.open(zenoh_config("peer", listen=[ep])) as s1, zenoh.open(zenoh_config("peer", [ep])) as s2:
+        tokens = [s.liveliness().declare_token(KEYS.status(n)) for s, n in ((s1, "a"), (s2, "b"))]
+        a = Shards(s1, KEYS, "a", tiles, (0, 3), takeover_after_s=0.2).start(wait_s=0.3)
+        time.sleep(0.3)  # a's token reaches the other session
+        b = Shards(s2, KEYS, "b", tiles, "auto", takeover_after_s=0.2).start(wait_s=0.3)
+        assert a.owned == {0} and b.n == 3 and b.owned == {1, 2} and b.tiles == frozenset(tiles[2:])
+        with pytest.raises(InputError, match="cut it into 3 ranges"):
+            Shards(s2, KEYS, "c", tiles, (0, 2)).start(wait_s=0.3)
+        late = Shards(s2, KEYS, "d", tiles, (1, 3)).start(wait_s=0.3)
+        assert late.owned == set()  # its range is held: it stands by
+        late.close()
+        a.close()
+        tokens[0].undeclare()
+        end = time.monotonic() + 5
+        while not (got := b.poll()) and time.monotonic() < end:
+            time.sleep(0.05)
+        assert [(r, last) for r, last, _ in got] == [(0, "a")]
+        b.close()
