@@ -32,6 +32,10 @@ class Keys:
         """Worker status (published and queryable); also the workers' liveliness tokens."""
         return f"{self.base}/status/{worker}"
 
+    def owner(self, tile_range: str = "*", worker: str = "*") -> str:
+        """Liveliness tokens: ``<i>of<n>``, a range of the floor's tiles, is held by ``worker`` (service/shards.py)."""
+        return f"{self.base}/owners/{tile_range}/{worker}"
+
     def reset(self, key: str = "*") -> str:
         """Queryable (operators, under the service's access rule): forget a tile's fused colours."""
         return f"{self.base}/admin/reset/{key}"

@@ -92,13 +92,13 @@ class Shards:
         self._entities: list = []
 
     def _owner_key(self, r: int, worker: str = "*") -> str:
-        return f"{self.keys.base}/owners/{r}of{self.n}/{worker}"
+        return self.keys.owner(f"{r}of{self.n}", worker)
 
     def start(self, wait_s: float = 1.0) -> Shards:
         """Learn the current owners (liveliness history), then take this worker's range (``i/n``) or every range
         nobody holds (``auto``); a range another live worker holds is left to it."""
         lv = self.session.liveliness()
-        held = [str(r.ok.key_expr).rsplit("/", 2)[-2] for r in lv.get(f"{self.keys.base}/owners/*/*", timeout=wait_s)
+        held = [str(r.ok.key_expr).rsplit("/", 2)[-2] for r in lv.get(self.keys.owner(), timeout=wait_s)
                 if r.ok is not None]
         ns = {part.split("of")[-1] for part in held}
         if self.auto and len(ns) == 1 and next(iter(ns)).isdigit():
@@ -108,11 +108,11 @@ class Shards:
         elif ns and ns != {str(self.n)}:
             raise InputError("--shard", f"this floor's workers cut it into {', '.join(sorted(ns))} ranges, not "
                              f"{self.n}", f"give i/{min(ns)} or auto")
-        self._entities += [lv.declare_subscriber(f"{self.keys.base}/owners/*/*", self._on_owner, history=True),
+        self._entities += [lv.declare_subscriber(self.keys.owner(), self._on_owner, history=True),
                            lv.declare_subscriber(self.keys.status("*"), self._on_worker, history=True),
                            self.session.declare_subscriber(self.keys.status("*"), self._on_status)]
         end = time.monotonic() + wait_s
-        for r in lv.get(f"{self.keys.base}/owners/*/*", timeout=wait_s):
+        for r in lv.get(self.keys.owner(), timeout=wait_s):
             if r.ok is not None:
                 self._on_owner(r.ok)
         time.sleep(max(0.0, end - time.monotonic()))
