@@ -616,10 +616,10 @@ class Worker:
         if saved and self.committer.drain(self.params.service.store_retry_s):
             self.committed_through = dict(self.handled_seq)  # the peers may forget what this worker fused
         self.publish_status()
-        if self.shards is not None:  # the tiles are written: a peer may take them now
-            self.shards.close()
         if saved:
-            self.cache.close()
+            self.cache.close()  # releases the tiles' locks
+        if self.shards is not None:  # the tiles are written and unlocked: a peer may take them now
+            self.shards.close()
         lost = self.committer.close(timeout_s=0.0 if not saved else None)
         if lost or self.occupancy_error is not None:
             exc = self.committer.error or self.occupancy_error

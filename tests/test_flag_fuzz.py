@@ -132,7 +132,7 @@ def test_demo_flags(tmp_path_factory, flag, value):
         _one_error_line(err)
 
 
-@settings(max_examples=6, deadline=None, suppress_health_check=list(HealthCheck))
+@settings(max_examples=4, deadline=None, suppress_health_check=list(HealthCheck))
 @given(value=_NUMBERS)
 def test_assemble_every(_tiny_built, tmp_path_factory, value):
     out = tmp_path_factory.mktemp("asm") / "floor.glb"

@@ -18,6 +18,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from parkingtwin.datasets import open_dataset
@@ -25,6 +26,8 @@ from parkingtwin.errors import InputError
 from parkingtwin.occupancy import OccupancyTracker
 from parkingtwin.params import Params, to_dict
 
+from .cache import TileCache
+from .committer import Committer
 from .grid import TileId, tile_key
 from .reconstruct import _fuse_all, _Tally, _texel_residue, check_dataset_store
 from .state import FrameLog, TileState
@@ -106,8 +109,16 @@ def fuse_partition(part: Partition, store_path: str, params: Params, blind: bool
                       judge, progress=False)
     out = PartitionResult(part, judged=judge.judged, tally=tally)
     for tile, s in sums.states.items():
-        out.states[tile] = (s.floor.numpy(), s.wall.numpy(), s.ceiling.numpy(), *s.log.to_arrays())
+        out.states[tile] = (*(_sparse(a) for a in (s.floor, s.wall, s.ceiling)), *s.log.to_arrays())
     return out
+
+
+def _sparse(acc: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """(columns, values): the columns of a (C, M) accumulator any frame added to (int32 (K,), float32 (C, K)); what
+    a partition sends back (a tile's floor is 26 MB dense, and most of it is never seen)."""
+    a = acc.numpy()
+    cols = np.flatnonzero(a.any(axis=0)).astype(np.int32)
+    return cols, a[:, cols]
 
 
 def partitions(datasets: list[tuple[str, str, int]], n: int) -> list[Partition]:
@@ -118,18 +129,20 @@ def partitions(datasets: list[tuple[str, str, int]], n: int) -> list[Partition]:
             for a in range(0, frames, size)]
 
 
-def _reduce(store: TileStore, result: PartitionResult) -> None:
-    """Add one partition's sums into the store, tile by tile (a frame already there is refused, not added twice)."""
+def _reduce(cache: TileCache, result: PartitionResult) -> None:
+    """Add one partition's sums into the tiles (through the run's cache: each tile is committed once at the end, or
+    when the cache evicts it); a frame a tile holds already is refused, not added twice."""
     for tile, (floor, wall, ceiling, robots, rows) in result.states.items():
-        with store.lock(tile):
-            state = store.load_state(tile)
-            other = TileState(tile, torch.from_numpy(floor), torch.from_numpy(wall), 0,
-                              FrameLog.from_arrays(robots, rows), ceiling=torch.from_numpy(ceiling))
-            try:
-                state.add(other)
-            except ValueError as exc:
-                raise InputError(store.path, str(exc), "reconstruct each sequence with its own --robot name") from None
-            store.commit_state(state)
+        state = cache.get(tile)
+        log = FrameLog.from_arrays(robots, rows)
+        if state.log.overlaps(log):
+            raise InputError(cache.store.path, f"tile {tile_key(tile)}: {state.log.overlaps(log)} frames are in two "
+                             "partitions", "reconstruct each sequence once")
+        for acc, (cols, values) in ((state.floor, floor), (state.wall, wall), (state.ceiling, ceiling)):
+            acc[:, torch.from_numpy(cols).long()] += torch.from_numpy(values).to(acc.device)
+        state.log = state.log.union(log)
+        state.dirty = True
+        cache.dirty.add(tile)
 
 
 def _check_not_fused(store: TileStore, parts: list[Partition]) -> None:
@@ -194,7 +207,7 @@ def dask_client(workers: int | None, scheduler: str | None) -> Iterator[tuple]:
 
 def reconstruct_dask(datasets: list[str | Path], store: TileStore, client, n_partitions: int, blind: bool = False,
                      device: str = "cpu", params: Params = Params(), bag=None, threads: int = 1,
-                     progress: bool = False) -> dict:
+                     cache_mb: float = 2048, progress: bool = False) -> dict:
     """Fuse every frame of ``datasets`` into ``store`` on the Dask ``client``'s workers (``n_partitions`` tasks);
     returns the figures of :func:`tiles.reconstruct.reconstruct` and the partitions' count and seconds."""
     from dask.distributed import as_completed
@@ -215,12 +228,15 @@ def reconstruct_dask(datasets: list[str | Path], store: TileStore, client, n_par
     futures = [client.submit(fuse_partition, p, store.path, params, blind, device, bag, threads, pure=False)
                for p in parts]
     results, bar = [], tqdm(total=len(parts), desc="partitions", unit="part", disable=not progress)
-    for fut in as_completed(futures):
-        r = fut.result()
-        _reduce(store, r)
-        r.states = {}  # the sums are in the store now; the judgements wait for the ordered pass
-        results.append(r)
-        bar.update()
+    committer = Committer(store, max_pending=4, give_up_s=10.0)
+    with TileCache(store, cache_mb, device, committer=committer) as cache:
+        for fut in as_completed(futures):
+            r = fut.result()
+            _reduce(cache, r)
+            r.states = {}  # the sums are in the tiles now; the judgements wait for the ordered pass
+            results.append(r)
+            bar.update()
+    committer.close()
     bar.close()
     tally = _merged([r.tally for r in results])
     tally.check_skipped(", ".join(str(d) for d in datasets))

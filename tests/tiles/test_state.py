@@ -108,4 +108,4 @@ def test_store_at_an_fsspec_url():
     with TileCache(store) as cache:
         fuse_frames(cache, frames)
     again = TileStore.open("memory://twin.zarr")
-    assert set(again.info()["versions"].values()) == {1} and again.info()["bytes_on_disk"] is None
+    assert set(again.info()["versions"].values()) == {1} and again.info()["bytes_on_disk"] > 10_000
