@@ -64,7 +64,7 @@ from parkingtwin.geometry.samples import wall_layout
 from parkingtwin.params import GeometryParams, to_dict
 
 from .grid import TileGrid, TileId, parse_tile_key, tile_key
-from .location import bytes_used, create_once, is_url, read_bytes, remove
+from .location import bytes_used, create_once, is_url, read_bytes, remove, store_exists
 from .state import FrameLog, TileState
 
 __all__ = ["SCHEMA", "TileStore", "TileLock", "TileLocked", "CommitLost"]
@@ -125,6 +125,14 @@ def _write_meshes(geo: zarr.Group, meshes: list[TileMesh], tiles: list[TileId]) 
     put("tile_index", index)
 
 
+def _unreachable(path: str, exc: BaseException) -> InputError:
+    """An object store that cannot be opened: which URL, what the client said, what to check."""
+    text = str(exc).splitlines()[0][:200] if str(exc) else exc.__class__.__name__
+    return InputError(path, f"cannot open the object store ({exc.__class__.__name__}: {text})",
+                      "check the bucket, AWS_ENDPOINT_URL and the credentials (AWS_ACCESS_KEY_ID, "
+                      "AWS_SECRET_ACCESS_KEY)")
+
+
 def _plan_attrs(plan) -> dict:
     """The plan's parking spaces (stable ids, names, polygons in world metres), lanes and markings, as attrs."""
     return {
@@ -158,7 +166,12 @@ class TileStore:
                extra: dict | None = None) -> "TileStore":
         """Write ``twin`` to a new store at ``path`` (a directory or an fsspec URL)."""
         path = str(path)
-        root = zarr.open_group(path, mode="w" if overwrite else "w-")
+        try:
+            root = zarr.open_group(path, mode="w" if overwrite else "w-")
+        except Exception as exc:
+            if not is_url(path):
+                raise
+            raise _unreachable(path, exc) from None
         geo = root.create_group("geometry")
         tiles = sorted(twin.meshes)
         _write_rasters(geo, twin, grid, tiles)
@@ -180,11 +193,23 @@ class TileStore:
     @classmethod
     def open(cls, path: str | Path, mode: str = "r") -> "TileStore":
         path = str(path)
+        if is_url(path):  # asked once, plainly, before zarr asks for several keys at once
+            try:
+                there = store_exists(path)
+            except Exception as exc:
+                raise _unreachable(path, exc) from None
+            if not there and mode in ("r", "r+"):
+                raise InputError(path, "no tile store there (no zarr.json)",
+                                 "build one with: parkingtwin geometry MAP --out STORE")
         try:
             root = zarr.open_group(path, mode=mode)
         except (FileNotFoundError, zarr.errors.GroupNotFoundError, ValueError) as exc:
             raise InputError(path, f"cannot open the tile store ({exc.__class__.__name__})",
                              "build one with: parkingtwin geometry MAP --out STORE") from None
+        except Exception as exc:
+            if not is_url(path):
+                raise
+            raise _unreachable(path, exc) from None
         return cls(root, path)
 
     # -- the static twin's layout -----------------------------------------------------------------------------

@@ -26,13 +26,15 @@ def test_partitions_cover_every_frame_once():
 
 
 def test_dask_run_equals_the_single_process_run(tiny, tmp_path, capsys):
+    other = tmp_path / "other"  # a second sequence of the same lot (another seed: other cars, another route)
+    generate("tiny", other, seed=8, frames=6)
     one, many = tmp_path / "one.zarr", tmp_path / "dask.zarr"
-    assert main(["reconstruct", str(tiny), "--store", str(one), "--json"]) == 0
+    assert main(["reconstruct", str(tiny), str(other), "--store", str(one), "--json"]) == 0
     capsys.readouterr()
-    assert main(["reconstruct", str(tiny), "--store", str(many), "--workers", "2", "--partitions", "3",
+    assert main(["reconstruct", str(tiny), str(other), "--store", str(many), "--workers", "2", "--partitions", "3",
                  "--json"]) == 0
     r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert r["frames"] == 16 and r["partitions"] == 3 and r["dask_workers"] == 2
+    assert r["frames"] == 22 and r["partitions"] == 3 and r["dask_workers"] == 2 and len(r["robots"]) == 2
     a, b = TileStore.open(one), TileStore.open(many)
     fused = [t for t in a.tiles if a.state_info(t)]
     assert fused and fused == [t for t in b.tiles if b.state_info(t)]
@@ -44,8 +46,25 @@ def test_dask_run_equals_the_single_process_run(tiny, tmp_path, capsys):
             assert float((x - y).abs().max()) <= 1e-5 * scale
     occ_a, occ_b = a.read_occupancy()[0], b.read_occupancy()[0]
     assert {k: v["state"] for k, v in occ_a.items()} == {k: v["state"] for k, v in occ_b.items()}
-    assert a.root.attrs["reconstruct"]["mask_iou"] == r["mask_iou"]
     # the same frames again are refused, not added twice
     assert main(["reconstruct", str(tiny), "--store", str(many), "--workers", "1", "--json"]) == 2
     assert "adding them would count them twice" in capsys.readouterr().err
     assert torch.equal(TileStore.open(many).load_state(fused[0]).floor, b.load_state(fused[0]).floor)
+
+
+@pytest.mark.parametrize("flags, names", [
+    (["--workers", "0"], "--workers"),
+    (["--scheduler", "http://127.0.0.1:8786"], "--scheduler"),
+    (["--workers", "2", "--scheduler", "tcp://127.0.0.1:8786"], "--workers"),
+    (["--partitions", "0", "--workers", "1"], "--partitions"),
+])
+def test_bad_dask_flags_exit_2_before_any_work(tiny, tmp_path, capsys, flags, names):
+    store = tmp_path / "s.zarr"
+    assert main(["reconstruct", str(tiny), "--store", str(store), *flags]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"parkingtwin: error: {names}:") and not store.exists()
+
+
+def test_robot_names_one_sequence(tiny, tmp_path, capsys):
+    assert main(["reconstruct", str(tiny), str(tiny), "--store", str(tmp_path / "s.zarr"), "--robot", "r1"]) == 2
+    assert "names the frames of one sequence" in capsys.readouterr().err

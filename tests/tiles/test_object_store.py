@@ -103,3 +103,20 @@ def test_a_second_writer_loses_the_commit_and_writes_nothing(s3_bucket, tiny):
     mine = json.dumps({"writer": a.writer, "at": 1e12}).encode()  # a write retried after a failure: its own claim
     assert create_once(path, f".commits/{tile[0]}_{tile[1]}/v5", mine) and a.commit_state(sa) == 5
     assert np.isclose(float(TileStore.open(path).load_state(tile).floor.max()), 1.0)
+
+
+def test_bad_object_store_urls_say_what_to_check(s3_server, tiny, capsys):
+    import os
+    import subprocess
+    import sys
+
+    assert main(["store", "info", "s3://no-such-bucket/twin.zarr"]) == 2
+    assert "no tile store there" in capsys.readouterr().err
+    assert main(["geometry", str(tiny / "map.osm"), "--out", "s3://no-such-bucket/twin.zarr"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "bucket does not exist" in err[-1] and "check the bucket, AWS_ENDPOINT_URL" in err[-1]
+    env = {**os.environ, "AWS_ENDPOINT_URL": "http://127.0.0.1:9", "AWS_MAX_ATTEMPTS": "1"}  # nothing listens there
+    done = subprocess.run([sys.executable, "-m", "parkingtwin.cli", "store", "info", "s3://b/twin.zarr"],
+                          capture_output=True, text=True, env=env)
+    assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr[-2000:]
+    assert "cannot open the object store" in done.stderr and "Traceback" not in done.stderr
