@@ -90,6 +90,39 @@ def compare(live: str, ref: str) -> tuple[bool, float]:
     return bool(same), worst
 
 
+def stream(args: argparse.Namespace, live: str, tmp: Path) -> dict:
+    """Router, two workers, the robots; SIGKILL ``wa``; returns wb's last status, when it owned wa's range, frames sent
+    and the run's seconds."""
+    (tmp / "p.toml").write_text("[service]\nstatus_every_s = 0.5\n")
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    router = start("router", "--listen", ep, "--json")
+    ready(router)
+    common = ["--store", live, "--connect", ep, "--mode", "peer", "--params", str(tmp / "p.toml"), "--device", "cpu",
+              "--json"]
+    wa = start("worker", *common, "--name", "wa", "--shard", "0/2")
+    wb = start("worker", *common, "--name", "wb", "--shard", "1/2", "--idle-exit", "6")
+    print("wa:", ready(wa)["shard"]["tiles"], "tiles; wb:", ready(wb)["shard"]["tiles"], "tiles")
+    cuts = np.linspace(0, args.frames, args.robots + 1).astype(int)
+    t0 = time.monotonic()
+    robots = [start("robot", str(args.dataset), "--robot", f"r{k}", "--frames", f"{a}:{b}", "--rate", args.rate,
+                    "--colour", "png", "--connect", ep, "--json")
+              for k, (a, b) in enumerate(zip(cuts[:-1], cuts[1:], strict=True))]
+    time.sleep(args.kill_after)
+    wa.send_signal(signal.SIGKILL)
+    wa.wait()
+    killed, owned = time.monotonic(), None
+    with zenoh.open(zenoh_config("client", [ep])) as session:
+        while owned is None and time.monotonic() - killed < 60:
+            for r in session.get(Keys("demo", "B1").status("wb"), timeout=2):
+                if r.ok is not None and 0 in msgpack.unpackb(r.ok.payload.to_bytes())["shard"]["ranges"]:
+                    owned = time.monotonic() - killed
+            time.sleep(0.05)
+    sent = sum(last(r)["frames_sent"] for r in robots)
+    status = last(wb)
+    router.terminate()
+    return {"status": status, "owned_s": owned, "sent": sent, "wall_s": time.monotonic() - t0}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("dataset", type=Path)
@@ -105,76 +138,21 @@ def main() -> None:
     for store in (live, str(tmp / "ref.zarr")):
         subprocess.run([*PY, "geometry", str(args.dataset / "map.osm"), "--out", store, "--json"], check=True,
                        capture_output=True, env=ENV)
-    (tmp / "p.toml").write_text("[service]\nstatus_every_s = 0.5\n")
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    router = start("router", "--listen", ep, "--json")
-    ready(router)
-    common = ["--store", live, "--connect", ep, "--mode", "peer", "--params", str(tmp / "p.toml"), "--device", "cpu",
-              "--json"]
-    wa = start("worker", *common, "--name", "wa", "--shard", "0/2")
-    print("wa:", ready(wa)["shard"]["tiles"], "tiles")
-    wb = start("worker", *common, "--name", "wb", "--shard", "1/2", "--idle-exit", "6")
-    print("wb:", ready(wb)["shard"]["tiles"], "tiles")
-    cuts = np.linspace(0, args.frames, args.robots + 1).astype(int)
-    t0 = time.monotonic()
-    robots = [
-        start(
-            "robot",
-            str(args.dataset),
-            "--robot",
-            f"r{k}",
-            "--frames",
-            f"{a}:{b}",
-            "--rate",
-            args.rate,
-            "--colour",
-            "png",
-            "--connect",
-            ep,
-            "--json",
-        )
-        for k, (a, b) in enumerate(zip(cuts[:-1], cuts[1:], strict=True))
-    ]
-    time.sleep(args.kill_after)
-    wa.send_signal(signal.SIGKILL)
-    wa.wait()
-    killed = time.monotonic()
-    keys = Keys("demo", "B1")
-    with zenoh.open(zenoh_config("client", [ep])) as session:
-        owned = None
-        while owned is None and time.monotonic() - killed < 60:
-            for r in session.get(keys.status("wb"), timeout=2):
-                if r.ok is not None and 0 in msgpack.unpackb(r.ok.payload.to_bytes())["shard"]["ranges"]:
-                    owned = time.monotonic() - killed
-            time.sleep(0.05)
-    sent = sum(last(r)["frames_sent"] for r in robots)
-    status = last(wb)
-    wall = time.monotonic() - t0
-    router.terminate()
-    subprocess.run(
-        [*PY, "reconstruct", str(args.dataset), "--store", str(tmp / "ref.zarr"), "--json"],
-        check=True,
-        capture_output=True,
-        env=ENV,
-    )
+    run = stream(args, live, tmp)
+    subprocess.run([*PY, "reconstruct", str(args.dataset), "--store", str(tmp / "ref.zarr"), "--json"], check=True,
+                   capture_output=True, env=ENV)
+    status = run["status"]
     sh = status["shard"]
-    print(
-        f"store: {'S3 (moto server)' if args.s3 else 'local directory'}; {args.robots} robots, {sent} frames sent "
-        f"at {args.rate}/s each, wa SIGKILLed {args.kill_after:.0f} s in; run {wall:.1f} s"
-    )
-    print(
-        f"wb owned wa's range {owned:.2f} s after the kill (polled by status queries); its takeovers: {sh['takeovers']}"
-    )
-    print(
-        f"wb: frames fused {status['frames_fused']}, elsewhere {sh['frames_elsewhere']}, drops {status['drops']}, "
-        f"rejects {status['rejects']}, kept {sh['replay_frames']} frames ({sh['replay_mb']} MB), "
-        f"rss {status['rss_mb']} MB, latency p50/p95 {status['latency_ms']['p50']}/{status['latency_ms']['p95']} ms"
-    )
+    print(f"store: {'S3 (moto server)' if args.s3 else 'local directory'}; {args.robots} robots, {run['sent']} frames "
+          f"sent at {args.rate}/s each, wa SIGKILLed {args.kill_after:.0f} s in; run {run['wall_s']:.1f} s")
+    print(f"wb owned wa's range {run['owned_s']:.2f} s after the kill (polled by status queries); its takeovers: "
+          f"{sh['takeovers']}")
+    print(f"wb: frames fused {status['frames_fused']}, elsewhere {sh['frames_elsewhere']}, drops {status['drops']}, "
+          f"rejects {status['rejects']}, kept {sh['replay_frames']} frames ({sh['replay_mb']} MB), "
+          f"rss {status['rss_mb']} MB, latency p50/p95 {status['latency_ms']['p50']}/{status['latency_ms']['p95']} ms")
     same, worst = compare(live, str(tmp / "ref.zarr"))
-    print(
-        f"store equals the offline run: frames per tile {'equal' if same else 'DIFFER'}, largest relative "
-        f"difference of the sums {worst:.1e}"
-    )
+    print(f"store equals the offline run: frames per tile {'equal' if same else 'DIFFER'}, largest relative "
+          f"difference of the sums {worst:.1e}")
     if moto is not None:
         moto.terminate()
 

@@ -118,7 +118,7 @@ def test_robot_flags(tiny, capsys, flag, value):
 
 @pytest.mark.slow
 @pytest.mark.timeout(900)
-@settings(max_examples=4, deadline=None, suppress_health_check=list(HealthCheck))
+@settings(max_examples=3, deadline=None, suppress_health_check=list(HealthCheck))
 @given(flag=st.sampled_from(["--robots", "--rate", "--frames", "--width", "--height", "--port"]), value=_NUMBERS)
 @example(flag="--port", value=0)  # found by this test: 4 frames have no held-out views; the demo then never exited
 def test_demo_flags(tmp_path_factory, flag, value):

@@ -57,9 +57,8 @@ def test_a_killed_workers_tiles_are_taken_over_and_every_frame_fused_once(where,
     wait_ready(router)
     common = ["--store", live, "--connect", ep, "--mode", "peer", "--params", str(tmp_path / "p.toml"), "--json"]
     wa = start("worker", *common, "--name", "wa", "--shard", "0/2")
-    assert wait_ready(wa)["shard"]["ranges"] == [0]
-    wb = start("worker", *common, "--name", "wb", "--shard", "1/2", "--idle-exit", "4")
-    assert wait_ready(wb)["shard"]["ranges"] == [1]
+    wb = start("worker", *common, "--name", "wb", "--shard", "1/2", "--idle-exit", "3")
+    assert wait_ready(wa)["shard"]["ranges"] == [0] and wait_ready(wb)["shard"]["ranges"] == [1]
     robots = [start("robot", str(tiny_ds), "--robot", f"r{k}", "--frames", f"{a}:{b}", "--rate", "3", "--colour",
                     "png", "--connect", ep, "--json")
               for k, (a, b) in enumerate([(0, 8), (8, 15), (15, 23), (23, 30)])]

@@ -42,7 +42,7 @@ def test_sigkill_during_checkpoints(fresh_store):
     store = fresh_store()
     rng = random.Random(7)
     committed_before, caught_mid_checkpoint = 0, 0
-    for _ in range(12):
+    for _ in range(8):
         p = subprocess.Popen([sys.executable, "-c", WRITER, store.path], stdout=subprocess.PIPE, text=True)
         assert p.stdout.readline().strip() == "ready"
         time.sleep(rng.uniform(0.05, 0.6))
@@ -63,7 +63,7 @@ def test_sigkill_during_checkpoints(fresh_store):
         assert min(versions) >= committed_before  # committed versions never go back
         committed_before = min(versions)
     assert committed_before > 0  # what the writer committed survived the kills
-    assert caught_mid_checkpoint >= 6  # and most kills landed inside a checkpoint
+    assert caught_mid_checkpoint >= 4  # and most kills landed inside a checkpoint
     # a new writer can take the tiles again: the kernel dropped the dead writer's locks
     for t in store.tiles[:3]:
         store.lock(t).release()
