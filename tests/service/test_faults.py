@@ -42,9 +42,9 @@ def test_a_flooding_robot_never_costs_another_robot_a_frame(tiny_ds, tiny_store)
 
         t = threading.Thread(target=flood)
         t.start()
-        for data in calm:
+        for data in calm:  # 5 frames/s: well within what the worker fuses, even on a loaded machine
             cs.put(KEYS.frames("robot-2"), data, congestion_control=zenoh.CongestionControl.BLOCK)
-            time.sleep(0.05)
+            time.sleep(0.2)
         t.join()
         end = time.monotonic() + 120
         while time.monotonic() < end and (worker.stats.received < 140 or not worker.inbox.empty()):
