@@ -26,7 +26,7 @@ import zenoh
 
 from parkingtwin.web import web_module
 
-from .keys import Keys
+from .keys import EVERY_WORKER, Keys
 from .messages import Rejected, decode_tile, update_refusal
 
 __all__ = ["Gateway", "glb_topdown", "serve", "serve_until"]
@@ -98,7 +98,7 @@ class Gateway:
         self._subs = [s.declare_subscriber(k.tile("*"), self._on_tile),
                       s.declare_subscriber(k.status("*"), self._on_status),
                       s.declare_subscriber(k.occupancy, self._on_occupancy)]
-        for r in s.get(k.tile("*"), timeout=timeout_s):
+        for r in s.get(k.tile("*"), timeout=timeout_s, **EVERY_WORKER):
             if r.ok is not None:
                 self._on_tile(r.ok)
         self.refresh(timeout_s)
@@ -108,7 +108,7 @@ class Gateway:
         """Ask the workers for the manifest, the occupancy snapshot and their status (late joiner)."""
         for key, handle in ((self.keys.manifest, self._set_manifest), (self.keys.occupancy, self._set_occupancy),
                             (self.keys.status("*"), self._on_status)):
-            for r in self.session.get(key, timeout=timeout_s):
+            for r in self.session.get(key, timeout=timeout_s, **EVERY_WORKER):
                 if r.ok is not None:
                     handle(r.ok)
 

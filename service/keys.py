@@ -4,7 +4,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["Keys"]
+import zenoh
+
+__all__ = ["Keys", "EVERY_WORKER"]
+
+# a query every worker of the floor answers, each reply kept: workers sharing a floor (``--shard``) each hold some of
+# its tiles and answer the manifest with those (zenoh's default asks the best-matching queryable and keeps one reply
+# per key)
+EVERY_WORKER = {"target": zenoh.QueryTarget.ALL, "consolidation": zenoh.ConsolidationMode.NONE}
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,7 @@ from parkingtwin.tiles.grid import parse_tile_key
 from parkingtwin.tiles.lod import DirNodes, LodNode, tree_depth, update_tree
 from parkingtwin.tiles.tileset import write_tree
 
-from .keys import Keys
+from .keys import EVERY_WORKER, Keys
 from .messages import Rejected, decode_tile, unpack, update_refusal
 
 __all__ = ["Watcher"]
@@ -59,7 +59,7 @@ class Watcher:
     def start(self, timeout_s: float = 10.0) -> Watcher:
         self.sub = self.session.declare_subscriber(self.keys.tile("*"), lambda s: self._offer(str(s.key_expr),
                                                                                             s.payload.to_bytes()))
-        for reply in self.session.get(self.keys.tile("*"), timeout=timeout_s):
+        for reply in self.session.get(self.keys.tile("*"), timeout=timeout_s, **EVERY_WORKER):
             if reply.ok is not None:
                 self._offer(str(reply.ok.key_expr), reply.ok.payload.to_bytes())
         if self.tileset:
@@ -112,7 +112,7 @@ class Watcher:
         return done
 
     def _ask_placement(self, timeout_s: float = 2.0) -> dict | None:
-        for reply in self.session.get(self.keys.manifest, timeout=timeout_s):
+        for reply in self.session.get(self.keys.manifest, timeout=timeout_s, **EVERY_WORKER):
             if reply.ok is None:
                 continue
             try:

@@ -221,3 +221,30 @@ def test_a_dead_http_thread_ends_the_dashboard():
             serve_until(threading.Event(), httpd, check_s=0.1)
         assert time.monotonic() - t0 < 10
         httpd.server_close()
+
+
+def test_the_manifests_of_a_floors_workers_are_merged():
+    """Workers sharing a floor (``--shard``) each answer the manifest with their own tiles: the gateway holds all."""
+    import msgpack
+
+    from parkingtwin.service.dashboard import Gateway
+    from parkingtwin.service.session import free_port, zenoh_config
+
+    keys, ep = Keys("demo", "B1"), f"tcp/127.0.0.1:{free_port()}"
+
+    def answer(tiles):
+        body = msgpack.packb({"site": "demo", "floor": "B1", "grid": {"size_m": 16.0, "ni": 2, "nj": 1},
+                              "tiles": {k: {"version": 1, "frames": 3, "baked": 1, "bounds": [0, 0, 1, 1]}
+                                        for k in tiles}})
+        return lambda q: q.reply(keys.manifest, body)
+
+    with (zenoh.open(zenoh_config("peer", listen=[ep])) as a, zenoh.open(zenoh_config("peer", [ep])) as b,
+          zenoh.open(zenoh_config("peer", [ep])) as c):
+        qa = a.declare_queryable(keys.manifest, answer(["0_0"]))
+        qb = b.declare_queryable(keys.manifest, answer(["1_0"]))
+        time.sleep(0.5)
+        gw = Gateway(c, keys)
+        gw.refresh(timeout_s=2)
+        assert set(gw.manifest_json()["tiles"]) == {"0_0", "1_0"}
+        qa.undeclare()
+        qb.undeclare()

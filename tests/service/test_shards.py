@@ -15,6 +15,8 @@ from svc_helpers import assert_same_twin, finish, start, wait_ready
 from test_worker import KEYS, offline
 
 from parkingtwin.errors import InputError
+from parkingtwin.service.keys import EVERY_WORKER
+from parkingtwin.service.messages import decode_tile
 from parkingtwin.service.session import free_port, zenoh_config
 from parkingtwin.service.shards import ReplayBuffer, parse_shard, shard_ranges
 from parkingtwin.tiles.store import TileStore
@@ -71,6 +73,11 @@ def test_a_killed_workers_tiles_are_taken_over_and_every_frame_fused_once(where,
             time.sleep(0.1)
         else:
             pytest.fail(f"wa never checkpointed mid-stream: {s}")
+        # a late joiner's query of the whole floor: every tile once, each from its own worker (a prior or a bake)
+        got = [decode_tile(r.ok.payload.to_bytes()) for r in session.get(KEYS.tile("*"), timeout=5, **EVERY_WORKER)
+               if r.ok is not None]
+        assert sorted(u["tile"] for u in got) == sorted(f"{i}_{j}" for i, j in TileStore.open(live).tiles)
+        assert {u["worker"] for u in got} == {"wa", "wb"}
         wa.send_signal(signal.SIGKILL)
         wa.wait(10)
         killed_at = time.monotonic()
