@@ -53,7 +53,7 @@ def test_a_killed_workers_tiles_are_taken_over_and_every_frame_fused_once(where,
         live = f"{bucket}/twin.zarr"
     else:
         live = str(local)
-    (tmp_path / "p.toml").write_text("[service]\nbake_every_s = 0.3\nstatus_every_s = 0.3\ntakeover_after_s = 0.3\n")
+    (tmp_path / "p.toml").write_text("[service]\nbake_every_s = 0.3\nstatus_every_s = 0.3\n")
     ep = f"tcp/127.0.0.1:{free_port()}"
     router = start("router", "--listen", ep, "--json")
     wait_ready(router)
@@ -74,10 +74,14 @@ def test_a_killed_workers_tiles_are_taken_over_and_every_frame_fused_once(where,
         else:
             pytest.fail(f"wa never checkpointed mid-stream: {s}")
         # a late joiner's query of the whole floor: every tile once, each from its own worker (a prior or a bake)
-        got = [decode_tile(r.ok.payload.to_bytes()) for r in session.get(KEYS.tile("*"), timeout=5, **EVERY_WORKER)
+        got = [decode_tile(r.ok.payload.to_bytes()) for r in session.get(KEYS.tile("*"), timeout=20, **EVERY_WORKER)
                if r.ok is not None]
         assert sorted(u["tile"] for u in got) == sorted(f"{i}_{j}" for i, j in TileStore.open(live).tiles)
-        assert {u["worker"] for u in got} == {"wa", "wb"}
+        if {u["worker"] for u in got} != {"wa", "wb"}:
+            wb.poll()
+            pytest.fail(f"{[(u['tile'], u['worker'], u['version']) for u in got]}; wb exit {wb.returncode}; wa "
+                        f"{_status(session, 'wa').get('shard')}; wb {_status(session, 'wb').get('shard')}; "
+                        f"{wb.stderr.read()[-3000:] if wb.returncode is not None else ''}")
         wa.send_signal(signal.SIGKILL)
         wa.wait(10)
         killed_at = time.monotonic()

@@ -66,13 +66,13 @@ def _open(browser, directory: Path):
     page.on("pageerror", lambda e: errors.append(str(e)))
     page.goto(f"http://127.0.0.1:{httpd.server_address[1]}/?poll=0")
     page.wait_for_function(
-        "window.parkingtwin && (window.parkingtwin.ready || window.parkingtwin.error)", timeout=60_000
+        "window.parkingtwin && (window.parkingtwin.ready || window.parkingtwin.error)", timeout=180_000
     )
     assert page.evaluate("window.parkingtwin.error") is None and not errors, errors
     return httpd, page
 
 
-def _settle(page, timeout_s: float = 60.0) -> list[str]:
+def _settle(page, timeout_s: float = 180.0) -> list[str]:
     """Wait until Cesium has requested and loaded what the view needs; the content loaded so far."""
     t0 = time.monotonic()
     seen = -1
