@@ -137,7 +137,7 @@ def main() -> None:
     moto, live = s3_server() if args.s3 else (None, str(tmp / "live.zarr"))
     for store in (live, str(tmp / "ref.zarr")):
         subprocess.run([*PY, "geometry", str(args.dataset / "map.osm"), "--out", store, "--json"], check=True,
-                       capture_output=True, env=ENV)
+                       capture_output=True, env=ENV, cwd=tmp)  # an s3 store's preview goes to the cwd
     run = stream(args, live, tmp)
     subprocess.run([*PY, "reconstruct", str(args.dataset), "--store", str(tmp / "ref.zarr"), "--json"], check=True,
                    capture_output=True, env=ENV)

@@ -178,19 +178,7 @@ class Shards:
             live = (self.workers | {self.name}) - {w for _, w in self.orphaned.values()}
             if min(live) != self.name:
                 return []
-            due = [(r, w, now - t) for r, (t, w) in sorted(self.orphaned.items()) if now - t >= self.after_s]
-        return [d for d in due if not self._still_held(d[0])]
-
-    def _still_held(self, r: int) -> bool:
-        """Ask the network whether range ``r`` has an owner after all (a token dropped and declared again, as a link
-        that comes back does, must not make two owners); True puts the owners it answered back."""
-        names = {str(x.ok.key_expr).rsplit("/", 1)[-1] for x in
-                 self.session.liveliness().get(self._owner_key(r), timeout=1.0) if x.ok is not None} - {self.name}
-        if names:
-            with self.lock:
-                self.owners[r] |= names
-                self.orphaned.pop(r, None)
-        return bool(names)
+            return [(r, w, now - t) for r, (t, w) in sorted(self.orphaned.items()) if now - t >= self.after_s]
 
     def prune(self, buffer: ReplayBuffer) -> None:
         """Forget the kept frames every other owner has committed (all of them when there is no other owner and no

@@ -127,6 +127,7 @@ class Worker:
         self._mark: dict[str, int] = {}  # handled_seq at the last checkpoint
         self.committed_through: dict[str, int] = {}  # ... once that checkpoint was written
         self.frames_elsewhere = 0  # frames that saw only other workers' tiles
+        self._occupancy_later = False  # sharded, without range 0: occupancy starts if this worker takes range 0
         self.stats = WorkerStats()
         self.occupancy_error: OSError | None = None
         self.lock = threading.Lock()
@@ -524,7 +525,7 @@ class Worker:
             with self.lock:
                 for t in out["fused"]:
                     self.pending.setdefault(t, []).append(received)
-        if r == 0 and getattr(self, "_occupancy_later", False):
+        if r == 0 and self._occupancy_later:
             sp = self.params.occupancy
             self.occupancy = OccupancyPublisher(self.session, self.store, self.keys.site, self.keys.floor, sp)
             self._occupancy_later = False

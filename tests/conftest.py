@@ -14,6 +14,18 @@ LONDON = DATA / "london_multistorey_carpark.osm"
 KINECT = DATA / "kinect_room_5frames"
 
 
+# test files that must not run beside each other on the two xdist processes: the browser tests (each Chromium renders
+# with SwiftShader on the CPU) and the object-storage tests (one S3 server per process, slow under load)
+_GROUPS = {"test_dashboard.py": "chromium", "test_tileset_viewer.py": "chromium", "test_object_store.py": "s3",
+           "test_shards.py": "s3"}
+
+
+def pytest_collection_modifyitems(config, items):
+    """One xdist group per test file (its module fixtures built once), the files of ``_GROUPS`` sharing one."""
+    for item in items:
+        item.add_marker(pytest.mark.xdist_group(_GROUPS.get(item.path.name, str(item.path))))
+
+
 @pytest.fixture(scope="session")
 def icpark_plan():
     from parkingtwin.osm import read_floorplan

@@ -41,11 +41,11 @@ class Feed:
             self.session.put(KEYS.frames(robot), encode_frame("demo", "B1", robot, i, f.T_wc, self.ds.K, f.rgb,
                                                               (f.depth * 1000).astype(np.uint16)),
                              congestion_control=zenoh.CongestionControl.BLOCK)
-        end = time.monotonic() + 60
+        end = time.monotonic() + 120
         while time.monotonic() < end and (self.worker.stats.received < r0 + len(frames) or not self.worker.inbox.empty()
                                           or self.worker.cache.dirty or self.worker.pending):
             time.sleep(0.1)
-        assert self.worker.wait_baked(60)
+        assert self.worker.wait_baked(120)
 
 
 @pytest.fixture(scope="module")

@@ -37,10 +37,12 @@ def _states_equal(a: TileStore, b: TileStore) -> None:
             assert torch.equal(x, y)
 
 
-def test_every_command_on_object_storage(s3_bucket, tiny, tmp_path, capsys):
+def test_every_command_on_object_storage(s3_bucket, tiny, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # a store on object storage gets its preview picture in the current directory
     url = f"{s3_bucket}/lot/twin.zarr"
     assert main(["geometry", str(tiny / "map.osm"), "--out", url, "--json"]) == 0
-    capsys.readouterr()
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["preview"] == "twin.preview.png"
+    assert (tmp_path / "twin.preview.png").stat().st_size > 1000
     assert main(["reconstruct", str(tiny), "--store", url, "--json", "--out", str(tmp_path / "s3.glb")]) == 0
     assert _json(capsys)["frames"] == 10
     local = tmp_path / "local.zarr"
