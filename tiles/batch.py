@@ -149,11 +149,7 @@ def _check_not_fused(store: TileStore, parts: list[Partition]) -> None:
     """Refuse, before any partition is added, frames some tile of the store holds already (only the frame logs are
     read): a refused run leaves the store as it was."""
     for tile in store.tiles:
-        v = int(store.state_info(tile).get("version", 0))
-        if not v:
-            continue
-        g = store.root[f"state/{tile_key(tile)}/v{v}"]
-        log = FrameLog.from_arrays(list(g.attrs["robots"]), g["log"][:])
+        log = store.load_log(tile)
         for p in parts:
             got = log.frames.get(p.robot, set())
             if any(p.start <= seq < p.stop for seq in got):

@@ -284,6 +284,16 @@ class TileStore:
         return self._read_committed(tile, read, lambda: TileState.empty(
             tile, self.floor_n ** 2, self.wall_count(tile), device, self.ceiling_n ** 2), retries)
 
+    def load_log(self, tile: TileId, retries: int = 3) -> FrameLog:
+        """The frames the tile's committed state holds (only its log is read; empty when never fused)."""
+        key = tile_key(tile)
+
+        def read(version: int) -> FrameLog:
+            g = self.root[f"state/{key}/v{version}"]
+            return FrameLog.from_arrays(list(g.attrs["robots"]), g["log"][:])
+
+        return self._read_committed(tile, read, FrameLog, retries)
+
     def load_floor_band(self, tile: TileId, ys: slice, xs: slice, device: torch.device | str = "cpu",
                         retries: int = 3) -> torch.Tensor:
         """(C, h, w) float32 of the committed floor accumulators in rows ``ys`` and columns ``xs`` (zeros when never
