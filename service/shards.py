@@ -197,8 +197,11 @@ class Shards:
 
     def status(self) -> dict:
         with self.lock:
+            now = time.monotonic()
             return {"of": self.n, "ranges": sorted(self.owned), "tiles": len(self.tiles), "auto": self.auto,
-                    "owners": {str(r): sorted(v) for r, v in self.owners.items()},
+                    "owners": {str(r): sorted(v) for r, v in self.owners.items()}, "workers": sorted(self.workers),
+                    "orphaned": {str(r): {"last_owner": w, "for_s": round(now - t, 2)}
+                                 for r, (t, w) in self.orphaned.items()},
                     "takeovers": list(self.takeovers)}
 
     def close(self) -> None:

@@ -59,7 +59,8 @@ def test_a_killed_workers_tiles_are_taken_over_and_every_frame_fused_once(where,
     wait_ready(router)
     common = ["--store", live, "--connect", ep, "--mode", "peer", "--params", str(tmp_path / "p.toml"), "--json"]
     wa = start("worker", *common, "--name", "wa", "--shard", "0/2")
-    wb = start("worker", *common, "--name", "wb", "--shard", "1/2", "--idle-exit", "3")
+    # no --idle-exit: on a loaded machine the robots may start later than that (wb left, wa took its range)
+    wb = start("worker", *common, "--name", "wb", "--shard", "1/2")
     assert wait_ready(wa)["shard"]["ranges"] == [0] and wait_ready(wb)["shard"]["ranges"] == [1]
     robots = [start("robot", str(tiny_ds), "--robot", f"r{k}", "--frames", f"{a}:{b}", "--rate", "3", "--colour",
                     "png", "--connect", ep, "--json")
@@ -88,13 +89,18 @@ def test_a_killed_workers_tiles_are_taken_over_and_every_frame_fused_once(where,
         while time.monotonic() - killed_at < 20 and 0 not in _status(session, "wb").get("shard", {}).get("ranges", []):
             time.sleep(0.1)
         takeover_s = time.monotonic() - killed_at
-    sent = sum(finish(r)[-1]["frames_sent"] for r in robots)
+        sent = sum(finish(r)[-1]["frames_sent"] for r in robots)
+        end = time.monotonic() + 60  # every frame sent reached wb and its queue is empty: stop it as systemd would
+        while time.monotonic() < end and not (_status(session, "wb").get("frames_received", 0) >= sent
+                                              and _status(session, "wb").get("queue", 1) == 0):
+            time.sleep(0.2)
+    wb.send_signal(signal.SIGTERM)
     status = finish(wb)[-1]
     router.terminate()
     router.wait(10)
     assert sent == 30
     sh = status["shard"]
-    assert sh["ranges"] == [0, 1] and [t["range"] for t in sh["takeovers"]] == [0], sh
+    assert sh["ranges"] == [0, 1] and [t["range"] for t in sh["takeovers"]] == [0], (sh, status.get("last_reject"))
     assert sh["takeovers"][0]["from"] == "wa" and sh["takeovers"][0]["frames_fused_again"] >= 1, sh
     assert takeover_s < 10, takeover_s
     print(f"takeover seen {takeover_s:.2f} s after the SIGKILL; {sh['takeovers'][0]}")
