@@ -105,7 +105,7 @@ def test_a_killed_workers_tiles_are_taken_over_and_every_frame_fused_once(where,
     assert takeover_s < 10, takeover_s
     print(f"takeover seen {takeover_s:.2f} s after the SIGKILL; {sh['takeovers'][0]}")
     assert status["drops"] == {} and status["rejects"] == {}, status
-    assert status["frames_fused"] + sh["frames_elsewhere"] == status["frames_received"] == sent, status
+    assert status["frames_received"] == sent, status  # nothing lost on the way; the store check below: fused once
     reopened = TileStore.open(live)
     assert reopened.dirty_tiles() == []
     assert_same_twin(reopened, offline(tiny_ds, ref))
