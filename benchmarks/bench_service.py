@@ -93,6 +93,12 @@ def _by_part(rss: list[tuple[float, float]], parts: int) -> list[float]:
                       or [0.0]), 1) for k in range(parts)]
 
 
+def _stages(lat: dict) -> str:
+    """The latency line: p50 / p95 / p99 end to end, and each stage's p50 / p95 and share of the total."""
+    parts = ", ".join(f"{k} {v['p50']}/{v['p95']} ({100 * v['share']:.0f} %)" for k, v in lat.get("stages", {}).items())
+    return f"latency p50 {lat['p50']} ms p95 {lat['p95']} ms p99 {lat.get('p99')} ms over {lat['n']} pairs [{parts}]"
+
+
 def _throughput(ds: Path, template: Path, work: Path, n: int, args: argparse.Namespace) -> dict:
     r = run(ds, template, work, n, args.rate, args.queue, args.frames, cache_mb=args.cache_mb)
     r["rss_peak_by_quarter_mb"] = _by_part(r.pop("rss"), 4)
@@ -102,8 +108,8 @@ def _throughput(ds: Path, template: Path, work: Path, n: int, args: argparse.Nam
           f"drops {drops} {r['drops']}, rejects {rejects} {r['rejects']} (fused + drops + rejects = {accounted}, "
           f"sent {r['sent']}), {r['fps']} frames/s end to end, fuse {r['fuse_ms']} ms + decode {r['decode_ms']} ms "
           f"per frame, {r['bakes']} bakes {r['bake_s']} s (held back {r['bake_held_s']} s, checkpoints put off "
-          f"{r['checkpoint_deferred_s']} s), latency p50 {r['latency_ms']['p50']} ms p95 "
-          f"{r['latency_ms']['p95']} ms, peak RSS {r['peak_rss_mb']} MB (by quarter {r['rss_peak_by_quarter_mb']})",
+          f"{r['checkpoint_deferred_s']} s), {_stages(r['latency_ms'])}, peak RSS {r['peak_rss_mb']} MB "
+          f"(by quarter {r['rss_peak_by_quarter_mb']})",
           flush=True)
     return r
 
@@ -112,8 +118,7 @@ def _latency(ds: Path, template: Path, work: Path, args: argparse.Namespace, one
     rate = args.latency_rate or round(0.6 * 1000 / (one["fuse_ms"] + one["decode_ms"]), 1)
     r = run(ds, template, work, 1, str(rate), 64, args.frames)
     r.pop("rss")
-    print(f"latency at {rate} frames/s (1 robot, default queue): p50 {r['latency_ms']['p50']} ms, "
-          f"p95 {r['latency_ms']['p95']} ms over {r['latency_ms']['n']} frame-tile pairs; drops {r['drops']}",
+    print(f"latency at {rate} frames/s (1 robot, default queue): {_stages(r['latency_ms'])}; drops {r['drops']}",
           flush=True)
     return r
 

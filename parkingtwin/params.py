@@ -143,6 +143,10 @@ class ServiceParams:
     # the coalescing window: dirty tiles are checkpointed, baked and published at most this often (once the bake
     # can take them); 3 s rounds gave a frame-to-update latency of p50 5.3 s, p95 9.1 s (demo 640 x 360, 10 frames/s)
     bake_every_s: float = 0.25
+    # how often the tiles changed since are committed to the store (the bake shows them from memory meanwhile): a
+    # dense demo tile's state takes 200-300 ms to write, and committing at every bake put the commit in every frame's
+    # latency (p50 0.43 s of 1.98 s, demo 640 x 360, 10 frames/s); a worker killed loses at most this much fusion
+    commit_every_s: float = 5.0
     # the most of the time the bake thread takes: after a round of d s the next waits d (1 - share) / share, so that
     # under overload bakes are shed before frames are (ICPARK region, 4 robots at 2.5 frames/s: bakes took 97 %)
     bake_share: float = 0.3

@@ -7,20 +7,23 @@ store. Under overload it sheds bakes before the worker drops frames: while a rob
 full, after a round of d seconds it waits d (1 - share) / share before the next (``[service] bake_share``), so that
 baking takes at most that share of the time and fusion the rest; below it, a round starts as soon as tiles are committed
 (a frame's colours show within a bake of its checkpoint). The fuse thread says which frames each checkpointed version
-holds (:meth:`Baker.expect`), so the latency from a frame's arrival to the publication of a tile holding it is measured.
+holds (:meth:`Baker.expect`), so the latency from a frame's arrival to the publication of a tile holding it is measured,
+stage by stage (service/latency.py). Each tile of a round is published as soon as it is baked.
 """
 
 from __future__ import annotations
 
 import threading
 import time
-from collections import deque
 from collections.abc import Callable
+from dataclasses import replace
 
-from parkingtwin.tiles.build import bake_store
 from parkingtwin.tiles.grid import TileId
-from parkingtwin.tiles.state import TileState
+from parkingtwin.tiles.incremental import LiveBakes
+from parkingtwin.tiles.state import BakeOffer, TileState
 from parkingtwin.tiles.store import TileStore
+
+from .latency import FrameTimes, LatencyBook
 
 __all__ = ["Baker"]
 
@@ -29,20 +32,29 @@ SHED_AT = 0.25  # the fill of a robot's queue above which bakes are shed
 
 
 class Baker:
-    def __init__(self, store: TileStore, publish: Callable[[TileId, int, bytes], None], mode: str = "C",
+    def __init__(self, store: TileStore, publish: Callable[[TileId, int, bytes, int], None], mode: str = "C",
                  on_error: Callable[[str], None] | None = None, share: float = 1.0,
-                 load: Callable[[], float] | None = None, texture: str = "png") -> None:
+                 load: Callable[[], float] | None = None, texture: str = "png",
+                 live: Callable[[TileId], TileState | None] | None = None, write_every_s: float = 0.0) -> None:
         if not 0 < share <= 1:
             raise ValueError(f"bake share {share} is not in (0, 1]")
         self.store, self.publish, self.mode, self.on_error, self.share = store, publish, mode, on_error, share
         self.texture = texture
         self.load = load or (lambda: 1.0)  # without a measure of load, always shed by the share
-        self.states: dict[TileId, TileState] = {}  # the newest committed snapshot of each tile to bake
+        self.offers: dict[TileId, BakeOffer] = {}  # the newest offer of each tile to bake
+        self.latest: dict[TileId, tuple[int, bytes]] = {}  # the newest bake published of each tile (version, GLB)
+        self.unwritten: set[TileId] = set()  # tiles whose newest bake is not in the store yet
+        self.written: dict[TileId, int] = {}  # the version of each tile's bake in the store, and when it was written
+        self.written_at: dict[TileId, float] = {}
+        self.write_every_s = write_every_s
+        self.write_lock = threading.Lock()
+        self.live = LiveBakes(store, mode, texture, live=live)
         self.shedding = False  # whether the last round was held back for the share
         self.cv = threading.Condition()
         self.to_bake: set[TileId] = set()
-        self.expected: dict[TileId, list[tuple[int, list[float]]]] = {}  # (version, arrival times) not yet shown
-        self.latency: deque[float] = deque(maxlen=4096)  # seconds from a frame's arrival to its tile's update
+        # per tile, not yet shown: (version, the frames in it, handed to the bake)
+        self.expected: dict[TileId, list[tuple[int, list[FrameTimes], float]]] = {}
+        self.latency = LatencyBook()
         self.busy = self.done = False
         self.bakes, self.bake_s, self.published = 0, 0.0, 0
         self.held_s = 0.0  # time tiles waited for a bake because of the share (the bakes shed)
@@ -55,17 +67,21 @@ class Baker:
         self.thread.start()
         return self
 
-    def expect(self, tile: TileId, version: int, arrivals: list[float]) -> None:
-        """Frames that arrived at ``arrivals`` (epoch seconds) are in the tile's ``version`` (fuse thread)."""
+    def expect(self, tile: TileId, version: int, frames: list[FrameTimes], handed: float) -> None:
+        """``frames`` are in the tile's ``version``, handed to the bake at ``handed`` (epoch s; fuse thread)."""
         with self.cv:
-            self.expected.setdefault(tile, []).append((version, arrivals))
+            self.expected.setdefault(tile, []).append((version, frames, handed))
 
-    def committed(self, tile: TileId, version: int, state: TileState | None = None) -> None:
-        """The committer's callback: ``tile`` is written at ``version``; ``state`` is what was written."""
+    def offer(self, offers: dict[TileId, BakeOffer]) -> None:
+        """Bake these tiles in the next round, each from its offer (what it changed joined with what an offer not
+        baked yet changed). One round sees them all (a seam halo reads the neighbours' newest)."""
         with self.cv:
-            self.to_bake.add(tile)
-            if state is not None:
-                self.states[tile] = state
+            for tile, offer in offers.items():
+                self.to_bake.add(tile)
+                was = self.offers.get(tile)
+                if was is not None:
+                    offer = replace(offer, changed=was.changed | offer.changed)
+                self.offers[tile] = offer
             self.cv.notify_all()
 
     def forget(self, tile: TileId) -> None:
@@ -73,29 +89,60 @@ class Baker:
         with self.cv:
             self.to_bake.discard(tile)
             self.expected.pop(tile, None)
-            self.states.pop(tile, None)
+            self.offers.pop(tile, None)
+            self.latest.pop(tile, None)
+            self.unwritten.discard(tile)
+            self.written.pop(tile, None)
+        self.live.forget(tile)
 
     def _bake(self, tiles: list[TileId]) -> None:
         t0 = time.perf_counter()
         with self.cv:
-            states = {t: self.states.pop(t) for t in tiles if t in self.states}
-        # an emptied tile is not baked
-        tiles = [t for t in tiles if (states[t].frames if t in states else self.store.state_info(t).get("frames", 0))]
-        bake_store(self.store, tiles, mode=self.mode, states=states, texture=self.texture)
-        for t in tiles:
-            got = self.store.read_baked(t)
-            if got is None:
+            offers = [self.offers.pop(t) for t in tiles if t in self.offers]
+        for offer in offers:  # each tile published as soon as it is baked
+            if not offer.frames:  # an emptied tile is not baked
                 continue
-            self.publish(t, got[0], got[1])
-            now = time.time()
+            t, v = offer.state.tile, offer.version
+            glb = self.live.bake(offer)
+            baked = time.time()
             with self.cv:
-                shown = [times for v, times in self.expected.get(t, []) if v <= got[0]]
-                self.expected[t] = [(v, times) for v, times in self.expected.get(t, []) if v > got[0]]
-                self.latency.extend(now - r for times in shown for r in times)
-                self.published += 1
+                self.latest[t] = (v, glb)
+                self.unwritten.add(t)
+            self.publish(t, v, glb, offer.frames)
+            self._shown(t, v, baked, time.time())
+        self.write_baked()
         with self.cv:
             self.bakes += 1
             self.bake_s += time.perf_counter() - t0
+
+    def write_baked(self, everything: bool = False) -> None:
+        """Store the newest bakes of the tiles whose stored one is older than ``write_every_s`` (all with
+        ``everything``): a late joiner is answered from :attr:`latest`, exports and restarts read the store."""
+        now = time.monotonic()
+        with self.cv:
+            due = [t for t in self.unwritten if everything or now - self.written_at.get(t, -1e9) >= self.write_every_s]
+            self.unwritten.difference_update(due)
+            todo = {t: self.latest[t] for t in due}
+        with self.write_lock:
+            for t, (v, glb) in sorted(todo.items()):
+                if v <= self.written.get(t, 0):
+                    continue
+                try:
+                    self.store.write_baked(t, v, glb)
+                except OSError:
+                    with self.cv:
+                        self.unwritten.add(t)  # written at a later round (the store's fault is said in status)
+                    raise
+                self.written[t], self.written_at[t] = v, now
+
+    def _shown(self, tile: TileId, version: int, baked: float, published: float) -> None:
+        """The frames of ``tile`` up to ``version`` are on show: their latencies go to the book."""
+        with self.cv:
+            waiting = self.expected.get(tile, [])
+            self.expected[tile] = [e for e in waiting if e[0] > version]
+            self.published += 1
+        for _, frames, handed in (e for e in waiting if e[0] <= version):
+            self.latency.add(frames, handed, baked, published)
 
     def ready(self) -> bool:
         """Whether a round could start now: nothing queued or baking, and (under overload) the share allows it.
@@ -151,9 +198,11 @@ class Baker:
                     self.cv.notify_all()
 
     def wait(self, timeout_s: float = 60.0) -> bool:
-        """Block until every tile handed over has been baked and published."""
+        """Block until every tile handed over has been baked, published and stored."""
         with self.cv:
-            return self.cv.wait_for(lambda: not self.to_bake and not self.busy, timeout_s)
+            done = self.cv.wait_for(lambda: not self.to_bake and not self.busy, timeout_s)
+        self.write_baked(everything=True)
+        return done
 
     def close(self) -> None:
         """Bake what is queued, then stop the thread."""
@@ -162,3 +211,4 @@ class Baker:
             self.cv.notify_all()
         if self.thread.is_alive():
             self.thread.join()
+        self.write_baked(everything=True)

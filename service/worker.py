@@ -23,18 +23,20 @@ import torch
 import zenoh
 
 from parkingtwin.params import Params, to_dict
+from parkingtwin.tiles.bake import neighbour_reach
 from parkingtwin.tiles.build import prior_tile_glb
 from parkingtwin.tiles.cache import TileCache
 from parkingtwin.tiles.committer import Committer, StoreError, error_record
 from parkingtwin.tiles.fuser import FrameFuser
 from parkingtwin.tiles.grid import TileId, parse_tile_key, tile_key
-from parkingtwin.tiles.state import FrameLog
+from parkingtwin.tiles.state import Changes, FrameLog
 from parkingtwin.tiles.store import TileLocked, TileStore
 from parkingtwin.tiles.tileset import root_transform
 
 from .baker import Baker
 from .inbox import FairInbox
 from .keys import Keys
+from .latency import FrameTimes
 from .messages import (
     MANIFEST_SCHEMA,
     STATUS_SCHEMA,
@@ -80,10 +82,6 @@ def share_cores(device: str) -> int:
     return before
 
 
-def _percentile(values: list[float], q: float) -> float | None:
-    return round(float(np.percentile(values, q)) * 1000, 1) if values else None
-
-
 def _placement(store: TileStore) -> dict:
     """What a watcher needs to lay the tiles out as a tileset: the floor's z range, its texel and world -> ECEF (None
     when the map is not on the Earth)."""
@@ -114,8 +112,10 @@ class Worker:
             share=params.service.bake_share,
             load=self.inbox.fill,
             texture=params.service.texture,
+            live=lambda tile: self.cache.tiles.get(tile),  # the fuse thread's states, read under their locks
+            write_every_s=sp.commit_every_s,  # the bakes stored as often as the states
         )
-        self.committer = Committer(store, on_commit=self.baker.committed, max_pending=4)  # 4 snapshots: ~100 MB
+        self.committer = Committer(store, max_pending=4)  # 4 snapshots: ~100 MB
         self.cache = TileCache(store, sp.cache_mb, device, committer=self.committer)
         self.fuser = FrameFuser(store, self.cache, params.dynamic, params.weights, fusion=params.fusion)
         self.allowed = robots
@@ -132,13 +132,14 @@ class Worker:
         self.occupancy_error: OSError | None = None
         self.lock = threading.Lock()
         self.session_log = FrameLog()  # frames fused (or found fused) in this run: a repeat is a duplicate
-        self.pending: dict[TileId, list[float]] = {}  # receive times of frames fused into a tile since its checkpoint
+        self.pending: dict[TileId, list[FrameTimes]] = {}  # the frames fused into a tile since its checkpoint
         self.robots: dict[str, dict] = {}
         self.started = time.time()
         self.rate: deque[tuple[float, int]] = deque(maxlen=32)
         self._priors: dict[str, bytes] = {}  # tile -> its map prior GLB (static)
         self._prior_lock = threading.Lock()
         self._closing = threading.Event()  # set by close(): background work stops
+        self._commit_soon = threading.Event()  # set by wait_baked(): the next checkpoint commits
         g = store.grid
         H = store.geometry.storey_height_m
         m = sp.map_margin_m
@@ -236,6 +237,10 @@ class Worker:
             self._prior(k)
 
     def _read_baked(self, tile: TileId, retries: int = 3) -> tuple[int, bytes] | None:
+        with self.baker.cv:
+            got = self.baker.latest.get(tile)
+        if got is not None:
+            return got
         for _ in range(retries):  # the fuse thread may replace the bake between reading its version and its bytes
             try:
                 return self.store.read_baked(tile)
@@ -280,7 +285,7 @@ class Worker:
     def status_message(self) -> dict:
         b = self.baker
         with b.cv:
-            lat, to_bake, bakes, bake_s, published = list(b.latency), len(b.to_bake), b.bakes, b.bake_s, b.published
+            to_bake, bakes, bake_s, published = len(b.to_bake), b.bakes, b.bake_s, b.published
             held_s = b.held_s
         with self.lock:
             st = self.stats
@@ -301,7 +306,7 @@ class Worker:
                     "checkpoint_s": round(st.checkpoint_s, 2),
                     "fuse_ms": round(1000 * st.fuse_s / max(st.fused, 1), 1),
                     "decode_ms": round(1000 * st.decode_s / max(st.received, 1), 1),
-                    "latency_ms": {"p50": _percentile(lat, 50), "p95": _percentile(lat, 95), "n": len(lat)},
+                    "latency_ms": b.latency.summary(),
                     "robots": dict(self.robots), "rss_mb": round(psutil.Process().memory_info().rss / 2**20, 1),
                     "store_error": self.store_error(), "stamp_ns": time.time_ns(), **self._shard_status()}
 
@@ -359,7 +364,7 @@ class Worker:
 
     def handle(self, received: float, key: str, data: bytes) -> bool:
         """Decode, validate and fuse one message. Returns True when it was fused."""
-        t0 = time.perf_counter()
+        started, t0 = time.time(), time.perf_counter()
         try:
             msg = decode_frame(data, self.limits, key)
             self._validate(key, msg)
@@ -381,7 +386,8 @@ class Worker:
             return False
         if self.occupancy is not None:
             self.occupancy.observe(msg, out)
-        self._count(msg, out, received, t1 - t0, time.perf_counter() - t1)
+        times = FrameTimes(received, started, time.time())
+        self._count(msg, out, times, t1 - t0, time.perf_counter() - t1)
         return bool(out["fused"]) or not out["elsewhere"]
 
     def _usable(self, key: str, msg: FrameMessage, out: dict) -> bool:
@@ -398,7 +404,7 @@ class Worker:
             return False
         return True
 
-    def _count(self, msg: FrameMessage, out: dict, received: float, decode_s: float, fuse_s: float) -> None:
+    def _count(self, msg: FrameMessage, out: dict, times: FrameTimes, decode_s: float, fuse_s: float) -> None:
         """A handled frame in the stats (fused here, or seen only on other workers' tiles) and its robot's pose."""
         yaw = float(np.degrees(np.arctan2(msg.T_wc[1, 2], msg.T_wc[0, 2])))  # the optical axis on the floor
         with self.lock:
@@ -415,7 +421,7 @@ class Worker:
             r.update(frames=r["frames"] + 1, seq=msg.seq, x=round(float(msg.T_wc[0, 3]), 3),
                      y=round(float(msg.T_wc[1, 3]), 3), yaw_deg=round(yaw, 1), stamp_ns=msg.stamp_ns)
             for t in out["fused"]:
-                self.pending.setdefault(t, []).append(received)
+                self.pending.setdefault(t, []).append(times)
 
     def _handle_safe(self, item: tuple[float, str, bytes]) -> None:
         try:
@@ -423,42 +429,59 @@ class Worker:
         except Exception as exc:  # a bug must not stop the service: count it, say what it was
             self._reject(Reason.INTERNAL_ERROR, f"{item[1]}: {exc.__class__.__name__}: {exc}")
 
-    def checkpoint(self) -> list[TileId]:
-        """Hand the dirty tiles to the committer (fuse thread; the writes happen in the committer's thread, which
-        passes each committed tile on to the bake thread). Returns the tiles checkpointed."""
+    def checkpoint(self, commit: bool = True) -> list[TileId]:
+        """Hand the tiles fused since the last checkpoint, labelled, to the bake thread (which reads them in memory),
+        and with ``commit`` a snapshot of every tile changed since the last commit to the committer (fuse thread;
+        both write in their own threads). Returns the tiles handed to the bake."""
         if self.occupancy is not None:
             self.occupancy.checkpoint()
-        self._mark = dict(self.handled_seq)  # written once the committer is idle (after this flush)
-        if not self.cache.dirty:
-            return []
         t0 = time.perf_counter()
-        self.cache.flush()  # reserves each dirty tile's next version; evictions went to the committer already
+        self._reach_neighbours()
         tiles = sorted(self.cache.dirty)
         self.cache.dirty.clear()
+        handed, offers = time.time(), {}
         for t in tiles:
-            v = self.cache.tiles[t].version if t in self.cache.tiles else self._reserved(t)
+            offers[t] = offer = self.cache.offer(t)
             with self.lock:
-                arrivals = self.pending.pop(t, [])
-            self.baker.expect(t, v, arrivals)
+                frames = self.pending.pop(t, [])
+            self.baker.expect(t, offer.version, frames, handed)
+        if commit:
+            self._mark = dict(self.handled_seq)  # written once the committer is idle (after this flush)
+            self.cache.flush()  # evictions went to the committer already
+        self.baker.offer(offers)
         with self.lock:
             self.stats.checkpoint_s += time.perf_counter() - t0
         return tiles
 
-    def _reserved(self, tile: TileId) -> int:
-        got = self.committer.pending(tile)
-        return got.version if got is not None else int(self.store.state_info(tile).get("version", 0))
+    def _reach_neighbours(self) -> None:
+        """A floor changed within the seam filter's reach of a border changes the bake of the (fused, cached)
+        tile across it: that tile is marked changed there and baked with this checkpoint, under a new label."""
+        n, r = self.store.floor_n, self.baker.live.r
+        for t in list(self.cache.dirty):
+            state = self.cache.tiles.get(t)
+            if state is None or state.changed.floor is None:
+                continue
+            for nb, rect in neighbour_reach(t, state.changed.floor, n, r).items():
+                other = self.cache.tiles.get(nb)
+                if other is not None and other.frames:
+                    other.changed = other.changed | Changes(floor=rect)
+                    # the same sums, a new bake: a new label, committed too (a stored bake names a stored state)
+                    other.dirty = other.unsaved = True
+                    self.cache.dirty.add(nb)
 
-    def _publish_tile(self, tile: TileId, version: int, glb: bytes) -> None:
+    def _publish_tile(self, tile: TileId, version: int, glb: bytes, frames: int) -> None:
         """The bake thread's output: a tile update on the tile's key, and the manifest entry."""
-        self._put_update(tile, version, glb)
+        self._put_update(tile, version, glb, frames)
 
-    def _put_update(self, tile: TileId, version: int | None, glb: bytes | None) -> None:
+    def _put_update(self, tile: TileId, version: int | None, glb: bytes | None, frames: int = 0) -> None:
         """A tile update on the tile's key (a tombstone when ``glb`` is None: the tile's committed version, no
-        frames), then the tile's manifest entry."""
+        frames), then the tile's manifest entry (its ``frames``: those of the bake shown)."""
         entry = self._tile_entry(tile)
+        if glb is not None:
+            entry.update(frames=frames, baked=version)
         k = tile_key(tile)
         update = encode_tile(self.keys.site, self.keys.floor, k, entry["version"] if glb is None else version,
-                             0 if glb is None else entry["frames"], entry["bounds"], glb, worker=self.name)
+                             frames if glb is not None else 0, entry["bounds"], glb, worker=self.name)
         self.session.put(self.keys.tile(k), update, congestion_control=zenoh.CongestionControl.BLOCK)
         with self.lock:
             self.manifest[k] = entry
@@ -466,7 +489,8 @@ class Worker:
     def wait_baked(self, timeout_s: float = 60.0) -> bool:
         """Block until everything fused so far has been checkpointed, committed, baked and published."""
         end = time.monotonic() + timeout_s
-        while (self.cache.dirty or self.pending) and time.monotonic() < end:  # the next checkpoint takes them
+        self._commit_soon.set()  # the next checkpoint commits too, whenever the last one was
+        while (self.cache.dirty or self.pending or self._commit_soon.is_set()) and time.monotonic() < end:
             time.sleep(0.02)
         return self._bakes_done(max(end - time.monotonic(), 0.0)) and not self.cache.dirty
 
@@ -483,10 +507,11 @@ class Worker:
         self._bakes_done()  # no bake of this tile in flight (only this thread checkpoints)
         self.baker.forget(tile)
         state = self.cache.get(tile)
-        for acc in (state.floor, state.wall, state.ceiling):
-            acc.zero_()
+        with state.lock:
+            for acc in (state.floor, state.wall, state.ceiling):
+                acc.zero_()
         state.log = FrameLog()
-        state.dirty = True
+        state.dirty = state.unsaved = True
         self.cache.flush()
         self.committer.drain()
         self.baker.forget(tile)  # the empty state is not baked: the tombstone says what there is
@@ -516,15 +541,17 @@ class Worker:
         only, again = frozenset(tiles), 0
         for received, key, _, _, data in list(self.replay.items):
             try:
+                started = time.time()
                 msg = decode_frame(data, self.limits, key)
                 out = self.fuser.fuse(msg.robot, msg.seq, msg.rgb, msg.depth, msg.K, msg.T_wc, tiles=only)
+                times = FrameTimes(received, started, time.time())
             except Exception as exc:  # a frame that failed here failed before: counted once, there
                 self._reject(Reason.INTERNAL_ERROR, f"{key}: takeover of range {r}: {exc.__class__.__name__}: {exc}")
                 continue
             again += bool(out["fused"])
             with self.lock:
                 for t in out["fused"]:
-                    self.pending.setdefault(t, []).append(received)
+                    self.pending.setdefault(t, []).append(times)
         if r == 0 and self._occupancy_later:
             sp = self.params.occupancy
             self.occupancy = OccupancyPublisher(self.session, self.store, self.keys.site, self.keys.floor, sp)
@@ -542,7 +569,7 @@ class Worker:
     def run(self, stop: threading.Event, idle_exit_s: float | None = None) -> None:
         """Serve until ``stop`` is set (or, with ``idle_exit_s``, until no frame came for that long)."""
         sp = self.params.service
-        last_bake = last_status = last_frame = time.monotonic()
+        last_bake = last_commit = last_status = last_frame = time.monotonic()
         while not stop.is_set():
             # a store that cannot be written pauses fusion: frames wait in the inbox (bounded; past it they are
             # dropped and counted per robot) until the committer's retries get through
@@ -557,16 +584,21 @@ class Worker:
             if item is not None:
                 self._handle_safe(item)
                 last_frame = now
-            # a checkpoint writes every dirty tile: only when the bake thread can take them, or the writes of
-            # tiles nobody bakes yet take the cores from fusion (ICPARK region, 4 robots: zarr 45 % of the samples)
-            if now - last_bake >= sp.bake_every_s and self.baker.ready() and self.committer.idle():
+            # the bake reads the fused tiles from memory as soon as it can; the commits (a dense tile's state is 26 MB,
+            # written in 200-300 ms) follow every commit_every_s, when the committer has written the last ones
+            if now - last_bake >= sp.bake_every_s and self.baker.ready():
                 self.stats.checkpoint_deferred_s += now - last_bake - sp.bake_every_s
+                commit = (now - last_commit >= sp.commit_every_s or self._commit_soon.is_set()) \
+                    and self.committer.idle()
                 try:
-                    self.checkpoint()
+                    self.checkpoint(commit)
                     self.occupancy_error = None
                 except OSError as exc:  # the occupancy's write: kept for the next checkpoint
                     self.occupancy_error = exc
                 last_bake = time.monotonic()
+                if commit:
+                    last_commit = last_bake
+                    self._commit_soon.clear()
             if self.shards is not None:
                 self._shard_round()
             if now - last_status >= sp.status_every_s:

@@ -8,6 +8,7 @@ lighting seams a viewer follows, and its colours are resolved as fused.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Callable
@@ -22,10 +23,10 @@ from parkingtwin.seams import SeamParams, seam_mask, seam_smooth
 
 from .export import SURFACE_RGB, tile_scene
 from .grid import TileId, tile_key
-from .state import TileState
+from .state import Changes, Rect, Span, TileState
 from .store import TileStore
 
-__all__ = ["BakedTile", "floor_colours", "bake_tile", "wall_atlas", "baked_scene"]
+__all__ = ["BakedTile", "floor_colours", "bake_tile", "wall_atlas", "baked_scene", "seam_radius", "neighbour_reach"]
 
 BandGetter = Callable[[TileId, slice, slice], torch.Tensor]  # (tile, rows, columns) -> (C, h, w) floor sums
 
@@ -56,27 +57,112 @@ def floor_colours(state: TileState, n: int, mode: str = "C") -> tuple[torch.Tens
     return rgb.reshape(n, n, 3), observed.reshape(n, n)
 
 
-def _halo_floor(store: TileStore, tile: TileId, state: TileState, band: BandGetter, mode: str, r: int):
-    """The tile's floor colours padded by ``r`` texels taken from its neighbours' committed or cached states."""
+def _span(target: tuple[int, int], source0: int, window: tuple[int, int]) -> tuple[slice, slice] | None:
+    """A block's rows ``target`` (padded grid) read from rows ``source0``...: the part inside ``window``, as (rows
+    of the source, rows of the window); None when they do not meet."""
+    a, b = max(target[0], window[0]), min(target[1], window[1])
+    if a >= b:
+        return None
+    off = source0 - target[0]
+    return slice(a + off, b + off), slice(a - window[0], b - window[0])
+
+
+def _halo_floor(store: TileStore, tile: TileId, device: torch.device, band: BandGetter, mode: str, r: int,
+                window: Rect | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The tile's floor colours padded by ``r`` texels taken from its neighbours' states (``band`` reads the tile's
+    and its neighbours' floor sums): (h, w, 3) sRGB and (h, w) observed over ``window`` (rows y0, y1 and columns
+    x0, x1 of the padded (N + 2r)^2 grid; default all of it)."""
     n = store.floor_n
-    rgb = torch.zeros((n + 2 * r, n + 2 * r, 3), device=state.floor.device)
-    obs = torch.zeros((n + 2 * r, n + 2 * r), dtype=torch.bool, device=state.floor.device)
+    y0, y1, x0, x1 = window or (0, n + 2 * r, 0, n + 2 * r)
+    rgb = torch.zeros((y1 - y0, x1 - x0, 3), device=device)
+    obs = torch.zeros((y1 - y0, x1 - x0), dtype=torch.bool, device=device)
     existing = set(store.tiles)
+    # per offset: the padded rows (or columns) the block fills and the first source row it reads
+    spans = {-1: ((0, r), n - r), 0: ((r, r + n), 0), 1: ((r + n, 2 * r + n), 0)}
     for di in (-1, 0, 1):
         for dj in (-1, 0, 1):
             nb = (tile[0] + di, tile[1] + dj)
             if nb != tile and nb not in existing:
                 continue
             # rows run along +y (j), columns along +x (i); of a neighbour only the band nearest this tile is resolved
-            ys = slice(0, n) if dj == 0 else (slice(n - r, n) if dj < 0 else slice(0, r))
-            xs = slice(0, n) if di == 0 else (slice(n - r, n) if di < 0 else slice(0, r))
-            ty = slice(r, r + n) if dj == 0 else (slice(0, r) if dj < 0 else slice(r + n, 2 * r + n))
-            tx = slice(r, r + n) if di == 0 else (slice(0, r) if di < 0 else slice(r + n, 2 * r + n))
-            acc = state.floor.reshape(-1, n, n)[:, ys, xs] if nb == tile else band(nb, ys, xs)
+            rows, cols = _span(*spans[dj], (y0, y1)), _span(*spans[di], (x0, x1))
+            if rows is None or cols is None:
+                continue
+            (ys, ty), (xs, tx) = rows, cols
+            acc = band(nb, ys, xs)
             c, o = resolve(acc.reshape(acc.shape[0], -1).to(rgb.device), mode)
             h, w = acc.shape[1], acc.shape[2]
             rgb[ty, tx], obs[ty, tx] = c.reshape(h, w, 3), o.reshape(h, w)
     return rgb, obs
+
+
+def _smoothed_floor(store: TileStore, tile: TileId, device: torch.device, band: BandGetter, mode: str,
+                    seams: SeamParams, window: Rect, out: Rect) -> tuple[torch.Tensor, torch.Tensor]:
+    """Seam-smoothed floor colours over ``window`` of the padded grid ((h, w, 3) sRGB, (h, w) observed), smoothed
+    only within ``out`` (tile texels); exact (as over the whole tile) at least 2r + 1 texels inside the window's
+    edges where they are not the grid's."""
+    n = store.floor_n
+    texel = store.geometry.floor_texel_m
+    r = seam_radius(seams, texel)
+    rgb, valid = _halo_floor(store, tile, device, band, mode, r, window)
+    mask = seam_mask(rgb, valid, seams)
+    y0, y1, x0, x1 = window  # the halo's texels are not smoothed: they are the neighbours'
+    mask[: max(r - y0, 0)] = False
+    mask[max(n + r - y0, 0):] = False
+    mask[:, : max(r - x0, 0)] = False
+    mask[:, max(n + r - x0, 0):] = False
+    keep = torch.zeros_like(mask)  # what is read of the result: smoothing elsewhere would be thrown away
+    keep[out[0] + r - y0:out[1] + r - y0, out[2] + r - x0:out[3] + r - x0] = True
+    return seam_smooth(rgb, valid, texel, seams, mask & keep), valid
+
+
+def seam_radius(seams: SeamParams, texel_m: float) -> int:
+    """The bilateral filter's reach in texels: a changed texel changes the bake this far around it."""
+    return max(1, int(math.ceil(seams.radius_sigmas * seams.sigma_s_m / texel_m)))
+
+
+def neighbour_reach(tile: TileId, changed: Rect, n: int, r: int) -> dict[TileId, Rect]:
+    """The floor texels of the neighbouring tiles whose bake a change of ``changed`` (in ``tile``) alters: those
+    within ``r`` (:func:`seam_radius`) of it across a border, in each neighbour's own texels."""
+    v0, v1, u0, u1 = changed[0] - r, changed[1] + r, changed[2] - r, changed[3] + r
+    out = {}
+    for di in (-1, 0, 1):
+        for dj in (-1, 0, 1):
+            if di == dj == 0:
+                continue
+            a, b = max(v0 - dj * n, 0), min(v1 - dj * n, n)
+            c, d = max(u0 - di * n, 0), min(u1 - di * n, n)
+            if a < b and c < d:
+                out[(tile[0] + di, tile[1] + dj)] = (a, b, c, d)
+    return out
+
+
+@functools.lru_cache(maxsize=64)  # a demo tile's: 1.2 MB
+def _atlas_layout(cols_bytes: bytes, rows: int, pad: int) -> tuple[np.ndarray, np.ndarray, tuple[int, int], np.ndarray]:
+    """The shelf packing of wall strips of these widths (a tile's walls do not change: cached by their widths):
+    each sample's atlas (row, column), the atlas shape and the wall uv."""
+    cols = np.frombuffer(cols_bytes, np.int64)
+    W = len(cols)
+    width = max(1024, int(cols.max()) + 2 * pad)
+    x, y, band = 0, 0, rows + 2 * pad
+    place = np.zeros((W, 2), np.int64)
+    for k, c in enumerate(cols):  # a shelf per band of strips, left to right
+        if x + c + 2 * pad > width:
+            x, y = 0, y + band
+        place[k] = (x + pad, y + pad)
+        x += int(c) + 2 * pad
+    height = y + band
+    seg = np.repeat(np.arange(W), cols * rows)
+    start = np.repeat(np.cumsum(cols) - cols, cols * rows) * rows
+    local = np.arange(len(seg)) - start
+    u, v = local // rows, local % rows
+    at = np.stack([place[seg, 1] + (rows - 1 - v), place[seg, 0] + u]).astype(np.int32)
+    x0, x1 = place[:, 0], place[:, 0] + cols
+    top, bottom = place[:, 1], place[:, 1] + rows
+    corners = np.stack([np.stack([x0, bottom], 1), np.stack([x1, bottom], 1), np.stack([x1, top], 1),
+                        np.stack([x0, top], 1)], 1).reshape(-1, 2).astype(np.float64)
+    uv = np.column_stack([corners[:, 0] / width, 1.0 - corners[:, 1] / height])
+    return at[0], at[1], (height, width), uv
 
 
 def wall_atlas(
@@ -91,70 +177,120 @@ def wall_atlas(
         atlas (Ha, Wa, 3) uint8 and wall_uv (4 W, 2) for the corners a0, b0, bH, aH of each segment.
     """
     cols, rows = samples.wall_columns, samples.wall_rows
-    W = len(cols)
-    if W == 0:
+    if len(cols) == 0:
         return np.zeros((1, 1, 3), np.uint8), np.zeros((0, 2))
-    width = max(1024, int(cols.max()) + 2 * pad)
-    x, y, band = 0, 0, rows + 2 * pad
-    place = np.zeros((W, 2), np.int64)
-    for k, c in enumerate(cols):  # a shelf per band of strips, left to right
-        if x + c + 2 * pad > width:
-            x, y = 0, y + band
-        place[k] = (x + pad, y + pad)
-        x += int(c) + 2 * pad
-    height = y + band
-    atlas = np.empty((height, width, 3), np.uint8)
+    ay, ax, shape, uv = _atlas_layout(np.ascontiguousarray(cols, np.int64).tobytes(), int(rows), pad)
+    atlas = np.empty((*shape, 3), np.uint8)
     atlas[:] = SURFACE_RGB[Surface.WALL]
-    colour = np.where(observed[:, None], rgb, SURFACE_RGB[Surface.WALL])
-    seg = np.repeat(np.arange(W), cols * rows)
-    start = np.repeat(np.cumsum(cols) - cols, cols * rows) * rows
-    local = np.arange(len(seg)) - start
-    u, v = local // rows, local % rows
-    atlas[place[seg, 1] + (rows - 1 - v), place[seg, 0] + u] = colour
-    x0, x1 = place[:, 0], place[:, 0] + cols
-    top, bottom = place[:, 1], place[:, 1] + rows
-    corners = np.stack([np.stack([x0, bottom], 1), np.stack([x1, bottom], 1), np.stack([x1, top], 1),
-                        np.stack([x0, top], 1)], 1).reshape(-1, 2).astype(np.float64)
-    uv = np.column_stack([corners[:, 0] / width, 1.0 - corners[:, 1] / height])
-    return atlas, uv
+    atlas[ay, ax] = np.where(observed[:, None], rgb, SURFACE_RGB[Surface.WALL])
+    return atlas, uv.copy()
+
+
+def _floor_image(store: TileStore, tile: TileId, state: TileState, band: BandGetter, mode: str,
+                 seams: SeamParams | None, previous: BakedTile | None, rect: Rect | None):
+    """The floor texture ((N, N, 3) uint8, row 0 at max y) and its observed texels ((N, N) bool, row v along +y):
+    in full, or (given the tile's ``previous`` bake and the floor texels ``rect`` changed since; None: none) only
+    around them."""
+    n = store.floor_n
+    texel = store.geometry.floor_texel_m
+    incremental = previous is not None and seams is not None
+    if incremental and rect is None:
+        return previous.floor.copy(), previous.floor_observed.copy()
+    if seams is None:
+        rgb, obs = floor_colours(state, n, mode)
+        out = (0, n, 0, n)
+    else:
+        r = seam_radius(seams, texel)
+        v0, v1, u0, u1 = rect if incremental else (0, n, 0, n)
+        m = 2 * r + 1  # what a texel within r of the change reads: colours within r, variances within 1 more
+        window = (max(v0 + r - m, 0), min(v1 + r + m, n + 2 * r), max(u0 + r - m, 0), min(u1 + r + m, n + 2 * r))
+        out = (max(v0 - r, 0), min(v1 + r, n), max(u0 - r, 0), min(u1 + r, n))  # what the change can reach
+        rgb, obs = _smoothed_floor(store, tile, state.floor.device, band, mode, seams, window, out)
+        ys, xs = slice(out[0] + r - window[0], out[1] + r - window[0]), slice(out[2] + r - window[2],
+                                                                           out[3] + r - window[2])
+        rgb, obs = rgb[ys, xs], obs[ys, xs]
+    if incremental:
+        image, observed = previous.floor.copy(), previous.floor_observed.copy()
+    else:
+        spaces, marks = store.plan_geometry()
+        image = plan_texture(spaces, marks, store.grid.bounds(tile), texel)  # row 0 at max y
+        observed = np.zeros((n, n), bool)
+    fused = _bytes(rgb)
+    o = obs.cpu().numpy()
+    v0, v1, u0, u1 = out
+    rows = image[n - v1:n - v0][::-1, u0:u1]  # a view: image row n - 1 - v holds texel row v
+    rows[o] = fused[o]
+    observed[v0:v1, u0:u1] |= o
+    return image, observed
+
+
+def _bytes(rgb: torch.Tensor) -> np.ndarray:
+    """sRGB in [0, 1] as uint8."""
+    return (rgb.clamp(0, 1) * 255 + 0.5).to(torch.uint8).cpu().numpy()
+
+
+def _walls(state: TileState, samples: TileSamples, mode: str, previous: BakedTile | None, span: Span | None):
+    """(M, 3) uint8 wall colours, (M,) observed, the atlas and its uv: in full, or from the ``previous`` bake with
+    the samples ``span`` changed since (None: none) resolved and painted again."""
+    if previous is None:
+        wrgb, wobs = resolve(state.wall, mode)
+        wall_rgb, wall_obs = _bytes(wrgb), wobs.cpu().numpy()
+        return (wall_rgb, wall_obs, *wall_atlas(samples, wall_rgb, wall_obs))
+    wall_rgb, wall_obs, atlas = previous.wall_rgb.copy(), previous.wall_observed.copy(), previous.atlas.copy()
+    if span is not None and len(samples.wall_columns):
+        a, b = span
+        wrgb, wobs = resolve(state.wall[:, a:b], mode)
+        wall_rgb[a:b], wall_obs[a:b] = _bytes(wrgb), wobs.cpu().numpy()
+        ay, ax, _, _ = _atlas_layout(np.ascontiguousarray(samples.wall_columns, np.int64).tobytes(),
+                                     int(samples.wall_rows), 1)
+        atlas[ay[a:b], ax[a:b]] = np.where(wall_obs[a:b, None], wall_rgb[a:b], SURFACE_RGB[Surface.WALL])
+    return wall_rgb, wall_obs, atlas, previous.wall_uv
+
+
+def _ceiling(state: TileState, nc: int, mode: str, previous: BakedTile | None, span: Span | None):
+    """The (Nc, Nc, 3) uint8 ceiling texture (row 0 at max y) and (Nc, Nc) observed (row v along +y): in full, or
+    from the ``previous`` bake with the rows holding the samples ``span`` changed since resolved again."""
+    if previous is None or previous.ceiling is None:
+        crgb, cobs = resolve(state.ceiling, mode)
+        obs = cobs.reshape(nc, nc).cpu().numpy()
+        c = _bytes(crgb).reshape(nc, nc, 3)
+        return np.where(obs[..., None], c, SURFACE_RGB[Surface.CEILING])[::-1].copy(), obs
+    image, obs = previous.ceiling.copy(), previous.ceiling_observed.copy()
+    if span is not None:
+        r0, r1 = span[0] // nc, (span[1] - 1) // nc + 1
+        crgb, cobs = resolve(state.ceiling[:, r0 * nc:r1 * nc], mode)
+        o = cobs.reshape(r1 - r0, nc).cpu().numpy()
+        obs[r0:r1] = o
+        image[nc - r1:nc - r0] = np.where(o[..., None], _bytes(crgb).reshape(r1 - r0, nc, 3),
+                                          SURFACE_RGB[Surface.CEILING])[::-1]
+    return image, obs
 
 
 def bake_tile(store: TileStore, tile: TileId, state: TileState, band: BandGetter | None = None, mode: str = "C",
-              seams: SeamParams | None = SeamParams()) -> BakedTile:
-    """Colours of one tile; ``band`` reads the neighbours' floor sums for the seam halo (default: the bands of
-    their committed states, read from the store)."""
-    get = band or (lambda t, ys, xs: store.load_floor_band(t, ys, xs, state.floor.device))
+              seams: SeamParams | None = SeamParams(), previous: BakedTile | None = None,
+              changed: Changes | None = None, own: BandGetter | None = None, stamp: tuple[int, int] | None = None
+              ) -> BakedTile:
+    """Colours of one tile. ``band`` reads the neighbours' floor sums for the seam halo (default: the bands of
+    their committed states, read from the store), ``own`` the tile's (default: ``state.floor``). With the tile's
+    ``previous`` bake and what ``changed`` since (:meth:`TileState.take_changed`), only the floor around the change
+    is resolved and smoothed again, and only the walls and ceiling samples that changed resolved (the same colours
+    as a whole bake, where the sums are the same). ``stamp``: the (version, frames) the bake is of (default: the
+    state's)."""
     n = store.floor_n
+    theirs = band or (lambda t, ys, xs: store.load_floor_band(t, ys, xs, state.floor.device))
+    mine = own or (lambda t, ys, xs: state.floor.reshape(-1, n, n)[:, ys, xs])
+    get = lambda t, ys, xs: mine(t, ys, xs) if t == tile else theirs(t, ys, xs)  # noqa: E731
     samples = store.samples(tile)
-    texel = samples.floor_texel_m
-    if seams is not None:
-        r = max(1, int(math.ceil(seams.radius_sigmas * seams.sigma_s_m / texel)))
-        rgb, obs = _halo_floor(store, tile, state, get, mode, r)
-        valid = obs
-        mask = seam_mask(rgb, valid, seams)
-        mask[:r] = mask[-r:] = False
-        mask[:, :r] = mask[:, -r:] = False
-        rgb = seam_smooth(rgb, valid, texel, seams, mask)[r:r + n, r:r + n]
-        obs = obs[r:r + n, r:r + n]
-    else:
-        rgb, obs = floor_colours(state, n, mode)
-    spaces, marks = store.plan_geometry()
-    image = plan_texture(spaces, marks, store.grid.bounds(tile), texel)  # row 0 at max y
-    fused = (rgb.clamp(0, 1) * 255 + 0.5).to(torch.uint8).cpu().numpy()[::-1]
-    observed = obs.cpu().numpy()[::-1]
-    image[observed] = fused[observed]
-    wrgb, wobs = resolve(state.wall, mode)
-    wall_rgb, wall_obs = (wrgb.clamp(0, 1) * 255 + 0.5).to(torch.uint8).cpu().numpy(), wobs.cpu().numpy()
-    atlas, uv = wall_atlas(samples, wall_rgb, wall_obs)
+    last = previous if changed is not None else None
+    image, observed = _floor_image(store, tile, state, get, mode, seams, last, changed.floor if last else None)
+    wall_rgb, wall_obs, atlas, uv = _walls(state, samples, mode, last, changed.wall if last else None)
     ceiling, ceiling_obs = None, None
     nc = samples.ceiling_mask.shape[0]
     if nc:
-        crgb, cobs = resolve(state.ceiling, mode)
-        ceiling_obs = cobs.reshape(nc, nc).cpu().numpy()
-        c = (crgb.clamp(0, 1) * 255 + 0.5).to(torch.uint8).cpu().numpy().reshape(nc, nc, 3)
-        ceiling = np.where(ceiling_obs[..., None], c, SURFACE_RGB[Surface.CEILING])[::-1].copy()
-    return BakedTile(tile, state.version, state.frames, image, atlas, uv, int(observed.sum()), int(wall_obs.sum()),
-                     obs.cpu().numpy(), wall_rgb, wall_obs, ceiling, ceiling_obs)
+        ceiling, ceiling_obs = _ceiling(state, nc, mode, last, changed.ceiling if last else None)
+    version, frames = stamp or (state.version, state.frames)
+    return BakedTile(tile, version, frames, image, atlas, uv, int(observed.sum()), int(wall_obs.sum()),
+                     observed, wall_rgb, wall_obs, ceiling, ceiling_obs)
 
 
 def baked_scene(store: TileStore, baked: BakedTile, texture: str = "png") -> list:

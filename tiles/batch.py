@@ -52,7 +52,7 @@ class PartitionSums:
         if got is not None:
             state = got.snapshot()
             return TileState(tile, state.floor.to(device), state.wall.to(device), state.version, state.log,
-                             ceiling=state.ceiling.to(device))
+                             ceiling=state.ceiling.to(device), committed=state.version)
         b = self.base
         return TileState.empty(tile, b.floor_n ** 2, b.wall_count(tile), device, b.ceiling_n ** 2)
 
@@ -60,8 +60,12 @@ class PartitionSums:
         keep = state.snapshot()
         keep.floor, keep.wall, keep.ceiling = keep.floor.cpu(), keep.wall.cpu(), keep.ceiling.cpu()
         self.states[state.tile] = keep
-        state.version, state.dirty = state.version + 1, False
-        return state.version
+        if state.version <= state.committed:
+            state.dirty = True
+        v = state.label()
+        keep.version = keep.committed = v
+        state.committed, state.unsaved = v, False
+        return v
 
     def lock(self, tile: TileId) -> TileLock:
         return TileLock(None, tile)  # nothing is written to the store
@@ -141,7 +145,7 @@ def _reduce(cache: TileCache, result: PartitionResult) -> None:
         for acc, (cols, values) in ((state.floor, floor), (state.wall, wall), (state.ceiling, ceiling)):
             acc[:, torch.from_numpy(cols).long()] += torch.from_numpy(values).to(acc.device)
         state.log = state.log.union(log)
-        state.dirty = True
+        state.dirty = state.unsaved = True
         cache.dirty.add(tile)
 
 

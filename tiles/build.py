@@ -24,6 +24,7 @@ from .store import TileStore
 __all__ = [
     "assemble",
     "bake_store",
+    "bake_one",
     "build_geometry",
     "draw_preview",
     "export_store",
@@ -153,19 +154,28 @@ def bake_store(store: TileStore, tiles: list | None = None, mode: str = "C", pro
     ``parts`` (a dict) receives each tile's meshes, for an export that follows; ``states`` (tile -> TileState)
     are committed states already in memory (the worker's snapshots), used instead of reading them back;
     ``texture``: the GLBs' texture codec (png, or jpeg for the live updates)."""
-    from .bake import bake_tile, baked_scene
-    from .export import scene_glb
-
     todo = store.dirty_tiles() if tiles is None else tiles
     for t in tqdm(todo, desc="bake", unit="tile", disable=not progress, leave=False):
         state = (states or {}).get(t) or store.load_state(t)
-        baked = baked_scene(store, bake_tile(store, t, state, mode=mode), texture)
+        _, scene, glb = bake_one(store, t, state, mode, texture)
         if parts is not None:
-            parts[t] = baked
-        store.write_baked(t, state.version, scene_glb(baked,
-                                                      {"parkingtwin": {"tile": tile_key(t), "version": state.version,
-                                                                       "frames": state.frames}}))
+            parts[t] = scene
+        store.write_baked(t, state.version, glb)
     return todo
+
+
+def bake_one(store: TileStore, tile, state, mode: str = "C", texture: str = "png", band=None, previous=None,
+             changed=None, own=None, stamp: tuple[int, int] | None = None) -> tuple:
+    """One tile's bake (:func:`parkingtwin.tiles.bake.bake_tile`; ``band``, ``previous``, ``changed``, ``own``,
+    ``stamp`` as there): the BakedTile, its trimesh parts and its GLB stamped with the tile, version and frames (not
+    stored)."""
+    from .bake import bake_tile, baked_scene
+
+    baked = bake_tile(store, tile, state, band=band, mode=mode, previous=previous, changed=changed, own=own,
+                      stamp=stamp)
+    scene = baked_scene(store, baked, texture)
+    meta = {"parkingtwin": {"tile": tile_key(tile), "version": baked.version, "frames": baked.frames}}
+    return baked, scene, scene_glb(scene, meta)
 
 
 def draw_preview(store: TileStore, path: str | Path, px_m: float = 0.1) -> Path:

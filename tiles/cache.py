@@ -12,7 +12,7 @@ from parkingtwin.memory import set_mmap_threshold
 
 from .committer import Committer
 from .grid import TileId
-from .state import TileState
+from .state import BakeOffer, Changes, TileState
 from .store import TileLock, TileStore
 
 __all__ = ["CacheStats", "TileCache"]
@@ -70,6 +70,10 @@ class TileCache:
         state = self.committer.pending(tile) if self.committer is not None else None
         if state is None:
             state = self.store.load_state(tile, self.device)
+            # a bake may carry a label the store never committed (a worker stopped between a live bake and its
+            # commit): new labels start above it, so that no label names two contents
+            state.version = max(state.version, self.store.baked_version(tile))
+            state.changed = Changes.whole(state)  # since its last bake: not known here
         self.tiles[tile] = state
         self._evict(keep=tile)
         return state
@@ -77,8 +81,9 @@ class TileCache:
     def fuse(self, tile: TileId, robot: str, seq: int, floor_index=None, floor_sums=None, wall_index=None,
              wall_sums=None, ceiling_index=None, ceiling_sums=None) -> bool:
         """Fuse one frame's observations of ``tile`` (see :meth:`TileState.fuse`); False for a replayed frame."""
-        fused = self.get(tile).fuse(robot, seq, floor_index, floor_sums, wall_index, wall_sums, ceiling_index,
-                                    ceiling_sums)
+        state = self.get(tile)
+        with state.lock:
+            fused = state.fuse(robot, seq, floor_index, floor_sums, wall_index, wall_sums, ceiling_index, ceiling_sums)
         if fused:
             self.dirty.add(tile)
         return fused
@@ -87,12 +92,24 @@ class TileCache:
         if self.committer is None:
             self.store.commit_state(state)
         elif leaving:  # no copy needed: nothing fuses into it any more, and the committer owns it now
+            state.label()
             self.committer.submit(state)
         else:
+            state.label()
             self.committer.submit(state.snapshot())
-            state.version, state.dirty = state.version + 1, False  # the version the committer will write
+            state.committed, state.unsaved = state.version, False  # the version the committer will write
         self.stats.flushes += 1
         self.stats.bytes_flushed += state.nbytes
+
+    def offer(self, tile: TileId) -> BakeOffer:
+        """The tile to bake, labelled: its own state (not copied: a bake reads it under its lock) with what changed
+        since the last offer; a tile no longer cached from its snapshot or the store, in full."""
+        state = self.tiles.get(tile)
+        if state is not None:
+            return BakeOffer(state, state.label(), state.frames, state.take_changed())
+        got = self.committer.pending(tile) if self.committer is not None else None
+        state = got if got is not None else self.store.load_state(tile, self.device)
+        return BakeOffer(state, state.version, state.frames, Changes.whole(state))
 
     def _evict(self, keep: TileId) -> None:
         while self.nbytes > self.budget and len(self.tiles) > 1:
@@ -100,16 +117,16 @@ class TileCache:
             if tile == keep:
                 self.tiles.move_to_end(tile)
                 continue
-            if state.dirty:
+            if state.unsaved:
                 self._commit(state, leaving=True)
             del self.tiles[tile]
             self.stats.evictions += 1
 
     def flush(self) -> int:
-        """Checkpoint every dirty tile in the cache. Returns how many were written."""
+        """Checkpoint every tile of the cache changed since its last checkpoint. Returns how many were written."""
         n = 0
         for state in self.tiles.values():
-            if state.dirty:
+            if state.unsaved:
                 self._commit(state)
                 n += 1
         return n

@@ -76,12 +76,12 @@ class Committer:
         self.thread.start()
 
     def submit(self, snapshot: TileState) -> int:
-        """Queue ``snapshot`` (at its current version); returns the version it will be committed as."""
+        """Queue ``snapshot`` (labelled: :meth:`TileState.label`); returns the version it will be committed as."""
         with self.cv:
             while len(self.queue) >= self.max_pending and not self.closed:
                 self._check_give_up()
                 self.cv.wait(0.1)
-            target = snapshot.version + 1
+            target = snapshot.label()
             self.queue.append(snapshot)
             self.waiting[snapshot.tile] = (snapshot, target)
             self.cv.notify_all()
@@ -99,7 +99,8 @@ class Committer:
         if got is None:
             return None
         state = got[0].snapshot()
-        state.version, state.dirty = got[1], False
+        state.version = state.committed = got[1]
+        state.dirty = state.unsaved = False
         return state
 
     def _run(self) -> None:

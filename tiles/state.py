@@ -3,6 +3,8 @@ frames."""
 
 from __future__ import annotations
 
+import math
+import threading
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -12,7 +14,41 @@ from parkingtwin.fusion import C, accumulate
 
 from .grid import TileId
 
-__all__ = ["FrameLog", "TileState"]
+__all__ = ["FrameLog", "TileState", "BakeOffer", "Changes", "Rect", "Span"]
+
+Rect = tuple[int, int, int, int]  # floor texels: rows v0, v1, columns u0, u1 (half-open)
+Span = tuple[int, int]  # samples start, stop (half-open) of the wall or the flat ceiling
+
+
+def _union(a: tuple | None, b: tuple | None) -> tuple | None:
+    """The smallest rectangle (or span) holding both; None is empty."""
+    if a is None or b is None:
+        return a if b is None else b
+    return tuple(min(x, y) if k % 2 == 0 else max(x, y) for k, (x, y) in enumerate(zip(a, b, strict=True)))
+
+
+def _extent(index: torch.Tensor) -> Span:
+    lo, hi = index.aminmax()
+    return int(lo), int(hi) + 1
+
+
+@dataclass(frozen=True)
+class Changes:
+    """What of a tile changed since its last bake: the floor texels, the wall and ceiling samples (None: none)."""
+
+    floor: Rect | None = None
+    wall: Span | None = None
+    ceiling: Span | None = None
+
+    def __or__(self, other: Changes) -> Changes:
+        return Changes(_union(self.floor, other.floor), _union(self.wall, other.wall),
+                       _union(self.ceiling, other.ceiling))
+
+    @staticmethod
+    def whole(state: TileState) -> Changes:
+        """Everything (a tile whose last bake is not known)."""
+        n = math.isqrt(state.floor.shape[1])
+        return Changes((0, n, 0, n), (0, state.wall.shape[1]), (0, state.ceiling.shape[1]))
 
 
 @dataclass
@@ -59,13 +95,27 @@ class FrameLog:
         return log
 
 
+def _changes(n: int, floor_index: torch.Tensor | None, wall_index: torch.Tensor | None,
+             ceiling_index: torch.Tensor | None) -> Changes:
+    """The extents of one frame's observations of a tile (floor texels of an (n, n) floor)."""
+    floor = None
+    if floor_index is not None and len(floor_index):
+        lo, hi = _extent(floor_index)  # the rows lo // n to (hi - 1) // n; the columns need their own extremes
+        u0, u1 = _extent(floor_index % n)
+        floor = (lo // n, (hi - 1) // n + 1, u0, u1)
+    spans = [_extent(i) if i is not None and len(i) else None for i in (wall_index, ceiling_index)]
+    return Changes(floor, *spans)
+
+
 @dataclass
 class TileState:
     """Accumulators of one tile on the compute device.
 
     floor: (C, N * N) float32, texel ``[v, u]`` at column ``v * N + u``. wall: (C, M) float32 in the order of
     :func:`parkingtwin.geometry.samples.wall_positions`. ceiling: (C, Nc * Nc) float32 as ``floor`` (Nc = 0: no
-    ceiling). version: the last committed version (0: none).
+    ceiling). version: the label of the content (0: none); a bake or a commit labels changed content anew
+    (:meth:`label`), so a label names one content. committed: the store's version this content descends from (the
+    fence of its next commit). dirty: changed since labelled; unsaved: changed since last handed to a commit.
     """
 
     tile: TileId
@@ -75,6 +125,11 @@ class TileState:
     log: FrameLog = field(default_factory=FrameLog)
     dirty: bool = False
     ceiling: torch.Tensor = field(default_factory=lambda: torch.zeros((C, 0)))
+    committed: int = 0
+    unsaved: bool = False
+    changed: Changes = field(default_factory=Changes)  # since :meth:`take_changed`
+    # held by the one thread that fuses into the state while it writes, and by a bake while it reads
+    lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
 
     @staticmethod
     def empty(tile: TileId, n_floor: int, n_wall: int, device: torch.device | str = "cpu",
@@ -94,7 +149,20 @@ class TileState:
         """An independent copy (tensors cloned), for a writer in another thread while this state keeps fusing."""
         log = FrameLog({r: set(s) for r, s in self.log.frames.items()})
         return TileState(self.tile, self.floor.clone(), self.wall.clone(), self.version, log, self.dirty,
-                         self.ceiling.clone())
+                         self.ceiling.clone(), self.committed, self.unsaved, self.changed)
+
+    def take_changed(self) -> Changes:
+        """What changed since the last call, and forget it."""
+        got, self.changed = self.changed, Changes()
+        return got
+
+    def label(self) -> int:
+        """The content's label: a new one (the next above the last label and the committed version) when it changed
+        since it was last labelled."""
+        if self.dirty or self.version <= self.committed and self.unsaved:
+            self.version = max(self.version, self.committed) + 1
+            self.dirty = False
+        return self.version
 
     def fuse(
         self,
@@ -119,8 +187,9 @@ class TileState:
                                  (self.ceiling, ceiling_index, ceiling_sums)):
             if index is not None and len(index):
                 accumulate(acc, index, sums)
+        self.changed = self.changed | _changes(math.isqrt(self.floor.shape[1]), floor_index, wall_index, ceiling_index)
         self.log.add(robot, seq)
-        self.dirty = True
+        self.dirty = self.unsaved = True
         return True
 
     def add(self, other: "TileState") -> None:
@@ -132,4 +201,16 @@ class TileState:
         self.wall += other.wall.to(self.wall.device)
         self.ceiling += other.ceiling.to(self.ceiling.device)
         self.log = self.log.union(other.log)
-        self.dirty = True
+        self.dirty = self.unsaved = True
+        self.changed = Changes.whole(self)
+
+
+@dataclass(frozen=True)
+class BakeOffer:
+    """A tile to bake: its ``state`` (the worker's own, read under its lock, or a snapshot), the ``version`` and
+    ``frames`` it was labelled with, and what ``changed`` since the last offer."""
+
+    state: TileState
+    version: int
+    frames: int
+    changed: Changes

@@ -56,6 +56,7 @@ import shapely
 import shapely.geometry
 import torch
 import zarr
+from zarr.codecs import BloscCodec
 
 from parkingtwin.errors import InputError
 from parkingtwin.fusion import C
@@ -74,6 +75,23 @@ _ROWS = 1 << 16  # chunk length of the concatenated mesh arrays and of wall accu
 CLAIM_TTL_S = 600.0  # a commit claim older than this, its version never committed, is a dead writer's
 _STALE_HINT = "one writer per tile: this writer's copy is stale; restart it (it resumes from the store)"
 _STATE_CHUNK = 200  # floor accumulator chunks: 200 x 200 texels (4 m at 2 cm); unobserved chunks are not written
+# the accumulators' codec: a demo tile's walls (6 MB) wrote in 30 ms against zstd's 71 ms, 2 % more bytes on its floor
+_STATE_CODEC = BloscCodec(cname="lz4", clevel=5, shuffle="shuffle")
+
+
+def _write_sparse(group: zarr.Group, name: str, data: np.ndarray) -> None:
+    """``data`` (C, n, n) as a chunked array of ``group`` whose never-observed (all-zero) chunks are not written.
+    Found here, chunk by chunk, rather than by zarr's own check (a comparison with a full chunk of zeros each: 45 %
+    of a commit's time on a demo tile)."""
+    n = data.shape[1]
+    arr = group.create_array(name, shape=data.shape, chunks=(data.shape[0], _STATE_CHUNK, _STATE_CHUNK),
+                             dtype="float32", fill_value=0.0, compressors=_STATE_CODEC,
+                             config={"write_empty_chunks": True})
+    for a in range(0, n, _STATE_CHUNK):
+        for b in range(0, data.shape[2], _STATE_CHUNK):
+            block = data[:, a:a + _STATE_CHUNK, b:b + _STATE_CHUNK]
+            if block.any():
+                arr[:, a:a + _STATE_CHUNK, b:b + _STATE_CHUNK] = block
 
 
 def _sha256(path: str) -> str | None:
@@ -279,7 +297,7 @@ class TileStore:
             ceiling = (torch.from_numpy(g["ceiling"][:].reshape(C, -1)).to(device) if "ceiling" in g
                        else torch.zeros((C, self.ceiling_n ** 2), device=device))
             log = FrameLog.from_arrays(list(g.attrs["robots"]), g["log"][:])
-            return TileState(tile, floor, wall, version, log, ceiling=ceiling)
+            return TileState(tile, floor, wall, version, log, ceiling=ceiling, committed=version)
 
         return self._read_committed(tile, read, lambda: TileState.empty(
             tile, self.floor_n ** 2, self.wall_count(tile), device, self.ceiling_n ** 2), retries)
@@ -305,9 +323,9 @@ class TileStore:
             lambda: torch.zeros((C, h, w), device=device), retries)
 
     def _claim(self, key: str, v: int) -> None:
-        """On object storage, take version ``v`` of tile ``key`` for this writer, or raise :class:`CommitLost`
-        (another writer has it, or the tile moved past ``v - 1`` since this writer read it). A local store's
-        writers are kept apart by their ``flock`` (:meth:`lock`) instead."""
+        """On object storage, take the commit after version ``v - 1`` of tile ``key`` for this writer, or raise
+        :class:`CommitLost` (another writer has it, or the tile moved past ``v - 1`` since this writer read it). A
+        local store's writers are kept apart by their ``flock`` (:meth:`lock`) instead."""
         if not is_url(self.path):
             return
         claim = f".commits/{key}/v{v}"
@@ -347,32 +365,34 @@ class TileStore:
         return n
 
     def commit_state(self, state: TileState) -> int:
-        """Write ``state`` as the tile's next version and make it the committed one (atomic). Returns the version.
+        """Write ``state`` under its label (:meth:`TileState.label`; above its ``committed`` version, which it
+        replaces) and make it the committed one (atomic). Returns the version.
 
-        Raises :class:`CommitLost` when another writer committed this tile since ``state`` was read."""
+        Raises :class:`CommitLost` when another writer committed this tile since ``state.committed`` was read."""
         key = tile_key(state.tile)
-        v = state.version + 1
-        self._claim(key, v)
+        if state.version <= state.committed:
+            state.dirty = True  # written again unchanged (a merge, a re-commit): still a new version
+        v, base = state.label(), state.committed
+        self._claim(key, base + 1)  # the claim is on the successor of ``base``: of two writers from it, one wins
         g = self.root.require_group(f"state/{key}")
         vg = g.create_group(f"v{v}", overwrite=True)  # leftovers of a writer that died before committing go here
-        n = self.floor_n
-        floor = vg.create_array("floor", shape=(C, n, n), chunks=(C, _STATE_CHUNK, _STATE_CHUNK), dtype="float32",
-                                fill_value=0.0)
-        floor[:] = state.floor.reshape(C, n, n).cpu().numpy()
+        _write_sparse(vg, "floor", state.floor.reshape(C, self.floor_n, self.floor_n).cpu().numpy())
         nc = self.ceiling_n
         if nc:
-            ceiling = vg.create_array("ceiling", shape=(C, nc, nc), chunks=(C, _STATE_CHUNK, _STATE_CHUNK),
-                                      dtype="float32", fill_value=0.0)
-            ceiling[:] = state.ceiling.reshape(C, nc, nc).cpu().numpy()
-        vg.create_array("wall", data=state.wall.cpu().numpy(), chunks=(C, _ROWS))
+            _write_sparse(vg, "ceiling", state.ceiling.reshape(C, nc, nc).cpu().numpy())
+        vg.create_array("wall", data=state.wall.cpu().numpy(), chunks=(C, _ROWS), compressors=_STATE_CODEC)
         robots, rows = state.log.to_arrays()
         vg.create_array("log", data=rows, chunks=(max(len(rows), 1), 3))
         vg.attrs["robots"] = robots
-        g.attrs.update({"version": v, "frames": len(state.log), "committed": time.time()})  # the commit point
-        if f"v{v - 2}" in g:
-            del g[f"v{v - 2}"]
-        remove(self.path, f".commits/{key}/v{v - 2}")  # never a claim above the committed version: that is the fence
-        state.version, state.dirty = v, False
+        before = dict(g.attrs)  # the commit that made ``base``: its predecessor and its claim go now
+        g.attrs.update({"version": v, "frames": len(state.log), "committed": time.time(), "previous": base,
+                        "claim": base + 1})  # the commit point
+        old = int(before.get("previous", base - 1))
+        if old != base and f"v{old}" in g:  # readers of ``base`` may still be reading it: kept
+            del g[f"v{old}"]
+        # never a claim above the committed version: that is the fence
+        remove(self.path, f".commits/{key}/v{int(before.get('claim', base))}")
+        state.version, state.committed, state.dirty, state.unsaved = v, v, False, False
         return v
 
     def lock(self, tile: TileId) -> "TileLock":
@@ -417,7 +437,12 @@ class TileStore:
         return walls, cols, rows
 
     def samples(self, tile: TileId | str) -> TileSamples:
+        """The tile's floor, wall and ceiling samples (static: the last 64 read are kept)."""
         tile = parse_tile_key(tile) if isinstance(tile, str) else tile
+        return self._samples(tile)
+
+    @functools.lru_cache(maxsize=64)  # noqa: B019 (a store lives as long as its process; masks are 640 KB a tile)
+    def _samples(self, tile: TileId) -> TileSamples:
         _, _, _, _, _, _, w0, w1 = self._check(tile)
         g, S, N = self.geometry, self.grid.size_m, self.floor_n
         i, j = tile
@@ -517,8 +542,8 @@ class TileStore:
         return self.root[f"lod/{key}"][:].tobytes()
 
     def dirty_tiles(self) -> list[TileId]:
-        """Tiles whose committed state is newer than their bake."""
-        return [t for t in self.tiles if int(self.state_info(t).get("version", 0)) > self.baked_version(t)]
+        """Tiles whose bake is not of their committed state (older, or a live bake never committed)."""
+        return [t for t in self.tiles if int(self.state_info(t).get("version", 0)) != self.baked_version(t)]
 
     def bytes_on_disk(self) -> int | None:
         """Bytes the store takes on its disk or object storage."""

@@ -38,3 +38,14 @@ def tiny_store(_tiny_store, tmp_path):
         shutil.copytree(_tiny_store, dst)
         return dst
     return make
+
+
+@pytest.fixture(autouse=True)
+def _no_leftover_processes():
+    """A test that fails half way leaves no worker or robot running (one such worker once ran on for an hour);
+    processes of module fixtures, started before, are theirs to stop."""
+    from svc_helpers import STARTED, kill_started
+
+    before = len(STARTED)
+    yield
+    kill_started(before)

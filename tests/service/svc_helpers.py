@@ -16,10 +16,24 @@ from parkingtwin.service.session import wait_ready  # noqa: F401  (the tests' re
 PY = [sys.executable, "-m", "parkingtwin.cli"]
 
 
+STARTED: list[subprocess.Popen] = []  # killed after each test (tests/service/conftest.py): a failed test leaves none
+
+
 def start(*args: str, env: dict | None = None) -> subprocess.Popen:
     """A `parkingtwin` subprocess with JSON lines on stdout."""
-    return subprocess.Popen([*PY, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    proc = subprocess.Popen([*PY, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})})
+    STARTED.append(proc)
+    return proc
+
+
+def kill_started(keep: int = 0) -> None:
+    """Kill the subprocesses :func:`start` made, but the first ``keep``, that still run."""
+    while len(STARTED) > keep:
+        proc = STARTED.pop()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
 
 
 def finish(proc: subprocess.Popen, timeout_s: float = 120) -> list[dict]:
@@ -55,7 +69,8 @@ def worker_in_process(store_path, status_every_s: float, **service):
     from parkingtwin.tiles.store import TileStore
 
     ep = f"tcp/127.0.0.1:{free_port()}"
-    params = Params(service=ServiceParams(**{"bake_every_s": 0.3, "status_every_s": status_every_s, **service}))
+    params = Params(service=ServiceParams(**{"bake_every_s": 0.3, "commit_every_s": 0.3,
+                                             "status_every_s": status_every_s, **service}))
     stop = threading.Event()
     with zenoh.open(zenoh_config("peer", listen=[ep])) as ws, zenoh.open(zenoh_config("peer", [ep])) as cs:
         worker = Worker(ws, TileStore.open(store_path, "r+"), "demo", "B1", params=params).start()

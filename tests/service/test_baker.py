@@ -1,17 +1,24 @@
 """The bake thread's share of the time: under overload it sheds bake rounds, not frames."""
 
 import time
+from types import SimpleNamespace
 
 import pytest
+import torch
 
-import parkingtwin.service.baker as baker_module
+from parkingtwin.fusion import C
 from parkingtwin.service.baker import Baker
+from parkingtwin.tiles.state import BakeOffer, Changes, TileState
 
 ROUND_S = 0.1
+OFFER = BakeOffer(TileState((0, 0), torch.zeros((C, 0)), torch.zeros((C, 0))), 1, 1, Changes())
 
 
 class _Store:
     """What the baker reads of a store: every tile has fused frames and a baked GLB."""
+
+    floor_n = 8
+    geometry = SimpleNamespace(floor_texel_m=0.025)
 
     def state_info(self, tile):
         return {"frames": 1}
@@ -24,19 +31,19 @@ class _Store:
 def rounds(monkeypatch):
     starts: list[float] = []
 
-    def bake_store(store, tiles, mode="C", **_):
+    def bake_round(self, tiles):
         starts.append(time.monotonic())
         time.sleep(ROUND_S)
 
-    monkeypatch.setattr(baker_module, "bake_store", bake_store)
+    monkeypatch.setattr(Baker, "_bake", bake_round)
     return starts
 
 
 def _keep_busy(b: Baker, seconds: float) -> None:
-    """A tile committed every 10 ms for ``seconds``: always something to bake."""
+    """A tile offered every 10 ms for ``seconds``: always something to bake."""
     end = time.monotonic() + seconds
     while time.monotonic() < end:
-        b.committed((0, 0), 1)
+        b.offer({(0, 0): OFFER})
         time.sleep(0.01)
 
 
@@ -71,9 +78,9 @@ def test_rounds_are_shed_only_under_load(rounds):
 
 def test_close_does_not_wait_for_the_share(rounds):
     b = Baker(_Store(), lambda *a: None, share=0.01).start()  # a round then 9.9 s of hold
-    b.committed((0, 0), 1)
+    b.offer({(0, 0): OFFER})
     assert b.wait(5)
-    b.committed((1, 0), 1)  # held back ...
+    b.offer({(1, 0): OFFER})  # held back ...
     time.sleep(0.05)
     assert len(rounds) == 1
     t = time.monotonic()

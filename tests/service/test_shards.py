@@ -53,7 +53,7 @@ def test_a_killed_workers_tiles_are_taken_over_and_every_frame_fused_once(where,
         live = f"{bucket}/twin.zarr"
     else:
         live = str(local)
-    (tmp_path / "p.toml").write_text("[service]\nbake_every_s = 0.3\nstatus_every_s = 0.3\n")
+    (tmp_path / "p.toml").write_text("[service]\nbake_every_s = 0.3\ncommit_every_s = 0.3\nstatus_every_s = 0.3\n")
     ep = f"tcp/127.0.0.1:{free_port()}"
     router = start("router", "--listen", ep, "--json")
     wait_ready(router)

@@ -1,0 +1,106 @@
+"""Incremental bakes: baking only around a change gives the whole bake's colours, on the tile and across borders."""
+
+import numpy as np
+from state_helpers import frames_along, fuse_frames
+
+from parkingtwin.fusion import C
+from parkingtwin.seams import SeamParams
+from parkingtwin.tiles.bake import bake_tile, neighbour_reach, seam_radius
+from parkingtwin.tiles.cache import TileCache
+from parkingtwin.tiles.incremental import LiveBakes
+from parkingtwin.tiles.state import Changes
+from parkingtwin.tiles.synthetic import synthetic_update
+
+
+def _local_change(store, cache, tile, rect, seq, rng, walls=False):
+    """Fuse a frame of synthetic observations of ``tile`` limited to floor texels ``rect`` (v0, v1, u0, u1)."""
+    n = store.floor_n
+    S, texel = store.grid.size_m, store.geometry.floor_texel_m
+    v0, v1, u0, u1 = rect
+    centre = np.array([tile[0] * S + (u0 + u1) / 2 * texel, tile[1] * S + (v0 + v1) / 2 * texel])
+    fi, fs, wi, ws, ci, cs = synthetic_update(store, centre, rng, radius_m=30.0, per_tile=60_000)[tile]
+    v, u = fi // n, fi % n
+    keep = (v >= v0) & (v < v1) & (u >= u0) & (u < u1)
+    assert int(keep.sum()) > 50
+    if walls:  # and a span of the walls and the ceiling in the middle of their samples
+        w = (wi >= wi.max() // 3) & (wi < wi.max() // 2)
+        c = (ci >= ci.max() // 3) & (ci < ci.max() // 2) if len(ci) else ci > 0
+        cache.fuse(tile, "r9", seq, fi[keep], fs[keep], wi[w], ws[w], ci[c], cs[c])
+    else:
+        cache.fuse(tile, "r9", seq, fi[keep], fs[keep])
+
+
+def _band(cache, n):
+    return lambda nb, ys, xs: cache.get(nb).floor.reshape(C, n, n)[:, ys, xs]
+
+
+def test_a_bake_around_the_change_equals_the_whole_bake(fresh_store):
+    store = fresh_store()
+    n, rng = store.floor_n, np.random.default_rng(3)
+    r = seam_radius(SeamParams(), store.geometry.floor_texel_m)
+    with TileCache(store) as cache:
+        fuse_frames(cache, frames_along(store, 8))
+        tile = max(cache.tiles, key=lambda t: cache.tiles[t].frames)
+        state = cache.tiles[tile]
+        state.take_changed()
+        before = bake_tile(store, tile, state, band=_band(cache, n))
+        # one change in the middle of the tile, one across its lower-left corner
+        for k, rect in enumerate([(n // 2, n // 2 + 40, n // 3, n // 3 + 60), (0, 30, 0, 25)]):
+            _local_change(store, cache, tile, rect, 100 + k, rng, walls=k == 0)
+        changed = state.take_changed()
+        f, w = changed.floor, changed.wall
+        assert f[1] - f[0] < n and f[3] - f[2] < n  # less than the whole tile
+        assert w[1] - w[0] < state.wall.shape[1]
+        inc = bake_tile(store, tile, state, band=_band(cache, n), previous=before, changed=changed)
+        whole = bake_tile(store, tile, state, band=_band(cache, n))
+        assert not np.array_equal(whole.floor, before.floor)  # the change shows
+        assert not np.array_equal(whole.wall_rgb, before.wall_rgb)
+        assert np.abs(inc.floor.astype(int) - whole.floor.astype(int)).max() <= 1
+        assert np.array_equal(inc.floor_observed, whole.floor_observed)
+        assert inc.observed_floor == whole.observed_floor
+        assert np.array_equal(inc.atlas, whole.atlas) and np.array_equal(inc.wall_observed, whole.wall_observed)
+        if whole.ceiling is not None:
+            assert np.array_equal(inc.ceiling, whole.ceiling)
+            assert np.array_equal(inc.ceiling_observed, whole.ceiling_observed)
+        # nothing changed: the last textures as they were
+        same = bake_tile(store, tile, state, band=_band(cache, n), previous=whole, changed=Changes())
+        assert np.array_equal(same.floor, whole.floor) and np.array_equal(same.atlas, whole.atlas)
+        # a neighbour's bake changes within r of the shared border, and baked there alone it equals its whole bake
+        reach = neighbour_reach(tile, (0, 30, 0, 25), n, r)
+        assert reach and all(0 <= a < b <= n and 0 <= c < d <= n for a, b, c, d in reach.values())
+        for nb, rect in reach.items():
+            if nb not in store.tiles or not cache.get(nb).frames:
+                continue
+            nstate = cache.get(nb)
+            old = bake_tile(store, nb, nstate, band=_band(cache, n))  # (the band now holds the change)
+            old.floor[old.floor_observed[::-1]] = 0  # its fused colours are not read back, only replaced
+            part = bake_tile(store, nb, nstate, band=_band(cache, n), previous=old, changed=Changes(floor=rect))
+            full = bake_tile(store, nb, nstate, band=_band(cache, n))
+            v0, v1, u0, u1 = (max(rect[0] - r, 0), min(rect[1] + r, n), max(rect[2] - r, 0), min(rect[3] + r, n))
+            region = (slice(n - v1, n - v0), slice(u0, u1))
+            assert np.abs(part.floor[region].astype(int) - full.floor[region].astype(int)).max() <= 1
+
+
+def test_live_bakes_keep_the_last_bake_and_read_the_live_states(fresh_store):
+    store = fresh_store()
+    n, rng = store.floor_n, np.random.default_rng(4)
+    with TileCache(store) as cache:
+        fuse_frames(cache, frames_along(store, 6))
+        live = LiveBakes(store, texture="png", keep=2, live=cache.tiles.get)
+        tiles = sorted(t for t in cache.tiles if cache.tiles[t].frames)
+        for t in tiles:
+            live.bake(cache.offer(t))
+        assert live.whole == len(tiles) and live.incremental == 0 and len(live.previous) == min(2, len(tiles))
+        t = tiles[-1]  # kept: baked again around its change only, under a new label
+        v = cache.tiles[t].version
+        _local_change(store, cache, t, (n // 2, n // 2 + 60, n // 2, n // 2 + 60), 200, rng)
+        offer = cache.offer(t)
+        assert offer.version == v + 1 and offer.changed.floor is not None and cache.tiles[t].changed == Changes()
+        assert offer.state is cache.tiles[t]  # the state itself, not a copy
+        glb = live.bake(offer)
+        assert live.incremental == 1 and glb[:4] == b"glTF"
+        assert cache.offer(t).version == v + 1  # nothing changed since: the same label
+        # the halo of a neighbour comes from its state in memory, not the (never written) store
+        ys, xs = slice(0, 3), slice(0, n)
+        assert np.array_equal(live._band(t, ys, xs).numpy(), cache.tiles[t].floor.reshape(C, n, n)[:, ys, xs].numpy())
+        assert store.state_info(t).get("frames", 0) == 0
