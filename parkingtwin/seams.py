@@ -69,14 +69,19 @@ def seam_smooth(rgb: torch.Tensor, valid: torch.Tensor, texel_m: float, params: 
     dy, dx = dy.reshape(-1), dx.reshape(-1)
     spatial = torch.exp(-((dx * texel_m) ** 2 + (dy * texel_m) ** 2).float() / (2 * params.sigma_s_m ** 2))
     inv_c = 1.0 / (2 * (params.sigma_c / 255.0) ** 2)
+    # padded by r with invalid texels, the window of a texel is its flat index plus fixed offsets: one gather, no
+    # bounds checks; channels first, so that the window (not the 3 channels) is the inner, vectorised dimension
+    # (with both, 3,789 seams of a 503 x 591 window: 31 ms against 57-142 ms with clamped 2D indices; the same sums)
+    Wp = W + 2 * r
+    flat = F.pad(rgb.permute(2, 0, 1), (r, r, r, r)).reshape(3, -1)
+    ok = F.pad(valid, (r, r, r, r)).reshape(-1)
+    offsets = dy * Wp + dx
+    centres = (rows + r) * Wp + cols + r
     for s in range(0, len(rows), params.chunk):
-        y, x = rows[s:s + params.chunk, None] + dy, cols[s:s + params.chunk, None] + dx
-        inside = (y >= 0) & (y < H) & (x >= 0) & (x < W)
-        y, x = y.clamp(0, H - 1), x.clamp(0, W - 1)
-        nb = rgb[y, x]  # (k, window, 3)
-        centre = rgb[rows[s:s + params.chunk], cols[s:s + params.chunk]][:, None]
-        w = spatial * torch.exp(-((nb - centre) ** 2).sum(-1) * inv_c) * (inside & valid[y, x])
-        out[rows[s : s + params.chunk], cols[s : s + params.chunk]] = (w[..., None] * nb).sum(1) / w.sum(
-            1, keepdim=True
-        ).clamp_min(1e-12)
+        at = centres[s:s + params.chunk]
+        idx = at[:, None] + offsets
+        nb = flat[:, idx]  # (3, k, window)
+        d2 = ((nb - flat[:, at, None]) ** 2).sum(0)
+        w = spatial * torch.exp(-d2 * inv_c) * ok[idx]
+        out[rows[s:s + params.chunk], cols[s:s + params.chunk]] = ((w * nb).sum(2) / w.sum(1).clamp_min(1e-12)).T
     return out
