@@ -1,0 +1,72 @@
+"""The live twin, baked piece by piece from memory while frames arrive, is the twin a whole bake of the stored
+state gives: every texel of every texture of every tile GLB the worker published last."""
+
+from __future__ import annotations
+
+import io
+import time
+
+import numpy as np
+import trimesh
+import zenoh
+from svc_helpers import worker_in_process
+
+from parkingtwin.datasets import IcparkDataset
+from parkingtwin.service.keys import Keys
+from parkingtwin.service.messages import decode_tile, encode_frame
+from parkingtwin.tiles.bake import bake_tile
+from parkingtwin.tiles.grid import tile_key
+from parkingtwin.tiles.store import TileStore
+
+KEYS = Keys("demo", "B1")
+
+
+def _textures(glb: bytes) -> dict[str, np.ndarray]:
+    """Each textured part of a tile GLB: its name's last word (floor, ceiling, walls) -> (H, W, 3) uint8."""
+    scene = trimesh.load(io.BytesIO(glb), file_type="glb", force="scene")
+    out = {}
+    for name, geom in scene.geometry.items():
+        tex = getattr(getattr(geom.visual, "material", None), "baseColorTexture", None)
+        if tex is not None:
+            out[name.rsplit("_", 1)[-1]] = np.asarray(tex.convert("RGB"))
+    return out
+
+
+def test_the_live_twin_equals_a_whole_bake_of_the_stored_state(tiny_ds, tiny_store):
+    ds = IcparkDataset(tiny_ds)
+    path = tiny_store()
+    last: dict[str, dict] = {}
+    with worker_in_process(path, status_every_s=0.5, texture="png") as (worker, cs, _):
+        sub = cs.declare_subscriber(KEYS.tile("*"), lambda s: last.__setitem__(
+            str(s.key_expr).rsplit("/", 1)[-1], decode_tile(s.payload.to_bytes())))
+        for i in range(len(ds)):
+            f = ds.frame(i)
+            cs.put(KEYS.frames("r1"), encode_frame("demo", "B1", "r1", i, f.T_wc, ds.K, f.rgb,
+                                                   (f.depth * 1000).astype(np.uint16), colour_codec="png"),
+                   congestion_control=zenoh.CongestionControl.BLOCK)
+            time.sleep(0.08)  # a robot's pace: bakes run while frames still arrive
+        end = time.monotonic() + 60
+        while worker.stats.fused + sum(worker.stats.rejects.values()) < len(ds) and time.monotonic() < end:
+            time.sleep(0.1)
+        assert worker.wait_baked(60)
+        time.sleep(0.5)  # the last updates on their way to the subscriber
+        incremental, whole = worker.baker.live.incremental, worker.baker.live.whole
+        sub.undeclare()
+    assert worker.stats.fused == len(ds), worker.stats
+    assert incremental > whole > 0  # most bakes were of a part of a tile
+    store = TileStore.open(path)
+    assert store.dirty_tiles() == []
+    fused = [t for t in store.tiles if store.state_info(t).get("frames", 0)]
+    assert fused
+    for t in fused:
+        key = tile_key(t)
+        version = int(store.state_info(t)["version"])
+        assert last[key]["version"] == version and store.read_baked(t)[0] == version
+        shown = _textures(last[key]["glb"])
+        ref = bake_tile(store, t, store.load_state(t))  # the whole bake, neighbours' bands from the store
+        for part, expect in (("floor", ref.floor), ("walls", ref.atlas), ("ceiling", ref.ceiling)):
+            if expect is None:
+                continue
+            got = shown[part].astype(int)
+            assert got.shape == expect.shape, (key, part)
+            assert np.abs(got - expect.astype(int)).max() <= 1, (key, part, int(np.abs(got - expect).max()))
