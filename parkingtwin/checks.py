@@ -42,7 +42,8 @@ RANGES: dict[str, tuple[float, bool, float]] = {
     "bake_every_s": (0.01, True, 86_400.0), "commit_every_s": (0.01, True, 86_400.0),
     "bake_share": (0.0, False, 1.0), "status_every_s": (0.01, True, 3600.0),
     "cache_mb": _POS, "max_pixels": (1.0, True, math.inf), "max_message_bytes": (1024.0, True, 2.0**31),
-    "map_margin_m": _NONNEG, "store_retry_s": _NONNEG,
+    "map_margin_m": _NONNEG, "store_retry_s": _NONNEG, "trajectory_step_m": _NONNEG,
+    "trajectory_points": (1.0, True, 1_000_000.0),
     "min_view_share": (0.0, True, 1.0), "occupied_share": (0.0, True, 1.0), "max_range_m": _POS,
     "confirm_frames": (1.0, True, 1000.0),
 }

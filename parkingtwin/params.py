@@ -166,6 +166,9 @@ class ServiceParams:
     replay_mb: float = 512.0
     # a range of tiles without a live owner this long is taken by the live worker with the smallest name
     takeover_after_s: float = 0.5
+    # each robot's trail kept for a dashboard opened late: a pose per this many metres moved, at most this many
+    trajectory_step_m: float = 0.2
+    trajectory_points: int = 2000
 
 
 @dataclass(frozen=True)

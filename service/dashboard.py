@@ -2,7 +2,8 @@
 
 It keeps the newest update of every tile (from a query at start, then the live updates), the workers' status and the
 occupancy, and serves them to browsers: the page (``service/static``, no CDN: it works offline), ``/api/manifest``,
-``/api/tiles/<i>_<j>.glb`` and ``.png`` (a top-down image), ``/api/occupancy``, ``/api/floor.glb`` (the whole floor
+``/api/tiles/<i>_<j>.glb`` and ``.png`` (a top-down image), ``/api/occupancy``, ``/api/trajectories`` (where
+each robot has been, asked of the workers), ``/api/floor.glb`` (the whole floor
 assembled from the tile GLBs), and ``/api/events``, a server-sent-event stream of tile updates, status (with the
 robots' poses) and occupancy changes. A tile asked for before it exists is a 404 with a JSON reason.
 """
@@ -215,6 +216,18 @@ class Gateway:
                 "world_from_map": m.get("world_from_map"), "tiles": tiles, "live": sorted(self.tiles),
                 "workers": workers}
 
+    def trajectories_json(self, timeout_s: float = 2.0) -> dict:
+        """Each robot's trail as the workers keep it (asked now; of workers sharing a floor, the longest trail of
+        each robot): ``{robot: {"x": [...], "y": [...], "yaw_deg": [...], "stamp_ns": [...]}}``."""
+        robots: dict[str, dict] = {}
+        for r in self.session.get(self.keys.trajectories, timeout=timeout_s, **EVERY_WORKER):
+            m = self._unpack(r.ok) if r.ok is not None else None
+            for robot, trail in ((m or {}).get("robots") or {}).items():
+                if isinstance(trail, dict) and len(trail.get("x", [])) > len(robots.get(robot, {}).get("x", [])):
+                    robots[str(robot)[:64]] = {k: list(trail.get(k, []))
+                                               for k in ("x", "y", "yaw_deg", "stamp_ns")}
+        return {"site": self.keys.site, "floor": self.keys.floor, "robots": robots}
+
     def tile_glb(self, key: str) -> bytes | None:
         with self.lock:
             u = self.tiles.get(key)
@@ -257,6 +270,7 @@ class _Handler(BaseHTTPRequestHandler):
     gw: Gateway
     ROUTES = {"/": "_page", "/index.html": "_page", "/app.js": "_static", "/style.css": "_static",
               "/view3d.js": "_static", "/api/manifest": "_manifest", "/api/occupancy": "_occupancy",
+              "/api/trajectories": "_trajectories",
               "/api/floor.glb": "_floor", "/api/events": "_events"}
 
     def log_message(self, *args) -> None:  # quiet: the terminal shows the demo's progress
@@ -305,6 +319,9 @@ class _Handler(BaseHTTPRequestHandler):
         if not occ:  # not an error: no worker has published occupancy yet
             return self._send(204, b"", "application/json")
         return self._json(occ)
+
+    def _trajectories(self, path: str) -> None:
+        self._json(self.gw.trajectories_json())
 
     def _floor(self, path: str) -> None:
         body = self.gw.floor_glb()

@@ -50,3 +50,8 @@ class Keys:
     @property
     def occupancy(self) -> str:
         return f"{self.base}/occupancy"
+
+    @property
+    def trajectories(self) -> str:
+        """Queryable: each robot's recent trail of poses (service/trajectories.py)."""
+        return f"{self.base}/trajectories"

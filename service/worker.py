@@ -50,6 +50,7 @@ from .messages import (
 )
 from .occupancy import OccupancyPublisher
 from .shards import ReplayBuffer, Shards
+from .trajectories import Trajectories
 
 __all__ = ["Worker", "WorkerStats", "share_cores"]
 
@@ -134,6 +135,7 @@ class Worker:
         self.session_log = FrameLog()  # frames fused (or found fused) in this run: a repeat is a duplicate
         self.pending: dict[TileId, list[FrameTimes]] = {}  # the frames fused into a tile since its checkpoint
         self.robots: dict[str, dict] = {}
+        self.trajectories = Trajectories(sp.trajectory_points, sp.trajectory_step_m, sp.max_robots)
         self.started = time.time()
         self.rate: deque[tuple[float, int]] = deque(maxlen=32)
         self._priors: dict[str, bytes] = {}  # tile -> its map prior GLB (static)
@@ -158,6 +160,7 @@ class Worker:
             s.declare_queryable(self.keys.manifest, self._on_manifest_query),
             s.declare_queryable(self.keys.status(self.name), self._on_status_query),
             s.declare_queryable(self.keys.reset("*"), self._on_reset_query),
+            s.declare_queryable(self.keys.trajectories, self._on_trajectories_query),
             s.liveliness().declare_token(self.keys.status(self.name)),
         ]
         if self.shard_spec is not None:
@@ -262,6 +265,10 @@ class Worker:
             return
         self.admin.put(tile)  # done by the fuse thread, which owns the tile states
         query.reply(str(query.key_expr), pack({"queued": key}))
+
+    def _on_trajectories_query(self, query: zenoh.Query) -> None:
+        query.reply(self.keys.trajectories, pack(self.trajectories.message(self.keys.site, self.keys.floor,
+                                                                           self.name)))
 
     def _on_status_query(self, query: zenoh.Query) -> None:
         query.reply(self.keys.status(self.name), pack(self.status_message()))
@@ -420,6 +427,8 @@ class Worker:
             r = self.robots.setdefault(msg.robot, {"frames": 0})
             r.update(frames=r["frames"] + 1, seq=msg.seq, x=round(float(msg.T_wc[0, 3]), 3),
                      y=round(float(msg.T_wc[1, 3]), 3), yaw_deg=round(yaw, 1), stamp_ns=msg.stamp_ns)
+        self.trajectories.add(msg.robot[:64], msg.stamp_ns or time.time_ns(), msg.T_wc[0, 3], msg.T_wc[1, 3], yaw)
+        with self.lock:
             for t in out["fused"]:
                 self.pending.setdefault(t, []).append(times)
 

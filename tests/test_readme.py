@@ -14,6 +14,7 @@ from parkingtwin.service import messages
 from parkingtwin.service.inbox import Refusal
 from parkingtwin.service.keys import Keys
 from parkingtwin.service.messages import Reason, encode_frame
+from parkingtwin.service.trajectories import TRAJECTORIES_SCHEMA
 
 README = (Path(__file__).resolve().parents[1] / "README.md").read_text()
 
@@ -39,13 +40,14 @@ def test_the_key_table_is_the_key_space():
     rows = set(re.findall(r"^\| `(parkingtwin/[^`]+)`", table, re.M))
     k = Keys("<site>", "<floor>")
     code = {k.frames("<robot>"), k.tile("<i>_<j>"), k.manifest, k.occupancy, k.reset("<i>_<j>"),
-            k.status("<worker>"), k.owner("<i>of<n>", "<worker>")}
+            k.status("<worker>"), k.owner("<i>of<n>", "<worker>"), k.trajectories}
     assert rows == code
 
 
 def test_every_schema_is_named():
     for name in ("FRAME_SCHEMA", "TILE_SCHEMA", "MANIFEST_SCHEMA", "STATUS_SCHEMA", "OCCUPANCY_SCHEMA"):
         assert f"`{getattr(messages, name)}`" in README, name
+    assert f"`{TRAJECTORIES_SCHEMA}`" in README
 
 
 def test_the_frame_table_has_every_field_the_robot_sends():

@@ -129,6 +129,13 @@ async function start() {
   }
   const occ = await fetch("/api/occupancy");
   if (occ.status === 200) { state.occupancy = await occ.json(); renderOccupancy(); }
+  // where the robots have been before this page opened (the workers keep a bounded trail of each)
+  const tr = await (await fetch("/api/trajectories")).json();
+  for (const [id, t] of Object.entries(tr.robots || {})) {
+    const n = t.x.length;
+    if (!n) continue;
+    state.robots[id] = { trail: t.x.map((x, i) => [x, t.y[i]]), x: t.x[n - 1], y: t.y[n - 1], yaw_deg: t.yaw_deg[n - 1] };
+  }
   renderTable();
   draw();
   state.ready = true;

@@ -95,6 +95,10 @@ def test_gateway_serves_tiles_and_clear_404s(service):
     assert faces == sum(len(worker.store.mesh(t).faces) for t in worker.store.tiles)  # the whole floor
     code, body, _ = get(url + "api/occupancy")
     assert code == 200 and json.loads(body)["kind"] == "snapshot"
+    # where the robot has been, as the worker keeps it
+    code, body, _ = get(url + "api/trajectories")
+    kept = worker.trajectories.message("demo", "B1", "worker")["robots"]["r1"]
+    assert code == 200 and json.loads(body)["robots"]["r1"]["x"] == kept["x"] and len(kept["x"]) >= 2
 
 
 def test_gateway_survives_clients_that_leave_mid_stream(service):
@@ -138,6 +142,9 @@ def test_page_in_chromium_shows_tiles_and_redraws_an_update(service):
         page.wait_for_function(f"document.getElementById('tiles-count').textContent === '{n} tiles'", timeout=20000)
         page.wait_for_function("Object.keys(window.dashboard.redraws).length > 0", timeout=20000)
         assert page.locator("#tile-list tr").count() == n
+        # opened after the robot drove: its trail is there from the start, not only from the status that follows
+        kept = len(worker.trajectories.message("demo", "B1", "worker")["robots"]["r1"]["x"])
+        assert kept >= 2 and page.evaluate("window.dashboard.robots.r1.trail.length") >= kept
         # push a tile update while the page is open: more frames, a new version of the tiles they see
         before = baked(worker)
         redraws = page.evaluate("({...window.dashboard.redraws})")
