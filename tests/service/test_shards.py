@@ -54,11 +54,13 @@ def test_a_killed_workers_tiles_are_taken_over_and_every_frame_fused_once(where,
     else:
         live = str(local)
     (tmp_path / "p.toml").write_text("[service]\nbake_every_s = 0.3\ncommit_every_s = 0.3\nstatus_every_s = 0.3\n")
+    # wa commits seldom: when it is killed it holds fused frames it has not committed, which wb must fuse again
+    (tmp_path / "a.toml").write_text("[service]\nbake_every_s = 0.3\ncommit_every_s = 1.5\nstatus_every_s = 0.3\n")
     ep = f"tcp/127.0.0.1:{free_port()}"
     router = start("router", "--listen", ep, "--json")
     wait_ready(router)
     common = ["--store", live, "--connect", ep, "--mode", "peer", "--params", str(tmp_path / "p.toml"), "--json"]
-    wa = start("worker", *common, "--name", "wa", "--shard", "0/2")
+    wa = start("worker", *common[:-2], str(tmp_path / "a.toml"), "--json", "--name", "wa", "--shard", "0/2")
     # no --idle-exit: on a loaded machine the robots may start later than that (wb left, wa took its range)
     wb = start("worker", *common, "--name", "wb", "--shard", "1/2")
     assert wait_ready(wa)["shard"]["ranges"] == [0] and wait_ready(wb)["shard"]["ranges"] == [1]
@@ -67,9 +69,10 @@ def test_a_killed_workers_tiles_are_taken_over_and_every_frame_fused_once(where,
               for k, (a, b) in enumerate([(0, 8), (8, 15), (15, 23), (23, 30)])]
     with zenoh.open(zenoh_config("client", [ep])) as session:
         deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:  # kill wa once it has checkpointed and frames are still coming
+        while time.monotonic() < deadline:  # kill wa once it has committed, with frames fused since
             s = _status(session, "wa")
-            if s.get("shard", {}).get("committed_through") and s.get("frames_fused", 0) >= 3:
+            done = s.get("shard", {}).get("committed_through") or {}
+            if done and any(r.get("seq", -1) > done.get(k, -1) for k, r in s.get("robots", {}).items()):
                 break
             time.sleep(0.1)
         else:
