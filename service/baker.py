@@ -201,8 +201,17 @@ class Baker:
         """Block until every tile handed over has been baked, published and stored."""
         with self.cv:
             done = self.cv.wait_for(lambda: not self.to_bake and not self.busy, timeout_s)
-        self.write_baked(everything=True)
+        self._store_all()
         return done
+
+    def _store_all(self) -> None:
+        """Store every bake not stored yet; a store that cannot be written is said in status, not raised (the bakes
+        stay in memory and are stored by a later round)."""
+        try:
+            self.write_baked(everything=True)
+        except OSError as exc:
+            with self.cv:
+                self.error = exc
 
     def close(self) -> None:
         """Bake what is queued, then stop the thread."""
@@ -211,4 +220,4 @@ class Baker:
             self.cv.notify_all()
         if self.thread.is_alive():
             self.thread.join()
-        self.write_baked(everything=True)
+        self._store_all()

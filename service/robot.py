@@ -29,6 +29,14 @@ def wait_for_worker(publisher: zenoh.Publisher, timeout_s: float) -> bool:
     return False
 
 
+def _flush(session: zenoh.Session, keys: Keys, timeout_s: float = 2.0) -> None:
+    """Wait until the frames put are on their way: a put returns once the frame is queued, and a session closed at
+    once may drop the last (a worker once received 29 of 30). A query goes behind them on the same link; its replies
+    come back after the frames left."""
+    for _ in session.get(keys.status("*"), timeout=timeout_s):
+        pass
+
+
 def check_worker_map(session: zenoh.Session, keys: Keys, dataset: str | Path, timeout_s: float = 5.0) -> dict | None:
     """The dataset's map record (``map.json``), checked against the map every worker of the floor holds (its
     manifest); InputError on a mismatch, before a frame is sent. None when the dataset has no record."""
@@ -98,6 +106,7 @@ def replay(session: zenoh.Session, dataset: str | Path, keys: Keys, robot: str, 
             sent += 1
             nbytes += len(msg)
         seconds = time.perf_counter() - t0
+        _flush(session, keys)
     finally:
         token.undeclare()
         pub.undeclare()

@@ -55,7 +55,7 @@ def test_a_killed_workers_tiles_are_taken_over_and_every_frame_fused_once(where,
         live = str(local)
     (tmp_path / "p.toml").write_text("[service]\nbake_every_s = 0.3\ncommit_every_s = 0.3\nstatus_every_s = 0.3\n")
     # wa commits seldom: when it is killed it holds fused frames it has not committed, which wb must fuse again
-    (tmp_path / "a.toml").write_text("[service]\nbake_every_s = 0.3\ncommit_every_s = 1.5\nstatus_every_s = 0.3\n")
+    (tmp_path / "a.toml").write_text("[service]\nbake_every_s = 0.3\ncommit_every_s = 1.0\nstatus_every_s = 0.3\n")
     ep = f"tcp/127.0.0.1:{free_port()}"
     router = start("router", "--listen", ep, "--json")
     wait_ready(router)
@@ -64,7 +64,7 @@ def test_a_killed_workers_tiles_are_taken_over_and_every_frame_fused_once(where,
     # no --idle-exit: on a loaded machine the robots may start later than that (wb left, wa took its range)
     wb = start("worker", *common, "--name", "wb", "--shard", "1/2")
     assert wait_ready(wa)["shard"]["ranges"] == [0] and wait_ready(wb)["shard"]["ranges"] == [1]
-    robots = [start("robot", str(tiny_ds), "--robot", f"r{k}", "--frames", f"{a}:{b}", "--rate", "3", "--colour",
+    robots = [start("robot", str(tiny_ds), "--robot", f"r{k}", "--frames", f"{a}:{b}", "--rate", "1.5", "--colour",
                     "png", "--connect", ep, "--json")
               for k, (a, b) in enumerate([(0, 8), (8, 15), (15, 23), (23, 30)])]
     with zenoh.open(zenoh_config("client", [ep])) as session:
