@@ -73,13 +73,16 @@ def _open(browser, directory: Path):
 
 
 def _settle(page, timeout_s: float = 180.0) -> list[str]:
-    """Wait until Cesium has requested and loaded what the view needs; the content loaded so far."""
+    """Wait until Cesium has requested and loaded what the view needs; the content loaded so far. Settled: the same
+    content for 1.5 s with nothing pending (on a loaded machine one quiet half second came before Cesium, after a
+    camera move, had asked for the closer levels)."""
     t0 = time.monotonic()
-    seen = -1
+    seen, quiet = -1, 0
     while time.monotonic() - t0 < timeout_s:
         page.wait_for_timeout(500)
         loaded = page.evaluate("window.parkingtwin.loaded")
-        if loaded and len(loaded) == seen and page.evaluate("window.parkingtwin.tilesLoaded()"):
+        quiet = quiet + 1 if loaded and len(loaded) == seen and page.evaluate("window.parkingtwin.tilesLoaded()") else 0
+        if quiet >= 3:
             return loaded
         seen = len(loaded)
     raise AssertionError(f"CesiumJS did not settle in {timeout_s} s: {page.evaluate('window.parkingtwin.loaded')}")
