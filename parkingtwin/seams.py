@@ -14,7 +14,12 @@ import torch.nn.functional as F
 
 from .params import SeamParams  # with the other parameters, for one TOML file
 
-__all__ = ["SeamParams", "seam_mask", "seam_smooth"]
+__all__ = ["SeamParams", "seam_mask", "seam_smooth", "seam_radius"]
+
+
+def seam_radius(params: SeamParams, texel_m: float) -> int:
+    """The bilateral filter's reach in texels: a changed texel changes the smoothed colours this far around it."""
+    return max(1, int(math.ceil(params.radius_sigmas * params.sigma_s_m / texel_m)))
 
 
 def _box_sum(a: torch.Tensor) -> torch.Tensor:
@@ -63,7 +68,7 @@ def seam_smooth(rgb: torch.Tensor, valid: torch.Tensor, texel_m: float, params: 
     if len(rows) == 0:
         return out
     H, W, _ = rgb.shape
-    r = max(1, int(math.ceil(params.radius_sigmas * params.sigma_s_m / texel_m)))
+    r = seam_radius(params, texel_m)
     d = torch.arange(-r, r + 1, device=rgb.device)
     dy, dx = torch.meshgrid(d, d, indexing="ij")
     dy, dx = dy.reshape(-1), dx.reshape(-1)

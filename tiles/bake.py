@@ -9,7 +9,6 @@ lighting seams a viewer follows, and its colours are resolved as fused.
 from __future__ import annotations
 
 import functools
-import math
 from dataclasses import dataclass
 from typing import Callable
 
@@ -19,14 +18,14 @@ import torch
 from parkingtwin.fusion import resolve
 from parkingtwin.geometry import Surface, TileMesh, TileSamples
 from parkingtwin.geometry.paint import plan_texture
-from parkingtwin.seams import SeamParams, seam_mask, seam_smooth
+from parkingtwin.seams import SeamParams, seam_mask, seam_radius, seam_smooth
 
 from .export import SURFACE_RGB, tile_scene
 from .grid import TileId, tile_key
 from .state import Changes, Rect, Span, TileState
 from .store import TileStore
 
-__all__ = ["BakedTile", "floor_colours", "bake_tile", "wall_atlas", "baked_scene", "seam_radius", "neighbour_reach"]
+__all__ = ["BakedTile", "floor_colours", "bake_tile", "wall_atlas", "baked_scene", "neighbour_reach"]
 
 BandGetter = Callable[[TileId, slice, slice], torch.Tensor]  # (tile, rows, columns) -> (C, h, w) floor sums
 
@@ -116,14 +115,9 @@ def _smoothed_floor(store: TileStore, tile: TileId, device: torch.device, band: 
     return seam_smooth(rgb, valid, texel, seams, mask & keep), valid
 
 
-def seam_radius(seams: SeamParams, texel_m: float) -> int:
-    """The bilateral filter's reach in texels: a changed texel changes the bake this far around it."""
-    return max(1, int(math.ceil(seams.radius_sigmas * seams.sigma_s_m / texel_m)))
-
-
 def neighbour_reach(tile: TileId, changed: Rect, n: int, r: int) -> dict[TileId, Rect]:
     """The floor texels of the neighbouring tiles whose bake a change of ``changed`` (in ``tile``) alters: those
-    within ``r`` (:func:`seam_radius`) of it across a border, in each neighbour's own texels."""
+    within ``r`` (:func:`parkingtwin.seams.seam_radius`) of it across a border, in each neighbour's own texels."""
     v0, v1, u0, u1 = changed[0] - r, changed[1] + r, changed[2] - r, changed[3] + r
     out = {}
     for di in (-1, 0, 1):

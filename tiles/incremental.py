@@ -1,7 +1,7 @@
 """Incremental bakes for the live service: only the floor texels a change can reach are resolved and smoothed again.
 
 A tile's floor bake is its texture plus the seam smoothing, whose bilateral window reaches ``r`` texels
-(:func:`parkingtwin.tiles.bake.seam_radius`). :class:`LiveBakes` keeps each tile's last bake (a bounded LRU); a tile
+(:func:`parkingtwin.seams.seam_radius`). :class:`LiveBakes` keeps each tile's last bake (a bounded LRU); a tile
 whose last bake it holds is baked again only within ``r`` of the change (given with each bake); the rest of its
 texture is the last bake's. A bake reads the worker's own tile states (``live``), under each state's lock and only
 the window it needs, not copies of them and not the store: the seam halo reads a neighbour the worker holds from
@@ -17,9 +17,9 @@ from collections.abc import Callable
 
 import torch
 
-from parkingtwin.seams import SeamParams
+from parkingtwin.seams import SeamParams, seam_radius
 
-from .bake import BakedTile, seam_radius
+from .bake import BakedTile
 from .build import bake_one
 from .grid import TileId
 from .state import BakeOffer, FrameLog, TileState

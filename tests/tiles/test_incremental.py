@@ -4,8 +4,8 @@ import numpy as np
 from state_helpers import frames_along, fuse_frames
 
 from parkingtwin.fusion import C
-from parkingtwin.seams import SeamParams
-from parkingtwin.tiles.bake import bake_tile, neighbour_reach, seam_radius
+from parkingtwin.seams import SeamParams, seam_radius
+from parkingtwin.tiles.bake import bake_tile, neighbour_reach
 from parkingtwin.tiles.cache import TileCache
 from parkingtwin.tiles.incremental import LiveBakes
 from parkingtwin.tiles.state import Changes
