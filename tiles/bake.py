@@ -159,6 +159,11 @@ def _atlas_layout(cols_bytes: bytes, rows: int, pad: int) -> tuple[np.ndarray, n
     return at[0], at[1], (height, width), uv
 
 
+def _layout(samples: TileSamples, pad: int = 1) -> tuple[np.ndarray, np.ndarray, tuple[int, int], np.ndarray]:
+    """:func:`_atlas_layout` of a tile's walls."""
+    return _atlas_layout(np.ascontiguousarray(samples.wall_columns, np.int64).tobytes(), int(samples.wall_rows), pad)
+
+
 def wall_atlas(
     samples: TileSamples, rgb: np.ndarray, observed: np.ndarray, pad: int = 1
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -170,10 +175,9 @@ def wall_atlas(
     Returns:
         atlas (Ha, Wa, 3) uint8 and wall_uv (4 W, 2) for the corners a0, b0, bH, aH of each segment.
     """
-    cols, rows = samples.wall_columns, samples.wall_rows
-    if len(cols) == 0:
+    if len(samples.wall_columns) == 0:
         return np.zeros((1, 1, 3), np.uint8), np.zeros((0, 2))
-    ay, ax, shape, uv = _atlas_layout(np.ascontiguousarray(cols, np.int64).tobytes(), int(rows), pad)
+    ay, ax, shape, uv = _layout(samples, pad)
     atlas = np.empty((*shape, 3), np.uint8)
     atlas[:] = SURFACE_RGB[Surface.WALL]
     atlas[ay, ax] = np.where(observed[:, None], rgb, SURFACE_RGB[Surface.WALL])
@@ -235,8 +239,7 @@ def _walls(state: TileState, samples: TileSamples, mode: str, previous: BakedTil
         a, b = span
         wrgb, wobs = resolve(state.wall[:, a:b], mode)
         wall_rgb[a:b], wall_obs[a:b] = _bytes(wrgb), wobs.cpu().numpy()
-        ay, ax, _, _ = _atlas_layout(np.ascontiguousarray(samples.wall_columns, np.int64).tobytes(),
-                                     int(samples.wall_rows), 1)
+        ay, ax, _, _ = _layout(samples)
         atlas[ay[a:b], ax[a:b]] = np.where(wall_obs[a:b, None], wall_rgb[a:b], SURFACE_RGB[Surface.WALL])
     return wall_rgb, wall_obs, atlas, previous.wall_uv
 

@@ -60,9 +60,7 @@ class PartitionSums:
         keep = state.snapshot()
         keep.floor, keep.wall, keep.ceiling = keep.floor.cpu(), keep.wall.cpu(), keep.ceiling.cpu()
         self.states[state.tile] = keep
-        if state.version <= state.committed:
-            state.dirty = True
-        v = state.label()
+        v = state.commit_label()
         keep.version = keep.committed = v
         state.committed, state.unsaved = v, False
         return v

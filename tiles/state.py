@@ -164,6 +164,13 @@ class TileState:
             self.dirty = False
         return self.version
 
+    def commit_label(self) -> int:
+        """The label a commit writes: :meth:`label`, but always above the committed version (a state written again
+        unchanged, by a merge or a batch, is still a new version)."""
+        if self.version <= self.committed:
+            self.dirty = True
+        return self.label()
+
     def fuse(
         self,
         robot: str,

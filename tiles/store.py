@@ -370,9 +370,7 @@ class TileStore:
 
         Raises :class:`CommitLost` when another writer committed this tile since ``state.committed`` was read."""
         key = tile_key(state.tile)
-        if state.version <= state.committed:
-            state.dirty = True  # written again unchanged (a merge, a re-commit): still a new version
-        v, base = state.label(), state.committed
+        v, base = state.commit_label(), state.committed
         self._claim(key, base + 1)  # the claim is on the successor of ``base``: of two writers from it, one wins
         g = self.root.require_group(f"state/{key}")
         vg = g.create_group(f"v{v}", overwrite=True)  # leftovers of a writer that died before committing go here
