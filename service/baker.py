@@ -1,14 +1,15 @@
-"""The worker's bake thread: committed tiles in, tile GLBs out, and how long each frame took to show.
+"""The worker's bake thread: fused tiles in, tile GLBs out, and how long each frame took to show.
 
-The committer tells it which tiles it has written (:meth:`Baker.committed`); it bakes them from their committed states
-(it is the only writer of the store's ``baked/``), in rounds that take every tile committed meanwhile, and hands each
-GLB to ``publish``; it bakes from the snapshots the committer just wrote (handed over with the commit), not from the
-store. Under overload it sheds bakes before the worker drops frames: while a robot's queue is more than ``SHED_AT``
-full, after a round of d seconds it waits d (1 - share) / share before the next (``[service] bake_share``), so that
-baking takes at most that share of the time and fusion the rest; below it, a round starts as soon as tiles are committed
-(a frame's colours show within a bake of its checkpoint). The fuse thread says which frames each checkpointed version
-holds (:meth:`Baker.expect`), so the latency from a frame's arrival to the publication of a tile holding it is measured,
-stage by stage (service/latency.py). Each tile of a round is published as soon as it is baked.
+The fuse thread offers it the tiles fused since its last checkpoint (:meth:`Baker.offer`); it bakes them in rounds
+that take every tile offered meanwhile, reading the fuse thread's states in memory and baking only what changed
+(tiles/incremental.py), and hands each GLB to ``publish`` as soon as it is baked. It is the only writer of the
+store's ``baked/``, which it updates at most every ``write_every_s`` per tile (late joiners are answered from
+:attr:`Baker.latest`). Under overload it sheds bakes before the worker drops frames: while a robot's queue is more than
+``SHED_AT`` full, after a round of d seconds it waits d (1 - share) / share before the next (``[service]
+bake_share``), so that baking takes at most that share of the time and fusion the rest; below it, a round starts as
+soon as tiles are offered. The fuse thread says which frames each offered version holds (:meth:`Baker.expect`), so
+the latency from a frame's arrival to the publication of a tile holding it is measured, stage by stage
+(service/latency.py).
 """
 
 from __future__ import annotations
@@ -38,14 +39,13 @@ class Baker:
                  live: Callable[[TileId], TileState | None] | None = None, write_every_s: float = 0.0) -> None:
         if not 0 < share <= 1:
             raise ValueError(f"bake share {share} is not in (0, 1]")
-        self.store, self.publish, self.mode, self.on_error, self.share = store, publish, mode, on_error, share
-        self.texture = texture
+        self.store, self.publish, self.on_error, self.share = store, publish, on_error, share
         self.load = load or (lambda: 1.0)  # without a measure of load, always shed by the share
         self.offers: dict[TileId, BakeOffer] = {}  # the newest offer of each tile to bake
         self.latest: dict[TileId, tuple[int, bytes]] = {}  # the newest bake published of each tile (version, GLB)
         self.unwritten: set[TileId] = set()  # tiles whose newest bake is not in the store yet
-        self.written: dict[TileId, int] = {}  # the version of each tile's bake in the store, and when it was written
-        self.written_at: dict[TileId, float] = {}
+        self.written: dict[TileId, int] = {}  # the version of each tile's bake in the store
+        self.written_at: dict[TileId, float] = {}  # ... and when it was written (monotonic s)
         self.write_every_s = write_every_s
         self.write_lock = threading.Lock()
         self.live = LiveBakes(store, mode, texture, live=live)

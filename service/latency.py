@@ -1,9 +1,9 @@
 """Where a frame's latency goes: from its arrival at the worker to the publication of a tile update holding it.
 
 Each (frame, tile) pair is timed through the worker's stages (:class:`Stage`): waiting in the inbox, decoding and
-fusing, waiting for the next checkpoint of the tile, the bake of its snapshot (from memory: commits to the store run
-beside, not before) and the publish.
-The stages of a pair add up to its end-to-end latency. All times are epoch seconds (``time.time()``).
+fusing, waiting for the next checkpoint of the tile, its bake (reading the tile in memory: commits to the store run
+beside, not before) and the publish. The stages of a pair add up to its end-to-end latency. All times are epoch
+seconds (``time.time()``).
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ class Stage(str, Enum):
 
     QUEUE = "queue"  # arrival -> the fuse thread takes it
     FUSE = "fuse"  # decode, validate, mask and fuse
-    CHECKPOINT = "checkpoint"  # fused -> the tile's snapshot is handed to the bake
+    CHECKPOINT = "checkpoint"  # fused -> the tile is handed to the bake
     BAKE = "bake"  # handed over -> the bake round starts, resolves, smooths and encodes the tile
     PUBLISH = "publish"  # baked -> the tile update is put on zenoh
 
@@ -51,11 +51,6 @@ class LatencyBook:
                  published - baked) for f in frames]
         with self.lock:
             self.pairs.extend(rows)
-
-    def totals(self) -> list[float]:
-        """Each pair's end-to-end seconds."""
-        with self.lock:
-            return [sum(p) for p in self.pairs]
 
     def summary(self) -> dict:
         """``p50``, ``p95``, ``p99`` of the end-to-end latency (ms), ``n``, and per stage its p50 and p95 (ms) and

@@ -91,8 +91,7 @@ class TileCache:
     def _commit(self, state: TileState, leaving: bool = False) -> None:
         if self.committer is None:
             self.store.commit_state(state)
-        elif leaving:  # no copy needed: nothing fuses into it any more, and the committer owns it now
-            state.label()
+        elif leaving:  # no copy needed: nothing fuses into it any more, and the committer owns (and labels) it now
             self.committer.submit(state)
         else:
             state.label()
