@@ -42,6 +42,15 @@ def finish(proc: subprocess.Popen, timeout_s: float = 120) -> list[dict]:
     return [json.loads(line) for line in out.splitlines() if line.startswith("{")]
 
 
+def frame_message(ds, i: int, robot: str = "r1", seq: int | None = None) -> bytes:
+    """Frame ``i`` of an :class:`parkingtwin.datasets.IcparkDataset` as robot ``robot`` sends it (PNG colour)."""
+    from parkingtwin.service.messages import encode_frame
+
+    f = ds.frame(i)
+    return encode_frame("demo", "B1", robot, i if seq is None else seq, f.T_wc, ds.K, f.rgb,
+                        (f.depth * 1000).astype(np.uint16), colour_codec="png")
+
+
 def assert_same_twin(a, b, rtol: float = 1e-4) -> None:
     """Two stores hold the same fused accumulators in every tile (sums in another order: float tolerance)."""
     fused = 0

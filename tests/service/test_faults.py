@@ -9,30 +9,22 @@ import threading
 import time
 
 import msgpack
-import numpy as np
 import psutil
 import pytest
 import zenoh
-from svc_helpers import finish, start, wait_ready, worker_in_process
+from svc_helpers import finish, frame_message, start, wait_ready, worker_in_process
 
 from parkingtwin.datasets import IcparkDataset
 from parkingtwin.service.keys import Keys
-from parkingtwin.service.messages import encode_frame
 from parkingtwin.service.session import free_port, zenoh_config
 
 KEYS = Keys("demo", "B1")
 
 
-def _frame(ds: IcparkDataset, i: int, robot: str, seq: int) -> bytes:
-    f = ds.frame(i)
-    return encode_frame("demo", "B1", robot, seq, f.T_wc, ds.K, f.rgb, (f.depth * 1000).astype(np.uint16),
-                        colour_codec="png")
-
-
 def test_a_flooding_robot_never_costs_another_robot_a_frame(tiny_ds, tiny_store):
     ds = IcparkDataset(tiny_ds)
-    heavy = [_frame(ds, i % len(ds), "noisy", i) for i in range(120)]
-    calm = [_frame(ds, i, "robot-2", i) for i in range(20)]
+    heavy = [frame_message(ds, i % len(ds), "noisy", i) for i in range(120)]
+    calm = [frame_message(ds, i, "robot-2", i) for i in range(20)]
     with worker_in_process(tiny_store(), status_every_s=0.5, queue=8) as (worker, cs, _):
         time.sleep(0.5)
 
@@ -74,7 +66,7 @@ def test_huge_messages_do_not_grow_the_worker(tiny_ds, tiny_store):
         cs.put(KEYS.frames("r1"), over, congestion_control=zenoh.CongestionControl.BLOCK)
         time.sleep(2.0)
         peak = proc.memory_info().rss
-        cs.put(KEYS.frames("r1"), _frame(ds, 0, "r1", 0), congestion_control=zenoh.CongestionControl.BLOCK)
+        cs.put(KEYS.frames("r1"), frame_message(ds, 0, "r1", 0), congestion_control=zenoh.CongestionControl.BLOCK)
         time.sleep(1.5)
     worker.terminate()  # SIGTERM: the worker fuses what it holds, checkpoints and says so
     s = finish(worker)[-1]
@@ -97,7 +89,8 @@ def small_disk(tmp_path):
 
 def _send(cs, ds, seqs, robot="r1"):
     for i in seqs:
-        cs.put(KEYS.frames(robot), _frame(ds, i % len(ds), robot, i), congestion_control=zenoh.CongestionControl.BLOCK)
+        cs.put(KEYS.frames(robot), frame_message(ds, i % len(ds), robot, i),
+               congestion_control=zenoh.CongestionControl.BLOCK)
 
 
 def _wait(cond, timeout_s=60.0, what=""):

@@ -9,11 +9,11 @@ import time
 import numpy as np
 import trimesh
 import zenoh
-from svc_helpers import worker_in_process
+from svc_helpers import frame_message, worker_in_process
 
 from parkingtwin.datasets import IcparkDataset
 from parkingtwin.service.keys import Keys
-from parkingtwin.service.messages import decode_tile, encode_frame
+from parkingtwin.service.messages import decode_tile
 from parkingtwin.tiles.bake import bake_tile
 from parkingtwin.tiles.grid import tile_key
 from parkingtwin.tiles.store import TileStore
@@ -40,10 +40,7 @@ def test_the_live_twin_equals_a_whole_bake_of_the_stored_state(tiny_ds, tiny_sto
         sub = cs.declare_subscriber(KEYS.tile("*"), lambda s: last.__setitem__(
             str(s.key_expr).rsplit("/", 1)[-1], decode_tile(s.payload.to_bytes())))
         for i in range(len(ds)):
-            f = ds.frame(i)
-            cs.put(KEYS.frames("r1"), encode_frame("demo", "B1", "r1", i, f.T_wc, ds.K, f.rgb,
-                                                   (f.depth * 1000).astype(np.uint16), colour_codec="png"),
-                   congestion_control=zenoh.CongestionControl.BLOCK)
+            cs.put(KEYS.frames("r1"), frame_message(ds, i), congestion_control=zenoh.CongestionControl.BLOCK)
             time.sleep(0.08)  # a robot's pace: bakes run while frames still arrive
         end = time.monotonic() + 60
         while worker.stats.fused + sum(worker.stats.rejects.values()) < len(ds) and time.monotonic() < end:

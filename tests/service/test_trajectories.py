@@ -8,11 +8,10 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
-from svc_helpers import worker_in_process
+from svc_helpers import frame_message, worker_in_process
 
 from parkingtwin.datasets import IcparkDataset
 from parkingtwin.service.keys import Keys
-from parkingtwin.service.messages import encode_frame
 from parkingtwin.service.trajectories import TRAJECTORIES_SCHEMA, Trajectories
 
 KEYS = Keys("demo", "B1")
@@ -36,10 +35,7 @@ def test_a_late_query_gets_the_robots_trails(tiny_ds, tiny_store):
     ds = IcparkDataset(tiny_ds)
     with worker_in_process(tiny_store(), status_every_s=0.5, trajectory_step_m=0.05) as (worker, cs, _):
         for i in range(12):
-            f = ds.frame(i)
-            cs.put(KEYS.frames("r1"), encode_frame("demo", "B1", "r1", i, f.T_wc, ds.K, f.rgb,
-                                                   (f.depth * 1000).astype(np.uint16), colour_codec="png"),
-                   congestion_control=zenoh.CongestionControl.BLOCK)
+            cs.put(KEYS.frames("r1"), frame_message(ds, i), congestion_control=zenoh.CongestionControl.BLOCK)
         end = time.monotonic() + 60
         while worker.stats.fused < 12 and time.monotonic() < end:
             time.sleep(0.1)
