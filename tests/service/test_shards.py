@@ -43,6 +43,19 @@ def _status(session, name: str) -> dict:
     return msgpack.unpackb(replies[0].payload.to_bytes()) if replies else {}
 
 
+def _wait_for(session, name: str, ok, timeout_s: float, what: str) -> dict:
+    """Worker ``name``'s status once ``ok(status, committed_through, robots_fused_past_it)`` holds."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        s = _status(session, name)
+        done = s.get("shard", {}).get("committed_through") or {}
+        behind = [k for k, r in s.get("robots", {}).items() if r.get("seq", -1) > done.get(k, -1)]
+        if s and ok(s, done, behind):
+            return s
+        time.sleep(0.1)
+    pytest.fail(f"{name} never {what}: {s}")
+
+
 @pytest.mark.parametrize("where", ["local", "s3"])
 def test_a_killed_workers_tiles_are_taken_over_and_every_frame_fused_once(where, tiny_ds, tiny_store, tmp_path,
                                                                          request):
@@ -55,7 +68,7 @@ def test_a_killed_workers_tiles_are_taken_over_and_every_frame_fused_once(where,
         live = str(local)
     (tmp_path / "p.toml").write_text("[service]\nbake_every_s = 0.3\ncommit_every_s = 0.3\nstatus_every_s = 0.3\n")
     # wa commits seldom: when it is killed it holds fused frames it has not committed, which wb must fuse again
-    (tmp_path / "a.toml").write_text("[service]\nbake_every_s = 0.3\ncommit_every_s = 1.0\nstatus_every_s = 0.3\n")
+    (tmp_path / "a.toml").write_text("[service]\nbake_every_s = 0.3\ncommit_every_s = 2.0\nstatus_every_s = 0.3\n")
     ep = f"tcp/127.0.0.1:{free_port()}"
     router = start("router", "--listen", ep, "--json")
     wait_ready(router)
@@ -64,19 +77,17 @@ def test_a_killed_workers_tiles_are_taken_over_and_every_frame_fused_once(where,
     # no --idle-exit: on a loaded machine the robots may start later than that (wb left, wa took its range)
     wb = start("worker", *common, "--name", "wb", "--shard", "1/2")
     assert wait_ready(wa)["shard"]["ranges"] == [0] and wait_ready(wb)["shard"]["ranges"] == [1]
-    robots = [start("robot", str(tiny_ds), "--robot", f"r{k}", "--frames", f"{a}:{b}", "--rate", "1.5", "--colour",
-                    "png", "--connect", ep, "--json")
-              for k, (a, b) in enumerate([(0, 8), (8, 15), (15, 23), (23, 30)])]
+
+    def send(parts):
+        return [start("robot", str(tiny_ds), "--robot", f"r{k}", "--frames", f"{a}:{b}", "--rate", "1.5", "--colour",
+                      "png", "--connect", ep, "--json") for k, (a, b) in enumerate(parts)]
+
+    # two halves, so that wa has committed before it is killed, whatever the machine's load: the first half is
+    # fused and committed whole; wa is killed while it holds frames of the second half it has not committed yet
+    robots = send([(0, 4), (8, 11), (15, 19), (23, 26)])
     with zenoh.open(zenoh_config("client", [ep])) as session:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:  # kill wa once it has committed, with frames fused since
-            s = _status(session, "wa")
-            done = s.get("shard", {}).get("committed_through") or {}
-            if done and any(r.get("seq", -1) > done.get(k, -1) for k, r in s.get("robots", {}).items()):
-                break
-            time.sleep(0.1)
-        else:
-            pytest.fail(f"wa never checkpointed mid-stream: {s}")
+        sent = sum(finish(r)[-1]["frames_sent"] for r in robots)
+        _wait_for(session, "wa", lambda s, done, behind: done and not behind, 60, "committed the first half")
         # a late joiner's query of the whole floor: every tile once, each from its own worker (a prior or a bake)
         got = [decode_tile(r.ok.payload.to_bytes()) for r in session.get(KEYS.tile("*"), timeout=20, **EVERY_WORKER)
                if r.ok is not None]
@@ -86,13 +97,15 @@ def test_a_killed_workers_tiles_are_taken_over_and_every_frame_fused_once(where,
             pytest.fail(f"{[(u['tile'], u['worker'], u['version']) for u in got]}; wb exit {wb.returncode}; wa "
                         f"{_status(session, 'wa').get('shard')}; wb {_status(session, 'wb').get('shard')}; "
                         f"{wb.stderr.read()[-3000:] if wb.returncode is not None else ''}")
+        robots = send([(4, 8), (11, 15), (19, 23), (26, 30)])
+        _wait_for(session, "wa", lambda s, done, behind: bool(behind), 60, "fused a frame it had not committed")
         wa.send_signal(signal.SIGKILL)
         wa.wait(10)
         killed_at = time.monotonic()
         while time.monotonic() - killed_at < 20 and 0 not in _status(session, "wb").get("shard", {}).get("ranges", []):
             time.sleep(0.1)
         takeover_s = time.monotonic() - killed_at
-        sent = sum(finish(r)[-1]["frames_sent"] for r in robots)
+        sent += sum(finish(r)[-1]["frames_sent"] for r in robots)
         end = time.monotonic() + 60  # every frame sent reached wb and its queue is empty: stop it as systemd would
         while time.monotonic() < end and not (_status(session, "wb").get("frames_received", 0) >= sent
                                               and _status(session, "wb").get("queue", 1) == 0):
