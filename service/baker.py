@@ -2,14 +2,15 @@
 
 The fuse thread offers it the tiles fused since its last checkpoint (:meth:`Baker.offer`); it bakes them in rounds
 that take every tile offered meanwhile, reading the fuse thread's states in memory and baking only what changed
-(tiles/incremental.py), and hands each GLB to ``publish`` as soon as it is baked. It is the only writer of the
-store's ``baked/``, which it updates at most every ``write_every_s`` per tile (late joiners are answered from
-:attr:`Baker.latest`). Under overload it sheds bakes before the worker drops frames: while a robot's queue is more than
-``SHED_AT`` full, after a round of d seconds it waits d (1 - share) / share before the next (``[service]
-bake_share``), so that baking takes at most that share of the time and fusion the rest; below it, a round starts as
-soon as tiles are offered. The fuse thread says which frames each offered version holds (:meth:`Baker.expect`), so
-the latency from a frame's arrival to the publication of a tile holding it is measured, stage by stage
-(service/latency.py).
+(tiles/incremental.py), and hands each bake to ``publish`` as soon as it is baked: the whole GLB and, where the
+tile's last bake was kept, the images of the parts that changed (the worker sends those alone, a texture-only
+update). It is the only writer of the store's ``baked/``, which it updates at most every ``write_every_s`` per tile
+(late joiners are answered from :attr:`Baker.latest`). Under overload it sheds bakes before the worker drops frames:
+while a robot's queue is more than ``SHED_AT`` full, after a round of d seconds it waits d (1 - share) / share before
+the next (``[service] bake_share``), so that baking takes at most that share of the time and fusion the rest; below
+it, a round starts as soon as tiles are offered. The fuse thread says which frames each offered version holds
+(:meth:`Baker.expect`), so the latency from a frame's arrival to the publication of a tile holding it is measured,
+stage by stage (service/latency.py).
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from collections.abc import Callable
 from dataclasses import replace
 
 from parkingtwin.tiles.grid import TileId
-from parkingtwin.tiles.incremental import LiveBakes
+from parkingtwin.tiles.incremental import LiveBake, LiveBakes
 from parkingtwin.tiles.state import BakeOffer, TileState
 from parkingtwin.tiles.store import TileStore
 
@@ -33,7 +34,7 @@ SHED_AT = 0.25  # the fill of a robot's queue above which bakes are shed
 
 
 class Baker:
-    def __init__(self, store: TileStore, publish: Callable[[TileId, int, bytes, int], None], mode: str = "C",
+    def __init__(self, store: TileStore, publish: Callable[[TileId, int, LiveBake, int], None], mode: str = "C",
                  on_error: Callable[[str], None] | None = None, share: float = 1.0,
                  load: Callable[[], float] | None = None, texture: str = "png",
                  live: Callable[[TileId], TileState | None] | None = None, write_every_s: float = 0.0) -> None:
@@ -103,12 +104,12 @@ class Baker:
             if not offer.frames:  # an emptied tile is not baked
                 continue
             t, v = offer.state.tile, offer.version
-            glb = self.live.bake(offer)
+            bake = self.live.bake(offer)
             baked = time.time()
             with self.cv:
-                self.latest[t] = (v, glb)
+                self.latest[t] = (v, bake.glb)
                 self.unwritten.add(t)
-            self.publish(t, v, glb, offer.frames)
+            self.publish(t, v, bake, offer.frames)
             self._shown(t, v, baked, time.time())
         self.write_baked()
         with self.cv:

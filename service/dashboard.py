@@ -2,7 +2,8 @@
 
 It keeps the newest update of every tile (from a query at start, then the live updates), the workers' status and the
 occupancy, and serves them to browsers: the page (``service/static``, no CDN: it works offline), ``/api/manifest``,
-``/api/tiles/<i>_<j>.glb`` and ``.png`` (a top-down image), ``/api/occupancy``, ``/api/trajectories`` (where
+``/api/tiles/<i>_<j>.glb`` and ``.png`` (a top-down image), ``/api/tiles/<i>_<j>/textures/<part>`` (the image of
+one part of it, what a texture-only update changed), ``/api/occupancy``, ``/api/trajectories`` (where
 each robot has been, asked of the workers), ``/api/floor.glb`` (the whole floor
 assembled from the tile GLBs), and ``/api/events``, a server-sent-event stream of tile updates, status (with the
 robots' poses) and occupancy changes. A tile asked for before it exists is a 404 with a JSON reason.
@@ -25,10 +26,11 @@ import numpy as np
 import trimesh
 import zenoh
 
+from parkingtwin.tiles.glb_bytes import image_mime, part_images
 from parkingtwin.web import web_module
 
 from .keys import EVERY_WORKER, Keys
-from .messages import Rejected, decode_tile, update_refusal
+from .messages import Rejected, decode_tile, patched_update, update_refusal
 
 __all__ = ["Gateway", "glb_topdown", "serve", "serve_until"]
 
@@ -51,6 +53,7 @@ def index_html() -> bytes:
         return html.replace("<!-- VIEW3D -->", _IMPORTS).encode()
     return html.replace("<!-- 3D -->", "3D view: install three.js with ./install.sh (needs npm)").encode()
 _TILE = re.compile(r"^/api/tiles/(-?\d{1,6}_-?\d{1,6})\.(glb|png)$")
+_TEXTURE = re.compile(r"^/api/tiles/(-?\d{1,6}_-?\d{1,6})/textures/([A-Za-z0-9._-]{1,64})$")
 _TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8", ".css": "text/css"}
 
 
@@ -92,6 +95,7 @@ class Gateway:
         self.clients: list[queue.Queue] = []
         self.max_clients = max_clients
         self.rejects = 0
+        self._asking: set[str] = set()  # tiles asked of their worker after a missed update
         self._subs: list = []
 
     def start(self, timeout_s: float = 5.0) -> "Gateway":
@@ -150,13 +154,40 @@ class Gateway:
             if refused is not None:
                 self.rejects += refused != "stale"
                 return
-            if u["removed"]:
+            whole = patched_update(self.tiles.get(key), u)
+            if whole is None:
+                pass  # a texture update of a version this gateway missed: the whole tile is asked for, below
+            elif u["removed"]:
                 self.tiles.pop(key, None)
                 self.owners[key] = {"worker": u.get("worker", ""), "version": u["version"]}
             else:
-                self.tiles[key] = u
+                self.tiles[key] = whole
+        if whole is None:
+            return self._ask_tile(key)
+        # a texture-only update says which parts' images changed: a 3D view holding the version it patches swaps
+        # those images and keeps the mesh
         self.broadcast("tile", {"tile": key, "version": u["version"], "frames": u.get("frames", 0),
-                                "bounds": u.get("bounds"), "removed": u["removed"]})
+                                "bounds": u.get("bounds"), "removed": u["removed"],
+                                "textures": sorted(u["textures"]) if "textures" in u else None,
+                                "base": u.get("base")})
+
+    def _ask_tile(self, key: str) -> None:
+        """The whole tile from its worker, in a thread of its own (this is a zenoh callback)."""
+        with self.lock:
+            if key in self._asking:
+                return
+            self._asking.add(key)
+
+        def ask() -> None:
+            try:
+                for r in self.session.get(self.keys.tile(key), timeout=5):
+                    if r.ok is not None:
+                        self._on_tile(r.ok)
+            finally:
+                with self.lock:
+                    self._asking.discard(key)
+
+        threading.Thread(target=ask, name=f"ask-{key}", daemon=True).start()
 
     def _on_status(self, sample: zenoh.Sample) -> None:
         m = self._unpack(sample)
@@ -233,6 +264,11 @@ class Gateway:
             u = self.tiles.get(key)
         return u["glb"] if u else None
 
+    def tile_texture(self, key: str, part: str) -> bytes | None:
+        """The image of one part of the tile's newest GLB (JPEG or PNG bytes), or None."""
+        glb = self.tile_glb(key)
+        return part_images(glb).get(part) if glb else None
+
     def tile_png(self, key: str) -> bytes | None:
         with self.lock:
             u = self.tiles.get(key)
@@ -299,6 +335,9 @@ class _Handler(BaseHTTPRequestHandler):
             m = _TILE.match(path)
             if m:
                 return self._tile(*m.groups())
+            m = _TEXTURE.match(path)
+            if m:
+                return self._texture(*m.groups())
             return self._json({"error": "not found", "path": path[:200]}, 404)
         except (BrokenPipeError, ConnectionResetError):
             return None
@@ -334,6 +373,12 @@ class _Handler(BaseHTTPRequestHandler):
         if body is None:
             return self._json({"error": "no such tile, or not baked yet", "tile": key}, 404)
         return self._send(200, body, "model/gltf-binary" if kind == "glb" else "image/png")
+
+    def _texture(self, key: str, part: str) -> None:
+        body = self.gw.tile_texture(key, part)
+        if body is None:
+            return self._json({"error": "no such tile or textured part", "tile": key, "part": part}, 404)
+        return self._send(200, body, image_mime(body) or "application/octet-stream")
 
     def _vendor(self, rel: str) -> None:
         root = three_dir()

@@ -28,6 +28,8 @@ from parkingtwin.camera import Intrinsics, intrinsics_fault
 from parkingtwin.datasets import check_pose
 from parkingtwin.errors import InputError
 from parkingtwin.imageio import image_fault
+from parkingtwin.tiles.glb_bytes import glb_stamp, image_mime, replace_part_images
+from parkingtwin.tiles.grid import parse_tile_key
 
 __all__ = [
     "FRAME_SCHEMA",
@@ -45,6 +47,7 @@ __all__ = [
     "encode_frame",
     "encode_tile",
     "pack",
+    "patched_update",
     "unpack",
     "update_refusal",
     "valid_name",
@@ -292,11 +295,18 @@ def decode_frame(data: bytes, limits: FrameLimits = FrameLimits(), source: str =
 
 
 def encode_tile(site: str, floor: str, tile: str, version: int, frames: int, bounds: tuple[float, float, float, float],
-                glb: bytes | None, stamp_ns: int | None = None, worker: str = "") -> bytes:
-    """A tile update from ``worker`` (the tile's writer); ``glb=None`` is the tile's tombstone (drop it)."""
-    return pack({"schema": TILE_SCHEMA, "site": site, "floor": floor, "tile": tile, "version": int(version),
-                 "frames": int(frames), "bounds": [float(b) for b in bounds], "removed": glb is None,
-                 "glb": glb, "stamp_ns": int(time.time_ns() if stamp_ns is None else stamp_ns), "worker": worker})
+                glb: bytes | None, stamp_ns: int | None = None, worker: str = "",
+                textures: dict[str, bytes] | None = None, base: int = 0) -> bytes:
+    """A tile update from ``worker`` (the tile's writer); ``glb=None`` is the tile's tombstone (drop it). With
+    ``textures`` (part name -> JPEG or PNG bytes), a texture-only update instead: the GLB of version ``base`` with
+    those parts' images replaced (the mesh is static), and no ``glb``."""
+    msg = {"schema": TILE_SCHEMA, "site": site, "floor": floor, "tile": tile, "version": int(version),
+           "frames": int(frames), "bounds": [float(b) for b in bounds], "removed": glb is None and textures is None,
+           "glb": None if textures is not None else glb,
+           "stamp_ns": int(time.time_ns() if stamp_ns is None else stamp_ns), "worker": worker}
+    if textures is not None:
+        msg.update(textures=textures, base=int(base))
+    return pack(msg)
 
 
 MAX_VERSION_JUMP = 100_000  # a tile's version moves by one per checkpoint (3 s): this is days of missed updates
@@ -327,9 +337,47 @@ def decode_tile(data: bytes, source: str = "tile update") -> dict[str, Any]:
             Reason.SCHEMA, source, f"unknown schema {str(obj.get('schema'))[:40]!r}; expected {TILE_SCHEMA!r}"
         )
     _field(obj, "tile", str, source)
-    _field(obj, "version", int, source)
-    if not _field(obj, "removed", bool, source):
+    version = _field(obj, "version", int, source)
+    if "textures" in obj:
+        _textures_fault(obj, version, source)
+    elif not _field(obj, "removed", bool, source):
         glb = _field(obj, "glb", bytes, source)
         if glb[:4] != b"glTF":
             raise Rejected(Reason.BAD_TYPE, source, "glb is not a binary glTF")
     return obj
+
+
+MAX_TEXTURES = 8  # parts of a tile update that carry a texture (a tile has floor, walls and ceiling)
+
+
+def _textures_fault(obj: dict, version: int, source: str) -> None:
+    """A texture-only update's own fields, checked: ``textures`` a map of at most MAX_TEXTURES part names to JPEG or
+    PNG bytes, ``base`` a version below ``version``, ``removed`` false."""
+    textures = _field(obj, "textures", dict, source)
+    base = _field(obj, "base", int, source)
+    if obj.get("removed") is not False or not 0 < base < version:
+        raise Rejected(Reason.BAD_TYPE, source, f"a texture update of version {version} must patch a lower version "
+                                                f"(base {base}) and not be a tombstone")
+    if len(textures) > MAX_TEXTURES:
+        raise Rejected(Reason.OVERSIZE, source, f"{len(textures)} textures (at most {MAX_TEXTURES})")
+    for name, image in textures.items():
+        if not isinstance(name, str) or not valid_name(name) or not isinstance(image, bytes) \
+                or image_mime(image) is None:
+            raise Rejected(Reason.BAD_TYPE, source, f"texture {str(name)[:40]!r} is not a part name with JPEG or "
+                                                    "PNG bytes")
+
+
+def patched_update(known: dict | None, update: dict) -> dict | None:
+    """``update`` as a whole tile update: as it is when it carries a GLB (or is a tombstone), else the ``known``
+    update's GLB with the update's textures swapped in and the GLB's stamp moved to the update's version and frames.
+    None when ``known`` is not the version the texture update patches (a missed update): ask for the tile."""
+    if "textures" not in update:
+        return update
+    if known is None or known.get("glb") is None or known.get("version") != update["base"]:
+        return None
+    try:
+        glb = replace_part_images(known["glb"], update["textures"],
+                                  glb_stamp(parse_tile_key(update["tile"]), update["version"], update["frames"]))
+    except ValueError:  # a part the GLB it patches does not have: ask for the whole tile
+        return None
+    return {**{k: v for k, v in update.items() if k not in ("textures", "base")}, "glb": glb}

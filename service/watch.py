@@ -18,7 +18,7 @@ from parkingtwin.tiles.lod import DirNodes, LodNode, tree_depth, update_tree
 from parkingtwin.tiles.tileset import write_tree
 
 from .keys import EVERY_WORKER, Keys
-from .messages import Rejected, decode_tile, unpack, update_refusal
+from .messages import Rejected, decode_tile, patched_update, unpack, update_refusal
 
 __all__ = ["Watcher"]
 
@@ -74,34 +74,15 @@ class Watcher:
             batch, self.newest = self.newest, {}
         done = []
         for key, payload in ((k, p) for k, ps in batch.items() for p in ps):
-            try:
-                u = decode_tile(payload, key)
-            except Rejected:
-                self.rejects += 1
+            got = self._take(key, payload)
+            if got is None:
                 continue
-            tile, version = u["tile"], u["version"]
-            if tile != key.rsplit("/", 1)[-1] or not all(c.isdigit() or c in "_-" for c in tile):
-                self.rejects += 1
+            if got[1] < 0:  # a texture update of a version not on disk: the whole tile, asked of its worker
+                for reply in self.session.get(self.keys.tile(got[0]), timeout=5):
+                    if reply.ok is not None and (whole := self._take(key, reply.ok.payload.to_bytes())):
+                        done.append(whole)
                 continue
-            refused = update_refusal(self.tiles.get(tile) or self.owners.get(tile), u)
-            if refused == "stale":
-                continue
-            if refused is not None:
-                self.rejects += 1
-                continue
-            if u["removed"]:
-                self.tiles.pop(tile, None)
-                self.owners[tile] = {"worker": u.get("worker", ""), "version": version}  # the tombstone's writer
-                (self.out / f"{tile}.glb").unlink(missing_ok=True)
-                done.append((tile, 0))
-            else:
-                tmp = self.out / f".{tile}.glb.tmp"
-                tmp.write_bytes(u["glb"])
-                os.replace(tmp, self.out / f"{tile}.glb")
-                self.tiles[tile] = {"version": version, "frames": u.get("frames", 0), "bounds": u.get("bounds"),
-                                    "worker": u.get("worker", "")}
-                done.append((tile, version))
-            self.updates += 1
+            done.append(got)
         if done:
             tmp = self.out / ".tiles.json.tmp"
             tmp.write_text(json.dumps(self.tiles, indent=1, sort_keys=True))
@@ -110,6 +91,42 @@ class Watcher:
         if self.tileset and self._tileset_due and time.monotonic() - self._tileset_at >= self.TILESET_EVERY_S:
             self.write_tileset()
         return done
+
+    def _take(self, key: str, payload: bytes) -> tuple[str, int] | None:
+        """One tile update written (the tile and its version, 0 for a tombstone); None when refused or stale;
+        version -1 when it patches textures of a version this watcher does not have."""
+        try:
+            u = decode_tile(payload, key)
+        except Rejected:
+            self.rejects += 1
+            return None
+        tile, version = u["tile"], u["version"]
+        if tile != key.rsplit("/", 1)[-1] or not all(c.isdigit() or c in "_-" for c in tile):
+            self.rejects += 1
+            return None
+        refused = update_refusal(self.tiles.get(tile) or self.owners.get(tile), u)
+        if refused is not None:
+            self.rejects += refused != "stale"
+            return None
+        path = self.out / f"{tile}.glb"
+        if u["removed"]:
+            self.tiles.pop(tile, None)
+            self.owners[tile] = {"worker": u.get("worker", ""), "version": version}  # the tombstone's writer
+            path.unlink(missing_ok=True)
+            self.updates += 1
+            return tile, 0
+        if "textures" in u:
+            known = self.tiles.get(tile)
+            u = patched_update({"version": known["version"], "glb": path.read_bytes()} if known else None, u)
+            if u is None:
+                return tile, -1
+        tmp = self.out / f".{tile}.glb.tmp"
+        tmp.write_bytes(u["glb"])
+        os.replace(tmp, path)
+        self.tiles[tile] = {"version": version, "frames": u.get("frames", 0), "bounds": u.get("bounds"),
+                            "worker": u.get("worker", "")}
+        self.updates += 1
+        return tile, version
 
     def _ask_placement(self, timeout_s: float = 2.0) -> dict | None:
         for reply in self.session.get(self.keys.manifest, timeout=timeout_s, **EVERY_WORKER):

@@ -29,6 +29,7 @@ from parkingtwin.tiles.cache import TileCache
 from parkingtwin.tiles.committer import Committer, StoreError, error_record
 from parkingtwin.tiles.fuser import FrameFuser
 from parkingtwin.tiles.grid import TileId, parse_tile_key, tile_key
+from parkingtwin.tiles.incremental import LiveBake
 from parkingtwin.tiles.state import Changes, FrameLog
 from parkingtwin.tiles.store import TileLocked, TileStore
 from parkingtwin.tiles.tileset import root_transform
@@ -478,19 +479,23 @@ class Worker:
                     other.dirty = other.unsaved = True
                     self.cache.dirty.add(nb)
 
-    def _publish_tile(self, tile: TileId, version: int, glb: bytes, frames: int) -> None:
-        """The bake thread's output: a tile update on the tile's key, and the manifest entry."""
-        self._put_update(tile, version, glb, frames)
+    def _publish_tile(self, tile: TileId, version: int, bake: LiveBake, frames: int) -> None:
+        """The bake thread's output: a tile update on the tile's key (texture-only where the bake says what
+        changed since the version it patches), and the manifest entry."""
+        self._put_update(tile, version, bake.glb, frames, bake.textures, bake.base)
 
-    def _put_update(self, tile: TileId, version: int | None, glb: bytes | None, frames: int = 0) -> None:
+    def _put_update(self, tile: TileId, version: int | None, glb: bytes | None, frames: int = 0,
+                    textures: dict[str, bytes] | None = None, base: int = 0) -> None:
         """A tile update on the tile's key (a tombstone when ``glb`` is None: the tile's committed version, no
-        frames), then the tile's manifest entry (its ``frames``: those of the bake shown)."""
+        frames; only the ``textures`` that changed since version ``base`` where given), then the tile's manifest
+        entry (its ``frames``: those of the bake shown)."""
         entry = self._tile_entry(tile)
         if glb is not None:
             entry.update(frames=frames, baked=version)
         k = tile_key(tile)
         update = encode_tile(self.keys.site, self.keys.floor, k, entry["version"] if glb is None else version,
-                             frames if glb is not None else 0, entry["bounds"], glb, worker=self.name)
+                             frames if glb is not None else 0, entry["bounds"], glb, worker=self.name,
+                             textures=textures, base=base)
         self.session.put(self.keys.tile(k), update, congestion_control=zenoh.CongestionControl.BLOCK)
         with self.lock:
             self.manifest[k] = entry

@@ -18,6 +18,7 @@ from parkingtwin.osm.align import dominant_angle, edge_segments
 from parkingtwin.params import Params
 
 from .export import scene_glb, tile_scene, write_glb, write_ply
+from .glb_bytes import glb_stamp
 from .grid import TileGrid, tile_key
 from .store import TileStore
 
@@ -174,8 +175,8 @@ def bake_one(store: TileStore, tile, state, mode: str = "C", texture: str = "png
     baked = bake_tile(store, tile, state, band=band, mode=mode, previous=previous, changed=changed, own=own,
                       stamp=stamp)
     scene = baked_scene(store, baked, texture)
-    meta = {"parkingtwin": {"tile": tile_key(tile), "version": baked.version, "frames": baked.frames}}
-    return baked, scene, scene_glb(scene, meta)
+    return baked, scene, scene_glb(scene, glb_stamp(tile, baked.version, baked.frames))
+
 
 
 def draw_preview(store: TileStore, path: str | Path, px_m: float = 0.1) -> Path:

@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import struct
 import subprocess
 import tempfile
 from enum import Enum
@@ -20,10 +19,9 @@ from pathlib import Path
 
 from parkingtwin.web import web_module
 
+from .glb_bytes import join_glb, replace_views, split_glb
+
 __all__ = ["Meshes", "Textures", "add_codec_flags", "basisu_path", "gltfpack_path", "ktx2_textures", "meshopt_files"]
-
-_GLB_MAGIC, _JSON, _BIN = 0x46546C67, 0x4E4F534A, 0x004E4942
-
 
 class Textures(str, Enum):
     """Texture codec of a tileset's GLBs."""
@@ -66,28 +64,6 @@ def gltfpack_path() -> Path | None:
     return root / "cli.js" if root else None
 
 
-def _split(glb: bytes) -> tuple[dict, bytes]:
-    magic, _, _ = struct.unpack_from("<III", glb)
-    n, kind = struct.unpack_from("<II", glb, 12)
-    if magic != _GLB_MAGIC or kind != _JSON:
-        raise ValueError("not a GLB")
-    gltf = json.loads(glb[20:20 + n])
-    at = 20 + n
-    binary = b""
-    if at + 8 <= len(glb):
-        m, kind = struct.unpack_from("<II", glb, at)
-        binary = glb[at + 8: at + 8 + m] if kind == _BIN else b""
-    return gltf, binary
-
-
-def _join(gltf: dict, binary: bytes) -> bytes:
-    text = json.dumps(gltf, separators=(",", ":")).encode()
-    text += b" " * (-len(text) % 4)
-    binary += b"\0" * (-len(binary) % 4)
-    body = struct.pack("<II", len(text), _JSON) + text + struct.pack("<II", len(binary), _BIN) + binary
-    return struct.pack("<III", _GLB_MAGIC, 2, 12 + len(body)) + body
-
-
 def _encode(images: list[tuple[bytes, str]], basisu: Path) -> list[bytes]:
     """(PNG or JPEG bytes, MIME type) -> KTX2 ETC1S bytes with mipmaps, one basisu run for all of them."""
     with tempfile.TemporaryDirectory() as tmp:
@@ -105,7 +81,7 @@ def _encode(images: list[tuple[bytes, str]], basisu: Path) -> list[bytes]:
 
 def ktx2_textures(glb: bytes, basisu: Path) -> bytes:
     """The GLB with every embedded image in KTX2 (ETC1S), referenced through ``KHR_texture_basisu``."""
-    gltf, binary = _split(glb)
+    gltf, binary = split_glb(glb)
     images = gltf.get("images", [])
     if not images:
         return glb
@@ -113,14 +89,7 @@ def ktx2_textures(glb: bytes, basisu: Path) -> bytes:
     todo = {im["bufferView"]: im.get("mimeType", "image/png") for im in images if "bufferView" in im}
     encoded = _encode([(binary[views[v].get("byteOffset", 0):][:views[v]["byteLength"]], mime)
                        for v, mime in todo.items()], basisu)
-    replace = dict(zip(todo, encoded, strict=False))
-    out = bytearray()
-    for k, view in enumerate(views):  # the buffer again, image views replaced, each view 4-byte aligned
-        data = replace.get(k, binary[view.get("byteOffset", 0):][:view["byteLength"]])
-        out += b"\0" * (-len(out) % 4)
-        view["byteOffset"], view["byteLength"] = len(out), len(data)
-        out += data
-    gltf["buffers"] = [{"byteLength": len(out)}]
+    binary = replace_views(gltf, binary, dict(zip(todo, encoded, strict=True)))
     for im in images:
         im["mimeType"] = "image/ktx2"
     for tex in gltf.get("textures", []):
@@ -128,7 +97,7 @@ def ktx2_textures(glb: bytes, basisu: Path) -> bytes:
             tex.setdefault("extensions", {})["KHR_texture_basisu"] = {"source": tex.pop("source")}
     for key in ("extensionsUsed", "extensionsRequired"):
         gltf[key] = sorted(set(gltf.get(key, [])) | {"KHR_texture_basisu"})
-    return _join(gltf, bytes(out))
+    return join_glb(gltf, binary)
 
 
 _PACK = """

@@ -6,6 +6,7 @@ World is z-up (DESIGN.md); glTF is y-up. The one conversion, ``(x, y, z) -> (x, 
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +15,7 @@ from PIL import Image
 
 from parkingtwin.geometry import Surface, TileMesh
 
-__all__ = ["SURFACE_RGB", "Y_UP", "scene_glb", "tile_scene", "write_glb", "write_ply"]
+__all__ = ["SURFACE_RGB", "Y_UP", "encode_texture", "part_name", "scene_glb", "tile_scene", "write_glb", "write_ply"]
 
 Y_UP = np.array([[1, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 0], [0, 0, 0, 1]], float)
 SURFACE_RGB = np.array([(132, 132, 128), (206, 204, 196), (96, 96, 96), (170, 170, 166), (80, 80, 80), (190, 190, 186)],
@@ -25,6 +26,19 @@ def _part(mesh: TileMesh, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     faces = mesh.faces[keep]
     used, inverse = np.unique(faces, return_inverse=True)
     return mesh.vertices[used], inverse.reshape(-1, 3)
+
+
+def part_name(name: str, part: str) -> str:
+    """A tile GLB part's mesh name: ``<tile>_floor``, ``_ceiling``, ``_walls`` (textured) or ``_structure``."""
+    return f"{name}_{part}"
+
+
+def encode_texture(image: np.ndarray, texture: str = "png") -> bytes:
+    """(H, W, 3) uint8 sRGB as the bytes a GLB export embeds for it: ``texture`` png (PIL's level 6) or jpeg (PIL's
+    quality 75), exactly as trimesh writes them, so a texture swapped into a GLB equals a whole export's."""
+    with io.BytesIO() as f:
+        Image.fromarray(image).save(f, format="JPEG" if texture == "jpeg" else "png")
+        return f.getvalue()
 
 
 def _textured(v: np.ndarray, f: np.ndarray, uv: np.ndarray, image: np.ndarray, name: str,
@@ -63,14 +77,14 @@ def tile_scene(mesh: TileMesh, bounds: tuple[float, float, float, float] | None 
             continue
         v, f = _part(mesh, keep)
         out.append(_textured(v, f, (v[:, :2] - bounds[:2]) / (bounds[2] - bounds[0]), image_of_surface,
-                             f"{name}_{surface.name.lower()}", texture))
+                             part_name(name, surface.name.lower()), texture))
         rest &= ~keep
     if wall_atlas is not None and wall_uv is not None and len(wall_uv):
         keep = mesh.surface == Surface.WALL
         v, f = _part(mesh, keep)
         if len(v) != len(wall_uv):
             raise ValueError(f"tile {name}: {len(v)} wall vertices but {len(wall_uv)} wall texture coordinates")
-        out.append(_textured(v, f, wall_uv, wall_atlas, f"{name}_walls", texture))
+        out.append(_textured(v, f, wall_uv, wall_atlas, part_name(name, "walls"), texture))
         rest &= ~keep
     if rest.any():
         faces = mesh.faces[rest]
@@ -79,7 +93,7 @@ def tile_scene(mesh: TileMesh, bounds: tuple[float, float, float, float] | None 
         for k in range(3):
             rgb[mesh.faces[:, k]] = SURFACE_RGB[mesh.surface]
         out.append(trimesh.Trimesh(mesh.vertices[used], inverse.reshape(-1, 3), vertex_colors=rgb[used],
-                                   process=False, metadata={"name": f"{name}_structure"}))
+                                   process=False, metadata={"name": part_name(name, "structure")}))
     return out
 
 

@@ -14,18 +14,31 @@ from __future__ import annotations
 import threading
 from collections import OrderedDict
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import torch
 
 from parkingtwin.seams import SeamParams, seam_radius
 
-from .bake import BakedTile
+from .bake import BakedTile, bake_tile
 from .build import bake_one
-from .grid import TileId
-from .state import BakeOffer, FrameLog, TileState
+from .export import encode_texture, part_name
+from .glb_bytes import glb_stamp, replace_part_images
+from .grid import TileId, tile_key
+from .state import BakeOffer, Changes, FrameLog, TileState
 from .store import TileStore
 
-__all__ = ["LiveBakes"]
+__all__ = ["LiveBake", "LiveBakes"]
+
+
+@dataclass(frozen=True)
+class LiveBake:
+    """A tile's bake as the worker publishes it: its whole GLB and, where only textures changed since the last bake
+    of the tile (version ``base``), the changed parts' images (part name -> JPEG or PNG bytes) that are in it."""
+
+    glb: bytes
+    textures: dict[str, bytes] | None = None
+    base: int = 0
 
 
 class LiveBakes:
@@ -38,7 +51,7 @@ class LiveBakes:
         self.live = live or (lambda tile: None)
         self.n = store.floor_n
         self.r = seam_radius(SeamParams(), store.geometry.floor_texel_m)
-        self.previous: OrderedDict[TileId, BakedTile] = OrderedDict()
+        self.previous: OrderedDict[TileId, tuple[BakedTile, bytes]] = OrderedDict()  # last bake and its GLB
         self.lock = threading.Lock()
         self.incremental = self.whole = 0  # bakes of each kind
 
@@ -58,21 +71,30 @@ class LiveBakes:
             return self.store.load_floor_band(tile, ys, xs)
         return self._read(state, self.n, ys, xs)
 
-    def bake(self, offer: BakeOffer) -> bytes:
-        """The tile's GLB (stamped with the offer's version and frames), baked only where ``offer.changed`` says
-        where its last bake is kept, in full otherwise."""
+    def bake(self, offer: BakeOffer) -> LiveBake:
+        """The tile's bake (stamped with the offer's version and frames): where its last bake is kept, only where
+        ``offer.changed`` says, and its GLB is the last one with the changed parts' images swapped in (a
+        texture-only update); in full otherwise."""
         state, t = offer.state, offer.state.tile
         with self.lock:
             previous = self.previous.get(t)
         with state.lock:  # walls and ceiling whole (a few MB); the floor window by window, below
             light = TileState(t, state.floor[:, :0], state.wall.clone(), offer.version, FrameLog(),
                               ceiling=state.ceiling.clone())
-        baked, _, glb = bake_one(self.store, t, light, self.mode, self.texture, band=self._band, previous=previous,
-                                 changed=offer.changed if previous is not None else None,
-                                 own=lambda _, ys, xs: self._read(state, self.n, ys, xs),
-                                 stamp=(offer.version, offer.frames))
+        own = lambda _, ys, xs: self._read(state, self.n, ys, xs)  # noqa: E731
+        if previous is None:
+            baked, _, glb = bake_one(self.store, t, light, self.mode, self.texture, band=self._band, own=own,
+                                     stamp=(offer.version, offer.frames))
+            out = LiveBake(glb)
+        else:
+            last, last_glb = previous
+            baked = bake_tile(self.store, t, light, band=self._band, mode=self.mode, previous=last,
+                              changed=offer.changed, own=own, stamp=(offer.version, offer.frames))
+            textures = self._textures(baked, offer.changed)
+            glb = replace_part_images(last_glb, textures, glb_stamp(t, offer.version, offer.frames))
+            out = LiveBake(glb, textures, last.version)
         with self.lock:
-            self.previous[t] = baked
+            self.previous[t] = (baked, out.glb)
             self.previous.move_to_end(t)
             while len(self.previous) > self.keep:
                 self.previous.popitem(last=False)
@@ -80,4 +102,13 @@ class LiveBakes:
                 self.incremental += 1
             else:
                 self.whole += 1
-        return glb
+        return out
+
+    def _textures(self, baked: BakedTile, changed: Changes) -> dict[str, bytes]:
+        """The images of the parts ``changed`` reaches, encoded as a whole export would."""
+        name, out = tile_key(baked.tile), {}
+        for part, image, hit in (("floor", baked.floor, changed.floor), ("walls", baked.atlas, changed.wall),
+                                 ("ceiling", baked.ceiling, changed.ceiling)):
+            if hit is not None and image is not None and (part != "walls" or len(baked.wall_uv)):
+                out[part_name(name, part)] = encode_texture(image, self.texture)
+        return out

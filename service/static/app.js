@@ -144,7 +144,7 @@ async function start() {
   es.addEventListener("tile", e => {
     const u = JSON.parse(e.data);
     state.updates += 1;
-    if (window.dashboard.on3d) window.dashboard.on3d(u.tile, u.version, u.removed);
+    if (window.dashboard.on3d) window.dashboard.on3d(u.tile, u.version, u.removed, u.textures, u.base);
     if (u.removed) { delete state.images[u.tile]; state.tiles[u.tile] = { bounds: u.bounds, version: 0 }; note(`${u.tile} removed`); }
     else {
       state.tiles[u.tile] = { bounds: u.bounds, version: u.version, frames: u.frames };

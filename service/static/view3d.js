@@ -1,5 +1,6 @@
 // The 3D view: the tile GLBs in three.js (installed from npm by install.sh and served by the gateway, no CDN),
-// each tile replaced when its update arrives. glTF is y-up; the floor's x, y are the world's x, -z.
+// each tile replaced when its update arrives (only its changed images, where the update is texture-only). glTF is
+// y-up; the floor's x, y are the world's x, -z.
 import * as THREE from "three";
 import { GLTFLoader } from "three/addons/loaders/GLTFLoader.js";
 import { OrbitControls } from "three/addons/controls/OrbitControls.js";
@@ -66,9 +67,34 @@ if (renderer) {
     resolve(triangles);
   }, undefined, reject));
 
+  // a texture-only update: the tile's mesh stays, the images of the parts that changed are swapped in; a view that
+  // does not hold the version the update patches loads the whole tile instead
+  const textures = new THREE.TextureLoader();
+  function retexture(key, version, parts, base) {
+    const group = groups[key], meshes = {};
+    if (group) group.traverse(o => { if (o.isMesh) meshes[o.userData.name || o.name] = o; });
+    if (!group || window.dashboard.loaded3d[key] !== base || parts.some(p => !(meshes[p] && meshes[p].material.map)))
+      return load(key, version);
+    window.dashboard.loaded3d[key] = version;  // the next update in the chain patches this one
+    Promise.all(parts.map(p => textures.loadAsync(`/api/tiles/${key}/textures/${p}?v=${version}`))).then(maps => {
+      parts.forEach((p, i) => {
+        const material = meshes[p].material, old = material.map, map = maps[i];
+        map.flipY = false;  // glTF's texture convention, as GLTFLoader sets it
+        map.colorSpace = old.colorSpace;
+        map.wrapS = old.wrapS; map.wrapT = old.wrapT;
+        map.magFilter = old.magFilter; map.minFilter = old.minFilter;
+        material.map = map;
+        material.needsUpdate = true;
+        old.dispose();
+      });
+      window.dashboard.retextured = (window.dashboard.retextured || 0) + 1;
+    }, () => load(key, version));
+  }
+
   window.dashboard.loaded3d = {};
-  window.dashboard.on3d = (key, version, removed) => {
+  window.dashboard.on3d = (key, version, removed, parts, base) => {
     if (removed) { if (groups[key]) scene.remove(groups[key]); delete groups[key]; }
+    else if (parts) retexture(key, version, parts, base);
     else load(key, version);
   };
   for (const [key, t] of Object.entries(window.dashboard.tiles)) if (t.version) load(key, t.version);

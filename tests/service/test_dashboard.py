@@ -86,7 +86,10 @@ def test_gateway_serves_tiles_and_clear_404s(service):
     assert code == 200 and body[:4] == b"glTF" and ctype == "model/gltf-binary"
     code, body, ctype = get(url + f"api/tiles/{key}.png")
     assert code == 200 and body[:8] == b"\x89PNG\r\n\x1a\n"
-    for missing in ("api/tiles/40_40.glb", "api/tiles/40_40.png", "api/tiles/../../etc.glb", "api/nothing"):
+    code, body, ctype = get(url + f"api/tiles/{key}/textures/{key}_floor")  # what a texture-only update changes
+    assert code == 200 and ctype in ("image/jpeg", "image/png") and body[:2] in (b"\xff\xd8", b"\x89P")
+    for missing in ("api/tiles/40_40.glb", "api/tiles/40_40.png", "api/tiles/../../etc.glb", "api/nothing",
+                    f"api/tiles/{key}/textures/{key}_roof", "api/tiles/40_40/textures/40_40_floor"):
         code, body, ctype = get(url + missing)
         assert code == 404 and ctype == "application/json" and "error" in json.loads(body), missing
     code, body, _ = get(url + "api/floor.glb")
@@ -158,6 +161,8 @@ def test_page_in_chromium_shows_tiles_and_redraws_an_update(service):
         page.wait_for_function("Object.keys(window.dashboard.robots).length > 0", timeout=20000)
         # the 3D view (three.js from npm, served by the gateway) has the updated tile too
         page.wait_for_function(f"(window.dashboard.loaded3d || {{}})['{key}'] === {version}", timeout=30000)
+        # the worker sent those updates as the changed images alone, and the 3D view swapped them into the mesh it had
+        page.wait_for_function("(window.dashboard.retextured || 0) > 0", timeout=30000)
         shot = ARTEFACTS / "dashboard.png"
         page.screenshot(path=str(shot), full_page=True)
         # the whole floor as the assemble job writes it, shown in the same view in the tiles' place

@@ -1,5 +1,6 @@
 """The live twin, baked piece by piece from memory while frames arrive, is the twin a whole bake of the stored
-state gives: every texel of every texture of every tile GLB the worker published last."""
+state gives: every texel of every texture of every tile GLB the worker published, as a client holds it after the
+texture-only updates."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from svc_helpers import frame_message, worker_in_process
 
 from parkingtwin.datasets import IcparkDataset
 from parkingtwin.service.keys import Keys
-from parkingtwin.service.messages import decode_tile
+from parkingtwin.service.messages import decode_tile, patched_update
 from parkingtwin.tiles.bake import bake_tile
 from parkingtwin.tiles.grid import tile_key
 from parkingtwin.tiles.store import TileStore
@@ -36,9 +37,17 @@ def test_the_live_twin_equals_a_whole_bake_of_the_stored_state(tiny_ds, tiny_sto
     ds = IcparkDataset(tiny_ds)
     path = tiny_store()
     last: dict[str, dict] = {}
+    kinds = {"whole": 0, "textures": 0, "missed": 0}
+
+    def take(sample: zenoh.Sample) -> None:  # as a client applies them: a texture-only update patches the last GLB
+        u = decode_tile(sample.payload.to_bytes())
+        kinds["textures" if "textures" in u else "whole"] += 1
+        whole = patched_update(last.get(u["tile"]), u)
+        kinds["missed"] += whole is None
+        last[u["tile"]] = whole or last.get(u["tile"])
+
     with worker_in_process(path, status_every_s=0.5, texture="png") as (worker, cs, _):
-        sub = cs.declare_subscriber(KEYS.tile("*"), lambda s: last.__setitem__(
-            str(s.key_expr).rsplit("/", 1)[-1], decode_tile(s.payload.to_bytes())))
+        sub = cs.declare_subscriber(KEYS.tile("*"), take)
         for i in range(len(ds)):
             cs.put(KEYS.frames("r1"), frame_message(ds, i), congestion_control=zenoh.CongestionControl.BLOCK)
             time.sleep(0.08)  # a robot's pace: bakes run while frames still arrive
@@ -51,6 +60,8 @@ def test_the_live_twin_equals_a_whole_bake_of_the_stored_state(tiny_ds, tiny_sto
         sub.undeclare()
     assert worker.stats.fused == len(ds), worker.stats
     assert incremental > whole > 0  # most bakes were of a part of a tile
+    # an incremental bake is sent as the changed parts' images alone, and none of them patched a version not seen
+    assert kinds["textures"] == incremental and kinds["whole"] == whole and kinds["missed"] == 0, kinds
     store = TileStore.open(path)
     assert store.dirty_tiles() == []
     fused = [t for t in store.tiles if store.state_info(t).get("frames", 0)]

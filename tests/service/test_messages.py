@@ -15,6 +15,7 @@ from parkingtwin.service.messages import (
     encode_frame,
     encode_tile,
     pack,
+    patched_update,
 )
 
 K = Intrinsics.zed(64, 36)
@@ -115,6 +116,33 @@ def test_tile_update_and_tombstone():
     assert decode_tile(encode_tile("s", "f", "1_2", 4, 10, (16, 32, 32, 48), None))["removed"]
     with pytest.raises(Rejected):
         decode_tile(encode_tile("s", "f", "1_2", 3, 10, (0, 0, 1, 1), b"not a glb"))
+
+
+def test_texture_only_updates_patch_the_version_they_name():
+    import trimesh
+    from PIL import Image
+
+    from parkingtwin.tiles.export import encode_texture, scene_glb
+    from parkingtwin.tiles.glb_bytes import part_images
+
+    box = trimesh.creation.box()
+    box.visual = trimesh.visual.TextureVisuals(uv=box.vertices[:, :2] + 0.5, material=trimesh.visual.material.
+                                               PBRMaterial(baseColorTexture=Image.new("RGB", (4, 4))))
+    box.metadata["name"] = "1_2_floor"
+    known = decode_tile(encode_tile("s", "f", "1_2", 3, 10, (16, 32, 32, 48), scene_glb([box])))
+    jpeg = encode_texture(np.full((4, 4, 3), 90, np.uint8), "jpeg")
+    u = decode_tile(encode_tile("s", "f", "1_2", 5, 12, (16, 32, 32, 48), None, textures={"1_2_floor": jpeg}, base=3))
+    assert u["removed"] is False and u["glb"] is None and u["base"] == 3
+    whole = patched_update(known, u)
+    assert whole["version"] == 5 and "textures" not in whole and part_images(whole["glb"]) == {"1_2_floor": jpeg}
+    assert patched_update({**known, "version": 4}, u) is None  # it patches a version this client missed: ask
+    assert patched_update(known, {**u, "textures": {"9_9_floor": jpeg}}) is None  # a part the GLB does not have
+    for bad in ({"textures": {"1_2_floor": b"GIF89a"}}, {"base": 5}, {"base": 0}, {"removed": True},
+                {"textures": {f"p{k}": jpeg for k in range(9)}}, {"textures": {"../x": jpeg}}, {"textures": [jpeg]}):
+        obj = msgpack.unpackb(encode_tile("s", "f", "1_2", 5, 12, (0, 0, 1, 1), None, textures={"a": jpeg}, base=3))
+        obj.update(bad)
+        with pytest.raises(Rejected):
+            decode_tile(pack(obj))
 
 
 @pytest.mark.parametrize("codec", ["jpeg", "png"])

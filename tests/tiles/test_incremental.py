@@ -1,12 +1,18 @@
 """Incremental bakes: baking only around a change gives the whole bake's colours, on the tile and across borders."""
 
+import io
+
 import numpy as np
+from PIL import Image
 from state_helpers import frames_along, fuse_frames
 
 from parkingtwin.fusion import C
 from parkingtwin.seams import SeamParams, seam_radius
 from parkingtwin.tiles.bake import bake_tile, neighbour_reach
+from parkingtwin.tiles.build import bake_one
 from parkingtwin.tiles.cache import TileCache
+from parkingtwin.tiles.glb_bytes import part_images, split_glb
+from parkingtwin.tiles.grid import tile_key
 from parkingtwin.tiles.incremental import LiveBakes
 from parkingtwin.tiles.state import Changes
 from parkingtwin.tiles.synthetic import synthetic_update
@@ -97,8 +103,19 @@ def test_live_bakes_keep_the_last_bake_and_read_the_live_states(fresh_store):
         offer = cache.offer(t)
         assert offer.version == v + 1 and offer.changed.floor is not None and cache.tiles[t].changed == Changes()
         assert offer.state is cache.tiles[t]  # the state itself, not a copy
-        glb = live.bake(offer)
-        assert live.incremental == 1 and glb[:4] == b"glTF"
+        bake = live.bake(offer)
+        assert live.incremental == 1 and bake.glb[:4] == b"glTF"
+        # a texture-only update: the floor's image alone, patching the last version; its GLB is a whole bake's
+        key = tile_key(t)
+        assert bake.base == v and set(bake.textures) == {f"{key}_floor"}
+        _, _, whole = bake_one(store, t, cache.tiles[t], texture="png", band=_band(cache, n))
+        got, want = split_glb(bake.glb), split_glb(whole)
+        assert got[0]["scenes"][0]["extras"]["parkingtwin"] == {"tile": key, "version": v + 1,
+                                                                "frames": cache.tiles[t].frames}
+        assert [m["name"] for m in got[0]["meshes"]] == [m["name"] for m in want[0]["meshes"]]
+        for part, image in part_images(whole).items():  # the same images, the floor's within 1 of 255
+            a, b = (np.asarray(Image.open(io.BytesIO(x))).astype(int) for x in (part_images(bake.glb)[part], image))
+            assert np.abs(a - b).max() <= 1, part
         assert cache.offer(t).version == v + 1  # nothing changed since: the same label
         # the halo of a neighbour comes from its state in memory, not the (never written) store
         ys, xs = slice(0, 3), slice(0, n)

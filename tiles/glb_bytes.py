@@ -1,0 +1,111 @@
+"""GLB containers at the byte level: the JSON and binary chunks apart and together again, buffer views replaced, and
+the base-colour image of a named part swapped in place. A texture-only tile update is applied this way: the mesh
+bytes stay as they are, only the changed images move (tens of microseconds, no mesh parsed)."""
+
+from __future__ import annotations
+
+import json
+import struct
+
+from .grid import TileId, tile_key
+
+__all__ = ["glb_stamp", "image_mime", "join_glb", "part_images", "replace_part_images", "replace_views", "split_glb"]
+
+_GLB_MAGIC, _JSON, _BIN = 0x46546C67, 0x4E4F534A, 0x004E4942
+_MIME = {b"\xff\xd8\xff": "image/jpeg", b"\x89PNG": "image/png"}
+
+
+def glb_stamp(tile: TileId, version: int, frames: int) -> dict:
+    """The scene extras a tile GLB carries: which tile, version and frames it shows."""
+    return {"parkingtwin": {"tile": tile_key(tile), "version": int(version), "frames": int(frames)}}
+
+
+def image_mime(data: bytes) -> str | None:
+    """``image/jpeg`` or ``image/png`` from the bytes' signature, else None."""
+    return next((m for sig, m in _MIME.items() if data[:len(sig)] == sig), None)
+
+
+def split_glb(glb: bytes) -> tuple[dict, bytes]:
+    """(the glTF JSON, the binary chunk); ValueError when ``glb`` is not a GLB."""
+    if len(glb) < 20:
+        raise ValueError("not a GLB: shorter than its header")
+    magic, _, _ = struct.unpack_from("<III", glb)
+    n, kind = struct.unpack_from("<II", glb, 12)
+    if magic != _GLB_MAGIC or kind != _JSON or 20 + n > len(glb):
+        raise ValueError("not a GLB")
+    gltf = json.loads(glb[20:20 + n])
+    at = 20 + n
+    binary = b""
+    if at + 8 <= len(glb):
+        m, kind = struct.unpack_from("<II", glb, at)
+        binary = glb[at + 8: at + 8 + m] if kind == _BIN else b""
+    return gltf, binary
+
+
+def join_glb(gltf: dict, binary: bytes) -> bytes:
+    """The GLB of a glTF JSON and its binary chunk (both padded to 4 bytes)."""
+    text = json.dumps(gltf, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 4)
+    binary += b"\0" * (-len(binary) % 4)
+    body = struct.pack("<II", len(text), _JSON) + text + struct.pack("<II", len(binary), _BIN) + binary
+    return struct.pack("<III", _GLB_MAGIC, 2, 12 + len(body)) + body
+
+
+def replace_views(gltf: dict, binary: bytes, data: dict[int, bytes]) -> bytes:
+    """The binary chunk again with buffer view ``k`` holding ``data[k]`` (each view 4-byte aligned); ``gltf``'s
+    views and buffer are updated in place to match."""
+    views = gltf["bufferViews"]
+    out = bytearray()
+    for k, view in enumerate(views):
+        chunk = data.get(k, binary[view.get("byteOffset", 0):][:view["byteLength"]])
+        out += b"\0" * (-len(out) % 4)
+        view["byteOffset"], view["byteLength"] = len(out), len(chunk)
+        out += chunk
+    gltf["buffers"] = [{"byteLength": len(out)}]
+    return bytes(out)
+
+
+def _part_image(gltf: dict) -> dict[str, int]:
+    """Mesh name -> the image index of its first primitive's base-colour texture (textured parts only)."""
+    out = {}
+    for mesh in gltf.get("meshes", []):
+        try:
+            material = gltf["materials"][mesh["primitives"][0]["material"]]
+            texture = gltf["textures"][material["pbrMetallicRoughness"]["baseColorTexture"]["index"]]
+            out[mesh["name"]] = texture["source"]
+        except (KeyError, IndexError, TypeError):
+            continue
+    return out
+
+
+def part_images(glb: bytes) -> dict[str, bytes]:
+    """Each textured part's (mesh name's) base-colour image bytes, as embedded."""
+    gltf, binary = split_glb(glb)
+    views = gltf.get("bufferViews", [])
+    out = {}
+    for name, k in _part_image(gltf).items():
+        view = views[gltf["images"][k]["bufferView"]]
+        out[name] = binary[view.get("byteOffset", 0):][:view["byteLength"]]
+    return out
+
+
+def replace_part_images(glb: bytes, images: dict[str, bytes], scene_extras: dict | None = None) -> bytes:
+    """``glb`` with the base-colour image of each named part replaced by ``images[name]`` (JPEG or PNG bytes) and
+    ``scene_extras`` merged into the scene's extras (a tile's version and frames). ValueError names a part the GLB
+    has no texture for, or an image that is neither JPEG nor PNG."""
+    gltf, binary = split_glb(glb)
+    where = _part_image(gltf)
+    data = {}
+    for name, image in images.items():
+        mime = image_mime(image)
+        if name not in where or mime is None:
+            raise ValueError(f"part {name!r}: " + ("no textured part of that name in the GLB" if name not in where
+                                                   else "the image is neither JPEG nor PNG"))
+        record = gltf["images"][where[name]]
+        record["mimeType"] = mime
+        data[record["bufferView"]] = image
+    binary = replace_views(gltf, binary, data)
+    if scene_extras:
+        scene = gltf["scenes"][gltf.get("scene", 0)]
+        scene["extras"] = {**scene.get("extras", {}), **scene_extras}
+    return join_glb(gltf, binary)
