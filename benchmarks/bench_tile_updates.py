@@ -146,7 +146,8 @@ def main() -> None:
           f"{baked.atlas.shape[1]} x {baked.atlas.shape[0]}")
     print("| codec | encode ms | bytes | PSNR to the texture |\n|---|---|---|---|")
     for r in rows:
-        print(f"| {r['codec']} | {r['encode_ms']:.2f} | {r['bytes']:,} | {r['psnr_db'] or '-'} |")
+        quality = "-" if r["psnr_db"] is None else "lossless" if r["psnr_db"] > 100 else f"{r['psnr_db']} dB"
+        print(f"| {r['codec']} | {r['encode_ms']:.2f} | {r['bytes']:,} | {quality} |")
     key = tile_key(tile)
     _, _, glb = bake_one(store, tile, state, texture="jpeg")
     bounds = store.grid.bounds(tile)

@@ -72,21 +72,27 @@ def seam_smooth(rgb: torch.Tensor, valid: torch.Tensor, texel_m: float, params: 
     d = torch.arange(-r, r + 1, device=rgb.device)
     dy, dx = torch.meshgrid(d, d, indexing="ij")
     dy, dx = dy.reshape(-1), dx.reshape(-1)
-    spatial = torch.exp(-((dx * texel_m) ** 2 + (dy * texel_m) ** 2).float() / (2 * params.sigma_s_m ** 2))
+    log_spatial = -((dx * texel_m) ** 2 + (dy * texel_m) ** 2).float() / (2 * params.sigma_s_m ** 2)
     inv_c = 1.0 / (2 * (params.sigma_c / 255.0) ** 2)
     # padded by r with invalid texels, the window of a texel is its flat index plus fixed offsets: one gather, no
     # bounds checks; channels first, so that the window (not the 3 channels) is the inner, vectorised dimension
-    # (with both, 3,789 seams of a 503 x 591 window: 31 ms against 57-142 ms with clamped 2D indices; the same sums)
+    # (with both, 3,789 seams of a 503 x 591 window: 31 ms against 57-142 ms with clamped 2D indices). The weight
+    # is one exp of spatial + range terms, the range term expanded, -|n - c|^2 = 2 n.c - |n|^2 - |c|^2, with -|n|^2
+    # (-inf for an invalid neighbour) gathered and n.c a contraction: 65,159 seams of 600 x 800, 1.1 s against
+    # 1.3-1.7 s, within 1e-6 of the direct form.
     Wp = W + 2 * r
     flat = F.pad(rgb.permute(2, 0, 1), (r, r, r, r)).reshape(3, -1)
     ok = F.pad(valid, (r, r, r, r)).reshape(-1)
+    sq = (flat * flat).sum(0) * inv_c
+    own = torch.where(ok, -sq, -torch.inf)
     offsets = dy * Wp + dx
     centres = (rows + r) * Wp + cols + r
     for s in range(0, len(rows), params.chunk):
         at = centres[s:s + params.chunk]
         idx = at[:, None] + offsets
         nb = flat[:, idx]  # (3, k, window)
-        d2 = ((nb - flat[:, at, None]) ** 2).sum(0)
-        w = spatial * torch.exp(-d2 * inv_c) * ok[idx]
-        out[rows[s:s + params.chunk], cols[s:s + params.chunk]] = ((w * nb).sum(2) / w.sum(1).clamp_min(1e-12)).T
+        cross = torch.einsum("ckw,ck->kw", nb, flat[:, at] * (2 * inv_c))
+        w = torch.exp(log_spatial + own[idx] + cross - sq[at, None])
+        out[rows[s:s + params.chunk], cols[s:s + params.chunk]] = (
+            torch.einsum("ckw,kw->ck", nb, w) / w.sum(1).clamp_min(1e-12)).T
     return out
