@@ -6,7 +6,9 @@ whose last bake it holds is baked again only within ``r`` of the change (given w
 texture is the last bake's. A bake reads the worker's own tile states (``live``), under each state's lock and only
 the window it needs, not copies of them and not the store: the seam halo reads a neighbour the worker holds from
 memory too, one it does not from the store. A change within ``r`` of a border also changes the neighbour's bake
-(:func:`parkingtwin.tiles.bake.neighbour_reach`): the worker offers that neighbour too.
+(:func:`parkingtwin.tiles.bake.neighbour_reach`): the worker offers that neighbour too. Such a bake's GLB is the
+last one with the changed parts' images swapped in (:class:`LiveBake`: what a texture-only tile update carries), not
+a new export of the tile.
 """
 
 from __future__ import annotations
