@@ -116,7 +116,7 @@ class Watcher:
             self.updates += 1
             return tile, 0
         if "textures" in u:
-            known = self.tiles.get(tile)
+            known = self.tiles.get(tile) if path.exists() else None  # (a GLB deleted under it: ask again)
             u = patched_update({"version": known["version"], "glb": path.read_bytes()} if known else None, u)
             if u is None:
                 return tile, -1

@@ -329,6 +329,39 @@ def test_forged_tile_updates_are_refused_by_watchers(live, tmp_path):
     w.close()
 
 
+def test_a_watcher_that_missed_the_version_a_texture_update_patches_asks_for_the_tile(live, tmp_path):
+    from parkingtwin.service.dashboard import Gateway
+    from parkingtwin.service.messages import encode_tile
+    from parkingtwin.tiles.glb_bytes import part_images
+
+    worker, cs, tiny_ds, _ = live
+    r0 = worker.stats.received
+    cs.put(KEYS.frames("tex-test"), good(IcparkDataset(tiny_ds), 5, robot="tex-test"),
+           congestion_control=zenoh.CongestionControl.BLOCK)
+    settle(worker, r0 + 1)
+    assert worker.wait_baked(60)
+    key, entry = next((k, e) for k, e in sorted(worker.manifest.items()) if e["baked"])
+    floor = f"{key}_floor"
+    whole = next(r.ok for r in cs.get(KEYS.tile(key), timeout=10) if r.ok is not None).payload.to_bytes()
+    image = part_images(decode_tile(whole)["glb"])[floor]
+    # a watcher and a gateway that have not seen the tile when the texture update comes (no start(): no query)
+    w, gw = Watcher(cs, KEYS, tmp_path / "w"), Gateway(cs, KEYS)
+    w.sub = cs.declare_subscriber(KEYS.tile(key), lambda s: w._offer(str(s.key_expr), s.payload.to_bytes()))
+    gw._subs = [cs.declare_subscriber(KEYS.tile(key), gw._on_tile)]
+    time.sleep(0.3)
+    cs.put(KEYS.tile(key), encode_tile("demo", "B1", key, entry["baked"] + 1, 1, entry["bounds"], None,
+                                       worker=worker.name, textures={floor: image}, base=entry["baked"]))
+    end = time.monotonic() + 10
+    while (key not in w.tiles or key not in gw.tiles) and time.monotonic() < end:
+        w.poll(0.5)
+    # the update could not be applied to nothing: each asked the tile's worker for the whole tile and took it
+    assert w.tiles[key]["version"] == entry["baked"] and w.rejects == 0
+    assert part_images((tmp_path / "w" / f"{key}.glb").read_bytes())[floor] == image
+    assert gw.tiles[key]["version"] == entry["baked"] and gw.tile_texture(key, floor) == image and gw.rejects == 0
+    w.close()
+    gw.close()
+
+
 def test_robot_refuses_a_worker_of_another_map(tiny_ds, fresh_store):
     """A dataset recorded on one lot is not sent to a worker whose store holds another (its manifest says which)."""
     store = fresh_store("london")
