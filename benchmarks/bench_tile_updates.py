@@ -1,6 +1,7 @@
 """Tile updates on the wire: texture codecs (encode ms, bytes, PSNR to lossless) on a fused tile's live textures,
 the update's bytes as a whole GLB and texture-only, and the decode a browser pays (headless Chromium: an image
-decoded with createImageBitmap, a whole tile GLB parsed by three.js's GLTFLoader).
+decoded with createImageBitmap, a whole tile GLB parsed by three.js's GLTFLoader, the KTX2 texture transcoded by its
+KTX2Loader).
 
     .venv/bin/python benchmarks/bench_tile_updates.py STORE [--repeat 20]
 
@@ -86,11 +87,13 @@ def codecs(image: np.ndarray, repeat: int) -> list[dict]:
 
 _PAGE = """<!doctype html><script type="importmap">{"imports": {"three": "/three/build/three.module.js",
 "three/addons/": "/three/examples/jsm/"}}</script><script type="module">
+import * as THREE from "three";
 import { GLTFLoader } from "three/addons/loaders/GLTFLoader.js";
+import { KTX2Loader } from "three/addons/loaders/KTX2Loader.js";
 const b64 = s => Uint8Array.from(atob(s), c => c.charCodeAt(0));
 async function median(n, fn) { const t = []; for (let i = 0; i < n; i++) { const t0 = performance.now(); await fn();
   t.push(performance.now() - t0); } t.sort((a, b) => a - b); return t[Math.floor(n / 2)]; }
-window.bench = async (images, glb, n) => {
+window.bench = async (images, glb, ktx2, n) => {
   const out = {};
   for (const [name, [mime, data]] of Object.entries(images)) {
     const bytes = b64(data);
@@ -98,15 +101,23 @@ window.bench = async (images, glb, n) => {
   }
   const g = b64(glb).buffer, loader = new GLTFLoader();
   out.glb = await median(n, () => loader.parseAsync(g.slice(0), ""));
+  if (ktx2) {  // transcoded (in a web worker, wasm) to what this GPU takes, as three.js does it
+    const renderer = new THREE.WebGLRenderer(), k = b64(ktx2).buffer;
+    const kl = new KTX2Loader().setTranscoderPath("/three/examples/jsm/libs/basis/").detectSupport(renderer);
+    const once = () => new Promise((res, rej) => kl.parse(k.slice(0), t => { t.dispose(); res(); }, rej));
+    await once();  // the transcoder's wasm loaded once
+    out.ktx2 = await median(n, once);
+  }
   return out;
 };
 window.ready = true;
 </script>"""
 
 
-def browser_decode(images: dict[str, tuple[str, bytes]], glb: bytes, repeat: int) -> dict[str, float]:
+def browser_decode(images: dict[str, tuple[str, bytes]], glb: bytes, ktx2: bytes | None,
+                   repeat: int) -> dict[str, float]:
     """Median ms in headless Chromium: each image through createImageBitmap, the GLB through GLTFLoader.parseAsync
-    (which decodes its images too)."""
+    (which decodes its images too), the KTX2 texture through KTX2Loader (transcoded for SwiftShader's WebGL)."""
     from playwright.sync_api import sync_playwright
 
     root = three_dir()
@@ -117,17 +128,20 @@ def browser_decode(images: dict[str, tuple[str, bytes]], glb: bytes, repeat: int
         if path == "/":
             return route.fulfill(body=_PAGE, content_type="text/html")
         f = (root / path[len("/three/"):]).resolve()
-        return route.fulfill(body=f.read_bytes(), content_type="text/javascript")
+        kind = "application/wasm" if f.suffix == ".wasm" else "text/javascript"
+        return route.fulfill(body=f.read_bytes(), content_type=kind)
 
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=chromium, args=["--no-sandbox"])
+        browser = p.chromium.launch(executable_path=chromium, args=["--no-sandbox", "--use-angle=swiftshader",
+                                                                    "--enable-unsafe-swiftshader"])
         page = browser.new_page()
         page.route("http://bench/**", serve)
         page.goto("http://bench/")
         page.wait_for_function("window.ready === true")
-        got = page.evaluate("([i, g, n]) => window.bench(i, g, n)",
+        got = page.evaluate("([i, g, k, n]) => window.bench(i, g, k, n)",
                             [{k: [m, base64.b64encode(d).decode()] for k, (m, d) in images.items()},
-                             base64.b64encode(glb).decode(), repeat])
+                             base64.b64encode(glb).decode(), base64.b64encode(ktx2).decode() if ktx2 else None,
+                             repeat])
         browser.close()
     return {k: round(v, 2) for k, v in got.items()}
 
@@ -158,8 +172,9 @@ def main() -> None:
         part_name(key, "floor"): floor, part_name(key, "walls"): encode_texture(baked.atlas, "jpeg")})
     print(f"update bytes: whole GLB (JPEG) {len(whole):,}; texture-only, floor {len(floor_only):,}; "
           f"floor and walls {len(both):,}")
+    ktx2 = next((r["data"] for r in rows if "KTX2" in r["codec"]), None)
     decode = browser_decode({r["codec"]: ("image/png" if "PNG" in r["codec"] else "image/jpeg", r["data"])
-                             for r in rows if "KTX2" not in r["codec"]}, glb, a.repeat)
+                             for r in rows if "KTX2" not in r["codec"]}, glb, ktx2, a.repeat)
     print("browser (headless Chromium) decode ms: " + ", ".join(f"{k} {v}" for k, v in decode.items()))
     print(json.dumps({"tile": key, "codecs": [{k: v for k, v in r.items() if k != "data"} for r in rows],
                       "update_bytes": {"whole_glb": len(whole), "floor_only": len(floor_only),
