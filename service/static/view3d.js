@@ -44,8 +44,11 @@ if (renderer) {
     framed = true;
   }
 
+  const wanted = {};  // the newest version asked of each tile: a slower, older answer is dropped
   function load(key, version) {
+    wanted[key] = version;
     loader.load(`/api/tiles/${key}.glb?v=${version}`, gltf => {
+      if (wanted[key] !== version) return;
       if (groups[key]) scene.remove(groups[key]);
       groups[key] = gltf.scene;
       scene.add(gltf.scene);
@@ -76,7 +79,9 @@ if (renderer) {
     if (!group || window.dashboard.loaded3d[key] !== base || parts.some(p => !(meshes[p] && meshes[p].material.map)))
       return load(key, version);
     window.dashboard.loaded3d[key] = version;  // the next update in the chain patches this one
+    wanted[key] = version;
     Promise.all(parts.map(p => textures.loadAsync(`/api/tiles/${key}/textures/${p}?v=${version}`))).then(maps => {
+      if (wanted[key] !== version) return maps.forEach(m => m.dispose());  // a newer update overtook this one
       parts.forEach((p, i) => {
         const material = meshes[p].material, old = material.map, map = maps[i];
         map.flipY = false;  // glTF's texture convention, as GLTFLoader sets it
