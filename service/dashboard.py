@@ -31,6 +31,7 @@ from parkingtwin.web import web_module
 
 from .keys import EVERY_WORKER, Keys
 from .messages import Rejected, decode_tile, patched_update, update_refusal
+from .writers import LiveWorkers
 
 __all__ = ["Gateway", "glb_topdown", "serve", "serve_until"]
 
@@ -96,6 +97,7 @@ class Gateway:
         self.max_clients = max_clients
         self.rejects = 0
         self._asking: set[str] = set()  # tiles asked of their worker after a missed update
+        self.alive = LiveWorkers(session, keys)  # a tile whose writer is gone is taken from its new owner
         self._subs: list = []
 
     def start(self, timeout_s: float = 5.0) -> "Gateway":
@@ -150,7 +152,7 @@ class Gateway:
             self.rejects += 1
             return
         with self.lock:
-            refused = update_refusal(self.tiles.get(key) or self.owners.get(key), u)
+            refused = update_refusal(self.tiles.get(key) or self.owners.get(key), u, self.alive)
             if refused is not None:
                 self.rejects += refused != "stale"
                 return
@@ -297,6 +299,7 @@ class Gateway:
         for s in self._subs:
             s.undeclare()
         self._subs = []
+        self.alive.close()
 
 
 class _Handler(BaseHTTPRequestHandler):

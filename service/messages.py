@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import io
 import time
+from collections.abc import Container
 from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any
@@ -312,16 +313,20 @@ def encode_tile(site: str, floor: str, tile: str, version: int, frames: int, bou
 MAX_VERSION_JUMP = 100_000  # a tile's version moves by one per checkpoint (3 s): this is days of missed updates
 
 
-def update_refusal(known: dict | None, update: dict) -> str | None:
+def update_refusal(known: dict | None, update: dict, alive: Container[str] | None = None) -> str | None:
     """Why a watcher or a dashboard should not take a decoded tile ``update`` over the ``known`` one (its version
     and worker), or None: an older or equal version (``stale``), another worker than the one that wrote the tile
     (``foreign_worker``), or a version that jumps implausibly far (``version_jump``: a forged 999999 would hide
     every real update after it). Only the first update of a tile is taken on trust: the routers' ACL decides who
-    may put tiles at all."""
+    may put tiles at all. With ``alive`` (the workers holding a liveliness token, :class:`service.writers.
+    LiveWorkers`), a tile whose writer is gone is taken from another worker as a first update is (a takeover: the
+    new owner's versions do not continue the old one's)."""
     if known is None:
         return None
     if known.get("worker") and update.get("worker") != known["worker"]:
-        return "foreign_worker"
+        if alive is None or known["worker"] in alive:
+            return "foreign_worker"
+        return None
     if not update["removed"] and update["version"] <= known.get("version", 0):
         return "stale"
     if update["version"] - known.get("version", 0) > MAX_VERSION_JUMP:

@@ -19,6 +19,7 @@ from parkingtwin.tiles.tileset import write_tree
 
 from .keys import EVERY_WORKER, Keys
 from .messages import Rejected, decode_tile, patched_update, unpack, update_refusal
+from .writers import LiveWorkers
 
 __all__ = ["Watcher"]
 
@@ -48,6 +49,7 @@ class Watcher:
         self.rejects = 0
         self.updates = 0
         self.sub = None
+        self.alive = LiveWorkers(session, keys)  # a tile whose writer is gone is taken from its new owner
 
     def _offer(self, key: str, payload: bytes) -> None:
         with self.cv:
@@ -104,7 +106,7 @@ class Watcher:
         if tile != key.rsplit("/", 1)[-1] or not all(c.isdigit() or c in "_-" for c in tile):
             self.rejects += 1
             return None
-        refused = update_refusal(self.tiles.get(tile) or self.owners.get(tile), u)
+        refused = update_refusal(self.tiles.get(tile) or self.owners.get(tile), u, self.alive)
         if refused is not None:
             self.rejects += refused != "stale"
             return None
@@ -172,3 +174,4 @@ class Watcher:
         if self.sub is not None:
             self.sub.undeclare()
             self.sub = None
+        self.alive.close()

@@ -176,3 +176,6 @@ def test_update_refusal_rules():
     assert update_refusal(known, upd(version=5 + 100_001)) == "version_jump"
     assert update_refusal(known, upd(version=5, removed=True)) is None  # the owner's tombstone at its version
     assert update_refusal(known, upd(removed=True, worker="w2")) == "foreign_worker"
+    # a takeover: w1's liveliness token is gone, so w2's update is taken, even at a lower version
+    assert update_refusal(known, upd(worker="w2", version=3), alive={"w2"}) is None
+    assert update_refusal(known, upd(worker="w2"), alive={"w1", "w2"}) == "foreign_worker"

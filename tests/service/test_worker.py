@@ -362,6 +362,42 @@ def test_a_watcher_that_missed_the_version_a_texture_update_patches_asks_for_the
     gw.close()
 
 
+def test_a_tile_whose_writer_is_gone_is_taken_from_its_new_owner(live, tmp_path):
+    from parkingtwin.service.dashboard import Gateway
+    from parkingtwin.service.messages import encode_tile
+
+    worker, cs, tiny_ds, _ = live
+    r0 = worker.stats.received
+    cs.put(KEYS.frames("own-test"), good(IcparkDataset(tiny_ds), 6, robot="own-test"),
+           congestion_control=zenoh.CongestionControl.BLOCK)
+    settle(worker, r0 + 1)
+    assert worker.wait_baked(60)
+    key, entry = next((k, e) for k, e in sorted(worker.manifest.items()) if e["baked"])
+    glb = decode_tile(next(r.ok for r in cs.get(KEYS.tile(key), timeout=10) if r.ok).payload.to_bytes())["glb"]
+    w, gw = Watcher(cs, KEYS, tmp_path / "w"), Gateway(cs, KEYS)
+    w.sub = cs.declare_subscriber(KEYS.tile(key), lambda s: w._offer(str(s.key_expr), s.payload.to_bytes()))
+    gw._subs = [cs.declare_subscriber(KEYS.tile(key), gw._on_tile)]
+    token = cs.liveliness().declare_token(KEYS.status("w-old"))  # the tile's first writer, alive
+    time.sleep(0.5)
+
+    def put(version: int, writer: str) -> None:
+        cs.put(KEYS.tile(key), encode_tile("demo", "B1", key, version, 1, entry["bounds"], glb, worker=writer),
+               congestion_control=zenoh.CongestionControl.BLOCK)
+        time.sleep(0.3)
+        w.poll(0.5)
+
+    put(10_000, "w-old")
+    put(10_001, worker.name)  # another worker's update of a tile whose writer is alive: refused
+    assert w.tiles[key]["worker"] == gw.tiles[key]["worker"] == "w-old" and w.rejects == gw.rejects == 1
+    token.undeclare()  # its writer is gone (killed): the new owner's versions are taken, lower as they are
+    time.sleep(0.5)
+    put(entry["baked"], worker.name)
+    assert (w.tiles[key]["worker"], w.tiles[key]["version"]) == (worker.name, entry["baked"]) and w.rejects == 1
+    assert (gw.tiles[key]["worker"], gw.tiles[key]["version"]) == (worker.name, entry["baked"]) and gw.rejects == 1
+    w.close()
+    gw.close()
+
+
 def test_robot_refuses_a_worker_of_another_map(tiny_ds, fresh_store):
     """A dataset recorded on one lot is not sent to a worker whose store holds another (its manifest says which)."""
     store = fresh_store("london")

@@ -1,0 +1,39 @@
+"""Which workers are alive: the workers' liveliness tokens (``<floor>/status/<worker>``), followed with history.
+
+Watchers and the gateway take a tile's updates from the worker that wrote it first. When that worker's token is gone
+(stopped, crashed, killed) and another worker has taken its tiles over (``--shard``), the new owner's updates are
+taken instead of being refused as another worker's.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import zenoh
+
+from .keys import Keys
+
+__all__ = ["LiveWorkers"]
+
+
+class LiveWorkers:
+    """The names of the floor's workers that hold a liveliness token now (thread-safe)."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys) -> None:
+        self.lock = threading.Lock()
+        self.names: set[str] = set()
+        self._sub = session.liveliness().declare_subscriber(keys.status("*"), self._on_token, history=True)
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self.lock:
+            (self.names.discard if sample.kind == zenoh.SampleKind.DELETE else self.names.add)(name)
+
+    def __contains__(self, name: str) -> bool:
+        with self.lock:
+            return name in self.names
+
+    def close(self) -> None:
+        if self._sub is not None:
+            self._sub.undeclare()
+            self._sub = None
