@@ -329,25 +329,33 @@ def test_forged_tile_updates_are_refused_by_watchers(live, tmp_path):
     w.close()
 
 
-def test_a_watcher_that_missed_the_version_a_texture_update_patches_asks_for_the_tile(live, tmp_path):
+def _baked_and_followed(live, tmp_path, frame: int, robot: str):
+    """A frame fused and baked by the live worker: a tile it baked (its key, manifest entry and whole GLB), and a
+    watcher and a gateway following that tile's key that have not seen it yet (no start(): no query)."""
     from parkingtwin.service.dashboard import Gateway
-    from parkingtwin.service.messages import encode_tile
-    from parkingtwin.tiles.glb_bytes import part_images
 
     worker, cs, tiny_ds, _ = live
     r0 = worker.stats.received
-    cs.put(KEYS.frames("tex-test"), good(IcparkDataset(tiny_ds), 5, robot="tex-test"),
+    cs.put(KEYS.frames(robot), good(IcparkDataset(tiny_ds), frame, robot=robot),
            congestion_control=zenoh.CongestionControl.BLOCK)
     settle(worker, r0 + 1)
     assert worker.wait_baked(60)
     key, entry = next((k, e) for k, e in sorted(worker.manifest.items()) if e["baked"])
-    floor = f"{key}_floor"
-    whole = next(r.ok for r in cs.get(KEYS.tile(key), timeout=10) if r.ok is not None).payload.to_bytes()
-    image = part_images(decode_tile(whole)["glb"])[floor]
-    # a watcher and a gateway that have not seen the tile when the texture update comes (no start(): no query)
+    glb = decode_tile(next(r.ok for r in cs.get(KEYS.tile(key), timeout=10) if r.ok).payload.to_bytes())["glb"]
     w, gw = Watcher(cs, KEYS, tmp_path / "w"), Gateway(cs, KEYS)
     w.sub = cs.declare_subscriber(KEYS.tile(key), lambda s: w._offer(str(s.key_expr), s.payload.to_bytes()))
     gw._subs = [cs.declare_subscriber(KEYS.tile(key), gw._on_tile)]
+    return key, entry, glb, w, gw
+
+
+def test_a_watcher_that_missed_the_version_a_texture_update_patches_asks_for_the_tile(live, tmp_path):
+    from parkingtwin.service.messages import encode_tile
+    from parkingtwin.tiles.glb_bytes import part_images
+
+    worker, cs = live[:2]
+    key, entry, glb, w, gw = _baked_and_followed(live, tmp_path, 5, "tex-test")
+    floor = f"{key}_floor"
+    image = part_images(glb)[floor]
     time.sleep(0.3)
     cs.put(KEYS.tile(key), encode_tile("demo", "B1", key, entry["baked"] + 1, 1, entry["bounds"], None,
                                        worker=worker.name, textures={floor: image}, base=entry["baked"]))
@@ -363,20 +371,10 @@ def test_a_watcher_that_missed_the_version_a_texture_update_patches_asks_for_the
 
 
 def test_a_tile_whose_writer_is_gone_is_taken_from_its_new_owner(live, tmp_path):
-    from parkingtwin.service.dashboard import Gateway
     from parkingtwin.service.messages import encode_tile
 
-    worker, cs, tiny_ds, _ = live
-    r0 = worker.stats.received
-    cs.put(KEYS.frames("own-test"), good(IcparkDataset(tiny_ds), 6, robot="own-test"),
-           congestion_control=zenoh.CongestionControl.BLOCK)
-    settle(worker, r0 + 1)
-    assert worker.wait_baked(60)
-    key, entry = next((k, e) for k, e in sorted(worker.manifest.items()) if e["baked"])
-    glb = decode_tile(next(r.ok for r in cs.get(KEYS.tile(key), timeout=10) if r.ok).payload.to_bytes())["glb"]
-    w, gw = Watcher(cs, KEYS, tmp_path / "w"), Gateway(cs, KEYS)
-    w.sub = cs.declare_subscriber(KEYS.tile(key), lambda s: w._offer(str(s.key_expr), s.payload.to_bytes()))
-    gw._subs = [cs.declare_subscriber(KEYS.tile(key), gw._on_tile)]
+    worker, cs = live[:2]
+    key, entry, glb, w, gw = _baked_and_followed(live, tmp_path, 6, "own-test")
     token = cs.liveliness().declare_token(KEYS.status("w-old"))  # the tile's first writer, alive
     time.sleep(0.5)
 
