@@ -22,6 +22,7 @@ from parkingtwin.errors import InputError
 from parkingtwin.tiles.grid import TileId
 
 from .keys import Keys
+from .writers import LiveWorkers
 
 __all__ = ["parse_shard", "shard_ranges", "Shards", "ReplayBuffer"]
 
@@ -85,7 +86,7 @@ class Shards:
         self.tiles: frozenset[TileId] = frozenset()
         self.owners: dict[int, set[str]] = {k: set() for k in range(self.n)}
         self.orphaned: dict[int, tuple[float, str]] = {}  # range -> (since, last owner)
-        self.workers: set[str] = set()
+        self.workers = LiveWorkers(session, keys)  # the floor's workers holding a liveliness token
         self.committed: dict[str, dict[str, int]] = {}  # worker -> its committed_through
         self.takeovers: list[dict] = []
         self._tokens: dict[int, object] = {}
@@ -109,7 +110,6 @@ class Shards:
             raise InputError("--shard", f"this floor's workers cut it into {', '.join(sorted(ns))} ranges, not "
                              f"{self.n}", f"give i/{min(ns)} or auto")
         self._entities += [lv.declare_subscriber(self.keys.owner(), self._on_owner, history=True),
-                           lv.declare_subscriber(self.keys.status("*"), self._on_worker, history=True),
                            self.session.declare_subscriber(self.keys.status("*"), self._on_status)]
         end = time.monotonic() + wait_s
         for r in lv.get(self.keys.owner(), timeout=wait_s):
@@ -154,11 +154,6 @@ class Shards:
                 self.owners[r].add(worker)
                 self.orphaned.pop(r, None)
 
-    def _on_worker(self, sample: zenoh.Sample) -> None:
-        worker = str(sample.key_expr).rsplit("/", 1)[-1]
-        with self.lock:
-            (self.workers.discard if sample.kind == zenoh.SampleKind.DELETE else self.workers.add)(worker)
-
     def _on_status(self, sample: zenoh.Sample) -> None:
         try:
             s = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
@@ -175,7 +170,7 @@ class Shards:
         it has the smallest name among the live workers (the last owner excluded)."""
         now = time.monotonic()
         with self.lock:
-            live = (self.workers | {self.name}) - {w for _, w in self.orphaned.values()}
+            live = (self.workers.snapshot() | {self.name}) - {w for _, w in self.orphaned.values()}
             if min(live) != self.name:
                 return []
             return [(r, w, now - t) for r, (t, w) in sorted(self.orphaned.items()) if now - t >= self.after_s]
@@ -199,7 +194,8 @@ class Shards:
         with self.lock:
             now = time.monotonic()
             return {"of": self.n, "ranges": sorted(self.owned), "tiles": len(self.tiles), "auto": self.auto,
-                    "owners": {str(r): sorted(v) for r, v in self.owners.items()}, "workers": sorted(self.workers),
+                    "owners": {str(r): sorted(v) for r, v in self.owners.items()},
+                    "workers": sorted(self.workers.snapshot()),
                     "orphaned": {str(r): {"last_owner": w, "for_s": round(now - t, 2)}
                                  for r, (t, w) in self.orphaned.items()},
                     "takeovers": list(self.takeovers)}
@@ -212,3 +208,4 @@ class Shards:
                 pass
         self._entities.clear()
         self._tokens.clear()
+        self.workers.close()

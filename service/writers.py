@@ -1,8 +1,9 @@
 """Which workers are alive: the workers' liveliness tokens (``<floor>/status/<worker>``), followed with history.
 
-Watchers and the gateway take a tile's updates from the worker that wrote it first. When that worker's token is gone
-(stopped, crashed, killed) and another worker has taken its tiles over (``--shard``), the new owner's updates are
-taken instead of being refused as another worker's.
+Workers sharing a floor (``--shard``) pick who takes an orphaned range among the live ones. Watchers and the gateway
+take a tile's updates from the worker that wrote it first; when that worker's token is gone (stopped, crashed,
+killed) and another worker has taken its tiles over, the new owner's updates are taken instead of being refused as
+another worker's.
 """
 
 from __future__ import annotations
@@ -32,6 +33,10 @@ class LiveWorkers:
     def __contains__(self, name: str) -> bool:
         with self.lock:
             return name in self.names
+
+    def snapshot(self) -> frozenset[str]:
+        with self.lock:
+            return frozenset(self.names)
 
     def close(self) -> None:
         if self._sub is not None:

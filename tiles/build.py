@@ -178,7 +178,6 @@ def bake_one(store: TileStore, tile, state, mode: str = "C", texture: str = "png
     return baked, scene, scene_glb(scene, glb_stamp(tile, baked.version, baked.frames))
 
 
-
 def draw_preview(store: TileStore, path: str | Path, px_m: float = 0.1) -> Path:
     """A top-down PNG of the static twin: free floor, structure, parking spaces, tile grid and keys."""
     g = store.grid
