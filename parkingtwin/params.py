@@ -121,7 +121,7 @@ class SeamParams:
     sigma_s_m: float = 0.10
     sigma_c: float = 15.0  # RGB 0..255 units
     radius_sigmas: float = 2.0  # the filter window reaches this many sigma_s
-    chunk: int = 8192  # seam samples filtered at once (bounds memory)
+    chunk: int = 4096  # seam samples filtered at once (bounds memory; 4096 is the fastest on 2 cores)
 
 
 @dataclass(frozen=True)

@@ -77,22 +77,25 @@ def seam_smooth(rgb: torch.Tensor, valid: torch.Tensor, texel_m: float, params: 
     # padded by r with invalid texels, the window of a texel is its flat index plus fixed offsets: one gather, no
     # bounds checks; channels first, so that the window (not the 3 channels) is the inner, vectorised dimension
     # (with both, 3,789 seams of a 503 x 591 window: 31 ms against 57-142 ms with clamped 2D indices). The weight
-    # is one exp of spatial + range terms, the range term expanded, -|n - c|^2 = 2 n.c - |n|^2 - |c|^2, with -|n|^2
-    # (-inf for an invalid neighbour) gathered and n.c a contraction: 65,159 seams of 600 x 800, 1.1 s against
-    # 1.3-1.7 s, within 1e-6 of the direct form.
+    # is one exp of spatial + range terms, the range term expanded, -|n - c|^2 = 2 n.c - |n|^2 - |c|^2: colour and
+    # -|n|^2 (-inf for an invalid neighbour) are gathered together, n.c and the weighted sums as three multiply-adds
+    # (not einsum, whose batched matmul of 3-vectors cost a third more). 431,657 seams of 600 x 800: 1.3-1.7 s
+    # against 2.0-2.3 s (benchmarks/RESULTS.md), within 3e-6 of the einsum form.
     Wp = W + 2 * r
     flat = F.pad(rgb.permute(2, 0, 1), (r, r, r, r)).reshape(3, -1)
     ok = F.pad(valid, (r, r, r, r)).reshape(-1)
     sq = (flat * flat).sum(0) * inv_c
-    own = torch.where(ok, -sq, -torch.inf)
+    table = torch.cat([flat, torch.where(ok, -sq, -torch.inf)[None]])  # (4, padded texels)
     offsets = dy * Wp + dx
     centres = (rows + r) * Wp + cols + r
     for s in range(0, len(rows), params.chunk):
         at = centres[s:s + params.chunk]
-        idx = at[:, None] + offsets
-        nb = flat[:, idx]  # (3, k, window)
-        cross = torch.einsum("ckw,ck->kw", nb, flat[:, at] * (2 * inv_c))
-        w = torch.exp(log_spatial + own[idx] + cross - sq[at, None])
-        out[rows[s:s + params.chunk], cols[s:s + params.chunk]] = (
-            torch.einsum("ckw,kw->ck", nb, w) / w.sum(1).clamp_min(1e-12)).T
+        nb = table[:, at[:, None] + offsets]  # (4, k, window)
+        c = flat[:, at] * (2 * inv_c)
+        e = nb[3] + log_spatial - sq[at, None]
+        for j in range(3):
+            e += nb[j] * c[j, :, None]
+        w = e.exp_()
+        sums = torch.stack([(nb[j] * w).sum(1) for j in range(3)], 1)
+        out[rows[s:s + params.chunk], cols[s:s + params.chunk]] = sums / w.sum(1, keepdim=True).clamp_min(1e-12)
     return out

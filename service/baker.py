@@ -20,6 +20,7 @@ import time
 from collections.abc import Callable
 from dataclasses import replace
 
+from parkingtwin.threads import lower_priority
 from parkingtwin.tiles.grid import TileId
 from parkingtwin.tiles.incremental import LiveBake, LiveBakes
 from parkingtwin.tiles.state import BakeOffer, TileState
@@ -172,6 +173,7 @@ class Baker:
             return tiles
 
     def _run(self) -> None:
+        lower_priority()  # the frames first: see parkingtwin.threads
         while True:
             tiles = self._take()
             if tiles is None:

@@ -13,6 +13,7 @@ from collections import deque
 from collections.abc import Callable
 
 from parkingtwin.errors import InputError
+from parkingtwin.threads import lower_priority
 
 from .grid import TileId
 from .state import TileState
@@ -104,6 +105,7 @@ class Committer:
         return state
 
     def _run(self) -> None:
+        lower_priority()  # the frames first: see parkingtwin.threads
         delay = self.backoff_s[0]
         while True:
             with self.cv:

@@ -213,7 +213,8 @@ class FrameFuser:
         cuts = np.r_[0, np.flatnonzero(np.diff(run)) + 1, len(run)]
         # runs that give no weight touch nothing (a tile seen only at grazing angles is not fused)
         runs = {int(run[a]): (a, b) for a, b in zip(cuts[:-1], cuts[1:], strict=False) if b > a and seen[a:b].any()}
-        fused, replayed, elsewhere, vehicle_floor = self._into_tiles(robot, seq, runs, flat, w, lab, srgb, on_vehicle,
+        sums = channel_sums(lab, srgb, w, self.fusion)  # (C, M): once for the frame, each run a slice of it
+        fused, replayed, elsewhere, vehicle_floor = self._into_tiles(robot, seq, runs, flat, wn, sums, on_vehicle,
                                                                      tiles)
         return {"mask": mask, "model_depth": dm, "K": K, "depth": depth, "bin": b, "pixels": int(seen.sum()),
                 "tiles": len(fused) + len(replayed), "fused": fused, "replayed": replayed, "elsewhere": elsewhere,
@@ -238,16 +239,16 @@ class FrameFuser:
         order = np.argsort(run, kind="stable")
         return px[order], run[order], offset1, dist
 
-    def _into_tiles(self, robot: str, seq: int, runs: dict, flat: torch.Tensor, w: torch.Tensor, lab: torch.Tensor,
-                    srgb: torch.Tensor, on_vehicle: np.ndarray | None,
+    def _into_tiles(self, robot: str, seq: int, runs: dict, flat: torch.Tensor, wn: np.ndarray, sums: torch.Tensor,
+                    on_vehicle: np.ndarray | None,
                     only: Container[TileId] | None = None) -> tuple[list, list, list, dict]:
         """Each touched tile's floor, wall and ceiling runs into the cache (of the tiles in ``only``); the tiles fused,
-        those replayed, those left to other workers and (scoring only) the floor texels that took vehicle colour."""
+        those replayed, those left to other workers and (scoring only) the floor texels that took vehicle colour.
+        flat: (M,) texels; wn: (M,) weights; sums: (C, M) their accumulator sums (``channel_sums``)."""
         fused, replayed, elsewhere, vehicle_floor = [], [], [], {}
-        wn = w.numpy()
 
         def obs(a: int, b: int) -> tuple:  # a run's texels and sums (contiguous per run); none for an empty run
-            return (flat[a:b], channel_sums(lab[a:b], srgb[a:b], w[a:b], self.fusion).T) if b > a else (None, None)
+            return (flat[a:b], sums[:, a:b].T) if b > a else (None, None)
 
         T = self._tiles
         for tile in sorted({k % T for k in runs}):
