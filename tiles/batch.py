@@ -249,7 +249,8 @@ def reconstruct_dask(datasets: list[str | Path], store: TileStore, client, n_par
               "frames_per_s": round(tally.n / max(seconds, 1e-9), 2), "store_bytes": store.bytes_on_disk(),
               "params": {k: to_dict(params)[k] for k in ("dataset", "dynamic", "weights", "fusion", "occupancy")}}
     result["fuse_fps"] = result["frames_per_s"]  # the whole cluster's rate, not one worker's
-    del result["peak_rss_mb_by_quarter"]  # the driver's, not the workers'
+    for key in ("peak_rss_mb_by_quarter", "peak_rss_mb_less_tile_states_by_quarter"):  # the driver's, not workers'
+        del result[key]
     store.root.attrs["reconstruct"] = result
     store.attrs["reconstruct"] = result
     return result

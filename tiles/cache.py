@@ -4,6 +4,8 @@ budget whatever the size of the lot."""
 from __future__ import annotations
 
 from collections import OrderedDict
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import torch
@@ -37,7 +39,8 @@ class CacheStats:
 
 
 class TileCache:
-    """Tile states of one store on one device, at most ``budget_mb`` of accumulators (at least one tile is kept).
+    """Tile states of one store on one device, at most ``budget_mb`` of accumulators (at least one tile is kept, and
+    every tile of the frame being fused: :meth:`holding`).
 
     The cache is the tiles' writer: it takes each tile's lock when it first loads the tile and keeps it until
     :meth:`close`, so no other process writes the same tile meanwhile.
@@ -52,6 +55,7 @@ class TileCache:
         self.locks: dict[TileId, TileLock] = {}
         self.stats = CacheStats()
         self.dirty: set[TileId] = set()  # fused since their last bake (the bake job clears it)
+        self.held: frozenset[TileId] = frozenset()  # the tiles of the frame being fused (:meth:`holding`)
 
     @property
     def nbytes(self) -> int:
@@ -110,15 +114,29 @@ class TileCache:
         state = got if got is not None else self.store.load_state(tile, self.device)
         return BakeOffer(state, state.version, state.frames, Changes.whole(state))
 
+    @contextmanager
+    def holding(self, tiles: Iterable[TileId]) -> Iterator[None]:
+        """Keep ``tiles`` (those one frame fuses into) through the evictions meanwhile, over the budget if need be.
+
+        A frame that sees more tiles than the budget holds would otherwise evict, tile by tile, the tiles the next
+        frame needs again: LRU under such a cyclic scan misses every time (the blind baseline on the ICPARK region:
+        576 ms a frame in 512 MB, most of it reloading). Memory stays bounded: by the budget or one frame's tiles."""
+        self.held = frozenset(tiles)
+        try:
+            yield
+        finally:
+            self.held = frozenset()
+
     def _evict(self, keep: TileId) -> None:
-        while self.nbytes > self.budget and len(self.tiles) > 1:
-            tile, state = next(iter(self.tiles.items()))
-            if tile == keep:
-                self.tiles.move_to_end(tile)
-                continue
+        """Least recently used first, down to the budget; never ``keep`` (just loaded) or a held tile."""
+        total = self.nbytes
+        for tile in [t for t in self.tiles if t != keep and t not in self.held]:
+            if total <= self.budget:
+                break
+            state = self.tiles.pop(tile)
+            total -= state.nbytes
             if state.unsaved:
                 self._commit(state, leaving=True)
-            del self.tiles[tile]
             self.stats.evictions += 1
 
     def flush(self) -> int:

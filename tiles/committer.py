@@ -88,6 +88,12 @@ class Committer:
             self.cv.notify_all()
             return target
 
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the snapshots queued or being written (at most ``max_pending`` of them)."""
+        with self.cv:
+            return sum(s.nbytes for s in self.queue)
+
     def idle(self) -> bool:
         """Nothing queued and nothing being written."""
         with self.cv:

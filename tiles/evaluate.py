@@ -33,7 +33,7 @@ from scipy.spatial import cKDTree
 from parkingtwin.camera import Intrinsics, pixel_rays, ray_directions
 from parkingtwin.datasets import IcparkDataset, check_pose
 from parkingtwin.errors import InputError
-from parkingtwin.eval.metrics import psnr, ssim_map, vehicle_residue
+from parkingtwin.eval.metrics import PsnrSum, ssim_map, vehicle_residue
 from parkingtwin.eval.occupancy import occupancy_scores
 from parkingtwin.eval.residue import vehicle_footprints
 from parkingtwin.params import GeometryParams
@@ -156,13 +156,12 @@ class _Scores:
     occluded: int = 0
 
     def __post_init__(self) -> None:
-        self.a: list[np.ndarray] = []
-        self.b: list[np.ndarray] = []
+        self.colours = PsnrSum()
         self.ssims: list[float] = []
 
     def figures(self) -> dict:
-        A, B = (np.concatenate(self.a), np.concatenate(self.b)) if self.a else (np.zeros((1, 3)), np.full((1, 3), 255))
-        return {"psnr": round(psnr(A, B), 3), "ssim": round(float(np.mean(self.ssims)) if self.ssims else 0.0, 4),
+        return {"psnr": round(self.colours.psnr(), 3),
+                "ssim": round(float(np.mean(self.ssims)) if self.ssims else 0.0, 4),
                 "completeness": round(self.right / max(self.valid, 1), 4),
                 "completeness_below_ceiling": round(self.right_below / max(self.below, 1), 4),
                 "shown": round(self.shown / max(self.valid, 1), 4),
@@ -199,8 +198,7 @@ def _score_view(sc: _Scores, ds: IcparkDataset, T: np.ndarray, gt: np.ndarray, g
     gain = (a * b).sum(0) / np.maximum((a * a).sum(0), 1e-9)
     aligned = gt.copy()
     aligned[use] = np.clip(a * gain, 0, 255).astype(np.uint8)
-    sc.a.append(aligned[use])
-    sc.b.append(gt[use])
+    sc.colours.add(aligned[use], gt[use])
     sc.ssims.append(float(ssim_map(aligned, gt)[use].mean()))
     if feet is not None:
         r, n = vehicle_residue(aligned, gt, _under_cars(feet, use, o, d, model_depth))

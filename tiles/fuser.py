@@ -251,17 +251,19 @@ class FrameFuser:
             return (flat[a:b], sums[:, a:b].T) if b > a else (None, None)
 
         T = self._tiles
-        for tile in sorted({k % T for k in runs}):
-            (fa, fb), (wa, wb), (ca, cb) = (runs.get(k * T + tile, (0, 0)) for k in self.index.KINDS)
-            key = self.rc.keys[tile]
-            if only is not None and key not in only:
-                elsewhere.append(key)
-                continue
-            new = self.cache.fuse(key, robot, seq, *obs(fa, fb), *obs(wa, wb), *obs(ca, cb))
-            (fused if new else replayed).append(key)
-            if on_vehicle is not None and on_vehicle[fa:fb].any():
-                v = fa + np.flatnonzero(on_vehicle[fa:fb])
-                vehicle_floor[key] = (flat[v].numpy(), wn[v])
+        tiles = sorted({k % T for k in runs})
+        with self.cache.holding(self.rc.keys[t] for t in tiles):
+            for tile in tiles:
+                (fa, fb), (wa, wb), (ca, cb) = (runs.get(k * T + tile, (0, 0)) for k in self.index.KINDS)
+                key = self.rc.keys[tile]
+                if only is not None and key not in only:
+                    elsewhere.append(key)
+                    continue
+                new = self.cache.fuse(key, robot, seq, *obs(fa, fb), *obs(wa, wb), *obs(ca, cb))
+                (fused if new else replayed).append(key)
+                if on_vehicle is not None and on_vehicle[fa:fb].any():
+                    v = fa + np.flatnonzero(on_vehicle[fa:fb])
+                    vehicle_floor[key] = (flat[v].numpy(), wn[v])
         return fused, replayed, elsewhere, vehicle_floor
 
     def _observe(self, rgb: np.ndarray, depth: np.ndarray, dm: np.ndarray, K: Intrinsics, T_wc: np.ndarray,

@@ -17,7 +17,7 @@ import trimesh
 
 from parkingtwin.camera import Intrinsics, pixel_rays
 from parkingtwin.datasets import IcparkDataset
-from parkingtwin.eval.metrics import psnr, ssim_map
+from parkingtwin.eval.metrics import PsnrSum, ssim_map
 
 from .evaluate import held_out_view
 
@@ -92,23 +92,20 @@ def score_as_seen(dataset: str | Path, renderer, out_dir: str | Path | None = No
     the first 8 views as pictures (GT | render | 4 x |difference|) ``<name>_<view>.png``."""
     dataset = Path(dataset)
     ds = IcparkDataset(dataset)
-    a_all, b_all, a_in, b_in, ssims, covered = [], [], [], [], [], 0
+    whole, in_range, ssims, covered = PsnrSum(), PsnrSum(), [], 0
     poses = sorted((dataset / "eval" / "pose").glob("*.txt"))
     for k, p in enumerate(poses):
         T, gt, gd = held_out_view(dataset, ds, p)
         img, hit, _ = renderer.render(ds.K, T)
         near = (gd > 0) & (gd < IN_RANGE_M)
-        a_all.append(img.reshape(-1, 3))
-        b_all.append(gt.reshape(-1, 3))
-        a_in.append(img[near])
-        b_in.append(gt[near])
+        whole.add(img, gt)
+        in_range.add(img[near], gt[near])
         ssims.append(float(ssim_map(img, gt).mean()))
         covered += int(hit.sum())
         if out_dir is not None and k < 8:
             Path(out_dir).mkdir(parents=True, exist_ok=True)
             diff = np.clip(4 * np.abs(img.astype(np.int16) - gt.astype(np.int16)), 0, 255).astype(np.uint8)
             cv2.imwrite(str(Path(out_dir) / f"{name}_{p.stem}.png"), np.concatenate([gt, img, diff], 1)[:, :, ::-1])
-    n_px = sum(len(a) for a in a_all)
-    return {f"psnr_{name}": round(psnr(np.concatenate(a_all), np.concatenate(b_all)), 3),
-            f"psnr_{name}_in_range": round(psnr(np.concatenate(a_in), np.concatenate(b_in)), 3),
-            f"ssim_{name}": round(float(np.mean(ssims)), 4), f"covered_{name}": round(covered / max(n_px, 1), 4)}
+    return {f"psnr_{name}": round(whole.psnr(), 3), f"psnr_{name}_in_range": round(in_range.psnr(), 3),
+            f"ssim_{name}": round(float(np.mean(ssims)), 4),
+            f"covered_{name}": round(covered / max(whole.n // 3, 1), 4)}

@@ -154,8 +154,9 @@ class _Tally:
         self.vehicle_floor: dict = {}
         self.skipped: list[str] = []
         self.quarters = [0.0] * 4
+        self.less_states = [0.0] * 4  # the peak RSS less the tile states held at the time (cached, being written)
 
-    def add(self, k: int, name: str, out: dict, gt: np.ndarray | None, b: int) -> None:
+    def add(self, k: int, name: str, out: dict, gt: np.ndarray | None, b: int, states_bytes: int = 0) -> None:
         self.pixels += out["pixels"]
         self.weight += out["weight"]
         if out["weight"] <= 0:  # no usable pixel (no depth, a camera looking past the floor): skipped, counted
@@ -165,8 +166,9 @@ class _Tally:
             self.vehicle_weight += out["vehicle_weight"]
             for key, got in out["vehicle_floor"].items():  # summed per texel at the end
                 self.vehicle_floor.setdefault(key, []).append(got)
-        q = min(3, 4 * k // max(self.n, 1))
-        self.quarters[q] = max(self.quarters[q], psutil.Process().memory_info().rss / 2**20)
+        q, rss = min(3, 4 * k // max(self.n, 1)), psutil.Process().memory_info().rss / 2**20
+        self.quarters[q] = max(self.quarters[q], rss)
+        self.less_states[q] = max(self.less_states[q], rss - states_bytes / 2**20)
 
     def check_skipped(self, dataset: str | Path) -> None:
         """Every frame skipped is an error; some skipped, a warning naming the first."""
@@ -196,6 +198,9 @@ class _Tally:
             # the kernel's high-water mark; the quarters are sampled after each frame
             "peak_rss_mb": round(peak_rss_mb(), 1),
             "peak_rss_mb_by_quarter": [round(q, 1) for q in self.quarters],
+            # the same less the tile states held (the cache, bounded by cache_mb and filling as the route reaches new
+            # tiles, and the evicted states the committer is writing, at most 4)
+            "peak_rss_mb_less_tile_states_by_quarter": [round(q, 1) for q in self.less_states],
         }
 
 
@@ -224,7 +229,7 @@ def _fuse_all(ds, dataset: str | Path, store: TileStore, robot: str, frames: ran
             occupancy.observe(out["K"], fr.T_wc, out["depth"], out["model_depth"], out["mask"], i * FRAME_NS,
                               f"{robot}#{i}")
             tally.occ_s += time.perf_counter() - t
-            tally.add(k, ds.names[i], out, gt, b)
+            tally.add(k, ds.names[i], out, gt, b, cache.nbytes + committer.nbytes)
             bar.update()
             if progress:
                 bar.set_postfix(fps=f"{(k + 1) / max(tally.fuse_s, 1e-9):.1f}", tiles=out["tiles"], refresh=False)

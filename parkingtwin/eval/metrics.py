@@ -6,13 +6,35 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["psnr", "ssim_map", "mask_scores", "vehicle_residue"]
+__all__ = ["psnr", "PsnrSum", "ssim_map", "mask_scores", "vehicle_residue"]
 
 
 def psnr(a: np.ndarray, b: np.ndarray) -> float:
     """PSNR in dB of two arrays of colours in 0..255 (any shape, same shape)."""
     mse = float(np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2))
     return float(10 * np.log10(255.0 ** 2 / max(mse, 1e-12)))
+
+
+class PsnrSum:
+    """The PSNR of many images' colours together (as :func:`psnr` of them all concatenated) without keeping them:
+    the sum of squared differences, exact in integers, and the count. 143 held-out views at 1280 x 720 kept whole
+    and converted to float64 took 11.7 GB."""
+
+    def __init__(self) -> None:
+        self.sse, self.n = 0, 0
+
+    def add(self, a: np.ndarray, b: np.ndarray) -> None:
+        """a, b: colours in 0..255, uint8, any shape, the same shape."""
+        if a.shape != b.shape:
+            raise ValueError(f"colours of shapes {a.shape} and {b.shape}")
+        d = a.astype(np.int32) - b.astype(np.int32)
+        self.sse += int(np.einsum("i,i->", d.reshape(-1), d.reshape(-1), dtype=np.int64))
+        self.n += d.size
+
+    def psnr(self) -> float:
+        """dB; 0 with nothing added (as black against white)."""
+        mse = self.sse / self.n if self.n else 255.0 ** 2
+        return float(10 * np.log10(255.0 ** 2 / max(mse, 1e-12)))
 
 
 def ssim_map(a: np.ndarray, b: np.ndarray) -> np.ndarray:

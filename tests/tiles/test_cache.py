@@ -25,6 +25,31 @@ def test_cache_stays_within_budget_and_flushes_on_eviction(fresh_store):
     assert_same_colours(colours_of(ref), colours_of(store))
 
 
+def test_a_frames_tiles_stay_through_evictions(fresh_store):
+    """A frame that fuses into more tiles than the budget holds keeps them all: the next frame over the same tiles
+    loads none of them again (plain LRU would miss on every tile of every frame). A miss outside the hold brings the
+    cache back to the budget, and the colours are those of a cache that never evicts."""
+    store = fresh_store()
+    one_tile = store.load_state(store.tiles[0]).nbytes
+    *scan, other = sorted({t for _, _, update in frames_along(store, 6) for t in update})
+    assert len(scan) >= 2
+    frames = [(r, s, {t: o for t, o in u.items() if t in scan}) for r, s, u in frames_along(store, 6)]
+    cache = TileCache(store, budget_mb=0.5 * one_tile / 2**20)  # less than one tile
+    for robot, seq, update in frames:
+        with cache.holding(scan):  # every frame over the same tiles: a cyclic scan
+            for tile, obs in update.items():
+                cache.fuse(tile, robot, seq, *obs)
+    assert cache.stats.misses == len(scan) and cache.stats.evictions == 0
+    assert set(cache.tiles) == set(scan) and cache.nbytes > cache.budget
+    cache.fuse(other, "late", 0)
+    assert list(cache.tiles) == [other] and cache.stats.evictions == len(scan)
+    cache.close()
+    ref = fresh_store("ref")
+    with TileCache(ref) as big:
+        fuse_frames(big, frames)
+    assert_same_colours(colours_of(ref), colours_of(store))
+
+
 def test_checkpoints_in_a_committer_thread_match_inline_ones(fresh_store):
     """Evictions and flushes handed to a Committer: same colours, versions in order, every frame once."""
     from parkingtwin.tiles.committer import Committer
