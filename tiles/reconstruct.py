@@ -156,7 +156,7 @@ class _Tally:
         self.quarters = [0.0] * 4
         self.less_states = [0.0] * 4  # the peak RSS less the tile states held at the time (cached, being written)
 
-    def add(self, k: int, name: str, out: dict, gt: np.ndarray | None, b: int, states_bytes: int = 0) -> None:
+    def add(self, k: int, name: str, out: dict, gt: np.ndarray | None, b: int, states_bytes: int) -> None:
         self.pixels += out["pixels"]
         self.weight += out["weight"]
         if out["weight"] <= 0:  # no usable pixel (no depth, a camera looking past the floor): skipped, counted

@@ -11,7 +11,11 @@ __all__ = ["psnr", "PsnrSum", "ssim_map", "mask_scores", "vehicle_residue"]
 
 def psnr(a: np.ndarray, b: np.ndarray) -> float:
     """PSNR in dB of two arrays of colours in 0..255 (any shape, same shape)."""
-    mse = float(np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2))
+    return _decibels(float(np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2)))
+
+
+def _decibels(mse: float) -> float:
+    """PSNR in dB of a mean squared error of colours in 0..255 (floored at 1e-12: identical colours are finite)."""
     return float(10 * np.log10(255.0 ** 2 / max(mse, 1e-12)))
 
 
@@ -33,8 +37,7 @@ class PsnrSum:
 
     def psnr(self) -> float:
         """dB; 0 with nothing added (as black against white)."""
-        mse = self.sse / self.n if self.n else 255.0 ** 2
-        return float(10 * np.log10(255.0 ** 2 / max(mse, 1e-12)))
+        return _decibels(self.sse / self.n if self.n else 255.0 ** 2)
 
 
 def ssim_map(a: np.ndarray, b: np.ndarray) -> np.ndarray:

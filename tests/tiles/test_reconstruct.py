@@ -23,7 +23,7 @@ def test_reconstruct_eval_cli(tiny, tmp_path, capsys):
     assert main(["reconstruct", str(tiny), "--store", str(store), "--device", "cpu", "--json"]) == 0
     r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert r["frames"] == 16 and r["mask_iou"] > 0.5 and (tmp_path / "s.glb").exists()
-    # the RSS beside the tile cache: less than the RSS in every quarter, by the cache's states (a tiny tile: > 1 MB)
+    # the RSS less the tile states held: below the RSS in every quarter, by the cached states (a tiny tile: > 1 MB)
     rss, beside = r["peak_rss_mb_by_quarter"], r["peak_rss_mb_less_tile_states_by_quarter"]
     assert all(0 < b < q for b, q in zip(beside, rss, strict=True)) and rss[-1] - beside[-1] > 1
     assert main(["eval", str(tiny), "--store", str(store), "--json"]) == 0
