@@ -6,6 +6,9 @@ Channels (``CHANNELS``), per surface sample, for weights ``w`` of one observatio
 - ``wg``, ``wg_L``: luminance with power-flattened weights ``w**gamma`` (gamma 0.5; the full system, Cfg C)
 - ``w_R``, ``w_G``, ``w_B``: the sRGB baseline (Cfg A)
 - ``n``: observation count
+- ``w2``, ``w2_L``, ``w2_a``, ``w2_b``: the second tier, LAB with plain weights, of the observations outside the
+  paper's incidence window but inside ``WeightParams.fallback_angle_zero_deg`` (ours, issue 17): a sample shows it
+  only while its first tier is empty, so the paper's fusion (channels ``w`` to ``n``) stays exactly the paper's
 """
 
 from __future__ import annotations
@@ -16,29 +19,40 @@ import torch
 
 from .color import lab_to_srgb, srgb_to_lab
 from .params import FusionParams, WeightParams  # with the other parameters, for one TOML file
+from .texels import TexelState  # the codes resolve_tiers gives
 
-__all__ = ["CHANNELS", "C", "FusionParams", "WeightParams", "channel_sums", "observation_sums", "accumulate", "resolve",
-           "fusion_weights", "image_quality", "depth_gradient", "frame_weights", "colour_pixels"]
+__all__ = ["CHANNELS", "C", "FusionParams", "WeightParams", "channel_sums", "observation_sums",
+           "accumulate", "resolve", "resolve_tiers", "fusion_weights", "image_quality", "depth_gradient",
+           "frame_weights", "colour_pixels", "vehicle_guard"]
 
-CHANNELS = ("w", "w_L", "w_a", "w_b", "wg", "wg_L", "w_R", "w_G", "w_B", "n")
+CHANNELS = ("w", "w_L", "w_a", "w_b", "wg", "wg_L", "w_R", "w_G", "w_B", "n", "w2", "w2_L", "w2_a", "w2_b")
 C = len(CHANNELS)
 _I = {name: k for k, name in enumerate(CHANNELS)}
 
 
 def channel_sums(lab: torch.Tensor, rgb: torch.Tensor, weight: torch.Tensor,
-                 params: FusionParams = FusionParams()) -> torch.Tensor:
+                 params: FusionParams = FusionParams(), fallback: torch.Tensor | None = None) -> torch.Tensor:
     """Per-observation contributions to the accumulators, channel-first as the accumulators are.
 
     Args:
         lab: (M, 3) CIELAB of the observations. rgb: (M, 3) their sRGB in [0, 1]. weight: (M,) non-negative weights;
-            an observation of weight 0 adds nothing, its count included.
+            an observation of weight 0 adds nothing, its count included. fallback: (M,) bool, the observations of
+            the second tier (their weight goes to ``w2`` ... only); None: all first-tier.
 
     Returns:
         (C, M) float32, contiguous.
     """
     w = weight.float()
-    wg = w.sqrt() if params.gamma_L == 0.5 else w.pow(params.gamma_L)
     out = torch.empty((C, len(w)), dtype=torch.float32, device=w.device)
+    if fallback is None:
+        out[_I["w2"]:] = 0
+    else:
+        fallback = fallback.to(w.device)
+        w2 = torch.where(fallback, w, 0.0)
+        out[_I["w2"]] = w2
+        torch.mul(lab.T, w2, out=out[_I["w2_L"]:_I["w2_b"] + 1])
+        w = torch.where(fallback, 0.0, w)
+    wg = w.sqrt() if params.gamma_L == 0.5 else w.pow(params.gamma_L)
     out[_I["w"]] = w
     torch.mul(lab.T, w, out=out[_I["w_L"]:_I["w_b"] + 1])
     out[_I["wg"]] = wg
@@ -70,7 +84,7 @@ def accumulate(acc: torch.Tensor, index: torch.Tensor, sums: torch.Tensor) -> No
 
 
 def resolve(acc: torch.Tensor, mode: str = "C") -> tuple[torch.Tensor, torch.Tensor]:
-    """Colours from accumulators.
+    """Colours of the first tier (the paper's fusion) from accumulators.
 
     Args:
         acc: (C, K). mode: ``A`` (sRGB average), ``B`` (LAB average), ``C`` (LAB, power-flattened luminance).
@@ -91,6 +105,26 @@ def resolve(acc: torch.Tensor, mode: str = "C") -> tuple[torch.Tensor, torch.Ten
     out = torch.zeros((acc.shape[1], 3), dtype=rgb.dtype, device=acc.device)
     out[observed] = rgb
     return out, observed
+
+
+def resolve_tiers(acc: torch.Tensor, mode: str = "C") -> tuple[torch.Tensor, torch.Tensor]:
+    """Colours from accumulators, the second tier where the first is empty.
+
+    Args:
+        acc: (C, K). mode: the first tier's, as :func:`resolve`; the second tier is a plain LAB average.
+
+    Returns:
+        rgb: (K, 3) sRGB in [0, 1] (0 where neither tier saw the sample) and state: (K,) uint8 :class:`TexelState`
+        (``OBSERVED``, ``FALLBACK`` or ``PRIOR``).
+    """
+    rgb, observed = resolve(acc, mode)
+    state = observed.to(torch.uint8) * int(TexelState.OBSERVED)
+    second = ~observed & (acc[_I["w2"]] > 0)
+    if second.any():
+        a = acc[_I["w2"]:, second]
+        rgb[second] = lab_to_srgb((a[1:] / a[0]).T).to(rgb.dtype)
+        state[second] = int(TexelState.FALLBACK)
+    return rgb, state
 
 
 def fusion_weights(cos_incidence: torch.Tensor, distance: torch.Tensor, gradient: torch.Tensor, quality: float,
@@ -171,6 +205,13 @@ def frame_weights(
     )
 
 
+def vehicle_guard(mask: np.ndarray, guard_px: int) -> np.ndarray:
+    """(H, W) bool: the vehicle ``mask`` (H, W) bool grown by ``guard_px`` at 1280 wide (scaled to the width)."""
+    r = max(1, int(round(guard_px * mask.shape[1] / 1280.0)))
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)
+    return cv2.dilate(mask.astype(np.uint8), kernel).astype(bool)
+
+
 def colour_pixels(depth: np.ndarray, static_depth: np.ndarray, mask: np.ndarray, params: FusionParams = FusionParams(),
                   guard_px: int = 5) -> np.ndarray:
     """(H, W) bool: the pixels whose colour may be fused.
@@ -186,10 +227,7 @@ def colour_pixels(depth: np.ndarray, static_depth: np.ndarray, mask: np.ndarray,
     """
     H, W = depth.shape
     scale = W / 1280.0
-    r = max(1, int(round(guard_px * scale)))
-    guard = cv2.dilate(mask.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)).astype(
-        bool
-    )
+    guard = vehicle_guard(mask, guard_px)
     valid = depth > 0
     win = (max(3, int(round(params.hole_window_px * scale))) | 1,) * 2
     num = cv2.boxFilter(depth, -1, win, normalize=False, borderType=cv2.BORDER_CONSTANT)

@@ -2,7 +2,9 @@
 
 It keeps the newest update of every tile (from a query at start, then the live updates), the workers' status and the
 occupancy, and serves them to browsers: the page (``service/static``, no CDN: it works offline), ``/api/manifest``,
-``/api/tiles/<i>_<j>.glb`` and ``.png`` (a top-down image), ``/api/tiles/<i>_<j>/textures/<part>`` (the image of
+``/api/tiles/<i>_<j>.glb``, ``.png`` (a top-down image) and ``.coverage.png`` (the floor's texel states, coloured as
+:data:`COVERAGE_RGB`: what the frames saw, what only grazing views saw, what is inferred, what is the map's drawing),
+``/api/tiles/<i>_<j>/textures/<part>`` (the image of
 one part of it, what a texture-only update changed), ``/api/occupancy``, ``/api/trajectories`` (where
 each robot has been, asked of the workers), ``/api/floor.glb`` (the whole floor
 assembled from the tile GLBs), and ``/api/events``, a server-sent-event stream of tile updates, status (with the
@@ -26,7 +28,8 @@ import numpy as np
 import trimesh
 import zenoh
 
-from parkingtwin.tiles.glb_bytes import image_mime, part_images
+from parkingtwin.texels import TexelState
+from parkingtwin.tiles.glb_bytes import STATE_SUFFIX, image_mime, part_images, part_states
 from parkingtwin.web import web_module
 
 from .keys import EVERY_WORKER, Keys
@@ -53,14 +56,32 @@ def index_html() -> bytes:
     if three_dir() is not None:
         return html.replace("<!-- VIEW3D -->", _IMPORTS).encode()
     return html.replace("<!-- 3D -->", "3D view: install three.js with ./install.sh (needs npm)").encode()
-_TILE = re.compile(r"^/api/tiles/(-?\d{1,6}_-?\d{1,6})\.(glb|png)$")
+_TILE = re.compile(r"^/api/tiles/(-?\d{1,6}_-?\d{1,6})\.(glb|png|coverage\.png)$")
 _TEXTURE = re.compile(r"^/api/tiles/(-?\d{1,6}_-?\d{1,6})/textures/([A-Za-z0-9._-]{1,64})$")
 _TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8", ".css": "text/css"}
 
 
-def glb_topdown(glb: bytes, bounds: list[float], size: int = 256) -> bytes:
-    """A tile seen from above as PNG: its floor texture where there is floor, structure dark, outside black."""
+# the coverage view's colours by TexelState (the legend in static/style.css shows the same; none is an occupancy colour)
+COVERAGE_RGB = np.zeros((256, 3), np.uint8)
+COVERAGE_RGB[[TexelState.PRIOR, TexelState.OBSERVED, TexelState.FALLBACK, TexelState.INFERRED]] = [
+    (58, 62, 70), (40, 170, 210), (230, 160, 40), (150, 100, 235)]
+
+
+def _floor_top(g: trimesh.Trimesh, states: dict[str, np.ndarray], name: str, size: int, coverage: bool) -> np.ndarray:
+    """(size, size, 3) uint8 of a floor part: its texture, or (``coverage``) its texel states coloured."""
+    if not coverage:
+        return np.asarray(g.visual.material.baseColorTexture.convert("RGB").resize((size, size)))
+    st = states.get(name)
+    if st is None:  # a GLB without texel states (an older one): all the prior's
+        return np.broadcast_to(COVERAGE_RGB[TexelState.PRIOR], (size, size, 3))
+    return COVERAGE_RGB[cv2.resize(st, (size, size), interpolation=cv2.INTER_NEAREST)]
+
+
+def glb_topdown(glb: bytes, bounds: list[float], size: int = 256, coverage: bool = False) -> bytes:
+    """A tile seen from above as PNG: its floor texture (or, ``coverage``, its texel states as
+    :data:`COVERAGE_RGB`) where there is floor, structure dark, outside black."""
     scene = trimesh.load(io.BytesIO(glb), file_type="glb")
+    states = part_states(glb) if coverage else {}
     x0, y0, x1, y1 = bounds
     img = np.zeros((size, size, 3), np.uint8)
 
@@ -70,7 +91,7 @@ def glb_topdown(glb: bytes, bounds: list[float], size: int = 256) -> bytes:
     for name, g in scene.geometry.items():
         tris = [t.round().astype(np.int32) for t in px(g.vertices)[g.faces]]
         if name.endswith("_floor"):
-            tex = np.asarray(g.visual.material.baseColorTexture.convert("RGB").resize((size, size)))
+            tex = _floor_top(g, states, name, size, coverage)
             mask = np.zeros((size, size), np.uint8)
             cv2.fillPoly(mask, tris, 255, cv2.LINE_8, 4)
             img[mask > 0] = tex[mask > 0]
@@ -89,7 +110,7 @@ class Gateway:
         self.lock = threading.Lock()
         self.tiles: dict[str, dict] = {}
         self.owners: dict[str, dict] = {}  # tiles removed by a tombstone: who removed them, at which version
-        self.pngs: dict[str, tuple[int, bytes]] = {}
+        self.pngs: dict[tuple[str, bool], tuple[int, bytes]] = {}  # (tile, coverage) -> (version, PNG)
         self.status: dict[str, dict] = {}
         self.manifest: dict = {}
         self.occupancy: dict = {}
@@ -170,7 +191,9 @@ class Gateway:
         # those images and keeps the mesh
         self.broadcast("tile", {"tile": key, "version": u["version"], "frames": u.get("frames", 0),
                                 "bounds": u.get("bounds"), "removed": u["removed"],
-                                "textures": sorted(u["textures"]) if "textures" in u else None,
+                                # the images a view swaps (the texel states ride along in the GLB it keeps)
+                                "textures": sorted(n for n in u["textures"] if not n.endswith(STATE_SUFFIX))
+                                if "textures" in u else None,
                                 "base": u.get("base")})
 
     def _ask_tile(self, key: str) -> None:
@@ -271,17 +294,18 @@ class Gateway:
         glb = self.tile_glb(key)
         return part_images(glb).get(part) if glb else None
 
-    def tile_png(self, key: str) -> bytes | None:
+    def tile_png(self, key: str, coverage: bool = False) -> bytes | None:
+        """The tile's top-down PNG (:func:`glb_topdown`) of its newest version, or None."""
         with self.lock:
             u = self.tiles.get(key)
-            cached = self.pngs.get(key)
+            cached = self.pngs.get((key, coverage))
         if u is None:
             return None
         if cached and cached[0] == u["version"]:
             return cached[1]
-        png = glb_topdown(u["glb"], u["bounds"])
+        png = glb_topdown(u["glb"], u["bounds"], coverage=coverage)
         with self.lock:
-            self.pngs[key] = (u["version"], png)
+            self.pngs[(key, coverage)] = (u["version"], png)
         return png
 
     def floor_glb(self) -> bytes | None:
@@ -372,7 +396,7 @@ class _Handler(BaseHTTPRequestHandler):
         return self._send(200, body, "model/gltf-binary", name=f"{self.gw.keys.site}-{self.gw.keys.floor}.glb")
 
     def _tile(self, key: str, kind: str) -> None:
-        body = self.gw.tile_glb(key) if kind == "glb" else self.gw.tile_png(key)
+        body = self.gw.tile_glb(key) if kind == "glb" else self.gw.tile_png(key, coverage=kind == "coverage.png")
         if body is None:
             return self._json({"error": "no such tile, or not baked yet", "tile": key}, 404)
         return self._send(200, body, "model/gltf-binary" if kind == "glb" else "image/png")

@@ -87,3 +87,24 @@ def test_lab_by_opencv_matches_kornia():
     ours = srgb_to_lab_opencv(rgb)
     ref = srgb_to_lab(torch.from_numpy(rgb)).numpy()
     assert ours.shape == (1001, 3) and np.abs(ours - ref).max() < 0.6 and np.abs(ours - ref).mean() < 0.15
+
+
+def test_a_first_tier_view_replaces_the_second():
+    import torch
+
+    from parkingtwin.color import srgb_to_lab
+    from parkingtwin.fusion import C, accumulate, channel_sums, resolve, resolve_tiers
+    from parkingtwin.texels import TexelState
+
+    red, blue = torch.tensor([[0.8, 0.1, 0.1]]), torch.tensor([[0.1, 0.2, 0.9]])
+    acc = torch.zeros((C, 2))
+    grazing = channel_sums(srgb_to_lab(red), red, torch.tensor([0.05]), fallback=torch.tensor([True]))
+    accumulate(acc, torch.tensor([0]), grazing.T)
+    rgb, state = resolve_tiers(acc)
+    assert state.tolist() == [TexelState.FALLBACK, TexelState.PRIOR]
+    assert torch.allclose(rgb[0], red[0], atol=2e-3) and not resolve(acc)[1].any()  # not the paper's: none there
+    good = channel_sums(srgb_to_lab(blue), blue, torch.tensor([0.01]), fallback=torch.tensor([False]))
+    accumulate(acc, torch.tensor([0]), good.T)
+    rgb, state = resolve_tiers(acc)
+    assert state[0] == TexelState.OBSERVED and torch.allclose(rgb[0], blue[0], atol=2e-3)  # however light its weight
+    assert torch.equal(rgb, resolve(acc)[0])

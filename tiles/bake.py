@@ -1,9 +1,12 @@
 """Bake: accumulators to colours, seams smoothed with a one-tile halo, and a tile GLB stamped with its version.
 
 The floor becomes a texture at the sample resolution (one texel per floor sample), the walls a texture atlas with one
-strip per wall segment, the ceiling a texture as the floor's; samples never observed show the map's drawing (floor) or
-a neutral colour (walls, ceiling). Seams are smoothed on the floor only: the ceiling carries no painted lines whose
-lighting seams a viewer follows, and its colours are resolved as fused.
+strip per wall segment, the ceiling a texture as the floor's. A texel shows its first tier of fused colour (the
+paper's), else its second (grazing views, :mod:`parkingtwin.fusion`); a texel neither saw takes a colour inferred from
+the seen texels of its texture (:mod:`parkingtwin.inpaint`) over the prior: the map's drawing (floor) or a neutral
+colour (walls, ceiling); a texture nothing saw shows the prior. Each texel's :class:`TexelState` is kept beside the
+colours. Seams are smoothed on the floor's first tier only: the ceiling carries no painted lines whose lighting seams
+a viewer follows, and its colours are resolved as fused.
 """
 
 from __future__ import annotations
@@ -15,17 +18,19 @@ from typing import Callable
 import numpy as np
 import torch
 
-from parkingtwin.fusion import resolve
+from parkingtwin.fusion import resolve_tiers
 from parkingtwin.geometry import Surface, TileMesh, TileSamples
-from parkingtwin.geometry.paint import plan_texture
+from parkingtwin.geometry.paint import PALETTE, plan_texture
+from parkingtwin.inpaint import infer_unseen
 from parkingtwin.seams import SeamParams, seam_mask, seam_radius, seam_smooth
+from parkingtwin.texels import TexelState
 
 from .export import SURFACE_RGB, tile_scene
 from .grid import TileId, tile_key
 from .state import Changes, Rect, Span, TileState
 from .store import TileStore
 
-__all__ = ["BakedTile", "floor_colours", "bake_tile", "wall_atlas", "baked_scene", "neighbour_reach"]
+__all__ = ["BakedTile", "bake_tile", "wall_atlas", "baked_scene", "neighbour_reach", "texel_states"]
 
 BandGetter = Callable[[TileId, slice, slice], torch.Tensor]  # (tile, rows, columns) -> (C, h, w) floor sums
 
@@ -33,7 +38,8 @@ BandGetter = Callable[[TileId, slice, slice], torch.Tensor]  # (tile, rows, colu
 @dataclass
 class BakedTile:
     """floor: (N, N, 3) uint8, row 0 at the tile's max y. atlas: (Ha, Wa, 3) uint8 wall texture; wall_uv: (4 W, 2)
-    texture coordinates of the wall vertices (corners a0, b0, bH, aH of each segment, OpenGL v up)."""
+    texture coordinates of the wall vertices (corners a0, b0, bH, aH of each segment, OpenGL v up). The states are
+    :class:`TexelState` codes; ``*_observed`` the first tier's texels."""
 
     tile: TileId
     version: int
@@ -41,19 +47,30 @@ class BakedTile:
     floor: np.ndarray
     atlas: np.ndarray
     wall_uv: np.ndarray
-    observed_floor: int
+    observed_floor: int  # texels of the first tier
     observed_wall: int
-    floor_observed: np.ndarray  # (N, N) bool, row v along +y
-    wall_rgb: np.ndarray  # (M, 3) uint8 resolved wall colours
-    wall_observed: np.ndarray  # (M,) bool
+    floor_state: np.ndarray  # (N, N) uint8, row v along +y
+    wall_rgb: np.ndarray  # (M, 3) uint8 the wall samples' colours as shown
+    wall_state: np.ndarray  # (M,) uint8
+    atlas_state: np.ndarray  # (Ha, Wa) uint8, as the atlas
+    floor_prior: np.ndarray  # (N, N, 3) uint8 the map's drawing, as ``floor`` (shared by a tile's bakes)
     ceiling: np.ndarray | None = None  # (Nc, Nc, 3) uint8, row 0 at the tile's max y (None: no ceiling)
-    ceiling_observed: np.ndarray | None = None  # (Nc, Nc) bool, row v along +y
+    ceiling_state: np.ndarray | None = None  # (Nc, Nc) uint8, row v along +y
 
+    @property
+    def floor_observed(self) -> np.ndarray:
+        """(N, N) bool the first tier's floor texels, row v along +y."""
+        return self.floor_state == TexelState.OBSERVED
 
-def floor_colours(state: TileState, n: int, mode: str = "C") -> tuple[torch.Tensor, torch.Tensor]:
-    """(N, N, 3) sRGB in [0, 1] (row v along +y) and (N, N) observed."""
-    rgb, observed = resolve(state.floor, mode)
-    return rgb.reshape(n, n, 3), observed.reshape(n, n)
+    @property
+    def wall_observed(self) -> np.ndarray:
+        """(M,) bool."""
+        return self.wall_state == TexelState.OBSERVED
+
+    @property
+    def ceiling_observed(self) -> np.ndarray | None:
+        """(Nc, Nc) bool, row v along +y."""
+        return None if self.ceiling_state is None else self.ceiling_state == TexelState.OBSERVED
 
 
 def _span(target: tuple[int, int], source0: int, window: tuple[int, int]) -> tuple[slice, slice] | None:
@@ -69,12 +86,12 @@ def _span(target: tuple[int, int], source0: int, window: tuple[int, int]) -> tup
 def _halo_floor(store: TileStore, tile: TileId, device: torch.device, band: BandGetter, mode: str, r: int,
                 window: Rect | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """The tile's floor colours padded by ``r`` texels taken from its neighbours' states (``band`` reads the tile's
-    and its neighbours' floor sums): (h, w, 3) sRGB and (h, w) observed over ``window`` (rows y0, y1 and columns
-    x0, x1 of the padded (N + 2r)^2 grid; default all of it)."""
+    and its neighbours' floor sums): (h, w, 3) sRGB and (h, w) uint8 :class:`TexelState` (OBSERVED, FALLBACK or
+    PRIOR) over ``window`` (rows y0, y1 and columns x0, x1 of the padded (N + 2r)^2 grid; default all of it)."""
     n = store.floor_n
     y0, y1, x0, x1 = window or (0, n + 2 * r, 0, n + 2 * r)
     rgb = torch.zeros((y1 - y0, x1 - x0, 3), device=device)
-    obs = torch.zeros((y1 - y0, x1 - x0), dtype=torch.bool, device=device)
+    obs = torch.zeros((y1 - y0, x1 - x0), dtype=torch.uint8, device=device)
     existing = set(store.tiles)
     # per offset: the padded rows (or columns) the block fills and the first source row it reads
     spans = {-1: ((0, r), n - r), 0: ((r, r + n), 0), 1: ((r + n, 2 * r + n), 0)}
@@ -89,7 +106,7 @@ def _halo_floor(store: TileStore, tile: TileId, device: torch.device, band: Band
                 continue
             (ys, ty), (xs, tx) = rows, cols
             acc = band(nb, ys, xs)
-            c, o = resolve(acc.reshape(acc.shape[0], -1).to(rgb.device), mode)
+            c, o = resolve_tiers(acc.reshape(acc.shape[0], -1).to(rgb.device), mode)
             h, w = acc.shape[1], acc.shape[2]
             rgb[ty, tx], obs[ty, tx] = c.reshape(h, w, 3), o.reshape(h, w)
     return rgb, obs
@@ -97,13 +114,14 @@ def _halo_floor(store: TileStore, tile: TileId, device: torch.device, band: Band
 
 def _smoothed_floor(store: TileStore, tile: TileId, device: torch.device, band: BandGetter, mode: str,
                     seams: SeamParams, window: Rect, out: Rect) -> tuple[torch.Tensor, torch.Tensor]:
-    """Seam-smoothed floor colours over ``window`` of the padded grid ((h, w, 3) sRGB, (h, w) observed), smoothed
-    only within ``out`` (tile texels); exact (as over the whole tile) at least 2r + 1 texels inside the window's
-    edges where they are not the grid's."""
+    """Floor colours over ``window`` of the padded grid ((h, w, 3) sRGB, (h, w) uint8 state), the first tier's
+    seam-smoothed only within ``out`` (tile texels); exact (as over the whole tile) at least 2r + 1 texels inside
+    the window's edges where they are not the grid's."""
     n = store.floor_n
     texel = store.geometry.floor_texel_m
     r = seam_radius(seams, texel)
-    rgb, valid = _halo_floor(store, tile, device, band, mode, r, window)
+    rgb, state = _halo_floor(store, tile, device, band, mode, r, window)
+    valid = state == TexelState.OBSERVED  # the second tier is shown as fused: neither smoothed nor a neighbour
     mask = seam_mask(rgb, valid, seams)
     y0, y1, x0, x1 = window  # the halo's texels are not smoothed: they are the neighbours'
     mask[: max(r - y0, 0)] = False
@@ -112,7 +130,7 @@ def _smoothed_floor(store: TileStore, tile: TileId, device: torch.device, band: 
     mask[:, max(n + r - x0, 0):] = False
     keep = torch.zeros_like(mask)  # what is read of the result: smoothing elsewhere would be thrown away
     keep[out[0] + r - y0:out[1] + r - y0, out[2] + r - x0:out[3] + r - x0] = True
-    return seam_smooth(rgb, valid, texel, seams, mask & keep), valid
+    return seam_smooth(rgb, valid, texel, seams, mask & keep), state
 
 
 def neighbour_reach(tile: TileId, changed: Rect, n: int, r: int) -> dict[TileId, Rect]:
@@ -165,37 +183,48 @@ def _layout(samples: TileSamples, pad: int = 1) -> tuple[np.ndarray, np.ndarray,
 
 
 def wall_atlas(
-    samples: TileSamples, rgb: np.ndarray, observed: np.ndarray, pad: int = 1
-) -> tuple[np.ndarray, np.ndarray]:
-    """Shelf-pack the wall strips into one texture.
+    samples: TileSamples, rgb: np.ndarray, state: np.ndarray, pad: int = 1
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Shelf-pack the wall strips into one texture, the neutral wall colour where no tier saw a sample.
 
     Args:
-        rgb: (M, 3) uint8 wall sample colours in segment, column, row order; observed: (M,) bool.
+        rgb: (M, 3) uint8 wall sample colours in segment, column, row order; state: (M,) uint8 their TexelState.
 
     Returns:
-        atlas (Ha, Wa, 3) uint8 and wall_uv (4 W, 2) for the corners a0, b0, bH, aH of each segment.
+        atlas (Ha, Wa, 3) uint8, its state (Ha, Wa) uint8 and wall_uv (4 W, 2) for the corners a0, b0, bH, aH of each
+        segment.
     """
     if len(samples.wall_columns) == 0:
-        return np.zeros((1, 1, 3), np.uint8), np.zeros((0, 2))
+        return np.zeros((1, 1, 3), np.uint8), np.zeros((1, 1), np.uint8), np.zeros((0, 2))
     ay, ax, shape, uv = _layout(samples, pad)
     atlas = np.empty((*shape, 3), np.uint8)
     atlas[:] = SURFACE_RGB[Surface.WALL]
-    atlas[ay, ax] = np.where(observed[:, None], rgb, SURFACE_RGB[Surface.WALL])
-    return atlas, uv.copy()
+    atlas_state = np.zeros(shape, np.uint8)
+    _paint_walls(atlas, atlas_state, ay, ax, rgb, state)
+    return atlas, atlas_state, uv.copy()
+
+
+def _paint_walls(atlas: np.ndarray, atlas_state: np.ndarray, ay: np.ndarray, ax: np.ndarray, rgb: np.ndarray,
+                 state: np.ndarray) -> None:
+    """The wall samples at atlas texels (ay, ax) (k,) each: their colours (k, 3) where seen, else the wall's."""
+    seen = state[:, None] != TexelState.PRIOR
+    atlas[ay, ax] = np.where(seen, rgb, SURFACE_RGB[Surface.WALL])
+    atlas_state[ay, ax] = state
 
 
 def _floor_image(store: TileStore, tile: TileId, state: TileState, band: BandGetter, mode: str,
                  seams: SeamParams | None, previous: BakedTile | None, rect: Rect | None):
-    """The floor texture ((N, N, 3) uint8, row 0 at max y) and its observed texels ((N, N) bool, row v along +y):
-    in full, or (given the tile's ``previous`` bake and the floor texels ``rect`` changed since; None: none) only
-    around them."""
+    """The floor's seen colours over its prior ((N, N, 3) uint8, row 0 at max y), their states ((N, N) uint8, row v
+    along +y; unseen texels PRIOR or, outside the change, the previous bake's INFERRED) and the prior: in full, or
+    (given the tile's ``previous`` bake and the floor texels ``rect`` changed since; None: none) only around them."""
     n = store.floor_n
     texel = store.geometry.floor_texel_m
     incremental = previous is not None and seams is not None
     if incremental and rect is None:
-        return previous.floor.copy(), previous.floor_observed.copy()
+        return previous.floor.copy(), previous.floor_state.copy(), previous.floor_prior
     if seams is None:
-        rgb, obs = floor_colours(state, n, mode)
+        rgb, obs = resolve_tiers(state.floor, mode)
+        rgb, obs = rgb.reshape(n, n, 3), obs.reshape(n, n)
         out = (0, n, 0, n)
     else:
         r = seam_radius(seams, texel)
@@ -208,18 +237,19 @@ def _floor_image(store: TileStore, tile: TileId, state: TileState, band: BandGet
                                                                            out[3] + r - window[2])
         rgb, obs = rgb[ys, xs], obs[ys, xs]
     if incremental:
-        image, observed = previous.floor.copy(), previous.floor_observed.copy()
+        image, states, prior = previous.floor.copy(), previous.floor_state.copy(), previous.floor_prior
     else:
         spaces, marks = store.plan_geometry()
-        image = plan_texture(spaces, marks, store.grid.bounds(tile), texel)  # row 0 at max y
-        observed = np.zeros((n, n), bool)
+        prior = plan_texture(spaces, marks, store.grid.bounds(tile), texel)  # row 0 at max y
+        image, states = prior.copy(), np.zeros((n, n), np.uint8)
     fused = _bytes(rgb)
     o = obs.cpu().numpy()
     v0, v1, u0, u1 = out
+    seen = o != TexelState.PRIOR
     rows = image[n - v1:n - v0][::-1, u0:u1]  # a view: image row n - 1 - v holds texel row v
-    rows[o] = fused[o]
-    observed[v0:v1, u0:u1] |= o
-    return image, observed
+    rows[seen] = fused[seen]
+    states[v0:v1, u0:u1] = o
+    return image, states, prior
 
 
 def _bytes(rgb: torch.Tensor) -> np.ndarray:
@@ -228,39 +258,47 @@ def _bytes(rgb: torch.Tensor) -> np.ndarray:
 
 
 def _walls(state: TileState, samples: TileSamples, mode: str, previous: BakedTile | None, span: Span | None):
-    """(M, 3) uint8 wall colours, (M,) observed, the atlas and its uv: in full, or from the ``previous`` bake with
-    the samples ``span`` changed since (None: none) resolved and painted again."""
+    """The wall atlas of seen colours, its state and its uv: in full, or from the ``previous`` bake with the samples
+    ``span`` changed since (None: none) resolved and painted again."""
     if previous is None:
-        wrgb, wobs = resolve(state.wall, mode)
-        wall_rgb, wall_obs = _bytes(wrgb), wobs.cpu().numpy()
-        return (wall_rgb, wall_obs, *wall_atlas(samples, wall_rgb, wall_obs))
-    wall_rgb, wall_obs, atlas = previous.wall_rgb.copy(), previous.wall_observed.copy(), previous.atlas.copy()
+        wrgb, wstate = resolve_tiers(state.wall, mode)
+        return wall_atlas(samples, _bytes(wrgb), wstate.cpu().numpy())
+    atlas, atlas_state = previous.atlas.copy(), previous.atlas_state.copy()
     if span is not None and len(samples.wall_columns):
         a, b = span
-        wrgb, wobs = resolve(state.wall[:, a:b], mode)
-        wall_rgb[a:b], wall_obs[a:b] = _bytes(wrgb), wobs.cpu().numpy()
+        wrgb, wstate = resolve_tiers(state.wall[:, a:b], mode)
         ay, ax, _, _ = _layout(samples)
-        atlas[ay[a:b], ax[a:b]] = np.where(wall_obs[a:b, None], wall_rgb[a:b], SURFACE_RGB[Surface.WALL])
-    return wall_rgb, wall_obs, atlas, previous.wall_uv
+        _paint_walls(atlas, atlas_state, ay[a:b], ax[a:b], _bytes(wrgb), wstate.cpu().numpy())
+    return atlas, atlas_state, previous.wall_uv
 
 
 def _ceiling(state: TileState, nc: int, mode: str, previous: BakedTile | None, span: Span | None):
-    """The (Nc, Nc, 3) uint8 ceiling texture (row 0 at max y) and (Nc, Nc) observed (row v along +y): in full, or
-    from the ``previous`` bake with the rows holding the samples ``span`` changed since resolved again."""
+    """The (Nc, Nc, 3) uint8 ceiling texture of seen colours (row 0 at max y) and (Nc, Nc) uint8 state (row v along
+    +y): in full, or from the ``previous`` bake with the rows holding the samples ``span`` changed since resolved
+    again."""
+    plain = SURFACE_RGB[Surface.CEILING]
     if previous is None or previous.ceiling is None:
-        crgb, cobs = resolve(state.ceiling, mode)
-        obs = cobs.reshape(nc, nc).cpu().numpy()
+        crgb, cstate = resolve_tiers(state.ceiling, mode)
+        st = cstate.reshape(nc, nc).cpu().numpy()
         c = _bytes(crgb).reshape(nc, nc, 3)
-        return np.where(obs[..., None], c, SURFACE_RGB[Surface.CEILING])[::-1].copy(), obs
-    image, obs = previous.ceiling.copy(), previous.ceiling_observed.copy()
+        return np.where(st[..., None] != TexelState.PRIOR, c, plain)[::-1].copy(), st
+    image, st = previous.ceiling.copy(), previous.ceiling_state.copy()
     if span is not None:
         r0, r1 = span[0] // nc, (span[1] - 1) // nc + 1
-        crgb, cobs = resolve(state.ceiling[:, r0 * nc:r1 * nc], mode)
-        o = cobs.reshape(r1 - r0, nc).cpu().numpy()
-        obs[r0:r1] = o
-        image[nc - r1:nc - r0] = np.where(o[..., None], _bytes(crgb).reshape(r1 - r0, nc, 3),
-                                          SURFACE_RGB[Surface.CEILING])[::-1]
-    return image, obs
+        crgb, cstate = resolve_tiers(state.ceiling[:, r0 * nc:r1 * nc], mode)
+        o = cstate.reshape(r1 - r0, nc).cpu().numpy()
+        st[r0:r1] = o
+        image[nc - r1:nc - r0] = np.where(o[..., None] != TexelState.PRIOR, _bytes(crgb).reshape(r1 - r0, nc, 3),
+                                          plain)[::-1]
+    return image, st
+
+
+def _inferred(image: np.ndarray, state: np.ndarray, prior, device: torch.device,
+              palette: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`infer_unseen` of a texture whose rows run opposite to its state's (row 0 at max y, state row v along
+    +y); the state returned as given."""
+    shown, st = infer_unseen(image, state[::-1], prior, device, palette)
+    return shown, np.ascontiguousarray(st[::-1])
 
 
 def bake_tile(store: TileStore, tile: TileId, state: TileState, band: BandGetter | None = None, mode: str = "C",
@@ -271,23 +309,31 @@ def bake_tile(store: TileStore, tile: TileId, state: TileState, band: BandGetter
     their committed states, read from the store), ``own`` the tile's (default: ``state.floor``). With the tile's
     ``previous`` bake and what ``changed`` since (:meth:`TileState.take_changed`), only the floor around the change
     is resolved and smoothed again, and only the walls and ceiling samples that changed resolved (the same colours
-    as a whole bake, where the sums are the same). ``stamp``: the (version, frames) the bake is of (default: the
-    state's)."""
+    as a whole bake, where the sums are the same); the unseen texels are inferred again from the seen ones in
+    either case. ``stamp``: the (version, frames) the bake is of (default: the state's)."""
     n = store.floor_n
     theirs = band or (lambda t, ys, xs: store.load_floor_band(t, ys, xs, state.floor.device))
     mine = own or (lambda t, ys, xs: state.floor.reshape(-1, n, n)[:, ys, xs])
     get = lambda t, ys, xs: mine(t, ys, xs) if t == tile else theirs(t, ys, xs)  # noqa: E731
     samples = store.samples(tile)
     last = previous if changed is not None else None
-    image, observed = _floor_image(store, tile, state, get, mode, seams, last, changed.floor if last else None)
-    wall_rgb, wall_obs, atlas, uv = _walls(state, samples, mode, last, changed.wall if last else None)
-    ceiling, ceiling_obs = None, None
+    dev = state.floor.device
+    image, floor_state, prior = _floor_image(store, tile, state, get, mode, seams, last,
+                                             changed.floor if last else None)
+    image, floor_state = _inferred(image, floor_state, prior, dev, PALETTE)
+    atlas, atlas_state, uv = _walls(state, samples, mode, last, changed.wall if last else None)
+    atlas, atlas_state = infer_unseen(atlas, atlas_state, SURFACE_RGB[Surface.WALL], dev)
+    ay, ax = _layout(samples)[:2] if len(samples.wall_columns) else (np.zeros(0, np.intp),) * 2
+    ceiling, ceiling_state = None, None
     nc = samples.ceiling_mask.shape[0]
     if nc:
-        ceiling, ceiling_obs = _ceiling(state, nc, mode, last, changed.ceiling if last else None)
+        ceiling, ceiling_state = _ceiling(state, nc, mode, last, changed.ceiling if last else None)
+        ceiling, ceiling_state = _inferred(ceiling, ceiling_state, SURFACE_RGB[Surface.CEILING], dev)
     version, frames = stamp or (state.version, state.frames)
-    return BakedTile(tile, version, frames, image, atlas, uv, int(observed.sum()), int(wall_obs.sum()),
-                     observed, wall_rgb, wall_obs, ceiling, ceiling_obs)
+    wall_state = atlas_state[ay, ax]
+    return BakedTile(tile, version, frames, image, atlas, uv, int((floor_state == TexelState.OBSERVED).sum()),
+                     int((wall_state == TexelState.OBSERVED).sum()), floor_state, atlas[ay, ax], wall_state,
+                     atlas_state, prior, ceiling, ceiling_state)
 
 
 def baked_scene(store: TileStore, baked: BakedTile, texture: str = "png") -> list:
@@ -295,4 +341,13 @@ def baked_scene(store: TileStore, baked: BakedTile, texture: str = "png") -> lis
     ``texture``: png or jpeg)."""
     mesh: TileMesh = store.mesh(baked.tile)
     return tile_scene(mesh, store.grid.bounds(baked.tile), baked.floor, name=tile_key(baked.tile),
-                      wall_atlas=baked.atlas, wall_uv=baked.wall_uv, ceiling_texture=baked.ceiling, texture=texture)
+                      wall_atlas=baked.atlas, wall_uv=baked.wall_uv, ceiling_texture=baked.ceiling, texture=texture,
+                      states=texel_states(baked))
+
+
+def texel_states(baked: BakedTile) -> dict[Surface, np.ndarray]:
+    """Each textured surface's (H, W) uint8 TexelState, texel for texel as its texture (row 0 at max y)."""
+    out = {Surface.FLOOR: baked.floor_state[::-1], Surface.WALL: baked.atlas_state}
+    if baked.ceiling_state is not None:
+        out[Surface.CEILING] = baked.ceiling_state[::-1]
+    return out

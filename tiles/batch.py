@@ -10,7 +10,6 @@ twin from the store itself, so the store must be where they can reach it (a loca
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from collections.abc import Iterator
@@ -29,7 +28,7 @@ from parkingtwin.params import Params, to_dict
 from .cache import TileCache
 from .committer import Committer
 from .grid import TileId, tile_key
-from .reconstruct import _fuse_all, _Tally, _texel_residue, check_dataset_store
+from .reconstruct import _fuse_all, _Tally, check_dataset_store, residues
 from .state import FrameLog, TileState
 from .store import TileLock, TileStore
 
@@ -168,8 +167,10 @@ def _merged(tallies: list[_Tally]) -> _Tally:
         for name in ("tp", "fp", "fn"):
             setattr(out.stats, name, getattr(out.stats, name) + getattr(t.stats, name))
         out.skipped += t.skipped
-        for key, got in t.vehicle_floor.items():
-            out.vehicle_floor.setdefault(key, []).extend(got)
+        for mine, theirs in ((out.vehicle_floor, t.vehicle_floor), (out.vehicle_floor_fallback,
+                                                                    t.vehicle_floor_fallback)):
+            for key, got in theirs.items():
+                mine.setdefault(key, []).extend(got)
     return out
 
 
@@ -240,10 +241,9 @@ def reconstruct_dask(datasets: list[str | Path], store: TileStore, client, n_par
     tally.check_skipped(", ".join(str(d) for d in datasets))
     occupancy = _occupancy(store, params, results)
     scene = Path(datasets[0]) / "gt" / "scene.json"
-    residue = (_texel_residue(store, tally.vehicle_floor, json.loads(scene.read_text()))
-               if len(datasets) == 1 and scene.exists() else None)
+    residue = residues(store, tally, scene if len(datasets) == 1 else None)
     seconds = time.perf_counter() - t0
-    result = {"frames": tally.n, "robots": [r for _, r, _ in seqs], "blind": blind, "vehicle_residue": residue,
+    result = {"frames": tally.n, "robots": [r for _, r, _ in seqs], "blind": blind, **residue,
               "occupancy": occupancy.counts_by_state(), **tally.figures(), "partitions": len(parts),
               "dask_workers": len(client.scheduler_info()["workers"]), "seconds": round(seconds, 2),
               "frames_per_s": round(tally.n / max(seconds, 1e-9), 2), "store_bytes": store.bytes_on_disk(),

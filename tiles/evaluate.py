@@ -7,7 +7,8 @@ own lighting at a fixed reference exposure; the twin's exposure is whatever its 
 pixels (0..255), SSIM (Gaussian window 11, sigma 1.5, Wang et al. 2004) averaged over them. Completeness is the share
 of the GT pixels where the twin shows an observed colour on the right surface: its depth within 0.15 m + 3 % of the
 GT's (a depth-fusion mesh that kept a parked car shows the car, not the floor the GT has there);
-``completeness_below_ceiling`` leaves out the GT's ceiling pixels. Vehicle residue
+``completeness_below_ceiling`` leaves out the GT's ceiling pixels; ``..._seen`` counts the second tier's colours too,
+``..._shown`` the inferred ones as well (everything but the bare prior). Vehicle residue
 (``vehicle_residue``, from ``reconstruct``): of the observed floor texels inside the footprints of cars that stood
 there (``gt/scene.json``), the share that took most of their fused weight from GT vehicle pixels
 (``parkingtwin/eval/residue.py``). ``vehicle_residue_colour``: of the rendered floor pixels in those
@@ -38,6 +39,7 @@ from parkingtwin.eval.occupancy import occupancy_scores
 from parkingtwin.eval.residue import vehicle_footprints
 from parkingtwin.params import GeometryParams
 from parkingtwin.seams import SeamParams
+from parkingtwin.texels import TexelState
 
 from .bake import bake_tile
 from .reconstruct import check_dataset_store
@@ -58,28 +60,35 @@ class TwinRenderer:
         self.colours: OrderedDict = OrderedDict()
 
     def _tile(self, k: int) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
-        """Tile ``k``'s (colours (M, 3) uint8, observed (M,)) per kind of :class:`SampleIndex`, by flat index."""
+        """Tile ``k``'s (colours (M, 3) uint8 as shown, TexelState (M,) uint8) per kind of :class:`SampleIndex`, by
+        flat index."""
         c = self.colours.get(k)
         if c is None:
             key = self.rc.keys[k]
             state = self.store.load_state(key)
             baked = bake_tile(self.store, key, state, mode=self.mode, seams=SeamParams() if self.seams else None)
             flat = lambda a: np.ascontiguousarray(a[::-1]).reshape(-1, *a.shape[2:])  # noqa: E731  (rows back to +y)
-            ceiling = ((flat(baked.ceiling), baked.ceiling_observed.reshape(-1)) if baked.ceiling is not None
-                       else (np.zeros((1, 3), np.uint8), np.zeros(1, bool)))
-            c = ((flat(baked.floor), baked.floor_observed.reshape(-1)), (baked.wall_rgb, baked.wall_observed), ceiling)
+            ceiling = ((flat(baked.ceiling), baked.ceiling_state.reshape(-1)) if baked.ceiling is not None
+                       else (np.zeros((1, 3), np.uint8), np.zeros(1, np.uint8)))
+            c = ((flat(baked.floor), baked.floor_state.reshape(-1)), (baked.wall_rgb, baked.wall_state), ceiling)
             self.colours[k] = c
             while len(self.colours) > self.cache_tiles:
                 self.colours.popitem(last=False)
         return c
 
     def render(self, K: Intrinsics, T_wc: np.ndarray, stride: int = 4) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(H, W, 3) uint8 image, (H, W) covered (an observed sample), (H, W) z-depth of the model; the model's
-        depth by the strided cast fusion uses (``stride`` 1: every pixel cast)."""
+        """(H, W, 3) uint8 image, (H, W) covered (an observed sample: the first tier), (H, W) z-depth of the model;
+        the model's depth by the strided cast fusion uses (``stride`` 1: every pixel cast)."""
+        img, state, depth = self.render_states(K, T_wc, stride)
+        return img, state == TexelState.OBSERVED, depth
+
+    def render_states(self, K: Intrinsics, T_wc: np.ndarray,
+                      stride: int = 4) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """As :meth:`render`, with each pixel's (H, W) uint8 :class:`TexelState` for ``covered``."""
         r = self.rc.render(K, T_wc, stride)
         face = r["face"].reshape(-1)
         img = np.zeros((len(face), 3), np.uint8)
-        covered = np.zeros(len(face), bool)
+        state = np.zeros(len(face), np.uint8)
         # the faces that carry samples, by the same tables fusion uses (face -1: no hit)
         ok = np.flatnonzero((face >= 0) & (self.index.kind >= 0)[np.maximum(face, 0)])
         P = r["eye"] + ray_directions(K, T_wc)[ok] * r["depth"].reshape(-1)[ok, None]
@@ -90,9 +99,9 @@ class TwinRenderer:
         for a, b in zip(cuts[:-1], cuts[1:], strict=False):
             run = order[a:b]
             t, k = divmod(int(group[run[0]]), 3)
-            colour, observed = self._tile(t)[k]
-            img[ok[run]], covered[ok[run]] = colour[flat[run]], observed[flat[run]]
-        return img.reshape(K.height, K.width, 3), covered.reshape(K.height, K.width), r["depth"]
+            colour, states = self._tile(t)[k]
+            img[ok[run]], state[ok[run]] = colour[flat[run]], states[flat[run]]
+        return img.reshape(K.height, K.width, 3), state.reshape(K.height, K.width), r["depth"]
 
 
 class MeshRenderer:
@@ -154,6 +163,8 @@ class _Scores:
     right_below: int = 0
     residue: float = 0.0
     occluded: int = 0
+    seen_below: int = 0  # right and below the ceiling, of either tier
+    shown_below: int = 0  # ... of either tier or inferred
 
     def __post_init__(self) -> None:
         self.colours = PsnrSum()
@@ -164,6 +175,8 @@ class _Scores:
                 "ssim": round(float(np.mean(self.ssims)) if self.ssims else 0.0, 4),
                 "completeness": round(self.right / max(self.valid, 1), 4),
                 "completeness_below_ceiling": round(self.right_below / max(self.below, 1), 4),
+                "completeness_below_ceiling_seen": round(self.seen_below / max(self.below, 1), 4),
+                "completeness_below_ceiling_shown": round(self.shown_below / max(self.below, 1), 4),
                 "shown": round(self.shown / max(self.valid, 1), 4),
                 "vehicle_residue_colour": round(self.residue / self.occluded, 4) if self.occluded else None,
                 "occluded_floor_px": self.occluded}
@@ -184,12 +197,22 @@ def _score_view(sc: _Scores, ds: IcparkDataset, T: np.ndarray, gt: np.ndarray, g
                 storey: float, feet) -> tuple[np.ndarray, np.ndarray] | None:
     """Add one held-out view (gt: (H, W, 3) uint8, gd: (H, W) float32 metres) to ``sc``; returns the twin's aligned
     image and the pixels it shows, or None where it shows none."""
-    img, cov, model_depth = renderer.render(ds.K, T)
+    states = getattr(renderer, "render_states", None)
+    if states is not None:
+        img, state, model_depth = states(ds.K, T)
+        cov = state == TexelState.OBSERVED
+    else:
+        img, cov, model_depth = renderer.render(ds.K, T)
+        state = cov.astype(np.uint8) * np.uint8(TexelState.OBSERVED)
     valid = (gd > 0) & (gd < 20.0)
     use = valid & cov
     o, d = pixel_rays(ds.K, T)
     below = valid & ((o[:, 2] + d[:, 2] * gd.reshape(-1)).reshape(gd.shape) < storey - 0.05)
-    right = use & (np.abs(model_depth - gd) < 0.15 + 0.03 * gd)
+    at_depth = valid & (np.abs(model_depth - gd) < 0.15 + 0.03 * gd)
+    right = use & at_depth
+    seen = (state == TexelState.OBSERVED) | (state == TexelState.FALLBACK)
+    sc.seen_below += int((at_depth & below & seen).sum())
+    sc.shown_below += int((at_depth & below & (state != TexelState.PRIOR)).sum())
     sc.valid, sc.below, sc.shown = sc.valid + int(valid.sum()), sc.below + int(below.sum()), sc.shown + int(use.sum())
     sc.right, sc.right_below = sc.right + int(right.sum()), sc.right_below + int((right & below).sum())
     if not use.any():
@@ -259,6 +282,7 @@ def evaluate(dataset: str | Path, store: TileStore | None = None, mode: str | No
             cv2.imwrite(str(Path(out_dir) / f"eval_{p.stem}.png"), view[:, :, ::-1])
     return {**_occupancy_figures(store, ds, scene), **sc.figures(), "mask_iou": rec.get("mask_iou"),
             "vehicle_weight_share": rec.get("vehicle_weight_share"), "vehicle_residue": rec.get("vehicle_residue"),
+            "vehicle_residue_fallback": rec.get("vehicle_residue_fallback"),
             "lpips": None, "vertices": vertices, "faces": faces, "views": len(poses), "mode": mode, "seams": seams,
             "seconds": round(time.perf_counter() - t0, 2),
             "peak_rss_mb": round(psutil.Process().memory_info().rss / 2**20, 1)}

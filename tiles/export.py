@@ -15,7 +15,10 @@ from PIL import Image
 
 from parkingtwin.geometry import Surface, TileMesh
 
+from .glb_bytes import encode_state, state_extra
+
 __all__ = ["SURFACE_RGB", "Y_UP", "encode_texture", "part_name", "scene_glb", "tile_scene", "write_glb", "write_ply"]
+
 
 Y_UP = np.array([[1, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 0], [0, 0, 0, 1]], float)
 SURFACE_RGB = np.array([(132, 132, 128), (206, 204, 196), (96, 96, 96), (170, 170, 166), (80, 80, 80), (190, 190, 186)],
@@ -42,23 +45,25 @@ def encode_texture(image: np.ndarray, texture: str = "png") -> bytes:
 
 
 def _textured(v: np.ndarray, f: np.ndarray, uv: np.ndarray, image: np.ndarray, name: str,
-              texture: str = "png") -> trimesh.Trimesh:
+              texture: str = "png", state: np.ndarray | None = None) -> trimesh.Trimesh:
     img = Image.fromarray(image)
     if texture == "jpeg":  # trimesh writes a JPEG-tagged image as JPEG (PIL's quality 75), anything else as PNG
         img.format = "JPEG"
     # single-sided (glTF's default): the ceiling, facing down, is not drawn in a view from above
     material = trimesh.visual.material.PBRMaterial(baseColorTexture=img, metallicFactor=0.0,
                                                    roughnessFactor=0.9, doubleSided=False)
+    metadata = {"name": name, **(state_extra(encode_state(state)) if state is not None else {})}
     return trimesh.Trimesh(v, f, visual=trimesh.visual.TextureVisuals(uv=uv, material=material), process=False,
-                           metadata={"name": name})
+                           metadata=metadata)
 
 
 def tile_scene(mesh: TileMesh, bounds: tuple[float, float, float, float] | None = None,
                floor_texture: np.ndarray | None = None, name: str = "tile", wall_atlas: np.ndarray | None = None,
                wall_uv: np.ndarray | None = None, ceiling_texture: np.ndarray | None = None,
-               texture: str = "png") -> list[trimesh.Trimesh]:
+               texture: str = "png", states: dict[Surface, np.ndarray] | None = None) -> list[trimesh.Trimesh]:
     """One tile as trimesh meshes, still z-up: the floor, the walls, the ceiling and the rest of the structure;
-    textures written as ``texture`` (png, or jpeg for the live updates) when the scene is exported.
+    textures written as ``texture`` (png, or jpeg for the live updates) when the scene is exported; ``states``: each
+    textured surface's (H, W) uint8 TexelState, as its texture (into its mesh's extras, :data:`STATE_EXTRA`).
 
     Args:
         floor_texture: (N, N, 3) uint8 sRGB, row 0 at the tile's max y (else a colour per surface); ceiling_texture:
@@ -76,15 +81,17 @@ def tile_scene(mesh: TileMesh, bounds: tuple[float, float, float, float] | None 
         if image_of_surface is None or bounds is None or not keep.any():
             continue
         v, f = _part(mesh, keep)
+        state = (states or {}).get(surface) if image_of_surface is not plain else None
         out.append(_textured(v, f, (v[:, :2] - bounds[:2]) / (bounds[2] - bounds[0]), image_of_surface,
-                             part_name(name, surface.name.lower()), texture))
+                             part_name(name, surface.name.lower()), texture, state))
         rest &= ~keep
     if wall_atlas is not None and wall_uv is not None and len(wall_uv):
         keep = mesh.surface == Surface.WALL
         v, f = _part(mesh, keep)
         if len(v) != len(wall_uv):
             raise ValueError(f"tile {name}: {len(v)} wall vertices but {len(wall_uv)} wall texture coordinates")
-        out.append(_textured(v, f, wall_uv, wall_atlas, part_name(name, "walls"), texture))
+        out.append(_textured(v, f, wall_uv, wall_atlas, part_name(name, "walls"), texture,
+                             (states or {}).get(Surface.WALL)))
         rest &= ~keep
     if rest.any():
         faces = mesh.faces[rest]

@@ -34,6 +34,7 @@ from parkingtwin.fusion import (
     depth_gradient,
     fusion_weights,
     image_quality,
+    vehicle_guard,
 )
 from parkingtwin.geometry import SampleKind, Surface
 from parkingtwin.geometry.raycast import StaticRaycaster
@@ -163,17 +164,28 @@ class FrameFuser:
         run = self.rc.face_tile.astype(np.int64) + self._tiles * np.maximum(kind, 0).astype(np.int64)  # no overflow
         self._run = np.r_[-1, run].astype(dtype)
         self._ceiling_weights = dataclasses.replace(self.weights, angle_zero_deg=self.weights.ceiling_angle_zero_deg)
+        # the second tier of floor and walls: their window widened (none when it is not wider)
+        wide = max(self.weights.fallback_angle_zero_deg, self.weights.angle_zero_deg)
+        self._fallback_weights = dataclasses.replace(self.weights, angle_zero_deg=wide)
+        self.tiered = wide > self.weights.angle_zero_deg
         # (2 (F + 1),) the cosine of the incidence a pixel on the face must exceed (w_theta is 0 at or below it), for
         # pixels on the ceiling's pixel grid and then off it; 2 (above any cosine): no colour (no samples, face -1,
-        # the ceiling off its grid). Finite, so that a pixel with no depth (0) compares without a NaN.
+        # the ceiling off its grid). Finite, so that a pixel with no depth (0) compares without a NaN. ``_cos_min``:
+        # of either tier; ``_cos_first``: of the first.
+        self._cos_first = self._cos_table(self.weights)
+        self._cos_min = self._cos_table(self._fallback_weights)
+
+    def _cos_table(self, floor_and_walls: WeightParams) -> np.ndarray:
+        """The table of incidence cosines, floor and walls by ``floor_and_walls``' window, the ceiling by its own."""
+        kind = self.index.kind
         c_floor, c_ceiling = (
-            np.float32(np.cos(np.radians(p.angle_zero_deg))) for p in (self.weights, self._ceiling_weights)
+            np.float32(np.cos(np.radians(p.angle_zero_deg))) for p in (floor_and_walls, self._ceiling_weights)
         )
         is_ceiling = kind == SampleKind.CEILING
         on = np.r_[2.0, np.select([kind == SampleKind.FLOOR, kind == SampleKind.WALL, is_ceiling],
                                   [c_floor, c_floor, c_ceiling], 2.0)]
         off = np.where(np.r_[False, is_ceiling], 2.0, on)
-        self._cos_min = np.r_[on, off].astype(np.float32)
+        return np.r_[on, off].astype(np.float32)
 
     def fuse(self, robot: str, seq: int, rgb: np.ndarray, depth: np.ndarray, K: Intrinsics, T_wc: np.ndarray,
              gt_mask: np.ndarray | None = None, tiles: Container[TileId] | None = None) -> dict:
@@ -196,56 +208,76 @@ class FrameFuser:
         dm, face = r["depth"], r["face"]
         if self.blind:
             mask = np.zeros(depth.shape, bool)
-            use = dm > 0
+            use = wide = dm > 0
         else:
             mask = frame_mask(depth, dm, K, T_wc, self.dynamic)
             use = colour_pixels(depth, dm, mask, self.fusion, self.dynamic.dilate_px)
-        px, run, offset1, dist = self._colour_pixels(use, face, dm, K, T_wc)
+            # the second tier: only pixels with depth of their own (a dark car body is a depth hole the mask misses,
+            # whose neighbours at a grazing angle are floor), farther from the vehicle mask and from anything that
+            # stands in front of the model (a far car too small for the mask, whose shadow is on the floor)
+            if self.tiered:
+                front = (depth > 0) & (depth < dm - self.fusion.agree_m)
+                wide = use & (depth > 0) & ~vehicle_guard(mask | front, self.weights.fallback_guard_px)
+            else:
+                wide = use
+        px, run, offset1, dist, second = self._colour_pixels(use, wide, face, dm, K, T_wc)
         nf, nw = (int(e) for e in np.searchsorted(run, [self._tiles, 2 * self._tiles]))
         f = np.take(face, px).astype(np.intp)
         d = np.take(dist, px)
-        flat, w, lab, srgb = self._observe(rgb, depth, dm, K, T_wc, px, nf, nw, f, d, np.take(offset1, f + 1) / d)
+        flat, w, lab, srgb = self._observe(rgb, depth, dm, K, T_wc, px, nf, nw, f, d, np.take(offset1, f + 1) / d,
+                                           second)
         wn = w.numpy()
         seen = wn > 0
         weight = float(wn.sum())
         on_vehicle = np.take(gt_mask, px) & seen if gt_mask is not None else None
-        vehicle_weight = float(wn[on_vehicle].sum()) if gt_mask is not None else None
+        vehicle_weight = float(wn[on_vehicle & ~second].sum()) if gt_mask is not None else None  # the paper's tier
         cuts = np.r_[0, np.flatnonzero(np.diff(run)) + 1, len(run)]
         # runs that give no weight touch nothing (a tile seen only at grazing angles is not fused)
         runs = {int(run[a]): (a, b) for a, b in zip(cuts[:-1], cuts[1:], strict=False) if b > a and seen[a:b].any()}
-        sums = channel_sums(lab, srgb, w, self.fusion)  # (C, M): once for the frame, each run a slice of it
-        fused, replayed, elsewhere, vehicle_floor = self._into_tiles(robot, seq, runs, flat, wn, sums, on_vehicle,
-                                                                     tiles)
+        # (C, M): once for the frame, each run a slice of it
+        sums = channel_sums(lab, srgb, w, self.fusion, torch.from_numpy(second) if second.any() else None)
+        fused, replayed, elsewhere = self._into_tiles(robot, seq, runs, flat, wn, sums, tiles)
+        vehicle_floor, vehicle_floor_fallback = {}, {}
+        if on_vehicle is not None:  # the residue figures of each tier
+            vehicle_floor = self._vehicle_floor(runs, flat, wn, on_vehicle & ~second)
+            vehicle_floor_fallback = self._vehicle_floor(runs, flat, wn, on_vehicle & second)
         return {"mask": mask, "model_depth": dm, "K": K, "depth": depth, "bin": b, "pixels": int(seen.sum()),
                 "tiles": len(fused) + len(replayed), "fused": fused, "replayed": replayed, "elsewhere": elsewhere,
                 "weight": weight,
-                "vehicle_weight": vehicle_weight, "vehicle_floor": vehicle_floor}
+                "vehicle_weight": vehicle_weight, "vehicle_floor": vehicle_floor,
+                "vehicle_floor_fallback": vehicle_floor_fallback}
 
-    def _colour_pixels(self, use: np.ndarray, face: np.ndarray, dm: np.ndarray, K: Intrinsics,
+    def _colour_pixels(self, use: np.ndarray, wide: np.ndarray, face: np.ndarray, dm: np.ndarray, K: Intrinsics,
                        T_wc: np.ndarray) -> tuple[np.ndarray, ...]:
         """The pixels that give colour: usable, on a face with samples, and within its incidence window (w_theta is 0
-        beyond it: cos = |c - n . eye| / distance on the face's plane n . x = c), the ceiling on its pixel grid.
+        beyond it: cos = |c - n . eye| / distance on the face's plane n . x = c), the ceiling on its pixel grid; beyond
+        the first tier's window only where ``wide`` (H, W) bool (usable and farther from the vehicle mask).
         Returns the flat pixel indices (M,) sorted by run (each tile's floor, wall, then ceiling observations), their
-        runs (M,), |c - n . eye| per face + 1 (F + 1,) and the distance of every pixel (H W,) metres."""
+        runs (M,), |c - n . eye| per face + 1 (F + 1,), the distance of every pixel (H W,) metres and (M,) bool the
+        pixels of the second tier."""
         face1 = face.reshape(-1) + 1
         eye = T_wc[:3, 3].astype(np.float32)
         offset1 = np.r_[np.float32(0), np.abs(self.rc.face_plane[:, 3] - self.rc.face_plane[:, :3] @ eye)]
         dist = dm.reshape(-1) * _ray_norm(K)
         s = self.fusion.ceiling_stride
         grid = face1 if s <= 1 else face1 + _off_grid(K.height, K.width, s, len(self._run))
-        ok = use.reshape(-1) & (np.take(offset1, face1) > np.take(self._cos_min, grid) * dist)
+        offset = np.take(offset1, face1)
+        first = offset > np.take(self._cos_first, grid) * dist
+        ok = use.reshape(-1) & first
+        if self.tiered:
+            ok |= wide.reshape(-1) & (offset > np.take(self._cos_min, grid) * dist)
         px = np.flatnonzero(ok)
         run = np.take(self._run, np.take(face1, px))
         order = np.argsort(run, kind="stable")
-        return px[order], run[order], offset1, dist
+        px = px[order]
+        return px, run[order], offset1, dist, ~np.take(first, px)
 
     def _into_tiles(self, robot: str, seq: int, runs: dict, flat: torch.Tensor, wn: np.ndarray, sums: torch.Tensor,
-                    on_vehicle: np.ndarray | None,
-                    only: Container[TileId] | None = None) -> tuple[list, list, list, dict]:
+                    only: Container[TileId] | None = None) -> tuple[list, list, list]:
         """Each touched tile's floor, wall and ceiling runs into the cache (of the tiles in ``only``); the tiles fused,
-        those replayed, those left to other workers and (scoring only) the floor texels that took vehicle colour.
-        flat: (M,) texels; wn: (M,) weights; sums: (C, M) their accumulator sums (``channel_sums``)."""
-        fused, replayed, elsewhere, vehicle_floor = [], [], [], {}
+        those replayed and those left to other workers. flat: (M,) texels; wn: (M,) weights; sums: (C, M) their
+        accumulator sums (``channel_sums``)."""
+        fused, replayed, elsewhere = [], [], []
 
         def obs(a: int, b: int) -> tuple:  # a run's texels and sums (contiguous per run); none for an empty run
             return (flat[a:b], sums[:, a:b].T) if b > a else (None, None)
@@ -261,16 +293,23 @@ class FrameFuser:
                     continue
                 new = self.cache.fuse(key, robot, seq, *obs(fa, fb), *obs(wa, wb), *obs(ca, cb))
                 (fused if new else replayed).append(key)
-                if on_vehicle is not None and on_vehicle[fa:fb].any():
-                    v = fa + np.flatnonzero(on_vehicle[fa:fb])
-                    vehicle_floor[key] = (flat[v].numpy(), wn[v])
-        return fused, replayed, elsewhere, vehicle_floor
+        return fused, replayed, elsewhere
+
+    def _vehicle_floor(self, runs: dict, flat: torch.Tensor, wn: np.ndarray, pick: np.ndarray) -> dict:
+        """(scoring only) tile -> (flat floor texels, weights) of the observations ``pick`` (M,) bool, floor runs."""
+        out = {}
+        for k, (a, b) in runs.items():
+            if k < self._tiles and pick[a:b].any():  # floor runs come first: key = tile
+                v = a + np.flatnonzero(pick[a:b])
+                out[self.rc.keys[k]] = (flat[v].numpy(), wn[v])
+        return out
 
     def _observe(self, rgb: np.ndarray, depth: np.ndarray, dm: np.ndarray, K: Intrinsics, T_wc: np.ndarray,
                  px: np.ndarray, nf: int, nw: int, f: np.ndarray, dist: np.ndarray,
-                 cos_inc: np.ndarray) -> tuple[torch.Tensor, ...]:
+                 cos_inc: np.ndarray, second: np.ndarray) -> tuple[torch.Tensor, ...]:
         """The observations of pixels ``px`` (M,): floor pixels ``[0, nf)``, wall pixels ``[nf, nw)``, then ceiling
-        pixels, on faces ``f`` (M,) at ``dist`` (M,) metres with the cosine of their incidence ``cos_inc`` (M,).
+        pixels, on faces ``f`` (M,) at ``dist`` (M,) metres with the cosine of their incidence ``cos_inc`` (M,);
+        ``second`` (M,) bool: those of the second tier, weighted by its window.
         Returns flat texel index (M,) int64, weight (M,), CIELAB (M, 3) and sRGB (M, 3) in [0, 1], all torch on the
         CPU."""
         # the points, by columns: direction R (rx, ry, 1) from the camera's rays, times the z-depth t
@@ -287,6 +326,10 @@ class FrameFuser:
                 for s, p in ((slice(0, nw), self.weights), (slice(nw, None), self._ceiling_weights))
             ]
         )
+        if second.any():
+            k = np.flatnonzero(second)
+            w[k] = fusion_weights(torch.from_numpy(cos_inc[k]), torch.from_numpy(dist[k]), torch.from_numpy(grad[k]),
+                                  q, self._fallback_weights)
         srgb = np.multiply(np.take(rgb.reshape(-1, 3), px, axis=0), np.float32(1 / 255), dtype=np.float32)
         ix = self.index
         flat = np.concatenate([ix.floor_flat(x[:nf], y[:nf], f[:nf]), ix.wall_flat(x[nf:nw], y[nf:nw], z, f[nf:nw]),

@@ -1,18 +1,66 @@
 """GLB containers at the byte level: the JSON and binary chunks apart and together again, buffer views replaced, and
 the base-colour image of a named part swapped in place. A texture-only tile update is applied this way: the mesh
-bytes stay as they are, only the changed images move (tens of microseconds, no mesh parsed)."""
+bytes stay as they are, only the changed images move (tens of microseconds, no mesh parsed).
+
+A textured part's per-texel :class:`~parkingtwin.texels.TexelState` rides in its glTF mesh's ``extras`` under
+:data:`STATE_EXTRA` (engines ignore extras): a grayscale PNG of the codes, texel for texel as the base-colour texture,
+base64, with ``codes`` naming them. This module stays light (no mesh or tensor library): robots and dashboards use it.
+"""
 
 from __future__ import annotations
 
+import base64
+import binascii
 import json
 import struct
 
+import cv2
+import numpy as np
+
+from parkingtwin.texels import TexelState
+
 from .grid import TileId, tile_key
 
-__all__ = ["glb_stamp", "image_mime", "join_glb", "part_images", "replace_part_images", "replace_views", "split_glb"]
+__all__ = ["STATE_EXTRA", "STATE_SUFFIX", "decode_state", "encode_state", "glb_stamp", "image_mime", "join_glb",
+           "part_images", "part_states", "replace_part_images", "replace_views", "split_glb", "state_extra",
+           "state_part"]
+
+STATE_EXTRA = "parkingtwin_texel_state"
+STATE_SUFFIX = ".state"  # a texture update's key of a part's texel states: <part>.state
+_CODES = {str(int(s)): s.name.lower() for s in TexelState}
 
 _GLB_MAGIC, _JSON, _BIN = 0x46546C67, 0x4E4F534A, 0x004E4942
 _MIME = {b"\xff\xd8\xff": "image/jpeg", b"\x89PNG": "image/png"}
+
+
+def state_part(name: str) -> str:
+    """The key of a part's texel-state image among a texture update's images: ``<part>.state``."""
+    return name + STATE_SUFFIX
+
+
+def encode_state(state: np.ndarray) -> bytes:
+    """(H, W) uint8 TexelState codes as a grayscale PNG."""
+    ok, png = cv2.imencode(".png", np.ascontiguousarray(state, np.uint8))
+    if not ok:
+        raise ValueError("the texel states could not be encoded as PNG")
+    return png.tobytes()
+
+
+def state_extra(png: bytes) -> dict:
+    """A part's mesh extras entry for its texel-state PNG."""
+    return {STATE_EXTRA: {"png_base64": base64.b64encode(png).decode("ascii"), "codes": _CODES}}
+
+
+def decode_state(extra: dict) -> np.ndarray:
+    """(H, W) uint8 codes from a mesh's ``extras[STATE_EXTRA]``; ValueError when it is not such an entry."""
+    try:
+        data = np.frombuffer(base64.b64decode(extra["png_base64"], validate=True), np.uint8)
+    except (KeyError, TypeError, binascii.Error) as e:
+        raise ValueError(f"not a texel-state image: {e}") from e
+    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data[:4].tobytes() == b"\x89PNG" else None
+    if image is None or image.ndim != 2 or image.dtype != np.uint8:
+        raise ValueError("not a texel-state image: a grayscale 8-bit PNG is expected")
+    return image
 
 
 def glb_stamp(tile: TileId, version: int, frames: int) -> dict:
@@ -89,14 +137,41 @@ def part_images(glb: bytes) -> dict[str, bytes]:
     return out
 
 
+def part_states(glb: bytes) -> dict[str, np.ndarray]:
+    """Each textured part's (mesh name's) (H, W) uint8 texel states (:class:`parkingtwin.fusion.TexelState`), as its
+    texture, from its mesh's extras (:data:`parkingtwin.tiles.export.STATE_EXTRA`); parts without them are left
+    out."""
+    gltf, _ = split_glb(glb)
+    return {m["name"]: decode_state(m["extras"][STATE_EXTRA]) for m in gltf.get("meshes", [])
+            if isinstance(m.get("extras"), dict) and STATE_EXTRA in m["extras"]}
+
+
+def _put_states(gltf: dict, states: dict[str, bytes]) -> None:
+    """Each named part's texel-state PNG (part name -> bytes) into its mesh's extras; ValueError names a part the
+    GLB does not have, or bytes that are not a texel-state image."""
+    meshes = {m.get("name"): m for m in gltf.get("meshes", [])}
+    for name, png in states.items():
+        entry = state_extra(png)
+        decode_state(entry[STATE_EXTRA])  # raises on what is not one
+        if name not in meshes:
+            raise ValueError(f"part {name!r}: no part of that name in the GLB")
+        mesh = meshes[name]
+        mesh["extras"] = {**(mesh.get("extras") or {}), **entry}
+
+
 def replace_part_images(glb: bytes, images: dict[str, bytes], scene_extras: dict | None = None) -> bytes:
-    """``glb`` with the base-colour image of each named part replaced by ``images[name]`` (JPEG or PNG bytes) and
-    ``scene_extras`` merged into the scene's extras (a tile's version and frames). ValueError names a part the GLB
-    has no texture for, or an image that is neither JPEG nor PNG."""
+    """``glb`` with the base-colour image of each named part replaced by ``images[name]`` (JPEG or PNG bytes), the
+    texel states of those named ``<part>.state`` (:func:`parkingtwin.tiles.export.state_part`; PNG bytes) put into
+    their mesh's extras, and ``scene_extras`` merged into the scene's extras (a tile's version and frames).
+    ValueError names a part the GLB has no texture for, or an image that is neither JPEG nor PNG."""
     gltf, binary = split_glb(glb)
     where = _part_image(gltf)
+    states = {name: images[state_part(name)] for name in where if state_part(name) in images}
+    _put_states(gltf, states)
     data = {}
     for name, image in images.items():
+        if name in (state_part(k) for k in states):
+            continue
         mime = image_mime(image)
         if name not in where or mime is None:
             raise ValueError(f"part {name!r}: " + ("no textured part of that name in the GLB" if name not in where

@@ -20,12 +20,13 @@ from dataclasses import dataclass
 
 import torch
 
+from parkingtwin.geometry import Surface
 from parkingtwin.seams import SeamParams, seam_radius
 
-from .bake import BakedTile, bake_tile
+from .bake import BakedTile, bake_tile, texel_states
 from .build import bake_one
 from .export import encode_texture, part_name
-from .glb_bytes import glb_stamp, replace_part_images
+from .glb_bytes import encode_state, glb_stamp, replace_part_images, state_part
 from .grid import TileId, tile_key
 from .state import BakeOffer, Changes, FrameLog, TileState
 from .store import TileStore
@@ -107,10 +108,13 @@ class LiveBakes:
         return out
 
     def _textures(self, baked: BakedTile, changed: Changes) -> dict[str, bytes]:
-        """The images of the parts ``changed`` reaches, encoded as a whole export would."""
+        """The images of the parts ``changed`` reaches and their texel states, encoded as a whole export would."""
         name, out = tile_key(baked.tile), {}
-        for part, image, hit in (("floor", baked.floor, changed.floor), ("walls", baked.atlas, changed.wall),
-                                 ("ceiling", baked.ceiling, changed.ceiling)):
+        states = texel_states(baked)
+        for part, surface, image, hit in (("floor", Surface.FLOOR, baked.floor, changed.floor),
+                                          ("walls", Surface.WALL, baked.atlas, changed.wall),
+                                          ("ceiling", Surface.CEILING, baked.ceiling, changed.ceiling)):
             if hit is not None and image is not None and (part != "walls" or len(baked.wall_uv)):
                 out[part_name(name, part)] = encode_texture(image, self.texture)
+                out[state_part(part_name(name, part))] = encode_state(states[surface])
         return out

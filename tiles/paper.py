@@ -58,21 +58,23 @@ def _table2(r: dict) -> str:
     C, fu = r["C"], r["fusion"]
 
     def ours(name: str, x: dict) -> str:
-        return _row(name, _f(x["completeness"]), _f(x["completeness_below_ceiling"]), _f(x["vertices"]),
-                    _f(x["faces"]), _f(x["seconds_build"], 1), _f(x["psnr"]), _f(x["ssim"]), _f(x.get("psnr_glb")),
+        return _row(name, _f(x["completeness"]), _f(x["completeness_below_ceiling"]),
+                    _f(x["completeness_below_ceiling_shown"]), _f(x["vertices"]), _f(x["faces"]),
+                    _f(x["seconds_build"], 1), _f(x["psnr"]), _f(x["ssim"]), _f(x.get("psnr_glb")),
                     _f(x.get("psnr_glb_in_range")), _f(x.get("ssim_glb")))
 
-    return ("| | completeness | below the ceiling | vertices | faces | seconds | PSNR dB | SSIM | as seen: PSNR "
-            "whole frame | within 20 m | SSIM |\n|---|---|---|---|---|---|---|---|---|---|---|\n"
+    return ("| | completeness | below the ceiling | shown below the ceiling | vertices | faces | seconds | PSNR dB | "
+            "SSIM | as seen: PSNR whole frame | within 20 m | SSIM |\n" + "|---" * 12 + "|\n"
             + ours("depth fusion (ours: Open3D VoxelBlockGrid, 5 cm, its own process)", fu)
             + ours("OSM prior (ours; seconds: geometry + fusion)", C)
-            + _row("depth fusion (paper)", PAPER["completeness_fusion"], "n/a", f"{PAPER['vertices_fusion']:,}", "n/a",
-                   PAPER["seconds_fusion"], "n/a", "n/a", "n/a", "n/a", "n/a")
-            + _row("OSM prior (paper)", PAPER["completeness_prior"], "n/a", f"{PAPER['vertices_prior']:,}", "n/a",
-                   PAPER["seconds_prior"], "n/a", "n/a", "n/a", "n/a", "n/a")
+            + _row("depth fusion (paper)", PAPER["completeness_fusion"], "n/a", "n/a", f"{PAPER['vertices_fusion']:,}",
+                   "n/a", PAPER["seconds_fusion"], "n/a", "n/a", "n/a", "n/a", "n/a")
+            + _row("OSM prior (paper)", PAPER["completeness_prior"], "n/a", "n/a", f"{PAPER['vertices_prior']:,}",
+                   "n/a", PAPER["seconds_prior"], "n/a", "n/a", "n/a", "n/a", "n/a")
             + f"\nThe OSM prior's geometry alone took {_f(C['prior_seconds'], 2)} s. Completeness: the share of the GT "
               "views' pixels within 20 m where the twin shows an observed colour at the GT's depth (a kept car does "
-              "not count); the column beside it leaves out the GT's ceiling pixels. As seen: the exported GLB (ours) "
+              "not count); the column beside it leaves out the GT's ceiling pixels; \"shown\" counts every colour "
+              "but the bare prior (the second tier's and the inferred ones too). As seen: the exported GLB (ours) "
               "and the fusion mesh rendered at the held-out views, every pixel, no gain (tiles/glb_view.py).\n")
 
 

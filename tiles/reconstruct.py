@@ -23,6 +23,7 @@ from parkingtwin.datasets import IcparkDataset, dataset_map, open_dataset
 from parkingtwin.errors import InputError
 from parkingtwin.eval.metrics import mask_scores
 from parkingtwin.eval.residue import texel_residue, vehicle_footprints
+from parkingtwin.fusion import CHANNELS
 from parkingtwin.memory import peak_rss_mb
 from parkingtwin.occupancy import OccupancyTracker
 from parkingtwin.params import Params, to_dict
@@ -32,7 +33,7 @@ from .committer import Committer
 from .fuser import FrameFuser
 from .store import TileStore
 
-__all__ = ["FRAME_NS", "MaskStats", "check_dataset_store", "reconstruct"]
+__all__ = ["FRAME_NS", "MaskStats", "check_dataset_store", "reconstruct", "residues"]
 
 FRAME_NS = 33_333_333  # a dataset without time stamps is taken as 30 frames/s
 _AHEAD = 4  # frames decoded ahead of fusion by the decoding thread
@@ -59,10 +60,11 @@ class MaskStats:
         return mask_scores(self.tp, self.fp, self.fn)
 
 
-def _texel_residue(store: TileStore, vehicle_floor: dict, scene: dict) -> float | None:
+def _texel_residue(store: TileStore, vehicle_floor: dict, scene: dict, fallback: bool = False) -> float | None:
     """The share of the observed floor texels inside the cars' footprints that took most of their weight from
     vehicle pixels (:func:`parkingtwin.eval.residue.texel_residue`); None without footprints or observed texels.
-    ``vehicle_floor``: tile -> [(flat floor texels, weights from vehicle pixels), ...]."""
+    ``vehicle_floor``: tile -> [(flat floor texels, weights from vehicle pixels), ...], of the first tier, or
+    (``fallback``) of the second, whose texels count where they show it (their first tier empty)."""
     feet = vehicle_footprints(scene)
     if feet is None:
         return None
@@ -75,13 +77,26 @@ def _texel_residue(store: TileStore, vehicle_floor: dict, scene: dict) -> float 
             continue
         X, Y = np.meshgrid(x0 + centres, y0 + centres)  # flat index v * n + u, as in SampleIndex
         inside = shapely.contains_xy(feet, X.reshape(-1), Y.reshape(-1))
-        w = store.load_state(key).floor[0].numpy()  # channel ``w``
+        acc = store.load_state(key).floor
+        w = acc[0].numpy()  # channel ``w``
+        if fallback:
+            w = np.where(w > 0, 0.0, acc[CHANNELS.index("w2")].numpy())
         got = vehicle_floor.get(key, [])
         from_vehicles = (np.bincount(np.concatenate([f for f, _ in got]), np.concatenate([v for _, v in got]),
                                      minlength=n * n) if got else np.zeros(n * n))
         r, s = texel_residue(w, from_vehicles, inside)
         residue, seen = residue + r, seen + s
     return round(residue / seen, 5) if seen else None
+
+
+def residues(store: TileStore, tally: "_Tally", scene: Path | None) -> dict:
+    """``vehicle_residue`` (the first tier's: the paper's fusion) and ``vehicle_residue_fallback`` (of the floor
+    texels the second tier shows) of a run, from the sequence's ``gt/scene.json`` (None without one)."""
+    if scene is None or not scene.exists():
+        return {"vehicle_residue": None, "vehicle_residue_fallback": None}
+    cars = json.loads(scene.read_text())
+    return {"vehicle_residue": _texel_residue(store, tally.vehicle_floor, cars),
+            "vehicle_residue_fallback": _texel_residue(store, tally.vehicle_floor_fallback, cars, fallback=True)}
 
 
 def _decoded(ds: IcparkDataset, gt_dir: Path, frames: range, b: int = 1):
@@ -152,6 +167,7 @@ class _Tally:
     def __post_init__(self) -> None:
         self.stats = MaskStats()
         self.vehicle_floor: dict = {}
+        self.vehicle_floor_fallback: dict = {}  # the second tier's
         self.skipped: list[str] = []
         self.quarters = [0.0] * 4
         self.less_states = [0.0] * 4  # the peak RSS less the tile states held at the time (cached, being written)
@@ -164,8 +180,10 @@ class _Tally:
         if gt is not None:
             self.stats.add(out["mask"], gt, out["bin"] * b)
             self.vehicle_weight += out["vehicle_weight"]
-            for key, got in out["vehicle_floor"].items():  # summed per texel at the end
-                self.vehicle_floor.setdefault(key, []).append(got)
+            for mine, theirs in ((self.vehicle_floor, out["vehicle_floor"]),
+                                 (self.vehicle_floor_fallback, out["vehicle_floor_fallback"])):
+                for key, got in theirs.items():  # summed per texel at the end
+                    mine.setdefault(key, []).append(got)
         q, rss = min(3, 4 * k // max(self.n, 1)), psutil.Process().memory_info().rss / 2**20
         self.quarters[q] = max(self.quarters[q], rss)
         self.less_states[q] = max(self.less_states[q], rss - states_bytes / 2**20)
@@ -257,8 +275,8 @@ def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind:
     tally.check_skipped(dataset)
     store.write_occupancy(occupancy.snapshot(), occupancy.changes, occupancy.history)
     scene = Path(dataset) / "gt" / "scene.json"
-    residue = _texel_residue(store, tally.vehicle_floor, json.loads(scene.read_text())) if scene.exists() else None
-    result = {"frames": len(frames), "robot": robot, "config": config, "blind": blind, "vehicle_residue": residue,
+    residue = residues(store, tally, scene)
+    result = {"frames": len(frames), "robot": robot, "config": config, "blind": blind, **residue,
               "occupancy": occupancy.counts_by_state(), **tally.figures(),
               "seconds": round(time.perf_counter() - t0, 2), "store_bytes": store.bytes_on_disk(),
               "params": {k: to_dict(params)[k] for k in ("dataset", "dynamic", "weights", "fusion", "occupancy")}}

@@ -70,7 +70,7 @@ from .state import FrameLog, TileState
 
 __all__ = ["SCHEMA", "TileStore", "TileLock", "TileLocked", "CommitLost"]
 
-SCHEMA = "parkingtwin.store/1"
+SCHEMA = "parkingtwin.store/2"  # 2: the accumulators gained the second tier (14 channels)
 _ROWS = 1 << 16  # chunk length of the concatenated mesh arrays and of wall accumulators
 CLAIM_TTL_S = 600.0  # a commit claim older than this, its version never committed, is a dead writer's
 _STALE_HINT = "one writer per tile: this writer's copy is stale; restart it (it resumes from the store)"
@@ -169,8 +169,11 @@ class TileStore:
     def __init__(self, root: zarr.Group, path: str) -> None:
         self.root, self.path = root, path
         attrs = root.attrs.asdict()
-        if attrs.get("schema") != SCHEMA:
-            raise InputError(path, f"not a ParkingTwin store (schema {attrs.get('schema')!r}, expected {SCHEMA!r})",
+        schema = attrs.get("schema")
+        if schema != SCHEMA:
+            older = isinstance(schema, str) and schema.startswith("parkingtwin.store/")
+            raise InputError(path, f"{'a store of another ParkingTwin version' if older else 'not a ParkingTwin store'}"
+                             f" (schema {schema!r}, this one reads {SCHEMA!r})",
                              "build one with: parkingtwin geometry MAP --out STORE")
         self.attrs: dict[str, Any] = attrs
         g = attrs["grid"]

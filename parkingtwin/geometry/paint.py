@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import shapely
 
-__all__ = ["FLOOR_RGB", "SYMBOL_MAX_M2", "plan_texture"]
+__all__ = ["FLOOR_RGB", "PALETTE", "SYMBOL_MAX_M2", "plan_texture"]
 
 FLOOR_RGB = (132, 132, 128)
 # closed markings up to this area are painted symbols (wheel stops, icons, arrows): filled; larger ones (the outline
@@ -15,6 +15,7 @@ FLOOR_RGB = (132, 132, 128)
 SYMBOL_MAX_M2 = 4.0
 _LINE_RGB = (232, 232, 224)
 _MARK_RGB = (214, 190, 70)
+PALETTE = np.array([FLOOR_RGB, _LINE_RGB, _MARK_RGB], np.uint8)  # the drawing's colours (anti-aliased between)
 
 
 def _polylines(geoms: list, origin: tuple[float, float], texel: float, n: int) -> list[np.ndarray]:

@@ -1,7 +1,8 @@
 // ParkingTwin dashboard: a top-down view of the floor built from the tiles' images, redrawn as tile updates arrive;
 // robots and their trails, worker status, parking-space occupancy. Everything comes from this page's own server.
 "use strict";
-const state = { grid: null, tiles: {}, images: {}, fresh: {}, robots: {}, occupancy: null, redraws: {}, updates: 0 };
+const state = { grid: null, tiles: {}, images: {}, fresh: {}, robots: {}, occupancy: null, redraws: {}, updates: 0,
+  coverage: false };
 window.dashboard = state;  // for tests and for the curious
 const canvas = document.getElementById("map");
 const ctx = canvas.getContext("2d");
@@ -70,9 +71,16 @@ function draw() {
 function loadImage(key, version) {
   const img = new Image();
   img.onload = () => { state.redraws[key] = (state.redraws[key] || 0) + 1; draw(); };
-  img.src = `/api/tiles/${key}.png?v=${version}`;
+  img.src = `/api/tiles/${key}.${state.coverage ? "coverage.png" : "png"}?v=${version}`;
   state.images[key] = img;
 }
+
+// the coverage view: each tile's floor by where its colour comes from (seen, grazing views only, inferred, the map)
+document.getElementById("coverage").addEventListener("change", e => {
+  state.coverage = e.target.checked;
+  document.getElementById("coverage-legend").hidden = !state.coverage;
+  for (const [k, t] of Object.entries(state.tiles)) if (t.version) loadImage(k, t.version);
+});
 
 function renderTable() {
   const keys = Object.keys(state.tiles).filter(k => state.tiles[k].version).sort();

@@ -12,6 +12,7 @@ import urllib.error
 import urllib.request
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import trimesh
@@ -19,9 +20,11 @@ import zenoh
 from svc_helpers import start, wait_ready, worker_in_process
 
 from parkingtwin.datasets import IcparkDataset
+from parkingtwin.service.dashboard import COVERAGE_RGB
 from parkingtwin.service.keys import Keys
 from parkingtwin.service.messages import encode_frame
 from parkingtwin.service.worker import Worker
+from parkingtwin.texels import TexelState
 
 KEYS = Keys("demo", "B1")
 ARTEFACTS = Path(__file__).resolve().parents[2] / "out" / "test-artifacts"
@@ -86,6 +89,13 @@ def test_gateway_serves_tiles_and_clear_404s(service):
     assert code == 200 and body[:4] == b"glTF" and ctype == "model/gltf-binary"
     code, body, ctype = get(url + f"api/tiles/{key}.png")
     assert code == 200 and body[:8] == b"\x89PNG\r\n\x1a\n"
+    # the coverage view: the floor's texel states in the dashboard's colours, the seen ones where frames were fused
+    code, body, ctype = get(url + f"api/tiles/{key}.coverage.png")
+    assert code == 200 and ctype == "image/png"
+    cov = cv2.imdecode(np.frombuffer(body, np.uint8), cv2.IMREAD_COLOR)[:, :, ::-1].reshape(-1, 3)
+    colours = {tuple(c) for c in np.unique(cov, axis=0)}
+    assert colours & {tuple(COVERAGE_RGB[TexelState.OBSERVED]), tuple(COVERAGE_RGB[TexelState.FALLBACK])}
+    assert colours <= {tuple(c) for c in COVERAGE_RGB[:4]} | {(0, 0, 0), (70, 70, 80)}  # states, outside, structure
     code, body, ctype = get(url + f"api/tiles/{key}/textures/{key}_floor")  # what a texture-only update changes
     assert code == 200 and ctype in ("image/jpeg", "image/png") and body[:2] in (b"\xff\xd8", b"\x89P")
     for missing in ("api/tiles/40_40.glb", "api/tiles/40_40.png", "api/tiles/../../etc.glb", "api/nothing",
@@ -165,6 +175,14 @@ def test_page_in_chromium_shows_tiles_and_redraws_an_update(service):
         page.wait_for_function("(window.dashboard.retextured || 0) > 0", timeout=30000)
         shot = ARTEFACTS / "dashboard.png"
         page.screenshot(path=str(shot), full_page=True)
+        # the coverage view: every tile's image again, of its texel states, and the legend that reads them
+        redraws = page.evaluate("({...window.dashboard.redraws})")
+        page.check("#coverage")
+        page.wait_for_function(f"(window.dashboard.redraws['{key}'] || 0) > {redraws.get(key, 0)}", timeout=20000)
+        assert page.locator("#coverage-legend").is_visible()
+        assert page.evaluate(f"window.dashboard.images['{key}'].src").split("?")[0].endswith(".coverage.png")
+        page.screenshot(path=str(ARTEFACTS / "dashboard-coverage.png"), full_page=True)
+        page.uncheck("#coverage")
         # the whole floor as the assemble job writes it, shown in the same view in the tiles' place
         import trimesh
 
@@ -179,8 +197,6 @@ def test_page_in_chromium_shows_tiles_and_redraws_an_update(service):
         assert page.evaluate("Object.keys(window.dashboard.loaded3d).length") > 0
         browser.close()
     assert errors == []
-    import cv2
-
     img = cv2.imread(str(shot))
     assert img is not None and img.std() > 20 and len(np.unique(img.reshape(-1, 3), axis=0)) > 200
 

@@ -39,3 +39,42 @@ def test_bake_colours_versions_and_dirty_tracking(fresh_store, tmp_path):
     # the whole floor exports with the fused colours
     info = export_store(store, tmp_path / "floor.glb")
     assert info["bytes"] > 0
+
+
+def test_the_glb_carries_each_texels_state(fresh_store):
+    import pytest
+
+    from parkingtwin.geometry import Surface
+    from parkingtwin.texels import TexelState
+    from parkingtwin.tiles.bake import texel_states
+    from parkingtwin.tiles.build import bake_one
+    from parkingtwin.tiles.export import encode_texture, part_name
+    from parkingtwin.tiles.glb_bytes import encode_state, part_states, replace_part_images, state_part
+
+    store = fresh_store()
+    with TileCache(store) as cache:
+        fuse_frames(cache, frames_along(store, 6))
+        t = max(cache.tiles, key=lambda k: cache.tiles[k].frames)
+        baked, _, glb = bake_one(store, t, cache.tiles[t])
+    states, want = part_states(glb), texel_states(baked)
+    key = tile_key(t)
+    assert set(states) >= {part_name(key, "floor"), part_name(key, "walls")}
+    for part, surface in (("floor", Surface.FLOOR), ("walls", Surface.WALL), ("ceiling", Surface.CEILING)):
+        name = part_name(key, part)
+        assert (name in states) == (surface in want)
+        if name in states:
+            assert np.array_equal(states[name], want[surface])
+    floor = states[part_name(key, "floor")]
+    assert floor.shape == baked.floor.shape[:2]
+    # the floor the synthetic frames saw, and the rest inferred from it: no texel left at the bare drawing
+    assert np.array_equal(floor == TexelState.OBSERVED, baked.floor_observed[::-1])
+    assert (floor == TexelState.INFERRED).any() and not (floor == TexelState.PRIOR).any()
+    unseen = floor == TexelState.INFERRED
+    assert np.abs(baked.floor[unseen].astype(int) - baked.floor_prior[unseen]).mean() > 1  # not the drawing
+    # a texture update carries the states with the images; what is not a state image is refused
+    name = part_name(key, "floor")
+    flipped = np.where(floor == TexelState.OBSERVED, TexelState.INFERRED, floor).astype(np.uint8)
+    out = replace_part_images(glb, {name: encode_texture(baked.floor), state_part(name): encode_state(flipped)})
+    assert np.array_equal(part_states(out)[name], flipped)
+    with pytest.raises(ValueError, match="texel-state"):
+        replace_part_images(glb, {name: encode_texture(baked.floor), state_part(name): encode_texture(baked.floor)})

@@ -11,7 +11,7 @@ from parkingtwin.seams import SeamParams, seam_radius
 from parkingtwin.tiles.bake import bake_tile, neighbour_reach
 from parkingtwin.tiles.build import bake_one
 from parkingtwin.tiles.cache import TileCache
-from parkingtwin.tiles.glb_bytes import part_images, split_glb
+from parkingtwin.tiles.glb_bytes import part_images, part_states, split_glb
 from parkingtwin.tiles.grid import tile_key
 from parkingtwin.tiles.incremental import LiveBakes
 from parkingtwin.tiles.state import Changes
@@ -79,11 +79,13 @@ def test_a_bake_around_the_change_equals_the_whole_bake(fresh_store):
                 continue
             nstate = cache.get(nb)
             old = bake_tile(store, nb, nstate, band=_band(cache, n))  # (the band now holds the change)
-            old.floor[old.floor_observed[::-1]] = 0  # its fused colours are not read back, only replaced
-            part = bake_tile(store, nb, nstate, band=_band(cache, n), previous=old, changed=Changes(floor=rect))
-            full = bake_tile(store, nb, nstate, band=_band(cache, n))
             v0, v1, u0, u1 = (max(rect[0] - r, 0), min(rect[1] + r, n), max(rect[2] - r, 0), min(rect[3] + r, n))
             region = (slice(n - v1, n - v0), slice(u0, u1))
+            # its fused colours around the change are not read back, only replaced (those elsewhere are the
+            # inference's known texels)
+            old.floor[region][old.floor_observed[::-1][region]] = 0
+            part = bake_tile(store, nb, nstate, band=_band(cache, n), previous=old, changed=Changes(floor=rect))
+            full = bake_tile(store, nb, nstate, band=_band(cache, n))
             assert np.abs(part.floor[region].astype(int) - full.floor[region].astype(int)).max() <= 1
 
 
@@ -107,7 +109,7 @@ def test_live_bakes_keep_the_last_bake_and_read_the_live_states(fresh_store):
         assert live.incremental == 1 and bake.glb[:4] == b"glTF"
         # a texture-only update: the floor's image alone, patching the last version; its GLB is a whole bake's
         key = tile_key(t)
-        assert bake.base == v and set(bake.textures) == {f"{key}_floor"}
+        assert bake.base == v and set(bake.textures) == {f"{key}_floor", f"{key}_floor.state"}
         _, _, whole = bake_one(store, t, cache.tiles[t], texture="png", band=_band(cache, n))
         got, want = split_glb(bake.glb), split_glb(whole)
         assert got[0]["scenes"][0]["extras"]["parkingtwin"] == {"tile": key, "version": v + 1,
@@ -116,6 +118,9 @@ def test_live_bakes_keep_the_last_bake_and_read_the_live_states(fresh_store):
         for part, image in part_images(whole).items():  # the same images, the floor's within 1 of 255
             a, b = (np.asarray(Image.open(io.BytesIO(x))).astype(int) for x in (part_images(bake.glb)[part], image))
             assert np.abs(a - b).max() <= 1, part
+        got_states, want_states = part_states(bake.glb), part_states(whole)  # the texel states travel with them
+        assert set(got_states) == set(want_states) == set(part_images(whole))
+        assert all(np.array_equal(got_states[p], want_states[p]) for p in want_states)
         assert cache.offer(t).version == v + 1  # nothing changed since: the same label
         # the halo of a neighbour comes from its state in memory, not the (never written) store
         ys, xs = slice(0, 3), slice(0, n)

@@ -1,0 +1,112 @@
+"""A plausible colour for texels no frame has seen: push-pull inpainting of the seen texels' gain over the prior.
+
+The floor's prior is the map's drawing (grey floor, white space outlines, yellow markings); the walls' and the
+ceiling's is one neutral colour. What the frames show differs from it by the lot's lighting and the paint's wear,
+which vary slowly across a surface, and by the paint itself (a lot's outlines may be yellow where the drawing has
+white): so an unseen texel takes its prior times the gain (per channel, ``seen / prior``) of the seen texels nearby
+that have the same prior colour (the nearest of the drawing's ``palette``; every seen texel where none of its colour
+was seen). The gain is filled by push-pull (Gortler et al., "The Lumigraph", 1996; Grossman and Dally, 1998): a
+pyramid of 2 x 2 sums of the seen gains and their weights, then from the coarsest level down each texel blends its
+level's average with the coarser level upsampled, the more of its own the more seen texels its block holds (all of
+it from one on). Near seen texels the gain is theirs, farther away that of a wider neighbourhood. Gains are filled in
+log space (they average as their geometric mean) on blocks of ``_BLOCK`` x ``_BLOCK`` texels (the gain varies
+slowly; 16 times less work) and read back bilinearly; within one texture (a tile's floor, wall atlas or ceiling).
+Seen texels are never changed.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .texels import TexelState
+
+__all__ = ["push_pull", "infer_unseen"]
+
+_MIN_PRIOR = 16.0  # a prior channel darker than this (0..255) is read as this: the gain stays finite
+_GAIN_RANGE = (0.1, 4.0)  # a gain outside this is a seen texel unlike its prior (a stain, a sign), not lighting
+_BLOCK = 4  # texels per side of the blocks the gain is filled on
+_FALLBACK_SOURCE = 0.1  # the weight of a second-tier texel as a source of the gain (a first-tier one: 1)
+
+
+def push_pull(values: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """Fill the texels of no weight from those of some weight nearby.
+
+    Args:
+        values: (C, H, W) float32, each texel's value (a mean where its weight counts several samples).
+        weight: (H, W) float32 non-negative (or bool): how many samples each value holds; 0 unknown.
+
+    Returns:
+        (C, H, W) float32: ``values`` where the weight is 1 or more, elsewhere blended with (weight 0: all of) the
+        push-pull fill; ``values`` unchanged where nothing is known.
+    """
+    if values.ndim != 3 or weight.shape != values.shape[1:]:
+        raise ValueError(f"values (C, H, W) and weight (H, W) expected, got {tuple(values.shape)}, "
+                         f"{tuple(weight.shape)}")
+    w = weight.to(values.dtype)[None]
+    if not bool((w > 0).any()):
+        return values
+    v = values * w
+    levels = [(v, w)]
+    while max(v.shape[-2:]) > 1:  # push: 2 x 2 sums of the weighted values and of the weights
+        v, w = (F.avg_pool2d(a[None], 2, ceil_mode=True, divisor_override=1)[0] for a in (v, w))
+        levels.append((v, w))
+    fill = v / w.clamp_min(1e-12)
+    for v, w in reversed(levels):  # pull: the level's own average where its block holds a seen texel's worth
+        up = F.interpolate(fill[None], size=v.shape[-2:], mode="bilinear", align_corners=False)[0]
+        a = w.clamp(max=1.0)
+        fill = v / w.clamp_min(1e-12) * a + up * (1 - a)
+    return fill
+
+
+def _gain_field(log_gain: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """(3, H, W) the push-pull fill of ``log_gain`` (3, H, W) from the texels of some ``weight`` (H, W), on
+    blocks."""
+    H, W = weight.shape
+    w = weight[None]
+    pool = lambda a: F.avg_pool2d(a[None], _BLOCK, ceil_mode=True, divisor_override=1)[0]  # noqa: E731
+    count = pool(w)
+    mean = pool(log_gain * w) / count.clamp_min(1e-12)
+    filled = push_pull(mean, count[0])
+    return F.interpolate(filled[None], size=(H, W), mode="bilinear", align_corners=False)[0]
+
+
+def infer_unseen(image: np.ndarray, state: np.ndarray, prior: np.ndarray | tuple[int, int, int],
+                 device: torch.device | str = "cpu",
+                 palette: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Colour the texels no frame saw from the seen ones of the same texture.
+
+    Args:
+        image: (H, W, 3) uint8 sRGB, the seen texels' colours (``state`` OBSERVED or FALLBACK). state: (H, W) uint8
+            :class:`~parkingtwin.fusion.TexelState`. prior: (H, W, 3) uint8 the prior texture, or one colour.
+        palette: (P, 3) uint8 the prior's colours whose texels take the gain of their own kind (None: one kind).
+
+    Returns:
+        image (H, W, 3) uint8 with every unseen texel inferred, and its state (H, W) uint8 with those INFERRED; the
+        inputs unchanged where nothing in the texture was seen.
+    """
+    if image.ndim != 3 or image.shape[2] != 3 or state.shape != image.shape[:2]:
+        raise ValueError(f"image (H, W, 3) and state (H, W) expected, got {image.shape}, {state.shape}")
+    seen = (state == TexelState.OBSERVED) | (state == TexelState.FALLBACK)
+    if not seen.any() or seen.all():
+        return image, state
+    prior = np.asarray(prior, np.uint8)
+    p = torch.tensor(prior.reshape(-1, 3) if prior.ndim == 1 else prior, device=device).float()
+    p = (p.permute(2, 0, 1) if prior.ndim == 3 else p.reshape(3, 1, 1)).expand(3, *state.shape).clamp_min(_MIN_PRIOR)
+    img = torch.as_tensor(image, device=device).permute(2, 0, 1).float()
+    st = torch.as_tensor(np.ascontiguousarray(state), device=device)
+    # a grazing view's colour is the less sure (shadows of cars beside it): a source where no first tier is near
+    known = torch.where(st == TexelState.OBSERVED, 1.0, torch.where(st == TexelState.FALLBACK, _FALLBACK_SOURCE, 0.0))
+    log_gain = (img.clamp_min(1.0) / p).clamp(*_GAIN_RANGE).log()
+    gain = _gain_field(log_gain, known)
+    if palette is not None and len(palette) > 1:
+        pal = torch.as_tensor(np.asarray(palette, np.float32), device=device)
+        kind = torch.stack([(p - c[:, None, None]).square_().sum(0) for c in pal]).argmin(0)
+        for k in range(len(pal)):
+            mine = torch.where(kind == k, known, 0.0)
+            if bool((mine > 0).any()):  # else: the gain of every seen texel
+                gain = torch.where(kind == k, _gain_field(log_gain, mine), gain)
+    out = (p * gain.exp()).clamp(0, 255).add_(0.5).to(torch.uint8)
+    filled = out.permute(1, 2, 0).cpu().numpy()
+    return np.where(seen[..., None], image, filled), np.where(seen, state, np.uint8(TexelState.INFERRED))
