@@ -5,8 +5,8 @@ strip per wall segment, the ceiling a texture as the floor's. A texel shows its 
 paper's), else its second (grazing views, :mod:`parkingtwin.fusion`); a texel neither saw takes a colour inferred from
 the seen texels of its texture (:mod:`parkingtwin.inpaint`) over the prior: the map's drawing (floor) or a neutral
 colour (walls, ceiling); a texture nothing saw shows the prior. Each texel's :class:`TexelState` is kept beside the
-colours. Seams are smoothed on the floor's first tier only: the ceiling carries no painted lines whose lighting seams
-a viewer follows, and its colours are resolved as fused.
+colours. Seams of the first tier are smoothed on the floor across tile borders (a one-tile halo), on the walls within
+each wall strip and on the ceiling within the tile (both resolved whole when they change: they are small).
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from parkingtwin.texels import TexelState
 
 from .export import SURFACE_RGB, tile_scene
 from .grid import TileId, tile_key
-from .state import Changes, Rect, Span, TileState
+from .state import Changes, Rect, TileState
 from .store import TileStore
 
 __all__ = ["BakedTile", "bake_tile", "wall_atlas", "baked_scene", "neighbour_reach", "texel_states"]
@@ -200,16 +200,9 @@ def wall_atlas(
     atlas = np.empty((*shape, 3), np.uint8)
     atlas[:] = SURFACE_RGB[Surface.WALL]
     atlas_state = np.zeros(shape, np.uint8)
-    _paint_walls(atlas, atlas_state, ay, ax, rgb, state)
-    return atlas, atlas_state, uv.copy()
-
-
-def _paint_walls(atlas: np.ndarray, atlas_state: np.ndarray, ay: np.ndarray, ax: np.ndarray, rgb: np.ndarray,
-                 state: np.ndarray) -> None:
-    """The wall samples at atlas texels (ay, ax) (k,) each: their colours (k, 3) where seen, else the wall's."""
-    seen = state[:, None] != TexelState.PRIOR
-    atlas[ay, ax] = np.where(seen, rgb, SURFACE_RGB[Surface.WALL])
+    atlas[ay, ax] = np.where(state[:, None] != TexelState.PRIOR, rgb, SURFACE_RGB[Surface.WALL])
     atlas_state[ay, ax] = state
+    return atlas, atlas_state, uv.copy()
 
 
 def _floor_image(store: TileStore, tile: TileId, state: TileState, band: BandGetter, mode: str,
@@ -257,40 +250,44 @@ def _bytes(rgb: torch.Tensor) -> np.ndarray:
     return (rgb.clamp(0, 1) * 255 + 0.5).to(torch.uint8).cpu().numpy()
 
 
-def _walls(state: TileState, samples: TileSamples, mode: str, previous: BakedTile | None, span: Span | None):
-    """The wall atlas of seen colours, its state and its uv: in full, or from the ``previous`` bake with the samples
-    ``span`` changed since (None: none) resolved and painted again."""
-    if previous is None:
-        wrgb, wstate = resolve_tiers(state.wall, mode)
-        return wall_atlas(samples, _bytes(wrgb), wstate.cpu().numpy())
-    atlas, atlas_state = previous.atlas.copy(), previous.atlas_state.copy()
-    if span is not None and len(samples.wall_columns):
-        a, b = span
-        wrgb, wstate = resolve_tiers(state.wall[:, a:b], mode)
-        ay, ax, _, _ = _layout(samples)
-        _paint_walls(atlas, atlas_state, ay[a:b], ax[a:b], _bytes(wrgb), wstate.cpu().numpy())
-    return atlas, atlas_state, previous.wall_uv
+def _smoothed(rgb: torch.Tensor, state: torch.Tensor, texel_m: float, seams: SeamParams | None) -> torch.Tensor:
+    """(H, W, 3) sRGB of a texture grid with its first tier's seams smoothed (state (H, W) uint8; no seams: as is);
+    texels of other states neither smoothed nor neighbours (a wall atlas's pads keep its strips apart)."""
+    if seams is None:
+        return rgb
+    valid = state == TexelState.OBSERVED
+    return seam_smooth(rgb, valid, texel_m, seams, seam_mask(rgb, valid, seams))
 
 
-def _ceiling(state: TileState, nc: int, mode: str, previous: BakedTile | None, span: Span | None):
-    """The (Nc, Nc, 3) uint8 ceiling texture of seen colours (row 0 at max y) and (Nc, Nc) uint8 state (row v along
-    +y): in full, or from the ``previous`` bake with the rows holding the samples ``span`` changed since resolved
-    again."""
-    plain = SURFACE_RGB[Surface.CEILING]
-    if previous is None or previous.ceiling is None:
-        crgb, cstate = resolve_tiers(state.ceiling, mode)
-        st = cstate.reshape(nc, nc).cpu().numpy()
-        c = _bytes(crgb).reshape(nc, nc, 3)
-        return np.where(st[..., None] != TexelState.PRIOR, c, plain)[::-1].copy(), st
-    image, st = previous.ceiling.copy(), previous.ceiling_state.copy()
-    if span is not None:
-        r0, r1 = span[0] // nc, (span[1] - 1) // nc + 1
-        crgb, cstate = resolve_tiers(state.ceiling[:, r0 * nc:r1 * nc], mode)
-        o = cstate.reshape(r1 - r0, nc).cpu().numpy()
-        st[r0:r1] = o
-        image[nc - r1:nc - r0] = np.where(o[..., None] != TexelState.PRIOR, _bytes(crgb).reshape(r1 - r0, nc, 3),
-                                          plain)[::-1]
-    return image, st
+def _walls(state: TileState, samples: TileSamples, mode: str, previous: BakedTile | None, changed: bool,
+           texel_m: float, seams: SeamParams | None):
+    """The wall atlas of seen colours (seams smoothed within each strip), its state and its uv: from the ``previous``
+    bake when the walls did not change since, else resolved again (a tile's walls are a few hundred thousand
+    samples at most: resolved whole, the smoothing needs no window of its own)."""
+    if previous is not None and not changed:
+        return previous.atlas.copy(), previous.atlas_state.copy(), previous.wall_uv
+    wrgb, wstate = resolve_tiers(state.wall, mode)
+    atlas, atlas_state, uv = wall_atlas(samples, _bytes(wrgb), wstate.cpu().numpy())
+    if seams is not None and len(samples.wall_columns):
+        dev = state.wall.device
+        st = torch.from_numpy(atlas_state).to(dev)
+        smooth = _smoothed(torch.from_numpy(atlas).to(dev).float() / 255, st, texel_m, seams)
+        atlas = _bytes(smooth)
+    return atlas, atlas_state, uv
+
+
+def _ceiling(state: TileState, nc: int, mode: str, previous: BakedTile | None, changed: bool, texel_m: float,
+             seams: SeamParams | None):
+    """The (Nc, Nc, 3) uint8 ceiling texture of seen colours, seams smoothed (row 0 at max y), and (Nc, Nc) uint8
+    state (row v along +y): from the ``previous`` bake when the ceiling did not change since, else resolved again
+    (Nc^2 samples: resolved whole)."""
+    if previous is not None and previous.ceiling is not None and not changed:
+        return previous.ceiling.copy(), previous.ceiling_state.copy()
+    crgb, cstate = resolve_tiers(state.ceiling, mode)
+    rgb = _smoothed(crgb.reshape(nc, nc, 3), cstate.reshape(nc, nc), texel_m, seams)
+    st = cstate.reshape(nc, nc).cpu().numpy()
+    image = np.where(st[..., None] != TexelState.PRIOR, _bytes(rgb), SURFACE_RGB[Surface.CEILING])
+    return image[::-1].copy(), st
 
 
 def _inferred(image: np.ndarray, state: np.ndarray, prior, device: torch.device,
@@ -308,9 +305,9 @@ def bake_tile(store: TileStore, tile: TileId, state: TileState, band: BandGetter
     """Colours of one tile. ``band`` reads the neighbours' floor sums for the seam halo (default: the bands of
     their committed states, read from the store), ``own`` the tile's (default: ``state.floor``). With the tile's
     ``previous`` bake and what ``changed`` since (:meth:`TileState.take_changed`), only the floor around the change
-    is resolved and smoothed again, and only the walls and ceiling samples that changed resolved (the same colours
-    as a whole bake, where the sums are the same); the unseen texels are inferred again from the seen ones in
-    either case. ``stamp``: the (version, frames) the bake is of (default: the state's)."""
+    is resolved and smoothed again, and the walls and ceiling only when they changed (the same colours as a whole
+    bake, where the sums are the same); the unseen texels are inferred again from the seen ones in either case.
+    ``stamp``: the (version, frames) the bake is of (default: the state's)."""
     n = store.floor_n
     theirs = band or (lambda t, ys, xs: store.load_floor_band(t, ys, xs, state.floor.device))
     mine = own or (lambda t, ys, xs: state.floor.reshape(-1, n, n)[:, ys, xs])
@@ -321,13 +318,16 @@ def bake_tile(store: TileStore, tile: TileId, state: TileState, band: BandGetter
     image, floor_state, prior = _floor_image(store, tile, state, get, mode, seams, last,
                                              changed.floor if last else None)
     image, floor_state = _inferred(image, floor_state, prior, dev, PALETTE)
-    atlas, atlas_state, uv = _walls(state, samples, mode, last, changed.wall if last else None)
+    g = store.geometry
+    atlas, atlas_state, uv = _walls(state, samples, mode, last, last is not None and changed.wall is not None,
+                                    g.wall_texel_m, seams)
     atlas, atlas_state = infer_unseen(atlas, atlas_state, SURFACE_RGB[Surface.WALL], dev)
     ay, ax = _layout(samples)[:2] if len(samples.wall_columns) else (np.zeros(0, np.intp),) * 2
     ceiling, ceiling_state = None, None
     nc = samples.ceiling_mask.shape[0]
     if nc:
-        ceiling, ceiling_state = _ceiling(state, nc, mode, last, changed.ceiling if last else None)
+        ceiling, ceiling_state = _ceiling(state, nc, mode, last, last is not None and changed.ceiling is not None,
+                                          g.ceiling_texel_m, seams)
         ceiling, ceiling_state = _inferred(ceiling, ceiling_state, SURFACE_RGB[Surface.CEILING], dev)
     version, frames = stamp or (state.version, state.frames)
     wall_state = atlas_state[ay, ax]

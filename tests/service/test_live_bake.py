@@ -50,7 +50,7 @@ def test_the_live_twin_equals_a_whole_bake_of_the_stored_state(tiny_ds, tiny_sto
         sub = cs.declare_subscriber(KEYS.tile("*"), take)
         for i in range(len(ds)):
             cs.put(KEYS.frames("r1"), frame_message(ds, i), congestion_control=zenoh.CongestionControl.BLOCK)
-            time.sleep(0.08)  # a robot's pace: bakes run while frames still arrive
+            time.sleep(0.15)  # a robot's pace: bakes (a few hundred ms a tile) run while frames still arrive
         end = time.monotonic() + 60
         while worker.stats.fused + sum(worker.stats.rejects.values()) < len(ds) and time.monotonic() < end:
             time.sleep(0.1)
