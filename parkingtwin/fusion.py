@@ -44,14 +44,13 @@ def channel_sums(lab: torch.Tensor, rgb: torch.Tensor, weight: torch.Tensor,
     """
     w = weight.float()
     out = torch.empty((C, len(w)), dtype=torch.float32, device=w.device)
-    if fallback is None:
-        out[_I["w2"]:] = 0
-    else:
-        fallback = fallback.to(w.device)
-        w2 = torch.where(fallback, w, 0.0)
-        out[_I["w2"]] = w2
-        torch.mul(lab.T, w2, out=out[_I["w2_L"]:_I["w2_b"] + 1])
-        w = torch.where(fallback, 0.0, w)
+    out[_I["w2"]:] = 0
+    if fallback is not None:  # the second tier's few observations: their sums apart, their first tier's 0
+        k = fallback.to(w.device).nonzero().squeeze(1)
+        wk = w[k]
+        out[_I["w2"], k] = wk
+        out[_I["w2_L"]:_I["w2_b"] + 1, k] = lab[k].T * wk
+        w = w.index_fill(0, k, 0.0)
     wg = w.sqrt() if params.gamma_L == 0.5 else w.pow(params.gamma_L)
     out[_I["w"]] = w
     torch.mul(lab.T, w, out=out[_I["w_L"]:_I["w_b"] + 1])

@@ -262,15 +262,16 @@ class FrameFuser:
         s = self.fusion.ceiling_stride
         grid = face1 if s <= 1 else face1 + _off_grid(K.height, K.width, s, len(self._run))
         offset = np.take(offset1, face1)
-        first = offset > np.take(self._cos_first, grid) * dist
-        ok = use.reshape(-1) & first
-        if self.tiered:
-            ok |= wide.reshape(-1) & (offset > np.take(self._cos_min, grid) * dist)
-        px = np.flatnonzero(ok)
+        px = np.flatnonzero(use.reshape(-1) & (offset > np.take(self._cos_min, grid) * dist))  # either tier's window
+        second = np.zeros(len(px), bool)
+        if self.tiered:  # of those, the pixels beyond the first tier's window, kept where ``wide``
+            g = np.take(grid, px)
+            second = np.take(offset, px) <= np.take(self._cos_first, g) * np.take(dist, px)
+            keep = ~second | np.take(wide.reshape(-1), px)
+            px, second = px[keep], second[keep]
         run = np.take(self._run, np.take(face1, px))
         order = np.argsort(run, kind="stable")
-        px = px[order]
-        return px, run[order], offset1, dist, ~np.take(first, px)
+        return px[order], run[order], offset1, dist, second[order]
 
     def _into_tiles(self, robot: str, seq: int, runs: dict, flat: torch.Tensor, wn: np.ndarray, sums: torch.Tensor,
                     only: Container[TileId] | None = None) -> tuple[list, list, list]:
