@@ -55,14 +55,15 @@ def _watch_rss(w: subprocess.Popen, peak: list[float], samples: list) -> None:
 
 
 def run(dataset: Path, template: Path, work: Path, robots: int, rate: str, queue: int, frames: int,
-        loops: int = 1, cache_mb: float | None = None) -> dict:
+        loops: int = 1, cache_mb: float | None = None, infer: bool = True) -> dict:
     """One worker on loopback and ``robots`` robots sending ``frames`` between them at ``rate``; the worker's
     figures (its last status), peak RSS and RSS samples."""
     store = work / f"run{robots}_{rate}.zarr"
     shutil.rmtree(store, ignore_errors=True)
     shutil.copytree(template, store)
     toml = work / "p.toml"
-    toml.write_text(f"[service]\nqueue = {queue}\n" + (f"cache_mb = {cache_mb}\n" if cache_mb else ""))
+    toml.write_text(f"[service]\nqueue = {queue}\ninfer_unseen = {str(infer).lower()}\n"
+                    + (f"cache_mb = {cache_mb}\n" if cache_mb else ""))
     ep = f"tcp/127.0.0.1:{free_port()}"
     w = _worker(store, toml, ep)
     peak, samples = [0.0], []
@@ -100,7 +101,8 @@ def _stages(lat: dict) -> str:
 
 
 def _throughput(ds: Path, template: Path, work: Path, n: int, args: argparse.Namespace) -> dict:
-    r = run(ds, template, work, n, args.rate, args.queue, args.frames, cache_mb=args.cache_mb)
+    r = run(ds, template, work, n, args.rate, args.queue, args.frames, cache_mb=args.cache_mb,
+            infer=not args.no_infer)
     r["rss_peak_by_quarter_mb"] = _by_part(r.pop("rss"), 4)
     drops, rejects = sum(r["drops"].values()), sum(r["rejects"].values())
     accounted = r["fused"] + drops + rejects
@@ -150,6 +152,8 @@ def main() -> None:
                                                                 "(large: nothing drops)")
     ap.add_argument("--cache-mb", type=float,
                     help="the worker's tile cache in the throughput runs ([service] cache_mb)")
+    ap.add_argument("--no-infer", action="store_true", help="the live bake leaves unseen texels at the map's drawing "
+                    "([service] infer_unseen = false)")
     ap.add_argument("--keep", help="keep the runs' stores in this folder (default: a temporary one, removed)")
     ap.add_argument("--json", help="write the figures here")
     args = ap.parse_args()

@@ -72,6 +72,19 @@ def _gain_field(log_gain: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
     return F.interpolate(filled[None], size=(H, W), mode="bilinear", align_corners=False)[0]
 
 
+def _nearest(p: torch.Tensor, palette: torch.Tensor) -> torch.Tensor:
+    """(H, W) int64: the index of the ``palette`` (P, 3) colour nearest each texel of ``p`` (3, H, W) (a running
+    minimum: torch's argmin over the first dimension of a (P, H, W) stack is ten times slower on the CPU)."""
+    best = (p - palette[0, :, None, None]).square_().sum(0)
+    kind = torch.zeros(best.shape, dtype=torch.int64, device=p.device)
+    for k in range(1, len(palette)):
+        d = (p - palette[k, :, None, None]).square_().sum(0)
+        closer = d < best
+        kind.masked_fill_(closer, k)
+        best = torch.minimum(best, d)
+    return kind
+
+
 def infer_unseen(image: np.ndarray, state: np.ndarray, prior: np.ndarray | tuple[int, int, int],
                  device: torch.device | str = "cpu",
                  palette: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -102,7 +115,7 @@ def infer_unseen(image: np.ndarray, state: np.ndarray, prior: np.ndarray | tuple
     gain = _gain_field(log_gain, known)
     if palette is not None and len(palette) > 1:
         pal = torch.as_tensor(np.asarray(palette, np.float32), device=device)
-        kind = torch.stack([(p - c[:, None, None]).square_().sum(0) for c in pal]).argmin(0)
+        kind = _nearest(p, pal)
         for k in range(len(pal)):
             mine = torch.where(kind == k, known, 0.0)
             if bool((mine > 0).any()):  # else: the gain of every seen texel

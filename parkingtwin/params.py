@@ -157,6 +157,9 @@ class ServiceParams:
     # the live tile updates' texture codec: jpeg encodes a 800 x 800 floor texture in 2-3 ms against PNG's 13-28 ms,
     # at 42-52 dB PSNR to it, 13-34 KB against 4-146 KB (demo 640 x 360; benchmarks/RESULTS.md); png is lossless
     texture: str = "jpeg"
+    # the live bake infers never-seen texels from the seen ones (parkingtwin/inpaint.py); false: the map's drawing
+    # there, and a demo tile's incremental bake about a third of the time (benchmarks/RESULTS.md)
+    infer_unseen: bool = True
     status_every_s: float = 1.0
     # tile states kept on the device: the fleet's working set, not one camera's (ICPARK region, 4 robots at 2.5
     # frames/s: 512 MB fused 1,833 of 4,300 frames at 216 ms each, evicting and reloading; 2048 MB all at 43 ms)

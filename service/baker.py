@@ -38,7 +38,8 @@ class Baker:
     def __init__(self, store: TileStore, publish: Callable[[TileId, int, LiveBake, int], None], mode: str = "C",
                  on_error: Callable[[str], None] | None = None, share: float = 1.0,
                  load: Callable[[], float] | None = None, texture: str = "png",
-                 live: Callable[[TileId], TileState | None] | None = None, write_every_s: float = 0.0) -> None:
+                 live: Callable[[TileId], TileState | None] | None = None, write_every_s: float = 0.0,
+                 infer: bool = True) -> None:
         if not 0 < share <= 1:
             raise ValueError(f"bake share {share} is not in (0, 1]")
         self.store, self.publish, self.on_error, self.share = store, publish, on_error, share
@@ -50,7 +51,7 @@ class Baker:
         self.written_at: dict[TileId, float] = {}  # ... and when it was written (monotonic s)
         self.write_every_s = write_every_s
         self.write_lock = threading.Lock()
-        self.live = LiveBakes(store, mode, texture, live=live)
+        self.live = LiveBakes(store, mode, texture, live=live, infer=infer)
         self.shedding = False  # whether the last round was held back for the share
         self.cv = threading.Condition()
         self.to_bake: set[TileId] = set()

@@ -114,6 +114,7 @@ class Worker:
             share=params.service.bake_share,
             load=self.inbox.fill,
             texture=params.service.texture,
+            infer=params.service.infer_unseen,
             live=lambda tile: self.cache.tiles.get(tile),  # the fuse thread's states, read under their locks
             write_every_s=sp.commit_every_s,  # the bakes stored as often as the states
         )

@@ -300,14 +300,15 @@ def _inferred(image: np.ndarray, state: np.ndarray, prior, device: torch.device,
 
 def bake_tile(store: TileStore, tile: TileId, state: TileState, band: BandGetter | None = None, mode: str = "C",
               seams: SeamParams | None = SeamParams(), previous: BakedTile | None = None,
-              changed: Changes | None = None, own: BandGetter | None = None, stamp: tuple[int, int] | None = None
-              ) -> BakedTile:
+              changed: Changes | None = None, own: BandGetter | None = None, stamp: tuple[int, int] | None = None,
+              infer: bool = True) -> BakedTile:
     """Colours of one tile. ``band`` reads the neighbours' floor sums for the seam halo (default: the bands of
     their committed states, read from the store), ``own`` the tile's (default: ``state.floor``). With the tile's
     ``previous`` bake and what ``changed`` since (:meth:`TileState.take_changed`), only the floor around the change
     is resolved and smoothed again, and the walls and ceiling only when they changed (the same colours as a whole
-    bake, where the sums are the same); the unseen texels are inferred again from the seen ones in either case.
-    ``stamp``: the (version, frames) the bake is of (default: the state's)."""
+    bake, where the sums are the same); the unseen texels of a changed part are inferred again from its seen ones
+    (``infer`` false: they show the prior). ``stamp``: the (version, frames) the bake is of (default: the
+    state's)."""
     n = store.floor_n
     theirs = band or (lambda t, ys, xs: store.load_floor_band(t, ys, xs, state.floor.device))
     mine = own or (lambda t, ys, xs: state.floor.reshape(-1, n, n)[:, ys, xs])
@@ -315,20 +316,27 @@ def bake_tile(store: TileStore, tile: TileId, state: TileState, band: BandGetter
     samples = store.samples(tile)
     last = previous if changed is not None else None
     dev = state.floor.device
+    # a part unchanged since the last bake is that bake's, its inferred texels included: not inferred again
+    same = {p: last is not None and getattr(changed, p) is None for p in ("floor", "wall", "ceiling")}
+    same["floor"] &= seams is not None  # (an unsmoothed bake is always whole)
+    skip_infer = {p: not infer or same[p] for p in same}
     image, floor_state, prior = _floor_image(store, tile, state, get, mode, seams, last,
                                              changed.floor if last else None)
-    image, floor_state = _inferred(image, floor_state, prior, dev, PALETTE)
+    if not skip_infer["floor"]:
+        image, floor_state = _inferred(image, floor_state, prior, dev, PALETTE)
     g = store.geometry
-    atlas, atlas_state, uv = _walls(state, samples, mode, last, last is not None and changed.wall is not None,
-                                    g.wall_texel_m, seams)
-    atlas, atlas_state = infer_unseen(atlas, atlas_state, SURFACE_RGB[Surface.WALL], dev)
+    walls_changed = last is None or changed.wall is not None
+    atlas, atlas_state, uv = _walls(state, samples, mode, last, walls_changed, g.wall_texel_m, seams)
+    if not skip_infer["wall"]:
+        atlas, atlas_state = infer_unseen(atlas, atlas_state, SURFACE_RGB[Surface.WALL], dev)
     ay, ax = _layout(samples)[:2] if len(samples.wall_columns) else (np.zeros(0, np.intp),) * 2
     ceiling, ceiling_state = None, None
     nc = samples.ceiling_mask.shape[0]
     if nc:
-        ceiling, ceiling_state = _ceiling(state, nc, mode, last, last is not None and changed.ceiling is not None,
+        ceiling, ceiling_state = _ceiling(state, nc, mode, last, last is None or changed.ceiling is not None,
                                           g.ceiling_texel_m, seams)
-        ceiling, ceiling_state = _inferred(ceiling, ceiling_state, SURFACE_RGB[Surface.CEILING], dev)
+        if not skip_infer["ceiling"]:
+            ceiling, ceiling_state = _inferred(ceiling, ceiling_state, SURFACE_RGB[Surface.CEILING], dev)
     version, frames = stamp or (state.version, state.frames)
     wall_state = atlas_state[ay, ax]
     return BakedTile(tile, version, frames, image, atlas, uv, int((floor_state == TexelState.OBSERVED).sum()),

@@ -45,12 +45,13 @@ class LiveBake:
 
 
 class LiveBakes:
-    """The last bakes of at most ``keep`` tiles (an (N, N, 3) texture and its masks each: about 3 MB on the demo).
+    """The last bakes of at most ``keep`` tiles (an (N, N, 3) texture and its masks each: about 3 MB on the demo);
+    ``infer``: the never-seen texels inferred (:func:`parkingtwin.tiles.bake.bake_tile`).
     ``live(tile)``: the worker's own state of a tile, or None (then its committed state is read). Thread-safe."""
 
     def __init__(self, store: TileStore, mode: str = "C", texture: str = "png", keep: int = 32,
-                 live: Callable[[TileId], TileState | None] | None = None) -> None:
-        self.store, self.mode, self.texture, self.keep = store, mode, texture, keep
+                 live: Callable[[TileId], TileState | None] | None = None, infer: bool = True) -> None:
+        self.store, self.mode, self.texture, self.keep, self.infer = store, mode, texture, keep, infer
         self.live = live or (lambda tile: None)
         self.n = store.floor_n
         self.r = seam_radius(SeamParams(), store.geometry.floor_texel_m)
@@ -87,12 +88,12 @@ class LiveBakes:
         own = lambda _, ys, xs: self._read(state, self.n, ys, xs)  # noqa: E731
         if previous is None:
             baked, _, glb = bake_one(self.store, t, light, self.mode, self.texture, band=self._band, own=own,
-                                     stamp=(offer.version, offer.frames))
+                                     stamp=(offer.version, offer.frames), infer=self.infer)
             out = LiveBake(glb)
         else:
             last, last_glb = previous
             baked = bake_tile(self.store, t, light, band=self._band, mode=self.mode, previous=last,
-                              changed=offer.changed, own=own, stamp=(offer.version, offer.frames))
+                              changed=offer.changed, own=own, stamp=(offer.version, offer.frames), infer=self.infer)
             textures = self._textures(baked, offer.changed)
             glb = replace_part_images(last_glb, textures, glb_stamp(t, offer.version, offer.frames))
             out = LiveBake(glb, textures, last.version)

@@ -96,9 +96,17 @@ _OPS = {
     "bad_width": ("way", lambda root, e, rng: _tag(e, "width", ["abc", "-2", "nan", "0", "1e400", "2,5"], rng)),
     "bad_level": ("way", lambda root, e, rng: _tag(e, "level", ["0-99999999999", "a;b", "-", ";;", "1e309", "0--3"],
                                                     rng)),
-    "far_node": ("node", lambda root, e, rng: e.get("lat") and e.set("lat", str(float(e.get("lat") or 0)
-                                                                             + rng.choice([0.5, -0.5])))),
+    "far_node": ("node", lambda root, e, rng: _far_node(e, rng)),
 }
+
+
+def _far_node(e: ET.Element, rng: random.Random) -> None:
+    """The node moved half a degree of latitude (about 55 km), when its latitude is still a number."""
+    try:
+        lat = float(e.get("lat", ""))
+    except ValueError:
+        return  # an earlier bad_coordinate left text there: nothing to move
+    e.set("lat", str(lat + rng.choice([0.5, -0.5])))
 
 
 def _mutate(root: ET.Element, op: str, rng: random.Random) -> None:

@@ -78,3 +78,20 @@ def test_the_glb_carries_each_texels_state(fresh_store):
     assert np.array_equal(part_states(out)[name], flipped)
     with pytest.raises(ValueError, match="texel-state"):
         replace_part_images(glb, {name: encode_texture(baked.floor), state_part(name): encode_texture(baked.floor)})
+
+
+def test_without_inference_the_unseen_floor_is_the_maps_drawing(fresh_store):
+    from parkingtwin.texels import TexelState
+
+    store = fresh_store()
+    with TileCache(store) as cache:
+        fuse_frames(cache, frames_along(store, 6))
+        t = max(cache.tiles, key=lambda k: cache.tiles[k].frames)
+        plain = bake_tile(store, t, cache.tiles[t], infer=False)
+        inferred = bake_tile(store, t, cache.tiles[t])
+    unseen = plain.floor_state[::-1] == TexelState.PRIOR
+    assert unseen.any() and not (plain.floor_state == TexelState.INFERRED).any()
+    assert np.array_equal(plain.floor[unseen], plain.floor_prior[unseen])
+    seen = ~unseen
+    assert np.array_equal(plain.floor[seen], inferred.floor[seen])  # the seen texels are the same either way
+    assert (inferred.floor_state[::-1][unseen] == TexelState.INFERRED).all()
