@@ -182,7 +182,10 @@ class ServiceParams:
 class OccupancyParams:
     """Parking-space occupancy from the vehicle masks (parkingtwin/occupancy.py)."""
 
-    min_view_share: float = 0.25  # a space counts as observed when this share of its probes is seen
+    # a space counts as observed when this share of its probes is seen (the others hidden by the cars beside it):
+    # 0.25 observed 14 of the 20 spaces along the demo route, 0.1 19, at accuracy 1.0 on two seeds
+    # (benchmarks/RESULTS.md, "The twin as seen")
+    min_view_share: float = 0.1
     occupied_share: float = 0.5  # ... and as taken when this share of the seen probes is taken
     max_range_m: float = 15.0  # farther views are not trusted to judge a space
     confirm_frames: int = 3  # a change of state needs this many agreeing observations in a row
