@@ -79,7 +79,7 @@ def run(dataset: Path, template: Path, work: Path, robots: int, rate: str, queue
     status = [json.loads(line) for line in out.splitlines() if line.startswith("{")][-1]
     busy = (status["last_fused"] or 0) - (status["first_received"] or 0)
     keys = ("drops", "rejects", "fuse_ms", "decode_ms", "bakes", "bake_s", "bake_held_s", "checkpoint_deferred_s",
-            "latency_ms", "tiles_published")
+            "latency_ms", "tiles_published", "inferred", "infer_s")
     return {"robots": robots, "rate": rate, "sent": sent, "fused": status["frames_fused"],
             "fps": round(status["frames_fused"] / busy, 2) if busy > 0 else None, **{k: status[k] for k in keys},
             "wall_s": round(time.perf_counter() - t0, 1), "peak_rss_mb": round(peak[0], 1), "rss": samples}
@@ -110,7 +110,8 @@ def _throughput(ds: Path, template: Path, work: Path, n: int, args: argparse.Nam
           f"drops {drops} {r['drops']}, rejects {rejects} {r['rejects']} (fused + drops + rejects = {accounted}, "
           f"sent {r['sent']}), {r['fps']} frames/s end to end, fuse {r['fuse_ms']} ms + decode {r['decode_ms']} ms "
           f"per frame, {r['bakes']} bakes {r['bake_s']} s (held back {r['bake_held_s']} s, checkpoints put off "
-          f"{r['checkpoint_deferred_s']} s), {_stages(r['latency_ms'])}, peak RSS {r['peak_rss_mb']} MB "
+          f"{r['checkpoint_deferred_s']} s), {r['inferred']} inferences left for later {r['infer_s']} s, "
+          f"{_stages(r['latency_ms'])}, peak RSS {r['peak_rss_mb']} MB "
           f"(by quarter {r['rss_peak_by_quarter_mb']})",
           flush=True)
     return r

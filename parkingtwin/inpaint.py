@@ -22,7 +22,7 @@ import torch.nn.functional as F
 
 from .texels import TexelState
 
-__all__ = ["push_pull", "infer_unseen"]
+__all__ = ["push_pull", "prior_kinds", "infer_unseen"]
 
 _MIN_PRIOR = 16.0  # a prior channel darker than this (0..255) is read as this: the gain stays finite
 _GAIN_RANGE = (0.1, 4.0)  # a gain outside this is a seen texel unlike its prior (a stain, a sign), not lighting
@@ -72,54 +72,68 @@ def _gain_field(log_gain: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
     return F.interpolate(filled[None], size=(H, W), mode="bilinear", align_corners=False)[0]
 
 
-def _nearest(p: torch.Tensor, palette: torch.Tensor) -> torch.Tensor:
-    """(H, W) int64: the index of the ``palette`` (P, 3) colour nearest each texel of ``p`` (3, H, W) (a running
-    minimum: torch's argmin over the first dimension of a (P, H, W) stack is ten times slower on the CPU)."""
-    best = (p - palette[0, :, None, None]).square_().sum(0)
-    kind = torch.zeros(best.shape, dtype=torch.int64, device=p.device)
-    for k in range(1, len(palette)):
-        d = (p - palette[k, :, None, None]).square_().sum(0)
-        closer = d < best
-        kind.masked_fill_(closer, k)
+def _prior_tensor(prior: np.ndarray | tuple[int, int, int], shape: tuple[int, int],
+                  device: torch.device | str) -> torch.Tensor:
+    """(3, H, W) float32 the prior (one colour or (H, W, 3) uint8), its channels no darker than ``_MIN_PRIOR``."""
+    prior = np.asarray(prior, np.uint8)
+    p = torch.tensor(prior.reshape(-1, 3) if prior.ndim == 1 else prior, device=device).float()
+    return (p.permute(2, 0, 1) if prior.ndim == 3 else p.reshape(3, 1, 1)).expand(3, *shape).clamp_min(_MIN_PRIOR)
+
+
+def prior_kinds(prior: np.ndarray, palette: np.ndarray, device: torch.device | str = "cpu") -> np.ndarray:
+    """(H, W) uint8: the index of the ``palette`` (P <= 256, 3) colour nearest each texel of ``prior`` (H, W, 3)
+    uint8. A texture's prior does not change: computed once per texture, given to :func:`infer_unseen` at each bake
+    (47 ms of a demo tile's one-thread bake when it was found there each time).
+
+    A running minimum: torch's argmin over the first dimension of a (P, H, W) stack is ten times slower on the CPU.
+    """
+    if prior.ndim != 3 or prior.shape[2] != 3 or not 0 < len(palette) <= 256:
+        raise ValueError(f"prior (H, W, 3) and palette (P <= 256, 3) expected, got {prior.shape}, {palette.shape}")
+    p = _prior_tensor(prior, prior.shape[:2], device)
+    pal = torch.as_tensor(np.asarray(palette, np.float32), device=device)
+    best = (p - pal[0, :, None, None]).square_().sum(0)
+    kind = torch.zeros(best.shape, dtype=torch.uint8, device=p.device)
+    for k in range(1, len(pal)):
+        d = (p - pal[k, :, None, None]).square_().sum(0)
+        kind.masked_fill_(d < best, k)
         best = torch.minimum(best, d)
-    return kind
+    return kind.cpu().numpy()
 
 
 def infer_unseen(image: np.ndarray, state: np.ndarray, prior: np.ndarray | tuple[int, int, int],
                  device: torch.device | str = "cpu",
-                 palette: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                 kinds: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Colour the texels no frame saw from the seen ones of the same texture.
 
     Args:
         image: (H, W, 3) uint8 sRGB, the seen texels' colours (``state`` OBSERVED or FALLBACK). state: (H, W) uint8
             :class:`~parkingtwin.fusion.TexelState`. prior: (H, W, 3) uint8 the prior texture, or one colour.
-        palette: (P, 3) uint8 the prior's colours whose texels take the gain of their own kind (None: one kind).
+        kinds: (H, W) uint8 the kind of each texel's prior colour (:func:`prior_kinds`): a texel takes the gain of
+            the seen texels of its own kind, where any was seen (None: one kind).
 
     Returns:
         image (H, W, 3) uint8 with every unseen texel inferred, and its state (H, W) uint8 with those INFERRED; the
         inputs unchanged where nothing in the texture was seen.
     """
-    if image.ndim != 3 or image.shape[2] != 3 or state.shape != image.shape[:2]:
-        raise ValueError(f"image (H, W, 3) and state (H, W) expected, got {image.shape}, {state.shape}")
+    if image.ndim != 3 or image.shape[2] != 3 or state.shape != image.shape[:2] or (
+            kinds is not None and kinds.shape != state.shape):
+        raise ValueError(f"image (H, W, 3), state and kinds (H, W) expected, got {image.shape}, {state.shape}, "
+                         f"{None if kinds is None else kinds.shape}")
     seen = (state == TexelState.OBSERVED) | (state == TexelState.FALLBACK)
     if not seen.any() or seen.all():
         return image, state
-    prior = np.asarray(prior, np.uint8)
-    p = torch.tensor(prior.reshape(-1, 3) if prior.ndim == 1 else prior, device=device).float()
-    p = (p.permute(2, 0, 1) if prior.ndim == 3 else p.reshape(3, 1, 1)).expand(3, *state.shape).clamp_min(_MIN_PRIOR)
+    p = _prior_tensor(prior, state.shape, device)
     img = torch.as_tensor(image, device=device).permute(2, 0, 1).float()
     st = torch.as_tensor(np.ascontiguousarray(state), device=device)
     # a grazing view's colour is the less sure (shadows of cars beside it): a source where no first tier is near
     known = torch.where(st == TexelState.OBSERVED, 1.0, torch.where(st == TexelState.FALLBACK, _FALLBACK_SOURCE, 0.0))
     log_gain = (img.clamp_min(1.0) / p).clamp(*_GAIN_RANGE).log()
     gain = _gain_field(log_gain, known)
-    if palette is not None and len(palette) > 1:
-        pal = torch.as_tensor(np.asarray(palette, np.float32), device=device)
-        kind = _nearest(p, pal)
-        for k in range(len(pal)):
-            mine = torch.where(kind == k, known, 0.0)
-            if bool((mine > 0).any()):  # else: the gain of every seen texel
-                gain = torch.where(kind == k, _gain_field(log_gain, mine), gain)
+    if kinds is not None:
+        kind = torch.as_tensor(np.ascontiguousarray(kinds), device=device)
+        for k in np.unique(kinds[seen]) if int(kinds.max()) > 0 else ():
+            mine = torch.where(kind == int(k), known, 0.0)  # a kind none of whose texels was seen: every seen one's
+            gain = torch.where(kind == int(k), _gain_field(log_gain, mine), gain)
     out = (p * gain.exp()).clamp(0, 255).add_(0.5).to(torch.uint8)
     filled = out.permute(1, 2, 0).cpu().numpy()
     return np.where(seen[..., None], image, filled), np.where(seen, state, np.uint8(TexelState.INFERRED))

@@ -158,8 +158,11 @@ class ServiceParams:
     # at 42-52 dB PSNR to it, 13-34 KB against 4-146 KB (demo 640 x 360; benchmarks/RESULTS.md); png is lossless
     texture: str = "jpeg"
     # the live bake infers never-seen texels from the seen ones (parkingtwin/inpaint.py); false: the map's drawing
-    # there, and a demo tile's incremental bake about a third of the time (benchmarks/RESULTS.md)
+    # there. The inference is most of a bake's time: a round publishes what the frames saw and the bake thread infers
+    # the rest when it is idle (service/baker.py), each tile at most every ``infer_every_s`` (meanwhile its unseen
+    # texels keep the last inferred colours)
     infer_unseen: bool = True
+    infer_every_s: float = 2.0
     status_every_s: float = 1.0
     # tile states kept on the device: the fleet's working set, not one camera's (ICPARK region, 4 robots at 2.5
     # frames/s: 512 MB fused 1,833 of 4,300 frames at 216 ms each, evicting and reloading; 2048 MB all at 43 ms)

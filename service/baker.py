@@ -11,6 +11,11 @@ the next (``[service] bake_share``), so that baking takes at most that share of 
 it, a round starts as soon as tiles are offered. The fuse thread says which frames each offered version holds
 (:meth:`Baker.expect`), so the latency from a frame's arrival to the publication of a tile holding it is measured,
 stage by stage (service/latency.py).
+
+Given ``relabel`` (:meth:`parkingtwin.tiles.cache.TileCache.relabel`), the inference of never-seen texels, most of a
+bake's time, leaves the frames' path: a round bakes what the frames saw and publishes it, and while no tile waits
+and no robot's queue is filling (or when closing, or someone waits for the bakes), the thread infers the rest of
+each tile baked so, one tile at a time, and publishes that under a new label (:meth:`LiveBakes.infer`).
 """
 
 from __future__ import annotations
@@ -39,7 +44,8 @@ class Baker:
                  on_error: Callable[[str], None] | None = None, share: float = 1.0,
                  load: Callable[[], float] | None = None, texture: str = "png",
                  live: Callable[[TileId], TileState | None] | None = None, write_every_s: float = 0.0,
-                 infer: bool = True) -> None:
+                 infer: bool = True, relabel: Callable[[TileId, int], int | None] | None = None,
+                 infer_every_s: float = 0.0) -> None:
         if not 0 < share <= 1:
             raise ValueError(f"bake share {share} is not in (0, 1]")
         self.store, self.publish, self.on_error, self.share = store, publish, on_error, share
@@ -52,6 +58,11 @@ class Baker:
         self.write_every_s = write_every_s
         self.write_lock = threading.Lock()
         self.live = LiveBakes(store, mode, texture, live=live, infer=infer)
+        self.relabel = relabel if infer else None  # None: a bake infers at once
+        self.to_infer: dict[TileId, None] = {}  # tiles whose last bake left the inference for later, oldest first
+        self.flushing = 0  # callers of wait(): the inference is done whatever the load
+        self.infer_every_s = infer_every_s
+        self.inferred_at: dict[TileId, float] = {}  # when each tile was last inferred (monotonic s)
         self.shedding = False  # whether the last round was held back for the share
         self.cv = threading.Condition()
         self.to_bake: set[TileId] = set()
@@ -60,6 +71,7 @@ class Baker:
         self.latency = LatencyBook()
         self.busy = self.done = False
         self.bakes, self.bake_s, self.published = 0, 0.0, 0
+        self.infer_s = 0.0
         self.held_s = 0.0  # time tiles waited for a bake because of the share (the bakes shed)
         self._next = 0.0  # monotonic time before which no round starts
         self.error: OSError | None = None  # the store could not be written at the last bake
@@ -96,6 +108,8 @@ class Baker:
             self.latest.pop(tile, None)
             self.unwritten.discard(tile)
             self.written.pop(tile, None)
+            self.to_infer.pop(tile, None)
+            self.inferred_at.pop(tile, None)
         self.live.forget(tile)
 
     def _bake(self, tiles: list[TileId]) -> None:
@@ -106,17 +120,34 @@ class Baker:
             if not offer.frames:  # an emptied tile is not baked
                 continue
             t, v = offer.state.tile, offer.version
-            bake = self.live.bake(offer)
+            bake = self.live.bake(offer, infer=self.relabel is None)
             baked = time.time()
             with self.cv:
                 self.latest[t] = (v, bake.glb)
                 self.unwritten.add(t)
+                if self.relabel is not None:
+                    self.to_infer.pop(t, None)
+                    self.to_infer[t] = None
             self.publish(t, v, bake, offer.frames)
             self._shown(t, v, baked, time.time())
         self.write_baked()
         with self.cv:
             self.bakes += 1
             self.bake_s += time.perf_counter() - t0
+
+    def _infer(self, tile: TileId) -> None:
+        """Infer what the tile's last bake left for later and publish it (no frame waits for it: no latency)."""
+        t0 = time.perf_counter()
+        got = self.live.infer(tile, self.relabel)
+        if got is not None:
+            version, frames, bake = got
+            with self.cv:
+                self.latest[tile] = (version, bake.glb)
+                self.unwritten.add(tile)
+            self.publish(tile, version, bake, frames)
+            self.write_baked()
+        with self.cv:
+            self.infer_s += time.perf_counter() - t0
 
     def write_baked(self, everything: bool = False) -> None:
         """Store the newest bakes of the tiles whose stored one is older than ``write_every_s`` (all with
@@ -148,21 +179,43 @@ class Baker:
             self.latency.add(frames, handed, baked, published)
 
     def ready(self) -> bool:
-        """Whether a round could start now: nothing queued or baking, and (under overload) the share allows it.
-        (Handing tiles over while a round bakes was tried: rounds grew, p50 3.8 s against 1.9 s, RSS 1.9 GB.)"""
+        """Whether a round could start now: nothing queued or baking (an inference, one tile's, ends first), and
+        (under overload) the share allows it. (Handing tiles over while a round bakes was tried: rounds grew, p50
+        3.8 s against 1.9 s, RSS 1.9 GB.)"""
         with self.cv:
             return not self.busy and not self.to_bake and (time.monotonic() >= self._next or not self._overloaded())
 
     def _overloaded(self) -> bool:
         return self.load() > SHED_AT
 
-    def _take(self) -> list[TileId] | None:
-        """The next round's tiles, once the share allows a round (None: closed and nothing left)."""
+    def _inferable(self) -> TileId | None:
+        """The tile to infer next (the longest waiting of those not inferred in the last ``infer_every_s``), when
+        nothing waits to be baked and the frames can spare the time; closing or waited for, every tile at once
+        (under the lock)."""
+        if not self.to_infer or self.to_bake:
+            return None
+        now, anyway = time.monotonic(), self.done or self.flushing
+        if self._overloaded() and not anyway:
+            return None
+        due = (t for t in self.to_infer if anyway or now - self.inferred_at.get(t, -1e9) >= self.infer_every_s)
+        tile = next(due, None)
+        if tile is not None:
+            del self.to_infer[tile]
+            self.inferred_at[tile] = now
+        return tile
+
+    def _take(self) -> tuple[list[TileId], bool] | None:
+        """The next round's tiles, once the share allows a round, and whether it is an inference left for later
+        (one tile's); None: closed and nothing left."""
         with self.cv:
-            while not self.to_bake and not self.done:
-                self.cv.wait(0.5)
-            if not self.to_bake and self.done:
-                return None
+            while not self.to_bake:
+                tile = self._inferable()
+                if tile is not None:
+                    self.busy = True
+                    return [tile], True
+                if self.done and not self.to_infer:
+                    return None
+                self.cv.wait(0.05 if self.to_infer else 0.5)
             t0 = time.monotonic()
             self.shedding = False
             while not self.done and time.monotonic() < self._next and self._overloaded():
@@ -171,23 +224,27 @@ class Baker:
             self.held_s += time.monotonic() - t0
             tiles, self.to_bake = sorted(self.to_bake), set()
             self.busy = True
-            return tiles
+            return tiles, False
 
     def _run(self) -> None:
         lower_priority()  # the frames first: see parkingtwin.threads
         while True:
-            tiles = self._take()
-            if tiles is None:
+            job = self._take()
+            if job is None:
                 return
+            tiles, later = job
             t0 = time.monotonic()
             try:
-                self._bake(tiles)
+                if later:
+                    self._infer(tiles[0])
+                else:
+                    self._bake(tiles)
                 self.error = None
             except OSError as exc:  # the store cannot be written: bake these tiles again once it can (with backoff)
                 with self.cv:
                     self.error = exc
-                    if not self.done:  # closing: the tiles stay dirty in the store for the next worker's bake
-                        self.to_bake |= set(tiles)
+                    if not self.done and not later:  # closing: the tiles stay dirty in the store for the next
+                        self.to_bake |= set(tiles)  # worker's bake (an inference published is stored later)
                     self.retry_s = min(2 * self.retry_s, 30.0) if self.retry_s else 0.5
             except Exception as exc:  # count it and keep serving; the tiles stay dirty in the store for a later bake
                 if self.on_error is not None:
@@ -196,15 +253,22 @@ class Baker:
                 with self.cv:
                     self.busy = False
                     now = time.monotonic()
-                    self._next = now + (now - t0) * (1 - self.share) / self.share + (self.retry_s if self.error else 0)
+                    if not later:  # (an inference runs only when nothing is shed)
+                        self._next = now + (now - t0) * (1 - self.share) / self.share + (
+                            self.retry_s if self.error else 0)
                     if self.error is None:
                         self.retry_s = 0.0
                     self.cv.notify_all()
 
     def wait(self, timeout_s: float = 60.0) -> bool:
-        """Block until every tile handed over has been baked, published and stored."""
+        """Block until every tile handed over has been baked, its inference too, published and stored."""
         with self.cv:
-            done = self.cv.wait_for(lambda: not self.to_bake and not self.busy, timeout_s)
+            self.flushing += 1
+            self.cv.notify_all()
+            try:
+                done = self.cv.wait_for(lambda: not self.to_bake and not self.busy and not self.to_infer, timeout_s)
+            finally:
+                self.flushing -= 1
         self._store_all()
         return done
 

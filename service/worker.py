@@ -116,6 +116,8 @@ class Worker:
             texture=params.service.texture,
             infer=params.service.infer_unseen,
             live=lambda tile: self.cache.tiles.get(tile),  # the fuse thread's states, read under their locks
+            relabel=lambda tile, version: self.cache.relabel(tile, version),  # the inference when the bake is idle
+            infer_every_s=sp.infer_every_s,
             write_every_s=sp.commit_every_s,  # the bakes stored as often as the states
         )
         self.committer = Committer(store, max_pending=4)  # 4 snapshots: ~100 MB
@@ -295,7 +297,7 @@ class Worker:
         b = self.baker
         with b.cv:
             to_bake, bakes, bake_s, published = len(b.to_bake), b.bakes, b.bake_s, b.published
-            held_s = b.held_s
+            held_s, to_infer, infer_s = b.held_s, len(b.to_infer), b.infer_s
         with self.lock:
             st = self.stats
             now = time.time()
@@ -310,7 +312,8 @@ class Worker:
                     "tiles_dirty": len(self.cache.dirty), "tiles_to_bake": to_bake,
                     "tiles_published": published, "tile_frames_replayed": st.tile_frames_replayed,
                     "bakes": bakes, "bake_s": round(bake_s, 2), "bake_share": b.share, "bake_held_s": round(held_s, 2),
-                    "bake_shedding": b.shedding,
+                    "bake_shedding": b.shedding, "tiles_to_infer": to_infer, "inferred": b.live.inferred,
+                    "infer_s": round(infer_s, 2),
                     "checkpoint_deferred_s": round(st.checkpoint_deferred_s, 2),
                     "checkpoint_s": round(st.checkpoint_s, 2),
                     "fuse_ms": round(1000 * st.fuse_s / max(st.fused, 1), 1),

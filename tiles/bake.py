@@ -12,8 +12,8 @@ each wall strip and on the ceiling within the tile (both resolved whole when the
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
-from typing import Callable
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -21,7 +21,7 @@ import torch
 from parkingtwin.fusion import resolve_tiers
 from parkingtwin.geometry import Surface, TileMesh, TileSamples
 from parkingtwin.geometry.paint import PALETTE, plan_texture
-from parkingtwin.inpaint import infer_unseen
+from parkingtwin.inpaint import infer_unseen, prior_kinds
 from parkingtwin.seams import SeamParams, seam_mask, seam_radius, seam_smooth
 from parkingtwin.texels import TexelState
 
@@ -30,9 +30,22 @@ from .grid import TileId, tile_key
 from .state import Changes, Rect, TileState
 from .store import TileStore
 
-__all__ = ["BakedTile", "bake_tile", "wall_atlas", "baked_scene", "neighbour_reach", "texel_states"]
+__all__ = ["BakedTile", "bake_tile", "infer_parts", "changed_parts", "wall_atlas", "baked_scene", "neighbour_reach",
+           "texel_states"]
 
 BandGetter = Callable[[TileId, slice, slice], torch.Tensor]  # (tile, rows, columns) -> (C, h, w) floor sums
+
+
+@dataclass(frozen=True)
+class FloorPrior:
+    """The map's drawing over a tile's floor and ``r`` texels around it, where the inference reads the neighbours'
+    seen texels too: image (N + 2r, N + 2r, 3) uint8, row 0 at max y; kinds (N + 2r, N + 2r) uint8 each texel's
+    colour of the drawing (:func:`parkingtwin.inpaint.prior_kinds`). A tile's drawing never changes: made at its
+    first bake, shared by the next."""
+
+    image: np.ndarray
+    kinds: np.ndarray
+    r: int
 
 
 @dataclass
@@ -54,6 +67,7 @@ class BakedTile:
     wall_state: np.ndarray  # (M,) uint8
     atlas_state: np.ndarray  # (Ha, Wa) uint8, as the atlas
     floor_prior: np.ndarray  # (N, N, 3) uint8 the map's drawing, as ``floor`` (shared by a tile's bakes)
+    floor_halo: FloorPrior  # the drawing with its border, for the inference (shared too)
     ceiling: np.ndarray | None = None  # (Nc, Nc, 3) uint8, row 0 at the tile's max y (None: no ceiling)
     ceiling_state: np.ndarray | None = None  # (Nc, Nc) uint8, row v along +y
 
@@ -208,13 +222,14 @@ def wall_atlas(
 def _floor_image(store: TileStore, tile: TileId, state: TileState, band: BandGetter, mode: str,
                  seams: SeamParams | None, previous: BakedTile | None, rect: Rect | None):
     """The floor's seen colours over its prior ((N, N, 3) uint8, row 0 at max y), their states ((N, N) uint8, row v
-    along +y; unseen texels PRIOR or, outside the change, the previous bake's INFERRED) and the prior: in full, or
+    along +y; unseen texels PRIOR, or INFERRED with the previous bake's inferred colour), the prior and the prior
+    with its border (:class:`FloorPrior`): in full, or
     (given the tile's ``previous`` bake and the floor texels ``rect`` changed since; None: none) only around them."""
     n = store.floor_n
     texel = store.geometry.floor_texel_m
     incremental = previous is not None and seams is not None
     if incremental and rect is None:
-        return previous.floor.copy(), previous.floor_state.copy(), previous.floor_prior
+        return previous.floor.copy(), previous.floor_state.copy(), previous.floor_prior, previous.floor_halo
     if seams is None:
         rgb, obs = resolve_tiers(state.floor, mode)
         rgb, obs = rgb.reshape(n, n, 3), obs.reshape(n, n)
@@ -230,10 +245,10 @@ def _floor_image(store: TileStore, tile: TileId, state: TileState, band: BandGet
                                                                            out[3] + r - window[2])
         rgb, obs = rgb[ys, xs], obs[ys, xs]
     if incremental:
-        image, states, prior = previous.floor.copy(), previous.floor_state.copy(), previous.floor_prior
+        image, states = previous.floor.copy(), previous.floor_state.copy()
+        prior, halo = previous.floor_prior, previous.floor_halo
     else:
-        spaces, marks = store.plan_geometry()
-        prior = plan_texture(spaces, marks, store.grid.bounds(tile), texel)  # row 0 at max y
+        prior, halo = _floor_prior(store, tile, seam_radius(seams or SeamParams(), texel), state.floor.device)
         image, states = prior.copy(), np.zeros((n, n), np.uint8)
     fused = _bytes(rgb)
     o = obs.cpu().numpy()
@@ -241,8 +256,49 @@ def _floor_image(store: TileStore, tile: TileId, state: TileState, band: BandGet
     seen = o != TexelState.PRIOR
     rows = image[n - v1:n - v0][::-1, u0:u1]  # a view: image row n - 1 - v holds texel row v
     rows[seen] = fused[seen]
-    states[v0:v1, u0:u1] = o
-    return image, states, prior
+    states[v0:v1, u0:u1] = np.where(seen, o, states[v0:v1, u0:u1])  # unseen: the previous bake's state, as its colour
+    return image, states, prior, halo
+
+
+def _floor_prior(store: TileStore, tile: TileId, r: int, device: torch.device) -> tuple[np.ndarray, FloorPrior]:
+    """The tile's drawing ((N, N, 3) uint8, row 0 at max y) and the drawing with a border of ``r`` texels."""
+    spaces, marks = store.plan_geometry()
+    texel = store.geometry.floor_texel_m
+    x0, y0, x1, y1 = store.grid.bounds(tile)
+    prior = plan_texture(spaces, marks, (x0, y0, x1, y1), texel)
+    wide = plan_texture(spaces, marks, (x0 - r * texel, y0 - r * texel, x1 + r * texel, y1 + r * texel), texel)
+    return prior, FloorPrior(wide, prior_kinds(wide, PALETTE, device), r)
+
+
+def _floor_with_halo(store: TileStore, baked: BakedTile, band: BandGetter, mode: str,
+                     device: torch.device) -> tuple[np.ndarray, np.ndarray]:
+    """The bake's floor ((N, N, 3) uint8 row 0 at max y, (N, N) uint8 state row v along +y) bordered by ``r`` texels
+    of its neighbours' fused colours and states (as fused: their seams are not smoothed; PRIOR where none)."""
+    n, r = store.floor_n, baked.floor_halo.r
+    P = n + 2 * r
+    image, state = baked.floor_halo.image.copy(), np.zeros((P, P), np.uint8)
+    image[r:r + n, r:r + n], state[r:r + n, r:r + n] = baked.floor, baked.floor_state
+    for y0, y1, x0, x1 in ((0, r, 0, P), (r + n, P, 0, P), (r, r + n, 0, r), (r, r + n, r + n, P)):
+        rgb, st = _halo_floor(store, baked.tile, device, band, mode, r, (y0, y1, x0, x1))
+        state[y0:y1, x0:x1] = st.cpu().numpy()
+        image[P - y1:P - y0, x0:x1] = _bytes(rgb)[::-1]  # image row P - 1 - v holds texel row v
+    return image, state
+
+
+def _floor_inferred(store: TileStore, baked: BakedTile, band: BandGetter | None, mode: str,
+                    device: torch.device) -> tuple[np.ndarray, np.ndarray]:
+    """The floor's image and state with its unseen texels inferred from its seen ones and, with ``band``, its
+    neighbours' within the border (so that an unseen stretch cut by a tile border takes one colour across it)."""
+    n, halo = store.floor_n, baked.floor_halo
+    r = halo.r if band is not None else 0
+    if r:
+        image, state = _floor_with_halo(store, baked, band, mode, device)
+    else:
+        image, state = baked.floor, baked.floor_state
+    c = slice(halo.r - r, halo.r + n + r)
+    shown, st = _inferred(image, state, halo.image[c, c], device, halo.kinds[c, c])
+    inner = slice(r, r + n)
+    return np.ascontiguousarray(shown[inner, inner]), np.ascontiguousarray(st[inner, inner])
 
 
 def _bytes(rgb: torch.Tensor) -> np.ndarray:
@@ -259,11 +315,24 @@ def _smoothed(rgb: torch.Tensor, state: torch.Tensor, texel_m: float, seams: Sea
     return seam_smooth(rgb, valid, texel_m, seams, seam_mask(rgb, valid, seams))
 
 
+def _carry_inferred(image: np.ndarray, state: np.ndarray, previous: np.ndarray | None,
+                    previous_state: np.ndarray | None, flipped: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """A texture resolved again (``image`` (H, W, 3) uint8, ``state`` (H, W) uint8) with the ``previous`` bake's
+    inferred colour where a texel is still unseen: a bake that leaves the inference for later (the live bake) shows
+    the last inference there meanwhile, not the prior. ``flipped``: the image's rows run opposite to the state's."""
+    if previous is None or previous_state is None or previous_state.shape != state.shape:
+        return image, state
+    keep = (state == TexelState.PRIOR) & (previous_state == TexelState.INFERRED)
+    shown = keep[::-1] if flipped else keep
+    return np.where(shown[..., None], previous, image), np.where(keep, previous_state, state)
+
+
 def _walls(state: TileState, samples: TileSamples, mode: str, previous: BakedTile | None, changed: bool,
            texel_m: float, seams: SeamParams | None):
-    """The wall atlas of seen colours (seams smoothed within each strip), its state and its uv: from the ``previous``
-    bake when the walls did not change since, else resolved again (a tile's walls are a few hundred thousand
-    samples at most: resolved whole, the smoothing needs no window of its own)."""
+    """The wall atlas of seen colours (seams smoothed within each strip; unseen texels the ``previous`` bake's
+    inference or the prior), its state and its uv: from the ``previous`` bake when the walls did not change since,
+    else resolved again (a tile's walls are a few hundred thousand samples at most: resolved whole, the smoothing
+    needs no window of its own)."""
     if previous is not None and not changed:
         return previous.atlas.copy(), previous.atlas_state.copy(), previous.wall_uv
     wrgb, wstate = resolve_tiers(state.wall, mode)
@@ -273,29 +342,62 @@ def _walls(state: TileState, samples: TileSamples, mode: str, previous: BakedTil
         st = torch.from_numpy(atlas_state).to(dev)
         smooth = _smoothed(torch.from_numpy(atlas).to(dev).float() / 255, st, texel_m, seams)
         atlas = _bytes(smooth)
+    atlas, atlas_state = _carry_inferred(atlas, atlas_state, *((previous.atlas, previous.atlas_state)
+                                                              if previous is not None else (None, None)))
     return atlas, atlas_state, uv
 
 
 def _ceiling(state: TileState, nc: int, mode: str, previous: BakedTile | None, changed: bool, texel_m: float,
              seams: SeamParams | None):
-    """The (Nc, Nc, 3) uint8 ceiling texture of seen colours, seams smoothed (row 0 at max y), and (Nc, Nc) uint8
-    state (row v along +y): from the ``previous`` bake when the ceiling did not change since, else resolved again
-    (Nc^2 samples: resolved whole)."""
+    """The (Nc, Nc, 3) uint8 ceiling texture of seen colours, seams smoothed (row 0 at max y; unseen texels the
+    ``previous`` bake's inference or the prior), and (Nc, Nc) uint8 state (row v along +y): from the ``previous``
+    bake when the ceiling did not change since, else resolved again (Nc^2 samples: resolved whole)."""
     if previous is not None and previous.ceiling is not None and not changed:
         return previous.ceiling.copy(), previous.ceiling_state.copy()
     crgb, cstate = resolve_tiers(state.ceiling, mode)
     rgb = _smoothed(crgb.reshape(nc, nc, 3), cstate.reshape(nc, nc), texel_m, seams)
     st = cstate.reshape(nc, nc).cpu().numpy()
-    image = np.where(st[..., None] != TexelState.PRIOR, _bytes(rgb), SURFACE_RGB[Surface.CEILING])
-    return image[::-1].copy(), st
+    image = np.where(st[..., None] != TexelState.PRIOR, _bytes(rgb), SURFACE_RGB[Surface.CEILING])[::-1]
+    if previous is None:
+        return image.copy(), st
+    return _carry_inferred(image, st, previous.ceiling, previous.ceiling_state, flipped=True)
 
 
 def _inferred(image: np.ndarray, state: np.ndarray, prior, device: torch.device,
-              palette: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+              kinds: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """:func:`infer_unseen` of a texture whose rows run opposite to its state's (row 0 at max y, state row v along
-    +y); the state returned as given."""
-    shown, st = infer_unseen(image, state[::-1], prior, device, palette)
+    +y; ``kinds`` as the state); the state returned as given."""
+    shown, st = infer_unseen(image, state[::-1], prior, device, None if kinds is None else kinds[::-1])
     return shown, np.ascontiguousarray(st[::-1])
+
+
+def infer_parts(store: TileStore, baked: BakedTile, parts: Iterable[Surface], device: torch.device | str = "cpu",
+                band: BandGetter | None = None, mode: str = "C") -> BakedTile:
+    """The bake with the never-seen texels of ``parts`` (Surface.FLOOR, WALL, CEILING) inferred again from the seen
+    texels of the same texture (:func:`parkingtwin.inpaint.infer_unseen`), the floor's also from the neighbours'
+    within :attr:`FloorPrior.r` of its border (their floor sums read by ``band``, resolved as ``mode``; None: the
+    tile's alone): a bake made with ``infer`` false, or one whose parts changed since, becomes the whole bake's
+    colours."""
+    parts, dev = set(parts), torch.device(device)
+    out = replace(baked)
+    if Surface.FLOOR in parts:
+        out.floor, out.floor_state = _floor_inferred(store, baked, band, mode, dev)
+    if Surface.WALL in parts and len(baked.wall_uv):
+        out.atlas, out.atlas_state = infer_unseen(baked.atlas, baked.atlas_state, SURFACE_RGB[Surface.WALL], dev)
+        ay, ax = _layout(store.samples(baked.tile))[:2]
+        out.wall_rgb, out.wall_state = out.atlas[ay, ax], out.atlas_state[ay, ax]
+    if Surface.CEILING in parts and baked.ceiling is not None:
+        out.ceiling, out.ceiling_state = _inferred(baked.ceiling, baked.ceiling_state, SURFACE_RGB[Surface.CEILING],
+                                                   dev)
+    return out
+
+
+def changed_parts(changed: Changes | None) -> set[Surface]:
+    """The textured parts a bake with these changes resolves again (None: a whole bake, all of them)."""
+    if changed is None:
+        return {Surface.FLOOR, Surface.WALL, Surface.CEILING}
+    return {s for s, c in ((Surface.FLOOR, changed.floor), (Surface.WALL, changed.wall),
+                           (Surface.CEILING, changed.ceiling)) if c is not None}
 
 
 def bake_tile(store: TileStore, tile: TileId, state: TileState, band: BandGetter | None = None, mode: str = "C",
@@ -307,41 +409,37 @@ def bake_tile(store: TileStore, tile: TileId, state: TileState, band: BandGetter
     ``previous`` bake and what ``changed`` since (:meth:`TileState.take_changed`), only the floor around the change
     is resolved and smoothed again, and the walls and ceiling only when they changed (the same colours as a whole
     bake, where the sums are the same); the unseen texels of a changed part are inferred again from its seen ones
-    (``infer`` false: they show the prior). ``stamp``: the (version, frames) the bake is of (default: the
-    state's)."""
+    (``infer`` false: they keep the previous bake's inference, else show the prior, until :func:`infer_parts`).
+    ``stamp``: the (version, frames) the bake is of (default: the state's)."""
     n = store.floor_n
     theirs = band or (lambda t, ys, xs: store.load_floor_band(t, ys, xs, state.floor.device))
     mine = own or (lambda t, ys, xs: state.floor.reshape(-1, n, n)[:, ys, xs])
     get = lambda t, ys, xs: mine(t, ys, xs) if t == tile else theirs(t, ys, xs)  # noqa: E731
     samples = store.samples(tile)
     last = previous if changed is not None else None
-    dev = state.floor.device
-    # a part unchanged since the last bake is that bake's, its inferred texels included: not inferred again
-    same = {p: last is not None and getattr(changed, p) is None for p in ("floor", "wall", "ceiling")}
-    same["floor"] &= seams is not None  # (an unsmoothed bake is always whole)
-    skip_infer = {p: not infer or same[p] for p in same}
-    image, floor_state, prior = _floor_image(store, tile, state, get, mode, seams, last,
-                                             changed.floor if last else None)
-    if not skip_infer["floor"]:
-        image, floor_state = _inferred(image, floor_state, prior, dev, PALETTE)
+    image, floor_state, prior, halo = _floor_image(store, tile, state, get, mode, seams, last,
+                                                   changed.floor if last else None)
     g = store.geometry
     walls_changed = last is None or changed.wall is not None
     atlas, atlas_state, uv = _walls(state, samples, mode, last, walls_changed, g.wall_texel_m, seams)
-    if not skip_infer["wall"]:
-        atlas, atlas_state = infer_unseen(atlas, atlas_state, SURFACE_RGB[Surface.WALL], dev)
     ay, ax = _layout(samples)[:2] if len(samples.wall_columns) else (np.zeros(0, np.intp),) * 2
     ceiling, ceiling_state = None, None
     nc = samples.ceiling_mask.shape[0]
     if nc:
         ceiling, ceiling_state = _ceiling(state, nc, mode, last, last is None or changed.ceiling is not None,
                                           g.ceiling_texel_m, seams)
-        if not skip_infer["ceiling"]:
-            ceiling, ceiling_state = _inferred(ceiling, ceiling_state, SURFACE_RGB[Surface.CEILING], dev)
     version, frames = stamp or (state.version, state.frames)
     wall_state = atlas_state[ay, ax]
-    return BakedTile(tile, version, frames, image, atlas, uv, int((floor_state == TexelState.OBSERVED).sum()),
-                     int((wall_state == TexelState.OBSERVED).sum()), floor_state, atlas[ay, ax], wall_state,
-                     atlas_state, prior, ceiling, ceiling_state)
+    baked = BakedTile(tile, version, frames, image, atlas, uv, int((floor_state == TexelState.OBSERVED).sum()),
+                      int((wall_state == TexelState.OBSERVED).sum()), floor_state, atlas[ay, ax], wall_state,
+                      atlas_state, prior, halo, ceiling, ceiling_state)
+    if not infer:
+        return baked
+    # a part unchanged since the last bake is that bake's, its inferred texels included: not inferred again
+    todo = changed_parts(changed if last is not None else None)
+    if seams is None:
+        todo.add(Surface.FLOOR)  # (an unsmoothed bake's floor is always whole)
+    return infer_parts(store, baked, todo, state.floor.device, get, mode)
 
 
 def baked_scene(store: TileStore, baked: BakedTile, texture: str = "png") -> list:

@@ -98,9 +98,11 @@ class TileCache:
         elif leaving:  # no copy needed: nothing fuses into it any more, and the committer owns (and labels) it now
             self.committer.submit(state)
         else:
-            state.label()
-            self.committer.submit(state.snapshot())
-            state.committed, state.unsaved = state.version, False  # the version the committer will write
+            with state.lock:  # (a bake may relabel it meanwhile: :meth:`relabel`)
+                state.label()
+                snapshot = state.snapshot()
+                state.committed, state.unsaved = state.version, False  # the version the committer will write
+            self.committer.submit(snapshot)
         self.stats.flushes += 1
         self.stats.bytes_flushed += state.nbytes
 
@@ -109,10 +111,26 @@ class TileCache:
         since the last offer; a tile no longer cached from its snapshot or the store, in full."""
         state = self.tiles.get(tile)
         if state is not None:
-            return BakeOffer(state, state.label(), state.frames, state.take_changed())
+            with state.lock:
+                return BakeOffer(state, state.label(), state.frames, state.take_changed())
         got = self.committer.pending(tile) if self.committer is not None else None
         state = got if got is not None else self.store.load_state(tile, self.device)
         return BakeOffer(state, state.version, state.frames, Changes.whole(state))
+
+    def relabel(self, tile: TileId, version: int) -> int | None:
+        """A new label for a held tile's content that has not changed since it was labelled ``version``: for a bake
+        of the same frames that shows more than the bake labelled ``version`` did (the live bake's inference, done
+        when the bake thread is idle), so that watchers, which take only newer labels, take it. None when the content
+        changed since (its next offer brings a bake of its own) or the tile is no longer held. The state is committed
+        again under the new label at the next checkpoint (a stored bake names a stored state). Thread-safe."""
+        state = self.tiles.get(tile)
+        if state is None:
+            return None
+        with state.lock:
+            if state.dirty or state.version != version:
+                return None
+            state.dirty = state.unsaved = True
+            return state.label()
 
     @contextmanager
     def holding(self, tiles: Iterable[TileId]) -> Iterator[None]:

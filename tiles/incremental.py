@@ -9,6 +9,11 @@ memory too, one it does not from the store. A change within ``r`` of a border al
 (:func:`parkingtwin.tiles.bake.neighbour_reach`): the worker offers that neighbour too. Such a bake's GLB is the
 last one with the changed parts' images swapped in (:class:`LiveBake`: what a texture-only tile update carries), not
 a new export of the tile.
+
+The inference of never-seen texels (:func:`parkingtwin.tiles.bake.infer_parts`: most of a bake's time) can be left
+for later: ``bake(offer, infer=False)`` shows a changed part's unseen texels with their last inferred colour (or the
+prior), and :meth:`LiveBakes.infer`, when the bake thread is idle, infers them and gives the same bake a new label,
+a texture-only update of the parts it infers. The result equals the bake that infers at once.
 """
 
 from __future__ import annotations
@@ -16,19 +21,19 @@ from __future__ import annotations
 import threading
 from collections import OrderedDict
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 
 from parkingtwin.geometry import Surface
 from parkingtwin.seams import SeamParams, seam_radius
 
-from .bake import BakedTile, bake_tile, texel_states
+from .bake import BakedTile, bake_tile, changed_parts, infer_parts, texel_states
 from .build import bake_one
 from .export import encode_texture, part_name
 from .glb_bytes import encode_state, glb_stamp, replace_part_images, state_part
 from .grid import TileId, tile_key
-from .state import BakeOffer, Changes, FrameLog, TileState
+from .state import BakeOffer, FrameLog, TileState
 from .store import TileStore
 
 __all__ = ["LiveBake", "LiveBakes"]
@@ -46,23 +51,27 @@ class LiveBake:
 
 class LiveBakes:
     """The last bakes of at most ``keep`` tiles (an (N, N, 3) texture and its masks each: about 3 MB on the demo);
-    ``infer``: the never-seen texels inferred (:func:`parkingtwin.tiles.bake.bake_tile`).
+    ``infer``: the never-seen texels inferred (:func:`parkingtwin.tiles.bake.bake_tile`), at once or, by a bake
+    that leaves it for later, by :meth:`infer`.
     ``live(tile)``: the worker's own state of a tile, or None (then its committed state is read). Thread-safe."""
 
     def __init__(self, store: TileStore, mode: str = "C", texture: str = "png", keep: int = 32,
                  live: Callable[[TileId], TileState | None] | None = None, infer: bool = True) -> None:
-        self.store, self.mode, self.texture, self.keep, self.infer = store, mode, texture, keep, infer
+        self.store, self.mode, self.texture, self.keep, self.with_inference = store, mode, texture, keep, infer
         self.live = live or (lambda tile: None)
         self.n = store.floor_n
         self.r = seam_radius(SeamParams(), store.geometry.floor_texel_m)
         self.previous: OrderedDict[TileId, tuple[BakedTile, bytes]] = OrderedDict()  # last bake and its GLB
+        self.uninferred: dict[TileId, set[Surface]] = {}  # parts of the last bake whose inference was left for later
+        self.device: dict[TileId, torch.device] = {}  # where each tile's state is (and its inference runs)
         self.lock = threading.Lock()
-        self.incremental = self.whole = 0  # bakes of each kind
+        self.incremental = self.whole = self.inferred = 0  # bakes of each kind
 
     def forget(self, tile: TileId) -> None:
         """The tile was emptied: its last bake no longer holds."""
         with self.lock:
             self.previous.pop(tile, None)
+            self.uninferred.pop(tile, None)
 
     @staticmethod
     def _read(state: TileState, n: int, ys: slice, xs: slice) -> torch.Tensor:
@@ -75,11 +84,12 @@ class LiveBakes:
             return self.store.load_floor_band(tile, ys, xs)
         return self._read(state, self.n, ys, xs)
 
-    def bake(self, offer: BakeOffer) -> LiveBake:
+    def bake(self, offer: BakeOffer, infer: bool = True) -> LiveBake:
         """The tile's bake (stamped with the offer's version and frames): where its last bake is kept, only where
         ``offer.changed`` says, and its GLB is the last one with the changed parts' images swapped in (a
-        texture-only update); in full otherwise."""
+        texture-only update); in full otherwise. ``infer`` false: the inference is left for :meth:`infer`."""
         state, t = offer.state, offer.state.tile
+        now = infer and self.with_inference
         with self.lock:
             previous = self.previous.get(t)
         with state.lock:  # walls and ceiling whole (a few MB); the floor window by window, below
@@ -88,34 +98,68 @@ class LiveBakes:
         own = lambda _, ys, xs: self._read(state, self.n, ys, xs)  # noqa: E731
         if previous is None:
             baked, _, glb = bake_one(self.store, t, light, self.mode, self.texture, band=self._band, own=own,
-                                     stamp=(offer.version, offer.frames), infer=self.infer)
+                                     stamp=(offer.version, offer.frames), infer=now)
             out = LiveBake(glb)
         else:
             last, last_glb = previous
             baked = bake_tile(self.store, t, light, band=self._band, mode=self.mode, previous=last,
-                              changed=offer.changed, own=own, stamp=(offer.version, offer.frames), infer=self.infer)
-            textures = self._textures(baked, offer.changed)
+                              changed=offer.changed, own=own, stamp=(offer.version, offer.frames), infer=now)
+            textures = self._textures(baked, changed_parts(offer.changed))
             glb = replace_part_images(last_glb, textures, glb_stamp(t, offer.version, offer.frames))
             out = LiveBake(glb, textures, last.version)
         with self.lock:
-            self.previous[t] = (baked, out.glb)
-            self.previous.move_to_end(t)
-            while len(self.previous) > self.keep:
-                self.previous.popitem(last=False)
+            self._keep(t, baked, out.glb)
+            self.device[t] = state.floor.device
+            if self.with_inference and not now:
+                parts = changed_parts(offer.changed if previous is not None else None)
+                self.uninferred[t] = self.uninferred.get(t, set()) | parts
             if previous is not None:
                 self.incremental += 1
             else:
                 self.whole += 1
         return out
 
-    def _textures(self, baked: BakedTile, changed: Changes) -> dict[str, bytes]:
-        """The images of the parts ``changed`` reaches and their texel states, encoded as a whole export would."""
+    def _keep(self, tile: TileId, baked: BakedTile, glb: bytes) -> None:
+        """Keep the tile's last bake, forgetting the least recently baked beyond ``keep`` (under the lock)."""
+        self.previous[tile] = (baked, glb)
+        self.previous.move_to_end(tile)
+        while len(self.previous) > self.keep:
+            gone, _ = self.previous.popitem(last=False)
+            self.uninferred.pop(gone, None)
+            self.device.pop(gone, None)
+
+    def infer(self, tile: TileId, relabel: Callable[[TileId, int], int | None]) -> tuple[int, int, LiveBake] | None:
+        """Infer what the tile's last bake left for later: (version, frames, bake), the bake a texture-only update
+        of the parts inferred under the label ``relabel(tile, last version)`` gives its content (None from it: the
+        content changed since, so its next bake comes instead, and the inference waits for that). None when nothing
+        is left to infer."""
+        with self.lock:
+            previous, parts = self.previous.get(tile), self.uninferred.pop(tile, None)
+            device = self.device.get(tile, torch.device("cpu"))
+        if previous is None or not parts:
+            return None
+        last, last_glb = previous
+        version = relabel(tile, last.version)
+        if version is None:
+            with self.lock:
+                self.uninferred[tile] = self.uninferred.get(tile, set()) | parts
+            return None
+        baked = replace(infer_parts(self.store, last, parts, device, self._band, self.mode), version=version)
+        textures = self._textures(baked, parts)
+        glb = replace_part_images(last_glb, textures, glb_stamp(tile, version, baked.frames))
+        with self.lock:
+            if self.previous.get(tile) is previous:  # (not baked again meanwhile)
+                self._keep(tile, baked, glb)
+            self.inferred += 1
+        return version, baked.frames, LiveBake(glb, textures, last.version)
+
+    def _textures(self, baked: BakedTile, parts: set[Surface]) -> dict[str, bytes]:
+        """The images of these ``parts`` and their texel states, encoded as a whole export would."""
         name, out = tile_key(baked.tile), {}
         states = texel_states(baked)
-        for part, surface, image, hit in (("floor", Surface.FLOOR, baked.floor, changed.floor),
-                                          ("walls", Surface.WALL, baked.atlas, changed.wall),
-                                          ("ceiling", Surface.CEILING, baked.ceiling, changed.ceiling)):
-            if hit is not None and image is not None and (part != "walls" or len(baked.wall_uv)):
+        for part, surface, image in (("floor", Surface.FLOOR, baked.floor), ("walls", Surface.WALL, baked.atlas),
+                                     ("ceiling", Surface.CEILING, baked.ceiling)):
+            if surface in parts and image is not None and (part != "walls" or len(baked.wall_uv)):
                 out[part_name(name, part)] = encode_texture(image, self.texture)
                 out[state_part(part_name(name, part))] = encode_state(states[surface])
         return out

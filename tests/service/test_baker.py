@@ -8,10 +8,19 @@ import torch
 
 from parkingtwin.fusion import C
 from parkingtwin.service.baker import Baker
+from parkingtwin.service.latency import FrameTimes
+from parkingtwin.tiles.incremental import LiveBake
 from parkingtwin.tiles.state import BakeOffer, Changes, TileState
 
 ROUND_S = 0.1
-OFFER = BakeOffer(TileState((0, 0), torch.zeros((C, 0)), torch.zeros((C, 0))), 1, 1, Changes())
+
+
+def _offer(tile=(0, 0)) -> BakeOffer:
+    """An offer of a tile with one frame, labelled 1."""
+    return BakeOffer(TileState(tile, torch.zeros((C, 0)), torch.zeros((C, 0))), 1, 1, Changes())
+
+
+OFFER = _offer()
 
 
 class _Store:
@@ -91,3 +100,78 @@ def test_close_does_not_wait_for_the_share(rounds):
 def test_share_is_checked():
     with pytest.raises(ValueError, match="bake share"):
         Baker(_Store(), lambda *a: None, share=0)
+
+
+class _Live:
+    """What the baker uses of LiveBakes: a bake that leaves the inference for later, and that inference."""
+
+    def __init__(self):
+        self.baked: list[tuple[tuple, bool]] = []
+        self.inferred: list[tuple] = []
+        self.infer_s = 0.05
+
+    def bake(self, offer, infer=True):
+        self.baked.append((offer.state.tile, infer))
+        return LiveBake(b"glb")
+
+    def infer(self, tile, relabel):
+        time.sleep(self.infer_s)
+        version = relabel(tile, 1)
+        if version is None:
+            return None
+        self.inferred.append(tile)
+        return version, 1, LiveBake(b"glb+inferred", {"part": b"png"}, 1)
+
+    def forget(self, tile):
+        pass
+
+
+def test_the_inference_waits_until_the_frames_can_spare_the_time():
+    """With ``relabel``, a round bakes without inference and publishes at once; the inference follows, one tile at a
+    time, only while no tile waits and the queues are short, under the new label; ``wait`` includes it."""
+    load = {"fill": 0.5}
+    published, labels = [], {}
+    b = Baker(_Store(), lambda t, v, bake, frames: published.append((t, v, bake.glb)), load=lambda: load["fill"],
+              relabel=lambda tile, v: labels.setdefault(tile, v + 1))
+    b.live = _Live()
+    b.start()
+    now = time.time()
+    b.expect((0, 0), 1, [FrameTimes(now, now, now)], now)
+    b.offer({(0, 0): OFFER, (1, 0): _offer((1, 0))})
+    time.sleep(0.4)
+    assert b.live.baked == [((0, 0), False), ((1, 0), False)]  # baked without inference ...
+    assert [p[2] for p in published] == [b"glb", b"glb"] and b.live.inferred == []  # ... and not inferred under load
+    assert b.latency.summary()["n"] == 1
+    load["fill"] = 0.0
+    assert b.wait(5)
+    assert sorted(b.live.inferred) == [(0, 0), (1, 0)] and not b.to_infer
+    assert sorted((t, v) for t, v, glb in published if glb == b"glb+inferred") == [((0, 0), 2), ((1, 0), 2)]
+    assert b.latest[(0, 0)] == (2, b"glb+inferred") and b.latency.summary()["n"] == 1  # no frame waited for it
+    b.close()
+
+
+def test_an_inference_is_done_on_close_and_skipped_for_a_changed_tile():
+    load = {"fill": 0.5}
+    b = Baker(_Store(), lambda *a: None, load=lambda: load["fill"], relabel=lambda tile, v: None if tile == (1, 0)
+              else v + 1)
+    b.live = _Live()
+    b.start()
+    b.offer({(0, 0): OFFER, (1, 0): _offer((1, 0))})
+    time.sleep(0.3)
+    assert b.live.inferred == []
+    b.close()  # under load, but closing: the stored bakes carry the inference
+    assert b.live.inferred == [(0, 0)] and b.latest[(0, 0)][0] == 2 and b.latest[(1, 0)][0] == 1
+
+
+def test_a_tile_is_inferred_at_most_every_infer_every_s():
+    b = Baker(_Store(), lambda *a: None, load=lambda: 0.0, relabel=lambda tile, v: v + 1, infer_every_s=30)
+    b.live = _Live()
+    b.start()
+    b.offer({(0, 0): OFFER})
+    time.sleep(0.3)
+    assert b.live.inferred == [(0, 0)]  # the first at once
+    b.offer({(0, 0): OFFER})
+    time.sleep(0.3)
+    assert b.live.inferred == [(0, 0)] and (0, 0) in b.to_infer  # not again within 30 s ...
+    assert b.wait(5) and b.live.inferred == [(0, 0), (0, 0)]  # ... unless someone waits for the bakes
+    b.close()

@@ -56,12 +56,15 @@ def test_the_live_twin_equals_a_whole_bake_of_the_stored_state(tiny_ds, tiny_sto
             time.sleep(0.1)
         assert worker.wait_baked(60)
         time.sleep(0.5)  # the last updates on their way to the subscriber
-        incremental, whole = worker.baker.live.incremental, worker.baker.live.whole
+        live = worker.baker.live
+        incremental, whole, inferred = live.incremental, live.whole, live.inferred
         sub.undeclare()
     assert worker.stats.fused == len(ds), worker.stats
     assert incremental > whole > 0  # most bakes were of a part of a tile
-    # an incremental bake is sent as the changed parts' images alone, and none of them patched a version not seen
-    assert kinds["textures"] == incremental and kinds["whole"] == whole and kinds["missed"] == 0, kinds
+    # an incremental bake is sent as the changed parts' images alone, so is the inference that follows a bake (under
+    # a label of its own), and none of them patched a version not seen
+    assert inferred >= whole and kinds["textures"] == incremental + inferred, kinds
+    assert kinds["whole"] == whole and kinds["missed"] == 0, kinds
     store = TileStore.open(path)
     assert store.dirty_tiles() == []
     fused = [t for t in store.tiles if store.state_info(t).get("frames", 0)]

@@ -95,3 +95,36 @@ def test_without_inference_the_unseen_floor_is_the_maps_drawing(fresh_store):
     seen = ~unseen
     assert np.array_equal(plain.floor[seen], inferred.floor[seen])  # the seen texels are the same either way
     assert (inferred.floor_state[::-1][unseen] == TexelState.INFERRED).all()
+
+
+def test_the_floors_inference_reads_across_tile_borders(fresh_store):
+    """Unseen floor on both sides of a border is inferred from the seen texels on both sides: the colours meet at
+    the border more closely than when each tile infers from its own alone, and the seen texels stay as fused."""
+    from parkingtwin.fusion import C
+    from parkingtwin.geometry import Surface
+    from parkingtwin.texels import TexelState
+    from parkingtwin.tiles.bake import infer_parts
+
+    store = fresh_store()
+    n = store.floor_n
+    with TileCache(store) as cache:
+        fuse_frames(cache, frames_along(store, 6))
+        band = lambda t, ys, xs: cache.get(t).floor.reshape(C, n, n)[:, ys, xs]  # noqa: E731
+        fused = sorted(t for t in cache.tiles if cache.tiles[t].frames)
+        pairs = [(t, (t[0] + 1, t[1])) for t in fused if (t[0] + 1, t[1]) in fused]
+        assert pairs
+        gaps = {"across": [], "within": []}
+        for left, right in pairs:
+            plain = [bake_tile(store, t, cache.tiles[t], band=band, infer=False) for t in (left, right)]
+            across = [bake_tile(store, t, cache.tiles[t], band=band) for t in (left, right)]
+            within = [infer_parts(store, p, {Surface.FLOOR}) for p in plain]
+            for p, a in zip(plain, across, strict=True):
+                seen = p.floor_state[::-1] != TexelState.PRIOR
+                assert np.array_equal(a.floor[seen], p.floor[seen])
+            # the border: the left tile's last column of texels against the right one's first (rows alike)
+            unseen = (across[0].floor_state[::-1][:, -1] == TexelState.INFERRED) | (
+                across[1].floor_state[::-1][:, 0] == TexelState.INFERRED)
+            for kind, (a, b) in (("across", across), ("within", within)):
+                gaps[kind] += list(np.abs(a.floor[:, -1].astype(int) - b.floor[:, 0].astype(int))[unseen].ravel())
+    assert len(gaps["across"]) > 100
+    assert np.mean(gaps["across"]) < 0.8 * np.mean(gaps["within"]), {k: np.mean(v) for k, v in gaps.items()}

@@ -8,6 +8,7 @@ from state_helpers import frames_along, fuse_frames
 
 from parkingtwin.fusion import C
 from parkingtwin.seams import SeamParams, seam_radius
+from parkingtwin.texels import TexelState
 from parkingtwin.tiles.bake import bake_tile, neighbour_reach
 from parkingtwin.tiles.build import bake_one
 from parkingtwin.tiles.cache import TileCache
@@ -126,3 +127,51 @@ def test_live_bakes_keep_the_last_bake_and_read_the_live_states(fresh_store):
         ys, xs = slice(0, 3), slice(0, n)
         assert np.array_equal(live._band(t, ys, xs).numpy(), cache.tiles[t].floor.reshape(C, n, n)[:, ys, xs].numpy())
         assert store.state_info(t).get("frames", 0) == 0
+
+
+def _same_images(a: bytes, b: bytes) -> None:
+    """Two GLBs show the same images (within 1 of 255, the floor's seams) and the same texel states."""
+    ia, ib = part_images(a), part_images(b)
+    assert set(ia) == set(ib)
+    for part in ib:
+        x, y = (np.asarray(Image.open(io.BytesIO(v))).astype(int) for v in (ia[part], ib[part]))
+        assert np.abs(x - y).max() <= 1, part
+    sa, sb = part_states(a), part_states(b)
+    assert set(sa) == set(sb) and all(np.array_equal(sa[p], sb[p]) for p in sb)
+
+
+def test_the_inference_left_for_later_gives_the_bake_that_infers_at_once(fresh_store):
+    """The live bake publishes what the frames saw and infers the rest later, under a new label: the result is the
+    whole bake's; meanwhile a changed tile keeps the last inferred colours (no flicker to the prior)."""
+    store = fresh_store()
+    n, rng = store.floor_n, np.random.default_rng(5)
+    with TileCache(store) as cache:
+        fuse_frames(cache, frames_along(store, 6))
+        live = LiveBakes(store, texture="png", live=cache.tiles.get)
+        t = max(cache.tiles, key=lambda k: cache.tiles[k].frames)
+        raw = live.bake(cache.offer(t), infer=False)
+        v = cache.tiles[t].version
+        states = part_states(raw.glb)
+        assert all(not (s == TexelState.INFERRED).any() for s in states.values())  # nothing inferred yet
+        assert any((s == TexelState.PRIOR).any() for s in states.values())
+        version, frames, later = live.infer(t, cache.relabel)
+        assert version == v + 1 and frames == cache.tiles[t].frames and later.base == v  # a texture-only update
+        assert cache.tiles[t].version == v + 1 and cache.tiles[t].unsaved  # committed again under that label
+        assert live.infer(t, cache.relabel) is None  # nothing left to infer
+        _, _, whole = bake_one(store, t, cache.tiles[t], texture="png", band=_band(cache, n))
+        _same_images(later.glb, whole)
+        inferred = part_states(later.glb)
+        # a change: baked at once without inference, the unseen texels keep their inferred colour and state
+        _local_change(store, cache, t, (n // 2, n // 2 + 60, n // 3, n // 3 + 60), 300, rng, walls=True)
+        raw = live.bake(cache.offer(t), infer=False)
+        for part, s in part_states(raw.glb).items():
+            was = inferred[part] == TexelState.INFERRED
+            assert not (was & (s == TexelState.PRIOR)).any(), part
+        # fused again before the inference: it waits for that content's bake
+        _local_change(store, cache, t, (n // 4, n // 4 + 40, n // 4, n // 4 + 40), 301, rng)
+        assert live.infer(t, cache.relabel) is None and live.uninferred[t]
+        raw = live.bake(cache.offer(t), infer=False)
+        version, _, later = live.infer(t, cache.relabel)
+        _, _, whole = bake_one(store, t, cache.tiles[t], texture="png", band=_band(cache, n))
+        _same_images(later.glb, whole)
+        assert live.inferred == 2
