@@ -261,13 +261,13 @@ def _floor_image(store: TileStore, tile: TileId, state: TileState, band: BandGet
 
 
 def _floor_prior(store: TileStore, tile: TileId, r: int, device: torch.device) -> tuple[np.ndarray, FloorPrior]:
-    """The tile's drawing ((N, N, 3) uint8, row 0 at max y) and the drawing with a border of ``r`` texels."""
+    """The tile's drawing ((N, N, 3) uint8, row 0 at max y) and the drawing with a border of ``r`` texels (one
+    drawing: the tile's is its middle, so that lines crossing the border are drawn alike on both)."""
     spaces, marks = store.plan_geometry()
-    texel = store.geometry.floor_texel_m
+    texel, n = store.geometry.floor_texel_m, store.floor_n
     x0, y0, x1, y1 = store.grid.bounds(tile)
-    prior = plan_texture(spaces, marks, (x0, y0, x1, y1), texel)
     wide = plan_texture(spaces, marks, (x0 - r * texel, y0 - r * texel, x1 + r * texel, y1 + r * texel), texel)
-    return prior, FloorPrior(wide, prior_kinds(wide, PALETTE, device), r)
+    return wide[r:r + n, r:r + n].copy(), FloorPrior(wide, prior_kinds(wide, PALETTE, device), r)
 
 
 def _floor_with_halo(store: TileStore, baked: BakedTile, band: BandGetter, mode: str,
@@ -366,8 +366,8 @@ def _ceiling(state: TileState, nc: int, mode: str, previous: BakedTile | None, c
 def _inferred(image: np.ndarray, state: np.ndarray, prior, device: torch.device,
               kinds: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """:func:`infer_unseen` of a texture whose rows run opposite to its state's (row 0 at max y, state row v along
-    +y; ``kinds`` as the state); the state returned as given."""
-    shown, st = infer_unseen(image, state[::-1], prior, device, None if kinds is None else kinds[::-1])
+    +y; ``prior`` and ``kinds`` as the image); the state returned as given."""
+    shown, st = infer_unseen(image, state[::-1], prior, device, kinds)
     return shown, np.ascontiguousarray(st[::-1])
 
 

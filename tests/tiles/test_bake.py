@@ -95,6 +95,16 @@ def test_without_inference_the_unseen_floor_is_the_maps_drawing(fresh_store):
     seen = ~unseen
     assert np.array_equal(plain.floor[seen], inferred.floor[seen])  # the seen texels are the same either way
     assert (inferred.floor_state[::-1][unseen] == TexelState.INFERRED).all()
+    # inferred later from the plain bake, each texel by the kind of its own drawing: as the texture's own inference
+    from parkingtwin.geometry import Surface
+    from parkingtwin.geometry.paint import PALETTE
+    from parkingtwin.inpaint import infer_unseen, prior_kinds
+    from parkingtwin.tiles.bake import infer_parts
+
+    later = infer_parts(store, plain, {Surface.FLOOR})
+    want, _ = infer_unseen(plain.floor, plain.floor_state[::-1], plain.floor_prior, "cpu",
+                           prior_kinds(plain.floor_prior, PALETTE))
+    assert np.abs(later.floor.astype(int) - want.astype(int)).max() <= 1
 
 
 def test_the_floors_inference_reads_across_tile_borders(fresh_store):
