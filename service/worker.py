@@ -468,17 +468,26 @@ class Worker:
         return tiles
 
     def _reach_neighbours(self) -> None:
-        """A floor changed within the seam filter's reach of a border changes the bake of the (fused, cached)
-        tile across it: that tile is marked changed there and baked with this checkpoint, under a new label."""
-        n, r = self.store.floor_n, self.baker.live.r
+        """A floor or ceiling changed within the seam filter's reach of a border changes the bake of the (fused,
+        cached) tile across it: that tile is marked changed there and baked with this checkpoint, under a new
+        label."""
+        live = self.baker.live
         for t in list(self.cache.dirty):
             state = self.cache.tiles.get(t)
-            if state is None or state.changed.floor is None:
+            if state is None:
                 continue
-            for nb, rect in neighbour_reach(t, state.changed.floor, n, r).items():
+            reach = []
+            if state.changed.floor is not None:
+                reach += [(nb, Changes(floor=rect)) for nb, rect in
+                          neighbour_reach(t, state.changed.floor, self.store.floor_n, live.r).items()]
+            if state.changed.ceiling is not None:  # (a ceiling is resolved whole)
+                whole = (0, live.nc, 0, live.nc)
+                reach += [(nb, Changes(ceiling=whole)) for nb in
+                          neighbour_reach(t, state.changed.ceiling, live.nc, live.r_ceiling)]
+            for nb, changes in reach:
                 other = self.cache.tiles.get(nb)
                 if other is not None and other.frames:
-                    other.changed = other.changed | Changes(floor=rect)
+                    other.changed = other.changed | changes
                     # the same sums, a new bake: a new label, committed too (a stored bake names a stored state)
                     other.dirty = other.unsaved = True
                     self.cache.dirty.add(nb)

@@ -12,6 +12,7 @@ each wall strip and on the ceiling within the tile (both resolved whole when the
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, replace
 
@@ -97,12 +98,12 @@ def _span(target: tuple[int, int], source0: int, window: tuple[int, int]) -> tup
     return slice(a + off, b + off), slice(a - window[0], b - window[0])
 
 
-def _halo_floor(store: TileStore, tile: TileId, device: torch.device, band: BandGetter, mode: str, r: int,
-                window: Rect | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """The tile's floor colours padded by ``r`` texels taken from its neighbours' states (``band`` reads the tile's
-    and its neighbours' floor sums): (h, w, 3) sRGB and (h, w) uint8 :class:`TexelState` (OBSERVED, FALLBACK or
-    PRIOR) over ``window`` (rows y0, y1 and columns x0, x1 of the padded (N + 2r)^2 grid; default all of it)."""
-    n = store.floor_n
+def _halo_grid(store: TileStore, tile: TileId, n: int, device: torch.device, band: BandGetter, mode: str, r: int,
+               window: Rect | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The colours of a tile's (n, n) texel grid (its floor or ceiling) padded by ``r`` texels taken from its
+    neighbours' states (``band`` reads the tile's and its neighbours' sums of that grid): (h, w, 3) sRGB and (h, w)
+    uint8 :class:`TexelState` (OBSERVED, FALLBACK or PRIOR) over ``window`` (rows y0, y1 and columns x0, x1 of the
+    padded (n + 2r)^2 grid; default all of it)."""
     y0, y1, x0, x1 = window or (0, n + 2 * r, 0, n + 2 * r)
     rgb = torch.zeros((y1 - y0, x1 - x0, 3), device=device)
     obs = torch.zeros((y1 - y0, x1 - x0), dtype=torch.uint8, device=device)
@@ -134,7 +135,7 @@ def _smoothed_floor(store: TileStore, tile: TileId, device: torch.device, band: 
     n = store.floor_n
     texel = store.geometry.floor_texel_m
     r = seam_radius(seams, texel)
-    rgb, state = _halo_floor(store, tile, device, band, mode, r, window)
+    rgb, state = _halo_grid(store, tile, n, device, band, mode, r, window)
     valid = state == TexelState.OBSERVED  # the second tier is shown as fused: neither smoothed nor a neighbour
     mask = seam_mask(rgb, valid, seams)
     y0, y1, x0, x1 = window  # the halo's texels are not smoothed: they are the neighbours'
@@ -270,19 +271,20 @@ def _floor_prior(store: TileStore, tile: TileId, r: int, device: torch.device) -
     return wide[r:r + n, r:r + n].copy(), FloorPrior(wide, prior_kinds(wide, PALETTE, device), r)
 
 
-def _floor_with_halo(store: TileStore, baked: BakedTile, band: BandGetter, mode: str,
-                     device: torch.device) -> tuple[np.ndarray, np.ndarray]:
-    """The bake's floor ((N, N, 3) uint8 row 0 at max y, (N, N) uint8 state row v along +y) bordered by ``r`` texels
-    of its neighbours' fused colours and states (as fused: their seams are not smoothed; PRIOR where none)."""
-    n, r = store.floor_n, baked.floor_halo.r
+def _bordered(store: TileStore, tile: TileId, image: np.ndarray, state: np.ndarray, under: np.ndarray, r: int,
+              band: BandGetter, mode: str, device: torch.device) -> tuple[np.ndarray, np.ndarray]:
+    """A bake's (n, n) texture (``image`` (n, n, 3) uint8 row 0 at max y, ``state`` (n, n) uint8 row v along +y)
+    bordered by ``r`` texels of its neighbours' fused colours and states (``band`` reads their sums; as fused: their
+    seams are not smoothed), ``under`` ((n + 2r, n + 2r, 3) uint8) where they saw nothing (their state PRIOR)."""
+    n = state.shape[0]
     P = n + 2 * r
-    image, state = baked.floor_halo.image.copy(), np.zeros((P, P), np.uint8)
-    image[r:r + n, r:r + n], state[r:r + n, r:r + n] = baked.floor, baked.floor_state
+    out, st = under.copy(), np.zeros((P, P), np.uint8)
+    out[r:r + n, r:r + n], st[r:r + n, r:r + n] = image, state
     for y0, y1, x0, x1 in ((0, r, 0, P), (r + n, P, 0, P), (r, r + n, 0, r), (r, r + n, r + n, P)):
-        rgb, st = _halo_floor(store, baked.tile, device, band, mode, r, (y0, y1, x0, x1))
-        state[y0:y1, x0:x1] = st.cpu().numpy()
-        image[P - y1:P - y0, x0:x1] = _bytes(rgb)[::-1]  # image row P - 1 - v holds texel row v
-    return image, state
+        rgb, ring = _halo_grid(store, tile, n, device, band, mode, r, (y0, y1, x0, x1))
+        st[y0:y1, x0:x1] = ring.cpu().numpy()
+        out[P - y1:P - y0, x0:x1] = _bytes(rgb)[::-1]  # image row P - 1 - v holds texel row v
+    return out, st
 
 
 def _floor_inferred(store: TileStore, baked: BakedTile, band: BandGetter | None, mode: str,
@@ -292,7 +294,7 @@ def _floor_inferred(store: TileStore, baked: BakedTile, band: BandGetter | None,
     n, halo = store.floor_n, baked.floor_halo
     r = halo.r if band is not None else 0
     if r:
-        image, state = _floor_with_halo(store, baked, band, mode, device)
+        image, state = _bordered(store, baked.tile, baked.floor, baked.floor_state, halo.image, r, band, mode, device)
     else:
         image, state = baked.floor, baked.floor_state
     c = slice(halo.r - r, halo.r + n + r)
@@ -347,16 +349,27 @@ def _walls(state: TileState, samples: TileSamples, mode: str, previous: BakedTil
     return atlas, atlas_state, uv
 
 
-def _ceiling(state: TileState, nc: int, mode: str, previous: BakedTile | None, changed: bool, texel_m: float,
-             seams: SeamParams | None):
-    """The (Nc, Nc, 3) uint8 ceiling texture of seen colours, seams smoothed (row 0 at max y; unseen texels the
-    ``previous`` bake's inference or the prior), and (Nc, Nc) uint8 state (row v along +y): from the ``previous``
-    bake when the ceiling did not change since, else resolved again (Nc^2 samples: resolved whole)."""
+def _ceiling(store: TileStore, state: TileState, nc: int, mode: str, previous: BakedTile | None, changed: bool,
+             seams: SeamParams | None, band: BandGetter):
+    """The (Nc, Nc, 3) uint8 ceiling texture of seen colours, seams smoothed across the tile's borders (``band``
+    reads the tile's and its neighbours' ceiling sums; row 0 at max y; unseen texels the ``previous`` bake's
+    inference or the prior), and (Nc, Nc) uint8 state (row v along +y): from the ``previous`` bake when the ceiling
+    did not change since, else resolved again (Nc^2 samples with a border of the seam radius: resolved whole)."""
     if previous is not None and previous.ceiling is not None and not changed:
         return previous.ceiling.copy(), previous.ceiling_state.copy()
-    crgb, cstate = resolve_tiers(state.ceiling, mode)
-    rgb = _smoothed(crgb.reshape(nc, nc, 3), cstate.reshape(nc, nc), texel_m, seams)
-    st = cstate.reshape(nc, nc).cpu().numpy()
+    if seams is None:
+        crgb, cstate = resolve_tiers(state.ceiling, mode)
+        rgb, cstate = crgb.reshape(nc, nc, 3), cstate.reshape(nc, nc)
+    else:
+        r = seam_radius(seams, store.geometry.ceiling_texel_m)
+        rgb, cstate = _halo_grid(store, state.tile, nc, state.ceiling.device, band, mode, r)
+        valid = cstate == TexelState.OBSERVED
+        mask = seam_mask(rgb, valid, seams)
+        keep = torch.zeros_like(mask)  # the border's texels are the neighbours': read, not smoothed
+        keep[r:r + nc, r:r + nc] = True
+        rgb = seam_smooth(rgb, valid, store.geometry.ceiling_texel_m, seams, mask & keep)[r:r + nc, r:r + nc]
+        cstate = cstate[r:r + nc, r:r + nc]
+    st = cstate.cpu().numpy()
     image = np.where(st[..., None] != TexelState.PRIOR, _bytes(rgb), SURFACE_RGB[Surface.CEILING])[::-1]
     if previous is None:
         return image.copy(), st
@@ -371,13 +384,30 @@ def _inferred(image: np.ndarray, state: np.ndarray, prior, device: torch.device,
     return shown, np.ascontiguousarray(st[::-1])
 
 
+def _ceiling_inferred(store: TileStore, baked: BakedTile, band: BandGetter | None, mode: str,
+                      device: torch.device) -> tuple[np.ndarray, np.ndarray]:
+    """The ceiling's image and state with its unseen texels inferred from its seen ones and, with ``band``, its
+    neighbours' within the seam radius of its border."""
+    prior = SURFACE_RGB[Surface.CEILING]
+    if band is None:
+        return _inferred(baked.ceiling, baked.ceiling_state, prior, device)
+    nc, r = baked.ceiling_state.shape[0], seam_radius(SeamParams(), store.geometry.ceiling_texel_m)
+    under = np.empty((nc + 2 * r, nc + 2 * r, 3), np.uint8)
+    under[:] = prior
+    image, state = _bordered(store, baked.tile, baked.ceiling, baked.ceiling_state, under, r, band, mode, device)
+    shown, st = _inferred(image, state, prior, device)
+    inner = slice(r, r + nc)
+    return np.ascontiguousarray(shown[inner, inner]), np.ascontiguousarray(st[inner, inner])
+
+
 def infer_parts(store: TileStore, baked: BakedTile, parts: Iterable[Surface], device: torch.device | str = "cpu",
-                band: BandGetter | None = None, mode: str = "C") -> BakedTile:
+                band: BandGetter | None = None, mode: str = "C",
+                ceiling_band: BandGetter | None = None) -> BakedTile:
     """The bake with the never-seen texels of ``parts`` (Surface.FLOOR, WALL, CEILING) inferred again from the seen
-    texels of the same texture (:func:`parkingtwin.inpaint.infer_unseen`), the floor's also from the neighbours'
-    within :attr:`FloorPrior.r` of its border (their floor sums read by ``band``, resolved as ``mode``; None: the
-    tile's alone): a bake made with ``infer`` false, or one whose parts changed since, becomes the whole bake's
-    colours."""
+    texels of the same texture (:func:`parkingtwin.inpaint.infer_unseen`), the floor's and the ceiling's also from
+    the neighbours' within the seam radius of the border (their sums read by ``band`` and ``ceiling_band``,
+    resolved as ``mode``; None: the tile's alone): a bake made with ``infer`` false, or one whose parts changed
+    since, becomes the whole bake's colours."""
     parts, dev = set(parts), torch.device(device)
     out = replace(baked)
     if Surface.FLOOR in parts:
@@ -387,9 +417,22 @@ def infer_parts(store: TileStore, baked: BakedTile, parts: Iterable[Surface], de
         ay, ax = _layout(store.samples(baked.tile))[:2]
         out.wall_rgb, out.wall_state = out.atlas[ay, ax], out.atlas_state[ay, ax]
     if Surface.CEILING in parts and baked.ceiling is not None:
-        out.ceiling, out.ceiling_state = _inferred(baked.ceiling, baked.ceiling_state, SURFACE_RGB[Surface.CEILING],
-                                                   dev)
+        out.ceiling, out.ceiling_state = _ceiling_inferred(store, baked, ceiling_band, mode, dev)
     return out
+
+
+def _getters(store: TileStore, tile: TileId, state: TileState, band: BandGetter | None, own: BandGetter | None,
+             ceiling_band: BandGetter | None) -> tuple[BandGetter, BandGetter]:
+    """The readers of the floor's and the ceiling's sums of the tile (its ``state``, or ``own`` for the floor) and
+    of its neighbours (``band``, ``ceiling_band``; default: their committed states in the store)."""
+    n, nc, dev = store.floor_n, math.isqrt(state.ceiling.shape[1]), state.floor.device
+    theirs = band or (lambda t, ys, xs: store.load_band(t, ys, xs, dev))
+    mine = own or (lambda t, ys, xs: state.floor.reshape(-1, n, n)[:, ys, xs])
+    ceilings = ceiling_band or (lambda t, ys, xs: store.load_band(t, ys, xs, dev, "ceiling"))
+    floor = lambda t, ys, xs: mine(t, ys, xs) if t == tile else theirs(t, ys, xs)  # noqa: E731
+    ceiling = lambda t, ys, xs: (state.ceiling.reshape(-1, nc, nc)[:, ys, xs] if t == tile  # noqa: E731
+                                 else ceilings(t, ys, xs))
+    return floor, ceiling
 
 
 def changed_parts(changed: Changes | None) -> set[Surface]:
@@ -403,18 +446,16 @@ def changed_parts(changed: Changes | None) -> set[Surface]:
 def bake_tile(store: TileStore, tile: TileId, state: TileState, band: BandGetter | None = None, mode: str = "C",
               seams: SeamParams | None = SeamParams(), previous: BakedTile | None = None,
               changed: Changes | None = None, own: BandGetter | None = None, stamp: tuple[int, int] | None = None,
-              infer: bool = True) -> BakedTile:
-    """Colours of one tile. ``band`` reads the neighbours' floor sums for the seam halo (default: the bands of
-    their committed states, read from the store), ``own`` the tile's (default: ``state.floor``). With the tile's
+              infer: bool = True, ceiling_band: BandGetter | None = None) -> BakedTile:
+    """Colours of one tile. ``band`` and ``ceiling_band`` read the neighbours' floor and ceiling sums for the seam
+    halo (default: the bands of their committed states, read from the store), ``own`` the tile's floor sums
+    (default: ``state.floor``). With the tile's
     ``previous`` bake and what ``changed`` since (:meth:`TileState.take_changed`), only the floor around the change
     is resolved and smoothed again, and the walls and ceiling only when they changed (the same colours as a whole
     bake, where the sums are the same); the unseen texels of a changed part are inferred again from its seen ones
     (``infer`` false: they keep the previous bake's inference, else show the prior, until :func:`infer_parts`).
     ``stamp``: the (version, frames) the bake is of (default: the state's)."""
-    n = store.floor_n
-    theirs = band or (lambda t, ys, xs: store.load_floor_band(t, ys, xs, state.floor.device))
-    mine = own or (lambda t, ys, xs: state.floor.reshape(-1, n, n)[:, ys, xs])
-    get = lambda t, ys, xs: mine(t, ys, xs) if t == tile else theirs(t, ys, xs)  # noqa: E731
+    get, get_ceiling = _getters(store, tile, state, band, own, ceiling_band)
     samples = store.samples(tile)
     last = previous if changed is not None else None
     image, floor_state, prior, halo = _floor_image(store, tile, state, get, mode, seams, last,
@@ -426,8 +467,8 @@ def bake_tile(store: TileStore, tile: TileId, state: TileState, band: BandGetter
     ceiling, ceiling_state = None, None
     nc = samples.ceiling_mask.shape[0]
     if nc:
-        ceiling, ceiling_state = _ceiling(state, nc, mode, last, last is None or changed.ceiling is not None,
-                                          g.ceiling_texel_m, seams)
+        ceiling, ceiling_state = _ceiling(store, state, nc, mode, last, last is None or changed.ceiling is not None,
+                                          seams, get_ceiling)
     version, frames = stamp or (state.version, state.frames)
     wall_state = atlas_state[ay, ax]
     baked = BakedTile(tile, version, frames, image, atlas, uv, int((floor_state == TexelState.OBSERVED).sum()),
@@ -439,7 +480,7 @@ def bake_tile(store: TileStore, tile: TileId, state: TileState, band: BandGetter
     todo = changed_parts(changed if last is not None else None)
     if seams is None:
         todo.add(Surface.FLOOR)  # (an unsmoothed bake's floor is always whole)
-    return infer_parts(store, baked, todo, state.floor.device, get, mode)
+    return infer_parts(store, baked, todo, state.floor.device, get, mode, get_ceiling)
 
 
 def baked_scene(store: TileStore, baked: BakedTile, texture: str = "png") -> list:

@@ -6,9 +6,10 @@ whose last bake it holds is baked again only within ``r`` of the change (given w
 texture is the last bake's. A bake reads the worker's own tile states (``live``), under each state's lock and only
 the window it needs, not copies of them and not the store: the seam halo reads a neighbour the worker holds from
 memory too, one it does not from the store. A change within ``r`` of a border also changes the neighbour's bake
-(:func:`parkingtwin.tiles.bake.neighbour_reach`): the worker offers that neighbour too. Such a bake's GLB is the
-last one with the changed parts' images swapped in (:class:`LiveBake`: what a texture-only tile update carries), not
-a new export of the tile.
+(:func:`parkingtwin.tiles.bake.neighbour_reach`), and so does a ceiling change within the ceiling's own radius
+(``r_ceiling``; the ceiling is resolved whole, with the same halo): the worker offers that neighbour too. Such a
+bake's GLB is the last one with the changed parts' images swapped in (:class:`LiveBake`: what a texture-only tile
+update carries), not a new export of the tile.
 
 The inference of never-seen texels (:func:`parkingtwin.tiles.bake.infer_parts`: most of a bake's time) can be left
 for later: ``bake(offer, infer=False)`` shows a changed part's unseen texels with their last inferred colour (or the
@@ -60,7 +61,9 @@ class LiveBakes:
         self.store, self.mode, self.texture, self.keep, self.with_inference = store, mode, texture, keep, infer
         self.live = live or (lambda tile: None)
         self.n = store.floor_n
+        self.nc = store.ceiling_n
         self.r = seam_radius(SeamParams(), store.geometry.floor_texel_m)
+        self.r_ceiling = seam_radius(SeamParams(), store.geometry.ceiling_texel_m)
         self.previous: OrderedDict[TileId, tuple[BakedTile, bytes]] = OrderedDict()  # last bake and its GLB
         self.uninferred: dict[TileId, set[Surface]] = {}  # parts of the last bake whose inference was left for later
         self.device: dict[TileId, torch.device] = {}  # where each tile's state is (and its inference runs)
@@ -81,8 +84,15 @@ class LiveBakes:
     def _band(self, tile: TileId, ys: slice, xs: slice) -> torch.Tensor:
         state = self.live(tile)
         if state is None:
-            return self.store.load_floor_band(tile, ys, xs)
+            return self.store.load_band(tile, ys, xs)
         return self._read(state, self.n, ys, xs)
+
+    def _ceiling_band(self, tile: TileId, ys: slice, xs: slice) -> torch.Tensor:
+        state = self.live(tile)
+        if state is None:
+            return self.store.load_band(tile, ys, xs, part="ceiling")
+        with state.lock:
+            return state.ceiling.reshape(-1, self.nc, self.nc)[:, ys, xs].clone()
 
     def bake(self, offer: BakeOffer, infer: bool = True) -> LiveBake:
         """The tile's bake (stamped with the offer's version and frames): where its last bake is kept, only where
@@ -98,12 +108,13 @@ class LiveBakes:
         own = lambda _, ys, xs: self._read(state, self.n, ys, xs)  # noqa: E731
         if previous is None:
             baked, _, glb = bake_one(self.store, t, light, self.mode, self.texture, band=self._band, own=own,
-                                     stamp=(offer.version, offer.frames), infer=now)
+                                     stamp=(offer.version, offer.frames), infer=now, ceiling_band=self._ceiling_band)
             out = LiveBake(glb)
         else:
             last, last_glb = previous
             baked = bake_tile(self.store, t, light, band=self._band, mode=self.mode, previous=last,
-                              changed=offer.changed, own=own, stamp=(offer.version, offer.frames), infer=now)
+                              changed=offer.changed, own=own, stamp=(offer.version, offer.frames), infer=now,
+                              ceiling_band=self._ceiling_band)
             textures = self._textures(baked, changed_parts(offer.changed))
             glb = replace_part_images(last_glb, textures, glb_stamp(t, offer.version, offer.frames))
             out = LiveBake(glb, textures, last.version)
@@ -144,7 +155,8 @@ class LiveBakes:
             with self.lock:
                 self.uninferred[tile] = self.uninferred.get(tile, set()) | parts
             return None
-        baked = replace(infer_parts(self.store, last, parts, device, self._band, self.mode), version=version)
+        baked = replace(infer_parts(self.store, last, parts, device, self._band, self.mode, self._ceiling_band),
+                        version=version)
         textures = self._textures(baked, parts)
         glb = replace_part_images(last_glb, textures, glb_stamp(tile, version, baked.frames))
         with self.lock:

@@ -16,8 +16,8 @@ from .grid import TileId
 
 __all__ = ["FrameLog", "TileState", "BakeOffer", "Changes", "Rect", "Span"]
 
-Rect = tuple[int, int, int, int]  # floor texels: rows v0, v1, columns u0, u1 (half-open)
-Span = tuple[int, int]  # samples start, stop (half-open) of the wall or the flat ceiling
+Rect = tuple[int, int, int, int]  # floor or ceiling texels: rows v0, v1, columns u0, u1 (half-open)
+Span = tuple[int, int]  # wall samples start, stop (half-open)
 
 
 def _union(a: tuple | None, b: tuple | None) -> tuple | None:
@@ -34,11 +34,11 @@ def _extent(index: torch.Tensor) -> Span:
 
 @dataclass(frozen=True)
 class Changes:
-    """What of a tile changed since its last bake: the floor texels, the wall and ceiling samples (None: none)."""
+    """What of a tile changed since its last bake: the floor and ceiling texels, the wall samples (None: none)."""
 
     floor: Rect | None = None
     wall: Span | None = None
-    ceiling: Span | None = None
+    ceiling: Rect | None = None
 
     def __or__(self, other: Changes) -> Changes:
         return Changes(_union(self.floor, other.floor), _union(self.wall, other.wall),
@@ -47,8 +47,8 @@ class Changes:
     @staticmethod
     def whole(state: TileState) -> Changes:
         """Everything (a tile whose last bake is not known)."""
-        n = math.isqrt(state.floor.shape[1])
-        return Changes((0, n, 0, n), (0, state.wall.shape[1]), (0, state.ceiling.shape[1]))
+        n, nc = math.isqrt(state.floor.shape[1]), math.isqrt(state.ceiling.shape[1])
+        return Changes((0, n, 0, n), (0, state.wall.shape[1]), (0, nc, 0, nc) if nc else None)
 
 
 @dataclass
@@ -95,16 +95,20 @@ class FrameLog:
         return log
 
 
-def _changes(n: int, floor_index: torch.Tensor | None, wall_index: torch.Tensor | None,
+def _rect(index: torch.Tensor | None, n: int) -> Rect | None:
+    """The rows and columns (v0, v1, u0, u1) of flat texel indices into an (n, n) grid; None for none."""
+    if index is None or not len(index):
+        return None
+    lo, hi = _extent(index)  # the rows lo // n to (hi - 1) // n; the columns need their own extremes
+    u0, u1 = _extent(index % n)
+    return lo // n, (hi - 1) // n + 1, u0, u1
+
+
+def _changes(n: int, nc: int, floor_index: torch.Tensor | None, wall_index: torch.Tensor | None,
              ceiling_index: torch.Tensor | None) -> Changes:
-    """The extents of one frame's observations of a tile (floor texels of an (n, n) floor)."""
-    floor = None
-    if floor_index is not None and len(floor_index):
-        lo, hi = _extent(floor_index)  # the rows lo // n to (hi - 1) // n; the columns need their own extremes
-        u0, u1 = _extent(floor_index % n)
-        floor = (lo // n, (hi - 1) // n + 1, u0, u1)
-    spans = [_extent(i) if i is not None and len(i) else None for i in (wall_index, ceiling_index)]
-    return Changes(floor, *spans)
+    """The extents of one frame's observations of a tile (texels of an (n, n) floor and an (nc, nc) ceiling)."""
+    wall = _extent(wall_index) if wall_index is not None and len(wall_index) else None
+    return Changes(_rect(floor_index, n), wall, _rect(ceiling_index, nc))
 
 
 @dataclass
@@ -194,7 +198,8 @@ class TileState:
                                  (self.ceiling, ceiling_index, ceiling_sums)):
             if index is not None and len(index):
                 accumulate(acc, index, sums)
-        self.changed = self.changed | _changes(math.isqrt(self.floor.shape[1]), floor_index, wall_index, ceiling_index)
+        self.changed = self.changed | _changes(math.isqrt(self.floor.shape[1]), math.isqrt(self.ceiling.shape[1]),
+                                               floor_index, wall_index, ceiling_index)
         self.log.add(robot, seq)
         self.dirty = self.unsaved = True
         return True

@@ -315,15 +315,20 @@ class TileStore:
 
         return self._read_committed(tile, read, FrameLog, retries)
 
-    def load_floor_band(self, tile: TileId, ys: slice, xs: slice, device: torch.device | str = "cpu",
-                        retries: int = 3) -> torch.Tensor:
-        """(C, h, w) float32 of the committed floor accumulators in rows ``ys`` and columns ``xs`` (zeros when never
-        fused); only the chunks under the band are read (the bake's seam halo)."""
-        n = self.floor_n
+    def load_band(self, tile: TileId, ys: slice, xs: slice, device: torch.device | str = "cpu",
+                  part: str = "floor", retries: int = 3) -> torch.Tensor:
+        """(C, h, w) float32 of the committed ``part`` (floor or ceiling) accumulators in rows ``ys`` and columns
+        ``xs`` (zeros when never fused, or a ceiling never written); only the chunks under the band are read (the
+        bake's seam halo)."""
+        n = self.floor_n if part == "floor" else self.ceiling_n
         h, w = len(range(n)[ys]), len(range(n)[xs])
-        return self._read_committed(
-            tile, lambda v: torch.from_numpy(self.root[f"state/{tile_key(tile)}/v{v}/floor"][:, ys, xs]).to(device),
-            lambda: torch.zeros((C, h, w), device=device), retries)
+        zeros = lambda: torch.zeros((C, h, w), device=device)  # noqa: E731
+
+        def read(v: int) -> torch.Tensor:
+            g = self.root[f"state/{tile_key(tile)}/v{v}"]
+            return torch.from_numpy(g[part][:, ys, xs]).to(device) if part in g else zeros()
+
+        return self._read_committed(tile, read, zeros, retries)
 
     def _claim(self, key: str, v: int) -> None:
         """On object storage, take the commit after version ``v - 1`` of tile ``key`` for this writer, or raise

@@ -26,8 +26,8 @@ OFFER = _offer()
 class _Store:
     """What the baker reads of a store: every tile has fused frames and a baked GLB."""
 
-    floor_n = 8
-    geometry = SimpleNamespace(floor_texel_m=0.025)
+    floor_n, ceiling_n = 8, 4
+    geometry = SimpleNamespace(floor_texel_m=0.025, ceiling_texel_m=0.08)
 
     def state_info(self, tile):
         return {"frames": 1}

@@ -107,34 +107,41 @@ def test_without_inference_the_unseen_floor_is_the_maps_drawing(fresh_store):
     assert np.abs(later.floor.astype(int) - want.astype(int)).max() <= 1
 
 
-def test_the_floors_inference_reads_across_tile_borders(fresh_store):
-    """Unseen floor on both sides of a border is inferred from the seen texels on both sides: the colours meet at
-    the border more closely than when each tile infers from its own alone, and the seen texels stay as fused."""
+def test_the_inference_reads_across_tile_borders(fresh_store):
+    """Unseen floor (and ceiling) on both sides of a border is inferred from the seen texels on both sides: the
+    colours meet at the border more closely than when each tile infers from its own alone, and the seen texels stay
+    as fused."""
     from parkingtwin.fusion import C
     from parkingtwin.geometry import Surface
     from parkingtwin.texels import TexelState
     from parkingtwin.tiles.bake import infer_parts
 
     store = fresh_store()
-    n = store.floor_n
+    n, nc = store.floor_n, store.ceiling_n
     with TileCache(store) as cache:
         fuse_frames(cache, frames_along(store, 6))
         band = lambda t, ys, xs: cache.get(t).floor.reshape(C, n, n)[:, ys, xs]  # noqa: E731
+        ceilings = lambda t, ys, xs: cache.get(t).ceiling.reshape(C, nc, nc)[:, ys, xs]  # noqa: E731
         fused = sorted(t for t in cache.tiles if cache.tiles[t].frames)
         pairs = [(t, (t[0] + 1, t[1])) for t in fused if (t[0] + 1, t[1]) in fused]
         assert pairs
-        gaps = {"across": [], "within": []}
+        gaps = {(part, kind): [] for part in ("floor", "ceiling") for kind in ("across", "within")}
         for left, right in pairs:
-            plain = [bake_tile(store, t, cache.tiles[t], band=band, infer=False) for t in (left, right)]
-            across = [bake_tile(store, t, cache.tiles[t], band=band) for t in (left, right)]
-            within = [infer_parts(store, p, {Surface.FLOOR}) for p in plain]
+            plain = [bake_tile(store, t, cache.tiles[t], band=band, ceiling_band=ceilings, infer=False)
+                     for t in (left, right)]
+            across = [bake_tile(store, t, cache.tiles[t], band=band, ceiling_band=ceilings) for t in (left, right)]
+            within = [infer_parts(store, p, {Surface.FLOOR, Surface.CEILING}) for p in plain]
             for p, a in zip(plain, across, strict=True):
                 seen = p.floor_state[::-1] != TexelState.PRIOR
                 assert np.array_equal(a.floor[seen], p.floor[seen])
-            # the border: the left tile's last column of texels against the right one's first (rows alike)
-            unseen = (across[0].floor_state[::-1][:, -1] == TexelState.INFERRED) | (
-                across[1].floor_state[::-1][:, 0] == TexelState.INFERRED)
-            for kind, (a, b) in (("across", across), ("within", within)):
-                gaps[kind] += list(np.abs(a.floor[:, -1].astype(int) - b.floor[:, 0].astype(int))[unseen].ravel())
-    assert len(gaps["across"]) > 100
-    assert np.mean(gaps["across"]) < 0.8 * np.mean(gaps["within"]), {k: np.mean(v) for k, v in gaps.items()}
+            for part in ("floor", "ceiling"):
+                # the border: the left tile's last column of texels against the right one's first (rows alike)
+                st = [getattr(b, f"{part}_state")[::-1] for b in across]
+                unseen = (st[0][:, -1] == TexelState.INFERRED) | (st[1][:, 0] == TexelState.INFERRED)
+                for kind, (a, b) in (("across", across), ("within", within)):
+                    x, y = getattr(a, part), getattr(b, part)
+                    gaps[part, kind] += list(np.abs(x[:, -1].astype(int) - y[:, 0].astype(int))[unseen].ravel())
+    mean = {k: round(float(np.mean(v)), 2) for k, v in gaps.items()}
+    for part in ("floor", "ceiling"):
+        assert len(gaps[part, "across"]) > 30, mean
+        assert mean[part, "across"] < 0.8 * mean[part, "within"], mean

@@ -41,6 +41,11 @@ def _band(cache, n):
     return lambda nb, ys, xs: cache.get(nb).floor.reshape(C, n, n)[:, ys, xs]
 
 
+def _ceiling_band(cache, store):
+    nc = store.ceiling_n
+    return lambda nb, ys, xs: cache.get(nb).ceiling.reshape(C, nc, nc)[:, ys, xs]
+
+
 def test_a_bake_around_the_change_equals_the_whole_bake(fresh_store):
     store = fresh_store()
     n, rng = store.floor_n, np.random.default_rng(3)
@@ -111,7 +116,8 @@ def test_live_bakes_keep_the_last_bake_and_read_the_live_states(fresh_store):
         # a texture-only update: the floor's image alone, patching the last version; its GLB is a whole bake's
         key = tile_key(t)
         assert bake.base == v and set(bake.textures) == {f"{key}_floor", f"{key}_floor.state"}
-        _, _, whole = bake_one(store, t, cache.tiles[t], texture="png", band=_band(cache, n))
+        _, _, whole = bake_one(store, t, cache.tiles[t], texture="png", band=_band(cache, n),
+                              ceiling_band=_ceiling_band(cache, store))
         got, want = split_glb(bake.glb), split_glb(whole)
         assert got[0]["scenes"][0]["extras"]["parkingtwin"] == {"tile": key, "version": v + 1,
                                                                 "frames": cache.tiles[t].frames}
@@ -158,7 +164,8 @@ def test_the_inference_left_for_later_gives_the_bake_that_infers_at_once(fresh_s
         assert version == v + 1 and frames == cache.tiles[t].frames and later.base == v  # a texture-only update
         assert cache.tiles[t].version == v + 1 and cache.tiles[t].unsaved  # committed again under that label
         assert live.infer(t, cache.relabel) is None  # nothing left to infer
-        _, _, whole = bake_one(store, t, cache.tiles[t], texture="png", band=_band(cache, n))
+        _, _, whole = bake_one(store, t, cache.tiles[t], texture="png", band=_band(cache, n),
+                              ceiling_band=_ceiling_band(cache, store))
         _same_images(later.glb, whole)
         inferred = part_states(later.glb)
         # a change: baked at once without inference, the unseen texels keep their inferred colour and state
@@ -172,6 +179,7 @@ def test_the_inference_left_for_later_gives_the_bake_that_infers_at_once(fresh_s
         assert live.infer(t, cache.relabel) is None and live.uninferred[t]
         raw = live.bake(cache.offer(t), infer=False)
         version, _, later = live.infer(t, cache.relabel)
-        _, _, whole = bake_one(store, t, cache.tiles[t], texture="png", band=_band(cache, n))
+        _, _, whole = bake_one(store, t, cache.tiles[t], texture="png", band=_band(cache, n),
+                              ceiling_band=_ceiling_band(cache, store))
         _same_images(later.glb, whole)
         assert live.inferred == 2
