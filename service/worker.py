@@ -33,6 +33,7 @@ from parkingtwin.tiles.incremental import LiveBake
 from parkingtwin.tiles.state import Changes, FrameLog
 from parkingtwin.tiles.store import TileLocked, TileStore
 from parkingtwin.tiles.tileset import root_transform
+from parkingtwin.tiles.wall_halo import wall_reach
 
 from .baker import Baker
 from .inbox import FairInbox
@@ -468,9 +469,9 @@ class Worker:
         return tiles
 
     def _reach_neighbours(self) -> None:
-        """A floor or ceiling changed within the seam filter's reach of a border changes the bake of the (fused,
-        cached) tile across it: that tile is marked changed there and baked with this checkpoint, under a new
-        label."""
+        """A floor, ceiling or wall changed within the seam filter's reach of a border (a wall: of the end where it
+        runs on into the next tile) changes the bake of the (fused, cached) tile across it: that tile is marked
+        changed there and baked with this checkpoint, under a new label."""
         live = self.baker.live
         for t in list(self.cache.dirty):
             state = self.cache.tiles.get(t)
@@ -480,10 +481,13 @@ class Worker:
             if state.changed.floor is not None:
                 reach += [(nb, Changes(floor=rect)) for nb, rect in
                           neighbour_reach(t, state.changed.floor, self.store.floor_n, live.r).items()]
-            if state.changed.ceiling is not None:  # (a ceiling is resolved whole)
+            if state.changed.ceiling is not None:  # (a ceiling is resolved whole, and so are the walls)
                 whole = (0, live.nc, 0, live.nc)
                 reach += [(nb, Changes(ceiling=whole)) for nb in
                           neighbour_reach(t, state.changed.ceiling, live.nc, live.r_ceiling)]
+            if state.changed.wall is not None:
+                reach += [(nb, Changes(wall=(0, self.store.wall_count(nb)))) for nb in
+                          wall_reach(self.store, t, state.changed.wall, live.r_wall)]
             for nb, changes in reach:
                 other = self.cache.tiles.get(nb)
                 if other is not None and other.frames:

@@ -30,6 +30,7 @@ from .export import SURFACE_RGB, tile_scene
 from .grid import TileId, tile_key
 from .state import Changes, Rect, TileState
 from .store import TileStore
+from .wall_halo import WallGetter, bordered_walls, wall_links
 
 __all__ = ["BakedTile", "bake_tile", "infer_parts", "changed_parts", "wall_atlas", "baked_scene", "neighbour_reach",
            "texel_states"]
@@ -308,15 +309,6 @@ def _bytes(rgb: torch.Tensor) -> np.ndarray:
     return (rgb.clamp(0, 1) * 255 + 0.5).to(torch.uint8).cpu().numpy()
 
 
-def _smoothed(rgb: torch.Tensor, state: torch.Tensor, texel_m: float, seams: SeamParams | None) -> torch.Tensor:
-    """(H, W, 3) sRGB of a texture grid with its first tier's seams smoothed (state (H, W) uint8; no seams: as is);
-    texels of other states neither smoothed nor neighbours (a wall atlas's pads keep its strips apart)."""
-    if seams is None:
-        return rgb
-    valid = state == TexelState.OBSERVED
-    return seam_smooth(rgb, valid, texel_m, seams, seam_mask(rgb, valid, seams))
-
-
 def _carry_inferred(image: np.ndarray, state: np.ndarray, previous: np.ndarray | None,
                     previous_state: np.ndarray | None, flipped: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """A texture resolved again (``image`` (H, W, 3) uint8, ``state`` (H, W) uint8) with the ``previous`` bake's
@@ -329,21 +321,53 @@ def _carry_inferred(image: np.ndarray, state: np.ndarray, previous: np.ndarray |
     return np.where(shown[..., None], previous, image), np.where(keep, previous_state, state)
 
 
-def _walls(state: TileState, samples: TileSamples, mode: str, previous: BakedTile | None, changed: bool,
-           texel_m: float, seams: SeamParams | None):
-    """The wall atlas of seen colours (seams smoothed within each strip; unseen texels the ``previous`` bake's
-    inference or the prior), its state and its uv: from the ``previous`` bake when the walls did not change since,
-    else resolved again (a tile's walls are a few hundred thousand samples at most: resolved whole, the smoothing
-    needs no window of its own)."""
+def _wall_grid(store: TileStore, tile: TileId, rgb: np.ndarray, state: np.ndarray, band: WallGetter, mode: str,
+               r: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The atlas of the tile's wall strips each widened by ``r`` columns of the walls they run on into
+    (:func:`parkingtwin.tiles.wall_halo.bordered_walls`; ``rgb`` (M, 3) uint8 and ``state`` (M,) uint8 the tile's
+    samples): (Ha, Wa, 3) uint8, (Ha, Wa) uint8 state, and the rows and columns (M,) of the tile's samples in it."""
+    wide, wrgb, wstate, own = bordered_walls(store, tile, rgb, state, band, mode, r)
+    ay, ax, shape, _ = _atlas_layout(np.ascontiguousarray(wide).tobytes(), store.samples(tile).wall_rows, 1)
+    atlas = np.empty((*shape, 3), np.uint8)
+    atlas[:] = SURFACE_RGB[Surface.WALL]
+    atlas_state = np.zeros(shape, np.uint8)
+    atlas[ay, ax] = np.where(wstate[:, None] != TexelState.PRIOR, wrgb, SURFACE_RGB[Surface.WALL])
+    atlas_state[ay, ax] = wstate
+    return atlas, atlas_state, ay[own], ax[own]
+
+
+def _walls_smoothed(store: TileStore, tile: TileId, samples: TileSamples, rgb: np.ndarray, state: np.ndarray,
+                    band: WallGetter | None, mode: str, seams: SeamParams, device: torch.device) -> np.ndarray:
+    """(M, 3) uint8 the wall samples' colours with their seams smoothed within each strip and, where a strip runs
+    on into a neighbour's (``band`` reads its sums), across the border."""
+    texel = store.geometry.wall_texel_m
+    r = seam_radius(seams, texel)
+    if band is not None and wall_links(store, tile):
+        atlas, atlas_state, oy, ox = _wall_grid(store, tile, rgb, state, band, mode, r)
+    else:
+        atlas, atlas_state, _ = wall_atlas(samples, rgb, state)
+        oy, ox = _layout(samples)[:2]
+    colours = torch.from_numpy(atlas).to(device).float() / 255
+    valid = torch.from_numpy(atlas_state).to(device) == TexelState.OBSERVED
+    mask = seam_mask(colours, valid, seams)
+    keep = torch.zeros_like(mask)  # the continuing walls' columns are the neighbours': read, not smoothed
+    keep[torch.as_tensor(oy, device=device), torch.as_tensor(ox, device=device)] = True
+    return _bytes(seam_smooth(colours, valid, texel, seams, mask & keep))[oy, ox]
+
+
+def _walls(store: TileStore, state: TileState, samples: TileSamples, mode: str, previous: BakedTile | None,
+           changed: bool, seams: SeamParams | None, band: WallGetter | None):
+    """The wall atlas of seen colours (seams smoothed within each strip and across borders into the walls they run
+    on into; unseen texels the ``previous`` bake's inference or the prior), its state and its uv: from the
+    ``previous`` bake when the walls did not change since, else resolved again (a tile's walls are a few hundred
+    thousand samples at most: resolved whole, the smoothing needs no window of its own)."""
     if previous is not None and not changed:
         return previous.atlas.copy(), previous.atlas_state.copy(), previous.wall_uv
     wrgb, wstate = resolve_tiers(state.wall, mode)
-    atlas, atlas_state, uv = wall_atlas(samples, _bytes(wrgb), wstate.cpu().numpy())
+    rgb, st = _bytes(wrgb), wstate.cpu().numpy()
     if seams is not None and len(samples.wall_columns):
-        dev = state.wall.device
-        st = torch.from_numpy(atlas_state).to(dev)
-        smooth = _smoothed(torch.from_numpy(atlas).to(dev).float() / 255, st, texel_m, seams)
-        atlas = _bytes(smooth)
+        rgb = _walls_smoothed(store, state.tile, samples, rgb, st, band, mode, seams, state.wall.device)
+    atlas, atlas_state, uv = wall_atlas(samples, rgb, st)
     atlas, atlas_state = _carry_inferred(atlas, atlas_state, *((previous.atlas, previous.atlas_state)
                                                               if previous is not None else (None, None)))
     return atlas, atlas_state, uv
@@ -400,20 +424,38 @@ def _ceiling_inferred(store: TileStore, baked: BakedTile, band: BandGetter | Non
     return np.ascontiguousarray(shown[inner, inner]), np.ascontiguousarray(st[inner, inner])
 
 
+def _walls_inferred(store: TileStore, baked: BakedTile, band: WallGetter | None, mode: str,
+                    device: torch.device) -> tuple[np.ndarray, np.ndarray]:
+    """The wall atlas and its state with the unseen texels inferred from the seen ones of the tile's strips and,
+    where a strip runs on into a neighbour's (``band`` reads its sums), of the continuing wall near the border."""
+    wall = SURFACE_RGB[Surface.WALL]
+    if band is None or not wall_links(store, baked.tile):
+        return infer_unseen(baked.atlas, baked.atlas_state, wall, device)
+    r = seam_radius(SeamParams(), store.geometry.wall_texel_m)
+    wide, wide_state, oy, ox = _wall_grid(store, baked.tile, baked.wall_rgb, baked.wall_state, band, mode, r)
+    shown, st = infer_unseen(wide, wide_state, wall, device)
+    atlas, atlas_state, _ = wall_atlas(store.samples(baked.tile), shown[oy, ox], st[oy, ox])
+    # the pads between the strips (what texture filtering reads at a strip's edge) as a bake within the tile fills
+    # them: from the strips' texels, the inferred ones as weak sources
+    sources = np.where(atlas_state == TexelState.INFERRED, np.uint8(TexelState.FALLBACK), atlas_state)
+    filled, fst = infer_unseen(atlas, sources, wall, device)
+    return filled, np.where(atlas_state == TexelState.PRIOR, fst, atlas_state)
+
+
 def infer_parts(store: TileStore, baked: BakedTile, parts: Iterable[Surface], device: torch.device | str = "cpu",
-                band: BandGetter | None = None, mode: str = "C",
-                ceiling_band: BandGetter | None = None) -> BakedTile:
+                band: BandGetter | None = None, mode: str = "C", ceiling_band: BandGetter | None = None,
+                wall_band: WallGetter | None = None) -> BakedTile:
     """The bake with the never-seen texels of ``parts`` (Surface.FLOOR, WALL, CEILING) inferred again from the seen
-    texels of the same texture (:func:`parkingtwin.inpaint.infer_unseen`), the floor's and the ceiling's also from
-    the neighbours' within the seam radius of the border (their sums read by ``band`` and ``ceiling_band``,
-    resolved as ``mode``; None: the tile's alone): a bake made with ``infer`` false, or one whose parts changed
-    since, becomes the whole bake's colours."""
+    texels of the same texture (:func:`parkingtwin.inpaint.infer_unseen`), and from the neighbours' within the
+    seam radius of the border (their floor, ceiling and wall sums read by ``band``, ``ceiling_band`` and
+    ``wall_band``, resolved as ``mode``; None: the tile's alone): a bake made with ``infer`` false, or one whose
+    parts changed since, becomes the whole bake's colours."""
     parts, dev = set(parts), torch.device(device)
     out = replace(baked)
     if Surface.FLOOR in parts:
         out.floor, out.floor_state = _floor_inferred(store, baked, band, mode, dev)
     if Surface.WALL in parts and len(baked.wall_uv):
-        out.atlas, out.atlas_state = infer_unseen(baked.atlas, baked.atlas_state, SURFACE_RGB[Surface.WALL], dev)
+        out.atlas, out.atlas_state = _walls_inferred(store, baked, wall_band, mode, dev)
         ay, ax = _layout(store.samples(baked.tile))[:2]
         out.wall_rgb, out.wall_state = out.atlas[ay, ax], out.atlas_state[ay, ax]
     if Surface.CEILING in parts and baked.ceiling is not None:
@@ -422,17 +464,21 @@ def infer_parts(store: TileStore, baked: BakedTile, parts: Iterable[Surface], de
 
 
 def _getters(store: TileStore, tile: TileId, state: TileState, band: BandGetter | None, own: BandGetter | None,
-             ceiling_band: BandGetter | None) -> tuple[BandGetter, BandGetter]:
-    """The readers of the floor's and the ceiling's sums of the tile (its ``state``, or ``own`` for the floor) and
-    of its neighbours (``band``, ``ceiling_band``; default: their committed states in the store)."""
+             ceiling_band: BandGetter | None,
+             wall_band: WallGetter | None) -> tuple[BandGetter, BandGetter, WallGetter]:
+    """The readers of the floor's, the ceiling's and the walls' sums of the tile (its ``state``, or ``own`` for the
+    floor) and of its neighbours (``band``, ``ceiling_band``, ``wall_band``; default: their committed states in the
+    store)."""
     n, nc, dev = store.floor_n, math.isqrt(state.ceiling.shape[1]), state.floor.device
     theirs = band or (lambda t, ys, xs: store.load_band(t, ys, xs, dev))
     mine = own or (lambda t, ys, xs: state.floor.reshape(-1, n, n)[:, ys, xs])
     ceilings = ceiling_band or (lambda t, ys, xs: store.load_band(t, ys, xs, dev, "ceiling"))
+    walls = wall_band or (lambda t, span: store.load_band(t, span, slice(None), dev, "wall"))
     floor = lambda t, ys, xs: mine(t, ys, xs) if t == tile else theirs(t, ys, xs)  # noqa: E731
     ceiling = lambda t, ys, xs: (state.ceiling.reshape(-1, nc, nc)[:, ys, xs] if t == tile  # noqa: E731
                                  else ceilings(t, ys, xs))
-    return floor, ceiling
+    wall = lambda t, span: state.wall[:, span] if t == tile else walls(t, span)  # noqa: E731
+    return floor, ceiling, wall
 
 
 def changed_parts(changed: Changes | None) -> set[Surface]:
@@ -446,23 +492,23 @@ def changed_parts(changed: Changes | None) -> set[Surface]:
 def bake_tile(store: TileStore, tile: TileId, state: TileState, band: BandGetter | None = None, mode: str = "C",
               seams: SeamParams | None = SeamParams(), previous: BakedTile | None = None,
               changed: Changes | None = None, own: BandGetter | None = None, stamp: tuple[int, int] | None = None,
-              infer: bool = True, ceiling_band: BandGetter | None = None) -> BakedTile:
-    """Colours of one tile. ``band`` and ``ceiling_band`` read the neighbours' floor and ceiling sums for the seam
-    halo (default: the bands of their committed states, read from the store), ``own`` the tile's floor sums
-    (default: ``state.floor``). With the tile's
+              infer: bool = True, ceiling_band: BandGetter | None = None,
+              wall_band: WallGetter | None = None) -> BakedTile:
+    """Colours of one tile. ``band``, ``ceiling_band`` and ``wall_band`` read the neighbours' floor, ceiling and
+    wall sums for the seam halo (default: the bands of their committed states, read from the store), ``own`` the
+    tile's floor sums (default: ``state.floor``). With the tile's
     ``previous`` bake and what ``changed`` since (:meth:`TileState.take_changed`), only the floor around the change
     is resolved and smoothed again, and the walls and ceiling only when they changed (the same colours as a whole
     bake, where the sums are the same); the unseen texels of a changed part are inferred again from its seen ones
     (``infer`` false: they keep the previous bake's inference, else show the prior, until :func:`infer_parts`).
     ``stamp``: the (version, frames) the bake is of (default: the state's)."""
-    get, get_ceiling = _getters(store, tile, state, band, own, ceiling_band)
+    get, get_ceiling, get_wall = _getters(store, tile, state, band, own, ceiling_band, wall_band)
     samples = store.samples(tile)
     last = previous if changed is not None else None
     image, floor_state, prior, halo = _floor_image(store, tile, state, get, mode, seams, last,
                                                    changed.floor if last else None)
-    g = store.geometry
     walls_changed = last is None or changed.wall is not None
-    atlas, atlas_state, uv = _walls(state, samples, mode, last, walls_changed, g.wall_texel_m, seams)
+    atlas, atlas_state, uv = _walls(store, state, samples, mode, last, walls_changed, seams, get_wall)
     ay, ax = _layout(samples)[:2] if len(samples.wall_columns) else (np.zeros(0, np.intp),) * 2
     ceiling, ceiling_state = None, None
     nc = samples.ceiling_mask.shape[0]
@@ -480,7 +526,7 @@ def bake_tile(store: TileStore, tile: TileId, state: TileState, band: BandGetter
     todo = changed_parts(changed if last is not None else None)
     if seams is None:
         todo.add(Surface.FLOOR)  # (an unsmoothed bake's floor is always whole)
-    return infer_parts(store, baked, todo, state.floor.device, get, mode, get_ceiling)
+    return infer_parts(store, baked, todo, state.floor.device, get, mode, get_ceiling, get_wall)
 
 
 def baked_scene(store: TileStore, baked: BakedTile, texture: str = "png") -> list:

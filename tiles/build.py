@@ -167,14 +167,14 @@ def bake_store(store: TileStore, tiles: list | None = None, mode: str = "C", pro
 
 def bake_one(store: TileStore, tile, state, mode: str = "C", texture: str = "png", band=None, previous=None,
              changed=None, own=None, stamp: tuple[int, int] | None = None, infer: bool = True,
-             ceiling_band=None) -> tuple:
+             ceiling_band=None, wall_band=None) -> tuple:
     """One tile's bake (:func:`parkingtwin.tiles.bake.bake_tile`; ``band``, ``previous``, ``changed``, ``own``,
-    ``stamp``, ``infer``, ``ceiling_band`` as there): the BakedTile, its trimesh parts and its GLB stamped with the
-    tile, version and frames (not stored)."""
+    ``stamp``, ``infer``, ``ceiling_band``, ``wall_band`` as there): the BakedTile, its trimesh parts and its GLB
+    stamped with the tile, version and frames (not stored)."""
     from .bake import bake_tile, baked_scene
 
     baked = bake_tile(store, tile, state, band=band, mode=mode, previous=previous, changed=changed, own=own,
-                      stamp=stamp, infer=infer, ceiling_band=ceiling_band)
+                      stamp=stamp, infer=infer, ceiling_band=ceiling_band, wall_band=wall_band)
     scene = baked_scene(store, baked, texture)
     return baked, scene, scene_glb(scene, glb_stamp(tile, baked.version, baked.frames))
 

@@ -7,7 +7,9 @@ texture is the last bake's. A bake reads the worker's own tile states (``live``)
 the window it needs, not copies of them and not the store: the seam halo reads a neighbour the worker holds from
 memory too, one it does not from the store. A change within ``r`` of a border also changes the neighbour's bake
 (:func:`parkingtwin.tiles.bake.neighbour_reach`), and so does a ceiling change within the ceiling's own radius
-(``r_ceiling``; the ceiling is resolved whole, with the same halo): the worker offers that neighbour too. Such a
+(``r_ceiling``; the ceiling is resolved whole, with the same halo), and a wall change within ``r_wall`` columns of
+the end of a wall that runs on into the neighbour (:mod:`parkingtwin.tiles.wall_halo`): the worker offers that
+neighbour too. Such a
 bake's GLB is the last one with the changed parts' images swapped in (:class:`LiveBake`: what a texture-only tile
 update carries), not a new export of the tile.
 
@@ -64,6 +66,7 @@ class LiveBakes:
         self.nc = store.ceiling_n
         self.r = seam_radius(SeamParams(), store.geometry.floor_texel_m)
         self.r_ceiling = seam_radius(SeamParams(), store.geometry.ceiling_texel_m)
+        self.r_wall = seam_radius(SeamParams(), store.geometry.wall_texel_m)
         self.previous: OrderedDict[TileId, tuple[BakedTile, bytes]] = OrderedDict()  # last bake and its GLB
         self.uninferred: dict[TileId, set[Surface]] = {}  # parts of the last bake whose inference was left for later
         self.device: dict[TileId, torch.device] = {}  # where each tile's state is (and its inference runs)
@@ -87,6 +90,13 @@ class LiveBakes:
             return self.store.load_band(tile, ys, xs)
         return self._read(state, self.n, ys, xs)
 
+    def _wall_band(self, tile: TileId, span: slice) -> torch.Tensor:
+        state = self.live(tile)
+        if state is None:
+            return self.store.load_band(tile, span, slice(None), part="wall")
+        with state.lock:
+            return state.wall[:, span].clone()
+
     def _ceiling_band(self, tile: TileId, ys: slice, xs: slice) -> torch.Tensor:
         state = self.live(tile)
         if state is None:
@@ -108,13 +118,14 @@ class LiveBakes:
         own = lambda _, ys, xs: self._read(state, self.n, ys, xs)  # noqa: E731
         if previous is None:
             baked, _, glb = bake_one(self.store, t, light, self.mode, self.texture, band=self._band, own=own,
-                                     stamp=(offer.version, offer.frames), infer=now, ceiling_band=self._ceiling_band)
+                                     stamp=(offer.version, offer.frames), infer=now, ceiling_band=self._ceiling_band,
+                                     wall_band=self._wall_band)
             out = LiveBake(glb)
         else:
             last, last_glb = previous
             baked = bake_tile(self.store, t, light, band=self._band, mode=self.mode, previous=last,
                               changed=offer.changed, own=own, stamp=(offer.version, offer.frames), infer=now,
-                              ceiling_band=self._ceiling_band)
+                              ceiling_band=self._ceiling_band, wall_band=self._wall_band)
             textures = self._textures(baked, changed_parts(offer.changed))
             glb = replace_part_images(last_glb, textures, glb_stamp(t, offer.version, offer.frames))
             out = LiveBake(glb, textures, last.version)
@@ -155,8 +166,8 @@ class LiveBakes:
             with self.lock:
                 self.uninferred[tile] = self.uninferred.get(tile, set()) | parts
             return None
-        baked = replace(infer_parts(self.store, last, parts, device, self._band, self.mode, self._ceiling_band),
-                        version=version)
+        baked = replace(infer_parts(self.store, last, parts, device, self._band, self.mode, self._ceiling_band,
+                                    self._wall_band), version=version)
         textures = self._textures(baked, parts)
         glb = replace_part_images(last_glb, textures, glb_stamp(tile, version, baked.frames))
         with self.lock:

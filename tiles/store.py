@@ -318,15 +318,18 @@ class TileStore:
     def load_band(self, tile: TileId, ys: slice, xs: slice, device: torch.device | str = "cpu",
                   part: str = "floor", retries: int = 3) -> torch.Tensor:
         """(C, h, w) float32 of the committed ``part`` (floor or ceiling) accumulators in rows ``ys`` and columns
-        ``xs`` (zeros when never fused, or a ceiling never written); only the chunks under the band are read (the
-        bake's seam halo)."""
-        n = self.floor_n if part == "floor" else self.ceiling_n
-        h, w = len(range(n)[ys]), len(range(n)[xs])
-        zeros = lambda: torch.zeros((C, h, w), device=device)  # noqa: E731
+        ``xs``, or (C, m) of the wall samples ``ys`` (``xs`` unused) (zeros when never fused, or a ceiling never
+        written); only the chunks under the band are read (the bake's seam halo)."""
+        if part == "wall":
+            shape, index = (C, len(range(self.wall_count(tile))[ys])), (slice(None), ys)
+        else:
+            n = self.floor_n if part == "floor" else self.ceiling_n
+            shape, index = (C, len(range(n)[ys]), len(range(n)[xs])), (slice(None), ys, xs)
+        zeros = lambda: torch.zeros(shape, device=device)  # noqa: E731
 
         def read(v: int) -> torch.Tensor:
             g = self.root[f"state/{tile_key(tile)}/v{v}"]
-            return torch.from_numpy(g[part][:, ys, xs]).to(device) if part in g else zeros()
+            return torch.from_numpy(g[part][index]).to(device) if part in g else zeros()
 
         return self._read_committed(tile, read, zeros, retries)
 

@@ -27,7 +27,7 @@ class _Store:
     """What the baker reads of a store: every tile has fused frames and a baked GLB."""
 
     floor_n, ceiling_n = 8, 4
-    geometry = SimpleNamespace(floor_texel_m=0.025, ceiling_texel_m=0.08)
+    geometry = SimpleNamespace(floor_texel_m=0.025, ceiling_texel_m=0.08, wall_texel_m=0.02)
 
     def state_info(self, tile):
         return {"frames": 1}

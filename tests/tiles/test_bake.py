@@ -145,3 +145,46 @@ def test_the_inference_reads_across_tile_borders(fresh_store):
     for part in ("floor", "ceiling"):
         assert len(gaps[part, "across"]) > 30, mean
         assert mean[part, "across"] < 0.8 * mean[part, "within"], mean
+
+
+def test_walls_that_run_on_into_the_next_tile_are_smoothed_and_inferred_across_the_border(fresh_store):
+    """A wall the tile border cuts is two strips; where it runs on, the last column of one and the first of the other
+    meet more closely when both read the continuing wall than when each bakes its strip alone."""
+    from parkingtwin.fusion import C
+    from parkingtwin.geometry import Surface
+    from parkingtwin.texels import TexelState
+    from parkingtwin.tiles.bake import infer_parts
+    from parkingtwin.tiles.wall_halo import wall_links, wall_reach
+
+    store = fresh_store()
+    n, nc = store.floor_n, store.ceiling_n
+    with TileCache(store) as cache:
+        fuse_frames(cache, frames_along(store, 6))
+        band = lambda t, ys, xs: cache.get(t).floor.reshape(C, n, n)[:, ys, xs]  # noqa: E731
+        ceilings = lambda t, ys, xs: cache.get(t).ceiling.reshape(C, nc, nc)[:, ys, xs]  # noqa: E731
+        walls = lambda t, span: cache.get(t).wall[:, span]  # noqa: E731
+        fused = {t for t in cache.tiles if cache.tiles[t].frames}
+        links = [(t, link) for t in sorted(fused) for link in wall_links(store, t)
+                 if link.at_end and link.neighbour in fused]
+        assert links
+        bakes, alone = {}, {}
+        for t in {t for t, _ in links} | {link.neighbour for _, link in links}:
+            bakes[t] = bake_tile(store, t, cache.tiles[t], band=band, ceiling_band=ceilings, wall_band=walls)
+            plain = bake_tile(store, t, cache.tiles[t], band=band, ceiling_band=ceilings, infer=False)
+            alone[t] = infer_parts(store, plain, {Surface.WALL})
+        gaps = {"across": [], "within": []}
+        for t, link in links:
+            mine, theirs = store.samples(t), store.samples(link.neighbour)
+            rows = mine.wall_rows
+            end = int((np.cumsum(mine.wall_columns))[link.segment]) * rows  # my last column: [end - rows, end)
+            start = int((np.cumsum(theirs.wall_columns) - theirs.wall_columns)[link.theirs]) * rows
+            for kind, got in (("across", bakes), ("within", alone)):
+                a = got[t].wall_rgb[end - rows:end].astype(int)
+                b = got[link.neighbour].wall_rgb[start:start + rows].astype(int)
+                unseen = got[t].wall_state[end - rows:end] == TexelState.INFERRED
+                gaps[kind] += list(np.abs(a - b)[unseen].ravel())
+            # a change at the end of the strip reaches the neighbour; one far from it does not
+            assert link.neighbour in wall_reach(store, t, (end - rows, end), 10)
+    mean = {k: round(float(np.mean(v)), 2) for k, v in gaps.items()}
+    assert len(gaps["across"]) > 30, mean
+    assert mean["across"] < 0.8 * mean["within"], mean

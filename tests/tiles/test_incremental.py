@@ -46,6 +46,10 @@ def _ceiling_band(cache, store):
     return lambda nb, ys, xs: cache.get(nb).ceiling.reshape(C, nc, nc)[:, ys, xs]
 
 
+def _wall_band(cache):
+    return lambda nb, span: cache.get(nb).wall[:, span]
+
+
 def test_a_bake_around_the_change_equals_the_whole_bake(fresh_store):
     store = fresh_store()
     n, rng = store.floor_n, np.random.default_rng(3)
@@ -117,7 +121,7 @@ def test_live_bakes_keep_the_last_bake_and_read_the_live_states(fresh_store):
         key = tile_key(t)
         assert bake.base == v and set(bake.textures) == {f"{key}_floor", f"{key}_floor.state"}
         _, _, whole = bake_one(store, t, cache.tiles[t], texture="png", band=_band(cache, n),
-                              ceiling_band=_ceiling_band(cache, store))
+                              ceiling_band=_ceiling_band(cache, store), wall_band=_wall_band(cache))
         got, want = split_glb(bake.glb), split_glb(whole)
         assert got[0]["scenes"][0]["extras"]["parkingtwin"] == {"tile": key, "version": v + 1,
                                                                 "frames": cache.tiles[t].frames}
@@ -165,7 +169,7 @@ def test_the_inference_left_for_later_gives_the_bake_that_infers_at_once(fresh_s
         assert cache.tiles[t].version == v + 1 and cache.tiles[t].unsaved  # committed again under that label
         assert live.infer(t, cache.relabel) is None  # nothing left to infer
         _, _, whole = bake_one(store, t, cache.tiles[t], texture="png", band=_band(cache, n),
-                              ceiling_band=_ceiling_band(cache, store))
+                              ceiling_band=_ceiling_band(cache, store), wall_band=_wall_band(cache))
         _same_images(later.glb, whole)
         inferred = part_states(later.glb)
         # a change: baked at once without inference, the unseen texels keep their inferred colour and state
@@ -180,6 +184,6 @@ def test_the_inference_left_for_later_gives_the_bake_that_infers_at_once(fresh_s
         raw = live.bake(cache.offer(t), infer=False)
         version, _, later = live.infer(t, cache.relabel)
         _, _, whole = bake_one(store, t, cache.tiles[t], texture="png", band=_band(cache, n),
-                              ceiling_band=_ceiling_band(cache, store))
+                              ceiling_band=_ceiling_band(cache, store), wall_band=_wall_band(cache))
         _same_images(later.glb, whole)
         assert live.inferred == 2

@@ -1,0 +1,128 @@
+"""Walls across tile borders: the wall strips that run on into a neighbouring tile, and a tile's wall samples with
+``r`` columns of the continuing walls on each side, so that seam smoothing and inference read across the border.
+
+A wall the tiles cut at a border is two segments, one in each tile, meeting at the border point in the same direction
+(their normals both face the free floor); :func:`wall_links` finds them from the tiles' static wall segments. The
+samples are in segment, column, row order (:func:`parkingtwin.geometry.samples.wall_positions`), so the first or last
+``r`` columns of a segment are one contiguous span of its tile's wall sums.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from parkingtwin.fusion import resolve_tiers
+from parkingtwin.geometry import TileSamples
+
+from .grid import TileId
+from .store import TileStore
+
+__all__ = ["WallLink", "WallGetter", "wall_links", "wall_reach", "bordered_walls"]
+
+WallGetter = Callable[[TileId, slice], torch.Tensor]  # (tile, samples) -> (C, m) wall sums
+_MEET_M = 1e-3  # segment ends this close meet
+_PARALLEL = 0.999  # cosine of the angle under which two segments run on as one wall
+
+
+@dataclass(frozen=True)
+class WallLink:
+    """Segment ``segment`` of a tile runs on into segment ``theirs`` of tile ``neighbour``: at its end b into their
+    start a (``at_end``), or at its start a from their end b."""
+
+    segment: int
+    at_end: bool
+    neighbour: TileId
+    theirs: int
+
+
+def _directions(walls: np.ndarray) -> np.ndarray:
+    d = walls[:, 1] - walls[:, 0]
+    return d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+
+
+def wall_links(store: TileStore, tile: TileId) -> list[WallLink]:
+    """The tile's wall segments that run on into a neighbouring tile's (the store's static wall segments)."""
+    mine = store.samples(tile).walls
+    if not len(mine):
+        return []
+    out, d, existing = [], _directions(mine), set(store.tiles)
+    for di in (-1, 0, 1):
+        for dj in (-1, 0, 1):
+            nb = (tile[0] + di, tile[1] + dj)
+            if nb == tile or nb not in existing:
+                continue
+            theirs = store.samples(nb).walls
+            if not len(theirs):
+                continue
+            parallel = d @ _directions(theirs).T > _PARALLEL  # (W, W')
+            for at_end, a, b in ((True, 1, 0), (False, 0, 1)):
+                meet = np.linalg.norm(mine[:, None, a] - theirs[None, :, b], axis=2) < _MEET_M
+                out += [WallLink(int(k), at_end, nb, int(j)) for k, j in zip(*np.nonzero(meet & parallel),
+                                                                              strict=True)]
+    return out
+
+
+def _starts(samples: TileSamples) -> np.ndarray:
+    """(W,) int64 the first sample of each segment."""
+    cols = np.asarray(samples.wall_columns, np.int64)
+    return (np.cumsum(cols) - cols) * samples.wall_rows
+
+
+def _span(samples: TileSamples, segment: int, first: bool, r: int) -> tuple[slice, int]:
+    """The samples of the first (or last) ``r`` columns of a segment (fewer if it is shorter) and their count of
+    columns."""
+    cols, rows = int(samples.wall_columns[segment]), samples.wall_rows
+    k = min(r, cols)
+    c0 = 0 if first else cols - k
+    s = int(_starts(samples)[segment])
+    return slice(s + c0 * rows, s + (c0 + k) * rows), k
+
+
+def wall_reach(store: TileStore, tile: TileId, changed: tuple[int, int], r: int) -> set[TileId]:
+    """The neighbours whose walls' bake a change of the tile's wall samples ``changed`` (start, stop) alters: those a
+    segment runs on into, where the change is within ``r`` columns of that end."""
+    samples = store.samples(tile)
+    out = set()
+    for link in wall_links(store, tile):
+        span, _ = _span(samples, link.segment, not link.at_end, r)
+        if changed[0] < span.stop and span.start < changed[1]:
+            out.add(link.neighbour)
+    return out
+
+
+def bordered_walls(store: TileStore, tile: TileId, rgb: np.ndarray, state: np.ndarray, band: WallGetter,
+                   mode: str, r: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The tile's wall samples with ``r`` columns more on each side of every segment: the continuing wall's fused
+    colours where a segment runs on into a neighbour (``band`` reads its wall sums; resolved as ``mode``), PRIOR
+    elsewhere.
+
+    Args:
+        rgb: (M, 3) uint8 the tile's wall sample colours, state: (M,) uint8 their TexelState (segment, column, row).
+
+    Returns:
+        the widened segments' columns (W,) int64, their samples' colours (Mw, 3) uint8 and states (Mw,) uint8 (in the
+        same order), and (M,) int64 where each of the tile's samples is among them.
+    """
+    samples = store.samples(tile)
+    cols, rows = np.asarray(samples.wall_columns, np.int64), samples.wall_rows
+    wide = cols + 2 * r
+    wstart = (np.cumsum(wide) - wide) * rows
+    seg = np.repeat(np.arange(len(cols)), cols * rows)
+    local = np.arange(len(seg)) - _starts(samples)[seg]
+    own = wstart[seg] + r * rows + local  # column u at u + r, rows alike
+    out_rgb = np.zeros((int(wide.sum()) * rows, 3), np.uint8)
+    out_state = np.zeros(len(out_rgb), np.uint8)
+    out_rgb[own], out_state[own] = rgb, state
+    for link in wall_links(store, tile):
+        theirs = store.samples(link.neighbour)
+        span, k = _span(theirs, link.theirs, link.at_end, r)  # their first columns follow my end, their last lead
+        acc = band(link.neighbour, span)
+        c, o = resolve_tiers(acc, mode)
+        at = int(wstart[link.segment]) + ((r + int(cols[link.segment])) if link.at_end else (r - k)) * rows
+        out_rgb[at:at + k * rows] = (c.clamp(0, 1) * 255 + 0.5).to(torch.uint8).cpu().numpy()
+        out_state[at:at + k * rows] = o.cpu().numpy()
+    return wide, out_rgb, out_state, own
