@@ -107,21 +107,28 @@ def test_without_inference_the_unseen_floor_is_the_maps_drawing(fresh_store):
     assert np.abs(later.floor.astype(int) - want.astype(int)).max() <= 1
 
 
+def _cache_bands(store, cache):
+    """The readers of the floor, ceiling and wall sums of the cache's (fused, not committed) tiles."""
+    from parkingtwin.fusion import C
+
+    n, nc = store.floor_n, store.ceiling_n
+    return (lambda t, ys, xs: cache.get(t).floor.reshape(C, n, n)[:, ys, xs],
+            lambda t, ys, xs: cache.get(t).ceiling.reshape(C, nc, nc)[:, ys, xs],
+            lambda t, span: cache.get(t).wall[:, span])
+
+
 def test_the_inference_reads_across_tile_borders(fresh_store):
     """Unseen floor (and ceiling) on both sides of a border is inferred from the seen texels on both sides: the
     colours meet at the border more closely than when each tile infers from its own alone, and the seen texels stay
     as fused."""
-    from parkingtwin.fusion import C
     from parkingtwin.geometry import Surface
     from parkingtwin.texels import TexelState
     from parkingtwin.tiles.bake import infer_parts
 
     store = fresh_store()
-    n, nc = store.floor_n, store.ceiling_n
     with TileCache(store) as cache:
         fuse_frames(cache, frames_along(store, 6))
-        band = lambda t, ys, xs: cache.get(t).floor.reshape(C, n, n)[:, ys, xs]  # noqa: E731
-        ceilings = lambda t, ys, xs: cache.get(t).ceiling.reshape(C, nc, nc)[:, ys, xs]  # noqa: E731
+        band, ceilings, _ = _cache_bands(store, cache)
         fused = sorted(t for t in cache.tiles if cache.tiles[t].frames)
         pairs = [(t, (t[0] + 1, t[1])) for t in fused if (t[0] + 1, t[1]) in fused]
         assert pairs
@@ -150,19 +157,15 @@ def test_the_inference_reads_across_tile_borders(fresh_store):
 def test_walls_that_run_on_into_the_next_tile_are_smoothed_and_inferred_across_the_border(fresh_store):
     """A wall the tile border cuts is two strips; where it runs on, the last column of one and the first of the other
     meet more closely when both read the continuing wall than when each bakes its strip alone."""
-    from parkingtwin.fusion import C
     from parkingtwin.geometry import Surface
     from parkingtwin.texels import TexelState
     from parkingtwin.tiles.bake import infer_parts
     from parkingtwin.tiles.wall_halo import wall_links, wall_reach
 
     store = fresh_store()
-    n, nc = store.floor_n, store.ceiling_n
     with TileCache(store) as cache:
         fuse_frames(cache, frames_along(store, 6))
-        band = lambda t, ys, xs: cache.get(t).floor.reshape(C, n, n)[:, ys, xs]  # noqa: E731
-        ceilings = lambda t, ys, xs: cache.get(t).ceiling.reshape(C, nc, nc)[:, ys, xs]  # noqa: E731
-        walls = lambda t, span: cache.get(t).wall[:, span]  # noqa: E731
+        band, ceilings, walls = _cache_bands(store, cache)
         fused = {t for t in cache.tiles if cache.tiles[t].frames}
         links = [(t, link) for t in sorted(fused) for link in wall_links(store, t)
                  if link.at_end and link.neighbour in fused]
