@@ -424,38 +424,20 @@ def _ceiling_inferred(store: TileStore, baked: BakedTile, band: BandGetter | Non
     return np.ascontiguousarray(shown[inner, inner]), np.ascontiguousarray(st[inner, inner])
 
 
-def _walls_inferred(store: TileStore, baked: BakedTile, band: WallGetter | None, mode: str,
-                    device: torch.device) -> tuple[np.ndarray, np.ndarray]:
-    """The wall atlas and its state with the unseen texels inferred from the seen ones of the tile's strips and,
-    where a strip runs on into a neighbour's (``band`` reads its sums), of the continuing wall near the border."""
-    wall = SURFACE_RGB[Surface.WALL]
-    if band is None or not wall_links(store, baked.tile):
-        return infer_unseen(baked.atlas, baked.atlas_state, wall, device)
-    r = seam_radius(SeamParams(), store.geometry.wall_texel_m)
-    wide, wide_state, oy, ox = _wall_grid(store, baked.tile, baked.wall_rgb, baked.wall_state, band, mode, r)
-    shown, st = infer_unseen(wide, wide_state, wall, device)
-    atlas, atlas_state, _ = wall_atlas(store.samples(baked.tile), shown[oy, ox], st[oy, ox])
-    # the pads between the strips (what texture filtering reads at a strip's edge) as a bake within the tile fills
-    # them: from the strips' texels, the inferred ones as weak sources
-    sources = np.where(atlas_state == TexelState.INFERRED, np.uint8(TexelState.FALLBACK), atlas_state)
-    filled, fst = infer_unseen(atlas, sources, wall, device)
-    return filled, np.where(atlas_state == TexelState.PRIOR, fst, atlas_state)
-
-
 def infer_parts(store: TileStore, baked: BakedTile, parts: Iterable[Surface], device: torch.device | str = "cpu",
-                band: BandGetter | None = None, mode: str = "C", ceiling_band: BandGetter | None = None,
-                wall_band: WallGetter | None = None) -> BakedTile:
+                band: BandGetter | None = None, mode: str = "C", ceiling_band: BandGetter | None = None) -> BakedTile:
     """The bake with the never-seen texels of ``parts`` (Surface.FLOOR, WALL, CEILING) inferred again from the seen
-    texels of the same texture (:func:`parkingtwin.inpaint.infer_unseen`), and from the neighbours' within the
-    seam radius of the border (their floor, ceiling and wall sums read by ``band``, ``ceiling_band`` and
-    ``wall_band``, resolved as ``mode``; None: the tile's alone): a bake made with ``infer`` false, or one whose
-    parts changed since, becomes the whole bake's colours."""
+    texels of the same texture (:func:`parkingtwin.inpaint.infer_unseen`), the floor's and the ceiling's also from
+    the neighbours' within the seam radius of the border (their sums read by ``band`` and ``ceiling_band``,
+    resolved as ``mode``; None: the tile's alone): a bake made with ``infer`` false, or one whose parts changed
+    since, becomes the whole bake's colours. (The walls' within the tile: across borders it was measured worse,
+    benchmarks/RESULTS.md.)"""
     parts, dev = set(parts), torch.device(device)
     out = replace(baked)
     if Surface.FLOOR in parts:
         out.floor, out.floor_state = _floor_inferred(store, baked, band, mode, dev)
     if Surface.WALL in parts and len(baked.wall_uv):
-        out.atlas, out.atlas_state = _walls_inferred(store, baked, wall_band, mode, dev)
+        out.atlas, out.atlas_state = infer_unseen(baked.atlas, baked.atlas_state, SURFACE_RGB[Surface.WALL], dev)
         ay, ax = _layout(store.samples(baked.tile))[:2]
         out.wall_rgb, out.wall_state = out.atlas[ay, ax], out.atlas_state[ay, ax]
     if Surface.CEILING in parts and baked.ceiling is not None:
@@ -526,7 +508,7 @@ def bake_tile(store: TileStore, tile: TileId, state: TileState, band: BandGetter
     todo = changed_parts(changed if last is not None else None)
     if seams is None:
         todo.add(Surface.FLOOR)  # (an unsmoothed bake's floor is always whole)
-    return infer_parts(store, baked, todo, state.floor.device, get, mode, get_ceiling, get_wall)
+    return infer_parts(store, baked, todo, state.floor.device, get, mode, get_ceiling)
 
 
 def baked_scene(store: TileStore, baked: BakedTile, texture: str = "png") -> list:

@@ -166,8 +166,8 @@ class LiveBakes:
             with self.lock:
                 self.uninferred[tile] = self.uninferred.get(tile, set()) | parts
             return None
-        baked = replace(infer_parts(self.store, last, parts, device, self._band, self.mode, self._ceiling_band,
-                                    self._wall_band), version=version)
+        baked = replace(infer_parts(self.store, last, parts, device, self._band, self.mode, self._ceiling_band),
+                        version=version)
         textures = self._textures(baked, parts)
         glb = replace_part_images(last_glb, textures, glb_stamp(tile, version, baked.frames))
         with self.lock:

@@ -154,40 +154,60 @@ def test_the_inference_reads_across_tile_borders(fresh_store):
         assert mean[part, "across"] < 0.8 * mean[part, "within"], mean
 
 
-def test_walls_that_run_on_into_the_next_tile_are_smoothed_and_inferred_across_the_border(fresh_store):
-    """A wall the tile border cuts is two strips; where it runs on, the last column of one and the first of the other
-    meet more closely when both read the continuing wall than when each bakes its strip alone."""
-    from parkingtwin.geometry import Surface
-    from parkingtwin.texels import TexelState
-    from parkingtwin.tiles.bake import infer_parts
-    from parkingtwin.tiles.wall_halo import wall_links, wall_reach
+def test_walls_that_run_on_into_the_next_tile_are_smoothed_across_the_border(fresh_store):
+    """A wall the tile border cuts is two strips; where it runs on, each strip's seam smoothing reads the columns of
+    the other next to its end (and nothing farther than the filter's reach changes), and a change near such an end
+    reaches the neighbour (one far from it does not)."""
+    from parkingtwin.fusion import resolve_tiers
+    from parkingtwin.seams import SeamParams, seam_radius
+    from parkingtwin.tiles.bake import _bytes, _walls_smoothed
+    from parkingtwin.tiles.wall_halo import bordered_walls, wall_links, wall_reach
 
     store = fresh_store()
+    r = seam_radius(SeamParams(), store.geometry.wall_texel_m)
     with TileCache(store) as cache:
         fuse_frames(cache, frames_along(store, 6))
-        band, ceilings, walls = _cache_bands(store, cache)
+        _, _, walls = _cache_bands(store, cache)
         fused = {t for t in cache.tiles if cache.tiles[t].frames}
-        links = [(t, link) for t in sorted(fused) for link in wall_links(store, t)
-                 if link.at_end and link.neighbour in fused]
-        assert links
-        bakes, alone = {}, {}
-        for t in {t for t, _ in links} | {link.neighbour for _, link in links}:
-            bakes[t] = bake_tile(store, t, cache.tiles[t], band=band, ceiling_band=ceilings, wall_band=walls)
-            plain = bake_tile(store, t, cache.tiles[t], band=band, ceiling_band=ceilings, infer=False)
-            alone[t] = infer_parts(store, plain, {Surface.WALL})
-        gaps = {"across": [], "within": []}
-        for t, link in links:
-            mine, theirs = store.samples(t), store.samples(link.neighbour)
-            rows = mine.wall_rows
-            end = int((np.cumsum(mine.wall_columns))[link.segment]) * rows  # my last column: [end - rows, end)
-            start = int((np.cumsum(theirs.wall_columns) - theirs.wall_columns)[link.theirs]) * rows
-            for kind, got in (("across", bakes), ("within", alone)):
-                a = got[t].wall_rgb[end - rows:end].astype(int)
-                b = got[link.neighbour].wall_rgb[start:start + rows].astype(int)
-                unseen = got[t].wall_state[end - rows:end] == TexelState.INFERRED
-                gaps[kind] += list(np.abs(a - b)[unseen].ravel())
-            # a change at the end of the strip reaches the neighbour; one far from it does not
-            assert link.neighbour in wall_reach(store, t, (end - rows, end), 10)
-    mean = {k: round(float(np.mean(v)), 2) for k, v in gaps.items()}
-    assert len(gaps["across"]) > 30, mean
-    assert mean["across"] < 0.8 * mean["within"], mean
+        tiles = sorted({t for t in fused for link in wall_links(store, t) if link.neighbour in fused})
+        assert tiles
+        placed = 0
+        for t in tiles:
+            samples, state = store.samples(t), cache.tiles[t]
+            rgb, st = resolve_tiers(state.wall, "C")
+            rgb, st = _bytes(rgb), st.cpu().numpy()
+            across = _walls_smoothed(store, t, samples, rgb, st, walls, "C", SeamParams(), state.wall.device)
+            alone = _walls_smoothed(store, t, samples, rgb, st, None, "C", SeamParams(), state.wall.device)
+            rows, cols = samples.wall_rows, np.asarray(samples.wall_columns)
+            seg = np.repeat(np.arange(len(cols)), cols * rows)
+            u = (np.arange(len(seg)) - np.repeat((np.cumsum(cols) - cols) * rows, cols * rows)) // rows
+            near = np.zeros(len(seg), bool)
+            for link in wall_links(store, t):
+                if link.neighbour in fused:
+                    end = (u >= cols[seg] - r) if link.at_end else (u < r)
+                    near |= (seg == link.segment) & end
+                    span = (int((np.cumsum(cols) - cols)[link.segment] + (cols[link.segment] - 1 if link.at_end
+                                                                            else 0)) * rows,)
+                    assert link.neighbour in wall_reach(store, t, (span[0], span[0] + rows), r)
+            differs = np.any(across != alone, axis=1)
+            assert not differs[~near].any()  # only within the filter's reach of a linked end
+            # what the smoothing reads past a strip's end: the first columns of the strip it runs on into
+            wide, wrgb, wst, own = bordered_walls(store, t, rgb, st, walls, "C", r)
+            wstart = (np.cumsum(wide) - wide) * rows
+            for link in wall_links(store, t):
+                if link.at_end and link.neighbour in fused:
+                    theirs = store.samples(link.neighbour)
+                    s0 = int((np.cumsum(theirs.wall_columns) - theirs.wall_columns)[link.theirs]) * rows
+                    c, o = resolve_tiers(cache.tiles[link.neighbour].wall[:, s0:s0 + rows], "C")
+                    at = int(wstart[link.segment]) + (r + int(cols[link.segment])) * rows
+                    assert np.array_equal(wrgb[at:at + rows], _bytes(c)) and np.array_equal(wst[at:at + rows], o.cpu().numpy())
+                    placed += 1
+            assert np.array_equal(wrgb[own], rgb)
+        assert placed > 0
+        # a change in the middle of a long strip reaches no neighbour
+        t = tiles[0]
+        samples = store.samples(t)
+        k = int(np.argmax(samples.wall_columns))
+        mid = int((np.cumsum(samples.wall_columns) - samples.wall_columns)[k] + samples.wall_columns[k] // 2)
+        if samples.wall_columns[k] > 4 * r:
+            assert not wall_reach(store, t, (mid * samples.wall_rows, (mid + 1) * samples.wall_rows), r)
