@@ -200,7 +200,8 @@ def test_walls_that_run_on_into_the_next_tile_are_smoothed_across_the_border(fre
                     s0 = int((np.cumsum(theirs.wall_columns) - theirs.wall_columns)[link.theirs]) * rows
                     c, o = resolve_tiers(cache.tiles[link.neighbour].wall[:, s0:s0 + rows], "C")
                     at = int(wstart[link.segment]) + (r + int(cols[link.segment])) * rows
-                    assert np.array_equal(wrgb[at:at + rows], _bytes(c)) and np.array_equal(wst[at:at + rows], o.cpu().numpy())
+                    assert np.array_equal(wrgb[at:at + rows], _bytes(c))
+                    assert np.array_equal(wst[at:at + rows], o.cpu().numpy())
                     placed += 1
             assert np.array_equal(wrgb[own], rgb)
         assert placed > 0
