@@ -43,3 +43,24 @@ def test_inferred_texels_keep_the_priors_markings_under_the_seen_light():
     assert np.array_equal(out, prior) and not st.any()
     out, st = infer_unseen(prior, np.zeros((80, 80), np.uint8), (200, 200, 200))
     assert np.array_equal(out, prior)
+
+
+def test_along_rows_a_walls_band_runs_on_where_it_was_not_seen():
+    """A wall laid out with its rows at one height: the paint band seen on one stretch is carried along the wall
+    into the stretch no frame saw, the plain rows stay plain, and rows never seen take the nearest seen row's."""
+    prior = (200, 200, 200)
+    grey, green = np.array([150, 150, 150], np.uint8), np.array([60, 150, 110], np.uint8)
+    image = np.full((40, 200, 3), 200, np.uint8)
+    state = np.zeros((40, 200), np.uint8)
+    image[5:, :50] = grey
+    image[8:20, :50] = green  # the band (24 cm of 2 cm texels), seen on the first stretch only
+    state[5:, :50] = TexelState.OBSERVED  # rows 0-4 (the foot, behind cars): never seen
+    out, st = infer_unseen(image, state, prior, along_rows=True)
+    assert np.array_equal(out[:, :50][state[:, :50] > 0], image[:, :50][state[:, :50] > 0])
+    assert (st[:, 50:] == TexelState.INFERRED).all() and (st[:5] == TexelState.INFERRED).all()
+    assert np.abs(out[14, 180].astype(int) - green).max() <= 3
+    assert np.abs(out[30, 180].astype(int) - grey).max() <= 3
+    assert np.abs(out[1, 120].astype(int) - grey).max() <= 3
+    # filled from every side, the band is lost in the wall's mean far from where it was seen
+    flat, _ = infer_unseen(image, state, prior)
+    assert np.abs(flat[14, 180].astype(int) - green).max() > 10

@@ -5,8 +5,11 @@ strip per wall segment, the ceiling a texture as the floor's. A texel shows its 
 paper's), else its second (grazing views, :mod:`parkingtwin.fusion`); a texel neither saw takes a colour inferred from
 the seen texels of its texture (:mod:`parkingtwin.inpaint`) over the prior: the map's drawing (floor) or a neutral
 colour (walls, ceiling); a texture nothing saw shows the prior. Each texel's :class:`TexelState` is kept beside the
-colours. Seams of the first tier are smoothed on the floor across tile borders (a one-tile halo), on the walls within
-each wall strip and on the ceiling within the tile (both resolved whole when they change: they are small).
+colours. Seams of the first tier are smoothed, and unseen texels inferred, across tile borders: the floor and the
+ceiling with a halo of the neighbours' texels, a wall strip the border cuts with the strip it runs on into
+(:mod:`parkingtwin.tiles.wall_halo`); walls and ceiling are resolved whole when they change (they are small). The
+walls are inferred along the walls (the strips end to end, row by row), not across the atlas, whose packing puts
+unrelated strips side by side.
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ from .export import SURFACE_RGB, tile_scene
 from .grid import TileId, tile_key
 from .state import Changes, Rect, TileState
 from .store import TileStore
-from .wall_halo import WallGetter, bordered_walls, wall_links
+from .wall_halo import WallGetter, bordered_walls, infer_columns, wall_links
 
 __all__ = ["BakedTile", "bake_tile", "infer_parts", "changed_parts", "wall_atlas", "baked_scene", "neighbour_reach",
            "texel_states"]
@@ -193,6 +196,26 @@ def _atlas_layout(cols_bytes: bytes, rows: int, pad: int) -> tuple[np.ndarray, n
     return at[0], at[1], (height, width), uv
 
 
+@functools.lru_cache(maxsize=64)
+def _pads(cols_bytes: bytes, rows: int, pad: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The atlas rows and columns of the strips' pads and the sample each repeats: the nearest of its strip's edge
+    (what texture filtering reads at a strip's edge; the strips' pads do not overlap)."""
+    ay, ax = _atlas_layout(cols_bytes, rows, pad)[:2]
+    cols = np.frombuffer(cols_bytes, np.int64)
+    seg = np.repeat(np.arange(len(cols)), cols * rows)
+    local = np.arange(len(seg)) - np.repeat(np.cumsum(cols) - cols, cols * rows) * rows
+    u, v = local // rows, rows - 1 - local % rows  # the column and the atlas row within the strip
+    edge = np.flatnonzero((u == 0) | (u == cols[seg] - 1) | (v == 0) | (v == rows - 1))
+    out = [], [], []
+    for dy in range(-pad, pad + 1):
+        for dx in range(-pad, pad + 1):
+            du, dv = u[edge] + dx, v[edge] + dy
+            outside = (du < 0) | (du >= cols[seg[edge]]) | (dv < 0) | (dv >= rows)
+            for a, b in zip(out, (ay[edge] + dy, ax[edge] + dx, edge), strict=True):
+                a.append(b[outside])
+    return tuple(np.concatenate(a) for a in out)
+
+
 def _layout(samples: TileSamples, pad: int = 1) -> tuple[np.ndarray, np.ndarray, tuple[int, int], np.ndarray]:
     """:func:`_atlas_layout` of a tile's walls."""
     return _atlas_layout(np.ascontiguousarray(samples.wall_columns, np.int64).tobytes(), int(samples.wall_rows), pad)
@@ -216,8 +239,10 @@ def wall_atlas(
     atlas = np.empty((*shape, 3), np.uint8)
     atlas[:] = SURFACE_RGB[Surface.WALL]
     atlas_state = np.zeros(shape, np.uint8)
-    atlas[ay, ax] = np.where(state[:, None] != TexelState.PRIOR, rgb, SURFACE_RGB[Surface.WALL])
-    atlas_state[ay, ax] = state
+    shown = np.where(state[:, None] != TexelState.PRIOR, rgb, SURFACE_RGB[Surface.WALL])
+    atlas[ay, ax], atlas_state[ay, ax] = shown, state
+    py, px, source = _pads(np.ascontiguousarray(samples.wall_columns, np.int64).tobytes(), int(samples.wall_rows), pad)
+    atlas[py, px], atlas_state[py, px] = shown[source], state[source]
     return atlas, atlas_state, uv.copy()
 
 
@@ -321,34 +346,34 @@ def _carry_inferred(image: np.ndarray, state: np.ndarray, previous: np.ndarray |
     return np.where(shown[..., None], previous, image), np.where(keep, previous_state, state)
 
 
-def _wall_grid(store: TileStore, tile: TileId, rgb: np.ndarray, state: np.ndarray, band: WallGetter, mode: str,
-               r: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The atlas of the tile's wall strips each widened by ``r`` columns of the walls they run on into
+def _wall_grid(store: TileStore, tile: TileId, rgb: np.ndarray, state: np.ndarray, band: WallGetter | None,
+               mode: str, r: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The tile's wall strips on one grid, ``r`` texels apart (a filter of radius ``r`` reads one strip alone), each
+    widened by up to ``r`` columns of the walls it runs on into where ``band`` reads their sums
     (:func:`parkingtwin.tiles.wall_halo.bordered_walls`; ``rgb`` (M, 3) uint8 and ``state`` (M,) uint8 the tile's
-    samples): (Ha, Wa, 3) uint8, (Ha, Wa) uint8 state, and the rows and columns (M,) of the tile's samples in it."""
-    wide, wrgb, wstate, own = bordered_walls(store, tile, rgb, state, band, mode, r)
-    ay, ax, shape, _ = _atlas_layout(np.ascontiguousarray(wide).tobytes(), store.samples(tile).wall_rows, 1)
-    atlas = np.empty((*shape, 3), np.uint8)
-    atlas[:] = SURFACE_RGB[Surface.WALL]
-    atlas_state = np.zeros(shape, np.uint8)
-    atlas[ay, ax] = np.where(wstate[:, None] != TexelState.PRIOR, wrgb, SURFACE_RGB[Surface.WALL])
-    atlas_state[ay, ax] = wstate
-    return atlas, atlas_state, ay[own], ax[own]
+    samples): (Hg, Wg, 3) uint8, (Hg, Wg) uint8 state (PRIOR between the strips), and the rows and columns (M,) of
+    the tile's samples in it."""
+    samples = store.samples(tile)
+    if band is not None and wall_links(store, tile):
+        wide, wrgb, wstate, own = bordered_walls(store, tile, rgb, state, band, mode, r)
+    else:
+        wide, wrgb, wstate, own = np.asarray(samples.wall_columns, np.int64), rgb, state, np.arange(len(rgb))
+    ay, ax, shape, _ = _atlas_layout(np.ascontiguousarray(wide).tobytes(), samples.wall_rows, r)
+    grid = np.zeros((*shape, 3), np.uint8)
+    grid_state = np.zeros(shape, np.uint8)
+    grid[ay, ax], grid_state[ay, ax] = wrgb, wstate
+    return grid, grid_state, ay[own], ax[own]
 
 
-def _walls_smoothed(store: TileStore, tile: TileId, samples: TileSamples, rgb: np.ndarray, state: np.ndarray,
-                    band: WallGetter | None, mode: str, seams: SeamParams, device: torch.device) -> np.ndarray:
+def _walls_smoothed(store: TileStore, tile: TileId, rgb: np.ndarray, state: np.ndarray, band: WallGetter | None,
+                    mode: str, seams: SeamParams, device: torch.device) -> np.ndarray:
     """(M, 3) uint8 the wall samples' colours with their seams smoothed within each strip and, where a strip runs
     on into a neighbour's (``band`` reads its sums), across the border."""
     texel = store.geometry.wall_texel_m
     r = seam_radius(seams, texel)
-    if band is not None and wall_links(store, tile):
-        atlas, atlas_state, oy, ox = _wall_grid(store, tile, rgb, state, band, mode, r)
-    else:
-        atlas, atlas_state, _ = wall_atlas(samples, rgb, state)
-        oy, ox = _layout(samples)[:2]
-    colours = torch.from_numpy(atlas).to(device).float() / 255
-    valid = torch.from_numpy(atlas_state).to(device) == TexelState.OBSERVED
+    grid, grid_state, oy, ox = _wall_grid(store, tile, rgb, state, band, mode, r)
+    colours = torch.from_numpy(grid).to(device).float() / 255
+    valid = torch.from_numpy(grid_state).to(device) == TexelState.OBSERVED
     mask = seam_mask(colours, valid, seams)
     keep = torch.zeros_like(mask)  # the continuing walls' columns are the neighbours': read, not smoothed
     keep[torch.as_tensor(oy, device=device), torch.as_tensor(ox, device=device)] = True
@@ -366,7 +391,7 @@ def _walls(store: TileStore, state: TileState, samples: TileSamples, mode: str, 
     wrgb, wstate = resolve_tiers(state.wall, mode)
     rgb, st = _bytes(wrgb), wstate.cpu().numpy()
     if seams is not None and len(samples.wall_columns):
-        rgb = _walls_smoothed(store, state.tile, samples, rgb, st, band, mode, seams, state.wall.device)
+        rgb = _walls_smoothed(store, state.tile, rgb, st, band, mode, seams, state.wall.device)
     atlas, atlas_state, uv = wall_atlas(samples, rgb, st)
     atlas, atlas_state = _carry_inferred(atlas, atlas_state, *((previous.atlas, previous.atlas_state)
                                                               if previous is not None else (None, None)))
@@ -424,22 +449,43 @@ def _ceiling_inferred(store: TileStore, baked: BakedTile, band: BandGetter | Non
     return np.ascontiguousarray(shown[inner, inner]), np.ascontiguousarray(st[inner, inner])
 
 
+def _strips(rgb: np.ndarray, state: np.ndarray, rows: int) -> tuple[np.ndarray, np.ndarray]:
+    """Wall samples (M, 3) uint8 and (M,) uint8 in segment, column, row order as the strips laid end to end:
+    (rows, M / rows, 3) and (rows, M / rows), row 0 at the foot of the walls."""
+    return rgb.reshape(-1, rows, 3).transpose(1, 0, 2), np.ascontiguousarray(state.reshape(-1, rows).T)
+
+
+def _walls_inferred(store: TileStore, baked: BakedTile, band: WallGetter | None, mode: str,
+                    device: torch.device) -> tuple[np.ndarray, np.ndarray]:
+    """The wall samples' colours (M, 3) uint8 and states (M,) uint8 with the unseen ones inferred along the walls:
+    the strips end to end in segment order (a wall's segments follow each other), each row from the seen texels at
+    its height, and, where a strip runs on into a neighbour's (``band`` reads its sums), from the continuing wall's
+    within :data:`~parkingtwin.tiles.wall_halo.INFER_REACH_M` of the border."""
+    samples = store.samples(baked.tile)
+    rgb, state, own = baked.wall_rgb, baked.wall_state, None
+    if band is not None and wall_links(store, baked.tile):
+        _, rgb, state, own = bordered_walls(store, baked.tile, rgb, state, band, mode, infer_columns(store))
+    image, st = infer_unseen(*_strips(rgb, state, samples.wall_rows), SURFACE_RGB[Surface.WALL], device,
+                             along_rows=True)
+    rgb, state = image.transpose(1, 0, 2).reshape(-1, 3), st.T.reshape(-1)
+    return (rgb, state) if own is None else (rgb[own], state[own])
+
+
 def infer_parts(store: TileStore, baked: BakedTile, parts: Iterable[Surface], device: torch.device | str = "cpu",
-                band: BandGetter | None = None, mode: str = "C", ceiling_band: BandGetter | None = None) -> BakedTile:
+                band: BandGetter | None = None, mode: str = "C", ceiling_band: BandGetter | None = None,
+                wall_band: WallGetter | None = None) -> BakedTile:
     """The bake with the never-seen texels of ``parts`` (Surface.FLOOR, WALL, CEILING) inferred again from the seen
-    texels of the same texture (:func:`parkingtwin.inpaint.infer_unseen`), the floor's and the ceiling's also from
-    the neighbours' within the seam radius of the border (their sums read by ``band`` and ``ceiling_band``,
+    texels of the same surface (:func:`parkingtwin.inpaint.infer_unseen`) and from the neighbours' within the seam
+    radius of the border (their floor, ceiling and wall sums read by ``band``, ``ceiling_band`` and ``wall_band``,
     resolved as ``mode``; None: the tile's alone): a bake made with ``infer`` false, or one whose parts changed
-    since, becomes the whole bake's colours. (The walls' within the tile: across borders it was measured worse,
-    benchmarks/RESULTS.md.)"""
+    since, becomes the whole bake's colours."""
     parts, dev = set(parts), torch.device(device)
     out = replace(baked)
     if Surface.FLOOR in parts:
         out.floor, out.floor_state = _floor_inferred(store, baked, band, mode, dev)
     if Surface.WALL in parts and len(baked.wall_uv):
-        out.atlas, out.atlas_state = infer_unseen(baked.atlas, baked.atlas_state, SURFACE_RGB[Surface.WALL], dev)
-        ay, ax = _layout(store.samples(baked.tile))[:2]
-        out.wall_rgb, out.wall_state = out.atlas[ay, ax], out.atlas_state[ay, ax]
+        out.wall_rgb, out.wall_state = _walls_inferred(store, baked, wall_band, mode, dev)
+        out.atlas, out.atlas_state, _ = wall_atlas(store.samples(baked.tile), out.wall_rgb, out.wall_state)
     if Surface.CEILING in parts and baked.ceiling is not None:
         out.ceiling, out.ceiling_state = _ceiling_inferred(store, baked, ceiling_band, mode, dev)
     return out
@@ -508,7 +554,7 @@ def bake_tile(store: TileStore, tile: TileId, state: TileState, band: BandGetter
     todo = changed_parts(changed if last is not None else None)
     if seams is None:
         todo.add(Surface.FLOOR)  # (an unsmoothed bake's floor is always whole)
-    return infer_parts(store, baked, todo, state.floor.device, get, mode, get_ceiling)
+    return infer_parts(store, baked, todo, state.floor.device, get, mode, get_ceiling, get_wall)
 
 
 def baked_scene(store: TileStore, baked: BakedTile, texture: str = "png") -> list:

@@ -8,8 +8,8 @@ the window it needs, not copies of them and not the store: the seam halo reads a
 memory too, one it does not from the store. A change within ``r`` of a border also changes the neighbour's bake
 (:func:`parkingtwin.tiles.bake.neighbour_reach`), and so does a ceiling change within the ceiling's own radius
 (``r_ceiling``; the ceiling is resolved whole, with the same halo), and a wall change within ``r_wall`` columns of
-the end of a wall that runs on into the neighbour (:mod:`parkingtwin.tiles.wall_halo`): the worker offers that
-neighbour too. Such a
+the end of a wall that runs on into the neighbour (:mod:`parkingtwin.tiles.wall_halo`; the reach of the wall
+inference, wider than the seams'): the worker offers that neighbour too. Such a
 bake's GLB is the last one with the changed parts' images swapped in (:class:`LiveBake`: what a texture-only tile
 update carries), not a new export of the tile.
 
@@ -38,6 +38,7 @@ from .glb_bytes import encode_state, glb_stamp, replace_part_images, state_part
 from .grid import TileId, tile_key
 from .state import BakeOffer, FrameLog, TileState
 from .store import TileStore
+from .wall_halo import infer_columns
 
 __all__ = ["LiveBake", "LiveBakes"]
 
@@ -66,7 +67,8 @@ class LiveBakes:
         self.nc = store.ceiling_n
         self.r = seam_radius(SeamParams(), store.geometry.floor_texel_m)
         self.r_ceiling = seam_radius(SeamParams(), store.geometry.ceiling_texel_m)
-        self.r_wall = seam_radius(SeamParams(), store.geometry.wall_texel_m)
+        # a wall change re-bakes the walls it runs on into that read it: their seams and their inference
+        self.r_wall = max(seam_radius(SeamParams(), store.geometry.wall_texel_m), infer_columns(store))
         self.previous: OrderedDict[TileId, tuple[BakedTile, bytes]] = OrderedDict()  # last bake and its GLB
         self.uninferred: dict[TileId, set[Surface]] = {}  # parts of the last bake whose inference was left for later
         self.device: dict[TileId, torch.device] = {}  # where each tile's state is (and its inference runs)
@@ -166,8 +168,8 @@ class LiveBakes:
             with self.lock:
                 self.uninferred[tile] = self.uninferred.get(tile, set()) | parts
             return None
-        baked = replace(infer_parts(self.store, last, parts, device, self._band, self.mode, self._ceiling_band),
-                        version=version)
+        baked = replace(infer_parts(self.store, last, parts, device, self._band, self.mode, self._ceiling_band,
+                                    self._wall_band), version=version)
         textures = self._textures(baked, parts)
         glb = replace_part_images(last_glb, textures, glb_stamp(tile, version, baked.frames))
         with self.lock:

@@ -1,5 +1,6 @@
 """Walls across tile borders: the wall strips that run on into a neighbouring tile, and a tile's wall samples with
-``r`` columns of the continuing walls on each side, so that seam smoothing and inference read across the border.
+``r`` columns of the continuing walls on each side, so that seam smoothing (the seam radius) and inference
+(:data:`INFER_REACH_M`) read across the border.
 
 A wall the tiles cut at a border is two segments, one in each tile, meeting at the border point in the same direction
 (their normals both face the free floor); :func:`wall_links` finds them from the tiles' static wall segments. The
@@ -21,9 +22,13 @@ from parkingtwin.geometry import TileSamples
 from .grid import TileId
 from .store import TileStore
 
-__all__ = ["WallLink", "WallGetter", "wall_links", "wall_reach", "bordered_walls"]
+__all__ = ["WallLink", "WallGetter", "INFER_REACH_M", "infer_columns", "wall_links", "wall_reach", "bordered_walls"]
 
 WallGetter = Callable[[TileId, slice], torch.Tensor]  # (tile, samples) -> (C, m) wall sums
+# how far a wall's inference reads into the wall it runs on into: far enough that an unseen stretch at the border is
+# filled from the same seen texels on both sides (the mean step there on tests/tiles/test_bake.py's walls: 25.3
+# levels with the seam radius, 20 cm, 8.5 with 3 m; as seen on the demo, benchmarks/RESULTS.md)
+INFER_REACH_M = 3.0
 _MEET_M = 1e-3  # segment ends this close meet
 _PARALLEL = 0.999  # cosine of the angle under which two segments run on as one wall
 
@@ -66,6 +71,11 @@ def wall_links(store: TileStore, tile: TileId) -> list[WallLink]:
     return out
 
 
+def infer_columns(store: TileStore) -> int:
+    """:data:`INFER_REACH_M` in wall columns."""
+    return max(1, round(INFER_REACH_M / store.geometry.wall_texel_m))
+
+
 def _starts(samples: TileSamples) -> np.ndarray:
     """(W,) int64 the first sample of each segment."""
     cols = np.asarray(samples.wall_columns, np.int64)
@@ -96,9 +106,8 @@ def wall_reach(store: TileStore, tile: TileId, changed: tuple[int, int], r: int)
 
 def bordered_walls(store: TileStore, tile: TileId, rgb: np.ndarray, state: np.ndarray, band: WallGetter,
                    mode: str, r: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The tile's wall samples with ``r`` columns more on each side of every segment: the continuing wall's fused
-    colours where a segment runs on into a neighbour (``band`` reads its wall sums; resolved as ``mode``), PRIOR
-    elsewhere.
+    """The tile's wall samples with, at each end of a segment that runs on into a neighbour's, up to ``r`` columns of
+    the continuing wall's fused colours (``band`` reads its wall sums; resolved as ``mode``).
 
     Args:
         rgb: (M, 3) uint8 the tile's wall sample colours, state: (M,) uint8 their TexelState (segment, column, row).
@@ -109,20 +118,21 @@ def bordered_walls(store: TileStore, tile: TileId, rgb: np.ndarray, state: np.nd
     """
     samples = store.samples(tile)
     cols, rows = np.asarray(samples.wall_columns, np.int64), samples.wall_rows
-    wide = cols + 2 * r
+    lead, trail, pieces = np.zeros_like(cols), np.zeros_like(cols), []
+    for link in wall_links(store, tile):
+        span, k = _span(store.samples(link.neighbour), link.theirs, link.at_end, r)  # their first columns follow
+        (trail if link.at_end else lead)[link.segment] = k  # my end, their last lead my start
+        pieces.append((link, span, k))
+    wide = cols + lead + trail
     wstart = (np.cumsum(wide) - wide) * rows
     seg = np.repeat(np.arange(len(cols)), cols * rows)
-    local = np.arange(len(seg)) - _starts(samples)[seg]
-    own = wstart[seg] + r * rows + local  # column u at u + r, rows alike
+    own = wstart[seg] + lead[seg] * rows + np.arange(len(seg)) - _starts(samples)[seg]
     out_rgb = np.zeros((int(wide.sum()) * rows, 3), np.uint8)
     out_state = np.zeros(len(out_rgb), np.uint8)
     out_rgb[own], out_state[own] = rgb, state
-    for link in wall_links(store, tile):
-        theirs = store.samples(link.neighbour)
-        span, k = _span(theirs, link.theirs, link.at_end, r)  # their first columns follow my end, their last lead
-        acc = band(link.neighbour, span)
-        c, o = resolve_tiers(acc, mode)
-        at = int(wstart[link.segment]) + ((r + int(cols[link.segment])) if link.at_end else (r - k)) * rows
+    for link, span, k in pieces:
+        c, o = resolve_tiers(band(link.neighbour, span), mode)
+        at = int(wstart[link.segment]) + (int(lead[link.segment] + cols[link.segment]) if link.at_end else 0) * rows
         out_rgb[at:at + k * rows] = (c.clamp(0, 1) * 255 + 0.5).to(torch.uint8).cpu().numpy()
         out_state[at:at + k * rows] = o.cpu().numpy()
     return wide, out_rgb, out_state, own

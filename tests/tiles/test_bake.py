@@ -176,8 +176,8 @@ def test_walls_that_run_on_into_the_next_tile_are_smoothed_across_the_border(fre
             samples, state = store.samples(t), cache.tiles[t]
             rgb, st = resolve_tiers(state.wall, "C")
             rgb, st = _bytes(rgb), st.cpu().numpy()
-            across = _walls_smoothed(store, t, samples, rgb, st, walls, "C", SeamParams(), state.wall.device)
-            alone = _walls_smoothed(store, t, samples, rgb, st, None, "C", SeamParams(), state.wall.device)
+            across = _walls_smoothed(store, t, rgb, st, walls, "C", SeamParams(), state.wall.device)
+            alone = _walls_smoothed(store, t, rgb, st, None, "C", SeamParams(), state.wall.device)
             rows, cols = samples.wall_rows, np.asarray(samples.wall_columns)
             seg = np.repeat(np.arange(len(cols)), cols * rows)
             u = (np.arange(len(seg)) - np.repeat((np.cumsum(cols) - cols) * rows, cols * rows)) // rows
@@ -193,13 +193,13 @@ def test_walls_that_run_on_into_the_next_tile_are_smoothed_across_the_border(fre
             assert not differs[~near].any()  # only within the filter's reach of a linked end
             # what the smoothing reads past a strip's end: the first columns of the strip it runs on into
             wide, wrgb, wst, own = bordered_walls(store, t, rgb, st, walls, "C", r)
-            wstart = (np.cumsum(wide) - wide) * rows
             for link in wall_links(store, t):
                 if link.at_end and link.neighbour in fused:
                     theirs = store.samples(link.neighbour)
                     s0 = int((np.cumsum(theirs.wall_columns) - theirs.wall_columns)[link.theirs]) * rows
                     c, o = resolve_tiers(cache.tiles[link.neighbour].wall[:, s0:s0 + rows], "C")
-                    at = int(wstart[link.segment]) + (r + int(cols[link.segment])) * rows
+                    first = int((np.cumsum(cols) - cols)[link.segment]) * rows  # the segment's first sample
+                    at = int(own[first]) + int(cols[link.segment]) * rows
                     assert np.array_equal(wrgb[at:at + rows], _bytes(c))
                     assert np.array_equal(wst[at:at + rows], o.cpu().numpy())
                     placed += 1
@@ -212,3 +212,44 @@ def test_walls_that_run_on_into_the_next_tile_are_smoothed_across_the_border(fre
         mid = int((np.cumsum(samples.wall_columns) - samples.wall_columns)[k] + samples.wall_columns[k] // 2)
         if samples.wall_columns[k] > 4 * r:
             assert not wall_reach(store, t, (mid * samples.wall_rows, (mid + 1) * samples.wall_rows), r)
+
+
+def test_unseen_walls_are_inferred_across_the_border_into_the_wall_they_run_on_into(fresh_store):
+    """A wall the border cuts: its unseen texels at the border are inferred from the seen ones of the continuing
+    wall too, so the two tiles' colours meet there more closely than when each infers from its own walls alone; the
+    seen texels stay as fused."""
+    from parkingtwin.geometry import Surface
+    from parkingtwin.texels import TexelState
+    from parkingtwin.tiles.bake import infer_parts
+    from parkingtwin.tiles.wall_halo import wall_links
+
+    store = fresh_store()
+    with TileCache(store) as cache:
+        fuse_frames(cache, frames_along(store, 6))
+        band, ceilings, walls = _cache_bands(store, cache)
+        fused = {t for t in cache.tiles if cache.tiles[t].frames}
+        links = [(t, link) for t in sorted(fused) for link in wall_links(store, t)
+                 if link.at_end and link.neighbour in fused]
+        assert links
+        bakes, alone = {}, {}
+        for t in {t for t, _ in links} | {link.neighbour for _, link in links}:
+            bakes[t] = bake_tile(store, t, cache.tiles[t], band=band, ceiling_band=ceilings, wall_band=walls)
+            plain = bake_tile(store, t, cache.tiles[t], band=band, ceiling_band=ceilings, wall_band=walls,
+                              infer=False)
+            alone[t] = infer_parts(store, plain, {Surface.WALL})
+            seen = plain.wall_state != TexelState.PRIOR
+            assert np.array_equal(bakes[t].wall_rgb[seen], plain.wall_rgb[seen])
+        gaps = {"across": [], "within": []}
+        for t, link in links:
+            mine, theirs = store.samples(t), store.samples(link.neighbour)
+            rows = mine.wall_rows
+            end = int((np.cumsum(mine.wall_columns))[link.segment]) * rows  # my last column: [end - rows, end)
+            start = int((np.cumsum(theirs.wall_columns) - theirs.wall_columns)[link.theirs]) * rows
+            for kind, got in (("across", bakes), ("within", alone)):
+                a = got[t].wall_rgb[end - rows:end].astype(int)
+                b = got[link.neighbour].wall_rgb[start:start + rows].astype(int)
+                unseen = got[t].wall_state[end - rows:end] == TexelState.INFERRED
+                gaps[kind] += list(np.abs(a - b)[unseen].ravel())
+    mean = {k: round(float(np.mean(v)), 2) for k, v in gaps.items()}
+    assert len(gaps["across"]) > 30, mean
+    assert mean["across"] < 0.5 * mean["within"], mean
