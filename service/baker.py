@@ -25,6 +25,7 @@ import time
 from collections.abc import Callable
 from dataclasses import replace
 
+from parkingtwin.geometry import Surface
 from parkingtwin.threads import lower_priority
 from parkingtwin.tiles.grid import TileId
 from parkingtwin.tiles.incremental import LiveBake, LiveBakes
@@ -134,6 +135,16 @@ class Baker:
         with self.cv:
             self.bakes += 1
             self.bake_s += time.perf_counter() - t0
+
+    def reinfer(self, tile: TileId, parts: set[Surface]) -> bool:
+        """Infer ``parts`` of the tile's last bake again when idle (:meth:`LiveBakes.reinfer`); False when the
+        inference is not left for later (``relabel`` None) or no bake of the tile is kept: then bake it instead."""
+        if self.relabel is None or not self.live.reinfer(tile, parts):
+            return False
+        with self.cv:
+            self.to_infer.setdefault(tile, None)
+            self.cv.notify_all()
+        return True
 
     def _infer(self, tile: TileId) -> None:
         """Infer what the tile's last bake left for later and publish it (no frame waits for it: no latency)."""

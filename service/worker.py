@@ -22,6 +22,7 @@ import psutil
 import torch
 import zenoh
 
+from parkingtwin.geometry import Surface
 from parkingtwin.params import Params, to_dict
 from parkingtwin.tiles.bake import neighbour_reach
 from parkingtwin.tiles.build import prior_tile_glb
@@ -471,7 +472,8 @@ class Worker:
     def _reach_neighbours(self) -> None:
         """A floor, ceiling or wall changed within the seam filter's reach of a border (a wall: of the end where it
         runs on into the next tile) changes the bake of the (fused, cached) tile across it: that tile is marked
-        changed there and baked with this checkpoint, under a new label."""
+        changed there and baked with this checkpoint, under a new label. A wall changed beyond the seams' reach but
+        within the wall inference's changes only the neighbour's inferred walls: inferred again when idle."""
         live = self.baker.live
         for t in list(self.cache.dirty):
             state = self.cache.tiles.get(t)
@@ -486,8 +488,10 @@ class Worker:
                 reach += [(nb, Changes(ceiling=whole)) for nb in
                           neighbour_reach(t, state.changed.ceiling, live.nc, live.r_ceiling)]
             if state.changed.wall is not None:
-                reach += [(nb, Changes(wall=(0, self.store.wall_count(nb)))) for nb in
-                          wall_reach(self.store, t, state.changed.wall, live.r_wall)]
+                seams = wall_reach(self.store, t, state.changed.wall, live.r_wall)
+                inferred = wall_reach(self.store, t, state.changed.wall, live.r_wall_infer) - seams
+                reach += [(nb, Changes(wall=(0, self.store.wall_count(nb)))) for nb in seams | {
+                    nb for nb in inferred if not self.baker.reinfer(nb, {Surface.WALL})}]
             for nb, changes in reach:
                 other = self.cache.tiles.get(nb)
                 if other is not None and other.frames:

@@ -8,8 +8,9 @@ the window it needs, not copies of them and not the store: the seam halo reads a
 memory too, one it does not from the store. A change within ``r`` of a border also changes the neighbour's bake
 (:func:`parkingtwin.tiles.bake.neighbour_reach`), and so does a ceiling change within the ceiling's own radius
 (``r_ceiling``; the ceiling is resolved whole, with the same halo), and a wall change within ``r_wall`` columns of
-the end of a wall that runs on into the neighbour (:mod:`parkingtwin.tiles.wall_halo`; the reach of the wall
-inference, wider than the seams'): the worker offers that neighbour too. Such a
+the end of a wall that runs on into the neighbour (:mod:`parkingtwin.tiles.wall_halo`): the worker offers that
+neighbour too. A wall change farther from that end but within ``r_wall_infer`` changes only the neighbour's inferred
+wall texels: :meth:`LiveBakes.reinfer` leaves them for the next inference, no bake. Such a
 bake's GLB is the last one with the changed parts' images swapped in (:class:`LiveBake`: what a texture-only tile
 update carries), not a new export of the tile.
 
@@ -67,8 +68,8 @@ class LiveBakes:
         self.nc = store.ceiling_n
         self.r = seam_radius(SeamParams(), store.geometry.floor_texel_m)
         self.r_ceiling = seam_radius(SeamParams(), store.geometry.ceiling_texel_m)
-        # a wall change re-bakes the walls it runs on into that read it: their seams and their inference
-        self.r_wall = max(seam_radius(SeamParams(), store.geometry.wall_texel_m), infer_columns(store))
+        self.r_wall = seam_radius(SeamParams(), store.geometry.wall_texel_m)
+        self.r_wall_infer = infer_columns(store)  # (a wall's inference reads farther than its seams)
         self.previous: OrderedDict[TileId, tuple[BakedTile, bytes]] = OrderedDict()  # last bake and its GLB
         self.uninferred: dict[TileId, set[Surface]] = {}  # parts of the last bake whose inference was left for later
         self.device: dict[TileId, torch.device] = {}  # where each tile's state is (and its inference runs)
@@ -151,6 +152,15 @@ class LiveBakes:
             gone, _ = self.previous.popitem(last=False)
             self.uninferred.pop(gone, None)
             self.device.pop(gone, None)
+
+    def reinfer(self, tile: TileId, parts: set[Surface]) -> bool:
+        """Leave ``parts`` of the tile's last bake for :meth:`infer` again (what a neighbour's inference reads
+        changed, not the tile's own sums); False when no bake of it is kept or nothing is inferred."""
+        with self.lock:
+            if not self.with_inference or tile not in self.previous:
+                return False
+            self.uninferred[tile] = self.uninferred.get(tile, set()) | parts
+        return True
 
     def infer(self, tile: TileId, relabel: Callable[[TileId, int], int | None]) -> tuple[int, int, LiveBake] | None:
         """Infer what the tile's last bake left for later: (version, frames, bake), the bake a texture-only update

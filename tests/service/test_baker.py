@@ -122,6 +122,9 @@ class _Live:
         self.inferred.append(tile)
         return version, 1, LiveBake(b"glb+inferred", {"part": b"png"}, 1)
 
+    def reinfer(self, tile, parts):
+        return any(t == tile for t, _ in self.baked)
+
     def forget(self, tile):
         pass
 
@@ -175,3 +178,21 @@ def test_a_tile_is_inferred_at_most_every_infer_every_s():
     assert b.live.inferred == [(0, 0)] and (0, 0) in b.to_infer  # not again within 30 s ...
     assert b.wait(5) and b.live.inferred == [(0, 0), (0, 0)]  # ... unless someone waits for the bakes
     b.close()
+
+
+def test_a_tile_whose_neighbours_walls_changed_far_from_the_border_is_inferred_again_not_baked():
+    """What only the inference reads of a neighbour changed: the tile's last bake is inferred again when idle, no
+    bake; a tile with no kept bake, or a baker that infers in every bake, says so (the worker bakes it instead)."""
+    from parkingtwin.geometry import Surface
+
+    b = Baker(_Store(), lambda *a: None, load=lambda: 0.0, relabel=lambda tile, v: v + 1)
+    b.live = _Live()
+    b.start()
+    b.offer({(0, 0): OFFER})
+    assert b.wait(5) and b.live.inferred == [(0, 0)]
+    assert b.reinfer((0, 0), {Surface.WALL}) and not b.reinfer((5, 5), {Surface.WALL})
+    assert b.wait(5) and b.live.inferred == [(0, 0), (0, 0)] and b.live.baked == [((0, 0), False)]
+    b.close()
+    at_once = Baker(_Store(), lambda *a: None, load=lambda: 0.0)
+    at_once.live = _Live()
+    assert not at_once.reinfer((0, 0), {Surface.WALL})

@@ -187,3 +187,42 @@ def test_the_inference_left_for_later_gives_the_bake_that_infers_at_once(fresh_s
                               ceiling_band=_ceiling_band(cache, store), wall_band=_wall_band(cache))
         _same_images(later.glb, whole)
         assert live.inferred == 2
+
+
+def test_a_wall_change_only_the_neighbours_inference_reads_is_inferred_again_to_the_whole_bake(fresh_store):
+    """A change of the wall a border cut, beyond the seams' reach of the border but within the wall inference's,
+    re-bakes nothing in the neighbour: it is left for the neighbour's next inference, which gives the whole bake."""
+    from parkingtwin.geometry import Surface
+    from parkingtwin.tiles.wall_halo import wall_links, wall_reach
+
+    store = fresh_store()
+    rng = np.random.default_rng(8)
+    with TileCache(store) as cache:
+        fuse_frames(cache, frames_along(store, 6))
+        live = LiveBakes(store, texture="png", live=cache.tiles.get)
+        fused = {t for t in cache.tiles if cache.tiles[t].frames}
+        links = [(t, link) for t in sorted(fused) for link in wall_links(store, t)
+                 if link.at_end and link.neighbour in fused
+                 and store.samples(link.neighbour).wall_columns[link.theirs] > live.r_wall_infer]
+        assert links
+        t, link = links[0]
+        nb, theirs = link.neighbour, store.samples(link.neighbour)
+        live.bake(cache.offer(t))
+        before = live.previous[t][0].wall_rgb.copy()
+        # observations of their wall between the seams' reach and the inference's, from its start at my end
+        rows, start = theirs.wall_rows, int((np.cumsum(theirs.wall_columns) - theirs.wall_columns)[link.theirs])
+        span = ((start + live.r_wall + 2) * rows, (start + live.r_wall_infer - 2) * rows)
+        xy = np.mean(theirs.walls[link.theirs], axis=0)
+        _, _, wi, ws, _, _ = synthetic_update(store, xy, rng, radius_m=30.0, per_tile=200_000)[nb]
+        keep = (wi >= span[0]) & (wi < span[1])
+        assert int(keep.sum()) > 100
+        cache.fuse(nb, "r9", 400, np.zeros(0, np.int64), np.zeros((0, C), np.float32), wi[keep], ws[keep])
+        assert t not in wall_reach(store, nb, span, live.r_wall) and t in wall_reach(store, nb, span,
+                                                                                    live.r_wall_infer)
+        assert live.reinfer(t, {Surface.WALL})
+        version, _, later = live.infer(t, cache.relabel)
+        _, _, whole = bake_one(store, t, cache.tiles[t], texture="png", band=_band(cache, store.floor_n),
+                               ceiling_band=_ceiling_band(cache, store), wall_band=_wall_band(cache))
+        _same_images(later.glb, whole)
+        assert not np.array_equal(live.previous[t][0].wall_rgb, before)  # what it read did change its walls
+        assert not live.reinfer((99, 99), {Surface.WALL})  # no bake of it kept
