@@ -475,10 +475,11 @@ def infer_parts(store: TileStore, baked: BakedTile, parts: Iterable[Surface], de
                 band: BandGetter | None = None, mode: str = "C", ceiling_band: BandGetter | None = None,
                 wall_band: WallGetter | None = None) -> BakedTile:
     """The bake with the never-seen texels of ``parts`` (Surface.FLOOR, WALL, CEILING) inferred again from the seen
-    texels of the same surface (:func:`parkingtwin.inpaint.infer_unseen`) and from the neighbours' within the seam
-    radius of the border (their floor, ceiling and wall sums read by ``band``, ``ceiling_band`` and ``wall_band``,
-    resolved as ``mode``; None: the tile's alone): a bake made with ``infer`` false, or one whose parts changed
-    since, becomes the whole bake's colours."""
+    texels of the same surface (:func:`parkingtwin.inpaint.infer_unseen`) and from the neighbours' near the border
+    (floor and ceiling: within the seam radius; walls: within :data:`~parkingtwin.tiles.wall_halo.INFER_REACH_M` of
+    a linked end; their sums read by ``band``, ``ceiling_band`` and ``wall_band``, resolved as ``mode``; None: the
+    tile's alone): a bake made with ``infer`` false, or one whose parts changed since, becomes the whole bake's
+    colours."""
     parts, dev = set(parts), torch.device(device)
     out = replace(baked)
     if Surface.FLOOR in parts:
