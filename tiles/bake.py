@@ -33,7 +33,7 @@ from .export import SURFACE_RGB, tile_scene
 from .grid import TileId, tile_key
 from .state import Changes, Rect, TileState
 from .store import TileStore
-from .wall_halo import WallGetter, bordered_walls, infer_columns, wall_links
+from .wall_halo import WallGetter, bordered_walls, infer_columns
 
 __all__ = ["BakedTile", "bake_tile", "infer_parts", "changed_parts", "wall_atlas", "baked_scene", "neighbour_reach",
            "texel_states"]
@@ -354,7 +354,7 @@ def _wall_grid(store: TileStore, tile: TileId, rgb: np.ndarray, state: np.ndarra
     samples): (Hg, Wg, 3) uint8, (Hg, Wg) uint8 state (PRIOR between the strips), and the rows and columns (M,) of
     the tile's samples in it."""
     samples = store.samples(tile)
-    if band is not None and wall_links(store, tile):
+    if band is not None:
         wide, wrgb, wstate, own = bordered_walls(store, tile, rgb, state, band, mode, r)
     else:
         wide, wrgb, wstate, own = np.asarray(samples.wall_columns, np.int64), rgb, state, np.arange(len(rgb))
@@ -463,7 +463,7 @@ def _walls_inferred(store: TileStore, baked: BakedTile, band: WallGetter | None,
     within :data:`~parkingtwin.tiles.wall_halo.INFER_REACH_M` of the border."""
     samples = store.samples(baked.tile)
     rgb, state, own = baked.wall_rgb, baked.wall_state, None
-    if band is not None and wall_links(store, baked.tile):
+    if band is not None:  # (a tile no wall of which runs on: its own samples, in their order)
         _, rgb, state, own = bordered_walls(store, baked.tile, rgb, state, band, mode, infer_columns(store))
     image, st = infer_unseen(*_strips(rgb, state, samples.wall_rows), SURFACE_RGB[Surface.WALL], device,
                              along_rows=True)

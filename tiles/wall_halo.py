@@ -1,6 +1,6 @@
-"""Walls across tile borders: the wall strips that run on into a neighbouring tile, and a tile's wall samples with
-``r`` columns of the continuing walls on each side, so that seam smoothing (the seam radius) and inference
-(:data:`INFER_REACH_M`) read across the border.
+"""Walls across tile borders: the wall strips that run on into a neighbouring tile, and a tile's wall samples with up
+to ``r`` columns of the continuing wall at each end that runs on, so that seam smoothing (the seam radius) and
+inference (:data:`INFER_REACH_M`) read across the border.
 
 A wall the tiles cut at a border is two segments, one in each tile, meeting at the border point in the same direction
 (their normals both face the free floor); :func:`wall_links` finds them from the tiles' static wall segments. The
@@ -27,7 +27,7 @@ __all__ = ["WallLink", "WallGetter", "INFER_REACH_M", "infer_columns", "wall_lin
 WallGetter = Callable[[TileId, slice], torch.Tensor]  # (tile, samples) -> (C, m) wall sums
 # how far a wall's inference reads into the wall it runs on into: far enough that an unseen stretch at the border is
 # filled from the same seen texels on both sides (the mean step there on tests/tiles/test_bake.py's walls: 25.3
-# levels with the seam radius, 20 cm, 8.5 with 3 m; as seen on the demo, benchmarks/RESULTS.md)
+# levels with the seam radius, 20 cm, 10.0 with 3 m, against 29.6 alone; as seen on the demo, benchmarks/RESULTS.md)
 INFER_REACH_M = 3.0
 _MEET_M = 1e-3  # segment ends this close meet
 _PARALLEL = 0.999  # cosine of the angle under which two segments run on as one wall
