@@ -38,6 +38,10 @@ RANGES: dict[str, tuple[float, bool, float]] = {
     "gradient_m_per_px": _POS, "sharp_scale": _POS, "variance_threshold": _NONNEG, "sigma_s_m": _POS,
     "sigma_c": _POS, "radius_sigmas": _POS, "chunk": (1.0, True, math.inf),
     "camera_height_m": (0.05, True, 20.0),
+    # exposure
+    "reference_grey": (0.001, True, 1.0), "min_shared": (1.0, True, math.inf), "min_twin_weight": _NONNEG,
+    "max_samples": (100.0, True, math.inf), "vignette_frames": (1.0, True, math.inf),
+    "vignette_pair_frames": (1.0, True, 1000.0), "prime_frames": _NONNEG, "vignette_min_cell": (1.0, True, math.inf),
     # service, occupancy
     "queue": (1.0, True, 100_000.0), "queue_mb": _POS, "max_robots": (1.0, True, 100_000.0),
     "bake_every_s": (0.01, True, 86_400.0), "commit_every_s": (0.01, True, 86_400.0),

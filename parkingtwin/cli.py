@@ -441,7 +441,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
         f"PSNR {result['psnr']:.2f} dB  SSIM {result['ssim']:.3f}  completeness {result['completeness']:.1%}"
         f"  mask IoU {result['mask_iou']}  ({result['views']} held-out views, config {result['mode']})",
         f"as seen (the exported GLB, whole frame, no gain): PSNR {result['psnr_glb']:.2f} dB, "
-        f"{result['psnr_glb_in_range']:.2f} dB within 20 m, SSIM {result['ssim_glb']:.3f}"])
+        f"{result['psnr_glb_in_range']:.2f} dB within 20 m, SSIM {result['ssim_glb']:.3f}; after one gain per "
+        f"channel for the whole twin: {result['psnr_glb_in_range_gain']:.2f} dB within 20 m, "
+        f"SSIM {result['ssim_glb_gain']:.3f}"])
     return 0
 
 

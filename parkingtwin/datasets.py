@@ -29,6 +29,7 @@ __all__ = [
     "WheeledPoses",
     "check_pose",
     "dataset_map",
+    "known_photometry",
     "mount_rotation",
     "open_dataset",
     "sequence_id",
@@ -319,6 +320,16 @@ class TumDataset:
         if d is None or d.dtype != np.uint16 or d.shape != bgr.shape[:2]:
             raise InputError(dpath, "missing, not 16-bit, or not the colour image's size")
         return Frame(i, bgr[:, :, ::-1].copy(), d.astype(np.float32) / self.depth_scale, self.T[i])
+
+
+def known_photometry(ds) -> tuple[frozenset[str], bool]:
+    """What of a sequence's photometry its reader undoes from the recording's own calibration: the names of the frames
+    whose exposure it gives (their colours come at the reference exposure), and whether it gives the vignetting.
+    The rest is estimated against the twin (:mod:`parkingtwin.selfcal`)."""
+    cal = getattr(ds, "photometric", None)
+    if cal is None:
+        return frozenset(), False
+    return frozenset(cal.exposure), cal.vignette is not None
 
 
 def open_dataset(path: str | Path, camera_height_m: float | None = None, level: bool = False,

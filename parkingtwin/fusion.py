@@ -22,7 +22,8 @@ from .params import FusionParams, WeightParams  # with the other parameters, for
 from .texels import TexelState  # the codes resolve_tiers gives
 
 __all__ = ["CHANNELS", "C", "FusionParams", "WeightParams", "channel_sums", "observation_sums",
-           "accumulate", "resolve", "resolve_tiers", "fusion_weights", "image_quality", "depth_gradient",
+           "accumulate", "first_tier_means", "resolve", "resolve_tiers", "fusion_weights", "image_quality",
+           "depth_gradient",
            "frame_weights", "colour_pixels", "vehicle_guard"]
 
 CHANNELS = ("w", "w_L", "w_a", "w_b", "wg", "wg_L", "w_R", "w_G", "w_B", "n", "w2", "w2_L", "w2_a", "w2_b")
@@ -80,6 +81,16 @@ def accumulate(acc: torch.Tensor, index: torch.Tensor, sums: torch.Tensor) -> No
     """
     src = sums.T.to(acc.device, acc.dtype).contiguous()  # a contiguous source adds twice as fast
     acc.index_add_(1, index.to(acc.device), src)
+
+
+def first_tier_means(acc: torch.Tensor, index: torch.Tensor, min_weight: float, srgb: bool = False) -> torch.Tensor:
+    """(M, 1) float32: the first tier's plain mean L* (Cfg B's) at flat samples ``index`` (M,) of accumulators
+    ``acc`` (C, K), or with ``srgb`` (M, 4) with Cfg A's sRGB means in [0, 1] after it; NaN where a sample holds
+    less than ``min_weight`` of fused weight. Reads only those channels (each a random gather across the tile)."""
+    rows = [_I["w"], _I["w_L"]] + ([_I["w_R"], _I["w_G"], _I["w_B"]] if srgb else [])
+    a = torch.stack([acc[r].index_select(0, index.to(acc.device)) for r in rows]).double()
+    means = (a[1:] / a[0].clamp(min=1e-12)).T
+    return means.float().masked_fill_((a[0] < min_weight)[:, None], float("nan")).cpu()
 
 
 def resolve(acc: torch.Tensor, mode: str = "C") -> tuple[torch.Tensor, torch.Tensor]:

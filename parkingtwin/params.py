@@ -25,6 +25,7 @@ __all__ = [
     "WeightParams",
     "SeamParams",
     "DatasetParams",
+    "ExposureParams",
     "ServiceParams",
     "OccupancyParams",
     "Params",
@@ -138,6 +139,32 @@ class DatasetParams:
 
 
 @dataclass(frozen=True)
+class ExposureParams:
+    """Photometric self-calibration of frames that come without their exposure (parkingtwin/selfcal.py; ours)."""
+
+    # estimate each frame's exposure against the twin where the recording does not give it (a real robot's
+    # recording never does); false: fuse such frames as they are
+    estimate: bool = True
+    per_channel: bool = False  # a gain per linear channel (a camera with auto white balance); false: one gain
+    vignette: bool = True  # estimate the lens' vignetting too (where the recording gives no vignette.png)
+    # the twin's reference exposure: the one at which a camera's first frame (sharing nothing with the twin) has this
+    # mean linear luminance (a normally exposed photograph's mid-grey)
+    reference_grey: float = 0.18
+    # the estimate reads walls and ceiling only where they share enough with the twin: a floor's highlights move
+    # with the camera (demo, floor only: 0.29 stops of drift over 600 frames; walls 0.07, ceiling 0.08)
+    matte_only: bool = True
+    min_shared: int = 500  # observations shared with the twin that an estimate needs; fewer: the last one is kept
+    min_twin_weight: float = 0.3  # ... each on a sample with at least this much fused weight
+    max_samples: int = 8000  # observations an estimate reads at the most (an even subsample: 0.0015 stops of noise)
+    vignette_frames: int = 300  # the vignetting fit's memory, in frames
+    vignette_pair_frames: int = 10  # each frame is paired with a keyframe taken at most this many frames before
+    vignette_min_cell: float = 500.0  # pairs each ninth of the image needs before the fit is used
+    # an offline run pairs this many frames for the vignetting before it fuses the first (a live worker cannot: its
+    # camera's first frames are fused before its vignetting is known; on the demo the fit held after 10 frames)
+    prime_frames: int = 30
+
+
+@dataclass(frozen=True)
 class ServiceParams:
     """The live worker: its queue, its cadence, and what a frame message may be (parkingtwin.service)."""
 
@@ -204,6 +231,7 @@ class Params:
     weights: WeightParams = field(default_factory=WeightParams)
     seams: SeamParams = field(default_factory=SeamParams)
     dataset: DatasetParams = field(default_factory=DatasetParams)
+    exposure: ExposureParams = field(default_factory=ExposureParams)
     service: ServiceParams = field(default_factory=ServiceParams)
     occupancy: OccupancyParams = field(default_factory=OccupancyParams)
 

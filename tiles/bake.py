@@ -31,6 +31,7 @@ from parkingtwin.texels import TexelState
 
 from .export import SURFACE_RGB, tile_scene
 from .grid import TileId, tile_key
+from .prior_gain import prior_gain, prior_rgb
 from .state import Changes, Rect, TileState
 from .store import TileStore
 from .wall_halo import WallGetter, bordered_walls, infer_columns
@@ -222,9 +223,11 @@ def _layout(samples: TileSamples, pad: int = 1) -> tuple[np.ndarray, np.ndarray,
 
 
 def wall_atlas(
-    samples: TileSamples, rgb: np.ndarray, state: np.ndarray, pad: int = 1
+    samples: TileSamples, rgb: np.ndarray, state: np.ndarray, pad: int = 1,
+    prior: np.ndarray = SURFACE_RGB[Surface.WALL],
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Shelf-pack the wall strips into one texture, the neutral wall colour where no tier saw a sample.
+    """Shelf-pack the wall strips into one texture, the neutral wall colour ``prior`` (3,) uint8 where no tier saw
+    a sample.
 
     Args:
         rgb: (M, 3) uint8 wall sample colours in segment, column, row order; state: (M,) uint8 their TexelState.
@@ -237,9 +240,9 @@ def wall_atlas(
         return np.zeros((1, 1, 3), np.uint8), np.zeros((1, 1), np.uint8), np.zeros((0, 2))
     ay, ax, shape, uv = _layout(samples, pad)
     atlas = np.empty((*shape, 3), np.uint8)
-    atlas[:] = SURFACE_RGB[Surface.WALL]
+    atlas[:] = prior
     atlas_state = np.zeros(shape, np.uint8)
-    shown = np.where(state[:, None] != TexelState.PRIOR, rgb, SURFACE_RGB[Surface.WALL])
+    shown = np.where(state[:, None] != TexelState.PRIOR, rgb, prior)
     atlas[ay, ax], atlas_state[ay, ax] = shown, state
     py, px, source = _pads(np.ascontiguousarray(samples.wall_columns, np.int64).tobytes(), int(samples.wall_rows), pad)
     atlas[py, px], atlas_state[py, px] = shown[source], state[source]
@@ -293,8 +296,10 @@ def _floor_prior(store: TileStore, tile: TileId, r: int, device: torch.device) -
     spaces, marks = store.plan_geometry()
     texel, n = store.geometry.floor_texel_m, store.floor_n
     x0, y0, x1, y1 = store.grid.bounds(tile)
-    wide = plan_texture(spaces, marks, (x0 - r * texel, y0 - r * texel, x1 + r * texel, y1 + r * texel), texel)
-    return wide[r:r + n, r:r + n].copy(), FloorPrior(wide, prior_kinds(wide, PALETTE, device), r)
+    drawing = plan_texture(spaces, marks, (x0 - r * texel, y0 - r * texel, x1 + r * texel, y1 + r * texel), texel)
+    kinds = prior_kinds(drawing, PALETTE, device)  # of the drawing's own colours, before the gain
+    wide = np.clip(drawing * prior_gain(store, Surface.FLOOR) + 0.5, 0, 255).astype(np.uint8)
+    return wide[r:r + n, r:r + n].copy(), FloorPrior(wide, kinds, r)
 
 
 def _bordered(store: TileStore, tile: TileId, image: np.ndarray, state: np.ndarray, under: np.ndarray, r: int,
@@ -392,7 +397,7 @@ def _walls(store: TileStore, state: TileState, samples: TileSamples, mode: str, 
     rgb, st = _bytes(wrgb), wstate.cpu().numpy()
     if seams is not None and len(samples.wall_columns):
         rgb = _walls_smoothed(store, state.tile, rgb, st, band, mode, seams, state.wall.device)
-    atlas, atlas_state, uv = wall_atlas(samples, rgb, st)
+    atlas, atlas_state, uv = wall_atlas(samples, rgb, st, prior=prior_rgb(store, Surface.WALL))
     atlas, atlas_state = _carry_inferred(atlas, atlas_state, *((previous.atlas, previous.atlas_state)
                                                               if previous is not None else (None, None)))
     return atlas, atlas_state, uv
@@ -419,7 +424,7 @@ def _ceiling(store: TileStore, state: TileState, nc: int, mode: str, previous: B
         rgb = seam_smooth(rgb, valid, store.geometry.ceiling_texel_m, seams, mask & keep)[r:r + nc, r:r + nc]
         cstate = cstate[r:r + nc, r:r + nc]
     st = cstate.cpu().numpy()
-    image = np.where(st[..., None] != TexelState.PRIOR, _bytes(rgb), SURFACE_RGB[Surface.CEILING])[::-1]
+    image = np.where(st[..., None] != TexelState.PRIOR, _bytes(rgb), prior_rgb(store, Surface.CEILING))[::-1]
     if previous is None:
         return image.copy(), st
     return _carry_inferred(image, st, previous.ceiling, previous.ceiling_state, flipped=True)
@@ -437,7 +442,7 @@ def _ceiling_inferred(store: TileStore, baked: BakedTile, band: BandGetter | Non
                       device: torch.device) -> tuple[np.ndarray, np.ndarray]:
     """The ceiling's image and state with its unseen texels inferred from its seen ones and, with ``band``, its
     neighbours' within the seam radius of its border."""
-    prior = SURFACE_RGB[Surface.CEILING]
+    prior = prior_rgb(store, Surface.CEILING)
     if band is None:
         return _inferred(baked.ceiling, baked.ceiling_state, prior, device)
     nc, r = baked.ceiling_state.shape[0], seam_radius(SeamParams(), store.geometry.ceiling_texel_m)
@@ -465,7 +470,7 @@ def _walls_inferred(store: TileStore, baked: BakedTile, band: WallGetter | None,
     rgb, state, own = baked.wall_rgb, baked.wall_state, None
     if band is not None:  # (a tile no wall of which runs on: its own samples, in their order)
         _, rgb, state, own = bordered_walls(store, baked.tile, rgb, state, band, mode, infer_columns(store))
-    image, st = infer_unseen(*_strips(rgb, state, samples.wall_rows), SURFACE_RGB[Surface.WALL], device,
+    image, st = infer_unseen(*_strips(rgb, state, samples.wall_rows), prior_rgb(store, Surface.WALL), device,
                              along_rows=True)
     rgb, state = image.transpose(1, 0, 2).reshape(-1, 3), st.T.reshape(-1)
     return (rgb, state) if own is None else (rgb[own], state[own])
@@ -486,7 +491,8 @@ def infer_parts(store: TileStore, baked: BakedTile, parts: Iterable[Surface], de
         out.floor, out.floor_state = _floor_inferred(store, baked, band, mode, dev)
     if Surface.WALL in parts and len(baked.wall_uv):
         out.wall_rgb, out.wall_state = _walls_inferred(store, baked, wall_band, mode, dev)
-        out.atlas, out.atlas_state, _ = wall_atlas(store.samples(baked.tile), out.wall_rgb, out.wall_state)
+        out.atlas, out.atlas_state, _ = wall_atlas(store.samples(baked.tile), out.wall_rgb, out.wall_state,
+                                                   prior=prior_rgb(store, Surface.WALL))
     if Surface.CEILING in parts and baked.ceiling is not None:
         out.ceiling, out.ceiling_state = _ceiling_inferred(store, baked, ceiling_band, mode, dev)
     return out

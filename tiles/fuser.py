@@ -32,12 +32,15 @@ from parkingtwin.fusion import (
     channel_sums,
     colour_pixels,
     depth_gradient,
+    first_tier_means,
     fusion_weights,
     image_quality,
     vehicle_guard,
 )
 from parkingtwin.geometry import SampleKind, Surface
 from parkingtwin.geometry.raycast import StaticRaycaster
+from parkingtwin.params import ExposureParams
+from parkingtwin.selfcal import CLIPPED_U8, LUMA, CameraCalibration, FrameExposure, at_exposure, decode_u8
 
 from .cache import TileCache
 from .grid import TileId
@@ -151,8 +154,10 @@ class FrameFuser:
     weights: WeightParams = field(default_factory=WeightParams)
     blind: bool = False  # no vehicle filter (the blind baseline)
     fusion: FusionParams = field(default_factory=FusionParams)
+    exposure: ExposureParams = field(default_factory=ExposureParams)
 
     def __post_init__(self) -> None:
+        self.calibrations: dict[str, CameraCalibration] = {}  # per robot (camera): its photometric self-calibration
         self.index = SampleIndex(self.store)
         self.rc = self.index.rc
         # tables per face shifted by one, so that face -1 (no hit) reads entry 0. The run key: kind * tiles + tile
@@ -188,9 +193,13 @@ class FrameFuser:
         return np.r_[on, off].astype(np.float32)
 
     def fuse(self, robot: str, seq: int, rgb: np.ndarray, depth: np.ndarray, K: Intrinsics, T_wc: np.ndarray,
-             gt_mask: np.ndarray | None = None, tiles: Container[TileId] | None = None) -> dict:
+             gt_mask: np.ndarray | None = None, tiles: Container[TileId] | None = None,
+             exposure_ev: float | None = None) -> dict:
         """Fuse one frame. rgb: (H, W, 3) uint8; depth: (H, W) float32 metres (0 invalid); ``tiles``: fuse into these
         only (a worker's share of the floor; None: every tile), the others it sees are listed as ``elsewhere``.
+        ``exposure_ev``: the frame's exposure in stops relative to the reference, where the recording gives it
+        (0: the colours are at the reference already); None: estimated against the twin (:mod:`parkingtwin.selfcal`,
+        per ``robot``) unless ``exposure.estimate`` is off. ``exposure`` in the result: what the estimate made of it.
 
         A frame wider than ``fusion.max_width_px`` is binned first (:mod:`parkingtwin.binning`); the images returned
         are at the binned size, with its camera ``K``, its ``depth`` and the factor ``bin``.
@@ -204,28 +213,18 @@ class FrameFuser:
         if b > 1:
             rgb, depth, K = bin_frame(rgb, depth, K, b)
             gt_mask = bin_mask(gt_mask, b) if gt_mask is not None else None
-        r = self.rc.render(K, T_wc, self.dynamic.static_depth_stride)
-        dm, face = r["depth"], r["face"]
-        if self.blind:
-            mask = np.zeros(depth.shape, bool)
-            use = wide = dm > 0
-        else:
-            mask = frame_mask(depth, dm, K, T_wc, self.dynamic)
-            use = colour_pixels(depth, dm, mask, self.fusion, self.dynamic.dilate_px)
-            # the second tier: only pixels with depth of their own (a dark car body is a depth hole the mask misses,
-            # whose neighbours at a grazing angle are floor), farther from the vehicle mask and from anything that
-            # stands in front of the model (a far car too small for the mask, whose shadow is on the floor)
-            if self.tiered:
-                front = (depth > 0) & (depth < dm - self.fusion.agree_m)
-                wide = use & (depth > 0) & ~vehicle_guard(mask | front, self.weights.fallback_guard_px)
-            else:
-                wide = use
+        dm, face, mask, use, wide = self._pixels(depth, K, T_wc)
         px, run, offset1, dist, second = self._colour_pixels(use, wide, face, dm, K, T_wc)
         nf, nw = (int(e) for e in np.searchsorted(run, [self._tiles, 2 * self._tiles]))
         f = np.take(face, px).astype(np.intp)
         d = np.take(dist, px)
-        flat, w, lab, srgb = self._observe(rgb, depth, dm, K, T_wc, px, nf, nw, f, d, np.take(offset1, f + 1) / d,
-                                           second)
+        flat, w, srgb = self._observe(rgb, depth, dm, K, T_wc, px, nf, nw, f, d, np.take(offset1, f + 1) / d, second)
+        exposure = None
+        if exposure_ev is None and self.exposure.estimate:
+            srgb, w, exposure = self._calibrate(robot, (rgb, use, dm, K, T_wc), run, flat.numpy(), px, w, second, tiles)
+        elif exposure_ev:
+            srgb = at_exposure(np.take(rgb.reshape(-1, 3), px, axis=0), exposure_ev)
+        lab, srgb = torch.from_numpy(srgb_to_lab_opencv(srgb)), torch.from_numpy(srgb)
         wn = w.numpy()
         seen = wn > 0
         weight = float(wn.sum())
@@ -245,7 +244,90 @@ class FrameFuser:
                 "tiles": len(fused) + len(replayed), "fused": fused, "replayed": replayed, "elsewhere": elsewhere,
                 "weight": weight,
                 "vehicle_weight": vehicle_weight, "vehicle_floor": vehicle_floor,
-                "vehicle_floor_fallback": vehicle_floor_fallback}
+                "vehicle_floor_fallback": vehicle_floor_fallback,
+                "exposure": exposure.figures() if exposure is not None else None}
+
+    def _pixels(self, depth: np.ndarray, K: Intrinsics, T_wc: np.ndarray) -> tuple[np.ndarray, ...]:
+        """The model's depth D_M (H, W) float32 and face (H, W) at the frame's pixels, the vehicle mask and the pixels
+        that may give colour to the first tier (``use``) and to the second (``wide``), (H, W) bool each."""
+        r = self.rc.render(K, T_wc, self.dynamic.static_depth_stride)
+        dm, face = r["depth"], r["face"]
+        if self.blind:
+            use = dm > 0
+            return dm, face, np.zeros(depth.shape, bool), use, use
+        mask = frame_mask(depth, dm, K, T_wc, self.dynamic)
+        use = colour_pixels(depth, dm, mask, self.fusion, self.dynamic.dilate_px)
+        if not self.tiered:
+            return dm, face, mask, use, use
+        # the second tier: only pixels with depth of their own (a dark car body is a depth hole the mask misses,
+        # whose neighbours at a grazing angle are floor), farther from the vehicle mask and from anything that
+        # stands in front of the model (a far car too small for the mask, whose shadow is on the floor)
+        front = (depth > 0) & (depth < dm - self.fusion.agree_m)
+        return dm, face, mask, use, use & (depth > 0) & ~vehicle_guard(mask | front, self.weights.fallback_guard_px)
+
+    def prime(self, robot: str, rgb: np.ndarray, depth: np.ndarray, K: Intrinsics, T_wc: np.ndarray) -> None:
+        """Pair one raw frame for ``robot``'s vignetting fit (:class:`parkingtwin.selfcal.VignetteFit`) without
+        fusing it: an offline run primes the fit with its first frames, so that no frame is fused before the
+        vignetting is known. Arguments as :meth:`fuse`'s."""
+        b = bin_factor(depth.shape[1], self.fusion.max_width_px)
+        if b > 1:
+            rgb, depth, K = bin_frame(rgb, depth, K, b)
+        dm, _, _, use, _ = self._pixels(depth, K, T_wc)
+        self._calibration(robot).vignetting.observe(rgb, use, dm, K, T_wc)
+
+    def _calibration(self, robot: str) -> CameraCalibration:
+        cal = self.calibrations.get(robot)
+        if cal is None:
+            cal = self.calibrations[robot] = CameraCalibration(self.exposure)
+        return cal
+
+    def _calibrate(self, robot: str, frame: tuple, run: np.ndarray, flat: np.ndarray, px: np.ndarray, w: torch.Tensor,
+                   second: np.ndarray, only: Container[TileId] | None
+                   ) -> tuple[np.ndarray, torch.Tensor, FrameExposure]:
+        """A raw frame's observations brought to the twin's reference exposure (:mod:`parkingtwin.selfcal`).
+
+        Args: ``frame`` (rgb (H, W, 3) uint8, the pixels that may give colour (H, W) bool, the model's depth (H, W),
+        the (binned) camera, T_wc); the observations' runs, flat texels, pixels and weights (M,) each, ``second``
+        (M,) bool the second tier's (not compared: grazing views).
+        Returns sRGB (M, 3) float32 in [0, 1], weights (M,) and the estimate."""
+        rgb, use, dm, K, T_wc = frame
+        cal = self._calibration(robot)
+        if self.exposure.vignette:
+            cal.vignetting.observe(rgb, use, dm, K, T_wc)
+        raw = np.take(rgb.reshape(-1, 3), px, axis=0)
+        pick = np.flatnonzero((w.numpy() > 0) & ~second)
+        matte = pick[run[pick] >= self._tiles]  # walls and ceiling (runs: every tile's floor first)
+        if self.exposure.matte_only and len(matte) >= 2 * self.exposure.min_shared:
+            pick = matte
+        pick = pick[:: max(1, len(pick) // (5 * self.exposure.max_samples // 4))]  # even, still in run order
+        # the mean luminance sets a camera's reference where its first frame shares nothing with the twin
+        mean_luminance = float(cv2.mean(decode_u8(rgb) @ LUMA, use.astype(np.uint8))[0]) if not cal.frames else 0.0
+        clipped = raw[pick].max(1) >= CLIPPED_U8
+        est = cal.estimate(cal.correct(raw[pick], px[pick], K, np.zeros(3)), clipped,
+                           self._twin_means(run[pick], flat[pick], only), mean_luminance)
+        return cal.correct(raw, px, K, est.ev), w, est
+
+    def _twin_means(self, run: np.ndarray, flat: np.ndarray, only: Container[TileId] | None) -> np.ndarray:
+        """(M, 1 or 4) float32 the twin's first-tier means (:func:`parkingtwin.fusion.first_tier_means`) at the
+        samples of runs ``run`` (M,), sorted, flat indices ``flat`` (M,); NaN where a sample holds less than
+        ``exposure.min_twin_weight`` or its tile is another worker's."""
+        T = self._tiles
+        rgb = self.exposure.per_channel
+        out = np.full((len(run), 4 if rgb else 1), np.nan, np.float32)
+        cuts = np.r_[0, np.flatnonzero(np.diff(run)) + 1, len(run)]
+        spans = [(int(a), int(b)) for a, b in zip(cuts[:-1], cuts[1:], strict=True) if b > a]
+        keys = {int(run[a]): self.rc.keys[int(run[a]) % T] for a, _ in spans}
+        with self.cache.holding(k for k in keys.values() if only is None or k in only):
+            for a, b in spans:
+                key = keys[int(run[a])]
+                if only is not None and key not in only:
+                    continue
+                state = self.cache.get(key)
+                with state.lock:
+                    acc = (state.floor, state.wall, state.ceiling)[int(run[a]) // T]
+                    out[a:b] = first_tier_means(acc, torch.from_numpy(flat[a:b]), self.exposure.min_twin_weight,
+                                                rgb).numpy()
+        return out
 
     def _colour_pixels(self, use: np.ndarray, wide: np.ndarray, face: np.ndarray, dm: np.ndarray, K: Intrinsics,
                        T_wc: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -311,8 +393,7 @@ class FrameFuser:
         """The observations of pixels ``px`` (M,): floor pixels ``[0, nf)``, wall pixels ``[nf, nw)``, then ceiling
         pixels, on faces ``f`` (M,) at ``dist`` (M,) metres with the cosine of their incidence ``cos_inc`` (M,);
         ``second`` (M,) bool: those of the second tier, weighted by its window.
-        Returns flat texel index (M,) int64, weight (M,), CIELAB (M, 3) and sRGB (M, 3) in [0, 1], all torch on the
-        CPU."""
+        Returns flat texel index (M,) int64 and weight (M,), torch on the CPU, and sRGB (M, 3) float32 in [0, 1]."""
         # the points, by columns: direction R (rx, ry, 1) from the camera's rays, times the z-depth t
         rays = camera_rays(K)
         rx, ry, t = np.take(rays[:, 0], px), np.take(rays[:, 1], px), np.take(dm, px)
@@ -335,4 +416,4 @@ class FrameFuser:
         ix = self.index
         flat = np.concatenate([ix.floor_flat(x[:nf], y[:nf], f[:nf]), ix.wall_flat(x[nf:nw], y[nf:nw], z, f[nf:nw]),
                                ix.ceiling_flat(x[nw:], y[nw:], f[nw:])])
-        return torch.from_numpy(flat), w, torch.from_numpy(srgb_to_lab_opencv(srgb)), torch.from_numpy(srgb)
+        return torch.from_numpy(flat), w, srgb

@@ -1,7 +1,8 @@
 """The twin as a user sees it: the exported GLB itself rendered at the held-out views and scored on the whole frame.
 
 No gain, nothing masked: every pixel of the view counts, a pixel the GLB does not cover is black. Figures:
-``psnr_glb`` and ``ssim_glb`` (whole frame), ``psnr_glb_in_range`` (pixels whose GT depth is within 20 m). The same
+``psnr_glb`` and ``ssim_glb`` (whole frame), ``psnr_glb_in_range`` (pixels whose GT depth is within 20 m), and each
+after one gain per linear channel for the whole twin (``..._gain``). The same
 scoring applies to any renderer with ``render(K, T_wc) -> (image, hit, depth)``, e.g. the depth-fusion baseline's
 :class:`~parkingtwin.tiles.evaluate.MeshRenderer`, so both are measured the same way.
 """
@@ -18,6 +19,7 @@ import trimesh
 from parkingtwin.camera import Intrinsics, pixel_rays
 from parkingtwin.datasets import IcparkDataset
 from parkingtwin.eval.metrics import PsnrSum, ssim_map
+from parkingtwin.selfcal import decode_u8, srgb_encode
 
 from .evaluate import held_out_view
 
@@ -89,10 +91,16 @@ class GlbRenderer:
 
 def score_as_seen(dataset: str | Path, renderer, out_dir: str | Path | None = None, name: str = "glb") -> dict:
     """Whole-frame figures of ``renderer`` at the dataset's held-out views (module docstring); with ``out_dir``,
-    the first 8 views as pictures (GT | render | 4 x |difference|) ``<name>_<view>.png``."""
+    the first 8 views as pictures (GT | render | 4 x |difference|) ``<name>_<view>.png``.
+
+    Beside them, ``..._gain``: the same after one gain per colour channel for the whole twin (least squares over
+    every view's covered pixels within 20 m, on linear colours: an exposure), the one brightness no system can know
+    without the camera's calibration: a twin fused from raw frames holds the lot at the exposure of its first
+    frame."""
     dataset = Path(dataset)
     ds = IcparkDataset(dataset)
     whole, in_range, ssims, covered = PsnrSum(), PsnrSum(), [], 0
+    ab, aa, views = np.zeros(3), np.zeros(3), []
     poses = sorted((dataset / "eval" / "pose").glob("*.txt"))
     for k, p in enumerate(poses):
         T, gt, gd = held_out_view(dataset, ds, p)
@@ -102,10 +110,27 @@ def score_as_seen(dataset: str | Path, renderer, out_dir: str | Path | None = No
         in_range.add(img[near], gt[near])
         ssims.append(float(ssim_map(img, gt).mean()))
         covered += int(hit.sum())
+        a, b = decode_u8(img[near & hit]).astype(np.float64), decode_u8(gt[near & hit]).astype(np.float64)
+        ab, aa = ab + (a * b).sum(0), aa + (a * a).sum(0)
+        views.append((img, gt, near))
         if out_dir is not None and k < 8:
             Path(out_dir).mkdir(parents=True, exist_ok=True)
             diff = np.clip(4 * np.abs(img.astype(np.int16) - gt.astype(np.int16)), 0, 255).astype(np.uint8)
             cv2.imwrite(str(Path(out_dir) / f"{name}_{p.stem}.png"), np.concatenate([gt, img, diff], 1)[:, :, ::-1])
+    gain = ab / np.maximum(aa, 1e-9)
     return {f"psnr_{name}": round(whole.psnr(), 3), f"psnr_{name}_in_range": round(in_range.psnr(), 3),
             f"ssim_{name}": round(float(np.mean(ssims)), 4),
-            f"covered_{name}": round(covered / max(whole.n // 3, 1), 4)}
+            f"covered_{name}": round(covered / max(whole.n // 3, 1), 4),
+            **_with_gain(views, gain, name)}
+
+
+def _with_gain(views: list, gain: np.ndarray, name: str) -> dict:
+    """The whole-frame figures of the views (image, GT, within 20 m) after one gain (3,) per linear channel."""
+    whole, in_range, ssims = PsnrSum(), PsnrSum(), []
+    for img, gt, near in views:
+        lit = np.rint(srgb_encode(decode_u8(img) * gain.astype(np.float32)) * 255).astype(np.uint8)
+        whole.add(lit, gt)
+        in_range.add(lit[near], gt[near])
+        ssims.append(float(ssim_map(lit, gt).mean()))
+    return {f"psnr_{name}_gain": round(whole.psnr(), 3), f"psnr_{name}_in_range_gain": round(in_range.psnr(), 3),
+            f"ssim_{name}_gain": round(float(np.mean(ssims)), 4), f"{name}_gain": [round(float(g), 4) for g in gain]}

@@ -4,6 +4,7 @@ dataset has it."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 import warnings
@@ -19,7 +20,7 @@ import shapely
 from tqdm import tqdm
 
 from parkingtwin.binning import bin_factor, bin_mask
-from parkingtwin.datasets import IcparkDataset, dataset_map, open_dataset
+from parkingtwin.datasets import IcparkDataset, dataset_map, known_photometry, open_dataset
 from parkingtwin.errors import InputError
 from parkingtwin.eval.metrics import mask_scores
 from parkingtwin.eval.residue import texel_residue, vehicle_footprints
@@ -31,6 +32,7 @@ from parkingtwin.params import Params, to_dict
 from .cache import TileCache
 from .committer import Committer
 from .fuser import FrameFuser
+from .prior_gain import measure_prior_gain, write_prior_gain
 from .store import TileStore
 
 __all__ = ["FRAME_NS", "MaskStats", "check_dataset_store", "reconstruct", "residues"]
@@ -169,12 +171,17 @@ class _Tally:
         self.vehicle_floor: dict = {}
         self.vehicle_floor_fallback: dict = {}  # the second tier's
         self.skipped: list[str] = []
+        self.tiles: set = set()  # the tiles fused into
+        self.exposure: dict[str, dict] = {}  # frame name -> the self-calibration's estimate (selfcal.FrameExposure)
         self.quarters = [0.0] * 4
         self.less_states = [0.0] * 4  # the peak RSS less the tile states held at the time (cached, being written)
 
     def add(self, k: int, name: str, out: dict, gt: np.ndarray | None, b: int, states_bytes: int) -> None:
         self.pixels += out["pixels"]
         self.weight += out["weight"]
+        self.tiles.update(out["fused"])
+        if out["exposure"] is not None:
+            self.exposure[name] = out["exposure"]
         if out["weight"] <= 0:  # no usable pixel (no depth, a camera looking past the floor): skipped, counted
             self.skipped.append(name)
         if gt is not None:
@@ -219,7 +226,20 @@ class _Tally:
             # the same less the tile states held (the cache, bounded by cache_mb and filling as the route reaches new
             # tiles, and the evicted states the committer is writing, at most 4)
             "peak_rss_mb_less_tile_states_by_quarter": [round(q, 1) for q in self.less_states],
+            "exposure": self.exposure_figures(),
         }
+
+    def exposure_figures(self) -> dict | None:
+        """The self-calibration's summary (None: every frame came with its exposure): frames by source, the range
+        of the estimates, the vignetting at the end and each frame's exposure (``ev``: name -> stops)."""
+        if not self.exposure:
+            return None
+        got = list(self.exposure.values())
+        ev = [e["ev"] for e in got]
+        return {"frames": len(got), **{s: sum(e["source"] == s for e in got) for s in ("estimated", "held")},
+                "ev_min": min(ev), "ev_max": max(ev), "vignette_corner": got[-1]["vignette_corner"],
+                "spread_ev_median": round(float(np.median([e["spread_ev"] for e in got])), 4),
+                "ev": {name: e["ev"] for name, e in self.exposure.items()}}
 
 
 def _fuse_all(ds, dataset: str | Path, store: TileStore, robot: str, frames: range, blind: bool, cache_mb: float,
@@ -230,18 +250,24 @@ def _fuse_all(ds, dataset: str | Path, store: TileStore, robot: str, frames: ran
     # evicted tiles are written beside fusion, not in its way; a store that stays unwritable 10 s ends the run
     committer = Committer(store, max_pending=4, give_up_s=10.0)
     with TileCache(store, cache_mb, device, committer=committer) as cache:
-        fuser = FrameFuser(store, cache, params.dynamic, params.weights, blind=blind, fusion=params.fusion)
+        known, vignette_known = known_photometry(ds)
+        exposure = dataclasses.replace(params.exposure, vignette=params.exposure.vignette and not vignette_known)
+        fuser = FrameFuser(store, cache, params.dynamic, params.weights, blind=blind, fusion=params.fusion,
+                           exposure=exposure)
         bar = tqdm(total=len(frames), desc="fuse", unit="frame", disable=not progress)
         t_wait = time.perf_counter()
         # frames are binned to the fusion's width by the reader, before its photometric correction (a quarter of the
         # work at 1280 x 720)
         b = bin_factor(ds.K.width, params.fusion.max_width_px)
+        if exposure.estimate and exposure.vignette and len(known) < len(ds):
+            _prime(fuser, robot, ds, frames, b, exposure.prime_frames)
         for k, (i, fr, gt, dec) in enumerate(_decoded(ds, gt_dir, frames, b)):
             tally.wait_s += time.perf_counter() - t_wait
             tally.decode_s += dec
             t = time.perf_counter()
             out = fuser.fuse(robot, i, fr.rgb, fr.depth, fr.K or ds.K, fr.T_wc,
-                             gt_mask=bin_mask(gt, b) if gt is not None and b > 1 else gt)
+                             gt_mask=bin_mask(gt, b) if gt is not None and b > 1 else gt,
+                             exposure_ev=0.0 if ds.names[i] in known else None)
             tally.fuse_s += time.perf_counter() - t
             t = time.perf_counter()
             occupancy.observe(out["K"], fr.T_wc, out["depth"], out["model_depth"], out["mask"], i * FRAME_NS,
@@ -255,6 +281,13 @@ def _fuse_all(ds, dataset: str | Path, store: TileStore, robot: str, frames: ran
         bar.close()
     committer.close()
     return tally
+
+
+def _prime(fuser: FrameFuser, robot: str, ds, frames: range, b: int, n: int) -> None:
+    """The vignetting estimated from the first ``n`` frames before any is fused (:meth:`FrameFuser.prime`)."""
+    for i in list(frames)[:n]:
+        fr = ds.frame(i, bin=b)
+        fuser.prime(robot, fr.rgb, fr.depth, fr.K or ds.K, fr.T_wc)
 
 
 def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind: bool = False, cache_mb: float = 512,
@@ -273,6 +306,8 @@ def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind:
     occupancy.load(*store.read_occupancy())
     tally = _fuse_all(ds, dataset, store, robot, frames, blind, cache_mb, device, params, occupancy, progress)
     tally.check_skipped(dataset)
+    if tally.exposure:  # a twin at the self-calibration's reference: its priors follow its seen colours
+        write_prior_gain(store, measure_prior_gain(store, tally.tiles, config))
     store.write_occupancy(occupancy.snapshot(), occupancy.changes, occupancy.history)
     scene = Path(dataset) / "gt" / "scene.json"
     residue = residues(store, tally, scene)

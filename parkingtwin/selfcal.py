@@ -1,0 +1,324 @@
+"""Photometric self-calibration: each frame's exposure and the lens' vignetting estimated against the twin itself.
+
+A robot's camera runs auto-exposure and records its frames as they came off the sensor; nothing tells the fusion
+how bright each frame was taken. The twin does: the surface samples a frame shares with the frames before it hold
+those frames' colours, brought to one reference exposure. So, before a frame's colours are added,
+
+- its **exposure** is the median over the shared observations of ``log2(Y_frame / Y_twin)`` (linear luminance; or
+  per linear channel with ``per_channel``), each observation first freed of the current vignetting estimate. The
+  median ignores what the twin disagrees with (a car the mask missed, a highlight, a misregistered edge). Only
+  first-tier observations count (the paper's incidence window, off the vehicle mask, depth agreeing: the pixels
+  fusion trusts), whose twin sample has at least ``min_twin_weight`` of fused weight and whose raw colour is neither
+  clipped nor near black. With fewer than ``min_shared`` such observations the last estimate is kept;
+- the **vignetting** is a smooth even polynomial in the normalised image coordinates ``x = (u - cx) / (W / 2)``,
+  ``y = (v - cy) / (H / 2)``: ``log2 V = c1 x^2 + c2 y^2 + c3 x^4 + c4 x^2 y^2 + c5 y^4`` (radial fall-off of any
+  aspect, centred on the principal point; 1 at the centre). It is fitted to the residuals of every frame's shared
+  observations (their log ratio less the frame's exposure), kept as sums on a coarse grid of the image with a
+  memory of ``vignette_frames`` frames, so that it follows the twin as the twin itself gets rid of the vignetting;
+- the frame's linear colours are divided by ``2^ev V(x, y)``.
+
+The chain is anchored by the twin: each frame is compared with the weighted mean of every earlier frame that saw the
+same samples, not with its predecessor alone, so errors do not add up as a random walk of per-frame steps; the
+reference is set by the first frame: the exposure at which its mean linear luminance is ``reference_grey`` (a
+normally exposed photograph's mid-grey, 18 %), so that the twin looks normally exposed wherever the camera starts, and
+the map's drawing of unseen surfaces (in absolute colours) sits near it. The twin's overall brightness beyond that is
+one gain no system knows without a calibration (the evaluation's protocol removes it, and ``eval`` reports the twin
+as seen after one gain too). The camera response is taken as sRGB's: estimating it needs
+exposure brackets of the same scene (Debevec and Malik 1997) or many exposures per sample, which a forward-driving
+robot does not give with enough spread; a camera whose response is far from sRGB shows as a residual the median
+and the vignetting fit do not absorb.
+
+Memory is constant per camera: the grid's sums (``GRID`` cells) and the last exposure.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from .camera import Intrinsics, camera_rays
+from .color import srgb_to_lab_opencv
+from .params import ExposureParams
+
+__all__ = ["CLIPPED_U8", "LUMA", "CameraCalibration", "FrameExposure", "VignetteFit", "at_exposure", "decode_u8",
+           "normalised_xy", "srgb_decode", "srgb_encode", "vignette_basis"]
+
+_LOW = 0.02  # raw sRGB below this (near black) tells nothing of the gain
+CLIPPED_U8 = 247  # a raw byte at or above this may be clipped: its colour tells nothing of the gain either
+LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)  # (3,) linear sRGB -> luminance Y
+_L_MIN, _L_MAX = 10.0, 85.0  # twin samples out of this L* range are left out: below 8, L* is linear in Y (another
+# domain); near white, some of the frames the twin holds were clipped there (it is darker than the scene)
+_OUTLIER_EV = 0.15  # a pair of views of one point this far from the frame's median disagree for another reason
+_PAIR_STRIDE = 4  # the current frame's pixels paired with the keyframe: one in 4 x 4
+_SETTLED_EVERY = 4  # once the vignetting fit holds, one frame in 4 is paired (it changes slowly)
+
+
+def srgb_decode(s: np.ndarray) -> np.ndarray:
+    """sRGB in [0, 1] -> linear in [0, 1], any shape, float32."""
+    s = np.asarray(s, np.float32)
+    return np.where(s <= 0.04045, s * np.float32(1 / 12.92), ((s + 0.055) * np.float32(1 / 1.055)) ** 2.4)
+
+
+_DECODE_U8 = srgb_decode(np.arange(256, dtype=np.float32) / 255)
+# the correction's gains in steps of 1/256 stop (0.27 %: a tenth of a code value at mid-grey), 8 stops either way
+_GAIN_STEPS_PER_EV, _GAIN_ZERO = 256, 8 * 256
+
+
+def decode_u8(rgb: np.ndarray) -> np.ndarray:
+    """(..., 3) uint8 sRGB -> float32 linear in [0, 1] (a 256-entry table)."""
+    return np.take(_DECODE_U8, rgb)
+
+
+def at_exposure(rgb: np.ndarray, ev: float) -> np.ndarray:
+    """(..., 3) float32 sRGB in [0, 1] of raw colours ``rgb`` (..., 3) uint8 taken at exposure ``ev`` (stops), brought
+    to the reference (a look-up in the correction's table, :func:`_gain_table`)."""
+    step = int(np.clip(np.rint(-ev * _GAIN_STEPS_PER_EV), -_GAIN_ZERO, _GAIN_ZERO)) + _GAIN_ZERO
+    return np.take(_gain_table(), rgb.astype(np.int32) + step * 256)
+
+
+def srgb_encode(lin: np.ndarray) -> np.ndarray:
+    """Linear -> sRGB in [0, 1] (clipped), any shape, float32."""
+    x = np.clip(np.asarray(lin, np.float32), 0.0, 1.0)
+    return np.where(x <= 0.0031308, x * np.float32(12.92), np.float32(1.055) * x ** np.float32(1 / 2.4) - 0.055)
+
+
+def _linear(s: float) -> float:
+    return float(srgb_decode(np.float32(s)))
+
+
+def vignette_basis(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """(M, 5) the vignetting polynomial's terms at normalised image coordinates x, y (M,)."""
+    x2, y2 = x * x, y * y
+    return np.stack([x2, y2, x2 * x2, x2 * y2, y2 * y2], 1)
+
+
+@dataclass
+class FrameExposure:
+    """What the calibration made of one frame: ``ev`` (its exposure in stops relative to the twin's reference; (3,)
+    per channel, else one value repeated), ``source`` (``estimated``, ``held``: too little shared with the twin, the
+    last kept; ``reference``: the first frame), ``shared`` (observations compared), ``spread`` (the residuals'
+    median absolute deviation, stops: how well the frame agrees with the twin) and ``vignette`` (the corner's
+    attenuation in use, V(1, 1))."""
+
+    ev: np.ndarray
+    source: str
+    shared: int
+    spread: float
+    vignette: float
+
+    def figures(self) -> dict:
+        return {"ev": round(float(self.ev.mean()), 4), "ev_rgb": [round(float(v), 4) for v in self.ev],
+                "source": self.source, "shared": self.shared, "spread_ev": round(self.spread, 4),
+                "vignette_corner": round(self.vignette, 4)}
+
+
+@dataclass
+class CameraCalibration:
+    """The running photometric calibration of one camera (one robot): its last exposure and its vignetting's sums.
+
+    Call :meth:`estimate` with a frame's observations and the twin at them, then :meth:`correct` its colours."""
+
+    params: ExposureParams = field(default_factory=ExposureParams)
+    frames: int = 0
+    ev: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def __post_init__(self) -> None:
+        self.vignetting = VignetteFit(self.params)
+
+    def log_vignette(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """(M,) log2 V at normalised coordinates x, y (M,); 0 while vignetting is not estimated."""
+        coef = self.vignetting.coef
+        if not self.params.vignette or not coef.any():
+            return np.zeros(len(x), np.float32)
+        return (vignette_basis(x, y) @ coef).astype(np.float32)
+
+    def estimate(self, srgb: np.ndarray, clipped: np.ndarray, twin: np.ndarray,
+                 mean_luminance: float) -> FrameExposure:
+        """The exposure of a frame from its observations of samples the twin holds.
+
+        Args:
+            srgb: (S, 3) float32 the frame's colours at (a subsample of) its observations, freed of the vignetting
+                but at the frame's own exposure (:meth:`correct` with ``ev`` 0). clipped: (S,) bool those whose raw
+                colour was clipped. twin: (S, 1) float32 the twin's L* there, or (S, 4) L* and sRGB with
+                ``per_channel`` (:func:`parkingtwin.fusion.first_tier_means`; NaN where it holds too little).
+            mean_luminance: the frame's mean raw linear luminance (a camera's first frame that shares nothing with
+                the twin sets the reference by it: the exposure at which it is ``reference_grey``).
+        """
+        p = self.params
+        first = self.frames == 0
+        self.frames += 1
+        # chosen by the twin's colour, never by the frame's own noisy values (leaving out the frame's darkest
+        # observations made it look brighter than it was: 0.0007 stops a frame into the chain), but for clipping
+        L = twin[:, 0]
+        idx = np.flatnonzero(np.isfinite(twin).all(1) & (L > _L_MIN) & (L < _L_MAX) & ~clipped)
+        if len(idx) > p.max_samples:  # an even subsample: 8,000 observations say as much as 100,000
+            idx = idx[:: len(idx) // p.max_samples + 1]
+        if len(idx) < p.min_shared:
+            if first:  # the twin's reference: this frame normally exposed, whatever zone the camera starts in
+                self.ev = np.full(3, np.log2(max(mean_luminance, 1e-6) / p.reference_grey))
+            return FrameExposure(self.ev.copy(), "reference" if first else "held", len(idx), 0.0, self.corner())
+        # the twin holds means of L*, an affine map of cbrt(Y): the frame is compared in the same domain, by a ratio
+        # of sums, so that the noise each mean carries biases both sides alike (a median of log ratios against the
+        # twin's L* mean put 0.0006 stops a frame into the chain: 0.3 stops over 500 frames); and by the same
+        # conversion (OpenCV's tabulated L* is 0.1 L* off the exact cube root: 0.005 stops a frame, relayed)
+        f_frame = (srgb_to_lab_opencv(srgb[idx])[:, 0] + 16.0) / 116.0  # L* as fusion computes it
+        f_twin = (L[idx] + 16.0) / 116.0
+        log_ratio = 3.0 * np.log2(f_frame / f_twin)
+        med = np.median(log_ratio)
+        spread = float(np.median(np.abs(log_ratio - med)))
+        inl = np.abs(log_ratio - med) < max(3.0 * 1.4826 * spread, 0.05)  # what the twin disagrees with is left out
+        ev = np.full(3, 3.0 * np.log2(f_frame[inl].sum() / f_twin[inl].sum()))
+        if p.per_channel:  # sRGB is near a power of 1 / 2.4: the same ratio of sums per channel
+            ev = 2.4 * np.log2(srgb[idx[inl]].sum(0) / np.maximum(twin[idx[inl], 1:].sum(0), 1e-9))
+        self.ev = ev
+        return FrameExposure(ev.copy(), "estimated", len(idx), spread, self.corner())
+
+    def corner(self) -> float:
+        """The vignetting at the image's corner, V(1, 1) (1: none)."""
+        return float(2.0 ** self.log_vignette(np.ones(1, np.float32), np.ones(1, np.float32))[0])
+
+    def correct(self, rgb: np.ndarray, px: np.ndarray, K: Intrinsics, ev: np.ndarray) -> np.ndarray:
+        """(M, 3) float32 sRGB in [0, 1] of raw colours ``rgb`` (M, 3) uint8 at pixels ``px`` (M,) of a frame of
+        camera ``K`` at exposure ``ev`` (3,), freed of it and of the vignetting: one look-up per colour in a table of
+        (gain step, byte) (:func:`_gain_table`). A clipped colour is corrected as it is, as a recording's own
+        calibration does (left out, the lamps the frames clip were left to the inference: -1.8 dB by the protocol)."""
+        steps = np.rint(-np.asarray(ev, np.float64) * _GAIN_STEPS_PER_EV).astype(np.int32)  # (3,)
+        level = np.take(self._vignette_steps(K), px)[:, None] + (steps + _GAIN_ZERO)[None, :]
+        np.clip(level, 0, 2 * _GAIN_ZERO, out=level)
+        level *= 256
+        level += rgb
+        return np.take(_gain_table(), level)
+
+    def _vignette_steps(self, K: Intrinsics) -> np.ndarray:
+        """(H W,) int32 -log2 V at every pixel of camera ``K`` in gain steps (kept while the fit moves by less than
+        0.1 % anywhere, and the camera stays)."""
+        coef = self.vignetting.coef if self.params.vignette else np.zeros(5)
+        cached = getattr(self, "_steps", None)
+        if cached is None or cached[0] != K or np.abs(cached[1] - coef).sum() > 0.0015:
+            x, y = normalised_xy(np.arange(K.width * K.height), K)
+            steps = np.rint(-(vignette_basis(x, y) @ coef) * _GAIN_STEPS_PER_EV).astype(np.int32)
+            self._steps = (K, coef.copy(), steps)
+        return self._steps[2]
+
+
+@functools.lru_cache(maxsize=1)
+def _gain_table() -> np.ndarray:
+    """(levels * 256,) float32: byte ``b`` of sRGB at gain step ``l`` (2^((l - _GAIN_ZERO) / _GAIN_STEPS_PER_EV)),
+    at ``l * 256 + b``: decoded, scaled and encoded again."""
+    gains = np.exp2((np.arange(2 * _GAIN_ZERO + 1) - _GAIN_ZERO) / _GAIN_STEPS_PER_EV).astype(np.float32)
+    table = srgb_encode(_DECODE_U8[None, :] * gains[:, None]).reshape(-1)
+    table.flags.writeable = False
+    return table
+
+
+def normalised_xy(px: np.ndarray, K: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """(M,) float32 x, y: the normalised image coordinates (module docstring) of flat pixel indices ``px`` (M,)."""
+    x = ((px % K.width).astype(np.float32) - np.float32(K.cx)) * np.float32(2 / K.width)
+    y = ((px // K.width).astype(np.float32) - np.float32(K.cy)) * np.float32(2 / K.height)
+    return x, y
+
+
+@dataclass
+class _Keyframe:
+    lum: np.ndarray  # (H, W) float32 raw linear luminance, 3 x 3 box-filtered; NaN where unusable
+    depth: np.ndarray  # (H, W) float32 the model's z-depth, metres
+    T_cw: np.ndarray  # (4, 4) world -> camera
+    K: Intrinsics
+    age: int = 0
+
+
+class VignetteFit:
+    """The vignetting from pairs of views of one point: the point at pixel p of a frame and at pixel q of a keyframe
+    a few frames before, both on the static model, neither on a vehicle, give
+    ``log2 Y(p) - log2 Y_key(q) = dev + log2 V(p) - log2 V(q)``, linear in V's polynomial; ``dev`` (the two frames'
+    exposures) is removed by taking each frame's pairs about their mean. Their normal equations are summed with a
+    memory of ``vignette_frames`` frames (constant memory: a 5 x 5 matrix and the keyframe), robustly (pairs
+    beyond ``_OUTLIER_EV`` of the frame's median are left out), and solved when the image is covered.
+
+    Unlike residuals against the twin, the pairs do not depend on how well the twin is corrected already (the twin
+    mixes views from other image positions: a fit against it converged to 0.69 at the corner where the lens gave
+    0.65, and its bias put 0.4 stops of drift into the exposures over 600 frames)."""
+
+    def __init__(self, params: ExposureParams) -> None:
+        self.params = params
+        self.coef = np.zeros(5)  # log2 V = vignette_basis(x, y) @ coef
+        self._AtA, self._Atb, self._cover = np.zeros((5, 5)), np.zeros(5), np.zeros((3, 3))
+        self._key: _Keyframe | None = None
+        self._frames = 0
+
+    def observe(self, rgb: np.ndarray, usable: np.ndarray, depth: np.ndarray, K: Intrinsics,
+                T_wc: np.ndarray) -> None:
+        """Pair one frame with the keyframe, update the fit, and make the frame the keyframe once the keyframe is
+        ``vignette_pair_frames`` frames old. Once the fit holds, one frame in ``_SETTLED_EVERY`` is paired.
+
+        Args:
+            rgb: (H, W, 3) uint8 the frame as recorded. usable: (H, W) bool pixels that may give colour (static,
+                depth agreeing). depth: (H, W) float32 the model's z-depth (0 off the model). T_wc: (4, 4).
+        """
+        key = self._key
+        self._frames += 1
+        renew = key is None or key.K != K or key.age + 1 >= self.params.vignette_pair_frames
+        if key is not None:
+            key.age += 1
+        if not renew and self.coef.any() and self._frames % _SETTLED_EVERY:
+            return
+        lin = cv2.LUT(rgb, _DECODE_U8)
+        Y = cv2.blur(cv2.transform(lin, LUMA[None]), (3, 3))
+        top = np.maximum(np.maximum(rgb[..., 0], rgb[..., 1]), rgb[..., 2])
+        ok = usable & (depth > 0) & (Y > _linear(_LOW)) & (top < CLIPPED_U8)
+        Y = np.where(ok, Y, np.float32(np.nan))
+        if key is not None and key.K == K:
+            self._pair(Y, depth, K, T_wc, key)
+        if renew:
+            self._key = _Keyframe(Y, depth, np.linalg.inv(T_wc), K)
+
+    def _pair(self, Y: np.ndarray, depth: np.ndarray, K: Intrinsics, T_wc: np.ndarray, key: _Keyframe) -> None:
+        """The frame's pixels (one in ``_PAIR_STRIDE`` squared) paired with the keyframe's into the sums."""
+        H, W = Y.shape
+        px = np.flatnonzero(np.isfinite(Y[::_PAIR_STRIDE, ::_PAIR_STRIDE]).reshape(-1))
+        w_s = -(-W // _PAIR_STRIDE)
+        px = (px // w_s) * _PAIR_STRIDE * W + (px % w_s) * _PAIR_STRIDE
+        if len(px) < self.params.min_shared:
+            return
+        z = depth.reshape(-1)[px]
+        P = (camera_rays(K)[px] * z[:, None]) @ T_wc[:3, :3].T.astype(np.float32) + T_wc[:3, 3].astype(np.float32)
+        Q = P @ key.T_cw[:3, :3].T.astype(np.float32) + key.T_cw[:3, 3].astype(np.float32)
+        zq = Q[:, 2]
+        front = zq > 0.1
+        u = np.rint(K.fx * Q[:, 0] / np.where(front, zq, 1) + K.cx)
+        v = np.rint(K.fy * Q[:, 1] / np.where(front, zq, 1) + K.cy)
+        inside = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        q = (v[inside] * W + u[inside]).astype(np.int64)
+        px, zq = px[inside], zq[inside]
+        Yk = key.lum.reshape(-1)[q]
+        seen = np.isfinite(Yk) & (np.abs(key.depth.reshape(-1)[q] - zq) < 0.05 + 0.02 * zq)  # not occluded there
+        px, q = px[seen], q[seen]
+        if len(px) < self.params.min_shared:
+            return
+        d = np.log2(Y.reshape(-1)[px] / Yk[seen])
+        xp, yp = normalised_xy(px, K)
+        xq, yq = normalised_xy(q, K)
+        A = vignette_basis(xp, yp) - vignette_basis(xq, yq)
+        r = d - A @ self.coef
+        inl = np.abs(r - np.median(r)) < _OUTLIER_EV
+        A, d = A[inl], d[inl]
+        A, d = A - A.mean(0), d - d.mean()  # the two exposures' difference out
+        keep = 1.0 - 1.0 / self.params.vignette_frames
+        self._AtA = keep * self._AtA + A.T @ A
+        self._Atb = keep * self._Atb + A.T @ d
+        cover = np.histogram2d(yp[inl], xp[inl], bins=3, range=[[-1, 1], [-1, 1]])[0]
+        self._cover = keep * self._cover + cover
+        self._solve()
+
+    def _solve(self) -> None:
+        """The polynomial from the sums, once every ninth of the image holds ``vignette_min_cell`` pairs; kept only
+        when plausible (a corner within 2 stops darker and half a stop brighter than the centre)."""
+        if self._cover.min() < self.params.vignette_min_cell:
+            return
+        coef = np.linalg.solve(self._AtA + 1e-6 * np.trace(self._AtA) * np.eye(5), self._Atb)
+        corner = float(vignette_basis(np.ones(1), np.ones(1))[0] @ coef)
+        if -2.0 < corner < 0.5:
+            self.coef = coef
