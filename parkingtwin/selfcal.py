@@ -171,8 +171,10 @@ class CameraCalibration:
         spread = float(np.median(np.abs(log_ratio - med)))
         inl = np.abs(log_ratio - med) < max(3.0 * 1.4826 * spread, 0.05)  # what the twin disagrees with is left out
         ev = np.full(3, 3.0 * np.log2(f_frame[inl].sum() / f_twin[inl].sum()))
-        if p.per_channel:  # sRGB is near a power of 1 / 2.4: the same ratio of sums per channel
-            ev = 2.4 * np.log2(srgb[idx[inl]].sum(0) / np.maximum(twin[idx[inl], 1:].sum(0), 1e-9))
+        if p.per_channel:  # the balance of the channels from their linear sums, its level the luminance's
+            lin_f, lin_t = srgb_decode(srgb[idx[inl]]).sum(0), srgb_decode(twin[idx[inl], 1:]).sum(0)
+            balance = np.log2(np.maximum(lin_f, 1e-9) / np.maximum(lin_t, 1e-9))
+            ev = ev + balance - float(LUMA @ balance)
         self.ev = ev
         return FrameExposure(ev.copy(), "estimated", len(idx), spread, self.corner())
 
@@ -223,8 +225,11 @@ def normalised_xy(px: np.ndarray, K: Intrinsics) -> tuple[np.ndarray, np.ndarray
 
 @dataclass
 class _Keyframe:
-    lum: np.ndarray  # (H, W) float32 raw linear luminance, 3 x 3 box-filtered; NaN where unusable
-    depth: np.ndarray  # (H, W) float32 the model's z-depth, metres
+    """A frame kept for pairing, at half resolution in float16 (230 kB at 640 x 360): its luminance is box-filtered
+    already, and a pair's depth test allows centimetres."""
+
+    lum: np.ndarray  # (H / 2, W / 2) float16 raw linear luminance, 3 x 3 box-filtered; NaN where unusable
+    depth: np.ndarray  # (H / 2, W / 2) float16 the model's z-depth, metres
     T_cw: np.ndarray  # (4, 4) world -> camera
     K: Intrinsics
     age: int = 0
@@ -273,7 +278,8 @@ class VignetteFit:
         if key is not None and key.K == K:
             self._pair(Y, depth, K, T_wc, key)
         if renew:
-            self._key = _Keyframe(Y, depth, np.linalg.inv(T_wc), K)
+            self._key = _Keyframe(Y[::2, ::2].astype(np.float16), depth[::2, ::2].astype(np.float16),
+                                  np.linalg.inv(T_wc), K)
 
     def _pair(self, Y: np.ndarray, depth: np.ndarray, K: Intrinsics, T_wc: np.ndarray, key: _Keyframe) -> None:
         """The frame's pixels (one in ``_PAIR_STRIDE`` squared) paired with the keyframe's into the sums."""
@@ -291,11 +297,12 @@ class VignetteFit:
         u = np.rint(K.fx * Q[:, 0] / np.where(front, zq, 1) + K.cx)
         v = np.rint(K.fy * Q[:, 1] / np.where(front, zq, 1) + K.cy)
         inside = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-        q = (v[inside] * W + u[inside]).astype(np.int64)
-        px, zq = px[inside], zq[inside]
-        Yk = key.lum.reshape(-1)[q]
-        seen = np.isfinite(Yk) & (np.abs(key.depth.reshape(-1)[q] - zq) < 0.05 + 0.02 * zq)  # not occluded there
-        px, q = px[seen], q[seen]
+        u, v, px, zq = u[inside].astype(np.int64), v[inside].astype(np.int64), px[inside], zq[inside]
+        half = (v // 2) * key.lum.shape[1] + u // 2
+        Yk = key.lum.reshape(-1)[half].astype(np.float32)
+        near = np.abs(key.depth.reshape(-1)[half].astype(np.float32) - zq) < 0.05 + 0.02 * zq  # not occluded there
+        seen = np.isfinite(Yk) & near
+        px, q = px[seen], (v * W + u)[seen]
         if len(px) < self.params.min_shared:
             return
         d = np.log2(Y.reshape(-1)[px] / Yk[seen])

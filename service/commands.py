@@ -132,7 +132,7 @@ def cmd_robot(args: argparse.Namespace) -> int:
     with zenoh.open(config_from_args(args)) as session:
         result = replay(session, args.dataset, Keys(args.site, args.floor), args.robot, rate, frames, args.colour,
                         args.wait, progress=not args.json, loops=args.loops, camera_height_m=args.camera_height,
-                        level=args.level_camera, bag=bag)
+                        level=args.level_camera, bag=bag, photometric=not args.raw)
     emit(args, result, f"robot {args.robot}: sent {result['frames_sent']} frames in {result['seconds']:.1f} s "
                          f"({result['fps']:.1f} frames/s, {result['kb_per_frame']:.0f} KB/frame)")
     return 0
@@ -146,6 +146,9 @@ def _add_robot(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rate", default="30", help="frames per second, or max (30)")
     p.add_argument("--frames", help="START:STOP frame range (default: all)")
     p.add_argument("--colour", choices=["jpeg", "png"], default="jpeg", help="colour codec (jpeg)")
+    p.add_argument("--raw", action="store_true",
+                   help="send the colour as recorded, without the dataset's exposure.txt and vignette.png (as a "
+                        "camera without them; the worker estimates the exposure)")
     p.add_argument("--loops", type=int, default=1, help="replay the frames this many times (soak tests)")
     p.add_argument("--camera-height", type=float, help="put every camera this many metres above the floor (odometry)")
     p.add_argument("--level-camera", action="store_true",

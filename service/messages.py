@@ -118,6 +118,9 @@ class FrameMessage:
     depth: np.ndarray
     map_sha256: str | None = None  # the map the frame was recorded on, where the robot knows it
     map_level: str | None = None
+    # the colour's exposure in stops relative to the reference, where the camera reports it (0: the colour is at the
+    # reference already); None: the worker estimates it against the twin (parkingtwin/selfcal.py)
+    exposure_ev: float | None = None
 
 
 def pack(obj: dict[str, Any]) -> bytes:
@@ -164,10 +167,12 @@ def _name(obj: dict, name: str, source: str) -> str:
 def encode_frame(site: str, floor: str, robot: str, seq: int, T_wc: np.ndarray, K: Intrinsics, rgb: np.ndarray,
                  depth_units: np.ndarray, depth_scale: float = 1000.0, stamp_ns: int | None = None,
                  colour_codec: str = "jpeg", jpeg_quality: int = 90, map_sha256: str | None = None,
-                 map_level: str | None = None) -> bytes:
+                 map_level: str | None = None, exposure_ev: float | None = None) -> bytes:
     """One frame message. rgb: (H, W, 3) uint8 sRGB; depth_units: (H, W) uint16, metres = value / depth_scale.
     ``map_sha256`` and ``map_level``: the map and level the frame was recorded on (optional; a worker whose store
-    holds another refuses the frame as ``wrong_map``)."""
+    holds another refuses the frame as ``wrong_map``). ``exposure_ev``: the colour's exposure in stops relative to
+    the reference, where the camera reports it (0: at the reference already; None: left out, the worker estimates
+    it)."""
     if colour_codec == "jpeg":
         ok, col = cv2.imencode(".jpg", rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
     elif colour_codec == "png":
@@ -182,7 +187,8 @@ def encode_frame(site: str, floor: str, robot: str, seq: int, T_wc: np.ndarray, 
         "K": [float(K.fx), float(K.fy), float(K.cx), float(K.cy)], "width": int(K.width), "height": int(K.height),
         "colour": col.tobytes(), "depth": _BLOSC.encode(d), "depth_codec": "blosc", "depth_scale": float(depth_scale),
         **({"map_sha256": map_sha256} if map_sha256 else {}),
-        **({"map_level": str(map_level)} if map_level is not None else {})})
+        **({"map_level": str(map_level)} if map_level is not None else {}),
+        **({"exposure_ev": float(exposure_ev)} if exposure_ev is not None else {})})
 
 
 def _map_identity(obj: dict, source: str) -> tuple[str | None, str | None]:
@@ -292,7 +298,17 @@ def decode_frame(data: bytes, limits: FrameLimits = FrameLimits(), source: str =
     rgb = _colour(colour, K.width, K.height, source)
     d = _depth(depth, _field(obj, "depth_codec", str, source), K.width, K.height, source)
     return FrameMessage(site, floor, robot, seq, stamp, T_wc, K, rgb, d.astype(np.float32) / np.float32(scale),
-                        *_map_identity(obj, source))
+                        *_map_identity(obj, source), _exposure(obj, source))
+
+
+def _exposure(obj: dict, source: str) -> float | None:
+    """The optional ``exposure_ev``: a finite number of stops within +-20 (the photometric files' range)."""
+    if "exposure_ev" not in obj:
+        return None
+    ev = _field(obj, "exposure_ev", (int, float), source)
+    if not (np.isfinite(ev) and abs(ev) <= 20):
+        raise Rejected(Reason.BAD_TYPE, source, f"exposure_ev {ev!r} must be a finite number of stops within +-20")
+    return float(ev)
 
 
 def encode_tile(site: str, floor: str, tile: str, version: int, frames: int, bounds: tuple[float, float, float, float],

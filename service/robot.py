@@ -10,7 +10,7 @@ import msgpack
 import zenoh
 from tqdm import tqdm
 
-from parkingtwin.datasets import dataset_map, open_dataset
+from parkingtwin.datasets import dataset_map, known_photometry, open_dataset
 from parkingtwin.errors import InputError
 
 from .keys import Keys
@@ -67,15 +67,18 @@ def check_worker_map(session: zenoh.Session, keys: Keys, dataset: str | Path, ti
 def replay(session: zenoh.Session, dataset: str | Path, keys: Keys, robot: str, rate: float | None = 30.0,
            frames: range | None = None, colour_codec: str = "jpeg", wait_s: float = 30.0,
            progress: bool = False, loops: int = 1, camera_height_m: float | None = None, level: bool = False,
-           bag=None) -> dict:
+           bag=None, photometric: bool = True) -> dict:
     """Publish ``frames`` (default: all) of an ICPARK-layout dataset or a ROS recording (read with ``bag``, a
     :class:`parkingtwin.bags.BagOptions`) as robot ``robot``; seq = the frame index (plus ``loop * len(dataset)``
     when the frames are replayed ``loops`` times, for soak tests).
 
     ``rate`` frames per second (None: as fast as the link takes them); ``camera_height_m`` and ``level`` as in
-    :func:`parkingtwin.datasets.wheeled_pose`. Returns what was sent.
+    :func:`parkingtwin.datasets.wheeled_pose`; ``photometric``: the colour at the reference exposure where the
+    dataset calibrates it (``exposure_ev`` 0 in the frame), else as recorded (the worker estimates the exposure).
+    Returns what was sent.
     """
-    ds = open_dataset(dataset, camera_height_m=camera_height_m, level=level, bag=bag)
+    ds = open_dataset(dataset, camera_height_m=camera_height_m, level=level, bag=bag, photometric=photometric)
+    known = known_photometry(ds)[0]
     one = frames if frames is not None else range(len(ds))
     if one.stop > len(ds):
         raise InputError("--frames", f"{one.start}:{one.stop} reaches past the dataset's {len(ds)} frames",
@@ -97,10 +100,10 @@ def replay(session: zenoh.Session, dataset: str | Path, keys: Keys, robot: str, 
                 if delay > 0:
                     time.sleep(delay)
             t = time.perf_counter()
-            # the colour as the camera's driver would send it: at the reference exposure where the dataset says how
+            # the colour at the reference exposure where the dataset says how (and the frame says so), else as recorded
             msg = encode_frame(keys.site, keys.floor, robot, seq, ds.pose(i), ds.K, ds.colour(i), ds.raw_depth(i),
                                ds.depth_scale, colour_codec=colour_codec, map_sha256=record.get("sha256"),
-                               map_level=record.get("level"))
+                               map_level=record.get("level"), exposure_ev=0.0 if ds.names[i] in known else None)
             encode_s += time.perf_counter() - t
             pub.put(msg)
             sent += 1

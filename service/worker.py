@@ -124,7 +124,8 @@ class Worker:
         )
         self.committer = Committer(store, max_pending=4)  # 4 snapshots: ~100 MB
         self.cache = TileCache(store, sp.cache_mb, device, committer=self.committer)
-        self.fuser = FrameFuser(store, self.cache, params.dynamic, params.weights, fusion=params.fusion)
+        self.fuser = FrameFuser(store, self.cache, params.dynamic, params.weights, fusion=params.fusion,
+                                exposure=params.exposure)
         self.allowed = robots
         self.occupancy = OccupancyPublisher(session, store, site, floor, params.occupancy) if occupancy else None
         self.shard_spec = shard  # None: this worker owns every tile (service/shards.py)
@@ -390,7 +391,7 @@ class Worker:
             self.replay.add(received, key, msg.robot, msg.seq, data)
         try:
             out = self.fuser.fuse(msg.robot, msg.seq, msg.rgb, msg.depth, msg.K, msg.T_wc,
-                                  tiles=None if self.shards is None else self.shards.tiles)
+                                  tiles=None if self.shards is None else self.shards.tiles, exposure_ev=msg.exposure_ev)
         except TileLocked as exc:  # another worker owns a tile this frame sees (one writer per tile)
             self._reject(Reason.TILE_LOCKED, f"{key}: {exc}")
             return False
@@ -578,7 +579,8 @@ class Worker:
             try:
                 started = time.time()
                 msg = decode_frame(data, self.limits, key)
-                out = self.fuser.fuse(msg.robot, msg.seq, msg.rgb, msg.depth, msg.K, msg.T_wc, tiles=only)
+                out = self.fuser.fuse(msg.robot, msg.seq, msg.rgb, msg.depth, msg.K, msg.T_wc, tiles=only,
+                                      exposure_ev=msg.exposure_ev)
                 times = FrameTimes(received, started, time.time())
             except Exception as exc:  # a frame that failed here failed before: counted once, there
                 self._reject(Reason.INTERNAL_ERROR, f"{key}: takeover of range {r}: {exc.__class__.__name__}: {exc}")

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from collections import OrderedDict
 from collections.abc import Container
 from dataclasses import dataclass, field
 
@@ -47,6 +48,8 @@ from .grid import TileId
 from .store import TileStore
 
 __all__ = ["SampleIndex", "FrameFuser"]
+
+_MAX_CAMERAS = 256  # robots whose photometric calibration a fuser keeps (a few kB and one keyframe each)
 
 
 class SampleIndex:
@@ -157,7 +160,8 @@ class FrameFuser:
     exposure: ExposureParams = field(default_factory=ExposureParams)
 
     def __post_init__(self) -> None:
-        self.calibrations: dict[str, CameraCalibration] = {}  # per robot (camera): its photometric self-calibration
+        # per robot (camera): its photometric self-calibration, the most recent _MAX_CAMERAS
+        self.calibrations: OrderedDict[str, CameraCalibration] = OrderedDict()
         self.index = SampleIndex(self.store)
         self.rc = self.index.rc
         # tables per face shifted by one, so that face -1 (no hit) reads entry 0. The run key: kind * tiles + tile
@@ -276,9 +280,11 @@ class FrameFuser:
         self._calibration(robot).vignetting.observe(rgb, use, dm, K, T_wc)
 
     def _calibration(self, robot: str) -> CameraCalibration:
-        cal = self.calibrations.get(robot)
-        if cal is None:
-            cal = self.calibrations[robot] = CameraCalibration(self.exposure)
+        """``robot``'s calibration (a new one for a robot not seen lately: a fleet's memory stays bounded)."""
+        cal = self.calibrations.pop(robot, None) or CameraCalibration(self.exposure)
+        self.calibrations[robot] = cal
+        while len(self.calibrations) > _MAX_CAMERAS:
+            self.calibrations.popitem(last=False)
         return cal
 
     def _calibrate(self, robot: str, frame: tuple, run: np.ndarray, flat: np.ndarray, px: np.ndarray, w: torch.Tensor,

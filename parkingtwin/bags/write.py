@@ -1,6 +1,9 @@
 """An ICPARK-layout sequence written as a ROS recording, the way a ZED or RealSense robot records one: colour (raw or
 compressed), depth (32FC1 metres, 16UC1 millimetres, or image_transport's compressedDepth), CameraInfo, the
 robot's odometry and /tf (``odom -> base_link``, moving) and /tf_static (``base_link -> camera optical frame``).
+The colour is the sequence's as recorded: a sim folder's ``exposure.txt`` and ``vignette.png`` are not applied (no
+driver applies them) and not written (ZED's wrapper publishes no per-frame exposure; a reader estimates it,
+:mod:`parkingtwin.selfcal`).
 
 The odom frame starts at the robot's first pose, as a robot's odometry does: the world (map) pose of the recording
 is ``world_from_odom`` (returned, and written beside the bag as ``world_from_odom.txt``).
@@ -173,7 +176,7 @@ def write_bag(dataset: str | Path, out: str | Path, camera: Camera = Camera.ZED,
     """Write ``frames`` (default all) of an ICPARK-layout sequence as a recording at ``out`` (``storage``: mcap,
     sqlite3 or ros1). Frames are 30 frames/s apart; depth stamps ``depth_skew_ms`` after the colour's. Returns the
     topics, ``world_from_odom`` (4, 4 as a list) and the bytes written."""
-    ds = IcparkDataset(dataset)
+    ds = IcparkDataset(dataset, photometric=False)  # the colour as the sensor gave it: no camera undoes its exposure
     n = min(len(ds), frames) if frames else len(ds)
     out, lay, m = Path(out), LAYOUTS[Camera(camera)], RosMessages(storage == "ros1")
     if out.exists():

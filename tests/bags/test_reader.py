@@ -36,25 +36,31 @@ def _texels_differing(a, b, tol: float = 1e-4) -> tuple[int, int]:
 @pytest.mark.parametrize("storage,colour,depth,camera", [("mcap", "png", "32FC1", "zed"),
                                                          ("sqlite3", "raw", "16UC1", "realsense")])
 def test_bag_fuses_as_its_folder(seq, seq_store, tmp_path, storage, colour, depth, camera):
-    """The same frames as a lossless recording and as a folder give the same accumulators (within 1e-4)."""
+    """The same frames as a lossless recording and as a folder give the same accumulators (within 1e-4): the bag's
+    colour is the raw frames' (no camera undoes its exposure), both self-calibrated alike."""
     got = write_bag(seq, tmp_path / "rec", camera=camera, storage=storage, colour=colour, depth=depth,
                     depth_skew_ms=-6.0)
     folder, bag = seq_store("folder"), seq_store("bag")
-    assert main(["reconstruct", str(seq), "--store", str(folder), "--json", "--out", str(tmp_path / "a.glb")]) == 0
+    raw = tmp_path / "raw.toml"
+    raw.write_text("[dataset]\nphotometric = false\n")
+    assert main(["reconstruct", str(seq), "--store", str(folder), "--json", "--out", str(tmp_path / "a.glb"),
+                 "--params", str(raw)]) == 0
     assert main(["reconstruct", got["bag"], "--store", str(bag), "--camera", camera, "--json", "--out",
                  str(tmp_path / "b.glb"), "--world-from-odom", got["bag"] + ".world_from_odom.txt"]) == 0
     bad, seen = _texels_differing(_states(folder), _states(bag))
     # a pose through tf's quaternions differs from the folder's by ~1e-15 m; a pixel that falls exactly on a texel
     # border may then land on the neighbouring texel (2 of ~100,000 texels in the runs seen): nothing more
     assert seen > 50_000 and bad <= seen * 1e-4
-    rec = TileStore.open(bag).attrs["reconstruct"]["recording"]
+    attrs = TileStore.open(bag).attrs["reconstruct"]
+    rec = attrs["recording"]
     assert rec["frames"] == 24 and rec["skipped"] == {} and rec["camera"] == camera
+    assert attrs["exposure"]["frames"] == 24  # every frame's exposure estimated: the recording gives none
 
 
 def test_ros1_bag_compressed_depth(seq, tmp_path):
     got = write_bag(seq, tmp_path / "rec.bag", camera="generic", storage="ros1", colour="png", depth="compressedDepth")
     ds = BagDataset(got["bag"], BagOptions(world_from_odom=world_tuple(got["bag"] + ".world_from_odom.txt")))
-    ref = IcparkDataset(seq)
+    ref = IcparkDataset(seq, photometric=False)  # the frames as the camera gave them
     assert len(ds) == len(ref)
     for i in (0, len(ds) - 1):
         assert np.abs(ds.pose(i) - ref.pose(i)).max() < 1e-6

@@ -179,3 +179,14 @@ def test_update_refusal_rules():
     # a takeover: w1's liveliness token is gone, so w2's update is taken, even at a lower version
     assert update_refusal(known, upd(worker="w2", version=3), alive={"w2"}) is None
     assert update_refusal(known, upd(worker="w2"), alive={"w1", "w2"}) == "foreign_worker"
+
+
+def test_a_frame_may_say_its_exposure_and_a_hostile_one_is_refused():
+    assert decode_frame(frame()).exposure_ev is None  # not said: the worker estimates it
+    assert decode_frame(frame(exposure_ev=-1.25)).exposure_ev == -1.25
+    for bad in (float("nan"), float("inf"), 21.0, "1.0", True):
+        obj = msgpack.unpackb(frame())
+        obj["exposure_ev"] = bad
+        with pytest.raises(Rejected) as err:
+            decode_frame(pack(obj))
+        assert err.value.reason == "bad_type" and "exposure_ev" in str(err.value)
