@@ -435,6 +435,8 @@ class Worker:
             r = self.robots.setdefault(msg.robot, {"frames": 0})
             r.update(frames=r["frames"] + 1, seq=msg.seq, x=round(float(msg.T_wc[0, 3]), 3),
                      y=round(float(msg.T_wc[1, 3]), 3), yaw_deg=round(yaw, 1), stamp_ns=msg.stamp_ns)
+            if out["exposure"] is not None:  # the camera's self-calibration (none where the frame gave its exposure)
+                r["exposure"] = {k: out["exposure"][k] for k in ("ev", "source", "vignette_corner")}
         self.trajectories.add(msg.robot[:64], msg.stamp_ns or time.time_ns(), msg.T_wc[0, 3], msg.T_wc[1, 3], yaw)
         with self.lock:
             for t in out["fused"]:

@@ -18,6 +18,7 @@ from hypothesis import strategies as st
 from svc_helpers import assert_same_twin, finish, start, wait_ready, worker_in_process
 
 from parkingtwin.datasets import IcparkDataset
+from parkingtwin.params import DatasetParams, ExposureParams, Params
 from parkingtwin.service.keys import Keys
 from parkingtwin.service.messages import decode_tile, encode_frame, pack
 from parkingtwin.service.session import free_port, zenoh_config
@@ -78,6 +79,27 @@ def test_three_robots_give_the_offline_twin(tiny_ds, tiny_store, tmp_path):
         if not n.get("children"):
             leaves[n["content"]["uri"].split(".")[0]] = n["extras"]["version"]
     assert leaves == {k: v["version"] for k, v in watcher.tiles.items()}
+
+
+def test_a_raw_robot_is_self_calibrated_live_as_offline(tiny_ds, tiny_store):
+    """A robot sending its frames as recorded (``--raw``: no exposure_ev) is self-calibrated in the worker, frame by
+    frame as reconstruct does it (which primes its vignetting first; here it does not, as a live worker cannot)."""
+    live, ref = tiny_store("live"), tiny_store("ref")
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    worker = start("worker", "--store", str(live), "--listen", ep, "--idle-exit", "4", "--json")
+    wait_ready(worker)
+    robot = start("robot", str(tiny_ds), "--robot", "r1", "--frames", "0:20", "--rate", "10", "--colour", "png",
+                  "--raw", "--connect", ep, "--json")
+    assert finish(robot)[-1]["frames_sent"] == 20
+    status = finish(worker)[-1]
+    assert status["frames_fused"] == 20 and status["rejects"] == {}, status
+    assert status["robots"]["r1"]["exposure"]["source"] in ("estimated", "held")
+    params = Params(dataset=DatasetParams(photometric=False), exposure=ExposureParams(prime_frames=0))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        got = reconstruct(tiny_ds, TileStore.open(ref, "r+"), params=params, frames=range(20), robot="r1")
+    assert got["exposure"]["estimated"] > 10  # most: a tiny frame shares too little with the twin at times (held)
+    assert_same_twin(TileStore.open(live), TileStore.open(ref))
 
 
 def test_overload_drops_are_counted(tiny_ds, tiny_store, tmp_path):
