@@ -1,34 +1,34 @@
-"""Photometric self-calibration: each frame's exposure and the lens' vignetting estimated against the twin itself.
+"""Photometric self-calibration: each frame's exposure and the lens' vignetting estimated from the frames themselves.
 
 A robot's camera runs auto-exposure and records its frames as they came off the sensor; nothing tells the fusion
 how bright each frame was taken. The twin does: the surface samples a frame shares with the frames before it hold
 those frames' colours, brought to one reference exposure. So, before a frame's colours are added,
 
-- its **exposure** is the median over the shared observations of ``log2(Y_frame / Y_twin)`` (linear luminance; or
-  per linear channel with ``per_channel``), each observation first freed of the current vignetting estimate. The
-  median ignores what the twin disagrees with (a car the mask missed, a highlight, a misregistered edge). Only
-  first-tier observations count (the paper's incidence window, off the vehicle mask, depth agreeing: the pixels
-  fusion trusts), whose twin sample has at least ``min_twin_weight`` of fused weight and whose raw colour is neither
-  clipped nor near black. With fewer than ``min_shared`` such observations the last estimate is kept;
+- its **exposure** is the ratio of the frame's L* to the twin's over the samples both hold, in the domain the twin
+  averages in (L*, by fusion's own conversion; a ratio of sums, so that the noise each side carries biases both
+  alike), the observations the twin disagrees with (three median deviations: a car the mask missed, a highlight, a
+  misregistered edge) left out. Only first-tier observations count (the paper's incidence window, off the vehicle
+  mask, depth agreeing: the pixels fusion trusts), of walls and ceiling where they share enough (``matte_only``: a
+  floor's highlights move with the camera), on samples with at least ``min_twin_weight`` of fused weight, between
+  L* 10 and 85, whose raw colour is not clipped. With fewer than ``min_shared`` the last estimate is kept;
 - the **vignetting** is a smooth even polynomial in the normalised image coordinates ``x = (u - cx) / (W / 2)``,
   ``y = (v - cy) / (H / 2)``: ``log2 V = c1 x^2 + c2 y^2 + c3 x^4 + c4 x^2 y^2 + c5 y^4`` (radial fall-off of any
-  aspect, centred on the principal point; 1 at the centre). It is fitted to the residuals of every frame's shared
-  observations (their log ratio less the frame's exposure), kept as sums on a coarse grid of the image with a
-  memory of ``vignette_frames`` frames, so that it follows the twin as the twin itself gets rid of the vignetting;
-- the frame's linear colours are divided by ``2^ev V(x, y)``.
+  aspect, centred on the principal point; 1 at the centre), fitted from pairs of views of one point in two frames
+  (:class:`VignetteFit`), which do not depend on the twin;
+- the frame's linear colours are divided by ``2^ev V(x, y)`` (:meth:`CameraCalibration.correct`).
 
 The chain is anchored by the twin: each frame is compared with the weighted mean of every earlier frame that saw the
-same samples, not with its predecessor alone, so errors do not add up as a random walk of per-frame steps; the
-reference is set by the first frame: the exposure at which its mean linear luminance is ``reference_grey`` (a
-normally exposed photograph's mid-grey, 18 %), so that the twin looks normally exposed wherever the camera starts, and
-the map's drawing of unseen surfaces (in absolute colours) sits near it. The twin's overall brightness beyond that is
-one gain no system knows without a calibration (the evaluation's protocol removes it, and ``eval`` reports the twin
-as seen after one gain too). The camera response is taken as sRGB's: estimating it needs
-exposure brackets of the same scene (Debevec and Malik 1997) or many exposures per sample, which a forward-driving
-robot does not give with enough spread; a camera whose response is far from sRGB shows as a residual the median
-and the vignetting fit do not absorb.
+same samples, not with its predecessor alone. What still drifts is what any frame-to-twin comparison carries (on
+the demo, 0.05 stops over 600 frames: ``benchmarks/RESULTS.md``, "Raw frames"). The reference is set by a camera's
+first frame that shares nothing with the twin: the exposure at which its mean linear luminance is
+``reference_grey`` (a normally exposed photograph's mid-grey), so that the twin looks normally exposed wherever the
+camera starts. The twin's overall brightness beyond that is one gain no system knows without a calibration (the
+evaluation's protocol removes it, and ``eval`` reports the twin as seen after one gain too). The camera response
+is taken as sRGB's: estimating it needs exposure brackets of one scene (Debevec and Malik 1997) or many exposures
+per sample, which a forward-driving robot does not give with enough spread; a response far from sRGB shows as a
+residual the ratio and the vignetting fit do not absorb.
 
-Memory is constant per camera: the grid's sums (``GRID`` cells) and the last exposure.
+Memory is constant per camera: the last exposure, the fit's 5 x 5 sums and one keyframe at half resolution.
 """
 
 from __future__ import annotations
@@ -117,9 +117,10 @@ class FrameExposure:
 
 @dataclass
 class CameraCalibration:
-    """The running photometric calibration of one camera (one robot): its last exposure and its vignetting's sums.
+    """The running photometric calibration of one camera (one robot): its last exposure and its vignetting fit.
 
-    Call :meth:`estimate` with a frame's observations and the twin at them, then :meth:`correct` its colours."""
+    Per frame: :meth:`VignetteFit.observe` (``vignetting``), :meth:`estimate` with a subsample of the frame's
+    observations and the twin at them, then :meth:`correct` its colours."""
 
     params: ExposureParams = field(default_factory=ExposureParams)
     frames: int = 0
@@ -127,13 +128,6 @@ class CameraCalibration:
 
     def __post_init__(self) -> None:
         self.vignetting = VignetteFit(self.params)
-
-    def log_vignette(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """(M,) log2 V at normalised coordinates x, y (M,); 0 while vignetting is not estimated."""
-        coef = self.vignetting.coef
-        if not self.params.vignette or not coef.any():
-            return np.zeros(len(x), np.float32)
-        return (vignette_basis(x, y) @ coef).astype(np.float32)
 
     def estimate(self, srgb: np.ndarray, clipped: np.ndarray, twin: np.ndarray,
                  mean_luminance: float) -> FrameExposure:
@@ -179,8 +173,9 @@ class CameraCalibration:
         return FrameExposure(ev.copy(), "estimated", len(idx), spread, self.corner())
 
     def corner(self) -> float:
-        """The vignetting at the image's corner, V(1, 1) (1: none)."""
-        return float(2.0 ** self.log_vignette(np.ones(1, np.float32), np.ones(1, np.float32))[0])
+        """The vignetting in use at the image's corner, V(1, 1) (1: none)."""
+        coef = self.vignetting.coef if self.params.vignette else np.zeros(5)
+        return float(2.0 ** (vignette_basis(np.ones(1), np.ones(1))[0] @ coef))
 
     def correct(self, rgb: np.ndarray, px: np.ndarray, K: Intrinsics, ev: np.ndarray) -> np.ndarray:
         """(M, 3) float32 sRGB in [0, 1] of raw colours ``rgb`` (M, 3) uint8 at pixels ``px`` (M,) of a frame of

@@ -49,7 +49,7 @@ from .store import TileStore
 
 __all__ = ["SampleIndex", "FrameFuser"]
 
-_MAX_CAMERAS = 256  # robots whose photometric calibration a fuser keeps (a few kB and one keyframe each)
+_MAX_CAMERAS = 256  # robots whose photometric calibration a fuser keeps (its keyframe: 230 kB at 640 x 360)
 
 
 class SampleIndex:
@@ -225,7 +225,7 @@ class FrameFuser:
         flat, w, srgb = self._observe(rgb, depth, dm, K, T_wc, px, nf, nw, f, d, np.take(offset1, f + 1) / d, second)
         exposure = None
         if exposure_ev is None and self.exposure.estimate:
-            srgb, w, exposure = self._calibrate(robot, (rgb, use, dm, K, T_wc), run, flat.numpy(), px, w, second, tiles)
+            srgb, exposure = self._calibrate(robot, (rgb, use, dm, K, T_wc), run, flat.numpy(), px, w, second, tiles)
         elif exposure_ev:
             srgb = at_exposure(np.take(rgb.reshape(-1, 3), px, axis=0), exposure_ev)
         lab, srgb = torch.from_numpy(srgb_to_lab_opencv(srgb)), torch.from_numpy(srgb)
@@ -289,13 +289,13 @@ class FrameFuser:
 
     def _calibrate(self, robot: str, frame: tuple, run: np.ndarray, flat: np.ndarray, px: np.ndarray, w: torch.Tensor,
                    second: np.ndarray, only: Container[TileId] | None
-                   ) -> tuple[np.ndarray, torch.Tensor, FrameExposure]:
+                   ) -> tuple[np.ndarray, FrameExposure]:
         """A raw frame's observations brought to the twin's reference exposure (:mod:`parkingtwin.selfcal`).
 
         Args: ``frame`` (rgb (H, W, 3) uint8, the pixels that may give colour (H, W) bool, the model's depth (H, W),
         the (binned) camera, T_wc); the observations' runs, flat texels, pixels and weights (M,) each, ``second``
         (M,) bool the second tier's (not compared: grazing views).
-        Returns sRGB (M, 3) float32 in [0, 1], weights (M,) and the estimate."""
+        Returns their sRGB (M, 3) float32 in [0, 1] and the estimate."""
         rgb, use, dm, K, T_wc = frame
         cal = self._calibration(robot)
         if self.exposure.vignette:
@@ -311,7 +311,7 @@ class FrameFuser:
         clipped = raw[pick].max(1) >= CLIPPED_U8
         est = cal.estimate(cal.correct(raw[pick], px[pick], K, np.zeros(3)), clipped,
                            self._twin_means(run[pick], flat[pick], only), mean_luminance)
-        return cal.correct(raw, px, K, est.ev), w, est
+        return cal.correct(raw, px, K, est.ev), est
 
     def _twin_means(self, run: np.ndarray, flat: np.ndarray, only: Container[TileId] | None) -> np.ndarray:
         """(M, 1 or 4) float32 the twin's first-tier means (:func:`parkingtwin.fusion.first_tier_means`) at the
