@@ -55,7 +55,7 @@ def test_the_frame_table_has_every_field_the_robot_sends():
     listed = {f for row in re.findall(r"^\| (`[^|]+`) \|", table, re.M) for f in re.findall(r"`([a-z_A-Z]+)`", row)}
     K = Intrinsics(50.0, 50.0, 15.5, 11.5, 32, 24)
     msg = msgpack.unpackb(encode_frame("s", "f", "r", 0, np.eye(4), K, np.zeros((24, 32, 3), np.uint8),
-                                       np.zeros((24, 32), np.uint16)))
+                                       np.zeros((24, 32), np.uint16), exposure_ev=0.0))
     optional = {"map_sha256", "map_level"}  # sent only where the robot knows its map
     assert listed == set(msg) - optional
 
