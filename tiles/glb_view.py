@@ -95,8 +95,8 @@ def score_as_seen(dataset: str | Path, renderer, out_dir: str | Path | None = No
 
     Beside them, ``..._gain``: the same after one gain per colour channel for the whole twin (least squares over
     every view's covered pixels within 20 m, on linear colours: an exposure), the one brightness no system can know
-    without the camera's calibration: a twin fused from raw frames holds the lot at the exposure of its first
-    frame."""
+    without the camera's calibration: a twin fused from raw frames holds the lot at its own reference (its first
+    frame normally exposed, :mod:`parkingtwin.selfcal`)."""
     dataset = Path(dataset)
     ds = IcparkDataset(dataset)
     whole, in_range, ssims, covered = PsnrSum(), PsnrSum(), [], 0
@@ -112,7 +112,7 @@ def score_as_seen(dataset: str | Path, renderer, out_dir: str | Path | None = No
         covered += int(hit.sum())
         a, b = decode_u8(img[near & hit]).astype(np.float64), decode_u8(gt[near & hit]).astype(np.float64)
         ab, aa = ab + (a * b).sum(0), aa + (a * a).sum(0)
-        views.append((img, gt, near))
+        views.append((p, cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 1])[1]))  # lossless, a third
         if out_dir is not None and k < 8:
             Path(out_dir).mkdir(parents=True, exist_ok=True)
             diff = np.clip(4 * np.abs(img.astype(np.int16) - gt.astype(np.int16)), 0, 255).astype(np.uint8)
@@ -121,13 +121,17 @@ def score_as_seen(dataset: str | Path, renderer, out_dir: str | Path | None = No
     return {f"psnr_{name}": round(whole.psnr(), 3), f"psnr_{name}_in_range": round(in_range.psnr(), 3),
             f"ssim_{name}": round(float(np.mean(ssims)), 4),
             f"covered_{name}": round(covered / max(whole.n // 3, 1), 4),
-            **_with_gain(views, gain, name)}
+            **_with_gain(dataset, ds, views, gain, name)}
 
 
-def _with_gain(views: list, gain: np.ndarray, name: str) -> dict:
-    """The whole-frame figures of the views (image, GT, within 20 m) after one gain (3,) per linear channel."""
+def _with_gain(dataset: Path, ds: IcparkDataset, views: list, gain: np.ndarray, name: str) -> dict:
+    """The whole-frame figures of the views (held-out pose file, the render as PNG bytes) after one gain (3,) per
+    linear channel; the GT read again (holding every view's GT and render cost a region's eval 1.1 GB)."""
     whole, in_range, ssims = PsnrSum(), PsnrSum(), []
-    for img, gt, near in views:
+    for p, png in views:
+        _, gt, gd = held_out_view(dataset, ds, p)
+        near = (gd > 0) & (gd < IN_RANGE_M)
+        img = cv2.imdecode(png, cv2.IMREAD_UNCHANGED)
         lit = np.rint(srgb_encode(decode_u8(img) * gain.astype(np.float32)) * 255).astype(np.uint8)
         whole.add(lit, gt)
         in_range.add(lit[near], gt[near])

@@ -29,7 +29,7 @@ from .store import TileStore
 
 __all__ = ["GAIN_RANGE", "measure_prior_gain", "prior_gain", "prior_rgb", "write_prior_gain"]
 
-GAIN_RANGE = (0.25, 4.0)  # a surface whose seen texels are further than this from its prior keeps the prior's own
+GAIN_RANGE = (0.25, 4.0)  # the gains are clipped to this: beyond it, a surface's seen colours say little of its prior
 _STEP = 7  # every 7th texel of a tile is read: the median of a lot's texels needs no more
 _PRIORS = {Surface.FLOOR: FLOOR_RGB, Surface.WALL: SURFACE_RGB[Surface.WALL],
            Surface.CEILING: SURFACE_RGB[Surface.CEILING]}
