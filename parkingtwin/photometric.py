@@ -21,12 +21,12 @@ import cv2
 import numpy as np
 
 from .errors import InputError
+from .selfcal import decode_u8
 
 __all__ = ["Photometric", "read_photometric", "write_photometric"]
 
 _LEVELS = 256  # steps of the vignette's gain per frame table
-_X = np.arange(256) / 255.0
-_DECODE = np.where(_X <= 0.04045, _X / 12.92, ((_X + 0.055) / 1.055) ** 2.4).astype(np.float32)  # sRGB -> linear
+_DECODE = decode_u8(np.arange(256, dtype=np.uint8))  # sRGB -> linear
 _N = 4096
 _Y = (np.arange(_N) + 0.5) / _N
 _ENCODE = np.clip(

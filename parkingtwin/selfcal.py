@@ -62,7 +62,8 @@ def srgb_decode(s: np.ndarray) -> np.ndarray:
     return np.where(s <= 0.04045, s * np.float32(1 / 12.92), ((s + 0.055) * np.float32(1 / 1.055)) ** 2.4)
 
 
-_DECODE_U8 = srgb_decode(np.arange(256, dtype=np.float32) / 255)
+_X = np.arange(256) / 255.0  # the 256 codes decoded in float64, then stored as float32
+_DECODE_U8 = np.where(_X <= 0.04045, _X / 12.92, ((_X + 0.055) / 1.055) ** 2.4).astype(np.float32)
 # the correction's gains in steps of 1/256 stop (0.27 %: a tenth of a code value at mid-grey), 8 stops either way
 _GAIN_STEPS_PER_EV, _GAIN_ZERO = 256, 8 * 256
 
