@@ -33,7 +33,7 @@ import torch
 
 import parkingtwin  # noqa: F401  (first: it sets the OpenMP wait policy before torch and Open3D load)
 from parkingtwin.binning import bin_factor, bin_frame
-from parkingtwin.datasets import IcparkDataset
+from parkingtwin.datasets import IcparkDataset, known_photometry
 from parkingtwin.params import Params, load_params
 from parkingtwin.tiles.build import build_geometry
 from parkingtwin.tiles.cache import TileCache
@@ -44,15 +44,17 @@ def _rss_mb() -> float:
     return psutil.Process().memory_info().rss / 2**20
 
 
-def _time_fusion(fuser: FrameFuser, frames: list, K, device: str) -> dict:
-    """Mask + fusion of every frame after a warm-up of 5 (the tiles come into the cache); RSS growth by quarter."""
+def _time_fusion(fuser: FrameFuser, frames: list, K, device: str, given: list) -> dict:
+    """Mask + fusion of every frame after a warm-up of 5 (the tiles come into the cache); RSS growth by quarter.
+    ``given``: per frame, 0.0 where the dataset gives its exposure (its colour comes at the reference), else None
+    (estimated, as reconstruct does: :func:`parkingtwin.datasets.known_photometry`)."""
     n = len(frames)
     for i in range(min(5, n)):
-        fuser.fuse("warm", i, frames[i].rgb, frames[i].depth, K, frames[i].T_wc)
+        fuser.fuse("warm", i, frames[i].rgb, frames[i].depth, K, frames[i].T_wc, exposure_ev=given[i])
     base, rss, pixels = _rss_mb(), [], 0
     t = time.perf_counter()
     for i, f in enumerate(frames):
-        pixels += fuser.fuse("bench", i, f.rgb, f.depth, K, f.T_wc)["pixels"]
+        pixels += fuser.fuse("bench", i, f.rgb, f.depth, K, f.T_wc, exposure_ev=given[i])["pixels"]
         if (i + 1) % max(1, n // 4) == 0:
             rss.append(round(_rss_mb() - base, 1))
     if device == "cuda":
@@ -134,8 +136,11 @@ def main() -> None:
         warnings.simplefilter("ignore")
         store = build_geometry(Path(args.dataset) / "map.osm", Path(tmp) / "s.zarr", params)[0]
         with TileCache(store, 512, device) as cache:
-            fuser = FrameFuser(store, cache, params.dynamic, params.weights, fusion=params.fusion)
-            out |= _time_fusion(fuser, frames, ds.K, device)
+            fuser = FrameFuser(store, cache, params.dynamic, params.weights, fusion=params.fusion,
+                               exposure=params.exposure)
+            known = known_photometry(ds)[0]
+            given = [0.0 if ds.names[f.index] in known else None for f in frames]
+            out |= _time_fusion(fuser, frames, ds.K, device, given)
         out |= _time_static_depth(fuser, frames, Kw, params.dynamic.static_depth_stride)
     print(f"D_M: {out['static_depth_ms']:.1f} ms (stride {out['static_depth_stride']}) vs "
           f"{out['static_depth_every_pixel_ms']:.1f} ms casting every pixel; patches differing "

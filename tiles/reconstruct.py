@@ -285,7 +285,7 @@ def _fuse_all(ds, dataset: str | Path, store: TileStore, robot: str, frames: ran
 
 def _prime(fuser: FrameFuser, robot: str, ds, frames: range, b: int, n: int) -> None:
     """The vignetting estimated from the first ``n`` frames before any is fused (:meth:`FrameFuser.prime`)."""
-    for i in list(frames)[:n]:
+    for i in frames[:n]:
         fr = ds.frame(i, bin=b)
         fuser.prime(robot, fr.rgb, fr.depth, fr.K or ds.K, fr.T_wc)
 
