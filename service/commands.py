@@ -87,7 +87,8 @@ def _add_worker(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--robots", help="comma-separated robot ids to accept (default: any)")
     p.add_argument("--shard", help="share the floor with other workers: i/n owns the i-th of n tile ranges, auto takes "
                                    "the ranges nobody holds (or stands by); either takes a dead worker's ranges")
-    p.add_argument("--idle-exit", type=float, help="exit after this many seconds without a frame")
+    p.add_argument("--idle-exit", type=float, help="exit this many seconds after the last robot left (no robot "
+                   "connected, no frame): a worker no robot has reached yet waits for one")
     add_params_flag(p, "TOML parameter file ([service] section: queue, bake_every_s, limits)")
     add_json_flag(p)
     add_zenoh_args(p)

@@ -34,7 +34,7 @@ from parkingtwin.web import web_module
 
 from .keys import EVERY_WORKER, Keys
 from .messages import Rejected, decode_tile, patched_update, update_refusal
-from .writers import LiveWorkers
+from .writers import live_workers
 
 __all__ = ["Gateway", "glb_topdown", "serve", "serve_until"]
 
@@ -118,7 +118,7 @@ class Gateway:
         self.max_clients = max_clients
         self.rejects = 0
         self._asking: set[str] = set()  # tiles asked of their worker after a missed update
-        self.alive = LiveWorkers(session, keys)  # a tile whose writer is gone is taken from its new owner
+        self.alive = live_workers(session, keys)  # a tile whose writer is gone is taken from its new owner
         self._subs: list = []
 
     def start(self, timeout_s: float = 5.0) -> "Gateway":

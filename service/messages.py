@@ -334,9 +334,9 @@ def update_refusal(known: dict | None, update: dict, alive: Container[str] | Non
     and worker), or None: an older or equal version (``stale``), another worker than the one that wrote the tile
     (``foreign_worker``), or a version that jumps implausibly far (``version_jump``: a forged 999999 would hide
     every real update after it). Only the first update of a tile is taken on trust: the routers' ACL decides who
-    may put tiles at all. With ``alive`` (the workers holding a liveliness token, :class:`service.writers.
-    LiveWorkers`), a tile whose writer is gone is taken from another worker as a first update is (a takeover: the
-    new owner's versions do not continue the old one's)."""
+    may put tiles at all. With ``alive`` (the workers holding a liveliness token,
+    :func:`service.writers.live_workers`), a tile whose writer is gone is taken from another worker as a first
+    update is (a takeover: the new owner's versions do not continue the old one's)."""
     if known is None:
         return None
     if known.get("worker") and update.get("worker") != known["worker"]:

@@ -22,7 +22,7 @@ from parkingtwin.errors import InputError
 from parkingtwin.tiles.grid import TileId
 
 from .keys import Keys
-from .writers import LiveWorkers
+from .writers import live_workers
 
 __all__ = ["parse_shard", "shard_ranges", "Shards", "ReplayBuffer"]
 
@@ -86,7 +86,7 @@ class Shards:
         self.tiles: frozenset[TileId] = frozenset()
         self.owners: dict[int, set[str]] = {k: set() for k in range(self.n)}
         self.orphaned: dict[int, tuple[float, str]] = {}  # range -> (since, last owner)
-        self.workers = LiveWorkers(session, keys)  # the floor's workers holding a liveliness token
+        self.workers = live_workers(session, keys)  # the floor's workers holding a liveliness token
         self.committed: dict[str, dict[str, int]] = {}  # worker -> its committed_through
         self.takeovers: list[dict] = []
         self._tokens: dict[int, object] = {}

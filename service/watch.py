@@ -19,7 +19,7 @@ from parkingtwin.tiles.tileset import write_tree
 
 from .keys import EVERY_WORKER, Keys
 from .messages import Rejected, decode_tile, patched_update, unpack, update_refusal
-from .writers import LiveWorkers
+from .writers import live_workers
 
 __all__ = ["Watcher"]
 
@@ -49,7 +49,7 @@ class Watcher:
         self.rejects = 0
         self.updates = 0
         self.sub = None
-        self.alive = LiveWorkers(session, keys)  # a tile whose writer is gone is taken from its new owner
+        self.alive = live_workers(session, keys)  # a tile whose writer is gone is taken from its new owner
 
     def _offer(self, key: str, payload: bytes) -> None:
         with self.cv:

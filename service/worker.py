@@ -36,6 +36,7 @@ from parkingtwin.tiles.store import TileLocked, TileStore
 from parkingtwin.tiles.tileset import root_transform
 from parkingtwin.tiles.wall_halo import wall_reach
 
+from .answers import Answers
 from .baker import Baker
 from .inbox import FairInbox
 from .keys import Keys
@@ -54,6 +55,7 @@ from .messages import (
 from .occupancy import OccupancyPublisher
 from .shards import ReplayBuffer, Shards
 from .trajectories import Trajectories
+from .writers import LiveTokens
 
 __all__ = ["Worker", "WorkerStats", "share_cores"]
 
@@ -156,18 +158,20 @@ class Worker:
         self.manifest = {tile_key(t): self._tile_entry(t) for t in store.tiles}
         self._placement = _placement(store)
         self._entities: list = []
+        self.answers = Answers(name)  # queries answered off zenoh's threads (service/answers.py)
+        self.connected: LiveTokens | None = None  # start(): the robots connected now
 
     # -- zenoh side ---------------------------------------------------------------------------------------------
     def start(self) -> Worker:
-        s = self.session
+        s, a = self.session, self.answers
         self.status_pub = s.declare_publisher(self.keys.status(self.name))
         self._entities += [
             s.declare_subscriber(self.keys.frames("*"), self._on_frame),
-            s.declare_queryable(self.keys.tile("*"), self._on_tile_query),
-            s.declare_queryable(self.keys.manifest, self._on_manifest_query),
-            s.declare_queryable(self.keys.status(self.name), self._on_status_query),
-            s.declare_queryable(self.keys.reset("*"), self._on_reset_query),
-            s.declare_queryable(self.keys.trajectories, self._on_trajectories_query),
+            s.declare_queryable(self.keys.tile("*"), a.handler(self._on_tile_query)),
+            s.declare_queryable(self.keys.manifest, a.handler(self._on_manifest_query)),
+            s.declare_queryable(self.keys.status(self.name), a.handler(self._on_status_query)),
+            s.declare_queryable(self.keys.reset("*"), a.handler(self._on_reset_query)),
+            s.declare_queryable(self.keys.trajectories, a.handler(self._on_trajectories_query)),
             s.liveliness().declare_token(self.keys.status(self.name)),
         ]
         if self.shard_spec is not None:
@@ -177,6 +181,7 @@ class Worker:
             if 0 not in self.shards.owned and self.occupancy is not None:  # the owner of range 0 judges the spaces
                 self.occupancy = None
                 self._occupancy_later = True
+        self.connected = LiveTokens(s, self.keys.frames("*"))  # the robots connected now (their tokens)
         self.baker.start()
         threading.Thread(target=self._warm_priors, name="priors", daemon=True).start()
         return self
@@ -312,6 +317,7 @@ class Worker:
                     "queue": self.inbox.qsize(), "queue_max": self.inbox.frames_per_robot,
                     "queue_mb": round(self.inbox.total / 2**20, 1),
                     "drops": dict(st.drops), "rejects": dict(st.rejects), "last_reject": st.last_reject,
+                    "queries": self.answers.snapshot(),
                     "tiles_dirty": len(self.cache.dirty), "tiles_to_bake": to_bake,
                     "tiles_published": published, "tile_frames_replayed": st.tile_frames_replayed,
                     "bakes": bakes, "bake_s": round(bake_s, 2), "bake_share": b.share, "bake_held_s": round(held_s, 2),
@@ -606,7 +612,10 @@ class Worker:
         self.status_pub.put(pack(self.status_message()))
 
     def run(self, stop: threading.Event, idle_exit_s: float | None = None) -> None:
-        """Serve until ``stop`` is set (or, with ``idle_exit_s``, until no frame came for that long)."""
+        """Serve until ``stop`` is set, or with ``idle_exit_s`` until that long after the last robot left: once a
+        robot has come (a frame or its liveliness token), when none is connected, no frame came for that long and
+        none is queued. A worker no robot has reached yet waits for one (a robot may start late on a loaded
+        machine: an idle clock from the start once ended a worker before its robots had imported torch)."""
         sp = self.params.service
         last_bake = last_commit = last_status = last_frame = time.monotonic()
         while not stop.is_set():
@@ -623,6 +632,8 @@ class Worker:
             if item is not None:
                 self._handle_safe(item)
                 last_frame = now
+            elif self.connected is not None and self.connected.snapshot():
+                last_frame = now  # a connected robot that sends nothing yet is not idleness
             # the bake reads the fused tiles from memory as soon as it can; the commits (a dense tile's state is 26 MB,
             # written in 200-300 ms) follow every commit_every_s, when the committer has written the last ones
             if now - last_bake >= sp.bake_every_s and self.baker.ready():
@@ -644,7 +655,8 @@ class Worker:
                 self._check_parts()
                 self.publish_status()
                 last_status = now
-            if idle_exit_s is not None and now - last_frame > idle_exit_s and self.inbox.empty():
+            if idle_exit_s is not None and now - last_frame > idle_exit_s and self.inbox.empty() \
+                    and (self.stats.received or (self.connected is not None and self.connected.seen)):
                 break
 
     def _check_parts(self) -> None:
@@ -667,6 +679,9 @@ class Worker:
             except Exception:  # the session may be closing already
                 pass
         self._entities.clear()
+        self.answers.close()
+        if self.connected is not None:
+            self.connected.close()
         if self.committer.error is None:
             while (item := self.inbox.get_nowait()) is not None:
                 self._handle_safe(item)

@@ -14,21 +14,24 @@ import zenoh
 
 from .keys import Keys
 
-__all__ = ["LiveWorkers"]
+__all__ = ["LiveTokens", "live_workers"]
 
 
-class LiveWorkers:
-    """The names of the floor's workers that hold a liveliness token now (thread-safe)."""
+class LiveTokens:
+    """The last key chunks of the liveliness tokens under ``key_expr`` held now (thread-safe): the floor's workers
+    (``status/*``), its connected robots (``frames/*``). ``seen``: whether any token was ever held."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys) -> None:
+    def __init__(self, session: zenoh.Session, key_expr: str) -> None:
         self.lock = threading.Lock()
         self.names: set[str] = set()
-        self._sub = session.liveliness().declare_subscriber(keys.status("*"), self._on_token, history=True)
+        self.seen = False
+        self._sub = session.liveliness().declare_subscriber(key_expr, self._on_token, history=True)
 
     def _on_token(self, sample: zenoh.Sample) -> None:
         name = str(sample.key_expr).rsplit("/", 1)[-1]
         with self.lock:
             (self.names.discard if sample.kind == zenoh.SampleKind.DELETE else self.names.add)(name)
+            self.seen = self.seen or bool(self.names)
 
     def __contains__(self, name: str) -> bool:
         with self.lock:
@@ -42,3 +45,8 @@ class LiveWorkers:
         if self._sub is not None:
             self._sub.undeclare()
             self._sub = None
+
+
+def live_workers(session: zenoh.Session, keys: Keys) -> LiveTokens:
+    """The floor's workers that hold a liveliness token now."""
+    return LiveTokens(session, keys.status("*"))

@@ -109,6 +109,8 @@ def test_overload_drops_are_counted(tiny_ds, tiny_store, tmp_path):
     worker = start("worker", "--store", str(tiny_store()), "--listen", ep, "--idle-exit", "3", "--params",
                    str(tmp_path / "p.toml"), "--json")
     wait_ready(worker)
+    time.sleep(4)  # longer than --idle-exit: a worker no robot has reached yet waits for one (a robot may start late)
+    assert worker.poll() is None
     robot = start("robot", str(tiny_ds), "--robot", "fast", "--rate", "max", "--connect", ep, "--json")
     assert finish(robot)[-1]["frames_sent"] == 30
     s = finish(worker)[-1]
