@@ -194,7 +194,8 @@ def cmd_ros_robot(args: argparse.Namespace) -> int:
                 now = time.monotonic()
                 if args.seconds and now - t0 > args.seconds:
                     break
-                if args.idle_exit and now - bridge.last_colour > args.idle_exit:
+                # idle after the topics' last image: a bridge whose player starts late (a loaded machine) waits for it
+                if args.idle_exit and bridge.last_colour is not None and now - bridge.last_colour > args.idle_exit:
                     break
             status = bridge.status()
         finally:
@@ -214,7 +215,8 @@ def _add_ros_robot(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--namespace", help="the camera driver's namespace (default: the preset's, e.g. /zed/zed_node)")
     p.add_argument("--colour", choices=["jpeg", "png"], default="jpeg", help="colour codec of the frames sent (jpeg)")
     p.add_argument("--seconds", type=float, help="stop after this long (default: until Ctrl-C)")
-    p.add_argument("--idle-exit", type=float, help="exit after this many seconds without a colour image")
+    p.add_argument("--idle-exit", type=float, help="exit this many seconds after the last colour image (before the "
+                   "first, it waits)")
     add_json_flag(p)
     add_zenoh_args(p)
     add_bag_flags(p)

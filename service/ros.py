@@ -204,7 +204,8 @@ class RosBridge:
         self.topics = live_topics(options, namespace)
         self.counts: dict[str, int] = {}
         self.rejects: dict[str, int] = {}
-        self.sent, self.last_colour = 0, time.monotonic()
+        self.sent = 0
+        self.last_colour: float | None = None  # monotonic s of the last colour image (None: none yet)
         self._lock, self._wake = threading.Lock(), threading.Event()
         self._subs = [session.declare_subscriber(ros_key(self.style, t, domain=domain), self._handler(role, t))
                       for role, names in self.topics.items() for t in names]
