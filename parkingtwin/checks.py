@@ -46,6 +46,7 @@ RANGES: dict[str, tuple[float, bool, float]] = {
     "queue": (1.0, True, 100_000.0), "queue_mb": _POS, "max_robots": (1.0, True, 100_000.0),
     "bake_every_s": (0.01, True, 86_400.0), "commit_every_s": (0.01, True, 86_400.0),
     "bake_share": (0.0, False, 1.0), "status_every_s": (0.01, True, 3600.0), "infer_every_s": (0.0, True, 86_400.0),
+    "infer_starve_s": (0.0, True, 86_400.0), "neighbour_wait_s": (0.0, True, 86_400.0),
     "cache_mb": _POS, "max_pixels": (1.0, True, math.inf), "max_message_bytes": (1024.0, True, 2.0**31),
     "map_margin_m": _NONNEG, "store_retry_s": _NONNEG, "trajectory_step_m": _NONNEG,
     "trajectory_points": (1.0, True, 1_000_000.0),

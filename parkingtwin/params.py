@@ -190,6 +190,11 @@ class ServiceParams:
     # texels keep the last inferred colours)
     infer_unseen: bool = True
     infer_every_s: float = 2.0
+    # ... and only while no frame waits for a round (the frames' bakes first), unless a tile has waited this long
+    infer_starve_s: float = 10.0
+    # a tile whose bake only a neighbour's frames changed (the seams across their border) is baked after the tiles
+    # frames wait for, at most this much later: a demo round baked 4.8 tiles of which 2-3 held frames
+    neighbour_wait_s: float = 1.0
     status_every_s: float = 1.0
     # tile states kept on the device: the fleet's working set, not one camera's (ICPARK region, 4 robots at 2.5
     # frames/s: 512 MB fused 1,833 of 4,300 frames at 216 ms each, evicting and reloading; 2048 MB all at 43 ms)

@@ -46,7 +46,8 @@ class Baker:
                  load: Callable[[], float] | None = None, texture: str = "png",
                  live: Callable[[TileId], TileState | None] | None = None, write_every_s: float = 0.0,
                  infer: bool = True, relabel: Callable[[TileId, int], int | None] | None = None,
-                 infer_every_s: float = 0.0) -> None:
+                 infer_every_s: float = 0.0, frames_waiting: Callable[[], bool] | None = None,
+                 infer_starve_s: float = 10.0, neighbour_wait_s: float = 1.0) -> None:
         if not 0 < share <= 1:
             raise ValueError(f"bake share {share} is not in (0, 1]")
         self.store, self.publish, self.on_error, self.share = store, publish, on_error, share
@@ -60,9 +61,16 @@ class Baker:
         self.write_lock = threading.Lock()
         self.live = LiveBakes(store, mode, texture, live=live, infer=infer)
         self.relabel = relabel if infer else None  # None: a bake infers at once
-        self.to_infer: dict[TileId, None] = {}  # tiles whose last bake left the inference for later, oldest first
+        # tiles whose last bake left the inference for later, oldest first: since when (monotonic s)
+        self.to_infer: dict[TileId, float] = {}
         self.flushing = 0  # callers of wait(): the inference is done whatever the load
         self.infer_every_s = infer_every_s
+        # frames fused or queued that no round has taken yet: the inference waits for them (at most infer_starve_s)
+        self.frames_waiting = frames_waiting or (lambda: False)
+        self.infer_starve_s = infer_starve_s
+        # a tile offered only for its neighbours' frames waits behind the frames' tiles, at most this long
+        self.neighbour_wait_s = neighbour_wait_s
+        self.seams_since: dict[TileId, float] = {}  # ... since when (monotonic s)
         self.inferred_at: dict[TileId, float] = {}  # when each tile was last inferred (monotonic s)
         self.shedding = False  # whether the last round was held back for the share
         self.cv = threading.Condition()
@@ -104,6 +112,7 @@ class Baker:
         """Drop a tile from the queue and its expected frames (a reset tile stays a tombstone)."""
         with self.cv:
             self.to_bake.discard(tile)
+            self.seams_since.pop(tile, None)
             self.expected.pop(tile, None)
             self.offers.pop(tile, None)
             self.latest.pop(tile, None)
@@ -127,8 +136,7 @@ class Baker:
                 self.latest[t] = (v, bake.glb)
                 self.unwritten.add(t)
                 if self.relabel is not None:
-                    self.to_infer.pop(t, None)
-                    self.to_infer[t] = None
+                    self.to_infer[t] = self.to_infer.pop(t, time.monotonic())
             self.publish(t, v, bake, offer.frames)
             self._shown(t, v, baked, time.time())
         self.write_baked()
@@ -142,7 +150,7 @@ class Baker:
         if self.relabel is None or not self.live.reinfer(tile, parts):
             return False
         with self.cv:
-            self.to_infer.setdefault(tile, None)
+            self.to_infer.setdefault(tile, time.monotonic())
             self.cv.notify_all()
         return True
 
@@ -190,52 +198,76 @@ class Baker:
             self.latency.add(frames, handed, baked, published)
 
     def ready(self) -> bool:
-        """Whether a round could start now: nothing queued or baking (an inference, one tile's, ends first), and
-        (under overload) the share allows it. (Handing tiles over while a round bakes was tried: rounds grew, p50
-        3.8 s against 1.9 s, RSS 1.9 GB.)"""
+        """Whether a round could start now: no frame's tile queued, nothing baking (an inference, one tile's, ends
+        first), and (under overload) the share allows it. (Handing tiles over while a round bakes was tried: rounds
+        grew, p50 3.8 s against 1.9 s, RSS 1.9 GB.)"""
         with self.cv:
-            return not self.busy and not self.to_bake and (time.monotonic() >= self._next or not self._overloaded())
+            return not self.busy and not any(self._framed(t) for t in self.to_bake) and (
+                time.monotonic() >= self._next or not self._overloaded())
 
     def _overloaded(self) -> bool:
         return self.load() > SHED_AT
 
     def _inferable(self) -> TileId | None:
         """The tile to infer next (the longest waiting of those not inferred in the last ``infer_every_s``), when
-        nothing waits to be baked and the frames can spare the time; closing or waited for, every tile at once
-        (under the lock)."""
+        nothing waits to be baked, the frames can spare the time and none waits for a round (or the tile has waited
+        ``infer_starve_s``); closing or waited for, every tile at once (under the lock)."""
         if not self.to_infer or self.to_bake:
             return None
         now, anyway = time.monotonic(), self.done or self.flushing
         if self._overloaded() and not anyway:
             return None
-        due = (t for t in self.to_infer if anyway or now - self.inferred_at.get(t, -1e9) >= self.infer_every_s)
+        starve = None if anyway or not self.frames_waiting() else now - self.infer_starve_s
+        due = (t for t, since in self.to_infer.items() if anyway or (
+            now - self.inferred_at.get(t, -1e9) >= self.infer_every_s and (starve is None or since <= starve)))
         tile = next(due, None)
         if tile is not None:
             del self.to_infer[tile]
             self.inferred_at[tile] = now
         return tile
 
+    def _framed(self, tile: TileId) -> bool:
+        """Whether a frame waits for the tile's bake (under the lock; a tile offered only for its neighbours' frames,
+        the seams across the border, is expected with no frames)."""
+        return any(frames for _, frames, _ in self.expected.get(tile, ()))
+
+    def _round(self) -> set[TileId]:
+        """The tiles the next round may take now (under the lock): those a frame waits for; a tile offered only for
+        its neighbours' frames once none such waits and the fuse thread holds none, or once it has waited
+        ``neighbour_wait_s``; every tile when closing or waited for."""
+        if self.done or self.flushing:
+            return set(self.to_bake)
+        now = time.monotonic()
+        framed = {t for t in self.to_bake if self._framed(t)}
+        if not framed and not self.frames_waiting():
+            return set(self.to_bake)
+        return framed | {t for t in self.to_bake - framed
+                         if now - self.seams_since.setdefault(t, now) >= self.neighbour_wait_s}
+
     def _take(self) -> tuple[list[TileId], bool] | None:
         """The next round's tiles, once the share allows a round, and whether it is an inference left for later
         (one tile's); None: closed and nothing left."""
         with self.cv:
-            while not self.to_bake:
+            while not (take := self._round()):
                 tile = self._inferable()
                 if tile is not None:
                     self.busy = True
                     return [tile], True
-                if self.done and not self.to_infer:
+                if self.done and not self.to_infer and not self.to_bake:
                     return None
-                self.cv.wait(0.05 if self.to_infer else 0.5)
+                self.cv.wait(0.05 if self.to_infer or self.to_bake else 0.5)
             t0 = time.monotonic()
             self.shedding = False
             while not self.done and time.monotonic() < self._next and self._overloaded():
                 self.shedding = True
                 self.cv.wait(min(0.05, self._next - time.monotonic()))
             self.held_s += time.monotonic() - t0
-            tiles, self.to_bake = sorted(self.to_bake), set()
+            take = self._round() | take  # (what was offered while the share held the round back)
+            self.to_bake -= take
+            for t in take:
+                self.seams_since.pop(t, None)
             self.busy = True
-            return tiles, False
+            return sorted(take), False
 
     def _run(self) -> None:
         lower_priority()  # the frames first: see parkingtwin.threads

@@ -122,6 +122,9 @@ class Worker:
             live=lambda tile: self.cache.tiles.get(tile),  # the fuse thread's states, read under their locks
             relabel=lambda tile, version: self.cache.relabel(tile, version),  # the inference when the bake is idle
             infer_every_s=sp.infer_every_s,
+            frames_waiting=lambda: not self.inbox.empty() or bool(self.cache.dirty),  # the frames' rounds first
+            infer_starve_s=sp.infer_starve_s,
+            neighbour_wait_s=sp.neighbour_wait_s,
             write_every_s=sp.commit_every_s,  # the bakes stored as often as the states
         )
         self.committer = Committer(store, max_pending=4)  # 4 snapshots: ~100 MB
@@ -492,15 +495,15 @@ class Worker:
             if state.changed.floor is not None:
                 reach += [(nb, Changes(floor=rect)) for nb, rect in
                           neighbour_reach(t, state.changed.floor, self.store.floor_n, live.r).items()]
-            if state.changed.ceiling is not None:  # (a ceiling is resolved whole, and so are the walls)
-                whole = (0, live.nc, 0, live.nc)
-                reach += [(nb, Changes(ceiling=whole)) for nb in
-                          neighbour_reach(t, state.changed.ceiling, live.nc, live.r_ceiling)]
-            if state.changed.wall is not None:
+            if state.changed.ceiling is not None:
+                reach += [(nb, Changes(ceiling=rect)) for nb, rect in
+                          neighbour_reach(t, state.changed.ceiling, live.nc, live.r_ceiling).items()]
+            if state.changed.wall is not None:  # (a neighbour's strips that run on into the changed ones)
                 seams = wall_reach(self.store, t, state.changed.wall, live.r_wall)
-                inferred = wall_reach(self.store, t, state.changed.wall, live.r_wall_infer) - seams
-                reach += [(nb, Changes(wall=(0, self.store.wall_count(nb)))) for nb in seams | {
-                    nb for nb in inferred if not self.baker.reinfer(nb, {Surface.WALL})}]
+                inferred = wall_reach(self.store, t, state.changed.wall, live.r_wall_infer)
+                again = {nb: span for nb, span in inferred.items() if nb not in seams
+                         and not self.baker.reinfer(nb, {Surface.WALL})}
+                reach += [(nb, Changes(wall=span)) for nb, span in {**seams, **again}.items()]
             for nb, changes in reach:
                 other = self.cache.tiles.get(nb)
                 if other is not None and other.frames:

@@ -7,9 +7,9 @@ the seen texels of its texture (:mod:`parkingtwin.inpaint`) over the prior: the 
 colour (walls, ceiling); a texture nothing saw shows the prior. Each texel's :class:`TexelState` is kept beside the
 colours. Seams of the first tier are smoothed, and unseen texels inferred, across tile borders: the floor and the
 ceiling with a halo of the neighbours' texels, a wall strip the border cuts with the strip it runs on into
-(:mod:`parkingtwin.tiles.wall_halo`); walls and ceiling are resolved whole when they change (they are small). The
-walls are inferred along the walls (the strips end to end, row by row), not across the atlas, whose packing puts
-unrelated strips side by side.
+(:mod:`parkingtwin.tiles.wall_halo`); walls are resolved whole when they change (they are small), the ceiling as the
+floor, around its change. The walls are inferred along the walls (the strips end to end, row by row), not across the
+atlas, whose packing puts unrelated strips side by side.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ from .grid import TileId, tile_key
 from .prior_gain import prior_gain, prior_rgb
 from .state import Changes, Rect, TileState
 from .store import TileStore
-from .wall_halo import WallGetter, bordered_walls, infer_columns
+from .wall_halo import WallGetter, Window, bordered_walls, infer_columns, wall_windows, window_samples
 
 __all__ = ["BakedTile", "bake_tile", "infer_parts", "changed_parts", "wall_atlas", "baked_scene", "neighbour_reach",
            "texel_states"]
@@ -132,13 +132,11 @@ def _halo_grid(store: TileStore, tile: TileId, n: int, device: torch.device, ban
     return rgb, obs
 
 
-def _smoothed_floor(store: TileStore, tile: TileId, device: torch.device, band: BandGetter, mode: str,
-                    seams: SeamParams, window: Rect, out: Rect) -> tuple[torch.Tensor, torch.Tensor]:
-    """Floor colours over ``window`` of the padded grid ((h, w, 3) sRGB, (h, w) uint8 state), the first tier's
-    seam-smoothed only within ``out`` (tile texels); exact (as over the whole tile) at least 2r + 1 texels inside
-    the window's edges where they are not the grid's."""
-    n = store.floor_n
-    texel = store.geometry.floor_texel_m
+def _smoothed_grid(store: TileStore, tile: TileId, n: int, texel: float, device: torch.device, band: BandGetter,
+                   mode: str, seams: SeamParams, window: Rect, out: Rect) -> tuple[torch.Tensor, torch.Tensor]:
+    """The colours of the tile's (n, n) floor or ceiling grid (``texel`` metres) over ``window`` of the padded grid
+    ((h, w, 3) sRGB, (h, w) uint8 state), the first tier's seam-smoothed only within ``out`` (tile texels); exact
+    (as over the whole tile) at least 2r + 1 texels inside the window's edges where they are not the grid's."""
     r = seam_radius(seams, texel)
     rgb, state = _halo_grid(store, tile, n, device, band, mode, r, window)
     valid = state == TexelState.OBSERVED  # the second tier is shown as fused: neither smoothed nor a neighbour
@@ -151,6 +149,34 @@ def _smoothed_floor(store: TileStore, tile: TileId, device: torch.device, band: 
     keep = torch.zeros_like(mask)  # what is read of the result: smoothing elsewhere would be thrown away
     keep[out[0] + r - y0:out[1] + r - y0, out[2] + r - x0:out[3] + r - x0] = True
     return seam_smooth(rgb, valid, texel, seams, mask & keep), state
+
+
+def _changed_window(store: TileStore, tile: TileId, n: int, texel: float, device: torch.device, band: BandGetter,
+                    mode: str, seams: SeamParams, rect: Rect) -> tuple[torch.Tensor, torch.Tensor, Rect]:
+    """The grid's colours ((h, w, 3) sRGB) and states ((h, w) uint8) over ``out``, the texels a change of ``rect``
+    can reach (within the seam radius r of it), resolved and smoothed as over the whole grid; and ``out``."""
+    r = seam_radius(seams, texel)
+    v0, v1, u0, u1 = rect
+    m = 2 * r + 1  # what a texel within r of the change reads: colours within r, variances within 1 more
+    window = (max(v0 + r - m, 0), min(v1 + r + m, n + 2 * r), max(u0 + r - m, 0), min(u1 + r + m, n + 2 * r))
+    out = (max(v0 - r, 0), min(v1 + r, n), max(u0 - r, 0), min(u1 + r, n))
+    rgb, obs = _smoothed_grid(store, tile, n, texel, device, band, mode, seams, window, out)
+    ys = slice(out[0] + r - window[0], out[1] + r - window[0])
+    xs = slice(out[2] + r - window[2], out[3] + r - window[2])
+    return rgb[ys, xs], obs[ys, xs], out
+
+
+def _paste(image: np.ndarray, states: np.ndarray, rgb: torch.Tensor, obs: torch.Tensor, out: Rect) -> None:
+    """Write the seen texels of ``out`` (``rgb`` (h, w, 3) sRGB, ``obs`` (h, w) uint8 state, rows along +v) into a
+    texture (``image`` (n, n, 3) uint8, row 0 at max v) and its ``states`` (n, n); the unseen keep what they show
+    (the prior, or the last inference)."""
+    n = states.shape[0]
+    fused, o = _bytes(rgb), obs.cpu().numpy()
+    v0, v1, u0, u1 = out
+    seen = o != TexelState.PRIOR
+    rows = image[n - v1:n - v0][::-1, u0:u1]  # a view: image row n - 1 - v holds texel row v
+    rows[seen] = fused[seen]
+    states[v0:v1, u0:u1] = np.where(seen, o, states[v0:v1, u0:u1])
 
 
 def neighbour_reach(tile: TileId, changed: Rect, n: int, r: int) -> dict[TileId, Rect]:
@@ -262,31 +288,17 @@ def _floor_image(store: TileStore, tile: TileId, state: TileState, band: BandGet
         return previous.floor.copy(), previous.floor_state.copy(), previous.floor_prior, previous.floor_halo
     if seams is None:
         rgb, obs = resolve_tiers(state.floor, mode)
-        rgb, obs = rgb.reshape(n, n, 3), obs.reshape(n, n)
-        out = (0, n, 0, n)
+        rgb, obs, out = rgb.reshape(n, n, 3), obs.reshape(n, n), (0, n, 0, n)
     else:
-        r = seam_radius(seams, texel)
-        v0, v1, u0, u1 = rect if incremental else (0, n, 0, n)
-        m = 2 * r + 1  # what a texel within r of the change reads: colours within r, variances within 1 more
-        window = (max(v0 + r - m, 0), min(v1 + r + m, n + 2 * r), max(u0 + r - m, 0), min(u1 + r + m, n + 2 * r))
-        out = (max(v0 - r, 0), min(v1 + r, n), max(u0 - r, 0), min(u1 + r, n))  # what the change can reach
-        rgb, obs = _smoothed_floor(store, tile, state.floor.device, band, mode, seams, window, out)
-        ys, xs = slice(out[0] + r - window[0], out[1] + r - window[0]), slice(out[2] + r - window[2],
-                                                                           out[3] + r - window[2])
-        rgb, obs = rgb[ys, xs], obs[ys, xs]
+        rgb, obs, out = _changed_window(store, tile, n, texel, state.floor.device, band, mode, seams,
+                                        rect if incremental else (0, n, 0, n))
     if incremental:
         image, states = previous.floor.copy(), previous.floor_state.copy()
         prior, halo = previous.floor_prior, previous.floor_halo
     else:
         prior, halo = _floor_prior(store, tile, seam_radius(seams or SeamParams(), texel), state.floor.device)
         image, states = prior.copy(), np.zeros((n, n), np.uint8)
-    fused = _bytes(rgb)
-    o = obs.cpu().numpy()
-    v0, v1, u0, u1 = out
-    seen = o != TexelState.PRIOR
-    rows = image[n - v1:n - v0][::-1, u0:u1]  # a view: image row n - 1 - v holds texel row v
-    rows[seen] = fused[seen]
-    states[v0:v1, u0:u1] = np.where(seen, o, states[v0:v1, u0:u1])  # unseen: the previous bake's state, as its colour
+    _paste(image, states, rgb, obs, out)
     return image, states, prior, halo
 
 
@@ -352,17 +364,20 @@ def _carry_inferred(image: np.ndarray, state: np.ndarray, previous: np.ndarray |
 
 
 def _wall_grid(store: TileStore, tile: TileId, rgb: np.ndarray, state: np.ndarray, band: WallGetter | None,
-               mode: str, r: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The tile's wall strips on one grid, ``r`` texels apart (a filter of radius ``r`` reads one strip alone), each
-    widened by up to ``r`` columns of the walls it runs on into where ``band`` reads their sums
-    (:func:`parkingtwin.tiles.wall_halo.bordered_walls`; ``rgb`` (M, 3) uint8 and ``state`` (M,) uint8 the tile's
-    samples): (Hg, Wg, 3) uint8, (Hg, Wg) uint8 state (PRIOR between the strips), and the rows and columns (M,) of
-    the tile's samples in it."""
+               mode: str, r: int, windows: list[Window] | None = None) -> tuple[np.ndarray, np.ndarray,
+                                                                                np.ndarray, np.ndarray]:
+    """The wall strips of ``windows`` (default every segment whole) on one grid, ``r`` texels apart (a filter of
+    radius ``r`` reads one strip alone), each widened by up to ``r`` columns of the walls it runs on into where
+    ``band`` reads their sums (:func:`parkingtwin.tiles.wall_halo.bordered_walls`; ``rgb`` (M, 3) uint8 and
+    ``state`` (M,) uint8 the windows' samples): (Hg, Wg, 3) uint8, (Hg, Wg) uint8 state (PRIOR between the strips),
+    and the rows and columns (M,) of the windows' samples in it."""
     samples = store.samples(tile)
     if band is not None:
-        wide, wrgb, wstate, own = bordered_walls(store, tile, rgb, state, band, mode, r)
+        wide, wrgb, wstate, own = bordered_walls(store, tile, rgb, state, band, mode, r, windows)
     else:
-        wide, wrgb, wstate, own = np.asarray(samples.wall_columns, np.int64), rgb, state, np.arange(len(rgb))
+        wide = np.asarray(samples.wall_columns, np.int64) if windows is None else np.array(
+            [c1 - c0 for _, c0, c1 in windows], np.int64)
+        wrgb, wstate, own = rgb, state, np.arange(len(rgb))
     ay, ax, shape, _ = _atlas_layout(np.ascontiguousarray(wide).tobytes(), samples.wall_rows, r)
     grid = np.zeros((*shape, 3), np.uint8)
     grid_state = np.zeros(shape, np.uint8)
@@ -371,12 +386,14 @@ def _wall_grid(store: TileStore, tile: TileId, rgb: np.ndarray, state: np.ndarra
 
 
 def _walls_smoothed(store: TileStore, tile: TileId, rgb: np.ndarray, state: np.ndarray, band: WallGetter | None,
-                    mode: str, seams: SeamParams, device: torch.device) -> np.ndarray:
-    """(M, 3) uint8 the wall samples' colours with their seams smoothed within each strip and, where a strip runs
-    on into a neighbour's (``band`` reads its sums), across the border."""
+                    mode: str, seams: SeamParams, device: torch.device, windows: list[Window] | None = None
+                    ) -> np.ndarray:
+    """(M, 3) uint8 the colours of the wall samples of ``windows`` (default every segment whole) with their seams
+    smoothed within each strip and, where a strip runs on into a neighbour's (``band`` reads its sums), across the
+    border."""
     texel = store.geometry.wall_texel_m
     r = seam_radius(seams, texel)
-    grid, grid_state, oy, ox = _wall_grid(store, tile, rgb, state, band, mode, r)
+    grid, grid_state, oy, ox = _wall_grid(store, tile, rgb, state, band, mode, r, windows)
     colours = torch.from_numpy(grid).to(device).float() / 255
     valid = torch.from_numpy(grid_state).to(device) == TexelState.OBSERVED
     mask = seam_mask(colours, valid, seams)
@@ -386,13 +403,38 @@ def _walls_smoothed(store: TileStore, tile: TileId, rgb: np.ndarray, state: np.n
 
 
 def _walls(store: TileStore, state: TileState, samples: TileSamples, mode: str, previous: BakedTile | None,
-           changed: bool, seams: SeamParams | None, band: WallGetter | None):
+           span: tuple[int, int] | None, seams: SeamParams | None, band: WallGetter | None):
     """The wall atlas of seen colours (seams smoothed within each strip and across borders into the walls they run
-    on into; unseen texels the ``previous`` bake's inference or the prior), its state and its uv: from the
-    ``previous`` bake when the walls did not change since, else resolved again (a tile's walls are a few hundred
-    thousand samples at most: resolved whole, the smoothing needs no window of its own)."""
-    if previous is not None and not changed:
+    on into; unseen texels the ``previous`` bake's inference or the prior), its state and its uv. Given the
+    ``previous`` bake, only the columns within the seam radius of the samples ``span`` changed since are resolved
+    again (None: none, the previous bake's walls), as the floor around its change; else whole."""
+    if previous is not None and span is None:
         return previous.atlas.copy(), previous.atlas_state.copy(), previous.wall_uv
+    if previous is None or seams is None or not len(samples.wall_columns):
+        return _walls_whole(store, state, samples, mode, previous, seams, band)
+    r = seam_radius(seams, store.geometry.wall_texel_m)
+    windows = wall_windows(samples, span, 2 * r + 1)  # what a column within r of the change reads, as the floor's
+    idx = window_samples(samples, windows)
+    wrgb, wstate = resolve_tiers(state.wall[:, torch.as_tensor(idx, device=state.wall.device)], mode)
+    rgb, st = _bytes(wrgb), wstate.cpu().numpy()
+    rgb = _walls_smoothed(store, state.tile, rgb, st, band, mode, seams, state.wall.device, windows)
+    reach = window_samples(samples, wall_windows(samples, span, r))  # the columns the change can reach
+    shown = np.zeros(state.wall.shape[1], bool)
+    shown[reach] = True
+    take = shown[idx] & (st != TexelState.PRIOR)  # the unseen keep the last bake's colour: the prior or its inference
+    atlas, atlas_state = previous.atlas.copy(), previous.atlas_state.copy()
+    ay, ax = _layout(samples)[:2]
+    atlas[ay[idx[take]], ax[idx[take]]], atlas_state[ay[idx[take]], ax[idx[take]]] = rgb[take], st[take]
+    py, px, source = _pads(np.ascontiguousarray(samples.wall_columns, np.int64).tobytes(), int(samples.wall_rows), 1)
+    pad = shown[source]  # the strips' pads repeat their edge samples
+    atlas[py[pad], px[pad]] = atlas[ay[source[pad]], ax[source[pad]]]
+    atlas_state[py[pad], px[pad]] = atlas_state[ay[source[pad]], ax[source[pad]]]
+    return atlas, atlas_state, previous.wall_uv
+
+
+def _walls_whole(store: TileStore, state: TileState, samples: TileSamples, mode: str, previous: BakedTile | None,
+                 seams: SeamParams | None, band: WallGetter | None):
+    """:func:`_walls` of every segment (a tile's walls are a few hundred thousand samples at most)."""
     wrgb, wstate = resolve_tiers(state.wall, mode)
     rgb, st = _bytes(wrgb), wstate.cpu().numpy()
     if seams is not None and len(samples.wall_columns):
@@ -403,31 +445,30 @@ def _walls(store: TileStore, state: TileState, samples: TileSamples, mode: str, 
     return atlas, atlas_state, uv
 
 
-def _ceiling(store: TileStore, state: TileState, nc: int, mode: str, previous: BakedTile | None, changed: bool,
+def _ceiling(store: TileStore, state: TileState, nc: int, mode: str, previous: BakedTile | None, rect: Rect | None,
              seams: SeamParams | None, band: BandGetter):
     """The (Nc, Nc, 3) uint8 ceiling texture of seen colours, seams smoothed across the tile's borders (``band``
     reads the tile's and its neighbours' ceiling sums; row 0 at max y; unseen texels the ``previous`` bake's
-    inference or the prior), and (Nc, Nc) uint8 state (row v along +y): from the ``previous`` bake when the ceiling
-    did not change since, else resolved again (Nc^2 samples with a border of the seam radius: resolved whole)."""
-    if previous is not None and previous.ceiling is not None and not changed:
-        return previous.ceiling.copy(), previous.ceiling_state.copy()
+    inference or the prior), and (Nc, Nc) uint8 state (row v along +y). Given the ``previous`` bake, only around the
+    texels ``rect`` changed since (None: none, the previous bake's), as the floor; else whole."""
+    last = previous if previous is not None and previous.ceiling is not None else None
+    if last is not None and rect is None:
+        return last.ceiling.copy(), last.ceiling_state.copy()
+    texel = store.geometry.ceiling_texel_m
     if seams is None:
         crgb, cstate = resolve_tiers(state.ceiling, mode)
-        rgb, cstate = crgb.reshape(nc, nc, 3), cstate.reshape(nc, nc)
+        rgb, obs, out = crgb.reshape(nc, nc, 3), cstate.reshape(nc, nc), (0, nc, 0, nc)
     else:
-        r = seam_radius(seams, store.geometry.ceiling_texel_m)
-        rgb, cstate = _halo_grid(store, state.tile, nc, state.ceiling.device, band, mode, r)
-        valid = cstate == TexelState.OBSERVED
-        mask = seam_mask(rgb, valid, seams)
-        keep = torch.zeros_like(mask)  # the border's texels are the neighbours': read, not smoothed
-        keep[r:r + nc, r:r + nc] = True
-        rgb = seam_smooth(rgb, valid, store.geometry.ceiling_texel_m, seams, mask & keep)[r:r + nc, r:r + nc]
-        cstate = cstate[r:r + nc, r:r + nc]
-    st = cstate.cpu().numpy()
-    image = np.where(st[..., None] != TexelState.PRIOR, _bytes(rgb), prior_rgb(store, Surface.CEILING))[::-1]
-    if previous is None:
-        return image.copy(), st
-    return _carry_inferred(image, st, previous.ceiling, previous.ceiling_state, flipped=True)
+        rgb, obs, out = _changed_window(store, state.tile, nc, texel, state.ceiling.device, band, mode, seams,
+                                        rect if last is not None else (0, nc, 0, nc))
+    if last is not None:  # the unseen keep the last bake's colour: the prior or its inference
+        image, states = last.ceiling.copy(), last.ceiling_state.copy()
+    else:
+        image = np.empty((nc, nc, 3), np.uint8)
+        image[:] = prior_rgb(store, Surface.CEILING)
+        states = np.zeros((nc, nc), np.uint8)
+    _paste(image, states, rgb, obs, out)
+    return image, states
 
 
 def _inferred(image: np.ndarray, state: np.ndarray, prior, device: torch.device,
@@ -542,14 +583,14 @@ def bake_tile(store: TileStore, tile: TileId, state: TileState, band: BandGetter
     last = previous if changed is not None else None
     image, floor_state, prior, halo = _floor_image(store, tile, state, get, mode, seams, last,
                                                    changed.floor if last else None)
-    walls_changed = last is None or changed.wall is not None
-    atlas, atlas_state, uv = _walls(store, state, samples, mode, last, walls_changed, seams, get_wall)
+    atlas, atlas_state, uv = _walls(store, state, samples, mode, last, changed.wall if last else None, seams,
+                                    get_wall)
     ay, ax = _layout(samples)[:2] if len(samples.wall_columns) else (np.zeros(0, np.intp),) * 2
     ceiling, ceiling_state = None, None
     nc = samples.ceiling_mask.shape[0]
     if nc:
-        ceiling, ceiling_state = _ceiling(store, state, nc, mode, last, last is None or changed.ceiling is not None,
-                                          seams, get_ceiling)
+        ceiling, ceiling_state = _ceiling(store, state, nc, mode, last, changed.ceiling if last else None, seams,
+                                          get_ceiling)
     version, frames = stamp or (state.version, state.frames)
     wall_state = atlas_state[ay, ax]
     baked = BakedTile(tile, version, frames, image, atlas, uv, int((floor_state == TexelState.OBSERVED).sum()),

@@ -7,7 +7,7 @@ texture is the last bake's. A bake reads the worker's own tile states (``live``)
 the window it needs, not copies of them and not the store: the seam halo reads a neighbour the worker holds from
 memory too, one it does not from the store. A change within ``r`` of a border also changes the neighbour's bake
 (:func:`parkingtwin.tiles.bake.neighbour_reach`), and so does a ceiling change within the ceiling's own radius
-(``r_ceiling``; the ceiling is resolved whole, with the same halo), and a wall change within ``r_wall`` columns of
+(``r_ceiling``; the ceiling, as the floor, around its change), and a wall change within ``r_wall`` columns of
 the end of a wall that runs on into the neighbour (:mod:`parkingtwin.tiles.wall_halo`): the worker offers that
 neighbour too. A wall change farther from that end but within ``r_wall_infer`` changes only the neighbour's inferred
 wall texels: :meth:`LiveBakes.reinfer` leaves them for the next inference, no bake. Such a

@@ -22,7 +22,8 @@ from parkingtwin.geometry import TileSamples
 from .grid import TileId
 from .store import TileStore
 
-__all__ = ["WallLink", "WallGetter", "INFER_REACH_M", "infer_columns", "wall_links", "wall_reach", "bordered_walls"]
+__all__ = ["WallLink", "WallGetter", "INFER_REACH_M", "infer_columns", "wall_links", "wall_reach", "Window",
+           "wall_windows", "window_samples", "bordered_walls"]
 
 WallGetter = Callable[[TileId, slice], torch.Tensor]  # (tile, samples) -> (C, m) wall sums
 # how far a wall's inference reads into the wall it runs on into: far enough that an unseen stretch at the border is
@@ -92,47 +93,87 @@ def _span(samples: TileSamples, segment: int, first: bool, r: int) -> tuple[slic
     return slice(s + c0 * rows, s + (c0 + k) * rows), k
 
 
-def wall_reach(store: TileStore, tile: TileId, changed: tuple[int, int], r: int) -> set[TileId]:
+def wall_reach(store: TileStore, tile: TileId, changed: tuple[int, int], r: int) -> dict[TileId, tuple[int, int]]:
     """The neighbours whose walls' bake a change of the tile's wall samples ``changed`` (start, stop) alters: those a
-    segment runs on into, where the change is within ``r`` columns of that end."""
+    segment runs on into, where the change is within ``r`` columns of that end; each with the span (start, stop) of
+    its samples that holds the segments run on into."""
     samples = store.samples(tile)
-    out = set()
+    out: dict[TileId, tuple[int, int]] = {}
     for link in wall_links(store, tile):
         span, _ = _span(samples, link.segment, not link.at_end, r)
         if changed[0] < span.stop and span.start < changed[1]:
-            out.add(link.neighbour)
+            theirs = store.samples(link.neighbour)
+            start = int(_starts(theirs)[link.theirs])
+            stop = start + int(theirs.wall_columns[link.theirs]) * theirs.wall_rows
+            was = out.get(link.neighbour, (start, stop))
+            out[link.neighbour] = (min(was[0], start), max(was[1], stop))
     return out
 
 
+Window = tuple[int, int, int]  # a wall segment's columns: segment, first, stop (half-open)
+
+
+def wall_windows(samples: TileSamples, span: tuple[int, int], m: int) -> list[Window]:
+    """The columns of the tile's wall segments within ``m`` columns of the samples ``span`` (start, stop), segment
+    by segment (a span is contiguous in segment, column, row order), clipped to each segment."""
+    cols, rows = np.asarray(samples.wall_columns, np.int64), samples.wall_rows
+    starts = _starts(samples)
+    ends = starts + cols * rows
+    first = int(np.searchsorted(ends, span[0], "right"))
+    stop = int(np.searchsorted(starts, span[1], "left"))
+    out = []
+    for k in range(first, stop):
+        c0 = max((span[0] - int(starts[k])) // rows, 0)
+        c1 = min(-(-(span[1] - int(starts[k])) // rows), int(cols[k]))
+        out.append((k, max(c0 - m, 0), min(c1 + m, int(cols[k]))))
+    return out
+
+
+def window_samples(samples: TileSamples, windows: list[Window]) -> np.ndarray:
+    """(m,) int64 the tile's wall samples in ``windows``, in their order."""
+    rows, starts = samples.wall_rows, _starts(samples)
+    parts = [np.arange(int(starts[k]) + c0 * rows, int(starts[k]) + c1 * rows) for k, c0, c1 in windows]
+    return np.concatenate(parts) if parts else np.zeros(0, np.int64)
+
+
 def bordered_walls(store: TileStore, tile: TileId, rgb: np.ndarray, state: np.ndarray, band: WallGetter,
-                   mode: str, r: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The tile's wall samples with, at each end of a segment that runs on into a neighbour's, up to ``r`` columns of
-    the continuing wall's fused colours (``band`` reads its wall sums; resolved as ``mode``).
+                   mode: str, r: int, windows: list[Window] | None = None) -> tuple[np.ndarray, np.ndarray,
+                                                                                np.ndarray, np.ndarray]:
+    """The tile's wall samples (of ``windows``, default every segment whole) with, at each end of a segment that
+    runs on into a neighbour's (where the window reaches it), up to ``r`` columns of the continuing wall's fused
+    colours (``band`` reads its wall sums; resolved as ``mode``).
 
     Args:
-        rgb: (M, 3) uint8 the tile's wall sample colours, state: (M,) uint8 their TexelState (segment, column, row).
+        rgb: (M, 3) uint8 the windows' wall sample colours, state: (M,) uint8 their TexelState (window, column, row).
 
     Returns:
-        the widened segments' columns (W,) int64, their samples' colours (Mw, 3) uint8 and states (Mw,) uint8 (in the
-        same order), and (M,) int64 where each of the tile's samples is among them.
+        the widened windows' columns (W,) int64, their samples' colours (Mw, 3) uint8 and states (Mw,) uint8 (in the
+        same order), and (M,) int64 where each of the windows' samples is among them.
     """
     samples = store.samples(tile)
-    cols, rows = np.asarray(samples.wall_columns, np.int64), samples.wall_rows
+    every = np.asarray(samples.wall_columns, np.int64)
+    windows = windows if windows is not None else [(k, 0, int(c)) for k, c in enumerate(every)]
+    cols, rows = np.array([c1 - c0 for _, c0, c1 in windows], np.int64), samples.wall_rows
     lead, trail, pieces = np.zeros_like(cols), np.zeros_like(cols), []
+    at_start = {k: j for j, (k, c0, _) in enumerate(windows) if c0 == 0}
+    at_stop = {k: j for j, (k, _, c1) in enumerate(windows) if c1 == every[k]}
     for link in wall_links(store, tile):
+        j = (at_stop if link.at_end else at_start).get(link.segment)
+        if j is None:
+            continue
         span, k = _span(store.samples(link.neighbour), link.theirs, link.at_end, r)  # their first columns follow
-        (trail if link.at_end else lead)[link.segment] = k  # my end, their last lead my start
-        pieces.append((link, span, k))
+        (trail if link.at_end else lead)[j] = k  # my end, their last lead my start
+        pieces.append((link, j, span, k))
     wide = cols + lead + trail
     wstart = (np.cumsum(wide) - wide) * rows
     seg = np.repeat(np.arange(len(cols)), cols * rows)
-    own = wstart[seg] + lead[seg] * rows + np.arange(len(seg)) - _starts(samples)[seg]
+    own = wstart[seg] + lead[seg] * rows + np.arange(len(seg)) - ((np.cumsum(cols) - cols) * rows)[seg]
     out_rgb = np.zeros((int(wide.sum()) * rows, 3), np.uint8)
     out_state = np.zeros(len(out_rgb), np.uint8)
     out_rgb[own], out_state[own] = rgb, state
-    for link, span, k in pieces:
+    for link, j, span, k in pieces:
         c, o = resolve_tiers(band(link.neighbour, span), mode)
-        at = int(wstart[link.segment]) + (int(lead[link.segment] + cols[link.segment]) if link.at_end else 0) * rows
+        at = int(wstart[j]) + (int(lead[j] + cols[j]) if link.at_end else 0) * rows
         out_rgb[at:at + k * rows] = (c.clamp(0, 1) * 255 + 0.5).to(torch.uint8).cpu().numpy()
         out_state[at:at + k * rows] = o.cpu().numpy()
     return wide, out_rgb, out_state, own

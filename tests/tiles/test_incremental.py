@@ -17,6 +17,7 @@ from parkingtwin.tiles.grid import tile_key
 from parkingtwin.tiles.incremental import LiveBakes
 from parkingtwin.tiles.state import Changes
 from parkingtwin.tiles.synthetic import synthetic_update
+from parkingtwin.tiles.wall_halo import wall_windows
 
 
 def _local_change(store, cache, tile, rect, seq, rng, walls=False):
@@ -67,6 +68,8 @@ def test_a_bake_around_the_change_equals_the_whole_bake(fresh_store):
         f, w = changed.floor, changed.wall
         assert f[1] - f[0] < n and f[3] - f[2] < n  # less than the whole tile
         assert w[1] - w[0] < state.wall.shape[1]
+        ww = wall_windows(store.samples(tile), w, 0)
+        assert sum(c1 - c0 for _, c0, c1 in ww) < sum(store.samples(tile).wall_columns)  # some of the columns
         inc = bake_tile(store, tile, state, band=_band(cache, n), previous=before, changed=changed)
         whole = bake_tile(store, tile, state, band=_band(cache, n))
         assert not np.array_equal(whole.floor, before.floor)  # the change shows
@@ -75,7 +78,10 @@ def test_a_bake_around_the_change_equals_the_whole_bake(fresh_store):
         assert np.array_equal(inc.floor_observed, whole.floor_observed)
         assert inc.observed_floor == whole.observed_floor
         assert np.array_equal(inc.atlas, whole.atlas) and np.array_equal(inc.wall_observed, whole.wall_observed)
-        if whole.ceiling is not None:
+        if whole.ceiling is not None:  # the ceiling too is baked around its change alone
+            nc = store.ceiling_n
+            assert changed.ceiling is not None and changed.ceiling != (0, nc, 0, nc)
+            assert not np.array_equal(whole.ceiling, before.ceiling)
             assert np.array_equal(inc.ceiling, whole.ceiling)
             assert np.array_equal(inc.ceiling_observed, whole.ceiling_observed)
         # nothing changed: the last textures as they were
