@@ -79,7 +79,7 @@ def run(dataset: Path, template: Path, work: Path, robots: int, rate: str, queue
     status = [json.loads(line) for line in out.splitlines() if line.startswith("{")][-1]
     busy = (status["last_fused"] or 0) - (status["first_received"] or 0)
     keys = ("drops", "rejects", "fuse_ms", "decode_ms", "bakes", "bake_s", "bake_held_s", "checkpoint_deferred_s",
-            "latency_ms", "tiles_published", "inferred", "infer_s")
+            "latency_ms", "tiles_published", "inferred", "infer_s", "state", "load_average")
     return {"robots": robots, "rate": rate, "sent": sent, "fused": status["frames_fused"],
             "fps": round(status["frames_fused"] / busy, 2) if busy > 0 else None, **{k: status[k] for k in keys},
             "wall_s": round(time.perf_counter() - t0, 1), "peak_rss_mb": round(peak[0], 1), "rss": samples}
@@ -112,7 +112,8 @@ def _throughput(ds: Path, template: Path, work: Path, n: int, args: argparse.Nam
           f"per frame, {r['bakes']} bakes {r['bake_s']} s (held back {r['bake_held_s']} s, checkpoints put off "
           f"{r['checkpoint_deferred_s']} s), {r['inferred']} inferences left for later {r['infer_s']} s, "
           f"{_stages(r['latency_ms'])}, peak RSS {r['peak_rss_mb']} MB "
-          f"(by quarter {r['rss_peak_by_quarter_mb']})",
+          f"(by quarter {r['rss_peak_by_quarter_mb']}); worker {r['state']} at the end, load average "
+          f"{r['load_average']}",
           flush=True)
     return r
 
@@ -121,7 +122,8 @@ def _latency(ds: Path, template: Path, work: Path, args: argparse.Namespace, one
     rate = args.latency_rate or round(0.6 * 1000 / (one["fuse_ms"] + one["decode_ms"]), 1)
     r = run(ds, template, work, 1, str(rate), 64, args.frames)
     r.pop("rss")
-    print(f"latency at {rate} frames/s (1 robot, default queue): {_stages(r['latency_ms'])}; drops {r['drops']}",
+    print(f"latency at {rate} frames/s (1 robot, default queue): {_stages(r['latency_ms'])}; drops {r['drops']}; "
+          f"fuse {r['fuse_ms']} ms + decode {r['decode_ms']} ms per frame; load average {r['load_average']}",
           flush=True)
     return r
 

@@ -529,7 +529,8 @@ def _demo_lines(args: argparse.Namespace, r: dict) -> list[str]:
     return [f"{r['frames_sent']} frames sent by {args.robots} robots, {r['frames_fused']} fused, {r['drops']} dropped, "
             f"{r['rejects']} rejected; {r['tiles_published']} tile updates published, "
             f"fusion {r['fuse_ms']:.0f} ms/frame, "
-            f"frame-to-tile-update latency p50 {r['latency_ms']['p50']} ms, p95 {r['latency_ms']['p95']} ms",
+            f"frame-to-tile-update latency p50 {r['latency_ms']['p50']} ms, p95 {r['latency_ms']['p95']} ms "
+            f"(the worker {r['state']} at the end; load average {' '.join(map(str, r['load_average']))})",
             f"twin at the held-out views: PSNR {r['psnr']:.2f} dB, SSIM {r['ssim']:.3f}, "
             f"completeness {r['completeness']:.1%}; occupancy {r['occupancy']} ({r['seconds']:.0f} s in all)",
             f"look at: {r['glb']} (whole floor: Blender, Unity, Unreal), {r['tiles_dir']}/ (one GLB per tile), "

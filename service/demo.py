@@ -163,6 +163,7 @@ def run_demo(out: str | Path, preset: str = "demo", width: int = 320, height: in
             "tiles_published": status["tiles_published"], "tiles_on_disk": tiles_on_disk,
             "psnr": ev["psnr"], "ssim": ev["ssim"], "completeness": ev["completeness"],
             "occupancy": {k: ev.get(k) for k in ("occupancy_accuracy", "occupancy_observed", "occupancy_spaces")},
-            "fuse_ms": status["fuse_ms"], "latency_ms": status["latency_ms"], "glb": glb["path"],
+            "fuse_ms": status["fuse_ms"], "decode_ms": status["decode_ms"], "latency_ms": status["latency_ms"],
+            "state": status["state"], "load_average": status["load_average"], "glb": glb["path"],
             "tiles_dir": str(out / "tiles"), "dataset": str(ds), "store": str(out / "twin.zarr"),
             "seconds": round(time.perf_counter() - t0, 1)}

@@ -38,6 +38,7 @@ __all__ = [
     "MAX_VERSION_JUMP",
     "OCCUPANCY_SCHEMA",
     "STATUS_SCHEMA",
+    "Load",
     "TILE_SCHEMA",
     "Reason",
     "FrameLimits",
@@ -87,6 +88,14 @@ class Reason(StrEnum):
     NO_USABLE_PIXELS = "no_usable_pixels"
     TILE_LOCKED = "tile_locked"
     INTERNAL_ERROR = "internal_error"
+
+
+class Load(StrEnum):
+    """The state a worker's status reports (``state``): whether it keeps up with the frames offered."""
+
+    NORMAL = "normal"  # every queue short, every round baked as soon as frames fill it
+    BEHIND = "behind"  # frames wait in a queue (more than a twentieth of one): the latency grows, none is lost
+    SHEDDING = "shedding"  # bake rounds are held back so that fusion keeps up, or a frame was dropped (10 s)
 
 
 class Rejected(InputError):

@@ -46,6 +46,7 @@ from .messages import (
     STATUS_SCHEMA,
     FrameLimits,
     FrameMessage,
+    Load,
     Reason,
     Rejected,
     decode_frame,
@@ -68,6 +69,7 @@ class WorkerStats:
     rejects: Counter = field(default_factory=Counter)
     last_reject: str = ""
     tile_frames_replayed: int = 0  # (frame, tile) pairs skipped because the tile holds the frame already
+    last_drop: float | None = None  # epoch s of the last frame dropped
     checkpoint_s: float = 0.0
     checkpoint_deferred_s: float = 0.0  # checkpoints due but put off until the bake thread could take them
     fuse_s: float = 0.0
@@ -206,6 +208,7 @@ class Worker:
         if refused is not None:
             with self.lock:
                 self.stats.drops[refused.value] += 1
+                self.stats.last_drop = now
                 name = robot[:64]
                 if name in self.robots or len(self.robots) < self.inbox.max_robots:  # no growth by made-up names
                     r = self.robots.setdefault(name, {"frames": 0})
@@ -304,6 +307,13 @@ class Worker:
                 **self._placement,
                 "map": {k: self.store.attrs.get("map", {}).get(k) for k in ("sha256", "level", "source")}}
 
+    def load_state(self, shedding: bool, now: float) -> Load:
+        """:class:`Load` now: shedding while the bake rounds are held back or a frame was dropped in the last 10 s,
+        behind while a robot's queue holds more than a twentieth of its frames (under the stats lock)."""
+        if shedding or (self.stats.last_drop is not None and now - self.stats.last_drop < 10):
+            return Load.SHEDDING
+        return Load.BEHIND if self.inbox.fill() > 0.05 else Load.NORMAL
+
     def status_message(self) -> dict:
         b = self.baker
         with b.cv:
@@ -315,7 +325,9 @@ class Worker:
             window = [(t, n) for t, n in self.rate if now - t < 10]
             fps = (window[-1][1] - window[0][1]) / max(window[-1][0] - window[0][0], 1e-9) if len(window) > 1 else 0.0
             return {"schema": STATUS_SCHEMA, "site": self.keys.site, "floor": self.keys.floor, "worker": self.name,
-                    "uptime_s": round(now - self.started, 1), "frames_received": st.received, "frames_fused": st.fused,
+                    "uptime_s": round(now - self.started, 1), "state": self.load_state(b.shedding, now).value,
+                    "load_average": [round(v, 2) for v in os.getloadavg()],
+                    "frames_received": st.received, "frames_fused": st.fused,
                     "fps": round(fps, 2), "first_received": st.first_received, "last_fused": st.last_fused,
                     "queue": self.inbox.qsize(), "queue_max": self.inbox.frames_per_robot,
                     "queue_mb": round(self.inbox.total / 2**20, 1),

@@ -58,6 +58,7 @@ def test_three_robots_give_the_offline_twin(tiny_ds, tiny_store, tmp_path):
     assert sent == 30
     assert status["frames_received"] == 30 and status["frames_fused"] == 30, status
     assert status["drops"] == {} and status["rejects"] == {}, status
+    assert status["state"] == "normal", status  # every frame fused, the queues empty
     assert status["tiles_published"] >= 1 and status["latency_ms"]["p50"] is not None
     assert set(status["robots"]) == {"r0", "r1", "r2"}
     a = TileStore.open(live)
@@ -116,6 +117,7 @@ def test_overload_drops_are_counted(tiny_ds, tiny_store, tmp_path):
     s = finish(worker)[-1]
     assert s["frames_received"] == 30, s  # BLOCK: nothing lost in transit
     assert s["drops"].get("queue_full", 0) > 0, s
+    assert s["state"] == "shedding" and len(s["load_average"]) == 3  # it said so: frames dropped in the last 10 s
     assert s["frames_fused"] + sum(s["drops"].values()) + sum(s["rejects"].values()) == 30, s
 
 
