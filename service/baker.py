@@ -270,7 +270,9 @@ class Baker:
             return sorted(take), False
 
     def _run(self) -> None:
-        lower_priority()  # the frames first: see parkingtwin.threads
+        # the frames first (parkingtwin.threads), by a little: at nice 10 the bake beside two CPU-bound processes got
+        # a tenth of a core (two robots at 10 frames/s: p95 45 s, at nice 3 27 s; one robot alone 1.20 s)
+        lower_priority(3)
         while True:
             job = self._take()
             if job is None:

@@ -2,7 +2,10 @@
 
 Bounds, all from ``[service]``: ``queue`` frames per robot; ``queue_mb`` of payloads in all, shared fairly (a robot
 within its share of the robots that have frames waiting is always let in, so the inbox holds at most twice
-``queue_mb``); ``max_robots`` robots with frames waiting at once.
+``queue_mb``); ``max_robots`` robots with frames waiting at once; ``queue_s``: a frame is let in only if the fuse
+thread will take it within that long, at the time a frame takes it now (robots served in turn: the frames of its
+robot before it, times the robots waiting), so that on a machine that falls behind a frame is refused on arrival,
+counted, rather than fused a minute late.
 """
 
 from __future__ import annotations
@@ -20,13 +23,16 @@ class Refusal(str, Enum):
 
     QUEUE_FULL = "queue_full"
     TOO_MANY_ROBOTS = "too_many_robots"
+    QUEUE_LATE = "queue_late"  # the frame would wait more than queue_s to be fused
 
 
 class FairInbox:
     """Thread-safe: :meth:`put` from zenoh's threads, :meth:`get` from the fuse thread (round robin over robots)."""
 
-    def __init__(self, frames_per_robot: int, max_bytes: int, max_robots: int) -> None:
+    def __init__(self, frames_per_robot: int, max_bytes: int, max_robots: int, max_wait_s: float = 0.0) -> None:
         self.frames_per_robot, self.max_bytes, self.max_robots = frames_per_robot, max_bytes, max_robots
+        self.max_wait_s = max_wait_s  # 0: no bound in time
+        self.frame_s = 0.0  # the seconds the fuse thread takes a frame now (set by it: a running mean)
         self.queues: OrderedDict[str, deque] = OrderedDict()  # robots with frames waiting, in serving order
         self.bytes: dict[str, int] = {}
         self.total = 0
@@ -42,6 +48,8 @@ class FairInbox:
             if q is not None and len(q) >= self.frames_per_robot:
                 return Refusal.QUEUE_FULL
             active = len(self.queues) + (q is None)
+            if self.max_wait_s and (len(q or ()) + 1) * active * self.frame_s > self.max_wait_s:
+                return Refusal.QUEUE_LATE
             mine = self.bytes.get(robot, 0)
             if self.total + size > self.max_bytes and mine + size > self.max_bytes / active:
                 return Refusal.QUEUE_FULL
@@ -68,6 +76,10 @@ class FairInbox:
                 del self.queues[robot]
                 del self.bytes[robot]
             return item
+
+    def took(self, seconds: float) -> None:
+        """The fuse thread took a frame in ``seconds``: the running mean a frame's wait is judged by."""
+        self.frame_s = seconds if not self.frame_s else 0.9 * self.frame_s + 0.1 * seconds
 
     def get_nowait(self) -> object | None:
         return self.get(0.0)

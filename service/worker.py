@@ -110,7 +110,7 @@ class Worker:
         self.keys = Keys(site, floor)
         sp = params.service
         self.limits = FrameLimits(sp.max_pixels, sp.max_message_bytes)
-        self.inbox = FairInbox(sp.queue, int(sp.queue_mb * 2**20), sp.max_robots)
+        self.inbox = FairInbox(sp.queue, int(sp.queue_mb * 2**20), sp.max_robots, sp.queue_s)
         self.admin: queue.Queue = queue.Queue(maxsize=1024)
         self.baker = Baker(
             store,
@@ -443,6 +443,7 @@ class Worker:
     def _count(self, msg: FrameMessage, out: dict, times: FrameTimes, decode_s: float, fuse_s: float) -> None:
         """A handled frame in the stats (fused here, or seen only on other workers' tiles) and its robot's pose."""
         yaw = float(np.degrees(np.arctan2(msg.T_wc[1, 2], msg.T_wc[0, 2])))  # the optical axis on the floor
+        self.inbox.took(decode_s + fuse_s)
         with self.lock:
             st = self.stats
             if out["fused"] or not out["elsewhere"]:

@@ -1,0 +1,28 @@
+"""The worker's inbox: bounded per robot, in bytes, in robots, and in the time a frame would wait to be fused."""
+
+from parkingtwin.service.inbox import FairInbox, Refusal
+
+
+def test_robots_are_served_in_turn_and_bounded_per_robot():
+    box = FairInbox(frames_per_robot=2, max_bytes=10_000, max_robots=2)
+    assert box.put("a", 10, lambda: "a1") is None and box.put("a", 10, lambda: "a2") is None
+    assert box.put("a", 10, lambda: "a3") is Refusal.QUEUE_FULL
+    assert box.put("b", 10, lambda: "b1") is None
+    assert box.put("c", 10, lambda: "c1") is Refusal.TOO_MANY_ROBOTS
+    assert [box.get_nowait() for _ in range(4)] == ["a1", "b1", "a2", None]
+
+
+def test_a_frame_that_would_wait_past_queue_s_is_refused_on_arrival():
+    box = FairInbox(frames_per_robot=100, max_bytes=10**9, max_robots=8, max_wait_s=0.9)
+    assert box.put("a", 1, lambda: 0) is None  # no time measured yet: let in
+    box.took(0.2)
+    box.took(0.2)  # the fuse thread takes 0.2 s a frame
+    for k in range(1, 4):
+        assert box.put("a", 1, lambda k=k: k) is None  # the 4th frame waits 0.8 s
+    assert box.put("a", 1, lambda: 9) is Refusal.QUEUE_LATE  # the 5th would wait 1.0 s
+    # served in turn: a second robot's first frame waits behind one of a's, but two robots' frames share the time
+    assert box.put("b", 1, lambda: "b") is None and box.put("b", 1, lambda: "b2") is None
+    assert box.put("b", 1, lambda: "b3") is Refusal.QUEUE_LATE  # its 3rd: 3 frames x 2 robots x 0.2 s
+    box.took(1.0)  # the machine slows down: the running mean follows
+    assert 0.2 < box.frame_s < 1.0
+    assert box.qsize() == 6
