@@ -28,6 +28,7 @@ from pathlib import Path
 
 import psutil
 
+from parkingtwin.params import ServiceParams
 from parkingtwin.service.session import free_port
 
 PY = [sys.executable, "-m", "parkingtwin.cli"]
@@ -62,7 +63,9 @@ def run(dataset: Path, template: Path, work: Path, robots: int, rate: str, queue
     shutil.rmtree(store, ignore_errors=True)
     shutil.copytree(template, store)
     toml = work / "p.toml"
-    toml.write_text(f"[service]\nqueue = {queue}\ninfer_unseen = {str(infer).lower()}\n"
+    # a large queue (the throughput runs) is one without a bound in time too: nothing refused as late
+    late = 0.0 if queue > 10_000 else ServiceParams().queue_s
+    toml.write_text(f"[service]\nqueue = {queue}\nqueue_s = {late}\ninfer_unseen = {str(infer).lower()}\n"
                     + (f"cache_mb = {cache_mb}\n" if cache_mb else ""))
     ep = f"tcp/127.0.0.1:{free_port()}"
     w = _worker(store, toml, ep)

@@ -32,7 +32,8 @@ class FairInbox:
     def __init__(self, frames_per_robot: int, max_bytes: int, max_robots: int, max_wait_s: float = 0.0) -> None:
         self.frames_per_robot, self.max_bytes, self.max_robots = frames_per_robot, max_bytes, max_robots
         self.max_wait_s = max_wait_s  # 0: no bound in time
-        self.frame_s = 0.0  # the seconds the fuse thread takes a frame now (set by it: a running mean)
+        self.frame_s = 0.0  # the seconds the fuse thread takes a frame now: the median of the last 32 (took())
+        self._took: deque[float] = deque(maxlen=32)
         self.queues: OrderedDict[str, deque] = OrderedDict()  # robots with frames waiting, in serving order
         self.bytes: dict[str, int] = {}
         self.total = 0
@@ -78,8 +79,11 @@ class FairInbox:
             return item
 
     def took(self, seconds: float) -> None:
-        """The fuse thread took a frame in ``seconds``: the running mean a frame's wait is judged by."""
-        self.frame_s = seconds if not self.frame_s else 0.9 * self.frame_s + 0.1 * seconds
+        """The fuse thread took a frame in ``seconds``: the median of the last 32 is what a frame's wait is judged by
+        (a worker's first frames, which load tiles and warm torch up, once took seconds each: no mean of them)."""
+        with self.cv:
+            self._took.append(seconds)
+            self.frame_s = sorted(self._took)[len(self._took) // 2]
 
     def get_nowait(self) -> object | None:
         return self.get(0.0)

@@ -112,23 +112,7 @@ class Worker:
         self.limits = FrameLimits(sp.max_pixels, sp.max_message_bytes)
         self.inbox = FairInbox(sp.queue, int(sp.queue_mb * 2**20), sp.max_robots, sp.queue_s)
         self.admin: queue.Queue = queue.Queue(maxsize=1024)
-        self.baker = Baker(
-            store,
-            self._publish_tile,
-            mode,
-            on_error=lambda text: self._reject(Reason.INTERNAL_ERROR, text),
-            share=params.service.bake_share,
-            load=self.inbox.fill,
-            texture=params.service.texture,
-            infer=params.service.infer_unseen,
-            live=lambda tile: self.cache.tiles.get(tile),  # the fuse thread's states, read under their locks
-            relabel=lambda tile, version: self.cache.relabel(tile, version),  # the inference when the bake is idle
-            infer_every_s=sp.infer_every_s,
-            frames_waiting=lambda: not self.inbox.empty() or bool(self.cache.dirty),  # the frames' rounds first
-            infer_starve_s=sp.infer_starve_s,
-            neighbour_wait_s=sp.neighbour_wait_s,
-            write_every_s=sp.commit_every_s,  # the bakes stored as often as the states
-        )
+        self.baker = self._baker()
         self.committer = Committer(store, max_pending=4)  # 4 snapshots: ~100 MB
         self.cache = TileCache(store, sp.cache_mb, device, committer=self.committer)
         self.fuser = FrameFuser(store, self.cache, params.dynamic, params.weights, fusion=params.fusion,
@@ -165,6 +149,27 @@ class Worker:
         self._entities: list = []
         self.answers = Answers(name)  # queries answered off zenoh's threads (service/answers.py)
         self.connected: LiveTokens | None = None  # start(): the robots connected now
+
+    def _baker(self) -> Baker:
+        """The bake thread, reading the fuse thread's states (under their locks) and shedding by the inbox's fill."""
+        sp = self.params.service
+        return Baker(
+            self.store,
+            self._publish_tile,
+            self.mode,
+            on_error=lambda text: self._reject(Reason.INTERNAL_ERROR, text),
+            share=sp.bake_share,
+            load=self.inbox.fill,
+            texture=sp.texture,
+            infer=sp.infer_unseen,
+            live=lambda tile: self.cache.tiles.get(tile),  # the fuse thread's states, read under their locks
+            relabel=lambda tile, version: self.cache.relabel(tile, version),  # the inference when the bake is idle
+            infer_every_s=sp.infer_every_s,
+            frames_waiting=lambda: not self.inbox.empty() or bool(self.cache.dirty),  # the frames' rounds first
+            infer_starve_s=sp.infer_starve_s,
+            neighbour_wait_s=sp.neighbour_wait_s,
+            write_every_s=sp.commit_every_s,  # the bakes stored as often as the states
+        )
 
     # -- zenoh side ---------------------------------------------------------------------------------------------
     def start(self) -> Worker:

@@ -69,7 +69,7 @@ def assert_same_twin(a, b, rtol: float = 1e-4) -> None:
 def worker_in_process(store_path, status_every_s: float, **service):
     """(worker, client session): a Worker on a copy of a store, serving on a loopback peer session in a thread of
     this process, and a second session connected to it (as a robot or a dashboard would be). ``service``: more
-    ``[service]`` parameters."""
+    ``[service]`` parameters (``queue_s`` 0 unless given: a robot replaying at full speed has every frame fused)."""
     import zenoh
 
     from parkingtwin.params import Params, ServiceParams
@@ -78,7 +78,7 @@ def worker_in_process(store_path, status_every_s: float, **service):
     from parkingtwin.tiles.store import TileStore
 
     ep = f"tcp/127.0.0.1:{free_port()}"
-    params = Params(service=ServiceParams(**{"bake_every_s": 0.3, "commit_every_s": 0.3,
+    params = Params(service=ServiceParams(**{"bake_every_s": 0.3, "commit_every_s": 0.3, "queue_s": 0.0,
                                              "status_every_s": status_every_s, **service}))
     stop = threading.Event()
     with zenoh.open(zenoh_config("peer", listen=[ep])) as ws, zenoh.open(zenoh_config("peer", [ep])) as cs:

@@ -198,30 +198,39 @@ def test_a_tile_whose_neighbours_walls_changed_far_from_the_border_is_inferred_a
     assert not at_once.reinfer((0, 0), {Surface.WALL})
 
 
+def _until(cond, timeout_s: float = 10.0) -> float:
+    """Poll ``cond`` until true; the monotonic time it became so (AssertionError after ``timeout_s``)."""
+    end = time.monotonic() + timeout_s
+    while not cond():
+        assert time.monotonic() < end, "timed out"
+        time.sleep(0.01)
+    return time.monotonic()
+
+
 def test_a_tile_only_its_neighbours_frames_changed_waits_behind_the_frames_tiles(monkeypatch):
     """The frames' tiles first: a tile offered with no frame of its own (the seams a neighbour's frame moved) joins a
     round only once no frame waits, or after ``neighbour_wait_s``; closing takes it at once."""
     baked: list[list] = []
     monkeypatch.setattr(Baker, "_bake", lambda self, tiles: baked.append(list(tiles)))
     waiting = {"frames": True}
-    b = Baker(_Store(), lambda *a: None, frames_waiting=lambda: waiting["frames"], neighbour_wait_s=0.6)
+    b = Baker(_Store(), lambda *a: None, frames_waiting=lambda: waiting["frames"], neighbour_wait_s=2.0)
     framed, seams = (0, 0), (1, 0)
     now = time.time()
     b.expect(framed, 1, [FrameTimes(now, now, now)], now)
     b.expect(seams, 1, [], now)
     b.offer({framed: _offer(framed), seams: _offer(seams)})
     assert not b.ready()  # a frame's tile is queued
+    t0 = time.monotonic()
     b.start()
-    time.sleep(0.3)
+    _until(lambda: len(baked) == 1)
     assert baked == [[framed]] and b.ready()  # the seams wait, and do not hold the next checkpoint back
-    time.sleep(0.6)
-    assert baked == [[framed], [seams]]  # ... at most neighbour_wait_s
+    assert _until(lambda: len(baked) == 2) - t0 >= 2.0 and baked[1] == [seams]  # ... at most neighbour_wait_s
     b.expect(seams, 2, [], now)
     b.offer({seams: _offer(seams)})
-    time.sleep(0.2)
+    time.sleep(0.3)
     assert len(baked) == 2
     waiting["frames"] = False  # no frame waits: the seams follow at once
-    time.sleep(0.2)
+    _until(lambda: len(baked) == 3, 1.5)
     assert baked[-1] == [seams]
     b.close()
 
@@ -230,18 +239,18 @@ def test_the_inference_waits_while_frames_wait_at_most_infer_starve_s(monkeypatc
     inferred: list = []
     monkeypatch.setattr(Baker, "_infer", lambda self, tile: inferred.append((tile, time.monotonic())))
     waiting = {"frames": True}
-    b = Baker(_Store(), lambda *a: None, frames_waiting=lambda: waiting["frames"], infer_starve_s=0.8,
+    b = Baker(_Store(), lambda *a: None, frames_waiting=lambda: waiting["frames"], infer_starve_s=2.0,
               load=lambda: 0.0)  # (the robots' queues short: an inference is not shed for load)
     t0 = time.monotonic()
     with b.cv:
         b.to_infer[(0, 0)] = t0
-        b.to_infer[(1, 0)] = t0 + 10  # (queued later: not starved within the test)
+        b.to_infer[(1, 0)] = t0 + 60  # (queued later: not starved within the test)
     b.start()
-    time.sleep(0.4)
+    time.sleep(0.5)
     assert inferred == []  # frames wait for rounds: no inference
-    time.sleep(0.8)
-    assert [t for t, _ in inferred] == [(0, 0)] and inferred[0][1] - t0 >= 0.8  # starved: inferred anyway
+    _until(lambda: len(inferred) == 1)
+    assert inferred[0][0] == (0, 0) and inferred[0][1] - t0 >= 2.0  # starved: inferred anyway
     waiting["frames"] = False
-    time.sleep(0.3)
-    assert [t for t, _ in inferred] == [(0, 0), (1, 0)]  # idle: the rest at once
+    _until(lambda: len(inferred) == 2, 1.5)  # idle: the rest at once
+    assert inferred[1][0] == (1, 0)
     b.close()

@@ -23,6 +23,9 @@ def test_a_frame_that_would_wait_past_queue_s_is_refused_on_arrival():
     # served in turn: a second robot's first frame waits behind one of a's, but two robots' frames share the time
     assert box.put("b", 1, lambda: "b") is None and box.put("b", 1, lambda: "b2") is None
     assert box.put("b", 1, lambda: "b3") is Refusal.QUEUE_LATE  # its 3rd: 3 frames x 2 robots x 0.2 s
-    box.took(1.0)  # the machine slows down: the running mean follows
-    assert 0.2 < box.frame_s < 1.0
+    box.took(5.0)  # one slow frame (a tile loaded) does not move the median ...
+    assert box.frame_s == 0.2
+    for _ in range(3):
+        box.took(1.0)  # ... a machine that slows down does
+    assert box.frame_s == 1.0
     assert box.qsize() == 6

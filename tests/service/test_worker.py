@@ -123,7 +123,8 @@ def test_overload_drops_are_counted(tiny_ds, tiny_store, tmp_path):
 
 def test_sigkill_then_resume_fuses_each_frame_once(tiny_ds, tiny_store):
     live, ref = tiny_store("live"), tiny_store("ref")
-    (live.parent / "p.toml").write_text("[service]\nbake_every_s = 0.5\ncommit_every_s = 0.5\n")
+    # (queue_s 0: the robot sent again replays at full speed, and every frame must reach the store)
+    (live.parent / "p.toml").write_text("[service]\nbake_every_s = 0.5\ncommit_every_s = 0.5\nqueue_s = 0.0\n")
     ep = f"tcp/127.0.0.1:{free_port()}"
     args = ["worker", "--store", str(live), "--listen", ep, "--params", str(live.parent / "p.toml"), "--json"]
     worker = start(*args)
