@@ -15,8 +15,11 @@ def test_robots_are_served_in_turn_and_bounded_per_robot():
 def test_a_frame_that_would_wait_past_queue_s_is_refused_on_arrival():
     box = FairInbox(frames_per_robot=100, max_bytes=10**9, max_robots=8, max_wait_s=0.9)
     assert box.put("a", 1, lambda: 0) is None  # no time measured yet: let in
+    for _ in range(7):
+        box.took(0.2)  # the fuse thread takes 0.2 s a frame
+    assert box.put("a", 1, lambda: 0) is None and box.qsize() == 2  # 7 frames measured: the bound not held yet
+    box.get_nowait()
     box.took(0.2)
-    box.took(0.2)  # the fuse thread takes 0.2 s a frame
     for k in range(1, 4):
         assert box.put("a", 1, lambda k=k: k) is None  # the 4th frame waits 0.8 s
     assert box.put("a", 1, lambda: 9) is Refusal.QUEUE_LATE  # the 5th would wait 1.0 s
@@ -25,7 +28,7 @@ def test_a_frame_that_would_wait_past_queue_s_is_refused_on_arrival():
     assert box.put("b", 1, lambda: "b3") is Refusal.QUEUE_LATE  # its 3rd: 3 frames x 2 robots x 0.2 s
     box.took(5.0)  # one slow frame (a tile loaded) does not move the median ...
     assert box.frame_s == 0.2
-    for _ in range(3):
-        box.took(1.0)  # ... a machine that slows down does
+    for _ in range(9):
+        box.took(1.0)  # ... a machine that slows down for long does
     assert box.frame_s == 1.0
     assert box.qsize() == 6
