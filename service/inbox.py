@@ -33,7 +33,7 @@ class FairInbox:
         self.frames_per_robot, self.max_bytes, self.max_robots = frames_per_robot, max_bytes, max_robots
         self.max_wait_s = max_wait_s  # 0: no bound in time
         self.frame_s = 0.0  # the seconds the fuse thread takes a frame now: the median of the last 32 (took())
-        self._took: deque[float] = deque(maxlen=32)  # (the bound holds from the 8th: the first warm torch up)
+        self._took: deque[float] = deque(maxlen=32)
         self.queues: OrderedDict[str, deque] = OrderedDict()  # robots with frames waiting, in serving order
         self.bytes: dict[str, int] = {}
         self.total = 0
@@ -49,8 +49,8 @@ class FairInbox:
             if q is not None and len(q) >= self.frames_per_robot:
                 return Refusal.QUEUE_FULL
             active = len(self.queues) + (q is None)
-            late = (len(q or ()) + 1) * active * self.frame_s > self.max_wait_s
-            if self.max_wait_s and len(self._took) >= 8 and late:
+            if self.max_wait_s and len(self._took) >= 8 and (len(q or ()) + 1) * active * self.frame_s > \
+                    self.max_wait_s:  # (held from the 8th frame timed: the first warm torch up)
                 return Refusal.QUEUE_LATE
             mine = self.bytes.get(robot, 0)
             if self.total + size > self.max_bytes and mine + size > self.max_bytes / active:

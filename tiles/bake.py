@@ -7,9 +7,9 @@ the seen texels of its texture (:mod:`parkingtwin.inpaint`) over the prior: the 
 colour (walls, ceiling); a texture nothing saw shows the prior. Each texel's :class:`TexelState` is kept beside the
 colours. Seams of the first tier are smoothed, and unseen texels inferred, across tile borders: the floor and the
 ceiling with a halo of the neighbours' texels, a wall strip the border cuts with the strip it runs on into
-(:mod:`parkingtwin.tiles.wall_halo`); walls are resolved whole when they change (they are small), the ceiling as the
-floor, around its change. The walls are inferred along the walls (the strips end to end, row by row), not across the
-atlas, whose packing puts unrelated strips side by side.
+(:mod:`parkingtwin.tiles.wall_halo`). An incremental bake resolves the floor and the ceiling around their change, and
+the walls in the columns around theirs. The walls are inferred along the walls (the strips end to end, row by row),
+not across the atlas, whose packing puts unrelated strips side by side.
 """
 
 from __future__ import annotations
@@ -573,9 +573,9 @@ def bake_tile(store: TileStore, tile: TileId, state: TileState, band: BandGetter
     """Colours of one tile. ``band``, ``ceiling_band`` and ``wall_band`` read the neighbours' floor, ceiling and
     wall sums for the seam halo (default: the bands of their committed states, read from the store), ``own`` the
     tile's floor sums (default: ``state.floor``). With the tile's
-    ``previous`` bake and what ``changed`` since (:meth:`TileState.take_changed`), only the floor around the change
-    is resolved and smoothed again, and the walls and ceiling only when they changed (the same colours as a whole
-    bake, where the sums are the same); the unseen texels of a changed part are inferred again from its seen ones
+    ``previous`` bake and what ``changed`` since (:meth:`TileState.take_changed`), only the floor and the ceiling
+    around their change and the wall columns around theirs are resolved and smoothed again (the same colours as a
+    whole bake, where the sums are the same); the unseen texels of a changed part are inferred again from its seen ones
     (``infer`` false: they keep the previous bake's inference, else show the prior, until :func:`infer_parts`).
     ``stamp``: the (version, frames) the bake is of (default: the state's)."""
     get, get_ceiling, get_wall = _getters(store, tile, state, band, own, ceiling_band, wall_band)
