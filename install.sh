@@ -16,8 +16,18 @@ if command -v dpkg >/dev/null 2>&1; then
     $sudo apt-get update -qq
     DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq "${missing[@]}" >/dev/null
   fi
+  # Blender (headless) is the engine beside CesiumJS that the tests import the GLBs into; its glTF importer needs
+  # Debian's numpy. Without recommends: those would add a desktop's worth of packages.
+  missing=()
+  for p in blender python3-numpy; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done
+  if [ ${#missing[@]} -gt 0 ]; then
+    sudo=""; [ "$(id -u)" -ne 0 ] && sudo="sudo"
+    echo "install.sh: installing system packages: ${missing[*]}"
+    $sudo apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
+  fi
 else
-  echo "install.sh: not a Debian system; make sure ${SYSTEM_PACKAGES[*]} (or their equivalents) are installed" >&2
+  echo "install.sh: not a Debian system; make sure ${SYSTEM_PACKAGES[*]} and blender (or their equivalents) are installed" >&2
 fi
 
 PY="${PYTHON:-python3}"

@@ -55,7 +55,7 @@ def levels(out: Path) -> list[dict]:
         node = todo.pop()
         todo += node.get("children", [])
         lv = node["extras"]["level"]
-        img, rest, size = glb_shares(out / node["content"]["uri"].split("?")[0])
+        img, rest, size = glb_shares(out / node["content"]["uri"])
         r = rows.setdefault(lv, {"level": lv, "nodes": 0, "bytes": 0, "image_bytes": 0, "largest_texture": (0, 0),
                                  "geometric_error_m": node["geometricError"]})
         r["nodes"] += 1

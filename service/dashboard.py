@@ -29,7 +29,7 @@ import trimesh
 import zenoh
 
 from parkingtwin.texels import TexelState
-from parkingtwin.tiles.glb_bytes import STATE_SUFFIX, image_mime, part_images, part_states
+from parkingtwin.tiles.glb_bytes import STATE_SUFFIX, image_mime, part_images, part_states, with_view_targets
 from parkingtwin.web import web_module
 
 from .keys import EVERY_WORKER, Keys
@@ -317,7 +317,7 @@ class Gateway:
         scene = trimesh.Scene()
         for b in glbs:
             scene.add_geometry(trimesh.load(io.BytesIO(b), file_type="glb"))
-        return scene.export(file_type="glb")
+        return with_view_targets(scene.export(file_type="glb"))
 
     def close(self) -> None:
         for s in self._subs:

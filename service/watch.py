@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from parkingtwin.tiles.compress import Meshes, Textures, basisu_path, gltfpack_path
 from parkingtwin.tiles.grid import parse_tile_key
 from parkingtwin.tiles.lod import DirNodes, LodNode, tree_depth, update_tree
 from parkingtwin.tiles.tileset import write_tree
@@ -21,7 +22,14 @@ from .keys import EVERY_WORKER, Keys
 from .messages import Rejected, decode_tile, patched_update, unpack, update_refusal
 from .writers import live_workers
 
-__all__ = ["Watcher"]
+__all__ = ["Watcher", "tileset_codecs"]
+
+
+def tileset_codecs() -> tuple[Textures, Meshes, tuple]:
+    """The codecs ``export`` writes where their encoders are installed (KTX2, meshopt), else JPEG and plain."""
+    basisu, gltfpack = basisu_path(), gltfpack_path()
+    return (Textures.KTX2 if basisu else Textures.JPEG, Meshes.MESHOPT if gltfpack else Meshes.PLAIN,
+            (basisu, gltfpack))
 
 
 class Watcher:
@@ -38,6 +46,7 @@ class Watcher:
     def __init__(self, session: zenoh.Session, keys: Keys, out: str | Path, tileset: bool = False) -> None:
         self.session, self.keys, self.out = session, keys, Path(out)
         self.tileset = tileset
+        self.codecs = tileset_codecs() if tileset else (Textures.JPEG, Meshes.PLAIN, (None, None))
         self.placement: dict | None = None  # the manifest's grid, z range and world -> ECEF, once one answers
         self._tileset_due = False
         self._tileset_at = 0.0
@@ -160,14 +169,12 @@ class Watcher:
             lambda t: (int(tiles[t]["version"]), (self.out / f"{t[0]}_{t[1]}.glb").read_bytes(), False),
             cache, self.placement["floor_texel_m"])
 
-        def uri(n: LodNode) -> str:
-            return f"{n.i}_{n.j}.glb" if n.level == 0 else f"lod/{n.key}.glb"
-
         def content(n: LodNode) -> bytes:
-            return fresh.get(n) or ((self.out / uri(n)).read_bytes() if n.level == 0 else cache.read(n.key))
+            return fresh.get(n) or ((self.out / f"{n.i}_{n.j}.glb").read_bytes() if n.level == 0 else
+                                    cache.read(n.key))
 
         return write_tree(self.out, tree, info, content, {t: tuple(e["bounds"]) for t, e in tiles.items()},
-                          self.placement["z_m"], self.placement["ecef_from_world"], uri=uri,
+                          self.placement["z_m"], self.placement["ecef_from_world"], *self.codecs,
                           extras={"site": self.keys.site, "floor": self.keys.floor})
 
     def close(self) -> None:

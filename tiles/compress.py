@@ -10,12 +10,15 @@ by CesiumJS, Cesium for Unreal and Unity, three.js and Babylon.js.
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import os
 import subprocess
 import tempfile
 from enum import Enum
 from pathlib import Path
+
+from PIL import Image
 
 from parkingtwin.web import web_module
 
@@ -64,11 +67,26 @@ def gltfpack_path() -> Path | None:
     return root / "cli.js" if root else None
 
 
+def _multiple_of_4(data: bytes, mime: str) -> tuple[bytes, str]:
+    """The image resized to a width and height that are multiples of 4, as ``KHR_texture_basisu`` requires (the
+    nearest, at least 4); as it is when it already is. Texture coordinates are relative: they need no change."""
+    with Image.open(io.BytesIO(data)) as im:
+        w, h = im.size
+        size = (max(4, round(w / 4) * 4), max(4, round(h / 4) * 4))
+        if size == (w, h):
+            return data, mime
+        out = io.BytesIO()
+        im.convert("RGB").resize(size, Image.Resampling.LANCZOS).save(out, format="PNG")
+        return out.getvalue(), "image/png"
+
+
 def _encode(images: list[tuple[bytes, str]], basisu: Path) -> list[bytes]:
-    """(PNG or JPEG bytes, MIME type) -> KTX2 ETC1S bytes with mipmaps, one basisu run for all of them."""
+    """(PNG or JPEG bytes, MIME type) -> KTX2 ETC1S bytes with mipmaps, one basisu run for all of them; each
+    image's width and height made multiples of 4 first (:func:`_multiple_of_4`)."""
     with tempfile.TemporaryDirectory() as tmp:
         names = []
-        for k, (data, mime) in enumerate(images):
+        for k, image in enumerate(images):
+            data, mime = _multiple_of_4(*image)
             names.append(f"{k}.{'jpg' if mime == 'image/jpeg' else 'png'}")  # basisu reads by the file's extension
             (Path(tmp) / names[-1]).write_bytes(data)
         run = subprocess.run([str(basisu), "-ktx2", "-mipmap", "-q", "128", *names], cwd=tmp, capture_output=True,

@@ -15,7 +15,7 @@ from PIL import Image
 
 from parkingtwin.geometry import Surface, TileMesh
 
-from .glb_bytes import encode_state, state_extra
+from .glb_bytes import encode_state, state_extra, with_view_targets
 
 __all__ = ["SURFACE_RGB", "Y_UP", "encode_texture", "part_name", "scene_glb", "tile_scene", "write_glb", "write_ply"]
 
@@ -73,17 +73,19 @@ def tile_scene(mesh: TileMesh, bounds: tuple[float, float, float, float] | None 
     """
     out = []
     rest = np.ones(len(mesh.faces), bool)
-    # the ceiling is always a part of its own, so that viewers can tell it (and hide it) by name
-    plain = np.broadcast_to(SURFACE_RGB[Surface.CEILING], (1, 1, 3)).copy()
-    ceiling = ceiling_texture if ceiling_texture is not None else plain
-    for surface, image_of_surface in ((Surface.FLOOR, floor_texture), (Surface.CEILING, ceiling)):
+    for surface, image_of_surface in ((Surface.FLOOR, floor_texture), (Surface.CEILING, ceiling_texture)):
         keep = mesh.surface == surface
         if image_of_surface is None or bounds is None or not keep.any():
             continue
         v, f = _part(mesh, keep)
-        state = (states or {}).get(surface) if image_of_surface is not plain else None
         out.append(_textured(v, f, (v[:, :2] - bounds[:2]) / (bounds[2] - bounds[0]), image_of_surface,
-                             part_name(name, surface.name.lower()), texture, state))
+                             part_name(name, surface.name.lower()), texture, (states or {}).get(surface)))
+        rest &= ~keep
+    keep = rest & (mesh.surface == Surface.CEILING)
+    if keep.any():  # always a part of its own, so that viewers can tell it (and hide it) by name; no 1 x 1 texture
+        v, f = _part(mesh, keep)
+        out.append(trimesh.Trimesh(v, f, vertex_colors=np.broadcast_to(SURFACE_RGB[Surface.CEILING], (len(v), 3)),
+                                   process=False, metadata={"name": part_name(name, "ceiling")}))
         rest &= ~keep
     if wall_atlas is not None and wall_uv is not None and len(wall_uv):
         keep = mesh.surface == Surface.WALL
@@ -115,7 +117,7 @@ def scene_glb(parts: list[trimesh.Trimesh], extras: dict | None = None) -> bytes
         scene.add_geometry(c, geom_name=m.metadata.get("name", f"mesh{k}"))
     if extras:
         scene.metadata.update(extras)
-    return scene.export(file_type="glb")
+    return with_view_targets(scene.export(file_type="glb"))
 
 
 def write_glb(parts: list[trimesh.Trimesh], path: str | Path, extras: dict | None = None) -> int:

@@ -23,7 +23,7 @@ from .grid import TileId, tile_key
 
 __all__ = ["STATE_EXTRA", "STATE_SUFFIX", "decode_state", "encode_state", "glb_stamp", "image_mime", "join_glb",
            "part_images", "part_states", "replace_part_images", "replace_views", "split_glb", "state_extra",
-           "state_part"]
+           "state_part", "with_view_targets"]
 
 STATE_EXTRA = "parkingtwin_texel_state"
 STATE_SUFFIX = ".state"  # a texture update's key of a part's texel states: <part>.state
@@ -31,6 +31,7 @@ _CODES = {str(int(s)): s.name.lower() for s in TexelState}
 
 _GLB_MAGIC, _JSON, _BIN = 0x46546C67, 0x4E4F534A, 0x004E4942
 _MIME = {b"\xff\xd8\xff": "image/jpeg", b"\x89PNG": "image/png"}
+ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER = 34962, 34963  # glTF bufferView.target
 
 
 def state_part(name: str) -> str:
@@ -97,6 +98,21 @@ def join_glb(gltf: dict, binary: bytes) -> bytes:
     binary += b"\0" * (-len(binary) % 4)
     body = struct.pack("<II", len(text), _JSON) + text + struct.pack("<II", len(binary), _BIN) + binary
     return struct.pack("<III", _GLB_MAGIC, 2, 12 + len(body)) + body
+
+
+def with_view_targets(glb: bytes) -> bytes:
+    """``glb`` with each buffer view that vertex attributes or indices read marked as such (``bufferView.target``,
+    which trimesh leaves out): loaders then upload it to the GPU buffer it belongs in without guessing."""
+    gltf, binary = split_glb(glb)
+    views, accessors = gltf.get("bufferViews", []), gltf.get("accessors", [])
+    for mesh in gltf.get("meshes", []):
+        for prim in mesh.get("primitives", []):
+            uses = [(a, ARRAY_BUFFER) for a in prim.get("attributes", {}).values()]
+            uses += [(prim["indices"], ELEMENT_ARRAY_BUFFER)] if "indices" in prim else []
+            for a, target in uses:
+                if "bufferView" in accessors[a]:
+                    views[accessors[a]["bufferView"]]["target"] = target
+    return join_glb(gltf, binary)
 
 
 def replace_views(gltf: dict, binary: bytes, data: dict[int, bytes]) -> bytes:

@@ -4,8 +4,11 @@ The tileset is the quadtree of :mod:`parkingtwin.tiles.lod`: leaves are the tile
 map's drawing where no frame reached them), parents merge four children at half the texture resolution, refine
 ``REPLACE``. Parents (and leaves that have no current bake) are kept in the store under ``lod/``, each with the
 child versions it was built from, so an update rebuilds only the path from a changed tile to the root, and a second
-export writes only the files whose node version changed. Content URIs carry the node's version (``?v=7``), so a
-viewer that reloads ``tileset.json`` fetches exactly the changed nodes.
+export writes only the files whose node version changed. A node's file name carries its version
+(``tiles/3_4_v7.glb``, ``lod/2_0_1_v3.glb``), so the URIs resolve as files (an engine loading from disk, an archive,
+CesiumGS's validator) and over HTTP alike; a viewer that reloads ``tileset.json`` meets new names for exactly the
+changed nodes, and no cache can serve a stale one. The files of the tileset before are kept (a viewer that read it a
+moment ago still finds them), older ones are deleted.
 
 Bounding volumes are boxes in the world frame (z-up, metres; 3D Tiles turns glTF's y-up into z-up). The root's
 ``transform`` takes world to ECEF: for geodetic maps through the map's tangent plane (``world_from_map``), for any map
@@ -40,15 +43,12 @@ from .compress import (
 )
 from .export import scene_glb
 from .grid import TileId, tile_key
-from .lod import LodNode, NodeInfo, tree_depth, update_tree
+from .lod import GE_PER_TEXEL, LodNode, NodeInfo, tree_depth, update_tree
 from .store import TileStore
 
 __all__ = ["GE_PER_TEXEL", "Meshes", "Origin", "StoreNodes", "Textures", "parse_origin", "root_transform", "tree_uri",
            "update_lod", "write_tileset", "write_tree"]
 
-# A parent's geometricError is this many times its texel size: at a viewer's default maximum screen-space error of
-# 16 px (CesiumJS, Cesium for Unreal/Unity) no texel of a coarser level is drawn larger than 2 px.
-GE_PER_TEXEL = 8.0
 
 
 @dataclass(frozen=True)
@@ -140,9 +140,10 @@ def content(store: TileStore, node: LodNode) -> bytes:
     return store.read_lod(node.key)
 
 
-def tree_uri(node: LodNode) -> str:
-    """Where a node's GLB goes in a tileset directory: leaves under ``tiles/``, parents under ``lod/``."""
-    return f"tiles/{node.i}_{node.j}.glb" if node.level == 0 else f"lod/{node.key}.glb"
+def tree_uri(node: LodNode, version: int) -> str:
+    """Where a node's GLB of ``version`` goes in a tileset directory: leaves under ``tiles/``, parents under
+    ``lod/``, the version in the file's name."""
+    return f"tiles/{node.i}_{node.j}_v{version}.glb" if node.level == 0 else f"lod/{node.key}_v{version}.glb"
 
 
 def _box(b: tuple[float, float, float, float], z0: float, z1: float) -> list[float]:
@@ -151,7 +152,7 @@ def _box(b: tuple[float, float, float, float], z0: float, z1: float) -> list[flo
 
 
 def _json_tree(node: LodNode, tree: dict, info: dict, leaf_bounds: dict, z: tuple[float, float],
-               uri: Callable[[LodNode], str]) -> tuple[dict, tuple]:
+               uri: Callable[[LodNode, int], str]) -> tuple[dict, tuple]:
     """The tileset JSON of ``node`` and below, and the (x0, y0, x1, y1) its tiles cover."""
     if node.level == 0:
         b = leaf_bounds[(node.i, node.j)]
@@ -162,31 +163,44 @@ def _json_tree(node: LodNode, tree: dict, info: dict, leaf_bounds: dict, z: tupl
     n = info[node]
     out = {"boundingVolume": {"box": _box(b, *z)},
            "geometricError": 0.0 if node.level == 0 else round(GE_PER_TEXEL * n.texel_m, 4),
-           "content": {"uri": f"{uri(node)}?v={n.version}"},
+           "content": {"uri": uri(node, n.version)},
            "extras": {"node": node.key, "level": node.level, "version": n.version}}
     if kids:
         out |= {"refine": "REPLACE", "children": list(kids)}
     return out, b
 
 
-def _previous_versions(path: Path) -> tuple[dict[str, int], dict]:
-    """Node versions and codecs of a tileset already written at ``path`` (none when there is none or it is
-    unreadable)."""
+def _previous_tileset(path: Path) -> tuple[dict[str, int], set[str], dict]:
+    """Node versions, content URIs and codecs of a tileset already written at ``path`` (none when there is none or
+    it is unreadable)."""
     try:
         ts = json.loads(path.read_text())
         root, extras = ts["root"], ts["asset"].get("extras", {})
         codecs = {k: extras.get(k) for k in ("textures", "meshes")}
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
-        return {}, {}
-    found, todo = {}, [root]
+        return {}, set(), {}
+    found, uris, todo = {}, set(), [root]
     while todo:
         t = todo.pop()
         if isinstance(t, dict):
-            e = t.get("extras") or {}
+            e, c = t.get("extras") or {}, t.get("content") or {}
             if isinstance(e, dict) and "node" in e:
                 found[str(e["node"])] = e.get("version")
+            if isinstance(c, dict) and isinstance(c.get("uri"), str):
+                uris.add(c["uri"])
             todo += t.get("children") or []
-    return found, codecs
+    return found, uris, codecs
+
+
+def _prune(out_dir: Path, keep: set[str]) -> int:
+    """Delete the node files under ``tiles/`` and ``lod/`` that neither of the last two tilesets names."""
+    gone = 0
+    for sub in ("tiles", "lod"):
+        for path in (out_dir / sub).glob("*_v*.glb"):
+            if f"{sub}/{path.name}" not in keep:
+                path.unlink(missing_ok=True)
+                gone += 1
+    return gone
 
 
 def _encoders(textures: Textures, meshes: Meshes) -> tuple[Path | None, Path | None]:
@@ -223,32 +237,37 @@ def write_tileset(store: TileStore, out_dir: str | Path, origin: Origin | None =
 def write_tree(out_dir: Path, tree: dict[LodNode, list[LodNode]], info: dict[LodNode, NodeInfo],
                content_of: Callable[[LodNode], bytes], leaf_bounds: dict, z: tuple[float, float],
                transform: np.ndarray | None, textures: Textures = Textures.JPEG, meshes: Meshes = Meshes.PLAIN,
-               encoders: tuple[Path | None, Path | None] = (None, None), uri: Callable[[LodNode], str] = tree_uri,
+               encoders: tuple[Path | None, Path | None] = (None, None),
+               uri: Callable[[LodNode, int], str] = tree_uri,
                extras: dict | None = None, progress: bool = False) -> dict:
     """Write a built tree as ``out_dir/tileset.json`` and the GLBs whose node version changed since the tileset
     last written there (all of them when the codecs changed). ``content_of(node)``: the node's GLB;
     ``leaf_bounds``: tile -> (x0, y0, x1, y1) world metres; ``z``: the floor's (bottom, top) metres; ``transform``:
-    (4, 4) world -> ECEF or None; ``uri(node)``: where its file goes."""
+    (4, 4) world -> ECEF or None; ``uri(node, version)``: where its file goes, a new name for each version."""
     basisu, gltfpack = encoders
     codecs = {"textures": textures.value, "meshes": meshes.value}
-    before, old_codecs = _previous_versions(out_dir / "tileset.json")
+    before, old_uris, old_codecs = _previous_tileset(out_dir / "tileset.json")
     if old_codecs != codecs:
         before = {}
-    todo = [n for n in tree if before.get(n.key) != info[n].version or not (out_dir / uri(n)).exists()]
+
+    def path_of(n: LodNode) -> Path:
+        return out_dir / uri(n, info[n].version)
+
+    todo = [n for n in tree if before.get(n.key) != info[n].version or not path_of(n).exists()]
     for node in tqdm(todo, desc="tileset files", unit="file", disable=not progress, leave=False):
         data = content_of(node)
         if basisu is not None:
             data = ktx2_textures(data, basisu)
-        path = out_dir / uri(node)
+        path = path_of(node)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.tmp")
         tmp.write_bytes(data)
         os.replace(tmp, path)
     if gltfpack is not None:
-        meshopt_files([out_dir / uri(n) for n in todo], gltfpack)
+        meshopt_files([path_of(n) for n in todo], gltfpack)
     per_level: dict[int, int] = {}
     for node in tree:
-        per_level[node.level] = per_level.get(node.level, 0) + (out_dir / uri(node)).stat().st_size
+        per_level[node.level] = per_level.get(node.level, 0) + path_of(node).stat().st_size
     root = max(tree, key=lambda n: n.level)
     body, _ = _json_tree(root, tree, info, leaf_bounds, z, uri)
     box = body["boundingVolume"]["box"]
@@ -258,14 +277,12 @@ def write_tree(out_dir: Path, tree: dict[LodNode, list[LodNode]], info: dict[Lod
                # the error of drawing nothing: the whole site (a smaller figure would hide it from afar)
                "geometricError": round(max(2 * body["geometricError"], float(np.hypot(box[3], box[7]) * 2)), 3),
                "root": body}
-    used = (["KHR_texture_basisu"] if basisu else []) + (["EXT_meshopt_compression", "KHR_mesh_quantization"]
-                                                        if gltfpack else [])
-    if used:
-        tileset["extensionsUsed"] = used  # what a client's glTF loader needs, said up front
+    # (the glTF extensions the GLBs use are declared in each GLB: a tileset's extensionsUsed is for 3D Tiles ones)
     out_dir.mkdir(parents=True, exist_ok=True)
     tmp = out_dir / "tileset.json.tmp"
     tmp.write_text(json.dumps(tileset, indent=1))
     os.replace(tmp, out_dir / "tileset.json")  # a viewer reloading it sees the old tree or the new, never half
+    _prune(out_dir, old_uris | {uri(n, info[n].version) for n in tree})
     return {"path": str(out_dir / "tileset.json"), "nodes": len(tree), "levels": root.level + 1,
             "files_written": len(todo), "nodes_built": sum(i.built for i in info.values()),
             "bytes_per_level": {str(k): v for k, v in sorted(per_level.items())}, **codecs,

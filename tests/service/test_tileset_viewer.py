@@ -17,8 +17,9 @@ from parkingtwin.osm.units import geodetic_to_enu
 from parkingtwin.params import MapParams, Params
 from parkingtwin.service.viewer import cesium_dir, serve_tileset
 from parkingtwin.tiles.build import build_geometry
+from parkingtwin.tiles.lod import LodNode
 from parkingtwin.tiles.store import TileStore
-from parkingtwin.tiles.tileset import Textures, parse_origin, write_tileset
+from parkingtwin.tiles.tileset import Textures, content, parse_origin, write_tileset
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
@@ -139,11 +140,20 @@ def test_the_icpark_floor_streams_by_levels(browser, icpark_store, tmp_path):
     out = tmp_path / "ts"
     r = write_tileset(TileStore.open(tmp_path / "twin.zarr", "r+"), out, parse_origin("31.2304,121.4737,4,30"),
                       textures=Textures.JPEG)
-    assert r["tiles"] == 237 and r["levels"] == 6 and r["root_bytes"] < 0.25 * r["leaf_bytes"]
+    assert r["tiles"] == 237 and r["levels"] == 6 and r["root_bytes"] < 0.05 * r["leaf_bytes"]
+    # the root: a small share of the leaves' faces, its floor closed (as much floor as they have, and more where
+    # the footprints of what it drops were)
+    twin = TileStore.open(tmp_path / "twin.zarr")  # the nodes as the store keeps them, before meshopt
+    root = _faces_and_floor([content(twin, LodNode(5, 0, 0))])
+    leaves = _faces_and_floor([content(twin, LodNode(0, *t)) for t in twin.tiles])
+    assert root[0] < 0.2 * leaves[0] and root[1] >= leaves[1]
     httpd, page = _open(browser, out)
     try:
         first = _settle(page)
-        assert first == ["lod/5_0_0.glb?v=1"], first
+        assert first == ["lod/5_0_0_v1.glb"], first
+        shot = np.asarray(_png(page.screenshot()))
+        floor = (np.abs(shot[..., :3].astype(int) - [32, 36, 40]).sum(-1) > 40) & (shot[..., :3].max(-1) > 60)
+        assert floor.mean() > 0.05, "the screenshot does not show the floor"
         sphere = page.evaluate("window.parkingtwin.sphere")
         assert _metres(sphere, 121.4737, 31.2304) < sphere["radius"]
         page.evaluate("window.parkingtwin.lookAt(120, 130, 8)")
@@ -158,6 +168,20 @@ def test_the_icpark_floor_streams_by_levels(browser, icpark_store, tmp_path):
     finally:
         page.close()
         httpd.shutdown()
+
+
+def _faces_and_floor(glbs: list[bytes]) -> tuple[int, float]:
+    """The faces of some GLBs and the area (m2) of their floor parts."""
+    import io
+
+    import trimesh
+
+    faces, floor = 0, 0.0
+    for glb in glbs:
+        for name, g in trimesh.load(io.BytesIO(glb), file_type="glb", force="scene", process=False).geometry.items():
+            faces += len(g.faces)
+            floor += g.area if name.endswith("floor") else 0.0
+    return faces, floor
 
 
 def _png(data: bytes):

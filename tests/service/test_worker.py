@@ -27,6 +27,7 @@ from parkingtwin.service.worker import Worker
 from parkingtwin.tiles.reconstruct import reconstruct
 from parkingtwin.tiles.store import TileStore
 from parkingtwin.tiles.tileset import root_transform
+from tests.tiles.validators import gltf_findings, validate_3dtiles
 
 KEYS = Keys("demo", "B1")
 
@@ -76,10 +77,17 @@ def test_three_robots_give_the_offline_twin(tiny_ds, tiny_store, tmp_path):
     while nodes:
         n = nodes.pop()
         nodes += n.get("children", [])
-        assert (tmp_path / "watch" / n["content"]["uri"].split("?")[0]).exists()
-        if not n.get("children"):
-            leaves[n["content"]["uri"].split(".")[0]] = n["extras"]["version"]
+        assert (tmp_path / "watch" / n["content"]["uri"]).exists()
+        if not n.get("children"):  # tiles/<i>_<j>_v<version>.glb
+            tile, version = n["content"]["uri"].removeprefix("tiles/").removesuffix(".glb").rsplit("_v", 1)
+            assert int(version) == n["extras"]["version"]
+            leaves[tile] = n["extras"]["version"]
     assert leaves == {k: v["version"] for k, v in watcher.tiles.items()}
+    # in the codecs export writes, and as CesiumGS's validator and the glTF-Validator take them
+    assert ts["asset"]["extras"]["textures"] == "ktx2" and ts["asset"]["extras"]["meshes"] == "meshopt"
+    report = validate_3dtiles(tmp_path / "watch" / "tileset.json")
+    assert report["errors"] == 0 and not report["found"], report
+    assert not gltf_findings(sorted((tmp_path / "watch").glob("*/*.glb")), ktx2=True)
 
 
 def test_a_raw_robot_is_self_calibrated_live_as_offline(tiny_ds, tiny_store):

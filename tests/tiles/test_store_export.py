@@ -61,9 +61,15 @@ def test_glb_is_y_up_and_loads_back(london_store, tmp_path):
     assert len(ceilings) == len(store.tiles)
     for gm in ceilings:
         assert np.allclose(gm.vertices[:, 1], g["storey_height_m"]) and (gm.face_normals[:, 1] < -0.999).all()
-        assert not gm.visual.material.doubleSided
+        assert not getattr(getattr(gm.visual, "material", None), "doubleSided", False)
     gltf = json.loads(_glb_json(out.read_bytes()))
     assert all(not m.get("doubleSided", False) for m in gltf["materials"])
+    # a ceiling no frame has seen is coloured, not a 1 x 1 texture; every view that vertices or indices read says so
+    images = [gm.visual.material.baseColorTexture for gm in scene.geometry.values()
+              if isinstance(gm.visual, trimesh.visual.TextureVisuals)]
+    assert images and min(min(im.size) for im in images) > 1
+    used = {a["bufferView"] for a in gltf["accessors"]}
+    assert all(gltf["bufferViews"][k].get("target") in (34962, 34963) for k in used)
 
 
 def _glb_json(glb: bytes) -> str:
@@ -94,7 +100,7 @@ def test_tileset_boxes_hold_their_content(london_store, tmp_path):
         node = todo.pop()
         todo += node.get("children", [])
         leaves += not node.get("children")
-        path = tmp_path / "ts" / node["content"]["uri"].split("?")[0]
+        path = tmp_path / "ts" / node["content"]["uri"]
         box = np.array(node["boundingVolume"]["box"])
         lo, hi = trimesh.load(path, force="scene").bounds
         # glTF y-up back to the tileset's z-up: (x, y, z) -> (x, -z, y)

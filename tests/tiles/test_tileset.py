@@ -3,8 +3,6 @@ GLB checked by the Khronos glTF-Validator."""
 
 import io
 import json
-import os
-import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -33,18 +31,7 @@ from parkingtwin.tiles.tileset import (
     root_transform,
     write_tileset,
 )
-from parkingtwin.web import web_module
-
-VALIDATOR_JS = web_module("gltf-validator", "package.json")
-VALIDATOR = Path(__file__).with_name("validate_gltf.cjs")
-
-
-def validate(paths: list[Path]) -> list[dict]:
-    """The Khronos glTF-Validator's verdict on each GLB (npm gltf-validator, as install.sh installs it)."""
-    assert VALIDATOR_JS, "npm's gltf-validator is needed (./install.sh installs it)"
-    out = subprocess.run(["node", str(VALIDATOR), *map(str, paths)], capture_output=True, text=True, timeout=300,
-                         env={**os.environ, "NODE_PATH": str(VALIDATOR_JS.parent)}, check=True).stdout
-    return [json.loads(line) for line in out.splitlines()]
+from tests.tiles.validators import validate
 
 
 def _nodes(t: dict) -> list[dict]:
@@ -144,8 +131,8 @@ def test_tileset_levels_rebuild_only_what_changed_and_every_glb_validates(fresh_
         for c in n.get("children", []):
             assert n["refine"] == "REPLACE" and c["geometricError"] < n["geometricError"]
             assert c["extras"]["level"] == n["extras"]["level"] - 1
-        path = tmp_path / "ts" / n["content"]["uri"].split("?")[0]
-        assert path.exists() and n["content"]["uri"].endswith(f"?v={n['extras']['version']}")
+        path = tmp_path / "ts" / n["content"]["uri"]  # resolves as a file: the version is in the name
+        assert path.exists() and n["content"]["uri"].endswith(f"_v{n['extras']['version']}.glb")
     assert ts["root"]["geometricError"] == pytest.approx(GE_PER_TEXEL * 0.02 * 2 ** (r["levels"] - 1), rel=0.3)
     assert ts["geometricError"] > ts["root"]["geometricError"]
     export_store(store, tmp_path / "floor.glb")  # and the whole-floor GLB beside them
@@ -169,6 +156,26 @@ def test_tileset_levels_rebuild_only_what_changed_and_every_glb_validates(fresh_
     changed = {k for k in new if new[k] != old[k]}
     leaf = LodNode(0, *next(iter(touched)))
     assert changed == {_ancestor(leaf, level).key for level in range(r["levels"])}
+    # the files of this tileset and of the one before stay (a viewer that read it a moment ago finds them); a third
+    # version of a node deletes its first
+    assert _files(tmp_path / "ts") == _uris(ts) | _uris(_tileset(tmp_path / "ts"))
+    _commit(store, (3.0, 3.0), 3)
+    before = _tileset(tmp_path / "ts")
+    write_tileset(TileStore.open(store.path, mode="r+"), tmp_path / "ts")
+    assert _files(tmp_path / "ts") == _uris(before) | _uris(_tileset(tmp_path / "ts"))
+    assert not _uris(ts) & _files(tmp_path / "ts") - _uris(before)
+
+
+def _tileset(directory: Path) -> dict:
+    return json.loads((directory / "tileset.json").read_text())
+
+
+def _uris(ts: dict) -> set[str]:
+    return {n["content"]["uri"] for n in _nodes(ts["root"])}
+
+
+def _files(directory: Path) -> set[str]:
+    return {str(p.relative_to(directory)) for p in directory.rglob("*.glb")}
 
 
 def _ancestor(node: LodNode, level: int) -> LodNode:
