@@ -94,14 +94,17 @@ def _mosaic(parts: list[tuple[Part, tuple]], role: str, max_px: int, min_texel_m
     x0, y0, x1, y1 = rects[:, 0].min(), rects[:, 1].min(), rects[:, 2].max(), rects[:, 3].max()
     t = max(min_texel_m, 2 * max((r[2] - r[0]) / p.image.width for p, r in parts))
     t = max(t, max(x1 - x0, y1 - y0) / max_px)
-    w, h = max(1, math.ceil((x1 - x0) / t - 1e-6)), max(1, math.ceil((y1 - y0) / t - 1e-6))
-    canvas = np.zeros((h, w, 3), np.float32)
-    canvas[:] = np.mean([np.asarray(p.image, np.float32).mean((0, 1)) for p, _ in parts], 0)
+    # (a hundredth of a texel of rounding in the children's squares is not a texel more)
+    w, h = max(1, math.ceil((x1 - x0) / t - 0.01)), max(1, math.ceil((y1 - y0) / t - 0.01))
+    pasted = []
     for p, r in parts:
         c0, r0 = round((r[0] - x0) / t), round((y1 - r[3]) / t)
         cw, rh = max(1, round((r[2] - r[0]) / t)), max(1, round((r[3] - r[1]) / t))
-        img = np.asarray(p.image.resize((cw, rh), Image.Resampling.BOX), np.float32)
-        canvas[r0:r0 + rh, c0:c0 + cw] = img[: h - r0, : w - c0]
+        pasted.append((r0, c0, np.asarray(p.image.resize((cw, rh), Image.Resampling.BOX), np.float32)))
+    canvas = np.empty((h, w, 3), np.float32)
+    canvas[:] = np.mean([img.mean((0, 1)) for _, _, img in pasted], 0)  # where no child is: never drawn
+    for r0, c0, img in pasted:
+        canvas[r0:r0 + img.shape[0], c0:c0 + img.shape[1]] = img[: h - r0, : w - c0]
     v = np.concatenate([p.vertices for p, _ in parts])
     f = np.concatenate([p.faces + o for (p, _), o in zip(parts, np.cumsum([0] + [len(p.vertices) for p, _ in parts]),
                                                           strict=False)])
