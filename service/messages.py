@@ -28,7 +28,7 @@ from PIL import Image
 from parkingtwin.camera import Intrinsics, intrinsics_fault
 from parkingtwin.datasets import check_pose
 from parkingtwin.errors import InputError
-from parkingtwin.imageio import image_fault
+from parkingtwin.imageio import decode_rgb
 from parkingtwin.tiles.glb_bytes import glb_stamp, image_mime, replace_part_images
 from parkingtwin.tiles.grid import parse_tile_key
 
@@ -246,13 +246,13 @@ def _colour(colour: bytes, W: int, H: int, source: str) -> np.ndarray:
     cw, ch, _ = _image_size(colour, source, "colour")
     if (cw, ch) != (W, H):
         raise Rejected(Reason.SIZE_MISMATCH, source, f"colour image is {cw} x {ch}, the message says {W} x {H}")
-    truncated = image_fault(colour)
-    if truncated is not None:
-        raise Rejected(Reason.BAD_COLOUR, source, f"colour image is {truncated}")
-    bgr = cv2.imdecode(np.frombuffer(colour, np.uint8), cv2.IMREAD_COLOR)
-    if bgr is None or bgr.shape[:2] != (H, W):
-        raise Rejected(Reason.BAD_COLOUR, source, "colour image does not decode")
-    return np.ascontiguousarray(bgr[:, :, ::-1])
+    try:
+        rgb = decode_rgb(colour)
+    except ValueError as exc:
+        raise Rejected(Reason.BAD_COLOUR, source, f"colour image is {exc}") from None
+    if rgb.shape[:2] != (H, W):  # the header said W x H: the pixels must too
+        raise Rejected(Reason.BAD_COLOUR, source, f"colour image decodes to {rgb.shape[1]} x {rgb.shape[0]}")
+    return rgb
 
 
 def _depth(depth: bytes, codec: str, W: int, H: int, source: str) -> np.ndarray:

@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 
 from parkingtwin.camera import Intrinsics, intrinsics_fault
+from parkingtwin.imageio import decode_rgb
 
 __all__ = ["COLOUR_ENCODINGS", "DEPTH_ENCODINGS", "CameraModel", "ImageFault", "camera_of", "colour_of", "depth_of"]
 
@@ -42,10 +43,10 @@ def _rows(msg, dtype: np.dtype, channels: int) -> np.ndarray:
 def colour_of(msg) -> np.ndarray:
     """(H, W, 3) uint8 sRGB from an Image or CompressedImage message; :class:`ImageFault` otherwise."""
     if hasattr(msg, "format"):  # CompressedImage
-        img = cv2.imdecode(np.asarray(msg.data, np.uint8), cv2.IMREAD_COLOR)
-        if img is None:
-            raise ImageFault(f"compressed colour ({msg.format!r}) does not decode as JPEG or PNG")
-        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        try:
+            return decode_rgb(np.asarray(msg.data, np.uint8).tobytes())
+        except ValueError as exc:
+            raise ImageFault(f"compressed colour ({msg.format!r}) does not decode as JPEG or PNG: {exc}") from None
     enc = msg.encoding.lower()
     if enc not in _CHANNELS:
         raise ImageFault(f"colour encoding {msg.encoding!r} is not one of {', '.join(COLOUR_ENCODINGS)}")

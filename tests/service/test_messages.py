@@ -1,5 +1,6 @@
 """The frame codec: lossless round trip, and every malformed message rejected with a reason, never a crash."""
 
+import cv2
 import msgpack
 import numpy as np
 import pytest
@@ -153,6 +154,22 @@ def test_a_truncated_colour_image_is_bad_colour_not_grey(codec):
     with pytest.raises(Rejected) as err:
         decode_frame(pack(obj))
     assert err.value.reason == "bad_colour" and "truncated" in str(err.value)
+
+
+@pytest.mark.parametrize("share", [0.3, 0.8])
+def test_a_jpeg_cut_short_with_its_end_marker_is_bad_colour(share):
+    """A JPEG whose scan data stops early but that still ends with its end marker (a writer cut off and closed):
+    libjpeg only warns, OpenCV and PIL fill the rest with grey; the strict decoder refuses it."""
+    obj = msgpack.unpackb(encode_frame("s", "f", "r", 0, T, K, RGB, DEPTH, colour_codec="jpeg"))
+    whole = obj["colour"]
+    keep = int(len(whole) * share)
+    assert cv2.imdecode(np.frombuffer(whole[:keep] + b"\xff\xd9", np.uint8), cv2.IMREAD_COLOR) is not None
+    obj["colour"] = whole[:keep] + b"\xff\xd9"
+    with pytest.raises(Rejected) as err:
+        decode_frame(pack(obj))
+    assert err.value.reason == "bad_colour" and "corrupt JPEG" in str(err.value)
+    obj["colour"] = whole
+    assert decode_frame(pack(obj)).rgb.shape == RGB.shape  # the whole image still decodes
 
 
 def test_a_camera_with_an_absurd_focal_length_is_refused():
