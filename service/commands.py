@@ -134,8 +134,9 @@ def cmd_robot(args: argparse.Namespace) -> int:
         result = replay(session, args.dataset, Keys(args.site, args.floor), args.robot, rate, frames, args.colour,
                         args.wait, progress=not args.json, loops=args.loops, camera_height_m=args.camera_height,
                         level=args.level_camera, bag=bag, photometric=not args.raw)
+    over = f"; {result['oversize']} over the message limit, not sent" if result["oversize"] else ""
     emit(args, result, f"robot {args.robot}: sent {result['frames_sent']} frames in {result['seconds']:.1f} s "
-                         f"({result['fps']:.1f} frames/s, {result['kb_per_frame']:.0f} KB/frame)")
+                         f"({result['fps']:.1f} frames/s, {result['kb_per_frame']:.0f} KB/frame){over}")
     return 0
 
 

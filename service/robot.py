@@ -12,6 +12,7 @@ from tqdm import tqdm
 
 from parkingtwin.datasets import dataset_map, known_photometry, open_dataset
 from parkingtwin.errors import InputError
+from parkingtwin.params import ServiceParams
 
 from .keys import Keys
 from .messages import encode_frame
@@ -67,7 +68,7 @@ def check_worker_map(session: zenoh.Session, keys: Keys, dataset: str | Path, ti
 def replay(session: zenoh.Session, dataset: str | Path, keys: Keys, robot: str, rate: float | None = 30.0,
            frames: range | None = None, colour_codec: str = "jpeg", wait_s: float = 30.0,
            progress: bool = False, loops: int = 1, camera_height_m: float | None = None, level: bool = False,
-           bag=None, photometric: bool = True) -> dict:
+           bag=None, photometric: bool = True, max_bytes: int = ServiceParams().max_message_bytes) -> dict:
     """Publish ``frames`` (default: all) of an ICPARK-layout dataset or a ROS recording (read with ``bag``, a
     :class:`parkingtwin.bags.BagOptions`) as robot ``robot``; seq = the frame index (plus ``loop * len(dataset)``
     when the frames are replayed ``loops`` times, for soak tests).
@@ -75,6 +76,7 @@ def replay(session: zenoh.Session, dataset: str | Path, keys: Keys, robot: str, 
     ``rate`` frames per second (None: as fast as the link takes them); ``camera_height_m`` and ``level`` as in
     :func:`parkingtwin.datasets.wheeled_pose`; ``photometric``: the colour at the reference exposure where the
     dataset calibrates it (``exposure_ev`` 0 in the frame), else as recorded (the worker estimates the exposure).
+    A frame message over ``max_bytes`` (a worker's limit) is not sent but counted under ``oversize``.
     Returns what was sent.
     """
     ds = open_dataset(dataset, camera_height_m=camera_height_m, level=level, bag=bag, photometric=photometric)
@@ -93,7 +95,7 @@ def replay(session: zenoh.Session, dataset: str | Path, keys: Keys, robot: str, 
                              "start `parkingtwin worker` and give the robot its --connect endpoint")
         record = check_worker_map(session, keys, dataset) or {}
         t0 = time.perf_counter()
-        encode_s, sent, nbytes = 0.0, 0, 0
+        encode_s, sent, nbytes, oversize = 0.0, 0, 0, 0
         for n, (seq, i) in enumerate(tqdm(todo, desc=f"robot {robot}", unit="frame", disable=not progress)):
             if rate:
                 delay = t0 + n / rate - time.perf_counter()
@@ -105,6 +107,9 @@ def replay(session: zenoh.Session, dataset: str | Path, keys: Keys, robot: str, 
                                ds.depth_scale, colour_codec=colour_codec, map_sha256=record.get("sha256"),
                                map_level=record.get("level"), exposure_ev=0.0 if ds.names[i] in known else None)
             encode_s += time.perf_counter() - t
+            if len(msg) > max_bytes:  # a worker refuses it, or zenoh drops it before the worker sees it
+                oversize += 1
+                continue
             pub.put(msg)
             sent += 1
             nbytes += len(msg)
@@ -113,7 +118,7 @@ def replay(session: zenoh.Session, dataset: str | Path, keys: Keys, robot: str, 
     finally:
         token.undeclare()
         pub.undeclare()
-    return {"robot": robot, "frames_sent": sent, "first": todo[0][0] if todo else None,
+    return {"robot": robot, "frames_sent": sent, "oversize": oversize, "first": todo[0][0] if todo else None,
             "last": todo[-1][0] if todo else None, "seconds": round(seconds, 3),
             "fps": round(sent / max(seconds, 1e-9), 2), "encode_ms": round(1000 * encode_s / max(sent, 1), 2),
             "kb_per_frame": round(nbytes / 1024 / max(sent, 1), 1)}

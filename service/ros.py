@@ -33,6 +33,7 @@ from parkingtwin.bags.images import (
 from parkingtwin.bags.tf import TransformBuffer, TransformMissing
 from parkingtwin.bags.topics import PRESETS, Camera
 from parkingtwin.datasets import check_pose
+from parkingtwin.params import ServiceParams
 
 from .keys import Keys
 from .messages import encode_frame
@@ -195,10 +196,14 @@ class RosBridge:
 
     def __init__(self, session: zenoh.Session, keys: Keys, robot: str, options: BagOptions,
                  style: KeyStyle = KeyStyle.RMW_ZENOH, domain: int = 0, namespace: str | None = None,
-                 colour_codec: str = "jpeg") -> None:
+                 colour_codec: str = "jpeg", limits: ServiceParams = ServiceParams()) -> None:
         from rosbags.typesys import Stores, get_typestore
 
         self.session, self.keys, self.robot, self.style = session, keys, robot, KeyStyle(style)
+        # what a worker takes (its defaults): a larger camera or message is refused here, counted, not sent to vanish
+        self.max_pixels, self.max_bytes = limits.max_pixels, limits.max_message_bytes
+        self.camera_changes = 0
+        self._info: tuple | None = None  # the CameraInfo the camera was made of
         self.codec, self.ts = colour_codec, get_typestore(Stores.ROS2_HUMBLE)
         self.pairer = LivePairer(options)
         self.topics = live_topics(options, namespace)
@@ -244,10 +249,22 @@ class RosBridge:
             p.add_image(role, stamp_ns(msg.header), msg.header.frame_id, msg)
             if role == "colour":
                 self.last_colour = time.monotonic()
-        elif role == "info" and p.camera is None:
-            p.camera = camera_of(msg)
+        elif role == "info":
+            self._camera_info(msg)
         elif role in ("tf", "tf_static", "odom"):
             add_transforms(p.tf, role, msg, topic)
+
+    def _camera_info(self, msg) -> None:
+        """The camera from a CameraInfo the first time, and again whenever it changes (a new resolution or
+        calibration mid-stream); one over the worker's pixel limit raises ImageFault (counted) and changes nothing."""
+        k, d = (msg.k, msg.d) if hasattr(msg, "k") else (msg.K, msg.D)
+        info = (tuple(np.asarray(k, float).ravel()), tuple(np.asarray(d, float).ravel()), int(msg.width),
+                int(msg.height), str(msg.distortion_model))
+        if info == self._info:
+            return
+        camera = camera_of(msg, self.max_pixels)
+        self.camera_changes += self._info is not None
+        self.pairer.camera, self._info = camera, info
 
     def step(self, timeout_s: float = 0.2) -> int:
         """Publish every pair that is ready; returns how many went."""
@@ -267,14 +284,19 @@ class RosBridge:
                 self.rejects[why] = self.rejects.get(why, 0) + 1
                 continue
             mm = np.clip(np.rint(depth * 1000.0), 0, 65535).astype(np.uint16)
-            self.pub.put(encode_frame(self.keys.site, self.keys.floor, self.robot, self.sent, T, camera.K, rgb, mm,
-                                      1000.0, stamp_ns=stamp, colour_codec=self.codec))
+            msg = encode_frame(self.keys.site, self.keys.floor, self.robot, self.sent, T, camera.K, rgb, mm, 1000.0,
+                               stamp_ns=stamp, colour_codec=self.codec)
+            if len(msg) > self.max_bytes:  # a worker would refuse it, or zenoh drop it unseen: counted here
+                self.rejects["oversize"] = self.rejects.get("oversize", 0) + 1
+                continue
+            self.pub.put(msg)
             self.sent += 1
         return len(pairs)
 
     def status(self) -> dict:
         with self._lock:
             return {"robot": self.robot, "keys": self.style.value, "received": dict(self.counts), "sent": self.sent,
+                    "camera_changes": self.camera_changes,
                     "dropped": dict(self.pairer.dropped), "rejects": dict(self.rejects),
                     "topics": {k: v for k, v in self.topics.items()}}
 

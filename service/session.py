@@ -24,17 +24,22 @@ def add_zenoh_args(p: argparse.ArgumentParser, mode: str = "peer") -> None:
     p.add_argument("--listen", "-l", action="append", default=[], metavar="ENDPOINT",
                    help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
     p.add_argument("--config", "-c", metavar="FILE", help="zenoh configuration file (JSON5)")
+    p.add_argument("--scout", action="store_true",
+                   help="find other sessions by UDP multicast on the local network (off unless given here or in "
+                        "the config file: nothing leaves this machine unasked)")
     p.add_argument("--user", help="zenoh user name (where the routers authenticate)")
     p.add_argument("--password", help="zenoh password")
     p.set_defaults(zenoh_default_mode=mode)
 
 
 def zenoh_config(mode: str | None = None, connect: list[str] = (), listen: list[str] = (), config: str | None = None,
-                 default_mode: str = "peer", user: str | None = None, password: str | None = None) -> zenoh.Config:
-    """A zenoh Config: the file's (if any), then the flags on top. Explicit endpoints turn multicast scouting off, so
-    that sessions meet where they are told to and nowhere else (loopback tests, fixed deployments). Without a file
-    and without ``listen``, a peer or router listens on loopback only (zenoh's own default is every interface):
-    listening beyond it takes an explicit ``--listen`` or a config file with the router's authentication."""
+                 default_mode: str = "peer", user: str | None = None, password: str | None = None,
+                 scout: bool = False) -> zenoh.Config:
+    """A zenoh Config: the file's (if any), then the flags on top. Multicast scouting (UDP to the local network) is
+    off unless ``scout`` or the file turns it on, so that sessions meet where they are told to and nowhere else and
+    nothing leaves the machine unasked (zenoh's own default is on). Without a file and without ``listen``, a peer or
+    router listens on loopback only (zenoh's own default is every interface): listening beyond it takes an explicit
+    ``--listen`` or a config file with the router's authentication."""
     try:
         conf = zenoh.Config.from_file(config) if config else zenoh.Config()
     except Exception as exc:  # zenoh raises ZError for missing or malformed files
@@ -49,7 +54,9 @@ def zenoh_config(mode: str | None = None, connect: list[str] = (), listen: list[
         # zenoh's default is every interface, without authentication: without a config file, loopback only
         port = 7447 if (mode or default_mode) == "router" else 0
         conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    if connect or listen:
+    if scout:
+        conf.insert_json5("scouting/multicast/enabled", "true")
+    elif not config or connect or listen:  # (a file that turns it on, without endpoints on top, is obeyed)
         conf.insert_json5("scouting/multicast/enabled", "false")
     if user:
         conf.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
@@ -60,7 +67,7 @@ def zenoh_config(mode: str | None = None, connect: list[str] = (), listen: list[
 def config_from_args(args: argparse.Namespace) -> zenoh.Config:
     """The zenoh configuration the flags describe."""
     return zenoh_config(args.mode, args.connect, args.listen, args.config, getattr(args, "zenoh_default_mode", "peer"),
-                        getattr(args, "user", None), getattr(args, "password", None))
+                        getattr(args, "user", None), getattr(args, "password", None), getattr(args, "scout", False))
 
 
 def free_port() -> int:

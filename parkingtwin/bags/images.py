@@ -13,7 +13,8 @@ import numpy as np
 from parkingtwin.camera import Intrinsics, intrinsics_fault
 from parkingtwin.imageio import decode_rgb
 
-__all__ = ["COLOUR_ENCODINGS", "DEPTH_ENCODINGS", "CameraModel", "ImageFault", "camera_of", "colour_of", "depth_of"]
+__all__ = ["COLOUR_ENCODINGS", "DEPTH_ENCODINGS", "MAX_CAMERA_PIXELS", "CameraModel", "ImageFault", "camera_of",
+           "colour_of", "depth_of"]
 
 COLOUR_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8")
 DEPTH_ENCODINGS = ("16UC1", "mono16", "32FC1")
@@ -95,6 +96,9 @@ def depth_of(msg) -> np.ndarray:
     raise ImageFault(f"depth encoding {msg.encoding!r} is not one of {', '.join(DEPTH_ENCODINGS)}")
 
 
+MAX_CAMERA_PIXELS = 4096 * 4096  # the largest CameraInfo read (a 16 MP sensor); a bridge passes its worker's limit
+
+
 @dataclass
 class CameraModel:
     """A camera from its CameraInfo: the pinhole ``K`` frames are used with, and the maps that undo its distortion
@@ -111,13 +115,18 @@ class CameraModel:
         return cv2.remap(img, *self.maps, cv2.INTER_NEAREST if depth else cv2.INTER_LINEAR)
 
 
-def camera_of(msg) -> CameraModel:
+def camera_of(msg, max_pixels: int = MAX_CAMERA_PIXELS) -> CameraModel:
     """The camera of a CameraInfo message; ImageFault for a model it cannot undo (plumb_bob, rational_polynomial and
-    equidistant are undone, any model with all-zero coefficients is a pinhole)."""
+    equidistant are undone, any model with all-zero coefficients is a pinhole), or a size over ``max_pixels``
+    (checked before its undistortion maps, 8 bytes a pixel, are made)."""
     k, d = (msg.k, msg.d) if hasattr(msg, "k") else (msg.K, msg.D)  # ROS 1 spells them K and D
     k = np.asarray(k, float).reshape(3, 3) if len(k) == 9 else None
     if k is None:
         raise ImageFault("CameraInfo has no 3 x 3 K")
+    if not 0 < int(msg.width) * int(msg.height) <= max_pixels:
+        raise ImageFault(f"CameraInfo says {int(msg.width)} x {int(msg.height)} pixels, outside 1..{max_pixels}")
+    if len(d) > 16:  # the longest model ROS defines (rational_polynomial with thin prism and tilt) has 14
+        raise ImageFault(f"CameraInfo has {len(d)} distortion coefficients; no camera model has more than 14")
     K = Intrinsics(float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2]), int(msg.width), int(msg.height))
     fault = intrinsics_fault(K.fx, K.fy, K.cx, K.cy, K.width, K.height)
     if fault is not None:

@@ -96,3 +96,29 @@ def test_without_a_config_sessions_listen_on_loopback_only(mode):
         time.sleep(0.3)
         listening = [c.laddr.ip for c in psutil.Process(os.getpid()).net_connections("tcp") if c.status == "LISTEN"]
     assert listening and set(listening) == {"127.0.0.1"}
+
+
+@pytest.mark.parametrize("command", ["worker", "robot", "ros-robot", "watch", "dashboard", "router", "ros-play"])
+def test_no_command_scouts_the_network_unless_asked(command, tmp_path):
+    """zenoh's multicast scouting (UDP to the whole local network) is off for every command unless --scout or the
+    config file turns it on; before, a worker started without --listen or --connect kept it on. And nothing is
+    bound on a UDP port while it is off."""
+    from parkingtwin.cli import build_parser
+    from parkingtwin.service.session import config_from_args
+
+    parser = build_parser()
+    needs = {"worker": ["--store", "x"], "robot": ["ds", "--robot", "r1"], "ros-robot": ["--robot", "r1"],
+             "watch": ["--out", "x"],
+             "dashboard": [], "router": [], "ros-play": ["bag"]}[command]
+    enabled = [json.loads(config_from_args(parser.parse_args([command, *needs, *extra])).get_json(
+        "scouting/multicast/enabled")) for extra in ([], ["--scout"])]
+    assert enabled == [False, True]
+    on = tmp_path / "on.json5"
+    on.write_text('{scouting: {multicast: {enabled: true}}}')
+    assert json.loads(config_from_args(parser.parse_args([command, *needs, "--config", str(on)])).get_json(
+        "scouting/multicast/enabled"))
+    if command == "worker":
+        with zenoh.open(config_from_args(parser.parse_args([command, *needs]))):
+            time.sleep(0.3)
+            udp = [c for c in psutil.Process(os.getpid()).net_connections("udp")]
+        assert udp == []

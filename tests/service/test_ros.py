@@ -114,3 +114,43 @@ def test_robot_replays_a_recording(zed_bag, tiny_store):
         while worker.stats.fused < 30 and time.monotonic() < end:
             time.sleep(0.1)
         assert worker.stats.fused == 30
+
+
+def test_camera_info_is_bounded_before_its_maps_and_followed_when_it_changes():
+    """A CameraInfo of 12000 x 12000 with plumb_bob distortion once made 2.9 GB of undistortion maps and was kept for
+    good: now it is refused (counted) before any map, and a camera that changes mid-stream is followed."""
+    import dataclasses
+
+    import psutil
+    import zenoh
+
+    from parkingtwin.bags.images import ImageFault
+    from parkingtwin.bags.write import RosMessages
+    from parkingtwin.camera import Intrinsics
+    from parkingtwin.service.session import free_port, zenoh_config
+
+    m = RosMessages(ros1=False)
+
+    def info(K: Intrinsics, d: float = 0.0):
+        msg = m.info(10**9, "cam", K)
+        msg.d[:] = [d, 0, 0, 0, 0]
+        return msg
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    with zenoh.open(zenoh_config("peer", listen=[ep])) as a:
+        bridge = RosBridge(a, Keys("demo", "B1"), "r1", BagOptions(camera=Camera.ZED), KeyStyle.BRIDGE)
+        rss = psutil.Process().memory_info().rss
+        with pytest.raises(ImageFault, match="12000 x 12000"):
+            bridge._camera_info(info(Intrinsics.zed(12000, 12000), d=0.1))
+        assert bridge.pairer.camera is None and psutil.Process().memory_info().rss - rss < 200 * 2**20
+        bridge._camera_info(info(Intrinsics.zed(64, 36), d=0.1))
+        first = bridge.pairer.camera
+        assert first.K.width == 64 and first.maps is not None
+        bridge._camera_info(info(Intrinsics.zed(64, 36), d=0.1))  # the same again: kept as it is
+        assert bridge.pairer.camera is first and bridge.camera_changes == 0
+        bridge._camera_info(info(dataclasses.replace(Intrinsics.zed(128, 72)), d=0.05))  # a new resolution
+        assert bridge.pairer.camera.K.width == 128 and bridge.status()["camera_changes"] == 1
+        with pytest.raises(ImageFault):  # a bad one later changes nothing
+            bridge._camera_info(info(Intrinsics.zed(12000, 12000)))
+        assert bridge.pairer.camera.K.width == 128
+        bridge.close()
