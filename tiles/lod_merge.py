@@ -19,6 +19,7 @@ import numpy as np
 import shapely
 import trimesh
 from PIL import Image
+from shapely.geometry.base import BaseGeometry
 
 from parkingtwin.geometry.planar import merge_coplanar, merge_flat
 
@@ -85,11 +86,12 @@ def _square(p: Part) -> tuple[float, float, float, float] | None:
     return x0, y0, x0 + 1 / coef[0, 0], y0 + 1 / coef[1, 1]
 
 
-def _mosaic(parts: list[tuple[Part, tuple]], role: str, max_px: int, min_texel_m: float, fill_m: float
-            ) -> tuple[Part, float]:
+def _mosaic(parts: list[tuple[Part, tuple]], role: str, max_px: int, min_texel_m: float, fill_m: float,
+            under: BaseGeometry | None = None) -> tuple[Part, float]:
     """One part of ``role`` over the parts' rectangles: their images pasted at a texel at least twice theirs (and
     ``min_texel_m``), at most ``max_px`` a side; their faces merged, gaps narrower than ``fill_m`` filled
-    (:func:`~parkingtwin.geometry.planar.merge_flat`). Returns it and its texel (metres)."""
+    (:func:`~parkingtwin.geometry.planar.merge_flat`) and ``under`` (world xy) added to what faces up. Returns it
+    and its texel (metres)."""
     rects = np.array([r for _, r in parts])
     x0, y0, x1, y1 = rects[:, 0].min(), rects[:, 1].min(), rects[:, 2].max(), rects[:, 3].max()
     t = max(min_texel_m, 2 * max((r[2] - r[0]) / p.image.width for p, r in parts))
@@ -108,7 +110,7 @@ def _mosaic(parts: list[tuple[Part, tuple]], role: str, max_px: int, min_texel_m
     v = np.concatenate([p.vertices for p, _ in parts])
     f = np.concatenate([p.faces + o for (p, _), o in zip(parts, np.cumsum([0] + [len(p.vertices) for p, _ in parts]),
                                                           strict=False)])
-    mv, mf = merge_flat(v, f, fill_m, shapely.union_all(shapely.box(*rects.T)))
+    mv, mf = merge_flat(v, f, fill_m, shapely.union_all(shapely.box(*rects.T)), under)
     uv = np.column_stack([(mv[:, 0] - x0) / (w * t), 1.0 - (y1 - mv[:, 1]) / (h * t)])
     return Part(role, mv, mf, uv, Image.fromarray(np.clip(canvas + 0.5, 0, 255).astype(np.uint8))), t
 
@@ -195,9 +197,29 @@ def _mesh(p: Part, texture: str) -> trimesh.Trimesh:
                            visual=trimesh.visual.TextureVisuals(uv=p.uv, material=material))
 
 
+def _tops(parts: list[Part]) -> BaseGeometry:
+    """The world-xy footprint of the parts' faces that face up above the floor (structure tops)."""
+    out = []
+    for p in parts:
+        t = p.vertices[p.faces]
+        n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+        up = (n[:, 2] > 1e-9) & (t[:, :, 2].min(1) > 0.01)
+        if up.any():
+            q = t[up][:, :, :2]
+            out.append(shapely.polygons(np.concatenate([q, q[:, :1]], 1)))
+    return shapely.union_all(np.concatenate(out), grid_size=1e-4) if out else shapely.Polygon()
+
+
 def _merged(parts: list[Part], max_px: int, min_width_m: float) -> tuple[list[tuple[str, Part]], float]:
-    """The coarser parts, named, and the factor their texels grew by (the largest of the mosaics' and atlas's)."""
-    out, factors = [], []
+    """The coarser parts, named, and the factor their texels grew by (the largest of the mosaics' and atlas's).
+    Where the level drops a structure top, the floor is laid under it (no hole to look through)."""
+    out, plains, factors = [], [], []
+    for role, name in (("ceiling", "ceiling_plain"), ("floor", "floor_plain"), ("structure", "structure")):
+        plain = [p for p in parts if p.role == role and p.image is None]
+        if plain and (part := _plain(plain, role, min_width_m)) is not None:
+            plains.append((name, part))
+    structure = [p for p in parts if p.role == "structure" and p.image is None]
+    dropped = _tops(structure).difference(_tops([q for n, q in plains if n == "structure"])) if structure else None
     child_texel = max([(r[2] - r[0]) / p.image.width for p in parts if p.image is not None
                        and (r := _square(p)) is not None] or [0.0])
     walls = []
@@ -206,7 +228,7 @@ def _merged(parts: list[Part], max_px: int, min_width_m: float) -> tuple[list[tu
         walls += [p for p, r in squares if r is None]
         squares = [(p, r) for p, r in squares if r is not None]
         if squares:
-            part, t = _mosaic(squares, role, max_px, 2 * child_texel, min_width_m)
+            part, t = _mosaic(squares, role, max_px, 2 * child_texel, min_width_m, dropped if role == "floor" else None)
             out.append((role, part))
             factors.append(t / child_texel)
     walls += [p for p in parts if p.role not in MOSAIC_ROLES and p.image is not None]
@@ -214,11 +236,7 @@ def _merged(parts: list[Part], max_px: int, min_width_m: float) -> tuple[list[tu
         part, factor = _atlas(walls, max_px)
         out.append(("walls", part))
         factors.append(factor)
-    for role, name in (("ceiling", "ceiling_plain"), ("floor", "floor_plain"), ("structure", "structure")):
-        plain = [p for p in parts if p.role == role and p.image is None]
-        if plain and (part := _plain(plain, role, min_width_m)) is not None:
-            out.append((name, part))
-    return out, max(factors or [2.0])
+    return out + plains, max(factors or [2.0])
 
 
 def merge_glbs(glbs: list[bytes], max_px: int = 2048, texture: str = "jpeg", extras: dict | None = None,

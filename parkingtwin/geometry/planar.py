@@ -47,6 +47,13 @@ def _plane_keys(v: np.ndarray, f: np.ndarray, labels: np.ndarray) -> tuple[np.nd
     return inverse, n[first], offset
 
 
+def _polygonal(geom: BaseGeometry) -> BaseGeometry:
+    """The polygons of ``geom`` (an overlay's result may hold lines and points beside them)."""
+    parts = shapely.get_parts(geom)
+    return shapely.MultiPolygon([q for p in parts if isinstance(p, (shapely.Polygon, shapely.MultiPolygon))
+                                 for q in getattr(p, "geoms", [p]) if not q.is_empty])
+
+
 def _union(tri2: np.ndarray) -> BaseGeometry:
     """The union of (K, 3, 2) triangles on the mesh's grid."""
     return shapely.union_all(shapely.polygons(np.concatenate([tri2, tri2[:, :1]], 1)), grid_size=_GRID_M)
@@ -115,14 +122,16 @@ def merge_coplanar(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, 
 
 
 
-def merge_flat(vertices: np.ndarray, faces: np.ndarray, fill_m: float, clip: BaseGeometry
-               ) -> tuple[np.ndarray, np.ndarray]:
+def merge_flat(vertices: np.ndarray, faces: np.ndarray, fill_m: float, clip: BaseGeometry,
+               under: BaseGeometry | None = None) -> tuple[np.ndarray, np.ndarray]:
     """A floor's or ceiling's faces merged: horizontal ones per height and facing, each outline closed by
-    ``fill_m`` (gaps and holes narrower than it filled: the footprints of walls and pillars a coarse level drops)
-    and cut to ``clip`` (world xy, the node's own squares: nothing spills into a neighbour); others kept.
+    ``fill_m`` (gaps and holes narrower than it filled: the footprints of walls and pillars a coarse level drops),
+    the lowest that faces up joined with ``under`` (the footprints of structure tops the level dropped), and cut to
+    ``clip`` (world xy, the node's own squares: nothing spills into a neighbour); others kept.
 
     Args:
         vertices: (V, 3) float metres, z up. faces: (F, 3) int. fill_m: metres. clip: polygon(s) in world xy.
+        under: polygon(s) in world xy, or None.
 
     Returns:
         vertices (V', 3) float64 and faces (F', 3) int32, facing as the faces they replace.
@@ -133,11 +142,16 @@ def merge_flat(vertices: np.ndarray, faces: np.ndarray, fill_m: float, clip: Bas
     flat = (np.abs(n[:, 2]) > 0.999 * np.linalg.norm(n, axis=1)) & (np.abs(n[:, 2]) > 1e-12)
     key = np.column_stack([np.round(t[:, 0, 2] / _PLANE_MM), np.sign(n[:, 2])]).astype(np.int64)
     out_v, out_f, k = [t[~flat].reshape(-1, 3)], [np.arange(3 * (~flat).sum()).reshape(-1, 3)], 3 * (~flat).sum()
-    for z_mm, up in np.unique(key[flat], axis=0):
+    groups = np.unique(key[flat], axis=0)
+    lowest_up = min((z for z, up in groups if up > 0), default=None)
+    for z_mm, up in groups:
         idx = np.flatnonzero(flat & (key[:, 0] == z_mm) & (key[:, 1] == up))
         geom = _union(t[idx][:, :, :2])
-        if fill_m > 0:
-            geom = geom.buffer(fill_m / 2, join_style="mitre").buffer(-fill_m / 2, join_style="mitre")
+        if under is not None and up > 0 and z_mm == lowest_up:
+            geom = shapely.union(_polygonal(geom), _polygonal(under), grid_size=_GRID_M)
+        if fill_m > 0:  # (a closing holds what it closes; with mitred joins, only joined with it again)
+            closed = geom.buffer(fill_m / 2, join_style="mitre").buffer(-fill_m / 2, join_style="mitre")
+            geom = shapely.union(_polygonal(closed), _polygonal(geom), grid_size=_GRID_M)
         geom = _cleared(geom.intersection(clip), 0.0, False)
         try:
             pv, pf = triangulate(geom, float(t[idx, 0, 2].mean()), bool(up > 0))

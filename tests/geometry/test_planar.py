@@ -68,3 +68,21 @@ def test_a_floor_closes_its_narrow_gaps_keeps_its_rooms_and_stays_in_its_squares
     assert len(mf) < len(f)
     down_v, down_f = merge_flat(v, f[:, ::-1], 0.0, squares)  # a ceiling faces down, and still does
     assert (trimesh.Trimesh(down_v, down_f, process=False).face_normals[:, 2] < -0.999).all()
+
+
+def test_closing_keeps_every_bit_of_the_floor_and_lays_it_under_dropped_tops():
+    """A floor drawn at 39 deg with acute corners (ICPARK's) loses nothing to the closing (mitred buffers alone took
+    0.8 m2 off a pillar's corner there), and the footprint of a top the level drops gets floor under it."""
+    squares = shapely.box(0, 0, 32, 32)
+    site = shapely.affinity.rotate(shapely.box(4, 4, 28, 20), 39, origin=(16, 12))
+    pillar = shapely.affinity.rotate(shapely.box(14, 10, 15.2, 11.8), 39, origin=(16, 12))
+    wedge = shapely.Polygon([(6, 24), (26, 25), (6, 25.3)])  # an acute sliver of floor
+    floor = shapely.union_all([site.difference(pillar), wedge]).intersection(squares)
+    v, f = triangulate(floor, 0.0, True)
+    mv, mf = merge_flat(v, f, 0.64, squares)
+    out = shapely.union_all([shapely.Polygon(t[:, :2]) for t in mv[mf]])
+    assert floor.difference(out).area < 5e-3 and out.difference(floor.buffer(0.5)).area < 1e-6  # (grid snapping)
+    assert not out.contains(pillar.centroid)  # a 1.2 m pillar is wider than the fill: its hole stays
+    mv, mf = merge_flat(v, f, 0.64, squares, under=pillar)  # its top dropped: floor under it
+    out = shapely.union_all([shapely.Polygon(t[:, :2]) for t in mv[mf]])
+    assert out.contains(pillar.centroid) and floor.union(pillar).difference(out).area < 5e-3
