@@ -17,6 +17,7 @@ import io
 import json
 import queue
 import re
+import socket
 import threading
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -245,11 +246,15 @@ class Gateway:
             except queue.Full:  # a client that does not read is cut off, not waited for
                 self.drop_client(q)
 
-    def add_client(self) -> queue.Queue | None:
+    def add_client(self, address: str = "") -> queue.Queue | None:
+        """A new event stream's queue; None when ``max_clients`` streams are open, or a quarter of them from
+        ``address`` (one client cannot take them all)."""
         with self.lock:
-            if len(self.clients) >= self.max_clients:
+            mine = sum(1 for q in self.clients if getattr(q, "address", None) == address)
+            if len(self.clients) >= self.max_clients or mine >= max(1, self.max_clients // 4):
                 return None
             q: queue.Queue = queue.Queue(maxsize=256)
+            q.address = address
             self.clients.append(q)
             return q
 
@@ -336,8 +341,31 @@ class _Handler(BaseHTTPRequestHandler):
               "/api/trajectories": "_trajectories",
               "/api/floor.glb": "_floor", "/api/events": "_events"}
 
+    header_deadline_s = 5.0  # the request line and headers must arrive within this (slowloris)
+
     def log_message(self, *args) -> None:  # quiet: the terminal shows the demo's progress
         pass
+
+    def handle_one_request(self) -> None:
+        self._deadline = threading.Timer(self.header_deadline_s, self._cut)
+        self._deadline.daemon = True
+        self._deadline.start()
+        try:
+            super().handle_one_request()
+        finally:
+            self._deadline.cancel()
+
+    def parse_request(self) -> bool:
+        ok = super().parse_request()
+        self._deadline.cancel()  # the headers are in (the routes read no body)
+        return ok
+
+    def _cut(self) -> None:
+        """A client too slow with its request: its socket is shut, which ends the read it is holding."""
+        try:
+            self.request.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            pass
 
     def _send(self, code: int, body: bytes, ctype: str, cache: bool = False, name: str | None = None) -> None:
         self.send_response(code)
@@ -415,9 +443,10 @@ class _Handler(BaseHTTPRequestHandler):
         return self._send(200, f.read_bytes(), _TYPES[".js"], cache=True)
 
     def _events(self, path: str) -> None:
-        q = self.gw.add_client()
+        q = self.gw.add_client(self.client_address[0])
         if q is None:
             return self._json({"error": "too many event streams"}, HTTPStatus.SERVICE_UNAVAILABLE)
+        self.server.release(self.request)  # a stream is bounded by the streams' limit, not the requests' slots
         try:
             self.send_response(200)
             self.send_header("Content-Type", "text/event-stream")
@@ -443,14 +472,25 @@ def _handler(gw: Gateway) -> type[_Handler]:
 
 
 class _BoundedServer(ThreadingHTTPServer):
-    """A thread per connection, at most ``max_connections`` of them; one more is answered 503 and closed."""
+    """A thread per connection, at most ``max_connections`` of them answering requests; one more is answered 503
+    and closed. An event stream gives its slot back (:meth:`release`): streams have their own limit."""
 
     daemon_threads = True
-    request_queue_size = 128  # the listen backlog (socketserver's 5 leaves a burst of clients unaccepted)
+    request_queue_size = 512  # the listen backlog (socketserver's 5 leaves a burst of clients unaccepted)
 
     def __init__(self, address: tuple[str, int], handler: type, max_connections: int) -> None:
         super().__init__(address, handler)
         self._slots = threading.BoundedSemaphore(max_connections)
+        self._holding: set = set()
+        self._held = threading.Lock()
+
+    def release(self, request) -> None:
+        """``request``'s slot back, once."""
+        with self._held:
+            if request not in self._holding:
+                return
+            self._holding.discard(request)
+        self._slots.release()
 
     def process_request(self, request, client_address) -> None:
         if not self._slots.acquire(blocking=False):
@@ -460,27 +500,33 @@ class _BoundedServer(ThreadingHTTPServer):
                 pass
             self.shutdown_request(request)
             return
+        with self._held:
+            self._holding.add(request)
         try:
             super().process_request(request, client_address)
         except Exception:  # no thread started: give the slot back
-            self._slots.release()
+            self.release(request)
             raise
 
     def process_request_thread(self, request, client_address) -> None:
         try:
             super().process_request_thread(request, client_address)
         finally:
-            self._slots.release()
+            self.release(request)
 
 
 def serve(gw: Gateway, host: str = "127.0.0.1", port: int = 8080, idle_timeout_s: float = 15.0,
-          max_connections: int = 64) -> ThreadingHTTPServer:
+          max_connections: int = 512, header_deadline_s: float = 5.0) -> ThreadingHTTPServer:
     """Start the HTTP server in a daemon thread; returns it (``shutdown()`` to stop).
 
-    A connection that sends nothing (or stops reading) for ``idle_timeout_s`` is closed, and at most
-    ``max_connections`` are served at once: idle sockets cannot hold the server's threads."""
+    A connection that sends nothing (or stops reading) for ``idle_timeout_s`` is closed, one whose request line and
+    headers take longer than ``header_deadline_s`` (a header line now and then) too, and at most
+    ``max_connections`` requests are answered at once; event streams are bounded apart (the gateway's
+    ``max_clients``, a quarter of them per client address): idle, slow or streaming sockets cannot hold the
+    threads that answer the others."""
     handler = _handler(gw)
     handler.timeout = idle_timeout_s  # StreamRequestHandler applies it to the socket
+    handler.header_deadline_s = header_deadline_s
     httpd = _BoundedServer((host, port), handler, max_connections)
     httpd.thread = threading.Thread(target=httpd.serve_forever, name="dashboard", daemon=True)
     httpd.thread.start()

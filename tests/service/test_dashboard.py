@@ -276,3 +276,75 @@ def test_the_manifests_of_a_floors_workers_are_merged():
         assert set(gw.manifest_json()["tiles"]) == {"0_0", "1_0"}
         qa.undeclare()
         qb.undeclare()
+
+
+def test_under_a_flood_of_streams_and_slow_requests_ordinary_requests_are_served():
+    """200 hostile connections at once: 64 event streams (before, they held every request slot and the dashboard
+    answered every other client 503), 70 slowloris requests that send a header line every second (before, never
+    timed out), 66 that connect and say nothing. 100 ordinary requests meanwhile: at least 95 answered within 1 s
+    each; the slow ones cut at the header deadline; streams bounded per client address."""
+    import threading
+
+    from parkingtwin.service.dashboard import Gateway, serve
+    from parkingtwin.service.session import free_port, zenoh_config
+
+    with zenoh.open(zenoh_config("peer")) as session:
+        gw = Gateway(session, Keys("demo", "B1"), max_clients=64)
+        port = free_port()
+        httpd = serve(gw, "127.0.0.1", port, header_deadline_s=3.0)
+        stop, hostile = threading.Event(), []
+        try:
+            for _ in range(64):
+                s = socket.create_connection(("127.0.0.1", port))
+                s.sendall(b"GET /api/events HTTP/1.1\r\nHost: x\r\n\r\n")
+                hostile.append(s)
+            slow = [socket.create_connection(("127.0.0.1", port)) for _ in range(70)]
+            hostile += slow + [socket.create_connection(("127.0.0.1", port)) for _ in range(66)]
+
+            def trickle() -> None:
+                for s in slow:
+                    s.sendall(b"GET / HTTP/1.1\r\n")
+                while not stop.wait(1.0):
+                    for s in slow:
+                        try:
+                            s.sendall(b"X-Slow: 1\r\n")
+                        except OSError:
+                            pass
+
+            threading.Thread(target=trickle, daemon=True).start()
+            time.sleep(0.5)
+            streams = [s.recv(64) for s in hostile[:64]]
+            assert sum(r.startswith(b"HTTP/1.0 200") for r in streams) == 16  # a quarter of the streams per address
+            assert sum(b" 503 " in r for r in streams) == 48
+            served = 0
+            for _ in range(100):
+                t0 = time.monotonic()
+                try:
+                    with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/manifest", timeout=1.0) as r:
+                        served += r.status == 200 and time.monotonic() - t0 <= 1.0
+                except OSError:
+                    pass
+            assert served >= 95, served
+            time.sleep(3.5)  # past the header deadline: the slow requests are cut, though they kept talking
+            for s in slow:
+                s.settimeout(1.0)
+            cut = sum(_closed(s) for s in slow)
+            assert cut == 70, cut
+        finally:
+            stop.set()
+            for s in hostile:
+                s.close()
+            httpd.shutdown()
+
+
+def _closed(s: socket.socket) -> bool:
+    """Whether the server closed ``s`` (what it sent before, e.g. nothing or an error page, read away)."""
+    try:
+        while True:
+            data = s.recv(4096)
+            if not data:
+                return True
+    except (ConnectionResetError, BrokenPipeError):
+        return True
+    except OSError:
+        return False
