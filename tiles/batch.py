@@ -186,8 +186,8 @@ def _occupancy(store: TileStore, params: Params, results: list[PartitionResult])
 
 @contextmanager
 def dask_client(workers: int | None, scheduler: str | None) -> Iterator[tuple]:
-    """(client, torch threads per task): a local cluster of ``workers`` processes on 127.0.0.1 (no dashboard: nothing
-    listens beyond loopback), or the cluster at ``scheduler``."""
+    """(client, torch threads per task): a local cluster of ``workers`` processes on 127.0.0.1 (no dashboard and no
+    HTTP route: nothing listens beyond loopback, and nothing there answers HTTP), or the cluster at ``scheduler``."""
     from dask.distributed import Client, LocalCluster
 
     if scheduler:
@@ -199,8 +199,15 @@ def dask_client(workers: int | None, scheduler: str | None) -> Iterator[tuple]:
         with client:
             yield client, 1
         return
-    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                      dashboard_address=None) as cluster, Client(cluster) as client:
+    import dask
+
+    # no HTTP routes at all: with dashboard_address None alone, the scheduler still serves /health, /metrics and
+    # more on 127.0.0.1:8787 (and the workers theirs)
+    quiet = {"distributed.scheduler.http.routes": [], "distributed.worker.http.routes": []}
+    with dask.config.set(quiet), LocalCluster(
+            n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None,
+            scheduler_kwargs={"dashboard_address": "127.0.0.1:0"}, worker_dashboard_address="127.0.0.1:0",
+    ) as cluster, Client(cluster) as client:
         yield client, max(1, (os.cpu_count() or 1) // max(workers or 1, 1))
 
 

@@ -68,3 +68,28 @@ def test_bad_dask_flags_exit_2_before_any_work(tiny, tmp_path, capsys, flags, na
 def test_robot_names_one_sequence(tiny, tmp_path, capsys):
     assert main(["reconstruct", str(tiny), str(tiny), "--store", str(tmp_path / "s.zarr"), "--robot", "r1"]) == 2
     assert "names the frames of one sequence" in capsys.readouterr().err
+
+
+def test_the_local_cluster_listens_on_loopback_and_serves_no_http():
+    """`reconstruct --workers N`'s cluster: every socket on 127.0.0.1, and none answers HTTP (with its dashboard off
+    alone, the scheduler still served /health, /metrics and its info pages on 127.0.0.1:8787)."""
+    import http.client
+    import urllib.error
+    import urllib.request
+
+    import psutil
+
+    from parkingtwin.tiles.batch import dask_client
+
+    with dask_client(1, None) as (client, _):
+        assert client.submit(sum, [1, 2]).result() == 3
+        procs = [psutil.Process(), *psutil.Process().children(recursive=True)]
+        ports = {c.laddr for p in procs for c in p.net_connections("tcp") if c.status == "LISTEN"}
+        assert ports and {a.ip for a in ports} == {"127.0.0.1"}
+        for a in ports:
+            for path in ("/health", "/metrics", "/info/main/workers.html", "/status"):
+                try:
+                    with urllib.request.urlopen(f"http://127.0.0.1:{a.port}{path}", timeout=2) as r:
+                        assert r.status != 200, (a.port, path)
+                except (http.client.HTTPException, OSError):  # (HTTP errors, refusals and dask's own protocol)
+                    pass
