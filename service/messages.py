@@ -87,6 +87,7 @@ class Reason(StrEnum):
     DUPLICATE = "duplicate"
     NO_USABLE_PIXELS = "no_usable_pixels"
     TILE_LOCKED = "tile_locked"
+    STORE_UNAVAILABLE = "store_unavailable"  # a valid frame whose tiles cannot be read: the store is gone
     INTERNAL_ERROR = "internal_error"
 
 

@@ -32,7 +32,7 @@ from parkingtwin.tiles.fuser import FrameFuser
 from parkingtwin.tiles.grid import TileId, parse_tile_key, tile_key
 from parkingtwin.tiles.incremental import LiveBake
 from parkingtwin.tiles.state import Changes, FrameLog
-from parkingtwin.tiles.store import TileLocked, TileStore
+from parkingtwin.tiles.store import StoreGone, TileLocked, TileStore
 from parkingtwin.tiles.tileset import root_transform
 from parkingtwin.tiles.wall_halo import wall_reach
 
@@ -473,7 +473,17 @@ class Worker:
         try:
             self.handle(*item)
         except Exception as exc:  # a bug must not stop the service: count it, say what it was
-            self._reject(Reason.INTERNAL_ERROR, f"{item[1]}: {exc.__class__.__name__}: {exc}")
+            gone = self._store_gone()  # (a valid frame whose tiles cannot be read is not a bug of the worker's)
+            reason = Reason.INTERNAL_ERROR if gone is None else Reason.STORE_UNAVAILABLE
+            self._reject(reason, f"{item[1]}: {exc.__class__.__name__}: {exc}" if gone is None else str(gone))
+
+    def _store_gone(self) -> StoreGone | None:
+        """The :class:`StoreGone` error when the store this worker was started on is no longer there, else None."""
+        try:
+            self.store.check_present()
+        except StoreGone as exc:
+            return exc
+        return None
 
     def checkpoint(self, commit: bool = True) -> list[TileId]:
         """Hand the tiles fused since the last checkpoint, labelled, to the bake thread (which reads them in memory),
@@ -694,27 +704,12 @@ class Worker:
         Raises :class:`StoreError` when the store stayed unwritable for ``[service] store_retry_s``: the tiles
         it names keep their last committed state, the frames fused since are lost (and said so)."""
         self._closing.set()
-        for e in self._entities:
-            try:
-                e.undeclare()
-            except Exception:  # the session may be closing already
-                pass
-        self._entities.clear()
-        self.answers.close()
-        if self.connected is not None:
-            self.connected.close()
+        self._stop_serving()
         if self.committer.error is None:
             while (item := self.inbox.get_nowait()) is not None:
                 self._handle_safe(item)
         self.committer.give_up_s = self.params.service.store_retry_s  # from here on, an unwritable store ends it
-        try:
-            self.checkpoint()
-            saved = self.committer.drain()
-        except StoreError:
-            saved = False
-        except OSError as exc:
-            self.occupancy_error = exc
-            saved = self.committer.drain(self.params.service.store_retry_s)
+        saved = self._last_checkpoint()
         self.baker.close()
         if self.occupancy is not None:
             try:
@@ -729,10 +724,40 @@ class Worker:
         if self.shards is not None:  # the tiles are written and unlocked: a peer may take them now
             self.shards.close()
         lost = self.committer.close(timeout_s=0.0 if not saved else None)
+        gone = self._store_gone()
+        if gone is not None:  # one line, and nothing written into what is left of it
+            raise StoreError(gone.source, gone.fault, gone.hint).with_lost(lost, self.inbox.qsize())
         if lost or self.occupancy_error is not None:
             exc = self.committer.error or self.occupancy_error
             raise StoreError.of(self.store, exc).with_lost(lost, self.inbox.qsize())
         self.store.root.attrs["worker"] = {"name": self.name, "closed": time.time(), "params": to_dict(self.params)}
+
+    def _stop_serving(self) -> None:
+        """Undeclare the worker's subscribers, queryables and tokens; stop answering."""
+        for e in self._entities:
+            try:
+                e.undeclare()
+            except Exception:  # the session may be closing already
+                pass
+        self._entities.clear()
+        self.answers.close()
+        if self.connected is not None:
+            self.connected.close()
+
+    def _last_checkpoint(self) -> bool:
+        """The closing checkpoint and its commits; whether they were written."""
+        try:
+            self.checkpoint()
+            return self.committer.drain()
+        except StoreError:
+            return False
+        except OSError as exc:
+            self.occupancy_error = exc
+            return self.committer.drain(self.params.service.store_retry_s)
+        except Exception:  # a store gone under the worker fails its reads anywhere (a tile's samples, a mesh)
+            if self._store_gone() is None:
+                raise
+            return False
 
     def __enter__(self) -> Worker:
         return self.start()

@@ -33,6 +33,8 @@ class StoreError(InputError):
 
     @classmethod
     def of(cls, store: TileStore, exc: BaseException | None) -> StoreError:
+        if isinstance(exc, InputError):  # (a store that is gone says so itself)
+            return cls(exc.source, exc.fault, exc.hint)
         path = getattr(exc, "filename", None) or str(store.path)
         errno = getattr(exc, "errno", None)
         return cls(path, f"the tile store cannot be written ({getattr(exc, 'strerror', None) or exc}"

@@ -68,7 +68,7 @@ from .grid import TileGrid, TileId, parse_tile_key, tile_key
 from .location import bytes_used, create_once, is_url, read_bytes, remove, store_exists
 from .state import FrameLog, TileState
 
-__all__ = ["SCHEMA", "TileStore", "TileLock", "TileLocked", "CommitLost"]
+__all__ = ["SCHEMA", "StoreGone", "TileStore", "TileLock", "TileLocked", "CommitLost"]
 
 SCHEMA = "parkingtwin.store/2"  # 2: the accumulators gained the second tier (14 channels)
 _ROWS = 1 << 16  # chunk length of the concatenated mesh arrays and of wall accumulators
@@ -233,6 +233,20 @@ class TileStore:
             raise _unreachable(path, exc) from None
         return cls(root, path)
 
+    def check_present(self) -> None:
+        """Raise :class:`StoreGone` unless the store's root metadata still reads as this store (its schema and its
+        creation time): a write into a store that is gone would make a broken one of its pieces (a folder and an
+        object store alike create what they are asked to write)."""
+        try:
+            now = zarr.open_group(self.root.store, mode="r").attrs.asdict()
+        except Exception:  # any failure to read it: not there, for a writer
+            now = {}
+        if now.get("schema") == SCHEMA and now.get("created") == self.attrs.get("created"):
+            return
+        raise StoreGone(self.path, "the tile store is gone: its root metadata " + (
+            "names another store" if now.get("schema") == SCHEMA else "cannot be read (deleted, emptied, or its "
+            "server restarted empty)"), "restore the store and restart the worker; nothing more was written to it")
+
     # -- the static twin's layout -----------------------------------------------------------------------------
     @functools.cached_property
     def geometry(self) -> GeometryParams:
@@ -382,6 +396,7 @@ class TileStore:
         Raises :class:`CommitLost` when another writer committed this tile since ``state.committed`` was read."""
         key = tile_key(state.tile)
         v, base = state.commit_label(), state.committed
+        self.check_present()
         self._claim(key, base + 1)  # the claim is on the successor of ``base``: of two writers from it, one wins
         g = self.root.require_group(f"state/{key}")
         vg = g.create_group(f"v{v}", overwrite=True)  # leftovers of a writer that died before committing go here
@@ -492,6 +507,7 @@ class TileStore:
         """The spaces' occupancy (``parkingtwin.occupancy``), the newest ``keep`` changes and, from offline runs, the
         spaces each frame observed (for scoring): one atomic write."""
         extra = {} if history is None else {"history": history}
+        self.check_present()
         self.root.require_group("occupancy").attrs.update({"spaces": snapshot, "changes": changes[-keep:],
                                                            "written": time.time(), **extra})
 
@@ -511,6 +527,7 @@ class TileStore:
 
     def write_baked(self, tile: TileId, version: int, glb: bytes) -> None:
         """Store a tile's GLB for ``version``, then point the tile at it (the same commit as the state)."""
+        self.check_present()
         g = self.root.require_group(f"baked/{tile_key(tile)}")
         old = int(g.attrs.get("version", 0))
         data = np.frombuffer(glb, np.uint8)
@@ -568,6 +585,11 @@ class TileStore:
                 "versions": {k: v["version"] for k, v in fused.items()},
                 "vertices": int(g["vertices"].shape[0]), "faces": int(g["faces"].shape[0]),
                 "bytes_on_disk": self.bytes_on_disk(), "created": self.attrs.get("created")}
+
+
+class StoreGone(InputError):
+    """The store a handle was opened on is no longer there: its root metadata cannot be read (deleted, emptied, a
+    server restarted empty) or names another store."""
 
 
 class TileLocked(InputError):

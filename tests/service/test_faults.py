@@ -3,7 +3,9 @@ a frame, and the worker stays alive."""
 
 from __future__ import annotations
 
+import json
 import shutil
+import signal
 import subprocess
 import threading
 import time
@@ -175,3 +177,30 @@ def test_a_robot_counts_the_frames_over_the_message_limit_instead_of_sending_the
         while worker.stats.fused < 3 and time.monotonic() < end:
             time.sleep(0.1)
         assert worker.stats.fused == 3 and sizes["oversize"] == 0
+
+
+def test_a_store_deleted_under_the_worker_is_one_line_and_exit_2_and_never_rebuilt(tiny_ds, tiny_store, tmp_path):
+    """The worker's store disappears mid-run (deleted, a bucket emptied): the worker keeps taking frames (no
+    internal_error for a valid one), writes nothing into what is left (before, zarr made a broken store of its
+    pieces, or the worker died with a KeyError traceback on S3), and at close says so in one line, exit 2."""
+    store = tiny_store("live")
+    params = tmp_path / "p.toml"
+    params.write_text("[service]\nstore_retry_s = 2.0\ncommit_every_s = 0.3\n")
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    worker = start("worker", "--store", str(store), "--listen", ep, "--params", str(params), "--json")
+    wait_ready(worker)
+    assert finish(start("robot", str(tiny_ds), "--robot", "r1", "--frames", "0:10", "--rate", "20", "--connect", ep,
+                        "--json"))[-1]["frames_sent"] == 10
+    time.sleep(1.5)  # committed
+    shutil.rmtree(store)
+    assert finish(start("robot", str(tiny_ds), "--robot", "r1", "--frames", "10:20", "--rate", "20", "--connect",
+                        ep, "--json"))[-1]["frames_sent"] == 10
+    time.sleep(1.5)
+    worker.send_signal(signal.SIGINT)
+    out, err = worker.communicate(timeout=60)
+    assert worker.returncode == 2, err[-2000:]
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "is gone" in lines[0] and str(store) in lines[0] and "Traceback" not in err, err
+    assert not store.exists()  # nothing written into what was left
+    statuses = [json.loads(line) for line in out.splitlines() if line.startswith("{")]
+    assert all("internal_error" not in s.get("rejects", {}) for s in statuses)
