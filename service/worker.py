@@ -676,6 +676,10 @@ class Worker:
                     self.occupancy_error = None
                 except OSError as exc:  # the occupancy's write: kept for the next checkpoint
                     self.occupancy_error = exc
+                except Exception:  # a store gone under the worker (reported; the fused tiles wait in memory)
+                    if (gone := self._store_gone()) is None:
+                        raise
+                    self.occupancy_error = gone
                 last_bake = time.monotonic()
                 if commit:
                     last_commit = last_bake

@@ -204,3 +204,65 @@ def test_a_store_deleted_under_the_worker_is_one_line_and_exit_2_and_never_rebui
     assert not store.exists()  # nothing written into what was left
     statuses = [json.loads(line) for line in out.splitlines() if line.startswith("{")]
     assert all("internal_error" not in s.get("rejects", {}) for s in statuses)
+
+
+def _moto(port: int) -> subprocess.Popen:
+    """An S3-compatible server (moto) of its own on 127.0.0.1:``port``, empty, up."""
+    import sys
+    import urllib.request
+
+    proc = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    for _ in range(200):
+        try:
+            urllib.request.urlopen(f"http://127.0.0.1:{port}", timeout=1).close()
+            return proc
+        except OSError:
+            time.sleep(0.05)
+    raise RuntimeError("moto server did not start")
+
+
+def test_an_s3_server_that_restarts_empty_is_one_line_and_exit_2(tiny_ds, tiny_store, tmp_path, monkeypatch):
+    """The object store's server dies mid-run and comes back empty: before, the worker died at close with a
+    KeyError traceback (close -> checkpoint -> wall reach -> samples) and once counted a valid frame as
+    internal_error; now it keeps serving, counts nothing as internal_error, and exits 2 with one line."""
+    import s3fs
+
+    port = free_port()
+    env = {"AWS_ENDPOINT_URL": f"http://127.0.0.1:{port}", "AWS_ACCESS_KEY_ID": "test",
+           "AWS_SECRET_ACCESS_KEY": "test", "AWS_DEFAULT_REGION": "us-east-1"}
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    server = _moto(port)
+    try:
+        fs = s3fs.S3FileSystem(skip_instance_cache=True)
+        fs.mkdir("gone")
+        fs.put(str(tiny_store("live")), "gone/twin.zarr", recursive=True)
+        params = tmp_path / "p.toml"
+        params.write_text("[service]\nstore_retry_s = 2.0\ncommit_every_s = 0.3\n")
+        ep = f"tcp/127.0.0.1:{free_port()}"
+        worker = start("worker", "--store", "s3://gone/twin.zarr", "--listen", ep, "--params", str(params), "--json",
+                       env=env)
+        wait_ready(worker)
+        assert finish(start("robot", str(tiny_ds), "--robot", "r1", "--frames", "0:10", "--rate", "20",
+                            "--connect", ep, "--json"))[-1]["frames_sent"] == 10
+        time.sleep(1.5)
+        server.terminate()
+        server.wait(10)
+        server = _moto(port)  # back, empty
+        second = start("robot", str(tiny_ds), "--robot", "r1", "--frames", "10:20", "--rate", "20", "--connect", ep,
+                       "--json")
+        second.wait(60)
+        assert worker.poll() is None, worker.communicate()[1][-3000:]
+        assert finish(second)[-1]["frames_sent"] == 10
+        time.sleep(1.5)
+        worker.send_signal(signal.SIGINT)
+        out, err = worker.communicate(timeout=90)
+    finally:
+        server.terminate()
+        server.wait(10)
+    assert worker.returncode == 2, err[-2000:]
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "is gone" in lines[0] and "Traceback" not in err, err[-2000:]
+    statuses = [json.loads(line) for line in out.splitlines() if line.startswith("{")]
+    assert all("internal_error" not in s.get("rejects", {}) for s in statuses)
