@@ -304,10 +304,11 @@ def _toml_value(value: Any) -> str:
 
 
 def to_toml(params: Params) -> str:
-    """The parameters as a TOML document (``None`` values are left out: TOML has no null)."""
+    """The parameters as a TOML document, every one of them: an unset one (``None``; TOML has no null) as a
+    comment that says so, which reads back as unset."""
     lines = []
     for section, values in to_dict(params).items():
         lines.append(f"[{section}]")
-        lines += [f"{k} = {_toml_value(v)}" for k, v in values.items() if v is not None]
+        lines += [f"{k} = {_toml_value(v)}" if v is not None else f"# {k} = (unset)" for k, v in values.items()]
         lines.append("")
     return "\n".join(lines)

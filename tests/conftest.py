@@ -1,14 +1,16 @@
-"""Shared fixtures: the real maps in ../shared/data and the ICPARK static twin, built once per session."""
+"""Shared fixtures: the real maps in the data folder (PARKINGTWIN_DATA, else ../shared/data) and the ICPARK static
+twin, built once per session."""
 
 from __future__ import annotations
 
+import os
 import warnings
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-DATA = ROOT.parent / "shared" / "data"
+DATA = Path(os.environ.get("PARKINGTWIN_DATA", ROOT.parent / "shared" / "data"))  # as parkingtwin.sim reads it
 ICPARK = DATA / "ICPARK.osm"
 LONDON = DATA / "london_multistorey_carpark.osm"
 KINECT = DATA / "kinect_room_5frames"

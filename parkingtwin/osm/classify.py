@@ -81,6 +81,9 @@ def select_level(src: str, elements: list[Element], profile: TagProfile,
     level = norm_level(wanted) if wanted is not None else None
     if level is not None and levels and level not in levels:
         raise MapError(src, f"level {wanted!r} is not in the map", f"its levels: {', '.join(levels)}")
+    if level is not None and not levels:  # (it would be read as the one floor, and the store would say level 3)
+        raise MapError(src, f"level {wanted!r} is not in the map: it has no levels (no {key!r} tags)",
+                       "leave --level out for a map of one floor")
     if level is None and levels:
         level = levels[0]
         if len(levels) > 1:

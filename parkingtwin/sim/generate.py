@@ -24,6 +24,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..camera import Intrinsics, yaw_pose
+from ..errors import InputError
 from ..memory import set_mmap_threshold
 from ..osm import read_floorplan
 from ..params import MapParams
@@ -36,9 +37,12 @@ from .render import LightParams, Renderer, SensorParams
 from .scene import Vehicle, build_static_scene, lamp_grid, place_vehicles
 from .trajectory import lane_route, resample
 
-__all__ = ["generate", "ICPARK_MAP"]
+__all__ = ["DATA_DIR", "ICPARK_MAP", "generate"]
 
-ICPARK_MAP = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "ICPARK.osm"
+# the data folder: PARKINGTWIN_DATA, else ``shared/data`` beside the checkout (the real maps are read from there,
+# never copied in)
+DATA_DIR = Path(os.environ.get("PARKINGTWIN_DATA", Path(__file__).resolve().parents[2].parent / "shared" / "data"))
+ICPARK_MAP = DATA_DIR / "ICPARK.osm"
 _TASKS_PER_WORKER = 4  # contiguous runs of frames per process: neighbouring frames share floor tiles and lightmaps
 _POOL_MIN_PIXELS = 30_000_000  # below this many pixels in all, one process (a pool costs a few seconds to start)
 
@@ -162,11 +166,14 @@ class _Local:
 
 def _prepare(p: SimPreset, out: Path, osm: str | Path | None) -> tuple[Path, str | Path | None]:
     """A clean ``out`` with the sequence's map in it (the ICPARK map, a copy of ``osm``, or a generated lot)."""
+    if osm is None and p.use_icpark:
+        if not ICPARK_MAP.exists():  # (this preset once rendered a generated lot instead, and said so only in a file)
+            raise InputError(ICPARK_MAP, f"preset {p.name!r} renders the ICPARK floor, whose map is not there",
+                             "pass --osm ICPARK.osm, or set PARKINGTWIN_DATA to the folder that holds it")
+        osm = ICPARK_MAP
     if out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True)
-    if osm is None and p.use_icpark and ICPARK_MAP.exists():
-        osm = ICPARK_MAP
     if osm is None:
         return write_lot_osm(p.lot, out / "map.osm"), None
     map_path = out / ("map" + Path(osm).suffix)

@@ -113,3 +113,14 @@ def test_geodetic_map_out_of_range(tmp_path):
     path = write_osm(tmp_path / "map.osm", nodes, [(1, [1, 2, 3, 4, 1], {"amenity": "parking"})])
     with pytest.raises(MapError, match="outside lat/lon range"):
         read_floorplan(path)
+
+
+def test_a_level_asked_of_a_map_without_levels_is_refused(tmp_path, capsys):
+    """`geometry MAP --level 3` on a map of one floor exited 0 and its store said level 3."""
+    from tests.osm.maps import vmb_lot
+
+    path, _ = vmb_lot(tmp_path / "lot.osm")
+    assert main(["geometry", str(path), "--level", "3", "--out", str(tmp_path / "s.zarr")]) == 2
+    err = capsys.readouterr().err
+    assert "no levels" in err and "--level" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "s.zarr").exists()

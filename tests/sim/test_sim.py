@@ -117,3 +117,21 @@ def test_sim_numbers_are_checked(tmp_path, capsys, flag):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and flag.split("=")[0] in err[0] and "is outside" in err[0], err
     assert not (tmp_path / "ds").exists()  # nothing written
+
+
+def test_a_preset_whose_map_is_missing_says_where_it_looks(tmp_path):
+    """`sim --preset region` without the ICPARK map once exited 0 and rendered a generated lot instead; now it
+    exits 2 naming the path it looked at and how to give it, and leaves the output folder alone."""
+    import os
+    import subprocess
+    import sys
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    run = subprocess.run([sys.executable, "-m", "parkingtwin.cli", "sim", "--preset", "region", "--frames", "2",
+                          "--out", str(out)], capture_output=True, text=True, timeout=120,
+                         env={**os.environ, "PARKINGTWIN_DATA": str(tmp_path / "nowhere")})
+    assert run.returncode == 2, run.stderr
+    assert str(tmp_path / "nowhere" / "ICPARK.osm") in run.stderr and "PARKINGTWIN_DATA" in run.stderr
+    assert (out / "keep.txt").read_text() == "mine"

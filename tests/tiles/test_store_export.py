@@ -154,6 +154,15 @@ def test_params_toml_round_trip(tmp_path, capsys):
     f.write_text("[geometry]\nvoxel = 0.1\n")
     assert main(["params", "--params", str(f)]) == 2
     assert "unknown parameter 'voxel'" in capsys.readouterr().err
+    # every parameter is printed, an unset one as a comment that reads back as unset (camera_height_m was left out)
+    import dataclasses
+
+    for section in dataclasses.fields(Params):
+        for field in dataclasses.fields(getattr(Params(), section.name)):
+            assert f"{field.name} = " in text, (section.name, field.name)
+    assert "# camera_height_m = (unset)" in text
+    f.write_text(text)
+    assert load_params(f) == Params()
 
 
 def test_cli_geometry_json(tmp_path, capsys):
