@@ -373,9 +373,9 @@ def cmd_bag_info(args: argparse.Namespace) -> int:
     if info.get("frames") is not None:
         lines.append(f"frames: {info['frames']} (colour and depth paired, posed from {info['fixed_frame']!r} to "
                      f"{info['camera_frame']!r}); left out: {info['skipped'] or 'none'}")
-    else:
-        lines.append(f"not usable as it is: {info['problem']}")
     emit(args, info, lines)
+    if info.get("frames") is None:  # the listing above, then why it gives no frames: as reconstruct would, exit 2
+        raise InputError(args.bag, f"gives no frames as it is: {info['problem']}", info.get("hint"))
     return 0
 
 

@@ -189,12 +189,9 @@ class BagDataset(WheeledPoses):
             ("odom", "--odom-topic", o.odom_topic),
         ):
             if got[role] is None and (given or role != "odom"):
-                what = f"the topic {given!r}" if given else f"a {role} topic for the {Camera(o.camera).value} preset"
-                raise InputError(
-                    self.root,
-                    f"has no {what} (topics: {listing})",
-                    f"name it with {flag}, or list what the recording holds: parkingtwin bag-info {self.root}",
-                )
+                what = f"the topic {given!r}" if given else f"{role} topic for the {Camera(o.camera).value} preset"
+                raise InputError(self.root, f"has no {what} (topics: {listing})",
+                                 f"name it with {flag} (parkingtwin bag-info lists each topic with its type and rate)")
         return got
 
     def _scan(self) -> _Index:

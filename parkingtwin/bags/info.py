@@ -29,9 +29,9 @@ def bag_info(path: str | Path, options: BagOptions | None = None) -> dict:
     try:
         ds = BagDataset(path, options or BagOptions())
     except InputError as exc:
-        info["problem"] = str(exc)
+        info["problem"], info["hint"] = exc.fault, exc.hint
         for t in topics:
-            t["use"] = "/tf" if t["topic"] in ("/tf", "/tf_static") else ""
+            t["use"] = "tf" if t["topic"] in ("/tf", "/tf_static") else ""
         return info
     use = {v: k for k, v in ds.topics.items() if v}
     for t in topics:

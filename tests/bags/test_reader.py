@@ -119,9 +119,13 @@ def test_pairing_tolerance(zed_bag, capsys):
     """Depth 4 ms after the colour pairs at 20 ms; at 2 ms nothing pairs: one error, exit 2."""
     bag, _ = zed_bag
     assert len(BagDataset(bag, BagOptions(camera=Camera.ZED, tolerance_ms=20))) == 24
-    assert main(["bag-info", str(bag), "--camera", "zed", "--pair-tolerance-ms", "2", "--json"]) == 0
-    info = json.loads(capsys.readouterr().out)
+    # bag-info lists the topics, then says why no frame comes, as reconstruct would: exit 2 (it exited 0)
+    assert main(["bag-info", str(bag), "--camera", "zed", "--pair-tolerance-ms", "2", "--json"]) == 2
+    got = capsys.readouterr()
+    info = json.loads(got.out)
     assert info["frames"] is None and "within 2 ms" in info["problem"] and "4.0 ms apart" in info["problem"]
+    assert len(got.err.strip().splitlines()) == 1 and "gives no frames" in got.err and str(bag) in got.err
+    assert {t["use"] for t in info["topics"] if t["topic"] in ("/tf", "/tf_static")} <= {"tf"}
 
 
 def test_missing_topic_named(zed_bag, seq_store, capsys):
