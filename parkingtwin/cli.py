@@ -20,7 +20,7 @@ from .errors import InputError
 from .options import add_colour_mode_flag, add_json_flag, add_params_flag, emit, params_from_args, pick_device
 from .params import load_params, to_toml, with_overrides
 
-__all__ = ["main", "build_parser"]
+__all__ = ["build_parser", "counts_text", "main"]
 
 
 
@@ -328,7 +328,9 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     result["total_s"] = round(time.perf_counter() - t0, 2)
     result["peak_rss_mb_with_export"] = round(peak_rss_mb(), 1)
     emit(args, result, [f"fused {result['frames']} frames at {result['fuse_fps']:.1f} frames/s (decoding apart: "
-                         f"{result['decode_ms']:.1f} ms/frame); vehicle mask IoU {result['mask_iou']}",
+                         f"{result['decode_ms']:.1f} ms/frame); vehicle mask IoU "
+                         + (f"{result['mask_iou']:.3f}" if result.get("mask_iou") is not None else
+                            "not scored (the sequence has no GT masks)"),
                          f"store: {args.store}   whole floor: {out}"])
     return 0
 
@@ -372,7 +374,7 @@ def cmd_bag_info(args: argparse.Namespace) -> int:
     ]
     if info.get("frames") is not None:
         lines.append(f"frames: {info['frames']} (colour and depth paired, posed from {info['fixed_frame']!r} to "
-                     f"{info['camera_frame']!r}); left out: {info['skipped'] or 'none'}")
+                     f"{info['camera_frame']!r}); left out: {counts_text(info['skipped'])}")
     emit(args, info, lines)
     if info.get("frames") is None:  # the listing above, then why it gives no frames: as reconstruct would, exit 2
         raise InputError(args.bag, f"gives no frames as it is: {info['problem']}", info.get("hint"))
@@ -525,14 +527,30 @@ def _check_demo_flags(args: argparse.Namespace) -> None:
                          "sequence of at least 6 frames has")
 
 
+def counts_text(counts: dict | int | None) -> str:
+    """Counts by reason as a reader wants them: ``3 (queue_full 2, oversize 1)``, ``0``; not a Python dict."""
+    if not isinstance(counts, dict):
+        return str(counts or 0)
+    total = sum(int(v) for v in counts.values())
+    return f"{total} ({', '.join(f'{k} {v}' for k, v in counts.items())})" if total else "0"
+
+
+def _occupancy_text(o: dict) -> str:
+    if not o or o.get("occupancy_accuracy") is None:
+        return "occupancy: no space observed"
+    return (f"occupancy accuracy {o['occupancy_accuracy']:.3f} ({o.get('occupancy_observed')} of "
+            f"{o.get('occupancy_spaces')} spaces observed)")
+
+
 def _demo_lines(args: argparse.Namespace, r: dict) -> list[str]:
-    return [f"{r['frames_sent']} frames sent by {args.robots} robots, {r['frames_fused']} fused, {r['drops']} dropped, "
-            f"{r['rejects']} rejected; {r['tiles_published']} tile updates published, "
+    return [f"{r['frames_sent']} frames sent by {args.robots} robots, {r['frames_fused']} fused, "
+            f"{counts_text(r['drops'])} dropped, "
+            f"{counts_text(r['rejects'])} rejected; {r['tiles_published']} tile updates published, "
             f"fusion {r['fuse_ms']:.0f} ms/frame, "
             f"frame-to-tile-update latency p50 {r['latency_ms']['p50']} ms, p95 {r['latency_ms']['p95']} ms "
             f"(the worker {r['state']} at the end; load average {' '.join(map(str, r['load_average']))})",
             f"twin at the held-out views: PSNR {r['psnr']:.2f} dB, SSIM {r['ssim']:.3f}, "
-            f"completeness {r['completeness']:.1%}; occupancy {r['occupancy']} ({r['seconds']:.0f} s in all)",
+            f"completeness {r['completeness']:.1%}; {_occupancy_text(r['occupancy'])} ({r['seconds']:.0f} s in all)",
             f"look at: {r['glb']} (whole floor: Blender, Unity, Unreal), {r['tiles_dir']}/ (one GLB per tile), "
             f"{r['dataset']}/contact_sheet.png (the frames)"]
 

@@ -54,3 +54,23 @@ def test_a_failing_part_stops_the_demo(tmp_path, monkeypatch):
         demo.run_demo(tmp_path, "tiny", quiet=True)
     assert time.monotonic() - t0 < 120
     assert not [t for t in threading.enumerate() if t.name in ("worker", "watcher")]  # every part stopped
+
+
+def test_the_human_lines_carry_no_python_reprs():
+    """The demo's text output printed ``{'occupancy_accuracy': ...}`` and bag-info ``{'no depth within tolerance':
+    1}``: counts and records read as text."""
+    import argparse
+
+    from parkingtwin.cli import _demo_lines, counts_text
+
+    assert counts_text({"queue_full": 2, "oversize": 1}) == "3 (queue_full 2, oversize 1)"
+    assert counts_text({}) == counts_text(None) == counts_text(0) == "0"
+    r = {"frames_sent": 40, "frames_fused": 40, "drops": 0, "rejects": {"bad_colour": 1}, "tiles_published": 5,
+         "fuse_ms": 20.0, "latency_ms": {"p50": 100, "p95": 200}, "state": "normal", "load_average": [1.0, 1.0, 1.0],
+         "psnr": 30.0, "ssim": 0.9, "completeness": 0.8, "seconds": 12.0, "glb": "g.glb", "tiles_dir": "t",
+         "dataset": "d", "occupancy": {"occupancy_accuracy": 1.0, "occupancy_observed": 40, "occupancy_spaces": 48}}
+    text = "\n".join(_demo_lines(argparse.Namespace(robots=2), r))
+    assert "{" not in text and "'" not in text and "None" not in text
+    assert "occupancy accuracy 1.000 (40 of 48 spaces observed)" in text and "1 (bad_colour 1) rejected" in text
+    r["occupancy"] = {"occupancy_accuracy": None, "occupancy_observed": 0, "occupancy_spaces": 48}
+    assert "no space observed" in "\n".join(_demo_lines(argparse.Namespace(robots=2), r))
