@@ -122,7 +122,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 def _add_export(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("export", help="export a store as GLB / PLY and as a 3D Tiles tileset")
-    p.add_argument("store")
+    p.add_argument("store", help="tile store (directory or fsspec URL)")
     p.add_argument("--out", help="FILE.glb (y-up) or FILE.ply (z-up)")
     p.add_argument("--tileset", help="directory for a 3D Tiles tileset with levels of detail (tileset.json, GLBs); "
                                      "a second export to it writes only what changed")
@@ -154,7 +154,7 @@ def cmd_store_info(args: argparse.Namespace) -> int:
 
 def _add_store(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("store", help="inspect a tile store")
-    ssub = p.add_subparsers(dest="store_command", required=True)
+    ssub = p.add_subparsers(dest="store_command", required=True, help="what to do with the store")
     q = ssub.add_parser("info", help="tiles, versions, frames fused, bytes on disk")
     q.add_argument("store")
     add_json_flag(q)
@@ -189,7 +189,7 @@ def cmd_bake(args: argparse.Namespace) -> int:
 
 def _add_bake(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bake", help="bake the dirty tiles of a store into their GLBs (colours, seams smoothed)")
-    p.add_argument("store")
+    p.add_argument("store", help="tile store (directory or fsspec URL)")
     add_colour_mode_flag(p, "--mode")
     add_json_flag(p)
     p.set_defaults(func=cmd_bake)
@@ -230,10 +230,10 @@ def _add_sim(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--preset", default="demo", help="tiny | demo | region | full")
     p.add_argument("--osm", help="floor plan to use (default: a generated lot; ICPARK for region and full)")
     _map_flags(p)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", required=True)
-    p.add_argument("--width", type=int, help="image width (1280)")
-    p.add_argument("--height", type=int, help="image height (720)")
+    p.add_argument("--seed", type=int, default=0, help="random seed of the lot, cars, route and sensor (0)")
+    p.add_argument("--out", required=True, help="the sequence's folder (ICPARK layout; replaced)")
+    p.add_argument("--width", type=int, help="image width (default: the preset's, 320 for tiny, 1280 for the others)")
+    p.add_argument("--height", type=int, help="image height (default: the preset's, 180 for tiny, 720 for the others)")
     p.add_argument("--frames", type=int, help="frames (default: the preset's)")
     p.add_argument(
         "--pose-noise", action="store_true", help="write drifting odometry poses (the true ones go to gt/pose)"
@@ -347,7 +347,8 @@ def _add_reconstruct(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--camera-height", type=float, help="put every camera this many metres above the floor (odometry)")
     p.add_argument("--level-camera", action="store_true",
                    help="remove the drift of the poses' roll and pitch, keep the mount's tilt (the first pose's)")
-    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto",
+                   help="where fusion runs (auto: CUDA when there is a GPU, else CPU)")
     p.add_argument("--max-width", type=_pixels, metavar="PX",
                    help="bin wider frames to at most this width before mask and fusion (default 640; 0: never)")
     p.add_argument("--out", help="whole-floor GLB (default STORE.glb)")
@@ -407,7 +408,7 @@ def cmd_to_bag(args: argparse.Namespace) -> int:
 def _add_to_bag(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("to-bag", help="write an ICPARK-layout sequence as a ROS recording (as a ZED or RealSense "
                                       "robot records one)")
-    p.add_argument("dataset")
+    p.add_argument("dataset", help="an ICPARK-layout sequence folder")
     p.add_argument("--out", required=True, help="the recording (a rosbag2 folder; FILE.bag for ROS 1)")
     p.add_argument("--camera", choices=["zed", "realsense", "generic"], default="zed", help="topic layout (zed)")
     p.add_argument(
@@ -451,8 +452,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 def _add_eval(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("eval", help="the twin at the dataset's held-out views against its GT: PSNR, SSIM, completeness")
-    p.add_argument("dataset")
-    p.add_argument("--store", required=True)
+    p.add_argument("dataset", help="the sequence folder whose held-out views and GT score the twin")
+    p.add_argument("--store", required=True, help="the tile store the sequence was fused into")
     p.add_argument("--views", help="also write side-by-side pictures of the first views here")
     add_json_flag(p)
     p.set_defaults(func=cmd_eval)
@@ -469,8 +470,8 @@ def cmd_paper_tables(args: argparse.Namespace) -> int:
 
 def _add_paper_tables(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("paper-tables", help="the paper's three tables measured on a sim dataset, paper figures beside")
-    p.add_argument("dataset")
-    p.add_argument("--out", required=True)
+    p.add_argument("dataset", help="a sim sequence folder (with its GT)")
+    p.add_argument("--out", required=True, help="folder for the tables and their stores")
     add_params_flag(p)
     add_json_flag(p)
     p.set_defaults(func=cmd_paper_tables)
@@ -493,7 +494,7 @@ def cmd_occupancy(args: argparse.Namespace) -> int:
 
 def _add_occupancy(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("occupancy", help="parking-space occupancy of a store (from reconstruct or the live worker)")
-    p.add_argument("store")
+    p.add_argument("store", help="tile store (directory or fsspec URL)")
     p.add_argument("--geojson", help="write the spaces with their state as GeoJSON (map coordinates)")
     add_json_flag(p)
     p.set_defaults(func=cmd_occupancy)

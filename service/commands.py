@@ -79,10 +79,11 @@ def cmd_worker(args: argparse.Namespace) -> int:
 
 def _add_worker(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("worker", help="fuse the frames robots publish into the tile store; publish tile updates")
-    p.add_argument("--store", required=True)
+    p.add_argument("--store", required=True, help="tile store the worker fuses into (directory or fsspec URL)")
     _floor_flags(p)
     p.add_argument("--name", default="worker", help="worker name (status key and liveliness token)")
-    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto",
+                   help="where fusion runs (auto: CUDA when there is a GPU, else CPU)")
     add_colour_mode_flag(p)
     p.add_argument("--robots", help="comma-separated robot ids to accept (default: any)")
     p.add_argument("--shard", help="share the floor with other workers: i/n owns the i-th of n tile ranges, auto takes "
@@ -364,7 +365,7 @@ def cmd_assemble(args: argparse.Namespace) -> int:
 def _add_assemble(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("assemble", help="the whole-floor GLB and/or the tileset from the live store, once or every "
                                         "N minutes (only what changed is rebuilt)")
-    p.add_argument("store")
+    p.add_argument("store", help="tile store (directory or fsspec URL)")
     p.add_argument("--out", help="FILE.glb or FILE.ply")
     p.add_argument("--tileset", help="directory for the 3D Tiles tileset (levels of detail)")
     p.add_argument("--origin", help="LAT,LON,HEIGHT[,HEADING] for the tileset (see: parkingtwin export --help)")

@@ -158,3 +158,16 @@ def _tiny_built(tiny, tmp_path_factory):
     store = tmp_path_factory.mktemp("asm_store") / "s.zarr"
     assert main(["reconstruct", str(tiny), "--store", str(store), "--json"]) == 0
     return store
+
+
+def test_every_option_of_every_command_says_what_it_is():
+    """`--help` of each command has a text for every argument (ros-robot's --keys, --domain-id, --namespace,
+    --idle-exit and a dozen others had none)."""
+    import argparse
+
+    from parkingtwin.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    bare = [(name, a.option_strings or a.dest) for name, p in sub.choices.items() for a in p._actions
+            if not isinstance(a, argparse._HelpAction) and not a.help]
+    assert not bare, bare
