@@ -427,6 +427,7 @@ class TileStore:
         """
         if is_url(self.path):
             return TileLock(None, tile)
+        self.check_present()  # (a lock file would make the folder again)
         return TileLock(Path(self.path.removeprefix("file://")) / ".locks" / f"{tile_key(tile)}.lock", tile)
 
     # -- reading ----------------------------------------------------------------------------------------------

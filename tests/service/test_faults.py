@@ -189,11 +189,11 @@ def test_a_store_deleted_under_the_worker_is_one_line_and_exit_2_and_never_rebui
     ep = f"tcp/127.0.0.1:{free_port()}"
     worker = start("worker", "--store", str(store), "--listen", ep, "--params", str(params), "--json")
     wait_ready(worker)
-    assert finish(start("robot", str(tiny_ds), "--robot", "r1", "--frames", "0:10", "--rate", "20", "--connect", ep,
+    assert finish(start("robot", str(tiny_ds), "--robot", "r1", "--frames", "0:10", "--rate", "40", "--connect", ep,
                         "--json"))[-1]["frames_sent"] == 10
-    time.sleep(1.5)  # committed
+    _quiet(store)  # every commit and bake of those frames written
     shutil.rmtree(store)
-    assert finish(start("robot", str(tiny_ds), "--robot", "r1", "--frames", "10:20", "--rate", "20", "--connect",
+    assert finish(start("robot", str(tiny_ds), "--robot", "r1", "--frames", "10:20", "--rate", "40", "--connect",
                         ep, "--json"))[-1]["frames_sent"] == 10
     time.sleep(1.5)
     worker.send_signal(signal.SIGINT)
@@ -204,6 +204,22 @@ def test_a_store_deleted_under_the_worker_is_one_line_and_exit_2_and_never_rebui
     assert not store.exists()  # nothing written into what was left
     statuses = [json.loads(line) for line in out.splitlines() if line.startswith("{")]
     assert all("internal_error" not in s.get("rejects", {}) for s in statuses)
+
+
+def _quiet(folder, still_s: float = 1.0, timeout_s: float = 60.0) -> None:
+    """Wait until no file under ``folder`` has changed for ``still_s`` (a worker's commits and bakes written)."""
+    def snapshot():
+        return sorted((str(p), p.stat().st_mtime_ns, p.stat().st_size) for p in folder.rglob("*") if p.is_file())
+
+    end, last, since = time.monotonic() + timeout_s, None, time.monotonic()
+    while time.monotonic() < end:
+        now = snapshot()
+        if now != last:
+            last, since = now, time.monotonic()
+        elif time.monotonic() - since >= still_s:
+            return
+        time.sleep(0.2)
+    raise AssertionError(f"{folder} kept changing for {timeout_s} s")
 
 
 def _moto(port: int) -> subprocess.Popen:
@@ -244,13 +260,13 @@ def test_an_s3_server_that_restarts_empty_is_one_line_and_exit_2(tiny_ds, tiny_s
         worker = start("worker", "--store", "s3://gone/twin.zarr", "--listen", ep, "--params", str(params), "--json",
                        env=env)
         wait_ready(worker)
-        assert finish(start("robot", str(tiny_ds), "--robot", "r1", "--frames", "0:10", "--rate", "20",
+        assert finish(start("robot", str(tiny_ds), "--robot", "r1", "--frames", "0:10", "--rate", "40",
                             "--connect", ep, "--json"))[-1]["frames_sent"] == 10
         time.sleep(1.5)
         server.terminate()
         server.wait(10)
         server = _moto(port)  # back, empty
-        second = start("robot", str(tiny_ds), "--robot", "r1", "--frames", "10:20", "--rate", "20", "--connect", ep,
+        second = start("robot", str(tiny_ds), "--robot", "r1", "--frames", "10:20", "--rate", "40", "--connect", ep,
                        "--json")
         second.wait(60)
         assert worker.poll() is None, worker.communicate()[1][-3000:]

@@ -61,8 +61,8 @@ def _ktx2_sizes(glb: Path) -> list[tuple[int, int]]:
 @pytest.mark.parametrize("codecs", [("ktx2", "meshopt"), ("jpeg", "plain")])
 @pytest.mark.parametrize("kind", ["geodetic", "local"])
 def test_tilesets_pass_cesiums_validator_and_every_glb_the_gltf_validator(stores, tmp_path, kind, codecs, command):
-    if command == "assemble" and kind == "geodetic" and codecs[0] == "jpeg":
-        pytest.skip("three tilesets of the assemble job suffice: it writes them through the same code as export")
+    if command == "assemble" and (kind, codecs[0]) != ("local", "ktx2"):
+        pytest.skip("one tileset of the assemble job suffices: it writes them through the same code as export")
     store = tmp_path / "twin.zarr"
     shutil.copytree(stores[kind], store)
     out = tmp_path / "ts"
