@@ -12,7 +12,7 @@ import zenoh
 
 from parkingtwin.errors import InputError
 
-__all__ = ["add_zenoh_args", "zenoh_config", "config_from_args", "free_port", "wait_ready"]
+__all__ = ["add_zenoh_args", "config_from_args", "free_port", "undeclare_all", "wait_ready", "zenoh_config"]
 
 
 def add_zenoh_args(p: argparse.ArgumentParser, mode: str = "peer") -> None:
@@ -68,6 +68,16 @@ def config_from_args(args: argparse.Namespace) -> zenoh.Config:
     """The zenoh configuration the flags describe."""
     return zenoh_config(args.mode, args.connect, args.listen, args.config, getattr(args, "zenoh_default_mode", "peer"),
                         getattr(args, "user", None), getattr(args, "password", None), getattr(args, "scout", False))
+
+
+def undeclare_all(entities) -> None:
+    """Undeclare zenoh subscribers, queryables, publishers and tokens, each once, whatever the others do (the
+    session may be closing already)."""
+    for e in entities:
+        try:
+            e.undeclare()
+        except Exception:
+            pass
 
 
 def free_port() -> int:

@@ -22,6 +22,7 @@ from parkingtwin.errors import InputError
 from parkingtwin.tiles.grid import TileId
 
 from .keys import Keys
+from .session import undeclare_all
 from .writers import live_workers
 
 __all__ = ["parse_shard", "shard_ranges", "Shards", "ReplayBuffer"]
@@ -201,11 +202,7 @@ class Shards:
                     "takeovers": list(self.takeovers)}
 
     def close(self) -> None:
-        for e in [*self._entities, *self._tokens.values()]:
-            try:
-                e.undeclare()
-            except Exception:  # the session may be closing already
-                pass
+        undeclare_all([*self._entities, *self._tokens.values()])
         self._entities.clear()
         self._tokens.clear()
         self.workers.close()

@@ -54,6 +54,7 @@ from .messages import (
     pack,
 )
 from .occupancy import OccupancyPublisher
+from .session import undeclare_all
 from .shards import ReplayBuffer, Shards
 from .trajectories import Trajectories
 from .writers import LiveTokens
@@ -738,11 +739,7 @@ class Worker:
 
     def _stop_serving(self) -> None:
         """Undeclare the worker's subscribers, queryables and tokens; stop answering."""
-        for e in self._entities:
-            try:
-                e.undeclare()
-            except Exception:  # the session may be closing already
-                pass
+        undeclare_all(self._entities)
         self._entities.clear()
         self.answers.close()
         if self.connected is not None:
