@@ -220,13 +220,13 @@ def _merged(parts: list[Part], max_px: int, min_width_m: float) -> tuple[list[tu
             plains.append((name, part))
     structure = [p for p in parts if p.role == "structure" and p.image is None]
     dropped = _tops(structure).difference(_tops([q for n, q in plains if n == "structure"])) if structure else None
-    child_texel = max([(r[2] - r[0]) / p.image.width for p in parts if p.image is not None
-                       and (r := _square(p)) is not None] or [0.0])
+    square = {id(p): _square(p) for p in parts if p.image is not None and p.role in MOSAIC_ROLES}  # (one fit each)
+    child_texel = max([(r[2] - r[0]) / p.image.width for p in parts if (r := square.get(id(p))) is not None] or [0.0])
     walls = []
     for role in MOSAIC_ROLES:
-        squares = [(p, _square(p)) for p in parts if p.role == role and p.image is not None]
-        walls += [p for p, r in squares if r is None]
-        squares = [(p, r) for p, r in squares if r is not None]
+        textured = [p for p in parts if p.role == role and p.image is not None]
+        walls += [p for p in textured if square[id(p)] is None]
+        squares = [(p, square[id(p)]) for p in textured if square[id(p)] is not None]
         if squares:
             part, t = _mosaic(squares, role, max_px, 2 * child_texel, min_width_m, dropped if role == "floor" else None)
             out.append((role, part))
