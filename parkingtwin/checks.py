@@ -42,6 +42,14 @@ RANGES: dict[str, tuple[float, bool, float]] = {
     "reference_grey": (0.001, True, 1.0), "min_shared": (1.0, True, math.inf), "min_twin_weight": _NONNEG,
     "max_samples": (100.0, True, math.inf), "vignette_frames": (1.0, True, math.inf),
     "vignette_pair_frames": (1.0, True, 1000.0), "prime_frames": _NONNEG, "vignette_min_cell": (1.0, True, math.inf),
+    # registration
+    "width_px": (8.0, True, 10_000.0), "iterations": (1.0, True, 100.0), "recast_every": (1.0, True, 100.0),
+    "gate_m": (0.01, True, 10.0), "final_gate_m": (0.01, True, 10.0), "max_depth_m": _POS, "noise_depth_m": _POS,
+    "lever_m": _POS, "min_pixels": (6.0, True, math.inf), "min_information": _POS, "max_step_m": _POS,
+    "max_step_deg": (0.0, False, 180.0), "marking_share": (0.0, True, 0.95), "marking_px": (3.0, True, 255.0),
+    "marking_contrast": _POS, "marking_depth_m": _POS, "max_marking_pixels": (1.0, True, math.inf),
+    "odometry_sigma_m": _POS, "odometry_sigma_deg": _POS, "map_sigma_m": _POS, "initial_sigma_m": _POS,
+    "initial_sigma_deg": _POS,
     # service, occupancy
     "queue": (1.0, True, 100_000.0), "queue_mb": _POS, "queue_s": (0.0, True, 86_400.0),
     "max_robots": (1.0, True, 100_000.0),

@@ -19,6 +19,7 @@ from .bags.flags import add_bag_flags
 from .errors import InputError
 from .options import add_colour_mode_flag, add_json_flag, add_params_flag, emit, params_from_args, pick_device
 from .params import load_params, to_toml, with_overrides
+from .sim.odometry import Drift
 
 __all__ = ["build_parser", "counts_text", "main"]
 
@@ -200,15 +201,17 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
     if args.preset not in PRESETS:
         raise InputError("--preset", f"unknown preset {args.preset!r}", f"use one of {', '.join(PRESETS)}")
-    if args.osm and not Path(args.osm).exists():
-        raise InputError(args.osm, "file not found")
+    for path in (args.osm, args.trajectory):
+        if path and not Path(path).is_file():
+            raise InputError(path, "file not found")
     for flag, value, low, high in (("--frames", args.frames, 2, 10**6), ("--width", args.width, 16, 8192),
                                    ("--height", args.height, 16, 8192), ("--seed", args.seed, 0, 2**32 - 1)):
         if value is not None and not low <= value <= high:  # 0 is not "the preset's": leave the flag out for that
             raise InputError(flag, f"{value} is outside {low}..{high}", "leave the flag out for the preset's value")
     params = params_from_args(args)
     summary = generate(args.preset, args.out, seed=args.seed, osm=args.osm, map_params=params.map, width=args.width,
-                       height=args.height, frames=args.frames, pose_noise=args.pose_noise, progress=not args.json)
+                       height=args.height, frames=args.frames, pose_noise=args.pose_noise, progress=not args.json,
+                       trajectory=args.trajectory)
     emit(
         args,
         summary,
@@ -219,6 +222,9 @@ def cmd_sim(args: argparse.Namespace) -> int:
             f"vehicle share mean {summary['vehicle_share_mean']:.1%}, max {summary['vehicle_share_max']:.1%}; "
             "exposure span "
             f"{summary['exposure_span_ev']:.1f} EV; depth sigma at 10 m {summary['depth_sigma_10m'] * 100:.1f} cm",
+            *([f"odometry ({summary['pose_noise']}) drifts {d['end_m']:.2f} m ({d['end_percent']:.2f} % of "
+               f"{summary['route_m']:.0f} m) and {d['end_yaw_deg']:+.2f} deg by the end; the true poses are in gt/pose"]
+              if (d := summary["drift"]) else []),
             f"dataset: {args.out}   look at: {summary['contact_sheet']}",
         ],
     )
@@ -235,8 +241,13 @@ def _add_sim(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--width", type=int, help="image width (default: the preset's, 320 for tiny, 1280 for the others)")
     p.add_argument("--height", type=int, help="image height (default: the preset's, 180 for tiny, 720 for the others)")
     p.add_argument("--frames", type=int, help="frames (default: the preset's)")
+    p.add_argument("--trajectory", metavar="FILE",
+                   help="follow these camera poses (TUM: t tx ty tz qx qy qz qw per line, the optical frame in the "
+                        "floor's world frame) instead of the lanes: a real robot's recorded path")
     p.add_argument(
-        "--pose-noise", action="store_true", help="write drifting odometry poses (the true ones go to gt/pose)"
+        "--pose-noise", nargs="?", const="vio", choices=[d.value for d in Drift], metavar="MODEL",
+        help="write the poses an odometry would, drifting: vio (about 1 %% of the distance; the default of the bare "
+             "flag), wheel (scale, slip in turns), walk (a mild random walk), none; the true poses go to gt/pose",
     )
     add_params_flag(p)
     add_json_flag(p)

@@ -26,6 +26,7 @@ __all__ = [
     "SeamParams",
     "DatasetParams",
     "ExposureParams",
+    "RegistrationParams",
     "ServiceParams",
     "OccupancyParams",
     "Params",
@@ -165,6 +166,43 @@ class ExposureParams:
 
 
 @dataclass(frozen=True)
+class RegistrationParams:
+    """Each frame's pose registered to the map's static model before it is fused (parkingtwin/registration.py; ours:
+    the paper fuses at the poses given)."""
+
+    # register every frame: a robot's odometry drifts about 1 % of the distance driven; a correction that the depth
+    # does not constrain keeps the odometry's (so exact poses stay as they are)
+    enabled: bool = True
+    width_px: int = 160  # the depth is sampled to about this many columns (the fit needs planes, not detail)
+    iterations: int = 5
+    recast_every: int = 2  # the model is cast again every this many iterations (pairs from the pose reached)
+    gate_m: float = 0.5  # pairs farther from their plane are dropped: in the first iteration ...
+    final_gate_m: float = 0.1  # ... closing to this in the last (a parked car's body is 0.2 m and more above the floor)
+    max_depth_m: float = 12.0  # depth beyond this is too noisy to register with (a stereo camera's error grows as z^2)
+    noise_depth_m: float = 5.0  # a pair's weight falls as 1 / (1 + (z / this)^2)^2 (the depth's variance)
+    lever_m: float = 5.0  # a radian of rotation counts as this many metres in the fit's conditioning
+    min_pixels: int = 300  # pairs within the gate a correction needs
+    min_information: float = 0.01  # a direction is constrained when its normalised information reaches this
+    max_step_m: float = 0.5  # a correction farther from the guess is refused (not a frame's drift: a wrong fit)
+    max_step_deg: float = 5.0
+    # the floor's painted lines paired with the map's space outlines weigh this share of the fit (0: not used): an
+    # aisle's floor and far walls leave the position along it unconstrained
+    marking_share: float = 0.3
+    markings_fill_only: bool = True  # ... and count only in the directions the structure leaves unconstrained
+    marking_px: int = 15  # the top-hat's width: paint is a thinner bright line than this many pixels
+    marking_contrast: float = 0.25  # ... brighter than its surroundings by this share of their level
+    marking_depth_m: float = 10.0  # markings farther than this are too thin to find
+    max_marking_pixels: int = 4000
+    # the filter that carries the correction from frame to frame (registration.PoseTrack): how fast the odometry
+    # drifts (per square-root metre driven) and how well a fully constrained fit knows the pose (the map's accuracy)
+    odometry_sigma_m: float = 0.02
+    odometry_sigma_deg: float = 0.1
+    map_sigma_m: float = 0.03
+    initial_sigma_m: float = 0.3  # how well a robot's first pose is known
+    initial_sigma_deg: float = 2.0
+
+
+@dataclass(frozen=True)
 class ServiceParams:
     """The live worker: its queue, its cadence, and what a frame message may be (parkingtwin.service)."""
 
@@ -244,6 +282,7 @@ class Params:
     seams: SeamParams = field(default_factory=SeamParams)
     dataset: DatasetParams = field(default_factory=DatasetParams)
     exposure: ExposureParams = field(default_factory=ExposureParams)
+    registration: RegistrationParams = field(default_factory=RegistrationParams)
     service: ServiceParams = field(default_factory=ServiceParams)
     occupancy: OccupancyParams = field(default_factory=OccupancyParams)
 

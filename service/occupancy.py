@@ -46,8 +46,8 @@ class OccupancyPublisher:
     def observe(self, msg: FrameMessage, fused: dict) -> list[dict]:
         """Called by the fuse thread with the frame and what :meth:`FrameFuser.fuse` returned."""
         with self.lock:
-            changes = self.tracker.observe(fused["K"], msg.T_wc, fused["depth"], fused["model_depth"], fused["mask"],
-                                           msg.stamp_ns, f"{msg.robot}#{msg.seq}")
+            changes = self.tracker.observe(fused["K"], fused["T_wc"], fused["depth"], fused["model_depth"],
+                                           fused["mask"], msg.stamp_ns, f"{msg.robot}#{msg.seq}")
             self.dirty = True
         if changes:
             self.session.put(self.keys.occupancy, pack(self.message("changes", changes)))

@@ -117,7 +117,7 @@ class Worker:
         self.committer = Committer(store, max_pending=4)  # 4 snapshots: ~100 MB
         self.cache = TileCache(store, sp.cache_mb, device, committer=self.committer)
         self.fuser = FrameFuser(store, self.cache, params.dynamic, params.weights, fusion=params.fusion,
-                                exposure=params.exposure)
+                                exposure=params.exposure, registration=params.registration)
         self.allowed = robots
         self.occupancy = OccupancyPublisher(session, store, site, floor, params.occupancy) if occupancy else None
         self.shard_spec = shard  # None: this worker owns every tile (service/shards.py)
@@ -448,7 +448,8 @@ class Worker:
 
     def _count(self, msg: FrameMessage, out: dict, times: FrameTimes, decode_s: float, fuse_s: float) -> None:
         """A handled frame in the stats (fused here, or seen only on other workers' tiles) and its robot's pose."""
-        yaw = float(np.degrees(np.arctan2(msg.T_wc[1, 2], msg.T_wc[0, 2])))  # the optical axis on the floor
+        T = out["T_wc"]  # the pose fused at (registered to the map)
+        yaw = float(np.degrees(np.arctan2(T[1, 2], T[0, 2])))  # the optical axis on the floor
         self.inbox.took(decode_s + fuse_s)
         with self.lock:
             st = self.stats
@@ -461,11 +462,13 @@ class Worker:
             st.decode_s += decode_s
             st.fuse_s += fuse_s
             r = self.robots.setdefault(msg.robot, {"frames": 0})
-            r.update(frames=r["frames"] + 1, seq=msg.seq, x=round(float(msg.T_wc[0, 3]), 3),
-                     y=round(float(msg.T_wc[1, 3]), 3), yaw_deg=round(yaw, 1), stamp_ns=msg.stamp_ns)
+            r.update(frames=r["frames"] + 1, seq=msg.seq, x=round(float(T[0, 3]), 3),
+                     y=round(float(T[1, 3]), 3), yaw_deg=round(yaw, 1), stamp_ns=msg.stamp_ns)
             if out["exposure"] is not None:  # the camera's self-calibration (none where the frame gave its exposure)
                 r["exposure"] = {k: out["exposure"][k] for k in ("ev", "source", "vignette_corner")}
-        self.trajectories.add(msg.robot[:64], msg.stamp_ns or time.time_ns(), msg.T_wc[0, 3], msg.T_wc[1, 3], yaw)
+            if out["registration"] is not None:  # how far the odometry was moved to fit the map
+                r["registration"] = {k: out["registration"][k] for k in ("outcome", "step_m", "constrained", "sigma_m")}
+        self.trajectories.add(msg.robot[:64], msg.stamp_ns or time.time_ns(), T[0, 3], T[1, 3], yaw)
         with self.lock:
             for t in out["fused"]:
                 self.pending.setdefault(t, []).append(times)

@@ -40,7 +40,8 @@ from parkingtwin.fusion import (
 )
 from parkingtwin.geometry import SampleKind, Surface
 from parkingtwin.geometry.raycast import StaticRaycaster
-from parkingtwin.params import ExposureParams
+from parkingtwin.params import ExposureParams, RegistrationParams
+from parkingtwin.registration import MarkingLines, PoseTrack, Registration, register_frame
 from parkingtwin.selfcal import CLIPPED_U8, LUMA, CameraCalibration, FrameExposure, at_exposure, decode_u8
 
 from .cache import TileCache
@@ -158,10 +159,14 @@ class FrameFuser:
     blind: bool = False  # no vehicle filter (the blind baseline)
     fusion: FusionParams = field(default_factory=FusionParams)
     exposure: ExposureParams = field(default_factory=ExposureParams)
+    registration: RegistrationParams = field(default_factory=RegistrationParams)
 
     def __post_init__(self) -> None:
-        # per robot (camera): its photometric self-calibration, the most recent _MAX_CAMERAS
+        # per robot (camera), the most recent _MAX_CAMERAS: its photometric self-calibration and its odometry's
+        # correction to the map (registration.PoseTrack)
         self.calibrations: OrderedDict[str, CameraCalibration] = OrderedDict()
+        self.tracks: OrderedDict[str, PoseTrack] = OrderedDict()
+        self.lines = MarkingLines([np.asarray(s["polygon"]) for s in self.store.spaces()])  # the painted outlines
         self.index = SampleIndex(self.store)
         self.rc = self.index.rc
         # tables per face shifted by one, so that face -1 (no hit) reads entry 0. The run key: kind * tiles + tile
@@ -206,7 +211,9 @@ class FrameFuser:
         per ``robot``) unless ``exposure.estimate`` is off. ``exposure`` in the result: what the estimate made of it.
 
         A frame wider than ``fusion.max_width_px`` is binned first (:mod:`parkingtwin.binning`); the images returned
-        are at the binned size, with its camera ``K``, its ``depth`` and the factor ``bin``.
+        are at the binned size, with its camera ``K``, its ``depth`` and the factor ``bin``. With ``registration``
+        enabled the pose is registered to the model first (:mod:`parkingtwin.registration`; the correction carries
+        over to ``robot``'s next frame): ``T_wc`` in the result is the pose fused at, ``registration`` its figures.
 
         Returns the vehicle mask (h, w) bool, the model depth D_M (h, w) float32 metres, the pixels fused, the
         tiles the frame fused into (``fused``) or had fused already (``replayed``: a frame sent again), and the
@@ -217,6 +224,8 @@ class FrameFuser:
         if b > 1:
             rgb, depth, K = bin_frame(rgb, depth, K, b)
             gt_mask = bin_mask(gt_mask, b) if gt_mask is not None else None
+        reg = self._register(robot, rgb, depth, K, T_wc) if self.registration.enabled else None
+        T_wc = reg.T_wc if reg is not None else T_wc
         dm, face, mask, use, wide = self._pixels(depth, K, T_wc)
         px, run, offset1, dist, second = self._colour_pixels(use, wide, face, dm, K, T_wc)
         nf, nw = (int(e) for e in np.searchsorted(run, [self._tiles, 2 * self._tiles]))
@@ -249,7 +258,8 @@ class FrameFuser:
                 "weight": weight,
                 "vehicle_weight": vehicle_weight, "vehicle_floor": vehicle_floor,
                 "vehicle_floor_fallback": vehicle_floor_fallback,
-                "exposure": exposure.figures() if exposure is not None else None}
+                "exposure": exposure.figures() if exposure is not None else None, "T_wc": T_wc,
+                "registration": reg.figures() if reg is not None else None}
 
     def _pixels(self, depth: np.ndarray, K: Intrinsics, T_wc: np.ndarray) -> tuple[np.ndarray, ...]:
         """The model's depth D_M (H, W) float32 and face (H, W) at the frame's pixels, the vehicle mask and the pixels
@@ -278,6 +288,19 @@ class FrameFuser:
             rgb, depth, K = bin_frame(rgb, depth, K, b)
         dm, _, _, use, _ = self._pixels(depth, K, T_wc)
         self._calibration(robot).vignetting.observe(rgb, use, dm, K, T_wc)
+
+    def _register(self, robot: str, rgb: np.ndarray, depth: np.ndarray, K: Intrinsics, T_odom: np.ndarray
+                  ) -> Registration:
+        """The frame's pose registered to the model from ``robot``'s odometry ``T_odom`` (4, 4) corrected as its last
+        frame was; the correction kept for its next."""
+        track = self.tracks.pop(robot, None) or PoseTrack(self.registration)
+        self.tracks[robot] = track
+        while len(self.tracks) > _MAX_CAMERAS:
+            self.tracks.popitem(last=False)
+        guess = track.guess(T_odom, self.registration)
+        reg = register_frame(depth, K, guess, self.rc, self.registration, rgb, self.lines)
+        T = track.update(T_odom, guess, reg, self.registration)
+        return dataclasses.replace(reg, T_wc=T, step_m=float(np.linalg.norm(T[:3, 3] - T_odom[:3, 3])))
 
     def _calibration(self, robot: str) -> CameraCalibration:
         """``robot``'s calibration (a new one for a robot not seen lately: a fleet's memory stays bounded)."""

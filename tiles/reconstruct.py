@@ -173,6 +173,7 @@ class _Tally:
         self.skipped: list[str] = []
         self.tiles: set = set()  # the tiles fused into
         self.exposure: dict[str, dict] = {}  # frame name -> the self-calibration's estimate (selfcal.FrameExposure)
+        self.registration: dict[str, dict] = {}  # frame name -> its registration's figures and the position fused at
         self.quarters = [0.0] * 4
         self.less_states = [0.0] * 4  # the peak RSS less the tile states held at the time (cached, being written)
 
@@ -182,6 +183,8 @@ class _Tally:
         self.tiles.update(out["fused"])
         if out["exposure"] is not None:
             self.exposure[name] = out["exposure"]
+        if out["registration"] is not None:
+            self.registration[name] = {**out["registration"], "xyz": np.round(out["T_wc"][:3, 3], 4).tolist()}
         if out["weight"] <= 0:  # no usable pixel (no depth, a camera looking past the floor): skipped, counted
             self.skipped.append(name)
         if gt is not None:
@@ -227,7 +230,23 @@ class _Tally:
             # tiles, and the evicted states the committer is writing, at most 4)
             "peak_rss_mb_less_tile_states_by_quarter": [round(q, 1) for q in self.less_states],
             "exposure": self.exposure_figures(),
+            "registration": self.registration_figures(),
         }
+
+    def registration_figures(self) -> dict | None:
+        """The registration's summary (None: off): frames by outcome, the corrections' size (median and largest step
+        from the odometry's guess, metres and degrees), the directions constrained (median) and per frame its
+        figures and the position it was fused at (``frames``: name -> figures)."""
+        if not self.registration:
+            return None
+        got = list(self.registration.values())
+        step = np.array([g["step_m"] for g in got])
+        outcomes = [g["outcome"] for g in got]
+        return {**{o: outcomes.count(o) for o in sorted(set(outcomes))},
+                "step_m_median": round(float(np.median(step)), 4), "step_m_max": round(float(step.max()), 4),
+                "step_deg_max": round(max(g["step_deg"] for g in got), 4),
+                "constrained_median": float(np.median([g["constrained"] for g in got])),
+                "frames": self.registration}
 
     def exposure_figures(self) -> dict | None:
         """The self-calibration's summary (None: every frame came with its exposure): frames by source, the range
@@ -253,7 +272,7 @@ def _fuse_all(ds, dataset: str | Path, store: TileStore, robot: str, frames: ran
         known, vignette_known = known_photometry(ds)
         exposure = dataclasses.replace(params.exposure, vignette=params.exposure.vignette and not vignette_known)
         fuser = FrameFuser(store, cache, params.dynamic, params.weights, blind=blind, fusion=params.fusion,
-                           exposure=exposure)
+                           exposure=exposure, registration=params.registration)
         bar = tqdm(total=len(frames), desc="fuse", unit="frame", disable=not progress)
         t_wait = time.perf_counter()
         # frames are binned to the fusion's width by the reader, before its photometric correction (a quarter of the
@@ -270,7 +289,7 @@ def _fuse_all(ds, dataset: str | Path, store: TileStore, robot: str, frames: ran
                              exposure_ev=0.0 if ds.names[i] in known else None)
             tally.fuse_s += time.perf_counter() - t
             t = time.perf_counter()
-            occupancy.observe(out["K"], fr.T_wc, out["depth"], out["model_depth"], out["mask"], i * FRAME_NS,
+            occupancy.observe(out["K"], out["T_wc"], out["depth"], out["model_depth"], out["mask"], i * FRAME_NS,
                               f"{robot}#{i}")
             tally.occ_s += time.perf_counter() - t
             tally.add(k, ds.names[i], out, gt, b, cache.nbytes + committer.nbytes)

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import shapely
 from tqdm import tqdm
 
 from ..camera import Intrinsics, yaw_pose
@@ -32,10 +33,11 @@ from ..photometric import write_photometric
 from .dataset import DatasetWriter, contact_sheet
 from .lot import write_lot_osm
 from .materials import FloorAlbedo
+from .odometry import Drift, drift_figures, drifting_poses
 from .presets import PRESETS, SimPreset
 from .render import LightParams, Renderer, SensorParams
 from .scene import Vehicle, build_static_scene, lamp_grid, place_vehicles
-from .trajectory import lane_route, resample
+from .trajectory import lane_route, read_tum, resample
 
 __all__ = ["DATA_DIR", "ICPARK_MAP", "generate"]
 
@@ -47,20 +49,16 @@ _TASKS_PER_WORKER = 4  # contiguous runs of frames per process: neighbouring fra
 _POOL_MIN_PIXELS = 30_000_000  # below this many pixels in all, one process (a pool costs a few seconds to start)
 
 
-def _pose_noise(poses: list[np.ndarray], rng: np.random.Generator) -> list[np.ndarray]:
-    """Odometry-like drift: a random walk in x, y (1 cm per metre) and yaw (0.05 deg per metre)."""
-    out, drift, yaw = [], np.zeros(2), 0.0
-    for k, T in enumerate(poses):
-        if k:
-            step = np.linalg.norm(T[:2, 3] - poses[k - 1][:2, 3])
-            drift += rng.normal(0, 0.01 * np.sqrt(max(step, 1e-9)), 2)
-            yaw += rng.normal(0, np.radians(0.05) * np.sqrt(max(step, 1e-9)))
-        R = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
-        N = T.copy()
-        N[:3, :3] = R @ T[:3, :3]
-        N[:2, 3] += drift
-        out.append(N)
-    return out
+def _followed(poses: list[np.ndarray], plan, source: str) -> list[np.ndarray]:
+    """A recorded trajectory's poses, checked to lie over the floor (a trajectory in another frame is an error)."""
+    xy = np.array([T[:2, 3] for T in poses])
+    inside = shapely.contains_xy(plan.free.buffer(0.5), xy[:, 0], xy[:, 1])
+    if inside.mean() < 0.9:
+        raise InputError(source, f"{int((~inside).sum())} of its {len(poses)} poses are off the floor's free space "
+                         f"(the floor spans x {plan.free.bounds[0]:.1f}..{plan.free.bounds[2]:.1f}, y "
+                         f"{plan.free.bounds[1]:.1f}..{plan.free.bounds[3]:.1f} m)",
+                         "give the camera's poses in the floor's world frame (`parkingtwin geometry` shows it)")
+    return poses
 
 
 @dataclass
@@ -71,7 +69,7 @@ class _World:
     plan: object
     K: Intrinsics
     poses: list[np.ndarray]  # true T_wc per frame
-    written: list[np.ndarray]  # what the pose files say (drifting odometry with pose noise)
+    written: list[np.ndarray]  # what the pose files say (an odometry's, drifting: parkingtwin.sim.odometry)
     eval_poses: list[tuple[int, np.ndarray]]  # (near frame, T_wc) of the held-out views
     vehicles: list[Vehicle]
     lamps: list
@@ -85,13 +83,20 @@ def _world(p: SimPreset, map_path: Path, seed: int, map_params: MapParams, threa
         warnings.simplefilter("ignore")
         plan = read_floorplan(map_path, map_params)
     rng = np.random.default_rng([seed, 1])
-    step = p.speed_kmh / 3.6 / p.fps
-    xy, yaw = resample(lane_route(plan), step, p.frames)
-    n = len(xy)
     K = Intrinsics.zed(p.width, p.height)
     pitch = np.radians(4.0)
-    poses = [yaw_pose(xy[k], yaw[k], p.camera_height_m, pitch) for k in range(n)]
-    written = _pose_noise(poses, np.random.default_rng([seed, 2])) if p.pose_noise else poses
+    if p.trajectory:
+        poses = _followed(read_tum(p.trajectory)[: p.frames], plan, p.trajectory)
+        xy = np.array([T[:2, 3] for T in poses])
+        yaw = np.unwrap([np.arctan2(T[1, 2], T[0, 2]) for T in poses])
+        n = len(poses)
+        step = float(np.linalg.norm(np.diff(xy, axis=0), axis=1).mean())
+    else:
+        step = p.speed_kmh / 3.6 / p.fps
+        xy, yaw = resample(lane_route(plan), step, p.frames)
+        n = len(xy)
+        poses = [yaw_pose(xy[k], yaw[k], p.camera_height_m, pitch) for k in range(n)]
+    written = drifting_poses(poses, p.pose_noise, np.random.default_rng([seed, 2]))
     scene = build_static_scene(plan, 3.0, rng, p.map_error_m, p.curbs)
     vehicles = place_vehicles(plan, xy, yaw, n, p.occupancy, rng, p.moving_share)
     lamps = lamp_grid(plan, rng)
@@ -220,21 +225,24 @@ def _scene_json(w, p: SimPreset, seed: int, map_path: Path, evs: list[float], sh
             "sensor": dataclasses.asdict(w.renderer.sensor),
             "eval": [{"index": j, "near_frame": k} for j, (k, _) in enumerate(w.eval_poses)],
             "exposure_ev": [round(v, 4) for v in evs], "vehicle_share": [round(v, 4) for v in shares.tolist()],
-            "pose_noise": p.pose_noise}
+            "pose_noise": str(p.pose_noise)}
 
 
 def generate(preset: str | SimPreset, out: str | Path, seed: int = 0, osm: str | Path | None = None,
              map_params: MapParams = MapParams(), width: int | None = None, height: int | None = None,
-             frames: int | None = None, pose_noise: bool | None = None, progress: bool = False,
-             workers: int = 0) -> dict:
+             frames: int | None = None, pose_noise: str | None = None, progress: bool = False,
+             workers: int = 0, trajectory: str | Path | None = None) -> dict:
     """Render a sequence and its ground truth into ``out``; returns the summary (also in ``out/summary.json``).
 
     ``workers``: processes rendering frames (0: one per core for a long sequence, else this process alone).
+    ``trajectory``: a TUM file of camera poses to follow (every one of them unless ``frames``), not the lanes.
     """
     t0 = time.perf_counter()
     p = PRESETS[preset] if isinstance(preset, str) else preset
+    if trajectory is not None:
+        p = dataclasses.replace(p, trajectory=str(Path(trajectory).resolve()), frames=frames)
     p = dataclasses.replace(p, width=width or p.width, height=height or p.height, frames=frames or p.frames,
-                            pose_noise=p.pose_noise if pose_noise is None else pose_noise)
+                            pose_noise=Drift(p.pose_noise if pose_noise is None else pose_noise))
     out = Path(out)
     map_path, osm = _prepare(p, out, osm)
     w = _world(p, map_path, seed, map_params, threads=0)
@@ -255,7 +263,9 @@ def generate(preset: str | SimPreset, out: str | Path, seed: int = 0, osm: str |
         "height": p.height, "fps": p.fps, "vehicle_share_mean": round(float(np.mean(shares)), 4),
         "vehicle_share_max": round(float(np.max(shares)), 4), "exposure_span_ev": round(float(np.ptp(evs)), 3),
         "depth_sigma_10m": round(sigma10, 4), "vehicles": len(w.vehicles), "eval_views": len(w.eval_poses),
-        "route_m": round(float(w.step_m * (n - 1)), 2), "seconds": round(seconds, 2),
+        "route_m": round(float(w.step_m * (n - 1)), 2), "pose_noise": str(p.pose_noise),
+        "drift": drift_figures(w.poses, w.written) if p.pose_noise != Drift.NONE else None,
+        "seconds": round(seconds, 2),
         "frames_per_s": round(n / seconds, 3), "workers": workers, "contact_sheet": str(sheet),
     }
     # the camera's photometric calibration, as a driver reports exposure and a calibration gives the vignette

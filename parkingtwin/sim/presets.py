@@ -24,7 +24,8 @@ class SimPreset:
     map_error_m: float = 0.02  # what the map does not know: structure shifted by up to this
     curbs: bool = True  # curbs and pipes below 0.5 m along some walls
     highlights: bool = True
-    pose_noise: bool = False
+    trajectory: str | None = None  # a TUM file of camera poses to follow instead of the lanes (sim --trajectory)
+    pose_noise: str = "none"  # the written poses' odometry (parkingtwin.sim.odometry.Drift); the true in gt/pose
     eval_every: int = 30  # a held-out pose (0.5 m aside, 10 deg of yaw) every this many frames
     fps: float = 30.0
     speed_kmh: float = 5.0

@@ -1,4 +1,5 @@
-"""A robot's route: one way, forward-facing, along the driving lanes at about 5 km/h, the camera about 1.5 m up.
+"""A robot's route: one way, forward-facing, along the driving lanes at about 5 km/h, the camera about 1.5 m up; or
+a recorded trajectory (TUM format) that a real robot drove.
 
 The lanes are found from the map itself: the free floor minus the parking spaces, kept 1.2 m clear of structure, is
 skeletonised, and the longest path through the skeleton is the route (any floor plan, generated or read).
@@ -6,18 +7,21 @@ skeletonised, and the longest path through the skeleton is the route (any floor 
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import shapely
 from scipy.ndimage import uniform_filter1d
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
+from scipy.spatial.transform import Rotation
 from skimage.morphology import skeletonize
 
 from ..errors import InputError
 from ..geometry.sdf import raster_for, rasterize
 from ..osm.floorplan import FloorPlan
 
-__all__ = ["lane_route", "resample"]
+__all__ = ["lane_route", "read_tum", "resample"]
 
 
 def lane_route(plan: FloorPlan, clearance_m: float = 1.2, cell_m: float = 0.25) -> np.ndarray:
@@ -80,3 +84,31 @@ def resample(
     yaw = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
     n = len(xy) if frames is None else min(frames, len(xy))
     return xy[:n], yaw[:n]
+
+
+def read_tum(path: str | Path) -> list[np.ndarray]:
+    """Camera poses (4, 4) T_wc from a TUM trajectory file: lines ``t tx ty tz qx qy qz qw`` (the camera's optical
+    frame in the floor's world frame, metres; ``#`` comments), one frame per line in file order."""
+    path = Path(path)
+    try:
+        lines = path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(path, f"cannot be read as a text file ({exc.__class__.__name__})") from None
+    poses = []
+    for k, line in enumerate(lines, 1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        try:
+            v = np.array([float(x) for x in line.split()])
+        except ValueError:
+            v = np.zeros(0)
+        if len(v) != 8 or not np.isfinite(v).all() or np.linalg.norm(v[4:]) < 1e-6:
+            raise InputError(f"{path}:{k}", "not a TUM pose line (t tx ty tz qx qy qz qw, finite, a non-zero "
+                             "quaternion)", "one pose per line, as TUM RGB-D and evo write them")
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_quat(v[4:] / np.linalg.norm(v[4:])).as_matrix()
+        T[:3, 3] = v[1:4]
+        poses.append(T)
+    if len(poses) < 2:
+        raise InputError(path, f"{len(poses)} poses: a trajectory needs two at least")
+    return poses

@@ -135,3 +135,54 @@ def test_a_preset_whose_map_is_missing_says_where_it_looks(tmp_path):
     assert run.returncode == 2, run.stderr
     assert str(tmp_path / "nowhere" / "ICPARK.osm") in run.stderr and "PARKINGTWIN_DATA" in run.stderr
     assert (out / "keep.txt").read_text() == "mine"
+
+
+def _tum(seq: Path, path: Path, frames: int | None = None) -> None:
+    """A sequence's true camera poses as a TUM trajectory file (what evo or a robot's logger writes)."""
+    from scipy.spatial.transform import Rotation
+
+    first = np.loadtxt(seq / "first_pose_osm.txt")
+    names = sorted((p.stem for p in (seq / "gt" / "pose").glob("*.txt")), key=int)[:frames]
+    rows = ["# timestamp tx ty tz qx qy qz qw"]
+    for k, name in enumerate(names):
+        T = first @ np.loadtxt(seq / "gt" / "pose" / f"{name}.txt")
+        rows.append(" ".join(f"{v:.7f}" for v in [k / 30, *T[:3, 3], *Rotation.from_matrix(T[:3, :3]).as_quat()]))
+    path.write_text("\n".join(rows) + "\n")
+
+
+def test_a_recorded_trajectory_is_followed(tiny, tmp_path, capsys):
+    """``--trajectory``: the sim drives the poses it is given, so the same path gives the same frames; a malformed
+    line and a path in another frame are refused naming the file."""
+    seq, _ = tiny
+    _tum(seq, tmp_path / "t.tum", frames=6)
+    out = tmp_path / "followed"
+    assert main(["sim", "--preset", "tiny", "--seed", "3", "--trajectory", str(tmp_path / "t.tum"), "--out", str(out),
+                 "--json"]) == 0
+    s = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert s["frames"] == 6
+    for name in ("0000", "0005"):
+        a, b = (cv2.imread(str(d / "color" / f"{name}.png")).astype(int) for d in (seq, out))
+        assert np.abs(a - b).mean() < 0.05, name
+    bad = tmp_path / "bad.tum"
+    bad.write_text((tmp_path / "t.tum").read_text() + "1.0 2.0 three 0 0 0 0 1\n")
+    assert main(["sim", "--preset", "tiny", "--trajectory", str(bad), "--out", str(tmp_path / "x")]) == 2
+    assert "bad.tum:8" in capsys.readouterr().err
+    far = tmp_path / "far.tum"
+    far.write_text("0 5000 5000 1.5 0 0 0 1\n1 5001 5000 1.5 0 0 0 1\n")
+    assert main(["sim", "--preset", "tiny", "--trajectory", str(far), "--out", str(tmp_path / "y")]) == 2
+    assert "off the floor" in capsys.readouterr().err
+
+
+def test_drifting_odometry_is_written_and_the_truth_kept(tmp_path, capsys):
+    """``--pose-noise wheel``: the written poses drift from gt/pose (the first exact), and the summary says how far."""
+    out = tmp_path / "ds"
+    assert main(["sim", "--preset", "tiny", "--frames", "12", "--pose-noise", "wheel", "--out", str(out),
+                 "--json"]) == 0
+    s = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert s["pose_noise"] == "wheel" and s["drift"]["max_m"] > 0
+    written, true = (np.loadtxt(out / d / "0011.txt") for d in ("pose", "gt/pose"))
+    assert not np.allclose(written, true)
+    assert np.allclose(*(np.loadtxt(out / d / "0000.txt") for d in ("pose", "gt/pose")))
+    with pytest.raises(SystemExit) as exc:  # argparse's own exit: 2, naming the choices
+        main(["sim", "--preset", "tiny", "--pose-noise", "lidar", "--out", str(tmp_path / "z")])
+    assert exc.value.code == 2 and "vio" in capsys.readouterr().err
