@@ -48,8 +48,9 @@ RANGES: dict[str, tuple[float, bool, float]] = {
     "lever_m": _POS, "min_pixels": (6.0, True, math.inf), "min_information": _POS, "max_step_m": _POS,
     "max_step_deg": (0.0, False, 180.0), "marking_share": (0.0, True, 0.95), "marking_px": (3.0, True, 255.0),
     "marking_contrast": _POS, "marking_depth_m": _POS, "max_marking_pixels": (1.0, True, math.inf),
+    "min_marking_share": (0.0, True, 1.0),
     "odometry_sigma_m": _POS, "odometry_sigma_deg": _POS, "map_sigma_m": _POS, "initial_sigma_m": _POS,
-    "initial_sigma_deg": _POS,
+    "initial_sigma_deg": _POS, "innovation_gate": (0.0, False, 1.0), "lost_after": (1.0, True, 1e6),
     # service, occupancy
     "queue": (1.0, True, 100_000.0), "queue_mb": _POS, "queue_s": (0.0, True, 86_400.0),
     "max_robots": (1.0, True, 100_000.0),

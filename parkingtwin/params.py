@@ -193,6 +193,9 @@ class RegistrationParams:
     marking_contrast: float = 0.25  # ... brighter than its surroundings by this share of their level
     marking_depth_m: float = 10.0  # markings farther than this are too thin to find
     max_marking_pixels: int = 4000
+    # a frame's markings count when at least this share of its pixels pair with an outline (the demo lot at 640 x 360:
+    # 1,500 a frame, 0.7 %; a turn's motion blur leaves a few glints, which once pulled a pose 19 cm off)
+    min_marking_share: float = 0.002
     # the filter that carries the correction from frame to frame (registration.PoseTrack): how fast the odometry
     # drifts (per square-root metre driven) and how well a fully constrained fit knows the pose (the map's accuracy)
     odometry_sigma_m: float = 0.02
@@ -200,6 +203,8 @@ class RegistrationParams:
     map_sigma_m: float = 0.03
     initial_sigma_m: float = 0.3  # how well a robot's first pose is known
     initial_sigma_deg: float = 2.0
+    innovation_gate: float = 0.999  # a fit farther from the track than this chi-square quantile is refused ...
+    lost_after: int = 10  # ... and after this many in a row the track starts afresh
 
 
 @dataclass(frozen=True)

@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 from scipy.spatial import cKDTree
+from scipy.stats import chi2
 
 from .camera import Intrinsics, camera_rays
 from .geometry.raycast import StaticRaycaster
@@ -56,6 +57,7 @@ class RegistrationOutcome(enum.StrEnum):
     TOO_FEW_PIXELS = "too_few_pixels"  # too little of the depth fits the model near the guess: the guess stands
     TOO_FAR = "too_far"  # the fit wanted to move the pose farther than a frame's drift can be: the guess stands
     UNCONSTRAINED = "unconstrained"  # no direction was constrained
+    INCONSISTENT = "inconsistent"  # the fit disagrees with the camera's track beyond both their uncertainties
 
 
 @dataclass(frozen=True)
@@ -252,7 +254,8 @@ def _all_pairs(rc: StaticRaycaster, d: np.ndarray, Ks: Intrinsics, T: np.ndarray
     if marks is not None:
         K, px, lines = marks
         Pm, zm, pm = _marking_pairs(px, K, T, lines, gate)
-        P, z, planes = np.concatenate([P, Pm]), np.concatenate([z, zm]), np.concatenate([planes, pm])
+        if len(zm) >= p.min_marking_share * K.width * K.height:  # fewer: a blurred frame's glints, not its lines
+            P, z, planes = np.concatenate([P, Pm]), np.concatenate([z, zm]), np.concatenate([planes, pm])
     return P, z, planes, np.arange(len(z)) >= m
 
 
@@ -319,6 +322,7 @@ class PoseTrack:
         self.cov = np.diag(np.r_[np.full(3, (np.radians(p.initial_sigma_deg) * p.lever_m) ** 2),
                                  np.full(3, p.initial_sigma_m**2)])
         self.last: np.ndarray | None = None  # the last frame's odometry position
+        self.rejected = 0  # fits in a row that disagreed with the track
 
     def guess(self, T_odom: np.ndarray, p: RegistrationParams) -> np.ndarray:
         """The pose (4, 4) to register from: the odometry ``T_odom`` (4, 4) corrected as the last frame was; the
@@ -330,17 +334,40 @@ class PoseTrack:
         return self.C @ T_odom
 
     def update(self, T_odom: np.ndarray, guess: np.ndarray, reg: Registration, p: RegistrationParams
-               ) -> np.ndarray:
+               ) -> tuple[np.ndarray, bool]:
         """The pose (4, 4) to fuse at: ``guess`` moved toward the registration's fit ``reg`` as far as its
-        information weighs against the track's covariance; the correction kept for the next frame."""
-        T = guess.copy()
+        information weighs against the track's covariance; the correction kept for the next frame. False with the
+        guess where the fit is refused, or where it disagrees with the track beyond both their uncertainties (a
+        wrong match: an outline taken for its neighbour); after ``lost_after`` such frames in a row the track
+        takes the next fit as if it started afresh."""
+        T, accepted = guess.copy(), False
         if reg.outcome is RegistrationOutcome.CORRECTED:
             x = np.r_[_log_so3(reg.T_wc[:3, :3] @ guess[:3, :3].T) * p.lever_m, reg.T_wc[:3, 3] - guess[:3, 3]]
             info = reg.information / p.map_sigma_m**2
-            post = np.linalg.inv(np.linalg.inv(self.cov + 1e-12 * np.eye(6)) + info)
-            d = post @ info @ x
-            T[:3, :3] = _exp_so3(d[:3] / p.lever_m) @ guess[:3, :3]
-            T[:3, 3] = guess[:3, 3] + d[3:]
-            self.cov = post
+            if self._consistent(x, info, p):
+                post = np.linalg.inv(np.linalg.inv(self.cov + 1e-12 * np.eye(6)) + info)
+                d = post @ info @ x
+                T[:3, :3] = _exp_so3(d[:3] / p.lever_m) @ guess[:3, :3]
+                T[:3, 3] = guess[:3, 3] + d[3:]
+                self.cov, accepted = post, True
         self.C = T @ np.linalg.inv(T_odom)
-        return T
+        return T, accepted
+
+    def _consistent(self, x: np.ndarray, info: np.ndarray, p: RegistrationParams) -> bool:
+        """Whether the fit's step ``x`` (6,) agrees with the track: its Mahalanobis distance in the fit's
+        constrained directions within the ``innovation_gate`` quantile of chi-square (the track reset after
+        ``lost_after`` disagreements in a row)."""
+        lam, V = np.linalg.eigh(info)
+        V, lam = V[:, lam > 1e-9], lam[lam > 1e-9]
+        if not len(lam):
+            return False
+        S = V.T @ self.cov @ V + np.diag(1.0 / lam)
+        xk = V.T @ x
+        if float(xk @ np.linalg.solve(S, xk)) <= chi2.ppf(p.innovation_gate, len(lam)):
+            self.rejected = 0
+            return True
+        self.rejected += 1
+        if self.rejected >= p.lost_after:  # lost: the next fit is taken as a robot's first pose is
+            self.cov = PoseTrack(p).cov
+            self.rejected = 0
+        return False

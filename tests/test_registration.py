@@ -103,7 +103,7 @@ def test_the_track_carries_the_correction_to_the_next_frame_and_weighs_the_fit(l
         fr = ds.frame(i)
         odom = _moved(fr.T_wc, 0.15, 0.0, 0.0, 0.0)
         guess = track.guess(odom, P)
-        T = track.update(odom, guess, register_frame(fr.depth, ds.K, guess, rc, P, fr.rgb, lines), P)
+        T, _ = track.update(odom, guess, register_frame(fr.depth, ds.K, guess, rc, P, fr.rgb, lines), P)
         errors.append(_error(T, fr.T_wc)[0])
     assert errors[-1] < 0.05 < errors[0] + 0.05 and errors[-1] < errors[0], errors
     fr = ds.frame(12)
@@ -111,7 +111,9 @@ def test_the_track_carries_the_correction_to_the_next_frame_and_weighs_the_fit(l
     guess = track.guess(odom, P)
     assert _error(guess, fr.T_wc)[0] < 0.06  # the correction carried over
     refused = register_frame(np.zeros_like(fr.depth), ds.K, guess, rc, P)
-    np.testing.assert_allclose(track.update(odom, guess, refused, P), guess)
+    T, accepted = track.update(odom, guess, refused, P)
+    assert not accepted
+    np.testing.assert_allclose(T, guess)
 
 
 def test_reconstruct_registers_a_drifting_recording_to_the_map(lot, tmp_path):

@@ -41,7 +41,7 @@ from parkingtwin.fusion import (
 from parkingtwin.geometry import SampleKind, Surface
 from parkingtwin.geometry.raycast import StaticRaycaster
 from parkingtwin.params import ExposureParams, RegistrationParams
-from parkingtwin.registration import MarkingLines, PoseTrack, Registration, register_frame
+from parkingtwin.registration import MarkingLines, PoseTrack, Registration, RegistrationOutcome, register_frame
 from parkingtwin.selfcal import CLIPPED_U8, LUMA, CameraCalibration, FrameExposure, at_exposure, decode_u8
 
 from .cache import TileCache
@@ -299,8 +299,11 @@ class FrameFuser:
             self.tracks.popitem(last=False)
         guess = track.guess(T_odom, self.registration)
         reg = register_frame(depth, K, guess, self.rc, self.registration, rgb, self.lines)
-        T = track.update(T_odom, guess, reg, self.registration)
-        return dataclasses.replace(reg, T_wc=T, step_m=float(np.linalg.norm(T[:3, 3] - T_odom[:3, 3])))
+        T, accepted = track.update(T_odom, guess, reg, self.registration)
+        outcome = reg.outcome if accepted or reg.outcome is not RegistrationOutcome.CORRECTED else \
+            RegistrationOutcome.INCONSISTENT
+        return dataclasses.replace(reg, T_wc=T, outcome=outcome,
+                                   step_m=float(np.linalg.norm(T[:3, 3] - T_odom[:3, 3])))
 
     def _calibration(self, robot: str) -> CameraCalibration:
         """``robot``'s calibration (a new one for a robot not seen lately: a fleet's memory stays bounded)."""

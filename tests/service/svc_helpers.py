@@ -51,6 +51,12 @@ def frame_message(ds, i: int, robot: str = "r1", seq: int | None = None) -> byte
                         (f.depth * 1000).astype(np.uint16), colour_codec="png")
 
 
+# The twins that must come out the same whoever fused the frames, in whatever order, fuse at the poses given: a
+# camera's registration to the map carries a correction from frame to frame (parkingtwin/registration.py), so a robot
+# that starts at frame 10, or a worker that restarts, registers the same frame from another history.
+EXACT_POSES = "[registration]\nenabled = false\n"
+
+
 def assert_same_twin(a, b, rtol: float = 1e-4) -> None:
     """Two stores hold the same fused accumulators in every tile (sums in another order: float tolerance)."""
     fused = 0

@@ -51,9 +51,11 @@ def test_a_flood_of_slow_queries_is_refused_counted_and_never_holds_the_session(
         sub.undeclare()
         queryable.undeclare()
     answers.close()
-    # every query had exactly one answer: 1 in the pool + 2 queued answered, 5 refused as busy
-    assert sorted(got) == ["busy"] * 5 + ["ok"] * 3, got
-    assert answers.snapshot() == {"answered": 3, "busy": 5}
+    # every query had exactly one answer: at most 1 in the pool + 2 queued answered, the rest refused as busy (2 only
+    # when the flood filled the queue before the pool's thread took the first: a loaded machine's schedule)
+    counts = answers.snapshot()
+    assert len(got) == 8 and counts["answered"] + counts["busy"] == 8 and counts["answered"] in (2, 3), counts
+    assert sorted(got) == ["busy"] * counts["busy"] + ["ok"] * counts["answered"], got
 
 
 def test_an_answer_that_raises_replies_an_error_and_the_pool_goes_on():

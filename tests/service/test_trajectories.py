@@ -47,6 +47,8 @@ def test_a_late_query_gets_the_robots_trails(tiny_ds, tiny_store):
     poses = np.array([ds.frame(i).T_wc[:2, 3] for i in range(12)])
     got = np.column_stack([trail["x"], trail["y"]])
     assert 2 <= len(got) <= 12
-    assert np.allclose(got[0], poses[0], atol=1e-3)  # the first pose is kept, each later one is a frame's
-    assert all(np.min(np.linalg.norm(poses - p, axis=1)) < 1e-3 for p in got)
+    # the first pose is kept, each later one is a frame's: as registered to the map (the poses given are exact here,
+    # the registration's own error is about a centimetre)
+    assert np.allclose(got[0], poses[0], atol=0.04)
+    assert all(np.min(np.linalg.norm(poses - p, axis=1)) < 0.04 for p in got)
     assert np.all(np.linalg.norm(np.diff(got, axis=0), axis=1) >= 0.05 - 1e-3)

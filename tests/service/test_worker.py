@@ -15,10 +15,10 @@ import pytest
 import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from svc_helpers import assert_same_twin, finish, start, wait_ready, worker_in_process
+from svc_helpers import EXACT_POSES, assert_same_twin, finish, start, wait_ready, worker_in_process
 
 from parkingtwin.datasets import IcparkDataset
-from parkingtwin.params import DatasetParams, ExposureParams, Params
+from parkingtwin.params import DatasetParams, ExposureParams, Params, RegistrationParams
 from parkingtwin.service.keys import Keys
 from parkingtwin.service.messages import decode_tile, encode_frame, pack
 from parkingtwin.service.session import free_port, zenoh_config
@@ -33,10 +33,11 @@ KEYS = Keys("demo", "B1")
 
 
 def offline(tiny_ds, store_path) -> TileStore:
+    """The offline twin at the poses given (see ``svc_helpers.EXACT_POSES``)."""
     store = TileStore.open(store_path, "r+")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        reconstruct(tiny_ds, store)
+        reconstruct(tiny_ds, store, params=Params(registration=RegistrationParams(enabled=False)))
     return TileStore.open(store_path)
 
 
@@ -44,7 +45,9 @@ def test_three_robots_give_the_offline_twin(tiny_ds, tiny_store, tmp_path):
     live, ref = tiny_store("live"), tiny_store("ref")
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
-    worker = start("worker", "--store", str(live), "--listen", ep, "--idle-exit", "4", "--json")
+    (tmp_path / "p.toml").write_text(EXACT_POSES)
+    worker = start("worker", "--store", str(live), "--listen", ep, "--idle-exit", "4", "--params",
+                   str(tmp_path / "p.toml"), "--json")
     wait_ready(worker)
     with zenoh.open(zenoh_config("peer", [ep])) as session:
         watcher = Watcher(session, KEYS, tmp_path / "watch", tileset=True).start()
@@ -95,7 +98,9 @@ def test_a_raw_robot_is_self_calibrated_live_as_offline(tiny_ds, tiny_store):
     frame as reconstruct does it (which primes its vignetting first; here it does not, as a live worker cannot)."""
     live, ref = tiny_store("live"), tiny_store("ref")
     ep = f"tcp/127.0.0.1:{free_port()}"
-    worker = start("worker", "--store", str(live), "--listen", ep, "--idle-exit", "4", "--json")
+    (live.parent / "p.toml").write_text(EXACT_POSES)
+    worker = start("worker", "--store", str(live), "--listen", ep, "--idle-exit", "4", "--params",
+                   str(live.parent / "p.toml"), "--json")
     wait_ready(worker)
     robot = start("robot", str(tiny_ds), "--robot", "r1", "--frames", "0:20", "--rate", "10", "--colour", "png",
                   "--raw", "--connect", ep, "--json")
@@ -103,7 +108,8 @@ def test_a_raw_robot_is_self_calibrated_live_as_offline(tiny_ds, tiny_store):
     status = finish(worker)[-1]
     assert status["frames_fused"] == 20 and status["rejects"] == {}, status
     assert status["robots"]["r1"]["exposure"]["source"] in ("estimated", "held")
-    params = Params(dataset=DatasetParams(photometric=False), exposure=ExposureParams(prime_frames=0))
+    params = Params(dataset=DatasetParams(photometric=False), exposure=ExposureParams(prime_frames=0),
+                    registration=RegistrationParams(enabled=False))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         got = reconstruct(tiny_ds, TileStore.open(ref, "r+"), params=params, frames=range(20), robot="r1")
@@ -132,7 +138,8 @@ def test_overload_drops_are_counted(tiny_ds, tiny_store, tmp_path):
 def test_sigkill_then_resume_fuses_each_frame_once(tiny_ds, tiny_store):
     live, ref = tiny_store("live"), tiny_store("ref")
     # (queue_s 0: the robot sent again replays at full speed, and every frame must reach the store)
-    (live.parent / "p.toml").write_text("[service]\nbake_every_s = 0.5\ncommit_every_s = 0.5\nqueue_s = 0.0\n")
+    (live.parent / "p.toml").write_text("[service]\nbake_every_s = 0.5\ncommit_every_s = 0.5\nqueue_s = 0.0\n"
+                                        + EXACT_POSES)
     ep = f"tcp/127.0.0.1:{free_port()}"
     args = ["worker", "--store", str(live), "--listen", ep, "--params", str(live.parent / "p.toml"), "--json"]
     worker = start(*args)

@@ -29,10 +29,13 @@ def test_dask_run_equals_the_single_process_run(tiny, tmp_path, capsys):
     other = tmp_path / "other"  # a second sequence of the same lot (another seed: other cars, another route)
     generate("tiny", other, seed=8, frames=6)
     one, many = tmp_path / "one.zarr", tmp_path / "dask.zarr"
-    assert main(["reconstruct", str(tiny), str(other), "--store", str(one), "--json"]) == 0
+    # at the poses given: each partition's camera registers from a fresh track (its correction starts anew)
+    exact = tmp_path / "exact.toml"
+    exact.write_text("[registration]\nenabled = false\n")
+    assert main(["reconstruct", str(tiny), str(other), "--store", str(one), "--params", str(exact), "--json"]) == 0
     capsys.readouterr()
     assert main(["reconstruct", str(tiny), str(other), "--store", str(many), "--workers", "2", "--partitions", "3",
-                 "--json"]) == 0
+                 "--params", str(exact), "--json"]) == 0
     r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert r["frames"] == 22 and r["partitions"] == 3 and r["dask_workers"] == 2 and len(r["robots"]) == 2
     a, b = TileStore.open(one), TileStore.open(many)

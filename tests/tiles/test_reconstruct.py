@@ -51,7 +51,7 @@ def test_reconstruct_eval_cli(tiny, tmp_path, capsys):
 def test_frame_order_does_not_change_the_twin(tiny, tmp_path):
     import warnings
 
-    from parkingtwin.params import Params
+    from parkingtwin.params import Params, RegistrationParams
     from parkingtwin.tiles.build import build_geometry
     from parkingtwin.tiles.reconstruct import reconstruct
 
@@ -60,7 +60,9 @@ def test_frame_order_does_not_change_the_twin(tiny, tmp_path):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             s, _, _ = build_geometry(tiny / "map.osm", tmp_path / f"{name}.zarr", Params())
-        reconstruct(tiny, TileStore.open(s.path, "r+"), frames=order)
+        # at the poses given: a registration carries its correction from frame to frame, so it depends on the order
+        reconstruct(tiny, TileStore.open(s.path, "r+"), frames=order,
+                    params=Params(registration=RegistrationParams(enabled=False)))
         stores.append(TileStore.open(s.path))
     a, b = stores
     assert a.info()["versions"].keys() == b.info()["versions"].keys()
