@@ -123,12 +123,11 @@ class MarkingLines:
 def marking_pixels(rgb: np.ndarray, p: RegistrationParams) -> np.ndarray:
     """(M,) flat indices of the pixels of ``rgb`` (H, W, 3) uint8 that look like paint: brighter than their
     surroundings by ``marking_contrast`` of the surroundings' level (a white top-hat over ``marking_px`` pixels; a
-    ratio, so the camera's exposure does not matter); at most ``max_marking_pixels``, evenly."""
+    ratio, so the camera's exposure does not matter)."""
     grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
     kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (p.marking_px, p.marking_px))
     opened = cv2.morphologyEx(grey, cv2.MORPH_OPEN, kernel)
-    px = np.flatnonzero((grey.astype(np.int16) - opened) > p.marking_contrast * np.maximum(opened, 8))
-    return px[:: max(1, len(px) // p.max_marking_pixels + 1)]
+    return np.flatnonzero((grey.astype(np.int16) - opened) > p.marking_contrast * np.maximum(opened, 8))
 
 
 def sample_depth(depth: np.ndarray, K: Intrinsics, width_px: int) -> tuple[np.ndarray, Intrinsics]:
@@ -254,7 +253,8 @@ def _all_pairs(rc: StaticRaycaster, d: np.ndarray, Ks: Intrinsics, T: np.ndarray
     if marks is not None:
         K, px, lines = marks
         Pm, zm, pm = _marking_pairs(px, K, T, lines, gate)
-        if len(zm) >= p.min_marking_share * K.width * K.height:  # fewer: a blurred frame's glints, not its lines
+        # fewer: a blurred frame's glints, not its lines
+        if len(zm) >= min(p.min_marking_share * K.width * K.height, p.max_marking_pixels / 4):
             P, z, planes = np.concatenate([P, Pm]), np.concatenate([z, zm]), np.concatenate([planes, pm])
     return P, z, planes, np.arange(len(z)) >= m
 
@@ -275,7 +275,8 @@ def register_frame(depth: np.ndarray, K: Intrinsics, T_guess: np.ndarray, rc: St
     d, Ks = sample_depth(depth, K, p.width_px)
     marks = None
     if lines is not None and rgb is not None and p.marking_share > 0 and len(lines.points):
-        marks = (K, _on_floor(marking_pixels(rgb, p), depth, K, T_guess, p), lines)
+        px = _on_floor(marking_pixels(rgb, p), depth, K, T_guess, p)
+        marks = (K, px[:: max(1, len(px) // p.max_marking_pixels + 1)], lines)  # at most max_marking_pixels, evenly
     T, fit = T_guess.copy(), None
     gates = np.geomspace(p.gate_m, min(p.final_gate_m, p.gate_m), p.iterations)
     for k, gate in enumerate(gates):
