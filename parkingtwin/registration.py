@@ -196,16 +196,16 @@ def _solve(H: np.ndarray, g: np.ndarray, floor: float) -> tuple[np.ndarray, np.n
     return -inv @ g, inv, int(keep.sum()), (V[:, keep] * lam[keep]) @ V[:, keep].T
 
 
-def _information(J: np.ndarray, w: np.ndarray, r: np.ndarray, rows: np.ndarray, sw: float
+def _information(J: np.ndarray, w: np.ndarray, r: np.ndarray, rows: slice, sw: float
                  ) -> tuple[np.ndarray, np.ndarray]:
     """The normal equations' matrix (6, 6) and vector (6,) of the pairs ``rows``, normalised by the weight ``sw``."""
     Jw = J[rows] * w[rows, None]
     return Jw.T @ J[rows] / sw, Jw.T @ r[rows] / sw
 
 
-def _gauss_newton(P: np.ndarray, z: np.ndarray, planes: np.ndarray, mark: np.ndarray, T: np.ndarray, gate: float,
+def _gauss_newton(P: np.ndarray, z: np.ndarray, planes: np.ndarray, m: int, T: np.ndarray, gate: float,
                   p: RegistrationParams) -> tuple[np.ndarray, dict]:
-    """One robust Gauss-Newton step from pose ``T`` (the pairs ``mark`` (N,) bool, the markings', weigh
+    """One robust Gauss-Newton step from pose ``T`` (the pairs from ``m`` on, the markings', weigh
     ``marking_share`` of the whole): the new pose and the fit's figures (pairs used, the information's constrained
     directions and the covariance)."""
     R, o = T[:3, :3], T[:3, 3]
@@ -216,12 +216,13 @@ def _gauss_newton(P: np.ndarray, z: np.ndarray, planes: np.ndarray, mark: np.nda
     scale = gate / 3.0
     robust = (scale**2 / (scale**2 + r**2)) ** 2  # Geman-McClure
     w = near * robust / (1.0 + (z / p.noise_depth_m) ** 2) ** 2
-    w_mark, w_rest = float(w[mark].sum()), float(w[~mark].sum())
+    structure, mark = slice(0, m), slice(m, None)  # views: the markings' pairs come last
+    w_mark, w_rest = float(w[mark].sum()), float(w[structure].sum())
     if w_mark > 0 and w_rest > 0:  # the markings' pairs weigh marking_share of the whole, however few they are
         w[mark] *= p.marking_share / (1.0 - p.marking_share) * w_rest / w_mark
     J = np.concatenate([np.cross(Q, n) / p.lever_m, n], 1)  # d r / d (rotation * lever, translation)
     sw = max(float(w.sum()), 1e-12)
-    (H, g), (H_mark, g_mark) = _information(J, w, r, ~mark, sw), _information(J, w, r, mark, sw)
+    (H, g), (H_mark, g_mark) = _information(J, w, r, structure, sw), _information(J, w, r, mark, sw)
     if p.markings_fill_only:  # the markings count only where the structure is blind
         lam, V = np.linalg.eigh(H)
         blind = V[:, lam < p.min_information]
@@ -233,7 +234,7 @@ def _gauss_newton(P: np.ndarray, z: np.ndarray, planes: np.ndarray, mark: np.nda
     out[:3, 3] = o + x[3:]
     var = float((w * r**2).sum() / sw)
     cov = inv * var / max(float(near.sum()), 1.0)
-    return out, {"pixels": int(near.sum()), "markings": int((near & mark).sum()), "dims": dims,
+    return out, {"pixels": int(near.sum()), "markings": int(near[mark].sum()), "dims": dims,
                  "rms": np.sqrt(var), "cov": cov, "information": kept}
 
 
@@ -245,9 +246,9 @@ def _step(T0: np.ndarray, T: np.ndarray) -> tuple[float, float]:
 
 
 def _all_pairs(rc: StaticRaycaster, d: np.ndarray, Ks: Intrinsics, T: np.ndarray, p: RegistrationParams,
-               marks: tuple | None, gate: float) -> tuple[np.ndarray, ...]:
+               marks: tuple | None, gate: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """The structure's pairs and, with ``marks`` (the frame's camera, marking pixels, lines), the markings'
-    (appended): points, depths, planes and which pairs are markings'."""
+    (appended): points, depths, planes and how many are the structure's (the first)."""
     P, z, planes = _pairs(rc, d, Ks, T, p)
     m = len(z)
     if marks is not None:
@@ -256,7 +257,7 @@ def _all_pairs(rc: StaticRaycaster, d: np.ndarray, Ks: Intrinsics, T: np.ndarray
         # fewer: a blurred frame's glints, not its lines
         if len(zm) >= min(p.min_marking_share * K.width * K.height, p.max_marking_pixels / 4):
             P, z, planes = np.concatenate([P, Pm]), np.concatenate([z, zm]), np.concatenate([planes, pm])
-    return P, z, planes, np.arange(len(z)) >= m
+    return P, z, planes, m
 
 
 def register_frame(depth: np.ndarray, K: Intrinsics, T_guess: np.ndarray, rc: StaticRaycaster,
@@ -281,10 +282,10 @@ def register_frame(depth: np.ndarray, K: Intrinsics, T_guess: np.ndarray, rc: St
     gates = np.geomspace(p.gate_m, min(p.final_gate_m, p.gate_m), p.iterations)
     for k, gate in enumerate(gates):
         if k % p.recast_every == 0:  # pairs from the pose reached
-            P, z, planes, mark = _all_pairs(rc, d, Ks, T, p, marks, float(gates[0]))
+            P, z, planes, m = _all_pairs(rc, d, Ks, T, p, marks, float(gates[0]))
         if len(z) < p.min_pixels:
             break
-        T, fit = _gauss_newton(P, z, planes, mark, T, float(gate), p)
+        T, fit = _gauss_newton(P, z, planes, m, T, float(gate), p)
         if fit["pixels"] < p.min_pixels:
             break
     return _outcome(T_guess, T, fit, p)
