@@ -410,7 +410,8 @@ def cmd_to_bag(args: argparse.Namespace) -> int:
     if args.frames is not None and args.frames < 1:
         raise InputError("--frames", f"{args.frames} is not a positive number of frames")
     got = write_bag(args.dataset, args.out, camera=Camera(args.camera), storage=args.storage, colour=args.colour,
-                    depth=args.depth, frames=args.frames, depth_skew_ms=args.depth_skew_ms, progress=not args.json)
+                    depth=args.depth, frames=args.frames, depth_skew_ms=args.depth_skew_ms, progress=not args.json,
+                    exposure=not args.no_exposure)
     emit(args, got, [f"wrote {got['frames']} frames as a {got['camera']} robot records them: {got['bag']} "
                       f"({got['bytes'] / 1e6:.1f} MB); the odom frame in the world: {got['bag']}.world_from_odom.txt"])
     return 0
@@ -434,6 +435,9 @@ def _add_to_bag(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--depth", choices=["32FC1", "16UC1", "compressedDepth"], default="32FC1", help="depth (32FC1)")
     p.add_argument("--frames", type=int, help="the first N frames (default: all)")
     p.add_argument("--depth-skew-ms", type=float, default=0.0, help="depth stamps this late against the colour's")
+    p.add_argument("--no-exposure", action="store_true",
+                   help="leave out the driver's exposure metadata (RealSense: .../color/metadata; a recording that did "
+                        "not record it): the reader then self-calibrates")
     add_json_flag(p)
     p.set_defaults(func=cmd_to_bag)
 

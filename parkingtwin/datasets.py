@@ -343,7 +343,8 @@ def open_dataset(path: str | Path, camera_height_m: float | None = None, level: 
     )
 
     if is_bag(path):
-        return BagDataset(path, bag or BagOptions(), camera_height_m=camera_height_m, level=level)
+        return BagDataset(path, bag or BagOptions(), camera_height_m=camera_height_m, level=level,
+                          photometric=photometric)
     if bag is not None and not Path(path).is_dir():
         raise InputError(path, "is not a ROS recording (a rosbag2 folder, .mcap, .db3 or .bag file)")
     return IcparkDataset(path, camera_height_m=camera_height_m, level=level, photometric=photometric)

@@ -20,7 +20,9 @@ from parkingtwin.binning import bin_frame
 from parkingtwin.datasets import Frame, WheeledPoses, check_pose
 from parkingtwin.errors import InputError
 from parkingtwin.imageio import image_fault
+from parkingtwin.photometric import Photometric
 
+from .exposure import exposure_of, exposures_at
 from .images import CameraModel, ImageFault, camera_of, colour_of, depth_of
 from .register import register_depth
 from .tf import TransformBuffer, TransformMissing
@@ -130,6 +132,7 @@ class _Index:
     tf: TransformBuffer = field(default_factory=TransformBuffer)
     skipped: dict[str, int] = field(default_factory=dict)
     logs: dict[str, list[int]] = field(default_factory=lambda: {"colour": [], "depth": []})  # every message's log ns
+    exposure: list[tuple[int, float]] = field(default_factory=list)  # the driver's (stamp ns, exposure x gain)
 
     def skip(self, why: str) -> None:
         self.skipped[why] = self.skipped.get(why, 0) + 1
@@ -150,11 +153,11 @@ class BagDataset(WheeledPoses):
     (uint16 mm, ``depth_scale`` 1000), ``sequence_id``; ``skipped``: frames left out, counted by reason."""
 
     depth_scale = 1000.0
-    photometric = None
+    photometric: Photometric | None = None  # the driver's exposure report, undone (``photometric``)
 
     def __init__(self, path: str | Path, options: BagOptions = BagOptions(), camera_height_m: float | None = None,
-                 level: bool = False) -> None:
-        self.root, self.options = Path(path), options
+                 level: bool = False, photometric: bool = True) -> None:
+        self.root, self.options, self.use_photometric = Path(path), options, photometric
         self.camera_height_m, self.level = camera_height_m, level
         if not self.root.exists():
             raise InputError(self.root, "no such recording")
@@ -201,6 +204,8 @@ class BagDataset(WheeledPoses):
             roles[t["odom"]] = "odom"
         if t["depth_info"]:
             roles[t["depth_info"]] = "depth_info"
+        if t["metadata"]:
+            roles[t["metadata"]] = "metadata"
         conns = [c for c in r.connections if c.topic in roles]
         ordinal = {"colour": 0, "depth": 0}
         for conn, log_ns, raw in r.messages(conns):
@@ -237,6 +242,8 @@ class BagDataset(WheeledPoses):
             idx.depth_info = camera_of(msg)
         elif role in ("tf", "tf_static", "odom"):
             add_transforms(idx.tf, role, msg, topic)
+        elif role == "metadata":
+            idx.exposure.append((stamp_ns(msg.header), exposure_of(msg.json_data)))
 
     # ---- pairing and poses
     def _pair(self) -> None:
@@ -312,6 +319,16 @@ class BagDataset(WheeledPoses):
         self.names = [str(c[0]) for c in self._colour]
         self._T = self._world(T[keep])
         self.K = idx.info.K
+        self.photometric = self._driver_exposure(stamps[keep])
+
+    def _driver_exposure(self, stamps: np.ndarray) -> Photometric | None:
+        """The exposure the driver reported for each frame (:mod:`parkingtwin.bags.exposure`), where it did and the
+        reader undoes it (``photometric``); the other frames are self-calibrated."""
+        if not self.use_photometric or not self._index.exposure:
+            return None
+        ev = exposures_at(stamps, self._index.exposure, int(self.options.tolerance_ms * 1e6))
+        known = {name: float(e) for name, e in zip(self.names, ev, strict=True) if np.isfinite(e) and abs(e) <= 20}
+        return Photometric(known) if known else None
 
     def _lookup(self, fixed: str, cam: str, stamps: np.ndarray):
         frames = {c[1] for c in self._colour}
@@ -369,16 +386,21 @@ class BagDataset(WheeledPoses):
         return {"frames": len(self), "topics": self.topics, "skipped": self.skipped, **self.options.record()}
 
     def frame(self, i: int, bin: int = 1) -> Frame:
-        """Frame ``i``; with ``bin`` b > 1 binned b x b, with its camera in ``Frame.K``."""
+        """Frame ``i`` (at the reference exposure where the driver reported its exposure); with ``bin`` b > 1
+        binned b x b, with its camera in ``Frame.K``."""
         rgb, depth = self._read(i)
+        if self.photometric is not None:
+            rgb = self.photometric.correct(rgb, self.names[i])
         if bin <= 1:
             return Frame(i, rgb, depth, self.pose(i))
         rgb, depth, K = bin_frame(rgb, depth, self.K, bin)
         return Frame(i, rgb, depth, self.pose(i), K)
 
     def colour(self, i: int, corrected: bool = True) -> np.ndarray:
-        """(H, W, 3) uint8 sRGB of frame ``i``."""
-        return self._read(i)[0]
+        """(H, W, 3) uint8 sRGB of frame ``i``, at the reference exposure where the driver reported its exposure
+        (and ``corrected``)."""
+        rgb = self._read(i)[0]
+        return self.photometric.correct(rgb, self.names[i]) if corrected and self.photometric is not None else rgb
 
     def raw_depth(self, i: int) -> np.ndarray:
         """(H, W) uint16 millimetres of frame ``i`` (0 invalid; beyond 65.535 m clipped)."""

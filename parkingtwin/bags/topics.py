@@ -13,6 +13,7 @@ IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 INFO_TYPE = "sensor_msgs/msg/CameraInfo"
 ODOM_TYPE = "nav_msgs/msg/Odometry"
 TF_TYPE = "tf2_msgs/msg/TFMessage"
+METADATA_TYPE = "realsense2_camera_msgs/msg/Metadata"  # the frame's exposure and gain (parkingtwin.bags.exposure)
 
 
 class Camera(str, Enum):
@@ -30,6 +31,7 @@ class CameraTopics:
     info: tuple[str, ...]
     odom: tuple[str, ...] = ()
     depth_info: tuple[str, ...] = ()
+    metadata: tuple[str, ...] = ()  # the colour stream's per-frame metadata, where the driver publishes it
 
 
 PRESETS = {
@@ -52,6 +54,7 @@ PRESETS = {
         depth=("aligned_depth_to_color/image_raw", "aligned_depth_to_color/image_raw/compressedDepth"),
         info=("color/camera_info",),
         depth_info=("aligned_depth_to_color/camera_info",),
+        metadata=("color/metadata",),
     ),
     # anything else: the image topics by their names
     Camera.GENERIC: CameraTopics(
@@ -96,7 +99,8 @@ def _match(wanted: tuple[str, ...], topics: dict[str, str], types: tuple[str, ..
 
 def select_topics(topics: dict[str, str], camera: Camera = Camera.GENERIC, colour: str | None = None,
                   depth: str | None = None, info: str | None = None, odom: str | None = None) -> dict[str, str | None]:
-    """The topics to read: ``{"colour", "depth", "info", "odom", "depth_info"}`` (None: not in the recording) from
+    """The topics to read: ``{"colour", "depth", "info", "odom", "depth_info", "metadata"}`` (None: not in the
+    recording) from
     ``topics`` (name -> message type), the preset and the overrides (a given name must be in the recording)."""
     p = PRESETS[Camera(camera)]
     p = replace(p, **{k: (v,) for k, v in (("colour", colour), ("depth", depth), ("info", info), ("odom", odom))
@@ -106,4 +110,5 @@ def select_topics(topics: dict[str, str], camera: Camera = Camera.GENERIC, colou
     got["info"] = _match(p.info, topics, (INFO_TYPE,))
     got["odom"] = _match(p.odom, topics, (ODOM_TYPE,)) if p.odom else None
     got["depth_info"] = _match(p.depth_info, topics, (INFO_TYPE,)) if p.depth_info else None
+    got["metadata"] = _match(p.metadata, topics, (METADATA_TYPE,)) if p.metadata else None
     return got

@@ -2,8 +2,9 @@
 compressed), depth (32FC1 metres, 16UC1 millimetres, or image_transport's compressedDepth), CameraInfo, the
 robot's odometry and /tf (``odom -> base_link``, moving) and /tf_static (``base_link -> camera optical frame``).
 The colour is the sequence's as recorded: a sim folder's ``exposure.txt`` and ``vignette.png`` are not applied (no
-driver applies them) and not written (ZED's wrapper publishes no per-frame exposure; a reader estimates it,
-:mod:`parkingtwin.selfcal`).
+driver applies them). The exposure goes where a driver puts it: the RealSense layout writes each colour frame's
+``actual_exposure`` (10 ms at the sequence's reference, times 2^EV) on ``.../color/metadata`` as realsense2_camera
+does; ZED's wrapper publishes no per-frame exposure (a reader estimates it, :mod:`parkingtwin.selfcal`).
 
 The odom frame starts at the robot's first pose, as a robot's odometry does: the world (map) pose of the recording
 is ``world_from_odom`` (returned, and written beside the bag as ``world_from_odom.txt``).
@@ -11,6 +12,7 @@ is ``world_from_odom`` (returned, and written beside the bag as ``world_from_odo
 
 from __future__ import annotations
 
+import json
 import struct
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,7 +24,9 @@ from tqdm import tqdm
 
 from parkingtwin.datasets import IcparkDataset
 from parkingtwin.errors import InputError
+from parkingtwin.photometric import read_photometric
 
+from .exposure import METADATA_DEFINITION, METADATA_TYPE
 from .topics import Camera
 
 __all__ = ["BASE_FROM_OPTICAL", "LAYOUTS", "BagLayout", "RosMessages", "write_bag"]
@@ -40,13 +44,15 @@ class BagLayout:
     info: str
     optical_frame: str
     odom: str | None
+    metadata: str | None = None  # the colour stream's metadata (exposure and gain), where the driver publishes it
 
 
 LAYOUTS = {
     Camera.ZED: BagLayout("/zed/zed_node/rgb/image_rect_color", "/zed/zed_node/depth/depth_registered",
                           "/zed/zed_node/rgb/camera_info", "zed_left_camera_frame_optical", "/zed/zed_node/odom"),
     Camera.REALSENSE: BagLayout("/camera/camera/color/image_raw", "/camera/camera/aligned_depth_to_color/image_raw",
-                                "/camera/camera/color/camera_info", "camera_color_optical_frame", None),
+                                "/camera/camera/color/camera_info", "camera_color_optical_frame", None,
+                                "/camera/camera/color/metadata"),
     Camera.GENERIC: BagLayout("/camera/image_raw", "/camera/depth/image_raw", "/camera/camera_info",
                               "camera_optical_frame", "/odom"),
 }
@@ -64,6 +70,7 @@ class RosMessages:
             self.ts.register(
                 get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage")
             )
+        self.ts.register(get_types_from_msg(METADATA_DEFINITION, METADATA_TYPE))  # RealSense's, not in the stores
         self.T = self.ts.types
 
     def serialize(self, msg, msgtype: str) -> bytes:
@@ -83,6 +90,12 @@ class RosMessages:
     def compressed(self, ns: int, frame: str, fmt: str, data: bytes):
         return self.T["sensor_msgs/msg/CompressedImage"](header=self.header(ns, frame), format=fmt,
                                                           data=np.frombuffer(data, np.uint8))
+
+    def metadata(self, ns: int, frame: str, exposure: float, gain: float):
+        """realsense2_camera's Metadata of a colour frame: its ``actual_exposure`` and ``gain_level``."""
+        data = json.dumps({"frame_number": int((ns - T0_NS) // FRAME_NS), "actual_exposure": round(exposure, 3),
+                           "gain_level": gain, "auto_exposure": 1})
+        return self.T[METADATA_TYPE](header=self.header(ns, frame), json_data=data)
 
     def info(self, ns: int, frame: str, K) -> object:
         k = np.array([K.fx, 0, K.cx, 0, K.fy, K.cy, 0, 0, 1], float)
@@ -172,11 +185,14 @@ def _depth_message(m: RosMessages, ns: int, frame: str, depth: np.ndarray, codec
 
 def write_bag(dataset: str | Path, out: str | Path, camera: Camera = Camera.ZED, storage: str = "mcap",
               colour: str = "jpeg", depth: str = "32FC1", frames: int | None = None, depth_skew_ms: float = 0.0,
-              progress: bool = False) -> dict:
+              progress: bool = False, exposure: bool = True) -> dict:
     """Write ``frames`` (default all) of an ICPARK-layout sequence as a recording at ``out`` (``storage``: mcap,
     sqlite3 or ros1). Frames are 30 frames/s apart; depth stamps ``depth_skew_ms`` after the colour's. Returns the
-    topics, ``world_from_odom`` (4, 4 as a list) and the bytes written."""
+    topics, ``world_from_odom`` (4, 4 as a list) and the bytes written. ``exposure`` false: no driver metadata
+    even where the layout has it (a recording made without it)."""
     ds = IcparkDataset(dataset, photometric=False)  # the colour as the sensor gave it: no camera undoes its exposure
+    cal = read_photometric(dataset, ds.names, (ds.K.height, ds.K.width)) if exposure else None
+    exposure = cal.exposure if cal is not None else {}
     n = min(len(ds), frames) if frames else len(ds)
     out, lay, m = Path(out), LAYOUTS[Camera(camera)], RosMessages(storage == "ros1")
     if out.exists():
@@ -197,6 +213,9 @@ def write_bag(dataset: str | Path, out: str | Path, camera: Camera = Camera.ZED,
                 "tf_static": writer.add_connection("/tf_static", "tf2_msgs/msg/TFMessage", typestore=m.ts)}
         if lay.odom:
             conn["odom"] = writer.add_connection(lay.odom, "nav_msgs/msg/Odometry", typestore=m.ts)
+        if lay.metadata and exposure:
+            conn["metadata"] = writer.add_connection(lay.metadata, METADATA_TYPE, typestore=m.ts)
+            topics["metadata"] = lay.metadata
         writer.write(conn["tf_static"], T0_NS, m.serialize(m.transform(T0_NS, "base_link", lay.optical_frame,
                                                                        BASE_FROM_OPTICAL), "tf2_msgs/msg/TFMessage"))
         skew = round(depth_skew_ms * 1e6)
@@ -210,6 +229,9 @@ def write_bag(dataset: str | Path, out: str | Path, camera: Camera = Camera.ZED,
                      (ns + skew, "depth", *_depth_message(m, ns + skew, lay.optical_frame, f.depth, depth))]
             if lay.odom:
                 parts.append((ns, "odom", "nav_msgs/msg/Odometry", m.odometry(ns, "odom", "base_link", odom)))
+            if "metadata" in conn and ds.names[i] in exposure:
+                us = 10_000.0 * 2.0 ** exposure[ds.names[i]]
+                parts.append((ns, "metadata", METADATA_TYPE, m.metadata(ns, lay.optical_frame, us, 16.0)))
             for t, role, msgtype, msg in sorted(parts, key=lambda p: p[0]):
                 writer.write(conn[role], t, m.serialize(msg, msgtype))
     where = out if out.exists() else out.with_suffix(".bag")

@@ -11,11 +11,13 @@ def rewrite(src: Path, dst: Path, change) -> Path:
     """Copy a rosbag2 recording message by message through ``change(topic, log_ns, raw, msgtype)``, which returns
     the (log_ns, raw) pairs to write in its place (none: the message is dropped)."""
     from rosbags.rosbag2 import StoragePlugin, Writer
-    from rosbags.typesys import Stores, get_typestore
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     from parkingtwin.bags.dataset import open_reader
+    from parkingtwin.bags.exposure import METADATA_DEFINITION, METADATA_TYPE
 
     ts = get_typestore(Stores.ROS2_HUMBLE)
+    ts.register(get_types_from_msg(METADATA_DEFINITION, METADATA_TYPE))  # RealSense's metadata
     with open_reader(src) as r, Writer(dst, version=8, storage_plugin=StoragePlugin.MCAP) as w:
         conns = {c.topic: w.add_connection(c.topic, c.msgtype, typestore=ts) for c in r.connections}
         for c, t, raw in r.messages():

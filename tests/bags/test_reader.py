@@ -39,7 +39,7 @@ def test_bag_fuses_as_its_folder(seq, seq_store, tmp_path, storage, colour, dept
     """The same frames as a lossless recording and as a folder give the same accumulators (within 1e-4): the bag's
     colour is the raw frames' (no camera undoes its exposure), both self-calibrated alike."""
     got = write_bag(seq, tmp_path / "rec", camera=camera, storage=storage, colour=colour, depth=depth,
-                    depth_skew_ms=-6.0)
+                    depth_skew_ms=-6.0, exposure=False)  # without RealSense's metadata (see the test below)
     folder, bag = seq_store("folder"), seq_store("bag")
     raw = tmp_path / "raw.toml"
     raw.write_text("[dataset]\nphotometric = false\n")
@@ -55,6 +55,60 @@ def test_bag_fuses_as_its_folder(seq, seq_store, tmp_path, storage, colour, dept
     rec = attrs["recording"]
     assert rec["frames"] == 24 and rec["skipped"] == {} and rec["camera"] == camera
     assert attrs["exposure"]["frames"] == 24  # every frame's exposure estimated: the recording gives none
+
+
+def test_realsense_metadata_gives_each_frames_exposure(seq, seq_store, tmp_path):
+    """RealSense's colour metadata (``actual_exposure``, ``gain_level``) gives each frame's exposure: the bag fuses as
+    the folder with the same exposures (relative to the first frame's) and no vignette file, and nothing is
+    estimated; a metadata message that does not parse is counted and its frame self-calibrated."""
+    from parkingtwin.datasets import known_photometry
+    from parkingtwin.photometric import read_photometric, write_photometric
+
+    got = write_bag(seq, tmp_path / "rec", camera="realsense", storage="mcap", colour="raw", depth="16UC1")
+    assert got["topics"]["metadata"] == "/camera/camera/color/metadata"
+    folder = IcparkDataset(seq, photometric=False)
+    truth = read_photometric(seq, folder.names, (folder.K.height, folder.K.width)).exposure
+    view = tmp_path / "view"  # the folder with the driver's exposures and no vignette.png
+    view.mkdir()
+    for f in seq.iterdir():
+        if f.name not in ("exposure.txt", "vignette.png"):
+            (view / f.name).symlink_to(f)
+    first = truth[folder.names[0]]
+    write_photometric(view, {n: round(e - first, 6) for n, e in truth.items()})
+    world = got["bag"] + ".world_from_odom.txt"
+    ds = BagDataset(got["bag"], BagOptions(camera=Camera.REALSENSE, world_from_odom=world_tuple(world)))
+    assert known_photometry(ds) == (frozenset(ds.names), False)
+    np.testing.assert_allclose([ds.photometric.exposure[n] for n in ds.names],
+                               [truth[n] - first for n in folder.names], atol=1e-5)
+    a, b = seq_store("folder"), seq_store("bag")
+    assert main(["reconstruct", str(view), "--store", str(a), "--json"]) == 0
+    assert main(["reconstruct", got["bag"], "--store", str(b), "--camera", "realsense", "--json",
+                 "--world-from-odom", world]) == 0
+    bad, seen = _texels_differing(_states(a), _states(b))
+    assert seen > 50_000 and bad <= seen * 1e-4
+    assert TileStore.open(b).attrs["reconstruct"]["exposure"] is None  # every frame's exposure given
+
+    n = {"k": 0}
+
+    def garble(topic, t, raw, msgtype):
+        if topic.endswith("color/metadata"):
+            n["k"] += 1
+            if n["k"] == 3:
+                from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+                from parkingtwin.bags.exposure import METADATA_DEFINITION, METADATA_TYPE
+
+                ts = get_typestore(Stores.ROS2_HUMBLE)
+                ts.register(get_types_from_msg(METADATA_DEFINITION, METADATA_TYPE))
+                msg = ts.deserialize_cdr(raw, msgtype)
+                msg.json_data = '{"actual_exposure": NaN'
+                return [(t, bytes(ts.serialize_cdr(msg, msgtype)))]
+        return [(t, raw)]
+
+    broken = BagDataset(rewrite(got["bag"], tmp_path / "broken", garble),
+                        BagOptions(camera=Camera.REALSENSE, world_from_odom=world_tuple(world)))
+    assert broken.skipped == {"broken metadata message": 1} and len(broken) == len(ds)
+    assert len(known_photometry(broken)[0]) == len(ds) - 1 and broken.names[2] not in broken.photometric.exposure
 
 
 def test_ros1_bag_compressed_depth(seq, tmp_path):
