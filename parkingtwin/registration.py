@@ -46,8 +46,8 @@ from .camera import Intrinsics, camera_rays
 from .geometry.raycast import StaticRaycaster
 from .params import RegistrationParams
 
-__all__ = ["MarkingLines", "PoseTrack", "Registration", "RegistrationOutcome", "marking_pixels", "register_frame",
-           "sample_depth"]
+__all__ = ["MarkingLines", "PoseTrack", "Registration", "RegistrationOutcome", "marking_pixels", "pose_step",
+           "register_frame", "sample_depth"]
 
 
 class RegistrationOutcome(enum.StrEnum):
@@ -238,8 +238,8 @@ def _gauss_newton(P: np.ndarray, z: np.ndarray, planes: np.ndarray, m: int, T: n
                  "rms": np.sqrt(var), "cov": cov, "information": kept}
 
 
-def _step(T0: np.ndarray, T: np.ndarray) -> tuple[float, float]:
-    """How far ``T`` is from ``T0``: metres and degrees."""
+def pose_step(T0: np.ndarray, T: np.ndarray) -> tuple[float, float]:
+    """How far pose ``T`` (4, 4) is from ``T0`` (4, 4): metres and degrees."""
     dR = T[:3, :3] @ T0[:3, :3].T
     angle = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1.0, 1.0)))
     return float(np.linalg.norm(T[:3, 3] - T0[:3, 3])), float(angle)
@@ -297,7 +297,7 @@ def _outcome(T_guess: np.ndarray, T: np.ndarray, fit: dict | None, p: Registrati
         return Registration(T_guess.copy(), RegistrationOutcome.TOO_FEW_PIXELS, pixels=fit["pixels"] if fit else 0)
     if fit["dims"] == 0:
         return Registration(T_guess.copy(), RegistrationOutcome.UNCONSTRAINED, pixels=fit["pixels"])
-    step_m, step_deg = _step(T_guess, T)
+    step_m, step_deg = pose_step(T_guess, T)
     cov = fit["cov"]
     figures = {"constrained": fit["dims"], "pixels": fit["pixels"], "markings": fit["markings"],
                "rms_m": float(fit["rms"]), "information": fit["information"],

@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 from collections import OrderedDict
-from collections.abc import Container
+from collections.abc import Callable, Container
 from dataclasses import dataclass, field
 
 import cv2
@@ -41,7 +41,14 @@ from parkingtwin.fusion import (
 from parkingtwin.geometry import SampleKind, Surface
 from parkingtwin.geometry.raycast import StaticRaycaster
 from parkingtwin.params import ExposureParams, RegistrationParams
-from parkingtwin.registration import MarkingLines, PoseTrack, Registration, RegistrationOutcome, register_frame
+from parkingtwin.registration import (
+    MarkingLines,
+    PoseTrack,
+    Registration,
+    RegistrationOutcome,
+    pose_step,
+    register_frame,
+)
 from parkingtwin.selfcal import CLIPPED_U8, LUMA, CameraCalibration, FrameExposure, at_exposure, decode_u8
 
 from .cache import TileCache
@@ -129,6 +136,16 @@ class SampleIndex:
         col = np.minimum(np.maximum((s * tk(self.wall_cpm)).astype(np.int64), 0), tk(self.wall_cols) - 1)
         row = np.clip((z / self.H * self.rows).astype(np.int64), 0, self.rows - 1)
         return (tk(self.wall_start) + col) * self.rows + row
+
+
+def _recent(cameras: OrderedDict, robot: str, new: Callable[[], object]) -> object:
+    """``robot``'s entry of ``cameras`` (``new()`` for a robot not seen lately), made the most recent; the oldest
+    beyond _MAX_CAMERAS dropped (a fleet's memory stays bounded)."""
+    entry = cameras.pop(robot, None) or new()
+    cameras[robot] = entry
+    while len(cameras) > _MAX_CAMERAS:
+        cameras.popitem(last=False)
+    return entry
 
 
 @functools.lru_cache(maxsize=4)
@@ -292,26 +309,19 @@ class FrameFuser:
     def _register(self, robot: str, rgb: np.ndarray, depth: np.ndarray, K: Intrinsics, T_odom: np.ndarray
                   ) -> Registration:
         """The frame's pose registered to the model from ``robot``'s odometry ``T_odom`` (4, 4) corrected as its last
-        frame was; the correction kept for its next."""
-        track = self.tracks.pop(robot, None) or PoseTrack(self.registration)
-        self.tracks[robot] = track
-        while len(self.tracks) > _MAX_CAMERAS:
-            self.tracks.popitem(last=False)
+        frame was; the correction kept for its next. ``step_m`` / ``step_deg``: the correction, from the odometry."""
+        track = _recent(self.tracks, robot, lambda: PoseTrack(self.registration))
         guess = track.guess(T_odom, self.registration)
         reg = register_frame(depth, K, guess, self.rc, self.registration, rgb, self.lines)
         T, accepted = track.update(T_odom, guess, reg, self.registration)
         outcome = reg.outcome if accepted or reg.outcome is not RegistrationOutcome.CORRECTED else \
             RegistrationOutcome.INCONSISTENT
-        return dataclasses.replace(reg, T_wc=T, outcome=outcome,
-                                   step_m=float(np.linalg.norm(T[:3, 3] - T_odom[:3, 3])))
+        step_m, step_deg = pose_step(T_odom, T)
+        return dataclasses.replace(reg, T_wc=T, outcome=outcome, step_m=step_m, step_deg=step_deg)
 
     def _calibration(self, robot: str) -> CameraCalibration:
         """``robot``'s calibration (a new one for a robot not seen lately: a fleet's memory stays bounded)."""
-        cal = self.calibrations.pop(robot, None) or CameraCalibration(self.exposure)
-        self.calibrations[robot] = cal
-        while len(self.calibrations) > _MAX_CAMERAS:
-            self.calibrations.popitem(last=False)
-        return cal
+        return _recent(self.calibrations, robot, lambda: CameraCalibration(self.exposure))
 
     def _calibrate(self, robot: str, frame: tuple, run: np.ndarray, flat: np.ndarray, px: np.ndarray, w: torch.Tensor,
                    second: np.ndarray, only: Container[TileId] | None
