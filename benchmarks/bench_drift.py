@@ -32,6 +32,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from bench_selfcal import cli_json, sequence_flags, twin_scores  # the same CLI runs and scores
 
 _CLI = [sys.executable, "-m", "parkingtwin.cli"]
 _OFF = "[registration]\nenabled = false\n"
@@ -40,11 +41,6 @@ _RAW = "[dataset]\nphotometric = false\n"
 _CASES = {"exact": ("vio", "exact", _OFF), "vio, as given": ("vio", "folder", _OFF),
           "vio, registered": ("vio", "folder", ""), "wheel, registered": ("wheel", "folder", ""),
           "exact, registered": ("vio", "exact", ""), "raw + vio, registered": ("vio", "raw", _RAW)}
-
-
-def _json(cmd: list[str]) -> dict:
-    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
-    return json.loads(out.strip().splitlines()[-1])
 
 
 def _view(seq: Path, name: str, leave: set[str], links: dict[str, Path]) -> Path:
@@ -68,7 +64,7 @@ def _sequences(work: Path, seed: int, args) -> dict[str, Path]:
         if not (seq / "summary.json").exists():
             cmd = [*_CLI, "sim", "--preset", args.preset, "--seed", str(seed), "--out", str(seq), "--json",
                    "--width", str(args.width), "--height", str(args.height), "--pose-noise", drift]
-            _json(cmd + (["--frames", str(args.frames)] if args.frames else []))
+            cli_json(cmd + (["--frames", str(args.frames)] if args.frames else []))
         out[drift] = seq
     vio = out["vio"]
     out["exact"] = _view(vio, "exact", {"pose"}, {"pose": vio / "gt" / "pose"})
@@ -98,26 +94,18 @@ def _case(work: Path, seqs: dict[str, Path], seed: int, name: str) -> dict:
     params.write_text(toml)
     store = work / f"{tag}.zarr"
     subprocess.run(["rm", "-rf", str(store)], check=True)
-    rec = _json([*_CLI, "reconstruct", str(seq), "--store", str(store), "--params", str(params), "--json",
+    rec = cli_json([*_CLI, "reconstruct", str(seq), "--store", str(store), "--params", str(params), "--json",
                  "--out", str(work / f"{tag}.glb")])
-    ev = _json([*_CLI, "eval", str(seqs[drift]), "--store", str(store), "--json"])
+    ev = cli_json([*_CLI, "eval", str(seqs[drift]), "--store", str(store), "--json"])
     reg = rec.get("registration")
     odom, fused = _ate(seq, {n: f["xyz"] for n, f in reg["frames"].items()} if reg else None)
-    return {"psnr": ev["psnr"], "ssim": ev["ssim"], "psnr_glb_in_range": ev["psnr_glb_in_range"],
-            "ssim_glb": ev["ssim_glb"], "psnr_glb_in_range_gain": ev["psnr_glb_in_range_gain"],
-            "ssim_glb_gain": ev["ssim_glb_gain"], "fuse_ms": round(1000 / rec["fuse_fps"], 1),
-            "ate_odometry_m": odom, "ate_fused_m": fused if reg else odom,
+    return {**twin_scores(ev, rec), "ate_odometry_m": odom, "ate_fused_m": fused if reg else odom,
             "registration": {k: v for k, v in reg.items() if k != "frames"} if reg else None}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--work", required=True)
-    ap.add_argument("--seeds", type=int, nargs="+", default=[23, 31])
-    ap.add_argument("--preset", default="demo")
-    ap.add_argument("--width", type=int, default=640)
-    ap.add_argument("--height", type=int, default=360)
-    ap.add_argument("--frames", type=int)
+    sequence_flags(ap)
     ap.add_argument("--cases", nargs="+", default=list(_CASES), choices=list(_CASES), metavar="CASE")
     args = ap.parse_args()
     work = Path(args.work)

@@ -35,9 +35,27 @@ _CASES = {"calibrated": ("folder", ""), "raw": ("raw", "[dataset]\nphotometric =
           "raw, no estimate": ("raw", "[dataset]\nphotometric = false\n[exposure]\nestimate = false\n")}
 
 
-def _json(cmd: list[str]) -> dict:
+def cli_json(cmd: list[str]) -> dict:
+    """The last line of a CLI command's ``--json`` output."""
     out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
     return json.loads(out.strip().splitlines()[-1])
+
+
+def twin_scores(ev: dict, rec: dict) -> dict:
+    """The figures a case reports: ``eval``'s protocol, the GLB as seen without and with one gain, and the fusion's
+    milliseconds a frame from ``reconstruct``."""
+    keys = ("psnr", "ssim", "psnr_glb_in_range", "ssim_glb", "psnr_glb_in_range_gain", "ssim_glb_gain")
+    return {**{k: ev[k] for k in keys}, "fuse_ms": round(1000 / rec["fuse_fps"], 1)}
+
+
+def sequence_flags(ap: argparse.ArgumentParser) -> None:
+    """The flags that say which sequences a benchmark generates: work folder, seeds, preset, size, frames."""
+    ap.add_argument("--work", required=True)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[23, 31])
+    ap.add_argument("--preset", default="demo")
+    ap.add_argument("--width", type=int, default=640)
+    ap.add_argument("--height", type=int, default=360)
+    ap.add_argument("--frames", type=int)
 
 
 def _sequence(work: Path, seed: int, args) -> tuple[Path, Path]:
@@ -46,7 +64,7 @@ def _sequence(work: Path, seed: int, args) -> tuple[Path, Path]:
     if not (seq / "summary.json").exists():
         cmd = [*_CLI, "sim", "--preset", args.preset, "--seed", str(seed), "--out", str(seq), "--json",
                "--width", str(args.width), "--height", str(args.height)]
-        _json(cmd + (["--frames", str(args.frames)] if args.frames else []))
+        cli_json(cmd + (["--frames", str(args.frames)] if args.frames else []))
     raw = work / f"seed{seed}-raw"
     raw.mkdir(exist_ok=True)
     for f in seq.iterdir():
@@ -62,12 +80,10 @@ def _case(work: Path, seq: Path, raw: Path, seed: int, name: str) -> dict:
     params.write_text(toml)
     store = work / f"{tag}.zarr"
     subprocess.run(["rm", "-rf", str(store)], check=True)
-    rec = _json([*_CLI, "reconstruct", str(raw if which == "raw" else seq), "--store", str(store), "--params",
+    rec = cli_json([*_CLI, "reconstruct", str(raw if which == "raw" else seq), "--store", str(store), "--params",
                  str(params), "--json", "--out", str(work / f"{tag}.glb")])
-    ev = _json([*_CLI, "eval", str(seq), "--store", str(store), "--json"])
-    out = {"psnr": ev["psnr"], "ssim": ev["ssim"], "psnr_glb_in_range": ev["psnr_glb_in_range"],
-           "ssim_glb": ev["ssim_glb"], "psnr_glb_in_range_gain": ev["psnr_glb_in_range_gain"],
-           "ssim_glb_gain": ev["ssim_glb_gain"], "fuse_ms": round(1000 / rec["fuse_fps"], 1)}
+    ev = cli_json([*_CLI, "eval", str(seq), "--store", str(store), "--json"])
+    out = twin_scores(ev, rec)
     if rec.get("exposure"):
         out |= _exposure_errors(seq, rec["exposure"])
     return out
@@ -88,12 +104,7 @@ def _exposure_errors(seq: Path, ex: dict) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--work", required=True)
-    ap.add_argument("--seeds", type=int, nargs="+", default=[23, 31])
-    ap.add_argument("--preset", default="demo")
-    ap.add_argument("--width", type=int, default=640)
-    ap.add_argument("--height", type=int, default=360)
-    ap.add_argument("--frames", type=int)
+    sequence_flags(ap)
     args = ap.parse_args()
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
