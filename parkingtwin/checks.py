@@ -22,6 +22,7 @@ RANGES: dict[str, tuple[float, bool, float]] = {
     # map
     "slot_width_m": (0.5, True, 20.0), "metres_per_unit": _POS, "wall_thickness_m": (0.01, True, 10.0),
     "outer_wall_thickness_m": (0.05, True, 10.0), "max_extent_m": (1.0, True, 50_000.0),
+    "around_parking_m": (0.0, True, 10_000.0), "lane_reach_m": _NONNEG,
     # geometry: below these the rasters and sample grids do not fit a machine's memory for any real floor
     "voxel_m": (0.02, True, 2.0), "storey_height_m": (1.0, True, 20.0), "tau_m": _POS, "slab_m": _NONNEG,
     "simplify_m": _NONNEG, "floor_texel_m": (0.005, True, 1.0), "wall_texel_m": (0.005, True, 1.0),
@@ -87,6 +88,18 @@ def _describe(low: float, closed: bool, high: float) -> str:
     return lo if high == math.inf else f"{lo} and <= {high:g}"
 
 
+def _numbers(key: str, value: Any, name: str) -> tuple[float, ...]:
+    """A tuple field: two increasing numbers [low, high], or for a box four [x0, y0, x1, y1] with x0 < x1, y0 < y1."""
+    n = 4 if key == "bbox" else 2
+    ok = isinstance(value, tuple) and len(value) == n and all(
+        isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)
+    if not ok or not all(value[k] < value[k + n // 2] for k in range(n // 2)):
+        want = "four numbers [x0, y0, x1, y1] with x0 < x1 and y0 < y1" if n == 4 else \
+            "two increasing numbers [low, high]"
+        raise InputError(name, f"must be {want}, not {value!r}")
+    return tuple(float(v) for v in value)
+
+
 def coerce(cls: type, key: str, value: Any, name: str) -> Any:
     """``value`` for field ``key`` of the dataclass ``cls``, checked; ``name`` is what the error calls it."""
     hints = typing.get_type_hints(cls)
@@ -100,10 +113,7 @@ def coerce(cls: type, key: str, value: Any, name: str) -> Any:
     if kind is tuple and isinstance(value, list):
         value = tuple(value)
     if kind is tuple:
-        if not (isinstance(value, tuple) and len(value) == 2 and all(isinstance(v, (int, float)) and not
-                isinstance(v, bool) and math.isfinite(v) for v in value) and value[0] < value[1]):
-            raise InputError(name, f"must be two increasing numbers [low, high], not {value!r}")
-        return tuple(float(v) for v in value)
+        return _numbers(key, value, name)
     if not isinstance(value, kind) or (kind in (int, float) and isinstance(value, bool)):
         raise InputError(
             name,

@@ -637,6 +637,23 @@ def _map_flags(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--metres-per-unit", type=float, help="scale of a map in map units")
     p.add_argument("--slot-width", type=float, help="median parking-space short side used to scale map units (2.5 m)")
+    p.add_argument("--bbox", type=_bbox, metavar="X0,Y0,X1,Y1",
+                   help="crop a site or town map to this box: the map's coordinates, lon/lat degrees (west, south, "
+                        "east, north) for a geodetic map")
+    p.add_argument("--around-parking", type=float, nargs="?", const=10.0, metavar="MARGIN_M",
+                   help="crop a site or town map to its parking area with the most spaces and this margin around it "
+                        "(10 m when no margin is given)")
+
+
+def _bbox(text: str) -> tuple[float, ...]:
+    """``--bbox X0,Y0,X1,Y1`` as four numbers (their order is checked with the parameters)."""
+    try:
+        box = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        box = ()
+    if len(box) != 4:
+        raise argparse.ArgumentTypeError(f"{text!r} is not four numbers X0,Y0,X1,Y1")
+    return box
 
 
 def build_parser() -> argparse.ArgumentParser:

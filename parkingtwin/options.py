@@ -19,6 +19,7 @@ __all__ = ["FLAG_PARAMS", "COLOUR_MODES", "add_colour_mode_flag", "add_json_flag
 # (section, key) <- the flag that sets it (on top of the file's value)
 FLAG_PARAMS = {("map", "profile"): "--profile", ("map", "level"): "--level", ("map", "units"): "--units",
                ("map", "metres_per_unit"): "--metres-per-unit", ("map", "slot_width_m"): "--slot-width",
+               ("map", "bbox"): "--bbox", ("map", "around_parking_m"): "--around-parking",
                ("geometry", "voxel_m"): "--voxel", ("geometry", "floor_texel_m"): "--floor-texel",
                ("dataset", "camera_height_m"): "--camera-height", ("dataset", "level_camera"): "--level-camera",
                ("fusion", "max_width_px"): "--max-width", ("tiles", "size_m"): "--tile-size"}

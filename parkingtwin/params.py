@@ -49,6 +49,11 @@ class MapParams:
     wall_thickness_m: float = 0.20  # line walls are buffered to this thickness
     outer_wall_thickness_m: float = 0.30  # solid band outside the floor boundary
     max_extent_m: float = 3000.0  # a floor wider than this is a stray node or the wrong units, not a car park
+    # crop a site or town map to its car park: a box in the map's coordinates (lon/lat degrees for a geodetic map:
+    # west, south, east, north), or the parking area with the most spaces and this margin in metres around it
+    bbox: tuple[float, float, float, float] | None = None
+    around_parking_m: float | None = None
+    lane_reach_m: float = 6.0  # without a floor or boundary, lanes count this far beyond the structure (an aisle)
 
 
 @dataclass(frozen=True)

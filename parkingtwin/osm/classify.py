@@ -6,11 +6,11 @@ import warnings
 from typing import NamedTuple
 
 from ..errors import MapError
-from .profiles import TagProfile
+from .profiles import PROFILES, TagProfile
 from .report import Report
 from .xml import RawMap, Relation, Way
 
-__all__ = ["Element", "classify", "norm_level", "parse_levels", "report_broken", "select_level"]
+__all__ = ["Element", "classify", "norm_level", "parse_levels", "report_broken", "report_unread", "select_level"]
 
 
 class Element(NamedTuple):
@@ -105,3 +105,29 @@ def report_broken(raw: RawMap, profile: TagProfile, level: str | None, report: R
     for k, tags in raw.node_tags.items():
         if profile.role(tags) == "parking_space" and _on_level(tags, profile.level_key, level):
             report.drop("parking_space", "n" + raw.node_ids[k], "a point, not an outline")
+
+
+def _space_tag(tags: dict[str, str]) -> str | None:
+    """``key=value`` by which some shipped scheme reads ``tags`` as a parking space, else None."""
+    for p in PROFILES.values():
+        rule = next((r for r in p.rules if r.matches(tags)), None)
+        if rule is not None and rule.role == "parking_space":
+            key = rule.tags[0][0]
+            return f"{key}={tags[key]}"
+    return None
+
+
+def report_unread(raw: RawMap, profile: TagProfile, elements: list[Element], level: str | None,
+                  report: Report) -> None:
+    """Ways and relations on the level that ``profile`` gives no role but another shipped scheme reads as parking
+    spaces, into the report as dropped (a space is never left out unsaid); a relation's member ways are the
+    relation's."""
+    members = {ref for e in elements if e.kind == "rel" for kind, ref, _ in e.obj.members if kind == "way"}
+    for kind, items in (("w", raw.ways), ("r", raw.relations)):
+        for obj in items:
+            if profile.role(obj.tags) is not None or (kind == "w" and obj.id in members):
+                continue
+            tag = _space_tag(obj.tags)
+            if tag is not None and _on_level(obj.tags, profile.level_key, level):
+                report.drop("parking_space", kind + obj.id, f"tagged {tag}, which the {profile.name} scheme does "
+                            "not read as a space (a --profile FILE.toml can add the rule)")

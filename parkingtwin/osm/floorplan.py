@@ -15,7 +15,8 @@ from ..errors import MapError
 from ..params import MapParams
 from ..shapes import as_multipolygon
 from .align import dominant_angle, edge_segments, rotation_2d
-from .classify import Element, classify, report_broken, select_level
+from .classify import Element, classify, report_broken, report_unread, select_level
+from .crop import crop_plan, crop_region
 from .elements import (
     area_geometry,
     is_area_relation,
@@ -242,15 +243,18 @@ def _scale(src: str, units: str, outlines: dict[int, Polygon], any_spaces: bool,
 
 
 def _floor(by_role: dict, structure: list[BaseGeometry], lanes: list[BaseGeometry],
-           tf, report: Report) -> BaseGeometry:
+           tf, reach_m: float, report: Report) -> BaseGeometry:
     """The boundary if the map has one, else the union of its floor areas, else the aligned box around its
-    structure and lanes (taken after the rotation, so that it is square to the plan)."""
+    structure and spaces (taken after the rotation, so that it is square to the plan), widened by its lanes only
+    as far as ``reach_m`` beyond it: a lanelet that leaves the garage for the street does not bring the street."""
     for role in ("boundary", "floor"):
         areas = [g for _, g in by_role[role] if g.geom_type.endswith("Polygon")]
         if areas:
             return tf(shapely.unary_union(areas))
     report.note("no boundary or floor areas on this level: the floor is the aligned box around its structure")
-    return tf(shapely.unary_union(structure + lanes)).envelope
+    box = tf(shapely.unary_union(structure)).envelope
+    near = tf(shapely.unary_union(lanes)).intersection(box.buffer(reach_m, join_style="mitre")) if lanes else box
+    return shapely.unary_union([box, near]).envelope
 
 
 def _check_extent(src: str, floor: BaseGeometry, units: str, by_role: dict, scale: float, params: MapParams) -> None:
@@ -262,7 +266,8 @@ def _check_extent(src: str, floor: BaseGeometry, units: str, by_role: dict, scal
     if max(b[2] - b[0], b[3] - b[1]) > params.max_extent_m:
         raise MapError(src, f"the floor spans {(b[2] - b[0]) / 1e3:.3g} km x {(b[3] - b[1]) / 1e3:.3g} km, more than "
                        f"max_extent_m ({params.max_extent_m:g} m){_farthest(by_role, scale)}",
-                       "move or delete that node, or pass the right --units / --metres-per-unit")
+                       "move or delete that node, or pass the right --units / --metres-per-unit; for a site or "
+                       "town map, crop it to its car park with --around-parking [MARGIN_M] or --bbox X0,Y0,X1,Y1")
 
 
 def _placed(floor: BaseGeometry, structure: list[BaseGeometry],
@@ -305,6 +310,7 @@ def build_floorplan(raw: RawMap, params: MapParams | None = None) -> FloorPlan:
     report = Report()
     elements, levels, level = select_level(src, classify(raw, profile), profile, params.level)
     report_broken(raw, profile, level, report)
+    report_unread(raw, profile, elements, level, report)
     structural_roles = ("boundary", "wall", "column", "parking_space")
 
     def nothing_structural() -> MapError:
@@ -322,6 +328,9 @@ def build_floorplan(raw: RawMap, params: MapParams | None = None) -> FloorPlan:
     outlines = _outlines(by_role, report)
     scale, mpu = _scale(src, units, outlines, bool(by_role["parking_space"]), params)
     space_polys = _space_polygons(by_role, outlines, scale, report)
+    region = crop_region(src, params, units, origin_lonlat, scale, [g for _, g in space_polys], report)
+    if region is not None:
+        by_role, space_polys = crop_plan(src, region, by_role, space_polys, report)
     structural = [g for r in ("boundary", "wall", "column") for _, g in by_role[r]] + [g for _, g in space_polys]
     if not space_polys:
         report.note(f"level {level} has no parking spaces" if level is not None else "the map has no parking spaces")
@@ -334,7 +343,7 @@ def build_floorplan(raw: RawMap, params: MapParams | None = None) -> FloorPlan:
         shift = np.zeros(2) if t is None else t
         return shapely.transform(geom, lambda c: c @ R.T + shift)
 
-    floor = _floor(by_role, structural, [g for _, g in by_role["lane"]], tf, report)
+    floor = _floor(by_role, structural, [g for _, g in by_role["lane"]], tf, params.lane_reach_m, report)
     if floor.is_empty or floor.area <= 0:
         raise MapError(src, "the floor boundary encloses no area")
     _check_extent(src, floor, units, by_role, scale, params)

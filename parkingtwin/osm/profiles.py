@@ -3,7 +3,9 @@
 The shipped schemes are ``parkingtwin/osm/schemes/*.toml``; ``--profile FILE.toml`` reads a user's own in the
 same form. A profile is a list of rules; each rule gives a role to the ways and relations whose tags match all
 of its ``key = "value"`` pairs (``*`` matches any value, ``a|b`` either). The first matching rule wins; a
-profile that ``extends`` another tries the other's rules after its own. Roles:
+profile that ``extends`` another tries the other's rules after its own. A rule with ``detect = false`` reads tags
+another scheme owns (Lanelet2 maps drawn in JOSM carry OSM's ``amenity=parking_space``): it gives roles but does not
+count toward choosing the profile of a map. Roles:
 
 - ``boundary``: the outer limit of the floor (closed; its inside is floor unless something solid stands on it)
 - ``floor``: floor areas (their union is the floor when the map has no boundary)
@@ -38,6 +40,7 @@ SCHEMES_DIR = Path(__file__).with_name("schemes")
 class Rule:
     role: str
     tags: tuple[tuple[str, str], ...]
+    detect: bool = True  # counts toward detect_profile's choice
 
     def matches(self, tags: dict[str, str]) -> bool:
         for key, want in self.tags:
@@ -70,6 +73,11 @@ class TagProfile:
                 return rule.role
         return None
 
+    def detects(self, tags: dict[str, str]) -> bool:
+        """Whether ``tags`` have a structural role by a rule that counts toward detection."""
+        rule = next((r for r in self.rules if r.matches(tags)), None)
+        return rule is not None and rule.detect and rule.role not in ("ignore", "marking")
+
 
 def _field(doc: dict, key: str, kind: type, src: str, default=None):
     value = doc.get(key, default)
@@ -94,7 +102,10 @@ def _rules(doc: dict, src: str) -> tuple[Rule, ...]:
         tags = r.get("tags")
         if not isinstance(tags, dict) or not tags or not all(isinstance(v, str) for v in tags.values()):
             raise MapError(src, f"{where}: 'tags' must be a non-empty table of key = \"value\" strings")
-        out.append(Rule(r["role"], tuple(tags.items())))
+        detect = r.get("detect", True)
+        if not isinstance(detect, bool):
+            raise MapError(src, f"{where}: 'detect' must be true or false, not {detect!r}")
+        out.append(Rule(r["role"], tuple(tags.items()), detect))
     return tuple(out)
 
 
@@ -157,7 +168,7 @@ def detect_profile(raw: RawMap) -> tuple[TagProfile, str]:
     wins only where its own rules add something)."""
     named = [p for p in PROFILES.values() if raw.generator and raw.generator in p.generators]
     elements = [w.tags for w in raw.ways] + [r.tags for r in raw.relations]
-    scores = {name: sum(p.role(t) not in (None, "ignore", "marking") for t in elements) for name, p in PROFILES.items()}
+    scores = {name: sum(p.detects(t) for t in elements) for name, p in PROFILES.items()}
     if named and scores[named[0].name] > 0:
         p = named[0]
         return p, f"the file's generator is {raw.generator!r}; {scores[p.name]} ways and relations have roles"
