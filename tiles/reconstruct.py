@@ -138,19 +138,33 @@ def check_dataset_store(dataset: str | Path, ds: IcparkDataset, store: TileStore
     if record and record.get("level") is not None and str(record["level"]) != str(built.get("level")):
         raise InputError(store.path, f"holds level {built.get('level')} of the map; the dataset was recorded on level "
                          f"{record['level']}", hint)
-    g, margin = store.grid, 5.0
-    probe = sorted({0, len(ds) // 2, len(ds) - 1})
-    xyz = np.array([ds.pose(i)[:3, 3] for i in probe])
-    xy = xyz[:, :2]
-    inside = (xy >= -margin).all(1) & (xy[:, 0] <= g.ni * g.size_m + margin) & (xy[:, 1] <= g.nj * g.size_m + margin)
+    g = store.grid
+    xyz = np.array([ds.pose(i)[:3, 3] for i in range(len(ds))]).reshape(-1, 3)
+    free = _over_free_floor(store, xyz[:, :2])
     frame_hint = ("give the recording's odom frame in the map with --world-from-odom, or the first frame's pose with "
                   "--first-pose" if not isinstance(ds, IcparkDataset) else hint)
-    if not inside.any():
-        raise InputError(dataset, f"its cameras (e.g. at {np.round(xy[0], 1).tolist()} m) are not over this store's "
-                         f"floor ({g.ni * g.size_m:.0f} x {g.nj * g.size_m:.0f} m)", frame_hint)
-    if not -1.0 <= xyz[0, 2] <= 10.0:  # the floor is z = 0: a camera 50 m up is in another frame
+    if len(xyz) and free.mean() < 0.5:  # a robot drives the aisles: its cameras are over free floor
+        raise InputError(dataset, f"only {int(free.sum())} of its {len(xyz)} cameras (the first at "
+                         f"{np.round(xyz[0, :2], 1).tolist()} m) are over this store's free floor "
+                         f"({g.ni * g.size_m:.0f} x {g.nj * g.size_m:.0f} m)", frame_hint)
+    if len(xyz) and not -1.0 <= xyz[0, 2] <= 10.0:  # the floor is z = 0: a camera 50 m up is in another frame
         raise InputError(dataset, f"its first camera is at z = {xyz[0, 2]:.2f} m, not just above the floor (z = 0)",
                          frame_hint)
+
+
+def _over_free_floor(store: TileStore, xy: np.ndarray, slack_m: float = 0.25) -> np.ndarray:
+    """(N,) bool: which points ``xy`` (N, 2) world metres are over the floor's free space (the map's signed
+    distance above ``-slack_m``: a camera beside a column or a wall stays in), by the store's TSDF raster."""
+    g, voxel = store.grid, store.geometry.voxel_m
+    tiles = np.floor(xy / g.size_m).astype(np.int64)
+    out = np.zeros(len(xy), bool)
+    known = set(store.tiles)
+    for i, j in {tuple(t) for t in tiles.tolist()} & known:
+        sel = np.flatnonzero((tiles[:, 0] == i) & (tiles[:, 1] == j))
+        sdf = store.tsdf((i, j))
+        rc = np.clip(((xy[sel] - np.array([i, j]) * g.size_m) / voxel).astype(np.int64), 0, len(sdf) - 1)
+        out[sel] = sdf[rc[:, 1], rc[:, 0]] > -slack_m
+    return out
 
 
 @dataclass

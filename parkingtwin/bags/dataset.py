@@ -26,7 +26,7 @@ from .exposure import exposure_of, exposures_at
 from .images import CameraModel, ImageFault, camera_of, colour_of, depth_of
 from .register import register_depth
 from .tf import TransformBuffer, TransformMissing
-from .topics import Camera, select_topics
+from .topics import IMAGE_TYPES, Camera, ImageKind, image_kind, select_topics
 
 __all__ = ["BagDataset", "BagOptions", "add_tf", "bag_paths", "is_bag", "open_reader"]
 
@@ -183,7 +183,8 @@ class BagDataset(WheeledPoses):
     def _select(self) -> dict[str, str | None]:
         o = self.options
         types = {c.topic: c.msgtype for c in self._reader.connections}
-        got = select_topics(types, o.camera, o.colour_topic, o.depth_topic, o.info_topic, o.odom_topic)
+        got = select_topics(types, o.camera, o.colour_topic, o.depth_topic, o.info_topic, o.odom_topic,
+                            self._image_kinds())
         listing = ", ".join(f"{t} ({ty.split('/')[-1]})" for t, ty in sorted(types.items())) or "none"
         for role, flag, given in (
             ("colour", "--colour-topic", o.colour_topic),
@@ -196,6 +197,21 @@ class BagDataset(WheeledPoses):
                 raise InputError(self.root, f"has no {what} (topics: {listing})",
                                  f"name it with {flag} (parkingtwin bag-info lists each topic with its type and rate)")
         return got
+
+    def _image_kinds(self, within: int = 5000) -> dict[str, ImageKind]:
+        """What each image topic holds, by its first readable message among the recording's first ``within``
+        messages (a topic not reached there is chosen by its name)."""
+        conns = [c for c in self._reader.connections if c.msgtype in IMAGE_TYPES]
+        topics, kinds = {c.topic for c in conns}, {}
+        for k, (conn, _, raw) in enumerate(self._reader.messages(conns)):
+            if k >= within or len(kinds) == len(topics):
+                break
+            if conn.topic not in kinds:
+                try:
+                    kinds[conn.topic] = image_kind(self._reader.deserialize(raw, conn.msgtype))
+                except read_errors():  # a broken first message: the next one says
+                    continue
+        return kinds
 
     def _scan(self) -> _Index:
         idx, r, t = _Index(), self._reader, self.topics

@@ -1,6 +1,7 @@
 """ROS image messages to arrays: ``sensor_msgs/Image`` (rgb8, bgr8, rgba8, bgra8, mono8; depth 16UC1 millimetres,
-32FC1 metres), ``sensor_msgs/CompressedImage`` (JPEG or PNG colour; ``compressedDepth`` PNG depth as
-image_transport writes it), and ``sensor_msgs/CameraInfo`` to a pinhole camera with its distortion undone."""
+32FC1 metres), ``sensor_msgs/CompressedImage`` (JPEG or PNG colour; depth as image_transport's ``compressedDepth``
+PNG or its ``compressed`` plugin's 16-bit PNG), and ``sensor_msgs/CameraInfo`` to a pinhole camera with its
+distortion undone."""
 
 from __future__ import annotations
 
@@ -81,12 +82,27 @@ def _millimetres(d: np.ndarray) -> np.ndarray:
     return np.multiply(d, np.float32(1 / 1000), dtype=np.float32)
 
 
+def _compressed_png(msg) -> np.ndarray:
+    """image_transport's ``compressed`` plugin on a 16-bit depth topic (format ``"16UC1; png compressed"``): a
+    plain 16-bit PNG of millimetres."""
+    png = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_UNCHANGED)
+    if png is None or png.dtype != np.uint16 or png.ndim != 2:
+        raise ImageFault(f"compressed depth ({msg.format!r}) does not hold a 16-bit single-channel PNG")
+    return _millimetres(png)
+
+
 def depth_of(msg) -> np.ndarray:
-    """(H, W) float32 metres, 0 where invalid (NaN, inf, 0 or negative in the message)."""
+    """(H, W) float32 metres, 0 where invalid (NaN, inf, 0 or negative in the message). Compressed depth as
+    image_transport writes it: its ``compressedDepth`` plugin (PNG; RVL is refused: OpenCV has no decoder for it)
+    or its ``compressed`` plugin's lossless PNG of a 16UC1 image."""
     if hasattr(msg, "format"):
-        if "compresseddepth" not in msg.format.replace(" ", "").lower():
-            raise ImageFault(f"compressed depth format {msg.format!r} is not image_transport's compressedDepth")
-        return _compressed_depth(msg)
+        fmt = msg.format.replace(" ", "").lower()
+        if "compresseddepth" in fmt:
+            return _compressed_depth(msg)
+        if fmt.split(";")[0] in ("16uc1", "mono16") and "png" in fmt:
+            return _compressed_png(msg)
+        raise ImageFault(f"compressed depth format {msg.format!r} is neither image_transport's compressedDepth nor "
+                         "a 16UC1 PNG (a JPEG cannot hold depth)")
     enc = msg.encoding.upper()
     if enc in ("16UC1", "MONO16"):
         return _millimetres(_rows(msg, np.uint16, 1))

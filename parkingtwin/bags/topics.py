@@ -1,13 +1,14 @@
 """Which topics of a recording are the camera: presets for the cameras parking-lot robots carry, each topic
 overridable, matched by the end of the topic name (a driver's namespace, ``/zed/zed_node`` or ``/camera/camera``,
-varies from robot to robot)."""
+varies from robot to robot) and by what the topic holds (its first message's encoding: a 16UC1 image is depth
+whatever its name, a colour camera is taken before a grey one)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from enum import Enum
 
-__all__ = ["IMAGE_TYPES", "PRESETS", "Camera", "CameraTopics", "select_topics"]
+__all__ = ["IMAGE_TYPES", "PRESETS", "Camera", "CameraTopics", "ImageKind", "image_kind", "select_topics"]
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 INFO_TYPE = "sensor_msgs/msg/CameraInfo"
@@ -81,32 +82,84 @@ PRESETS = {
 }
 
 
+class ImageKind(str, Enum):
+    """What an image topic carries, from its first message's encoding or format."""
+
+    COLOUR = "colour"
+    MONO = "mono"  # a grey camera (mono8): colour only where no colour camera is recorded
+    DEPTH = "depth"
+    OTHER = "other"  # an encoding neither reader takes (bayer, yuv, 8-bit depth ...)
+
+
+_DEPTH_ENCODINGS = ("16uc1", "mono16", "32fc1")
+_COLOUR_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8")
+
+
+def image_kind(msg) -> ImageKind:
+    """The kind of an ``Image`` (its ``encoding``) or ``CompressedImage`` (its ``format``: image_transport writes
+    ``"<encoding>; <codec> compressed ..."``, ``"<encoding>; compressedDepth ..."`` or just ``"jpeg"``)."""
+    if hasattr(msg, "format"):
+        fmt = msg.format.replace(" ", "").lower()
+        enc = fmt.split(";")[0]
+        if "compresseddepth" in fmt or enc in _DEPTH_ENCODINGS:
+            return ImageKind.DEPTH
+        return ImageKind.MONO if enc == "mono8" else ImageKind.COLOUR
+    enc = msg.encoding.lower()
+    if enc in _DEPTH_ENCODINGS:
+        return ImageKind.DEPTH
+    return ImageKind.COLOUR if enc in _COLOUR_ENCODINGS else ImageKind.MONO if enc == "mono8" else ImageKind.OTHER
+
+
+def _named(t: str, w: str) -> bool:
+    return t == w if w.startswith("/") else (t == "/" + w or t.endswith("/" + w))
+
+
 def _match(wanted: tuple[str, ...], topics: dict[str, str], types: tuple[str, ...], exclude: str = "",
-           no_depth: bool = False) -> str | None:
-    """The first topic, by ``wanted``'s order, that is named so or ends in ``/`` + it, of one of ``types`` (with
-    ``no_depth``: not a topic with "depth" in its name; a colour preset's ``image`` must not take a depth image)."""
+           ok=lambda t: True) -> str | None:
+    """The first topic, by ``wanted``'s order, that is named so or ends in ``/`` + it, of one of ``types``, and
+    that ``ok(topic)`` accepts."""
     for w in wanted:
-        if w.startswith("/"):
-            if topics.get(w) in types:
-                return w
-            continue
-        hits = sorted(t for t, ty in topics.items() if ty in types and t != exclude
-                      and (t == "/" + w or t.endswith("/" + w)) and not (no_depth and "depth" in t.lower()))
+        hits = sorted(t for t, ty in topics.items() if ty in types and t != exclude and _named(t, w) and ok(t))
         if hits:
             return hits[0]
     return None
 
 
+def _image(wanted: tuple[str, ...], topics: dict[str, str], kinds: dict[str, ImageKind] | None, role: str,
+           exclude: str, given: bool) -> str | None:
+    """The colour or depth topic. With ``kinds`` (topic -> what its first message holds): only a topic of the
+    role's kind (a colour camera before a grey one, whatever the names' order; a topic whose kind is not known is
+    judged by its name), and where no name matches, a topic of that kind, a name with "depth" first for depth;
+    without: by name alone (a colour preset's ``image``
+    never takes a topic with "depth" in its name). A ``given`` name is taken as it is."""
+    if given:
+        return _match(wanted, topics, IMAGE_TYPES)
+    if kinds is None:
+        no_depth = (lambda t: "depth" not in t.lower()) if role == "colour" else (lambda t: True)
+        return _match(wanted, topics, IMAGE_TYPES, exclude, no_depth)
+    for kind in (ImageKind.COLOUR, ImageKind.MONO) if role == "colour" else (ImageKind.DEPTH,):
+        got = _match(wanted, topics, IMAGE_TYPES, exclude, lambda t, k=kind: kinds.get(t, k) is k)
+        if got is None:
+            of_kind = sorted((role != "depth" or "depth" not in t.lower(), t) for t, k in kinds.items()
+                             if k is kind and t != exclude)
+            got = of_kind[0][1] if of_kind else None
+        if got is not None:
+            return got
+    return None
+
+
 def select_topics(topics: dict[str, str], camera: Camera = Camera.GENERIC, colour: str | None = None,
-                  depth: str | None = None, info: str | None = None, odom: str | None = None) -> dict[str, str | None]:
+                  depth: str | None = None, info: str | None = None, odom: str | None = None,
+                  kinds: dict[str, ImageKind] | None = None) -> dict[str, str | None]:
     """The topics to read: ``{"colour", "depth", "info", "odom", "depth_info", "metadata"}`` (None: not in the
-    recording) from
-    ``topics`` (name -> message type), the preset and the overrides (a given name must be in the recording)."""
+    recording) from ``topics`` (name -> message type), the preset and the overrides (a given name must be in the
+    recording); ``kinds``: what each image topic holds (:func:`image_kind` of its first message), so that topics
+    are chosen by their content as well as their names."""
     p = PRESETS[Camera(camera)]
     p = replace(p, **{k: (v,) for k, v in (("colour", colour), ("depth", depth), ("info", info), ("odom", odom))
                       if v})
-    got = {"colour": _match(p.colour, topics, IMAGE_TYPES, no_depth=colour is None)}
-    got["depth"] = _match(p.depth, topics, IMAGE_TYPES, exclude=got["colour"] or "")
+    got = {"colour": _image(p.colour, topics, kinds, "colour", "", colour is not None)}
+    got["depth"] = _image(p.depth, topics, kinds, "depth", got["colour"] or "", depth is not None)
     got["info"] = _match(p.info, topics, (INFO_TYPE,))
     got["odom"] = _match(p.odom, topics, (ODOM_TYPE,)) if p.odom else None
     got["depth_info"] = _match(p.depth_info, topics, (INFO_TYPE,)) if p.depth_info else None

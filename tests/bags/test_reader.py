@@ -259,3 +259,44 @@ def test_depth_in_another_frame_needs_its_camera(zed_bag, tmp_path):
 
     with pytest.raises(InputError, match="zed_right_camera_frame_optical.*zed_left_camera_frame_optical.*CameraInfo"):
         BagDataset(rewrite(bag, tmp_path / "right", other_frame), BagOptions(camera=Camera.ZED))
+
+
+def test_depth_through_the_compressed_plugin_under_another_name(zed_bag, seq_store, tmp_path, capsys):
+    """Depth recorded through image_transport's ``compressed`` plugin (``16UC1; png compressed``) on a topic no
+    preset names: chosen because it holds depth, read to the millimetre, fused."""
+    import cv2
+    from rosbags.typesys import Stores, get_typestore
+
+    bag, world = zed_bag
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    depth = "/zed/zed_node/depth/depth_registered"
+    kinds = "sensor_msgs/msg/CompressedImage"
+
+    def to_png(topic, t, raw, msgtype):
+        if topic != depth:
+            return [(t, raw)]
+        msg = ts.deserialize_cdr(raw, msgtype)
+        m = np.frombuffer(bytes(msg.data), np.float32).reshape(msg.height, msg.width)
+        mm = np.where(np.isfinite(m), np.round(m * 1000), 0).clip(0, 65535).astype(np.uint16)
+        png = np.frombuffer(cv2.imencode(".png", mm)[1].tobytes(), np.uint8)
+        out = ts.types[kinds](header=msg.header, format="16UC1; png compressed", data=png)
+        return [(t, bytes(ts.serialize_cdr(out, kinds)))]
+
+    png_bag = rewrite(bag, tmp_path / "png", to_png, {depth: ("/zed/zed_node/stereo/depth_png/compressed", kinds)})
+    ds = BagDataset(png_bag, BagOptions(camera=Camera.ZED, world_from_odom=world_tuple(world)))
+    ref = BagDataset(bag, BagOptions(camera=Camera.ZED, world_from_odom=world_tuple(world)))
+    assert ds.topics["depth"] == "/zed/zed_node/stereo/depth_png/compressed" and len(ds) == len(ref) == 24
+    a, b = ds.frame(3).depth, ref.frame(3).depth
+    assert np.abs(a - b).max() <= 0.0005 + 1e-6  # millimetres
+    assert main(["reconstruct", str(png_bag), "--store", str(seq_store()), "--camera", "zed", "--world-from-odom",
+                 str(world), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["frames"] == 24
+
+
+def test_a_recording_in_its_odom_frame_without_placement_is_refused(zed_bag, seq_store, capsys):
+    """No --world-from-odom, no --first-pose: the cameras are not over the floor's free space; exit 2 naming both
+    flags (it fused a few frames in the wrong place and exited 0)."""
+    bag, _ = zed_bag
+    assert main(["reconstruct", str(bag), "--store", str(seq_store()), "--camera", "zed"]) == 2
+    err = capsys.readouterr().err
+    assert "free floor" in err and "--world-from-odom" in err and "--first-pose" in err and err.count("\n") == 1

@@ -140,3 +140,44 @@ def test_presets_match_by_topic_ending():
     assert over["colour"] == "/zed2i/zed_node/rgb/image_rect_color"
     generic = select_topics({"/camera/depth/image": "sensor_msgs/msg/Image"}, Camera.GENERIC)
     assert generic["colour"] is None and generic["depth"] == "/camera/depth/image"  # a depth image is never colour
+
+
+def test_depth_through_image_transports_compressed_plugin():
+    """A 16UC1 topic through image_transport's ``compressed`` plugin: a plain 16-bit PNG, exact millimetres."""
+    mm = np.array([[0, 1234], [65535, 7]], np.uint16)
+    png = np.frombuffer(cv2.imencode(".png", mm)[1].tobytes(), np.uint8)
+    want = np.multiply(mm, np.float32(1e-3), dtype=np.float32)
+    assert np.array_equal(depth_of(SimpleNamespace(format="16UC1; png compressed", data=png)), want)
+    with pytest.raises(ImageFault, match="cannot hold depth"):
+        depth_of(SimpleNamespace(format="16UC1; jpeg compressed", data=png))
+    grey = np.frombuffer(cv2.imencode(".png", mm.astype(np.uint8))[1].tobytes(), np.uint8)
+    with pytest.raises(ImageFault, match="16-bit"):
+        depth_of(SimpleNamespace(format="16UC1; png compressed", data=grey))
+
+
+def test_topics_chosen_by_what_they_hold():
+    """A depth camera's 16UC1 image under a name no preset knows is depth; an rgb8 camera is colour before a
+    grey fisheye that sorts first; a depth image is never colour, whatever its name."""
+    from parkingtwin.bags.topics import ImageKind
+
+    img, jpg = "sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage"
+    topics = {"/spot/camera/fisheye/image_raw": img, "/spot/camera/rgb/image_raw": img,
+              "/spot/depth/frontleft/image": img, "/spot/camera_info": "sensor_msgs/msg/CameraInfo"}
+    kinds = {"/spot/camera/fisheye/image_raw": ImageKind.MONO, "/spot/camera/rgb/image_raw": ImageKind.COLOUR,
+             "/spot/depth/frontleft/image": ImageKind.DEPTH}
+    assert select_topics(topics, Camera.GENERIC)["colour"] == "/spot/camera/fisheye/image_raw"  # names alone
+    got = select_topics(topics, Camera.GENERIC, kinds=kinds)
+    assert got["colour"] == "/spot/camera/rgb/image_raw" and got["depth"] == "/spot/depth/frontleft/image"
+    grey = {"/a/image_raw": img, "/b/image_raw/compressed": jpg}
+    only = select_topics(grey, Camera.GENERIC, kinds={"/a/image_raw": ImageKind.MONO,
+                                                      "/b/image_raw/compressed": ImageKind.DEPTH})
+    assert only["colour"] == "/a/image_raw" and only["depth"] == "/b/image_raw/compressed"
+
+
+@pytest.mark.parametrize("fmt, kind", [("rgb8; jpeg compressed bgr8", "colour"), ("jpeg", "colour"),
+                                       ("mono8; jpeg compressed mono8", "mono"), ("16UC1; png compressed", "depth"),
+                                       ("32FC1; compressedDepth png", "depth")])
+def test_image_kind_of_compressed_formats(fmt, kind):
+    from parkingtwin.bags.topics import image_kind
+
+    assert image_kind(SimpleNamespace(format=fmt)).value == kind

@@ -94,7 +94,7 @@ def test_a_store_of_another_map_is_refused(seq, tmp_path, capsys):
     first[0, 3] += 500.0
     np.savetxt(bare / "first_pose_osm.txt", first)
     assert _reconstruct(bare, tmp_path / "london.zarr") == 2
-    _one_line(capsys, "are not over this store's floor")
+    _one_line(capsys, "over this store's free floor")
 
 
 def test_the_level_a_sequence_was_recorded_on_is_kept(tmp_path, capsys):
