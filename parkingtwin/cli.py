@@ -18,7 +18,7 @@ from parkingtwin.tiles.compress import add_codec_flags
 from .bags.flags import add_bag_flags
 from .errors import InputError
 from .options import add_colour_mode_flag, add_json_flag, add_params_flag, emit, params_from_args, pick_device
-from .params import load_params, to_toml, with_overrides
+from .params import load_params, to_dict, to_toml, with_overrides
 from .sim.odometry import Drift
 
 __all__ = ["build_parser", "counts_text", "main"]
@@ -326,6 +326,11 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     from .bags.flags import bag_options
 
     bag = bag_options(args) if any(is_bag(Path(d)) for d in args.dataset) else None
+    if args.no_map:
+        return _reconstruct_without_map(args, params, bag)
+    if not args.store:
+        raise InputError("--store", "is required: the tile store to fuse into (built from the dataset's map.osm "
+                         "when missing)", "give --store STORE.zarr, or --no-map for a twin from the depth alone")
     store = _reconstruct_store(args, params, Path(args.dataset[0]))
     result = _fuse_datasets(args, store, params, device, bag)
     t = time.perf_counter()
@@ -346,11 +351,40 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     return 0
 
 
+def _reconstruct_without_map(args: argparse.Namespace, params, bag) -> int:
+    """``reconstruct --no-map``: one recording or folder, its geometry from its depth (:mod:`parkingtwin.tiles.
+    mapless`), the GLB written; no store."""
+    from parkingtwin.datasets import open_dataset
+    from parkingtwin.tiles.location import local_name
+    from parkingtwin.tiles.mapless import reconstruct_without_map
+
+    for flag, given in (("--store", args.store), ("--workers", args.workers), ("--scheduler", args.scheduler),
+                        ("--robot", args.robot), ("--blind", args.blind or None)):
+        if given is not None:
+            raise InputError(flag, "does not apply to --no-map (no tile store, one process)", f"leave {flag} out")
+    if len(args.dataset) > 1:
+        raise InputError("--no-map", f"fuses one recording or folder, and {len(args.dataset)} are given")
+    ds = open_dataset(args.dataset[0], params.dataset.camera_height_m, params.dataset.level_camera,
+                      params.dataset.photometric, bag)
+    out = args.out or local_name(str(args.dataset[0]).rstrip("/"), ".glb")
+    result = reconstruct_without_map(ds, out, params, args.colour_mode, progress=not args.json)
+    result["params"] = to_dict(params)
+    emit(args, result, f"fused {result['frames']} frames without a map: {result['faces']:,} faces, "
+                       f"{result['vertices_coloured']:,} of {result['vertices']:,} vertices coloured by the method "
+                       f"(depth {result['depth_s']:.1f} s, colour {result['colour_s']:.1f} s); GLB: {out}")
+    return 0
+
+
 def _add_reconstruct(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("reconstruct", help="fuse ICPARK-layout datasets or ROS recordings into a tile store, bake, "
                                            "write the floor GLB")
     p.add_argument("dataset", nargs="+", help="one or more sequences (directories) or bags of the same floor")
-    p.add_argument("--store", required=True, help="tile store (built from the dataset's map.osm when missing)")
+    p.add_argument("--store", help="tile store (built from the dataset's map.osm when missing); required unless "
+                                   "--no-map")
+    p.add_argument("--no-map", action="store_true",
+                   help="no map: the geometry from the frames' depth (TSDF fusion, 5 cm), coloured by the method, "
+                        "written as the GLB --out (default DATASET.glb); vehicles stay: nothing says where the floor "
+                        "is")
     add_colour_mode_flag(p, "--config")
     p.add_argument("--blind", action="store_true", help="no vehicle filter (the blind baseline)")
     p.add_argument("--robot", help="the name the frames are logged under (default: seq-<hash of the poses>, one per "
