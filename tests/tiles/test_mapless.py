@@ -9,20 +9,11 @@ import trimesh
 from parkingtwin.cli import main
 
 
-@pytest.fixture(scope="module")
-def seq(tmp_path_factory):
-    from parkingtwin.sim import generate
-
-    out = tmp_path_factory.mktemp("mapless") / "seq"
-    generate("tiny", out, seed=3, frames=12)
-    return out
-
-
-def test_a_twin_without_a_map(seq, tmp_path, capsys):
+def test_a_twin_without_a_map(tiny, tmp_path, capsys):
     out = tmp_path / "twin.glb"
-    assert main(["reconstruct", str(seq), "--no-map", "--out", str(out), "--json"]) == 0
+    assert main(["reconstruct", str(tiny), "--no-map", "--out", str(out), "--json"]) == 0
     got = json.loads(capsys.readouterr().out)
-    assert got["frames"] == 12 and got["glb"] == str(out) and got["params"]["fusion"]["max_width_px"] == 640
+    assert got["frames"] == 16 and got["glb"] == str(out) and got["params"]["fusion"]["max_width_px"] == 640
     mesh = trimesh.load(out, force="mesh")
     assert len(mesh.faces) == got["faces"] > 10_000
     assert got["vertices_coloured"] > 0.15 * got["vertices"]
@@ -33,13 +24,13 @@ def test_a_twin_without_a_map(seq, tmp_path, capsys):
 
 
 @pytest.mark.parametrize("extra, said", [(["--store", "x.zarr"], "--store"), (["--workers", "2"], "--workers")])
-def test_no_map_refuses_what_does_not_apply(seq, capsys, extra, said):
-    assert main(["reconstruct", str(seq), "--no-map", *extra]) == 2
+def test_no_map_refuses_what_does_not_apply(tiny, capsys, extra, said):
+    assert main(["reconstruct", str(tiny), "--no-map", *extra]) == 2
     err = capsys.readouterr().err
     assert said in err and err.count("\n") == 1
 
 
-def test_a_store_or_no_map_is_required(seq, capsys):
-    assert main(["reconstruct", str(seq)]) == 2
+def test_a_store_or_no_map_is_required(tiny, capsys):
+    assert main(["reconstruct", str(tiny)]) == 2
     err = capsys.readouterr().err
     assert "--store" in err and "--no-map" in err

@@ -7,15 +7,7 @@ import torch
 
 from parkingtwin.cli import main
 from parkingtwin.fusion import resolve
-from parkingtwin.sim import generate
 from parkingtwin.tiles.store import TileStore
-
-
-@pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    out = tmp_path_factory.mktemp("rec") / "ds"
-    generate("tiny", out, seed=2, frames=16)
-    return out
 
 
 def test_reconstruct_eval_cli(tiny, tmp_path, capsys):
