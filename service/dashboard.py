@@ -79,12 +79,13 @@ def _floor_top(g: trimesh.Trimesh, states: dict[str, np.ndarray], name: str, siz
 
 
 def glb_topdown(glb: bytes, bounds: list[float], size: int = 256, coverage: bool = False) -> bytes:
-    """A tile seen from above as PNG: its floor texture (or, ``coverage``, its texel states as
-    :data:`COVERAGE_RGB`) where there is floor, structure dark, outside black."""
+    """A tile seen from above as RGBA PNG: its floor texture (or, ``coverage``, its texel states as
+    :data:`COVERAGE_RGB`) where there is floor, structure dark, transparent beyond the lot."""
     scene = trimesh.load(io.BytesIO(glb), file_type="glb")
     states = part_states(glb) if coverage else {}
     x0, y0, x1, y1 = bounds
     img = np.zeros((size, size, 3), np.uint8)
+    alpha = np.zeros((size, size), np.uint8)
 
     def px(v: np.ndarray) -> np.ndarray:  # glTF y-up (x, z, -y) -> image pixels, row 0 at max y
         return np.column_stack([(v[:, 0] - x0) / (x1 - x0) * size, (y1 - (-v[:, 2])) / (y1 - y0) * size]) * 16
@@ -96,10 +97,12 @@ def glb_topdown(glb: bytes, bounds: list[float], size: int = 256, coverage: bool
             mask = np.zeros((size, size), np.uint8)
             cv2.fillPoly(mask, tris, 255, cv2.LINE_8, 4)
             img[mask > 0] = tex[mask > 0]
+            alpha |= mask
         elif name.endswith("_structure"):  # the tops of walls and columns; not the slab under the floor
-            top = g.vertices[g.faces][:, :, 1].min(1) > 0.5
-            cv2.fillPoly(img, [t for t, k in zip(tris, top, strict=False) if k], (70, 70, 80), cv2.LINE_8, 4)
-    ok, png = cv2.imencode(".png", img[:, :, ::-1])
+            tops = [t for t, k in zip(tris, g.vertices[g.faces][:, :, 1].min(1) > 0.5, strict=False) if k]
+            cv2.fillPoly(img, tops, (70, 70, 80), cv2.LINE_8, 4)
+            cv2.fillPoly(alpha, tops, 255, cv2.LINE_8, 4)
+    ok, png = cv2.imencode(".png", np.dstack([img[:, :, ::-1], alpha]))
     return png.tobytes()
 
 

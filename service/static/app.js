@@ -29,8 +29,10 @@ function draw() {
     if (!t.bounds) continue;
     const [x0, y0, x1, y1] = t.bounds, w = (x1 - x0) * v.s, h = (y1 - y0) * v.s;
     const img = state.images[key];
+    // beyond the lot (no floor, no structure) the tile image is transparent: the cell's own grey shows
+    ctx.fillStyle = "#262a31";
+    ctx.fillRect(v.px(x0), v.py(y1), w, h);
     if (img && img.complete && img.naturalWidth) ctx.drawImage(img, v.px(x0), v.py(y1), w, h);
-    else { ctx.fillStyle = "#1d2026"; ctx.fillRect(v.px(x0), v.py(y1), w, h); }
     const fresh = now - (state.fresh[key] || -1e9) < 2500;
     ctx.strokeStyle = fresh ? "#4aa3ff" : "rgba(255,255,255,.15)";
     ctx.lineWidth = fresh ? 3 : 1;
@@ -93,16 +95,22 @@ function renderTable() {
 }
 
 function renderStatus(s) {
-  const drops = Object.values(s.drops || {}).reduce((a, b) => a + b, 0);
-  const rejects = Object.values(s.rejects || {}).reduce((a, b) => a + b, 0);
+  const sum = o => Object.values(o || {}).reduce((a, b) => a + b, 0);
+  const drops = sum(s.drops), rejects = sum(s.rejects);
+  const num = (x, d = 1) => (typeof x === "number" ? x.toFixed(d) : "–");
   const lat = s.latency_ms && s.latency_ms.p50 != null ? `${(s.latency_ms.p50 / 1000).toFixed(1)} s` : "–";
+  const load = Array.isArray(s.load_average) ? s.load_average[0].toFixed(1) : "–";
+  state.status = s;
+  state.statusAt = performance.now();
   document.getElementById("status").innerHTML = [
-    `<span class="chip">${s.worker}: ${s.fps.toFixed(1)} frames/s</span>`,
-    `<span class="chip">${s.frames_fused} fused</span>`,
-    `<span class="chip">queue ${s.queue}/${s.queue_max}</span>`,
+    `<span class="chip ${s.state && s.state !== "normal" ? "bad" : ""}" id="worker-state">${s.worker}: ${s.state || "running"}</span>`,
+    `<span class="chip">${num(s.fps)} frames/s</span>`,
+    `<span class="chip">${s.frames_fused ?? 0} fused</span>`,
+    `<span class="chip">queue ${s.queue ?? "–"}/${s.queue_max ?? "–"}</span>`,
     `<span class="chip ${drops ? "bad" : ""}">drops ${drops}</span>`,
     `<span class="chip ${rejects ? "bad" : ""}" title="${(s.last_reject || "").replace(/"/g, "'")}">rejects ${rejects}</span>`,
     `<span class="chip">update latency p50 ${lat}</span>`,
+    `<span class="chip">load ${load}</span>`,
   ].join("");
   for (const [id, r] of Object.entries(s.robots || {})) {
     const rob = state.robots[id] || (state.robots[id] = { trail: [] });
@@ -110,6 +118,14 @@ function renderStatus(s) {
     const last = rob.trail[rob.trail.length - 1];
     if (!last || Math.hypot(last[0] - r.x, last[1] - r.y) > 0.2) rob.trail.push([r.x, r.y]);
     if (rob.trail.length > 2000) rob.trail.shift();
+  }
+}
+
+function watchStatus() {  // a worker that stops sending status is said to be silent, not shown as live
+  const age = (performance.now() - (state.statusAt || 0)) / 1000;
+  if (state.statusAt && age > 10) {
+    const chip = document.getElementById("worker-state");
+    if (chip) { chip.textContent = `${state.status.worker}: silent for ${age.toFixed(0)} s`; chip.className = "chip bad"; }
   }
 }
 
@@ -127,53 +143,78 @@ function note(text) {
   while (ol.children.length > 30) ol.lastChild.remove();
 }
 
+function onTile(u) {
+  state.updates += 1;
+  if (window.dashboard.on3d) window.dashboard.on3d(u.tile, u.version, u.removed, u.textures, u.base);
+  if (u.removed) { delete state.images[u.tile]; state.tiles[u.tile] = { bounds: u.bounds, version: 0 }; note(`${u.tile} removed`); }
+  else {
+    state.tiles[u.tile] = { bounds: u.bounds, version: u.version, frames: u.frames };
+    state.fresh[u.tile] = performance.now();
+    loadImage(u.tile, u.version);
+    note(`${u.tile} v${u.version} (${u.frames} frames)`);
+  }
+  renderTable();
+}
+
+function onOccupancy(m) {
+  if (state.occupancy) for (const c of m.changes) {
+    if (state.occupancy.spaces[c.space]) state.occupancy.spaces[c.space].state = c.to;
+    note(`space ${c.space}: ${c.to}`);
+  }
+  if (state.occupancy && m.counts) state.occupancy.counts = m.counts;
+  renderOccupancy();
+  draw();
+}
+
+// The event stream opens first, so that status and updates show while the rest loads; tile and occupancy events
+// that come before the manifest are held and applied after it (they are newer than it).
+function listen() {
+  const held = state.held = [];
+  const es = new EventSource("/api/events");
+  const later = f => e => { const m = JSON.parse(e.data); state.ready ? f(m) : held.push(() => f(m)); };
+  es.addEventListener("status", e => { renderStatus(JSON.parse(e.data)); draw(); });
+  es.addEventListener("tile", later(onTile));
+  es.addEventListener("occupancy", later(onOccupancy));
+  es.onerror = () => note("the event stream broke; reconnecting");
+  return held;
+}
+
+async function fetchJson(path, what) {  // a part that cannot load is said in the updates list; the page goes on
+  try {
+    const r = await fetch(path);
+    if (r.status === 200) return await r.json();
+    if (r.status !== 404) note(`${what}: HTTP ${r.status}`);
+  } catch (err) { note(`${what} did not load: ${err}`); }
+  return null;
+}
+
 async function start() {
-  const m = await (await fetch("/api/manifest")).json();
+  const held = listen();
+  const m = await fetchJson("/api/manifest", "the manifest");
+  if (!m) throw new Error("no manifest");
   document.getElementById("where").textContent = `${m.site} / ${m.floor}`;
   state.grid = m.grid;
   for (const [k, t] of Object.entries(m.tiles)) {
     state.tiles[k] = { bounds: t.bounds, version: t.baked || 0, frames: t.frames || 0 };
     if (t.baked) loadImage(k, t.baked);
   }
-  const occ = await fetch("/api/occupancy");
-  if (occ.status === 200) { state.occupancy = await occ.json(); renderOccupancy(); }
+  state.occupancy = await fetchJson("/api/occupancy", "the occupancy");
+  renderOccupancy();
   // where the robots have been before this page opened (the workers keep a bounded trail of each)
-  const tr = await (await fetch("/api/trajectories")).json();
-  for (const [id, t] of Object.entries(tr.robots || {})) {
+  const tr = await fetchJson("/api/trajectories", "the robots' trails");
+  for (const [id, t] of Object.entries((tr && tr.robots) || {})) {
     const n = t.x.length;
     if (!n) continue;
-    state.robots[id] = { trail: t.x.map((x, i) => [x, t.y[i]]), x: t.x[n - 1], y: t.y[n - 1], yaw_deg: t.yaw_deg[n - 1] };
+    const before = t.x.map((x, i) => [x, t.y[i]]), rob = state.robots[id];
+    if (rob) rob.trail = before.concat(rob.trail);  // status events came first: they are the newer end
+    else state.robots[id] = { trail: before, x: t.x[n - 1], y: t.y[n - 1], yaw_deg: t.yaw_deg[n - 1] };
   }
   renderTable();
   draw();
   state.ready = true;
+  held.splice(0).forEach(f => f());
   window.dispatchEvent(new Event("dashboard-ready"));
-  const es = new EventSource("/api/events");
-  es.addEventListener("tile", e => {
-    const u = JSON.parse(e.data);
-    state.updates += 1;
-    if (window.dashboard.on3d) window.dashboard.on3d(u.tile, u.version, u.removed, u.textures, u.base);
-    if (u.removed) { delete state.images[u.tile]; state.tiles[u.tile] = { bounds: u.bounds, version: 0 }; note(`${u.tile} removed`); }
-    else {
-      state.tiles[u.tile] = { bounds: u.bounds, version: u.version, frames: u.frames };
-      state.fresh[u.tile] = performance.now();
-      loadImage(u.tile, u.version);
-      note(`${u.tile} v${u.version} (${u.frames} frames)`);
-    }
-    renderTable();
-  });
-  es.addEventListener("status", e => { renderStatus(JSON.parse(e.data)); draw(); });
-  es.addEventListener("occupancy", e => {
-    const m = JSON.parse(e.data);
-    if (state.occupancy) for (const c of m.changes) {
-      if (state.occupancy.spaces[c.space]) state.occupancy.spaces[c.space].state = c.to;
-      note(`space ${c.space}: ${c.to}`);
-    }
-    if (state.occupancy && m.counts) state.occupancy.counts = m.counts;
-    renderOccupancy();
-    draw();
-  });
-  setInterval(() => { renderTable(); draw(); }, 1000);  // fade the "just updated" marks
+  setInterval(() => { renderTable(); draw(); watchStatus(); }, 1000);  // fade the "just updated" marks
 }
 
 start().catch(err => { document.getElementById("status").textContent = `cannot reach the gateway: ${err}`; });

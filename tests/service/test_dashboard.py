@@ -348,3 +348,46 @@ def _closed(s: socket.socket) -> bool:
         return True
     except OSError:
         return False
+
+
+def test_status_panel_follows_the_events_while_the_rest_loads(service):
+    """The robots' trails never load (the request hangs): the status panel still shows the worker's figures from
+    the event stream, updates are listed as they come, and the panel says when the worker goes silent."""
+    from playwright.sync_api import sync_playwright
+
+    url, worker, feed = service
+    errors = []
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        hung = []
+        page.route("**/api/trajectories", hung.append)  # neither answered nor failed, until continued below
+        page.goto(url)
+        page.wait_for_function("(document.getElementById('worker-state') || {}).textContent === "
+                               f"'{worker.name}: normal'", timeout=20000)
+        status = page.inner_text("#status")
+        assert "frames/s" in status and f"{worker.stats.fused} fused" in status and "load " in status
+        assert not page.evaluate("window.dashboard.ready")  # the manifest's part waits; the panel did not
+        feed.send(range(22, 26), robot="r3")
+        page.wait_for_function("window.dashboard.held.length > 0", timeout=20000)
+        assert page.locator("#updates li").count() == 0  # held until the manifest's tiles are in: none lost
+        hung[0].continue_()
+        page.wait_for_function("window.dashboard.ready && window.dashboard.held.length === 0", timeout=20000)
+        assert page.locator("#updates li").count() > 0 and page.evaluate("window.dashboard.updates") > 0
+        assert page.evaluate("window.dashboard.robots.r3.trail.length") >= 1
+        browser.close()
+    assert errors == []
+
+
+def test_tiles_are_transparent_beyond_the_lot(service):
+    url, worker, _ = service
+    key = sorted(baked(worker))[0]
+    code, body, ctype = get(url + f"api/tiles/{key}.png")
+    img = cv2.imdecode(np.frombuffer(body, np.uint8), cv2.IMREAD_UNCHANGED)
+    assert code == 200 and ctype == "image/png" and img.shape[2] == 4
+    alpha = img[:, :, 3]
+    assert (alpha == 255).mean() > 0.2  # floor and structure
+    floor = img[alpha == 255][:, :3]
+    assert floor.std() > 5  # the floor's texture, not one colour
+    assert not (img[alpha == 0][:, :3] > 0).any()  # beyond the lot: nothing drawn
