@@ -169,6 +169,14 @@ class _Local:
         pass
 
 
+def _completed(pool, tasks: list[tuple]):
+    """The results of ``tasks`` ((function, args) each) as they complete: in the pool's processes, or here one at a
+    time as they are asked for (so that a progress bar moves with the frames, not after all of them)."""
+    if isinstance(pool, _Local):
+        return (fn(*args) for fn, args in tasks)
+    return (job.result() for job in as_completed([pool.submit(fn, *args) for fn, args in tasks]))
+
+
 def _prepare(p: SimPreset, out: Path, osm: str | Path | None) -> tuple[Path, str | Path | None]:
     """A clean ``out`` with the sequence's map in it (the ICPARK map, a copy of ``osm``, or a generated lot)."""
     if osm is None and p.use_icpark:
@@ -197,13 +205,12 @@ def _render_all(w, p: SimPreset, map_path: Path, seed: int, map_params: MapParam
     stats: dict[int, dict] = {}
     with pool:
         chunk = max(8, -(-n // (workers * _TASKS_PER_WORKER)))
-        jobs = [pool.submit(_frames, list(range(a, min(a + chunk, n))), seed, sample_at) for a in range(0, n, chunk)]
+        tasks = [(_frames, (list(range(a, min(a + chunk, n))), seed, sample_at)) for a in range(0, n, chunk)]
         views = list(range(len(w.eval_poses)))
         chunk = max(1, -(-len(views) // workers))
-        jobs += [pool.submit(_evals, views[a: a + chunk], seed) for a in range(0, len(views), chunk)]
+        tasks += [(_evals, (views[a: a + chunk], seed)) for a in range(0, len(views), chunk)]
         with tqdm(total=n + len(views), desc="sim", unit="frame", disable=not progress) as bar:
-            for job in as_completed(jobs):
-                r = job.result()
+            for r in _completed(pool, tasks):
                 for s in r if isinstance(r, list) else ():
                     stats[s["frame"]] = s
                 bar.update(len(r) if isinstance(r, list) else r)

@@ -186,3 +186,17 @@ def test_drifting_odometry_is_written_and_the_truth_kept(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:  # argparse's own exit: 2, naming the choices
         main(["sim", "--preset", "tiny", "--pose-noise", "lidar", "--out", str(tmp_path / "z")])
     assert exc.value.code == 2 and "vio" in capsys.readouterr().err
+
+
+def test_frames_rendered_in_this_process_advance_the_bar_one_task_at_a_time():
+    """Without a pool the tasks run as the progress loop asks for them (they once all ran before the bar was made,
+    which then jumped from 0 to 100 %)."""
+    from parkingtwin.sim.generate import _completed, _Local
+
+    calls: list[int] = []
+    results = _completed(_Local.__new__(_Local), [(calls.append, (k,)) for k in range(3)])
+    assert calls == []
+    next(results)
+    assert calls == [0]
+    list(results)
+    assert calls == [0, 1, 2]
