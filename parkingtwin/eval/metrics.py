@@ -1,5 +1,11 @@
-"""Image and mask metrics of the benchmark. LPIPS is not computed: its network weights would have to be downloaded,
-which this project does not do at run time; the reports say so."""
+"""Image and mask metrics of the benchmark.
+
+LPIPS is not computed, and the reports say so: no package on the registry ships its whole network. ``lpips`` 0.1.4
+ships only the linear heads (``weights/v0.1/alex.pth``, 6 kB) and builds its AlexNet/VGG trunk with torchvision's
+``pretrained=True``, a download at run time; ``lpips-nnx`` ships the same heads, ``jaxlpips`` and ``lpips-j`` fetch
+their weights from a hub. ``stlpips-pytorch`` 0.0.2 does ship a whole network (61 MB), but it is ST-LPIPS, a
+shift-tolerant trunk trained anew (Ghildyal and Liu, 2022): a different metric from the paper's, whose values do not
+compare with its 0.13, and it needs torchvision, which this CPU install does not carry."""
 
 from __future__ import annotations
 
