@@ -134,3 +134,33 @@ def test_a_bad_crop_is_refused(tmp_path, capsys, box, said):
         code = main(["geometry", str(path), "--out", str(tmp_path / "s.zarr"), "--bbox", box])
         assert code == 2
     assert said in capsys.readouterr().err
+
+
+def _spaces_in_and_outside_relations(doc: OsmDoc, relation_tags: dict, way_tags: dict) -> list[str]:
+    """One space as a multipolygon relation of an untagged closed way, one as a tagged closed way in none: ids."""
+    a = doc.rect(40.0, 40.0, 2.5, 5.0)
+    rel = doc.relation([("way", doc.way(a + a[:1]), "outer")], type="multipolygon", **relation_tags)
+    b = doc.rect(43.0, 40.0, 2.5, 5.0)
+    return [f"r{rel}", f"w{doc.way(b + b[:1], **way_tags)}"]
+
+
+@pytest.mark.parametrize("scheme", ["osm", "autoware"])
+def test_every_scheme_reads_spaces_in_and_outside_relations(tmp_path, scheme):
+    from tests.osm.maps import osm_lot_without_floor, vmb_lot
+
+    if scheme == "osm":
+        path, truth = osm_lot_without_floor(tmp_path / "lot.osm", theta_deg=0.0)
+        tags = ({"amenity": "parking_space"}, {"amenity": "parking_space"})
+    else:
+        path, truth = vmb_lot(tmp_path / "lanelet2_map.osm", theta_deg=0.0, latlon=True)
+        tags = ({"subtype": "parking"}, {"amenity": "parking_space"})
+    tree = ET.parse(path)
+    local = scheme == "autoware"
+    doc = OsmDoc("x", local=local, local_offset=(81_234.5, 49_876.25))
+    doc.next_id = 900_000
+    ids = _spaces_in_and_outside_relations(doc, *tags)
+    tree.getroot().extend(doc.nodes + doc.ways + doc.relations)
+    tree.write(path)
+    plan = _quiet(path)
+    assert plan.profile == scheme
+    assert len(plan.spaces) == truth.spaces + 2 and set(ids) <= {s.id for s in plan.spaces}
