@@ -25,8 +25,10 @@ __all__ = ["CacheStats", "TileCache"]
 # budget; with a fixed threshold (1 MB when measured) the growth stayed within a few per cent (not repeated at 4 MB).
 # Not lower than 4 MB (16 MB: a 1280 x 720 frame's float arrays too stay on the heap): a frame's arrays of one value per
 # observation (130,000 int64 at 640 x 360: 1 MB) must come from
-# the heap, or each is faulted in afresh every frame (1 MB cost 5 to 10 ms a frame at 640 x 360).
-set_mmap_threshold(16 << 20)
+# the heap, or each is faulted in afresh every frame (1 MB cost 5 to 10 ms a frame at 640 x 360). And the free heap is
+# kept up to 256 MB: with glibc's 128 kB trim threshold the heap's top went back to the system after each frame and
+# its temporaries were faulted in again (910 faults and 1.0 ms of accumulation a frame at 640 x 360; 36 with it).
+set_mmap_threshold(16 << 20, 256 << 20)
 
 
 @dataclass

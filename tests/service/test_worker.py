@@ -51,11 +51,18 @@ def test_three_robots_give_the_offline_twin(tiny_ds, tiny_store, tmp_path):
     wait_ready(worker)
     with zenoh.open(zenoh_config("peer", [ep])) as session:
         watcher = Watcher(session, KEYS, tmp_path / "watch", tileset=True).start()
+        stop = threading.Event()
+        # polled while the robots drive, as `parkingtwin watch` does: a texture-only update patches the version
+        # before it, and a watcher that only looked after the worker had gone could not ask for a whole tile
+        follow = threading.Thread(target=lambda: [watcher.poll(0.2) for _ in iter(stop.is_set, True)])
+        follow.start()
         robots = [start("robot", str(tiny_ds), "--robot", f"r{k}", "--frames", f"{10 * k}:{10 * k + 10}", "--rate", "8",
                         "--colour", "png", "--connect", ep, "--json") for k in range(3)]
         sent = sum(finish(r)[-1]["frames_sent"] for r in robots)
         status = finish(worker)[-1]
-        for _ in range(20):
+        stop.set()
+        follow.join()
+        for _ in range(5):
             watcher.poll(0.2)
         tileset = watcher.write_tileset()
         watcher.close()
