@@ -22,7 +22,9 @@ import json
 import math
 import os
 import time
+from collections import deque
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -234,6 +236,36 @@ def write_tileset(store: TileStore, out_dir: str | Path, origin: Origin | None =
     return {**r, "tiles": len(store.tiles), "seconds": round(time.perf_counter() - t0, 3)}
 
 
+def _write_file(path: Path, data: bytes, basisu: Path | None) -> None:
+    """One node's GLB at ``path`` (its textures to KTX2 first with ``basisu``), atomically."""
+    if basisu is not None:
+        data = ktx2_textures(data, basisu)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def _write_files(nodes: list[LodNode], content_of: Callable[[LodNode], bytes], path_of: Callable[[LodNode], Path],
+                 basisu: Path | None, progress: bool) -> None:
+    """Every node's file: the contents made here, one after the other, their KTX2 encodes in a basisu process per
+    core beside it (one basisu run encodes on one core: 331 ICPARK nodes took 82 s one at a time), at most two per
+    core in flight (memory stays a few GLBs)."""
+    workers = max(1, os.cpu_count() or 1) if basisu is not None else 1
+    bar = tqdm(total=len(nodes), desc="tileset files", unit="file", disable=not progress, leave=False)
+    with ThreadPoolExecutor(workers) as pool:
+        flight: deque[Future] = deque()
+        for node in nodes:
+            flight.append(pool.submit(_write_file, path_of(node), content_of(node), basisu))
+            while len(flight) > 2 * workers or (flight and flight[0].done()):
+                flight.popleft().result()  # (an encoder's failure is raised here)
+                bar.update()
+        for f in flight:
+            f.result()
+            bar.update()
+    bar.close()
+
+
 def write_tree(out_dir: Path, tree: dict[LodNode, list[LodNode]], info: dict[LodNode, NodeInfo],
                content_of: Callable[[LodNode], bytes], leaf_bounds: dict, z: tuple[float, float],
                transform: np.ndarray | None, textures: Textures = Textures.JPEG, meshes: Meshes = Meshes.PLAIN,
@@ -254,15 +286,7 @@ def write_tree(out_dir: Path, tree: dict[LodNode, list[LodNode]], info: dict[Lod
         return out_dir / uri(n, info[n].version)
 
     todo = [n for n in tree if before.get(n.key) != info[n].version or not path_of(n).exists()]
-    for node in tqdm(todo, desc="tileset files", unit="file", disable=not progress, leave=False):
-        data = content_of(node)
-        if basisu is not None:
-            data = ktx2_textures(data, basisu)
-        path = path_of(node)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp")
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
+    _write_files(todo, content_of, path_of, basisu, progress)
     if gltfpack is not None:
         meshopt_files([path_of(n) for n in todo], gltfpack)
     per_level: dict[int, int] = {}
