@@ -14,6 +14,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 
 import msgpack
 import zenoh
@@ -75,8 +76,14 @@ class Shards:
     thread) returns the ranges this worker should take over now."""
 
     def __init__(self, session: zenoh.Session, keys: Keys, name: str, tiles: list[TileId], spec: tuple[int, int] | str,
-                 takeover_after_s: float = 0.5, n_auto: int = 4) -> None:
+                 takeover_after_s: float = 0.5, n_auto: int = 4,
+                 new_epoch: Callable[[str], int] | None = None) -> None:
         self.session, self.keys, self.name, self.after_s = session, keys, name, takeover_after_s
+        # each take of a range gets the range's next epoch from the store (TileStore.new_epoch); commits carry it
+        self.new_epoch = new_epoch
+        self.epochs: dict[int, int] = {}
+        self.fenced: list[dict] = []  # ranges given up because the store refused a commit: a newer owner has them
+        self._range_of: dict[TileId, int] = {}
         self.auto = spec == "auto"
         self.n = n_auto if self.auto else spec[1]  # an auto worker takes the floor's n from its workers' tokens
         self.all_tiles = tiles
@@ -126,15 +133,40 @@ class Shards:
         return self
 
     def take(self, r: int) -> list[TileId]:
-        """Declare this worker the owner of range ``r``; returns its tiles."""
+        """Declare this worker the owner of range ``r`` at the range's next epoch; returns its tiles."""
+        epoch = self.new_epoch(f"{r}of{self.n}") if self.new_epoch is not None else 0
         token = self.session.liveliness().declare_token(self._owner_key(r, self.name))
         with self.lock:
             self._tokens[r] = token
+            self.epochs[r] = epoch
+            self._range_of = {t: k for k, ts in enumerate(self.ranges) for t in ts}
             self.owned.add(r)
             self.owners[r].add(self.name)
             self.orphaned.pop(r, None)
             self.tiles = frozenset(t for k in self.owned for t in self.ranges[k])
         return list(self.ranges[r])
+
+    def fence_of(self, tile: TileId) -> tuple[str, int] | None:
+        """The ownership and epoch this worker writes ``tile`` under: the last it held of the tile's range, so that a
+        range given up stays fenced for the states still in memory (None: a range it never held)."""
+        with self.lock:
+            r = self._range_of.get(tile)
+            return (f"{r}of{self.n}", self.epochs[r]) if self.epochs.get(r) else None
+
+    def give_up(self, tile: TileId, why: str) -> int | None:
+        """The store fenced this worker off ``tile``'s range (a newer owner took it): stop owning it; the range, or
+        None when it was given up already."""
+        with self.lock:
+            r = self._range_of.get(tile)
+            if r not in self.owned:
+                return None
+            self.owned.discard(r)
+            self.owners[r].discard(self.name)
+            self.tiles = frozenset(t for k in self.owned for t in self.ranges[k])
+            token = self._tokens.pop(r, None)
+            self.fenced.append({"range": r, "epoch": self.epochs.get(r), "why": why, "at": time.time()})
+        undeclare_all([token] if token is not None else [])
+        return r
 
     def _on_owner(self, sample: zenoh.Sample) -> None:
         parts = str(sample.key_expr).rsplit("/", 2)
@@ -172,7 +204,7 @@ class Shards:
         now = time.monotonic()
         with self.lock:
             live = (self.workers.snapshot() | {self.name}) - {w for _, w in self.orphaned.values()}
-            if min(live) != self.name:
+            if not live or min(live) != self.name:  # (a range this worker was fenced off: never its to take back)
                 return []
             return [(r, w, now - t) for r, (t, w) in sorted(self.orphaned.items()) if now - t >= self.after_s]
 
@@ -199,7 +231,9 @@ class Shards:
                     "workers": sorted(self.workers.snapshot()),
                     "orphaned": {str(r): {"last_owner": w, "for_s": round(now - t, 2)}
                                  for r, (t, w) in self.orphaned.items()},
-                    "takeovers": list(self.takeovers)}
+                    "takeovers": list(self.takeovers), "epochs": {str(r): e for r, e in self.epochs.items()
+                                                                   if r in self.owned},
+                    "fenced": list(self.fenced)}
 
     def close(self) -> None:
         undeclare_all([*self._entities, *self._tokens.values()])

@@ -187,7 +187,9 @@ class Worker:
         ]
         if self.shard_spec is not None:
             sp = self.params.service
-            self.shards = Shards(s, self.keys, self.name, self.store.tiles, self.shard_spec, sp.takeover_after_s)
+            self.shards = Shards(s, self.keys, self.name, self.store.tiles, self.shard_spec, sp.takeover_after_s,
+                                 new_epoch=self.store.new_epoch)
+            self.committer.fence_of, self.committer.on_fenced = self.shards.fence_of, self._fenced
             self.shards.start()
             if 0 not in self.shards.owned and self.occupancy is not None:  # the owner of range 0 judges the spaces
                 self.occupancy = None
@@ -600,6 +602,12 @@ class Worker:
         self._put_update(tile, None, None)
         with self.lock:
             self.pending.pop(tile, None)
+
+    def _fenced(self, tile: TileId, exc: Exception) -> None:
+        """The store refused a commit of ``tile``: its range has a newer owner (it took the range while this worker
+        was cut off). Give the range up (committer thread): no more fusing or commits into it; the status's
+        ``shard.fenced`` says when and why. Its frames are the new owner's to fuse (it replays what it keeps)."""
+        self.shards.give_up(tile, str(exc))
 
     def _shard_round(self) -> None:
         """Sharded: say how far this worker's checkpoints are written, forget the frames every other owner has

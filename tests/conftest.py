@@ -19,7 +19,7 @@ KINECT = DATA / "kinect_room_5frames"
 # test files that must not run beside each other on the two xdist processes: the browser tests (each Chromium renders
 # with SwiftShader on the CPU) and the object-storage tests (one S3 server per process, slow under load)
 _GROUPS = {"test_dashboard.py": "chromium", "test_tileset_viewer.py": "chromium", "test_object_store.py": "s3",
-           "test_shards.py": "s3"}
+           "test_shards.py": "s3", "test_fencing.py": "s3"}
 
 
 def pytest_collection_modifyitems(config, items):

@@ -17,7 +17,7 @@ from parkingtwin.threads import lower_priority
 
 from .grid import TileId
 from .state import TileState
-from .store import TileStore
+from .store import Fenced, TileStore
 
 __all__ = ["Committer", "StoreError", "error_record"]
 
@@ -62,8 +62,14 @@ class Committer:
 
     def __init__(self, store: TileStore, on_commit: Callable[[TileId, int, TileState], None] | None = None,
                  max_pending: int = 16, backoff_s: tuple[float, float] = (0.5, 30.0),
-                 give_up_s: float | None = None) -> None:
+                 give_up_s: float | None = None,
+                 fence_of: Callable[[TileId], tuple[str, int] | None] | None = None,
+                 on_fenced: Callable[[TileId, Fenced], None] | None = None) -> None:
         self.store, self.on_commit, self.max_pending, self.backoff_s = store, on_commit, max_pending, backoff_s
+        # the ownership and epoch a tile is written under (a sharded worker's), and what to do when it is fenced off:
+        # the snapshot is dropped, not retried (the range has a newer owner)
+        self.fence_of, self.on_fenced = fence_of, on_fenced
+        self.fenced: dict[TileId, str] = {}
         self.give_up_s = give_up_s  # submit() and drain() raise StoreError once writes have failed this long
         self.error_since: float | None = None  # epoch seconds of the first failure of the current run of them
         self.failures = 0  # failed writes, all told
@@ -124,7 +130,10 @@ class Committer:
                 snap = self.queue[0]  # taken off the queue only once it is written
                 self.busy = True
             try:
-                version = self.store.commit_state(snap)
+                version = self.store.commit_state(snap, self.fence_of(snap.tile) if self.fence_of else None)
+            except Fenced as exc:  # another worker owns the tile now: this snapshot is not to be written, ever
+                self._drop_fenced(snap, exc)
+                continue
             except Exception as exc:  # a failed write is not a checkpoint: keep the snapshot, retry it later
                 with self.cv:
                     self.error, self.busy = exc, False
@@ -148,6 +157,17 @@ class Committer:
                 self.busy = False
                 self.commits += 1
                 self.cv.notify_all()
+
+    def _drop_fenced(self, snap: TileState, exc: Fenced) -> None:
+        with self.cv:
+            self.queue.popleft()
+            if self.waiting.get(snap.tile, (None,))[0] is snap:
+                del self.waiting[snap.tile]
+            self.fenced[snap.tile] = str(exc)
+            self.busy = False
+            self.cv.notify_all()
+        if self.on_fenced is not None:
+            self.on_fenced(snap.tile, exc)
 
     def _check_give_up(self) -> None:
         if (

@@ -22,6 +22,7 @@ Layout (``STORE`` is a directory, or any fsspec URL zarr accepts)::
                              ranges of fused seq, attrs robots; C = len(fusion.CHANNELS)
 
     .commits/<key>/v<version>  object storage only: who claimed the tile's version (JSON; not zarr)
+    .epochs/<name>/<epoch>     who took ownership ``name`` (a shard range) at that epoch (JSON, created once)
 
 A checkpoint writes the new version beside the old one, then replaces the tile's ``state/<key>/zarr.json`` (a rename
 on a local disk, a single ``PUT`` on object storage: atomic either way), then drops the version before the old one. A
@@ -31,7 +32,10 @@ the writer dies). Object storage has no lock: there a checkpoint first claims th
 ``.commits/<key>/v<version>`` (S3 ``PUT`` with ``If-None-Match: *``) and checks that the committed version is still
 the one before; of two writers of one tile exactly one gets the version, the other raises :class:`CommitLost` and
 writes nothing. A claim whose writer died mid-commit is dropped by the tile's next owner (:meth:`release_claims`) or,
-failing that, after ``CLAIM_TTL_S``.
+failing that, after ``CLAIM_TTL_S``. Ownership is fenced as well as leased: each take of a shard range creates its
+next epoch (:meth:`new_epoch`), and a commit made under an epoch that has a successor is refused (:class:`Fenced`),
+checked before the arrays are written and again just before the commit point, so a worker cut off from the others
+but not from the store stops writing once its range was taken over (what remains is the time of that one write).
 
 The static geometry is written once; zarr writes no chunk that holds only the fill value, so empty tiles cost nothing.
 """
@@ -68,7 +72,7 @@ from .grid import TileGrid, TileId, parse_tile_key, tile_key
 from .location import bytes_used, create_once, is_url, read_bytes, remove, store_exists
 from .state import FrameLog, TileState
 
-__all__ = ["SCHEMA", "StoreGone", "TileStore", "TileLock", "TileLocked", "CommitLost"]
+__all__ = ["SCHEMA", "StoreGone", "TileStore", "TileLock", "TileLocked", "CommitLost", "Fenced"]
 
 SCHEMA = "parkingtwin.store/2"  # 2: the accumulators gained the second tier (14 channels)
 _ROWS = 1 << 16  # chunk length of the concatenated mesh arrays and of wall accumulators
@@ -389,14 +393,55 @@ class TileStore:
                 n += 1
         return n
 
-    def commit_state(self, state: TileState) -> int:
-        """Write ``state`` under its label (:meth:`TileState.label`; above its ``committed`` version, which it
-        replaces) and make it the committed one (atomic). Returns the version.
+    def new_epoch(self, name: str) -> int:
+        """The next epoch of the ownership ``name`` (a shard range, ``"<r>of<n>"``): 1, 2, ... in the order they are
+        taken, each exactly once (an exclusive create of ``.epochs/<name>/<epoch>``, on a folder and on object
+        storage alike). A writer holding an older epoch is fenced off: :meth:`commit_state` refuses its commits."""
+        if not name or "/" in name or name.startswith("."):
+            raise ValueError(f"{name!r} is not an ownership name")
+        e = self._latest_epoch(name)
+        who = json.dumps({"writer": self.writer, "host": socket.gethostname(), "pid": os.getpid(),
+                          "at": time.time()}).encode()
+        while not create_once(self.path, f".epochs/{name}/{e + 1:012d}", who):
+            e += 1
+        return e + 1
 
-        Raises :class:`CommitLost` when another writer committed this tile since ``state.committed`` was read."""
+    def _latest_epoch(self, name: str) -> int:
+        """The newest epoch of ``name`` taken so far (0: none), by doubling then halving over the exclusive files."""
+        taken = lambda e: self._has(f".epochs/{name}/{e:012d}")  # noqa: E731
+        hi = 1
+        while taken(hi):
+            hi *= 2
+        lo = hi // 2  # taken(lo) or lo == 0; not taken(hi); epochs are taken in order, without gaps
+        while hi - lo > 1:
+            mid = (lo + hi) // 2
+            lo, hi = (mid, hi) if taken(mid) else (lo, mid)
+        return lo
+
+    def _has(self, key: str) -> bool:
+        try:
+            read_bytes(self.path, key)
+            return True
+        except FileNotFoundError:
+            return False
+
+    def _check_fence(self, key: str, fence: tuple[str, int] | None) -> None:
+        """Refuse a commit under ``fence`` (ownership name, epoch) once a newer epoch of that ownership exists."""
+        if fence is not None and self._has(f".epochs/{fence[0]}/{fence[1] + 1:012d}"):
+            raise Fenced(key, f"range {fence[0]} was taken over (epoch {fence[1] + 1}) since this writer took it at "
+                         f"epoch {fence[1]}: the commit is refused", "this worker owns the range no more")
+
+    def commit_state(self, state: TileState, fence: tuple[str, int] | None = None) -> int:
+        """Write ``state`` under its label (:meth:`TileState.label`; above its ``committed`` version, which it
+        replaces) and make it the committed one (atomic). Returns the version. ``fence``: (ownership, epoch) the
+        writer holds (:meth:`new_epoch`), checked before the write and again just before the commit point.
+
+        Raises :class:`CommitLost` when another writer committed this tile since ``state.committed`` was read, and
+        :class:`Fenced` when the ownership was taken over since its epoch."""
         key = tile_key(state.tile)
         v, base = state.commit_label(), state.committed
         self.check_present()
+        self._check_fence(key, fence)
         self._claim(key, base + 1)  # the claim is on the successor of ``base``: of two writers from it, one wins
         g = self.root.require_group(f"state/{key}")
         vg = g.create_group(f"v{v}", overwrite=True)  # leftovers of a writer that died before committing go here
@@ -409,8 +454,9 @@ class TileStore:
         vg.create_array("log", data=rows, chunks=(max(len(rows), 1), 3))
         vg.attrs["robots"] = robots
         before = dict(g.attrs)  # the commit that made ``base``: its predecessor and its claim go now
+        self._check_fence(key, fence)  # again: the arrays took a while
         g.attrs.update({"version": v, "frames": len(state.log), "committed": time.time(), "previous": base,
-                        "claim": base + 1})  # the commit point
+                        "claim": base + 1, "epoch": list(fence) if fence else None})  # the commit point
         old = int(before.get("previous", base - 1))
         if old != base and f"v{old}" in g:  # readers of ``base`` may still be reading it: kept
             del g[f"v{old}"]
@@ -599,6 +645,11 @@ class TileLocked(InputError):
 
 class CommitLost(TileLocked):
     """Another writer committed this tile first: this writer's state is stale and was not written."""
+
+
+class Fenced(CommitLost):
+    """The range this writer owned was taken over (a newer epoch exists): its commit was refused; it owns the range
+    no more."""
 
 
 class TileLock:

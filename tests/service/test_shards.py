@@ -152,3 +152,63 @@ def test_auto_learns_the_ranges_stands_by_and_takes_an_orphan():
             time.sleep(0.05)
         assert [(r, last) for r, last, _ in got] == [(0, "a")]
         b.close()
+
+
+def _put_frames(session: zenoh.Session, ds, frames: range, robot: str = "r1") -> None:
+    import numpy as np
+
+    from parkingtwin.service.messages import encode_frame
+
+    for i in frames:
+        f = ds.frame(i)
+        session.put(KEYS.frames(robot), encode_frame("demo", "B1", robot, i, f.T_wc, ds.K, f.rgb,
+                                                     (f.depth * 1000).astype(np.uint16)),
+                    congestion_control=zenoh.CongestionControl.BLOCK)
+
+
+def _until(check, timeout_s: float, what: str) -> None:
+    end = time.monotonic() + timeout_s
+    while not check():
+        if time.monotonic() > end:
+            pytest.fail(f"not {what} within {timeout_s} s")
+        time.sleep(0.1)
+
+
+def test_a_worker_fenced_off_its_range_stops_writing(tiny_ds, tiny_store):
+    """Another worker takes the range (a new epoch in the store) while this one still runs, cut off from the
+    others: its next checkpoint is refused, nothing it writes lands, and it gives the range up, saying so."""
+    import threading
+
+    from parkingtwin.datasets import IcparkDataset
+    from parkingtwin.params import Params, ServiceParams
+    from parkingtwin.service.worker import Worker
+
+    live = tiny_store("fenced")
+    ds = IcparkDataset(tiny_ds)
+    params = Params(service=ServiceParams(bake_every_s=0.3, commit_every_s=0.3, status_every_s=0.3, queue_s=0.0))
+    ep, stop = f"tcp/127.0.0.1:{free_port()}", threading.Event()
+    with zenoh.open(zenoh_config("peer", listen=[ep])) as ws, zenoh.open(zenoh_config("peer", [ep])) as cs:
+        worker = Worker(ws, TileStore.open(live, "r+"), "demo", "B1", params=params, shard=(0, 1)).start()
+        thread = threading.Thread(target=worker.run, args=(stop,), daemon=True)
+        thread.start()
+        try:
+            assert worker.shards.epochs == {0: 1}
+            _put_frames(cs, ds, range(0, 6))
+            _until(lambda: worker.stats.fused == 6 and not worker.cache.dirty and worker.committer.idle(), 60,
+                   "committed")
+            store = TileStore.open(live)
+            before = {t: store.state_info(t).get("version", 0) for t in store.tiles}
+            assert any(before.values())
+            assert TileStore.open(live, "r+").new_epoch("0of1") == 2  # the range taken over
+            _put_frames(cs, ds, range(6, 12))
+            _until(lambda: worker.shards.fenced, 60, "fenced off")
+            status = worker.status_message()["shard"]
+            assert status["ranges"] == [] and status["fenced"][0]["range"] == 0
+            assert "taken over" in status["fenced"][0]["why"]
+            time.sleep(1.0)  # more checkpoints would have come by now
+            after = TileStore.open(live)
+            assert {t: after.state_info(t).get("version", 0) for t in after.tiles} == before
+        finally:
+            stop.set()
+            thread.join(30)
+            worker.close()
