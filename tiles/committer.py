@@ -130,7 +130,8 @@ class Committer:
                 snap = self.queue[0]  # taken off the queue only once it is written
                 self.busy = True
             try:
-                version = self.store.commit_state(snap, self.fence_of(snap.tile) if self.fence_of else None)
+                fence = self.fence_of(snap.tile) if self.fence_of else None  # (a store-like sink has no fences)
+                version = self.store.commit_state(snap, fence) if fence else self.store.commit_state(snap)
             except Fenced as exc:  # another worker owns the tile now: this snapshot is not to be written, ever
                 self._drop_fenced(snap, exc)
                 continue
