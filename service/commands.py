@@ -48,6 +48,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
     from .worker import Worker, share_cores
 
     shard = parse_shard(args.shard) if args.shard else None
+    peers = _shard_peers(args)
     store = TileStore.open(args.store, "r+")
     share_cores(pick_device(args.device))
     params = params_from_args(args)
@@ -59,7 +60,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
     stop = _stop_on_signals()
     with zenoh.open(conf) as session:
         worker = Worker(session, store, args.site, args.floor, args.name, pick_device(args.device), params,
-                        args.colour_mode, robots, shard=shard)
+                        args.colour_mode, robots, shard=shard, shard_peers=peers)
         with worker:
             resumed = sum(1 for e in worker.manifest.values() if e["version"])
             emit(args, {"event": "ready", "worker": args.name, "key": worker.keys.base, "tiles": len(worker.manifest),
@@ -77,6 +78,23 @@ def cmd_worker(args: argparse.Namespace) -> int:
     return 0
 
 
+def _shard_peers(args: argparse.Namespace) -> frozenset[str] | None:
+    """``--shard-peers a,b``: the floor's workers by name (with --shard; valid names, this worker's among them)."""
+    if not args.shard_peers:
+        return None
+    from .messages import valid_name
+
+    names = frozenset(n.strip() for n in args.shard_peers.split(",") if n.strip())
+    if not args.shard:
+        raise InputError("--shard-peers", "names the workers that share a floor, and --shard is not given",
+                         "give --shard i/n or auto as well")
+    bad = sorted(n for n in names if not valid_name(n))
+    if bad or args.name not in names:
+        raise InputError("--shard-peers", f"{bad[0]!r} is not 1-64 characters of [A-Za-z0-9._-]" if bad else
+                         f"does not name this worker ({args.name!r})", "e.g. --name wa --shard-peers wa,wb")
+    return names
+
+
 def _add_worker(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("worker", help="fuse the frames robots publish into the tile store; publish tile updates")
     p.add_argument("--store", required=True, help="tile store the worker fuses into (directory or fsspec URL)")
@@ -88,6 +106,9 @@ def _add_worker(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--robots", help="comma-separated robot ids to accept (default: any)")
     p.add_argument("--shard", help="share the floor with other workers: i/n owns the i-th of n tile ranges, auto takes "
                                    "the ranges nobody holds (or stands by); either takes a dead worker's ranges")
+    p.add_argument("--shard-peers", metavar="NAMES",
+                   help="comma-separated names of the floor's workers, this one's included: owner tokens of any other "
+                        "name are ignored (in peer mode nothing authenticates them; behind routers the ACL does)")
     p.add_argument("--idle-exit", type=float, help="exit this many seconds after the last robot left (no robot "
                    "connected, no frame): a worker no robot has reached yet waits for one")
     add_params_flag(p, "TOML parameter file ([service] section: queue, bake_every_s, limits)")

@@ -77,8 +77,12 @@ class Shards:
 
     def __init__(self, session: zenoh.Session, keys: Keys, name: str, tiles: list[TileId], spec: tuple[int, int] | str,
                  takeover_after_s: float = 0.5, n_auto: int = 4,
-                 new_epoch: Callable[[str], int] | None = None) -> None:
+                 new_epoch: Callable[[str], int] | None = None, peers: frozenset[str] | None = None) -> None:
         self.session, self.keys, self.name, self.after_s = session, keys, name, takeover_after_s
+        # the floor's workers named at start (None: any): owner and status tokens of other names are ignored, as in
+        # peer mode nothing authenticates them (behind routers the ACL lets only workers declare them)
+        self.peers = None if peers is None else frozenset(peers) | {name}
+        self.ignored: dict[str, int] = {}  # owner tokens of names not among the peers, by name
         # each take of a range gets the range's next epoch from the store (TileStore.new_epoch); commits carry it
         self.new_epoch = new_epoch
         self.epochs: dict[int, int] = {}
@@ -178,6 +182,9 @@ class Shards:
             return
         worker = parts[-1]
         with self.lock:
+            if self.peers is not None and worker not in self.peers:
+                self.ignored[worker[:64]] = self.ignored.get(worker[:64], 0) + 1
+                return
             if sample.kind == zenoh.SampleKind.DELETE:
                 self.owners[r].discard(worker)
                 if not self.owners[r]:
@@ -203,7 +210,8 @@ class Shards:
         it has the smallest name among the live workers (the last owner excluded)."""
         now = time.monotonic()
         with self.lock:
-            live = (self.workers.snapshot() | {self.name}) - {w for _, w in self.orphaned.values()}
+            named = self.workers.snapshot() & self.peers if self.peers is not None else self.workers.snapshot()
+            live = (named | {self.name}) - {w for _, w in self.orphaned.values()}
             if not live or min(live) != self.name:  # (a range this worker was fenced off: never its to take back)
                 return []
             return [(r, w, now - t) for r, (t, w) in sorted(self.orphaned.items()) if now - t >= self.after_s]
@@ -233,7 +241,8 @@ class Shards:
                                  for r, (t, w) in self.orphaned.items()},
                     "takeovers": list(self.takeovers), "epochs": {str(r): e for r, e in self.epochs.items()
                                                                    if r in self.owned},
-                    "fenced": list(self.fenced)}
+                    "fenced": list(self.fenced), "peers": sorted(self.peers) if self.peers is not None else None,
+                    "ignored_owners": dict(self.ignored)}
 
     def close(self) -> None:
         undeclare_all([*self._entities, *self._tokens.values()])

@@ -106,7 +106,8 @@ class Worker:
 
     def __init__(self, session: zenoh.Session, store: TileStore, site: str, floor: str, name: str = "worker",
                  device: str = "cpu", params: Params = Params(), mode: str = "C", robots: set[str] | None = None,
-                 occupancy: bool = True, shard: tuple[int, int] | str | None = None) -> None:
+                 occupancy: bool = True, shard: tuple[int, int] | str | None = None,
+                 shard_peers: frozenset[str] | None = None) -> None:
         self.session, self.store, self.name, self.params, self.mode = session, store, name, params, mode
         self.keys = Keys(site, floor)
         sp = params.service
@@ -121,6 +122,7 @@ class Worker:
         self.allowed = robots
         self.occupancy = OccupancyPublisher(session, store, site, floor, params.occupancy) if occupancy else None
         self.shard_spec = shard  # None: this worker owns every tile (service/shards.py)
+        self.shard_peers = shard_peers  # the floor's workers by name (None: any owner token counts)
         self.shards: Shards | None = None
         self.replay = ReplayBuffer(int(sp.replay_mb * 2**20))
         self.handled_seq: dict[str, int] = {}  # robot -> the newest seq this worker has handled
@@ -188,7 +190,7 @@ class Worker:
         if self.shard_spec is not None:
             sp = self.params.service
             self.shards = Shards(s, self.keys, self.name, self.store.tiles, self.shard_spec, sp.takeover_after_s,
-                                 new_epoch=self.store.new_epoch)
+                                 new_epoch=self.store.new_epoch, peers=self.shard_peers)
             self.committer.fence_of, self.committer.on_fenced = self.shards.fence_of, self._fenced
             self.shards.start()
             if 0 not in self.shards.owned and self.occupancy is not None:  # the owner of range 0 judges the spaces

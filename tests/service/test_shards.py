@@ -212,3 +212,44 @@ def test_a_worker_fenced_off_its_range_stops_writing(tiny_ds, tiny_store):
             stop.set()
             thread.join(30)
             worker.close()
+
+
+@pytest.mark.parametrize("peers", [None, frozenset({"a", "b"})])
+def test_a_forged_owner_token_holds_a_range_only_without_named_peers(peers):
+    """A peer declares an owner token (and a status token) for range 1 under a name no worker has. Without named
+    peers it holds the range after its owner goes (the forgery works); with ``--shard-peers a,b`` it is ignored,
+    counted, and the range is taken over."""
+    from parkingtwin.service.shards import Shards
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    tiles = [(i, 0) for i in range(4)]
+    with zenoh.open(zenoh_config("peer", listen=[ep])) as s1, zenoh.open(zenoh_config("peer", [ep])) as s2:
+        tokens = [s1.liveliness().declare_token(KEYS.status("a")), s2.liveliness().declare_token(KEYS.status("b"))]
+        a = Shards(s1, KEYS, "a", tiles, (0, 2), takeover_after_s=0.2, peers=peers).start(wait_s=0.3)
+        b = Shards(s2, KEYS, "b", tiles, (1, 2), takeover_after_s=0.2, peers=peers).start(wait_s=0.3)
+        forged = [s2.liveliness().declare_token(KEYS.owner("1of2", "0forger")),
+                  s2.liveliness().declare_token(KEYS.status("0forger"))]
+        time.sleep(0.5)
+        b.close()
+        tokens[1].undeclare()
+        end = time.monotonic() + 3
+        while not (got := a.poll()) and time.monotonic() < end:
+            time.sleep(0.05)
+        if peers is None:
+            assert got == [] and "0forger" in a.owners[1]  # the forgery holds range 1
+        else:
+            assert [r for r, _, _ in got] == [1] and "0forger" not in a.owners[1]
+            assert a.status()["ignored_owners"].get("0forger", 0) >= 1
+        for t in forged + tokens[:1]:
+            t.undeclare()
+        a.close()
+
+
+def test_shard_peers_flag_is_checked(tmp_path, capsys):
+    from parkingtwin.cli import main
+
+    assert main(["worker", "--store", str(tmp_path / "x.zarr"), "--shard-peers", "a,b"]) == 2
+    assert "--shard is not given" in capsys.readouterr().err
+    assert main(["worker", "--store", str(tmp_path / "x.zarr"), "--shard", "0/2", "--name", "c",
+                 "--shard-peers", "a,b"]) == 2
+    assert "does not name this worker" in capsys.readouterr().err
