@@ -25,14 +25,13 @@ import psutil
 
 from parkingtwin.datasets import IcparkDataset
 from parkingtwin.dynamic import RULES, DynamicParams, constraint_fields, frame_mask, vehicle_mask
-from parkingtwin.fusion import colour_pixels
 from parkingtwin.eval import mask_scores
+from parkingtwin.fusion import colour_pixels
 from parkingtwin.geometry import build_static_twin
 from parkingtwin.geometry.raycast import StaticRaycaster
 from parkingtwin.osm import read_floorplan
 from parkingtwin.params import Params
 from parkingtwin.tiles import TileGrid
-
 
 BANDS_M = ((0.0, 5.0), (5.0, 10.0), (10.0, 20.0), (20.0, np.inf))
 BORDER = 0.05  # of the image's width: a vehicle pixel this near an edge belongs to a car partly out of the frame
