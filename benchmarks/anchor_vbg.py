@@ -2,10 +2,12 @@
 in a clean process that imports only NumPy, OpenCV and Open3D (no parkingtwin, whose thread settings would change
 Open3D's speed).
 
-    .venv/bin/python benchmarks/anchor_vbg.py DATASET [--frames 200] [--voxel 0.05] [--width 640]
+    .venv/bin/python benchmarks/anchor_vbg.py DATASET [--frames 200] [--voxel 0.05] [--bin 2]
 
-The frames are decoded first (not timed), then integrated one by one; prints one JSON line. ``--width`` bins the
-frames to that width by block means first, as parkingtwin's fusion does (0: full size).
+The frames are decoded first (not timed), then integrated one by one; prints one JSON line. ``--bin B`` bins them
+B x B first exactly as parkingtwin's fusion does (``parkingtwin.binning.bin_frame``, written out here so that this
+process stays clean: OpenCV's area means of the colour, the mean of each block's observed depths, the camera whose
+pixel centres are the block centres); 1: full size.
 """
 
 from __future__ import annotations
@@ -21,29 +23,36 @@ import open3d as o3d
 import open3d.core as o3c
 
 
-def _frames(root: Path, n: int, width: int) -> tuple[list, np.ndarray, int, int]:
+def _binned(rgb: np.ndarray, depth_mm: np.ndarray, b: int) -> tuple[np.ndarray, np.ndarray]:
+    """As ``parkingtwin.binning.bin_frame``: the colour's area means, the depth the mean of the observed (mm)."""
+    H, W = depth_mm.shape
+    h, w = H // b, W // b
+    colour = cv2.resize(rgb[:h * b, :w * b], (w, h), interpolation=cv2.INTER_AREA)
+    d = depth_mm[:h * b, :w * b].astype(np.float32) / np.float32(1000)
+    num = cv2.resize(d, (w, h), interpolation=cv2.INTER_AREA)
+    den = cv2.resize((d > 0).astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
+    metres = np.where(den > 0, num / np.maximum(den, 1e-6), np.float32(0))
+    return np.ascontiguousarray(colour), np.round(metres * 1000).astype(np.uint16)
+
+
+def _frames(root: Path, n: int, b: int) -> tuple[list, np.ndarray, int, int]:
     k = np.load(root / "K_rectified.npz")
-    K, W, H = np.asarray(k["K"], float), int(k["W"]), int(k["H"])
+    K = np.asarray(k["K"], float)
     first = np.loadtxt(root / "first_pose_osm.txt")
     names = sorted(p.stem for p in (root / "pose").glob("*.txt"))[:n]
-    b = max(1, W // width) if width else 1
     out = []
     for name in names:
-        rgb = cv2.imread(str(root / "color" / f"{name}.png"))[:, :, ::-1]
+        rgb = np.ascontiguousarray(cv2.imread(str(root / "color" / f"{name}.png"))[:, :, ::-1])
         depth = cv2.imread(str(root / "depth" / f"{name}.png"), cv2.IMREAD_UNCHANGED)
-        if b > 1:  # block means; depth over its valid pixels
-            h, w = H // b, W // b
-            rgb = rgb[:h * b, :w * b].reshape(h, b, w, b, 3).mean((1, 3)).astype(np.uint8)
-            d = depth[:h * b, :w * b].reshape(h, b, w, b).astype(np.float32)
-            cnt = (d > 0).sum((1, 3))
-            depth = np.where(cnt > 0, d.sum((1, 3)) / np.maximum(cnt, 1), 0).round().astype(np.uint16)
-        out.append((np.ascontiguousarray(rgb), depth, first @ np.loadtxt(root / "pose" / f"{name}.txt")))
-    if b > 1:
+        if b > 1:
+            rgb, depth = _binned(rgb, depth, b)
+        out.append((rgb, depth, first @ np.loadtxt(root / "pose" / f"{name}.txt")))
+    if b > 1:  # block (i, j) is centred on pixel (b i + (b - 1) / 2, b j + (b - 1) / 2)
         K = K.copy()
         K[0, 0] /= b
         K[1, 1] /= b
-        K[0, 2] = (K[0, 2] + 0.5) / b - 0.5
-        K[1, 2] = (K[1, 2] + 0.5) / b - 0.5
+        K[0, 2] = (K[0, 2] - (b - 1) / 2) / b
+        K[1, 2] = (K[1, 2] - (b - 1) / 2) / b
     return out, K, out[0][1].shape[1], out[0][1].shape[0]
 
 
@@ -52,10 +61,10 @@ def main() -> None:
     ap.add_argument("dataset")
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--voxel", type=float, default=0.05)
-    ap.add_argument("--width", type=int, default=0, help="bin frames to this width first (0: full size)")
+    ap.add_argument("--bin", type=int, default=1, help="bin frames B x B first, as parkingtwin's fusion does (1: no)")
     ap.add_argument("--depth-max", type=float, default=20.0)
     args = ap.parse_args()
-    frames, K, W, H = _frames(Path(args.dataset), args.frames, args.width)
+    frames, K, W, H = _frames(Path(args.dataset), args.frames, args.bin)
     vbg = o3d.t.geometry.VoxelBlockGrid(
         attr_names=("tsdf", "weight", "color"), attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
         attr_channels=((1), (1), (3)), voxel_size=args.voxel, block_resolution=16, block_count=60_000)
@@ -73,8 +82,8 @@ def main() -> None:
         integrate(*f)
     fps = (len(frames) - 1) / (time.perf_counter() - t)
     print(json.dumps({"benchmark": "anchor_vbg", "dataset": args.dataset, "frames": len(frames), "width": W,
-                      "height": H, "voxel_m": args.voxel, "fps": round(fps, 2), "ms": round(1000 / fps, 2),
-                      "open3d": o3d.__version__}))
+                      "height": H, "bin": args.bin, "voxel_m": args.voxel, "fps": round(fps, 2),
+                      "ms": round(1000 / fps, 2), "open3d": o3d.__version__}))
 
 
 if __name__ == "__main__":
