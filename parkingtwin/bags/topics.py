@@ -8,6 +8,8 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from enum import Enum
 
+from .images import COLOUR_ENCODINGS, DEPTH_ENCODINGS
+
 __all__ = ["IMAGE_TYPES", "PRESETS", "Camera", "CameraTopics", "ImageKind", "image_kind", "select_topics"]
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
@@ -91,8 +93,8 @@ class ImageKind(str, Enum):
     OTHER = "other"  # an encoding neither reader takes (bayer, yuv, 8-bit depth ...)
 
 
-_DEPTH_ENCODINGS = ("16uc1", "mono16", "32fc1")
-_COLOUR_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8")
+_DEPTH_ENCODINGS = tuple(e.lower() for e in DEPTH_ENCODINGS)  # (the reader's, in image_transport's lower case)
+_COLOUR_ENCODINGS = tuple(e for e in COLOUR_ENCODINGS if e != "mono8")
 
 
 def image_kind(msg) -> ImageKind:
