@@ -76,7 +76,8 @@ def crop_plan(src: str, region: Polygon, by_role: dict, space_polys: list, repor
     kept = [(e, p) for e, p in space_polys if region.contains(p.centroid)]
     out = {role: [(e, part) for e, g in items for part in _clip(g, region)] for role, items in by_role.items()
            if role != "parking_space"}
-    out["parking_space"] = [(e, g) for e, g in by_role["parking_space"] if any(e is k for k, _ in kept)]
+    inside = {id(e) for e, _ in kept}
+    out["parking_space"] = [(e, g) for e, g in by_role["parking_space"] if id(e) in inside]
     if not kept and not any(out[r] for r in ("boundary", "wall", "column")):
         raise MapError(src, "the crop holds no walls, boundary or parking spaces",
                        "widen --bbox (the map's coordinates; lon/lat for a geodetic map) or --around-parking")
