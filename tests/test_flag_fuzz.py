@@ -121,6 +121,7 @@ def test_robot_flags(tiny, capsys, flag, value):
 @settings(max_examples=3, deadline=None, suppress_health_check=list(HealthCheck))
 @given(flag=st.sampled_from(["--robots", "--rate", "--frames", "--width", "--height", "--port"]), value=_NUMBERS)
 @example(flag="--port", value=0)  # found by this test: 4 frames have no held-out views; the demo then never exited
+@example(flag="--width", value=3772)  # found by this test: 3772 x 36 rendered, then refused by the reader (exit 1)
 def test_demo_flags(tmp_path_factory, flag, value):
     out = tmp_path_factory.mktemp("demo")
     fixed = {"--robots": "1", "--rate": "50", "--frames": "8", "--width": "64", "--height": "36", "--port": "0"}

@@ -24,7 +24,7 @@ import numpy as np
 import shapely
 from tqdm import tqdm
 
-from ..camera import Intrinsics, yaw_pose
+from ..camera import Intrinsics, intrinsics_fault, yaw_pose
 from ..errors import InputError
 from ..memory import set_mmap_threshold
 from ..osm import read_floorplan
@@ -250,6 +250,11 @@ def generate(preset: str | SimPreset, out: str | Path, seed: int = 0, osm: str |
         p = dataclasses.replace(p, trajectory=str(Path(trajectory).resolve()), frames=frames)
     p = dataclasses.replace(p, width=width or p.width, height=height or p.height, frames=frames or p.frames,
                             pose_noise=Drift(p.pose_noise if pose_noise is None else pose_noise))
+    K = Intrinsics.zed(p.width, p.height)
+    fault = intrinsics_fault(K.fx, K.fy, K.cx, K.cy, K.width, K.height)
+    if fault is not None:  # (checked before anything is written: a reader would refuse the sequence afterwards)
+        raise InputError("--width/--height", f"{p.width} x {p.height} is no camera: {fault} (the sim's camera has "
+                         "square pixels and a 90 deg horizontal field of view)", "give a width and height nearer 16:9")
     out = Path(out)
     map_path, osm = _prepare(p, out, osm)
     w = _world(p, map_path, seed, map_params, threads=0)

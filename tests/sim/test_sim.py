@@ -200,3 +200,16 @@ def test_frames_rendered_in_this_process_advance_the_bar_one_task_at_a_time():
     assert calls == [0]
     list(results)
     assert calls == [0, 1, 2]
+
+
+def test_a_size_that_is_no_camera_is_refused_before_anything_is_written(tmp_path, capsys):
+    """3772 x 36 at the sim's 90 deg horizontal field: a vertical field under 1 deg. It was rendered, then refused by
+    the reader (the demo exited 1); now exit 2 naming the flags, and the folder given is not touched."""
+    from parkingtwin.cli import main
+
+    out = tmp_path / "seq"
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    assert main(["sim", "--preset", "tiny", "--width", "3772", "--height", "36", "--frames", "4",
+                 "--out", str(out)]) == 2
+    assert "--width/--height" in capsys.readouterr().err and (out / "keep.txt").read_text() == "mine"
