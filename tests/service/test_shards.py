@@ -193,21 +193,22 @@ def test_a_worker_fenced_off_its_range_stops_writing(tiny_ds, tiny_store):
         thread.start()
         try:
             assert worker.shards.epochs == {0: 1}
+            def versions() -> dict:
+                store = TileStore.open(live)
+                return {t: store.state_info(t).get("version", 0) for t in store.tiles}
+
             _put_frames(cs, ds, range(0, 6))
-            _until(lambda: worker.stats.fused == 6 and not worker.cache.dirty and worker.committer.idle(), 60,
-                   "committed")
-            store = TileStore.open(live)
-            before = {t: store.state_info(t).get("version", 0) for t in store.tiles}
-            assert any(before.values())
+            _until(lambda: worker.stats.fused == 6 and any(versions().values()), 60, "committed")
             assert TileStore.open(live, "r+").new_epoch("0of1") == 2  # the range taken over
+            _until(worker.committer.idle, 30, "idle")  # (a commit that passed its last check before the takeover)
+            before = versions()
             _put_frames(cs, ds, range(6, 12))
             _until(lambda: worker.shards.fenced, 60, "fenced off")
             status = worker.status_message()["shard"]
             assert status["ranges"] == [] and status["fenced"][0]["range"] == 0
             assert "taken over" in status["fenced"][0]["why"]
             time.sleep(1.0)  # more checkpoints would have come by now
-            after = TileStore.open(live)
-            assert {t: after.state_info(t).get("version", 0) for t in after.tiles} == before
+            assert versions() == before
         finally:
             stop.set()
             thread.join(30)
