@@ -11,7 +11,7 @@ import msgpack
 import pytest
 import s3fs
 import zenoh
-from svc_helpers import EXACT_POSES, assert_same_twin, finish, start, wait_ready
+from svc_helpers import EXACT_POSES, assert_same_twin, finish, frame_message, start, wait_ready
 from test_worker import KEYS, offline
 
 from parkingtwin.errors import InputError
@@ -155,15 +155,8 @@ def test_auto_learns_the_ranges_stands_by_and_takes_an_orphan():
 
 
 def _put_frames(session: zenoh.Session, ds, frames: range, robot: str = "r1") -> None:
-    import numpy as np
-
-    from parkingtwin.service.messages import encode_frame
-
     for i in frames:
-        f = ds.frame(i)
-        session.put(KEYS.frames(robot), encode_frame("demo", "B1", robot, i, f.T_wc, ds.K, f.rgb,
-                                                     (f.depth * 1000).astype(np.uint16)),
-                    congestion_control=zenoh.CongestionControl.BLOCK)
+        session.put(KEYS.frames(robot), frame_message(ds, i, robot), congestion_control=zenoh.CongestionControl.BLOCK)
 
 
 def _until(check, timeout_s: float, what: str) -> None:
