@@ -14,11 +14,12 @@ import warnings
 from pathlib import Path
 
 from parkingtwin.tiles.compress import add_codec_flags
+from parkingtwin.tiles.formats import export_format, formats_help
 
 from .bags.flags import add_bag_flags
 from .errors import InputError
 from .options import add_colour_mode_flag, add_json_flag, add_params_flag, emit, params_from_args, pick_device
-from .params import load_params, to_dict, to_toml, with_overrides
+from .params import ColourMode, load_params, to_dict, to_toml, with_overrides
 from .sim.odometry import Drift
 
 __all__ = ["build_parser", "counts_text", "main"]
@@ -93,8 +94,8 @@ def cmd_export(args: argparse.Namespace) -> int:
 
     if not args.out and not args.tileset:
         raise InputError("export", "nothing to write", "pass --out FILE.glb|FILE.ply and/or --tileset DIR")
-    if args.out and Path(args.out).suffix.lower() not in (".glb", ".ply"):
-        raise InputError(args.out, "unknown export format", "use a .glb or .ply file name")
+    if args.out:
+        export_format(args.out)
     origin = parse_origin(args.origin) if args.origin else None
     if args.origin and not args.tileset:
         raise InputError("--origin", "places a tileset on the Earth, and no --tileset is written", "add --tileset DIR")
@@ -124,7 +125,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 def _add_export(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("export", help="export a store as GLB / PLY and as a 3D Tiles tileset")
     p.add_argument("store", help="tile store (directory or fsspec URL)")
-    p.add_argument("--out", help="FILE.glb (y-up) or FILE.ply (z-up)")
+    p.add_argument("--out", help=formats_help())
     p.add_argument("--tileset", help="directory for a 3D Tiles tileset with levels of detail (tileset.json, GLBs); "
                                      "a second export to it writes only what changed")
     p.add_argument("--origin", help="LAT,LON,HEIGHT[,HEADING]: put the world origin (the site's lower-left corner) "
@@ -306,7 +307,7 @@ def _fuse_datasets(args: argparse.Namespace, store, params, device: str, bag) ->
             n = args.partitions or 2 * len(client.scheduler_info()["workers"])
             return reconstruct_dask(datasets, store, client, n, blind=args.blind, device=device, params=params,
                                     bag=bag, threads=threads, progress=not args.json)
-    runs = [reconstruct(d, store, config=args.colour_mode, blind=args.blind, device=device, progress=not args.json,
+    runs = [reconstruct(d, store, mode=args.colour_mode, blind=args.blind, device=device, progress=not args.json,
                         params=params, robot=args.robot, bag=bag) for d in datasets]
     if len(runs) == 1:
         return runs[0]
@@ -321,6 +322,8 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     params = params_from_args(args)  # every flag checked before any work
     _reconstruct_flags(args)
+    if args.out:
+        export_format(args.out)
     device = pick_device(args.device)
     from .bags import is_bag
     from .bags.flags import bag_options
@@ -367,6 +370,8 @@ def _reconstruct_without_map(args: argparse.Namespace, params, bag) -> int:
     ds = open_dataset(args.dataset[0], params.dataset.camera_height_m, params.dataset.level_camera,
                       params.dataset.photometric, bag)
     out = args.out or local_name(str(args.dataset[0]).rstrip("/"), ".glb")
+    if export_format(out).suffix != ".glb":
+        raise InputError(out, "a twin without a map is a vertex-coloured GLB", "give --out FILE.glb")
     result = reconstruct_without_map(ds, out, params, args.colour_mode, progress=not args.json)
     result["params"] = to_dict(params)
     emit(args, result, f"fused {result['frames']} frames without a map: {result['faces']:,} faces, "
@@ -396,7 +401,7 @@ def _add_reconstruct(sub: argparse._SubParsersAction) -> None:
                    help="where fusion runs (auto: CUDA when there is a GPU, else CPU)")
     p.add_argument("--max-width", type=_pixels, metavar="PX",
                    help="bin wider frames to at most this width before mask and fusion (default 640; 0: never)")
-    p.add_argument("--out", help="whole-floor GLB (default STORE.glb)")
+    p.add_argument("--out", help="the whole floor: " + formats_help() + " (default STORE.glb)")
     p.add_argument("--workers", type=int, help="fuse on a local Dask cluster of this many worker processes")
     p.add_argument("--scheduler", help="fuse on the Dask cluster of this scheduler (tcp://HOST:8786); its workers "
                                        "must reach the datasets and the store (an s3:// store for other hosts)")
@@ -487,7 +492,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     store = TileStore.open(args.store)
     result = evaluate(args.dataset, store, out_dir=args.views)
     with tempfile.TemporaryDirectory() as tmp:  # the twin as a user gets it: its exported GLB, the whole frame
-        glb = Path(export_store(store, Path(tmp) / "twin.glb", mode=result["mode"] or "C")["path"]).read_bytes()
+        mode = ColourMode.of(result["mode"] or "C")
+        glb = Path(export_store(store, Path(tmp) / "twin.glb", mode=mode)["path"]).read_bytes()
     result |= score_as_seen(args.dataset, GlbRenderer(glb), out_dir=args.views)
     emit(args, result, [
         f"PSNR {result['psnr']:.2f} dB  SSIM {result['ssim']:.3f}  completeness {result['completeness']:.1%}"

@@ -12,6 +12,7 @@ import json
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -20,9 +21,13 @@ from .binning import bin_frame
 from .camera import Intrinsics, intrinsics_fault
 from .errors import InputError
 from .imageio import image_fault
-from .photometric import read_photometric
+from .photometric import Photometric, read_photometric
+
+if TYPE_CHECKING:
+    from .frame_source import FrameSource
 
 __all__ = [
+    "FolderFrames",
     "Frame",
     "IcparkDataset",
     "TumDataset",
@@ -100,13 +105,14 @@ def wheeled_pose(T_wc: np.ndarray, camera_height_m: float | None = None, level: 
 
 def sequence_id(root: str | Path) -> str:
     """A stable name for a recorded sequence, distinct per sequence: ``seq-`` and 12 hex digits of the sha256 of its
-    poses (first_pose_osm.txt and pose/*.txt in order) and of its first and last colour images (two drives of the
-    same route have the same poses). The frames of an offline run are logged under it, so that two sequences of the
-    same lot merge without clashing and the same sequence fused twice is found out."""
+    poses (first_pose_osm.txt and pose/*.txt in order, or a TUM pose.txt) and of its first and last colour images
+    (two drives of the same route have the same poses). The frames of an offline run are logged under it, so that
+    two sequences of the same lot merge without clashing and the same sequence fused twice is found out."""
     root = Path(root)
     h = hashlib.sha256()
     colour = sorted((root / "color").glob("*.png"))
-    files = [root / "first_pose_osm.txt", *sorted((root / "pose").glob("*.txt")), *colour[:1], *colour[-1:]]
+    files = [root / "first_pose_osm.txt", *sorted((root / "pose").glob("*.txt")), root / "pose.txt", *colour[:1],
+             *colour[-1:]]
     for f in files:
         if f.is_file():
             h.update(f.name.encode() + b"\0" + f.read_bytes())
@@ -185,48 +191,17 @@ class WheeledPoses:
         return wheeled_pose(T, self.camera_height_m, self.level, self._mount if self.level else None)
 
 
-class IcparkDataset(WheeledPoses):
-    """A sequence in the ICPARK layout. ``camera_height_m`` and ``level`` apply :func:`wheeled_pose` to every pose
-    (both off by default); with ``photometric``, frames come at the reference exposure without vignetting where the
-    sequence has the camera's calibration (``parkingtwin.photometric``)."""
+class FolderFrames(WheeledPoses):
+    """Frames stored as ``color/<name>.png`` and ``depth/<name>.png`` (uint16, ``depth_scale`` per metre) under
+    ``root``, for a folder reader that sets ``root``, ``K``, ``names``, ``depth_scale`` and ``photometric`` and
+    defines ``raw_pose``."""
 
-    def __init__(self, root: str | Path, depth_scale: float = 1000.0, camera_height_m: float | None = None,
-                 level: bool = False, photometric: bool = True) -> None:
-        self.camera_height_m, self.level = camera_height_m, level
-        self.root = Path(root)
-        if not (self.root / "pose").is_dir():
-            raise InputError(self.root, "not an ICPARK-layout dataset (no pose/ folder)")
-        self.names = sorted(
-            (p.stem for p in (self.root / "pose").glob("*.txt")), key=lambda s: int(s) if s.isdigit() else s
-        )
-        if not self.names:
-            raise InputError(self.root / "pose", "no poses")
-        self.K = _read_intrinsics(self.root / "K_rectified.npz")
-        self._check_frames()
-        first = self.root / "first_pose_osm.txt"
-        if not first.is_file():
-            raise InputError(first, "missing: the first frame's pose in the map (4 x 4)",
-                             "write it (the 4 x 4 identity when the poses are in the map's frame already)")
-        try:
-            self.first = check_pose(np.loadtxt(first), str(first))
-        except ValueError as exc:
-            raise InputError(first, f"not a 4x4 matrix of numbers ({exc})") from None
-        self.depth_scale = depth_scale
-        self.photometric = (
-            read_photometric(self.root, self.names, (self.K.height, self.K.width)) if photometric else None
-        )
-        self._binned: dict = {}  # the calibration per binning factor
-
-    def _check_frames(self) -> None:
-        """Every colour image has its pose and its depth (a frame is never skipped for a missing file)."""
-        poses = set(self.names)
-        for folder in ("color", "depth"):
-            have = {p.stem for p in (self.root / folder).glob("*.png")}
-            for name, where, what in ((sorted(have - poses), "pose", ".txt"), (sorted(poses - have), folder, ".png")):
-                if name:
-                    raise InputError(self.root / where / f"{name[0]}{what}",
-                                     f"missing ({len(name)} frames have no {where} file)",
-                                     "every frame needs pose/N.txt, color/N.png and depth/N.png")
+    root: Path
+    K: Intrinsics
+    names: list[str]
+    depth_scale: float = 1000.0
+    photometric: Photometric | None = None
+    _binned: dict[int, Photometric] | None = None  # the calibration per binning factor
 
     def __len__(self) -> int:
         return len(self.names)
@@ -234,16 +209,6 @@ class IcparkDataset(WheeledPoses):
     @property
     def sequence_id(self) -> str:
         return sequence_id(self.root)
-
-    def raw_pose(self, i: int) -> np.ndarray:
-        """(4, 4) frame ``i``'s pose as recorded: ``first_pose_osm @ pose_i``."""
-        path = self.root / "pose" / f"{self.names[i]}.txt"
-        try:
-            rel = np.loadtxt(path)
-        except ValueError as exc:
-            raise InputError(path, f"not a 4x4 matrix of numbers ({exc})") from None
-        return self.first @ check_pose(rel, str(path))
-
 
     def colour(self, i: int, corrected: bool = True) -> np.ndarray:
         """(H, W, 3) uint8 sRGB of frame ``i``, photometrically corrected where the sequence has a calibration (and
@@ -276,18 +241,76 @@ class IcparkDataset(WheeledPoses):
             return Frame(i, self.colour(i), depth, self.pose(i))
         rgb, depth, K = bin_frame(self.colour(i, corrected=False), depth, self.K, bin)
         if self.photometric is not None:
+            if self._binned is None:
+                self._binned = {}
             if bin not in self._binned:
                 self._binned[bin] = self.photometric.binned(bin)
             rgb = np.ascontiguousarray(self._binned[bin].correct(rgb, self.names[i]))
         return Frame(i, rgb, depth, self.pose(i), K)
 
 
-class TumDataset:
-    """Frames with a TUM-style pose list: ``pose.txt`` lines ``tx ty tz qx qy qz qw`` (camera-to-world), one per frame,
-    matching ``color/<n>.png`` and ``depth/<n>.png`` (uint16 mm) numbered from 1. Intrinsics are given."""
+class IcparkDataset(FolderFrames):
+    """A sequence in the ICPARK layout. ``camera_height_m`` and ``level`` apply :func:`wheeled_pose` to every pose
+    (both off by default); with ``photometric``, frames come at the reference exposure without vignetting where the
+    sequence has the camera's calibration (``parkingtwin.photometric``)."""
 
-    def __init__(self, root: str | Path, K: Intrinsics, depth_scale: float = 1000.0, poses: str = "pose.txt") -> None:
+    def __init__(self, root: str | Path, depth_scale: float = 1000.0, camera_height_m: float | None = None,
+                 level: bool = False, photometric: bool = True) -> None:
+        self.camera_height_m, self.level = camera_height_m, level
+        self.root = Path(root)
+        if not (self.root / "pose").is_dir():
+            raise InputError(self.root, "not an ICPARK-layout dataset (no pose/ folder)")
+        self.names = sorted(
+            (p.stem for p in (self.root / "pose").glob("*.txt")), key=lambda s: int(s) if s.isdigit() else s
+        )
+        if not self.names:
+            raise InputError(self.root / "pose", "no poses")
+        self.K = _read_intrinsics(self.root / "K_rectified.npz")
+        self._check_frames()
+        first = self.root / "first_pose_osm.txt"
+        if not first.is_file():
+            raise InputError(first, "missing: the first frame's pose in the map (4 x 4)",
+                             "write it (the 4 x 4 identity when the poses are in the map's frame already)")
+        try:
+            self.first = check_pose(np.loadtxt(first), str(first))
+        except ValueError as exc:
+            raise InputError(first, f"not a 4x4 matrix of numbers ({exc})") from None
+        self.depth_scale = depth_scale
+        self.photometric = (
+            read_photometric(self.root, self.names, (self.K.height, self.K.width)) if photometric else None
+        )
+
+    def _check_frames(self) -> None:
+        """Every colour image has its pose and its depth (a frame is never skipped for a missing file)."""
+        poses = set(self.names)
+        for folder in ("color", "depth"):
+            have = {p.stem for p in (self.root / folder).glob("*.png")}
+            for name, where, what in ((sorted(have - poses), "pose", ".txt"), (sorted(poses - have), folder, ".png")):
+                if name:
+                    raise InputError(self.root / where / f"{name[0]}{what}",
+                                     f"missing ({len(name)} frames have no {where} file)",
+                                     "every frame needs pose/N.txt, color/N.png and depth/N.png")
+
+    def raw_pose(self, i: int) -> np.ndarray:
+        """(4, 4) frame ``i``'s pose as recorded: ``first_pose_osm @ pose_i``."""
+        path = self.root / "pose" / f"{self.names[i]}.txt"
+        try:
+            rel = np.loadtxt(path)
+        except ValueError as exc:
+            raise InputError(path, f"not a 4x4 matrix of numbers ({exc})") from None
+        return self.first @ check_pose(rel, str(path))
+
+
+
+class TumDataset(FolderFrames):
+    """Frames with a TUM-style pose list: ``pose.txt`` lines ``tx ty tz qx qy qz qw`` (camera-to-world), one per frame,
+    matching ``color/<n>.png`` and ``depth/<n>.png`` (uint16 mm) numbered from 1. Intrinsics are given; the recording
+    has no photometric calibration."""
+
+    def __init__(self, root: str | Path, K: Intrinsics, depth_scale: float = 1000.0, poses: str = "pose.txt",
+                 camera_height_m: float | None = None, level: bool = False) -> None:
         self.root, self.K, self.depth_scale = Path(root), K, depth_scale
+        self.camera_height_m, self.level = camera_height_m, level
         path = self.root / poses
         try:
             rows = np.loadtxt(path, ndmin=2)
@@ -295,34 +318,30 @@ class TumDataset:
             raise InputError(path, f"cannot read the pose list ({exc})") from None
         if rows.shape[1] != 7:
             raise InputError(path, f"each line needs 7 numbers (tx ty tz qx qy qz qw), found {rows.shape[1]}")
-        self.T = []
-        for k, (tx, ty, tz, qx, qy, qz, qw) in enumerate(rows):
-            q = np.array([qx, qy, qz, qw])
-            if not np.isfinite(q).all() or abs(np.linalg.norm(q) - 1) > 1e-3:
-                raise InputError(f"{path}:{k + 1}", "the quaternion is not a finite unit quaternion")
-            x, y, z, w = q
-            R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                          [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                          [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-            T = np.eye(4)
-            T[:3, :3], T[:3, 3] = R, (tx, ty, tz)
-            self.T.append(check_pose(T, f"{path}:{k + 1}"))
+        self.T = [_tum_pose(row, f"{path}:{k + 1}") for k, row in enumerate(rows)]
+        self.names = [str(k + 1) for k in range(len(self.T))]
 
-    def __len__(self) -> int:
-        return len(self.T)
-
-    def frame(self, i: int) -> Frame:
-        cpath, dpath = self.root / "color" / f"{i + 1}.png", self.root / "depth" / f"{i + 1}.png"
-        bgr = cv2.imread(str(cpath), cv2.IMREAD_COLOR)
-        d = cv2.imread(str(dpath), cv2.IMREAD_UNCHANGED)
-        if bgr is None:
-            raise InputError(cpath, "missing or not a readable image")
-        if d is None or d.dtype != np.uint16 or d.shape != bgr.shape[:2]:
-            raise InputError(dpath, "missing, not 16-bit, or not the colour image's size")
-        return Frame(i, bgr[:, :, ::-1].copy(), d.astype(np.float32) / self.depth_scale, self.T[i])
+    def raw_pose(self, i: int) -> np.ndarray:
+        return self.T[i].copy()
 
 
-def known_photometry(ds) -> tuple[frozenset[str], bool]:
+def _tum_pose(row: np.ndarray, source: str) -> np.ndarray:
+    """(4, 4) from a TUM line ``tx ty tz qx qy qz qw``; InputError naming ``source`` for a quaternion that is not a
+    finite unit one."""
+    tx, ty, tz, qx, qy, qz, qw = row
+    q = np.array([qx, qy, qz, qw])
+    if not np.isfinite(q).all() or abs(np.linalg.norm(q) - 1) > 1e-3:
+        raise InputError(source, "the quaternion is not a finite unit quaternion")
+    x, y, z, w = q
+    R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, (tx, ty, tz)
+    return check_pose(T, source)
+
+
+def known_photometry(ds: FrameSource) -> tuple[frozenset[str], bool]:
     """What of a sequence's photometry its reader undoes from the recording's own calibration: the names of the frames
     whose exposure it gives (their colours come at the reference exposure), and whether it gives the vignetting.
     The rest is estimated against the twin (:mod:`parkingtwin.selfcal`)."""
@@ -333,7 +352,7 @@ def known_photometry(ds) -> tuple[frozenset[str], bool]:
 
 
 def open_dataset(path: str | Path, camera_height_m: float | None = None, level: bool = False,
-                 photometric: bool = True, bag=None):
+                 photometric: bool = True, bag=None) -> FrameSource:
     """The frame sequence at ``path``: a ROS recording (``parkingtwin.bags``, read with ``bag``: a BagOptions, or
     the defaults) or an ICPARK-layout folder."""
     from .bags import (  # rosbags is imported only for a recording

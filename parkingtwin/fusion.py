@@ -18,10 +18,10 @@ import numpy as np
 import torch
 
 from .color import lab_to_srgb, srgb_to_lab
-from .params import FusionParams, WeightParams  # with the other parameters, for one TOML file
+from .params import ColourMode, FusionParams, WeightParams  # with the other parameters, for one TOML file
 from .texels import TexelState  # the codes resolve_tiers gives
 
-__all__ = ["CHANNELS", "C", "FusionParams", "WeightParams", "channel_sums", "observation_sums",
+__all__ = ["CHANNELS", "C", "ColourMode", "FusionParams", "WeightParams", "channel_sums", "observation_sums",
            "accumulate", "first_tier_means", "resolve", "resolve_tiers", "fusion_weights", "image_quality",
            "depth_gradient",
            "frame_weights", "colour_pixels", "vehicle_guard"]
@@ -93,7 +93,7 @@ def first_tier_means(acc: torch.Tensor, index: torch.Tensor, min_weight: float, 
     return means.float().masked_fill_((a[0] < min_weight)[:, None], float("nan")).cpu()
 
 
-def resolve(acc: torch.Tensor, mode: str = "C") -> tuple[torch.Tensor, torch.Tensor]:
+def resolve(acc: torch.Tensor, mode: ColourMode = ColourMode.C) -> tuple[torch.Tensor, torch.Tensor]:
     """Colours of the first tier (the paper's fusion) from accumulators.
 
     Args:
@@ -102,22 +102,21 @@ def resolve(acc: torch.Tensor, mode: str = "C") -> tuple[torch.Tensor, torch.Ten
     Returns:
         rgb: (K, 3) sRGB in [0, 1] (0 where unobserved) and observed: (K,) bool.
     """
-    if mode not in ("A", "B", "C"):
-        raise ValueError(f"unknown fusion mode {mode!r} (A, B or C)")
+    mode = ColourMode.of(mode)
     observed = acc[_I["w"]] > 0
     a = acc[:, observed]  # only observed samples are converted
     w = a[_I["w"]]
-    if mode == "A":
+    if mode is ColourMode.A:
         rgb = (a[[_I["w_R"], _I["w_G"], _I["w_B"]]] / w).T.clamp(0, 1)
     else:
-        L = a[_I["w_L"]] / w if mode == "B" else a[_I["wg_L"]] / a[_I["wg"]]
+        L = a[_I["w_L"]] / w if mode is ColourMode.B else a[_I["wg_L"]] / a[_I["wg"]]
         rgb = lab_to_srgb(torch.stack([L, a[_I["w_a"]] / w, a[_I["w_b"]] / w], 1))
     out = torch.zeros((acc.shape[1], 3), dtype=rgb.dtype, device=acc.device)
     out[observed] = rgb
     return out, observed
 
 
-def resolve_tiers(acc: torch.Tensor, mode: str = "C") -> tuple[torch.Tensor, torch.Tensor]:
+def resolve_tiers(acc: torch.Tensor, mode: ColourMode = ColourMode.C) -> tuple[torch.Tensor, torch.Tensor]:
     """Colours from accumulators, the second tier where the first is empty.
 
     Args:

@@ -13,7 +13,7 @@ import torch
 
 from .camera import Intrinsics, pixel_rays
 from .dynamic import DynamicParams, frame_mask
-from .fusion import C, WeightParams, accumulate, frame_weights, observation_sums, resolve
+from .fusion import C, ColourMode, WeightParams, accumulate, frame_weights, observation_sums, resolve
 
 __all__ = ["MeshFusion"]
 
@@ -62,7 +62,7 @@ class MeshFusion:
         accumulate(self.acc, torch.from_numpy(idx), observation_sums(colour, w))
         return int((w > 0).sum())
 
-    def colours(self, mode: str = "C") -> tuple[np.ndarray, np.ndarray]:
+    def colours(self, mode: ColourMode = ColourMode.C) -> tuple[np.ndarray, np.ndarray]:
         """(V, 3) uint8 colours and (V,) observed."""
         rgb, obs = resolve(self.acc, mode)
         return (rgb.clamp(0, 1) * 255 + 0.5).to(torch.uint8).numpy(), obs.numpy()

@@ -11,7 +11,7 @@ import json
 
 from .checks import check_params
 from .errors import InputError
-from .params import Params, load_params, with_overrides
+from .params import ColourMode, Params, load_params, with_overrides
 
 __all__ = ["FLAG_PARAMS", "COLOUR_MODES", "add_colour_mode_flag", "add_json_flag", "add_params_flag", "emit",
            "params_from_args", "pick_device"]
@@ -59,13 +59,20 @@ def emit(args: argparse.Namespace, result: dict, lines: list[str] | str) -> None
         print(lines if isinstance(lines, str) else "\n".join(lines), flush=True)
 
 
-COLOUR_MODES = {"A": "sRGB average", "B": "LAB average", "C": "LAB, flattened L*, seams smoothed (the paper's)"}
+COLOUR_MODES = {ColourMode.A: "sRGB average", ColourMode.B: "LAB average",
+                ColourMode.C: "LAB, flattened L*, seams smoothed (the paper's)"}
+
+
+def _colour_mode(text: str) -> ColourMode | str:
+    """A flag's text as a :class:`ColourMode`; anything else as given, for argparse's "invalid choice" error."""
+    return ColourMode(text) if text in ColourMode.__members__ else text
 
 
 def add_colour_mode_flag(p: argparse.ArgumentParser, *aliases: str) -> None:
     """``--colour-mode A|B|C``, the paper's three colour configurations (``aliases``: the older spellings a command
     still takes, e.g. ``--config``)."""
-    p.add_argument("--colour-mode", *aliases, dest="colour_mode", choices=list(COLOUR_MODES), default="C",
+    p.add_argument("--colour-mode", *aliases, dest="colour_mode", type=_colour_mode, choices=list(COLOUR_MODES),
+                   default=ColourMode.C,
                    help="colour configuration: " + "; ".join(f"{k}: {v}" for k, v in COLOUR_MODES.items())
                         + " (default C)")
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import tomllib
 from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +18,7 @@ from .checks import check_params, coerce
 from .errors import InputError
 
 __all__ = [
+    "ColourMode",
     "MapParams",
     "GeometryParams",
     "TileParams",
@@ -94,6 +96,22 @@ class DynamicParams:
     grow_floor_m: float = 0.1  # growth reaches down to this height (wheels, bumpers)
     mask_width_px: int = 320  # the core rule runs on the fields decimated to about this width (parkingtwin/dynamic.py)
     static_depth_stride: int = 4  # D_M casts one ray in 4 x 4 pixels and the patch changes (geometry/raycast.py)
+
+
+class ColourMode(StrEnum):
+    """The paper's three colour configurations: how a texel's fused sums become its colour."""
+
+    A = "A"  # sRGB average
+    B = "B"  # LAB average
+    C = "C"  # LAB with power-flattened luminance, seams smoothed at the bake (the paper's)
+
+    @classmethod
+    def of(cls, value: str) -> ColourMode:
+        """``value`` as a mode; ValueError naming the three for anything else."""
+        try:
+            return cls(value)
+        except ValueError:
+            raise ValueError(f"unknown fusion mode {value!r} (A, B or C)") from None
 
 
 @dataclass(frozen=True)

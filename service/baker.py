@@ -25,6 +25,7 @@ import time
 from collections.abc import Callable
 from dataclasses import replace
 
+from parkingtwin.fusion import ColourMode
 from parkingtwin.geometry import Surface
 from parkingtwin.threads import lower_priority
 from parkingtwin.tiles.grid import TileId
@@ -41,7 +42,8 @@ SHED_AT = 0.25  # the fill of a robot's queue above which bakes are shed
 
 
 class Baker:
-    def __init__(self, store: TileStore, publish: Callable[[TileId, int, LiveBake, int], None], mode: str = "C",
+    def __init__(self, store: TileStore, publish: Callable[[TileId, int, LiveBake, int], None],
+                 mode: ColourMode = ColourMode.C,
                  on_error: Callable[[str], None] | None = None, share: float = 1.0,
                  load: Callable[[], float] | None = None, texture: str = "png",
                  live: Callable[[TileId], TileState | None] | None = None, write_every_s: float = 0.0,

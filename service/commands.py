@@ -25,6 +25,7 @@ from parkingtwin.options import (
     pick_device,
 )
 from parkingtwin.tiles.compress import add_codec_flags
+from parkingtwin.tiles.formats import export_format, formats_help
 
 from .session import add_zenoh_args
 
@@ -45,7 +46,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
 
     from .session import config_from_args
     from .shards import parse_shard
-    from .worker import Worker, share_cores
+    from .worker import Worker, WorkerOptions, share_cores
 
     shard = parse_shard(args.shard) if args.shard else None
     peers = _shard_peers(args)
@@ -56,15 +57,16 @@ def cmd_worker(args: argparse.Namespace) -> int:
     # zenoh itself drops messages over twice the limit before it reassembles them (the link stays up), so memory is
     # bounded by the configuration; the worker counts those between the limit and twice it as oversize rejects
     conf.insert_json5("transport/link/rx/max_message_size", str(2 * params.service.max_message_bytes))
-    robots = set(args.robots.split(",")) if args.robots else None
+    robots = frozenset(args.robots.split(",")) if args.robots else None
     stop = _stop_on_signals()
     with zenoh.open(conf) as session:
-        worker = Worker(session, store, args.site, args.floor, args.name, pick_device(args.device), params,
-                        args.colour_mode, robots, shard=shard, shard_peers=peers)
+        options = WorkerOptions(args.name, pick_device(args.device), params, args.colour_mode, robots, shard=shard,
+                                shard_peers=peers)
+        worker = Worker(session, store, args.site, args.floor, options)
         with worker:
             resumed = sum(1 for e in worker.manifest.values() if e["version"])
             emit(args, {"event": "ready", "worker": args.name, "key": worker.keys.base, "tiles": len(worker.manifest),
-                          "tiles_resumed": resumed, **worker._shard_status()},
+                          "tiles_resumed": resumed, **worker.shard_status()},
                    f"worker {args.name} serving {worker.keys.base}: {len(worker.manifest)} tiles, {resumed} resumed "
                    f"from the store; frames on {worker.keys.frames()}")
             try:
@@ -361,8 +363,8 @@ def cmd_assemble(args: argparse.Namespace) -> int:
                          "e.g. --every 10")
     if not args.out and not args.tileset:
         raise InputError("assemble", "nothing to write", "pass --out FILE.glb|FILE.ply and/or --tileset DIR")
-    if args.out and Path(args.out).suffix.lower() not in (".glb", ".ply"):
-        raise InputError(args.out, "unknown export format", "use a .glb or .ply file name")
+    if args.out:
+        export_format(args.out)
     if args.origin and not args.tileset:
         raise InputError("--origin", "places a tileset on the Earth, and no --tileset is written", "add --tileset DIR")
     origin = parse_origin(args.origin) if args.origin else None
@@ -387,7 +389,7 @@ def _add_assemble(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("assemble", help="the whole-floor GLB and/or the tileset from the live store, once or every "
                                         "N minutes (only what changed is rebuilt)")
     p.add_argument("store", help="tile store (directory or fsspec URL)")
-    p.add_argument("--out", help="FILE.glb or FILE.ply")
+    p.add_argument("--out", help=formats_help())
     p.add_argument("--tileset", help="directory for the 3D Tiles tileset (levels of detail)")
     p.add_argument("--origin", help="LAT,LON,HEIGHT[,HEADING] for the tileset (see: parkingtwin export --help)")
     add_codec_flags(p)

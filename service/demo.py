@@ -24,7 +24,7 @@ from parkingtwin.params import Params
 from .keys import Keys
 from .session import free_port, zenoh_config
 from .watch import Watcher
-from .worker import Worker, share_cores
+from .worker import Worker, WorkerOptions, share_cores
 
 __all__ = ["run_demo", "open_dashboard"]
 
@@ -95,7 +95,7 @@ def _serve(store, keys: Keys, params: Params, out: Path, ds: Path, n: int, robot
     ep = f"tcp/127.0.0.1:{free_port()}"
     stop = threading.Event()
     with zenoh.open(zenoh_config("peer", listen=[ep])) as session:
-        worker = Worker(session, store, keys.site, keys.floor, params=params).start()
+        worker = Worker(session, store, keys.site, keys.floor, WorkerOptions(params=params)).start()
         thread = threading.Thread(target=worker.run, args=(stop,), name="worker", daemon=True)
         thread.start()
         watcher = Watcher(session, keys, out / "tiles").start()

@@ -7,6 +7,7 @@ import json
 import socket
 import subprocess
 import time
+from typing import Literal
 
 import zenoh
 
@@ -15,7 +16,10 @@ from parkingtwin.errors import InputError
 __all__ = ["add_zenoh_args", "config_from_args", "free_port", "undeclare_all", "wait_ready", "zenoh_config"]
 
 
-def add_zenoh_args(p: argparse.ArgumentParser, mode: str = "peer") -> None:
+ZenohMode = Literal["peer", "client", "router"]
+
+
+def add_zenoh_args(p: argparse.ArgumentParser, mode: ZenohMode = "peer") -> None:
     """The zenoh flags of the examples: ``--mode --connect --listen --config`` (and ``--user --password``)."""
     p.add_argument("--mode", "-m", choices=["peer", "client", "router"], default=None,
                    help=f"zenoh session mode (default {mode}, or the config file's)")
@@ -32,9 +36,9 @@ def add_zenoh_args(p: argparse.ArgumentParser, mode: str = "peer") -> None:
     p.set_defaults(zenoh_default_mode=mode)
 
 
-def zenoh_config(mode: str | None = None, connect: list[str] = (), listen: list[str] = (), config: str | None = None,
-                 default_mode: str = "peer", user: str | None = None, password: str | None = None,
-                 scout: bool = False) -> zenoh.Config:
+def zenoh_config(mode: ZenohMode | None = None, connect: list[str] = (), listen: list[str] = (),
+                 config: str | None = None, default_mode: ZenohMode = "peer", user: str | None = None,
+                 password: str | None = None, scout: bool = False) -> zenoh.Config:
     """A zenoh Config: the file's (if any), then the flags on top. Multicast scouting (UDP to the local network) is
     off unless ``scout`` or the file turns it on, so that sessions meet where they are told to and nowhere else and
     nothing leaves the machine unasked (zenoh's own default is on). Without a file and without ``listen``, a peer or

@@ -22,7 +22,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
-from parkingtwin.fusion import resolve_tiers
+from parkingtwin.fusion import ColourMode, resolve_tiers
 from parkingtwin.geometry import Surface, TileMesh, TileSamples
 from parkingtwin.geometry.paint import PALETTE, plan_texture
 from parkingtwin.inpaint import infer_unseen, prior_kinds
@@ -103,7 +103,7 @@ def _span(target: tuple[int, int], source0: int, window: tuple[int, int]) -> tup
     return slice(a + off, b + off), slice(a - window[0], b - window[0])
 
 
-def _halo_grid(store: TileStore, tile: TileId, n: int, device: torch.device, band: BandGetter, mode: str, r: int,
+def _halo_grid(store: TileStore, tile: TileId, n: int, device: torch.device, band: BandGetter, mode: ColourMode, r: int,
                window: Rect | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """The colours of a tile's (n, n) texel grid (its floor or ceiling) padded by ``r`` texels taken from its
     neighbours' states (``band`` reads the tile's and its neighbours' sums of that grid): (h, w, 3) sRGB and (h, w)
@@ -133,7 +133,7 @@ def _halo_grid(store: TileStore, tile: TileId, n: int, device: torch.device, ban
 
 
 def _smoothed_grid(store: TileStore, tile: TileId, n: int, texel: float, device: torch.device, band: BandGetter,
-                   mode: str, seams: SeamParams, window: Rect, out: Rect) -> tuple[torch.Tensor, torch.Tensor]:
+                   mode: ColourMode, seams: SeamParams, window: Rect, out: Rect) -> tuple[torch.Tensor, torch.Tensor]:
     """The colours of the tile's (n, n) floor or ceiling grid (``texel`` metres) over ``window`` of the padded grid
     ((h, w, 3) sRGB, (h, w) uint8 state), the first tier's seam-smoothed only within ``out`` (tile texels); exact
     (as over the whole tile) at least 2r + 1 texels inside the window's edges where they are not the grid's."""
@@ -152,7 +152,7 @@ def _smoothed_grid(store: TileStore, tile: TileId, n: int, texel: float, device:
 
 
 def _changed_window(store: TileStore, tile: TileId, n: int, texel: float, device: torch.device, band: BandGetter,
-                    mode: str, seams: SeamParams, rect: Rect) -> tuple[torch.Tensor, torch.Tensor, Rect]:
+                    mode: ColourMode, seams: SeamParams, rect: Rect) -> tuple[torch.Tensor, torch.Tensor, Rect]:
     """The grid's colours ((h, w, 3) sRGB) and states ((h, w) uint8) over ``out``, the texels a change of ``rect``
     can reach (within the seam radius r of it), resolved and smoothed as over the whole grid; and ``out``."""
     r = seam_radius(seams, texel)
@@ -275,7 +275,7 @@ def wall_atlas(
     return atlas, atlas_state, uv.copy()
 
 
-def _floor_image(store: TileStore, tile: TileId, state: TileState, band: BandGetter, mode: str,
+def _floor_image(store: TileStore, tile: TileId, state: TileState, band: BandGetter, mode: ColourMode,
                  seams: SeamParams | None, previous: BakedTile | None, rect: Rect | None):
     """The floor's seen colours over its prior ((N, N, 3) uint8, row 0 at max y), their states ((N, N) uint8, row v
     along +y; unseen texels PRIOR, or INFERRED with the previous bake's inferred colour), the prior and the prior
@@ -315,7 +315,7 @@ def _floor_prior(store: TileStore, tile: TileId, r: int, device: torch.device) -
 
 
 def _bordered(store: TileStore, tile: TileId, image: np.ndarray, state: np.ndarray, under: np.ndarray, r: int,
-              band: BandGetter, mode: str, device: torch.device) -> tuple[np.ndarray, np.ndarray]:
+              band: BandGetter, mode: ColourMode, device: torch.device) -> tuple[np.ndarray, np.ndarray]:
     """A bake's (n, n) texture (``image`` (n, n, 3) uint8 row 0 at max y, ``state`` (n, n) uint8 row v along +y)
     bordered by ``r`` texels of its neighbours' fused colours and states (``band`` reads their sums; as fused: their
     seams are not smoothed), ``under`` ((n + 2r, n + 2r, 3) uint8) where they saw nothing (their state PRIOR)."""
@@ -330,7 +330,7 @@ def _bordered(store: TileStore, tile: TileId, image: np.ndarray, state: np.ndarr
     return out, st
 
 
-def _floor_inferred(store: TileStore, baked: BakedTile, band: BandGetter | None, mode: str,
+def _floor_inferred(store: TileStore, baked: BakedTile, band: BandGetter | None, mode: ColourMode,
                     device: torch.device) -> tuple[np.ndarray, np.ndarray]:
     """The floor's image and state with its unseen texels inferred from its seen ones and, with ``band``, its
     neighbours' within the border (so that an unseen stretch cut by a tile border takes one colour across it)."""
@@ -364,7 +364,7 @@ def _carry_inferred(image: np.ndarray, state: np.ndarray, previous: np.ndarray |
 
 
 def _wall_grid(store: TileStore, tile: TileId, rgb: np.ndarray, state: np.ndarray, band: WallGetter | None,
-               mode: str, r: int, windows: list[Window] | None = None) -> tuple[np.ndarray, np.ndarray,
+               mode: ColourMode, r: int, windows: list[Window] | None = None) -> tuple[np.ndarray, np.ndarray,
                                                                                 np.ndarray, np.ndarray]:
     """The wall strips of ``windows`` (default every segment whole) on one grid, ``r`` texels apart (a filter of
     radius ``r`` reads one strip alone), each widened by up to ``r`` columns of the walls it runs on into where
@@ -386,7 +386,7 @@ def _wall_grid(store: TileStore, tile: TileId, rgb: np.ndarray, state: np.ndarra
 
 
 def _walls_smoothed(store: TileStore, tile: TileId, rgb: np.ndarray, state: np.ndarray, band: WallGetter | None,
-                    mode: str, seams: SeamParams, device: torch.device, windows: list[Window] | None = None
+                    mode: ColourMode, seams: SeamParams, device: torch.device, windows: list[Window] | None = None
                     ) -> np.ndarray:
     """(M, 3) uint8 the colours of the wall samples of ``windows`` (default every segment whole) with their seams
     smoothed within each strip and, where a strip runs on into a neighbour's (``band`` reads its sums), across the
@@ -402,7 +402,7 @@ def _walls_smoothed(store: TileStore, tile: TileId, rgb: np.ndarray, state: np.n
     return _bytes(seam_smooth(colours, valid, texel, seams, mask & keep))[oy, ox]
 
 
-def _walls(store: TileStore, state: TileState, samples: TileSamples, mode: str, previous: BakedTile | None,
+def _walls(store: TileStore, state: TileState, samples: TileSamples, mode: ColourMode, previous: BakedTile | None,
            span: tuple[int, int] | None, seams: SeamParams | None, band: WallGetter | None):
     """The wall atlas of seen colours (seams smoothed within each strip and across borders into the walls they run
     on into; unseen texels the ``previous`` bake's inference or the prior), its state and its uv. Given the
@@ -432,7 +432,7 @@ def _walls(store: TileStore, state: TileState, samples: TileSamples, mode: str, 
     return atlas, atlas_state, previous.wall_uv
 
 
-def _walls_whole(store: TileStore, state: TileState, samples: TileSamples, mode: str, previous: BakedTile | None,
+def _walls_whole(store: TileStore, state: TileState, samples: TileSamples, mode: ColourMode, previous: BakedTile | None,
                  seams: SeamParams | None, band: WallGetter | None):
     """:func:`_walls` of every segment (a tile's walls are a few hundred thousand samples at most)."""
     wrgb, wstate = resolve_tiers(state.wall, mode)
@@ -445,8 +445,8 @@ def _walls_whole(store: TileStore, state: TileState, samples: TileSamples, mode:
     return atlas, atlas_state, uv
 
 
-def _ceiling(store: TileStore, state: TileState, nc: int, mode: str, previous: BakedTile | None, rect: Rect | None,
-             seams: SeamParams | None, band: BandGetter):
+def _ceiling(store: TileStore, state: TileState, nc: int, mode: ColourMode, previous: BakedTile | None,
+             rect: Rect | None, seams: SeamParams | None, band: BandGetter):
     """The (Nc, Nc, 3) uint8 ceiling texture of seen colours, seams smoothed across the tile's borders (``band``
     reads the tile's and its neighbours' ceiling sums; row 0 at max y; unseen texels the ``previous`` bake's
     inference or the prior), and (Nc, Nc) uint8 state (row v along +y). Given the ``previous`` bake, only around the
@@ -479,7 +479,7 @@ def _inferred(image: np.ndarray, state: np.ndarray, prior, device: torch.device,
     return shown, np.ascontiguousarray(st[::-1])
 
 
-def _ceiling_inferred(store: TileStore, baked: BakedTile, band: BandGetter | None, mode: str,
+def _ceiling_inferred(store: TileStore, baked: BakedTile, band: BandGetter | None, mode: ColourMode,
                       device: torch.device) -> tuple[np.ndarray, np.ndarray]:
     """The ceiling's image and state with its unseen texels inferred from its seen ones and, with ``band``, its
     neighbours' within the seam radius of its border."""
@@ -501,7 +501,7 @@ def _strips(rgb: np.ndarray, state: np.ndarray, rows: int) -> tuple[np.ndarray, 
     return rgb.reshape(-1, rows, 3).transpose(1, 0, 2), np.ascontiguousarray(state.reshape(-1, rows).T)
 
 
-def _walls_inferred(store: TileStore, baked: BakedTile, band: WallGetter | None, mode: str,
+def _walls_inferred(store: TileStore, baked: BakedTile, band: WallGetter | None, mode: ColourMode,
                     device: torch.device) -> tuple[np.ndarray, np.ndarray]:
     """The wall samples' colours (M, 3) uint8 and states (M,) uint8 with the unseen ones inferred along the walls:
     the strips end to end in segment order (a wall's segments follow each other), each row from the seen texels at
@@ -518,7 +518,7 @@ def _walls_inferred(store: TileStore, baked: BakedTile, band: WallGetter | None,
 
 
 def infer_parts(store: TileStore, baked: BakedTile, parts: Iterable[Surface], device: torch.device | str = "cpu",
-                band: BandGetter | None = None, mode: str = "C", ceiling_band: BandGetter | None = None,
+                band: BandGetter | None = None, mode: ColourMode = ColourMode.C, ceiling_band: BandGetter | None = None,
                 wall_band: WallGetter | None = None) -> BakedTile:
     """The bake with the never-seen texels of ``parts`` (Surface.FLOOR, WALL, CEILING) inferred again from the seen
     texels of the same surface (:func:`parkingtwin.inpaint.infer_unseen`) and from the neighbours' near the border
@@ -565,8 +565,9 @@ def changed_parts(changed: Changes | None) -> set[Surface]:
                            (Surface.CEILING, changed.ceiling)) if c is not None}
 
 
-def bake_tile(store: TileStore, tile: TileId, state: TileState, band: BandGetter | None = None, mode: str = "C",
-              seams: SeamParams | None = SeamParams(), previous: BakedTile | None = None,
+def bake_tile(store: TileStore, tile: TileId, state: TileState, band: BandGetter | None = None,
+              mode: ColourMode = ColourMode.C, seams: SeamParams | None = SeamParams(),
+              previous: BakedTile | None = None,
               changed: Changes | None = None, own: BandGetter | None = None, stamp: tuple[int, int] | None = None,
               infer: bool = True, ceiling_band: BandGetter | None = None,
               wall_band: WallGetter | None = None) -> BakedTile:

@@ -11,13 +11,14 @@ import shapely
 import trimesh
 from tqdm import tqdm
 
+from parkingtwin.fusion import ColourMode
 from parkingtwin.geometry import Surface, TileMesh, build_static_twin, merge_meshes
 from parkingtwin.geometry.paint import plan_texture
 from parkingtwin.osm import FloorPlan, read_floorplan
 from parkingtwin.osm.align import dominant_angle, edge_segments
 from parkingtwin.params import Params
 
-from .export import scene_glb, tile_scene, write_glb, write_ply
+from .export import scene_glb, tile_scene, write_glb
 from .glb_bytes import glb_stamp
 from .grid import TileGrid, tile_key
 from .store import TileStore
@@ -118,7 +119,7 @@ def _prior_parts(store: TileStore, tile, texel_m: float | None = None) -> list:
     return tile_scene(store.mesh(tile), bounds, plan_texture(spaces, marks, bounds, texel), name=tile_key(tile))
 
 
-def _tile_parts(store: TileStore, tile, texel_m: float | None, mode: str) -> list:
+def _tile_parts(store: TileStore, tile, texel_m: float | None, mode: ColourMode) -> list:
     """A tile's parts for export: coloured from its committed fusion state when it has one, else the map's drawing."""
     from .bake import bake_tile, baked_scene
 
@@ -132,14 +133,19 @@ def prior_tile_glb(store: TileStore, tile) -> bytes:
     return scene_glb(_prior_parts(store, tile))
 
 
-def export_store(store: TileStore, out: str | Path, texel_m: float | None = None, mode: str = "C",
+def export_store(store: TileStore, out: str | Path, texel_m: float | None = None, mode: ColourMode = ColourMode.C,
                  progress: bool = False, parts: dict | None = None) -> dict:
-    """The whole floor as one GLB (y-up, textured: fused colours where observed, the map's drawing elsewhere) or
-    PLY (z-up, a colour per surface). ``parts``: tiles already baked (:func:`bake_store`'s), not baked again."""
+    """The whole floor as one file of the format its suffix names (``tiles/formats.py``: GLB, y-up, textured; PLY,
+    z-up, a colour per surface). ``parts``: tiles already baked (:func:`bake_store`'s), not baked again."""
+    from .formats import export_format
+
     out = Path(out)
-    if out.suffix.lower() == ".ply":
-        m = assemble(store)
-        return {"path": str(out), "bytes": write_ply(m, out), "vertices": len(m.vertices), "faces": len(m.faces)}
+    return export_format(out).write(store, out, texel_m, mode, progress, parts)
+
+
+def whole_floor_glb(store: TileStore, out: Path, texel_m: float | None, mode: ColourMode, progress: bool,
+                    parts: dict | None) -> dict:
+    """The whole floor as one GLB: fused colours where observed, the map's drawing elsewhere."""
     meshes = []
     for t in tqdm(store.tiles, desc="export", unit="tile", disable=not progress, leave=False):
         meshes += (parts or {}).get(t) or _tile_parts(store, t, texel_m, mode)
@@ -149,7 +155,7 @@ def export_store(store: TileStore, out: str | Path, texel_m: float | None = None
     return {"path": str(out), "bytes": size, "tiles": len(store.tiles)}
 
 
-def bake_store(store: TileStore, tiles: list | None = None, mode: str = "C", progress: bool = False,
+def bake_store(store: TileStore, tiles: list | None = None, mode: ColourMode = ColourMode.C, progress: bool = False,
                parts: dict | None = None, states: dict | None = None, texture: str = "png") -> list:
     """Bake the dirty tiles (or ``tiles``) from their committed states into the store's GLBs. Returns the tiles;
     ``parts`` (a dict) receives each tile's meshes, for an export that follows; ``states`` (tile -> TileState)
@@ -165,8 +171,8 @@ def bake_store(store: TileStore, tiles: list | None = None, mode: str = "C", pro
     return todo
 
 
-def bake_one(store: TileStore, tile, state, mode: str = "C", texture: str = "png", band=None, previous=None,
-             changed=None, own=None, stamp: tuple[int, int] | None = None, infer: bool = True,
+def bake_one(store: TileStore, tile, state, mode: ColourMode = ColourMode.C, texture: str = "png", band=None,
+             previous=None, changed=None, own=None, stamp: tuple[int, int] | None = None, infer: bool = True,
              ceiling_band=None, wall_band=None) -> tuple:
     """One tile's bake (:func:`parkingtwin.tiles.bake.bake_tile`; ``band``, ``previous``, ``changed``, ``own``,
     ``stamp``, ``infer``, ``ceiling_band``, ``wall_band`` as there): the BakedTile, its trimesh parts and its GLB

@@ -37,6 +37,7 @@ from parkingtwin.errors import InputError
 from parkingtwin.eval.metrics import PsnrSum, ssim_map, vehicle_residue
 from parkingtwin.eval.occupancy import occupancy_scores
 from parkingtwin.eval.residue import vehicle_footprints
+from parkingtwin.fusion import ColourMode
 from parkingtwin.params import GeometryParams
 from parkingtwin.seams import SeamParams
 from parkingtwin.texels import TexelState
@@ -51,7 +52,8 @@ __all__ = ["MeshRenderer", "TwinRenderer", "evaluate", "held_out_view"]
 class TwinRenderer:
     """Renders the twin's colours (baked from the committed states; walls without seam smoothing) at any pose."""
 
-    def __init__(self, store: TileStore, mode: str = "C", seams: bool = True, cache_tiles: int = 32) -> None:
+    def __init__(self, store: TileStore, mode: ColourMode = ColourMode.C, seams: bool = True,
+                 cache_tiles: int = 32) -> None:
         from .fuser import SampleIndex
 
         self.store, self.mode, self.seams, self.cache_tiles = store, mode, seams, cache_tiles
@@ -247,8 +249,8 @@ def _occupancy_figures(store: TileStore | None, ds: IcparkDataset, scene: dict |
     return {**occupancy_scores(scene, spaces, changes, history), **_route_coverage(store, ds, spaces)}
 
 
-def evaluate(dataset: str | Path, store: TileStore | None = None, mode: str | None = None, seams: bool | None = None,
-             out_dir: str | Path | None = None, renderer=None, vertices: int | None = None,
+def evaluate(dataset: str | Path, store: TileStore | None = None, mode: ColourMode | None = None,
+             seams: bool | None = None, out_dir: str | Path | None = None, renderer=None, vertices: int | None = None,
              faces: int | None = None) -> dict:
     """Figures of the twin in ``store`` (or of any ``renderer``, e.g. a :class:`MeshRenderer`) against the dataset's
     held-out views (see the module's protocol)."""
@@ -262,8 +264,8 @@ def evaluate(dataset: str | Path, store: TileStore | None = None, mode: str | No
                          "a sim sequence of more than 5 frames has them (parkingtwin sim --frames N)")
     rec = store.attrs.get("reconstruct", {}) if store is not None else {}
     if renderer is None:
-        mode = mode or rec.get("config", "C")
-        seams = (mode == "C") if seams is None else seams
+        mode = ColourMode.of(mode or rec.get("config", "C"))
+        seams = (mode is ColourMode.C) if seams is None else seams
         renderer = TwinRenderer(store, mode, seams)
         g = store.root["geometry"]
         vertices, faces = int(g["vertices"].shape[0]), int(g["faces"].shape[0])

@@ -29,6 +29,7 @@ from dataclasses import dataclass, replace
 
 import torch
 
+from parkingtwin.fusion import ColourMode
 from parkingtwin.geometry import Surface
 from parkingtwin.seams import SeamParams, seam_radius
 
@@ -60,7 +61,7 @@ class LiveBakes:
     that leaves it for later, by :meth:`infer`.
     ``live(tile)``: the worker's own state of a tile, or None (then its committed state is read). Thread-safe."""
 
-    def __init__(self, store: TileStore, mode: str = "C", texture: str = "png", keep: int = 32,
+    def __init__(self, store: TileStore, mode: ColourMode = ColourMode.C, texture: str = "png", keep: int = 32,
                  live: Callable[[TileId], TileState | None] | None = None, infer: bool = True) -> None:
         self.store, self.mode, self.texture, self.keep, self.with_inference = store, mode, texture, keep, infer
         self.live = live or (lambda tile: None)

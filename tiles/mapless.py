@@ -20,6 +20,8 @@ from tqdm import tqdm
 from parkingtwin.binning import bin_factor, bin_frame
 from parkingtwin.depth_fusion import DepthFusion
 from parkingtwin.errors import InputError
+from parkingtwin.frame_source import FrameSource
+from parkingtwin.fusion import ColourMode
 from parkingtwin.mesh_fusion import MeshFusion
 from parkingtwin.params import Params
 
@@ -28,7 +30,7 @@ from .export import write_glb
 __all__ = ["reconstruct_without_map"]
 
 
-def _frames(ds, params: Params):
+def _frames(ds: FrameSource, params: Params):
     """The dataset's frames binned as fusion bins them: (rgb, depth, K, T_wc) each."""
     b = bin_factor(ds.K.width, params.fusion.max_width_px)
     for i in range(len(ds)):
@@ -37,9 +39,9 @@ def _frames(ds, params: Params):
         yield rgb, depth, K, f.T_wc
 
 
-def reconstruct_without_map(ds, out: str | Path, params: Params, mode: str = "C", voxel_m: float = 0.05,
-                            progress: bool = False) -> dict:
-    """Fuse the frames of ``ds`` (a dataset: ``K``, ``len``, ``frame(i)``) into a vertex-coloured mesh written as
+def reconstruct_without_map(ds: FrameSource, out: str | Path, params: Params, mode: ColourMode = ColourMode.C,
+                            voxel_m: float = 0.05, progress: bool = False) -> dict:
+    """Fuse the frames of ``ds`` into a vertex-coloured mesh written as
     the GLB ``out``; two passes over the frames (depth, then colour). Returns the figures: frames, vertices,
     faces, vertices coloured by the method, seconds per pass, GLB bytes."""
     t0 = time.perf_counter()

@@ -18,6 +18,7 @@ import numpy as np
 
 from parkingtwin.datasets import IcparkDataset
 from parkingtwin.depth_fusion import fuse_in_clean_process
+from parkingtwin.fusion import ColourMode
 from parkingtwin.params import Params
 
 from .build import build_geometry, export_store
@@ -97,13 +98,13 @@ def _results(dataset: Path, work: Path, params: Params, progress: bool) -> dict:
     rec = reconstruct(dataset, ours, progress=progress)
     reconstruct(dataset, blind, blind=True, progress=progress)
     r = {m: evaluate(dataset, ours, mode=m) for m in "ABC"}
-    r["blind"] = evaluate(dataset, blind, mode="C")
+    r["blind"] = evaluate(dataset, blind, mode=ColourMode.C)
     fused = fuse_in_clean_process(dataset, work / "fusion.npz", progress=progress)
     with np.load(work / "fusion.npz") as m:
         renderer = MeshRenderer(m["vertices"], m["faces"], m["colours"])
     r["fusion"] = evaluate(dataset, renderer=renderer, vertices=fused["vertices"], faces=fused["faces"])
     # the twin and the baseline as a user sees them: the whole frame, no gain (tiles/glb_view.py)
-    glb = Path(export_store(ours, work / "ours.glb", mode="C")["path"]).read_bytes()
+    glb = Path(export_store(ours, work / "ours.glb", mode=ColourMode.C)["path"]).read_bytes()
     r["C"] |= score_as_seen(dataset, GlbRenderer(glb))
     r["fusion"] |= score_as_seen(dataset, renderer)
     r["fusion"]["seconds_build"] = fused["seconds"]

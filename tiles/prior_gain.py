@@ -18,7 +18,7 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from parkingtwin.fusion import resolve_tiers
+from parkingtwin.fusion import ColourMode, resolve_tiers
 from parkingtwin.geometry import Surface
 from parkingtwin.geometry.paint import FLOOR_RGB
 from parkingtwin.texels import TexelState
@@ -35,7 +35,8 @@ _PRIORS = {Surface.FLOOR: FLOOR_RGB, Surface.WALL: SURFACE_RGB[Surface.WALL],
            Surface.CEILING: SURFACE_RGB[Surface.CEILING]}
 
 
-def measure_prior_gain(store: TileStore, tiles: Iterable[TileId], mode: str = "C") -> dict[str, list[float]]:
+def measure_prior_gain(store: TileStore, tiles: Iterable[TileId],
+                       mode: ColourMode = ColourMode.C) -> dict[str, list[float]]:
     """Per surface (floor, wall, ceiling), the median over the committed seen texels of ``tiles`` of their colour
     (sRGB) over the prior's, per channel; a surface nothing saw is left out."""
     seen: dict[Surface, list[np.ndarray]] = {s: [] for s in _PRIORS}

@@ -24,7 +24,8 @@ from parkingtwin.datasets import IcparkDataset, dataset_map, known_photometry, o
 from parkingtwin.errors import InputError
 from parkingtwin.eval.metrics import mask_scores
 from parkingtwin.eval.residue import texel_residue, vehicle_footprints
-from parkingtwin.fusion import CHANNELS
+from parkingtwin.frame_source import FrameSource
+from parkingtwin.fusion import CHANNELS, ColourMode
 from parkingtwin.memory import peak_rss_mb
 from parkingtwin.occupancy import OccupancyTracker
 from parkingtwin.params import Params, to_dict
@@ -101,7 +102,7 @@ def residues(store: TileStore, tally: "_Tally", scene: Path | None) -> dict:
             "vehicle_residue_fallback": _texel_residue(store, tally.vehicle_floor_fallback, cars, fallback=True)}
 
 
-def _decoded(ds: IcparkDataset, gt_dir: Path, frames: range, b: int = 1):
+def _decoded(ds: FrameSource, gt_dir: Path, frames: range, b: int = 1):
     """(index, Frame, GT mask or None, decode seconds) of every frame (binned b x b), decoded by a thread ``_AHEAD``
     frames ahead of the caller (image decoding and the photometric correction release the GIL)."""
 
@@ -275,8 +276,8 @@ class _Tally:
                 "ev": {name: e["ev"] for name, e in self.exposure.items()}}
 
 
-def _fuse_all(ds, dataset: str | Path, store: TileStore, robot: str, frames: range, blind: bool, cache_mb: float,
-              device: str, params: Params, occupancy: OccupancyTracker, progress: bool) -> _Tally:
+def _fuse_all(ds: FrameSource, dataset: str | Path, store: TileStore, robot: str, frames: range, blind: bool,
+              cache_mb: float, device: str, params: Params, occupancy: OccupancyTracker, progress: bool) -> _Tally:
     """Every frame decoded (beside fusion), masked, fused and seen by occupancy; the tallies of the run."""
     tally = _Tally(len(frames))
     gt_dir = Path(dataset) / "gt" / "mask"
@@ -316,16 +317,16 @@ def _fuse_all(ds, dataset: str | Path, store: TileStore, robot: str, frames: ran
     return tally
 
 
-def _prime(fuser: FrameFuser, robot: str, ds, frames: range, b: int, n: int) -> None:
+def _prime(fuser: FrameFuser, robot: str, ds: FrameSource, frames: range, b: int, n: int) -> None:
     """The vignetting estimated from the first ``n`` frames before any is fused (:meth:`FrameFuser.prime`)."""
     for i in frames[:n]:
         fr = ds.frame(i, bin=b)
         fuser.prime(robot, fr.rgb, fr.depth, fr.K or ds.K, fr.T_wc)
 
 
-def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind: bool = False, cache_mb: float = 512,
-                device: str = "cpu", progress: bool = False, robot: str | None = None, frames: range | None = None,
-                params: Params = Params(), bag=None) -> dict:
+def reconstruct(dataset: str | Path, store: TileStore, mode: ColourMode = ColourMode.C, blind: bool = False,
+                cache_mb: float = 512, device: str = "cpu", progress: bool = False, robot: str | None = None,
+                frames: range | None = None, params: Params = Params(), bag=None) -> dict:
     """Fuse every frame of an ICPARK-layout dataset or a ROS recording (read with ``bag``, a
     :class:`parkingtwin.bags.BagOptions`) into ``store``; returns figures (mask IoU when GT exists), the peak RSS
     in each quarter of the run and the store's bytes on disk."""
@@ -340,11 +341,11 @@ def reconstruct(dataset: str | Path, store: TileStore, config: str = "C", blind:
     tally = _fuse_all(ds, dataset, store, robot, frames, blind, cache_mb, device, params, occupancy, progress)
     tally.check_skipped(dataset)
     if tally.exposure:  # a twin at the self-calibration's reference: its priors follow its seen colours
-        write_prior_gain(store, measure_prior_gain(store, tally.tiles, config))
+        write_prior_gain(store, measure_prior_gain(store, tally.tiles, mode))
     store.write_occupancy(occupancy.snapshot(), occupancy.changes, occupancy.history)
     scene = Path(dataset) / "gt" / "scene.json"
     residue = residues(store, tally, scene)
-    result = {"frames": len(frames), "robot": robot, "config": config, "blind": blind, **residue,
+    result = {"frames": len(frames), "robot": robot, "config": mode.value, "blind": blind, **residue,
               "occupancy": occupancy.counts_by_state(), **tally.figures(),
               "seconds": round(time.perf_counter() - t0, 2), "store_bytes": store.bytes_on_disk(),
               "params": {k: to_dict(params)[k] for k in ("dataset", "dynamic", "weights", "fusion", "occupancy")}}

@@ -43,17 +43,13 @@ The static geometry is written once; zarr writes no chunk that holds only the fi
 from __future__ import annotations
 
 import dataclasses
-import fcntl
 import functools
 import hashlib
-import json
-import os
-import socket
 import time
 import uuid
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import shapely
@@ -68,16 +64,24 @@ from parkingtwin.geometry import StaticTwin, TileMesh, TileSamples
 from parkingtwin.geometry.samples import wall_layout
 from parkingtwin.params import GeometryParams, to_dict
 
+from .commits import (
+    STALE_HINT,
+    CommitBackend,
+    CommitLost,
+    TileLock,
+    TileLocked,
+    backend_for,
+    writer_record,
+)
 from .grid import TileGrid, TileId, parse_tile_key, tile_key
-from .location import bytes_used, create_once, is_url, read_bytes, remove, store_exists
+from .location import bytes_used, create_once, read_bytes
 from .state import FrameLog, TileState
 
-__all__ = ["SCHEMA", "StoreGone", "TileStore", "TileLock", "TileLocked", "CommitLost", "Fenced"]
+__all__ = ["SCHEMA", "AccessMode", "StoreGone", "TileStore", "TileLock", "TileLocked", "CommitLost", "Fenced"]
 
+AccessMode = Literal["r", "r+", "a", "w", "w-"]  # zarr's: read, read/write, create if absent, overwrite, create
 SCHEMA = "parkingtwin.store/2"  # 2: the accumulators gained the second tier (14 channels)
 _ROWS = 1 << 16  # chunk length of the concatenated mesh arrays and of wall accumulators
-CLAIM_TTL_S = 600.0  # a commit claim older than this, its version never committed, is a dead writer's
-_STALE_HINT = "one writer per tile: this writer's copy is stale; restart it (it resumes from the store)"
 _STATE_CHUNK = 200  # floor accumulator chunks: 200 x 200 texels (4 m at 2 cm); unobserved chunks are not written
 # the accumulators' codec: a demo tile's walls (6 MB) wrote in 30 ms against zstd's 71 ms, 2 % more bytes on its floor
 _STATE_CODEC = BloscCodec(cname="lz4", clevel=5, shuffle="shuffle")
@@ -147,14 +151,6 @@ def _write_meshes(geo: zarr.Group, meshes: list[TileMesh], tiles: list[TileId]) 
     put("tile_index", index)
 
 
-def _unreachable(path: str, exc: BaseException) -> InputError:
-    """An object store that cannot be opened: which URL, what the client said, what to check."""
-    text = str(exc).splitlines()[0][:200] if str(exc) else exc.__class__.__name__
-    return InputError(path, f"cannot open the object store ({exc.__class__.__name__}: {text})",
-                      "check the bucket, AWS_ENDPOINT_URL and the credentials (AWS_ACCESS_KEY_ID, "
-                      "AWS_SECRET_ACCESS_KEY)")
-
-
 def _plan_attrs(plan) -> dict:
     """The plan's parking spaces (stable ids, names, polygons in world metres), lanes and markings, as attrs."""
     return {
@@ -184,6 +180,7 @@ class TileStore:
         self.grid = TileGrid(g["size_m"], g["ni"], g["nj"])
         self._index = {(int(r[0]), int(r[1])): r for r in np.asarray(root["geometry/tile_index"][:])}
         self.writer = uuid.uuid4().hex  # names this handle's commit claims
+        self.commits: CommitBackend = backend_for(path, self.writer)
 
     # -- creation ---------------------------------------------------------------------------------------------
     @classmethod
@@ -194,9 +191,9 @@ class TileStore:
         try:
             root = zarr.open_group(path, mode="w" if overwrite else "w-")
         except Exception as exc:
-            if not is_url(path):
+            if (err := backend_for(path).unreachable(exc)) is exc:
                 raise
-            raise _unreachable(path, exc) from None
+            raise err from None
         geo = root.create_group("geometry")
         tiles = sorted(twin.meshes)
         _write_rasters(geo, twin, grid, tiles)
@@ -216,25 +213,20 @@ class TileStore:
         return cls(root, path)
 
     @classmethod
-    def open(cls, path: str | Path, mode: str = "r") -> "TileStore":
+    def open(cls, path: str | Path, mode: AccessMode = "r") -> "TileStore":
+        """The store at ``path`` (a folder or an object-storage URL), opened as zarr's ``mode`` says."""
         path = str(path)
-        if is_url(path):  # asked once, plainly, before zarr asks for several keys at once
-            try:
-                there = store_exists(path)
-            except Exception as exc:
-                raise _unreachable(path, exc) from None
-            if not there and mode in ("r", "r+"):
-                raise InputError(path, "no tile store there (no zarr.json)",
-                                 "build one with: parkingtwin geometry MAP --out STORE")
+        backend = backend_for(path)
+        backend.check_there(mode in ("r", "r+"))
         try:
             root = zarr.open_group(path, mode=mode)
         except (FileNotFoundError, zarr.errors.GroupNotFoundError, ValueError) as exc:
             raise InputError(path, f"cannot open the tile store ({exc.__class__.__name__})",
                              "build one with: parkingtwin geometry MAP --out STORE") from None
         except Exception as exc:
-            if not is_url(path):
+            if (err := backend.unreachable(exc)) is exc:
                 raise
-            raise _unreachable(path, exc) from None
+            raise err from None
         return cls(root, path)
 
     def check_present(self) -> None:
@@ -351,47 +343,10 @@ class TileStore:
 
         return self._read_committed(tile, read, zeros, retries)
 
-    def _claim(self, key: str, v: int) -> None:
-        """On object storage, take the commit after version ``v - 1`` of tile ``key`` for this writer, or raise
-        :class:`CommitLost` (another writer has it, or the tile moved past ``v - 1`` since this writer read it). A
-        local store's writers are kept apart by their ``flock`` (:meth:`lock`) instead."""
-        if not is_url(self.path):
-            return
-        claim = f".commits/{key}/v{v}"
-        who = json.dumps({"writer": self.writer, "host": socket.gethostname(), "pid": os.getpid(),
-                          "at": time.time()}).encode()
-        if not create_once(self.path, claim, who):
-            held = self._claim_record(claim)
-            if held.get("writer") != self.writer:  # mine: a retried write
-                if time.time() - float(held.get("at", 0)) < CLAIM_TTL_S:
-                    raise CommitLost(key, f"another writer ({held.get('host')}, pid {held.get('pid')}) claimed "
-                                     f"version {v} of this tile first", _STALE_HINT)
-                remove(self.path, claim)  # its writer died mid-commit long ago (a commit takes seconds)
-                if not create_once(self.path, claim, who):
-                    raise CommitLost(key, f"another writer claimed version {v} of this tile first", _STALE_HINT)
-        now = int(self.state_info(parse_tile_key(key)).get("version", 0))
-        if now != v - 1:
-            raise CommitLost(key, f"the tile is at version {now}, this writer's copy at {v - 1}", _STALE_HINT)
-
-    def _claim_record(self, claim: str) -> dict:
-        try:
-            return json.loads(read_bytes(self.path, claim))
-        except (FileNotFoundError, ValueError):
-            return {}
-
     def release_claims(self, tile: TileId) -> int:
         """Drop the claims above the tile's committed version (a writer that died mid-commit left them): for the
         tile's new owner, once the old one is known gone (its liveliness token vanished). Returns how many."""
-        if not is_url(self.path):
-            return 0
-        key = tile_key(tile)
-        v = int(self.state_info(tile).get("version", 0))
-        n = 0
-        for extra in (1, 2):
-            if self._claim_record(f".commits/{key}/v{v + extra}"):
-                remove(self.path, f".commits/{key}/v{v + extra}")
-                n += 1
-        return n
+        return self.commits.release_above(tile_key(tile), int(self.state_info(tile).get("version", 0)))
 
     def new_epoch(self, name: str) -> int:
         """The next epoch of the ownership ``name`` (a shard range, ``"<r>of<n>"``): 1, 2, ... in the order they are
@@ -400,8 +355,7 @@ class TileStore:
         if not name or "/" in name or name.startswith("."):
             raise ValueError(f"{name!r} is not an ownership name")
         e = self._latest_epoch(name)
-        who = json.dumps({"writer": self.writer, "host": socket.gethostname(), "pid": os.getpid(),
-                          "at": time.time()}).encode()
+        who = writer_record(self.writer)
         while not create_once(self.path, f".epochs/{name}/{e + 1:012d}", who):
             e += 1
         return e + 1
@@ -442,7 +396,10 @@ class TileStore:
         v, base = state.commit_label(), state.committed
         self.check_present()
         self._check_fence(key, fence)
-        self._claim(key, base + 1)  # the claim is on the successor of ``base``: of two writers from it, one wins
+        self.commits.claim(key, base + 1)  # the claim is on the successor of ``base``: of two writers from it, one wins
+        now = int(self.state_info(state.tile).get("version", 0))
+        if now != base:
+            raise CommitLost(key, f"the tile is at version {now}, this writer's copy at {base}", STALE_HINT)
         g = self.root.require_group(f"state/{key}")
         vg = g.create_group(f"v{v}", overwrite=True)  # leftovers of a writer that died before committing go here
         _write_sparse(vg, "floor", state.floor.reshape(C, self.floor_n, self.floor_n).cpu().numpy())
@@ -460,8 +417,7 @@ class TileStore:
         old = int(before.get("previous", base - 1))
         if old != base and f"v{old}" in g:  # readers of ``base`` may still be reading it: kept
             del g[f"v{old}"]
-        # never a claim above the committed version: that is the fence
-        remove(self.path, f".commits/{key}/v{int(before.get('claim', base))}")
+        self.commits.committed(key, int(before.get("claim", base)))
         state.version, state.committed, state.dirty, state.unsaved = v, v, False, False
         return v
 
@@ -471,10 +427,8 @@ class TileStore:
         Locks are ``flock`` files beside a local store. A store at a URL (``memory://``, ``s3://``...) gets no lock:
         there, each commit's claim (:meth:`commit_state`) is what keeps two writers of a tile apart.
         """
-        if is_url(self.path):
-            return TileLock(None, tile)
         self.check_present()  # (a lock file would make the folder again)
-        return TileLock(Path(self.path.removeprefix("file://")) / ".locks" / f"{tile_key(tile)}.lock", tile)
+        return self.commits.lock(tile)
 
     # -- reading ----------------------------------------------------------------------------------------------
     @property
@@ -639,46 +593,6 @@ class StoreGone(InputError):
     server restarted empty) or names another store."""
 
 
-class TileLocked(InputError):
-    """Another writer holds this tile."""
-
-
-class CommitLost(TileLocked):
-    """Another writer committed this tile first: this writer's state is stale and was not written."""
-
-
 class Fenced(CommitLost):
     """The range this writer owned was taken over (a newer epoch exists): its commit was refused; it owns the range
     no more."""
-
-
-class TileLock:
-    """An exclusive, non-blocking writer lock on one tile; the kernel drops it when the holder dies."""
-
-    def __init__(self, path: Path | None, tile: TileId) -> None:
-        self.fd = -1
-        if path is None:  # a remote store: nothing to lock here
-            return
-        path.parent.mkdir(parents=True, exist_ok=True)
-        self.fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(self.fd)
-            raise TileLocked(
-                tile_key(tile), "another writer holds this tile", "one writer per tile: stop the other worker"
-            ) from None
-        os.ftruncate(self.fd, 0)
-        os.write(self.fd, f"{os.getpid()}\n".encode())
-
-    def release(self) -> None:
-        if self.fd >= 0:
-            fcntl.flock(self.fd, fcntl.LOCK_UN)
-            os.close(self.fd)
-            self.fd = -1
-
-    def __enter__(self) -> "TileLock":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.release()

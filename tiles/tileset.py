@@ -32,6 +32,7 @@ import numpy as np
 from tqdm import tqdm
 
 from parkingtwin.errors import InputError
+from parkingtwin.fusion import ColourMode
 from parkingtwin.osm.units import ecef_from_enu
 
 from .build import _tile_parts
@@ -94,7 +95,7 @@ def _current_bake(store: TileStore, tile: TileId, version: int) -> bytes | None:
     return baked[1] if baked and baked[0] == version else None
 
 
-def _leaf(store: TileStore, tile: TileId, mode: str) -> tuple[int, bytes, bool]:
+def _leaf(store: TileStore, tile: TileId, mode: ColourMode) -> tuple[int, bytes, bool]:
     """A leaf's (version, GLB, built now): its current bake, else its cached or freshly made content."""
     version = int(store.state_info(tile).get("version", 0))
     baked = _current_bake(store, tile, version)
@@ -125,7 +126,7 @@ class StoreNodes:
 
 
 def update_lod(
-    store: TileStore, mode: str = "C", max_px: int = 2048, progress: bool = False
+    store: TileStore, mode: ColourMode = ColourMode.C, max_px: int = 2048, progress: bool = False
 ) -> tuple[dict[LodNode, list[LodNode]], dict[LodNode, NodeInfo], dict[LodNode, bytes]]:
     """Bring the store's level-of-detail tree up to date with its tiles (:func:`~parkingtwin.tiles.lod.update_tree`)."""
     return update_tree(store.tiles, tree_depth(store.grid.ni, store.grid.nj), lambda t: _leaf(store, t, mode),
@@ -218,7 +219,7 @@ def _encoders(textures: Textures, meshes: Meshes) -> tuple[Path | None, Path | N
     return basisu, gltfpack
 
 
-def write_tileset(store: TileStore, out_dir: str | Path, origin: Origin | None = None, mode: str = "C",
+def write_tileset(store: TileStore, out_dir: str | Path, origin: Origin | None = None, mode: ColourMode = ColourMode.C,
                   max_px: int = 2048, textures: Textures = Textures.KTX2, meshes: Meshes = Meshes.MESHOPT,
                   progress: bool = False) -> dict:
     """Update the store's levels of detail, then write ``out_dir/tileset.json`` and the node GLBs whose version

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from parkingtwin.fusion import resolve_tiers
+from parkingtwin.fusion import ColourMode, resolve_tiers
 from parkingtwin.geometry import TileSamples
 
 from .grid import TileId
@@ -137,7 +137,7 @@ def window_samples(samples: TileSamples, windows: list[Window]) -> np.ndarray:
 
 
 def bordered_walls(store: TileStore, tile: TileId, rgb: np.ndarray, state: np.ndarray, band: WallGetter,
-                   mode: str, r: int, windows: list[Window] | None = None) -> tuple[np.ndarray, np.ndarray,
+                   mode: ColourMode, r: int, windows: list[Window] | None = None) -> tuple[np.ndarray, np.ndarray,
                                                                                 np.ndarray, np.ndarray]:
     """The tile's wall samples (of ``windows``, default every segment whole) with, at each end of a segment that
     runs on into a neighbour's (where the window reaches it), up to ``r`` columns of the continuing wall's fused

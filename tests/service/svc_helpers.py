@@ -80,7 +80,7 @@ def worker_in_process(store_path, status_every_s: float, **service):
 
     from parkingtwin.params import Params, ServiceParams
     from parkingtwin.service.session import free_port, zenoh_config
-    from parkingtwin.service.worker import Worker
+    from parkingtwin.service.worker import Worker, WorkerOptions
     from parkingtwin.tiles.store import TileStore
 
     ep = f"tcp/127.0.0.1:{free_port()}"
@@ -88,7 +88,7 @@ def worker_in_process(store_path, status_every_s: float, **service):
                                              "status_every_s": status_every_s, **service}))
     stop = threading.Event()
     with zenoh.open(zenoh_config("peer", listen=[ep])) as ws, zenoh.open(zenoh_config("peer", [ep])) as cs:
-        worker = Worker(ws, TileStore.open(store_path, "r+"), "demo", "B1", params=params).start()
+        worker = Worker(ws, TileStore.open(store_path, "r+"), "demo", "B1", WorkerOptions(params=params)).start()
         thread = threading.Thread(target=worker.run, args=(stop,), daemon=True)
         thread.start()
         try:

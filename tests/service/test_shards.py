@@ -174,14 +174,15 @@ def test_a_worker_fenced_off_its_range_stops_writing(tiny_ds, tiny_store):
 
     from parkingtwin.datasets import IcparkDataset
     from parkingtwin.params import Params, ServiceParams
-    from parkingtwin.service.worker import Worker
+    from parkingtwin.service.worker import Worker, WorkerOptions
 
     live = tiny_store("fenced")
     ds = IcparkDataset(tiny_ds)
     params = Params(service=ServiceParams(bake_every_s=0.3, commit_every_s=0.3, status_every_s=0.3, queue_s=0.0))
     ep, stop = f"tcp/127.0.0.1:{free_port()}", threading.Event()
     with zenoh.open(zenoh_config("peer", listen=[ep])) as ws, zenoh.open(zenoh_config("peer", [ep])) as cs:
-        worker = Worker(ws, TileStore.open(live, "r+"), "demo", "B1", params=params, shard=(0, 1)).start()
+        options = WorkerOptions(params=params, shard=(0, 1))
+        worker = Worker(ws, TileStore.open(live, "r+"), "demo", "B1", options).start()
         thread = threading.Thread(target=worker.run, args=(stop,), daemon=True)
         thread.start()
         try:

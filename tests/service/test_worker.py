@@ -23,7 +23,7 @@ from parkingtwin.service.keys import Keys
 from parkingtwin.service.messages import decode_tile, encode_frame, pack
 from parkingtwin.service.session import free_port, zenoh_config
 from parkingtwin.service.watch import Watcher
-from parkingtwin.service.worker import Worker
+from parkingtwin.service.worker import Worker, WorkerOptions
 from parkingtwin.tiles.reconstruct import reconstruct
 from parkingtwin.tiles.store import TileStore
 from parkingtwin.tiles.tileset import root_transform
@@ -467,7 +467,7 @@ def test_a_dead_bake_thread_ends_the_worker(tiny_store, tiny_ds):
 
     params = Params(service=ServiceParams(bake_every_s=0.2, status_every_s=0.2))
     with zenoh.open(zenoh_config("peer")) as s:
-        worker = Worker(s, TileStore.open(tiny_store(), "r+"), "demo", "B1", params=params).start()
+        worker = Worker(s, TileStore.open(tiny_store(), "r+"), "demo", "B1", WorkerOptions(params=params)).start()
 
         def die(tiles):
             raise SystemExit("injected")

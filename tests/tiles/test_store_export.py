@@ -1,5 +1,6 @@
 import json
 import tomllib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -9,6 +10,7 @@ from parkingtwin.cli import main
 from parkingtwin.params import Params, load_params
 from parkingtwin.tiles import TileGrid, parse_tile_key, tile_key
 from parkingtwin.tiles.build import assemble, draw_preview, export_store
+from parkingtwin.tiles.formats import FORMATS
 from parkingtwin.tiles.store import TileStore
 from parkingtwin.tiles.tileset import Meshes, Textures, write_tileset
 
@@ -133,13 +135,31 @@ def test_grid_keys_bounds_frustum():
     assert set(g.in_frustum(T, K, 640, 480, 20.0, existing={(1, 0), (5, 5)})) == {(1, 0)}
 
 
+def test_every_export_format_writes_what_its_reader_opens(london_store, tmp_path):
+    store, _, _ = london_store
+    for suffix, fmt in FORMATS.items():
+        out = tmp_path / f"floor{suffix.upper()}"  # the suffix's case does not matter
+        got = export_store(store, out)
+        assert Path(got["path"]) == out and got["bytes"] == out.stat().st_size > 1000, fmt.what
+        mesh = trimesh.load(out, file_type=suffix[1:], force="mesh")
+        assert len(mesh.faces) > 100
+
+
 def test_cli_store_info_and_bad_export(london_store, tmp_path, capsys):
     store, _, _ = london_store
     assert main(["store", "info", store.path, "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["tiles"] == len(store.tiles)
     assert main(["export", store.path, "--out", str(tmp_path / "x.obj")]) == 2
-    assert "unknown export format" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "unknown export format '.obj'" in err and "FILE.glb or FILE.ply" in err
+    # every command that writes a floor asks the same table, before any work
+    assert main(["assemble", store.path, "--out", str(tmp_path / "x.stl")]) == 2
+    assert "unknown export format '.stl'" in capsys.readouterr().err
+    assert main(["reconstruct", str(tmp_path / "no-such-dataset"), "--store", store.path, "--out",
+                 str(tmp_path / "x")]) == 2
+    assert "unknown export format '(no suffix)'" in capsys.readouterr().err
+    assert not list(tmp_path.glob("x*"))
     assert main(["store", "info", str(tmp_path / "nothing")]) == 2
     assert "cannot open the tile store" in capsys.readouterr().err
 

@@ -1,0 +1,159 @@
+"""The worker's persistence, on its fuse thread: every ``bake_every_s`` the tiles fused since the last checkpoint go,
+labelled, to the bake thread (which reads them in memory), and every ``commit_every_s`` a snapshot of each tile
+changed since the last commit goes to the committer (which writes it in its own thread). Also the neighbours a
+change reaches across a border, a tile's reset, and the closing checkpoint."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+
+from parkingtwin.geometry import Surface
+from parkingtwin.tiles.bake import neighbour_reach
+from parkingtwin.tiles.cache import TileCache
+from parkingtwin.tiles.committer import Committer, StoreError
+from parkingtwin.tiles.grid import TileId
+from parkingtwin.tiles.state import Changes, FrameLog
+from parkingtwin.tiles.store import TileStore
+from parkingtwin.tiles.wall_halo import wall_reach
+
+from .baker import Baker
+from .ingest import Ingest, store_gone
+from .ledger import Ledger
+
+__all__ = ["Checkpoints"]
+
+
+class Checkpoints:
+    """Checkpoints of ``cache`` (the fused tiles) to ``baker`` and ``committer``. ``mark``: ``ingest.handled_seq`` at
+    the last committing checkpoint (written once the committer is idle). ``occupancy_error``: the occupancy's last
+    failed write (retried at the next checkpoint)."""
+
+    def __init__(self, store: TileStore, cache: TileCache, committer: Committer, baker: Baker, ledger: Ledger,
+                 ingest: Ingest) -> None:
+        self.store, self.cache, self.committer, self.baker = store, cache, committer, baker
+        self.ledger, self.ingest = ledger, ingest
+        self.mark: dict[str, int] = {}
+        self.occupancy_error: OSError | None = None
+        self.commit_soon = threading.Event()  # set by wait_baked(): the next checkpoint commits
+
+    def checkpoint(self, commit: bool = True) -> list[TileId]:
+        """Hand the tiles fused since the last checkpoint, labelled, to the bake thread, and with ``commit`` a
+        snapshot of every tile changed since the last commit to the committer. Returns the tiles handed to the bake."""
+        if self.ingest.occupancy is not None:
+            self.ingest.occupancy.checkpoint()
+        t0 = time.perf_counter()
+        self.reach_neighbours()
+        tiles = sorted(self.cache.dirty)
+        self.cache.dirty.clear()
+        handed, offers = time.time(), {}
+        for t in tiles:
+            offers[t] = offer = self.cache.offer(t)
+            self.baker.expect(t, offer.version, self.ledger.take_pending(t), handed)
+        if commit:
+            self.mark = dict(self.ingest.handled_seq)  # written once the committer is idle (after this flush)
+            self.cache.flush()  # evictions went to the committer already
+        self.baker.offer(offers)
+        with self.ledger.lock:
+            self.ledger.stats.checkpoint_s += time.perf_counter() - t0
+        return tiles
+
+    def guarded(self, commit: bool) -> None:
+        """:meth:`checkpoint` in the serving loop: a failed occupancy write is kept for the next one, and a store gone
+        under the worker is reported (the fused tiles wait in memory); anything else is a bug and raises."""
+        try:
+            self.checkpoint(commit)
+            self.occupancy_error = None
+        except OSError as exc:
+            self.occupancy_error = exc
+        except Exception:
+            if (gone := store_gone(self.store)) is None:
+                raise
+            self.occupancy_error = gone
+
+    def reach_neighbours(self) -> None:
+        """A floor, ceiling or wall changed within the seam filter's reach of a border (a wall: of the end where it
+        runs on into the next tile) changes the bake of the (fused, cached) tile across it: that tile is marked
+        changed there and baked with this checkpoint, under a new label. A wall changed beyond the seams' reach but
+        within the wall inference's changes only the neighbour's inferred walls: inferred again when idle."""
+        for t in list(self.cache.dirty):
+            state = self.cache.tiles.get(t)
+            if state is None:
+                continue
+            for nb, changes in self._reach(t, state.changed):
+                other = self.cache.tiles.get(nb)
+                if other is not None and other.frames:
+                    other.changed = other.changed | changes
+                    # the same sums, a new bake: a new label, committed too (a stored bake names a stored state)
+                    other.dirty = other.unsaved = True
+                    self.cache.dirty.add(nb)
+
+    def _reach(self, t: TileId, changed: Changes) -> list[tuple[TileId, Changes]]:
+        """The neighbours of ``t`` whose bake ``changed`` reaches, with what changes there."""
+        live = self.baker.live
+        reach = []
+        if changed.floor is not None:
+            reach += [(nb, Changes(floor=rect)) for nb, rect in
+                      neighbour_reach(t, changed.floor, self.store.floor_n, live.r).items()]
+        if changed.ceiling is not None:
+            reach += [(nb, Changes(ceiling=rect)) for nb, rect in
+                      neighbour_reach(t, changed.ceiling, live.nc, live.r_ceiling).items()]
+        if changed.wall is not None:  # (a neighbour's strips that run on into the changed ones)
+            seams = wall_reach(self.store, t, changed.wall, live.r_wall)
+            inferred = wall_reach(self.store, t, changed.wall, live.r_wall_infer)
+            again = {nb: span for nb, span in inferred.items() if nb not in seams
+                     and not self.baker.reinfer(nb, {Surface.WALL})}
+            reach += [(nb, Changes(wall=span)) for nb, span in {**seams, **again}.items()]
+        return reach
+
+    def wait_baked(self, timeout_s: float = 60.0) -> bool:
+        """Block until everything fused so far has been checkpointed, committed, baked and published."""
+        end = time.monotonic() + timeout_s
+        self.commit_soon.set()  # the next checkpoint commits too, whenever the last one was
+        while (self.cache.dirty or self.ledger.pending or self.commit_soon.is_set()) and time.monotonic() < end:
+            time.sleep(0.02)
+        return self.bakes_done(max(end - time.monotonic(), 0.0)) and not self.cache.dirty
+
+    def bakes_done(self, timeout_s: float = 60.0) -> bool:
+        """Block until everything checkpointed has been committed, baked and published (the fuse thread may call
+        it: it does not wait for a checkpoint)."""
+        self.committer.drain(timeout_s)
+        return self.baker.wait(timeout_s)
+
+    def remove(self, tile: TileId, tombstone: Callable[[TileId], None]) -> None:
+        """Forget a tile's fused colours (e.g. after the floor was repainted): an empty state is committed, its bakes
+        are deleted and ``tombstone`` publishes that; the tile comes back with the next frame that sees it. Its
+        frame log is cleared too, so frames sent again are fused again."""
+        self.bakes_done()  # no bake of this tile in flight (only this thread checkpoints)
+        self.baker.forget(tile)
+        state = self.cache.get(tile)
+        with state.lock:
+            for acc in (state.floor, state.wall, state.ceiling):
+                acc.zero_()
+        state.log = FrameLog()
+        state.dirty = state.unsaved = True
+        self.cache.flush()
+        self.committer.drain()
+        self.baker.forget(tile)  # the empty state is not baked: the tombstone says what there is
+        self.cache.dirty.discard(tile)
+        self.store.delete_baked(tile)
+        self.ingest.session_log = FrameLog()  # frames may be sent again for this tile; the other tiles' logs hold
+        tombstone(tile)
+        self.ledger.take_pending(tile)
+
+    def last(self, retry_s: float) -> bool:
+        """The closing checkpoint and its commits (an unwritable store retried for ``retry_s``); whether they were
+        written."""
+        try:
+            self.checkpoint()
+            return self.committer.drain()
+        except StoreError:
+            return False
+        except OSError as exc:
+            self.occupancy_error = exc
+            return self.committer.drain(retry_s)
+        except Exception:  # a store gone under the worker fails its reads anywhere (a tile's samples, a mesh)
+            if store_gone(self.store) is None:
+                raise
+            return False

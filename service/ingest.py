@@ -1,0 +1,162 @@
+"""The worker's per-frame chain, on its fuse thread: decode a message, validate it against the floor this worker
+serves, fuse it into the tiles it sees (the tile cache), and count what happened in the :class:`Ledger`. Nothing here
+touches zenoh: a test hands :meth:`Ingest.handle` the bytes a robot would publish."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from parkingtwin.tiles.fuser import FrameFuser
+from parkingtwin.tiles.grid import TileId
+from parkingtwin.tiles.state import FrameLog
+from parkingtwin.tiles.store import StoreGone, TileLocked, TileStore
+
+from .inbox import FairInbox
+from .keys import Keys
+from .latency import FrameTimes
+from .ledger import Ledger, heading_deg
+from .messages import FrameLimits, FrameMessage, Reason, Rejected, decode_frame
+from .trajectories import Trajectories
+
+__all__ = ["Ingest", "floor_extent", "store_gone"]
+
+Item = tuple[float, str, bytes]  # (epoch s received, key, payload): what the inbox holds
+
+
+def floor_extent(store: TileStore, margin_m: float) -> np.ndarray:
+    """(2, 3) metres: the box a camera may stand in, the floor's tiles and storey with ``margin_m`` around."""
+    g, H, m = store.grid, store.geometry.storey_height_m, margin_m
+    return np.array([[-m, -m, -m], [g.ni * g.size_m + m, g.nj * g.size_m + m, H + m]])
+
+
+def store_gone(store: TileStore) -> StoreGone | None:
+    """The :class:`StoreGone` error when ``store`` is no longer there, else None."""
+    try:
+        store.check_present()
+    except StoreGone as exc:
+        return exc
+    return None
+
+
+class Ingest:
+    """Frames in: ``handle`` one message at a time (the fuse thread). ``session_log`` holds the frames fused (or found
+    fused) in this run, so a repeat is a duplicate; ``handled_seq`` robot -> the newest seq handled. ``allowed``: the
+    robots this worker takes (None: any). ``tiles`` gives the tiles this worker may write (None: all; sharded: its
+    ranges) and ``keep`` keeps a decoded message for a takeover; ``occupancy`` observes each fused frame."""
+
+    def __init__(self, store: TileStore, fuser: FrameFuser, keys: Keys, limits: FrameLimits, ledger: Ledger,
+                 inbox: FairInbox, trajectories: Trajectories, allowed: set[str] | None, margin_m: float) -> None:
+        self.store, self.fuser, self.keys, self.limits = store, fuser, keys, limits
+        self.ledger, self.inbox, self.trajectories, self.allowed = ledger, inbox, trajectories, allowed
+        self.extent = floor_extent(store, margin_m)
+        self.session_log = FrameLog()
+        self.handled_seq: dict[str, int] = {}
+        self.tiles: Callable[[], frozenset[TileId] | None] = lambda: None
+        self.keep: Callable[[float, str, FrameMessage, bytes], None] | None = None
+        self.occupancy = None  # an OccupancyPublisher, where this worker judges the spaces
+
+    def validate(self, key: str, msg: FrameMessage) -> None:
+        """Raise :class:`Rejected` for a frame this worker must not fuse (another floor, map or robot's key, a robot
+        not allowed, a camera off the floor, a frame fused already)."""
+        if (msg.site, msg.floor) != (self.keys.site, self.keys.floor):
+            raise Rejected(
+                Reason.WRONG_FLOOR, key, f"frame is for {msg.site}/{msg.floor}, this worker serves {self.keys.base}"
+            )
+        if key.rsplit("/", 1)[-1] != msg.robot:
+            raise Rejected(Reason.ROBOT_MISMATCH, key, f"frame of robot {msg.robot!r} published on another robot's key")
+        if self.allowed is not None and msg.robot not in self.allowed:
+            raise Rejected(Reason.UNKNOWN_ROBOT, key, f"robot {msg.robot!r} is not in this worker's --robots")
+        self._validate_map(key, msg)
+        c = msg.T_wc[:3, 3]
+        if (c < self.extent[0]).any() or (c > self.extent[1]).any():
+            raise Rejected(
+                Reason.POSE_OUTSIDE_MAP, key, f"camera at {np.round(c, 2).tolist()} m is outside the floor's tiles"
+            )
+        if (msg.robot, msg.seq) in self.session_log:
+            raise Rejected(Reason.DUPLICATE, key, f"frame {msg.robot}#{msg.seq} was fused already")
+
+    def _validate_map(self, key: str, msg: FrameMessage) -> None:
+        built = self.store.attrs.get("map", {})
+        if msg.map_sha256 and built.get("sha256") and msg.map_sha256 != built["sha256"]:
+            raise Rejected(Reason.WRONG_MAP, key, f"frame was recorded on map {msg.map_sha256[:12]}, this store holds "
+                           f"{built['sha256'][:12]} ({built.get('source')})")
+        if msg.map_level is not None and built.get("level") is not None and msg.map_level != str(built["level"]):
+            raise Rejected(
+                Reason.WRONG_MAP,
+                key,
+                f"frame was recorded on level {msg.map_level}, this store holds level {built['level']}",
+            )
+
+    def handle(self, received: float, key: str, data: bytes) -> bool:
+        """Decode, validate and fuse one message (``received``: epoch s). Returns True when it was fused."""
+        started, t0 = time.time(), time.perf_counter()
+        try:
+            msg = decode_frame(data, self.limits, key)
+            self.validate(key, msg)
+        except Rejected as exc:
+            self.ledger.reject(exc.reason, str(exc))
+            return False
+        t1 = time.perf_counter()
+        if self.keep is not None:  # kept until every other owner has committed it (a takeover fuses it again)
+            self.keep(received, key, msg, data)
+        try:
+            out = self.fuser.fuse(msg.robot, msg.seq, msg.rgb, msg.depth, msg.K, msg.T_wc, tiles=self.tiles(),
+                                  exposure_ev=msg.exposure_ev)
+        except TileLocked as exc:  # another worker owns a tile this frame sees (one writer per tile)
+            self.ledger.reject(Reason.TILE_LOCKED, f"{key}: {exc}")
+            return False
+        self.session_log.add(msg.robot, msg.seq)
+        self.handled_seq[msg.robot] = max(msg.seq, self.handled_seq.get(msg.robot, -1))
+        if not self._usable(key, msg, out):
+            return False
+        if self.occupancy is not None:
+            self.occupancy.observe(msg, out)
+        decode_s, fuse_s = t1 - t0, time.perf_counter() - t1
+        self.inbox.took(decode_s + fuse_s)
+        self.ledger.handled(msg, out, FrameTimes(received, started, time.time()), decode_s, fuse_s)
+        T = out["T_wc"]
+        self.trajectories.add(msg.robot[:64], msg.stamp_ns or time.time_ns(), T[0, 3], T[1, 3], heading_deg(T))
+        return bool(out["fused"]) or not out["elsewhere"]
+
+    def _usable(self, key: str, msg: FrameMessage, out: dict) -> bool:
+        """False (and a counted reject) for a frame every tile holds already or one without a usable pixel."""
+        if out["replayed"]:
+            self.ledger.replayed(len(out["replayed"]))
+        if out["replayed"] and not out["fused"]:
+            self.ledger.reject(Reason.DUPLICATE, f"{key}: frame {msg.robot}#{msg.seq} is in the store already")
+            return False
+        if not out["fused"] and not out["elsewhere"] and out["weight"] <= 0:
+            self.ledger.reject(Reason.NO_USABLE_PIXELS, f"{key}: frame {msg.robot}#{msg.seq} has no valid depth on "
+                               "the map's surfaces (depth, depth_scale, K or the pose)")
+            return False
+        return True
+
+    def handle_safe(self, item: Item) -> None:
+        """:meth:`handle`, where a bug counts an ``internal_error`` (or ``store_unavailable``) and the worker goes
+        on."""
+        try:
+            self.handle(*item)
+        except Exception as exc:  # a bug must not stop the service: count it, say what it was
+            gone = store_gone(self.store)  # (a valid frame whose tiles cannot be read is not a bug of the worker's)
+            reason = Reason.INTERNAL_ERROR if gone is None else Reason.STORE_UNAVAILABLE
+            self.ledger.reject(reason, f"{item[1]}: {exc.__class__.__name__}: {exc}" if gone is None else str(gone))
+
+    def fuse_again(self, items: list[tuple], tiles: frozenset[TileId], why: str) -> int:
+        """Fuse kept messages (``(received, key, robot, seq, data)``) again into ``tiles`` only (a takeover); each
+        tile's frame log skips the frames it holds. Returns how many fused into one of them."""
+        again = 0
+        for received, key, _, _, data in items:
+            try:
+                started = time.time()
+                msg = decode_frame(data, self.limits, key)
+                out = self.fuser.fuse(msg.robot, msg.seq, msg.rgb, msg.depth, msg.K, msg.T_wc, tiles=tiles,
+                                      exposure_ev=msg.exposure_ev)
+            except Exception as exc:  # a frame that failed here failed before: counted once, there
+                self.ledger.reject(Reason.INTERNAL_ERROR, f"{key}: {why}: {exc.__class__.__name__}: {exc}")
+                continue
+            again += bool(out["fused"])
+            self.ledger.fused_into(out["fused"], FrameTimes(received, started, time.time()))
+        return again

@@ -1,0 +1,81 @@
+"""A worker's status message: its load, counters, queues, bake and checkpoint times, latency, robots and store
+health, read from the parts that keep them (the ledger, the inbox, the bake thread, the cache, the query pool)."""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import psutil
+
+from parkingtwin.tiles.cache import TileCache
+
+from .answers import Answers
+from .baker import Baker
+from .inbox import FairInbox
+from .keys import Keys
+from .ledger import Ledger
+from .messages import STATUS_SCHEMA, Load
+
+__all__ = ["StatusSources", "load_state", "status_message"]
+
+
+@dataclass(frozen=True)
+class StatusSources:
+    """Where worker ``name``'s status is read from. ``store_error()``: why the store cannot be written (None while it
+    can); ``shard()``: the sharded worker's ``{"shard": ...}`` part ({} when not sharded); ``started``: epoch s."""
+
+    keys: Keys
+    name: str
+    started: float
+    ledger: Ledger
+    inbox: FairInbox
+    baker: Baker
+    cache: TileCache
+    answers: Answers
+    store_error: Callable[[], dict | None]
+    shard: Callable[[], dict]
+
+
+def load_state(ledger: Ledger, inbox: FairInbox, shedding: bool, now: float) -> Load:
+    """:class:`Load` now: shedding while the bake rounds are held back or a frame was dropped in the last 10 s,
+    behind while a robot's queue holds more than a twentieth of its frames (call under the ledger's lock)."""
+    last_drop = ledger.stats.last_drop
+    if shedding or (last_drop is not None and now - last_drop < 10):
+        return Load.SHEDDING
+    return Load.BEHIND if inbox.fill() > 0.05 else Load.NORMAL
+
+
+def _bake_part(b: Baker) -> dict:
+    with b.cv:
+        return {"tiles_to_bake": len(b.to_bake), "tiles_published": b.published, "bakes": b.bakes,
+                "bake_s": round(b.bake_s, 2), "bake_share": b.share, "bake_held_s": round(b.held_s, 2),
+                "bake_shedding": b.shedding, "tiles_to_infer": len(b.to_infer), "inferred": b.live.inferred,
+                "infer_s": round(b.infer_s, 2), "latency_ms": b.latency.summary()}
+
+
+def status_message(s: StatusSources) -> dict:
+    """The status message (``STATUS_SCHEMA``) of the worker ``s`` describes."""
+    bake = _bake_part(s.baker)
+    store_error, shard = s.store_error(), s.shard()
+    with s.ledger.lock:
+        st, now = s.ledger.stats, time.time()
+        return {"schema": STATUS_SCHEMA, "site": s.keys.site, "floor": s.keys.floor, "worker": s.name,
+                "uptime_s": round(now - s.started, 1),
+                "state": load_state(s.ledger, s.inbox, s.baker.shedding, now).value,
+                "load_average": [round(v, 2) for v in os.getloadavg()],
+                "frames_received": st.received, "frames_fused": st.fused,
+                "fps": round(s.ledger.fps(now), 2), "first_received": st.first_received, "last_fused": st.last_fused,
+                "queue": s.inbox.qsize(), "queue_max": s.inbox.frames_per_robot,
+                "queue_mb": round(s.inbox.total / 2**20, 1),
+                "drops": dict(st.drops), "rejects": dict(st.rejects), "last_reject": st.last_reject,
+                "queries": s.answers.snapshot(), "tiles_dirty": len(s.cache.dirty),
+                "tile_frames_replayed": st.tile_frames_replayed, **bake,
+                "checkpoint_deferred_s": round(st.checkpoint_deferred_s, 2),
+                "checkpoint_s": round(st.checkpoint_s, 2),
+                "fuse_ms": round(1000 * st.fuse_s / max(st.fused, 1), 1),
+                "decode_ms": round(1000 * st.decode_s / max(st.received, 1), 1),
+                "robots": dict(s.ledger.robots), "rss_mb": round(psutil.Process().memory_info().rss / 2**20, 1),
+                "store_error": store_error, "stamp_ns": time.time_ns(), **shard}

@@ -1,0 +1,119 @@
+"""The worker's parts, each without the others: the per-frame chain (service/ingest.py) and its ledger with no zenoh
+session, the checkpoints handing what ingest fused to a bake thread, and the status read from the parts."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from svc_helpers import frame_message
+
+from parkingtwin.datasets import IcparkDataset
+from parkingtwin.params import Params, RegistrationParams
+from parkingtwin.service.baker import Baker
+from parkingtwin.service.checkpoints import Checkpoints
+from parkingtwin.service.inbox import FairInbox
+from parkingtwin.service.ingest import Ingest
+from parkingtwin.service.keys import Keys
+from parkingtwin.service.ledger import Ledger
+from parkingtwin.service.messages import FrameLimits, Load, Reason, encode_frame
+from parkingtwin.service.status import load_state
+from parkingtwin.service.trajectories import Trajectories
+from parkingtwin.tiles.cache import TileCache
+from parkingtwin.tiles.committer import Committer
+from parkingtwin.tiles.fuser import FrameFuser
+from parkingtwin.tiles.store import TileStore
+
+KEYS = Keys("demo", "B1")
+
+
+@pytest.fixture
+def parts(tiny_store):
+    """(ingest, ledger, cache, committer, store) on a copy of the tiny store; no zenoh anywhere."""
+    store = TileStore.open(tiny_store(), "r+")
+    p = Params(registration=RegistrationParams(enabled=False))
+    ledger, inbox = Ledger(8), FairInbox(8, 2**26, 8)
+    committer = Committer(store, max_pending=4)
+    cache = TileCache(store, 512, "cpu", committer=committer)
+    fuser = FrameFuser(store, cache, p.dynamic, p.weights, fusion=p.fusion, exposure=p.exposure,
+                       registration=p.registration)
+    ingest = Ingest(store, fuser, KEYS, FrameLimits(p.service.max_pixels, p.service.max_message_bytes), ledger,
+                    inbox, Trajectories(100, 0.1, 8), None, p.service.map_margin_m)
+    yield ingest, ledger, cache, committer, store
+    committer.close()
+
+
+def test_ingest_fuses_a_frame_and_counts_it_without_a_session(parts, tiny_ds):
+    ingest, ledger, cache, _, _ = parts
+    assert ingest.handle(1.0, KEYS.frames("r1"), frame_message(IcparkDataset(tiny_ds), 3))
+    assert ledger.stats.fused == 1 and ("r1", 3) in ingest.session_log and ingest.handled_seq == {"r1": 3}
+    assert ledger.pending and set(ledger.pending) == cache.dirty  # the tiles fused, waiting for their checkpoint
+    r = ledger.robots["r1"]
+    assert r["frames"] == 1 and r["seq"] == 3
+    T = IcparkDataset(tiny_ds).frame(3).T_wc
+    assert abs(r["x"] - T[0, 3]) < 1e-3 and abs(r["y"] - T[1, 3]) < 1e-3
+
+
+def test_ingest_refusals_are_counted_by_reason(parts, tiny_ds):
+    ingest, ledger, cache, _, _ = parts
+    key, ds = KEYS.frames("r1"), IcparkDataset(tiny_ds)
+    assert ingest.handle(1.0, key, frame_message(ds, 0))
+    assert not ingest.handle(1.0, key, frame_message(ds, 0))  # the same frame again
+    assert not ingest.handle(1.0, KEYS.frames("r2"), frame_message(ds, 1, robot="r1"))  # another robot's key
+    f = ds.frame(2)
+    far = f.T_wc.copy()
+    far[0, 3] += 1e4
+    off = encode_frame("demo", "B1", "r1", 2, far, ds.K, f.rgb, (f.depth * 1000).astype(np.uint16))
+    assert not ingest.handle(1.0, key, off)
+    other = encode_frame("demo", "B2", "r1", 4, f.T_wc, ds.K, f.rgb, (f.depth * 1000).astype(np.uint16))
+    assert not ingest.handle(1.0, key, other)
+    ingest.handle_safe((1.0, key, b"\x00not msgpack"))
+    rejects = ledger.stats.rejects
+    assert rejects[Reason.DUPLICATE] == 1 and rejects[Reason.ROBOT_MISMATCH] == 1
+    assert rejects[Reason.POSE_OUTSIDE_MAP] == 1 and rejects[Reason.WRONG_FLOOR] == 1
+    assert sum(rejects.values()) == 5 and ledger.stats.fused == 1
+    assert "r1" not in ledger.robots or ledger.robots["r1"]["frames"] == 1
+
+
+def test_a_robot_not_allowed_is_refused(parts, tiny_ds):
+    ingest, ledger, _, _, _ = parts
+    ingest.allowed = {"r2"}
+    assert not ingest.handle(1.0, KEYS.frames("r1"), frame_message(IcparkDataset(tiny_ds), 0))
+    assert ledger.stats.rejects[Reason.UNKNOWN_ROBOT] == 1 and not ledger.pending
+
+
+def test_checkpoints_hand_what_ingest_fused_to_the_bake_and_commit_it(parts, tiny_ds):
+    ingest, ledger, cache, committer, store = parts
+    published = []
+    baker = Baker(store, lambda tile, version, bake, frames: published.append((tile, version, frames)),
+                  live=lambda tile: cache.tiles.get(tile))
+    checkpoints = Checkpoints(store, cache, committer, baker, ledger, ingest)
+    baker.start()
+    try:
+        for i in range(4):
+            assert ingest.handle(1.0, KEYS.frames("r1"), frame_message(IcparkDataset(tiny_ds), i))
+        fused = set(ledger.pending)
+        handed = checkpoints.checkpoint(commit=True)
+        assert fused <= set(handed) and not ledger.pending and not cache.dirty
+        assert checkpoints.mark == {"r1": 3}
+        assert checkpoints.bakes_done(60)
+    finally:
+        baker.close()
+    assert {t for t, _, _ in published} >= fused and all(v > 0 for _, v, _ in published)
+    assert all(store.state_info(t).get("frames", 0) > 0 for t in fused)  # committed, not only baked
+
+
+def test_the_load_state_follows_drops_and_the_queue(parts):
+    _, ledger, _, _, _ = parts
+    inbox = FairInbox(10, 2**20, 4)
+    with ledger.lock:
+        assert load_state(ledger, inbox, False, 100.0) is Load.NORMAL
+        assert load_state(ledger, inbox, True, 100.0) is Load.SHEDDING
+    ledger.dropped("r1", "queue_full", 95.0)
+    with ledger.lock:
+        assert load_state(ledger, inbox, False, 100.0) is Load.SHEDDING
+        assert load_state(ledger, inbox, False, 106.0) is Load.NORMAL
+    for k in range(5):
+        inbox.put("r1", 10, lambda k=k: k)
+    with ledger.lock:
+        assert load_state(ledger, inbox, False, 200.0) is Load.BEHIND
+    assert ledger.robots["r1"]["dropped"] == 1
