@@ -23,10 +23,11 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 from parkingtwin.fusion import ColourMode
 from parkingtwin.geometry import Surface
+from parkingtwin.params import ServiceParams
 from parkingtwin.threads import lower_priority
 from parkingtwin.tiles.grid import TileId
 from parkingtwin.tiles.incremental import LiveBake, LiveBakes
@@ -35,23 +36,59 @@ from parkingtwin.tiles.store import TileStore
 
 from .latency import FrameTimes, LatencyBook
 
-__all__ = ["Baker"]
+__all__ = ["BakeHooks", "BakeSchedule", "Baker"]
 
 
 SHED_AT = 0.25  # the fill of a robot's queue above which bakes are shed
 
 
+@dataclass(frozen=True)
+class BakeSchedule:
+    """When the bake thread bakes. ``share``: of the machine's time, at most, under load (the rest sheds bakes);
+    ``texture``: the updates' codec; ``infer``: unseen parts inferred when idle (False: at once, every bake), each
+    tile at most every ``infer_every_s``, starved of it at most ``infer_starve_s`` by waiting frames; a tile offered
+    only for its neighbours' frames waits at most ``neighbour_wait_s``; bakes are stored every ``write_every_s``."""
+
+    share: float = 1.0
+    texture: str = "png"
+    infer: bool = True
+    infer_every_s: float = 0.0
+    infer_starve_s: float = 10.0
+    neighbour_wait_s: float = 1.0
+    write_every_s: float = 0.0
+
+    @classmethod
+    def of(cls, sp: ServiceParams) -> BakeSchedule:
+        """A worker's schedule, from its ``[service]`` parameters (bakes stored as often as the states)."""
+        return cls(sp.bake_share, sp.texture, sp.infer_unseen, sp.infer_every_s, sp.infer_starve_s,
+                   sp.neighbour_wait_s, sp.commit_every_s)
+
+
+@dataclass(frozen=True)
+class BakeHooks:
+    """What the bake thread asks of the worker. ``on_error(text)``: a bake that failed; ``load()``: the inbox's
+    fill in [0, 1] (None: always shed by the share); ``live(tile)``: the fuse thread's state of a tile (read under
+    its lock; None: the store's); ``relabel(tile, version)``: a new label for an inference on an unchanged state;
+    ``frames_waiting()``: frames fused or queued that no round took yet."""
+
+    on_error: Callable[[str], None] | None = None
+    load: Callable[[], float] | None = None
+    live: Callable[[TileId], TileState | None] | None = None
+    relabel: Callable[[TileId, int], int | None] | None = None
+    frames_waiting: Callable[[], bool] | None = None
+
+
 class Baker:
+    """The bake thread of ``store``: offered tiles baked as ``schedule`` says, each published with ``publish(tile,
+    version, bake, frames)``."""
+
     def __init__(self, store: TileStore, publish: Callable[[TileId, int, LiveBake, int], None],
-                 mode: ColourMode = ColourMode.C,
-                 on_error: Callable[[str], None] | None = None, share: float = 1.0,
-                 load: Callable[[], float] | None = None, texture: str = "png",
-                 live: Callable[[TileId], TileState | None] | None = None, write_every_s: float = 0.0,
-                 infer: bool = True, relabel: Callable[[TileId, int], int | None] | None = None,
-                 infer_every_s: float = 0.0, frames_waiting: Callable[[], bool] | None = None,
-                 infer_starve_s: float = 10.0, neighbour_wait_s: float = 1.0) -> None:
+                 mode: ColourMode = ColourMode.C, schedule: BakeSchedule = BakeSchedule(),
+                 hooks: BakeHooks = BakeHooks()) -> None:
+        share, h = schedule.share, hooks
         if not 0 < share <= 1:
             raise ValueError(f"bake share {share} is not in (0, 1]")
+        on_error, load = h.on_error, h.load
         self.store, self.publish, self.on_error, self.share = store, publish, on_error, share
         self.load = load or (lambda: 1.0)  # without a measure of load, always shed by the share
         self.offers: dict[TileId, BakeOffer] = {}  # the newest offer of each tile to bake
@@ -59,19 +96,19 @@ class Baker:
         self.unwritten: set[TileId] = set()  # tiles whose newest bake is not in the store yet
         self.written: dict[TileId, int] = {}  # the version of each tile's bake in the store
         self.written_at: dict[TileId, float] = {}  # ... and when it was written (monotonic s)
-        self.write_every_s = write_every_s
+        self.write_every_s = schedule.write_every_s
         self.write_lock = threading.Lock()
-        self.live = LiveBakes(store, mode, texture, live=live, infer=infer)
-        self.relabel = relabel if infer else None  # None: a bake infers at once
+        self.live = LiveBakes(store, mode, schedule.texture, live=h.live, infer=schedule.infer)
+        self.relabel = h.relabel if schedule.infer else None  # None: a bake infers at once
         # tiles whose last bake left the inference for later, oldest first: since when (monotonic s)
         self.to_infer: dict[TileId, float] = {}
         self.flushing = 0  # callers of wait(): the inference is done whatever the load
-        self.infer_every_s = infer_every_s
+        self.infer_every_s = schedule.infer_every_s
         # frames fused or queued that no round has taken yet: the inference waits for them (at most infer_starve_s)
-        self.frames_waiting = frames_waiting or (lambda: False)
-        self.infer_starve_s = infer_starve_s
+        self.frames_waiting = h.frames_waiting or (lambda: False)
+        self.infer_starve_s = schedule.infer_starve_s
         # a tile offered only for its neighbours' frames waits behind the frames' tiles, at most this long
-        self.neighbour_wait_s = neighbour_wait_s
+        self.neighbour_wait_s = schedule.neighbour_wait_s
         self.seams_since: dict[TileId, float] = {}  # ... since when (monotonic s)
         self.inferred_at: dict[TileId, float] = {}  # when each tile was last inferred (monotonic s)
         self.shedding = False  # whether the last round was held back for the share

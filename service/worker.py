@@ -30,7 +30,7 @@ from parkingtwin.tiles.fuser import FrameFuser
 from parkingtwin.tiles.grid import TileId, parse_tile_key
 from parkingtwin.tiles.store import TileStore
 
-from .baker import Baker
+from .baker import BakeHooks, Baker, BakeSchedule
 from .checkpoints import Checkpoints
 from .inbox import FairInbox
 from .ingest import Ingest, store_gone
@@ -111,24 +111,15 @@ class Worker:
 
     def _baker(self) -> Baker:
         """The bake thread, reading the fuse thread's states (under their locks) and shedding by the inbox's fill."""
-        sp = self.params.service
-        return Baker(
-            self.store,
-            self.updates.published,
-            self.options.mode,
+        hooks = BakeHooks(
             on_error=lambda text: self.ledger.reject(Reason.INTERNAL_ERROR, text),
-            share=sp.bake_share,
             load=self.inbox.fill,
-            texture=sp.texture,
-            infer=sp.infer_unseen,
             live=lambda tile: self.cache.tiles.get(tile),  # the fuse thread's states, read under their locks
             relabel=lambda tile, version: self.cache.relabel(tile, version),  # the inference when the bake is idle
-            infer_every_s=sp.infer_every_s,
             frames_waiting=lambda: not self.inbox.empty() or bool(self.cache.dirty),  # the frames' rounds first
-            infer_starve_s=sp.infer_starve_s,
-            neighbour_wait_s=sp.neighbour_wait_s,
-            write_every_s=sp.commit_every_s,  # the bakes stored as often as the states
         )
+        return Baker(self.store, self.updates.published, self.options.mode, BakeSchedule.of(self.params.service),
+                     hooks)
 
     # -- what the tests and commands read ------------------------------------------------------------------------
     @property

@@ -42,8 +42,6 @@ The static geometry is written once; zarr writes no chunk that holds only the fi
 
 from __future__ import annotations
 
-import dataclasses
-import functools
 import hashlib
 import time
 import uuid
@@ -60,9 +58,8 @@ from zarr.codecs import BloscCodec
 
 from parkingtwin.errors import InputError
 from parkingtwin.fusion import C
-from parkingtwin.geometry import StaticTwin, TileMesh, TileSamples
-from parkingtwin.geometry.samples import wall_layout
-from parkingtwin.params import GeometryParams, to_dict
+from parkingtwin.geometry import StaticTwin, TileMesh
+from parkingtwin.params import to_dict
 
 from .commits import (
     STALE_HINT,
@@ -73,9 +70,11 @@ from .commits import (
     backend_for,
     writer_record,
 )
-from .grid import TileGrid, TileId, parse_tile_key, tile_key
+from .grid import TileGrid, TileId, tile_key
 from .location import bytes_used, create_once, read_bytes
 from .state import FrameLog, TileState
+from .store_artefacts import Artefacts
+from .store_layout import StaticLayout
 
 __all__ = ["SCHEMA", "AccessMode", "StoreGone", "TileStore", "TileLock", "TileLocked", "CommitLost", "Fenced"]
 
@@ -163,8 +162,10 @@ def _plan_attrs(plan) -> dict:
     }
 
 
-class TileStore:
-    """A twin's store. Open with :meth:`open`, create with :meth:`create`."""
+class TileStore(StaticLayout, Artefacts):
+    """A twin's store. Open with :meth:`open`, create with :meth:`create`. The versioned tile states, their commits
+    and the epochs are here; the static twin's reads are :class:`StaticLayout` (``tiles/store_layout.py``), the
+    occupancy, bakes and levels of detail :class:`Artefacts` (``tiles/store_artefacts.py``)."""
 
     def __init__(self, root: zarr.Group, path: str) -> None:
         self.root, self.path = root, path
@@ -242,38 +243,6 @@ class TileStore:
         raise StoreGone(self.path, "the tile store is gone: its root metadata " + (
             "names another store" if now.get("schema") == SCHEMA else "cannot be read (deleted, emptied, or its "
             "server restarted empty)"), "restore the store and restart the worker; nothing more was written to it")
-
-    # -- the static twin's layout -----------------------------------------------------------------------------
-    @functools.cached_property
-    def geometry(self) -> GeometryParams:
-        """The geometry parameters the store was built with (typed; a key a store predates takes its default)."""
-        given = self.attrs["params"]["geometry"]
-        return GeometryParams(**{f.name: given[f.name] for f in dataclasses.fields(GeometryParams) if f.name in given})
-
-    def texels(self, spacing_m: float) -> int:
-        """Texels per tile side at ``spacing_m`` (the one place the store's per-tile raster sizes come from)."""
-        return int(round(self.grid.size_m / spacing_m))
-
-    @property
-    def floor_n(self) -> int:
-        return self.texels(self.geometry.floor_texel_m)
-
-    @functools.cached_property
-    def ceiling_n(self) -> int:
-        """Ceiling texels per tile side (0: the twin has no ceiling, as stores built before it)."""
-        if "ceiling_mask" not in self.root["geometry"]:
-            return 0
-        return self.texels(self.geometry.ceiling_texel_m)
-
-    @functools.cached_property
-    def _wall_counts(self) -> dict[TileId, int]:
-        g = self.geometry
-        cols, rows = wall_layout(self.root["geometry/walls"][:].reshape(-1, 2, 2), g.wall_texel_m, g.storey_height_m)
-        return {t: int(cols[r[6]:r[7]].sum()) * rows for t, r in self._index.items()}
-
-    def wall_count(self, tile: TileId) -> int:
-        """Number of wall samples of a tile (the length of its wall accumulators)."""
-        return self._wall_counts[tile]
 
     def state_info(self, tile: TileId) -> dict:
         """The committed version, frames fused and commit time of a tile ({} when never fused)."""
@@ -429,148 +398,6 @@ class TileStore:
         """
         self.check_present()  # (a lock file would make the folder again)
         return self.commits.lock(tile)
-
-    # -- reading ----------------------------------------------------------------------------------------------
-    @property
-    def tiles(self) -> list[TileId]:
-        return sorted(self._index)
-
-    def _check(self, tile: TileId) -> np.ndarray:
-        if tile not in self._index:
-            raise InputError(tile_key(tile), "no such tile in the store", f"{len(self._index)} tiles exist")
-        return self._index[tile]
-
-    @functools.cached_property
-    def _mesh_arrays(self) -> tuple[np.ndarray, ...]:
-        """All tiles' vertices, faces, surfaces and walls, read once (kilobytes per tile; reading them tile by tile
-        cost 4 s on ICPARK's 237)."""
-        g = self.root["geometry"]
-        return tuple(np.asarray(g[name][:]) for name in ("vertices", "faces", "surface", "walls"))
-
-    def mesh(self, tile: TileId | str) -> TileMesh:
-        tile = parse_tile_key(tile) if isinstance(tile, str) else tile
-        _, _, v0, v1, f0, f1, w0, w1 = self._check(tile)
-        v, f, surface, walls = self._mesh_arrays
-        return TileMesh(v[v0:v1], f[f0:f1], surface[f0:f1], walls[w0:w1].reshape(-1, 2, 2))
-
-    def wall_layout(self, tile: TileId) -> tuple[np.ndarray, np.ndarray, int]:
-        """A tile's wall segments (W, 2, 2), texel columns per segment (W,) and texel rows (the walls' part of
-        :meth:`samples`, without reading the floor and ceiling masks)."""
-        w0, w1 = self._check(tile)[6:8]
-        walls = self._mesh_arrays[3][w0:w1].reshape(-1, 2, 2)
-        cols, rows = wall_layout(walls, self.geometry.wall_texel_m, self.geometry.storey_height_m)
-        return walls, cols, rows
-
-    def samples(self, tile: TileId | str) -> TileSamples:
-        """The tile's floor, wall and ceiling samples (static: the last 64 read are kept)."""
-        tile = parse_tile_key(tile) if isinstance(tile, str) else tile
-        return self._samples(tile)
-
-    @functools.lru_cache(maxsize=64)  # noqa: B019 (a store lives as long as its process; masks are 640 KB a tile)
-    def _samples(self, tile: TileId) -> TileSamples:
-        _, _, _, _, _, _, w0, w1 = self._check(tile)
-        g, S, N = self.geometry, self.grid.size_m, self.floor_n
-        i, j = tile
-        mask = self.root["geometry/floor_mask"][j * N:(j + 1) * N, i * N:(i + 1) * N]
-        walls = self._mesh_arrays[3][w0:w1].reshape(-1, 2, 2)
-        cols, rows = wall_layout(walls, g.wall_texel_m, g.storey_height_m)
-        nc = self.ceiling_n
-        ceiling = (self.root["geometry/ceiling_mask"][j * nc:(j + 1) * nc, i * nc:(i + 1) * nc] if nc
-                   else np.zeros((0, 0), bool))
-        return TileSamples((i * S, j * S), g.floor_texel_m, mask, walls, cols, rows, g.storey_height_m,
-                           g.ceiling_texel_m if nc else 0.0, ceiling)
-
-    def tsdf(self, tile: TileId) -> np.ndarray:
-        """(T, T) float32 metres, row along +y."""
-        self._check(tile)
-        T = self.texels(self.geometry.voxel_m)
-        i, j = tile
-        return self.root["geometry/tsdf"][j * T:(j + 1) * T, i * T:(i + 1) * T]
-
-    def spaces(self) -> list[dict]:
-        return self.root["plan"].attrs["spaces"]
-
-    @functools.cached_property
-    def _plan_geometry(self) -> tuple[list, list]:
-        a = self.root["plan"].attrs
-        spaces = [shapely.Polygon(s["polygon"]) for s in a["spaces"]]
-        marks = [shapely.LineString(lane) for lane in a["lanes"] if len(lane) >= 2]
-        marks += [shapely.geometry.shape(m["geometry"]) for m in a.get("markings", [])]
-        return spaces, marks
-
-    def plan_geometry(self) -> tuple[list, list]:
-        """(space polygons, lane lines and markings) as shapely geometry in world metres."""
-        return self._plan_geometry
-
-    # -- occupancy ------------------------------------------------------------------------------------------------
-    def write_occupancy(self, snapshot: dict, changes: list[dict], history: list | None = None,
-                        keep: int = 10000) -> None:
-        """The spaces' occupancy (``parkingtwin.occupancy``), the newest ``keep`` changes and, from offline runs, the
-        spaces each frame observed (for scoring): one atomic write."""
-        extra = {} if history is None else {"history": history}
-        self.check_present()
-        self.root.require_group("occupancy").attrs.update({"spaces": snapshot, "changes": changes[-keep:],
-                                                           "written": time.time(), **extra})
-
-    def read_occupancy(self) -> tuple[dict, list[dict]]:
-        try:
-            a = self.root["occupancy"].attrs.asdict()
-        except KeyError:
-            return {}, []
-        return a.get("spaces", {}), a.get("changes", [])
-
-    # -- baked tiles ------------------------------------------------------------------------------------------
-    def baked_version(self, tile: TileId) -> int:
-        try:
-            return int(self.root[f"baked/{tile_key(tile)}"].attrs.get("version", 0))
-        except KeyError:
-            return 0
-
-    def write_baked(self, tile: TileId, version: int, glb: bytes) -> None:
-        """Store a tile's GLB for ``version``, then point the tile at it (the same commit as the state)."""
-        self.check_present()
-        g = self.root.require_group(f"baked/{tile_key(tile)}")
-        old = int(g.attrs.get("version", 0))
-        data = np.frombuffer(glb, np.uint8)
-        g.create_array(f"v{version}", data=data, chunks=(max(len(data), 1),), overwrite=True)
-        g.attrs.update({"version": version, "bytes": len(data)})
-        if old and old != version and f"v{old}" in g:
-            del g[f"v{old}"]
-
-    def delete_baked(self, tile: TileId) -> None:
-        """Forget a tile's bakes (its version pointer first, so a reader never finds a pointer without bytes)."""
-        key = f"baked/{tile_key(tile)}"
-        if key in self.root:
-            self.root[key].attrs.update({"version": 0, "bytes": 0})
-            del self.root[key]
-
-    def read_baked(self, tile: TileId) -> tuple[int, bytes] | None:
-        """(version, GLB bytes) of the tile's newest bake, or None."""
-        version = self.baked_version(tile)
-        if not version:
-            return None
-        return version, self.root[f"baked/{tile_key(tile)}/v{version}"][:].tobytes()
-
-    # -- levels of detail -------------------------------------------------------------------------------------
-    def lod_attrs(self, key: str) -> dict:
-        """A level-of-detail node's attrs (version, sources, texel_m), or {} when it was never built."""
-        try:
-            return self.root[f"lod/{key}"].attrs.asdict()
-        except KeyError:
-            return {}
-
-    def write_lod(self, key: str, glb: bytes, attrs: dict) -> None:
-        """Store a level-of-detail node's GLB; its attrs go last, so a reader that finds them finds the bytes."""
-        data = np.frombuffer(glb, np.uint8)
-        a = self.root.require_group("lod").create_array(key, data=data, chunks=(max(len(data), 1),), overwrite=True)
-        a.attrs.update({**attrs, "bytes": len(data)})
-
-    def read_lod(self, key: str) -> bytes:
-        return self.root[f"lod/{key}"][:].tobytes()
-
-    def dirty_tiles(self) -> list[TileId]:
-        """Tiles whose bake is not of their committed state (older, or a live bake never committed)."""
-        return [t for t in self.tiles if int(self.state_info(t).get("version", 0)) != self.baked_version(t)]
 
     def bytes_on_disk(self) -> int | None:
         """Bytes the store takes on its disk or object storage."""

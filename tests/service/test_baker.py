@@ -7,12 +7,18 @@ import pytest
 import torch
 
 from parkingtwin.fusion import C
-from parkingtwin.service.baker import Baker
+from parkingtwin.service.baker import BakeHooks, Baker, BakeSchedule
 from parkingtwin.service.latency import FrameTimes
 from parkingtwin.tiles.incremental import LiveBake
 from parkingtwin.tiles.state import BakeOffer, Changes, TileState
 
 ROUND_S = 0.1
+
+
+def _baker(publish, **kw) -> Baker:
+    """A Baker on the stub store, ``kw`` split into its schedule and its hooks by name."""
+    hooks = {k: kw.pop(k) for k in list(kw) if k in BakeHooks.__dataclass_fields__}
+    return Baker(_Store(), publish, schedule=BakeSchedule(**kw), hooks=BakeHooks(**hooks))
 
 
 def _offer(tile=(0, 0)) -> BakeOffer:
@@ -58,7 +64,7 @@ def _keep_busy(b: Baker, seconds: float) -> None:
 
 @pytest.mark.parametrize("share", [1.0, 0.25])
 def test_rounds_take_at_most_their_share(rounds, share):
-    b = Baker(_Store(), lambda *a: None, share=share).start()
+    b = _baker(lambda *a: None, share=share).start()
     _keep_busy(b, 1.6)
     b.close()
     gaps = [b - a for a, b in zip(rounds, rounds[1:], strict=False)]
@@ -74,7 +80,7 @@ def test_rounds_are_shed_only_under_load(rounds):
     """While the robots' queues are short, a round follows the last at once whatever the share; once a queue is
     more than a quarter full, rounds are held back to the share (and status says it sheds)."""
     load = {"fill": 0.0}
-    b = Baker(_Store(), lambda *a: None, share=0.25, load=lambda: load["fill"]).start()
+    b = _baker(lambda *a: None, share=0.25, load=lambda: load["fill"]).start()
     _keep_busy(b, 0.8)
     light = len(rounds)
     assert b.held_s < 0.1 and not b.shedding
@@ -86,7 +92,7 @@ def test_rounds_are_shed_only_under_load(rounds):
 
 
 def test_close_does_not_wait_for_the_share(rounds):
-    b = Baker(_Store(), lambda *a: None, share=0.01).start()  # a round then 9.9 s of hold
+    b = _baker(lambda *a: None, share=0.01).start()  # a round then 9.9 s of hold
     b.offer({(0, 0): OFFER})
     assert b.wait(5)
     b.offer({(1, 0): OFFER})  # held back ...
@@ -99,7 +105,7 @@ def test_close_does_not_wait_for_the_share(rounds):
 
 def test_share_is_checked():
     with pytest.raises(ValueError, match="bake share"):
-        Baker(_Store(), lambda *a: None, share=0)
+        _baker(lambda *a: None, share=0)
 
 
 class _Live:
@@ -134,7 +140,7 @@ def test_the_inference_waits_until_the_frames_can_spare_the_time():
     time, only while no tile waits and the queues are short, under the new label; ``wait`` includes it."""
     load = {"fill": 0.5}
     published, labels = [], {}
-    b = Baker(_Store(), lambda t, v, bake, frames: published.append((t, v, bake.glb)), load=lambda: load["fill"],
+    b = _baker(lambda t, v, bake, frames: published.append((t, v, bake.glb)), load=lambda: load["fill"],
               relabel=lambda tile, v: labels.setdefault(tile, v + 1))
     b.live = _Live()
     b.start()
@@ -155,7 +161,7 @@ def test_the_inference_waits_until_the_frames_can_spare_the_time():
 
 def test_an_inference_is_done_on_close_and_skipped_for_a_changed_tile():
     load = {"fill": 0.5}
-    b = Baker(_Store(), lambda *a: None, load=lambda: load["fill"], relabel=lambda tile, v: None if tile == (1, 0)
+    b = _baker(lambda *a: None, load=lambda: load["fill"], relabel=lambda tile, v: None if tile == (1, 0)
               else v + 1)
     b.live = _Live()
     b.start()
@@ -167,7 +173,7 @@ def test_an_inference_is_done_on_close_and_skipped_for_a_changed_tile():
 
 
 def test_a_tile_is_inferred_at_most_every_infer_every_s():
-    b = Baker(_Store(), lambda *a: None, load=lambda: 0.0, relabel=lambda tile, v: v + 1, infer_every_s=30)
+    b = _baker(lambda *a: None, load=lambda: 0.0, relabel=lambda tile, v: v + 1, infer_every_s=30)
     b.live = _Live()
     b.start()
     b.offer({(0, 0): OFFER})
@@ -185,7 +191,7 @@ def test_a_tile_whose_neighbours_walls_changed_far_from_the_border_is_inferred_a
     bake; a tile with no kept bake, or a baker that infers in every bake, says so (the worker bakes it instead)."""
     from parkingtwin.geometry import Surface
 
-    b = Baker(_Store(), lambda *a: None, load=lambda: 0.0, relabel=lambda tile, v: v + 1)
+    b = _baker(lambda *a: None, load=lambda: 0.0, relabel=lambda tile, v: v + 1)
     b.live = _Live()
     b.start()
     b.offer({(0, 0): OFFER})
@@ -193,7 +199,7 @@ def test_a_tile_whose_neighbours_walls_changed_far_from_the_border_is_inferred_a
     assert b.reinfer((0, 0), {Surface.WALL}) and not b.reinfer((5, 5), {Surface.WALL})
     assert b.wait(5) and b.live.inferred == [(0, 0), (0, 0)] and b.live.baked == [((0, 0), False)]
     b.close()
-    at_once = Baker(_Store(), lambda *a: None, load=lambda: 0.0)
+    at_once = _baker(lambda *a: None, load=lambda: 0.0)
     at_once.live = _Live()
     assert not at_once.reinfer((0, 0), {Surface.WALL})
 
@@ -213,7 +219,7 @@ def test_a_tile_only_its_neighbours_frames_changed_waits_behind_the_frames_tiles
     baked: list[list] = []
     monkeypatch.setattr(Baker, "_bake", lambda self, tiles: baked.append(list(tiles)))
     waiting = {"frames": True}
-    b = Baker(_Store(), lambda *a: None, frames_waiting=lambda: waiting["frames"], neighbour_wait_s=2.0)
+    b = _baker(lambda *a: None, frames_waiting=lambda: waiting["frames"], neighbour_wait_s=2.0)
     framed, seams = (0, 0), (1, 0)
     now = time.time()
     b.expect(framed, 1, [FrameTimes(now, now, now)], now)
@@ -239,7 +245,7 @@ def test_the_inference_waits_while_frames_wait_at_most_infer_starve_s(monkeypatc
     inferred: list = []
     monkeypatch.setattr(Baker, "_infer", lambda self, tile: inferred.append((tile, time.monotonic())))
     waiting = {"frames": True}
-    b = Baker(_Store(), lambda *a: None, frames_waiting=lambda: waiting["frames"], infer_starve_s=2.0,
+    b = _baker(lambda *a: None, frames_waiting=lambda: waiting["frames"], infer_starve_s=2.0,
               load=lambda: 0.0)  # (the robots' queues short: an inference is not shed for load)
     t0 = time.monotonic()
     with b.cv:

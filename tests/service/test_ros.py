@@ -34,8 +34,9 @@ def test_live_topics_fuse_every_frame(zed_bag, tiny_store, keys):
     """ros-play puts the bag's topics on zenoh as the robot's; ros-robot pairs and poses them; the worker fuses all."""
     bag, world = zed_bag
     with worker_in_process(tiny_store(), status_every_s=0.2) as (worker, _, ep):
+        # an idle exit of 10 s: a player stalled for seconds by a loaded machine is not the end of its topics
         robot = start("ros-robot", "--robot", "r1", "--camera", "zed", "--keys", keys, "--world-from-odom", world,
-                      "--idle-exit", "3", "--json", "--connect", ep)
+                      "--idle-exit", "10", "--json", "--connect", ep)
         try:
             wait_ready(robot)
             player = start("ros-play", bag, "--keys", keys, "--speed", "1", "--json", "--connect", ep)

@@ -9,7 +9,7 @@ from svc_helpers import frame_message
 
 from parkingtwin.datasets import IcparkDataset
 from parkingtwin.params import Params, RegistrationParams
-from parkingtwin.service.baker import Baker
+from parkingtwin.service.baker import BakeHooks, Baker
 from parkingtwin.service.checkpoints import Checkpoints
 from parkingtwin.service.inbox import FairInbox
 from parkingtwin.service.ingest import Ingest
@@ -85,7 +85,7 @@ def test_checkpoints_hand_what_ingest_fused_to_the_bake_and_commit_it(parts, tin
     ingest, ledger, cache, committer, store = parts
     published = []
     baker = Baker(store, lambda tile, version, bake, frames: published.append((tile, version, frames)),
-                  live=lambda tile: cache.tiles.get(tile))
+                  hooks=BakeHooks(live=lambda tile: cache.tiles.get(tile)))
     checkpoints = Checkpoints(store, cache, committer, baker, ledger, ingest)
     baker.start()
     try:
