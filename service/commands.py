@@ -124,7 +124,7 @@ def cmd_robot(args: argparse.Namespace) -> int:
 
     from .keys import Keys
     from .messages import valid_name
-    from .robot import replay
+    from .robot import ReplayOptions, replay
     from .session import config_from_args
 
     for flag, value in (("--robot", args.robot), ("--site", args.site), ("--floor", args.floor)):
@@ -155,9 +155,10 @@ def cmd_robot(args: argparse.Namespace) -> int:
 
     bag = bag_options(args) if is_bag(args.dataset) else None
     with zenoh.open(config_from_args(args)) as session:
-        result = replay(session, args.dataset, Keys(args.site, args.floor), args.robot, rate, frames, args.colour,
-                        args.wait, progress=not args.json, loops=args.loops, camera_height_m=args.camera_height,
-                        level=args.level_camera, bag=bag, photometric=not args.raw)
+        options = ReplayOptions(rate, frames, args.colour, args.wait, progress=not args.json, loops=args.loops,
+                                camera_height_m=args.camera_height, level=args.level_camera, bag=bag,
+                                photometric=not args.raw)
+        result = replay(session, args.dataset, Keys(args.site, args.floor), args.robot, options)
     over = f"; {result['oversize']} over the message limit, not sent" if result["oversize"] else ""
     emit(args, result, f"robot {args.robot}: sent {result['frames_sent']} frames in {result['seconds']:.1f} s "
                          f"({result['fps']:.1f} frames/s, {result['kb_per_frame']:.0f} KB/frame){over}")

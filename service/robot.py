@@ -4,6 +4,7 @@ transit)."""
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import msgpack
@@ -17,7 +18,7 @@ from parkingtwin.params import ServiceParams
 from .keys import Keys
 from .messages import encode_frame
 
-__all__ = ["check_worker_map", "replay", "wait_for_worker"]
+__all__ = ["ReplayOptions", "check_worker_map", "replay", "wait_for_worker"]
 
 
 def wait_for_worker(publisher: zenoh.Publisher, timeout_s: float) -> bool:
@@ -65,27 +66,42 @@ def check_worker_map(session: zenoh.Session, keys: Keys, dataset: str | Path, ti
     return record
 
 
-def replay(session: zenoh.Session, dataset: str | Path, keys: Keys, robot: str, rate: float | None = 30.0,
-           frames: range | None = None, colour_codec: str = "jpeg", wait_s: float = 30.0,
-           progress: bool = False, loops: int = 1, camera_height_m: float | None = None, level: bool = False,
-           bag=None, photometric: bool = True, max_bytes: int = ServiceParams().max_message_bytes) -> dict:
-    """Publish ``frames`` (default: all) of an ICPARK-layout dataset or a ROS recording (read with ``bag``, a
-    :class:`parkingtwin.bags.BagOptions`) as robot ``robot``; seq = the frame index (plus ``loop * len(dataset)``
-    when the frames are replayed ``loops`` times, for soak tests).
+@dataclass(frozen=True)
+class ReplayOptions:
+    """How a robot replays a recording. ``rate`` frames per second (None: as fast as the link takes them);
+    ``frames`` (None: all); ``loops``: times through them (seq = the frame index plus ``loop * len(dataset)``, for
+    soak tests); ``wait_s`` for a worker to subscribe; ``max_bytes``: a worker's message limit (a frame over it is
+    not sent but counted under ``oversize``). Reading: ``camera_height_m`` and ``level`` as in
+    :func:`parkingtwin.datasets.wheeled_pose`, ``bag`` (a :class:`parkingtwin.bags.BagOptions` for a ROS
+    recording), ``photometric``: the colour at the reference exposure where the dataset calibrates it
+    (``exposure_ev`` 0 in the frame), else as recorded (the worker estimates the exposure)."""
 
-    ``rate`` frames per second (None: as fast as the link takes them); ``camera_height_m`` and ``level`` as in
-    :func:`parkingtwin.datasets.wheeled_pose`; ``photometric``: the colour at the reference exposure where the
-    dataset calibrates it (``exposure_ev`` 0 in the frame), else as recorded (the worker estimates the exposure).
-    A frame message over ``max_bytes`` (a worker's limit) is not sent but counted under ``oversize``.
-    Returns what was sent.
-    """
-    ds = open_dataset(dataset, camera_height_m=camera_height_m, level=level, bag=bag, photometric=photometric)
+    rate: float | None = 30.0
+    frames: range | None = None
+    colour_codec: str = "jpeg"
+    wait_s: float = 30.0
+    progress: bool = False
+    loops: int = 1
+    max_bytes: int = ServiceParams().max_message_bytes
+    camera_height_m: float | None = None
+    level: bool = False
+    bag: object = None
+    photometric: bool = True
+
+
+def replay(session: zenoh.Session, dataset: str | Path, keys: Keys, robot: str,
+           options: ReplayOptions = ReplayOptions()) -> dict:
+    """Publish frames of an ICPARK-layout dataset or a ROS recording as robot ``robot``, as ``options`` say.
+    Returns what was sent."""
+    o = options
+    rate, colour_codec, wait_s, max_bytes = o.rate, o.colour_codec, o.wait_s, o.max_bytes
+    ds = open_dataset(dataset, camera_height_m=o.camera_height_m, level=o.level, bag=o.bag, photometric=o.photometric)
     known = known_photometry(ds)[0]
-    one = frames if frames is not None else range(len(ds))
+    one = o.frames if o.frames is not None else range(len(ds))
     if one.stop > len(ds):
         raise InputError("--frames", f"{one.start}:{one.stop} reaches past the dataset's {len(ds)} frames",
                          f"use a STOP of at most {len(ds)}")
-    todo = [(loop * len(ds) + i, i) for loop in range(loops) for i in one]
+    todo = [(loop * len(ds) + i, i) for loop in range(o.loops) for i in one]
     pub = session.declare_publisher(keys.frames(robot), congestion_control=zenoh.CongestionControl.BLOCK,
                                     priority=zenoh.Priority.DATA)
     token = session.liveliness().declare_token(keys.frames(robot))
@@ -96,7 +112,7 @@ def replay(session: zenoh.Session, dataset: str | Path, keys: Keys, robot: str, 
         record = check_worker_map(session, keys, dataset) or {}
         t0 = time.perf_counter()
         encode_s, sent, nbytes, oversize = 0.0, 0, 0, 0
-        for n, (seq, i) in enumerate(tqdm(todo, desc=f"robot {robot}", unit="frame", disable=not progress)):
+        for n, (seq, i) in enumerate(tqdm(todo, desc=f"robot {robot}", unit="frame", disable=not o.progress)):
             if rate:
                 delay = t0 + n / rate - time.perf_counter()
                 if delay > 0:

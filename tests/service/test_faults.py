@@ -166,12 +166,12 @@ def test_a_full_disk_pauses_the_worker_until_there_is_room(tiny_ds, tiny_store, 
 def test_a_robot_counts_the_frames_over_the_message_limit_instead_of_sending_them(tiny_ds, tiny_store):
     """Frame messages over the worker's link limit once vanished (zenoh drops them before the worker sees them):
     the robot refuses each before sending and says how many; the worker counts no frame it never got."""
-    from parkingtwin.service.robot import replay
+    from parkingtwin.service.robot import ReplayOptions, replay
 
     with worker_in_process(tiny_store(), status_every_s=0.2) as (worker, session, _):
-        sizes = replay(session, tiny_ds, KEYS, "r7", None, range(0, 3), "png")
+        sizes = replay(session, tiny_ds, KEYS, "r7", ReplayOptions(None, range(0, 3), "png"))
         small = int(sizes["kb_per_frame"] * 1024 * 0.5)  # a limit half of what a frame takes
-        r = replay(session, tiny_ds, KEYS, "r8", None, range(3, 7), "png", max_bytes=small)
+        r = replay(session, tiny_ds, KEYS, "r8", ReplayOptions(None, range(3, 7), "png", max_bytes=small))
         assert r["frames_sent"] == 0 and r["oversize"] == 4
         end = time.monotonic() + 20
         while worker.stats.fused < 3 and time.monotonic() < end:
