@@ -28,7 +28,7 @@ from PIL import Image
 
 from parkingtwin.eval.metrics import psnr
 from parkingtwin.service.dashboard import three_dir
-from parkingtwin.service.messages import encode_tile
+from parkingtwin.service.messages import TileHeader, encode_tile
 from parkingtwin.tiles.bake import bake_tile
 from parkingtwin.tiles.build import bake_one
 from parkingtwin.tiles.compress import basisu_path
@@ -166,9 +166,10 @@ def main() -> None:
     _, _, glb = bake_one(store, tile, state, texture="jpeg")
     bounds = store.grid.bounds(tile)
     floor = encode_texture(baked.floor, "jpeg")
-    whole = encode_tile("s", "f", key, 2, 1, bounds, glb)
-    floor_only = encode_tile("s", "f", key, 2, 1, bounds, None, textures={part_name(key, "floor"): floor}, base=1)
-    both = encode_tile("s", "f", key, 2, 1, bounds, None, base=1, textures={
+    header = TileHeader("s", "f", key, 2, 1, bounds)
+    whole = encode_tile(header, glb)
+    floor_only = encode_tile(header, None, textures={part_name(key, "floor"): floor}, base=1)
+    both = encode_tile(header, None, base=1, textures={
         part_name(key, "floor"): floor, part_name(key, "walls"): encode_texture(baked.atlas, "jpeg")})
     print(f"update bytes: whole GLB (JPEG) {len(whole):,}; texture-only, floor {len(floor_only):,}; "
           f"floor and walls {len(both):,}")

@@ -9,6 +9,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from parkingtwin.params import ServiceParams
 from parkingtwin.tiles.fuser import FrameFuser
 from parkingtwin.tiles.grid import TileId
 from parkingtwin.tiles.state import FrameLog
@@ -44,14 +45,17 @@ def store_gone(store: TileStore) -> StoreGone | None:
 class Ingest:
     """Frames in: ``handle`` one message at a time (the fuse thread). ``session_log`` holds the frames fused (or found
     fused) in this run, so a repeat is a duplicate; ``handled_seq`` robot -> the newest seq handled. ``allowed``: the
-    robots this worker takes (None: any). ``tiles`` gives the tiles this worker may write (None: all; sharded: its
+    robots this worker takes (None: any); ``service``: the limits of a message and the margin around the floor a
+    camera may stand in. ``tiles`` gives the tiles this worker may write (None: all; sharded: its
     ranges) and ``keep`` keeps a decoded message for a takeover; ``occupancy`` observes each fused frame."""
 
-    def __init__(self, store: TileStore, fuser: FrameFuser, keys: Keys, limits: FrameLimits, ledger: Ledger,
-                 inbox: FairInbox, trajectories: Trajectories, allowed: set[str] | None, margin_m: float) -> None:
-        self.store, self.fuser, self.keys, self.limits = store, fuser, keys, limits
+    def __init__(self, store: TileStore, fuser: FrameFuser, keys: Keys, ledger: Ledger, inbox: FairInbox,
+                 trajectories: Trajectories, service: ServiceParams = ServiceParams(),
+                 allowed: frozenset[str] | None = None) -> None:
+        self.store, self.fuser, self.keys = store, fuser, keys
+        self.limits = FrameLimits(service.max_pixels, service.max_message_bytes)
         self.ledger, self.inbox, self.trajectories, self.allowed = ledger, inbox, trajectories, allowed
-        self.extent = floor_extent(store, margin_m)
+        self.extent = floor_extent(store, service.map_margin_m)
         self.session_log = FrameLog()
         self.handled_seq: dict[str, int] = {}
         self.tiles: Callable[[], frozenset[TileId] | None] = lambda: None

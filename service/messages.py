@@ -41,8 +41,10 @@ __all__ = [
     "Load",
     "TILE_SCHEMA",
     "Reason",
+    "FrameHeader",
     "FrameLimits",
     "FrameMessage",
+    "TileHeader",
     "Rejected",
     "decode_frame",
     "decode_tile",
@@ -174,30 +176,45 @@ def _name(obj: dict, name: str, source: str) -> str:
     return value
 
 
-def encode_frame(site: str, floor: str, robot: str, seq: int, T_wc: np.ndarray, K: Intrinsics, rgb: np.ndarray,
-                 depth_units: np.ndarray, depth_scale: float = 1000.0, stamp_ns: int | None = None,
-                 colour_codec: str = "jpeg", jpeg_quality: int = 90, map_sha256: str | None = None,
-                 map_level: str | None = None, exposure_ev: float | None = None) -> bytes:
-    """One frame message. rgb: (H, W, 3) uint8 sRGB; depth_units: (H, W) uint16, metres = value / depth_scale.
+@dataclass(frozen=True)
+class FrameHeader:
+    """Who sends a frame and on what: ``site``/``floor``, ``robot``, its ``seq``, ``stamp_ns`` (None: now),
     ``map_sha256`` and ``map_level``: the map and level the frame was recorded on (optional; a worker whose store
-    holds another refuses the frame as ``wrong_map``). ``exposure_ev``: the colour's exposure in stops relative to
-    the reference, where the camera reports it (0: at the reference already; None: left out, the worker estimates
-    it)."""
+    holds another refuses the frame as ``wrong_map``)."""
+
+    site: str
+    floor: str
+    robot: str
+    seq: int
+    stamp_ns: int | None = None
+    map_sha256: str | None = None
+    map_level: str | None = None
+
+
+JPEG_QUALITY = 90  # the frames' JPEG quality (the README's codec figures are at q90)
+
+
+def encode_frame(header: FrameHeader, T_wc: np.ndarray, K: Intrinsics, rgb: np.ndarray, depth_units: np.ndarray,
+                 depth_scale: float = 1000.0, exposure_ev: float | None = None, colour_codec: str = "jpeg") -> bytes:
+    """One frame message. T_wc: (4, 4) camera-to-world, metres; rgb: (H, W, 3) uint8 sRGB; depth_units: (H, W)
+    uint16, metres = value / depth_scale. ``exposure_ev``: the colour's exposure in stops relative to the reference,
+    where the camera reports it (0: at the reference already; None: left out, the worker estimates it)."""
+    h = header
     if colour_codec == "jpeg":
-        ok, col = cv2.imencode(".jpg", rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+        ok, col = cv2.imencode(".jpg", rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
     elif colour_codec == "png":
         ok, col = cv2.imencode(".png", rgb[:, :, ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 1])
     else:
         raise ValueError(f"unknown colour codec {colour_codec!r} (jpeg or png)")
     d = np.ascontiguousarray(depth_units, dtype=np.uint16)
     return pack({
-        "schema": FRAME_SCHEMA, "site": site, "floor": floor, "robot": robot, "seq": int(seq),
-        "stamp_ns": int(time.time_ns() if stamp_ns is None else stamp_ns),
+        "schema": FRAME_SCHEMA, "site": h.site, "floor": h.floor, "robot": h.robot, "seq": int(h.seq),
+        "stamp_ns": int(time.time_ns() if h.stamp_ns is None else h.stamp_ns),
         "T_wc": [float(x) for x in np.asarray(T_wc, np.float64).reshape(16)],
         "K": [float(K.fx), float(K.fy), float(K.cx), float(K.cy)], "width": int(K.width), "height": int(K.height),
         "colour": col.tobytes(), "depth": _BLOSC.encode(d), "depth_codec": "blosc", "depth_scale": float(depth_scale),
-        **({"map_sha256": map_sha256} if map_sha256 else {}),
-        **({"map_level": str(map_level)} if map_level is not None else {}),
+        **({"map_sha256": h.map_sha256} if h.map_sha256 else {}),
+        **({"map_level": str(h.map_level)} if h.map_level is not None else {}),
         **({"exposure_ev": float(exposure_ev)} if exposure_ev is not None else {})})
 
 
@@ -321,16 +338,31 @@ def _exposure(obj: dict, source: str) -> float | None:
     return float(ev)
 
 
-def encode_tile(site: str, floor: str, tile: str, version: int, frames: int, bounds: tuple[float, float, float, float],
-                glb: bytes | None, stamp_ns: int | None = None, worker: str = "",
-                textures: dict[str, bytes] | None = None, base: int = 0) -> bytes:
-    """A tile update from ``worker`` (the tile's writer); ``glb=None`` is the tile's tombstone (drop it). With
-    ``textures`` (part name -> JPEG or PNG bytes), a texture-only update instead: the GLB of version ``base`` with
-    those parts' images replaced (the mesh is static), and no ``glb``."""
-    msg = {"schema": TILE_SCHEMA, "site": site, "floor": floor, "tile": tile, "version": int(version),
-           "frames": int(frames), "bounds": [float(b) for b in bounds], "removed": glb is None and textures is None,
+@dataclass(frozen=True)
+class TileHeader:
+    """Which tile an update is of: ``site``/``floor``, the ``tile`` key, its ``version`` and ``frames`` fused,
+    ``bounds`` (x0, y0, x1, y1) world metres, the ``worker`` that writes it, ``stamp_ns`` (None: now)."""
+
+    site: str
+    floor: str
+    tile: str
+    version: int
+    frames: int
+    bounds: tuple[float, float, float, float]
+    worker: str = ""
+    stamp_ns: int | None = None
+
+
+def encode_tile(header: TileHeader, glb: bytes | None, textures: dict[str, bytes] | None = None,
+                base: int = 0) -> bytes:
+    """A tile update from the tile's writer; ``glb=None`` is the tile's tombstone (drop it). With ``textures`` (part
+    name -> JPEG or PNG bytes), a texture-only update instead: the GLB of version ``base`` with those parts' images
+    replaced (the mesh is static), and no ``glb``."""
+    h = header
+    msg = {"schema": TILE_SCHEMA, "site": h.site, "floor": h.floor, "tile": h.tile, "version": int(h.version),
+           "frames": int(h.frames), "bounds": [float(b) for b in h.bounds], "removed": glb is None and textures is None,
            "glb": None if textures is not None else glb,
-           "stamp_ns": int(time.time_ns() if stamp_ns is None else stamp_ns), "worker": worker}
+           "stamp_ns": int(time.time_ns() if h.stamp_ns is None else h.stamp_ns), "worker": h.worker}
     if textures is not None:
         msg.update(textures=textures, base=int(base))
     return pack(msg)

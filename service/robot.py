@@ -16,7 +16,7 @@ from parkingtwin.errors import InputError
 from parkingtwin.params import ServiceParams
 
 from .keys import Keys
-from .messages import encode_frame
+from .messages import FrameHeader, encode_frame
 
 __all__ = ["ReplayOptions", "check_worker_map", "replay", "wait_for_worker"]
 
@@ -119,9 +119,10 @@ def replay(session: zenoh.Session, dataset: str | Path, keys: Keys, robot: str,
                     time.sleep(delay)
             t = time.perf_counter()
             # the colour at the reference exposure where the dataset says how (and the frame says so), else as recorded
-            msg = encode_frame(keys.site, keys.floor, robot, seq, ds.pose(i), ds.K, ds.colour(i), ds.raw_depth(i),
-                               ds.depth_scale, colour_codec=colour_codec, map_sha256=record.get("sha256"),
-                               map_level=record.get("level"), exposure_ev=0.0 if ds.names[i] in known else None)
+            header = FrameHeader(keys.site, keys.floor, robot, seq, map_sha256=record.get("sha256"),
+                                 map_level=record.get("level"))
+            msg = encode_frame(header, ds.pose(i), ds.K, ds.colour(i), ds.raw_depth(i), ds.depth_scale,
+                               exposure_ev=0.0 if ds.names[i] in known else None, colour_codec=colour_codec)
             encode_s += time.perf_counter() - t
             if len(msg) > max_bytes:  # a worker refuses it, or zenoh drops it before the worker sees it
                 oversize += 1

@@ -36,7 +36,7 @@ from parkingtwin.datasets import check_pose
 from parkingtwin.params import ServiceParams
 
 from .keys import Keys
-from .messages import encode_frame
+from .messages import FrameHeader, encode_frame
 
 __all__ = ["KeyStyle", "LivePairer", "RosBridge", "live_topics", "ros_key", "type_from_key"]
 
@@ -284,8 +284,8 @@ class RosBridge:
                 self.rejects[why] = self.rejects.get(why, 0) + 1
                 continue
             mm = np.clip(np.rint(depth * 1000.0), 0, 65535).astype(np.uint16)
-            msg = encode_frame(self.keys.site, self.keys.floor, self.robot, self.sent, T, camera.K, rgb, mm, 1000.0,
-                               stamp_ns=stamp, colour_codec=self.codec)
+            header = FrameHeader(self.keys.site, self.keys.floor, self.robot, self.sent, stamp_ns=stamp)
+            msg = encode_frame(header, T, camera.K, rgb, mm, 1000.0, colour_codec=self.codec)
             if len(msg) > self.max_bytes:  # a worker would refuse it, or zenoh drop it unseen: counted here
                 self.rejects["oversize"] = self.rejects.get("oversize", 0) + 1
                 continue

@@ -18,7 +18,7 @@ from parkingtwin.tiles.tileset import root_transform
 
 from .baker import Baker
 from .keys import Keys
-from .messages import MANIFEST_SCHEMA, encode_tile, pack
+from .messages import MANIFEST_SCHEMA, TileHeader, encode_tile, pack
 
 __all__ = ["TileUpdates", "placement"]
 
@@ -88,9 +88,9 @@ class TileUpdates:
         if glb is not None:
             entry.update(frames=frames, baked=version)
         k = tile_key(tile)
-        update = encode_tile(self.keys.site, self.keys.floor, k, entry["version"] if glb is None else version,
-                             frames if glb is not None else 0, entry["bounds"], glb, worker=self.name,
-                             textures=textures, base=base)
+        header = TileHeader(self.keys.site, self.keys.floor, k, entry["version"] if glb is None else version,
+                            frames if glb is not None else 0, entry["bounds"], worker=self.name)
+        update = encode_tile(header, glb, textures=textures, base=base)
         self.session.put(self.keys.tile(k), update, congestion_control=zenoh.CongestionControl.BLOCK)
         with self.lock:
             self.manifest[k] = entry
@@ -112,9 +112,9 @@ class TileUpdates:
             version, glb = got if got is not None else (0, self.prior(k))
             with self.lock:
                 e = self.manifest[k]
-            query.reply(self.keys.tile(k), encode_tile(self.keys.site, self.keys.floor, k, version,
-                                                       e["frames"] if version else 0, e["bounds"], glb,
-                                                       worker=self.name))
+            header = TileHeader(self.keys.site, self.keys.floor, k, version, e["frames"] if version else 0,
+                                e["bounds"], worker=self.name)
+            query.reply(self.keys.tile(k), encode_tile(header, glb))
 
     def on_manifest_query(self, query: zenoh.Query) -> None:
         query.reply(self.keys.manifest, pack(self.message()))

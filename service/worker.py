@@ -99,8 +99,7 @@ class Worker:
         self.cache = TileCache(store, sp.cache_mb, o.device, committer=self.committer)
         fuser = FrameFuser(store, self.cache, params.dynamic, params.weights, fusion=params.fusion,
                            exposure=params.exposure, registration=params.registration)
-        self.ingest = Ingest(store, fuser, keys, self.transport.limits, self.ledger, self.inbox, self.trajectories,
-                             o.robots, sp.map_margin_m)
+        self.ingest = Ingest(store, fuser, keys, self.ledger, self.inbox, self.trajectories, sp, o.robots)
         if o.occupancy:
             self.ingest.occupancy = OccupancyPublisher(session, store, site, floor, params.occupancy)
         self.checkpoints = Checkpoints(store, self.cache, self.committer, self.baker, self.ledger, self.ingest)

@@ -13,7 +13,7 @@ from parkingtwin.camera import Intrinsics
 from parkingtwin.service import messages
 from parkingtwin.service.inbox import Refusal
 from parkingtwin.service.keys import Keys
-from parkingtwin.service.messages import Reason, encode_frame
+from parkingtwin.service.messages import FrameHeader, Reason, encode_frame
 from parkingtwin.service.trajectories import TRAJECTORIES_SCHEMA
 
 README = (Path(__file__).resolve().parents[1] / "README.md").read_text()
@@ -54,7 +54,7 @@ def test_the_frame_table_has_every_field_the_robot_sends():
     table = _between("`parkingtwin.frame/1` (robot -> worker):", "Codecs by measured decode cost")
     listed = {f for row in re.findall(r"^\| (`[^|]+`) \|", table, re.M) for f in re.findall(r"`([a-z_A-Z]+)`", row)}
     K = Intrinsics(50.0, 50.0, 15.5, 11.5, 32, 24)
-    msg = msgpack.unpackb(encode_frame("s", "f", "r", 0, np.eye(4), K, np.zeros((24, 32, 3), np.uint8),
+    msg = msgpack.unpackb(encode_frame(FrameHeader("s", "f", "r", 0), np.eye(4), K, np.zeros((24, 32, 3), np.uint8),
                                        np.zeros((24, 32), np.uint16), exposure_ev=0.0))
     optional = {"map_sha256", "map_level"}  # sent only where the robot knows its map
     assert listed == set(msg) - optional

@@ -44,10 +44,10 @@ def finish(proc: subprocess.Popen, timeout_s: float = 120) -> list[dict]:
 
 def frame_message(ds, i: int, robot: str = "r1", seq: int | None = None) -> bytes:
     """Frame ``i`` of an :class:`parkingtwin.datasets.IcparkDataset` as robot ``robot`` sends it (PNG colour)."""
-    from parkingtwin.service.messages import encode_frame
+    from parkingtwin.service.messages import FrameHeader, encode_frame
 
     f = ds.frame(i)
-    return encode_frame("demo", "B1", robot, i if seq is None else seq, f.T_wc, ds.K, f.rgb,
+    return encode_frame(FrameHeader("demo", "B1", robot, i if seq is None else seq), f.T_wc, ds.K, f.rgb,
                         (f.depth * 1000).astype(np.uint16), colour_codec="png")
 
 

@@ -22,7 +22,7 @@ from svc_helpers import start, wait_ready, worker_in_process
 from parkingtwin.datasets import IcparkDataset
 from parkingtwin.service.dashboard import COVERAGE_RGB
 from parkingtwin.service.keys import Keys
-from parkingtwin.service.messages import encode_frame
+from parkingtwin.service.messages import FrameHeader, encode_frame
 from parkingtwin.service.worker import Worker
 from parkingtwin.texels import TexelState
 
@@ -41,9 +41,9 @@ class Feed:
         r0 = self.worker.stats.received
         for i in frames:
             f = self.ds.frame(i)
-            self.session.put(KEYS.frames(robot), encode_frame("demo", "B1", robot, i, f.T_wc, self.ds.K, f.rgb,
-                                                              (f.depth * 1000).astype(np.uint16)),
-                             congestion_control=zenoh.CongestionControl.BLOCK)
+            msg = encode_frame(FrameHeader("demo", "B1", robot, i), f.T_wc, self.ds.K, f.rgb,
+                               (f.depth * 1000).astype(np.uint16))
+            self.session.put(KEYS.frames(robot), msg, congestion_control=zenoh.CongestionControl.BLOCK)
         end = time.monotonic() + 120
         while time.monotonic() < end and (self.worker.stats.received < r0 + len(frames) or not self.worker.inbox.empty()
                                           or self.worker.cache.dirty or self.worker.pending):

@@ -9,8 +9,10 @@ from hypothesis import strategies as st
 
 from parkingtwin.camera import Intrinsics
 from parkingtwin.service.messages import (
+    FrameHeader,
     FrameLimits,
     Rejected,
+    TileHeader,
     decode_frame,
     decode_tile,
     encode_frame,
@@ -28,7 +30,7 @@ T[:3, 3] = (3.0, 4.0, 1.5)
 
 
 def frame(**kw) -> bytes:
-    return encode_frame("site", "B1", "r1", 7, T, K, RGB, DEPTH, colour_codec="png", **kw)
+    return encode_frame(FrameHeader("site", "B1", "r1", 7), T, K, RGB, DEPTH, colour_codec="png", **kw)
 
 
 def test_round_trip_is_lossless_with_png():
@@ -39,7 +41,7 @@ def test_round_trip_is_lossless_with_png():
 
 
 def test_jpeg_is_close():
-    m = decode_frame(encode_frame("s", "f", "r", 0, T, K, RGB, DEPTH, jpeg_quality=95))
+    m = decode_frame(encode_frame(FrameHeader("s", "f", "r", 0), T, K, RGB, DEPTH))
     assert m.rgb.shape == RGB.shape and np.array_equal(m.depth, DEPTH.astype(np.float32) / 1000)
 
 
@@ -112,11 +114,11 @@ def test_wrong_fields_and_truncation_are_rejected(fields, cut):
 
 
 def test_tile_update_and_tombstone():
-    u = decode_tile(encode_tile("s", "f", "1_2", 3, 10, (16, 32, 32, 48), b"glTF" + b"\0" * 8))
+    u = decode_tile(encode_tile(TileHeader("s", "f", "1_2", 3, 10, (16, 32, 32, 48)), b"glTF" + b"\0" * 8))
     assert (u["tile"], u["version"], u["removed"]) == ("1_2", 3, False)
-    assert decode_tile(encode_tile("s", "f", "1_2", 4, 10, (16, 32, 32, 48), None))["removed"]
+    assert decode_tile(encode_tile(TileHeader("s", "f", "1_2", 4, 10, (16, 32, 32, 48)), None))["removed"]
     with pytest.raises(Rejected):
-        decode_tile(encode_tile("s", "f", "1_2", 3, 10, (0, 0, 1, 1), b"not a glb"))
+        decode_tile(encode_tile(TileHeader("s", "f", "1_2", 3, 10, (0, 0, 1, 1)), b"not a glb"))
 
 
 def test_texture_only_updates_patch_the_version_they_name():
@@ -130,9 +132,10 @@ def test_texture_only_updates_patch_the_version_they_name():
     box.visual = trimesh.visual.TextureVisuals(uv=box.vertices[:, :2] + 0.5, material=trimesh.visual.material.
                                                PBRMaterial(baseColorTexture=Image.new("RGB", (4, 4))))
     box.metadata["name"] = "1_2_floor"
-    known = decode_tile(encode_tile("s", "f", "1_2", 3, 10, (16, 32, 32, 48), scene_glb([box])))
+    known = decode_tile(encode_tile(TileHeader("s", "f", "1_2", 3, 10, (16, 32, 32, 48)), scene_glb([box])))
     jpeg = encode_texture(np.full((4, 4, 3), 90, np.uint8), "jpeg")
-    u = decode_tile(encode_tile("s", "f", "1_2", 5, 12, (16, 32, 32, 48), None, textures={"1_2_floor": jpeg}, base=3))
+    header = TileHeader("s", "f", "1_2", 5, 12, (16, 32, 32, 48))
+    u = decode_tile(encode_tile(header, None, textures={"1_2_floor": jpeg}, base=3))
     assert u["removed"] is False and u["glb"] is None and u["base"] == 3
     whole = patched_update(known, u)
     assert whole["version"] == 5 and "textures" not in whole and part_images(whole["glb"]) == {"1_2_floor": jpeg}
@@ -140,7 +143,8 @@ def test_texture_only_updates_patch_the_version_they_name():
     assert patched_update(known, {**u, "textures": {"9_9_floor": jpeg}}) is None  # a part the GLB does not have
     for bad in ({"textures": {"1_2_floor": b"GIF89a"}}, {"base": 5}, {"base": 0}, {"removed": True},
                 {"textures": {f"p{k}": jpeg for k in range(9)}}, {"textures": {"../x": jpeg}}, {"textures": [jpeg]}):
-        obj = msgpack.unpackb(encode_tile("s", "f", "1_2", 5, 12, (0, 0, 1, 1), None, textures={"a": jpeg}, base=3))
+        header = TileHeader("s", "f", "1_2", 5, 12, (0, 0, 1, 1))
+        obj = msgpack.unpackb(encode_tile(header, None, textures={"a": jpeg}, base=3))
         obj.update(bad)
         with pytest.raises(Rejected):
             decode_tile(pack(obj))
@@ -149,7 +153,7 @@ def test_texture_only_updates_patch_the_version_they_name():
 @pytest.mark.parametrize("codec", ["jpeg", "png"])
 def test_a_truncated_colour_image_is_bad_colour_not_grey(codec):
     # libjpeg decodes a JPEG cut short (its header intact) and fills the rest with grey: it must not be fused
-    obj = msgpack.unpackb(encode_frame("s", "f", "r", 0, T, K, RGB, DEPTH, colour_codec=codec))
+    obj = msgpack.unpackb(encode_frame(FrameHeader("s", "f", "r", 0), T, K, RGB, DEPTH, colour_codec=codec))
     obj["colour"] = obj["colour"][: len(obj["colour"]) * 2 // 3]
     with pytest.raises(Rejected) as err:
         decode_frame(pack(obj))
@@ -160,7 +164,7 @@ def test_a_truncated_colour_image_is_bad_colour_not_grey(codec):
 def test_a_jpeg_cut_short_with_its_end_marker_is_bad_colour(share):
     """A JPEG whose scan data stops early but that still ends with its end marker (a writer cut off and closed):
     libjpeg only warns, OpenCV and PIL fill the rest with grey; the strict decoder refuses it."""
-    obj = msgpack.unpackb(encode_frame("s", "f", "r", 0, T, K, RGB, DEPTH, colour_codec="jpeg"))
+    obj = msgpack.unpackb(encode_frame(FrameHeader("s", "f", "r", 0), T, K, RGB, DEPTH, colour_codec="jpeg"))
     whole = obj["colour"]
     keep = int(len(whole) * share)
     assert cv2.imdecode(np.frombuffer(whole[:keep] + b"\xff\xd9", np.uint8), cv2.IMREAD_COLOR) is not None

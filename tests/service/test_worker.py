@@ -20,7 +20,7 @@ from svc_helpers import EXACT_POSES, assert_same_twin, finish, start, wait_ready
 from parkingtwin.datasets import IcparkDataset
 from parkingtwin.params import DatasetParams, ExposureParams, Params, RegistrationParams
 from parkingtwin.service.keys import Keys
-from parkingtwin.service.messages import decode_tile, encode_frame, pack
+from parkingtwin.service.messages import FrameHeader, decode_tile, encode_frame, pack
 from parkingtwin.service.session import free_port, zenoh_config
 from parkingtwin.service.watch import Watcher
 from parkingtwin.service.worker import Worker, WorkerOptions
@@ -207,18 +207,10 @@ def settle(worker: Worker, received: int, timeout_s: float = 30) -> None:
 
 def good(ds: IcparkDataset, i: int, robot: str = "r1", **kw) -> bytes:
     f = ds.frame(i)
-    return encode_frame(
-        kw.pop("site", "demo"),
-        kw.pop("floor", "B1"),
-        robot,
-        kw.pop("seq", i),
-        kw.pop("T", f.T_wc),
-        ds.K,
-        f.rgb,
-        (f.depth * 1000).astype(np.uint16),
-        colour_codec="png",
-        **kw,
-    )
+    T = kw.pop("T", f.T_wc)
+    header = FrameHeader(kw.pop("site", "demo"), kw.pop("floor", "B1"), robot, kw.pop("seq", i), **kw)
+    return encode_frame(header, T, ds.K, f.rgb, (f.depth * 1000).astype(np.uint16),
+                        colour_codec="png")
 
 
 def test_hostile_messages_are_counted_and_the_worker_keeps_serving(live):
@@ -349,7 +341,7 @@ def test_robot_flags_are_checked(tiny_ds, capsys, flags, fragment):
 
 
 def test_forged_tile_updates_are_refused_by_watchers(live, tmp_path):
-    from parkingtwin.service.messages import encode_tile
+    from parkingtwin.service.messages import TileHeader, encode_tile
 
     worker, cs, tiny_ds, _ = live
     ds = IcparkDataset(tiny_ds)
@@ -367,8 +359,10 @@ def test_forged_tile_updates_are_refused_by_watchers(live, tmp_path):
     key, real = next(iter(sorted(w.tiles.items())))
     glb = (tmp_path / "tiles" / f"{key}.glb").read_bytes()
     r0 = w.rejects
-    forged = [encode_tile("demo", "B1", key, real["version"] + 999_999, 1, real["bounds"], glb, worker=worker.name),
-              encode_tile("demo", "B1", key, real["version"] + 1, 1, real["bounds"], None, worker="intruder")]
+    forged = [encode_tile(TileHeader("demo", "B1", key, real["version"] + 999_999, 1, real["bounds"],
+                                     worker=worker.name), glb),
+              encode_tile(TileHeader("demo", "B1", key, real["version"] + 1, 1, real["bounds"], worker="intruder"),
+                          None)]
     for payload in forged:
         cs.put(KEYS.tile(key), payload)
         time.sleep(0.3)
@@ -398,7 +392,7 @@ def _baked_and_followed(live, tmp_path, frame: int, robot: str):
 
 
 def test_a_watcher_that_missed_the_version_a_texture_update_patches_asks_for_the_tile(live, tmp_path):
-    from parkingtwin.service.messages import encode_tile
+    from parkingtwin.service.messages import TileHeader, encode_tile
     from parkingtwin.tiles.glb_bytes import part_images
 
     worker, cs = live[:2]
@@ -406,8 +400,8 @@ def test_a_watcher_that_missed_the_version_a_texture_update_patches_asks_for_the
     floor = f"{key}_floor"
     image = part_images(glb)[floor]
     time.sleep(0.3)
-    cs.put(KEYS.tile(key), encode_tile("demo", "B1", key, entry["baked"] + 1, 1, entry["bounds"], None,
-                                       worker=worker.name, textures={floor: image}, base=entry["baked"]))
+    header = TileHeader("demo", "B1", key, entry["baked"] + 1, 1, entry["bounds"], worker=worker.name)
+    cs.put(KEYS.tile(key), encode_tile(header, None, textures={floor: image}, base=entry["baked"]))
     end = time.monotonic() + 10
     while (key not in w.tiles or key not in gw.tiles) and time.monotonic() < end:
         w.poll(0.5)
@@ -420,7 +414,7 @@ def test_a_watcher_that_missed_the_version_a_texture_update_patches_asks_for_the
 
 
 def test_a_tile_whose_writer_is_gone_is_taken_from_its_new_owner(live, tmp_path):
-    from parkingtwin.service.messages import encode_tile
+    from parkingtwin.service.messages import TileHeader, encode_tile
 
     worker, cs = live[:2]
     key, entry, glb, w, gw = _baked_and_followed(live, tmp_path, 6, "own-test")
@@ -428,8 +422,8 @@ def test_a_tile_whose_writer_is_gone_is_taken_from_its_new_owner(live, tmp_path)
     time.sleep(0.5)
 
     def put(version: int, writer: str) -> None:
-        cs.put(KEYS.tile(key), encode_tile("demo", "B1", key, version, 1, entry["bounds"], glb, worker=writer),
-               congestion_control=zenoh.CongestionControl.BLOCK)
+        cs.put(KEYS.tile(key), encode_tile(TileHeader("demo", "B1", key, version, 1, entry["bounds"], worker=writer),
+                                           glb), congestion_control=zenoh.CongestionControl.BLOCK)
         time.sleep(0.3)
         w.poll(0.5)
 

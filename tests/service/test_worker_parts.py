@@ -15,7 +15,7 @@ from parkingtwin.service.inbox import FairInbox
 from parkingtwin.service.ingest import Ingest
 from parkingtwin.service.keys import Keys
 from parkingtwin.service.ledger import Ledger
-from parkingtwin.service.messages import FrameLimits, Load, Reason, encode_frame
+from parkingtwin.service.messages import FrameHeader, Load, Reason, encode_frame
 from parkingtwin.service.status import load_state
 from parkingtwin.service.trajectories import Trajectories
 from parkingtwin.tiles.cache import TileCache
@@ -36,8 +36,7 @@ def parts(tiny_store):
     cache = TileCache(store, 512, "cpu", committer=committer)
     fuser = FrameFuser(store, cache, p.dynamic, p.weights, fusion=p.fusion, exposure=p.exposure,
                        registration=p.registration)
-    ingest = Ingest(store, fuser, KEYS, FrameLimits(p.service.max_pixels, p.service.max_message_bytes), ledger,
-                    inbox, Trajectories(100, 0.1, 8), None, p.service.map_margin_m)
+    ingest = Ingest(store, fuser, KEYS, ledger, inbox, Trajectories(100, 0.1, 8), p.service)
     yield ingest, ledger, cache, committer, store
     committer.close()
 
@@ -62,9 +61,9 @@ def test_ingest_refusals_are_counted_by_reason(parts, tiny_ds):
     f = ds.frame(2)
     far = f.T_wc.copy()
     far[0, 3] += 1e4
-    off = encode_frame("demo", "B1", "r1", 2, far, ds.K, f.rgb, (f.depth * 1000).astype(np.uint16))
+    off = encode_frame(FrameHeader("demo", "B1", "r1", 2), far, ds.K, f.rgb, (f.depth * 1000).astype(np.uint16))
     assert not ingest.handle(1.0, key, off)
-    other = encode_frame("demo", "B2", "r1", 4, f.T_wc, ds.K, f.rgb, (f.depth * 1000).astype(np.uint16))
+    other = encode_frame(FrameHeader("demo", "B2", "r1", 4), f.T_wc, ds.K, f.rgb, (f.depth * 1000).astype(np.uint16))
     assert not ingest.handle(1.0, key, other)
     ingest.handle_safe((1.0, key, b"\x00not msgpack"))
     rejects = ledger.stats.rejects
@@ -76,7 +75,7 @@ def test_ingest_refusals_are_counted_by_reason(parts, tiny_ds):
 
 def test_a_robot_not_allowed_is_refused(parts, tiny_ds):
     ingest, ledger, _, _, _ = parts
-    ingest.allowed = {"r2"}
+    ingest.allowed = frozenset({"r2"})
     assert not ingest.handle(1.0, KEYS.frames("r1"), frame_message(IcparkDataset(tiny_ds), 0))
     assert ledger.stats.rejects[Reason.UNKNOWN_ROBOT] == 1 and not ledger.pending
 
