@@ -29,7 +29,7 @@ from PIL import Image
 from parkingtwin.eval.metrics import psnr
 from parkingtwin.service.dashboard import three_dir
 from parkingtwin.service.messages import TileHeader, encode_tile
-from parkingtwin.tiles.bake import bake_tile
+from parkingtwin.tiles.bake import BakeOptions, bake_tile
 from parkingtwin.tiles.build import bake_one
 from parkingtwin.tiles.compress import basisu_path
 from parkingtwin.tiles.export import encode_texture, part_name
@@ -163,7 +163,7 @@ def main() -> None:
         quality = "-" if r["psnr_db"] is None else "lossless" if r["psnr_db"] > 100 else f"{r['psnr_db']} dB"
         print(f"| {r['codec']} | {r['encode_ms']:.2f} | {r['bytes']:,} | {quality} |")
     key = tile_key(tile)
-    _, _, glb = bake_one(store, tile, state, texture="jpeg")
+    _, _, glb = bake_one(store, tile, state, options=BakeOptions(texture="jpeg"))
     bounds = store.grid.bounds(tile)
     floor = encode_texture(baked.floor, "jpeg")
     header = TileHeader("s", "f", key, 2, 1, bounds)

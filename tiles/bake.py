@@ -17,7 +17,7 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -36,8 +36,8 @@ from .state import Changes, Rect, TileState
 from .store import TileStore
 from .wall_halo import WallGetter, Window, bordered_walls, infer_columns, wall_windows, window_samples
 
-__all__ = ["BakedTile", "bake_tile", "infer_parts", "changed_parts", "wall_atlas", "baked_scene", "neighbour_reach",
-           "texel_states"]
+__all__ = ["BakeOptions", "BakedTile", "Halo", "bake_tile", "infer_parts", "changed_parts", "wall_atlas",
+           "baked_scene", "neighbour_reach", "texel_states"]
 
 BandGetter = Callable[[TileId, slice, slice], torch.Tensor]  # (tile, rows, columns) -> (C, h, w) floor sums
 
@@ -539,17 +539,39 @@ def infer_parts(store: TileStore, baked: BakedTile, parts: Iterable[Surface], de
     return out
 
 
-def _getters(store: TileStore, tile: TileId, state: TileState, band: BandGetter | None, own: BandGetter | None,
-             ceiling_band: BandGetter | None,
-             wall_band: WallGetter | None) -> tuple[BandGetter, BandGetter, WallGetter]:
-    """The readers of the floor's, the ceiling's and the walls' sums of the tile (its ``state``, or ``own`` for the
-    floor) and of its neighbours (``band``, ``ceiling_band``, ``wall_band``; default: their committed states in the
-    store)."""
+@dataclass(frozen=True)
+class Halo:
+    """Where a bake reads the sums around its tile, per surface: ``bands[Surface.FLOOR]`` and
+    ``bands[Surface.CEILING]`` (a :data:`BandGetter`: ``(tile, ys, xs) -> (C, h, w)``), ``bands[Surface.WALL]`` (a
+    ``WallGetter``: ``(tile, span) -> (C, m)``); a surface not given reads the neighbours' committed states from the
+    store. ``own``: the tile's own floor sums (default: the state's)."""
+
+    bands: dict[Surface, Callable] = field(default_factory=dict)
+    own: BandGetter | None = None
+
+
+@dataclass(frozen=True)
+class BakeOptions:
+    """How a tile is baked: the colour ``mode``, the ``seams`` filter (None: none), ``infer`` the unseen texels (false:
+    they keep the previous bake's inference, else the prior, until :func:`infer_parts`), and the GLB's ``texture``
+    codec (png or jpeg)."""
+
+    mode: ColourMode = ColourMode.C
+    seams: SeamParams | None = SeamParams()
+    infer: bool = True
+    texture: str = "png"
+
+
+def _getters(store: TileStore, tile: TileId, state: TileState, halo: Halo) -> tuple[BandGetter, BandGetter,
+                                                                                    WallGetter]:
+    """The readers of the floor's, the ceiling's and the walls' sums of the tile (its ``state``, or ``halo.own`` for
+    the floor) and of its neighbours (``halo.bands``; default: their committed states in the store)."""
     n, nc, dev = store.floor_n, math.isqrt(state.ceiling.shape[1]), state.floor.device
-    theirs = band or (lambda t, ys, xs: store.load_band(t, ys, xs, dev))
-    mine = own or (lambda t, ys, xs: state.floor.reshape(-1, n, n)[:, ys, xs])
-    ceilings = ceiling_band or (lambda t, ys, xs: store.load_band(t, ys, xs, dev, "ceiling"))
-    walls = wall_band or (lambda t, span: store.load_band(t, span, slice(None), dev, "wall"))
+    b = halo.bands
+    theirs = b.get(Surface.FLOOR) or (lambda t, ys, xs: store.load_band(t, ys, xs, dev))
+    mine = halo.own or (lambda t, ys, xs: state.floor.reshape(-1, n, n)[:, ys, xs])
+    ceilings = b.get(Surface.CEILING) or (lambda t, ys, xs: store.load_band(t, ys, xs, dev, Surface.CEILING))
+    walls = b.get(Surface.WALL) or (lambda t, span: store.load_band(t, span, slice(None), dev, Surface.WALL))
     floor = lambda t, ys, xs: mine(t, ys, xs) if t == tile else theirs(t, ys, xs)  # noqa: E731
     ceiling = lambda t, ys, xs: (state.ceiling.reshape(-1, nc, nc)[:, ys, xs] if t == tile  # noqa: E731
                                  else ceilings(t, ys, xs))
@@ -565,21 +587,17 @@ def changed_parts(changed: Changes | None) -> set[Surface]:
                            (Surface.CEILING, changed.ceiling)) if c is not None}
 
 
-def bake_tile(store: TileStore, tile: TileId, state: TileState, band: BandGetter | None = None,
-              mode: ColourMode = ColourMode.C, seams: SeamParams | None = SeamParams(),
-              previous: BakedTile | None = None,
-              changed: Changes | None = None, own: BandGetter | None = None, stamp: tuple[int, int] | None = None,
-              infer: bool = True, ceiling_band: BandGetter | None = None,
-              wall_band: WallGetter | None = None) -> BakedTile:
-    """Colours of one tile. ``band``, ``ceiling_band`` and ``wall_band`` read the neighbours' floor, ceiling and
-    wall sums for the seam halo (default: the bands of their committed states, read from the store), ``own`` the
-    tile's floor sums (default: ``state.floor``). With the tile's
-    ``previous`` bake and what ``changed`` since (:meth:`TileState.take_changed`), only the floor and the ceiling
-    around their change and the wall columns around theirs are resolved and smoothed again (the same colours as a
-    whole bake, where the sums are the same); the unseen texels of a changed part are inferred again from its seen ones
-    (``infer`` false: they keep the previous bake's inference, else show the prior, until :func:`infer_parts`).
+def bake_tile(store: TileStore, tile: TileId, state: TileState, halo: Halo = Halo(),
+              options: BakeOptions = BakeOptions(), previous: BakedTile | None = None, changed: Changes | None = None,
+              stamp: tuple[int, int] | None = None) -> BakedTile:
+    """Colours of one tile, as ``options`` say. ``halo`` reads the neighbours' sums for the seams (default: the bands
+    of their committed states, read from the store). With the tile's ``previous`` bake and what ``changed`` since
+    (:meth:`TileState.take_changed`), only the floor and the ceiling around their change and the wall columns around
+    theirs are resolved and smoothed again (the same colours as a whole bake, where the sums are the same); the unseen
+    texels of a changed part are inferred again from its seen ones (unless ``options.infer`` is false).
     ``stamp``: the (version, frames) the bake is of (default: the state's)."""
-    get, get_ceiling, get_wall = _getters(store, tile, state, band, own, ceiling_band, wall_band)
+    mode, seams, infer = options.mode, options.seams, options.infer
+    get, get_ceiling, get_wall = _getters(store, tile, state, halo)
     samples = store.samples(tile)
     last = previous if changed is not None else None
     image, floor_state, prior, halo = _floor_image(store, tile, state, get, mode, seams, last,

@@ -121,10 +121,10 @@ def _prior_parts(store: TileStore, tile, texel_m: float | None = None) -> list:
 
 def _tile_parts(store: TileStore, tile, texel_m: float | None, mode: ColourMode) -> list:
     """A tile's parts for export: coloured from its committed fusion state when it has one, else the map's drawing."""
-    from .bake import bake_tile, baked_scene
+    from .bake import BakeOptions, bake_tile, baked_scene
 
     if store.state_info(tile):
-        return baked_scene(store, bake_tile(store, tile, store.load_state(tile), mode=mode))
+        return baked_scene(store, bake_tile(store, tile, store.load_state(tile), options=BakeOptions(mode)))
     return _prior_parts(store, tile, texel_m)
 
 
@@ -161,27 +161,27 @@ def bake_store(store: TileStore, tiles: list | None = None, mode: ColourMode = C
     ``parts`` (a dict) receives each tile's meshes, for an export that follows; ``states`` (tile -> TileState)
     are committed states already in memory (the worker's snapshots), used instead of reading them back;
     ``texture``: the GLBs' texture codec (png, or jpeg for the live updates)."""
+    from .bake import BakeOptions
+
     todo = store.dirty_tiles() if tiles is None else tiles
     for t in tqdm(todo, desc="bake", unit="tile", disable=not progress, leave=False):
         state = (states or {}).get(t) or store.load_state(t)
-        _, scene, glb = bake_one(store, t, state, mode, texture)
+        _, scene, glb = bake_one(store, t, state, options=BakeOptions(mode, texture=texture))
         if parts is not None:
             parts[t] = scene
         store.write_baked(t, state.version, glb)
     return todo
 
 
-def bake_one(store: TileStore, tile, state, mode: ColourMode = ColourMode.C, texture: str = "png", band=None,
-             previous=None, changed=None, own=None, stamp: tuple[int, int] | None = None, infer: bool = True,
-             ceiling_band=None, wall_band=None) -> tuple:
-    """One tile's bake (:func:`parkingtwin.tiles.bake.bake_tile`; ``band``, ``previous``, ``changed``, ``own``,
-    ``stamp``, ``infer``, ``ceiling_band``, ``wall_band`` as there): the BakedTile, its trimesh parts and its GLB
-    stamped with the tile, version and frames (not stored)."""
-    from .bake import bake_tile, baked_scene
+def bake_one(store: TileStore, tile, state, halo=None, options=None, stamp: tuple[int, int] | None = None) -> tuple:
+    """One tile's whole bake (:func:`parkingtwin.tiles.bake.bake_tile`; ``halo``, ``options``, ``stamp`` as there):
+    the BakedTile, its trimesh parts and its GLB (``options.texture``) stamped with the tile, version and frames (not
+    stored)."""
+    from .bake import BakeOptions, Halo, bake_tile, baked_scene
 
-    baked = bake_tile(store, tile, state, band=band, mode=mode, previous=previous, changed=changed, own=own,
-                      stamp=stamp, infer=infer, ceiling_band=ceiling_band, wall_band=wall_band)
-    scene = baked_scene(store, baked, texture)
+    halo, options = halo or Halo(), options or BakeOptions()
+    baked = bake_tile(store, tile, state, halo, options, stamp=stamp)
+    scene = baked_scene(store, baked, options.texture)
     return baked, scene, scene_glb(scene, glb_stamp(tile, baked.version, baked.frames))
 
 

@@ -42,7 +42,7 @@ from parkingtwin.params import GeometryParams
 from parkingtwin.seams import SeamParams
 from parkingtwin.texels import TexelState
 
-from .bake import bake_tile
+from .bake import BakeOptions, bake_tile
 from .reconstruct import check_dataset_store
 from .store import TileStore
 
@@ -68,7 +68,8 @@ class TwinRenderer:
         if c is None:
             key = self.rc.keys[k]
             state = self.store.load_state(key)
-            baked = bake_tile(self.store, key, state, mode=self.mode, seams=SeamParams() if self.seams else None)
+            options = BakeOptions(self.mode, SeamParams() if self.seams else None)
+            baked = bake_tile(self.store, key, state, options=options)
             flat = lambda a: np.ascontiguousarray(a[::-1]).reshape(-1, *a.shape[2:])  # noqa: E731  (rows back to +y)
             ceiling = ((flat(baked.ceiling), baked.ceiling_state.reshape(-1)) if baked.ceiling is not None
                        else (np.zeros((1, 3), np.uint8), np.zeros(1, np.uint8)))

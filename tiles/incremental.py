@@ -33,7 +33,7 @@ from parkingtwin.fusion import ColourMode
 from parkingtwin.geometry import Surface
 from parkingtwin.seams import SeamParams, seam_radius
 
-from .bake import BakedTile, bake_tile, changed_parts, infer_parts, texel_states
+from .bake import BakedTile, BakeOptions, Halo, bake_tile, changed_parts, infer_parts, texel_states
 from .build import bake_one
 from .export import encode_texture, part_name
 from .glb_bytes import encode_state, glb_stamp, replace_part_images, state_part
@@ -97,16 +97,24 @@ class LiveBakes:
     def _wall_band(self, tile: TileId, span: slice) -> torch.Tensor:
         state = self.live(tile)
         if state is None:
-            return self.store.load_band(tile, span, slice(None), part="wall")
+            return self.store.load_band(tile, span, slice(None), part=Surface.WALL)
         with state.lock:
             return state.wall[:, span].clone()
 
     def _ceiling_band(self, tile: TileId, ys: slice, xs: slice) -> torch.Tensor:
         state = self.live(tile)
         if state is None:
-            return self.store.load_band(tile, ys, xs, part="ceiling")
+            return self.store.load_band(tile, ys, xs, part=Surface.CEILING)
         with state.lock:
             return state.ceiling.reshape(-1, self.nc, self.nc)[:, ys, xs].clone()
+
+    def _halo(self, own) -> Halo:
+        """The neighbours' sums as the fuse thread holds them (the store's for a tile it does not), and ``own``."""
+        return Halo({Surface.FLOOR: self._band, Surface.CEILING: self._ceiling_band, Surface.WALL: self._wall_band},
+                    own)
+
+    def _options(self, infer: bool) -> BakeOptions:
+        return BakeOptions(self.mode, infer=infer, texture=self.texture)
 
     def bake(self, offer: BakeOffer, infer: bool = True) -> LiveBake:
         """The tile's bake (stamped with the offer's version and frames): where its last bake is kept, only where
@@ -121,15 +129,13 @@ class LiveBakes:
                               ceiling=state.ceiling.clone())
         own = lambda _, ys, xs: self._read(state, self.n, ys, xs)  # noqa: E731
         if previous is None:
-            baked, _, glb = bake_one(self.store, t, light, self.mode, self.texture, band=self._band, own=own,
-                                     stamp=(offer.version, offer.frames), infer=now, ceiling_band=self._ceiling_band,
-                                     wall_band=self._wall_band)
+            baked, _, glb = bake_one(self.store, t, light, self._halo(own), self._options(now),
+                                     stamp=(offer.version, offer.frames))
             out = LiveBake(glb)
         else:
             last, last_glb = previous
-            baked = bake_tile(self.store, t, light, band=self._band, mode=self.mode, previous=last,
-                              changed=offer.changed, own=own, stamp=(offer.version, offer.frames), infer=now,
-                              ceiling_band=self._ceiling_band, wall_band=self._wall_band)
+            baked = bake_tile(self.store, t, light, self._halo(own), self._options(now), previous=last,
+                              changed=offer.changed, stamp=(offer.version, offer.frames))
             textures = self._textures(baked, changed_parts(offer.changed))
             glb = replace_part_images(last_glb, textures, glb_stamp(t, offer.version, offer.frames))
             out = LiveBake(glb, textures, last.version)

@@ -58,7 +58,7 @@ from zarr.codecs import BloscCodec
 
 from parkingtwin.errors import InputError
 from parkingtwin.fusion import C
-from parkingtwin.geometry import StaticTwin, TileMesh
+from parkingtwin.geometry import StaticTwin, Surface, TileMesh
 from parkingtwin.params import to_dict
 
 from .commits import (
@@ -79,6 +79,8 @@ from .store_layout import StaticLayout
 __all__ = ["SCHEMA", "AccessMode", "StoreGone", "TileStore", "TileLock", "TileLocked", "CommitLost", "Fenced"]
 
 AccessMode = Literal["r", "r+", "a", "w", "w-"]  # zarr's: read, read/write, create if absent, overwrite, create
+# a tile state's arrays, by the surface they accumulate (state/<key>/v<version>/<name>)
+STATE_ARRAYS = {Surface.FLOOR: "floor", Surface.WALL: "wall", Surface.CEILING: "ceiling"}
 SCHEMA = "parkingtwin.store/2"  # 2: the accumulators gained the second tier (14 channels)
 _ROWS = 1 << 16  # chunk length of the concatenated mesh arrays and of wall accumulators
 _STATE_CHUNK = 200  # floor accumulator chunks: 200 x 200 texels (4 m at 2 cm); unobserved chunks are not written
@@ -295,20 +297,21 @@ class TileStore(StaticLayout, Artefacts):
         return self._read_committed(tile, read, FrameLog, retries)
 
     def load_band(self, tile: TileId, ys: slice, xs: slice, device: torch.device | str = "cpu",
-                  part: str = "floor", retries: int = 3) -> torch.Tensor:
+                  part: Surface = Surface.FLOOR, retries: int = 3) -> torch.Tensor:
         """(C, h, w) float32 of the committed ``part`` (floor or ceiling) accumulators in rows ``ys`` and columns
         ``xs``, or (C, m) of the wall samples ``ys`` (``xs`` unused) (zeros when never fused, or a ceiling never
         written); only the chunks under the band are read (the bake's seam halo)."""
-        if part == "wall":
+        name = STATE_ARRAYS[Surface(part)]
+        if part == Surface.WALL:
             shape, index = (C, len(range(self.wall_count(tile))[ys])), (slice(None), ys)
         else:
-            n = self.floor_n if part == "floor" else self.ceiling_n
+            n = self.floor_n if part == Surface.FLOOR else self.ceiling_n
             shape, index = (C, len(range(n)[ys]), len(range(n)[xs])), (slice(None), ys, xs)
         zeros = lambda: torch.zeros(shape, device=device)  # noqa: E731
 
         def read(v: int) -> torch.Tensor:
             g = self.root[f"state/{tile_key(tile)}/v{v}"]
-            return torch.from_numpy(g[part][index]).to(device) if part in g else zeros()
+            return torch.from_numpy(g[name][index]).to(device) if name in g else zeros()
 
         return self._read_committed(tile, read, zeros, retries)
 

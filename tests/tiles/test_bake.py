@@ -5,7 +5,7 @@ import torch
 from state_helpers import frames_along, fuse_frames
 
 from parkingtwin.fusion import resolve
-from parkingtwin.tiles.bake import bake_tile
+from parkingtwin.tiles.bake import BakeOptions, Halo, bake_tile
 from parkingtwin.tiles.build import bake_store, export_store
 from parkingtwin.tiles.cache import TileCache
 from parkingtwin.tiles.grid import tile_key
@@ -22,7 +22,7 @@ def test_bake_colours_versions_and_dirty_tracking(fresh_store, tmp_path):
     assert dirty and {tile_key(t) for t in dirty} == set(store.info()["versions"])
     t = dirty[0]
     state = store.load_state(t)
-    baked = bake_tile(store, t, state, seams=None)
+    baked = bake_tile(store, t, state, options=BakeOptions(seams=None))
     rgb, obs = resolve(state.floor)
     img = baked.floor[::-1].reshape(-1, 3)  # back to row v along +y
     expect = (rgb.clamp(0, 1) * 255 + 0.5).to(torch.uint8).numpy()
@@ -87,7 +87,7 @@ def test_without_inference_the_unseen_floor_is_the_maps_drawing(fresh_store):
     with TileCache(store) as cache:
         fuse_frames(cache, frames_along(store, 6))
         t = max(cache.tiles, key=lambda k: cache.tiles[k].frames)
-        plain = bake_tile(store, t, cache.tiles[t], infer=False)
+        plain = bake_tile(store, t, cache.tiles[t], options=BakeOptions(infer=False))
         inferred = bake_tile(store, t, cache.tiles[t])
     unseen = plain.floor_state[::-1] == TexelState.PRIOR
     assert unseen.any() and not (plain.floor_state == TexelState.INFERRED).any()
@@ -134,9 +134,9 @@ def test_the_inference_reads_across_tile_borders(fresh_store):
         assert pairs
         gaps = {(part, kind): [] for part in ("floor", "ceiling") for kind in ("across", "within")}
         for left, right in pairs:
-            plain = [bake_tile(store, t, cache.tiles[t], band=band, ceiling_band=ceilings, infer=False)
-                     for t in (left, right)]
-            across = [bake_tile(store, t, cache.tiles[t], band=band, ceiling_band=ceilings) for t in (left, right)]
+            halo = Halo({Surface.FLOOR: band, Surface.CEILING: ceilings})
+            plain = [bake_tile(store, t, cache.tiles[t], halo, BakeOptions(infer=False)) for t in (left, right)]
+            across = [bake_tile(store, t, cache.tiles[t], halo) for t in (left, right)]
             within = [infer_parts(store, p, {Surface.FLOOR, Surface.CEILING}) for p in plain]
             for p, a in zip(plain, across, strict=True):
                 seen = p.floor_state[::-1] != TexelState.PRIOR
@@ -233,9 +233,9 @@ def test_unseen_walls_are_inferred_across_the_border_into_the_wall_they_run_on_i
         assert links
         bakes, alone = {}, {}
         for t in {t for t, _ in links} | {link.neighbour for _, link in links}:
-            bakes[t] = bake_tile(store, t, cache.tiles[t], band=band, ceiling_band=ceilings, wall_band=walls)
-            plain = bake_tile(store, t, cache.tiles[t], band=band, ceiling_band=ceilings, wall_band=walls,
-                              infer=False)
+            halo = Halo({Surface.FLOOR: band, Surface.CEILING: ceilings, Surface.WALL: walls})
+            bakes[t] = bake_tile(store, t, cache.tiles[t], halo)
+            plain = bake_tile(store, t, cache.tiles[t], halo, BakeOptions(infer=False))
             alone[t] = infer_parts(store, plain, {Surface.WALL})
             seen = plain.wall_state != TexelState.PRIOR
             assert np.array_equal(bakes[t].wall_rgb[seen], plain.wall_rgb[seen])

@@ -7,9 +7,10 @@ from PIL import Image
 from state_helpers import frames_along, fuse_frames
 
 from parkingtwin.fusion import C
+from parkingtwin.geometry import Surface
 from parkingtwin.seams import SeamParams, seam_radius
 from parkingtwin.texels import TexelState
-from parkingtwin.tiles.bake import bake_tile, neighbour_reach
+from parkingtwin.tiles.bake import Halo, bake_tile, neighbour_reach
 from parkingtwin.tiles.build import bake_one
 from parkingtwin.tiles.cache import TileCache
 from parkingtwin.tiles.glb_bytes import part_images, part_states, split_glb
@@ -51,6 +52,16 @@ def _wall_band(cache):
     return lambda nb, span: cache.get(nb).wall[:, span]
 
 
+def _floor_halo(cache, n) -> Halo:
+    return Halo({Surface.FLOOR: _band(cache, n)})
+
+
+def _halo(cache, store, n) -> Halo:
+    """Every surface's neighbours read from the cache (as the live bake reads the fuse thread's states)."""
+    return Halo({Surface.FLOOR: _band(cache, n), Surface.CEILING: _ceiling_band(cache, store),
+                 Surface.WALL: _wall_band(cache)})
+
+
 def test_a_bake_around_the_change_equals_the_whole_bake(fresh_store):
     store = fresh_store()
     n, rng = store.floor_n, np.random.default_rng(3)
@@ -60,7 +71,7 @@ def test_a_bake_around_the_change_equals_the_whole_bake(fresh_store):
         tile = max(cache.tiles, key=lambda t: cache.tiles[t].frames)
         state = cache.tiles[tile]
         state.take_changed()
-        before = bake_tile(store, tile, state, band=_band(cache, n))
+        before = bake_tile(store, tile, state, _floor_halo(cache, n))
         # one change in the middle of the tile, one across its lower-left corner
         for k, rect in enumerate([(n // 2, n // 2 + 40, n // 3, n // 3 + 60), (0, 30, 0, 25)]):
             _local_change(store, cache, tile, rect, 100 + k, rng, walls=k == 0)
@@ -70,8 +81,8 @@ def test_a_bake_around_the_change_equals_the_whole_bake(fresh_store):
         assert w[1] - w[0] < state.wall.shape[1]
         ww = wall_windows(store.samples(tile), w, 0)
         assert sum(c1 - c0 for _, c0, c1 in ww) < sum(store.samples(tile).wall_columns)  # some of the columns
-        inc = bake_tile(store, tile, state, band=_band(cache, n), previous=before, changed=changed)
-        whole = bake_tile(store, tile, state, band=_band(cache, n))
+        inc = bake_tile(store, tile, state, _floor_halo(cache, n), previous=before, changed=changed)
+        whole = bake_tile(store, tile, state, _floor_halo(cache, n))
         assert not np.array_equal(whole.floor, before.floor)  # the change shows
         assert not np.array_equal(whole.wall_rgb, before.wall_rgb)
         assert np.abs(inc.floor.astype(int) - whole.floor.astype(int)).max() <= 1
@@ -85,7 +96,7 @@ def test_a_bake_around_the_change_equals_the_whole_bake(fresh_store):
             assert np.array_equal(inc.ceiling, whole.ceiling)
             assert np.array_equal(inc.ceiling_observed, whole.ceiling_observed)
         # nothing changed: the last textures as they were
-        same = bake_tile(store, tile, state, band=_band(cache, n), previous=whole, changed=Changes())
+        same = bake_tile(store, tile, state, _floor_halo(cache, n), previous=whole, changed=Changes())
         assert np.array_equal(same.floor, whole.floor) and np.array_equal(same.atlas, whole.atlas)
         # a neighbour's bake changes within r of the shared border, and baked there alone it equals its whole bake
         reach = neighbour_reach(tile, (0, 30, 0, 25), n, r)
@@ -94,14 +105,14 @@ def test_a_bake_around_the_change_equals_the_whole_bake(fresh_store):
             if nb not in store.tiles or not cache.get(nb).frames:
                 continue
             nstate = cache.get(nb)
-            old = bake_tile(store, nb, nstate, band=_band(cache, n))  # (the band now holds the change)
+            old = bake_tile(store, nb, nstate, _floor_halo(cache, n))  # (the band now holds the change)
             v0, v1, u0, u1 = (max(rect[0] - r, 0), min(rect[1] + r, n), max(rect[2] - r, 0), min(rect[3] + r, n))
             region = (slice(n - v1, n - v0), slice(u0, u1))
             # its fused colours around the change are not read back, only replaced (those elsewhere are the
             # inference's known texels)
             old.floor[region][old.floor_observed[::-1][region]] = 0
-            part = bake_tile(store, nb, nstate, band=_band(cache, n), previous=old, changed=Changes(floor=rect))
-            full = bake_tile(store, nb, nstate, band=_band(cache, n))
+            part = bake_tile(store, nb, nstate, _floor_halo(cache, n), previous=old, changed=Changes(floor=rect))
+            full = bake_tile(store, nb, nstate, _floor_halo(cache, n))
             assert np.abs(part.floor[region].astype(int) - full.floor[region].astype(int)).max() <= 1
 
 
@@ -126,8 +137,7 @@ def test_live_bakes_keep_the_last_bake_and_read_the_live_states(fresh_store):
         # a texture-only update: the floor's image alone, patching the last version; its GLB is a whole bake's
         key = tile_key(t)
         assert bake.base == v and set(bake.textures) == {f"{key}_floor", f"{key}_floor.state"}
-        _, _, whole = bake_one(store, t, cache.tiles[t], texture="png", band=_band(cache, n),
-                              ceiling_band=_ceiling_band(cache, store), wall_band=_wall_band(cache))
+        _, _, whole = bake_one(store, t, cache.tiles[t], _halo(cache, store, n))
         got, want = split_glb(bake.glb), split_glb(whole)
         assert got[0]["scenes"][0]["extras"]["parkingtwin"] == {"tile": key, "version": v + 1,
                                                                 "frames": cache.tiles[t].frames}
@@ -174,8 +184,7 @@ def test_the_inference_left_for_later_gives_the_bake_that_infers_at_once(fresh_s
         assert version == v + 1 and frames == cache.tiles[t].frames and later.base == v  # a texture-only update
         assert cache.tiles[t].version == v + 1 and cache.tiles[t].unsaved  # committed again under that label
         assert live.infer(t, cache.relabel) is None  # nothing left to infer
-        _, _, whole = bake_one(store, t, cache.tiles[t], texture="png", band=_band(cache, n),
-                              ceiling_band=_ceiling_band(cache, store), wall_band=_wall_band(cache))
+        _, _, whole = bake_one(store, t, cache.tiles[t], _halo(cache, store, n))
         _same_images(later.glb, whole)
         inferred = part_states(later.glb)
         # a change: baked at once without inference, the unseen texels keep their inferred colour and state
@@ -189,8 +198,7 @@ def test_the_inference_left_for_later_gives_the_bake_that_infers_at_once(fresh_s
         assert live.infer(t, cache.relabel) is None and live.uninferred[t]
         raw = live.bake(cache.offer(t), infer=False)
         version, _, later = live.infer(t, cache.relabel)
-        _, _, whole = bake_one(store, t, cache.tiles[t], texture="png", band=_band(cache, n),
-                              ceiling_band=_ceiling_band(cache, store), wall_band=_wall_band(cache))
+        _, _, whole = bake_one(store, t, cache.tiles[t], _halo(cache, store, n))
         _same_images(later.glb, whole)
         assert live.inferred == 2
 
@@ -227,8 +235,7 @@ def test_a_wall_change_only_the_neighbours_inference_reads_is_inferred_again_to_
                                                                                     live.r_wall_infer)
         assert live.reinfer(t, {Surface.WALL})
         version, _, later = live.infer(t, cache.relabel)
-        _, _, whole = bake_one(store, t, cache.tiles[t], texture="png", band=_band(cache, store.floor_n),
-                               ceiling_band=_ceiling_band(cache, store), wall_band=_wall_band(cache))
+        _, _, whole = bake_one(store, t, cache.tiles[t], _halo(cache, store, store.floor_n))
         _same_images(later.glb, whole)
         assert not np.array_equal(live.previous[t][0].wall_rgb, before)  # what it read did change its walls
         assert not live.reinfer((99, 99), {Surface.WALL})  # no bake of it kept
