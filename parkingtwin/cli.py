@@ -297,7 +297,7 @@ def _reconstruct_flags(args: argparse.Namespace) -> None:
 
 def _fuse_datasets(args: argparse.Namespace, store, params, device: str, bag) -> dict:
     """Every dataset fused into ``store``: in this process, or over Dask with --workers / --scheduler."""
-    from parkingtwin.tiles.reconstruct import reconstruct
+    from parkingtwin.tiles.reconstruct import FuseRun, reconstruct
 
     datasets = [Path(d) for d in args.dataset]
     if args.workers is not None or args.scheduler:
@@ -305,10 +305,10 @@ def _fuse_datasets(args: argparse.Namespace, store, params, device: str, bag) ->
 
         with dask_client(args.workers, args.scheduler) as (client, threads):
             n = args.partitions or 2 * len(client.scheduler_info()["workers"])
-            return reconstruct_dask(datasets, store, client, n, blind=args.blind, device=device, params=params,
-                                    bag=bag, threads=threads, progress=not args.json)
-    runs = [reconstruct(d, store, mode=args.colour_mode, blind=args.blind, device=device, progress=not args.json,
-                        params=params, robot=args.robot, bag=bag) for d in datasets]
+            run = FuseRun(blind=args.blind, cache_mb=2048, device=device, progress=not args.json, bag=bag)
+            return reconstruct_dask(datasets, store, client, n, params, run, threads)
+    run = FuseRun(args.colour_mode, args.blind, device=device, progress=not args.json, robot=args.robot, bag=bag)
+    runs = [reconstruct(d, store, params, run) for d in datasets]
     if len(runs) == 1:
         return runs[0]
     return {**runs[-1], "frames": sum(r["frames"] for r in runs), "datasets": runs}

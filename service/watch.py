@@ -16,7 +16,7 @@ import zenoh
 from parkingtwin.tiles.compress import Meshes, Textures, basisu_path, gltfpack_path
 from parkingtwin.tiles.grid import parse_tile_key
 from parkingtwin.tiles.lod import DirNodes, LodNode, tree_depth, update_tree
-from parkingtwin.tiles.tileset import write_tree
+from parkingtwin.tiles.tileset import TileCodecs, TreeFiles, TreePlace, write_tree
 
 from .keys import EVERY_WORKER, Keys
 from .messages import Rejected, decode_tile, patched_update, unpack, update_refusal
@@ -25,11 +25,11 @@ from .writers import live_workers
 __all__ = ["Watcher", "tileset_codecs"]
 
 
-def tileset_codecs() -> tuple[Textures, Meshes, tuple]:
+def tileset_codecs() -> TileCodecs:
     """The codecs ``export`` writes where their encoders are installed (KTX2, meshopt), else JPEG and plain."""
     basisu, gltfpack = basisu_path(), gltfpack_path()
-    return (Textures.KTX2 if basisu else Textures.JPEG, Meshes.MESHOPT if gltfpack else Meshes.PLAIN,
-            (basisu, gltfpack))
+    return TileCodecs(Textures.KTX2 if basisu else Textures.JPEG, Meshes.MESHOPT if gltfpack else Meshes.PLAIN,
+                      (basisu, gltfpack))
 
 
 class Watcher:
@@ -46,7 +46,7 @@ class Watcher:
     def __init__(self, session: zenoh.Session, keys: Keys, out: str | Path, tileset: bool = False) -> None:
         self.session, self.keys, self.out = session, keys, Path(out)
         self.tileset = tileset
-        self.codecs = tileset_codecs() if tileset else (Textures.JPEG, Meshes.PLAIN, (None, None))
+        self.codecs = tileset_codecs() if tileset else TileCodecs()
         self.placement: dict | None = None  # the manifest's grid, z range and world -> ECEF, once one answers
         self._tileset_due = False
         self._tileset_at = 0.0
@@ -173,8 +173,9 @@ class Watcher:
             return fresh.get(n) or ((self.out / f"{n.i}_{n.j}.glb").read_bytes() if n.level == 0 else
                                     cache.read(n.key))
 
-        return write_tree(self.out, tree, info, content, {t: tuple(e["bounds"]) for t, e in tiles.items()},
-                          self.placement["z_m"], self.placement["ecef_from_world"], *self.codecs,
+        place = TreePlace({t: tuple(e["bounds"]) for t, e in tiles.items()}, self.placement["z_m"],
+                          self.placement["ecef_from_world"])
+        return write_tree(self.out, TreeFiles(tree, info, content), place, self.codecs,
                           extras={"site": self.keys.site, "floor": self.keys.floor})
 
     def close(self) -> None:

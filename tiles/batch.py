@@ -28,7 +28,7 @@ from parkingtwin.params import Params, to_dict
 from .cache import TileCache
 from .committer import Committer
 from .grid import TileId, tile_key
-from .reconstruct import _fuse_all, _Tally, check_dataset_store, residues
+from .reconstruct import FuseRun, _fuse_all, _Tally, check_dataset_store, residues
 from .state import FrameLog, TileState
 from .store import TileLock, TileStore
 
@@ -106,8 +106,8 @@ def fuse_partition(part: Partition, store_path: str, params: Params, blind: bool
                       level=params.dataset.level_camera, photometric=params.dataset.photometric, bag=bag)
     sums = PartitionSums(store)
     judge = _Judge(OccupancyTracker(store.spaces(), params.occupancy))
-    tally = _fuse_all(ds, part.dataset, sums, part.robot, range(part.start, part.stop), blind, 1e9, device, params,
-                      judge, progress=False)
+    run = FuseRun(blind=blind, cache_mb=1e9, device=device, robot=part.robot, frames=range(part.start, part.stop))
+    tally = _fuse_all(ds, part.dataset, sums, run, params, judge)
     out = PartitionResult(part, judged=judge.judged, tally=tally)
     for tile, s in sums.states.items():
         out.states[tile] = (*(_sparse(a) for a in (s.floor, s.wall, s.ceiling)), *s.log.to_arrays())
@@ -211,11 +211,14 @@ def dask_client(workers: int | None, scheduler: str | None) -> Iterator[tuple]:
         yield client, max(1, (os.cpu_count() or 1) // max(workers or 1, 1))
 
 
-def reconstruct_dask(datasets: list[str | Path], store: TileStore, client, n_partitions: int, blind: bool = False,
-                     device: str = "cpu", params: Params = Params(), bag=None, threads: int = 1,
-                     cache_mb: float = 2048, progress: bool = False) -> dict:
-    """Fuse every frame of ``datasets`` into ``store`` on the Dask ``client``'s workers (``n_partitions`` tasks);
-    returns the figures of :func:`tiles.reconstruct.reconstruct` and the partitions' count and seconds."""
+def reconstruct_dask(datasets: list[str | Path], store: TileStore, client, n_partitions: int,
+                     params: Params = Params(), run: FuseRun | None = None, threads: int = 1) -> dict:
+    """Fuse every frame of ``datasets`` into ``store`` on the Dask ``client``'s workers (``n_partitions`` tasks, each
+    with ``threads`` torch threads), as ``run`` says (``blind``, ``device``, ``bag``, the reducing cache's
+    ``cache_mb``, ``progress``); returns the figures of :func:`tiles.reconstruct.reconstruct` and the partitions'
+    count and seconds (``run`` None: the defaults, a 2 GB cache)."""
+    run = run or FuseRun(cache_mb=2048)
+    blind, device, bag, cache_mb, progress = run.blind, run.device, run.bag, run.cache_mb, run.progress
     from dask.distributed import as_completed
     from tqdm import tqdm
 

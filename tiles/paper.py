@@ -24,7 +24,7 @@ from parkingtwin.params import Params
 from .build import build_geometry, export_store
 from .evaluate import MeshRenderer, evaluate
 from .glb_view import GlbRenderer, score_as_seen
-from .reconstruct import reconstruct
+from .reconstruct import FuseRun, reconstruct
 from .store import TileStore
 
 __all__ = ["paper_tables"]
@@ -95,8 +95,8 @@ def _results(dataset: Path, work: Path, params: Params, progress: bool) -> dict:
         prior_s = time.perf_counter() - t
         build_geometry(dataset / "map.osm", work / "blind.zarr", params)
     ours, blind = TileStore.open(work / "ours.zarr", "r+"), TileStore.open(work / "blind.zarr", "r+")
-    rec = reconstruct(dataset, ours, progress=progress)
-    reconstruct(dataset, blind, blind=True, progress=progress)
+    rec = reconstruct(dataset, ours, run=FuseRun(progress=progress))
+    reconstruct(dataset, blind, run=FuseRun(blind=True, progress=progress))
     r = {m: evaluate(dataset, ours, mode=m) for m in "ABC"}
     r["blind"] = evaluate(dataset, blind, mode=ColourMode.C)
     fused = fuse_in_clean_process(dataset, work / "fusion.npz", progress=progress)

@@ -276,17 +276,36 @@ class _Tally:
                 "ev": {name: e["ev"] for name, e in self.exposure.items()}}
 
 
-def _fuse_all(ds: FrameSource, dataset: str | Path, store: TileStore, robot: str, frames: range, blind: bool,
-              cache_mb: float, device: str, params: Params, occupancy: OccupancyTracker, progress: bool) -> _Tally:
-    """Every frame decoded (beside fusion), masked, fused and seen by occupancy; the tallies of the run."""
+@dataclass(frozen=True)
+class FuseRun:
+    """How an offline run fuses: ``mode`` (the colours baked), ``blind`` (no vehicle mask: the ablation), the tile
+    cache's ``cache_mb``, torch's ``device``, ``progress`` bars, ``robot`` (the frames' identity in the store's logs;
+    None: the sequence's id), ``frames`` (None: all), ``bag`` (a :class:`parkingtwin.bags.BagOptions` for a ROS
+    recording; None: the defaults)."""
+
+    mode: ColourMode = ColourMode.C
+    blind: bool = False
+    cache_mb: float = 512
+    device: str = "cpu"
+    progress: bool = False
+    robot: str | None = None
+    frames: range | None = None
+    bag: object = None
+
+
+def _fuse_all(ds: FrameSource, dataset: str | Path, store: TileStore, run: FuseRun, params: Params,
+              occupancy: OccupancyTracker) -> _Tally:
+    """Every frame of ``run.frames`` decoded (beside fusion), masked, fused as ``run.robot`` and seen by occupancy;
+    the tallies of the run."""
+    robot, frames, progress = run.robot, run.frames, run.progress
     tally = _Tally(len(frames))
     gt_dir = Path(dataset) / "gt" / "mask"
     # evicted tiles are written beside fusion, not in its way; a store that stays unwritable 10 s ends the run
     committer = Committer(store, max_pending=4, give_up_s=10.0)
-    with TileCache(store, cache_mb, device, committer=committer) as cache:
+    with TileCache(store, run.cache_mb, run.device, committer=committer) as cache:
         known, vignette_known = known_photometry(ds)
         exposure = dataclasses.replace(params.exposure, vignette=params.exposure.vignette and not vignette_known)
-        fuser = FrameFuser(store, cache, params.dynamic, params.weights, blind=blind, fusion=params.fusion,
+        fuser = FrameFuser(store, cache, params.dynamic, params.weights, blind=run.blind, fusion=params.fusion,
                            exposure=exposure, registration=params.registration)
         bar = tqdm(total=len(frames), desc="fuse", unit="frame", disable=not progress)
         t_wait = time.perf_counter()
@@ -324,21 +343,19 @@ def _prime(fuser: FrameFuser, robot: str, ds: FrameSource, frames: range, b: int
         fuser.prime(robot, fr.rgb, fr.depth, fr.K or ds.K, fr.T_wc)
 
 
-def reconstruct(dataset: str | Path, store: TileStore, mode: ColourMode = ColourMode.C, blind: bool = False,
-                cache_mb: float = 512, device: str = "cpu", progress: bool = False, robot: str | None = None,
-                frames: range | None = None, params: Params = Params(), bag=None) -> dict:
-    """Fuse every frame of an ICPARK-layout dataset or a ROS recording (read with ``bag``, a
-    :class:`parkingtwin.bags.BagOptions`) into ``store``; returns figures (mask IoU when GT exists), the peak RSS
-    in each quarter of the run and the store's bytes on disk."""
+def reconstruct(dataset: str | Path, store: TileStore, params: Params = Params(), run: FuseRun = FuseRun()) -> dict:
+    """Fuse the frames of an ICPARK-layout dataset or a ROS recording into ``store`` as ``run`` says; returns figures
+    (mask IoU when GT exists), the peak RSS in each quarter of the run and the store's bytes on disk."""
+    mode, blind, bag = run.mode, run.blind, run.bag
     ds = open_dataset(dataset, camera_height_m=params.dataset.camera_height_m, level=params.dataset.level_camera,
                       photometric=params.dataset.photometric, bag=bag)
     check_dataset_store(dataset, ds, store)
-    robot = robot or ds.sequence_id  # the frames' identity in the store's logs
+    robot = run.robot or ds.sequence_id  # the frames' identity in the store's logs
     t0 = time.perf_counter()
-    frames = frames or range(len(ds))
+    frames = run.frames or range(len(ds))
     occupancy = OccupancyTracker(store.spaces(), params.occupancy, history=True)
     occupancy.load(*store.read_occupancy())
-    tally = _fuse_all(ds, dataset, store, robot, frames, blind, cache_mb, device, params, occupancy, progress)
+    tally = _fuse_all(ds, dataset, store, dataclasses.replace(run, robot=robot, frames=frames), params, occupancy)
     tally.check_skipped(dataset)
     if tally.exposure:  # a twin at the self-calibration's reference: its priors follow its seen colours
         write_prior_gain(store, measure_prior_gain(store, tally.tiles, mode))

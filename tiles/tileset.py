@@ -49,8 +49,8 @@ from .grid import TileId, tile_key
 from .lod import GE_PER_TEXEL, LodNode, NodeInfo, tree_depth, update_tree
 from .store import TileStore
 
-__all__ = ["GE_PER_TEXEL", "Meshes", "Origin", "StoreNodes", "Textures", "parse_origin", "root_transform", "tree_uri",
-           "update_lod", "write_tileset", "write_tree"]
+__all__ = ["GE_PER_TEXEL", "Meshes", "Origin", "StoreNodes", "Textures", "TileCodecs", "TreeFiles", "TreePlace",
+           "parse_origin", "root_transform", "tree_uri", "update_lod", "write_tileset", "write_tree"]
 
 
 
@@ -230,9 +230,10 @@ def write_tileset(store: TileStore, out_dir: str | Path, origin: Origin | None =
     encoders = _encoders(textures, meshes)
     tree, info, fresh = update_lod(store, mode, max_px, progress)
     g = store.geometry
-    r = write_tree(Path(out_dir), tree, info, lambda n: fresh.get(n) or content(store, n),
-                   {t: store.grid.bounds(t) for t in store.tiles}, (-g.slab_m, g.storey_height_m),
-                   root_transform(store, origin), textures, meshes, encoders, progress=progress,
+    files = TreeFiles(tree, info, lambda n: fresh.get(n) or content(store, n))
+    place = TreePlace({t: store.grid.bounds(t) for t in store.tiles}, (-g.slab_m, g.storey_height_m),
+                      root_transform(store, origin))
+    r = write_tree(Path(out_dir), files, place, TileCodecs(textures, meshes, encoders), progress=progress,
                    extras={"schema": store.attrs["schema"], "map": store.attrs["map"]["source"]})
     return {**r, "tiles": len(store.tiles), "seconds": round(time.perf_counter() - t0, 3)}
 
@@ -267,18 +268,44 @@ def _write_files(nodes: list[LodNode], content_of: Callable[[LodNode], bytes], p
     bar.close()
 
 
-def write_tree(out_dir: Path, tree: dict[LodNode, list[LodNode]], info: dict[LodNode, NodeInfo],
-               content_of: Callable[[LodNode], bytes], leaf_bounds: dict, z: tuple[float, float],
-               transform: np.ndarray | None, textures: Textures = Textures.JPEG, meshes: Meshes = Meshes.PLAIN,
-               encoders: tuple[Path | None, Path | None] = (None, None),
-               uri: Callable[[LodNode, int], str] = tree_uri,
+@dataclass(frozen=True)
+class TreeFiles:
+    """A built level-of-detail tree: ``tree`` (node -> its children), ``info`` (node -> NodeInfo),
+    ``content_of(node)``: the node's GLB; ``uri(node, version)``: where its file goes, a new name for each version."""
+
+    tree: dict[LodNode, list[LodNode]]
+    info: dict[LodNode, NodeInfo]
+    content_of: Callable[[LodNode], bytes]
+    uri: Callable[[LodNode, int], str] = tree_uri
+
+
+@dataclass(frozen=True)
+class TreePlace:
+    """Where the tree stands: ``leaf_bounds`` tile -> (x0, y0, x1, y1) world metres; ``z``: the floor's (bottom,
+    top) metres; ``transform``: (4, 4) world -> ECEF, or None (not on the Earth)."""
+
+    leaf_bounds: dict
+    z: tuple[float, float]
+    transform: np.ndarray | None
+
+
+@dataclass(frozen=True)
+class TileCodecs:
+    """How the node GLBs are encoded: ``textures``, ``meshes`` and the encoders' paths (basisu, gltfpack)."""
+
+    textures: Textures = Textures.JPEG
+    meshes: Meshes = Meshes.PLAIN
+    encoders: tuple[Path | None, Path | None] = (None, None)
+
+
+def write_tree(out_dir: Path, files: TreeFiles, place: TreePlace, codecs_used: TileCodecs = TileCodecs(),
                extras: dict | None = None, progress: bool = False) -> dict:
     """Write a built tree as ``out_dir/tileset.json`` and the GLBs whose node version changed since the tileset
-    last written there (all of them when the codecs changed). ``content_of(node)``: the node's GLB;
-    ``leaf_bounds``: tile -> (x0, y0, x1, y1) world metres; ``z``: the floor's (bottom, top) metres; ``transform``:
-    (4, 4) world -> ECEF or None; ``uri(node, version)``: where its file goes, a new name for each version."""
-    basisu, gltfpack = encoders
-    codecs = {"textures": textures.value, "meshes": meshes.value}
+    last written there (all of them when the codecs changed)."""
+    tree, info, content_of, uri = files.tree, files.info, files.content_of, files.uri
+    leaf_bounds, z, transform = place.leaf_bounds, place.z, place.transform
+    basisu, gltfpack = codecs_used.encoders
+    codecs = {"textures": codecs_used.textures.value, "meshes": codecs_used.meshes.value}
     before, old_uris, old_codecs = _previous_tileset(out_dir / "tileset.json")
     if old_codecs != codecs:
         before = {}

@@ -24,7 +24,7 @@ from parkingtwin.service.messages import FrameHeader, decode_tile, encode_frame,
 from parkingtwin.service.session import free_port, zenoh_config
 from parkingtwin.service.watch import Watcher
 from parkingtwin.service.worker import Worker, WorkerOptions
-from parkingtwin.tiles.reconstruct import reconstruct
+from parkingtwin.tiles.reconstruct import FuseRun, reconstruct
 from parkingtwin.tiles.store import TileStore
 from parkingtwin.tiles.tileset import root_transform
 from tests.tiles.validators import gltf_findings, validate_3dtiles
@@ -119,7 +119,7 @@ def test_a_raw_robot_is_self_calibrated_live_as_offline(tiny_ds, tiny_store):
                     registration=RegistrationParams(enabled=False))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        got = reconstruct(tiny_ds, TileStore.open(ref, "r+"), params=params, frames=range(20), robot="r1")
+        got = reconstruct(tiny_ds, TileStore.open(ref, "r+"), params, FuseRun(robot="r1", frames=range(20)))
     assert got["exposure"]["estimated"] > 10  # most: a tiny frame shares too little with the twin at times (held)
     assert_same_twin(TileStore.open(live), TileStore.open(ref))
 

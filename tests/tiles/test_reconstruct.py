@@ -45,7 +45,7 @@ def test_frame_order_does_not_change_the_twin(tiny, tmp_path):
 
     from parkingtwin.params import Params, RegistrationParams
     from parkingtwin.tiles.build import build_geometry
-    from parkingtwin.tiles.reconstruct import reconstruct
+    from parkingtwin.tiles.reconstruct import FuseRun, reconstruct
 
     stores = []
     for name, order in (("fwd", range(16)), ("rev", range(15, -1, -1))):
@@ -53,8 +53,8 @@ def test_frame_order_does_not_change_the_twin(tiny, tmp_path):
             warnings.simplefilter("ignore")
             s, _, _ = build_geometry(tiny / "map.osm", tmp_path / f"{name}.zarr", Params())
         # at the poses given: a registration carries its correction from frame to frame, so it depends on the order
-        reconstruct(tiny, TileStore.open(s.path, "r+"), frames=order,
-                    params=Params(registration=RegistrationParams(enabled=False)))
+        reconstruct(tiny, TileStore.open(s.path, "r+"), Params(registration=RegistrationParams(enabled=False)),
+                    FuseRun(frames=order))
         stores.append(TileStore.open(s.path))
     a, b = stores
     assert a.info()["versions"].keys() == b.info()["versions"].keys()
