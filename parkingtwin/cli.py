@@ -616,7 +616,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     the whole-floor GLB and its figures."""
     import threading
 
-    from parkingtwin.service.demo import open_dashboard, run_demo
+    from parkingtwin.service.demo import DemoOptions, open_dashboard, run_demo
 
     _check_demo_flags(args)
     dash: dict = {}
@@ -627,8 +627,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     done = False
     try:
-        r = run_demo(args.out, args.preset, args.width, args.height, args.frames, args.robots, args.rate,
-                     params_from_args(args), quiet=args.json, on_ready=on_ready)
+        options = DemoOptions(args.preset, args.width, args.height, args.frames, args.robots, args.rate, args.json)
+        r = run_demo(args.out, options, params_from_args(args), on_ready=on_ready)
         done = True
     except RuntimeError as exc:  # a part of the demo failed: it has stopped every part; say which and why
         print(f"parkingtwin: error: demo: {exc}", file=sys.stderr)

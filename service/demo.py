@@ -13,6 +13,7 @@ import sys
 import threading
 import time
 import warnings
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
@@ -26,7 +27,7 @@ from .session import free_port, zenoh_config
 from .watch import Watcher
 from .worker import Worker, WorkerOptions, share_cores
 
-__all__ = ["run_demo", "open_dashboard"]
+__all__ = ["DemoOptions", "run_demo", "open_dashboard"]
 
 
 def open_dashboard(endpoint: str, port: int = 8080, site: str = "demo", floor: str = "B1") -> dict:
@@ -88,10 +89,25 @@ def _run_robots(ds: Path, n: int, robots: int, rate: float, ep: str, quiet: bool
     return sent
 
 
-def _serve(store, keys: Keys, params: Params, out: Path, ds: Path, n: int, robots: int, rate: float, quiet: bool,
-           log, on_ready) -> tuple[list[dict], dict, int]:
-    """The worker and the watcher on loopback while the robots replay; the robots' reports, the worker's last
-    status and the tiles the watcher wrote."""
+@dataclass(frozen=True)
+class DemoOptions:
+    """What the demo runs: the sim ``preset`` at ``width`` x ``height``, ``frames`` (None: the preset's), replayed by
+    ``robots`` robots at ``rate`` frames/s each; ``quiet``: no progress lines."""
+
+    preset: str = "demo"
+    width: int = 320
+    height: int = 180
+    frames: int | None = None
+    robots: int = 2
+    rate: float = 8.0
+    quiet: bool = False
+
+
+def _serve(store, keys: Keys, params: Params, out: Path, ds: Path, o: DemoOptions, log,
+           on_ready) -> tuple[list[dict], dict, int]:
+    """The worker and the watcher on loopback while the robots replay the ``o.frames`` of ``ds``; the robots'
+    reports, the worker's last status and the tiles the watcher wrote."""
+    n, robots, rate = o.frames, o.robots, o.rate
     ep = f"tcp/127.0.0.1:{free_port()}"
     stop = threading.Event()
     with zenoh.open(zenoh_config("peer", listen=[ep])) as session:
@@ -112,7 +128,7 @@ def _serve(store, keys: Keys, params: Params, out: Path, ds: Path, n: int, robot
         log(f"worker serving {keys.base} on {ep}; {robots} robots replaying {n} frames at {rate:g} frames/s each")
         procs: list[subprocess.Popen] = []
         try:
-            sent = _run_robots(ds, n, robots, rate, ep, quiet, procs)
+            sent = _run_robots(ds, n, robots, rate, ep, o.quiet, procs)
             while not worker.inbox.empty() and thread.is_alive():  # frames received are fused before the stop
                 time.sleep(0.1)
         finally:  # whatever failed, every part stops: the robots, the worker, the watcher
@@ -130,11 +146,11 @@ def _serve(store, keys: Keys, params: Params, out: Path, ds: Path, n: int, robot
         return sent, worker.status_message(), len(watcher.tiles)
 
 
-def run_demo(out: str | Path, preset: str = "demo", width: int = 320, height: int = 180, frames: int | None = None,
-             robots: int = 2, rate: float = 8.0, params: Params = Params(), quiet: bool = False,
+def run_demo(out: str | Path, options: DemoOptions = DemoOptions(), params: Params = Params(),
              on_ready=None) -> dict:
-    """Run the demo; returns its figures. ``on_ready(session, endpoint)`` runs once the worker serves (the dashboard
-    hooks in there)."""
+    """Run the demo as ``options`` say; returns its figures. ``on_ready(session, endpoint)`` runs once the worker
+    serves (the dashboard hooks in there)."""
+    o, robots, quiet = options, options.robots, options.quiet
     from parkingtwin.tiles.build import build_geometry, export_store
     from parkingtwin.tiles.evaluate import evaluate
     from parkingtwin.tiles.store import TileStore
@@ -143,7 +159,7 @@ def run_demo(out: str | Path, preset: str = "demo", width: int = 320, height: in
     t0 = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    ds = _dataset(out, preset, width, height, frames, log)
+    ds = _dataset(out, o.preset, o.width, o.height, o.frames, log)
     n = len(list((ds / "pose").glob("*.txt")))
     if robots > n // 2:
         raise InputError("--robots", f"{robots} robots for the dataset's {n} frames: at most {n // 2} (2 frames each)")
@@ -152,7 +168,7 @@ def run_demo(out: str | Path, preset: str = "demo", width: int = 320, height: in
         build_geometry(ds / "map.osm", out / "twin.zarr", params)
     threads = share_cores("cpu")
     sent, status, tiles_on_disk = _serve(TileStore.open(out / "twin.zarr", "r+"), Keys("demo", "B1"), params, out,
-                                         ds, n, robots, rate, quiet, log, on_ready)
+                                         ds, replace(o, frames=n), log, on_ready)
     torch.set_num_threads(threads)  # the worker is done: all cores to the evaluation
     log("assembling the whole floor and evaluating at the held-out views ...")
     store = TileStore.open(out / "twin.zarr")

@@ -51,7 +51,7 @@ def test_a_failing_part_stops_the_demo(tmp_path, monkeypatch):
     monkeypatch.setattr(demo, "_run_robots", broken)
     t0 = time.monotonic()
     with pytest.raises(RuntimeError, match="robot-1 failed"):
-        demo.run_demo(tmp_path, "tiny", quiet=True)
+        demo.run_demo(tmp_path, demo.DemoOptions("tiny", quiet=True))
     assert time.monotonic() - t0 < 120
     assert not [t for t in threading.enumerate() if t.name in ("worker", "watcher")]  # every part stopped
 

@@ -103,12 +103,24 @@ def _span(target: tuple[int, int], source0: int, window: tuple[int, int]) -> tup
     return slice(a + off, b + off), slice(a - window[0], b - window[0])
 
 
-def _halo_grid(store: TileStore, tile: TileId, n: int, device: torch.device, band: BandGetter, mode: ColourMode, r: int,
-               window: Rect | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """The colours of a tile's (n, n) texel grid (its floor or ceiling) padded by ``r`` texels taken from its
-    neighbours' states (``band`` reads the tile's and its neighbours' sums of that grid): (h, w, 3) sRGB and (h, w)
+@dataclass(frozen=True)
+class GridSums:
+    """A tile's (n, n) texel grid (its floor or its ceiling) and where its sums are read: ``band`` reads the tile's
+    and its neighbours' sums of that grid, resolved in colour ``mode`` on ``device``."""
+
+    store: TileStore
+    tile: TileId
+    n: int
+    device: torch.device
+    band: BandGetter
+    mode: ColourMode
+
+
+def _halo_grid(g: GridSums, r: int, window: Rect | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The colours of the grid padded by ``r`` texels taken from its neighbours' states: (h, w, 3) sRGB and (h, w)
     uint8 :class:`TexelState` (OBSERVED, FALLBACK or PRIOR) over ``window`` (rows y0, y1 and columns x0, x1 of the
     padded (n + 2r)^2 grid; default all of it)."""
+    store, tile, n, device, band, mode = g.store, g.tile, g.n, g.device, g.band, g.mode
     y0, y1, x0, x1 = window or (0, n + 2 * r, 0, n + 2 * r)
     rgb = torch.zeros((y1 - y0, x1 - x0, 3), device=device)
     obs = torch.zeros((y1 - y0, x1 - x0), dtype=torch.uint8, device=device)
@@ -132,13 +144,13 @@ def _halo_grid(store: TileStore, tile: TileId, n: int, device: torch.device, ban
     return rgb, obs
 
 
-def _smoothed_grid(store: TileStore, tile: TileId, n: int, texel: float, device: torch.device, band: BandGetter,
-                   mode: ColourMode, seams: SeamParams, window: Rect, out: Rect) -> tuple[torch.Tensor, torch.Tensor]:
-    """The colours of the tile's (n, n) floor or ceiling grid (``texel`` metres) over ``window`` of the padded grid
-    ((h, w, 3) sRGB, (h, w) uint8 state), the first tier's seam-smoothed only within ``out`` (tile texels); exact
-    (as over the whole tile) at least 2r + 1 texels inside the window's edges where they are not the grid's."""
-    r = seam_radius(seams, texel)
-    rgb, state = _halo_grid(store, tile, n, device, band, mode, r, window)
+def _smoothed_grid(g: GridSums, texel: float, seams: SeamParams, window: Rect,
+                   out: Rect) -> tuple[torch.Tensor, torch.Tensor]:
+    """The colours of the grid (``texel`` metres) over ``window`` of the padded grid ((h, w, 3) sRGB, (h, w) uint8
+    state), the first tier's seam-smoothed only within ``out`` (tile texels); exact (as over the whole tile) at least
+    2r + 1 texels inside the window's edges where they are not the grid's."""
+    n, r = g.n, seam_radius(seams, texel)
+    rgb, state = _halo_grid(g, r, window)
     valid = state == TexelState.OBSERVED  # the second tier is shown as fused: neither smoothed nor a neighbour
     mask = seam_mask(rgb, valid, seams)
     y0, y1, x0, x1 = window  # the halo's texels are not smoothed: they are the neighbours'
@@ -151,16 +163,16 @@ def _smoothed_grid(store: TileStore, tile: TileId, n: int, texel: float, device:
     return seam_smooth(rgb, valid, texel, seams, mask & keep), state
 
 
-def _changed_window(store: TileStore, tile: TileId, n: int, texel: float, device: torch.device, band: BandGetter,
-                    mode: ColourMode, seams: SeamParams, rect: Rect) -> tuple[torch.Tensor, torch.Tensor, Rect]:
+def _changed_window(g: GridSums, texel: float, seams: SeamParams, rect: Rect) -> tuple[torch.Tensor, torch.Tensor,
+                                                                                       Rect]:
     """The grid's colours ((h, w, 3) sRGB) and states ((h, w) uint8) over ``out``, the texels a change of ``rect``
     can reach (within the seam radius r of it), resolved and smoothed as over the whole grid; and ``out``."""
-    r = seam_radius(seams, texel)
+    n, r = g.n, seam_radius(seams, texel)
     v0, v1, u0, u1 = rect
     m = 2 * r + 1  # what a texel within r of the change reads: colours within r, variances within 1 more
     window = (max(v0 + r - m, 0), min(v1 + r + m, n + 2 * r), max(u0 + r - m, 0), min(u1 + r + m, n + 2 * r))
     out = (max(v0 - r, 0), min(v1 + r, n), max(u0 - r, 0), min(u1 + r, n))
-    rgb, obs = _smoothed_grid(store, tile, n, texel, device, band, mode, seams, window, out)
+    rgb, obs = _smoothed_grid(g, texel, seams, window, out)
     ys = slice(out[0] + r - window[0], out[1] + r - window[0])
     xs = slice(out[2] + r - window[2], out[3] + r - window[2])
     return rgb[ys, xs], obs[ys, xs], out
@@ -290,8 +302,8 @@ def _floor_image(store: TileStore, tile: TileId, state: TileState, band: BandGet
         rgb, obs = resolve_tiers(state.floor, mode)
         rgb, obs, out = rgb.reshape(n, n, 3), obs.reshape(n, n), (0, n, 0, n)
     else:
-        rgb, obs, out = _changed_window(store, tile, n, texel, state.floor.device, band, mode, seams,
-                                        rect if incremental else (0, n, 0, n))
+        grid = GridSums(store, tile, n, state.floor.device, band, mode)
+        rgb, obs, out = _changed_window(grid, texel, seams, rect if incremental else (0, n, 0, n))
     if incremental:
         image, states = previous.floor.copy(), previous.floor_state.copy()
         prior, halo = previous.floor_prior, previous.floor_halo
@@ -314,17 +326,17 @@ def _floor_prior(store: TileStore, tile: TileId, r: int, device: torch.device) -
     return wide[r:r + n, r:r + n].copy(), FloorPrior(wide, kinds, r)
 
 
-def _bordered(store: TileStore, tile: TileId, image: np.ndarray, state: np.ndarray, under: np.ndarray, r: int,
-              band: BandGetter, mode: ColourMode, device: torch.device) -> tuple[np.ndarray, np.ndarray]:
-    """A bake's (n, n) texture (``image`` (n, n, 3) uint8 row 0 at max y, ``state`` (n, n) uint8 row v along +y)
-    bordered by ``r`` texels of its neighbours' fused colours and states (``band`` reads their sums; as fused: their
-    seams are not smoothed), ``under`` ((n + 2r, n + 2r, 3) uint8) where they saw nothing (their state PRIOR)."""
-    n = state.shape[0]
+def _bordered(g: GridSums, image: np.ndarray, state: np.ndarray, under: np.ndarray,
+              r: int) -> tuple[np.ndarray, np.ndarray]:
+    """A bake's (n, n) texture of the grid (``image`` (n, n, 3) uint8 row 0 at max y, ``state`` (n, n) uint8 row v
+    along +y) bordered by ``r`` texels of its neighbours' fused colours and states (as fused: their seams are not
+    smoothed), ``under`` ((n + 2r, n + 2r, 3) uint8) where they saw nothing (their state PRIOR)."""
+    n = g.n
     P = n + 2 * r
     out, st = under.copy(), np.zeros((P, P), np.uint8)
     out[r:r + n, r:r + n], st[r:r + n, r:r + n] = image, state
     for y0, y1, x0, x1 in ((0, r, 0, P), (r + n, P, 0, P), (r, r + n, 0, r), (r, r + n, r + n, P)):
-        rgb, ring = _halo_grid(store, tile, n, device, band, mode, r, (y0, y1, x0, x1))
+        rgb, ring = _halo_grid(g, r, (y0, y1, x0, x1))
         st[y0:y1, x0:x1] = ring.cpu().numpy()
         out[P - y1:P - y0, x0:x1] = _bytes(rgb)[::-1]  # image row P - 1 - v holds texel row v
     return out, st
@@ -337,7 +349,8 @@ def _floor_inferred(store: TileStore, baked: BakedTile, band: BandGetter | None,
     n, halo = store.floor_n, baked.floor_halo
     r = halo.r if band is not None else 0
     if r:
-        image, state = _bordered(store, baked.tile, baked.floor, baked.floor_state, halo.image, r, band, mode, device)
+        grid = GridSums(store, baked.tile, n, device, band, mode)
+        image, state = _bordered(grid, baked.floor, baked.floor_state, halo.image, r)
     else:
         image, state = baked.floor, baked.floor_state
     c = slice(halo.r - r, halo.r + n + r)
@@ -385,12 +398,24 @@ def _wall_grid(store: TileStore, tile: TileId, rgb: np.ndarray, state: np.ndarra
     return grid, grid_state, ay[own], ax[own]
 
 
-def _walls_smoothed(store: TileStore, tile: TileId, rgb: np.ndarray, state: np.ndarray, band: WallGetter | None,
-                    mode: ColourMode, seams: SeamParams, device: torch.device, windows: list[Window] | None = None
-                    ) -> np.ndarray:
-    """(M, 3) uint8 the colours of the wall samples of ``windows`` (default every segment whole) with their seams
-    smoothed within each strip and, where a strip runs on into a neighbour's (``band`` reads its sums), across the
-    border."""
+@dataclass(frozen=True)
+class WallSums:
+    """A tile's walls and where the sums of the walls they run on into are read (``band``; None: nowhere), resolved
+    in colour ``mode`` on ``device``."""
+
+    store: TileStore
+    tile: TileId
+    device: torch.device
+    band: WallGetter | None
+    mode: ColourMode
+
+
+def _walls_smoothed(w: WallSums, rgb: np.ndarray, state: np.ndarray, seams: SeamParams,
+                    windows: list[Window] | None = None) -> np.ndarray:
+    """(M, 3) uint8 the colours of the wall samples of ``windows`` (default every segment whole; ``rgb`` (M, 3)
+    uint8, ``state`` (M,) uint8) with their seams smoothed within each strip and, where a strip runs on into a
+    neighbour's, across the border."""
+    store, tile, band, mode, device = w.store, w.tile, w.band, w.mode, w.device
     texel = store.geometry.wall_texel_m
     r = seam_radius(seams, texel)
     grid, grid_state, oy, ox = _wall_grid(store, tile, rgb, state, band, mode, r, windows)
@@ -417,7 +442,7 @@ def _walls(store: TileStore, state: TileState, samples: TileSamples, mode: Colou
     idx = window_samples(samples, windows)
     wrgb, wstate = resolve_tiers(state.wall[:, torch.as_tensor(idx, device=state.wall.device)], mode)
     rgb, st = _bytes(wrgb), wstate.cpu().numpy()
-    rgb = _walls_smoothed(store, state.tile, rgb, st, band, mode, seams, state.wall.device, windows)
+    rgb = _walls_smoothed(WallSums(store, state.tile, state.wall.device, band, mode), rgb, st, seams, windows)
     reach = window_samples(samples, wall_windows(samples, span, r))  # the columns the change can reach
     shown = np.zeros(state.wall.shape[1], bool)
     shown[reach] = True
@@ -438,7 +463,7 @@ def _walls_whole(store: TileStore, state: TileState, samples: TileSamples, mode:
     wrgb, wstate = resolve_tiers(state.wall, mode)
     rgb, st = _bytes(wrgb), wstate.cpu().numpy()
     if seams is not None and len(samples.wall_columns):
-        rgb = _walls_smoothed(store, state.tile, rgb, st, band, mode, seams, state.wall.device)
+        rgb = _walls_smoothed(WallSums(store, state.tile, state.wall.device, band, mode), rgb, st, seams)
     atlas, atlas_state, uv = wall_atlas(samples, rgb, st, prior=prior_rgb(store, Surface.WALL))
     atlas, atlas_state = _carry_inferred(atlas, atlas_state, *((previous.atlas, previous.atlas_state)
                                                               if previous is not None else (None, None)))
@@ -459,8 +484,8 @@ def _ceiling(store: TileStore, state: TileState, nc: int, mode: ColourMode, prev
         crgb, cstate = resolve_tiers(state.ceiling, mode)
         rgb, obs, out = crgb.reshape(nc, nc, 3), cstate.reshape(nc, nc), (0, nc, 0, nc)
     else:
-        rgb, obs, out = _changed_window(store, state.tile, nc, texel, state.ceiling.device, band, mode, seams,
-                                        rect if last is not None else (0, nc, 0, nc))
+        grid = GridSums(store, state.tile, nc, state.ceiling.device, band, mode)
+        rgb, obs, out = _changed_window(grid, texel, seams, rect if last is not None else (0, nc, 0, nc))
     if last is not None:  # the unseen keep the last bake's colour: the prior or its inference
         image, states = last.ceiling.copy(), last.ceiling_state.copy()
     else:
@@ -489,7 +514,8 @@ def _ceiling_inferred(store: TileStore, baked: BakedTile, band: BandGetter | Non
     nc, r = baked.ceiling_state.shape[0], seam_radius(SeamParams(), store.geometry.ceiling_texel_m)
     under = np.empty((nc + 2 * r, nc + 2 * r, 3), np.uint8)
     under[:] = prior
-    image, state = _bordered(store, baked.tile, baked.ceiling, baked.ceiling_state, under, r, band, mode, device)
+    grid = GridSums(store, baked.tile, nc, device, band, mode)
+    image, state = _bordered(grid, baked.ceiling, baked.ceiling_state, under, r)
     shown, st = _inferred(image, state, prior, device)
     inner = slice(r, r + nc)
     return np.ascontiguousarray(shown[inner, inner]), np.ascontiguousarray(st[inner, inner])

@@ -165,6 +165,21 @@ def _ray_norm(K: Intrinsics) -> np.ndarray:
     return norm
 
 
+@dataclass(frozen=True)
+class ColourHits:
+    """The pixels of a frame that give colour: ``px`` (M,) flat pixel indices, floor pixels ``[0, nf)``, wall pixels
+    ``[nf, nw)``, then ceiling pixels, on model faces ``face`` (M,) at ``dist`` (M,) metres with the cosine of their
+    incidence ``cos_inc`` (M,); ``second`` (M,) bool: those of the second tier (weighted by its window)."""
+
+    px: np.ndarray
+    nf: int
+    nw: int
+    face: np.ndarray
+    dist: np.ndarray
+    cos_inc: np.ndarray
+    second: np.ndarray
+
+
 @dataclass
 class FrameFuser:
     """Turns one RGB-D frame into per-tile observations and fuses them through a :class:`TileCache`."""
@@ -248,7 +263,8 @@ class FrameFuser:
         nf, nw = (int(e) for e in np.searchsorted(run, [self._tiles, 2 * self._tiles]))
         f = np.take(face, px).astype(np.intp)
         d = np.take(dist, px)
-        flat, w, srgb = self._observe(rgb, depth, dm, K, T_wc, px, nf, nw, f, d, np.take(offset1, f + 1) / d, second)
+        hits = ColourHits(px, nf, nw, f, d, np.take(offset1, f + 1) / d, second)
+        flat, w, srgb = self._observe(rgb, depth, dm, K, T_wc, hits)
         exposure = None
         if exposure_ev is None and self.exposure.estimate:
             srgb, exposure = self._calibrate(robot, (rgb, use, dm, K, T_wc), run, flat.numpy(), px, w, second, tiles)
@@ -430,12 +446,12 @@ class FrameFuser:
         return out
 
     def _observe(self, rgb: np.ndarray, depth: np.ndarray, dm: np.ndarray, K: Intrinsics, T_wc: np.ndarray,
-                 px: np.ndarray, nf: int, nw: int, f: np.ndarray, dist: np.ndarray,
-                 cos_inc: np.ndarray, second: np.ndarray) -> tuple[torch.Tensor, ...]:
-        """The observations of pixels ``px`` (M,): floor pixels ``[0, nf)``, wall pixels ``[nf, nw)``, then ceiling
-        pixels, on faces ``f`` (M,) at ``dist`` (M,) metres with the cosine of their incidence ``cos_inc`` (M,);
-        ``second`` (M,) bool: those of the second tier, weighted by its window.
+                 hits: ColourHits) -> tuple[torch.Tensor, ...]:
+        """The observations of the pixels ``hits`` gives, in a frame of colour ``rgb`` (H, W, 3) uint8, ``depth`` and
+        model depth ``dm`` (H, W) float32 metres, seen by ``K`` at ``T_wc`` (4, 4).
         Returns flat texel index (M,) int64 and weight (M,), torch on the CPU, and sRGB (M, 3) float32 in [0, 1]."""
+        px, nf, nw, f, dist, cos_inc, second = (hits.px, hits.nf, hits.nw, hits.face, hits.dist, hits.cos_inc,
+                                                hits.second)
         # the points, by columns: direction R (rx, ry, 1) from the camera's rays, times the z-depth t
         rays = camera_rays(K)
         rx, ry, t = np.take(rays[:, 0], px), np.take(rays[:, 1], px), np.take(dm, px)

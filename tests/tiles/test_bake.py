@@ -4,7 +4,7 @@ import numpy as np
 import torch
 from state_helpers import frames_along, fuse_frames
 
-from parkingtwin.fusion import resolve
+from parkingtwin.fusion import ColourMode, resolve
 from parkingtwin.tiles.bake import BakeOptions, Halo, bake_tile
 from parkingtwin.tiles.build import bake_store, export_store
 from parkingtwin.tiles.cache import TileCache
@@ -160,7 +160,7 @@ def test_walls_that_run_on_into_the_next_tile_are_smoothed_across_the_border(fre
     reaches the neighbour (one far from it does not)."""
     from parkingtwin.fusion import resolve_tiers
     from parkingtwin.seams import SeamParams, seam_radius
-    from parkingtwin.tiles.bake import _bytes, _walls_smoothed
+    from parkingtwin.tiles.bake import WallSums, _bytes, _walls_smoothed
     from parkingtwin.tiles.wall_halo import bordered_walls, wall_links, wall_reach
 
     store = fresh_store()
@@ -176,8 +176,9 @@ def test_walls_that_run_on_into_the_next_tile_are_smoothed_across_the_border(fre
             samples, state = store.samples(t), cache.tiles[t]
             rgb, st = resolve_tiers(state.wall, "C")
             rgb, st = _bytes(rgb), st.cpu().numpy()
-            across = _walls_smoothed(store, t, rgb, st, walls, "C", SeamParams(), state.wall.device)
-            alone = _walls_smoothed(store, t, rgb, st, None, "C", SeamParams(), state.wall.device)
+            dev = state.wall.device
+            across = _walls_smoothed(WallSums(store, t, dev, walls, ColourMode.C), rgb, st, SeamParams())
+            alone = _walls_smoothed(WallSums(store, t, dev, None, ColourMode.C), rgb, st, SeamParams())
             rows, cols = samples.wall_rows, np.asarray(samples.wall_columns)
             seg = np.repeat(np.arange(len(cols)), cols * rows)
             u = (np.arange(len(seg)) - np.repeat((np.cumsum(cols) - cols) * rows, cols * rows)) // rows
