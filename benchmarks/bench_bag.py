@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from parkingtwin.bags import BagDataset, BagOptions, Camera
-from parkingtwin.bags.write import write_bag
+from parkingtwin.bags.write import BagEncoding, write_bag
 from parkingtwin.datasets import IcparkDataset
 
 
@@ -41,8 +41,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(args.keep or tmp) / f"zed_{args.storage}"
         t = time.perf_counter()
-        got = write_bag(args.dataset, out, camera=Camera.ZED, storage=args.storage, colour="jpeg", depth="32FC1",
-                        frames=args.frames, progress=True)
+        encoding = BagEncoding(camera=Camera.ZED, storage=args.storage, colour="jpeg", depth="32FC1")
+        got = write_bag(args.dataset, out, encoding, frames=args.frames, progress=True)
         write_s = time.perf_counter() - t
         world = tuple(np.array(got["world_from_odom"]).reshape(-1))
         t = time.perf_counter()

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import psutil
 
-from parkingtwin.sim import generate
+from parkingtwin.sim import SimOptions, generate
 
 
 def main() -> None:
@@ -26,7 +26,8 @@ def main() -> None:
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp())
     try:
-        s = generate(args.preset, tmp / "ds", seed=0, width=args.width, height=args.height, frames=args.frames)
+        s = generate(args.preset, tmp / "ds", seed=0, frames=args.frames,
+                     options=SimOptions(width=args.width, height=args.height))
         s.pop("contact_sheet")
         s["benchmark"] = "sim"
         s["machine"] = (

@@ -198,7 +198,7 @@ def _add_bake(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
-    from .sim import PRESETS, generate
+    from .sim import PRESETS, SimOptions, generate
 
     if args.preset not in PRESETS:
         raise InputError("--preset", f"unknown preset {args.preset!r}", f"use one of {', '.join(PRESETS)}")
@@ -210,9 +210,9 @@ def cmd_sim(args: argparse.Namespace) -> int:
         if value is not None and not low <= value <= high:  # 0 is not "the preset's": leave the flag out for that
             raise InputError(flag, f"{value} is outside {low}..{high}", "leave the flag out for the preset's value")
     params = params_from_args(args)
-    summary = generate(args.preset, args.out, seed=args.seed, osm=args.osm, map_params=params.map, width=args.width,
-                       height=args.height, frames=args.frames, pose_noise=args.pose_noise, progress=not args.json,
-                       trajectory=args.trajectory)
+    options = SimOptions(args.osm, params.map, args.width, args.height, args.pose_noise, args.trajectory,
+                         progress=not args.json)
+    summary = generate(args.preset, args.out, seed=args.seed, frames=args.frames, options=options)
     emit(
         args,
         summary,
@@ -442,15 +442,15 @@ def _add_bag_info(sub: argparse._SubParsersAction) -> None:
 
 def cmd_to_bag(args: argparse.Namespace) -> int:
     from .bags.topics import Camera
-    from .bags.write import write_bag
+    from .bags.write import BagEncoding, write_bag
 
     if args.depth_skew_ms and not (math.isfinite(args.depth_skew_ms) and abs(args.depth_skew_ms) < 1000):
         raise InputError("--depth-skew-ms", f"{args.depth_skew_ms} is not within 1000 ms")
     if args.frames is not None and args.frames < 1:
         raise InputError("--frames", f"{args.frames} is not a positive number of frames")
-    got = write_bag(args.dataset, args.out, camera=Camera(args.camera), storage=args.storage, colour=args.colour,
-                    depth=args.depth, frames=args.frames, depth_skew_ms=args.depth_skew_ms, progress=not args.json,
-                    exposure=not args.no_exposure)
+    encoding = BagEncoding(Camera(args.camera), args.storage, args.colour, args.depth, args.depth_skew_ms,
+                           exposure=not args.no_exposure)
+    got = write_bag(args.dataset, args.out, encoding, frames=args.frames, progress=not args.json)
     emit(args, got, [f"wrote {got['frames']} frames as a {got['camera']} robot records them: {got['bag']} "
                       f"({got['bytes'] / 1e6:.1f} MB); the odom frame in the world: {got['bag']}.world_from_odom.txt"])
     return 0

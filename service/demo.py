@@ -51,7 +51,7 @@ def open_dashboard(endpoint: str, port: int = 8080, site: str = "demo", floor: s
 
 
 def _dataset(out: Path, preset: str, width: int, height: int, frames: int | None, log) -> Path:
-    from parkingtwin.sim import generate
+    from parkingtwin.sim import SimOptions, generate
 
     ds = out / "dataset"
     want = {"preset": preset, "width": width, "height": height}
@@ -63,7 +63,7 @@ def _dataset(out: Path, preset: str, width: int, height: int, frames: int | None
     except (OSError, ValueError):
         pass
     log(f"rendering the {preset} sim at {width} x {height} into {ds} ...")
-    generate(preset, ds, width=width, height=height, frames=frames, progress=True)
+    generate(preset, ds, frames=frames, options=SimOptions(width=width, height=height, progress=True))
     return ds
 
 

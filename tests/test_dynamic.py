@@ -14,14 +14,14 @@ from parkingtwin.geometry import build_static_twin
 from parkingtwin.geometry.raycast import StaticRaycaster
 from parkingtwin.osm import read_floorplan
 from parkingtwin.params import Params
-from parkingtwin.sim import generate
+from parkingtwin.sim import SimOptions, generate
 from parkingtwin.tiles import TileGrid
 
 
 @pytest.fixture(scope="module")
 def seq(tmp_path_factory):
     out = tmp_path_factory.mktemp("dyn") / "ds"
-    generate("tiny", out, seed=1, width=320, height=180, frames=12)
+    generate("tiny", out, seed=1, frames=12, options=SimOptions(width=320, height=180))
     ds = IcparkDataset(out)
     p = Params()
     with warnings.catch_warnings():

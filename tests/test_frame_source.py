@@ -37,13 +37,14 @@ def _icpark_by_hand(out, tum: TumDataset):
 def sources(tmp_path_factory):
     """Reader kind -> where its input is: a sim sequence, a RealSense recording of it (PNG colour, 16UC1 depth, the
     driver's exposure metadata), the Kinect frames and an ICPARK folder written from them."""
-    from parkingtwin.bags.write import Camera, write_bag
+    from parkingtwin.bags.write import BagEncoding, Camera, write_bag
     from parkingtwin.sim import generate
 
     tmp = tmp_path_factory.mktemp("sources")
     sim = tmp / "sim"
     generate("tiny", sim, seed=8, frames=6)
-    bag = write_bag(sim, tmp / "bag", camera=Camera.REALSENSE, storage="mcap", colour="png", depth="16UC1")["bag"]
+    encoding = BagEncoding(camera=Camera.REALSENSE, storage="mcap", colour="png", depth="16UC1")
+    bag = write_bag(sim, tmp / "bag", encoding)["bag"]
     tum = TumDataset(KINECT, KINECT_K)
     return {"icpark": _icpark_by_hand(tmp / "icpark", tum), "sim": sim, "bag": bag, "tum": KINECT}
 

@@ -29,7 +29,7 @@ from parkingtwin.photometric import read_photometric
 from .exposure import METADATA_DEFINITION, METADATA_TYPE
 from .topics import Camera
 
-__all__ = ["BASE_FROM_OPTICAL", "LAYOUTS", "BagLayout", "RosMessages", "write_bag"]
+__all__ = ["BASE_FROM_OPTICAL", "LAYOUTS", "BagEncoding", "BagLayout", "RosMessages", "write_bag"]
 
 # base_link (x forward, y left, z up) from the camera's optical frame (x right, y down, z forward), 1.2 m up
 BASE_FROM_OPTICAL = np.array([[0.0, 0.0, 1.0, 0.10], [-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 1.20], [0, 0, 0, 1.0]])
@@ -183,13 +183,26 @@ def _depth_message(m: RosMessages, ns: int, frame: str, depth: np.ndarray, codec
     return "sensor_msgs/msg/Image", m.image(ns, frame, depth.astype(np.float32), "32FC1")
 
 
-def write_bag(dataset: str | Path, out: str | Path, camera: Camera = Camera.ZED, storage: str = "mcap",
-              colour: str = "jpeg", depth: str = "32FC1", frames: int | None = None, depth_skew_ms: float = 0.0,
-              progress: bool = False, exposure: bool = True) -> dict:
-    """Write ``frames`` (default all) of an ICPARK-layout sequence as a recording at ``out`` (``storage``: mcap,
-    sqlite3 or ros1). Frames are 30 frames/s apart; depth stamps ``depth_skew_ms`` after the colour's. Returns the
-    topics, ``world_from_odom`` (4, 4 as a list) and the bytes written. ``exposure`` false: no driver metadata
-    even where the layout has it (a recording made without it)."""
+@dataclass(frozen=True)
+class BagEncoding:
+    """How a recording is written: the ``camera``'s topics, the ``storage`` (mcap, sqlite3 or ros1), the ``colour``
+    and ``depth`` encodings, depth stamped ``depth_skew_ms`` after the colour, and the driver's ``exposure`` metadata
+    (false: a recording made without it)."""
+
+    camera: Camera = Camera.ZED
+    storage: str = "mcap"
+    colour: str = "jpeg"
+    depth: str = "32FC1"
+    depth_skew_ms: float = 0.0
+    exposure: bool = True
+
+
+def write_bag(dataset: str | Path, out: str | Path, encoding: BagEncoding = BagEncoding(),
+              frames: int | None = None, progress: bool = False) -> dict:
+    """Write ``frames`` (default all) of an ICPARK-layout sequence as a recording at ``out``, as ``encoding`` says.
+    Frames are 30 frames/s apart. Returns the topics, ``world_from_odom`` (4, 4 as a list) and the bytes written."""
+    e = encoding
+    camera, storage, colour, depth, exposure = e.camera, e.storage, e.colour, e.depth, e.exposure
     ds = IcparkDataset(dataset, photometric=False)  # the colour as the sensor gave it: no camera undoes its exposure
     cal = read_photometric(dataset, ds.names, (ds.K.height, ds.K.width)) if exposure else None
     exposure = cal.exposure if cal is not None else {}
@@ -218,7 +231,7 @@ def write_bag(dataset: str | Path, out: str | Path, camera: Camera = Camera.ZED,
             topics["metadata"] = lay.metadata
         writer.write(conn["tf_static"], T0_NS, m.serialize(m.transform(T0_NS, "base_link", lay.optical_frame,
                                                                        BASE_FROM_OPTICAL), "tf2_msgs/msg/TFMessage"))
-        skew = round(depth_skew_ms * 1e6)
+        skew = round(e.depth_skew_ms * 1e6)
         for i in tqdm(range(n), desc="bag", unit="frame", disable=not progress):
             ns = T0_NS + i * FRAME_NS
             odom = np.linalg.inv(world_from_odom) @ base[i]

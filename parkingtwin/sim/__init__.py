@@ -1,6 +1,6 @@
 """Synthetic parking lots and sensor sequences with ground truth: the benchmark every quality figure is measured on."""
 
-from .generate import generate
+from .generate import SimOptions, generate
 from .presets import PRESETS, SimPreset
 
-__all__ = ["generate", "PRESETS", "SimPreset"]
+__all__ = ["SimOptions", "generate", "PRESETS", "SimPreset"]

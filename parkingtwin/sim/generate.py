@@ -39,7 +39,7 @@ from .render import LightParams, Renderer, SensorParams
 from .scene import Vehicle, build_static_scene, lamp_grid, place_vehicles
 from .trajectory import lane_route, read_tum, resample
 
-__all__ = ["DATA_DIR", "ICPARK_MAP", "generate"]
+__all__ = ["DATA_DIR", "ICPARK_MAP", "SimOptions", "generate"]
 
 # the data folder: PARKINGTWIN_DATA, else ``shared/data`` beside the checkout (the real maps are read from there,
 # never copied in)
@@ -235,15 +235,31 @@ def _scene_json(w, p: SimPreset, seed: int, map_path: Path, evs: list[float], sh
             "pose_noise": str(p.pose_noise)}
 
 
-def generate(preset: str | SimPreset, out: str | Path, seed: int = 0, osm: str | Path | None = None,
-             map_params: MapParams = MapParams(), width: int | None = None, height: int | None = None,
-             frames: int | None = None, pose_noise: str | None = None, progress: bool = False,
-             workers: int = 0, trajectory: str | Path | None = None) -> dict:
-    """Render a sequence and its ground truth into ``out``; returns the summary (also in ``out/summary.json``).
+@dataclass(frozen=True)
+class SimOptions:
+    """What a sim run changes of its preset: the map (``osm``: a file, None: the preset's; ``map_params`` to read
+    it), the camera's ``width`` and ``height`` (None: the preset's), the odometry's ``pose_noise`` model (None: the
+    preset's), a ``trajectory`` (a TUM file of camera poses to follow, every one of them unless ``frames``, not the
+    lanes); ``workers``: processes rendering frames (0: one per core for a long sequence, else this process alone);
+    ``progress``: a bar."""
 
-    ``workers``: processes rendering frames (0: one per core for a long sequence, else this process alone).
-    ``trajectory``: a TUM file of camera poses to follow (every one of them unless ``frames``), not the lanes.
-    """
+    osm: str | Path | None = None
+    map_params: MapParams = MapParams()
+    width: int | None = None
+    height: int | None = None
+    pose_noise: str | None = None
+    trajectory: str | Path | None = None
+    workers: int = 0
+    progress: bool = False
+
+
+def generate(preset: str | SimPreset, out: str | Path, seed: int = 0, frames: int | None = None,
+             options: SimOptions = SimOptions()) -> dict:
+    """Render a sequence of ``frames`` (None: the preset's) and its ground truth into ``out``, as ``options`` say;
+    returns the summary (also in ``out/summary.json``)."""
+    o = options
+    osm, map_params, width, height, pose_noise = o.osm, o.map_params, o.width, o.height, o.pose_noise
+    progress, workers, trajectory = o.progress, o.workers, o.trajectory
     t0 = time.perf_counter()
     p = PRESETS[preset] if isinstance(preset, str) else preset
     if trajectory is not None:

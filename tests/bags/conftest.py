@@ -48,8 +48,8 @@ def seq_store(_seq_store, tmp_path):
 def zed_bag(seq, tmp_path_factory):
     """(bag path, world_from_odom file) of the sequence as a ZED robot records it: JPEG colour, 32FC1 depth, odometry
     and tf, in MCAP."""
-    from parkingtwin.bags.write import write_bag
+    from parkingtwin.bags.write import BagEncoding, write_bag
 
-    got = write_bag(seq, tmp_path_factory.mktemp("zed") / "zed_bag", camera="zed", storage="mcap", colour="jpeg",
-                    depth="32FC1", depth_skew_ms=4.0)
+    encoding = BagEncoding(camera="zed", storage="mcap", colour="jpeg", depth="32FC1", depth_skew_ms=4.0)
+    got = write_bag(seq, tmp_path_factory.mktemp("zed") / "zed_bag", encoding)
     return Path(got["bag"]), Path(got["bag"] + ".world_from_odom.txt")

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from parkingtwin.bags import BagDataset, BagOptions, Camera
-from parkingtwin.bags.write import write_bag
+from parkingtwin.bags.write import BagEncoding, write_bag
 from parkingtwin.cli import main
 from parkingtwin.datasets import IcparkDataset
 from parkingtwin.errors import InputError
@@ -38,8 +38,9 @@ def _texels_differing(a, b, tol: float = 1e-4) -> tuple[int, int]:
 def test_bag_fuses_as_its_folder(seq, seq_store, tmp_path, storage, colour, depth, camera):
     """The same frames as a lossless recording and as a folder give the same accumulators (within 1e-4): the bag's
     colour is the raw frames' (no camera undoes its exposure), both self-calibrated alike."""
-    got = write_bag(seq, tmp_path / "rec", camera=camera, storage=storage, colour=colour, depth=depth,
-                    depth_skew_ms=-6.0, exposure=False)  # without RealSense's metadata (see the test below)
+    # without RealSense's metadata (see the test below)
+    got = write_bag(seq, tmp_path / "rec", BagEncoding(camera, storage, colour, depth, depth_skew_ms=-6.0,
+                                                       exposure=False))
     folder, bag = seq_store("folder"), seq_store("bag")
     raw = tmp_path / "raw.toml"
     raw.write_text("[dataset]\nphotometric = false\n")
@@ -64,7 +65,7 @@ def test_realsense_metadata_gives_each_frames_exposure(seq, seq_store, tmp_path)
     from parkingtwin.datasets import known_photometry
     from parkingtwin.photometric import read_photometric, write_photometric
 
-    got = write_bag(seq, tmp_path / "rec", camera="realsense", storage="mcap", colour="raw", depth="16UC1")
+    got = write_bag(seq, tmp_path / "rec", BagEncoding(camera="realsense", storage="mcap", colour="raw", depth="16UC1"))
     assert got["topics"]["metadata"] == "/camera/camera/color/metadata"
     folder = IcparkDataset(seq, photometric=False)
     truth = read_photometric(seq, folder.names, (folder.K.height, folder.K.width)).exposure
@@ -112,7 +113,8 @@ def test_realsense_metadata_gives_each_frames_exposure(seq, seq_store, tmp_path)
 
 
 def test_ros1_bag_compressed_depth(seq, tmp_path):
-    got = write_bag(seq, tmp_path / "rec.bag", camera="generic", storage="ros1", colour="png", depth="compressedDepth")
+    encoding = BagEncoding(camera="generic", storage="ros1", colour="png", depth="compressedDepth")
+    got = write_bag(seq, tmp_path / "rec.bag", encoding)
     ds = BagDataset(got["bag"], BagOptions(world_from_odom=world_tuple(got["bag"] + ".world_from_odom.txt")))
     ref = IcparkDataset(seq, photometric=False)  # the frames as the camera gave them
     assert len(ds) == len(ref)

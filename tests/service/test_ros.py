@@ -10,15 +10,15 @@ from svc_helpers import finish, start, wait_ready, worker_in_process
 
 from parkingtwin.bags.dataset import BagOptions
 from parkingtwin.bags.topics import Camera
-from parkingtwin.bags.write import write_bag
+from parkingtwin.bags.write import BagEncoding, write_bag
 from parkingtwin.service.keys import Keys
 from parkingtwin.service.ros import KeyStyle, RosBridge, ros_key, type_from_key
 
 
 @pytest.fixture(scope="module")
 def zed_bag(tiny_ds, tmp_path_factory):
-    got = write_bag(tiny_ds, tmp_path_factory.mktemp("ros") / "zed", camera="zed", storage="mcap", colour="jpeg",
-                    depth="32FC1", depth_skew_ms=3.0)
+    encoding = BagEncoding(camera="zed", storage="mcap", colour="jpeg", depth="32FC1", depth_skew_ms=3.0)
+    got = write_bag(tiny_ds, tmp_path_factory.mktemp("ros") / "zed", encoding)
     return got["bag"], got["bag"] + ".world_from_odom.txt"
 
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from parkingtwin.cli import main
-from parkingtwin.sim import generate
+from parkingtwin.sim import SimOptions, generate
 from tests.conftest import ICPARK, LONDON
 
 
@@ -74,7 +74,7 @@ def test_same_seed_same_bytes(tiny, tmp_path):
 @pytest.mark.slow
 def test_demo_difficulty_is_real(tmp_path):
     # the demo preset at a quarter of its resolution: the statistics do not depend on the pixel count
-    s = generate("demo", tmp_path / "demo", seed=0, width=320, height=180)
+    s = generate("demo", tmp_path / "demo", seed=0, options=SimOptions(width=320, height=180))
     assert s["frames"] == 600
     assert s["vehicle_share_mean"] >= 0.15
     assert s["vehicle_share_max"] >= 0.40

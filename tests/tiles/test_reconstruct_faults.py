@@ -11,7 +11,7 @@ import pytest
 
 from parkingtwin.cli import main
 from parkingtwin.params import MapParams
-from parkingtwin.sim import generate
+from parkingtwin.sim import SimOptions, generate
 from tests.conftest import LONDON
 
 
@@ -82,7 +82,7 @@ def test_frames_without_a_usable_pixel_are_skipped_and_counted(seq, tmp_path, ca
 
 def test_a_store_of_another_map_is_refused(seq, tmp_path, capsys):
     other = tmp_path / "other"
-    generate("tiny", other, seed=6, frames=6, osm=str(LONDON))
+    generate("tiny", other, seed=6, frames=6, options=SimOptions(osm=str(LONDON)))
     assert _reconstruct(other, tmp_path / "london.zarr") == 0
     capsys.readouterr()
     assert _reconstruct(seq, tmp_path / "london.zarr") == 2
@@ -99,7 +99,7 @@ def test_a_store_of_another_map_is_refused(seq, tmp_path, capsys):
 
 def test_the_level_a_sequence_was_recorded_on_is_kept(tmp_path, capsys):
     ds = tmp_path / "l1"
-    generate("tiny", ds, seed=7, frames=6, osm=str(LONDON), map_params=MapParams(level="1"))
+    generate("tiny", ds, seed=7, frames=6, options=SimOptions(osm=str(LONDON), map_params=MapParams(level="1")))
     assert json.loads((ds / "map.json").read_text())["level"] == "1"
     assert _reconstruct(ds, tmp_path / "l1.zarr") == 0
     assert main(["store", "info", str(tmp_path / "l1.zarr"), "--json"]) == 0

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from parkingtwin.params import Params, TileParams
-from parkingtwin.sim import generate
+from parkingtwin.sim import SimOptions, generate
 from parkingtwin.tiles.build import bake_store, build_geometry
 from parkingtwin.tiles.reconstruct import reconstruct
 from parkingtwin.tiles.store import TileStore
@@ -24,7 +24,7 @@ def _build(map_path, out, params=Params()):
 def icpark_tiny(tmp_path_factory):
     """A short sequence driven on the ICPARK map (the region preset's route start), at 320 x 180."""
     out = tmp_path_factory.mktemp("icpark") / "ds"
-    generate("tiny", out, seed=5, osm=ICPARK, frames=24)
+    generate("tiny", out, seed=5, frames=24, options=SimOptions(osm=ICPARK))
     return out
 
 
