@@ -57,7 +57,7 @@ def _stream(store: TileStore, frames: int, cache_mb: float, per_tile: int) -> di
         update = synthetic_update(store, xy[k], rng, per_tile=per_tile)
         t = time.perf_counter()
         for tile, obs in update.items():
-            cache.fuse(tile, "bench", k, *obs)
+            cache.fuse(tile, "bench", k, obs)
         fuse_s += time.perf_counter() - t
         touched += len(update)
         if k % 50 == 0 or k == frames - 1:

@@ -98,7 +98,7 @@ def main() -> None:
                                   radius_m=2.0, per_tile=5000)
         with TileCache(store) as cache:
             for tile, obs in update.items():
-                cache.fuse(tile, "bench", 1, *obs)
+                cache.fuse(tile, "bench", 1, obs)
         third = write_tileset(TileStore.open(tmp / "twin.zarr", "r+"), out, origin, **codecs)
         rows = levels(tmp / "plain")  # texture sizes and image shares, read from the uncompressed files
         for r in rows:

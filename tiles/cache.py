@@ -14,7 +14,7 @@ from parkingtwin.memory import set_mmap_threshold
 
 from .committer import Committer
 from .grid import TileId
-from .state import BakeOffer, Changes, TileState
+from .state import BakeOffer, Changes, Observations, TileState
 from .store import TileLock, TileStore
 
 __all__ = ["CacheStats", "TileCache"]
@@ -84,12 +84,12 @@ class TileCache:
         self._evict(keep=tile)
         return state
 
-    def fuse(self, tile: TileId, robot: str, seq: int, floor_index=None, floor_sums=None, wall_index=None,
-             wall_sums=None, ceiling_index=None, ceiling_sums=None) -> bool:
-        """Fuse one frame's observations of ``tile`` (see :meth:`TileState.fuse`); False for a replayed frame."""
+    def fuse(self, tile: TileId, robot: str, seq: int, obs: Observations | None = None) -> bool:
+        """Fuse one frame's observations of ``tile`` (per surface, see :meth:`TileState.fuse`); False for a replayed
+        frame."""
         state = self.get(tile)
         with state.lock:
-            fused = state.fuse(robot, seq, floor_index, floor_sums, wall_index, wall_sums, ceiling_index, ceiling_sums)
+            fused = state.fuse(robot, seq, obs)
         if fused:
             self.dirty.add(tile)
         return fused

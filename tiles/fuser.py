@@ -432,7 +432,8 @@ class FrameFuser:
                 if only is not None and key not in only:
                     elsewhere.append(key)
                     continue
-                new = self.cache.fuse(key, robot, seq, *obs(fa, fb), *obs(wa, wb), *obs(ca, cb))
+                new = self.cache.fuse(key, robot, seq, {Surface.FLOOR: obs(fa, fb), Surface.WALL: obs(wa, wb),
+                                                        Surface.CEILING: obs(ca, cb)})
                 (fused if new else replayed).append(key)
         return fused, replayed, elsewhere
 

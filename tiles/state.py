@@ -5,16 +5,21 @@ from __future__ import annotations
 
 import math
 import threading
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
 from parkingtwin.fusion import C, accumulate
+from parkingtwin.geometry import Surface
 
 from .grid import TileId
 
-__all__ = ["FrameLog", "TileState", "BakeOffer", "Changes", "Rect", "Span"]
+__all__ = ["FrameLog", "TileState", "BakeOffer", "Changes", "Observations", "Rect", "Span"]
+
+# one frame's observations of a tile: per surface, (M,) int64 flat texel indices and their (M, C) sums
+Observations = Mapping[Surface, tuple[torch.Tensor | None, torch.Tensor | None]]
 
 Rect = tuple[int, int, int, int]  # floor or ceiling texels: rows v0, v1, columns u0, u1 (half-open)
 Span = tuple[int, int]  # wall samples start, stop (half-open)
@@ -175,31 +180,23 @@ class TileState:
             self.dirty = True
         return self.label()
 
-    def fuse(
-        self,
-        robot: str,
-        seq: int,
-        floor_index: torch.Tensor | None = None,
-        floor_sums: torch.Tensor | None = None,
-        wall_index: torch.Tensor | None = None,
-        wall_sums: torch.Tensor | None = None,
-        ceiling_index: torch.Tensor | None = None,
-        ceiling_sums: torch.Tensor | None = None,
-    ) -> bool:
-        """Add one frame's observations; a frame this tile has fused already changes nothing (returns False).
+    def part(self, surface: Surface) -> torch.Tensor:
+        """The (C, K) accumulators of ``surface`` (FLOOR, WALL or CEILING)."""
+        return {Surface.FLOOR: self.floor, Surface.WALL: self.wall, Surface.CEILING: self.ceiling}[surface]
 
-        Args:
-            floor_index: (M,) int64 flat floor texel indices; floor_sums: (M, C) from ``fusion.observation_sums``.
-            wall_index, wall_sums; ceiling_index, ceiling_sums: the same for wall and ceiling texels.
-        """
+    def fuse(self, robot: str, seq: int, obs: Observations | None = None) -> bool:
+        """Add one frame's observations ``obs``: per surface, (M,) int64 flat texel indices and their (M, C) sums
+        (``fusion.observation_sums``); a surface left out (or None) saw nothing. A frame this tile has fused already
+        changes nothing (returns False)."""
         if (robot, seq) in self.log:
             return False
-        for acc, index, sums in ((self.floor, floor_index, floor_sums), (self.wall, wall_index, wall_sums),
-                                 (self.ceiling, ceiling_index, ceiling_sums)):
-            if index is not None and len(index):
-                accumulate(acc, index, sums)
+        obs = obs or {}
+        index = {s: i for s, (i, _) in obs.items() if i is not None and len(i)}
+        for surface, i in index.items():
+            accumulate(self.part(surface), i, obs[surface][1])
         self.changed = self.changed | _changes(math.isqrt(self.floor.shape[1]), math.isqrt(self.ceiling.shape[1]),
-                                               floor_index, wall_index, ceiling_index)
+                                               index.get(Surface.FLOOR), index.get(Surface.WALL),
+                                               index.get(Surface.CEILING))
         self.log.add(robot, seq)
         self.dirty = self.unsaved = True
         return True

@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from parkingtwin.fusion import observation_sums
+from parkingtwin.geometry import Surface
 
 from .grid import TileId
 from .store import TileStore
@@ -53,12 +54,9 @@ def synthetic_update(store: TileStore, xy: np.ndarray, rng: np.random.Generator,
         m = per_tile // 4 if nc else 0  # the ceiling's texels are coarser: fewer observations
         ceiling_index = torch.as_tensor((v[:m] * nc // n) * nc + u[:m] * nc // n, dtype=torch.int64, device=device)
         ceiling_rgb = torch.full((len(ceiling_index), 3), 0.8 * min(gain, 1.2), device=device)
-        out[tile] = (
-            floor_index,
-            observation_sums(rgb, w),
-            wall_index,
-            observation_sums(wall_rgb, torch.ones(k, device=device)),
-            ceiling_index,
-            observation_sums(ceiling_rgb, w[:m]),
-        )
+        out[tile] = {
+            Surface.FLOOR: (floor_index, observation_sums(rgb, w)),
+            Surface.WALL: (wall_index, observation_sums(wall_rgb, torch.ones(k, device=device))),
+            Surface.CEILING: (ceiling_index, observation_sums(ceiling_rgb, w[:m])),
+        }
     return out

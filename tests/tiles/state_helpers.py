@@ -23,7 +23,7 @@ def frames_along(store, count=12, seed=0):
 def fuse_frames(cache, frames):
     for robot, seq, update in frames:
         for tile, obs in update.items():
-            cache.fuse(tile, robot, seq, *obs)
+            cache.fuse(tile, robot, seq, obs)
 
 
 def colours_of(store):

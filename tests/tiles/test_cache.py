@@ -14,7 +14,7 @@ def test_cache_stays_within_budget_and_flushes_on_eviction(fresh_store):
     peak = 0
     for robot, seq, update in frames:
         for tile, obs in update.items():
-            cache.fuse(tile, robot, seq, *obs)
+            cache.fuse(tile, robot, seq, obs)
             peak = max(peak, cache.nbytes)
     assert cache.stats.evictions > 0 and cache.stats.flushes > 0
     assert peak <= 2 * one_tile
@@ -38,7 +38,7 @@ def test_a_frames_tiles_stay_through_evictions(fresh_store):
     for robot, seq, update in frames:
         with cache.holding(scan):  # every frame over the same tiles: a cyclic scan
             for tile, obs in update.items():
-                cache.fuse(tile, robot, seq, *obs)
+                cache.fuse(tile, robot, seq, obs)
     assert cache.stats.misses == len(scan) and cache.stats.evictions == 0
     assert set(cache.tiles) == set(scan) and cache.nbytes > cache.budget
     cache.fuse(other, "late", 0)
@@ -62,7 +62,7 @@ def test_checkpoints_in_a_committer_thread_match_inline_ones(fresh_store):
     cache = TileCache(store, budget_mb=1.5 * one_tile / 2**20, committer=committer)
     for k, (robot, seq, update) in enumerate(frames):
         for tile, obs in update.items():
-            cache.fuse(tile, robot, seq, *obs)
+            cache.fuse(tile, robot, seq, obs)
         if k % 3 == 2:
             cache.flush()
     cache.close()

@@ -27,16 +27,18 @@ def _local_change(store, cache, tile, rect, seq, rng, walls=False):
     S, texel = store.grid.size_m, store.geometry.floor_texel_m
     v0, v1, u0, u1 = rect
     centre = np.array([tile[0] * S + (u0 + u1) / 2 * texel, tile[1] * S + (v0 + v1) / 2 * texel])
-    fi, fs, wi, ws, ci, cs = synthetic_update(store, centre, rng, radius_m=30.0, per_tile=60_000)[tile]
+    got = synthetic_update(store, centre, rng, radius_m=30.0, per_tile=60_000)[tile]
+    (fi, fs), (wi, ws), (ci, cs) = (got[s] for s in (Surface.FLOOR, Surface.WALL, Surface.CEILING))
     v, u = fi // n, fi % n
     keep = (v >= v0) & (v < v1) & (u >= u0) & (u < u1)
     assert int(keep.sum()) > 50
     if walls:  # and a span of the walls and the ceiling in the middle of their samples
         w = (wi >= wi.max() // 3) & (wi < wi.max() // 2)
         c = (ci >= ci.max() // 3) & (ci < ci.max() // 2) if len(ci) else ci > 0
-        cache.fuse(tile, "r9", seq, fi[keep], fs[keep], wi[w], ws[w], ci[c], cs[c])
+        cache.fuse(tile, "r9", seq, {Surface.FLOOR: (fi[keep], fs[keep]), Surface.WALL: (wi[w], ws[w]),
+                                     Surface.CEILING: (ci[c], cs[c])})
     else:
-        cache.fuse(tile, "r9", seq, fi[keep], fs[keep])
+        cache.fuse(tile, "r9", seq, {Surface.FLOOR: (fi[keep], fs[keep])})
 
 
 def _band(cache, n):
@@ -227,10 +229,10 @@ def test_a_wall_change_only_the_neighbours_inference_reads_is_inferred_again_to_
         rows, start = theirs.wall_rows, int((np.cumsum(theirs.wall_columns) - theirs.wall_columns)[link.theirs])
         span = ((start + live.r_wall + 2) * rows, (start + live.r_wall_infer - 2) * rows)
         xy = np.mean(theirs.walls[link.theirs], axis=0)
-        _, _, wi, ws, _, _ = synthetic_update(store, xy, rng, radius_m=30.0, per_tile=200_000)[nb]
+        wi, ws = synthetic_update(store, xy, rng, radius_m=30.0, per_tile=200_000)[nb][Surface.WALL]
         keep = (wi >= span[0]) & (wi < span[1])
         assert int(keep.sum()) > 100
-        cache.fuse(nb, "r9", 400, np.zeros(0, np.int64), np.zeros((0, C), np.float32), wi[keep], ws[keep])
+        cache.fuse(nb, "r9", 400, {Surface.WALL: (wi[keep], ws[keep])})
         assert t not in wall_reach(store, nb, span, live.r_wall) and t in wall_reach(store, nb, span,
                                                                                     live.r_wall_infer)
         assert live.reinfer(t, {Surface.WALL})

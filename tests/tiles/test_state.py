@@ -48,7 +48,7 @@ def test_a_store_without_a_ceiling(tmp_path):
     t = store.tiles[0]
     assert not (store.mesh(t).surface == Surface.CEILING).any() and store.samples(t).n_ceiling == 0
     frames = frames_along(store, 3)
-    assert all(len(obs[4]) == 0 for _, _, u in frames for obs in u.values())
+    assert all(len(obs[Surface.CEILING][0]) == 0 for _, _, u in frames for obs in u.values())
     with TileCache(store) as cache:
         fuse_frames(cache, frames)
     fused = next(t for t in store.tiles if store.state_info(t))
@@ -66,7 +66,7 @@ def test_replayed_frame_changes_nothing(fresh_store):
     versions = store.info()["versions"]
     with TileCache(store) as cache:
         robot, seq, update = frames[2]
-        assert not any(cache.fuse(t, robot, seq, *obs) for t, obs in update.items())
+        assert not any(cache.fuse(t, robot, seq, obs) for t, obs in update.items())
         assert cache.flush() == 0
     assert_same_colours(before, colours_of(store), tol=0)
     assert store.info()["versions"] == versions

@@ -114,7 +114,7 @@ def _commit(store: TileStore, xy: tuple[float, float], seq: int) -> set:
     update = synthetic_update(store, np.array(xy), np.random.default_rng(seq), radius_m=3.0, per_tile=3000)
     with TileCache(store) as cache:
         for tile, obs in update.items():
-            cache.fuse(tile, "r1", seq, *obs)
+            cache.fuse(tile, "r1", seq, obs)
     return set(update)
 
 
