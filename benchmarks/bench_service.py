@@ -24,6 +24,7 @@ import tempfile
 import threading
 import time
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 import psutil
@@ -55,10 +56,25 @@ def _watch_rss(w: subprocess.Popen, peak: list[float], samples: list) -> None:
         time.sleep(0.5)
 
 
-def run(dataset: Path, template: Path, work: Path, robots: int, rate: str, queue: int, frames: int,
-        loops: int = 1, cache_mb: float | None = None, infer: bool = True) -> dict:
-    """One worker on loopback and ``robots`` robots sending ``frames`` between them at ``rate``; the worker's
-    figures (its last status), peak RSS and RSS samples."""
+@dataclass(frozen=True)
+class Case:
+    """One run: ``robots`` robots sending ``frames`` between them at ``rate`` frames/s each (``loops`` times), the
+    worker's inbox of ``queue`` frames a robot, its tile cache (``cache_mb``; None: the default) and ``infer``."""
+
+    robots: int
+    rate: str
+    queue: int
+    frames: int
+    loops: int = 1
+    cache_mb: float | None = None
+    infer: bool = True
+
+
+def run(dataset: Path, template: Path, work: Path, case: Case) -> dict:
+    """One worker on loopback (its store a copy of ``template`` in ``work``) and the robots of ``case`` replaying
+    ``dataset``; the worker's figures (its last status), peak RSS and RSS samples."""
+    robots, rate, queue, frames = case.robots, case.rate, case.queue, case.frames
+    loops, cache_mb, infer = case.loops, case.cache_mb, case.infer
     store = work / f"run{robots}_{rate}.zarr"
     shutil.rmtree(store, ignore_errors=True)
     shutil.copytree(template, store)
@@ -104,8 +120,8 @@ def _stages(lat: dict) -> str:
 
 
 def _throughput(ds: Path, template: Path, work: Path, n: int, args: argparse.Namespace) -> dict:
-    r = run(ds, template, work, n, args.rate, args.queue, args.frames, cache_mb=args.cache_mb,
-            infer=not args.no_infer)
+    r = run(ds, template, work, Case(n, args.rate, args.queue, args.frames, cache_mb=args.cache_mb,
+                                     infer=not args.no_infer))
     r["rss_peak_by_quarter_mb"] = _by_part(r.pop("rss"), 4)
     drops, rejects = sum(r["drops"].values()), sum(r["rejects"].values())
     accounted = r["fused"] + drops + rejects
@@ -123,7 +139,7 @@ def _throughput(ds: Path, template: Path, work: Path, n: int, args: argparse.Nam
 
 def _latency(ds: Path, template: Path, work: Path, args: argparse.Namespace, one: dict | None) -> dict:
     rate = args.latency_rate or round(0.6 * 1000 / (one["fuse_ms"] + one["decode_ms"]), 1)
-    r = run(ds, template, work, 1, str(rate), 64, args.frames)
+    r = run(ds, template, work, Case(1, str(rate), 64, args.frames))
     r.pop("rss")
     print(f"latency at {rate} frames/s (1 robot, default queue): {_stages(r['latency_ms'])}; drops {r['drops']}; "
           f"fuse {r['fuse_ms']} ms + decode {r['decode_ms']} ms per frame; load average {r['load_average']}",
@@ -134,7 +150,7 @@ def _latency(ds: Path, template: Path, work: Path, args: argparse.Namespace, one
 def _soak(ds: Path, template: Path, work: Path, args: argparse.Namespace) -> dict:
     n = len(list((ds / "pose").glob("*.txt")))
     loops = -(-args.soak // n)
-    r = run(ds, template, work, 1, str(args.soak_rate), 64, n, loops=loops)
+    r = run(ds, template, work, Case(1, str(args.soak_rate), 64, n, loops=loops))
     # the robot sends at a constant rate: tenths of the run are tenths of the frames
     r["rss_peak_by_tenth_mb"] = _by_part(r.pop("rss"), 10)
     print(f"soak at {args.soak_rate} frames/s: {r['fused']}/{r['sent']} frames fused ({loops} loops of {n}), "

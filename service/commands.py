@@ -203,14 +203,14 @@ def cmd_ros_robot(args: argparse.Namespace) -> int:
     from parkingtwin.bags.flags import bag_options
 
     from .keys import Keys
-    from .ros import RosBridge
+    from .ros import RosBridge, RosNaming
     from .session import config_from_args
 
     _ros_checks(args)
     options, stop = bag_options(args), _stop_on_signals()
     with zenoh.open(config_from_args(args)) as session:
-        bridge = RosBridge(session, Keys(args.site, args.floor), args.robot, options, args.keys, args.domain_id,
-                           args.namespace, args.colour)
+        naming = RosNaming(args.keys, args.domain_id, args.namespace)
+        bridge = RosBridge(session, Keys(args.site, args.floor), args.robot, options, naming, args.colour)
         emit(args, {"event": "ready", "robot": args.robot, "topics": bridge.topics},
                f"ros-robot {args.robot}: {args.keys} topics {bridge.topics} -> {bridge.keys.frames(args.robot)}")
         t0 = time.monotonic()

@@ -38,7 +38,7 @@ from parkingtwin.params import ServiceParams
 from .keys import Keys
 from .messages import FrameHeader, encode_frame
 
-__all__ = ["KeyStyle", "LivePairer", "RosBridge", "live_topics", "ros_key", "type_from_key"]
+__all__ = ["KeyStyle", "LivePairer", "RosBridge", "RosNaming", "live_topics", "ros_key", "type_from_key"]
 
 _TYPES = {"colour": None, "depth": None, "info": "sensor_msgs/msg/CameraInfo", "odom": "nav_msgs/msg/Odometry",
           "tf": "tf2_msgs/msg/TFMessage", "tf_static": "tf2_msgs/msg/TFMessage"}
@@ -48,6 +48,16 @@ _NAMESPACE = {Camera.ZED: "/zed/zed_node", Camera.REALSENSE: "/camera/camera", C
 class KeyStyle(str, Enum):
     RMW_ZENOH = "rmw_zenoh"
     BRIDGE = "bridge"
+
+
+@dataclass(frozen=True)
+class RosNaming:
+    """Where a robot's ROS 2 topics are on zenoh: the key ``style`` (rmw_zenoh's or zenoh-bridge-ros2dds'), the ROS
+    ``domain`` id and the robot's topic ``namespace`` (None: the camera preset's)."""
+
+    style: KeyStyle = KeyStyle.RMW_ZENOH
+    domain: int = 0
+    namespace: str | None = None
 
 
 def ros_key(style: KeyStyle, topic: str, msgtype: str | None = None, domain: int = 0, type_hash: str = "*") -> str:
@@ -195,11 +205,12 @@ class RosBridge:
     """
 
     def __init__(self, session: zenoh.Session, keys: Keys, robot: str, options: BagOptions,
-                 style: KeyStyle = KeyStyle.RMW_ZENOH, domain: int = 0, namespace: str | None = None,
-                 colour_codec: str = "jpeg", limits: ServiceParams = ServiceParams()) -> None:
+                 naming: RosNaming = RosNaming(), colour_codec: str = "jpeg",
+                 limits: ServiceParams = ServiceParams()) -> None:
         from rosbags.typesys import Stores, get_typestore
 
-        self.session, self.keys, self.robot, self.style = session, keys, robot, KeyStyle(style)
+        domain, namespace = naming.domain, naming.namespace
+        self.session, self.keys, self.robot, self.style = session, keys, robot, KeyStyle(naming.style)
         # what a worker takes (its defaults): a larger camera or message is refused here, counted, not sent to vanish
         self.max_pixels, self.max_bytes = limits.max_pixels, limits.max_message_bytes
         self.camera_changes = 0

@@ -15,6 +15,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import msgpack
 import zenoh
@@ -26,7 +27,7 @@ from .keys import Keys
 from .session import undeclare_all
 from .writers import live_workers
 
-__all__ = ["parse_shard", "shard_ranges", "Shards", "ReplayBuffer"]
+__all__ = ["parse_shard", "shard_ranges", "ShardPolicy", "Shards", "ReplayBuffer"]
 
 
 def parse_shard(text: str) -> tuple[int, int] | str:
@@ -71,14 +72,24 @@ class ReplayBuffer:
         self.items = keep
 
 
+@dataclass(frozen=True)
+class ShardPolicy:
+    """How a worker shares a floor: a range orphaned ``takeover_after_s`` is taken over; an ``auto`` worker alone
+    cuts the floor into ``n_auto`` ranges; ``peers``: the floor's workers by name (None: any owner token counts)."""
+
+    takeover_after_s: float = 0.5
+    n_auto: int = 4
+    peers: frozenset[str] | None = None
+
+
 class Shards:
     """This worker's share of a floor and what it knows of the other owners. Thread-safe; :meth:`poll` (the fuse
     thread) returns the ranges this worker should take over now."""
 
     def __init__(self, session: zenoh.Session, keys: Keys, name: str, tiles: list[TileId], spec: tuple[int, int] | str,
-                 takeover_after_s: float = 0.5, n_auto: int = 4,
-                 new_epoch: Callable[[str], int] | None = None, peers: frozenset[str] | None = None) -> None:
-        self.session, self.keys, self.name, self.after_s = session, keys, name, takeover_after_s
+                 policy: ShardPolicy = ShardPolicy(), new_epoch: Callable[[str], int] | None = None) -> None:
+        n_auto, peers = policy.n_auto, policy.peers
+        self.session, self.keys, self.name, self.after_s = session, keys, name, policy.takeover_after_s
         # the floor's workers named at start (None: any): owner and status tokens of other names are ignored, as in
         # peer mode nothing authenticates them (behind routers the ACL lets only workers declare them)
         self.peers = None if peers is None else frozenset(peers) | {name}

@@ -39,7 +39,7 @@ from .ledger import Ledger, WorkerStats
 from .messages import FrameLimits, Reason
 from .occupancy import OccupancyPublisher
 from .ownership import Ownership
-from .shards import ReplayBuffer, Shards
+from .shards import ReplayBuffer, ShardPolicy, Shards
 from .status import StatusSources, status_message
 from .trajectories import Trajectories
 from .transport import Transport
@@ -154,8 +154,8 @@ class Worker:
         o = self.options
         if o.shard is not None:
             sp = self.params.service
-            shards = Shards(self.session, self.keys, self.name, self.store.tiles, o.shard,
-                            sp.takeover_after_s, new_epoch=self.store.new_epoch, peers=o.shard_peers)
+            policy = ShardPolicy(sp.takeover_after_s, peers=o.shard_peers)
+            shards = Shards(self.session, self.keys, self.name, self.store.tiles, o.shard, policy, self.store.new_epoch)
             self.ownership = Ownership(shards, ReplayBuffer(int(sp.replay_mb * 2**20)), self.store, self.ingest,
                                        self.checkpoints, self.committer, self.ledger, self._taken)
             self.updates.sharded = True

@@ -654,9 +654,9 @@ def baked_scene(store: TileStore, baked: BakedTile, texture: str = "png") -> lis
     """The tile as trimesh parts (z-up) with its floor texture, wall atlas and ceiling texture (written as
     ``texture``: png or jpeg)."""
     mesh: TileMesh = store.mesh(baked.tile)
-    return tile_scene(mesh, store.grid.bounds(baked.tile), baked.floor, name=tile_key(baked.tile),
-                      wall_atlas=baked.atlas, wall_uv=baked.wall_uv, ceiling_texture=baked.ceiling, texture=texture,
-                      states=texel_states(baked))
+    images = {Surface.FLOOR: baked.floor, Surface.WALL: baked.atlas, Surface.CEILING: baked.ceiling}
+    return tile_scene(mesh, store.grid.bounds(baked.tile), tile_key(baked.tile), images, baked.wall_uv, texture,
+                      texel_states(baked))
 
 
 def texel_states(baked: BakedTile) -> dict[Surface, np.ndarray]:

@@ -116,7 +116,8 @@ def _prior_parts(store: TileStore, tile, texel_m: float | None = None) -> list:
     spaces, marks = store.plan_geometry()
     texel = texel_m or store.geometry.floor_texel_m
     bounds = store.grid.bounds(tile)
-    return tile_scene(store.mesh(tile), bounds, plan_texture(spaces, marks, bounds, texel), name=tile_key(tile))
+    return tile_scene(store.mesh(tile), bounds, tile_key(tile), {Surface.FLOOR: plan_texture(spaces, marks, bounds,
+                                                                                             texel)})
 
 
 def _tile_parts(store: TileStore, tile, texel_m: float | None, mode: ColourMode) -> list:

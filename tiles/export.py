@@ -57,20 +57,22 @@ def _textured(v: np.ndarray, f: np.ndarray, uv: np.ndarray, image: np.ndarray, n
                            metadata=metadata)
 
 
-def tile_scene(mesh: TileMesh, bounds: tuple[float, float, float, float] | None = None,
-               floor_texture: np.ndarray | None = None, name: str = "tile", wall_atlas: np.ndarray | None = None,
-               wall_uv: np.ndarray | None = None, ceiling_texture: np.ndarray | None = None,
+def tile_scene(mesh: TileMesh, bounds: tuple[float, float, float, float] | None = None, name: str = "tile",
+               images: dict[Surface, np.ndarray] | None = None, wall_uv: np.ndarray | None = None,
                texture: str = "png", states: dict[Surface, np.ndarray] | None = None) -> list[trimesh.Trimesh]:
     """One tile as trimesh meshes, still z-up: the floor, the walls, the ceiling and the rest of the structure;
     textures written as ``texture`` (png, or jpeg for the live updates) when the scene is exported; ``states``: each
     textured surface's (H, W) uint8 TexelState, as its texture (into its mesh's extras, :data:`STATE_EXTRA`).
 
     Args:
-        floor_texture: (N, N, 3) uint8 sRGB, row 0 at the tile's max y (else a colour per surface); ceiling_texture:
-            (Nc, Nc, 3) the same for the ceiling.
-        wall_atlas: (Ha, Wa, 3) uint8 and wall_uv: (4 W, 2), the texture coordinates of the wall vertices in the
-            mesh's order (four per wall segment, as :func:`parkingtwin.geometry.mesh.tile_mesh` builds them).
+        images: per surface, its texture: ``Surface.FLOOR`` (N, N, 3) uint8 sRGB, row 0 at the tile's max y;
+            ``Surface.CEILING`` (Nc, Nc, 3) the same; ``Surface.WALL`` the (Ha, Wa, 3) uint8 atlas, with ``wall_uv``
+            (4 W, 2) the texture coordinates of the wall vertices in the mesh's order (four per wall segment, as
+            :func:`parkingtwin.geometry.mesh.tile_mesh` builds them). A surface without one: a colour per surface.
     """
+    images = images or {}
+    floor_texture, ceiling_texture, wall_atlas = (images.get(s) for s in (Surface.FLOOR, Surface.CEILING,
+                                                                          Surface.WALL))
     out = []
     rest = np.ones(len(mesh.faces), bool)
     for surface, image_of_surface in ((Surface.FLOOR, floor_texture), (Surface.CEILING, ceiling_texture)):

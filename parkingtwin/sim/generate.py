@@ -35,7 +35,7 @@ from .lot import write_lot_osm
 from .materials import FloorAlbedo
 from .odometry import Drift, drift_figures, drifting_poses
 from .presets import PRESETS, SimPreset
-from .render import LightParams, Renderer, SensorParams
+from .render import LightParams, Renderer, RenderOptions, SensorParams
 from .scene import Vehicle, build_static_scene, lamp_grid, place_vehicles
 from .trajectory import lane_route, read_tum, resample
 
@@ -102,7 +102,8 @@ def _world(p: SimPreset, map_path: Path, seed: int, map_params: MapParams, threa
     lamps = lamp_grid(plan, rng)
     floor = FloorAlbedo(plan, seed, yellow_lines=bool(rng.random() < 0.3))
     light = LightParams(highlights=p.highlights)
-    renderer = Renderer(scene, lamps, floor, seed, xy[0], light, SensorParams(), vehicles, threads=threads)
+    options = RenderOptions(light, SensorParams(), threads=threads)
+    renderer = Renderer(scene, lamps, floor, seed, xy[0], vehicles, options)
     # held-out views: 0.5 m to the left of the route and turned 10 deg, the static scene under reference light
     evals = []
     for k in range(p.eval_every // 2, n, p.eval_every):

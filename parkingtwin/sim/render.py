@@ -24,7 +24,7 @@ from .lighting import Lamps, LightParams, WallLightmap, ceiling_atlas, floor_atl
 from .materials import FloorAlbedo, WallAlbedo, value_noise
 from .scene import PART_CABIN, PART_WHEEL, Fleet, Kind, Lamp, StaticScene, Vehicle
 
-__all__ = ["LightParams", "SensorParams", "Renderer", "srgb_encode"]
+__all__ = ["LightParams", "RenderOptions", "SensorParams", "Renderer", "srgb_encode"]
 
 _VEHICLE_REACH_M = 35.0  # vehicles farther from the camera are not rendered
 _UPWARD = 0.3  # surfaces whose normal's z exceeds this get highlights (floor, roofs, bonnets, windscreens)
@@ -99,15 +99,26 @@ def _vignette(H: int, W: int, strength: float) -> np.ndarray:
     return v
 
 
+@dataclass(frozen=True)
+class RenderOptions:
+    """How frames are rendered: the ``light`` and the ``sensor`` models, the cast grid's ``stride`` (1 casts every
+    pixel) and ``threads`` for the ray casting (0: all cores)."""
+
+    light: LightParams = LightParams()
+    sensor: SensorParams = SensorParams()
+    stride: int = 4
+    threads: int = 0
+
+
 class Renderer:
-    """Renders frames of one scene (its static garage and its vehicles). ``stride``: the cast grid (1 casts every
-    pixel); ``threads`` for the ray casting (0: all cores)."""
+    """Renders frames of one scene (its static garage lit by ``lamps``, daylight from ``entrance_xy`` (2,) metres,
+    and its ``vehicles``), as ``options`` say."""
 
     def __init__(self, scene: StaticScene, lamps: list[Lamp], floor: FloorAlbedo, seed: int, entrance_xy: np.ndarray,
-                 light: LightParams = LightParams(), sensor: SensorParams = SensorParams(),
-                 vehicles: list[Vehicle] = (), stride: int = 4, threads: int = 0) -> None:
+                 vehicles: list[Vehicle] = (), options: RenderOptions = RenderOptions()) -> None:
+        light, sensor = options.light, options.sensor
         self.scene, self.floor, self.seed, self.light, self.sensor = scene, floor, seed, light, sensor
-        self.stride, self.threads = stride, threads
+        self.stride, self.threads = options.stride, options.threads
         self.lamps = Lamps(lamps, light, scene.height - 0.05, entrance_xy)
         self.fleet = Fleet(list(vehicles))
         self.colours = np.array([v.colour for v in vehicles], np.float32).reshape(-1, 3)
@@ -115,7 +126,7 @@ class Renderer:
         rc.add_triangles(
             o3d.core.Tensor(scene.vertices.astype(np.float32)), o3d.core.Tensor(scene.faces.astype(np.uint32))
         )
-        self._rc, self._cast = rc, open3d_caster(rc, threads)
+        self._rc, self._cast = rc, open3d_caster(rc, self.threads)
         self.plane = face_planes(scene.vertices, scene.faces)
         self.normals = np.ascontiguousarray(self.plane[:, :3])
         self.patch1 = np.r_[-1, scene.patch].astype(np.int32)

@@ -12,7 +12,7 @@ from parkingtwin.bags.dataset import BagOptions
 from parkingtwin.bags.topics import Camera
 from parkingtwin.bags.write import BagEncoding, write_bag
 from parkingtwin.service.keys import Keys
-from parkingtwin.service.ros import KeyStyle, RosBridge, ros_key, type_from_key
+from parkingtwin.service.ros import KeyStyle, RosBridge, RosNaming, ros_key, type_from_key
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +62,7 @@ def test_hostile_and_unposed_messages_are_counted(tiny_store, tmp_path):
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     with zenoh.open(zenoh_config("peer", listen=[ep])) as a, zenoh.open(zenoh_config("peer", [ep])) as b:
-        bridge = RosBridge(a, Keys("demo", "B1"), "r1", BagOptions(camera=Camera.ZED), KeyStyle.BRIDGE)
+        bridge = RosBridge(a, Keys("demo", "B1"), "r1", BagOptions(camera=Camera.ZED), RosNaming(KeyStyle.BRIDGE))
         bridge.pairer.tf_wait_s = 0.2
         time.sleep(0.5)
         b.put("zed/zed_node/rgb/image_rect_color/compressed", b"\x00\x01\x00\x00garbage")
@@ -139,7 +139,7 @@ def test_camera_info_is_bounded_before_its_maps_and_followed_when_it_changes():
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     with zenoh.open(zenoh_config("peer", listen=[ep])) as a:
-        bridge = RosBridge(a, Keys("demo", "B1"), "r1", BagOptions(camera=Camera.ZED), KeyStyle.BRIDGE)
+        bridge = RosBridge(a, Keys("demo", "B1"), "r1", BagOptions(camera=Camera.ZED), RosNaming(KeyStyle.BRIDGE))
         rss = psutil.Process().memory_info().rss
         with pytest.raises(ImageFault, match="12000 x 12000"):
             bridge._camera_info(info(Intrinsics.zed(12000, 12000), d=0.1))

@@ -130,15 +130,15 @@ def test_a_killed_workers_tiles_are_taken_over_and_every_frame_fused_once(where,
 
 
 def test_auto_learns_the_ranges_stands_by_and_takes_an_orphan():
-    from parkingtwin.service.shards import Shards
+    from parkingtwin.service.shards import ShardPolicy, Shards
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     tiles = [(i, 0) for i in range(6)]
     with zenoh.open(zenoh_config("peer", listen=[ep])) as s1, zenoh.open(zenoh_config("peer", [ep])) as s2:
         tokens = [s.liveliness().declare_token(KEYS.status(n)) for s, n in ((s1, "a"), (s2, "b"))]
-        a = Shards(s1, KEYS, "a", tiles, (0, 3), takeover_after_s=0.2).start(wait_s=0.3)
+        a = Shards(s1, KEYS, "a", tiles, (0, 3), ShardPolicy(0.2)).start(wait_s=0.3)
         time.sleep(0.3)  # a's token reaches the other session
-        b = Shards(s2, KEYS, "b", tiles, "auto", takeover_after_s=0.2).start(wait_s=0.3)
+        b = Shards(s2, KEYS, "b", tiles, "auto", ShardPolicy(0.2)).start(wait_s=0.3)
         assert a.owned == {0} and b.n == 3 and b.owned == {1, 2} and b.tiles == frozenset(tiles[2:])
         with pytest.raises(InputError, match="cut it into 3 ranges"):
             Shards(s2, KEYS, "c", tiles, (0, 2)).start(wait_s=0.3)
@@ -214,14 +214,14 @@ def test_a_forged_owner_token_holds_a_range_only_without_named_peers(peers):
     """A peer declares an owner token (and a status token) for range 1 under a name no worker has. Without named
     peers it holds the range after its owner goes (the forgery works); with ``--shard-peers a,b`` it is ignored,
     counted, and the range is taken over."""
-    from parkingtwin.service.shards import Shards
+    from parkingtwin.service.shards import ShardPolicy, Shards
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     tiles = [(i, 0) for i in range(4)]
     with zenoh.open(zenoh_config("peer", listen=[ep])) as s1, zenoh.open(zenoh_config("peer", [ep])) as s2:
         tokens = [s1.liveliness().declare_token(KEYS.status("a")), s2.liveliness().declare_token(KEYS.status("b"))]
-        a = Shards(s1, KEYS, "a", tiles, (0, 2), takeover_after_s=0.2, peers=peers).start(wait_s=0.3)
-        b = Shards(s2, KEYS, "b", tiles, (1, 2), takeover_after_s=0.2, peers=peers).start(wait_s=0.3)
+        a = Shards(s1, KEYS, "a", tiles, (0, 2), ShardPolicy(0.2, peers=peers)).start(wait_s=0.3)
+        b = Shards(s2, KEYS, "b", tiles, (1, 2), ShardPolicy(0.2, peers=peers)).start(wait_s=0.3)
         forged = [s2.liveliness().declare_token(KEYS.owner("1of2", "0forger")),
                   s2.liveliness().declare_token(KEYS.status("0forger"))]
         time.sleep(0.5)
