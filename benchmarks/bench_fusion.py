@@ -40,7 +40,7 @@ from parkingtwin.datasets import IcparkDataset, known_photometry
 from parkingtwin.params import Params, load_params
 from parkingtwin.tiles.build import build_geometry
 from parkingtwin.tiles.cache import TileCache
-from parkingtwin.tiles.fuser import FrameFuser
+from parkingtwin.tiles.fuser import FrameFuser, FrameKnown
 
 
 def _rss_mb() -> float:
@@ -53,11 +53,11 @@ def _time_fusion(fuser: FrameFuser, frames: list, K, device: str, given: list, r
     (estimated, as reconstruct does: :func:`parkingtwin.datasets.known_photometry`)."""
     n = len(frames)
     for i in range(min(5, n)):
-        fuser.fuse("warm", i, frames[i].rgb, frames[i].depth, K, frames[i].T_wc, exposure_ev=given[i])
+        fuser.fuse("warm", i, frames[i].rgb, frames[i].depth, K, frames[i].T_wc, FrameKnown(given[i]))
     base, rss, pixels = _rss_mb(), [], 0
     t = time.perf_counter()
     for i, f in enumerate(frames):
-        pixels += fuser.fuse(robot, i, f.rgb, f.depth, K, f.T_wc, exposure_ev=given[i])["pixels"]
+        pixels += fuser.fuse(robot, i, f.rgb, f.depth, K, f.T_wc, FrameKnown(given[i]))["pixels"]
         if (i + 1) % max(1, n // 4) == 0:
             rss.append(round(_rss_mb() - base, 1))
     if device == "cuda":
@@ -95,10 +95,11 @@ def _anchor(dataset: str, n: int, voxel: float, b: int) -> dict:
     return json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.splitlines()[-1])
 
 
-def _rounds(fuser: FrameFuser, frames: list, K, device: str, given: list, dataset: str, b: int, rounds: int,
-            with_anchor: bool) -> dict:
-    """Ours and the anchors interleaved over ``rounds`` rounds (each round: ours, then VBG 5 cm, then 10 cm), the
-    machine's load before each; per round the ratio ours / anchor, and its median and range."""
+def _rounds(fuser: FrameFuser, frames: list, K, given: list, b: int, args: argparse.Namespace) -> dict:
+    """Ours and the anchors interleaved over ``args.rounds`` rounds (each round: ours, then VBG 5 cm, then 10 cm,
+    unless ``args.no_tsdf``), the machine's load before each; per round the ratio ours / anchor, and its median and
+    range."""
+    device, dataset, rounds, with_anchor = args.device, args.dataset, max(1, args.rounds), not args.no_tsdf
     per: dict[str, list] = {"fusion_ms": [], "load": [], "tsdf_5cm_ms": [], "tsdf_10cm_ms": []}
     first: dict = {}
     for k in range(rounds):
@@ -169,8 +170,7 @@ def main() -> None:
                                exposure=params.exposure)
             known = known_photometry(ds)[0]
             given = [0.0 if ds.names[f.index] in known else None for f in frames]
-            out |= _rounds(fuser, frames, ds.K, device, given, args.dataset, b, max(1, args.rounds),
-                           not args.no_tsdf)
+            out |= _rounds(fuser, frames, ds.K, given, b, argparse.Namespace(**{**vars(args), "device": device}))
         out |= _time_static_depth(fuser, frames, Kw, params.dynamic.static_depth_stride)
     print(f"D_M: {out['static_depth_ms']:.1f} ms (stride {out['static_depth_stride']}) vs "
           f"{out['static_depth_every_pixel_ms']:.1f} ms casting every pixel; patches differing "

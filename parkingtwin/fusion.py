@@ -190,8 +190,7 @@ def frame_weights(
     points: np.ndarray,
     normals: np.ndarray,
     eye: np.ndarray,
-    rows: np.ndarray,
-    cols: np.ndarray,
+    pixels: tuple[np.ndarray, np.ndarray],
     params: WeightParams = WeightParams(),
 ) -> torch.Tensor:
     """The fusion weights of a frame's observations of surface points.
@@ -199,11 +198,12 @@ def frame_weights(
     Args:
         rgb: (H, W, 3) uint8 frame. depth: (H, W) observed metres (0 invalid). static_depth: (H, W) D_M.
         points, normals: (M, 3) the observed surface points and their unit normals (world). eye: (3,) camera centre.
-        rows, cols: (M,) the pixel of each observation.
+        pixels: (rows, cols), each (M,): the pixel of each observation.
 
     Returns:
         (M,) float32 weights (the frame's quality q, computed from its own pixels, included).
     """
+    rows, cols = pixels
     view = (eye - points).astype(np.float32)
     dist = np.sqrt(np.einsum("ij,ij->i", view, view))
     cos_inc = np.abs(np.einsum("ij,ij->i", normals, view)) / np.maximum(dist, 1e-9)

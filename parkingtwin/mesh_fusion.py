@@ -57,7 +57,7 @@ class MeshFusion:
         idx, ui, vi = idx[seen], ui[seen], vi[seen]
         if not len(idx):
             return 0
-        w = frame_weights(rgb, depth, dm, self.v[idx], self.normals[idx], T_wc[:3, 3], vi, ui, self.weights)
+        w = frame_weights(rgb, depth, dm, self.v[idx], self.normals[idx], T_wc[:3, 3], (vi, ui), self.weights)
         colour = torch.from_numpy(rgb[vi, ui]).float() / 255.0
         accumulate(self.acc, torch.from_numpy(idx), observation_sums(colour, w))
         return int((w > 0).sum())

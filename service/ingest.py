@@ -10,7 +10,7 @@ from collections.abc import Callable
 import numpy as np
 
 from parkingtwin.params import ServiceParams
-from parkingtwin.tiles.fuser import FrameFuser
+from parkingtwin.tiles.fuser import FrameFuser, FrameKnown
 from parkingtwin.tiles.grid import TileId
 from parkingtwin.tiles.state import FrameLog
 from parkingtwin.tiles.store import StoreGone, TileLocked, TileStore
@@ -107,8 +107,8 @@ class Ingest:
         if self.keep is not None:  # kept until every other owner has committed it (a takeover fuses it again)
             self.keep(received, key, msg, data)
         try:
-            out = self.fuser.fuse(msg.robot, msg.seq, msg.rgb, msg.depth, msg.K, msg.T_wc, tiles=self.tiles(),
-                                  exposure_ev=msg.exposure_ev)
+            out = self.fuser.fuse(msg.robot, msg.seq, msg.rgb, msg.depth, msg.K, msg.T_wc,
+                                  FrameKnown(msg.exposure_ev, self.tiles()))
         except TileLocked as exc:  # another worker owns a tile this frame sees (one writer per tile)
             self.ledger.reject(Reason.TILE_LOCKED, f"{key}: {exc}")
             return False
@@ -156,8 +156,8 @@ class Ingest:
             try:
                 started = time.time()
                 msg = decode_frame(data, self.limits, key)
-                out = self.fuser.fuse(msg.robot, msg.seq, msg.rgb, msg.depth, msg.K, msg.T_wc, tiles=tiles,
-                                      exposure_ev=msg.exposure_ev)
+                out = self.fuser.fuse(msg.robot, msg.seq, msg.rgb, msg.depth, msg.K, msg.T_wc,
+                                      FrameKnown(msg.exposure_ev, tiles))
             except Exception as exc:  # a frame that failed here failed before: counted once, there
                 self.ledger.reject(Reason.INTERNAL_ERROR, f"{key}: {why}: {exc.__class__.__name__}: {exc}")
                 continue

@@ -142,7 +142,7 @@ def test_reconstruct_registers_a_drifting_recording_to_the_map(lot, tmp_path):
 def test_the_fuser_registers_unless_told_not_to(lot):
     """Off: the frame is fused at the pose given and nothing is reported; on: at the registered pose, reported."""
     from parkingtwin.tiles.cache import TileCache
-    from parkingtwin.tiles.fuser import FrameFuser
+    from parkingtwin.tiles.fuser import FrameFuser, FrameKnown
 
     _, ds, _, _, store = lot
     fr = ds.frame(6)
@@ -150,7 +150,7 @@ def test_the_fuser_registers_unless_told_not_to(lot):
     for enabled in (False, True):
         with TileCache(store, 64, "cpu") as cache:
             fuser = FrameFuser(store, cache, registration=dataclasses.replace(P, enabled=enabled))
-            out = fuser.fuse("r", 0, fr.rgb, fr.depth, ds.K, odom, exposure_ev=0.0)
+            out = fuser.fuse("r", 0, fr.rgb, fr.depth, ds.K, odom, FrameKnown(0.0))
         if enabled:
             assert out["registration"]["outcome"] == "corrected"
             assert _error(out["T_wc"], fr.T_wc)[0] < 0.05

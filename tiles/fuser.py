@@ -55,7 +55,7 @@ from .cache import TileCache
 from .grid import TileId
 from .store import TileStore
 
-__all__ = ["SampleIndex", "FrameFuser"]
+__all__ = ["ColourHits", "FrameFuser", "FrameKnown", "SampleIndex"]
 
 _MAX_CAMERAS = 256  # robots whose photometric calibration a fuser keeps (its keyframe: 230 kB at 640 x 360)
 
@@ -166,6 +166,18 @@ def _ray_norm(K: Intrinsics) -> np.ndarray:
 
 
 @dataclass(frozen=True)
+class FrameKnown:
+    """What is known of a frame beside its pixels and pose: ``exposure_ev``, its exposure in stops relative to the
+    reference where the recording gives it (0: the colours are at the reference already; None: estimated);
+    ``tiles``: the tiles to fuse into (a worker's share of the floor; None: every tile); ``gt_mask`` (H, W) bool:
+    the sim's vehicle mask, for scoring only."""
+
+    exposure_ev: float | None = None
+    tiles: Container[TileId] | None = None
+    gt_mask: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
 class ColourHits:
     """The pixels of a frame that give colour: ``px`` (M,) flat pixel indices, floor pixels ``[0, nf)``, wall pixels
     ``[nf, nw)``, then ceiling pixels, on model faces ``face`` (M,) at ``dist`` (M,) metres with the cosine of their
@@ -234,13 +246,12 @@ class FrameFuser:
         return np.r_[on, off].astype(np.float32)
 
     def fuse(self, robot: str, seq: int, rgb: np.ndarray, depth: np.ndarray, K: Intrinsics, T_wc: np.ndarray,
-             gt_mask: np.ndarray | None = None, tiles: Container[TileId] | None = None,
-             exposure_ev: float | None = None) -> dict:
-        """Fuse one frame. rgb: (H, W, 3) uint8; depth: (H, W) float32 metres (0 invalid); ``tiles``: fuse into these
-        only (a worker's share of the floor; None: every tile), the others it sees are listed as ``elsewhere``.
-        ``exposure_ev``: the frame's exposure in stops relative to the reference, where the recording gives it
-        (0: the colours are at the reference already); None: estimated against the twin (:mod:`parkingtwin.selfcal`,
-        per ``robot``) unless ``exposure.estimate`` is off. ``exposure`` in the result: what the estimate made of it.
+             known: FrameKnown = FrameKnown()) -> dict:
+        """Fuse one frame. rgb: (H, W, 3) uint8; depth: (H, W) float32 metres (0 invalid); T_wc: (4, 4); ``known``:
+        what else is known of it (its exposure, the tiles to fuse into, a GT mask). The frame's colours are brought
+        to the reference exposure by ``known.exposure_ev``, else estimated against the twin
+        (:mod:`parkingtwin.selfcal`, per ``robot``) unless ``exposure.estimate`` is off. ``exposure`` in the result:
+        what the estimate made of it; the tiles outside ``known.tiles`` it sees are listed as ``elsewhere``.
 
         A frame wider than ``fusion.max_width_px`` is binned first (:mod:`parkingtwin.binning`); the images returned
         are at the binned size, with its camera ``K``, its ``depth`` and the factor ``bin``. With ``registration``
@@ -252,6 +263,7 @@ class FrameFuser:
         fusion weight given (``weight``); with a GT vehicle mask (H, W) bool, how much of it came from vehicle pixels
         (``vehicle_weight``) and where on the floor that went (``vehicle_floor``: tile -> (flat texels, weights)).
         """
+        gt_mask, tiles, exposure_ev = known.gt_mask, known.tiles, known.exposure_ev
         b = bin_factor(depth.shape[1], self.fusion.max_width_px)
         if b > 1:
             rgb, depth, K = bin_frame(rgb, depth, K, b)

@@ -32,7 +32,7 @@ from parkingtwin.params import Params, to_dict
 
 from .cache import TileCache
 from .committer import Committer
-from .fuser import FrameFuser
+from .fuser import FrameFuser, FrameKnown
 from .prior_gain import measure_prior_gain, write_prior_gain
 from .store import TileStore
 
@@ -318,9 +318,9 @@ def _fuse_all(ds: FrameSource, dataset: str | Path, store: TileStore, run: FuseR
             tally.wait_s += time.perf_counter() - t_wait
             tally.decode_s += dec
             t = time.perf_counter()
-            out = fuser.fuse(robot, i, fr.rgb, fr.depth, fr.K or ds.K, fr.T_wc,
-                             gt_mask=bin_mask(gt, b) if gt is not None and b > 1 else gt,
-                             exposure_ev=0.0 if ds.names[i] in known else None)
+            given = FrameKnown(0.0 if ds.names[i] in known else None,
+                               gt_mask=bin_mask(gt, b) if gt is not None and b > 1 else gt)
+            out = fuser.fuse(robot, i, fr.rgb, fr.depth, fr.K or ds.K, fr.T_wc, given)
             tally.fuse_s += time.perf_counter() - t
             t = time.perf_counter()
             occupancy.observe(out["K"], out["T_wc"], out["depth"], out["model_depth"], out["mask"], i * FRAME_NS,

@@ -324,9 +324,11 @@ def _lead_car(path: np.ndarray, yaw: np.ndarray, frames: int, rng: np.random.Gen
     return v
 
 
+NEAR_M = 30.0  # spaces this close to the route get cars (the rest are never seen)
+
+
 def place_vehicles(plan: FloorPlan, path: np.ndarray, yaw: np.ndarray, frames: int, occupancy: float,
-                   rng: np.random.Generator, moving_share: float = 0.15, lead_car: bool = True,
-                   near_m: float = 30.0) -> list[Vehicle]:
+                   rng: np.random.Generator, moving_share: float = 0.15) -> list[Vehicle]:
     """Parked cars in ``occupancy`` of the spaces near the path, some leaving or arriving, and a lead car that drives
     ahead of the camera in stop-and-go (so some frames are mostly vehicle).
 
@@ -336,12 +338,12 @@ def place_vehicles(plan: FloorPlan, path: np.ndarray, yaw: np.ndarray, frames: i
     out: list[Vehicle] = []
     route = shapely.LineString(path) if len(path) > 1 else shapely.Point(path[0])
     for s in plan.spaces:
-        if s.polygon.distance(route) > near_m or rng.random() > occupancy:
+        if s.polygon.distance(route) > NEAR_M or rng.random() > occupancy:
             continue
         v = _space_car(s, route, path, frames, rng, moving_share, len(out))
         if v is not None:
             out.append(v)
-    if lead_car and frames > 60:
+    if frames > 60:
         out.append(_lead_car(path, yaw, frames, rng, len(out)))
     return out
 
