@@ -27,6 +27,7 @@ import numpy as np
 from PIL import Image
 
 from parkingtwin.eval.metrics import psnr
+from parkingtwin.geometry import Surface
 from parkingtwin.service.dashboard import three_dir
 from parkingtwin.service.messages import TileHeader, encode_tile
 from parkingtwin.tiles.bake import BakeOptions, bake_tile
@@ -168,9 +169,9 @@ def main() -> None:
     floor = encode_texture(baked.floor, "jpeg")
     header = TileHeader("s", "f", key, 2, 1, bounds)
     whole = encode_tile(header, glb)
-    floor_only = encode_tile(header, None, textures={part_name(key, "floor"): floor}, base=1)
+    floor_only = encode_tile(header, None, textures={part_name(key, Surface.FLOOR): floor}, base=1)
     both = encode_tile(header, None, base=1, textures={
-        part_name(key, "floor"): floor, part_name(key, "walls"): encode_texture(baked.atlas, "jpeg")})
+        part_name(key, Surface.FLOOR): floor, part_name(key, Surface.WALL): encode_texture(baked.atlas, "jpeg")})
     print(f"update bytes: whole GLB (JPEG) {len(whole):,}; texture-only, floor {len(floor_only):,}; "
           f"floor and walls {len(both):,}")
     ktx2 = next((r["data"] for r in rows if "KTX2" in r["codec"]), None)

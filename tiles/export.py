@@ -17,7 +17,8 @@ from parkingtwin.geometry import Surface, TileMesh
 
 from .glb_bytes import encode_state, state_extra, with_view_targets
 
-__all__ = ["SURFACE_RGB", "Y_UP", "encode_texture", "part_name", "scene_glb", "tile_scene", "write_glb", "write_ply"]
+__all__ = ["PART_NAMES", "STRUCTURE", "SURFACE_RGB", "Y_UP", "encode_texture", "part_name", "scene_glb", "tile_scene",
+           "write_glb", "write_ply"]
 
 
 Y_UP = np.array([[1, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 0], [0, 0, 0, 1]], float)
@@ -31,9 +32,15 @@ def _part(mesh: TileMesh, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return mesh.vertices[used], inverse.reshape(-1, 3)
 
 
-def part_name(name: str, part: str) -> str:
-    """A tile GLB part's mesh name: ``<tile>_floor``, ``_ceiling``, ``_walls`` (textured) or ``_structure``."""
-    return f"{name}_{part}"
+# a tile GLB's textured parts by surface (the names engines and the viewers see), and the untextured rest
+PART_NAMES = {Surface.FLOOR: "floor", Surface.WALL: "walls", Surface.CEILING: "ceiling"}
+STRUCTURE = "structure"
+
+
+def part_name(name: str, part: str | Surface) -> str:
+    """A tile GLB part's mesh name: ``<tile>_floor``, ``_ceiling``, ``_walls`` (a Surface's, :data:`PART_NAMES`) or
+    ``_structure``."""
+    return f"{name}_{PART_NAMES[part] if isinstance(part, Surface) else part}"
 
 
 def encode_texture(image: np.ndarray, texture: str = "png") -> bytes:
@@ -81,20 +88,20 @@ def tile_scene(mesh: TileMesh, bounds: tuple[float, float, float, float] | None 
             continue
         v, f = _part(mesh, keep)
         out.append(_textured(v, f, (v[:, :2] - bounds[:2]) / (bounds[2] - bounds[0]), image_of_surface,
-                             part_name(name, surface.name.lower()), texture, (states or {}).get(surface)))
+                             part_name(name, surface), texture, (states or {}).get(surface)))
         rest &= ~keep
     keep = rest & (mesh.surface == Surface.CEILING)
     if keep.any():  # always a part of its own, so that viewers can tell it (and hide it) by name; no 1 x 1 texture
         v, f = _part(mesh, keep)
         out.append(trimesh.Trimesh(v, f, vertex_colors=np.broadcast_to(SURFACE_RGB[Surface.CEILING], (len(v), 3)),
-                                   process=False, metadata={"name": part_name(name, "ceiling")}))
+                                   process=False, metadata={"name": part_name(name, Surface.CEILING)}))
         rest &= ~keep
     if wall_atlas is not None and wall_uv is not None and len(wall_uv):
         keep = mesh.surface == Surface.WALL
         v, f = _part(mesh, keep)
         if len(v) != len(wall_uv):
             raise ValueError(f"tile {name}: {len(v)} wall vertices but {len(wall_uv)} wall texture coordinates")
-        out.append(_textured(v, f, wall_uv, wall_atlas, part_name(name, "walls"), texture,
+        out.append(_textured(v, f, wall_uv, wall_atlas, part_name(name, Surface.WALL), texture,
                              (states or {}).get(Surface.WALL)))
         rest &= ~keep
     if rest.any():
@@ -104,7 +111,7 @@ def tile_scene(mesh: TileMesh, bounds: tuple[float, float, float, float] | None 
         for k in range(3):
             rgb[mesh.faces[:, k]] = SURFACE_RGB[mesh.surface]
         out.append(trimesh.Trimesh(mesh.vertices[used], inverse.reshape(-1, 3), vertex_colors=rgb[used],
-                                   process=False, metadata={"name": part_name(name, "structure")}))
+                                   process=False, metadata={"name": part_name(name, STRUCTURE)}))
     return out
 
 

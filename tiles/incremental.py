@@ -199,9 +199,9 @@ class LiveBakes:
         """The images of these ``parts`` and their texel states, encoded as a whole export would."""
         name, out = tile_key(baked.tile), {}
         states = texel_states(baked)
-        for part, surface, image in (("floor", Surface.FLOOR, baked.floor), ("walls", Surface.WALL, baked.atlas),
-                                     ("ceiling", Surface.CEILING, baked.ceiling)):
-            if surface in parts and image is not None and (part != "walls" or len(baked.wall_uv)):
-                out[part_name(name, part)] = encode_texture(image, self.texture)
-                out[state_part(part_name(name, part))] = encode_state(states[surface])
+        for surface, image in ((Surface.FLOOR, baked.floor), (Surface.WALL, baked.atlas),
+                               (Surface.CEILING, baked.ceiling)):
+            if surface in parts and image is not None and (surface != Surface.WALL or len(baked.wall_uv)):
+                out[part_name(name, surface)] = encode_texture(image, self.texture)
+                out[state_part(part_name(name, surface))] = encode_state(states[surface])
         return out

@@ -21,16 +21,18 @@ import trimesh
 from PIL import Image
 from shapely.geometry.base import BaseGeometry
 
+from parkingtwin.geometry import Surface
 from parkingtwin.geometry.planar import merge_coplanar, merge_flat
 
-from .export import Y_UP
+from .export import PART_NAMES, STRUCTURE, Y_UP
 from .glb_bytes import with_view_targets
 
 __all__ = ["PAD_PX", "Part", "merge_glbs", "pack_shelves", "read_parts"]
 
 PAD_PX = 2  # texels of edge repeated around each packed image, so filtering at a sub-image's border stays inside it
 _WORLD_FROM_GLB = np.linalg.inv(Y_UP)[:3, :3]
-MOSAIC_ROLES = ("floor", "ceiling")
+FLOOR, CEILING = PART_NAMES[Surface.FLOOR], PART_NAMES[Surface.CEILING]
+MOSAIC_ROLES = (FLOOR, CEILING)
 
 
 @dataclass
@@ -50,7 +52,7 @@ def _role(name: str, textured: bool) -> str:
     for role in MOSAIC_ROLES:
         if name.endswith(role) or name.endswith(role + "_plain"):
             return role
-    return "walls" if textured else "structure"
+    return PART_NAMES[Surface.WALL] if textured else STRUCTURE
 
 
 def read_parts(glb: bytes) -> list[Part]:
@@ -214,12 +216,12 @@ def _merged(parts: list[Part], max_px: int, min_width_m: float) -> tuple[list[tu
     """The coarser parts, named, and the factor their texels grew by (the largest of the mosaics' and atlas's).
     Where the level drops a structure top, the floor is laid under it (no hole to look through)."""
     out, plains, factors = [], [], []
-    for role, name in (("ceiling", "ceiling_plain"), ("floor", "floor_plain"), ("structure", "structure")):
+    for role, name in ((CEILING, f"{CEILING}_plain"), (FLOOR, f"{FLOOR}_plain"), (STRUCTURE, STRUCTURE)):
         plain = [p for p in parts if p.role == role and p.image is None]
         if plain and (part := _plain(plain, role, min_width_m)) is not None:
             plains.append((name, part))
-    structure = [p for p in parts if p.role == "structure" and p.image is None]
-    dropped = _tops(structure).difference(_tops([q for n, q in plains if n == "structure"])) if structure else None
+    structure = [p for p in parts if p.role == STRUCTURE and p.image is None]
+    dropped = _tops(structure).difference(_tops([q for n, q in plains if n == STRUCTURE])) if structure else None
     square = {id(p): _square(p) for p in parts if p.image is not None and p.role in MOSAIC_ROLES}  # (one fit each)
     child_texel = max([(r[2] - r[0]) / p.image.width for p in parts if (r := square.get(id(p))) is not None] or [0.0])
     walls = []
@@ -228,7 +230,7 @@ def _merged(parts: list[Part], max_px: int, min_width_m: float) -> tuple[list[tu
         walls += [p for p in textured if square[id(p)] is None]
         squares = [(p, square[id(p)]) for p in textured if square[id(p)] is not None]
         if squares:
-            part, t = _mosaic(squares, role, max_px, 2 * child_texel, min_width_m, dropped if role == "floor" else None)
+            part, t = _mosaic(squares, role, max_px, 2 * child_texel, min_width_m, dropped if role == FLOOR else None)
             out.append((role, part))
             factors.append(t / child_texel)
     walls += [p for p in parts if p.role not in MOSAIC_ROLES and p.image is not None]

@@ -276,9 +276,11 @@ class TileStore(StaticLayout, Artefacts):
 
         def read(version: int) -> TileState:
             g = self.root[f"state/{key}/v{version}"]
-            floor = torch.from_numpy(g["floor"][:].reshape(C, -1)).to(device)
-            wall = torch.from_numpy(g["wall"][:]).to(device)
-            ceiling = (torch.from_numpy(g["ceiling"][:].reshape(C, -1)).to(device) if "ceiling" in g
+            name = STATE_ARRAYS
+            floor = torch.from_numpy(g[name[Surface.FLOOR]][:].reshape(C, -1)).to(device)
+            wall = torch.from_numpy(g[name[Surface.WALL]][:]).to(device)
+            ceiling = (torch.from_numpy(g[name[Surface.CEILING]][:].reshape(C, -1)).to(device)
+                       if name[Surface.CEILING] in g
                        else torch.zeros((C, self.ceiling_n ** 2), device=device))
             log = FrameLog.from_arrays(list(g.attrs["robots"]), g["log"][:])
             return TileState(tile, floor, wall, version, log, ceiling=ceiling, committed=version)
@@ -374,11 +376,12 @@ class TileStore(StaticLayout, Artefacts):
             raise CommitLost(key, f"the tile is at version {now}, this writer's copy at {base}", STALE_HINT)
         g = self.root.require_group(f"state/{key}")
         vg = g.create_group(f"v{v}", overwrite=True)  # leftovers of a writer that died before committing go here
-        _write_sparse(vg, "floor", state.floor.reshape(C, self.floor_n, self.floor_n).cpu().numpy())
+        _write_sparse(vg, STATE_ARRAYS[Surface.FLOOR], state.floor.reshape(C, self.floor_n, self.floor_n).cpu().numpy())
         nc = self.ceiling_n
         if nc:
-            _write_sparse(vg, "ceiling", state.ceiling.reshape(C, nc, nc).cpu().numpy())
-        vg.create_array("wall", data=state.wall.cpu().numpy(), chunks=(C, _ROWS), compressors=_STATE_CODEC)
+            _write_sparse(vg, STATE_ARRAYS[Surface.CEILING], state.ceiling.reshape(C, nc, nc).cpu().numpy())
+        vg.create_array(STATE_ARRAYS[Surface.WALL], data=state.wall.cpu().numpy(), chunks=(C, _ROWS),
+                        compressors=_STATE_CODEC)
         robots, rows = state.log.to_arrays()
         vg.create_array("log", data=rows, chunks=(max(len(rows), 1), 3))
         vg.attrs["robots"] = robots
