@@ -1,5 +1,6 @@
 """The worker's parts, each without the others: the per-frame chain (service/ingest.py) and its ledger with no zenoh
-session, the checkpoints handing what ingest fused to a bake thread, and the status read from the parts."""
+session, the checkpoints handing what ingest fused to a bake thread, a takeover by the ownership (its shard
+registry stood in for: that one is zenoh's), the frames callback's admission, and the load state."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ from parkingtwin.service.inbox import FairInbox
 from parkingtwin.service.ingest import Ingest
 from parkingtwin.service.keys import Keys
 from parkingtwin.service.ledger import Ledger
-from parkingtwin.service.messages import FrameHeader, Load, Reason, encode_frame
+from parkingtwin.service.messages import FrameHeader, FrameLimits, Load, Reason, encode_frame
 from parkingtwin.service.status import load_state
 from parkingtwin.service.trajectories import Trajectories
 from parkingtwin.tiles.cache import TileCache
@@ -116,3 +117,87 @@ def test_the_load_state_follows_drops_and_the_queue(parts):
     with ledger.lock:
         assert load_state(ledger, inbox, False, 200.0) is Load.BEHIND
     assert ledger.robots["r1"]["dropped"] == 1
+
+
+class _Ranges:
+    """Stands in for service/shards.py's zenoh-bound registry: range 1 of two, orphaned, holds ``tiles``."""
+
+    def __init__(self, tiles):
+        self.ranges, self.tiles, self.takeovers, self.pruned = {1: list(tiles)}, frozenset(), [], 0
+
+    def take(self, r):
+        self.tiles = frozenset(self.ranges[r])
+        return self.ranges[r]
+
+    def poll(self):
+        return [(1, "gone-worker", 0.7)] if not self.tiles else []
+
+    def prune(self, replay):
+        self.pruned += 1
+
+    def status(self):
+        return {"owned": [1] if self.tiles else []}
+
+
+def test_a_takeover_fuses_the_kept_frames_into_the_range_taken(parts, tiny_ds):
+    from parkingtwin.service.ownership import Ownership
+    from parkingtwin.service.shards import ReplayBuffer
+
+    ingest, ledger, cache, committer, store = parts
+    ds = IcparkDataset(tiny_ds)
+    kept = [frame_message(ds, i) for i in range(3)]
+    assert ingest.handle(1.0, KEYS.frames("r1"), kept[0])  # every tile, before the split: one fused already
+    seen = sorted(set(ledger.pending))
+    ranges, taken = _Ranges(seen), []
+    replay = ReplayBuffer(2**28)
+    for i, data in enumerate(kept):
+        replay.add(1.0, KEYS.frames("r1"), "r1", i, data)
+    own = Ownership(ranges, replay, store, ingest, Checkpoints(store, cache, committer, None, ledger, ingest),
+                    committer, ledger, lambda r, tiles: taken.append((r, list(tiles))))
+    own.round()
+    assert taken == [(1, seen)] and ranges.pruned == 1
+    record = ranges.takeovers[0]
+    assert record["range"] == 1 and record["from"] == "gone-worker" and record["tiles"] == len(seen)
+    assert record["frames_fused_again"] >= 1  # frames 1 and 2; frame 0 each tile's log holds already
+    frames = {t: cache.tiles[t].frames for t in seen}
+    assert all(n <= 3 for n in frames.values()) and max(frames.values()) >= 2
+    assert own.status()["shard"]["replay_frames"] == 3
+
+
+class _Sample:
+    """What zenoh hands the frames callback: a key and a payload."""
+
+    def __init__(self, key: str, data: bytes):
+        self.key_expr, self.payload = key, _Payload(data)
+
+
+class _Payload:
+    def __init__(self, data: bytes):
+        self.data = data
+
+    def __len__(self) -> int:
+        return len(self.data)
+
+    def to_bytes(self) -> bytes:
+        return self.data
+
+
+def test_the_frames_callback_bounds_what_it_copies(parts):
+    from parkingtwin.service.transport import Transport
+    from parkingtwin.service.updates import TileUpdates
+
+    _, ledger, _, _, store = parts
+    inbox = FairInbox(2, 2**20, 1)
+    t = Transport(None, KEYS, "w", inbox, Ledger(1), FrameLimits(10**6, 1000), TileUpdates(None, store, KEYS, "w"),
+                  Trajectories(10, 0.1, 1))
+    try:
+        t.on_frame(_Sample(KEYS.frames("r1"), b"x" * 2000))  # over the limit: refused before it is copied
+        for _ in range(3):
+            t.on_frame(_Sample(KEYS.frames("r1"), b"x" * 10))  # the third finds r1's queue full
+        t.on_frame(_Sample(KEYS.frames("r2"), b"x" * 10))  # one robot at most: r2 refused
+        st = t.ledger.stats
+        assert st.received == 5 and st.rejects[Reason.OVERSIZE] == 1 and inbox.qsize() == 2
+        assert st.drops == {"queue_full": 1, "too_many_robots": 1} and t.ledger.robots["r1"]["dropped"] == 1
+        assert "r2" not in t.ledger.robots  # no entry made for a robot past the bound
+    finally:
+        t.answers.close()
