@@ -120,9 +120,10 @@ class Ingest:
             self.occupancy.observe(msg, out)
         decode_s, fuse_s = t1 - t0, time.perf_counter() - t1
         self.inbox.took(decode_s + fuse_s)
-        self.ledger.handled(msg, out, FrameTimes(received, started, time.time()), decode_s, fuse_s)
         T = out["T_wc"]
-        self.trajectories.add(msg.robot[:64], msg.stamp_ns or time.time_ns(), T[0, 3], T[1, 3], heading_deg(T))
+        yaw = heading_deg(T)
+        self.ledger.handled(msg, out, FrameTimes(received, started, time.time()), decode_s, fuse_s, yaw)
+        self.trajectories.add(msg.robot[:64], msg.stamp_ns or time.time_ns(), T[0, 3], T[1, 3], yaw)
         return bool(out["fused"]) or not out["elsewhere"]
 
     def _usable(self, key: str, msg: FrameMessage, out: dict) -> bool:

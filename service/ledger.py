@@ -82,11 +82,12 @@ class Ledger:
         with self.lock:
             self.stats.tile_frames_replayed += pairs
 
-    def handled(self, msg: FrameMessage, out: dict, times: FrameTimes, decode_s: float, fuse_s: float) -> None:
+    def handled(self, msg: FrameMessage, out: dict, times: FrameTimes, decode_s: float, fuse_s: float,
+                yaw: float) -> None:
         """A handled frame (fused here, or seen only on other workers' tiles) and its robot's pose; ``out`` is
-        :meth:`FrameFuser.fuse`'s answer, whose ``T_wc`` (4, 4) is the pose fused at (registered to the map)."""
+        :meth:`FrameFuser.fuse`'s answer, whose ``T_wc`` (4, 4) is the pose fused at (registered to the map), and
+        ``yaw`` its heading in degrees (:func:`heading_deg`)."""
         T = out["T_wc"]
-        yaw = heading_deg(T)
         with self.lock:
             st = self.stats
             if out["fused"] or not out["elsewhere"]:

@@ -19,6 +19,7 @@ import json
 import os
 import socket
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Protocol
 
@@ -87,8 +88,9 @@ class CommitBackend(Protocol):
     path: str
     writer: str
 
-    def lock(self, tile: TileId) -> TileLock:
-        """This writer's hold on ``tile`` while it fuses into it; :class:`TileLocked` if another writer holds it."""
+    def lock(self, tile: TileId, check: Callable[[], None]) -> TileLock:
+        """This writer's hold on ``tile`` while it fuses into it; :class:`TileLocked` if another writer holds it.
+        ``check()`` raises when the store is gone, for a backend whose lock writes beside the store."""
         ...
 
     def claim(self, key: str, v: int) -> None:
@@ -120,7 +122,8 @@ class FlockBackend:
         self.path, self.writer = path, writer
         self.root = Path(path.removeprefix("file://"))
 
-    def lock(self, tile: TileId) -> TileLock:
+    def lock(self, tile: TileId, check: Callable[[], None]) -> TileLock:
+        check()  # (a lock file would make the folder again)
         return TileLock(self.root / ".locks" / f"{tile_key(tile)}.lock", tile)
 
     def claim(self, key: str, v: int) -> None:
@@ -145,8 +148,8 @@ class ClaimBackend:
     def __init__(self, path: str, writer: str) -> None:
         self.path, self.writer = path, writer
 
-    def lock(self, tile: TileId) -> TileLock:
-        return TileLock(None, tile)
+    def lock(self, tile: TileId, check: Callable[[], None]) -> TileLock:
+        return TileLock(None, tile)  # nothing to hold: the claims keep writers apart, and nothing is written here
 
     def claim(self, key: str, v: int) -> None:
         claim, who = f".commits/{key}/v{v}", writer_record(self.writer)

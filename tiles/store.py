@@ -402,8 +402,7 @@ class TileStore(StaticLayout, Artefacts):
         Locks are ``flock`` files beside a local store. A store at a URL (``memory://``, ``s3://``...) gets no lock:
         there, each commit's claim (:meth:`commit_state`) is what keeps two writers of a tile apart.
         """
-        self.check_present()  # (a lock file would make the folder again)
-        return self.commits.lock(tile)
+        return self.commits.lock(tile, self.check_present)
 
     def bytes_on_disk(self) -> int | None:
         """Bytes the store takes on its disk or object storage."""
