@@ -18,11 +18,11 @@ from parkingtwin.tiles.store import StoreGone, TileLocked, TileStore
 from .inbox import FairInbox
 from .keys import Keys
 from .latency import FrameTimes
-from .ledger import Ledger, heading_deg
+from .ledger import Ledger
 from .messages import FrameLimits, FrameMessage, Reason, Rejected, decode_frame
 from .trajectories import Trajectories
 
-__all__ = ["Ingest", "floor_extent", "store_gone"]
+__all__ = ["Ingest", "floor_extent", "heading_deg", "store_gone"]
 
 Item = tuple[float, str, bytes]  # (epoch s received, key, payload): what the inbox holds
 
@@ -31,6 +31,11 @@ def floor_extent(store: TileStore, margin_m: float) -> np.ndarray:
     """(2, 3) metres: the box a camera may stand in, the floor's tiles and storey with ``margin_m`` around."""
     g, H, m = store.grid, store.geometry.storey_height_m, margin_m
     return np.array([[-m, -m, -m], [g.ni * g.size_m + m, g.nj * g.size_m + m, H + m]])
+
+
+def heading_deg(T_wc: np.ndarray) -> float:
+    """The camera's optical axis on the floor, degrees from +x; ``T_wc``: (4, 4)."""
+    return float(np.degrees(np.arctan2(T_wc[1, 2], T_wc[0, 2])))
 
 
 def store_gone(store: TileStore) -> StoreGone | None:

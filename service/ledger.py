@@ -10,14 +10,12 @@ import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
 
-import numpy as np
-
 from parkingtwin.tiles.grid import TileId
 
 from .latency import FrameTimes
 from .messages import FrameMessage, Reason
 
-__all__ = ["WorkerStats", "Ledger", "heading_deg"]
+__all__ = ["WorkerStats", "Ledger"]
 
 
 @dataclass
@@ -36,11 +34,6 @@ class WorkerStats:
     decode_s: float = 0.0
     first_received: float | None = None  # epoch seconds
     last_fused: float | None = None
-
-
-def heading_deg(T_wc: np.ndarray) -> float:
-    """The camera's optical axis on the floor, degrees from +x; ``T_wc``: (4, 4)."""
-    return float(np.degrees(np.arctan2(T_wc[1, 2], T_wc[0, 2])))
 
 
 class Ledger:
@@ -86,7 +79,7 @@ class Ledger:
                 yaw: float) -> None:
         """A handled frame (fused here, or seen only on other workers' tiles) and its robot's pose; ``out`` is
         :meth:`FrameFuser.fuse`'s answer, whose ``T_wc`` (4, 4) is the pose fused at (registered to the map), and
-        ``yaw`` its heading in degrees (:func:`heading_deg`)."""
+        ``yaw`` its heading in degrees."""
         T = out["T_wc"]
         with self.lock:
             st = self.stats
