@@ -21,12 +21,13 @@ from parkingtwin.tiles.wall_halo import wall_reach
 from .baker import Baker
 from .ingest import Ingest, store_gone
 from .ledger import Ledger
+from .settled import Settled
 
 __all__ = ["Checkpoints"]
 
 
 class Checkpoints:
-    """Checkpoints of ``cache`` (the fused tiles) to ``baker`` and ``committer``. ``mark``: ``ingest.handled_seq`` at
+    """Checkpoints of ``cache`` (the fused tiles) to ``baker`` and ``committer``. ``mark``: ``ingest.handled`` at
     the last committing checkpoint (written once the committer is idle). ``occupancy_error``: the occupancy's last
     failed write (retried at the next checkpoint)."""
 
@@ -34,7 +35,7 @@ class Checkpoints:
                  ingest: Ingest) -> None:
         self.store, self.cache, self.committer, self.baker = store, cache, committer, baker
         self.ledger, self.ingest = ledger, ingest
-        self.mark: dict[str, int] = {}
+        self.mark = Settled()
         self.occupancy_error: OSError | None = None
         self.commit_soon = threading.Event()  # set by wait_baked(): the next checkpoint commits
 
@@ -52,7 +53,7 @@ class Checkpoints:
             offers[t] = offer = self.cache.offer(t)
             self.baker.expect(t, offer.version, self.ledger.take_pending(t), handed)
         if commit:
-            self.mark = dict(self.ingest.handled_seq)  # written once the committer is idle (after this flush)
+            self.mark = self.ingest.handled.copy()  # written once the committer is idle (after this flush)
             self.cache.flush()  # evictions went to the committer already
         self.baker.offer(offers)
         with self.ledger.lock:

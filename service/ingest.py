@@ -20,6 +20,7 @@ from .keys import Keys
 from .latency import FrameTimes
 from .ledger import Ledger
 from .messages import FrameLimits, FrameMessage, Reason, Rejected, decode_frame
+from .settled import Settled
 from .trajectories import Trajectories
 
 __all__ = ["Ingest", "floor_extent", "heading_deg", "store_gone"]
@@ -49,10 +50,11 @@ def store_gone(store: TileStore) -> StoreGone | None:
 
 class Ingest:
     """Frames in: ``handle`` one message at a time (the fuse thread). ``session_log`` holds the frames fused (or found
-    fused) in this run, so a repeat is a duplicate; ``handled_seq`` robot -> the newest seq handled. ``allowed``: the
-    robots this worker takes (None: any); ``service``: the limits of a message and the margin around the floor a
-    camera may stand in. ``tiles`` gives the tiles this worker may write (None: all; sharded: its
-    ranges) and ``keep`` keeps a decoded message for a takeover; ``occupancy`` observes each fused frame."""
+    fused) in this run, so a repeat is a duplicate (a tile's reset clears it); ``handled``, every frame handled, as
+    runs of seqs, is what the peers read (service/settled.py). ``allowed``: the robots this worker takes (None: any);
+    ``service``: the limits of a message and the margin around the floor a camera may stand in. ``tiles`` gives the
+    tiles this worker may write (None: all; sharded: its ranges) and ``keep`` keeps a decoded message for a takeover;
+    ``occupancy`` observes each fused frame."""
 
     def __init__(self, store: TileStore, fuser: FrameFuser, keys: Keys, ledger: Ledger, inbox: FairInbox,
                  trajectories: Trajectories, service: ServiceParams = ServiceParams(),
@@ -62,7 +64,7 @@ class Ingest:
         self.ledger, self.inbox, self.trajectories, self.allowed = ledger, inbox, trajectories, allowed
         self.extent = floor_extent(store, service.map_margin_m)
         self.session_log = FrameLog()
-        self.handled_seq: dict[str, int] = {}
+        self.handled = Settled()
         self.tiles: Callable[[], frozenset[TileId] | None] = lambda: None
         self.keep: Callable[[float, str, FrameMessage, bytes], None] | None = None
         self.occupancy = None  # an OccupancyPublisher, where this worker judges the spaces
@@ -104,6 +106,9 @@ class Ingest:
         started, t0 = time.time(), time.perf_counter()
         try:
             msg = decode_frame(data, self.limits, key)
+            if self.keys.is_handoff(key) and (msg.robot, msg.seq) in self.session_log:
+                self.ledger.handoff("known")  # a peer's offer of a frame that reached this worker too: no reject
+                return False
             self.validate(key, msg)
         except Rejected as exc:
             self.ledger.reject(exc.reason, str(exc))
@@ -118,7 +123,7 @@ class Ingest:
             self.ledger.reject(Reason.TILE_LOCKED, f"{key}: {exc}")
             return False
         self.session_log.add(msg.robot, msg.seq)
-        self.handled_seq[msg.robot] = max(msg.seq, self.handled_seq.get(msg.robot, -1))
+        self.handled.add(msg.robot, msg.seq)
         if not self._usable(key, msg, out):
             return False
         if self.occupancy is not None:

@@ -27,6 +27,14 @@ class Keys:
         """Robot -> worker frames; also the robots' liveliness tokens."""
         return f"{self.base}/frames/{robot}"
 
+    def handoff(self, worker: str = "*", robot: str = "*") -> str:
+        """Worker -> worker: a kept frame of ``robot`` that peer ``worker`` lacks (after a partition; only workers may
+        put here, and no dashboard sees it: it is a camera frame)."""
+        return f"{self.base}/handoff/{worker}/{robot}"
+
+    def is_handoff(self, key: str) -> bool:
+        return key.startswith(f"{self.base}/handoff/")
+
     def tile(self, key: str = "*") -> str:
         """Tile updates (worker -> all), and the queryable for each tile's newest state."""
         return f"{self.base}/tiles/{key}"

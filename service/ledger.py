@@ -27,6 +27,8 @@ class WorkerStats:
     last_reject: str = ""
     tile_frames_replayed: int = 0  # (frame, tile) pairs skipped because the tile holds the frame already
     frames_elsewhere: int = 0  # frames that saw only other workers' tiles (sharded)
+    handoffs: Counter = field(default_factory=Counter)  # kept frames offered to a peer that lacked them (sharded):
+    # sent, received, known (received but handled here already)
     last_drop: float | None = None  # epoch s of the last frame dropped
     checkpoint_s: float = 0.0
     checkpoint_deferred_s: float = 0.0  # checkpoints due but put off until the bake thread could take them
@@ -70,6 +72,12 @@ class Ledger:
             if name in self.robots or len(self.robots) < self.max_robots:  # no growth by made-up names
                 r = self.robots.setdefault(name, {"frames": 0})
                 r["dropped"] = r.get("dropped", 0) + 1
+
+    def handoff(self, what: str) -> None:
+        """A kept frame offered to a peer (``sent``), or one a peer offered (``received``; ``known``: handled here
+        already)."""
+        with self.lock:
+            self.stats.handoffs[what] += 1
 
     def replayed(self, pairs: int) -> None:
         with self.lock:

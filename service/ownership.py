@@ -1,11 +1,18 @@
 """A sharded worker's ownership of its tiles, on the fuse thread: the ranges it holds (service/shards.py), the frames
-it keeps for a peer's takeover, how far its checkpoints are written, the takeover of a range whose owner is gone, and
-the range given up when the store fences a commit off."""
+it keeps for a peer's takeover, what its checkpoints hold, the takeover of a range whose owner is gone, the range
+given up when the store fences a commit off, and the hand-off of kept frames to an owner that lacks them.
+
+A hand-off mends what a partition does: while the workers are cut apart each fuses only the frames of the robots on
+its side, and both take over the other's ranges (the store's epochs fence the older owner off). Once they meet again,
+each owner's status says which frames its checkpoints hold; a frame a peer kept that the owner still lacks
+``handoff_after_s`` after it arrived is put to the owner's hand-off key, and fused into the owner's tiles like any
+frame (each tile's frame log skipping what it holds)."""
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 
 from parkingtwin.tiles.committer import Committer
 from parkingtwin.tiles.grid import TileId
@@ -15,23 +22,40 @@ from .checkpoints import Checkpoints
 from .ingest import Ingest
 from .ledger import Ledger
 from .messages import FrameMessage
+from .settled import Settled
 from .shards import ReplayBuffer, Shards
 
-__all__ = ["Ownership"]
+__all__ = ["HandoffPolicy", "Ownership"]
+
+
+@dataclass(frozen=True)
+class HandoffPolicy:
+    """A kept frame a peer lacks ``after_s`` after it arrived is offered to it, again every ``again_s`` while it still
+    lacks it; at most ``per_round`` frames a round, one round every ``every_s`` (a healed partition's backlog goes in
+    steps the peer's inbox takes)."""
+
+    after_s: float = 5.0
+    again_s: float = 10.0
+    per_round: int = 16
+    every_s: float = 0.5
 
 
 class Ownership:
     """``shards`` (not started) and the ``replay`` buffer, wired into ``ingest`` (the tiles it may write, the frames
     kept) and the ``committer`` (each commit's fence) by :meth:`start`. ``on_taken(range, tiles)`` runs after a
-    takeover has fused the kept frames into the range's tiles. ``committed_through``: robot -> the newest seq this
-    worker's written checkpoints hold, told to the peers in the status."""
+    takeover has fused the kept frames into the range's tiles. ``settled``: the frames this worker's written
+    checkpoints hold, told to the peers in the status; ``hand_off`` sends a kept frame to a peer that lacks it."""
 
     def __init__(self, shards: Shards, replay: ReplayBuffer, store: TileStore, ingest: Ingest,
                  checkpoints: Checkpoints, committer: Committer, ledger: Ledger,
                  on_taken: Callable[[int, list[TileId]], None]) -> None:
         self.shards, self.replay, self.store, self.ingest = shards, replay, store, ingest
         self.checkpoints, self.committer, self.ledger, self.on_taken = checkpoints, committer, ledger, on_taken
-        self.committed_through: dict[str, int] = {}
+        self.settled = Settled()
+        self.hand_off: Callable[[str, str, bytes], None] | None = None  # (peer, robot, message): Transport.hand_off
+        self.handoff = HandoffPolicy()
+        self._offered: dict[tuple[str, str, int], float] = {}  # (peer, robot, seq) -> when last offered
+        self._last_offer = 0.0
 
     def start(self) -> Ownership:
         self.committer.fence_of, self.committer.on_fenced = self.shards.fence_of, self._fenced
@@ -53,16 +77,45 @@ class Ownership:
         """Say how far this worker's checkpoints are written, forget the frames every other owner has committed, and
         take the ranges whose owner is gone."""
         if self.committer.idle():
-            self.committed_through = self.checkpoints.mark
+            self.settled = self.checkpoints.mark
         self.shards.prune(self.replay)
+        now = time.monotonic()
+        if self.hand_off is not None and now - self._last_offer >= self.handoff.every_s:
+            self._last_offer = now
+            self.offer(now)
         for r, last, waited in self.shards.poll():
             self.take_over(r, last, waited)
+
+    def offer(self, now: float) -> int:
+        """Hand the kept frames an owner lacks ``handoff.after_s`` after they arrived to it (at most ``per_round``,
+        each again only after ``again_s``). Returns how many were sent."""
+        p, sent = self.handoff, 0
+        arrived_by = time.time() - p.after_s
+        for peer, settled in self.shards.lacking().items():
+            for received, _key, robot, seq, data in self.replay.items:
+                if received > arrived_by or sent >= p.per_round:
+                    break
+                last = self._offered.get((peer, robot, seq))
+                if (robot, seq) in settled or (last is not None and now - last < p.again_s):
+                    continue
+                self.hand_off(peer, robot, data)
+                self._offered[(peer, robot, seq)] = now
+                sent += 1
+        if len(self._offered) > 4 * len(self.replay.items) + 1024:  # forget the offers of frames no longer kept
+            kept = {(it[2], it[3]) for it in self.replay.items}
+            self._offered = {k: t for k, t in self._offered.items() if k[1:] in kept}
+        return sent
 
     def take_over(self, r: int, last: str, waited_s: float) -> None:
         """Own range ``r``: its tiles resume from their last checkpoint (a dead writer's commit claims dropped), and
         every kept frame is fused again into them; each tile's frame log skips the frames it holds already."""
         t0 = time.monotonic()
+        # what this worker still queued for the range under an older ownership is written, or fenced off, under that
+        # ownership's epoch before the new one starts; what it cached of the range (a range it was fenced off and
+        # now takes back) is stale: the tiles resume from the store
+        self.committer.drain(30.0)
         tiles = self.shards.take(r)
+        self.checkpoints.cache.forget(tiles)
         for t in tiles:
             self.store.release_claims(t)
         again = self.ingest.fuse_again(list(self.replay.items), frozenset(tiles), f"takeover of range {r}")
@@ -72,11 +125,14 @@ class Ownership:
                                       "at": time.time()})
 
     def status(self) -> dict:
-        """The status's ``shard`` part: the ranges held, the owners, the takeovers, how far this worker's checkpoints
-        are written (``committed_through``, robot -> seq) and the frames it keeps for a takeover."""
+        """The status's ``shard`` part: the ranges held, the owners, the takeovers, what this worker's checkpoints
+        hold (``settled``: robot -> runs of seqs; ``committed_through``: robot -> the newest), the frames it keeps
+        for a takeover and the hand-offs (sent, received, known)."""
         r = self.replay
         with self.ledger.lock:
             elsewhere = self.ledger.stats.frames_elsewhere
-        return {"shard": {**self.shards.status(), "committed_through": dict(self.committed_through),
-                          "frames_elsewhere": elsewhere, "replay_frames": len(r.items),
-                          "replay_mb": round(r.bytes / 2**20, 1), "replay_overflow": r.overflow}}
+            handoffs = dict(self.ledger.stats.handoffs)
+        return {"shard": {**self.shards.status(), "settled": self.settled.to_wire(),
+                          "committed_through": self.settled.newest(), "frames_elsewhere": elsewhere,
+                          "replay_frames": len(r.items), "replay_mb": round(r.bytes / 2**20, 1),
+                          "replay_overflow": r.overflow, "handoffs": handoffs}}

@@ -6,7 +6,9 @@ receives every frame and fuses only the tiles of its ranges. A range whose last 
 crashed or lost its link) for ``takeover_after_s`` is taken by the live worker with the smallest name: it declares the
 token, drops the dead writer's commit claims, and fuses again, from the tiles' last checkpoint, the frames it kept
 that those tiles do not hold (each tile's frame log says which). Peers keep a frame until every other owner's status
-says it is committed (``committed_through``), so the frames a dead worker had queued but not committed are kept.
+says its checkpoints hold it (``settled``, runs of seqs per robot: service/settled.py), so the frames a dead worker
+had queued but not committed are kept, and so are those an owner cut off from some robots never received: once it is
+back, the peers that kept them hand them over (service/ownership.py).
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from parkingtwin.tiles.grid import TileId
 
 from .keys import Keys
 from .session import undeclare_all
+from .settled import Settled
 from .writers import live_workers
 
 __all__ = ["parse_shard", "shard_ranges", "ShardPolicy", "Shards", "ReplayBuffer"]
@@ -63,13 +66,15 @@ class ReplayBuffer:
             self.bytes -= len(self.items.popleft()[4])
             self.overflow += 1
 
-    def prune(self, committed: dict[str, int] | None) -> None:
-        """Drop the frames at or below ``committed`` (robot -> seq) of every other owner (None: keep everything)."""
-        if committed is None:
-            return
-        keep = deque(it for it in self.items if it[3] > committed.get(it[2], -1))
+    def prune(self, settled: list[Settled]) -> None:
+        """Drop the frames every one of ``settled`` (the other owners' :class:`Settled`) holds."""
+        keep = deque(it for it in self.items if not all((it[2], it[3]) in s for s in settled))
         self.bytes = sum(len(it[4]) for it in keep)
         self.items = keep
+
+    def clear(self) -> None:
+        self.items.clear()
+        self.bytes = 0
 
 
 @dataclass(frozen=True)
@@ -110,7 +115,8 @@ class Shards:
         self.owners: dict[int, set[str]] = {k: set() for k in range(self.n)}
         self.orphaned: dict[int, tuple[float, str]] = {}  # range -> (since, last owner)
         self.workers = live_workers(session, keys)  # the floor's workers holding a liveliness token
-        self.committed: dict[str, dict[str, int]] = {}  # worker -> its committed_through
+        self.settled: dict[str, Settled] = {}  # worker -> what its status says its checkpoints hold
+        self.met: set[str] = set()  # the other owners this worker has seen (it keeps frames for them once it has)
         self.takeovers: list[dict] = []
         self._tokens: dict[int, object] = {}
         self._entities: list = []
@@ -200,21 +206,22 @@ class Shards:
                 self.owners[r].discard(worker)
                 if not self.owners[r]:
                     self.orphaned[r] = (time.monotonic(), worker)
-                self.committed.pop(worker, None)
+                self.settled.pop(worker, None)
             else:
                 self.owners[r].add(worker)
+                if worker != self.name:
+                    self.met.add(worker)
                 self.orphaned.pop(r, None)
 
     def _on_status(self, sample: zenoh.Sample) -> None:
         try:
             s = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
-            worker, marks = s["worker"], s["shard"]["committed_through"]
-            marks = {str(k): int(v) for k, v in marks.items()}
+            worker, settled = str(s["worker"]), Settled.from_wire(s["shard"]["settled"])
         except Exception:  # another worker's garbage, or one without shards: nothing to learn
             return
         if worker != self.name:
             with self.lock:
-                self.committed[worker] = marks
+                self.settled[worker] = settled
 
     def poll(self) -> list[tuple[int, str, float]]:
         """Ranges to take now: (range, its last owner, seconds since it had none). This worker takes an orphan when
@@ -228,19 +235,26 @@ class Shards:
             return [(r, w, now - t) for r, (t, w) in sorted(self.orphaned.items()) if now - t >= self.after_s]
 
     def prune(self, buffer: ReplayBuffer) -> None:
-        """Forget the kept frames every other owner has committed (all of them when there is no other owner and no
-        range waits for one; none while some other owner has not said how far it is)."""
+        """Forget the kept frames every other owner's checkpoints hold (none while some other owner has not said what
+        they hold). A worker that never met another owner keeps nothing; one that did and is alone now (its peers
+        gone or cut off) keeps every frame, up to the buffer's bound, for the owners it will meet again."""
         with self.lock:
-            others = {w for names in self.owners.values() for w in names if w != self.name}
-            if not others and not self.orphaned:
-                buffer.items.clear()
-                buffer.bytes = 0
+            others = self._others()
+            if not others and not self.met:
+                buffer.clear()
                 return
-            if not others or others - set(self.committed):
+            if not others or others - set(self.settled):
                 return
-            marks = [self.committed[w] for w in others]
-        robots = set.intersection(*(set(m) for m in marks))
-        buffer.prune({rb: min(m[rb] for m in marks) for rb in robots})
+            settled = [self.settled[w] for w in others]
+        buffer.prune(settled)
+
+    def lacking(self) -> dict[str, Settled]:
+        """The other owners whose status said what their checkpoints hold: worker -> its :class:`Settled`."""
+        with self.lock:
+            return {w: self.settled[w] for w in self._others() if w in self.settled}
+
+    def _others(self) -> set[str]:
+        return {w for names in self.owners.values() for w in names if w != self.name}
 
     def status(self) -> dict:
         with self.lock:

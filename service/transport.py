@@ -1,6 +1,7 @@
 """The worker's zenoh side: the frames subscriber (a payload's size checked before it is copied into the robot's
-inbox queue, never blocking zenoh's thread), the queryables (tiles, manifest, status, reset, trajectories: answered
-on the query pool, service/answers.py), the status publisher and the worker's liveliness token."""
+inbox queue, never blocking zenoh's thread) and the peers' hand-offs of frames, the queryables (tiles, manifest,
+status, reset, trajectories: answered on the query pool, service/answers.py), the status publisher and the worker's
+liveliness token."""
 
 from __future__ import annotations
 
@@ -47,6 +48,7 @@ class Transport:
         self._status_pub = s.declare_publisher(self.keys.status(self.name))
         self._entities += [
             s.declare_subscriber(self.keys.frames("*"), self.on_frame),
+            s.declare_subscriber(self.keys.handoff(self.name, "*"), self.on_handoff),
             s.declare_queryable(self.keys.tile("*"), a.handler(self.updates.on_tile_query)),
             s.declare_queryable(self.keys.manifest, a.handler(self.updates.on_manifest_query)),
             s.declare_queryable(self.keys.status(self.name), a.handler(self._on_status_query)),
@@ -59,8 +61,23 @@ class Transport:
 
     def on_frame(self, sample: zenoh.Sample) -> None:
         """Runs on a zenoh thread: check the size, copy into the robot's queue, never block."""
+        self.ledger.received(time.time())
+        self._queue(sample)
+
+    def on_handoff(self, sample: zenoh.Sample) -> None:
+        """A frame a peer kept and this worker lacks (service/ownership.py): queued as a robot's frame is."""
+        self.ledger.handoff("received")
+        self._queue(sample)
+
+    def hand_off(self, worker: str, robot: str, data: bytes) -> None:
+        """Offer peer ``worker`` a kept frame of ``robot`` (dropped, not waited for, when the link is congested: it is
+        offered again later)."""
+        self.session.put(self.keys.handoff(worker, robot), data, congestion_control=zenoh.CongestionControl.DROP,
+                         priority=zenoh.Priority.DATA_LOW)
+        self.ledger.handoff("sent")
+
+    def _queue(self, sample: zenoh.Sample) -> None:
         now, key, size = time.time(), str(sample.key_expr), len(sample.payload)
-        self.ledger.received(now)
         if size > self.limits.max_bytes:  # refused before it is copied: memory is bounded by the limit, not the sender
             self.ledger.reject(
                 Reason.OVERSIZE, f"{key}: message of {size} bytes exceeds the limit of {self.limits.max_bytes}"

@@ -159,6 +159,7 @@ class Worker:
             self.ownership = Ownership(shards, ReplayBuffer(int(sp.replay_mb * 2**20)), self.store, self.ingest,
                                        self.checkpoints, self.committer, self.ledger, self._taken)
             self.updates.sharded = True
+            self.ownership.hand_off = self.transport.hand_off
             self.ownership.start()
             if 0 not in shards.owned and self.ingest.occupancy is not None:  # the owner of range 0 judges the spaces
                 self.ingest.occupancy = None
@@ -289,7 +290,7 @@ class Worker:
         self.baker.close()
         self._close_occupancy()
         if saved and self.committer.drain(retry_s) and self.ownership is not None:
-            self.ownership.committed_through = dict(self.ingest.handled_seq)  # the peers may forget what was fused
+            self.ownership.settled = self.ingest.handled.copy()  # the peers may forget what was fused
         self.publish_status()
         if saved:
             self.cache.close()  # releases the tiles' locks

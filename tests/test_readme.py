@@ -40,7 +40,7 @@ def test_the_key_table_is_the_key_space():
     rows = set(re.findall(r"^\| `(parkingtwin/[^`]+)`", table, re.M))
     k = Keys("<site>", "<floor>")
     code = {k.frames("<robot>"), k.tile("<i>_<j>"), k.manifest, k.occupancy, k.reset("<i>_<j>"),
-            k.status("<worker>"), k.owner("<i>of<n>", "<worker>"), k.trajectories}
+            k.status("<worker>"), k.owner("<i>of<n>", "<worker>"), k.trajectories, k.handoff("<worker>", "<robot>")}
     assert rows == code
 
 

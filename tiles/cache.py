@@ -159,6 +159,16 @@ class TileCache:
                 self._commit(state, leaving=True)
             self.stats.evictions += 1
 
+    def forget(self, tiles: Iterable[TileId]) -> None:
+        """Drop the cached states of ``tiles`` unwritten and release their locks: the next :meth:`get` loads them
+        from the store again (a range taken back after another writer had it: what this cache held is stale)."""
+        for tile in tiles:
+            self.tiles.pop(tile, None)
+            self.dirty.discard(tile)
+            lock = self.locks.pop(tile, None)
+            if lock is not None:
+                lock.release()
+
     def flush(self) -> int:
         """Checkpoint every tile of the cache changed since its last checkpoint. Returns how many were written."""
         n = 0

@@ -19,9 +19,10 @@ PY = [sys.executable, "-m", "parkingtwin.cli"]
 STARTED: list[subprocess.Popen] = []  # killed after each test (tests/service/conftest.py): a failed test leaves none
 
 
-def start(*args: str, env: dict | None = None) -> subprocess.Popen:
-    """A `parkingtwin` subprocess with JSON lines on stdout."""
-    proc = subprocess.Popen([*PY, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+def start(*args: str, env: dict | None = None, prefix: tuple[str, ...] = ()) -> subprocess.Popen:
+    """A `parkingtwin` subprocess with JSON lines on stdout (``prefix``: a command that runs it, e.g. in a network
+    namespace)."""
+    proc = subprocess.Popen([*prefix, *PY, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})})
     STARTED.append(proc)
     return proc

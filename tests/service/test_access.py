@@ -85,6 +85,22 @@ def test_dashboards_never_see_camera_frames(router):
     assert seen == [] and tiles == [b"a tile"]
 
 
+def test_only_workers_hand_frames_over_and_dashboards_never_see_them(router):
+    """A hand-off (a kept camera frame one worker gives another after a partition) is a worker's key: a robot cannot
+    inject frames there under another robot's name, and a dashboard cannot read it."""
+    got, seen = [], []
+    with client(router, "worker") as w, client(router, "worker") as peer, client(router, "robot-1") as r, \
+            client(router, "dashboard") as d, client(router, "dashboard") as d2:
+        w.declare_subscriber("parkingtwin/demo/B1/handoff/wa/*", lambda s: got.append(s.payload.to_bytes()))
+        d.declare_subscriber("parkingtwin/demo/B1/handoff/**", lambda s: seen.append(s.payload.to_bytes()))
+        time.sleep(0.5)
+        r.put("parkingtwin/demo/B1/handoff/wa/robot-2", b"robot")
+        d2.put("parkingtwin/demo/B1/handoff/wa/robot-2", b"dashboard")  # (d's own put would reach d in-process)
+        peer.put("parkingtwin/demo/B1/handoff/wa/robot-2", b"worker")
+        time.sleep(1.0)
+    assert got == [b"worker"] and seen == []
+
+
 @pytest.mark.parametrize("mode", ["peer", "router"])
 def test_without_a_config_sessions_listen_on_loopback_only(mode):
     conf = zenoh_config(mode)

@@ -18,6 +18,7 @@ from parkingtwin.errors import InputError
 from parkingtwin.service.keys import EVERY_WORKER
 from parkingtwin.service.messages import decode_tile
 from parkingtwin.service.session import free_port, zenoh_config
+from parkingtwin.service.settled import Settled
 from parkingtwin.service.shards import ReplayBuffer, parse_shard, shard_ranges
 from parkingtwin.tiles.store import TileStore
 
@@ -34,7 +35,9 @@ def test_shard_flags_and_ranges():
     for seq in range(4):
         buf.add(0.0, "k", "r", seq, b"0123456789")
     assert [it[3] for it in buf.items] == [2, 3] and buf.overflow == 2  # the oldest go past the bound
-    buf.prune({"r": 2})
+    held = Settled()
+    held.add("r", 2)
+    buf.prune([held])
     assert [it[3] for it in buf.items] == [3] and buf.bytes == 10
 
 

@@ -45,7 +45,7 @@ def parts(tiny_store):
 def test_ingest_fuses_a_frame_and_counts_it_without_a_session(parts, tiny_ds):
     ingest, ledger, cache, _, _ = parts
     assert ingest.handle(1.0, KEYS.frames("r1"), frame_message(IcparkDataset(tiny_ds), 3))
-    assert ledger.stats.fused == 1 and ("r1", 3) in ingest.session_log and ingest.handled_seq == {"r1": 3}
+    assert ledger.stats.fused == 1 and ("r1", 3) in ingest.session_log and ingest.handled.runs == {"r1": [[3, 4]]}
     assert ledger.pending and set(ledger.pending) == cache.dirty  # the tiles fused, waiting for their checkpoint
     r = ledger.robots["r1"]
     assert r["frames"] == 1 and r["seq"] == 3
@@ -94,7 +94,7 @@ def test_checkpoints_hand_what_ingest_fused_to_the_bake_and_commit_it(parts, tin
         fused = set(ledger.pending)
         handed = checkpoints.checkpoint(commit=True)
         assert fused <= set(handed) and not ledger.pending and not cache.dirty
-        assert checkpoints.mark == {"r1": 3}
+        assert checkpoints.mark.runs == {"r1": [[0, 4]]}
         assert checkpoints.bakes_done(60)
     finally:
         baker.close()
@@ -124,6 +124,7 @@ class _Ranges:
 
     def __init__(self, tiles):
         self.ranges, self.tiles, self.takeovers, self.pruned = {1: list(tiles)}, frozenset(), [], 0
+        self.peers = {}  # peer -> its Settled
 
     def take(self, r):
         self.tiles = frozenset(self.ranges[r])
@@ -134,6 +135,9 @@ class _Ranges:
 
     def prune(self, replay):
         self.pruned += 1
+
+    def lacking(self):
+        return dict(self.peers)
 
     def status(self):
         return {"owned": [1] if self.tiles else []}
@@ -162,6 +166,45 @@ def test_a_takeover_fuses_the_kept_frames_into_the_range_taken(parts, tiny_ds):
     frames = {t: cache.tiles[t].frames for t in seen}
     assert all(n <= 3 for n in frames.values()) and max(frames.values()) >= 2
     assert own.status()["shard"]["replay_frames"] == 3
+
+
+def test_kept_frames_a_peer_lacks_are_handed_to_it_once_each(parts, tiny_ds):
+    """After a partition a peer's status says which frames it holds: the kept frames it lacks (a gap below its newest
+    one included) are offered to it once they are ``after_s`` old, each again only after ``again_s``; a peer that
+    holds them is offered none. The receiver counts an offer of a frame it handled already as known, not a reject."""
+    import time
+
+    from parkingtwin.service.ownership import HandoffPolicy, Ownership
+    from parkingtwin.service.settled import Settled
+    from parkingtwin.service.shards import ReplayBuffer
+
+    ingest, ledger, cache, committer, store = parts
+    ds = IcparkDataset(tiny_ds)
+    ranges, replay, now = _Ranges([]), ReplayBuffer(2**28), time.time()
+    ranges.tiles = frozenset({(0, 0)})  # owns a range already: no takeover
+    for i in range(6):  # frames 0-4 arrived a minute ago, frame 5 just now
+        replay.add(now - 60 if i < 5 else now, KEYS.frames("r1"), "r1", i, frame_message(ds, i))
+    holds = Settled()
+    for i in (0, 1, 4):  # the peer was cut off from frames 2 and 3
+        holds.add("r1", i)
+    ranges.peers = {"wb": holds}
+    own = Ownership(ranges, replay, store, ingest, Checkpoints(store, cache, committer, None, ledger, ingest),
+                    committer, ledger, lambda r, tiles: None)
+    sent = []
+    own.hand_off = lambda peer, robot, data: sent.append((peer, robot, data))
+    own.handoff = HandoffPolicy(after_s=5.0, again_s=10.0, per_round=16, every_s=0.0)
+    assert own.offer(time.monotonic()) == 2 and [p for p, _, _ in sent] == ["wb", "wb"]
+    assert [d for _, _, d in sent] == [replay.items[2][4], replay.items[3][4]]
+    assert own.offer(time.monotonic()) == 0  # offered already, not yet again_s ago
+    assert own.offer(time.monotonic() + 11.0) == 2  # still lacking: offered again
+    holds.add("r1", 2), holds.add("r1", 3)
+    assert own.offer(time.monotonic() + 30.0) == 0
+    # the receiving side: an offer of a frame it fused already is known, not a duplicate reject
+    assert ingest.handle(1.0, KEYS.frames("r1"), sent[0][2])
+    assert not ingest.handle(1.0, KEYS.handoff("me", "r1"), sent[0][2])
+    assert ledger.stats.handoffs["known"] == 1 and not ledger.stats.rejects
+    assert ingest.handle(1.0, KEYS.handoff("me", "r1"), sent[1][2])  # one it lacked: fused
+    assert ("r1", 3) in ingest.handled
 
 
 class _Sample:
