@@ -81,6 +81,8 @@ def _s3(net: Net, host: str, url: str) -> None:
 
 @pytest.fixture
 def net():
+    import s3fs
+
     n = Net(f"pt{os.getpid() % 100000}")
     try:
         yield n
@@ -90,6 +92,7 @@ def net():
                 proc.kill()
                 proc.wait(10)
         n.close()
+        s3fs.S3FileSystem.clear_instance_cache()  # no later test of this process may reach the test's S3 host
 
 
 def test_cuts_heals_and_a_killed_router_lose_no_frame_and_fuse_none_twice(net, tiny_ds, tiny_store, tmp_path,
@@ -106,6 +109,9 @@ def test_cuts_heals_and_a_killed_router_lose_no_frame_and_fuse_none_twice(net, t
     monkeypatch.setenv("AWS_ENDPOINT_URL", url)
     for k, v in _AWS.items():
         monkeypatch.setenv(k, v)
+    # an S3 filesystem another test of this process made (fsspec caches them, the endpoint not in the key) would
+    # take the test's store for one on that test's server
+    s3fs.S3FileSystem.clear_instance_cache()
     fs = s3fs.S3FileSystem(skip_instance_cache=True)
     fs.mkdir("twin")
     fs.put(str(tiny_store("live")), "twin/twin.zarr", recursive=True)
