@@ -98,6 +98,9 @@ class Baker:
         self.written_at: dict[TileId, float] = {}  # ... and when it was written (monotonic s)
         self.write_every_s = schedule.write_every_s
         self.write_lock = threading.Lock()
+        # whether this worker may store a tile's bake: a sharded worker, its own tiles only (one fenced off a range
+        # must leave the range's bakes to its new owner, as its commits are refused)
+        self.may_write: Callable[[TileId], bool] = lambda tile: True
         self.live = LiveBakes(store, mode, schedule.texture, live=h.live, infer=schedule.infer)
         self.relabel = h.relabel if schedule.infer else None  # None: a bake infers at once
         # tiles whose last bake left the inference for later, oldest first: since when (monotonic s)
@@ -217,7 +220,7 @@ class Baker:
             todo = {t: self.latest[t] for t in due}
         with self.write_lock:
             for t, (v, glb) in sorted(todo.items()):
-                if v <= self.written.get(t, 0):
+                if v <= self.written.get(t, 0) or not self.may_write(t):
                     continue
                 try:
                     self.store.write_baked(t, v, glb)

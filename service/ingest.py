@@ -141,7 +141,10 @@ class Ingest:
         if out["replayed"]:
             self.ledger.replayed(len(out["replayed"]))
         if out["replayed"] and not out["fused"]:
-            self.ledger.reject(Reason.DUPLICATE, f"{key}: frame {msg.robot}#{msg.seq} is in the store already")
+            if self.keys.is_handoff(key):  # a peer's offer of a frame this worker's tiles took from the store
+                self.ledger.handoff("known")
+            else:
+                self.ledger.reject(Reason.DUPLICATE, f"{key}: frame {msg.robot}#{msg.seq} is in the store already")
             return False
         if not out["fused"] and not out["elsewhere"] and out["weight"] <= 0:
             self.ledger.reject(Reason.NO_USABLE_PIXELS, f"{key}: frame {msg.robot}#{msg.seq} has no valid depth on "

@@ -59,6 +59,7 @@ class Ownership:
 
     def start(self) -> Ownership:
         self.committer.fence_of, self.committer.on_fenced = self.shards.fence_of, self._fenced
+        self.checkpoints.baker.may_write = lambda tile: tile in self.shards.tiles
         self.shards.start()
         self.ingest.tiles = lambda: self.shards.tiles
         self.ingest.keep = self._keep

@@ -260,3 +260,17 @@ def test_the_inference_waits_while_frames_wait_at_most_infer_starve_s(monkeypatc
     _until(lambda: len(inferred) == 2, 1.5)  # idle: the rest at once
     assert inferred[1][0] == (1, 0)
     b.close()
+
+
+def test_bakes_of_tiles_the_worker_may_not_write_stay_out_of_the_store():
+    """A sharded worker fenced off a range stores no bake of its tiles (its commits there are refused: a bake it
+    stored would not be of the tile's committed state); the tiles it owns are stored as before."""
+    written = []
+    store = _Store()
+    store.write_baked = lambda tile, version, glb: written.append((tile, version))
+    b = Baker(store, lambda *a: None)
+    b.may_write = lambda tile: tile == (0, 0)
+    b.latest = {(0, 0): (3, b"glb"), (1, 0): (4, b"glb")}
+    b.unwritten = {(0, 0), (1, 0)}
+    b.write_baked(everything=True)
+    assert written == [((0, 0), 3)] and not b.unwritten

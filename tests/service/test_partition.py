@@ -1,9 +1,10 @@
 """A partitioned network, in the manner of Jepsen: two router hosts meshed, a sharded worker behind each, the store on
-an S3 server on a third host, four robots (two on each router host), all in network namespaces made by the test.
-The link between the router hosts is cut (each side takes the other's range; the store's epochs fence the older
-owners off), healed (the frames each side kept are handed to the owner that lacks them), the link between one worker
-and its router is cut and healed, and at the end a router is SIGKILLed. Afterwards every frame the robots sent is in
-the store exactly once in every tile it touches: the twin equals the offline run.
+an S3 server on a fifth host, four robots (two on each router host), all in network namespaces made by the test.
+One worker's link to the store is cut and healed (it says so and waits, keeping its frames). The link between the
+router hosts is cut (each side takes the other's range; the store's epochs fence the older owners off) and healed
+(the frames each side kept are handed to the owner that lacks them); the link between one worker and its router is
+cut and healed, and at the end a router is SIGKILLed. Afterwards every frame the robots sent is in the store exactly
+once in every tile it touches: the twin equals the offline run.
 
 Needs root and iproute2 (``ip netns``); skipped elsewhere, saying why."""
 
@@ -145,10 +146,18 @@ def test_cuts_heals_and_a_killed_router_lose_no_frame_and_fuse_none_twice(net, t
         _until("both workers see each other", lambda: set(_status(sa, "wa").get("shard", {}).get("workers", []))
                >= {"wa", "wb"} and set(_status(sb, "wb").get("shard", {}).get("workers", [])) >= {"wa", "wb"}, 30)
         parts = {"r0": (ra, "0:8"), "r1": (ra, "8:15"), "r2": (rb, "15:23"), "r3": (rb, "23:30")}
-        robots = [start("robot", str(tiny_ds), "--robot", name, "--frames", frames, "--rate", "0.3", "--colour", "png",
+        robots = [start("robot", str(tiny_ds), "--robot", name, "--frames", frames, "--rate", "0.2", "--colour", "png",
                         "--mode", "client", "--connect", ep("127.0.0.1"), *z, prefix=tuple(net.run(host, [])))
                   for name, (host, frames) in parts.items()]
         _until("wa settled its first frames", lambda: _status(sa, "wa").get("shard", {}).get("settled"), 60)
+
+        net.cut("wa-s3")  # the store out of one worker's reach: it says so, keeps its frames and goes on once back
+        cut_at = time.monotonic()
+        _until("wa said the store is unreachable", lambda: _status(sa, "wa").get("store_error"), 120)
+        store_error_s = time.monotonic() - cut_at
+        net.heal("wa-s3")
+        _until("wa wrote to the store again", lambda: not _status(sa, "wa").get("store_error"), 120)
+        print(f"store error reported {store_error_s:.1f} s after the cut, gone {time.monotonic() - cut_at:.1f} s")
 
         net.cut("mesh")  # the router hosts apart: each side fuses its own robots' frames and takes the other's range
         took_a = _until("wa took range 1 after the cut", lambda: 1 in _ranges(sa, "wa"), 15)

@@ -177,6 +177,7 @@ def test_kept_frames_a_peer_lacks_are_handed_to_it_once_each(parts, tiny_ds):
     from parkingtwin.service.ownership import HandoffPolicy, Ownership
     from parkingtwin.service.settled import Settled
     from parkingtwin.service.shards import ReplayBuffer
+    from parkingtwin.tiles.state import FrameLog
 
     ingest, ledger, cache, committer, store = parts
     ds = IcparkDataset(tiny_ds)
@@ -205,6 +206,9 @@ def test_kept_frames_a_peer_lacks_are_handed_to_it_once_each(parts, tiny_ds):
     assert ledger.stats.handoffs["known"] == 1 and not ledger.stats.rejects
     assert ingest.handle(1.0, KEYS.handoff("me", "r1"), sent[1][2])  # one it lacked: fused
     assert ("r1", 3) in ingest.handled
+    ingest.session_log = FrameLog()  # as after a takeover: the tiles hold frame 3 (from the store), this run not
+    assert not ingest.handle(1.0, KEYS.handoff("me", "r1"), sent[1][2])
+    assert ledger.stats.handoffs["known"] == 2 and not ledger.stats.rejects
 
 
 class _Sample:
