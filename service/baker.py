@@ -32,7 +32,7 @@ from parkingtwin.threads import lower_priority
 from parkingtwin.tiles.grid import TileId
 from parkingtwin.tiles.incremental import LiveBake, LiveBakes
 from parkingtwin.tiles.state import BakeOffer, TileState
-from parkingtwin.tiles.store import TileStore
+from parkingtwin.tiles.store import Fenced, TileStore
 
 from .latency import FrameTimes, LatencyBook
 
@@ -78,6 +78,18 @@ class BakeHooks:
     frames_waiting: Callable[[], bool] | None = None
 
 
+def _store_bake(store: TileStore, tile: TileId, version: int, glb: bytes, fence: tuple[str, int] | None,
+                on_fenced: Callable[[TileId, Fenced], None]) -> bool:
+    """Store a bake under ``fence``; False (and ``on_fenced``) where a newer owner has the tile: its bakes are the new
+    owner's to store."""
+    try:
+        store.write_baked(tile, version, glb, fence)
+    except Fenced as exc:
+        on_fenced(tile, exc)
+        return False
+    return True
+
+
 class Baker:
     """The bake thread of ``store``: offered tiles baked as ``schedule`` says, each published with ``publish(tile,
     version, bake, frames)``."""
@@ -98,9 +110,9 @@ class Baker:
         self.written_at: dict[TileId, float] = {}  # ... and when it was written (monotonic s)
         self.write_every_s = schedule.write_every_s
         self.write_lock = threading.Lock()
-        # whether this worker may store a tile's bake: a sharded worker, its own tiles only (one fenced off a range
-        # must leave the range's bakes to its new owner, as its commits are refused)
-        self.may_write: Callable[[TileId], bool] = lambda tile: True
+        # a sharded worker's bakes are fenced as its commits are (tiles/committer.py; None from fence_of: not its tile)
+        self.fence_of: Callable[[TileId], tuple[str, int] | None] | None = None
+        self.on_fenced: Callable[[TileId, Fenced], None] = lambda tile, exc: None
         self.live = LiveBakes(store, mode, schedule.texture, live=h.live, infer=schedule.infer)
         self.relabel = h.relabel if schedule.infer else None  # None: a bake infers at once
         # tiles whose last bake left the inference for later, oldest first: since when (monotonic s)
@@ -220,10 +232,12 @@ class Baker:
             todo = {t: self.latest[t] for t in due}
         with self.write_lock:
             for t, (v, glb) in sorted(todo.items()):
-                if v <= self.written.get(t, 0) or not self.may_write(t):
+                fence = self.fence_of(t) if self.fence_of is not None else None
+                if v <= self.written.get(t, 0) or (fence is None and self.fence_of is not None):
                     continue
                 try:
-                    self.store.write_baked(t, v, glb)
+                    if not _store_bake(self.store, t, v, glb, fence, self.on_fenced):
+                        continue
                 except OSError:
                     with self.cv:
                         self.unwritten.add(t)  # written at a later round (the store's fault is said in status)

@@ -122,6 +122,18 @@ class Checkpoints:
         self.committer.drain(timeout_s)
         return self.baker.wait(timeout_s)
 
+    def heal_bakes(self, tiles: list[TileId]) -> list[TileId]:
+        """Of ``tiles`` (a range just taken), those whose stored bake is not of their committed state (a writer
+        fenced off between a bake and its commit) are baked and committed again, under a new label, at the next
+        checkpoint. Returns them."""
+        stray = [t for t in tiles if int(self.store.state_info(t).get("version", 0)) != self.store.baked_version(t)]
+        for t in stray:
+            state = self.cache.get(t)  # (its label starts above the stray bake's)
+            with state.lock:
+                state.dirty = state.unsaved = True
+            self.cache.dirty.add(t)
+        return stray
+
     def remove(self, tile: TileId, tombstone: Callable[[TileId], None]) -> None:
         """Forget a tile's fused colours (e.g. after the floor was repainted): an empty state is committed, its bakes
         are deleted and ``tombstone`` publishes that; the tile comes back with the next frame that sees it. Its

@@ -59,7 +59,9 @@ class Ownership:
 
     def start(self) -> Ownership:
         self.committer.fence_of, self.committer.on_fenced = self.shards.fence_of, self._fenced
-        self.checkpoints.baker.may_write = lambda tile: tile in self.shards.tiles
+        baker = self.checkpoints.baker
+        baker.fence_of = lambda tile: self.shards.fence_of(tile) if tile in self.shards.tiles else None
+        baker.on_fenced = self._fenced
         self.shards.start()
         self.ingest.tiles = lambda: self.shards.tiles
         self.ingest.keep = self._keep
@@ -109,19 +111,21 @@ class Ownership:
 
     def take_over(self, r: int, last: str, waited_s: float) -> None:
         """Own range ``r``: its tiles resume from their last checkpoint (a dead writer's commit claims dropped), and
-        every kept frame is fused again into them; each tile's frame log skips the frames it holds already."""
+        every kept frame is fused again into them; each tile's frame log skips the frames it holds already. A tile
+        the last owner left with a bake not of its committed state is baked again."""
         t0 = time.monotonic()
-        # what this worker still queued for the range under an older ownership is written, or fenced off, under that
-        # ownership's epoch before the new one starts; what it cached of the range (a range it was fenced off and
-        # now takes back) is stale: the tiles resume from the store
-        self.committer.drain(30.0)
+        # what this worker still queued for the range under an older ownership carries that ownership's epoch (the
+        # store refuses it); what it cached of the range (one it was fenced off and now takes back) is stale: the
+        # tiles resume from the store
         tiles = self.shards.take(r)
         self.checkpoints.cache.forget(tiles)
         for t in tiles:
             self.store.release_claims(t)
         again = self.ingest.fuse_again(list(self.replay.items), frozenset(tiles), f"takeover of range {r}")
+        rebaked = self.checkpoints.heal_bakes(tiles)
         self.on_taken(r, tiles)
         self.shards.takeovers.append({"range": r, "from": last, "tiles": len(tiles), "frames_fused_again": again,
+                                      "bakes_healed": len(rebaked),
                                       "orphaned_s": round(waited_s, 2), "took_s": round(time.monotonic() - t0, 2),
                                       "at": time.time()})
 

@@ -118,6 +118,8 @@ class Shards:
         self.settled: dict[str, Settled] = {}  # worker -> what its status says its checkpoints hold
         self.met: set[str] = set()  # the other owners this worker has seen (it keeps frames for them once it has)
         self.takeovers: list[dict] = []
+        self._stop = threading.Event()
+        self._gone: dict[tuple[str, str], float] = {}  # (range key, worker) -> when its token was last seen to end
         self._tokens: dict[int, object] = {}
         self._entities: list = []
 
@@ -151,6 +153,7 @@ class Shards:
         # this worker stands by and takes ranges whose holder goes; never two writers of a tile
         for r in sorted((self.want or set(range(self.n))) - held):
             self.take(r)
+        threading.Thread(target=self._refresh, name="owners", daemon=True).start()
         return self
 
     def take(self, r: int) -> list[TileId]:
@@ -203,6 +206,7 @@ class Shards:
                 self.ignored[worker[:64]] = self.ignored.get(worker[:64], 0) + 1
                 return
             if sample.kind == zenoh.SampleKind.DELETE:
+                self._gone[(parts[-2], worker)] = time.monotonic()
                 self.owners[r].discard(worker)
                 if not self.owners[r]:
                     self.orphaned[r] = (time.monotonic(), worker)
@@ -225,14 +229,50 @@ class Shards:
 
     def poll(self) -> list[tuple[int, str, float]]:
         """Ranges to take now: (range, its last owner, seconds since it had none). This worker takes an orphan when
-        it has the smallest name among the live workers (the last owner excluded)."""
+        it has the smallest name among the live workers but the range's last owner; the last owner itself (a worker
+        fenced off it) only when no other worker is alive, and after three times as long."""
         now = time.monotonic()
+        if not self._linked():  # cut off from every router and peer: the others' tokens ended here, not there
+            return []
         with self.lock:
             named = self.workers.snapshot() & self.peers if self.peers is not None else self.workers.snapshot()
-            live = (named | {self.name}) - {w for _, w in self.orphaned.values()}
-            if not live or min(live) != self.name:  # (a range this worker was fenced off: never its to take back)
-                return []
-            return [(r, w, now - t) for r, (t, w) in sorted(self.orphaned.items()) if now - t >= self.after_s]
+            live = named | {self.name}
+            out = []
+            for r, (t, last) in sorted(self.orphaned.items()):
+                others = live - {last}
+                if others and min(others) == self.name and now - t >= self.after_s:
+                    out.append((r, last, now - t))
+                elif not others and last == self.name and now - t >= 3 * self.after_s:
+                    out.append((r, last, now - t))
+            return out
+
+    def _linked(self) -> bool:
+        """Whether this worker's session has a link to some router or peer. A worker cut off from all of them sees
+        every other worker's token end; taking their ranges then would fence off owners that still serve the
+        robots, while it can receive nothing (it still reaches the store)."""
+        try:
+            return bool(list(self.session.info.routers_zid()) or list(self.session.info.peers_zid()))
+        except Exception:  # a closing session
+            return False
+
+    def _refresh(self, every_s: float = 2.0) -> None:
+        """Every ``every_s``, the owner tokens held now, asked of the routers: a token declared while this worker's
+        link was down is not always told to it once the link is back (its range would look orphaned for good).
+        Only adds owners: a token's end is the subscriber's to tell (a slow reply must not orphan a range)."""
+        while not self._stop.wait(every_s):
+            asked = time.monotonic()
+            try:
+                replies = list(self.session.liveliness().get(self.keys.owner(), timeout=1.0))
+            except Exception:  # the session is closing, or the routers are out of reach: next time
+                continue
+            for reply in replies:
+                if reply.ok is None:
+                    continue
+                r_part, worker = str(reply.ok.key_expr).rsplit("/", 2)[-2:]
+                with self.lock:  # not this worker's own (it knows what it holds), nor a token gone since the ask
+                    stale = worker == self.name or self._gone.get((r_part, worker), -1.0) >= asked
+                if not stale:
+                    self._on_owner(reply.ok)
 
     def prune(self, buffer: ReplayBuffer) -> None:
         """Forget the kept frames every other owner's checkpoints hold (none while some other owner has not said what
@@ -270,6 +310,7 @@ class Shards:
                     "ignored_owners": dict(self.ignored)}
 
     def close(self) -> None:
+        self._stop.set()
         undeclare_all([*self._entities, *self._tokens.values()])
         self._entities.clear()
         self._tokens.clear()

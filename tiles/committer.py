@@ -91,6 +91,10 @@ class Committer:
                 self._check_give_up()
                 self.cv.wait(0.1)
             target = snapshot.label()
+            # the fence the content was made under, not the one at its write: a snapshot queued before a range was
+            # given up and taken back is refused, never written under the newer epoch
+            if self.fence_of is not None:
+                snapshot.fence = self.fence_of(snapshot.tile)
             self.queue.append(snapshot)
             self.waiting[snapshot.tile] = (snapshot, target)
             self.cv.notify_all()
@@ -108,10 +112,11 @@ class Committer:
             return not self.queue and not self.busy
 
     def pending(self, tile: TileId) -> TileState | None:
-        """A copy of the tile's newest uncommitted snapshot, at the version it will have, or None."""
+        """A copy of the tile's newest uncommitted snapshot, at the version it will have, or None (also for one made
+        under another fence than the tile's now: it will be refused)."""
         with self.cv:
             got = self.waiting.get(tile)
-        if got is None:
+        if got is None or (self.fence_of is not None and got[0].fence != self.fence_of(tile)):
             return None
         state = got[0].snapshot()
         state.version = state.committed = got[1]
@@ -130,7 +135,7 @@ class Committer:
                 snap = self.queue[0]  # taken off the queue only once it is written
                 self.busy = True
             try:
-                fence = self.fence_of(snap.tile) if self.fence_of else None  # (a store-like sink has no fences)
+                fence = snap.fence  # (a store-like sink has no fences)
                 version = self.store.commit_state(snap, fence) if fence else self.store.commit_state(snap)
             except Fenced as exc:  # another worker owns the tile now: this snapshot is not to be written, ever
                 self._drop_fenced(snap, exc)

@@ -137,6 +137,8 @@ class TileState:
     committed: int = 0
     unsaved: bool = False
     changed: Changes = field(default_factory=Changes)  # since :meth:`take_changed`
+    # a snapshot's (ownership, epoch): the fence it was taken under, and is committed under (tiles/committer.py)
+    fence: tuple[str, int] | None = None
     # held by the one thread that fuses into the state while it writes, and by a bake while it reads
     lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
 

@@ -353,7 +353,7 @@ class TileStore(StaticLayout, Artefacts):
         except FileNotFoundError:
             return False
 
-    def _check_fence(self, key: str, fence: tuple[str, int] | None) -> None:
+    def check_fence(self, key: str, fence: tuple[str, int] | None) -> None:
         """Refuse a commit under ``fence`` (ownership name, epoch) once a newer epoch of that ownership exists."""
         if fence is not None and self._has(f".epochs/{fence[0]}/{fence[1] + 1:012d}"):
             raise Fenced(key, f"range {fence[0]} was taken over (epoch {fence[1] + 1}) since this writer took it at "
@@ -369,7 +369,7 @@ class TileStore(StaticLayout, Artefacts):
         key = tile_key(state.tile)
         v, base = state.commit_label(), state.committed
         self.check_present()
-        self._check_fence(key, fence)
+        self.check_fence(key, fence)
         self.commits.claim(key, base + 1)  # the claim is on the successor of ``base``: of two writers from it, one wins
         now = int(self.state_info(state.tile).get("version", 0))
         if now != base:
@@ -386,7 +386,7 @@ class TileStore(StaticLayout, Artefacts):
         vg.create_array("log", data=rows, chunks=(max(len(rows), 1), 3))
         vg.attrs["robots"] = robots
         before = dict(g.attrs)  # the commit that made ``base``: its predecessor and its claim go now
-        self._check_fence(key, fence)  # again: the arrays took a while
+        self.check_fence(key, fence)  # again: the arrays took a while
         g.attrs.update({"version": v, "frames": len(state.log), "committed": time.time(), "previous": base,
                         "claim": base + 1, "epoch": list(fence) if fence else None})  # the commit point
         old = int(before.get("previous", base - 1))

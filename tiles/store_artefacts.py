@@ -16,7 +16,7 @@ __all__ = ["Artefacts"]
 
 
 class Artefacts:
-    """For a store that sets ``root`` and defines ``check_present``, ``tiles`` and ``state_info``."""
+    """For a store that sets ``root`` and defines ``check_present``, ``check_fence``, ``tiles`` and ``state_info``."""
 
     root: zarr.Group
 
@@ -44,9 +44,12 @@ class Artefacts:
         except KeyError:
             return 0
 
-    def write_baked(self, tile: TileId, version: int, glb: bytes) -> None:
-        """Store a tile's GLB for ``version``, then point the tile at it (the same commit as the state)."""
+    def write_baked(self, tile: TileId, version: int, glb: bytes, fence: tuple[str, int] | None = None) -> None:
+        """Store a tile's GLB for ``version``, then point the tile at it (the same commit as the state). ``fence``:
+        the (ownership, epoch) the writer holds; a writer fenced off (a newer epoch exists) is refused, ``Fenced``,
+        as its commits are."""
         self.check_present()
+        self.check_fence(tile_key(tile), fence)
         g = self.root.require_group(f"baked/{tile_key(tile)}")
         old = int(g.attrs.get("version", 0))
         data = np.frombuffer(glb, np.uint8)

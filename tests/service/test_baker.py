@@ -262,15 +262,24 @@ def test_the_inference_waits_while_frames_wait_at_most_infer_starve_s(monkeypatc
     b.close()
 
 
-def test_bakes_of_tiles_the_worker_may_not_write_stay_out_of_the_store():
-    """A sharded worker fenced off a range stores no bake of its tiles (its commits there are refused: a bake it
-    stored would not be of the tile's committed state); the tiles it owns are stored as before."""
-    written = []
+def test_a_fenced_workers_bakes_stay_out_of_the_store():
+    """A sharded worker stores bakes under its tiles' fences: none of a tile it owns no more, and none the store
+    refuses (a newer owner took the range before this worker learnt it): that one is reported, as a commit is."""
+    from parkingtwin.tiles.store import Fenced
+
+    written, fenced = [], []
+
+    def write_baked(tile, version, glb, fence):
+        if fence == ("1of2", 1):
+            raise Fenced("1_0", "range 1of2 was taken over", "")
+        written.append((tile, version, fence))
+
     store = _Store()
-    store.write_baked = lambda tile, version, glb: written.append((tile, version))
+    store.write_baked = write_baked
     b = Baker(store, lambda *a: None)
-    b.may_write = lambda tile: tile == (0, 0)
-    b.latest = {(0, 0): (3, b"glb"), (1, 0): (4, b"glb")}
-    b.unwritten = {(0, 0), (1, 0)}
+    b.fence_of = {(0, 0): ("0of2", 3), (1, 0): ("1of2", 1)}.get  # (2, 0): a range given up already
+    b.on_fenced = lambda tile, exc: fenced.append(tile)
+    b.latest = {(0, 0): (3, b"glb"), (1, 0): (4, b"glb"), (2, 0): (5, b"glb")}
+    b.unwritten = set(b.latest)
     b.write_baked(everything=True)
-    assert written == [((0, 0), 3)] and not b.unwritten
+    assert written == [((0, 0), 3, ("0of2", 3))] and fenced == [(1, 0)] and not b.unwritten

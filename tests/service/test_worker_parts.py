@@ -102,6 +102,33 @@ def test_checkpoints_hand_what_ingest_fused_to_the_bake_and_commit_it(parts, tin
     assert all(store.state_info(t).get("frames", 0) > 0 for t in fused)  # committed, not only baked
 
 
+def test_a_taken_tile_left_with_a_stray_bake_is_baked_and_committed_again(parts, tiny_ds):
+    """The last owner stored a bake and was fenced off before its commit: the taker bakes and commits the tile again,
+    under a label above the stray one, and the tile's bake is of its committed state once more."""
+    ingest, ledger, cache, committer, store = parts
+    baker = Baker(store, lambda *a: None, hooks=BakeHooks(live=lambda tile: cache.tiles.get(tile)))
+    checkpoints = Checkpoints(store, cache, committer, baker, ledger, ingest)
+    baker.start()
+    try:
+        assert ingest.handle(1.0, KEYS.frames("r1"), frame_message(IcparkDataset(tiny_ds), 0))
+        fused = sorted(ledger.pending)
+        checkpoints.checkpoint(commit=True)
+        assert checkpoints.bakes_done(60) and committer.drain(60)
+        baker.write_baked(everything=True)
+        assert store.dirty_tiles() == []
+        stray = fused[0]
+        label = int(store.state_info(stray)["version"]) + 5
+        store.write_baked(stray, label, b"glTF-stray")  # the fenced owner's last bake, its commit refused
+        cache.forget(fused)  # (a takeover reloads the range from the store)
+        assert store.dirty_tiles() == [stray] and checkpoints.heal_bakes(fused) == [stray]
+        checkpoints.checkpoint(commit=True)
+        assert checkpoints.bakes_done(60) and committer.drain(60)
+        baker.write_baked(everything=True)
+    finally:
+        baker.close()
+    assert store.dirty_tiles() == [] and int(store.state_info(stray)["version"]) > label
+
+
 def test_the_load_state_follows_drops_and_the_queue(parts):
     _, ledger, _, _, _ = parts
     inbox = FairInbox(10, 2**20, 4)

@@ -59,6 +59,17 @@ def test_a_cut_off_owners_commit_is_refused_and_writes_nothing(store_path):
     assert TileStore.open(store_path).state_info(tile)["epoch"] == ["0of2", e2]
 
 
+def test_a_cut_off_owners_bake_is_refused_too(store_path):
+    old, new = TileStore.open(store_path, "r+"), TileStore.open(store_path, "r+")
+    tile = old.tiles[0]
+    e1 = old.new_epoch("0of2")
+    old.write_baked(tile, 1, b"glTF-old", ("0of2", e1))
+    new.new_epoch("0of2")
+    with pytest.raises(Fenced, match="taken over"):
+        old.write_baked(tile, 2, b"glTF-late", ("0of2", e1))
+    assert TileStore.open(store_path).read_baked(tile) == (1, b"glTF-old")
+
+
 def test_the_committer_drops_a_fenced_snapshot_and_says_so(store_path):
     store = TileStore.open(store_path, "r+")
     tile = store.tiles[0]
@@ -75,4 +86,28 @@ def test_the_committer_drops_a_fenced_snapshot_and_says_so(store_path):
     assert told == [tile] and tile in committer.fenced and committer.failures == 0
     time.sleep(0.2)
     assert committer.idle() and int(TileStore.open(store_path).state_info(tile).get("version", 0)) == 0
+    committer.close()
+
+
+def test_a_snapshot_keeps_the_fence_it_was_taken_under(store_path):
+    """A worker fenced off a range queues a snapshot, then takes the range back (a newer epoch): the snapshot is
+    refused under its own, older epoch, never written under the new one, and no reload takes it for the tile."""
+    store = TileStore.open(store_path, "r+")
+    tile = store.tiles[0]
+    held = {"epoch": store.new_epoch("0of1")}
+    TileStore.open(store_path, "r+").new_epoch("0of1")  # another worker took the range
+    told, gate = [], threading.Event()
+    committer = Committer(store, fence_of=lambda t: ("0of1", held["epoch"]), on_fenced=lambda t, exc: told.append(t),
+                          backoff_s=(0.05, 0.1))
+    real = store.commit_state
+    store.commit_state = lambda *a, **k: (gate.wait(10), real(*a, **k))[1]  # held back until the range is taken
+    state = store.load_state(tile)
+    state.floor += 1.0
+    state.dirty = True
+    committer.submit(state)
+    held["epoch"] = store.new_epoch("0of1")  # this worker takes the range back
+    assert committer.pending(tile) is None  # a reload reads the store, not the stale snapshot
+    gate.set()
+    assert committer.drain(10) and told == [tile]
+    assert int(TileStore.open(store_path).state_info(tile).get("version", 0)) == 0
     committer.close()
