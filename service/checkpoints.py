@@ -36,6 +36,7 @@ class Checkpoints:
         self.store, self.cache, self.committer, self.baker = store, cache, committer, baker
         self.ledger, self.ingest = ledger, ingest
         self.mark = Settled()
+        self.on_mark: Callable[[], None] | None = None  # at each committing checkpoint, before its commits
         self.occupancy_error: OSError | None = None
         self.commit_soon = threading.Event()  # set by wait_baked(): the next checkpoint commits
 
@@ -54,6 +55,8 @@ class Checkpoints:
             self.baker.expect(t, offer.version, self.ledger.take_pending(t), handed)
         if commit:
             self.mark = self.ingest.handled.copy()  # written once the committer is idle (after this flush)
+            if self.on_mark is not None:
+                self.on_mark()
             self.cache.flush()  # evictions went to the committer already
         self.baker.offer(offers)
         with self.ledger.lock:

@@ -67,6 +67,7 @@ class Ingest:
         self.handled = Settled()
         self.tiles: Callable[[], frozenset[TileId] | None] = lambda: None
         self.keep: Callable[[float, str, FrameMessage, bytes], None] | None = None
+        self.on_handled: Callable[[str, int], None] | None = None  # (robot, seq) of each frame handled
         self.occupancy = None  # an OccupancyPublisher, where this worker judges the spaces
 
     def validate(self, key: str, msg: FrameMessage) -> None:
@@ -108,6 +109,8 @@ class Ingest:
             msg = decode_frame(data, self.limits, key)
             if self.keys.is_handoff(key) and (msg.robot, msg.seq) in self.session_log:
                 self.ledger.handoff("known")  # a peer's offer of a frame that reached this worker too: no reject
+                if self.on_handled is not None:  # (in the tiles it owns now: fused, replayed at a takeover, or stored)
+                    self.on_handled(msg.robot, msg.seq)
                 return False
             self.validate(key, msg)
         except Rejected as exc:
@@ -124,6 +127,8 @@ class Ingest:
             return False
         self.session_log.add(msg.robot, msg.seq)
         self.handled.add(msg.robot, msg.seq)
+        if self.on_handled is not None:
+            self.on_handled(msg.robot, msg.seq)
         if not self._usable(key, msg, out):
             return False
         if self.occupancy is not None:

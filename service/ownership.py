@@ -51,7 +51,11 @@ class Ownership:
                  on_taken: Callable[[int, list[TileId]], None]) -> None:
         self.shards, self.replay, self.store, self.ingest = shards, replay, store, ingest
         self.checkpoints, self.committer, self.ledger, self.on_taken = checkpoints, committer, ledger, on_taken
-        self.settled = Settled()
+        # per range this worker owns: the frames handled while owning it (fused into it or touching none of its
+        # tiles), those marked at the last committing checkpoint, and those its written checkpoints hold
+        self.handling: dict[int, Settled] = {}
+        self._marked: dict[int, Settled] = {}
+        self.settled: dict[int, Settled] = {}
         self.hand_off: Callable[[str, str, bytes], None] | None = None  # (peer, robot, message): Transport.hand_off
         self.handoff = HandoffPolicy()
         self._offered: dict[tuple[str, str, int], float] = {}  # (peer, robot, seq) -> when last offered
@@ -65,7 +69,26 @@ class Ownership:
         self.shards.start()
         self.ingest.tiles = lambda: self.shards.tiles
         self.ingest.keep = self._keep
+        self.ingest.on_handled = self._handled
+        self.checkpoints.on_mark = self._mark
         return self
+
+    def _handled(self, robot: str, seq: int) -> None:
+        with self.shards.lock:
+            owned = list(self.shards.owned)
+        for r in owned:
+            self.handling.setdefault(r, Settled()).add(robot, seq)
+
+    def _mark(self) -> None:
+        """At a committing checkpoint: what each owned range will hold once the commits are written."""
+        with self.shards.lock:
+            owned = set(self.shards.owned)
+        self._marked = {r: s.copy() for r, s in self.handling.items() if r in owned}
+
+    def settle_all(self) -> None:
+        """Every frame handled is written (the closing checkpoint): the peers may forget them."""
+        self._mark()
+        self.settled = self._marked
 
     def _keep(self, received: float, key: str, msg: FrameMessage, data: bytes) -> None:
         self.replay.add(received, key, msg.robot, msg.seq, data)
@@ -80,8 +103,12 @@ class Ownership:
         """Say how far this worker's checkpoints are written, forget the frames every other owner has committed, and
         take the ranges whose owner is gone."""
         if self.committer.idle():
-            self.settled = self.checkpoints.mark
-        self.shards.prune(self.replay)
+            self.settled = self._marked
+        with self.shards.lock:
+            owned = set(self.shards.owned)
+        for r in [r for r in self.handling if r not in owned]:  # given up (fenced): nothing of it is this worker's
+            del self.handling[r]
+        self.shards.prune(self.replay, self.settled)
         now = time.monotonic()
         if self.hand_off is not None and now - self._last_offer >= self.handoff.every_s:
             self._last_offer = now
@@ -94,12 +121,13 @@ class Ownership:
         each again only after ``again_s``). Returns how many were sent."""
         p, sent = self.handoff, 0
         arrived_by = time.time() - p.after_s
-        for peer, settled in self.shards.lacking().items():
+        for peer, ranges in self.shards.lacking().items():
             for received, _key, robot, seq, data in self.replay.items:
                 if received > arrived_by or sent >= p.per_round:
                     break
                 last = self._offered.get((peer, robot, seq))
-                if (robot, seq) in settled or (last is not None and now - last < p.again_s):
+                if all((robot, seq) in held for held in ranges.values()) or (
+                        last is not None and now - last < p.again_s):
                     continue
                 self.hand_off(peer, robot, data)
                 self._offered[(peer, robot, seq)] = now
@@ -121,7 +149,11 @@ class Ownership:
         self.checkpoints.cache.forget(tiles)
         for t in tiles:
             self.store.release_claims(t)
-        again = self.ingest.fuse_again(list(self.replay.items), frozenset(tiles), f"takeover of range {r}")
+        kept = list(self.replay.items)
+        again = self.ingest.fuse_again(kept, frozenset(tiles), f"takeover of range {r}")
+        self.handling[r] = held = Settled()  # what the range holds of the frames: the kept ones, fused again now
+        for _, _, robot, seq, _ in kept:
+            held.add(robot, seq)
         rebaked = self.checkpoints.heal_bakes(tiles)
         self.on_taken(r, tiles)
         self.shards.takeovers.append({"range": r, "from": last, "tiles": len(tiles), "frames_fused_again": again,
@@ -130,14 +162,18 @@ class Ownership:
                                       "at": time.time()})
 
     def status(self) -> dict:
-        """The status's ``shard`` part: the ranges held, the owners, the takeovers, what this worker's checkpoints
-        hold (``settled``: robot -> runs of seqs; ``committed_through``: robot -> the newest), the frames it keeps
-        for a takeover and the hand-offs (sent, received, known)."""
+        """The status's ``shard`` part: the ranges held, the owners, the takeovers, what this worker's
+        checkpoints hold (``settled``: range -> robot -> runs of seqs; ``committed_through``: robot -> the newest),
+        the frames it keeps for a takeover and the hand-offs (sent, received, known)."""
         r = self.replay
         with self.ledger.lock:
             elsewhere = self.ledger.stats.frames_elsewhere
             handoffs = dict(self.ledger.stats.handoffs)
-        return {"shard": {**self.shards.status(), "settled": self.settled.to_wire(),
-                          "committed_through": self.settled.newest(), "frames_elsewhere": elsewhere,
+        newest: dict[str, int] = {}
+        for held in self.settled.values():
+            for robot, seq in held.newest().items():
+                newest[robot] = max(seq, newest.get(robot, -1))
+        return {"shard": {**self.shards.status(), "settled": {str(r): h.to_wire() for r, h in self.settled.items()},
+                          "committed_through": newest, "frames_elsewhere": elsewhere,
                           "replay_frames": len(r.items), "replay_mb": round(r.bytes / 2**20, 1),
                           "replay_overflow": r.overflow, "handoffs": handoffs}}

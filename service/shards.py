@@ -115,7 +115,7 @@ class Shards:
         self.owners: dict[int, set[str]] = {k: set() for k in range(self.n)}
         self.orphaned: dict[int, tuple[float, str]] = {}  # range -> (since, last owner)
         self.workers = live_workers(session, keys)  # the floor's workers holding a liveliness token
-        self.settled: dict[str, Settled] = {}  # worker -> what its status says its checkpoints hold
+        self.settled: dict[str, dict[int, Settled]] = {}  # worker -> range -> what its checkpoints hold of it
         self.met: set[str] = set()  # the other owners this worker has seen (it keeps frames for them once it has)
         self.takeovers: list[dict] = []
         self._stop = threading.Event()
@@ -220,7 +220,10 @@ class Shards:
     def _on_status(self, sample: zenoh.Sample) -> None:
         try:
             s = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
-            worker, settled = str(s["worker"]), Settled.from_wire(s["shard"]["settled"])
+            worker = str(s["worker"])
+            settled = {int(r): Settled.from_wire(w) for r, w in s["shard"]["settled"].items()}
+            if any(not 0 <= r < self.n for r in settled):
+                return
         except Exception:  # another worker's garbage, or one without shards: nothing to learn
             return
         if worker != self.name:
@@ -274,24 +277,31 @@ class Shards:
                 if not stale:
                     self._on_owner(reply.ok)
 
-    def prune(self, buffer: ReplayBuffer) -> None:
-        """Forget the kept frames every other owner's checkpoints hold (none while some other owner has not said what
-        they hold). A worker that never met another owner keeps nothing; one that did and is alone now (its peers
-        gone or cut off) keeps every frame, up to the buffer's bound, for the owners it will meet again."""
+    def prune(self, buffer: ReplayBuffer, mine: dict[int, Settled]) -> None:
+        """Forget the kept frames that every range's owners hold for that range (``mine``: what this worker's own
+        checkpoints hold of its ranges). Nothing while a range has no owner or an owner has not said what it holds. A
+        worker that never met another owner keeps nothing; one that did and is alone now (its peers gone or cut off)
+        keeps what its own ranges do not cover, up to the buffer's bound, for the owners it will meet again."""
         with self.lock:
-            others = self._others()
-            if not others and not self.met:
+            if not self._others() and not self.met:
                 buffer.clear()
                 return
-            if not others or others - set(self.settled):
-                return
-            settled = [self.settled[w] for w in others]
-        buffer.prune(settled)
+            held = []
+            for r in range(self.n):
+                if not self.owners[r]:
+                    return
+                for w in self.owners[r]:
+                    got = mine.get(r) if w == self.name else self.settled.get(w, {}).get(r)
+                    if got is None:
+                        return
+                    held.append(got)
+        buffer.prune(held)
 
-    def lacking(self) -> dict[str, Settled]:
-        """The other owners whose status said what their checkpoints hold: worker -> its :class:`Settled`."""
+    def lacking(self) -> dict[str, dict[int, Settled]]:
+        """The other owners whose status said what their checkpoints hold: worker -> range it owns -> held."""
         with self.lock:
-            return {w: self.settled[w] for w in self._others() if w in self.settled}
+            return {w: {r: h for r, h in self.settled[w].items() if w in self.owners.get(r, ())}
+                    for w in self._others() if w in self.settled}
 
     def _others(self) -> set[str]:
         return {w for names in self.owners.values() for w in names if w != self.name}

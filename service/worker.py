@@ -290,7 +290,7 @@ class Worker:
         self.baker.close()
         self._close_occupancy()
         if saved and self.committer.drain(retry_s) and self.ownership is not None:
-            self.ownership.settled = self.ingest.handled.copy()  # the peers may forget what was fused
+            self.ownership.settle_all()  # the peers may forget what was fused
         self.publish_status()
         if saved:
             self.cache.close()  # releases the tiles' locks

@@ -178,7 +178,6 @@ def test_cuts_heals_and_a_killed_router_lose_no_frame_and_fuse_none_twice(net, t
         net.heal("wb-rb")
         sent = sum(finish(r)[-1]["frames_sent"] for r in robots)
         assert sent == 30
-
         routers["ra"].send_signal(signal.SIGKILL)  # wa is cut off with it: wb takes the floor
         routers["ra"].wait(10)
         killed_at = time.monotonic()

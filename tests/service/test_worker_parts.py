@@ -4,6 +4,8 @@ registry stood in for: that one is zenoh's), the frames callback's admission, an
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import pytest
 from svc_helpers import frame_message
@@ -151,16 +153,18 @@ class _Ranges:
 
     def __init__(self, tiles):
         self.ranges, self.tiles, self.takeovers, self.pruned = {1: list(tiles)}, frozenset(), [], 0
-        self.peers = {}  # peer -> its Settled
+        self.peers = {}  # peer -> range -> its Settled
+        self.lock, self.owned = threading.Lock(), set()
 
     def take(self, r):
+        self.owned.add(r)
         self.tiles = frozenset(self.ranges[r])
         return self.ranges[r]
 
     def poll(self):
         return [(1, "gone-worker", 0.7)] if not self.tiles else []
 
-    def prune(self, replay):
+    def prune(self, replay, mine):
         self.pruned += 1
 
     def lacking(self):
@@ -215,7 +219,7 @@ def test_kept_frames_a_peer_lacks_are_handed_to_it_once_each(parts, tiny_ds):
     holds = Settled()
     for i in (0, 1, 4):  # the peer was cut off from frames 2 and 3
         holds.add("r1", i)
-    ranges.peers = {"wb": holds}
+    ranges.peers = {"wb": {1: holds}}
     own = Ownership(ranges, replay, store, ingest, Checkpoints(store, cache, committer, None, ledger, ingest),
                     committer, ledger, lambda r, tiles: None)
     sent = []
