@@ -21,21 +21,19 @@ from parkingtwin.tiles.wall_halo import wall_reach
 from .baker import Baker
 from .ingest import Ingest, store_gone
 from .ledger import Ledger
-from .settled import Settled
 
 __all__ = ["Checkpoints"]
 
 
 class Checkpoints:
-    """Checkpoints of ``cache`` (the fused tiles) to ``baker`` and ``committer``. ``mark``: ``ingest.handled`` at
-    the last committing checkpoint (written once the committer is idle). ``occupancy_error``: the occupancy's last
-    failed write (retried at the next checkpoint)."""
+    """Checkpoints of ``cache`` (the fused tiles) to ``baker`` and ``committer``. ``on_mark`` runs at each
+    committing checkpoint, before its commits (a sharded worker marks what its ranges will hold).
+    ``occupancy_error``: the occupancy's last failed write (retried at the next checkpoint)."""
 
     def __init__(self, store: TileStore, cache: TileCache, committer: Committer, baker: Baker, ledger: Ledger,
                  ingest: Ingest) -> None:
         self.store, self.cache, self.committer, self.baker = store, cache, committer, baker
         self.ledger, self.ingest = ledger, ingest
-        self.mark = Settled()
         self.on_mark: Callable[[], None] | None = None  # at each committing checkpoint, before its commits
         self.occupancy_error: OSError | None = None
         self.commit_soon = threading.Event()  # set by wait_baked(): the next checkpoint commits
@@ -54,7 +52,6 @@ class Checkpoints:
             offers[t] = offer = self.cache.offer(t)
             self.baker.expect(t, offer.version, self.ledger.take_pending(t), handed)
         if commit:
-            self.mark = self.ingest.handled.copy()  # written once the committer is idle (after this flush)
             if self.on_mark is not None:
                 self.on_mark()
             self.cache.flush()  # evictions went to the committer already

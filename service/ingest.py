@@ -20,7 +20,6 @@ from .keys import Keys
 from .latency import FrameTimes
 from .ledger import Ledger
 from .messages import FrameLimits, FrameMessage, Reason, Rejected, decode_frame
-from .settled import Settled
 from .trajectories import Trajectories
 
 __all__ = ["Ingest", "floor_extent", "heading_deg", "store_gone"]
@@ -50,10 +49,11 @@ def store_gone(store: TileStore) -> StoreGone | None:
 
 class Ingest:
     """Frames in: ``handle`` one message at a time (the fuse thread). ``session_log`` holds the frames fused (or found
-    fused) in this run, so a repeat is a duplicate (a tile's reset clears it); ``handled``, every frame handled, as
-    runs of seqs, is what the peers read (service/settled.py). ``allowed``: the robots this worker takes (None: any);
-    ``service``: the limits of a message and the margin around the floor a camera may stand in. ``tiles`` gives the
-    tiles this worker may write (None: all; sharded: its ranges) and ``keep`` keeps a decoded message for a takeover;
+    fused) in this run, so a repeat is a duplicate (a tile's reset clears it); ``on_handled(robot, seq)`` hears of
+    each frame handled (a sharded worker's ranges count it: service/ownership.py). ``allowed``: the robots this
+    worker takes (None: any); ``service``: the limits of a message and the margin around the floor a camera may
+    stand in. ``tiles`` gives the tiles this worker may write (None: all; sharded: its ranges) and ``keep`` keeps a
+    decoded message for a takeover;
     ``occupancy`` observes each fused frame."""
 
     def __init__(self, store: TileStore, fuser: FrameFuser, keys: Keys, ledger: Ledger, inbox: FairInbox,
@@ -64,7 +64,6 @@ class Ingest:
         self.ledger, self.inbox, self.trajectories, self.allowed = ledger, inbox, trajectories, allowed
         self.extent = floor_extent(store, service.map_margin_m)
         self.session_log = FrameLog()
-        self.handled = Settled()
         self.tiles: Callable[[], frozenset[TileId] | None] = lambda: None
         self.keep: Callable[[float, str, FrameMessage, bytes], None] | None = None
         self.on_handled: Callable[[str, int], None] | None = None  # (robot, seq) of each frame handled
@@ -126,7 +125,6 @@ class Ingest:
             self.ledger.reject(Reason.TILE_LOCKED, f"{key}: {exc}")
             return False
         self.session_log.add(msg.robot, msg.seq)
-        self.handled.add(msg.robot, msg.seq)
         if self.on_handled is not None:
             self.on_handled(msg.robot, msg.seq)
         if not self._usable(key, msg, out):

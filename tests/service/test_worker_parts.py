@@ -46,8 +46,10 @@ def parts(tiny_store):
 
 def test_ingest_fuses_a_frame_and_counts_it_without_a_session(parts, tiny_ds):
     ingest, ledger, cache, _, _ = parts
+    heard = []
+    ingest.on_handled = lambda robot, seq: heard.append((robot, seq))
     assert ingest.handle(1.0, KEYS.frames("r1"), frame_message(IcparkDataset(tiny_ds), 3))
-    assert ledger.stats.fused == 1 and ("r1", 3) in ingest.session_log and ingest.handled.runs == {"r1": [[3, 4]]}
+    assert ledger.stats.fused == 1 and ("r1", 3) in ingest.session_log and heard == [("r1", 3)]
     assert ledger.pending and set(ledger.pending) == cache.dirty  # the tiles fused, waiting for their checkpoint
     r = ledger.robots["r1"]
     assert r["frames"] == 1 and r["seq"] == 3
@@ -89,6 +91,8 @@ def test_checkpoints_hand_what_ingest_fused_to_the_bake_and_commit_it(parts, tin
     baker = Baker(store, lambda tile, version, bake, frames: published.append((tile, version, frames)),
                   hooks=BakeHooks(live=lambda tile: cache.tiles.get(tile)))
     checkpoints = Checkpoints(store, cache, committer, baker, ledger, ingest)
+    marks = []
+    checkpoints.on_mark = lambda: marks.append(ledger.stats.fused)
     baker.start()
     try:
         for i in range(4):
@@ -96,7 +100,7 @@ def test_checkpoints_hand_what_ingest_fused_to_the_bake_and_commit_it(parts, tin
         fused = set(ledger.pending)
         handed = checkpoints.checkpoint(commit=True)
         assert fused <= set(handed) and not ledger.pending and not cache.dirty
-        assert checkpoints.mark.runs == {"r1": [[0, 4]]}
+        assert marks == [4]  # marked once, at the committing checkpoint, after the four frames
         assert checkpoints.bakes_done(60)
     finally:
         baker.close()
@@ -236,7 +240,7 @@ def test_kept_frames_a_peer_lacks_are_handed_to_it_once_each(parts, tiny_ds):
     assert not ingest.handle(1.0, KEYS.handoff("me", "r1"), sent[0][2])
     assert ledger.stats.handoffs["known"] == 1 and not ledger.stats.rejects
     assert ingest.handle(1.0, KEYS.handoff("me", "r1"), sent[1][2])  # one it lacked: fused
-    assert ("r1", 3) in ingest.handled
+    assert ("r1", 3) in ingest.session_log
     ingest.session_log = FrameLog()  # as after a takeover: the tiles hold frame 3 (from the store), this run not
     assert not ingest.handle(1.0, KEYS.handoff("me", "r1"), sent[1][2])
     assert ledger.stats.handoffs["known"] == 2 and not ledger.stats.rejects
