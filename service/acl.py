@@ -1,8 +1,9 @@
 """Access control per robot: zenoh's ACL has no "the user's own key" pattern, so the router writes one rule per robot.
 
-The deploy file (``deploy/router.json5``) declares what robots may do once, on ``.../frames/*``; :func:`per_robot`
-turns each such rule of the robots' policy into one rule per robot user on ``.../frames/<user>``, with a subject and
-a policy of its own, so that robot-1 can put frames and declare liveliness only as robot-1.
+The deploy file (``deploy/router.json5``) declares what robots may do once, on ``.../frames/*`` and ``.../acks/*``;
+:func:`per_robot` turns each such rule of the robots' policy into one rule per robot user on ``.../frames/<user>``
+(``.../acks/<user>``), with a subject and a policy of its own, so that robot-1 can put frames and declare liveliness
+only as robot-1, and ask only what the workers hold of robot-1's frames.
 """
 
 from __future__ import annotations
@@ -12,13 +13,16 @@ import copy
 __all__ = ["ROBOTS_SUBJECT", "per_robot"]
 
 ROBOTS_SUBJECT = "robots"
-_OWN = "/frames/*"
+_FRAMES, _ACKS = "/frames/*", "/acks/*"
+_OWN = (_FRAMES, _ACKS)
 
 
 def _own_key_rule(rule: dict) -> bool:
-    """A rule that lets its subject act on frame keys in the robot's name (puts, liveliness tokens)."""
+    """A rule that lets its subject act on frame keys in the robot's name (puts, liveliness tokens), or on the
+    robot's acks (what the workers hold of its frames: another robot's are not its business)."""
     sending = {"put", "delete", "liveliness_token"} & set(rule.get("messages", []))
-    return bool(sending) and any(k.endswith(_OWN) for k in rule.get("key_exprs", []))
+    keys = rule.get("key_exprs", [])
+    return (bool(sending) and any(k.endswith(_FRAMES) for k in keys)) or any(k.endswith(_ACKS) for k in keys)
 
 
 def per_robot(acl: dict) -> dict:

@@ -27,6 +27,7 @@ from parkingtwin.options import (
 from parkingtwin.tiles.compress import add_codec_flags
 from parkingtwin.tiles.formats import export_format, formats_help
 
+from .acks import AckPolicy
 from .session import add_zenoh_args
 
 __all__ = ["add_commands"]
@@ -157,12 +158,34 @@ def cmd_robot(args: argparse.Namespace) -> int:
     with zenoh.open(config_from_args(args)) as session:
         options = ReplayOptions(rate, frames, args.colour, args.wait, progress=not args.json, loops=args.loops,
                                 camera_height_m=args.camera_height, level=args.level_camera, bag=bag,
-                                photometric=not args.raw)
+                                photometric=not args.raw, acks=ack_policy(args))
         result = replay(session, args.dataset, Keys(args.site, args.floor), args.robot, options)
     over = f"; {result['oversize']} over the message limit, not sent" if result["oversize"] else ""
     emit(args, result, f"robot {args.robot}: sent {result['frames_sent']} frames in {result['seconds']:.1f} s "
-                         f"({result['fps']:.1f} frames/s, {result['kb_per_frame']:.0f} KB/frame){over}")
+                         f"({result['fps']:.1f} frames/s, {result['kb_per_frame']:.0f} KB/frame){over}; "
+                         f"{held_line(result['acks'], args.ack_wait)}")
     return 0
+
+
+def ack_policy(args: argparse.Namespace) -> AckPolicy:
+    """``--ack-wait``, ``--resend-after`` and ``--keep-mb`` as an :class:`AckPolicy` (InputError naming a bad one)."""
+    for flag, value, top in (("--ack-wait", args.ack_wait, 86_400), ("--resend-after", args.resend_after, 3600),
+                             ("--keep-mb", args.keep_mb, 65_536)):
+        if not (math.isfinite(value) and 0 <= value <= top):
+            raise InputError(flag, f"{value!r} is not a number from 0 to {top}")
+    if args.resend_after < 0.5:
+        raise InputError("--resend-after", f"{args.resend_after!r} s would send frames again faster than the "
+                         "workers commit", "give at least 0.5 (seconds)")
+    return AckPolicy(resend_after_s=args.resend_after, wait_s=args.ack_wait,
+                     keep_mb=args.keep_mb if args.keep_mb > 0 else None)
+
+
+def held_line(acks: dict, wait_s: float) -> str:
+    """What became of the frames sent, in one line."""
+    if acks["unacked"] or acks["forgotten"]:
+        return (f"{acks['unacked'] + acks['forgotten']} not known to be held by the service after {wait_s:g} s "
+                f"({acks['resent']} sent again): its workers' status says why")
+    return f"every frame held by the service ({acks['resent']} sent again, {acks['refused']} refused)"
 
 
 def _add_robot(sub: argparse._SubParsersAction) -> None:
@@ -181,10 +204,24 @@ def _add_robot(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--level-camera", action="store_true",
                    help="remove the drift of the poses' roll and pitch, keep the mount's tilt (the first pose's)")
     p.add_argument("--wait", type=float, default=30.0, help="seconds to wait for a worker (30)")
+    add_ack_flags(p)
     add_json_flag(p)
     add_zenoh_args(p)
     add_bag_flags(p)
     p.set_defaults(func=cmd_robot)
+
+
+def add_ack_flags(p: argparse.ArgumentParser) -> None:
+    d = AckPolicy()
+    p.add_argument("--ack-wait", type=float, default=d.wait_s,
+                   help=f"at the end, seconds to wait until the workers' commits hold every frame ({d.wait_s:g}; 0: "
+                        "do not wait)")
+    p.add_argument("--resend-after", type=float, default=d.resend_after_s,
+                   help=f"send a frame again when no commit holds it this many seconds after it went out "
+                        f"({d.resend_after_s:g})")
+    p.add_argument("--keep-mb", type=float, default=d.keep_mb,
+                   help=f"megabytes of frames kept for sending again ({d.keep_mb:g}; the oldest go past it; 0: "
+                        "keep none, send each frame once)")
 
 
 def _ros_checks(args: argparse.Namespace) -> None:
@@ -210,7 +247,8 @@ def cmd_ros_robot(args: argparse.Namespace) -> int:
     options, stop = bag_options(args), _stop_on_signals()
     with zenoh.open(config_from_args(args)) as session:
         naming = RosNaming(args.keys, args.domain_id, args.namespace)
-        bridge = RosBridge(session, Keys(args.site, args.floor), args.robot, options, naming, args.colour)
+        bridge = RosBridge(session, Keys(args.site, args.floor), args.robot, options, naming, args.colour,
+                           acks=ack_policy(args))
         emit(args, {"event": "ready", "robot": args.robot, "topics": bridge.topics},
                f"ros-robot {args.robot}: {args.keys} topics {bridge.topics} -> {bridge.keys.frames(args.robot)}")
         t0 = time.monotonic()
@@ -223,12 +261,13 @@ def cmd_ros_robot(args: argparse.Namespace) -> int:
                 # idle after the topics' last image: a bridge whose player starts late (a loaded machine) waits for it
                 if args.idle_exit and bridge.last_colour is not None and now - bridge.last_colour > args.idle_exit:
                     break
-            status = bridge.status()
+            status = {**bridge.status(), "acks": bridge.finish()}
         finally:
             bridge.close()
     emit(args, {"event": "closed", **status},
            f"ros-robot {args.robot}: sent {status['sent']} frames; received {status['received']}; dropped "
-           f"{status['dropped'] or 'none'}; rejects {status['rejects'] or 'none'}")
+           f"{status['dropped'] or 'none'}; rejects {status['rejects'] or 'none'}; "
+           f"{held_line(status['acks'], args.ack_wait)}")
     return 0
 
 
@@ -243,6 +282,7 @@ def _add_ros_robot(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seconds", type=float, help="stop after this long (default: until Ctrl-C)")
     p.add_argument("--idle-exit", type=float, help="exit this many seconds after the last colour image (before the "
                    "first, it waits)")
+    add_ack_flags(p)
     add_json_flag(p)
     add_zenoh_args(p)
     add_bag_flags(p)

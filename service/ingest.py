@@ -24,7 +24,12 @@ from .trajectories import Trajectories
 
 __all__ = ["Ingest", "floor_extent", "heading_deg", "store_gone"]
 
-Item = tuple[float, str, bytes]  # (epoch s received, key, payload): what the inbox holds
+# refusals of what a frame is, told to its robot (sending it again cannot help); a robot key another robot's frame
+# came in on, or a robot this worker does not take, tell nothing of that robot's frames
+_FOR_GOOD = frozenset(Reason) - {Reason.ROBOT_MISMATCH, Reason.UNKNOWN_ROBOT, Reason.DUPLICATE, Reason.TILE_LOCKED,
+                                 Reason.INTERNAL_ERROR, Reason.STORE_UNAVAILABLE}
+
+Item = tuple[float, str, bytes, bool]  # (epoch s received, key, payload, a robot's resend): what the inbox holds
 
 
 def floor_extent(store: TileStore, margin_m: float) -> np.ndarray:
@@ -49,12 +54,12 @@ def store_gone(store: TileStore) -> StoreGone | None:
 
 class Ingest:
     """Frames in: ``handle`` one message at a time (the fuse thread). ``session_log`` holds the frames fused (or found
-    fused) in this run, so a repeat is a duplicate (a tile's reset clears it); ``on_handled(robot, seq)`` hears of
-    each frame handled (a sharded worker's ranges count it: service/ownership.py). ``allowed``: the robots this
-    worker takes (None: any); ``service``: the limits of a message and the margin around the floor a camera may
-    stand in. ``tiles`` gives the tiles this worker may write (None: all; sharded: its ranges) and ``keep`` keeps a
-    decoded message for a takeover;
-    ``occupancy`` observes each fused frame."""
+    fused) in this run, so a repeat is a duplicate (a tile's reset clears it) unless the robot sent it again because
+    it heard of no commit (a resend; counted under ``resends``); ``on_handled(robot, seq)`` hears of each frame
+    handled and ``on_refused(robot, seq)`` of each one refused for what it is (service/durable.py). ``allowed``:
+    the robots this worker takes (None: any); ``service``: the limits of a message and the margin around the floor a
+    camera may stand in. ``tiles`` gives the tiles this worker may write (None: all; sharded: its ranges) and
+    ``keep`` keeps a decoded message for a takeover; ``occupancy`` observes each fused frame."""
 
     def __init__(self, store: TileStore, fuser: FrameFuser, keys: Keys, ledger: Ledger, inbox: FairInbox,
                  trajectories: Trajectories, service: ServiceParams = ServiceParams(),
@@ -67,6 +72,7 @@ class Ingest:
         self.tiles: Callable[[], frozenset[TileId] | None] = lambda: None
         self.keep: Callable[[float, str, FrameMessage, bytes], None] | None = None
         self.on_handled: Callable[[str, int], None] | None = None  # (robot, seq) of each frame handled
+        self.on_refused: Callable[[str, int], None] | None = None  # (robot, seq) of each frame refused for good
         self.occupancy = None  # an OccupancyPublisher, where this worker judges the spaces
 
     def validate(self, key: str, msg: FrameMessage) -> None:
@@ -101,19 +107,22 @@ class Ingest:
                 f"frame was recorded on level {msg.map_level}, this store holds level {built['level']}",
             )
 
-    def handle(self, received: float, key: str, data: bytes) -> bool:
-        """Decode, validate and fuse one message (``received``: epoch s). Returns True when it was fused."""
+    def handle(self, received: float, key: str, data: bytes, resend: bool = False) -> bool:
+        """Decode, validate and fuse one message (``received``: epoch s; ``resend``: the robot sent it again).
+        Returns True when it was fused."""
         started, t0 = time.time(), time.perf_counter()
+        msg = None
         try:
             msg = decode_frame(data, self.limits, key)
-            if self.keys.is_handoff(key) and (msg.robot, msg.seq) in self.session_log:
-                self.ledger.handoff("known")  # a peer's offer of a frame that reached this worker too: no reject
-                if self.on_handled is not None:  # (in the tiles it owns now: fused, replayed at a takeover, or stored)
-                    self.on_handled(msg.robot, msg.seq)
+            if (resend or self.keys.is_handoff(key)) and (msg.robot, msg.seq) in self.session_log:
+                self._known(key, msg)  # a frame that reached this worker before: no reject
                 return False
             self.validate(key, msg)
         except Rejected as exc:
             self.ledger.reject(exc.reason, str(exc))
+            if (msg is not None and exc.reason in _FOR_GOOD and key.rsplit("/", 1)[-1] == msg.robot
+                    and self.on_refused is not None):
+                self.on_refused(msg.robot, msg.seq)
             return False
         t1 = time.perf_counter()
         if self.keep is not None:  # kept until every other owner has committed it (a takeover fuses it again)
@@ -127,7 +136,7 @@ class Ingest:
         self.session_log.add(msg.robot, msg.seq)
         if self.on_handled is not None:
             self.on_handled(msg.robot, msg.seq)
-        if not self._usable(key, msg, out):
+        if not self._usable(key, msg, out, resend):
             return False
         if self.occupancy is not None:
             self.occupancy.observe(msg, out)
@@ -139,19 +148,33 @@ class Ingest:
         self.trajectories.add(msg.robot[:64], msg.stamp_ns or time.time_ns(), T[0, 3], T[1, 3], yaw)
         return bool(out["fused"]) or not out["elsewhere"]
 
-    def _usable(self, key: str, msg: FrameMessage, out: dict) -> bool:
+    def _known(self, key: str, msg: FrameMessage) -> None:
+        """A peer's hand-off or a robot's resend of a frame handled here already: counted as known, and handled (in
+        the tiles this worker owns now: fused, replayed at a takeover, or loaded from the store)."""
+        if self.keys.is_handoff(key):
+            self.ledger.handoff("known")
+        else:
+            self.ledger.resend("known")
+        if self.on_handled is not None:
+            self.on_handled(msg.robot, msg.seq)
+
+    def _usable(self, key: str, msg: FrameMessage, out: dict, resend: bool) -> bool:
         """False (and a counted reject) for a frame every tile holds already or one without a usable pixel."""
         if out["replayed"]:
             self.ledger.replayed(len(out["replayed"]))
         if out["replayed"] and not out["fused"]:
             if self.keys.is_handoff(key):  # a peer's offer of a frame this worker's tiles took from the store
                 self.ledger.handoff("known")
+            elif resend:
+                self.ledger.resend("known")
             else:
                 self.ledger.reject(Reason.DUPLICATE, f"{key}: frame {msg.robot}#{msg.seq} is in the store already")
             return False
         if not out["fused"] and not out["elsewhere"] and out["weight"] <= 0:
             self.ledger.reject(Reason.NO_USABLE_PIXELS, f"{key}: frame {msg.robot}#{msg.seq} has no valid depth on "
                                "the map's surfaces (depth, depth_scale, K or the pose)")
+            if self.on_refused is not None:
+                self.on_refused(msg.robot, msg.seq)
             return False
         return True
 

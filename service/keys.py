@@ -35,6 +35,11 @@ class Keys:
     def is_handoff(self, key: str) -> bool:
         return key.startswith(f"{self.base}/handoff/")
 
+    def acks(self, robot: str = "*") -> str:
+        """Queryable (every worker): which of ``robot``'s frames its written checkpoints hold, per range, and which it
+        refused (service/durable.py); a robot asks only of its own."""
+        return f"{self.base}/acks/{robot}"
+
     def tile(self, key: str = "*") -> str:
         """Tile updates (worker -> all), and the queryable for each tile's newest state."""
         return f"{self.base}/tiles/{key}"

@@ -29,6 +29,7 @@ class WorkerStats:
     frames_elsewhere: int = 0  # frames that saw only other workers' tiles (sharded)
     handoffs: Counter = field(default_factory=Counter)  # kept frames offered to a peer that lacked them (sharded):
     # sent, received, known (received but handled here already)
+    resends: Counter = field(default_factory=Counter)  # frames a robot sent again: received, known (handled here)
     last_drop: float | None = None  # epoch s of the last frame dropped
     checkpoint_s: float = 0.0
     checkpoint_deferred_s: float = 0.0  # checkpoints due but put off until the bake thread could take them
@@ -78,6 +79,12 @@ class Ledger:
         already)."""
         with self.lock:
             self.stats.handoffs[what] += 1
+
+    def resend(self, what: str) -> None:
+        """A frame a robot sent again, having heard of no commit of it (``received``; ``known``: handled here
+        already)."""
+        with self.lock:
+            self.stats.resends[what] += 1
 
     def replayed(self, pairs: int) -> None:
         with self.lock:

@@ -37,6 +37,7 @@ __all__ = [
     "MANIFEST_SCHEMA",
     "MAX_VERSION_JUMP",
     "OCCUPANCY_SCHEMA",
+    "RESEND",
     "STATUS_SCHEMA",
     "Load",
     "TILE_SCHEMA",
@@ -62,6 +63,8 @@ TILE_SCHEMA = "parkingtwin.tile/1"
 STATUS_SCHEMA = "parkingtwin.status/1"
 MANIFEST_SCHEMA = "parkingtwin.manifest/1"
 OCCUPANCY_SCHEMA = "parkingtwin.occupancy/1"
+# the attachment of a frame a robot sends again (it heard of no commit of it): a worker that has it counts it known
+RESEND = b"parkingtwin.resend/1"
 
 _BLOSC = Blosc("lz4", 5, Blosc.SHUFFLE)
 _NAME_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789-_.")

@@ -19,10 +19,10 @@ from parkingtwin.tiles.grid import TileId
 from parkingtwin.tiles.store import TileStore
 
 from .checkpoints import Checkpoints
+from .durable import Durable
 from .ingest import Ingest
 from .ledger import Ledger
 from .messages import FrameMessage
-from .settled import Settled
 from .shards import ReplayBuffer, Shards
 
 __all__ = ["HandoffPolicy", "Ownership"]
@@ -43,19 +43,16 @@ class HandoffPolicy:
 class Ownership:
     """``shards`` (not started) and the ``replay`` buffer, wired into ``ingest`` (the tiles it may write, the frames
     kept) and the ``committer`` (each commit's fence) by :meth:`start`. ``on_taken(range, tiles)`` runs after a
-    takeover has fused the kept frames into the range's tiles. ``settled``: the frames this worker's written
-    checkpoints hold, told to the peers in the status; ``hand_off`` sends a kept frame to a peer that lacks it."""
+    takeover has fused the kept frames into the range's tiles. ``durable``: the frames this worker's written
+    checkpoints hold per range it owns, told to the peers in the status; ``hand_off`` sends a kept frame to a peer
+    that lacks it."""
 
     def __init__(self, shards: Shards, replay: ReplayBuffer, store: TileStore, ingest: Ingest,
                  checkpoints: Checkpoints, committer: Committer, ledger: Ledger,
                  on_taken: Callable[[int, list[TileId]], None]) -> None:
         self.shards, self.replay, self.store, self.ingest = shards, replay, store, ingest
         self.checkpoints, self.committer, self.ledger, self.on_taken = checkpoints, committer, ledger, on_taken
-        # per range this worker owns: the frames handled while owning it (fused into it or touching none of its
-        # tiles), those marked at the last committing checkpoint, and those its written checkpoints hold
-        self.handling: dict[int, Settled] = {}
-        self._marked: dict[int, Settled] = {}
-        self.settled: dict[int, Settled] = {}
+        self.durable = Durable(self._owned, lambda: self.shards.n)
         self.hand_off: Callable[[str, str, bytes], None] | None = None  # (peer, robot, message): Transport.hand_off
         self.handoff = HandoffPolicy()
         self._offered: dict[tuple[str, str, int], float] = {}  # (peer, robot, seq) -> when last offered
@@ -69,26 +66,12 @@ class Ownership:
         self.shards.start()
         self.ingest.tiles = lambda: self.shards.tiles
         self.ingest.keep = self._keep
-        self.ingest.on_handled = self._handled
-        self.checkpoints.on_mark = self._mark
+        self.ingest.on_handled, self.checkpoints.on_mark = self.durable.handled, self.durable.mark
         return self
 
-    def _handled(self, robot: str, seq: int) -> None:
+    def _owned(self) -> set[int]:
         with self.shards.lock:
-            owned = list(self.shards.owned)
-        for r in owned:
-            self.handling.setdefault(r, Settled()).add(robot, seq)
-
-    def _mark(self) -> None:
-        """At a committing checkpoint: what each owned range will hold once the commits are written."""
-        with self.shards.lock:
-            owned = set(self.shards.owned)
-        self._marked = {r: s.copy() for r, s in self.handling.items() if r in owned}
-
-    def settle_all(self) -> None:
-        """Every frame handled is written (the closing checkpoint): the peers may forget them."""
-        self._mark()
-        self.settled = self._marked
+            return set(self.shards.owned)
 
     def _keep(self, received: float, key: str, msg: FrameMessage, data: bytes) -> None:
         self.replay.add(received, key, msg.robot, msg.seq, data)
@@ -103,12 +86,8 @@ class Ownership:
         """Say how far this worker's checkpoints are written, forget the frames every other owner has committed, and
         take the ranges whose owner is gone."""
         if self.committer.idle():
-            self.settled = self._marked
-        with self.shards.lock:
-            owned = set(self.shards.owned)
-        for r in [r for r in self.handling if r not in owned]:  # given up (fenced): nothing of it is this worker's
-            del self.handling[r]
-        self.shards.prune(self.replay, self.settled)
+            self.durable.written()
+        self.shards.prune(self.replay, self.durable.settled)
         now = time.monotonic()
         if self.hand_off is not None and now - self._last_offer >= self.handoff.every_s:
             self._last_offer = now
@@ -151,9 +130,7 @@ class Ownership:
             self.store.release_claims(t)
         kept = list(self.replay.items)
         again = self.ingest.fuse_again(kept, frozenset(tiles), f"takeover of range {r}")
-        self.handling[r] = held = Settled()  # what the range holds of the frames: the kept ones, fused again now
-        for _, _, robot, seq, _ in kept:
-            held.add(robot, seq)
+        self.durable.seed(r, [(robot, seq) for _, _, robot, seq, _ in kept])  # the kept ones, fused again now
         rebaked = self.checkpoints.heal_bakes(tiles)
         self.on_taken(r, tiles)
         self.shards.takeovers.append({"range": r, "from": last, "tiles": len(tiles), "frames_fused_again": again,
@@ -170,10 +147,11 @@ class Ownership:
             elsewhere = self.ledger.stats.frames_elsewhere
             handoffs = dict(self.ledger.stats.handoffs)
         newest: dict[str, int] = {}
-        for held in self.settled.values():
+        settled = self.durable.settled
+        for held in settled.values():
             for robot, seq in held.newest().items():
                 newest[robot] = max(seq, newest.get(robot, -1))
-        return {"shard": {**self.shards.status(), "settled": {str(r): h.to_wire() for r, h in self.settled.items()},
+        return {"shard": {**self.shards.status(), "settled": {str(r): h.to_wire() for r, h in settled.items()},
                           "committed_through": newest, "frames_elsewhere": elsewhere,
                           "replay_frames": len(r.items), "replay_mb": round(r.bytes / 2**20, 1),
                           "replay_overflow": r.overflow, "handoffs": handoffs}}

@@ -1,5 +1,6 @@
 """A robot: replays a dataset's frames onto its frame key, with congestion control BLOCK (nothing dropped in
-transit)."""
+transit), keeping each frame until the workers' commits hold it and sending it again when they do not
+(service/acks.py)."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from parkingtwin.datasets import dataset_map, known_photometry, open_dataset
 from parkingtwin.errors import InputError
 from parkingtwin.params import ServiceParams
 
+from .acks import AckPolicy, Keeper
 from .keys import Keys
 from .messages import FrameHeader, encode_frame
 
@@ -74,7 +76,8 @@ class ReplayOptions:
     not sent but counted under ``oversize``). Reading: ``camera_height_m`` and ``level`` as in
     :func:`parkingtwin.datasets.wheeled_pose`, ``bag`` (a :class:`parkingtwin.bags.BagOptions` for a ROS
     recording), ``photometric``: the colour at the reference exposure where the dataset calibrates it
-    (``exposure_ev`` 0 in the frame), else as recorded (the worker estimates the exposure)."""
+    (``exposure_ev`` 0 in the frame), else as recorded (the worker estimates the exposure); ``acks``: how frames are
+    kept until the workers hold them, and how long the end waits for that."""
 
     rate: float | None = 30.0
     frames: range | None = None
@@ -87,6 +90,7 @@ class ReplayOptions:
     level: bool = False
     bag: object = None
     photometric: bool = True
+    acks: AckPolicy = AckPolicy()
 
 
 def replay(session: zenoh.Session, dataset: str | Path, keys: Keys, robot: str,
@@ -105,11 +109,13 @@ def replay(session: zenoh.Session, dataset: str | Path, keys: Keys, robot: str,
     pub = session.declare_publisher(keys.frames(robot), congestion_control=zenoh.CongestionControl.BLOCK,
                                     priority=zenoh.Priority.DATA)
     token = session.liveliness().declare_token(keys.frames(robot))
+    keeper = Keeper(session, keys, robot, pub, o.acks)
     try:
         if not wait_for_worker(pub, wait_s):
             raise InputError(keys.frames(robot), f"no worker subscribed within {wait_s:.0f} s",
                              "start `parkingtwin worker` and give the robot its --connect endpoint")
         record = check_worker_map(session, keys, dataset) or {}
+        keeper.start()
         t0 = time.perf_counter()
         encode_s, sent, nbytes, oversize = 0.0, 0, 0, 0
         for n, (seq, i) in enumerate(tqdm(todo, desc=f"robot {robot}", unit="frame", disable=not o.progress)):
@@ -128,14 +134,17 @@ def replay(session: zenoh.Session, dataset: str | Path, keys: Keys, robot: str,
                 oversize += 1
                 continue
             pub.put(msg)
+            keeper.sent(seq, msg)
             sent += 1
             nbytes += len(msg)
         seconds = time.perf_counter() - t0
         _flush(session, keys)
+        acks = keeper.finish()
     finally:
+        keeper.stop()  # (an error or an interrupt: no wait for the last frames)
         token.undeclare()
         pub.undeclare()
     return {"robot": robot, "frames_sent": sent, "oversize": oversize, "first": todo[0][0] if todo else None,
             "last": todo[-1][0] if todo else None, "seconds": round(seconds, 3),
             "fps": round(sent / max(seconds, 1e-9), 2), "encode_ms": round(1000 * encode_s / max(sent, 1), 2),
-            "kb_per_frame": round(nbytes / 1024 / max(sent, 1), 1)}
+            "kb_per_frame": round(nbytes / 1024 / max(sent, 1), 1), "acks": acks}

@@ -35,6 +35,7 @@ from parkingtwin.bags.topics import PRESETS, Camera
 from parkingtwin.datasets import check_pose
 from parkingtwin.params import ServiceParams
 
+from .acks import AckPolicy, Keeper
 from .keys import Keys
 from .messages import FrameHeader, encode_frame
 
@@ -201,12 +202,15 @@ class RosBridge:
     """Subscribes to one robot's ROS 2 topics on ``session`` and publishes its frames on ``keys.frames(robot)``.
 
     ``counts``: messages received per role; ``rejects``: messages that do not parse or decode (counted, the bridge
-    goes on); the pairer's ``dropped``: images that never found their partner or their pose; ``sent``: frames out.
+    goes on); the pairer's ``dropped``: images that never found their partner or their pose; ``sent``: frames out,
+    each kept until the workers' commits hold it and sent again while they do not (``acks``: service/acks.py).
+    A frame's seq counts on from the bridge's start in milliseconds times a million, so that a bridge started again
+    sends seqs no earlier run sent (a worker takes a seq it holds for a frame sent again).
     """
 
     def __init__(self, session: zenoh.Session, keys: Keys, robot: str, options: BagOptions,
                  naming: RosNaming = RosNaming(), colour_codec: str = "jpeg",
-                 limits: ServiceParams = ServiceParams()) -> None:
+                 limits: ServiceParams = ServiceParams(), acks: AckPolicy = AckPolicy()) -> None:
         from rosbags.typesys import Stores, get_typestore
 
         domain, namespace = naming.domain, naming.namespace
@@ -221,12 +225,14 @@ class RosBridge:
         self.counts: dict[str, int] = {}
         self.rejects: dict[str, int] = {}
         self.sent = 0
+        self.first_seq = int(time.time() * 1000) * 1_000_000
         self.last_colour: float | None = None  # monotonic s of the last colour image (None: none yet)
         self._lock, self._wake = threading.Lock(), threading.Event()
         self._subs = [session.declare_subscriber(ros_key(self.style, t, domain=domain), self._handler(role, t))
                       for role, names in self.topics.items() for t in names]
         self.pub = session.declare_publisher(keys.frames(robot), congestion_control=zenoh.CongestionControl.BLOCK,
                                              priority=zenoh.Priority.DATA)
+        self.keeper = Keeper(session, keys, robot, self.pub, acks).start()
         for role, t in (("tf_static", "/tf_static"),):  # a latched topic: ask the publication caches for it
             for reply in session.get(ros_key(self.style, t, domain=domain), timeout=1.0):
                 if reply.ok is not None:
@@ -295,14 +301,21 @@ class RosBridge:
                 self.rejects[why] = self.rejects.get(why, 0) + 1
                 continue
             mm = np.clip(np.rint(depth * 1000.0), 0, 65535).astype(np.uint16)
-            header = FrameHeader(self.keys.site, self.keys.floor, self.robot, self.sent, stamp_ns=stamp)
+            seq = self.first_seq + self.sent
+            header = FrameHeader(self.keys.site, self.keys.floor, self.robot, seq, stamp_ns=stamp)
             msg = encode_frame(header, T, camera.K, rgb, mm, 1000.0, colour_codec=self.codec)
             if len(msg) > self.max_bytes:  # a worker would refuse it, or zenoh drop it unseen: counted here
                 self.rejects["oversize"] = self.rejects.get("oversize", 0) + 1
                 continue
             self.pub.put(msg)
+            self.keeper.sent(seq, msg)
             self.sent += 1
         return len(pairs)
+
+    def finish(self) -> dict:
+        """Wait for the workers' commits to hold the last frames (at most the policy's ``wait_s``); what became of
+        the frames sent (service/acks.py)."""
+        return self.keeper.finish()
 
     def status(self) -> dict:
         with self._lock:
@@ -312,6 +325,7 @@ class RosBridge:
                     "topics": {k: v for k, v in self.topics.items()}}
 
     def close(self) -> None:
+        self.keeper.stop()
         for s in self._subs:
             s.undeclare()
         self.pub.undeclare()

@@ -42,6 +42,17 @@ class Settled:
         if len(runs) > MAX_RUNS:
             del runs[0]
 
+    def join(self, other: Settled) -> None:
+        """Add every run of ``other`` (merged with these; at most :data:`MAX_RUNS` per robot, the oldest go)."""
+        for robot, theirs in other.runs.items():
+            merged: list[list[int]] = []
+            for a, b in sorted([*self.runs.get(robot, []), *theirs]):
+                if merged and a <= merged[-1][1]:
+                    merged[-1][1] = max(merged[-1][1], b)
+                else:
+                    merged.append([a, b])
+            self.runs[robot] = merged[-MAX_RUNS:]
+
     def __contains__(self, key: tuple[str, int]) -> bool:
         runs = self.runs.get(key[0])
         if not runs:

@@ -72,7 +72,7 @@ def status_message(s: StatusSources) -> dict:
                 "queue_mb": round(s.inbox.total / 2**20, 1),
                 "drops": dict(st.drops), "rejects": dict(st.rejects), "last_reject": st.last_reject,
                 "queries": s.answers.snapshot(), "tiles_dirty": len(s.cache.dirty),
-                "tile_frames_replayed": st.tile_frames_replayed, **bake,
+                "tile_frames_replayed": st.tile_frames_replayed, "resends": dict(st.resends), **bake,
                 "checkpoint_deferred_s": round(st.checkpoint_deferred_s, 2),
                 "checkpoint_s": round(st.checkpoint_s, 2),
                 "fuse_ms": round(1000 * st.fuse_s / max(st.fused, 1), 1),

@@ -17,7 +17,7 @@ from .answers import Answers
 from .inbox import FairInbox
 from .keys import Keys
 from .ledger import Ledger
-from .messages import FrameLimits, Reason, pack
+from .messages import RESEND, FrameLimits, Reason, pack
 from .session import undeclare_all
 from .trajectories import Trajectories
 from .updates import TileUpdates
@@ -41,10 +41,13 @@ class Transport:
         self._entities: list = []
         self._status_pub = None
         self._status: Callable[[], dict] = dict
+        self._acks: Callable[[str], dict] = lambda robot: {}
 
-    def start(self, status: Callable[[], dict]) -> Transport:
+    def start(self, status: Callable[[], dict], acks: Callable[[str], dict]) -> Transport:
+        """Declare everything; ``status()`` makes the status message, ``acks(robot)`` the answer to a robot's ask
+        of what its frames' commits hold."""
         s, a = self.session, self.answers
-        self._status = status
+        self._status, self._acks = status, acks
         self._status_pub = s.declare_publisher(self.keys.status(self.name))
         self._entities += [
             s.declare_subscriber(self.keys.frames("*"), self.on_frame),
@@ -52,6 +55,7 @@ class Transport:
             s.declare_queryable(self.keys.tile("*"), a.handler(self.updates.on_tile_query)),
             s.declare_queryable(self.keys.manifest, a.handler(self.updates.on_manifest_query)),
             s.declare_queryable(self.keys.status(self.name), a.handler(self._on_status_query)),
+            s.declare_queryable(self.keys.acks("*"), a.handler(self._on_acks_query)),
             s.declare_queryable(self.keys.reset("*"), a.handler(self._on_reset_query)),
             s.declare_queryable(self.keys.trajectories, a.handler(self._on_trajectories_query)),
             s.liveliness().declare_token(self.keys.status(self.name)),
@@ -84,7 +88,10 @@ class Transport:
             )
             return
         robot = key.rsplit("/", 1)[-1]
-        refused = self.inbox.put(robot, size, lambda: (now, key, sample.payload.to_bytes()))
+        resend = sample.attachment is not None and sample.attachment.to_bytes() == RESEND
+        if resend:
+            self.ledger.resend("received")
+        refused = self.inbox.put(robot, size, lambda: (now, key, sample.payload.to_bytes(), resend))
         if refused is not None:
             self.ledger.dropped(robot, refused.value, now)
 
@@ -105,6 +112,13 @@ class Transport:
     def _on_trajectories_query(self, query: zenoh.Query) -> None:
         query.reply(self.keys.trajectories, pack(self.trajectories.message(self.keys.site, self.keys.floor,
                                                                            self.name)))
+
+    def _on_acks_query(self, query: zenoh.Query) -> None:
+        robot = str(query.key_expr).rsplit("/", 1)[-1]
+        if not robot or "*" in robot or len(robot) > 64:
+            query.reply_err(pack({"error": "one robot's name, please", "key": robot[:40]}))
+            return
+        query.reply(self.keys.acks(robot), pack(self._acks(robot)))
 
     def _on_status_query(self, query: zenoh.Query) -> None:
         query.reply(self.keys.status(self.name), pack(self._status()))

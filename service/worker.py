@@ -32,6 +32,7 @@ from parkingtwin.tiles.store import TileStore
 
 from .baker import BakeHooks, Baker, BakeSchedule
 from .checkpoints import Checkpoints
+from .durable import Durable
 from .inbox import FairInbox
 from .ingest import Ingest, store_gone
 from .keys import Keys
@@ -103,6 +104,10 @@ class Worker:
         if o.occupancy:
             self.ingest.occupancy = OccupancyPublisher(session, store, site, floor, params.occupancy)
         self.checkpoints = Checkpoints(store, self.cache, self.committer, self.baker, self.ledger, self.ingest)
+        # what the written checkpoints hold, told to the robots (acks) and a sharded worker's peers (its status)
+        self.durable = Durable()
+        self.ingest.on_handled, self.ingest.on_refused = self.durable.handled, self.durable.refuse
+        self.checkpoints.on_mark = self.durable.mark
         self.ownership: Ownership | None = None
         self._occupancy_later = False  # sharded, without range 0: occupancy starts if this worker takes range 0
         self.started = time.time()
@@ -150,7 +155,7 @@ class Worker:
 
     # -- start ----------------------------------------------------------------------------------------------------
     def start(self) -> Worker:
-        self.transport.start(self.status_message)
+        self.transport.start(self.status_message, lambda robot: {"worker": self.name, **self.durable.acks(robot)})
         o = self.options
         if o.shard is not None:
             sp = self.params.service
@@ -161,6 +166,7 @@ class Worker:
             self.updates.sharded = True
             self.ownership.hand_off = self.transport.hand_off
             self.ownership.start()
+            self.durable = self.ownership.durable
             if 0 not in shards.owned and self.ingest.occupancy is not None:  # the owner of range 0 judges the spaces
                 self.ingest.occupancy = None
                 self._occupancy_later = True
@@ -246,6 +252,8 @@ class Worker:
                 last_commit = last_bake if committed else last_commit
             if self.ownership is not None:
                 self.ownership.round()
+            elif self.committer.idle():
+                self.durable.written()
             if now - last_status >= sp.status_every_s:
                 self._check_parts()
                 self.publish_status()
@@ -289,8 +297,8 @@ class Worker:
         saved = self.checkpoints.last(retry_s)
         self.baker.close()
         self._close_occupancy()
-        if saved and self.committer.drain(retry_s) and self.ownership is not None:
-            self.ownership.settle_all()  # the peers may forget what was fused
+        if saved and self.committer.drain(retry_s):
+            self.durable.settle_all()  # the robots and the peers may forget what was fused
         self.publish_status()
         if saved:
             self.cache.close()  # releases the tiles' locks

@@ -40,7 +40,8 @@ def test_the_key_table_is_the_key_space():
     rows = set(re.findall(r"^\| `(parkingtwin/[^`]+)`", table, re.M))
     k = Keys("<site>", "<floor>")
     code = {k.frames("<robot>"), k.tile("<i>_<j>"), k.manifest, k.occupancy, k.reset("<i>_<j>"),
-            k.status("<worker>"), k.owner("<i>of<n>", "<worker>"), k.trajectories, k.handoff("<worker>", "<robot>")}
+            k.status("<worker>"), k.owner("<i>of<n>", "<worker>"), k.trajectories, k.handoff("<worker>", "<robot>"),
+            k.acks("<robot>")}
     assert rows == code
 
 

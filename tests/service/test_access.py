@@ -101,6 +101,26 @@ def test_only_workers_hand_frames_over_and_dashboards_never_see_them(router):
     assert got == [b"worker"] and seen == []
 
 
+def test_a_robot_asks_only_what_the_workers_hold_of_its_own_frames(router):
+    """The acks (which of a robot's frames a worker's written checkpoints hold) answer only the robot they are of:
+    robot-1 gets its own, not robot-2's, and a dashboard neither."""
+    from parkingtwin.service.keys import EVERY_WORKER
+
+    def answers(session, robot: str) -> list[bytes]:
+        return [r.ok.payload.to_bytes() for r in session.get(f"parkingtwin/demo/B1/acks/{robot}", timeout=2,
+                                                             **EVERY_WORKER) if r.ok is not None]
+
+    def answer(query):
+        query.reply(str(query.key_expr), str(query.key_expr).rsplit("/", 1)[-1].encode())
+
+    with client(router, "worker") as w, client(router, "robot-1") as r1, client(router, "dashboard") as d:
+        queryable = w.declare_queryable("parkingtwin/demo/B1/acks/*", answer)
+        time.sleep(0.5)
+        own, other, dash = answers(r1, "robot-1"), answers(r1, "robot-2"), answers(d, "robot-1")
+        queryable.undeclare()
+    assert own == [b"robot-1"] and other == [] and dash == []
+
+
 @pytest.mark.parametrize("mode", ["peer", "router"])
 def test_without_a_config_sessions_listen_on_loopback_only(mode):
     conf = zenoh_config(mode)

@@ -267,10 +267,11 @@ def test_an_s3_server_that_restarts_empty_is_one_line_and_exit_2(tiny_ds, tiny_s
         server.wait(10)
         server = _moto(port)  # back, empty
         second = start("robot", str(tiny_ds), "--robot", "r1", "--frames", "10:20", "--rate", "40", "--connect", ep,
-                       "--json")
+                       "--json", "--ack-wait", "3")
         second.wait(60)
         assert worker.poll() is None, worker.communicate()[1][-3000:]
-        assert finish(second)[-1]["frames_sent"] == 10
+        sent = finish(second)[-1]
+        assert sent["frames_sent"] == 10 and sent["acks"]["unacked"] == 10  # the robot knows none is held
         time.sleep(1.5)
         worker.send_signal(signal.SIGINT)
         out, err = worker.communicate(timeout=90)

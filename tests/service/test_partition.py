@@ -3,8 +3,10 @@ an S3 server on a fifth host, four robots (two on each router host), all in netw
 One worker's link to the store is cut and healed (it says so and waits, keeping its frames). The link between the
 router hosts is cut (each side takes the other's range; the store's epochs fence the older owners off) and healed
 (the frames each side kept are handed to the owner that lacks them); the link between one worker and its router is
-cut and healed, and at the end a router is SIGKILLed. Afterwards every frame the robots sent is in the store exactly
-once in every tile it touches: the twin equals the offline run.
+cut and healed, and at the end a router is SIGKILLed while its robots still wait for their last frames to be held
+(they dial the other router, and send again what no commit holds). Afterwards every robot knows each of its frames
+held, and every frame the robots sent is in the store exactly once in every tile it touches: the twin equals the
+offline run.
 
 Needs root and iproute2 (``ip netns``); skipped elsewhere, saying why."""
 
@@ -131,7 +133,7 @@ def test_cuts_heals_and_a_killed_router_lose_no_frame_and_fuse_none_twice(net, t
         "ra": start("router", "--listen", ep(mesh[0]), "--listen", ep(a_up[1]), "--listen", ep(t_ra[1]), "--listen",
                     ep("127.0.0.1"), *z, prefix=tuple(net.run(ra, []))),
         "rb": start("router", "--listen", ep(b_up[1]), "--listen", ep(t_rb[1]), "--listen", ep("127.0.0.1"),
-                    "--connect", ep(mesh[0]), *z, prefix=tuple(net.run(rb, []))),
+                    "--listen", ep(mesh[1]), "--connect", ep(mesh[0]), *z, prefix=tuple(net.run(rb, []))),
     }
     for r in routers.values():
         wait_ready(r)
@@ -148,10 +150,13 @@ def test_cuts_heals_and_a_killed_router_lose_no_frame_and_fuse_none_twice(net, t
             zenoh.open(zenoh_config("client", [ep(t_rb[1])])) as sb:
         _until("both workers see each other", lambda: set(_status(sa, "wa").get("shard", {}).get("workers", []))
                >= {"wa", "wb"} and set(_status(sb, "wb").get("shard", {}).get("workers", [])) >= {"wa", "wb"}, 30)
-        parts = {"r0": (ra, "0:8"), "r1": (ra, "8:15"), "r2": (rb, "15:23"), "r3": (rb, "23:30")}
+        # each robot dials its host's router, the other one when that is gone
+        parts = {"r0": (ra, "0:8", mesh[1]), "r1": (ra, "8:15", mesh[1]), "r2": (rb, "15:23", mesh[0]),
+                 "r3": (rb, "23:30", mesh[0])}
         robots = [start("robot", str(tiny_ds), "--robot", name, "--frames", frames, "--rate", "0.2", "--colour", "png",
-                        "--mode", "client", "--connect", ep("127.0.0.1"), *z, prefix=tuple(net.run(host, [])))
-                  for name, (host, frames) in parts.items()]
+                        "--resend-after", "3", "--ack-wait", "120", "--mode", "client", "--connect", ep("127.0.0.1"),
+                        "--connect", ep(other), *z, prefix=tuple(net.run(host, [])))
+                  for name, (host, frames, other) in parts.items()]
         _until("wa settled its first frames", lambda: _status(sa, "wa").get("shard", {}).get("settled"), 60)
 
         net.cut("wa-s3")  # the store out of one worker's reach: it says so, keeps its frames and goes on once back
@@ -176,14 +181,17 @@ def test_cuts_heals_and_a_killed_router_lose_no_frame_and_fuse_none_twice(net, t
         took_c = time.monotonic() - cut_at
         time.sleep(2.0)
         net.heal("wb-rb")
-        sent = sum(finish(r)[-1]["frames_sent"] for r in robots)
-        assert sent == 30
-        routers["ra"].send_signal(signal.SIGKILL)  # wa is cut off with it: wb takes the floor
+        time.sleep(2.0)
+        routers["ra"].send_signal(signal.SIGKILL)  # wa is cut off with it: wb takes the floor; ra's robots go to rb
         routers["ra"].wait(10)
         killed_at = time.monotonic()
         _until("wb took every range after router A died", lambda: _ranges(sb, "wb") == [0, 1], 30,
                lambda: _status(sb, "wb").get("shard"))
         took_d = time.monotonic() - killed_at
+        ends = [finish(r, 240)[-1] for r in robots]
+        assert sum(e["frames_sent"] for e in ends) == 30
+        # every robot heard that a written commit holds each of its frames, in every range of the floor
+        assert all(e["acks"]["unacked"] == 0 and e["acks"]["forgotten"] == 0 for e in ends), ends
         _until("wb's queue emptied", lambda: _status(sb, "wb").get("queue", 1) == 0, 60)
         got = [decode_tile(r.ok.payload.to_bytes()) for r in sb.get(KEYS.tile("*"), timeout=20, **EVERY_WORKER)
                if r.ok is not None]
@@ -195,7 +203,7 @@ def test_cuts_heals_and_a_killed_router_lose_no_frame_and_fuse_none_twice(net, t
     a = finish(workers["wa"])[-1]
     print(f"takeovers after the cut {took_a:.2f} / {took_b:.2f} s, after wb's cut {took_c:.2f} s, after the router's "
           f"kill {took_d:.2f} s; wa {a['shard']['fenced']} {a['shard']['handoffs']}; wb {b['shard']['fenced']} "
-          f"{b['shard']['handoffs']}")
+          f"{b['shard']['handoffs']}; resends wa {a['resends']} wb {b['resends']}; robots {[e['acks'] for e in ends]}")
     assert max(took_a, took_b, took_c, took_d) < 5.0
     assert a["shard"]["fenced"] and b["shard"]["fenced"]  # each side's late commits of the range it lost: refused
     assert a["shard"]["handoffs"].get("received", 0) + b["shard"]["handoffs"].get("received", 0) > 0

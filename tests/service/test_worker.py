@@ -133,13 +133,38 @@ def test_overload_drops_are_counted(tiny_ds, tiny_store, tmp_path):
     wait_ready(worker)
     time.sleep(4)  # longer than --idle-exit: a worker no robot has reached yet waits for one (a robot may start late)
     assert worker.poll() is None
-    robot = start("robot", str(tiny_ds), "--robot", "fast", "--rate", "max", "--connect", ep, "--json")
+    # (--keep-mb 0: each frame sent once, so that the drops stay dropped)
+    robot = start("robot", str(tiny_ds), "--robot", "fast", "--rate", "max", "--connect", ep, "--json", "--keep-mb",
+                  "0")
     assert finish(robot)[-1]["frames_sent"] == 30
     s = finish(worker)[-1]
     assert s["frames_received"] == 30, s  # BLOCK: nothing lost in transit
     assert s["drops"].get("queue_full", 0) > 0, s
     assert s["state"] == "shedding" and len(s["load_average"]) == 3  # it said so: frames dropped in the last 10 s
     assert s["frames_fused"] + sum(s["drops"].values()) + sum(s["rejects"].values()) == 30, s
+
+
+def test_a_robot_sends_its_dropped_frames_again_until_a_commit_holds_them(tiny_ds, tiny_store, tmp_path):
+    """Frames a full queue dropped are not lost: the robot keeps every frame until the worker's acks say a written
+    checkpoint holds it, and sends again what they do not; the worker counts the resends, and a resend of a frame it
+    has as known (never a duplicate reject). The twin then holds every frame, each once."""
+    (tmp_path / "p.toml").write_text("[service]\nqueue = 2\ncommit_every_s = 0.5\n" + EXACT_POSES)
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    live = tiny_store("live")
+    worker = start("worker", "--store", str(live), "--listen", ep, "--idle-exit", "2", "--params",
+                   str(tmp_path / "p.toml"), "--json")
+    wait_ready(worker)
+    robot = start("robot", str(tiny_ds), "--robot", "fast", "--rate", "max", "--connect", ep, "--json",
+                  "--resend-after", "1", "--colour", "png")
+    acks = finish(robot)[-1]["acks"]
+    s = finish(worker)[-1]
+    assert s["drops"].get("queue_full", 0) > 0, s  # the queue did overflow
+    assert acks["unacked"] == 0 and acks["held"] == 30 and acks["resent"] >= s["drops"]["queue_full"], acks
+    assert s["resends"]["received"] == acks["resent"] and s["rejects"] == {}, s
+    store = TileStore.open(live)
+    held = set().union(*(set().union(*store.load_state(t).log.frames.values()) for t in store.tiles))
+    assert held == set(range(30))
+    assert_same_twin(store, offline(tiny_ds, tiny_store("ref")), rtol=1e-5)
 
 
 def test_sigkill_then_resume_fuses_each_frame_once(tiny_ds, tiny_store):

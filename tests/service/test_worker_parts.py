@@ -247,10 +247,10 @@ def test_kept_frames_a_peer_lacks_are_handed_to_it_once_each(parts, tiny_ds):
 
 
 class _Sample:
-    """What zenoh hands the frames callback: a key and a payload."""
+    """What zenoh hands the frames callback: a key, a payload and no attachment (not a resend)."""
 
     def __init__(self, key: str, data: bytes):
-        self.key_expr, self.payload = key, _Payload(data)
+        self.key_expr, self.payload, self.attachment = key, _Payload(data), None
 
 
 class _Payload:
