@@ -251,6 +251,10 @@ class ServiceParams:
     # dense demo tile's state takes 200-300 ms to write, and committing at every bake put the commit in every frame's
     # latency (p50 0.43 s of 1.98 s, demo 640 x 360, 10 frames/s); a worker killed loses at most this much fusion
     commit_every_s: float = 5.0
+    # a worker no frame reached for this long commits what it fused at once, not at the next commit_every_s: robots
+    # keep their frames until a commit holds them (service/acks.py), and a quiet worker's commit costs no frame's
+    # latency
+    commit_idle_s: float = 1.0
     # the most of the time the bake thread takes: after a round of d s the next waits d (1 - share) / share, so that
     # under overload bakes are shed before frames are (ICPARK region, 4 robots at 2.5 frames/s: bakes took 97 %)
     bake_share: float = 0.3

@@ -31,12 +31,14 @@ __all__ = ["AckPolicy", "Keeper", "Unacked", "ask_acks"]
 class AckPolicy:
     """How a robot keeps its frames: ask the workers every ``every_s``; send a frame again ``resend_after_s`` after it
     went out while no answer holds it, and again after twice as long each time, at most ``resend_max_s`` (a store out
-    of reach for a minute costs a few resends a frame, not one every few seconds); at the end wait at most ``wait_s``
-    (0: not at all); keep at most ``keep_mb`` of frames (None: keep nothing, send each once)."""
+    of reach for a minute costs a few resends a frame, not one every few seconds), at most ``resend_per_s`` frames a
+    second (a backlog goes in steps a worker's queue takes, beside the new frames); at the end wait at most
+    ``wait_s`` (0: not at all); keep at most ``keep_mb`` of frames (None: keep nothing, send each once)."""
 
     every_s: float = 1.0
     resend_after_s: float = 10.0
     resend_max_s: float = 60.0
+    resend_per_s: float = 5.0
     wait_s: float = 60.0
     keep_mb: float | None = 256.0
 
@@ -90,10 +92,12 @@ class Unacked:
         return self.of > 0 and all(("", seq) in self.held.get(r, ()) for r in range(self.of))
 
     def due(self, now: float) -> list[tuple[int, bytes]]:
-        """The kept frames due to be sent again at monotonic ``now`` (oldest first), marked as sent again then."""
+        """The kept frames due to be sent again at monotonic ``now`` (oldest first, at most a round's share of
+        ``resend_per_s``), marked as sent again then."""
         p = self.policy
+        most = max(1, round(p.resend_per_s * p.every_s))
         out = [(seq, n, msg) for seq, (t, n, msg) in self.items.items()
-               if now - t >= min(p.resend_after_s * 2 ** min(n, 16), max(p.resend_max_s, p.resend_after_s))]
+               if now - t >= min(p.resend_after_s * 2 ** min(n, 16), max(p.resend_max_s, p.resend_after_s))][:most]
         for seq, n, msg in out:
             self.items[seq] = (now, n + 1, msg)
             self.items.move_to_end(seq)

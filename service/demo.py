@@ -179,6 +179,7 @@ def run_demo(out: str | Path, options: DemoOptions = DemoOptions(), params: Para
             "tiles_published": status["tiles_published"], "tiles_on_disk": tiles_on_disk,
             "psnr": ev["psnr"], "ssim": ev["ssim"], "completeness": ev["completeness"],
             "occupancy": {k: ev.get(k) for k in ("occupancy_accuracy", "occupancy_observed", "occupancy_spaces")},
+            "resends": status["resends"], "acks": {k: sum(s["acks"][k] for s in sent) for k in sent[0]["acks"]},
             "fuse_ms": status["fuse_ms"], "decode_ms": status["decode_ms"], "latency_ms": status["latency_ms"],
             "state": status["state"], "load_average": status["load_average"], "glb": glb["path"],
             "tiles_dir": str(out / "tiles"), "dataset": str(ds), "store": str(out / "twin.zarr"),

@@ -45,6 +45,7 @@ class TileUpdates:
         self.placement = placement(store)
         self.baker: Baker | None = None
         self.sharded = False
+        self.withheld = 0  # bakes of tiles this worker was fenced off, not published
         self._priors: dict[str, bytes] = {}  # tile -> its map prior GLB (static)
         self._prior_lock = threading.Lock()
 
@@ -73,7 +74,11 @@ class TileUpdates:
 
     def published(self, tile: TileId, version: int, bake: LiveBake, frames: int) -> None:
         """The bake thread's output: a tile update on the tile's key (texture-only where the bake says what
-        changed since the version it patches), and the manifest entry."""
+        changed since the version it patches), and the manifest entry. A tile this worker no longer owns (the store
+        fenced it off the tile's range: its newer owner serves it) is withheld, and counted."""
+        if not self.owns(tile_key(tile)):
+            self.withheld += 1
+            return
         self.put(tile, version, bake.glb, frames, bake.textures, bake.base)
 
     def tombstone(self, tile: TileId) -> None:

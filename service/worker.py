@@ -191,8 +191,13 @@ class Worker:
                                             self.cache, self.transport.answers, self.store_error, self.shard_status))
 
     def shard_status(self) -> dict:
-        """The status's ``shard`` part ({} when this worker is not sharded)."""
-        return {} if self.ownership is None else self.ownership.status()
+        """The status's ``shard`` part ({} when this worker is not sharded), with the bakes of tiles it was fenced off
+        that it did not publish (``bakes_withheld``)."""
+        if self.ownership is None:
+            return {}
+        part = self.ownership.status()
+        part["shard"]["bakes_withheld"] = self.updates.withheld
+        return part
 
     def store_error(self) -> dict | None:
         """Why the store cannot be written now (path, errno, text, since, failures), from the committer, the bake
@@ -229,7 +234,7 @@ class Worker:
         none is queued. A worker no robot has reached yet waits for one (a robot may start late on a loaded
         machine: an idle clock from the start once ended a worker before its robots had imported torch)."""
         sp = self.params.service
-        last_bake = last_commit = last_status = last_frame = time.monotonic()
+        last_bake = last_commit = last_status = last_frame = last_item = time.monotonic()
         connected = self.transport.connected
         while not stop.is_set():
             # a store that cannot be written pauses fusion: frames wait in the inbox (bounded; past it they are
@@ -244,9 +249,11 @@ class Worker:
             now = time.monotonic()
             if item is not None:
                 self.ingest.handle_safe(item)
-                last_frame = now
+                last_frame = last_item = now
             elif connected is not None and connected.snapshot():
                 last_frame = now  # a connected robot that sends nothing yet is not idleness
+            if last_item > last_commit and now - last_item >= sp.commit_idle_s:
+                self.checkpoints.commit_soon.set()  # quiet: commit now, not at commit_every_s (robots wait for it)
             if now - last_bake >= sp.bake_every_s and self.baker.ready():
                 last_bake, committed = self._checkpoint_round(now, last_bake, last_commit)
                 last_commit = last_bake if committed else last_commit

@@ -27,7 +27,7 @@ def test_a_frame_is_forgotten_only_once_every_range_holds_it_or_it_was_refused()
 
 
 def test_frames_go_again_with_a_growing_interval_and_the_oldest_are_forgotten_past_the_bound():
-    u = Unacked(AckPolicy(resend_after_s=2.0, resend_max_s=5.0, keep_mb=3 * 100 / 2**20))
+    u = Unacked(AckPolicy(resend_after_s=2.0, resend_max_s=5.0, resend_per_s=3.0, keep_mb=3 * 100 / 2**20))
     for seq in range(4):  # 4 frames of 100 bytes in a bound of 300
         u.sent(seq, bytes(100), now=0.0)
     assert list(u.items) == [1, 2, 3] and u.summary()["forgotten"] == 1
@@ -37,6 +37,10 @@ def test_frames_go_again_with_a_growing_interval_and_the_oldest_are_forgotten_pa
     assert [s for s, _ in u.due(6.0)] == [1, 2, 3]
     assert u.due(10.9) == [] and len(u.due(11.0)) == 3  # at most resend_max_s apart
     assert u.summary()["resent"] == 9
+    paced = Unacked(AckPolicy(resend_after_s=1.0, resend_per_s=2.0))
+    for seq in range(5):
+        paced.sent(seq, b"x", 0.0)
+    assert [s for s, _ in paced.due(1.0)] == [0, 1] and [s for s, _ in paced.due(1.0)] == [2, 3]  # two a round
     keep_none = Unacked(AckPolicy(keep_mb=None))
     keep_none.sent(0, bytes(10), 0.0)
     assert not keep_none.items

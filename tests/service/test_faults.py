@@ -193,8 +193,9 @@ def test_a_store_deleted_under_the_worker_is_one_line_and_exit_2_and_never_rebui
                         "--json"))[-1]["frames_sent"] == 10
     _quiet(store)  # every commit and bake of those frames written
     shutil.rmtree(store)
-    assert finish(start("robot", str(tiny_ds), "--robot", "r1", "--frames", "10:20", "--rate", "40", "--connect",
-                        ep, "--json"))[-1]["frames_sent"] == 10
+    sent = finish(start("robot", str(tiny_ds), "--robot", "r1", "--frames", "10:20", "--rate", "40", "--connect",
+                        ep, "--json", "--ack-wait", "3"))[-1]
+    assert sent["frames_sent"] == 10 and sent["acks"]["unacked"] == 10  # none held: the robot knows it
     time.sleep(1.5)
     worker.send_signal(signal.SIGINT)
     out, err = worker.communicate(timeout=60)

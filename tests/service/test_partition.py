@@ -30,10 +30,8 @@ from parkingtwin.service.messages import decode_tile
 from parkingtwin.service.session import zenoh_config
 from parkingtwin.tiles.store import TileStore
 
-# opt-in (PARKINGTWIN_PARTITION=1): on a quiet machine it passes, beside two CPU-bound processes it still loses
-# frames in some runs (issue 40; benchmarks/RESULTS.md, "A partitioned network"), so it is not yet a CI gate
-_WHY = ("set PARKINGTWIN_PARTITION=1 to run it (it still loses frames under load: issue 40)"
-        if os.environ.get("PARKINGTWIN_PARTITION") != "1" else netns_available())
+# it needs root and iproute2; PARKINGTWIN_PARTITION=0 leaves it out (it takes a minute or two)
+_WHY = "PARKINGTWIN_PARTITION=0" if os.environ.get("PARKINGTWIN_PARTITION") == "0" else netns_available()
 pytestmark = pytest.mark.skipif(_WHY is not None, reason=f"partition test: {_WHY}")
 
 # a link's loss is seen in 1 s (zenoh's lease; its default is 10 s), and a lost link is dialled again every 0.2-1 s

@@ -283,3 +283,22 @@ def test_the_frames_callback_bounds_what_it_copies(parts):
         assert "r2" not in t.ledger.robots  # no entry made for a robot past the bound
     finally:
         t.answers.close()
+
+
+def test_a_bake_of_a_tile_the_worker_was_fenced_off_is_withheld(parts):
+    """Once the store fenced a worker off a range (its newer owner serves the tiles), the bakes it still makes of
+    them from what it fused before are not published to the dashboards: they are withheld, and counted."""
+    from types import SimpleNamespace
+
+    from parkingtwin.service.updates import TileUpdates
+
+    store, puts = parts[4], []
+    owned = {"0_0"}
+    session = SimpleNamespace(put=lambda key, data, **kw: puts.append(key))
+    updates = TileUpdates(session, store, KEYS, "w", owns=lambda key: key in owned)
+    bake = SimpleNamespace(glb=b"glb", textures=None, base=0)
+    updates.published((0, 0), 1, bake, 3)
+    owned.clear()  # fenced off
+    updates.published((0, 0), 2, bake, 4)
+    assert puts == [KEYS.tile("0_0")] and updates.withheld == 1
+    assert updates.manifest["0_0"]["baked"] == 1
