@@ -65,6 +65,11 @@ class Durable:
             del self.handling[r]
         self.settled = {r: s for r, s in self._marked.items() if r in owned}
 
+    def spoil(self) -> None:
+        """A commit of the last mark was dropped (its tile is loaded again): that mark is not to be settled; what
+        was settled stays, and the next mark holds the frames fused again."""
+        self._marked = self.settled
+
     def settle_all(self) -> None:
         """Every frame handled is written (the closing checkpoint)."""
         self.mark()

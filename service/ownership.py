@@ -10,12 +10,13 @@ frame (each tile's frame log skipping what it holds)."""
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
 from parkingtwin.tiles.committer import Committer
-from parkingtwin.tiles.grid import TileId
+from parkingtwin.tiles.grid import TileId, tile_key
 from parkingtwin.tiles.store import TileStore
 
 from .checkpoints import Checkpoints
@@ -55,11 +56,16 @@ class Ownership:
         self.durable = Durable(self._owned, lambda: self.shards.n)
         self.hand_off: Callable[[str, str, bytes], None] | None = None  # (peer, robot, message): Transport.hand_off
         self.handoff = HandoffPolicy()
+        self.reloads: list[dict] = []  # tiles loaded again after another writer's commit replaced their base
+        self._stale: set[TileId] = set()  # such tiles, from the committer's thread, for the fuse thread
+        self._stale_lock = threading.Lock()
+        self._spoiled = False
         self._offered: dict[tuple[str, str, int], float] = {}  # (peer, robot, seq) -> when last offered
         self._last_offer = 0.0
 
     def start(self) -> Ownership:
         self.committer.fence_of, self.committer.on_fenced = self.shards.fence_of, self._fenced
+        self.committer.on_lost = self._lost
         baker = self.checkpoints.baker
         baker.fence_of = lambda tile: self.shards.fence_of(tile) if tile in self.shards.tiles else None
         baker.on_fenced = self._fenced
@@ -82,10 +88,35 @@ class Ownership:
         ``shard.fenced`` says when and why. Its frames are the new owner's to fuse (it replays what it keeps)."""
         self.shards.give_up(tile, str(exc))
 
+    def _lost(self, tile: TileId, exc: Exception) -> None:
+        """The store refused a commit of ``tile`` because another writer's commit replaced its base (committer
+        thread): an owner fenced off a moment after a takeover whose last commit landed after this worker had loaded
+        the tile. :meth:`round` loads it again and fuses the kept frames into it."""
+        with self._stale_lock:
+            self._stale.add(tile)
+            self._spoiled = True
+
+    def _reload(self) -> None:
+        """Load the tiles another writer's commit made stale again and fuse every kept frame into them (each tile's
+        frame log skips the frames the store's copy holds)."""
+        with self._stale_lock:
+            tiles, self._stale, spoiled, self._spoiled = self._stale, set(), self._spoiled, False
+        if spoiled:  # the checkpoint whose commit was dropped holds less than its mark says
+            self.durable.spoil()
+        tiles = {t for t in tiles if t in self.shards.tiles}
+        if not tiles:
+            return
+        self.checkpoints.cache.forget(tiles)
+        again = self.ingest.fuse_again(list(self.replay.items), frozenset(tiles), "a tile loaded again")
+        self.reloads.append({"tiles": sorted(tile_key(t) for t in tiles), "frames_fused_again": again,
+                             "at": time.time()})
+
     def round(self) -> None:
         """Say how far this worker's checkpoints are written, forget the frames every other owner has committed, and
         take the ranges whose owner is gone."""
-        if self.committer.idle():
+        idle = self.committer.idle()  # (a dropped commit's news is told before the committer is idle)
+        self._reload()
+        if idle:
             self.durable.written()
         self.shards.prune(self.replay, self.durable.settled)
         now = time.monotonic()
@@ -154,4 +185,4 @@ class Ownership:
         return {"shard": {**self.shards.status(), "settled": {str(r): h.to_wire() for r, h in settled.items()},
                           "committed_through": newest, "frames_elsewhere": elsewhere,
                           "replay_frames": len(r.items), "replay_mb": round(r.bytes / 2**20, 1),
-                          "replay_overflow": r.overflow, "handoffs": handoffs}}
+                          "replay_overflow": r.overflow, "handoffs": handoffs, "reloads": list(self.reloads)}}

@@ -28,8 +28,8 @@ from parkingtwin.errors import InputError
 from .grid import TileId, tile_key
 from .location import create_once, is_url, read_bytes, remove, store_exists
 
-__all__ = ["CLAIM_TTL_S", "ClaimBackend", "CommitBackend", "CommitLost", "FlockBackend", "TileLock", "TileLocked",
-           "backend_for", "writer_record"]
+__all__ = ["CLAIM_TTL_S", "ClaimBackend", "CommitBackend", "CommitLost", "FlockBackend", "StaleBase", "TileLock",
+           "TileLocked", "backend_for", "writer_record"]
 
 CLAIM_TTL_S = 600.0  # a commit claim older than this, its version never committed, is a dead writer's
 STALE_HINT = "one writer per tile: this writer's copy is stale; restart it (it resumes from the store)"
@@ -41,6 +41,12 @@ class TileLocked(InputError):
 
 class CommitLost(TileLocked):
     """Another writer committed this tile first: this writer's state is stale and was not written."""
+
+
+class StaleBase(CommitLost):
+    """The tile's committed version is past the one this writer's state descends from (another writer's commit
+    landed): writing it again cannot help; the tile must be loaded again (a sharded worker does, and fuses the frames
+    it kept into it)."""
 
 
 def writer_record(writer: str) -> bytes:

@@ -17,7 +17,7 @@ from parkingtwin.threads import lower_priority
 
 from .grid import TileId
 from .state import TileState
-from .store import Fenced, TileStore
+from .store import Fenced, StaleBase, TileStore
 
 __all__ = ["Committer", "StoreError", "error_record"]
 
@@ -70,6 +70,9 @@ class Committer:
         # the snapshot is dropped, not retried (the range has a newer owner)
         self.fence_of, self.on_fenced = fence_of, on_fenced
         self.fenced: dict[TileId, str] = {}
+        # what to do with a snapshot whose base another writer's commit replaced (StaleBase): None, retry it (a lone
+        # writer: the error says so); a sharded worker drops it, loads the tile again and fuses its kept frames in
+        self.on_lost: Callable[[TileId, StaleBase], None] | None = None
         self.give_up_s = give_up_s  # submit() and drain() raise StoreError once writes have failed this long
         self.error_since: float | None = None  # epoch seconds of the first failure of the current run of them
         self.failures = 0  # failed writes, all told
@@ -137,10 +140,9 @@ class Committer:
             try:
                 fence = snap.fence  # (a store-like sink has no fences)
                 version = self.store.commit_state(snap, fence) if fence else self.store.commit_state(snap)
-            except Fenced as exc:  # another worker owns the tile now: this snapshot is not to be written, ever
-                self._drop_fenced(snap, exc)
-                continue
             except Exception as exc:  # a failed write is not a checkpoint: keep the snapshot, retry it later
+                if self._refused(snap, exc):
+                    continue
                 with self.cv:
                     self.error, self.busy = exc, False
                     self.error_since = self.error_since or time.time()
@@ -164,16 +166,28 @@ class Committer:
                 self.commits += 1
                 self.cv.notify_all()
 
-    def _drop_fenced(self, snap: TileState, exc: Fenced) -> None:
+    def _refused(self, snap: TileState, exc: Exception) -> bool:
+        """Drop ``snap`` for good when the store refused it for what it is: fenced off (another worker owns the tile
+        now), or, with :attr:`on_lost`, its base replaced by another writer's commit; then run the hook. False for
+        any other failure (retried)."""
+        if isinstance(exc, Fenced):
+            hook = self.on_fenced
+        elif isinstance(exc, StaleBase) and self.on_lost is not None:
+            hook = self.on_lost
+        else:
+            return False
         with self.cv:
             self.queue.popleft()
             if self.waiting.get(snap.tile, (None,))[0] is snap:
                 del self.waiting[snap.tile]
-            self.fenced[snap.tile] = str(exc)
+            if isinstance(exc, Fenced):
+                self.fenced[snap.tile] = str(exc)
+        if hook is not None:  # before busy ends: idle() is never true with the hook's news not yet told
+            hook(snap.tile, exc)
+        with self.cv:
             self.busy = False
             self.cv.notify_all()
-        if self.on_fenced is not None:
-            self.on_fenced(snap.tile, exc)
+        return True
 
     def _check_give_up(self) -> None:
         if (

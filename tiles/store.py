@@ -65,6 +65,7 @@ from .commits import (
     STALE_HINT,
     CommitBackend,
     CommitLost,
+    StaleBase,
     TileLock,
     TileLocked,
     backend_for,
@@ -76,7 +77,8 @@ from .state import FrameLog, TileState
 from .store_artefacts import Artefacts
 from .store_layout import StaticLayout
 
-__all__ = ["SCHEMA", "AccessMode", "StoreGone", "TileStore", "TileLock", "TileLocked", "CommitLost", "Fenced"]
+__all__ = ["SCHEMA", "AccessMode", "StoreGone", "TileStore", "TileLock", "TileLocked", "CommitLost", "Fenced",
+           "StaleBase"]
 
 AccessMode = Literal["r", "r+", "a", "w", "w-"]  # zarr's: read, read/write, create if absent, overwrite, create
 # a tile state's arrays, by the surface they accumulate (state/<key>/v<version>/<name>)
@@ -364,7 +366,8 @@ class TileStore(StaticLayout, Artefacts):
         replaces) and make it the committed one (atomic). Returns the version. ``fence``: (ownership, epoch) the
         writer holds (:meth:`new_epoch`), checked before the write and again just before the commit point.
 
-        Raises :class:`CommitLost` when another writer committed this tile since ``state.committed`` was read, and
+        Raises :class:`StaleBase` (a :class:`CommitLost`) when another writer committed this tile since
+        ``state.committed`` was read, :class:`CommitLost` when another writer claimed its next version first, and
         :class:`Fenced` when the ownership was taken over since its epoch."""
         key = tile_key(state.tile)
         v, base = state.commit_label(), state.committed
@@ -373,7 +376,7 @@ class TileStore(StaticLayout, Artefacts):
         self.commits.claim(key, base + 1)  # the claim is on the successor of ``base``: of two writers from it, one wins
         now = int(self.state_info(state.tile).get("version", 0))
         if now != base:
-            raise CommitLost(key, f"the tile is at version {now}, this writer's copy at {base}", STALE_HINT)
+            raise StaleBase(key, f"the tile is at version {now}, this writer's copy at {base}", STALE_HINT)
         g = self.root.require_group(f"state/{key}")
         vg = g.create_group(f"v{v}", overwrite=True)  # leftovers of a writer that died before committing go here
         _write_sparse(vg, STATE_ARRAYS[Surface.FLOOR], state.floor.reshape(C, self.floor_n, self.floor_n).cpu().numpy())

@@ -126,7 +126,9 @@ def test_a_killed_workers_tiles_are_taken_over_and_every_frame_fused_once(where,
     assert takeover_s < 10, takeover_s
     print(f"takeover seen {takeover_s:.2f} s after the SIGKILL; {sh['takeovers'][0]}")
     assert status["drops"] == {} and status["rejects"] == {}, status
-    assert status["frames_received"] == sent, status  # nothing lost on the way; the store check below: fused once
+    # nothing lost on the way (a frame a robot sent again, having heard of no commit, is counted apart); the store
+    # check below: fused once
+    assert status["frames_received"] - status["resends"].get("received", 0) == sent, status
     reopened = TileStore.open(live)
     assert reopened.dirty_tiles() == []
     assert_same_twin(reopened, offline(tiny_ds, ref))

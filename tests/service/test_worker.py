@@ -67,7 +67,9 @@ def test_three_robots_give_the_offline_twin(tiny_ds, tiny_store, tmp_path):
         tileset = watcher.write_tileset()
         watcher.close()
     assert sent == 30
-    assert status["frames_received"] == 30 and status["frames_fused"] == 30, status
+    # (a robot that heard of no commit in time sends a frame again: known, never fused twice)
+    assert status["frames_received"] - status["resends"].get("received", 0) == 30, status
+    assert status["frames_fused"] == 30 and status["resends"].get("known", 0) == status["resends"].get("received", 0)
     assert status["drops"] == {} and status["rejects"] == {}, status
     assert status["state"] == "normal", status  # every frame fused, the queues empty
     assert status["tiles_published"] >= 1 and status["latency_ms"]["p50"] is not None

@@ -302,3 +302,48 @@ def test_a_bake_of_a_tile_the_worker_was_fenced_off_is_withheld(parts):
     updates.published((0, 0), 2, bake, 4)
     assert puts == [KEYS.tile("0_0")] and updates.withheld == 1
     assert updates.manifest["0_0"]["baked"] == 1
+
+
+def test_a_tile_another_writer_committed_meanwhile_is_loaded_again_with_the_kept_frames(parts, tiny_ds):
+    """The window of a takeover: an owner fenced off a moment later still landed a commit after this worker had
+    loaded the tile. This worker's next commit of the tile is refused (its base is stale) and not retried for ever:
+    the tile is loaded again from the store (which holds the other writer's frame) and every kept frame is fused
+    into it again; the refused commit's frames are not said held meanwhile, and the next commit holds them all."""
+    from parkingtwin.service.ownership import Ownership
+    from parkingtwin.service.shards import ReplayBuffer
+
+    ingest, ledger, cache, committer, store = parts
+    ds = IcparkDataset(tiny_ds)
+    kept = [frame_message(ds, i) for i in range(2)]
+    assert ingest.handle(1.0, KEYS.frames("r1"), kept[0])
+    seen = sorted(set(ledger.pending))
+    ranges, replay = _Ranges(seen), ReplayBuffer(2**28)
+    ranges.tiles, ranges.owned = frozenset(seen), {1}  # owns the range already: no takeover
+    baker = Baker(store, lambda *_: None, hooks=BakeHooks(live=lambda tile: cache.tiles.get(tile))).start()
+    own = Ownership(ranges, replay, store, ingest, Checkpoints(store, cache, committer, baker, ledger, ingest),
+                    committer, ledger, lambda r, tiles: None)
+    committer.on_lost = own._lost
+    ingest.on_handled, own.checkpoints.on_mark = own.durable.handled, own.durable.mark
+    for i, data in enumerate(kept):
+        replay.add(1.0, KEYS.frames("r1"), "r1", i, data)
+    own.durable.handled("r1", 0)
+    assert ingest.handle(1.0, KEYS.frames("r1"), kept[1])
+    tile = seen[0]
+    other = TileStore.open(store.path, "r+").load_state(tile)  # the other writer, from the version loaded here
+    other.log.add("r9", 99)
+    other.dirty = other.unsaved = True
+    TileStore.open(store.path, "r+").commit_state(other)
+    own.checkpoints.checkpoint(commit=True)
+    assert committer.drain(30)
+    assert committer.error is None and tile not in committer.fenced  # dropped, not retried
+    own.round()
+    assert own.reloads and own.reloads[0]["tiles"] == [f"{tile[0]}_{tile[1]}"]
+    assert ("r1", 0) not in own.durable.settled.get(1, ())  # the dropped commit's frames: not held yet
+    assert {("r9", 99), ("r1", 0), ("r1", 1)} <= {(r, s) for r, ss in cache.tiles[tile].log.frames.items()
+                                                   for s in ss}
+    own.checkpoints.checkpoint(commit=True)
+    assert committer.drain(30)
+    own.round()
+    baker.close()
+    assert store.load_state(tile).log.frames == {"r9": {99}, "r1": {0, 1}}
+    assert ("r1", 0) in own.durable.settled[1] and ("r1", 1) in own.durable.settled[1]
