@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import msgpack
 import zenoh
+from tqdm import tqdm
 
 from .keys import EVERY_WORKER, Keys
 from .messages import RESEND
@@ -164,13 +165,23 @@ class Keeper:
         while not self._stop.wait(self.unacked.policy.every_s):
             self._round()
 
-    def finish(self) -> dict:
-        """Wait until every kept frame is held (at most ``policy.wait_s``); what happened to the frames."""
+    def finish(self, progress: bool = False) -> dict:
+        """Wait until every kept frame is held (at most ``policy.wait_s``; ``progress``: a bar of the frames held);
+        what happened to the frames."""
         p = self.unacked.policy
         if p.keep_mb is not None:
             end = time.monotonic() + p.wait_s
-            while self._round() and time.monotonic() < end:
-                time.sleep(p.every_s)
+            with self.lock:
+                left = len(self.unacked.items)
+            bar = tqdm(total=left, desc=f"robot {self.robot}: held by the service", unit="frame",
+                       disable=not progress or not left)
+            while left and time.monotonic() < end:
+                now_left = self._round()
+                bar.update(left - now_left)
+                left = now_left
+                if left:
+                    time.sleep(p.every_s)
+            bar.close()
         self.stop()
         with self.lock:
             return self.unacked.summary()

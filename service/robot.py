@@ -139,7 +139,7 @@ def replay(session: zenoh.Session, dataset: str | Path, keys: Keys, robot: str,
             nbytes += len(msg)
         seconds = time.perf_counter() - t0
         _flush(session, keys)
-        acks = keeper.finish()
+        acks = keeper.finish(progress=o.progress)
     finally:
         keeper.stop()  # (an error or an interrupt: no wait for the last frames)
         token.undeclare()
