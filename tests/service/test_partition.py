@@ -30,8 +30,10 @@ from parkingtwin.service.messages import decode_tile
 from parkingtwin.service.session import zenoh_config
 from parkingtwin.tiles.store import TileStore
 
-# it needs root and iproute2; PARKINGTWIN_PARTITION=0 leaves it out (it takes a minute or two)
-_WHY = "PARKINGTWIN_PARTITION=0" if os.environ.get("PARKINGTWIN_PARTITION") == "0" else netns_available()
+# it needs root and iproute2, and its nine processes take more than a core for a minute and a half: `.ci/run` runs it
+# on its own after the suite (PARKINGTWIN_PARTITION=1), where it slows no other test
+_WHY = ("set PARKINGTWIN_PARTITION=1 to run it (.ci/run does, after the suite)"
+        if os.environ.get("PARKINGTWIN_PARTITION") != "1" else netns_available())
 pytestmark = pytest.mark.skipif(_WHY is not None, reason=f"partition test: {_WHY}")
 
 # a link's loss is seen in 1 s (zenoh's lease; its default is 10 s), and a lost link is dialled again every 0.2-1 s
