@@ -114,14 +114,16 @@ class Ingest:
         msg = None
         try:
             msg = decode_frame(data, self.limits, key)
-            if (resend or self.keys.is_handoff(key)) and (msg.robot, msg.seq) in self.session_log:
-                self._known(key, msg)  # a frame that reached this worker before: no reject
+            # a frame that reached this worker before: no reject (a resend only on its own robot's key)
+            own_key = key.rsplit("/", 1)[-1] == msg.robot
+            if ((resend and own_key) or self.keys.is_handoff(key)) and (msg.robot, msg.seq) in self.session_log:
+                self._known(key, msg)
                 return False
             self.validate(key, msg)
         except Rejected as exc:
             self.ledger.reject(exc.reason, str(exc))
             if (msg is not None and exc.reason in _FOR_GOOD and key.rsplit("/", 1)[-1] == msg.robot
-                    and self.on_refused is not None):
+                    and self.on_refused is not None):  # (never told of another robot's frames)
                 self.on_refused(msg.robot, msg.seq)
             return False
         t1 = time.perf_counter()

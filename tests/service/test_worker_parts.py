@@ -239,6 +239,11 @@ def test_kept_frames_a_peer_lacks_are_handed_to_it_once_each(parts, tiny_ds):
     assert ingest.handle(1.0, KEYS.frames("r1"), sent[0][2])
     assert not ingest.handle(1.0, KEYS.handoff("me", "r1"), sent[0][2])
     assert ledger.stats.handoffs["known"] == 1 and not ledger.stats.rejects
+    assert not ingest.handle(1.0, KEYS.frames("r1"), sent[0][2], resend=True)  # a robot's resend: known too
+    assert ledger.stats.resends["known"] == 1 and not ledger.stats.rejects
+    assert not ingest.handle(1.0, KEYS.frames("r2"), sent[0][2], resend=True)  # on another robot's key: refused
+    assert ledger.stats.resends["known"] == 1 and ledger.stats.rejects[Reason.ROBOT_MISMATCH] == 1
+    ledger.stats.rejects.clear()
     assert ingest.handle(1.0, KEYS.handoff("me", "r1"), sent[1][2])  # one it lacked: fused
     assert ("r1", 3) in ingest.session_log
     ingest.session_log = FrameLog()  # as after a takeover: the tiles hold frame 3 (from the store), this run not
