@@ -80,6 +80,5 @@ class Durable:
         ``[start0, stop0, ...]``, as in :meth:`Settled.to_wire`) and ``refused`` (runs)."""
         settled = self.settled
         with self._lock:
-            refused = [v for run in self._refused.runs.get(robot, []) for v in run]
-        return {"of": self.of(), "settled": {str(r): [v for run in s.runs.get(robot, []) for v in run]
-                                             for r, s in settled.items()}, "refused": refused}
+            refused = self._refused.flat(robot)
+        return {"of": self.of(), "settled": {str(r): s.flat(robot) for r, s in settled.items()}, "refused": refused}

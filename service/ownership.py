@@ -45,8 +45,8 @@ class Ownership:
     """``shards`` (not started) and the ``replay`` buffer, wired into ``ingest`` (the tiles it may write, the frames
     kept) and the ``committer`` (each commit's fence) by :meth:`start`. ``on_taken(range, tiles)`` runs after a
     takeover has fused the kept frames into the range's tiles. ``durable``: the frames this worker's written
-    checkpoints hold per range it owns, told to the peers in the status; ``hand_off`` sends a kept frame to a peer
-    that lacks it."""
+    checkpoints hold per range it owns, told to the peers in the status (the worker tells it of the frames handled
+    and refused); ``hand_off`` sends a kept frame to a peer that lacks it."""
 
     def __init__(self, shards: Shards, replay: ReplayBuffer, store: TileStore, ingest: Ingest,
                  checkpoints: Checkpoints, committer: Committer, ledger: Ledger,
@@ -59,7 +59,6 @@ class Ownership:
         self.reloads: list[dict] = []  # tiles loaded again after another writer's commit replaced their base
         self._stale: set[TileId] = set()  # such tiles, from the committer's thread, for the fuse thread
         self._stale_lock = threading.Lock()
-        self._spoiled = False
         self._offered: dict[tuple[str, str, int], float] = {}  # (peer, robot, seq) -> when last offered
         self._last_offer = 0.0
 
@@ -72,7 +71,6 @@ class Ownership:
         self.shards.start()
         self.ingest.tiles = lambda: self.shards.tiles
         self.ingest.keep = self._keep
-        self.ingest.on_handled, self.checkpoints.on_mark = self.durable.handled, self.durable.mark
         return self
 
     def _owned(self) -> set[int]:
@@ -94,15 +92,15 @@ class Ownership:
         the tile. :meth:`round` loads it again and fuses the kept frames into it."""
         with self._stale_lock:
             self._stale.add(tile)
-            self._spoiled = True
 
     def _reload(self) -> None:
         """Load the tiles another writer's commit made stale again and fuse every kept frame into them (each tile's
         frame log skips the frames the store's copy holds)."""
         with self._stale_lock:
-            tiles, self._stale, spoiled, self._spoiled = self._stale, set(), self._spoiled, False
-        if spoiled:  # the checkpoint whose commit was dropped holds less than its mark says
-            self.durable.spoil()
+            tiles, self._stale = self._stale, set()
+        if not tiles:
+            return
+        self.durable.spoil()  # the checkpoint whose commit was dropped holds less than its mark says
         tiles = {t for t in tiles if t in self.shards.tiles}
         if not tiles:
             return

@@ -67,9 +67,13 @@ class Settled:
         """Robot -> the newest seq settled."""
         return {r: runs[-1][1] - 1 for r, runs in self.runs.items() if runs}
 
+    def flat(self, robot: str) -> list[int]:
+        """One robot's runs as ``[start0, stop0, start1, stop1, ...]`` (empty: none)."""
+        return [v for run in self.runs.get(robot, []) for v in run]
+
     def to_wire(self) -> dict[str, list[int]]:
-        """Robot -> ``[start0, stop0, start1, stop1, ...]`` (the status message's form)."""
-        return {r: [v for run in runs for v in run] for r, runs in self.runs.items()}
+        """Robot -> :meth:`flat` (the status message's form)."""
+        return {r: self.flat(r) for r in self.runs}
 
     @staticmethod
     def from_wire(obj: object) -> Settled:

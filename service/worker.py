@@ -104,14 +104,18 @@ class Worker:
         if o.occupancy:
             self.ingest.occupancy = OccupancyPublisher(session, store, site, floor, params.occupancy)
         self.checkpoints = Checkpoints(store, self.cache, self.committer, self.baker, self.ledger, self.ingest)
-        # what the written checkpoints hold, told to the robots (acks) and a sharded worker's peers (its status)
-        self.durable = Durable()
-        self.ingest.on_handled, self.ingest.on_refused = self.durable.handled, self.durable.refuse
-        self.checkpoints.on_mark = self.durable.mark
+        self._hear(Durable())
         self.ownership: Ownership | None = None
         self._occupancy_later = False  # sharded, without range 0: occupancy starts if this worker takes range 0
         self.started = time.time()
         self._closing = threading.Event()  # set by close(): background work stops
+
+    def _hear(self, durable: Durable) -> None:
+        """What the written checkpoints hold, told to the robots (acks) and a sharded worker's peers (its status):
+        ``durable`` hears of every frame handled or refused and of every committing checkpoint."""
+        self.durable = durable
+        self.ingest.on_handled, self.ingest.on_refused = durable.handled, durable.refuse
+        self.checkpoints.on_mark = durable.mark
 
     def _baker(self) -> Baker:
         """The bake thread, reading the fuse thread's states (under their locks) and shedding by the inbox's fill."""
@@ -165,8 +169,8 @@ class Worker:
                                        self.checkpoints, self.committer, self.ledger, self._taken)
             self.updates.sharded = True
             self.ownership.hand_off = self.transport.hand_off
+            self._hear(self.ownership.durable)  # its ranges, not the whole floor
             self.ownership.start()
-            self.durable = self.ownership.durable
             if 0 not in shards.owned and self.ingest.occupancy is not None:  # the owner of range 0 judges the spaces
                 self.ingest.occupancy = None
                 self._occupancy_later = True
