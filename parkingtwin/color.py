@@ -8,7 +8,7 @@ import numpy as np
 import torch
 from kornia.color import lab_to_rgb, rgb_to_lab
 
-__all__ = ["lab_to_srgb", "srgb_to_lab", "srgb_to_lab_opencv"]
+__all__ = ["lab_to_srgb", "srgb_luminance", "srgb_to_lab", "srgb_to_lab_opencv"]
 
 
 def srgb_to_lab(rgb: torch.Tensor) -> torch.Tensor:
@@ -37,3 +37,11 @@ def srgb_to_lab_opencv(srgb: np.ndarray) -> np.ndarray:
     a = np.concatenate([srgb, np.zeros((pad, 3), np.float32)]) if pad else srgb
     lab = cv2.cvtColor(np.ascontiguousarray(a, np.float32).reshape(rows, -1, 3), cv2.COLOR_RGB2Lab)
     return lab.reshape(-1, 3)[:len(srgb)]
+
+
+def srgb_luminance(rgb: torch.Tensor) -> torch.Tensor:
+    """(M,) float32 relative luminance Y (linear, Rec. 709 weights) of sRGB ``rgb`` (M, 3) in [0, 1], by the exact
+    transfer function (a tabulated L* is up to 0.01 stops off, unevenly between levels)."""
+    rgb = rgb.float()
+    lin = torch.where(rgb <= 0.04045, rgb * (1 / 12.92), ((rgb + 0.055) * (1 / 1.055)).pow(2.4))
+    return lin @ torch.tensor([0.2126, 0.7152, 0.0722], dtype=lin.dtype, device=lin.device)

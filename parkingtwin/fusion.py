@@ -5,6 +5,9 @@ Channels (``CHANNELS``), per surface sample, for weights ``w`` of one observatio
 - ``w``, ``w_L``, ``w_a``, ``w_b``: LAB with plain weights (the paper's Cfg B)
 - ``wg``, ``wg_L``: luminance with power-flattened weights ``w**gamma`` (gamma 0.5; the full system, Cfg C)
 - ``w_R``, ``w_G``, ``w_B``: the sRGB baseline (Cfg A)
+- ``w_Y``: linear luminance (ours): what a frame's exposure is estimated against (:mod:`parkingtwin.selfcal`; a mean
+  of L* is not one of luminance, and the difference, from the texture and noise within a sample, carried a bias of
+  0.005 stops into each estimate; by the exact transfer function, as the frame's side is)
 - ``n``: observation count
 - ``w2``, ``w2_L``, ``w2_a``, ``w2_b``: the second tier, LAB with plain weights, of the observations outside the
   paper's incidence window but inside ``WeightParams.fallback_angle_zero_deg`` (ours, issue 17): a sample shows it
@@ -17,7 +20,7 @@ import cv2
 import numpy as np
 import torch
 
-from .color import lab_to_srgb, srgb_to_lab
+from .color import lab_to_srgb, srgb_luminance, srgb_to_lab
 from .params import ColourMode, FusionParams, WeightParams  # with the other parameters, for one TOML file
 from .texels import TexelState  # the codes resolve_tiers gives
 
@@ -26,7 +29,7 @@ __all__ = ["CHANNELS", "C", "ColourMode", "FusionParams", "WeightParams", "chann
            "depth_gradient",
            "frame_weights", "colour_pixels", "vehicle_guard"]
 
-CHANNELS = ("w", "w_L", "w_a", "w_b", "wg", "wg_L", "w_R", "w_G", "w_B", "n", "w2", "w2_L", "w2_a", "w2_b")
+CHANNELS = ("w", "w_L", "w_a", "w_b", "wg", "wg_L", "w_R", "w_G", "w_B", "w_Y", "n", "w2", "w2_L", "w2_a", "w2_b")
 C = len(CHANNELS)
 _I = {name: k for k, name in enumerate(CHANNELS)}
 
@@ -58,6 +61,7 @@ def channel_sums(lab: torch.Tensor, rgb: torch.Tensor, weight: torch.Tensor,
     out[_I["wg"]] = wg
     torch.mul(lab[:, 0], wg, out=out[_I["wg_L"]])
     torch.mul(rgb.T, w, out=out[_I["w_R"]:_I["w_B"] + 1])
+    torch.mul(srgb_luminance(rgb), w, out=out[_I["w_Y"]])
     out[_I["n"]] = w > 0
     return out
 
@@ -84,10 +88,11 @@ def accumulate(acc: torch.Tensor, index: torch.Tensor, sums: torch.Tensor) -> No
 
 
 def first_tier_means(acc: torch.Tensor, index: torch.Tensor, min_weight: float, srgb: bool = False) -> torch.Tensor:
-    """(M, 1) float32: the first tier's plain mean L* (Cfg B's) at flat samples ``index`` (M,) of accumulators
-    ``acc`` (C, K), or with ``srgb`` (M, 4) with Cfg A's sRGB means in [0, 1] after it; NaN where a sample holds
-    less than ``min_weight`` of fused weight. Reads only those channels (each a random gather across the tile)."""
-    rows = [_I["w"], _I["w_L"]] + ([_I["w_R"], _I["w_G"], _I["w_B"]] if srgb else [])
+    """(M, 1) float32: the first tier's plain mean linear luminance Y in [0, 1] (``w_Y``) at flat samples ``index``
+    (M,) of accumulators ``acc`` (C, K), or with ``srgb`` (M, 4) with Cfg A's sRGB means in [0, 1] after it; NaN
+    where a sample holds less than ``min_weight`` of fused weight. Reads only those channels (each a random gather
+    across the tile)."""
+    rows = [_I["w"], _I["w_Y"]] + ([_I["w_R"], _I["w_G"], _I["w_B"]] if srgb else [])
     a = torch.stack([acc[r].index_select(0, index.to(acc.device)) for r in rows]).double()
     means = (a[1:] / a[0].clamp(min=1e-12)).T
     return means.float().masked_fill_((a[0] < min_weight)[:, None], float("nan")).cpu()

@@ -196,6 +196,9 @@ class RegistrationParams:
     # register every frame: a robot's odometry drifts about 1 % of the distance driven; a correction that the depth
     # does not constrain keeps the odometry's (so exact poses stay as they are)
     enabled: bool = True
+    # one frame in this many is registered; between them the odometry, corrected as the last registered frame was
+    # (30 frames a second drift millimetres apart; the track's covariance grows with the distance, not the frames)
+    every_frames: int = 1
     width_px: int = 160  # the depth is sampled to about this many columns (the fit needs planes, not detail)
     iterations: int = 5
     recast_every: int = 2  # the model is cast again every this many iterations (pairs from the pose reached)

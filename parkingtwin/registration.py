@@ -58,6 +58,7 @@ class RegistrationOutcome(enum.StrEnum):
     TOO_FAR = "too_far"  # the fit wanted to move the pose farther than a frame's drift can be: the guess stands
     UNCONSTRAINED = "unconstrained"  # no direction was constrained
     INCONSISTENT = "inconsistent"  # the fit disagrees with the camera's track beyond both their uncertainties
+    BETWEEN = "between"  # not registered (``every_frames``): the odometry corrected as the last registered frame was
 
 
 @dataclass(frozen=True)
@@ -325,12 +326,19 @@ class PoseTrack:
                                  np.full(3, p.initial_sigma_m**2)])
         self.last: np.ndarray | None = None  # the last frame's odometry position
         self.rejected = 0  # fits in a row that disagreed with the track
+        self.frames = 0
+
+    def due(self, p: RegistrationParams) -> bool:
+        """Whether the frame :meth:`guess` was just given for is one to register (one in ``every_frames``, the
+        first included)."""
+        return (self.frames - 1) % p.every_frames == 0
 
     def guess(self, T_odom: np.ndarray, p: RegistrationParams) -> np.ndarray:
         """The pose (4, 4) to register from: the odometry ``T_odom`` (4, 4) corrected as the last frame was; the
         covariance grown by the distance since."""
         step = 0.0 if self.last is None else float(np.linalg.norm(T_odom[:3, 3] - self.last))
         self.last = T_odom[:3, 3].copy()
+        self.frames += 1
         q = np.r_[np.full(3, (np.radians(p.odometry_sigma_deg) * p.lever_m) ** 2), np.full(3, p.odometry_sigma_m**2)]
         self.cov = self.cov + np.diag(q * max(step, 1e-3))
         return self.C @ T_odom

@@ -4,13 +4,15 @@ A robot's camera runs auto-exposure and records its frames as they came off the 
 how bright each frame was taken. The twin does: the surface samples a frame shares with the frames before it hold
 those frames' colours, brought to one reference exposure. So, before a frame's colours are added,
 
-- its **exposure** is the ratio of the frame's L* to the twin's over the samples both hold, in the domain the twin
-  averages in (L*, by fusion's own conversion; a ratio of sums, so that the noise each side carries biases both
-  alike), the observations the twin disagrees with (three median deviations: a car the mask missed, a highlight, a
-  misregistered edge) left out. Only first-tier observations count (the paper's incidence window, off the vehicle
-  mask, depth agreeing: the pixels fusion trusts), of walls and ceiling where they share enough (``matte_only``: a
-  floor's highlights move with the camera), on samples with at least ``min_twin_weight`` of fused weight, between
-  L* 10 and 85, whose raw colour is not clipped. With fewer than ``min_shared`` the last estimate is kept;
+- its **exposure** is the ratio of the frame's linear luminance to the twin's over the samples both hold (the
+  twin keeps a mean of linear luminance for it, ``w_Y``; a ratio of sums, so that zero-mean noise and the texture
+  within a sample average out), the observations the twin disagrees with (three median deviations: a car the mask
+  missed, a highlight, a misregistered edge) left out. Only first-tier observations count (the paper's incidence
+  window, off the vehicle mask, depth agreeing: the pixels fusion trusts), of walls and ceiling where they share
+  enough (``matte_only``: a floor's highlights move with the camera), on samples with at least ``min_twin_weight``
+  of fused weight, whose raw colour is not clipped and whose luminance at the frame's coarse exposure (the median
+  ratio) is in the sensor's range, L* 20 to 85 (chosen by the twin's colour, not the frame's own noisy values).
+  With fewer than ``min_shared`` the last estimate is kept;
 - the **vignetting** is a smooth even polynomial in the normalised image coordinates ``x = (u - cx) / (W / 2)``,
   ``y = (v - cy) / (H / 2)``: ``log2 V = c1 x^2 + c2 y^2 + c3 x^4 + c4 x^2 y^2 + c5 y^4`` (radial fall-off of any
   aspect, centred on the principal point; 1 at the centre), fitted from pairs of views of one point in two frames
@@ -18,8 +20,10 @@ those frames' colours, brought to one reference exposure. So, before a frame's c
 - the frame's linear colours are divided by ``2^ev V(x, y)`` (:meth:`CameraCalibration.correct`).
 
 The chain is anchored by the twin: each frame is compared with the weighted mean of every earlier frame that saw the
-same samples, not with its predecessor alone. What still drifts is what any frame-to-twin comparison carries (on
-the demo, 0.05 stops over 600 frames: ``benchmarks/RESULTS.md``, "Raw frames"). The reference is set by a camera's
+same samples, not with its predecessor alone, and a route that comes back to where it was is compared with what it
+saw there. What still drifts is what any frame-to-twin comparison carries (on an ICPARK region, 0.08 stops over
+4,300 frames, 0.72 before the comparison moved from L* to linear luminance: ``benchmarks/RESULTS.md``, "Raw
+frames"). The reference is set by a camera's
 first frame that shares nothing with the twin: the exposure at which its mean linear luminance is
 ``reference_grey`` (a normally exposed photograph's mid-grey), so that the twin looks normally exposed wherever the
 camera starts. The twin's overall brightness beyond that is one gain no system knows without a calibration (the
@@ -40,7 +44,6 @@ import cv2
 import numpy as np
 
 from .camera import Intrinsics, camera_rays
-from .color import srgb_to_lab_opencv
 from .params import ExposureParams
 
 __all__ = ["CLIPPED_U8", "LUMA", "CameraCalibration", "FrameExposure", "VignetteFit", "at_exposure", "decode_u8",
@@ -49,8 +52,10 @@ __all__ = ["CLIPPED_U8", "LUMA", "CameraCalibration", "FrameExposure", "Vignette
 _LOW = 0.02  # raw sRGB below this (near black) tells nothing of the gain
 CLIPPED_U8 = 247  # a raw byte at or above this may be clipped: its colour tells nothing of the gain either
 LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)  # (3,) linear sRGB -> luminance Y
-_L_MIN, _L_MAX = 10.0, 85.0  # twin samples out of this L* range are left out: below 8, L* is linear in Y (another
-# domain); near white, some of the frames the twin holds were clipped there (it is darker than the scene)
+# samples the frame should see out of this raw luminance range (L* 20 to 85; the twin's luminance at the frame's
+# coarse exposure) are left out: near black, the sensor's noise is clipped at zero (a dark sample reads brighter
+# than it is); near white, some of the frames the twin holds were clipped there (it is darker than the scene)
+_Y_MIN, _Y_MAX = 0.0299, 0.6601
 _OUTLIER_EV = 0.15  # a pair of views of one point this far from the frame's median disagree for another reason
 _PAIR_STRIDE = 4  # the current frame's pixels paired with the keyframe: one in 4 x 4
 _SETTLED_EVERY = 4  # once the vignetting fit holds, one frame in 4 is paired (it changes slowly)
@@ -137,7 +142,7 @@ class CameraCalibration:
         Args:
             srgb: (S, 3) float32 the frame's colours at (a subsample of) its observations, freed of the vignetting
                 but at the frame's own exposure (:meth:`correct` with ``ev`` 0). clipped: (S,) bool those whose raw
-                colour was clipped. twin: (S, 1) float32 the twin's L* there, or (S, 4) L* and sRGB with
+                colour was clipped. twin: (S, 1) float32 the twin's linear luminance there, or (S, 4) it and sRGB with
                 ``per_channel`` (:func:`parkingtwin.fusion.first_tier_means`; NaN where it holds too little).
             mean_luminance: the frame's mean raw linear luminance (a camera's first frame that shares nothing with
                 the twin sets the reference by it: the exposure at which it is ``reference_grey``).
@@ -145,33 +150,52 @@ class CameraCalibration:
         p = self.params
         first = self.frames == 0
         self.frames += 1
-        # chosen by the twin's colour, never by the frame's own noisy values (leaving out the frame's darkest
-        # observations made it look brighter than it was: 0.0007 stops a frame into the chain), but for clipping
-        L = twin[:, 0]
-        idx = np.flatnonzero(np.isfinite(twin).all(1) & (L > _L_MIN) & (L < _L_MAX) & ~clipped)
+        Y = twin[:, 0]
+        idx = self._comparable(srgb, clipped, Y, np.isfinite(twin).all(1))
         if len(idx) > p.max_samples:  # an even subsample: 8,000 observations say as much as 100,000
             idx = idx[:: len(idx) // p.max_samples + 1]
         if len(idx) < p.min_shared:
             if first:  # the twin's reference: this frame normally exposed, whatever zone the camera starts in
                 self.ev = np.full(3, np.log2(max(mean_luminance, 1e-6) / p.reference_grey))
             return FrameExposure(self.ev.copy(), "reference" if first else "held", len(idx), 0.0, self.corner())
-        # the twin holds means of L*, an affine map of cbrt(Y): the frame is compared in the same domain, by a ratio
-        # of sums, so that the noise each mean carries biases both sides alike (a median of log ratios against the
-        # twin's L* mean put 0.0006 stops a frame into the chain: 0.3 stops over 500 frames); and by the same
-        # conversion (OpenCV's tabulated L* is 0.1 L* off the exact cube root: 0.005 stops a frame, relayed)
-        f_frame = (srgb_to_lab_opencv(srgb[idx])[:, 0] + 16.0) / 116.0  # L* as fusion computes it
-        f_twin = (L[idx] + 16.0) / 116.0
-        log_ratio = 3.0 * np.log2(f_frame / f_twin)
-        med = np.median(log_ratio)
-        spread = float(np.median(np.abs(log_ratio - med)))
-        inl = np.abs(log_ratio - med) < max(3.0 * 1.4826 * spread, 0.05)  # what the twin disagrees with is left out
-        ev = np.full(3, 3.0 * np.log2(f_frame[inl].sum() / f_twin[inl].sum()))
+        # compared in linear luminance, the domain exposure scales, by a ratio of sums: zero-mean noise and the
+        # texture within a sample average out there, where a mean of L* (concave in Y) holds them as a bias that
+        # depends on the views (0.005 stops an estimate, carried along the chain: 0.087 stops over 300 frames
+        # against 0.016 in Y); both sides by the exact transfer function (OpenCV's tabulated L* is up to 0.01 stops
+        # off, unevenly between a raw level and the reference's)
+        y_frame = srgb_decode(srgb[idx]) @ LUMA
+        y_twin = Y[idx]
+        ratio = y_frame / y_twin
+        dev = ratio / np.median(ratio) - 1.0
+        mad = float(np.median(np.abs(dev)))
+        # what the twin disagrees with is left out, by a window even in linear light as the noise is (one even in
+        # log ratios cuts more of the dark tail: 0.003 stops at 15 % noise)
+        inl = np.abs(dev) < max(3.0 * 1.4826 * mad, 0.035)
+        spread = float(np.log2(1.0 + mad))
+        ev = np.full(3, np.log2(y_frame[inl].sum() / y_twin[inl].sum()))
         if p.per_channel:  # the balance of the channels from their linear sums, its level the luminance's
             lin_f, lin_t = srgb_decode(srgb[idx[inl]]).sum(0), srgb_decode(twin[idx[inl], 1:]).sum(0)
             balance = np.log2(np.maximum(lin_f, 1e-9) / np.maximum(lin_t, 1e-9))
             ev = ev + balance - float(LUMA @ balance)
         self.ev = ev
         return FrameExposure(ev.copy(), "estimated", len(idx), spread, self.corner())
+
+    def _comparable(self, srgb: np.ndarray, clipped: np.ndarray, Y: np.ndarray, held: np.ndarray) -> np.ndarray:
+        """The observations to compare (indices into ``srgb`` (S, 3)): where the twin holds luminance ``Y`` (S,)
+        (``held``), the raw colour is not ``clipped``, and the twin's luminance at the frame's coarse exposure (the
+        median log ratio) lies in the sensor's range: chosen by the twin's colour, never by the frame's own noisy
+        values (leaving out the frame's darkest observations made it look brighter than it was: 0.0007 stops a
+        frame into the chain), but for clipping and the coarse exposure. At the raw level, since the sensor's range
+        is the raw frame's (at the twin's reference, a dark zone's camera, 3 stops up, shared too little); at the
+        frame's own coarse level, not the last frame's (an auto-exposure jump of 1.7 stops left one frame too few
+        to compare, and the last estimate it kept put 0.2 stops into every frame after it)."""
+        ok = np.flatnonzero(held & ~clipped)
+        y = srgb_decode(srgb[ok]) @ LUMA
+        own = (y > _Y_MIN) & (y < _Y_MAX)
+        coarse = float(np.median(np.log2(y[own] / Y[ok][own]))) if own.sum() >= self.params.min_shared else \
+            float(self.ev.mean())
+        raw = Y[ok] * np.float32(2.0 ** coarse)
+        return ok[(raw > _Y_MIN) & (raw < _Y_MAX)]
 
     def corner(self) -> float:
         """The vignetting in use at the image's corner, V(1, 1) (1: none)."""

@@ -159,6 +159,29 @@ def test_the_fuser_registers_unless_told_not_to(lot):
             np.testing.assert_array_equal(out["T_wc"], odom)
 
 
+def test_between_registered_frames_the_odometry_carries_the_last_correction(lot):
+    """``every_frames`` 3: frames 1, 4, 7 ... are registered; the others are fused at the odometry corrected as the
+    last registered frame was, reported ``between``, and the track still closes on the map."""
+    from parkingtwin.tiles.cache import TileCache
+    from parkingtwin.tiles.fuser import FrameFuser, FrameKnown
+
+    _, ds, _, _, store = lot
+    p = dataclasses.replace(P, every_frames=3)
+    with TileCache(store, 64, "cpu") as cache:
+        fuser = FrameFuser(store, cache, registration=p)
+        outs = []
+        for i in range(1, 14):
+            fr = ds.frame(i)
+            odom = _moved(fr.T_wc, 0.15, 0.0, 0.0, 0.0)
+            outs.append((fr, odom, fuser.fuse("r", i, fr.rgb, fr.depth, ds.K, odom, FrameKnown(0.0))))
+    got = [o["registration"]["outcome"] for _, _, o in outs]
+    assert [g == "between" for g in got] == [k % 3 != 0 for k in range(13)], got
+    for (_, odom, out), (_, odom_before, before) in zip(outs[1:], outs[:-1], strict=True):
+        if out["registration"]["outcome"] == "between":  # the correction the frame before was fused with
+            np.testing.assert_allclose(out["T_wc"], before["T_wc"] @ np.linalg.inv(odom_before) @ odom, atol=1e-9)
+    assert _error(outs[-1][2]["T_wc"], outs[-1][0].T_wc)[0] < 0.05
+
+
 @pytest.mark.parametrize("drift", list(Drift))
 def test_the_sims_odometry_drifts_with_the_distance_driven(drift):
     """Along a 100 m straight with one turn: the first pose exact, the same draw for the same seed, and the drift

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from parkingtwin.camera import Intrinsics
-from parkingtwin.color import srgb_to_lab_opencv
 from parkingtwin.params import ExposureParams
 from parkingtwin.selfcal import (
+    LUMA,
     CameraCalibration,
     VignetteFit,
     at_exposure,
@@ -19,14 +19,14 @@ from parkingtwin.selfcal import (
 _K = Intrinsics(160.0, 160.0, 160.0, 90.0, 320, 180)
 
 
-def _twin_and_frame(ev: np.ndarray, n: int = 6000, outliers: float = 0.2, seed: int = 0):
-    """A twin's L* and sRGB means of n samples and a frame's noisy colours of them taken at exposure ``ev`` (3,),
-    a share of them ``outliers`` (a car the mask missed: another colour entirely)."""
+def _twin_and_frame(ev: np.ndarray, n: int = 6000, outliers: float = 0.2, seed: int = 0, noise: float = 0.03):
+    """A twin's luminance and sRGB means of n samples and a frame's noisy colours of them taken at exposure ``ev``
+    (3,), a share of them ``outliers`` (a car the mask missed: another colour entirely)."""
     rng = np.random.default_rng(seed)
     lin = rng.uniform(0.03, 0.5, (n, 3)).astype(np.float32)
     twin_srgb = srgb_encode(lin)
-    twin = np.column_stack([srgb_to_lab_opencv(twin_srgb)[:, :1], twin_srgb])
-    seen = lin * np.exp2(ev).astype(np.float32) * (1 + rng.normal(0, 0.03, (n, 3))).astype(np.float32)
+    twin = np.column_stack([srgb_decode(twin_srgb) @ LUMA, twin_srgb])  # as fusion has it
+    seen = lin * np.exp2(ev).astype(np.float32) * (1 + rng.normal(0, noise, (n, 3))).astype(np.float32)
     bad = rng.random(n) < outliers
     seen[bad] = rng.uniform(0.0, 0.9, (int(bad.sum()), 3))
     return twin, srgb_encode(seen)
@@ -41,6 +41,30 @@ def test_a_frames_exposure_is_found_against_the_twin_despite_outliers():
     twin, frame = _twin_and_frame(np.array([0.8, 0.5, 1.1]), seed=1)
     got = per.estimate(frame, np.zeros(len(frame), bool), twin, 0.2)
     assert got.ev == pytest.approx([0.8, 0.5, 1.1], abs=0.05)
+
+
+def test_a_noisier_frame_than_the_twin_is_not_judged_darker():
+    # the twin's means hold little noise, the frame's colours much (a dark frame's gain); zero-mean noise in linear
+    # light averages out in a ratio of luminance sums, where a mean of L* (concave) read this frame 0.007 stops
+    # darker, and carry that along every frame after it
+    cal = CameraCalibration(ExposureParams(max_samples=100_000))
+    twin, frame = _twin_and_frame(np.zeros(3), n=60_000, outliers=0.0, seed=4, noise=0.15)
+    assert cal.estimate(frame, np.zeros(len(frame), bool), twin[:, :1], 0.2).ev == pytest.approx(np.zeros(3),
+                                                                                                 abs=0.003)
+
+
+def test_a_dark_zone_is_compared_at_the_cameras_exposure_not_the_twins_reference():
+    # the twin holds a dark zone at its reference (L* 10 to 30), the camera sees it three stops up, mid-range, just
+    # after a frame at the reference (an auto-exposure jump): it is compared there, not held for the twin's samples
+    # being dark, nor for the last frame's exposure
+    cal = CameraCalibration(ExposureParams())
+    cal.estimate(np.full((10, 3), 0.5, np.float32), np.zeros(10, bool), np.full((10, 1), np.nan, np.float32), 0.18)
+    rng = np.random.default_rng(5)
+    lin = rng.uniform(0.003, 0.06, (6000, 3)).astype(np.float32)
+    twin = (srgb_decode(srgb_encode(lin)) @ LUMA)[:, None]
+    frame = srgb_encode(lin * np.float32(8.0) * (1 + rng.normal(0, 0.03, (6000, 3))).astype(np.float32))
+    got = cal.estimate(frame, np.zeros(len(frame), bool), twin[:, :1], 0.0)
+    assert got.source == "estimated" and got.ev == pytest.approx(np.full(3, 3.0), abs=0.03)
 
 
 def test_without_enough_shared_the_first_frame_sets_the_reference_and_later_ones_keep_the_last():

@@ -340,7 +340,8 @@ class FrameFuser:
         frame was; the correction kept for its next. ``step_m`` / ``step_deg``: the correction, from the odometry."""
         track = _recent(self.tracks, robot, lambda: PoseTrack(self.registration))
         guess = track.guess(T_odom, self.registration)
-        reg = register_frame(depth, K, guess, self.rc, self.registration, rgb, self.lines)
+        reg = register_frame(depth, K, guess, self.rc, self.registration, rgb, self.lines) if track.due(
+            self.registration) else Registration(guess.copy(), RegistrationOutcome.BETWEEN)
         T, accepted = track.update(T_odom, guess, reg, self.registration)
         outcome = reg.outcome if accepted or reg.outcome is not RegistrationOutcome.CORRECTED else \
             RegistrationOutcome.INCONSISTENT

@@ -29,6 +29,7 @@ from parkingtwin.fusion import CHANNELS, ColourMode
 from parkingtwin.memory import peak_rss_mb
 from parkingtwin.occupancy import OccupancyTracker
 from parkingtwin.params import Params, to_dict
+from parkingtwin.registration import RegistrationOutcome
 
 from .cache import TileCache
 from .committer import Committer
@@ -251,16 +252,18 @@ class _Tally:
     def registration_figures(self) -> dict | None:
         """The registration's summary (None: off): frames by outcome, the corrections' size (median and largest step
         from the odometry's guess, metres and degrees), the directions constrained (median) and per frame its
-        figures and the position it was fused at (``frames``: name -> figures)."""
+        figures and the position it was fused at (``frames``: name -> figures); the directions over the frames
+        registered (``every_frames``)."""
         if not self.registration:
             return None
         got = list(self.registration.values())
+        registered = [g["constrained"] for g in got if g["outcome"] != RegistrationOutcome.BETWEEN] or [0]
         step = np.array([g["step_m"] for g in got])
         outcomes = [g["outcome"] for g in got]
         return {**{o: outcomes.count(o) for o in sorted(set(outcomes))},
                 "step_m_median": round(float(np.median(step)), 4), "step_m_max": round(float(step.max()), 4),
                 "step_deg_max": round(max(g["step_deg"] for g in got), 4),
-                "constrained_median": float(np.median([g["constrained"] for g in got])),
+                "constrained_median": float(np.median(registered)),
                 "frames": self.registration}
 
     def exposure_figures(self) -> dict | None:
