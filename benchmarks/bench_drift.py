@@ -24,15 +24,12 @@ object.
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
-from bench_selfcal import cli_json, sequence_flags, twin_scores  # the same CLI runs and scores
+from bench_selfcal import cli_json, sequence_flags, summary, twin_scores  # the same CLI runs and scores
 
 _CLI = [sys.executable, "-m", "parkingtwin.cli"]
 _OFF = "[registration]\nenabled = false\n"
@@ -119,8 +116,7 @@ def main() -> None:
                   f"{r['psnr_glb_in_range']:6.2f} dB {r['ssim_glb']:.4f} | one gain {r['psnr_glb_in_range_gain']:6.2f}"
                   f" dB {r['ssim_glb_gain']:.4f} | fuse {r['fuse_ms']:5.1f} ms | ATE odometry "
                   f"{r['ate_odometry_m']:.4f} m, fused at {r['ate_fused_m']:.4f} m", flush=True)
-    print(json.dumps({"machine": f"{platform.machine()}, {os.cpu_count()} cpu", "load": os.getloadavg(),
-                      "preset": args.preset, "size": [args.width, args.height], "cases": rows}))
+    print(summary(args, rows))
 
 
 if __name__ == "__main__":

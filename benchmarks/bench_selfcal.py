@@ -48,6 +48,13 @@ def twin_scores(ev: dict, rec: dict) -> dict:
     return {**{k: ev[k] for k in keys}, "fuse_ms": round(1000 / rec["fuse_fps"], 1)}
 
 
+def summary(args, rows: dict) -> str:
+    """The benchmark's last line: one JSON object with the machine, its load, the sequences' preset and size and
+    ``rows`` (case -> figures)."""
+    return json.dumps({"machine": f"{platform.machine()}, {os.cpu_count()} cpu", "load": os.getloadavg(),
+                       "preset": args.preset, "size": [args.width, args.height], "cases": rows})
+
+
 def sequence_flags(ap: argparse.ArgumentParser) -> None:
     """The flags that say which sequences a benchmark generates: work folder, seeds, preset, size, frames."""
     ap.add_argument("--work", required=True)
@@ -121,8 +128,7 @@ def main() -> None:
                   f" dB {r['ssim_glb_gain']:.4f} | fuse {r['fuse_ms']:5.1f} ms"
                   + (f" | ev error max {r['ev_max_error']:.3f}, drift {r['ev_drift']:+.3f} | vignette corner "
                      f"{r['vignette_corner']:.3f} (lens {lens:.3f})" if "ev_drift" in r else ""), flush=True)
-    print(json.dumps({"machine": f"{platform.machine()}, {os.cpu_count()} cpu", "load": os.getloadavg(),
-                      "preset": args.preset, "size": [args.width, args.height], "cases": rows}))
+    print(summary(args, rows))
 
 
 if __name__ == "__main__":

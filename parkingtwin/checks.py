@@ -51,7 +51,8 @@ RANGES: dict[str, tuple[float, bool, float]] = {
     "max_step_deg": (0.0, False, 180.0), "marking_share": (0.0, True, 0.95), "marking_px": (3.0, True, 255.0),
     "marking_contrast": _POS, "marking_depth_m": _POS, "max_marking_pixels": (1.0, True, math.inf),
     "min_marking_share": (0.0, True, 1.0),
-    "odometry_sigma_m": _POS, "odometry_sigma_deg": _POS, "map_sigma_m": _POS, "initial_sigma_m": _POS,
+    "odometry_sigma_m": _POS, "odometry_sigma_deg": _POS, "map_sigma_m": _POS, "drift_rate_sigma": _NONNEG,
+    "initial_drift_rate": _POS, "initial_sigma_m": _POS,
     "initial_sigma_deg": _POS, "innovation_gate": (0.0, False, 1.0), "lost_after": (1.0, True, 1e6),
     # service, occupancy
     "queue": (1.0, True, 100_000.0), "queue_mb": _POS, "queue_s": (0.0, True, 86_400.0),

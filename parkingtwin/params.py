@@ -227,6 +227,12 @@ class RegistrationParams:
     odometry_sigma_m: float = 0.02
     odometry_sigma_deg: float = 0.1
     map_sigma_m: float = 0.03
+    # the drift's rate (the correction's change per metre driven: an odometry's scale and heading bias) tracked as
+    # well: how fast it may change, per square-root metre (0: the drift is a random walk only, which lags behind a
+    # bias: held-out seed 67, 33.11 against 34.10 dB, wheel odometry 32.04 against 33.95), and how well it is
+    # known at the start (metres per metre)
+    drift_rate_sigma: float = 0.01
+    initial_drift_rate: float = 0.01
     initial_sigma_m: float = 0.3  # how well a robot's first pose is known
     initial_sigma_deg: float = 2.0
     innovation_gate: float = 0.999  # a fit farther from the track than this chi-square quantile is refused ...

@@ -317,13 +317,19 @@ class PoseTrack:
     correction ``C`` (4, 4, world from odometry) is carried from frame to frame with a covariance that grows with the
     distance driven (``odometry_sigma_m`` and ``odometry_sigma_deg`` per square-root metre) and is updated by each
     registration with the information its fit has, ``information / map_sigma_m**2`` (a fully constrained direction
-    is known to the map's accuracy). Memory: one 4 x 4 and one 6 x 6 per camera."""
+    is known to the map's accuracy). An odometry's drift is mostly a bias (a scale error, a heading that creeps), so
+    the correction's rate per metre driven is a state too (``drift_rate_sigma``): between fits the correction moves
+    on at that rate, and the fits estimate it, instead of a random walk that lags behind the drift. Memory: one 4 x 4,
+    one 6-vector and one 12 x 12 per camera (6 x 6 without the rate)."""
 
     def __init__(self, p: RegistrationParams) -> None:
         self.C = np.eye(4)
         # the first pose: where the robot was told it starts (a --first-pose, a world-from-odom), that well
-        self.cov = np.diag(np.r_[np.full(3, (np.radians(p.initial_sigma_deg) * p.lever_m) ** 2),
-                                 np.full(3, p.initial_sigma_m**2)])
+        pose = np.r_[np.full(3, (np.radians(p.initial_sigma_deg) * p.lever_m) ** 2), np.full(3, p.initial_sigma_m**2)]
+        self.cov = np.diag(np.r_[pose, np.full(6, p.initial_drift_rate**2)] if p.drift_rate_sigma > 0 else pose)
+        # the correction's change per metre driven (rotation times lever_m in world axes, translation in the camera's);
+        # empty without the rate
+        self.rate = np.zeros(6 if p.drift_rate_sigma > 0 else 0)
         self.last: np.ndarray | None = None  # the last frame's odometry position
         self.rejected = 0  # fits in a row that disagreed with the track
         self.frames = 0
@@ -340,8 +346,19 @@ class PoseTrack:
         self.last = T_odom[:3, 3].copy()
         self.frames += 1
         q = np.r_[np.full(3, (np.radians(p.odometry_sigma_deg) * p.lever_m) ** 2), np.full(3, p.odometry_sigma_m**2)]
+        T = self.C @ T_odom
+        if len(self.cov) == 12:  # the drift's rate carried the distance driven
+            R = T[:3, :3].copy()  # the translation's rate in the camera's axes: a scale error is along its travel
+            T[:3, :3] = _exp_so3(self.rate[:3] * step / p.lever_m) @ R
+            T[:3, 3] += R @ self.rate[3:] * step
+            self.C = T @ np.linalg.inv(T_odom)
+            F = np.eye(12)
+            F[:3, 6:9] = step * np.eye(3)
+            F[3:6, 9:12] = step * R
+            q = np.r_[q, np.full(6, p.drift_rate_sigma**2)]
+            self.cov = F @ self.cov @ F.T
         self.cov = self.cov + np.diag(q * max(step, 1e-3))
-        return self.C @ T_odom
+        return T
 
     def update(self, T_odom: np.ndarray, guess: np.ndarray, reg: Registration, p: RegistrationParams
                ) -> tuple[np.ndarray, bool]:
@@ -355,10 +372,13 @@ class PoseTrack:
             x = np.r_[_log_so3(reg.T_wc[:3, :3] @ guess[:3, :3].T) * p.lever_m, reg.T_wc[:3, 3] - guess[:3, 3]]
             info = reg.information / p.map_sigma_m**2
             if self._consistent(x, info, p):
-                post = np.linalg.inv(np.linalg.inv(self.cov + 1e-12 * np.eye(6)) + info)
-                d = post @ info @ x
+                n = len(self.cov)
+                H = np.eye(6, n)  # the fit sees the pose, not the drift's rate
+                post = np.linalg.inv(np.linalg.inv(self.cov + 1e-12 * np.eye(n)) + H.T @ info @ H)
+                d = post @ H.T @ info @ x
                 T[:3, :3] = _exp_so3(d[:3] / p.lever_m) @ guess[:3, :3]
-                T[:3, 3] = guess[:3, 3] + d[3:]
+                T[:3, 3] = guess[:3, 3] + d[3:6]
+                self.rate = self.rate + d[6:]  # empty without the rate
                 self.cov, accepted = post, True
         self.C = T @ np.linalg.inv(T_odom)
         return T, accepted
@@ -371,13 +391,14 @@ class PoseTrack:
         V, lam = V[:, lam > 1e-9], lam[lam > 1e-9]
         if not len(lam):
             return False
-        S = V.T @ self.cov @ V + np.diag(1.0 / lam)
+        S = V.T @ self.cov[:6, :6] @ V + np.diag(1.0 / lam)
         xk = V.T @ x
         if float(xk @ np.linalg.solve(S, xk)) <= chi2.ppf(p.innovation_gate, len(lam)):
             self.rejected = 0
             return True
         self.rejected += 1
         if self.rejected >= p.lost_after:  # lost: the next fit is taken as a robot's first pose is
-            self.cov = PoseTrack(p).cov
+            fresh = PoseTrack(p)
+            self.cov, self.rate = fresh.cov, fresh.rate
             self.rejected = 0
         return False

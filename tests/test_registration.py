@@ -16,7 +16,7 @@ import pytest
 from parkingtwin.cli import main
 from parkingtwin.datasets import open_dataset
 from parkingtwin.params import Params, RegistrationParams
-from parkingtwin.registration import MarkingLines, PoseTrack, RegistrationOutcome, register_frame
+from parkingtwin.registration import MarkingLines, PoseTrack, Registration, RegistrationOutcome, register_frame
 from parkingtwin.sim import generate
 from parkingtwin.sim.odometry import Drift, drift_figures, drifting_poses
 from parkingtwin.tiles.build import build_geometry
@@ -116,6 +116,32 @@ def test_the_track_carries_the_correction_to_the_next_frame_and_weighs_the_fit(l
     np.testing.assert_allclose(T, guess)
 
 
+def _fit(T_true: np.ndarray, rng: np.random.Generator, along: bool) -> Registration:
+    """A registration that found ``T_true`` (4, 4) to 2 cm and 0.1 deg, blind along x unless ``along`` (an aisle
+    whose walls are behind parked cars: only a painted line across it now and then fixes the position along it)."""
+    T = _moved(T_true, *rng.normal(0, 0.02, 3), rng.normal(0, 0.1))
+    info = np.diag([1.0, 1, 1, float(along), 1, 1])
+    return Registration(T, RegistrationOutcome.CORRECTED, constrained=6 if along else 5, information=info)
+
+
+def test_the_track_follows_a_steady_drift_without_lagging_behind_it():
+    """Odometry that reads 3 % long down a 30 m aisle (a scale error), the position along it fixed one frame in 25:
+    with the drift's rate tracked, the fused poses stay within a few centimetres in between; as a random walk only,
+    the correction lags the drift by more."""
+    errors = {}
+    for sigma in (0.0, 0.01):
+        p = dataclasses.replace(P, drift_rate_sigma=sigma)
+        track, rng, end = PoseTrack(p), np.random.default_rng(0), []
+        for k in range(600):  # 5 cm a frame
+            T_true = _moved(np.eye(4), 0.05 * k, 0.0, 0.0, 0.0)
+            odom = _moved(np.eye(4), 0.05 * k * 1.03, 0.0, 0.0, 0.0)
+            guess = track.guess(odom, p)
+            T, _ = track.update(odom, guess, _fit(T_true, rng, k % 25 == 0), p)
+            end.append(abs(T[0, 3] - T_true[0, 3]))
+        errors[sigma] = float(np.mean(end[-300:]))
+    assert errors[0.01] < 0.02 and errors[0.01] < errors[0.0] / 2, errors
+
+
 def test_reconstruct_registers_a_drifting_recording_to_the_map(lot, tmp_path):
     """The sequence's poses 18 cm and 0.5 deg off from the first frame on (a first pose given by hand): the
     positions reconstruct fused at close on the truth, and per frame the registration is reported."""
@@ -166,7 +192,7 @@ def test_between_registered_frames_the_odometry_carries_the_last_correction(lot)
     from parkingtwin.tiles.fuser import FrameFuser, FrameKnown
 
     _, ds, _, _, store = lot
-    p = dataclasses.replace(P, every_frames=3)
+    p = dataclasses.replace(P, every_frames=3, drift_rate_sigma=0.0)  # no drift's rate moving the correction on
     with TileCache(store, 64, "cpu") as cache:
         fuser = FrameFuser(store, cache, registration=p)
         outs = []
