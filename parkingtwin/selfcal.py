@@ -150,8 +150,8 @@ class CameraCalibration:
         p = self.params
         first = self.frames == 0
         self.frames += 1
-        Y = twin[:, 0]
-        idx = self._comparable(srgb, clipped, Y, np.isfinite(twin).all(1))
+        Y, y = twin[:, 0], srgb_decode(srgb) @ LUMA  # the twin's and the frame's luminance
+        idx = self._comparable(y, clipped, Y, np.isfinite(twin).all(1))
         if len(idx) > p.max_samples:  # an even subsample: 8,000 observations say as much as 100,000
             idx = idx[:: len(idx) // p.max_samples + 1]
         if len(idx) < p.min_shared:
@@ -163,8 +163,7 @@ class CameraCalibration:
         # depends on the views (0.005 stops an estimate, carried along the chain: 0.087 stops over 300 frames
         # against 0.016 in Y); both sides by the exact transfer function (OpenCV's tabulated L* is up to 0.01 stops
         # off, unevenly between a raw level and the reference's)
-        y_frame = srgb_decode(srgb[idx]) @ LUMA
-        y_twin = Y[idx]
+        y_frame, y_twin = y[idx], Y[idx]
         ratio = y_frame / y_twin
         dev = ratio / np.median(ratio) - 1.0
         mad = float(np.median(np.abs(dev)))
@@ -180,8 +179,9 @@ class CameraCalibration:
         self.ev = ev
         return FrameExposure(ev.copy(), "estimated", len(idx), spread, self.corner())
 
-    def _comparable(self, srgb: np.ndarray, clipped: np.ndarray, Y: np.ndarray, held: np.ndarray) -> np.ndarray:
-        """The observations to compare (indices into ``srgb`` (S, 3)): where the twin holds luminance ``Y`` (S,)
+    def _comparable(self, y: np.ndarray, clipped: np.ndarray, Y: np.ndarray, held: np.ndarray) -> np.ndarray:
+        """The observations to compare (indices into the frame's raw luminance ``y`` (S,)): where the twin holds
+        luminance ``Y`` (S,)
         (``held``), the raw colour is not ``clipped``, and the twin's luminance at the frame's coarse exposure (the
         median log ratio) lies in the sensor's range: chosen by the twin's colour, never by the frame's own noisy
         values (leaving out the frame's darkest observations made it look brighter than it was: 0.0007 stops a
@@ -190,9 +190,9 @@ class CameraCalibration:
         frame's own coarse level, not the last frame's (an auto-exposure jump of 1.7 stops left one frame too few
         to compare, and the last estimate it kept put 0.2 stops into every frame after it)."""
         ok = np.flatnonzero(held & ~clipped)
-        y = srgb_decode(srgb[ok]) @ LUMA
-        own = (y > _Y_MIN) & (y < _Y_MAX)
-        coarse = float(np.median(np.log2(y[own] / Y[ok][own]))) if own.sum() >= self.params.min_shared else \
+        y_ok = y[ok]
+        own = (y_ok > _Y_MIN) & (y_ok < _Y_MAX)
+        coarse = float(np.median(np.log2(y_ok[own] / Y[ok][own]))) if own.sum() >= self.params.min_shared else \
             float(self.ev.mean())
         raw = Y[ok] * np.float32(2.0 ** coarse)
         return ok[(raw > _Y_MIN) & (raw < _Y_MAX)]
