@@ -45,7 +45,7 @@ RANGES: dict[str, tuple[float, bool, float]] = {
     "vignette_pair_frames": (1.0, True, 1000.0), "prime_frames": _NONNEG, "vignette_min_cell": (1.0, True, math.inf),
     # registration
     "every_frames": (1.0, True, 1000.0), "width_px": (8.0, True, 10_000.0), "iterations": (1.0, True, 100.0),
-    "recast_every": (1.0, True, 100.0),
+    "max_iterations": (1.0, True, 100.0), "converged_m": _POS, "recast_m": _NONNEG,
     "gate_m": (0.01, True, 10.0), "final_gate_m": (0.01, True, 10.0), "max_depth_m": _POS, "noise_depth_m": _POS,
     "lever_m": _POS, "min_pixels": (6.0, True, math.inf), "min_information": _POS, "max_step_m": _POS,
     "max_step_deg": (0.0, False, 180.0), "marking_share": (0.0, True, 0.95), "marking_px": (3.0, True, 255.0),

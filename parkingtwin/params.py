@@ -199,9 +199,16 @@ class RegistrationParams:
     # one frame in this many is registered; between them the odometry, corrected as the last registered frame was
     # (30 frames a second drift millimetres apart; the track's covariance grows with the distance, not the frames)
     every_frames: int = 1
-    width_px: int = 160  # the depth is sampled to about this many columns (the fit needs planes, not detail)
-    iterations: int = 5
-    recast_every: int = 2  # the model is cast again every this many iterations (pairs from the pose reached)
+    width_px: int = 120  # the depth is sampled to about this many columns (the fit needs planes, not detail)
+    # the gates close over this many iterations; after them the fit goes on while an iteration moves the pose more
+    # than converged_m (a radian counting lever_m), up to max_iterations. The model is cast again (pairs from the
+    # pose reached) once the pose has moved recast_m since the last cast: a frame's drift is millimetres, so most
+    # frames are cast 1.3 times (demo seeds 47, 59 and 67: within 0.03 dB and 0.2 cm of ATE of two casts and five
+    # iterations, in a third of the time), a robot's first frame as often as it needs
+    iterations: int = 3
+    max_iterations: int = 10
+    converged_m: float = 0.01
+    recast_m: float = 0.02
     gate_m: float = 0.5  # pairs farther from their plane are dropped: in the first iteration ...
     final_gate_m: float = 0.1  # ... closing to this in the last (a parked car's body is 0.2 m and more above the floor)
     max_depth_m: float = 12.0  # depth beyond this is too noisy to register with (a stereo camera's error grows as z^2)
@@ -218,7 +225,7 @@ class RegistrationParams:
     marking_px: int = 15  # the top-hat's width: paint is a thinner bright line than this many pixels
     marking_contrast: float = 0.25  # ... brighter than its surroundings by this share of their level
     marking_depth_m: float = 10.0  # markings farther than this are too thin to find
-    max_marking_pixels: int = 4000
+    max_marking_pixels: int = 1500  # the markings' pixels are subsampled evenly to at most this many
     # a frame's markings count when at least this share of its pixels pair with an outline (the demo lot at 640 x 360:
     # 1,500 a frame, 0.7 %; a turn's motion blur leaves a few glints, which once pulled a pose 19 cm off)
     min_marking_share: float = 0.002

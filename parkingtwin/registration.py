@@ -20,7 +20,10 @@ walls, columns and ceiling from the map. So before a frame is fused, its depth i
   plane (exact for the horizontal motions they constrain), where the depth agrees with the floor (a white car is no
   line).
 - **Gauss-Newton on SE(3)**, the rotation about the camera's centre (so that a floor's far corner does not make the
-  rotation ill-conditioned) and scaled by ``lever_m`` against the translation.
+  rotation ill-conditioned) and scaled by ``lever_m`` against the translation. A tracked frame's guess is
+  millimetres off, so the model is cast once and the gates' ``iterations`` run on those pairs; a guess far off (a
+  robot's first frame) is cast again whenever the pose has moved ``recast_m`` and iterated on while a step exceeds
+  ``converged_m``, up to ``max_iterations``.
 - **Only what the data constrains**: a frame that sees a floor and one blank wall says nothing about the motion
   along the wall. The update is solved in the eigenbasis of the normalised information matrix and set to zero along
   the directions whose eigenvalue is below ``min_information`` (Zhang, Kaess and Singh 2016, "On degeneracy of
@@ -34,8 +37,10 @@ constrained directions): ``sigma_m`` and ``sigma_deg``, their largest standard d
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -66,7 +71,8 @@ class Registration:
     """The outcome of :func:`register_frame`: ``T_wc`` (4, 4) the pose to fuse at; ``step_m`` and ``step_deg`` how
     far it moved from the guess; ``constrained`` the directions of SE(3) the frame fixed (0..6); ``sigma_m`` /
     ``sigma_deg`` the fit's largest standard deviations in them; ``pixels`` the pairs used (``markings`` of them on
-    painted lines), ``rms_m`` their weighted residual after the fit."""
+    painted lines), ``rms_m`` their weighted residual after the fit; ``iterations`` and ``casts`` of the model the
+    fit took."""
 
     T_wc: np.ndarray
     outcome: RegistrationOutcome
@@ -78,6 +84,8 @@ class Registration:
     pixels: int = 0
     markings: int = 0
     rms_m: float = 0.0
+    iterations: int = 0
+    casts: int = 0
     # (6, 6) the fit's normalised information in the constrained directions (rotation times lever_m, translation;
     # zero where unconstrained): what :class:`PoseTrack` weighs the fit by
     information: np.ndarray = field(default_factory=lambda: np.zeros((6, 6)))
@@ -86,7 +94,7 @@ class Registration:
         return {"outcome": str(self.outcome), "step_m": round(self.step_m, 4), "step_deg": round(self.step_deg, 4),
                 "constrained": self.constrained, "sigma_m": round(self.sigma_m, 5),
                 "sigma_deg": round(self.sigma_deg, 5), "pixels": self.pixels, "markings": self.markings,
-                "rms_m": round(self.rms_m, 4)}
+                "rms_m": round(self.rms_m, 4), "iterations": self.iterations, "casts": self.casts}
 
 
 class MarkingLines:
@@ -197,33 +205,47 @@ def _solve(H: np.ndarray, g: np.ndarray, floor: float) -> tuple[np.ndarray, np.n
     return -inv @ g, inv, int(keep.sum()), (V[:, keep] * lam[keep]) @ V[:, keep].T
 
 
-def _information(J: np.ndarray, w: np.ndarray, r: np.ndarray, rows: slice, sw: float
-                 ) -> tuple[np.ndarray, np.ndarray]:
-    """The normal equations' matrix (6, 6) and vector (6,) of the pairs ``rows``, normalised by the weight ``sw``."""
-    Jw = J[rows] * w[rows, None]
-    return Jw.T @ J[rows] / sw, Jw.T @ r[rows] / sw
+class _Pairs(NamedTuple):
+    """The fit's pairs, by column (a row per coordinate, so that the arithmetic runs over contiguous rows): the
+    points in the camera ``P`` (3, N) metres, the unit normals ``n`` (3, N) and offsets ``c`` (N,) of their planes
+    (n . x = c), the depth's weight ``zw`` (N,); the first ``m`` the structure's, the rest the markings'."""
+
+    P: np.ndarray
+    n: np.ndarray
+    c: np.ndarray
+    zw: np.ndarray
+    m: int
 
 
-def _gauss_newton(P: np.ndarray, z: np.ndarray, planes: np.ndarray, m: int, T: np.ndarray, gate: float,
-                  p: RegistrationParams) -> tuple[np.ndarray, dict]:
-    """One robust Gauss-Newton step from pose ``T`` (the pairs from ``m`` on, the markings', weigh
-    ``marking_share`` of the whole): the new pose and the fit's figures (pairs used, the information's constrained
-    directions and the covariance)."""
+def _by_column(P: np.ndarray, z: np.ndarray, planes: np.ndarray, m: int, p: RegistrationParams) -> _Pairs:
+    """The pairs ``P`` (N, 3), ``z`` (N,), ``planes`` (N, 4) by column, with the depth's weight (its noise grows as
+    z^2 in a stereo camera)."""
+    return _Pairs(np.ascontiguousarray(P.T), np.ascontiguousarray(planes[:, :3].T), planes[:, 3].copy(),
+                  1.0 / (1.0 + (z / p.noise_depth_m) ** 2) ** 2, m)
+
+
+def _gauss_newton(pairs: _Pairs, T: np.ndarray, gate: float, p: RegistrationParams) -> tuple[np.ndarray, dict]:
+    """One robust Gauss-Newton step from pose ``T`` (the markings' pairs weigh ``marking_share`` of the whole): the
+    new pose and the fit's figures (pairs used, the information's constrained directions and the covariance)."""
     R, o = T[:3, :3], T[:3, 3]
-    Q = P @ R.T  # the points relative to the camera's centre, in world axes
-    n = planes[:, :3]
-    r = np.einsum("ij,ij->i", n, Q + o) - planes[:, 3]
+    Q, n, m = R @ pairs.P, pairs.n, pairs.m  # the points relative to the camera's centre, in world axes
+    r = (n * Q).sum(0) + (o @ n - pairs.c)
     near = np.abs(r) < gate
     scale = gate / 3.0
-    robust = (scale**2 / (scale**2 + r**2)) ** 2  # Geman-McClure
-    w = near * robust / (1.0 + (z / p.noise_depth_m) ** 2) ** 2
-    structure, mark = slice(0, m), slice(m, None)  # views: the markings' pairs come last
-    w_mark, w_rest = float(w[mark].sum()), float(w[structure].sum())
+    w = near * ((scale**2 / (scale**2 + r**2)) ** 2) * pairs.zw  # Geman-McClure
+    w_mark, w_rest = float(w[m:].sum()), float(w[:m].sum())
     if w_mark > 0 and w_rest > 0:  # the markings' pairs weigh marking_share of the whole, however few they are
-        w[mark] *= p.marking_share / (1.0 - p.marking_share) * w_rest / w_mark
-    J = np.concatenate([np.cross(Q, n) / p.lever_m, n], 1)  # d r / d (rotation * lever, translation)
+        w[m:] *= p.marking_share / (1.0 - p.marking_share) * w_rest / w_mark
+    J = np.empty((6, len(r)))  # d r / d (rotation * lever, translation), by column
+    np.subtract(Q[1] * n[2], Q[2] * n[1], out=J[0])
+    np.subtract(Q[2] * n[0], Q[0] * n[2], out=J[1])
+    np.subtract(Q[0] * n[1], Q[1] * n[0], out=J[2])
+    J[:3] /= p.lever_m
+    J[3:] = n
     sw = max(float(w.sum()), 1e-12)
-    (H, g), (H_mark, g_mark) = _information(J, w, r, structure, sw), _information(J, w, r, mark, sw)
+    Jw = J * (w / sw)
+    H, g = Jw[:, :m] @ J[:, :m].T, Jw[:, :m] @ r[:m]
+    H_mark, g_mark = Jw[:, m:] @ J[:, m:].T, Jw[:, m:] @ r[m:]
     if p.markings_fill_only:  # the markings count only where the structure is blind
         lam, V = np.linalg.eigh(H)
         blind = V[:, lam < p.min_information]
@@ -235,7 +257,7 @@ def _gauss_newton(P: np.ndarray, z: np.ndarray, planes: np.ndarray, m: int, T: n
     out[:3, 3] = o + x[3:]
     var = float((w * r**2).sum() / sw)
     cov = inv * var / max(float(near.sum()), 1.0)
-    return out, {"pixels": int(near.sum()), "markings": int(near[mark].sum()), "dims": dims,
+    return out, {"pixels": int(near.sum()), "markings": int(near[m:].sum()), "dims": dims,
                  "rms": np.sqrt(var), "cov": cov, "information": kept}
 
 
@@ -247,18 +269,27 @@ def pose_step(T0: np.ndarray, T: np.ndarray) -> tuple[float, float]:
 
 
 def _all_pairs(rc: StaticRaycaster, d: np.ndarray, Ks: Intrinsics, T: np.ndarray, p: RegistrationParams,
-               marks: tuple | None, gate: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+               marks: tuple | None, gate: float) -> _Pairs:
     """The structure's pairs and, with ``marks`` (the frame's camera, marking pixels, lines), the markings'
-    (appended): points, depths, planes and how many are the structure's (the first)."""
+    (appended)."""
     P, z, planes = _pairs(rc, d, Ks, T, p)
     m = len(z)
     if marks is not None:
-        K, px, lines = marks
+        K, px, lines, stride = marks
         Pm, zm, pm = _marking_pairs(px, K, T, lines, gate)
-        # fewer: a blurred frame's glints, not its lines
-        if len(zm) >= min(p.min_marking_share * K.width * K.height, p.max_marking_pixels / 4):
+        # fewer: a blurred frame's glints, not its lines (counted in the frame's pixels, not the subsample's)
+        if len(zm) * stride >= p.min_marking_share * K.width * K.height:
             P, z, planes = np.concatenate([P, Pm]), np.concatenate([z, zm]), np.concatenate([planes, pm])
-    return P, z, planes, m
+    return _by_column(P, z, planes, m, p)
+
+
+def _marks(rgb: np.ndarray, depth: np.ndarray, K: Intrinsics, T: np.ndarray, lines: MarkingLines,
+           p: RegistrationParams) -> tuple[Intrinsics, np.ndarray, MarkingLines, int]:
+    """The frame's marking pixels on the floor at pose ``T``, at most ``max_marking_pixels`` of them (one in
+    ``stride``, evenly), and ``stride``."""
+    px = _on_floor(marking_pixels(rgb, p), depth, K, T, p)
+    stride = max(1, len(px) // p.max_marking_pixels + 1)
+    return K, px[::stride], lines, stride
 
 
 def register_frame(depth: np.ndarray, K: Intrinsics, T_guess: np.ndarray, rc: StaticRaycaster,
@@ -277,19 +308,26 @@ def register_frame(depth: np.ndarray, K: Intrinsics, T_guess: np.ndarray, rc: St
     d, Ks = sample_depth(depth, K, p.width_px)
     marks = None
     if lines is not None and rgb is not None and p.marking_share > 0 and len(lines.points):
-        px = _on_floor(marking_pixels(rgb, p), depth, K, T_guess, p)
-        marks = (K, px[:: max(1, len(px) // p.max_marking_pixels + 1)], lines)  # at most max_marking_pixels, evenly
-    T, fit = T_guess.copy(), None
+        marks = _marks(rgb, depth, K, T_guess, lines, p)
+    T, fit, cast, step, casts, k = T_guess.copy(), None, None, np.inf, 0, 0
     gates = np.geomspace(p.gate_m, min(p.final_gate_m, p.gate_m), p.iterations)
-    for k, gate in enumerate(gates):
-        if k % p.recast_every == 0:  # pairs from the pose reached
-            P, z, planes, m = _all_pairs(rc, d, Ks, T, p, marks, float(gates[0]))
-        if len(z) < p.min_pixels:
+    while k < max(p.iterations, p.max_iterations) and (k < p.iterations or step >= p.converged_m):
+        # past the gates' schedule, on until the steps are small
+        if cast is None or _moved(cast, T, p) > p.recast_m:  # pairs from the pose reached
+            pairs, cast, casts = _all_pairs(rc, d, Ks, T, p, marks, float(gates[0])), T, casts + 1
+        if len(pairs.c) < p.min_pixels:
             break
-        T, fit = _gauss_newton(P, z, planes, m, T, float(gate), p)
+        T_next, fit = _gauss_newton(pairs, T, float(gates[min(k, len(gates) - 1)]), p)
+        T, step, k = T_next, _moved(T, T_next, p), k + 1
         if fit["pixels"] < p.min_pixels:
             break
-    return _outcome(T_guess, T, fit, p)
+    return dataclasses.replace(_outcome(T_guess, T, fit, p), iterations=k, casts=casts)
+
+
+def _moved(T0: np.ndarray, T: np.ndarray, p: RegistrationParams) -> float:
+    """How far pose ``T`` (4, 4) is from ``T0`` (4, 4) in metres, a radian counting ``lever_m``."""
+    m, deg = pose_step(T0, T)
+    return m + np.radians(deg) * p.lever_m
 
 
 def _outcome(T_guess: np.ndarray, T: np.ndarray, fit: dict | None, p: RegistrationParams) -> Registration:

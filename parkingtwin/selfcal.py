@@ -58,7 +58,8 @@ LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)  # (3,) linear sRGB -> lum
 _Y_MIN, _Y_MAX = 0.0299, 0.6601
 _OUTLIER_EV = 0.15  # a pair of views of one point this far from the frame's median disagree for another reason
 _PAIR_STRIDE = 4  # the current frame's pixels paired with the keyframe: one in 4 x 4
-_SETTLED_EVERY = 4  # once the vignetting fit holds, one frame in 4 is paired (it changes slowly)
+# once the vignetting fit holds and has had 50 frames paired, one frame in 8 is paired (a lens' vignetting is fixed)
+_SETTLED_AFTER, _SETTLED_EVERY = 50, 8
 
 
 def srgb_decode(s: np.ndarray) -> np.ndarray:
@@ -272,12 +273,13 @@ class VignetteFit:
         self.coef = np.zeros(5)  # log2 V = vignette_basis(x, y) @ coef
         self._AtA, self._Atb, self._cover = np.zeros((5, 5)), np.zeros(5), np.zeros((3, 3))
         self._key: _Keyframe | None = None
-        self._frames = 0
+        self._frames = self._pairings = 0
 
     def observe(self, rgb: np.ndarray, usable: np.ndarray, depth: np.ndarray, K: Intrinsics,
                 T_wc: np.ndarray) -> None:
         """Pair one frame with the keyframe, update the fit, and make the frame the keyframe once the keyframe is
-        ``vignette_pair_frames`` frames old. Once the fit holds, one frame in ``_SETTLED_EVERY`` is paired.
+        ``vignette_pair_frames`` frames old. Once the fit holds and has had ``_SETTLED_AFTER`` frames paired, one
+        frame in ``_SETTLED_EVERY`` is paired (the others only renew the keyframe when it is due).
 
         Args:
             rgb: (H, W, 3) uint8 the frame as recorded. usable: (H, W) bool pixels that may give colour (static,
@@ -288,28 +290,35 @@ class VignetteFit:
         renew = key is None or key.K != K or key.age + 1 >= self.params.vignette_pair_frames
         if key is not None:
             key.age += 1
-        if not renew and self.coef.any() and self._frames % _SETTLED_EVERY:
+        settled = self._pairings >= _SETTLED_AFTER and self.coef.any()
+        pair = key is not None and key.K == K and (not settled or self._frames % _SETTLED_EVERY == 0)
+        if not renew and not pair:
             return
-        lin = cv2.LUT(rgb, _DECODE_U8)
-        Y = cv2.blur(cv2.transform(lin, LUMA[None]), (3, 3))
-        top = np.maximum(np.maximum(rgb[..., 0], rgb[..., 1]), rgb[..., 2])
-        ok = usable & (depth > 0) & (Y > _linear(_LOW)) & (top < CLIPPED_U8)
-        Y = np.where(ok, Y, np.float32(np.nan))
-        if key is not None and key.K == K:
+        # the luminance box-filtered at every pixel, then kept at every other (the keyframe's grid; the pairs take
+        # every other of those)
+        Y = cv2.blur(cv2.transform(cv2.LUT(rgb, _DECODE_U8), LUMA[None]), (3, 3))[::2, ::2]
+        half = rgb[::2, ::2]
+        top = np.maximum(np.maximum(half[..., 0], half[..., 1]), half[..., 2])
+        depth = np.ascontiguousarray(depth[::2, ::2])
+        Y = np.where(usable[::2, ::2] & (depth > 0) & (Y > _linear(_LOW)) & (top < CLIPPED_U8), Y, np.float32(np.nan))
+        if pair:
+            self._pairings += 1
             self._pair(Y, depth, K, T_wc, key)
         if renew:
-            self._key = _Keyframe(Y[::2, ::2].astype(np.float16), depth[::2, ::2].astype(np.float16),
-                                  np.linalg.inv(T_wc), K)
+            self._key = _Keyframe(Y.astype(np.float16), depth.astype(np.float16), np.linalg.inv(T_wc), K)
 
     def _pair(self, Y: np.ndarray, depth: np.ndarray, K: Intrinsics, T_wc: np.ndarray, key: _Keyframe) -> None:
-        """The frame's pixels (one in ``_PAIR_STRIDE`` squared) paired with the keyframe's into the sums."""
-        H, W = Y.shape
-        px = np.flatnonzero(np.isfinite(Y[::_PAIR_STRIDE, ::_PAIR_STRIDE]).reshape(-1))
-        w_s = -(-W // _PAIR_STRIDE)
-        px = (px // w_s) * _PAIR_STRIDE * W + (px % w_s) * _PAIR_STRIDE
+        """The frame's pixels (one in ``_PAIR_STRIDE`` squared) paired with the keyframe's into the sums. ``Y`` and
+        ``depth``: (H / 2, W / 2) float32 at every other pixel of camera ``K``, as the keyframe's."""
+        H, W = K.height, K.width
+        s = _PAIR_STRIDE // 2
+        on = np.flatnonzero(np.isfinite(Y[::s, ::s]).reshape(-1))
+        w_s = -(-Y.shape[1] // s)
+        at = (on // w_s) * s * Y.shape[1] + (on % w_s) * s  # on the half grid
+        px = (on // w_s) * _PAIR_STRIDE * W + (on % w_s) * _PAIR_STRIDE  # in the frame
         if len(px) < self.params.min_shared:
             return
-        z = depth.reshape(-1)[px]
+        Y, z = Y.reshape(-1)[at], depth.reshape(-1)[at]
         P = (camera_rays(K)[px] * z[:, None]) @ T_wc[:3, :3].T.astype(np.float32) + T_wc[:3, 3].astype(np.float32)
         Q = P @ key.T_cw[:3, :3].T.astype(np.float32) + key.T_cw[:3, 3].astype(np.float32)
         zq = Q[:, 2]
@@ -325,7 +334,7 @@ class VignetteFit:
         px, q = px[seen], (v * W + u)[seen]
         if len(px) < self.params.min_shared:
             return
-        d = np.log2(Y.reshape(-1)[px] / Yk[seen])
+        d = np.log2(Y[inside][seen] / Yk[seen])
         xp, yp = normalised_xy(px, K)
         xq, yq = normalised_xy(q, K)
         A = vignette_basis(xp, yp) - vignette_basis(xq, yq)

@@ -66,6 +66,32 @@ def test_a_drifted_pose_comes_back_to_the_map(lot):
         assert after[0] < before[0] / 3, (i, before, after, reg.figures())
         assert after[1] < 0.02 and after[2] < 0.4, (i, after)
         assert reg.constrained >= 5 and reg.markings > 0 and reg.sigma_m > 0
+        assert reg.casts > 1, reg.figures()  # far off: cast again from the pose reached
+
+
+def test_the_markings_count_by_the_frame_not_the_subsample(lot):
+    """However few of its line pixels a frame keeps (``max_marking_pixels``), the lines are used where the frame has
+    enough of them: the threshold counts the frame's pixels, and the fit comes back as it does with all of them."""
+    _, ds, rc, lines, _ = lot
+    few = dataclasses.replace(P, max_marking_pixels=150)
+    for i in (2, 10):
+        fr = ds.frame(i)
+        guess = _moved(fr.T_wc, 0.06, -0.05, 0.0, 0.3)
+        reg, ref = (register_frame(fr.depth, ds.K, guess, rc, q, fr.rgb, lines) for q in (few, P))
+        assert 0 < reg.markings <= 150 < ref.markings, (reg.figures(), ref.figures())
+        assert _error(reg.T_wc, fr.T_wc)[0] < _error(guess, fr.T_wc)[0] / 2, reg.figures()
+
+
+def test_a_pose_near_the_map_is_cast_once(lot):
+    """A guess a few millimetres off (a tracked robot's next frame) is fitted with one cast of the model in the
+    gates' iterations; the pose stays within a centimetre."""
+    _, ds, rc, lines, _ = lot
+    for i in (3, 11):
+        fr = ds.frame(i)
+        reg = register_frame(fr.depth, ds.K, _moved(fr.T_wc, 0.004, 0.003, 0.002, 0.03), rc, P, fr.rgb, lines)
+        assert reg.outcome is RegistrationOutcome.CORRECTED, reg.figures()
+        assert (reg.casts, reg.iterations) == (1, P.iterations), reg.figures()
+        assert max(_error(reg.T_wc, fr.T_wc)[:2]) < 0.01, reg.figures()
 
 
 def test_what_the_frame_does_not_constrain_keeps_the_guess(lot):

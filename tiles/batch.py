@@ -162,7 +162,8 @@ def _check_not_fused(store: TileStore, parts: list[Partition]) -> None:
 def _merged(tallies: list[_Tally]) -> _Tally:
     out = _Tally(sum(t.n for t in tallies))
     for t in tallies:
-        for name in ("fuse_s", "decode_s", "wait_s", "occ_s", "pixels", "weight", "vehicle_weight"):
+        for name in ("fuse_s", "decode_s", "wait_s", "occ_s", "register_s", "calibrate_s", "pixels", "weight",
+                     "vehicle_weight"):
             setattr(out, name, getattr(out, name) + getattr(t, name))
         for name in ("tp", "fp", "fn"):
             setattr(out.stats, name, getattr(out.stats, name) + getattr(t.stats, name))

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import time
 from collections import OrderedDict
 from collections.abc import Callable, Container
 from dataclasses import dataclass, field
@@ -157,6 +158,17 @@ def _off_grid(h: int, w: int, s: int, offset: int) -> np.ndarray:
     return off.reshape(-1)
 
 
+def _vehicle_floor(runs: dict, flat: torch.Tensor, wn: np.ndarray, pick: np.ndarray, keys: list) -> dict:
+    """(scoring only) tile -> (flat floor texels, weights) of the observations ``pick`` (M,) bool, floor runs (the
+    first ``len(keys)`` runs: run k is tile ``keys[k]``'s floor)."""
+    out = {}
+    for k, (a, b) in runs.items():
+        if k < len(keys) and pick[a:b].any():
+            v = a + np.flatnonzero(pick[a:b])
+            out[keys[k]] = (flat[v].numpy(), wn[v])
+    return out
+
+
 @functools.lru_cache(maxsize=4)
 def _ray_norm(K: Intrinsics) -> np.ndarray:
     """(H * W,) float32: distance per metre of z-depth along each pixel's ray."""
@@ -261,27 +273,26 @@ class FrameFuser:
         Returns the vehicle mask (h, w) bool, the model depth D_M (h, w) float32 metres, the pixels fused, the
         tiles the frame fused into (``fused``) or had fused already (``replayed``: a frame sent again), and the
         fusion weight given (``weight``); with a GT vehicle mask (H, W) bool, how much of it came from vehicle pixels
-        (``vehicle_weight``) and where on the floor that went (``vehicle_floor``: tile -> (flat texels, weights)).
+        (``vehicle_weight``) and where on the floor that went (``vehicle_floor``: tile -> (flat texels, weights));
+        ``seconds``: the wall time the registration and the exposure's estimate took (``register``, ``calibrate``).
         """
-        gt_mask, tiles, exposure_ev = known.gt_mask, known.tiles, known.exposure_ev
+        gt_mask, tiles = known.gt_mask, known.tiles
         b = bin_factor(depth.shape[1], self.fusion.max_width_px)
         if b > 1:
             rgb, depth, K = bin_frame(rgb, depth, K, b)
             gt_mask = bin_mask(gt_mask, b) if gt_mask is not None else None
+        t0 = time.perf_counter()
         reg = self._register(robot, rgb, depth, K, T_wc) if self.registration.enabled else None
-        T_wc = reg.T_wc if reg is not None else T_wc
+        register_s, T_wc = time.perf_counter() - t0, reg.T_wc if reg is not None else T_wc
         dm, face, mask, use, wide = self._pixels(depth, K, T_wc)
         px, run, offset1, dist, second = self._colour_pixels(use, wide, face, dm, K, T_wc)
         nf, nw = (int(e) for e in np.searchsorted(run, [self._tiles, 2 * self._tiles]))
         f = np.take(face, px).astype(np.intp)
         d = np.take(dist, px)
         hits = ColourHits(px, nf, nw, f, d, np.take(offset1, f + 1) / d, second)
-        flat, w, srgb = self._observe(rgb, depth, dm, K, T_wc, hits)
-        exposure = None
-        if exposure_ev is None and self.exposure.estimate:
-            srgb, exposure = self._calibrate(robot, (rgb, use, dm, K, T_wc), run, flat.numpy(), px, w, second, tiles)
-        elif exposure_ev:
-            srgb = at_exposure(np.take(rgb.reshape(-1, 3), px, axis=0), exposure_ev)
+        flat, w = self._observe(rgb, depth, dm, K, T_wc, hits)
+        srgb, exposure, calibrate_s = self._colours(robot, (rgb, use, dm, K, T_wc), (run, flat.numpy(), px), w,
+                                                    second, known)
         lab, srgb = torch.from_numpy(srgb_to_lab_opencv(srgb)), torch.from_numpy(srgb)
         wn = w.numpy()
         seen = wn > 0
@@ -296,15 +307,16 @@ class FrameFuser:
         fused, replayed, elsewhere = self._into_tiles(robot, seq, runs, flat, wn, sums, tiles)
         vehicle_floor, vehicle_floor_fallback = {}, {}
         if on_vehicle is not None:  # the residue figures of each tier
-            vehicle_floor = self._vehicle_floor(runs, flat, wn, on_vehicle & ~second)
-            vehicle_floor_fallback = self._vehicle_floor(runs, flat, wn, on_vehicle & second)
+            vehicle_floor = _vehicle_floor(runs, flat, wn, on_vehicle & ~second, self.rc.keys)
+            vehicle_floor_fallback = _vehicle_floor(runs, flat, wn, on_vehicle & second, self.rc.keys)
         return {"mask": mask, "model_depth": dm, "K": K, "depth": depth, "bin": b, "pixels": int(seen.sum()),
                 "tiles": len(fused) + len(replayed), "fused": fused, "replayed": replayed, "elsewhere": elsewhere,
                 "weight": weight,
                 "vehicle_weight": vehicle_weight, "vehicle_floor": vehicle_floor,
                 "vehicle_floor_fallback": vehicle_floor_fallback,
                 "exposure": exposure.figures() if exposure is not None else None, "T_wc": T_wc,
-                "registration": reg.figures() if reg is not None else None}
+                "registration": reg.figures() if reg is not None else None,
+                "seconds": {"register": register_s, "calibrate": calibrate_s}}
 
     def _pixels(self, depth: np.ndarray, K: Intrinsics, T_wc: np.ndarray) -> tuple[np.ndarray, ...]:
         """The model's depth D_M (H, W) float32 and face (H, W) at the frame's pixels, the vehicle mask and the pixels
@@ -352,20 +364,33 @@ class FrameFuser:
         """``robot``'s calibration (a new one for a robot not seen lately: a fleet's memory stays bounded)."""
         return _recent(self.calibrations, robot, lambda: CameraCalibration(self.exposure))
 
-    def _calibrate(self, robot: str, frame: tuple, run: np.ndarray, flat: np.ndarray, px: np.ndarray, w: torch.Tensor,
-                   second: np.ndarray, only: Container[TileId] | None
-                   ) -> tuple[np.ndarray, FrameExposure]:
+    def _colours(self, robot: str, frame: tuple, obs: tuple, w: torch.Tensor, second: np.ndarray, known: FrameKnown
+                 ) -> tuple[np.ndarray, FrameExposure | None, float]:
+        """The observations' sRGB (M, 3) float32 in [0, 1]: brought to the reference by ``known.exposure_ev`` where
+        the frame's exposure is known, else by the estimate (:meth:`_calibrate`, unless ``exposure.estimate`` is
+        off); the estimate (None where none was made) and the seconds it took. ``frame`` and ``obs`` (runs, flat
+        texels, pixels) as :meth:`_calibrate`'s."""
+        raw = np.take(frame[0].reshape(-1, 3), obs[2], axis=0)
+        if known.exposure_ev is None and self.exposure.estimate:
+            t0 = time.perf_counter()
+            srgb, exposure = self._calibrate(robot, frame, (*obs, raw), w, second, known.tiles)
+            return srgb, exposure, time.perf_counter() - t0
+        if known.exposure_ev:
+            return at_exposure(raw, known.exposure_ev), None, 0.0
+        return np.multiply(raw, np.float32(1 / 255), dtype=np.float32), None, 0.0
+
+    def _calibrate(self, robot: str, frame: tuple, obs: tuple, w: torch.Tensor, second: np.ndarray,
+                   only: Container[TileId] | None) -> tuple[np.ndarray, FrameExposure]:
         """A raw frame's observations brought to the twin's reference exposure (:mod:`parkingtwin.selfcal`).
 
         Args: ``frame`` (rgb (H, W, 3) uint8, the pixels that may give colour (H, W) bool, the model's depth (H, W),
-        the (binned) camera, T_wc); the observations' runs, flat texels, pixels and weights (M,) each, ``second``
-        (M,) bool the second tier's (not compared: grazing views).
+        the (binned) camera, T_wc); the observations' runs, flat texels, pixels (M,) each and raw colours (M, 3)
+        uint8; their weights ``w`` (M,), ``second`` (M,) bool the second tier's (not compared: grazing views).
         Returns their sRGB (M, 3) float32 in [0, 1] and the estimate."""
-        rgb, use, dm, K, T_wc = frame
+        (rgb, use, dm, K, T_wc), (run, flat, px, raw) = frame, obs
         cal = self._calibration(robot)
         if self.exposure.vignette:
             cal.vignetting.observe(rgb, use, dm, K, T_wc)
-        raw = np.take(rgb.reshape(-1, 3), px, axis=0)
         pick = np.flatnonzero((w.numpy() > 0) & ~second)
         matte = pick[run[pick] >= self._tiles]  # walls and ceiling (runs: every tile's floor first)
         if self.exposure.matte_only and len(matte) >= 2 * self.exposure.min_shared:
@@ -450,20 +475,11 @@ class FrameFuser:
                 (fused if new else replayed).append(key)
         return fused, replayed, elsewhere
 
-    def _vehicle_floor(self, runs: dict, flat: torch.Tensor, wn: np.ndarray, pick: np.ndarray) -> dict:
-        """(scoring only) tile -> (flat floor texels, weights) of the observations ``pick`` (M,) bool, floor runs."""
-        out = {}
-        for k, (a, b) in runs.items():
-            if k < self._tiles and pick[a:b].any():  # floor runs come first: key = tile
-                v = a + np.flatnonzero(pick[a:b])
-                out[self.rc.keys[k]] = (flat[v].numpy(), wn[v])
-        return out
-
     def _observe(self, rgb: np.ndarray, depth: np.ndarray, dm: np.ndarray, K: Intrinsics, T_wc: np.ndarray,
                  hits: ColourHits) -> tuple[torch.Tensor, ...]:
         """The observations of the pixels ``hits`` gives, in a frame of colour ``rgb`` (H, W, 3) uint8, ``depth`` and
         model depth ``dm`` (H, W) float32 metres, seen by ``K`` at ``T_wc`` (4, 4).
-        Returns flat texel index (M,) int64 and weight (M,), torch on the CPU, and sRGB (M, 3) float32 in [0, 1]."""
+        Returns flat texel index (M,) int64 and weight (M,), torch on the CPU."""
         px, nf, nw, f, dist, cos_inc, second = (hits.px, hits.nf, hits.nw, hits.face, hits.dist, hits.cos_inc,
                                                 hits.second)
         # the points, by columns: direction R (rx, ry, 1) from the camera's rays, times the z-depth t
@@ -484,8 +500,7 @@ class FrameFuser:
             k = np.flatnonzero(second)
             w[k] = fusion_weights(torch.from_numpy(cos_inc[k]), torch.from_numpy(dist[k]), torch.from_numpy(grad[k]),
                                   q, self._fallback_weights)
-        srgb = np.multiply(np.take(rgb.reshape(-1, 3), px, axis=0), np.float32(1 / 255), dtype=np.float32)
         ix = self.index
         flat = np.concatenate([ix.floor_flat(x[:nf], y[:nf], f[:nf]), ix.wall_flat(x[nf:nw], y[nf:nw], z, f[nf:nw]),
                                ix.ceiling_flat(x[nw:], y[nw:], f[nw:])])
-        return torch.from_numpy(flat), w, srgb
+        return torch.from_numpy(flat), w

@@ -178,6 +178,8 @@ class _Tally:
     decode_s: float = 0.0
     wait_s: float = 0.0
     occ_s: float = 0.0
+    register_s: float = 0.0
+    calibrate_s: float = 0.0
     pixels: int = 0
     weight: float = 0.0
     vehicle_weight: float = 0.0
@@ -196,6 +198,8 @@ class _Tally:
     def add(self, k: int, name: str, out: dict, gt: np.ndarray | None, b: int, states_bytes: int) -> None:
         self.pixels += out["pixels"]
         self.weight += out["weight"]
+        self.register_s += out["seconds"]["register"]
+        self.calibrate_s += out["seconds"]["calibrate"]
         self.tiles.update(out["fused"])
         if out["exposure"] is not None:
             self.exposure[name] = out["exposure"]
@@ -238,6 +242,9 @@ class _Tally:
             # time the fusion waited for the decoding thread (decoding runs beside fusion)
             "decode_wait_ms": round(1000 * self.wait_s / max(n, 1), 2),
             "occupancy_ms": round(1000 * self.occ_s / max(n, 1), 2),
+            # of the fusion's time a frame: the registration's and the exposure estimate's (0 where off)
+            "register_ms": round(1000 * self.register_s / max(n, 1), 2),
+            "calibrate_ms": round(1000 * self.calibrate_s / max(n, 1), 2),
             "pixels_per_frame": int(self.pixels / max(n, 1)),
             # the kernel's high-water mark; the quarters are sampled after each frame
             "peak_rss_mb": round(peak_rss_mb(), 1),
@@ -251,19 +258,22 @@ class _Tally:
 
     def registration_figures(self) -> dict | None:
         """The registration's summary (None: off): frames by outcome, the corrections' size (median and largest step
-        from the odometry's guess, metres and degrees), the directions constrained (median) and per frame its
-        figures and the position it was fused at (``frames``: name -> figures); the directions over the frames
-        registered (``every_frames``)."""
+        from the odometry's guess, metres and degrees), the directions constrained (median), the fit's iterations
+        and casts of the model (mean) and per frame its figures and the position it was fused at (``frames``:
+        name -> figures); the directions, iterations and casts over the frames registered (``every_frames``)."""
         if not self.registration:
             return None
         got = list(self.registration.values())
-        registered = [g["constrained"] for g in got if g["outcome"] != RegistrationOutcome.BETWEEN] or [0]
+        fitted = [g for g in got if g["outcome"] != RegistrationOutcome.BETWEEN]
+        registered = [g["constrained"] for g in fitted] or [0]
         step = np.array([g["step_m"] for g in got])
         outcomes = [g["outcome"] for g in got]
         return {**{o: outcomes.count(o) for o in sorted(set(outcomes))},
                 "step_m_median": round(float(np.median(step)), 4), "step_m_max": round(float(step.max()), 4),
                 "step_deg_max": round(max(g["step_deg"] for g in got), 4),
                 "constrained_median": float(np.median(registered)),
+                "iterations_mean": round(float(np.mean([g["iterations"] for g in fitted] or [0])), 2),
+                "casts_mean": round(float(np.mean([g["casts"] for g in fitted] or [0])), 2),
                 "frames": self.registration}
 
     def exposure_figures(self) -> dict | None:

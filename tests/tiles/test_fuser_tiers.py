@@ -63,8 +63,10 @@ def test_the_second_tier_keeps_grazing_views_apart(fresh_store):
     second = 0
     for t in tiered:
         for a, b in zip(tiered[t], paper[t], strict=True):
-            # the paper's channels are the same texel for texel; the second tier is all the tiered run adds
-            assert torch.equal(a[:_W2], b[:_W2]), t
+            # the paper's channels are the same texel for texel (to float32's rounding: index_add_ on several threads
+            # sums a texel's observations in an order that depends on how many there are); the second tier is all
+            # the tiered run adds
+            assert torch.allclose(a[:_W2], b[:_W2], rtol=1e-5, atol=1e-6), t
             assert not b[_W2:].any()
         floor = tiered[t][0]
         only = (floor[_W2] > 0) & (floor[0] == 0)
