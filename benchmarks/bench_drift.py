@@ -53,10 +53,11 @@ def _view(seq: Path, name: str, leave: set[str], links: dict[str, Path]) -> Path
     return view
 
 
-def _sequences(work: Path, seed: int, args) -> dict[str, Path]:
-    """The sim's folder per odometry model and the views of the vio one: exact poses, raw frames."""
+def _sequences(work: Path, seed: int, args, drifts: tuple[str, ...] = ("vio", "wheel")) -> dict[str, Path]:
+    """The sim's folder per odometry model ``drifts`` (vio first) and the views of the vio one: exact poses, raw
+    frames."""
     out = {}
-    for drift in ("vio", "wheel"):
+    for drift in drifts:
         seq = work / f"seed{seed}-{drift}"
         if not (seq / "summary.json").exists():
             cmd = [*_CLI, "sim", "--preset", args.preset, "--seed", str(seed), "--out", str(seq), "--json",

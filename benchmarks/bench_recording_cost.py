@@ -81,7 +81,7 @@ def main() -> None:
     work.mkdir(parents=True, exist_ok=True)
     rows = {}
     for seed in args.seeds:
-        seq = _sequences(work, seed, args)["vio"]
+        seq = _sequences(work, seed, args, ("vio",))["vio"]
         runs: dict[str, list[dict]] = {name: [] for name in _CASES}
         for _ in range(args.rounds):
             for name in _CASES:

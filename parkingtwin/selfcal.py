@@ -182,14 +182,13 @@ class CameraCalibration:
 
     def _comparable(self, y: np.ndarray, clipped: np.ndarray, Y: np.ndarray, held: np.ndarray) -> np.ndarray:
         """The observations to compare (indices into the frame's raw luminance ``y`` (S,)): where the twin holds
-        luminance ``Y`` (S,)
-        (``held``), the raw colour is not ``clipped``, and the twin's luminance at the frame's coarse exposure (the
-        median log ratio) lies in the sensor's range: chosen by the twin's colour, never by the frame's own noisy
-        values (leaving out the frame's darkest observations made it look brighter than it was: 0.0007 stops a
-        frame into the chain), but for clipping and the coarse exposure. At the raw level, since the sensor's range
-        is the raw frame's (at the twin's reference, a dark zone's camera, 3 stops up, shared too little); at the
-        frame's own coarse level, not the last frame's (an auto-exposure jump of 1.7 stops left one frame too few
-        to compare, and the last estimate it kept put 0.2 stops into every frame after it)."""
+        luminance ``Y`` (S,) (``held``), the raw colour is not ``clipped``, and the twin's luminance at the frame's
+        coarse exposure (the median log ratio) lies in the sensor's range: chosen by the twin's colour, never by the
+        frame's own noisy values (leaving out the frame's darkest observations made it look brighter than it was: 0.0007
+        stops a frame into the chain), but for clipping and the coarse exposure. At the raw level, since the sensor's
+        range is the raw frame's (at the twin's reference, a dark zone's camera, 3 stops up, shared too little); at the
+        frame's own coarse level, not the last frame's (an auto-exposure jump of 1.7 stops left one frame too few to
+        compare, and the last estimate it kept put 0.2 stops into every frame after it)."""
         ok = np.flatnonzero(held & ~clipped)
         y_ok = y[ok]
         own = (y_ok > _Y_MIN) & (y_ok < _Y_MAX)
