@@ -56,7 +56,7 @@ RANGES: dict[str, tuple[float, bool, float]] = {
     "initial_sigma_deg": _POS, "innovation_gate": (0.0, False, 1.0), "lost_after": (1.0, True, 1e6),
     # service, occupancy
     "queue": (1.0, True, 100_000.0), "queue_mb": _POS, "queue_s": (0.0, True, 86_400.0),
-    "max_robots": (1.0, True, 100_000.0),
+    "bake_lag_s": (0.0, True, 86_400.0), "max_robots": (1.0, True, 100_000.0),
     "bake_every_s": (0.01, True, 86_400.0), "commit_every_s": (0.01, True, 86_400.0),
     "bake_share": (0.0, False, 1.0), "status_every_s": (0.01, True, 3600.0), "infer_every_s": (0.0, True, 86_400.0),
     "infer_starve_s": (0.0, True, 86_400.0), "neighbour_wait_s": (0.0, True, 86_400.0),

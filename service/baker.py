@@ -20,6 +20,7 @@ each tile baked so, one tile at a time, and publishes that under a new label (:m
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -34,7 +35,7 @@ from parkingtwin.tiles.incremental import LiveBake, LiveBakes
 from parkingtwin.tiles.state import BakeOffer, TileState
 from parkingtwin.tiles.store import Fenced, TileStore
 
-from .latency import FrameTimes, LatencyBook
+from .latency import Awaiting, FrameTimes
 
 __all__ = ["BakeHooks", "BakeSchedule", "Baker"]
 
@@ -47,7 +48,8 @@ class BakeSchedule:
     """When the bake thread bakes. ``share``: of the machine's time, at most, under load (the rest sheds bakes);
     ``texture``: the updates' codec; ``infer``: unseen parts inferred when idle (False: at once, every bake), each
     tile at most every ``infer_every_s``, starved of it at most ``infer_starve_s`` by waiting frames; a tile offered
-    only for its neighbours' frames waits at most ``neighbour_wait_s``; bakes are stored every ``write_every_s``."""
+    only for its neighbours' frames waits at most ``neighbour_wait_s``; bakes are stored every ``write_every_s``;
+    a round is not held back for the share once a frame has waited half of ``max_lag_s`` (0: always may be)."""
 
     share: float = 1.0
     texture: str = "png"
@@ -56,12 +58,13 @@ class BakeSchedule:
     infer_starve_s: float = 10.0
     neighbour_wait_s: float = 1.0
     write_every_s: float = 0.0
+    max_lag_s: float = 0.0
 
     @classmethod
     def of(cls, sp: ServiceParams) -> BakeSchedule:
         """A worker's schedule, from its ``[service]`` parameters (bakes stored as often as the states)."""
         return cls(sp.bake_share, sp.texture, sp.infer_unseen, sp.infer_every_s, sp.infer_starve_s,
-                   sp.neighbour_wait_s, sp.commit_every_s)
+                   sp.neighbour_wait_s, sp.commit_every_s, sp.bake_lag_s)
 
 
 @dataclass(frozen=True)
@@ -90,6 +93,35 @@ def _store_bake(store: TileStore, tile: TileId, version: int, glb: bytes, fence:
     return True
 
 
+class Shedding:
+    """When a round may start under overload: while a robot's queue is more than ``SHED_AT`` full (``load()``, the
+    inbox's fill; None: always), a round of d s is followed by d (1 - share) / share of none, unless a frame has
+    waited half of ``max_lag_s`` (the fuse thread waits for the bake at the whole: holding the round longer would
+    stall both). ``held_s``: the rounds' time held back; ``shedding``: whether the last round was. Not locked: the
+    bake thread's lock guards it."""
+
+    def __init__(self, share: float, load: Callable[[], float] | None, max_lag_s: float = 0.0) -> None:
+        if not 0 < share <= 1:
+            raise ValueError(f"bake share {share} is not in (0, 1]")
+        self.share, self.load, self.max_lag_s = share, load or (lambda: 1.0), max_lag_s
+        self.shedding, self.held_s = False, 0.0
+        self.next = 0.0  # monotonic time before which no round starts under overload
+
+    def overloaded(self) -> bool:
+        return self.load() > SHED_AT
+
+    def holds(self, oldest: float | None) -> bool:
+        """Whether a round is held back now, the oldest frame waiting for it fused at ``oldest`` (epoch s; None:
+        none)."""
+        if time.monotonic() >= self.next or not self.overloaded():
+            return False
+        return not self.max_lag_s or oldest is None or time.time() - oldest < self.max_lag_s / 2
+
+    def after(self, round_s: float, extra_s: float = 0.0) -> None:
+        """A round took ``round_s``: the next may start that share of the time later, and ``extra_s`` after."""
+        self.next = time.monotonic() + round_s * (1 - self.share) / self.share + extra_s
+
+
 class Baker:
     """The bake thread of ``store``: offered tiles baked as ``schedule`` says, each published with ``publish(tile,
     version, bake, frames)``."""
@@ -97,12 +129,9 @@ class Baker:
     def __init__(self, store: TileStore, publish: Callable[[TileId, int, LiveBake, int], None],
                  mode: ColourMode = ColourMode.C, schedule: BakeSchedule = BakeSchedule(),
                  hooks: BakeHooks = BakeHooks()) -> None:
-        share, h = schedule.share, hooks
-        if not 0 < share <= 1:
-            raise ValueError(f"bake share {share} is not in (0, 1]")
-        on_error, load = h.on_error, h.load
-        self.store, self.publish, self.on_error, self.share = store, publish, on_error, share
-        self.load = load or (lambda: 1.0)  # without a measure of load, always shed by the share
+        h = hooks
+        self.store, self.publish, self.on_error = store, publish, h.on_error
+        self.shed = Shedding(schedule.share, h.load, schedule.max_lag_s)
         self.offers: dict[TileId, BakeOffer] = {}  # the newest offer of each tile to bake
         self.latest: dict[TileId, tuple[int, bytes]] = {}  # the newest bake published of each tile (version, GLB)
         self.unwritten: set[TileId] = set()  # tiles whose newest bake is not in the store yet
@@ -126,17 +155,14 @@ class Baker:
         self.neighbour_wait_s = schedule.neighbour_wait_s
         self.seams_since: dict[TileId, float] = {}  # ... since when (monotonic s)
         self.inferred_at: dict[TileId, float] = {}  # when each tile was last inferred (monotonic s)
-        self.shedding = False  # whether the last round was held back for the share
         self.cv = threading.Condition()
         self.to_bake: set[TileId] = set()
         # per tile, not yet shown: (version, the frames in it, handed to the bake)
-        self.expected: dict[TileId, list[tuple[int, list[FrameTimes], float]]] = {}
-        self.latency = LatencyBook()
+        self.awaiting = Awaiting()
+        self.latency = self.awaiting.book
         self.busy = self.done = False
         self.bakes, self.bake_s, self.published = 0, 0.0, 0
         self.infer_s = 0.0
-        self.held_s = 0.0  # time tiles waited for a bake because of the share (the bakes shed)
-        self._next = 0.0  # monotonic time before which no round starts
         self.error: OSError | None = None  # the store could not be written at the last bake
         self.retry_s = 0.0  # the wait before baking again after such a failure (doubles to 30 s)
         self.thread = threading.Thread(target=self._run, name="bake", daemon=True)
@@ -148,7 +174,7 @@ class Baker:
     def expect(self, tile: TileId, version: int, frames: list[FrameTimes], handed: float) -> None:
         """``frames`` are in the tile's ``version``, handed to the bake at ``handed`` (epoch s; fuse thread)."""
         with self.cv:
-            self.expected.setdefault(tile, []).append((version, frames, handed))
+            self.awaiting.add(tile, version, frames, handed)
 
     def offer(self, offers: dict[TileId, BakeOffer]) -> None:
         """Bake these tiles in the next round, each from its offer (what it changed joined with what an offer not
@@ -167,7 +193,7 @@ class Baker:
         with self.cv:
             self.to_bake.discard(tile)
             self.seams_since.pop(tile, None)
-            self.expected.pop(tile, None)
+            self.awaiting.drop(tile)
             self.offers.pop(tile, None)
             self.latest.pop(tile, None)
             self.unwritten.discard(tile)
@@ -247,22 +273,28 @@ class Baker:
     def _shown(self, tile: TileId, version: int, baked: float, published: float) -> None:
         """The frames of ``tile`` up to ``version`` are on show: their latencies go to the book."""
         with self.cv:
-            waiting = self.expected.get(tile, [])
-            self.expected[tile] = [e for e in waiting if e[0] > version]
+            shown = self.awaiting.shown(tile, version)
             self.published += 1
-        for _, frames, handed in (e for e in waiting if e[0] <= version):
+        for frames, handed in shown:
             self.latency.add(frames, handed, baked, published)
+
+    def oldest_waiting(self) -> float | None:
+        """While the thread bakes or has tiles to bake: when the oldest frame handed to it and not yet shown was fused
+        (epoch s; inf: none). None while it has nothing to do (waiting for it would not show a frame whose bake
+        failed)."""
+        with self.cv:
+            if not (self.busy or self.to_bake):
+                return None
+            oldest = self.awaiting.oldest()
+            return math.inf if oldest is None else oldest
 
     def ready(self) -> bool:
         """Whether a round could start now: no frame's tile queued, nothing baking (an inference, one tile's, ends
         first), and (under overload) the share allows it. (Handing tiles over while a round bakes was tried: rounds
         grew, p50 3.8 s against 1.9 s, RSS 1.9 GB.)"""
         with self.cv:
-            return not self.busy and not any(self._framed(t) for t in self.to_bake) and (
-                time.monotonic() >= self._next or not self._overloaded())
-
-    def _overloaded(self) -> bool:
-        return self.load() > SHED_AT
+            return not self.busy and not any(self.awaiting.framed(t) for t in self.to_bake) and \
+                not self.shed.holds(self.awaiting.oldest())
 
     def _inferable(self) -> TileId | None:
         """The tile to infer next (the longest waiting of those not inferred in the last ``infer_every_s``), when
@@ -271,7 +303,7 @@ class Baker:
         if not self.to_infer or self.to_bake:
             return None
         now, anyway = time.monotonic(), self.done or self.flushing
-        if self._overloaded() and not anyway:
+        if self.shed.overloaded() and not anyway:
             return None
         starve = None if anyway or not self.frames_waiting() else now - self.infer_starve_s
         due = (t for t, since in self.to_infer.items() if anyway or (
@@ -282,11 +314,6 @@ class Baker:
             self.inferred_at[tile] = now
         return tile
 
-    def _framed(self, tile: TileId) -> bool:
-        """Whether a frame waits for the tile's bake (under the lock; a tile offered only for its neighbours' frames,
-        the seams across the border, is expected with no frames)."""
-        return any(frames for _, frames, _ in self.expected.get(tile, ()))
-
     def _round(self) -> set[TileId]:
         """The tiles the next round may take now (under the lock): those a frame waits for; a tile offered only for
         its neighbours' frames once none such waits and the fuse thread holds none, or once it has waited
@@ -294,7 +321,7 @@ class Baker:
         if self.done or self.flushing:
             return set(self.to_bake)
         now = time.monotonic()
-        framed = {t for t in self.to_bake if self._framed(t)}
+        framed = {t for t in self.to_bake if self.awaiting.framed(t)}
         if not framed and not self.frames_waiting():
             return set(self.to_bake)
         return framed | {t for t in self.to_bake - framed
@@ -313,11 +340,11 @@ class Baker:
                     return None
                 self.cv.wait(0.05 if self.to_infer or self.to_bake else 0.5)
             t0 = time.monotonic()
-            self.shedding = False
-            while not self.done and time.monotonic() < self._next and self._overloaded():
-                self.shedding = True
-                self.cv.wait(min(0.05, self._next - time.monotonic()))
-            self.held_s += time.monotonic() - t0
+            self.shed.shedding = False
+            while not self.done and self.shed.holds(self.awaiting.oldest()):
+                self.shed.shedding = True
+                self.cv.wait(max(min(0.05, self.shed.next - time.monotonic()), 0.001))
+            self.shed.held_s += time.monotonic() - t0
             take = self._round() | take  # (what was offered while the share held the round back)
             self.to_bake -= take
             for t in take:
@@ -355,8 +382,7 @@ class Baker:
                     self.busy = False
                     now = time.monotonic()
                     if not later:  # (an inference runs only when nothing is shed)
-                        self._next = now + (now - t0) * (1 - self.share) / self.share + (
-                            self.retry_s if self.error else 0)
+                        self.shed.after(now - t0, self.retry_s if self.error else 0.0)
                     if self.error is None:
                         self.retry_s = 0.0
                     self.cv.notify_all()

@@ -143,7 +143,6 @@ class Ingest:
         if self.occupancy is not None:
             self.occupancy.observe(msg, out)
         decode_s, fuse_s = t1 - t0, time.perf_counter() - t1
-        self.inbox.took(decode_s + fuse_s)
         T = out["T_wc"]
         yaw = heading_deg(T)
         self.ledger.handled(msg, out, FrameTimes(received, started, time.time()), decode_s, fuse_s, yaw)

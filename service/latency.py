@@ -15,7 +15,7 @@ from enum import Enum
 
 import numpy as np
 
-__all__ = ["Stage", "FrameTimes", "LatencyBook"]
+__all__ = ["Awaiting", "FrameTimes", "LatencyBook", "Stage"]
 
 
 class Stage(str, Enum):
@@ -65,3 +65,36 @@ class LatencyBook:
                             "share": round(float(a[:, k].sum() / max(total.sum(), 1e-12)), 3)}
                   for k, s in enumerate(Stage)}
         return {"p50": ms(total, 50), "p95": ms(total, 95), "p99": ms(total, 99), "n": int(len(a)), "stages": stages}
+
+
+class Awaiting:
+    """The frames handed to the bake and not shown yet: per tile, in order, (version, the frames in it, handed at);
+    those a publication shows go to :attr:`book`. Not locked: the bake thread's lock guards it."""
+
+    def __init__(self) -> None:
+        self.tiles: dict[tuple[int, int], list[tuple[int, list[FrameTimes], float]]] = {}
+        self.book = LatencyBook()
+
+    def add(self, tile: tuple[int, int], version: int, frames: list[FrameTimes], handed: float) -> None:
+        """``frames`` are in the tile's ``version``, handed to the bake at ``handed`` (epoch s)."""
+        self.tiles.setdefault(tile, []).append((version, frames, handed))
+
+    def drop(self, tile: tuple[int, int]) -> None:
+        self.tiles.pop(tile, None)
+
+    def shown(self, tile: tuple[int, int], version: int) -> list[tuple[list[FrameTimes], float]]:
+        """The tile up to ``version`` is on show: its frames and when they were handed over, forgotten here (for
+        :meth:`LatencyBook.add`, outside the lock)."""
+        waiting = self.tiles.get(tile, [])
+        self.tiles[tile] = [e for e in waiting if e[0] > version]
+        return [(frames, handed) for v, frames, handed in waiting if v <= version]
+
+    def framed(self, tile: tuple[int, int]) -> bool:
+        """Whether a frame waits for the tile's bake (a tile offered only for its neighbours' frames, the seams
+        across the border, waits with none)."""
+        return any(frames for _, frames, _ in self.tiles.get(tile, ()))
+
+    def oldest(self) -> float | None:
+        """When the oldest frame waiting was fused (epoch s; None: none waits)."""
+        return min((frames[0].fused for waiting in self.tiles.values() for _, frames, _ in waiting if frames),
+                   default=None)

@@ -35,6 +35,8 @@ class WorkerStats:
     checkpoint_deferred_s: float = 0.0  # checkpoints due but put off until the bake thread could take them
     fuse_s: float = 0.0
     decode_s: float = 0.0
+    fuse_held_s: float = 0.0  # the fuse thread waiting for the bake to catch up ([service] bake_lag_s)
+    last_held: float | None = None  # epoch s when it last waited so
     first_received: float | None = None  # epoch seconds
     last_fused: float | None = None
 
@@ -120,6 +122,17 @@ class Ledger:
         with self.lock:
             for t in tiles:
                 self.pending.setdefault(t, []).append(times)
+
+    def oldest_pending(self) -> float | None:
+        """When the oldest frame fused since its tile's checkpoint was fused (epoch s; None: none waits)."""
+        with self.lock:
+            return min((frames[0].fused for frames in self.pending.values() if frames), default=None)
+
+    def held(self, seconds: float, now: float) -> None:
+        """The fuse thread waited ``seconds`` for the bake (up to ``now``, epoch s)."""
+        with self.lock:
+            self.stats.fuse_held_s += seconds
+            self.stats.last_held = now
 
     def take_pending(self, tile: TileId) -> list[FrameTimes]:
         """The frames fused into ``tile`` since its last checkpoint (forgotten here: the checkpoint has them)."""

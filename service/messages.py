@@ -100,7 +100,7 @@ class Load(StrEnum):
     """The state a worker's status reports (``state``): whether it keeps up with the frames offered."""
 
     NORMAL = "normal"  # every queue short, every round baked as soon as frames fill it
-    BEHIND = "behind"  # frames wait in a queue (more than a twentieth of one): the latency grows, none is lost
+    BEHIND = "behind"  # frames wait in a queue (more than a twentieth of one), or for the bake: the latency grows
     SHEDDING = "shedding"  # bake rounds are held back so that fusion keeps up, or a frame was dropped (10 s)
 
 

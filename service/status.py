@@ -41,18 +41,21 @@ class StatusSources:
 
 def load_state(ledger: Ledger, inbox: FairInbox, shedding: bool, now: float) -> Load:
     """:class:`Load` now: shedding while the bake rounds are held back or a frame was dropped in the last 10 s,
-    behind while a robot's queue holds more than a twentieth of its frames (call under the ledger's lock)."""
-    last_drop = ledger.stats.last_drop
-    if shedding or (last_drop is not None and now - last_drop < 10):
+    behind while a robot's queue holds more than a twentieth of its frames or the fuse thread waited for the bake in
+    the last 2 s (call under the ledger's lock)."""
+    st = ledger.stats
+    if shedding or (st.last_drop is not None and now - st.last_drop < 10):
         return Load.SHEDDING
-    return Load.BEHIND if inbox.fill() > 0.05 else Load.NORMAL
+    held = st.last_held is not None and now - st.last_held < 2
+    return Load.BEHIND if held or inbox.fill() > 0.05 else Load.NORMAL
 
 
 def _bake_part(b: Baker) -> dict:
     with b.cv:
         return {"tiles_to_bake": len(b.to_bake), "tiles_published": b.published, "bakes": b.bakes,
-                "bake_s": round(b.bake_s, 2), "bake_share": b.share, "bake_held_s": round(b.held_s, 2),
-                "bake_shedding": b.shedding, "tiles_to_infer": len(b.to_infer), "inferred": b.live.inferred,
+                "bake_s": round(b.bake_s, 2), "bake_share": b.shed.share,
+                "bake_held_s": round(b.shed.held_s, 2), "bake_shedding": b.shed.shedding,
+                "tiles_to_infer": len(b.to_infer), "inferred": b.live.inferred,
                 "infer_s": round(b.infer_s, 2), "latency_ms": b.latency.summary()}
 
 
@@ -64,7 +67,7 @@ def status_message(s: StatusSources) -> dict:
         st, now = s.ledger.stats, time.time()
         return {"schema": STATUS_SCHEMA, "site": s.keys.site, "floor": s.keys.floor, "worker": s.name,
                 "uptime_s": round(now - s.started, 1),
-                "state": load_state(s.ledger, s.inbox, s.baker.shedding, now).value,
+                "state": load_state(s.ledger, s.inbox, s.baker.shed.shedding, now).value,
                 "load_average": [round(v, 2) for v in os.getloadavg()],
                 "frames_received": st.received, "frames_fused": st.fused,
                 "fps": round(s.ledger.fps(now), 2), "first_received": st.first_received, "last_fused": st.last_fused,
@@ -74,7 +77,7 @@ def status_message(s: StatusSources) -> dict:
                 "queries": s.answers.snapshot(), "tiles_dirty": len(s.cache.dirty),
                 "tile_frames_replayed": st.tile_frames_replayed, "resends": dict(st.resends), **bake,
                 "checkpoint_deferred_s": round(st.checkpoint_deferred_s, 2),
-                "checkpoint_s": round(st.checkpoint_s, 2),
+                "checkpoint_s": round(st.checkpoint_s, 2), "fuse_held_s": round(st.fuse_held_s, 2),
                 "fuse_ms": round(1000 * st.fuse_s / max(st.fused, 1), 1),
                 "decode_ms": round(1000 * st.decode_s / max(st.received, 1), 1),
                 "robots": dict(s.ledger.robots), "rss_mb": round(psutil.Process().memory_info().rss / 2**20, 1),

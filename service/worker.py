@@ -14,6 +14,7 @@ fused twice.
 
 from __future__ import annotations
 
+import math
 import os
 import threading
 import time
@@ -33,7 +34,7 @@ from parkingtwin.tiles.store import TileStore
 from .baker import BakeHooks, Baker, BakeSchedule
 from .checkpoints import Checkpoints
 from .durable import Durable
-from .inbox import FairInbox
+from .inbox import FairInbox, Refusal
 from .ingest import Ingest, store_gone
 from .keys import Keys
 from .ledger import Ledger, WorkerStats
@@ -90,7 +91,8 @@ class Worker:
         self.keys = keys = Keys(site, floor)
         sp = params.service
         self.ledger = Ledger(sp.max_robots)
-        self.inbox = FairInbox(sp.queue, int(sp.queue_mb * 2**20), sp.max_robots, sp.queue_s)
+        self.inbox = FairInbox(sp.queue, int(sp.queue_mb * 2**20), sp.max_robots, sp.queue_s,
+                               lambda robot: self.ledger.dropped(robot, Refusal.QUEUE_LATE.value, time.time()))
         self.updates = TileUpdates(session, store, keys, name, owns=self._owns)
         self.trajectories = Trajectories(sp.trajectory_points, sp.trajectory_step_m, sp.max_robots)
         self.transport = Transport(session, keys, name, self.inbox, self.ledger, FrameLimits(sp.max_pixels,
@@ -109,6 +111,8 @@ class Worker:
         self._occupancy_later = False  # sharded, without range 0: occupancy starts if this worker takes range 0
         self.started = time.time()
         self._closing = threading.Event()  # set by close(): background work stops
+        self._busy_since: float | None = None  # when the fuse thread, busy since, last ended a frame (monotonic s)
+        self._waited_s = 0.0  # ... and how long it has waited for the bake since
 
     def _hear(self, durable: Durable) -> None:
         """What the written checkpoints hold, told to the robots (acks) and a sharded worker's peers (its status):
@@ -241,18 +245,12 @@ class Worker:
         last_bake = last_commit = last_status = last_frame = last_item = time.monotonic()
         connected = self.transport.connected
         while not stop.is_set():
-            # a store that cannot be written pauses fusion: frames wait in the inbox (bounded; past it they are
-            # dropped and counted per robot) until the committer's retries get through
-            if self.committer.error is None:
-                item = self.inbox.get(0.05)
-            else:
-                item = None
-                stop.wait(0.05)
+            item = self._take(stop)
             while not self.transport.admin.empty():
                 self.remove(self.transport.admin.get_nowait())
             now = time.monotonic()
             if item is not None:
-                self.ingest.handle_safe(item)
+                self._fuse(item)
                 last_frame = last_item = now
             elif connected is not None and connected.snapshot():
                 last_frame = now  # a connected robot that sends nothing yet is not idleness
@@ -272,6 +270,44 @@ class Worker:
             if idle_exit_s is not None and now - last_frame > idle_exit_s and self.inbox.empty() \
                     and (self.stats.received or (connected is not None and connected.seen)):
                 break
+
+    def _take(self, stop: threading.Event) -> tuple | None:
+        """The next frame, or None after 50 ms. A store that cannot be written pauses fusion, and so does a bake
+        that has fallen ``[service] bake_lag_s`` behind (counted): frames wait in the inbox meanwhile (bounded in
+        frames, bytes and, by ``queue_s``, time; past that they are refused and counted per robot) until the
+        committer's retries get through or the bake catches up."""
+        held = self.committer.error is not None or self._held(self.params.service.bake_lag_s)
+        t0 = time.monotonic()
+        if held:
+            stop.wait(0.05)
+            if self.committer.error is None:
+                self.ledger.held(time.monotonic() - t0, time.time())
+                self._waited_s += time.monotonic() - t0
+            return None
+        item = self.inbox.get(0.05)
+        if item is None or time.monotonic() - t0 > 0.002:
+            self._busy_since, self._waited_s = None, 0.0  # it waited for a frame: the fuse thread was idle
+        return item
+
+    def _held(self, lag_s: float) -> bool:
+        """Whether the fuse thread waits for the bake: while it bakes, a frame fused has waited ``lag_s`` to be shown
+        (0: never waits)."""
+        handed = self.baker.oldest_waiting() if lag_s else None
+        if handed is None:
+            return False
+        fused = self.ledger.oldest_pending()
+        return time.time() - min(handed, math.inf if fused is None else fused) > lag_s
+
+    def _fuse(self, item: tuple) -> None:
+        """Handle one frame (service/ingest.py) and tell the inbox the fuse thread's pace: the time since it last
+        ended one while it was busy all along (its checkpoints included), else this frame's, and apart its waits for
+        the bake since."""
+        t0 = time.monotonic()
+        self.ingest.handle_safe(item)
+        end = time.monotonic()
+        waited, self._waited_s = self._waited_s, 0.0
+        self.inbox.took(end - (t0 if self._busy_since is None else self._busy_since) - waited, waited)
+        self._busy_since = end
 
     def _checkpoint_round(self, now: float, last_bake: float, last_commit: float) -> tuple[float, bool]:
         """The bake reads the fused tiles from memory as soon as it can; the commits (a dense tile's state is 26 MB,

@@ -16,7 +16,10 @@ def test_demo_runs_the_live_service(tmp_path):
     out = json.loads(r.stdout.strip().splitlines()[-1])
     for key in ("frames_sent", "frames_fused", "drops", "rejects", "tiles_published", "psnr", "ssim", "seconds"):
         assert key in out
-    assert out["frames_sent"] == 40 and out["frames_fused"] == 40 and out["drops"] == 0 and out["rejects"] == 0
+    assert out["frames_sent"] == 40 and out["frames_fused"] == 40 and out["rejects"] == 0
+    # every frame in the twin: one the worker refused for waiting too long on a loaded machine ([service] queue_s) is
+    # counted, and its robot sent it again
+    assert out["acks"]["unacked"] == 0 and out["drops"] <= out["acks"]["resent"], out
     assert out["tiles_published"] >= 1 and out["psnr"] > 15 and out["dashboard"].startswith("http://127.0.0.1:")
     scene = trimesh.load(tmp_path / "twin.glb", force="scene")
     assert len(scene.geometry) >= 4

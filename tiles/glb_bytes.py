@@ -162,28 +162,32 @@ def part_states(glb: bytes) -> dict[str, np.ndarray]:
             if isinstance(m.get("extras"), dict) and STATE_EXTRA in m["extras"]}
 
 
-def _put_states(gltf: dict, states: dict[str, bytes]) -> None:
+def _put_states(gltf: dict, states: dict[str, bytes], check: bool = True) -> None:
     """Each named part's texel-state PNG (part name -> bytes) into its mesh's extras; ValueError names a part the
-    GLB does not have, or bytes that are not a texel-state image."""
+    GLB does not have, or (with ``check``) bytes that are not a texel-state image."""
     meshes = {m.get("name"): m for m in gltf.get("meshes", [])}
     for name, png in states.items():
         entry = state_extra(png)
-        decode_state(entry[STATE_EXTRA])  # raises on what is not one
+        if check:
+            decode_state(entry[STATE_EXTRA])  # raises on what is not one
         if name not in meshes:
             raise ValueError(f"part {name!r}: no part of that name in the GLB")
         mesh = meshes[name]
         mesh["extras"] = {**(mesh.get("extras") or {}), **entry}
 
 
-def replace_part_images(glb: bytes, images: dict[str, bytes], scene_extras: dict | None = None) -> bytes:
+def replace_part_images(glb: bytes, images: dict[str, bytes], scene_extras: dict | None = None,
+                        check_states: bool = True) -> bytes:
     """``glb`` with the base-colour image of each named part replaced by ``images[name]`` (JPEG or PNG bytes), the
     texel states of those named ``<part>.state`` (:func:`parkingtwin.tiles.export.state_part`; PNG bytes) put into
     their mesh's extras, and ``scene_extras`` merged into the scene's extras (a tile's version and frames).
-    ValueError names a part the GLB has no texture for, or an image that is neither JPEG nor PNG."""
+    ValueError names a part the GLB has no texture for, or an image that is neither JPEG nor PNG (or, with
+    ``check_states``, texel states that do not decode as such: a bake's own :func:`encode_state` output need not,
+    which saves decoding 800 x 800 PNGs on every live bake)."""
     gltf, binary = split_glb(glb)
     where = _part_image(gltf)
     states = {name: images[state_part(name)] for name in where if state_part(name) in images}
-    _put_states(gltf, states)
+    _put_states(gltf, states, check_states)
     data = {}
     for name, image in images.items():
         if name in (state_part(k) for k in states):

@@ -55,6 +55,11 @@ class LiveBake:
     base: int = 0
 
 
+def _copy(sums: torch.Tensor, whole: bool) -> torch.Tensor:
+    """A state's (C, M) sums copied whole, or (unchanged: not read) none of them ((C, 0))."""
+    return sums.clone() if whole else sums[:, :0]
+
+
 class LiveBakes:
     """The last bakes of at most ``keep`` tiles (an (N, N, 3) texture and its masks each: about 3 MB on the demo);
     ``infer``: the never-seen texels inferred (:func:`parkingtwin.tiles.bake.bake_tile`), at once or, by a bake
@@ -124,9 +129,11 @@ class LiveBakes:
         now = infer and self.with_inference
         with self.lock:
             previous = self.previous.get(t)
-        with state.lock:  # walls and ceiling whole (a few MB); the floor window by window, below
-            light = TileState(t, state.floor[:, :0], state.wall.clone(), offer.version, FrameLog(),
-                              ceiling=state.ceiling.clone())
+        parts = changed_parts(offer.changed if previous is not None else None)
+        with state.lock:  # changed walls and ceiling whole (a few MB; the rest is the last bake's); the floor window
+            # by window, below
+            light = TileState(t, state.floor[:, :0], _copy(state.wall, Surface.WALL in parts), offer.version,
+                              FrameLog(), ceiling=_copy(state.ceiling, Surface.CEILING in parts))
         own = lambda _, ys, xs: self._read(state, self.n, ys, xs)  # noqa: E731
         if previous is None:
             baked, _, glb = bake_one(self.store, t, light, self._halo(own), self._options(now),
@@ -136,14 +143,14 @@ class LiveBakes:
             last, last_glb = previous
             baked = bake_tile(self.store, t, light, self._halo(own), self._options(now), previous=last,
                               changed=offer.changed, stamp=(offer.version, offer.frames))
-            textures = self._textures(baked, changed_parts(offer.changed))
-            glb = replace_part_images(last_glb, textures, glb_stamp(t, offer.version, offer.frames))
+            textures = self._textures(baked, parts)
+            glb = replace_part_images(last_glb, textures, glb_stamp(t, offer.version, offer.frames),
+                                      check_states=False)
             out = LiveBake(glb, textures, last.version)
         with self.lock:
             self._keep(t, baked, out.glb)
             self.device[t] = state.floor.device
             if self.with_inference and not now:
-                parts = changed_parts(offer.changed if previous is not None else None)
                 self.uninferred[t] = self.uninferred.get(t, set()) | parts
             if previous is not None:
                 self.incremental += 1
@@ -188,7 +195,7 @@ class LiveBakes:
         baked = replace(infer_parts(self.store, last, parts, device, self._band, self.mode, self._ceiling_band,
                                     self._wall_band), version=version)
         textures = self._textures(baked, parts)
-        glb = replace_part_images(last_glb, textures, glb_stamp(tile, version, baked.frames))
+        glb = replace_part_images(last_glb, textures, glb_stamp(tile, version, baked.frames), check_states=False)
         with self.lock:
             if self.previous.get(tile) is previous:  # (not baked again meanwhile)
                 self._keep(tile, baked, glb)

@@ -56,6 +56,9 @@ def frame_message(ds, i: int, robot: str = "r1", seq: int | None = None) -> byte
 # camera's registration to the map carries a correction from frame to frame (parkingtwin/registration.py), so a robot
 # that starts at frame 10, or a worker that restarts, registers the same frame from another history.
 EXACT_POSES = "[registration]\nenabled = false\n"
+# A test that checks every frame sent is fused once, on the first try, lets frames wait as long as they must: the
+# worker's default bound in time ([service] queue_s) refuses, counted, what waits past it on a loaded machine.
+EVERY_FRAME = "queue_s = 0.0\n"
 
 
 def assert_same_twin(a, b, rtol: float = 1e-4) -> None:

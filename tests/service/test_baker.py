@@ -70,9 +70,9 @@ def test_rounds_take_at_most_their_share(rounds, share):
     gaps = [b - a for a, b in zip(rounds, rounds[1:], strict=False)]
     assert len(gaps) >= 2
     if share == 1.0:  # back to back
-        assert max(gaps) < ROUND_S * 2 and b.held_s < 0.1
+        assert max(gaps) < ROUND_S * 2 and b.shed.held_s < 0.1
     else:  # each round waits three of its own lengths: bakes take a quarter of the time
-        assert min(gaps) > ROUND_S / share * 0.9 and b.held_s > 0.5
+        assert min(gaps) > ROUND_S / share * 0.9 and b.shed.held_s > 0.5
         assert ROUND_S * len(rounds) / (rounds[-1] + ROUND_S - rounds[0]) < share * 1.3
 
 
@@ -83,12 +83,12 @@ def test_rounds_are_shed_only_under_load(rounds):
     b = _baker(lambda *a: None, share=0.25, load=lambda: load["fill"]).start()
     _keep_busy(b, 0.8)
     light = len(rounds)
-    assert b.held_s < 0.1 and not b.shedding
+    assert b.shed.held_s < 0.1 and not b.shed.shedding
     load["fill"] = 0.5
     _keep_busy(b, 1.2)
     heavy = len(rounds) - light
     b.close()
-    assert light >= 6 and heavy <= 4 and b.held_s > 0.5
+    assert light >= 6 and heavy <= 4 and b.shed.held_s > 0.5
 
 
 def test_close_does_not_wait_for_the_share(rounds):
@@ -283,3 +283,18 @@ def test_a_fenced_workers_bakes_stay_out_of_the_store():
     b.unwritten = set(b.latest)
     b.write_baked(everything=True)
     assert written == [((0, 0), 3, ("0of2", 3))] and fenced == [(1, 0)] and not b.unwritten
+
+
+def test_the_oldest_frame_waiting_is_said_while_the_bake_has_work():
+    """What the fuse thread waits on: the oldest frame handed over and not shown, while the thread has work (a frame
+    of a bake that failed, left with no round to come, holds nothing up)."""
+    b = _baker(lambda *a: None)
+    b.expect((0, 0), 1, [FrameTimes(99.0, 99.5, 100.0), FrameTimes(100.0, 100.5, 101.0)], 102.0)
+    assert b.oldest_waiting() is None  # nothing to bake
+    b.offer({(0, 0): OFFER})
+    assert b.oldest_waiting() == 100.0
+    b.expect((1, 0), 1, [], 102.0)  # a tile baked for its neighbours' frames only
+    b.offer({(1, 0): _offer((1, 0))})
+    assert b.oldest_waiting() == 100.0
+    b.start().close()  # (the stub store cannot bake: the round fails)
+    assert b.awaiting.framed((0, 0)) and b.oldest_waiting() is None

@@ -1,5 +1,7 @@
 """The worker's inbox: bounded per robot, in bytes, in robots, and in the time a frame would wait to be fused."""
 
+import time
+
 from parkingtwin.service.inbox import FairInbox, Refusal
 
 
@@ -32,3 +34,35 @@ def test_a_frame_that_would_wait_past_queue_s_is_refused_on_arrival():
         box.took(1.0)  # ... a machine that slows down for long does
     assert box.frame_s == 1.0
     assert box.qsize() == 6
+
+
+def test_a_frame_let_in_that_waits_past_queue_s_is_refused_when_taken():
+    """A frame let in on the pace then is refused when the fuse thread comes to it too late (the machine slowed
+    after it came), and its robot is told; before the 8th frame timed nothing is bounded in time."""
+    late = []
+    box = FairInbox(frames_per_robot=100, max_bytes=10**9, max_robots=8, max_wait_s=0.2, on_late=late.append)
+    box.put("a", 1, lambda: "early")
+    time.sleep(0.3)
+    assert box.get_nowait() == "early" and late == []  # warming up: no bound yet
+    for _ in range(8):
+        box.took(0.001)
+    for k in range(2):
+        assert box.put("a", 1, lambda k=k: f"a{k}") is None  # let in: at this pace they would wait 2 ms
+    time.sleep(0.3)
+    assert box.put("b", 1, lambda: "b0") is None
+    assert box.get_nowait() == "b0" and late == ["a"]  # a's first waited 0.3 s: gone, counted; then b's turn
+    assert box.get_nowait() is None and late == ["a", "a"]
+    assert box.qsize() == 0 and box.total == 0
+
+
+def test_the_pace_counts_the_fuse_threads_waits_for_the_bake():
+    """Frames back to back after a wait for the bake: the median frame is quick, the pace is not."""
+    box = FairInbox(frames_per_robot=100, max_bytes=10**9, max_robots=8, max_wait_s=1.0)
+    for _ in range(15):
+        box.took(0.1)
+    box.took(0.1, held_s=1.6)
+    assert abs(box.frame_s - (0.1 + 1.6 / 16)) < 1e-9
+    assert box.put("a", 1, lambda: 0) is None
+    for k in range(4):
+        box.put("a", 1, lambda k=k: k)
+    assert box.put("a", 1, lambda: 9) is Refusal.QUEUE_LATE  # the 6th would wait 6 x 0.2 s

@@ -81,3 +81,31 @@ def test_the_live_twin_equals_a_whole_bake_of_the_stored_state(tiny_ds, tiny_sto
             got = shown[part].astype(int)
             assert got.shape == expect.shape, (key, part)
             assert np.abs(got - expect.astype(int)).max() <= 1, (key, part, int(np.abs(got - expect).max()))
+
+
+def test_a_bake_fallen_behind_holds_the_fuse_thread_and_the_status_says_so(tiny_ds, tiny_store, monkeypatch):
+    """While a frame fused has waited ``bake_lag_s`` to be shown, the fuse thread takes no frame (they wait in the
+    queue, where ``queue_s`` would bound them) and the status says the worker is behind; every frame is fused."""
+    from parkingtwin.tiles.incremental import LiveBakes
+
+    slow = LiveBakes.bake
+
+    def bake(self, offer, infer=True):  # a bake four times a tiny tile's on this machine
+        time.sleep(0.4)
+        return slow(self, offer, infer)
+
+    monkeypatch.setattr(LiveBakes, "bake", bake)
+    ds = IcparkDataset(tiny_ds)
+    states = set()
+    with worker_in_process(tiny_store(), status_every_s=0.2, bake_lag_s=0.3, bake_every_s=0.1) as (worker, cs, _):
+        for i in range(12):
+            cs.put(KEYS.frames("r1"), frame_message(ds, i), congestion_control=zenoh.CongestionControl.BLOCK)
+            time.sleep(0.05)
+        end = time.monotonic() + 120
+        while worker.stats.fused < 12 and time.monotonic() < end:
+            states.add(worker.status_message()["state"])
+            time.sleep(0.05)
+        assert worker.wait_baked(60)
+        status = worker.status_message()
+    assert worker.stats.fused == 12 and status["drops"] == {}, status
+    assert status["fuse_held_s"] > 0.2 and "behind" in states, (status["fuse_held_s"], states)

@@ -22,7 +22,7 @@ import msgpack
 import pytest
 import zenoh
 from netns import Net, netns_available
-from svc_helpers import EXACT_POSES, STARTED, assert_same_twin, finish, start, wait_ready
+from svc_helpers import EVERY_FRAME, EXACT_POSES, STARTED, assert_same_twin, finish, start, wait_ready
 from test_worker import KEYS, offline
 
 from parkingtwin.service.keys import EVERY_WORKER
@@ -126,7 +126,7 @@ def test_cuts_heals_and_a_killed_router_lose_no_frame_and_fuse_none_twice(net, t
     cfg = tmp_path / "zenoh.json5"
     cfg.write_text(_ZENOH)
     (tmp_path / "p.toml").write_text("[service]\nbake_every_s = 0.3\ncommit_every_s = 0.5\nstatus_every_s = 0.3\n"
-                                     + EXACT_POSES)
+                                     + EVERY_FRAME + EXACT_POSES)
     ep = lambda addr: f"tcp/{addr}:{_PORT}"  # noqa: E731
     z = ["--config", str(cfg), "--json"]
     routers = {

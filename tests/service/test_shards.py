@@ -11,7 +11,7 @@ import msgpack
 import pytest
 import s3fs
 import zenoh
-from svc_helpers import EXACT_POSES, assert_same_twin, finish, frame_message, start, wait_ready
+from svc_helpers import EVERY_FRAME, EXACT_POSES, assert_same_twin, finish, frame_message, start, wait_ready
 from test_worker import KEYS, offline
 
 from parkingtwin.errors import InputError
@@ -70,10 +70,10 @@ def test_a_killed_workers_tiles_are_taken_over_and_every_frame_fused_once(where,
     else:
         live = str(local)
     (tmp_path / "p.toml").write_text("[service]\nbake_every_s = 0.3\ncommit_every_s = 0.3\nstatus_every_s = 0.3\n"
-                                     + EXACT_POSES)
+                                     + EVERY_FRAME + EXACT_POSES)
     # wa commits seldom: when it is killed it holds fused frames it has not committed, which wb must fuse again
     (tmp_path / "a.toml").write_text("[service]\nbake_every_s = 0.3\ncommit_every_s = 2.0\nstatus_every_s = 0.3\n"
-                                     + EXACT_POSES)
+                                     + EVERY_FRAME + EXACT_POSES)
     ep = f"tcp/127.0.0.1:{free_port()}"
     router = start("router", "--listen", ep, "--json")
     wait_ready(router)

@@ -15,7 +15,7 @@ import pytest
 import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from svc_helpers import EXACT_POSES, assert_same_twin, finish, start, wait_ready, worker_in_process
+from svc_helpers import EVERY_FRAME, EXACT_POSES, assert_same_twin, finish, start, wait_ready, worker_in_process
 
 from parkingtwin.datasets import IcparkDataset
 from parkingtwin.params import DatasetParams, ExposureParams, Params, RegistrationParams
@@ -45,7 +45,7 @@ def test_three_robots_give_the_offline_twin(tiny_ds, tiny_store, tmp_path):
     live, ref = tiny_store("live"), tiny_store("ref")
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
-    (tmp_path / "p.toml").write_text(EXACT_POSES)
+    (tmp_path / "p.toml").write_text("[service]\n" + EVERY_FRAME + EXACT_POSES)
     worker = start("worker", "--store", str(live), "--listen", ep, "--idle-exit", "4", "--params",
                    str(tmp_path / "p.toml"), "--json")
     wait_ready(worker)
@@ -107,7 +107,7 @@ def test_a_raw_robot_is_self_calibrated_live_as_offline(tiny_ds, tiny_store):
     frame as reconstruct does it (which primes its vignetting first; here it does not, as a live worker cannot)."""
     live, ref = tiny_store("live"), tiny_store("ref")
     ep = f"tcp/127.0.0.1:{free_port()}"
-    (live.parent / "p.toml").write_text(EXACT_POSES)
+    (live.parent / "p.toml").write_text("[service]\n" + EVERY_FRAME + EXACT_POSES)
     worker = start("worker", "--store", str(live), "--listen", ep, "--idle-exit", "4", "--params",
                    str(live.parent / "p.toml"), "--json")
     wait_ready(worker)
