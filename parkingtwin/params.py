@@ -254,13 +254,13 @@ class ServiceParams:
     queue_mb: float = 512.0  # payloads waiting, all robots; shared fairly (service/inbox.py): at most twice this
     max_robots: int = 64  # robots with frames waiting at once
     # a frame that would wait longer than this to be fused (its robot's frames before it, the robots served in turn,
-    # at the fuse thread's pace now, its waits for the bake included) is refused on arrival, counted as queue_late
-    # (its robot sends it again later); 0: no bound in time. With bake_lag_s it bounds a frame's latency on a machine
-    # that cannot keep up: frames are refused and counted, not shown a minute late
+    # at the fuse thread's pace now), or has waited that long when the fuse thread comes to it, is refused, counted
+    # as queue_late (its robot sends it again later); 0: no bound in time. With bake_lag_s it bounds a frame's
+    # latency on a machine that cannot keep up: frames are refused and counted, not shown a minute late
     queue_s: float = 2.0
     # the fuse thread takes no frame while one fused has waited this long to be shown (the bake behind): frames wait
     # in the queue meanwhile, where queue_s bounds them; 0: never waits
-    bake_lag_s: float = 1.0
+    bake_lag_s: float = 2.0
     # the coalescing window: dirty tiles are checkpointed, baked and published at most this often (once the bake
     # can take them); 3 s rounds gave a frame-to-update latency of p50 5.3 s, p95 9.1 s (demo 640 x 360, 10 frames/s)
     bake_every_s: float = 0.25

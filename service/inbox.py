@@ -36,7 +36,7 @@ class FairInbox:
         self.max_wait_s = max_wait_s  # 0: no bound in time
         self.on_late = on_late  # called with the robot of each frame let in that waited past max_wait_s after all
         self.frame_s = 0.0  # the fuse thread's seconds a frame now: the median of the last 32 (took())
-        self._took: deque[tuple[float, float]] = deque(maxlen=32)
+        self._took: deque[float] = deque(maxlen=32)
         self.queues: OrderedDict[str, deque] = OrderedDict()  # robots with frames waiting, in serving order
         self.bytes: dict[str, int] = {}
         self.total = 0
@@ -102,15 +102,15 @@ class FairInbox:
             del self.bytes[robot]
         return robot, (item, since)
 
-    def took(self, seconds: float, held_s: float = 0.0) -> None:
-        """The fuse thread took ``seconds`` for a frame (while busy: from the end of the one before) and, before it,
-        waited ``held_s`` for the bake. A frame's wait is judged by the median of the last 32 ``seconds`` (a worker's
-        first frames, which load tiles and warm torch up, once took seconds each: no mean of them) plus their mean
-        wait for the bake (which comes in spells: a second's wait, then frames back to back)."""
+    def took(self, seconds: float) -> None:
+        """The fuse thread took ``seconds`` for a frame (while busy: from the end of the one before, its checkpoints
+        included): the median of the last 32 is what a frame's wait is judged by on arrival (a worker's first frames,
+        which load tiles and warm torch up, once took seconds each: no mean of them). Its waits for the bake are not
+        in it: they come in spells, and as a mean over the few frames let in they once refused every frame, the queue
+        empty; a frame let in that then waits too long is refused when taken."""
         with self.cv:
-            self._took.append((seconds, held_s))
-            took = sorted(t for t, _ in self._took)
-            self.frame_s = took[len(took) // 2] + sum(h for _, h in self._took) / len(self._took)
+            self._took.append(seconds)
+            self.frame_s = sorted(self._took)[len(self._took) // 2]
 
     def get_nowait(self) -> object | None:
         return self.get(0.0)

@@ -300,13 +300,13 @@ class Worker:
 
     def _fuse(self, item: tuple) -> None:
         """Handle one frame (service/ingest.py) and tell the inbox the fuse thread's pace: the time since it last
-        ended one while it was busy all along (its checkpoints included), else this frame's, and apart its waits for
-        the bake since."""
+        ended one while it was busy all along (its checkpoints included, its waits for the bake not), else this
+        frame's."""
         t0 = time.monotonic()
         self.ingest.handle_safe(item)
         end = time.monotonic()
         waited, self._waited_s = self._waited_s, 0.0
-        self.inbox.took(end - (t0 if self._busy_since is None else self._busy_since) - waited, waited)
+        self.inbox.took(end - (t0 if self._busy_since is None else self._busy_since) - waited)
         self._busy_since = end
 
     def _checkpoint_round(self, now: float, last_bake: float, last_commit: float) -> tuple[float, bool]:

@@ -53,16 +53,3 @@ def test_a_frame_let_in_that_waits_past_queue_s_is_refused_when_taken():
     assert box.get_nowait() == "b0" and late == ["a"]  # a's first waited 0.3 s: gone, counted; then b's turn
     assert box.get_nowait() is None and late == ["a", "a"]
     assert box.qsize() == 0 and box.total == 0
-
-
-def test_the_pace_counts_the_fuse_threads_waits_for_the_bake():
-    """Frames back to back after a wait for the bake: the median frame is quick, the pace is not."""
-    box = FairInbox(frames_per_robot=100, max_bytes=10**9, max_robots=8, max_wait_s=1.0)
-    for _ in range(15):
-        box.took(0.1)
-    box.took(0.1, held_s=1.6)
-    assert abs(box.frame_s - (0.1 + 1.6 / 16)) < 1e-9
-    assert box.put("a", 1, lambda: 0) is None
-    for k in range(4):
-        box.put("a", 1, lambda k=k: k)
-    assert box.put("a", 1, lambda: 9) is Refusal.QUEUE_LATE  # the 6th would wait 6 x 0.2 s
