@@ -260,8 +260,8 @@ class ServiceParams:
     queue_s: float = 2.0
     # > 0: the fuse thread takes no frame while one fused has waited this long to be shown (the bake behind): frames
     # wait in the queue meanwhile, where queue_s bounds them. Off by default: at 2 s two robots beside two CPU-bound
-    # processes waited 6.2-7.0 s at p95 against 10.4 s without it, but fused 237-283 of 600 frames against 574 (the
-    # frames fused further apart cost more each: 82 ms against 64, four robots at 720p; benchmarks/RESULTS.md)
+    # processes waited 6.2-7.0 s at p95 against 10.4 s without it, but fused 237-283 of 600 frames against 574
+    # (benchmarks/RESULTS.md)
     bake_lag_s: float = 0.0
     # the coalescing window: dirty tiles are checkpointed, baked and published at most this often (once the bake
     # can take them); 3 s rounds gave a frame-to-update latency of p50 5.3 s, p95 9.1 s (demo 640 x 360, 10 frames/s)
