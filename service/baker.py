@@ -37,7 +37,7 @@ from parkingtwin.tiles.store import Fenced, TileStore
 
 from .latency import Awaiting, FrameTimes
 
-__all__ = ["BakeHooks", "BakeSchedule", "Baker"]
+__all__ = ["BakeHooks", "BakeSchedule", "Baker", "Shedding"]
 
 
 SHED_AT = 0.25  # the fill of a robot's queue above which bakes are shed
@@ -95,7 +95,7 @@ def _store_bake(store: TileStore, tile: TileId, version: int, glb: bytes, fence:
 
 class Shedding:
     """When a round may start under overload: while a robot's queue is more than ``SHED_AT`` full (``load()``, the
-    inbox's fill; None: always), a round of d s is followed by d (1 - share) / share of none, unless a frame has
+    inbox's fill; None: always), a round of d s is followed by d (1 - share) / share without one, unless a frame has
     waited half of ``max_lag_s`` (the fuse thread waits for the bake at the whole: holding the round longer would
     stall both). ``held_s``: the rounds' time held back; ``shedding``: whether the last round was. Not locked: the
     bake thread's lock guards it."""
