@@ -110,12 +110,15 @@ class Shedding:
     def overloaded(self) -> bool:
         return self.load() > SHED_AT
 
-    def holds(self, oldest: float | None) -> bool:
-        """Whether a round is held back now, the oldest frame waiting for it fused at ``oldest`` (epoch s; None:
-        none)."""
+    def holds(self, oldest: Callable[[], float | None]) -> bool:
+        """Whether a round is held back now; ``oldest()``: when the oldest frame waiting for it was fused (epoch s;
+        None: none), asked only with ``max_lag_s``."""
         if time.monotonic() >= self.next or not self.overloaded():
             return False
-        return not self.max_lag_s or oldest is None or time.time() - oldest < self.max_lag_s / 2
+        if not self.max_lag_s:
+            return True
+        fused = oldest()
+        return fused is None or time.time() - fused < self.max_lag_s / 2
 
     def after(self, round_s: float, extra_s: float = 0.0) -> None:
         """A round took ``round_s``: the next may start that share of the time later, and ``extra_s`` after."""
@@ -294,7 +297,7 @@ class Baker:
         grew, p50 3.8 s against 1.9 s, RSS 1.9 GB.)"""
         with self.cv:
             return not self.busy and not any(self.awaiting.framed(t) for t in self.to_bake) and \
-                not self.shed.holds(self.awaiting.oldest())
+                not self.shed.holds(self.awaiting.oldest)
 
     def _inferable(self) -> TileId | None:
         """The tile to infer next (the longest waiting of those not inferred in the last ``infer_every_s``), when
@@ -341,7 +344,7 @@ class Baker:
                 self.cv.wait(0.05 if self.to_infer or self.to_bake else 0.5)
             t0 = time.monotonic()
             self.shed.shedding = False
-            while not self.done and self.shed.holds(self.awaiting.oldest()):
+            while not self.done and self.shed.holds(self.awaiting.oldest):
                 self.shed.shedding = True
                 self.cv.wait(max(min(0.05, self.shed.next - time.monotonic()), 0.001))
             self.shed.held_s += time.monotonic() - t0
