@@ -156,9 +156,10 @@ def main() -> None:
     tile = max(store.tiles, key=lambda t: store.state_info(t).get("frames", 0))
     state = store.load_state(tile)
     baked = bake_tile(store, tile, state)
-    rows = codecs(baked.floor, a.repeat)
-    print(f"tile {tile_key(tile)}: floor {baked.floor.shape[1]} x {baked.floor.shape[0]}, wall atlas "
-          f"{baked.atlas.shape[1]} x {baked.atlas.shape[0]}")
+    floor_image, atlas = baked.textures[Surface.FLOOR].image, baked.textures[Surface.WALL].image
+    rows = codecs(floor_image, a.repeat)
+    print(f"tile {tile_key(tile)}: floor {floor_image.shape[1]} x {floor_image.shape[0]}, wall atlas "
+          f"{atlas.shape[1]} x {atlas.shape[0]}")
     print("| codec | encode ms | bytes | PSNR to the texture |\n|---|---|---|---|")
     for r in rows:
         quality = "-" if r["psnr_db"] is None else "lossless" if r["psnr_db"] > 100 else f"{r['psnr_db']} dB"
@@ -166,12 +167,12 @@ def main() -> None:
     key = tile_key(tile)
     _, _, glb = bake_one(store, tile, state, options=BakeOptions(texture="jpeg"))
     bounds = store.grid.bounds(tile)
-    floor = encode_texture(baked.floor, "jpeg")
+    floor = encode_texture(floor_image, "jpeg")
     header = TileHeader("s", "f", key, 2, 1, bounds)
     whole = encode_tile(header, glb)
     floor_only = encode_tile(header, None, textures={part_name(key, Surface.FLOOR): floor}, base=1)
     both = encode_tile(header, None, base=1, textures={
-        part_name(key, Surface.FLOOR): floor, part_name(key, Surface.WALL): encode_texture(baked.atlas, "jpeg")})
+        part_name(key, Surface.FLOOR): floor, part_name(key, Surface.WALL): encode_texture(atlas, "jpeg")})
     print(f"update bytes: whole GLB (JPEG) {len(whole):,}; texture-only, floor {len(floor_only):,}; "
           f"floor and walls {len(both):,}")
     ktx2 = next((r["data"] for r in rows if "KTX2" in r["codec"]), None)

@@ -14,9 +14,9 @@ from parkingtwin.tiles.bake import neighbour_reach
 from parkingtwin.tiles.cache import TileCache
 from parkingtwin.tiles.committer import Committer, StoreError
 from parkingtwin.tiles.grid import TileId
+from parkingtwin.tiles.halo import wall_reach
 from parkingtwin.tiles.state import Changes, FrameLog
 from parkingtwin.tiles.store import TileStore
-from parkingtwin.tiles.wall_halo import wall_reach
 
 from .baker import Baker
 from .ingest import Ingest, store_gone

@@ -174,14 +174,15 @@ def bake_store(store: TileStore, tiles: list | None = None, mode: ColourMode = C
     return todo
 
 
-def bake_one(store: TileStore, tile, state, halo=None, options=None, stamp: tuple[int, int] | None = None) -> tuple:
-    """One tile's whole bake (:func:`parkingtwin.tiles.bake.bake_tile`; ``halo``, ``options``, ``stamp`` as there):
+def bake_one(store: TileStore, tile, state, sources=None, options=None, stamp: tuple[int, int] | None = None) -> tuple:
+    """One tile's whole bake (:func:`parkingtwin.tiles.bake.bake_tile`; ``sources``, ``options``, ``stamp`` as there):
     the BakedTile, its trimesh parts and its GLB (``options.texture``) stamped with the tile, version and frames (not
     stored)."""
-    from .bake import BakeOptions, Halo, bake_tile, baked_scene
+    from .bake import BakeOptions, bake_tile, baked_scene
+    from .halo import FROM_STORE
 
-    halo, options = halo or Halo(), options or BakeOptions()
-    baked = bake_tile(store, tile, state, halo, options, stamp=stamp)
+    sources, options = sources or FROM_STORE, options or BakeOptions()
+    baked = bake_tile(store, tile, state, sources, options, stamp=stamp)
     scene = baked_scene(store, baked, options.texture)
     return baked, scene, scene_glb(scene, glb_stamp(tile, baked.version, baked.frames))
 

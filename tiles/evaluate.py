@@ -38,6 +38,7 @@ from parkingtwin.eval.metrics import PsnrSum, ssim_map, vehicle_residue
 from parkingtwin.eval.occupancy import occupancy_scores
 from parkingtwin.eval.residue import vehicle_footprints
 from parkingtwin.fusion import ColourMode
+from parkingtwin.geometry import Surface
 from parkingtwin.params import GeometryParams
 from parkingtwin.seams import SeamParams
 from parkingtwin.texels import TexelState
@@ -70,10 +71,11 @@ class TwinRenderer:
             state = self.store.load_state(key)
             options = BakeOptions(self.mode, SeamParams() if self.seams else None)
             baked = bake_tile(self.store, key, state, options=options)
-            flat = lambda a: np.ascontiguousarray(a[::-1]).reshape(-1, *a.shape[2:])  # noqa: E731  (rows back to +y)
-            ceiling = ((flat(baked.ceiling), baked.ceiling_state.reshape(-1)) if baked.ceiling is not None
-                       else (np.zeros((1, 3), np.uint8), np.zeros(1, np.uint8)))
-            c = ((flat(baked.floor), baked.floor_state.reshape(-1)), (baked.wall_rgb, baked.wall_state), ceiling)
+            flat = lambda t: (np.ascontiguousarray(t.image[::-1]).reshape(-1, 3),  # noqa: E731  (rows back to +y)
+                              t.state.reshape(-1))
+            ceiling = baked.textures.get(Surface.CEILING)
+            ceiling = flat(ceiling) if ceiling is not None else (np.zeros((1, 3), np.uint8), np.zeros(1, np.uint8))
+            c = (flat(baked.textures[Surface.FLOOR]), (baked.wall_rgb, baked.wall_state), ceiling)
             self.colours[k] = c
             while len(self.colours) > self.cache_tiles:
                 self.colours.popitem(last=False)

@@ -8,7 +8,7 @@ the window it needs, not copies of them and not the store: the seam halo reads a
 memory too, one it does not from the store. A change within ``r`` of a border also changes the neighbour's bake
 (:func:`parkingtwin.tiles.bake.neighbour_reach`), and so does a ceiling change within the ceiling's own radius
 (``r_ceiling``; the ceiling, as the floor, around its change), and a wall change within ``r_wall`` columns of
-the end of a wall that runs on into the neighbour (:mod:`parkingtwin.tiles.wall_halo`): the worker offers that
+the end of a wall that runs on into the neighbour (:mod:`parkingtwin.tiles.halo`): the worker offers that
 neighbour too. A wall change farther from that end but within ``r_wall_infer`` changes only the neighbour's inferred
 wall texels: :meth:`LiveBakes.reinfer` leaves them for the next inference, no bake. Such a
 bake's GLB is the last one with the changed parts' images swapped in (:class:`LiveBake`: what a texture-only tile
@@ -33,14 +33,14 @@ from parkingtwin.fusion import ColourMode
 from parkingtwin.geometry import Surface
 from parkingtwin.seams import SeamParams, seam_radius
 
-from .bake import BakedTile, BakeOptions, Halo, bake_tile, changed_parts, infer_parts, texel_states
+from .bake import BakedTile, BakeOptions, bake_tile, changed_parts, infer_parts, texel_states
 from .build import bake_one
 from .export import encode_texture, part_name
 from .glb_bytes import encode_state, glb_stamp, replace_part_images, state_part
 from .grid import TileId, tile_key
+from .halo import HaloSources, infer_columns
 from .state import BakeOffer, FrameLog, TileState
 from .store import TileStore
-from .wall_halo import infer_columns
 
 __all__ = ["LiveBake", "LiveBakes"]
 
@@ -113,10 +113,10 @@ class LiveBakes:
         with state.lock:
             return state.ceiling.reshape(-1, self.nc, self.nc)[:, ys, xs].clone()
 
-    def _halo(self, own) -> Halo:
+    def _sources(self, own=None) -> HaloSources:
         """The neighbours' sums as the fuse thread holds them (the store's for a tile it does not), and ``own``."""
-        return Halo({Surface.FLOOR: self._band, Surface.CEILING: self._ceiling_band, Surface.WALL: self._wall_band},
-                    own)
+        return HaloSources({Surface.FLOOR: self._band, Surface.CEILING: self._ceiling_band,
+                            Surface.WALL: self._wall_band}, own)
 
     def _options(self, infer: bool) -> BakeOptions:
         return BakeOptions(self.mode, infer=infer, texture=self.texture)
@@ -134,14 +134,14 @@ class LiveBakes:
             # by window, below
             light = TileState(t, state.floor[:, :0], _copy(state.wall, Surface.WALL in parts), offer.version,
                               FrameLog(), ceiling=_copy(state.ceiling, Surface.CEILING in parts))
-        own = lambda _, ys, xs: self._read(state, self.n, ys, xs)  # noqa: E731
+        own = lambda ys, xs: self._read(state, self.n, ys, xs)  # noqa: E731
         if previous is None:
-            baked, _, glb = bake_one(self.store, t, light, self._halo(own), self._options(now),
+            baked, _, glb = bake_one(self.store, t, light, self._sources(own), self._options(now),
                                      stamp=(offer.version, offer.frames))
             out = LiveBake(glb)
         else:
             last, last_glb = previous
-            baked = bake_tile(self.store, t, light, self._halo(own), self._options(now), previous=last,
+            baked = bake_tile(self.store, t, light, self._sources(own), self._options(now), previous=last,
                               changed=offer.changed, stamp=(offer.version, offer.frames))
             textures = self._textures(baked, parts)
             glb = replace_part_images(last_glb, textures, glb_stamp(t, offer.version, offer.frames),
@@ -192,8 +192,7 @@ class LiveBakes:
             with self.lock:
                 self.uninferred[tile] = self.uninferred.get(tile, set()) | parts
             return None
-        baked = replace(infer_parts(self.store, last, parts, device, self._band, self.mode, self._ceiling_band,
-                                    self._wall_band), version=version)
+        baked = replace(infer_parts(self.store, last, parts, self._sources(), self.mode, device), version=version)
         textures = self._textures(baked, parts)
         glb = replace_part_images(last_glb, textures, glb_stamp(tile, version, baked.frames), check_states=False)
         with self.lock:
@@ -206,9 +205,8 @@ class LiveBakes:
         """The images of these ``parts`` and their texel states, encoded as a whole export would."""
         name, out = tile_key(baked.tile), {}
         states = texel_states(baked)
-        for surface, image in ((Surface.FLOOR, baked.floor), (Surface.WALL, baked.atlas),
-                               (Surface.CEILING, baked.ceiling)):
-            if surface in parts and image is not None and (surface != Surface.WALL or len(baked.wall_uv)):
-                out[part_name(name, surface)] = encode_texture(image, self.texture)
+        for surface, texture in baked.textures.items():
+            if surface in parts and (surface != Surface.WALL or len(baked.wall_uv)):
+                out[part_name(name, surface)] = encode_texture(texture.image, self.texture)
                 out[state_part(part_name(name, surface))] = encode_state(states[surface])
         return out

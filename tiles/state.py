@@ -45,6 +45,10 @@ class Changes:
     wall: Span | None = None
     ceiling: Rect | None = None
 
+    def of(self, surface: Surface) -> Rect | Span | None:
+        """What of ``surface`` changed (None: nothing)."""
+        return {Surface.FLOOR: self.floor, Surface.WALL: self.wall, Surface.CEILING: self.ceiling}[surface]
+
     def __or__(self, other: Changes) -> Changes:
         return Changes(_union(self.floor, other.floor), _union(self.wall, other.wall),
                        _union(self.ceiling, other.ceiling))

@@ -13,6 +13,7 @@ import zenoh
 from svc_helpers import frame_message, worker_in_process
 
 from parkingtwin.datasets import IcparkDataset
+from parkingtwin.geometry import Surface
 from parkingtwin.service.keys import Keys
 from parkingtwin.service.messages import decode_tile, patched_update
 from parkingtwin.tiles.bake import bake_tile
@@ -75,9 +76,10 @@ def test_the_live_twin_equals_a_whole_bake_of_the_stored_state(tiny_ds, tiny_sto
         assert last[key]["version"] == version and store.read_baked(t)[0] == version
         shown = _textures(last[key]["glb"])
         ref = bake_tile(store, t, store.load_state(t))  # the whole bake, neighbours' bands from the store
-        for part, expect in (("floor", ref.floor), ("walls", ref.atlas), ("ceiling", ref.ceiling)):
-            if expect is None:
+        for part, surface in (("floor", Surface.FLOOR), ("walls", Surface.WALL), ("ceiling", Surface.CEILING)):
+            if surface not in ref.textures:
                 continue
+            expect = ref.textures[surface].image
             got = shown[part].astype(int)
             assert got.shape == expect.shape, (key, part)
             assert np.abs(got - expect.astype(int)).max() <= 1, (key, part, int(np.abs(got - expect).max()))

@@ -5,10 +5,12 @@ import torch
 from state_helpers import frames_along, fuse_frames
 
 from parkingtwin.fusion import ColourMode, resolve
-from parkingtwin.tiles.bake import BakeOptions, Halo, bake_tile
+from parkingtwin.geometry import Surface
+from parkingtwin.tiles.bake import BakeOptions, bake_tile
 from parkingtwin.tiles.build import bake_store, export_store
 from parkingtwin.tiles.cache import TileCache
 from parkingtwin.tiles.grid import tile_key
+from parkingtwin.tiles.halo import HaloSources
 
 
 def test_bake_colours_versions_and_dirty_tracking(fresh_store, tmp_path):
@@ -24,10 +26,10 @@ def test_bake_colours_versions_and_dirty_tracking(fresh_store, tmp_path):
     state = store.load_state(t)
     baked = bake_tile(store, t, state, options=BakeOptions(seams=None))
     rgb, obs = resolve(state.floor)
-    img = baked.floor[::-1].reshape(-1, 3)  # back to row v along +y
+    img = baked.textures[Surface.FLOOR].image[::-1].reshape(-1, 3)  # back to row v along +y
     expect = (rgb.clamp(0, 1) * 255 + 0.5).to(torch.uint8).numpy()
     assert np.array_equal(img[obs.numpy()], expect[obs.numpy()])
-    assert baked.observed_floor == int(obs.sum())
+    assert baked.observed(Surface.FLOOR) == int(obs.sum())
     bake_store(store)
     assert store.dirty_tiles() == []
     version, glb = store.read_baked(t)
@@ -44,7 +46,6 @@ def test_bake_colours_versions_and_dirty_tracking(fresh_store, tmp_path):
 def test_the_glb_carries_each_texels_state(fresh_store):
     import pytest
 
-    from parkingtwin.geometry import Surface
     from parkingtwin.texels import TexelState
     from parkingtwin.tiles.bake import texel_states
     from parkingtwin.tiles.build import bake_one
@@ -65,19 +66,20 @@ def test_the_glb_carries_each_texels_state(fresh_store):
         if name in states:
             assert np.array_equal(states[name], want[surface])
     floor = states[part_name(key, "floor")]
-    assert floor.shape == baked.floor.shape[:2]
+    image = baked.textures[Surface.FLOOR].image
+    assert floor.shape == image.shape[:2]
     # the floor the synthetic frames saw, and the rest inferred from it: no texel left at the bare drawing
-    assert np.array_equal(floor == TexelState.OBSERVED, baked.floor_observed[::-1])
+    assert np.array_equal(floor == TexelState.OBSERVED, baked.textures[Surface.FLOOR].observed[::-1])
     assert (floor == TexelState.INFERRED).any() and not (floor == TexelState.PRIOR).any()
     unseen = floor == TexelState.INFERRED
-    assert np.abs(baked.floor[unseen].astype(int) - baked.floor_prior[unseen]).mean() > 1  # not the drawing
+    assert np.abs(image[unseen].astype(int) - baked.drawing.inner[unseen]).mean() > 1  # not the drawing
     # a texture update carries the states with the images; what is not a state image is refused
     name = part_name(key, "floor")
     flipped = np.where(floor == TexelState.OBSERVED, TexelState.INFERRED, floor).astype(np.uint8)
-    out = replace_part_images(glb, {name: encode_texture(baked.floor), state_part(name): encode_state(flipped)})
+    out = replace_part_images(glb, {name: encode_texture(image), state_part(name): encode_state(flipped)})
     assert np.array_equal(part_states(out)[name], flipped)
     with pytest.raises(ValueError, match="texel-state"):
-        replace_part_images(glb, {name: encode_texture(baked.floor), state_part(name): encode_texture(baked.floor)})
+        replace_part_images(glb, {name: encode_texture(image), state_part(name): encode_texture(image)})
 
 
 def test_without_inference_the_unseen_floor_is_the_maps_drawing(fresh_store):
@@ -89,22 +91,22 @@ def test_without_inference_the_unseen_floor_is_the_maps_drawing(fresh_store):
         t = max(cache.tiles, key=lambda k: cache.tiles[k].frames)
         plain = bake_tile(store, t, cache.tiles[t], options=BakeOptions(infer=False))
         inferred = bake_tile(store, t, cache.tiles[t])
-    unseen = plain.floor_state[::-1] == TexelState.PRIOR
-    assert unseen.any() and not (plain.floor_state == TexelState.INFERRED).any()
-    assert np.array_equal(plain.floor[unseen], plain.floor_prior[unseen])
+    floor, prior = plain.textures[Surface.FLOOR], plain.drawing.inner
+    unseen = floor.state[::-1] == TexelState.PRIOR
+    assert unseen.any() and not (floor.state == TexelState.INFERRED).any()
+    assert np.array_equal(floor.image[unseen], prior[unseen])
     seen = ~unseen
-    assert np.array_equal(plain.floor[seen], inferred.floor[seen])  # the seen texels are the same either way
-    assert (inferred.floor_state[::-1][unseen] == TexelState.INFERRED).all()
+    both = inferred.textures[Surface.FLOOR]
+    assert np.array_equal(floor.image[seen], both.image[seen])  # the seen texels are the same either way
+    assert (both.state[::-1][unseen] == TexelState.INFERRED).all()
     # inferred later from the plain bake, each texel by the kind of its own drawing: as the texture's own inference
-    from parkingtwin.geometry import Surface
     from parkingtwin.geometry.paint import PALETTE
     from parkingtwin.inpaint import infer_unseen, prior_kinds
     from parkingtwin.tiles.bake import infer_parts
 
     later = infer_parts(store, plain, {Surface.FLOOR})
-    want, _ = infer_unseen(plain.floor, plain.floor_state[::-1], plain.floor_prior, "cpu",
-                           prior_kinds(plain.floor_prior, PALETTE))
-    assert np.abs(later.floor.astype(int) - want.astype(int)).max() <= 1
+    want, _ = infer_unseen(floor.image, floor.state[::-1], prior, "cpu", prior_kinds(prior, PALETTE))
+    assert np.abs(later.textures[Surface.FLOOR].image.astype(int) - want.astype(int)).max() <= 1
 
 
 def _cache_bands(store, cache):
@@ -121,7 +123,6 @@ def test_the_inference_reads_across_tile_borders(fresh_store):
     """Unseen floor (and ceiling) on both sides of a border is inferred from the seen texels on both sides: the
     colours meet at the border more closely than when each tile infers from its own alone, and the seen texels stay
     as fused."""
-    from parkingtwin.geometry import Surface
     from parkingtwin.texels import TexelState
     from parkingtwin.tiles.bake import infer_parts
 
@@ -132,24 +133,24 @@ def test_the_inference_reads_across_tile_borders(fresh_store):
         fused = sorted(t for t in cache.tiles if cache.tiles[t].frames)
         pairs = [(t, (t[0] + 1, t[1])) for t in fused if (t[0] + 1, t[1]) in fused]
         assert pairs
-        gaps = {(part, kind): [] for part in ("floor", "ceiling") for kind in ("across", "within")}
+        gaps = {(part, kind): [] for part in (Surface.FLOOR, Surface.CEILING) for kind in ("across", "within")}
         for left, right in pairs:
-            halo = Halo({Surface.FLOOR: band, Surface.CEILING: ceilings})
+            halo = HaloSources({Surface.FLOOR: band, Surface.CEILING: ceilings})
             plain = [bake_tile(store, t, cache.tiles[t], halo, BakeOptions(infer=False)) for t in (left, right)]
             across = [bake_tile(store, t, cache.tiles[t], halo) for t in (left, right)]
             within = [infer_parts(store, p, {Surface.FLOOR, Surface.CEILING}) for p in plain]
             for p, a in zip(plain, across, strict=True):
-                seen = p.floor_state[::-1] != TexelState.PRIOR
-                assert np.array_equal(a.floor[seen], p.floor[seen])
-            for part in ("floor", "ceiling"):
+                seen = p.textures[Surface.FLOOR].state[::-1] != TexelState.PRIOR
+                assert np.array_equal(a.textures[Surface.FLOOR].image[seen], p.textures[Surface.FLOOR].image[seen])
+            for part in (Surface.FLOOR, Surface.CEILING):
                 # the border: the left tile's last column of texels against the right one's first (rows alike)
-                st = [getattr(b, f"{part}_state")[::-1] for b in across]
+                st = [b.textures[part].state[::-1] for b in across]
                 unseen = (st[0][:, -1] == TexelState.INFERRED) | (st[1][:, 0] == TexelState.INFERRED)
                 for kind, (a, b) in (("across", across), ("within", within)):
-                    x, y = getattr(a, part), getattr(b, part)
+                    x, y = a.textures[part].image, b.textures[part].image
                     gaps[part, kind] += list(np.abs(x[:, -1].astype(int) - y[:, 0].astype(int))[unseen].ravel())
     mean = {k: round(float(np.mean(v)), 2) for k, v in gaps.items()}
-    for part in ("floor", "ceiling"):
+    for part in (Surface.FLOOR, Surface.CEILING):
         assert len(gaps[part, "across"]) > 30, mean
         assert mean[part, "across"] < 0.8 * mean[part, "within"], mean
 
@@ -160,8 +161,8 @@ def test_walls_that_run_on_into_the_next_tile_are_smoothed_across_the_border(fre
     reaches the neighbour (one far from it does not)."""
     from parkingtwin.fusion import resolve_tiers
     from parkingtwin.seams import SeamParams, seam_radius
-    from parkingtwin.tiles.bake import WallSums, _bytes, _walls_smoothed
-    from parkingtwin.tiles.wall_halo import bordered_walls, wall_links, wall_reach
+    from parkingtwin.tiles.bake import BakeOptions, _bytes, _walls_smoothed, bordered_walls
+    from parkingtwin.tiles.halo import Halo, Reach, read_halo, read_statics, wall_links, wall_reach
 
     store = fresh_store()
     r = seam_radius(SeamParams(), store.geometry.wall_texel_m)
@@ -177,8 +178,10 @@ def test_walls_that_run_on_into_the_next_tile_are_smoothed_across_the_border(fre
             rgb, st = resolve_tiers(state.wall, "C")
             rgb, st = _bytes(rgb), st.cpu().numpy()
             dev = state.wall.device
-            across = _walls_smoothed(WallSums(store, t, dev, walls, ColourMode.C), rgb, st, SeamParams())
-            alone = _walls_smoothed(WallSums(store, t, dev, None, ColourMode.C), rgb, st, SeamParams())
+            statics = read_statics(store, t)
+            halo = read_halo(store, statics, HaloSources({Surface.WALL: walls}), Reach(wall_columns=r), dev)
+            across = _walls_smoothed(statics, halo, rgb, st, BakeOptions(), dev)
+            alone = _walls_smoothed(statics, Halo(), rgb, st, BakeOptions(), dev)
             rows, cols = samples.wall_rows, np.asarray(samples.wall_columns)
             seg = np.repeat(np.arange(len(cols)), cols * rows)
             u = (np.arange(len(seg)) - np.repeat((np.cumsum(cols) - cols) * rows, cols * rows)) // rows
@@ -193,7 +196,7 @@ def test_walls_that_run_on_into_the_next_tile_are_smoothed_across_the_border(fre
             differs = np.any(across != alone, axis=1)
             assert not differs[~near].any()  # only within the filter's reach of a linked end
             # what the smoothing reads past a strip's end: the first columns of the strip it runs on into
-            wide, wrgb, wst, own = bordered_walls(store, t, rgb, st, walls, "C", r)
+            wide, wrgb, wst, own = bordered_walls(samples, rgb, st, halo.walls, ColourMode.C, r)
             for link in wall_links(store, t):
                 if link.at_end and link.neighbour in fused:
                     theirs = store.samples(link.neighbour)
@@ -219,10 +222,9 @@ def test_unseen_walls_are_inferred_across_the_border_into_the_wall_they_run_on_i
     """A wall the border cuts: its unseen texels at the border are inferred from the seen ones of the continuing
     wall too, so the two tiles' colours meet there more closely than when each infers from its own walls alone; the
     seen texels stay as fused."""
-    from parkingtwin.geometry import Surface
     from parkingtwin.texels import TexelState
     from parkingtwin.tiles.bake import infer_parts
-    from parkingtwin.tiles.wall_halo import wall_links
+    from parkingtwin.tiles.halo import wall_links
 
     store = fresh_store()
     with TileCache(store) as cache:
@@ -234,7 +236,7 @@ def test_unseen_walls_are_inferred_across_the_border_into_the_wall_they_run_on_i
         assert links
         bakes, alone = {}, {}
         for t in {t for t, _ in links} | {link.neighbour for _, link in links}:
-            halo = Halo({Surface.FLOOR: band, Surface.CEILING: ceilings, Surface.WALL: walls})
+            halo = HaloSources({Surface.FLOOR: band, Surface.CEILING: ceilings, Surface.WALL: walls})
             bakes[t] = bake_tile(store, t, cache.tiles[t], halo)
             plain = bake_tile(store, t, cache.tiles[t], halo, BakeOptions(infer=False))
             alone[t] = infer_parts(store, plain, {Surface.WALL})

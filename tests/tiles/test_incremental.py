@@ -10,15 +10,15 @@ from parkingtwin.fusion import C
 from parkingtwin.geometry import Surface
 from parkingtwin.seams import SeamParams, seam_radius
 from parkingtwin.texels import TexelState
-from parkingtwin.tiles.bake import Halo, bake_tile, neighbour_reach
+from parkingtwin.tiles.bake import bake_tile, neighbour_reach
 from parkingtwin.tiles.build import bake_one
 from parkingtwin.tiles.cache import TileCache
 from parkingtwin.tiles.glb_bytes import part_images, part_states, split_glb
 from parkingtwin.tiles.grid import tile_key
+from parkingtwin.tiles.halo import HaloSources, wall_windows
 from parkingtwin.tiles.incremental import LiveBakes
 from parkingtwin.tiles.state import Changes
 from parkingtwin.tiles.synthetic import synthetic_update
-from parkingtwin.tiles.wall_halo import wall_windows
 
 
 def _local_change(store, cache, tile, rect, seq, rng, walls=False):
@@ -54,14 +54,14 @@ def _wall_band(cache):
     return lambda nb, span: cache.get(nb).wall[:, span]
 
 
-def _floor_halo(cache, n) -> Halo:
-    return Halo({Surface.FLOOR: _band(cache, n)})
+def _floor_halo(cache, n) -> HaloSources:
+    return HaloSources({Surface.FLOOR: _band(cache, n)})
 
 
-def _halo(cache, store, n) -> Halo:
+def _halo(cache, store, n) -> HaloSources:
     """Every surface's neighbours read from the cache (as the live bake reads the fuse thread's states)."""
-    return Halo({Surface.FLOOR: _band(cache, n), Surface.CEILING: _ceiling_band(cache, store),
-                 Surface.WALL: _wall_band(cache)})
+    return HaloSources({Surface.FLOOR: _band(cache, n), Surface.CEILING: _ceiling_band(cache, store),
+                        Surface.WALL: _wall_band(cache)})
 
 
 def test_a_bake_around_the_change_equals_the_whole_bake(fresh_store):
@@ -85,21 +85,23 @@ def test_a_bake_around_the_change_equals_the_whole_bake(fresh_store):
         assert sum(c1 - c0 for _, c0, c1 in ww) < sum(store.samples(tile).wall_columns)  # some of the columns
         inc = bake_tile(store, tile, state, _floor_halo(cache, n), previous=before, changed=changed)
         whole = bake_tile(store, tile, state, _floor_halo(cache, n))
-        assert not np.array_equal(whole.floor, before.floor)  # the change shows
+        F, W, CEIL = Surface.FLOOR, Surface.WALL, Surface.CEILING
+        assert not np.array_equal(whole.textures[F].image, before.textures[F].image)  # the change shows
         assert not np.array_equal(whole.wall_rgb, before.wall_rgb)
-        assert np.abs(inc.floor.astype(int) - whole.floor.astype(int)).max() <= 1
-        assert np.array_equal(inc.floor_observed, whole.floor_observed)
-        assert inc.observed_floor == whole.observed_floor
-        assert np.array_equal(inc.atlas, whole.atlas) and np.array_equal(inc.wall_observed, whole.wall_observed)
-        if whole.ceiling is not None:  # the ceiling too is baked around its change alone
+        assert np.abs(inc.textures[F].image.astype(int) - whole.textures[F].image.astype(int)).max() <= 1
+        assert np.array_equal(inc.textures[F].observed, whole.textures[F].observed)
+        assert inc.observed(F) == whole.observed(F)
+        assert np.array_equal(inc.textures[W].image, whole.textures[W].image)
+        assert np.array_equal(inc.wall_state, whole.wall_state) and inc.observed(W) == whole.observed(W)
+        if CEIL in whole.textures:  # the ceiling too is baked around its change alone
             nc = store.ceiling_n
             assert changed.ceiling is not None and changed.ceiling != (0, nc, 0, nc)
-            assert not np.array_equal(whole.ceiling, before.ceiling)
-            assert np.array_equal(inc.ceiling, whole.ceiling)
-            assert np.array_equal(inc.ceiling_observed, whole.ceiling_observed)
+            assert not np.array_equal(whole.textures[CEIL].image, before.textures[CEIL].image)
+            assert np.array_equal(inc.textures[CEIL].image, whole.textures[CEIL].image)
+            assert np.array_equal(inc.textures[CEIL].state, whole.textures[CEIL].state)
         # nothing changed: the last textures as they were
         same = bake_tile(store, tile, state, _floor_halo(cache, n), previous=whole, changed=Changes())
-        assert np.array_equal(same.floor, whole.floor) and np.array_equal(same.atlas, whole.atlas)
+        assert all(np.array_equal(same.textures[s].image, whole.textures[s].image) for s in whole.textures)
         # a neighbour's bake changes within r of the shared border, and baked there alone it equals its whole bake
         reach = neighbour_reach(tile, (0, 30, 0, 25), n, r)
         assert reach and all(0 <= a < b <= n and 0 <= c < d <= n for a, b, c, d in reach.values())
@@ -112,10 +114,11 @@ def test_a_bake_around_the_change_equals_the_whole_bake(fresh_store):
             region = (slice(n - v1, n - v0), slice(u0, u1))
             # its fused colours around the change are not read back, only replaced (those elsewhere are the
             # inference's known texels)
-            old.floor[region][old.floor_observed[::-1][region]] = 0
+            old.textures[Surface.FLOOR].image[region][old.textures[Surface.FLOOR].observed[::-1][region]] = 0
             part = bake_tile(store, nb, nstate, _floor_halo(cache, n), previous=old, changed=Changes(floor=rect))
             full = bake_tile(store, nb, nstate, _floor_halo(cache, n))
-            assert np.abs(part.floor[region].astype(int) - full.floor[region].astype(int)).max() <= 1
+            got, want = (b.textures[Surface.FLOOR].image[region].astype(int) for b in (part, full))
+            assert np.abs(got - want).max() <= 1
 
 
 def test_live_bakes_keep_the_last_bake_and_read_the_live_states(fresh_store):
@@ -209,7 +212,7 @@ def test_a_wall_change_only_the_neighbours_inference_reads_is_inferred_again_to_
     """A change of the wall a border cut, beyond the seams' reach of the border but within the wall inference's,
     re-bakes nothing in the neighbour: it is left for the neighbour's next inference, which gives the whole bake."""
     from parkingtwin.geometry import Surface
-    from parkingtwin.tiles.wall_halo import wall_links, wall_reach
+    from parkingtwin.tiles.halo import wall_links, wall_reach
 
     store = fresh_store()
     rng = np.random.default_rng(8)

@@ -54,7 +54,7 @@ def test_a_store_without_a_ceiling(tmp_path):
     fused = next(t for t in store.tiles if store.state_info(t))
     s = store.load_state(fused)
     assert s.ceiling.shape[1] == 0 and "ceiling" not in store.root[f"state/{tile_key(fused)}/v1"]
-    assert bake_tile(store, fused, s).ceiling is None
+    assert Surface.CEILING not in bake_tile(store, fused, s).textures
 
 
 def test_replayed_frame_changes_nothing(fresh_store):
