@@ -7,6 +7,7 @@ commands exit 2 with it. Nothing is coerced but an integer where a float is aske
 from __future__ import annotations
 
 import dataclasses
+import enum
 import math
 import types
 import typing
@@ -116,6 +117,11 @@ def coerce(cls: type, key: str, value: Any, name: str) -> Any:
         value = tuple(value)
     if kind is tuple:
         return _numbers(key, value, name)
+    if isinstance(kind, type) and issubclass(kind, enum.Enum):
+        try:
+            return kind(value)
+        except ValueError:
+            raise InputError(name, f"must be one of {', '.join(m.value for m in kind)}, not {value!r}") from None
     if not isinstance(value, kind) or (kind in (int, float) and isinstance(value, bool)):
         raise InputError(
             name,

@@ -183,7 +183,8 @@ def cmd_bake(args: argparse.Namespace) -> int:
     from parkingtwin.tiles.store import TileStore
 
     t0 = time.perf_counter()
-    done = bake_store(TileStore.open(args.store, "r+"), mode=args.colour_mode, progress=not args.json)
+    mode = params_from_args(args).fusion.colour_mode
+    done = bake_store(TileStore.open(args.store, "r+"), mode=mode, progress=not args.json)
     emit(args, {"tiles_baked": len(done), "seconds": round(time.perf_counter() - t0, 3)},
           [f"baked {len(done)} dirty tiles"])
     return 0
@@ -307,7 +308,7 @@ def _fuse_datasets(args: argparse.Namespace, store, params, device: str, bag) ->
             n = args.partitions or 2 * len(client.scheduler_info()["workers"])
             run = FuseRun(blind=args.blind, cache_mb=2048, device=device, progress=not args.json, bag=bag)
             return reconstruct_dask(datasets, store, client, n, params, run, threads)
-    run = FuseRun(args.colour_mode, args.blind, device=device, progress=not args.json, robot=args.robot, bag=bag)
+    run = FuseRun(args.blind, device=device, progress=not args.json, robot=args.robot, bag=bag)
     runs = [reconstruct(d, store, params, run) for d in datasets]
     if len(runs) == 1:
         return runs[0]
@@ -338,11 +339,12 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     result = _fuse_datasets(args, store, params, device, bag)
     t = time.perf_counter()
     parts: dict = {}
-    result["tiles_baked"] = len(bake_store(store, mode=args.colour_mode, progress=not args.json, parts=parts))
+    mode = params.fusion.colour_mode
+    result["tiles_baked"] = len(bake_store(store, mode=mode, progress=not args.json, parts=parts))
     result["bake_s"] = round(time.perf_counter() - t, 2)
     out = args.out or local_name(args.store, ".glb")
     t = time.perf_counter()
-    glb = export_store(store, out, mode=args.colour_mode, progress=not args.json, parts=parts)
+    glb = export_store(store, out, mode=mode, progress=not args.json, parts=parts)
     result |= {"glb": glb["path"], "glb_bytes": glb["bytes"], "export_s": round(time.perf_counter() - t, 2)}
     result["total_s"] = round(time.perf_counter() - t0, 2)
     result["peak_rss_mb_with_export"] = round(peak_rss_mb(), 1)
@@ -372,7 +374,7 @@ def _reconstruct_without_map(args: argparse.Namespace, params, bag) -> int:
     out = args.out or local_name(str(args.dataset[0]).rstrip("/"), ".glb")
     if export_format(out).suffix != ".glb":
         raise InputError(out, "a twin without a map is a vertex-coloured GLB", "give --out FILE.glb")
-    result = reconstruct_without_map(ds, out, params, args.colour_mode, progress=not args.json)
+    result = reconstruct_without_map(ds, out, params, params.fusion.colour_mode, progress=not args.json)
     result["params"] = to_dict(params)
     emit(args, result, f"fused {result['frames']} frames without a map: {result['faces']:,} faces, "
                        f"{result['vertices_coloured']:,} of {result['vertices']:,} vertices coloured by the method "

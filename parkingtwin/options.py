@@ -22,7 +22,8 @@ FLAG_PARAMS = {("map", "profile"): "--profile", ("map", "level"): "--level", ("m
                ("map", "bbox"): "--bbox", ("map", "around_parking_m"): "--around-parking",
                ("geometry", "voxel_m"): "--voxel", ("geometry", "floor_texel_m"): "--floor-texel",
                ("dataset", "camera_height_m"): "--camera-height", ("dataset", "level_camera"): "--level-camera",
-               ("fusion", "max_width_px"): "--max-width", ("tiles", "size_m"): "--tile-size"}
+               ("fusion", "max_width_px"): "--max-width", ("fusion", "colour_mode"): "--colour-mode",
+               ("tiles", "size_m"): "--tile-size"}
 
 
 def params_from_args(args: argparse.Namespace) -> Params:
@@ -69,12 +70,11 @@ def _colour_mode(text: str) -> ColourMode | str:
 
 
 def add_colour_mode_flag(p: argparse.ArgumentParser, *aliases: str) -> None:
-    """``--colour-mode A|B|C``, the paper's three colour configurations (``aliases``: the older spellings a command
-    still takes, e.g. ``--config``)."""
+    """``--colour-mode A|B|C``, the paper's three colour configurations, on top of ``[fusion] colour_mode``
+    (:func:`params_from_args`; ``aliases``: the older spellings a command still takes, e.g. ``--config``)."""
     p.add_argument("--colour-mode", *aliases, dest="colour_mode", type=_colour_mode, choices=list(COLOUR_MODES),
-                   default=ColourMode.C,
                    help="colour configuration: " + "; ".join(f"{k}: {v}" for k, v in COLOUR_MODES.items())
-                        + " (default C)")
+                        + " (default: [fusion] colour_mode, C)")
 
 
 def add_json_flag(p: argparse.ArgumentParser) -> None:

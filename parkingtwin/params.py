@@ -123,6 +123,7 @@ class FusionParams:
     hole_window_px: int = 21  # at 1280 x 720: a depth hole gives colour where its neighbours' mean depth agrees
     max_width_px: int = 640  # wider frames are binned by an integer factor to at most this width (0: never)
     ceiling_stride: int = 2  # ceiling pixels fused: one in 2 x 2 (its texels are 4x the floor's; benchmarks/RESULTS.md)
+    colour_mode: ColourMode = ColourMode.C  # how the sums become colours at the bake (the paper's A, B, C)
 
 
 @dataclass(frozen=True)

@@ -61,8 +61,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
     robots = frozenset(args.robots.split(",")) if args.robots else None
     stop = _stop_on_signals()
     with zenoh.open(conf) as session:
-        options = WorkerOptions(args.name, pick_device(args.device), params, args.colour_mode, robots, shard=shard,
-                                shard_peers=peers)
+        options = WorkerOptions(args.name, pick_device(args.device), params, robots, shard=shard, shard_peers=peers)
         worker = Worker(session, store, args.site, args.floor, options)
         with worker:
             resumed = sum(1 for e in worker.manifest.values() if e["version"])
@@ -374,12 +373,13 @@ def _assemble_round(args: argparse.Namespace, origin, last: dict | None) -> tupl
     store = TileStore.open(args.store, "r+" if args.tileset else "r")  # reopened: the worker commits meanwhile
     versions = {f"{t[0]}_{t[1]}": int(store.state_info(t).get("version", 0)) for t in store.tiles}
     r: dict = {}
+    mode = params_from_args(args).fusion.colour_mode
     if args.out:
         unchanged = versions == last and Path(args.out).exists()
         r["mesh"] = {"path": args.out, "unchanged": True} if unchanged else export_store(
-            store, args.out, mode=args.colour_mode, progress=not args.json)
+            store, args.out, mode=mode, progress=not args.json)
     if args.tileset:
-        r["tileset"] = write_tileset(store, args.tileset, origin, args.colour_mode, textures=Textures(args.textures),
+        r["tileset"] = write_tileset(store, args.tileset, origin, mode, textures=Textures(args.textures),
                                      meshes=Meshes(args.meshes), progress=not args.json)
     r["seconds"] = round(time.perf_counter() - t0, 2)
     return r, versions

@@ -23,7 +23,6 @@ from dataclasses import dataclass
 import torch
 import zenoh
 
-from parkingtwin.fusion import ColourMode
 from parkingtwin.params import Params, to_dict
 from parkingtwin.tiles.cache import TileCache
 from parkingtwin.tiles.committer import Committer, StoreError, error_record
@@ -64,15 +63,14 @@ def share_cores(device: str) -> int:
 
 @dataclass(frozen=True)
 class WorkerOptions:
-    """How a worker serves. ``device``: torch's; ``mode``: the colour configuration baked (A, B or C);
-    ``robots``: the robots it takes frames from (None: any); ``occupancy``: judge the spaces; ``shard``: ``(i, n)``
-    or ``"auto"`` (service/shards.py; None: this worker owns every tile); ``shard_peers``: the floor's workers by
-    name (None: any owner token counts)."""
+    """How a worker serves. ``device``: torch's; ``params``: every parameter (the colour configuration baked is
+    ``params.fusion.colour_mode``); ``robots``: the robots it takes frames from (None: any); ``occupancy``: judge
+    the spaces; ``shard``: ``(i, n)`` or ``"auto"`` (service/shards.py; None: this worker owns every tile);
+    ``shard_peers``: the floor's workers by name (None: any owner token counts)."""
 
     name: str = "worker"
     device: str = "cpu"
     params: Params = Params()
-    mode: ColourMode = ColourMode.C
     robots: frozenset[str] | None = None
     occupancy: bool = True
     shard: tuple[int, int] | str | None = None
@@ -130,8 +128,8 @@ class Worker:
             relabel=lambda tile, version: self.cache.relabel(tile, version),  # the inference when the bake is idle
             frames_waiting=lambda: not self.inbox.empty() or bool(self.cache.dirty),  # the frames' rounds first
         )
-        return Baker(self.store, self.updates.published, self.options.mode, BakeSchedule.of(self.params.service),
-                     hooks)
+        return Baker(self.store, self.updates.published, self.params.fusion.colour_mode,
+                     BakeSchedule.of(self.params.service), hooks)
 
     # -- what the tests and commands read ------------------------------------------------------------------------
     @property

@@ -30,6 +30,7 @@ def _err(capsys) -> str:
     ("service", "bake_share = 0", "[service] bake_share: must be > 0 and <= 1"),
     ("weights", "angle_zero_deg = 20.0", "angle_full_deg: must be below angle_zero_deg (20)"),
     ("map", "max_extent_m = nan", "[map] max_extent_m: must be a finite number"),
+    ("fusion", 'colour_mode = "D"', "[fusion] colour_mode: must be one of A, B, C, not 'D'"),
 ])
 def test_a_wrong_value_in_a_parameter_file(tmp_path, capsys, section, line, fragment):
     p = tmp_path / "p.toml"
@@ -75,3 +76,21 @@ def test_random_numbers_on_geometry_flags_exit_0_or_2(tmp_path_factory, capsys, 
         _err(capsys)
     else:
         capsys.readouterr()
+
+
+def test_the_colour_mode_is_a_parameter_with_the_flag_on_top(tmp_path):
+    """``[fusion] colour_mode`` in the file, ``--colour-mode`` over it, C where neither says."""
+    import argparse
+
+    from parkingtwin.options import add_colour_mode_flag, add_params_flag, params_from_args
+    from parkingtwin.params import ColourMode
+
+    p = argparse.ArgumentParser()
+    add_params_flag(p)
+    add_colour_mode_flag(p)
+    toml = tmp_path / "p.toml"
+    toml.write_text('[fusion]\ncolour_mode = "A"\n')
+    mode = lambda *argv: params_from_args(p.parse_args(list(argv))).fusion.colour_mode  # noqa: E731
+    assert mode() is ColourMode.C
+    assert mode("--params", str(toml)) is ColourMode.A
+    assert mode("--params", str(toml), "--colour-mode", "B") is ColourMode.B

@@ -25,7 +25,7 @@ from parkingtwin.errors import InputError
 from parkingtwin.eval.metrics import mask_scores
 from parkingtwin.eval.residue import texel_residue, vehicle_footprints
 from parkingtwin.frame_source import FrameSource
-from parkingtwin.fusion import CHANNELS, ColourMode
+from parkingtwin.fusion import CHANNELS
 from parkingtwin.memory import peak_rss_mb
 from parkingtwin.occupancy import OccupancyTracker
 from parkingtwin.params import Params, to_dict
@@ -291,12 +291,11 @@ class _Tally:
 
 @dataclass(frozen=True)
 class FuseRun:
-    """How an offline run fuses: ``mode`` (the colours baked), ``blind`` (no vehicle mask: the ablation), the tile
-    cache's ``cache_mb``, torch's ``device``, ``progress`` bars, ``robot`` (the frames' identity in the store's logs;
-    None: the sequence's id), ``frames`` (None: all), ``bag`` (a :class:`parkingtwin.bags.BagOptions` for a ROS
-    recording; None: the defaults)."""
+    """How an offline run fuses (the colours baked are ``params.fusion.colour_mode``): ``blind`` (no vehicle mask:
+    the ablation), the tile cache's ``cache_mb``, torch's ``device``, ``progress`` bars, ``robot`` (the frames'
+    identity in the store's logs; None: the sequence's id), ``frames`` (None: all), ``bag`` (a
+    :class:`parkingtwin.bags.BagOptions` for a ROS recording; None: the defaults)."""
 
-    mode: ColourMode = ColourMode.C
     blind: bool = False
     cache_mb: float = 512
     device: str = "cpu"
@@ -359,7 +358,7 @@ def _prime(fuser: FrameFuser, robot: str, ds: FrameSource, frames: range, b: int
 def reconstruct(dataset: str | Path, store: TileStore, params: Params = Params(), run: FuseRun = FuseRun()) -> dict:
     """Fuse the frames of an ICPARK-layout dataset or a ROS recording into ``store`` as ``run`` says; returns figures
     (mask IoU when GT exists), the peak RSS in each quarter of the run and the store's bytes on disk."""
-    mode, blind, bag = run.mode, run.blind, run.bag
+    mode, blind, bag = params.fusion.colour_mode, run.blind, run.bag
     ds = open_dataset(dataset, camera_height_m=params.dataset.camera_height_m, level=params.dataset.level_camera,
                       photometric=params.dataset.photometric, bag=bag)
     check_dataset_store(dataset, ds, store)
