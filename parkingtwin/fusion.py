@@ -9,9 +9,9 @@ Channels (``CHANNELS``), per surface sample, for weights ``w`` of one observatio
   of L* is not one of luminance, and the difference, from the texture and noise within a sample, carried a bias of
   0.005 stops into each estimate; by the exact transfer function, as the frame's side is)
 - ``n``: observation count
-- ``w2``, ``w2_L``, ``w2_a``, ``w2_b``: the second tier, LAB with plain weights, of the observations outside the
+- ``w2``, ``w2_L``, ``w2_a``, ``w2_b``: the fallback tier, LAB with plain weights, of the observations outside the
   paper's incidence window but inside ``WeightParams.fallback_angle_zero_deg`` (ours, issue 17): a sample shows it
-  only while its first tier is empty, so the paper's fusion (channels ``w`` to ``n``) stays exactly the paper's
+  only while its observed tier is empty, so the paper's fusion (channels ``w`` to ``n``) stays exactly the paper's
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ def channel_sums(lab: torch.Tensor, rgb: torch.Tensor, weight: torch.Tensor,
     Args:
         lab: (M, 3) CIELAB of the observations. rgb: (M, 3) their sRGB in [0, 1]. weight: (M,) non-negative weights;
             an observation of weight 0 adds nothing, its count included. fallback: (M,) bool, the observations of
-            the second tier (their weight goes to ``w2`` ... only); None: all first-tier.
+            the fallback tier (their weight goes to ``w2`` ... only); None: all observed-tier.
 
     Returns:
         (C, M) float32, contiguous.
@@ -49,7 +49,7 @@ def channel_sums(lab: torch.Tensor, rgb: torch.Tensor, weight: torch.Tensor,
     w = weight.float()
     out = torch.empty((C, len(w)), dtype=torch.float32, device=w.device)
     out[_I["w2"]:] = 0
-    if fallback is not None:  # the second tier's few observations: their sums apart, their first tier's 0
+    if fallback is not None:  # the fallback tier's few observations: their sums apart, their observed tier's 0
         k = fallback.to(w.device).nonzero().squeeze(1)
         wk = w[k]
         out[_I["w2"], k] = wk
@@ -88,7 +88,7 @@ def accumulate(acc: torch.Tensor, index: torch.Tensor, sums: torch.Tensor) -> No
 
 
 def first_tier_means(acc: torch.Tensor, index: torch.Tensor, min_weight: float, srgb: bool = False) -> torch.Tensor:
-    """(M, 1) float32: the first tier's plain mean linear luminance Y in [0, 1] (``w_Y``) at flat samples ``index``
+    """(M, 1) float32: the observed tier's plain mean linear luminance Y in [0, 1] (``w_Y``) at flat samples ``index``
     (M,) of accumulators ``acc`` (C, K), or with ``srgb`` (M, 4) with Cfg A's sRGB means in [0, 1] after it; NaN
     where a sample holds less than ``min_weight`` of fused weight. Reads only those channels (each a random gather
     across the tile)."""
@@ -99,7 +99,7 @@ def first_tier_means(acc: torch.Tensor, index: torch.Tensor, min_weight: float, 
 
 
 def resolve(acc: torch.Tensor, mode: ColourMode = ColourMode.C) -> tuple[torch.Tensor, torch.Tensor]:
-    """Colours of the first tier (the paper's fusion) from accumulators.
+    """Colours of the observed tier (the paper's fusion) from accumulators.
 
     Args:
         acc: (C, K). mode: ``A`` (sRGB average), ``B`` (LAB average), ``C`` (LAB, power-flattened luminance).
@@ -122,10 +122,10 @@ def resolve(acc: torch.Tensor, mode: ColourMode = ColourMode.C) -> tuple[torch.T
 
 
 def resolve_tiers(acc: torch.Tensor, mode: ColourMode = ColourMode.C) -> tuple[torch.Tensor, torch.Tensor]:
-    """Colours from accumulators, the second tier where the first is empty.
+    """Colours from accumulators, the fallback tier where the first is empty.
 
     Args:
-        acc: (C, K). mode: the first tier's, as :func:`resolve`; the second tier is a plain LAB average.
+        acc: (C, K). mode: the observed tier's, as :func:`resolve`; the fallback tier is a plain LAB average.
 
     Returns:
         rgb: (K, 3) sRGB in [0, 1] (0 where neither tier saw the sample) and state: (K,) uint8 :class:`TexelState`

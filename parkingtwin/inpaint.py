@@ -31,7 +31,7 @@ _GAIN_RANGE = (0.1, 4.0)  # a gain outside this is a seen texel unlike its prior
 _BLOCK = 4  # texels per side of the blocks the gain is filled on
 _ROW_BLOCK = (2, 4)  # (rows, columns) of the blocks a gain filled along rows is filled on
 _ROW_BLEND = 3  # block rows an unseen block's gain filled along rows is averaged over
-_FALLBACK_SOURCE = 0.1  # the weight of a second-tier texel as a source of the gain (a first-tier one: 1)
+_FALLBACK_SOURCE = 0.1  # the weight of a fallback-tier texel as a source of the gain (an observed-tier one: 1)
 
 
 def push_pull(values: torch.Tensor, weight: torch.Tensor, kernel: tuple[int, int] = (2, 2)) -> torch.Tensor:
@@ -145,7 +145,7 @@ def infer_unseen(image: np.ndarray, state: np.ndarray, prior: np.ndarray | tuple
     p = _prior_tensor(prior, state.shape, device)
     img = torch.as_tensor(image, device=device).permute(2, 0, 1).float()
     st = torch.as_tensor(np.ascontiguousarray(state), device=device)
-    # a grazing view's colour is the less sure (shadows of cars beside it): a source where no first tier is near
+    # a grazing view's colour is the less sure (shadows of cars beside it): a source where no observed tier is near
     known = torch.where(st == TexelState.OBSERVED, 1.0, torch.where(st == TexelState.FALLBACK, _FALLBACK_SOURCE, 0.0))
     log_gain = (img.clamp_min(1.0) / p).clamp(*_GAIN_RANGE).log()
     gain = _gain_field(log_gain, known, along_rows)

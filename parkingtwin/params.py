@@ -133,8 +133,8 @@ class WeightParams:
     angle_full_deg: float = 30.0  # Hann window on the incidence angle: 1 below,
     angle_zero_deg: float = 75.0  # 0 above
     ceiling_angle_zero_deg: float = 85.0  # the ceiling's window (ours; see tiles/fuser.py)
-    # the second tier (ours, issue 17): floor and wall views between angle_zero_deg and this, weighted by the window
-    # widened to it, kept apart and shown only where the first tier is empty (at or below angle_zero_deg: none)
+    # the fallback tier (ours, issue 17): floor and wall views between angle_zero_deg and this, weighted by the window
+    # widened to it, kept apart and shown only where the observed tier is empty (at or below angle_zero_deg: none)
     fallback_angle_zero_deg: float = 85.0
     fallback_guard_px: int = 15  # ... only this far (at 1280 wide) from the vehicle mask: grazing views of car edges
     distance_m: float = 5.0  # Lorentzian distance decay 1 / (1 + (d / 5 m)^2)

@@ -7,7 +7,7 @@ those frames' colours, brought to one reference exposure. So, before a frame's c
 - its **exposure** is the ratio of the frame's linear luminance to the twin's over the samples both hold (the
   twin keeps a mean of linear luminance for it, ``w_Y``; a ratio of sums, so that zero-mean noise and the texture
   within a sample average out), the observations the twin disagrees with (three median deviations: a car the mask
-  missed, a highlight, a misregistered edge) left out. Only first-tier observations count (the paper's incidence
+  missed, a highlight, a misregistered edge) left out. Only observed-tier observations count (the paper's incidence
   window, off the vehicle mask, depth agreeing: the pixels fusion trusts), of walls and ceiling where they share
   enough (``matte_only``: a floor's highlights move with the camera), on samples with at least ``min_twin_weight``
   of fused weight, whose raw colour is not clipped and whose luminance at the frame's coarse exposure (the median

@@ -2,10 +2,10 @@
 
 The floor becomes a texture at the sample resolution (one texel per floor sample), the walls a texture atlas with one
 strip per wall segment (shelf-packed, each strip padded by its edge samples), the ceiling a texture as the floor's. A
-texel shows its first tier of fused colour (the paper's), else its second (grazing views, :mod:`parkingtwin.fusion`);
+texel shows its observed tier of fused colour (the paper's), else its second (grazing views, :mod:`parkingtwin.fusion`);
 a texel neither saw takes a colour inferred from the seen texels of its texture (:mod:`parkingtwin.inpaint`) over the
 prior: the map's drawing (floor) or a neutral colour (walls, ceiling); a texture nothing saw shows the prior. Each
-texel's :class:`TexelState` is kept beside the colours. Seams of the first tier are smoothed, and unseen texels
+texel's :class:`TexelState` is kept beside the colours. Seams of the observed tier are smoothed, and unseen texels
 inferred, across tile borders: the floor and the ceiling with a ring of the neighbours' texels, a wall strip the
 border cuts with the strip it runs on into (:mod:`parkingtwin.tiles.halo`). An incremental bake resolves the floor and
 the ceiling around their change, and the walls in the columns around theirs. The walls are inferred along the walls
@@ -75,7 +75,7 @@ class Texture:
 
     @property
     def observed(self) -> np.ndarray:
-        """(H, W) bool the first tier's texels, as ``state``."""
+        """(H, W) bool the observed tier's texels, as ``state``."""
         return self.state == TexelState.OBSERVED
 
 
@@ -96,7 +96,7 @@ class BakedTile:
     drawing: FloorPrior
 
     def observed(self, surface: Surface) -> int:
-        """How many texels (walls: samples) of ``surface`` show its first tier."""
+        """How many texels (walls: samples) of ``surface`` show its observed tier."""
         if surface == Surface.WALL:
             return int((self.wall_state == TexelState.OBSERVED).sum())
         texture = self.textures.get(surface)
@@ -172,7 +172,7 @@ def _changed_window(g: GridSums, texel: float, seams: SeamParams, rect: Rect) ->
     n, r = g.n, seam_radius(seams, texel)
     window, out = _smoothing_window(n, r, rect)
     rgb, state = _halo_grid(g, r, window)
-    valid = state == TexelState.OBSERVED  # the second tier is shown as fused: neither smoothed nor a neighbour
+    valid = state == TexelState.OBSERVED  # the fallback tier is shown as fused: neither smoothed nor a neighbour
     mask = seam_mask(rgb, valid, seams)
     y0, y1, x0, x1 = window  # the halo's texels are not smoothed: they are the neighbours'
     mask[: max(r - y0, 0)] = False

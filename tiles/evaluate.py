@@ -7,7 +7,7 @@ own lighting at a fixed reference exposure; the twin's exposure is whatever its 
 pixels (0..255), SSIM (Gaussian window 11, sigma 1.5, Wang et al. 2004) averaged over them. Completeness is the share
 of the GT pixels where the twin shows an observed colour on the right surface: its depth within 0.15 m + 3 % of the
 GT's (a depth-fusion mesh that kept a parked car shows the car, not the floor the GT has there);
-``completeness_below_ceiling`` leaves out the GT's ceiling pixels; ``..._seen`` counts the second tier's colours too,
+``completeness_below_ceiling`` leaves out the GT's ceiling pixels; ``..._seen`` counts the fallback tier's colours too,
 ``..._shown`` the inferred ones as well (everything but the bare prior). Vehicle residue
 (``vehicle_residue``, from ``reconstruct``): of the observed floor texels inside the footprints of cars that stood
 there (``gt/scene.json``), the share that took most of their fused weight from GT vehicle pixels
@@ -82,7 +82,7 @@ class TwinRenderer:
         return c
 
     def render(self, K: Intrinsics, T_wc: np.ndarray, stride: int = 4) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(H, W, 3) uint8 image, (H, W) covered (an observed sample: the first tier), (H, W) z-depth of the model;
+        """(H, W, 3) uint8 image, (H, W) covered (an observed sample: the observed tier), (H, W) z-depth of the model;
         the model's depth by the strided cast fusion uses (``stride`` 1: every pixel cast)."""
         img, state, depth = self.render_states(K, T_wc, stride)
         return img, state == TexelState.OBSERVED, depth

@@ -193,7 +193,7 @@ class FrameKnown:
 class ColourHits:
     """The pixels of a frame that give colour: ``px`` (M,) flat pixel indices, floor pixels ``[0, nf)``, wall pixels
     ``[nf, nw)``, then ceiling pixels, on model faces ``face`` (M,) at ``dist`` (M,) metres with the cosine of their
-    incidence ``cos_inc`` (M,); ``second`` (M,) bool: those of the second tier (weighted by its window)."""
+    incidence ``cos_inc`` (M,); ``second`` (M,) bool: those of the fallback tier (weighted by its window)."""
 
     px: np.ndarray
     nf: int
@@ -234,7 +234,7 @@ class FrameFuser:
         run = self.rc.face_tile.astype(np.int64) + self._tiles * np.maximum(kind, 0).astype(np.int64)  # no overflow
         self._run = np.r_[-1, run].astype(dtype)
         self._ceiling_weights = dataclasses.replace(self.weights, angle_zero_deg=self.weights.ceiling_angle_zero_deg)
-        # the second tier of floor and walls: their window widened (none when it is not wider)
+        # the fallback tier of floor and walls: their window widened (none when it is not wider)
         wide = max(self.weights.fallback_angle_zero_deg, self.weights.angle_zero_deg)
         self._fallback_weights = dataclasses.replace(self.weights, angle_zero_deg=wide)
         self.tiered = wide > self.weights.angle_zero_deg
@@ -320,7 +320,7 @@ class FrameFuser:
 
     def _pixels(self, depth: np.ndarray, K: Intrinsics, T_wc: np.ndarray) -> tuple[np.ndarray, ...]:
         """The model's depth D_M (H, W) float32 and face (H, W) at the frame's pixels, the vehicle mask and the pixels
-        that may give colour to the first tier (``use``) and to the second (``wide``), (H, W) bool each."""
+        that may give colour to the observed tier (``use``) and to the second (``wide``), (H, W) bool each."""
         r = self.rc.render(K, T_wc, self.dynamic.static_depth_stride)
         dm, face = r["depth"], r["face"]
         if self.blind:
@@ -330,7 +330,7 @@ class FrameFuser:
         use = colour_pixels(depth, dm, mask, self.fusion, self.dynamic.dilate_px)
         if not self.tiered:
             return dm, face, mask, use, use
-        # the second tier: only pixels with depth of their own (a dark car body is a depth hole the mask misses,
+        # the fallback tier: only pixels with depth of their own (a dark car body is a depth hole the mask misses,
         # whose neighbours at a grazing angle are floor), farther from the vehicle mask and from anything that
         # stands in front of the model (a far car too small for the mask, whose shadow is on the floor)
         front = (depth > 0) & (depth < dm - self.fusion.agree_m)
@@ -385,7 +385,7 @@ class FrameFuser:
 
         Args: ``frame`` (rgb (H, W, 3) uint8, the pixels that may give colour (H, W) bool, the model's depth (H, W),
         the (binned) camera, T_wc); the observations' runs, flat texels, pixels (M,) each and raw colours (M, 3)
-        uint8; their weights ``w`` (M,), ``second`` (M,) bool the second tier's (not compared: grazing views).
+        uint8; their weights ``w`` (M,), ``second`` (M,) bool the fallback tier's (not compared: grazing views).
         Returns their sRGB (M, 3) float32 in [0, 1] and the estimate."""
         (rgb, use, dm, K, T_wc), (run, flat, px, raw) = frame, obs
         cal = self._calibration(robot)
@@ -404,7 +404,7 @@ class FrameFuser:
         return cal.correct(raw, px, K, est.ev), est
 
     def _twin_means(self, run: np.ndarray, flat: np.ndarray, only: Container[TileId] | None) -> np.ndarray:
-        """(M, 1 or 4) float32 the twin's first-tier means (:func:`parkingtwin.fusion.first_tier_means`) at the
+        """(M, 1 or 4) float32 the twin's observed-tier means (:func:`parkingtwin.fusion.first_tier_means`) at the
         samples of runs ``run`` (M,), sorted, flat indices ``flat`` (M,); NaN where a sample holds less than
         ``exposure.min_twin_weight`` or its tile is another worker's."""
         T = self._tiles
@@ -429,10 +429,10 @@ class FrameFuser:
                        T_wc: np.ndarray) -> tuple[np.ndarray, ...]:
         """The pixels that give colour: usable, on a face with samples, and within its incidence window (w_theta is 0
         beyond it: cos = |c - n . eye| / distance on the face's plane n . x = c), the ceiling on its pixel grid; beyond
-        the first tier's window only where ``wide`` (H, W) bool (usable and farther from the vehicle mask).
+        the observed tier's window only where ``wide`` (H, W) bool (usable and farther from the vehicle mask).
         Returns the flat pixel indices (M,) sorted by run (each tile's floor, wall, then ceiling observations), their
         runs (M,), |c - n . eye| per face + 1 (F + 1,), the distance of every pixel (H W,) metres and (M,) bool the
-        pixels of the second tier."""
+        pixels of the fallback tier."""
         face1 = face.reshape(-1) + 1
         eye = T_wc[:3, 3].astype(np.float32)
         offset1 = np.r_[np.float32(0), np.abs(self.rc.face_plane[:, 3] - self.rc.face_plane[:, :3] @ eye)]
@@ -442,7 +442,7 @@ class FrameFuser:
         offset = np.take(offset1, face1)
         px = np.flatnonzero(use.reshape(-1) & (offset > np.take(self._cos_min, grid) * dist))  # either tier's window
         second = np.zeros(len(px), bool)
-        if self.tiered:  # of those, the pixels beyond the first tier's window, kept where ``wide``
+        if self.tiered:  # of those, the pixels beyond the observed tier's window, kept where ``wide``
             g = np.take(grid, px)
             second = np.take(offset, px) <= np.take(self._cos_first, g) * np.take(dist, px)
             keep = ~second | np.take(wide.reshape(-1), px)

@@ -75,7 +75,7 @@ def _table2(r: dict) -> str:
             + f"\nThe OSM prior's geometry alone took {_f(C['prior_seconds'], 2)} s. Completeness: the share of the GT "
               "views' pixels within 20 m where the twin shows an observed colour at the GT's depth (a kept car does "
               "not count); the column beside it leaves out the GT's ceiling pixels; \"shown\" counts every colour "
-              "but the bare prior (the second tier's and the inferred ones too). As seen: the exported GLB (ours) "
+              "but the bare prior (the fallback tier's and the inferred ones too). As seen: the exported GLB (ours) "
               "and the fusion mesh rendered at the held-out views, every pixel, no gain (tiles/glb_view.py).\n")
 
 

@@ -67,8 +67,8 @@ class MaskStats:
 def _texel_residue(store: TileStore, vehicle_floor: dict, scene: dict, fallback: bool = False) -> float | None:
     """The share of the observed floor texels inside the cars' footprints that took most of their weight from
     vehicle pixels (:func:`parkingtwin.eval.residue.texel_residue`); None without footprints or observed texels.
-    ``vehicle_floor``: tile -> [(flat floor texels, weights from vehicle pixels), ...], of the first tier, or
-    (``fallback``) of the second, whose texels count where they show it (their first tier empty)."""
+    ``vehicle_floor``: tile -> [(flat floor texels, weights from vehicle pixels), ...], of the observed tier, or
+    (``fallback``) of the second, whose texels count where they show it (their observed tier empty)."""
     feet = vehicle_footprints(scene)
     if feet is None:
         return None
@@ -94,8 +94,8 @@ def _texel_residue(store: TileStore, vehicle_floor: dict, scene: dict, fallback:
 
 
 def residues(store: TileStore, tally: "_Tally", scene: Path | None) -> dict:
-    """``vehicle_residue`` (the first tier's: the paper's fusion) and ``vehicle_residue_fallback`` (of the floor
-    texels the second tier shows) of a run, from the sequence's ``gt/scene.json`` (None without one)."""
+    """``vehicle_residue`` (the observed tier's: the paper's fusion) and ``vehicle_residue_fallback`` (of the floor
+    texels the fallback tier shows) of a run, from the sequence's ``gt/scene.json`` (None without one)."""
     if scene is None or not scene.exists():
         return {"vehicle_residue": None, "vehicle_residue_fallback": None}
     cars = json.loads(scene.read_text())
@@ -187,7 +187,7 @@ class _Tally:
     def __post_init__(self) -> None:
         self.stats = MaskStats()
         self.vehicle_floor: dict = {}
-        self.vehicle_floor_fallback: dict = {}  # the second tier's
+        self.vehicle_floor_fallback: dict = {}  # the fallback tier's
         self.skipped: list[str] = []
         self.tiles: set = set()  # the tiles fused into
         self.exposure: dict[str, dict] = {}  # frame name -> the self-calibration's estimate (selfcal.FrameExposure)

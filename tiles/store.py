@@ -83,7 +83,7 @@ __all__ = ["SCHEMA", "AccessMode", "StoreGone", "TileStore", "TileLock", "TileLo
 AccessMode = Literal["r", "r+", "a", "w", "w-"]  # zarr's: read, read/write, create if absent, overwrite, create
 # a tile state's arrays, by the surface they accumulate (state/<key>/v<version>/<name>)
 STATE_ARRAYS = {Surface.FLOOR: "floor", Surface.WALL: "wall", Surface.CEILING: "ceiling"}
-SCHEMA = "parkingtwin.store/3"  # 2: the accumulators gained the second tier (14 channels); 3: linear luminance (15)
+SCHEMA = "parkingtwin.store/3"  # 2: the accumulators gained the fallback tier (14 channels); 3: linear luminance (15)
 _ROWS = 1 << 16  # chunk length of the concatenated mesh arrays and of wall accumulators
 _STATE_CHUNK = 200  # floor accumulator chunks: 200 x 200 texels (4 m at 2 cm); unobserved chunks are not written
 # the accumulators' codec: a demo tile's walls (6 MB) wrote in 30 ms against zstd's 71 ms, 2 % more bytes on its floor

@@ -1,4 +1,4 @@
-"""The second tier: grazing views of the floor are kept apart from the paper's fusion, which they leave unchanged."""
+"""The fallback tier: grazing views of the floor are kept apart from the paper's fusion, which they leave unchanged."""
 
 import dataclasses
 
@@ -64,7 +64,7 @@ def test_the_second_tier_keeps_grazing_views_apart(fresh_store):
     for t in tiered:
         for a, b in zip(tiered[t], paper[t], strict=True):
             # the paper's channels are the same texel for texel (to float32's rounding: index_add_ on several threads
-            # sums a texel's observations in an order that depends on how many there are); the second tier is all
+            # sums a texel's observations in an order that depends on how many there are); the fallback tier is all
             # the tiered run adds
             assert torch.allclose(a[:_W2], b[:_W2], rtol=1e-5, atol=1e-6), t
             assert not b[_W2:].any()
@@ -74,4 +74,4 @@ def test_the_second_tier_keeps_grazing_views_apart(fresh_store):
         _, state = resolve_tiers(floor)
         assert torch.equal(state == TexelState.FALLBACK, only)
         assert torch.equal(state == TexelState.OBSERVED, floor[0] > 0)
-    assert second > 100  # the far floor, beyond the paper's 75 degrees, is seen by the second tier only
+    assert second > 100  # the far floor, beyond the paper's 75 degrees, is seen by the fallback tier only

@@ -59,7 +59,7 @@ def test_thousands_of_tiles(tmp_path):
     bake_store(store, tiles=sample)
     for t in sample:
         state = store.load_state(t)
-        # weight of either tier (a tile a frame sees only at grazing angles holds the second tier's alone)
+        # weight of either tier (a tile a frame sees only at grazing angles holds the fallback tier's alone)
         assert state.frames >= 1 and float(state.floor.sum() + state.wall.sum() + state.ceiling.sum()) > 0
         assert store.baked_version(t) == state.version
     assert np.isfinite(r["peak_rss_mb"]) and len(store.read_occupancy()[0]) == len(store.spaces())
