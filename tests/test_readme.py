@@ -68,3 +68,15 @@ def test_the_readme_figures_are_measured_in_results():
     figures = set(re.findall(r"\b(\d+\.\d+|\d{3,}|\d{1,3}(?:,\d{3})+)(?= ?(?:s|ms|dB|MB|GB|kB|frames/s|%|x|min)\b)",
                              README))
     assert figures and not {f for f in figures if f not in results}
+
+
+def test_every_results_section_named_exists():
+    """A reference to ``benchmarks/RESULTS.md``, "Section" (in the README, the architecture or the code) names a
+    section that is there."""
+    root = Path(__file__).resolve().parents[1]
+    results = (root / "benchmarks" / "RESULTS.md").read_text()
+    sections = set(re.findall(r"^##+ (.+)$", results, re.M))
+    texts = [README, (root / "docs" / "ARCHITECTURE.md").read_text()]
+    texts += [p.read_text() for top in ("parkingtwin", "tiles", "service") for p in (root / top).rglob("*.py")]
+    named = {" ".join(m.split()) for t in texts for m in re.findall(r"RESULTS\.md`{0,2},\s+\"([^\"]+)\"", t)}
+    assert named and not named - sections, sorted(named - sections)
