@@ -158,7 +158,7 @@ def _atlas(textured: list[Part], max_px: int) -> tuple[Part, float]:
         uv = np.clip(p.uv, 0.0, 1.0)  # trimesh's uv: v up from the image's bottom
         uvs.append(np.column_stack([(c + uv[:, 0] * a.shape[1]) / w, 1.0 - (r + (1.0 - uv[:, 1]) * a.shape[0]) / h]))
     v, f = _stack(textured)
-    return Part("walls", v, f, np.concatenate(uvs), Image.fromarray(atlas)), factor
+    return Part(PART_NAMES[Surface.WALL], v, f, np.concatenate(uvs), Image.fromarray(atlas)), factor
 
 
 def _stack(parts: list[Part]) -> tuple[np.ndarray, np.ndarray]:
@@ -236,7 +236,7 @@ def _merged(parts: list[Part], max_px: int, min_width_m: float) -> tuple[list[tu
     walls += [p for p in parts if p.role not in MOSAIC_ROLES and p.image is not None]
     if walls:
         part, factor = _atlas(walls, max_px)
-        out.append(("walls", part))
+        out.append((PART_NAMES[Surface.WALL], part))
         factors.append(factor)
     return out + plains, max(factors or [2.0])
 

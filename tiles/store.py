@@ -75,7 +75,7 @@ from .grid import TileGrid, TileId, tile_key
 from .location import bytes_used, create_once, read_bytes
 from .state import FrameLog, TileState
 from .store_artefacts import Artefacts
-from .store_layout import StaticLayout
+from .store_layout import MESH_ARRAYS, StaticLayout
 
 __all__ = ["SCHEMA", "AccessMode", "StoreGone", "TileStore", "TileLock", "TileLocked", "CommitLost", "Fenced",
            "StaleBase"]
@@ -147,10 +147,12 @@ def _write_meshes(geo: zarr.Group, meshes: list[TileMesh], tiles: list[TileId]) 
     def put(name: str, data: np.ndarray) -> None:
         geo.create_array(name, data=data, chunks=(_ROWS,) + data.shape[1:] if data.ndim else None)
 
-    put("vertices", np.concatenate([m.vertices for m in meshes]).astype(np.float64))
-    put("faces", np.concatenate([m.faces for m in meshes]).astype(np.int32))
-    put("surface", np.concatenate([m.surface for m in meshes]).astype(np.uint8))
-    put("walls", np.concatenate([m.walls.reshape(-1, 4) for m in meshes]).astype(np.float64))
+    arrays = (np.concatenate([m.vertices for m in meshes]).astype(np.float64),
+              np.concatenate([m.faces for m in meshes]).astype(np.int32),
+              np.concatenate([m.surface for m in meshes]).astype(np.uint8),
+              np.concatenate([m.walls.reshape(-1, 4) for m in meshes]).astype(np.float64))
+    for name, data in zip(MESH_ARRAYS, arrays, strict=True):
+        put(name, data)
     put("tile_index", index)
 
 

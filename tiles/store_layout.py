@@ -21,7 +21,11 @@ from parkingtwin.params import GeometryParams
 
 from .grid import TileGrid, TileId, parse_tile_key, tile_key
 
-__all__ = ["StaticLayout"]
+__all__ = ["MESH_ARRAYS", "StaticLayout"]
+
+# the static twin's mesh arrays, every tile's concatenated (geometry/<name>): vertices, faces, each face's surface
+# code, and the wall segments
+MESH_ARRAYS = ("vertices", "faces", "surface", "walls")
 
 
 class StaticLayout:
@@ -80,7 +84,7 @@ class StaticLayout:
         """All tiles' vertices, faces, surfaces and walls, read once (kilobytes per tile; reading them tile by tile
         cost 4 s on ICPARK's 237)."""
         g = self.root["geometry"]
-        return tuple(np.asarray(g[name][:]) for name in ("vertices", "faces", "surface", "walls"))
+        return tuple(np.asarray(g[name][:]) for name in MESH_ARRAYS)
 
     def mesh(self, tile: TileId | str) -> TileMesh:
         tile = parse_tile_key(tile) if isinstance(tile, str) else tile
