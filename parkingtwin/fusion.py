@@ -107,7 +107,7 @@ def resolve(acc: torch.Tensor, mode: ColourMode = ColourMode.C) -> tuple[torch.T
     Returns:
         rgb: (K, 3) sRGB in [0, 1] (0 where unobserved) and observed: (K,) bool.
     """
-    mode = ColourMode.of(mode)
+    mode = mode if isinstance(mode, ColourMode) else ColourMode.of(mode)  # (a string from a caller outside)
     observed = acc[_I["w"]] > 0
     a = acc[:, observed]  # only observed samples are converted
     w = a[_I["w"]]
