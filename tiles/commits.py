@@ -26,7 +26,7 @@ from typing import Protocol
 from parkingtwin.errors import InputError
 
 from .grid import TileId, tile_key
-from .location import create_once, is_url, read_bytes, remove, store_exists
+from .location import ObjectPrefix, create_once, place, read_bytes, remove, store_exists
 
 __all__ = ["CLAIM_TTL_S", "ClaimBackend", "CommitBackend", "CommitLost", "FlockBackend", "StaleBase", "TileLock",
            "TileLocked", "backend_for", "writer_record"]
@@ -207,4 +207,4 @@ class ClaimBackend:
 
 def backend_for(path: str, writer: str = "") -> CommitBackend:
     """The backend of a store at ``path``: claims at a URL, locks in a folder."""
-    return ClaimBackend(path, writer) if is_url(path) else FlockBackend(path, writer)
+    return ClaimBackend(path, writer) if isinstance(place(path), ObjectPrefix) else FlockBackend(path, writer)
