@@ -2,14 +2,15 @@
 
 The floor becomes a texture at the sample resolution (one texel per floor sample), the walls a texture atlas with one
 strip per wall segment (shelf-packed, each strip padded by its edge samples), the ceiling a texture as the floor's. A
-texel shows its observed tier of fused colour (the paper's), else its second (grazing views, :mod:`parkingtwin.fusion`);
-a texel neither saw takes a colour inferred from the seen texels of its texture (:mod:`parkingtwin.inpaint`) over the
-prior: the map's drawing (floor) or a neutral colour (walls, ceiling); a texture nothing saw shows the prior. Each
-texel's :class:`TexelState` is kept beside the colours. Seams of the observed tier are smoothed, and unseen texels
-inferred, across tile borders: the floor and the ceiling with a ring of the neighbours' texels, a wall strip the
-border cuts with the strip it runs on into (:mod:`parkingtwin.tiles.halo`). An incremental bake resolves the floor and
-the ceiling around their change, and the walls in the columns around theirs. The walls are inferred along the walls
-(the strips end to end, row by row), not across the atlas, whose packing puts unrelated strips side by side.
+texel shows its observed tier of fused colour (the paper's), else its fallback tier (grazing views,
+:mod:`parkingtwin.fusion`); a texel neither saw takes a colour inferred from the seen texels of its texture
+(:mod:`parkingtwin.inpaint`) over the prior: the map's drawing (floor) or a neutral colour (walls, ceiling); a
+texture nothing saw shows the prior. Each texel's :class:`TexelState` is kept beside the colours. Seams of the
+observed tier are smoothed, and unseen texels inferred, across tile borders: the floor and the ceiling with a ring of
+the neighbours' texels, a wall strip the border cuts with the strip it runs on into (:mod:`parkingtwin.tiles.halo`).
+An incremental bake resolves the floor and the ceiling around their change, and the walls in the columns around
+theirs. The walls are inferred along the walls (the strips end to end, row by row), not across the atlas, whose
+packing puts unrelated strips side by side.
 
 :func:`bake_tile` reads what the bake needs once, up front: the static twin's part
 (:class:`~parkingtwin.tiles.halo.BakeStatics`) and the neighbours' sums (:class:`~parkingtwin.tiles.halo.Halo`, as
@@ -454,7 +455,7 @@ def bordered_walls(samples: TileSamples, rgb: np.ndarray, state: np.ndarray, end
     for link, j, sums, k in pieces:
         c, o = resolve_tiers(sums, mode)
         at = int(wstart[j]) + (int(lead[j] + cols[j]) if link.at_end else 0) * rows
-        out_rgb[at:at + k * rows] = (c.clamp(0, 1) * 255 + 0.5).to(torch.uint8).cpu().numpy()
+        out_rgb[at:at + k * rows] = _bytes(c)
         out_state[at:at + k * rows] = o.cpu().numpy()
     return wide, out_rgb, out_state, own
 

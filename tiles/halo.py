@@ -74,8 +74,6 @@ class Ring:
     bake reads them: ``blocks[(di, dj)]`` = (sums (C, h, w) of neighbour (i + di, j + dj), its first row and column
     there), rows along +y and columns along +x. Only the neighbours the bake reads are there."""
 
-    n: int
-    r: int
     blocks: dict[tuple[int, int], tuple[torch.Tensor, int, int]]
 
     def read(self, offset: tuple[int, int], ys: slice, xs: slice) -> torch.Tensor | None:
@@ -218,7 +216,6 @@ def linked_ends(samples: TileSamples, links: list[WallLink], windows: list[Windo
     return [link for link in links if link.segment in (stops if link.at_end else starts)]
 
 
-
 @dataclass(frozen=True)
 class Halo:
     """What a bake reads around its tile: the floor's and the ceiling's :class:`Ring` (a surface not read: absent)
@@ -261,7 +258,7 @@ def _ring(read: BandReader, tile: TileId, existing: set[TileId], n: int, r: int,
             if rows is not None and cols is not None:  # (only the part in the window: a store reads its chunks)
                 (ys, _), (xs, _) = rows, cols
                 blocks[(di, dj)] = (read(nb, ys, xs), ys.start, xs.start)
-    return Ring(n, r, blocks)
+    return Ring(blocks)
 
 
 def read_halo(store: TileStore, statics: BakeStatics, sources: HaloSources, reach: Reach,
