@@ -2,13 +2,20 @@
 
 The fields (the paper's thresholds): *normal* (the observed surface faces up: n . e_z > cos 20 deg), *height* (the
 back-projected point is 0.5-2.5 m above the floor), *edge* (|grad D| > 1.0 m per pixel, Sobel), *inconsistency*
-(the observation is in front of the static model: D_M - D > 0.3 m). Rules, selectable:
+(the observation is in front of the static model: D_M - D > 0.3 m). Ours: the inconsistency is taken against the
+nearest model surface within ``silhouette_px`` (12 at 1280 wide) along the row, so that a wall's or a column's
+vertical edge a few pixels off (the map's error, the pose's, the sensor's mixed pixels at the edge) is not a vehicle:
+on an ICPARK region those edges were most of the mask's false pixels (precision 0.80 without, 0.97 with). Rules,
+selectable:
 
 - ``paper``: the AND of all four, as written (it keeps only boundary pixels)
 - ``paper_dilate``: that AND dilated by 5 px (the authors' code)
 - ``edge_seeded``: components of (inconsistent and above 0.1 m) that an AND seed touches
 - ``core`` (default): a depth-and-height core (inconsistent and in the height band), grown over the inconsistent
-  pixels above 0.1 m it touches, small blobs dropped, depth holes next to it joined, holes closed; not dilated (the
+  pixels above 0.1 m it touches, small blobs dropped, its depth holes joined (:func:`_holes_on_vehicles`: placed at
+  the depth of the nearest mask pixel, a hole that the mask encloses joins within the height band, one that only
+  touches it joins no higher than that pixel, so the sensor's range edge above a roof stays out), holes closed; not
+  dilated (the
   mask is the best estimate of the vehicle's pixels: dilating it by the authors' 5 px cost 0.02 IoU on the benchmark);
   fusion keeps its own guard band round the mask (:func:`parkingtwin.fusion.colour_pixels`). It runs on the fields
   decimated to about ``mask_width_px`` (320) wide and is brought back to full size: on the sim's GT masks that scored
@@ -38,13 +45,14 @@ def _backproject(depth: np.ndarray, K: Intrinsics, T_wc: np.ndarray) -> np.ndarr
     return pc @ T_wc[:3, :3].T.astype(np.float32) + T_wc[:3, 3].astype(np.float32)
 
 
-def _height(depth: np.ndarray, K: Intrinsics, T_wc: np.ndarray) -> np.ndarray:
-    """(H, W) z-depth -> (H, W) world height of the back-projected points (the z row of :func:`_backproject` only)."""
-    H, W = depth.shape
+def _rise(shape: tuple[int, int], K: Intrinsics, T_wc: np.ndarray) -> np.ndarray:
+    """(H, W) float32: the world height a pixel's ray gains per metre of z-depth (a point at z-depth d is at height
+    ``rise * d + T_wc[2, 3]``; the z row of :func:`_backproject`)."""
+    H, W = shape
     r = T_wc[2, :3].astype(np.float32)
     u = (np.arange(W, dtype=np.float32) - K.cx) / K.fx * r[0]
     v = (np.arange(H, dtype=np.float32) - K.cy) / K.fy * r[1]
-    return (v[:, None] + u[None, :] + r[2]) * depth + np.float32(T_wc[2, 3])
+    return v[:, None] + u[None, :] + r[2]
 
 
 def constraint_fields(depth: np.ndarray, static_depth: np.ndarray, K: Intrinsics, T_wc: np.ndarray,
@@ -59,11 +67,15 @@ def constraint_fields(depth: np.ndarray, static_depth: np.ndarray, K: Intrinsics
     """
     valid = depth > 0
     dm = np.where(static_depth > 0, static_depth, np.inf)
+    r = int(round(params.silhouette_px * depth.shape[1] / 1280.0))
+    if r > 0:  # the nearest model surface within r pixels along the row: a wall's edge a little off is no vehicle
+        dm = cv2.erode(dm, np.ones((1, 2 * r + 1), np.uint8))
     inconsistent = valid & (dm - depth > params.inconsistency_m)
     lo, hi = params.height_m
-    out = {"inconsistent": inconsistent, "valid": valid}
+    out = {"inconsistent": inconsistent, "valid": valid, "rise": _rise(depth.shape, K, T_wc),
+           "eye_z": np.float32(T_wc[2, 3]), "depth": depth}
     if not (params.rule != "core" if full is None else full):
-        z = _height(depth, K, T_wc)
+        z = out["rise"] * depth + out["eye_z"]
         return out | {"height": valid & (z >= lo) & (z <= hi), "z": z}
     P = _backproject(depth, K, T_wc)
     z = P[..., 2]
@@ -111,7 +123,7 @@ def vehicle_mask(
         )
     k = max(1, round(W / params.mask_width_px))
     if k > 1:
-        m = _core({name: a[::k, ::k] for name, a in f.items()}, params, scale / k)
+        m = _core({name: a[::k, ::k] if np.ndim(a) == 2 else a for name, a in f.items()}, params, scale / k)
         return np.repeat(np.repeat(m, k, 0), k, 1)[:H, :W]
     return _core(f, params, scale)
 
@@ -134,6 +146,48 @@ def frame_mask(depth: np.ndarray, static_depth: np.ndarray, K: Intrinsics, T_wc:
     return np.repeat(np.repeat(m, k, 0), k, 1)[:H, :W]
 
 
+def _enclosed(hole: np.ndarray, m: np.ndarray, share: float) -> np.ndarray:
+    """(H, W) bool: the pixels of the connected pieces of ``hole`` whose rim (the pixels with depth next to the piece)
+    lies at least ``share`` on the mask ``m``: a dark body's hole inside its car, not the wall's or the far range's."""
+    n, label = cv2.connectedComponents(hole.astype(np.uint8), connectivity=8)
+    if n <= 1 or share > 1:
+        return np.zeros(hole.shape, bool)
+    rim = cv2.dilate(label.astype(np.float32), np.ones((3, 3), np.uint8)).astype(np.int64)  # a neighbour's piece
+    ring = ~hole & (rim > 0)
+    on = np.bincount(rim[ring & m], minlength=n)
+    all_ = np.bincount(rim[ring], minlength=n)
+    keep = on >= share * np.maximum(all_, 1)
+    keep[0] = False
+    return keep[label]
+
+
+def _holes_on_vehicles(m: np.ndarray, f: dict[str, np.ndarray], reach_px: int, params: DynamicParams) -> np.ndarray:
+    """(H, W) bool: the depth holes of the mask ``m``'s vehicles (``m``'s pixels all have depth).
+
+    A hole has no depth of its own: it is placed at the depth of the nearest mask pixel. A hole enclosed by the mask
+    (:func:`_enclosed`) joins where it stands in the height band there; one only within ``reach_px`` of the mask must
+    stand no higher than that nearest pixel, within ``params.hole_margin_m``: the holes above a car's roof (a far wall
+    beyond the sensor's range) fail that, the holes of a dark body between its bright edges pass. Neither may lie
+    below the floor.
+    """
+    dist, nearest = cv2.distanceTransformWithLabels((~m).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_5,
+                                                    labelType=cv2.DIST_LABEL_PIXEL)
+    px = np.flatnonzero(m)
+    if not len(px):
+        return np.zeros(m.shape, bool)
+    enclosed = _enclosed(~f["valid"], m, params.hole_enclosed)
+    hole = ~f["valid"] & ((dist <= reach_px) | enclosed)
+    at = np.flatnonzero(hole)
+    rise, depth = f["rise"].reshape(-1), f["depth"].reshape(-1)
+    q = px[nearest.reshape(-1)[at] - 1]  # the labels number the mask's pixels in raster order, from 1
+    z = rise[at] * depth[q] + f["eye_z"]
+    top = np.where(enclosed.reshape(-1)[at], np.float32(params.height_m[1]),
+                   rise[q] * depth[q] + f["eye_z"] + params.hole_margin_m)
+    out = np.zeros(m.size, bool)
+    out[at] = (z <= top) & (z >= -params.hole_margin_m)
+    return out.reshape(m.shape)
+
+
 def _core(f: dict[str, np.ndarray], params: DynamicParams, scale: float) -> np.ndarray:
     """The core rule on fields whose pixels are ``1 / scale`` of the paper's 1280-wide ones."""
     low = f["inconsistent"] & (f["z"] >= params.grow_floor_m) & (f["z"] <= params.height_m[1])
@@ -146,9 +200,7 @@ def _core(f: dict[str, np.ndarray], params: DynamicParams, scale: float) -> np.n
     m = _grow(core, low)
     # depth holes (dark or textureless car bodies) next to the mask belong to it, within a bounded reach
     reach = max(3, int(round(61 * scale)) | 1)
-    # a distance transform is the ellipse dilation by reach (up to rounding on its rim) at 2.5x less cost
-    near = cv2.distanceTransform((~m).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE) <= reach // 2
-    m = _grow(m, ~f["valid"] & near)
+    m = _grow(m, _holes_on_vehicles(m, f, reach // 2, params))
     c = max(3, int(round(31 * scale)) | 1)
     m = cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (c, c)))
     return m.astype(bool)

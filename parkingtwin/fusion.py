@@ -232,8 +232,9 @@ def colour_pixels(depth: np.ndarray, static_depth: np.ndarray, mask: np.ndarray,
 
     A pixel gives colour when it is off the vehicle mask and its guard band (``guard_px`` at 1280 wide, scaled), on the
     model, and its depth agrees with the model's. A depth hole (0) gives colour only where the mean depth of its
-    observed neighbours agrees: dark car bodies are mostly holes, and their colour must not reach the wall behind them;
-    a hole with no observed neighbour gives none.
+    observed neighbours agrees and they are at least ``hole_support`` of its window: dark car bodies are mostly holes,
+    and their colour must not reach the wall behind them, nor the floor below them through the floor pixels at their
+    rim; a hole with no observed neighbour gives none.
 
     Args:
         depth: (H, W) float32 observed metres, 0 invalid. static_depth: (H, W) D_M, 0 off the model.
@@ -247,4 +248,5 @@ def colour_pixels(depth: np.ndarray, static_depth: np.ndarray, mask: np.ndarray,
     num = cv2.boxFilter(depth, -1, win, normalize=False, borderType=cv2.BORDER_CONSTANT)
     den = cv2.boxFilter(valid.astype(np.float32), -1, win, normalize=False, borderType=cv2.BORDER_CONSTANT)
     d = np.where(valid, depth, num / np.maximum(den, 1.0))
-    return (static_depth > 0) & ~guard & (valid | (den > 0.5)) & (np.abs(d - static_depth) < params.agree_m)
+    held = den >= max(0.5, params.hole_support * win[0] * win[1])
+    return (static_depth > 0) & ~guard & (valid | held) & (np.abs(d - static_depth) < params.agree_m)

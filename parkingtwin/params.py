@@ -88,6 +88,9 @@ class DynamicParams:
     height_m: tuple[float, float] = (0.5, 2.5)
     edge_m_per_px: float = 1.0
     inconsistency_m: float = 0.3
+    silhouette_px: int = 12  # ours, at 1280 x 720: inconsistent only in front of the model within this many columns
+    hole_enclosed: float = 0.6  # ours: a depth hole whose rim is this share vehicle mask is the vehicle's (> 1: never)
+    hole_margin_m: float = 0.3  # ours: a depth hole only near the mask rises at most this above the nearest mask pixel
     dilate_px: int = (
         5  # the authors' dilation at 1280 x 720 (rule paper_dilate); fusion keeps this guard round any mask
     )
@@ -121,6 +124,7 @@ class FusionParams:
     gamma_L: float = 0.5  # luminance weights are w ** gamma_L
     agree_m: float = 0.3  # a pixel gives colour only where its depth is this close to the model's
     hole_window_px: int = 21  # at 1280 x 720: a depth hole gives colour where its neighbours' mean depth agrees
+    hole_support: float = 0.5  # ours: ... and at least this share of its window has depth (0: one neighbour does)
     max_width_px: int = 640  # wider frames are binned by an integer factor to at most this width (0: never)
     ceiling_stride: int = 2  # ceiling pixels fused: one in 2 x 2 (its texels are 4x the floor's; benchmarks/RESULTS.md)
     colour_mode: ColourMode = ColourMode.C  # how the sums become colours at the bake (the paper's A, B, C)

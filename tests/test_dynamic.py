@@ -7,6 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
+from parkingtwin.camera import Intrinsics
 from parkingtwin.datasets import IcparkDataset, check_pose
 from parkingtwin.dynamic import RULES, DynamicParams, constraint_fields, frame_mask, vehicle_mask
 from parkingtwin.errors import InputError
@@ -90,7 +91,9 @@ def test_frame_mask_decimates_before_the_fields(seq, width):
         assert m.shape == ref.shape == f.depth.shape
         differ, pixels, vehicle = differ + (m != ref).sum(), pixels + m.size, vehicle + ref.sum()
     assert vehicle > 0.01 * pixels  # there are vehicles to find
-    assert differ <= 1e-4 * pixels  # the same mask, up to rounding of the heights at the band's limits
+    # the same mask, up to rounding of the heights at the band's limits and the silhouette's nearest model surface,
+    # taken over the decimated columns rather than every column
+    assert differ <= 1e-3 * pixels
     assert set(RULES) == {"paper", "paper_dilate", "edge_seeded", "core"}
 
 
@@ -112,3 +115,49 @@ def test_bad_poses_and_images(tmp_path, seq):
     (copy / "pose" / "0002.txt").write_text("1 2 3\n")
     with pytest.raises(InputError, match="0002.txt"):
         IcparkDataset(copy).pose(2)
+
+
+# a level camera 1.5 m above the floor looking along +y (optical z forward, x right, y down), 320 x 180
+_K = Intrinsics(160.0, 160.0, 160.0, 90.0, 320, 180)
+_T = np.array([[1, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 1.5], [0, 0, 0, 1]], np.float64)
+
+
+def _car(depth_m: float, rows: slice, cols: slice) -> tuple[np.ndarray, np.ndarray]:
+    """A model of one wall 20 m ahead, and observed depth with a box ``depth_m`` ahead at ``rows``, ``cols``."""
+    dm = np.full((180, 320), 20.0, np.float32)
+    d = dm.copy()
+    d[rows, cols] = depth_m
+    return d, dm
+
+
+def test_a_wall_edge_a_few_pixels_off_is_not_a_vehicle():
+    """A near wall's vertical edge that the sensor sees 3 px past the model's is in front of the model there, by 16 m;
+    within ``silhouette_px`` of the model's own edge it is not inconsistent, so not a vehicle."""
+    dm = np.full((180, 320), 20.0, np.float32)
+    dm[:, :160] = 4.0  # the near wall ends at column 160 in the model ...
+    d = dm.copy()
+    d[:, :163] = 4.0  # ... and at 163 in the frame
+    assert not frame_mask(d, dm, _K, _T, DynamicParams()).any()
+    strip = frame_mask(d, dm, _K, _T, DynamicParams(silhouette_px=0))
+    assert strip[60:120, 160:163].all() and strip.sum() < 5 * 180  # without the tolerance: the strip
+
+
+def test_a_hole_the_car_encloses_is_the_car():
+    """A dark body: a depth hole 30 rows high inside a car 6 m ahead, farther from its rim than the mask's reach,
+    joins the mask because the car encloses it; without the enclosure test only its rim does."""
+    d, dm = _car(6.0, slice(90, 130), slice(60, 260))
+    d[95:125, 100:220] = 0
+    m = frame_mask(d, dm, _K, _T, DynamicParams())
+    assert m[90:126, 60:260].all()  # all but its last rows, below grow_floor_m
+    assert not frame_mask(d, dm, _K, _T, DynamicParams(hole_enclosed=2.0))[108:112, 150:170].any()
+
+
+def test_the_range_edge_above_a_roof_is_not_the_car():
+    """The holes above a car 12 m ahead (a far wall out of the sensor's range) within the mask's reach but more than
+    ``hole_margin_m`` above its roof stay out of the mask; with no such margin they join."""
+    d, dm = _car(12.0, slice(90, 110), slice(100, 220))
+    d[70:90, 60:260] = 0
+    m = frame_mask(d, dm, _K, _T, DynamicParams())
+    assert m[92:108, 105:215].all()
+    assert not m[83:86, 110:210].any()  # 5 to 7 px above: 0.37 to 0.53 m at 12 m
+    assert frame_mask(d, dm, _K, _T, DynamicParams(hole_margin_m=10.0))[83:86, 110:210].all()
