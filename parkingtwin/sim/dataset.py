@@ -63,6 +63,7 @@ class DatasetWriter:
             "color",
             "depth",
             "gt/mask",
+            "gt/vehicle",
             "gt/static",
             "gt/pose",
             "eval/pose",
@@ -82,6 +83,7 @@ class DatasetWriter:
         write_png(self.out / "color" / f"{name}.png", r["rgb"])
         write_png(self.out / "depth" / f"{name}.png", r["depth_mm"])
         write_png(self.out / "gt" / "mask" / f"{name}.png", r["mask"].astype(np.uint8) * 255, stored=False)
+        write_png(self.out / "gt" / "vehicle" / f"{name}.png", r["vehicle"], stored=False)
         write_rgb_png(self.out / "gt" / "static" / f"{name}.png", r["static_rgb"])
 
     def eval_view(self, k: int, T_wc: np.ndarray, static_rgb: np.ndarray, depth_m: np.ndarray) -> None:

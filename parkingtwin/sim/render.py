@@ -122,6 +122,7 @@ class Renderer:
         self.lamps = Lamps(lamps, light, scene.height - 0.05, entrance_xy)
         self.fleet = Fleet(list(vehicles))
         self.colours = np.array([v.colour for v in vehicles], np.float32).reshape(-1, 3)
+        self.ids = np.array([v.id for v in vehicles], np.uint16)
         rc = o3d.t.geometry.RaycastingScene()
         rc.add_triangles(
             o3d.core.Tensor(scene.vertices.astype(np.float32)), o3d.core.Tensor(scene.faces.astype(np.uint32))
@@ -283,7 +284,8 @@ class Renderer:
                with_vehicles: bool = True) -> dict:
         """Colour, sensor depth, vehicle mask and the reference views of one frame.
 
-        Returns: rgb (H, W, 3) uint8, depth_mm (H, W) uint16, mask (H, W) bool, static_rgb (H, W, 3) uint8 (the static
+        Returns: rgb (H, W, 3) uint8, depth_mm (H, W) uint16, mask (H, W) bool, vehicle (H, W) uint16 (the id + 1 of
+            the vehicle at each pixel, 0 none), static_rgb (H, W, 3) uint8 (the static
             scene under the lot's lighting at the reference exposure),
             depth_true (H, W) float32 metres (vehicles included), ev (the exposure in EV), blurred (bool).
         """
@@ -295,11 +297,13 @@ class Renderer:
         out = (np.empty((H * W, 3), np.float32), np.empty((H * W, 3), np.float32), np.empty(H * W, np.float32))
         for rows, sl in _strips(H, W):
             self._shade(h, sl, rows, d, eye, light, K, out)
-        vehicle_ids = np.unique(np.take(h.owner, h.face[h.veh] - len(self.plane))).tolist() if h.veh.any() else []
-        return self._sensor(K, *out, h.z, h.veh, rng, vehicle_ids)
+        instance = np.zeros(H * W, np.uint16)  # each vehicle pixel: its vehicle's id + 1
+        if h.veh.any():
+            instance[h.veh] = self.ids[np.take(h.owner, h.face[h.veh] - len(self.plane))] + 1
+        return self._sensor(K, *out, h.z, instance, rng)
 
     def _sensor(self, K: Intrinsics, radiance: np.ndarray, rad_s: np.ndarray, grey: np.ndarray, z: np.ndarray,
-                veh: np.ndarray, rng: np.random.Generator, vehicle_ids: list[int]) -> dict:
+                instance: np.ndarray, rng: np.random.Generator) -> dict:
         """The camera (auto-exposure, vignetting, noise, blur) and the depth sensor on the scene's radiance (N, 3)."""
         H, W, L, S = K.height, K.width, self.light, self.sensor
         # auto-exposure on the mean of the frame, partial, with occasional jumps
@@ -330,8 +334,8 @@ class Renderer:
             rgb = cv2.blur(rgb, (S.blur_px, 1))
         zt = z.reshape(H, W)
         depth = self._depth_sensor(zt, lum.reshape(H, W), grey.reshape(H, W), rng)
-        return {"rgb": rgb, "depth_mm": depth, "mask": veh.reshape(H, W), "static_rgb": static_rgb.reshape(H, W, 3),
-                "depth_true": zt, "ev": float(ev), "blurred": blurred, "vehicle_ids": vehicle_ids}
+        return {"rgb": rgb, "depth_mm": depth, "mask": instance.reshape(H, W) > 0, "vehicle": instance.reshape(H, W),
+                "static_rgb": static_rgb.reshape(H, W, 3), "depth_true": zt, "ev": float(ev), "blurred": blurred}
 
     def _noise(self, rng: np.random.Generator, n: int) -> np.ndarray:
         """(n,) standard normals: the renderer's bank at a random offset (a fresh draw when the bank is too short)."""

@@ -31,7 +31,7 @@ def test_tiny_layout(tiny):
     out, s = tiny
     n = s["frames"]
     assert n == 40 and s["width"] == 320 and s["height"] == 180
-    for sub in ("pose", "color", "depth", "gt/mask", "gt/static"):
+    for sub in ("pose", "color", "depth", "gt/mask", "gt/vehicle", "gt/static"):
         assert len(list((out / sub).iterdir())) == n, sub
     K = np.load(out / "K_rectified.npz")
     assert int(K["W"]) == 320 and int(K["H"]) == 180 and K["K"].shape == (3, 3)
@@ -59,6 +59,20 @@ def test_gt_masks_agree_with_depth(tiny):
     m = cv2.imread(str(out / "gt" / "mask" / "0000.png"), cv2.IMREAD_UNCHANGED) > 0
     diff = np.abs(c - st).mean(2)
     assert diff[m].mean() > diff[~m].mean()
+
+
+def test_each_vehicle_pixel_names_its_vehicle(tiny):
+    """gt/vehicle holds, at every pixel of gt/mask, the id + 1 of a vehicle gt/scene.json lists, and 0 elsewhere;
+    over the sequence more than one vehicle is seen."""
+    out, s = tiny
+    ids = {v["id"] for v in json.loads((out / "gt" / "scene.json").read_text())["vehicles"]}
+    seen = set()
+    for k in range(0, s["frames"], 5):
+        v = cv2.imread(str(out / "gt" / "vehicle" / f"{k:04d}.png"), cv2.IMREAD_UNCHANGED)
+        m = cv2.imread(str(out / "gt" / "mask" / f"{k:04d}.png"), cv2.IMREAD_UNCHANGED) > 0
+        assert v.dtype == np.uint16 and np.array_equal(v > 0, m)
+        seen |= {int(i) - 1 for i in np.unique(v[m])}
+    assert seen <= ids and len(seen) > 1
 
 
 def test_same_seed_same_bytes(tiny, tmp_path):
