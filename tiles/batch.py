@@ -168,6 +168,7 @@ def _merged(tallies: list[_Tally]) -> _Tally:
         for name in ("tp", "fp", "fn"):
             setattr(out.stats, name, getattr(out.stats, name) + getattr(t.stats, name))
         out.skipped += t.skipped
+        out.tiles |= t.tiles
         for mine, theirs in ((out.vehicle_floor, t.vehicle_floor), (out.vehicle_floor_fallback,
                                                                     t.vehicle_floor_fallback)):
             for key, got in theirs.items():

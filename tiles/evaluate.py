@@ -11,10 +11,12 @@ GT's (a depth-fusion mesh that kept a parked car shows the car, not the floor th
 ``..._shown`` the inferred ones as well (everything but the bare prior). Vehicle residue
 (``vehicle_residue``, from ``reconstruct``): of the observed floor texels inside the footprints of cars that stood
 there (``gt/scene.json``), the share that took most of their fused weight from GT vehicle pixels
-(``parkingtwin/eval/residue.py``). ``vehicle_residue_colour``: of the rendered floor pixels in those
-footprints, the share whose colour differs from every GT pixel of its 3 x 3 neighbourhood by more than 30 (0..255);
-many of the sim's cars are as grey as the floor, which it cannot see. ``vehicle_weight_share``: the share of all
-fused colour weight that came from GT vehicle pixels. LPIPS is not computed (its weights would need a download).
+(``parkingtwin/eval/residue.py``); ``..._spaces`` and ``..._lanes`` the same share of the observed floor texels
+inside the map's parking spaces and outside them, ``..._fallback`` each for the fallback tier.
+``vehicle_residue_colour``: of the rendered floor pixels in those footprints, the share whose colour differs from
+every GT pixel of its 3 x 3 neighbourhood by more than 30 (0..255); many of the sim's cars are as grey as the
+floor, which it cannot see. ``vehicle_weight_share``: the share of all fused colour weight that came from GT
+vehicle pixels. LPIPS is not computed (its weights would need a download).
 """
 
 from __future__ import annotations
@@ -286,8 +288,8 @@ def evaluate(dataset: str | Path, store: TileStore | None = None, mode: ColourMo
             view = np.concatenate([gt, np.where(shown[1][..., None], shown[0], 0)], 1)
             cv2.imwrite(str(Path(out_dir) / f"eval_{p.stem}.png"), view[:, :, ::-1])
     return {**_occupancy_figures(store, ds, scene), **sc.figures(), "mask_iou": rec.get("mask_iou"),
-            "vehicle_weight_share": rec.get("vehicle_weight_share"), "vehicle_residue": rec.get("vehicle_residue"),
-            "vehicle_residue_fallback": rec.get("vehicle_residue_fallback"),
+            "vehicle_weight_share": rec.get("vehicle_weight_share"),
+            **{k: v for k, v in rec.items() if k.startswith("vehicle_residue")},
             "lpips": None, "vertices": vertices, "faces": faces, "views": len(poses), "mode": mode, "seams": seams,
             "seconds": round(time.perf_counter() - t0, 2),
             "peak_rss_mb": round(psutil.Process().memory_info().rss / 2**20, 1)}

@@ -64,43 +64,53 @@ class MaskStats:
         return mask_scores(self.tp, self.fp, self.fn)
 
 
-def _texel_residue(store: TileStore, vehicle_floor: dict, scene: dict, fallback: bool = False) -> float | None:
-    """The share of the observed floor texels inside the cars' footprints that took most of their weight from
-    vehicle pixels (:func:`parkingtwin.eval.residue.texel_residue`); None without footprints or observed texels.
-    ``vehicle_floor``: tile -> [(flat floor texels, weights from vehicle pixels), ...], of the observed tier, or
-    (``fallback``) of the second, whose texels count where they show it (their observed tier empty)."""
-    feet = vehicle_footprints(scene)
-    if feet is None:
-        return None
+_PLACES = ("", "_spaces", "_lanes")  # where cars stood (their footprints), the map's parking spaces, the rest
+
+
+def _tile_places(store: TileStore, key: tuple, feet: shapely.Geometry | None, spaces: shapely.Geometry
+                 ) -> list[np.ndarray | None]:
+    """(n n,) bool per place of ``_PLACES``: the tile's floor texels whose centre lies in it (None: no footprints)."""
     n, texel, S = store.floor_n, store.geometry.floor_texel_m, store.grid.size_m
     centres = (np.arange(n) + 0.5) * texel
-    residue = seen = 0
-    for key in store.tiles:
-        x0, y0 = key[0] * S, key[1] * S
-        if not feet.intersects(shapely.box(x0, y0, x0 + S, y0 + S)):
-            continue
-        X, Y = np.meshgrid(x0 + centres, y0 + centres)  # flat index v * n + u, as in SampleIndex
-        inside = shapely.contains_xy(feet, X.reshape(-1), Y.reshape(-1))
+    X, Y = np.meshgrid(key[0] * S + centres, key[1] * S + centres)  # flat index v * n + u, as in SampleIndex
+    X, Y = X.reshape(-1), Y.reshape(-1)
+    in_space = shapely.contains_xy(spaces, X, Y)
+    return [shapely.contains_xy(feet, X, Y) if feet is not None else None, in_space, ~in_space]
+
+
+def _texel_residues(store: TileStore, tally: "_Tally", feet: shapely.Geometry | None) -> dict:
+    """Per tier and place, the share of the observed floor texels that took most of their weight from vehicle pixels
+    (:func:`parkingtwin.eval.residue.texel_residue`), None where none was observed. Places (``_PLACES``): inside the
+    footprints of the cars that stood (``vehicle_residue``, the paper's), inside the map's parking spaces
+    (``..._spaces``) and outside them, on the lanes (``..._lanes``). The fallback tier's texels (``..._fallback``)
+    count where they show it (their observed tier empty). ``tally.vehicle_floor`` and ``vehicle_floor_fallback``: tile
+    -> [(flat floor texels, weights from vehicle pixels), ...]."""
+    spaces = shapely.union_all([shapely.Polygon(sp["polygon"]) for sp in store.spaces()])
+    n = store.floor_n
+    counts = np.zeros((2, len(_PLACES), 2), np.int64)  # tier, place, (residue, seen)
+    for key in sorted(tally.tiles):
         acc = store.load_state(key).floor
-        w = acc[0].numpy()  # channel ``w``
-        if fallback:
-            w = np.where(w > 0, 0.0, acc[CHANNELS.index("w2")].numpy())
-        got = vehicle_floor.get(key, [])
-        from_vehicles = (np.bincount(np.concatenate([f for f, _ in got]), np.concatenate([v for _, v in got]),
-                                     minlength=n * n) if got else np.zeros(n * n))
-        r, s = texel_residue(w, from_vehicles, inside)
-        residue, seen = residue + r, seen + s
-    return round(residue / seen, 5) if seen else None
+        w1 = acc[0].numpy()  # channel ``w``
+        w2 = np.where(w1 > 0, 0.0, acc[CHANNELS.index("w2")].numpy())
+        places = _tile_places(store, key, feet, spaces)
+        for t, (w, got) in enumerate(((w1, tally.vehicle_floor.get(key, [])),
+                                      (w2, tally.vehicle_floor_fallback.get(key, [])))):
+            from_vehicles = (np.bincount(np.concatenate([f for f, _ in got]), np.concatenate([v for _, v in got]),
+                                         minlength=n * n) if got else np.zeros(n * n))
+            for p, inside in enumerate(places):
+                if inside is not None:
+                    counts[t, p] += texel_residue(w, from_vehicles, inside)
+    return {f"vehicle_residue{place}{tier}": round(int(r) / int(seen), 5) if seen and (p or feet is not None) else None
+            for t, tier in enumerate(("", "_fallback")) for p, place in enumerate(_PLACES)
+            for r, seen in [counts[t, p]]}
 
 
 def residues(store: TileStore, tally: "_Tally", scene: Path | None) -> dict:
-    """``vehicle_residue`` (the observed tier's: the paper's fusion) and ``vehicle_residue_fallback`` (of the floor
-    texels the fallback tier shows) of a run, from the sequence's ``gt/scene.json`` (None without one)."""
+    """The vehicle residue on the floor of a run by tier and place (:func:`_texel_residues`), from the sequence's
+    ``gt/scene.json`` (every figure None without one)."""
     if scene is None or not scene.exists():
-        return {"vehicle_residue": None, "vehicle_residue_fallback": None}
-    cars = json.loads(scene.read_text())
-    return {"vehicle_residue": _texel_residue(store, tally.vehicle_floor, cars),
-            "vehicle_residue_fallback": _texel_residue(store, tally.vehicle_floor_fallback, cars, fallback=True)}
+        return {f"vehicle_residue{place}{tier}": None for tier in ("", "_fallback") for place in _PLACES}
+    return _texel_residues(store, tally, vehicle_footprints(json.loads(scene.read_text())))
 
 
 def _decoded(ds: FrameSource, gt_dir: Path, frames: range, b: int = 1):

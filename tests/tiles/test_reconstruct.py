@@ -143,3 +143,33 @@ def test_binned_frames_give_the_same_twin(tiny, tmp_path):
     # mean colour difference on the floor seen by both, sRGB in [0, 1]: 0.019; a camera half a binned pixel off: 0.023
     assert diff / (3 * both) < 0.021
     assert results[1]["mask_iou"] > 0.5 and results[1]["pixels_per_frame"] < 0.3 * results[0]["pixels_per_frame"]
+
+
+def test_the_residue_is_counted_by_place(tiny, tmp_path):
+    """A tile whose every floor texel was seen, and whose texels inside the map's parking spaces took their weight
+    from vehicle pixels: the residue is 1 in the spaces, 0 on the lanes, and 0 in the fallback tier (none of it)."""
+    import types
+    import warnings
+
+    import numpy as np
+    import shapely
+
+    from parkingtwin.params import Params
+    from parkingtwin.tiles.build import build_geometry
+    from parkingtwin.tiles.reconstruct import _texel_residues, _tile_places
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        store = build_geometry(tiny / "map.osm", tmp_path / "r.zarr", Params())[0]
+    spaces = shapely.union_all([shapely.Polygon(sp["polygon"]) for sp in store.spaces()])
+    key = next(k for k in store.tiles if _tile_places(store, k, None, spaces)[1].any())
+    state = store.load_state(key)
+    state.floor[0] = 1.0  # channel ``w``: every floor texel seen
+    store.commit_state(state)
+    inside = np.flatnonzero(_tile_places(store, key, None, spaces)[1])
+    tally = types.SimpleNamespace(tiles={key}, vehicle_floor={key: [(inside, np.full(len(inside), 2.0))]},
+                                  vehicle_floor_fallback={})
+    r = _texel_residues(store, tally, None)
+    assert r["vehicle_residue_spaces"] == 1.0 and r["vehicle_residue_lanes"] == 0.0
+    assert r["vehicle_residue"] is None  # no footprints without a scene
+    assert r["vehicle_residue_spaces_fallback"] is None  # the fallback tier shows nothing where the first is seen
