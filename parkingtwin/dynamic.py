@@ -146,25 +146,30 @@ def frame_mask(depth: np.ndarray, static_depth: np.ndarray, K: Intrinsics, T_wc:
     return np.repeat(np.repeat(m, k, 0), k, 1)[:H, :W]
 
 
-def _enclosed(hole: np.ndarray, m: np.ndarray, share: float) -> np.ndarray:
-    """(H, W) bool: the pixels of the connected pieces of ``hole`` whose rim (the pixels with depth next to the piece)
-    lies at least ``share`` on the mask ``m``: a dark body's hole inside its car, not the wall's or the far range's."""
-    n, label = cv2.connectedComponents(hole.astype(np.uint8), connectivity=8)
-    if n <= 1 or share > 1:
+def _enclosed(hole: np.ndarray, m: np.ndarray, share: float, neck_px: int) -> np.ndarray:
+    """(H, W) bool: the pixels of the pieces of ``hole`` whose rim (the pixels with depth round the piece) lies at least
+    ``share`` on the mask ``m``: a dark body's hole inside its car, not the wall's or the far range's. Pieces joined
+    by a neck up to ``2 neck_px`` wide are judged apart (the sensor's holes on a car often run into those beside it).
+    """
+    if share > 1 or not hole.any():
         return np.zeros(hole.shape, bool)
-    rim = cv2.dilate(label.astype(np.float32), np.ones((3, 3), np.uint8)).astype(np.int64)  # a neighbour's piece
-    ring = ~hole & (rim > 0)
-    on = np.bincount(rim[ring & m], minlength=n)
-    all_ = np.bincount(rim[ring], minlength=n)
-    keep = on >= share * np.maximum(all_, 1)
+    k = np.ones((3, 3), np.uint8)
+    core = cv2.erode(hole.astype(np.uint8), k, iterations=neck_px) if neck_px else hole.astype(np.uint8)
+    n, label = cv2.connectedComponents(core, connectivity=8)
+    # each pixel near a piece: that piece (where two are near, the larger label: their rims are few pixels)
+    near = cv2.dilate(label.astype(np.float32), k, iterations=1 + neck_px).astype(np.int64)
+    ring = ~hole & (near > 0)
+    keep = np.bincount(near[ring & m], minlength=n) >= share * np.maximum(np.bincount(near[ring], minlength=n), 1)
     keep[0] = False
-    return keep[label]
+    return keep[near] & hole
 
 
-def _holes_on_vehicles(m: np.ndarray, f: dict[str, np.ndarray], reach_px: int, params: DynamicParams) -> np.ndarray:
+def _holes_on_vehicles(m: np.ndarray, f: dict[str, np.ndarray], reach_px: int, params: DynamicParams,
+                       scale: float) -> np.ndarray:
     """(H, W) bool: the depth holes of the mask ``m``'s vehicles (``m``'s pixels all have depth).
 
-    A hole has no depth of its own: it is placed at the depth of the nearest mask pixel. A hole enclosed by the mask
+    A hole has no depth of its own: it is placed at the depth of the nearest mask pixel. ``scale``: the fields' pixel
+    in the paper's 1280-wide pixels. A hole enclosed by the mask
     (:func:`_enclosed`) joins where it stands in the height band there; one only within ``reach_px`` of the mask must
     stand no higher than that nearest pixel, within ``params.hole_margin_m``: the holes above a car's roof (a far wall
     beyond the sensor's range) fail that, the holes of a dark body between its bright edges pass. Neither may lie
@@ -175,7 +180,7 @@ def _holes_on_vehicles(m: np.ndarray, f: dict[str, np.ndarray], reach_px: int, p
     px = np.flatnonzero(m)
     if not len(px):
         return np.zeros(m.shape, bool)
-    enclosed = _enclosed(~f["valid"], m, params.hole_enclosed)
+    enclosed = _enclosed(~f["valid"], m, params.hole_enclosed, int(round(params.hole_neck_px * scale)))
     hole = ~f["valid"] & ((dist <= reach_px) | enclosed)
     at = np.flatnonzero(hole)
     rise, depth = f["rise"].reshape(-1), f["depth"].reshape(-1)
@@ -200,7 +205,7 @@ def _core(f: dict[str, np.ndarray], params: DynamicParams, scale: float) -> np.n
     m = _grow(core, low)
     # depth holes (dark or textureless car bodies) next to the mask belong to it, within a bounded reach
     reach = max(3, int(round(61 * scale)) | 1)
-    m = _grow(m, _holes_on_vehicles(m, f, reach // 2, params))
+    m = _grow(m, _holes_on_vehicles(m, f, reach // 2, params, scale))
     c = max(3, int(round(31 * scale)) | 1)
     m = cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (c, c)))
     return m.astype(bool)
