@@ -14,7 +14,8 @@ selectable:
 - ``core`` (default): a depth-and-height core (inconsistent and in the height band), grown over the inconsistent
   pixels above 0.1 m it touches, small blobs dropped, its depth holes joined (:func:`_holes_on_vehicles`: placed at
   the depth of the nearest mask pixel, a hole that the mask encloses joins within the height band, one that only
-  touches it joins no higher than that pixel, so the sensor's range edge above a roof stays out), holes closed; not
+  touches it joins no higher than that pixel, so the sensor's range edge above a roof stays out), extended down to
+  the floor (:func:`_down_to_the_floor`: a car's wheels and sills agree with the floor's depth), holes closed; not
   dilated (the
   mask is the best estimate of the vehicle's pixels: dilating it by the authors' 5 px cost 0.02 IoU on the benchmark);
   fusion keeps its own guard band round the mask (:func:`parkingtwin.fusion.colour_pixels`). It runs on the fields
@@ -193,6 +194,18 @@ def _holes_on_vehicles(m: np.ndarray, f: dict[str, np.ndarray], reach_px: int, p
     return out.reshape(m.shape)
 
 
+def _down_to_the_floor(m: np.ndarray, f: dict[str, np.ndarray], contact_m: float) -> np.ndarray:
+    """(H, W) bool: the pixels below the mask ``m`` in each column that, placed at the depth of the lowest observed mask
+    pixel above them, are still ``contact_m`` or more above the floor, and are not the floor by their own depth: a car
+    stands on the floor, and its lowest centimetres (wheels, sills) agree with the floor's depth too well to be
+    inconsistent with it, but not with its height."""
+    rows = np.arange(m.shape[0])[:, None]
+    last = np.maximum.accumulate(np.where(m & f["valid"], rows, -1), axis=0)  # the lowest observed mask pixel above
+    d = np.take_along_axis(f["depth"], np.maximum(last, 0), axis=0)
+    off = ~f["valid"] | (f["rise"] * f["depth"] + f["eye_z"] >= contact_m)  # the floor itself is not the car
+    return (last >= 0) & ~m & off & (f["rise"] * d + f["eye_z"] >= contact_m)
+
+
 def _core(f: dict[str, np.ndarray], params: DynamicParams, scale: float) -> np.ndarray:
     """The core rule on fields whose pixels are ``1 / scale`` of the paper's 1280-wide ones."""
     low = f["inconsistent"] & (f["z"] >= params.grow_floor_m) & (f["z"] <= params.height_m[1])
@@ -206,6 +219,7 @@ def _core(f: dict[str, np.ndarray], params: DynamicParams, scale: float) -> np.n
     # depth holes (dark or textureless car bodies) next to the mask belong to it, within a bounded reach
     reach = max(3, int(round(61 * scale)) | 1)
     m = _grow(m, _holes_on_vehicles(m, f, reach // 2, params, scale))
+    m = m | _down_to_the_floor(m, f, params.contact_m)
     c = max(3, int(round(31 * scale)) | 1)
     m = cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (c, c)))
     return m.astype(bool)

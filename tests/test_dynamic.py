@@ -149,7 +149,8 @@ def test_a_hole_the_car_encloses_is_the_car():
     d[95:125, 100:220] = 0
     m = frame_mask(d, dm, _K, _T, DynamicParams())
     assert m[90:126, 60:260].all()  # all but its last rows, below grow_floor_m
-    assert not frame_mask(d, dm, _K, _T, DynamicParams(hole_enclosed=2.0))[108:112, 150:170].any()
+    # (nor the extension down to the floor, which would fill it from above)
+    assert not frame_mask(d, dm, _K, _T, DynamicParams(hole_enclosed=2.0, contact_m=1.0))[108:112, 150:170].any()
 
 
 def test_the_range_edge_above_a_roof_is_not_the_car():
@@ -161,3 +162,17 @@ def test_the_range_edge_above_a_roof_is_not_the_car():
     assert m[92:108, 105:215].all()
     assert not m[83:86, 110:210].any()  # 5 to 7 px above: 0.37 to 0.53 m at 12 m
     assert frame_mask(d, dm, _K, _T, DynamicParams(hole_margin_m=10.0))[83:86, 110:210].all()
+
+
+def test_a_car_reaches_down_to_the_floor():
+    """A car 6 m ahead on the floor: its lowest rows (below ``grow_floor_m``, their depth as close to the floor's as
+    to be consistent with it) join the mask; the floor in front of it, in the rows below, does not."""
+    v = np.arange(180, dtype=np.float32)[:, None]
+    floor = np.where(v > 90, 1.5 * 160.0 / np.maximum(v - 90, 1e-3), np.inf)  # z-depth of the floor, row by row
+    dm = np.broadcast_to(np.minimum(floor, 20.0), (180, 320)).astype(np.float32).copy()
+    d = dm.copy()
+    d[90:130, 60:260] = 6.0  # the car: rows 90 (1.5 m) to 129 (0.04 m above the floor at 6 m)
+    m = frame_mask(d, dm, _K, _T, DynamicParams())
+    assert m[90:130, 60:260].all()
+    assert not m[134:, :].any()  # the floor in front of it
+    assert not frame_mask(d, dm, _K, _T, DynamicParams(contact_m=1.0))[129, 60:260].any()  # 0.04 m: in front by 0.15
