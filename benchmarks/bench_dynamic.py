@@ -50,6 +50,12 @@ BANDS_M = ((0.0, 5.0), (5.0, 10.0), (10.0, 20.0), (20.0, np.inf))
 BORDER = 0.05  # of the image's width: a vehicle pixel this near an edge belongs to a car partly out of the frame
 
 
+# the by-vehicle table's rows, in order: distance, colour, motion, depth, the frame's edge
+VEHICLE_ROWS = ([f"at {a:g}-{b:g} m" for a, b in BANDS_M] + ["dark", "white or grey", "coloured", "unknown", "parked",
+                "moves", "mostly with depth", "mostly holes", "whole in the frame", "cut by the frame's edge",
+                "no vehicle near"])
+
+
 def _band(d: float) -> str:
     return next(f"{a:g}-{b:g} m" for a, b in BANDS_M if a <= d < b)
 
@@ -206,7 +212,8 @@ def main() -> None:
         print(f"{r:>13}: IoU {row['iou']:.3f}  precision {row['precision']:.3f}  recall {row['recall']:.3f}  "
               f"{row['ms_per_frame']:.1f} ms")
     by_pixel = _report(f"where the mask fusion uses ({p.dynamic.rule}) fails, by pixel:", state["pixels"])
-    by_vehicle = _report("by vehicle:", state["vehicles"]) if state["vehicles"] else {}
+    ordered = {k: state["vehicles"][k] for k in VEHICLE_ROWS if k in state["vehicles"]}
+    by_vehicle = _report("by vehicle:", ordered) if ordered else {}
     leak, missed, total = (int(x) for x in state["leak"])
     print(f"  missed vehicle pixels that would still give colour: {leak:,} of {missed:,} missed "
           f"({100 * leak / max(missed, 1):.1f} %; {100 * leak / max(total, 1):.2f} % of all vehicle pixels)")
