@@ -98,7 +98,7 @@ def _grow(seed: np.ndarray, region: np.ndarray) -> np.ndarray:
     """Connected components (8-neighbour) of ``region | seed`` that contain a seed pixel."""
     n, labels = cv2.connectedComponents((region | seed).astype(np.uint8), connectivity=8)
     keep = np.zeros(n, bool)
-    keep[np.unique(labels[seed])] = True
+    keep[labels[seed]] = True  # (no np.unique: it sorted the labels, a third of the growth's time)
     keep[0] = False
     return keep[labels]
 
@@ -199,9 +199,10 @@ def _down_to_the_floor(m: np.ndarray, f: dict[str, np.ndarray], contact_m: float
     pixel above them, are still ``contact_m`` or more above the floor, and are not the floor by their own depth: a car
     stands on the floor, and its lowest centimetres (wheels, sills) agree with the floor's depth too well to be
     inconsistent with it, but not with its height."""
-    rows = np.arange(m.shape[0])[:, None]
-    last = np.maximum.accumulate(np.where(m & f["valid"], rows, -1), axis=0)  # the lowest observed mask pixel above
-    d = np.take_along_axis(f["depth"], np.maximum(last, 0), axis=0)
+    H, W = m.shape
+    rows = np.arange(H, dtype=np.int32)[:, None]
+    last = np.maximum.accumulate(np.where(m & f["valid"], rows, np.int32(-1)), axis=0)  # the lowest observed above
+    d = np.take(f["depth"], np.maximum(last, 0) * W + np.arange(W, dtype=np.int32))
     off = ~f["valid"] | (f["rise"] * f["depth"] + f["eye_z"] >= contact_m)  # the floor itself is not the car
     return (last >= 0) & ~m & off & (f["rise"] * d + f["eye_z"] >= contact_m)
 
