@@ -12,16 +12,16 @@ selectable:
 - ``paper_dilate``: that AND dilated by 5 px (the authors' code)
 - ``edge_seeded``: components of (inconsistent and above 0.1 m) that an AND seed touches
 - ``core`` (default): a depth-and-height core (inconsistent and in the height band), grown over the inconsistent
-  pixels above 0.1 m it touches, small blobs dropped, its depth holes joined (:func:`_holes_on_vehicles`: placed at
-  the depth of the nearest mask pixel, a hole that the mask encloses joins within the height band, one that only
-  touches it joins no higher than that pixel, so the sensor's range edge above a roof stays out), extended down to
-  the floor (:func:`_down_to_the_floor`: a car's wheels and sills agree with the floor's depth), holes closed; not
-  dilated (the
-  mask is the best estimate of the vehicle's pixels: dilating it by the authors' 5 px cost 0.02 IoU on the benchmark);
-  fusion keeps its own guard band round the mask (:func:`parkingtwin.fusion.colour_pixels`). It runs on the fields
-  decimated to about ``mask_width_px`` (320) wide and is brought back to full size: on the sim's GT masks that scored
-  higher than full resolution at 640 x 360 (IoU 0.848 against 0.836) and at 1280 x 720 (0.845 against 0.844), and
-  3.6x and 20x faster. Normals and edges clean nothing here and are kept for the paper's rules.
+  pixels above 0.1 m it touches and the depth holes within ``glass_px`` of them (a car's glass returns sparse
+  points at the car's depth), small blobs dropped; the depth holes it encloses joined (:func:`_holes_on_vehicles`:
+  a dark body's), those it only touches not (above a roof they are the sensor's range edge, beside a car the far
+  wall); extended down to the floor (:func:`_down_to_the_floor`: a car's wheels and sills agree with the floor's
+  depth); holes closed; not dilated (the mask is the best estimate of the vehicle's pixels: dilating it by the
+  authors' 5 px cost 0.02 IoU on the benchmark); fusion keeps its own guard band round the mask
+  (:func:`parkingtwin.fusion.colour_pixels`). It runs on the fields decimated to about ``mask_width_px`` (320) wide
+  and is interpolated back to full size (:func:`_upsample`): on the sim's GT masks that scored higher than full
+  resolution at 640 x 360 (IoU 0.848 against 0.836) and at 1280 x 720 (0.845 against 0.844), and 3.6x and 20x
+  faster. Normals and edges clean nothing here and are kept for the paper's rules.
   ``benchmarks/bench_dynamic.py`` measures every rule on the sim's GT masks.
 """
 
@@ -125,8 +125,19 @@ def vehicle_mask(
     k = max(1, round(W / params.mask_width_px))
     if k > 1:
         m = _core({name: a[::k, ::k] if np.ndim(a) == 2 else a for name, a in f.items()}, params, scale / k)
-        return np.repeat(np.repeat(m, k, 0), k, 1)[:H, :W]
+        return _upsample(m, k, (H, W))
     return _core(f, params, scale)
+
+
+def _upsample(m: np.ndarray, k: int, shape: tuple[int, int]) -> np.ndarray:
+    """The (h, w) bool mask of every k-th pixel back at (H, W): interpolated between the samples (sample (i, j) is
+    pixel (k i, k j)) and cut at one half, so that the mask's edge lies midway between a sample in and one out, not a
+    block's width to one side as repeating each sample over its block put it."""
+    H, W = shape
+    M = np.float32([[1.0 / k, 0, 0], [0, 1.0 / k, 0]])
+    up = cv2.warpAffine(m.astype(np.float32), M, (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                        borderMode=cv2.BORDER_REPLICATE)
+    return up > 0.5
 
 
 def frame_mask(depth: np.ndarray, static_depth: np.ndarray, K: Intrinsics, T_wc: np.ndarray,
@@ -144,7 +155,7 @@ def frame_mask(depth: np.ndarray, static_depth: np.ndarray, K: Intrinsics, T_wc:
     # every k-th pixel of the frame is a pixel of a camera with focal lengths and principal point divided by k
     Kk = Intrinsics(K.fx / k, K.fy / k, K.cx / k, K.cy / k, -(-W // k), -(-H // k))
     m = _core(constraint_fields(depth[::k, ::k], static_depth[::k, ::k], Kk, T_wc, params), params, W / 1280.0 / k)
-    return np.repeat(np.repeat(m, k, 0), k, 1)[:H, :W]
+    return _upsample(m, k, (H, W))
 
 
 def _enclosed(hole: np.ndarray, m: np.ndarray, share: float, neck_px: int) -> np.ndarray:
@@ -165,32 +176,27 @@ def _enclosed(hole: np.ndarray, m: np.ndarray, share: float, neck_px: int) -> np
     return keep[near] & hole
 
 
-def _holes_on_vehicles(m: np.ndarray, f: dict[str, np.ndarray], reach_px: int, params: DynamicParams,
-                       scale: float) -> np.ndarray:
-    """(H, W) bool: the depth holes of the mask ``m``'s vehicles (``m``'s pixels all have depth).
+def _holes_on_vehicles(m: np.ndarray, f: dict[str, np.ndarray], params: DynamicParams, scale: float) -> np.ndarray:
+    """(H, W) bool: the depth holes that the mask ``m``'s vehicles enclose (:func:`_enclosed`: a dark body's holes)
+    and that stand in the height band there.
 
-    A hole has no depth of its own: it is placed at the depth of the nearest mask pixel. ``scale``: the fields' pixel
-    in the paper's 1280-wide pixels. A hole enclosed by the mask
-    (:func:`_enclosed`) joins where it stands in the height band there; one only within ``reach_px`` of the mask must
-    stand no higher than that nearest pixel, within ``params.hole_margin_m``: the holes above a car's roof (a far wall
-    beyond the sensor's range) fail that, the holes of a dark body between its bright edges pass. Neither may lie
-    below the floor.
+    A hole has no depth of its own: it is placed at the depth of the nearest observed mask pixel, where it must not
+    lie below the floor. ``scale``: the fields' pixel in the paper's 1280-wide
+    pixels. A hole that only touches the mask does not join: above a roof it is the sensor's range edge, and beside a
+    car the far wall; the glass's holes joined the mask as it grew (:func:`_core`).
     """
-    dist, nearest = cv2.distanceTransformWithLabels((~m).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_5,
-                                                    labelType=cv2.DIST_LABEL_PIXEL)
+    m = m & f["valid"]
     px = np.flatnonzero(m)
-    if not len(px):
-        return np.zeros(m.shape, bool)
     enclosed = _enclosed(~f["valid"], m, params.hole_enclosed, int(round(params.hole_neck_px * scale)))
-    hole = ~f["valid"] & ((dist <= reach_px) | enclosed)
-    at = np.flatnonzero(hole)
+    if not len(px) or not enclosed.any():
+        return np.zeros(m.shape, bool)
+    _, nearest = cv2.distanceTransformWithLabels((~m).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_5,
+                                                 labelType=cv2.DIST_LABEL_PIXEL)
+    at = np.flatnonzero(enclosed)
     rise, depth = f["rise"].reshape(-1), f["depth"].reshape(-1)
-    q = px[nearest.reshape(-1)[at] - 1]  # the labels number the mask's pixels in raster order, from 1
-    z = rise[at] * depth[q] + f["eye_z"]
-    top = np.where(enclosed.reshape(-1)[at], np.float32(params.height_m[1]),
-                   rise[q] * depth[q] + f["eye_z"] + params.hole_margin_m)
+    z = rise[at] * depth[px[nearest.reshape(-1)[at] - 1]] + f["eye_z"]  # the labels number m's pixels from 1
     out = np.zeros(m.size, bool)
-    out[at] = (z <= top) & (z >= -params.hole_margin_m)
+    out[at] = (z <= params.height_m[1]) & (z >= 0)
     return out.reshape(m.shape)
 
 
@@ -216,10 +222,12 @@ def _core(f: dict[str, np.ndarray], params: DynamicParams, scale: float) -> np.n
     big = np.zeros(n, bool)
     big[1:] = stats[1:, cv2.CC_STAT_AREA] >= min_px
     core = big[labels]
+    g = int(round(params.glass_px * scale))
+    if g > 0:  # a car's glass returns sparse points at the car's depth: the holes between them are the car's
+        near = cv2.dilate(low.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * g + 1,) * 2))
+        low = low | (near.astype(bool) & ~f["valid"])
     m = _grow(core, low)
-    # depth holes (dark or textureless car bodies) next to the mask belong to it, within a bounded reach
-    reach = max(3, int(round(61 * scale)) | 1)
-    m = _grow(m, _holes_on_vehicles(m, f, reach // 2, params, scale))
+    m = _grow(m, _holes_on_vehicles(m, f, params, scale))  # depth holes (dark car bodies) the mask encloses
     m = m | _down_to_the_floor(m, f, params.contact_m)
     c = max(3, int(round(31 * scale)) | 1)
     m = cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (c, c)))

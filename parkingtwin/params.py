@@ -89,9 +89,9 @@ class DynamicParams:
     edge_m_per_px: float = 1.0
     inconsistency_m: float = 0.3
     silhouette_px: int = 12  # ours, at 1280 x 720: inconsistent only in front of the model within this many columns
+    glass_px: int = 4  # ours, at 1280 x 720: a depth hole this near a point the mask grows over is the car's (glass)
     hole_enclosed: float = 0.5  # ours: a depth hole whose rim is this share vehicle mask is the vehicle's (> 1: never)
     hole_neck_px: int = 8  # ours, at 1280 x 720: ... judged apart from the holes it touches through a neck this narrow
-    hole_margin_m: float = 0.3  # ours: a depth hole only near the mask rises at most this above the nearest mask pixel
     contact_m: float = 0.03  # ours: below the mask, a point this high above the floor is the car's foot, not the floor
     dilate_px: int = (
         5  # the authors' dilation at 1280 x 720 (rule paper_dilate); fusion keeps this guard round any mask

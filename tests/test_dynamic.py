@@ -9,7 +9,7 @@ import pytest
 
 from parkingtwin.camera import Intrinsics
 from parkingtwin.datasets import IcparkDataset, check_pose
-from parkingtwin.dynamic import RULES, DynamicParams, constraint_fields, frame_mask, vehicle_mask
+from parkingtwin.dynamic import RULES, DynamicParams, _upsample, constraint_fields, frame_mask, vehicle_mask
 from parkingtwin.errors import InputError
 from parkingtwin.geometry import build_static_twin
 from parkingtwin.geometry.raycast import StaticRaycaster
@@ -97,6 +97,19 @@ def test_frame_mask_decimates_before_the_fields(seq, width):
     assert set(RULES) == {"paper", "paper_dilate", "edge_seeded", "core"}
 
 
+@pytest.mark.parametrize("k", [2, 3, 4])
+def test_the_mask_comes_back_to_full_size_where_its_samples_are(k):
+    """Sample (i, j) of a mask decimated by k is pixel (k i, k j): brought back to full size, a block of samples
+    keeps its centre (repeating each sample over the block below and right of it moved it by (k - 1) / 2 pixels) and
+    its edge lies between the last sample in and the first out."""
+    m = np.zeros((20, 30), bool)
+    m[5:11, 7:19] = True
+    up = _upsample(m, k, (20 * k, 30 * k))
+    rows, cols = np.nonzero(up)
+    assert rows.mean() == pytest.approx(k * 7.5) and cols.mean() == pytest.approx(k * 12.5)
+    assert up[5 * k, 7 * k] and up[10 * k, 18 * k] and not up[5 * k - k // 2 - 1, 7 * k] and not up[11 * k, 18 * k]
+
+
 def test_bad_poses_and_images(tmp_path, seq):
     ds, _ = seq
     with pytest.raises(InputError, match="NaN"):
@@ -143,8 +156,8 @@ def test_a_wall_edge_a_few_pixels_off_is_not_a_vehicle():
 
 
 def test_a_hole_the_car_encloses_is_the_car():
-    """A dark body: a depth hole 30 rows high inside a car 6 m ahead, farther from its rim than the mask's reach,
-    joins the mask because the car encloses it; without the enclosure test only its rim does."""
+    """A dark body: a depth hole 30 rows high inside a car 6 m ahead joins the mask because the car encloses it;
+    without the enclosure test it does not."""
     d, dm = _car(6.0, slice(90, 130), slice(60, 260))
     d[95:125, 100:220] = 0
     m = frame_mask(d, dm, _K, _T, DynamicParams())
@@ -153,15 +166,19 @@ def test_a_hole_the_car_encloses_is_the_car():
     assert not frame_mask(d, dm, _K, _T, DynamicParams(hole_enclosed=2.0, contact_m=1.0))[108:112, 150:170].any()
 
 
-def test_the_range_edge_above_a_roof_is_not_the_car():
-    """The holes above a car 12 m ahead (a far wall out of the sensor's range) within the mask's reach but more than
-    ``hole_margin_m`` above its roof stay out of the mask; with no such margin they join."""
-    d, dm = _car(12.0, slice(90, 110), slice(100, 220))
-    d[70:90, 60:260] = 0
+def test_glass_is_the_car_and_the_range_edge_above_it_is_not():
+    """A car 8 m ahead whose windows return one point in 3 x 3 (glass), under holes where a far wall is out of the
+    sensor's range: the windows' holes join the mask as it grows over their points (``glass_px``), the range edge
+    above the roof, which only touches the mask, does not. Without ``glass_px`` the windows stay out."""
+    d, dm = _car(8.0, slice(90, 120), slice(80, 240))
+    window = np.zeros((12, 160), bool)
+    window[::3, ::3] = True
+    d[90:102, 80:240] = np.where(window, 8.0, 0.0)  # 0.9 to 1.5 m above the floor at 8 m
+    d[70:90, 40:280] = 0
     m = frame_mask(d, dm, _K, _T, DynamicParams())
-    assert m[92:108, 105:215].all()
-    assert not m[83:86, 110:210].any()  # 5 to 7 px above: 0.37 to 0.53 m at 12 m
-    assert frame_mask(d, dm, _K, _T, DynamicParams(hole_margin_m=10.0))[83:86, 110:210].all()
+    assert m[91:118, 84:236].all()
+    assert not m[70:88].any()
+    assert not frame_mask(d, dm, _K, _T, DynamicParams(glass_px=0))[91:96, 100:220].any()
 
 
 def test_a_car_reaches_down_to_the_floor():
