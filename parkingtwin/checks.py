@@ -32,7 +32,7 @@ RANGES: dict[str, tuple[float, bool, float]] = {
     # dynamic, fusion, weights, seams
     "normal_deg": (0.0, True, 90.0), "edge_m_per_px": _POS, "inconsistency_m": _POS, "dilate_px": _NONNEG,
     "silhouette_px": (0.0, True, 1000.0), "hole_enclosed": _POS, "hole_neck_px": (0.0, True, 1000.0),
-    "glass_px": (0.0, True, 1000.0), "contact_m": (0.0, True, 1.0),
+    "glass_px": (0.0, True, 1000.0), "between_px": (0.0, True, 1000.0), "contact_m": (0.0, True, 1.0),
     "min_blob_px": _NONNEG, "grow_floor_m": _NONNEG, "mask_width_px": (1.0, True, 10_000.0),
     "static_depth_stride": (1.0, True, 64.0), "agree_m": _POS, "hole_window_px": (1.0, True, 1001.0),
     "hole_support": (0.0, True, 1.0),

@@ -5,8 +5,9 @@ back-projected point is 0.5-2.5 m above the floor), *edge* (|grad D| > 1.0 m per
 (the observation is in front of the static model: D_M - D > 0.3 m). Ours: the inconsistency is taken against the
 nearest model surface within ``silhouette_px`` (12 at 1280 wide) along the row, so that a wall's or a column's
 vertical edge a few pixels off (the map's error, the pose's, the sensor's mixed pixels at the edge) is not a vehicle:
-on an ICPARK region those edges were most of the mask's false pixels (precision 0.80 without, 0.97 with). Rules,
-selectable:
+on an ICPARK region those edges were most of the mask's false pixels (precision 0.80 without, 0.97 with); and, in a run
+at least ``between_px`` wide, in front of its own pixel's surface and explained by no surface near it, so that a car just
+beside a column's edge is still a vehicle (:func:`_inconsistent`). Rules, selectable:
 
 - ``paper``: the AND of all four, as written (it keeps only boundary pixels)
 - ``paper_dilate``: that AND dilated by 5 px (the authors' code)
@@ -56,6 +57,37 @@ def _rise(shape: tuple[int, int], K: Intrinsics, T_wc: np.ndarray) -> np.ndarray
     return v[:, None] + u[None, :] + r[2]
 
 
+def _inconsistent(depth: np.ndarray, dm: np.ndarray, params: DynamicParams) -> np.ndarray:
+    """(H, W) bool: the observation is in front of the static model by ``inconsistency_m``.
+
+    In front of the nearest model surface within ``silhouette_px`` along the row: a wall's edge a little off is no
+    vehicle. Or in front of its own pixel's surface, behind a nearer one close by and explained by none (no model
+    surface within ``silhouette_px`` at its depth), in a run at least ``between_px`` wide along the row: a car just
+    beside a column's edge; the run's width keeps out the sensor's mixed pixels at an edge, which lie between the
+    two surfaces too. Pixel counts are at 1280 wide.
+
+    Args:
+        depth: (H, W) float32 observed z-depth, metres, 0 invalid. dm: (H, W) D_M, inf where no surface.
+    """
+    W, thr = depth.shape[1], params.inconsistency_m
+    valid = depth > 0
+    r = int(round(params.silhouette_px * W / 1280.0))
+    if r <= 0:
+        return valid & (dm - depth > thr)
+    near = valid & (cv2.erode(dm, np.ones((1, 2 * r + 1), np.uint8)) - depth > thr)
+    w = int(round(params.between_px * W / 1280.0))
+    if w <= 0:
+        return near
+    between = valid & ~near & (dm - depth > thr)
+    pad = np.pad(dm, ((0, 0), (r, r)), constant_values=np.inf)
+    for s in range(2 * r + 1):  # one whole-array step per column offset
+        between &= np.abs(depth - pad[:, s:s + W]) > thr
+    if w > 1:  # the runs at least w long: each start of w in a row, and the w pixels from it
+        k = np.ones((1, w), np.uint8)
+        between = cv2.dilate(cv2.erode(between.astype(np.uint8), k, anchor=(0, 0)), k, anchor=(w - 1, 0)).astype(bool)
+    return near | between
+
+
 def constraint_fields(depth: np.ndarray, static_depth: np.ndarray, K: Intrinsics, T_wc: np.ndarray,
                       params: DynamicParams = DynamicParams(), full: bool | None = None) -> dict[str, np.ndarray]:
     """The constraint fields as (H, W) bool, plus ``valid`` (depth observed) and ``z`` (height, metres).
@@ -68,10 +100,7 @@ def constraint_fields(depth: np.ndarray, static_depth: np.ndarray, K: Intrinsics
     """
     valid = depth > 0
     dm = np.where(static_depth > 0, static_depth, np.inf)
-    r = int(round(params.silhouette_px * depth.shape[1] / 1280.0))
-    if r > 0:  # the nearest model surface within r pixels along the row: a wall's edge a little off is no vehicle
-        dm = cv2.erode(dm, np.ones((1, 2 * r + 1), np.uint8))
-    inconsistent = valid & (dm - depth > params.inconsistency_m)
+    inconsistent = _inconsistent(depth, dm, params)
     lo, hi = params.height_m
     out = {"inconsistent": inconsistent, "valid": valid, "rise": _rise(depth.shape, K, T_wc),
            "eye_z": np.float32(T_wc[2, 3]), "depth": depth}

@@ -89,6 +89,7 @@ class DynamicParams:
     edge_m_per_px: float = 1.0
     inconsistency_m: float = 0.3
     silhouette_px: int = 12  # ours, at 1280 x 720: inconsistent only in front of the model within this many columns
+    between_px: int = 6  # ours, at 1280 x 720: ... or between two within them, in a run this wide (a car by a column)
     glass_px: int = 4  # ours, at 1280 x 720: a depth hole this near a point the mask grows over is the car's (glass)
     hole_enclosed: float = 0.5  # ours: a depth hole whose rim is this share vehicle mask is the vehicle's (> 1: never)
     hole_neck_px: int = 8  # ours, at 1280 x 720: ... judged apart from the holes it touches through a neck this narrow

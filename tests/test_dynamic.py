@@ -155,6 +155,18 @@ def test_a_wall_edge_a_few_pixels_off_is_not_a_vehicle():
     assert strip[60:120, 160:163].all() and strip.sum() < 5 * 180  # without the tolerance: the strip
 
 
+def test_a_car_just_beside_a_column_is_a_vehicle():
+    """A car 8 m ahead right beside a column 4 m ahead: the car's pixels within ``silhouette_px`` of the column's edge
+    are behind the column's surface but explained by no model surface near them (the column's, the far wall's), so
+    they are in front of the model and the car's; with ``between_px = 0`` only the nearest surface counts."""
+    dm = np.full((180, 320), 20.0, np.float32)
+    dm[:, 100:140] = 4.0  # the column
+    d = dm.copy()
+    d[90:120, 140:240] = 8.0
+    assert frame_mask(d, dm, _K, _T, DynamicParams())[92:118, 140:240].all()
+    assert not frame_mask(d, dm, _K, _T, DynamicParams(between_px=0))[92:118, 140:142].any()
+
+
 def test_a_hole_the_car_encloses_is_the_car():
     """A dark body: a depth hole 30 rows high inside a car 6 m ahead joins the mask because the car encloses it;
     without the enclosure test it does not."""
