@@ -5,9 +5,9 @@ back-projected point is 0.5-2.5 m above the floor), *edge* (|grad D| > 1.0 m per
 (the observation is in front of the static model: D_M - D > 0.3 m). Ours: the inconsistency is taken against the
 nearest model surface within ``silhouette_px`` (12 at 1280 wide) along the row, so that a wall's or a column's
 vertical edge a few pixels off (the map's error, the pose's, the sensor's mixed pixels at the edge) is not a vehicle:
-on an ICPARK region those edges were most of the mask's false pixels (precision 0.80 without, 0.97 with); and, in a run
-at least ``between_px`` wide, in front of its own pixel's surface and explained by no surface near it, so that a car just
-beside a column's edge is still a vehicle (:func:`_inconsistent`). Rules, selectable:
+on an ICPARK region those edges were most of the mask's false pixels (precision 0.80 without, 0.97 with); and, in a
+run at least ``between_px`` wide, in front of its own pixel's surface and explained by no surface near it, so that a
+car just beside a column's edge is still a vehicle (:func:`_inconsistent`). Rules, selectable:
 
 - ``paper``: the AND of all four, as written (it keeps only boundary pixels)
 - ``paper_dilate``: that AND dilated by 5 px (the authors' code)
