@@ -220,8 +220,10 @@ def frame_weights(
 
 
 def vehicle_guard(mask: np.ndarray, guard_px: int) -> np.ndarray:
-    """(H, W) bool: the vehicle ``mask`` (H, W) bool grown by ``guard_px`` at 1280 wide (scaled to the width)."""
-    r = max(1, int(round(guard_px * mask.shape[1] / 1280.0)))
+    """(H, W) bool: the vehicle ``mask`` (H, W) bool grown by ``guard_px`` at 1280 wide, scaled to the width and rounded
+    up: a guard is never narrower than asked (binned to 640, the authors' 5 px are 3, not 2; at 2 the mask's missed
+    edge pixels that still gave colour were 0.10 % of a region's vehicle pixels, at 3 0.03 %)."""
+    r = max(1, int(np.ceil(guard_px * mask.shape[1] / 1280.0 - 1e-9)))  # (less a hair: 5 px at 1280 stay 5)
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)
     return cv2.dilate(mask.astype(np.uint8), kernel).astype(bool)
 

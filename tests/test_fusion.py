@@ -44,6 +44,8 @@ def test_guard_band_and_model():
     assert not use[:, :10].any()
     assert not use[50, 595:606].any() and use[50, 607] and use[50, 593]
     assert not colour_pixels(dm + 0.5, dm, mask).any()  # 0.5 m off the model: something the mask missed
+    half = colour_pixels(dm[:, ::2].copy(), dm[:, ::2], mask[:, ::2], FusionParams(), guard_px=5)  # 640 wide
+    assert not half[50, 297:304].any() and half[50, 304] and half[50, 296]  # 2.5 px rounded up to 3, not down to 2
 
 
 def test_weights_at_the_angle_limits():
