@@ -79,9 +79,12 @@ def _inconsistent(depth: np.ndarray, dm: np.ndarray, params: DynamicParams) -> n
     if w <= 0:
         return near
     between = valid & ~near & (dm - depth > thr)
+    v, u = np.nonzero(between)  # few: the pixels behind a near surface and in front of their own
     pad = np.pad(dm, ((0, 0), (r, r)), constant_values=np.inf)
-    for s in range(2 * r + 1):  # one whole-array step per column offset
-        between &= np.abs(depth - pad[:, s:s + W]) > thr
+    explained = np.zeros(len(v), bool)
+    for s in range(2 * r + 1):  # one gather per column offset
+        explained |= np.abs(depth[v, u] - pad[v, u + s]) <= thr
+    between[v[explained], u[explained]] = False
     if w > 1:  # the runs at least w long: each start of w in a row, and the w pixels from it
         k = np.ones((1, w), np.uint8)
         between = cv2.dilate(cv2.erode(between.astype(np.uint8), k, anchor=(0, 0)), k, anchor=(w - 1, 0)).astype(bool)
