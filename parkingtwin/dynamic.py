@@ -213,9 +213,9 @@ def _holes_on_vehicles(m: np.ndarray, f: dict[str, np.ndarray], params: DynamicP
     and that stand in the height band there.
 
     A hole has no depth of its own: it is placed at the depth of the nearest observed mask pixel, where it must not
-    lie below the floor. ``scale``: the fields' pixel in the paper's 1280-wide
-    pixels. A hole that only touches the mask does not join: above a roof it is the sensor's range edge, and beside a
-    car the far wall; the glass's holes joined the mask as it grew (:func:`_core`).
+    lie below the floor. ``scale``: the fields' pixel in the paper's 1280-wide pixels. A hole that only touches the
+    mask does not join: above a roof it is the sensor's range edge, and beside a car the far wall; the glass's holes
+    joined the mask as it grew (:func:`_core`).
     """
     m = m & f["valid"]
     px = np.flatnonzero(m)
