@@ -60,16 +60,21 @@ def _band(d: float) -> str:
     return next(f"{a:g}-{b:g} m" for a, b in BANDS_M if a <= d < b)
 
 
+def _near_border(shape: tuple[int, int]) -> np.ndarray:
+    """(H, W) bool: the pixels within ``BORDER`` of the image's width from its edge."""
+    h, w = shape
+    b = max(1, int(round(BORDER * w)))
+    edge = np.ones((h, w), bool)
+    edge[b:-b, b:-b] = False
+    return edge
+
+
 def _pixel_classes(depth: np.ndarray) -> dict[str, np.ndarray]:
     """(H, W) bool per class of pixel: by observed distance, no depth, near the border."""
     has = depth > 0
     out = {f"{a:g}-{b:g} m": has & (depth >= a) & (depth < b) for a, b in BANDS_M}
     out["no depth"] = ~has
-    h, w = depth.shape
-    b = max(1, int(round(BORDER * w)))
-    edge = np.zeros((h, w), bool)
-    edge[:b], edge[-b:], edge[:, :b], edge[:, -b:] = True, True, True, True
-    out["near the border"] = edge
+    out["near the border"] = _near_border(depth.shape)
     return out
 
 
@@ -102,10 +107,7 @@ def _by_vehicle(counts: dict, m: np.ndarray, gt_id: np.ndarray, depth: np.ndarra
     fp = np.bincount(owner[m & ~gt], minlength=n)
     counts.setdefault("no vehicle near", np.zeros(3))[1] += fp[0]
     valid = np.bincount(gt_id[gt & (depth > 0)], minlength=n)
-    b = max(1, int(round(BORDER * W)))
-    inner = np.zeros((H, W), bool)
-    inner[b:-b, b:-b] = True
-    cut = np.bincount(gt_id[gt & ~inner], minlength=n) > 0
+    cut = np.bincount(gt_id[gt & _near_border((H, W))], minlength=n) > 0
     for k in np.flatnonzero(tp + fn):  # the vehicles in the frame
         px = gt_id == k
         d = depth[px & (depth > 0)]
