@@ -27,6 +27,7 @@ if TYPE_CHECKING:
     from .frame_source import FrameSource
 
 __all__ = [
+    "WRITING",
     "FolderFrames",
     "Frame",
     "IcparkDataset",
@@ -40,6 +41,9 @@ __all__ = [
     "sequence_id",
     "wheeled_pose",
 ]
+
+# a sequence's writer (``parkingtwin sim``) keeps this file in its folder until the last file is written
+WRITING = "WRITING"
 
 
 @dataclass
@@ -258,6 +262,10 @@ class IcparkDataset(FolderFrames):
                  level: bool = False, photometric: bool = True) -> None:
         self.camera_height_m, self.level = camera_height_m, level
         self.root = Path(root)
+        if (self.root / WRITING).exists():  # a sequence half written reads as a shorter one: refused, not fused
+            raise InputError(self.root, f"is still being written ({(self.root / WRITING).read_text().strip()})",
+                             f"wait for it to finish; if that writer was stopped, write the sequence again (or "
+                             f"delete {WRITING} to use the frames it has)")
         if not (self.root / "pose").is_dir():
             raise InputError(self.root, "not an ICPARK-layout dataset (no pose/ folder)")
         self.names = sorted(

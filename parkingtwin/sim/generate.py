@@ -25,6 +25,7 @@ import shapely
 from tqdm import tqdm
 
 from ..camera import Intrinsics, intrinsics_fault, yaw_pose
+from ..datasets import WRITING
 from ..errors import InputError
 from ..memory import set_mmap_threshold
 from ..osm import read_floorplan
@@ -188,6 +189,9 @@ def _prepare(p: SimPreset, out: Path, osm: str | Path | None) -> tuple[Path, str
     if out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True)
+    # readers refuse the folder until the summary is written (parkingtwin.datasets.WRITING)
+    started = time.strftime("%Y-%m-%d %H:%M:%S")
+    (out / WRITING).write_text(f"by parkingtwin sim, process {os.getpid()}, started {started}\n")
     if osm is None:
         return write_lot_osm(p.lot, out / "map.osm"), None
     map_path = out / ("map" + Path(osm).suffix)
@@ -308,4 +312,5 @@ def generate(preset: str | SimPreset, out: str | Path, seed: int = 0, frames: in
     stored = {k: v for k, v in summary.items() if k not in ("seconds", "frames_per_s", "workers")}
     stored["contact_sheet"] = sheet.name
     (out / "summary.json").write_text(json.dumps(stored, indent=1, sort_keys=True))
+    (out / WRITING).unlink()
     return summary

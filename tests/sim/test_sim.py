@@ -1,6 +1,7 @@
 """The synthetic benchmark: the layout the paper's code reads, byte-for-byte determinism, and real difficulty."""
 
 import hashlib
+import importlib
 import json
 from pathlib import Path
 
@@ -227,3 +228,25 @@ def test_a_size_that_is_no_camera_is_refused_before_anything_is_written(tmp_path
     assert main(["sim", "--preset", "tiny", "--width", "3772", "--height", "36", "--frames", "4",
                  "--out", str(out)]) == 2
     assert "--width/--height" in capsys.readouterr().err and (out / "keep.txt").read_text() == "mine"
+
+
+def test_a_sequence_still_being_written_is_refused_until_it_is_whole(tmp_path, capsys, monkeypatch):
+    """A sim stopped after its frames (here: failing at the contact sheet) leaves its WRITING marker: reconstruct
+    refuses the folder with exit code 2 instead of fusing the frames there are; a whole sequence has no marker."""
+    gen = importlib.import_module("parkingtwin.sim.generate")  # the module, not the function the package exports
+    out = tmp_path / "ds"
+
+    def stopped(*_args, **_kw):
+        raise RuntimeError("stopped")
+
+    monkeypatch.setattr(gen, "contact_sheet", stopped)
+    with pytest.raises(RuntimeError, match="stopped"):
+        gen.generate("tiny", out, seed=2, frames=3)
+    assert (out / "color" / "0002.png").exists() and (out / "WRITING").exists()
+    capsys.readouterr()
+    assert main(["reconstruct", str(out), "--store", str(tmp_path / "s.zarr"), "--json"]) == 2
+    err = capsys.readouterr().err
+    assert "still being written" in err and "parkingtwin sim" in err, err
+    monkeypatch.undo()
+    gen.generate("tiny", out, seed=2, frames=3)
+    assert not (out / "WRITING").exists() and (out / "summary.json").exists()
