@@ -369,19 +369,27 @@ class PoseTrack:
         # empty without the rate
         self.rate = np.zeros(6 if p.drift_rate_sigma > 0 else 0)
         self.last: np.ndarray | None = None  # the last frame's odometry position
+        self.last_seq: int | None = None  # ... and its sequence number
         self.rejected = 0  # fits in a row that disagreed with the track
         self.frames = 0
+
+    def behind(self, seq: int) -> bool:
+        """Whether frame ``seq`` is older than the last the track took (a robot's resend, a frame that came late):
+        such a frame is registered from the track's correction but moves nothing of it, since the distance from the
+        last frame is not the distance driven since (the drift's rate would carry the correction that far)."""
+        return self.last_seq is not None and seq <= self.last_seq
 
     def due(self, p: RegistrationParams) -> bool:
         """Whether the frame :meth:`guess` was just given for is one to register (one in ``every_frames``, the
         first included)."""
         return (self.frames - 1) % p.every_frames == 0
 
-    def guess(self, T_odom: np.ndarray, p: RegistrationParams) -> np.ndarray:
-        """The pose (4, 4) to register from: the odometry ``T_odom`` (4, 4) corrected as the last frame was; the
-        covariance grown by the distance since."""
+    def guess(self, T_odom: np.ndarray, p: RegistrationParams, seq: int | None = None) -> np.ndarray:
+        """The pose (4, 4) to register from: the odometry ``T_odom`` (4, 4) of frame ``seq`` (None: the next)
+        corrected as the last frame was; the covariance grown by the distance since."""
         step = 0.0 if self.last is None else float(np.linalg.norm(T_odom[:3, 3] - self.last))
         self.last = T_odom[:3, 3].copy()
+        self.last_seq = seq if seq is not None else (self.last_seq or 0) + 1
         self.frames += 1
         q = np.r_[np.full(3, (np.radians(p.odometry_sigma_deg) * p.lever_m) ** 2), np.full(3, p.odometry_sigma_m**2)]
         T = self.C @ T_odom

@@ -211,6 +211,31 @@ def test_the_fuser_registers_unless_told_not_to(lot):
             np.testing.assert_array_equal(out["T_wc"], odom)
 
 
+def test_a_frame_older_than_the_last_is_registered_but_moves_nothing_of_the_track(lot):
+    """A robot's resend (its seq at or below the last fused) comes from metres back: taken as the next frame, the
+    drift's rate would carry the correction over that distance twice, there and back (a live worker's tracks ran off
+    the map so). It is fused at its own fit from the track's correction, and the track stays as it was."""
+    from parkingtwin.tiles.cache import TileCache
+    from parkingtwin.tiles.fuser import FrameFuser, FrameKnown
+
+    _, ds, rc, lines, store = lot
+    with TileCache(store, 64, "cpu") as cache:
+        fuser = FrameFuser(store, cache, registration=P)
+        for i in range(1, 12):
+            fr = ds.frame(i)
+            fuser.fuse("r", i, fr.rgb, fr.depth, ds.K, _moved(fr.T_wc, 0.01 * i, 0.0, 0.0, 0.0), FrameKnown(0.0))
+        track = fuser.tracks["r"]
+        kept = (track.C.copy(), track.rate.copy(), track.cov.copy(), track.last.copy(), track.frames)
+        old = ds.frame(3)
+        odom = _moved(old.T_wc, 0.03, 0.0, 0.0, 0.0)
+        out = fuser.fuse("r", 3, old.rgb, old.depth, ds.K, odom, FrameKnown(0.0))
+    fit = register_frame(old.depth, ds.K, kept[0] @ odom, rc, P, old.rgb, lines)  # from frame 11's correction
+    assert out["registration"]["outcome"] == "corrected"
+    np.testing.assert_allclose(out["T_wc"], fit.T_wc, atol=1e-9)
+    for got, want in zip((track.C, track.rate, track.cov, track.last, track.frames), kept, strict=True):
+        np.testing.assert_array_equal(got, want)
+
+
 def test_between_registered_frames_the_odometry_carries_the_last_correction(lot):
     """``every_frames`` 3: frames 1, 4, 7 ... are registered; the others are fused at the odometry corrected as the
     last registered frame was, reported ``between``, and the track still closes on the map."""

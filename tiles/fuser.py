@@ -282,7 +282,7 @@ class FrameFuser:
             rgb, depth, K = bin_frame(rgb, depth, K, b)
             gt_mask = bin_mask(gt_mask, b) if gt_mask is not None else None
         t0 = time.perf_counter()
-        reg = self._register(robot, rgb, depth, K, T_wc) if self.registration.enabled else None
+        reg = self._register(robot, seq, rgb, depth, K, T_wc) if self.registration.enabled else None
         register_s, T_wc = time.perf_counter() - t0, reg.T_wc if reg is not None else T_wc
         dm, face, mask, use, wide = self._pixels(depth, K, T_wc)
         px, run, offset1, dist, second = self._colour_pixels(use, wide, face, dm, K, T_wc)
@@ -346,15 +346,22 @@ class FrameFuser:
         dm, _, _, use, _ = self._pixels(depth, K, T_wc)
         self._calibration(robot).vignetting.observe(rgb, use, dm, K, T_wc)
 
-    def _register(self, robot: str, rgb: np.ndarray, depth: np.ndarray, K: Intrinsics, T_odom: np.ndarray
-                  ) -> Registration:
-        """The frame's pose registered to the model from ``robot``'s odometry ``T_odom`` (4, 4) corrected as its last
-        frame was; the correction kept for its next. ``step_m`` / ``step_deg``: the correction, from the odometry."""
-        track = _recent(self.tracks, robot, lambda: PoseTrack(self.registration))
-        guess = track.guess(T_odom, self.registration)
-        reg = register_frame(depth, K, guess, self.rc, self.registration, rgb, self.lines) if track.due(
-            self.registration) else Registration(guess.copy(), RegistrationOutcome.BETWEEN)
-        T, accepted = track.update(T_odom, guess, reg, self.registration)
+    def _register(self, robot: str, seq: int, rgb: np.ndarray, depth: np.ndarray, K: Intrinsics,
+                  T_odom: np.ndarray) -> Registration:
+        """Frame ``seq``'s pose registered to the model from ``robot``'s odometry ``T_odom`` (4, 4) corrected as its
+        last frame was; the correction kept for its next, unless the frame is older than the last (a resend: fused
+        at its own fit, the track left as it was). ``step_m`` / ``step_deg``: the correction, from the odometry."""
+        p = self.registration
+        track = _recent(self.tracks, robot, lambda: PoseTrack(p))
+        if track.behind(seq):
+            guess = track.C @ T_odom
+            reg = register_frame(depth, K, guess, self.rc, p, rgb, self.lines)
+            T, accepted = (reg.T_wc, True) if reg.outcome is RegistrationOutcome.CORRECTED else (guess, False)
+        else:
+            guess = track.guess(T_odom, p, seq)
+            reg = register_frame(depth, K, guess, self.rc, p, rgb, self.lines) if track.due(p) else Registration(
+                guess.copy(), RegistrationOutcome.BETWEEN)
+            T, accepted = track.update(T_odom, guess, reg, p)
         outcome = reg.outcome if accepted or reg.outcome is not RegistrationOutcome.CORRECTED else \
             RegistrationOutcome.INCONSISTENT
         step_m, step_deg = pose_step(T_odom, T)
