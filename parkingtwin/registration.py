@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -378,6 +379,25 @@ class PoseTrack:
         such a frame is registered from the track's correction but moves nothing of it, since the distance from the
         last frame is not the distance driven since (the drift's rate would carry the correction that far)."""
         return self.last_seq is not None and seq <= self.last_seq
+
+    def follow(self, seq: int, T_odom: np.ndarray, fit: Callable[[np.ndarray], Registration],
+               p: RegistrationParams) -> Registration:
+        """Frame ``seq``'s registration: ``fit`` (guess (4, 4) -> its :func:`register_frame`) from the odometry
+        ``T_odom`` (4, 4) corrected as the last frame was (or the odometry carried, ``between``, where the frame is
+        not :meth:`due`), weighed by :meth:`update`; ``T_wc`` is the pose to fuse at, ``step_m`` / ``step_deg`` the
+        correction from the odometry. A frame :meth:`behind` the track is fused at its own fit and moves nothing."""
+        if self.behind(seq):
+            guess = self.C @ T_odom
+            reg = fit(guess)
+            T, accepted = (reg.T_wc, True) if reg.outcome is RegistrationOutcome.CORRECTED else (guess, False)
+        else:
+            guess = self.guess(T_odom, p, seq)
+            reg = fit(guess) if self.due(p) else Registration(guess.copy(), RegistrationOutcome.BETWEEN)
+            T, accepted = self.update(T_odom, guess, reg, p)
+        outcome = reg.outcome if accepted or reg.outcome is not RegistrationOutcome.CORRECTED else \
+            RegistrationOutcome.INCONSISTENT
+        step_m, step_deg = pose_step(T_odom, T)
+        return dataclasses.replace(reg, T_wc=T, outcome=outcome, step_m=step_m, step_deg=step_deg)
 
     def due(self, p: RegistrationParams) -> bool:
         """Whether the frame :meth:`guess` was just given for is one to register (one in ``every_frames``, the

@@ -46,8 +46,6 @@ from parkingtwin.registration import (
     MarkingLines,
     PoseTrack,
     Registration,
-    RegistrationOutcome,
-    pose_step,
     register_frame,
 )
 from parkingtwin.selfcal import CLIPPED_U8, LUMA, CameraCalibration, FrameExposure, at_exposure, decode_u8
@@ -348,24 +346,11 @@ class FrameFuser:
 
     def _register(self, robot: str, seq: int, rgb: np.ndarray, depth: np.ndarray, K: Intrinsics,
                   T_odom: np.ndarray) -> Registration:
-        """Frame ``seq``'s pose registered to the model from ``robot``'s odometry ``T_odom`` (4, 4) corrected as its
-        last frame was; the correction kept for its next, unless the frame is older than the last (a resend: fused
-        at its own fit, the track left as it was). ``step_m`` / ``step_deg``: the correction, from the odometry."""
+        """Frame ``seq``'s pose registered to the model from ``robot``'s odometry ``T_odom`` (4, 4), carried by its
+        pose track (:meth:`parkingtwin.registration.PoseTrack.follow`)."""
         p = self.registration
         track = _recent(self.tracks, robot, lambda: PoseTrack(p))
-        if track.behind(seq):
-            guess = track.C @ T_odom
-            reg = register_frame(depth, K, guess, self.rc, p, rgb, self.lines)
-            T, accepted = (reg.T_wc, True) if reg.outcome is RegistrationOutcome.CORRECTED else (guess, False)
-        else:
-            guess = track.guess(T_odom, p, seq)
-            reg = register_frame(depth, K, guess, self.rc, p, rgb, self.lines) if track.due(p) else Registration(
-                guess.copy(), RegistrationOutcome.BETWEEN)
-            T, accepted = track.update(T_odom, guess, reg, p)
-        outcome = reg.outcome if accepted or reg.outcome is not RegistrationOutcome.CORRECTED else \
-            RegistrationOutcome.INCONSISTENT
-        step_m, step_deg = pose_step(T_odom, T)
-        return dataclasses.replace(reg, T_wc=T, outcome=outcome, step_m=step_m, step_deg=step_deg)
+        return track.follow(seq, T_odom, lambda guess: register_frame(depth, K, guess, self.rc, p, rgb, self.lines), p)
 
     def _calibration(self, robot: str) -> CameraCalibration:
         """``robot``'s calibration (a new one for a robot not seen lately: a fleet's memory stays bounded)."""
