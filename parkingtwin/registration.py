@@ -405,11 +405,12 @@ class PoseTrack:
         return (self.frames - 1) % p.every_frames == 0
 
     def guess(self, T_odom: np.ndarray, p: RegistrationParams, seq: int | None = None) -> np.ndarray:
-        """The pose (4, 4) to register from: the odometry ``T_odom`` (4, 4) of frame ``seq`` (None: the next)
-        corrected as the last frame was; the covariance grown by the distance since."""
+        """The pose (4, 4) to register from: the odometry ``T_odom`` (4, 4) of frame ``seq`` (None: unnumbered, no
+        later frame is :meth:`behind` it) corrected as the last frame was; the covariance grown by the distance
+        since."""
         step = 0.0 if self.last is None else float(np.linalg.norm(T_odom[:3, 3] - self.last))
         self.last = T_odom[:3, 3].copy()
-        self.last_seq = seq if seq is not None else (self.last_seq or 0) + 1
+        self.last_seq = seq
         self.frames += 1
         q = np.r_[np.full(3, (np.radians(p.odometry_sigma_deg) * p.lever_m) ** 2), np.full(3, p.odometry_sigma_m**2)]
         T = self.C @ T_odom
