@@ -28,8 +28,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import psutil
+import zenoh
 
 from parkingtwin.params import ServiceParams
+from parkingtwin.service.messages import unpack
 from parkingtwin.service.session import free_port
 
 PY = [sys.executable, "-m", "parkingtwin.cli"]
@@ -41,6 +43,27 @@ def _worker(store: Path, toml: Path, ep: str) -> subprocess.Popen:
                           str(toml), "--device", "cpu", "--json"], stdout=subprocess.PIPE, text=True, env=ENV)
     assert json.loads(w.stdout.readline())["event"] == "ready"
     return w
+
+
+def _watch_memory(ep: str, parts: list) -> zenoh.Session:
+    """Keep each status the worker publishes (every second) as (perf_counter s, its ``memory_mb``): where the
+    worker's memory was, part by part. Returns the session (close it after the run)."""
+    from parkingtwin.service.session import zenoh_config
+
+    session = zenoh.open(zenoh_config("client", [ep]))
+
+    def heard(sample: zenoh.Sample) -> None:
+        memory = unpack(sample.payload.to_bytes(), "status").get("memory_mb")
+        if memory:
+            parts.append((time.perf_counter(), memory))
+
+    session.declare_subscriber("parkingtwin/*/*/status/*", heard)
+    return session
+
+
+def _at_peak(parts: list) -> dict:
+    """The worker's memory by part (MiB) in the status closest to its RSS peak."""
+    return max(parts, key=lambda p: p[1].get("rss", 0))[1] if parts else {}
 
 
 def _watch_rss(w: subprocess.Popen, peak: list[float], samples: list) -> None:
@@ -85,8 +108,9 @@ def run(dataset: Path, template: Path, work: Path, case: Case) -> dict:
                     + (f"cache_mb = {cache_mb}\n" if cache_mb else ""))
     ep = f"tcp/127.0.0.1:{free_port()}"
     w = _worker(store, toml, ep)
-    peak, samples = [0.0], []
+    peak, samples, parts = [0.0], [], []
     threading.Thread(target=_watch_rss, args=(w, peak, samples), daemon=True).start()
+    watcher = _watch_memory(ep, parts)
     t0 = time.perf_counter()
     bounds = [round(k * frames / robots) for k in range(robots + 1)]
     procs = [subprocess.Popen([*PY, "robot", str(dataset), "--robot", f"r{k}", "--frames",
@@ -95,13 +119,15 @@ def run(dataset: Path, template: Path, work: Path, case: Case) -> dict:
                               stdout=subprocess.PIPE, text=True, env=ENV) for k in range(robots)]
     sent = sum(json.loads(p.communicate()[0].strip().splitlines()[-1])["frames_sent"] for p in procs)
     out = w.communicate()[0]
+    watcher.close()
     status = [json.loads(line) for line in out.splitlines() if line.startswith("{")][-1]
     busy = (status["last_fused"] or 0) - (status["first_received"] or 0)
     keys = ("drops", "rejects", "fuse_ms", "decode_ms", "bakes", "bake_s", "bake_held_s", "checkpoint_deferred_s",
             "latency_ms", "tiles_published", "inferred", "infer_s", "state", "load_average")
     return {"robots": robots, "rate": rate, "sent": sent, "fused": status["frames_fused"],
             "fps": round(status["frames_fused"] / busy, 2) if busy > 0 else None, **{k: status[k] for k in keys},
-            "wall_s": round(time.perf_counter() - t0, 1), "peak_rss_mb": round(peak[0], 1), "rss": samples}
+            "wall_s": round(time.perf_counter() - t0, 1), "peak_rss_mb": round(peak[0], 1), "rss": samples,
+            "memory_at_peak_mb": _at_peak(parts)}
 
 
 def _by_part(rss: list[tuple[float, float]], parts: int) -> list[float]:
@@ -131,7 +157,8 @@ def _throughput(ds: Path, template: Path, work: Path, n: int, args: argparse.Nam
           f"per frame, {r['bakes']} bakes {r['bake_s']} s (held back {r['bake_held_s']} s, checkpoints put off "
           f"{r['checkpoint_deferred_s']} s), {r['inferred']} inferences left for later {r['infer_s']} s, "
           f"{_stages(r['latency_ms'])}, peak RSS {r['peak_rss_mb']} MB "
-          f"(by quarter {r['rss_peak_by_quarter_mb']}); worker {r['state']} at the end, load average "
+          f"(by quarter {r['rss_peak_by_quarter_mb']}; by part at the peak {r['memory_at_peak_mb']}); "
+          f"worker {r['state']} at the end, load average "
           f"{r['load_average']}",
           flush=True)
     return r

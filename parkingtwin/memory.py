@@ -7,7 +7,7 @@ import ctypes.util
 import resource
 import sys
 
-__all__ = ["peak_rss_mb", "set_mmap_threshold"]
+__all__ = ["heap_mb", "peak_rss_mb", "set_mmap_threshold"]
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
 
@@ -34,3 +34,23 @@ def peak_rss_mb() -> float:
     """The process's resident-set high-water mark so far (the kernel's, not a sample), in MiB."""
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return peak / 2**20 if sys.platform == "darwin" else peak / 2**10  # bytes on macOS, KiB on Linux
+
+
+class _Mallinfo2(ctypes.Structure):
+    _fields_ = [(name, ctypes.c_size_t) for name in
+                ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks", "fordblks",
+                 "keepcost")]
+
+
+def heap_mb() -> dict[str, float] | None:
+    """glibc's heap, all arenas together (MiB): ``heap`` the bytes its arenas hold from the system, ``heap_free``
+    those of it free (held, not in use: fragmentation or trim lag), ``mmapped`` the blocks mapped on their own.
+    None where the C library is not glibc 2.33 or later."""
+    try:
+        fn = ctypes.CDLL(ctypes.util.find_library("c")).mallinfo2
+    except (OSError, AttributeError, TypeError):
+        return None
+    fn.restype = _Mallinfo2
+    m = fn()
+    return {"heap": round(m.arena / 2**20, 1), "heap_free": round(m.fordblks / 2**20, 1),
+            "mmapped": round(m.hblkhd / 2**20, 1)}

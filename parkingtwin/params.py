@@ -303,6 +303,10 @@ class ServiceParams:
     # tile states kept on the device: the fleet's working set, not one camera's (ICPARK region, 4 robots at 2.5
     # frames/s: 512 MB fused 1,833 of 4,300 frames at 216 ms each, evicting and reloading; 2048 MB all at 43 ms)
     cache_mb: float = 2048.0
+    # the last bakes kept for incremental ones (a tile's bake is its textures and texel states: about 5 MB on ICPARK):
+    # the fleet's tiles, not one robot's; a tile whose last bake is not kept is baked whole (ICPARK: 1.1-1.7 s against
+    # 0.5 s for a whole tile's change; four robots over the whole floor bake 60 tiles a round)
+    bakes_kept_mb: float = 512.0
     max_pixels: int = 1920 * 1200  # larger frames are rejected (oversize)
     max_message_bytes: int = 16 * 2**20
     map_margin_m: float = 5.0  # a camera this far outside the floor's tiles is rejected (pose outside the map)

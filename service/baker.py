@@ -49,7 +49,8 @@ class BakeSchedule:
     ``texture``: the updates' codec; ``infer``: unseen parts inferred when idle (False: at once, every bake), each
     tile at most every ``infer_every_s``, starved of it at most ``infer_starve_s`` by waiting frames; a tile offered
     only for its neighbours' frames waits at most ``neighbour_wait_s``; bakes are stored every ``write_every_s``;
-    a round is not held back for the share once a frame has waited half of ``max_lag_s`` (0: always may be)."""
+    a round is not held back for the share once a frame has waited half of ``max_lag_s`` (0: always may be); the
+    last bakes are kept up to ``kept_mb`` (:class:`LiveBakes`)."""
 
     share: float = 1.0
     texture: str = "png"
@@ -59,12 +60,13 @@ class BakeSchedule:
     neighbour_wait_s: float = 1.0
     write_every_s: float = 0.0
     max_lag_s: float = 0.0
+    kept_mb: float = 512.0
 
     @classmethod
     def of(cls, sp: ServiceParams) -> BakeSchedule:
         """A worker's schedule, from its ``[service]`` parameters (bakes stored as often as the states)."""
         return cls(sp.bake_share, sp.texture, sp.infer_unseen, sp.infer_every_s, sp.infer_starve_s,
-                   sp.neighbour_wait_s, sp.commit_every_s, sp.bake_lag_s)
+                   sp.neighbour_wait_s, sp.commit_every_s, sp.bake_lag_s, sp.bakes_kept_mb)
 
 
 @dataclass(frozen=True)
@@ -72,13 +74,15 @@ class BakeHooks:
     """What the bake thread asks of the worker. ``on_error(text)``: a bake that failed; ``load()``: the inbox's
     fill in [0, 1] (None: always shed by the share); ``live(tile)``: the fuse thread's state of a tile (read under
     its lock; None: the store's); ``relabel(tile, version)``: a new label for an inference on an unchanged state;
-    ``frames_waiting()``: frames fused or queued that no round took yet."""
+    ``frames_waiting()``: frames fused or queued that no round took yet; ``newest(tile)``: the newest state of a
+    tile whose offer's state was evicted (None: the store's)."""
 
     on_error: Callable[[str], None] | None = None
     load: Callable[[], float] | None = None
     live: Callable[[TileId], TileState | None] | None = None
     relabel: Callable[[TileId, int], int | None] | None = None
     frames_waiting: Callable[[], bool] | None = None
+    newest: Callable[[TileId], TileState] | None = None
 
 
 def _store_bake(store: TileStore, tile: TileId, version: int, glb: bytes, fence: tuple[str, int] | None,
@@ -145,7 +149,8 @@ class Baker:
         # a sharded worker's bakes are fenced as its commits are (tiles/committer.py; None from fence_of: not its tile)
         self.fence_of: Callable[[TileId], tuple[str, int] | None] | None = None
         self.on_fenced: Callable[[TileId, Fenced], None] = lambda tile, exc: None
-        self.live = LiveBakes(store, mode, schedule.texture, live=h.live, infer=schedule.infer)
+        self.live = LiveBakes(store, mode, schedule.texture, live=h.live, infer=schedule.infer, load=h.newest,
+                              keep_mb=schedule.kept_mb)
         self.relabel = h.relabel if schedule.infer else None  # None: a bake infers at once
         # tiles whose last bake left the inference for later, oldest first: since when (monotonic s)
         self.to_infer: dict[TileId, float] = {}
@@ -174,6 +179,13 @@ class Baker:
         self.thread.start()
         return self
 
+    def memory(self) -> dict[str, int]:
+        """Bytes this thread holds beyond a round's own: ``kept`` the last bakes kept for incremental ones,
+        ``published`` the newest GLB of each tile (an offer holds its state weakly: nothing)."""
+        with self.cv:
+            published = sum(len(glb) for _, glb in self.latest.values())
+        return {"kept": self.live.nbytes(), "published": published}
+
     def expect(self, tile: TileId, version: int, frames: list[FrameTimes], handed: float) -> None:
         """``frames`` are in the tile's ``version``, handed to the bake at ``handed`` (epoch s; fuse thread)."""
         with self.cv:
@@ -187,7 +199,8 @@ class Baker:
                 self.to_bake.add(tile)
                 was = self.offers.get(tile)
                 if was is not None:
-                    offer = replace(offer, changed=was.changed | offer.changed)
+                    both = None if was.changed is None or offer.changed is None else was.changed | offer.changed
+                    offer = replace(offer, changed=both)
                 self.offers[tile] = offer
             self.cv.notify_all()
 
@@ -212,7 +225,7 @@ class Baker:
         for offer in offers:  # each tile published as soon as it is baked
             if not offer.frames:  # an emptied tile is not baked
                 continue
-            t, v = offer.state.tile, offer.version
+            t, v = offer.tile, offer.version
             bake = self.live.bake(offer, infer=self.relabel is None)
             baked = time.time()
             with self.cv:

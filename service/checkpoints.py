@@ -60,11 +60,23 @@ class Checkpoints:
             self.ledger.stats.checkpoint_s += time.perf_counter() - t0
         return tiles
 
-    def guarded(self, commit: bool) -> None:
-        """:meth:`checkpoint` in the serving loop: a failed occupancy write is kept for the next one, and a store gone
-        under the worker is reported (the fused tiles wait in memory); anything else is a bug and raises."""
+    def commit(self) -> None:
+        """A snapshot of every tile changed since the last commit to the committer, and none to the bake: while a
+        bake round runs (on the whole floor, rounds of minutes), the commits, and with them the robots' acks, do not
+        wait for it. The tiles stay offered to the next round."""
+        if self.on_mark is not None:
+            self.on_mark()
+        self.cache.flush()
+
+    def guarded(self, commit: bool, bake: bool = True) -> None:
+        """:meth:`checkpoint` (``bake`` false: :meth:`commit`) in the serving loop: a failed occupancy write is kept
+        for the next one, and a store gone under the worker is reported (the fused tiles wait in memory); anything
+        else is a bug and raises."""
         try:
-            self.checkpoint(commit)
+            if bake:
+                self.checkpoint(commit)
+            else:
+                self.commit()
             self.occupancy_error = None
         except OSError as exc:
             self.occupancy_error = exc

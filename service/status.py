@@ -10,7 +10,9 @@ from dataclasses import dataclass
 
 import psutil
 
+from parkingtwin.memory import heap_mb
 from parkingtwin.tiles.cache import TileCache
+from parkingtwin.tiles.committer import Committer
 
 from .answers import Answers
 from .baker import Baker
@@ -19,7 +21,7 @@ from .keys import Keys
 from .ledger import Ledger
 from .messages import STATUS_SCHEMA, Load
 
-__all__ = ["StatusSources", "load_state", "status_message"]
+__all__ = ["StatusSources", "load_state", "memory_part", "status_message"]
 
 
 @dataclass(frozen=True)
@@ -34,6 +36,7 @@ class StatusSources:
     inbox: FairInbox
     baker: Baker
     cache: TileCache
+    committer: Committer
     answers: Answers
     store_error: Callable[[], dict | None]
     shard: Callable[[], dict]
@@ -59,9 +62,18 @@ def _bake_part(b: Baker) -> dict:
                 "infer_s": round(b.infer_s, 2), "latency_ms": b.latency.summary()}
 
 
+def memory_part(s: StatusSources) -> dict[str, float | None]:
+    """Where the worker's memory is (MiB): the process's RSS; the tile cache (at most its budget, or one frame's
+    tiles); snapshots waiting for the committer; the bake thread's (:meth:`Baker.memory`); the inbox; glibc's heap
+    (:func:`parkingtwin.memory.heap_mb`)."""
+    parts = {"rss": psutil.Process().memory_info().rss, "cache": s.cache.nbytes, "cache_budget": s.cache.budget,
+             "committer": s.committer.nbytes, **s.baker.memory(), "inbox": s.inbox.total}
+    return {k: round(v / 2**20, 1) for k, v in parts.items()} | (heap_mb() or {})
+
+
 def status_message(s: StatusSources) -> dict:
     """The status message (``STATUS_SCHEMA``) of the worker ``s`` describes."""
-    bake = _bake_part(s.baker)
+    bake, memory = _bake_part(s.baker), memory_part(s)
     store_error, shard = s.store_error(), s.shard()
     with s.ledger.lock:
         st, now = s.ledger.stats, time.time()
@@ -80,5 +92,5 @@ def status_message(s: StatusSources) -> dict:
                 "checkpoint_s": round(st.checkpoint_s, 2), "fuse_held_s": round(st.fuse_held_s, 2),
                 "fuse_ms": round(1000 * st.fuse_s / max(st.fused, 1), 1),
                 "decode_ms": round(1000 * st.decode_s / max(st.received, 1), 1),
-                "robots": dict(s.ledger.robots), "rss_mb": round(psutil.Process().memory_info().rss / 2**20, 1),
+                "robots": dict(s.ledger.robots), "rss_mb": memory["rss"], "memory_mb": memory,
                 "store_error": store_error, "stamp_ns": time.time_ns(), **shard}

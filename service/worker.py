@@ -127,6 +127,7 @@ class Worker:
             live=lambda tile: self.cache.tiles.get(tile),  # the fuse thread's states, read under their locks
             relabel=lambda tile, version: self.cache.relabel(tile, version),  # the inference when the bake is idle
             frames_waiting=lambda: not self.inbox.empty() or bool(self.cache.dirty),  # the frames' rounds first
+            newest=lambda tile: self.cache.newest(tile),  # (the cache is made after the bake thread)
         )
         return Baker(self.store, self.updates.published, self.params.fusion.colour_mode,
                      BakeSchedule.of(self.params.service), hooks)
@@ -194,7 +195,8 @@ class Worker:
 
     def status_message(self) -> dict:
         return status_message(StatusSources(self.keys, self.name, self.started, self.ledger, self.inbox, self.baker,
-                                            self.cache, self.transport.answers, self.store_error, self.shard_status))
+                                            self.cache, self.committer, self.transport.answers, self.store_error,
+                                            self.shard_status))
 
     def shard_status(self) -> dict:
         """The status's ``shard`` part ({} when this worker is not sharded), with the bakes of tiles it was fenced off
@@ -257,6 +259,10 @@ class Worker:
             if now - last_bake >= sp.bake_every_s and self.baker.ready():
                 last_bake, committed = self._checkpoint_round(now, last_bake, last_commit)
                 last_commit = last_bake if committed else last_commit
+            elif self._commit_due(now, last_commit):  # the bake is busy: the commit does not wait for its round
+                self.checkpoints.guarded(True, bake=False)
+                self.checkpoints.commit_soon.clear()
+                last_commit = time.monotonic()
             if self.ownership is not None:
                 self.ownership.round()
             elif self.committer.idle():
@@ -311,13 +317,18 @@ class Worker:
         """The bake reads the fused tiles from memory as soon as it can; the commits (a dense tile's state is 26 MB,
         written in 200-300 ms) follow every commit_every_s, when the committer has written the last ones. Returns
         when the round ended (monotonic s) and whether it committed."""
-        sp, soon = self.params.service, self.checkpoints.commit_soon
-        self.stats.checkpoint_deferred_s += now - last_bake - sp.bake_every_s
-        commit = (now - last_commit >= sp.commit_every_s or soon.is_set()) and self.committer.idle()
+        self.stats.checkpoint_deferred_s += now - last_bake - self.params.service.bake_every_s
+        commit = self._commit_due(now, last_commit)
         self.checkpoints.guarded(commit)
         if commit:
-            soon.clear()
+            self.checkpoints.commit_soon.clear()
         return time.monotonic(), commit
+
+    def _commit_due(self, now: float, last_commit: float) -> bool:
+        """Whether the tiles changed since the last commit go to the committer now: ``commit_every_s`` after the last
+        (or when asked, :attr:`Checkpoints.commit_soon`), once the committer has written the last ones."""
+        due = now - last_commit >= self.params.service.commit_every_s or self.checkpoints.commit_soon.is_set()
+        return due and self.committer.idle()
 
     def _check_parts(self) -> None:
         """RuntimeError when the bake or the committer thread has died (they catch every error of their own; only

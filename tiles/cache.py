@@ -109,15 +109,26 @@ class TileCache:
         self.stats.bytes_flushed += state.nbytes
 
     def offer(self, tile: TileId) -> BakeOffer:
-        """The tile to bake, labelled: its own state (not copied: a bake reads it under its lock) with what changed
-        since the last offer; a tile no longer cached from its snapshot or the store, in full."""
+        """The tile to bake, labelled: its own state (held weakly, not copied: a bake reads it under its lock) with
+        what changed since the last offer; for a tile no longer cached, the label of its snapshot or committed state,
+        in full, and no state (the bake reads it with :meth:`uncached`)."""
         state = self.tiles.get(tile)
         if state is not None:
             with state.lock:
-                return BakeOffer(state, state.label(), state.frames, state.take_changed())
-        got = self.committer.pending(tile) if self.committer is not None else None
-        state = got if got is not None else self.store.load_state(tile, self.device)
-        return BakeOffer(state, state.version, state.frames, Changes.whole(state))
+                return BakeOffer.of(state, state.label(), state.take_changed())
+        label = self.committer.label(tile) if self.committer is not None else None
+        if label is None:
+            info = self.store.state_info(tile)
+            label = int(info.get("version", 0)), int(info.get("frames", 0))
+        return BakeOffer(tile, *label, None)
+
+    def newest(self, tile: TileId) -> TileState:
+        """The tile's newest state: the cached one, else as a miss would load it (its snapshot waiting for the
+        committer, or the store's) but not cached: for a bake whose offer's state was evicted. Thread-safe."""
+        state = self.tiles.get(tile)
+        if state is None and self.committer is not None:
+            state = self.committer.pending(tile)
+        return state if state is not None else self.store.load_state(tile, self.device)
 
     def relabel(self, tile: TileId, version: int) -> int | None:
         """A new label for a held tile's content that has not changed since it was labelled ``version``: for a bake

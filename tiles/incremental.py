@@ -39,7 +39,7 @@ from .export import encode_texture, part_name
 from .glb_bytes import encode_state, glb_stamp, replace_part_images, state_part
 from .grid import TileId, tile_key
 from .halo import HaloSources, infer_columns
-from .state import BakeOffer, FrameLog, TileState
+from .state import BakeOffer, Changes, FrameLog, TileState
 from .store import TileStore
 
 __all__ = ["LiveBake", "LiveBakes"]
@@ -61,15 +61,21 @@ def _copy(sums: torch.Tensor, whole: bool) -> torch.Tensor:
 
 
 class LiveBakes:
-    """The last bakes of at most ``keep`` tiles (an (N, N, 3) texture and its masks each: about 3 MB on the demo);
+    """The last bakes of at most ``keep`` tiles and ``keep_mb`` (an (N, N, 3) texture and its masks each: about 3 MB on
+    the demo, 5 on ICPARK);
     ``infer``: the never-seen texels inferred (:func:`parkingtwin.tiles.bake.bake_tile`), at once or, by a bake
     that leaves it for later, by :meth:`infer`.
-    ``live(tile)``: the worker's own state of a tile, or None (then its committed state is read). Thread-safe."""
+    ``live(tile)``: the worker's own state of a tile, or None (then its committed state is read); ``load(tile)``: the
+    state of a tile whose offer's state is gone (evicted; default: the committed one). Thread-safe."""
 
-    def __init__(self, store: TileStore, mode: ColourMode = ColourMode.C, texture: str = "png", keep: int = 32,
-                 live: Callable[[TileId], TileState | None] | None = None, infer: bool = True) -> None:
+    def __init__(self, store: TileStore, mode: ColourMode = ColourMode.C, texture: str = "png", keep: int = 4096,
+                 live: Callable[[TileId], TileState | None] | None = None, infer: bool = True,
+                 load: Callable[[TileId], TileState] | None = None, keep_mb: float = 512.0) -> None:
         self.store, self.mode, self.texture, self.keep, self.with_inference = store, mode, texture, keep, infer
+        self.keep_bytes = int(keep_mb * 2**20)
+        self.sizes: dict[TileId, int] = {}  # the bytes of each kept bake
         self.live = live or (lambda tile: None)
+        self.load = load or (lambda tile: store.load_state(tile))
         self.n = store.floor_n
         self.nc = store.ceiling_n
         self.r = seam_radius(SeamParams(), store.geometry.floor_texel_m)
@@ -82,10 +88,16 @@ class LiveBakes:
         self.lock = threading.Lock()
         self.incremental = self.whole = self.inferred = 0  # bakes of each kind
 
+    def nbytes(self) -> int:
+        """Bytes of the bakes kept: their textures, texel states, wall samples, the map's drawing and their GLBs."""
+        with self.lock:
+            return sum(self.sizes.values())
+
     def forget(self, tile: TileId) -> None:
         """The tile was emptied: its last bake no longer holds."""
         with self.lock:
             self.previous.pop(tile, None)
+            self.sizes.pop(tile, None)
             self.uninferred.pop(tile, None)
 
     @staticmethod
@@ -125,11 +137,14 @@ class LiveBakes:
         """The tile's bake (stamped with the offer's version and frames): where its last bake is kept, only where
         ``offer.changed`` says, and its GLB is the last one with the changed parts' images swapped in (a
         texture-only update); in full otherwise. ``infer`` false: the inference is left for :meth:`infer`."""
-        state, t = offer.state, offer.state.tile
+        t, state = offer.tile, offer.state
+        if state is None:  # evicted since it was offered: read again
+            state = self.load(t)
+        changed = offer.changed if offer.changed is not None else Changes.whole(state)
         now = infer and self.with_inference
         with self.lock:
             previous = self.previous.get(t)
-        parts = changed_parts(offer.changed if previous is not None else None)
+        parts = changed_parts(changed if previous is not None else None)
         with state.lock:  # changed walls and ceiling whole (a few MB; the rest is the last bake's); the floor window
             # by window, below
             light = TileState(t, state.floor[:, :0], _copy(state.wall, Surface.WALL in parts), offer.version,
@@ -142,7 +157,7 @@ class LiveBakes:
         else:
             last, last_glb = previous
             baked = bake_tile(self.store, t, light, self._sources(own), self._options(now), previous=last,
-                              changed=offer.changed, stamp=(offer.version, offer.frames))
+                              changed=changed, stamp=(offer.version, offer.frames))
             textures = self._textures(baked, parts)
             glb = replace_part_images(last_glb, textures, glb_stamp(t, offer.version, offer.frames),
                                       check_states=False)
@@ -159,11 +174,17 @@ class LiveBakes:
         return out
 
     def _keep(self, tile: TileId, baked: BakedTile, glb: bytes) -> None:
-        """Keep the tile's last bake, forgetting the least recently baked beyond ``keep`` (under the lock)."""
+        """Keep the tile's last bake, forgetting the least recently baked beyond ``keep`` tiles or ``keep_mb`` (the
+        newest always kept; under the lock)."""
         self.previous[tile] = (baked, glb)
         self.previous.move_to_end(tile)
-        while len(self.previous) > self.keep:
+        d = baked.drawing
+        self.sizes[tile] = len(glb) + baked.wall_rgb.nbytes + baked.wall_state.nbytes + sum(
+            t.image.nbytes + t.state.nbytes for t in baked.textures.values()) + (
+            0 if d is None else d.image.nbytes + d.kinds.nbytes + d.inner.nbytes)
+        while len(self.previous) > 1 and (len(self.previous) > self.keep or sum(self.sizes.values()) > self.keep_bytes):
             gone, _ = self.previous.popitem(last=False)
+            self.sizes.pop(gone, None)
             self.uninferred.pop(gone, None)
             self.device.pop(gone, None)
 

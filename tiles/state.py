@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import math
 import threading
-from collections.abc import Mapping
+import weakref
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -222,10 +223,23 @@ class TileState:
 
 @dataclass(frozen=True)
 class BakeOffer:
-    """A tile to bake: its ``state`` (the worker's own, read under its lock, or a snapshot), the ``version`` and
-    ``frames`` it was labelled with, and what ``changed`` since the last offer."""
+    """A tile to bake: the ``version`` and ``frames`` it was labelled with, what ``changed`` since the last offer (None:
+    everything), and
+    its state, held weakly (``ref()``: the state, or None once nothing else holds it): an offer waiting for its bake
+    does not keep a tile the cache evicted meanwhile in memory (on the whole floor, offers waiting behind a long bake
+    round held 2.4 GB of evicted states). A bake whose state is gone reads the tile again as the cache would."""
 
-    state: TileState
+    tile: TileId
     version: int
     frames: int
-    changed: Changes
+    changed: Changes | None
+    ref: Callable[[], TileState | None] = lambda: None
+
+    @staticmethod
+    def of(state: TileState, version: int, changed: Changes) -> BakeOffer:
+        """An offer of the live ``state`` (held weakly), labelled ``version``."""
+        return BakeOffer(state.tile, version, state.frames, changed, weakref.ref(state))
+
+    @property
+    def state(self) -> TileState | None:
+        return self.ref()

@@ -4,13 +4,11 @@ import time
 from types import SimpleNamespace
 
 import pytest
-import torch
 
-from parkingtwin.fusion import C
 from parkingtwin.service.baker import BakeHooks, Baker, BakeSchedule
 from parkingtwin.service.latency import FrameTimes
 from parkingtwin.tiles.incremental import LiveBake
-from parkingtwin.tiles.state import BakeOffer, Changes, TileState
+from parkingtwin.tiles.state import BakeOffer, Changes
 
 ROUND_S = 0.1
 
@@ -22,8 +20,8 @@ def _baker(publish, **kw) -> Baker:
 
 
 def _offer(tile=(0, 0)) -> BakeOffer:
-    """An offer of a tile with one frame, labelled 1."""
-    return BakeOffer(TileState(tile, torch.zeros((C, 0)), torch.zeros((C, 0))), 1, 1, Changes())
+    """An offer of a tile with one frame, labelled 1 (its state not kept: the stub bakes none)."""
+    return BakeOffer(tile, 1, 1, Changes())
 
 
 OFFER = _offer()
@@ -117,7 +115,7 @@ class _Live:
         self.infer_s = 0.05
 
     def bake(self, offer, infer=True):
-        self.baked.append((offer.state.tile, infer))
+        self.baked.append((offer.tile, infer))
         return LiveBake(b"glb")
 
     def infer(self, tile, relabel):

@@ -111,3 +111,36 @@ def test_a_bake_fallen_behind_holds_the_fuse_thread_and_the_status_says_so(tiny_
         status = worker.status_message()
     assert worker.stats.fused == 12 and status["drops"] == {}, status
     assert status["fuse_held_s"] > 0.2 and "behind" in states, (status["fuse_held_s"], states)
+
+
+def test_the_commits_and_the_robots_acks_do_not_wait_for_a_long_bake_round(tiny_ds, tiny_store, monkeypatch):
+    """A bake round of minutes (four robots over the whole floor) once held every commit, and with them the robots'
+    acks, so that the robots sent their frames again into a full queue: the commits follow ``commit_every_s``
+    whatever the bake thread is doing."""
+    import threading
+
+    from parkingtwin.tiles.incremental import LiveBakes
+
+    slow, hold = LiveBakes.bake, threading.Event()
+
+    def bake(self, offer, infer=True):  # a round that lasts until the test lets it go
+        hold.wait(60)
+        return slow(self, offer, infer)
+
+    monkeypatch.setattr(LiveBakes, "bake", bake)
+    ds = IcparkDataset(tiny_ds)
+    with worker_in_process(tiny_store(), status_every_s=0.5, bake_every_s=0.05) as (worker, cs, _):
+        try:
+            for i in range(6):
+                cs.put(KEYS.frames("r1"), frame_message(ds, i), congestion_control=zenoh.CongestionControl.BLOCK)
+            end = time.monotonic() + 60
+            settled = []
+            while time.monotonic() < end and settled != [0, 6]:
+                time.sleep(0.05)
+                settled = worker.durable.acks("r1")["settled"].get("0", [])
+            assert worker.stats.fused == 6 and settled == [0, 6], (worker.stats.fused, settled)
+            assert worker.baker.busy and worker.baker.bakes == 0  # ... while the first round still bakes
+            assert sum(worker.store.state_info(t).get("frames", 0) > 0 for t in worker.store.tiles) > 0
+        finally:
+            hold.set()
+        assert worker.wait_baked(60)

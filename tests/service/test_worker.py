@@ -74,6 +74,9 @@ def test_three_robots_give_the_offline_twin(tiny_ds, tiny_store, tmp_path):
     assert status["state"] == "normal", status  # every frame fused, the queues empty
     assert status["tiles_published"] >= 1 and status["latency_ms"]["p50"] is not None
     assert set(status["robots"]) == {"r0", "r1", "r2"}
+    memory = status["memory_mb"]  # where the memory is (the tiles released at the close), all within the RSS
+    assert memory["cache"] <= memory["cache_budget"] and memory["kept"] > 0 and memory["published"] > 0, memory
+    assert memory["cache"] + memory["kept"] + memory["published"] < memory["rss"] == status["rss_mb"], memory
     a = TileStore.open(live)
     assert_same_twin(a, offline(tiny_ds, ref))
     # the watcher holds the newest bake of every fused tile

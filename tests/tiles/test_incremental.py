@@ -1,5 +1,6 @@
 """Incremental bakes: baking only around a change gives the whole bake's colours, on the tile and across borders."""
 
+import gc
 import io
 
 import numpy as np
@@ -244,3 +245,25 @@ def test_a_wall_change_only_the_neighbours_inference_reads_is_inferred_again_to_
         _same_images(later.glb, whole)
         assert not np.array_equal(live.previous[t][0].wall_rgb, before)  # what it read did change its walls
         assert not live.reinfer((99, 99), {Surface.WALL})  # no bake of it kept
+
+
+def test_an_offer_waiting_for_its_bake_does_not_keep_an_evicted_state_in_memory(fresh_store):
+    store = fresh_store()
+    n, rng = store.floor_n, np.random.default_rng(5)
+    with TileCache(store) as cache:
+        fuse_frames(cache, frames_along(store, 6))
+        t = max(cache.tiles, key=lambda k: cache.tiles[k].frames)
+    with TileCache(store, budget_mb=1e-6) as cache:  # one tile at a time
+        _local_change(store, cache, t, (n // 2, n // 2 + 60, n // 2, n // 2 + 60), 200, rng)  # in memory only
+        offer = cache.offer(t)
+        early = LiveBakes(store, texture="png", live=cache.tiles.get).bake(offer)  # from the state in memory
+        cache.get(next(k for k in sorted(store.tiles) if k != t))  # evicts t (committed: no committer here)
+        gc.collect()
+        assert t not in cache.tiles and offer.state is None  # nothing of the offer held it
+        late = LiveBakes(store, texture="png", live=cache.tiles.get, load=cache.newest).bake(offer)
+        assert split_glb(late.glb)[0]["scenes"] == split_glb(early.glb)[0]["scenes"]  # the offer's label
+        for part, image in part_images(early.glb).items():  # the same colours, read back from the store
+            assert part_images(late.glb)[part] == image, part
+        # a tile not cached when offered is offered by its committed label, in full, and baked from the store
+        again = cache.offer(t)
+        assert (again.version, again.frames, again.changed, again.state) == (offer.version, offer.frames, None, None)
