@@ -7,7 +7,7 @@ import ctypes.util
 import resource
 import sys
 
-__all__ = ["heap_mb", "peak_rss_mb", "set_mmap_threshold"]
+__all__ = ["heap_mb", "peak_rss_mb", "set_mmap_threshold", "trim_heap"]
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
 
@@ -54,3 +54,17 @@ def heap_mb() -> dict[str, float] | None:
     m = fn()
     return {"heap": round(m.arena / 2**20, 1), "heap_free": round(m.fordblks / 2**20, 1),
             "mmapped": round(m.hblkhd / 2**20, 1)}
+
+
+def trim_heap(above_mb: float) -> bool:
+    """Give glibc's free heap back to the system (``malloc_trim``) when more than ``above_mb`` of it is free: the
+    trim threshold kept high for the frames' temporaries (:func:`set_mmap_threshold`) applies per arena, and a
+    worker's threads (fuse, bake, committer) each fill their own: on the whole floor 1.6 GB stayed free in them. Call
+    it after bursts of work, not per frame. Returns whether it trimmed (False, too, where it is not glibc)."""
+    got = heap_mb()
+    if got is None or got["heap_free"] <= above_mb:
+        return False
+    try:
+        return bool(ctypes.CDLL(ctypes.util.find_library("c")).malloc_trim(0))
+    except (OSError, AttributeError, TypeError):
+        return False

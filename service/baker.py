@@ -179,13 +179,6 @@ class Baker:
         self.thread.start()
         return self
 
-    def memory(self) -> dict[str, int]:
-        """Bytes this thread holds beyond a round's own: ``kept`` the last bakes kept for incremental ones,
-        ``published`` the newest GLB of each tile (an offer holds its state weakly: nothing)."""
-        with self.cv:
-            published = sum(len(glb) for _, glb in self.latest.values())
-        return {"kept": self.live.nbytes(), "published": published}
-
     def expect(self, tile: TileId, version: int, frames: list[FrameTimes], handed: float) -> None:
         """``frames`` are in the tile's ``version``, handed to the bake at ``handed`` (epoch s; fuse thread)."""
         with self.cv:

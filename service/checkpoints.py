@@ -10,6 +10,7 @@ import time
 from collections.abc import Callable
 
 from parkingtwin.geometry import Surface
+from parkingtwin.params import ServiceParams
 from parkingtwin.tiles.bake import neighbour_reach
 from parkingtwin.tiles.cache import TileCache
 from parkingtwin.tiles.committer import Committer, StoreError
@@ -26,17 +27,46 @@ __all__ = ["Checkpoints"]
 
 
 class Checkpoints:
-    """Checkpoints of ``cache`` (the fused tiles) to ``baker`` and ``committer``. ``on_mark`` runs at each
-    committing checkpoint, before its commits (a sharded worker marks what its ranges will hold).
+    """Checkpoints of ``cache`` (the fused tiles) to ``baker`` and ``committer``, as ``service``'s ``bake_every_s``,
+    ``commit_every_s`` and ``commit_idle_s`` say (:meth:`turn`). ``on_mark`` runs at each committing checkpoint,
+    before its commits (a sharded worker marks what its ranges will hold).
     ``occupancy_error``: the occupancy's last failed write (retried at the next checkpoint)."""
 
     def __init__(self, store: TileStore, cache: TileCache, committer: Committer, baker: Baker, ledger: Ledger,
-                 ingest: Ingest) -> None:
+                 ingest: Ingest, service: ServiceParams = ServiceParams()) -> None:
         self.store, self.cache, self.committer, self.baker = store, cache, committer, baker
-        self.ledger, self.ingest = ledger, ingest
+        self.ledger, self.ingest, self.service = ledger, ingest, service
+        self.last_bake = self.last_commit = time.monotonic()  # the last bake checkpoint and commit round started
         self.on_mark: Callable[[], None] | None = None  # at each committing checkpoint, before its commits
         self.occupancy_error: OSError | None = None
         self.commit_soon = threading.Event()  # set by wait_baked(): the next checkpoint commits
+        self.to_commit: list[TileId] = []  # the commit round's tiles not yet handed to the committer
+
+    def turn(self, now: float, last_frame: float, bake_ready: Callable[[], bool]) -> None:
+        """One turn of the serving loop (``now``, ``last_frame``: when the last frame was taken, monotonic s): every
+        ``bake_every_s``, once ``bake_ready()``, a checkpoint, committing when a commit is due; a commit round alone
+        when one is due while the bake is busy; the commit round's next tiles as the committer has room."""
+        sp = self.service
+        if last_frame > self.last_commit and now - last_frame >= sp.commit_idle_s:
+            self.commit_soon.set()  # quiet: commit now, not at commit_every_s (robots wait for it)
+        bake = now - self.last_bake >= sp.bake_every_s and bake_ready()
+        commit = self._commit_due(now)
+        if bake:
+            with self.ledger.lock:
+                self.ledger.stats.checkpoint_deferred_s += now - self.last_bake - sp.bake_every_s
+        if bake or commit:  # (with the bake busy, the commit does not wait for its round)
+            self.guarded(commit, bake)
+            self.last_bake = time.monotonic() if bake else self.last_bake
+        if commit:
+            self.commit_soon.clear()
+            self.last_commit = time.monotonic()
+        self.commit_some()
+
+    def _commit_due(self, now: float) -> bool:
+        """Whether the tiles changed since the last commit go to the committer now: ``commit_every_s`` after the last
+        (or when asked, :attr:`commit_soon`), once the committer has written the last round."""
+        due = now - self.last_commit >= self.service.commit_every_s or self.commit_soon.is_set()
+        return due and self.committer.idle() and not self.committing
 
     def checkpoint(self, commit: bool = True) -> list[TileId]:
         """Hand the tiles fused since the last checkpoint, labelled, to the bake thread, and with ``commit`` a
@@ -52,21 +82,33 @@ class Checkpoints:
             offers[t] = offer = self.cache.offer(t)
             self.baker.expect(t, offer.version, self.ledger.take_pending(t), handed)
         if commit:
-            if self.on_mark is not None:
-                self.on_mark()
-            self.cache.flush()  # evictions went to the committer already
+            self.commit()
         self.baker.offer(offers)
         with self.ledger.lock:
             self.ledger.stats.checkpoint_s += time.perf_counter() - t0
         return tiles
 
     def commit(self) -> None:
-        """A snapshot of every tile changed since the last commit to the committer, and none to the bake: while a
-        bake round runs (on the whole floor, rounds of minutes), the commits, and with them the robots' acks, do not
-        wait for it. The tiles stay offered to the next round."""
+        """Start a commit round: the tiles changed since the last commit (evictions went to the committer already)
+        are snapshotted and handed to the committer as it has room (:meth:`commit_some`, every turn of the serving
+        loop), so that the fuse thread never waits for the disk: on the whole floor a round is 40 tiles of 26 MB,
+        10 to 20 s of writing. Also while a bake round runs: the commits, and with them the robots' acks, do not
+        wait for it."""
         if self.on_mark is not None:
             self.on_mark()
-        self.cache.flush()
+        self.to_commit = [t for t, state in self.cache.tiles.items() if state.unsaved]
+        self.commit_some()
+
+    def commit_some(self, block: bool = False) -> None:
+        """Hand the round's next tiles to the committer while it has room (``block``: all of them, waiting for
+        room): each snapshotted as it is then, so holding at least what the round's mark says."""
+        while self.to_commit and (block or self.committer.has_room()):
+            self.cache.commit(self.to_commit.pop())
+
+    @property
+    def committing(self) -> bool:
+        """Whether a commit round has tiles not yet handed to the committer (until then no commit is settled)."""
+        return bool(self.to_commit)
 
     def guarded(self, commit: bool, bake: bool = True) -> None:
         """:meth:`checkpoint` (``bake`` false: :meth:`commit`) in the serving loop: a failed occupancy write is kept
@@ -124,7 +166,8 @@ class Checkpoints:
         """Block until everything fused so far has been checkpointed, committed, baked and published."""
         end = time.monotonic() + timeout_s
         self.commit_soon.set()  # the next checkpoint commits too, whenever the last one was
-        while (self.cache.dirty or self.ledger.pending or self.commit_soon.is_set()) and time.monotonic() < end:
+        while (self.cache.dirty or self.ledger.pending or self.commit_soon.is_set() or self.to_commit) \
+                and time.monotonic() < end:
             time.sleep(0.02)
         return self.bakes_done(max(end - time.monotonic(), 0.0)) and not self.cache.dirty
 
@@ -172,6 +215,7 @@ class Checkpoints:
         written."""
         try:
             self.checkpoint()
+            self.commit_some(block=True)
             return self.committer.drain()
         except StoreError:
             return False

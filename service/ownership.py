@@ -112,7 +112,9 @@ class Ownership:
     def round(self) -> None:
         """Say how far this worker's checkpoints are written, forget the frames every other owner has committed, and
         take the ranges whose owner is gone."""
-        idle = self.committer.idle()  # (a dropped commit's news is told before the committer is idle)
+        # (a dropped commit's news is told before the committer is idle; a commit round not all handed over yet
+        # holds less than its mark)
+        idle = self.committer.idle() and not self.checkpoints.committing
         self._reload()
         if idle:
             self.durable.written()

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import torch
 import zenoh
 
+from parkingtwin.memory import trim_heap
 from parkingtwin.params import Params, to_dict
 from parkingtwin.tiles.cache import TileCache
 from parkingtwin.tiles.committer import Committer, StoreError, error_record
@@ -47,6 +48,10 @@ from .transport import Transport
 from .updates import TileUpdates
 
 __all__ = ["Worker", "WorkerOptions", "WorkerStats", "share_cores"]
+
+# every TRIM_EVERY_S glibc's free heap above TRIM_ABOVE_MB goes back to the system (parkingtwin.memory.trim_heap):
+# four robots over the whole floor left 1.6 GB free in the threads' arenas (a trim: about 0.15 s)
+TRIM_EVERY_S, TRIM_ABOVE_MB = 10.0, 256.0
 
 
 def share_cores(device: str) -> int:
@@ -103,7 +108,7 @@ class Worker:
         self.ingest = Ingest(store, fuser, keys, self.ledger, self.inbox, self.trajectories, sp, o.robots)
         if o.occupancy:
             self.ingest.occupancy = OccupancyPublisher(session, store, site, floor, params.occupancy)
-        self.checkpoints = Checkpoints(store, self.cache, self.committer, self.baker, self.ledger, self.ingest)
+        self.checkpoints = Checkpoints(store, self.cache, self.committer, self.baker, self.ledger, self.ingest, sp)
         self._hear(Durable())
         self.ownership: Ownership | None = None
         self._occupancy_later = False  # sharded, without range 0: occupancy starts if this worker takes range 0
@@ -242,7 +247,7 @@ class Worker:
         none is queued. A worker no robot has reached yet waits for one (a robot may start late on a loaded
         machine: an idle clock from the start once ended a worker before its robots had imported torch)."""
         sp = self.params.service
-        last_bake = last_commit = last_status = last_frame = last_item = time.monotonic()
+        last_status = last_frame = last_item = last_trim = time.monotonic()
         connected = self.transport.connected
         while not stop.is_set():
             item = self._take(stop)
@@ -254,23 +259,18 @@ class Worker:
                 last_frame = last_item = now
             elif connected is not None and connected.snapshot():
                 last_frame = now  # a connected robot that sends nothing yet is not idleness
-            if last_item > last_commit and now - last_item >= sp.commit_idle_s:
-                self.checkpoints.commit_soon.set()  # quiet: commit now, not at commit_every_s (robots wait for it)
-            if now - last_bake >= sp.bake_every_s and self.baker.ready():
-                last_bake, committed = self._checkpoint_round(now, last_bake, last_commit)
-                last_commit = last_bake if committed else last_commit
-            elif self._commit_due(now, last_commit):  # the bake is busy: the commit does not wait for its round
-                self.checkpoints.guarded(True, bake=False)
-                self.checkpoints.commit_soon.clear()
-                last_commit = time.monotonic()
+            self.checkpoints.turn(now, last_item, self.baker.ready)
             if self.ownership is not None:
                 self.ownership.round()
-            elif self.committer.idle():
+            elif self.committer.idle() and not self.checkpoints.committing:
                 self.durable.written()
             if now - last_status >= sp.status_every_s:
                 self._check_parts()
                 self.publish_status()
                 last_status = now
+            if now - last_trim >= TRIM_EVERY_S:
+                trim_heap(TRIM_ABOVE_MB)
+                last_trim = now
             if idle_exit_s is not None and now - last_frame > idle_exit_s and self.inbox.empty() \
                     and (self.stats.received or (connected is not None and connected.seen)):
                 break
@@ -312,23 +312,6 @@ class Worker:
         waited, self._waited_s = self._waited_s, 0.0
         self.inbox.took(end - (t0 if self._busy_since is None else self._busy_since) - waited)
         self._busy_since = end
-
-    def _checkpoint_round(self, now: float, last_bake: float, last_commit: float) -> tuple[float, bool]:
-        """The bake reads the fused tiles from memory as soon as it can; the commits (a dense tile's state is 26 MB,
-        written in 200-300 ms) follow every commit_every_s, when the committer has written the last ones. Returns
-        when the round ended (monotonic s) and whether it committed."""
-        self.stats.checkpoint_deferred_s += now - last_bake - self.params.service.bake_every_s
-        commit = self._commit_due(now, last_commit)
-        self.checkpoints.guarded(commit)
-        if commit:
-            self.checkpoints.commit_soon.clear()
-        return time.monotonic(), commit
-
-    def _commit_due(self, now: float, last_commit: float) -> bool:
-        """Whether the tiles changed since the last commit go to the committer now: ``commit_every_s`` after the last
-        (or when asked, :attr:`Checkpoints.commit_soon`), once the committer has written the last ones."""
-        due = now - last_commit >= self.params.service.commit_every_s or self.checkpoints.commit_soon.is_set()
-        return due and self.committer.idle()
 
     def _check_parts(self) -> None:
         """RuntimeError when the bake or the committer thread has died (they catch every error of their own; only

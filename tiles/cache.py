@@ -180,6 +180,15 @@ class TileCache:
             if lock is not None:
                 lock.release()
 
+    def commit(self, tile: TileId) -> bool:
+        """Checkpoint the cached tile if it changed since its last checkpoint; whether it did (False: not cached, or
+        nothing new: an evicted tile was checkpointed when it left)."""
+        state = self.tiles.get(tile)
+        if state is None or not state.unsaved:
+            return False
+        self._commit(state)
+        return True
+
     def flush(self) -> int:
         """Checkpoint every tile of the cache changed since its last checkpoint. Returns how many were written."""
         n = 0

@@ -109,6 +109,11 @@ class Committer:
         with self.cv:
             return sum(s.nbytes for s in self.queue)
 
+    def has_room(self) -> bool:
+        """Whether a :meth:`submit` now would not wait."""
+        with self.cv:
+            return len(self.queue) < self.max_pending
+
     def idle(self) -> bool:
         """Nothing queued and nothing being written."""
         with self.cv:

@@ -5,6 +5,7 @@ registry stood in for: that one is zenoh's), the frames callback's admission, an
 from __future__ import annotations
 
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -106,6 +107,39 @@ def test_checkpoints_hand_what_ingest_fused_to_the_bake_and_commit_it(parts, tin
         baker.close()
     assert {t for t, _, _ in published} >= fused and all(v > 0 for _, v, _ in published)
     assert all(store.state_info(t).get("frames", 0) > 0 for t in fused)  # committed, not only baked
+
+
+def test_a_commit_round_never_makes_the_fuse_thread_wait_for_the_disk(parts, tiny_ds, monkeypatch):
+    """On the whole floor a commit round is 40 tiles of 26 MB: handed to the committer as it has room, one turn of
+    the serving loop at a time, not all at once with the fuse thread waiting (10 to 20 s a round)."""
+    ingest, ledger, cache, _, store = parts
+    slow = store.commit_state
+
+    def commit_state(state, *fence):  # a slow disk: 0.3 s a tile
+        time.sleep(0.3)
+        return slow(state, *fence)
+
+    monkeypatch.setattr(store, "commit_state", commit_state)
+    committer = Committer(store, max_pending=1)
+    cache.committer = committer
+    checkpoints = Checkpoints(store, cache, committer, None, ledger, ingest)
+    try:
+        for i in range(6):
+            assert ingest.handle(1.0, KEYS.frames("r1"), frame_message(IcparkDataset(tiny_ds), i))
+        tiles = [t for t, state in cache.tiles.items() if state.unsaved]
+        assert len(tiles) >= 2
+        t0 = time.monotonic()
+        checkpoints.commit()
+        assert time.monotonic() - t0 < 0.25 and checkpoints.committing  # one handed over, the rest later
+        turns = 0
+        while checkpoints.committing:
+            checkpoints.commit_some()
+            turns += 1
+            time.sleep(0.01)
+        assert turns > 10 and committer.drain(30)
+        assert all(store.state_info(t).get("frames", 0) == cache.tiles[t].frames for t in tiles)  # all committed
+    finally:
+        committer.close()
 
 
 def test_a_taken_tile_left_with_a_stray_bake_is_baked_and_committed_again(parts, tiny_ds):
