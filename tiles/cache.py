@@ -111,7 +111,7 @@ class TileCache:
     def offer(self, tile: TileId) -> BakeOffer:
         """The tile to bake, labelled: its own state (held weakly, not copied: a bake reads it under its lock) with
         what changed since the last offer; for a tile no longer cached, the label of its snapshot or committed state,
-        in full, and no state (the bake reads it with :meth:`uncached`)."""
+        in full, and no state (the bake reads it with :meth:`newest`)."""
         state = self.tiles.get(tile)
         if state is not None:
             with state.lock:

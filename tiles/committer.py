@@ -120,10 +120,13 @@ class Committer:
             return not self.queue and not self.busy
 
     def label(self, tile: TileId) -> tuple[int, int] | None:
-        """The version and frames of the tile's newest uncommitted snapshot (not copied), or None."""
+        """The version and frames of the tile's newest uncommitted snapshot (not copied), or None (also, as
+        :meth:`pending`, for one made under another fence than the tile's now)."""
         with self.cv:
             got = self.waiting.get(tile)
-        return None if got is None else (got[1], got[0].frames)
+        if got is None or (self.fence_of is not None and got[0].fence != self.fence_of(tile)):
+            return None
+        return got[1], got[0].frames
 
     def pending(self, tile: TileId) -> TileState | None:
         """A copy of the tile's newest uncommitted snapshot, at the version it will have, or None (also for one made
