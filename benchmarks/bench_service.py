@@ -32,7 +32,7 @@ import zenoh
 
 from parkingtwin.params import ServiceParams
 from parkingtwin.service.messages import unpack
-from parkingtwin.service.session import free_port
+from parkingtwin.service.session import free_port, zenoh_config
 
 PY = [sys.executable, "-m", "parkingtwin.cli"]
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
@@ -48,8 +48,6 @@ def _worker(store: Path, toml: Path, ep: str) -> subprocess.Popen:
 def _watch_memory(ep: str, parts: list) -> zenoh.Session:
     """Keep each status the worker publishes (every second) as (perf_counter s, its ``memory_mb``): where the
     worker's memory was, part by part. Returns the session (close it after the run)."""
-    from parkingtwin.service.session import zenoh_config
-
     session = zenoh.open(zenoh_config("client", [ep]))
 
     def heard(sample: zenoh.Sample) -> None:

@@ -4,12 +4,23 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 import resource
 import sys
 
 __all__ = ["heap_mb", "peak_rss_mb", "set_mmap_threshold", "trim_heap"]
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+
+
+@functools.cache
+def _libc() -> ctypes.CDLL | None:
+    """The C library, looked up once (``find_library`` runs ``ldconfig``: the status asks for the heap every
+    second); None where it cannot be loaded."""
+    try:
+        return ctypes.CDLL(ctypes.util.find_library("c"))
+    except OSError:
+        return None
 
 
 def set_mmap_threshold(nbytes: int, trim_bytes: int | None = None) -> bool:
@@ -21,7 +32,7 @@ def set_mmap_threshold(nbytes: int, trim_bytes: int | None = None) -> bool:
     other hand, should go back to the system when evicted (``tiles/cache.py``).
     """
     try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c"))
+        libc = _libc()
         ok = bool(libc.mallopt(_M_MMAP_THRESHOLD, int(nbytes)))
         if trim_bytes is not None:
             ok &= bool(libc.mallopt(_M_TRIM_THRESHOLD, int(trim_bytes)))
@@ -43,12 +54,13 @@ class _Mallinfo2(ctypes.Structure):
 
 
 def heap_mb() -> dict[str, float] | None:
-    """glibc's heap, all arenas together (MiB): ``heap`` the bytes its arenas hold from the system, ``heap_free``
-    those of it free (held, not in use: fragmentation or trim lag), ``mmapped`` the blocks mapped on their own.
-    None where the C library is not glibc 2.33 or later."""
+    """glibc's heap, all arenas together (MiB): ``heap`` the bytes its arenas span, ``heap_free`` those of it free
+    (not in use: fragmentation or trim lag; after a :func:`trim_heap` their pages are the system's again, so not all
+    of it is in the RSS), ``mmapped`` the blocks mapped on their own. None where the C library is not glibc 2.33 or
+    later."""
     try:
-        fn = ctypes.CDLL(ctypes.util.find_library("c")).mallinfo2
-    except (OSError, AttributeError, TypeError):
+        fn = _libc().mallinfo2
+    except AttributeError:  # (no C library: None has no attribute either)
         return None
     fn.restype = _Mallinfo2
     m = fn()
@@ -64,7 +76,4 @@ def trim_heap(above_mb: float) -> bool:
     got = heap_mb()
     if got is None or got["heap_free"] <= above_mb:
         return False
-    try:
-        return bool(ctypes.CDLL(ctypes.util.find_library("c")).malloc_trim(0))
-    except (OSError, AttributeError, TypeError):
-        return False
+    return bool(_libc().malloc_trim(0))  # (heap_mb said it is glibc)
