@@ -4,13 +4,13 @@ The fuse thread offers it the tiles fused since its last checkpoint (:meth:`Bake
 that take every tile offered meanwhile, reading the fuse thread's states in memory and baking only what changed
 (tiles/incremental.py), and hands each bake to ``publish`` as soon as it is baked: the whole GLB and, where the
 tile's last bake was kept, the images of the parts that changed (the worker sends those alone, a texture-only
-update). It is the only writer of the store's ``baked/``, which it updates at most every ``write_every_s`` per tile
-(late joiners are answered from :attr:`Baker.latest`). Under overload it sheds bakes before the worker drops frames:
-while a robot's queue is more than ``SHED_AT`` full, after a round of d seconds it waits d (1 - share) / share before
-the next (``[service] bake_share``), so that baking takes at most that share of the time and fusion the rest; below
-it, a round starts as soon as tiles are offered. The fuse thread says which frames each offered version holds
-(:meth:`Baker.expect`), so the latency from a frame's arrival to the publication of a tile holding it is measured,
-stage by stage (service/latency.py).
+update), and to :class:`StoredBakes` (service/stored_bakes.py), which answers late joiners and stores them (``baked/``)
+in a thread of its own, at most every ``write_every_s`` per tile. Under overload it sheds bakes before the worker
+drops frames: while a robot's queue is more than ``SHED_AT`` full, after a round of d
+seconds it waits d (1 - share) / share before the next (``[service] bake_share``), so that baking takes at most that
+share of the time and fusion the rest; below it, a round starts as soon as tiles are offered. The fuse thread says
+which frames each offered version holds (:meth:`Baker.expect`), so the latency from a frame's arrival to the
+publication of a tile holding it is measured, stage by stage (service/latency.py).
 
 Given ``relabel`` (:meth:`parkingtwin.tiles.cache.TileCache.relabel`), the inference of never-seen texels, most of a
 bake's time, leaves the frames' path: a round bakes what the frames saw and publishes it, and while no tile waits
@@ -33,9 +33,10 @@ from parkingtwin.threads import lower_priority
 from parkingtwin.tiles.grid import TileId
 from parkingtwin.tiles.incremental import LiveBake, LiveBakes
 from parkingtwin.tiles.state import BakeOffer, TileState
-from parkingtwin.tiles.store import Fenced, TileStore
+from parkingtwin.tiles.store import TileStore
 
 from .latency import Awaiting, FrameTimes
+from .stored_bakes import StoredBakes
 
 __all__ = ["BakeHooks", "BakeSchedule", "Baker", "Shedding"]
 
@@ -85,18 +86,6 @@ class BakeHooks:
     newest: Callable[[TileId], TileState] | None = None
 
 
-def _store_bake(store: TileStore, tile: TileId, version: int, glb: bytes, fence: tuple[str, int] | None,
-                on_fenced: Callable[[TileId, Fenced], None]) -> bool:
-    """Store a bake under ``fence``; False (and ``on_fenced``) where a newer owner has the tile: its bakes are the new
-    owner's to store."""
-    try:
-        store.write_baked(tile, version, glb, fence)
-    except Fenced as exc:
-        on_fenced(tile, exc)
-        return False
-    return True
-
-
 class Shedding:
     """When a round may start under overload: while a robot's queue is more than ``SHED_AT`` full (``load()``, the
     inbox's fill; None: always), a round of d s is followed by d (1 - share) / share without one, unless a frame has
@@ -140,15 +129,8 @@ class Baker:
         self.store, self.publish, self.on_error = store, publish, h.on_error
         self.shed = Shedding(schedule.share, h.load, schedule.max_lag_s)
         self.offers: dict[TileId, BakeOffer] = {}  # the newest offer of each tile to bake
-        self.latest: dict[TileId, tuple[int, bytes]] = {}  # the newest bake published of each tile (version, GLB)
-        self.unwritten: set[TileId] = set()  # tiles whose newest bake is not in the store yet
-        self.written: dict[TileId, int] = {}  # the version of each tile's bake in the store
-        self.written_at: dict[TileId, float] = {}  # ... and when it was written (monotonic s)
-        self.write_every_s = schedule.write_every_s
-        self.write_lock = threading.Lock()
-        # a sharded worker's bakes are fenced as its commits are (tiles/committer.py; None from fence_of: not its tile)
-        self.fence_of: Callable[[TileId], tuple[str, int] | None] | None = None
-        self.on_fenced: Callable[[TileId, Fenced], None] = lambda tile, exc: None
+        self.stored = StoredBakes(store, schedule.write_every_s)  # the newest bake of each tile, and in the store
+        self.stored.on_error = h.on_error
         self.live = LiveBakes(store, mode, schedule.texture, live=h.live, infer=schedule.infer, load=h.newest,
                               keep_mb=schedule.kept_mb)
         self.relabel = h.relabel if schedule.infer else None  # None: a bake infers at once
@@ -169,13 +151,13 @@ class Baker:
         self.awaiting = Awaiting()
         self.latency = self.awaiting.book
         self.busy = self.done = False
-        self.bakes, self.bake_s, self.published = 0, 0.0, 0
-        self.infer_s = 0.0
+        self.bakes, self.bake_s, self.published, self.infer_s = 0, 0.0, 0, 0.0
         self.error: OSError | None = None  # the store could not be written at the last bake
         self.retry_s = 0.0  # the wait before baking again after such a failure (doubles to 30 s)
         self.thread = threading.Thread(target=self._run, name="bake", daemon=True)
 
     def start(self) -> Baker:
+        self.stored.start()
         self.thread.start()
         return self
 
@@ -204,11 +186,9 @@ class Baker:
             self.seams_since.pop(tile, None)
             self.awaiting.drop(tile)
             self.offers.pop(tile, None)
-            self.latest.pop(tile, None)
-            self.unwritten.discard(tile)
-            self.written.pop(tile, None)
             self.to_infer.pop(tile, None)
             self.inferred_at.pop(tile, None)
+        self.stored.forget(tile)
         self.live.forget(tile)
 
     def _bake(self, tiles: list[TileId]) -> None:
@@ -221,14 +201,12 @@ class Baker:
             t, v = offer.tile, offer.version
             bake = self.live.bake(offer, infer=self.relabel is None)
             baked = time.time()
-            with self.cv:
-                self.latest[t] = (v, bake.glb)
-                self.unwritten.add(t)
-                if self.relabel is not None:
+            self.stored.put(t, v, bake.glb)
+            if self.relabel is not None:
+                with self.cv:
                     self.to_infer[t] = self.to_infer.pop(t, time.monotonic())
             self.publish(t, v, bake, offer.frames)
             self._shown(t, v, baked, time.time())
-        self.write_baked()
         with self.cv:
             self.bakes += 1
             self.bake_s += time.perf_counter() - t0
@@ -249,35 +227,10 @@ class Baker:
         got = self.live.infer(tile, self.relabel)
         if got is not None:
             version, frames, bake = got
-            with self.cv:
-                self.latest[tile] = (version, bake.glb)
-                self.unwritten.add(tile)
+            self.stored.put(tile, version, bake.glb)
             self.publish(tile, version, bake, frames)
-            self.write_baked()
         with self.cv:
             self.infer_s += time.perf_counter() - t0
-
-    def write_baked(self, everything: bool = False) -> None:
-        """Store the newest bakes of the tiles whose stored one is older than ``write_every_s`` (all with
-        ``everything``): a late joiner is answered from :attr:`latest`, exports and restarts read the store."""
-        now = time.monotonic()
-        with self.cv:
-            due = [t for t in self.unwritten if everything or now - self.written_at.get(t, -1e9) >= self.write_every_s]
-            self.unwritten.difference_update(due)
-            todo = {t: self.latest[t] for t in due}
-        with self.write_lock:
-            for t, (v, glb) in sorted(todo.items()):
-                fence = self.fence_of(t) if self.fence_of is not None else None
-                if v <= self.written.get(t, 0) or (fence is None and self.fence_of is not None):
-                    continue
-                try:
-                    if not _store_bake(self.store, t, v, glb, fence, self.on_fenced):
-                        continue
-                except OSError:
-                    with self.cv:
-                        self.unwritten.add(t)  # written at a later round (the store's fault is said in status)
-                    raise
-                self.written[t], self.written_at[t] = v, now
 
     def _shown(self, tile: TileId, version: int, baked: float, published: float) -> None:
         """The frames of ``tile`` up to ``version`` are on show: their latencies go to the book."""
@@ -405,17 +358,8 @@ class Baker:
                 done = self.cv.wait_for(lambda: not self.to_bake and not self.busy and not self.to_infer, timeout_s)
             finally:
                 self.flushing -= 1
-        self._store_all()
+        self.stored.flush()
         return done
-
-    def _store_all(self) -> None:
-        """Store every bake not stored yet; a store that cannot be written is said in status, not raised (the bakes
-        stay in memory and are stored by a later round)."""
-        try:
-            self.write_baked(everything=True)
-        except OSError as exc:
-            with self.cv:
-                self.error = exc
 
     def close(self) -> None:
         """Bake what is queued, then stop the thread."""
@@ -424,4 +368,4 @@ class Baker:
             self.cv.notify_all()
         if self.thread.is_alive():
             self.thread.join()
-        self._store_all()
+        self.stored.close()

@@ -65,9 +65,9 @@ class Ownership:
     def start(self) -> Ownership:
         self.committer.fence_of, self.committer.on_fenced = self.shards.fence_of, self._fenced
         self.committer.on_lost = self._lost
-        baker = self.checkpoints.baker
-        baker.fence_of = lambda tile: self.shards.fence_of(tile) if tile in self.shards.tiles else None
-        baker.on_fenced = self._fenced
+        stored = self.checkpoints.baker.stored
+        stored.fence_of = lambda tile: self.shards.fence_of(tile) if tile in self.shards.tiles else None
+        stored.on_fenced = self._fenced
         self.shards.start()
         self.ingest.tiles = lambda: self.shards.tiles
         self.ingest.keep = self._keep

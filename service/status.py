@@ -67,10 +67,8 @@ def memory_part(s: StatusSources) -> dict[str, float | None]:
     tiles); snapshots waiting for the committer; the last bakes kept for incremental ones and the newest GLB of each
     tile (an offer to the bake holds its state weakly: nothing); the inbox; glibc's heap
     (:func:`parkingtwin.memory.heap_mb`)."""
-    with s.baker.cv:
-        published = sum(len(glb) for _, glb in s.baker.latest.values())
     parts = {"rss": psutil.Process().memory_info().rss, "cache": s.cache.nbytes, "cache_budget": s.cache.budget,
-             "committer": s.committer.nbytes, "kept": s.baker.live.nbytes(), "published": published,
+             "committer": s.committer.nbytes, "kept": s.baker.live.nbytes(), "published": s.baker.stored.nbytes(),
              "inbox": s.inbox.total}
     return {k: round(v / 2**20, 1) for k, v in parts.items()} | (heap_mb() or {})
 

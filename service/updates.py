@@ -146,8 +146,8 @@ class TileUpdates:
 
     def _read_baked(self, tile: TileId, retries: int = 3) -> tuple[int, bytes] | None:
         if self.baker is not None:
-            with self.baker.cv:
-                got = self.baker.latest.get(tile)
+            with self.baker.stored.cv:
+                got = self.baker.stored.latest.get(tile)
             if got is not None:
                 return got
         for _ in range(retries):  # the fuse thread may replace the bake between reading its version and its bytes

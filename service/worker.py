@@ -218,7 +218,7 @@ class Worker:
         got = self.committer.store_error()
         if got is not None:
             return got
-        exc = self.baker.error or self.checkpoints.occupancy_error
+        exc = self.baker.error or self.baker.stored.error or self.checkpoints.occupancy_error
         return None if exc is None else error_record(self.store, exc)
 
     def publish_status(self) -> None:
@@ -316,7 +316,8 @@ class Worker:
     def _check_parts(self) -> None:
         """RuntimeError when the bake or the committer thread has died (they catch every error of their own; only
         something like SystemExit ends them): a worker that no longer bakes or commits must not look alive."""
-        for part, thread in (("bake", self.baker.thread), ("committer", self.committer.thread)):
+        for part, thread in (("bake", self.baker.thread), ("bake store", self.baker.stored.thread),
+                             ("committer", self.committer.thread)):
             if not thread.is_alive():
                 raise RuntimeError(f"the {part} thread stopped; frames fused since the last checkpoint are in memory "
                                    "only: restart the worker (it resumes from the store)")

@@ -1,12 +1,14 @@
 """The bake thread's share of the time: under overload it sheds bake rounds, not frames."""
 
 import time
+from dataclasses import replace
 from types import SimpleNamespace
 
 import pytest
 
 from parkingtwin.service.baker import BakeHooks, Baker, BakeSchedule
 from parkingtwin.service.latency import FrameTimes
+from parkingtwin.service.stored_bakes import StoredBakes
 from parkingtwin.tiles.incremental import LiveBake
 from parkingtwin.tiles.state import BakeOffer, Changes
 
@@ -28,7 +30,7 @@ OFFER = _offer()
 
 
 class _Store:
-    """What the baker reads of a store: every tile has fused frames and a baked GLB."""
+    """What the baker reads of a store (every tile has fused frames and a baked GLB) and writes (its bakes)."""
 
     floor_n, ceiling_n = 8, 4
     geometry = SimpleNamespace(floor_texel_m=0.025, ceiling_texel_m=0.08, wall_texel_m=0.02)
@@ -38,6 +40,9 @@ class _Store:
 
     def read_baked(self, tile):
         return 1, b"glb"
+
+    def write_baked(self, tile, version, glb, fence=None):
+        pass
 
 
 @pytest.fixture
@@ -153,7 +158,7 @@ def test_the_inference_waits_until_the_frames_can_spare_the_time():
     assert b.wait(5)
     assert sorted(b.live.inferred) == [(0, 0), (1, 0)] and not b.to_infer
     assert sorted((t, v) for t, v, glb in published if glb == b"glb+inferred") == [((0, 0), 2), ((1, 0), 2)]
-    assert b.latest[(0, 0)] == (2, b"glb+inferred") and b.latency.summary()["n"] == 1  # no frame waited for it
+    assert b.stored.latest[(0, 0)] == (2, b"glb+inferred") and b.latency.summary()["n"] == 1  # no frame waited for it
     b.close()
 
 
@@ -167,7 +172,7 @@ def test_an_inference_is_done_on_close_and_skipped_for_a_changed_tile():
     time.sleep(0.3)
     assert b.live.inferred == []
     b.close()  # under load, but closing: the stored bakes carry the inference
-    assert b.live.inferred == [(0, 0)] and b.latest[(0, 0)][0] == 2 and b.latest[(1, 0)][0] == 1
+    assert b.live.inferred == [(0, 0)] and b.stored.latest[(0, 0)][0] == 2 and b.stored.latest[(1, 0)][0] == 1
 
 
 def test_a_tile_is_inferred_at_most_every_infer_every_s():
@@ -274,12 +279,12 @@ def test_a_fenced_workers_bakes_stay_out_of_the_store():
 
     store = _Store()
     store.write_baked = write_baked
-    b = Baker(store, lambda *a: None)
+    b = StoredBakes(store)
     b.fence_of = {(0, 0): ("0of2", 3), (1, 0): ("1of2", 1)}.get  # (2, 0): a range given up already
     b.on_fenced = lambda tile, exc: fenced.append(tile)
-    b.latest = {(0, 0): (3, b"glb"), (1, 0): (4, b"glb"), (2, 0): (5, b"glb")}
-    b.unwritten = set(b.latest)
-    b.write_baked(everything=True)
+    for tile, version in (((0, 0), 3), ((1, 0), 4), ((2, 0), 5)):
+        b.put(tile, version, b"glb")
+    b.write(everything=True)
     assert written == [((0, 0), 3, ("0of2", 3))] and fenced == [(1, 0)] and not b.unwritten
 
 
@@ -296,3 +301,41 @@ def test_the_oldest_frame_waiting_is_said_while_the_bake_has_work():
     assert b.oldest_waiting() == 100.0
     b.start().close()  # (the stub store cannot bake: the round fails)
     assert b.awaiting.framed((0, 0)) and b.oldest_waiting() is None
+
+
+def test_a_round_waiting_does_not_wait_for_the_last_rounds_store_writes():
+    """The bakes are stored by a thread of their own: a tile offered while one bakes is baked and published while
+    the first one's slow write runs, and a tile's writes are at most every ``write_every_s``; ``wait`` stores all."""
+    events: list[tuple[str, tuple]] = []
+
+    def write_baked(tile, version, glb, fence):
+        events.append(("write", tile, version))
+        time.sleep(0.3)  # a slow store
+        events.append(("written", tile, version))
+
+    store = _Store()
+    store.write_baked = write_baked
+    b = Baker(store, lambda t, v, bake, frames: events.append(("publish", t, v)),
+              schedule=BakeSchedule(write_every_s=5))
+    live = b.live = _Live()
+    bake = live.bake
+
+    def bake_and_offer(offer, infer=True):  # a frame of another tile fused while this one bakes
+        if offer.tile == (0, 0):
+            time.sleep(0.05)
+            b.offer({(1, 0): _offer((1, 0))})
+        return bake(offer, infer)
+
+    live.bake = bake_and_offer
+    b.start()
+    b.offer({(0, 0): OFFER})
+    time.sleep(0.2)
+    b.offer({(0, 0): replace(OFFER, version=2)})  # baked again within 5 s of its first write ...
+    time.sleep(0.8)
+    writes = [e for e in events if e[0] == "write"]
+    assert writes == [("write", (0, 0), 1), ("write", (1, 0), 1)]  # ... and not stored again yet
+    order = [e[:2] for e in events]
+    assert order.index(("publish", (1, 0))) < order.index(("written", (0, 0)))  # not behind (0, 0)'s write
+    assert ("publish", (0, 0), 2) in events
+    assert b.wait(5) and events[-2:] == [("write", (0, 0), 2), ("written", (0, 0), 2)] and not b.stored.unwritten
+    b.close()

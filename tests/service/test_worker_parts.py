@@ -154,7 +154,7 @@ def test_a_taken_tile_left_with_a_stray_bake_is_baked_and_committed_again(parts,
         fused = sorted(ledger.pending)
         checkpoints.checkpoint(commit=True)
         assert checkpoints.bakes_done(60) and committer.drain(60)
-        baker.write_baked(everything=True)
+        baker.stored.write(everything=True)
         assert store.dirty_tiles() == []
         stray = fused[0]
         label = int(store.state_info(stray)["version"]) + 5
@@ -163,7 +163,7 @@ def test_a_taken_tile_left_with_a_stray_bake_is_baked_and_committed_again(parts,
         assert store.dirty_tiles() == [stray] and checkpoints.heal_bakes(fused) == [stray]
         checkpoints.checkpoint(commit=True)
         assert checkpoints.bakes_done(60) and committer.drain(60)
-        baker.write_baked(everything=True)
+        baker.stored.write(everything=True)
     finally:
         baker.close()
     assert store.dirty_tiles() == [] and int(store.state_info(stray)["version"]) > label
