@@ -81,10 +81,15 @@ def observation_sums(rgb: torch.Tensor, weight: torch.Tensor, params: FusionPara
 def accumulate(acc: torch.Tensor, index: torch.Tensor, sums: torch.Tensor) -> None:
     """Add observation ``sums`` (M, C) into ``acc`` (C, K) at flat sample ``index`` (M,), in place; repeats add up.
 
-    Index and sums move to the accumulators' device.
+    Index and sums move to the accumulators' device. The fallback tier's channels (``w2`` on) are added only for the
+    observations that have weight there: every other observation's are 0 (:func:`channel_sums`), and adding them
+    was a quarter of a frame's additions.
     """
-    src = sums.T.to(acc.device, acc.dtype).contiguous()  # a contiguous source adds twice as fast
-    acc.index_add_(1, index.to(acc.device), src)
+    src, index, k = sums.T.to(acc.device, acc.dtype), index.to(acc.device), _I["w2"]
+    acc[:k].index_add_(1, index, src[:k].contiguous())  # a contiguous source adds twice as fast
+    second = torch.nonzero(src[k] > 0).squeeze(1)
+    if len(second):
+        acc[k:].index_add_(1, index[second], src[k:, second])
 
 
 def first_tier_means(acc: torch.Tensor, index: torch.Tensor, min_weight: float, srgb: bool = False) -> torch.Tensor:

@@ -110,3 +110,23 @@ def test_a_first_tier_view_replaces_the_second():
     rgb, state = resolve_tiers(acc)
     assert state[0] == TexelState.OBSERVED and torch.allclose(rgb[0], blue[0], atol=2e-3)  # however light its weight
     assert torch.equal(rgb, resolve(acc)[0])
+
+
+def test_accumulating_adds_every_channel_of_either_tier_as_a_plain_index_add_does():
+    """The fallback tier's channels are added only where an observation has weight there: the sums are those of
+    adding every channel of every observation, repeats included, on either tier."""
+    import torch
+
+    from parkingtwin.color import srgb_to_lab
+    from parkingtwin.fusion import C, accumulate, channel_sums
+
+    g = torch.Generator().manual_seed(3)
+    rgb, w = torch.rand((500, 3), generator=g), torch.rand(500, generator=g)
+    w[::7] = 0.0
+    sums = channel_sums(srgb_to_lab(rgb), rgb, w, fallback=torch.rand(500, generator=g) < 0.2)
+    index = torch.randint(0, 40, (500,), generator=g)
+    acc, plain = torch.rand((C, 40), generator=g), torch.zeros((C, 40))
+    plain += acc
+    accumulate(acc, index, sums.T)
+    plain.index_add_(1, index, sums)
+    assert torch.equal(acc, plain) and (sums[-4] > 0).any() and (sums[-4] == 0).any()
