@@ -6,11 +6,11 @@ that take every tile offered meanwhile, reading the fuse thread's states in memo
 tile's last bake was kept, the images of the parts that changed (the worker sends those alone, a texture-only
 update), and to :class:`StoredBakes` (service/stored_bakes.py), which answers late joiners and stores them (``baked/``)
 in a thread of its own, at most every ``write_every_s`` per tile. Under overload it sheds bakes before the worker
-drops frames: while a robot's queue is more than ``SHED_AT`` full, after a round of d
-seconds it waits d (1 - share) / share before the next (``[service] bake_share``), so that baking takes at most that
-share of the time and fusion the rest; below it, a round starts as soon as tiles are offered. The fuse thread says
-which frames each offered version holds (:meth:`Baker.expect`), so the latency from a frame's arrival to the
-publication of a tile holding it is measured, stage by stage (service/latency.py).
+drops frames: while a robot's queue is more than ``SHED_AT`` full, after a round of d seconds it waits
+d (1 - share) / share before the next (``[service] bake_share``), so that baking takes at most that share of the time
+and fusion the rest; below it, a round starts as soon as tiles are offered. The fuse thread says which frames each
+offered version holds (:meth:`Baker.expect`), so the latency from a frame's arrival to the publication of a tile
+holding it is measured, stage by stage (service/latency.py).
 
 Given ``relabel`` (:meth:`parkingtwin.tiles.cache.TileCache.relabel`), the inference of never-seen texels, most of a
 bake's time, leaves the frames' path: a round bakes what the frames saw and publishes it, and while no tile waits
