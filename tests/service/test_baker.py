@@ -310,13 +310,13 @@ def test_a_round_waiting_does_not_wait_for_the_last_rounds_store_writes():
 
     def write_baked(tile, version, glb, fence):
         events.append(("write", tile, version))
-        time.sleep(0.3)  # a slow store
+        time.sleep(0.5)  # a slow store
         events.append(("written", tile, version))
 
     store = _Store()
     store.write_baked = write_baked
     b = Baker(store, lambda t, v, bake, frames: events.append(("publish", t, v)),
-              schedule=BakeSchedule(write_every_s=5))
+              schedule=BakeSchedule(write_every_s=30))
     live = b.live = _Live()
     bake = live.bake
 
@@ -330,8 +330,10 @@ def test_a_round_waiting_does_not_wait_for_the_last_rounds_store_writes():
     b.start()
     b.offer({(0, 0): OFFER})
     time.sleep(0.2)
-    b.offer({(0, 0): replace(OFFER, version=2)})  # baked again within 5 s of its first write ...
-    time.sleep(0.8)
+    b.offer({(0, 0): replace(OFFER, version=2)})  # baked again within 30 s of its first write ...
+    end = time.monotonic() + 10
+    while ("written", (1, 0), 1) not in events and time.monotonic() < end:
+        time.sleep(0.05)
     writes = [e for e in events if e[0] == "write"]
     assert writes == [("write", (0, 0), 1), ("write", (1, 0), 1)]  # ... and not stored again yet
     order = [e[:2] for e in events]
