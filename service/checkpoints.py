@@ -71,6 +71,8 @@ class Checkpoints:
     def checkpoint(self, commit: bool = True) -> list[TileId]:
         """Hand the tiles fused since the last checkpoint, labelled, to the bake thread, and with ``commit`` a
         snapshot of every tile changed since the last commit to the committer. Returns the tiles handed to the bake."""
+        if self.ingest.occupancy is not None:
+            self.ingest.occupancy.checkpoint()
         t0 = time.perf_counter()
         self.reach_neighbours()
         tiles = sorted(self.cache.dirty)
@@ -79,9 +81,9 @@ class Checkpoints:
         for t in tiles:
             offers[t] = offer = self.cache.offer(t)
             self.baker.expect(t, offer.version, self.ledger.take_pending(t), handed)
-        self.baker.offer(offers)
         if commit:
             self.commit()
+        self.baker.offer(offers)
         with self.ledger.lock:
             self.ledger.stats.checkpoint_s += time.perf_counter() - t0
         return tiles
@@ -91,14 +93,11 @@ class Checkpoints:
         are snapshotted and handed to the committer as it has room (:meth:`commit_some`, every turn of the serving
         loop), so that the fuse thread never waits for the disk: on the whole floor a round is 40 tiles of 26 MB,
         10 to 20 s of writing. Also while a bake round runs: the commits, and with them the robots' acks, do not
-        wait for it. The occupancy is written with it, last (a failed write raises after the round started): written at
-        every bake checkpoint, four times a second, it took 3 % of the fuse thread's time in the demo."""
+        wait for it."""
         if self.on_mark is not None:
             self.on_mark()
         self.to_commit = [t for t, state in self.cache.tiles.items() if state.unsaved]
         self.commit_some()
-        if self.ingest.occupancy is not None:
-            self.ingest.occupancy.checkpoint()
 
     def commit_some(self, block: bool = False) -> None:
         """Hand the round's next tiles to the committer while it has room (``block``: all of them, waiting for

@@ -1,5 +1,5 @@
 """Occupancy in the live service: the worker's tracker, published on change and queryable as a snapshot
-(``parkingtwin/<site>/<floor>/occupancy``), kept in the store with every commit round so a restart resumes it."""
+(``parkingtwin/<site>/<floor>/occupancy``), kept in the store at every checkpoint so a restart resumes it."""
 
 from __future__ import annotations
 
@@ -26,7 +26,7 @@ class OccupancyPublisher:
         self.tracker.load(*store.read_occupancy())
         self.polygons = {sp["id"]: [[round(x, 3), round(y, 3)] for x, y in sp["polygon"]] for sp in store.spaces()}
         self.lock = threading.Lock()
-        self.dirty = False  # observed since the last write
+        self.dirty = False  # observed since the last checkpoint
         self.queryable = session.declare_queryable(self.keys.occupancy, self._on_query)
 
     def message(self, kind: str, changes: list[dict] | None = None) -> dict:
@@ -54,8 +54,7 @@ class OccupancyPublisher:
         return changes
 
     def checkpoint(self) -> None:
-        """Keep the occupancy in the store (only when frames were observed since the last time); the worker calls it
-        with each commit round."""
+        """Keep the occupancy in the store (only when frames were observed since the last time)."""
         with self.lock:
             if not self.dirty:
                 return
