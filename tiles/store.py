@@ -376,11 +376,26 @@ class TileStore(StaticLayout, Artefacts):
         self.check_present()
         self.check_fence(key, fence)
         self.commits.claim(key, base + 1)  # the claim is on the successor of ``base``: of two writers from it, one wins
-        now = int(self.state_info(state.tile).get("version", 0))
+        info = self.state_info(state.tile)
+        now = int(info.get("version", 0))
+        if now == v and info.get("previous") == base and info.get("writer") == self.writer:
+            self._after_commit(key, info.get("replaced", {}), base)  # a retry: this very commit landed, its
+            return self._committed(state, v)  # clean-up (below) failed (a disk gone read-only just then)
         if now != base:
             raise StaleBase(key, f"the tile is at version {now}, this writer's copy at {base}", STALE_HINT)
         g = self.root.require_group(f"state/{key}")
-        vg = g.create_group(f"v{v}", overwrite=True)  # leftovers of a writer that died before committing go here
+        self._write_version(g.create_group(f"v{v}", overwrite=True), state)  # leftovers of a dead writer go here
+        before = dict(g.attrs)  # the commit that made ``base``: its predecessor and its claim go now
+        self.check_fence(key, fence)  # again: the arrays took a while
+        replaced = {"previous": before.get("previous", base - 1), "claim": before.get("claim", base)}
+        g.attrs.update({"version": v, "frames": len(state.log), "committed": time.time(), "previous": base,
+                        "claim": base + 1, "epoch": list(fence) if fence else None, "writer": self.writer,
+                        "replaced": replaced})  # the commit point
+        self._after_commit(key, replaced, base)
+        return self._committed(state, v)
+
+    def _write_version(self, vg: zarr.Group, state: TileState) -> None:
+        """The arrays of ``state`` into its (new, empty) version group ``vg``."""
         _write_sparse(vg, STATE_ARRAYS[Surface.FLOOR], state.floor.reshape(C, self.floor_n, self.floor_n).cpu().numpy())
         nc = self.ceiling_n
         if nc:
@@ -390,14 +405,19 @@ class TileStore(StaticLayout, Artefacts):
         robots, rows = state.log.to_arrays()
         vg.create_array("log", data=rows, chunks=(max(len(rows), 1), 3))
         vg.attrs["robots"] = robots
-        before = dict(g.attrs)  # the commit that made ``base``: its predecessor and its claim go now
-        self.check_fence(key, fence)  # again: the arrays took a while
-        g.attrs.update({"version": v, "frames": len(state.log), "committed": time.time(), "previous": base,
-                        "claim": base + 1, "epoch": list(fence) if fence else None})  # the commit point
-        old = int(before.get("previous", base - 1))
-        if old != base and f"v{old}" in g:  # readers of ``base`` may still be reading it: kept
+
+    def _after_commit(self, key: str, replaced: dict, base: int) -> None:
+        """After a commit from ``base``: drop the version before ``base`` and the claim of the commit replaced
+        (``replaced``: its ``previous`` and ``claim``). Readers of ``base`` may still be reading it: kept. Idempotent,
+        so that a commit retried after a failure here finishes it."""
+        old = int(replaced.get("previous", base - 1))
+        g = self.root[f"state/{key}"]
+        if old != base and f"v{old}" in g:
             del g[f"v{old}"]
-        self.commits.committed(key, int(before.get("claim", base)))
+        self.commits.committed(key, int(replaced.get("claim", base)))
+
+    @staticmethod
+    def _committed(state: TileState, v: int) -> int:
         state.version, state.committed, state.dirty, state.unsaved = v, v, False, False
         return v
 

@@ -96,6 +96,31 @@ class StoreContract:
         log = TileStore.open(path).load_state(t).log
         assert (("a", 0) in log) != (("b", 0) in log)
 
+    def test_a_commit_retried_after_its_clean_up_failed_is_recognised_as_landed(self, path, monkeypatch):
+        store = TileStore.open(path, "r+")
+        t = store.tiles[0]
+        with store.lock(t):
+            store.commit_state(_fused(store, t, 8))
+            s = _fused(store, t, 9, seqs=range(3, 6))
+            done = store.commits.committed
+
+            def read_only_now(key, claim):  # the disk turns read-only just after the commit point
+                monkeypatch.setattr(store.commits, "committed", done)
+                raise OSError(30, "Read-only file system")
+
+            monkeypatch.setattr(store.commits, "committed", read_only_now)
+            with pytest.raises(OSError):
+                store.commit_state(s)
+            v = store.commit_state(s)  # the committer's retry: the same snapshot
+        back = TileStore.open(path).load_state(t)
+        assert back.version == v == s.committed and back.log == s.log
+        other = TileStore.open(path, "r+")  # another writer's copy from the version before is still refused
+        stale = _fused(other, t, 10)
+        stale.committed, stale.version = v - 1, v - 1
+        with pytest.raises(CommitLost):
+            with other.lock(t):
+                other.commit_state(stale)
+
     def test_a_commit_under_a_taken_over_epoch_is_fenced(self, path):
         a, b = TileStore.open(path, "r+"), TileStore.open(path, "r+")
         t = a.tiles[0]
