@@ -8,7 +8,7 @@ import numpy as np
 import torch
 from kornia.color import lab_to_rgb, rgb_to_lab
 
-__all__ = ["lab_to_srgb", "srgb_luminance", "srgb_to_lab", "srgb_to_lab_opencv"]
+__all__ = ["lab_to_srgb", "srgb_luminance", "srgb_times", "srgb_to_lab", "srgb_to_lab_opencv"]
 
 
 def srgb_to_lab(rgb: torch.Tensor) -> torch.Tensor:
@@ -45,3 +45,14 @@ def srgb_luminance(rgb: torch.Tensor) -> torch.Tensor:
     rgb = rgb.float()
     lin = torch.where(rgb <= 0.04045, rgb * (1 / 12.92), ((rgb + 0.055) * (1 / 1.055)).pow(2.4))
     return lin @ torch.tensor([0.2126, 0.7152, 0.0722], dtype=lin.dtype, device=lin.device)
+
+
+def srgb_times(rgb: torch.Tensor, gain: float) -> torch.Tensor:
+    """(..., 3) sRGB in [0, 1] -> the same colours ``gain`` times brighter in linear light (an exposure ``gain``
+    times longer), clipped to [0, 1]; ``rgb`` itself when ``gain`` is 1."""
+    if gain == 1.0:
+        return rgb
+    x = rgb.float()
+    lin = torch.where(x <= 0.04045, x * (1 / 12.92), ((x + 0.055) * (1 / 1.055)).pow(2.4)).mul_(gain).clamp_(0, 1)
+    out = torch.where(lin <= 0.0031308, lin * 12.92, 1.055 * lin.pow(1 / 2.4) - 0.055)
+    return out.to(rgb.dtype)

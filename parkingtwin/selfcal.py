@@ -26,8 +26,9 @@ saw there. What still drifts is what any frame-to-twin comparison carries (on an
 frames"). The reference is set by a camera's
 first frame that shares nothing with the twin: the exposure at which its mean linear luminance is
 ``reference_grey`` (a normally exposed photograph's mid-grey), so that the twin looks normally exposed wherever the
-camera starts. The twin's overall brightness beyond that is one gain no system knows without a calibration (the
-evaluation's protocol removes it, and ``eval`` reports the twin as seen after one gain too). The camera response
+camera starts; its bakes show it at the median of its frames' exposures (``parkingtwin.tiles.shown_exposure``).
+The twin's overall brightness beyond that is one gain no system knows without a calibration (the evaluation's
+protocol removes it, and ``eval`` reports the twin as seen after one gain too). The camera response
 is taken as sRGB's: estimating it needs exposure brackets of one scene (Debevec and Malik 1997) or many exposures
 per sample, which a forward-driving robot does not give with enough spread; a response far from sRGB shows as a
 residual the ratio and the vignetting fit do not absorb.

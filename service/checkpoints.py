@@ -16,6 +16,7 @@ from parkingtwin.tiles.cache import TileCache
 from parkingtwin.tiles.committer import Committer, StoreError
 from parkingtwin.tiles.grid import TileId
 from parkingtwin.tiles.halo import wall_reach
+from parkingtwin.tiles.shown_exposure import merge_shown_exposure
 from parkingtwin.tiles.state import Changes, FrameLog
 from parkingtwin.tiles.store import TileStore
 
@@ -23,7 +24,9 @@ from .baker import Baker
 from .ingest import Ingest, store_gone
 from .ledger import Ledger
 
-__all__ = ["Checkpoints"]
+__all__ = ["LIVE_STEP_EV", "Checkpoints"]
+
+LIVE_STEP_EV = 0.125  # the shown exposure moves live only by this many stops (a move bakes every tile again)
 
 
 class Checkpoints:
@@ -41,6 +44,7 @@ class Checkpoints:
         self.occupancy_error: OSError | None = None
         self.commit_soon = threading.Event()  # set by wait_baked(): the next checkpoint commits
         self.to_commit: list[TileId] = []  # the commit round's tiles not yet handed to the committer
+        self.exposures_unsaved = False  # the store's histogram of exposures has frames not yet written
 
     def turn(self, now: float, last_frame: float, bake_ready: Callable[[], bool]) -> None:
         """One turn of the serving loop (``now``, ``last_frame``: when the last frame was taken, monotonic s): every
@@ -74,6 +78,7 @@ class Checkpoints:
         if self.ingest.occupancy is not None:
             self.ingest.occupancy.checkpoint()
         t0 = time.perf_counter()
+        self.show_exposure(persist=commit)
         self.reach_neighbours()
         tiles = sorted(self.cache.dirty)
         self.cache.dirty.clear()
@@ -126,6 +131,30 @@ class Checkpoints:
             if (gone := store_gone(self.store)) is None:
                 raise
             self.occupancy_error = gone
+
+    def show_exposure(self, persist: bool) -> None:
+        """The exposures estimated for the frames fused since the last checkpoint go into the store's histogram
+        (:mod:`parkingtwin.tiles.shown_exposure`; written with ``persist``, the commit rounds). Where the exposure
+        the twin is shown at moved by :data:`LIVE_STEP_EV`, every fused tile in memory is baked again with this
+        checkpoint (a new label, committed too: a stored bake names a stored state)."""
+        with self.ledger.lock:
+            hist, self.ledger.exposures = self.ledger.exposures, {}
+        if not hist and not (persist and self.exposures_unsaved):
+            return
+        try:
+            _, moved = merge_shown_exposure(self.store, hist, LIVE_STEP_EV, persist=persist)
+            self.exposures_unsaved = not (persist or moved)
+        except OSError:  # a full or read-only store: the frames' exposures wait for the next checkpoint
+            with self.ledger.lock:
+                for b, n in hist.items():
+                    self.ledger.exposures[b] = self.ledger.exposures.get(b, 0) + n
+            raise
+        if moved:
+            for t, state in self.cache.tiles.items():
+                if state.frames:
+                    with state.lock:
+                        state.dirty = state.unsaved = True
+                    self.cache.dirty.add(t)
 
     def reach_neighbours(self) -> None:
         """A floor, ceiling or wall changed within the seam filter's reach of a border (a wall: of the end where it

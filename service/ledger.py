@@ -11,6 +11,7 @@ from collections import Counter, deque
 from dataclasses import dataclass, field
 
 from parkingtwin.tiles.grid import TileId
+from parkingtwin.tiles.shown_exposure import add_evs
 
 from .latency import FrameTimes
 from .messages import FrameMessage, Reason
@@ -53,6 +54,7 @@ class Ledger:
         self.rate: deque[tuple[float, int]] = deque(maxlen=32)
         self.pending: dict[TileId, list[FrameTimes]] = {}
         self.max_robots = max_robots
+        self.exposures: dict[int, int] = {}  # the estimated exposures fused since the last checkpoint (a histogram)
 
     def reject(self, reason: Reason | str, text: str) -> None:
         """A refused message, counted under ``reason``; ``text`` (cut to 300 characters) is the last reject shown."""
@@ -113,6 +115,8 @@ class Ledger:
                      y=round(float(T[1, 3]), 3), yaw_deg=round(yaw, 1), stamp_ns=msg.stamp_ns)
             if out["exposure"] is not None:  # the camera's self-calibration (none where the frame gave its exposure)
                 r["exposure"] = {k: out["exposure"][k] for k in ("ev", "source", "vignette_corner")}
+                if out["fused"]:
+                    add_evs(self.exposures, (out["exposure"]["ev"],))
             if out["registration"] is not None:  # how far the odometry was moved to fit the map
                 r["registration"] = {k: out["registration"][k] for k in ("outcome", "step_m", "constrained", "sigma_m")}
         self.fused_into(out["fused"], times)

@@ -27,6 +27,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
+from parkingtwin.color import srgb_times
 from parkingtwin.fusion import ColourMode, resolve_tiers
 from parkingtwin.geometry import Surface, TileMesh, TileSamples
 from parkingtwin.inpaint import infer_unseen
@@ -52,6 +53,7 @@ from .halo import (
     wall_windows,
     window_samples,
 )
+from .shown_exposure import shown_gain
 from .state import Changes, Rect, TileState
 from .store import TileStore
 
@@ -85,7 +87,8 @@ class BakedTile:
     """A tile's bake: ``textures`` per surface (floor and walls always, the ceiling where the tile has one);
     ``wall_uv`` (4 W, 2) the texture coordinates of the wall vertices (corners a0, b0, bH, aH of each segment, OpenGL
     v up); ``wall_rgb`` (M, 3) uint8 and ``wall_state`` (M,) uint8 the wall samples as the atlas shows them;
-    ``drawing`` the map's drawing of the floor (shared by a tile's bakes)."""
+    ``drawing`` the map's drawing of the floor (shared by a tile's bakes); ``shown`` the gain its colours are shown
+    at (:mod:`parkingtwin.tiles.shown_exposure`)."""
 
     tile: TileId
     version: int
@@ -95,6 +98,7 @@ class BakedTile:
     wall_rgb: np.ndarray
     wall_state: np.ndarray
     drawing: FloorPrior
+    shown: float = 1.0
 
     def observed(self, surface: Surface) -> int:
         """How many texels (walls: samples) of ``surface`` show its observed tier."""
@@ -119,13 +123,21 @@ class BakeOptions:
 @dataclass(frozen=True)
 class GridSums:
     """A tile's (n, n) texel grid (its floor or its ceiling) and its sums: ``own(ys, xs)`` the tile's (C, h, w),
-    ``ring`` its neighbours' (None: none read), resolved in colour ``mode`` on ``device``."""
+    ``ring`` its neighbours' (None: none read), resolved in colour ``mode`` on ``device`` and shown ``shown`` times
+    brighter (:mod:`parkingtwin.tiles.shown_exposure`)."""
 
     n: int
     own: Callable[[slice, slice], torch.Tensor]
     ring: Ring | None
     mode: ColourMode
     device: torch.device
+    shown: float = 1.0
+
+
+def _resolve(sums: torch.Tensor, mode: ColourMode, shown: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`~parkingtwin.fusion.resolve_tiers` of ``sums`` (C, K), the colours shown ``shown`` times brighter."""
+    rgb, state = resolve_tiers(sums, mode)
+    return srgb_times(rgb, shown), state
 
 
 def _halo_grid(g: GridSums, r: int, window: Rect | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -150,7 +162,7 @@ def _halo_grid(g: GridSums, r: int, window: Rect | None = None) -> tuple[torch.T
                 acc = g.ring.read((di, dj), ys, xs) if g.ring is not None else None
                 if acc is None:  # (no such neighbour)
                     continue
-            c, o = resolve_tiers(acc.reshape(acc.shape[0], -1).to(rgb.device), g.mode)
+            c, o = _resolve(acc.reshape(acc.shape[0], -1).to(rgb.device), g.mode, g.shown)
             h, w = acc.shape[1], acc.shape[2]
             rgb[ty, tx], obs[ty, tx] = c.reshape(h, w, 3), o.reshape(h, w)
     return rgb, obs
@@ -208,7 +220,7 @@ def _grid(statics: BakeStatics, surface: Surface, state: TileState, own, halo: H
     else:
         n, sums = statics.nc, state.ceiling
         read = lambda ys, xs: sums.reshape(-1, n, n)[:, ys, xs]  # noqa: E731
-    return GridSums(n, read, halo.rings.get(surface), mode, sums.device)
+    return GridSums(n, read, halo.rings.get(surface), mode, sums.device, statics.shown)
 
 
 def _grid_image(statics: BakeStatics, g: GridSums, surface: Surface, seams: SeamParams | None,
@@ -217,7 +229,7 @@ def _grid_image(statics: BakeStatics, g: GridSums, surface: Surface, seams: Seam
     over it, whole or (``rect``) around a change; ``sums`` the tile's (C, n^2) (resolved whole without ``seams``)."""
     n = g.n
     if seams is None:
-        rgb, obs = resolve_tiers(sums, g.mode)
+        rgb, obs = _resolve(sums, g.mode, g.shown)
         rgb, obs, out = rgb.reshape(n, n, 3), obs.reshape(n, n), (0, n, 0, n)
     else:
         rgb, obs, out = _changed_window(g, statics.texels[surface], seams, rect or (0, n, 0, n))
@@ -417,8 +429,8 @@ def _carry_inferred(atlas: Texture, previous: Texture | None) -> Texture:
 
 
 def bordered_walls(samples: TileSamples, rgb: np.ndarray, state: np.ndarray, ends: Iterable[WallEnd],
-                   mode: ColourMode, r: int, windows: list[Window] | None = None) -> tuple[np.ndarray, np.ndarray,
-                                                                                np.ndarray, np.ndarray]:
+                   mode: ColourMode, r: int, windows: list[Window] | None = None,
+                   shown: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The tile's wall samples (of ``windows``, default every segment whole) with, at each end of a segment that
     runs on into a neighbour's (where the window reaches it), up to ``r`` columns of the continuing wall's fused
     colours (``ends``: its sums, at least ``r`` columns of them where it has them; resolved as ``mode``).
@@ -453,7 +465,7 @@ def bordered_walls(samples: TileSamples, rgb: np.ndarray, state: np.ndarray, end
     out_state = np.zeros(len(out_rgb), np.uint8)
     out_rgb[own], out_state[own] = rgb, state
     for link, j, sums, k in pieces:
-        c, o = resolve_tiers(sums, mode)
+        c, o = _resolve(sums, mode, shown)
         at = int(wstart[j]) + (int(lead[j] + cols[j]) if link.at_end else 0) * rows
         out_rgb[at:at + k * rows] = _bytes(c)
         out_state[at:at + k * rows] = o.cpu().numpy()
@@ -461,13 +473,14 @@ def bordered_walls(samples: TileSamples, rgb: np.ndarray, state: np.ndarray, end
 
 
 def _wall_grid(samples: TileSamples, rgb: np.ndarray, state: np.ndarray, halo: Halo, mode: ColourMode, r: int,
-               windows: list[Window] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+               windows: list[Window] | None = None,
+               shown: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The wall strips of ``windows`` (default every segment whole) on one grid, ``r`` texels apart (a filter of
     radius ``r`` reads one strip alone), each widened by up to ``r`` columns of the walls it runs on into
     (:func:`bordered_walls`; ``rgb`` (M, 3) uint8 and ``state`` (M,) uint8 the windows'
     samples): (Hg, Wg, 3) uint8, (Hg, Wg) uint8 state (PRIOR between the strips), and the rows and columns (M,) of
     the windows' samples in it."""
-    wide, wrgb, wstate, own = bordered_walls(samples, rgb, state, halo.walls, mode, r, windows)
+    wide, wrgb, wstate, own = bordered_walls(samples, rgb, state, halo.walls, mode, r, windows, shown)
     ay, ax, shape, _ = atlas_layout(wide, samples.wall_rows, r)
     grid = np.zeros((*shape, 3), np.uint8)
     grid_state = np.zeros(shape, np.uint8)
@@ -482,7 +495,7 @@ def _walls_smoothed(statics: BakeStatics, halo: Halo, rgb: np.ndarray, state: np
     neighbour's, across the border."""
     seams, texel = options.seams, statics.texels[Surface.WALL]
     r = seam_radius(seams, texel)
-    grid, grid_state, oy, ox = _wall_grid(statics.samples, rgb, state, halo, options.mode, r, windows)
+    grid, grid_state, oy, ox = _wall_grid(statics.samples, rgb, state, halo, options.mode, r, windows, statics.shown)
     colours = torch.from_numpy(grid).to(device).float() / 255
     valid = torch.from_numpy(grid_state).to(device) == TexelState.OBSERVED
     mask = seam_mask(colours, valid, seams)
@@ -505,7 +518,7 @@ def _walls(statics: BakeStatics, sums: torch.Tensor, halo: Halo, options: BakeOp
     r = seam_radius(seams, statics.texels[Surface.WALL])
     windows = wall_windows(samples, span, 2 * r + 1)  # what a column within r of the change reads, as the floor's
     idx = window_samples(samples, windows)
-    wrgb, wstate = resolve_tiers(sums[:, torch.as_tensor(idx, device=sums.device)], options.mode)
+    wrgb, wstate = _resolve(sums[:, torch.as_tensor(idx, device=sums.device)], options.mode, statics.shown)
     rgb, st = _bytes(wrgb), wstate.cpu().numpy()
     rgb = _walls_smoothed(statics, halo, rgb, st, options, sums.device, windows)
     reach = window_samples(samples, wall_windows(samples, span, r))  # the columns the change can reach
@@ -526,7 +539,7 @@ def _walls_whole(statics: BakeStatics, sums: torch.Tensor, halo: Halo, options: 
                  previous: BakedTile | None) -> tuple[Texture, np.ndarray]:
     """:func:`_walls` of every segment (a tile's walls are a few hundred thousand samples at most)."""
     samples = statics.samples
-    wrgb, wstate = resolve_tiers(sums, options.mode)
+    wrgb, wstate = _resolve(sums, options.mode, statics.shown)
     rgb, st = _bytes(wrgb), wstate.cpu().numpy()
     if options.seams is not None and len(samples.wall_columns):
         rgb = _walls_smoothed(statics, halo, rgb, st, options, sums.device)
@@ -550,7 +563,8 @@ def _walls_inferred(statics: BakeStatics, baked: BakedTile, halo: Halo | None, m
     samples = statics.samples
     rgb, state, own = baked.wall_rgb, baked.wall_state, None
     if halo is not None:  # (a tile no wall of which runs on: its own samples, in their order)
-        _, rgb, state, own = bordered_walls(samples, rgb, state, halo.walls, mode, statics.infer_columns)
+        _, rgb, state, own = bordered_walls(samples, rgb, state, halo.walls, mode, statics.infer_columns,
+                                            shown=statics.shown)
     image, st = infer_unseen(*_strips(rgb, state, samples.wall_rows), statics.priors[Surface.WALL], device,
                              along_rows=True)
     rgb, state = image.transpose(1, 0, 2).reshape(-1, 3), st.T.reshape(-1)
@@ -565,7 +579,7 @@ def _infer(statics: BakeStatics, baked: BakedTile, parts: set[Surface], halo: Ha
     def grid(surface: Surface, n: int) -> GridSums | None:
         if halo is None:
             return None
-        return GridSums(n, lambda ys, xs: None, halo.rings.get(surface), mode, device)
+        return GridSums(n, lambda ys, xs: None, halo.rings.get(surface), mode, device, statics.shown)
 
     if Surface.FLOOR in parts:
         out.textures[Surface.FLOOR] = _floor_inferred(baked, grid(Surface.FLOOR, statics.n), device)
@@ -663,7 +677,8 @@ def bake(statics: BakeStatics, state: TileState, halo: Halo, options: BakeOption
         g = _grid(statics, Surface.CEILING, state, None, halo, mode)
         textures[Surface.CEILING] = _ceiling(statics, g, state.ceiling, seams, last, since(Surface.CEILING))
     ay, ax = sample_places(statics.samples)
-    baked = BakedTile(statics.tile, *stamp, textures, uv, atlas.image[ay, ax], atlas.state[ay, ax], drawing)
+    baked = BakedTile(statics.tile, *stamp, textures, uv, atlas.image[ay, ax], atlas.state[ay, ax], drawing,
+                      statics.shown)
     if not options.infer:
         return baked
     return _infer(statics, baked, _todo(last, changed, seams), halo, mode, state.floor.device)
@@ -678,7 +693,10 @@ def bake_tile(store: TileStore, tile: TileId, state: TileState, sources: HaloSou
     ``changed`` since (:meth:`TileState.take_changed`), only the floor and the ceiling around their change and the
     wall columns around theirs are resolved and smoothed again (the same colours as a whole bake, where the sums are
     the same); the unseen texels of a changed part are inferred again from its seen ones (unless ``options.infer``
-    is false). ``stamp``: the (version, frames) the bake is of (default: the state's)."""
+    is false). ``stamp``: the (version, frames) the bake is of (default: the state's). A ``previous`` bake shown at
+    another exposure than the store's now (:mod:`parkingtwin.tiles.shown_exposure`) is not built on: a whole bake."""
+    if previous is not None and previous.shown != shown_gain(store):
+        previous = changed = None
     last = previous if changed is not None else None
     device = state.floor.device
     first = last is None or options.seams is None  # (else the floor's drawing is the last bake's)

@@ -27,6 +27,7 @@ from parkingtwin.inpaint import prior_kinds
 
 from .grid import TileId
 from .prior_gain import prior_gain, prior_rgb
+from .shown_exposure import shown_gain, shown_rgb_u8
 from .store import TileStore
 
 __all__ = ["BandReader", "WallReader", "HaloSources", "FROM_STORE", "Ring", "Halo", "Reach", "read_halo", "ring_span",
@@ -297,7 +298,8 @@ class BakeStatics:
     """What a bake reads of the static twin for one tile: its samples (the texel grids and the wall strips), its
     floor's and ceiling's texels per side (``n``, ``nc``; 0: no ceiling), each surface's texel spacing (``texels``,
     metres), the priors as the store's bakes show them (walls and ceiling: (3,) uint8), the wall inference's reach in
-    columns and, for a tile's first bake, the map's drawing of its floor (None: the previous bake's)."""
+    columns, for a tile's first bake, the map's drawing of its floor (None: the previous bake's), and the gain its
+    colours are shown at (:mod:`parkingtwin.tiles.shown_exposure`; the priors and the drawing include it)."""
 
     tile: TileId
     samples: TileSamples
@@ -307,6 +309,7 @@ class BakeStatics:
     priors: dict[Surface, np.ndarray]
     infer_columns: int
     drawing: FloorPrior | None = None
+    shown: float = 1.0
 
 
 def _floor_prior(store: TileStore, tile: TileId, n: int, r: int, device: torch.device) -> FloorPrior:
@@ -317,7 +320,8 @@ def _floor_prior(store: TileStore, tile: TileId, n: int, r: int, device: torch.d
     x0, y0, x1, y1 = store.grid.bounds(tile)
     drawing = plan_texture(spaces, marks, (x0 - r * texel, y0 - r * texel, x1 + r * texel, y1 + r * texel), texel)
     kinds = prior_kinds(drawing, PALETTE, device)  # of the drawing's own colours, before the gain
-    wide = np.clip(drawing * prior_gain(store, Surface.FLOOR) + 0.5, 0, 255).astype(np.uint8)
+    wide = shown_rgb_u8(np.clip(drawing * prior_gain(store, Surface.FLOOR) + 0.5, 0, 255).astype(np.uint8),
+                        shown_gain(store))
     return FloorPrior(wide, kinds, r, wide[r:r + n, r:r + n].copy())
 
 
@@ -327,8 +331,9 @@ def read_statics(store: TileStore, tile: TileId, drawing_r: int | None = None,
     border of that many texels (its kinds on ``device``)."""
     samples = store.samples(tile)
     n, nc = samples.floor_mask.shape[0], samples.ceiling_mask.shape[0]
-    priors = {s: prior_rgb(store, s) for s in (Surface.WALL, Surface.CEILING)}
+    shown = shown_gain(store)
+    priors = {s: shown_rgb_u8(prior_rgb(store, s), shown) for s in (Surface.WALL, Surface.CEILING)}
     drawing = _floor_prior(store, tile, n, drawing_r, torch.device(device)) if drawing_r is not None else None
     g = store.geometry
     texels = {Surface.FLOOR: g.floor_texel_m, Surface.WALL: g.wall_texel_m, Surface.CEILING: g.ceiling_texel_m}
-    return BakeStatics(tile, samples, n, nc, texels, priors, infer_columns(store), drawing)
+    return BakeStatics(tile, samples, n, nc, texels, priors, infer_columns(store), drawing, shown)

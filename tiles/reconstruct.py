@@ -35,6 +35,7 @@ from .cache import TileCache
 from .committer import Committer
 from .fuser import FrameFuser, FrameKnown
 from .prior_gain import measure_prior_gain, write_prior_gain
+from .shown_exposure import shown_ev, write_shown_exposure
 from .store import TileStore
 
 __all__ = ["FRAME_NS", "MaskStats", "check_dataset_store", "reconstruct", "residues"]
@@ -379,13 +380,14 @@ def reconstruct(dataset: str | Path, store: TileStore, params: Params = Params()
     occupancy.load(*store.read_occupancy())
     tally = _fuse_all(ds, dataset, store, dataclasses.replace(run, robot=robot, frames=frames), params, occupancy)
     tally.check_skipped(dataset)
-    if tally.exposure:  # a twin at the self-calibration's reference: its priors follow its seen colours
-        write_prior_gain(store, measure_prior_gain(store, tally.tiles, mode))
+    if tally.exposure:  # a twin at the self-calibration's reference: its priors follow its seen colours, and it is
+        write_prior_gain(store, measure_prior_gain(store, tally.tiles, mode))  # shown at its frames' median exposure
+        write_shown_exposure(store, (e["ev"] for e in tally.exposure.values()))
     store.write_occupancy(occupancy.snapshot(), occupancy.changes, occupancy.history)
     scene = Path(dataset) / "gt" / "scene.json"
     residue = residues(store, tally, scene)
     result = {"frames": len(frames), "robot": robot, "config": mode.value, "blind": blind, **residue,
-              "occupancy": occupancy.counts_by_state(), **tally.figures(),
+              "occupancy": occupancy.counts_by_state(), **tally.figures(), "shown_ev": shown_ev(store),
               "seconds": round(time.perf_counter() - t0, 2), "store_bytes": store.bytes_on_disk(),
               "params": {k: to_dict(params)[k] for k in ("dataset", "dynamic", "weights", "fusion", "occupancy")}}
     if hasattr(ds, "report"):  # a recording: its topics and the frames it left out, counted by reason

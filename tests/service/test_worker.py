@@ -19,6 +19,7 @@ from svc_helpers import EVERY_FRAME, EXACT_POSES, assert_same_twin, finish, star
 
 from parkingtwin.datasets import IcparkDataset
 from parkingtwin.params import DatasetParams, ExposureParams, Params, RegistrationParams
+from parkingtwin.service.checkpoints import LIVE_STEP_EV
 from parkingtwin.service.keys import Keys
 from parkingtwin.service.messages import FrameHeader, decode_tile, encode_frame, pack
 from parkingtwin.service.session import free_port, zenoh_config
@@ -127,6 +128,8 @@ def test_a_raw_robot_is_self_calibrated_live_as_offline(tiny_ds, tiny_store):
         got = reconstruct(tiny_ds, TileStore.open(ref, "r+"), params, FuseRun(robot="r1", frames=range(20)))
     assert got["exposure"]["estimated"] > 10  # most: a tiny frame shares too little with the twin at times (held)
     assert_same_twin(TileStore.open(live), TileStore.open(ref))
+    shown = TileStore.open(live).attrs["shown_exposure"]  # shown at the frames' median exposure, as offline
+    assert shown["frames"] == 20 and abs(shown["ev"] - got["shown_ev"]) <= LIVE_STEP_EV
 
 
 def test_overload_drops_are_counted(tiny_ds, tiny_store, tmp_path):

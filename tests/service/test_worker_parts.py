@@ -113,10 +113,10 @@ def test_a_commit_round_never_makes_the_fuse_thread_wait_for_the_disk(parts, tin
     """On the whole floor a commit round is 40 tiles of 26 MB: handed to the committer as it has room, one turn of
     the serving loop at a time, not all at once with the fuse thread waiting (10 to 20 s a round)."""
     ingest, ledger, cache, _, store = parts
-    slow = store.commit_state
+    slow, stuck = store.commit_state, threading.Event()
 
-    def commit_state(state, *fence):  # a slow disk: 0.3 s a tile
-        time.sleep(0.3)
+    def commit_state(state, *fence):  # a disk that holds every write until the test lets it go
+        stuck.wait(60)
         return slow(state, *fence)
 
     monkeypatch.setattr(store, "commit_state", commit_state)
@@ -128,17 +128,21 @@ def test_a_commit_round_never_makes_the_fuse_thread_wait_for_the_disk(parts, tin
             assert ingest.handle(1.0, KEYS.frames("r1"), frame_message(IcparkDataset(tiny_ds), i))
         tiles = [t for t, state in cache.tiles.items() if state.unsaved]
         assert len(tiles) >= 2
-        t0 = time.monotonic()
-        checkpoints.commit()
-        assert time.monotonic() - t0 < 0.25 and checkpoints.committing  # one handed over, the rest later
+        checkpoints.commit()  # returns with the disk holding the first write: it did not wait for it
+        assert checkpoints.committing and committer.commits == 0  # one handed over, the rest later
+        for _ in range(5):
+            checkpoints.commit_some()  # a turn of the serving loop: no room while the write is held
+        assert checkpoints.committing and committer.commits == 0
+        stuck.set()
         turns = 0
         while checkpoints.committing:
             checkpoints.commit_some()
             turns += 1
             time.sleep(0.01)
-        assert turns > 10 and committer.drain(30)
+        assert turns >= 1 and committer.drain(30)
         assert all(store.state_info(t).get("frames", 0) == cache.tiles[t].frames for t in tiles)  # all committed
     finally:
+        stuck.set()
         committer.close()
 
 
