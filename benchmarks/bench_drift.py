@@ -110,7 +110,7 @@ def main() -> None:
     work.mkdir(parents=True, exist_ok=True)
     rows = {}
     for seed in args.seeds:
-        seqs = _sequences(work, seed, args)
+        seqs = _sequences(work, seed, args, tuple(dict.fromkeys(["vio"] + [_CASES[c][0] for c in args.cases])))
         for name in args.cases:
             rows[f"seed {seed}, {name}"] = r = _case(work, seqs, seed, name)
             print(f"seed {seed:3d} {name:22s} protocol {r['psnr']:6.2f} dB {r['ssim']:.4f} | as seen "

@@ -21,6 +21,7 @@ import numpy as np
 from parkingtwin.selfcal import srgb_decode, srgb_encode
 
 from .store import TileStore
+from .store_artefacts import SHOWN_KEY as _KEY
 
 __all__ = ["EV_STEP", "add_evs", "median_ev", "merge_shown_exposure", "shown_ev", "shown_gain", "shown_rgb_u8",
            "write_shown_exposure"]
@@ -28,7 +29,6 @@ __all__ = ["EV_STEP", "add_evs", "median_ev", "merge_shown_exposure", "shown_ev"
 EV_STEP = 1 / 32  # stops a bin of the histogram
 _SPAN = 16.0  # the histogram covers -16 to +16 stops (estimates beyond are clipped into its ends)
 _BINS = int(2 * _SPAN / EV_STEP)
-_KEY = "shown_exposure"
 
 
 def add_evs(hist: dict[int, int], evs: Iterable[float]) -> dict[int, int]:
@@ -54,18 +54,18 @@ def median_ev(hist: dict[int, int]) -> float:
 
 def write_shown_exposure(store: TileStore, evs: Iterable[float]) -> float:
     """Add the estimated exposures ``evs`` (stops, one a fused frame) to the store's histogram and keep its median
-    for the bakes; returns it. Where the median moved, every tile's bake (shown at the last one) is dropped, so that
-    the next bake of the store makes them all again (``reconstruct``)."""
-    return merge_shown_exposure(store, add_evs({}, evs), drop_bakes=True)[0]
+    for the bakes; returns it. Where the median moved, every stored bake (each records the exposure it was shown
+    at) is dirty (:meth:`TileStore.dirty_tiles`): the next bake of the store (``reconstruct``'s, ``bake``) makes
+    them all again."""
+    return merge_shown_exposure(store, add_evs({}, evs))[0]
 
 
-def merge_shown_exposure(store: TileStore, hist: dict[int, int], min_step: float = 0.0, drop_bakes: bool = False,
+def merge_shown_exposure(store: TileStore, hist: dict[int, int], min_step: float = 0.0,
                          persist: bool = True) -> tuple[float, bool]:
     """Add histogram ``hist`` (:func:`add_evs`) to the store's and keep the median for the bakes where it moved by
     at least ``min_step`` stops (a live worker's: its bakes are not all made again for every frame's change);
-    ``drop_bakes``: drop every tile's stored bake when it moved; ``persist`` false: only the open store's view is
-    changed, unless the median moved (a live worker writes it with its commits). Returns the exposure shown and
-    whether it moved."""
+    ``persist`` false: only the open store's view is changed, unless the median moved (a live worker writes it
+    with its commits). Returns the exposure shown and whether it moved."""
     before = shown_ev(store)
     old = store.attrs.get(_KEY, {}).get("histogram", {})
     merged = dict(hist)
@@ -78,10 +78,6 @@ def merge_shown_exposure(store: TileStore, hist: dict[int, int], min_step: float
     if persist or moved:
         store.root.attrs[_KEY] = value
     store.attrs[_KEY] = value  # the open store's view of its attributes
-    if moved and drop_bakes:
-        for tile in store.tiles:
-            if store.baked_version(tile):
-                store.delete_baked(tile)
     return value["ev"], moved
 
 

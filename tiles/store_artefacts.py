@@ -12,7 +12,9 @@ import zarr
 
 from .grid import TileId, tile_key
 
-__all__ = ["Artefacts"]
+__all__ = ["SHOWN_KEY", "Artefacts"]
+
+SHOWN_KEY = "shown_exposure"  # the store's attribute: the exposure its bakes show the twin at, and its histogram
 
 
 class Artefacts:
@@ -39,10 +41,17 @@ class Artefacts:
 
     # -- baked tiles ------------------------------------------------------------------------------------------
     def baked_version(self, tile: TileId) -> int:
+        return int(self._baked_info(tile).get("version", 0))
+
+    def _baked_info(self, tile: TileId) -> dict:
         try:
-            return int(self.root[f"baked/{tile_key(tile)}"].attrs.get("version", 0))
+            return self.root[f"baked/{tile_key(tile)}"].attrs.asdict()
         except KeyError:
-            return 0
+            return {}
+
+    def _shown_ev(self) -> float:
+        """The exposure the store's bakes show its twin at now (:mod:`parkingtwin.tiles.shown_exposure`)."""
+        return float(self.attrs.get(SHOWN_KEY, {}).get("ev", 0.0))
 
     def write_baked(self, tile: TileId, version: int, glb: bytes, fence: tuple[str, int] | None = None) -> None:
         """Store a tile's GLB for ``version``, then point the tile at it (the same commit as the state). ``fence``:
@@ -54,7 +63,7 @@ class Artefacts:
         old = int(g.attrs.get("version", 0))
         data = np.frombuffer(glb, np.uint8)
         g.create_array(f"v{version}", data=data, chunks=(max(len(data), 1),), overwrite=True)
-        g.attrs.update({"version": version, "bytes": len(data)})
+        g.attrs.update({"version": version, "bytes": len(data), "shown_ev": self._shown_ev()})
         if old and old != version and f"v{old}" in g:
             del g[f"v{old}"]
 
@@ -90,5 +99,12 @@ class Artefacts:
         return self.root[f"lod/{key}"][:].tobytes()
 
     def dirty_tiles(self) -> list[TileId]:
-        """Tiles whose bake is not of their committed state (older, or a live bake never committed)."""
-        return [t for t in self.tiles if int(self.state_info(t).get("version", 0)) != self.baked_version(t)]
+        """Tiles whose bake is not of their committed state (older, or a live bake never committed), or was shown at
+        another exposure than the store's now."""
+        ev, out = self._shown_ev(), []
+        for t in self.tiles:
+            baked = self._baked_info(t)
+            if int(self.state_info(t).get("version", 0)) != int(baked.get("version", 0)) or (
+                    baked and float(baked.get("shown_ev", 0.0)) != ev):
+                out.append(t)
+        return out

@@ -48,7 +48,9 @@ def test_a_bake_shows_the_twin_at_its_frames_median_exposure(fresh_store):
     assert store.baked_version(tile) == state.version
     at_reference = bake_tile(store, tile, state)
     assert abs(write_shown_exposure(store, [1.0 + EV_STEP / 2] * 5 + [-3.0] * 2) - (1.0 + EV_STEP / 2)) < 1e-4
-    assert store.baked_version(tile) == 0 and tile in store.dirty_tiles()  # shown at the last exposure: baked again
+    assert tile in store.dirty_tiles()  # its bake was shown at the last exposure: baked again
+    bake_store(store)
+    assert store.dirty_tiles() == []
     shown = bake_tile(store, tile, state)
     assert shown.shown == 2.0 ** shown_ev(store) and at_reference.shown == 1.0
     F = Surface.FLOOR
