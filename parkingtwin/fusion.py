@@ -25,7 +25,7 @@ from .params import ColourMode, FusionParams, WeightParams  # with the other par
 from .texels import TexelState  # the codes resolve_tiers gives
 
 __all__ = ["CHANNELS", "C", "ColourMode", "FusionParams", "WeightParams", "channel_sums", "observation_sums",
-           "accumulate", "first_tier_means", "resolve", "resolve_tiers", "fusion_weights", "image_quality",
+           "accumulate", "first_tier_means", "resolve", "resolve_tiers", "fusion_weights", "image_quality", "brighter",
            "depth_gradient",
            "frame_weights", "colour_pixels", "vehicle_guard"]
 
@@ -90,6 +90,25 @@ def accumulate(acc: torch.Tensor, index: torch.Tensor, sums: torch.Tensor) -> No
     second = torch.nonzero(src[k] > 0).squeeze(1)
     if len(second):
         acc[k:].index_add_(1, index[second], src[k:, second])
+
+
+def brighter(acc: torch.Tensor, gain: float) -> torch.Tensor:
+    """Accumulators ``acc`` (C, K) as if every observation added into them had been ``gain`` times brighter in linear
+    light (taken at an exposure ``gain`` times longer); a new tensor. The weights do not depend on colour, so each
+    sum follows its colour: ``w_Y`` times ``gain``; L*, a*, b* (both tiers) by CIELAB's cube root, L* + 16, a* and b*
+    times ``gain ** (1/3)`` (exact for colours above L* 8, where the cube root holds); the sRGB sums times
+    ``gain ** (1 / 2.2)`` (sRGB's curve as a power: within 1.5 % of the exact value in the mid-tones)."""
+    out = acc.clone()
+    if gain == 1.0:
+        return out
+    k = float(gain) ** (1 / 3)
+    for w, lab in (("w", ("w_L", "w_a", "w_b")), ("wg", ("wg_L",)), ("w2", ("w2_L", "w2_a", "w2_b"))):
+        for name in lab:
+            out[_I[name]] *= k
+        out[_I[lab[0]]] += 16 * (k - 1) * acc[_I[w]]  # (L* + 16) scales, not L*
+    out[_I["w_R"]:_I["w_B"] + 1] *= float(gain) ** (1 / 2.2)
+    out[_I["w_Y"]] *= float(gain)
+    return out
 
 
 def first_tier_means(acc: torch.Tensor, index: torch.Tensor, min_weight: float, srgb: bool = False) -> torch.Tensor:

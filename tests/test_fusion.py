@@ -130,3 +130,34 @@ def test_accumulating_adds_every_channel_of_either_tier_as_a_plain_index_add_doe
     accumulate(acc, index, sums.T)
     plain.index_add_(1, index, sums)
     assert torch.equal(acc, plain) and (sums[-4] > 0).any() and (sums[-4] == 0).any()
+
+
+def test_sums_made_brighter_are_the_sums_of_the_brighter_colours():
+    import torch
+
+    from parkingtwin.color import srgb_to_lab
+    from parkingtwin.fusion import CHANNELS, brighter, channel_sums
+    from parkingtwin.selfcal import srgb_decode, srgb_encode
+
+    g = torch.Generator().manual_seed(5)
+    rgb = torch.rand((400, 3), generator=g) * 0.5 + 0.1  # mid-tones: L* above 8 at either exposure
+    w = torch.rand(400, generator=g)
+    fallback = torch.rand(400, generator=g) < 0.2
+    index = torch.randint(0, 40, (400,), generator=g)
+
+    def sums(colours: torch.Tensor) -> torch.Tensor:
+        acc = torch.zeros((len(CHANNELS), 40), dtype=torch.float64)
+        lab = srgb_to_lab(colours)
+        acc.index_add_(1, index, channel_sums(lab, colours, w, fallback=fallback).double())
+        return acc
+
+    gain = 1.7
+    lighter = torch.from_numpy(srgb_encode(srgb_decode(rgb.numpy()) * gain))
+    want, got = sums(lighter), brighter(sums(rgb), gain)
+    exact = [CHANNELS.index(c) for c in ("w", "w_L", "w_a", "w_b", "wg", "wg_L", "w_Y", "n", "w2", "w2_L", "w2_a",
+                                         "w2_b")]
+    scale = want.abs().amax(1, keepdim=True).clamp(min=1e-9)
+    assert float(((got - want).abs() / scale)[exact].max()) < 2e-3
+    srgb = [CHANNELS.index(c) for c in ("w_R", "w_G", "w_B")]
+    assert float(((got - want).abs() / scale)[srgb].max()) < 0.03  # sRGB's curve taken as a power
+    assert torch.equal(brighter(want, 1.0), want)

@@ -28,7 +28,10 @@ from parkingtwin.params import Params, to_dict
 from .cache import TileCache
 from .committer import Committer
 from .grid import TileId, tile_key
+from .partition_gain import PartitionAligner
+from .prior_gain import measure_prior_gain, write_prior_gain
 from .reconstruct import FuseRun, _fuse_all, _Tally, check_dataset_store, residues
+from .shown_exposure import shown_ev, write_shown_exposure
 from .state import FrameLog, TileState
 from .store import TileLock, TileStore
 
@@ -130,10 +133,11 @@ def partitions(datasets: list[tuple[str, str, int]], n: int) -> list[Partition]:
             for a in range(0, frames, size)]
 
 
-def _reduce(cache: TileCache, result: PartitionResult) -> None:
-    """Add one partition's sums into the tiles (through the run's cache: each tile is committed once at the end, or
-    when the cache evicts it); a frame a tile holds already is refused, not added twice."""
-    for tile, (floor, wall, ceiling, robots, rows) in result.states.items():
+def _reduce(cache: TileCache, states: dict) -> None:
+    """Add one partition's sums ``states`` (:attr:`PartitionResult.states`) into the tiles (through the run's cache:
+    each tile is committed once at the end, or when the cache evicts it); a frame a tile holds already is refused,
+    not added twice."""
+    for tile, (floor, wall, ceiling, robots, rows) in states.items():
         state = cache.get(tile)
         log = FrameLog.from_arrays(robots, rows)
         if state.log.overlaps(log):
@@ -241,22 +245,30 @@ def reconstruct_dask(datasets: list[str | Path], store: TileStore, client, n_par
     results, bar = [], tqdm(total=len(parts), desc="partitions", unit="part", disable=not progress)
     committer = Committer(store, max_pending=4, give_up_s=10.0)
     with TileCache(store, cache_mb, device, committer=committer) as cache:
+        aligner = PartitionAligner(cache, _reduce, params.exposure.min_twin_weight)
         for fut in as_completed(futures):
             r = fut.result()
-            _reduce(cache, r)
-            r.states = {}  # the sums are in the tiles now; the judgements wait for the ordered pass
+            aligner.offer((r.part.dataset, r.part.start), r.states, [e["ev"] for e in r.tally.exposure.values()])
+            r.states = {}  # the sums are in the tiles (or the aligner's); the judgements wait for the ordered pass
             results.append(r)
             bar.update()
+        aligner.finish()
     committer.close()
     bar.close()
     tally = _merged([r.tally for r in results])
     tally.check_skipped(", ".join(str(d) for d in datasets))
+    if aligner.evs:  # raw frames: the priors follow the seen colours, and the twin is shown at the median exposure
+        write_prior_gain(store, measure_prior_gain(store, tally.tiles, params.fusion.colour_mode))
+        write_shown_exposure(store, aligner.evs)
     occupancy = _occupancy(store, params, results)
     scene = Path(datasets[0]) / "gt" / "scene.json"
     residue = residues(store, tally, scene if len(datasets) == 1 else None)
     seconds = time.perf_counter() - t0
     result = {"frames": tally.n, "robots": [r for _, r, _ in seqs], "blind": blind, **residue,
               "occupancy": occupancy.counts_by_state(), **tally.figures(), "partitions": len(parts),
+              "partition_gains": [{"dataset": k[0], "start": k[1], "gain": g, "shared": n}
+                                  for k, g, n in aligner.gains],
+              "shown_ev": shown_ev(store),
               "dask_workers": len(client.scheduler_info()["workers"]), "seconds": round(seconds, 2),
               "frames_per_s": round(tally.n / max(seconds, 1e-9), 2), "store_bytes": store.bytes_on_disk(),
               "params": {k: to_dict(params)[k] for k in ("dataset", "dynamic", "weights", "fusion", "occupancy")}}

@@ -96,3 +96,36 @@ def test_the_local_cluster_listens_on_loopback_and_serves_no_http():
                         assert r.status != 200, (a.port, path)
                 except (http.client.HTTPException, OSError):  # (HTTP errors, refusals and dask's own protocol)
                     pass
+
+
+
+def test_raw_partitions_are_brought_to_one_reference(tiny, tmp_path, capsys):
+    """Frames without their exposure: each partition self-calibrates against its own first frame, and is brought to
+    the twin's reference where it meets what was added before (tests/tiles/test_partition_gain.py), so the twin is
+    one whole, as the single-process run's is."""
+    import numpy as np
+
+    from parkingtwin.fusion import CHANNELS
+
+    ds = tiny
+    raw = tmp_path / "raw.toml"
+    raw.write_text("[dataset]\nphotometric = false\n[registration]\nenabled = false\n")
+    one, many = tmp_path / "one.zarr", tmp_path / "dask.zarr"
+    assert main(["reconstruct", str(ds), "--store", str(one), "--params", str(raw), "--json"]) == 0
+    capsys.readouterr()
+    assert main(["reconstruct", str(ds), "--store", str(many), "--workers", "2", "--partitions", "3",
+                 "--params", str(raw), "--json"]) == 0
+    r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert len(r["partition_gains"]) == 3 and sum(g["shared"] > 0 for g in r["partition_gains"]) >= 2
+    a, b = TileStore.open(one), TileStore.open(many)
+    w, y = CHANNELS.index("w"), CHANNELS.index("w_Y")
+    stops = []
+    for t in [t for t in a.tiles if a.state_info(t)]:
+        sa, sb = a.load_state(t), b.load_state(t)
+        for x, z in ((sa.floor, sb.floor), (sa.wall, sb.wall)):
+            both = (x[w] > 0.3) & (z[w] > 0.3)
+            ya, yb = x[y][both] / x[w][both], z[y][both] / z[w][both]
+            ok = (ya > 0.03) & (yb > 0.03)
+            stops.append(np.log2((ya[ok] / yb[ok]).numpy()))
+    stops = np.concatenate(stops)  # the two twins, sample by sample: one gain apart (whichever reference each took)
+    assert len(stops) > 500 and float(np.percentile(np.abs(stops - np.median(stops)), 90)) < 0.15
