@@ -144,3 +144,13 @@ def test_the_correction_undoes_exposure_and_vignetting():
     assert got[1] == pytest.approx(lin[1] / 2, rel=0.005)  # the centre: one stop down, no vignetting
     assert got[0] == pytest.approx(lin[0] / 2 * 2.0 ** 0.5, rel=0.01)  # pixel 0 is the corner (x = y = -1)
     assert srgb_decode(at_exposure(rgb, -1.0)) == pytest.approx(lin * 2, rel=0.005)
+
+
+def test_the_vignetting_by_rows_and_columns_is_the_basis_at_every_pixel():
+    from parkingtwin.camera import Intrinsics
+    from parkingtwin.selfcal import _log2_vignette, normalised_xy, vignette_basis
+
+    K = Intrinsics(fx=300.0, fy=300.0, cx=317.3, cy=181.9, width=640, height=360)
+    coef = np.array([-0.31, -0.22, 0.013, 0.021, -0.009])
+    x, y = normalised_xy(np.arange(K.width * K.height), K)
+    assert np.allclose(_log2_vignette(K, coef), vignette_basis(x, y) @ coef, atol=1e-6)
