@@ -217,6 +217,30 @@ def dask_client(workers: int | None, scheduler: str | None) -> Iterator[tuple]:
         yield client, max(1, (os.cpu_count() or 1) // max(workers or 1, 1))
 
 
+def _reduce_all(store: TileStore, futures: list, run: FuseRun, params: Params
+                ) -> tuple[list[PartitionResult], PartitionAligner]:
+    """The partitions' sums added into ``store`` as they finish (raw ones brought to one reference first), through a
+    cache of ``run.cache_mb`` that commits each tile once; returns the results (their sums dropped) and the aligner
+    (its gains and the frames' exposures at the twin's reference)."""
+    from dask.distributed import as_completed
+    from tqdm import tqdm
+
+    results, bar = [], tqdm(total=len(futures), desc="partitions", unit="part", disable=not run.progress)
+    committer = Committer(store, max_pending=4, give_up_s=10.0)
+    with TileCache(store, run.cache_mb, run.device, committer=committer) as cache:
+        aligner = PartitionAligner(cache, _reduce, params.exposure.min_twin_weight)
+        for fut in as_completed(futures):
+            r = fut.result()
+            aligner.offer((r.part.dataset, r.part.start), r.states, [e["ev"] for e in r.tally.exposure.values()])
+            r.states = {}  # the sums are in the tiles (or the aligner's); the judgements wait for the ordered pass
+            results.append(r)
+            bar.update()
+        aligner.finish()
+    committer.close()
+    bar.close()
+    return results, aligner
+
+
 def reconstruct_dask(datasets: list[str | Path], store: TileStore, client, n_partitions: int,
                      params: Params = Params(), run: FuseRun | None = None, threads: int = 1) -> dict:
     """Fuse every frame of ``datasets`` into ``store`` on the Dask ``client``'s workers (``n_partitions`` tasks, each
@@ -224,10 +248,7 @@ def reconstruct_dask(datasets: list[str | Path], store: TileStore, client, n_par
     ``cache_mb``, ``progress``); returns the figures of :func:`tiles.reconstruct.reconstruct` and the partitions'
     count and seconds (``run`` None: the defaults, a 2 GB cache)."""
     run = run or FuseRun(cache_mb=2048)
-    blind, device, bag, cache_mb, progress = run.blind, run.device, run.bag, run.cache_mb, run.progress
-    from dask.distributed import as_completed
-    from tqdm import tqdm
-
+    blind, device, bag = run.blind, run.device, run.bag
     t0 = time.perf_counter()
     seqs = []
     for d in datasets:
@@ -242,19 +263,7 @@ def reconstruct_dask(datasets: list[str | Path], store: TileStore, client, n_par
     _check_not_fused(store, parts)
     futures = [client.submit(fuse_partition, p, store.path, params, blind, device, bag, threads, pure=False)
                for p in parts]
-    results, bar = [], tqdm(total=len(parts), desc="partitions", unit="part", disable=not progress)
-    committer = Committer(store, max_pending=4, give_up_s=10.0)
-    with TileCache(store, cache_mb, device, committer=committer) as cache:
-        aligner = PartitionAligner(cache, _reduce, params.exposure.min_twin_weight)
-        for fut in as_completed(futures):
-            r = fut.result()
-            aligner.offer((r.part.dataset, r.part.start), r.states, [e["ev"] for e in r.tally.exposure.values()])
-            r.states = {}  # the sums are in the tiles (or the aligner's); the judgements wait for the ordered pass
-            results.append(r)
-            bar.update()
-        aligner.finish()
-    committer.close()
-    bar.close()
+    results, aligner = _reduce_all(store, futures, run, params)
     tally = _merged([r.tally for r in results])
     tally.check_skipped(", ".join(str(d) for d in datasets))
     if aligner.evs:  # raw frames: the priors follow the seen colours, and the twin is shown at the median exposure
