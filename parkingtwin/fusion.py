@@ -97,7 +97,8 @@ def brighter(acc: torch.Tensor, gain: float) -> torch.Tensor:
     light (taken at an exposure ``gain`` times longer); a new tensor. The weights do not depend on colour, so each
     sum follows its colour: ``w_Y`` times ``gain``; L*, a*, b* (both tiers) by CIELAB's cube root, L* + 16, a* and b*
     times ``gain ** (1/3)`` (exact for colours above L* 8, where the cube root holds); the sRGB sums times
-    ``gain ** (1 / 2.2)`` (sRGB's curve as a power: within 1.5 % of the exact value in the mid-tones)."""
+    ``gain ** (1 / 2.2)`` (sRGB's curve as a power: within 3 % of the largest sum for mid-tones at a gain of 1.7,
+    tests/test_fusion.py)."""
     out = acc.clone()
     if gain == 1.0:
         return out
