@@ -39,11 +39,16 @@ def srgb_to_lab_opencv(srgb: np.ndarray) -> np.ndarray:
     return lab.reshape(-1, 3)[:len(srgb)]
 
 
+def _linear(rgb: torch.Tensor) -> torch.Tensor:
+    """sRGB in [0, 1] -> linear light, float32, by the exact transfer function; a new tensor."""
+    rgb = rgb.float()
+    return torch.where(rgb <= 0.04045, rgb * (1 / 12.92), ((rgb + 0.055) * (1 / 1.055)).pow(2.4))
+
+
 def srgb_luminance(rgb: torch.Tensor) -> torch.Tensor:
     """(M,) float32 relative luminance Y (linear, Rec. 709 weights) of sRGB ``rgb`` (M, 3) in [0, 1], by the exact
     transfer function (a tabulated L* is up to 0.01 stops off, unevenly between levels)."""
-    rgb = rgb.float()
-    lin = torch.where(rgb <= 0.04045, rgb * (1 / 12.92), ((rgb + 0.055) * (1 / 1.055)).pow(2.4))
+    lin = _linear(rgb)
     return lin @ torch.tensor([0.2126, 0.7152, 0.0722], dtype=lin.dtype, device=lin.device)
 
 
@@ -52,7 +57,6 @@ def srgb_times(rgb: torch.Tensor, gain: float) -> torch.Tensor:
     times longer), clipped to [0, 1]; ``rgb`` itself when ``gain`` is 1."""
     if gain == 1.0:
         return rgb
-    x = rgb.float()
-    lin = torch.where(x <= 0.04045, x * (1 / 12.92), ((x + 0.055) * (1 / 1.055)).pow(2.4)).mul_(gain).clamp_(0, 1)
+    lin = _linear(rgb).mul_(gain).clamp_(0, 1)
     out = torch.where(lin <= 0.0031308, lin * 12.92, 1.055 * lin.pow(1 / 2.4) - 0.055)
     return out.to(rgb.dtype)

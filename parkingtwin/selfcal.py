@@ -47,8 +47,8 @@ import numpy as np
 from .camera import Intrinsics, camera_rays
 from .params import ExposureParams
 
-__all__ = ["CLIPPED_U8", "LUMA", "CameraCalibration", "FrameExposure", "VignetteFit", "at_exposure", "decode_u8",
-           "normalised_xy", "srgb_decode", "srgb_encode", "vignette_basis"]
+__all__ = ["CLIPPED_U8", "LUMA", "SENSOR_Y", "CameraCalibration", "FrameExposure", "VignetteFit", "at_exposure",
+           "decode_u8", "normalised_xy", "srgb_decode", "srgb_encode", "vignette_basis"]
 
 _LOW = 0.02  # raw sRGB below this (near black) tells nothing of the gain
 CLIPPED_U8 = 247  # a raw byte at or above this may be clipped: its colour tells nothing of the gain either
@@ -56,7 +56,8 @@ LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)  # (3,) linear sRGB -> lum
 # samples the frame should see out of this raw luminance range (L* 20 to 85; the twin's luminance at the frame's
 # coarse exposure) are left out: near black, the sensor's noise is clipped at zero (a dark sample reads brighter
 # than it is); near white, some of the frames the twin holds were clipped there (it is darker than the scene)
-_Y_MIN, _Y_MAX = 0.0299, 0.6601
+SENSOR_Y = (0.0299, 0.6601)
+_Y_MIN, _Y_MAX = SENSOR_Y
 _OUTLIER_EV = 0.15  # a pair of views of one point this far from the frame's median disagree for another reason
 _PAIR_STRIDE = 4  # the current frame's pixels paired with the keyframe: one in 4 x 4
 # once the vignetting fit holds and has had 50 frames paired, one frame in 8 is paired (a lens' vignetting is fixed)

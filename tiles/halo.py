@@ -312,16 +312,15 @@ class BakeStatics:
     shown: float = 1.0
 
 
-def _floor_prior(store: TileStore, tile: TileId, n: int, r: int, device: torch.device) -> FloorPrior:
+def _floor_prior(store: TileStore, tile: TileId, n: int, r: int, device: torch.device, shown: float) -> FloorPrior:
     """The tile's drawing (``n`` texels a side) with a border of ``r`` texels (one drawing: the tile's is its middle,
-    so that lines crossing the border are drawn alike on both)."""
+    so that lines crossing the border are drawn alike on both), shown ``shown`` times brighter."""
     spaces, marks = store.plan_geometry()
     texel = store.geometry.floor_texel_m
     x0, y0, x1, y1 = store.grid.bounds(tile)
     drawing = plan_texture(spaces, marks, (x0 - r * texel, y0 - r * texel, x1 + r * texel, y1 + r * texel), texel)
     kinds = prior_kinds(drawing, PALETTE, device)  # of the drawing's own colours, before the gain
-    wide = shown_rgb_u8(np.clip(drawing * prior_gain(store, Surface.FLOOR) + 0.5, 0, 255).astype(np.uint8),
-                        shown_gain(store))
+    wide = shown_rgb_u8(np.clip(drawing * prior_gain(store, Surface.FLOOR) + 0.5, 0, 255).astype(np.uint8), shown)
     return FloorPrior(wide, kinds, r, wide[r:r + n, r:r + n].copy())
 
 
@@ -333,7 +332,7 @@ def read_statics(store: TileStore, tile: TileId, drawing_r: int | None = None,
     n, nc = samples.floor_mask.shape[0], samples.ceiling_mask.shape[0]
     shown = shown_gain(store)
     priors = {s: shown_rgb_u8(prior_rgb(store, s), shown) for s in (Surface.WALL, Surface.CEILING)}
-    drawing = _floor_prior(store, tile, n, drawing_r, torch.device(device)) if drawing_r is not None else None
+    drawing = _floor_prior(store, tile, n, drawing_r, torch.device(device), shown) if drawing_r is not None else None
     g = store.geometry
     texels = {Surface.FLOOR: g.floor_texel_m, Surface.WALL: g.wall_texel_m, Surface.CEILING: g.ceiling_texel_m}
     return BakeStatics(tile, samples, n, nc, texels, priors, infer_columns(store), drawing, shown)

@@ -24,13 +24,13 @@ import numpy as np
 import torch
 
 from parkingtwin.fusion import CHANNELS, brighter, first_tier_means
+from parkingtwin.selfcal import SENSOR_Y
 
 from .cache import TileCache
 
 __all__ = ["MIN_SHARED", "PartitionAligner", "partition_gain"]
 
 MIN_SHARED = 200  # samples a partition shares with the twin before its gain is trusted
-_Y_RANGE = (0.03, 0.66)  # linear luminance where both are in the sensor's range (as selfcal's comparison)
 _W, _WY = CHANNELS.index("w"), CHANNELS.index("w_Y")
 
 
@@ -49,7 +49,8 @@ def partition_gain(cache: TileCache, states: dict, min_weight: float) -> tuple[f
             w = values[_W]
             theirs = values[_WY] / np.maximum(w, 1e-12)
             ok = (w >= min_weight) & np.isfinite(twin)
-            ok &= (twin > _Y_RANGE[0]) & (twin < _Y_RANGE[1]) & (theirs > _Y_RANGE[0]) & (theirs < _Y_RANGE[1])
+            lo, hi = SENSOR_Y  # both in the sensor's range, as the self-calibration compares
+            ok &= (twin > lo) & (twin < hi) & (theirs > lo) & (theirs < hi)
             logs.append(np.log2(twin[ok] / theirs[ok]))
     shared = np.concatenate(logs) if logs else np.zeros(0)
     if len(shared) < MIN_SHARED:

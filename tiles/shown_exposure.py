@@ -83,7 +83,7 @@ def merge_shown_exposure(store: TileStore, hist: dict[int, int], min_step: float
 
 def shown_ev(store: TileStore) -> float:
     """The exposure (stops above the twin's reference) the store's bakes show its twin at (0: none estimated)."""
-    return float(store.attrs.get(_KEY, {}).get("ev", 0.0))
+    return store.shown_ev()
 
 
 def shown_gain(store: TileStore) -> float:

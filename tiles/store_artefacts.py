@@ -49,7 +49,7 @@ class Artefacts:
         except KeyError:
             return {}
 
-    def _shown_ev(self) -> float:
+    def shown_ev(self) -> float:
         """The exposure the store's bakes show its twin at now (:mod:`parkingtwin.tiles.shown_exposure`)."""
         return float(self.attrs.get(SHOWN_KEY, {}).get("ev", 0.0))
 
@@ -63,7 +63,7 @@ class Artefacts:
         old = int(g.attrs.get("version", 0))
         data = np.frombuffer(glb, np.uint8)
         g.create_array(f"v{version}", data=data, chunks=(max(len(data), 1),), overwrite=True)
-        g.attrs.update({"version": version, "bytes": len(data), "shown_ev": self._shown_ev()})
+        g.attrs.update({"version": version, "bytes": len(data), "shown_ev": self.shown_ev()})
         if old and old != version and f"v{old}" in g:
             del g[f"v{old}"]
 
@@ -101,7 +101,7 @@ class Artefacts:
     def dirty_tiles(self) -> list[TileId]:
         """Tiles whose bake is not of their committed state (older, or a live bake never committed), or was shown at
         another exposure than the store's now."""
-        ev, out = self._shown_ev(), []
+        ev, out = self.shown_ev(), []
         for t in self.tiles:
             baked = self._baked_info(t)
             if int(self.state_info(t).get("version", 0)) != int(baked.get("version", 0)) or (
